@@ -1,0 +1,9 @@
+"""Warp kernels and functions, one module per concern.
+
+- `linalg`: polar decomposition and 3x3 helpers (`@wp.func`).
+- `shape_matching`: per-cluster matching pass and the per-particle goal/integration gather.
+- `plasticity`: the plastic flow update of one cluster (`@wp.func`).
+- `strain_limit`: the strain-limiting Jacobi iteration (cluster pass + particle gather).
+- `integrate`: end of a substep (velocity from positions, plane contacts, plastic commit).
+- `interactions`: impulses and other commands applied between steps.
+"""

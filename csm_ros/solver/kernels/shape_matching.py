@@ -1,0 +1,159 @@
+"""Shape matching: the per-cluster matching pass and the per-particle goal gather.
+
+Cluster kernels run one thread per cluster and read their members through the cluster CSR
+(`cluster_offsets`, `member_*`); particle kernels run one thread per particle and gather
+through the particle CSR (`particle_offsets`, `particle_members`). No float atomics: the
+results are deterministic on CPU and CUDA.
+"""
+
+import warp as wp
+
+from .linalg import rotation_of, safe_inverse, signed_svd
+from .plasticity import plastic_update
+
+
+@wp.func
+def cluster_frame(
+    c: int,
+    cluster_offsets: wp.array(dtype=int),
+    member_particle: wp.array(dtype=int),
+    member_mass: wp.array(dtype=float),
+    member_rest_offset: wp.array(dtype=wp.vec3),
+    cluster_mass: float,
+    x: wp.array(dtype=wp.vec3),
+):
+    """World centre of mass xbar [m] and A_pq = sum mu (x - xbar) q^T [kg m^2] of cluster c.
+
+    One pass, shifted by the first member's position for accuracy far from the origin.
+    """
+    start = cluster_offsets[c]
+    end = cluster_offsets[c + 1]
+    x0 = x[member_particle[start]]
+    sum_mx = wp.vec3(0.0)
+    sum_mq = wp.vec3(0.0)
+    apq = wp.mat33(0.0)
+    for m in range(start, end):
+        mu = member_mass[m]
+        d = x[member_particle[m]] - x0
+        q = member_rest_offset[m]
+        sum_mx += mu * d
+        sum_mq += mu * q
+        apq += mu * wp.outer(d, q)
+    rel = sum_mx / cluster_mass
+    apq -= wp.outer(rel, sum_mq)
+    return x0 + rel, apq
+
+
+@wp.func
+def cluster_mean(
+    c: int,
+    cluster_offsets: wp.array(dtype=int),
+    member_particle: wp.array(dtype=int),
+    member_mass: wp.array(dtype=float),
+    cluster_mass: float,
+    v: wp.array(dtype=wp.vec3),
+):
+    """Effective-mass-weighted mean of a per-particle vector over cluster c."""
+    acc = wp.vec3(0.0)
+    for m in range(cluster_offsets[c], cluster_offsets[c + 1]):
+        acc += member_mass[m] * v[member_particle[m]]
+    return acc / cluster_mass
+
+
+@wp.kernel
+def match_clusters(
+    # model
+    cluster_offsets: wp.array(dtype=int),
+    member_particle: wp.array(dtype=int),
+    member_mass: wp.array(dtype=float),
+    member_rest_offset: wp.array(dtype=wp.vec3),
+    cluster_mass: wp.array(dtype=float),
+    cluster_aqq_inv: wp.array(dtype=wp.mat33),
+    # state
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    cluster_fp: wp.array(dtype=wp.mat33),
+    cluster_hardening: wp.array(dtype=float),
+    # parameters
+    plastic: int,
+    yield_strain: float,
+    flow_rate: float,
+    hardening: float,
+    dt_ratio: float,
+    # outputs
+    cluster_com: wp.array(dtype=wp.vec3),
+    cluster_vel: wp.array(dtype=wp.vec3),
+    cluster_transform: wp.array(dtype=wp.mat33),
+    cluster_fp_new: wp.array(dtype=wp.mat33),
+    cluster_hardening_new: wp.array(dtype=float),
+    cluster_stretch: wp.array(dtype=float),
+    cluster_stretch_dir: wp.array(dtype=wp.vec3),
+):
+    """S3 of ALGORITHM.md: centre, velocity, goal transform, plastic update, largest stretch."""
+    c = wp.tid()
+    mass = cluster_mass[c]
+    com, apq = cluster_frame(c, cluster_offsets, member_particle, member_mass, member_rest_offset, mass, x)
+    vel = cluster_mean(c, cluster_offsets, member_particle, member_mass, mass, v)
+    f = apq @ cluster_aqq_inv[c]
+    fp = cluster_fp[c]
+    if plastic != 0:
+        f = f @ safe_inverse(fp)
+    u, sigma, vv = signed_svd(f)
+    r = rotation_of(u, vv)
+    if plastic != 0:
+        fp_new, h_new = plastic_update(sigma, vv, fp, cluster_hardening[c], yield_strain, flow_rate, hardening,
+                                       dt_ratio)
+        cluster_transform[c] = r @ fp
+        cluster_fp_new[c] = fp_new
+        cluster_hardening_new[c] = h_new
+    else:
+        cluster_transform[c] = r
+    cluster_com[c] = com
+    cluster_vel[c] = vel
+    cluster_stretch[c] = sigma[0]
+    cluster_stretch_dir[c] = wp.vec3(u[0, 0], u[1, 0], u[2, 0])
+
+
+@wp.kernel
+def integrate_goals(
+    # model
+    particle_offsets: wp.array(dtype=int),
+    particle_members: wp.array(dtype=int),
+    member_cluster: wp.array(dtype=int),
+    member_share: wp.array(dtype=float),
+    member_rest_offset: wp.array(dtype=wp.vec3),
+    cluster_com: wp.array(dtype=wp.vec3),
+    cluster_vel: wp.array(dtype=wp.vec3),
+    cluster_transform: wp.array(dtype=wp.mat33),
+    particle_flags: wp.array(dtype=int),
+    # parameters
+    gravity: wp.vec3,
+    stiffness: float,
+    damping: float,
+    h: float,
+    # state (in/out) and outputs
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    x_old: wp.array(dtype=wp.vec3),
+):
+    """S4: blend the cluster goals, turn the goal offset into velocity, advance positions."""
+    p = wp.tid()
+    xp = x[p]
+    vp = v[p]
+    start = particle_offsets[p]
+    end = particle_offsets[p + 1]
+    if end > start and (particle_flags[p] & 1) == 0:
+        g = wp.vec3(0.0)
+        u = wp.vec3(0.0)
+        for k in range(start, end):
+            m = particle_members[k]
+            c = member_cluster[m]
+            s = member_share[m]
+            g += s * (cluster_transform[c] @ member_rest_offset[m] + cluster_com[c])
+            u += s * cluster_vel[c]
+        vp = vp + h * gravity + (stiffness / h) * (g - xp) + damping * (u - vp)
+    elif (particle_flags[p] & 1) == 0:
+        vp = vp + h * gravity
+    x_old[p] = xp
+    v[p] = vp
+    x[p] = xp + h * vp

@@ -1,0 +1,177 @@
+"""Model: the static, per-topology device arrays of a scene.
+
+A `Model` is uploaded from a host `Topology` (the ground truth of memberships); fracture
+edits the topology on the host and calls `Model.upload` again. Arrays are allocated with
+head-room (`capacity`) so a topology change rarely reallocates; kernels launch over the
+active counts only. All geometry is float32 on the device.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import warp as wp
+
+from .topology import Topology, topology_from_bodies
+
+#: Initial head-room of the particle / cluster / membership buffers over the scene's counts.
+CAPACITY_HEADROOM = 1.5
+#: Buffers never grow beyond this multiple of the scene's initial counts (fracture then stops).
+CAPACITY_CAP = 8.0
+
+
+def resolve_device(name: str) -> str:
+    """Map ``auto`` / ``cpu`` / ``cuda`` / ``cuda:N`` to an available Warp device name."""
+    wp.init()
+    cuda_count = wp.get_cuda_device_count()
+    if name == "auto":
+        return "cuda:0" if cuda_count > 0 else "cpu"
+    if name == "cpu":
+        return "cpu"
+    if name == "cuda" or name.startswith("cuda:"):
+        index = 0 if name == "cuda" else int(name[5:])
+        if index >= cuda_count:
+            raise ValueError(f"device '{name}' is not available ({cuda_count} CUDA device(s) present)")
+        return f"cuda:{index}"
+    raise ValueError(f"unknown device '{name}' (use auto, cpu, cuda or cuda:N)")
+
+
+class Model:
+    """Static arrays of one topology on one device.
+
+    Particle arrays (capacity `particle_capacity`, active `particle_count`):
+        particle_mass: float [N] mass m_i [kg].
+        particle_offsets: int [N + 1] particle -> membership CSR offsets.
+        rest_positions: vec3 [N] rest positions r_i [m].
+    Membership arrays (capacity `membership_capacity`, active `membership_count`), cluster order:
+        member_particle: int [K] particle index.
+        member_cluster: int [K] cluster index.
+        member_mass: float [K] effective mass mu_ic = (w_ic/W_i) m_i [kg].
+        member_share: float [K] w_ic / W_i.
+        member_rest_offset: vec3 [K] rest offset q_ic [m].
+        particle_members: int [K] membership indices grouped by particle.
+    Cluster arrays (capacity `cluster_capacity`, active `cluster_count`):
+        cluster_offsets: int [C + 1] cluster -> membership CSR offsets.
+        cluster_mass: float [C] M_c [kg].
+        cluster_aqq_inv: mat33 [C] pseudo-inverse of A_qq [1/(kg m^2)].
+        cluster_width: float [C] rest radius h_c [m].
+    Static planes:
+        plane_normal: vec3 [P] unit normals; plane_offset: float [P] [m]; allowed n.x >= d.
+    """
+
+    def __init__(self, topology: Topology, device: str, planes=(), capacity: tuple[int, int, int] | None = None):
+        self.device = device
+        self.topology = topology
+        if capacity is None:
+            capacity = tuple(max(16, int(math.ceil(CAPACITY_HEADROOM * n))) for n in
+                             (topology.particle_count, topology.cluster_count, topology.membership_count))
+        self.initial_counts = (topology.particle_count, topology.cluster_count, topology.membership_count)
+        self.particle_capacity, self.cluster_capacity, self.membership_capacity = capacity
+        self._allocate()
+        self.upload(topology)
+        normals = np.array([p.normal for p in planes], np.float32).reshape(-1, 3)
+        offsets = np.array([p.offset for p in planes], np.float32).reshape(-1)
+        self.plane_count = len(offsets)
+        self.plane_normal = wp.array(normals if len(normals) else np.zeros((1, 3), np.float32), dtype=wp.vec3,
+                                     device=device)
+        self.plane_offset = wp.array(offsets if len(offsets) else np.zeros(1, np.float32), dtype=float,
+                                     device=device)
+        self.planes = list(planes)
+
+    # -- allocation ---------------------------------------------------------------------------
+    def _allocate(self) -> None:
+        d, N, C, K = self.device, self.particle_capacity, self.cluster_capacity, self.membership_capacity
+        self.particle_mass = wp.zeros(N, dtype=float, device=d)
+        self.particle_offsets = wp.zeros(N + 1, dtype=int, device=d)
+        self.rest_positions = wp.zeros(N, dtype=wp.vec3, device=d)
+        self.member_particle = wp.zeros(K, dtype=int, device=d)
+        self.member_cluster = wp.zeros(K, dtype=int, device=d)
+        self.member_mass = wp.zeros(K, dtype=float, device=d)
+        self.member_share = wp.zeros(K, dtype=float, device=d)
+        self.member_rest_offset = wp.zeros(K, dtype=wp.vec3, device=d)
+        self.particle_members = wp.zeros(K, dtype=int, device=d)
+        self.cluster_offsets = wp.zeros(C + 1, dtype=int, device=d)
+        self.cluster_mass = wp.zeros(C, dtype=float, device=d)
+        self.cluster_aqq_inv = wp.zeros(C, dtype=wp.mat33, device=d)
+        self.cluster_width = wp.zeros(C, dtype=float, device=d)
+
+    def fits(self, topology: Topology) -> bool:
+        return (topology.particle_count <= self.particle_capacity
+                and topology.cluster_count <= self.cluster_capacity
+                and topology.membership_count <= self.membership_capacity)
+
+    def grow_to_fit(self, topology: Topology) -> bool:
+        """Reallocate (doubling) so `topology` fits, within `CAPACITY_CAP`. Returns False if it cannot."""
+        caps = [self.particle_capacity, self.cluster_capacity, self.membership_capacity]
+        need = [topology.particle_count, topology.cluster_count, topology.membership_count]
+        limit = [max(16, int(CAPACITY_CAP * n)) for n in self.initial_counts]
+        for i in range(3):
+            while caps[i] < need[i]:
+                caps[i] *= 2
+            if caps[i] > limit[i]:
+                if need[i] > limit[i]:
+                    return False
+                caps[i] = limit[i]
+        if caps != [self.particle_capacity, self.cluster_capacity, self.membership_capacity]:
+            self.particle_capacity, self.cluster_capacity, self.membership_capacity = caps
+            self._allocate()
+        return True
+
+    # -- upload -------------------------------------------------------------------------------
+    def upload(self, topology: Topology) -> None:
+        """Copy a (derived) topology into the device arrays; it must fit the capacities."""
+        if not self.fits(topology):
+            raise ValueError("topology exceeds the model capacity; call grow_to_fit first")
+        t = topology
+        self.topology = t
+        self.particle_count, self.cluster_count, self.membership_count = (
+            t.particle_count, t.cluster_count, t.membership_count)
+        _put(self.particle_mass, t.masses.astype(np.float32))
+        _put(self.particle_offsets, t.particle_offsets.astype(np.int32))
+        _put(self.rest_positions, t.rest_positions.astype(np.float32))
+        _put(self.member_particle, t.member_particle.astype(np.int32))
+        _put(self.member_cluster, t.member_cluster.astype(np.int32))
+        _put(self.member_mass, t.member_mass.astype(np.float32))
+        _put(self.member_share, t.member_share.astype(np.float32))
+        _put(self.member_rest_offset, t.member_rest_offset.astype(np.float32))
+        _put(self.particle_members, t.particle_members.astype(np.int32))
+        _put(self.cluster_offsets, t.cluster_offsets.astype(np.int32))
+        _put(self.cluster_mass, t.cluster_mass.astype(np.float32))
+        _put(self.cluster_aqq_inv, t.cluster_aqq_inv.astype(np.float32))
+        _put(self.cluster_width, t.cluster_width.astype(np.float32))
+
+    def to_device(self, device: str) -> "Model":
+        """The same model (topology, planes, capacities) on another device."""
+        m = Model(self.topology, device, self.planes,
+                  (self.particle_capacity, self.cluster_capacity, self.membership_capacity))
+        m.initial_counts = self.initial_counts
+        return m
+
+
+def _put(dst: wp.array, src: np.ndarray) -> None:
+    """Copy `src` into the leading rows of `dst` (same dtype layout)."""
+    n = len(src)
+    if n == 0:
+        return
+    wp.copy(dst, wp.array(src, dtype=dst.dtype, device="cpu"), count=n)
+
+
+def cluster_bodies(scene) -> Topology:
+    """Cluster every body of a `SceneSpec` on its own (or take its explicit clusters)."""
+    bodies = []
+    for body in scene.bodies:
+        clusters = body.clusters
+        if clusters is None:
+            from .clustering import cluster_particles
+
+            clusters = cluster_particles(np.asarray(body.positions, np.float64), np.asarray(body.masses, np.float64),
+                                         body.clustering)
+        bodies.append((body.positions, body.masses, clusters))
+    topo = topology_from_bodies(bodies)
+    bad = np.flatnonzero(topo.cluster_rank < 2)
+    if len(bad):
+        warnings.warn(f"{len(bad)} cluster(s) with a rank < 2 rest shape (collinear or coincident members) "
+                      "are kept but cannot resist deformation", stacklevel=2)
+    return topo

@@ -1,0 +1,226 @@
+"""Every tunable solver, material, fracture and output parameter, in one place.
+
+`SimParams` is the single source of truth: the ROS node generates its parameter
+descriptors (description with units, range, read-only flag) from `PARAM_SPECS`, the
+scene loaders validate overrides against it, and the solver reads it.
+
+Names are the dotted ROS parameter names (``material.stiffness``); the dataclass uses
+the same names with the dot replaced by an underscore (``material_stiffness``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+#: Reference time step of the published scenes [s]; rate-like material constants
+#: (flow rate, hardening accumulation) are expressed per this step (ALGORITHM.md §17.5).
+REFERENCE_DT = 1.0 / 60.0
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """Metadata of one parameter.
+
+    Attributes:
+        name: dotted name, e.g. ``"material.stiffness"``.
+        kind: one of ``"float"``, ``"int"``, ``"bool"``, ``"str"``, ``"vec3"``.
+        default: default value.
+        units: SI units (``"1"`` for dimensionless).
+        description: one-line meaning.
+        low, high: inclusive valid range for numbers (``math.inf`` allowed).
+        choices: allowed strings (``None``: any string matching ``pattern``).
+        read_only: cannot be changed while running.
+        structural: changing it may add/remove a pipeline stage.
+    """
+
+    name: str
+    kind: str
+    default: Any
+    units: str
+    description: str
+    low: float | None = None
+    high: float | None = None
+    choices: tuple[str, ...] | None = None
+    read_only: bool = False
+    structural: bool = False
+
+    @property
+    def attr(self) -> str:
+        return self.name.replace(".", "_")
+
+
+INF = math.inf
+
+PARAM_SPECS: tuple[ParamSpec, ...] = (
+    ParamSpec("scene", "str", "broken_heart", "-",
+              "bundled scene name or path of a scene file (.yaml, reference .json); changing it reloads",
+              structural=True),
+    ParamSpec("solver.device", "str", "auto", "-",
+              "compute device: auto (CUDA when present), cpu, cuda or cuda:N; switching migrates the state"),
+    ParamSpec("solver.dt", "float", 1.0 / 60.0, "s", "time step of one published step", 1e-5, 0.1),
+    ParamSpec("solver.substeps", "int", 1, "1", "solver substeps per step (each of dt/substeps)", 1, 64),
+    ParamSpec("solver.constraint_iterations", "int", 4, "1",
+              "strain-limiting (Jacobi) iterations per substep", 0, 100),
+    ParamSpec("solver.relaxation", "float", 1.0, "1", "strain-limiting relaxation factor omega", 0.01, 1.0),
+    ParamSpec("solver.realtime_factor", "float", 1.0, "1",
+              "simulated seconds per wall-clock second; 0 runs as fast as possible", 0.0, 1000.0),
+    ParamSpec("solver.gravity", "vec3", (0.0, -9.81, 0.0), "m/s^2", "gravitational acceleration",
+              -1000.0, 1000.0),
+    ParamSpec("solver.seed", "int", 0, "1", "random seed of the clustering (k-means seeding)", 0, 2**31 - 1,
+              read_only=True),
+    ParamSpec("material.stiffness", "float", 1.0, "1",
+              "shape-matching stiffness alpha: fraction of the goal offset turned into velocity per step",
+              0.0, 2.0),
+    ParamSpec("material.damping", "float", 0.0, "1",
+              "fraction of the velocity relative to the cluster velocity removed per step", 0.0, 1.0),
+    ParamSpec("material.max_stretch", "float", 0.1, "1",
+              "strain limit gamma: allowed distance from the goal relative to the cluster rest radius",
+              0.0, 10.0),
+    ParamSpec("material.yield", "float", INF, "1",
+              "plastic yield: deviatoric elastic strain above which the material flows; inf disables plasticity",
+              0.0, INF, structural=True),
+    ParamSpec("material.flow_rate", "float", 0.0, "1",
+              "plastic flow rate nu per reference step (1/60 s); 0 disables plasticity", 0.0, 100.0,
+              structural=True),
+    ParamSpec("material.hardening", "float", 0.0, "1",
+              "plastic hardening K: yield increase per unit accumulated strain", -10.0, 100.0),
+    ParamSpec("fracture.enabled", "bool", False, "-", "enable fracture", structural=True),
+    ParamSpec("fracture.toughness", "float", INF, "1",
+              "largest elastic principal stretch minus 1 at which a cluster splits", 0.0, INF),
+    ParamSpec("fracture.toughness_boost", "float", 0.0, "1",
+              "temporary relative toughness increase after a split", 0.0, 1000.0),
+    ParamSpec("fracture.toughness_falloff", "float", INF, "1/s", "decay rate of the toughness boost",
+              0.0, INF),
+    ParamSpec("fracture.delay_repeated", "bool", True, "-",
+              "a split cluster may split again only after its stretch fell below its toughness"),
+    ParamSpec("fracture.outlier_threshold", "float", 2.0, "1",
+              "members farther than this multiple of their rest offset are split off", 0.0, 1000.0),
+    ParamSpec("fracture.min_cluster_size", "int", 4, "1", "clusters with fewer members are culled", 1, 1000),
+    ParamSpec("contact.friction", "float", 0.6, "1",
+              "fraction of tangential velocity removed on contact with a plane", 0.0, 1.0),
+    ParamSpec("contact.restitution", "float", 0.0, "1", "normal restitution coefficient of contacts",
+              0.0, 1.0),
+    ParamSpec("projectile.radius", "float", 0.1, "m", "radius of projectiles spawned on the projectile topic",
+              1e-4, 100.0),
+    ParamSpec("projectile.momentum_scale", "float", 0.0, "1",
+              "fraction of the projectile velocity added to touched particles", 0.0, 100.0),
+    ParamSpec("impulse.radius", "float", 0.1, "m", "radius of particles affected by an impulse command",
+              1e-4, 100.0),
+    ParamSpec("output.frame_id", "str", "world", "-", "frame_id of published clouds and markers"),
+    ParamSpec("output.publish_every", "int", 1, "1", "publish the point cloud every N steps", 1, 10000),
+    ParamSpec("output.publish_clock", "bool", True, "-", "publish simulation time on /clock"),
+)
+
+SPEC_BY_NAME: dict[str, ParamSpec] = {s.name: s for s in PARAM_SPECS}
+
+
+def _field(spec: ParamSpec):
+    if spec.kind == "vec3":
+        return field(default_factory=lambda d=spec.default: tuple(float(x) for x in d))
+    return field(default=spec.default)
+
+
+SimParams = dataclasses.make_dataclass(
+    "SimParams",
+    [(s.attr, Any, _field(s)) for s in PARAM_SPECS],
+    namespace={
+        "__doc__": "All parameters (see PARAM_SPECS for units and ranges). Frozen; use `replace`.",
+        "get": lambda self, name: getattr(self, SPEC_BY_NAME[name].attr),
+        "replace": lambda self, **kv: apply_overrides(self, kv),
+        "to_dict": lambda self: {s.name: getattr(self, s.attr) for s in PARAM_SPECS},
+    },
+    frozen=True,
+)
+
+
+class ParamError(ValueError):
+    """A parameter name or value was refused; the message says which and why."""
+
+
+def validate_value(name: str, value: Any) -> Any:
+    """Return `value` coerced to the parameter's type, or raise `ParamError` with a reason."""
+    spec = SPEC_BY_NAME.get(name)
+    if spec is None:
+        raise ParamError(f"unknown parameter '{name}'")
+    kind = spec.kind
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise ParamError(f"{name}: expected a boolean, got {value!r}")
+        return value
+    if kind == "str":
+        if not isinstance(value, str):
+            raise ParamError(f"{name}: expected a string, got {value!r}")
+        if spec.choices is not None and value not in spec.choices:
+            raise ParamError(f"{name}: '{value}' is not one of {', '.join(spec.choices)}")
+        if name == "solver.device":
+            _check_device_name(value)
+        return value
+    if kind == "vec3":
+        try:
+            vec = tuple(float(v) for v in value)
+        except (TypeError, ValueError):
+            raise ParamError(f"{name}: expected 3 numbers, got {value!r}") from None
+        if len(vec) != 3:
+            raise ParamError(f"{name}: expected 3 numbers, got {len(vec)}")
+        for v in vec:
+            _check_range(spec, v)
+        return vec
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ParamError(f"{name}: expected a number, got {value!r}")
+    if kind == "int":
+        if isinstance(value, float):
+            if not value.is_integer():
+                raise ParamError(f"{name}: expected an integer, got {value!r}")
+            value = int(value)
+        _check_range(spec, value)
+        return int(value)
+    value = float(value)
+    _check_range(spec, value)
+    return value
+
+
+def _check_range(spec: ParamSpec, v: float) -> None:
+    if math.isnan(v):
+        raise ParamError(f"{spec.name}: NaN is not allowed")
+    if spec.low is not None and v < spec.low:
+        raise ParamError(f"{spec.name}: {v} is below the minimum {spec.low} [{spec.units}]")
+    if spec.high is not None and v > spec.high:
+        raise ParamError(f"{spec.name}: {v} is above the maximum {spec.high} [{spec.units}]")
+    if math.isinf(v) and not (spec.high == INF and v > 0):
+        raise ParamError(f"{spec.name}: {v} is not finite")
+
+
+def _check_device_name(value: str) -> None:
+    if value in ("auto", "cpu", "cuda"):
+        return
+    if value.startswith("cuda:") and value[5:].isdigit():
+        return
+    raise ParamError(f"solver.device: '{value}' is not auto, cpu, cuda or cuda:N")
+
+
+def apply_overrides(params, overrides: dict[str, Any]):
+    """Return a copy of `params` with validated `overrides` (dotted or underscore names)."""
+    changes = {}
+    for key, value in overrides.items():
+        name = key if key in SPEC_BY_NAME else _attr_to_name(key)
+        changes[SPEC_BY_NAME[name].attr] = validate_value(name, value)
+    return dataclasses.replace(params, **changes)
+
+
+def _attr_to_name(attr: str) -> str:
+    for s in PARAM_SPECS:
+        if s.attr == attr:
+            return s.name
+    raise ParamError(f"unknown parameter '{attr}'")
+
+
+def plasticity_enabled(params) -> bool:
+    """Plastic flow runs only with a positive flow rate and a finite yield."""
+    return params.material_flow_rate > 0.0 and math.isfinite(params.material_yield)
+
+
+def fracture_enabled(params) -> bool:
+    return bool(params.fracture_enabled) and math.isfinite(params.fracture_toughness)

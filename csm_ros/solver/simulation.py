@@ -1,0 +1,143 @@
+"""Simulation: one scene's model, state, control and solver behind a small facade.
+
+This is what the ROS node and the benchmarks drive::
+
+    from csm_ros.scenes import load_scene
+    from csm_ros.solver import Simulation
+
+    sim = Simulation(load_scene("bar"))
+    report = sim.step()                 # advances solver.dt
+    xyz = sim.positions()               # float32 [N, 3] host copy [m]
+
+Parameter changes (`set_params`) take effect at the next step; a change of
+``solver.device`` migrates the whole state (topology, positions, velocities, plastic state,
+fragments, commands) to the new device.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .control import Control
+from .model import Model, cluster_bodies, resolve_device
+from .params import SimParams, apply_overrides
+from .solver import Solver, StepReport
+from .state import State, initial_host_state
+
+wp.config.quiet = True
+
+
+def scene_params(scene, base=None, overrides: dict | None = None):
+    """Parameters of a scene: defaults < the scene's own values < `overrides` (dotted names)."""
+    params = base if base is not None else SimParams()
+    params = apply_overrides(params, dict(scene.params))
+    return apply_overrides(params, dict(overrides or {}))
+
+
+class Simulation:
+    """A running scene.
+
+    Attributes:
+        scene: the `SceneSpec` it was built from.
+        params: current `SimParams`.
+        model, state, control, solver: the four parts (see DESIGN.md).
+        device: resolved Warp device name (``cpu``, ``cuda:0`` ...).
+    """
+
+    def __init__(self, scene, params=None, *, force_all_stages: bool = False):
+        self.scene = scene
+        self.params = params if params is not None else scene_params(scene)
+        self.device = resolve_device(self.params.solver_device)
+        self.force_all_stages = force_all_stages
+        self._initial_topology = cluster_bodies(scene)
+        self.control = Control()
+        self._build_initial()
+
+    # -- construction -------------------------------------------------------------------------
+    def _initial_host(self, model) -> dict:
+        topo = self._initial_topology
+        stretch = np.asarray(self.scene.initial_stretch, np.float64)
+        positions = topo.rest_positions * stretch[None, :]
+        velocities = np.zeros_like(positions)
+        start = 0
+        for body in self.scene.bodies:
+            n = len(body.positions)
+            velocities[start:start + n] = np.asarray(body.velocity, np.float64)
+            start += n
+        return initial_host_state(model, positions, velocities)
+
+    def _build_initial(self) -> None:
+        self.model = Model(self._initial_topology, self.device, self.scene.planes)
+        self.state = State.from_host(self.model, self._initial_host(self.model))
+        self.solver = Solver(self.model, self.params, force_all_stages=self.force_all_stages)
+
+    # -- running ------------------------------------------------------------------------------
+    def step(self, *, profile: bool = False) -> StepReport:
+        return self.solver.step(self.state, self.control, profile=profile)
+
+    def set_params(self, params) -> None:
+        """Adopt new parameters at the next step (migrating if the device changed)."""
+        device = resolve_device(params.solver_device)
+        self.params = params
+        if device != self.device:
+            self.to_device(device)
+        self.solver.notify_params_changed(params)
+
+    def update_params(self, **overrides) -> None:
+        """`set_params` with dotted-name overrides, e.g. ``update_params(**{"material.stiffness": 0.5})``."""
+        self.set_params(apply_overrides(self.params, overrides))
+
+    def reset(self) -> None:
+        """Back to the scene's initial state (parameters and commands' planes are kept)."""
+        self.control.impulses.clear()
+        self.control.projectiles.clear()
+        self.control.version += 1
+        self._build_initial()
+
+    def to_device(self, device: str) -> None:
+        """Move model, state and solver to `device`, carrying every live value."""
+        device = resolve_device(device)
+        host = self.state.to_host(self.model)
+        time, step, next_id = self.state.time, self.state.step, self.state.next_fragment_id
+        self.model = self.model.to_device(device)
+        self.state = State.from_host(self.model, host, time, step, next_id)
+        self.device = device
+        self.params = apply_overrides(self.params, {"solver.device": device})
+        self.solver = Solver(self.model, self.params, force_all_stages=self.force_all_stages)
+
+    # -- read-out -----------------------------------------------------------------------------
+    @property
+    def time(self) -> float:
+        return self.state.time
+
+    @property
+    def step_count(self) -> int:
+        return self.state.step
+
+    @property
+    def particle_count(self) -> int:
+        return self.model.particle_count
+
+    @property
+    def cluster_count(self) -> int:
+        return self.model.cluster_count
+
+    def positions(self) -> np.ndarray:
+        """float32 [N, 3] particle positions [m] (host copy)."""
+        return self.state.particle_q.numpy()[: self.model.particle_count]
+
+    def velocities(self) -> np.ndarray:
+        """float32 [N, 3] particle velocities [m/s] (host copy)."""
+        return self.state.particle_qd.numpy()[: self.model.particle_count]
+
+    def point_fields(self) -> dict[str, np.ndarray]:
+        """Per-particle output fields (host copies): ``fragment`` int32 [N], ``cluster`` int32 [N]
+        (dominant cluster), ``strain`` float32 [N] (largest elastic stretch - 1, blended)."""
+        n = self.model.particle_count
+        cluster, strain = self.solver.particle_fields(self.state)
+        return {
+            "fragment": self.state.particle_fragment.numpy()[:n].astype(np.int32),
+            "cluster": cluster.numpy()[:n].astype(np.int32),
+            "strain": strain.numpy()[:n].astype(np.float32),
+        }

@@ -1,0 +1,280 @@
+"""Solver: advances a `State` by one step of clustered shape matching.
+
+``Solver.step(state, control)`` runs ``solver.substeps`` substeps of the stage list chosen by
+`pipeline.build_pipeline` (ALGORITHM.md section 6 order), then fracture when enabled. On
+CUDA the substep loop is captured once into a CUDA graph and replayed; the graph is
+re-captured only when the parameters, the topology or the set of planes/projectiles changes.
+"""
+
+from __future__ import annotations
+
+import time as _time
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from .control import Control
+from .kernels.integrate import commit_plastic, finish_substep
+from .kernels.interactions import apply_impulse, push_out_of_projectiles
+from .kernels.output import particle_output_fields
+from .kernels.shape_matching import integrate_goals, match_clusters
+from .kernels.strain_limit import strain_limit_clusters, strain_limit_particles
+from .params import REFERENCE_DT
+from .pipeline import Pipeline, build_pipeline
+
+
+@dataclass
+class StepReport:
+    """What one step did.
+
+    Attributes:
+        step: index of the step just completed (1 for the first).
+        time: simulated time at the end of the step [s].
+        wall_ms: host wall time of the step [ms] (on CUDA: submission time unless synchronised).
+        fractures: fracture events of this step.
+        particle_count, cluster_count, fragment_count: live counts after the step.
+        stages: the stages that ran.
+        timings: per-stage wall times [ms] when the step was profiled, else empty.
+    """
+
+    step: int
+    time: float
+    wall_ms: float
+    fractures: list = field(default_factory=list)
+    particle_count: int = 0
+    cluster_count: int = 0
+    fragment_count: int = 1
+    stages: tuple = ()
+    timings: dict = field(default_factory=dict)
+
+
+@wp.kernel
+def _advance_time(sim_time: wp.array(dtype=float), h: float):
+    sim_time[0] = sim_time[0] + h
+
+
+class Solver:
+    """Stateless with respect to the scene: owns only scratch buffers and the captured graph."""
+
+    def __init__(self, model, params, *, force_all_stages: bool = False, use_graph: bool = True):
+        self.model = model
+        self.params = params
+        self.force_all_stages = force_all_stages
+        self.use_graph = use_graph
+        self._graph = None
+        self._graph_key = None
+        self._plane_capacity = 0
+        self._projectile_capacity = 0
+        self._control_version = -1
+        self.plane_count = model.plane_count
+        self.projectile_count = 0
+        self._allocate_scratch()
+        self._ensure_planes(model.plane_count)
+        self._ensure_projectiles(0)
+        self.pipeline = self._build_pipeline()
+
+    # -- notifications ------------------------------------------------------------------------
+    def notify_params_changed(self, params) -> None:
+        """New parameter values take effect at the next step; rebuild the stage list."""
+        self.params = params
+        self.pipeline = self._build_pipeline()
+        self._graph = None
+
+    def notify_model_changed(self) -> None:
+        """The topology was re-uploaded (and possibly reallocated)."""
+        if self._x_old.shape[0] != self.model.particle_capacity or \
+                self._cluster_com.shape[0] != self.model.cluster_capacity:
+            self._allocate_scratch()
+        self._graph = None
+
+    def _build_pipeline(self) -> Pipeline:
+        return build_pipeline(self.params, self.plane_count, self.projectile_count, self.force_all_stages)
+
+    # -- buffers ------------------------------------------------------------------------------
+    def _allocate_scratch(self) -> None:
+        d, N, C = self.model.device, self.model.particle_capacity, self.model.cluster_capacity
+        self._x_old = wp.zeros(N, dtype=wp.vec3, device=d)
+        self._x_tmp = wp.zeros(N, dtype=wp.vec3, device=d)
+        self._cluster_com = wp.zeros(C, dtype=wp.vec3, device=d)
+        self._cluster_vel = wp.zeros(C, dtype=wp.vec3, device=d)
+        self._cluster_transform = wp.zeros(C, dtype=wp.mat33, device=d)
+        self._cluster_fp_new = wp.zeros(C, dtype=wp.mat33, device=d)
+        self._cluster_hardening_new = wp.zeros(C, dtype=float, device=d)
+        self.cluster_stretch = wp.ones(C, dtype=float, device=d)
+        self.cluster_stretch_dir = wp.zeros(C, dtype=wp.vec3, device=d)
+        self._particle_cluster = wp.zeros(N, dtype=int, device=d)
+        self._particle_strain = wp.zeros(N, dtype=float, device=d)
+
+    def _ensure_planes(self, count: int) -> None:
+        if count > self._plane_capacity or self._plane_capacity == 0:
+            self._plane_capacity = max(4, 2 * count)
+            self._plane_normal = wp.zeros(self._plane_capacity, dtype=wp.vec3, device=self.model.device)
+            self._plane_offset = wp.zeros(self._plane_capacity, dtype=float, device=self.model.device)
+            self._graph = None
+
+    def _ensure_projectiles(self, count: int) -> None:
+        if count > self._projectile_capacity or self._projectile_capacity == 0:
+            cap = max(4, 2 * count)
+            d = self.model.device
+            self._proj_start = wp.zeros(cap, dtype=wp.vec3, device=d)
+            self._proj_velocity = wp.zeros(cap, dtype=wp.vec3, device=d)
+            self._proj_radius = wp.zeros(cap, dtype=float, device=d)
+            self._proj_scale = wp.zeros(cap, dtype=float, device=d)
+            self._proj_birth = wp.zeros(cap, dtype=float, device=d)
+            self._projectile_capacity = cap
+            self._graph = None
+
+    def _sync_control(self, control: Control) -> None:
+        """Upload planes (static + barrier) and projectiles when the control set changed."""
+        projectiles, planes, version = control.snapshot()
+        if version == self._control_version and self.plane_count >= self.model.plane_count:
+            return
+        self._control_version = version
+        normals = [np.asarray(p.normal, np.float32) for p in self.model.planes]
+        offsets = [float(p.offset) for p in self.model.planes]
+        for pl in planes.values():
+            normals.append(pl.normal.astype(np.float32))
+            offsets.append(float(np.dot(pl.normal, pl.point)))
+        self._ensure_planes(len(offsets))
+        if offsets:
+            wp.copy(self._plane_normal, wp.array(np.array(normals, np.float32), dtype=wp.vec3, device="cpu"),
+                    count=len(offsets))
+            wp.copy(self._plane_offset, wp.array(np.array(offsets, np.float32), dtype=float, device="cpu"),
+                    count=len(offsets))
+        self._ensure_projectiles(len(projectiles))
+        if projectiles:
+            for dst, values, dtype in (
+                (self._proj_start, [p.start for p in projectiles], wp.vec3),
+                (self._proj_velocity, [p.velocity for p in projectiles], wp.vec3),
+                (self._proj_radius, [p.radius for p in projectiles], float),
+                (self._proj_scale, [p.momentum_scale for p in projectiles], float),
+                (self._proj_birth, [p.birth for p in projectiles], float),
+            ):
+                wp.copy(dst, wp.array(np.array(values, np.float32), dtype=dtype, device="cpu"), count=len(values))
+        if len(offsets) != self.plane_count or len(projectiles) != self.projectile_count:
+            self.plane_count, self.projectile_count = len(offsets), len(projectiles)
+            self.pipeline = self._build_pipeline()
+            self._graph = None
+
+    # -- the step -----------------------------------------------------------------------------
+    def step(self, state, control: Control | None = None, *, profile: bool = False) -> StepReport:
+        """Advance `state` by ``params.solver_dt`` (in place)."""
+        t0 = _time.perf_counter()
+        control = control if control is not None else Control()
+        p, m = self.params, self.model
+        dt = float(p.solver_dt)
+        timings: dict[str, float] = {}
+        for imp in control.take_impulses():
+            wp.launch(apply_impulse, dim=m.particle_count, device=m.device,
+                      inputs=[state.particle_q, wp.vec3(*imp.center), float(imp.radius), wp.vec3(*imp.linear),
+                              wp.vec3(*imp.angular)],
+                      outputs=[state.particle_qd])
+        self._sync_control(control)
+        if profile:
+            self._run_substeps(state, timings)
+        elif self.use_graph and wp.get_device(m.device).is_cuda:
+            key = (id(state), m.particle_count, m.cluster_count)
+            if self._graph is None or self._graph_key != key:
+                with wp.ScopedCapture(device=m.device) as capture:
+                    self._run_substeps(state, None)
+                self._graph, self._graph_key = capture.graph, key
+            wp.capture_launch(self._graph)
+        else:
+            self._run_substeps(state, None)
+        control.advance(dt)
+        self._advance_state_clock(state, dt)
+        return StepReport(step=state.step, time=state.time, wall_ms=1e3 * (_time.perf_counter() - t0),
+                          particle_count=m.particle_count, cluster_count=m.cluster_count,
+                          stages=self.pipeline.stages, timings=timings)
+
+    @staticmethod
+    def _advance_state_clock(state, dt: float) -> None:
+        state.time += dt
+        state.step += 1
+        if state.step % 1024 == 0:  # re-anchor the float32 device clock (projectile motion)
+            state.sim_time.fill_(state.time)
+
+    def _run_substeps(self, state, timings: dict | None) -> None:
+        p, m, pipe = self.params, self.model, self.pipeline
+        n_sub = int(p.solver_substeps)
+        h = float(p.solver_dt) / n_sub
+        dt_ratio = h / REFERENCE_DT
+        plastic = 1 if pipe.plastic else 0
+        N, C, dev = m.particle_count, m.cluster_count, m.device
+        if N == 0:
+            return
+
+        def timed(name, fn):
+            if timings is None:
+                fn()
+                return
+            wp.synchronize_device(dev)
+            t = _time.perf_counter()
+            fn()
+            wp.synchronize_device(dev)
+            timings[name] = timings.get(name, 0.0) + 1e3 * (_time.perf_counter() - t)
+
+        cluster_model = [m.cluster_offsets, m.member_particle, m.member_mass, m.member_rest_offset, m.cluster_mass,
+                         m.cluster_aqq_inv]
+        particle_model = [m.particle_offsets, m.particle_members, m.member_cluster, m.member_share,
+                          m.member_rest_offset]
+        x, v = state.particle_q, state.particle_qd
+        for _ in range(n_sub):
+            if C > 0:
+                timed("match_clusters", lambda: wp.launch(
+                    match_clusters, dim=C, device=dev,
+                    inputs=cluster_model + [x, v, state.cluster_fp, state.cluster_hardening, plastic,
+                                            float(p.material_yield) if pipe.plastic else 0.0,
+                                            float(p.material_flow_rate), float(p.material_hardening), dt_ratio],
+                    outputs=[self._cluster_com, self._cluster_vel, self._cluster_transform, self._cluster_fp_new,
+                             self._cluster_hardening_new, self.cluster_stretch, self.cluster_stretch_dir]))
+            timed("integrate_goals", lambda: wp.launch(
+                integrate_goals, dim=N, device=dev,
+                inputs=particle_model + [self._cluster_com, self._cluster_vel, self._cluster_transform,
+                                         state.particle_flags, wp.vec3(*p.solver_gravity),
+                                         float(p.material_stiffness), float(p.material_damping), h],
+                outputs=[x, v, self._x_old]))
+            src, dst = x, self._x_tmp
+            if pipe.strain_limit and C > 0:
+                for _it in range(int(p.solver_constraint_iterations)):
+                    def iteration(src=src, dst=dst):
+                        wp.launch(strain_limit_clusters, dim=C, device=dev,
+                                  inputs=cluster_model + [src, state.cluster_fp, plastic],
+                                  outputs=[self._cluster_com, self._cluster_transform])
+                        wp.launch(strain_limit_particles, dim=N, device=dev,
+                                  inputs=particle_model + [m.cluster_width, self._cluster_com,
+                                                           self._cluster_transform, float(p.material_max_stretch),
+                                                           float(p.solver_relaxation), src],
+                                  outputs=[dst])
+                    timed("strain_limit", iteration)
+                    src, dst = dst, src
+            timed("finish_substep", lambda src=src: wp.launch(
+                finish_substep, dim=N, device=dev,
+                inputs=[src, self._x_old, 1.0 / h, self._plane_normal, self._plane_offset,
+                        self.plane_count if pipe.planes else 0,
+                        float(p.contact_friction), float(p.contact_restitution)],
+                outputs=[x, v]))
+            if pipe.projectiles:
+                timed("projectiles", lambda: wp.launch(
+                    push_out_of_projectiles, dim=N, device=dev,
+                    inputs=[self._proj_start, self._proj_velocity, self._proj_radius, self._proj_scale,
+                            self._proj_birth, self.projectile_count, state.sim_time, dt_ratio],
+                    outputs=[x, v]))
+            if pipe.plastic and C > 0:
+                timed("commit_plastic", lambda: wp.launch(
+                    commit_plastic, dim=C, device=dev,
+                    inputs=[self._cluster_fp_new, self._cluster_hardening_new],
+                    outputs=[state.cluster_fp, state.cluster_hardening]))
+            wp.launch(_advance_time, dim=1, device=dev, inputs=[state.sim_time, h])
+
+    # -- output -------------------------------------------------------------------------------
+    def particle_fields(self, state) -> tuple[wp.array, wp.array]:
+        """Device arrays (dominant cluster int [N], strain float [N]) from the last matching pass."""
+        m = self.model
+        if m.particle_count:
+            wp.launch(particle_output_fields, dim=m.particle_count, device=m.device,
+                      inputs=[m.particle_offsets, m.particle_members, m.member_cluster, m.member_share,
+                              self.cluster_stretch],
+                      outputs=[self._particle_cluster, self._particle_strain])
+        return self._particle_cluster, self._particle_strain

@@ -1,0 +1,85 @@
+"""State: everything that changes during a run and must survive a restart or a device switch."""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+#: particle_flags bit: the particle is kinematic (driven by a grip, skips shape matching).
+FLAG_KINEMATIC = 1
+
+#: Per-particle state arrays and their Warp dtypes.
+PARTICLE_FIELDS = {"particle_q": wp.vec3, "particle_qd": wp.vec3, "particle_flags": int,
+                   "particle_fragment": int}
+#: Per-cluster state arrays and their Warp dtypes.
+CLUSTER_FIELDS = {"cluster_fp": wp.mat33, "cluster_hardening": float, "cluster_toughness_scale": float,
+                  "cluster_fracture_clock": float, "cluster_just_fractured": int}
+
+
+class State:
+    """Dynamic arrays (capacity-sized; the first `model.particle_count` / `cluster_count` rows are live).
+
+    Attributes:
+        particle_q: vec3 [N] positions [m].
+        particle_qd: vec3 [N] velocities [m/s].
+        particle_flags: int [N] bit flags (`FLAG_KINEMATIC`).
+        particle_fragment: int [N] stable id of the connected piece the particle belongs to.
+        cluster_fp: mat33 [C] plastic deformation F^p (identity at rest).
+        cluster_hardening: float [C] accumulated plastic strain (hardening variable).
+        cluster_toughness_scale: float [C] toughness multiplier (10 for clusters straddling a grip plane, else 1).
+        cluster_fracture_clock: float [C] time since the cluster last split [s] (inf: never).
+        cluster_just_fractured: int [C] 1 while a split cluster waits for its stretch to relax.
+        sim_time: float [1] device copy of the simulated time, advanced inside the step [s].
+        time: simulated time [s]; step: steps taken; next_fragment_id: next unused fragment id.
+    """
+
+    def __init__(self, model, device: str | None = None):
+        device = device or model.device
+        self.device = device
+        for name, dtype in PARTICLE_FIELDS.items():
+            setattr(self, name, wp.zeros(model.particle_capacity, dtype=dtype, device=device))
+        for name, dtype in CLUSTER_FIELDS.items():
+            setattr(self, name, wp.zeros(model.cluster_capacity, dtype=dtype, device=device))
+        self.sim_time = wp.zeros(1, dtype=float, device=device)
+        self.time = 0.0
+        self.step = 0
+        self.next_fragment_id = 1
+
+    @classmethod
+    def from_host(cls, model, host: dict[str, np.ndarray], time: float = 0.0, step: int = 0,
+                  next_fragment_id: int = 1) -> "State":
+        """Build a state on `model.device` from host arrays holding the live rows."""
+        s = cls(model)
+        for name, arr in host.items():
+            dst = getattr(s, name)
+            arr = np.ascontiguousarray(arr)
+            if len(arr):
+                wp.copy(dst, wp.array(arr, dtype=dst.dtype, device="cpu"), count=len(arr))
+        s.time, s.step, s.next_fragment_id = time, step, next_fragment_id
+        s.sim_time.fill_(time)
+        return s
+
+    def to_host(self, model) -> dict[str, np.ndarray]:
+        """Host copies of the live rows of every array."""
+        out = {}
+        for name in PARTICLE_FIELDS:
+            out[name] = getattr(self, name).numpy()[: model.particle_count].copy()
+        for name in CLUSTER_FIELDS:
+            out[name] = getattr(self, name).numpy()[: model.cluster_count].copy()
+        return out
+
+
+def initial_host_state(model, positions: np.ndarray, velocities: np.ndarray, toughness_scale: np.ndarray | float = 1.0) -> dict:
+    """Host arrays of a fresh state: F^p = I, no hardening, never fractured."""
+    N, C = model.particle_count, model.cluster_count
+    return {
+        "particle_q": np.asarray(positions, np.float32).reshape(N, 3),
+        "particle_qd": np.asarray(velocities, np.float32).reshape(N, 3),
+        "particle_flags": np.zeros(N, np.int32),
+        "particle_fragment": np.zeros(N, np.int32),
+        "cluster_fp": np.tile(np.eye(3, dtype=np.float32), (C, 1, 1)),
+        "cluster_hardening": np.zeros(C, np.float32),
+        "cluster_toughness_scale": np.broadcast_to(np.asarray(toughness_scale, np.float32), (C,)).copy(),
+        "cluster_fracture_clock": np.full(C, np.inf, np.float32),
+        "cluster_just_fractured": np.zeros(C, np.int32),
+    }

@@ -1,0 +1,150 @@
+"""Host-side (NumPy) particle-cluster topology: the membership CSR in both directions.
+
+`Topology` is the ground truth of which particle belongs to which cluster with what weight
+and rest offset. The device `Model` is uploaded from it; fracture edits it on the host (only
+in a step that fractured) and re-uploads. All arrays are NumPy; float64 for geometry.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Singular values of A_qq below this fraction of the largest are treated as zero in the
+#: pseudo-inverse (ALGORITHM.md decision 6).
+PINV_RELATIVE_TOL = 1e-6
+
+
+@dataclass
+class Topology:
+    """Particles, clusters and their memberships.
+
+    Primary arrays (edited by fracture):
+        rest_positions: float64 [N, 3] rest positions r_i [m].
+        masses: float64 [N] particle masses m_i [kg].
+        particle_body: int32 [N] index of the body a particle belongs to.
+        cluster_offsets: int64 [C + 1] CSR offsets, cluster -> memberships.
+        member_particle: int64 [K] particle of each membership (cluster order).
+        member_weight: float64 [K] raw kernel weight w_ic.
+        member_rest_offset: float64 [K, 3] rest offset q_ic = r_i - rbar_c [m].
+
+    Derived arrays (`derive()` recomputes them):
+        member_cluster: int64 [K] cluster of each membership.
+        particle_total_weight: float64 [N] W_i = sum_c w_ic (0 for particles in no cluster).
+        member_mass: float64 [K] effective mass mu_ic = (w_ic / W_i) m_i [kg].
+        member_share: float64 [K] w_ic / W_i.
+        cluster_mass: float64 [C] M_c [kg].
+        cluster_rest_com: float64 [C, 3] rest centre of mass [m].
+        cluster_aqq_inv: float64 [C, 3, 3] pseudo-inverse of A_qq [1/(kg m^2)].
+        cluster_width: float64 [C] rest radius h_c = max |q_ic| [m].
+        cluster_rank: int64 [C] rank of A_qq (3 for a proper solid cluster).
+        particle_offsets: int64 [N + 1] CSR offsets, particle -> memberships.
+        particle_members: int64 [K] membership indices (into the cluster-order arrays),
+            grouped by particle, ascending cluster within a particle.
+    """
+
+    rest_positions: np.ndarray
+    masses: np.ndarray
+    particle_body: np.ndarray
+    cluster_offsets: np.ndarray
+    member_particle: np.ndarray
+    member_weight: np.ndarray
+    member_rest_offset: np.ndarray | None = None
+
+    @property
+    def particle_count(self) -> int:
+        return int(len(self.masses))
+
+    @property
+    def cluster_count(self) -> int:
+        return int(len(self.cluster_offsets) - 1)
+
+    @property
+    def membership_count(self) -> int:
+        return int(len(self.member_particle))
+
+    def derive(self, recentre: bool = True) -> "Topology":
+        """Recompute every derived array from the primary ones (vectorised). Returns self.
+
+        With `recentre`, rest offsets are recomputed as q_ic = r_i - rbar_c with the
+        effective-mass-weighted rest centre rbar_c (the 2016 reference, ALGORITHM.md §5).
+        """
+        N, C, K = self.particle_count, self.cluster_count, self.membership_count
+        counts = np.diff(self.cluster_offsets)
+        self.member_cluster = np.repeat(np.arange(C, dtype=np.int64), counts)
+        W = np.zeros(N)
+        np.add.at(W, self.member_particle, self.member_weight)
+        self.particle_total_weight = W
+        share = self.member_weight / np.where(W[self.member_particle] > 0, W[self.member_particle], 1.0)
+        self.member_share = share
+        mu = share * self.masses[self.member_particle]
+        self.member_mass = mu
+        M = np.bincount(self.member_cluster, weights=mu, minlength=C)
+        self.cluster_mass = M
+        Msafe = np.where(M > 0, M, 1.0)
+        r = self.rest_positions[self.member_particle]
+        rbar = np.stack([np.bincount(self.member_cluster, weights=mu * r[:, k], minlength=C) for k in range(3)],
+                        axis=1) / Msafe[:, None]
+        self.cluster_rest_com = rbar
+        if recentre or self.member_rest_offset is None:
+            self.member_rest_offset = r - rbar[self.member_cluster]
+        q = self.member_rest_offset
+        qn = np.linalg.norm(q, axis=1) if K else np.zeros(0)
+        width = np.zeros(C)
+        if K:
+            np.maximum.at(width, self.member_cluster, qn)
+        self.cluster_width = width
+        aqq = np.zeros((C, 3, 3))
+        outer = mu[:, None, None] * q[:, :, None] * q[:, None, :]
+        np.add.at(aqq, self.member_cluster, outer)
+        self.cluster_aqq_inv, self.cluster_rank = pseudo_inverse_sym(aqq)
+        order = np.lexsort((self.member_cluster, self.member_particle))
+        self.particle_members = order.astype(np.int64)
+        pcounts = np.bincount(self.member_particle, minlength=N)
+        self.particle_offsets = np.concatenate([[0], np.cumsum(pcounts)]).astype(np.int64)
+        return self
+
+    def cluster_members(self, c: int) -> np.ndarray:
+        """Particle indices of cluster `c`."""
+        return self.member_particle[self.cluster_offsets[c]:self.cluster_offsets[c + 1]]
+
+
+def pseudo_inverse_sym(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pseudo-inverse of a batch of symmetric PSD 3x3 matrices and their ranks.
+
+    Eigenvalues below `PINV_RELATIVE_TOL` times the largest get a 0 (not 1e12) inverse.
+    a: float64 [C, 3, 3]. Returns (float64 [C, 3, 3], int64 [C]).
+    """
+    if len(a) == 0:
+        return np.zeros((0, 3, 3)), np.zeros(0, dtype=np.int64)
+    w, v = np.linalg.eigh(a)
+    wmax = np.max(np.abs(w), axis=1, keepdims=True)
+    keep = np.abs(w) > PINV_RELATIVE_TOL * np.where(wmax > 0, wmax, 1.0)
+    keep &= wmax > 0
+    inv = np.where(keep, 1.0 / np.where(keep, w, 1.0), 0.0)
+    return np.einsum("cij,cj,ckj->cik", v, inv, v), keep.sum(axis=1).astype(np.int64)
+
+
+def topology_from_bodies(bodies) -> Topology:
+    """Concatenate per-body particles and `ClusterSet`s into one `Topology` (derived)."""
+    pos, mass, body_idx, offsets, parts, weights = [], [], [], [np.zeros(1, np.int64)], [], []
+    p_base, k_base = 0, 0
+    for b_i, (positions, masses, clusters) in enumerate(bodies):
+        n = len(positions)
+        pos.append(np.asarray(positions, np.float64).reshape(n, 3))
+        mass.append(np.asarray(masses, np.float64).reshape(n))
+        body_idx.append(np.full(n, b_i, np.int32))
+        offsets.append(np.asarray(clusters.offsets[1:], np.int64) + k_base)
+        parts.append(np.asarray(clusters.particles, np.int64) + p_base)
+        weights.append(np.asarray(clusters.weights, np.float64))
+        p_base += n
+        k_base += len(clusters.particles)
+    return Topology(
+        rest_positions=np.concatenate(pos) if pos else np.zeros((0, 3)),
+        masses=np.concatenate(mass) if mass else np.zeros(0),
+        particle_body=np.concatenate(body_idx) if body_idx else np.zeros(0, np.int32),
+        cluster_offsets=np.concatenate(offsets),
+        member_particle=np.concatenate(parts) if parts else np.zeros(0, np.int64),
+        member_weight=np.concatenate(weights) if weights else np.zeros(0),
+    ).derive()

@@ -1,0 +1,46 @@
+"""Small scenes built in code for the solver tests (explicit clusters, no clustering run)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from csm_ros.scenes.spec import BodySpec, ClusterSet, SceneSpec, StaticPlane
+
+
+def range_clusters(points: np.ndarray, centres: np.ndarray, radius: float) -> ClusterSet:
+    """Clusters = particles within `radius` of each centre (inverse-square weights); every
+    particle not covered joins its nearest centre, so coverage is complete."""
+    d2 = ((points[:, None, :] - centres[None, :, :]) ** 2).sum(-1)
+    member = d2 <= radius ** 2
+    member[np.arange(len(points)), np.argmin(d2, axis=1)] = True
+    offsets, parts, weights = [0], [], []
+    for c in range(len(centres)):
+        idx = np.flatnonzero(member[:, c])
+        parts.append(idx)
+        weights.append(1.0 / (d2[idx, c] + 1e-4 * radius ** 2))
+        offsets.append(offsets[-1] + len(idx))
+    return ClusterSet(np.array(offsets, np.int64), np.concatenate(parts).astype(np.int64), np.concatenate(weights))
+
+
+def lattice_box(size=(1.0, 0.3, 0.3), spacing=0.05, jitter=0.0, seed=0) -> np.ndarray:
+    axes = [np.arange(-s / 2, s / 2 + 1e-9, spacing) for s in size]
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    if jitter:
+        pts = pts + np.random.default_rng(seed).uniform(-jitter, jitter, pts.shape) * spacing
+    return pts
+
+
+def box_scene(size=(1.0, 0.3, 0.3), spacing=0.05, n_clusters=8, radius=None, mass=0.01, seed=0, params=None,
+              planes=(), velocity=(0.0, 0.0, 0.0), jitter=0.2, name="box") -> SceneSpec:
+    """A jittered lattice box with `n_clusters` overlapping clusters seeded at random particles."""
+    pts = lattice_box(size, spacing, jitter, seed)
+    rng = np.random.default_rng(seed)
+    centres = pts[rng.choice(len(pts), n_clusters, replace=False)]
+    radius = radius if radius is not None else 1.6 * (np.prod(size) / n_clusters) ** (1 / 3)
+    clusters = range_clusters(pts, centres, radius)
+    body = BodySpec(name=name, positions=pts, masses=np.full(len(pts), mass), velocity=velocity, clusters=clusters)
+    return SceneSpec(name=name, bodies=[body], params=dict(params or {}), planes=list(planes))
+
+
+def ground(offset=-0.5) -> StaticPlane:
+    return StaticPlane(normal=(0.0, 1.0, 0.0), offset=offset, name="ground")

@@ -1,0 +1,60 @@
+"""The Warp step matches the NumPy float64 oracle (ALGORITHM.md sections 5-8, no fracture)."""
+
+import numpy as np
+import pytest
+
+from csm_ros.solver import Simulation, scene_params
+from csm_ros.solver.oracle import OracleState, oracle_step
+from factories import box_scene, ground
+
+CASES = {
+    "elastic": {},
+    "elastic_substeps_damped": {"solver.substeps": 3, "material.damping": 0.3, "material.stiffness": 0.7},
+    "plastic": {"material.yield": 0.01, "material.flow_rate": 0.5, "material.hardening": 0.2},
+    "tight_strain_limit": {"material.max_stretch": 0.01, "solver.constraint_iterations": 6,
+                           "solver.relaxation": 0.5},
+    "ground_contact": {"contact.friction": 0.3, "contact.restitution": 0.2},
+}
+
+
+def _devices():
+    import warp as wp
+
+    wp.init()
+    return ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else [])
+
+
+@pytest.mark.parametrize("device", _devices())
+@pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.parametrize("seed", [0, 1])
+def test_warp_step_matches_oracle(case, seed, device):
+    planes = [ground(-0.12)] if case == "ground_contact" else []
+    scene = box_scene(seed=seed, n_clusters=6, planes=planes)
+    params = scene_params(scene, overrides={"solver.device": device, **CASES[case]})
+    sim = Simulation(scene, params)
+    rng = np.random.default_rng(100 + seed)
+    # a random smooth deformation plus noise and a random velocity field
+    x0 = sim.positions().astype(np.float64)
+    a = np.eye(3) + 0.15 * rng.standard_normal((3, 3))
+    x = x0 @ a.T + 0.01 * rng.standard_normal(x0.shape)
+    v = 0.5 * rng.standard_normal(x0.shape)
+    sim.state.particle_q.assign(np.vstack([x, np.zeros((sim.model.particle_capacity - len(x), 3))]).astype(np.float32))
+    sim.state.particle_qd.assign(np.vstack([v, np.zeros((sim.model.particle_capacity - len(v), 3))]).astype(np.float32))
+    topo = sim.model.topology
+    ref = OracleState.initial(topo, x=x.astype(np.float32), v=v.astype(np.float32))
+    oracle_planes = [(np.asarray(p.normal, float), float(p.offset)) for p in planes]
+    # one step to 1e-5 relative (the oracle contract), then a few more to 1e-4 (float32 drift)
+    for n_steps, tol in ((1, 1e-5), (3, 1e-4)):
+        while sim.step_count < n_steps:
+            sim.step()
+            ref = oracle_step(topo, ref, params, planes=oracle_planes)
+        scale = np.abs(ref.x).max()
+        err_x = np.abs(sim.positions() - ref.x).max() / scale
+        vscale = max(np.abs(ref.v).max(), 1e-9)
+        err_v = np.abs(sim.velocities() - ref.v).max() / vscale
+        assert err_x < tol, f"after {n_steps} step(s) positions differ by {err_x:.2e} relative"
+        assert err_v < 10 * tol, f"after {n_steps} step(s) velocities differ by {err_v:.2e} relative"
+    if params.material_flow_rate > 0:
+        fp = sim.state.cluster_fp.numpy()[: topo.cluster_count]
+        assert not np.allclose(ref.fp, np.eye(3), atol=1e-3), "the plastic case must actually flow"
+        assert np.abs(fp - ref.fp).max() < 1e-4
