@@ -293,10 +293,18 @@ def test_strain_limiting_bounds_deviation_single_cluster():
     p = params(material_stiffness=0.0, solver_constraint_iterations=1, material_max_stretch=gam)
     out = oracle_step(topo, s, p)
     # One cluster: after one full-relaxation iteration every particle is on or inside the sphere
-    # of radius gamma h_c around the goal computed from the pre-iteration positions.
+    # of radius gamma h_c around the goal computed from the pre-iteration positions, shifted by
+    # the cluster's mean correction (which keeps its centre of mass: momentum conservation).
     fr = cluster_frames(topo, s.x, s.fp, plastic=False)
     y = topo.member_rest_offset @ fr.T[0].T + fr.com[0]
-    dev = np.linalg.norm(out.x - y, axis=1) / topo.cluster_width[0]
+    hc = topo.cluster_width[0]
+    d = s.x - y
+    rho = np.linalg.norm(d, axis=1) / hc
+    z_raw = np.where((rho > gam)[:, None], y + (gam / np.maximum(rho, 1e-30))[:, None] * d, s.x)
+    shift = topo.masses @ (z_raw - s.x) / topo.masses.sum()
+    assert np.linalg.norm(shift) > 1e-3  # the shift is real in this configuration
+    np.testing.assert_allclose(out.x, z_raw - shift, atol=1e-12)
+    dev = np.linalg.norm(out.x + shift - y, axis=1) / hc
     assert np.all(dev <= gam + 1e-12)
 
 

@@ -42,7 +42,7 @@ class Model:
     """Static arrays of one topology on one device.
 
     Particle arrays (capacity `particle_capacity`, active `particle_count`):
-        particle_mass: float [N] mass m_i [kg].
+        particle_mass: float [N] mass m_i [kg] (= sum of the particle's stored effective masses).
         particle_offsets: int [N + 1] particle -> membership CSR offsets.
         rest_positions: vec3 [N] rest positions r_i [m].
     Membership arrays (capacity `membership_capacity`, active `membership_count`), cluster order:
@@ -128,7 +128,12 @@ class Model:
         self.topology = t
         self.particle_count, self.cluster_count, self.membership_count = (
             t.particle_count, t.cluster_count, t.membership_count)
-        _put(self.particle_mass, t.masses.astype(np.float32))
+        # the solver's particle mass is the sum of its memberships' float32 effective masses, so
+        # that m_i (w_ic / W_i) = mu_ic holds exactly for the stored values (momentum balance)
+        mu32 = t.member_mass.astype(np.float32)
+        m_eff = np.bincount(t.member_particle, weights=mu32.astype(np.float64), minlength=t.particle_count)
+        covered = np.bincount(t.member_particle, minlength=t.particle_count) > 0
+        _put(self.particle_mass, np.where(covered, m_eff, t.masses).astype(np.float32))
         _put(self.particle_offsets, t.particle_offsets.astype(np.int32))
         _put(self.rest_positions, t.rest_positions.astype(np.float32))
         _put(self.member_particle, t.member_particle.astype(np.int32))

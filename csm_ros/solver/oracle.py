@@ -177,7 +177,11 @@ def _unclustered(topo: Topology) -> np.ndarray:
 
 
 def strain_limit_iteration(topo: Topology, x: np.ndarray, fp: np.ndarray, params, plastic: bool) -> np.ndarray:
-    """One Jacobi strain-limiting iteration; returns new positions [N, 3] m (x is not modified)."""
+    """One Jacobi strain-limiting iteration; returns new positions [N, 3] m (x is not modified).
+
+    Each cluster's corrections are shifted by their effective-mass-weighted mean, so the
+    iteration changes no cluster's centre of mass and conserves linear momentum exactly.
+    """
     N = topo.particle_count
     fr = cluster_frames(topo, x, fp, plastic)
     c = topo.member_cluster
@@ -190,6 +194,12 @@ def strain_limit_iteration(topo: Topology, x: np.ndarray, fp: np.ndarray, params
     pull = (hc > 0.0) & (rho > gam)
     factor = np.where(pull, gam / np.where(pull, rho, 1.0), 1.0)
     z = np.where(pull[:, None], y + factor[:, None] * (xi - y), xi)
+    # momentum-conserving correction: remove each cluster's mass-weighted mean displacement
+    mu = topo.member_mass
+    mean = _segment_sum(mu[:, None] * (z - xi), c, topo.cluster_count)
+    m_c = topo.cluster_mass
+    mean = mean / np.where(m_c > 0, m_c, 1.0)[:, None]
+    z = z - mean[c]
     ghat = _segment_sum(topo.member_share[:, None] * z, topo.member_particle, N)
     free = _unclustered(topo)
     ghat[free] = x[free]

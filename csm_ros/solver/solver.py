@@ -83,7 +83,7 @@ class Solver:
 
     def notify_model_changed(self) -> None:
         """The topology was re-uploaded (and possibly reallocated)."""
-        if self._x_old.shape[0] != self.model.particle_capacity or \
+        if self._x_corr.shape[0] != self.model.particle_capacity or \
                 self._cluster_com.shape[0] != self.model.cluster_capacity:
             self._allocate_scratch()
         self._graph = None
@@ -94,11 +94,13 @@ class Solver:
     # -- buffers ------------------------------------------------------------------------------
     def _allocate_scratch(self) -> None:
         d, N, C = self.model.device, self.model.particle_capacity, self.model.cluster_capacity
-        self._x_old = wp.zeros(N, dtype=wp.vec3, device=d)
+        self._x_corr = wp.zeros(N, dtype=wp.vec3, device=d)
         self._x_tmp = wp.zeros(N, dtype=wp.vec3, device=d)
-        self._cluster_com = wp.zeros(C, dtype=wp.vec3, device=d)
+        self._cluster_com = wp.zeros(C, dtype=wp.vec3d, device=d)
+        self._cluster_qbar = wp.zeros(C, dtype=wp.vec3, device=d)
         self._cluster_vel = wp.zeros(C, dtype=wp.vec3, device=d)
         self._cluster_transform = wp.zeros(C, dtype=wp.mat33, device=d)
+        self._cluster_shift = wp.zeros(C, dtype=wp.vec3, device=d)
         self._cluster_fp_new = wp.zeros(C, dtype=wp.mat33, device=d)
         self._cluster_hardening_new = wp.zeros(C, dtype=float, device=d)
         self.cluster_stretch = wp.ones(C, dtype=float, device=d)
@@ -219,6 +221,8 @@ class Solver:
                          m.cluster_aqq_inv]
         particle_model = [m.particle_offsets, m.particle_members, m.member_cluster, m.member_share,
                           m.member_rest_offset]
+        goal_model = [m.particle_offsets, m.particle_members, m.member_cluster, m.member_mass,
+                      m.member_rest_offset, m.particle_mass]
         x, v = state.particle_q, state.particle_qd
         for _ in range(n_sub):
             if C > 0:
@@ -227,31 +231,33 @@ class Solver:
                     inputs=cluster_model + [x, v, state.cluster_fp, state.cluster_hardening, plastic,
                                             float(p.material_yield) if pipe.plastic else 0.0,
                                             float(p.material_flow_rate), float(p.material_hardening), dt_ratio],
-                    outputs=[self._cluster_com, self._cluster_vel, self._cluster_transform, self._cluster_fp_new,
+                    outputs=[self._cluster_com, self._cluster_qbar, self._cluster_vel, self._cluster_transform, self._cluster_fp_new,
                              self._cluster_hardening_new, self.cluster_stretch, self.cluster_stretch_dir]))
             timed("integrate_goals", lambda: wp.launch(
                 integrate_goals, dim=N, device=dev,
-                inputs=particle_model + [self._cluster_com, self._cluster_vel, self._cluster_transform,
+                inputs=goal_model + [self._cluster_com, self._cluster_qbar, self._cluster_vel, self._cluster_transform,
                                          state.particle_flags, wp.vec3(*p.solver_gravity),
                                          float(p.material_stiffness), float(p.material_damping), h],
-                outputs=[x, v, self._x_old]))
+                outputs=[x, v, self._x_corr]))
             src, dst = x, self._x_tmp
             if pipe.strain_limit and C > 0:
                 for _it in range(int(p.solver_constraint_iterations)):
                     def iteration(src=src, dst=dst):
                         wp.launch(strain_limit_clusters, dim=C, device=dev,
-                                  inputs=cluster_model + [src, state.cluster_fp, plastic],
-                                  outputs=[self._cluster_com, self._cluster_transform])
+                                  inputs=cluster_model + [m.cluster_width, src, state.cluster_fp, plastic,
+                                                          float(p.material_max_stretch)],
+                                  outputs=[self._cluster_com, self._cluster_qbar, self._cluster_transform, self._cluster_shift])
                         wp.launch(strain_limit_particles, dim=N, device=dev,
-                                  inputs=particle_model + [m.cluster_width, self._cluster_com,
-                                                           self._cluster_transform, float(p.material_max_stretch),
+                                  inputs=particle_model + [m.cluster_width, self._cluster_com, self._cluster_qbar,
+                                                           self._cluster_transform, self._cluster_shift,
+                                                           float(p.material_max_stretch),
                                                            float(p.solver_relaxation), src],
-                                  outputs=[dst])
+                                  outputs=[dst, self._x_corr])
                     timed("strain_limit", iteration)
                     src, dst = dst, src
             timed("finish_substep", lambda src=src: wp.launch(
                 finish_substep, dim=N, device=dev,
-                inputs=[src, self._x_old, 1.0 / h, self._plane_normal, self._plane_offset,
+                inputs=[src, self._x_corr, 1.0 / h, self._plane_normal, self._plane_offset,
                         self.plane_count if pipe.planes else 0,
                         float(p.contact_friction), float(p.contact_restitution)],
                 outputs=[x, v]))

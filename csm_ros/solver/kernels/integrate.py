@@ -6,7 +6,7 @@ import warp as wp
 @wp.kernel
 def finish_substep(
     x_src: wp.array(dtype=wp.vec3),
-    x_old: wp.array(dtype=wp.vec3),
+    x_correction: wp.array(dtype=wp.vec3),
     inv_h: float,
     plane_normal: wp.array(dtype=wp.vec3),
     plane_offset: wp.array(dtype=float),
@@ -17,12 +17,13 @@ def finish_substep(
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
 ):
-    """S7 + static planes (decision 8): v = (x - x_old)/h, then every plane in order,
+    """S7 + static planes (decision 8): v += (strain-limiting displacement)/h, which equals
+    (x - x_old)/h without its float32 round-off; then every plane in order,
     `plane_count` passes: project out, remove approaching normal velocity (restitution),
     remove a `friction` fraction of the tangential velocity."""
     p = wp.tid()
     xp = x_src[p]
-    vp = (xp - x_old[p]) * inv_h
+    vp = v[p] + x_correction[p] * inv_h
     for _sweep in range(plane_count):
         for k in range(plane_count):
             n = plane_normal[k]

@@ -22,26 +22,41 @@ def cluster_frame(
     cluster_mass: float,
     x: wp.array(dtype=wp.vec3),
 ):
-    """World centre of mass xbar [m] and A_pq = sum mu (x - xbar) q^T [kg m^2] of cluster c.
+    """Centre of mass xbar [m] (float64), A_pq = sum mu (x - xbar) q^T [kg m^2] and the rest
+    offsets' mass-weighted mean qbar [m] (zero up to round-off) of cluster c.
 
-    One pass, shifted by the first member's position for accuracy far from the origin.
+    One pass, shifted by the first member's position; the cluster mass is the float64 sum of
+    the members' float32 effective masses (as stored). xbar is accumulated and returned in
+    float64 (and qbar too) so that sum_i mu_i (xbar - x_i) and sum_i mu_i (q_i - qbar) vanish to
+    double precision: the shape-matching
+    forces of a cluster then sum to zero and linear momentum is conserved in float32 storage.
     """
     start = cluster_offsets[c]
     end = cluster_offsets[c + 1]
     x0 = x[member_particle[start]]
-    sum_mx = wp.vec3(0.0)
-    sum_mq = wp.vec3(0.0)
+    sum_m = wp.float64(0.0)
+    sum_mx = wp.vec3d(0.0)
+    sum_mq = wp.vec3d(0.0)
     apq = wp.mat33(0.0)
     for m in range(start, end):
         mu = member_mass[m]
         d = x[member_particle[m]] - x0
         q = member_rest_offset[m]
-        sum_mx += mu * d
-        sum_mq += mu * q
+        sum_m += wp.float64(mu)
+        sum_mx += wp.float64(mu) * wp.vec3d(d)
+        sum_mq += wp.float64(mu) * wp.vec3d(q)
         apq += mu * wp.outer(d, q)
-    rel = sum_mx / cluster_mass
-    apq -= wp.outer(rel, sum_mq)
-    return x0 + rel, apq
+    if sum_m <= wp.float64(0.0):
+        return wp.vec3d(x0), wp.mat33(0.0), wp.vec3(0.0)
+    rel = sum_mx / sum_m
+    apq -= wp.outer(wp.vec3(rel), wp.vec3(sum_mq))
+    return wp.vec3d(x0) + rel, apq, wp.vec3(sum_mq / sum_m)
+
+
+@wp.func
+def offset_from(com: wp.vec3d, xp: wp.vec3):
+    """com - xp [m], subtracted in float64 and rounded once."""
+    return wp.vec3(com - wp.vec3d(xp))
 
 
 @wp.func
@@ -54,10 +69,15 @@ def cluster_mean(
     v: wp.array(dtype=wp.vec3),
 ):
     """Effective-mass-weighted mean of a per-particle vector over cluster c."""
-    acc = wp.vec3(0.0)
+    acc = wp.vec3d(0.0)
+    total = wp.float64(0.0)
     for m in range(cluster_offsets[c], cluster_offsets[c + 1]):
-        acc += member_mass[m] * v[member_particle[m]]
-    return acc / cluster_mass
+        mu = wp.float64(member_mass[m])
+        acc += mu * wp.vec3d(v[member_particle[m]])
+        total += mu
+    if total <= wp.float64(0.0):
+        return wp.vec3(0.0)
+    return wp.vec3(acc / total)
 
 
 @wp.kernel
@@ -81,7 +101,8 @@ def match_clusters(
     hardening: float,
     dt_ratio: float,
     # outputs
-    cluster_com: wp.array(dtype=wp.vec3),
+    cluster_com: wp.array(dtype=wp.vec3d),
+    cluster_qbar: wp.array(dtype=wp.vec3),
     cluster_vel: wp.array(dtype=wp.vec3),
     cluster_transform: wp.array(dtype=wp.mat33),
     cluster_fp_new: wp.array(dtype=wp.mat33),
@@ -92,7 +113,7 @@ def match_clusters(
     """S3 of ALGORITHM.md: centre, velocity, goal transform, plastic update, largest stretch."""
     c = wp.tid()
     mass = cluster_mass[c]
-    com, apq = cluster_frame(c, cluster_offsets, member_particle, member_mass, member_rest_offset, mass, x)
+    com, apq, qbar = cluster_frame(c, cluster_offsets, member_particle, member_mass, member_rest_offset, mass, x)
     vel = cluster_mean(c, cluster_offsets, member_particle, member_mass, mass, v)
     f = apq @ cluster_aqq_inv[c]
     fp = cluster_fp[c]
@@ -109,6 +130,7 @@ def match_clusters(
     else:
         cluster_transform[c] = r
     cluster_com[c] = com
+    cluster_qbar[c] = qbar
     cluster_vel[c] = vel
     cluster_stretch[c] = sigma[0]
     cluster_stretch_dir[c] = wp.vec3(u[0, 0], u[1, 0], u[2, 0])
@@ -120,9 +142,11 @@ def integrate_goals(
     particle_offsets: wp.array(dtype=int),
     particle_members: wp.array(dtype=int),
     member_cluster: wp.array(dtype=int),
-    member_share: wp.array(dtype=float),
+    member_mass: wp.array(dtype=float),
     member_rest_offset: wp.array(dtype=wp.vec3),
-    cluster_com: wp.array(dtype=wp.vec3),
+    particle_mass: wp.array(dtype=float),
+    cluster_com: wp.array(dtype=wp.vec3d),
+    cluster_qbar: wp.array(dtype=wp.vec3),
     cluster_vel: wp.array(dtype=wp.vec3),
     cluster_transform: wp.array(dtype=wp.mat33),
     particle_flags: wp.array(dtype=int),
@@ -134,26 +158,34 @@ def integrate_goals(
     # state (in/out) and outputs
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
-    x_old: wp.array(dtype=wp.vec3),
+    x_correction: wp.array(dtype=wp.vec3),
 ):
-    """S4: blend the cluster goals, turn the goal offset into velocity, advance positions."""
+    """S4: blend the cluster goals, turn the goal offset into velocity, advance positions.
+
+    The goal offset g - x is accumulated in float64 per cluster as T (q - qbar) + (xbar - x),
+    which sums to zero over a cluster's effective masses (momentum conservation; the two terms
+    nearly cancel, so float32 accumulation would lose the balance); `x_correction` (the strain-limiting displacement of
+    this substep) is reset."""
     p = wp.tid()
     xp = x[p]
     vp = v[p]
     start = particle_offsets[p]
     end = particle_offsets[p + 1]
     if end > start and (particle_flags[p] & 1) == 0:
-        g = wp.vec3(0.0)
+        g = wp.vec3d(0.0)
         u = wp.vec3(0.0)
+        xd = wp.vec3d(xp)
+        inv_mass = wp.float64(1.0) / wp.float64(particle_mass[p])
         for k in range(start, end):
             m = particle_members[k]
             c = member_cluster[m]
-            s = member_share[m]
-            g += s * (cluster_transform[c] @ member_rest_offset[m] + cluster_com[c])
-            u += s * cluster_vel[c]
-        vp = vp + h * gravity + (stiffness / h) * (g - xp) + damping * (u - vp)
+            s = wp.float64(member_mass[m]) * inv_mass
+            rotated = wp.vec3d(cluster_transform[c] @ (member_rest_offset[m] - cluster_qbar[c]))
+            g += s * (rotated + (cluster_com[c] - xd))
+            u += float(s) * cluster_vel[c]
+        vp = vp + h * gravity + (stiffness / h) * wp.vec3(g) + damping * (u - vp)
     elif (particle_flags[p] & 1) == 0:
         vp = vp + h * gravity
-    x_old[p] = xp
+    x_correction[p] = wp.vec3(0.0)
     v[p] = vp
     x[p] = xp + h * vp

@@ -2,13 +2,29 @@
 within `max_stretch` x cluster rest radius of its per-cluster goal.
 
 One iteration = `strain_limit_clusters` (goal transform of every cluster from the current
-positions) followed by `strain_limit_particles` (blend of the per-cluster corrections).
+positions, and the mass-weighted mean of its members' corrections) followed by
+`strain_limit_particles` (blend of the per-cluster corrections, each shifted by its cluster's
+mean). The shift makes the correction internal to every cluster: it moves no cluster's centre
+of mass, so strain limiting conserves linear momentum (the reference's does not).
 """
 
 import warp as wp
 
 from .linalg import rotation_of, safe_inverse, signed_svd
-from .shape_matching import cluster_frame
+from .shape_matching import cluster_frame, offset_from
+
+
+@wp.func
+def limit_displacement(goal_offset: wp.vec3, width: float, max_stretch: float):
+    """Displacement [m] pulling a particle onto the sphere of radius max_stretch * width around
+    its goal, given goal_offset = goal - x [m]; exactly zero when it is inside the sphere."""
+    dz = wp.vec3(0.0)
+    if width > 0.0:
+        d = -goal_offset
+        rho = wp.length(d) / width
+        if rho > max_stretch:
+            dz = (max_stretch / rho - 1.0) * d
+    return dz
 
 
 @wp.kernel
@@ -21,15 +37,20 @@ def strain_limit_clusters(
     cluster_mass: wp.array(dtype=float),
     cluster_aqq_inv: wp.array(dtype=wp.mat33),
     # state
+    cluster_width: wp.array(dtype=float),
     x: wp.array(dtype=wp.vec3),
     cluster_fp: wp.array(dtype=wp.mat33),
     plastic: int,
+    max_stretch: float,
     # outputs
-    cluster_com: wp.array(dtype=wp.vec3),
+    cluster_com: wp.array(dtype=wp.vec3d),
+    cluster_qbar: wp.array(dtype=wp.vec3),
     cluster_transform: wp.array(dtype=wp.mat33),
+    cluster_shift: wp.array(dtype=wp.vec3),
 ):
     c = wp.tid()
-    com, apq = cluster_frame(c, cluster_offsets, member_particle, member_mass, member_rest_offset, cluster_mass[c], x)
+    com, apq, qbar = cluster_frame(c, cluster_offsets, member_particle, member_mass, member_rest_offset,
+                                   cluster_mass[c], x)
     f = apq @ cluster_aqq_inv[c]
     fp = cluster_fp[c]
     if plastic != 0:
@@ -38,8 +59,15 @@ def strain_limit_clusters(
     t = rotation_of(u, vv)
     if plastic != 0:
         t = t @ fp
+    width = cluster_width[c]
+    shift = wp.vec3(0.0)
+    for m in range(cluster_offsets[c], cluster_offsets[c + 1]):
+        offset = t @ (member_rest_offset[m] - qbar) + offset_from(com, x[member_particle[m]])
+        shift += member_mass[m] * limit_displacement(offset, width, max_stretch)
     cluster_com[c] = com
+    cluster_qbar[c] = qbar
     cluster_transform[c] = t
+    cluster_shift[c] = shift / cluster_mass[c]
 
 
 @wp.kernel
@@ -51,8 +79,10 @@ def strain_limit_particles(
     member_share: wp.array(dtype=float),
     member_rest_offset: wp.array(dtype=wp.vec3),
     cluster_width: wp.array(dtype=float),
-    cluster_com: wp.array(dtype=wp.vec3),
+    cluster_com: wp.array(dtype=wp.vec3d),
+    cluster_qbar: wp.array(dtype=wp.vec3),
     cluster_transform: wp.array(dtype=wp.mat33),
+    cluster_shift: wp.array(dtype=wp.vec3),
     # parameters
     max_stretch: float,
     relaxation: float,
@@ -60,25 +90,20 @@ def strain_limit_particles(
     x_in: wp.array(dtype=wp.vec3),
     # outputs
     x_out: wp.array(dtype=wp.vec3),
+    x_correction: wp.array(dtype=wp.vec3),
 ):
+    """x_out = x_in + relaxation * blended displacement; the displacement is also added to
+    `x_correction` [m], from which the velocity update is computed (no position round trip)."""
     p = wp.tid()
     xp = x_in[p]
     start = particle_offsets[p]
     end = particle_offsets[p + 1]
-    if end == start:
-        x_out[p] = xp
-        return
     acc = wp.vec3(0.0)
     for k in range(start, end):
         m = particle_members[k]
         c = member_cluster[m]
-        y = cluster_transform[c] @ member_rest_offset[m] + cluster_com[c]
-        z = xp
-        width = cluster_width[c]
-        if width > 0.0:
-            d = xp - y
-            rho = wp.length(d) / width
-            if rho > max_stretch:
-                z = y + (max_stretch / rho) * d
-        acc += member_share[m] * z
-    x_out[p] = relaxation * acc + (1.0 - relaxation) * xp
+        offset = cluster_transform[c] @ (member_rest_offset[m] - cluster_qbar[c]) + offset_from(cluster_com[c], xp)
+        acc += member_share[m] * (limit_displacement(offset, cluster_width[c], max_stretch) - cluster_shift[c])
+    dx = relaxation * acc
+    x_out[p] = xp + dx
+    x_correction[p] = x_correction[p] + dx

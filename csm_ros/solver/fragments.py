@@ -1,0 +1,107 @@
+"""Connected pieces ("fragments") of the particle-cluster graph and ids that survive fracture.
+
+Two particles are in the same fragment when a chain of clusters, consecutive ones sharing a
+particle, links them: the fragments are the connected components of the bipartite
+particle-cluster membership graph. All functions are vectorised NumPy (no Python loop over
+particles or memberships).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .topology import Topology
+
+
+def _compress(parent: np.ndarray) -> np.ndarray:
+    """Pointer jumping until every node points at its tree's root."""
+    while True:
+        grand = parent[parent]
+        if np.array_equal(grand, parent):
+            return parent
+        parent = grand
+
+
+def label_fragments(topo: Topology) -> np.ndarray:
+    """Fragment label of every particle: int64 [N], labels 0..F-1.
+
+    Union-find over the membership edges (particle i, cluster c) with min-root hooking and
+    pointer jumping. Labels are deterministic: fragments are numbered in increasing order of
+    their smallest particle index (the fragment of particle 0 is 0). A particle in no cluster
+    is a fragment of its own.
+    """
+    N, C = topo.particle_count, topo.cluster_count
+    if N == 0:
+        return np.zeros(0, np.int64)
+    u = np.asarray(topo.member_particle, np.int64)
+    v = N + np.repeat(np.arange(C, dtype=np.int64), np.diff(topo.cluster_offsets))
+    # Invariant parent[k] <= k: trees only hook a larger root under a smaller one, so no
+    # cycles form and the root of a finished component is its smallest node, which is a
+    # particle (particle nodes come first).
+    parent = np.arange(N + C, dtype=np.int64)
+    while True:
+        parent = _compress(parent)
+        pu, pv = parent[u], parent[v]
+        diff = pu != pv
+        if not diff.any():
+            break
+        pu, pv = pu[diff], pv[diff]
+        np.minimum.at(parent, np.maximum(pu, pv), np.minimum(pu, pv))
+    _, labels = np.unique(parent[:N], return_inverse=True)
+    return labels.astype(np.int64).reshape(N)
+
+
+def stable_fragment_ids(
+    old_ids: np.ndarray,
+    particle_source: np.ndarray,
+    new_labels: np.ndarray,
+    next_id: int,
+) -> tuple[np.ndarray, int]:
+    """Carry fragment ids across a topology change.
+
+    Args:
+        old_ids: int64 [N_old] fragment id of every old particle (negative: none).
+        particle_source: int64 [N_new] old particle each new particle came from (negative: none).
+        new_labels: int64 [N_new] fragment labels of the new topology (`label_fragments`).
+        next_id: first unused id.
+
+    Each new fragment claims the old id carried by most of its particles (ties: smaller id).
+    When several fragments claim the same old id, the one with the most particles carrying it
+    keeps it (ties: larger fragment, then smaller label); every other fragment gets a fresh id
+    ``next_id, next_id + 1, ...`` in increasing label order. Fresh ids start at
+    max(next_id, max(old_ids) + 1) so they never collide with an old id.
+
+    Returns (int64 [N_new] id per new particle, updated next_id).
+    """
+    old_ids = np.asarray(old_ids, np.int64)
+    src = np.asarray(particle_source, np.int64)
+    lab = np.asarray(new_labels, np.int64)
+    n_new = len(lab)
+    next_id = int(next_id)
+    if len(old_ids):
+        next_id = max(next_id, int(old_ids.max()) + 1)
+    if n_new == 0:
+        return np.zeros(0, np.int64), next_id
+    F = int(lab.max()) + 1
+    size = np.bincount(lab, minlength=F)
+    valid = (src >= 0) & (src < len(old_ids))
+    L = lab[valid]
+    oid = old_ids[src[valid]]
+    L, oid = L[oid >= 0], oid[oid >= 0]
+    comp_id = np.full(F, -1, np.int64)
+    if len(L):
+        pairs, cnt = np.unique(np.stack([L, oid], axis=1), axis=0, return_counts=True)
+        # claim of each fragment: its most frequent old id (ties: smaller id)
+        o = np.lexsort((pairs[:, 1], -cnt, pairs[:, 0]))
+        pairs, cnt = pairs[o], cnt[o]
+        first = np.r_[True, pairs[1:, 0] != pairs[:-1, 0]]
+        cl_L, cl_id, cl_cnt = pairs[first, 0], pairs[first, 1], cnt[first]
+        # one winner per claimed id: most particles carrying it, then size, then label
+        o = np.lexsort((cl_L, -size[cl_L], -cl_cnt, cl_id))
+        cl_L, cl_id = cl_L[o], cl_id[o]
+        win = np.r_[True, cl_id[1:] != cl_id[:-1]]
+        comp_id[cl_L[win]] = cl_id[win]
+    fresh = np.flatnonzero((comp_id < 0) & (size > 0))
+    comp_id[fresh] = next_id + np.arange(len(fresh), dtype=np.int64)
+    next_id += len(fresh)
+    return comp_id[lab], next_id

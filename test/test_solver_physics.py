@@ -1,0 +1,147 @@
+"""Physical properties of the Warp step (CPU in CI; every case on every available device)."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from csm_ros.solver import Simulation, scene_params
+from factories import box_scene, ground
+
+wp.init()
+DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else [])
+
+
+def make(device, scene=None, **overrides):
+    scene = scene or box_scene(n_clusters=8)
+    return Simulation(scene, scene_params(scene, overrides={"solver.device": device, **overrides}))
+
+
+def set_state(sim, x=None, v=None):
+    cap = sim.model.particle_capacity
+    for arr, val in ((sim.state.particle_q, x), (sim.state.particle_qd, v)):
+        if val is not None:
+            full = np.zeros((cap, 3), np.float32)
+            full[: len(val)] = val
+            arr.assign(full)
+
+
+def rigid_fit_error(x, rest, masses):
+    """RMS distance of `x` to the best rigid (Procrustes) fit of `rest`, relative to the body size."""
+    w = masses / masses.sum()
+    cx, cr = w @ x, w @ rest
+    h = ((rest - cr) * w[:, None]).T @ (x - cx)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    r = vt.T @ np.diag([1, 1, d]) @ u.T
+    fit = (rest - cr) @ r.T + cx
+    size = np.linalg.norm(rest.max(0) - rest.min(0))
+    return np.sqrt((w * ((x - fit) ** 2).sum(1)).sum()) / size
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_linear_momentum_conserved_in_free_flight(device):
+    """No planes, no damping, no gravity: a deformed, spinning, translating body keeps its
+    linear momentum while shape matching and strain limiting act (1e-6 relative)."""
+    sim = make(device, **{"solver.gravity": (0, 0, 0), "material.damping": 0.0, "material.stiffness": 0.5,
+                          "material.max_stretch": 0.02})
+    rng = np.random.default_rng(3)
+    x0 = sim.positions().astype(np.float64)
+    x = x0 @ (np.eye(3) + 0.05 * rng.standard_normal((3, 3))).T
+    v = np.array([1.0, -2.0, 0.5]) + np.cross([0.5, 1.0, 0.2], x)
+    set_state(sim, x, v)
+    # the masses the solver integrates (float32 sums of the effective membership masses)
+    m = sim.model.particle_mass.numpy()[: sim.particle_count].astype(np.float64)
+    p0 = m @ sim.velocities().astype(np.float64)
+    for _ in range(120):
+        sim.step()
+    p1 = m @ sim.velocities().astype(np.float64)
+    assert np.linalg.norm(p1 - p0) / np.linalg.norm(p0) < 1e-6
+    # the body really deformed and recovered (forces were acting)
+    assert np.abs(sim.velocities() - v).max() > 0.1
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_spinning_body_at_stiffness_one_stays_rigid(device):
+    """A sudden spin excites an undamped breathing oscillation of amplitude O((omega h)^2) (the
+    rotation increment h omega x r is not rigid); at omega h ~ 2e-3 it stays below 1e-4."""
+    sim = make(device, **{"solver.gravity": (0, 0, 0), "material.stiffness": 1.0, "solver.substeps": 2})
+    rest = sim.model.topology.rest_positions
+    omega = np.array([0.1, 0.25, 0.05])
+    x = sim.positions().astype(np.float64)
+    set_state(sim, v=np.cross(omega, x - x.mean(0)))
+    masses = sim.model.topology.masses
+    worst = 0.0
+    for i in range(1000):
+        sim.step()
+        if i % 50 == 49:
+            worst = max(worst, rigid_fit_error(sim.positions().astype(np.float64), rest, masses))
+    assert worst < 1e-4, f"shape error {worst:.2e} of the body size"
+    # and it is still spinning (shape matching keeps the angular velocity, it does not stop it)
+    v = sim.velocities()
+    assert np.linalg.norm(v, axis=1).max() > 0.05
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_elastic_recovery_after_deformation(device):
+    sim = make(device, **{"solver.gravity": (0, 0, 0), "material.stiffness": 0.5, "material.damping": 0.2})
+    rest = sim.model.topology.rest_positions
+    x = sim.positions().astype(np.float64)
+    set_state(sim, x=x * np.array([1.25, 0.85, 1.0]))
+    masses = sim.model.topology.masses
+    e0 = rigid_fit_error(sim.positions().astype(np.float64), rest, masses)
+    for _ in range(300):
+        sim.step()
+    e1 = rigid_fit_error(sim.positions().astype(np.float64), rest, masses)
+    assert e0 > 0.02
+    assert e1 < 1e-3 * 0.05 / 0.05 and e1 < e0 / 50, f"residual shape error {e1:.2e} (start {e0:.2e})"
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("substeps", [1, 4])
+def test_free_fall_matches_analytic_trajectory(device, substeps):
+    g = np.array([0.0, -9.81, 0.0])
+    v0 = np.array([0.5, 2.0, 0.0])
+    scene = box_scene(n_clusters=4, velocity=tuple(v0))
+    sim = make(device, scene, **{"solver.gravity": tuple(g), "solver.substeps": substeps, "solver.dt": 0.01})
+    c0 = sim.positions().astype(np.float64).mean(0)
+    n = 100
+    for _ in range(n):
+        sim.step()
+    t = n * 0.01
+    h = 0.01 / substeps
+    k = n * substeps
+    # symplectic Euler: x_k = x0 + k h v0 + h^2 g k(k+1)/2  ->  0.5 g t^2 as h -> 0
+    expected = c0 + t * v0 + g * h * h * k * (k + 1) / 2
+    c1 = sim.positions().astype(np.float64).mean(0)
+    assert np.abs(c1 - expected).max() < 1e-4
+    assert np.abs(c1 - (c0 + t * v0 + 0.5 * g * t * t)).max() < 0.06 / substeps
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_plasticity_deforms_permanently_only_above_yield(device):
+    def stretched_then_released(yield_strain):
+        sim = make(device, **{"solver.gravity": (0, 0, 0), "material.stiffness": 0.5, "material.damping": 0.3,
+                              "material.yield": yield_strain, "material.flow_rate": 0.5,
+                              "material.max_stretch": 10.0})
+        rest = sim.model.topology.rest_positions
+        x = sim.positions().astype(np.float64)
+        set_state(sim, x=x * np.array([1.3, 1 / np.sqrt(1.3), 1 / np.sqrt(1.3)]))
+        for _ in range(400):
+            sim.step()
+        return rigid_fit_error(sim.positions().astype(np.float64), rest, sim.model.topology.masses)
+
+    below = stretched_then_released(0.8)  # the applied deviatoric strain (~0.4) is below this yield
+    above = stretched_then_released(0.02)
+    assert below < 1e-3, f"elastic below yield, residual {below:.2e}"
+    assert above > 0.01, f"permanent set above yield, residual {above:.2e}"
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_resting_on_ground_has_no_penetration(device):
+    scene = box_scene(n_clusters=6, planes=[ground(-0.5)])
+    sim = make(device, scene, **{"material.damping": 0.5})
+    for _ in range(480):
+        sim.step()
+    y = sim.positions()[:, 1]
+    assert y.min() >= -0.5 - 1e-5
+    assert np.abs(sim.velocities()).max() < 0.05
