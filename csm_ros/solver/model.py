@@ -68,6 +68,7 @@ class Model:
             capacity = tuple(max(16, int(math.ceil(CAPACITY_HEADROOM * n))) for n in
                              (topology.particle_count, topology.cluster_count, topology.membership_count))
         self.initial_counts = (topology.particle_count, topology.cluster_count, topology.membership_count)
+        self.capacity_cap = CAPACITY_CAP
         self.particle_capacity, self.cluster_capacity, self.membership_capacity = capacity
         self._allocate()
         self.upload(topology)

@@ -20,6 +20,7 @@ import numpy as np
 import warp as wp
 
 from .control import Control
+from .fracture import initial_fragments
 from .model import Model, cluster_bodies, resolve_device
 from .params import SimParams, apply_overrides
 from .solver import Solver, StepReport
@@ -69,8 +70,11 @@ class Simulation:
 
     def _build_initial(self) -> None:
         self.model = Model(self._initial_topology, self.device, self.scene.planes)
-        self.state = State.from_host(self.model, self._initial_host(self.model))
+        host = self._initial_host(self.model)
+        host["particle_fragment"], next_id = initial_fragments(self._initial_topology)
+        self.state = State.from_host(self.model, host, next_fragment_id=next_id)
         self.solver = Solver(self.model, self.params, force_all_stages=self.force_all_stages)
+        self.solver.fragment_count = int(next_id)
 
     # -- running ------------------------------------------------------------------------------
     def step(self, *, profile: bool = False) -> StepReport:
@@ -104,7 +108,9 @@ class Simulation:
         self.state = State.from_host(self.model, host, time, step, next_id)
         self.device = device
         self.params = apply_overrides(self.params, {"solver.device": device})
+        fragments = self.solver.fragment_count
         self.solver = Solver(self.model, self.params, force_all_stages=self.force_all_stages)
+        self.solver.fragment_count = fragments
 
     # -- read-out -----------------------------------------------------------------------------
     @property

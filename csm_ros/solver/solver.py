@@ -15,6 +15,7 @@ import numpy as np
 import warp as wp
 
 from .control import Control
+from .fracture import FractureStage
 from .kernels.integrate import commit_plastic, finish_substep
 from .kernels.interactions import apply_impulse, push_out_of_projectiles
 from .kernels.output import particle_output_fields
@@ -70,6 +71,8 @@ class Solver:
         self.plane_count = model.plane_count
         self.projectile_count = 0
         self._allocate_scratch()
+        self.fracture = FractureStage(model)
+        self.fragment_count = 1
         self._ensure_planes(model.plane_count)
         self._ensure_projectiles(0)
         self.pipeline = self._build_pipeline()
@@ -174,21 +177,40 @@ class Solver:
                       outputs=[state.particle_qd])
         self._sync_control(control)
         if profile:
-            self._run_substeps(state, timings)
+            self._run_device_step(state, timings)
         elif self.use_graph and wp.get_device(m.device).is_cuda:
             key = (id(state), m.particle_count, m.cluster_count)
             if self._graph is None or self._graph_key != key:
                 with wp.ScopedCapture(device=m.device) as capture:
-                    self._run_substeps(state, None)
+                    self._run_device_step(state, None)
                 self._graph, self._graph_key = capture.graph, key
             wp.capture_launch(self._graph)
         else:
-            self._run_substeps(state, None)
+            self._run_device_step(state, None)
         control.advance(dt)
         self._advance_state_clock(state, dt)
+        events = []
+        if self.pipeline.fracture and m.cluster_count:
+            t = _time.perf_counter()
+            events = self.fracture.apply(self, state, p)
+            if profile:
+                timings["fracture_topology"] = 1e3 * (_time.perf_counter() - t)
         return StepReport(step=state.step, time=state.time, wall_ms=1e3 * (_time.perf_counter() - t0),
-                          particle_count=m.particle_count, cluster_count=m.cluster_count,
-                          stages=self.pipeline.stages, timings=timings)
+                          fractures=events, particle_count=m.particle_count, cluster_count=m.cluster_count,
+                          fragment_count=self.fragment_count, stages=self.pipeline.stages, timings=timings)
+
+    def _run_device_step(self, state, timings: dict | None) -> None:
+        """Everything that runs on the device in one step (captured as one graph on CUDA)."""
+        self._run_substeps(state, timings)
+        if self.pipeline.fracture and self.model.cluster_count:
+            if timings is None:
+                self.fracture.detect(self, state, self.params)
+            else:
+                wp.synchronize_device(self.model.device)
+                t = _time.perf_counter()
+                self.fracture.detect(self, state, self.params)
+                wp.synchronize_device(self.model.device)
+                timings["fracture_detect"] = 1e3 * (_time.perf_counter() - t)
 
     @staticmethod
     def _advance_state_clock(state, dt: float) -> None:

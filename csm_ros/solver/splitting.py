@@ -77,6 +77,8 @@ class FractureEvent:
     location: np.ndarray
     normal: np.ndarray
     stretch: float
+    step: int = 0        # step in which it happened (set by the solver)
+    time: float = 0.0    # simulated time at the end of that step [s] (set by the solver)
 
 
 @dataclass

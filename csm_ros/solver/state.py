@@ -50,14 +50,21 @@ class State:
                   next_fragment_id: int = 1) -> "State":
         """Build a state on `model.device` from host arrays holding the live rows."""
         s = cls(model)
-        for name, arr in host.items():
-            dst = getattr(s, name)
-            arr = np.ascontiguousarray(arr)
-            if len(arr):
-                wp.copy(dst, wp.array(arr, dtype=dst.dtype, device="cpu"), count=len(arr))
+        s.load_host(model, host)
         s.time, s.step, s.next_fragment_id = time, step, next_fragment_id
         s.sim_time.fill_(time)
         return s
+
+    def load_host(self, model, host: dict[str, np.ndarray]) -> None:
+        """Replace the live rows by `host` arrays, reallocating when the model's capacity changed."""
+        for name, dtype in list(PARTICLE_FIELDS.items()) + list(CLUSTER_FIELDS.items()):
+            cap = model.particle_capacity if name in PARTICLE_FIELDS else model.cluster_capacity
+            if getattr(self, name).shape[0] != cap:
+                setattr(self, name, wp.zeros(cap, dtype=dtype, device=self.device))
+            arr = np.ascontiguousarray(host[name])
+            if len(arr):
+                dst = getattr(self, name)
+                wp.copy(dst, wp.array(arr, dtype=dst.dtype, device="cpu"), count=len(arr))
 
     def to_host(self, model) -> dict[str, np.ndarray]:
         """Host copies of the live rows of every array."""

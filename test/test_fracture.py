@@ -1,0 +1,100 @@
+"""Fracture: detection on the device, topology change on the host, events, fragments."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from csm_ros.solver import Simulation, scene_params
+from csm_ros.solver.splitting import check_topology
+from factories import box_scene
+
+wp.init()
+DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else [])
+
+
+def pulled_bar(device, toughness, speed=1.5, plastic=False, **extra):
+    scene = box_scene(size=(1.2, 0.2, 0.2), spacing=0.04, n_clusters=12, seed=2)
+    over = {"solver.device": device, "solver.gravity": (0, 0, 0), "fracture.enabled": True,
+            "fracture.toughness": toughness, "material.stiffness": 0.5, "material.damping": 0.1, **extra}
+    if plastic:
+        over.update({"material.yield": 0.05, "material.flow_rate": 0.5})
+    sim = Simulation(scene, scene_params(scene, overrides=over))
+    x = sim.positions()
+    v = np.zeros((sim.model.particle_capacity, 3), np.float32)
+    v[: len(x), 0] = np.sign(x[:, 0]) * speed  # the two halves fly apart
+    sim.state.particle_qd.assign(v)
+    return sim
+
+
+def run(sim, steps, check=False):
+    events = []
+    mass0 = sim.model.topology.masses.sum()
+    for _ in range(steps):
+        report = sim.step()
+        events += report.fractures
+        if check:
+            topo = sim.model.topology
+            assert check_topology(topo) == []
+            assert abs(topo.masses.sum() - mass0) <= 1e-6 * mass0
+            assert np.isfinite(sim.positions()).all()
+    return events
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("plastic", [False, True], ids=["brittle", "ductile"])
+def test_pulled_bar_breaks_into_fragments(device, plastic):
+    sim = pulled_bar(device, 0.1, plastic=plastic)
+    n0 = sim.particle_count
+    events = run(sim, 60, check=True)
+    assert len(events) >= 1
+    frag = sim.point_fields()["fragment"]
+    assert len(np.unique(frag)) >= 2
+    assert sim.solver.fragment_count == len(np.unique(frag))
+    assert sim.particle_count >= n0 - 50  # cloning adds particles; lonely removal drops few
+    ev = events[0]
+    assert ev.step >= 1 and ev.time > 0 and ev.stretch > 1.1
+    assert abs(np.linalg.norm(ev.normal) - 1) < 1e-6 and abs(ev.normal[0]) > 0.5  # pulled along x
+    assert 0 <= ev.cluster < sim.cluster_count and 0 <= ev.new_cluster < sim.cluster_count
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_toughness_above_reached_stretch_never_fractures(device):
+    sim = pulled_bar(device, 1e6)
+    assert run(sim, 60) == []
+    assert len(np.unique(sim.point_fields()["fragment"])) == 1
+
+
+def test_lower_toughness_never_gives_fewer_fractures():
+    counts = [len(run(pulled_bar("cpu", tau, speed=1.0), 40)) for tau in (0.6, 0.3, 0.15, 0.08, 0.04)]
+    assert counts == sorted(counts), counts
+    assert counts[-1] > counts[0]
+
+
+def test_zero_toughness_shatters_without_nan():
+    sim = pulled_bar("cpu", 0.0, **{"fracture.toughness_boost": 0.0})
+    events = run(sim, 40, check=True)
+    assert len(events) > 5
+    topo = sim.model.topology
+    sizes = np.diff(topo.cluster_offsets)
+    assert sizes.min() >= sim.params.fracture_min_cluster_size
+    assert np.isfinite(sim.velocities()).all()
+
+
+def test_capacity_exhaustion_is_graceful():
+    sim = pulled_bar("cpu", 0.0)
+    sim.model.capacity_cap = 1.02  # almost no head-room for clones
+    with pytest.warns(RuntimeWarning, match="fracture buffers"):
+        run(sim, 40, check=True)
+    assert sim.solver.fracture.exhausted
+    run(sim, 5)  # the simulation goes on
+    assert np.isfinite(sim.positions()).all()
+
+
+def test_device_switch_keeps_fractured_state():
+    sim = pulled_bar("cpu", 0.1)
+    run(sim, 30)
+    before = (sim.positions().copy(), sim.point_fields()["fragment"].copy(), sim.cluster_count)
+    sim.to_device("cpu")
+    after = (sim.positions(), sim.point_fields()["fragment"], sim.cluster_count)
+    assert np.array_equal(before[0], after[0]) and np.array_equal(before[1], after[1]) and before[2] == after[2]
+    run(sim, 5)
