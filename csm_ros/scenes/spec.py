@@ -118,6 +118,9 @@ class SceneSpec:
             interactions stage.
         initial_stretch: per-axis scale applied to initial world positions after clustering.
         source: file the scene came from, if any.
+        extra: settings without a solver parameter yet, passed through by the loaders (the
+            reference JSON loader stores self-collision and re-clustering keys here, e.g.
+            ``self_collisions``, ``collision_restitution``, ``min_clusters``).
     """
 
     name: str
@@ -127,6 +130,7 @@ class SceneSpec:
     interactions: list[dict[str, Any]] = field(default_factory=list)
     initial_stretch: tuple[float, float, float] = (1.0, 1.0, 1.0)
     source: str | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
 
     @property
     def particle_count(self) -> int:

@@ -16,6 +16,8 @@ fragments, commands) to the new device.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import warp as wp
 
@@ -52,6 +54,10 @@ class Simulation:
         self.device = resolve_device(self.params.solver_device)
         self.force_all_stages = force_all_stages
         self._initial_topology = cluster_bodies(scene)
+        if scene.interactions:
+            kinds = sorted({str(i.get("type")) for i in scene.interactions})
+            warnings.warn(f"scene '{scene.name}': scripted interactions ({', '.join(kinds)}) are not simulated yet; "
+                          "they are loaded and validated only", stacklevel=2)
         self.control = Control()
         self._build_initial()
 
