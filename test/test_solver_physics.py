@@ -145,3 +145,17 @@ def test_resting_on_ground_has_no_penetration(device):
     y = sim.positions()[:, 1]
     assert y.min() >= -0.5 - 1e-5
     assert np.abs(sim.velocities()).max() < 0.05
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_projectile_pushes_particles_with_the_right_sign(device):
+    sim = make(device, **{"solver.gravity": (0, 0, 0)})
+    m = sim.model.particle_mass.numpy()[: sim.particle_count].astype(np.float64)
+    p0 = m @ sim.velocities().astype(np.float64)
+    sim.control.add_projectile(start=(-1.0, 0.0, 0.0), velocity=(3.0, 0.0, 0.0), radius=0.1, momentum_scale=0.0,
+                               time=sim.time)
+    for _ in range(40):
+        sim.step()
+    p1 = m @ sim.velocities().astype(np.float64)
+    assert p1[0] - p0[0] > 0.05 * m.sum(), "the body is pushed along +x"
+    assert np.isfinite(sim.positions()).all()

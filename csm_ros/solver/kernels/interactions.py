@@ -27,7 +27,7 @@ def push_out_of_projectiles(
     proj_momentum_scale: wp.array(dtype=float),
     proj_birth: wp.array(dtype=float),
     proj_count: int,
-    time: float,
+    sim_time: wp.array(dtype=float),
     dt_ratio: float,
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
@@ -38,6 +38,7 @@ def push_out_of_projectiles(
     p = wp.tid()
     xp = x[p]
     vp = v[p]
+    time = sim_time[0]
     for k in range(proj_count):
         w = proj_velocity[k]
         c = proj_start[k] + (time - proj_birth[k]) * w

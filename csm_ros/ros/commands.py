@@ -1,0 +1,170 @@
+"""Validation of the command topics (`impulse`, `projectile`, `plane`, all nav_msgs/Odometry).
+
+Each ``*_from_odometry`` function turns a message into a plain command tuple or raises
+`CommandError` whose message is the reason the command was refused. Nothing here touches
+the solver or ROS graph: the node logs the reason, counts it in its diagnostics and drops
+the command, so a bad command never stops the simulation.
+
+Conventions (SI units, REP-103):
+
+- ``header.frame_id`` must be empty (meaning the simulation frame) or the simulation frame
+  (`output.frame_id`); there is no tf lookup, so any other frame is refused.
+- ``pose.pose.position``: impulse centre / projectile start / point on the plane [m].
+- ``twist.twist.linear``: velocity change [m/s] (impulse), projectile velocity [m/s], plane
+  velocity [m/s]; ``twist.twist.angular``: angular velocity change about the impulse centre
+  [rad/s] (impulse only; ignored otherwise).
+- ``pose.pose.orientation`` (plane only): the plane normal is the orientation's z axis; the
+  quaternion need not be normalised but must not be zero.
+- ``child_frame_id`` (plane only): plane name; a new name adds a barrier plane. An orientation
+  of all zeros (x = y = z = w = 0) removes the named plane; removing an unknown plane is refused.
+- ``pose.covariance[0]`` (impulse, projectile): optional radius [m] for this command; 0 (the
+  default) uses the `impulse.radius` / `projectile.radius` parameter; negative is refused.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from csm_ros.solver.control import CommandError
+
+__all__ = ["CommandError", "ImpulseCommand", "PlaneCommand", "PlaneRemovalCommand", "ProjectileCommand",
+           "impulse_from_odometry", "plane_from_odometry", "projectile_from_odometry", "quaternion_z_axis"]
+
+
+@dataclass(frozen=True)
+class ImpulseCommand:
+    """Velocity change of every particle within `radius` of `center`.
+
+    Attributes:
+        center: (3,) centre [m].
+        radius: radius of influence [m].
+        linear: (3,) velocity change [m/s].
+        angular: (3,) angular velocity change about `center` [rad/s].
+    """
+
+    center: tuple[float, float, float]
+    radius: float
+    linear: tuple[float, float, float]
+    angular: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class ProjectileCommand:
+    """A sphere flying from `start` with constant `velocity`.
+
+    Attributes:
+        start: (3,) start position [m].
+        velocity: (3,) velocity [m/s].
+        radius: sphere radius [m].
+        momentum_scale: fraction of the projectile velocity given to touched particles [1].
+    """
+
+    start: tuple[float, float, float]
+    velocity: tuple[float, float, float]
+    radius: float
+    momentum_scale: float
+
+
+@dataclass(frozen=True)
+class PlaneCommand:
+    """Create or move a named barrier plane.
+
+    Attributes:
+        name: plane name.
+        point: (3,) a point on the plane [m].
+        normal: (3,) unit normal, pointing into the allowed half-space.
+        velocity: (3,) plane velocity [m/s].
+    """
+
+    name: str
+    point: tuple[float, float, float]
+    normal: tuple[float, float, float]
+    velocity: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class PlaneRemovalCommand:
+    """Remove the barrier plane `name` (refused later if no such plane exists)."""
+
+    name: str
+
+
+def _vec(v, what: str) -> tuple[float, float, float]:
+    out = (float(v.x), float(v.y), float(v.z))
+    if not all(math.isfinite(c) for c in out):
+        raise CommandError(f"{what} is not finite: {out}")
+    return out
+
+
+def _check_frame(msg, frame_id: str) -> None:
+    got = msg.header.frame_id.lstrip("/")
+    if got and got != frame_id.lstrip("/"):
+        raise CommandError(f"unknown frame '{msg.header.frame_id}' (commands are taken in "
+                           f"'{frame_id}' or with an empty frame_id; no tf lookup)")
+
+
+def _radius(msg, default: float) -> float:
+    r = float(msg.pose.covariance[0])
+    if math.isnan(r) or math.isinf(r):
+        raise CommandError(f"radius (pose.covariance[0]) is not finite: {r}")
+    if r < 0.0:
+        raise CommandError(f"negative radius (pose.covariance[0]) {r} m")
+    if r == 0.0:
+        r = float(default)
+    if not (math.isfinite(r) and r > 0.0):
+        raise CommandError(f"radius {r} m is not a positive finite number")
+    return r
+
+
+def quaternion_z_axis(q) -> tuple[float, float, float]:
+    """The z axis of orientation `q` (geometry_msgs/Quaternion, normalised here)."""
+    x, y, z, w = float(q.x), float(q.y), float(q.z), float(q.w)
+    if not all(math.isfinite(c) for c in (x, y, z, w)):
+        raise CommandError(f"orientation is not finite: {(x, y, z, w)}")
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if n < 1e-12:
+        raise CommandError(f"orientation {(x, y, z, w)} is too close to zero; its z axis (the plane normal) "
+                           "is undefined")
+    x, y, z, w = x / n, y / n, z / n, w / n
+    axis = np.array([2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)])
+    axis /= np.linalg.norm(axis)
+    return tuple(float(c) for c in axis)
+
+
+def impulse_from_odometry(msg, *, frame_id: str, radius: float) -> ImpulseCommand:
+    """Validate an `impulse` message; `radius` is the `impulse.radius` parameter [m]."""
+    _check_frame(msg, frame_id)
+    center = _vec(msg.pose.pose.position, "impulse position")
+    linear = _vec(msg.twist.twist.linear, "impulse twist.linear")
+    angular = _vec(msg.twist.twist.angular, "impulse twist.angular")
+    return ImpulseCommand(center, _radius(msg, radius), linear, angular)
+
+
+def projectile_from_odometry(msg, *, frame_id: str, radius: float,
+                             momentum_scale: float) -> ProjectileCommand:
+    """Validate a `projectile` message; `radius` and `momentum_scale` are the parameters."""
+    _check_frame(msg, frame_id)
+    start = _vec(msg.pose.pose.position, "projectile position")
+    velocity = _vec(msg.twist.twist.linear, "projectile twist.linear")
+    if not math.isfinite(momentum_scale) or momentum_scale < 0.0:
+        raise CommandError(f"momentum scale {momentum_scale} is not a non-negative finite number")
+    return ProjectileCommand(start, velocity, _radius(msg, radius), float(momentum_scale))
+
+
+def plane_from_odometry(msg, *, frame_id: str) -> PlaneCommand | PlaneRemovalCommand:
+    """Validate a `plane` message (name in child_frame_id, normal = orientation z axis; an
+    all-zero orientation asks to remove the plane)."""
+    _check_frame(msg, frame_id)
+    name = msg.child_frame_id.strip()
+    if not name:
+        raise CommandError("unknown plane: child_frame_id (the plane name) is empty")
+    q = msg.pose.pose.orientation
+    if q.x == 0.0 and q.y == 0.0 and q.z == 0.0 and q.w == 0.0:
+        return PlaneRemovalCommand(name)
+    point = _vec(msg.pose.pose.position, "plane position")
+    velocity = _vec(msg.twist.twist.linear, "plane twist.linear")
+    normal = quaternion_z_axis(msg.pose.pose.orientation)
+    return PlaneCommand(name, point, normal, velocity)

@@ -1,0 +1,165 @@
+"""ROS parameter descriptors and validation generated from `csm_ros.solver.params.PARAM_SPECS`.
+
+`PARAM_SPECS` is the single source: each spec becomes one declared parameter whose descriptor
+carries the description with units, the range (where ROS can express it) and the read-only
+flag. ROS ranges cannot hold infinity, so a parameter with an infinite bound gets no range in
+its descriptor; `validate_parameter` (used by the node's on-set callback) applies the full
+check of `validate_value` in every case and returns its reason.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Iterable
+
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                ParameterType)
+from rclpy.parameter import Parameter
+
+from csm_ros.solver.params import PARAM_SPECS, SPEC_BY_NAME, ParamError, ParamSpec, validate_value
+
+_ROS_TYPE = {
+    "float": ParameterType.PARAMETER_DOUBLE,
+    "int": ParameterType.PARAMETER_INTEGER,
+    "bool": ParameterType.PARAMETER_BOOL,
+    "str": ParameterType.PARAMETER_STRING,
+    "vec3": ParameterType.PARAMETER_DOUBLE_ARRAY,
+}
+
+_PARAM_TYPE = {
+    ParameterType.PARAMETER_DOUBLE: Parameter.Type.DOUBLE,
+    ParameterType.PARAMETER_INTEGER: Parameter.Type.INTEGER,
+    ParameterType.PARAMETER_BOOL: Parameter.Type.BOOL,
+    ParameterType.PARAMETER_STRING: Parameter.Type.STRING,
+    ParameterType.PARAMETER_DOUBLE_ARRAY: Parameter.Type.DOUBLE_ARRAY,
+}
+
+
+def ros_type(spec: ParamSpec) -> int:
+    """`rcl_interfaces.msg.ParameterType` constant of a spec."""
+    return _ROS_TYPE[spec.kind]
+
+
+def _fmt(v: float) -> str:
+    if math.isinf(v):
+        return "inf" if v > 0 else "-inf"
+    return f"{v:g}"
+
+
+def range_text(spec: ParamSpec) -> str:
+    """Human-readable valid values, e.g. ``[0, inf]`` or ``auto | cpu | cuda | cuda:N``."""
+    if spec.name == "solver.device":
+        return "auto | cpu | cuda | cuda:N"
+    if spec.choices:
+        return " | ".join(spec.choices)
+    if spec.low is None and spec.high is None:
+        return "any" if spec.kind != "bool" else "true | false"
+    fmt = (lambda v: str(int(v)) if math.isfinite(v) else _fmt(v)) if spec.kind == "int" else _fmt
+    lo = fmt(spec.low) if spec.low is not None else "-inf"
+    hi = fmt(spec.high) if spec.high is not None else "inf"
+    each = "each component in " if spec.kind == "vec3" else ""
+    return f"{each}[{lo}, {hi}]"
+
+
+def descriptor_for(spec: ParamSpec) -> ParameterDescriptor:
+    """The ParameterDescriptor of one spec."""
+    units = "" if spec.units == "-" else f" [{spec.units}]"
+    d = ParameterDescriptor()
+    d.name = spec.name
+    d.type = ros_type(spec)
+    d.description = f"{spec.description}{units}"
+    constraints = [f"valid: {range_text(spec)}"]
+    if spec.kind == "vec3":
+        constraints.append("3 values (x, y, z)")
+    if spec.read_only:
+        constraints.append("read-only: set at startup (command line or params file)")
+    if spec.structural:
+        constraints.append("changing it may rebuild the solver pipeline")
+    d.additional_constraints = "; ".join(constraints)
+    d.read_only = bool(spec.read_only)
+    lo, hi = spec.low, spec.high
+    finite = lo is not None and hi is not None and math.isfinite(lo) and math.isfinite(hi)
+    if finite and spec.kind == "float":
+        d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+    elif finite and spec.kind == "int":
+        d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+    return d
+
+
+def descriptors() -> dict[str, ParameterDescriptor]:
+    """Descriptor of every parameter, keyed by dotted name, in `PARAM_SPECS` order."""
+    return {s.name: descriptor_for(s) for s in PARAM_SPECS}
+
+
+def to_ros_value(name: str, value: Any) -> Any:
+    """A SimParams value as a ROS parameter value (vec3 -> list of floats)."""
+    spec = SPEC_BY_NAME[name]
+    if spec.kind == "vec3":
+        return [float(v) for v in value]
+    if spec.kind == "float":
+        return float(value)
+    if spec.kind == "int":
+        return int(value)
+    return value
+
+
+def to_parameter(name: str, value: Any) -> Parameter:
+    """A typed rclpy Parameter for a SimParams value."""
+    spec = SPEC_BY_NAME[name]
+    return Parameter(name, _PARAM_TYPE[ros_type(spec)], to_ros_value(name, value))
+
+
+def validate_parameter(param: Parameter) -> Any:
+    """The SimParams value of a ROS parameter, or `ParamError` with the reason.
+
+    Checks the ROS type first (a DOUBLE parameter set to an integer is refused, as rclpy would,
+    but with a hint), then `validate_value` (ranges including infinite bounds, NaN, choices).
+    """
+    spec = SPEC_BY_NAME.get(param.name)
+    if spec is None:
+        raise ParamError(f"unknown parameter '{param.name}'")
+    expected = _PARAM_TYPE[ros_type(spec)]
+    if param.type_ != expected:
+        hint = " (write floating-point values with a decimal point, e.g. 1.0)" \
+            if expected in (Parameter.Type.DOUBLE, Parameter.Type.DOUBLE_ARRAY) else ""
+        raise ParamError(f"{param.name}: expected type {expected.name}, got {param.type_.name}{hint}")
+    value = param.value
+    if spec.kind == "vec3":
+        value = tuple(value)
+    return validate_value(param.name, value)
+
+
+def sim_overrides(params: Iterable[Parameter]) -> dict[str, Any]:
+    """Validated ``{dotted name: value}`` of the solver parameters among `params`.
+
+    Parameters that are not solver parameters (``use_sim_time`` ...) are skipped; the first
+    invalid one raises `ParamError`.
+    """
+    out = {}
+    for p in params:
+        if p.name in SPEC_BY_NAME:
+            out[p.name] = validate_parameter(p)
+    return out
+
+
+def markdown_table() -> str:
+    """The README's parameter table (name, type, units, default, valid values, meaning)."""
+    ros_names = {"float": "double", "int": "integer", "bool": "bool", "str": "string", "vec3": "double[3]"}
+    rows = ["| parameter | type | units | default | valid | meaning |", "|---|---|---|---|---|---|"]
+    for s in PARAM_SPECS:
+        default = s.default
+        if s.kind == "float":
+            default = _fmt(default)
+        elif s.kind == "vec3":
+            default = "[" + ", ".join(_fmt(v) for v in default) + "]"
+        elif s.kind == "bool":
+            default = str(default).lower()
+        flags = " (read-only)" if s.read_only else ""
+        valid = range_text(s).replace("|", "\\|")
+        rows.append(f"| `{s.name}` | {ros_names[s.kind]} | {s.units} | {default} | {valid} | "
+                    f"{s.description}{flags} |")
+    return "\n".join(rows)
+
+
+if __name__ == "__main__":
+    print(markdown_table())

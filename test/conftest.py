@@ -1,0 +1,13 @@
+"""Shared test set-up.
+
+ROS 2 network discipline: every process the tests start (this one and the node subprocesses,
+which inherit the environment) keeps DDS discovery on this machine and uses a private domain
+id, chosen once per test session, so parallel sessions and other machines never see each
+other. This runs at import time, before any test module imports rclpy.
+"""
+
+import os
+import random
+
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 100)))

@@ -1,0 +1,81 @@
+"""Device-to-host staging of the published arrays, on every available device (no ROS graph).
+
+On CUDA the host buffers are pinned and the copies asynchronous; the values must equal the
+solver's own host read-out, also after fracture grows the particle count and after a device
+switch.
+"""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from csm_ros.ros.staging import PointStaging
+from scene_files import write_tiny_scene
+
+wp.init()
+DEVICES = ["cpu"] + [f"cuda:{i}" for i in range(wp.get_cuda_device_count())]
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    from csm_ros.scenes import load_scene
+    return load_scene(str(write_tiny_scene(tmp_path_factory.mktemp("s") / "tiny.yaml")))
+
+
+def make_sim(scene, device):
+    from csm_ros.solver import Simulation, scene_params
+    return Simulation(scene, scene_params(scene, overrides={"solver.device": device}))
+
+
+def check_equal(sim, host):
+    np.testing.assert_array_equal(host["positions"], sim.positions())
+    fields = sim.point_fields()
+    for k in ("fragment", "cluster", "strain"):
+        np.testing.assert_array_equal(host[k], fields[k])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_staging_matches_solver_readout(scene, device):
+    sim = make_sim(scene, device)
+    staging = PointStaging()
+    for _ in range(3):
+        sim.step()
+    staging.begin(sim)
+    host = staging.finish()
+    assert host["positions"].shape == (sim.particle_count, 3) and host["positions"].dtype == np.float32
+    assert host["fragment"].dtype == np.int32 and host["strain"].dtype == np.float32
+    check_equal(sim, host)
+    if device.startswith("cuda"):
+        assert all(a.pinned for a in staging._host.values())
+    # fracture grows the particle count: the buffers follow
+    n0 = sim.particle_count
+    sim.control.add_impulse((0.5, 0.0, 0.0), 0.45, (5.0, 0.0, 0.0))
+    for _ in range(20):
+        sim.step()
+        staging.begin(sim)
+        host = staging.finish()
+    assert sim.particle_count >= n0
+    check_equal(sim, host)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_finish_without_begin(device):
+    with pytest.raises(RuntimeError):
+        PointStaging().finish()
+
+
+@pytest.mark.parametrize("target", DEVICES)
+def test_device_switch_keeps_state(scene, target):
+    """1 step on the CPU, switch to `target`, 2 more: the same as 3 steps without a switch."""
+    ref = make_sim(scene, "cpu")
+    for _ in range(3):
+        ref.step()
+    sim = make_sim(scene, "cpu")
+    sim.step()
+    sim.to_device(target)
+    assert sim.device == target
+    sim.step()
+    sim.step()
+    assert sim.step_count == 3 and sim.time == pytest.approx(ref.time)
+    tol = 0.0 if target == "cpu" else 1e-4
+    np.testing.assert_allclose(sim.positions(), ref.positions(), atol=tol)
