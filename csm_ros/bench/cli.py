@@ -1,0 +1,270 @@
+"""``csm_bench``: benchmarks of the clustered-shape-matching solver and node.
+
+    csm_bench speed     --scene NAME --device DEV --steps N [--warmup W] [--profile]
+    csm_bench scale     --device DEV [--sizes 20k,80k,...] [--steps N] [--plot PATH]
+    csm_bench compare   --scene NAME
+    csm_bench reference [--device DEV] [--steps N] [--filter GLOB]
+    csm_bench pruning   --scene NAME [--device DEV]
+    csm_bench node      --scene broken_heart --seconds S [--realtime-factor F]
+    csm_bench stability | accuracy   (provided by csm_ros/bench/stability.py, accuracy.py)
+
+NAME: a bundled scene (``broken_heart``, ``bar``), a .yaml / reference .json file, or
+``ref:NAME`` for a reference scene (``ref:brokenHeart``). Every subcommand prints a table under
+a header (command, date, commit, Warp version, device) and writes ``{"header", "result"}`` to
+``--json PATH``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import os
+import sys
+
+import warp as wp
+
+wp.config.quiet = True
+
+#: Subcommands implemented in their own modules by other parts of the project, loaded lazily.
+EXTERNAL_SUBCOMMANDS = {
+    "stability": "csm_ros.bench.stability",
+    "accuracy": "csm_ros.bench.accuracy",
+}
+
+
+def _device(name: str) -> str:
+    from csm_ros.solver.model import resolve_device
+
+    return resolve_device(name)
+
+
+def parse_sizes(text: str) -> list[int]:
+    """``"20k,80000,1.5M"`` -> [20000, 80000, 1500000]."""
+    out = []
+    for item in text.split(","):
+        item = item.strip().lower()
+        if not item:
+            continue
+        mult = {"k": 1_000, "m": 1_000_000}.get(item[-1], 1)
+        value = float(item[:-1] if mult != 1 else item) * mult
+        if value < 1:
+            raise argparse.ArgumentTypeError(f"size {item!r} must be at least 1 particle")
+        out.append(int(round(value)))
+    if not out:
+        raise argparse.ArgumentTypeError("no sizes given")
+    return out
+
+
+def _positive(kind):
+    def conv(text):
+        v = kind(text)
+        if v <= 0:
+            raise argparse.ArgumentTypeError(f"{text!r} must be positive")
+        return v
+    return conv
+
+
+def _nonneg_int(text):
+    v = int(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return v
+
+
+# -- subcommand handlers ---------------------------------------------------------------------------
+def cmd_speed(args, argv) -> int:
+    from .provenance import run_header
+    from .report import emit
+    from .speed import run_speed, speed_text
+
+    dev = _device(args.device)
+    steps = args.steps if args.steps else (200 if dev.startswith("cuda") else 100)
+    r = run_speed(args.scene, dev, steps=steps, warmup=args.warmup,
+                  profile_steps=args.profile_steps if args.profile else 0)
+    emit(run_header(argv, [dev]), speed_text(r), r, args.json)
+    return 0
+
+
+def cmd_compare(args, argv) -> int:
+    from .provenance import cuda_available, run_header
+    from .report import emit
+    from .speed import compare_text, run_compare
+
+    devices = ["cpu"] + (["cuda:0"] if cuda_available() else [])
+    r = run_compare(args.scene, steps=args.steps, warmup=args.warmup)
+    emit(run_header(argv, devices), compare_text(r), r, args.json)
+    return 0
+
+
+def cmd_scale(args, argv) -> int:
+    from .provenance import run_header
+    from .report import emit
+    from .scale import default_sizes, plot_scale, run_scale, scale_text
+
+    dev = _device(args.device)
+    sizes = args.sizes or list(default_sizes(dev))
+    steps = args.steps if args.steps else (100 if dev.startswith("cuda") else 20)
+    r = run_scale(dev, sizes, steps=steps, warmup=args.warmup, plastic=args.plastic, fracture=args.fracture,
+                  particles_per_cluster=args.particles_per_cluster, budget_s=args.budget_s)
+    header = run_header(argv, [dev])
+    if args.plot:
+        plot_scale(r, args.plot)
+        r["plot"] = args.plot
+    emit(header, scale_text(r) + (f"\n# plot: {args.plot}" if args.plot else ""), r, args.json)
+    return 0
+
+
+def cmd_reference(args, argv) -> int:
+    from .provenance import run_header
+    from .reference import reference_text, run_reference
+    from .report import emit
+
+    dev = _device(args.device)
+    r = run_reference(dev, steps=args.steps, warmup=args.warmup, pattern=args.filter, budget_s=args.budget_s)
+    emit(run_header(argv, [dev]), reference_text(r), r, args.json)
+    return 0
+
+
+def cmd_pruning(args, argv) -> int:
+    from .provenance import run_header
+    from .pruning import pruning_text, run_pruning
+    from .report import emit
+
+    dev = _device(args.device)
+    r = run_pruning(args.scene, dev, steps=args.steps, warmup=args.warmup, block=args.block,
+                    publish_repeats=args.publish_repeats, keep_features=args.keep_features)
+    emit(run_header(argv, [dev]), pruning_text(r), r, args.json)
+    return 0
+
+
+def cmd_node(args, argv) -> int:
+    from .node_e2e import node_text, run_node
+    from .provenance import run_header
+    from .report import emit
+    from .scene_source import resolve_scene_source
+
+    scene = resolve_scene_source(args.scene)
+    if os.path.exists(scene):
+        scene = os.path.abspath(scene)
+    dev = _device(args.device)
+    r = run_node(scene, seconds=args.seconds, device=dev, realtime_factor=args.realtime_factor,
+                 startup_timeout=args.startup_timeout)
+    r["scene_argument"] = args.scene
+    emit(run_header(argv, [dev]), node_text(r), r, args.json)
+    return 0 if r["clouds_received"] > 0 else 1
+
+
+def _not_available(name: str, reason: str):
+    def handler(args, argv) -> int:
+        print(f"csm_bench {name}: not available ({reason})", file=sys.stderr)
+        return 2
+    return handler
+
+
+def _external(name: str, module_name: str, sub: argparse.ArgumentParser):
+    """Register `name` from `module_name` (its ``add_arguments(parser)`` and ``main(args)``)
+    if importable; otherwise a handler that says it is not available."""
+    reason = f"{module_name.replace('.', '/')}.py is not part of this installation"
+    try:
+        found = importlib.util.find_spec(module_name) is not None
+    except (ImportError, ValueError):
+        found = False
+    if found:
+        try:
+            module = importlib.import_module(module_name)
+            module.add_arguments(sub)
+            return lambda args, argv: int(module.main(args) or 0)
+        except Exception as exc:  # noqa: BLE001 - a broken optional module must not break csm_bench
+            reason = f"{module_name} failed to load: {type(exc).__name__}: {exc}"
+    sub.set_defaults(accepts_any_arguments=True)
+    return _not_available(name, reason)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="csm_bench", description=__doc__.splitlines()[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog="\n".join(__doc__.splitlines()[2:]))
+    subs = ap.add_subparsers(dest="command", required=True, metavar="SUBCOMMAND")
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--json", metavar="PATH", help="also write the result as JSON to PATH")
+
+    p = subs.add_parser("speed", parents=[common], help="ms per step of one scene, per-stage breakdown")
+    p.add_argument("--scene", default="broken_heart", help="bundled name, .yaml/.json file or ref:NAME")
+    p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    p.add_argument("--steps", type=_nonneg_int, default=0, help="timed steps (default 100 on cpu, 200 on cuda)")
+    p.add_argument("--warmup", type=_nonneg_int, default=10, help="untimed steps first (compile, graph capture)")
+    p.add_argument("--profile", action="store_true", help="add a per-stage breakdown from a profiled pass")
+    p.add_argument("--profile-steps", type=_positive(int), default=20, help="steps of the profiled pass")
+    p.set_defaults(handler=cmd_speed)
+
+    p = subs.add_parser("scale", parents=[common], help="size sweep on synthetic bodies")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--sizes", type=parse_sizes, default=None,
+                   help="particle counts, e.g. 20k,80k,320k (default: cpu up to 320k, cuda up to 4M)")
+    p.add_argument("--steps", type=_nonneg_int, default=0, help="timed steps per size (default 20 cpu, 100 cuda)")
+    p.add_argument("--warmup", type=_nonneg_int, default=3)
+    p.add_argument("--budget-s", type=_positive(float), default=20.0, help="stop timing a size after this many s")
+    p.add_argument("--particles-per-cluster", type=_positive(float), default=200.0)
+    p.add_argument("--plastic", action="store_true", help="plastic flow on (yield 0, flow rate 10)")
+    p.add_argument("--fracture", action="store_true", help="fracture detection on (toughness 0.12)")
+    p.add_argument("--plot", metavar="PATH", help="write a log-log PNG plot of ms/step against particles")
+    p.set_defaults(handler=cmd_scale)
+
+    p = subs.add_parser("compare", parents=[common], help="the same scene on cpu and cuda:0, with the ratio")
+    p.add_argument("--scene", default="broken_heart")
+    p.add_argument("--steps", type=_positive(int), default=100)
+    p.add_argument("--warmup", type=_nonneg_int, default=10)
+    p.set_defaults(handler=cmd_compare)
+
+    p = subs.add_parser("reference", parents=[common], help="the reference scene files, one line each")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--steps", type=_positive(int), default=20)
+    p.add_argument("--warmup", type=_nonneg_int, default=3)
+    p.add_argument("--budget-s", type=_positive(float), default=20.0)
+    p.add_argument("--filter", metavar="GLOB", default=None,
+                   help="glob on the path below inputFiles/ ('*' for all; default: scenes with published timings)")
+    p.set_defaults(handler=cmd_reference)
+
+    p = subs.add_parser("pruning", parents=[common], help="saving of the pruned pipeline and of skipped publishing")
+    p.add_argument("--scene", default="bar")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--steps", type=_positive(int), default=60, help="timed steps of each pipeline")
+    p.add_argument("--warmup", type=_nonneg_int, default=5)
+    p.add_argument("--block", type=_positive(int), default=5, help="steps per alternating block")
+    p.add_argument("--publish-repeats", type=_positive(int), default=30)
+    p.add_argument("--keep-features", action="store_true",
+                   help="keep the scene's plasticity/fracture instead of making it elastic-only")
+    p.set_defaults(handler=cmd_pruning)
+
+    p = subs.add_parser("node", parents=[common], help="the real node end to end with one subscriber")
+    p.add_argument("--scene", default="broken_heart")
+    p.add_argument("--seconds", type=_positive(float), default=10.0, help="measurement window [s]")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--realtime-factor", type=float, default=1.0, help="0 steps as fast as possible")
+    p.add_argument("--startup-timeout", type=_positive(float), default=120.0, help="[s] to the first cloud")
+    p.set_defaults(handler=cmd_node)
+
+    for name, module_name in EXTERNAL_SUBCOMMANDS.items():
+        p = subs.add_parser(name, help=f"{name} benchmark (from {module_name})")
+        p.set_defaults(handler=_external(name, module_name, p))
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .scene_source import SceneUnavailable
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    args, unknown = parser.parse_known_args(argv)
+    if unknown and not getattr(args, "accepts_any_arguments", False):
+        parser.error(f"unrecognized arguments: {' '.join(unknown)}")
+    try:
+        return int(args.handler(args, argv) or 0)
+    except SceneUnavailable as exc:
+        print(f"csm_bench {args.command}: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

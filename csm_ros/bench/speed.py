@@ -1,0 +1,153 @@
+"""Per-step speed of one scene on one device, its per-stage breakdown, and the cpu/cuda ratio.
+
+Timed steps are bracketed by device synchronisation, so on CUDA a step's time includes its
+kernels (one graph launch) and any host work of fracture, not only the submission. The
+per-stage breakdown comes from a separate pass of ``Simulation.step(profile=True)``, which
+synchronises around every stage (and skips the CUDA graph), so its total is larger than an
+unprofiled step; its shares are what it is for.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+
+from .scene_source import load_bench_scene
+from .timing import summarize, time_calls
+
+
+def build_simulation(scene, device: str, overrides: dict | None = None, *, force_all_stages: bool = False):
+    """(Simulation, notes): the scene on `device` with parameter `overrides` (dotted names);
+    notes are the warnings raised while building (e.g. interactions not simulated yet)."""
+    from csm_ros.solver import Simulation, scene_params
+
+    over = {"solver.device": device, **dict(overrides or {})}
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        sim = Simulation(scene, scene_params(scene, overrides=over), force_all_stages=force_all_stages)
+    return sim, sorted({str(w.message) for w in caught})
+
+
+class FractureCounter:
+    """Steps a simulation and counts the fracture events of the steps it ran."""
+
+    def __init__(self, sim):
+        self.sim = sim
+        self.fractures = 0
+
+    def step(self):
+        report = self.sim.step()
+        self.fractures += len(report.fractures)
+        return report
+
+
+def profile_stages(sim, steps: int) -> dict:
+    """Median per-stage time [ms] over `steps` profiled steps, their median total and the
+    fractures those steps produced."""
+    per_stage: dict[str, list[float]] = {}
+    totals, fractures = [], 0
+    for _ in range(int(steps)):
+        report = sim.step(profile=True)
+        fractures += len(report.fractures)
+        for name, ms in report.timings.items():
+            per_stage.setdefault(name, []).append(float(ms))
+        totals.append(float(sum(report.timings.values())))
+    stages = {name: summarize(v)["median_ms"] for name, v in per_stage.items()}
+    return {"steps": int(steps), "stage_median_ms": stages, "total_median_ms": summarize(totals)["median_ms"],
+            "fractures": fractures}
+
+
+def measure_speed(scene, device: str, *, steps: int, warmup: int = 10, profile_steps: int = 0,
+                  overrides: dict | None = None, budget_s: float = float("inf"), source: str = "") -> dict:
+    """Time `steps` steps of `scene` on `device` after `warmup` untimed ones (which also
+    compile kernels and capture the CUDA graph). Counts are live particles and clusters."""
+    t0 = time.perf_counter()
+    sim, notes = build_simulation(scene, device, overrides)
+    setup_s = time.perf_counter() - t0
+    before = {"particles": sim.particle_count, "clusters": sim.cluster_count}
+    counter = FractureCounter(sim)
+    for _ in range(int(warmup)):
+        counter.step()
+    warm_fractures, counter.fractures = counter.fractures, 0
+    samples = time_calls(counter.step, sim.device, steps, budget_s=budget_s)
+    result = {
+        "scene": scene.name,
+        "source": source or scene.source or scene.name,
+        "device": sim.device,
+        "stages": list(sim.solver.pipeline.stages),
+        "setup_s": setup_s,
+        "warmup_steps": int(warmup),
+        "timed_steps": len(samples),
+        "step": summarize(samples),
+        "steps_per_second": 1e3 / summarize(samples)["median_ms"] if samples else 0.0,
+        "particles_before": before["particles"],
+        "clusters_before": before["clusters"],
+        "particles_after": sim.particle_count,
+        "clusters_after": sim.cluster_count,
+        "memberships_after": int(getattr(sim.model, "membership_count", 0)),
+        "fractures_warmup": warm_fractures,
+        "fractures_timed": counter.fractures,
+        "sim_time_s": float(sim.time),
+        "notes": notes,
+    }
+    if profile_steps:
+        result["profile"] = profile_stages(sim, profile_steps)
+        result["particles_after_profile"] = sim.particle_count
+        result["clusters_after_profile"] = sim.cluster_count
+    return result
+
+
+def run_speed(scene_name: str, device: str, *, steps: int, warmup: int, profile_steps: int,
+              overrides: dict | None = None) -> dict:
+    scene, load_notes = load_bench_scene(scene_name)
+    result = measure_speed(scene, device, steps=steps, warmup=warmup, profile_steps=profile_steps,
+                           overrides=overrides, source=scene_name)
+    result["notes"] = sorted(set(load_notes) | set(result["notes"]))
+    return result
+
+
+def speed_text(r: dict) -> str:
+    from .report import table
+
+    s = r["step"]
+    lines = [table(
+        ["scene", "device", "particles", "clusters", "ms/step median", "p5", "p95", "steps/s", "timed", "fractures"],
+        [[r["scene"], r["device"], f"{r['particles_before']} -> {r['particles_after']}",
+          f"{r['clusters_before']} -> {r['clusters_after']}", s["median_ms"], s["p5_ms"], s["p95_ms"],
+          r["steps_per_second"], r["timed_steps"], r["fractures_timed"]]])]
+    lines.append(f"stages: {', '.join(r['stages'])}   setup {r['setup_s']:.2f} s   "
+                 f"fractures in {r['warmup_steps']} warm-up steps: {r['fractures_warmup']}")
+    prof = r.get("profile")
+    if prof:
+        total = prof["total_median_ms"] or float("nan")
+        rows = [[name, ms, 100.0 * ms / total] for name, ms in
+                sorted(prof["stage_median_ms"].items(), key=lambda kv: -kv[1])]
+        rows.append(["(sum, profiled)", total, 100.0])
+        lines.append(f"\nper-stage breakdown (separate profiled pass of {prof['steps']} steps, "
+                     "synchronised per stage; medians):")
+        lines.append(table(["stage", "ms", "%"], rows))
+    for n in r.get("notes", []):
+        lines.append(f"note: {n}")
+    return "\n".join(lines)
+
+
+def run_compare(scene_name: str, *, steps: int, warmup: int, cuda_device: str = "cuda:0") -> dict:
+    """The same scene on cpu and `cuda_device`; ratio = cpu median / cuda median."""
+    from .provenance import cuda_available
+
+    if not cuda_available():
+        return {"scene": scene_name, "cuda_available": False, "runs": [], "ratio_cpu_over_cuda": None}
+    runs = [run_speed(scene_name, d, steps=steps, warmup=warmup, profile_steps=0) for d in ("cpu", cuda_device)]
+    ratio = runs[0]["step"]["median_ms"] / runs[1]["step"]["median_ms"]
+    return {"scene": scene_name, "cuda_available": True, "runs": runs, "ratio_cpu_over_cuda": ratio}
+
+
+def compare_text(r: dict) -> str:
+    from .report import table
+
+    if not r["cuda_available"]:
+        return "no CUDA device available: compare needs cpu and cuda; nothing compared"
+    rows = [[x["device"], x["particles_before"], x["clusters_before"], x["step"]["median_ms"], x["step"]["p5_ms"],
+             x["step"]["p95_ms"], x["fractures_timed"]] for x in r["runs"]]
+    return (table(["device", "particles", "clusters", "ms/step median", "p5", "p95", "fractures"], rows)
+            + f"\ncpu / cuda = {r['ratio_cpu_over_cuda']:.2f}x")
