@@ -98,3 +98,41 @@ def test_device_switch_keeps_fractured_state():
     after = (sim.positions(), sim.point_fields()["fragment"], sim.cluster_count)
     assert np.array_equal(before[0], after[0]) and np.array_equal(before[1], after[1]) and before[2] == after[2]
     run(sim, 5)
+
+
+needs_cuda = pytest.mark.skipif(wp.get_cuda_device_count() == 0, reason="needs a CUDA device (run on the GPU machine)")
+
+
+@needs_cuda
+@pytest.mark.parametrize("plastic", [False, True], ids=["brittle", "ductile"])
+def test_cpu_and_cuda_give_the_same_fractures(plastic):
+    """The same state on cpu and cuda:0 fractures the same clusters in the same steps."""
+    runs = {}
+    for dev in ("cpu", "cuda:0"):
+        sim = pulled_bar(dev, 0.1, plastic=plastic)
+        events = run(sim, 40, check=True)
+        runs[dev] = (events, sim.positions().copy(), sim.point_fields()["fragment"].copy())
+    (ec, xc, fc), (eg, xg, fg) = runs["cpu"], runs["cuda:0"]
+    assert len(ec) >= 1
+    assert [(e.step, e.cluster, e.new_cluster) for e in ec] == [(e.step, e.cluster, e.new_cluster) for e in eg]
+    for a, b in zip(ec, eg):
+        np.testing.assert_allclose(a.normal, b.normal, atol=1e-3)
+        assert abs(a.stretch - b.stretch) < 1e-4 * a.stretch
+    assert xc.shape == xg.shape and np.array_equal(fc, fg)
+    np.testing.assert_allclose(xc, xg, atol=1e-4)
+
+
+@needs_cuda
+def test_cpu_cuda_migration_keeps_fractured_state():
+    sim = pulled_bar("cpu", 0.1)
+    run(sim, 30)
+    for dev in ("cuda:0", "cpu"):
+        before = (sim.positions().copy(), sim.velocities().copy(), sim.point_fields()["fragment"].copy(),
+                  sim.cluster_count, sim.solver.fragment_count)
+        sim.to_device(dev)
+        assert str(sim.model.device) == dev
+        after = (sim.positions(), sim.velocities(), sim.point_fields()["fragment"], sim.cluster_count,
+                 sim.solver.fragment_count)
+        for a, b in zip(before, after):
+            assert np.array_equal(a, b)
+        run(sim, 10, check=True)

@@ -19,6 +19,11 @@ Conventions (SI units, REP-103):
   of all zeros (x = y = z = w = 0) removes the named plane; removing an unknown plane is refused.
 - ``pose.covariance[0]`` (impulse, projectile): optional radius [m] for this command; 0 (the
   default) uses the `impulse.radius` / `projectile.radius` parameter; negative is refused.
+
+The `interaction` topic (std_msgs/String) takes one YAML (or JSON) mapping in the scene-file
+format of `csm_ros.scenes.interactions` (``type``, ``name`` and the type's fields): a new name
+adds the interaction, an existing name replaces it, and ``{name: NAME, remove: true}`` removes
+it. The fields are validated when the simulation thread applies it (as a scene file's are).
 """
 
 from __future__ import annotations
@@ -30,8 +35,9 @@ import numpy as np
 
 from csm_ros.solver.control import CommandError
 
-__all__ = ["CommandError", "ImpulseCommand", "PlaneCommand", "PlaneRemovalCommand", "ProjectileCommand",
-           "impulse_from_odometry", "plane_from_odometry", "projectile_from_odometry", "quaternion_z_axis"]
+__all__ = ["CommandError", "ImpulseCommand", "InteractionCommand", "PlaneCommand", "PlaneRemovalCommand",
+           "ProjectileCommand", "impulse_from_odometry", "interaction_from_string", "plane_from_odometry",
+           "projectile_from_odometry", "quaternion_z_axis"]
 
 
 @dataclass(frozen=True)
@@ -83,6 +89,14 @@ class PlaneCommand:
     point: tuple[float, float, float]
     normal: tuple[float, float, float]
     velocity: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class InteractionCommand:
+    """Add or replace a named interaction (`spec`: a scene-format mapping), or remove `name`."""
+
+    spec: dict
+    remove: str | None = None
 
 
 @dataclass(frozen=True)
@@ -168,3 +182,21 @@ def plane_from_odometry(msg, *, frame_id: str) -> PlaneCommand | PlaneRemovalCom
     velocity = _vec(msg.twist.twist.linear, "plane twist.linear")
     normal = quaternion_z_axis(msg.pose.pose.orientation)
     return PlaneCommand(name, point, normal, velocity)
+
+
+def interaction_from_string(text: str) -> InteractionCommand:
+    """Parse an `interaction` message body (YAML/JSON mapping); field checks happen in Control."""
+    import yaml
+
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise CommandError(f"interaction: not valid YAML: {str(exc).splitlines()[0]}") from None
+    if not isinstance(doc, dict):
+        raise CommandError(f"interaction: expected a mapping with 'type' and 'name', got {type(doc).__name__}")
+    if doc.get("remove") is not None:
+        name = doc.get("name")
+        if doc.get("remove") is not True or not isinstance(name, str) or not name:
+            raise CommandError("interaction: removal takes exactly {name: NAME, remove: true}")
+        return InteractionCommand({}, remove=name)
+    return InteractionCommand(doc)

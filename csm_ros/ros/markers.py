@@ -19,6 +19,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 NS_FRACTURES = "fractures"
 NS_PLANES = "planes"
 NS_PROJECTILES = "projectiles"
+NS_CYLINDERS = "cylinders"
 
 
 def quaternion_from_z(normal: Sequence[float]) -> Quaternion:
@@ -88,6 +89,17 @@ def projectile_marker(header: Header, marker_id: int, center, radius: float) -> 
     m.pose.position = _point(center)
     m.pose.orientation.w = 1.0
     m.scale.x = m.scale.y = m.scale.z = 2.0 * float(radius)
+    return m
+
+
+def cylinder_marker(header: Header, marker_id: int, support, axis, radius: float, *, length: float = 2.0) -> Marker:
+    """A cylinder obstacle of `radius` [m] around the line through `support` along `axis`,
+    drawn `length` [m] long."""
+    m = _marker(header, NS_CYLINDERS, marker_id, Marker.CYLINDER, (0.5, 0.7, 0.9, 0.5))
+    m.pose.position = _point(support)
+    m.pose.orientation = quaternion_from_z(axis)
+    m.scale.x = m.scale.y = 2.0 * float(radius)
+    m.scale.z = float(length)
     return m
 
 

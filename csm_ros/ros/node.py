@@ -32,7 +32,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import PointCloud2
-from std_msgs.msg import Header
+from std_msgs.msg import Header, String
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -43,6 +43,7 @@ from csm_ros.ros.pacing import Pacer, RateMeter
 from csm_ros.ros.pointcloud import POINT_DTYPE, fracture_events_to_cloud, points_to_cloud
 from csm_ros.ros.staging import PointStaging
 from csm_ros.solver.control import CommandError
+from csm_ros.solver.interactions import BarrierPlane, Cylinder, Grip, Projectile
 from csm_ros.solver.params import PARAM_SPECS, SPEC_BY_NAME, ParamError, apply_overrides
 
 NODE_NAME = "csm_node"
@@ -118,7 +119,7 @@ class CsmNode(Node):
         self._due = 0.0  # monotonic time [s] at which the next step is due
         self._staging = PointStaging()
         self._cloud_buffer = np.empty(0, POINT_DTYPE)
-        self._marker_ids = {mk.NS_PLANES: 0, mk.NS_PROJECTILES: 0}
+        self._marker_ids = {mk.NS_PLANES: 0, mk.NS_PROJECTILES: 0, mk.NS_CYLINDERS: 0}
         self._fracture_marker_id = 0
         self._last_marker_wall = 0.0
         self._last_control_version = -1
@@ -142,6 +143,7 @@ class CsmNode(Node):
         self.create_subscription(Odometry, "impulse", self._on_impulse, DEFAULT_QOS)
         self.create_subscription(Odometry, "projectile", self._on_projectile, DEFAULT_QOS)
         self.create_subscription(Odometry, "plane", self._on_plane, DEFAULT_QOS)
+        self.create_subscription(String, "interaction", self._on_interaction, DEFAULT_QOS)
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_service(SetBool, "~/pause", self._on_pause)
         self.create_service(Trigger, "~/step", self._on_step)
@@ -334,6 +336,12 @@ class CsmNode(Node):
         except CommandError as e:
             self._reject("plane", str(e))
 
+    def _on_interaction(self, msg: String) -> None:
+        try:
+            self._queue(cmd.interaction_from_string(msg.data))
+        except CommandError as e:
+            self._reject("interaction", str(e))
+
     def _apply_commands(self) -> None:
         with self._lock:
             queued = list(self._commands)
@@ -347,8 +355,13 @@ class CsmNode(Node):
                     control.add_projectile(c.start, c.velocity, c.radius, c.momentum_scale, time=self.sim.time)
                 elif isinstance(c, cmd.PlaneRemovalCommand):
                     control.remove_plane(c.name)
+                elif isinstance(c, cmd.InteractionCommand):
+                    if c.remove is not None:
+                        control.remove(c.remove)
+                    else:
+                        control.add_spec(c.spec, time=self.sim.time)
                 else:
-                    control.set_plane(c.name, c.point, c.normal, c.velocity)
+                    control.set_plane(c.name, c.point, c.normal, c.velocity, time=self.sim.time)
             except CommandError as e:
                 self._reject(type(c).__name__.replace("Command", "").lower(), str(e))
 
@@ -445,7 +458,7 @@ class CsmNode(Node):
         self._fracture_marker_id = 0
         if self._markers_pub.get_subscription_count() > 0:
             self._markers_pub.publish(mk.marker_array([mk.delete_all(self._header())]))
-        self._marker_ids = {mk.NS_PLANES: 0, mk.NS_PROJECTILES: 0}
+        self._marker_ids = {mk.NS_PLANES: 0, mk.NS_PROJECTILES: 0, mk.NS_CYLINDERS: 0}
         self._publish_state(first=True)
 
     def _step_once(self):
@@ -514,9 +527,23 @@ class CsmNode(Node):
         if subscribers == 0:
             self._marker_subscribers = 0
             return
-        projectiles, planes, version = self.sim.control.snapshot()
+        interactions, version = self.sim.control.snapshot()
         now = time.monotonic()
-        moving = bool(projectiles) or any(np.any(pl.velocity) for pl in planes.values())
+        t = self.sim.time
+        planes, projectiles, cylinders = [], [], []
+        for name, item in interactions.items():
+            if isinstance(item, BarrierPlane):
+                planes.append((name, item.point + (t - item.birth) * item.velocity, item.normal))
+            elif isinstance(item, Grip):
+                shift = item.speed * max(0.0, min(t, item.birth + item.lifetime) - item.birth) \
+                    if item.kind == "moving_plane" else 0.0
+                planes.append((name, (item.offset + shift) * item.normal, item.normal))
+            elif isinstance(item, Projectile):
+                projectiles.append(item)
+            elif isinstance(item, Cylinder):
+                cylinders.append(item)
+        moving = bool(projectiles) or any(isinstance(i, (BarrierPlane, Grip)) and (
+            np.any(getattr(i, "velocity", 0.0)) or getattr(i, "speed", 0.0)) for i in interactions.values())
         age = now - self._last_marker_wall
         if (version == self._last_control_version and subscribers == self._marker_subscribers
                 and not (moving and age > MARKER_PERIOD) and age < MARKER_REFRESH):
@@ -524,18 +551,12 @@ class CsmNode(Node):
         self._last_control_version, self._last_marker_wall = version, now
         self._marker_subscribers = subscribers
         size, _ = self._marker_sizes()
-        out = []
-        static = list(getattr(self.sim.model, "planes", ()) or ())
-        for i, sp in enumerate(static):
-            n = np.asarray(sp.normal, np.float64)
-            out.append(mk.plane_marker(header, i, n * float(sp.offset) / max(np.dot(n, n), 1e-12), n, size=size,
-                                       name=sp.name))
-        for j, (name, pl) in enumerate(planes.items()):
-            out.append(mk.plane_marker(header, len(static) + j, pl.point, pl.normal, size=size, name=name))
-        t = self.sim.time
-        for k, pr in enumerate(projectiles):
-            out.append(mk.projectile_marker(header, k, pr.start + (t - pr.birth) * pr.velocity, pr.radius))
-        counts = {mk.NS_PLANES: len(static) + len(planes), mk.NS_PROJECTILES: len(projectiles)}
+        out = [mk.plane_marker(header, j, point, normal, size=size, name=name)
+               for j, (name, point, normal) in enumerate(planes)]
+        out += [mk.projectile_marker(header, k, pr.center_at(t), pr.radius) for k, pr in enumerate(projectiles)]
+        out += [mk.cylinder_marker(header, k, cy.support, cy.axis, cy.radius, length=size)
+                for k, cy in enumerate(cylinders)]
+        counts = {mk.NS_PLANES: len(planes), mk.NS_PROJECTILES: len(projectiles), mk.NS_CYLINDERS: len(cylinders)}
         for ns, count in counts.items():
             for stale in range(count, self._marker_ids[ns]):
                 m = Marker(header=header, ns=ns, id=stale, action=Marker.DELETE)

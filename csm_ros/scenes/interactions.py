@@ -14,10 +14,11 @@ type               fields (default; ``*`` required)
 =================  ==========================================================================
 moving_plane       normal*, offset* [m], velocity (0) [m/s] along normal, lifetime (inf) [s]
 twisting_plane     normal*, offset* [m], angular_velocity (0) [rad/s] about normal, width (0)
-                   [m], lifetime (inf) [s]
+                   [m], lifetime (inf) [s], center (offset * normal) [m]: a point on the axis
 tilting_plane      normal*, tilt* (unit rotation axis), offset* [m], angular_velocity (0)
-                   [rad/s], width (0) [m], lifetime (inf) [s]
+                   [rad/s], width (0) [m], lifetime (inf) [s], center (offset * normal) [m]
 constraint_plane   normal*, offset* [m] (held particles are clamped at their rest position)
+barrier_plane      point* [m], normal* (into the allowed side), velocity ((0,0,0)) [m/s]
 projectile         start* [m], velocity* [m/s] (vec3), radius* (>= 0) [m], momentum_scale (0)
 cylinder           axis* (unit), support_point* [m], radius* (>= 0) [m] (infinite cylinder)
 =================  ==========================================================================
@@ -31,20 +32,21 @@ from typing import Any
 from .errors import SceneError
 
 # field kinds: "unit" (vec3, normalised), "vec3", "float", "nonneg" (float >= 0),
-# "lifetime" (float >= 0, inf allowed)
+# "lifetime" (float >= 0, inf allowed), "point" (optional vec3, default None)
 _PLANE = {"normal": ("unit", None), "offset": ("float", None)}
 
 #: type -> {field: (kind, default or None when required)}
 INTERACTION_FIELDS: dict[str, dict[str, tuple[str, Any]]] = {
     "moving_plane": {**_PLANE, "velocity": ("float", 0.0), "lifetime": ("lifetime", math.inf)},
     "twisting_plane": {**_PLANE, "angular_velocity": ("float", 0.0), "width": ("nonneg", 0.0),
-                       "lifetime": ("lifetime", math.inf)},
+                       "lifetime": ("lifetime", math.inf), "center": ("point", None)},
     "tilting_plane": {**_PLANE, "tilt": ("unit", None), "angular_velocity": ("float", 0.0),
-                      "width": ("nonneg", 0.0), "lifetime": ("lifetime", math.inf)},
+                      "width": ("nonneg", 0.0), "lifetime": ("lifetime", math.inf), "center": ("point", None)},
     "constraint_plane": dict(_PLANE),
     "projectile": {"start": ("vec3", None), "velocity": ("vec3", None), "radius": ("nonneg", None),
                    "momentum_scale": ("nonneg", 0.0)},
     "cylinder": {"axis": ("unit", None), "support_point": ("vec3", None), "radius": ("nonneg", None)},
+    "barrier_plane": {"point": ("vec3", None), "normal": ("unit", None), "velocity": ("vec3", (0.0, 0.0, 0.0))},
 }
 
 _PLANE_TYPES = ("moving_plane", "twisting_plane", "tilting_plane", "constraint_plane")
@@ -59,7 +61,10 @@ def check_float(file, key: str, value: Any, *, low: float | None = None, strict_
     """A finite number (or +inf when `allow_inf`) >= `low` (> `low` when `strict_low`)."""
     if not is_number(value):
         raise SceneError(file, key, f"expected a number, got {value!r}")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:  # an integer beyond the float range
+        raise SceneError(file, key, f"must be finite, got an integer of {len(str(abs(value)))} digits") from None
     if math.isnan(v):
         raise SceneError(file, key, "NaN is not allowed")
     if math.isinf(v) and not (allow_inf and v > 0):
@@ -106,6 +111,9 @@ def validate_interaction(file, key: str, item: Any, default_name: str) -> dict[s
     for field, (fkind, default) in fields.items():
         fkey = f"{key}.{field}"
         if field not in item:
+            if fkind == "point":
+                out[field] = None
+                continue
             if default is None:
                 raise SceneError(file, fkey, f"required for {kind}")
             out[field] = default
@@ -115,7 +123,7 @@ def validate_interaction(file, key: str, item: Any, default_name: str) -> dict[s
             out[field], length = check_unit(file, fkey, value)
             if field == "normal":
                 scale = length
-        elif fkind == "vec3":
+        elif fkind in ("vec3", "point"):
             out[field] = check_vec3(file, fkey, value)
         elif fkind == "float":
             out[field] = check_float(file, fkey, value)

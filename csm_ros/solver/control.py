@@ -1,7 +1,7 @@
-"""Control: commands queued by the user (node topics) for the next step.
+"""Control: commands queued by the user (node topics) and the named interactions.
 
-Nothing here touches the device until the solver consumes the queue at a step boundary,
-so commands can arrive from any thread between steps.
+Nothing here touches the device until the solver consumes it at a step boundary, so commands
+can arrive from any thread between steps.
 """
 
 from __future__ import annotations
@@ -11,6 +11,8 @@ import threading
 from dataclasses import dataclass
 
 import numpy as np
+
+from .interactions import BarrierPlane, Grip, Projectile, interaction_from_spec
 
 
 class CommandError(ValueError):
@@ -50,24 +52,14 @@ class Impulse:
     angular: np.ndarray     # (3,) angular velocity change about `center` [rad/s]
 
 
-@dataclass
-class Projectile:
-    start: np.ndarray       # (3,) centre at `birth` [m]
-    velocity: np.ndarray    # (3,) [m/s]
-    radius: float           # [m]
-    momentum_scale: float   # fraction of the velocity given to touched particles per reference step
-    birth: float = 0.0      # simulated time it was spawned [s]
-
-
-@dataclass
-class Plane:
-    point: np.ndarray       # (3,) a point on the plane [m]
-    normal: np.ndarray      # (3,) unit normal pointing into the allowed region
-    velocity: np.ndarray    # (3,) plane motion [m/s]
-
-
 class Control:
-    """Queued impulses (consumed once), live projectiles and named barrier planes."""
+    """Queued impulses (consumed once) and the named interactions of a running scene.
+
+    `interactions` maps a unique name to a `Grip`, `BarrierPlane`, `Cylinder` or `Projectile`
+    (interactions.py), in insertion order. Scene interactions are added at load; the node adds,
+    moves and removes them by name while the simulation runs. Every method validates its input
+    and raises `CommandError` with the reason, leaving the control unchanged.
+    """
 
     #: Projectiles farther than this from the origin are dropped [m].
     PROJECTILE_RANGE = 1.0e4
@@ -75,62 +67,120 @@ class Control:
     def __init__(self):
         self._lock = threading.Lock()
         self.impulses: list[Impulse] = []
-        self.projectiles: list[Projectile] = []
-        self.planes: dict[str, Plane] = {}
-        self.version = 0  # bumps when the projectile or plane set changes (the solver re-uploads)
+        self.interactions: dict[str, object] = {}
+        self.version = 0  # bumps whenever the interaction set changes (the solver re-uploads)
+        self._serial = 0
 
+    # -- impulses -----------------------------------------------------------------------------
     def add_impulse(self, center, radius, linear, angular=(0.0, 0.0, 0.0)) -> None:
         imp = Impulse(_vec("impulse.center", center), _positive("impulse.radius", radius),
                       _vec("impulse.linear", linear), _vec("impulse.angular", angular))
         with self._lock:
             self.impulses.append(imp)
 
-    def add_projectile(self, start, velocity, radius, momentum_scale=0.0, time: float = 0.0) -> None:
-        ms = float(momentum_scale)
-        if not math.isfinite(ms) or ms < 0.0:
-            raise CommandError(f"projectile.momentum_scale: must be finite and >= 0, got {momentum_scale!r}")
-        pr = Projectile(_vec("projectile.start", start), _vec("projectile.velocity", velocity),
-                        _positive("projectile.radius", radius), ms, float(time))
-        with self._lock:
-            self.projectiles.append(pr)
-            self.version += 1
-
-    def set_plane(self, name: str, point, normal, velocity=(0.0, 0.0, 0.0)) -> bool:
-        """Add or move the barrier plane `name`. Returns True if it was new."""
-        if not isinstance(name, str) or not name:
-            raise CommandError("plane: a non-empty name is required")
-        pl = Plane(_vec("plane.point", point), _vec("plane.normal", normal, unit=True),
-                   _vec("plane.velocity", velocity))
-        with self._lock:
-            new = name not in self.planes
-            self.planes[name] = pl
-            self.version += 1
-        return new
-
-    def remove_plane(self, name: str) -> None:
-        with self._lock:
-            if name not in self.planes:
-                raise CommandError(f"plane: unknown plane '{name}'")
-            del self.planes[name]
-            self.version += 1
-
-    def has_plane(self, name: str) -> bool:
-        return name in self.planes
-
     def take_impulses(self) -> list[Impulse]:
         with self._lock:
             out, self.impulses = self.impulses, []
         return out
 
-    def advance(self, dt: float) -> None:
-        """Move barrier planes by their velocity; drop projectiles that left the scene."""
+    # -- named interactions -------------------------------------------------------------------
+    def add(self, name: str, interaction) -> None:
+        """Add or replace the interaction `name` (an object of interactions.py)."""
+        if not isinstance(name, str) or not name.strip():
+            raise CommandError("interaction: a non-empty name is required")
         with self._lock:
-            for pl in self.planes.values():
-                if np.any(pl.velocity):
-                    pl.point = pl.point + dt * pl.velocity
-                    self.version += 1
+            self.interactions[name] = interaction
+            self.version += 1
 
-    def snapshot(self):
-        """Consistent copies of the projectile list and plane dict."""
+    def add_spec(self, spec: dict, time: float = 0.0) -> str:
+        """Add a scene-format interaction dict (validated like a scene file). Returns its name."""
+        from csm_ros.scenes.errors import SceneError
+        from csm_ros.scenes.interactions import validate_interaction
+
+        try:
+            spec = validate_interaction(None, "interaction", spec, self._next_name(str(spec.get("type", "item"))
+                                                                                 if isinstance(spec, dict) else "item"))
+        except SceneError as exc:
+            raise CommandError(f"{exc.key}: {exc.reason}") from None
+        self.add(spec["name"], interaction_from_spec(spec, birth=time))
+        return spec["name"]
+
+    def remove(self, name: str) -> None:
         with self._lock:
-            return list(self.projectiles), dict(self.planes), self.version
+            if name not in self.interactions:
+                raise CommandError(f"unknown interaction '{name}'")
+            del self.interactions[name]
+            self.version += 1
+
+    def get(self, name: str):
+        return self.interactions.get(name)
+
+    def _next_name(self, prefix: str) -> str:
+        with self._lock:
+            while True:
+                self._serial += 1
+                name = f"{prefix}_{self._serial}"
+                if name not in self.interactions:
+                    return name
+
+    def add_projectile(self, start, velocity, radius, momentum_scale=0.0, time: float = 0.0,
+                       name: str | None = None) -> str:
+        """Spawn a sphere at `start` [m] (at simulated time `time`) flying with `velocity` [m/s]."""
+        ms = float(momentum_scale)
+        if not math.isfinite(ms) or ms < 0.0:
+            raise CommandError(f"projectile.momentum_scale: must be finite and >= 0, got {momentum_scale!r}")
+        pr = Projectile(_vec("projectile.start", start), _vec("projectile.velocity", velocity),
+                        _positive("projectile.radius", radius), ms, float(time))
+        name = name or self._next_name("projectile")
+        self.add(name, pr)
+        return name
+
+    def set_plane(self, name: str, point, normal, velocity=(0.0, 0.0, 0.0), time: float = 0.0) -> bool:
+        """Add or move the barrier plane `name` through `point` [m] at simulated time `time`.
+        A moving plane grip of that name is re-aimed instead (its held set, by rest position,
+        is kept; its velocity becomes the normal part of `velocity`). Returns True if new."""
+        if not isinstance(name, str) or not name.strip():
+            raise CommandError("plane: a non-empty name is required")
+        point, normal = _vec("plane.point", point), _vec("plane.normal", normal, unit=True)
+        velocity = _vec("plane.velocity", velocity)
+        current = self.interactions.get(name)
+        if isinstance(current, Grip):
+            if current.kind != "moving_plane":
+                raise CommandError(f"plane: '{name}' is a {current.kind}; change it on the interaction topic")
+            grip = Grip("moving_plane", normal, current.offset, float(normal @ velocity), normal, current.center,
+                        current.lifetime, current.birth, current.width)
+            self.add(name, grip)
+            return False
+        if current is not None and not isinstance(current, BarrierPlane):
+            raise CommandError(f"plane: '{name}' is a {type(current).__name__.lower()}, not a plane")
+        self.add(name, BarrierPlane(point, normal, velocity, float(time)))
+        return current is None
+
+    def remove_plane(self, name: str) -> None:
+        if not isinstance(self.interactions.get(name), (BarrierPlane, Grip)):
+            raise CommandError(f"plane: unknown plane '{name}'")
+        self.remove(name)
+
+    def has_plane(self, name: str) -> bool:
+        return isinstance(self.interactions.get(name), (BarrierPlane, Grip))
+
+    # -- per step -----------------------------------------------------------------------------
+    def advance(self, time: float) -> None:
+        """Drop projectiles that left the scene (`time`: simulated time after the step [s])."""
+        with self._lock:
+            gone = [k for k, v in self.interactions.items() if isinstance(v, Projectile)
+                    and float(np.max(np.abs(v.center_at(time)))) > self.PROJECTILE_RANGE]
+            for k in gone:
+                del self.interactions[k]
+            if gone:
+                self.version += 1
+
+    def snapshot(self) -> tuple[dict, int]:
+        """A consistent copy of the interaction dict and its version."""
+        with self._lock:
+            return dict(self.interactions), self.version
+
+    def of_type(self, cls) -> dict:
+        """The interactions that are instances of `cls`, by name."""
+        with self._lock:
+            return {k: v for k, v in self.interactions.items() if isinstance(v, cls)}

@@ -57,13 +57,20 @@ class Model:
         cluster_mass: float [C] M_c [kg].
         cluster_aqq_inv: mat33 [C] pseudo-inverse of A_qq [1/(kg m^2)].
         cluster_width: float [C] rest radius h_c [m].
-    Static planes:
-        plane_normal: vec3 [P] unit normals; plane_offset: float [P] [m]; allowed n.x >= d.
+    Collision radii:
+        particle_radius: float [N] collision radius [m] (that of the particle's body).
+        body_radius: host float64 [B] collision radius of every body [m]; max_particle_radius [m].
+    Planes and every other interaction live in `Control` (they are addressable at runtime).
     """
 
-    def __init__(self, topology: Topology, device: str, planes=(), capacity: tuple[int, int, int] | None = None):
+    def __init__(self, topology: Topology, device: str, body_radius=None,
+                 capacity: tuple[int, int, int] | None = None):
         self.device = device
         self.topology = topology
+        bodies = int(np.max(topology.particle_body)) + 1 if topology.particle_count else 1
+        self.body_radius = (np.zeros(bodies) if body_radius is None else
+                            np.asarray(body_radius, np.float64).reshape(-1))
+        self.max_particle_radius = float(self.body_radius.max()) if len(self.body_radius) else 0.0
         if capacity is None:
             capacity = tuple(max(16, int(math.ceil(CAPACITY_HEADROOM * n))) for n in
                              (topology.particle_count, topology.cluster_count, topology.membership_count))
@@ -72,14 +79,6 @@ class Model:
         self.particle_capacity, self.cluster_capacity, self.membership_capacity = capacity
         self._allocate()
         self.upload(topology)
-        normals = np.array([p.normal for p in planes], np.float32).reshape(-1, 3)
-        offsets = np.array([p.offset for p in planes], np.float32).reshape(-1)
-        self.plane_count = len(offsets)
-        self.plane_normal = wp.array(normals if len(normals) else np.zeros((1, 3), np.float32), dtype=wp.vec3,
-                                     device=device)
-        self.plane_offset = wp.array(offsets if len(offsets) else np.zeros(1, np.float32), dtype=float,
-                                     device=device)
-        self.planes = list(planes)
 
     # -- allocation ---------------------------------------------------------------------------
     def _allocate(self) -> None:
@@ -87,6 +86,7 @@ class Model:
         self.particle_mass = wp.zeros(N, dtype=float, device=d)
         self.particle_offsets = wp.zeros(N + 1, dtype=int, device=d)
         self.rest_positions = wp.zeros(N, dtype=wp.vec3, device=d)
+        self.particle_radius = wp.zeros(N, dtype=float, device=d)
         self.member_particle = wp.zeros(K, dtype=int, device=d)
         self.member_cluster = wp.zeros(K, dtype=int, device=d)
         self.member_mass = wp.zeros(K, dtype=float, device=d)
@@ -137,6 +137,7 @@ class Model:
         _put(self.particle_mass, np.where(covered, m_eff, t.masses).astype(np.float32))
         _put(self.particle_offsets, t.particle_offsets.astype(np.int32))
         _put(self.rest_positions, t.rest_positions.astype(np.float32))
+        _put(self.particle_radius, self.body_radius[np.asarray(t.particle_body, np.int64)].astype(np.float32))
         _put(self.member_particle, t.member_particle.astype(np.int32))
         _put(self.member_cluster, t.member_cluster.astype(np.int32))
         _put(self.member_mass, t.member_mass.astype(np.float32))
@@ -149,10 +150,10 @@ class Model:
         _put(self.cluster_width, t.cluster_width.astype(np.float32))
 
     def to_device(self, device: str) -> "Model":
-        """The same model (topology, planes, capacities) on another device."""
-        m = Model(self.topology, device, self.planes,
+        """The same model (topology, radii, capacities) on another device."""
+        m = Model(self.topology, device, self.body_radius,
                   (self.particle_capacity, self.cluster_capacity, self.membership_capacity))
-        m.initial_counts = self.initial_counts
+        m.initial_counts, m.capacity_cap = self.initial_counts, self.capacity_cap
         return m
 
 

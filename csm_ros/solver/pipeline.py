@@ -1,8 +1,9 @@
 """Which stages a step runs: assembled from the scene and the parameters.
 
 Only what the scene needs: no plastic flow or commit when plasticity is off, no strain
-limiting with zero iterations, no contact passes without planes, no projectile stage
-without projectiles, no fracture detection when fracture is off. `force_all` turns every
+limiting with zero iterations, no grip pass without grips, no contact loops without planes or
+cylinders, no projectile stage without projectiles, no collision stage for a single unbroken
+body (or with ``contact.collisions`` off), no fracture detection when fracture is off. `force_all` turns every
 stage on (used by the benchmark to measure what pruning saves).
 """
 
@@ -17,18 +18,23 @@ from .params import fracture_enabled, plasticity_enabled
 class Pipeline:
     plastic: bool
     strain_limit: bool
-    planes: bool
+    grips: bool
+    obstacles: bool
     projectiles: bool
+    collisions: bool
     fracture: bool
 
     @property
     def stages(self) -> tuple[str, ...]:
-        names = ["match_clusters", "integrate_goals"]
+        names = ["grips"] if self.grips else []
+        names += ["match_clusters", "integrate_goals"]
         if self.strain_limit:
             names += ["strain_limit"]
         names += ["finish_substep"]
         if self.projectiles:
             names += ["projectiles"]
+        if self.collisions:
+            names += ["collisions"]
         if self.plastic:
             names += ["commit_plastic"]
         if self.fracture:
@@ -36,13 +42,18 @@ class Pipeline:
         return tuple(names)
 
 
-def build_pipeline(params, plane_count: int, projectile_count: int, force_all: bool = False) -> Pipeline:
+def build_pipeline(params, counts: tuple[int, int, int, int], pieces: int = 1, force_all: bool = False) -> Pipeline:
+    """Stages for `params`, the interaction `counts` (grips, planes, cylinders, projectiles) and
+    the number of separate `pieces` (bodies or fragments) that can collide."""
     if force_all:
-        return Pipeline(True, True, True, True, True)
+        return Pipeline(True, True, True, True, True, True, True)
+    grips, planes, cylinders, projectiles = counts
     return Pipeline(
         plastic=plasticity_enabled(params),
         strain_limit=params.solver_constraint_iterations > 0,
-        planes=plane_count > 0,
-        projectiles=projectile_count > 0,
+        grips=grips > 0,
+        obstacles=planes + cylinders > 0,
+        projectiles=projectiles > 0,
+        collisions=bool(params.contact_collisions) and pieces > 1,
         fracture=fracture_enabled(params),
     )

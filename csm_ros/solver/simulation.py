@@ -16,12 +16,14 @@ fragments, commands) to the new device.
 
 from __future__ import annotations
 
-import warnings
+import copy
 
 import numpy as np
 import warp as wp
 
+from .collisions import body_spacing
 from .control import Control
+from .interactions import BarrierPlane, Projectile, interaction_from_spec
 from .fracture import initial_fragments
 from .model import Model, cluster_bodies, resolve_device
 from .params import SimParams, apply_overrides
@@ -29,6 +31,24 @@ from .solver import Solver, StepReport
 from .state import State, initial_host_state
 
 wp.config.quiet = True
+
+
+def scene_interactions(scene) -> dict:
+    """The scene's static planes and scripted interactions as named interaction objects."""
+    out = {}
+    for i, plane in enumerate(scene.planes):
+        n = np.asarray(plane.normal, np.float64)
+        out[plane.name or f"plane_{i}"] = BarrierPlane(n * float(plane.offset), n)
+    for spec in scene.interactions:
+        out[spec["name"]] = interaction_from_spec(spec)
+    return out
+
+
+def body_radii(scene, radius: float = 0.0) -> np.ndarray:
+    """Collision radius of every body [m]: `radius` if > 0, else half its median particle spacing."""
+    if radius > 0.0:
+        return np.full(len(scene.bodies), radius)
+    return np.array([0.5 * body_spacing(b.positions) for b in scene.bodies], np.float64)
 
 
 def scene_params(scene, base=None, overrides: dict | None = None):
@@ -54,11 +74,11 @@ class Simulation:
         self.device = resolve_device(self.params.solver_device)
         self.force_all_stages = force_all_stages
         self._initial_topology = cluster_bodies(scene)
-        if scene.interactions:
-            kinds = sorted({str(i.get("type")) for i in scene.interactions})
-            warnings.warn(f"scene '{scene.name}': scripted interactions ({', '.join(kinds)}) are not simulated yet; "
-                          "they are loaded and validated only", stacklevel=2)
+        self._body_radius = body_radii(scene, float(self.params.contact_particle_radius))
         self.control = Control()
+        self._scene_interactions = scene_interactions(scene)
+        for name, item in self._scene_interactions.items():
+            self.control.add(name, item)
         self._build_initial()
 
     # -- construction -------------------------------------------------------------------------
@@ -75,7 +95,7 @@ class Simulation:
         return initial_host_state(model, positions, velocities)
 
     def _build_initial(self) -> None:
-        self.model = Model(self._initial_topology, self.device, self.scene.planes)
+        self.model = Model(self._initial_topology, self.device, self._body_radius)
         host = self._initial_host(self.model)
         host["particle_fragment"], next_id = initial_fragments(self._initial_topology)
         self.state = State.from_host(self.model, host, next_fragment_id=next_id)
@@ -99,10 +119,15 @@ class Simulation:
         self.set_params(apply_overrides(self.params, overrides))
 
     def reset(self) -> None:
-        """Back to the scene's initial state (parameters and commands' planes are kept)."""
-        self.control.impulses.clear()
-        self.control.projectiles.clear()
-        self.control.version += 1
+        """Back to the scene's initial state: the scene's interactions as loaded, no projectiles,
+        no pending impulses. Parameters and interactions added at runtime (other than
+        projectiles) are kept."""
+        self.control.take_impulses()
+        for name, item in self.control.snapshot()[0].items():
+            if isinstance(item, Projectile):
+                self.control.remove(name)
+        for name, item in self._scene_interactions.items():
+            self.control.add(name, copy.deepcopy(item))
         self._build_initial()
 
     def to_device(self, device: str) -> None:

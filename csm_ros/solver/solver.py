@@ -14,10 +14,14 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
+from .collisions import CollisionStage
 from .control import Control
 from .fracture import FractureStage
+from .interactions import InteractionTables
+from .kernels.contact import push_out_of_projectiles
+from .kernels.grips import drive_grips, grip_toughness_scale
+from .kernels.impulse import apply_impulse
 from .kernels.integrate import commit_plastic, finish_substep
-from .kernels.interactions import apply_impulse, push_out_of_projectiles
 from .kernels.output import particle_output_fields
 from .kernels.shape_matching import integrate_goals, match_clusters
 from .kernels.strain_limit import strain_limit_clusters, strain_limit_particles
@@ -50,6 +54,10 @@ class StepReport:
     timings: dict = field(default_factory=dict)
 
 
+#: Toughness multiplier of clusters that straddle a grip plane (ALGORITHM.md section 3, decision 4).
+GRIP_TOUGHNESS_SCALE = 10.0
+
+
 @wp.kernel
 def _advance_time(sim_time: wp.array(dtype=float), h: float):
     sim_time[0] = sim_time[0] + h
@@ -65,16 +73,13 @@ class Solver:
         self.use_graph = use_graph
         self._graph = None
         self._graph_key = None
-        self._plane_capacity = 0
-        self._projectile_capacity = 0
         self._control_version = -1
-        self.plane_count = model.plane_count
-        self.projectile_count = 0
+        self._toughness_dirty = True
+        self.tables = InteractionTables(model.device)
         self._allocate_scratch()
         self.fracture = FractureStage(model)
-        self.fragment_count = 1
-        self._ensure_planes(model.plane_count)
-        self._ensure_projectiles(0)
+        self.collisions = None
+        self._fragment_count = 1
         self.pipeline = self._build_pipeline()
 
     # -- notifications ------------------------------------------------------------------------
@@ -89,10 +94,29 @@ class Solver:
         if self._x_corr.shape[0] != self.model.particle_capacity or \
                 self._cluster_com.shape[0] != self.model.cluster_capacity:
             self._allocate_scratch()
+        self._toughness_dirty = True
+        self.pipeline = self._build_pipeline()
         self._graph = None
 
+    @property
+    def fragment_count(self) -> int:
+        """Number of separate pieces (bodies and fragments); more than one enables collisions."""
+        return self._fragment_count
+
+    @fragment_count.setter
+    def fragment_count(self, value: int) -> None:
+        changed = (int(value) > 1) != (self._fragment_count > 1)
+        self._fragment_count = int(value)
+        if changed:
+            self.pipeline = self._build_pipeline()
+            self._graph = None
+
     def _build_pipeline(self) -> Pipeline:
-        return build_pipeline(self.params, self.plane_count, self.projectile_count, self.force_all_stages)
+        pipe = build_pipeline(self.params, self.tables.counts, getattr(self, "_fragment_count", 1),
+                              self.force_all_stages)
+        if pipe.collisions and self.collisions is None:
+            self.collisions = CollisionStage(self.model)
+        return pipe
 
     # -- buffers ------------------------------------------------------------------------------
     def _allocate_scratch(self) -> None:
@@ -111,56 +135,27 @@ class Solver:
         self._particle_cluster = wp.zeros(N, dtype=int, device=d)
         self._particle_strain = wp.zeros(N, dtype=float, device=d)
 
-    def _ensure_planes(self, count: int) -> None:
-        if count > self._plane_capacity or self._plane_capacity == 0:
-            self._plane_capacity = max(4, 2 * count)
-            self._plane_normal = wp.zeros(self._plane_capacity, dtype=wp.vec3, device=self.model.device)
-            self._plane_offset = wp.zeros(self._plane_capacity, dtype=float, device=self.model.device)
-            self._graph = None
-
-    def _ensure_projectiles(self, count: int) -> None:
-        if count > self._projectile_capacity or self._projectile_capacity == 0:
-            cap = max(4, 2 * count)
-            d = self.model.device
-            self._proj_start = wp.zeros(cap, dtype=wp.vec3, device=d)
-            self._proj_velocity = wp.zeros(cap, dtype=wp.vec3, device=d)
-            self._proj_radius = wp.zeros(cap, dtype=float, device=d)
-            self._proj_scale = wp.zeros(cap, dtype=float, device=d)
-            self._proj_birth = wp.zeros(cap, dtype=float, device=d)
-            self._projectile_capacity = cap
-            self._graph = None
-
-    def _sync_control(self, control: Control) -> None:
-        """Upload planes (static + barrier) and projectiles when the control set changed."""
-        projectiles, planes, version = control.snapshot()
-        if version == self._control_version and self.plane_count >= self.model.plane_count:
-            return
-        self._control_version = version
-        normals = [np.asarray(p.normal, np.float32) for p in self.model.planes]
-        offsets = [float(p.offset) for p in self.model.planes]
-        for pl in planes.values():
-            normals.append(pl.normal.astype(np.float32))
-            offsets.append(float(np.dot(pl.normal, pl.point)))
-        self._ensure_planes(len(offsets))
-        if offsets:
-            wp.copy(self._plane_normal, wp.array(np.array(normals, np.float32), dtype=wp.vec3, device="cpu"),
-                    count=len(offsets))
-            wp.copy(self._plane_offset, wp.array(np.array(offsets, np.float32), dtype=float, device="cpu"),
-                    count=len(offsets))
-        self._ensure_projectiles(len(projectiles))
-        if projectiles:
-            for dst, values, dtype in (
-                (self._proj_start, [p.start for p in projectiles], wp.vec3),
-                (self._proj_velocity, [p.velocity for p in projectiles], wp.vec3),
-                (self._proj_radius, [p.radius for p in projectiles], float),
-                (self._proj_scale, [p.momentum_scale for p in projectiles], float),
-                (self._proj_birth, [p.birth for p in projectiles], float),
-            ):
-                wp.copy(dst, wp.array(np.array(values, np.float32), dtype=dtype, device="cpu"), count=len(values))
-        if len(offsets) != self.plane_count or len(projectiles) != self.projectile_count:
-            self.plane_count, self.projectile_count = len(offsets), len(projectiles)
-            self.pipeline = self._build_pipeline()
-            self._graph = None
+    def _sync_control(self, state, control: Control) -> None:
+        """Upload the interaction tables when the interaction set changed; refresh the grip
+        toughness multipliers when the grips or the topology changed."""
+        interactions, version = control.snapshot()
+        if version != self._control_version:
+            self._control_version = version
+            had_grips = self.tables.grips.count > 0
+            counts = self.tables.counts
+            if self.tables.upload(interactions) or self.tables.counts != counts:
+                self.pipeline = self._build_pipeline()
+                self._graph = None
+            if had_grips and self.tables.grips.count == 0:
+                state.particle_flags.zero_()  # release everything the removed grips held
+            self._toughness_dirty = True
+        if self._toughness_dirty and self.pipeline.fracture and self.model.cluster_count:
+            g, m = self.tables.grips, self.model
+            wp.launch(grip_toughness_scale, dim=m.cluster_count, device=m.device,
+                      inputs=[m.cluster_offsets, m.member_particle, m.rest_positions, g.normal, g.offset, g.start,
+                              g.end, g.count, float(state.time), GRIP_TOUGHNESS_SCALE],
+                      outputs=[state.cluster_toughness_scale])
+        self._toughness_dirty = False
 
     # -- the step -----------------------------------------------------------------------------
     def step(self, state, control: Control | None = None, *, profile: bool = False) -> StepReport:
@@ -175,7 +170,7 @@ class Solver:
                       inputs=[state.particle_q, wp.vec3(*imp.center), float(imp.radius), wp.vec3(*imp.linear),
                               wp.vec3(*imp.angular)],
                       outputs=[state.particle_qd])
-        self._sync_control(control)
+        self._sync_control(state, control)
         if profile:
             self._run_device_step(state, timings)
         elif self.use_graph and wp.get_device(m.device).is_cuda:
@@ -187,8 +182,8 @@ class Solver:
             wp.capture_launch(self._graph)
         else:
             self._run_device_step(state, None)
-        control.advance(dt)
         self._advance_state_clock(state, dt)
+        control.advance(state.time)
         events = []
         if self.pipeline.fracture and m.cluster_count:
             t = _time.perf_counter()
@@ -246,7 +241,14 @@ class Solver:
         goal_model = [m.particle_offsets, m.particle_members, m.member_cluster, m.member_mass,
                       m.member_rest_offset, m.particle_mass]
         x, v = state.particle_q, state.particle_qd
+        g, pl, cy, pr = self.tables.grips, self.tables.planes, self.tables.cylinders, self.tables.projectiles
         for _ in range(n_sub):
+            if pipe.grips:
+                timed("grips", lambda: wp.launch(
+                    drive_grips, dim=N, device=dev,
+                    inputs=[m.rest_positions, g.kind, g.normal, g.offset, g.speed, g.axis, g.center, g.start, g.end,
+                            g.count, state.sim_time, h],
+                    outputs=[x, v, state.particle_flags]))
             if C > 0:
                 timed("match_clusters", lambda: wp.launch(
                     match_clusters, dim=C, device=dev,
@@ -272,23 +274,27 @@ class Solver:
                         wp.launch(strain_limit_particles, dim=N, device=dev,
                                   inputs=particle_model + [m.cluster_width, self._cluster_com, self._cluster_qbar,
                                                            self._cluster_transform, self._cluster_shift,
-                                                           float(p.material_max_stretch),
+                                                           state.particle_flags, float(p.material_max_stretch),
                                                            float(p.solver_relaxation), src],
                                   outputs=[dst, self._x_corr])
                     timed("strain_limit", iteration)
                     src, dst = dst, src
             timed("finish_substep", lambda src=src: wp.launch(
                 finish_substep, dim=N, device=dev,
-                inputs=[src, self._x_corr, 1.0 / h, self._plane_normal, self._plane_offset,
-                        self.plane_count if pipe.planes else 0,
+                inputs=[src, self._x_corr, state.particle_flags, 1.0 / h, h, state.sim_time,
+                        pl.normal, pl.offset, pl.velocity, pl.start, pl.end, pl.skip_grip,
+                        pl.count if pipe.obstacles else 0, cy.axis, cy.support, cy.radius,
+                        cy.count if pipe.obstacles else 0,
                         float(p.contact_friction), float(p.contact_restitution)],
                 outputs=[x, v]))
             if pipe.projectiles:
                 timed("projectiles", lambda: wp.launch(
                     push_out_of_projectiles, dim=N, device=dev,
-                    inputs=[self._proj_start, self._proj_velocity, self._proj_radius, self._proj_scale,
-                            self._proj_birth, self.projectile_count, state.sim_time, dt_ratio],
+                    inputs=[pr.start, pr.velocity, pr.radius, pr.scale, pr.birth, pr.count, state.sim_time, h,
+                            dt_ratio],
                     outputs=[x, v]))
+            if pipe.collisions:
+                timed("collisions", lambda: self.collisions.run(self, state, h))
             if pipe.plastic and C > 0:
                 timed("commit_plastic", lambda: wp.launch(
                     commit_plastic, dim=C, device=dev,

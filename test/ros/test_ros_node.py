@@ -263,6 +263,29 @@ def test_device_switch_keeps_the_state(client, points, scene_file):
         pause(client, False)
 
 
+def test_device_switch_cpu_cuda_keeps_the_state(client, points, scene_file):
+    """cpu -> cuda:0 -> cpu mid-run: positions continue from where the old device stopped."""
+    import warp as wp
+    wp.init()
+    if wp.get_cuda_device_count() == 0:
+        pytest.skip("needs a CUDA device (run on the GPU machine)")
+    pause(client, True)
+    try:
+        reset(client)
+        step(client)
+        for dev in ("cuda:0", "cpu"):
+            (r,) = client.set_parameters(NODE, {"solver.device": dev})
+            assert r.successful, r.reason
+            step(client)
+        np.testing.assert_allclose(xyz(cloud_at(points, 3 * DT)), reference_positions(scene_file, 3), atol=1e-4)
+        deadline = time.monotonic() + 10
+        while client.get_parameters(NODE, ["solver.device"])["solver.device"] != "cpu":
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+    finally:
+        pause(client, False)
+
+
 def test_scene_reload(client, points, tmp_path, scene_file):
     """A new scene brings its own settings; what the user set is kept; a bad scene is refused."""
     other = write_tiny_scene(tmp_path / "other.yaml", size=(0.6, 0.2, 0.2), params={"material.damping": 0.25})

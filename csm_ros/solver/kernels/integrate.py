@@ -1,40 +1,44 @@
-"""End of a substep: velocities from the corrected positions, plane contacts, plastic commit."""
+"""End of a substep: velocities from the corrected positions, obstacle contacts, plastic commit."""
 
 import warp as wp
+
+from .contact import cylinder_contacts, plane_contacts
 
 
 @wp.kernel
 def finish_substep(
     x_src: wp.array(dtype=wp.vec3),
     x_correction: wp.array(dtype=wp.vec3),
+    particle_flags: wp.array(dtype=int),
     inv_h: float,
+    h: float,
+    sim_time: wp.array(dtype=float),
     plane_normal: wp.array(dtype=wp.vec3),
     plane_offset: wp.array(dtype=float),
+    plane_velocity: wp.array(dtype=wp.vec3),
+    plane_start: wp.array(dtype=float),
+    plane_end: wp.array(dtype=float),
+    plane_skip_grip: wp.array(dtype=wp.int32),
     plane_count: int,
+    cyl_axis: wp.array(dtype=wp.vec3),
+    cyl_support: wp.array(dtype=wp.vec3),
+    cyl_radius: wp.array(dtype=float),
+    cyl_count: int,
     friction: float,
     restitution: float,
     # outputs
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
 ):
-    """S7 + static planes (decision 8): v += (strain-limiting displacement)/h, which equals
-    (x - x_old)/h without its float32 round-off; then every plane in order,
-    `plane_count` passes: project out, remove approaching normal velocity (restitution),
-    remove a `friction` fraction of the tangential velocity."""
+    """S7 + S13 obstacles (decision 8): v += (strain-limiting displacement)/h, which equals
+    (x - x_old)/h without its float32 round-off; then planes (at the end-of-substep time) and
+    cylinders, see `kernels/contact.py`."""
     p = wp.tid()
     xp = x_src[p]
     vp = v[p] + x_correction[p] * inv_h
-    for _sweep in range(plane_count):
-        for k in range(plane_count):
-            n = plane_normal[k]
-            gap = wp.dot(n, xp) - plane_offset[k]
-            if gap < 0.0:
-                xp = xp - gap * n
-                vn = wp.dot(vp, n)
-                vt = vp - vn * n
-                if vn < 0.0:
-                    vn = -restitution * vn
-                vp = (1.0 - friction) * vt + vn * n
+    xp, vp = plane_contacts(xp, vp, particle_flags[p], sim_time[0] + h, plane_normal, plane_offset, plane_velocity,
+                            plane_start, plane_end, plane_skip_grip, plane_count, friction, restitution)
+    xp, vp = cylinder_contacts(xp, vp, cyl_axis, cyl_support, cyl_radius, cyl_count, friction, restitution)
     x[p] = xp
     v[p] = vp
 

@@ -83,6 +83,7 @@ def strain_limit_particles(
     cluster_qbar: wp.array(dtype=wp.vec3),
     cluster_transform: wp.array(dtype=wp.mat33),
     cluster_shift: wp.array(dtype=wp.vec3),
+    particle_flags: wp.array(dtype=int),
     # parameters
     max_stretch: float,
     relaxation: float,
@@ -93,9 +94,13 @@ def strain_limit_particles(
     x_correction: wp.array(dtype=wp.vec3),
 ):
     """x_out = x_in + relaxation * blended displacement; the displacement is also added to
-    `x_correction` [m], from which the velocity update is computed (no position round trip)."""
+    `x_correction` [m], from which the velocity update is computed (no position round trip).
+    Kinematic (gripped) particles are not moved, so grips follow their prescribed motion."""
     p = wp.tid()
     xp = x_in[p]
+    if (particle_flags[p] & 1) != 0:
+        x_out[p] = xp
+        return
     start = particle_offsets[p]
     end = particle_offsets[p + 1]
     acc = wp.vec3(0.0)

@@ -1,0 +1,69 @@
+"""The collision stage: spatial hash of the particles and one contact pass per substep.
+
+See `kernels/collision.py` for the contact model. The hash grid is rebuilt from the current
+positions every substep (cell size: the largest contact distance); on CUDA the build is part of
+the captured step.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .kernels.collision import collide_particles
+
+#: Same-fragment pairs collide only if they were this many contact distances apart at rest.
+SELF_CONTACT_REST_GAP = 2.5
+#: Hash grid resolution per axis (cells are hashed, so the grid need not cover the scene).
+GRID_DIM = 128
+
+
+def body_spacing(positions: np.ndarray, samples: int = 2048, seed: int = 0) -> float:
+    """Median nearest-neighbour distance [m] of a point set [n, 3] (on a random subset of at
+    most `samples` query points against all points)."""
+    x = np.asarray(positions, np.float64)
+    if len(x) < 2:
+        return 0.0
+    rng = np.random.default_rng(seed)
+    q = x[rng.choice(len(x), size=min(samples, len(x)), replace=False)]
+    best = np.full(len(q), np.inf)
+    for start in range(0, len(x), 4096):
+        d2 = ((q[:, None, :] - x[None, start:start + 4096, :]) ** 2).sum(-1)
+        d2[d2 == 0.0] = np.inf
+        best = np.minimum(best, d2.min(axis=1))
+    finite = best[np.isfinite(best)]
+    return float(np.sqrt(np.median(finite))) if len(finite) else 0.0
+
+
+class CollisionStage:
+    """Owns the hash grid and the output buffers of the contact pass."""
+
+    def __init__(self, model):
+        self.model = model
+        self.grid = wp.HashGrid(GRID_DIM, GRID_DIM, GRID_DIM, device=model.device)
+        self._allocate()
+
+    def _allocate(self) -> None:
+        m = self.model
+        self.grid.reserve(m.particle_capacity)
+        self._x = wp.zeros(m.particle_capacity, dtype=wp.vec3, device=m.device)
+        self._v = wp.zeros(m.particle_capacity, dtype=wp.vec3, device=m.device)
+
+    def run(self, solver, state, h: float) -> None:
+        m, p, pl = self.model, solver.params, solver.tables.planes
+        N = m.particle_count
+        if self._x.shape[0] != m.particle_capacity:
+            self._allocate()
+        max_radius = float(m.max_particle_radius)
+        if N == 0 or max_radius <= 0.0:
+            return
+        x, v = state.particle_q, state.particle_qd
+        self.grid.build(x[:N], 2.0 * max_radius)
+        wp.launch(collide_particles, dim=N, device=m.device,
+                  inputs=[self.grid.id, x, v, m.rest_positions, m.particle_radius, m.particle_mass,
+                          state.particle_fragment, state.particle_flags, N, max_radius, SELF_CONTACT_REST_GAP,
+                          float(p.contact_friction), float(p.contact_restitution), state.sim_time, h, 1.0 / h,
+                          pl.normal, pl.offset, pl.velocity, pl.start, pl.end, pl.skip_grip, pl.count],
+                  outputs=[self._x, self._v])
+        wp.copy(x, self._x, count=N)
+        wp.copy(v, self._v, count=N)

@@ -1,0 +1,115 @@
+"""Particle collisions between separate pieces (ALGORITHM.md 10.8, replaced; see below).
+
+The reference projects particles into the collision proxies of non-neighbouring clusters. Here
+contacts are particle-particle through a spatial hash (`wp.HashGrid`), which handles separate
+bodies, the fragments of one body and a body folding onto itself alike:
+
+* particles i and j touch when ``|x_i - x_j| < r_i + r_j`` (collision radii);
+* a pair of *different* fragments collides unless the two were (nearly) the same point at rest
+  (clones made by a split share their rest position);
+* a pair of the *same* fragment collides only when it was at least `self_gap` contact distances
+  apart at rest, so shape-matching neighbours never push each other;
+* the overlap is removed in the ratio of the masses (kinematic particles do not move) and the
+  push is also added to the velocity (push / h, as position-based dynamics does): that is what
+  carries the momentum exchange into the two bodies, whose shape matching would otherwise pull
+  the pushed surface particles straight back (a body then sinks slowly into the other). The
+  push is capped at half a contact distance per substep, so overlapping starts separate without
+  exploding. An approaching pair also gets `restitution` of its normal velocity back and loses a
+  `friction` fraction of its sliding velocity. Corrections from several contacts add up
+  (Jacobi, capped in total); the planes are applied again so no contact pushes a particle through the ground.
+"""
+
+import warp as wp
+
+from .contact import plane_contacts
+
+
+@wp.kernel
+def collide_particles(
+    grid: wp.uint64,
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    rest_positions: wp.array(dtype=wp.vec3),
+    particle_radius: wp.array(dtype=float),
+    particle_mass: wp.array(dtype=float),
+    particle_fragment: wp.array(dtype=int),
+    particle_flags: wp.array(dtype=int),
+    particle_count: int,
+    max_radius: float,
+    self_gap: float,
+    friction: float,
+    restitution: float,
+    sim_time: wp.array(dtype=float),
+    h: float,
+    inv_h: float,
+    plane_normal: wp.array(dtype=wp.vec3),
+    plane_offset: wp.array(dtype=float),
+    plane_velocity: wp.array(dtype=wp.vec3),
+    plane_start: wp.array(dtype=float),
+    plane_end: wp.array(dtype=float),
+    plane_skip_grip: wp.array(dtype=wp.int32),
+    plane_count: int,
+    # outputs
+    x_out: wp.array(dtype=wp.vec3),
+    v_out: wp.array(dtype=wp.vec3),
+):
+    """One Jacobi pass of particle contacts; x_out, v_out [m, m/s]; planes at sim_time + h [s]."""
+    i = wp.tid()
+    xi = x[i]
+    vi = v[i]
+    flags = particle_flags[i]
+    if (flags & 1) != 0:
+        x_out[i] = xi
+        v_out[i] = vi
+        return
+    ri = particle_radius[i]
+    mi = particle_mass[i]
+    fi = particle_fragment[i]
+    rsi = rest_positions[i]
+    dx = wp.vec3(0.0)
+    dv = wp.vec3(0.0)
+    contacts = int(0)
+    query = wp.hash_grid_query(grid, xi, ri + max_radius)
+    j = int(0)
+    while wp.hash_grid_query_next(query, j):
+        if j == i or j >= particle_count:
+            continue
+        d = xi - x[j]
+        dist2 = wp.dot(d, d)
+        dmin = ri + particle_radius[j]
+        if dist2 >= dmin * dmin or dist2 < 1.0e-24:
+            continue
+        rest_dist = wp.length(rsi - rest_positions[j])
+        if particle_fragment[j] == fi:
+            if rest_dist < self_gap * dmin:
+                continue
+        elif rest_dist < 0.5 * dmin:
+            continue
+        dist = wp.sqrt(dist2)
+        n = d / dist
+        share = particle_mass[j] / (mi + particle_mass[j])
+        if (particle_flags[j] & 1) != 0:
+            share = 1.0
+        push = share * wp.min(dmin - dist, 0.5 * dmin)
+        dx += push * n
+        vr = vi - v[j]
+        vn = wp.dot(vr, n)
+        # the push becomes velocity (position-based contact: it carries the momentum exchange
+        # into the bodies), plus restitution of the approach and friction on the sliding part
+        dv += (push * inv_h) * n
+        if vn < 0.0:
+            dv += share * (-restitution * vn * n - friction * (vr - vn * n))
+        contacts += 1
+    if contacts > 0:
+        # contacts add up (a particle resting in a hollow is held by all of them); the total
+        # push is capped at half a contact distance per substep
+        push = wp.length(dx)
+        scale = 1.0
+        if push > 0.5 * ri * 2.0:
+            scale = ri / push
+        xi = xi + scale * dx
+        vi = vi + scale * dv
+        xi, vi = plane_contacts(xi, vi, flags, sim_time[0] + h, plane_normal, plane_offset, plane_velocity, plane_start,
+                                plane_end, plane_skip_grip, plane_count, friction, restitution)
+    x_out[i] = xi
+    v_out[i] = vi

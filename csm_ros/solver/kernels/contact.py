@@ -1,0 +1,121 @@
+"""Obstacle contacts (ALGORITHM.md 10.1, 10.2 back side, 10.5, 10.6 with decisions 7 and 8).
+
+Each contact projects the particle out of the obstacle and changes its velocity relative to
+the obstacle's surface velocity u: the approaching normal part is reflected with
+`restitution` (0: removed) and a `friction` fraction of the tangential part is removed.
+"""
+
+import warp as wp
+
+
+@wp.func
+def contact_velocity(v: wp.vec3, u: wp.vec3, n: wp.vec3, friction: float, restitution: float):
+    """Velocity after contact with a surface of normal n moving at u [m/s]."""
+    vr = v - u
+    vn = wp.dot(vr, n)
+    vt = vr - vn * n
+    if vn < 0.0:
+        vn = -restitution * vn
+    return u + (1.0 - friction) * vt + vn * n
+
+
+@wp.func
+def plane_contacts(
+    xp: wp.vec3,
+    vp: wp.vec3,
+    flags: int,
+    time: float,
+    plane_normal: wp.array(dtype=wp.vec3),
+    plane_offset: wp.array(dtype=float),
+    plane_velocity: wp.array(dtype=wp.vec3),
+    plane_start: wp.array(dtype=float),
+    plane_end: wp.array(dtype=float),
+    plane_skip_grip: wp.array(dtype=wp.int32),
+    plane_count: int,
+    friction: float,
+    restitution: float,
+):
+    """Every live plane in order, `plane_count` sweeps (a corner needs more than one);
+    planes whose `skip_grip` holds the particle (flags >> 1 == grip + 1) are skipped.
+    Returns the new position [m] and velocity [m/s]."""
+    grip = (flags >> 1) - 1
+    for _sweep in range(plane_count):
+        for k in range(plane_count):
+            if time < plane_start[k] or time > plane_end[k] or (grip >= 0 and plane_skip_grip[k] == grip):
+                continue
+            n = plane_normal[k]
+            u = plane_velocity[k]
+            gap = wp.dot(n, xp) - (plane_offset[k] + wp.dot(n, u) * (time - plane_start[k]))
+            if gap < 0.0:
+                xp = xp - gap * n
+                vp = contact_velocity(vp, u, n, friction, restitution)
+    return xp, vp
+
+
+@wp.func
+def cylinder_contacts(
+    xp: wp.vec3,
+    vp: wp.vec3,
+    cyl_axis: wp.array(dtype=wp.vec3),
+    cyl_support: wp.array(dtype=wp.vec3),
+    cyl_radius: wp.array(dtype=float),
+    cyl_count: int,
+    friction: float,
+    restitution: float,
+):
+    """Infinite static cylinders: project onto the surface radially (no velocity kick)."""
+    for k in range(cyl_count):
+        a = cyl_axis[k]
+        s = cyl_support[k]
+        d = xp - s
+        d = d - wp.dot(d, a) * a
+        dist = wp.length(d)
+        radius = cyl_radius[k]
+        if dist < radius:
+            n = wp.vec3(0.0, 1.0, 0.0)
+            if dist > 0.0:
+                n = d / dist
+            n = wp.normalize(n - wp.dot(n, a) * a + 1.0e-12 * wp.vec3(1.0, 0.0, 0.0))
+            xp = xp + (radius - dist) * n
+            vp = contact_velocity(vp, wp.vec3(0.0), n, friction, restitution)
+    return xp, vp
+
+
+@wp.kernel
+def push_out_of_projectiles(
+    proj_start: wp.array(dtype=wp.vec3),
+    proj_velocity: wp.array(dtype=wp.vec3),
+    proj_radius: wp.array(dtype=float),
+    proj_momentum_scale: wp.array(dtype=float),
+    proj_birth: wp.array(dtype=float),
+    proj_count: int,
+    sim_time: wp.array(dtype=float),
+    h: float,
+    dt_ratio: float,
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+):
+    """Sphere projectiles moving at constant velocity (centre at the end of the substep):
+    particles inside are moved to the surface, lose their velocity into the sphere relative to
+    it, and gain momentum_scale x velocity per reference step of contact (10.5, decision 8)."""
+    p = wp.tid()
+    xp = x[p]
+    vp = v[p]
+    time = sim_time[0] + h
+    for k in range(proj_count):
+        w = proj_velocity[k]
+        c = proj_start[k] + (time - proj_birth[k]) * w
+        d = xp - c
+        dist = wp.length(d)
+        radius = proj_radius[k]
+        if dist < radius:
+            n = wp.vec3(0.0, 1.0, 0.0)
+            if dist > 0.0:
+                n = d / dist
+            xp = c + radius * n
+            rel = wp.dot(vp - w, n)
+            if rel < 0.0:
+                vp = vp - rel * n
+            vp = vp + proj_momentum_scale[k] * dt_ratio * w
+    x[p] = xp
+    v[p] = vp

@@ -1,0 +1,99 @@
+"""Grips (ALGORITHM.md 10.2-10.4, 10.7 with decision 7): moving, twisting, tilting and
+constraint planes that hold the particles beyond them.
+
+`drive_grips` runs at the start of every substep: a particle whose rest position lies beyond a
+live grip (``dot(n, r) > offset``, the first such grip wins) becomes kinematic and gets the
+grip's velocity; every other particle is released. Flags: bit 0 kinematic, bits 1.. the index
+of the holding grip plus one (0: none), so contact planes can skip a grip's own particles.
+"""
+
+import warp as wp
+
+GRIP_MOVING = wp.constant(0)
+GRIP_TWISTING = wp.constant(1)
+GRIP_TILTING = wp.constant(2)
+GRIP_CONSTRAINT = wp.constant(3)
+
+
+@wp.func
+def holding_grip(r: wp.vec3, time: float, grip_normal: wp.array(dtype=wp.vec3), grip_offset: wp.array(dtype=float),
+                 grip_start: wp.array(dtype=float), grip_end: wp.array(dtype=float), grip_count: int):
+    """Index of the first live grip holding rest position r [m], or -1."""
+    for k in range(grip_count):
+        if time >= grip_start[k] and time <= grip_end[k] and wp.dot(grip_normal[k], r) > grip_offset[k]:
+            return k
+    return -1
+
+
+@wp.kernel
+def drive_grips(
+    rest_positions: wp.array(dtype=wp.vec3),
+    grip_kind: wp.array(dtype=wp.int32),
+    grip_normal: wp.array(dtype=wp.vec3),
+    grip_offset: wp.array(dtype=float),
+    grip_speed: wp.array(dtype=float),
+    grip_axis: wp.array(dtype=wp.vec3),
+    grip_center: wp.array(dtype=wp.vec3),
+    grip_start: wp.array(dtype=float),
+    grip_end: wp.array(dtype=float),
+    grip_count: int,
+    sim_time: wp.array(dtype=float),
+    h: float,
+    # state (in/out)
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    particle_flags: wp.array(dtype=int),
+):
+    """Velocity [m/s] of held particles for the substep of length h [s]: moving planes V n;
+    twisting/tilting the chord (R(omega h) (x - c) + c - x) / h of the exact rotation about the
+    axis through c; constraint planes pin x to its rest position with v = 0."""
+    p = wp.tid()
+    r = rest_positions[p]
+    k = holding_grip(r, sim_time[0], grip_normal, grip_offset, grip_start, grip_end, grip_count)
+    if k < 0:
+        particle_flags[p] = 0
+        return
+    particle_flags[p] = 1 | ((k + 1) << 1)
+    kind = grip_kind[k]
+    if kind == GRIP_MOVING:
+        v[p] = grip_speed[k] * grip_normal[k]
+    elif kind == GRIP_CONSTRAINT:
+        x[p] = r
+        v[p] = wp.vec3(0.0)
+    else:
+        c = grip_center[k]
+        q = wp.quat_from_axis_angle(grip_axis[k], grip_speed[k] * h)
+        xp = x[p]
+        v[p] = (c + wp.quat_rotate(q, xp - c) - xp) / h
+
+
+@wp.kernel
+def grip_toughness_scale(
+    cluster_offsets: wp.array(dtype=int),
+    member_particle: wp.array(dtype=int),
+    rest_positions: wp.array(dtype=wp.vec3),
+    grip_normal: wp.array(dtype=wp.vec3),
+    grip_offset: wp.array(dtype=float),
+    grip_start: wp.array(dtype=float),
+    grip_end: wp.array(dtype=float),
+    grip_count: int,
+    time: float,
+    scale: float,
+    # output
+    cluster_toughness_scale: wp.array(dtype=float),
+):
+    """Toughness multiplier `scale` for clusters with members on both sides of a grip (held and
+    free), 1 otherwise (ALGORITHM.md section 3 step 8, decision 4)."""
+    c = wp.tid()
+    held = int(0)
+    free = int(0)
+    for m in range(cluster_offsets[c], cluster_offsets[c + 1]):
+        if holding_grip(rest_positions[member_particle[m]], time, grip_normal, grip_offset, grip_start, grip_end,
+                        grip_count) >= 0:
+            held = 1
+        else:
+            free = 1
+    if held != 0 and free != 0:
+        cluster_toughness_scale[c] = scale
+    else:
+        cluster_toughness_scale[c] = 1.0

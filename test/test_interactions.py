@@ -1,0 +1,297 @@
+"""Interactions: grips (moving, twisting, tilting, constraint planes), barrier planes,
+cylinders, projectiles, lifetimes, collisions between bodies and fragments."""
+
+import math
+
+import numpy as np
+import pytest
+import warp as wp
+
+from csm_ros.scenes.spec import BodySpec, SceneSpec
+from csm_ros.solver import Simulation, scene_params
+from csm_ros.solver.control import CommandError
+from factories import box_scene, ground, lattice_box, range_clusters
+
+wp.init()
+DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else [])
+DT = 1.0 / 60.0
+
+
+def bar(device, interactions=(), **over):
+    scene = box_scene(size=(1.0, 0.2, 0.2), spacing=0.05, n_clusters=8, seed=1)
+    scene.interactions = list(interactions)
+    params = {"solver.device": device, "solver.gravity": (0, 0, 0), "material.stiffness": 0.5, **over}
+    return Simulation(scene, scene_params(scene, overrides=params))
+
+
+def held(sim, normal, offset):
+    rest = sim.model.rest_positions.numpy()[: sim.particle_count]
+    return rest @ np.asarray(normal, float) > offset
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_moving_plane_moves_its_particles_at_its_speed(device):
+    sim = bar(device, [{"type": "moving_plane", "name": "grip", "normal": (1.0, 0, 0), "offset": 0.35,
+                        "velocity": 0.3, "lifetime": math.inf}])
+    mask = held(sim, (1, 0, 0), 0.35)
+    assert 0 < mask.sum() < sim.particle_count
+    x0 = sim.positions().copy()
+    for _ in range(30):
+        sim.step()
+    moved = sim.positions() - x0
+    np.testing.assert_allclose(moved[mask], np.tile([0.3 * 30 * DT, 0, 0], (mask.sum(), 1)), atol=1e-4)
+    np.testing.assert_allclose(sim.velocities()[mask], np.tile([0.3, 0, 0], (mask.sum(), 1)), atol=1e-4)
+    assert (sim.state.particle_flags.numpy()[: sim.particle_count][mask] & 1).all()
+    assert moved[~mask][:, 0].mean() > 0.0  # the rest of the bar is dragged along
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_twisting_grip_rotates_at_its_angular_velocity(device):
+    omega = 2.0
+    sim = bar(device, [{"type": "twisting_plane", "name": "twist", "normal": (1.0, 0, 0), "offset": 0.35,
+                        "angular_velocity": omega},
+                       {"type": "twisting_plane", "name": "hold", "normal": (-1.0, 0, 0), "offset": 0.35,
+                        "angular_velocity": 0.0}])
+    mask = held(sim, (1, 0, 0), 0.35)
+    x0 = sim.positions()[mask].astype(np.float64)
+    steps = 45
+    for _ in range(steps):
+        sim.step()
+    x1 = sim.positions()[mask].astype(np.float64)
+    angle = omega * steps * DT
+    c, s = math.cos(angle), math.sin(angle)
+    rot = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])  # about +x through the origin (offset * normal)
+    np.testing.assert_allclose(x1, x0 @ rot.T, atol=2e-4)
+    # radii about the axis are kept (no outward spiral)
+    np.testing.assert_allclose(np.linalg.norm(x1[:, 1:], axis=1), np.linalg.norm(x0[:, 1:], axis=1), atol=2e-4)
+    other = held(sim, (-1, 0, 0), 0.35)
+    np.testing.assert_allclose(sim.positions()[other], sim.state.particle_q.numpy()[: sim.particle_count][other])
+
+
+def test_tilting_plane_rotates_about_its_tilt_axis():
+    omega = 1.0
+    sim = bar("cpu", [{"type": "tilting_plane", "name": "tilt", "normal": (1.0, 0, 0), "tilt": (0, 0, 1.0),
+                       "offset": 0.35, "angular_velocity": omega}])
+    mask = held(sim, (1, 0, 0), 0.35)
+    x0 = sim.positions()[mask].astype(np.float64)
+    for _ in range(30):
+        sim.step()
+    angle = omega * 30 * DT
+    c, s = math.cos(angle), math.sin(angle)
+    pivot = np.array([0.35, 0, 0])
+    rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    np.testing.assert_allclose(sim.positions()[mask], (x0 - pivot) @ rot.T + pivot, atol=2e-4)
+
+
+def test_constraint_plane_pins_particles_at_rest():
+    sim = bar("cpu", [{"type": "constraint_plane", "name": "wall", "normal": (-1.0, 0, 0), "offset": 0.35}],
+              **{"solver.gravity": (0, -9.81, 0)})
+    mask = held(sim, (-1, 0, 0), 0.35)
+    rest = sim.model.rest_positions.numpy()[: sim.particle_count]
+    for _ in range(60):
+        sim.step()
+    np.testing.assert_allclose(sim.positions()[mask], rest[mask], atol=1e-6)
+    assert sim.positions()[~mask][:, 1].mean() < -0.01  # the free end sags (a cantilever)
+    assert np.isfinite(sim.positions()).all()
+
+
+def test_lifetime_ends_the_interaction():
+    sim = bar("cpu", [{"type": "moving_plane", "name": "grip", "normal": (1.0, 0, 0), "offset": 0.35,
+                       "velocity": 0.5, "lifetime": 0.25}], **{"material.damping": 0.5})
+    mask = held(sim, (1, 0, 0), 0.35)
+    flags = lambda: sim.state.particle_flags.numpy()[: sim.particle_count]
+    for _ in range(10):
+        sim.step()
+    assert (flags()[mask] & 1).all()
+    for _ in range(30):  # t = 0.67 s, long past the lifetime
+        sim.step()
+    assert not (flags() & 1).any(), "released after the lifetime"
+    v = sim.velocities()
+    assert abs(v[mask][:, 0].mean() - 0.5) > 0.05, "released particles no longer follow the grip"
+
+
+def test_grip_straddling_clusters_are_ten_times_tougher():
+    sim = bar("cpu", [{"type": "moving_plane", "name": "grip", "normal": (1.0, 0, 0), "offset": 0.2,
+                       "velocity": 0.0}], **{"fracture.enabled": True, "fracture.toughness": 0.5})
+    sim.step()
+    topo = sim.model.topology
+    mask = held(sim, (1, 0, 0), 0.2)
+    h = mask[topo.member_particle]
+    both = np.zeros(topo.cluster_count, bool)
+    for c in range(topo.cluster_count):
+        part = h[topo.cluster_offsets[c]:topo.cluster_offsets[c + 1]]
+        both[c] = part.any() and not part.all()
+    scale = sim.state.cluster_toughness_scale.numpy()[: topo.cluster_count]
+    assert both.any()
+    np.testing.assert_array_equal(scale, np.where(both, 10.0, 1.0))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_moving_barrier_plane_pushes_the_body_at_its_speed(device):
+    sim = bar(device)
+    sim.control.set_plane("pusher", point=(-0.6, 0, 0), normal=(1, 0, 0), velocity=(0.4, 0, 0), time=sim.time)
+    for _ in range(60):
+        sim.step()
+    plane_x = -0.6 + 0.4 * 60 * DT
+    x = sim.positions()
+    assert x[:, 0].min() >= plane_x - 1e-5
+    assert x[:, 0].min() <= plane_x + 0.1  # pushed along (an elastic body bounces a little ahead)
+    assert sim.velocities()[:, 0].mean() >= 0.4 - 0.02  # at least at the plane's speed
+
+
+def test_cylinder_keeps_particles_outside():
+    sim = bar("cpu", [{"type": "cylinder", "name": "pole", "axis": (0, 0, 1.0), "support_point": (0.0, -0.3, 0),
+                       "radius": 0.2}], **{"solver.gravity": (0, -9.81, 0)})
+    for _ in range(60):
+        sim.step()
+    x = sim.positions().astype(np.float64)
+    r = np.linalg.norm(x[:, :2] - np.array([0.0, -0.3]), axis=1)
+    assert r.min() >= 0.2 - 1e-4
+    assert np.isfinite(x).all()
+
+
+def test_projectile_transfers_momentum_of_the_right_sign_and_size():
+    """A sphere much larger than a free plate, moving along the plate normal, sweeps every
+    particle to its own velocity: the plate's momentum approaches M w."""
+    sim = bar("cpu", **{"material.stiffness": 0.0, "solver.constraint_iterations": 0})
+    m = sim.model.particle_mass.numpy()[: sim.particle_count].astype(np.float64)
+    w = np.array([0.0, 0.0, 2.0])
+    sim.control.add_projectile(start=(0.0, 0.0, -10.5), velocity=w, radius=10.0, time=sim.time)
+    for _ in range(30):
+        sim.step()
+    p = m @ sim.velocities().astype(np.float64)
+    assert p[2] > 0  # the right sign
+    assert abs(p[2] - m.sum() * w[2]) < 0.03 * m.sum() * w[2]  # and size
+    assert abs(p[0]) < 0.02 * m.sum() * w[2] and abs(p[1]) < 0.02 * m.sum() * w[2]
+
+
+def test_momentum_scale_adds_velocity_per_reference_step():
+    sim = bar("cpu", **{"material.stiffness": 0.0, "solver.constraint_iterations": 0})
+    m = sim.model.particle_mass.numpy()[: sim.particle_count].astype(np.float64)
+    sim.control.add_projectile(start=(0.0, 0.0, -10.5), velocity=(0, 0, 2.0), radius=10.0, momentum_scale=0.1,
+                               time=sim.time)
+    for _ in range(30):
+        sim.step()
+    p = m @ sim.velocities().astype(np.float64)
+    assert p[2] > 1.05 * m.sum() * 2.0  # more than the sweep alone
+
+
+def test_interactions_are_addressable_by_name():
+    sim = bar("cpu")
+    name = sim.control.add_spec({"type": "moving_plane", "name": "g", "normal": [1, 0, 0], "offset": 0.35,
+                                 "velocity": 0.2}, time=sim.time)
+    assert name == "g" and sim.control.get("g").speed == 0.2
+    sim.step()
+    assert sim.solver.pipeline.grips
+    sim.control.set_plane("g", point=(0.35, 0, 0), normal=(1, 0, 0), velocity=(0.5, 0, 0))  # re-aim the grip
+    assert sim.control.get("g").speed == pytest.approx(0.5)
+    with pytest.raises(CommandError, match="unknown"):
+        sim.control.remove("nope")
+    with pytest.raises(CommandError, match="normal"):
+        sim.control.add_spec({"type": "moving_plane", "name": "bad", "normal": [0, 0, 0], "offset": 0.0})
+    sim.control.remove("g")
+    sim.step()
+    assert not sim.solver.pipeline.grips
+    assert not (sim.state.particle_flags.numpy() & 1).any()
+
+
+def two_boxes(device, gap=0.1, **over):
+    spacing = 0.05
+    a = lattice_box((0.4, 0.2, 0.4), spacing, 0.1, seed=1) + np.array([0, -0.4, 0])
+    b = lattice_box((0.3, 0.2, 0.3), spacing, 0.1, seed=2) + np.array([0.05, -0.2 + gap, 0])
+    bodies = []
+    for name, pts, seed in (("low", a, 1), ("high", b, 2)):
+        rng = np.random.default_rng(seed)
+        cs = range_clusters(pts, pts[rng.choice(len(pts), 4, replace=False)], 0.2)
+        bodies.append(BodySpec(name, pts, np.full(len(pts), 0.01), clusters=cs))
+    scene = SceneSpec("stack", bodies, planes=[ground(-0.55)])
+    params = {"solver.device": device, "material.stiffness": 0.8, "material.damping": 0.2,
+              "solver.substeps": 2, **over}
+    return Simulation(scene, scene_params(scene, overrides=params)), spacing, len(a)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_two_bodies_dropped_onto_each_other_do_not_interpenetrate(device):
+    sim, spacing, n_low = two_boxes(device)
+    assert sim.solver.pipeline.collisions
+    deepest = 0.0
+    for _ in range(90):
+        sim.step()
+        x = sim.positions()
+        low, high = x[:n_low], x[n_low:]
+        # depth of the upper body below the top of the lower one, over the overlap in x/z
+        under = (np.abs(high[:, 0] - 0.05) < 0.1) & (np.abs(high[:, 2]) < 0.1)
+        top = low[(np.abs(low[:, 0] - 0.05) < 0.1) & (np.abs(low[:, 2]) < 0.1), 1].max()
+        deepest = max(deepest, top - high[under, 1].min())
+    assert deepest < spacing, f"interpenetration {deepest:.3f} m >= spacing {spacing} m"
+    assert x[:, 1].min() >= -0.55 - 1e-4
+    assert np.isfinite(x).all()
+
+
+def test_without_collisions_the_bodies_pass_through():
+    sim, spacing, n_low = two_boxes("cpu", **{"contact.collisions": False})
+    assert not sim.solver.pipeline.collisions
+    for _ in range(90):
+        sim.step()
+    x = sim.positions()
+    assert x[n_low:, 1].mean() < x[:n_low, 1].max() - spacing  # sank into the lower body
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_fragments_do_not_pass_through_each_other(device):
+    """Pull a bar in two, then drive the pieces back into each other: they stay apart."""
+    scene = box_scene(size=(1.2, 0.2, 0.2), spacing=0.04, n_clusters=12, seed=2)
+    over = {"solver.device": device, "solver.gravity": (0, 0, 0), "fracture.enabled": True, "fracture.toughness": 0.1,
+            "material.stiffness": 0.5, "material.damping": 0.1, "solver.substeps": 2}
+    sim = Simulation(scene, scene_params(scene, overrides=over))
+    x = sim.positions()
+    v = np.zeros((sim.model.particle_capacity, 3), np.float32)
+    v[: len(x), 0] = np.sign(x[:, 0]) * 0.6
+    sim.state.particle_qd.assign(v)
+    for _ in range(40):
+        sim.step()
+    assert sim.solver.fragment_count == 2 and sim.solver.pipeline.collisions
+    sim.update_params(**{"fracture.enabled": False})
+    frag = sim.state.particle_fragment.numpy()[: sim.particle_count]
+    x = sim.positions()
+    left, right = sorted(np.unique(frag), key=lambda f: x[frag == f, 0].mean())
+    a, b = frag == left, frag == right
+    v = np.zeros((sim.model.particle_capacity, 3), np.float32)
+    v[: len(x), 0] = np.where(a, 1.0, -1.0)
+    sim.state.particle_qd.assign(v)  # smash the pieces back together at 2 m/s
+    rest = sim.model.rest_positions.numpy()[: sim.particle_count].astype(np.float64)
+    r = sim.model.particle_radius.numpy()[: sim.particle_count]
+    dmin = r[a][:, None] + r[b][None]
+    eligible = np.linalg.norm(rest[a][:, None] - rest[b][None], axis=-1) >= 0.5 * dmin
+    closest, touched = np.inf, False
+    for _ in range(60):
+        sim.step()
+        x = sim.positions().astype(np.float64)
+        ratio = np.linalg.norm(x[a][:, None] - x[b][None], axis=-1) / dmin
+        closest = min(closest, ratio[eligible].min())
+        touched |= bool((ratio[eligible] < 1.0).any())
+    assert touched, "the pieces never met"
+    assert closest > 0.3, f"pieces interpenetrate: a pair came within {closest:.2f} contact distances"
+    assert x[a, 0].mean() < x[b, 0].mean(), "a piece passed through the other"
+    assert np.isfinite(x).all()
+
+
+def test_shattered_fragments_stay_above_the_ground_and_apart():
+    scene = box_scene(size=(0.6, 0.3, 0.3), spacing=0.05, n_clusters=10, seed=3, planes=[ground(-0.5)],
+                      velocity=(0.0, -4.0, 0.0))
+    over = {"solver.device": "cpu", "fracture.enabled": True, "fracture.toughness": 0.05, "solver.substeps": 2,
+            "material.stiffness": 0.6}
+    sim = Simulation(scene, scene_params(scene, overrides=over))
+    with pytest.warns(RuntimeWarning, match="fracture buffers"):
+        for step in range(60):
+            sim.step()
+            assert sim.positions()[:, 1].min() >= -0.5 - 1e-4, f"through the ground at step {step}"
+    assert sim.solver.fragment_count > 10 and sim.solver.pipeline.collisions
+    x = sim.positions().astype(np.float64)
+    frag = sim.state.particle_fragment.numpy()[: sim.particle_count]
+    rest = sim.model.rest_positions.numpy()[: sim.particle_count].astype(np.float64)
+    r = sim.model.particle_radius.numpy()[: sim.particle_count]
+    d = np.linalg.norm(x[:, None] - x[None], axis=-1)
+    dmin = r[:, None] + r[None]
+    eligible = (frag[:, None] != frag[None]) & (np.linalg.norm(rest[:, None] - rest[None], axis=-1) >= dmin)
+    assert (d / dmin)[eligible].min() > 0.1, "pieces resting on each other overlap by < 90% of a contact distance"
