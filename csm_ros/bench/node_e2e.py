@@ -9,9 +9,10 @@ reports:
   own ``steps_per_second`` from its diagnostics is reported beside it);
 - latency from step end to receipt: the node publishes ``/clock`` right after a step and the
   cloud of the same step after staging and packing, both stamped with the step's simulation
-  time; receipt of the cloud minus receipt of the clock message of the same stamp is the
-  staging + packing + publish + transport time (the clock message's own transport, tens of
-  microseconds, is not counted);
+  time; the middleware's receipt time of the cloud minus the clock message's source (write)
+  time of the same stamp is staging + packing + publish + transport (system clock, same
+  machine; taken from rclpy's message info, so executor delays in this process do not count);
+- latency from publish to receipt: the cloud's receipt minus its own source timestamp;
 - serialization cost: `rclpy.serialization.serialize_message` / `deserialize_message` of a
   received cloud.
 
@@ -141,34 +142,45 @@ class NodeProcess:
 
 
 class _Recorder:
-    """Receipt times (perf_counter [s]) of the node's topics, filled by rclpy callbacks."""
+    """What arrived from the node, filled by rclpy callbacks that take the message info, whose
+    ``source_timestamp`` (publisher's write) and ``received_timestamp`` (this process's
+    middleware receipt) [ns, system clock] are free of executor scheduling delays."""
 
     def __init__(self):
         self.lock = threading.Lock()
         self.recording = False
-        self.points: list[tuple[int, float, int]] = []   # (stamp ns, receipt s, width)
-        self.clock: dict[int, float] = {}                 # stamp ns -> receipt s
+        self.points: list[tuple[int, int, int, int]] = []  # (stamp, source, received [ns], width)
+        self.clock: dict[int, int] = {}                      # stamp [ns] -> source timestamp [ns]
         self.diagnostics: list[dict] = []
         self.first_points = threading.Event()
         self.last_cloud = None
+        self.fallback_times = 0  # messages whose info lacked middleware timestamps
 
     @staticmethod
     def _ns(stamp) -> int:
         return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
-    def on_points(self, msg) -> None:
-        t = time.perf_counter()
+    def _times(self, info) -> tuple[int, int]:
+        now = time.time_ns()
+        src = int(info.get("source_timestamp", 0) or 0) if isinstance(info, dict) else 0
+        rcv = int(info.get("received_timestamp", 0) or 0) if isinstance(info, dict) else 0
+        if not (src and rcv):
+            self.fallback_times += 1  # the callback time stands in (includes executor delay)
+        return (src or now), (rcv or now)
+
+    def on_points(self, msg, info) -> None:
+        src, rcv = self._times(info)
         self.first_points.set()
         with self.lock:
             self.last_cloud = msg
             if self.recording:
-                self.points.append((self._ns(msg.header.stamp), t, int(msg.width)))
+                self.points.append((self._ns(msg.header.stamp), src, rcv, int(msg.width)))
 
-    def on_clock(self, msg) -> None:
-        t = time.perf_counter()
+    def on_clock(self, msg, info) -> None:
+        src, _ = self._times(info)
         with self.lock:
             if self.recording:
-                self.clock[self._ns(msg.clock)] = t
+                self.clock[self._ns(msg.clock)] = src
 
     def on_diagnostics(self, msg) -> None:
         with self.lock:
@@ -244,6 +256,7 @@ def run_node(scene: str, *, seconds: float, device: str = "cpu", realtime_factor
         rclpy.try_shutdown(context=ctx)
         spinner.join(5)
     result.update(_analyse(points, clock, diags, window, realtime_factor))
+    result["messages_without_middleware_timestamps"] = rec.fallback_times
     if cloud is not None:
         result["serialization"] = serialization_cost(cloud, serialize_repeats)
     result["node_output_tail"] = list(proc.lines)[-5:]
@@ -258,7 +271,8 @@ def _spin(executor) -> None:
 
 
 def _analyse(points, clock, diags, window: float, rtf: float) -> dict:
-    latency = [1e3 * (t - clock[s]) for s, t, _ in points if s in clock]
+    step_end = [1e-6 * (rcv - clock[st]) for st, _src, rcv, _ in points if st in clock]
+    transport = [1e-6 * (rcv - src) for _st, src, rcv, _ in points]
     out = {
         "window_s": window,
         "clouds_received": len(points),
@@ -269,14 +283,15 @@ def _analyse(points, clock, diags, window: float, rtf: float) -> dict:
         "node_step_ms_mean": _median_value(diags, "step_ms_mean"),
         "node_publish_ms_mean": _median_value(diags, "publish_ms_mean"),
         "diagnostics_received": len(diags),
-        "points_per_cloud": points[-1][2] if points else 0,
-        "latency_step_end_to_receipt": summarize(latency),
-        "latency_matched": len(latency),
+        "points_per_cloud": points[-1][3] if points else 0,
+        "latency_step_end_to_receipt": summarize(step_end),
+        "latency_matched": len(step_end),
+        "latency_publish_to_receipt": summarize(transport),
     }
     steps = out["steps_per_second_clock"]
     out["received_over_steps"] = out["received_per_second"] / steps if steps else float("nan")
     if rtf > 0 and points:
-        delay = [t - s * 1e-9 / rtf for s, t, _ in points]
+        delay = [1e-9 * rcv - st * 1e-9 / rtf for st, _src, rcv, _ in points]
         base = min(delay)
         out["stamp_to_receipt_spread"] = summarize([1e3 * (d - base) for d in delay])
     return out
@@ -295,7 +310,9 @@ def node_text(r: dict) -> str:
             ["node publish ms (staging+pack+publish, mean)", r["node_publish_ms_mean"]],
             ["latency step end -> receipt ms, median", lat["median_ms"]],
             ["  p5 / p95", f"{lat['p5_ms']:.3f} / {lat['p95_ms']:.3f}"],
-            ["  clouds matched to a step", r["latency_matched"]]]
+            ["  clouds matched to a step", r["latency_matched"]],
+            ["latency publish -> receipt ms, median / p95",
+             f"{r['latency_publish_to_receipt']['median_ms']:.3f} / {r['latency_publish_to_receipt']['p95_ms']:.3f}"]]
     if "stamp_to_receipt_spread" in r:
         sp = r["stamp_to_receipt_spread"]
         rows.append(["stamp -> receipt spread over the fastest ms, median / p95",
