@@ -295,3 +295,32 @@ def test_shattered_fragments_stay_above_the_ground_and_apart():
     dmin = r[:, None] + r[None]
     eligible = (frag[:, None] != frag[None]) & (np.linalg.norm(rest[:, None] - rest[None], axis=-1) >= dmin)
     assert (d / dmin)[eligible].min() > 0.1, "pieces resting on each other overlap by < 90% of a contact distance"
+
+
+def test_each_body_keeps_its_own_material():
+    """Two identical boxes, stretched alike: the stiff one recovers faster, only the plastic one
+    keeps a plastic deformation, only the brittle one fractures."""
+    pts = lattice_box((0.4, 0.2, 0.2), 0.05, 0.1, seed=1)
+    rng = np.random.default_rng(1)
+    cs = range_clusters(pts, pts[rng.choice(len(pts), 4, replace=False)], 0.2)
+    a = BodySpec("stiff_plastic_brittle", pts - [0.5, 0, 0], np.full(len(pts), 0.01), clusters=cs,
+                 material={"material.stiffness": 1.0, "material.yield": 0.0, "material.flow_rate": 1.0,
+                           "fracture.toughness": 0.05})
+    b = BodySpec("soft", pts + [0.5, 0, 0], np.full(len(pts), 0.01), clusters=cs,
+                 material={"material.stiffness": 0.05})
+    scene = SceneSpec("materials", [a, b], initial_stretch=(1.3, 1.0, 1.0))
+    sim = Simulation(scene, scene_params(scene, overrides={"solver.device": "cpu", "solver.gravity": (0, 0, 0),
+                                                          "fracture.enabled": True}))
+    assert sim.solver.pipeline.plastic and sim.solver.pipeline.fracture
+    n = len(pts)
+    events = []
+    for _ in range(3):
+        events += sim.step().fractures
+    x = sim.positions()
+    width = lambda y: np.ptp(y[:, 0])
+    assert width(x[:n]) < width(x[n:2 * n])  # the stiff body recovered more
+    body = sim.model.cluster_body.numpy()[: sim.cluster_count]
+    assert events and all(body[e.cluster] == 0 for e in events)  # only the brittle body breaks
+    fp = sim.state.cluster_fp.numpy()[: sim.cluster_count]
+    dev = np.abs(fp - np.eye(3)).max(axis=(1, 2))
+    assert dev[body == 0].max() > 1e-3 and dev[body == 1].max() < 1e-6

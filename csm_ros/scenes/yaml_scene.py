@@ -41,7 +41,8 @@ Schema (``*`` = required)::
           neighbor_radius_max: null
           seed: 0
         clusters_file: clusters.txt   # explicit clusters (csm_ros.scenes.cluster_file format)
-        material:                  # per-body overrides, material.* / fracture.* names only
+        material:                  # per-body overrides: material.stiffness, damping, max_stretch,
+                                   #   yield, flow_rate, hardening, fracture.toughness, .enabled
           material.yield: 0.0
     planes:                        # static half-spaces dot(normal, x) >= offset
       - {name: ground, normal: [0, 1, 0], offset: -1.0}   # normal normalised, offset / |normal|
@@ -63,7 +64,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from ..solver.params import SPEC_BY_NAME, ParamError, validate_value
+from ..solver.params import BODY_PARAMS, SPEC_BY_NAME, ParamError, validate_value
 from . import sampling, shapes
 from .cluster_file import read_cluster_file
 from .errors import WHOLE_FILE, SceneError
@@ -145,7 +146,7 @@ def scene_from_dict(doc: Any, path: str | os.PathLike) -> SceneSpec:
     if "description" in doc and not isinstance(doc["description"], str):
         raise SceneError(path, "description", "expected a string")
 
-    params = _params(path, "params", _or_empty(doc, "params", {}), allowed_prefixes=None)
+    params = _params(path, "params", _or_empty(doc, "params", {}), allowed=None)
 
     bodies_doc = doc["bodies"]
     if not isinstance(bodies_doc, list) or not bodies_doc:
@@ -240,7 +241,7 @@ def _int(file, key: str, value: Any, low: int) -> int:
     return int(value)
 
 
-def _params(file, key: str, value: Any, allowed_prefixes) -> dict[str, Any]:
+def _params(file, key: str, value: Any, allowed=None) -> dict[str, Any]:
     if not isinstance(value, dict):
         raise SceneError(file, key, f"expected a mapping of dotted parameter names, got {value!r}")
     out = {}
@@ -248,13 +249,15 @@ def _params(file, key: str, value: Any, allowed_prefixes) -> dict[str, Any]:
         pkey = f"{key}.{name}"
         if not isinstance(name, str) or name not in SPEC_BY_NAME or name == "scene":
             raise SceneError(file, pkey, "unknown parameter (see csm_ros.solver.params.PARAM_SPECS)")
-        if allowed_prefixes and not name.startswith(allowed_prefixes):
-            raise SceneError(file, pkey, f"only {', '.join(p + '*' for p in allowed_prefixes)} "
-                                         "parameters can be set per body")
+        if allowed is not None and name not in allowed:
+            raise SceneError(file, pkey, f"only {', '.join(allowed)} can be set per body")
         try:
             out[name] = validate_value(name, v)
         except ParamError as exc:
             raise SceneError(file, pkey, str(exc)) from None
+        except OverflowError:  # an integer beyond the float range
+            raise SceneError(file, pkey, f"{name}: not a finite number (an integer of "
+                                         f"{len(str(abs(v))) if isinstance(v, int) else '?'} digits)") from None
     return out
 
 
@@ -297,7 +300,7 @@ def _body(file, base: Path, key: str, item: Any, used: set[str]) -> BodySpec:
     velocity = check_vec3(file, f"{key}.velocity", item.get("velocity", [0.0, 0.0, 0.0]))
     mass = check_float(file, f"{key}.mass", item.get("mass", DEFAULT_MASS), low=0.0, strict_low=True)
     material = _params(file, f"{key}.material", _or_empty(item, "material", {}),
-                       allowed_prefixes=("material.", "fracture."))
+                       allowed=BODY_PARAMS)
     has_clusters_file = "clusters_file" in item
     clustering = ClusteringSpec()
     if "clustering" in item or not has_clusters_file:
@@ -347,7 +350,7 @@ def _body(file, base: Path, key: str, item: Any, used: set[str]) -> BodySpec:
 
 
 def _shape(file, key: str, value: Any) -> shapes.Shape:
-    if not isinstance(value, dict) or value.get("type") not in _SHAPE_KEYS:
+    if not isinstance(value, dict) or not isinstance(value.get("type"), str) or value["type"] not in _SHAPE_KEYS:
         got = value.get("type") if isinstance(value, dict) else value
         raise SceneError(file, f"{key}.type" if isinstance(value, dict) else key,
                          f"expected a shape type, one of {', '.join(_SHAPE_KEYS)}, got {got!r}")

@@ -38,7 +38,7 @@ class FractureStage:
             self._allocate()
         self.candidate_count.zero_()
         wp.launch(detect_fracture, dim=m.cluster_count, device=m.device,
-                  inputs=[solver.cluster_stretch, state.cluster_toughness_scale, float(params.fracture_toughness),
+                  inputs=[solver.cluster_stretch, state.cluster_toughness_scale, m.cluster_body, solver.materials.rows,
                           float(params.fracture_toughness_boost), float(params.fracture_toughness_falloff),
                           float(params.solver_dt), int(bool(params.fracture_delay_repeated))],
                   outputs=[state.cluster_fracture_clock, state.cluster_just_fractured, self.cluster_excess,

@@ -60,17 +60,21 @@ class Model:
     Collision radii:
         particle_radius: float [N] collision radius [m] (that of the particle's body).
         body_radius: host float64 [B] collision radius of every body [m]; max_particle_radius [m].
+    Bodies:
+        particle_body: int [N], cluster_body: int [C] body index (a cluster never spans bodies).
+        body_material: host list [B] of each body's own ``material.*`` / ``fracture.*`` overrides.
     Planes and every other interaction live in `Control` (they are addressable at runtime).
     """
 
     def __init__(self, topology: Topology, device: str, body_radius=None,
-                 capacity: tuple[int, int, int] | None = None):
+                 capacity: tuple[int, int, int] | None = None, body_material=None):
         self.device = device
         self.topology = topology
         bodies = int(np.max(topology.particle_body)) + 1 if topology.particle_count else 1
         self.body_radius = (np.zeros(bodies) if body_radius is None else
                             np.asarray(body_radius, np.float64).reshape(-1))
         self.max_particle_radius = float(self.body_radius.max()) if len(self.body_radius) else 0.0
+        self.body_material = list(body_material) if body_material is not None else [{} for _ in range(bodies)]
         if capacity is None:
             capacity = tuple(max(16, int(math.ceil(CAPACITY_HEADROOM * n))) for n in
                              (topology.particle_count, topology.cluster_count, topology.membership_count))
@@ -87,6 +91,8 @@ class Model:
         self.particle_offsets = wp.zeros(N + 1, dtype=int, device=d)
         self.rest_positions = wp.zeros(N, dtype=wp.vec3, device=d)
         self.particle_radius = wp.zeros(N, dtype=float, device=d)
+        self.particle_body = wp.zeros(N, dtype=int, device=d)
+        self.cluster_body = wp.zeros(C, dtype=int, device=d)
         self.member_particle = wp.zeros(K, dtype=int, device=d)
         self.member_cluster = wp.zeros(K, dtype=int, device=d)
         self.member_mass = wp.zeros(K, dtype=float, device=d)
@@ -137,7 +143,13 @@ class Model:
         _put(self.particle_mass, np.where(covered, m_eff, t.masses).astype(np.float32))
         _put(self.particle_offsets, t.particle_offsets.astype(np.int32))
         _put(self.rest_positions, t.rest_positions.astype(np.float32))
-        _put(self.particle_radius, self.body_radius[np.asarray(t.particle_body, np.int64)].astype(np.float32))
+        body = np.asarray(t.particle_body, np.int64)
+        _put(self.particle_radius, self.body_radius[body].astype(np.float32))
+        _put(self.particle_body, body.astype(np.int32))
+        first = t.member_particle[t.cluster_offsets[:-1][np.diff(t.cluster_offsets) > 0]]
+        cluster_body = np.zeros(t.cluster_count, np.int64)
+        cluster_body[np.diff(t.cluster_offsets) > 0] = body[first]
+        _put(self.cluster_body, cluster_body.astype(np.int32))
         _put(self.member_particle, t.member_particle.astype(np.int32))
         _put(self.member_cluster, t.member_cluster.astype(np.int32))
         _put(self.member_mass, t.member_mass.astype(np.float32))
@@ -152,7 +164,7 @@ class Model:
     def to_device(self, device: str) -> "Model":
         """The same model (topology, radii, capacities) on another device."""
         m = Model(self.topology, device, self.body_radius,
-                  (self.particle_capacity, self.cluster_capacity, self.membership_capacity))
+                  (self.particle_capacity, self.cluster_capacity, self.membership_capacity), self.body_material)
         m.initial_counts, m.capacity_cap = self.initial_counts, self.capacity_cap
         return m
 

@@ -123,6 +123,10 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
 
 SPEC_BY_NAME: dict[str, ParamSpec] = {s.name: s for s in PARAM_SPECS}
 
+#: Parameters a body may set for itself (`BodySpec.material`; see materials.py).
+BODY_PARAMS = ("material.stiffness", "material.damping", "material.max_stretch", "material.yield",
+               "material.flow_rate", "material.hardening", "fracture.toughness", "fracture.enabled")
+
 
 def _field(spec: ParamSpec):
     if spec.kind == "vec3":

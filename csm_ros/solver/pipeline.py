@@ -42,18 +42,20 @@ class Pipeline:
         return tuple(names)
 
 
-def build_pipeline(params, counts: tuple[int, int, int, int], pieces: int = 1, force_all: bool = False) -> Pipeline:
+def build_pipeline(params, counts: tuple[int, int, int, int], pieces: int = 1, force_all: bool = False, *,
+                   plastic: bool | None = None, fracture: bool | None = None) -> Pipeline:
     """Stages for `params`, the interaction `counts` (grips, planes, cylinders, projectiles) and
-    the number of separate `pieces` (bodies or fragments) that can collide."""
+    the number of separate `pieces` (bodies or fragments) that can collide. `plastic` /
+    `fracture` (default: from `params`) say whether any body's own material needs the stage."""
     if force_all:
         return Pipeline(True, True, True, True, True, True, True)
     grips, planes, cylinders, projectiles = counts
     return Pipeline(
-        plastic=plasticity_enabled(params),
+        plastic=plasticity_enabled(params) if plastic is None else plastic,
         strain_limit=params.solver_constraint_iterations > 0,
         grips=grips > 0,
         obstacles=planes + cylinders > 0,
         projectiles=projectiles > 0,
         collisions=bool(params.contact_collisions) and pieces > 1,
-        fracture=fracture_enabled(params),
+        fracture=fracture_enabled(params) if fracture is None else fracture,
     )

@@ -95,7 +95,8 @@ class Simulation:
         return initial_host_state(model, positions, velocities)
 
     def _build_initial(self) -> None:
-        self.model = Model(self._initial_topology, self.device, self._body_radius)
+        self.model = Model(self._initial_topology, self.device, self._body_radius,
+                           body_material=[b.material for b in self.scene.bodies])
         host = self._initial_host(self.model)
         host["particle_fragment"], next_id = initial_fragments(self._initial_topology)
         self.state = State.from_host(self.model, host, next_fragment_id=next_id)

@@ -24,6 +24,7 @@ from .kernels.impulse import apply_impulse
 from .kernels.integrate import commit_plastic, finish_substep
 from .kernels.output import particle_output_fields
 from .kernels.shape_matching import integrate_goals, match_clusters
+from .materials import MaterialTable
 from .kernels.strain_limit import strain_limit_clusters, strain_limit_particles
 from .params import REFERENCE_DT
 from .pipeline import Pipeline, build_pipeline
@@ -76,6 +77,8 @@ class Solver:
         self._control_version = -1
         self._toughness_dirty = True
         self.tables = InteractionTables(model.device)
+        self.materials = MaterialTable(model.device, model.body_material)
+        self.materials.update(params)
         self._allocate_scratch()
         self.fracture = FractureStage(model)
         self.collisions = None
@@ -86,6 +89,7 @@ class Solver:
     def notify_params_changed(self, params) -> None:
         """New parameter values take effect at the next step; rebuild the stage list."""
         self.params = params
+        self.materials.update(params)
         self.pipeline = self._build_pipeline()
         self._graph = None
 
@@ -113,7 +117,7 @@ class Solver:
 
     def _build_pipeline(self) -> Pipeline:
         pipe = build_pipeline(self.params, self.tables.counts, getattr(self, "_fragment_count", 1),
-                              self.force_all_stages)
+                              self.force_all_stages, plastic=self.materials.plastic, fracture=self.materials.fracture)
         if pipe.collisions and self.collisions is None:
             self.collisions = CollisionStage(self.model)
         return pipe
@@ -242,6 +246,7 @@ class Solver:
                       m.member_rest_offset, m.particle_mass]
         x, v = state.particle_q, state.particle_qd
         g, pl, cy, pr = self.tables.grips, self.tables.planes, self.tables.cylinders, self.tables.projectiles
+        mat = self.materials.rows
         for _ in range(n_sub):
             if pipe.grips:
                 timed("grips", lambda: wp.launch(
@@ -252,16 +257,14 @@ class Solver:
             if C > 0:
                 timed("match_clusters", lambda: wp.launch(
                     match_clusters, dim=C, device=dev,
-                    inputs=cluster_model + [x, v, state.cluster_fp, state.cluster_hardening, plastic,
-                                            float(p.material_yield) if pipe.plastic else 0.0,
-                                            float(p.material_flow_rate), float(p.material_hardening), dt_ratio],
+                    inputs=cluster_model + [x, v, state.cluster_fp, state.cluster_hardening, m.cluster_body, mat,
+                                            plastic, dt_ratio],
                     outputs=[self._cluster_com, self._cluster_qbar, self._cluster_vel, self._cluster_transform, self._cluster_fp_new,
                              self._cluster_hardening_new, self.cluster_stretch, self.cluster_stretch_dir]))
             timed("integrate_goals", lambda: wp.launch(
                 integrate_goals, dim=N, device=dev,
                 inputs=goal_model + [self._cluster_com, self._cluster_qbar, self._cluster_vel, self._cluster_transform,
-                                         state.particle_flags, wp.vec3(*p.solver_gravity),
-                                         float(p.material_stiffness), float(p.material_damping), h],
+                                         state.particle_flags, m.particle_body, mat, wp.vec3(*p.solver_gravity), h],
                 outputs=[x, v, self._x_corr]))
             src, dst = x, self._x_tmp
             if pipe.strain_limit and C > 0:
@@ -269,12 +272,12 @@ class Solver:
                     def iteration(src=src, dst=dst):
                         wp.launch(strain_limit_clusters, dim=C, device=dev,
                                   inputs=cluster_model + [m.cluster_width, src, state.cluster_fp, plastic,
-                                                          float(p.material_max_stretch)],
+                                                          m.cluster_body, mat],
                                   outputs=[self._cluster_com, self._cluster_qbar, self._cluster_transform, self._cluster_shift])
                         wp.launch(strain_limit_particles, dim=N, device=dev,
                                   inputs=particle_model + [m.cluster_width, self._cluster_com, self._cluster_qbar,
                                                            self._cluster_transform, self._cluster_shift,
-                                                           state.particle_flags, float(p.material_max_stretch),
+                                                           state.particle_flags, m.cluster_body, mat,
                                                            float(p.solver_relaxation), src],
                                   outputs=[dst, self._x_corr])
                     timed("strain_limit", iteration)

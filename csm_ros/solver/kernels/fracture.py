@@ -1,19 +1,22 @@
 """Fracture detection on the device (ALGORITHM.md 9.1 with decisions 3 and 4).
 
 A cluster is a candidate when its largest elastic principal stretch exceeds its toughness,
-sigma_1 - 1 > tau_c = tau * scale_c * (1 + boost * exp(-falloff * t_c)), and it is not waiting
-after a split (`just_fractured`, cleared once sigma_1 - 1 <= tau_c). Only the candidate count
+sigma_1 - 1 > tau_c = tau_b * scale_c * (1 + boost * exp(-falloff * t_c)), and it is not waiting
+after a split (tau_b: the toughness of the cluster's body; `just_fractured`, cleared once sigma_1 - 1 <= tau_c). Only the candidate count
 is read back every step; the host reads the candidates only when the count is non-zero.
 """
 
 import warp as wp
+
+from ..materials import TOUGHNESS, MaterialRow
 
 
 @wp.kernel
 def detect_fracture(
     cluster_stretch: wp.array(dtype=float),
     cluster_toughness_scale: wp.array(dtype=float),
-    toughness: float,
+    cluster_body: wp.array(dtype=int),
+    material: wp.array(dtype=MaterialRow),
     boost: float,
     falloff: float,
     dt: float,
@@ -27,7 +30,7 @@ def detect_fracture(
 ):
     c = wp.tid()
     clock = cluster_fracture_clock[c]
-    tau = toughness * cluster_toughness_scale[c]
+    tau = material[cluster_body[c]][TOUGHNESS] * cluster_toughness_scale[c]
     if boost > 0.0 and clock < 1.0e30:
         tau = tau * (1.0 + boost * wp.exp(-falloff * clock))
     excess = cluster_stretch[c] - 1.0 - tau

@@ -8,6 +8,7 @@ results are deterministic on CPU and CUDA.
 
 import warp as wp
 
+from ..materials import DAMPING, FLOW_RATE, HARDENING, STIFFNESS, YIELD, MaterialRow
 from .linalg import rotation_of, safe_inverse, signed_svd
 from .plasticity import plastic_update
 
@@ -95,10 +96,9 @@ def match_clusters(
     cluster_fp: wp.array(dtype=wp.mat33),
     cluster_hardening: wp.array(dtype=float),
     # parameters
+    cluster_body: wp.array(dtype=int),
+    material: wp.array(dtype=MaterialRow),
     plastic: int,
-    yield_strain: float,
-    flow_rate: float,
-    hardening: float,
     dt_ratio: float,
     # outputs
     cluster_com: wp.array(dtype=wp.vec3d),
@@ -110,7 +110,8 @@ def match_clusters(
     cluster_stretch: wp.array(dtype=float),
     cluster_stretch_dir: wp.array(dtype=wp.vec3),
 ):
-    """S3 of ALGORITHM.md: centre, velocity, goal transform, plastic update, largest stretch."""
+    """S3 of ALGORITHM.md: centre, velocity, goal transform, plastic update (with the material of
+    the cluster's body), largest stretch."""
     c = wp.tid()
     mass = cluster_mass[c]
     com, apq, qbar = cluster_frame(c, cluster_offsets, member_particle, member_mass, member_rest_offset, mass, x)
@@ -122,8 +123,9 @@ def match_clusters(
     u, sigma, vv = signed_svd(f)
     r = rotation_of(u, vv)
     if plastic != 0:
-        fp_new, h_new = plastic_update(sigma, vv, fp, cluster_hardening[c], yield_strain, flow_rate, hardening,
-                                       dt_ratio)
+        mat = material[cluster_body[c]]
+        fp_new, h_new = plastic_update(sigma, vv, fp, cluster_hardening[c], mat[YIELD], mat[FLOW_RATE],
+                                       mat[HARDENING], dt_ratio)
         cluster_transform[c] = r @ fp
         cluster_fp_new[c] = fp_new
         cluster_hardening_new[c] = h_new
@@ -151,9 +153,9 @@ def integrate_goals(
     cluster_transform: wp.array(dtype=wp.mat33),
     particle_flags: wp.array(dtype=int),
     # parameters
+    particle_body: wp.array(dtype=int),
+    material: wp.array(dtype=MaterialRow),
     gravity: wp.vec3,
-    stiffness: float,
-    damping: float,
     h: float,
     # state (in/out) and outputs
     x: wp.array(dtype=wp.vec3),
@@ -183,7 +185,8 @@ def integrate_goals(
             rotated = wp.vec3d(cluster_transform[c] @ (member_rest_offset[m] - cluster_qbar[c]))
             g += s * (rotated + (cluster_com[c] - xd))
             u += float(s) * cluster_vel[c]
-        vp = vp + h * gravity + (stiffness / h) * wp.vec3(g) + damping * (u - vp)
+        mat = material[particle_body[p]]
+        vp = vp + h * gravity + (mat[STIFFNESS] / h) * wp.vec3(g) + mat[DAMPING] * (u - vp)
     elif (particle_flags[p] & 1) == 0:
         vp = vp + h * gravity
     x_correction[p] = wp.vec3(0.0)

@@ -10,6 +10,7 @@ of mass, so strain limiting conserves linear momentum (the reference's does not)
 
 import warp as wp
 
+from ..materials import MAX_STRETCH, MaterialRow
 from .linalg import rotation_of, safe_inverse, signed_svd
 from .shape_matching import cluster_frame, offset_from
 
@@ -41,7 +42,8 @@ def strain_limit_clusters(
     x: wp.array(dtype=wp.vec3),
     cluster_fp: wp.array(dtype=wp.mat33),
     plastic: int,
-    max_stretch: float,
+    cluster_body: wp.array(dtype=int),
+    material: wp.array(dtype=MaterialRow),
     # outputs
     cluster_com: wp.array(dtype=wp.vec3d),
     cluster_qbar: wp.array(dtype=wp.vec3),
@@ -60,6 +62,7 @@ def strain_limit_clusters(
     if plastic != 0:
         t = t @ fp
     width = cluster_width[c]
+    max_stretch = material[cluster_body[c]][MAX_STRETCH]
     shift = wp.vec3(0.0)
     for m in range(cluster_offsets[c], cluster_offsets[c + 1]):
         offset = t @ (member_rest_offset[m] - qbar) + offset_from(com, x[member_particle[m]])
@@ -85,7 +88,8 @@ def strain_limit_particles(
     cluster_shift: wp.array(dtype=wp.vec3),
     particle_flags: wp.array(dtype=int),
     # parameters
-    max_stretch: float,
+    cluster_body: wp.array(dtype=int),
+    material: wp.array(dtype=MaterialRow),
     relaxation: float,
     # state
     x_in: wp.array(dtype=wp.vec3),
@@ -108,7 +112,8 @@ def strain_limit_particles(
         m = particle_members[k]
         c = member_cluster[m]
         offset = cluster_transform[c] @ (member_rest_offset[m] - cluster_qbar[c]) + offset_from(cluster_com[c], xp)
-        acc += member_share[m] * (limit_displacement(offset, cluster_width[c], max_stretch) - cluster_shift[c])
+        gamma = material[cluster_body[c]][MAX_STRETCH]
+        acc += member_share[m] * (limit_displacement(offset, cluster_width[c], gamma) - cluster_shift[c])
     dx = relaxation * acc
     x_out[p] = xp + dx
     x_correction[p] = x_correction[p] + dx
