@@ -170,7 +170,11 @@ def _parse_json(path: Path, text: str):
         for w in wts:
             if isinstance(w, bool) or not isinstance(w, (int, float)):
                 raise SceneError(path, f"{where}.weights", f"expected numbers, got {w!r}")
-        clusters.append((where, list(idx), [float(w) for w in wts]))
+        try:
+            weights = [float(w) for w in wts]
+        except OverflowError:  # an integer beyond the float range
+            raise SceneError(path, f"{where}.weights", "weights must be finite, got a huge integer") from None
+        clusters.append((where, list(idx), weights))
     return clusters, declared
 
 
@@ -194,13 +198,12 @@ def _validated(path: Path, clusters, particle_count: int) -> ClusterSet:
     for where, indices, weights in clusters:
         if not indices:
             raise SceneError(path, where, "empty cluster (no members)")
+        # checked on the Python ints: an index beyond int64 must not reach NumPy
+        bad = next((i for i in indices if not 0 <= i < particle_count), None)
+        if bad is not None:
+            raise SceneError(path, where, f"particle index {bad} out of range [0, {particle_count - 1}]")
         idx = np.asarray(indices, dtype=np.int64)
         w = np.asarray(weights, dtype=np.float64)
-        bad = np.nonzero((idx < 0) | (idx >= particle_count))[0]
-        if len(bad):
-            raise SceneError(
-                path, where, f"particle index {int(idx[bad[0]])} out of range [0, {particle_count - 1}]"
-            )
         if len(np.unique(idx)) != len(idx):
             values, counts = np.unique(idx, return_counts=True)
             raise SceneError(path, where, f"particle {int(values[counts > 1][0])} appears twice")

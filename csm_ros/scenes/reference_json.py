@@ -196,7 +196,10 @@ class _Reader:
             value = value[0]
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.error(key, f"expected a number, got {value!r}")
-        v = float(value)
+        try:
+            v = float(value)
+        except OverflowError:  # an integer beyond the float range
+            raise self.error(key, f"must be finite, got an integer of {len(str(abs(value)))} digits") from None
         if math.isnan(v) or (math.isinf(v) and not (allow_inf and v > 0)):
             raise self.error(key, f"must be finite, got {v}")
         return v
