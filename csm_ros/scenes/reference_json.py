@@ -70,7 +70,7 @@ REFERENCE_KEYS: dict[str, str] = {
     "outlierThreshold": "params fracture.outlier_threshold (2.0)",
     "fracture": "\"off\" => params fracture.enabled false",
     "delayRepeatedFracture": "\"off\" => params fracture.delay_repeated false",
-    "selfCollisions": "\"off\" => extra.self_collisions false",
+    "selfCollisions": "\"off\" => params contact.collisions false (also kept as extra.self_collisions)",
     "collisionRestitution": "extra.collision_restitution (0.5)",
     "collisionGeometryThreshold": "extra.collision_geometry_threshold (0.5)",
     "gravity": "params solver.gravity ([0,-9.81,0] if absent or not a 3-array)",
@@ -382,6 +382,7 @@ def _params(r: _Reader) -> dict[str, Any]:
     # Reference contact response: normal velocity removed, the rest scaled by 0.4.
     values["contact.friction"] = ("planes", 0.6)
     values["contact.restitution"] = ("planes", 0.0)
+    values["contact.collisions"] = ("selfCollisions", r.flag("selfCollisions"))
     out = {}
     for name, (key, value) in values.items():
         try:

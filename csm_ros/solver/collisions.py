@@ -1,4 +1,5 @@
-"""The collision stage: spatial hash of the particles and one contact pass per substep.
+"""The collision stage: cluster broad phase, spatial hash of the particles and one contact pass
+per substep.
 
 See `kernels/collision.py` for the contact model. The hash grid is rebuilt from the current
 positions every substep (cell size: the largest contact distance); on CUDA the build is part of
@@ -10,12 +11,12 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .kernels.collision import collide_particles
+from .kernels.collision import cluster_bounds, collide_particles, flag_clusters_near_other_pieces
 
 #: Same-fragment pairs collide only if they were this many contact distances apart at rest.
 SELF_CONTACT_REST_GAP = 2.5
 #: Hash grid resolution per axis (cells are hashed, so the grid need not cover the scene).
-GRID_DIM = 128
+GRID_DIM = 64
 
 
 def body_spacing(positions: np.ndarray, samples: int = 2048, seed: int = 0) -> float:
@@ -48,20 +49,32 @@ class CollisionStage:
         self.grid.reserve(m.particle_capacity)
         self._x = wp.zeros(m.particle_capacity, dtype=wp.vec3, device=m.device)
         self._v = wp.zeros(m.particle_capacity, dtype=wp.vec3, device=m.device)
+        C = m.cluster_capacity
+        self._center = wp.zeros(C, dtype=wp.vec3, device=m.device)
+        self._radius = wp.zeros(C, dtype=float, device=m.device)
+        self._piece = wp.zeros(C, dtype=int, device=m.device)
+        self.cluster_near = wp.zeros(C, dtype=int, device=m.device)
 
     def run(self, solver, state, h: float) -> None:
         m, p, pl = self.model, solver.params, solver.tables.planes
         N = m.particle_count
-        if self._x.shape[0] != m.particle_capacity:
+        if self._x.shape[0] != m.particle_capacity or self._center.shape[0] != m.cluster_capacity:
             self._allocate()
         max_radius = float(m.max_particle_radius)
         if N == 0 or max_radius <= 0.0:
             return
         x, v = state.particle_q, state.particle_qd
+        C = m.cluster_count
+        wp.launch(cluster_bounds, dim=C, device=m.device,
+                  inputs=[m.cluster_offsets, m.member_particle, x, state.particle_fragment],
+                  outputs=[self._center, self._radius, self._piece])
+        wp.launch(flag_clusters_near_other_pieces, dim=C, device=m.device,
+                  inputs=[self._center, self._radius, self._piece, C, 2.0 * max_radius], outputs=[self.cluster_near])
         self.grid.build(x[:N], 2.0 * max_radius)
         wp.launch(collide_particles, dim=N, device=m.device,
                   inputs=[self.grid.id, x, v, m.rest_positions, m.particle_radius, m.particle_mass,
-                          state.particle_fragment, state.particle_flags, N, max_radius, SELF_CONTACT_REST_GAP,
+                          state.particle_fragment, state.particle_flags, m.particle_offsets, m.particle_members,
+                          m.member_cluster, self.cluster_near, N, max_radius, SELF_CONTACT_REST_GAP,
                           float(p.contact_friction), float(p.contact_restitution), state.sim_time, h, 1.0 / h,
                           pl.normal, pl.offset, pl.velocity, pl.start, pl.end, pl.skip_grip, pl.count],
                   outputs=[self._x, self._v])

@@ -5,6 +5,9 @@ contacts are particle-particle through a spatial hash (`wp.HashGrid`), which han
 bodies, the fragments of one body and a body folding onto itself alike:
 
 * particles i and j touch when ``|x_i - x_j| < r_i + r_j`` (collision radii);
+* broad phase: only particles of clusters whose bounding spheres come near a cluster of another
+  fragment look for contacts (`flag_clusters_near_other_pieces`), so a torn body pays only
+  along its cracks;
 * a pair of *different* fragments collides unless the two were (nearly) the same point at rest
   (clones made by a split share their rest position);
 * a pair of the *same* fragment collides only when it was at least `self_gap` contact distances
@@ -25,6 +28,66 @@ from .contact import plane_contacts
 
 
 @wp.kernel
+def cluster_bounds(
+    cluster_offsets: wp.array(dtype=int),
+    member_particle: wp.array(dtype=int),
+    x: wp.array(dtype=wp.vec3),
+    particle_fragment: wp.array(dtype=int),
+    # outputs
+    bound_center: wp.array(dtype=wp.vec3),
+    bound_radius: wp.array(dtype=float),
+    cluster_piece: wp.array(dtype=int),
+):
+    """Bounding sphere [m] of every cluster's members and the fragment the cluster belongs to."""
+    c = wp.tid()
+    start = cluster_offsets[c]
+    end = cluster_offsets[c + 1]
+    if end <= start:
+        bound_center[c] = wp.vec3(0.0)
+        bound_radius[c] = -1.0
+        cluster_piece[c] = -1
+        return
+    center = wp.vec3(0.0)
+    for m in range(start, end):
+        center += x[member_particle[m]]
+    center = center / float(end - start)
+    radius = float(0.0)
+    for m in range(start, end):
+        radius = wp.max(radius, wp.length(x[member_particle[m]] - center))
+    bound_center[c] = center
+    bound_radius[c] = radius
+    cluster_piece[c] = particle_fragment[member_particle[start]]
+
+
+@wp.kernel
+def flag_clusters_near_other_pieces(
+    bound_center: wp.array(dtype=wp.vec3),
+    bound_radius: wp.array(dtype=float),
+    cluster_piece: wp.array(dtype=int),
+    cluster_count: int,
+    margin: float,
+    # output
+    cluster_near: wp.array(dtype=int),
+):
+    """Broad phase: 1 for clusters whose bounding sphere (grown by `margin` [m]) overlaps a
+    cluster of another fragment, else 0. Only particles of flagged clusters look for contacts."""
+    c = wp.tid()
+    near = int(0)
+    rc = bound_radius[c]
+    if rc >= 0.0:
+        pc = cluster_piece[c]
+        xc = bound_center[c]
+        for d in range(cluster_count):
+            if cluster_piece[d] != pc and bound_radius[d] >= 0.0:
+                reach = rc + bound_radius[d] + margin
+                dd = xc - bound_center[d]
+                if wp.dot(dd, dd) < reach * reach:
+                    near = 1
+                    break
+    cluster_near[c] = near
+
+
+@wp.kernel
 def collide_particles(
     grid: wp.uint64,
     x: wp.array(dtype=wp.vec3),
@@ -34,6 +97,10 @@ def collide_particles(
     particle_mass: wp.array(dtype=float),
     particle_fragment: wp.array(dtype=int),
     particle_flags: wp.array(dtype=int),
+    particle_offsets: wp.array(dtype=int),
+    particle_members: wp.array(dtype=int),
+    member_cluster: wp.array(dtype=int),
+    cluster_near: wp.array(dtype=int),
     particle_count: int,
     max_radius: float,
     self_gap: float,
@@ -58,7 +125,10 @@ def collide_particles(
     xi = x[i]
     vi = v[i]
     flags = particle_flags[i]
-    if (flags & 1) != 0:
+    near = int(0)
+    for k in range(particle_offsets[i], particle_offsets[i + 1]):
+        near = near | cluster_near[member_cluster[particle_members[k]]]
+    if (flags & 1) != 0 or near == 0:
         x_out[i] = xi
         v_out[i] = vi
         return
