@@ -166,15 +166,12 @@ def _plane_normal(q):
     return plane_from_odometry(msg, frame_id=FRAME).normal, _reference_z_axis(o)
 
 
-@pytest.mark.xfail(strict=True, reason="quaternion_z_axis squares the components: above ~1e154 the norm "
-                                       "overflows and the normal comes out wrong, e.g. (0, 1e308, 0, 0) gives "
-                                       "+z instead of -z (ros/commands.py; reported)")
 def test_plane_normal_of_huge_quaternion():
     normal, expected = _plane_normal((0.0, 1e308, 0.0, 0.0))
     np.testing.assert_allclose(normal, expected, atol=1e-9)
 
 
-#: Quaternion components up to this magnitude (above it, see test_plane_normal_of_huge_quaternion).
+#: Quaternion components up to this magnitude in the property test (huge ones: test_plane_normal_of_huge_quaternion).
 QUAT_MAX = 1e150
 
 
@@ -259,9 +256,6 @@ def test_control_plane_fuzz(name, point, normal, velocity):
 HUGE_INT = 10**400
 
 
-@pytest.mark.xfail(strict=True, reason="Control.set_plane normalises with np.linalg.norm, which overflows for "
-                                       "components above ~1e154: normal (0, 0, 1e308) is stored as (0, 0, 0) "
-                                       "(solver/control.py _vec; reported)")
 def test_control_plane_huge_normal():
     control = Control()
     try:
@@ -271,9 +265,6 @@ def test_control_plane_huge_normal():
     np.testing.assert_allclose(_plane(control, "p").normal, (0.0, 0.0, 1.0))
 
 
-@pytest.mark.xfail(strict=True, raises=(OverflowError, TypeError),
-                   reason="Control: an integer beyond the float range (OverflowError) or None (TypeError) "
-                          "as a radius / momentum scale escapes as a non-CommandError (solver/control.py; reported)")
 @pytest.mark.parametrize("call", [
     lambda c: c.add_impulse((0, 0, 0), HUGE_INT, (0, 0, 0)),
     lambda c: c.add_impulse((HUGE_INT, 0, 0), 0.1, (0, 0, 0)),
@@ -343,9 +334,6 @@ def test_param_range_ends_accepted_and_beyond_refused(name, end):
         validate_value(name, wrap(int(beyond) if spec.kind == "int" else float(beyond)))
 
 
-@pytest.mark.xfail(strict=True, raises=OverflowError,
-                   reason="validate_value: an integer beyond the float range raises OverflowError instead "
-                          "of ParamError (solver/params.py; reported)")
 @pytest.mark.parametrize("name, value", [("solver.dt", HUGE_INT), ("solver.gravity", [HUGE_INT, 0, 0]),
                                          ("solver.substeps", HUGE_INT)])
 def test_param_huge_integer_refused(name, value):
@@ -353,8 +341,6 @@ def test_param_huge_integer_refused(name, value):
         validate_value(name, value)
 
 
-@pytest.mark.xfail(strict=True, reason="validate_value: the string '123' is accepted as solver.gravity "
-                                       "(1.0, 2.0, 3.0) (solver/params.py; reported)")
 def test_param_string_as_vec3():
     with pytest.raises(ParamError):
         validate_value("solver.gravity", "123")

@@ -6,7 +6,7 @@ import warp as wp
 
 from csm_ros.scenes.spec import BodySpec, ClusterSet, SceneSpec
 from csm_ros.solver import Simulation, scene_params
-from csm_ros.solver.kernels.linalg import rotation_of, signed_svd
+from csm_ros.solver.kernels.linalg import polar_rotation, signed_svd
 
 wp.init()
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else [])
@@ -16,7 +16,7 @@ DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else [])
 def _polar(a: wp.array(dtype=wp.mat33), r: wp.array(dtype=wp.mat33), s: wp.array(dtype=wp.vec3)):
     i = wp.tid()
     u, sigma, v = signed_svd(a[i])
-    r[i] = rotation_of(u, v)
+    r[i] = polar_rotation(a[i])
     s[i] = sigma
 
 

@@ -159,3 +159,31 @@ def test_projectile_pushes_particles_with_the_right_sign(device):
     p1 = m @ sim.velocities().astype(np.float64)
     assert p1[0] - p0[0] > 0.05 * m.sum(), "the body is pushed along +x"
     assert np.isfinite(sim.positions()).all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_anisotropic_spin_conserves_angular_momentum(device):
+    """A flat, elongated body with few (anisotropic) clusters spinning freely: the goal rotation
+    is the best-matching rotation of each cluster, so goal forces exert no torque."""
+    from factories import box_scene
+
+    scene = box_scene(size=(0.6, 0.2, 0.1), spacing=0.05, n_clusters=3, seed=4)
+    sim = Simulation(scene, scene_params(scene, overrides={"solver.device": device, "solver.gravity": (0, 0, 0),
+                                                          "material.stiffness": 0.5}))
+    m = sim.model.particle_mass.numpy()[: sim.particle_count].astype(np.float64)
+
+    def angular_momentum_and_energy():
+        x, v = sim.positions().astype(np.float64), sim.velocities().astype(np.float64)
+        c = (m[:, None] * x).sum(0) / m.sum()
+        return (m[:, None] * np.cross(x - c, v)).sum(0), 0.5 * (m * (v * v).sum(1)).sum()
+
+    x = sim.positions().astype(np.float64)
+    v = np.zeros((sim.model.particle_capacity, 3), np.float32)
+    v[: len(x)] = np.cross([0.0, 0.0, 2.0], x - (m[:, None] * x).sum(0) / m.sum())
+    sim.state.particle_qd.assign(v)
+    L0, E0 = angular_momentum_and_energy()
+    for _ in range(2000):
+        sim.step()
+    L1, E1 = angular_momentum_and_energy()
+    assert abs(L1[2] - L0[2]) < 1e-3 * abs(L0[2])
+    assert E1 <= 1.001 * E0  # no energy gain

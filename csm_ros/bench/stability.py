@@ -570,10 +570,7 @@ def _param_ends(end: str):
 CASES: list[Case] = [
     Case("coplanar_clusters", "coplanar particles and clusters", _coplanar, 300),
     Case("collinear_clusters", "collinear particles and clusters", _collinear, 300),
-    Case("one_to_three_members", "clusters of 1, 2 and 3 members", _tiny_clusters, 300,
-         known_bug="a 1-member cluster's rest offset is ~1e-17 m, not 0: pseudo_inverse_sym (topology.py) keeps "
-                   "its ~1e-42 eigenvalue (relative tolerance only), and Model.upload casts 1.7e40 to float32: "
-                   "cluster_aqq_inv holds inf (RuntimeWarning: overflow encountered in cast)"),
+    Case("one_to_three_members", "clusters of 1, 2 and 3 members", _tiny_clusters, 300),
     Case("mirrored_rest_shape", "start mirrored: every cluster inverted", _mirrored, 400),
     Case("coincident_particles", "30 particles at the same point", _coincident, 300),
     Case("collapsed_to_point", "all particles start at one point", _collapsed, 300),
@@ -584,11 +581,7 @@ CASES: list[Case] = [
     Case("planes_closing_zero_gap", "two planes closing on a body to zero gap", _planes_closing, 120),
     Case("twist_ten_turns", "ten full turns of twist", _twist, 600),
     Case("elastic_1e5_steps", "1e5 elastic steps (pytest: 1e4)", _long_elastic, 100_000, test_steps=10_000,
-         check_every=10,
-         known_bug="a free spinning elastic body gains angular momentum and energy: L_z 0.0035 -> 0.026, "
-                   "KE 0.0035 -> 0.16 J by step 3000, then saturates (with constraint_iterations 0: 798 J, "
-                   "exponential); shape matching takes the goal rotation from polar(A_pq A_qq^-1), which "
-                   "conserves angular momentum only for isotropic A_qq (shape_matching.py)"),
+         check_every=10),
     Case("params_every_step", "parameters changed every step while fracturing", _params_every_step, 200),
     Case("enormous_projectile", "an enormous projectile (r = 10 m)", _enormous_projectile, 120),
     Case("many_projectiles", "40 projectiles at once", _many_projectiles, 120),

@@ -138,8 +138,11 @@ def quaternion_z_axis(q) -> tuple[float, float, float]:
     x, y, z, w = float(q.x), float(q.y), float(q.z), float(q.w)
     if not all(math.isfinite(c) for c in (x, y, z, w)):
         raise CommandError(f"orientation is not finite: {(x, y, z, w)}")
+    big = max(abs(x), abs(y), abs(z), abs(w))
+    if big > 0.0:  # scale first: squares of components above ~1e154 overflow
+        x, y, z, w = x / big, y / big, z / big, w / big
     n = math.sqrt(x * x + y * y + z * z + w * w)
-    if n < 1e-12:
+    if big < 1e-12 or n < 1e-12:
         raise CommandError(f"orientation {(x, y, z, w)} is too close to zero; its z axis (the plane normal) "
                            "is undefined")
     x, y, z, w = x / n, y / n, z / n, w / n

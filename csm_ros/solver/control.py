@@ -22,23 +22,30 @@ class CommandError(ValueError):
 def _vec(name: str, value, unit: bool = False) -> np.ndarray:
     try:
         a = np.asarray(value, dtype=np.float64).reshape(3)
-    except (TypeError, ValueError):
-        raise CommandError(f"{name}: expected 3 numbers, got {value!r}") from None
+    except (TypeError, ValueError, OverflowError):
+        raise CommandError(f"{name}: expected 3 finite numbers, got {value!r}") from None
     if not np.all(np.isfinite(a)):
         raise CommandError(f"{name}: values must be finite, got {a.tolist()}")
     if unit:
-        n = float(np.linalg.norm(a))
-        if n < 1e-9:
+        big = float(np.max(np.abs(a)))
+        if big < 1e-9:
             raise CommandError(f"{name}: must be a non-zero direction")
-        a = a / n
+        a = a / big  # scale first: the norm of (0, 0, 1e308) would overflow
+        a = a / float(np.linalg.norm(a))
     return a
 
 
-def _positive(name: str, value) -> float:
+def _number(name: str, value) -> float:
+    if isinstance(value, (bool, str, bytes)):
+        raise CommandError(f"{name}: expected a number, got {value!r}")
     try:
-        f = float(value)
-    except (TypeError, ValueError):
-        raise CommandError(f"{name}: expected a number, got {value!r}") from None
+        return float(value)
+    except (TypeError, ValueError, OverflowError):
+        raise CommandError(f"{name}: expected a finite number, got {value!r}") from None
+
+
+def _positive(name: str, value) -> float:
+    f = _number(name, value)
     if not math.isfinite(f) or f <= 0.0:
         raise CommandError(f"{name}: must be a finite positive number, got {value!r}")
     return f
@@ -126,11 +133,11 @@ class Control:
     def add_projectile(self, start, velocity, radius, momentum_scale=0.0, time: float = 0.0,
                        name: str | None = None) -> str:
         """Spawn a sphere at `start` [m] (at simulated time `time`) flying with `velocity` [m/s]."""
-        ms = float(momentum_scale)
+        ms = _number("projectile.momentum_scale", momentum_scale)
         if not math.isfinite(ms) or ms < 0.0:
             raise CommandError(f"projectile.momentum_scale: must be finite and >= 0, got {momentum_scale!r}")
         pr = Projectile(_vec("projectile.start", start), _vec("projectile.velocity", velocity),
-                        _positive("projectile.radius", radius), ms, float(time))
+                        _positive("projectile.radius", radius), ms, _number("projectile.time", time))
         name = name or self._next_name("projectile")
         self.add(name, pr)
         return name
@@ -153,7 +160,7 @@ class Control:
             return False
         if current is not None and not isinstance(current, BarrierPlane):
             raise CommandError(f"plane: '{name}' is a {type(current).__name__.lower()}, not a plane")
-        self.add(name, BarrierPlane(point, normal, velocity, float(time)))
+        self.add(name, BarrierPlane(point, normal, velocity, _number("plane.time", time)))
         return current is None
 
     def remove_plane(self, name: str) -> None:

@@ -70,7 +70,9 @@ class ClusterFrame:
         Fe: [C, 3, 3] elastic deformation F (F^p)^-1 if plastic, else F [1].
         U, V: [C, 3, 3] proper rotations of the signed SVD Fe = U diag(sigma) V^T.
         sigma: [C, 3] signed singular values, sigma1 >= sigma2 >= |sigma3|, sign(det Fe) on sigma3.
-        R: [C, 3, 3] rotation U V^T (det +1).
+        R: [C, 3, 3] goal rotation: the rotation of the polar decomposition of A_pq (F^p)^T (of
+            A_pq when not plastic), i.e. the rotation that best matches the (plastic) rest shape,
+            which makes the goal forces of every cluster torque-free (det +1).
         T: [C, 3, 3] goal transform R F^p if plastic, else R.
     """
 
@@ -136,7 +138,8 @@ def cluster_frames(topo: Topology, x: np.ndarray, fp: np.ndarray, plastic: bool)
     F = apq @ topo.cluster_aqq_inv
     Fe = F @ np.linalg.inv(fp) if plastic else F
     U, sigma, V = signed_svd(Fe)
-    R = U @ np.swapaxes(V, 1, 2)
+    Ur, _, Vr = signed_svd(apq @ np.swapaxes(fp, 1, 2) if plastic else apq)
+    R = Ur @ np.swapaxes(Vr, 1, 2)
     T = R @ fp if plastic else R
     return ClusterFrame(com=com, F=F, Fe=Fe, U=U, sigma=sigma, V=V, R=R, T=T)
 

@@ -170,10 +170,15 @@ def validate_value(name: str, value: Any) -> Any:
             _check_device_name(value)
         return value
     if kind == "vec3":
+        if isinstance(value, (str, bytes, dict)) or not hasattr(value, "__iter__"):
+            raise ParamError(f"{name}: expected 3 numbers, got {value!r}")
         try:
-            vec = tuple(float(v) for v in value)
-        except (TypeError, ValueError):
-            raise ParamError(f"{name}: expected 3 numbers, got {value!r}") from None
+            items = list(value)
+            if any(isinstance(v, (bool, str, bytes)) for v in items):
+                raise TypeError
+            vec = tuple(float(v) for v in items)
+        except (TypeError, ValueError, OverflowError):
+            raise ParamError(f"{name}: expected 3 finite numbers, got {value!r}") from None
         if len(vec) != 3:
             raise ParamError(f"{name}: expected 3 numbers, got {len(vec)}")
         for v in vec:
@@ -188,12 +193,17 @@ def validate_value(name: str, value: Any) -> Any:
             value = int(value)
         _check_range(spec, value)
         return int(value)
-    value = float(value)
+    try:
+        value = float(value)
+    except OverflowError:
+        raise ParamError(f"{name}: {value!r} is beyond the floating-point range") from None
     _check_range(spec, value)
     return value
 
 
 def _check_range(spec: ParamSpec, v: float) -> None:
+    if isinstance(v, int) and abs(v) > 2**53:
+        raise ParamError(f"{spec.name}: {v!r} is out of range [{spec.low}, {spec.high}] [{spec.units}]")
     if math.isnan(v):
         raise ParamError(f"{spec.name}: NaN is not allowed")
     if spec.low is not None and v < spec.low:

@@ -297,14 +297,14 @@ def _cluster_com(mem_cluster, mu, xm, C) -> np.ndarray:
 
 
 def _cluster_aqq_rank(mem_cluster, mu, q, C) -> np.ndarray:
-    """Rank of A_qq = sum mu q q^T per cluster (same relative threshold as `derive`)."""
+    """Rank of A_qq = sum mu q q^T per cluster (same thresholds as `derive`)."""
     aqq = np.zeros((C, 3, 3))
     for a in range(3):
         for b in range(a, 3):
             v = np.bincount(mem_cluster, weights=mu * q[:, a] * q[:, b], minlength=C)
             aqq[:, a, b] = v
             aqq[:, b, a] = v
-    return pseudo_inverse_sym(aqq)[1]
+    return pseudo_inverse_sym(aqq, np.bincount(mem_cluster, weights=mu, minlength=C))[1]
 
 
 def apply_fracture(

@@ -12,8 +12,11 @@ from dataclasses import dataclass
 import numpy as np
 
 #: Singular values of A_qq below this fraction of the largest are treated as zero in the
-#: pseudo-inverse (ALGORITHM.md decision 6).
+#: pseudo-inverse (ALGORITHM.md decision 6) ...
 PINV_RELATIVE_TOL = 1e-6
+#: ... and so are those of a spread below this RMS rest offset [m] (a 1-member cluster's offset
+#: is round-off, ~1e-17 m, whose inverse would overflow float32).
+PINV_ABSOLUTE_SPREAD = 1e-6
 
 
 @dataclass
@@ -98,7 +101,7 @@ class Topology:
         aqq = np.zeros((C, 3, 3))
         outer = mu[:, None, None] * q[:, :, None] * q[:, None, :]
         np.add.at(aqq, self.member_cluster, outer)
-        self.cluster_aqq_inv, self.cluster_rank = pseudo_inverse_sym(aqq)
+        self.cluster_aqq_inv, self.cluster_rank = pseudo_inverse_sym(aqq, self.cluster_mass)
         order = np.lexsort((self.member_cluster, self.member_particle))
         self.particle_members = order.astype(np.int64)
         pcounts = np.bincount(self.member_particle, minlength=N)
@@ -110,11 +113,12 @@ class Topology:
         return self.member_particle[self.cluster_offsets[c]:self.cluster_offsets[c + 1]]
 
 
-def pseudo_inverse_sym(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pseudo-inverse of a batch of symmetric PSD 3x3 matrices and their ranks.
+def pseudo_inverse_sym(a: np.ndarray, mass: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Pseudo-inverse of a batch of symmetric PSD 3x3 matrices A_qq and their ranks.
 
-    Eigenvalues below `PINV_RELATIVE_TOL` times the largest get a 0 (not 1e12) inverse.
-    a: float64 [C, 3, 3]. Returns (float64 [C, 3, 3], int64 [C]).
+    Eigenvalues below `PINV_RELATIVE_TOL` times the largest, or below
+    mass * `PINV_ABSOLUTE_SPREAD`^2 when the cluster masses are given, get a 0 (not 1e12) inverse.
+    a: float64 [C, 3, 3] [kg m^2]; mass: float64 [C] [kg]. Returns (float64 [C, 3, 3], int64 [C]).
     """
     if len(a) == 0:
         return np.zeros((0, 3, 3)), np.zeros(0, dtype=np.int64)
@@ -122,6 +126,8 @@ def pseudo_inverse_sym(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     wmax = np.max(np.abs(w), axis=1, keepdims=True)
     keep = np.abs(w) > PINV_RELATIVE_TOL * np.where(wmax > 0, wmax, 1.0)
     keep &= wmax > 0
+    if mass is not None:
+        keep &= np.abs(w) > (np.asarray(mass, np.float64) * PINV_ABSOLUTE_SPREAD ** 2)[:, None]
     inv = np.where(keep, 1.0 / np.where(keep, w, 1.0), 0.0)
     return np.einsum("cij,cj,ckj->cik", v, inv, v), keep.sum(axis=1).astype(np.int64)
 

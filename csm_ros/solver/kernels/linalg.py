@@ -26,8 +26,11 @@ def signed_svd(a: wp.mat33):
 
 
 @wp.func
-def rotation_of(u: wp.mat33, v: wp.mat33):
-    """Rotation of the polar decomposition from a signed SVD: R = U V^T (det R = +1)."""
+def polar_rotation(a: wp.mat33):
+    """Rotation R of the polar decomposition a = R S (S symmetric; det R = +1, so an inverted
+    a gives the nearest proper rotation). For a = A_pq it is the rotation that best matches the
+    rest shape (min sum mu |R q - p|^2), whose goal forces are torque-free."""
+    u, sigma, v = signed_svd(a)
     return u @ wp.transpose(v)
 
 

@@ -9,7 +9,7 @@ results are deterministic on CPU and CUDA.
 import warp as wp
 
 from ..materials import DAMPING, FLOW_RATE, HARDENING, STIFFNESS, YIELD, MaterialRow
-from .linalg import rotation_of, safe_inverse, signed_svd
+from .linalg import polar_rotation, safe_inverse, signed_svd
 from .plasticity import plastic_update
 
 
@@ -111,7 +111,11 @@ def match_clusters(
     cluster_stretch_dir: wp.array(dtype=wp.vec3),
 ):
     """S3 of ALGORITHM.md: centre, velocity, goal transform, plastic update (with the material of
-    the cluster's body), largest stretch."""
+    the cluster's body), largest stretch. Stretch, flow and fracture use the elastic deformation
+    F^e = A_pq A_qq^-1 (F^p)^-1; the goal rotation is that of the polar decomposition of
+    A_pq (F^p)^T (the best match of the plastic rest shape), so the goal forces of a cluster
+    exert no torque and angular momentum is conserved (the reference rotates by the polar
+    factor of F^e, which does not for anisotropic clusters)."""
     c = wp.tid()
     mass = cluster_mass[c]
     com, apq, qbar = cluster_frame(c, cluster_offsets, member_particle, member_mass, member_rest_offset, mass, x)
@@ -121,8 +125,8 @@ def match_clusters(
     if plastic != 0:
         f = f @ safe_inverse(fp)
     u, sigma, vv = signed_svd(f)
-    r = rotation_of(u, vv)
     if plastic != 0:
+        r = polar_rotation(apq @ wp.transpose(fp))
         mat = material[cluster_body[c]]
         fp_new, h_new = plastic_update(sigma, vv, fp, cluster_hardening[c], mat[YIELD], mat[FLOW_RATE],
                                        mat[HARDENING], dt_ratio)
@@ -130,7 +134,7 @@ def match_clusters(
         cluster_fp_new[c] = fp_new
         cluster_hardening_new[c] = h_new
     else:
-        cluster_transform[c] = r
+        cluster_transform[c] = polar_rotation(apq)
     cluster_com[c] = com
     cluster_qbar[c] = qbar
     cluster_vel[c] = vel

@@ -11,7 +11,7 @@ of mass, so strain limiting conserves linear momentum (the reference's does not)
 import warp as wp
 
 from ..materials import MAX_STRETCH, MaterialRow
-from .linalg import rotation_of, safe_inverse, signed_svd
+from .linalg import polar_rotation
 from .shape_matching import cluster_frame, offset_from
 
 
@@ -53,14 +53,12 @@ def strain_limit_clusters(
     c = wp.tid()
     com, apq, qbar = cluster_frame(c, cluster_offsets, member_particle, member_mass, member_rest_offset,
                                    cluster_mass[c], x)
-    f = apq @ cluster_aqq_inv[c]
     fp = cluster_fp[c]
+    t = wp.identity(n=3, dtype=float)
     if plastic != 0:
-        f = f @ safe_inverse(fp)
-    u, sigma, vv = signed_svd(f)
-    t = rotation_of(u, vv)
-    if plastic != 0:
-        t = t @ fp
+        t = polar_rotation(apq @ wp.transpose(fp)) @ fp
+    else:
+        t = polar_rotation(apq)
     width = cluster_width[c]
     max_stretch = material[cluster_body[c]][MAX_STRETCH]
     shift = wp.vec3(0.0)
