@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import yaml
 from nav_msgs.msg import Odometry
-from std_msgs.msg import Header
+from std_msgs.msg import Header, String
 
 from csm_ros.ros import commands
 from csm_ros.ros.pointcloud import cloud_to_array, points_to_cloud
@@ -20,6 +20,7 @@ EXAMPLES = {
     "projectile": (Odometry, lambda m: commands.projectile_from_odometry(m, frame_id="world", radius=0.1,
                                                                          momentum_scale=0.0)),
     "plane": (Odometry, lambda m: commands.plane_from_odometry(m, frame_id="world")),
+    "interaction": (String, lambda m: commands.interaction_from_string(m.data)),
 }
 
 
@@ -32,10 +33,14 @@ def test_one_example_per_command_topic():
 def test_example_parses_and_validates(topic):
     msg_type, validate = EXAMPLES[topic]
     text = (REPO / "msg_examples" / f"{topic}.yaml").read_text()
-    assert f"ros2 topic pub --once {topic} nav_msgs/msg/Odometry" in text
+    assert f"ros2 topic pub --once {topic} {msg_type.__module__.split('.')[0]}/msg/{msg_type.__name__}" in text
     msg = set_message_fields(msg_type(), yaml.safe_load(text))
     cmd = validate(msg)
     assert cmd is not None
+    if topic == "interaction":  # the spec is valid for the solver's Control too
+        from csm_ros.solver.control import Control
+        control = Control()
+        assert control.add_spec(cmd.spec) == "twist" and control.get("twist").speed == 0.5
     if topic == "plane":
         assert cmd.name == "floor"
         np.testing.assert_allclose(cmd.normal, (0, 1, 0), atol=1e-9)

@@ -18,6 +18,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import Odometry
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import PointCloud2, PointField
+from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -340,8 +341,13 @@ def test_bad_commands_rejected_and_counted(client, node, diagnostics, points):
     impulse.publish(odom(radius=-0.2))
     plane.publish(odom(child="no_such_plane", quat=(0.0, 0.0, 0.0, 0.0)))  # remove an unknown plane
     plane.publish(odom(child=""))
-    d = diagnostics.wait(lambda m: int(diag_values(m[-1])["rejected_commands"]) >= before + 6, 10)[-1]
-    assert int(diag_values(d)["rejected_commands"]) == before + 6
+    interaction = client.publisher(String, "interaction")
+    interaction.publish(String(data="{type: moving_plane, name: g, normal: [0, 0, 0], offset: 0.1}"))  # zero normal
+    interaction.publish(String(data="not: [valid"))  # YAML error
+    interaction.publish(String(data="{type: hammer, name: h}"))  # unknown type
+    interaction.publish(String(data="{name: nothing_here, remove: true}"))  # unknown name
+    d = diagnostics.wait(lambda m: int(diag_values(m[-1])["rejected_commands"]) >= before + 10, 10)[-1]
+    assert int(diag_values(d)["rejected_commands"]) == before + 10
     assert node.wait_output("rejected", 5)
     assert "unknown frame 'map'" in node.output() or "unknown plane" in node.output()
     t = t_of(points.latest().header.stamp)
@@ -405,10 +411,16 @@ def test_msg_examples_are_accepted(client, diagnostics, points):
     for topic in ("impulse", "projectile", "plane"):
         msg = set_message_fields(Odometry(), yaml.safe_load((REPO / "msg_examples" / f"{topic}.yaml").read_text()))
         client.publisher(Odometry, topic).publish(msg)
+    msg = set_message_fields(String(), yaml.safe_load((REPO / "msg_examples" / "interaction.yaml").read_text()))
+    client.publisher(String, "interaction").publish(msg)
+    markers.wait(lambda m: any(x.ns == "planes" and x.text == "twist" for a in m for x in a.markers), 10)
     markers.wait(lambda m: any(x.ns == "planes" and x.text == "floor" for a in m for x in a.markers), 10)
     markers.wait(lambda m: any(x.ns == "projectiles" for a in m for x in a.markers), 10)
     assert int(fresh_diag(diagnostics)["rejected_commands"]) == before
     # remove the example plane again: its marker is deleted
     client.publisher(Odometry, "plane").publish(odom(child="floor", quat=(0.0, 0.0, 0.0, 0.0)))
     markers.wait(lambda m: any(x.ns == "planes" and x.action == Marker.DELETE for a in m for x in a.markers), 10)
+    client.publisher(String, "interaction").publish(String(data="{name: twist, remove: true}"))
+    markers.wait(lambda m: not any(x.ns == "planes" and x.text == "twist" and x.action == Marker.ADD
+                                   for x in m[-1].markers), 10)
     assert int(fresh_diag(diagnostics)["rejected_commands"]) == before
