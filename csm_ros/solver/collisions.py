@@ -76,7 +76,7 @@ class CollisionStage:
                           state.particle_fragment, state.particle_flags, m.particle_offsets, m.particle_members,
                           m.member_cluster, self.cluster_near, N, max_radius, SELF_CONTACT_REST_GAP,
                           float(p.contact_friction), float(p.contact_restitution), state.sim_time, h, 1.0 / h,
-                          pl.normal, pl.offset, pl.velocity, pl.start, pl.end, pl.skip_grip, pl.count],
+                          pl.struct],
                   outputs=[self._x, self._v])
         wp.copy(x, self._x, count=N)
         wp.copy(v, self._v, count=N)

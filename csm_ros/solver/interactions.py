@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
+from .kernels.tables import CylinderTable, GripTable, PlaneTable, ProjectileTable
+
 #: Grip kind codes shared with `kernels/grips.py`.
 GRIP_KINDS = {"moving_plane": 0, "twisting_plane": 1, "tilting_plane": 2, "constraint_plane": 3}
 
@@ -143,16 +145,21 @@ def interaction_from_spec(spec: dict, birth: float = 0.0):
 
 
 class _Table:
-    """Device arrays of one interaction kind with capacity doubling (kernels loop over `count`)."""
+    """Device arrays of one interaction kind with capacity doubling; `struct` is the Warp struct
+    (kernels/tables.py) the kernels take, holding the arrays and the row count."""
 
-    def __init__(self, device, fields: dict):
-        self.device, self.fields, self.count, self.capacity = device, fields, 0, 0
+    def __init__(self, device, struct_type):
+        self.device, self.count, self.capacity = device, 0, 0
+        self.struct = struct_type()
+        self.fields = {name: var.type.dtype for name, var in struct_type.vars.items() if name != "count"}
         self._allocate(4)
 
     def _allocate(self, capacity: int) -> None:
         self.capacity = capacity
         for name, dtype in self.fields.items():
-            setattr(self, name, wp.zeros(capacity, dtype=dtype, device=self.device))
+            arr = wp.zeros(capacity, dtype=dtype, device=self.device)
+            setattr(self, name, arr)
+            setattr(self.struct, name, arr)
 
     def upload(self, rows: dict[str, list]) -> bool:
         """Replace the contents; returns True when the arrays were reallocated."""
@@ -161,6 +168,7 @@ class _Table:
         if grown:
             self._allocate(max(4, 2 * n))
         self.count = n
+        self.struct.count = n
         if n:
             for name, values in rows.items():
                 dst = getattr(self, name)
@@ -182,13 +190,10 @@ class InteractionTables:
     """
 
     def __init__(self, device):
-        v3, f, i = wp.vec3, float, wp.int32
-        self.grips = _Table(device, {"kind": i, "normal": v3, "offset": f, "speed": f, "axis": v3, "center": v3,
-                                     "start": f, "end": f})
-        self.planes = _Table(device, {"normal": v3, "offset": f, "velocity": v3, "start": f, "end": f,
-                                      "skip_grip": i})
-        self.cylinders = _Table(device, {"axis": v3, "support": v3, "radius": f})
-        self.projectiles = _Table(device, {"start": v3, "velocity": v3, "radius": f, "scale": f, "birth": f})
+        self.grips = _Table(device, GripTable)
+        self.planes = _Table(device, PlaneTable)
+        self.cylinders = _Table(device, CylinderTable)
+        self.projectiles = _Table(device, ProjectileTable)
 
     def upload(self, interactions: dict) -> bool:
         """Pack `interactions` (name -> object, in order). Returns True if any array was reallocated."""

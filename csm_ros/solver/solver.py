@@ -156,8 +156,8 @@ class Solver:
         if self._toughness_dirty and self.pipeline.fracture and self.model.cluster_count:
             g, m = self.tables.grips, self.model
             wp.launch(grip_toughness_scale, dim=m.cluster_count, device=m.device,
-                      inputs=[m.cluster_offsets, m.member_particle, m.rest_positions, g.normal, g.offset, g.start,
-                              g.end, g.count, float(state.time), GRIP_TOUGHNESS_SCALE],
+                      inputs=[m.cluster_offsets, m.member_particle, m.rest_positions, g.struct, float(state.time),
+                              GRIP_TOUGHNESS_SCALE],
                       outputs=[state.cluster_toughness_scale])
         self._toughness_dirty = False
 
@@ -251,8 +251,7 @@ class Solver:
             if pipe.grips:
                 timed("grips", lambda: wp.launch(
                     drive_grips, dim=N, device=dev,
-                    inputs=[m.rest_positions, g.kind, g.normal, g.offset, g.speed, g.axis, g.center, g.start, g.end,
-                            g.count, state.sim_time, h],
+                    inputs=[m.rest_positions, g.struct, state.sim_time, h],
                     outputs=[x, v, state.particle_flags]))
             if C > 0:
                 timed("match_clusters", lambda: wp.launch(
@@ -284,17 +283,13 @@ class Solver:
                     src, dst = dst, src
             timed("finish_substep", lambda src=src: wp.launch(
                 finish_substep, dim=N, device=dev,
-                inputs=[src, self._x_corr, state.particle_flags, 1.0 / h, h, state.sim_time,
-                        pl.normal, pl.offset, pl.velocity, pl.start, pl.end, pl.skip_grip,
-                        pl.count if pipe.obstacles else 0, cy.axis, cy.support, cy.radius,
-                        cy.count if pipe.obstacles else 0,
+                inputs=[src, self._x_corr, state.particle_flags, 1.0 / h, h, state.sim_time, pl.struct, cy.struct,
                         float(p.contact_friction), float(p.contact_restitution)],
                 outputs=[x, v]))
             if pipe.projectiles:
                 timed("projectiles", lambda: wp.launch(
                     push_out_of_projectiles, dim=N, device=dev,
-                    inputs=[pr.start, pr.velocity, pr.radius, pr.scale, pr.birth, pr.count, state.sim_time, h,
-                            dt_ratio],
+                    inputs=[pr.struct, state.sim_time, h, dt_ratio],
                     outputs=[x, v]))
             if pipe.collisions:
                 timed("collisions", lambda: self.collisions.run(self, state, h))

@@ -25,6 +25,7 @@ bodies, the fragments of one body and a body folding onto itself alike:
 import warp as wp
 
 from .contact import plane_contacts
+from .tables import PlaneTable
 
 
 @wp.kernel
@@ -109,13 +110,7 @@ def collide_particles(
     sim_time: wp.array(dtype=float),
     h: float,
     inv_h: float,
-    plane_normal: wp.array(dtype=wp.vec3),
-    plane_offset: wp.array(dtype=float),
-    plane_velocity: wp.array(dtype=wp.vec3),
-    plane_start: wp.array(dtype=float),
-    plane_end: wp.array(dtype=float),
-    plane_skip_grip: wp.array(dtype=wp.int32),
-    plane_count: int,
+    planes: PlaneTable,
     # outputs
     x_out: wp.array(dtype=wp.vec3),
     v_out: wp.array(dtype=wp.vec3),
@@ -179,7 +174,6 @@ def collide_particles(
             scale = ri / push
         xi = xi + scale * dx
         vi = vi + scale * dv
-        xi, vi = plane_contacts(xi, vi, flags, sim_time[0] + h, plane_normal, plane_offset, plane_velocity, plane_start,
-                                plane_end, plane_skip_grip, plane_count, friction, restitution)
+        xi, vi = plane_contacts(xi, vi, flags, sim_time[0] + h, planes, friction, restitution)
     x_out[i] = xi
     v_out[i] = vi

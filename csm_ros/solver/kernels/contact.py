@@ -7,6 +7,8 @@ the obstacle's surface velocity u: the approaching normal part is reflected with
 
 import warp as wp
 
+from .tables import CylinderTable, PlaneTable, ProjectileTable
+
 
 @wp.func
 def contact_velocity(v: wp.vec3, u: wp.vec3, n: wp.vec3, friction: float, restitution: float):
@@ -25,27 +27,21 @@ def plane_contacts(
     vp: wp.vec3,
     flags: int,
     time: float,
-    plane_normal: wp.array(dtype=wp.vec3),
-    plane_offset: wp.array(dtype=float),
-    plane_velocity: wp.array(dtype=wp.vec3),
-    plane_start: wp.array(dtype=float),
-    plane_end: wp.array(dtype=float),
-    plane_skip_grip: wp.array(dtype=wp.int32),
-    plane_count: int,
+    planes: PlaneTable,
     friction: float,
     restitution: float,
 ):
-    """Every live plane in order, `plane_count` sweeps (a corner needs more than one);
+    """Every live plane in order, `planes.count` sweeps (a corner needs more than one);
     planes whose `skip_grip` holds the particle (flags >> 1 == grip + 1) are skipped.
     Returns the new position [m] and velocity [m/s]."""
     grip = (flags >> 1) - 1
-    for _sweep in range(plane_count):
-        for k in range(plane_count):
-            if time < plane_start[k] or time > plane_end[k] or (grip >= 0 and plane_skip_grip[k] == grip):
+    for _sweep in range(planes.count):
+        for k in range(planes.count):
+            if time < planes.start[k] or time > planes.end[k] or (grip >= 0 and planes.skip_grip[k] == grip):
                 continue
-            n = plane_normal[k]
-            u = plane_velocity[k]
-            gap = wp.dot(n, xp) - (plane_offset[k] + wp.dot(n, u) * (time - plane_start[k]))
+            n = planes.normal[k]
+            u = planes.velocity[k]
+            gap = wp.dot(n, xp) - (planes.offset[k] + wp.dot(n, u) * (time - planes.start[k]))
             if gap < 0.0:
                 xp = xp - gap * n
                 vp = contact_velocity(vp, u, n, friction, restitution)
@@ -56,21 +52,18 @@ def plane_contacts(
 def cylinder_contacts(
     xp: wp.vec3,
     vp: wp.vec3,
-    cyl_axis: wp.array(dtype=wp.vec3),
-    cyl_support: wp.array(dtype=wp.vec3),
-    cyl_radius: wp.array(dtype=float),
-    cyl_count: int,
+    cylinders: CylinderTable,
     friction: float,
     restitution: float,
 ):
     """Infinite static cylinders: project onto the surface radially (no velocity kick)."""
-    for k in range(cyl_count):
-        a = cyl_axis[k]
-        s = cyl_support[k]
+    for k in range(cylinders.count):
+        a = cylinders.axis[k]
+        s = cylinders.support[k]
         d = xp - s
         d = d - wp.dot(d, a) * a
         dist = wp.length(d)
-        radius = cyl_radius[k]
+        radius = cylinders.radius[k]
         if dist < radius:
             n = wp.vec3(0.0, 1.0, 0.0)
             if dist > 0.0:
@@ -83,12 +76,7 @@ def cylinder_contacts(
 
 @wp.kernel
 def push_out_of_projectiles(
-    proj_start: wp.array(dtype=wp.vec3),
-    proj_velocity: wp.array(dtype=wp.vec3),
-    proj_radius: wp.array(dtype=float),
-    proj_momentum_scale: wp.array(dtype=float),
-    proj_birth: wp.array(dtype=float),
-    proj_count: int,
+    projectiles: ProjectileTable,
     sim_time: wp.array(dtype=float),
     h: float,
     dt_ratio: float,
@@ -102,12 +90,12 @@ def push_out_of_projectiles(
     xp = x[p]
     vp = v[p]
     time = sim_time[0] + h
-    for k in range(proj_count):
-        w = proj_velocity[k]
-        c = proj_start[k] + (time - proj_birth[k]) * w
+    for k in range(projectiles.count):
+        w = projectiles.velocity[k]
+        c = projectiles.start[k] + (time - projectiles.birth[k]) * w
         d = xp - c
         dist = wp.length(d)
-        radius = proj_radius[k]
+        radius = projectiles.radius[k]
         if dist < radius:
             n = wp.vec3(0.0, 1.0, 0.0)
             if dist > 0.0:
@@ -116,6 +104,6 @@ def push_out_of_projectiles(
             rel = wp.dot(vp - w, n)
             if rel < 0.0:
                 vp = vp - rel * n
-            vp = vp + proj_momentum_scale[k] * dt_ratio * w
+            vp = vp + projectiles.scale[k] * dt_ratio * w
     x[p] = xp
     v[p] = vp

@@ -9,6 +9,8 @@ of the holding grip plus one (0: none), so contact planes can skip a grip's own 
 
 import warp as wp
 
+from .tables import GripTable
+
 GRIP_MOVING = wp.constant(0)
 GRIP_TWISTING = wp.constant(1)
 GRIP_TILTING = wp.constant(2)
@@ -16,11 +18,10 @@ GRIP_CONSTRAINT = wp.constant(3)
 
 
 @wp.func
-def holding_grip(r: wp.vec3, time: float, grip_normal: wp.array(dtype=wp.vec3), grip_offset: wp.array(dtype=float),
-                 grip_start: wp.array(dtype=float), grip_end: wp.array(dtype=float), grip_count: int):
+def holding_grip(r: wp.vec3, time: float, grips: GripTable):
     """Index of the first live grip holding rest position r [m], or -1."""
-    for k in range(grip_count):
-        if time >= grip_start[k] and time <= grip_end[k] and wp.dot(grip_normal[k], r) > grip_offset[k]:
+    for k in range(grips.count):
+        if time >= grips.start[k] and time <= grips.end[k] and wp.dot(grips.normal[k], r) > grips.offset[k]:
             return k
     return -1
 
@@ -28,15 +29,7 @@ def holding_grip(r: wp.vec3, time: float, grip_normal: wp.array(dtype=wp.vec3), 
 @wp.kernel
 def drive_grips(
     rest_positions: wp.array(dtype=wp.vec3),
-    grip_kind: wp.array(dtype=wp.int32),
-    grip_normal: wp.array(dtype=wp.vec3),
-    grip_offset: wp.array(dtype=float),
-    grip_speed: wp.array(dtype=float),
-    grip_axis: wp.array(dtype=wp.vec3),
-    grip_center: wp.array(dtype=wp.vec3),
-    grip_start: wp.array(dtype=float),
-    grip_end: wp.array(dtype=float),
-    grip_count: int,
+    grips: GripTable,
     sim_time: wp.array(dtype=float),
     h: float,
     # state (in/out)
@@ -49,20 +42,20 @@ def drive_grips(
     axis through c; constraint planes pin x to its rest position with v = 0."""
     p = wp.tid()
     r = rest_positions[p]
-    k = holding_grip(r, sim_time[0], grip_normal, grip_offset, grip_start, grip_end, grip_count)
+    k = holding_grip(r, sim_time[0], grips)
     if k < 0:
         particle_flags[p] = 0
         return
     particle_flags[p] = 1 | ((k + 1) << 1)
-    kind = grip_kind[k]
+    kind = grips.kind[k]
     if kind == GRIP_MOVING:
-        v[p] = grip_speed[k] * grip_normal[k]
+        v[p] = grips.speed[k] * grips.normal[k]
     elif kind == GRIP_CONSTRAINT:
         x[p] = r
         v[p] = wp.vec3(0.0)
     else:
-        c = grip_center[k]
-        q = wp.quat_from_axis_angle(grip_axis[k], grip_speed[k] * h)
+        c = grips.center[k]
+        q = wp.quat_from_axis_angle(grips.axis[k], grips.speed[k] * h)
         xp = x[p]
         v[p] = (c + wp.quat_rotate(q, xp - c) - xp) / h
 
@@ -72,11 +65,7 @@ def grip_toughness_scale(
     cluster_offsets: wp.array(dtype=int),
     member_particle: wp.array(dtype=int),
     rest_positions: wp.array(dtype=wp.vec3),
-    grip_normal: wp.array(dtype=wp.vec3),
-    grip_offset: wp.array(dtype=float),
-    grip_start: wp.array(dtype=float),
-    grip_end: wp.array(dtype=float),
-    grip_count: int,
+    grips: GripTable,
     time: float,
     scale: float,
     # output
@@ -88,8 +77,7 @@ def grip_toughness_scale(
     held = int(0)
     free = int(0)
     for m in range(cluster_offsets[c], cluster_offsets[c + 1]):
-        if holding_grip(rest_positions[member_particle[m]], time, grip_normal, grip_offset, grip_start, grip_end,
-                        grip_count) >= 0:
+        if holding_grip(rest_positions[member_particle[m]], time, grips) >= 0:
             held = 1
         else:
             free = 1

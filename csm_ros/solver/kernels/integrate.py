@@ -3,6 +3,7 @@
 import warp as wp
 
 from .contact import cylinder_contacts, plane_contacts
+from .tables import CylinderTable, PlaneTable
 
 
 @wp.kernel
@@ -13,17 +14,8 @@ def finish_substep(
     inv_h: float,
     h: float,
     sim_time: wp.array(dtype=float),
-    plane_normal: wp.array(dtype=wp.vec3),
-    plane_offset: wp.array(dtype=float),
-    plane_velocity: wp.array(dtype=wp.vec3),
-    plane_start: wp.array(dtype=float),
-    plane_end: wp.array(dtype=float),
-    plane_skip_grip: wp.array(dtype=wp.int32),
-    plane_count: int,
-    cyl_axis: wp.array(dtype=wp.vec3),
-    cyl_support: wp.array(dtype=wp.vec3),
-    cyl_radius: wp.array(dtype=float),
-    cyl_count: int,
+    planes: PlaneTable,
+    cylinders: CylinderTable,
     friction: float,
     restitution: float,
     # outputs
@@ -36,9 +28,8 @@ def finish_substep(
     p = wp.tid()
     xp = x_src[p]
     vp = v[p] + x_correction[p] * inv_h
-    xp, vp = plane_contacts(xp, vp, particle_flags[p], sim_time[0] + h, plane_normal, plane_offset, plane_velocity,
-                            plane_start, plane_end, plane_skip_grip, plane_count, friction, restitution)
-    xp, vp = cylinder_contacts(xp, vp, cyl_axis, cyl_support, cyl_radius, cyl_count, friction, restitution)
+    xp, vp = plane_contacts(xp, vp, particle_flags[p], sim_time[0] + h, planes, friction, restitution)
+    xp, vp = cylinder_contacts(xp, vp, cylinders, friction, restitution)
     x[p] = xp
     v[p] = vp
 
