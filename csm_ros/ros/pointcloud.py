@@ -23,6 +23,8 @@ import numpy as np
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
+from csm_ros.render import FRAGMENT_PALETTE  # noqa: F401 (re-exported)
+
 #: PointField datatype -> NumPy type character.
 _NUMPY_TYPE = {
     PointField.INT8: "i1",
@@ -49,12 +51,6 @@ POINT_DTYPE = _packed_dtype([("x", "f4"), ("y", "f4"), ("z", "f4"), ("fragment",
 EVENT_DTYPE = _packed_dtype([("x", "f4"), ("y", "f4"), ("z", "f4"), ("nx", "f4"), ("ny", "f4"),
                              ("nz", "f4"), ("cluster", "i4"), ("new_cluster", "i4"),
                              ("stretch", "f4")])
-
-#: Distinct colours (0xRRGGBB) cycled by fragment id.
-FRAGMENT_PALETTE = np.array([
-    0x4E79A7, 0xF28E2B, 0xE15759, 0x76B7B2, 0x59A14F, 0xEDC948,
-    0xB07AA1, 0xFF9DA7, 0x9C755F, 0xBAB0AC, 0x1F77B4, 0x17BECF,
-], dtype="<u4")
 
 
 def point_fields(dtype: np.dtype) -> list[PointField]:

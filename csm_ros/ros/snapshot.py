@@ -16,14 +16,16 @@ import sys
 
 import numpy as np
 
-VIEWS = {"xy": (0, 1), "xz": (0, 2), "yz": (2, 1), "3d": None}
+from csm_ros.render import VIEWS, render_points
+
 COLORS = ("rgb", "strain", "fragment", "cluster")
 
 
 def render_cloud(points: np.ndarray, path: str, *, view: str = "xy", color: str = "rgb",
                  title: str | None = None, size_inches: float = 6.0, dpi: int = 100,
                  point_size: float | None = None) -> None:
-    """Write a PNG of a decoded cloud (a structured array with x, y, z and the colour field).
+    """Write a PNG of a decoded cloud (a structured array with x, y, z and the colour field)
+    with `csm_ros.render.render_points`.
 
     Args:
         points: structured array as returned by `csm_ros.ros.pointcloud.cloud_to_array`.
@@ -31,48 +33,23 @@ def render_cloud(points: np.ndarray, path: str, *, view: str = "xy", color: str 
         view: ``xy`` (front, y up), ``xz`` (top), ``yz`` (side) or ``3d``.
         color: ``rgb`` (the packed fragment colours), ``strain``, ``fragment`` or ``cluster``.
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     from csm_ros.ros.pointcloud import unpack_rgb
 
     if view not in VIEWS:
         raise ValueError(f"unknown view '{view}' (use {', '.join(VIEWS)})")
     if color not in COLORS:
         raise ValueError(f"unknown color '{color}' (use {', '.join(COLORS)})")
+    names = points.dtype.names or ()
     xyz = np.stack([points["x"], points["y"], points["z"]], axis=-1).astype(np.float64) if len(points) \
         else np.zeros((0, 3))
-    fig = Figure(figsize=(size_inches, size_inches), dpi=dpi)
-    FigureCanvasAgg(fig)
-    kw = {}
-    if color == "rgb" and "rgb" in (points.dtype.names or ()):
-        kw["c"] = unpack_rgb(points["rgb"]).astype(np.float64) / 255.0 if len(points) else "k"
-    elif color in (points.dtype.names or ()):
-        kw["c"] = np.asarray(points[color], np.float64)
-        kw["cmap"] = "viridis" if color == "strain" else "tab20"
-    s = point_size if point_size is not None else max(1.5, min(8.0, 20000.0 / max(len(xyz), 1)))
-    if view == "3d":
-        ax = fig.add_subplot(projection="3d")
-        art = ax.scatter(xyz[:, 0], xyz[:, 2], xyz[:, 1], s=s, linewidths=0, **kw)
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("z [m]")
-        ax.set_zlabel("y [m]")
-        if len(xyz):
-            span = np.ptp(xyz, axis=0)
-            ax.set_box_aspect(np.maximum(span[[0, 2, 1]], 1e-3 * max(span.max(), 1e-9)))
-    else:
-        i, j = VIEWS[view]
-        ax = fig.add_subplot()
-        art = ax.scatter(xyz[:, i], xyz[:, j], s=s, linewidths=0, **kw)
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.set_xlabel(f"{'xyz'[i]} [m]")
-        ax.set_ylabel(f"{'xyz'[j]} [m]")
-    if "cmap" in kw and len(xyz):
-        fig.colorbar(art, ax=ax, shrink=0.7, label=color)
-    if title:
-        ax.set_title(title)
-    fig.tight_layout()
-    fig.savefig(path)
+    colors = values = None
+    if color == "rgb" and "rgb" in names:
+        colors = unpack_rgb(points["rgb"]).astype(np.float64) / 255.0
+    elif color in names:
+        values = np.asarray(points[color], np.float64)
+    render_points(xyz, path, colors=colors, values=values, value_label=color,
+                  cmap="viridis" if color == "strain" else "tab20", views=(view,), title=title,
+                  size_inches=size_inches, dpi=dpi, point_size=point_size)
 
 
 def _parse(argv):

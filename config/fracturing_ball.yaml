@@ -1,0 +1,21 @@
+# csm_node parameters for the bundled scene "fracturing_ball" (5098 particles): a hollow ball dropped onto the ground
+# plane y = -2 m, breaking on impact.
+#   csm_node --ros-args --params-file config/fracturing_ball.yaml
+#   ros2 run csm_ros csm_node --ros-args --params-file $(ros2 pkg prefix csm_ros)/share/csm_ros/config/fracturing_ball.yaml
+# "/**/csm_node" matches the node in any namespace (-r __ns:=/lab). Material, fracture and
+# solver.dt come from the scene file; set them here to override (floats need a decimal point).
+/**/csm_node:
+  ros__parameters:
+    scene: fracturing_ball
+    solver:
+      device: auto                # CUDA when present, else cpu
+      realtime_factor: 1.0        # 0: as fast as possible
+    projectile:
+      radius: 0.15                # [m]
+      momentum_scale: 0.5
+    impulse:
+      radius: 0.3                 # [m]
+    output:
+      frame_id: world
+      publish_every: 1
+      publish_clock: true

@@ -1,0 +1,241 @@
+"""The bundled scene library: every scene loads and validates, every node params file names a
+scene, and each scene does what its name says.
+
+Behaviour tests run the real bundled scenes on the CPU unless a test says how it was reduced
+(the scenes are cheap enough: the slowest, the 20k-particle plates, take about 10 s here).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from csm_ros.scenes import list_scenes, load_scene, scene_path
+from csm_ros.scenes.library import DATA_DIR
+from csm_ros.scenes.yaml_scene import scene_from_dict
+from csm_ros.solver import Simulation, scene_params
+from csm_ros.solver.collisions import body_spacing
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIGS = sorted((ROOT / "config").glob("*.yaml"))
+BUNDLED = ("bar", "broken_heart", "twisting_bar", "twisting_bar_fracture", "projectile_plate_brittle",
+           "projectile_plate_ductile", "fracturing_ball", "drop_with_hold", "pile")
+#: scene -> particle count of the reference scene it mirrors (its bodies' files)
+REFERENCE_COUNTS = {"twisting_bar": 5317, "twisting_bar_fracture": 5317, "projectile_plate_brittle": 20335,
+                    "projectile_plate_ductile": 20335, "fracturing_ball": 5098, "drop_with_hold": 5317 + 5098}
+
+
+def simulation(name: str, **overrides) -> Simulation:
+    scene = load_scene(name)
+    return Simulation(scene, scene_params(scene, overrides={"solver.device": "cpu", **overrides}))
+
+
+def run(sim: Simulation, seconds: float, check=None) -> None:
+    for _ in range(round(seconds / sim.params.solver_dt)):
+        sim.step()
+        if check is not None:
+            check(sim)
+    assert np.isfinite(sim.positions()).all()
+
+
+def fragment_sizes(sim: Simulation) -> np.ndarray:
+    """Particle counts of the fragments, largest first."""
+    return np.sort(np.unique(sim.point_fields()["fragment"], return_counts=True)[1])[::-1]
+
+
+def body_slices(sim: Simulation) -> list[slice]:
+    """Particle ranges of the scene's bodies (valid while no particle was cloned)."""
+    sizes = np.cumsum([0] + [len(b.positions) for b in sim.scene.bodies])
+    assert sim.particle_count == sizes[-1]
+    return [slice(a, b) for a, b in zip(sizes[:-1], sizes[1:])]
+
+
+# -- the library --------------------------------------------------------------------------------
+
+def test_the_library_has_every_scene():
+    assert sorted(BUNDLED) == list_scenes()
+
+
+@pytest.mark.parametrize("name", BUNDLED)
+def test_bundled_scene_loads_and_validates(name):
+    path = scene_path(name)
+    text = path.read_text(encoding="utf-8")
+    assert text.startswith("# "), "each scene file opens with a comment saying what it shows"
+    doc = yaml.safe_load(text)
+    scene = load_scene(name)
+    again = scene_from_dict(doc, path)  # the same document through the validator directly
+    assert scene.name == again.name == name == doc["name"]
+    assert doc.get("description")
+    assert [len(b.positions) for b in scene.bodies] == [len(b.positions) for b in again.bodies]
+    for body in scene.bodies:
+        assert np.isfinite(body.positions).all() and len(body.positions) > 100
+    if name in REFERENCE_COUNTS:
+        n = sum(len(b.positions) for b in scene.bodies)
+        assert abs(n - REFERENCE_COUNTS[name]) <= 0.02 * REFERENCE_COUNTS[name], n
+    names = [b.name for b in scene.bodies] + [p.name for p in scene.planes] + [i["name"] for i in scene.interactions]
+    assert len(names) == len(set(names))
+
+
+def test_bundled_scenes_are_procedural():
+    """No particle, mesh or cluster file is shipped with the bundled scenes."""
+    assert sorted(p.suffix for p in DATA_DIR.iterdir() if p.is_file()) == [".yaml"] * len(BUNDLED)
+    for name in BUNDLED:
+        for body in yaml.safe_load(scene_path(name).read_text())["bodies"]:
+            assert "shape" in body and not {"mesh", "particles", "clusters_file"} & set(body)
+
+
+@pytest.mark.parametrize("config", CONFIGS, ids=[p.stem for p in CONFIGS])
+def test_config_names_an_existing_scene(config):
+    doc = yaml.safe_load(config.read_text())
+    params = doc["/**/csm_node"]["ros__parameters"]
+    assert params["scene"] in list_scenes()
+    assert params["scene"] == config.stem
+
+
+def test_every_bundled_scene_has_a_config():
+    assert sorted(p.stem for p in CONFIGS) == list_scenes()
+
+
+# -- behaviour ----------------------------------------------------------------------------------
+
+def test_twisting_bar_turns_its_ends_at_omega_and_stays_one_piece():
+    """The real scene for 2 s: the held ends turn at 0.3 rad/s in opposite senses about x."""
+    sim = simulation("twisting_bar")
+    assert not sim.solver.pipeline.fracture and sim.solver.pipeline.plastic
+    rest = sim.model.rest_positions.numpy()[: sim.particle_count].astype(np.float64)
+    run(sim, 2.0)
+    x = sim.positions().astype(np.float64)
+    omega, t = 0.3, sim.time
+    for sign in (1.0, -1.0):
+        held = sign * rest[:, 0] > 0.7
+        r0, r1 = rest[held][:, 1:], x[held][:, 1:]
+        far = np.linalg.norm(r0, axis=1) > 0.05
+        # rotation about +x: angle from (y, z) at rest to (y, z) now
+        angle = np.arctan2(r0[far, 0] * r1[far, 1] - r0[far, 1] * r1[far, 0], (r0[far] * r1[far]).sum(1))
+        np.testing.assert_allclose(np.median(angle), sign * omega * t, atol=0.02)
+        np.testing.assert_allclose(x[held, 0], rest[held, 0], atol=0.02)  # held, not drifting
+    middle = np.abs(rest[:, 0]) < 0.1
+    twist = np.arctan2(x[middle, 2], x[middle, 1]) - np.arctan2(rest[middle, 2], rest[middle, 1])
+    assert np.abs(np.median(np.angle(np.exp(1j * twist)))) < 0.1  # the middle stays put: twisted
+    assert fragment_sizes(sim).tolist() == [sim.particle_count]
+
+
+def test_twisting_bar_fracture_breaks_into_two_or_more_fragments():
+    """Issue 3 acceptance test on the real bundled scene (5317 particles, 50 clusters), 7 s."""
+    sim = simulation("twisting_bar_fracture")
+    assert sim.solver.pipeline.fracture and sim.solver.pipeline.plastic
+    run(sim, 7.0)
+    sizes = fragment_sizes(sim)
+    assert len(sizes) >= 2
+    assert sizes[1] >= 0.02 * sizes.sum(), f"only chips broke off: {sizes[:5].tolist()}"
+
+
+def test_projectile_plates_brittle_shatters_more_than_ductile():
+    """The real scenes for 3.5 s: the brittle plate shatters, the ductile one tears in fewer pieces."""
+    sims = {}
+    for name in ("projectile_plate_brittle", "projectile_plate_ductile"):
+        sims[name] = sim = simulation(name)
+        run(sim, 3.5)
+    brittle = fragment_sizes(sims["projectile_plate_brittle"])
+    ductile = fragment_sizes(sims["projectile_plate_ductile"])
+    assert len(brittle) >= 5, brittle[:8].tolist()
+    assert len(ductile) >= 2, "the ductile plate tears"
+    assert len(brittle) > len(ductile), (len(brittle), len(ductile))
+    for sizes in (brittle, ductile):  # the held plate stays the largest piece
+        assert sizes[0] > 0.5 * sizes.sum()
+
+
+def test_fracturing_ball_breaks_on_the_ground_and_stays_above_it():
+    """The real scene for 1.6 s (impact at about 0.6 s)."""
+    sim = simulation("fracturing_ball")
+    ground = sim.scene.planes[0].offset
+
+    def above_ground(s):
+        assert s.positions()[:, 1].min() >= ground - 1e-4, f"through the ground at t = {s.time:.3f} s"
+
+    run(sim, 1.6, above_ground)
+    sizes = fragment_sizes(sim)
+    assert len(sizes) >= 3
+    assert sizes[1] >= 0.05 * sizes.sum(), f"only chips broke off: {sizes[:5].tolist()}"
+
+
+def test_drop_with_hold_ball_lands_on_the_sagging_bar_without_passing_through():
+    """The real scene for 4 s: the ball lands (about 1.3 s), bounces on the soft bar and never
+    gets through it; the held bar sags under the impact. (The landing ball does dent the bar
+    by a few particle spacings for a moment: see the README's scene notes.)"""
+    sim = simulation("drop_with_hold")
+    bar, ball = body_slices(sim)
+    rest = sim.model.rest_positions.numpy()[: sim.particle_count].astype(np.float64)
+    column = lambda p: (np.abs(p[:, 0]) < 0.15) & (np.abs(p[:, 2]) < 0.15)  # noqa: E731
+    middle, ends = np.abs(rest[bar, 0]) < 0.2, np.abs(rest[bar, 0]) > 0.75
+    lowest_over_bar_centre, sag = np.inf, 0.0
+
+    def watch(s):
+        nonlocal lowest_over_bar_centre, sag
+        x = s.positions().astype(np.float64)
+        b, s_ = x[bar], x[ball]
+        lowest_over_bar_centre = min(lowest_over_bar_centre, s_[column(s_), 1].min() - b[column(b), 1].mean())
+        sag = max(sag, b[ends, 1].mean() - b[middle, 1].mean())
+
+    run(sim, 4.0, watch)
+    x = sim.positions().astype(np.float64)
+    assert lowest_over_bar_centre > 0.0, "the ball reached the bar's mid-plane"
+    assert x[ball][column(x[ball]), 1].min() > x[bar][column(x[bar]), 1].mean(), "passed through"
+    assert x[ball, 1].mean() > x[bar, 1].max(), "the ball ends above the bar"
+    assert sag > 0.03, f"the bar did not sag ({sag:.3f} m)"
+    np.testing.assert_allclose(x[bar][ends], rest[bar][ends], atol=1e-3)  # the grips hold
+
+
+def deep_inside(a: np.ndarray, b: np.ndarray, spacing: float) -> int:
+    """How many points of `a` lie more than `spacing` inside the particle cloud `b`.
+
+    A point at depth d below a flat surface of `b` sees a fraction f(d) of a full ball of radius
+    R = 2 spacing filled with `b`'s particles: f = 0.5 at the surface and 0.84 at d = spacing.
+    The full count is the median of `b`'s own interior counts.
+    """
+    radius = 2.0 * spacing
+
+    def counts(q):
+        out = np.zeros(len(q), np.int64)
+        for i in range(0, len(q), 1024):
+            d2 = ((q[i:i + 1024, None, :] - b[None]) ** 2).sum(-1)
+            out[i:i + 1024] = (d2 < radius * radius).sum(1)
+        return out
+
+    own = counts(b)
+    full = np.median(own[own >= np.percentile(own, 75)])
+    return int((counts(a) > 0.84 * full).sum())
+
+
+def test_pile_bodies_rest_on_each_other_without_interpenetrating():
+    """The real scene for 3 s: four bodies with their own materials settle in a pile."""
+    sim = simulation("pile")
+    assert sim.solver.pipeline.collisions and sim.solver.pipeline.plastic
+    assert len({tuple(sorted(b.material.items())) for b in sim.scene.bodies}) == len(sim.scene.bodies)
+    slices = body_slices(sim)
+    spacing = max(body_spacing(b.positions) for b in sim.scene.bodies)
+    run(sim, 2.5)
+    centroids = [sim.positions()[s].mean(0) for s in slices]
+    run(sim, 0.5)
+    frag = sim.point_fields()["fragment"]
+    x = sim.positions().astype(np.float64)
+    if sim.particle_count != slices[-1].stop:  # a body fractured: bodies by fragment origin are gone
+        pytest.fail("a pile body fractured; this test expects the bodies to stay whole")
+    assert x[:, 1].min() >= -1e-4
+    # settled: no body's centre rose or sank by 5 cm over the last 0.5 s (particle velocities are
+    # no measure here: contact corrections keep ~3% of the particles at up to ~3 m/s, and the
+    # cube still creeps down its saddle by about 2 cm per 0.5 s)
+    moved = [abs(x[s, 1].mean() - c[1]) for s, c in zip(slices, centroids)]
+    assert max(moved) < 0.05, f"the pile has not come to rest: {np.round(moved, 3).tolist()}"
+    top = [x[s, 1].max() for s in slices]
+    assert max(top[1:]) > top[0] + 0.1, "the bodies lie on the slab, not sunk into it"
+    for i, a in enumerate(slices):
+        for j, b in enumerate(slices):
+            if i != j:
+                deep = deep_inside(x[a], x[b], spacing)
+                assert deep <= 0.01 * (a.stop - a.start), \
+                    f"{deep} particles of {sim.scene.bodies[i].name} lie deeper than a spacing in {sim.scene.bodies[j].name}"
+    assert len(np.unique(frag)) >= len(slices)
