@@ -44,3 +44,24 @@ def box_scene(size=(1.0, 0.3, 0.3), spacing=0.05, n_clusters=8, radius=None, mas
 
 def ground(offset=-0.5) -> StaticPlane:
     return StaticPlane(normal=(0.0, 1.0, 0.0), offset=offset, name="ground")
+
+
+def deep_inside(a: np.ndarray, b: np.ndarray, spacing: float) -> int:
+    """How many points of `a` lie more than `spacing` inside the particle cloud `b`.
+
+    A point at depth d below a flat surface of `b` sees a fraction f(d) of a full ball of radius
+    R = 2 spacing filled with `b`'s particles: f = 0.5 at the surface and 0.84 at d = spacing.
+    The full count is the median of `b`'s own interior counts.
+    """
+    radius = 2.0 * spacing
+
+    def counts(q):
+        out = np.zeros(len(q), np.int64)
+        for i in range(0, len(q), 1024):
+            d2 = ((q[i:i + 1024, None, :] - b[None]) ** 2).sum(-1)
+            out[i:i + 1024] = (d2 < radius * radius).sum(1)
+        return out
+
+    own = counts(b)
+    full = np.median(own[own >= np.percentile(own, 75)])
+    return int((counts(a) > 0.84 * full).sum())

@@ -11,10 +11,18 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .kernels.collision import cluster_bounds, collide_particles, flag_clusters_near_other_pieces
+from .kernels.collision import (apply_contact_impulses, cluster_bounds, cluster_contact_impulses, collide_particles,
+                                flag_clusters_near_other_pieces)
 
 #: Same-fragment pairs collide only if they were this many contact distances apart at rest.
 SELF_CONTACT_REST_GAP = 2.5
+#: Contact distance between fragments of one body relative to that between bodies (the
+#: default radii: 0.5 / 0.75 of the particle spacing; simulation.CONTACT_RADIUS_FACTOR).
+PIECE_CONTACT_SCALE = 2.0 / 3.0
+#: Largest total contact push of a particle per substep, in collision radii.
+MAX_PUSH = 1.0
+#: Fraction of a contact's velocity change the touching particle keeps; the rest goes to its clusters.
+OWN_SHARE = 0.5
 #: Hash grid resolution per axis (cells are hashed, so the grid need not cover the scene).
 GRID_DIM = 64
 
@@ -48,12 +56,13 @@ class CollisionStage:
         m = self.model
         self.grid.reserve(m.particle_capacity)
         self._x = wp.zeros(m.particle_capacity, dtype=wp.vec3, device=m.device)
-        self._v = wp.zeros(m.particle_capacity, dtype=wp.vec3, device=m.device)
+        self._dv = wp.zeros(m.particle_capacity, dtype=wp.vec3, device=m.device)
         C = m.cluster_capacity
         self._center = wp.zeros(C, dtype=wp.vec3, device=m.device)
         self._radius = wp.zeros(C, dtype=float, device=m.device)
         self._piece = wp.zeros(C, dtype=int, device=m.device)
         self.cluster_near = wp.zeros(C, dtype=int, device=m.device)
+        self._cluster_dv = wp.zeros(C, dtype=wp.vec3, device=m.device)
 
     def run(self, solver, state, h: float) -> None:
         m, p, pl = self.model, solver.params, solver.tables.planes
@@ -73,10 +82,16 @@ class CollisionStage:
         self.grid.build(x[:N], 2.0 * max_radius)
         wp.launch(collide_particles, dim=N, device=m.device,
                   inputs=[self.grid.id, x, v, m.rest_positions, m.particle_radius, m.particle_mass,
-                          state.particle_fragment, state.particle_flags, m.particle_offsets, m.particle_members,
-                          m.member_cluster, self.cluster_near, N, max_radius, SELF_CONTACT_REST_GAP,
-                          float(p.contact_friction), float(p.contact_restitution), state.sim_time, h, 1.0 / h,
-                          pl.struct],
-                  outputs=[self._x, self._v])
-        wp.copy(x, self._x, count=N)
-        wp.copy(v, self._v, count=N)
+                          state.particle_fragment, m.particle_body, state.particle_flags, m.particle_offsets,
+                          m.particle_members,
+                          m.member_cluster, self.cluster_near, N, max_radius, SELF_CONTACT_REST_GAP, PIECE_CONTACT_SCALE,
+                          float(p.contact_friction), float(p.contact_restitution), 1.0 / h, MAX_PUSH],
+                  outputs=[self._x, self._dv])
+        wp.launch(cluster_contact_impulses, dim=C, device=m.device,
+                  inputs=[m.cluster_offsets, m.member_particle, m.member_mass, self.cluster_near, self._dv],
+                  outputs=[self._cluster_dv])
+        wp.launch(apply_contact_impulses, dim=N, device=m.device,
+                  inputs=[m.particle_offsets, m.particle_members, m.member_cluster, m.member_share, self.cluster_near,
+                          self._cluster_dv, self._dv, OWN_SHARE, state.particle_flags, self._x, state.sim_time, h, pl.struct,
+                          float(p.contact_friction), float(p.contact_restitution)],
+                  outputs=[x, v])

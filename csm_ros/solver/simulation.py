@@ -44,11 +44,15 @@ def scene_interactions(scene) -> dict:
     return out
 
 
+#: Default collision radius in median particle spacings of the body.
+CONTACT_RADIUS_FACTOR = 0.75
+
+
 def body_radii(scene, radius: float = 0.0) -> np.ndarray:
     """Collision radius of every body [m]: `radius` if > 0, else half its median particle spacing."""
     if radius > 0.0:
         return np.full(len(scene.bodies), radius)
-    return np.array([0.5 * body_spacing(b.positions) for b in scene.bodies], np.float64)
+    return np.array([CONTACT_RADIUS_FACTOR * body_spacing(b.positions) for b in scene.bodies], np.float64)
 
 
 def scene_params(scene, base=None, overrides: dict | None = None):

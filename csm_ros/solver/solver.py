@@ -9,6 +9,7 @@ re-captured only when the parameters, the topology or the set of planes/projecti
 from __future__ import annotations
 
 import time as _time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -180,10 +181,18 @@ class Solver:
         elif self.use_graph and wp.get_device(m.device).is_cuda:
             key = (id(state), m.particle_count, m.cluster_count)
             if self._graph is None or self._graph_key != key:
-                with wp.ScopedCapture(device=m.device) as capture:
-                    self._run_device_step(state, None)
-                self._graph, self._graph_key = capture.graph, key
-            wp.capture_launch(self._graph)
+                try:
+                    with wp.ScopedCapture(device=m.device) as capture:
+                        self._run_device_step(state, None)
+                    self._graph, self._graph_key = capture.graph, key
+                except Exception as exc:  # a stage that cannot be captured: step without a graph
+                    warnings.warn(f"CUDA graph capture failed ({type(exc).__name__}: {exc}); stepping without "
+                                  "a graph", RuntimeWarning, stacklevel=2)
+                    self.use_graph, self._graph = False, None
+            if self._graph is not None:
+                wp.capture_launch(self._graph)
+            else:
+                self._run_device_step(state, None)
         else:
             self._run_device_step(state, None)
         self._advance_state_clock(state, dt)

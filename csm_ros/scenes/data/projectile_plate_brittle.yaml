@@ -1,7 +1,8 @@
 # Brittle plate shot through: a 1 x 0.667 x 0.067 m elastic plate held along its top
 # (y > 0.28 m) and bottom (y < -0.31 m) edges by two fixed grips (moving planes with speed 0)
 # is hit in the middle by a projectile (radius 0.1 m, from z = -0.15 m at 0.3 m/s along +z,
-# momentum scale 10); no plasticity and a toughness of 0.07, so it shatters into several
+# momentum scale 10); no plasticity and a toughness of 0.05 (the reference's 0.07 gives only
+# a few pieces here), so it shatters into several
 # fragments. Mirrors the reference projectilePlateBrittleStrong.json (20335 particles,
 # 63 clusters r = 0.1125 m, alpha 1, omega 0.3, 4 iterations, maxStretch 0.2, damping 0.5,
 # delayRepeatedFracture off, no gravity); the plate here is sampled procedurally.

@@ -1,9 +1,10 @@
 # Ductile plate shot through: the same held 1 x 0.667 x 0.067 m plate and projectile as
 # projectile_plate_brittle, but the material flows plastically (yield 0.013, flow rate 100,
-# hardening 0.02) with toughness 0.025, so the plate dents and tears around the projectile
-# into fewer fragments than the brittle one. Mirrors the reference
-# projectilePlateDuctileStrong.json (20335 particles, 63 clusters r = 0.1125 m, damping 0.6,
-# no gravity); the plate here is sampled procedurally.
+# hardening 0.02) with toughness 0.06 (boost 3, falloff 0.05/s), so the plate dents and tears
+# a plug out around the projectile, in fewer fragments than the brittle one. Mirrors the
+# reference projectilePlateDuctileStrong.json (20335 particles, 63 clusters r = 0.1125 m,
+# damping 0.6, no gravity; its toughness 0.025 shatters this plate into hundreds of pieces);
+# the plate here is sampled procedurally.
 name: projectile_plate_ductile
 description: plastic plate held at two edges, dented and torn by a projectile (ductile fracture)
 params:
@@ -18,7 +19,7 @@ params:
   material.flow_rate: 100.0
   material.hardening: 0.02
   fracture.enabled: true
-  fracture.toughness: 0.08
+  fracture.toughness: 0.06
   fracture.toughness_boost: 3.0
   fracture.toughness_falloff: 0.05
 bodies:

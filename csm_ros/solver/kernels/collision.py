@@ -13,13 +13,17 @@ bodies, the fragments of one body and a body folding onto itself alike:
 * a pair of the *same* fragment collides only when it was at least `self_gap` contact distances
   apart at rest, so shape-matching neighbours never push each other;
 * the overlap is removed in the ratio of the masses (kinematic particles do not move) and the
-  push is also added to the velocity (push / h, as position-based dynamics does): that is what
-  carries the momentum exchange into the two bodies, whose shape matching would otherwise pull
-  the pushed surface particles straight back (a body then sinks slowly into the other). The
-  push is capped at half a contact distance per substep, so overlapping starts separate without
-  exploding. An approaching pair also gets `restitution` of its normal velocity back and loses a
-  `friction` fraction of its sliding velocity. Corrections from several contacts add up
-  (Jacobi, capped in total); the planes are applied again so no contact pushes a particle through the ground.
+  push also becomes a velocity change (push / h, as position-based dynamics does); an
+  approaching pair also gets `restitution` of its normal velocity back and loses a `friction`
+  fraction of its sliding velocity. Corrections from several contacts add up (Jacobi), the
+  total push capped at one collision radius per substep, so overlapping starts separate without
+  exploding;
+* the velocity change is applied through the particle's clusters (`cluster_contact_impulses`,
+  `apply_contact_impulses`): each cluster gets the mass-weighted mean change of its members and
+  every member the blend of its clusters' changes. The impulse then moves the clusters it hits,
+  as it would a rigid body, instead of only the touching surface particles, whose change the
+  next shape-matching pass would pull straight back (bodies resting on each other then sink);
+* the planes are applied again, so no contact pushes a particle through the ground.
 """
 
 import warp as wp
@@ -97,6 +101,7 @@ def collide_particles(
     particle_radius: wp.array(dtype=float),
     particle_mass: wp.array(dtype=float),
     particle_fragment: wp.array(dtype=int),
+    particle_body: wp.array(dtype=int),
     particle_flags: wp.array(dtype=int),
     particle_offsets: wp.array(dtype=int),
     particle_members: wp.array(dtype=int),
@@ -105,31 +110,33 @@ def collide_particles(
     particle_count: int,
     max_radius: float,
     self_gap: float,
+    piece_scale: float,
     friction: float,
     restitution: float,
-    sim_time: wp.array(dtype=float),
-    h: float,
     inv_h: float,
-    planes: PlaneTable,
+    max_push: float,
     # outputs
     x_out: wp.array(dtype=wp.vec3),
-    v_out: wp.array(dtype=wp.vec3),
+    dv_out: wp.array(dtype=wp.vec3),
 ):
-    """One Jacobi pass of particle contacts; x_out, v_out [m, m/s]; planes at sim_time + h [s]."""
+    """One Jacobi pass of particle contacts: corrected positions x_out [m] and each particle's
+    contact velocity change dv_out [m/s] (applied through its clusters by
+    `apply_contact_impulses`)."""
     i = wp.tid()
     xi = x[i]
-    vi = v[i]
     flags = particle_flags[i]
+    dv_out[i] = wp.vec3(0.0)
+    x_out[i] = xi
     near = int(0)
     for k in range(particle_offsets[i], particle_offsets[i + 1]):
         near = near | cluster_near[member_cluster[particle_members[k]]]
     if (flags & 1) != 0 or near == 0:
-        x_out[i] = xi
-        v_out[i] = vi
         return
+    vi = v[i]
     ri = particle_radius[i]
     mi = particle_mass[i]
     fi = particle_fragment[i]
+    bi = particle_body[i]
     rsi = rest_positions[i]
     dx = wp.vec3(0.0)
     dv = wp.vec3(0.0)
@@ -144,12 +151,18 @@ def collide_particles(
         dmin = ri + particle_radius[j]
         if dist2 >= dmin * dmin or dist2 < 1.0e-24:
             continue
-        rest_dist = wp.length(rsi - rest_positions[j])
-        if particle_fragment[j] == fi:
-            if rest_dist < self_gap * dmin:
-                continue
-        elif rest_dist < 0.5 * dmin:
-            continue
+        if particle_body[j] == bi:
+            rest_dist = wp.length(rsi - rest_positions[j])
+            if particle_fragment[j] == fi:
+                if rest_dist < self_gap * dmin:
+                    continue
+            else:
+                # pieces of one body touch at `piece_scale` of the body contact distance and never
+                # closer than their rest distance (a crack opens freely and closes back to where
+                # it was; clones made by the split never collide with each other)
+                dmin = wp.min(piece_scale * dmin, rest_dist)
+                if dist2 >= dmin * dmin:
+                    continue
         dist = wp.sqrt(dist2)
         n = d / dist
         share = particle_mass[j] / (mi + particle_mass[j])
@@ -170,10 +183,75 @@ def collide_particles(
         # push is capped at half a contact distance per substep
         push = wp.length(dx)
         scale = 1.0
-        if push > 0.5 * ri * 2.0:
-            scale = ri / push
-        xi = xi + scale * dx
-        vi = vi + scale * dv
-        xi, vi = plane_contacts(xi, vi, flags, sim_time[0] + h, planes, friction, restitution)
-    x_out[i] = xi
-    v_out[i] = vi
+        if push > max_push * ri:
+            scale = max_push * ri / push
+        x_out[i] = xi + scale * dx
+        dv_out[i] = scale * dv
+
+
+@wp.kernel
+def cluster_contact_impulses(
+    cluster_offsets: wp.array(dtype=int),
+    member_particle: wp.array(dtype=int),
+    member_mass: wp.array(dtype=float),
+    cluster_near: wp.array(dtype=int),
+    dv: wp.array(dtype=wp.vec3),
+    # output
+    cluster_dv: wp.array(dtype=wp.vec3),
+):
+    """Mass-weighted mean contact velocity change of every cluster's members [m/s]."""
+    c = wp.tid()
+    acc = wp.vec3d(0.0)
+    total = wp.float64(0.0)
+    if cluster_near[c] != 0:
+        for m in range(cluster_offsets[c], cluster_offsets[c + 1]):
+            mu = wp.float64(member_mass[m])
+            acc += mu * wp.vec3d(dv[member_particle[m]])
+            total += mu
+    if total > wp.float64(0.0):
+        cluster_dv[c] = wp.vec3(acc / total)
+    else:
+        cluster_dv[c] = wp.vec3(0.0)
+
+
+@wp.kernel
+def apply_contact_impulses(
+    particle_offsets: wp.array(dtype=int),
+    particle_members: wp.array(dtype=int),
+    member_cluster: wp.array(dtype=int),
+    member_share: wp.array(dtype=float),
+    cluster_near: wp.array(dtype=int),
+    cluster_dv: wp.array(dtype=wp.vec3),
+    own_dv: wp.array(dtype=wp.vec3),
+    own_share: float,
+    particle_flags: wp.array(dtype=int),
+    x_contact: wp.array(dtype=wp.vec3),
+    sim_time: wp.array(dtype=float),
+    h: float,
+    planes: PlaneTable,
+    friction: float,
+    restitution: float,
+    # state (in/out)
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+):
+    """Take the contact-corrected position and add the blended contact velocity change of the
+    particle's clusters, sum_c (w_ic / W_i) dv_c: a contact impulse moves the whole cluster it
+    hits (as a rigid body would) instead of only the touching surface particles, whose change
+    shape matching would pull straight back. Conserves momentum: sum_i m_i sum_c s_ic dv_c =
+    sum_c M_c dv_c = sum of the particles' own changes. Then the planes again (at sim_time + h)."""
+    p = wp.tid()
+    flags = particle_flags[p]
+    near = int(0)
+    dv = wp.vec3(0.0)
+    for k in range(particle_offsets[p], particle_offsets[p + 1]):
+        m = particle_members[k]
+        c = member_cluster[m]
+        near = near | cluster_near[c]
+        dv += member_share[m] * cluster_dv[c]
+    if near == 0 or (flags & 1) != 0:
+        return
+    dv = own_share * own_dv[p] + (1.0 - own_share) * dv
+    xp, vp = plane_contacts(x_contact[p], v[p] + dv, flags, sim_time[0] + h, planes, friction, restitution)
+    x[p] = xp
+    v[p] = vp
