@@ -53,7 +53,10 @@ def test_warp_step_matches_oracle(case, seed, device):
         vscale = max(np.abs(ref.v).max(), 1e-9)
         err_v = np.abs(sim.velocities() - ref.v).max() / vscale
         assert err_x < tol, f"after {n_steps} step(s) positions differ by {err_x:.2e} relative"
-        assert err_v < 10 * tol, f"after {n_steps} step(s) velocities differ by {err_v:.2e} relative"
+        # velocities are position changes over h = dt / substeps: float32 rounding (and strain-limit
+        # thresholds crossed on one side only) weigh 1/h more in them
+        vtol = 10 * tol * int(params.solver_substeps)
+        assert err_v < vtol, f"after {n_steps} step(s) velocities differ by {err_v:.2e} relative"
     if params.material_flow_rate > 0:
         fp = sim.state.cluster_fp.numpy()[: topo.cluster_count]
         assert not np.allclose(ref.fp, np.eye(3), atol=1e-3), "the plastic case must actually flow"

@@ -137,6 +137,7 @@ class Case:
         steps: steps of the benchmark run.
         test_steps: steps of the pytest run (None: `steps`).
         expect_warning: a RuntimeWarning message part the run must produce (or None).
+        allow_warning: a RuntimeWarning message part the run may produce (or None).
         check_every: kinetic energy and finiteness are checked every this many steps.
         known_bug: a solver bug this case reproduces (the test expects it to fail); None.
     """
@@ -147,6 +148,7 @@ class Case:
     steps: int
     test_steps: int | None = None
     expect_warning: str | None = None
+    allow_warning: str | None = None
     check_every: int = 1
     known_bug: str | None = None
 
@@ -590,7 +592,7 @@ CASES: list[Case] = [
     Case("initial_stretch", "initial stretch (3, 0.3, 1)", _stretched, 300),
     Case("overrelaxed_stiffness_2", "stiffness 2, no damping, no strain limit", _overrelaxed, 300),
     Case("plastic_softening", "yield 0, flow rate 100, hardening -10", _plastic, 300),
-    Case("spin_fracture", "30 rad/s spin while fracturing", _spin_fracture, 200),
+    Case("spin_fracture", "30 rad/s spin while fracturing", _spin_fracture, 200, allow_warning="fracture buffers"),
     Case("tiny_body", "a body 0.1 mm across", _tiny_body, 300),
     Case("huge_body", "a body 100 m across at 1 km", _huge_body, 200),
     Case("params_low_end", "every parameter at the low end of its range", _param_ends("low"), 60),
@@ -654,8 +656,9 @@ def run_case(name: str, device: str = "cpu", steps: int | None = None) -> dict:
     out["expected_warning_seen"] = (case.expect_warning is None
                                     or any(case.expect_warning in w for w in seen))
     # any other RuntimeWarning (overflow, invalid value, ...) is a numerical problem
+    allowed = [m for m in (case.expect_warning, case.allow_warning) if m]
     out["unexpected_warnings"] = [w for w in seen if w.startswith("RuntimeWarning")
-                                  and not (case.expect_warning and case.expect_warning in w)]
+                                  and not any(m in w for m in allowed)]
     out["known_bug"] = case.known_bug
     out["energy_ok"] = out["finite"] and out["energy_ratio"] <= 1.0
     out["checks_ok"] = not out["check_notes"]

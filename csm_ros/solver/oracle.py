@@ -197,12 +197,23 @@ def strain_limit_iteration(topo: Topology, x: np.ndarray, fp: np.ndarray, params
     pull = (hc > 0.0) & (rho > gam)
     factor = np.where(pull, gam / np.where(pull, rho, 1.0), 1.0)
     z = np.where(pull[:, None], y + factor[:, None] * (xi - y), xi)
-    # momentum-conserving correction: remove each cluster's mass-weighted mean displacement
+    # momentum-conserving correction: remove each cluster's rigid part of the displacements,
+    # the mass-weighted mean shift and the rotation with the same angular impulse
     mu = topo.member_mass
-    mean = _segment_sum(mu[:, None] * (z - xi), c, topo.cluster_count)
+    dz = z - xi
+    C = topo.cluster_count
+    mean = _segment_sum(mu[:, None] * dz, c, C)
     m_c = topo.cluster_mass
     mean = mean / np.where(m_c > 0, m_c, 1.0)[:, None]
-    z = z - mean[c]
+    p = xi - fr.com[c]
+    torque = _segment_sum(mu[:, None] * np.cross(p, dz), c, C)
+    pp = np.einsum("ki,kj->kij", p, p)
+    inertia = _segment_sum(mu[:, None, None] * (np.einsum("ki,ki->k", p, p)[:, None, None] * np.eye(3) - pp), c, C)
+    tr = np.trace(inertia, axis1=1, axis2=2)
+    ok = (tr > 0) & (np.linalg.det(inertia) > 1e-4 * tr ** 3)
+    spin = np.zeros((C, 3))
+    spin[ok] = np.linalg.solve(inertia[ok], torque[ok][:, :, None])[:, :, 0]
+    z = z - mean[c] - np.cross(spin[c], p)
     ghat = _segment_sum(topo.member_share[:, None] * z, topo.member_particle, N)
     free = _unclustered(topo)
     ghat[free] = x[free]

@@ -133,6 +133,7 @@ class Solver:
         self._cluster_vel = wp.zeros(C, dtype=wp.vec3, device=d)
         self._cluster_transform = wp.zeros(C, dtype=wp.mat33, device=d)
         self._cluster_shift = wp.zeros(C, dtype=wp.vec3, device=d)
+        self._cluster_spin = wp.zeros(C, dtype=wp.vec3, device=d)
         self._cluster_fp_new = wp.zeros(C, dtype=wp.mat33, device=d)
         self._cluster_hardening_new = wp.zeros(C, dtype=float, device=d)
         self.cluster_stretch = wp.ones(C, dtype=float, device=d)
@@ -281,11 +282,12 @@ class Solver:
                         wp.launch(strain_limit_clusters, dim=C, device=dev,
                                   inputs=cluster_model + [m.cluster_width, src, state.cluster_fp, plastic,
                                                           m.cluster_body, mat],
-                                  outputs=[self._cluster_com, self._cluster_qbar, self._cluster_transform, self._cluster_shift])
+                                  outputs=[self._cluster_com, self._cluster_qbar, self._cluster_transform, self._cluster_shift,
+                                           self._cluster_spin])
                         wp.launch(strain_limit_particles, dim=N, device=dev,
                                   inputs=particle_model + [m.cluster_width, self._cluster_com, self._cluster_qbar,
                                                            self._cluster_transform, self._cluster_shift,
-                                                           state.particle_flags, m.cluster_body, mat,
+                                                           self._cluster_spin, state.particle_flags, m.cluster_body, mat,
                                                            float(p.solver_relaxation), src],
                                   outputs=[dst, self._x_corr])
                     timed("strain_limit", iteration)

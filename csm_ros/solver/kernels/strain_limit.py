@@ -3,9 +3,11 @@ within `max_stretch` x cluster rest radius of its per-cluster goal.
 
 One iteration = `strain_limit_clusters` (goal transform of every cluster from the current
 positions, and the mass-weighted mean of its members' corrections) followed by
-`strain_limit_particles` (blend of the per-cluster corrections, each shifted by its cluster's
-mean). The shift makes the correction internal to every cluster: it moves no cluster's centre
-of mass, so strain limiting conserves linear momentum (the reference's does not).
+`strain_limit_particles` (blend of the per-cluster corrections, each less its cluster's rigid
+part: the mass-weighted mean shift and the small rotation with the same angular impulse). The
+correction is then internal to every cluster: it neither moves a cluster's centre of mass nor
+turns it, so strain limiting conserves linear and angular momentum (the reference's does
+neither).
 """
 
 import warp as wp
@@ -49,7 +51,11 @@ def strain_limit_clusters(
     cluster_qbar: wp.array(dtype=wp.vec3),
     cluster_transform: wp.array(dtype=wp.mat33),
     cluster_shift: wp.array(dtype=wp.vec3),
+    cluster_spin: wp.array(dtype=wp.vec3),
 ):
+    """Goal transform of every cluster and the rigid part of its members' corrections: the
+    mass-weighted mean `cluster_shift` [m] and the rotation `cluster_spin` [rad] with
+    I spin = sum mu p x d (I: the cluster's inertia tensor about its centre, p = x - xbar)."""
     c = wp.tid()
     com, apq, qbar = cluster_frame(c, cluster_offsets, member_particle, member_mass, member_rest_offset,
                                    cluster_mass[c], x)
@@ -62,13 +68,25 @@ def strain_limit_clusters(
     width = cluster_width[c]
     max_stretch = material[cluster_body[c]][MAX_STRETCH]
     shift = wp.vec3(0.0)
+    torque = wp.vec3d(0.0)
+    inertia = wp.mat33d(0.0)
     for m in range(cluster_offsets[c], cluster_offsets[c + 1]):
-        offset = t @ (member_rest_offset[m] - qbar) + offset_from(com, x[member_particle[m]])
-        shift += member_mass[m] * limit_displacement(offset, width, max_stretch)
+        to_com = offset_from(com, x[member_particle[m]])  # xbar - x = -p
+        offset = t @ (member_rest_offset[m] - qbar) + to_com
+        d = member_mass[m] * limit_displacement(offset, width, max_stretch)
+        shift += d
+        pd = wp.vec3d(to_com)
+        torque -= wp.cross(pd, wp.vec3d(d))
+        inertia += wp.float64(member_mass[m]) * (wp.dot(pd, pd) * wp.identity(n=3, dtype=wp.float64) - wp.outer(pd, pd))
+    spin = wp.vec3(0.0)
+    tr = wp.trace(inertia)
+    if tr > wp.float64(0.0) and wp.determinant(inertia) > wp.float64(1.0e-4) * tr * tr * tr:
+        spin = wp.vec3(wp.inverse(inertia) @ torque)
     cluster_com[c] = com
     cluster_qbar[c] = qbar
     cluster_transform[c] = t
     cluster_shift[c] = shift / cluster_mass[c]
+    cluster_spin[c] = spin
 
 
 @wp.kernel
@@ -84,6 +102,7 @@ def strain_limit_particles(
     cluster_qbar: wp.array(dtype=wp.vec3),
     cluster_transform: wp.array(dtype=wp.mat33),
     cluster_shift: wp.array(dtype=wp.vec3),
+    cluster_spin: wp.array(dtype=wp.vec3),
     particle_flags: wp.array(dtype=int),
     # parameters
     cluster_body: wp.array(dtype=int),
@@ -109,9 +128,11 @@ def strain_limit_particles(
     for k in range(start, end):
         m = particle_members[k]
         c = member_cluster[m]
-        offset = cluster_transform[c] @ (member_rest_offset[m] - cluster_qbar[c]) + offset_from(cluster_com[c], xp)
+        to_com = offset_from(cluster_com[c], xp)
+        offset = cluster_transform[c] @ (member_rest_offset[m] - cluster_qbar[c]) + to_com
         gamma = material[cluster_body[c]][MAX_STRETCH]
-        acc += member_share[m] * (limit_displacement(offset, cluster_width[c], gamma) - cluster_shift[c])
+        rigid = cluster_shift[c] - wp.cross(cluster_spin[c], to_com)  # shift + spin x p
+        acc += member_share[m] * (limit_displacement(offset, cluster_width[c], gamma) - rigid)
     dx = relaxation * acc
     x_out[p] = xp + dx
     x_correction[p] = x_correction[p] + dx
