@@ -2,14 +2,14 @@
 # is held beyond x = +-0.7 m by two fixed grips (moving planes with speed 0); a spherical shell
 # (outer radius 0.5 m, inner 0.4 m, 5098 particles) starts at y = 1.5 m, falls under gravity
 # -1 m/s^2 and lands on the middle of the soft bar, which sags under it. Elastic, no fracture.
-# 4 substeps keep the landing ball from sinking deep into the bar (see the README).
+# 2 substeps (see the README's contact notes).
 # Mirrors the reference dropWithHold.json (30 clusters r = 0.25 m per body, alpha 0.2, omega 0.3,
 # 8 iterations, maxStretch 0.1, damping 0.1); both bodies here are sampled procedurally.
 name: drop_with_hold
 description: hollow ball dropped onto a soft bar held at both ends; the bar sags under it
 params:
   solver.dt: 0.016666666666666666
-  solver.substeps: 4
+  solver.substeps: 2
   solver.constraint_iterations: 8
   solver.relaxation: 0.3
   solver.gravity: [0.0, -1.0, 0.0]

@@ -2,14 +2,14 @@
 # (y = 0) under gravity: a stiff elastic slab at the bottom, side by side on it a soft elastic
 # ball and a plastic hollow ball (which keeps the dents of its landing), and a stiff cube with a
 # low toughness (0.02) dropped into the saddle between the two balls. Each body is clustered on
-# its own; particle collisions between bodies keep them apart (6 substeps: with fewer, resting
-# contacts sink, see the README). In the spirit of the reference bunniesCrash.json (several
+# its own; particle collisions between bodies keep them apart (3 substeps; with 2 the cube's
+# landing breaks it). In the spirit of the reference bunniesCrash.json (several
 # bodies colliding); the bodies here are procedural shapes.
 name: pile
 description: four bodies with different materials falling onto each other and the ground
 params:
   solver.dt: 0.016666666666666666
-  solver.substeps: 6
+  solver.substeps: 3
   solver.constraint_iterations: 4
   solver.relaxation: 0.5
   solver.gravity: [0.0, -9.81, 0.0]
