@@ -5,7 +5,7 @@ name: broken_heart
 description: plastic heart pulled apart by two grips; ductile fracture, no gravity
 params:
   solver.dt: 0.016666666666666666
-  solver.constraint_iterations: 4
+  solver.constraint_iterations: 2
   solver.relaxation: 0.3
   solver.gravity: [0.0, 0.0, 0.0]
   material.stiffness: 0.8

@@ -8,7 +8,7 @@ name: twisting_bar
 description: plastic bar twisted by two counter-rotating grips at 0.3 rad/s; no fracture
 params:
   solver.dt: 0.016666666666666666
-  solver.constraint_iterations: 8
+  solver.constraint_iterations: 2
   solver.relaxation: 0.3
   solver.gravity: [0.0, 0.0, 0.0]
   material.stiffness: 1.0
