@@ -293,19 +293,30 @@ def test_strain_limiting_bounds_deviation_single_cluster():
     p = params(material_stiffness=0.0, solver_constraint_iterations=1, material_max_stretch=gam)
     out = oracle_step(topo, s, p)
     # One cluster: after one full-relaxation iteration every particle is on or inside the sphere
-    # of radius gamma h_c around the goal computed from the pre-iteration positions, shifted by
-    # the cluster's mean correction (which keeps its centre of mass: momentum conservation).
+    # of radius gamma h_c around the goal computed from the pre-iteration positions, less the
+    # rigid part of the corrections (mean shift and rotation: momentum conservation).
     fr = cluster_frames(topo, s.x, s.fp, plastic=False)
     y = topo.member_rest_offset @ fr.T[0].T + fr.com[0]
     hc = topo.cluster_width[0]
     d = s.x - y
     rho = np.linalg.norm(d, axis=1) / hc
     z_raw = np.where((rho > gam)[:, None], y + (gam / np.maximum(rho, 1e-30))[:, None] * d, s.x)
-    shift = topo.masses @ (z_raw - s.x) / topo.masses.sum()
-    assert np.linalg.norm(shift) > 1e-3  # the shift is real in this configuration
-    np.testing.assert_allclose(out.x, z_raw - shift, atol=1e-12)
-    dev = np.linalg.norm(out.x + shift - y, axis=1) / hc
+    m = topo.masses
+    shift = m @ (z_raw - s.x) / m.sum()
+    # ... and the rotation with the same angular impulse (the correction turns no cluster)
+    p_ = s.x - fr.com[0]
+    torque = (m[:, None] * np.cross(p_, z_raw - s.x)).sum(0)
+    inertia = (m[:, None, None] * ((p_ * p_).sum(1)[:, None, None] * np.eye(3) - p_[:, :, None] * p_[:, None, :])).sum(0)
+    spin = np.linalg.solve(inertia, torque)
+    rigid = shift + np.cross(spin, p_)
+    assert np.linalg.norm(shift) > 1e-3 and np.linalg.norm(spin) > 1e-3  # both are real here
+    np.testing.assert_allclose(out.x, z_raw - rigid, atol=1e-12)
+    dev = np.linalg.norm(out.x + rigid - y, axis=1) / hc
     assert np.all(dev <= gam + 1e-12)
+    # linear and angular momentum of the correction vanish
+    d = out.x - s.x
+    np.testing.assert_allclose(m @ d, 0.0, atol=1e-12)
+    np.testing.assert_allclose((m[:, None] * np.cross(p_, d)).sum(0), 0.0, atol=1e-12)
 
 
 def test_does_not_mutate_input_and_handles_5k():

@@ -5,6 +5,7 @@ import pytest
 import warp as wp
 
 from csm_ros.solver import Simulation, scene_params
+from csm_ros.bench.accuracy import rigid_fit_error
 from factories import box_scene, ground
 
 wp.init()
@@ -24,18 +25,6 @@ def set_state(sim, x=None, v=None):
             full[: len(val)] = val
             arr.assign(full)
 
-
-def rigid_fit_error(x, rest, masses):
-    """RMS distance of `x` to the best rigid (Procrustes) fit of `rest`, relative to the body size."""
-    w = masses / masses.sum()
-    cx, cr = w @ x, w @ rest
-    h = ((rest - cr) * w[:, None]).T @ (x - cx)
-    u, _, vt = np.linalg.svd(h)
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    r = vt.T @ np.diag([1, 1, d]) @ u.T
-    fit = (rest - cr) @ r.T + cx
-    size = np.linalg.norm(rest.max(0) - rest.min(0))
-    return np.sqrt((w * ((x - fit) ** 2).sum(1)).sum()) / size
 
 
 @pytest.mark.parametrize("device", DEVICES)

@@ -89,6 +89,22 @@ class NodeProcess:
             self.proc.wait(10)
 
 
+def running_node(*ros_args: str):
+    """Generator for a module fixture: the real node with `ros_args`, up (its first status
+    line printed); stopped with SIGTERM afterwards, which must exit 0 and leave no process."""
+    proc = NodeProcess(node_command(*ros_args))
+    try:
+        assert proc.wait_output("particles", 120), proc.output()
+        yield proc
+    finally:
+        try:
+            rc = proc.stop(signal.SIGTERM)
+        finally:
+            proc.kill()
+        assert rc == 0, f"csm_node exited with {rc} on SIGTERM:\n{proc.output()[-3000:]}"
+        assert not process_alive(proc.pid)
+
+
 def process_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 import random
-import signal
 import time
 
 import numpy as np
@@ -25,7 +24,7 @@ from csm_ros.ros.commands import (CommandError, impulse_from_odometry, plane_fro
                                   projectile_from_odometry)
 from csm_ros.ros.pointcloud import cloud_to_array
 from csm_ros.solver.params import PARAM_SPECS
-from ros_testing import Client, NodeProcess, node_command, process_alive
+from ros_testing import Client, process_alive, running_node
 from scene_files import write_tiny_scene
 
 NODE = "/csm_node"
@@ -96,16 +95,7 @@ def random_value(rng: random.Random, spec):
 @pytest.fixture(scope="module")
 def node(tmp_path_factory):
     scene = write_tiny_scene(tmp_path_factory.mktemp("fuzz") / "tiny.yaml")
-    proc = NodeProcess(node_command("-p", f"scene:={scene}", "-p", "solver.device:=cpu"))
-    try:
-        assert proc.wait_output("particles", 120), proc.output()
-        yield proc
-    finally:
-        try:
-            rc = proc.stop(signal.SIGTERM)
-        finally:
-            proc.kill()
-        assert rc == 0, f"csm_node exited with {rc} on SIGTERM:\n{proc.output()[-3000:]}"
+    yield from running_node("-p", f"scene:={scene}", "-p", "solver.device:=cpu")
 
 
 @pytest.fixture(scope="module")

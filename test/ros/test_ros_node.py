@@ -7,7 +7,6 @@ tests that change its state put it back (pause state, parameters) or reset it.
 from __future__ import annotations
 
 import math
-import signal
 import sys
 import time
 
@@ -23,7 +22,7 @@ from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
 from csm_ros.ros.pointcloud import cloud_to_array
-from ros_testing import REPO, Client, NodeProcess, node_command, process_alive, set_message_fields
+from ros_testing import REPO, Client, NodeProcess, running_node, set_message_fields
 from scene_files import write_tiny_scene
 
 NODE = "/csm_node"
@@ -37,17 +36,7 @@ def scene_file(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def node(scene_file):
-    proc = NodeProcess(node_command("-p", f"scene:={scene_file}", "-p", "solver.device:=cpu"))
-    try:
-        assert proc.wait_output("particles", 120), proc.output()
-        yield proc
-    finally:
-        try:
-            rc = proc.stop(signal.SIGTERM)
-        finally:
-            proc.kill()
-        assert rc == 0, f"csm_node exited with {rc} on SIGTERM:\n{proc.output()[-3000:]}"
-        assert not process_alive(proc.pid)
+    yield from running_node("-p", f"scene:={scene_file}", "-p", "solver.device:=cpu")
 
 
 @pytest.fixture(scope="module")
