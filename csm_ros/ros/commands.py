@@ -7,6 +7,9 @@ the command, so a bad command never stops the simulation.
 
 Conventions (SI units, REP-103):
 
+- every coordinate, velocity and radius must be finite and at most 1e6 in magnitude
+  (`csm_ros.solver.control.MAX_MAGNITUDE`: the device computes in float32).
+
 - ``header.frame_id`` must be empty (meaning the simulation frame) or the simulation frame
   (`output.frame_id`); there is no tf lookup, so any other frame is refused.
 - ``pose.pose.position``: impulse centre / projectile start / point on the plane [m].
@@ -33,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from csm_ros.solver.control import CommandError
+from csm_ros.solver.control import MAX_MAGNITUDE, CommandError
 
 __all__ = ["CommandError", "ImpulseCommand", "InteractionCommand", "PlaneCommand", "PlaneRemovalCommand",
            "ProjectileCommand", "impulse_from_odometry", "interaction_from_string", "plane_from_odometry",
@@ -110,6 +113,8 @@ def _vec(v, what: str) -> tuple[float, float, float]:
     out = (float(v.x), float(v.y), float(v.z))
     if not all(math.isfinite(c) for c in out):
         raise CommandError(f"{what} is not finite: {out}")
+    if max(abs(c) for c in out) > MAX_MAGNITUDE:
+        raise CommandError(f"{what}: |value| must be <= {MAX_MAGNITUDE:g} (SI units), got {out}")
     return out
 
 
@@ -130,6 +135,8 @@ def _radius(msg, default: float) -> float:
         r = float(default)
     if not (math.isfinite(r) and r > 0.0):
         raise CommandError(f"radius {r} m is not a positive finite number")
+    if r > MAX_MAGNITUDE:
+        raise CommandError(f"radius {r} m is above {MAX_MAGNITUDE:g} m")
     return r
 
 
@@ -166,8 +173,8 @@ def projectile_from_odometry(msg, *, frame_id: str, radius: float,
     _check_frame(msg, frame_id)
     start = _vec(msg.pose.pose.position, "projectile position")
     velocity = _vec(msg.twist.twist.linear, "projectile twist.linear")
-    if not math.isfinite(momentum_scale) or momentum_scale < 0.0:
-        raise CommandError(f"momentum scale {momentum_scale} is not a non-negative finite number")
+    if not math.isfinite(momentum_scale) or momentum_scale < 0.0 or momentum_scale > MAX_MAGNITUDE:
+        raise CommandError(f"momentum scale {momentum_scale} is not a number in [0, {MAX_MAGNITUDE:g}]")
     return ProjectileCommand(start, velocity, _radius(msg, radius), float(momentum_scale))
 
 

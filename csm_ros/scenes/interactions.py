@@ -90,6 +90,18 @@ def check_unit(file, key: str, value: Any) -> tuple[tuple[float, float, float], 
     return tuple(c / length for c in v), length
 
 
+#: Largest magnitude of an interaction's coordinates, speeds and sizes (SI units): the device
+#: computes in float32, whose range such values could overflow inside the kernels.
+MAX_MAGNITUDE = 1.0e6
+
+
+def _bounded(file, key: str, value):
+    values = value if isinstance(value, tuple) else (value,)
+    if any(math.isfinite(v) and abs(v) > MAX_MAGNITUDE for v in values):
+        raise SceneError(file, key, f"|value| must be <= {MAX_MAGNITUDE:g} (SI units), got {value!r}")
+    return value
+
+
 def validate_interaction(file, key: str, item: Any, default_name: str) -> dict[str, Any]:
     """Check one interaction mapping and return its canonical dict (see the module docstring)."""
     if not isinstance(item, dict):
@@ -124,11 +136,11 @@ def validate_interaction(file, key: str, item: Any, default_name: str) -> dict[s
             if field == "normal":
                 scale = length
         elif fkind in ("vec3", "point"):
-            out[field] = check_vec3(file, fkey, value)
+            out[field] = _bounded(file, fkey, check_vec3(file, fkey, value))
         elif fkind == "float":
-            out[field] = check_float(file, fkey, value)
+            out[field] = _bounded(file, fkey, check_float(file, fkey, value))
         elif fkind == "nonneg":
-            out[field] = check_float(file, fkey, value, low=0.0)
+            out[field] = _bounded(file, fkey, check_float(file, fkey, value, low=0.0))
         else:  # lifetime
             out[field] = check_float(file, fkey, value, low=0.0, allow_inf=True)
     if kind in _PLANE_TYPES:

@@ -19,6 +19,12 @@ class CommandError(ValueError):
     """A command was refused; the message says why."""
 
 
+#: Largest magnitude of any command coordinate, velocity or radius (SI units). The device works
+#: in float32: beyond this, products in the kernels could leave its range (~3e38) and turn into
+#: inf / NaN, so such a command is refused instead.
+MAX_MAGNITUDE = 1.0e6
+
+
 def _vec(name: str, value, unit: bool = False) -> np.ndarray:
     try:
         a = np.asarray(value, dtype=np.float64).reshape(3)
@@ -26,6 +32,8 @@ def _vec(name: str, value, unit: bool = False) -> np.ndarray:
         raise CommandError(f"{name}: expected 3 finite numbers, got {value!r}") from None
     if not np.all(np.isfinite(a)):
         raise CommandError(f"{name}: values must be finite, got {a.tolist()}")
+    if not unit and float(np.max(np.abs(a))) > MAX_MAGNITUDE:
+        raise CommandError(f"{name}: |value| must be <= {MAX_MAGNITUDE:g} (SI units), got {a.tolist()}")
     if unit:
         big = float(np.max(np.abs(a)))
         if big < 1e-9:
@@ -48,6 +56,8 @@ def _positive(name: str, value) -> float:
     f = _number(name, value)
     if not math.isfinite(f) or f <= 0.0:
         raise CommandError(f"{name}: must be a finite positive number, got {value!r}")
+    if f > MAX_MAGNITUDE:
+        raise CommandError(f"{name}: must be <= {MAX_MAGNITUDE:g}, got {value!r}")
     return f
 
 
@@ -134,8 +144,9 @@ class Control:
                        name: str | None = None) -> str:
         """Spawn a sphere at `start` [m] (at simulated time `time`) flying with `velocity` [m/s]."""
         ms = _number("projectile.momentum_scale", momentum_scale)
-        if not math.isfinite(ms) or ms < 0.0:
-            raise CommandError(f"projectile.momentum_scale: must be finite and >= 0, got {momentum_scale!r}")
+        if not math.isfinite(ms) or ms < 0.0 or ms > MAX_MAGNITUDE:
+            raise CommandError(f"projectile.momentum_scale: must be finite, >= 0 and <= {MAX_MAGNITUDE:g}, "
+                               f"got {momentum_scale!r}")
         pr = Projectile(_vec("projectile.start", start), _vec("projectile.velocity", velocity),
                         _positive("projectile.radius", radius), ms, _number("projectile.time", time))
         name = name or self._next_name("projectile")
