@@ -34,9 +34,7 @@ class PointStaging:
     def begin(self, sim) -> None:
         """Start copying the live rows of `sim`'s output arrays to the host."""
         n = int(sim.particle_count)
-        cluster, strain = sim.solver.particle_fields(sim.state)
-        sources = {"positions": sim.state.particle_q, "fragment": sim.state.particle_fragment,
-                   "cluster": cluster, "strain": strain}
+        sources = sim.output_arrays()
         device = wp.get_device(sim.device)
         if not device.is_cuda or n == 0:
             self._pending = ("host", n, sources)

@@ -173,13 +173,22 @@ class Simulation:
         """float32 [N, 3] particle velocities [m/s] (host copy)."""
         return self.state.particle_qd.numpy()[: self.model.particle_count]
 
+    def output_arrays(self) -> dict[str, wp.array]:
+        """Device arrays of the published fields (capacity-sized; the first `particle_count`
+        rows are live): ``positions`` vec3 [m], ``fragment`` int, ``cluster`` int (dominant
+        cluster), ``strain`` float (largest elastic stretch - 1, blended). For consumers that
+        copy them off the device themselves (the node's pinned staging)."""
+        cluster, strain = self.solver.particle_fields(self.state)
+        return {"positions": self.state.particle_q, "fragment": self.state.particle_fragment,
+                "cluster": cluster, "strain": strain}
+
     def point_fields(self) -> dict[str, np.ndarray]:
         """Per-particle output fields (host copies): ``fragment`` int32 [N], ``cluster`` int32 [N]
         (dominant cluster), ``strain`` float32 [N] (largest elastic stretch - 1, blended)."""
         n = self.model.particle_count
-        cluster, strain = self.solver.particle_fields(self.state)
+        arrays = self.output_arrays()
         return {
-            "fragment": self.state.particle_fragment.numpy()[:n].astype(np.int32),
-            "cluster": cluster.numpy()[:n].astype(np.int32),
-            "strain": strain.numpy()[:n].astype(np.float32),
+            "fragment": arrays["fragment"].numpy()[:n].astype(np.int32),
+            "cluster": arrays["cluster"].numpy()[:n].astype(np.int32),
+            "strain": arrays["strain"].numpy()[:n].astype(np.float32),
         }

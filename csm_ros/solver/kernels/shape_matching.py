@@ -20,7 +20,6 @@ def cluster_frame(
     member_particle: wp.array(dtype=int),
     member_mass: wp.array(dtype=float),
     member_rest_offset: wp.array(dtype=wp.vec3),
-    cluster_mass: float,
     x: wp.array(dtype=wp.vec3),
 ):
     """Centre of mass xbar [m] (float64), A_pq = sum mu (x - xbar) q^T [kg m^2] and the rest
@@ -66,7 +65,6 @@ def cluster_mean(
     cluster_offsets: wp.array(dtype=int),
     member_particle: wp.array(dtype=int),
     member_mass: wp.array(dtype=float),
-    cluster_mass: float,
     v: wp.array(dtype=wp.vec3),
 ):
     """Effective-mass-weighted mean of a per-particle vector over cluster c."""
@@ -117,9 +115,8 @@ def match_clusters(
     exert no torque and angular momentum is conserved (the reference rotates by the polar
     factor of F^e, which does not for anisotropic clusters)."""
     c = wp.tid()
-    mass = cluster_mass[c]
-    com, apq, qbar = cluster_frame(c, cluster_offsets, member_particle, member_mass, member_rest_offset, mass, x)
-    vel = cluster_mean(c, cluster_offsets, member_particle, member_mass, mass, v)
+    com, apq, qbar = cluster_frame(c, cluster_offsets, member_particle, member_mass, member_rest_offset, x)
+    vel = cluster_mean(c, cluster_offsets, member_particle, member_mass, v)
     f = apq @ cluster_aqq_inv[c]
     fp = cluster_fp[c]
     if plastic != 0:

@@ -57,8 +57,7 @@ def strain_limit_clusters(
     mass-weighted mean `cluster_shift` [m] and the rotation `cluster_spin` [rad] with
     I spin = sum mu p x d (I: the cluster's inertia tensor about its centre, p = x - xbar)."""
     c = wp.tid()
-    com, apq, qbar = cluster_frame(c, cluster_offsets, member_particle, member_mass, member_rest_offset,
-                                   cluster_mass[c], x)
+    com, apq, qbar = cluster_frame(c, cluster_offsets, member_particle, member_mass, member_rest_offset, x)
     fp = cluster_fp[c]
     t = wp.identity(n=3, dtype=float)
     if plastic != 0:
