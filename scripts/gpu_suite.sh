@@ -7,7 +7,7 @@ cd "$(dirname "$0")/.."
 source scripts/env.sh
 out="${OUT:-gpu_out}"; mkdir -p "$out"
 what="${1:-all}"
-py=python3
+py="${PYTHON:-python3}"
 run() { echo "+ $*"; "$@"; }
 if [[ "$what" == tests || "$what" == all ]]; then
   run $py -m pytest -q -p no:cacheprovider test/test_solver_oracle.py test/test_solver_physics.py \
