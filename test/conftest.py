@@ -11,3 +11,11 @@ import random
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 100)))
+
+# CSM_CPU_BLOCKS=1 runs Warp's CPU kernels with real thread blocks (`warp.config.enable_cpu_blocks`),
+# so the block-wide cluster reductions take their multi-lane path without a GPU
+# (test/test_cluster_blocks.py re-runs solver tests that way).
+if os.environ.get("CSM_CPU_BLOCKS") == "1":
+    import warp as wp
+
+    wp.config.enable_cpu_blocks = True

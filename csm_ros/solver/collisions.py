@@ -13,6 +13,7 @@ import warp as wp
 
 from .kernels.collision import (apply_contact_impulses, cluster_bounds, cluster_contact_impulses, collide_particles,
                                 flag_clusters_near_other_pieces)
+from .kernels.reductions import launch_per_cluster
 
 #: Same-fragment pairs collide only if they were this many contact distances apart at rest.
 SELF_CONTACT_REST_GAP = 2.5
@@ -74,11 +75,12 @@ class CollisionStage:
             return
         x, v = state.particle_q, state.particle_qd
         C = m.cluster_count
-        wp.launch(cluster_bounds, dim=C, device=m.device,
-                  inputs=[m.cluster_offsets, m.member_particle, x, state.particle_fragment],
-                  outputs=[self._center, self._radius, self._piece])
-        wp.launch(flag_clusters_near_other_pieces, dim=C, device=m.device,
-                  inputs=[self._center, self._radius, self._piece, C, 2.0 * max_radius], outputs=[self.cluster_near])
+        launch_per_cluster(cluster_bounds, C, device=m.device,
+                           inputs=[m.cluster_offsets, m.member_particle, x, state.particle_fragment],
+                           outputs=[self._center, self._radius, self._piece])
+        launch_per_cluster(flag_clusters_near_other_pieces, C, device=m.device,
+                           inputs=[self._center, self._radius, self._piece, C, 2.0 * max_radius],
+                           outputs=[self.cluster_near])
         self.grid.build(x[:N], 2.0 * max_radius)
         wp.launch(collide_particles, dim=N, device=m.device,
                   inputs=[self.grid.id, x, v, m.rest_positions, m.particle_radius, m.particle_mass,
@@ -87,9 +89,9 @@ class CollisionStage:
                           m.member_cluster, self.cluster_near, N, max_radius, SELF_CONTACT_REST_GAP, PIECE_CONTACT_SCALE,
                           float(p.contact_friction), float(p.contact_restitution), 1.0 / h, MAX_PUSH],
                   outputs=[self._x, self._dv])
-        wp.launch(cluster_contact_impulses, dim=C, device=m.device,
-                  inputs=[m.cluster_offsets, m.member_particle, m.member_mass, self.cluster_near, self._dv],
-                  outputs=[self._cluster_dv])
+        launch_per_cluster(cluster_contact_impulses, C, device=m.device,
+                           inputs=[m.cluster_offsets, m.member_particle, m.member_mass, self.cluster_near, self._dv],
+                           outputs=[self._cluster_dv])
         wp.launch(apply_contact_impulses, dim=N, device=m.device,
                   inputs=[m.particle_offsets, m.particle_members, m.member_cluster, m.member_share, self.cluster_near,
                           self._cluster_dv, self._dv, OWN_SHARE, state.particle_flags, self._x, state.sim_time, h, pl.struct,

@@ -90,7 +90,10 @@ def stable_fragment_ids(
     L, oid = L[oid >= 0], oid[oid >= 0]
     comp_id = np.full(F, -1, np.int64)
     if len(L):
-        pairs, cnt = np.unique(np.stack([L, oid], axis=1), axis=0, return_counts=True)
+        # (label, old id) pairs as one int64 key: a 1-D unique, much faster than unique(axis=0)
+        span = int(oid.max()) + 1
+        keys, cnt = np.unique(L * span + oid, return_counts=True)
+        pairs = np.stack([keys // span, keys % span], axis=1)
         # claim of each fragment: its most frequent old id (ties: smaller id)
         o = np.lexsort((pairs[:, 1], -cnt, pairs[:, 0]))
         pairs, cnt = pairs[o], cnt[o]

@@ -24,6 +24,7 @@ from .kernels.grips import drive_grips, grip_toughness_scale
 from .kernels.impulse import apply_impulse
 from .kernels.integrate import commit_plastic, finish_substep
 from .kernels.output import particle_output_fields
+from .kernels.reductions import launch_per_cluster
 from .kernels.shape_matching import integrate_goals, match_clusters
 from .materials import MaterialTable
 from .kernels.strain_limit import strain_limit_clusters, strain_limit_particles
@@ -264,8 +265,8 @@ class Solver:
                     inputs=[m.rest_positions, g.struct, state.sim_time, h],
                     outputs=[x, v, state.particle_flags]))
             if C > 0:
-                timed("match_clusters", lambda: wp.launch(
-                    match_clusters, dim=C, device=dev,
+                timed("match_clusters", lambda: launch_per_cluster(
+                    match_clusters, C, device=dev,
                     inputs=cluster_model + [x, v, state.cluster_fp, state.cluster_hardening, m.cluster_body, mat,
                                             plastic, dt_ratio],
                     outputs=[self._cluster_com, self._cluster_qbar, self._cluster_vel, self._cluster_transform, self._cluster_fp_new,
@@ -279,11 +280,11 @@ class Solver:
             if pipe.strain_limit and C > 0:
                 for _it in range(int(p.solver_constraint_iterations)):
                     def iteration(src=src, dst=dst):
-                        wp.launch(strain_limit_clusters, dim=C, device=dev,
-                                  inputs=cluster_model + [m.cluster_width, src, state.cluster_fp, plastic,
-                                                          m.cluster_body, mat],
-                                  outputs=[self._cluster_com, self._cluster_qbar, self._cluster_transform, self._cluster_shift,
-                                           self._cluster_spin])
+                        launch_per_cluster(strain_limit_clusters, C, device=dev,
+                                           inputs=cluster_model + [m.cluster_width, src, state.cluster_fp, plastic,
+                                                                   m.cluster_body, mat],
+                                           outputs=[self._cluster_com, self._cluster_qbar, self._cluster_transform,
+                                                    self._cluster_shift, self._cluster_spin])
                         wp.launch(strain_limit_particles, dim=N, device=dev,
                                   inputs=particle_model + [m.cluster_width, self._cluster_com, self._cluster_qbar,
                                                            self._cluster_transform, self._cluster_shift,

@@ -76,8 +76,7 @@ class Topology:
         N, C, K = self.particle_count, self.cluster_count, self.membership_count
         counts = np.diff(self.cluster_offsets)
         self.member_cluster = np.repeat(np.arange(C, dtype=np.int64), counts)
-        W = np.zeros(N)
-        np.add.at(W, self.member_particle, self.member_weight)
+        W = np.bincount(self.member_particle, weights=self.member_weight, minlength=N).astype(np.float64)
         self.particle_total_weight = W
         share = self.member_weight / np.where(W[self.member_particle] > 0, W[self.member_particle], 1.0)
         self.member_share = share
@@ -94,15 +93,19 @@ class Topology:
             self.member_rest_offset = r - rbar[self.member_cluster]
         q = self.member_rest_offset
         qn = np.linalg.norm(q, axis=1) if K else np.zeros(0)
+        # members are stored cluster by cluster: per-cluster reductions are reduceat over the
+        # non-empty clusters' slices
         width = np.zeros(C)
-        if K:
-            np.maximum.at(width, self.member_cluster, qn)
-        self.cluster_width = width
         aqq = np.zeros((C, 3, 3))
-        outer = mu[:, None, None] * q[:, :, None] * q[:, None, :]
-        np.add.at(aqq, self.member_cluster, outer)
+        filled = np.flatnonzero(counts > 0)
+        if K and len(filled):
+            starts = self.cluster_offsets[:-1][filled]
+            width[filled] = np.maximum.reduceat(qn, starts)
+            outer = (mu[:, None, None] * q[:, :, None] * q[:, None, :]).reshape(K, 9)
+            aqq[filled] = np.add.reduceat(outer, starts, axis=0).reshape(-1, 3, 3)
+        self.cluster_width = width
         self.cluster_aqq_inv, self.cluster_rank = pseudo_inverse_sym(aqq, self.cluster_mass)
-        order = np.lexsort((self.member_cluster, self.member_particle))
+        order = np.argsort(self.member_particle, kind="stable")  # then by cluster: members are in cluster order
         self.particle_members = order.astype(np.int64)
         pcounts = np.bincount(self.member_particle, minlength=N)
         self.particle_offsets = np.concatenate([[0], np.cumsum(pcounts)]).astype(np.int64)

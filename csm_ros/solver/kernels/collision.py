@@ -29,6 +29,7 @@ bodies, the fragments of one body and a body folding onto itself alike:
 import warp as wp
 
 from .contact import plane_contacts
+from .reductions import block_max, block_sum
 from .tables import PlaneTable
 
 
@@ -43,22 +44,30 @@ def cluster_bounds(
     bound_radius: wp.array(dtype=float),
     cluster_piece: wp.array(dtype=int),
 ):
-    """Bounding sphere [m] of every cluster's members and the fragment the cluster belongs to."""
-    c = wp.tid()
+    """Bounding sphere [m] of every cluster's members (centred on their mean) and the fragment
+    the cluster belongs to; radius -1 for an empty cluster. One block per cluster."""
+    c, lane = wp.tid()
     start = cluster_offsets[c]
     end = cluster_offsets[c + 1]
+    center = wp.vec3(0.0)
+    m = start + lane
+    while m < end:
+        center += x[member_particle[m]]
+        m += wp.block_dim()
+    center = block_sum(center) / float(wp.max(end - start, 1))
+    radius = float(0.0)
+    m = start + lane
+    while m < end:
+        radius = wp.max(radius, wp.length(x[member_particle[m]] - center))
+        m += wp.block_dim()
+    radius = block_max(radius)
+    if lane != 0:
+        return
     if end <= start:
         bound_center[c] = wp.vec3(0.0)
         bound_radius[c] = -1.0
         cluster_piece[c] = -1
         return
-    center = wp.vec3(0.0)
-    for m in range(start, end):
-        center += x[member_particle[m]]
-    center = center / float(end - start)
-    radius = float(0.0)
-    for m in range(start, end):
-        radius = wp.max(radius, wp.length(x[member_particle[m]] - center))
     bound_center[c] = center
     bound_radius[c] = radius
     cluster_piece[c] = particle_fragment[member_particle[start]]
@@ -75,21 +84,24 @@ def flag_clusters_near_other_pieces(
     cluster_near: wp.array(dtype=int),
 ):
     """Broad phase: 1 for clusters whose bounding sphere (grown by `margin` [m]) overlaps a
-    cluster of another fragment, else 0. Only particles of flagged clusters look for contacts."""
-    c = wp.tid()
-    near = int(0)
+    cluster of another fragment, else 0. Only particles of flagged clusters look for contacts.
+    One block per cluster; its lanes share the other clusters."""
+    c, lane = wp.tid()
+    near = float(0.0)
     rc = bound_radius[c]
-    if rc >= 0.0:
-        pc = cluster_piece[c]
-        xc = bound_center[c]
-        for d in range(cluster_count):
-            if cluster_piece[d] != pc and bound_radius[d] >= 0.0:
-                reach = rc + bound_radius[d] + margin
-                dd = xc - bound_center[d]
-                if wp.dot(dd, dd) < reach * reach:
-                    near = 1
-                    break
-    cluster_near[c] = near
+    pc = cluster_piece[c]
+    xc = bound_center[c]
+    d = lane
+    while d < cluster_count and rc >= 0.0 and near == 0.0:
+        if cluster_piece[d] != pc and bound_radius[d] >= 0.0:
+            reach = rc + bound_radius[d] + margin
+            dd = xc - bound_center[d]
+            if wp.dot(dd, dd) < reach * reach:
+                near = 1.0
+        d += wp.block_dim()
+    near = block_max(near)
+    if lane == 0:
+        cluster_near[c] = int(near)
 
 
 @wp.kernel
@@ -199,15 +211,22 @@ def cluster_contact_impulses(
     # output
     cluster_dv: wp.array(dtype=wp.vec3),
 ):
-    """Mass-weighted mean contact velocity change of every cluster's members [m/s]."""
-    c = wp.tid()
+    """Mass-weighted mean contact velocity change of every cluster's members [m/s] (zero for
+    clusters the broad phase did not flag). One block per cluster."""
+    c, lane = wp.tid()
     acc = wp.vec3d(0.0)
     total = wp.float64(0.0)
     if cluster_near[c] != 0:
-        for m in range(cluster_offsets[c], cluster_offsets[c + 1]):
+        m = cluster_offsets[c] + lane
+        while m < cluster_offsets[c + 1]:
             mu = wp.float64(member_mass[m])
             acc += mu * wp.vec3d(dv[member_particle[m]])
             total += mu
+            m += wp.block_dim()
+    acc = block_sum(acc)
+    total = block_sum(total)
+    if lane != 0:
+        return
     if total > wp.float64(0.0):
         cluster_dv[c] = wp.vec3(acc / total)
     else:

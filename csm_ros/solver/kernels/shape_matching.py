@@ -1,9 +1,10 @@
 """Shape matching: the per-cluster matching pass and the per-particle goal gather.
 
-Cluster kernels run one thread per cluster and read their members through the cluster CSR
-(`cluster_offsets`, `member_*`); particle kernels run one thread per particle and gather
-through the particle CSR (`particle_offsets`, `particle_members`). No float atomics: the
-results are deterministic on CPU and CUDA.
+Cluster kernels run one thread block per cluster (`reductions.launch_per_cluster`) and read
+their members through the cluster CSR (`cluster_offsets`, `member_*`), the lanes sharing the
+members; particle kernels run one thread per particle and gather through the particle CSR
+(`particle_offsets`, `particle_members`). No float atomics: the results are deterministic on
+CPU and CUDA.
 """
 
 import warp as wp
@@ -11,11 +12,13 @@ import warp as wp
 from ..materials import DAMPING, FLOW_RATE, HARDENING, STIFFNESS, YIELD, MaterialRow
 from .linalg import polar_rotation, safe_inverse, signed_svd
 from .plasticity import plastic_update
+from .reductions import block_sum
 
 
 @wp.func
 def cluster_frame(
     c: int,
+    lane: int,
     cluster_offsets: wp.array(dtype=int),
     member_particle: wp.array(dtype=int),
     member_mass: wp.array(dtype=float),
@@ -23,7 +26,8 @@ def cluster_frame(
     x: wp.array(dtype=wp.vec3),
 ):
     """Centre of mass xbar [m] (float64), A_pq = sum mu (x - xbar) q^T [kg m^2] and the rest
-    offsets' mass-weighted mean qbar [m] (zero up to round-off) of cluster c.
+    offsets' mass-weighted mean qbar [m] (zero up to round-off) of cluster c, reduced over the
+    lanes of the block (every lane gets the result).
 
     One pass, shifted by the first member's position; the cluster mass is the float64 sum of
     the members' float32 effective masses (as stored). xbar is accumulated and returned in
@@ -33,12 +37,15 @@ def cluster_frame(
     """
     start = cluster_offsets[c]
     end = cluster_offsets[c + 1]
-    x0 = x[member_particle[start]]
+    x0 = wp.vec3(0.0)
+    if end > start:
+        x0 = x[member_particle[start]]
     sum_m = wp.float64(0.0)
     sum_mx = wp.vec3d(0.0)
     sum_mq = wp.vec3d(0.0)
     apq = wp.mat33(0.0)
-    for m in range(start, end):
+    m = start + lane
+    while m < end:
         mu = member_mass[m]
         d = x[member_particle[m]] - x0
         q = member_rest_offset[m]
@@ -46,6 +53,11 @@ def cluster_frame(
         sum_mx += wp.float64(mu) * wp.vec3d(d)
         sum_mq += wp.float64(mu) * wp.vec3d(q)
         apq += mu * wp.outer(d, q)
+        m += wp.block_dim()
+    sum_m = block_sum(sum_m)
+    sum_mx = block_sum(sum_mx)
+    sum_mq = block_sum(sum_mq)
+    apq = block_sum(apq)
     if sum_m <= wp.float64(0.0):
         return wp.vec3d(x0), wp.mat33(0.0), wp.vec3(0.0)
     rel = sum_mx / sum_m
@@ -62,18 +74,23 @@ def offset_from(com: wp.vec3d, xp: wp.vec3):
 @wp.func
 def cluster_mean(
     c: int,
+    lane: int,
     cluster_offsets: wp.array(dtype=int),
     member_particle: wp.array(dtype=int),
     member_mass: wp.array(dtype=float),
     v: wp.array(dtype=wp.vec3),
 ):
-    """Effective-mass-weighted mean of a per-particle vector over cluster c."""
+    """Effective-mass-weighted mean of a per-particle vector over cluster c (block-wide)."""
     acc = wp.vec3d(0.0)
     total = wp.float64(0.0)
-    for m in range(cluster_offsets[c], cluster_offsets[c + 1]):
+    m = cluster_offsets[c] + lane
+    while m < cluster_offsets[c + 1]:
         mu = wp.float64(member_mass[m])
         acc += mu * wp.vec3d(v[member_particle[m]])
         total += mu
+        m += wp.block_dim()
+    acc = block_sum(acc)
+    total = block_sum(total)
     if total <= wp.float64(0.0):
         return wp.vec3(0.0)
     return wp.vec3(acc / total)
@@ -114,9 +131,11 @@ def match_clusters(
     A_pq (F^p)^T (the best match of the plastic rest shape), so the goal forces of a cluster
     exert no torque and angular momentum is conserved (the reference rotates by the polar
     factor of F^e, which does not for anisotropic clusters)."""
-    c = wp.tid()
-    com, apq, qbar = cluster_frame(c, cluster_offsets, member_particle, member_mass, member_rest_offset, x)
-    vel = cluster_mean(c, cluster_offsets, member_particle, member_mass, v)
+    c, lane = wp.tid()
+    com, apq, qbar = cluster_frame(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset, x)
+    vel = cluster_mean(c, lane, cluster_offsets, member_particle, member_mass, v)
+    if lane != 0:
+        return
     f = apq @ cluster_aqq_inv[c]
     fp = cluster_fp[c]
     if plastic != 0:

@@ -1,8 +1,9 @@
 """Strain limiting (ALGORITHM.md section 8): Jacobi iterations pulling each particle back
 within `max_stretch` x cluster rest radius of its per-cluster goal.
 
-One iteration = `strain_limit_clusters` (goal transform of every cluster from the current
-positions, and the mass-weighted mean of its members' corrections) followed by
+One iteration = `strain_limit_clusters` (one block per cluster: goal transform of every
+cluster from the current positions, and the mass-weighted mean of its members' corrections)
+followed by
 `strain_limit_particles` (blend of the per-cluster corrections, each less its cluster's rigid
 part: the mass-weighted mean shift and the small rotation with the same angular impulse). The
 correction is then internal to every cluster: it neither moves a cluster's centre of mass nor
@@ -14,6 +15,7 @@ import warp as wp
 
 from ..materials import MAX_STRETCH, MaterialRow
 from .linalg import polar_rotation
+from .reductions import block_sum
 from .shape_matching import cluster_frame, offset_from
 
 
@@ -56,8 +58,8 @@ def strain_limit_clusters(
     """Goal transform of every cluster and the rigid part of its members' corrections: the
     mass-weighted mean `cluster_shift` [m] and the rotation `cluster_spin` [rad] with
     I spin = sum mu p x d (I: the cluster's inertia tensor about its centre, p = x - xbar)."""
-    c = wp.tid()
-    com, apq, qbar = cluster_frame(c, cluster_offsets, member_particle, member_mass, member_rest_offset, x)
+    c, lane = wp.tid()
+    com, apq, qbar = cluster_frame(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset, x)
     fp = cluster_fp[c]
     t = wp.identity(n=3, dtype=float)
     if plastic != 0:
@@ -69,7 +71,8 @@ def strain_limit_clusters(
     shift = wp.vec3(0.0)
     torque = wp.vec3d(0.0)
     inertia = wp.mat33d(0.0)
-    for m in range(cluster_offsets[c], cluster_offsets[c + 1]):
+    m = cluster_offsets[c] + lane
+    while m < cluster_offsets[c + 1]:
         to_com = offset_from(com, x[member_particle[m]])  # xbar - x = -p
         offset = t @ (member_rest_offset[m] - qbar) + to_com
         d = member_mass[m] * limit_displacement(offset, width, max_stretch)
@@ -77,6 +80,12 @@ def strain_limit_clusters(
         pd = wp.vec3d(to_com)
         torque -= wp.cross(pd, wp.vec3d(d))
         inertia += wp.float64(member_mass[m]) * (wp.dot(pd, pd) * wp.identity(n=3, dtype=wp.float64) - wp.outer(pd, pd))
+        m += wp.block_dim()
+    shift = block_sum(shift)
+    torque = block_sum(torque)
+    inertia = block_sum(inertia)
+    if lane != 0:
+        return
     spin = wp.vec3(0.0)
     tr = wp.trace(inertia)
     if tr > wp.float64(0.0) and wp.determinant(inertia) > wp.float64(1.0e-4) * tr * tr * tr:
