@@ -294,3 +294,28 @@ def test_shattered_fragments_stay_above_the_ground():
             assert sim.positions()[:, 1].min() >= -0.5 - 1e-4, f"through the ground at step {step}"
     assert sim.solver.fragment_count > 10 and sim.solver.pipeline.collisions
     assert np.isfinite(sim.velocities()).all()
+
+
+def _brute_spacing(x, samples=2048, seed=0):
+    x = np.asarray(x, np.float64)
+    q = x[np.random.default_rng(seed).choice(len(x), size=min(samples, len(x)), replace=False)]
+    d2 = ((q[:, None, :] - x[None, :, :]) ** 2).sum(-1)
+    d2[d2 == 0.0] = np.inf
+    best = d2.min(axis=1)
+    return float(np.sqrt(np.median(best[np.isfinite(best)])))
+
+
+@pytest.mark.parametrize("shape", ["box", "plane", "line", "clumps", "duplicates", "pair"])
+def test_body_spacing_matches_the_brute_force_search(shape):
+    """The grid search behind the contact radii gives the brute-force answer, also for flat,
+    degenerate, clumped and duplicated point sets (its fall-back path)."""
+    from csm_ros.solver.collisions import body_spacing
+
+    rng = np.random.default_rng(3)
+    x = {"box": lambda: rng.random((3000, 3)),
+         "plane": lambda: np.c_[rng.random((2000, 2)), np.zeros(2000)],
+         "line": lambda: np.c_[np.linspace(0.0, 1.0, 400), np.zeros((400, 2))],
+         "clumps": lambda: np.r_[rng.normal(size=(800, 3)) * 0.01, rng.normal(size=(800, 3)) * 0.01 + 10.0],
+         "duplicates": lambda: np.repeat(rng.random((300, 3)), 2, axis=0),
+         "pair": lambda: np.array([[0.0, 0.0, 0.0], [1.0, 2.0, 3.0]])}[shape]()
+    assert body_spacing(x) == pytest.approx(_brute_spacing(x), rel=1e-12)

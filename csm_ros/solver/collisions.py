@@ -30,17 +30,53 @@ GRID_DIM = 64
 
 def body_spacing(positions: np.ndarray, samples: int = 2048, seed: int = 0) -> float:
     """Median nearest-neighbour distance [m] of a point set [n, 3] (on a random subset of at
-    most `samples` query points against all points)."""
-    x = np.asarray(positions, np.float64)
-    if len(x) < 2:
+    most `samples` query points against all points; coincident points do not count).
+
+    The neighbours of each query are looked up in a uniform grid (cell h about twice the mean
+    spacing, 27 cells around the query), which holds every neighbour closer than h; the rare
+    query whose nearest point is farther than h is answered against all points. Same result as
+    the brute-force search, in time linear in n.
+    """
+    x = np.asarray(positions, np.float64).reshape(-1, 3)
+    n = len(x)
+    if n < 2:
         return 0.0
     rng = np.random.default_rng(seed)
-    q = x[rng.choice(len(x), size=min(samples, len(x)), replace=False)]
-    best = np.full(len(q), np.inf)
-    for start in range(0, len(x), 4096):
-        d2 = ((q[:, None, :] - x[None, start:start + 4096, :]) ** 2).sum(-1)
-        d2[d2 == 0.0] = np.inf
-        best = np.minimum(best, d2.min(axis=1))
+    qi = rng.choice(n, size=min(samples, n), replace=False)
+    lo = x.min(axis=0)
+    span = x.max(axis=0) - lo
+    extent = float(span.max())
+    if extent <= 0.0:
+        return 0.0
+    h = 2.0 * float(np.prod(np.maximum(span, 1e-3 * extent)) / n) ** (1.0 / 3.0)
+    dims = np.floor(span / h).astype(np.int64) + 1
+    cell = np.minimum(np.floor((x - lo) / h).astype(np.int64), dims - 1)
+    key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    order = np.argsort(key, kind="stable")
+    skey = key[order]
+    around = np.stack(np.meshgrid(*([np.arange(-1, 2)] * 3), indexing="ij"), -1).reshape(27, 3)
+    nc = cell[qi][:, None, :] + around[None]  # [Q, 27, 3]
+    inside = np.all((nc >= 0) & (nc < dims), axis=2).ravel()
+    nkey = ((nc[..., 0] * dims[1] + nc[..., 1]) * dims[2] + nc[..., 2]).ravel()
+    first = np.searchsorted(skey, nkey, side="left")
+    count = np.where(inside, np.searchsorted(skey, nkey, side="right") - first, 0)
+    total = int(count.sum())
+    within = np.arange(total) - np.repeat(np.cumsum(count) - count, count)
+    cand = order[np.repeat(first, count) + within]
+    qid = np.repeat(np.repeat(np.arange(len(qi)), 27), count)
+    d2 = ((x[cand] - x[qi[qid]]) ** 2).sum(axis=1)
+    d2[d2 == 0.0] = np.inf
+    best = np.full(len(qi), np.inf)
+    np.minimum.at(best, qid, d2)
+    far = np.flatnonzero(best > h * h)
+    if len(far):
+        q = x[qi[far]]
+        brute = np.full(len(far), np.inf)
+        for s0 in range(0, n, 4096):
+            dd = ((q[:, None, :] - x[None, s0:s0 + 4096, :]) ** 2).sum(-1)
+            dd[dd == 0.0] = np.inf
+            brute = np.minimum(brute, dd.min(axis=1))
+        best[far] = brute
     finite = best[np.isfinite(best)]
     return float(np.sqrt(np.median(finite))) if len(finite) else 0.0
 
