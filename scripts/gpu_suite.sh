@@ -1,28 +1,52 @@
 #!/usr/bin/env bash
 # The CUDA part of the test suite and the GPU benchmarks, for a machine with an NVIDIA GPU.
-# Run from the project root with warp-lang importable (e.g. PYTHONPATH set by the caller);
-# results go to ${OUT:-gpu_out}/. Usage: scripts/gpu_suite.sh [tests|bench|ros|all]
+# Run from the project root with warp-lang (and for `ros`, rclpy) importable, e.g. after
+# `source .gpuw/2/unpack.sh` (scripts/gpu_stage.sh). Results go to ${RESULTS:-gpu_out}/; when
+# $OUT is set, they are also packed into $OUT/gpu_results.tgz after every stage, so a run cut
+# short still returns what it finished. Stages run most important first, each under a timeout.
+# Usage: scripts/gpu_suite.sh [tests|bench|ros|all]
 set -uo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
-out="${OUT:-gpu_out}"; mkdir -p "$out"
+res="${RESULTS:-gpu_out}"; mkdir -p "$res"
 what="${1:-all}"
 py="${PYTHON:-python3}"
-run() { echo "+ $*"; "$@"; }
+t0=$(date +%s)
+stage() { echo "[t+$(( $(date +%s) - t0 ))s] $*"; }
+save() { [ -n "${OUT:-}" ] && tar czf "$OUT/gpu_results.tgz" -C "$res" . 2>/dev/null; return 0; }
+bench() {  # bench NAME TIMEOUT ARGS...: csm_bench ARGS, text to NAME.txt, JSON to NAME.json
+  local name="$1" limit="$2"; shift 2
+  echo "+ csm_bench $*"
+  timeout "$limit" $py -m csm_ros.bench.cli "$@" --json "$res/$name.json" 2>&1 | grep -v '^Module' | tee "$res/$name.txt"
+  save
+}
+nvidia-smi -L 2>/dev/null | tee "$res/device.txt"
+git log -1 --format='commit %h %cI' 2>/dev/null | tee -a "$res/device.txt"
 if [[ "$what" == tests || "$what" == all ]]; then
-  run $py -m pytest -q -p no:cacheprovider test/test_solver_oracle.py test/test_solver_physics.py \
-    test/test_solver_degenerate.py test/test_fracture.py test/test_interactions.py 2>&1 | tail -40 | tee "$out/pytest_cuda.txt"
+  stage "CUDA tests"
+  xd=""; $py -c "import xdist" 2>/dev/null && xd="-n 6"
+  timeout 240 $py -m pytest -q -p no:cacheprovider $xd -k cuda -rfs test/test_solver_oracle.py test/test_solver_physics.py \
+    test/test_solver_degenerate.py test/test_fracture.py test/test_interactions.py 2>&1 | grep -v '^Module' \
+    | tail -40 | tee "$res/pytest_cuda.txt"
+  save
 fi
 if [[ "$what" == bench || "$what" == all ]]; then
+  stage "speed"
   for scene in broken_heart twisting_bar_fracture fracturing_ball bar; do
-    run $py -m csm_ros.bench.cli speed --scene "$scene" --device cuda:0 --steps 600 --warmup 20 --profile \
-      --json "$out/speed_${scene}_cuda.json" 2>&1 | grep -v '^Module' | tee "$out/speed_${scene}_cuda.txt"
+    bench "speed_${scene}_cuda" 90 speed --scene "$scene" --device cuda:0 --steps 600 --warmup 20 --profile
   done
-  run $py -m csm_ros.bench.cli compare --scene broken_heart --json "$out/compare_heart.json" 2>&1 | grep -v '^Module' | tee "$out/compare_heart.txt"
-  run $py -m csm_ros.bench.cli scale --device cuda:0 --json "$out/scale_cuda.json" 2>&1 | grep -v '^Module' | tee "$out/scale_cuda.txt"
-  run $py -m csm_ros.bench.cli pruning --scene bar --device cuda:0 --json "$out/pruning_cuda.json" 2>&1 | grep -v '^Module' | tee "$out/pruning_cuda.txt"
+  stage "compare"
+  bench compare_broken_heart 90 compare --scene broken_heart
+  stage "scale"
+  bench scale_cuda 240 scale --device cuda:0 --steps 100 --budget-s 3 --plot "$res/scale_cuda.png"
+  stage "pruning"
+  bench pruning_bar_cuda 60 pruning --scene bar --device cuda:0
 fi
 if [[ "$what" == ros || "$what" == all ]]; then
-  run $py -m pytest -q -p no:cacheprovider test/ros/test_ros_node.py test/ros/test_ros_staging.py 2>&1 | tail -30 | tee "$out/pytest_ros_cuda.txt"
-  run $py -m csm_ros.bench.cli node --scene broken_heart --device cuda:0 --seconds 10 --json "$out/node_cuda.json" 2>&1 | grep -v '^Module' | tee "$out/node_cuda.txt"
+  stage "ROS on CUDA"
+  timeout 120 $py -m pytest -q -p no:cacheprovider -k cuda -rfs test/ros/test_ros_node.py 2>&1 | tail -15 \
+    | tee "$res/pytest_ros_cuda.txt"
+  save
+  bench node_broken_heart_cuda 60 node --scene broken_heart --device cuda:0 --seconds 8
 fi
+stage "done"
