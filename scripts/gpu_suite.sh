@@ -35,6 +35,10 @@ if [[ "$what" == bench || "$what" == all ]]; then
   for scene in broken_heart twisting_bar_fracture fracturing_ball bar; do
     bench "speed_${scene}_cuda" 90 speed --scene "$scene" --device cuda:0 --steps 600 --warmup 20 --profile
   done
+  stage "cluster block sweep"
+  for b in 32 64 256; do
+    bench "speed_broken_heart_cuda_block$b" 60 speed --scene broken_heart --device cuda:0 --steps 300 --warmup 20 --cluster-block "$b"
+  done
   stage "compare"
   bench compare_broken_heart 90 compare --scene broken_heart
   stage "scale"

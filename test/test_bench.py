@@ -161,3 +161,20 @@ def test_node_end_to_end(tmp_path):
     assert r["latency_matched"] > 0 and r["latency_step_end_to_receipt"]["median_ms"] > 0
     assert r["serialization"]["bytes"] > 28 * r["points_per_cloud"]
     assert r["shutdown"] == {"returncode": 0, "killed": False}
+
+
+def test_cluster_block_option(tmp_path, monkeypatch):
+    """--cluster-block sets the threads per cluster of the cluster kernels (a CUDA tuning knob;
+    CPU blocks stay one lane wide) and is recorded in the header's command line."""
+    from csm_ros.solver.kernels import reductions
+
+    monkeypatch.setattr(reductions, "CLUSTER_BLOCK", reductions.CLUSTER_BLOCK)  # restored afterwards
+    scene = tiny_scene(tmp_path / "tiny.yaml", fracture=False)
+    out = tmp_path / "r.json"
+    assert cli.main(["speed", "--scene", str(scene), "--device", "cpu", "--steps", "2", "--warmup", "1",
+                     "--cluster-block", "64", "--json", str(out)]) == 0
+    assert reductions.CLUSTER_BLOCK == 64
+    assert "--cluster-block 64" in json.loads(out.read_text())["header"]["command"]
+    for bad in ("0", "2048", "x"):
+        with pytest.raises(SystemExit):
+            cli.main(["speed", "--scene", str(scene), "--device", "cpu", "--cluster-block", bad])

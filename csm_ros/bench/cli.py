@@ -56,6 +56,13 @@ def parse_sizes(text: str) -> list[int]:
     return out
 
 
+def _block_dim(text):
+    v = int(text)
+    if not 1 <= v <= 1024:
+        raise argparse.ArgumentTypeError(f"{text!r}: a CUDA thread block holds 1 to 1024 threads")
+    return v
+
+
 def _positive(kind):
     def conv(text):
         v = kind(text)
@@ -188,8 +195,12 @@ def build_parser() -> argparse.ArgumentParser:
     subs = ap.add_subparsers(dest="command", required=True, metavar="SUBCOMMAND")
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--json", metavar="PATH", help="also write the result as JSON to PATH")
+    kernels = argparse.ArgumentParser(add_help=False)
+    kernels.add_argument("--cluster-block", type=_block_dim, default=None, metavar="N",
+                         help="threads per cluster in the cluster kernels on CUDA (default: "
+                              "csm_ros.solver.kernels.reductions.CLUSTER_BLOCK)")
 
-    p = subs.add_parser("speed", parents=[common], help="ms per step of one scene, per-stage breakdown")
+    p = subs.add_parser("speed", parents=[common, kernels], help="ms per step of one scene, per-stage breakdown")
     p.add_argument("--scene", default="broken_heart", help="bundled name, .yaml/.json file or ref:NAME")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
     p.add_argument("--steps", type=_nonneg_int, default=0, help="timed steps (default 100 on cpu, 200 on cuda)")
@@ -198,7 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--profile-steps", type=_positive(int), default=20, help="steps of the profiled pass")
     p.set_defaults(handler=cmd_speed)
 
-    p = subs.add_parser("scale", parents=[common], help="size sweep on synthetic bodies")
+    p = subs.add_parser("scale", parents=[common, kernels], help="size sweep on synthetic bodies")
     p.add_argument("--device", default="auto")
     p.add_argument("--sizes", type=parse_sizes, default=None,
                    help="particle counts, e.g. 20k,80k,320k (default: cpu up to 320k, cuda up to 4M)")
@@ -211,7 +222,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="PATH", help="write a log-log PNG plot of ms/step against particles")
     p.set_defaults(handler=cmd_scale)
 
-    p = subs.add_parser("compare", parents=[common], help="the same scene on cpu and cuda:0, with the ratio")
+    p = subs.add_parser("compare", parents=[common, kernels], help="the same scene on cpu and cuda:0, with the ratio")
     p.add_argument("--scene", default="broken_heart")
     p.add_argument("--steps", type=_positive(int), default=100)
     p.add_argument("--warmup", type=_nonneg_int, default=10)
@@ -226,7 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="glob on the path below inputFiles/ ('*' for all; default: scenes with published timings)")
     p.set_defaults(handler=cmd_reference)
 
-    p = subs.add_parser("pruning", parents=[common], help="saving of the pruned pipeline and of skipped publishing")
+    p = subs.add_parser("pruning", parents=[common, kernels], help="saving of the pruned pipeline and of skipped publishing")
     p.add_argument("--scene", default="bar")
     p.add_argument("--device", default="auto")
     p.add_argument("--steps", type=_positive(int), default=60, help="timed steps of each pipeline")
@@ -259,6 +270,10 @@ def main(argv: list[str] | None = None) -> int:
     args, unknown = parser.parse_known_args(argv)
     if unknown and not getattr(args, "accepts_any_arguments", False):
         parser.error(f"unrecognized arguments: {' '.join(unknown)}")
+    if getattr(args, "cluster_block", None):
+        from csm_ros.solver.kernels import reductions
+
+        reductions.CLUSTER_BLOCK = int(args.cluster_block)  # read at every cluster-kernel launch
     try:
         return int(args.handler(args, argv) or 0)
     except SceneUnavailable as exc:
