@@ -229,6 +229,24 @@ def test_two_bodies_dropped_onto_each_other_do_not_interpenetrate(device):
     assert np.isfinite(x).all()
 
 
+def test_contact_pass_runs_only_while_the_broad_phase_flags_clusters():
+    """Far apart, no cluster is flagged and the contact pass (grid build, contacts, impulses) is
+    skipped; once the falling box comes near the lower one, clusters of both are flagged."""
+    sim, spacing, n_low = two_boxes("cpu", gap=1.0, **{"solver.gravity": (0.0, -9.81, 0.0)})
+    stage = sim.solver.collisions
+    counts = []
+    for _ in range(60):
+        sim.step()
+        counts.append(int(stage.near_count.numpy()[0]))
+        near = stage.cluster_near.numpy()[:sim.cluster_count]
+        assert counts[-1] == int(near.sum())
+    assert counts[0] == 0
+    assert max(counts) > 0
+    near = stage.cluster_near.numpy()[:sim.cluster_count]
+    body = sim.model.topology.particle_body[sim.model.topology.member_particle[sim.model.topology.cluster_offsets[:-1]]]
+    assert set(body[near > 0].tolist()) == {0, 1}  # flagged on both sides of the contact
+
+
 def test_without_collisions_the_bodies_pass_through():
     sim, spacing, n_low = two_boxes("cpu", **{"contact.collisions": False})
     assert not sim.solver.pipeline.collisions

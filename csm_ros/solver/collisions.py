@@ -82,7 +82,12 @@ def body_spacing(positions: np.ndarray, samples: int = 2048, seed: int = 0) -> f
 
 
 class CollisionStage:
-    """Owns the hash grid and the output buffers of the contact pass."""
+    """Owns the hash grid and the output buffers of the contact pass.
+
+    Every substep: cluster bounding spheres and the broad phase; the rest (hash-grid build,
+    contacts, impulses) runs only when the broad phase flagged a cluster (`wp.capture_if` on
+    `near_count`, a conditional node inside the captured CUDA graph), so pieces that are apart,
+    and a single unbroken body, cost only the broad phase."""
 
     def __init__(self, model):
         self.model = model
@@ -99,10 +104,11 @@ class CollisionStage:
         self._radius = wp.zeros(C, dtype=float, device=m.device)
         self._piece = wp.zeros(C, dtype=int, device=m.device)
         self.cluster_near = wp.zeros(C, dtype=int, device=m.device)
+        self.near_count = wp.zeros(1, dtype=int, device=m.device)
         self._cluster_dv = wp.zeros(C, dtype=wp.vec3, device=m.device)
 
     def run(self, solver, state, h: float) -> None:
-        m, p, pl = self.model, solver.params, solver.tables.planes
+        m = self.model
         N = m.particle_count
         if self._x.shape[0] != m.particle_capacity or self._center.shape[0] != m.cluster_capacity:
             self._allocate()
@@ -114,9 +120,17 @@ class CollisionStage:
         launch_per_cluster(cluster_bounds, C, device=m.device,
                            inputs=[m.cluster_offsets, m.member_particle, x, state.particle_fragment],
                            outputs=[self._center, self._radius, self._piece])
+        self.near_count.zero_()
         launch_per_cluster(flag_clusters_near_other_pieces, C, device=m.device,
                            inputs=[self._center, self._radius, self._piece, C, 2.0 * max_radius],
-                           outputs=[self.cluster_near])
+                           outputs=[self.cluster_near, self.near_count])
+        wp.capture_if(self.near_count, on_true=lambda: self._contacts(solver, state, h, max_radius))
+
+    def _contacts(self, solver, state, h: float, max_radius: float) -> None:
+        """Hash grid, particle contacts and their impulses through the clusters (flagged only)."""
+        m, p, pl = self.model, solver.params, solver.tables.planes
+        N, C = m.particle_count, m.cluster_count
+        x, v = state.particle_q, state.particle_qd
         self.grid.build(x[:N], 2.0 * max_radius)
         wp.launch(collide_particles, dim=N, device=m.device,
                   inputs=[self.grid.id, x, v, m.rest_positions, m.particle_radius, m.particle_mass,

@@ -80,12 +80,14 @@ def flag_clusters_near_other_pieces(
     cluster_piece: wp.array(dtype=int),
     cluster_count: int,
     margin: float,
-    # output
+    # outputs
     cluster_near: wp.array(dtype=int),
+    near_count: wp.array(dtype=int),
 ):
     """Broad phase: 1 for clusters whose bounding sphere (grown by `margin` [m]) overlaps a
-    cluster of another fragment, else 0. Only particles of flagged clusters look for contacts.
-    One block per cluster; its lanes share the other clusters."""
+    cluster of another fragment, else 0; `near_count[0]` (zeroed by the caller) counts the
+    flagged clusters. Only particles of flagged clusters look for contacts. One block per
+    cluster; its lanes share the other clusters."""
     c, lane = wp.tid()
     near = float(0.0)
     rc = bound_radius[c]
@@ -102,6 +104,8 @@ def flag_clusters_near_other_pieces(
     near = block_max(near)
     if lane == 0:
         cluster_near[c] = int(near)
+        if near > 0.0:
+            wp.atomic_add(near_count, 0, 1)
 
 
 @wp.kernel
