@@ -178,3 +178,15 @@ def test_cluster_block_option(tmp_path, monkeypatch):
     for bad in ("0", "2048", "x"):
         with pytest.raises(SystemExit):
             cli.main(["speed", "--scene", str(scene), "--device", "cpu", "--cluster-block", bad])
+
+
+def test_graph_replay_against_eager(tmp_path):
+    scene = tiny_scene(tmp_path / "tiny.yaml")
+    code, r = run_json(tmp_path, ["graph", "--scene", str(scene), "--device", "cpu", "--steps", "8",
+                                  "--warmup", "2", "--block", "2"])
+    assert code == 0
+    check_stats(r["graph"], count=8)
+    check_stats(r["eager"], count=8)
+    assert r["graph_replayed"] and r["same_particle_count"]
+    assert r["max_position_difference_m"] == 0.0  # the replayed step is the eager step
+    assert r["ratio_eager_over_graph"] == pytest.approx(r["eager"]["median_ms"] / r["graph"]["median_ms"])

@@ -5,6 +5,7 @@
     csm_bench compare   --scene NAME
     csm_bench reference [--device DEV] [--steps N] [--filter GLOB]
     csm_bench pruning   --scene NAME [--device DEV]
+    csm_bench graph     --scene NAME [--device DEV] [--steps N]
     csm_bench node      --scene broken_heart --seconds S [--realtime-factor F]
     csm_bench stability | accuracy   (provided by csm_ros/bench/stability.py, accuracy.py)
 
@@ -145,6 +146,17 @@ def cmd_pruning(args, argv) -> int:
     return 0
 
 
+def cmd_graph(args, argv) -> int:
+    from .graph_replay import graph_text, run_graph
+    from .provenance import run_header
+    from .report import emit
+
+    dev = _device(args.device)
+    r = run_graph(args.scene, dev, steps=args.steps, warmup=args.warmup, block=args.block)
+    emit(run_header(argv, [dev]), graph_text(r), r, args.json)
+    return 0
+
+
 def cmd_node(args, argv) -> int:
     from .node_e2e import node_text, run_node
     from .provenance import run_header
@@ -247,6 +259,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep-features", action="store_true",
                    help="keep the scene's plasticity/fracture instead of making it elastic-only")
     p.set_defaults(handler=cmd_pruning)
+
+    p = subs.add_parser("graph", parents=[common, kernels], help="graph replay against launching every kernel")
+    p.add_argument("--scene", default="broken_heart")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--steps", type=_positive(int), default=300, help="timed steps of each variant")
+    p.add_argument("--warmup", type=_nonneg_int, default=10)
+    p.add_argument("--block", type=_positive(int), default=10, help="steps per alternating block")
+    p.set_defaults(handler=cmd_graph)
 
     p = subs.add_parser("node", parents=[common], help="the real node end to end with one subscriber")
     p.add_argument("--scene", default="broken_heart")

@@ -107,11 +107,16 @@ class CollisionStage:
         self.near_count = wp.zeros(1, dtype=int, device=m.device)
         self._cluster_dv = wp.zeros(C, dtype=wp.vec3, device=m.device)
 
+    def fit_capacity(self) -> None:
+        """Reallocate for the model's current capacities (outside the captured step: a hash grid
+        cannot be reserved during a graph capture)."""
+        m = self.model
+        if self._x.shape[0] != m.particle_capacity or self._center.shape[0] != m.cluster_capacity:
+            self._allocate()
+
     def run(self, solver, state, h: float) -> None:
         m = self.model
         N = m.particle_count
-        if self._x.shape[0] != m.particle_capacity or self._center.shape[0] != m.cluster_capacity:
-            self._allocate()
         max_radius = float(m.max_particle_radius)
         if N == 0 or max_radius <= 0.0:
             return

@@ -31,11 +31,14 @@ class FractureStage:
         self.cluster_excess = wp.zeros(self.model.cluster_capacity, dtype=float, device=self.model.device)
         self.candidate_count = wp.zeros(1, dtype=int, device=self.model.device)
 
-    def detect(self, solver, state, params) -> None:
-        """Launch detection (inside the captured step on CUDA)."""
-        m = self.model
-        if self.cluster_excess.shape[0] != m.cluster_capacity:
+    def fit_capacity(self) -> None:
+        """Reallocate for the model's current cluster capacity (outside the captured step)."""
+        if self.cluster_excess.shape[0] != self.model.cluster_capacity:
             self._allocate()
+
+    def detect(self, solver, state, params) -> None:
+        """Launch detection (inside the captured step)."""
+        m = self.model
         self.candidate_count.zero_()
         wp.launch(detect_fracture, dim=m.cluster_count, device=m.device,
                   inputs=[solver.cluster_stretch, state.cluster_toughness_scale, m.cluster_body, solver.materials.rows,

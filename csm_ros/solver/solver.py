@@ -1,9 +1,11 @@
 """Solver: advances a `State` by one step of clustered shape matching.
 
 ``Solver.step(state, control)`` runs ``solver.substeps`` substeps of the stage list chosen by
-`pipeline.build_pipeline` (ALGORITHM.md section 6 order), then fracture when enabled. On
-CUDA the substep loop is captured once into a CUDA graph and replayed; the graph is
-re-captured only when the parameters, the topology or the set of planes/projectiles changes.
+`pipeline.build_pipeline` (ALGORITHM.md section 6 order), then fracture when enabled. The
+device part of a step is captured once into a graph and replayed (a CUDA graph on GPUs; on the
+CPU Warp records the launches and replays them natively, without the Python launch overhead);
+the graph is re-captured only when the parameters, the topology or the set of
+planes/projectiles changes. Buffers are (re)allocated outside the capture.
 """
 
 from __future__ import annotations
@@ -100,6 +102,10 @@ class Solver:
         if self._x_corr.shape[0] != self.model.particle_capacity or \
                 self._cluster_com.shape[0] != self.model.cluster_capacity:
             self._allocate_scratch()
+        # buffers follow the capacities here, outside the captured step (no allocation in a graph)
+        self.fracture.fit_capacity()
+        if self.collisions is not None:
+            self.collisions.fit_capacity()
         self._toughness_dirty = True
         self.pipeline = self._build_pipeline()
         self._graph = None
@@ -180,7 +186,7 @@ class Solver:
         self._sync_control(state, control)
         if profile:
             self._run_device_step(state, timings)
-        elif self.use_graph and wp.get_device(m.device).is_cuda:
+        elif self.use_graph:
             key = (id(state), m.particle_count, m.cluster_count)
             if self._graph is None or self._graph_key != key:
                 try:
@@ -188,7 +194,7 @@ class Solver:
                         self._run_device_step(state, None)
                     self._graph, self._graph_key = capture.graph, key
                 except Exception as exc:  # a stage that cannot be captured: step without a graph
-                    warnings.warn(f"CUDA graph capture failed ({type(exc).__name__}: {exc}); stepping without "
+                    warnings.warn(f"graph capture failed ({type(exc).__name__}: {exc}); stepping without "
                                   "a graph", RuntimeWarning, stacklevel=2)
                     self.use_graph, self._graph = False, None
             if self._graph is not None:
@@ -210,7 +216,7 @@ class Solver:
                           fragment_count=self.fragment_count, stages=self.pipeline.stages, timings=timings)
 
     def _run_device_step(self, state, timings: dict | None) -> None:
-        """Everything that runs on the device in one step (captured as one graph on CUDA)."""
+        """Everything that runs on the device in one step (captured as one graph)."""
         self._run_substeps(state, timings)
         if self.pipeline.fracture and self.model.cluster_count:
             if timings is None:

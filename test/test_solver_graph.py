@@ -1,0 +1,46 @@
+"""A captured step replays exactly what the eager step does.
+
+`Solver.step` captures the device part of a step once into a graph and replays it (a CUDA
+graph on GPUs; Warp's native replay of recorded launches on the CPU), re-capturing after
+topology or parameter changes. Here a graph-replayed simulation and an eager one
+(`use_graph = False`) run side by side through collisions (the conditional contact pass),
+fracture (re-captures after every split, capacity growth) and plastic flow.
+"""
+
+import warnings
+
+import numpy as np
+import pytest
+
+from test_fracture import DEVICES, pulled_bar
+from test_interactions import two_boxes
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("case", ["collisions", "fracture"])
+def test_graph_replay_matches_eager_steps(device, case):
+    def build():
+        if case == "collisions":
+            return two_boxes(device, gap=0.3)[0]
+        return pulled_bar(device, 0.1, plastic=True)
+
+    replayed, eager = build(), build()
+    eager.solver.use_graph = False
+    captured = 0
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message="graph capture failed")
+        for _ in range(45):
+            ea, eb = replayed.step().fractures, eager.step().fractures
+            assert [(e.step, e.cluster, e.new_cluster) for e in ea] == [(e.step, e.cluster, e.new_cluster) for e in eb]
+            captured += replayed.solver._graph is not None
+    assert replayed.solver.use_graph and captured > 30  # the steps really were replayed
+    assert replayed.particle_count == eager.particle_count
+    xa, xb = replayed.positions(), eager.positions()
+    if device == "cpu":
+        np.testing.assert_array_equal(xa, xb)
+    else:
+        np.testing.assert_allclose(xa, xb, atol=1e-5)
+    if case == "collisions":
+        assert replayed.solver.collisions.near_count.numpy()[0] > 0  # the contact pass ran
+    else:
+        assert replayed.solver.fragment_count >= 2
