@@ -39,8 +39,9 @@ if [[ "$what" == bench || "$what" == all ]]; then
   for b in 32 64 256; do
     bench "speed_broken_heart_cuda_block$b" 60 speed --scene broken_heart --device cuda:0 --steps 300 --warmup 20 --cluster-block "$b"
   done
-  stage "compare"
+  stage "compare, graph"
   bench compare_broken_heart 90 compare --scene broken_heart
+  bench graph_broken_heart_cuda 60 graph --scene broken_heart --device cuda:0 --steps 300
   stage "scale"
   bench scale_cuda 240 scale --device cuda:0 --steps 100 --budget-s 3 --plot "$res/scale_cuda.png"
   stage "pruning"
