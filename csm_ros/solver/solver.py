@@ -30,7 +30,7 @@ from .kernels.reductions import launch_per_cluster
 from .kernels.shape_matching import integrate_goals, match_clusters
 from .materials import MaterialTable
 from .kernels.strain_limit import strain_limit_clusters, strain_limit_particles
-from .params import REFERENCE_DT
+from .params import REFERENCE_DT, SPEC_BY_NAME
 from .pipeline import Pipeline, build_pipeline
 
 
@@ -134,7 +134,8 @@ class Solver:
     def _allocate_scratch(self) -> None:
         d, N, C = self.model.device, self.model.particle_capacity, self.model.cluster_capacity
         self._x_corr = wp.zeros(N, dtype=wp.vec3, device=d)
-        self._x_tmp = wp.zeros(N, dtype=wp.vec3, device=d)
+        # per strain-limiting iteration: number of clusters where the limit binds
+        self._strain_binding = wp.zeros(int(SPEC_BY_NAME["solver.constraint_iterations"].high), dtype=int, device=d)
         self._cluster_com = wp.zeros(C, dtype=wp.vec3d, device=d)
         self._cluster_qbar = wp.zeros(C, dtype=wp.vec3, device=d)
         self._cluster_vel = wp.zeros(C, dtype=wp.vec3, device=d)
@@ -282,26 +283,37 @@ class Solver:
                 inputs=goal_model + [self._cluster_com, self._cluster_qbar, self._cluster_vel, self._cluster_transform,
                                          state.particle_flags, m.particle_body, mat, wp.vec3(*p.solver_gravity), h],
                 outputs=[x, v, self._x_corr]))
-            src, dst = x, self._x_tmp
             if pipe.strain_limit and C > 0:
-                for _it in range(int(p.solver_constraint_iterations)):
-                    def iteration(src=src, dst=dst):
+                binding = self._strain_binding
+                for it in range(int(p.solver_constraint_iterations)):
+                    def cluster_pass(count=binding[it:it + 1]):
                         launch_per_cluster(strain_limit_clusters, C, device=dev,
-                                           inputs=cluster_model + [m.cluster_width, src, state.cluster_fp, plastic,
+                                           inputs=cluster_model + [m.cluster_width, x, state.cluster_fp, plastic,
                                                                    m.cluster_body, mat],
                                            outputs=[self._cluster_com, self._cluster_qbar, self._cluster_transform,
-                                                    self._cluster_shift, self._cluster_spin])
+                                                    self._cluster_shift, self._cluster_spin, count])
+
+                    def particle_pass():
                         wp.launch(strain_limit_particles, dim=N, device=dev,
                                   inputs=particle_model + [m.cluster_width, self._cluster_com, self._cluster_qbar,
                                                            self._cluster_transform, self._cluster_shift,
                                                            self._cluster_spin, state.particle_flags, m.cluster_body, mat,
-                                                           float(p.solver_relaxation), src],
-                                  outputs=[dst, self._x_corr])
+                                                           float(p.solver_relaxation), x],
+                                  outputs=[x, self._x_corr])
+
+                    def iteration(it=it, cluster_pass=cluster_pass, particle_pass=particle_pass):
+                        # an iteration that moved nothing leaves the positions as they were: the
+                        # next one would find the same, so it is skipped (conditional nodes in the graph)
+                        binding[it:it + 1].zero_()
+                        if it == 0:
+                            cluster_pass()
+                        else:
+                            wp.capture_if(binding[it - 1:it], on_true=cluster_pass)
+                        wp.capture_if(binding[it:it + 1], on_true=particle_pass)
                     timed("strain_limit", iteration)
-                    src, dst = dst, src
-            timed("finish_substep", lambda src=src: wp.launch(
+            timed("finish_substep", lambda: wp.launch(
                 finish_substep, dim=N, device=dev,
-                inputs=[src, self._x_corr, state.particle_flags, 1.0 / h, h, state.sim_time, pl.struct, cy.struct,
+                inputs=[x, self._x_corr, state.particle_flags, 1.0 / h, h, state.sim_time, pl.struct, cy.struct,
                         float(p.contact_friction), float(p.contact_restitution)],
                 outputs=[x, v]))
             if pipe.projectiles:

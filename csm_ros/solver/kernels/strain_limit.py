@@ -2,20 +2,21 @@
 within `max_stretch` x cluster rest radius of its per-cluster goal.
 
 One iteration = `strain_limit_clusters` (one block per cluster: goal transform of every
-cluster from the current positions, and the mass-weighted mean of its members' corrections)
-followed by
+cluster from the current positions, the mass-weighted mean of its members' corrections, and a
+count of the clusters where the limit binds) followed, only if that count is not zero, by
 `strain_limit_particles` (blend of the per-cluster corrections, each less its cluster's rigid
 part: the mass-weighted mean shift and the small rotation with the same angular impulse). The
 correction is then internal to every cluster: it neither moves a cluster's centre of mass nor
 turns it, so strain limiting conserves linear and angular momentum (the reference's does
-neither).
+neither). An iteration that finds nothing beyond the limit changes nothing, so the following
+iterations of the substep are skipped too (the solver chains them with `wp.capture_if`).
 """
 
 import warp as wp
 
 from ..materials import MAX_STRETCH, MaterialRow
 from .linalg import polar_rotation
-from .reductions import block_sum
+from .reductions import block_max, block_sum
 from .shape_matching import cluster_frame, offset_from
 
 
@@ -54,10 +55,13 @@ def strain_limit_clusters(
     cluster_transform: wp.array(dtype=wp.mat33),
     cluster_shift: wp.array(dtype=wp.vec3),
     cluster_spin: wp.array(dtype=wp.vec3),
+    binding: wp.array(dtype=int),
 ):
     """Goal transform of every cluster and the rigid part of its members' corrections: the
     mass-weighted mean `cluster_shift` [m] and the rotation `cluster_spin` [rad] with
-    I spin = sum mu p x d (I: the cluster's inertia tensor about its centre, p = x - xbar)."""
+    I spin = sum mu p x d (I: the cluster's inertia tensor about its centre, p = x - xbar).
+    `binding[0]` (zeroed by the caller) counts the clusters with a member beyond the limit;
+    when it stays 0 every correction of this iteration is exactly zero."""
     c, lane = wp.tid()
     com, apq, qbar = cluster_frame(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset, x)
     fp = cluster_fp[c]
@@ -71,11 +75,15 @@ def strain_limit_clusters(
     shift = wp.vec3(0.0)
     torque = wp.vec3d(0.0)
     inertia = wp.mat33d(0.0)
+    beyond = float(0.0)
     m = cluster_offsets[c] + lane
     while m < cluster_offsets[c + 1]:
         to_com = offset_from(com, x[member_particle[m]])  # xbar - x = -p
         offset = t @ (member_rest_offset[m] - qbar) + to_com
-        d = member_mass[m] * limit_displacement(offset, width, max_stretch)
+        dz = limit_displacement(offset, width, max_stretch)
+        if wp.length_sq(dz) > 0.0:
+            beyond = 1.0
+        d = member_mass[m] * dz
         shift += d
         pd = wp.vec3d(to_com)
         torque -= wp.cross(pd, wp.vec3d(d))
@@ -84,8 +92,11 @@ def strain_limit_clusters(
     shift = block_sum(shift)
     torque = block_sum(torque)
     inertia = block_sum(inertia)
+    beyond = block_max(beyond)
     if lane != 0:
         return
+    if beyond > 0.0:
+        wp.atomic_add(binding, 0, 1)
     spin = wp.vec3(0.0)
     tr = wp.trace(inertia)
     if tr > wp.float64(0.0) and wp.determinant(inertia) > wp.float64(1.0e-4) * tr * tr * tr:
@@ -124,7 +135,9 @@ def strain_limit_particles(
 ):
     """x_out = x_in + relaxation * blended displacement; the displacement is also added to
     `x_correction` [m], from which the velocity update is computed (no position round trip).
-    Kinematic (gripped) particles are not moved, so grips follow their prescribed motion."""
+    Kinematic (gripped) particles are not moved, so grips follow their prescribed motion.
+    A particle reads only its own position (the cluster quantities come from the cluster
+    pass), so x_out may be x_in: the Jacobi iteration runs in place."""
     p = wp.tid()
     xp = x_in[p]
     if (particle_flags[p] & 1) != 0:
