@@ -44,3 +44,29 @@ def test_graph_replay_matches_eager_steps(device, case):
         assert replayed.solver.collisions.near_count.numpy()[0] > 0  # the contact pass ran
     else:
         assert replayed.solver.fragment_count >= 2
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_strain_limiting_stops_early_only_when_nothing_binds(device):
+    """The per-iteration binding counts: zero for a body at rest (its later iterations are
+    skipped), non-zero once the body is stretched beyond the limit, and then the limit is
+    enforced (the stretch is pulled back)."""
+    from factories import box_scene
+
+    from csm_ros.solver import Simulation, scene_params
+
+    scene = box_scene(size=(0.6, 0.2, 0.2), spacing=0.05, n_clusters=4, seed=1)
+    over = {"solver.device": device, "solver.gravity": (0.0, 0.0, 0.0), "solver.constraint_iterations": 4,
+            "material.max_stretch": 0.1, "material.stiffness": 0.1}
+    sim = Simulation(scene, scene_params(scene, overrides=over))
+    sim.step()
+    assert not sim.solver._strain_binding.numpy()[:4].any()
+    x = sim.positions()
+    q = np.zeros((sim.model.particle_capacity, 3), np.float32)
+    q[: len(x)] = x * np.array([1.6, 1.0, 1.0], np.float32)  # 60 % stretch along x
+    sim.state.particle_q.assign(q)
+    length_before = np.ptp(q[: len(x), 0])
+    sim.step()
+    binding = sim.solver._strain_binding.numpy()[:4]
+    assert binding[0] > 0
+    assert np.ptp(sim.positions()[:, 0]) < length_before - 0.05  # pulled back toward the limit
