@@ -8,23 +8,14 @@ from __future__ import annotations
 import numpy as np
 
 from .scene_source import load_bench_scene
-from .speed import build_simulation
-from .timing import interleaved, summarize
+from .speed import alternating_variants
 
 
 def run_graph(scene_name: str, device: str, *, steps: int, warmup: int, block: int = 10) -> dict:
     scene, notes = load_bench_scene(scene_name)
-    sims = {}
-    for name, graph in (("graph", True), ("eager", False)):
-        sim, more = build_simulation(scene, device)
-        notes = sorted(set(notes) | set(more))
-        sim.solver.use_graph = graph
-        for _ in range(int(warmup)):
-            sim.step()
-        sims[name] = sim
-    rounds = max(1, -(-int(steps) // int(block)))
-    samples = interleaved({k: s.step for k, s in sims.items()}, sims["graph"].device, rounds, block)
-    stats = {k: summarize(v) for k, v in samples.items()}
+    sims, stats, more = alternating_variants(scene, device, {"graph": {"use_graph": True}, "eager": {"use_graph": False}},
+                                             steps=steps, warmup=warmup, block=block)
+    notes = sorted(set(notes) | set(more))
     g, e = sims["graph"], sims["eager"]
     same_shape = g.particle_count == e.particle_count
     diff = float(np.abs(g.positions() - e.positions()).max()) if same_shape and g.particle_count else 0.0

@@ -13,8 +13,7 @@
 from __future__ import annotations
 
 from .scene_source import load_bench_scene
-from .speed import build_simulation
-from .timing import interleaved, summarize
+from .speed import alternating_variants
 
 #: Overrides that make a scene elastic-only.
 ELASTIC_ONLY = {"material.yield": float("inf"), "material.flow_rate": 0.0, "fracture.enabled": False}
@@ -24,16 +23,10 @@ def run_pruning(scene_name: str, device: str, *, steps: int, warmup: int, block:
                 publish_repeats: int = 30, keep_features: bool = False) -> dict:
     scene, notes = load_bench_scene(scene_name)
     overrides = {} if keep_features else dict(ELASTIC_ONLY)
-    sims = {}
-    for name, force in (("pruned", False), ("forced", True)):
-        sim, more = build_simulation(scene, device, overrides, force_all_stages=force)
-        notes = sorted(set(notes) | set(more))
-        for _ in range(int(warmup)):
-            sim.step()
-        sims[name] = sim
-    rounds = max(1, -(-int(steps) // int(block)))
-    samples = interleaved({k: s.step for k, s in sims.items()}, sims["pruned"].device, rounds, block)
-    stats = {k: summarize(v) for k, v in samples.items()}
+    sims, stats, more = alternating_variants(
+        scene, device, {"pruned": {"overrides": overrides}, "forced": {"overrides": overrides, "force_all_stages": True}},
+        steps=steps, warmup=warmup, block=block)
+    notes = sorted(set(notes) | set(more))
     pruned_ms, forced_ms = stats["pruned"]["median_ms"], stats["forced"]["median_ms"]
     pruned_stages = list(sims["pruned"].solver.pipeline.stages)
     forced_stages = list(sims["forced"].solver.pipeline.stages)

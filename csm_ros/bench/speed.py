@@ -13,7 +13,7 @@ import time
 import warnings
 
 from .scene_source import load_bench_scene
-from .timing import summarize, time_calls
+from .timing import interleaved, summarize, time_calls
 
 
 def build_simulation(scene, device: str, overrides: dict | None = None, *, force_all_stages: bool = False):
@@ -26,6 +26,26 @@ def build_simulation(scene, device: str, overrides: dict | None = None, *, force
         warnings.simplefilter("always")
         sim = Simulation(scene, scene_params(scene, overrides=over), force_all_stages=force_all_stages)
     return sim, sorted({str(w.message) for w in caught})
+
+
+def alternating_variants(scene, device: str, variants: dict, *, steps: int, warmup: int, block: int):
+    """Build one simulation per variant, warm each up, then time them in alternating blocks of
+    `block` steps (a shared machine's drift hits all alike), about `steps` timed steps each.
+
+    variants: name -> {"overrides": dict, "force_all_stages": bool, "use_graph": bool} (all
+    optional). Returns (simulations by name, step statistics by name, build notes)."""
+    sims, notes = {}, set()
+    for name, v in variants.items():
+        sim, more = build_simulation(scene, device, v.get("overrides"), force_all_stages=v.get("force_all_stages", False))
+        sim.solver.use_graph = v.get("use_graph", True)
+        notes |= set(more)
+        for _ in range(int(warmup)):
+            sim.step()
+        sims[name] = sim
+    rounds = max(1, -(-int(steps) // int(block)))
+    first = next(iter(sims.values()))
+    samples = interleaved({k: s.step for k, s in sims.items()}, first.device, rounds, block)
+    return sims, {k: summarize(v) for k, v in samples.items()}, sorted(notes)
 
 
 class FractureCounter:
