@@ -162,12 +162,14 @@ def interaction_doc(draw):
     return doc
 
 
+#: Valid shapes hold at least about 3 spacings (<= 0.07 m) per direction, so every valid document
+#: has more particles than its n_clusters (<= 3); a 0.109 m bar at 0.0625 m spacing made only 2.
 SHAPES = {
-    "box": lambda d: {"size": d(st.lists(_floats(0.1, 0.3), min_size=3, max_size=3))},
-    "bar": lambda d: {"size": d(st.lists(_floats(0.1, 0.3), min_size=3, max_size=3))},
-    "plate": lambda d: {"size": d(st.lists(_floats(0.1, 0.3), min_size=2, max_size=2)),
+    "box": lambda d: {"size": d(st.lists(_floats(0.2, 0.3), min_size=3, max_size=3))},
+    "bar": lambda d: {"size": d(st.lists(_floats(0.2, 0.3), min_size=3, max_size=3))},
+    "plate": lambda d: {"size": d(st.lists(_floats(0.2, 0.3), min_size=2, max_size=2)),
                         "thickness": d(_floats(0.1, 0.2))},
-    "sphere": lambda d: {"radius": d(_floats(0.08, 0.15))},
+    "sphere": lambda d: {"radius": d(_floats(0.1, 0.15))},
     "shell": lambda d: {"inner": d(_floats(0.0, 0.05)), "outer": d(_floats(0.12, 0.16))},
     "heart": lambda d: {"scale": d(_floats(0.5, 0.7))},
 }
