@@ -10,6 +10,15 @@ import os
 import random
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+# Property-based tests: a fresh random exploration on every local run; CI sets
+# CSM_HYPOTHESIS_PROFILE=ci for the same (derandomized) examples on every run, so a landing
+# never hangs on a newly drawn example. Registered before any test module builds its settings.
+from hypothesis import settings as _hypothesis_settings  # noqa: E402
+
+_hypothesis_settings.register_profile("ci", derandomize=True, database=None)
+if os.environ.get("CSM_HYPOTHESIS_PROFILE"):
+    _hypothesis_settings.load_profile(os.environ["CSM_HYPOTHESIS_PROFILE"])
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 100)))
 
 # CSM_CPU_BLOCKS=1 runs Warp's CPU kernels with real thread blocks (`warp.config.enable_cpu_blocks`),
