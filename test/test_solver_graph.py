@@ -70,3 +70,24 @@ def test_strain_limiting_stops_early_only_when_nothing_binds(device):
     binding = sim.solver._strain_binding.numpy()[:4]
     assert binding[0] > 0
     assert np.ptp(sim.positions()[:, 0]) < length_before - 0.05  # pulled back toward the limit
+
+
+def test_capture_waits_until_nothing_changes():
+    """A step is captured only after CAPTURE_AFTER_STEPS unchanged steps, and again after every
+    change, so a scene that fractures every step never pays a capture per step."""
+    from factories import box_scene
+
+    from csm_ros.solver import Simulation, scene_params
+    from csm_ros.solver.solver import CAPTURE_AFTER_STEPS
+
+    scene = box_scene(size=(0.4, 0.2, 0.2), spacing=0.05, n_clusters=3, seed=1)
+    sim = Simulation(scene, scene_params(scene, overrides={"solver.device": "cpu"}))
+    captured = []
+    for k in range(2 * CAPTURE_AFTER_STEPS + 2):
+        if k == CAPTURE_AFTER_STEPS + 1:
+            sim.set_params(sim.params)  # a parameter change invalidates the graph
+        sim.step()
+        captured.append(sim.solver._graph is not None)
+    n = CAPTURE_AFTER_STEPS
+    assert captured[:n] == [False] * n and captured[n]  # eager until then, then replayed
+    assert captured[n + 1:2 * n + 1] == [False] * n and captured[2 * n + 1]

@@ -68,6 +68,11 @@ def _advance_time(sim_time: wp.array(dtype=float), h: float):
     sim_time[0] = sim_time[0] + h
 
 
+#: Steps without a topology, parameter or interaction-set change before the step is captured
+#: (again) as a graph; until then it runs eagerly.
+CAPTURE_AFTER_STEPS = 2
+
+
 class Solver:
     """Stateless with respect to the scene: owns only scratch buffers and the captured graph."""
 
@@ -78,6 +83,7 @@ class Solver:
         self.use_graph = use_graph
         self._graph = None
         self._graph_key = None
+        self._steps_unchanged = 0  # steps since the graph was last invalidated
         self._control_version = -1
         self._toughness_dirty = True
         self.tables = InteractionTables(model.device)
@@ -90,12 +96,19 @@ class Solver:
         self.pipeline = self._build_pipeline()
 
     # -- notifications ------------------------------------------------------------------------
+    def _invalidate_graph(self) -> None:
+        """The captured step no longer matches (topology, parameters, interaction set): drop it.
+        It is captured again once nothing has changed for `CAPTURE_AFTER_STEPS` steps, so a
+        scene that fractures every step runs eagerly instead of paying a capture per step."""
+        self._graph = None
+        self._steps_unchanged = 0
+
     def notify_params_changed(self, params) -> None:
         """New parameter values take effect at the next step; rebuild the stage list."""
         self.params = params
         self.materials.update(params)
         self.pipeline = self._build_pipeline()
-        self._graph = None
+        self._invalidate_graph()
 
     def notify_model_changed(self) -> None:
         """The topology was re-uploaded (and possibly reallocated)."""
@@ -108,7 +121,7 @@ class Solver:
             self.collisions.fit_capacity()
         self._toughness_dirty = True
         self.pipeline = self._build_pipeline()
-        self._graph = None
+        self._invalidate_graph()
 
     @property
     def fragment_count(self) -> int:
@@ -121,7 +134,7 @@ class Solver:
         self._fragment_count = int(value)
         if changed:
             self.pipeline = self._build_pipeline()
-            self._graph = None
+            self._invalidate_graph()
 
     def _build_pipeline(self) -> Pipeline:
         pipe = build_pipeline(self.params, self.tables.counts, getattr(self, "_fragment_count", 1),
@@ -159,7 +172,7 @@ class Solver:
             counts = self.tables.counts
             if self.tables.upload(interactions) or self.tables.counts != counts:
                 self.pipeline = self._build_pipeline()
-                self._graph = None
+                self._invalidate_graph()
             if had_grips and self.tables.grips.count == 0:
                 state.particle_flags.zero_()  # release everything the removed grips held
             self._toughness_dirty = True
@@ -187,7 +200,7 @@ class Solver:
         self._sync_control(state, control)
         if profile:
             self._run_device_step(state, timings)
-        elif self.use_graph:
+        elif self.use_graph and (self._graph is not None or self._steps_unchanged >= CAPTURE_AFTER_STEPS):
             key = (id(state), m.particle_count, m.cluster_count)
             if self._graph is None or self._graph_key != key:
                 try:
@@ -212,6 +225,7 @@ class Solver:
             events = self.fracture.apply(self, state, p)
             if profile:
                 timings["fracture_topology"] = 1e3 * (_time.perf_counter() - t)
+        self._steps_unchanged += 1
         return StepReport(step=state.step, time=state.time, wall_ms=1e3 * (_time.perf_counter() - t0),
                           fractures=events, particle_count=m.particle_count, cluster_count=m.cluster_count,
                           fragment_count=self.fragment_count, stages=self.pipeline.stages, timings=timings)
