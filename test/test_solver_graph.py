@@ -91,3 +91,16 @@ def test_capture_waits_until_nothing_changes():
     n = CAPTURE_AFTER_STEPS
     assert captured[:n] == [False] * n and captured[n]  # eager until then, then replayed
     assert captured[n + 1:2 * n + 1] == [False] * n and captured[2 * n + 1]
+
+
+def test_run_if_on_the_cpu_skips_only_when_the_count_is_zero():
+    import warp as wp
+
+    from csm_ros.solver.conditional import run_if
+
+    calls = []
+    flag = wp.zeros(1, dtype=int, device="cpu")
+    run_if(flag, lambda: calls.append("zero"))
+    flag.fill_(3)
+    run_if(flag, lambda: calls.append("three"))
+    assert calls == ["three"]

@@ -13,6 +13,7 @@ import warp as wp
 
 from .kernels.collision import (apply_contact_impulses, cluster_bounds, cluster_contact_impulses, collide_particles,
                                 flag_clusters_near_other_pieces)
+from .conditional import run_if
 from .kernels.reductions import launch_per_cluster
 
 #: Same-fragment pairs collide only if they were this many contact distances apart at rest.
@@ -85,8 +86,8 @@ class CollisionStage:
     """Owns the hash grid and the output buffers of the contact pass.
 
     Every substep: cluster bounding spheres and the broad phase; the rest (hash-grid build,
-    contacts, impulses) runs only when the broad phase flagged a cluster (`wp.capture_if` on
-    `near_count`, a conditional node inside the captured CUDA graph), so pieces that are apart,
+    contacts, impulses) runs only when the broad phase flagged a cluster (`conditional.run_if` on
+    `near_count`, a conditional node inside the captured graph), so pieces that are apart,
     and a single unbroken body, cost only the broad phase."""
 
     def __init__(self, model):
@@ -129,7 +130,7 @@ class CollisionStage:
         launch_per_cluster(flag_clusters_near_other_pieces, C, device=m.device,
                            inputs=[self._center, self._radius, self._piece, C, 2.0 * max_radius],
                            outputs=[self.cluster_near, self.near_count])
-        wp.capture_if(self.near_count, on_true=lambda: self._contacts(solver, state, h, max_radius))
+        run_if(self.near_count, lambda: self._contacts(solver, state, h, max_radius))
 
     def _contacts(self, solver, state, h: float, max_radius: float) -> None:
         """Hash grid, particle contacts and their impulses through the clusters (flagged only)."""

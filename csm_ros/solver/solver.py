@@ -4,8 +4,9 @@
 `pipeline.build_pipeline` (ALGORITHM.md section 6 order), then fracture when enabled. The
 device part of a step is captured once into a graph and replayed (a CUDA graph on GPUs; on the
 CPU Warp records the launches and replays them natively, without the Python launch overhead);
-the graph is re-captured only when the parameters, the topology or the set of
-planes/projectiles changes. Buffers are (re)allocated outside the capture.
+after a change of the parameters, the topology or the set of planes/projectiles the step runs
+eagerly and is captured again once `CAPTURE_AFTER_STEPS` steps have passed without one.
+Buffers are (re)allocated outside the capture.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 import warp as wp
 
 from .collisions import CollisionStage
+from .conditional import run_if
 from .control import Control
 from .fracture import FractureStage
 from .interactions import InteractionTables
@@ -322,8 +324,8 @@ class Solver:
                         if it == 0:
                             cluster_pass()
                         else:
-                            wp.capture_if(binding[it - 1:it], on_true=cluster_pass)
-                        wp.capture_if(binding[it:it + 1], on_true=particle_pass)
+                            run_if(binding[it - 1:it], cluster_pass)
+                        run_if(binding[it:it + 1], particle_pass)
                     timed("strain_limit", iteration)
             timed("finish_substep", lambda: wp.launch(
                 finish_substep, dim=N, device=dev,

@@ -9,7 +9,7 @@ part: the mass-weighted mean shift and the small rotation with the same angular 
 correction is then internal to every cluster: it neither moves a cluster's centre of mass nor
 turns it, so strain limiting conserves linear and angular momentum (the reference's does
 neither). An iteration that finds nothing beyond the limit changes nothing, so the following
-iterations of the substep are skipped too (the solver chains them with `wp.capture_if`).
+iterations of the substep are skipped too (the solver chains them with `conditional.run_if`).
 """
 
 import warp as wp
