@@ -1,9 +1,9 @@
-"""The collision stage: cluster broad phase, spatial hash of the particles and one contact pass
-per substep.
+"""The collision stage: cluster broad phase, a uniform grid of the particles and one contact
+pass per substep.
 
-See `kernels/collision.py` for the contact model. The hash grid is rebuilt from the current
-positions every substep (cell size: the largest contact distance); on CUDA the build is part of
-the captured step.
+See `kernels/collision.py` for the contact model and `kernels/spatial_grid.py` for the grid.
+The grid is rebuilt from the current positions in every substep that has contacts to look for
+(cell size: the largest contact distance), inside the captured step.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from .kernels.collision import (apply_contact_impulses, cluster_bounds, cluster_
                                 flag_clusters_near_other_pieces)
 from .conditional import run_if
 from .kernels.reductions import launch_per_cluster
+from .particle_grid import ParticleGridBuilder
 
 #: Same-fragment pairs collide only if they were this many contact distances apart at rest.
 SELF_CONTACT_REST_GAP = 2.5
@@ -25,8 +26,6 @@ PIECE_CONTACT_SCALE = 2.0 / 3.0
 MAX_PUSH = 1.0
 #: Fraction of a contact's velocity change the touching particle keeps; the rest goes to its clusters.
 OWN_SHARE = 0.5
-#: Hash grid resolution per axis (cells are hashed, so the grid need not cover the scene).
-GRID_DIM = 64
 
 
 def body_spacing(positions: np.ndarray, samples: int = 2048, seed: int = 0) -> float:
@@ -83,21 +82,20 @@ def body_spacing(positions: np.ndarray, samples: int = 2048, seed: int = 0) -> f
 
 
 class CollisionStage:
-    """Owns the hash grid and the output buffers of the contact pass.
+    """Owns the particle grid and the output buffers of the contact pass.
 
-    Every substep: cluster bounding spheres and the broad phase; the rest (hash-grid build,
-    contacts, impulses) runs only when the broad phase flagged a cluster (`conditional.run_if` on
+    Every substep: cluster bounding spheres and the broad phase; the rest (grid build, contacts,
+    impulses) runs only when the broad phase flagged a cluster (`conditional.run_if` on
     `near_count`, a conditional node inside the captured graph), so pieces that are apart,
     and a single unbroken body, cost only the broad phase."""
 
     def __init__(self, model):
         self.model = model
-        self.grid = wp.HashGrid(GRID_DIM, GRID_DIM, GRID_DIM, device=model.device)
         self._allocate()
 
     def _allocate(self) -> None:
         m = self.model
-        self.grid.reserve(m.particle_capacity)
+        self.grid = ParticleGridBuilder(m.particle_capacity, m.device)
         self._x = wp.zeros(m.particle_capacity, dtype=wp.vec3, device=m.device)
         self._dv = wp.zeros(m.particle_capacity, dtype=wp.vec3, device=m.device)
         C = m.cluster_capacity
@@ -109,8 +107,7 @@ class CollisionStage:
         self._cluster_dv = wp.zeros(C, dtype=wp.vec3, device=m.device)
 
     def fit_capacity(self) -> None:
-        """Reallocate for the model's current capacities (outside the captured step: a hash grid
-        cannot be reserved during a graph capture)."""
+        """Reallocate for the model's current capacities (outside the captured step)."""
         m = self.model
         if self._x.shape[0] != m.particle_capacity or self._center.shape[0] != m.cluster_capacity:
             self._allocate()
@@ -133,16 +130,16 @@ class CollisionStage:
         run_if(self.near_count, lambda: self._contacts(solver, state, h, max_radius))
 
     def _contacts(self, solver, state, h: float, max_radius: float) -> None:
-        """Hash grid, particle contacts and their impulses through the clusters (flagged only)."""
+        """Particle grid, contacts and their impulses through the clusters (flagged only)."""
         m, p, pl = self.model, solver.params, solver.tables.planes
         N, C = m.particle_count, m.cluster_count
         x, v = state.particle_q, state.particle_qd
-        self.grid.build(x[:N], 2.0 * max_radius)
+        self.grid.build(x, N, 2.0 * max_radius)
         wp.launch(collide_particles, dim=N, device=m.device,
-                  inputs=[self.grid.id, x, v, m.rest_positions, m.particle_radius, m.particle_mass,
+                  inputs=[self.grid.grid, x, v, m.rest_positions, m.particle_radius, m.particle_mass,
                           state.particle_fragment, m.particle_body, state.particle_flags, m.particle_offsets,
                           m.particle_members,
-                          m.member_cluster, self.cluster_near, N, max_radius, SELF_CONTACT_REST_GAP, PIECE_CONTACT_SCALE,
+                          m.member_cluster, self.cluster_near, max_radius, SELF_CONTACT_REST_GAP, PIECE_CONTACT_SCALE,
                           float(p.contact_friction), float(p.contact_restitution), 1.0 / h, MAX_PUSH],
                   outputs=[self._x, self._dv])
         launch_per_cluster(cluster_contact_impulses, C, device=m.device,

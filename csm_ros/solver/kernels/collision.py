@@ -1,7 +1,7 @@
 """Particle collisions between separate pieces (ALGORITHM.md 10.8, replaced; see below).
 
 The reference projects particles into the collision proxies of non-neighbouring clusters. Here
-contacts are particle-particle through a spatial hash (`wp.HashGrid`), which handles separate
+contacts are particle-particle through a uniform grid (`spatial_grid.py`), which handles separate
 bodies, the fragments of one body and a body folding onto itself alike:
 
 * particles i and j touch when ``|x_i - x_j| < r_i + r_j`` (collision radii);
@@ -30,6 +30,7 @@ import warp as wp
 
 from .contact import plane_contacts
 from .reductions import block_max, block_sum
+from .spatial_grid import ParticleGrid, cell_first, cell_key, cell_of
 from .tables import PlaneTable
 
 
@@ -110,7 +111,7 @@ def flag_clusters_near_other_pieces(
 
 @wp.kernel
 def collide_particles(
-    grid: wp.uint64,
+    grid: ParticleGrid,
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
     rest_positions: wp.array(dtype=wp.vec3),
@@ -123,7 +124,6 @@ def collide_particles(
     particle_members: wp.array(dtype=int),
     member_cluster: wp.array(dtype=int),
     cluster_near: wp.array(dtype=int),
-    particle_count: int,
     max_radius: float,
     self_gap: float,
     piece_scale: float,
@@ -157,43 +157,52 @@ def collide_particles(
     dx = wp.vec3(0.0)
     dv = wp.vec3(0.0)
     contacts = int(0)
-    query = wp.hash_grid_query(grid, xi, ri + max_radius)
-    j = int(0)
-    while wp.hash_grid_query_next(query, j):
-        if j == i or j >= particle_count:
-            continue
-        d = xi - x[j]
-        dist2 = wp.dot(d, d)
-        dmin = ri + particle_radius[j]
-        if dist2 >= dmin * dmin or dist2 < 1.0e-24:
-            continue
-        if particle_body[j] == bi:
-            rest_dist = wp.length(rsi - rest_positions[j])
-            if particle_fragment[j] == fi:
-                if rest_dist < self_gap * dmin:
-                    continue
-            else:
-                # pieces of one body touch at `piece_scale` of the body contact distance and never
-                # closer than their rest distance (a crack opens freely and closes back to where
-                # it was; clones made by the split never collide with each other)
-                dmin = wp.min(piece_scale * dmin, rest_dist)
-                if dist2 >= dmin * dmin:
-                    continue
-        dist = wp.sqrt(dist2)
-        n = d / dist
-        share = particle_mass[j] / (mi + particle_mass[j])
-        if (particle_flags[j] & 1) != 0:
-            share = 1.0
-        push = share * wp.min(dmin - dist, 0.5 * dmin)
-        dx += push * n
-        vr = vi - v[j]
-        vn = wp.dot(vr, n)
-        # the push becomes velocity (position-based contact: it carries the momentum exchange
-        # into the bodies), plus restitution of the approach and friction on the sliding part
-        dv += (push * inv_h) * n
-        if vn < 0.0:
-            dv += share * (-restitution * vn * n - friction * (vr - vn * n))
-        contacts += 1
+    reach = wp.vec3(ri + max_radius)
+    lo = cell_of(grid, xi - reach)
+    hi = cell_of(grid, xi + reach)
+    for cx in range(lo[0], hi[0] + 1):
+        for cy in range(lo[1], hi[1] + 1):
+            for cz in range(lo[2], hi[2] + 1):
+                key = cell_key(grid, wp.vec3i(cx, cy, cz))
+                first = cell_first(grid, key)
+                for k in range(first, first + grid.count[key]):
+                    j = grid.particles[k]
+                    if j == i:
+                        continue
+                    d = xi - x[j]
+                    dist2 = wp.dot(d, d)
+                    dmin = ri + particle_radius[j]
+                    if dist2 >= dmin * dmin or dist2 < 1.0e-24:
+                        continue
+                    if particle_body[j] == bi:
+                        rest_dist = wp.length(rsi - rest_positions[j])
+                        if particle_fragment[j] == fi:
+                            if rest_dist < self_gap * dmin:
+                                continue
+                        else:
+                            # pieces of one body touch at `piece_scale` of the body contact
+                            # distance and never closer than their rest distance (a crack
+                            # opens freely and closes back to where it was; clones made by
+                            # the split never collide with each other)
+                            dmin = wp.min(piece_scale * dmin, rest_dist)
+                            if dist2 >= dmin * dmin:
+                                continue
+                    dist = wp.sqrt(dist2)
+                    n = d / dist
+                    share = particle_mass[j] / (mi + particle_mass[j])
+                    if (particle_flags[j] & 1) != 0:
+                        share = 1.0
+                    push = share * wp.min(dmin - dist, 0.5 * dmin)
+                    dx += push * n
+                    vr = vi - v[j]
+                    vn = wp.dot(vr, n)
+                    # the push becomes velocity (position-based contact: it carries the
+                    # momentum exchange into the bodies), plus restitution of the approach
+                    # and friction on the sliding part
+                    dv += (push * inv_h) * n
+                    if vn < 0.0:
+                        dv += share * (-restitution * vn * n - friction * (vr - vn * n))
+                    contacts += 1
     if contacts > 0:
         # contacts add up (a particle resting in a hollow is held by all of them); the total
         # push is capped at half a contact distance per substep

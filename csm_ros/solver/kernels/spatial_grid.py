@@ -1,0 +1,134 @@
+"""A uniform grid of particles rebuilt by counting sort: the neighbour search of the contacts.
+
+Every kernel here writes only preallocated arrays (no scratch allocation, no host read-back), so
+a rebuild can sit anywhere in a captured CUDA graph, inside a conditional node too, and two
+simulations never share state. (`wp.HashGrid` sorts with a per-context scratch buffer that graph
+capture turns into graph-owned memory: a second simulation's eager steps then corrupt the first
+one's replays, and its build cannot be inside a conditional node.)
+
+Layout: cells of width `w` [m] wrap around modulo `dim` per axis (`dim**3` cells, so a scene
+larger than ``dim * w`` only shares cells: more candidates, never missed ones). A rebuild
+
+1. `clear_cells`: zero the per-cell counts;
+2. `count_particles`: each particle's cell and its slot in the cell (atomic count);
+3. `scan_cells` and `scan_blocks`: exclusive prefix sum of the counts, in blocks of
+   `SCAN_BLOCK` cells and then over the block totals (two tile scans, no host round trip);
+4. `scatter_particles`: particle ids into cell order;
+5. `order_cells` (CUDA only): each cell's ids in ascending order, so the contact sums run in
+   the same order every step and on every device (on the CPU the serial count already gives
+   that order).
+
+A query of radius r <= w around x visits the cells overlapping the box [x - r, x + r] (2 or 3
+per axis, distinct because ``dim >= 3``) through `cell_of`, `cell_key` and `cell_first`.
+"""
+
+import warp as wp
+
+#: Cells per scan block (the tile of `scan_cells`); the cell count is a multiple of it.
+SCAN_BLOCK = 1024
+#: Largest number of scan blocks (`scan_blocks` scans their totals in one tile).
+MAX_SCAN_BLOCKS = 256
+
+
+@wp.struct
+class ParticleGrid:
+    """Device view of the grid: `inv_width` = 1 / cell width [1/m], `dim` cells per axis,
+    `count` / `start` [dim**3] particles per cell and the exclusive prefix within the cell's
+    scan block, `block_start` [dim**3 / SCAN_BLOCK] the blocks' offsets, `particles` [N] the
+    particle ids in cell order."""
+
+    inv_width: float
+    dim: int
+    count: wp.array(dtype=int)
+    start: wp.array(dtype=int)
+    block_start: wp.array(dtype=int)
+    particles: wp.array(dtype=int)
+
+
+@wp.func
+def cell_of(grid: ParticleGrid, x: wp.vec3):
+    """Integer cell coordinates of a point (unwrapped)."""
+    s = x * grid.inv_width
+    return wp.vec3i(int(wp.floor(s[0])), int(wp.floor(s[1])), int(wp.floor(s[2])))
+
+
+@wp.func
+def _wrap(i: int, dim: int):
+    r = i % dim
+    if r < 0:
+        r += dim
+    return r
+
+
+@wp.func
+def cell_key(grid: ParticleGrid, c: wp.vec3i):
+    """Index of the (wrapped) cell with coordinates `c`."""
+    d = grid.dim
+    return (_wrap(c[0], d) * d + _wrap(c[1], d)) * d + _wrap(c[2], d)
+
+
+@wp.func
+def cell_first(grid: ParticleGrid, key: int):
+    """Position in `grid.particles` of the first particle of cell `key`."""
+    return grid.start[key] + grid.block_start[key // SCAN_BLOCK]
+
+
+@wp.kernel
+def clear_cells(grid: ParticleGrid):
+    grid.count[wp.tid()] = 0
+
+
+@wp.kernel
+def count_particles(grid: ParticleGrid, x: wp.array(dtype=wp.vec3),
+                    # outputs
+                    particle_key: wp.array(dtype=int), particle_slot: wp.array(dtype=int)):
+    p = wp.tid()
+    key = cell_key(grid, cell_of(grid, x[p]))
+    particle_key[p] = key
+    particle_slot[p] = wp.atomic_add(grid.count, key, 1)
+
+
+@wp.kernel
+def scan_cells(count: wp.array(dtype=int),
+               # outputs
+               start: wp.array(dtype=int), block_total: wp.array(dtype=int)):
+    """Exclusive prefix of the counts [cells] within each block of SCAN_BLOCK cells, and the
+    block totals (the grid's `count` and `start`; tiles take plain arrays)."""
+    b, lane = wp.tid()
+    counts = wp.tile_load(count, shape=SCAN_BLOCK, offset=b * SCAN_BLOCK)
+    wp.tile_store(start, wp.tile_scan_exclusive(counts), offset=b * SCAN_BLOCK)
+    total = wp.tile_sum(counts)[0]
+    if lane == 0:
+        block_total[b] = total
+
+
+@wp.kernel
+def scan_blocks(block_total: wp.array(dtype=int),
+                # output
+                block_start: wp.array(dtype=int)):
+    """Offsets of the scan blocks: exclusive prefix of their totals (one tile)."""
+    totals = wp.tile_load(block_total, shape=MAX_SCAN_BLOCKS)
+    wp.tile_store(block_start, wp.tile_scan_exclusive(totals))
+
+
+@wp.kernel
+def scatter_particles(grid: ParticleGrid, particle_key: wp.array(dtype=int),
+                      particle_slot: wp.array(dtype=int)):
+    p = wp.tid()
+    key = particle_key[p]
+    grid.particles[cell_first(grid, key) + particle_slot[p]] = p
+
+
+@wp.kernel
+def order_cells(grid: ParticleGrid):
+    """Insertion sort of each cell's particle ids (cells hold a handful)."""
+    key = wp.tid()
+    first = cell_first(grid, key)
+    n = grid.count[key]
+    for a in range(1, n):
+        v = grid.particles[first + a]
+        b = a - 1
+        while b >= 0 and grid.particles[first + b] > v:
+            grid.particles[first + b + 1] = grid.particles[first + b]
+            b -= 1
+        grid.particles[first + b + 1] = v

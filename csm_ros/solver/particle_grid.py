@@ -1,0 +1,57 @@
+"""`ParticleGridBuilder`: owns the arrays of a `kernels.spatial_grid.ParticleGrid` and rebuilds
+it (six launches, all capturable; see that module for the method)."""
+
+from __future__ import annotations
+
+import warp as wp
+
+from .kernels.spatial_grid import (MAX_SCAN_BLOCKS, SCAN_BLOCK, ParticleGrid, clear_cells, count_particles,
+                                   order_cells, scan_blocks, scan_cells, scatter_particles)
+
+#: Cells per axis (they wrap around, so the grid need not cover the scene): the smallest of these
+#: whose cube holds at least half the particle capacity.
+GRID_DIMS = (16, 32, 64)
+#: Threads per block of the scan on CUDA.
+SCAN_THREADS = 256
+
+
+def grid_dim(particle_capacity: int) -> int:
+    """Cells per axis of a grid for `particle_capacity` particles."""
+    return next((d for d in GRID_DIMS if 2 * d ** 3 >= particle_capacity), GRID_DIMS[-1])
+
+
+class ParticleGridBuilder:
+    """A grid for up to `capacity` particles on `device`; `grid` is the struct kernels query."""
+
+    def __init__(self, capacity: int, device):
+        self.device = device
+        self.capacity = int(capacity)
+        dim = grid_dim(self.capacity)
+        g = ParticleGrid()
+        g.dim = dim
+        g.inv_width = 1.0
+        g.count = wp.zeros(dim ** 3, dtype=int, device=device)
+        g.start = wp.zeros(dim ** 3, dtype=int, device=device)
+        g.block_start = wp.zeros(MAX_SCAN_BLOCKS, dtype=int, device=device)
+        g.particles = wp.zeros(self.capacity, dtype=int, device=device)
+        self.grid = g
+        self._block_total = wp.zeros(MAX_SCAN_BLOCKS, dtype=int, device=device)
+        self._key = wp.zeros(self.capacity, dtype=int, device=device)
+        self._slot = wp.zeros(self.capacity, dtype=int, device=device)
+
+    def build(self, x: wp.array, count: int, cell_width: float) -> None:
+        """Sort the first `count` (<= capacity) positions x [m] into cells `cell_width` [m] wide."""
+        g, d = self.grid, self.device
+        if count > self.capacity:
+            raise ValueError(f"{count} particles exceed the grid's capacity of {self.capacity}")
+        g.inv_width = 1.0 / float(cell_width)
+        cells = g.dim ** 3
+        wp.launch(clear_cells, dim=cells, inputs=[g], device=d)
+        wp.launch(count_particles, dim=count, inputs=[g, x], outputs=[self._key, self._slot], device=d)
+        wp.launch_tiled(scan_cells, dim=[cells // SCAN_BLOCK], inputs=[g.count], outputs=[g.start, self._block_total],
+                        block_dim=SCAN_THREADS, device=d)
+        wp.launch_tiled(scan_blocks, dim=[1], inputs=[self._block_total], outputs=[g.block_start],
+                        block_dim=SCAN_THREADS, device=d)
+        wp.launch(scatter_particles, dim=count, inputs=[g, self._key, self._slot], device=d)
+        if wp.get_device(d).is_cuda:  # the CPU counts serially: its cells are in id order already
+            wp.launch(order_cells, dim=cells, inputs=[g], device=d)
