@@ -39,6 +39,12 @@ if [[ "$what" == bench || "$what" == all ]]; then
   for b in 32 64 256; do
     bench "speed_broken_heart_cuda_block$b" 60 speed --scene broken_heart --device cuda:0 --steps 300 --warmup 20 --cluster-block "$b"
   done
+  stage "capture-after sweep"
+  for n in 0 1 4; do
+    for scene in broken_heart twisting_bar_fracture; do
+      bench "speed_${scene}_cuda_capture$n" 60 speed --scene "$scene" --device cuda:0 --steps 300 --warmup 20 --capture-after "$n"
+    done
+  done
   stage "compare, graph"
   bench compare_broken_heart 90 compare --scene broken_heart
   bench graph_broken_heart_cuda 60 graph --scene broken_heart --device cuda:0 --steps 300

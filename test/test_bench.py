@@ -76,6 +76,26 @@ def test_speed(tmp_path):
     assert prof["steps"] == 3 and "match_clusters" in prof["stage_median_ms"]
     assert all(v >= 0 and math.isfinite(v) for v in prof["stage_median_ms"].values())
     assert prof["total_median_ms"] > 0
+    kinds = r["step_by_kind"]  # warm-up 2 = CAPTURE_AFTER_STEPS: the timed steps start with the capture
+    assert sum(v["count"] for v in kinds.values()) == 6
+    assert {k.split("+")[0] for k in kinds} <= {"graph", "capture", "eager"} and "graph" in kinds
+
+
+def test_speed_capture_after_option(tmp_path):
+    from csm_ros.solver import solver
+
+    scene = tiny_scene(tmp_path / "tiny.yaml")
+    default = solver.CAPTURE_AFTER_STEPS
+    try:
+        code, r = run_json(tmp_path, ["speed", "--scene", str(scene), "--device", "cpu", "--steps", "5",
+                                      "--warmup", "0", "--capture-after", "4"])
+        assert code == 0 and solver.CAPTURE_AFTER_STEPS == 4
+        counts = {}
+        for k, v in r["step_by_kind"].items():
+            counts[k.split("+")[0]] = counts.get(k.split("+")[0], 0) + v["count"]
+        assert counts.get("eager", 0) >= 4 and counts.get("capture", 0) <= 1
+    finally:
+        solver.CAPTURE_AFTER_STEPS = default
 
 
 def test_speed_unknown_scene_exits_2(tmp_path, capsys):

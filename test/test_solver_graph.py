@@ -82,15 +82,17 @@ def test_capture_waits_until_nothing_changes():
 
     scene = box_scene(size=(0.4, 0.2, 0.2), spacing=0.05, n_clusters=3, seed=1)
     sim = Simulation(scene, scene_params(scene, overrides={"solver.device": "cpu"}))
-    captured = []
-    for k in range(2 * CAPTURE_AFTER_STEPS + 2):
-        if k == CAPTURE_AFTER_STEPS + 1:
+    captured, launches = [], []
+    for k in range(2 * CAPTURE_AFTER_STEPS + 3):
+        if k == CAPTURE_AFTER_STEPS + 2:
             sim.set_params(sim.params)  # a parameter change invalidates the graph
-        sim.step()
+        launches.append(sim.step().launch)
         captured.append(sim.solver._graph is not None)
     n = CAPTURE_AFTER_STEPS
     assert captured[:n] == [False] * n and captured[n]  # eager until then, then replayed
-    assert captured[n + 1:2 * n + 1] == [False] * n and captured[2 * n + 1]
+    assert captured[n + 2:2 * n + 2] == [False] * n and captured[2 * n + 2]
+    # the step report says how each step ran
+    assert launches == ["eager"] * n + ["capture", "graph"] + ["eager"] * n + ["capture"]
 
 
 def test_run_if_on_the_cpu_skips_only_when_the_count_is_zero():

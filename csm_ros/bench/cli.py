@@ -211,6 +211,9 @@ def build_parser() -> argparse.ArgumentParser:
     kernels.add_argument("--cluster-block", type=_block_dim, default=None, metavar="N",
                          help="threads per cluster in the cluster kernels on CUDA (default: "
                               "csm_ros.solver.kernels.reductions.CLUSTER_BLOCK)")
+    kernels.add_argument("--capture-after", type=_nonneg_int, default=None, metavar="N",
+                         help="steps without a change before the step is captured as a graph again "
+                              "(default: csm_ros.solver.solver.CAPTURE_AFTER_STEPS)")
 
     p = subs.add_parser("speed", parents=[common, kernels], help="ms per step of one scene, per-stage breakdown")
     p.add_argument("--scene", default="broken_heart", help="bundled name, .yaml/.json file or ref:NAME")
@@ -294,6 +297,10 @@ def main(argv: list[str] | None = None) -> int:
         from csm_ros.solver.kernels import reductions
 
         reductions.CLUSTER_BLOCK = int(args.cluster_block)  # read at every cluster-kernel launch
+    if getattr(args, "capture_after", None) is not None:
+        from csm_ros.solver import solver
+
+        solver.CAPTURE_AFTER_STEPS = int(args.capture_after)  # read at every step
     try:
         return int(args.handler(args, argv) or 0)
     except SceneUnavailable as exc:

@@ -49,16 +49,27 @@ def alternating_variants(scene, device: str, variants: dict, *, steps: int, warm
 
 
 class FractureCounter:
-    """Steps a simulation and counts the fracture events of the steps it ran."""
+    """Steps a simulation, counts the fracture events of the steps it ran and records each
+    step's kind: how it launched (`StepReport.launch`), "+fracture" when it split clusters."""
 
     def __init__(self, sim):
         self.sim = sim
         self.fractures = 0
+        self.kinds: list[str] = []
 
     def step(self):
         report = self.sim.step()
         self.fractures += len(report.fractures)
+        self.kinds.append(report.launch + ("+fracture" if report.fractures else ""))
         return report
+
+
+def by_kind(samples: list[float], kinds: list[str]) -> dict:
+    """Step statistics per step kind (`FractureCounter.kinds`, in the order of `samples`)."""
+    groups: dict[str, list[float]] = {}
+    for ms, kind in zip(samples, kinds):
+        groups.setdefault(kind, []).append(ms)
+    return {k: summarize(v) for k, v in sorted(groups.items(), key=lambda kv: -len(kv[1]))}
 
 
 def profile_stages(sim, steps: int) -> dict:
@@ -88,7 +99,7 @@ def measure_speed(scene, device: str, *, steps: int, warmup: int = 10, profile_s
     counter = FractureCounter(sim)
     for _ in range(int(warmup)):
         counter.step()
-    warm_fractures, counter.fractures = counter.fractures, 0
+    warm_fractures, counter.fractures, counter.kinds = counter.fractures, 0, []
     samples = time_calls(counter.step, sim.device, steps, budget_s=budget_s)
     result = {
         "scene": scene.name,
@@ -99,6 +110,7 @@ def measure_speed(scene, device: str, *, steps: int, warmup: int = 10, profile_s
         "warmup_steps": int(warmup),
         "timed_steps": len(samples),
         "step": summarize(samples),
+        "step_by_kind": by_kind(samples, counter.kinds),
         "steps_per_second": 1e3 / summarize(samples)["median_ms"] if samples else 0.0,
         "particles_before": before["particles"],
         "clusters_before": before["clusters"],
@@ -137,6 +149,12 @@ def speed_text(r: dict) -> str:
           r["steps_per_second"], r["timed_steps"], r["fractures_timed"]]])]
     lines.append(f"stages: {', '.join(r['stages'])}   setup {r['setup_s']:.2f} s   "
                  f"fractures in {r['warmup_steps']} warm-up steps: {r['fractures_warmup']}")
+    kinds = r.get("step_by_kind")
+    if kinds:
+        lines.append("\ntimed steps by kind (graph: replayed; capture: captured and launched; eager: kernel by "
+                     "kernel, the steps after a change; +fracture: the step split clusters):")
+        lines.append(table(["kind", "steps", "ms median", "p5", "p95"],
+                           [[k, v["count"], v["median_ms"], v["p5_ms"], v["p95_ms"]] for k, v in kinds.items()]))
     prof = r.get("profile")
     if prof:
         total = prof["total_median_ms"] or float("nan")

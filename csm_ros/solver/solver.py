@@ -48,6 +48,9 @@ class StepReport:
         particle_count, cluster_count, fragment_count: live counts after the step.
         stages: the stages that ran.
         timings: per-stage wall times [ms] when the step was profiled, else empty.
+        launch: how the device part ran: "graph" (a captured graph replayed), "capture" (captured
+            this step, then launched), "eager" (kernel by kernel: profiling, graphs off, or
+            the CAPTURE_AFTER_STEPS steps after a change).
     """
 
     step: int
@@ -59,6 +62,7 @@ class StepReport:
     fragment_count: int = 1
     stages: tuple = ()
     timings: dict = field(default_factory=dict)
+    launch: str = "eager"
 
 
 #: Toughness multiplier of clusters that straddle a grip plane (ALGORITHM.md section 3, decision 4).
@@ -194,6 +198,7 @@ class Solver:
         p, m = self.params, self.model
         dt = float(p.solver_dt)
         timings: dict[str, float] = {}
+        launch = "eager"
         for imp in control.take_impulses():
             wp.launch(apply_impulse, dim=m.particle_count, device=m.device,
                       inputs=[state.particle_q, wp.vec3(*imp.center), float(imp.radius), wp.vec3(*imp.linear),
@@ -218,9 +223,10 @@ class Solver:
                                   "a graph", RuntimeWarning, stacklevel=2)
                     self.use_graph, self._graph = False, None
             if launched:
-                pass
+                launch = "capture"
             elif self._graph is not None:
                 wp.capture_launch(self._graph)
+                launch = "graph"
             else:
                 self._run_device_step(state, None)
         else:
@@ -236,7 +242,8 @@ class Solver:
         self._steps_unchanged += 1
         return StepReport(step=state.step, time=state.time, wall_ms=1e3 * (_time.perf_counter() - t0),
                           fractures=events, particle_count=m.particle_count, cluster_count=m.cluster_count,
-                          fragment_count=self.fragment_count, stages=self.pipeline.stages, timings=timings)
+                          fragment_count=self.fragment_count, stages=self.pipeline.stages, timings=timings,
+                          launch=launch)
 
     def _run_device_step(self, state, timings: dict | None) -> None:
         """Everything that runs on the device in one step (captured as one graph)."""
