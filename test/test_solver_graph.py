@@ -106,3 +106,27 @@ def test_run_if_on_the_cpu_skips_only_when_the_count_is_zero():
     flag.fill_(3)
     run_if(flag, lambda: calls.append("three"))
     assert calls == ["three"]
+
+
+def test_a_graph_that_cannot_launch_falls_back_to_eager_steps(monkeypatch):
+    """If the captured graph fails at its first launch (CUDA instantiates it there), the step
+    warns, runs eagerly instead and keeps stepping without a graph: nothing ran twice, nothing
+    was lost (same positions as a simulation that never used a graph)."""
+    import warp as wp
+
+    from csm_ros.solver.solver import CAPTURE_AFTER_STEPS
+
+    replayed, eager = two_boxes("cpu", gap=0.3)[0], two_boxes("cpu", gap=0.3)[0]
+    eager.solver.use_graph = False
+
+    def refuse(graph, *args, **kwargs):
+        raise RuntimeError("Graph creation error: invalid argument")
+
+    monkeypatch.setattr(wp, "capture_launch", refuse)
+    launches = []
+    with pytest.warns(RuntimeWarning, match="graph capture failed"):
+        for _ in range(CAPTURE_AFTER_STEPS + 4):
+            launches.append(replayed.step().launch)
+            eager.step()
+    assert launches == ["eager"] * len(launches) and not replayed.solver.use_graph
+    np.testing.assert_array_equal(replayed.positions(), eager.positions())
