@@ -1,7 +1,7 @@
 """The collision stage: cluster broad phase, a uniform grid of the particles and one contact
 pass per substep.
 
-See `kernels/collision.py` for the contact model and `kernels/spatial_grid.py` for the grid.
+See `kernels/collision.py` for the contact model and `kernels/particle_grid.py` for the grid.
 The grid is rebuilt from the current positions in every substep that has contacts to look for
 (cell size: the largest contact distance), inside the captured step.
 """

@@ -1,11 +1,11 @@
-"""`ParticleGridBuilder`: owns the arrays of a `kernels.spatial_grid.ParticleGrid` and rebuilds
+"""`ParticleGridBuilder`: owns the arrays of a `kernels.particle_grid.ParticleGrid` and rebuilds
 it (six launches, all capturable; see that module for the method)."""
 
 from __future__ import annotations
 
 import warp as wp
 
-from .kernels.spatial_grid import (MAX_SCAN_BLOCKS, SCAN_BLOCK, ParticleGrid, clear_cells, count_particles,
+from .kernels.particle_grid import (MAX_SCAN_BLOCKS, SCAN_BLOCK, ParticleGrid, clear_cells, count_particles,
                                    order_cells, scan_blocks, scan_cells, scatter_particles)
 
 #: Cells per axis (they wrap around, so the grid need not cover the scene): the smallest of these

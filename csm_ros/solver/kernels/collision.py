@@ -1,7 +1,7 @@
 """Particle collisions between separate pieces (ALGORITHM.md 10.8, replaced; see below).
 
 The reference projects particles into the collision proxies of non-neighbouring clusters. Here
-contacts are particle-particle through a uniform grid (`spatial_grid.py`), which handles separate
+contacts are particle-particle through a uniform grid (`kernels/particle_grid.py`), which handles separate
 bodies, the fragments of one body and a body folding onto itself alike:
 
 * particles i and j touch when ``|x_i - x_j| < r_i + r_j`` (collision radii);
@@ -30,7 +30,7 @@ import warp as wp
 
 from .contact import plane_contacts
 from .reductions import block_max, block_sum
-from .spatial_grid import ParticleGrid, cell_first, cell_key, cell_of
+from .particle_grid import ParticleGrid, cell_first, cell_key, cell_of
 from .tables import PlaneTable
 
 

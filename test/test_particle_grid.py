@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from csm_ros.solver.kernels.spatial_grid import ParticleGrid, cell_first, cell_key, cell_of
+from csm_ros.solver.kernels.particle_grid import ParticleGrid, cell_first, cell_key, cell_of
 from csm_ros.solver.particle_grid import GRID_DIMS, ParticleGridBuilder, grid_dim
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else [])
