@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from csm_ros.solver.kernels.particle_grid import ParticleGrid, cell_first, cell_key, cell_of
+from csm_ros.solver.kernels.particle_grid import ParticleGrid, cell_index, cell_of, wrap
 from csm_ros.solver.particle_grid import GRID_DIMS, ParticleGridBuilder, grid_dim
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else [])
@@ -21,12 +21,16 @@ def neighbours_within(grid: ParticleGrid, x: wp.array(dtype=wp.vec3), radius: fl
     hi = cell_of(grid, xi + wp.vec3(radius))
     n = int(0)
     for cx in range(lo[0], hi[0] + 1):
+        wx = wrap(grid, cx)
         for cy in range(lo[1], hi[1] + 1):
+            wy = wrap(grid, cy)
             for cz in range(lo[2], hi[2] + 1):
-                key = cell_key(grid, wp.vec3i(cx, cy, cz))
-                first = cell_first(grid, key)
-                for k in range(first, first + grid.count[key]):
+                key = cell_index(grid, wx, wy, wrap(grid, cz))
+                k = grid.start[key]
+                end = k + grid.count[key]
+                while k < end:  # (a while loop: cheaper than range() with run-time bounds)
                     j = grid.particles[k]
+                    k += 1
                     if j != i and wp.length(x[j] - xi) < radius:
                         if n < max_out:
                             found[i, n] = j
@@ -55,7 +59,7 @@ def test_grid_query_finds_what_brute_force_finds(device, extent):
         g = builder.grid
         count, particles = g.count.numpy(), g.particles.numpy()[:n]
         assert count.sum() == n
-        start = g.start.numpy() + np.repeat(g.block_start.numpy(), 1024)[: len(count)]
+        start = g.start.numpy()
         key = np.floor(x.astype(np.float64) / width).astype(np.int64) % g.dim
         key = (key[:, 0] * g.dim + key[:, 1]) * g.dim + key[:, 2]
         for c in np.flatnonzero(count)[:400]:

@@ -1,12 +1,12 @@
 """`ParticleGridBuilder`: owns the arrays of a `kernels.particle_grid.ParticleGrid` and rebuilds
-it (six launches, all capturable; see that module for the method)."""
+it (seven launches, all capturable; see that module for the method)."""
 
 from __future__ import annotations
 
 import warp as wp
 
-from .kernels.particle_grid import (MAX_SCAN_BLOCKS, SCAN_BLOCK, ParticleGrid, clear_cells, count_particles,
-                                   order_cells, scan_blocks, scan_cells, scatter_particles)
+from .kernels.particle_grid import (MAX_SCAN_BLOCKS, SCAN_BLOCK, ParticleGrid, add_block_starts, clear_cells,
+                                    count_particles, order_cells, scan_blocks, scan_cells, scatter_particles)
 
 #: Cells per axis (they wrap around, so the grid need not cover the scene): the smallest of these
 #: whose cube holds at least half the particle capacity.
@@ -52,6 +52,7 @@ class ParticleGridBuilder:
                         block_dim=SCAN_THREADS, device=d)
         wp.launch_tiled(scan_blocks, dim=[1], inputs=[self._block_total], outputs=[g.block_start],
                         block_dim=SCAN_THREADS, device=d)
+        wp.launch(add_block_starts, dim=cells, inputs=[g], device=d)
         wp.launch(scatter_particles, dim=count, inputs=[g, self._key, self._slot], device=d)
         if wp.get_device(d).is_cuda:  # the CPU counts serially: its cells are in id order already
             wp.launch(order_cells, dim=cells, inputs=[g], device=d)

@@ -30,7 +30,7 @@ import warp as wp
 
 from .contact import plane_contacts
 from .reductions import block_max, block_sum
-from .particle_grid import ParticleGrid, cell_first, cell_key, cell_of
+from .particle_grid import ParticleGrid, cell_index, cell_of, wrap
 from .tables import PlaneTable
 
 
@@ -161,12 +161,16 @@ def collide_particles(
     lo = cell_of(grid, xi - reach)
     hi = cell_of(grid, xi + reach)
     for cx in range(lo[0], hi[0] + 1):
+        wx = wrap(grid, cx)
         for cy in range(lo[1], hi[1] + 1):
+            wy = wrap(grid, cy)
             for cz in range(lo[2], hi[2] + 1):
-                key = cell_key(grid, wp.vec3i(cx, cy, cz))
-                first = cell_first(grid, key)
-                for k in range(first, first + grid.count[key]):
+                key = cell_index(grid, wx, wy, wrap(grid, cz))
+                k = grid.start[key]
+                end = k + grid.count[key]
+                while k < end:  # (a while loop: cheaper than range() with run-time bounds)
                     j = grid.particles[k]
+                    k += 1
                     if j == i:
                         continue
                     d = xi - x[j]

@@ -11,15 +11,18 @@ larger than ``dim * w`` only shares cells: more candidates, never missed ones). 
 
 1. `clear_cells`: zero the per-cell counts;
 2. `count_particles`: each particle's cell and its slot in the cell (atomic count);
-3. `scan_cells` and `scan_blocks`: exclusive prefix sum of the counts, in blocks of
-   `SCAN_BLOCK` cells and then over the block totals (two tile scans, no host round trip);
+3. `scan_cells`, `scan_blocks` and `add_block_starts`: exclusive prefix sum of the counts, in
+   blocks of `SCAN_BLOCK` cells, then over the block totals (two tile scans, no host round
+   trip), then each cell's block offset added: `start` is the cell's first slot;
 4. `scatter_particles`: particle ids into cell order;
 5. `order_cells` (CUDA only): each cell's ids in ascending order, so the contact sums run in
    the same order every step and on every device (on the CPU the serial count already gives
    that order).
 
 A query of radius r <= w around x visits the cells overlapping the box [x - r, x + r] (2 or 3
-per axis, distinct because ``dim >= 3``) through `cell_of`, `cell_key` and `cell_first`.
+per axis, distinct because ``dim >= 3``): `cell_of` gives the corner cells, `wrap` each axis
+coordinate (once per loop level), `cell_index` the cell, whose particles are
+``particles[start[c] : start[c] + count[c]]``.
 """
 
 import warp as wp
@@ -33,9 +36,9 @@ MAX_SCAN_BLOCKS = 256
 @wp.struct
 class ParticleGrid:
     """Device view of the grid: `inv_width` = 1 / cell width [1/m], `dim` cells per axis,
-    `count` / `start` [dim**3] particles per cell and the exclusive prefix within the cell's
-    scan block, `block_start` [dim**3 / SCAN_BLOCK] the blocks' offsets, `particles` [N] the
-    particle ids in cell order."""
+    `count` / `start` [dim**3] particles per cell and the cell's first slot in `particles`,
+    `block_start` [dim**3 / SCAN_BLOCK] the scan blocks' offsets (build scratch),
+    `particles` [N] the particle ids in cell order."""
 
     inv_width: float
     dim: int
@@ -53,24 +56,24 @@ def cell_of(grid: ParticleGrid, x: wp.vec3):
 
 
 @wp.func
-def _wrap(i: int, dim: int):
-    r = i % dim
+def wrap(grid: ParticleGrid, i: int):
+    """Cell coordinate `i` of one axis wrapped into [0, dim)."""
+    r = i % grid.dim
     if r < 0:
-        r += dim
+        r += grid.dim
     return r
 
 
 @wp.func
-def cell_key(grid: ParticleGrid, c: wp.vec3i):
-    """Index of the (wrapped) cell with coordinates `c`."""
-    d = grid.dim
-    return (_wrap(c[0], d) * d + _wrap(c[1], d)) * d + _wrap(c[2], d)
+def cell_index(grid: ParticleGrid, wx: int, wy: int, wz: int):
+    """Index of the cell with wrapped coordinates (wx, wy, wz)."""
+    return (wx * grid.dim + wy) * grid.dim + wz
 
 
 @wp.func
-def cell_first(grid: ParticleGrid, key: int):
-    """Position in `grid.particles` of the first particle of cell `key`."""
-    return grid.start[key] + grid.block_start[key // SCAN_BLOCK]
+def cell_key(grid: ParticleGrid, c: wp.vec3i):
+    """Index of the cell with (unwrapped) coordinates `c`."""
+    return cell_index(grid, wrap(grid, c[0]), wrap(grid, c[1]), wrap(grid, c[2]))
 
 
 @wp.kernel
@@ -112,18 +115,24 @@ def scan_blocks(block_total: wp.array(dtype=int),
 
 
 @wp.kernel
+def add_block_starts(grid: ParticleGrid):
+    key = wp.tid()
+    grid.start[key] = grid.start[key] + grid.block_start[key // SCAN_BLOCK]
+
+
+@wp.kernel
 def scatter_particles(grid: ParticleGrid, particle_key: wp.array(dtype=int),
                       particle_slot: wp.array(dtype=int)):
     p = wp.tid()
     key = particle_key[p]
-    grid.particles[cell_first(grid, key) + particle_slot[p]] = p
+    grid.particles[grid.start[key] + particle_slot[p]] = p
 
 
 @wp.kernel
 def order_cells(grid: ParticleGrid):
     """Insertion sort of each cell's particle ids (cells hold a handful)."""
     key = wp.tid()
-    first = cell_first(grid, key)
+    first = grid.start[key]
     n = grid.count[key]
     for a in range(1, n):
         v = grid.particles[first + a]
