@@ -81,6 +81,14 @@ def test_grid_query_finds_what_brute_force_finds(device, extent):
 def test_grid_size_follows_capacity_and_refuses_overflow():
     assert [grid_dim(c) for c in (100, 8192, 9000, 65536, 10 ** 7)] == [16, 16, 32, 32, 64]
     assert grid_dim(10 ** 7) == GRID_DIMS[-1]
+    import csm_ros.solver.particle_grid as pg
+
+    try:
+        pg.GRID_DIMS = (12,)  # 1728 cells: not a whole number of scan blocks
+        with pytest.raises(ValueError, match="scan blocks"):
+            ParticleGridBuilder(10, "cpu")
+    finally:
+        pg.GRID_DIMS = GRID_DIMS
     builder = ParticleGridBuilder(10, "cpu")
     with pytest.raises(ValueError, match="capacity"):
         builder.build(wp.zeros(20, dtype=wp.vec3, device="cpu"), 20, 0.1)

@@ -27,6 +27,8 @@ class ParticleGridBuilder:
         self.device = device
         self.capacity = int(capacity)
         dim = grid_dim(self.capacity)
+        if dim ** 3 % SCAN_BLOCK or dim ** 3 // SCAN_BLOCK > MAX_SCAN_BLOCKS:
+            raise ValueError(f"{dim}**3 cells do not split into at most {MAX_SCAN_BLOCKS} scan blocks of {SCAN_BLOCK}")
         g = ParticleGrid()
         g.dim = dim
         g.inv_width = 1.0
