@@ -1,41 +1,32 @@
 """The contact grid (`ParticleGridBuilder`): every particle sits in its own cell in id order, and
-a query over the cells around a point finds exactly the particles a brute-force search finds,
-also for scenes wider than the wrapped grid and after rebuilds with other counts."""
+walking the cells around a point (as the contact kernel does) finds exactly the particles a
+brute-force search finds, also for scenes wider than the wrapped grid and after rebuilds with
+other counts. The kernel's own walk is exercised by the collision tests."""
 
 import numpy as np
 import pytest
 import warp as wp
 
-from csm_ros.solver.kernels.particle_grid import ParticleGrid, cell_index, cell_of, wrap
 from csm_ros.solver.particle_grid import GRID_DIMS, ParticleGridBuilder, grid_dim
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else [])
 
 
-@wp.kernel
-def neighbours_within(grid: ParticleGrid, x: wp.array(dtype=wp.vec3), radius: float, max_out: int,
-                      found: wp.array2d(dtype=int), found_count: wp.array(dtype=int)):
-    i = wp.tid()
-    xi = x[i]
-    lo = cell_of(grid, xi - wp.vec3(radius))
-    hi = cell_of(grid, xi + wp.vec3(radius))
-    n = int(0)
-    for cx in range(lo[0], hi[0] + 1):
-        wx = wrap(grid, cx)
-        for cy in range(lo[1], hi[1] + 1):
-            wy = wrap(grid, cy)
-            for cz in range(lo[2], hi[2] + 1):
-                key = cell_index(grid, wx, wy, wrap(grid, cz))
-                k = grid.start[key]
-                end = k + grid.count[key]
-                while k < end:  # (a while loop: cheaper than range() with run-time bounds)
-                    j = grid.particles[k]
-                    k += 1
-                    if j != i and wp.length(x[j] - xi) < radius:
-                        if n < max_out:
-                            found[i, n] = j
-                        n += 1
-    found_count[i] = n
+def grid_neighbours(g, x, width, radius):
+    """Neighbours within `radius` of every point, read from the built grid's arrays the way the
+    contact kernel walks them: the cells overlapping [x - r, x + r], wrapped modulo dim."""
+    count, start, particles = g.count.numpy(), g.start.numpy(), g.particles.numpy()
+    lo = np.floor((x - radius) / width).astype(np.int64)
+    hi = np.floor((x + radius) / width).astype(np.int64)
+    out = []
+    for i in range(len(x)):
+        axes = [np.arange(lo[i, a], hi[i, a] + 1) % g.dim for a in range(3)]
+        cells = ((axes[0][:, None, None] * g.dim + axes[1][None, :, None]) * g.dim + axes[2][None, None, :]).ravel()
+        cand = np.concatenate([particles[start[c]: start[c] + count[c]] for c in cells])
+        assert len(cand) == len(set(cand))  # no cell visited twice
+        d = np.linalg.norm(x[cand] - x[i], axis=1)
+        out.append(set(cand[(d < radius) & (cand != i)]))
+    return out
 
 
 def brute_force(x, radius):
@@ -65,16 +56,11 @@ def test_grid_query_finds_what_brute_force_finds(device, extent):
         for c in np.flatnonzero(count)[:400]:
             ids = particles[start[c]: start[c] + count[c]]
             assert list(ids) == sorted(np.flatnonzero(key == c))  # the cell's particles, in id order
-        radius, max_out = 0.06, 128
-        found = wp.zeros((n, max_out), dtype=int, device=device)
-        found_count = wp.zeros(n, dtype=int, device=device)
-        wp.launch(neighbours_within, dim=n, inputs=[g, xs, radius, max_out, found, found_count], device=device)
-        fc, fo = found_count.numpy(), found.numpy()
-        expected = brute_force(x.astype(np.float64), radius)
-        assert fc.max() < max_out
-        mismatched = [i for i in range(n) if set(fo[i, : fc[i]]) != expected[i] or fc[i] != len(expected[i])]
-        # float32 vs float64 distances may disagree exactly at the radius only
-        assert len(mismatched) <= 2, mismatched[:5]
+        radius = 0.06
+        x64 = x.astype(np.float64)
+        found = grid_neighbours(g, x64, width, radius)
+        expected = brute_force(x64, radius)
+        assert found == expected
         assert sum(len(e) for e in expected) > n // 10  # the close pairs were found
 
 
