@@ -200,6 +200,18 @@ def _external(name: str, module_name: str, sub: argparse.ArgumentParser):
     return _not_available(name, reason)
 
 
+def _alternating_parser(subs, name: str, parents, help: str, *, scene: str, steps: int, warmup: int,
+                        block: int) -> argparse.ArgumentParser:
+    """A subcommand that times variants of one scene in alternating blocks (bench.speed.alternating_variants)."""
+    p = subs.add_parser(name, parents=parents, help=help)
+    p.add_argument("--scene", default=scene)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--steps", type=_positive(int), default=steps, help="timed steps of each variant")
+    p.add_argument("--warmup", type=_nonneg_int, default=warmup)
+    p.add_argument("--block", type=_positive(int), default=block, help="steps per alternating block")
+    return p
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="csm_bench", description=__doc__.splitlines()[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -252,23 +264,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="glob on the path below inputFiles/ ('*' for all; default: scenes with published timings)")
     p.set_defaults(handler=cmd_reference)
 
-    p = subs.add_parser("pruning", parents=[common, kernels], help="saving of the pruned pipeline and of skipped publishing")
-    p.add_argument("--scene", default="bar")
-    p.add_argument("--device", default="auto")
-    p.add_argument("--steps", type=_positive(int), default=60, help="timed steps of each pipeline")
-    p.add_argument("--warmup", type=_nonneg_int, default=5)
-    p.add_argument("--block", type=_positive(int), default=5, help="steps per alternating block")
+    p = _alternating_parser(subs, "pruning", [common, kernels], "saving of the pruned pipeline and of skipped publishing",
+                            scene="bar", steps=60, warmup=5, block=5)
     p.add_argument("--publish-repeats", type=_positive(int), default=30)
     p.add_argument("--keep-features", action="store_true",
                    help="keep the scene's plasticity/fracture instead of making it elastic-only")
     p.set_defaults(handler=cmd_pruning)
 
-    p = subs.add_parser("graph", parents=[common, kernels], help="graph replay against launching every kernel")
-    p.add_argument("--scene", default="broken_heart")
-    p.add_argument("--device", default="auto")
-    p.add_argument("--steps", type=_positive(int), default=300, help="timed steps of each variant")
-    p.add_argument("--warmup", type=_nonneg_int, default=10)
-    p.add_argument("--block", type=_positive(int), default=10, help="steps per alternating block")
+    p = _alternating_parser(subs, "graph", [common, kernels], "graph replay against launching every kernel",
+                            scene="broken_heart", steps=300, warmup=10, block=10)
     p.set_defaults(handler=cmd_graph)
 
     p = subs.add_parser("node", parents=[common], help="the real node end to end with one subscriber")
