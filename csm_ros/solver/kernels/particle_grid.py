@@ -2,9 +2,11 @@
 
 Every kernel here writes only preallocated arrays (no scratch allocation, no host read-back), so
 a rebuild can sit anywhere in a captured CUDA graph, inside a conditional node too, and two
-simulations never share state. (`wp.HashGrid` sorts with a per-context scratch buffer that graph
-capture turns into graph-owned memory: a second simulation's eager steps then corrupt the first
-one's replays, and its build cannot be inside a conditional node.)
+simulations never share state. (Observed with `wp.HashGrid`, Warp 1.19 on an H100: its build
+cannot sit inside a conditional node, graph instantiation fails with "invalid argument", as its
+sort allocates scratch memory; and a graph replaying a build drifted from eager stepping, 5 mm
+after 45 steps, when a second simulation built its own grid between the replays - identical
+when the two ran one after the other - most likely through the sort's shared scratch.)
 
 Layout: cells of width `w` [m] wrap around modulo `dim` per axis (`dim**3` cells, so a scene
 larger than ``dim * w`` only shares cells: more candidates, never missed ones). A rebuild
