@@ -74,10 +74,11 @@ def strain_limit_clusters(
     max_stretch = material[cluster_body[c]][MAX_STRETCH]
     shift = wp.vec3(0.0)
     torque = wp.vec3d(0.0)
-    inertia = wp.mat33d(0.0)
     beyond = float(0.0)
-    m = cluster_offsets[c] + lane
-    while m < cluster_offsets[c + 1]:
+    start = cluster_offsets[c]
+    end = cluster_offsets[c + 1]
+    m = start + lane
+    while m < end:
         to_com = offset_from(com, x[member_particle[m]])  # xbar - x = -p
         offset = t @ (member_rest_offset[m] - qbar) + to_com
         dz = limit_displacement(offset, width, max_stretch)
@@ -85,22 +86,27 @@ def strain_limit_clusters(
             beyond = 1.0
         d = member_mass[m] * dz
         shift += d
-        pd = wp.vec3d(to_com)
-        torque -= wp.cross(pd, wp.vec3d(d))
-        inertia += wp.float64(member_mass[m]) * (wp.dot(pd, pd) * wp.identity(n=3, dtype=wp.float64) - wp.outer(pd, pd))
+        torque -= wp.cross(wp.vec3d(to_com), wp.vec3d(d))
         m += wp.block_dim()
-    shift = block_sum(shift)
-    torque = block_sum(torque)
-    inertia = block_sum(inertia)
     beyond = block_max(beyond)
+    spin = wp.vec3(0.0)
+    if beyond > 0.0:  # the same in every lane; otherwise every d is zero: no shift, no spin
+        shift = block_sum(shift)
+        torque = block_sum(torque)
+        inertia = wp.mat33d(0.0)
+        m = start + lane
+        while m < end:
+            pd = wp.vec3d(offset_from(com, x[member_particle[m]]))
+            inertia += wp.float64(member_mass[m]) * (wp.dot(pd, pd) * wp.identity(n=3, dtype=wp.float64) - wp.outer(pd, pd))
+            m += wp.block_dim()
+        inertia = block_sum(inertia)
+        tr = wp.trace(inertia)
+        if tr > wp.float64(0.0) and wp.determinant(inertia) > wp.float64(1.0e-4) * tr * tr * tr:
+            spin = wp.vec3(wp.inverse(inertia) @ torque)
     if lane != 0:
         return
     if beyond > 0.0:
         wp.atomic_add(binding, 0, 1)
-    spin = wp.vec3(0.0)
-    tr = wp.trace(inertia)
-    if tr > wp.float64(0.0) and wp.determinant(inertia) > wp.float64(1.0e-4) * tr * tr * tr:
-        spin = wp.vec3(wp.inverse(inertia) @ torque)
     cluster_com[c] = com
     cluster_qbar[c] = qbar
     cluster_transform[c] = t
