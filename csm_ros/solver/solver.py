@@ -161,6 +161,7 @@ class Solver:
         self._cluster_transform = wp.zeros(C, dtype=wp.mat33, device=d)
         self._cluster_shift = wp.zeros(C, dtype=wp.vec3, device=d)
         self._cluster_spin = wp.zeros(C, dtype=wp.vec3, device=d)
+        self._cluster_binds = wp.zeros(C, dtype=int, device=d)
         self._cluster_fp_new = wp.zeros(C, dtype=wp.mat33, device=d)
         self._cluster_hardening_new = wp.zeros(C, dtype=float, device=d)
         self.cluster_stretch = wp.ones(C, dtype=float, device=d)
@@ -320,13 +321,15 @@ class Solver:
                                            inputs=cluster_model + [m.cluster_width, x, state.cluster_fp, plastic,
                                                                    m.cluster_body, mat],
                                            outputs=[self._cluster_com, self._cluster_qbar, self._cluster_transform,
-                                                    self._cluster_shift, self._cluster_spin, count])
+                                                    self._cluster_shift, self._cluster_spin, self._cluster_binds,
+                                                    count])
 
                     def particle_pass():
                         wp.launch(strain_limit_particles, dim=N, device=dev,
                                   inputs=particle_model + [m.cluster_width, self._cluster_com, self._cluster_qbar,
                                                            self._cluster_transform, self._cluster_shift,
-                                                           self._cluster_spin, state.particle_flags, m.cluster_body, mat,
+                                                           self._cluster_spin, self._cluster_binds, state.particle_flags,
+                                                           m.cluster_body, mat,
                                                            float(p.solver_relaxation), x],
                                   outputs=[x, self._x_corr])
 

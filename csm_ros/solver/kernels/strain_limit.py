@@ -33,6 +33,12 @@ def limit_displacement(goal_offset: wp.vec3, width: float, max_stretch: float):
     return dz
 
 
+@wp.func
+def member_inertia(mass: float, p: wp.vec3d):
+    """Inertia tensor [kg m^2] of a point mass at offset p from the centre: m (|p|^2 I - p p^T)."""
+    return wp.float64(mass) * (wp.dot(p, p) * wp.identity(n=3, dtype=wp.float64) - wp.outer(p, p))
+
+
 @wp.kernel
 def strain_limit_clusters(
     # model
@@ -55,13 +61,15 @@ def strain_limit_clusters(
     cluster_transform: wp.array(dtype=wp.mat33),
     cluster_shift: wp.array(dtype=wp.vec3),
     cluster_spin: wp.array(dtype=wp.vec3),
+    cluster_binds: wp.array(dtype=int),
     binding: wp.array(dtype=int),
 ):
     """Goal transform of every cluster and the rigid part of its members' corrections: the
     mass-weighted mean `cluster_shift` [m] and the rotation `cluster_spin` [rad] with
     I spin = sum mu p x d (I: the cluster's inertia tensor about its centre, p = x - xbar).
-    `binding[0]` (zeroed by the caller) counts the clusters with a member beyond the limit;
-    when it stays 0 every correction of this iteration is exactly zero."""
+    `cluster_binds[c]` (in: the previous pass's, a hint; out) is 1 where a member is beyond the
+    limit, else 0 (then every correction of the cluster is exactly zero); `binding[0]` (zeroed
+    by the caller) counts those clusters, so when it stays 0 nothing moves in this iteration."""
     c, lane = wp.tid()
     com, apq, qbar = cluster_frame(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset, x)
     fp = cluster_fp[c]
@@ -72,8 +80,13 @@ def strain_limit_clusters(
         t = polar_rotation(apq)
     width = cluster_width[c]
     max_stretch = material[cluster_body[c]][MAX_STRETCH]
+    # the inertia tensor is needed only where the limit binds: accumulated in this loop when the
+    # cluster bound in the previous pass (it mostly still does), else in a second loop if it
+    # turns out to bind now; the same sums either way
+    binds_before = cluster_binds[c]
     shift = wp.vec3(0.0)
     torque = wp.vec3d(0.0)
+    inertia = wp.mat33d(0.0)
     beyond = float(0.0)
     start = cluster_offsets[c]
     end = cluster_offsets[c + 1]
@@ -86,26 +99,30 @@ def strain_limit_clusters(
             beyond = 1.0
         d = member_mass[m] * dz
         shift += d
-        torque -= wp.cross(wp.vec3d(to_com), wp.vec3d(d))
+        pd = wp.vec3d(to_com)
+        torque -= wp.cross(pd, wp.vec3d(d))
+        if binds_before != 0:
+            inertia += member_inertia(member_mass[m], pd)
         m += wp.block_dim()
     beyond = block_max(beyond)
     spin = wp.vec3(0.0)
     if beyond > 0.0:  # the same in every lane; otherwise every d is zero: no shift, no spin
         shift = block_sum(shift)
         torque = block_sum(torque)
-        inertia = wp.mat33d(0.0)
-        m = start + lane
-        while m < end:
-            pd = wp.vec3d(offset_from(com, x[member_particle[m]]))
-            inertia += wp.float64(member_mass[m]) * (wp.dot(pd, pd) * wp.identity(n=3, dtype=wp.float64) - wp.outer(pd, pd))
-            m += wp.block_dim()
+        if binds_before == 0:
+            m = start + lane
+            while m < end:
+                inertia += member_inertia(member_mass[m], wp.vec3d(offset_from(com, x[member_particle[m]])))
+                m += wp.block_dim()
         inertia = block_sum(inertia)
         tr = wp.trace(inertia)
         if tr > wp.float64(0.0) and wp.determinant(inertia) > wp.float64(1.0e-4) * tr * tr * tr:
             spin = wp.vec3(wp.inverse(inertia) @ torque)
     if lane != 0:
         return
+    cluster_binds[c] = 0
     if beyond > 0.0:
+        cluster_binds[c] = 1
         wp.atomic_add(binding, 0, 1)
     cluster_com[c] = com
     cluster_qbar[c] = qbar
@@ -128,6 +145,7 @@ def strain_limit_particles(
     cluster_transform: wp.array(dtype=wp.mat33),
     cluster_shift: wp.array(dtype=wp.vec3),
     cluster_spin: wp.array(dtype=wp.vec3),
+    cluster_binds: wp.array(dtype=int),
     particle_flags: wp.array(dtype=int),
     # parameters
     cluster_body: wp.array(dtype=int),
@@ -143,7 +161,8 @@ def strain_limit_particles(
     `x_correction` [m], from which the velocity update is computed (no position round trip).
     Kinematic (gripped) particles are not moved, so grips follow their prescribed motion.
     A particle reads only its own position (the cluster quantities come from the cluster
-    pass), so x_out may be x_in: the Jacobi iteration runs in place."""
+    pass), so x_out may be x_in: the Jacobi iteration runs in place. Clusters where the limit
+    does not bind contribute exactly zero and are skipped."""
     p = wp.tid()
     xp = x_in[p]
     if (particle_flags[p] & 1) != 0:
@@ -155,6 +174,8 @@ def strain_limit_particles(
     for k in range(start, end):
         m = particle_members[k]
         c = member_cluster[m]
+        if cluster_binds[c] == 0:
+            continue
         to_com = offset_from(cluster_com[c], xp)
         offset = cluster_transform[c] @ (member_rest_offset[m] - cluster_qbar[c]) + to_com
         gamma = material[cluster_body[c]][MAX_STRETCH]
