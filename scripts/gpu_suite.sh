@@ -31,6 +31,9 @@ if [[ "$what" == tests || "$what" == all ]]; then
   save
 fi
 if [[ "$what" == bench || "$what" == all ]]; then
+  stage "kernel times"
+  timeout 120 $py scripts/gpu_kernel_times.py --device cuda:0 2>&1 | grep -v '^Module' | tee "$res/kernel_times.txt"
+  save
   stage "speed"
   for scene in broken_heart twisting_bar_fracture fracturing_ball bar; do
     bench "speed_${scene}_cuda" 90 speed --scene "$scene" --device cuda:0 --steps 600 --warmup 20 --profile
