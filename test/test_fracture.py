@@ -119,9 +119,10 @@ def test_cpu_and_cuda_give_the_same_fractures(plastic):
         np.testing.assert_allclose(a.normal, b.normal, atol=1e-3)
         assert abs(a.stretch - b.stretch) < 1e-4 * a.stretch
     assert xc.shape == xg.shape and np.array_equal(fc, fg)
-    # Positions: float32 sums run in another order on the GPU (atomics). Plastic flow folds
-    # those last-bit differences into the rest shapes, so ductile runs drift apart a little
-    # more (measured on an H200: at most 3.2e-4 m on 10 of 6144 particles, 40 steps).
+    # Positions: the GPU sums a cluster's members in a block-wide tree, the CPU serially, so
+    # float32 sums differ in the last bits. Plastic flow folds those differences into the rest
+    # shapes, so ductile runs drift apart a little more (measured on an H200: at most 3.2e-4 m
+    # on 10 of 6144 particles, 40 steps).
     np.testing.assert_allclose(xc, xg, atol=1e-3 if plastic else 1e-4)
 
 

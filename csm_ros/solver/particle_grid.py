@@ -25,6 +25,8 @@ class ParticleGridBuilder:
 
     def __init__(self, capacity: int, device):
         self.device = device
+        # on the CPU the serial count already leaves every cell in id order
+        self._order_cells = wp.get_device(device).is_cuda
         self.capacity = int(capacity)
         dim = grid_dim(self.capacity)
         if dim ** 3 % SCAN_BLOCK or dim ** 3 // SCAN_BLOCK > MAX_SCAN_BLOCKS:
@@ -56,5 +58,5 @@ class ParticleGridBuilder:
                         block_dim=SCAN_THREADS, device=d)
         wp.launch(add_block_starts, dim=cells, inputs=[g], device=d)
         wp.launch(scatter_particles, dim=count, inputs=[g, self._key, self._slot], device=d)
-        if wp.get_device(d).is_cuda:  # the CPU counts serially: its cells are in id order already
+        if self._order_cells:
             wp.launch(order_cells, dim=cells, inputs=[g], device=d)

@@ -210,7 +210,6 @@ class Solver:
             self._run_device_step(state, timings)
         elif self.use_graph and (self._graph is not None or self._steps_unchanged >= CAPTURE_AFTER_STEPS):
             key = (id(state), m.particle_count, m.cluster_count)
-            launched = False
             if self._graph is None or self._graph_key != key:
                 try:
                     with wp.ScopedCapture(device=m.device) as capture:
@@ -218,13 +217,13 @@ class Solver:
                     # the first launch instantiates the graph: a graph CUDA cannot instantiate
                     # fails here, before anything ran
                     wp.capture_launch(capture.graph)
-                    self._graph, self._graph_key, launched = capture.graph, key, True
+                    self._graph, self._graph_key, launch = capture.graph, key, "capture"
                 except Exception as exc:  # a stage that cannot be captured: step without a graph
                     warnings.warn(f"graph capture failed ({type(exc).__name__}: {exc}); stepping without "
                                   "a graph", RuntimeWarning, stacklevel=2)
                     self.use_graph, self._graph = False, None
-            if launched:
-                launch = "capture"
+            if launch == "capture":
+                pass  # the step ran as the new graph's first launch
             elif self._graph is not None:
                 wp.capture_launch(self._graph)
                 launch = "graph"
