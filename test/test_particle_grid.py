@@ -46,7 +46,7 @@ def test_grid_query_finds_what_brute_force_finds(device, extent):
         x[: n // 10] = x[n // 10: 2 * (n // 10)] + rng.normal(0, 0.01, size=(n // 10, 3))  # close pairs
         xs = wp.zeros(capacity, dtype=wp.vec3, device=device)
         xs.assign(np.vstack([x, np.full((capacity - n, 3), 1e3, np.float32)]))  # beyond `count`: ignored
-        builder.build(xs, n, width)
+        builder.build(xs, wp.array([n], dtype=int, device=device), width)  # the live count, on the device
         g = builder.grid
         count, particles = g.count.numpy(), g.particles.numpy()[:n]
         assert count.sum() == n
@@ -64,7 +64,7 @@ def test_grid_query_finds_what_brute_force_finds(device, extent):
         assert sum(len(e) for e in expected) > n // 10  # the close pairs were found
 
 
-def test_grid_size_follows_capacity_and_refuses_overflow():
+def test_grid_size_follows_capacity_and_refuses_short_arrays():
     assert [grid_dim(c) for c in (100, 8192, 9000, 65536, 10 ** 7)] == [16, 16, 32, 32, 64]
     assert grid_dim(10 ** 7) == GRID_DIMS[-1]
     import csm_ros.solver.particle_grid as pg
@@ -76,5 +76,5 @@ def test_grid_size_follows_capacity_and_refuses_overflow():
     finally:
         pg.GRID_DIMS = GRID_DIMS
     builder = ParticleGridBuilder(10, "cpu")
-    with pytest.raises(ValueError, match="capacity"):
-        builder.build(wp.zeros(20, dtype=wp.vec3, device="cpu"), 20, 0.1)
+    with pytest.raises(ValueError, match="capacity"):  # positions must cover the capacity
+        builder.build(wp.zeros(5, dtype=wp.vec3, device="cpu"), wp.array([5], dtype=int, device="cpu"), 0.1)

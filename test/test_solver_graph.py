@@ -2,9 +2,10 @@
 
 `Solver.step` captures the device part of a step once into a graph and replays it (a CUDA
 graph on GPUs; Warp's native replay of recorded launches on the CPU), re-capturing after
-topology or parameter changes. Here a graph-replayed simulation and an eager one
-(`use_graph = False`) run side by side through collisions (the conditional contact pass),
-fracture (re-captures after every split, capacity growth) and plastic flow.
+parameter changes and buffer reallocations; a fracture that fits the buffers keeps the graph
+(the kernels launch over the capacities and read the live counts on the device). Here a
+graph-replayed simulation and an eager one (`use_graph = False`) run side by side through
+collisions (the conditional contact pass), fracture (splits, capacity growth) and plastic flow.
 """
 
 import warnings
@@ -130,3 +131,118 @@ def test_a_graph_that_cannot_launch_falls_back_to_eager_steps(monkeypatch):
             eager.step()
     assert launches == ["eager"] * len(launches) and not replayed.solver.use_graph
     np.testing.assert_array_equal(replayed.positions(), eager.positions())
+
+
+def test_a_fracture_keeps_the_graph_unless_the_buffers_grow():
+    """After a step that split clusters the next step replays the same graph (the live counts
+    are read on the device); only a reallocation (capacity growth) captures it again."""
+    sim = pulled_bar("cpu", 0.05, speed=0.3)  # splits after the first capture
+    kinds, fractured, grown, pieces = [], [], [], []
+    for _ in range(45):
+        caps, before = sim.model.capacities, sim.solver.fragment_count > 1
+        report = sim.step()
+        kinds.append(report.launch)
+        fractured.append(bool(report.fractures))
+        grown.append(sim.model.capacities != caps)
+        pieces.append(before == (sim.solver.fragment_count > 1))  # no new stage (collisions) either
+    after = [k for k in range(1, len(kinds))
+             if fractured[k - 1] and not grown[k - 1] and pieces[k - 1] and kinds[k - 1] != "eager"]
+    assert sum(fractured) >= 3 and len(after) >= 2
+    assert all(kinds[k] == "graph" for k in after)
+    for k in range(1, len(kinds)):  # a capture follows eager steps (a change) or a growth, never a split alone
+        if kinds[k] == "capture":
+            assert kinds[k - 1] == "eager" or grown[k - 1]
+
+
+@pytest.mark.parametrize("case", ["collisions", "fracture"])
+def test_rows_past_the_live_counts_are_never_read(case):
+    """The kernels launch over the buffer capacities: garbage in the rows past the live
+    particle and cluster counts (phantom particles on top of live ones, huge velocities, NaN
+    plastic state) changes nothing."""
+    def build():
+        if case == "collisions":
+            return two_boxes("cpu", gap=0.02)[0]
+        return pulled_bar("cpu", 0.1, plastic=True)
+
+    clean, dirty = build(), build()
+
+    def poison(sim):
+        m, st = sim.model, sim.state
+        n, c = m.particle_count, m.cluster_count
+        q = st.particle_q.numpy()
+        q[n:] = np.resize(q[:n], (len(q) - n, 3))  # phantoms on top of live particles
+        st.particle_q.assign(q)
+        qd = st.particle_qd.numpy()
+        qd[n:] = 1e3
+        st.particle_qd.assign(qd)
+        for name, value in (("particle_radius", 0.1), ("particle_mass", 1.0)):  # a phantom would push hard
+            a = getattr(m, name).numpy()
+            a[n:] = value
+            getattr(m, name).assign(a)
+        fp = st.cluster_fp.numpy()
+        fp[c:] = np.nan
+        st.cluster_fp.assign(fp)
+        return m.particle_capacity > n and m.cluster_capacity > c
+
+    assert poison(dirty)
+    for k in range(30):
+        fa, fb = clean.step().fractures, dirty.step().fractures
+        assert len(fa) == len(fb)
+        if k % 10 == 9 and dirty.model.particle_capacity > dirty.model.particle_count:
+            poison(dirty)  # again, over the rows a fracture may have freed or added
+    np.testing.assert_array_equal(clean.positions(), dirty.positions())
+    assert np.isfinite(dirty.positions()).all()
+
+
+def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothing():
+    """On CUDA the passes of a strain-limiting iteration are launched unconditionally and read
+    the binding counts themselves: a particle pass with ``binding[it] == 0`` leaves the
+    positions alone, and a cluster pass after an iteration with ``binding[it - 1] == 0`` counts
+    nothing (checked here by launching the kernels directly)."""
+    import warp as wp
+
+    from factories import box_scene
+
+    from csm_ros.solver import Simulation, scene_params
+    from csm_ros.solver.kernels.reductions import launch_per_cluster
+    from csm_ros.solver.kernels.strain_limit import strain_limit_clusters, strain_limit_particles
+
+    scene = box_scene(size=(0.6, 0.2, 0.2), spacing=0.05, n_clusters=4, seed=1)
+    over = {"solver.device": "cpu", "solver.gravity": (0.0, 0.0, 0.0), "material.max_stretch": 0.1}
+    sim = Simulation(scene, scene_params(scene, overrides=over))
+    sim.step()
+    m, st, sv = sim.model, sim.state, sim.solver
+    x = st.particle_q.numpy()
+    x[: m.particle_count] *= np.array([1.6, 1.0, 1.0], np.float32)  # stretched beyond the limit
+    st.particle_q.assign(x)
+    cluster_model = [m.cluster_offsets, m.member_particle, m.member_mass, m.member_rest_offset, m.cluster_mass,
+                     m.cluster_aqq_inv]
+
+    def cluster_pass(binding, it):
+        launch_per_cluster(strain_limit_clusters, m.cluster_capacity, device="cpu",
+                           inputs=[m.active] + cluster_model + [m.cluster_width, st.particle_q, st.cluster_fp, 0,
+                                                                m.cluster_body, sv.materials.rows, it],
+                           outputs=[sv._cluster_com, sv._cluster_qbar, sv._cluster_transform, sv._cluster_shift,
+                                    sv._cluster_spin, sv._cluster_binds, binding])
+
+    def particle_pass(binding, it):
+        out = wp.zeros_like(st.particle_q)
+        wp.launch(strain_limit_particles, dim=m.particle_capacity, device="cpu",
+                  inputs=[m.active, m.particle_offsets, m.particle_members, m.member_cluster, m.member_share,
+                          m.member_rest_offset, m.cluster_width, sv._cluster_com, sv._cluster_qbar,
+                          sv._cluster_transform, sv._cluster_shift, sv._cluster_spin, sv._cluster_binds, binding, it,
+                          st.particle_flags, m.cluster_body, sv.materials.rows, 1.0, st.particle_q],
+                  outputs=[out, wp.zeros_like(st.particle_q)])
+        return out.numpy()[: m.particle_count]
+
+    live = x[: m.particle_count]
+    binding = wp.zeros(4, dtype=int, device="cpu")
+    cluster_pass(binding, 1)  # binding[0] == 0: iteration 1 has nothing to do
+    assert binding.numpy().tolist() == [0, 0, 0, 0]
+    cluster_pass(binding, 0)
+    assert binding.numpy()[0] > 0
+    moved = particle_pass(binding, 0)
+    assert np.abs(moved - live).max() > 1e-3  # the limit binds: particles move
+    cluster_pass(binding, 1)
+    assert binding.numpy()[1] > 0  # (nothing moved in between: the same clusters bind)
+    assert np.array_equal(particle_pass(binding, 2), np.zeros_like(live))  # binding[2] == 0: nothing written

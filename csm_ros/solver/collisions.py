@@ -26,6 +26,8 @@ PIECE_CONTACT_SCALE = 2.0 / 3.0
 MAX_PUSH = 1.0
 #: Fraction of a contact's velocity change the touching particle keeps; the rest goes to its clusters.
 OWN_SHARE = 0.5
+#: Threads per particle of the contact pass on CUDA (they share the <= 27 cells around it).
+CONTACT_LANES = 32
 
 
 def body_spacing(positions: np.ndarray, samples: int = 2048, seed: int = 0) -> float:
@@ -114,39 +116,41 @@ class CollisionStage:
 
     def run(self, solver, state, h: float) -> None:
         m = self.model
-        N = m.particle_count
         max_radius = float(m.max_particle_radius)
-        if N == 0 or max_radius <= 0.0:
+        if m.particle_count == 0 or max_radius <= 0.0:
             return
         x, v = state.particle_q, state.particle_qd
-        C = m.cluster_count
+        # launched over the capacities: the kernels skip rows past the live counts (m.active)
+        C = m.cluster_capacity
         launch_per_cluster(cluster_bounds, C, device=m.device,
-                           inputs=[m.cluster_offsets, m.member_particle, x, state.particle_fragment],
+                           inputs=[m.active, m.cluster_offsets, m.member_particle, x, state.particle_fragment],
                            outputs=[self._center, self._radius, self._piece])
         self.near_count.zero_()
         launch_per_cluster(flag_clusters_near_other_pieces, C, device=m.device,
-                           inputs=[self._center, self._radius, self._piece, C, 2.0 * max_radius],
+                           inputs=[m.active, self._center, self._radius, self._piece, 2.0 * max_radius],
                            outputs=[self.cluster_near, self.near_count])
         run_if(self.near_count, lambda: self._contacts(solver, state, h, max_radius))
 
     def _contacts(self, solver, state, h: float, max_radius: float) -> None:
         """Particle grid, contacts and their impulses through the clusters (flagged only)."""
         m, p, pl = self.model, solver.params, solver.tables.planes
-        N, C = m.particle_count, m.cluster_count
+        N, C = m.capacities[:2]
         x, v = state.particle_q, state.particle_qd
-        self.grid.build(x, N, 2.0 * max_radius)
-        wp.launch(collide_particles, dim=N, device=m.device,
-                  inputs=[self.grid.grid, x, v, m.rest_positions, m.particle_radius, m.particle_mass,
-                          state.particle_fragment, m.particle_body, state.particle_flags, m.particle_offsets,
-                          m.particle_members,
-                          m.member_cluster, self.cluster_near, max_radius, SELF_CONTACT_REST_GAP, PIECE_CONTACT_SCALE,
-                          float(p.contact_friction), float(p.contact_restitution), 1.0 / h, MAX_PUSH],
-                  outputs=[self._x, self._dv])
+        self.grid.build(x, m.active, 2.0 * max_radius)
+        wp.launch_tiled(collide_particles, dim=[N], block_dim=CONTACT_LANES, device=m.device,
+                        inputs=[m.active, self.grid.grid, x, v, m.rest_positions, m.particle_radius, m.particle_mass,
+                                state.particle_fragment, m.particle_body, state.particle_flags, m.particle_offsets,
+                                m.particle_members, m.member_cluster, self.cluster_near, max_radius,
+                                SELF_CONTACT_REST_GAP, PIECE_CONTACT_SCALE, float(p.contact_friction),
+                                float(p.contact_restitution), 1.0 / h, MAX_PUSH],
+                        outputs=[self._x, self._dv])
         launch_per_cluster(cluster_contact_impulses, C, device=m.device,
-                           inputs=[m.cluster_offsets, m.member_particle, m.member_mass, self.cluster_near, self._dv],
+                           inputs=[m.active, m.cluster_offsets, m.member_particle, m.member_mass, self.cluster_near,
+                                   self._dv],
                            outputs=[self._cluster_dv])
         wp.launch(apply_contact_impulses, dim=N, device=m.device,
-                  inputs=[m.particle_offsets, m.particle_members, m.member_cluster, m.member_share, self.cluster_near,
+                  inputs=[m.active, m.particle_offsets, m.particle_members, m.member_cluster, m.member_share,
+                          self.cluster_near,
                           self._cluster_dv, self._dv, OWN_SHARE, state.particle_flags, self._x, state.sim_time, h, pl.struct,
                           float(p.contact_friction), float(p.contact_restitution)],
                   outputs=[x, v])

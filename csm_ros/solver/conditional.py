@@ -2,10 +2,11 @@
 
 Some passes of a step are exact no-ops when a device counter is zero (the contact pass with no
 flagged cluster, a strain-limiting pass where the limit binds nowhere). Inside a captured graph
-the skip is a conditional node (`wp.capture_if`); on the CPU reading the counter is free, so it
-is skipped there too; a CUDA step launched eagerly (profiling, the steps right after a change)
-runs the pass unconditionally instead of synchronising to read the counter - the result is the
-same either way.
+the skip is a conditional node (`wp.capture_if`), or, for passes of one or two kernels, a
+check of the counter at the start of the kernels (``graph_node=False``); on the CPU reading
+the counter is free, so the pass is skipped there too; a CUDA step launched eagerly
+(profiling, the steps right after a change) runs the pass unconditionally instead of
+synchronising to read the counter - the result is the same either way.
 """
 
 from __future__ import annotations
@@ -15,10 +16,16 @@ from typing import Callable
 import warp as wp
 
 
-def run_if(condition: wp.array, fn: Callable[[], None]) -> None:
-    """Run `fn` when ``condition[0] != 0`` (int32 device array); `fn` must be a no-op otherwise."""
+def run_if(condition: wp.array, fn: Callable[[], None], *, graph_node: bool = True) -> None:
+    """Run `fn` when ``condition[0] != 0`` (int32 device array); `fn` must be a no-op otherwise.
+
+    With ``graph_node=False`` a CUDA graph launches `fn` unconditionally and its kernels must
+    read the condition themselves and return at once: cheaper when `fn` is one or two
+    launches (a conditional node cost about 6 us more than such a launch, measured on an H100
+    with Warp 1.19); on the CPU `fn` is still skipped from the host.
+    """
     device = condition.device
-    if device.is_cpu or device.is_capturing:
+    if device.is_cpu or (device.is_capturing and graph_node):
         wp.capture_if(condition, on_true=fn)
     else:
         fn()

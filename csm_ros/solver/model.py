@@ -2,8 +2,10 @@
 
 A `Model` is uploaded from a host `Topology` (the ground truth of memberships); fracture
 edits the topology on the host and calls `Model.upload` again. Arrays are allocated with
-head-room (`capacity`) so a topology change rarely reallocates; kernels launch over the
-active counts only. All geometry is float32 on the device.
+head-room (`capacity`) so a topology change rarely reallocates; the kernels of a step launch
+over the capacities and skip the rows past the live counts, which they read from the device
+array `active` (`kernels/active.py`), so a captured step survives a topology change that
+fits the buffers. All geometry is float32 on the device.
 """
 
 from __future__ import annotations
@@ -63,6 +65,8 @@ class Model:
     Bodies:
         particle_body: int [N], cluster_body: int [C] body index (a cluster never spans bodies).
         body_material: host list [B] of each body's own ``material.*`` / ``fracture.*`` overrides.
+    Live counts:
+        active: int [2] the live particle and cluster counts on the device (`kernels/active.py`).
     Planes and every other interaction live in `Control` (they are addressable at runtime).
     """
 
@@ -103,6 +107,12 @@ class Model:
         self.cluster_mass = wp.zeros(C, dtype=float, device=d)
         self.cluster_aqq_inv = wp.zeros(C, dtype=wp.mat33, device=d)
         self.cluster_width = wp.zeros(C, dtype=float, device=d)
+        self.active = wp.zeros(2, dtype=int, device=d)
+
+    @property
+    def capacities(self) -> tuple[int, int, int]:
+        """(particle, cluster, membership) buffer capacities; they change only on reallocation."""
+        return self.particle_capacity, self.cluster_capacity, self.membership_capacity
 
     def fits(self, topology: Topology) -> bool:
         return (topology.particle_count <= self.particle_capacity
@@ -111,7 +121,7 @@ class Model:
 
     def grow_to_fit(self, topology: Topology) -> bool:
         """Reallocate (doubling) so `topology` fits, within `CAPACITY_CAP`. Returns False if it cannot."""
-        caps = [self.particle_capacity, self.cluster_capacity, self.membership_capacity]
+        caps = list(self.capacities)
         need = [topology.particle_count, topology.cluster_count, topology.membership_count]
         limit = [max(16, int(CAPACITY_CAP * n)) for n in self.initial_counts]
         for i in range(3):
@@ -121,7 +131,7 @@ class Model:
                 if need[i] > limit[i]:
                     return False
                 caps[i] = limit[i]
-        if caps != [self.particle_capacity, self.cluster_capacity, self.membership_capacity]:
+        if tuple(caps) != self.capacities:
             self.particle_capacity, self.cluster_capacity, self.membership_capacity = caps
             self._allocate()
         return True
@@ -160,11 +170,11 @@ class Model:
         _put(self.cluster_mass, t.cluster_mass.astype(np.float32))
         _put(self.cluster_aqq_inv, t.cluster_aqq_inv.astype(np.float32))
         _put(self.cluster_width, t.cluster_width.astype(np.float32))
+        _put(self.active, np.array([t.particle_count, t.cluster_count], np.int32))
 
     def to_device(self, device: str) -> "Model":
         """The same model (topology, radii, capacities) on another device."""
-        m = Model(self.topology, device, self.body_radius,
-                  (self.particle_capacity, self.cluster_capacity, self.membership_capacity), self.body_material)
+        m = Model(self.topology, device, self.body_radius, self.capacities, self.body_material)
         m.initial_counts, m.capacity_cap = self.initial_counts, self.capacity_cap
         return m
 

@@ -43,20 +43,24 @@ class ParticleGridBuilder:
         self._key = wp.zeros(self.capacity, dtype=int, device=device)
         self._slot = wp.zeros(self.capacity, dtype=int, device=device)
 
-    def build(self, x: wp.array, count: int, cell_width: float) -> None:
-        """Sort the first `count` (<= capacity) positions x [m] into cells `cell_width` [m] wide."""
+    def build(self, x: wp.array, active: wp.array, cell_width: float) -> None:
+        """Sort the first ``active[0]`` positions x [m] into cells `cell_width` [m] wide.
+
+        x: vec3 [>= capacity]; active: int device array whose element 0 is the live particle
+        count (<= capacity; read on the device, so a captured build follows it: `Model.active`)."""
         g, d = self.grid, self.device
-        if count > self.capacity:
-            raise ValueError(f"{count} particles exceed the grid's capacity of {self.capacity}")
+        if x.shape[0] < self.capacity:
+            raise ValueError(f"{x.shape[0]} positions for a grid of capacity {self.capacity}: pass capacity-sized arrays")
         g.inv_width = 1.0 / float(cell_width)
         cells = g.dim ** 3
         wp.launch(clear_cells, dim=cells, inputs=[g], device=d)
-        wp.launch(count_particles, dim=count, inputs=[g, x], outputs=[self._key, self._slot], device=d)
+        wp.launch(count_particles, dim=self.capacity, inputs=[active, g, x], outputs=[self._key, self._slot],
+                  device=d)
         wp.launch_tiled(scan_cells, dim=[cells // SCAN_BLOCK], inputs=[g.count], outputs=[g.start, self._block_total],
                         block_dim=SCAN_THREADS, device=d)
         wp.launch_tiled(scan_blocks, dim=[1], inputs=[self._block_total], outputs=[g.block_start],
                         block_dim=SCAN_THREADS, device=d)
         wp.launch(add_block_starts, dim=cells, inputs=[g], device=d)
-        wp.launch(scatter_particles, dim=count, inputs=[g, self._key, self._slot], device=d)
+        wp.launch(scatter_particles, dim=self.capacity, inputs=[active, g, self._key, self._slot], device=d)
         if self._order_cells:
             wp.launch(order_cells, dim=cells, inputs=[g], device=d)

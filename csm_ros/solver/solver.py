@@ -4,9 +4,11 @@
 `pipeline.build_pipeline` (ALGORITHM.md section 6 order), then fracture when enabled. The
 device part of a step is captured once into a graph and replayed (a CUDA graph on GPUs; on the
 CPU Warp records the launches and replays them natively, without the Python launch overhead);
-after a change of the parameters, the topology or the set of planes/projectiles the step runs
-eagerly and is captured again once `CAPTURE_AFTER_STEPS` steps have passed without one.
-Buffers are (re)allocated outside the capture.
+after a change of the parameters or of the set of planes/projectiles the step runs eagerly and
+is captured again once `CAPTURE_AFTER_STEPS` steps have passed without one. A topology change
+(fracture) keeps the graph: its kernels launch over the buffer capacities and read the live
+counts from `Model.active` (`kernels/active.py`); only a reallocation of the buffers (outside
+the capture) makes the step be captured again.
 """
 
 from __future__ import annotations
@@ -74,8 +76,8 @@ def _advance_time(sim_time: wp.array(dtype=float), h: float):
     sim_time[0] = sim_time[0] + h
 
 
-#: Steps without a topology, parameter or interaction-set change before the step is captured
-#: (again) as a graph; until then it runs eagerly.
+#: Steps without a parameter or interaction-set change before the step is captured (again) as a
+#: graph; until then it runs eagerly.
 CAPTURE_AFTER_STEPS = 2
 
 
@@ -117,7 +119,8 @@ class Solver:
         self._invalidate_graph()
 
     def notify_model_changed(self) -> None:
-        """The topology was re-uploaded (and possibly reallocated)."""
+        """The topology was re-uploaded (and possibly reallocated). The captured step stays
+        valid unless the buffers were reallocated (the graph key holds the capacities)."""
         if self._x_corr.shape[0] != self.model.particle_capacity or \
                 self._cluster_com.shape[0] != self.model.cluster_capacity:
             self._allocate_scratch()
@@ -126,8 +129,6 @@ class Solver:
         if self.collisions is not None:
             self.collisions.fit_capacity()
         self._toughness_dirty = True
-        self.pipeline = self._build_pipeline()
-        self._invalidate_graph()
 
     @property
     def fragment_count(self) -> int:
@@ -209,7 +210,7 @@ class Solver:
         if profile:
             self._run_device_step(state, timings)
         elif self.use_graph and (self._graph is not None or self._steps_unchanged >= CAPTURE_AFTER_STEPS):
-            key = (id(state), m.particle_count, m.cluster_count)
+            key = (id(state), m.capacities, m.particle_count > 0, m.cluster_count > 0)
             if self._graph is None or self._graph_key != key:
                 try:
                     with wp.ScopedCapture(device=m.device) as capture:
@@ -271,9 +272,11 @@ class Solver:
         h = float(p.solver_dt) / n_sub
         dt_ratio = h / REFERENCE_DT
         plastic = 1 if pipe.plastic else 0
-        N, C, dev = m.particle_count, m.cluster_count, m.device
-        if N == 0:
+        # launched over the capacities: the kernels skip rows past the live counts (m.active)
+        N, C, dev = m.particle_capacity, m.cluster_capacity if m.cluster_count else 0, m.device
+        if m.particle_count == 0:
             return
+        active = m.active
 
         def timed(name, fn):
             if timings is None:
@@ -298,66 +301,68 @@ class Solver:
             if pipe.grips:
                 timed("grips", lambda: wp.launch(
                     drive_grips, dim=N, device=dev,
-                    inputs=[m.rest_positions, g.struct, state.sim_time, h],
+                    inputs=[active, m.rest_positions, g.struct, state.sim_time, h],
                     outputs=[x, v, state.particle_flags]))
             if C > 0:
                 timed("match_clusters", lambda: launch_per_cluster(
                     match_clusters, C, device=dev,
-                    inputs=cluster_model + [x, v, state.cluster_fp, state.cluster_hardening, m.cluster_body, mat,
+                    inputs=[active] + cluster_model + [x, v, state.cluster_fp, state.cluster_hardening, m.cluster_body, mat,
                                             plastic, dt_ratio],
                     outputs=[self._cluster_com, self._cluster_qbar, self._cluster_vel, self._cluster_transform, self._cluster_fp_new,
                              self._cluster_hardening_new, self.cluster_stretch, self.cluster_stretch_dir]))
             timed("integrate_goals", lambda: wp.launch(
                 integrate_goals, dim=N, device=dev,
-                inputs=goal_model + [self._cluster_com, self._cluster_qbar, self._cluster_vel, self._cluster_transform,
+                inputs=[active] + goal_model + [self._cluster_com, self._cluster_qbar, self._cluster_vel, self._cluster_transform,
                                          state.particle_flags, m.particle_body, mat, wp.vec3(*p.solver_gravity), h],
                 outputs=[x, v, self._x_corr]))
             if pipe.strain_limit and C > 0:
                 binding = self._strain_binding
+                timed("strain_limit", binding.zero_)  # one counter per iteration
                 for it in range(int(p.solver_constraint_iterations)):
-                    def cluster_pass(count=binding[it:it + 1]):
+                    def cluster_pass(it=it):
                         launch_per_cluster(strain_limit_clusters, C, device=dev,
-                                           inputs=cluster_model + [m.cluster_width, x, state.cluster_fp, plastic,
-                                                                   m.cluster_body, mat],
+                                           inputs=[active] + cluster_model + [m.cluster_width, x, state.cluster_fp,
+                                                                              plastic, m.cluster_body, mat, it],
                                            outputs=[self._cluster_com, self._cluster_qbar, self._cluster_transform,
                                                     self._cluster_shift, self._cluster_spin, self._cluster_binds,
-                                                    count])
+                                                    binding])
 
-                    def particle_pass():
+                    def particle_pass(it=it):
                         wp.launch(strain_limit_particles, dim=N, device=dev,
-                                  inputs=particle_model + [m.cluster_width, self._cluster_com, self._cluster_qbar,
-                                                           self._cluster_transform, self._cluster_shift,
-                                                           self._cluster_spin, self._cluster_binds, state.particle_flags,
-                                                           m.cluster_body, mat,
-                                                           float(p.solver_relaxation), x],
+                                  inputs=[active] + particle_model + [m.cluster_width, self._cluster_com,
+                                                                      self._cluster_qbar, self._cluster_transform,
+                                                                      self._cluster_shift, self._cluster_spin,
+                                                                      self._cluster_binds, binding, it,
+                                                                      state.particle_flags, m.cluster_body, mat,
+                                                                      float(p.solver_relaxation), x],
                                   outputs=[x, self._x_corr])
 
                     def iteration(it=it, cluster_pass=cluster_pass, particle_pass=particle_pass):
                         # an iteration that moved nothing leaves the positions as they were: the
-                        # next one would find the same, so it is skipped (conditional nodes in the graph)
-                        binding[it:it + 1].zero_()
+                        # next one would find the same, so its passes return at once (the kernels
+                        # read the counters; on the CPU they are not even launched)
                         if it == 0:
                             cluster_pass()
                         else:
-                            run_if(binding[it - 1:it], cluster_pass)
-                        run_if(binding[it:it + 1], particle_pass)
+                            run_if(binding[it - 1:it], cluster_pass, graph_node=False)
+                        run_if(binding[it:it + 1], particle_pass, graph_node=False)
                     timed("strain_limit", iteration)
             timed("finish_substep", lambda: wp.launch(
                 finish_substep, dim=N, device=dev,
-                inputs=[x, self._x_corr, state.particle_flags, 1.0 / h, h, state.sim_time, pl.struct, cy.struct,
+                inputs=[active, x, self._x_corr, state.particle_flags, 1.0 / h, h, state.sim_time, pl.struct, cy.struct,
                         float(p.contact_friction), float(p.contact_restitution)],
                 outputs=[x, v]))
             if pipe.projectiles:
                 timed("projectiles", lambda: wp.launch(
                     push_out_of_projectiles, dim=N, device=dev,
-                    inputs=[pr.struct, state.sim_time, h, dt_ratio],
+                    inputs=[active, pr.struct, state.sim_time, h, dt_ratio],
                     outputs=[x, v]))
             if pipe.collisions:
                 timed("collisions", lambda: self.collisions.run(self, state, h))
             if pipe.plastic and C > 0:
                 timed("commit_plastic", lambda: wp.launch(
                     commit_plastic, dim=C, device=dev,
-                    inputs=[self._cluster_fp_new, self._cluster_hardening_new],
+                    inputs=[active, self._cluster_fp_new, self._cluster_hardening_new],
                     outputs=[state.cluster_fp, state.cluster_hardening]))
             wp.launch(_advance_time, dim=1, device=dev, inputs=[state.sim_time, h])
 

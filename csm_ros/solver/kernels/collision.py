@@ -28,6 +28,7 @@ bodies, the fragments of one body and a body folding onto itself alike:
 
 import warp as wp
 
+from .active import CLUSTERS, PARTICLES
 from .contact import plane_contacts
 from .reductions import block_max, block_sum
 from .particle_grid import ParticleGrid, cell_index, cell_of, wrap
@@ -36,6 +37,7 @@ from .tables import PlaneTable
 
 @wp.kernel
 def cluster_bounds(
+    active: wp.array(dtype=int),
     cluster_offsets: wp.array(dtype=int),
     member_particle: wp.array(dtype=int),
     x: wp.array(dtype=wp.vec3),
@@ -48,6 +50,8 @@ def cluster_bounds(
     """Bounding sphere [m] of every cluster's members (centred on their mean) and the fragment
     the cluster belongs to; radius -1 for an empty cluster. One block per cluster."""
     c, lane = wp.tid()
+    if c >= active[CLUSTERS]:
+        return
     start = cluster_offsets[c]
     end = cluster_offsets[c + 1]
     center = wp.vec3(0.0)
@@ -76,10 +80,10 @@ def cluster_bounds(
 
 @wp.kernel
 def flag_clusters_near_other_pieces(
+    active: wp.array(dtype=int),
     bound_center: wp.array(dtype=wp.vec3),
     bound_radius: wp.array(dtype=float),
     cluster_piece: wp.array(dtype=int),
-    cluster_count: int,
     margin: float,
     # outputs
     cluster_near: wp.array(dtype=int),
@@ -90,10 +94,13 @@ def flag_clusters_near_other_pieces(
     flagged clusters. Only particles of flagged clusters look for contacts. One block per
     cluster; its lanes share the other clusters."""
     c, lane = wp.tid()
+    if c >= active[CLUSTERS]:
+        return
     near = float(0.0)
     rc = bound_radius[c]
     pc = cluster_piece[c]
     xc = bound_center[c]
+    cluster_count = active[CLUSTERS]
     d = lane
     while d < cluster_count and rc >= 0.0 and near == 0.0:
         if cluster_piece[d] != pc and bound_radius[d] >= 0.0:
@@ -111,6 +118,7 @@ def flag_clusters_near_other_pieces(
 
 @wp.kernel
 def collide_particles(
+    active: wp.array(dtype=int),
     grid: ParticleGrid,
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
@@ -137,16 +145,22 @@ def collide_particles(
 ):
     """One Jacobi pass of particle contacts: corrected positions x_out [m] and each particle's
     contact velocity change dv_out [m/s] (applied through its clusters by
-    `apply_contact_impulses`)."""
-    i = wp.tid()
+    `apply_contact_impulses`). One block per particle (`CONTACT_LANES` lanes on CUDA): the
+    lanes share the up to 27 grid cells around it and their sums are reduced block-wide (a
+    thread walking all the cells alone leaves the GPU waiting on memory); on the CPU one lane
+    walks them in order."""
+    i, lane = wp.tid()
+    if i >= active[PARTICLES]:
+        return
     xi = x[i]
     flags = particle_flags[i]
-    dv_out[i] = wp.vec3(0.0)
-    x_out[i] = xi
     near = int(0)
     for k in range(particle_offsets[i], particle_offsets[i + 1]):
         near = near | cluster_near[member_cluster[particle_members[k]]]
     if (flags & 1) != 0 or near == 0:
+        if lane == 0:
+            dv_out[i] = wp.vec3(0.0)
+            x_out[i] = xi
         return
     vi = v[i]
     ri = particle_radius[i]
@@ -156,58 +170,67 @@ def collide_particles(
     rsi = rest_positions[i]
     dx = wp.vec3(0.0)
     dv = wp.vec3(0.0)
-    contacts = int(0)
+    contacts = float(0.0)
     reach = wp.vec3(ri + max_radius)
     lo = cell_of(grid, xi - reach)
     hi = cell_of(grid, xi + reach)
-    for cx in range(lo[0], hi[0] + 1):
-        wx = wrap(grid, cx)
-        for cy in range(lo[1], hi[1] + 1):
-            wy = wrap(grid, cy)
-            for cz in range(lo[2], hi[2] + 1):
-                key = cell_index(grid, wx, wy, wrap(grid, cz))
-                k = grid.start[key]
-                end = k + grid.count[key]
-                while k < end:  # (a while loop: cheaper than range() with run-time bounds)
-                    j = grid.particles[k]
-                    k += 1
-                    if j == i:
+    ny = hi[1] - lo[1] + 1
+    nz = hi[2] - lo[2] + 1
+    cells = (hi[0] - lo[0] + 1) * ny * nz
+    t = lane
+    while t < cells:  # cell t of the box, in x-major order
+        key = cell_index(grid, wrap(grid, lo[0] + t / (ny * nz)), wrap(grid, lo[1] + (t / nz) % ny),
+                         wrap(grid, lo[2] + t % nz))
+        t += wp.block_dim()
+        k = grid.start[key]
+        end = k + grid.count[key]
+        while k < end:  # (a while loop: cheaper than range() with run-time bounds)
+            j = grid.particles[k]
+            k += 1
+            if j == i:
+                continue
+            d = xi - x[j]
+            dist2 = wp.dot(d, d)
+            dmin = ri + particle_radius[j]
+            if dist2 >= dmin * dmin or dist2 < 1.0e-24:
+                continue
+            if particle_body[j] == bi:
+                rest_dist = wp.length(rsi - rest_positions[j])
+                if particle_fragment[j] == fi:
+                    if rest_dist < self_gap * dmin:
                         continue
-                    d = xi - x[j]
-                    dist2 = wp.dot(d, d)
-                    dmin = ri + particle_radius[j]
-                    if dist2 >= dmin * dmin or dist2 < 1.0e-24:
+                else:
+                    # pieces of one body touch at `piece_scale` of the body contact distance
+                    # and never closer than their rest distance (a crack opens freely and
+                    # closes back to where it was; clones made by the split never collide
+                    # with each other)
+                    dmin = wp.min(piece_scale * dmin, rest_dist)
+                    if dist2 >= dmin * dmin:
                         continue
-                    if particle_body[j] == bi:
-                        rest_dist = wp.length(rsi - rest_positions[j])
-                        if particle_fragment[j] == fi:
-                            if rest_dist < self_gap * dmin:
-                                continue
-                        else:
-                            # pieces of one body touch at `piece_scale` of the body contact
-                            # distance and never closer than their rest distance (a crack
-                            # opens freely and closes back to where it was; clones made by
-                            # the split never collide with each other)
-                            dmin = wp.min(piece_scale * dmin, rest_dist)
-                            if dist2 >= dmin * dmin:
-                                continue
-                    dist = wp.sqrt(dist2)
-                    n = d / dist
-                    share = particle_mass[j] / (mi + particle_mass[j])
-                    if (particle_flags[j] & 1) != 0:
-                        share = 1.0
-                    push = share * wp.min(dmin - dist, 0.5 * dmin)
-                    dx += push * n
-                    vr = vi - v[j]
-                    vn = wp.dot(vr, n)
-                    # the push becomes velocity (position-based contact: it carries the
-                    # momentum exchange into the bodies), plus restitution of the approach
-                    # and friction on the sliding part
-                    dv += (push * inv_h) * n
-                    if vn < 0.0:
-                        dv += share * (-restitution * vn * n - friction * (vr - vn * n))
-                    contacts += 1
-    if contacts > 0:
+            dist = wp.sqrt(dist2)
+            n = d / dist
+            share = particle_mass[j] / (mi + particle_mass[j])
+            if (particle_flags[j] & 1) != 0:
+                share = 1.0
+            push = share * wp.min(dmin - dist, 0.5 * dmin)
+            dx += push * n
+            vr = vi - v[j]
+            vn = wp.dot(vr, n)
+            # the push becomes velocity (position-based contact: it carries the momentum
+            # exchange into the bodies), plus restitution of the approach and friction on
+            # the sliding part
+            dv += (push * inv_h) * n
+            if vn < 0.0:
+                dv += share * (-restitution * vn * n - friction * (vr - vn * n))
+            contacts = 1.0
+    contacts = block_max(contacts)
+    dx = block_sum(dx)
+    dv = block_sum(dv)
+    if lane != 0:
+        return
+    dv_out[i] = wp.vec3(0.0)
+    x_out[i] = xi
+    if contacts > 0.0:
         # contacts add up (a particle resting in a hollow is held by all of them); the total
         # push is capped at half a contact distance per substep
         push = wp.length(dx)
@@ -220,6 +243,7 @@ def collide_particles(
 
 @wp.kernel
 def cluster_contact_impulses(
+    active: wp.array(dtype=int),
     cluster_offsets: wp.array(dtype=int),
     member_particle: wp.array(dtype=int),
     member_mass: wp.array(dtype=float),
@@ -231,6 +255,8 @@ def cluster_contact_impulses(
     """Mass-weighted mean contact velocity change of every cluster's members [m/s] (zero for
     clusters the broad phase did not flag). One block per cluster."""
     c, lane = wp.tid()
+    if c >= active[CLUSTERS]:
+        return
     acc = wp.vec3d(0.0)
     total = wp.float64(0.0)
     if cluster_near[c] != 0:
@@ -252,6 +278,7 @@ def cluster_contact_impulses(
 
 @wp.kernel
 def apply_contact_impulses(
+    active: wp.array(dtype=int),
     particle_offsets: wp.array(dtype=int),
     particle_members: wp.array(dtype=int),
     member_cluster: wp.array(dtype=int),
@@ -277,6 +304,8 @@ def apply_contact_impulses(
     shape matching would pull straight back. Conserves momentum: sum_i m_i sum_c s_ic dv_c =
     sum_c M_c dv_c = sum of the particles' own changes. Then the planes again (at sim_time + h)."""
     p = wp.tid()
+    if p >= active[PARTICLES]:
+        return
     flags = particle_flags[p]
     near = int(0)
     dv = wp.vec3(0.0)

@@ -7,6 +7,7 @@ the obstacle's surface velocity u: the approaching normal part is reflected with
 
 import warp as wp
 
+from .active import PARTICLES
 from .tables import CylinderTable, PlaneTable, ProjectileTable
 
 
@@ -76,6 +77,7 @@ def cylinder_contacts(
 
 @wp.kernel
 def push_out_of_projectiles(
+    active: wp.array(dtype=int),
     projectiles: ProjectileTable,
     sim_time: wp.array(dtype=float),
     h: float,
@@ -87,6 +89,8 @@ def push_out_of_projectiles(
     particles inside are moved to the surface, lose their velocity into the sphere relative to
     it, and gain momentum_scale x velocity per reference step of contact (10.5, decision 8)."""
     p = wp.tid()
+    if p >= active[PARTICLES]:
+        return
     xp = x[p]
     vp = v[p]
     time = sim_time[0] + h

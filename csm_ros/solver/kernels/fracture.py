@@ -9,10 +9,12 @@ is read back every step; the host reads the candidates only when the count is no
 import warp as wp
 
 from ..materials import TOUGHNESS, MaterialRow
+from .active import CLUSTERS
 
 
 @wp.kernel
 def detect_fracture(
+    active: wp.array(dtype=int),
     cluster_stretch: wp.array(dtype=float),
     cluster_toughness_scale: wp.array(dtype=float),
     cluster_body: wp.array(dtype=int),
@@ -29,6 +31,8 @@ def detect_fracture(
     candidate_count: wp.array(dtype=int),
 ):
     c = wp.tid()
+    if c >= active[CLUSTERS]:
+        return
     clock = cluster_fracture_clock[c]
     tau = material[cluster_body[c]][TOUGHNESS] * cluster_toughness_scale[c]
     if boost > 0.0 and clock < 1.0e30:

@@ -9,6 +9,7 @@ of the holding grip plus one (0: none), so contact planes can skip a grip's own 
 
 import warp as wp
 
+from .active import PARTICLES
 from .tables import GripTable
 
 GRIP_MOVING = wp.constant(0)
@@ -28,6 +29,7 @@ def holding_grip(r: wp.vec3, time: float, grips: GripTable):
 
 @wp.kernel
 def drive_grips(
+    active: wp.array(dtype=int),
     rest_positions: wp.array(dtype=wp.vec3),
     grips: GripTable,
     sim_time: wp.array(dtype=float),
@@ -41,6 +43,8 @@ def drive_grips(
     twisting/tilting the chord (R(omega h) (x - c) + c - x) / h of the exact rotation about the
     axis through c; constraint planes pin x to its rest position with v = 0."""
     p = wp.tid()
+    if p >= active[PARTICLES]:
+        return
     r = rest_positions[p]
     k = holding_grip(r, sim_time[0], grips)
     if k < 0:

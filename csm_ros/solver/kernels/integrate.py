@@ -2,12 +2,14 @@
 
 import warp as wp
 
+from .active import CLUSTERS, PARTICLES
 from .contact import cylinder_contacts, plane_contacts
 from .tables import CylinderTable, PlaneTable
 
 
 @wp.kernel
 def finish_substep(
+    active: wp.array(dtype=int),
     x_src: wp.array(dtype=wp.vec3),
     x_correction: wp.array(dtype=wp.vec3),
     particle_flags: wp.array(dtype=int),
@@ -26,6 +28,8 @@ def finish_substep(
     (x - x_old)/h without its float32 round-off; then planes (at the end-of-substep time) and
     cylinders, see `kernels/contact.py`."""
     p = wp.tid()
+    if p >= active[PARTICLES]:
+        return
     xp = x_src[p]
     vp = v[p] + x_correction[p] * inv_h
     xp, vp = plane_contacts(xp, vp, particle_flags[p], sim_time[0] + h, planes, friction, restitution)
@@ -36,6 +40,7 @@ def finish_substep(
 
 @wp.kernel
 def commit_plastic(
+    active: wp.array(dtype=int),
     fp_new: wp.array(dtype=wp.mat33),
     hardening_new: wp.array(dtype=float),
     fp: wp.array(dtype=wp.mat33),
@@ -43,5 +48,7 @@ def commit_plastic(
 ):
     """S14: F^p and the hardening variable take the values computed in the matching pass."""
     c = wp.tid()
+    if c >= active[CLUSTERS]:
+        return
     fp[c] = fp_new[c]
     hardening_state[c] = hardening_new[c]

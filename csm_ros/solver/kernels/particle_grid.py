@@ -29,6 +29,8 @@ coordinate (once per loop level), `cell_index` the cell, whose particles are
 
 import warp as wp
 
+from .active import PARTICLES
+
 #: Cells per scan block (the tile of `scan_cells`); the cell count is a multiple of it.
 SCAN_BLOCK = 1024
 #: Largest number of scan blocks (`scan_blocks` scans their totals in one tile).
@@ -84,10 +86,12 @@ def clear_cells(grid: ParticleGrid):
 
 
 @wp.kernel
-def count_particles(grid: ParticleGrid, x: wp.array(dtype=wp.vec3),
+def count_particles(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.array(dtype=wp.vec3),
                     # outputs
                     particle_key: wp.array(dtype=int), particle_slot: wp.array(dtype=int)):
     p = wp.tid()
+    if p >= active[PARTICLES]:
+        return
     key = cell_key(grid, cell_of(grid, x[p]))
     particle_key[p] = key
     particle_slot[p] = wp.atomic_add(grid.count, key, 1)
@@ -123,9 +127,11 @@ def add_block_starts(grid: ParticleGrid):
 
 
 @wp.kernel
-def scatter_particles(grid: ParticleGrid, particle_key: wp.array(dtype=int),
+def scatter_particles(active: wp.array(dtype=int), grid: ParticleGrid, particle_key: wp.array(dtype=int),
                       particle_slot: wp.array(dtype=int)):
     p = wp.tid()
+    if p >= active[PARTICLES]:
+        return
     key = particle_key[p]
     grid.particles[grid.start[key] + particle_slot[p]] = p
 

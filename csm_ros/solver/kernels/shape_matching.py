@@ -10,6 +10,7 @@ CPU and CUDA.
 import warp as wp
 
 from ..materials import DAMPING, FLOW_RATE, HARDENING, STIFFNESS, YIELD, MaterialRow
+from .active import CLUSTERS, PARTICLES
 from .linalg import polar_rotation, safe_inverse, signed_svd
 from .plasticity import plastic_update
 from .reductions import block_sum
@@ -98,6 +99,7 @@ def cluster_mean(
 
 @wp.kernel
 def match_clusters(
+    active: wp.array(dtype=int),
     # model
     cluster_offsets: wp.array(dtype=int),
     member_particle: wp.array(dtype=int),
@@ -132,6 +134,8 @@ def match_clusters(
     exert no torque and angular momentum is conserved (the reference rotates by the polar
     factor of F^e, which does not for anisotropic clusters)."""
     c, lane = wp.tid()
+    if c >= active[CLUSTERS]:
+        return
     com, apq, qbar = cluster_frame(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset, x)
     vel = cluster_mean(c, lane, cluster_offsets, member_particle, member_mass, v)
     if lane != 0:
@@ -160,6 +164,7 @@ def match_clusters(
 
 @wp.kernel
 def integrate_goals(
+    active: wp.array(dtype=int),
     # model
     particle_offsets: wp.array(dtype=int),
     particle_members: wp.array(dtype=int),
@@ -189,6 +194,8 @@ def integrate_goals(
     nearly cancel, so float32 accumulation would lose the balance); `x_correction` (the strain-limiting displacement of
     this substep) is reset."""
     p = wp.tid()
+    if p >= active[PARTICLES]:
+        return
     xp = x[p]
     vp = v[p]
     start = particle_offsets[p]

@@ -9,12 +9,14 @@ part: the mass-weighted mean shift and the small rotation with the same angular 
 correction is then internal to every cluster: it neither moves a cluster's centre of mass nor
 turns it, so strain limiting conserves linear and angular momentum (the reference's does
 neither). An iteration that finds nothing beyond the limit changes nothing, so the following
-iterations of the substep are skipped too (the solver chains them with `conditional.run_if`).
+iterations of the substep are skipped too: their kernels return at once when the count of the
+iteration before is 0 (`conditional.run_if` with ``graph_node=False``).
 """
 
 import warp as wp
 
 from ..materials import MAX_STRETCH, MaterialRow
+from .active import CLUSTERS, PARTICLES
 from .linalg import polar_rotation
 from .reductions import block_max, block_sum
 from .shape_matching import cluster_frame, offset_from
@@ -41,6 +43,7 @@ def member_inertia(mass: float, p: wp.vec3d):
 
 @wp.kernel
 def strain_limit_clusters(
+    active: wp.array(dtype=int),
     # model
     cluster_offsets: wp.array(dtype=int),
     member_particle: wp.array(dtype=int),
@@ -55,6 +58,7 @@ def strain_limit_clusters(
     plastic: int,
     cluster_body: wp.array(dtype=int),
     material: wp.array(dtype=MaterialRow),
+    iteration: int,
     # outputs
     cluster_com: wp.array(dtype=wp.vec3d),
     cluster_qbar: wp.array(dtype=wp.vec3),
@@ -68,9 +72,16 @@ def strain_limit_clusters(
     mass-weighted mean `cluster_shift` [m] and the rotation `cluster_spin` [rad] with
     I spin = sum mu p x d (I: the cluster's inertia tensor about its centre, p = x - xbar).
     `cluster_binds[c]` (in: the previous pass's, a hint; out) is 1 where a member is beyond the
-    limit, else 0 (then every correction of the cluster is exactly zero); `binding[0]` (zeroed
-    by the caller) counts those clusters, so when it stays 0 nothing moves in this iteration."""
+    limit, else 0 (then every correction of the cluster is exactly zero); `binding[iteration]`
+    (zeroed by the caller) counts those clusters, so when it stays 0 nothing moves in this
+    iteration, and the pass of the next iteration returns at once (as does this one when
+    ``binding[iteration - 1]`` is 0: an iteration after one that moved nothing finds the same)."""
     c, lane = wp.tid()
+    if c >= active[CLUSTERS]:
+        return
+    if iteration > 0:
+        if binding[iteration - 1] == 0:
+            return
     com, apq, qbar = cluster_frame(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset, x)
     fp = cluster_fp[c]
     t = wp.identity(n=3, dtype=float)
@@ -123,7 +134,7 @@ def strain_limit_clusters(
     cluster_binds[c] = 0
     if beyond > 0.0:
         cluster_binds[c] = 1
-        wp.atomic_add(binding, 0, 1)
+        wp.atomic_add(binding, iteration, 1)
     cluster_com[c] = com
     cluster_qbar[c] = qbar
     cluster_transform[c] = t
@@ -133,6 +144,7 @@ def strain_limit_clusters(
 
 @wp.kernel
 def strain_limit_particles(
+    active: wp.array(dtype=int),
     # model
     particle_offsets: wp.array(dtype=int),
     particle_members: wp.array(dtype=int),
@@ -146,6 +158,8 @@ def strain_limit_particles(
     cluster_shift: wp.array(dtype=wp.vec3),
     cluster_spin: wp.array(dtype=wp.vec3),
     cluster_binds: wp.array(dtype=int),
+    binding: wp.array(dtype=int),
+    iteration: int,
     particle_flags: wp.array(dtype=int),
     # parameters
     cluster_body: wp.array(dtype=int),
@@ -162,8 +176,13 @@ def strain_limit_particles(
     Kinematic (gripped) particles are not moved, so grips follow their prescribed motion.
     A particle reads only its own position (the cluster quantities come from the cluster
     pass), so x_out may be x_in: the Jacobi iteration runs in place. Clusters where the limit
-    does not bind contribute exactly zero and are skipped."""
+    does not bind contribute exactly zero and are skipped, and so is the whole pass when
+    ``binding[iteration]`` is 0 (x_out must then be x_in)."""
     p = wp.tid()
+    if p >= active[PARTICLES]:
+        return
+    if binding[iteration] == 0:
+        return
     xp = x_in[p]
     if (particle_flags[p] & 1) != 0:
         x_out[p] = xp

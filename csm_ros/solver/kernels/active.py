@@ -1,0 +1,15 @@
+"""Live row counts of the device buffers, read by the kernels of the step.
+
+Buffers hold head-room past the live rows (`Model` capacities). The kernels of a step launch
+over the capacities and return at once for a row past the live count, read on the device from
+``active`` = [particles, clusters] (`Model.active`, int [2]). A fracture changes the counts by
+writing that array, so a captured step stays valid across topology changes; it is captured
+again only when a buffer is reallocated.
+"""
+
+import warp as wp
+
+#: Index of the live particle count in ``active``.
+PARTICLES = wp.constant(0)
+#: Index of the live cluster count in ``active``.
+CLUSTERS = wp.constant(1)
