@@ -78,3 +78,30 @@ def test_grid_size_follows_capacity_and_refuses_short_arrays():
     builder = ParticleGridBuilder(10, "cpu")
     with pytest.raises(ValueError, match="capacity"):  # positions must cover the capacity
         builder.build(wp.zeros(5, dtype=wp.vec3, device="cpu"), wp.array([5], dtype=int, device="cpu"), 0.1)
+
+
+def test_order_cells_sorts_every_cell_whatever_order_the_scatter_left():
+    """On CUDA the scatter's atomic slots leave each cell in any order; `order_cells` puts every
+    cell in id order (here on the CPU, from cells shuffled on purpose, a crowded one included)."""
+    from csm_ros.solver.kernels.particle_grid import order_cells
+
+    rng = np.random.default_rng(5)
+    n, width = 900, 0.1
+    x = rng.uniform(-0.4, 0.4, size=(n, 3)).astype(np.float32)
+    x[:120] = rng.uniform(0.01, 0.09, size=(120, 3))  # 120 particles in one cell
+    builder = ParticleGridBuilder(n, "cpu")
+    active = wp.array([n], dtype=int, device="cpu")
+    builder.build(wp.array(x, dtype=wp.vec3, device="cpu"), active, width)
+    g = builder.grid
+    ordered = g.particles.numpy().copy()
+    count, start = g.count.numpy(), g.start.numpy()
+    assert count.max() >= 120
+    shuffled = ordered.copy()
+    for c in np.flatnonzero(count > 1):
+        seg = shuffled[start[c]: start[c] + count[c]]
+        shuffled[start[c]: start[c] + count[c]] = rng.permutation(seg)
+    assert not np.array_equal(shuffled, ordered)
+    g.particles.zero_()
+    wp.launch(order_cells, dim=n, inputs=[active, g, builder._key, wp.array(shuffled, dtype=int, device="cpu")],
+              device="cpu")
+    np.testing.assert_array_equal(g.particles.numpy(), ordered)

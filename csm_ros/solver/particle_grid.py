@@ -42,6 +42,8 @@ class ParticleGridBuilder:
         self._block_total = wp.zeros(MAX_SCAN_BLOCKS, dtype=int, device=device)
         self._key = wp.zeros(self.capacity, dtype=int, device=device)
         self._slot = wp.zeros(self.capacity, dtype=int, device=device)
+        # CUDA: the scattered ids (atomic slots, any order) before `order_cells` sorts each cell
+        self._unordered = wp.zeros(self.capacity, dtype=int, device=device) if self._order_cells else g.particles
 
     def build(self, x: wp.array, active: wp.array, cell_width: float) -> None:
         """Sort the first ``active[0]`` positions x [m] into cells `cell_width` [m] wide.
@@ -61,6 +63,7 @@ class ParticleGridBuilder:
         wp.launch_tiled(scan_blocks, dim=[1], inputs=[self._block_total], outputs=[g.block_start],
                         block_dim=SCAN_THREADS, device=d)
         wp.launch(add_block_starts, dim=cells, inputs=[g], device=d)
-        wp.launch(scatter_particles, dim=self.capacity, inputs=[active, g, self._key, self._slot], device=d)
+        wp.launch(scatter_particles, dim=self.capacity, inputs=[active, g, self._key, self._slot],
+                  outputs=[self._unordered], device=d)
         if self._order_cells:
-            wp.launch(order_cells, dim=cells, inputs=[g], device=d)
+            wp.launch(order_cells, dim=self.capacity, inputs=[active, g, self._key, self._unordered], device=d)

@@ -17,9 +17,10 @@ larger than ``dim * w`` only shares cells: more candidates, never missed ones). 
    blocks of `SCAN_BLOCK` cells, then over the block totals (two tile scans, no host round
    trip), then each cell's block offset added: `start` is the cell's first slot;
 4. `scatter_particles`: particle ids into cell order;
-5. `order_cells` (CUDA only): each cell's ids in ascending order, so the contact sums run in
-   the same order every step and on every device (on the CPU the serial count already gives
-   that order).
+5. `order_cells` (CUDA only): each cell's ids in ascending order (each particle counts the
+   smaller ids of its cell), so the contact sums run in the same order every step and on
+   every device (on the CPU the serial count already gives that order and the scatter writes
+   the final array).
 
 A query of radius r <= w around x visits the cells overlapping the box [x - r, x + r] (2 or 3
 per axis, distinct because ``dim >= 3``): `cell_of` gives the corner cells, `wrap` each axis
@@ -128,24 +129,32 @@ def add_block_starts(grid: ParticleGrid):
 
 @wp.kernel
 def scatter_particles(active: wp.array(dtype=int), grid: ParticleGrid, particle_key: wp.array(dtype=int),
-                      particle_slot: wp.array(dtype=int)):
+                      particle_slot: wp.array(dtype=int),
+                      # output
+                      cell_particles: wp.array(dtype=int)):
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
     key = particle_key[p]
-    grid.particles[grid.start[key] + particle_slot[p]] = p
+    cell_particles[grid.start[key] + particle_slot[p]] = p
 
 
 @wp.kernel
-def order_cells(grid: ParticleGrid):
-    """Insertion sort of each cell's particle ids (cells hold a handful)."""
-    key = wp.tid()
+def order_cells(active: wp.array(dtype=int), grid: ParticleGrid, particle_key: wp.array(dtype=int),
+                unordered: wp.array(dtype=int)):
+    """Each cell's particle ids in ascending order: a particle's place in its cell is the number
+    of smaller ids among the cell's (`unordered`: the scattered ids). One thread per particle,
+    so a crowded cell costs its length, not its square."""
+    p = wp.tid()
+    if p >= active[PARTICLES]:
+        return
+    key = particle_key[p]
     first = grid.start[key]
-    n = grid.count[key]
-    for a in range(1, n):
-        v = grid.particles[first + a]
-        b = a - 1
-        while b >= 0 and grid.particles[first + b] > v:
-            grid.particles[first + b + 1] = grid.particles[first + b]
-            b -= 1
-        grid.particles[first + b + 1] = v
+    end = first + grid.count[key]
+    rank = int(0)
+    k = first
+    while k < end:
+        if unordered[k] < p:
+            rank += 1
+        k += 1
+    grid.particles[first + rank] = p
