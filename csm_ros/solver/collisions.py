@@ -150,7 +150,6 @@ class CollisionStage:
                            outputs=[self._cluster_dv])
         wp.launch(apply_contact_impulses, dim=N, device=m.device,
                   inputs=[m.active, m.particle_offsets, m.particle_members, m.member_cluster, m.member_share,
-                          self.cluster_near,
-                          self._cluster_dv, self._dv, OWN_SHARE, state.particle_flags, self._x, state.sim_time, h, pl.struct,
-                          float(p.contact_friction), float(p.contact_restitution)],
+                          self.cluster_near, self._cluster_dv, self._dv, OWN_SHARE, state.particle_flags, self._x,
+                          state.sim_time, h, pl.struct, float(p.contact_friction), float(p.contact_restitution)],
                   outputs=[x, v])

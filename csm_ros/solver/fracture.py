@@ -41,7 +41,8 @@ class FractureStage:
         m = self.model
         self.candidate_count.zero_()
         wp.launch(detect_fracture, dim=m.cluster_capacity, device=m.device,
-                  inputs=[m.active, solver.cluster_stretch, state.cluster_toughness_scale, m.cluster_body, solver.materials.rows,
+                  inputs=[m.active, solver.cluster_stretch, state.cluster_toughness_scale, m.cluster_body,
+                          solver.materials.rows,
                           float(params.fracture_toughness_boost), float(params.fracture_toughness_falloff),
                           float(params.solver_dt), int(bool(params.fracture_delay_repeated))],
                   outputs=[state.cluster_fracture_clock, state.cluster_just_fractured, self.cluster_excess,

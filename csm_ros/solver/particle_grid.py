@@ -52,7 +52,8 @@ class ParticleGridBuilder:
         count (<= capacity; read on the device, so a captured build follows it: `Model.active`)."""
         g, d = self.grid, self.device
         if x.shape[0] < self.capacity:
-            raise ValueError(f"{x.shape[0]} positions for a grid of capacity {self.capacity}: pass capacity-sized arrays")
+            raise ValueError(f"{x.shape[0]} positions for a grid of capacity {self.capacity}: "
+                             "pass capacity-sized arrays")
         g.inv_width = 1.0 / float(cell_width)
         cells = g.dim ** 3
         wp.launch(clear_cells, dim=cells, inputs=[g], device=d)

@@ -306,14 +306,16 @@ class Solver:
             if C > 0:
                 timed("match_clusters", lambda: launch_per_cluster(
                     match_clusters, C, device=dev,
-                    inputs=[active] + cluster_model + [x, v, state.cluster_fp, state.cluster_hardening, m.cluster_body, mat,
-                                            plastic, dt_ratio],
-                    outputs=[self._cluster_com, self._cluster_qbar, self._cluster_vel, self._cluster_transform, self._cluster_fp_new,
-                             self._cluster_hardening_new, self.cluster_stretch, self.cluster_stretch_dir]))
+                    inputs=[active] + cluster_model + [x, v, state.cluster_fp, state.cluster_hardening,
+                                                       m.cluster_body, mat, plastic, dt_ratio],
+                    outputs=[self._cluster_com, self._cluster_qbar, self._cluster_vel, self._cluster_transform,
+                             self._cluster_fp_new, self._cluster_hardening_new, self.cluster_stretch,
+                             self.cluster_stretch_dir]))
             timed("integrate_goals", lambda: wp.launch(
                 integrate_goals, dim=N, device=dev,
-                inputs=[active] + goal_model + [self._cluster_com, self._cluster_qbar, self._cluster_vel, self._cluster_transform,
-                                         state.particle_flags, m.particle_body, mat, wp.vec3(*p.solver_gravity), h],
+                inputs=[active] + goal_model + [self._cluster_com, self._cluster_qbar, self._cluster_vel,
+                                                self._cluster_transform, state.particle_flags, m.particle_body, mat,
+                                                wp.vec3(*p.solver_gravity), h],
                 outputs=[x, v, self._x_corr]))
             if pipe.strain_limit and C > 0:
                 binding = self._strain_binding
