@@ -140,3 +140,23 @@ def test_cpu_cuda_migration_keeps_fractured_state():
         for a, b in zip(before, after):
             assert np.array_equal(a, b)
         run(sim, 10, check=True)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_cluster_rest_sums_follow_every_upload(device):
+    """The per-cluster mass (float64 sum of the stored float32 effective masses) and sum mu q
+    that the cluster kernels read are recomputed at every upload, so they match the topology
+    after each split."""
+    sim = pulled_bar(device, 0.1)
+    checked = 0
+    for _ in range(30):
+        if sim.step().fractures or checked == 0:
+            topo, m = sim.model.topology, sim.model
+            C = topo.cluster_count
+            mu32 = topo.member_mass.astype(np.float32).astype(np.float64)
+            mass = np.add.reduceat(mu32, topo.cluster_offsets[:-1])
+            mq = np.add.reduceat(mu32[:, None] * topo.member_rest_offset.astype(np.float32), topo.cluster_offsets[:-1])
+            np.testing.assert_allclose(m.cluster_mass64.numpy()[:C], mass, rtol=1e-12)
+            np.testing.assert_allclose(m.cluster_mq.numpy()[:C], mq, atol=1e-9 * mass.max())
+            checked += 1
+    assert checked >= 3

@@ -216,7 +216,7 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
     x[: m.particle_count] *= np.array([1.6, 1.0, 1.0], np.float32)  # stretched beyond the limit
     st.particle_q.assign(x)
     cluster_model = [m.cluster_offsets, m.member_particle, m.member_mass, m.member_rest_offset, m.cluster_mass,
-                     m.cluster_aqq_inv]
+                     m.cluster_mass64, m.cluster_mq, m.cluster_aqq_inv]
 
     def cluster_pass(binding, it):
         launch_per_cluster(strain_limit_clusters, m.cluster_capacity, device="cpu",

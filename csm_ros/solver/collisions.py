@@ -145,8 +145,8 @@ class CollisionStage:
                                 float(p.contact_restitution), 1.0 / h, MAX_PUSH],
                         outputs=[self._x, self._dv])
         launch_per_cluster(cluster_contact_impulses, C, device=m.device,
-                           inputs=[m.active, m.cluster_offsets, m.member_particle, m.member_mass, self.cluster_near,
-                                   self._dv],
+                           inputs=[m.active, m.cluster_offsets, m.member_particle, m.member_mass, m.cluster_mass64,
+                                   self.cluster_near, self._dv],
                            outputs=[self._cluster_dv])
         wp.launch(apply_contact_impulses, dim=N, device=m.device,
                   inputs=[m.active, m.particle_offsets, m.particle_members, m.member_cluster, m.member_share,

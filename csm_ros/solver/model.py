@@ -16,6 +16,8 @@ import warnings
 import numpy as np
 import warp as wp
 
+from .kernels.reductions import launch_per_cluster
+from .kernels.shape_matching import cluster_rest_sums
 from .topology import Topology, topology_from_bodies
 
 #: Initial head-room of the particle / cluster / membership buffers over the scene's counts.
@@ -57,6 +59,9 @@ class Model:
     Cluster arrays (capacity `cluster_capacity`, active `cluster_count`):
         cluster_offsets: int [C + 1] cluster -> membership CSR offsets.
         cluster_mass: float [C] M_c [kg].
+        cluster_mass64: float64 [C] M_c as the float64 sum of the stored float32 effective masses [kg].
+        cluster_mq: vec3d [C] sum_i mu_ic q_ic [kg m] (zero up to round-off); these two are summed on
+            the device at upload (`kernels.shape_matching.cluster_rest_sums`), not per step.
         cluster_aqq_inv: mat33 [C] pseudo-inverse of A_qq [1/(kg m^2)].
         cluster_width: float [C] rest radius h_c [m].
     Collision radii:
@@ -105,6 +110,8 @@ class Model:
         self.particle_members = wp.zeros(K, dtype=int, device=d)
         self.cluster_offsets = wp.zeros(C + 1, dtype=int, device=d)
         self.cluster_mass = wp.zeros(C, dtype=float, device=d)
+        self.cluster_mass64 = wp.zeros(C, dtype=wp.float64, device=d)
+        self.cluster_mq = wp.zeros(C, dtype=wp.vec3d, device=d)
         self.cluster_aqq_inv = wp.zeros(C, dtype=wp.mat33, device=d)
         self.cluster_width = wp.zeros(C, dtype=float, device=d)
         self.active = wp.zeros(2, dtype=int, device=d)
@@ -171,6 +178,10 @@ class Model:
         _put(self.cluster_aqq_inv, t.cluster_aqq_inv.astype(np.float32))
         _put(self.cluster_width, t.cluster_width.astype(np.float32))
         _put(self.active, np.array([t.particle_count, t.cluster_count], np.int32))
+        if t.cluster_count:
+            launch_per_cluster(cluster_rest_sums, t.cluster_count, device=self.device,
+                               inputs=[self.cluster_offsets, self.member_mass, self.member_rest_offset],
+                               outputs=[self.cluster_mass64, self.cluster_mq])
 
     def to_device(self, device: str) -> "Model":
         """The same model (topology, radii, capacities) on another device."""

@@ -289,7 +289,7 @@ class Solver:
             timings[name] = timings.get(name, 0.0) + 1e3 * (_time.perf_counter() - t)
 
         cluster_model = [m.cluster_offsets, m.member_particle, m.member_mass, m.member_rest_offset, m.cluster_mass,
-                         m.cluster_aqq_inv]
+                         m.cluster_mass64, m.cluster_mq, m.cluster_aqq_inv]
         particle_model = [m.particle_offsets, m.particle_members, m.member_cluster, m.member_share,
                           m.member_rest_offset]
         goal_model = [m.particle_offsets, m.particle_members, m.member_cluster, m.member_mass,

@@ -30,8 +30,9 @@ import warp as wp
 
 from .active import CLUSTERS, PARTICLES
 from .contact import plane_contacts
-from .reductions import block_max, block_sum
 from .particle_grid import ParticleGrid, cell_index, cell_of, wrap
+from .reductions import block_max, block_sum
+from .shape_matching import cluster_mean
 from .tables import PlaneTable
 
 
@@ -247,6 +248,7 @@ def cluster_contact_impulses(
     cluster_offsets: wp.array(dtype=int),
     member_particle: wp.array(dtype=int),
     member_mass: wp.array(dtype=float),
+    cluster_mass64: wp.array(dtype=wp.float64),
     cluster_near: wp.array(dtype=int),
     dv: wp.array(dtype=wp.vec3),
     # output
@@ -257,23 +259,13 @@ def cluster_contact_impulses(
     c, lane = wp.tid()
     if c >= active[CLUSTERS]:
         return
-    acc = wp.vec3d(0.0)
-    total = wp.float64(0.0)
-    if cluster_near[c] != 0:
-        m = cluster_offsets[c] + lane
-        while m < cluster_offsets[c + 1]:
-            mu = wp.float64(member_mass[m])
-            acc += mu * wp.vec3d(dv[member_particle[m]])
-            total += mu
-            m += wp.block_dim()
-    acc = block_sum(acc)
-    total = block_sum(total)
-    if lane != 0:
+    if cluster_near[c] == 0:
+        if lane == 0:
+            cluster_dv[c] = wp.vec3(0.0)
         return
-    if total > wp.float64(0.0):
-        cluster_dv[c] = wp.vec3(acc / total)
-    else:
-        cluster_dv[c] = wp.vec3(0.0)
+    mean = cluster_mean(c, lane, cluster_offsets, member_particle, member_mass, cluster_mass64, dv)
+    if lane == 0:
+        cluster_dv[c] = mean
 
 
 @wp.kernel

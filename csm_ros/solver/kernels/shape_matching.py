@@ -16,6 +16,35 @@ from .plasticity import plastic_update
 from .reductions import block_sum
 
 
+@wp.kernel
+def cluster_rest_sums(
+    cluster_offsets: wp.array(dtype=int),
+    member_mass: wp.array(dtype=float),
+    member_rest_offset: wp.array(dtype=wp.vec3),
+    # outputs
+    cluster_mass64: wp.array(dtype=wp.float64),
+    cluster_mq: wp.array(dtype=wp.vec3d),
+):
+    """The position-independent sums of a cluster, computed once per topology (at upload): its
+    mass M = sum mu [kg] as the float64 sum of the members' float32 effective masses, and
+    sum mu q [kg m] (zero up to round-off). One block per cluster, the same member walk and
+    block sums the per-step kernels used, so they read bit for bit what they summed before."""
+    c, lane = wp.tid()
+    sum_m = wp.float64(0.0)
+    sum_mq = wp.vec3d(0.0)
+    m = cluster_offsets[c] + lane
+    while m < cluster_offsets[c + 1]:
+        mu = wp.float64(member_mass[m])
+        sum_m += mu
+        sum_mq += mu * wp.vec3d(member_rest_offset[m])
+        m += wp.block_dim()
+    sum_m = block_sum(sum_m)
+    sum_mq = block_sum(sum_mq)
+    if lane == 0:
+        cluster_mass64[c] = sum_m
+        cluster_mq[c] = sum_mq
+
+
 @wp.func
 def cluster_frame(
     c: int,
@@ -24,41 +53,38 @@ def cluster_frame(
     member_particle: wp.array(dtype=int),
     member_mass: wp.array(dtype=float),
     member_rest_offset: wp.array(dtype=wp.vec3),
+    cluster_mass64: wp.array(dtype=wp.float64),
+    cluster_mq: wp.array(dtype=wp.vec3d),
     x: wp.array(dtype=wp.vec3),
 ):
     """Centre of mass xbar [m] (float64), A_pq = sum mu (x - xbar) q^T [kg m^2] and the rest
     offsets' mass-weighted mean qbar [m] (zero up to round-off) of cluster c, reduced over the
     lanes of the block (every lane gets the result).
 
-    One pass, shifted by the first member's position; the cluster mass is the float64 sum of
-    the members' float32 effective masses (as stored). xbar is accumulated and returned in
-    float64 (and qbar too) so that sum_i mu_i (xbar - x_i) and sum_i mu_i (q_i - qbar) vanish to
-    double precision: the shape-matching
-    forces of a cluster then sum to zero and linear momentum is conserved in float32 storage.
+    One pass, shifted by the first member's position; the cluster mass (the float64 sum of the
+    members' float32 effective masses, as stored) and sum mu q come from `cluster_rest_sums`.
+    xbar is accumulated and returned in float64 (and qbar too) so that sum_i mu_i (xbar - x_i)
+    and sum_i mu_i (q_i - qbar) vanish to double precision: the shape-matching forces of a
+    cluster then sum to zero and linear momentum is conserved in float32 storage.
     """
     start = cluster_offsets[c]
     end = cluster_offsets[c + 1]
     x0 = wp.vec3(0.0)
     if end > start:
         x0 = x[member_particle[start]]
-    sum_m = wp.float64(0.0)
     sum_mx = wp.vec3d(0.0)
-    sum_mq = wp.vec3d(0.0)
     apq = wp.mat33(0.0)
     m = start + lane
     while m < end:
         mu = member_mass[m]
         d = x[member_particle[m]] - x0
-        q = member_rest_offset[m]
-        sum_m += wp.float64(mu)
         sum_mx += wp.float64(mu) * wp.vec3d(d)
-        sum_mq += wp.float64(mu) * wp.vec3d(q)
-        apq += mu * wp.outer(d, q)
+        apq += mu * wp.outer(d, member_rest_offset[m])
         m += wp.block_dim()
-    sum_m = block_sum(sum_m)
     sum_mx = block_sum(sum_mx)
-    sum_mq = block_sum(sum_mq)
     apq = block_sum(apq)
+    sum_m = cluster_mass64[c]
+    sum_mq = cluster_mq[c]
     if sum_m <= wp.float64(0.0):
         return wp.vec3d(x0), wp.mat33(0.0), wp.vec3(0.0)
     rel = sum_mx / sum_m
@@ -79,19 +105,17 @@ def cluster_mean(
     cluster_offsets: wp.array(dtype=int),
     member_particle: wp.array(dtype=int),
     member_mass: wp.array(dtype=float),
+    cluster_mass64: wp.array(dtype=wp.float64),
     v: wp.array(dtype=wp.vec3),
 ):
     """Effective-mass-weighted mean of a per-particle vector over cluster c (block-wide)."""
     acc = wp.vec3d(0.0)
-    total = wp.float64(0.0)
     m = cluster_offsets[c] + lane
     while m < cluster_offsets[c + 1]:
-        mu = wp.float64(member_mass[m])
-        acc += mu * wp.vec3d(v[member_particle[m]])
-        total += mu
+        acc += wp.float64(member_mass[m]) * wp.vec3d(v[member_particle[m]])
         m += wp.block_dim()
     acc = block_sum(acc)
-    total = block_sum(total)
+    total = cluster_mass64[c]
     if total <= wp.float64(0.0):
         return wp.vec3(0.0)
     return wp.vec3(acc / total)
@@ -106,6 +130,8 @@ def match_clusters(
     member_mass: wp.array(dtype=float),
     member_rest_offset: wp.array(dtype=wp.vec3),
     cluster_mass: wp.array(dtype=float),
+    cluster_mass64: wp.array(dtype=wp.float64),
+    cluster_mq: wp.array(dtype=wp.vec3d),
     cluster_aqq_inv: wp.array(dtype=wp.mat33),
     # state
     x: wp.array(dtype=wp.vec3),
@@ -136,8 +162,9 @@ def match_clusters(
     c, lane = wp.tid()
     if c >= active[CLUSTERS]:
         return
-    com, apq, qbar = cluster_frame(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset, x)
-    vel = cluster_mean(c, lane, cluster_offsets, member_particle, member_mass, v)
+    com, apq, qbar = cluster_frame(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset,
+                                   cluster_mass64, cluster_mq, x)
+    vel = cluster_mean(c, lane, cluster_offsets, member_particle, member_mass, cluster_mass64, v)
     if lane != 0:
         return
     f = apq @ cluster_aqq_inv[c]

@@ -50,6 +50,8 @@ def strain_limit_clusters(
     member_mass: wp.array(dtype=float),
     member_rest_offset: wp.array(dtype=wp.vec3),
     cluster_mass: wp.array(dtype=float),
+    cluster_mass64: wp.array(dtype=wp.float64),
+    cluster_mq: wp.array(dtype=wp.vec3d),
     cluster_aqq_inv: wp.array(dtype=wp.mat33),
     # state
     cluster_width: wp.array(dtype=float),
@@ -82,7 +84,8 @@ def strain_limit_clusters(
     if iteration > 0:
         if binding[iteration - 1] == 0:
             return
-    com, apq, qbar = cluster_frame(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset, x)
+    com, apq, qbar = cluster_frame(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset,
+                                   cluster_mass64, cluster_mq, x)
     fp = cluster_fp[c]
     t = wp.identity(n=3, dtype=float)
     if plastic != 0:
