@@ -396,3 +396,16 @@ def test_split_halves_culled_report_minus_one():
     np.testing.assert_allclose(ch.events[0].location, com)
     assert ch.removed_particles > 0
     assert_mass(m0, ch)
+
+
+def test_fast_host_helpers_give_numpys_results_bit_for_bit():
+    """`stable_argsort` (radix sort on 16-bit keys) and `row_norms` are drop-in replacements of
+    ``np.argsort(kind="stable")`` and ``np.linalg.norm(axis=1)`` in the topology update."""
+    from csm_ros.solver.topology import row_norms, stable_argsort
+
+    rng = np.random.default_rng(4)
+    for bound in (7, 1 << 16, 70000):  # 16-bit keys, the largest 16-bit bound, wider keys
+        keys = rng.integers(0, bound, 20000)
+        np.testing.assert_array_equal(stable_argsort(keys, bound), np.argsort(keys, kind="stable"))
+    a = rng.normal(size=(5000, 3)) * 10.0 ** rng.integers(-6, 3, size=(5000, 1))
+    np.testing.assert_array_equal(row_norms(a), np.linalg.norm(a, axis=1))

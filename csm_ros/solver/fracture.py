@@ -75,9 +75,9 @@ class FractureStage:
         topo = change.topology
         new = {}
         for name in PARTICLE_FIELDS:
-            new[name] = host[name][change.particle_source]
+            new[name] = host[name].take(change.particle_source, axis=0)
         for name in CLUSTER_FIELDS:
-            new[name] = host[name][change.cluster_source]
+            new[name] = host[name].take(change.cluster_source, axis=0)
         split = change.fractured_clusters
         if len(split):
             new["cluster_fracture_clock"][split] = 0.0

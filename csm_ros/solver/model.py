@@ -191,11 +191,12 @@ class Model:
 
 
 def _put(dst: wp.array, src: np.ndarray) -> None:
-    """Copy `src` into the leading rows of `dst` (same dtype layout)."""
+    """Copy `src` into the leading rows of `dst` (same dtype layout; the host array is wrapped,
+    not copied, on its way)."""
     n = len(src)
     if n == 0:
         return
-    wp.copy(dst, wp.array(src, dtype=dst.dtype, device="cpu"), count=n)
+    wp.copy(dst, wp.array(np.ascontiguousarray(src), dtype=dst.dtype, device="cpu", copy=False), count=n)
 
 
 def cluster_bodies(scene) -> Topology:

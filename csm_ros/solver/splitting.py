@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .topology import Topology, pseudo_inverse_sym
+from .topology import Topology, pseudo_inverse_sym, row_norms, stable_argsort
 
 #: A cluster whose mass is below this fraction of the total mass is culled. The reference
 #: uses an absolute 1e-4 kg, which depends on the scene's scale (ALGORITHM.md §9.6); a
@@ -200,7 +200,7 @@ class _Editor:
         self.root = np.empty(N + extra_particles, np.int64)
         self.root[:N] = np.arange(N)
         self.com = np.zeros((C + extra_clusters, 3))
-        self.com[:C] = _cluster_com(self.mem_cluster, self.mem_mu, x[self.mem_particle], C)
+        self.com[:C] = _cluster_com(self.mem_cluster, self.mem_mu, x.take(self.mem_particle, axis=0), C)
         self.cluster_parent = np.empty(C + extra_clusters, np.int64)
         self.cluster_parent[:C] = np.arange(C)
         self.cluster_mems: dict[int, np.ndarray] = {}
@@ -388,9 +388,9 @@ def apply_fracture(
     # -- outliers (§9.5), vectorised over all memberships
     outlier_clones = 0
     if outlier_threshold > 0.0 and math.isfinite(outlier_threshold) and len(mp):
-        dist = np.linalg.norm(x[root[mp]] - com[mc], axis=1)
+        dist = row_norms(x.take(root.take(mp), axis=0) - com.take(mc, axis=0))
         n_i = np.bincount(mp, minlength=Np)
-        out = (n_i[mp] > 1) & (dist > (1.0 + max_stretch) * outlier_threshold * np.linalg.norm(q, axis=1))
+        out = (n_i[mp] > 1) & (dist > (1.0 + max_stretch) * outlier_threshold * row_norms(q))
         if out.any():
             # A particle whose memberships are all outliers keeps the one of its highest
             # cluster (the reference visits clusters in order and stops at n_i == 1).
@@ -435,7 +435,7 @@ def apply_fracture(
     new_c = np.cumsum(~cull) - 1
     new_c[cull] = -1
     kept_mems = np.flatnonzero(keep_mem)
-    kept_mems = kept_mems[np.argsort(new_c[mc[kept_mems]], kind="stable")]
+    kept_mems = kept_mems[stable_argsort(new_c[mc[kept_mems]], C)]
     C_new = int((~cull).sum())
     offsets = np.zeros(C_new + 1, np.int64)
     offsets[1:] = np.cumsum(np.bincount(new_c[mc[kept_mems]], minlength=C_new))

@@ -78,21 +78,23 @@ class Topology:
         self.member_cluster = np.repeat(np.arange(C, dtype=np.int64), counts)
         W = np.bincount(self.member_particle, weights=self.member_weight, minlength=N).astype(np.float64)
         self.particle_total_weight = W
-        share = self.member_weight / np.where(W[self.member_particle] > 0, W[self.member_particle], 1.0)
+        # (np.take: the same gathers as fancy indexing, several times faster on [K, 3] arrays)
+        Wm = W.take(self.member_particle)
+        share = self.member_weight / np.where(Wm > 0, Wm, 1.0)
         self.member_share = share
-        mu = share * self.masses[self.member_particle]
+        mu = share * np.asarray(self.masses, np.float64).take(self.member_particle)
         self.member_mass = mu
         M = np.bincount(self.member_cluster, weights=mu, minlength=C)
         self.cluster_mass = M
         Msafe = np.where(M > 0, M, 1.0)
-        r = self.rest_positions[self.member_particle]
+        r = np.asarray(self.rest_positions, np.float64).take(self.member_particle, axis=0)
         rbar = np.stack([np.bincount(self.member_cluster, weights=mu * r[:, k], minlength=C) for k in range(3)],
                         axis=1) / Msafe[:, None]
         self.cluster_rest_com = rbar
         if recentre or self.member_rest_offset is None:
-            self.member_rest_offset = r - rbar[self.member_cluster]
+            self.member_rest_offset = r - rbar.take(self.member_cluster, axis=0)
         q = self.member_rest_offset
-        qn = np.linalg.norm(q, axis=1) if K else np.zeros(0)
+        qn = row_norms(q)
         # members are stored cluster by cluster: per-cluster reductions are reduceat over the
         # non-empty clusters' slices
         width = np.zeros(C)
@@ -101,11 +103,14 @@ class Topology:
         if K and len(filled):
             starts = self.cluster_offsets[:-1][filled]
             width[filled] = np.maximum.reduceat(qn, starts)
-            outer = (mu[:, None, None] * q[:, :, None] * q[:, None, :]).reshape(K, 9)
-            aqq[filled] = np.add.reduceat(outer, starts, axis=0).reshape(-1, 3, 3)
+            # A_qq = sum mu q q^T: its lower triangle (what eigh reads), one contiguous column at a
+            # time (the same pairwise sums as reducing the [K, 3, 3] products along axis 0)
+            qc = np.ascontiguousarray(np.asarray(q, np.float64).T)
+            for i, j in _LOWER:
+                aqq[filled, i, j] = aqq[filled, j, i] = np.add.reduceat((mu * qc[i]) * qc[j], starts)
         self.cluster_width = width
         self.cluster_aqq_inv, self.cluster_rank = pseudo_inverse_sym(aqq, self.cluster_mass)
-        order = np.argsort(self.member_particle, kind="stable")  # then by cluster: members are in cluster order
+        order = stable_argsort(self.member_particle, N)  # then by cluster: members are in cluster order
         self.particle_members = order.astype(np.int64)
         pcounts = np.bincount(self.member_particle, minlength=N)
         self.particle_offsets = np.concatenate([[0], np.cumsum(pcounts)]).astype(np.int64)
@@ -114,6 +119,26 @@ class Topology:
     def cluster_members(self, c: int) -> np.ndarray:
         """Particle indices of cluster `c`."""
         return self.member_particle[self.cluster_offsets[c]:self.cluster_offsets[c + 1]]
+
+
+#: (row, column) of the lower triangle of a 3x3 matrix.
+_LOWER = tuple((i, j) for i in range(3) for j in range(i + 1))
+
+
+def stable_argsort(keys: np.ndarray, bound: int) -> np.ndarray:
+    """``np.argsort(keys, kind="stable")`` for integer keys in [0, bound): on 16-bit keys when they
+    fit, where NumPy sorts by radix (an order of magnitude faster, the same permutation)."""
+    keys = np.asarray(keys)
+    if bound <= 1 << 16:
+        keys = keys.astype(np.uint16)
+    return np.argsort(keys, kind="stable")
+
+
+def row_norms(a: np.ndarray) -> np.ndarray:
+    """Euclidean norm of every row of a float64 [n, 3] array (the same values as
+    ``np.linalg.norm(a, axis=1)``, about three times faster)."""
+    a = np.asarray(a, np.float64).reshape(-1, 3)
+    return np.sqrt(a[:, 0] * a[:, 0] + a[:, 1] * a[:, 1] + a[:, 2] * a[:, 2])
 
 
 def pseudo_inverse_sym(a: np.ndarray, mass: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
