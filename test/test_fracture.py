@@ -146,7 +146,12 @@ def test_cpu_cuda_migration_keeps_fractured_state():
 def test_cluster_rest_sums_follow_every_upload(device):
     """The per-cluster mass (float64 sum of the stored float32 effective masses) and sum mu q
     that the cluster kernels read are recomputed at every upload, so they match the topology
-    after each split."""
+    after each split; the kernel sums arbitrary (not recentred) offsets right too."""
+    import warp as wp
+
+    from csm_ros.solver.kernels.reductions import launch_per_cluster
+    from csm_ros.solver.kernels.shape_matching import cluster_rest_sums
+
     sim = pulled_bar(device, 0.1)
     checked = 0
     for _ in range(30):
@@ -155,8 +160,20 @@ def test_cluster_rest_sums_follow_every_upload(device):
             C = topo.cluster_count
             mu32 = topo.member_mass.astype(np.float32).astype(np.float64)
             mass = np.add.reduceat(mu32, topo.cluster_offsets[:-1])
-            mq = np.add.reduceat(mu32[:, None] * topo.member_rest_offset.astype(np.float32), topo.cluster_offsets[:-1])
             np.testing.assert_allclose(m.cluster_mass64.numpy()[:C], mass, rtol=1e-12)
-            np.testing.assert_allclose(m.cluster_mq.numpy()[:C], mq, atol=1e-9 * mass.max())
+            assert np.abs(m.cluster_mq.numpy()[:C]).max() < 1e-6 * mass.max()  # recentred: zero up to round-off
             checked += 1
     assert checked >= 3
+    rng = np.random.default_rng(2)
+    offsets = np.array([0, 5, 5, 300, 1000], np.int32)  # an empty cluster, one of 700 members
+    mu = rng.uniform(0.1, 1.0, 1000).astype(np.float32)
+    q = rng.normal(size=(1000, 3)).astype(np.float32)
+    mass64, mq = wp.zeros(4, dtype=wp.float64, device=device), wp.zeros(4, dtype=wp.vec3d, device=device)
+    launch_per_cluster(cluster_rest_sums, 4, device=device,
+                       inputs=[wp.array(offsets, dtype=int, device=device), wp.array(mu, dtype=float, device=device),
+                               wp.array(q, dtype=wp.vec3, device=device)], outputs=[mass64, mq])
+    mu64 = mu.astype(np.float64)
+    want_m = np.array([mu64[a:b].sum() for a, b in zip(offsets[:-1], offsets[1:])])
+    want_q = np.array([(mu64[a:b, None] * q[a:b]).sum(axis=0) for a, b in zip(offsets[:-1], offsets[1:])])
+    np.testing.assert_allclose(mass64.numpy(), want_m, rtol=1e-12)
+    np.testing.assert_allclose(mq.numpy(), want_q, rtol=1e-10, atol=1e-12)
