@@ -79,6 +79,9 @@ def test_speed(tmp_path):
     kinds = r["step_by_kind"]  # warm-up 2 = CAPTURE_AFTER_STEPS: the timed steps start with the capture
     assert sum(v["count"] for v in kinds.values()) == 6
     assert {k.split("+")[0] for k in kinds} <= {"graph", "capture", "eager"} and "graph" in kinds
+    work = r["replayed_by_work"]  # the replayed steps again, split by what they had to do
+    assert sum(v["count"] for v in work.values()) == kinds["graph"]["count"]
+    assert all(k.startswith("limit binds in ") or k.startswith("limit idle") for k in work)
 
 
 def test_speed_capture_after_option(tmp_path):

@@ -50,18 +50,28 @@ def alternating_variants(scene, device: str, variants: dict, *, steps: int, warm
 
 class FractureCounter:
     """Steps a simulation, counts the fracture events of the steps it ran and records each
-    step's kind: how it launched (`StepReport.launch`), "+fracture" when it split clusters."""
+    step's kind: how it launched (`StepReport.launch`), "+fracture" when it split clusters;
+    `record_work` (called after a step, outside its timing) adds what the step's last substep
+    had to do (`Solver.last_substep_work`)."""
 
     def __init__(self, sim):
         self.sim = sim
         self.fractures = 0
         self.kinds: list[str] = []
+        self.work: list[str] = []
 
     def step(self):
         report = self.sim.step()
         self.fractures += len(report.fractures)
         self.kinds.append(report.launch + ("+fracture" if report.fractures else ""))
         return report
+
+    def record_work(self) -> None:
+        w = self.sim.solver.last_substep_work()
+        parts = [f"limit binds in {w['strain_iterations']} iteration(s)" if w["strain_iterations"] else "limit idle"]
+        if w["contacts"]:
+            parts.append("contacts")
+        self.work.append(", ".join(parts))
 
 
 def by_kind(samples: list[float], kinds: list[str]) -> dict:
@@ -100,7 +110,8 @@ def measure_speed(scene, device: str, *, steps: int, warmup: int = 10, profile_s
     for _ in range(int(warmup)):
         counter.step()
     warm_fractures, counter.fractures, counter.kinds = counter.fractures, 0, []
-    samples = time_calls(counter.step, sim.device, steps, budget_s=budget_s)
+    samples = time_calls(counter.step, sim.device, steps, budget_s=budget_s, after=counter.record_work)
+    replayed = [(ms, w) for ms, k, w in zip(samples, counter.kinds, counter.work) if k == "graph"]
     result = {
         "scene": scene.name,
         "source": source or scene.source or scene.name,
@@ -111,6 +122,7 @@ def measure_speed(scene, device: str, *, steps: int, warmup: int = 10, profile_s
         "timed_steps": len(samples),
         "step": summarize(samples),
         "step_by_kind": by_kind(samples, counter.kinds),
+        "replayed_by_work": by_kind([ms for ms, _ in replayed], [w for _, w in replayed]),
         "steps_per_second": 1e3 / summarize(samples)["median_ms"] if samples else 0.0,
         "particles_before": before["particles"],
         "clusters_before": before["clusters"],
@@ -155,6 +167,12 @@ def speed_text(r: dict) -> str:
                      "kernel, the steps after a change; +fracture: the step split clusters):")
         lines.append(table(["kind", "steps", "ms median", "p5", "p95"],
                            [[k, v["count"], v["median_ms"], v["p5_ms"], v["p95_ms"]] for k, v in kinds.items()]))
+    work = r.get("replayed_by_work")
+    if work:
+        lines.append("\nreplayed steps by what their last substep had to do (strain-limiting iterations where "
+                     "the limit bound; whether the contact pass ran):")
+        lines.append(table(["work", "steps", "ms median", "p5", "p95"],
+                           [[k, v["count"], v["median_ms"], v["p5_ms"], v["p95_ms"]] for k, v in work.items()]))
     prof = r.get("profile")
     if prof:
         total = prof["total_median_ms"] or float("nan")

@@ -35,8 +35,9 @@ def summarize(samples_ms: Sequence[float]) -> dict:
 
 
 def time_calls(fn: Callable[[], object], device: str, count: int, *, budget_s: float = math.inf,
-               min_count: int = 3) -> list[float]:
-    """Time `count` calls of `fn`, synchronising `device` before and after each one.
+               min_count: int = 3, after: Callable[[], object] | None = None) -> list[float]:
+    """Time `count` calls of `fn`, synchronising `device` before and after each one; `after`
+    (if given) runs after each timed call, outside the timed span (for read-backs).
 
     Stops early once `budget_s` wall seconds [s] have been spent and at least `min_count` calls
     were timed. Returns the per-call times [ms].
@@ -49,6 +50,8 @@ def time_calls(fn: Callable[[], object], device: str, count: int, *, budget_s: f
         fn()
         synchronize(device)
         out.append(1e3 * (time.perf_counter() - t))
+        if after is not None:
+            after()
         if len(out) >= min_count and time.perf_counter() - start > budget_s:
             break
     return out

@@ -368,6 +368,15 @@ class Solver:
                     outputs=[state.cluster_fp, state.cluster_hardening]))
             wp.launch(_advance_time, dim=1, device=dev, inputs=[state.sim_time, h])
 
+    def last_substep_work(self) -> dict:
+        """What the last substep had to do (a diagnostic; reads device counters, so it
+        synchronises): ``strain_iterations``, the strain-limiting iterations that found the
+        limit binding, and ``contacts``, whether the contact pass ran (pieces came near)."""
+        iters = int(self.params.solver_constraint_iterations)
+        binding = self._strain_binding.numpy()[:iters] if self.pipeline.strain_limit else np.zeros(0)
+        near = self.collisions.near_count.numpy()[0] if self.pipeline.collisions and self.collisions else 0
+        return {"strain_iterations": int(np.count_nonzero(binding)), "contacts": bool(near > 0)}
+
     # -- output -------------------------------------------------------------------------------
     def particle_fields(self, state) -> tuple[wp.array, wp.array]:
         """Device arrays (dominant cluster int [N], strain float [N]) from the last matching pass."""
