@@ -161,18 +161,15 @@ def speed_text(r: dict) -> str:
           r["steps_per_second"], r["timed_steps"], r["fractures_timed"]]])]
     lines.append(f"stages: {', '.join(r['stages'])}   setup {r['setup_s']:.2f} s   "
                  f"fractures in {r['warmup_steps']} warm-up steps: {r['fractures_warmup']}")
-    kinds = r.get("step_by_kind")
-    if kinds:
-        lines.append("\ntimed steps by kind (graph: replayed; capture: captured and launched; eager: kernel by "
-                     "kernel, the steps after a change; +fracture: the step split clusters):")
-        lines.append(table(["kind", "steps", "ms median", "p5", "p95"],
-                           [[k, v["count"], v["median_ms"], v["p5_ms"], v["p95_ms"]] for k, v in kinds.items()]))
-    work = r.get("replayed_by_work")
-    if work:
-        lines.append("\nreplayed steps by what their last substep had to do (strain-limiting iterations where "
-                     "the limit bound; whether the contact pass ran):")
-        lines.append(table(["work", "steps", "ms median", "p5", "p95"],
-                           [[k, v["count"], v["median_ms"], v["p5_ms"], v["p95_ms"]] for k, v in work.items()]))
+    groups = [("step_by_kind", "kind", "timed steps by kind (graph: replayed; capture: captured and launched; eager: "
+               "kernel by kernel, the steps after a change; +fracture: the step split clusters):"),
+              ("replayed_by_work", "work", "replayed steps by what their last substep had to do (strain-limiting "
+               "iterations where the limit bound; whether the contact pass ran):")]
+    for key, label, title in groups:
+        if r.get(key):
+            lines.append("\n" + title)
+            lines.append(table([label, "steps", "ms median", "p5", "p95"],
+                               [[k, v["count"], v["median_ms"], v["p5_ms"], v["p95_ms"]] for k, v in r[key].items()]))
     prof = r.get("profile")
     if prof:
         total = prof["total_median_ms"] or float("nan")
