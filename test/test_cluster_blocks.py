@@ -5,6 +5,7 @@
   the serial path; here the oracle and physics tests run again in a subprocess with
   `warp.config.enable_cpu_blocks` on (CSM_CPU_BLOCKS=1, see conftest.py), so the multi-lane
   strides and block reductions are exercised too.
+* The contact pass (one block of lanes per particle) likewise, over the collision tests.
 * Every kernel module compiles for CUDA (PTX for sm_90, the H100/H200), which catches CUDA-only
   code-generation errors on a machine without a GPU.
 """
@@ -29,6 +30,18 @@ def test_multi_lane_cluster_reductions_match_the_oracle_on_cpu():
     r = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-k", "cpu",
          "test/test_solver_oracle.py", "test/test_solver_physics.py"],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=1200)
+    tail = (r.stdout + r.stderr)[-3000:]
+    assert r.returncode == 0, tail
+    assert " passed" in tail and "failed" not in tail, tail
+
+
+def test_multi_lane_contact_pass_on_cpu():
+    """The contact pass runs one block of `CONTACT_LANES` lanes per particle on CUDA: the
+    collision tests again with multi-lane CPU blocks (the lanes split the grid cells)."""
+    env = dict(os.environ, CSM_CPU_BLOCKS="1")
+    r = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-k", "not cuda", "test/test_interactions.py"],
         cwd=REPO, env=env, capture_output=True, text=True, timeout=1200)
     tail = (r.stdout + r.stderr)[-3000:]
     assert r.returncode == 0, tail
