@@ -92,7 +92,7 @@ class FractureStage:
         m.upload(topo)
         state.load_host(m, new)
         state.next_fragment_id = next_id
-        solver.fragment_count = int(len(np.unique(ids)))
+        solver.fragment_count = int(labels.max()) + 1 if len(labels) else 0  # one id per label
         for ev in change.events:
             ev.step, ev.time = state.step, state.time
         solver.notify_model_changed()
