@@ -157,27 +157,27 @@ class Model:
         mu32 = t.member_mass.astype(np.float32)
         m_eff = np.bincount(t.member_particle, weights=mu32.astype(np.float64), minlength=t.particle_count)
         covered = np.bincount(t.member_particle, minlength=t.particle_count) > 0
-        _put(self.particle_mass, np.where(covered, m_eff, t.masses).astype(np.float32))
-        _put(self.particle_offsets, t.particle_offsets.astype(np.int32))
-        _put(self.rest_positions, t.rest_positions.astype(np.float32))
+        copy_rows(self.particle_mass, np.where(covered, m_eff, t.masses).astype(np.float32))
+        copy_rows(self.particle_offsets, t.particle_offsets.astype(np.int32))
+        copy_rows(self.rest_positions, t.rest_positions.astype(np.float32))
         body = np.asarray(t.particle_body, np.int64)
-        _put(self.particle_radius, self.body_radius[body].astype(np.float32))
-        _put(self.particle_body, body.astype(np.int32))
+        copy_rows(self.particle_radius, self.body_radius[body].astype(np.float32))
+        copy_rows(self.particle_body, body.astype(np.int32))
         first = t.member_particle[t.cluster_offsets[:-1][np.diff(t.cluster_offsets) > 0]]
         cluster_body = np.zeros(t.cluster_count, np.int64)
         cluster_body[np.diff(t.cluster_offsets) > 0] = body[first]
-        _put(self.cluster_body, cluster_body.astype(np.int32))
-        _put(self.member_particle, t.member_particle.astype(np.int32))
-        _put(self.member_cluster, t.member_cluster.astype(np.int32))
-        _put(self.member_mass, t.member_mass.astype(np.float32))
-        _put(self.member_share, t.member_share.astype(np.float32))
-        _put(self.member_rest_offset, t.member_rest_offset.astype(np.float32))
-        _put(self.particle_members, t.particle_members.astype(np.int32))
-        _put(self.cluster_offsets, t.cluster_offsets.astype(np.int32))
-        _put(self.cluster_mass, t.cluster_mass.astype(np.float32))
-        _put(self.cluster_aqq_inv, t.cluster_aqq_inv.astype(np.float32))
-        _put(self.cluster_width, t.cluster_width.astype(np.float32))
-        _put(self.active, np.array([t.particle_count, t.cluster_count], np.int32))
+        copy_rows(self.cluster_body, cluster_body.astype(np.int32))
+        copy_rows(self.member_particle, t.member_particle.astype(np.int32))
+        copy_rows(self.member_cluster, t.member_cluster.astype(np.int32))
+        copy_rows(self.member_mass, t.member_mass.astype(np.float32))
+        copy_rows(self.member_share, t.member_share.astype(np.float32))
+        copy_rows(self.member_rest_offset, t.member_rest_offset.astype(np.float32))
+        copy_rows(self.particle_members, t.particle_members.astype(np.int32))
+        copy_rows(self.cluster_offsets, t.cluster_offsets.astype(np.int32))
+        copy_rows(self.cluster_mass, t.cluster_mass.astype(np.float32))
+        copy_rows(self.cluster_aqq_inv, t.cluster_aqq_inv.astype(np.float32))
+        copy_rows(self.cluster_width, t.cluster_width.astype(np.float32))
+        copy_rows(self.active, np.array([t.particle_count, t.cluster_count], np.int32))
         if t.cluster_count:
             launch_per_cluster(cluster_rest_sums, t.cluster_count, device=self.device,
                                inputs=[self.cluster_offsets, self.member_mass, self.member_rest_offset],
@@ -190,9 +190,9 @@ class Model:
         return m
 
 
-def _put(dst: wp.array, src: np.ndarray) -> None:
-    """Copy `src` into the leading rows of `dst` (same dtype layout; the host array is wrapped,
-    not copied, on its way)."""
+def copy_rows(dst: wp.array, src: np.ndarray) -> None:
+    """Copy the host array `src` into the leading rows of `dst` (same dtype layout; the host
+    array is wrapped, not copied, on its way)."""
     n = len(src)
     if n == 0:
         return

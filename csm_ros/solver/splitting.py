@@ -292,7 +292,8 @@ class _Editor:
 def _cluster_com(mem_cluster, mu, xm, C) -> np.ndarray:
     """Effective-mass-weighted mean of xm [K, 3] per cluster -> [C, 3] (0 for massless)."""
     M = np.bincount(mem_cluster, weights=mu, minlength=C)
-    s = np.stack([np.bincount(mem_cluster, weights=mu * xm[:, k], minlength=C) for k in range(3)], axis=1)
+    cols = np.ascontiguousarray(np.asarray(xm, np.float64).T)  # (contiguous columns: faster, the same sums)
+    s = np.stack([np.bincount(mem_cluster, weights=mu * cols[k], minlength=C) for k in range(3)], axis=1)
     return s / np.where(M > 0, M, 1.0)[:, None]
 
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from .model import copy_rows
+
 #: particle_flags bit: the particle is kinematic (driven by a grip, skips shape matching).
 FLAG_KINEMATIC = 1
 
@@ -61,10 +63,7 @@ class State:
             cap = model.particle_capacity if name in PARTICLE_FIELDS else model.cluster_capacity
             if getattr(self, name).shape[0] != cap:
                 setattr(self, name, wp.zeros(cap, dtype=dtype, device=self.device))
-            arr = np.ascontiguousarray(host[name])
-            if len(arr):
-                dst = getattr(self, name)
-                wp.copy(dst, wp.array(arr, dtype=dst.dtype, device="cpu"), count=len(arr))
+            copy_rows(getattr(self, name), np.asarray(host[name]))
 
     def to_host(self, model) -> dict[str, np.ndarray]:
         """Host copies of the live rows of every array."""

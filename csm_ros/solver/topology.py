@@ -88,7 +88,8 @@ class Topology:
         self.cluster_mass = M
         Msafe = np.where(M > 0, M, 1.0)
         r = np.asarray(self.rest_positions, np.float64).take(self.member_particle, axis=0)
-        rbar = np.stack([np.bincount(self.member_cluster, weights=mu * r[:, k], minlength=C) for k in range(3)],
+        rc = np.ascontiguousarray(r.T)  # (contiguous columns: faster, the same sums)
+        rbar = np.stack([np.bincount(self.member_cluster, weights=mu * rc[k], minlength=C) for k in range(3)],
                         axis=1) / Msafe[:, None]
         self.cluster_rest_com = rbar
         if recentre or self.member_rest_offset is None:
