@@ -75,7 +75,7 @@ def test_strain_limiting_stops_early_only_when_nothing_binds(device):
 
 def test_capture_waits_until_nothing_changes():
     """A step is captured only after CAPTURE_AFTER_STEPS unchanged steps, and again after every
-    change, so a scene that fractures every step never pays a capture per step."""
+    parameter or interaction change, so changes every step never cost a capture per step."""
     from factories import box_scene
 
     from csm_ros.solver import Simulation, scene_params

@@ -21,8 +21,9 @@ def run_if(condition: wp.array, fn: Callable[[], None], *, graph_node: bool = Tr
 
     With ``graph_node=False`` a CUDA graph launches `fn` unconditionally and its kernels must
     read the condition themselves and return at once: cheaper when `fn` is one or two
-    launches (a conditional node cost about 6 us more than such a launch, measured on an H100
-    with Warp 1.19); on the CPU `fn` is still skipped from the host.
+    launches (replacing strain limiting's conditional nodes by such launches saved about 6 us
+    per node on an H100 with Warp 1.19, benchmarks/RESULTS.md); on the CPU `fn` is still
+    skipped from the host.
     """
     device = condition.device
     if device.is_cpu or (device.is_capturing and graph_node):

@@ -105,9 +105,10 @@ class Solver:
 
     # -- notifications ------------------------------------------------------------------------
     def _invalidate_graph(self) -> None:
-        """The captured step no longer matches (topology, parameters, interaction set): drop it.
+        """The captured step no longer matches (parameters, interaction set, stages): drop it.
         It is captured again once nothing has changed for `CAPTURE_AFTER_STEPS` steps, so a
-        scene that fractures every step runs eagerly instead of paying a capture per step."""
+        command stream that changes the interaction set every step runs eagerly instead of
+        paying a capture per step (a fracture does not invalidate: see `notify_model_changed`)."""
         self._graph = None
         self._steps_unchanged = 0
 
