@@ -649,6 +649,20 @@ class CsmNode(Node):
         return super().destroy_node()
 
 
+def exit_code_for(error: Exception, context=None) -> int:
+    """Exit status for an exception that ended `spin`: 0 when the context was already shut down.
+
+    A SIGINT/SIGTERM shuts the context down while a timer callback may be running; that callback's
+    rcl call then fails ("publisher's context is invalid"), which is the shutdown, not a failure.
+    Any other exception (a bad scene or parameter at start-up, a failing callback) is logged as
+    fatal and gives 1.
+    """
+    if not rclpy.ok(context=context):
+        return 0
+    rclpy.logging.get_logger(NODE_NAME).fatal(f"{type(error).__name__}: {error}")
+    return 1
+
+
 def main(args=None) -> None:
     """Console entry point `csm_node` (clean exit on Ctrl-C and SIGTERM)."""
     rclpy.init(args=args)
@@ -662,8 +676,7 @@ def main(args=None) -> None:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception as e:  # noqa: BLE001 - a bad scene or parameter at start-up
-        rclpy.logging.get_logger(NODE_NAME).fatal(f"{type(e).__name__}: {e}")
-        code = 1
+        code = exit_code_for(e)
     finally:
         if node is not None:
             code = code or (1 if node.failed else 0)

@@ -137,3 +137,22 @@ def test_two_namespaces_without_crosstalk(tmp_path):
     assert rc_a == 0, a.output()[-3000:]
     assert rc_b == 0, b.output()[-3000:]
     assert not process_alive(a.pid) and not process_alive(b.pid)
+
+
+def test_callback_failing_during_shutdown_is_a_clean_exit():
+    """SIGTERM shuts the context down while a timer callback may still call rcl: exit 0, not 1."""
+    from std_msgs.msg import String
+
+    from csm_ros.ros.node import exit_code_for
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = Node("csm_shutdown_probe", context=ctx)
+    pub = node.create_publisher(String, "probe", 1)
+    assert exit_code_for(RuntimeError("a real failure"), ctx) == 1
+    ctx.try_shutdown()  # what the signal handler does
+    with pytest.raises(Exception) as raised:  # the diagnostics timer's call in the failed CI run
+        pub.get_subscription_count()
+    assert "context" in str(raised.value)
+    assert exit_code_for(raised.value, ctx) == 0
+    node.destroy_node()
