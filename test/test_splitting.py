@@ -398,14 +398,36 @@ def test_split_halves_culled_report_minus_one():
     assert_mass(m0, ch)
 
 
-def test_fast_host_helpers_give_numpys_results_bit_for_bit():
-    """`stable_argsort` (radix sort on 16-bit keys) and `row_norms` are drop-in replacements of
-    ``np.argsort(kind="stable")`` and ``np.linalg.norm(axis=1)`` in the topology update."""
-    from csm_ros.solver.topology import row_norms, stable_argsort
+def test_fast_host_helpers_give_numpys_results():
+    """`stable_argsort` (radix sort on 16-bit keys) and `column_norms` are bit-for-bit drop-in
+    replacements of ``np.argsort(kind="stable")`` and ``np.linalg.norm(axis=1)``; `segment_sums`,
+    `weighted_means` and `member_columns` give the per-cluster sums and means of a weighted
+    ``bincount`` to round-off (pairwise instead of in-order sums), 0 for empty clusters."""
+    from csm_ros.solver.topology import column_norms, member_columns, segment_sums, stable_argsort, weighted_means
 
     rng = np.random.default_rng(4)
     for bound in (7, 1 << 16, 70000):  # 16-bit keys, the largest 16-bit bound, wider keys
         keys = rng.integers(0, bound, 20000)
         np.testing.assert_array_equal(stable_argsort(keys, bound), np.argsort(keys, kind="stable"))
     a = rng.normal(size=(5000, 3)) * 10.0 ** rng.integers(-6, 3, size=(5000, 1))
-    np.testing.assert_array_equal(row_norms(a), np.linalg.norm(a, axis=1))
+    np.testing.assert_array_equal(column_norms(a.T), np.linalg.norm(a, axis=1))
+    # CSR slices with empty clusters at the start, in the middle and at the end
+    counts = rng.integers(0, 40, 60)
+    counts[[0, 17, 59]] = 0
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    cluster = np.repeat(np.arange(60), counts)
+    member_particle = rng.integers(0, 300, int(offsets[-1]))
+    points, weight = rng.normal(size=(300, 3)), rng.random(int(offsets[-1]))
+    sums = segment_sums(weight, offsets)
+    np.testing.assert_allclose(sums, np.bincount(cluster, weights=weight, minlength=60), rtol=1e-13)
+    assert sums[0] == sums[17] == sums[59] == 0.0
+    np.testing.assert_array_equal(segment_sums(weight, offsets, np.maximum)[counts > 0],
+                                  [weight[cluster == c].max() for c in np.flatnonzero(counts > 0)])
+    cols = member_columns(points, member_particle)
+    np.testing.assert_array_equal(cols, points[member_particle].T)
+    means = weighted_means(cols, weight, offsets)
+    for c in (1, 30, 58):
+        w = weight[cluster == c]
+        np.testing.assert_allclose(means[c], (w[:, None] * points[member_particle[cluster == c]]).sum(0) / w.sum(),
+                                   rtol=1e-12)
+    np.testing.assert_array_equal(means[[0, 17, 59]], 0.0)

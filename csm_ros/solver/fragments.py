@@ -47,8 +47,11 @@ def label_fragments(topo: Topology) -> np.ndarray:
             break
         pu, pv = pu[diff], pv[diff]
         np.minimum.at(parent, np.maximum(pu, pv), np.minimum(pu, pv))
-    _, labels = np.unique(parent[:N], return_inverse=True)
-    return labels.astype(np.int64).reshape(N)
+    # every root is a particle (the smallest node of its component): number the roots in
+    # increasing order (the ranks np.unique would give, without its sort)
+    roots = parent[:N]
+    rank = np.cumsum(roots == np.arange(N)) - 1
+    return rank.take(roots).astype(np.int64)
 
 
 def stable_fragment_ids(

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .topology import Topology, pseudo_inverse_sym, row_norms, stable_argsort
+from .topology import Topology, column_norms, member_columns, pseudo_inverse_sym, stable_argsort, weighted_means
 
 #: A cluster whose mass is below this fraction of the total mass is culled. The reference
 #: uses an absolute 1e-4 kg, which depends on the scene's scale (ALGORITHM.md §9.6); a
@@ -200,7 +200,8 @@ class _Editor:
         self.root = np.empty(N + extra_particles, np.int64)
         self.root[:N] = np.arange(N)
         self.com = np.zeros((C + extra_clusters, 3))
-        self.com[:C] = _cluster_com(self.mem_cluster, self.mem_mu, x.take(self.mem_particle, axis=0), C)
+        self.com[:C] = weighted_means(member_columns(x, self.mem_particle), self.mem_mu, topo.cluster_offsets,
+                                      topo.cluster_mass)
         self.cluster_parent = np.empty(C + extra_clusters, np.int64)
         self.cluster_parent[:C] = np.arange(C)
         self.cluster_mems: dict[int, np.ndarray] = {}
@@ -389,9 +390,9 @@ def apply_fracture(
     # -- outliers (§9.5), vectorised over all memberships
     outlier_clones = 0
     if outlier_threshold > 0.0 and math.isfinite(outlier_threshold) and len(mp):
-        dist = row_norms(x.take(root.take(mp), axis=0) - com.take(mc, axis=0))
+        dist = column_norms(member_columns(x, root.take(mp)) - member_columns(com, mc))
         n_i = np.bincount(mp, minlength=Np)
-        out = (n_i[mp] > 1) & (dist > (1.0 + max_stretch) * outlier_threshold * row_norms(q))
+        out = (n_i[mp] > 1) & (dist > (1.0 + max_stretch) * outlier_threshold * column_norms(q.T))
         if out.any():
             # A particle whose memberships are all outliers keeps the one of its highest
             # cluster (the reference visits clusters in order and stops at n_i == 1).

@@ -84,32 +84,23 @@ class Topology:
         self.member_share = share
         mu = share * np.asarray(self.masses, np.float64).take(self.member_particle)
         self.member_mass = mu
-        M = np.bincount(self.member_cluster, weights=mu, minlength=C)
+        # members are stored cluster by cluster: per-cluster sums and maxima reduce contiguous slices
+        M = segment_sums(mu, self.cluster_offsets)
         self.cluster_mass = M
-        Msafe = np.where(M > 0, M, 1.0)
-        r = np.asarray(self.rest_positions, np.float64).take(self.member_particle, axis=0)
-        rc = np.ascontiguousarray(r.T)  # (contiguous columns: faster, the same sums)
-        rbar = np.stack([np.bincount(self.member_cluster, weights=mu * rc[k], minlength=C) for k in range(3)],
-                        axis=1) / Msafe[:, None]
+        # (geometry as contiguous x, y, z columns [3, K]: faster gathers and sums, the same values)
+        rc = member_columns(self.rest_positions, self.member_particle)
+        rbar = weighted_means(rc, mu, self.cluster_offsets, M)
         self.cluster_rest_com = rbar
         if recentre or self.member_rest_offset is None:
-            self.member_rest_offset = r - rbar.take(self.member_cluster, axis=0)
-        q = self.member_rest_offset
-        qn = row_norms(q)
-        # members are stored cluster by cluster: per-cluster reductions are reduceat over the
-        # non-empty clusters' slices
-        width = np.zeros(C)
+            qc = rc - np.repeat(rbar.T, counts, axis=1)
+            self.member_rest_offset = np.ascontiguousarray(qc.T)
+        else:
+            qc = np.ascontiguousarray(np.asarray(self.member_rest_offset, np.float64).T)
+        self.cluster_width = segment_sums(column_norms(qc), self.cluster_offsets, np.maximum)
+        # A_qq = sum mu q q^T: its lower triangle (what eigh reads), one column at a time
         aqq = np.zeros((C, 3, 3))
-        filled = np.flatnonzero(counts > 0)
-        if K and len(filled):
-            starts = self.cluster_offsets[:-1][filled]
-            width[filled] = np.maximum.reduceat(qn, starts)
-            # A_qq = sum mu q q^T: its lower triangle (what eigh reads), one contiguous column at a
-            # time (the same pairwise sums as reducing the [K, 3, 3] products along axis 0)
-            qc = np.ascontiguousarray(np.asarray(q, np.float64).T)
-            for i, j in _LOWER:
-                aqq[filled, i, j] = aqq[filled, j, i] = np.add.reduceat((mu * qc[i]) * qc[j], starts)
-        self.cluster_width = width
+        for i, j in _LOWER:
+            aqq[:, i, j] = aqq[:, j, i] = segment_sums((mu * qc[i]) * qc[j], self.cluster_offsets)
         self.cluster_aqq_inv, self.cluster_rank = pseudo_inverse_sym(aqq, self.cluster_mass)
         order = stable_argsort(self.member_particle, N)  # then by cluster: members are in cluster order
         self.particle_members = order.astype(np.int64)
@@ -126,6 +117,38 @@ class Topology:
 _LOWER = tuple((i, j) for i in range(3) for j in range(i + 1))
 
 
+def segment_sums(values: np.ndarray, offsets: np.ndarray, op=np.add) -> np.ndarray:
+    """`op`-reduction of values [K] over the CSR slices offsets [C + 1] -> [C] (0 for an empty slice).
+
+    NumPy's ``reduceat`` over the non-empty slices: about ten times faster than a weighted
+    ``bincount`` (pairwise sums within a slice, where bincount adds in order).
+    """
+    values = np.asarray(values, np.float64)
+    offsets = np.asarray(offsets)
+    out = np.zeros(len(offsets) - 1)
+    filled = np.flatnonzero(offsets[1:] > offsets[:-1])
+    if len(filled):
+        out[filled] = op.reduceat(values, offsets[:-1][filled])
+    return out
+
+
+def member_columns(points: np.ndarray, member_particle: np.ndarray) -> np.ndarray:
+    """points [N, 3] gathered per membership as contiguous columns: float64 [3, K]."""
+    cols = np.ascontiguousarray(np.asarray(points, np.float64).reshape(-1, 3).T)
+    return cols.take(np.asarray(member_particle), axis=1)
+
+
+def weighted_means(cols: np.ndarray, weight: np.ndarray, offsets: np.ndarray, total: np.ndarray | None = None
+                   ) -> np.ndarray:
+    """Weighted mean over the CSR slices offsets [C + 1] of points given as columns cols [3, K]
+    (`member_columns`) -> [C, 3] (0 where the slice's weight is 0); `total`: the per-slice
+    weight sums, when already known."""
+    if total is None:
+        total = segment_sums(weight, offsets)
+    s = np.stack([segment_sums(weight * cols[k], offsets) for k in range(3)], axis=1)
+    return s / np.where(total > 0, total, 1.0)[:, None]
+
+
 def stable_argsort(keys: np.ndarray, bound: int) -> np.ndarray:
     """``np.argsort(keys, kind="stable")`` for integer keys in [0, bound): on 16-bit keys when they
     fit, where NumPy sorts by radix (an order of magnitude faster, the same permutation)."""
@@ -135,11 +158,12 @@ def stable_argsort(keys: np.ndarray, bound: int) -> np.ndarray:
     return np.argsort(keys, kind="stable")
 
 
-def row_norms(a: np.ndarray) -> np.ndarray:
-    """Euclidean norm of every row of a float64 [n, 3] array (the same values as
-    ``np.linalg.norm(a, axis=1)``, about three times faster)."""
-    a = np.asarray(a, np.float64).reshape(-1, 3)
-    return np.sqrt(a[:, 0] * a[:, 0] + a[:, 1] * a[:, 1] + a[:, 2] * a[:, 2])
+def column_norms(cols: np.ndarray) -> np.ndarray:
+    """Euclidean norms of the vectors given as x, y, z columns cols [3, K] -> float64 [K]
+    (the same values as ``np.linalg.norm(cols.T, axis=1)``, several times faster; pass ``a.T``
+    for vectors as rows a [K, 3])."""
+    c = np.asarray(cols, np.float64)
+    return np.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
 
 
 def pseudo_inverse_sym(a: np.ndarray, mass: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
