@@ -7,6 +7,7 @@ import sys
 from collections import deque
 
 import numpy as np
+import pytest
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -82,7 +83,12 @@ def test_disjoint_pieces_and_free_particle():
     assert lab[-2:].tolist() == [2, 3]
 
 
-def test_labels_match_bfs_on_random_graphs():
+@pytest.mark.parametrize("mask_clusters", [2048, 0], ids=["mask", "sort"])
+def test_labels_match_bfs_on_random_graphs(monkeypatch, mask_clusters):
+    """Both ways of deduplicating the cluster links (a C x C mask, a sort for many clusters)."""
+    import csm_ros.solver.fragments as fragments
+
+    monkeypatch.setattr(fragments, "_MASK_CLUSTERS", mask_clusters)
     rng = np.random.default_rng(0)
     for trial in range(20):
         N, C = int(rng.integers(5, 200)), int(rng.integers(1, 60))

@@ -2,7 +2,7 @@
 
 Two particles are in the same fragment when a chain of clusters, consecutive ones sharing a
 particle, links them: the fragments are the connected components of the bipartite
-particle-cluster membership graph. All functions are vectorised NumPy (no Python loop over
+particle-cluster membership graph, found on the graph of the clusters linked by shared particles. All functions are vectorised NumPy (no Python loop over
 particles or memberships).
 """
 
@@ -22,36 +22,80 @@ def _compress(parent: np.ndarray) -> np.ndarray:
         parent = grand
 
 
-def label_fragments(topo: Topology) -> np.ndarray:
-    """Fragment label of every particle: int64 [N], labels 0..F-1.
+#: Up to this many clusters, the cluster links are deduplicated in a C x C mask, beyond it by a sort.
+_MASK_CLUSTERS = 2048
 
-    Union-find over the membership edges (particle i, cluster c) with min-root hooking and
-    pointer jumping. Labels are deterministic: fragments are numbered in increasing order of
-    their smallest particle index (the fragment of particle 0 is 0). A particle in no cluster
-    is a fragment of its own.
+
+def _cluster_links(topo: Topology) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs of clusters (a < b, no repeats) that share a particle: int64 [E] each."""
+    C = topo.cluster_count
+    off = np.asarray(topo.particle_offsets)
+    K = int(off[-1])
+    if K < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    # the clusters of each particle are consecutive in the particle -> membership CSR: link
+    # each to the next one of the same particle
+    cl = np.asarray(topo.member_cluster, np.int64).take(topo.particle_members)
+    a, b = cl[:-1], cl[1:]
+    key = np.minimum(a, b) * C + np.maximum(a, b)
+    starts = off[1:-1]
+    key[starts[(starts > 0) & (starts < K)] - 1] = 0  # a pair across two particles: the self-link (0, 0)
+    if C <= _MASK_CLUSTERS:
+        mask = np.zeros(C * C, bool)
+        mask[key] = True
+        key = np.flatnonzero(mask)
+    else:
+        key = np.unique(key)
+    lo, hi = key // C, key % C
+    keep = lo != hi
+    return lo[keep], hi[keep]
+
+
+def label_fragments(topo: Topology) -> np.ndarray:
+    """Fragment label of every particle: int64 [N], labels 0..F-1 (a derived `Topology`).
+
+    The clusters that share a particle are linked; union-find over those links (min-root hooking
+    and pointer jumping over the C clusters, not the N + C nodes of the membership graph) gives
+    each cluster its component, and a particle takes the component of its clusters. Labels are
+    deterministic: fragments are numbered in increasing order of their smallest particle index
+    (the fragment of particle 0 is 0). A particle in no cluster is a fragment of its own.
     """
     N, C = topo.particle_count, topo.cluster_count
     if N == 0:
         return np.zeros(0, np.int64)
-    u = np.asarray(topo.member_particle, np.int64)
-    v = N + np.repeat(np.arange(C, dtype=np.int64), np.diff(topo.cluster_offsets))
+    u, v = _cluster_links(topo)
     # Invariant parent[k] <= k: trees only hook a larger root under a smaller one, so no
-    # cycles form and the root of a finished component is its smallest node, which is a
-    # particle (particle nodes come first).
-    parent = np.arange(N + C, dtype=np.int64)
-    while True:
+    # cycles form and the root of a finished component is its smallest cluster.
+    parent = np.arange(C, dtype=np.int64)
+    while len(u):
         parent = _compress(parent)
         pu, pv = parent[u], parent[v]
         diff = pu != pv
         if not diff.any():
             break
-        pu, pv = pu[diff], pv[diff]
+        u, v, pu, pv = u[diff], v[diff], pu[diff], pv[diff]
         np.minimum.at(parent, np.maximum(pu, pv), np.minimum(pu, pv))
-    # every root is a particle (the smallest node of its component): number the roots in
-    # increasing order (the ranks np.unique would give, without its sort)
-    roots = parent[:N]
-    rank = np.cumsum(roots == np.arange(N)) - 1
-    return rank.take(roots).astype(np.int64)
+    # the smallest particle of each component: over its clusters' smallest members
+    offsets = np.asarray(topo.cluster_offsets)
+    members = np.asarray(topo.member_particle, np.int64)
+    counts = np.diff(offsets)
+    first_of_cluster = np.full(C, N, np.int64)
+    filled = np.flatnonzero(counts > 0)
+    if len(filled):
+        first_of_cluster[filled] = np.minimum.reduceat(members, offsets[:-1][filled])
+    first_of_root = np.full(C, N, np.int64)
+    np.minimum.at(first_of_root, parent, first_of_cluster)
+    # each particle's fragment, named by its smallest particle (a particle in no cluster: itself)
+    p_off = np.asarray(topo.particle_offsets)
+    covered = p_off[1:] > p_off[:-1]
+    first = np.arange(N, dtype=np.int64)
+    first_cluster = np.asarray(topo.member_cluster, np.int64).take(
+        np.asarray(topo.particle_members)[p_off[:-1][covered]])
+    first[covered] = first_of_root.take(parent.take(first_cluster))
+    is_first = np.zeros(N, bool)
+    is_first[first] = True
+    rank = np.cumsum(is_first) - 1
+    return rank.take(first).astype(np.int64)
 
 
 def stable_fragment_ids(

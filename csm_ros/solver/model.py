@@ -191,10 +191,14 @@ class Model:
 
 
 def copy_rows(dst: wp.array, src: np.ndarray) -> None:
-    """Copy the host array `src` into the leading rows of `dst` (same dtype layout; the host
-    array is wrapped, not copied, on its way)."""
+    """Copy the host array `src` into the leading rows of `dst` (same dtype layout). A CPU
+    array is written through its NumPy view; for a GPU the host array is wrapped, not copied,
+    on its way."""
     n = len(src)
     if n == 0:
+        return
+    if dst.device.is_cpu:
+        dst.numpy()[:n] = src
         return
     wp.copy(dst, wp.array(np.ascontiguousarray(src), dtype=dst.dtype, device="cpu", copy=False), count=n)
 
