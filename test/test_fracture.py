@@ -57,6 +57,16 @@ def test_pulled_bar_breaks_into_fragments(device, plastic):
     assert 0 <= ev.cluster < sim.cluster_count and 0 <= ev.new_cluster < sim.cluster_count
 
 
+def test_step_report_times_the_host_topology_update():
+    """`StepReport.topology_ms`: 0 in steps without candidates, > 0 (and within the step's wall
+    time) in every step that split clusters."""
+    sim = pulled_bar("cpu", 0.1)
+    reports = [sim.step() for _ in range(60)]
+    assert reports[0].topology_ms == 0.0 and not reports[0].fractures  # nothing stretched yet
+    split = [r for r in reports if r.fractures]
+    assert split and all(0.0 < r.topology_ms <= r.wall_ms for r in split)
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_toughness_above_reached_stretch_never_fractures(device):
     sim = pulled_bar(device, 1e6)

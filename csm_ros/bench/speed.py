@@ -52,18 +52,22 @@ class FractureCounter:
     """Steps a simulation, counts the fracture events of the steps it ran and records each
     step's kind: how it launched (`StepReport.launch`), "+fracture" when it split clusters;
     `record_work` (called after a step, outside its timing) adds what the step's last substep
-    had to do (`Solver.last_substep_work`)."""
+    had to do (`Solver.last_substep_work`); `topology_ms` holds the host topology update time of
+    every step that had fracture candidates (`StepReport.topology_ms`)."""
 
     def __init__(self, sim):
         self.sim = sim
         self.fractures = 0
         self.kinds: list[str] = []
         self.work: list[str] = []
+        self.topology_ms: list[float] = []
 
     def step(self):
         report = self.sim.step()
         self.fractures += len(report.fractures)
         self.kinds.append(report.launch + ("+fracture" if report.fractures else ""))
+        if report.topology_ms > 0.0:
+            self.topology_ms.append(report.topology_ms)
         return report
 
     def record_work(self) -> None:
@@ -109,7 +113,7 @@ def measure_speed(scene, device: str, *, steps: int, warmup: int = 10, profile_s
     counter = FractureCounter(sim)
     for _ in range(int(warmup)):
         counter.step()
-    warm_fractures, counter.fractures, counter.kinds = counter.fractures, 0, []
+    warm_fractures, counter.fractures, counter.kinds, counter.topology_ms = counter.fractures, 0, [], []
     samples = time_calls(counter.step, sim.device, steps, budget_s=budget_s, after=counter.record_work)
     replayed = [(ms, w) for ms, k, w in zip(samples, counter.kinds, counter.work) if k == "graph"]
     result = {
@@ -123,6 +127,7 @@ def measure_speed(scene, device: str, *, steps: int, warmup: int = 10, profile_s
         "step": summarize(samples),
         "step_by_kind": by_kind(samples, counter.kinds),
         "replayed_by_work": by_kind([ms for ms, _ in replayed], [w for _, w in replayed]),
+        "topology_update": summarize(counter.topology_ms) if counter.topology_ms else None,
         "steps_per_second": 1e3 / summarize(samples)["median_ms"] if samples else 0.0,
         "particles_before": before["particles"],
         "clusters_before": before["clusters"],
@@ -170,6 +175,11 @@ def speed_text(r: dict) -> str:
             lines.append("\n" + title)
             lines.append(table([label, "steps", "ms median", "p5", "p95"],
                                [[k, v["count"], v["median_ms"], v["p5_ms"], v["p95_ms"]] for k, v in r[key].items()]))
+    topo = r.get("topology_update")
+    if topo:
+        lines.append(f"\nhost topology update (split, re-derive, upload; after the device step) in the "
+                     f"{topo['count']} timed steps with fracture candidates: median {topo['median_ms']:.3f} ms, "
+                     f"p5 {topo['p5_ms']:.3f}, p95 {topo['p95_ms']:.3f}")
     prof = r.get("profile")
     if prof:
         total = prof["total_median_ms"] or float("nan")

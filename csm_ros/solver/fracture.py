@@ -8,6 +8,7 @@ the next step; so CPU and CUDA make the same choices from the same state.
 
 from __future__ import annotations
 
+import time
 import warnings
 
 import numpy as np
@@ -25,6 +26,7 @@ class FractureStage:
     def __init__(self, model):
         self.model = model
         self.exhausted = False
+        self.host_ms = 0.0
         self._allocate()
 
     def _allocate(self) -> None:
@@ -50,9 +52,18 @@ class FractureStage:
 
     def apply(self, solver, state, params) -> list:
         """Host part: split the candidate clusters if there are any (state updated in place).
-        Returns the fracture events."""
+        Returns the fracture events; `host_ms` is then its wall time [ms] after the candidate
+        count came back (on a GPU: without the wait for the device step), else 0."""
+        self.host_ms = 0.0
         if self.exhausted or int(self.candidate_count.numpy()[0]) == 0:
             return []
+        t0 = time.perf_counter()
+        try:
+            return self._split(solver, state, params)
+        finally:
+            self.host_ms = 1e3 * (time.perf_counter() - t0)
+
+    def _split(self, solver, state, params) -> list:
         m = self.model
         C = m.cluster_count
         excess = self.cluster_excess.numpy()[:C]

@@ -50,6 +50,8 @@ class StepReport:
         particle_count, cluster_count, fragment_count: live counts after the step.
         stages: the stages that ran.
         timings: per-stage wall times [ms] when the step was profiled, else empty.
+        topology_ms: host wall time [ms] of the fracture topology update of this step (split,
+            re-derive, upload; after the device step finished), 0 in a step without candidates.
         launch: how the device part ran: "graph" (a captured graph replayed), "capture" (captured
             this step, then launched), "eager" (kernel by kernel: profiling, graphs off, or
             the CAPTURE_AFTER_STEPS steps after a change).
@@ -65,6 +67,7 @@ class StepReport:
     stages: tuple = ()
     timings: dict = field(default_factory=dict)
     launch: str = "eager"
+    topology_ms: float = 0.0
 
 
 #: Toughness multiplier of clusters that straddle a grip plane (ALGORITHM.md section 3, decision 4).
@@ -235,17 +238,18 @@ class Solver:
             self._run_device_step(state, None)
         self._advance_state_clock(state, dt)
         control.advance(state.time)
-        events = []
+        events, topology_ms = [], 0.0
         if self.pipeline.fracture and m.cluster_count:
             t = _time.perf_counter()
             events = self.fracture.apply(self, state, p)
+            topology_ms = self.fracture.host_ms
             if profile:
                 timings["fracture_topology"] = 1e3 * (_time.perf_counter() - t)
         self._steps_unchanged += 1
         return StepReport(step=state.step, time=state.time, wall_ms=1e3 * (_time.perf_counter() - t0),
                           fractures=events, particle_count=m.particle_count, cluster_count=m.cluster_count,
                           fragment_count=self.fragment_count, stages=self.pipeline.stages, timings=timings,
-                          launch=launch)
+                          launch=launch, topology_ms=topology_ms)
 
     def _run_device_step(self, state, timings: dict | None) -> None:
         """Everything that runs on the device in one step (captured as one graph)."""
