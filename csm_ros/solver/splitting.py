@@ -200,8 +200,10 @@ class _Editor:
         self.root = np.empty(N + extra_particles, np.int64)
         self.root[:N] = np.arange(N)
         self.com = np.zeros((C + extra_clusters, 3))
-        self.com[:C] = weighted_means(member_columns(x, self.mem_particle), self.mem_mu, topo.cluster_offsets,
-                                      topo.cluster_mass)
+        # the members' positions as columns [3, K]; they stay valid through the edits, since a
+        # clone sits at its root particle's position
+        self.member_x = member_columns(x, self.mem_particle)
+        self.com[:C] = weighted_means(self.member_x, self.mem_mu, topo.cluster_offsets, topo.cluster_mass)
         self.cluster_parent = np.empty(C + extra_clusters, np.int64)
         self.cluster_parent[:C] = np.arange(C)
         self.cluster_mems: dict[int, np.ndarray] = {}
@@ -390,7 +392,7 @@ def apply_fracture(
     # -- outliers (§9.5), vectorised over all memberships
     outlier_clones = 0
     if outlier_threshold > 0.0 and math.isfinite(outlier_threshold) and len(mp):
-        dist = column_norms(member_columns(x, root.take(mp)) - member_columns(com, mc))
+        dist = column_norms(ed.member_x - member_columns(com, mc))  # (x of root[mp], unchanged by the splits)
         n_i = np.bincount(mp, minlength=Np)
         out = (n_i[mp] > 1) & (dist > (1.0 + max_stretch) * outlier_threshold * column_norms(q.T))
         if out.any():
