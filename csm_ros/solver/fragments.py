@@ -2,8 +2,8 @@
 
 Two particles are in the same fragment when a chain of clusters, consecutive ones sharing a
 particle, links them: the fragments are the connected components of the bipartite
-particle-cluster membership graph, found on the graph of the clusters linked by shared particles. All functions are vectorised NumPy (no Python loop over
-particles or memberships).
+particle-cluster membership graph, found on the graph of the clusters linked by shared
+particles. All functions are vectorised NumPy (no Python loop over particles or memberships).
 """
 
 from __future__ import annotations
