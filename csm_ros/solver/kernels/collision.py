@@ -30,7 +30,7 @@ import warp as wp
 
 from .active import CLUSTERS, PARTICLES
 from .contact import plane_contacts
-from .particle_grid import ParticleGrid, cell_index, cell_of, wrap
+from .particle_grid import ParticleGrid, cell_index, cell_of, wrap, wrap_step
 from .reductions import block_max, block_sum
 from .shape_matching import cluster_mean
 from .tables import PlaneTable
@@ -178,11 +178,26 @@ def collide_particles(
     ny = hi[1] - lo[1] + 1
     nz = hi[2] - lo[2] + 1
     cells = (hi[0] - lo[0] + 1) * ny * nz
+    # cell t of the box in x-major order, as box coordinates (a, b, c) advanced by the lane
+    # stride with carries: no integer division or modulo inside the loop (on one CPU lane they
+    # cost more than the distance tests)
+    stride = wp.block_dim()
+    sa, sb, sc = stride / (ny * nz), (stride / nz) % ny, stride % nz
+    a, b, c = lane / (ny * nz), (lane / nz) % ny, lane % nz
+    w0, w1, w2 = wrap(grid, lo[0]), wrap(grid, lo[1]), wrap(grid, lo[2])
     t = lane
-    while t < cells:  # cell t of the box, in x-major order
-        key = cell_index(grid, wrap(grid, lo[0] + t / (ny * nz)), wrap(grid, lo[1] + (t / nz) % ny),
-                         wrap(grid, lo[2] + t % nz))
-        t += wp.block_dim()
+    while t < cells:
+        key = cell_index(grid, wrap_step(grid, w0, a), wrap_step(grid, w1, b), wrap_step(grid, w2, c))
+        t += stride
+        c += sc
+        if c >= nz:
+            c -= nz
+            b += 1
+        b += sb
+        if b >= ny:
+            b -= ny
+            a += 1
+        a += sa
         k = grid.start[key]
         end = k + grid.count[key]
         while k < end:  # (a while loop: cheaper than range() with run-time bounds)

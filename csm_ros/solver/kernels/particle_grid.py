@@ -23,8 +23,8 @@ larger than ``dim * w`` only shares cells: more candidates, never missed ones). 
    the final array).
 
 A query of radius r <= w around x visits the cells overlapping the box [x - r, x + r] (2 or 3
-per axis, distinct because ``dim >= 3``): `cell_of` gives the corner cells, `wrap` each axis
-coordinate (once per loop level), `cell_index` the cell, whose particles are
+per axis, distinct because ``dim >= 3``): `cell_of` gives the corner cells, `wrap` their
+coordinates, `wrap_step` the coordinates of the others, `cell_index` the cell, whose particles are
 ``particles[start[c] : start[c] + count[c]]``.
 """
 
@@ -66,6 +66,15 @@ def wrap(grid: ParticleGrid, i: int):
     r = i % grid.dim
     if r < 0:
         r += grid.dim
+    return r
+
+
+@wp.func
+def wrap_step(grid: ParticleGrid, w: int, d: int):
+    """Wrapped coordinate `w` (in [0, dim)) moved by 0 <= d < dim cells, wrapped again (no modulo)."""
+    r = w + d
+    if r >= grid.dim:
+        r -= grid.dim
     return r
 
 
