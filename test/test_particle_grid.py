@@ -91,9 +91,11 @@ def test_order_cells_sorts_every_cell_whatever_order_the_scatter_left():
     x[:120] = rng.uniform(0.01, 0.09, size=(120, 3))  # 120 particles in one cell
     builder = ParticleGridBuilder(n, "cpu")
     active = wp.array([n], dtype=int, device="cpu")
-    builder.build(wp.array(x, dtype=wp.vec3, device="cpu"), active, width)
+    xw = wp.array(x, dtype=wp.vec3, device="cpu")
+    builder.build(xw, active, width)
     g = builder.grid
     ordered = g.particles.numpy().copy()
+    np.testing.assert_array_equal(g.positions.numpy()[:n], x[ordered])  # the cells' positions, in cell order
     count, start = g.count.numpy(), g.start.numpy()
     assert count.max() >= 120
     shuffled = ordered.copy()
@@ -102,6 +104,8 @@ def test_order_cells_sorts_every_cell_whatever_order_the_scatter_left():
         shuffled[start[c]: start[c] + count[c]] = rng.permutation(seg)
     assert not np.array_equal(shuffled, ordered)
     g.particles.zero_()
-    wp.launch(order_cells, dim=n, inputs=[active, g, builder._key, wp.array(shuffled, dtype=int, device="cpu")],
+    g.positions.zero_()
+    wp.launch(order_cells, dim=n, inputs=[active, g, xw, builder._key, wp.array(shuffled, dtype=int, device="cpu")],
               device="cpu")
     np.testing.assert_array_equal(g.particles.numpy(), ordered)
+    np.testing.assert_array_equal(g.positions.numpy()[:n], x[ordered])

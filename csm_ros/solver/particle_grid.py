@@ -38,12 +38,16 @@ class ParticleGridBuilder:
         g.start = wp.zeros(dim ** 3, dtype=int, device=device)
         g.block_start = wp.zeros(MAX_SCAN_BLOCKS, dtype=int, device=device)
         g.particles = wp.zeros(self.capacity, dtype=int, device=device)
+        g.positions = wp.zeros(self.capacity, dtype=wp.vec3, device=device)
         self.grid = g
         self._block_total = wp.zeros(MAX_SCAN_BLOCKS, dtype=int, device=device)
         self._key = wp.zeros(self.capacity, dtype=int, device=device)
         self._slot = wp.zeros(self.capacity, dtype=int, device=device)
         # CUDA: the scattered ids (atomic slots, any order) before `order_cells` sorts each cell
         self._unordered = wp.zeros(self.capacity, dtype=int, device=device) if self._order_cells else g.particles
+        # (positions: `order_cells` writes the final ones; the scatter's go to a scratch array)
+        self._scattered_x = wp.zeros(self.capacity, dtype=wp.vec3, device=device) if self._order_cells \
+            else g.positions
 
     def build(self, x: wp.array, active: wp.array, cell_width: float) -> None:
         """Sort the first ``active[0]`` positions x [m] into cells `cell_width` [m] wide.
@@ -64,7 +68,7 @@ class ParticleGridBuilder:
         wp.launch_tiled(scan_blocks, dim=[1], inputs=[self._block_total], outputs=[g.block_start],
                         block_dim=SCAN_THREADS, device=d)
         wp.launch(add_block_starts, dim=cells, inputs=[g], device=d)
-        wp.launch(scatter_particles, dim=self.capacity, inputs=[active, g, self._key, self._slot],
-                  outputs=[self._unordered], device=d)
+        wp.launch(scatter_particles, dim=self.capacity, inputs=[active, g, x, self._key, self._slot],
+                  outputs=[self._unordered, self._scattered_x], device=d)
         if self._order_cells:
-            wp.launch(order_cells, dim=self.capacity, inputs=[active, g, self._key, self._unordered], device=d)
+            wp.launch(order_cells, dim=self.capacity, inputs=[active, g, x, self._key, self._unordered], device=d)

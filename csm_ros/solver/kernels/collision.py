@@ -173,6 +173,7 @@ def collide_particles(
     dv = wp.vec3(0.0)
     contacts = float(0.0)
     reach = wp.vec3(ri + max_radius)
+    reach2 = (ri + max_radius) * (ri + max_radius)
     lo = cell_of(grid, xi - reach)
     hi = cell_of(grid, xi + reach)
     ny = hi[1] - lo[1] + 1
@@ -201,12 +202,14 @@ def collide_particles(
         k = grid.start[key]
         end = k + grid.count[key]
         while k < end:  # (a while loop: cheaper than range() with run-time bounds)
-            j = grid.particles[k]
+            d = xi - grid.positions[k]  # (the cell's positions are contiguous: the build copied them)
             k += 1
+            dist2 = wp.dot(d, d)
+            if dist2 >= reach2:  # out of reach of any particle (most candidates): nothing else to load
+                continue
+            j = grid.particles[k - 1]
             if j == i:
                 continue
-            d = xi - x[j]
-            dist2 = wp.dot(d, d)
             dmin = ri + particle_radius[j]
             if dist2 >= dmin * dmin or dist2 < 1.0e-24:
                 continue

@@ -16,7 +16,7 @@ larger than ``dim * w`` only shares cells: more candidates, never missed ones). 
 3. `scan_cells`, `scan_blocks` and `add_block_starts`: exclusive prefix sum of the counts, in
    blocks of `SCAN_BLOCK` cells, then over the block totals (two tile scans, no host round
    trip), then each cell's block offset added: `start` is the cell's first slot;
-4. `scatter_particles`: particle ids into cell order;
+4. `scatter_particles`: particle ids (and positions) into cell order;
 5. `order_cells` (CUDA only): each cell's ids in ascending order (each particle counts the
    smaller ids of its cell), so the contact sums run in the same order every step and on
    every device (on the CPU the serial count already gives that order and the scatter writes
@@ -43,7 +43,8 @@ class ParticleGrid:
     """Device view of the grid: `inv_width` = 1 / cell width [1/m], `dim` cells per axis,
     `count` / `start` [dim**3] particles per cell and the cell's first slot in `particles`,
     `block_start` [dim**3 / SCAN_BLOCK] the scan blocks' offsets (build scratch),
-    `particles` [N] the particle ids in cell order."""
+    `particles` [N] the particle ids in cell order, `positions` [N] their positions [m] at the
+    build (a query reads a cell's positions contiguously, and the ids only of those in reach)."""
 
     inv_width: float
     dim: int
@@ -51,6 +52,7 @@ class ParticleGrid:
     start: wp.array(dtype=int)
     block_start: wp.array(dtype=int)
     particles: wp.array(dtype=int)
+    positions: wp.array(dtype=wp.vec3)
 
 
 @wp.func
@@ -137,20 +139,21 @@ def add_block_starts(grid: ParticleGrid):
 
 
 @wp.kernel
-def scatter_particles(active: wp.array(dtype=int), grid: ParticleGrid, particle_key: wp.array(dtype=int),
-                      particle_slot: wp.array(dtype=int),
-                      # output
-                      cell_particles: wp.array(dtype=int)):
+def scatter_particles(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.array(dtype=wp.vec3),
+                      particle_key: wp.array(dtype=int), particle_slot: wp.array(dtype=int),
+                      # outputs
+                      cell_particles: wp.array(dtype=int), cell_positions: wp.array(dtype=wp.vec3)):
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
-    key = particle_key[p]
-    cell_particles[grid.start[key] + particle_slot[p]] = p
+    k = grid.start[particle_key[p]] + particle_slot[p]
+    cell_particles[k] = p
+    cell_positions[k] = x[p]
 
 
 @wp.kernel
-def order_cells(active: wp.array(dtype=int), grid: ParticleGrid, particle_key: wp.array(dtype=int),
-                unordered: wp.array(dtype=int)):
+def order_cells(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.array(dtype=wp.vec3),
+                particle_key: wp.array(dtype=int), unordered: wp.array(dtype=int)):
     """Each cell's particle ids in ascending order: a particle's place in its cell is the number
     of smaller ids among the cell's (`unordered`: the scattered ids). One thread per particle,
     so a crowded cell costs its length, not its square."""
@@ -167,3 +170,4 @@ def order_cells(active: wp.array(dtype=int), grid: ParticleGrid, particle_key: w
             rank += 1
         k += 1
     grid.particles[first + rank] = p
+    grid.positions[first + rank] = x[p]
