@@ -45,9 +45,6 @@ class ParticleGridBuilder:
         self._slot = wp.zeros(self.capacity, dtype=int, device=device)
         # CUDA: the scattered ids (atomic slots, any order) before `order_cells` sorts each cell
         self._unordered = wp.zeros(self.capacity, dtype=int, device=device) if self._order_cells else g.particles
-        # (positions: `order_cells` writes the final ones; the scatter's go to a scratch array)
-        self._scattered_x = wp.zeros(self.capacity, dtype=wp.vec3, device=device) if self._order_cells \
-            else g.positions
 
     def build(self, x: wp.array, active: wp.array, cell_width: float) -> None:
         """Sort the first ``active[0]`` positions x [m] into cells `cell_width` [m] wide.
@@ -68,7 +65,8 @@ class ParticleGridBuilder:
         wp.launch_tiled(scan_blocks, dim=[1], inputs=[self._block_total], outputs=[g.block_start],
                         block_dim=SCAN_THREADS, device=d)
         wp.launch(add_block_starts, dim=cells, inputs=[g], device=d)
-        wp.launch(scatter_particles, dim=self.capacity, inputs=[active, g, x, self._key, self._slot],
-                  outputs=[self._unordered, self._scattered_x], device=d)
+        wp.launch(scatter_particles, dim=self.capacity,
+                  inputs=[active, g, x, self._key, self._slot, int(not self._order_cells)],
+                  outputs=[self._unordered], device=d)
         if self._order_cells:
             wp.launch(order_cells, dim=self.capacity, inputs=[active, g, x, self._key, self._unordered], device=d)

@@ -140,15 +140,17 @@ def add_block_starts(grid: ParticleGrid):
 
 @wp.kernel
 def scatter_particles(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.array(dtype=wp.vec3),
-                      particle_key: wp.array(dtype=int), particle_slot: wp.array(dtype=int),
-                      # outputs
-                      cell_particles: wp.array(dtype=int), cell_positions: wp.array(dtype=wp.vec3)):
+                      particle_key: wp.array(dtype=int), particle_slot: wp.array(dtype=int), final: int,
+                      # output
+                      cell_particles: wp.array(dtype=int)):
+    """Ids into their slots; with `final` (no `order_cells` to follow) the positions too."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
     k = grid.start[particle_key[p]] + particle_slot[p]
     cell_particles[k] = p
-    cell_positions[k] = x[p]
+    if final != 0:
+        grid.positions[k] = x[p]
 
 
 @wp.kernel
