@@ -31,7 +31,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .topology import Topology, column_norms, member_columns, pseudo_inverse_sym, stable_argsort, weighted_means
+from .topology import (Topology, cluster_aqq, column_norms, member_columns, pseudo_inverse_sym, segment_sums,
+                       stable_argsort, weighted_means)
 
 #: A cluster whose mass is below this fraction of the total mass is culled. The reference
 #: uses an absolute 1e-4 kg, which depends on the scene's scale (ALGORITHM.md §9.6); a
@@ -292,25 +293,6 @@ class _Editor:
         return "ok", xbar, n
 
 
-def _cluster_com(mem_cluster, mu, xm, C) -> np.ndarray:
-    """Effective-mass-weighted mean of xm [K, 3] per cluster -> [C, 3] (0 for massless)."""
-    M = np.bincount(mem_cluster, weights=mu, minlength=C)
-    cols = np.ascontiguousarray(np.asarray(xm, np.float64).T)  # (contiguous columns: faster, the same sums)
-    s = np.stack([np.bincount(mem_cluster, weights=mu * cols[k], minlength=C) for k in range(3)], axis=1)
-    return s / np.where(M > 0, M, 1.0)[:, None]
-
-
-def _cluster_aqq_rank(mem_cluster, mu, q, C) -> np.ndarray:
-    """Rank of A_qq = sum mu q q^T per cluster (same thresholds as `derive`)."""
-    aqq = np.zeros((C, 3, 3))
-    for a in range(3):
-        for b in range(a, 3):
-            v = np.bincount(mem_cluster, weights=mu * q[:, a] * q[:, b], minlength=C)
-            aqq[:, a, b] = v
-            aqq[:, b, a] = v
-    return pseudo_inverse_sym(aqq, np.bincount(mem_cluster, weights=mu, minlength=C))[1]
-
-
 def apply_fracture(
     topo: Topology,
     x: np.ndarray,
@@ -379,15 +361,20 @@ def apply_fracture(
     touched = np.zeros(C, bool)
     touched[C0:] = True
     touched[ed.cluster_parent[C0:C]] = True
-    t_mem = np.flatnonzero(touched[mc])
     t_cl = np.flatnonzero(touched)
+    t_mem = np.flatnonzero(touched[mc])
     local = np.searchsorted(t_cl, mc[t_mem])
+    order = stable_argsort(local, len(t_cl))  # the touched memberships cluster by cluster (CSR)
+    t_mem, local = t_mem[order], local[order]
+    t_off = np.concatenate([[0], np.cumsum(np.bincount(local, minlength=len(t_cl)))])
+    mu_t = mu[t_mem]
+    M_t = segment_sums(mu_t, t_off)
+    r_t = member_columns(rest, root[mp[t_mem]])
+    q_t = r_t - weighted_means(r_t, mu_t, t_off, M_t).T.take(local, axis=1)
     q = np.array(topo.member_rest_offset, np.float64, copy=True).reshape(-1, 3)
-    r_t = rest[root[mp[t_mem]]]
-    rbar_t = _cluster_com(local, mu[t_mem], r_t, len(t_cl))
-    q[t_mem] = r_t - rbar_t[local]
+    q[t_mem] = q_t.T
     rank = np.concatenate([np.asarray(topo.cluster_rank, np.int64), np.zeros(C - C0, np.int64)])
-    rank[t_cl] = _cluster_aqq_rank(local, mu[t_mem], q[t_mem], len(t_cl))
+    rank[t_cl] = pseudo_inverse_sym(cluster_aqq(mu_t, q_t, t_off), M_t)[1]
 
     # -- outliers (§9.5), vectorised over all memberships
     outlier_clones = 0

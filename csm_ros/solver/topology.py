@@ -97,11 +97,8 @@ class Topology:
         else:
             qc = np.ascontiguousarray(np.asarray(self.member_rest_offset, np.float64).T)
         self.cluster_width = segment_sums(column_norms(qc), self.cluster_offsets, np.maximum)
-        # A_qq = sum mu q q^T: its lower triangle (what eigh reads), one column at a time
-        aqq = np.zeros((C, 3, 3))
-        for i, j in _LOWER:
-            aqq[:, i, j] = aqq[:, j, i] = segment_sums((mu * qc[i]) * qc[j], self.cluster_offsets)
-        self.cluster_aqq_inv, self.cluster_rank = pseudo_inverse_sym(aqq, self.cluster_mass)
+        self.cluster_aqq_inv, self.cluster_rank = pseudo_inverse_sym(cluster_aqq(mu, qc, self.cluster_offsets),
+                                                                     self.cluster_mass)
         order = stable_argsort(self.member_particle, N)  # then by cluster: members are in cluster order
         self.particle_members = order.astype(np.int64)
         pcounts = np.bincount(self.member_particle, minlength=N)
@@ -147,6 +144,16 @@ def weighted_means(cols: np.ndarray, weight: np.ndarray, offsets: np.ndarray, to
         total = segment_sums(weight, offsets)
     s = np.stack([segment_sums(weight * cols[k], offsets) for k in range(3)], axis=1)
     return s / np.where(total > 0, total, 1.0)[:, None]
+
+
+def cluster_aqq(mu: np.ndarray, qc: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """A_qq = sum mu q q^T [kg m^2] per CSR slice -> float64 [C, 3, 3], from the members' masses
+    mu [K] [kg] and rest offsets as columns qc [3, K] [m] (symmetric; the lower triangle is
+    what `pseudo_inverse_sym` reads)."""
+    aqq = np.zeros((len(offsets) - 1, 3, 3))
+    for i, j in _LOWER:
+        aqq[:, i, j] = aqq[:, j, i] = segment_sums((mu * qc[i]) * qc[j], offsets)
+    return aqq
 
 
 def stable_argsort(keys: np.ndarray, bound: int) -> np.ndarray:
