@@ -117,7 +117,7 @@ class CollisionStage:
     def run(self, solver, state, h: float) -> None:
         m = self.model
         max_radius = float(m.max_particle_radius)
-        if m.particle_count == 0 or max_radius <= 0.0:
+        if max_radius <= 0.0:
             return
         x, v = state.particle_q, state.particle_qd
         # launched over the capacities: the kernels skip rows past the live counts (m.active)

@@ -1,117 +1,289 @@
-"""The fracture stage: device detection, then (only in a step with candidates) the host-side
-topology change of `splitting.apply_fracture`, re-upload, and fragment relabelling.
+"""The fracture stage: detection and the whole topology change on the device, inside the step.
 
-Several fractures in one step (decision 9): candidates are taken in decreasing excess
-(ties by cluster id); a candidate sharing a particle with an already chosen one waits for
-the next step; so CPU and CUDA make the same choices from the same state.
+`record` launches, inside the captured step and with no host round trip:
+
+* every step: the per-step counters, the clusters' centres of mass, detection, the outlier
+  test, the culling test (and the particles left in no cluster);
+* only with candidates (a device conditional): the selection, the splits and the crack clones;
+* only when something changed (a device conditional): outlier clones, compaction, rest data,
+  fragment labels and ids, the fracture events into a ring buffer.
+
+`kernels/topology_change.py` and `kernels/pieces.py` hold the kernels and their order. At the
+end of the step the counters, the live counts and the event ring are copied to pinned host
+memory (asynchronously on a GPU); `resolve` waits for that copy only when the host asks for the
+step's events or counts. A step whose changes would not fit the buffers changes nothing and
+records what it needed; `prepare` (before the next step, outside the graph) grows the buffers,
+up to the model's cap, past which fracture stops with a warning.
+
+Several fractures in one step (decision 9): candidates are taken in decreasing excess (ties by
+cluster id); a candidate sharing a particle with an already chosen one waits for the next step.
+The NumPy implementation of the same change (`splitting.apply_fracture`) is the test oracle.
 """
 
 from __future__ import annotations
 
-import time
 import warnings
 
 import numpy as np
 import warp as wp
 
-from .fragments import label_fragments, stable_fragment_ids
+from .conditional import run_if
+from .kernels import pieces as pk
+from .kernels import topology_change as tk
 from .kernels.fracture import detect_fracture
-from .splitting import Candidate, apply_fracture
-from .state import CLUSTER_FIELDS, PARTICLE_FIELDS
+from .kernels.reductions import launch_per_cluster
+from .kernels.scan import Scanner
+from .splitting import RELATIVE_MIN_CLUSTER_MASS, FractureEvent
+
+#: Event ring length bounds (the ring holds at least one step's worth of splits).
+EVENT_RING_MIN, EVENT_RING_MAX = 256, 4096
+
+
+def _capture_while(condition: wp.array, body) -> None:
+    wp.capture_while(condition, body)
 
 
 class FractureStage:
-    """Owns the detection buffers; `run` returns the events of this step (possibly empty)."""
+    """Owns the scratch of the device topology change, the event ring and the host mirrors."""
 
-    def __init__(self, model):
+    def __init__(self, model, state, pieces: int):
         self.model = model
         self.exhausted = False
-        self.host_ms = 0.0
+        self.needs = None
+        self._last_head = 0
+        self._copied = None
+        self._pending = False
+        self._results: dict[int, dict] = {}
+        self._persist = {tk.STEP: int(state.step), tk.NEXT_FRAGMENT: int(state.next_fragment_id),
+                         tk.PIECES: int(pieces), tk.MULTI_PIECE: int(pieces > 1)}
         self._allocate()
 
+    # -- buffers ------------------------------------------------------------------------------
     def _allocate(self) -> None:
-        self.cluster_excess = wp.zeros(self.model.cluster_capacity, dtype=float, device=self.model.device)
-        self.candidate_count = wp.zeros(1, dtype=int, device=self.model.device)
+        m, d = self.model, self.model.device
+        N, C, K = m.capacities
+        old = self.counters.numpy() if hasattr(self, "counters") else None
+        self.counters = wp.zeros(tk.COUNTER_SLOTS, dtype=int, device=d)
+        init = np.zeros(tk.COUNTER_SLOTS, np.int32)
+        if old is not None:
+            init[tk.PER_STEP_SLOTS:] = old[tk.PER_STEP_SLOTS:]
+        else:
+            for slot, value in self._persist.items():
+                init[slot] = value
+        self.counters.assign(init)
+        self.cluster_excess = wp.zeros(C, dtype=float, device=d)
+        w = tk.Work()
+        w.counters = self.counters
+        w.excess = self.cluster_excess
+        for name, dtype, n in (("status", int, C), ("parent", int, C), ("partner", int, C), ("com", wp.vec3d, C),
+                               ("touched", int, C), ("new_count", int, C), ("new_mass", float, C),
+                               ("new_rank", int, C), ("cluster_flag", int, C), ("cluster_value", int, C),
+                               ("cluster_scan", int, C), ("cluster_scan2", int, C), ("event_location", wp.vec3, C),
+                               ("event_normal", wp.vec3, C), ("event_stretch", float, C), ("event_rank", int, C), ("performed", int, C),
+                               ("best", int, N), ("root", int, N), ("particle_flag", int, N),
+                               ("particle_value", int, N), ("particle_scan", int, N), ("particle_scan2", int, N),
+                               ("particle_scale", float, N), ("member_rank", int, K), ("member_flag", int, K),
+                               ("member_target", int, K)):
+            setattr(w, name, wp.zeros(n, dtype=dtype, device=d))
+        self.work = w
+        s = tk.Staged()
+        for name, dtype, n in (("member_particle", int, K), ("member_cluster", int, K), ("member_mass", float, K),
+                               ("particle_members", int, K), ("particle_offsets", int, N + 1),
+                               ("particle_mass", float, N), ("rest_positions", wp.vec3, N),
+                               ("particle_radius", float, N), ("particle_body", int, N), ("q", wp.vec3, N),
+                               ("qd", wp.vec3, N), ("flags", int, N), ("fragment", int, N),
+                               ("cluster_offsets", int, C + 1), ("cluster_body", int, C), ("fp", wp.mat33, C),
+                               ("hardening", float, C), ("toughness_scale", float, C), ("clock", float, C),
+                               ("just_fractured", int, C), ("piece", int, C)):
+            setattr(s, name, wp.zeros(n, dtype=dtype, device=d))
+        self.staged = s
+        g = pk.PieceWork()
+        for name in ("link", "size", "best_size", "best_root", "fresh", "fresh_rank", "table"):
+            setattr(g, name, wp.zeros(C, dtype=int, device=d))
+        self.piece_work = g
+        self.round_counter = wp.zeros(1, dtype=int, device=d)
+        self.scan_total = wp.zeros(4, dtype=int, device=d)
+        self.scanner = Scanner(max(N, C, K), d)
+        ring = int(min(EVENT_RING_MAX, max(EVENT_RING_MIN, C)))
+        self.events = wp.zeros(ring, dtype=tk.Event, device=d)
+        pinned = wp.get_device(d).is_cuda
+        self._host_counters = wp.zeros(tk.COUNTER_SLOTS, dtype=int, device="cpu", pinned=pinned)
+        self._host_active = wp.zeros(m.active.shape[0], dtype=int, device="cpu", pinned=pinned)
+        self._host_events = wp.zeros(ring, dtype=tk.Event, device="cpu", pinned=pinned)
+        self._host_counters.numpy()[:] = init
+        self._host_active.numpy()[:] = m.active.numpy()
+        self._capacities = m.capacities
 
     def fit_capacity(self) -> None:
-        """Reallocate for the model's current cluster capacity (outside the captured step)."""
-        if self.cluster_excess.shape[0] != self.model.cluster_capacity:
+        """Reallocate for the model's current capacities (outside the captured step)."""
+        if self._capacities != self.model.capacities:
             self._allocate()
 
-    def detect(self, solver, state, params) -> None:
-        """Launch detection (inside the captured step)."""
-        m = self.model
-        self.candidate_count.zero_()
-        wp.launch(detect_fracture, dim=m.cluster_capacity, device=m.device,
+    # -- the device part (inside the captured step) -------------------------------------------
+    def record(self, solver, state, params) -> None:
+        m, d, w = self.model, self.model.device, self.work
+        N, C, K = m.capacities
+        t = m.members_struct()
+        r = state.rows_struct()
+        x = state.particle_q
+        wp.launch(tk.fracture_begin, dim=1, device=d, inputs=[self.counters, tk.PER_STEP_SLOTS])
+        wp.launch(detect_fracture, dim=C, device=d,
                   inputs=[m.active, solver.cluster_stretch, state.cluster_toughness_scale, m.cluster_body,
-                          solver.materials.rows,
-                          float(params.fracture_toughness_boost), float(params.fracture_toughness_falloff),
-                          float(params.solver_dt), int(bool(params.fracture_delay_repeated))],
+                          solver.materials.rows, float(params.fracture_toughness_boost),
+                          float(params.fracture_toughness_falloff), float(params.solver_dt),
+                          int(bool(params.fracture_delay_repeated)), int(self.exhausted)],
                   outputs=[state.cluster_fracture_clock, state.cluster_just_fractured, self.cluster_excess,
-                           self.candidate_count])
+                           self.counters])
+        launch_per_cluster(tk.cluster_centres, C, device=d, inputs=[t, x, w], outputs=[])
+        run_if(self.counters[tk.CANDIDATES:tk.CANDIDATES + 1],
+               lambda: self._split(solver, state, params, t, r, w))
+        threshold = float(params.fracture_outlier_threshold)
+        threshold = threshold if np.isfinite(threshold) and threshold > 0.0 else 0.0
+        wp.launch(tk.outlier_mark, dim=N, device=d, inputs=[t, x, solver.materials.rows, w, threshold])
+        wp.launch(tk.cull_check, dim=C, device=d,
+                  inputs=[t, w, int(params.fracture_min_cluster_size),
+                          float(RELATIVE_MIN_CLUSTER_MASS * m.total_mass)])
+        run_if(self.counters[tk.CHANGED:tk.CHANGED + 1], lambda: self._rebuild(state, t, r, w))
+        # the host mirrors (pinned memory, asynchronous on a GPU)
+        wp.copy(self._host_counters, self.counters)
+        wp.copy(self._host_active, m.active)
+        wp.copy(self._host_events, self.events)
 
-    def apply(self, solver, state, params) -> list:
-        """Host part: split the candidate clusters if there are any (state updated in place).
-        Returns the fracture events; `host_ms` is then its wall time [ms] after the candidate
-        count came back (on a GPU: without the wait for the device step), else 0."""
-        self.host_ms = 0.0
-        if self.exhausted or int(self.candidate_count.numpy()[0]) == 0:
-            return []
-        t0 = time.perf_counter()
-        try:
-            return self._split(solver, state, params)
-        finally:
-            self.host_ms = 1e3 * (time.perf_counter() - t0)
+    def _split(self, solver, state, params, t, r, w) -> None:
+        m, d = self.model, self.model.device
+        N, C, K = m.capacities
+        wp.launch(tk.selection_start, dim=1, device=d, inputs=[w])
 
-    def _split(self, solver, state, params) -> list:
-        m = self.model
-        C = m.cluster_count
-        excess = self.cluster_excess.numpy()[:C]
-        idx = np.flatnonzero(excess > 0.0)
-        stretch = solver.cluster_stretch.numpy()[:C]
-        normals = solver.cluster_stretch_dir.numpy()[:C]
-        candidates = [Candidate(int(c), normals[c].astype(np.float64), float(stretch[c]), float(excess[c]))
-                      for c in idx]
-        host = state.to_host(m)
-        limit_p, limit_c, _ = (int(m.capacity_cap * n) for n in m.initial_counts)
-        change = apply_fracture(m.topology, host["particle_q"].astype(np.float64), candidates,
-                                outlier_threshold=float(params.fracture_outlier_threshold),
-                                max_stretch=float(params.material_max_stretch),
-                                min_cluster_size=int(params.fracture_min_cluster_size),
-                                particle_capacity=limit_p, cluster_capacity=limit_c)
-        if change.capacity_exhausted:
-            warnings.warn("fracture buffers reached their cap: further fracture is disabled, simulation goes on",
-                          RuntimeWarning, stacklevel=2)
-            self.exhausted = True
-        topo = change.topology
-        new = {}
-        for name in PARTICLE_FIELDS:
-            new[name] = host[name].take(change.particle_source, axis=0)
-        for name in CLUSTER_FIELDS:
-            new[name] = host[name].take(change.cluster_source, axis=0)
-        split = change.fractured_clusters
-        if len(split):
-            new["cluster_fracture_clock"][split] = 0.0
-            if params.fracture_delay_repeated:
-                new["cluster_just_fractured"][split] = 1
-        labels = label_fragments(topo)
-        ids, next_id = stable_fragment_ids(host["particle_fragment"], change.particle_source, labels,
-                                           state.next_fragment_id)
-        new["particle_fragment"] = ids.astype(np.int32)
-        if not m.fits(topo):
-            m.grow_to_fit(topo)
-        m.upload(topo)
-        state.load_host(m, new)
-        state.next_fragment_id = next_id
-        solver.fragment_count = int(labels.max()) + 1 if len(labels) else 0  # one id per label
-        for ev in change.events:
-            ev.step, ev.time = state.step, state.time
-        solver.notify_model_changed()
-        return change.events
+        def round_():
+            wp.launch(_zero_first, dim=1, device=d, inputs=[self.counters, tk.UNDECIDED])
+            wp.launch(tk.select_best, dim=N, device=d, inputs=[t, w])
+            launch_per_cluster(tk.select_decide, C, device=d, inputs=[t, w, self.counters[tk.UNDECIDED:]],
+                               outputs=[])
+        _capture_while(self.counters[tk.UNDECIDED:tk.UNDECIDED + 1], round_)
+        wp.launch(tk.chosen_flags, dim=C, device=d, inputs=[t, w])
+        self.scanner.exclusive_scan(w.cluster_flag, w.cluster_scan, self.counters, tk.CHOSEN)
+        self.scanner.exclusive_scan(w.cluster_value, w.cluster_scan2, self.counters, tk.CLONE_BOUND)
+        wp.launch(tk.split_fits, dim=1, device=d, inputs=[t, w, N, C])
+        launch_per_cluster(tk.split_clusters, C, device=d,
+                           inputs=[t, r, w, state.particle_q, solver.cluster_stretch, solver.cluster_stretch_dir,
+                                   int(bool(params.fracture_delay_repeated))], outputs=[])
+        wp.launch(tk.hole_clusters, dim=C, device=d, inputs=[t, w])
+        wp.launch(tk.clone_count, dim=N, device=d, inputs=[t, state.particle_q, w])
+        self.scanner.exclusive_scan(w.particle_flag, w.particle_scan, self.counters, tk.CLONES)
+        wp.launch(tk.clone_apply, dim=N, device=d, inputs=[t, r, w])
+
+    def _rebuild(self, state, t, r, w) -> None:
+        m, d = self.model, self.model.device
+        N, C, K = m.capacities
+        s, g = self.staged, self.piece_work
+        # outlier clones (marked every step by outlier_mark)
+        self.scanner.exclusive_scan(w.particle_value, w.particle_scan, self.counters, tk.OUTLIERS)
+        wp.launch(tk.outlier_fits, dim=1, device=d, inputs=[t, w, N])
+        wp.launch(tk.outlier_apply, dim=N, device=d, inputs=[t, r, w])
+        # which clusters and particles stay, and where they go
+        wp.launch(tk.performed_flags, dim=C, device=d, inputs=[t, w])
+        self.scanner.exclusive_scan(w.performed, w.event_rank, self.scan_total, 0)
+        self.scanner.exclusive_scan(w.cluster_flag, w.cluster_scan, self.counters, tk.KEPT_CLUSTERS)
+        self.scanner.exclusive_scan(w.cluster_value, w.cluster_scan2, self.counters, tk.KEPT_MEMBERS)
+        wp.launch(tk.particle_keep, dim=N, device=d, inputs=[t, w])
+        self.scanner.exclusive_scan(w.particle_flag, w.particle_scan, self.counters, tk.KEPT_PARTICLES)
+        self.scanner.exclusive_scan(w.particle_value, w.particle_scan2, self.scan_total, 1)
+        # compaction into the staged arrays, then back
+        wp.launch(tk.scatter_members, dim=K, device=d, inputs=[t, w, s])
+        wp.launch(tk.gather_particles, dim=N, device=d, inputs=[t, r, w, s])
+        wp.launch(tk.scatter_clusters, dim=C, device=d, inputs=[t, r, w, s])
+        wp.launch(tk.write_events, dim=C, device=d, inputs=[w, state.sim_time, self.events])
+        wp.launch(tk.advance_event_head, dim=1, device=d, inputs=[w])
+        wp.launch(tk.commit_members, dim=K, device=d, inputs=[t, s, w])
+        wp.launch(tk.commit_particles, dim=N + 1, device=d, inputs=[t, r, s, w])
+        wp.launch(tk.commit_clusters, dim=C + 1, device=d, inputs=[t, r, s, w])
+        wp.launch(tk.commit_counts, dim=1, device=d, inputs=[t, w])
+        launch_per_cluster(tk.rederive_clusters, C, device=d, inputs=[t], outputs=[])
+        # fragments
+        wp.launch(pk.link_init, dim=C, device=d, inputs=[t, g, w])
+
+        def link_round():
+            wp.launch(pk.link_round_start, dim=1, device=d, inputs=[w])
+            wp.launch(pk.link_hook, dim=N, device=d, inputs=[t, g, w])
+            wp.launch(pk.link_compress, dim=C, device=d, inputs=[t, g])
+        _capture_while(self.counters[tk.LINKING:tk.LINKING + 1], link_round)
+        wp.launch(pk.piece_sizes, dim=N, device=d, inputs=[t, g])
+        wp.launch(pk.piece_claims, dim=C, device=d, inputs=[t, r, g])
+        wp.launch(pk.piece_winners, dim=C, device=d, inputs=[t, r, g])
+        wp.launch(pk.piece_fresh, dim=C, device=d, inputs=[t, r, g, w])
+        self.scanner.exclusive_scan(g.fresh, g.fresh_rank, self.scan_total, 2)
+        wp.launch(pk.piece_ids, dim=C, device=d, inputs=[t, r, g, w, state.piece_fragment])
+        wp.launch(pk.piece_commit, dim=C, device=d, inputs=[t, r, g, w, self.scan_total, 2, state.piece_fragment])
+        wp.launch(pk.particle_fragments, dim=N, device=d, inputs=[t, r, g])
+
+    # -- the host part (after the step) --------------------------------------------------------
+    def step_submitted(self, step: int) -> None:
+        """The step `step` was launched with its copies to the mirrors enqueued after it."""
+        d = wp.get_device(self.model.device)
+        self._copied = wp.record_event() if d.is_cuda else None
+        self._pending = True
+        self._pending_step = int(step)
+        self.model.mark_counts_pending(self)
+
+    def resolve(self) -> None:
+        """Wait for the last step's copies and adopt them: the live counts, the new events, what
+        a step that did not fit needed (`needs`, for `Solver` to grow the buffers). The mirrors
+        are overwritten by the next step, so the solver resolves before launching it."""
+        if not self._pending:
+            return
+        self._pending = False
+        if self._copied is not None:
+            wp.synchronize_event(self._copied)
+        counters = self._host_counters.numpy().copy()
+        self.model.set_counts(self._host_active.numpy())
+        events = self._drain(counters)
+        if counters[tk.CHANGED] > 0:
+            self.model.topology_changed()
+        need_p, need_c = int(counters[tk.NEED_PARTICLES]), int(counters[tk.NEED_CLUSTERS])
+        if need_p or need_c:
+            m = self.model
+            self.needs = (max(need_p, m.particle_capacity), max(need_c, m.cluster_capacity), m.membership_capacity)
+        self._results[self._pending_step] = {"events": events, "counters": counters}
+        for old in [k for k in self._results if k < self._pending_step - 16]:
+            del self._results[old]
+
+    def result(self, step: int) -> dict | None:
+        """{"events": [FractureEvent], "counters": int array} of step `step` (resolving the last
+        step if needed); None once it is too old."""
+        if self._pending and self._pending_step == step:
+            self.resolve()
+        return self._results.get(step)
+
+    def _drain(self, counters) -> list:
+        head = int(counters[tk.EVENT_HEAD])
+        ring = self._host_events.numpy()
+        n = head - self._last_head
+        out = []
+        if n > len(ring):
+            warnings.warn(f"{n - len(ring)} fracture events were overwritten before the host read them",
+                          RuntimeWarning, stacklevel=3)
+        for k in range(max(self._last_head, head - len(ring)), head):
+            e = ring[k % len(ring)]
+            out.append(FractureEvent(cluster=int(e["cluster"]), new_cluster=int(e["new_cluster"]),
+                                     location=np.asarray(e["location"], np.float64),
+                                     normal=np.asarray(e["normal"], np.float64), stretch=float(e["stretch"]),
+                                     step=int(e["step"]), time=float(e["time"])))
+        self._last_head = head
+        return out
+
+    def pieces(self) -> tuple[int, int]:
+        """(live pieces, next unused fragment id) as of the last resolved step."""
+        self.resolve()
+        c = self._host_counters.numpy()
+        return int(c[tk.PIECES]), int(c[tk.NEXT_FRAGMENT])
+
+    @property
+    def multi_piece(self) -> wp.array:
+        """int [1] device flag: more than one piece (collisions look for contacts)."""
+        return self.counters[tk.MULTI_PIECE:tk.MULTI_PIECE + 1]
 
 
-def initial_fragments(topology) -> tuple[np.ndarray, int]:
-    """Fragment ids of a fresh topology (connected pieces numbered from 0) and the next free id."""
-    labels = label_fragments(topology)
-    _, ids = np.unique(labels, return_inverse=True)
-    return ids.astype(np.int32), int(ids.max()) + 1 if len(ids) else 0
+@wp.kernel
+def _zero_first(a: wp.array(dtype=int), slot: int):
+    a[slot] = 0
+

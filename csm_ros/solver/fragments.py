@@ -98,60 +98,70 @@ def label_fragments(topo: Topology) -> np.ndarray:
     return rank.take(first).astype(np.int64)
 
 
-def stable_fragment_ids(
-    old_ids: np.ndarray,
-    particle_source: np.ndarray,
-    new_labels: np.ndarray,
-    next_id: int,
-) -> tuple[np.ndarray, int]:
-    """Carry fragment ids across a topology change.
+def cluster_pieces(topo: Topology, labels: np.ndarray) -> np.ndarray:
+    """Root of every cluster's piece: the smallest cluster index with the same fragment label
+    (labels: int64 [N] from `label_fragments`) -> int64 [C]; an empty cluster is its own root."""
+    C = topo.cluster_count
+    offsets = np.asarray(topo.cluster_offsets)
+    filled = offsets[1:] > offsets[:-1]
+    lab = np.full(C, -1, np.int64)
+    lab[filled] = np.asarray(labels)[np.asarray(topo.member_particle)[offsets[:-1][filled]]]
+    root = np.arange(C, dtype=np.int64)
+    if filled.any():
+        first = np.full(int(lab.max()) + 1, C, np.int64)
+        np.minimum.at(first, lab[filled], np.flatnonzero(filled))
+        root[filled] = first[lab[filled]]
+    return root
 
-    Args:
-        old_ids: int64 [N_old] fragment id of every old particle (negative: none).
-        particle_source: int64 [N_new] old particle each new particle came from (negative: none).
-        new_labels: int64 [N_new] fragment labels of the new topology (`label_fragments`).
-        next_id: first unused id.
 
-    Each new fragment claims the old id carried by most of its particles (ties: smaller id).
-    When several fragments claim the same old id, the one with the most particles carrying it
-    keeps it (ties: larger fragment, then smaller label); every other fragment gets a fresh id
-    ``next_id, next_id + 1, ...`` in increasing label order. Fresh ids start at
-    max(next_id, max(old_ids) + 1) so they never collide with an old id.
+def initial_pieces(topo: Topology) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Fragment bookkeeping of a fresh topology: (particle fragment ids int32 [N] = the labels,
+    cluster_piece int32 [C] (each cluster's piece root), piece_fragment int32 [C] (the id of the
+    piece rooted at each root index, 0 elsewhere), next unused id)."""
+    labels = label_fragments(topo)
+    roots = cluster_pieces(topo, labels)
+    table = np.zeros(topo.cluster_count, np.int32)
+    offsets = np.asarray(topo.cluster_offsets)
+    filled = np.flatnonzero(offsets[1:] > offsets[:-1])
+    table[roots[filled]] = labels[np.asarray(topo.member_particle)[offsets[:-1][filled]]]
+    count = int(labels.max()) + 1 if len(labels) else 0
+    return labels.astype(np.int32), roots.astype(np.int32), table, count
 
-    Returns (int64 [N_new] id per new particle, updated next_id).
+
+def carry_piece_ids(topo: Topology, cluster_piece: np.ndarray, piece_fragment: np.ndarray, next_id: int
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """The stable-id policy of `kernels/pieces.py`, in NumPy (its test oracle).
+
+    topo: the new (derived) topology; cluster_piece: int [C] the root index each cluster's
+    piece had at the previous labelling (carried through the change); piece_fragment: the
+    previous root -> id table. A piece claims the id of the old piece of its root (smallest)
+    cluster; of several claimants the one with the most particles keeps it (ties: smaller
+    root); the others get ``next_id, next_id + 1, ...`` in root order.
+
+    Returns (particle ids int32 [N], new cluster_piece int32 [C], new table int32 [C], next_id).
     """
-    old_ids = np.asarray(old_ids, np.int64)
-    src = np.asarray(particle_source, np.int64)
-    lab = np.asarray(new_labels, np.int64)
-    n_new = len(lab)
-    next_id = int(next_id)
-    if len(old_ids):
-        next_id = max(next_id, int(old_ids.max()) + 1)
-    if n_new == 0:
-        return np.zeros(0, np.int64), next_id
-    F = int(lab.max()) + 1
-    size = np.bincount(lab, minlength=F)
-    valid = (src >= 0) & (src < len(old_ids))
-    L = lab[valid]
-    oid = old_ids[src[valid]]
-    L, oid = L[oid >= 0], oid[oid >= 0]
-    comp_id = np.full(F, -1, np.int64)
-    if len(L):
-        # (label, old id) pairs as one int64 key: a 1-D unique, much faster than unique(axis=0)
-        span = int(oid.max()) + 1
-        keys, cnt = np.unique(L * span + oid, return_counts=True)
-        pairs = np.stack([keys // span, keys % span], axis=1)
-        # claim of each fragment: its most frequent old id (ties: smaller id)
-        o = np.lexsort((pairs[:, 1], -cnt, pairs[:, 0]))
-        pairs, cnt = pairs[o], cnt[o]
-        first = np.r_[True, pairs[1:, 0] != pairs[:-1, 0]]
-        cl_L, cl_id, cl_cnt = pairs[first, 0], pairs[first, 1], cnt[first]
-        # one winner per claimed id: most particles carrying it, then size, then label
-        o = np.lexsort((cl_L, -size[cl_L], -cl_cnt, cl_id))
-        cl_L, cl_id = cl_L[o], cl_id[o]
-        win = np.r_[True, cl_id[1:] != cl_id[:-1]]
-        comp_id[cl_L[win]] = cl_id[win]
-    fresh = np.flatnonzero((comp_id < 0) & (size > 0))
-    comp_id[fresh] = next_id + np.arange(len(fresh), dtype=np.int64)
-    next_id += len(fresh)
-    return comp_id[lab], next_id
+    labels = label_fragments(topo)
+    roots = cluster_pieces(topo, labels)
+    C = topo.cluster_count
+    offsets = np.asarray(topo.cluster_offsets)
+    filled = offsets[1:] > offsets[:-1]
+    is_root = filled & (roots == np.arange(C))
+    R = np.flatnonzero(is_root)
+    size = np.zeros(C, np.int64)
+    covered = np.diff(np.asarray(topo.particle_offsets)) > 0
+    first_cluster = np.asarray(topo.member_cluster)[np.asarray(topo.particle_members)[
+        np.asarray(topo.particle_offsets)[:-1][covered]]]
+    np.add.at(size, roots[first_cluster], 1)
+    claim = np.asarray(cluster_piece, np.int64)[R]
+    order = np.lexsort((R, -size[R], claim))  # by claim, then larger, then smaller root
+    win = np.zeros(len(R), bool)
+    win[order[np.r_[True, claim[order][1:] != claim[order][:-1]]]] = True
+    ids = np.zeros(C, np.int64)
+    ids[R[win]] = np.asarray(piece_fragment, np.int64)[claim[win]]
+    fresh = R[~win]
+    ids[fresh] = next_id + np.arange(len(fresh))
+    table = np.zeros(C, np.int32)
+    table[R] = ids[R]
+    particle = np.zeros(topo.particle_count, np.int32)
+    particle[covered] = ids[roots[first_cluster]]
+    return particle, roots.astype(np.int32), table, int(next_id + len(fresh))

@@ -1,11 +1,13 @@
-"""Model: the static, per-topology device arrays of a scene.
+"""Model: the device arrays of a scene's particle-cluster topology.
 
-A `Model` is uploaded from a host `Topology` (the ground truth of memberships); fracture
-edits the topology on the host and calls `Model.upload` again. Arrays are allocated with
-head-room (`capacity`) so a topology change rarely reallocates; the kernels of a step launch
-over the capacities and skip the rows past the live counts, which they read from the device
-array `active` (`kernels/active.py`), so a captured step survives a topology change that
-fits the buffers. All geometry is float32 on the device.
+A `Model` is uploaded once from a host `Topology`; from then on fracture edits the device
+arrays in place, inside the step (`fracture.FractureStage`), and the host `topology` is
+downloaded again only when someone asks for it. Arrays are allocated with head-room
+(`capacity`) so a topology change rarely reallocates; the kernels of a step launch over the
+capacities and skip the rows past the live counts, which they read from the device array
+`active` (`kernels/active.py`), so a captured step survives every topology change that fits
+the buffers. The host's live counts are a mirror of `active`, copied after each step. All
+geometry is float32 on the device.
 """
 
 from __future__ import annotations
@@ -16,8 +18,10 @@ import warnings
 import numpy as np
 import warp as wp
 
+from .kernels.active import ACTIVE_SLOTS
 from .kernels.reductions import launch_per_cluster
 from .kernels.shape_matching import cluster_rest_sums
+from .kernels.topology_change import Members
 from .topology import Topology, topology_from_bodies
 
 #: Initial head-room of the particle / cluster / membership buffers over the scene's counts.
@@ -64,6 +68,7 @@ class Model:
             the device at upload (`kernels.shape_matching.cluster_rest_sums`), not per step.
         cluster_aqq_inv: mat33 [C] pseudo-inverse of A_qq [1/(kg m^2)].
         cluster_width: float [C] rest radius h_c [m].
+        cluster_rank: int [C] rank of A_qq (3 for a solid cluster; culled below 2).
     Collision radii:
         particle_radius: float [N] collision radius [m] (that of the particle's body).
         body_radius: host float64 [B] collision radius of every body [m]; max_particle_radius [m].
@@ -71,14 +76,16 @@ class Model:
         particle_body: int [N], cluster_body: int [C] body index (a cluster never spans bodies).
         body_material: host list [B] of each body's own ``material.*`` / ``fracture.*`` overrides.
     Live counts:
-        active: int [2] the live particle and cluster counts on the device (`kernels/active.py`).
+        active: int [3] the live particle, cluster and membership counts on the device
+            (`kernels/active.py`); `particle_count`, `cluster_count`, `membership_count` mirror
+            them on the host (waiting, on a GPU, for the last step's copy).
+        total_mass: the scene's mass at upload [kg] (the scale of the culling threshold).
     Planes and every other interaction live in `Control` (they are addressable at runtime).
     """
 
     def __init__(self, topology: Topology, device: str, body_radius=None,
                  capacity: tuple[int, int, int] | None = None, body_material=None):
         self.device = device
-        self.topology = topology
         bodies = int(np.max(topology.particle_body)) + 1 if topology.particle_count else 1
         self.body_radius = (np.zeros(bodies) if body_radius is None else
                             np.asarray(body_radius, np.float64).reshape(-1))
@@ -90,6 +97,9 @@ class Model:
         self.initial_counts = (topology.particle_count, topology.cluster_count, topology.membership_count)
         self.capacity_cap = CAPACITY_CAP
         self.particle_capacity, self.cluster_capacity, self.membership_capacity = capacity
+        self._pending = None
+        self._topology_stale = False
+        self.total_mass = float(np.sum(topology.masses))
         self._allocate()
         self.upload(topology)
 
@@ -114,7 +124,16 @@ class Model:
         self.cluster_mq = wp.zeros(C, dtype=wp.vec3d, device=d)
         self.cluster_aqq_inv = wp.zeros(C, dtype=wp.mat33, device=d)
         self.cluster_width = wp.zeros(C, dtype=float, device=d)
-        self.active = wp.zeros(2, dtype=int, device=d)
+        self.cluster_rank = wp.zeros(C, dtype=int, device=d)
+        self.active = wp.zeros(ACTIVE_SLOTS, dtype=int, device=d)
+        members = Members()
+        for name in Members.vars:
+            setattr(members, name, getattr(self, name))
+        self._members = members
+
+    def members_struct(self) -> Members:
+        """The topology arrays as one kernel argument (`kernels.topology_change.Members`)."""
+        return self._members
 
     @property
     def capacities(self) -> tuple[int, int, int]:
@@ -126,32 +145,87 @@ class Model:
                 and topology.cluster_count <= self.cluster_capacity
                 and topology.membership_count <= self.membership_capacity)
 
-    def grow_to_fit(self, topology: Topology) -> bool:
-        """Reallocate (doubling) so `topology` fits, within `CAPACITY_CAP`. Returns False if it cannot."""
+    def grown_capacities(self, need) -> tuple[int, int, int] | None:
+        """Capacities (doubling) that hold `need` = (particles, clusters, memberships), within
+        `capacity_cap` times the initial counts; None if the cap cannot hold them."""
         caps = list(self.capacities)
-        need = [topology.particle_count, topology.cluster_count, topology.membership_count]
-        limit = [max(16, int(CAPACITY_CAP * n)) for n in self.initial_counts]
+        limit = [max(16, int(self.capacity_cap * n)) for n in self.initial_counts]
         for i in range(3):
+            if need[i] > limit[i]:
+                return None
             while caps[i] < need[i]:
                 caps[i] *= 2
-            if caps[i] > limit[i]:
-                if need[i] > limit[i]:
-                    return False
-                caps[i] = limit[i]
-        if tuple(caps) != self.capacities:
-            self.particle_capacity, self.cluster_capacity, self.membership_capacity = caps
-            self._allocate()
-        return True
+            caps[i] = min(caps[i], max(limit[i], self.capacities[i]))
+        return tuple(caps)
+
+    def reallocate(self, capacities: tuple[int, int, int]) -> None:
+        """New buffers of `capacities` holding the current topology (outside the captured step)."""
+        topo = self.topology
+        self.particle_capacity, self.cluster_capacity, self.membership_capacity = capacities
+        self._allocate()
+        self.upload(topo)
+
+    # -- live counts and the host topology -------------------------------------------------------
+    def mark_counts_pending(self, source) -> None:
+        """The device counts changed in a step whose copies `source.resolve()` waits for."""
+        self._pending = source
+
+    def set_counts(self, active: np.ndarray) -> None:
+        self._counts = tuple(int(v) for v in active[:3])
+
+    def topology_changed(self) -> None:
+        """The device topology was edited; `topology` downloads it again when asked."""
+        self._topology_stale = True
+
+    def _live(self) -> tuple[int, int, int]:
+        if self._pending is not None:
+            source, self._pending = self._pending, None
+            source.resolve()
+        return self._counts
+
+    @property
+    def particle_count(self) -> int:
+        return self._live()[0]
+
+    @property
+    def cluster_count(self) -> int:
+        return self._live()[1]
+
+    @property
+    def membership_count(self) -> int:
+        return self._live()[2]
+
+    @property
+    def topology(self) -> Topology:
+        """The host (NumPy) copy of the live topology, downloaded when the device edited it."""
+        self._live()
+        if self._topology_stale:
+            self._topology = self.download()
+            self._topology_stale = False
+        return self._topology
+
+    def download(self) -> Topology:
+        """The live device topology as a derived host `Topology` (the memberships' weights are
+        their shares w_ic / W_i; rest offsets as stored)."""
+        N, C, K = self._live()
+        return Topology(
+            rest_positions=self.rest_positions.numpy()[:N].astype(np.float64),
+            masses=self.particle_mass.numpy()[:N].astype(np.float64),
+            particle_body=self.particle_body.numpy()[:N].astype(np.int32),
+            cluster_offsets=self.cluster_offsets.numpy()[:C + 1].astype(np.int64),
+            member_particle=self.member_particle.numpy()[:K].astype(np.int64),
+            member_weight=self.member_share.numpy()[:K].astype(np.float64),
+            member_rest_offset=self.member_rest_offset.numpy()[:K].astype(np.float64),
+        ).derive(recentre=False)
 
     # -- upload -------------------------------------------------------------------------------
     def upload(self, topology: Topology) -> None:
         """Copy a (derived) topology into the device arrays; it must fit the capacities."""
         if not self.fits(topology):
-            raise ValueError("topology exceeds the model capacity; call grow_to_fit first")
+            raise ValueError("topology exceeds the model capacity; call reallocate first")
         t = topology
-        self.topology = t
-        self.particle_count, self.cluster_count, self.membership_count = (
-            t.particle_count, t.cluster_count, t.membership_count)
+        self._topology, self._topology_stale, self._pending = t, False, None
+        self._counts = (t.particle_count, t.cluster_count, t.membership_count)
         # the solver's particle mass is the sum of its memberships' float32 effective masses, so
         # that m_i (w_ic / W_i) = mu_ic holds exactly for the stored values (momentum balance)
         mu32 = t.member_mass.astype(np.float32)
@@ -177,7 +251,8 @@ class Model:
         copy_rows(self.cluster_mass, t.cluster_mass.astype(np.float32))
         copy_rows(self.cluster_aqq_inv, t.cluster_aqq_inv.astype(np.float32))
         copy_rows(self.cluster_width, t.cluster_width.astype(np.float32))
-        copy_rows(self.active, np.array([t.particle_count, t.cluster_count], np.int32))
+        copy_rows(self.cluster_rank, t.cluster_rank.astype(np.int32))
+        copy_rows(self.active, np.array([t.particle_count, t.cluster_count, t.membership_count], np.int32))
         if t.cluster_count:
             launch_per_cluster(cluster_rest_sums, t.cluster_count, device=self.device,
                                inputs=[self.cluster_offsets, self.member_mass, self.member_rest_offset],
@@ -186,7 +261,7 @@ class Model:
     def to_device(self, device: str) -> "Model":
         """The same model (topology, radii, capacities) on another device."""
         m = Model(self.topology, device, self.body_radius, self.capacities, self.body_material)
-        m.initial_counts, m.capacity_cap = self.initial_counts, self.capacity_cap
+        m.initial_counts, m.capacity_cap, m.total_mass = self.initial_counts, self.capacity_cap, self.total_mass
         return m
 
 

@@ -24,7 +24,6 @@ import warp as wp
 from .collisions import body_spacing
 from .control import Control
 from .interactions import BarrierPlane, Projectile, interaction_from_spec
-from .fracture import initial_fragments
 from .model import Model, cluster_bodies, resolve_device
 from .params import SimParams, apply_overrides
 from .solver import Solver, StepReport
@@ -102,10 +101,10 @@ class Simulation:
         self.model = Model(self._initial_topology, self.device, self._body_radius,
                            body_material=[b.material for b in self.scene.bodies])
         host = self._initial_host(self.model)
-        host["particle_fragment"], next_id = initial_fragments(self._initial_topology)
-        self.state = State.from_host(self.model, host, next_fragment_id=next_id)
+        pieces = len(np.unique(host["particle_fragment"]))
+        self.state = State.from_host(self.model, host, next_fragment_id=int(host["particle_fragment"].max(initial=-1)) + 1)
         self.solver = Solver(self.model, self.params, force_all_stages=self.force_all_stages)
-        self.solver.fragment_count = int(next_id)
+        self.solver.fragment_count = pieces
 
     # -- running ------------------------------------------------------------------------------
     def step(self, *, profile: bool = False) -> StepReport:
@@ -139,6 +138,8 @@ class Simulation:
         """Move model, state and solver to `device`, carrying every live value."""
         device = resolve_device(device)
         host = self.state.to_host(self.model)
+        if self.solver.fracture is not None:
+            self.state.next_fragment_id = self.solver.fracture.pieces()[1]
         time, step, next_id = self.state.time, self.state.step, self.state.next_fragment_id
         self.model = self.model.to_device(device)
         self.state = State.from_host(self.model, host, time, step, next_id)

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import time as _time
 import warnings
-from dataclasses import dataclass, field
 
 import numpy as np
 import warp as wp
@@ -27,6 +26,7 @@ from .fracture import FractureStage
 from .interactions import InteractionTables
 from .kernels.contact import push_out_of_projectiles
 from .kernels.grips import drive_grips, grip_toughness_scale
+from .kernels import topology_change as ftk
 from .kernels.impulse import apply_impulse
 from .kernels.integrate import commit_plastic, finish_substep
 from .kernels.output import particle_output_fields
@@ -38,7 +38,6 @@ from .params import REFERENCE_DT, SPEC_BY_NAME
 from .pipeline import Pipeline, build_pipeline
 
 
-@dataclass
 class StepReport:
     """What one step did.
 
@@ -50,24 +49,45 @@ class StepReport:
         particle_count, cluster_count, fragment_count: live counts after the step.
         stages: the stages that ran.
         timings: per-stage wall times [ms] when the step was profiled, else empty.
-        topology_ms: host wall time [ms] of the fracture topology update of this step (split,
-            re-derive, upload; after the device step finished), 0 in a step without candidates.
         launch: how the device part ran: "graph" (a captured graph replayed), "capture" (captured
             this step, then launched), "eager" (kernel by kernel: profiling, graphs off, or
             the CAPTURE_AFTER_STEPS steps after a change).
+
+    With fracture on, `fractures` and the counts come from the step's device counters: the
+    first read waits (on a GPU) for the step's copy to the host, so a caller that only times
+    steps never synchronises.
     """
 
-    step: int
-    time: float
-    wall_ms: float
-    fractures: list = field(default_factory=list)
-    particle_count: int = 0
-    cluster_count: int = 0
-    fragment_count: int = 1
-    stages: tuple = ()
-    timings: dict = field(default_factory=dict)
-    launch: str = "eager"
-    topology_ms: float = 0.0
+    def __init__(self, step: int, time: float, wall_ms: float, *, stages: tuple = (), timings: dict | None = None,
+                 launch: str = "eager", fractures: list | None = None, counts: tuple = (0, 0, 1), resolve=None):
+        self.step, self.time, self.wall_ms = step, time, wall_ms
+        self.stages, self.timings, self.launch = stages, timings if timings is not None else {}, launch
+        self._fractures, self._counts, self._resolve = fractures or [], counts, resolve
+
+    def _resolved(self) -> None:
+        if self._resolve is not None:
+            resolve, self._resolve = self._resolve, None
+            self._fractures, self._counts = resolve()
+
+    @property
+    def fractures(self) -> list:
+        self._resolved()
+        return self._fractures
+
+    @property
+    def particle_count(self) -> int:
+        self._resolved()
+        return self._counts[0]
+
+    @property
+    def cluster_count(self) -> int:
+        self._resolved()
+        return self._counts[1]
+
+    @property
+    def fragment_count(self) -> int:
+        self._resolved()
+        return self._counts[2]
 
 
 #: Toughness multiplier of clusters that straddle a grip plane (ALGORITHM.md section 3, decision 4).
@@ -101,7 +121,7 @@ class Solver:
         self.materials = MaterialTable(model.device, model.body_material)
         self.materials.update(params)
         self._allocate_scratch()
-        self.fracture = FractureStage(model)
+        self.fracture = None  # the FractureStage, made by `attach` when a step first needs it
         self.collisions = None
         self._fragment_count = 1
         self.pipeline = self._build_pipeline()
@@ -129,7 +149,8 @@ class Solver:
                 self._cluster_com.shape[0] != self.model.cluster_capacity:
             self._allocate_scratch()
         # buffers follow the capacities here, outside the captured step (no allocation in a graph)
-        self.fracture.fit_capacity()
+        if self.fracture is not None:
+            self.fracture.fit_capacity()
         if self.collisions is not None:
             self.collisions.fit_capacity()
         self._toughness_dirty = True
@@ -137,6 +158,8 @@ class Solver:
     @property
     def fragment_count(self) -> int:
         """Number of separate pieces (bodies and fragments); more than one enables collisions."""
+        if self.fracture is not None:
+            return self.fracture.pieces()[0]
         return self._fragment_count
 
     @fragment_count.setter
@@ -148,7 +171,12 @@ class Solver:
             self._invalidate_graph()
 
     def _build_pipeline(self) -> Pipeline:
-        pipe = build_pipeline(self.params, self.tables.counts, getattr(self, "_fragment_count", 1),
+        # with fracture, a single piece can break: the collision stage is there, gated on the
+        # device by the piece count (FractureStage.multi_piece)
+        pieces = getattr(self, "_fragment_count", 1)
+        if self.materials.fracture and not self.force_all_stages:
+            pieces = max(pieces, 2)
+        pipe = build_pipeline(self.params, self.tables.counts, pieces,
                               self.force_all_stages, plastic=self.materials.plastic, fracture=self.materials.fracture)
         if pipe.collisions and self.collisions is None:
             self.collisions = CollisionStage(self.model)
@@ -201,6 +229,7 @@ class Solver:
         """Advance `state` by ``params.solver_dt`` (in place)."""
         t0 = _time.perf_counter()
         control = control if control is not None else Control()
+        self._prepare(state)
         p, m = self.params, self.model
         dt = float(p.solver_dt)
         timings: dict[str, float] = {}
@@ -214,7 +243,7 @@ class Solver:
         if profile:
             self._run_device_step(state, timings)
         elif self.use_graph and (self._graph is not None or self._steps_unchanged >= CAPTURE_AFTER_STEPS):
-            key = (id(state), m.capacities, m.particle_count > 0, m.cluster_count > 0)
+            key = (id(state), m.capacities)
             if self._graph is None or self._graph_key != key:
                 try:
                     with wp.ScopedCapture(device=m.device) as capture:
@@ -238,31 +267,71 @@ class Solver:
             self._run_device_step(state, None)
         self._advance_state_clock(state, dt)
         control.advance(state.time)
-        events, topology_ms = [], 0.0
-        if self.pipeline.fracture and m.cluster_count:
-            t = _time.perf_counter()
-            events = self.fracture.apply(self, state, p)
-            topology_ms = self.fracture.host_ms
-            if profile:
-                timings["fracture_topology"] = 1e3 * (_time.perf_counter() - t)
         self._steps_unchanged += 1
-        return StepReport(step=state.step, time=state.time, wall_ms=1e3 * (_time.perf_counter() - t0),
-                          fractures=events, particle_count=m.particle_count, cluster_count=m.cluster_count,
-                          fragment_count=self.fragment_count, stages=self.pipeline.stages, timings=timings,
-                          launch=launch, topology_ms=topology_ms)
+        wall_ms = 1e3 * (_time.perf_counter() - t0)
+        if self._fracturing():
+            self.fracture.step_submitted(state.step)
+            return StepReport(state.step, state.time, wall_ms, stages=self.pipeline.stages, timings=timings,
+                              launch=launch, resolve=lambda step=state.step: self._step_result(step))
+        return StepReport(state.step, state.time, wall_ms, stages=self.pipeline.stages, timings=timings,
+                          launch=launch, counts=(m.particle_count, m.cluster_count, self.fragment_count))
+
+    def _fracturing(self) -> bool:
+        return self.pipeline.fracture and self.fracture is not None
+
+    def attach(self, state, pieces: int) -> None:
+        """Make the fracture stage for `state` (its step count and fragment ids) with `pieces`
+        separate pieces to start from; called by `Simulation` and by `step` if needed."""
+        self.fracture = FractureStage(self.model, state, pieces)
+        self._fragment_count = int(pieces)
+        self.pipeline = self._build_pipeline()
+        self._invalidate_graph()
+
+    def _prepare(self, state) -> None:
+        """Before a step, outside the graph: adopt the last step's device counters and grow the
+        buffers a change that did not fit asked for (or stop fracture at the cap)."""
+        if self.pipeline.fracture and self.fracture is None:
+            self.attach(state, self._fragment_count)
+        if self.fracture is None:
+            return
+        self.fracture.resolve()
+        need = self.fracture.needs
+        if need is None:
+            return
+        self.fracture.needs = None
+        m = self.model
+        caps = m.grown_capacities(need)
+        if caps is None:
+            warnings.warn("fracture buffers reached their cap: further fracture is disabled, simulation goes on",
+                          RuntimeWarning, stacklevel=3)
+            self.fracture.exhausted = True
+            self._invalidate_graph()
+            return
+        host = state.to_host(m)
+        m.reallocate(caps)
+        state.load_host(m, host)
+        self.notify_model_changed()
+
+    def _step_result(self, step: int):
+        res = self.fracture.result(step)
+        events = res["events"] if res is not None else []
+        c = res["counters"] if res is not None else None
+        m = self.model
+        pieces = int(c[ftk.PIECES]) if c is not None else self.fragment_count
+        return events, (m.particle_count, m.cluster_count, pieces)
 
     def _run_device_step(self, state, timings: dict | None) -> None:
         """Everything that runs on the device in one step (captured as one graph)."""
         self._run_substeps(state, timings)
-        if self.pipeline.fracture and self.model.cluster_count:
+        if self._fracturing():
             if timings is None:
-                self.fracture.detect(self, state, self.params)
+                self.fracture.record(self, state, self.params)
             else:
                 wp.synchronize_device(self.model.device)
                 t = _time.perf_counter()
-                self.fracture.detect(self, state, self.params)
+                self.fracture.record(self, state, self.params)
                 wp.synchronize_device(self.model.device)
-                timings["fracture_detect"] = 1e3 * (_time.perf_counter() - t)
+                timings["fracture"] = 1e3 * (_time.perf_counter() - t)
 
     @staticmethod
     def _advance_state_clock(state, dt: float) -> None:
@@ -278,9 +347,7 @@ class Solver:
         dt_ratio = h / REFERENCE_DT
         plastic = 1 if pipe.plastic else 0
         # launched over the capacities: the kernels skip rows past the live counts (m.active)
-        N, C, dev = m.particle_capacity, m.cluster_capacity if m.cluster_count else 0, m.device
-        if m.particle_count == 0:
-            return
+        N, C, dev = m.particle_capacity, m.cluster_capacity, m.device
         active = m.active
 
         def timed(name, fn):
@@ -365,7 +432,11 @@ class Solver:
                     inputs=[active, pr.struct, state.sim_time, h, dt_ratio],
                     outputs=[x, v]))
             if pipe.collisions:
-                timed("collisions", lambda: self.collisions.run(self, state, h))
+                if self._fracturing():
+                    timed("collisions", lambda: run_if(self.fracture.multi_piece,
+                                                       lambda: self.collisions.run(self, state, h)))
+                else:
+                    timed("collisions", lambda: self.collisions.run(self, state, h))
             if pipe.plastic and C > 0:
                 timed("commit_plastic", lambda: wp.launch(
                     commit_plastic, dim=C, device=dev,

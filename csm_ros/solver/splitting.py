@@ -200,6 +200,7 @@ class _Editor:
         self.masses[:N] = topo.masses
         self.root = np.empty(N + extra_particles, np.int64)
         self.root[:N] = np.arange(N)
+        self.clone_parent = np.empty(extra_particles, np.int64)  # parent of each crack clone
         self.com = np.zeros((C + extra_clusters, 3))
         # the members' positions as columns [3, K]; they stay valid through the edits, since a
         # clone sits at its root particle's position
@@ -288,6 +289,7 @@ class _Editor:
             self.masses[parents] -= m_clone
             self.masses[clone_ids] = m_clone
             self.root[clone_ids] = self.root[parents]
+            self.clone_parent[clone_ids - self.topo.particle_count] = parents
         self.com[c] = self.com_of(stay)
         self.com[c_new] = self.com_of(move)
         return "ok", xbar, n
@@ -303,6 +305,7 @@ def apply_fracture(
     min_cluster_size: int,
     particle_capacity: int | None = None,
     cluster_capacity: int | None = None,
+    reference_mass: float | None = None,
 ) -> TopologyChange:
     """Perform the fracture topology changes of one step and return the new topology.
 
@@ -314,7 +317,8 @@ def apply_fracture(
         outlier_threshold: theta_o [1]; a member i of c with n_i > 1 and
             |x_i - xbar_c| > (1 + max_stretch) theta_o |q_ic| is split off into a clone that
             belongs only to c. A non-positive or infinite value disables the outlier pass.
-        max_stretch: strain limit gamma [1].
+        max_stretch: strain limit gamma [1], one value or one per body (indexed by
+            `topo.particle_body`).
         min_cluster_size: clusters with fewer members are culled [1].
         particle_capacity, cluster_capacity: optional maximum particle / cluster rows at any
             point of the pass (before compaction, so the result never exceeds them). A split
@@ -322,11 +326,19 @@ def apply_fracture(
             deferred, outlier cloning is truncated, and `capacity_exhausted` is set. Never raises
             for capacity.
 
+        reference_mass: the mass [kg] the relative culling threshold scales (default: the
+            current total).
+
+    Indices follow the device (`kernels/topology_change.py`): new halves in the order of the
+    split clusters' ids, then particles in the order originals, crack clones (by parent),
+    outlier clones (by parent, then the parent's membership order), compacted in that order.
+
     Returns a `TopologyChange` whose topology is derived with `recentre=True`.
     """
     x = np.asarray(x, np.float64).reshape(topo.particle_count, 3)
     candidates = list(candidates)
     chosen, deferred = select_candidates(topo, candidates)
+    chosen = sorted(chosen, key=lambda cand: int(cand.cluster))  # halves appended in cluster-id order
     order_rank: dict[int, int] = {}
     for k, c in enumerate(sorted(candidates, key=_priority_key)):
         order_rank.setdefault(int(c.cluster), k)
@@ -346,6 +358,12 @@ def apply_fracture(
             continue
         performed.append((int(cand.cluster), ed.n_clusters - 1, xbar, n, float(cand.stretch)))
     deferred.sort(key=lambda c: order_rank[c])
+    N0 = topo.particle_count
+    # the device's particle order: originals, crack clones by parent, outlier clones by parent
+    # and then the parent's membership order (position in the root's particle CSR)
+    crack_parent = ed.clone_parent[:ed.n_particles - N0].copy()
+    order_key = np.concatenate([np.arange(N0), N0 + np.argsort(np.argsort(crack_parent, kind="stable"),
+                                                                 kind="stable")]).astype(np.int64)
 
     Np, C = ed.n_particles, ed.n_clusters
     masses = ed.masses[:Np].copy()
@@ -381,7 +399,11 @@ def apply_fracture(
     if outlier_threshold > 0.0 and math.isfinite(outlier_threshold) and len(mp):
         dist = column_norms(ed.member_x - member_columns(com, mc))  # (x of root[mp], unchanged by the splits)
         n_i = np.bincount(mp, minlength=Np)
-        out = (n_i[mp] > 1) & (dist > (1.0 + max_stretch) * outlier_threshold * column_norms(q.T))
+        gamma = np.broadcast_to(np.asarray(max_stretch, np.float64), (1,)) if np.ndim(max_stretch) == 0 else \
+            np.asarray(max_stretch, np.float64)
+        body = np.asarray(topo.particle_body, np.int64)[root[mp]]
+        gamma_m = gamma[0] if np.ndim(max_stretch) == 0 else gamma[body]
+        out = (n_i[mp] > 1) & (dist > (1.0 + gamma_m) * outlier_threshold * column_norms(q.T))
         if out.any():
             # A particle whose memberships are all outliers keeps the one of its highest
             # cluster (the reference visits clusters in order and stops at n_i == 1).
@@ -397,6 +419,9 @@ def apply_fracture(
                 capacity_exhausted = True
                 idx = idx[:max(0, particle_capacity - Np)]
             if len(idx):
+                csr_pos = np.empty(len(ed.p_mem), np.int64)
+                csr_pos[ed.p_mem] = np.arange(len(ed.p_mem))
+                idx = idx[np.lexsort((csr_pos[idx], order_key[mp[idx]]))]
                 W = np.bincount(mp, weights=w, minlength=Np)
                 parents = mp[idx]
                 m_clone = (w[idx] / W[parents]) * masses[parents]
@@ -405,6 +430,7 @@ def apply_fracture(
                 root = np.concatenate([root, root[parents]])
                 mp = mp.copy()
                 mp[idx] = Np + np.arange(len(idx), dtype=np.int64)
+                order_key = np.concatenate([order_key, Np + np.arange(len(idx), dtype=np.int64)])
                 Np += len(idx)
                 outlier_clones = len(idx)
 
@@ -413,7 +439,7 @@ def apply_fracture(
     mu = (w / np.where(W[mp] > 0, W[mp], 1.0)) * masses[mp]
     counts = np.bincount(mc, minlength=C)
     M = np.bincount(mc, weights=mu, minlength=C)
-    total_mass = float(masses.sum())
+    total_mass = float(masses.sum()) if reference_mass is None else float(reference_mass)
     cull = (counts < min_cluster_size) | (rank < MIN_CLUSTER_RANK) | (M <= RELATIVE_MIN_CLUSTER_MASS * total_mass)
     keep_mem = ~cull[mc]
 
@@ -421,7 +447,12 @@ def apply_fracture(
     alive = np.bincount(mp[keep_mem], minlength=Np) > 0
     removed_mass = float(masses[~alive].sum())
 
-    # -- compaction (order kept)
+    # -- compaction (in the device's order)
+    perm = np.argsort(order_key, kind="stable")
+    masses, root, alive = masses[perm], root[perm], alive[perm]
+    rank_of = np.empty(Np, np.int64)
+    rank_of[perm] = np.arange(Np)
+    mp = rank_of[mp]
     new_p = np.cumsum(alive) - 1
     new_c = np.cumsum(~cull) - 1
     new_c[cull] = -1

@@ -15,7 +15,8 @@ PARTICLE_FIELDS = {"particle_q": wp.vec3, "particle_qd": wp.vec3, "particle_flag
                    "particle_fragment": int}
 #: Per-cluster state arrays and their Warp dtypes.
 CLUSTER_FIELDS = {"cluster_fp": wp.mat33, "cluster_hardening": float, "cluster_toughness_scale": float,
-                  "cluster_fracture_clock": float, "cluster_just_fractured": int}
+                  "cluster_fracture_clock": float, "cluster_just_fractured": int, "cluster_piece": int,
+                  "piece_fragment": int}
 
 
 class State:
@@ -31,6 +32,9 @@ class State:
         cluster_toughness_scale: float [C] toughness multiplier (10 for clusters straddling a grip plane, else 1).
         cluster_fracture_clock: float [C] time since the cluster last split [s] (inf: never).
         cluster_just_fractured: int [C] 1 while a split cluster waits for its stretch to relax.
+        cluster_piece: int [C] root cluster of the cluster's piece at the last fragment labelling.
+        piece_fragment: int [C] fragment id of the piece rooted at each cluster index (read at
+            root indices only; `kernels/pieces.py`).
         sim_time: float [1] device copy of the simulated time, advanced inside the step [s].
         time: simulated time [s]; step: steps taken; next_fragment_id: next unused fragment id.
     """
@@ -65,6 +69,17 @@ class State:
                 setattr(self, name, wp.zeros(cap, dtype=dtype, device=self.device))
             copy_rows(getattr(self, name), np.asarray(host[name]))
 
+    def rows_struct(self):
+        """The rows that travel with particles and clusters through a topology change, as one
+        kernel argument (`kernels.topology_change.Rows`)."""
+        from .kernels.topology_change import Rows
+
+        r = Rows()
+        r.q, r.qd, r.flags, r.fragment = self.particle_q, self.particle_qd, self.particle_flags, self.particle_fragment
+        r.fp, r.hardening, r.toughness_scale = self.cluster_fp, self.cluster_hardening, self.cluster_toughness_scale
+        r.clock, r.just_fractured, r.piece = self.cluster_fracture_clock, self.cluster_just_fractured, self.cluster_piece
+        return r
+
     def to_host(self, model) -> dict[str, np.ndarray]:
         """Host copies of the live rows of every array."""
         out = {}
@@ -76,16 +91,22 @@ class State:
 
 
 def initial_host_state(model, positions: np.ndarray, velocities: np.ndarray, toughness_scale: np.ndarray | float = 1.0) -> dict:
-    """Host arrays of a fresh state: F^p = I, no hardening, never fractured."""
+    """Host arrays of a fresh state: F^p = I, no hardening, never fractured, pieces labelled
+    (`fragments.initial_pieces`)."""
+    from .fragments import initial_pieces
+
     N, C = model.particle_count, model.cluster_count
+    fragment, cluster_piece, piece_fragment, _ = initial_pieces(model.topology)
     return {
         "particle_q": np.asarray(positions, np.float32).reshape(N, 3),
         "particle_qd": np.asarray(velocities, np.float32).reshape(N, 3),
         "particle_flags": np.zeros(N, np.int32),
-        "particle_fragment": np.zeros(N, np.int32),
+        "particle_fragment": fragment,
         "cluster_fp": np.tile(np.eye(3, dtype=np.float32), (C, 1, 1)),
         "cluster_hardening": np.zeros(C, np.float32),
         "cluster_toughness_scale": np.broadcast_to(np.asarray(toughness_scale, np.float32), (C,)).copy(),
         "cluster_fracture_clock": np.full(C, np.inf, np.float32),
         "cluster_just_fractured": np.zeros(C, np.int32),
+        "cluster_piece": cluster_piece,
+        "piece_fragment": piece_fragment,
     }

@@ -2,8 +2,8 @@
 
 A cluster is a candidate when its largest elastic principal stretch exceeds its toughness,
 sigma_1 - 1 > tau_c = tau_b * scale_c * (1 + boost * exp(-falloff * t_c)), and it is not waiting
-after a split (tau_b: the toughness of the cluster's body; `just_fractured`, cleared once sigma_1 - 1 <= tau_c). Only the candidate count
-is read back every step; the host reads the candidates only when the count is non-zero.
+after a split (tau_b: the toughness of the cluster's body; `just_fractured`, cleared once sigma_1 - 1 <= tau_c). The candidate count
+gates the device topology change (`fracture.FractureStage`); nothing is read back.
 """
 
 import warp as wp
@@ -23,6 +23,7 @@ def detect_fracture(
     falloff: float,
     dt: float,
     delay_repeated: int,
+    exhausted: int,
     # state (in/out)
     cluster_fracture_clock: wp.array(dtype=float),
     cluster_just_fractured: wp.array(dtype=int),
@@ -42,7 +43,7 @@ def detect_fracture(
     if waiting and excess <= 0.0:
         cluster_just_fractured[c] = 0
         waiting = False
-    if excess > 0.0 and not waiting:
+    if excess > 0.0 and not waiting and exhausted == 0:
         cluster_excess[c] = excess
         wp.atomic_add(candidate_count, 0, 1)
     else:

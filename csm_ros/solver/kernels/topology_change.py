@@ -1,0 +1,925 @@
+"""The fracture topology change on the device (ALGORITHM.md §9 with decisions 3, 6 and 9).
+
+Every kernel here runs inside the captured step; `fracture.FractureStage` launches them in
+this order and skips the phases a step does not need with device conditionals:
+
+1. every step: `fracture_begin` (per-step counters), `cluster_centres` (current centres of
+   mass), detection (`kernels/fracture.py`);
+2. with candidates: the conflict-free selection (`select_best` / `select_decide` rounds until
+   no candidate is undecided: exactly the greedy pick in decreasing excess, ties by cluster id,
+   of clusters that share no particle), `split_clusters` (the plane through the centre of mass,
+   new halves appended in cluster-id order, their rest data and ranks), crack propagation by
+   cloning (`clone_count`, `clone_apply`: one clone per particle whose other clusters lie on
+   the far side, clones appended in parent order);
+3. every step: outliers (`outlier_mark`, `outlier_apply`), culling (`cull_check`) and the
+   particles left in no cluster (`particle_keep`);
+4. when anything changed: compaction in order (`scatter_members`, `gather_particles`,
+   `scatter_clusters`, then `commit_*` back into the live arrays), `rederive_clusters`
+   (rest offsets, A_qq pseudo-inverse, rank, width, rest sums), fragment labels and ids
+   (`kernels/pieces.py`) and the fracture events (`write_events`).
+
+Memberships are never created: a split relabels the cluster of the moved ones (c -> c'), a
+clone relabels the particle (i -> i'), culling drops whole clusters. Particle masses are the
+sums of their memberships' effective masses mu_ic, so cloning conserves mass exactly and
+culling re-normalises the surviving memberships of a particle. Integer counters only (atomic
+adds of ints, scans): the same choices on CPU and CUDA.
+"""
+
+import warp as wp
+
+from ..materials import MAX_STRETCH, MaterialRow
+from .active import CLUSTERS, MEMBERS, PARTICLES
+from .reductions import block_max, block_sum
+
+# -- counters (int [COUNTER_SLOTS]) ------------------------------------------------------------
+#: candidates found by detection this step
+CANDIDATES = wp.constant(0)
+#: candidates still undecided in the current selection round
+UNDECIDED = wp.constant(1)
+#: chosen clusters, and the sum of their member counts (bound on the clones of the split)
+CHOSEN = wp.constant(2)
+CLONE_BOUND = wp.constant(3)
+#: 1 when the chosen clusters fit the buffers and are split this step
+GO = wp.constant(4)
+#: performed splits, split clones and outlier clones of this step
+SPLITS = wp.constant(5)
+CLONES = wp.constant(6)
+OUTLIERS = wp.constant(7)
+#: anything to rebuild: splits + outlier clones + culled clusters + particles in no cluster
+CHANGED = wp.constant(8)
+#: live counts after the change
+KEPT_CLUSTERS = wp.constant(9)
+KEPT_MEMBERS = wp.constant(10)
+KEPT_PARTICLES = wp.constant(11)
+#: rows a step would have needed when it did not fit (0: it fitted)
+NEED_PARTICLES = wp.constant(12)
+NEED_CLUSTERS = wp.constant(13)
+#: culled clusters and removed particles of this step
+CULLED = wp.constant(14)
+REMOVED = wp.constant(15)
+#: connected-components loop flag
+LINKING = wp.constant(16)
+#: persistent: events written so far, next unused fragment id, steps taken, live pieces
+EVENT_HEAD = wp.constant(17)
+NEXT_FRAGMENT = wp.constant(18)
+STEP = wp.constant(19)
+PIECES = wp.constant(20)
+#: 1 when there is more than one piece (collisions look for contacts)
+MULTI_PIECE = wp.constant(21)
+#: splits / clones / removed particles over the whole run
+TOTAL_SPLITS = wp.constant(22)
+COUNTER_SLOTS = 24
+#: the per-step slots `fracture_begin` clears
+PER_STEP_SLOTS = 17
+
+#: Cluster selection status.
+NOT_CANDIDATE = wp.constant(0)
+UNDECIDED_CANDIDATE = wp.constant(1)
+CHOSEN_CANDIDATE = wp.constant(2)
+REJECTED_CANDIDATE = wp.constant(3)
+
+#: Pseudo-inverse thresholds (topology.PINV_RELATIVE_TOL, PINV_ABSOLUTE_SPREAD squared).
+PINV_RELATIVE = wp.constant(wp.float64(1.0e-6))
+PINV_SPREAD2 = wp.constant(wp.float64(1.0e-12))
+
+
+@wp.struct
+class Members:
+    """The live particle-cluster topology (the arrays of `Model`)."""
+
+    active: wp.array(dtype=int)
+    cluster_offsets: wp.array(dtype=int)
+    member_particle: wp.array(dtype=int)
+    member_cluster: wp.array(dtype=int)
+    member_mass: wp.array(dtype=float)
+    member_share: wp.array(dtype=float)
+    member_rest_offset: wp.array(dtype=wp.vec3)
+    particle_offsets: wp.array(dtype=int)
+    particle_members: wp.array(dtype=int)
+    particle_mass: wp.array(dtype=float)
+    rest_positions: wp.array(dtype=wp.vec3)
+    particle_radius: wp.array(dtype=float)
+    particle_body: wp.array(dtype=int)
+    cluster_body: wp.array(dtype=int)
+    cluster_mass: wp.array(dtype=float)
+    cluster_mass64: wp.array(dtype=wp.float64)
+    cluster_mq: wp.array(dtype=wp.vec3d)
+    cluster_aqq_inv: wp.array(dtype=wp.mat33)
+    cluster_width: wp.array(dtype=float)
+    cluster_rank: wp.array(dtype=int)
+
+
+@wp.struct
+class Rows:
+    """Per-particle and per-cluster dynamic rows (the arrays of `State`) that travel with a
+    particle or cluster through cloning and compaction."""
+
+    q: wp.array(dtype=wp.vec3)
+    qd: wp.array(dtype=wp.vec3)
+    flags: wp.array(dtype=int)
+    fragment: wp.array(dtype=int)
+    fp: wp.array(dtype=wp.mat33)
+    hardening: wp.array(dtype=float)
+    toughness_scale: wp.array(dtype=float)
+    clock: wp.array(dtype=float)
+    just_fractured: wp.array(dtype=int)
+    piece: wp.array(dtype=int)
+
+
+@wp.struct
+class Work:
+    """Scratch of one topology change (capacity-sized)."""
+
+    counters: wp.array(dtype=int)
+    # clusters
+    excess: wp.array(dtype=float)
+    status: wp.array(dtype=int)
+    parent: wp.array(dtype=int)
+    partner: wp.array(dtype=int)
+    com: wp.array(dtype=wp.vec3d)
+    touched: wp.array(dtype=int)
+    new_count: wp.array(dtype=int)
+    new_mass: wp.array(dtype=float)
+    new_rank: wp.array(dtype=int)
+    cluster_flag: wp.array(dtype=int)
+    cluster_value: wp.array(dtype=int)
+    cluster_scan: wp.array(dtype=int)
+    cluster_scan2: wp.array(dtype=int)
+    event_location: wp.array(dtype=wp.vec3)
+    event_normal: wp.array(dtype=wp.vec3)
+    event_stretch: wp.array(dtype=float)
+    event_rank: wp.array(dtype=int)
+    performed: wp.array(dtype=int)
+    # particles
+    best: wp.array(dtype=int)
+    root: wp.array(dtype=int)
+    particle_flag: wp.array(dtype=int)
+    particle_value: wp.array(dtype=int)
+    particle_scan: wp.array(dtype=int)
+    particle_scan2: wp.array(dtype=int)
+    particle_scale: wp.array(dtype=float)
+    # memberships
+    member_rank: wp.array(dtype=int)
+    member_flag: wp.array(dtype=int)
+    member_target: wp.array(dtype=int)
+
+
+@wp.struct
+class Staged:
+    """The compacted arrays, written by the scatter/gather kernels and committed back."""
+
+    member_particle: wp.array(dtype=int)
+    member_cluster: wp.array(dtype=int)
+    member_mass: wp.array(dtype=float)
+    particle_members: wp.array(dtype=int)
+    particle_offsets: wp.array(dtype=int)
+    particle_mass: wp.array(dtype=float)
+    rest_positions: wp.array(dtype=wp.vec3)
+    particle_radius: wp.array(dtype=float)
+    particle_body: wp.array(dtype=int)
+    q: wp.array(dtype=wp.vec3)
+    qd: wp.array(dtype=wp.vec3)
+    flags: wp.array(dtype=int)
+    fragment: wp.array(dtype=int)
+    cluster_offsets: wp.array(dtype=int)
+    cluster_body: wp.array(dtype=int)
+    fp: wp.array(dtype=wp.mat33)
+    hardening: wp.array(dtype=float)
+    toughness_scale: wp.array(dtype=float)
+    clock: wp.array(dtype=float)
+    just_fractured: wp.array(dtype=int)
+    piece: wp.array(dtype=int)
+
+
+@wp.struct
+class Event:
+    """One performed split as the host reads it (indices after the change, -1: culled)."""
+
+    cluster: int
+    new_cluster: int
+    location: wp.vec3
+    normal: wp.vec3
+    stretch: float
+    step: int
+    time: float
+
+
+# -- helpers -----------------------------------------------------------------------------------
+@wp.func
+def root_of(p: int, t: Members, w: Work):
+    """The particle whose (pre-change) particle CSR row lists the memberships of p."""
+    if p < t.active[PARTICLES]:
+        return p
+    return w.root[p]
+
+
+@wp.func
+def better(a: int, b: int, excess: wp.array(dtype=float)):
+    """Candidate a goes before b: larger excess, ties by smaller cluster id."""
+    ea = excess[a]
+    eb = excess[b]
+    return ea > eb or (ea == eb and a < b)
+
+
+@wp.func
+def block_exclusive_count(flag: int):
+    """(number of lanes before this one with a nonzero flag, total over the block)."""
+    t = wp.tile(flag)
+    return wp.untile(wp.tile_scan_exclusive(t)), wp.tile_sum(t)[0]
+
+
+@wp.func
+def sym_rank_and_pinv(a: wp.mat33d, mass: wp.float64):
+    """Rank and pseudo-inverse of a symmetric PSD 3x3 A_qq [kg m^2] (topology.pseudo_inverse_sym:
+    eigenvalues below 1e-6 of the largest or below mass * 1e-12 m^2 count as zero)."""
+    vec = wp.mat33d()
+    val = wp.vec3d()
+    wp.eig3(a, vec, val)
+    top = wp.max(wp.max(wp.abs(val[0]), wp.abs(val[1])), wp.abs(val[2]))
+    inv = wp.mat33d(wp.float64(0.0))
+    rank = int(0)
+    for k in range(3):
+        lam = val[k]
+        if top > wp.float64(0.0) and wp.abs(lam) > PINV_RELATIVE * top and wp.abs(lam) > mass * PINV_SPREAD2:
+            rank += 1
+            e = wp.vec3d(vec[0, k], vec[1, k], vec[2, k])
+            inv += wp.outer(e, e) / lam
+    return rank, inv
+
+
+# -- 1. every step -----------------------------------------------------------------------------
+@wp.kernel
+def fracture_begin(counters: wp.array(dtype=int), per_step: int):
+    """Clear the per-step counters and count the step (one thread)."""
+    for i in range(per_step):
+        counters[i] = 0
+    counters[STEP] = counters[STEP] + 1
+
+
+@wp.kernel
+def cluster_centres(t: Members, x: wp.array(dtype=wp.vec3), w: Work):
+    """Centre of mass of every live cluster from the current positions [m] (float64), and the
+    per-step cluster scratch reset. One block per cluster (capacity)."""
+    c, lane = wp.tid()
+    live = c < t.active[CLUSTERS]
+    start = int(0)
+    end = int(0)
+    if live:
+        start = t.cluster_offsets[c]
+        end = t.cluster_offsets[c + 1]
+    s = wp.vec3d(0.0)
+    m = start + lane
+    while m < end:
+        s += wp.float64(t.member_mass[m]) * wp.vec3d(x[t.member_particle[m]])
+        m += wp.block_dim()
+    s = block_sum(s)
+    if lane == 0:
+        mass = t.cluster_mass64[c] if live else wp.float64(0.0)
+        w.com[c] = s / mass if mass > wp.float64(0.0) else wp.vec3d(0.0)
+        w.parent[c] = c
+        w.partner[c] = -1
+        w.touched[c] = 0
+        w.status[c] = NOT_CANDIDATE
+        if live and w.excess[c] > 0.0:  # detection ran before this pass
+            w.status[c] = UNDECIDED_CANDIDATE
+
+
+# -- 2. selection ------------------------------------------------------------------------------
+@wp.kernel
+def selection_start(w: Work):
+    w.counters[UNDECIDED] = 1
+
+
+@wp.kernel
+def select_best(t: Members, w: Work):
+    """Per particle: the best candidate among its clusters that is undecided or chosen."""
+    p = wp.tid()
+    if p >= t.active[PARTICLES]:
+        return
+    best = int(-1)
+    for j in range(t.particle_offsets[p], t.particle_offsets[p + 1]):
+        d = t.member_cluster[t.particle_members[j]]
+        s = w.status[d]
+        if s == UNDECIDED_CANDIDATE or s == CHOSEN_CANDIDATE:
+            if best < 0 or better(d, best, w.excess):
+                best = d
+    w.best[p] = best
+
+
+@wp.kernel
+def select_decide(t: Members, w: Work, round_counter: wp.array(dtype=int)):
+    """Per undecided candidate (one block): chosen when it is the best at all its particles,
+    rejected when one of its particles belongs to a chosen candidate, else undecided."""
+    c, lane = wp.tid()
+    if c >= t.active[CLUSTERS] or w.status[c] != UNDECIDED_CANDIDATE:
+        return
+    lose = int(0)
+    wait = int(0)
+    m = t.cluster_offsets[c] + lane
+    while m < t.cluster_offsets[c + 1]:
+        b = w.best[t.member_particle[m]]
+        if b != c:
+            wait = 1
+            if w.status[b] == CHOSEN_CANDIDATE:
+                lose = 1
+        m += wp.block_dim()
+    lose = block_sum(lose)
+    wait = block_sum(wait)
+    if lane == 0:
+        if lose > 0:
+            w.status[c] = REJECTED_CANDIDATE
+        elif wait == 0:
+            w.status[c] = CHOSEN_CANDIDATE
+        else:
+            wp.atomic_add(round_counter, 0, 1)
+
+
+@wp.kernel
+def chosen_flags(t: Members, w: Work):
+    """Per cluster (capacity): 1 for a chosen cluster, and its member count (the bound on the
+    clones its split can make)."""
+    c = wp.tid()
+    chosen = c < t.active[CLUSTERS] and w.status[c] == CHOSEN_CANDIDATE
+    w.cluster_flag[c] = 1 if chosen else 0
+    w.cluster_value[c] = t.cluster_offsets[c + 1] - t.cluster_offsets[c] if chosen else 0
+
+
+@wp.kernel
+def split_fits(t: Members, w: Work, particle_capacity: int, cluster_capacity: int):
+    """Whether this step's splits fit the buffers (one thread); else record what they need."""
+    n = w.counters[CHOSEN]
+    need_c = t.active[CLUSTERS] + n
+    need_p = t.active[PARTICLES] + w.counters[CLONE_BOUND]
+    if n > 0 and need_c <= cluster_capacity and need_p <= particle_capacity:
+        w.counters[GO] = 1
+    elif n > 0:
+        w.counters[NEED_CLUSTERS] = need_c
+        w.counters[NEED_PARTICLES] = need_p
+
+
+@wp.kernel
+def split_clusters(t: Members, r: Rows, w: Work, x: wp.array(dtype=wp.vec3),
+                   stretch: wp.array(dtype=float), stretch_dir: wp.array(dtype=wp.vec3), delay_repeated: int):
+    """Split every chosen cluster c (one block each) by the plane through its centre of mass
+    with the candidate normal (§9.2): members with (x - xbar).n >= 0 move to c' = C + rank.
+    Writes the halves' centres, rest offsets, member counts, masses and A_qq ranks, the
+    members' positions within their half, the event data, and c's state rows into c'."""
+    c, lane = wp.tid()
+    if w.counters[GO] == 0 or c >= t.active[CLUSTERS] or w.status[c] != CHOSEN_CANDIDATE:
+        return
+    n = wp.vec3d(stretch_dir[c])
+    norm = wp.length(n)
+    ok = norm > wp.float64(0.0) and wp.isfinite(norm)
+    if ok:
+        n = n / norm
+    xbar = w.com[c]
+    start = t.cluster_offsets[c]
+    end = t.cluster_offsets[c + 1]
+    # sides and the members' ranks within their side
+    pos_before = int(0)
+    neg_before = int(0)
+    base = start
+    while base < end:
+        m = base + lane
+        side = int(0)
+        if m < end and ok:
+            if wp.dot(wp.vec3d(x[t.member_particle[m]]) - xbar, n) >= wp.float64(0.0):
+                side = 1
+        prefix, total = block_exclusive_count(side)
+        if m < end:
+            if side == 1:
+                w.member_rank[m] = pos_before + prefix
+            else:
+                w.member_rank[m] = neg_before + (lane - prefix)
+        valid = wp.min(wp.block_dim(), end - base)
+        pos_before += total
+        neg_before += valid - total
+        base += wp.block_dim()
+    if not ok or pos_before == 0 or neg_before == 0:
+        return
+    c_new = t.active[CLUSTERS] + w.cluster_scan[c]
+    # per-side sums: mass, centre, rest centre
+    m0 = wp.float64(0.0)
+    m1 = wp.float64(0.0)
+    x0 = wp.vec3d(0.0)
+    x1 = wp.vec3d(0.0)
+    r0 = wp.vec3d(0.0)
+    r1 = wp.vec3d(0.0)
+    m = start + lane
+    while m < end:
+        p = t.member_particle[m]
+        mu = wp.float64(t.member_mass[m])
+        xp = wp.vec3d(x[p])
+        rp = wp.vec3d(t.rest_positions[p])
+        if wp.dot(xp - xbar, n) >= wp.float64(0.0):
+            t.member_cluster[m] = c_new
+            m1 += mu
+            x1 += mu * xp
+            r1 += mu * rp
+        else:
+            m0 += mu
+            x0 += mu * xp
+            r0 += mu * rp
+        m += wp.block_dim()
+    m0 = block_sum(m0)
+    m1 = block_sum(m1)
+    x0 = block_sum(x0)
+    x1 = block_sum(x1)
+    r0 = block_sum(r0)
+    r1 = block_sum(r1)
+    rb0 = r0 / m0
+    rb1 = r1 / m1
+    # rest offsets of the halves and their A_qq (for the rank test of culling)
+    a0 = wp.mat33d(wp.float64(0.0))
+    a1 = wp.mat33d(wp.float64(0.0))
+    m = start + lane
+    while m < end:
+        mu = wp.float64(t.member_mass[m])
+        rp = wp.vec3d(t.rest_positions[t.member_particle[m]])
+        if t.member_cluster[m] == c_new:
+            q = rp - rb1
+            a1 += mu * wp.outer(q, q)
+        else:
+            q = rp - rb0
+            a0 += mu * wp.outer(q, q)
+        t.member_rest_offset[m] = wp.vec3(q)
+        m += wp.block_dim()
+    a0 = block_sum(a0)
+    a1 = block_sum(a1)
+    if lane == 0:
+        rank0, inv0 = sym_rank_and_pinv(a0, m0)
+        rank1, inv1 = sym_rank_and_pinv(a1, m1)
+        w.partner[c] = c_new
+        w.parent[c_new] = c
+        w.touched[c] = 1
+        w.touched[c_new] = 1
+        w.com[c] = x0 / m0
+        w.com[c_new] = x1 / m1
+        w.new_count[c] = neg_before
+        w.new_count[c_new] = pos_before
+        w.new_mass[c] = float(m0)
+        w.new_mass[c_new] = float(m1)
+        w.new_rank[c] = rank0
+        w.new_rank[c_new] = rank1
+        w.event_location[c] = wp.vec3(xbar)
+        w.event_normal[c] = wp.vec3(n)
+        w.event_stretch[c] = stretch[c]
+        # c' inherits c's state; both halves restart their toughness clock (and wait)
+        t.cluster_body[c_new] = t.cluster_body[c]
+        r.fp[c_new] = r.fp[c]
+        r.hardening[c_new] = r.hardening[c]
+        r.toughness_scale[c_new] = r.toughness_scale[c]
+        r.piece[c_new] = r.piece[c]
+        r.clock[c] = 0.0
+        r.clock[c_new] = 0.0
+        r.just_fractured[c_new] = r.just_fractured[c]
+        if delay_repeated != 0:
+            r.just_fractured[c] = 1
+            r.just_fractured[c_new] = 1
+        wp.atomic_add(w.counters, SPLITS, 1)
+        wp.atomic_add(w.counters, CHANGED, 1)
+
+
+@wp.kernel
+def hole_clusters(t: Members, w: Work):
+    """The c' slot of a chosen cluster that could not be split (one side empty) stays an empty
+    cluster until culling drops it."""
+    c = wp.tid()
+    if w.counters[GO] == 0 or c >= t.active[CLUSTERS] or w.status[c] != CHOSEN_CANDIDATE or w.partner[c] >= 0:
+        return
+    hole = t.active[CLUSTERS] + w.cluster_scan[c]
+    w.touched[hole] = 1
+    w.new_count[hole] = 0
+    w.new_mass[hole] = 0.0
+    w.new_rank[hole] = 0
+    w.parent[hole] = hole
+
+
+@wp.kernel
+def clone_count(t: Members, x: wp.array(dtype=wp.vec3), w: Work):
+    """Crack propagation (§9.3), per particle: a member of a split cluster whose other clusters
+    have their centre on the other side of the plane gets one clone taking those memberships
+    (marked in `member_flag`); `particle_flag` = 1 for a particle that is cloned."""
+    p = wp.tid()
+    w.particle_flag[p] = 0
+    if p >= t.active[PARTICLES]:
+        return
+    split = int(-1)
+    side = int(0)
+    for j in range(t.particle_offsets[p], t.particle_offsets[p + 1]):
+        k = t.particle_members[j]
+        d = t.member_cluster[k]
+        o = w.parent[d]
+        if w.partner[o] >= 0:
+            split = o
+            if d != o:
+                side = 1
+    moved = int(0)
+    for j in range(t.particle_offsets[p], t.particle_offsets[p + 1]):
+        k = t.particle_members[j]
+        w.member_flag[k] = 0
+        if split >= 0:
+            d = t.member_cluster[k]
+            if w.partner[w.parent[d]] < 0:
+                xbar = wp.vec3d(w.event_location[split])
+                n = wp.vec3d(w.event_normal[split])
+                far = int(0)
+                if wp.dot(w.com[d] - xbar, n) >= wp.float64(0.0):
+                    far = 1
+                if far != side:
+                    w.member_flag[k] = 1
+                    moved += 1
+    if moved > 0:
+        w.particle_flag[p] = 1
+
+
+@wp.func
+def copy_particle_rows(src: int, dst: int, t: Members, r: Rows):
+    r.q[dst] = r.q[src]
+    r.qd[dst] = r.qd[src]
+    r.flags[dst] = r.flags[src]
+    r.fragment[dst] = r.fragment[src]
+    t.rest_positions[dst] = t.rest_positions[src]
+    t.particle_radius[dst] = t.particle_radius[src]
+    t.particle_body[dst] = t.particle_body[src]
+
+
+@wp.kernel
+def clone_apply(t: Members, r: Rows, w: Work):
+    """Create the clones counted by `clone_count` at N + rank (parent order) and re-point the
+    memberships they take."""
+    p = wp.tid()
+    if p >= t.active[PARTICLES] or w.particle_flag[p] == 0:
+        return
+    clone = t.active[PARTICLES] + w.particle_scan[p]
+    copy_particle_rows(p, clone, t, r)
+    w.root[clone] = p
+    for j in range(t.particle_offsets[p], t.particle_offsets[p + 1]):
+        k = t.particle_members[j]
+        if w.member_flag[k] != 0:
+            t.member_particle[k] = clone
+
+
+# -- 3. every step: outliers, culling, particles in no cluster ---------------------------------
+@wp.kernel
+def outlier_mark(t: Members, x: wp.array(dtype=wp.vec3), material: wp.array(dtype=MaterialRow), w: Work,
+                 threshold: float):
+    """Outliers (§9.5), per particle (after the split clones): a membership of a particle in
+    more than one cluster whose distance from the cluster's centre exceeds
+    (1 + gamma_body) threshold |q| is split off into a clone of its own; when all of a
+    particle's memberships qualify, the one of its highest cluster stays. Marks `member_flag`,
+    counts per particle in `particle_value`; counts the particles in no cluster as changes."""
+    p = wp.tid()
+    n_live = t.active[PARTICLES] + w.counters[CLONES]
+    w.particle_value[p] = 0
+    if p >= n_live:
+        return
+    rt = root_of(p, t, w)
+    limit = (1.0 + material[t.particle_body[p]][MAX_STRETCH]) * threshold
+    deg = int(0)
+    n_out = int(0)
+    top = int(-1)
+    top_cluster = int(-1)
+    xp = wp.vec3d(x[p])
+    for j in range(t.particle_offsets[rt], t.particle_offsets[rt + 1]):
+        k = t.particle_members[j]
+        if t.member_particle[k] == p:
+            deg += 1
+            w.member_flag[k] = 0
+            if threshold > 0.0:
+                dist = wp.length(xp - w.com[t.member_cluster[k]])
+                if dist > wp.float64(limit) * wp.float64(wp.length(t.member_rest_offset[k])):
+                    w.member_flag[k] = 1
+                    n_out += 1
+                    if t.member_cluster[k] > top_cluster:
+                        top_cluster = t.member_cluster[k]
+                        top = k
+    if deg == 0:
+        wp.atomic_add(w.counters, CHANGED, 1)
+        return
+    if deg < 2:
+        if n_out > 0:
+            for j in range(t.particle_offsets[rt], t.particle_offsets[rt + 1]):
+                k = t.particle_members[j]
+                if t.member_particle[k] == p:
+                    w.member_flag[k] = 0
+        return
+    if n_out == deg:
+        w.member_flag[top] = 0
+        n_out -= 1
+    w.particle_value[p] = n_out
+
+
+@wp.kernel
+def outlier_fits(t: Members, w: Work, particle_capacity: int):
+    """Keep the outlier clones only if they fit the particle buffer (one thread)."""
+    n = t.active[PARTICLES] + w.counters[CLONES] + w.counters[OUTLIERS]
+    if n > particle_capacity:
+        w.counters[NEED_PARTICLES] = wp.max(w.counters[NEED_PARTICLES], n)
+        w.counters[OUTLIERS] = 0
+    elif w.counters[OUTLIERS] > 0:
+        wp.atomic_add(w.counters, CHANGED, 1)
+
+
+@wp.kernel
+def outlier_apply(t: Members, r: Rows, w: Work):
+    """Create the outlier clones at N1 + rank (parent order, then the parent's membership order)."""
+    p = wp.tid()
+    n_live = t.active[PARTICLES] + w.counters[CLONES]
+    if p >= n_live or w.particle_value[p] == 0 or w.counters[OUTLIERS] == 0:
+        return
+    rt = root_of(p, t, w)
+    clone = n_live + w.particle_scan[p]
+    for j in range(t.particle_offsets[rt], t.particle_offsets[rt + 1]):
+        k = t.particle_members[j]
+        if t.member_particle[k] == p and w.member_flag[k] != 0:
+            copy_particle_rows(p, clone, t, r)
+            w.root[clone] = rt
+            t.member_particle[k] = clone
+            clone += 1
+
+
+@wp.kernel
+def cull_check(t: Members, w: Work, min_size: int, min_mass: float):
+    """Culling (§9.6), per cluster (after the splits): fewer than `min_size` members, a rank < 2
+    rest shape or a mass <= `min_mass` [kg]. `cluster_flag` = 1 for a cluster that stays,
+    `cluster_value` its member count."""
+    c = wp.tid()
+    n_clusters = t.active[CLUSTERS] + w.counters[CHOSEN] * w.counters[GO]
+    w.cluster_flag[c] = 0
+    w.cluster_value[c] = 0
+    if c >= n_clusters:
+        return
+    count = t.cluster_offsets[c + 1] - t.cluster_offsets[c]
+    mass = t.cluster_mass[c]
+    rank = t.cluster_rank[c]
+    if w.touched[c] != 0:
+        count = w.new_count[c]
+        mass = w.new_mass[c]
+        rank = w.new_rank[c]
+    if count < min_size or rank < 2 or mass <= min_mass:
+        wp.atomic_add(w.counters, CULLED, 1)
+        wp.atomic_add(w.counters, CHANGED, 1)
+    else:
+        w.cluster_flag[c] = 1
+        w.cluster_value[c] = count
+
+
+@wp.kernel
+def particle_keep(t: Members, w: Work):
+    """Per particle (after all clones): stays if one of its clusters stays; `particle_flag`,
+    its surviving membership count in `particle_value`, the factor re-normalising those
+    memberships' effective masses to the particle's mass in `particle_scale`."""
+    p = wp.tid()
+    n_live = t.active[PARTICLES] + w.counters[CLONES] + w.counters[OUTLIERS]
+    w.particle_flag[p] = 0
+    w.particle_value[p] = 0
+    if p >= n_live:
+        return
+    rt = root_of(p, t, w)
+    total = float(0.0)
+    kept = float(0.0)
+    n_kept = int(0)
+    for j in range(t.particle_offsets[rt], t.particle_offsets[rt + 1]):
+        k = t.particle_members[j]
+        if t.member_particle[k] == p:
+            mu = t.member_mass[k]
+            total += mu
+            if w.cluster_flag[t.member_cluster[k]] != 0:
+                kept += mu
+                n_kept += 1
+    if n_kept > 0:
+        w.particle_flag[p] = 1
+        w.particle_value[p] = n_kept
+        w.particle_scale[p] = total / kept
+    else:
+        wp.atomic_add(w.counters, REMOVED, 1)
+
+
+# -- 4. compaction ------------------------------------------------------------------------------
+@wp.kernel
+def scatter_members(t: Members, w: Work, s: Staged):
+    """Each surviving membership to its place in the compacted cluster CSR (clusters in order,
+    members in their old order within a cluster); `member_target` = that place."""
+    k = wp.tid()
+    w.member_target[k] = -1
+    if k >= t.active[MEMBERS]:
+        return
+    d = t.member_cluster[k]
+    if w.cluster_flag[d] == 0:
+        return
+    nd = w.cluster_scan[d]
+    rank = k - t.cluster_offsets[d]
+    if w.touched[d] != 0:
+        rank = w.member_rank[k]
+    pos = w.cluster_scan2[d] + rank
+    p = t.member_particle[k]
+    s.member_particle[pos] = w.particle_scan[p]
+    s.member_cluster[pos] = nd
+    s.member_mass[pos] = t.member_mass[k] * w.particle_scale[p]
+    w.member_target[k] = pos
+
+
+@wp.kernel
+def gather_particles(t: Members, r: Rows, w: Work, s: Staged):
+    """Each surviving particle to its compacted row: its state and rest rows, its memberships
+    in ascending cluster order (particle CSR) and its mass as their sum."""
+    p = wp.tid()
+    n_live = t.active[PARTICLES] + w.counters[CLONES] + w.counters[OUTLIERS]
+    if p >= n_live or w.particle_flag[p] == 0:
+        return
+    i = w.particle_scan[p]
+    start = w.particle_scan2[p]
+    s.particle_offsets[i] = start
+    if i == w.counters[KEPT_PARTICLES] - 1:
+        s.particle_offsets[i + 1] = start + w.particle_value[p]
+    s.q[i] = r.q[p]
+    s.qd[i] = r.qd[p]
+    s.flags[i] = r.flags[p]
+    s.fragment[i] = r.fragment[p]
+    s.rest_positions[i] = t.rest_positions[p]
+    s.particle_radius[i] = t.particle_radius[p]
+    s.particle_body[i] = t.particle_body[p]
+    rt = root_of(p, t, w)
+    n = int(0)
+    for j in range(t.particle_offsets[rt], t.particle_offsets[rt + 1]):
+        k = t.particle_members[j]
+        if t.member_particle[k] == p and w.member_target[k] >= 0:
+            pos = w.member_target[k]
+            key = s.member_cluster[pos]
+            # insertion into the sorted run [start, start + n)
+            h = start + n
+            while h > start and s.member_cluster[s.particle_members[h - 1]] > key:
+                s.particle_members[h] = s.particle_members[h - 1]
+                h -= 1
+            s.particle_members[h] = pos
+            n += 1
+    mass = float(0.0)
+    for h in range(start, start + n):
+        mass += s.member_mass[s.particle_members[h]]
+    s.particle_mass[i] = mass
+
+
+@wp.kernel
+def scatter_clusters(t: Members, r: Rows, w: Work, s: Staged):
+    """Each surviving cluster's rows to its compacted index, and the compacted CSR offsets."""
+    c = wp.tid()
+    if w.cluster_flag[c] == 0:
+        return
+    nc = w.cluster_scan[c]
+    s.cluster_offsets[nc] = w.cluster_scan2[c]
+    if nc == w.counters[KEPT_CLUSTERS] - 1:
+        s.cluster_offsets[nc + 1] = w.counters[KEPT_MEMBERS]
+    s.cluster_body[nc] = t.cluster_body[c]
+    s.fp[nc] = r.fp[c]
+    s.hardening[nc] = r.hardening[c]
+    s.toughness_scale[nc] = r.toughness_scale[c]
+    s.clock[nc] = r.clock[c]
+    s.just_fractured[nc] = r.just_fractured[c]
+    s.piece[nc] = r.piece[c]
+
+
+@wp.kernel
+def commit_members(t: Members, s: Staged, w: Work):
+    k = wp.tid()
+    if k >= w.counters[KEPT_MEMBERS]:
+        return
+    t.member_particle[k] = s.member_particle[k]
+    t.member_cluster[k] = s.member_cluster[k]
+    t.member_mass[k] = s.member_mass[k]
+    t.particle_members[k] = s.particle_members[k]
+
+
+@wp.kernel
+def commit_particles(t: Members, r: Rows, s: Staged, w: Work):
+    i = wp.tid()
+    n = w.counters[KEPT_PARTICLES]
+    if i > n:
+        return
+    t.particle_offsets[i] = s.particle_offsets[i] if i > 0 else 0
+    if i == n:
+        return
+    t.particle_mass[i] = s.particle_mass[i]
+    t.rest_positions[i] = s.rest_positions[i]
+    t.particle_radius[i] = s.particle_radius[i]
+    t.particle_body[i] = s.particle_body[i]
+    r.q[i] = s.q[i]
+    r.qd[i] = s.qd[i]
+    r.flags[i] = s.flags[i]
+    r.fragment[i] = s.fragment[i]
+
+
+@wp.kernel
+def commit_clusters(t: Members, r: Rows, s: Staged, w: Work):
+    c = wp.tid()
+    n = w.counters[KEPT_CLUSTERS]
+    if c > n:
+        return
+    t.cluster_offsets[c] = s.cluster_offsets[c] if c > 0 else 0
+    if c == n:
+        return
+    t.cluster_body[c] = s.cluster_body[c]
+    r.fp[c] = s.fp[c]
+    r.hardening[c] = s.hardening[c]
+    r.toughness_scale[c] = s.toughness_scale[c]
+    r.clock[c] = s.clock[c]
+    r.just_fractured[c] = s.just_fractured[c]
+    r.piece[c] = s.piece[c]
+
+
+@wp.kernel
+def commit_counts(t: Members, w: Work):
+    """The new live counts (one thread)."""
+    t.active[PARTICLES] = w.counters[KEPT_PARTICLES]
+    t.active[CLUSTERS] = w.counters[KEPT_CLUSTERS]
+    t.active[MEMBERS] = w.counters[KEPT_MEMBERS]
+    w.counters[TOTAL_SPLITS] = w.counters[TOTAL_SPLITS] + w.counters[SPLITS]
+
+
+@wp.kernel
+def rederive_clusters(t: Members):
+    """Rest data of every live cluster from its (compacted) memberships (ALGORITHM.md §5, 2016:
+    q_ic = r_i - rbar_c): the effective shares mu/m, mass M (float32 and the float64 sum of the
+    stored float32 mu), rest offsets, sum mu q, width h_c = max |q|, A_qq's pseudo-inverse and
+    rank. One block per cluster (capacity)."""
+    c, lane = wp.tid()
+    if c >= t.active[CLUSTERS]:
+        return
+    start = t.cluster_offsets[c]
+    end = t.cluster_offsets[c + 1]
+    mass = wp.float64(0.0)
+    sr = wp.vec3d(0.0)
+    m = start + lane
+    while m < end:
+        p = t.member_particle[m]
+        mu = t.member_mass[m]
+        t.member_share[m] = mu / t.particle_mass[p]
+        mass += wp.float64(mu)
+        sr += wp.float64(mu) * wp.vec3d(t.rest_positions[p])
+        m += wp.block_dim()
+    mass = block_sum(mass)
+    sr = block_sum(sr)
+    rbar = sr / mass
+    mq = wp.vec3d(0.0)
+    aqq = wp.mat33d(wp.float64(0.0))
+    width = float(0.0)
+    m = start + lane
+    while m < end:
+        q = wp.vec3(wp.vec3d(t.rest_positions[t.member_particle[m]]) - rbar)
+        t.member_rest_offset[m] = q
+        mu64 = wp.float64(t.member_mass[m])
+        qd = wp.vec3d(q)
+        mq += mu64 * qd
+        aqq += mu64 * wp.outer(qd, qd)
+        width = wp.max(width, wp.length(q))
+        m += wp.block_dim()
+    mq = block_sum(mq)
+    aqq = block_sum(aqq)
+    width = block_max(width)
+    if lane == 0:
+        rank, inv = sym_rank_and_pinv(aqq, mass)
+        t.cluster_mass[c] = float(mass)
+        t.cluster_mass64[c] = mass
+        t.cluster_mq[c] = mq
+        t.cluster_aqq_inv[c] = wp.mat33(inv)
+        t.cluster_width[c] = width
+        t.cluster_rank[c] = rank
+
+
+@wp.kernel
+def performed_flags(t: Members, w: Work):
+    """1 for a cluster split this step (before compaction, capacity; scanned into `event_rank`)."""
+    c = wp.tid()
+    w.performed[c] = 0
+    if w.partner[c] >= 0 and w.parent[c] == c:
+        w.performed[c] = 1
+
+
+@wp.kernel
+def write_events(w: Work, sim_time: wp.array(dtype=float), events: wp.array(dtype=Event)):
+    """One event per split of this step into the ring (`EVENT_HEAD` + its rank in cluster
+    order, `event_rank`), with the halves' compacted indices (-1 for a culled half); reads
+    the cull flags and compacted indices (`cluster_flag`, `cluster_scan`)."""
+    c = wp.tid()
+    if w.partner[c] < 0 or w.parent[c] != c:
+        return
+    slot = (w.counters[EVENT_HEAD] + w.event_rank[c]) % events.shape[0]
+    half = w.partner[c]
+    e = Event()
+    e.cluster = -1
+    e.new_cluster = -1
+    if w.cluster_flag[c] != 0:
+        e.cluster = w.cluster_scan[c]
+    if w.cluster_flag[half] != 0:
+        e.new_cluster = w.cluster_scan[half]
+    e.location = w.event_location[c]
+    e.normal = w.event_normal[c]
+    e.stretch = w.event_stretch[c]
+    e.step = w.counters[STEP]
+    e.time = sim_time[0]
+    events[slot] = e
+
+
+@wp.kernel
+def advance_event_head(w: Work):
+    w.counters[EVENT_HEAD] = w.counters[EVENT_HEAD] + w.counters[SPLITS]
