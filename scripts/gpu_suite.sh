@@ -26,7 +26,7 @@ if [[ "$what" == tests || "$what" == all ]]; then
   stage "CUDA tests"
   xd=""; $py -c "import xdist" 2>/dev/null && xd="-n 6"
   timeout 240 $py -m pytest -q -p no:cacheprovider $xd -k cuda -rfs test/test_solver_oracle.py test/test_solver_physics.py \
-    test/test_solver_degenerate.py test/test_fracture.py test/test_interactions.py test/test_solver_graph.py test/test_particle_grid.py 2>&1 | grep -v '^Module' \
+    test/test_solver_degenerate.py test/test_fracture.py test/test_fracture_device.py test/test_interactions.py test/test_solver_graph.py test/test_particle_grid.py 2>&1 | grep -v '^Module' \
     | tail -40 | tee "$res/pytest_cuda.txt"
   save
 fi

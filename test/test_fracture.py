@@ -1,4 +1,4 @@
-"""Fracture: detection on the device, topology change on the host, events, fragments."""
+"""Fracture: detection and topology change on the device, events, fragments."""
 
 import numpy as np
 import pytest
@@ -55,16 +55,6 @@ def test_pulled_bar_breaks_into_fragments(device, plastic):
     assert ev.step >= 1 and ev.time > 0 and ev.stretch > 1.1
     assert abs(np.linalg.norm(ev.normal) - 1) < 1e-6 and abs(ev.normal[0]) > 0.5  # pulled along x
     assert 0 <= ev.cluster < sim.cluster_count and 0 <= ev.new_cluster < sim.cluster_count
-
-
-def test_step_report_times_the_host_topology_update():
-    """`StepReport.topology_ms`: 0 in steps without candidates, > 0 (and within the step's wall
-    time) in every step that split clusters."""
-    sim = pulled_bar("cpu", 0.1)
-    reports = [sim.step() for _ in range(60)]
-    assert reports[0].topology_ms == 0.0 and not reports[0].fractures  # nothing stretched yet
-    split = [r for r in reports if r.fractures]
-    assert split and all(0.0 < r.topology_ms <= r.wall_ms for r in split)
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -168,7 +158,7 @@ def test_cluster_rest_sums_follow_every_upload(device):
         if sim.step().fractures or checked == 0:
             topo, m = sim.model.topology, sim.model
             C = topo.cluster_count
-            mu32 = topo.member_mass.astype(np.float32).astype(np.float64)
+            mu32 = m.member_mass.numpy()[:topo.membership_count].astype(np.float64)  # as stored on the device
             mass = np.add.reduceat(mu32, topo.cluster_offsets[:-1])
             np.testing.assert_allclose(m.cluster_mass64.numpy()[:C], mass, rtol=1e-12)
             assert np.abs(m.cluster_mq.numpy()[:C]).max() < 1e-6 * mass.max()  # recentred: zero up to round-off

@@ -11,7 +11,7 @@ import pytest
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from csm_ros.solver.fragments import label_fragments, stable_fragment_ids  # noqa: E402
+from csm_ros.solver.fragments import carry_piece_ids, initial_pieces, label_fragments  # noqa: E402
 from csm_ros.solver.splitting import Candidate, apply_fracture, check_topology  # noqa: E402
 from csm_ros.solver.topology import Topology  # noqa: E402
 
@@ -136,60 +136,38 @@ def test_cut_bar_into_two_fragments():
 
 def test_stable_ids_larger_piece_keeps_id():
     topo = make_bar()
+    ids0, piece, table, nxt = initial_pieces(topo)
+    assert nxt == 1 and np.all(ids0 == 0)
     ch = _cut(topo, 2)  # plane between layers 3 and 4: left piece smaller
     lab = label_fragments(ch.topology)
     assert lab.max() == 1
     sizes = np.bincount(lab)
     big = int(np.argmax(sizes))
     assert sizes[0] != sizes[1]
-    old = np.full(topo.particle_count, 7, np.int64)
-    ids, nxt = stable_fragment_ids(old, ch.particle_source, lab, next_id=8)
-    assert nxt == 9
-    assert np.all(ids[lab == big] == 7) and np.all(ids[lab != big] == 8)
-    # cut the larger piece again: ids 7 and 8 survive where they cover most particles
+    ids, piece, table, nxt = carry_piece_ids(ch.topology, piece[ch.cluster_source], table, nxt)
+    assert nxt == 2
+    assert np.all(ids[lab == big] == 0) and np.all(ids[lab != big] == 1)
+    # cut the larger piece again: ids 0 and 1 survive, the smaller new piece gets 2
     t2 = ch.topology
-    x_t2 = t2.rest_positions
     right = [c for c in range(t2.cluster_count) if lab[t2.cluster_members(c)[0]] == big]
     mid = right[len(right) // 2]
-    ch2 = apply_fracture(t2, x_t2, [Candidate(mid, np.array([1.0, 0, 0]), 1.3, 0.1)], **KW)
+    ch2 = apply_fracture(t2, t2.rest_positions, [Candidate(mid, np.array([1.0, 0, 0]), 1.3, 0.1)], **KW)
     lab2 = label_fragments(ch2.topology)
     assert lab2.max() == 2
-    ids2, nxt2 = stable_fragment_ids(ids, ch2.particle_source, lab2, nxt)
-    assert nxt2 == 10
-    assert set(np.unique(ids2).tolist()) == {7, 8, 9}
+    ids2, _, _, nxt2 = carry_piece_ids(ch2.topology, piece[ch2.cluster_source], table, nxt)
+    assert nxt2 == 3
+    assert set(np.unique(ids2).tolist()) == {0, 1, 2}
     for f in range(3):  # one id per fragment
         assert len(np.unique(ids2[lab2 == f])) == 1
-
-
-def test_stable_ids_conflicts_and_fresh_ids():
-    old = np.array([0, 0, 0, 0, 1, 1, 3, 3, 4, 4, 4])
-    src = np.array([0, 1, 2, 3, 4, 5, 3, 6, 7, 8, 9, 10, 0])
-    lab = np.array([0, 0, 1, 1, 2, 2, 1, 3, 3, 3, 3, 3, 4])
-    # comp 0: id0 x2; comp 1: id0 x3 -> wins id 0; comp 2: id1; comp 3: id3 x2 + id4 x3 -> 4;
-    # comp 4: id0 x1 -> loses; fresh ids in label order starting at max(next_id, 5)
-    ids, nxt = stable_fragment_ids(old, src, lab, next_id=2)
-    comp = {int(f): int(ids[lab == f][0]) for f in range(5)}
-    assert comp == {0: 5, 1: 0, 2: 1, 3: 4, 4: 6}
-    assert nxt == 7
-    # tie on overlap: the larger fragment keeps the id; then the smaller label
-    ids, _ = stable_fragment_ids(np.zeros(4, np.int64), np.array([0, 1, 2, 3, -1]),
-                                 np.array([0, 0, 1, 1, 1]), next_id=1)
-    assert ids.tolist() == [1, 1, 0, 0, 0]
-    ids, _ = stable_fragment_ids(np.zeros(4, np.int64), np.array([0, 1, 2, 3]), np.array([0, 0, 1, 1]), 1)
-    assert ids.tolist() == [0, 0, 1, 1]
-    # no valid source -> fresh
-    ids, nxt = stable_fragment_ids(np.zeros(0, np.int64), np.array([-1, -1]), np.array([0, 1]), 3)
-    assert ids.tolist() == [3, 4] and nxt == 5
-    ids, nxt = stable_fragment_ids(np.zeros(3, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), 1)
-    assert len(ids) == 0 and nxt == 1
+    small_old = ids[ch2.particle_source] == 1
+    assert np.all(ids2[small_old] == 1)  # the untouched piece keeps its id
 
 
 def test_ids_through_random_fracture_run():
     rng = np.random.default_rng(5)
     topo = make_bar(nx=30, ny=2, nz=2)
     x = topo.rest_positions.copy()
-    ids = np.zeros(topo.particle_count, np.int64)
-    nxt = 1
+    ids, piece, table, nxt = initial_pieces(topo)
     for _ in range(40):
         if topo.cluster_count == 0:
             break
@@ -200,8 +178,14 @@ def test_ids_through_random_fracture_run():
         topo, x = ch.topology, x[ch.particle_source]
         lab = label_fragments(topo)
         np.testing.assert_array_equal(lab, bfs_labels(topo))
-        ids, nxt = stable_fragment_ids(ids, ch.particle_source, lab, nxt)
+        old = ids[ch.particle_source]
+        ids, piece, table, nxt = carry_piece_ids(topo, piece[ch.cluster_source], table, nxt)
         F = int(lab.max()) + 1 if len(lab) else 0
+        # the largest piece made of one old fragment's particles keeps that id
+        for f in np.unique(old):
+            sizes = np.bincount(lab[old == f], minlength=F)
+            if (sizes == sizes.max()).sum() == 1 and np.all(old[lab == np.argmax(sizes)] == f):
+                assert np.all(ids[lab == np.argmax(sizes)] == f)
         per = [np.unique(ids[lab == f]) for f in range(F)]
         assert all(len(p) == 1 for p in per)
         assert len({int(p[0]) for p in per}) == F

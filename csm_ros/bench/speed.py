@@ -52,22 +52,19 @@ class FractureCounter:
     """Steps a simulation, counts the fracture events of the steps it ran and records each
     step's kind: how it launched (`StepReport.launch`), "+fracture" when it split clusters;
     `record_work` (called after a step, outside its timing) adds what the step's last substep
-    had to do (`Solver.last_substep_work`); `topology_ms` holds the host topology update time of
-    every step that had fracture candidates (`StepReport.topology_ms`)."""
+    had to do (`Solver.last_substep_work`). Reading a step's fractures waits for the step (on a
+    GPU), so every timed step includes its device time."""
 
     def __init__(self, sim):
         self.sim = sim
         self.fractures = 0
         self.kinds: list[str] = []
         self.work: list[str] = []
-        self.topology_ms: list[float] = []
 
     def step(self):
         report = self.sim.step()
         self.fractures += len(report.fractures)
         self.kinds.append(report.launch + ("+fracture" if report.fractures else ""))
-        if report.topology_ms > 0.0:
-            self.topology_ms.append(report.topology_ms)
         return report
 
     def record_work(self) -> None:
@@ -113,7 +110,7 @@ def measure_speed(scene, device: str, *, steps: int, warmup: int = 10, profile_s
     counter = FractureCounter(sim)
     for _ in range(int(warmup)):
         counter.step()
-    warm_fractures, counter.fractures, counter.kinds, counter.topology_ms = counter.fractures, 0, [], []
+    warm_fractures, counter.fractures, counter.kinds = counter.fractures, 0, []
     samples = time_calls(counter.step, sim.device, steps, budget_s=budget_s, after=counter.record_work)
     replayed = [(ms, w) for ms, k, w in zip(samples, counter.kinds, counter.work) if k == "graph"]
     result = {
@@ -127,7 +124,6 @@ def measure_speed(scene, device: str, *, steps: int, warmup: int = 10, profile_s
         "step": summarize(samples),
         "step_by_kind": by_kind(samples, counter.kinds),
         "replayed_by_work": by_kind([ms for ms, _ in replayed], [w for _, w in replayed]),
-        "topology_update": summarize(counter.topology_ms) if counter.topology_ms else None,
         "steps_per_second": 1e3 / summarize(samples)["median_ms"] if samples else 0.0,
         "particles_before": before["particles"],
         "clusters_before": before["clusters"],
@@ -160,10 +156,11 @@ def speed_text(r: dict) -> str:
 
     s = r["step"]
     lines = [table(
-        ["scene", "device", "particles", "clusters", "ms/step median", "p5", "p95", "steps/s", "timed", "fractures"],
+        ["scene", "device", "particles", "clusters", "ms/step mean", "median", "p99", "max", "steps/s", "timed",
+         "fractures"],
         [[r["scene"], r["device"], f"{r['particles_before']} -> {r['particles_after']}",
-          f"{r['clusters_before']} -> {r['clusters_after']}", s["median_ms"], s["p5_ms"], s["p95_ms"],
-          r["steps_per_second"], r["timed_steps"], r["fractures_timed"]]])]
+          f"{r['clusters_before']} -> {r['clusters_after']}", s["mean_ms"], s["median_ms"], s.get("p99_ms"),
+          s["max_ms"], r["steps_per_second"], r["timed_steps"], r["fractures_timed"]]])]
     lines.append(f"stages: {', '.join(r['stages'])}   setup {r['setup_s']:.2f} s   "
                  f"fractures in {r['warmup_steps']} warm-up steps: {r['fractures_warmup']}")
     groups = [("step_by_kind", "kind", "timed steps by kind (graph: replayed; capture: captured and launched; eager: "
@@ -173,13 +170,9 @@ def speed_text(r: dict) -> str:
     for key, label, title in groups:
         if r.get(key):
             lines.append("\n" + title)
-            lines.append(table([label, "steps", "ms median", "p5", "p95"],
-                               [[k, v["count"], v["median_ms"], v["p5_ms"], v["p95_ms"]] for k, v in r[key].items()]))
-    topo = r.get("topology_update")
-    if topo:
-        lines.append(f"\nhost topology update (split, re-derive, upload; after the device step) in the "
-                     f"{topo['count']} timed steps with fracture candidates: median {topo['median_ms']:.3f} ms, "
-                     f"p5 {topo['p5_ms']:.3f}, p95 {topo['p95_ms']:.3f}")
+            lines.append(table([label, "steps", "ms mean", "median", "p99", "max"],
+                               [[k, v["count"], v["mean_ms"], v["median_ms"], v.get("p99_ms"), v["max_ms"]]
+                                for k, v in r[key].items()]))
     prof = r.get("profile")
     if prof:
         total = prof["total_median_ms"] or float("nan")

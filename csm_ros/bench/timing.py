@@ -19,7 +19,7 @@ def synchronize(device: str) -> None:
 
 
 def summarize(samples_ms: Sequence[float]) -> dict:
-    """Median, 5th and 95th percentile, mean, min and max of `samples_ms` [ms], plus the count.
+    """Median, 5th, 95th and 99th percentile, mean, min and max of `samples_ms` [ms], plus the count.
 
     Percentiles use linear interpolation (NumPy's default), so ``p5 <= median <= p95`` always.
     An empty input gives NaN statistics and count 0.
@@ -27,11 +27,11 @@ def summarize(samples_ms: Sequence[float]) -> dict:
     a = np.asarray(samples_ms, dtype=np.float64)
     if a.size == 0:
         nan = math.nan
-        return {"count": 0, "median_ms": nan, "p5_ms": nan, "p95_ms": nan, "mean_ms": nan, "min_ms": nan,
-                "max_ms": nan}
-    p5, med, p95 = np.percentile(a, [5.0, 50.0, 95.0])
+        return {"count": 0, "median_ms": nan, "p5_ms": nan, "p95_ms": nan, "p99_ms": nan, "mean_ms": nan,
+                "min_ms": nan, "max_ms": nan}
+    p5, med, p95, p99 = np.percentile(a, [5.0, 50.0, 95.0, 99.0])
     return {"count": int(a.size), "median_ms": float(med), "p5_ms": float(p5), "p95_ms": float(p95),
-            "mean_ms": float(a.mean()), "min_ms": float(a.min()), "max_ms": float(a.max())}
+            "p99_ms": float(p99), "mean_ms": float(a.mean()), "min_ms": float(a.min()), "max_ms": float(a.max())}
 
 
 def time_calls(fn: Callable[[], object], device: str, count: int, *, budget_s: float = math.inf,
