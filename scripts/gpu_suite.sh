@@ -4,7 +4,9 @@
 # `source .gpuw/2/unpack.sh` (scripts/gpu_stage.sh). Results go to ${RESULTS:-gpu_out}/; when
 # $OUT is set, they are also packed into $OUT/gpu_results.tgz after every stage, so a run cut
 # short still returns what it finished. Stages run most important first, each under a timeout.
-# Usage: scripts/gpu_suite.sh [tests|bench|ros|all]
+# Usage: scripts/gpu_suite.sh [tests|bench|ros|fracture|all]
+#   fracture: the device topology change's CUDA tests and the fracture scenes' step costs
+#   (600 steps each, fracture included), the quickest check of the fracture work.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -22,6 +24,21 @@ bench() {  # bench NAME TIMEOUT ARGS...: csm_bench ARGS, text to NAME.txt, JSON 
 }
 nvidia-smi -L 2>/dev/null | tee "$res/device.txt"
 git log -1 --format='commit %h %cI' 2>/dev/null | tee -a "$res/device.txt"
+if [[ "$what" == fracture ]]; then
+  stage "CUDA fracture tests"
+  timeout 300 $py -m pytest -q -p no:cacheprovider -k cuda -rfs test/test_fracture_device.py test/test_fracture.py \
+    test/test_solver_graph.py 2>&1 | grep -v '^Module' | tail -30 | tee "$res/pytest_fracture_cuda.txt"
+  save
+  stage "fracture scenes"
+  for scene in broken_heart twisting_bar_fracture fracturing_ball; do
+    bench "speed_${scene}_cuda" 120 speed --scene "$scene" --device cuda:0 --steps 600 --warmup 20
+  done
+fi
+if [[ "$what" == node ]]; then
+  stage "node, broken heart at real time for 60 s"
+  bench node_broken_heart_cuda_60s 150 node --scene broken_heart --device cuda:0 --seconds 60
+  bench speed_bar_cuda 60 speed --scene bar --device cuda:0 --steps 600 --warmup 20
+fi
 if [[ "$what" == tests || "$what" == all ]]; then
   stage "CUDA tests"
   xd=""; $py -c "import xdist" 2>/dev/null && xd="-n 6"

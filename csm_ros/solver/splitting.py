@@ -17,8 +17,9 @@ Pipeline of `apply_fracture` (one call per fracturing step, "topology rebuilt on
    COM on the opposite side of the plane gets one clone that takes all those memberships; the
    mass is split by weight (every effective mass mu_ic, hence every cluster mass and COM, is
    unchanged).
-4. Outliers (§9.5), culling (§9.6), removal of particles in no cluster (§9.7), compaction in
-   order, `derive(recentre=True)` (2016 semantics: q_ic = r_i - rbar_c).
+4. Outliers (§9.5), culling (§9.6) of the halves made by the splits, removal of particles in
+   no cluster (§9.7), compaction in order, `derive(recentre=True)` (2016 semantics:
+   q_ic = r_i - rbar_c).
 
 Mass is conserved exactly (to rounding) except for the mass of removed particles, which is
 reported as `TopologyChange.removed_mass` [kg].
@@ -319,7 +320,7 @@ def apply_fracture(
             belongs only to c. A non-positive or infinite value disables the outlier pass.
         max_stretch: strain limit gamma [1], one value or one per body (indexed by
             `topo.particle_body`).
-        min_cluster_size: clusters with fewer members are culled [1].
+        min_cluster_size: halves of a split with fewer members are culled [1].
         particle_capacity, cluster_capacity: optional maximum particle / cluster rows at any
             point of the pass (before compaction, so the result never exceeds them). A split
             that would exceed one is not performed: it and all later chosen candidates are
@@ -440,7 +441,9 @@ def apply_fracture(
     counts = np.bincount(mc, minlength=C)
     M = np.bincount(mc, weights=mu, minlength=C)
     total_mass = float(masses.sum()) if reference_mass is None else float(reference_mass)
-    cull = (counts < min_cluster_size) | (rank < MIN_CLUSTER_RANK) | (M <= RELATIVE_MIN_CLUSTER_MASS * total_mass)
+    # only the halves of this pass's splits can have changed: the other clusters stay as accepted
+    cull = touched & ((counts < min_cluster_size) | (rank < MIN_CLUSTER_RANK) |
+                      (M <= RELATIVE_MIN_CLUSTER_MASS * total_mass))
     keep_mem = ~cull[mc]
 
     # -- lonely particles (§9.7)

@@ -641,9 +641,11 @@ def outlier_apply(t: Members, r: Rows, w: Work):
 
 @wp.kernel
 def cull_check(t: Members, w: Work, min_size: int, min_mass: float):
-    """Culling (§9.6), per cluster (after the splits): fewer than `min_size` members, a rank < 2
-    rest shape or a mass <= `min_mass` [kg]. `cluster_flag` = 1 for a cluster that stays,
-    `cluster_value` its member count."""
+    """Culling (§9.6), per cluster (after the splits): a half made by this step's splits with
+    fewer than `min_size` members, a rank < 2 rest shape or a mass <= `min_mass` [kg] (only a
+    split changes a cluster's members, so the other clusters are as they were accepted; a
+    runtime change of the minimum size applies to the halves made from then on).
+    `cluster_flag` = 1 for a cluster that stays, `cluster_value` its member count."""
     c = wp.tid()
     n_clusters = t.active[CLUSTERS] + w.counters[CHOSEN] * w.counters[GO]
     w.cluster_flag[c] = 0
@@ -651,18 +653,12 @@ def cull_check(t: Members, w: Work, min_size: int, min_mass: float):
     if c >= n_clusters:
         return
     count = t.cluster_offsets[c + 1] - t.cluster_offsets[c]
-    mass = t.cluster_mass[c]
-    rank = t.cluster_rank[c]
-    if w.touched[c] != 0:
-        count = w.new_count[c]
-        mass = w.new_mass[c]
-        rank = w.new_rank[c]
-    if count < min_size or rank < 2 or mass <= min_mass:
+    if w.touched[c] != 0 and (w.new_count[c] < min_size or w.new_rank[c] < 2 or w.new_mass[c] <= min_mass):
         wp.atomic_add(w.counters, CULLED, 1)
         wp.atomic_add(w.counters, CHANGED, 1)
     else:
         w.cluster_flag[c] = 1
-        w.cluster_value[c] = count
+        w.cluster_value[c] = w.new_count[c] if w.touched[c] != 0 else count
 
 
 @wp.kernel
