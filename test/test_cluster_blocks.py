@@ -48,6 +48,19 @@ def test_multi_lane_contact_pass_on_cpu():
     assert " passed" in tail and "failed" not in tail, tail
 
 
+def test_multi_lane_topology_change_on_cpu():
+    """The fracture kernels run one block per cluster on CUDA (the split's side ranks are a
+    block-wide scan): the device-vs-oracle fracture tests again with multi-lane CPU blocks."""
+    env = dict(os.environ, CSM_CPU_BLOCKS="1")
+    r = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-k", "random_pulled_boxes and cpu",
+         "test/test_fracture_device.py"],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=1200)
+    tail = (r.stdout + r.stderr)[-3000:]
+    assert r.returncode == 0, tail
+    assert " passed" in tail and "failed" not in tail, tail
+
+
 def test_block_dim_is_real_with_cpu_blocks(tmp_path):
     """The subprocess above only proves something if CPU blocks really are wider than one lane."""
     code = (
@@ -75,6 +88,7 @@ def test_every_kernel_module_compiles_for_cuda(tmp_path):
     names = [m.name for m in pkgutil.iter_modules(kernels_pkg.__path__)]
     modules = [importlib.import_module(f"csm_ros.solver.kernels.{n}") for n in names]
     modules.append(importlib.import_module("csm_ros.solver.solver"))
+    modules.append(importlib.import_module("csm_ros.solver.fracture"))
     compiled = []
     for mod in modules:
         if not any(isinstance(v, wp.Kernel) for v in vars(mod).values()):

@@ -158,6 +158,24 @@ def test_fracturing_step_replays_the_same_graph(device):
     assert all(kind == "graph" for kind in launches[launches.index("capture") + 1:])
 
 
+@pytest.mark.skipif(len(DEVICES) < 2, reason="needs a CUDA device")
+def test_cpu_and_cuda_make_the_same_first_changes():
+    """From the same start, the first steps that change the topology make the same events and
+    counts on CPU and CUDA (only until chaos separates the float32 trajectories: 12 steps)."""
+    runs = {}
+    for device in DEVICES:
+        sim = pulled_box(device, 11)
+        log = []
+        for _ in range(12):
+            r = sim.step()
+            log.append((r.particle_count, r.cluster_count, [(e.cluster, e.new_cluster) for e in r.fractures]))
+        runs[device] = log
+    first = [entry for entry in runs["cpu"] if entry[2]]
+    assert first, "no fracture in 12 steps"
+    k = runs["cpu"].index(first[0])
+    assert runs["cuda:0"][:k + 1] == runs["cpu"][:k + 1]
+
+
 def test_growth_defers_then_splits():
     """A change that does not fit the buffers changes nothing and says what it needs; the next
     step grows the buffers (outside the graph) and splits."""

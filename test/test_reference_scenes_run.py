@@ -50,5 +50,7 @@ def test_reference_scene_runs_with_its_interactions(path):
     assert ("grips" in stages) == bool(kinds)
     assert ("projectiles" in stages) == any(isinstance(i, Projectile) for i in items)
     collide = len(scene.bodies) > 1 and doc.get("selfCollisions") != "off"
-    assert ("collisions" in stages) == (collide or sim.solver.fragment_count > 1 and doc.get("selfCollisions") != "off")
+    # with fracture the collision stage is there from the start, gated on the device by the piece count
+    breakable = sim.solver.fragment_count > 1 or "fracture" in stages
+    assert ("collisions" in stages) == (collide or breakable and doc.get("selfCollisions") != "off")
     assert ("fracture" in stages) == (sim.params.fracture_enabled and np.isfinite(sim.params.fracture_toughness))

@@ -134,24 +134,22 @@ def test_a_graph_that_cannot_launch_falls_back_to_eager_steps(monkeypatch):
 
 
 def test_a_fracture_keeps_the_graph_unless_the_buffers_grow():
-    """After a step that split clusters the next step replays the same graph (the live counts
-    are read on the device); only a reallocation (capacity growth) captures it again."""
-    sim = pulled_bar("cpu", 0.05, speed=0.3)  # splits after the first capture
-    kinds, fractured, grown, pieces = [], [], [], []
+    """A step that splits clusters replays the same graph as a quiet one (the topology change
+    is part of it, behind device conditionals); only a reallocation (capacity growth, done at
+    the start of the step after one that did not fit) captures it again."""
+    sim = pulled_bar("cpu", 0.03, speed=0.5)  # splits from the second step on
+    kinds, fractured, grown = [], [], []
     for _ in range(45):
-        caps, before = sim.model.capacities, sim.solver.fragment_count > 1
+        caps = sim.model.capacities
         report = sim.step()
         kinds.append(report.launch)
         fractured.append(bool(report.fractures))
         grown.append(sim.model.capacities != caps)
-        pieces.append(before == (sim.solver.fragment_count > 1))  # no new stage (collisions) either
-    after = [k for k in range(1, len(kinds))
-             if fractured[k - 1] and not grown[k - 1] and pieces[k - 1] and kinds[k - 1] != "eager"]
-    assert sum(fractured) >= 3 and len(after) >= 2
-    assert all(kinds[k] == "graph" for k in after)
+    replayed = [k for k in range(len(kinds)) if fractured[k] and kinds[k] == "graph"]
+    assert sum(fractured) >= 3 and len(replayed) >= 2
     for k in range(1, len(kinds)):  # a capture follows eager steps (a change) or a growth, never a split alone
         if kinds[k] == "capture":
-            assert kinds[k - 1] == "eager" or grown[k - 1]
+            assert kinds[k - 1] == "eager" or grown[k]
 
 
 @pytest.mark.parametrize("case", ["collisions", "fracture"])

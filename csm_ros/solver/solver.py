@@ -173,7 +173,7 @@ class Solver:
     def _build_pipeline(self) -> Pipeline:
         # with fracture, a single piece can break: the collision stage is there, gated on the
         # device by the piece count (FractureStage.multi_piece)
-        pieces = getattr(self, "_fragment_count", 1)
+        pieces = self.fragment_count if hasattr(self, "fracture") else 1
         if self.materials.fracture and not self.force_all_stages:
             pieces = max(pieces, 2)
         pipe = build_pipeline(self.params, self.tables.counts, pieces,
