@@ -50,7 +50,7 @@ def main():
             wp.synchronize_device(dev)
             ms = 1e3 * (time.perf_counter() - t) / steps
             print(f"device={dev} plastic={plastic} particles={sim.particle_count} clusters={sim.cluster_count} "
-                  f"memberships={sim.model.membership_count} ms/step={ms:.3f}", flush=True)
+                  f"memberships={sim.state.topology.membership_count} ms/step={ms:.3f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -28,12 +28,12 @@ def pulled_bar(device, toughness, speed=1.5, plastic=False, **extra):
 
 def run(sim, steps, check=False):
     events = []
-    mass0 = sim.model.topology.masses.sum()
+    mass0 = sim.state.topology.host().masses.sum()
     for _ in range(steps):
         report = sim.step()
         events += report.fractures
         if check:
-            topo = sim.model.topology
+            topo = sim.state.topology.host()
             assert check_topology(topo) == []
             assert abs(topo.masses.sum() - mass0) <= 1e-6 * mass0
             assert np.isfinite(sim.positions()).all()
@@ -74,7 +74,7 @@ def test_zero_toughness_shatters_without_nan():
     sim = pulled_bar("cpu", 0.0, **{"fracture.toughness_boost": 0.0})
     events = run(sim, 40, check=True)
     assert len(events) > 5
-    topo = sim.model.topology
+    topo = sim.state.topology.host()
     sizes = np.diff(topo.cluster_offsets)
     assert sizes.min() >= sim.params.fracture_min_cluster_size
     assert np.isfinite(sim.velocities()).all()
@@ -156,7 +156,7 @@ def test_cluster_rest_sums_follow_every_upload(device):
     checked = 0
     for _ in range(30):
         if sim.step().fractures or checked == 0:
-            topo, m = sim.model.topology, sim.model
+            topo, m = sim.state.topology.host(), sim.state.topology
             C = topo.cluster_count
             mu32 = m.member_mass.numpy()[:topo.membership_count].astype(np.float64)  # as stored on the device
             mass = np.add.reduceat(mu32, topo.cluster_offsets[:-1])

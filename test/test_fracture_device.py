@@ -40,10 +40,8 @@ def roomy(sim, factor=4):
     """Reallocate with `factor` times the capacities, so no compared change is deferred for
     growth (a change that does not fit is deferred by design: `test_growth_defers_then_splits`)."""
     m, state = sim.model, sim.state
-    host = state.to_host(m)
     m.capacity_cap = max(m.capacity_cap, 2.0 * factor)
-    m.reallocate(tuple(factor * c for c in m.capacities))
-    state.load_host(m, host)
+    state.reallocate(m, tuple(factor * c for c in m.capacities))
     sim.solver.notify_model_changed()
     return sim
 
@@ -52,14 +50,14 @@ def change_once(sim):
     """Run the fracture stage once and compare it with the oracle. Returns the event count."""
     solver, state, model, params = sim.solver, sim.state, sim.model, sim.params
     stage = solver.fracture
-    topo = model.topology
+    topo = state.topology.host()
     x = sim.positions().astype(np.float64)
-    rows = state.to_host(model)
+    rows = state.to_host()
     stretch = solver.cluster_stretch.numpy()[: topo.cluster_count].copy()
     normal = solver.cluster_stretch_dir.numpy()[: topo.cluster_count].astype(np.float64)
     state.step += 1
     stage.record(solver, state, params)
-    stage.step_submitted(state.step)
+    stage.step_submitted(state)
     stage.resolve()
     excess = stage.cluster_excess.numpy()[: topo.cluster_count]
     cands = [Candidate(int(c), normal[c], float(stretch[c]), float(excess[c])) for c in np.flatnonzero(excess > 0)]
@@ -67,7 +65,7 @@ def change_once(sim):
     theta = float(params.fracture_outlier_threshold)
     ch = apply_fracture(topo, x, cands, outlier_threshold=theta, max_stretch=gamma,
                         min_cluster_size=int(params.fracture_min_cluster_size), reference_mass=model.total_mass)
-    got = model.topology
+    got = state.topology.host()
     want = ch.topology
     assert check_topology(got) == []
     assert (got.particle_count, got.cluster_count, got.membership_count) == \
@@ -83,7 +81,7 @@ def change_once(sim):
     # mass: conserved up to the removed particles, to float32 rounding
     assert abs(got.masses.sum() + ch.removed_mass - topo.masses.sum()) <= 1e-6 * topo.masses.sum()
     # state rows follow their sources
-    after = state.to_host(model)
+    after = state.to_host()
     np.testing.assert_array_equal(after["particle_q"], rows["particle_q"][ch.particle_source])
     np.testing.assert_array_equal(after["particle_qd"], rows["particle_qd"][ch.particle_source])
     np.testing.assert_array_equal(after["cluster_fp"], rows["cluster_fp"][ch.cluster_source])
@@ -190,7 +188,7 @@ def test_growth_defers_then_splits():
     events = sum(len(sim.step().fractures) for _ in range(20))
     assert sim.model.capacities[0] > caps[0]
     assert events >= 3
-    assert check_topology(sim.model.topology) == []
+    assert check_topology(sim.state.topology.host()) == []
 
 
 def test_long_run_keeps_csr_consistent_and_mass_conserved():
@@ -199,11 +197,11 @@ def test_long_run_keeps_csr_consistent_and_mass_conserved():
     from csm_ros.solver.kernels import topology_change as tk
 
     sim = pulled_box("cpu", 7)
-    mass = sim.model.topology.masses.sum()
+    mass = sim.state.topology.host().masses.sum()
     conserved = 0
     for _ in range(120):
         report = sim.step()
-        topo = sim.model.topology
+        topo = sim.state.topology.host()
         assert check_topology(topo) == []
         assert np.isfinite(sim.positions()).all()
         removed = sim.solver.fracture.result(report.step)["counters"][tk.REMOVED]

@@ -26,7 +26,7 @@ def bar(device, interactions=(), **over):
 
 
 def held(sim, normal, offset):
-    rest = sim.model.rest_positions.numpy()[: sim.particle_count]
+    rest = sim.state.topology.rest_positions.numpy()[: sim.particle_count]
     return rest @ np.asarray(normal, float) > offset
 
 
@@ -88,7 +88,7 @@ def test_constraint_plane_pins_particles_at_rest():
     sim = bar("cpu", [{"type": "constraint_plane", "name": "wall", "normal": (-1.0, 0, 0), "offset": 0.35}],
               **{"solver.gravity": (0, -9.81, 0)})
     mask = held(sim, (-1, 0, 0), 0.35)
-    rest = sim.model.rest_positions.numpy()[: sim.particle_count]
+    rest = sim.state.topology.rest_positions.numpy()[: sim.particle_count]
     for _ in range(60):
         sim.step()
     np.testing.assert_allclose(sim.positions()[mask], rest[mask], atol=1e-6)
@@ -115,7 +115,7 @@ def test_grip_straddling_clusters_are_ten_times_tougher():
     sim = bar("cpu", [{"type": "moving_plane", "name": "grip", "normal": (1.0, 0, 0), "offset": 0.2,
                        "velocity": 0.0}], **{"fracture.enabled": True, "fracture.toughness": 0.5})
     sim.step()
-    topo = sim.model.topology
+    topo = sim.state.topology.host()
     mask = held(sim, (1, 0, 0), 0.2)
     h = mask[topo.member_particle]
     both = np.zeros(topo.cluster_count, bool)
@@ -155,7 +155,7 @@ def test_projectile_transfers_momentum_of_the_right_sign_and_size():
     """A sphere much larger than a free plate, moving along the plate normal, sweeps every
     particle to its own velocity: the plate's momentum approaches M w."""
     sim = bar("cpu", **{"material.stiffness": 0.0, "solver.constraint_iterations": 0})
-    m = sim.model.particle_mass.numpy()[: sim.particle_count].astype(np.float64)
+    m = sim.state.topology.particle_mass.numpy()[: sim.particle_count].astype(np.float64)
     w = np.array([0.0, 0.0, 2.0])
     sim.control.add_projectile(start=(0.0, 0.0, -10.5), velocity=w, radius=10.0, time=sim.time)
     for _ in range(30):
@@ -168,7 +168,7 @@ def test_projectile_transfers_momentum_of_the_right_sign_and_size():
 
 def test_momentum_scale_adds_velocity_per_reference_step():
     sim = bar("cpu", **{"material.stiffness": 0.0, "solver.constraint_iterations": 0})
-    m = sim.model.particle_mass.numpy()[: sim.particle_count].astype(np.float64)
+    m = sim.state.topology.particle_mass.numpy()[: sim.particle_count].astype(np.float64)
     sim.control.add_projectile(start=(0.0, 0.0, -10.5), velocity=(0, 0, 2.0), radius=10.0, momentum_scale=0.1,
                                time=sim.time)
     for _ in range(30):
@@ -243,7 +243,7 @@ def test_contact_pass_runs_only_while_the_broad_phase_flags_clusters():
     assert counts[0] == 0
     assert max(counts) > 0
     near = stage.cluster_near.numpy()[:sim.cluster_count]
-    body = sim.model.topology.particle_body[sim.model.topology.member_particle[sim.model.topology.cluster_offsets[:-1]]]
+    body = sim.state.topology.host().particle_body[sim.state.topology.host().member_particle[sim.state.topology.host().cluster_offsets[:-1]]]
     assert set(body[near > 0].tolist()) == {0, 1}  # flagged on both sides of the contact
 
 
@@ -278,8 +278,8 @@ def test_fragments_do_not_pass_through_each_other(device):
     v = np.zeros((sim.model.particle_capacity, 3), np.float32)
     v[: len(x), 0] = np.where(a, 0.6, -0.6)
     sim.state.particle_qd.assign(v)  # drive the pieces back together at 1.2 m/s
-    r = sim.model.particle_radius.numpy()[: sim.particle_count]
-    rest = sim.model.rest_positions.numpy()[: sim.particle_count].astype(np.float64)
+    r = sim.state.topology.particle_radius.numpy()[: sim.particle_count]
+    rest = sim.state.topology.rest_positions.numpy()[: sim.particle_count].astype(np.float64)
     rest_dist = np.linalg.norm(rest[a][:, None] - rest[b][None], axis=-1)
     # pieces of one body touch at their radii, or at their rest distance where that is closer
     # (a closed crack fits back together); clones of one particle (rest distance ~0) are exempt

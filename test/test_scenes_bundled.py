@@ -106,7 +106,7 @@ def test_twisting_bar_turns_its_ends_at_omega_and_stays_one_piece():
     """The real scene for 2 s: the held ends turn at 0.3 rad/s in opposite senses about x."""
     sim = simulation("twisting_bar")
     assert not sim.solver.pipeline.fracture and sim.solver.pipeline.plastic
-    rest = sim.model.rest_positions.numpy()[: sim.particle_count].astype(np.float64)
+    rest = sim.state.topology.rest_positions.numpy()[: sim.particle_count].astype(np.float64)
     run(sim, 2.0)
     x = sim.positions().astype(np.float64)
     omega, t = 0.3, sim.time
@@ -169,7 +169,7 @@ def test_drop_with_hold_ball_lands_on_the_sagging_bar_without_passing_through():
     by a few particle spacings for a moment: see the README's scene notes.)"""
     sim = simulation("drop_with_hold")
     bar, ball = body_slices(sim)
-    rest = sim.model.rest_positions.numpy()[: sim.particle_count].astype(np.float64)
+    rest = sim.state.topology.rest_positions.numpy()[: sim.particle_count].astype(np.float64)
     column = lambda p: (np.abs(p[:, 0]) < 0.15) & (np.abs(p[:, 2]) < 0.15)  # noqa: E731
     middle, ends = np.abs(rest[bar, 0]) < 0.2, np.abs(rest[bar, 0]) > 0.75
     lowest_over_bar_centre, sag = np.inf, 0.0

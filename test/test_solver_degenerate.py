@@ -116,7 +116,7 @@ def test_inverted_body_recovers(device):
         sim.step()
     x = sim.positions().astype(np.float64)
     assert np.all(np.isfinite(x))
-    topo = sim.model.topology
+    topo = sim.state.topology.host()
     for c in range(topo.cluster_count):
         sl = slice(topo.cluster_offsets[c], topo.cluster_offsets[c + 1])
         idx, mu, q = topo.member_particle[sl], topo.member_mass[sl], topo.member_rest_offset[sl]

@@ -165,7 +165,7 @@ def test_rows_past_the_live_counts_are_never_read(case):
     clean, dirty = build(), build()
 
     def poison(sim):
-        m, st = sim.model, sim.state
+        m, st = sim.state.topology, sim.state
         n, c = m.particle_count, m.cluster_count
         q = st.particle_q.numpy()
         q[n:] = np.resize(q[:n], (len(q) - n, 3))  # phantoms on top of live particles
@@ -180,13 +180,13 @@ def test_rows_past_the_live_counts_are_never_read(case):
         fp = st.cluster_fp.numpy()
         fp[c:] = np.nan
         st.cluster_fp.assign(fp)
-        return m.particle_capacity > n and m.cluster_capacity > c
+        return sim.model.particle_capacity > n and sim.model.cluster_capacity > c
 
     assert poison(dirty)
     for k in range(30):
         fa, fb = clean.step().fractures, dirty.step().fractures
         assert len(fa) == len(fb)
-        if k % 10 == 9 and dirty.model.particle_capacity > dirty.model.particle_count:
+        if k % 10 == 9 and dirty.model.particle_capacity > dirty.particle_count:
             poison(dirty)  # again, over the rows a fracture may have freed or added
     np.testing.assert_array_equal(clean.positions(), dirty.positions())
     assert np.isfinite(dirty.positions()).all()
@@ -209,7 +209,7 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
     over = {"solver.device": "cpu", "solver.gravity": (0.0, 0.0, 0.0), "material.max_stretch": 0.1}
     sim = Simulation(scene, scene_params(scene, overrides=over))
     sim.step()
-    m, st, sv = sim.model, sim.state, sim.solver
+    m, st, sv = sim.state.topology, sim.state, sim.solver
     x = st.particle_q.numpy()
     x[: m.particle_count] *= np.array([1.6, 1.0, 1.0], np.float32)  # stretched beyond the limit
     st.particle_q.assign(x)
@@ -217,7 +217,7 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
                      m.cluster_mass64, m.cluster_mq, m.cluster_aqq_inv]
 
     def cluster_pass(binding, it):
-        launch_per_cluster(strain_limit_clusters, m.cluster_capacity, device="cpu",
+        launch_per_cluster(strain_limit_clusters, sim.model.cluster_capacity, device="cpu",
                            inputs=[m.active] + cluster_model + [m.cluster_width, st.particle_q, st.cluster_fp, 0,
                                                                 m.cluster_body, sv.materials.rows, it],
                            outputs=[sv._cluster_com, sv._cluster_qbar, sv._cluster_transform, sv._cluster_shift,
@@ -225,7 +225,7 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
 
     def particle_pass(binding, it):
         out = wp.zeros_like(st.particle_q)
-        wp.launch(strain_limit_particles, dim=m.particle_capacity, device="cpu",
+        wp.launch(strain_limit_particles, dim=sim.model.particle_capacity, device="cpu",
                   inputs=[m.active, m.particle_offsets, m.particle_members, m.member_cluster, m.member_share,
                           m.member_rest_offset, m.cluster_width, sv._cluster_com, sv._cluster_qbar,
                           sv._cluster_transform, sv._cluster_shift, sv._cluster_spin, sv._cluster_binds, binding, it,

@@ -40,7 +40,7 @@ def test_warp_step_matches_oracle(case, seed, device):
     v = 0.5 * rng.standard_normal(x0.shape)
     sim.state.particle_q.assign(np.vstack([x, np.zeros((sim.model.particle_capacity - len(x), 3))]).astype(np.float32))
     sim.state.particle_qd.assign(np.vstack([v, np.zeros((sim.model.particle_capacity - len(v), 3))]).astype(np.float32))
-    topo = sim.model.topology
+    topo = sim.state.topology.host()
     ref = OracleState.initial(topo, x=x.astype(np.float32), v=v.astype(np.float32))
     oracle_planes = [(np.asarray(p.normal, float), float(p.offset)) for p in planes]
     # one step to 1e-5 relative (the oracle contract), then a few more to 1e-4 (float32 drift)

@@ -39,7 +39,7 @@ def test_linear_momentum_conserved_in_free_flight(device):
     v = np.array([1.0, -2.0, 0.5]) + np.cross([0.5, 1.0, 0.2], x)
     set_state(sim, x, v)
     # the masses the solver integrates (float32 sums of the effective membership masses)
-    m = sim.model.particle_mass.numpy()[: sim.particle_count].astype(np.float64)
+    m = sim.state.topology.particle_mass.numpy()[: sim.particle_count].astype(np.float64)
     p0 = m @ sim.velocities().astype(np.float64)
     for _ in range(120):
         sim.step()
@@ -54,11 +54,11 @@ def test_spinning_body_at_stiffness_one_stays_rigid(device):
     """A sudden spin excites an undamped breathing oscillation of amplitude O((omega h)^2) (the
     rotation increment h omega x r is not rigid); at omega h ~ 2e-3 it stays below 1e-4."""
     sim = make(device, **{"solver.gravity": (0, 0, 0), "material.stiffness": 1.0, "solver.substeps": 2})
-    rest = sim.model.topology.rest_positions
+    rest = sim.state.topology.host().rest_positions
     omega = np.array([0.1, 0.25, 0.05])
     x = sim.positions().astype(np.float64)
     set_state(sim, v=np.cross(omega, x - x.mean(0)))
-    masses = sim.model.topology.masses
+    masses = sim.state.topology.host().masses
     worst = 0.0
     for i in range(1000):
         sim.step()
@@ -73,10 +73,10 @@ def test_spinning_body_at_stiffness_one_stays_rigid(device):
 @pytest.mark.parametrize("device", DEVICES)
 def test_elastic_recovery_after_deformation(device):
     sim = make(device, **{"solver.gravity": (0, 0, 0), "material.stiffness": 0.5, "material.damping": 0.2})
-    rest = sim.model.topology.rest_positions
+    rest = sim.state.topology.host().rest_positions
     x = sim.positions().astype(np.float64)
     set_state(sim, x=x * np.array([1.25, 0.85, 1.0]))
-    masses = sim.model.topology.masses
+    masses = sim.state.topology.host().masses
     e0 = rigid_fit_error(sim.positions().astype(np.float64), rest, masses)
     for _ in range(300):
         sim.step()
@@ -112,12 +112,12 @@ def test_plasticity_deforms_permanently_only_above_yield(device):
         sim = make(device, **{"solver.gravity": (0, 0, 0), "material.stiffness": 0.5, "material.damping": 0.3,
                               "material.yield": yield_strain, "material.flow_rate": 0.5,
                               "material.max_stretch": 10.0})
-        rest = sim.model.topology.rest_positions
+        rest = sim.state.topology.host().rest_positions
         x = sim.positions().astype(np.float64)
         set_state(sim, x=x * np.array([1.3, 1 / np.sqrt(1.3), 1 / np.sqrt(1.3)]))
         for _ in range(400):
             sim.step()
-        return rigid_fit_error(sim.positions().astype(np.float64), rest, sim.model.topology.masses)
+        return rigid_fit_error(sim.positions().astype(np.float64), rest, sim.state.topology.host().masses)
 
     below = stretched_then_released(0.8)  # the applied deviatoric strain (~0.4) is below this yield
     above = stretched_then_released(0.02)
@@ -139,7 +139,7 @@ def test_resting_on_ground_has_no_penetration(device):
 @pytest.mark.parametrize("device", DEVICES)
 def test_projectile_pushes_particles_with_the_right_sign(device):
     sim = make(device, **{"solver.gravity": (0, 0, 0)})
-    m = sim.model.particle_mass.numpy()[: sim.particle_count].astype(np.float64)
+    m = sim.state.topology.particle_mass.numpy()[: sim.particle_count].astype(np.float64)
     p0 = m @ sim.velocities().astype(np.float64)
     sim.control.add_projectile(start=(-1.0, 0.0, 0.0), velocity=(3.0, 0.0, 0.0), radius=0.1, momentum_scale=0.0,
                                time=sim.time)
@@ -159,7 +159,7 @@ def test_anisotropic_spin_conserves_angular_momentum(device):
     scene = box_scene(size=(0.6, 0.2, 0.1), spacing=0.05, n_clusters=3, seed=4)
     sim = Simulation(scene, scene_params(scene, overrides={"solver.device": device, "solver.gravity": (0, 0, 0),
                                                           "material.stiffness": 0.5}))
-    m = sim.model.particle_mass.numpy()[: sim.particle_count].astype(np.float64)
+    m = sim.state.topology.particle_mass.numpy()[: sim.particle_count].astype(np.float64)
 
     def angular_momentum_and_energy():
         x, v = sim.positions().astype(np.float64), sim.velocities().astype(np.float64)

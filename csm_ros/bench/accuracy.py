@@ -243,7 +243,7 @@ def run_float64(scene, setting: Setting, *, device: str, steps: int, reference: 
     from csm_ros.solver.oracle import OracleState, oracle_step
 
     sim = _make_sim(scene, device, Setting(setting.substeps, setting.iterations))
-    params, topo = sim.params, sim.model.topology
+    params, topo = sim.params, sim.state.topology.host()
     state = OracleState.initial(topo, x=sim.positions().astype(np.float64), v=sim.velocities().astype(np.float64))
     planes = []
     for p in scene.planes:

@@ -61,7 +61,7 @@ def run_scale(device: str, sizes, *, steps: int, warmup: int, plastic: bool = Fa
         s = summarize(time_calls(sim.step, sim.device, steps, budget_s=budget_s))
         rows.append({
             "requested": int(n), "particles": sim.particle_count, "clusters": sim.cluster_count,
-            "memberships": int(sim.model.membership_count), "setup_s": setup_s, "step": s,
+            "memberships": int(sim.state.topology.membership_count), "setup_s": setup_s, "step": s,
             "particle_steps_per_second": sim.particle_count / (1e-3 * s["median_ms"]),
         })
         print(f"# {sim.particle_count} particles: {s['median_ms']:.3f} ms/step ({s['count']} steps)", flush=True)

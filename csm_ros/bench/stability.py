@@ -162,7 +162,7 @@ def make_sim(scene: SceneSpec, device: str, **overrides):
 
 
 def host_masses(sim) -> np.ndarray:
-    return sim.model.particle_mass.numpy()[: sim.particle_count].astype(np.float64)
+    return sim.state.topology.particle_mass.numpy()[: sim.particle_count].astype(np.float64)
 
 
 def kinetic_energy(sim) -> float:
@@ -171,7 +171,7 @@ def kinetic_energy(sim) -> float:
 
 
 def rest_positions(sim) -> np.ndarray:
-    return sim.model.rest_positions.numpy()[: sim.particle_count].astype(np.float64)
+    return sim.state.topology.rest_positions.numpy()[: sim.particle_count].astype(np.float64)
 
 
 def set_state(sim, positions=None, velocities=None) -> None:

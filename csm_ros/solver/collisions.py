@@ -115,41 +115,41 @@ class CollisionStage:
             self._allocate()
 
     def run(self, solver, state, h: float) -> None:
-        m = self.model
+        m, t = self.model, state.topology
         max_radius = float(m.max_particle_radius)
         if max_radius <= 0.0:
             return
         x, v = state.particle_q, state.particle_qd
-        # launched over the capacities: the kernels skip rows past the live counts (m.active)
+        # launched over the capacities: the kernels skip rows past the live counts (t.active)
         C = m.cluster_capacity
         launch_per_cluster(cluster_bounds, C, device=m.device,
-                           inputs=[m.active, m.cluster_offsets, m.member_particle, x, state.particle_fragment],
+                           inputs=[t.active, t.cluster_offsets, t.member_particle, x, state.particle_fragment],
                            outputs=[self._center, self._radius, self._piece])
         self.near_count.zero_()
         launch_per_cluster(flag_clusters_near_other_pieces, C, device=m.device,
-                           inputs=[m.active, self._center, self._radius, self._piece, 2.0 * max_radius],
+                           inputs=[t.active, self._center, self._radius, self._piece, 2.0 * max_radius],
                            outputs=[self.cluster_near, self.near_count])
         run_if(self.near_count, lambda: self._contacts(solver, state, h, max_radius))
 
     def _contacts(self, solver, state, h: float, max_radius: float) -> None:
         """Particle grid, contacts and their impulses through the clusters (flagged only)."""
-        m, p, pl = self.model, solver.params, solver.tables.planes
+        m, t, p, pl = self.model, state.topology, solver.params, solver.tables.planes
         N, C = m.capacities[:2]
         x, v = state.particle_q, state.particle_qd
-        self.grid.build(x, m.active, 2.0 * max_radius)
+        self.grid.build(x, t.active, 2.0 * max_radius)
         wp.launch_tiled(collide_particles, dim=[N], block_dim=CONTACT_LANES, device=m.device,
-                        inputs=[m.active, self.grid.grid, x, v, m.rest_positions, m.particle_radius, m.particle_mass,
-                                state.particle_fragment, m.particle_body, state.particle_flags, m.particle_offsets,
-                                m.particle_members, m.member_cluster, self.cluster_near, max_radius,
+                        inputs=[t.active, self.grid.grid, x, v, t.rest_positions, t.particle_radius, t.particle_mass,
+                                state.particle_fragment, t.particle_body, state.particle_flags, t.particle_offsets,
+                                t.particle_members, t.member_cluster, self.cluster_near, max_radius,
                                 SELF_CONTACT_REST_GAP, PIECE_CONTACT_SCALE, float(p.contact_friction),
                                 float(p.contact_restitution), 1.0 / h, MAX_PUSH],
                         outputs=[self._x, self._dv])
         launch_per_cluster(cluster_contact_impulses, C, device=m.device,
-                           inputs=[m.active, m.cluster_offsets, m.member_particle, m.member_mass, m.cluster_mass64,
+                           inputs=[t.active, t.cluster_offsets, t.member_particle, t.member_mass, t.cluster_mass64,
                                    self.cluster_near, self._dv],
                            outputs=[self._cluster_dv])
         wp.launch(apply_contact_impulses, dim=N, device=m.device,
-                  inputs=[m.active, m.particle_offsets, m.particle_members, m.member_cluster, m.member_share,
+                  inputs=[t.active, t.particle_offsets, t.particle_members, t.member_cluster, t.member_share,
                           self.cluster_near, self._cluster_dv, self._dv, OWN_SHARE, state.particle_flags, self._x,
                           state.sim_time, h, pl.struct, float(p.contact_friction), float(p.contact_restitution)],
                   outputs=[x, v])

@@ -29,6 +29,7 @@ import warp as wp
 
 from .conditional import run_if
 from .kernels import pieces as pk
+from .kernels.active import ACTIVE_SLOTS
 from .kernels import topology_change as tk
 from .kernels.fracture import detect_fracture
 from .kernels.reductions import launch_per_cluster
@@ -108,10 +109,9 @@ class FractureStage:
         self.events = wp.zeros(ring, dtype=tk.Event, device=d)
         pinned = wp.get_device(d).is_cuda
         self._host_counters = wp.zeros(tk.COUNTER_SLOTS, dtype=int, device="cpu", pinned=pinned)
-        self._host_active = wp.zeros(m.active.shape[0], dtype=int, device="cpu", pinned=pinned)
+        self._host_active = wp.zeros(ACTIVE_SLOTS, dtype=int, device="cpu", pinned=pinned)
         self._host_events = wp.zeros(ring, dtype=tk.Event, device="cpu", pinned=pinned)
         self._host_counters.numpy()[:] = init
-        self._host_active.numpy()[:] = m.active.numpy()
         self._capacities = m.capacities
 
     def fit_capacity(self) -> None:
@@ -121,14 +121,14 @@ class FractureStage:
 
     # -- the device part (inside the captured step) -------------------------------------------
     def record(self, solver, state, params) -> None:
-        m, d, w = self.model, self.model.device, self.work
+        m, d, w, ta = self.model, self.model.device, self.work, state.topology
         N, C, K = m.capacities
-        t = m.members_struct()
+        t = ta.struct()
         r = state.rows_struct()
         x = state.particle_q
         wp.launch(tk.fracture_begin, dim=1, device=d, inputs=[self.counters, tk.PER_STEP_SLOTS])
         wp.launch(detect_fracture, dim=C, device=d,
-                  inputs=[m.active, solver.cluster_stretch, state.cluster_toughness_scale, m.cluster_body,
+                  inputs=[ta.active, solver.cluster_stretch, state.cluster_toughness_scale, ta.cluster_body,
                           solver.materials.rows, float(params.fracture_toughness_boost),
                           float(params.fracture_toughness_falloff), float(params.solver_dt),
                           int(bool(params.fracture_delay_repeated)), int(self.exhausted)],
@@ -146,7 +146,7 @@ class FractureStage:
         run_if(self.counters[tk.CHANGED:tk.CHANGED + 1], lambda: self._rebuild(state, t, r, w))
         # the host mirrors (pinned memory, asynchronous on a GPU)
         wp.copy(self._host_counters, self.counters)
-        wp.copy(self._host_active, m.active)
+        wp.copy(self._host_active, ta.active)
         wp.copy(self._host_events, self.events)
 
     def _split(self, solver, state, params, t, r, w) -> None:
@@ -217,13 +217,14 @@ class FractureStage:
         wp.launch(pk.particle_fragments, dim=N, device=d, inputs=[t, r, g])
 
     # -- the host part (after the step) --------------------------------------------------------
-    def step_submitted(self, step: int) -> None:
-        """The step `step` was launched with its copies to the mirrors enqueued after it."""
+    def step_submitted(self, state) -> None:
+        """`state`'s step was launched with its copies to the mirrors enqueued after it."""
         d = wp.get_device(self.model.device)
         self._copied = wp.record_event() if d.is_cuda else None
         self._pending = True
-        self._pending_step = int(step)
-        self.model.mark_counts_pending(self)
+        self._pending_step = int(state.step)
+        self._topology = state.topology
+        self._topology.mark_pending(self)
 
     def resolve(self) -> None:
         """Wait for the last step's copies and adopt them: the live counts, the new events, what
@@ -235,10 +236,8 @@ class FractureStage:
         if self._copied is not None:
             wp.synchronize_event(self._copied)
         counters = self._host_counters.numpy().copy()
-        self.model.set_counts(self._host_active.numpy())
+        self._topology.set_counts(self._host_active.numpy(), counters[tk.CHANGED] > 0)
         events = self._drain(counters)
-        if counters[tk.CHANGED] > 0:
-            self.model.topology_changed()
         need_p, need_c = int(counters[tk.NEED_PARTICLES]), int(counters[tk.NEED_CLUSTERS])
         if need_p or need_c:
             m = self.model

@@ -3,7 +3,7 @@
 A body's material is the global parameters (`SimParams`) overridden by the body's own
 ``material:`` entries (`BodySpec.material`), so tuning ``material.stiffness`` at runtime changes
 every body that does not set its own value. Kernels read the row of a cluster's body
-(`Model.cluster_body`) or of a particle's body (`Model.particle_body`).
+(`TopologyArrays.cluster_body`) or of a particle's body (`TopologyArrays.particle_body`).
 """
 
 from __future__ import annotations

@@ -50,7 +50,7 @@ class ParticleGridBuilder:
         """Sort the first ``active[0]`` positions x [m] into cells `cell_width` [m] wide.
 
         x: vec3 [>= capacity]; active: int device array whose element 0 is the live particle
-        count (<= capacity; read on the device, so a captured build follows it: `Model.active`)."""
+        count (<= capacity; read on the device, so a captured build follows it: `state.topology.active`)."""
         g, d = self.grid, self.device
         if x.shape[0] < self.capacity:
             raise ValueError(f"{x.shape[0]} positions for a grid of capacity {self.capacity}: "

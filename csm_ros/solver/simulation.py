@@ -85,7 +85,7 @@ class Simulation:
         self._build_initial()
 
     # -- construction -------------------------------------------------------------------------
-    def _initial_host(self, model) -> dict:
+    def _initial_host(self) -> dict:
         topo = self._initial_topology
         stretch = np.asarray(self.scene.initial_stretch, np.float64)
         positions = topo.rest_positions * stretch[None, :]
@@ -95,14 +95,15 @@ class Simulation:
             n = len(body.positions)
             velocities[start:start + n] = np.asarray(body.velocity, np.float64)
             start += n
-        return initial_host_state(model, positions, velocities)
+        return initial_host_state(topo, positions, velocities)
 
     def _build_initial(self) -> None:
         self.model = Model(self._initial_topology, self.device, self._body_radius,
                            body_material=[b.material for b in self.scene.bodies])
-        host = self._initial_host(self.model)
+        host = self._initial_host()
         pieces = len(np.unique(host["particle_fragment"]))
-        self.state = State.from_host(self.model, host, next_fragment_id=int(host["particle_fragment"].max(initial=-1)) + 1)
+        self.state = State.from_host(self.model, host, self._initial_topology,
+                                     next_fragment_id=int(host["particle_fragment"].max(initial=-1)) + 1)
         self.solver = Solver(self.model, self.params, force_all_stages=self.force_all_stages)
         self.solver.fragment_count = pieces
 
@@ -137,12 +138,12 @@ class Simulation:
     def to_device(self, device: str) -> None:
         """Move model, state and solver to `device`, carrying every live value."""
         device = resolve_device(device)
-        host = self.state.to_host(self.model)
+        host, topology = self.state.to_host(), self.state.topology.host()
         if self.solver.fracture is not None:
             self.state.next_fragment_id = self.solver.fracture.pieces()[1]
         time, step, next_id = self.state.time, self.state.step, self.state.next_fragment_id
         self.model = self.model.to_device(device)
-        self.state = State.from_host(self.model, host, time, step, next_id)
+        self.state = State.from_host(self.model, host, topology, time, step, next_id)
         self.device = device
         self.params = apply_overrides(self.params, {"solver.device": device})
         fragments = self.solver.fragment_count
@@ -160,19 +161,19 @@ class Simulation:
 
     @property
     def particle_count(self) -> int:
-        return self.model.particle_count
+        return self.state.particle_count
 
     @property
     def cluster_count(self) -> int:
-        return self.model.cluster_count
+        return self.state.cluster_count
 
     def positions(self) -> np.ndarray:
         """float32 [N, 3] particle positions [m] (host copy)."""
-        return self.state.particle_q.numpy()[: self.model.particle_count]
+        return self.state.particle_q.numpy()[: self.state.particle_count].copy()
 
     def velocities(self) -> np.ndarray:
         """float32 [N, 3] particle velocities [m/s] (host copy)."""
-        return self.state.particle_qd.numpy()[: self.model.particle_count]
+        return self.state.particle_qd.numpy()[: self.state.particle_count].copy()
 
     def output_arrays(self) -> dict[str, wp.array]:
         """Device arrays of the published fields (capacity-sized; the first `particle_count`
@@ -186,7 +187,7 @@ class Simulation:
     def point_fields(self) -> dict[str, np.ndarray]:
         """Per-particle output fields (host copies): ``fragment`` int32 [N], ``cluster`` int32 [N]
         (dominant cluster), ``strain`` float32 [N] (largest elastic stretch - 1, blended)."""
-        n = self.model.particle_count
+        n = self.state.particle_count
         arrays = self.output_arrays()
         return {
             "fragment": arrays["fragment"].numpy()[:n].astype(np.int32),

@@ -1,14 +1,15 @@
 """Solver: advances a `State` by one step of clustered shape matching.
 
 ``Solver.step(state, control)`` runs ``solver.substeps`` substeps of the stage list chosen by
-`pipeline.build_pipeline` (ALGORITHM.md section 6 order), then fracture when enabled. The
-device part of a step is captured once into a graph and replayed (a CUDA graph on GPUs; on the
-CPU Warp records the launches and replays them natively, without the Python launch overhead);
-after a change of the parameters or of the set of planes/projectiles the step runs eagerly and
-is captured again once `CAPTURE_AFTER_STEPS` steps have passed without one. A topology change
-(fracture) keeps the graph: its kernels launch over the buffer capacities and read the live
-counts from `Model.active` (`kernels/active.py`); only a reallocation of the buffers (outside
-the capture) makes the step be captured again.
+`pipeline.build_pipeline` (ALGORITHM.md section 6 order), then fracture when enabled (detection
+and the whole topology change on the device, `fracture.FractureStage`). The device part of a
+step is captured once into a graph and replayed (a CUDA graph on GPUs; on the CPU Warp records
+the launches and replays them natively, without the Python launch overhead); after a change of
+the parameters or of the set of planes/projectiles the step runs eagerly and is captured again
+once `CAPTURE_AFTER_STEPS` steps have passed without one. A topology change (fracture) is part
+of the graph: the kernels launch over the buffer capacities and read the live counts from
+`state.topology.active` (`kernels/active.py`); only a reallocation of the buffers (outside the
+capture, before a step) makes the step be captured again.
 """
 
 from __future__ import annotations
@@ -216,10 +217,10 @@ class Solver:
             if had_grips and self.tables.grips.count == 0:
                 state.particle_flags.zero_()  # release everything the removed grips held
             self._toughness_dirty = True
-        if self._toughness_dirty and self.pipeline.fracture and self.model.cluster_count:
-            g, m = self.tables.grips, self.model
-            wp.launch(grip_toughness_scale, dim=m.cluster_count, device=m.device,
-                      inputs=[m.cluster_offsets, m.member_particle, m.rest_positions, g.struct, float(state.time),
+        if self._toughness_dirty and self.pipeline.fracture and state.cluster_count:
+            g, m, t = self.tables.grips, self.model, state.topology
+            wp.launch(grip_toughness_scale, dim=t.cluster_count, device=m.device,
+                      inputs=[t.cluster_offsets, t.member_particle, t.rest_positions, g.struct, float(state.time),
                               GRIP_TOUGHNESS_SCALE],
                       outputs=[state.cluster_toughness_scale])
         self._toughness_dirty = False
@@ -230,12 +231,12 @@ class Solver:
         t0 = _time.perf_counter()
         control = control if control is not None else Control()
         self._prepare(state)
-        p, m = self.params, self.model
+        p, m, t = self.params, self.model, state.topology
         dt = float(p.solver_dt)
         timings: dict[str, float] = {}
         launch = "eager"
         for imp in control.take_impulses():
-            wp.launch(apply_impulse, dim=m.particle_count, device=m.device,
+            wp.launch(apply_impulse, dim=t.particle_count, device=m.device,
                       inputs=[state.particle_q, wp.vec3(*imp.center), float(imp.radius), wp.vec3(*imp.linear),
                               wp.vec3(*imp.angular)],
                       outputs=[state.particle_qd])
@@ -270,11 +271,11 @@ class Solver:
         self._steps_unchanged += 1
         wall_ms = 1e3 * (_time.perf_counter() - t0)
         if self._fracturing():
-            self.fracture.step_submitted(state.step)
+            self.fracture.step_submitted(state)
             return StepReport(state.step, state.time, wall_ms, stages=self.pipeline.stages, timings=timings,
-                              launch=launch, resolve=lambda step=state.step: self._step_result(step))
+                              launch=launch, resolve=lambda step=state.step: self._step_result(state, step))
         return StepReport(state.step, state.time, wall_ms, stages=self.pipeline.stages, timings=timings,
-                          launch=launch, counts=(m.particle_count, m.cluster_count, self.fragment_count))
+                          launch=launch, counts=(t.particle_count, t.cluster_count, self.fragment_count))
 
     def _fracturing(self) -> bool:
         return self.pipeline.fracture and self.fracture is not None
@@ -307,18 +308,15 @@ class Solver:
             self.fracture.exhausted = True
             self._invalidate_graph()
             return
-        host = state.to_host(m)
-        m.reallocate(caps)
-        state.load_host(m, host)
+        state.reallocate(m, caps)
         self.notify_model_changed()
 
-    def _step_result(self, step: int):
+    def _step_result(self, state, step: int):
         res = self.fracture.result(step)
         events = res["events"] if res is not None else []
         c = res["counters"] if res is not None else None
-        m = self.model
         pieces = int(c[ftk.PIECES]) if c is not None else self.fragment_count
-        return events, (m.particle_count, m.cluster_count, pieces)
+        return events, (state.particle_count, state.cluster_count, pieces)
 
     def _run_device_step(self, state, timings: dict | None) -> None:
         """Everything that runs on the device in one step (captured as one graph)."""
@@ -341,14 +339,14 @@ class Solver:
             state.sim_time.fill_(state.time)
 
     def _run_substeps(self, state, timings: dict | None) -> None:
-        p, m, pipe = self.params, self.model, self.pipeline
+        p, m, t, pipe = self.params, self.model, state.topology, self.pipeline
         n_sub = int(p.solver_substeps)
         h = float(p.solver_dt) / n_sub
         dt_ratio = h / REFERENCE_DT
         plastic = 1 if pipe.plastic else 0
-        # launched over the capacities: the kernels skip rows past the live counts (m.active)
+        # launched over the capacities: the kernels skip rows past the live counts (t.active)
         N, C, dev = m.particle_capacity, m.cluster_capacity, m.device
-        active = m.active
+        active = t.active
 
         def timed(name, fn):
             if timings is None:
@@ -360,12 +358,12 @@ class Solver:
             wp.synchronize_device(dev)
             timings[name] = timings.get(name, 0.0) + 1e3 * (_time.perf_counter() - t)
 
-        cluster_model = [m.cluster_offsets, m.member_particle, m.member_mass, m.member_rest_offset, m.cluster_mass,
-                         m.cluster_mass64, m.cluster_mq, m.cluster_aqq_inv]
-        particle_model = [m.particle_offsets, m.particle_members, m.member_cluster, m.member_share,
-                          m.member_rest_offset]
-        goal_model = [m.particle_offsets, m.particle_members, m.member_cluster, m.member_mass,
-                      m.member_rest_offset, m.particle_mass]
+        cluster_model = [t.cluster_offsets, t.member_particle, t.member_mass, t.member_rest_offset, t.cluster_mass,
+                         t.cluster_mass64, t.cluster_mq, t.cluster_aqq_inv]
+        particle_model = [t.particle_offsets, t.particle_members, t.member_cluster, t.member_share,
+                          t.member_rest_offset]
+        goal_model = [t.particle_offsets, t.particle_members, t.member_cluster, t.member_mass,
+                      t.member_rest_offset, t.particle_mass]
         x, v = state.particle_q, state.particle_qd
         g, pl, cy, pr = self.tables.grips, self.tables.planes, self.tables.cylinders, self.tables.projectiles
         mat = self.materials.rows
@@ -373,20 +371,20 @@ class Solver:
             if pipe.grips:
                 timed("grips", lambda: wp.launch(
                     drive_grips, dim=N, device=dev,
-                    inputs=[active, m.rest_positions, g.struct, state.sim_time, h],
+                    inputs=[active, t.rest_positions, g.struct, state.sim_time, h],
                     outputs=[x, v, state.particle_flags]))
             if C > 0:
                 timed("match_clusters", lambda: launch_per_cluster(
                     match_clusters, C, device=dev,
                     inputs=[active] + cluster_model + [x, v, state.cluster_fp, state.cluster_hardening,
-                                                       m.cluster_body, mat, plastic, dt_ratio],
+                                                       t.cluster_body, mat, plastic, dt_ratio],
                     outputs=[self._cluster_com, self._cluster_qbar, self._cluster_vel, self._cluster_transform,
                              self._cluster_fp_new, self._cluster_hardening_new, self.cluster_stretch,
                              self.cluster_stretch_dir]))
             timed("integrate_goals", lambda: wp.launch(
                 integrate_goals, dim=N, device=dev,
                 inputs=[active] + goal_model + [self._cluster_com, self._cluster_qbar, self._cluster_vel,
-                                                self._cluster_transform, state.particle_flags, m.particle_body, mat,
+                                                self._cluster_transform, state.particle_flags, t.particle_body, mat,
                                                 wp.vec3(*p.solver_gravity), h],
                 outputs=[x, v, self._x_corr]))
             if pipe.strain_limit and C > 0:
@@ -395,19 +393,19 @@ class Solver:
                 for it in range(int(p.solver_constraint_iterations)):
                     def cluster_pass(it=it):
                         launch_per_cluster(strain_limit_clusters, C, device=dev,
-                                           inputs=[active] + cluster_model + [m.cluster_width, x, state.cluster_fp,
-                                                                              plastic, m.cluster_body, mat, it],
+                                           inputs=[active] + cluster_model + [t.cluster_width, x, state.cluster_fp,
+                                                                              plastic, t.cluster_body, mat, it],
                                            outputs=[self._cluster_com, self._cluster_qbar, self._cluster_transform,
                                                     self._cluster_shift, self._cluster_spin, self._cluster_binds,
                                                     binding])
 
                     def particle_pass(it=it):
                         wp.launch(strain_limit_particles, dim=N, device=dev,
-                                  inputs=[active] + particle_model + [m.cluster_width, self._cluster_com,
+                                  inputs=[active] + particle_model + [t.cluster_width, self._cluster_com,
                                                                       self._cluster_qbar, self._cluster_transform,
                                                                       self._cluster_shift, self._cluster_spin,
                                                                       self._cluster_binds, binding, it,
-                                                                      state.particle_flags, m.cluster_body, mat,
+                                                                      state.particle_flags, t.cluster_body, mat,
                                                                       float(p.solver_relaxation), x],
                                   outputs=[x, self._x_corr])
 
@@ -456,10 +454,10 @@ class Solver:
     # -- output -------------------------------------------------------------------------------
     def particle_fields(self, state) -> tuple[wp.array, wp.array]:
         """Device arrays (dominant cluster int [N], strain float [N]) from the last matching pass."""
-        m = self.model
-        if m.particle_count:
-            wp.launch(particle_output_fields, dim=m.particle_count, device=m.device,
-                      inputs=[m.particle_offsets, m.particle_members, m.member_cluster, m.member_share,
+        m, t = self.model, state.topology
+        if t.particle_count:
+            wp.launch(particle_output_fields, dim=t.particle_count, device=m.device,
+                      inputs=[t.particle_offsets, t.particle_members, t.member_cluster, t.member_share,
                               self.cluster_stretch],
                       outputs=[self._particle_cluster, self._particle_strain])
         return self._particle_cluster, self._particle_strain

@@ -6,6 +6,7 @@ import numpy as np
 import warp as wp
 
 from .model import copy_rows
+from .topology_arrays import TopologyArrays
 
 #: particle_flags bit: the particle is kinematic (driven by a grip, skips shape matching).
 FLAG_KINEMATIC = 1
@@ -20,9 +21,10 @@ CLUSTER_FIELDS = {"cluster_fp": wp.mat33, "cluster_hardening": float, "cluster_t
 
 
 class State:
-    """Dynamic arrays (capacity-sized; the first `model.particle_count` / `cluster_count` rows are live).
+    """Dynamic arrays (capacity-sized; the first `particle_count` / `cluster_count` rows are live).
 
     Attributes:
+        topology: the particle-cluster topology on the device (`TopologyArrays`; fracture edits it).
         particle_q: vec3 [N] positions [m].
         particle_qd: vec3 [N] velocities [m/s].
         particle_flags: int [N] bit flags (`FLAG_KINEMATIC`).
@@ -47,15 +49,18 @@ class State:
         for name, dtype in CLUSTER_FIELDS.items():
             setattr(self, name, wp.zeros(model.cluster_capacity, dtype=dtype, device=device))
         self.sim_time = wp.zeros(1, dtype=float, device=device)
+        self.topology = TopologyArrays(model)
         self.time = 0.0
         self.step = 0
         self.next_fragment_id = 1
 
     @classmethod
-    def from_host(cls, model, host: dict[str, np.ndarray], time: float = 0.0, step: int = 0,
+    def from_host(cls, model, host: dict[str, np.ndarray], topology, time: float = 0.0, step: int = 0,
                   next_fragment_id: int = 1) -> "State":
-        """Build a state on `model.device` from host arrays holding the live rows."""
+        """Build a state on `model.device` from host arrays holding the live rows and the host
+        `Topology` they belong to."""
         s = cls(model)
+        s.topology.upload(topology)
         s.load_host(model, host)
         s.time, s.step, s.next_fragment_id = time, step, next_fragment_id
         s.sim_time.fill_(time)
@@ -80,23 +85,40 @@ class State:
         r.clock, r.just_fractured, r.piece = self.cluster_fracture_clock, self.cluster_just_fractured, self.cluster_piece
         return r
 
-    def to_host(self, model) -> dict[str, np.ndarray]:
-        """Host copies of the live rows of every array."""
+    def to_host(self) -> dict[str, np.ndarray]:
+        """Host copies of the live rows of every array (not the topology: `topology.host()`)."""
         out = {}
         for name in PARTICLE_FIELDS:
-            out[name] = getattr(self, name).numpy()[: model.particle_count].copy()
+            out[name] = getattr(self, name).numpy()[: self.particle_count].copy()
         for name in CLUSTER_FIELDS:
-            out[name] = getattr(self, name).numpy()[: model.cluster_count].copy()
+            out[name] = getattr(self, name).numpy()[: self.cluster_count].copy()
         return out
 
+    def reallocate(self, model, capacities) -> None:
+        """Grow every buffer to `capacities` (set on `model`), keeping the live rows (outside
+        the captured step)."""
+        host = self.to_host()
+        model.particle_capacity, model.cluster_capacity, model.membership_capacity = capacities
+        self.topology.reallocate(capacities)
+        self.load_host(model, host)
 
-def initial_host_state(model, positions: np.ndarray, velocities: np.ndarray, toughness_scale: np.ndarray | float = 1.0) -> dict:
-    """Host arrays of a fresh state: F^p = I, no hardening, never fractured, pieces labelled
-    (`fragments.initial_pieces`)."""
+    @property
+    def particle_count(self) -> int:
+        return self.topology.particle_count
+
+    @property
+    def cluster_count(self) -> int:
+        return self.topology.cluster_count
+
+
+def initial_host_state(topology, positions: np.ndarray, velocities: np.ndarray,
+                       toughness_scale: np.ndarray | float = 1.0) -> dict:
+    """Host arrays of a fresh state of the host `Topology`: F^p = I, no hardening, never
+    fractured, pieces labelled (`fragments.initial_pieces`)."""
     from .fragments import initial_pieces
 
-    N, C = model.particle_count, model.cluster_count
-    fragment, cluster_piece, piece_fragment, _ = initial_pieces(model.topology)
+    N, C = topology.particle_count, topology.cluster_count
+    fragment, cluster_piece, piece_fragment, _ = initial_pieces(topology)
     return {
         "particle_q": np.asarray(positions, np.float32).reshape(N, 3),
         "particle_qd": np.asarray(velocities, np.float32).reshape(N, 3),

@@ -1,6 +1,6 @@
 """Warp kernels and functions, one module per concern.
 
-- `active`: indices of the live particle / cluster counts (`Model.active`) the step's kernels
+- `active`: indices of the live particle / cluster counts (`state.topology.active`) the step's kernels
   read to skip the rows past them (they launch over the buffer capacities).
 - `linalg`: polar decomposition and 3x3 helpers (`@wp.func`).
 - `reductions`: block-wide sums over a cluster's members and `launch_per_cluster` (one thread

@@ -2,7 +2,7 @@
 
 Buffers hold head-room past the live rows (`Model` capacities). The kernels of a step launch
 over the capacities and return at once for a row past the live count, read on the device from
-``active`` = [particles, clusters, memberships] (`Model.active`, int [3]). A fracture changes the counts by
+``active`` = [particles, clusters, memberships] (`state.topology.active`, int [3]). A fracture changes the counts by
 writing that array, so a captured step stays valid across topology changes; it is captured
 again only when a buffer is reallocated.
 """

@@ -85,7 +85,7 @@ PINV_SPREAD2 = wp.constant(wp.float64(1.0e-12))
 
 @wp.struct
 class Members:
-    """The live particle-cluster topology (the arrays of `Model`)."""
+    """The live particle-cluster topology (the arrays of `TopologyArrays`, owned by the `State`)."""
 
     active: wp.array(dtype=int)
     cluster_offsets: wp.array(dtype=int)

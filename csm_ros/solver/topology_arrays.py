@@ -1,0 +1,192 @@
+"""TopologyArrays: the particle-cluster topology on the device, part of the `State`.
+
+Uploaded once from a host `Topology`; from then on fracture edits the arrays in place, inside
+the step (`fracture.FractureStage`), and the host copy is downloaded only when asked for
+(`host`). The arrays are capacity-sized (`Model` capacities); the kernels of a step launch over
+the capacities and skip the rows past the live counts, which they read from the device array
+`active` (`kernels/active.py`), so a captured step survives every topology change that fits
+the buffers. The host's live counts mirror `active`, copied after each step. All geometry is
+float32 on the device.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .kernels.active import ACTIVE_SLOTS
+from .kernels.reductions import launch_per_cluster
+from .kernels.shape_matching import cluster_rest_sums
+from .kernels.topology_change import Members
+from .model import copy_rows
+from .topology import Topology
+
+
+class TopologyArrays:
+    """The device topology of one state.
+
+    Particle arrays (capacity N, live `particle_count`):
+        particle_mass: float [N] mass m_i [kg] (the sum of the particle's effective masses).
+        particle_offsets: int [N + 1] particle -> membership CSR offsets.
+        rest_positions: vec3 [N] rest positions r_i [m].
+        particle_radius: float [N] collision radius [m] (that of the particle's body).
+        particle_body: int [N] body index.
+    Membership arrays (capacity K, live `membership_count`), cluster order:
+        member_particle, member_cluster: int [K] particle and cluster index.
+        member_mass: float [K] effective mass mu_ic = (w_ic/W_i) m_i [kg].
+        member_share: float [K] w_ic / W_i.
+        member_rest_offset: vec3 [K] rest offset q_ic [m].
+        particle_members: int [K] membership indices grouped by particle (ascending cluster).
+    Cluster arrays (capacity C, live `cluster_count`):
+        cluster_offsets: int [C + 1] cluster -> membership CSR offsets.
+        cluster_mass: float [C] M_c [kg]; cluster_mass64: float64 [C] M_c as the float64 sum of
+            the stored float32 effective masses [kg].
+        cluster_mq: vec3d [C] sum_i mu_ic q_ic [kg m] (zero up to round-off).
+        cluster_aqq_inv: mat33 [C] pseudo-inverse of A_qq [1/(kg m^2)].
+        cluster_width: float [C] rest radius h_c [m].
+        cluster_rank: int [C] rank of A_qq (3 for a solid cluster; halves below 2 are culled).
+        cluster_body: int [C] body index (a cluster never spans bodies).
+    Live counts:
+        active: int [3] particles, clusters, memberships on the device; `particle_count`,
+            `cluster_count`, `membership_count` mirror them on the host (waiting, on a GPU,
+            for the last step's copy).
+    """
+
+    def __init__(self, model, topology: Topology | None = None):
+        self.device = model.device
+        self._body_radius = np.asarray(model.body_radius, np.float64)
+        self._pending = None
+        self._stale = False
+        self._allocate(model.capacities)
+        if topology is not None:
+            self.upload(topology)
+
+    # -- allocation ---------------------------------------------------------------------------
+    def _allocate(self, capacities) -> None:
+        d = self.device
+        N, C, K = self.capacities = tuple(int(c) for c in capacities)
+        self.particle_mass = wp.zeros(N, dtype=float, device=d)
+        self.particle_offsets = wp.zeros(N + 1, dtype=int, device=d)
+        self.rest_positions = wp.zeros(N, dtype=wp.vec3, device=d)
+        self.particle_radius = wp.zeros(N, dtype=float, device=d)
+        self.particle_body = wp.zeros(N, dtype=int, device=d)
+        self.cluster_body = wp.zeros(C, dtype=int, device=d)
+        self.member_particle = wp.zeros(K, dtype=int, device=d)
+        self.member_cluster = wp.zeros(K, dtype=int, device=d)
+        self.member_mass = wp.zeros(K, dtype=float, device=d)
+        self.member_share = wp.zeros(K, dtype=float, device=d)
+        self.member_rest_offset = wp.zeros(K, dtype=wp.vec3, device=d)
+        self.particle_members = wp.zeros(K, dtype=int, device=d)
+        self.cluster_offsets = wp.zeros(C + 1, dtype=int, device=d)
+        self.cluster_mass = wp.zeros(C, dtype=float, device=d)
+        self.cluster_mass64 = wp.zeros(C, dtype=wp.float64, device=d)
+        self.cluster_mq = wp.zeros(C, dtype=wp.vec3d, device=d)
+        self.cluster_aqq_inv = wp.zeros(C, dtype=wp.mat33, device=d)
+        self.cluster_width = wp.zeros(C, dtype=float, device=d)
+        self.cluster_rank = wp.zeros(C, dtype=int, device=d)
+        self.active = wp.zeros(ACTIVE_SLOTS, dtype=int, device=d)
+        members = Members()
+        for name in Members.vars:
+            setattr(members, name, getattr(self, name))
+        self._struct = members
+
+    def struct(self) -> Members:
+        """The arrays as one kernel argument (`kernels.topology_change.Members`)."""
+        return self._struct
+
+    def fits(self, topology: Topology) -> bool:
+        N, C, K = self.capacities
+        return topology.particle_count <= N and topology.cluster_count <= C and topology.membership_count <= K
+
+    def reallocate(self, capacities) -> None:
+        """New buffers of `capacities` holding the current topology (outside the captured step)."""
+        topo = self.host()
+        self._allocate(capacities)
+        self.upload(topo)
+
+    # -- upload / download --------------------------------------------------------------------
+    def upload(self, topology: Topology) -> None:
+        """Copy a (derived) topology into the device arrays; it must fit the capacities."""
+        if not self.fits(topology):
+            raise ValueError("topology exceeds the buffer capacity; reallocate first")
+        t = topology
+        radius = self._body_radius
+        self._host, self._stale, self._pending = t, False, None
+        self._counts = (t.particle_count, t.cluster_count, t.membership_count)
+        # the solver's particle mass is the sum of its memberships' float32 effective masses, so
+        # that m_i (w_ic / W_i) = mu_ic holds exactly for the stored values (momentum balance)
+        mu32 = t.member_mass.astype(np.float32)
+        m_eff = np.bincount(t.member_particle, weights=mu32.astype(np.float64), minlength=t.particle_count)
+        covered = np.bincount(t.member_particle, minlength=t.particle_count) > 0
+        copy_rows(self.particle_mass, np.where(covered, m_eff, t.masses).astype(np.float32))
+        copy_rows(self.particle_offsets, t.particle_offsets.astype(np.int32))
+        copy_rows(self.rest_positions, t.rest_positions.astype(np.float32))
+        body = np.asarray(t.particle_body, np.int64)
+        if len(radius) and len(body):
+            copy_rows(self.particle_radius, radius[body].astype(np.float32))
+        copy_rows(self.particle_body, body.astype(np.int32))
+        first = t.member_particle[t.cluster_offsets[:-1][np.diff(t.cluster_offsets) > 0]]
+        cluster_body = np.zeros(t.cluster_count, np.int64)
+        cluster_body[np.diff(t.cluster_offsets) > 0] = body[first]
+        copy_rows(self.cluster_body, cluster_body.astype(np.int32))
+        copy_rows(self.member_particle, t.member_particle.astype(np.int32))
+        copy_rows(self.member_cluster, t.member_cluster.astype(np.int32))
+        copy_rows(self.member_mass, mu32)
+        copy_rows(self.member_share, t.member_share.astype(np.float32))
+        copy_rows(self.member_rest_offset, t.member_rest_offset.astype(np.float32))
+        copy_rows(self.particle_members, t.particle_members.astype(np.int32))
+        copy_rows(self.cluster_offsets, t.cluster_offsets.astype(np.int32))
+        copy_rows(self.cluster_mass, t.cluster_mass.astype(np.float32))
+        copy_rows(self.cluster_aqq_inv, t.cluster_aqq_inv.astype(np.float32))
+        copy_rows(self.cluster_width, t.cluster_width.astype(np.float32))
+        copy_rows(self.cluster_rank, t.cluster_rank.astype(np.int32))
+        copy_rows(self.active, np.array([t.particle_count, t.cluster_count, t.membership_count], np.int32))
+        if t.cluster_count:
+            launch_per_cluster(cluster_rest_sums, t.cluster_count, device=self.device,
+                               inputs=[self.cluster_offsets, self.member_mass, self.member_rest_offset],
+                               outputs=[self.cluster_mass64, self.cluster_mq])
+
+    def host(self) -> Topology:
+        """The host (NumPy) copy of the live topology, downloaded again after the device edited
+        it (the memberships' weights are their shares w_ic / W_i; rest offsets as stored)."""
+        N, C, K = self._live()
+        if self._stale:
+            self._stale = False
+            self._host = Topology(
+                rest_positions=self.rest_positions.numpy()[:N].astype(np.float64),
+                masses=self.particle_mass.numpy()[:N].astype(np.float64),
+                particle_body=self.particle_body.numpy()[:N].astype(np.int32),
+                cluster_offsets=self.cluster_offsets.numpy()[:C + 1].astype(np.int64),
+                member_particle=self.member_particle.numpy()[:K].astype(np.int64),
+                member_weight=self.member_share.numpy()[:K].astype(np.float64),
+                member_rest_offset=self.member_rest_offset.numpy()[:K].astype(np.float64),
+            ).derive(recentre=False)
+        return self._host
+
+    # -- live counts --------------------------------------------------------------------------
+    def mark_pending(self, source) -> None:
+        """The device counts changed in a step whose copies `source.resolve()` waits for."""
+        self._pending = source
+
+    def set_counts(self, active: np.ndarray, changed: bool) -> None:
+        """Adopt the device's live counts (host copy of `active`); `changed`: the topology was edited."""
+        self._counts = tuple(int(v) for v in active[:3])
+        self._stale = self._stale or bool(changed)
+
+    def _live(self) -> tuple[int, int, int]:
+        if self._pending is not None:
+            source, self._pending = self._pending, None
+            source.resolve()
+        return self._counts
+
+    @property
+    def particle_count(self) -> int:
+        return self._live()[0]
+
+    @property
+    def cluster_count(self) -> int:
+        return self._live()[1]
+
+    @property
+    def membership_count(self) -> int:
+        return self._live()[2]
