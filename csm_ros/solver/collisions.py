@@ -106,6 +106,7 @@ class CollisionStage:
         self._piece = wp.zeros(C, dtype=int, device=m.device)
         self.cluster_near = wp.zeros(C, dtype=int, device=m.device)
         self.near_count = wp.zeros(1, dtype=int, device=m.device)
+        self._always = wp.ones(1, dtype=int, device=m.device)
         self._cluster_dv = wp.zeros(C, dtype=wp.vec3, device=m.device)
 
     def fit_capacity(self) -> None:
@@ -114,7 +115,10 @@ class CollisionStage:
         if self._x.shape[0] != m.particle_capacity or self._center.shape[0] != m.cluster_capacity:
             self._allocate()
 
-    def run(self, solver, state, h: float) -> None:
+    def run(self, solver, state, h: float, pieces_apart: wp.array | None = None) -> None:
+        """One substep's broad phase and (where pieces came near) contacts. `pieces_apart`: int [1]
+        device flag, 0 while the state is a single piece (the broad phase then does nothing);
+        None: always look."""
         m, t = self.model, state.topology
         max_radius = float(m.max_particle_radius)
         if max_radius <= 0.0:
@@ -122,12 +126,12 @@ class CollisionStage:
         x, v = state.particle_q, state.particle_qd
         # launched over the capacities: the kernels skip rows past the live counts (t.active)
         C = m.cluster_capacity
+        apart = self._always if pieces_apart is None else pieces_apart
         launch_per_cluster(cluster_bounds, C, device=m.device,
-                           inputs=[t.active, t.cluster_offsets, t.member_particle, x, state.particle_fragment],
-                           outputs=[self._center, self._radius, self._piece])
-        self.near_count.zero_()
+                           inputs=[t.active, apart, t.cluster_offsets, t.member_particle, x, state.particle_fragment],
+                           outputs=[self._center, self._radius, self._piece, self.near_count])
         launch_per_cluster(flag_clusters_near_other_pieces, C, device=m.device,
-                           inputs=[t.active, self._center, self._radius, self._piece, 2.0 * max_radius],
+                           inputs=[t.active, apart, self._center, self._radius, self._piece, 2.0 * max_radius],
                            outputs=[self.cluster_near, self.near_count])
         run_if(self.near_count, lambda: self._contacts(solver, state, h, max_radius))
 

@@ -430,11 +430,8 @@ class Solver:
                     inputs=[active, pr.struct, state.sim_time, h, dt_ratio],
                     outputs=[x, v]))
             if pipe.collisions:
-                if self._fracturing():
-                    timed("collisions", lambda: run_if(self.fracture.multi_piece,
-                                                       lambda: self.collisions.run(self, state, h)))
-                else:
-                    timed("collisions", lambda: self.collisions.run(self, state, h))
+                apart = self.fracture.multi_piece if self._fracturing() else None
+                timed("collisions", lambda: self.collisions.run(self, state, h, apart))
             if pipe.plastic and C > 0:
                 timed("commit_plastic", lambda: wp.launch(
                     commit_plastic, dim=C, device=dev,

@@ -39,6 +39,7 @@ from .tables import PlaneTable
 @wp.kernel
 def cluster_bounds(
     active: wp.array(dtype=int),
+    pieces_apart: wp.array(dtype=int),
     cluster_offsets: wp.array(dtype=int),
     member_particle: wp.array(dtype=int),
     x: wp.array(dtype=wp.vec3),
@@ -47,11 +48,16 @@ def cluster_bounds(
     bound_center: wp.array(dtype=wp.vec3),
     bound_radius: wp.array(dtype=float),
     cluster_piece: wp.array(dtype=int),
+    near_count: wp.array(dtype=int),
 ):
     """Bounding sphere [m] of every cluster's members (centred on their mean) and the fragment
-    the cluster belongs to; radius -1 for an empty cluster. One block per cluster."""
+    the cluster belongs to; radius -1 for an empty cluster. One block per cluster. Clears
+    `near_count`; does nothing while ``pieces_apart[0] == 0`` (a single piece: nothing can
+    collide, so the broad phase flags nothing either)."""
     c, lane = wp.tid()
-    if c >= active[CLUSTERS]:
+    if c == 0 and lane == 0:
+        near_count[0] = 0
+    if c >= active[CLUSTERS] or pieces_apart[0] == 0:
         return
     start = cluster_offsets[c]
     end = cluster_offsets[c + 1]
@@ -82,6 +88,7 @@ def cluster_bounds(
 @wp.kernel
 def flag_clusters_near_other_pieces(
     active: wp.array(dtype=int),
+    pieces_apart: wp.array(dtype=int),
     bound_center: wp.array(dtype=wp.vec3),
     bound_radius: wp.array(dtype=float),
     cluster_piece: wp.array(dtype=int),
@@ -93,9 +100,9 @@ def flag_clusters_near_other_pieces(
     """Broad phase: 1 for clusters whose bounding sphere (grown by `margin` [m]) overlaps a
     cluster of another fragment, else 0; `near_count[0]` (zeroed by the caller) counts the
     flagged clusters. Only particles of flagged clusters look for contacts. One block per
-    cluster; its lanes share the other clusters."""
+    cluster; its lanes share the other clusters. Nothing while ``pieces_apart[0] == 0``."""
     c, lane = wp.tid()
-    if c >= active[CLUSTERS]:
+    if c >= active[CLUSTERS] or pieces_apart[0] == 0:
         return
     near = float(0.0)
     rc = bound_radius[c]
