@@ -124,6 +124,21 @@ def test_device_change_matches_oracle_on_random_pulled_boxes(device, seed):
     assert events >= 1  # the boxes are pulled apart hard enough to split
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_outliers_split_off_like_the_oracle(device):
+    """Particles dragged far from their clusters are split off (one clone per outlying
+    membership), in a step without candidates as in one with: the same as the oracle."""
+    sim = pulled_box(device, 4, toughness=10.0)  # no candidates
+    sim.step()
+    x = sim.state.particle_q.numpy()
+    x[[3, 40, 41, 200]] += np.array([0.0, 0.0, 0.6], np.float32)
+    sim.state.particle_q.assign(x)
+    n0 = sim.particle_count
+    change_once(sim)
+    assert sim.particle_count > n0  # clones were made
+    assert check_topology(sim.state.topology.host()) == []
+
+
 @pytest.mark.parametrize("name,steps", [("broken_heart", 85), ("twisting_bar_fracture", 450),
                                         ("fracturing_ball", 250)])
 def test_device_change_matches_oracle_on_bundled_scene(name, steps):

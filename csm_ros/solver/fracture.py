@@ -2,9 +2,10 @@
 
 `record` launches, inside the captured step and with no host round trip:
 
-* every step: the per-step counters, the clusters' centres of mass, detection, the outlier
-  test, the culling test (and the particles left in no cluster);
+* every step: the per-step counters, detection, the clusters' centres of mass and the outlier
+  distance test, the culling test;
 * only with candidates (a device conditional): the selection, the splits and the crack clones;
+* only where the outlier test found one (a device conditional): which memberships split off;
 * only when something changed (a device conditional): outlier clones, compaction, rest data,
   fragment labels and ids, the fracture events into a ring buffer.
 
@@ -56,7 +57,8 @@ class FractureStage:
         self._pending = False
         self._results: dict[int, dict] = {}
         self._persist = {tk.STEP: int(state.step), tk.NEXT_FRAGMENT: int(state.next_fragment_id),
-                         tk.PIECES: int(pieces), tk.MULTI_PIECE: int(pieces > 1)}
+                         tk.PIECES: int(pieces), tk.MULTI_PIECE: int(pieces > 1),
+                         tk.REBUILD_REQUESTED: int(state.topology.lonely_count() > 0)}
         self._allocate()
 
     # -- buffers ------------------------------------------------------------------------------
@@ -83,7 +85,7 @@ class FractureStage:
                                ("event_normal", wp.vec3, C), ("event_stretch", float, C), ("event_rank", int, C), ("performed", int, C),
                                ("best", int, N), ("root", int, N), ("particle_flag", int, N),
                                ("particle_value", int, N), ("particle_scan", int, N), ("particle_scan2", int, N),
-                               ("particle_scale", float, N), ("member_rank", int, K), ("member_flag", int, K),
+                               ("particle_scale", float, N), ("member_rank", int, K), ("member_flag", int, K), ("member_outlier", int, K),
                                ("member_target", int, K)):
             setattr(w, name, wp.zeros(n, dtype=dtype, device=d))
         self.work = w
@@ -134,12 +136,14 @@ class FractureStage:
                           int(bool(params.fracture_delay_repeated)), int(self.exhausted)],
                   outputs=[state.cluster_fracture_clock, state.cluster_just_fractured, self.cluster_excess,
                            self.counters])
-        launch_per_cluster(tk.cluster_centres, C, device=d, inputs=[t, x, w], outputs=[])
-        run_if(self.counters[tk.CANDIDATES:tk.CANDIDATES + 1],
-               lambda: self._split(solver, state, params, t, r, w))
         threshold = float(params.fracture_outlier_threshold)
         threshold = threshold if np.isfinite(threshold) and threshold > 0.0 else 0.0
-        wp.launch(tk.outlier_mark, dim=N, device=d, inputs=[t, x, solver.materials.rows, w, threshold])
+        launch_per_cluster(tk.cluster_centres, C, device=d, inputs=[t, x, solver.materials.rows, threshold, w],
+                           outputs=[])
+        run_if(self.counters[tk.CANDIDATES:tk.CANDIDATES + 1],
+               lambda: self._split(solver, state, params, t, r, w, threshold))
+        run_if(self.counters[tk.OUTLIER_HINT:tk.OUTLIER_HINT + 1],
+               lambda: wp.launch(tk.outlier_mark, dim=N, device=d, inputs=[t, w]))
         wp.launch(tk.cull_check, dim=C, device=d,
                   inputs=[t, w, int(params.fracture_min_cluster_size),
                           float(RELATIVE_MIN_CLUSTER_MASS * m.total_mass)])
@@ -149,7 +153,7 @@ class FractureStage:
         wp.copy(self._host_active, ta.active)
         wp.copy(self._host_events, self.events)
 
-    def _split(self, solver, state, params, t, r, w) -> None:
+    def _split(self, solver, state, params, t, r, w, threshold: float) -> None:
         m, d = self.model, self.model.device
         N, C, K = m.capacities
         wp.launch(tk.selection_start, dim=1, device=d, inputs=[w])
@@ -166,7 +170,8 @@ class FractureStage:
         wp.launch(tk.split_fits, dim=1, device=d, inputs=[t, w, N, C])
         launch_per_cluster(tk.split_clusters, C, device=d,
                            inputs=[t, r, w, state.particle_q, solver.cluster_stretch, solver.cluster_stretch_dir,
-                                   int(bool(params.fracture_delay_repeated))], outputs=[])
+                                   int(bool(params.fracture_delay_repeated)), solver.materials.rows, threshold],
+                           outputs=[])
         wp.launch(tk.hole_clusters, dim=C, device=d, inputs=[t, w])
         wp.launch(tk.clone_count, dim=N, device=d, inputs=[t, state.particle_q, w])
         self.scanner.exclusive_scan(w.particle_flag, w.particle_scan, self.counters, tk.CLONES)
@@ -176,7 +181,7 @@ class FractureStage:
         m, d = self.model, self.model.device
         N, C, K = m.capacities
         s, g = self.staged, self.piece_work
-        # outlier clones (marked every step by outlier_mark)
+        # outlier clones (marked by outlier_mark in a step whose outlier test found any)
         self.scanner.exclusive_scan(w.particle_value, w.particle_scan, self.counters, tk.OUTLIERS)
         wp.launch(tk.outlier_fits, dim=1, device=d, inputs=[t, w, N])
         wp.launch(tk.outlier_apply, dim=N, device=d, inputs=[t, r, w])

@@ -163,6 +163,12 @@ class TopologyArrays:
             ).derive(recentre=False)
         return self._host
 
+    def lonely_count(self) -> int:
+        """Live particles in no cluster (only a scene can have them; the first step's rebuild
+        removes them)."""
+        N = self.particle_count
+        return int(np.count_nonzero(np.diff(self.particle_offsets.numpy()[:N + 1]) == 0))
+
     # -- live counts --------------------------------------------------------------------------
     def mark_pending(self, source) -> None:
         """The device counts changed in a step whose copies `source.resolve()` waits for."""

@@ -11,8 +11,9 @@ this order and skips the phases a step does not need with device conditionals:
    new halves appended in cluster-id order, their rest data and ranks), crack propagation by
    cloning (`clone_count`, `clone_apply`: one clone per particle whose other clusters lie on
    the far side, clones appended in parent order);
-3. every step: outliers (`outlier_mark`, `outlier_apply`), culling (`cull_check`) and the
-   particles left in no cluster (`particle_keep`);
+3. every step: the outlier test (in `cluster_centres`, and in `split_clusters` for the
+   halves), then, where it found one, `outlier_mark` and `outlier_apply`; culling
+   (`cull_check`) and the particles left in no cluster (`particle_keep`);
 4. when anything changed: compaction in order (`scatter_members`, `gather_particles`,
    `scatter_clusters`, then `commit_*` back into the live arrays), `rederive_clusters`
    (rest offsets, A_qq pseudo-inverse, rank, width, rest sums), fragment labels and ids
@@ -66,9 +67,13 @@ STEP = wp.constant(19)
 PIECES = wp.constant(20)
 #: 1 when there is more than one piece (collisions look for contacts)
 MULTI_PIECE = wp.constant(21)
-#: splits / clones / removed particles over the whole run
+#: splits over the whole run
 TOTAL_SPLITS = wp.constant(22)
-COUNTER_SLOTS = 24
+#: persistent: 1 asks the next step to rebuild (particles in no cluster at upload)
+REBUILD_REQUESTED = wp.constant(23)
+#: memberships beyond their outlier distance this step (the cluster pass's test)
+OUTLIER_HINT = wp.constant(24)
+COUNTER_SLOTS = 25
 #: the per-step slots `fracture_begin` clears
 PER_STEP_SLOTS = 17
 
@@ -161,6 +166,7 @@ class Work:
     # memberships
     member_rank: wp.array(dtype=int)
     member_flag: wp.array(dtype=int)
+    member_outlier: wp.array(dtype=int)
     member_target: wp.array(dtype=int)
 
 
@@ -250,15 +256,26 @@ def sym_rank_and_pinv(a: wp.mat33d, mass: wp.float64):
 # -- 1. every step -----------------------------------------------------------------------------
 @wp.kernel
 def fracture_begin(counters: wp.array(dtype=int), per_step: int):
-    """Clear the per-step counters and count the step (one thread)."""
+    """Clear the per-step counters, count the step, adopt a requested rebuild (one thread)."""
     for i in range(per_step):
         counters[i] = 0
+    counters[OUTLIER_HINT] = 0
     counters[STEP] = counters[STEP] + 1
+    counters[CHANGED] = counters[REBUILD_REQUESTED]
+    counters[REBUILD_REQUESTED] = 0
+
+
+@wp.func
+def is_outlier(xp: wp.vec3d, com: wp.vec3d, q: wp.vec3, limit: float):
+    """|x_i - xbar_c| > limit |q_ic| with limit = (1 + gamma) threshold (§9.5; 0 disables)."""
+    return limit > 0.0 and wp.length(xp - com) > wp.float64(limit) * wp.float64(wp.length(q))
 
 
 @wp.kernel
-def cluster_centres(t: Members, x: wp.array(dtype=wp.vec3), w: Work):
-    """Centre of mass of every live cluster from the current positions [m] (float64), and the
+def cluster_centres(t: Members, x: wp.array(dtype=wp.vec3), material: wp.array(dtype=MaterialRow),
+                    threshold: float, w: Work):
+    """Centre of mass of every live cluster from the current positions [m] (float64), the
+    outlier distance test of its members (`member_outlier`, counted in `OUTLIER_HINT`), and the
     per-step cluster scratch reset. One block per cluster (capacity)."""
     c, lane = wp.tid()
     live = c < t.active[CLUSTERS]
@@ -273,9 +290,25 @@ def cluster_centres(t: Members, x: wp.array(dtype=wp.vec3), w: Work):
         s += wp.float64(t.member_mass[m]) * wp.vec3d(x[t.member_particle[m]])
         m += wp.block_dim()
     s = block_sum(s)
+    mass = t.cluster_mass64[c] if live else wp.float64(0.0)
+    com = s / mass if mass > wp.float64(0.0) else wp.vec3d(0.0)
+    limit = float(0.0)
+    if live:
+        limit = (1.0 + material[t.cluster_body[c]][MAX_STRETCH]) * threshold
+    n_out = int(0)
+    m = start + lane
+    while m < end:
+        flag = 0
+        if is_outlier(wp.vec3d(x[t.member_particle[m]]), com, t.member_rest_offset[m], limit):
+            flag = 1
+            n_out += 1
+        w.member_outlier[m] = flag
+        m += wp.block_dim()
+    n_out = block_sum(n_out)
     if lane == 0:
-        mass = t.cluster_mass64[c] if live else wp.float64(0.0)
-        w.com[c] = s / mass if mass > wp.float64(0.0) else wp.vec3d(0.0)
+        if n_out > 0:
+            wp.atomic_add(w.counters, OUTLIER_HINT, n_out)
+        w.com[c] = com
         w.parent[c] = c
         w.partner[c] = -1
         w.touched[c] = 0
@@ -359,11 +392,13 @@ def split_fits(t: Members, w: Work, particle_capacity: int, cluster_capacity: in
 
 @wp.kernel
 def split_clusters(t: Members, r: Rows, w: Work, x: wp.array(dtype=wp.vec3),
-                   stretch: wp.array(dtype=float), stretch_dir: wp.array(dtype=wp.vec3), delay_repeated: int):
+                   stretch: wp.array(dtype=float), stretch_dir: wp.array(dtype=wp.vec3), delay_repeated: int,
+                   material: wp.array(dtype=MaterialRow), threshold: float):
     """Split every chosen cluster c (one block each) by the plane through its centre of mass
     with the candidate normal (§9.2): members with (x - xbar).n >= 0 move to c' = C + rank.
     Writes the halves' centres, rest offsets, member counts, masses and A_qq ranks, the
-    members' positions within their half, the event data, and c's state rows into c'."""
+    members' positions within their half, the event data, c's state rows into c', and the
+    outlier test of the members against their half (`member_outlier`)."""
     c, lane = wp.tid()
     if w.counters[GO] == 0 or c >= t.active[CLUSTERS] or w.status[c] != CHOSEN_CANDIDATE:
         return
@@ -429,23 +464,37 @@ def split_clusters(t: Members, r: Rows, w: Work, x: wp.array(dtype=wp.vec3),
     r1 = block_sum(r1)
     rb0 = r0 / m0
     rb1 = r1 / m1
-    # rest offsets of the halves and their A_qq (for the rank test of culling)
+    # rest offsets of the halves, their A_qq (for the rank test of culling), the outlier test
+    com0 = x0 / m0
+    com1 = x1 / m1
+    limit = (1.0 + material[t.cluster_body[c]][MAX_STRETCH]) * threshold
     a0 = wp.mat33d(wp.float64(0.0))
     a1 = wp.mat33d(wp.float64(0.0))
+    n_out = int(0)
     m = start + lane
     while m < end:
         mu = wp.float64(t.member_mass[m])
-        rp = wp.vec3d(t.rest_positions[t.member_particle[m]])
+        p = t.member_particle[m]
+        rp = wp.vec3d(t.rest_positions[p])
+        com = com0
         if t.member_cluster[m] == c_new:
             q = rp - rb1
             a1 += mu * wp.outer(q, q)
+            com = com1
         else:
             q = rp - rb0
             a0 += mu * wp.outer(q, q)
-        t.member_rest_offset[m] = wp.vec3(q)
+        q32 = wp.vec3(q)
+        t.member_rest_offset[m] = q32
+        flag = 0
+        if is_outlier(wp.vec3d(x[p]), com, q32, limit):
+            flag = 1
+            n_out += 1
+        w.member_outlier[m] = flag
         m += wp.block_dim()
     a0 = block_sum(a0)
     a1 = block_sum(a1)
+    n_out = block_sum(n_out)
     if lane == 0:
         rank0, inv0 = sym_rank_and_pinv(a0, m0)
         rank1, inv1 = sym_rank_and_pinv(a1, m1)
@@ -453,8 +502,10 @@ def split_clusters(t: Members, r: Rows, w: Work, x: wp.array(dtype=wp.vec3),
         w.parent[c_new] = c
         w.touched[c] = 1
         w.touched[c_new] = 1
-        w.com[c] = x0 / m0
-        w.com[c_new] = x1 / m1
+        w.com[c] = com0
+        w.com[c_new] = com1
+        if n_out > 0:
+            wp.atomic_add(w.counters, OUTLIER_HINT, n_out)
         w.new_count[c] = neg_before
         w.new_count[c_new] = pos_before
         w.new_mass[c] = float(m0)
@@ -562,63 +613,54 @@ def clone_apply(t: Members, r: Rows, w: Work):
 
 # -- 3. every step: outliers, culling, particles in no cluster ---------------------------------
 @wp.kernel
-def outlier_mark(t: Members, x: wp.array(dtype=wp.vec3), material: wp.array(dtype=MaterialRow), w: Work,
-                 threshold: float):
-    """Outliers (§9.5), per particle (after the split clones): a membership of a particle in
-    more than one cluster whose distance from the cluster's centre exceeds
-    (1 + gamma_body) threshold |q| is split off into a clone of its own; when all of a
-    particle's memberships qualify, the one of its highest cluster stays. Marks `member_flag`,
-    counts per particle in `particle_value`; counts the particles in no cluster as changes."""
+def outlier_mark(t: Members, w: Work):
+    """Outliers (§9.5), per particle (after the split clones; only in a step whose cluster pass
+    found a membership beyond its outlier distance, `member_outlier`): a membership of a
+    particle in more than one cluster that failed the test is split off into a clone of its
+    own; when all of a particle's memberships failed, the one of its highest cluster stays.
+    Counts per particle in `particle_value` (clears the flags it does not keep)."""
     p = wp.tid()
     n_live = t.active[PARTICLES] + w.counters[CLONES]
     w.particle_value[p] = 0
     if p >= n_live:
         return
     rt = root_of(p, t, w)
-    limit = (1.0 + material[t.particle_body[p]][MAX_STRETCH]) * threshold
     deg = int(0)
     n_out = int(0)
     top = int(-1)
     top_cluster = int(-1)
-    xp = wp.vec3d(x[p])
     for j in range(t.particle_offsets[rt], t.particle_offsets[rt + 1]):
         k = t.particle_members[j]
         if t.member_particle[k] == p:
             deg += 1
-            w.member_flag[k] = 0
-            if threshold > 0.0:
-                dist = wp.length(xp - w.com[t.member_cluster[k]])
-                if dist > wp.float64(limit) * wp.float64(wp.length(t.member_rest_offset[k])):
-                    w.member_flag[k] = 1
-                    n_out += 1
-                    if t.member_cluster[k] > top_cluster:
-                        top_cluster = t.member_cluster[k]
-                        top = k
-    if deg == 0:
-        wp.atomic_add(w.counters, CHANGED, 1)
+            if w.member_outlier[k] != 0:
+                n_out += 1
+                if t.member_cluster[k] > top_cluster:
+                    top_cluster = t.member_cluster[k]
+                    top = k
+    if n_out == 0:
         return
     if deg < 2:
-        if n_out > 0:
-            for j in range(t.particle_offsets[rt], t.particle_offsets[rt + 1]):
-                k = t.particle_members[j]
-                if t.member_particle[k] == p:
-                    w.member_flag[k] = 0
+        w.member_outlier[top] = 0
         return
     if n_out == deg:
-        w.member_flag[top] = 0
+        w.member_outlier[top] = 0
         n_out -= 1
     w.particle_value[p] = n_out
+    if n_out > 0:
+        wp.atomic_add(w.counters, CHANGED, 1)
 
 
 @wp.kernel
 def outlier_fits(t: Members, w: Work, particle_capacity: int):
-    """Keep the outlier clones only if they fit the particle buffer (one thread)."""
+    """Keep the outlier clones only if there are any this step (`outlier_mark` ran) and they
+    fit the particle buffer (one thread)."""
     n = t.active[PARTICLES] + w.counters[CLONES] + w.counters[OUTLIERS]
-    if n > particle_capacity:
+    if w.counters[OUTLIER_HINT] == 0:
+        w.counters[OUTLIERS] = 0
+    elif n > particle_capacity:
         w.counters[NEED_PARTICLES] = wp.max(w.counters[NEED_PARTICLES], n)
         w.counters[OUTLIERS] = 0
-    elif w.counters[OUTLIERS] > 0:
-        wp.atomic_add(w.counters, CHANGED, 1)
 
 
 @wp.kernel
@@ -632,7 +674,7 @@ def outlier_apply(t: Members, r: Rows, w: Work):
     clone = n_live + w.particle_scan[p]
     for j in range(t.particle_offsets[rt], t.particle_offsets[rt + 1]):
         k = t.particle_members[j]
-        if t.member_particle[k] == p and w.member_flag[k] != 0:
+        if t.member_particle[k] == p and w.member_outlier[k] != 0:
             copy_particle_rows(p, clone, t, r)
             w.root[clone] = rt
             t.member_particle[k] = clone
