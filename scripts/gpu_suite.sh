@@ -33,6 +33,10 @@ if [[ "$what" == fracture ]]; then
   for scene in broken_heart twisting_bar_fracture fracturing_ball; do
     bench "speed_${scene}_cuda" 120 speed --scene "$scene" --device cuda:0 --steps 600 --warmup 20
   done
+  stage "kernel times"
+  timeout 100 $py scripts/gpu_kernel_times.py --device cuda:0 broken_heart:75 twisting_bar_fracture:260 \
+    2>&1 | grep -v '^Module' | tee "$res/kernel_times.txt"
+  save
 fi
 if [[ "$what" == node ]]; then
   stage "node, broken heart at real time for 60 s"

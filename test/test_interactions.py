@@ -111,10 +111,17 @@ def test_lifetime_ends_the_interaction():
     assert abs(v[mask][:, 0].mean() - 0.5) > 0.05, "released particles no longer follow the grip"
 
 
-def test_grip_straddling_clusters_are_ten_times_tougher():
+@pytest.mark.parametrize("enable", ["at_load", "at_runtime"])
+def test_grip_straddling_clusters_are_ten_times_tougher(enable):
+    """Also when fracture is switched on after the grips were uploaded (the multipliers are
+    refreshed in the first step that has the fracture stage)."""
+    on = {"fracture.enabled": True, "fracture.toughness": 0.5}
     sim = bar("cpu", [{"type": "moving_plane", "name": "grip", "normal": (1.0, 0, 0), "offset": 0.2,
-                       "velocity": 0.0}], **{"fracture.enabled": True, "fracture.toughness": 0.5})
+                       "velocity": 0.0}], **(on if enable == "at_load" else {}))
     sim.step()
+    if enable == "at_runtime":
+        sim.update_params(**on)
+        sim.step()
     topo = sim.state.topology.host()
     mask = held(sim, (1, 0, 0), 0.2)
     h = mask[topo.member_particle]

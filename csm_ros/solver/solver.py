@@ -223,7 +223,7 @@ class Solver:
                       inputs=[t.cluster_offsets, t.member_particle, t.rest_positions, g.struct, float(state.time),
                               GRIP_TOUGHNESS_SCALE],
                       outputs=[state.cluster_toughness_scale])
-        self._toughness_dirty = False
+            self._toughness_dirty = False  # (kept while no fracture stage ran it: switching fracture on applies it)
 
     # -- the step -----------------------------------------------------------------------------
     def step(self, state, control: Control | None = None, *, profile: bool = False) -> StepReport:
