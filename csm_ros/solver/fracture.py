@@ -89,17 +89,17 @@ class FractureStage:
                                ("member_target", int, K)):
             setattr(w, name, wp.zeros(n, dtype=dtype, device=d))
         self.work = w
-        s = tk.Staged()
-        for name, dtype, n in (("member_particle", int, K), ("member_cluster", int, K), ("member_mass", float, K),
-                               ("particle_members", int, K), ("particle_offsets", int, N + 1),
-                               ("particle_mass", float, N), ("rest_positions", wp.vec3, N),
-                               ("particle_radius", float, N), ("particle_body", int, N), ("q", wp.vec3, N),
-                               ("qd", wp.vec3, N), ("flags", int, N), ("fragment", int, N),
-                               ("cluster_offsets", int, C + 1), ("cluster_body", int, C), ("fp", wp.mat33, C),
-                               ("hardening", float, C), ("toughness_scale", float, C), ("clock", float, C),
-                               ("just_fractured", int, C), ("piece", int, C)):
-            setattr(s, name, wp.zeros(n, dtype=dtype, device=d))
-        self.staged = s
+        # the compacted arrays (only the fields the compaction writes are buffer-sized)
+        st, sr = tk.Members(), tk.Rows()
+        sizes = {"member_particle": K, "member_cluster": K, "member_mass": K, "particle_members": K,
+                 "particle_offsets": N + 1, "particle_mass": N, "rest_positions": N, "particle_radius": N,
+                 "particle_body": N, "cluster_offsets": C + 1, "cluster_body": C}
+        for name, var in tk.Members.vars.items():
+            setattr(st, name, wp.zeros(sizes.get(name, 0), dtype=var.type.dtype, device=d))
+        for name, var in tk.Rows.vars.items():
+            setattr(sr, name, wp.zeros(N if name in ("q", "qd", "flags", "fragment") else C, dtype=var.type.dtype,
+                                       device=d))
+        self.staged_topology, self.staged_rows = st, sr
         g = pk.PieceWork()
         for name in ("link", "size", "best_size", "best_root", "fresh", "fresh_rank", "table"):
             setattr(g, name, wp.zeros(C, dtype=int, device=d))
@@ -180,7 +180,7 @@ class FractureStage:
     def _rebuild(self, state, t, r, w) -> None:
         m, d = self.model, self.model.device
         N, C, K = m.capacities
-        s, g = self.staged, self.piece_work
+        st, sr, g = self.staged_topology, self.staged_rows, self.piece_work
         # outlier clones (marked by outlier_mark in a step whose outlier test found any)
         self.scanner.exclusive_scan(w.particle_value, w.particle_scan, self.counters, tk.OUTLIERS)
         wp.launch(tk.outlier_fits, dim=1, device=d, inputs=[t, w, N])
@@ -194,14 +194,14 @@ class FractureStage:
         self.scanner.exclusive_scan(w.particle_flag, w.particle_scan, self.counters, tk.KEPT_PARTICLES)
         self.scanner.exclusive_scan(w.particle_value, w.particle_scan2, self.scan_total, 1)
         # compaction into the staged arrays, then back
-        wp.launch(tk.scatter_members, dim=K, device=d, inputs=[t, w, s])
-        wp.launch(tk.gather_particles, dim=N, device=d, inputs=[t, r, w, s])
-        wp.launch(tk.scatter_clusters, dim=C, device=d, inputs=[t, r, w, s])
+        wp.launch(tk.scatter_members, dim=K, device=d, inputs=[t, w, st])
+        wp.launch(tk.gather_particles, dim=N, device=d, inputs=[t, r, w, st, sr])
+        wp.launch(tk.scatter_clusters, dim=C, device=d, inputs=[t, r, w, st, sr])
         wp.launch(tk.write_events, dim=C, device=d, inputs=[w, state.sim_time, self.events])
         wp.launch(tk.advance_event_head, dim=1, device=d, inputs=[w])
-        wp.launch(tk.commit_members, dim=K, device=d, inputs=[t, s, w])
-        wp.launch(tk.commit_particles, dim=N + 1, device=d, inputs=[t, r, s, w])
-        wp.launch(tk.commit_clusters, dim=C + 1, device=d, inputs=[t, r, s, w])
+        wp.launch(tk.commit_members, dim=K, device=d, inputs=[t, st, w])
+        wp.launch(tk.commit_particles, dim=N + 1, device=d, inputs=[t, r, st, sr, w])
+        wp.launch(tk.commit_clusters, dim=C + 1, device=d, inputs=[t, r, st, sr, w])
         wp.launch(tk.commit_counts, dim=1, device=d, inputs=[t, w])
         launch_per_cluster(tk.rederive_clusters, C, device=d, inputs=[t], outputs=[])
         # fragments

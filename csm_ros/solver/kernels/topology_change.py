@@ -14,8 +14,9 @@ this order and skips the phases a step does not need with device conditionals:
 3. every step: the outlier test (in `cluster_centres`, and in `split_clusters` for the
    halves), then, where it found one, `outlier_mark` and `outlier_apply`; culling
    (`cull_check`) and the particles left in no cluster (`particle_keep`);
-4. when anything changed: compaction in order (`scatter_members`, `gather_particles`,
-   `scatter_clusters`, then `commit_*` back into the live arrays), `rederive_clusters`
+4. when anything changed: compaction in order into staged `Members` / `Rows` arrays
+   (`scatter_members`, `gather_particles`, `scatter_clusters`), then `commit_*` back into the
+   live arrays, `rederive_clusters`
    (rest offsets, A_qq pseudo-inverse, rank, width, rest sums), fragment labels and ids
    (`kernels/pieces.py`) and the fracture events (`write_events`).
 
@@ -168,33 +169,6 @@ class Work:
     member_flag: wp.array(dtype=int)
     member_outlier: wp.array(dtype=int)
     member_target: wp.array(dtype=int)
-
-
-@wp.struct
-class Staged:
-    """The compacted arrays, written by the scatter/gather kernels and committed back."""
-
-    member_particle: wp.array(dtype=int)
-    member_cluster: wp.array(dtype=int)
-    member_mass: wp.array(dtype=float)
-    particle_members: wp.array(dtype=int)
-    particle_offsets: wp.array(dtype=int)
-    particle_mass: wp.array(dtype=float)
-    rest_positions: wp.array(dtype=wp.vec3)
-    particle_radius: wp.array(dtype=float)
-    particle_body: wp.array(dtype=int)
-    q: wp.array(dtype=wp.vec3)
-    qd: wp.array(dtype=wp.vec3)
-    flags: wp.array(dtype=int)
-    fragment: wp.array(dtype=int)
-    cluster_offsets: wp.array(dtype=int)
-    cluster_body: wp.array(dtype=int)
-    fp: wp.array(dtype=wp.mat33)
-    hardening: wp.array(dtype=float)
-    toughness_scale: wp.array(dtype=float)
-    clock: wp.array(dtype=float)
-    just_fractured: wp.array(dtype=int)
-    piece: wp.array(dtype=int)
 
 
 @wp.struct
@@ -516,14 +490,9 @@ def split_clusters(t: Members, r: Rows, w: Work, x: wp.array(dtype=wp.vec3),
         w.event_normal[c] = wp.vec3(n)
         w.event_stretch[c] = stretch[c]
         # c' inherits c's state; both halves restart their toughness clock (and wait)
-        t.cluster_body[c_new] = t.cluster_body[c]
-        r.fp[c_new] = r.fp[c]
-        r.hardening[c_new] = r.hardening[c]
-        r.toughness_scale[c_new] = r.toughness_scale[c]
-        r.piece[c_new] = r.piece[c]
+        copy_cluster(t, r, c, t, r, c_new)
         r.clock[c] = 0.0
         r.clock[c_new] = 0.0
-        r.just_fractured[c_new] = r.just_fractured[c]
         if delay_repeated != 0:
             r.just_fractured[c] = 1
             r.just_fractured[c_new] = 1
@@ -585,14 +554,27 @@ def clone_count(t: Members, x: wp.array(dtype=wp.vec3), w: Work):
 
 
 @wp.func
-def copy_particle_rows(src: int, dst: int, t: Members, r: Rows):
-    r.q[dst] = r.q[src]
-    r.qd[dst] = r.qd[src]
-    r.flags[dst] = r.flags[src]
-    r.fragment[dst] = r.fragment[src]
-    t.rest_positions[dst] = t.rest_positions[src]
-    t.particle_radius[dst] = t.particle_radius[src]
-    t.particle_body[dst] = t.particle_body[src]
+def copy_particle(src_t: Members, src_r: Rows, i: int, dst_t: Members, dst_r: Rows, j: int):
+    """The rows that travel with a particle (state and rest data; not its mass), i -> j."""
+    dst_r.q[j] = src_r.q[i]
+    dst_r.qd[j] = src_r.qd[i]
+    dst_r.flags[j] = src_r.flags[i]
+    dst_r.fragment[j] = src_r.fragment[i]
+    dst_t.rest_positions[j] = src_t.rest_positions[i]
+    dst_t.particle_radius[j] = src_t.particle_radius[i]
+    dst_t.particle_body[j] = src_t.particle_body[i]
+
+
+@wp.func
+def copy_cluster(src_t: Members, src_r: Rows, c: int, dst_t: Members, dst_r: Rows, d: int):
+    """The rows that travel with a cluster (its body and state), c -> d."""
+    dst_t.cluster_body[d] = src_t.cluster_body[c]
+    dst_r.fp[d] = src_r.fp[c]
+    dst_r.hardening[d] = src_r.hardening[c]
+    dst_r.toughness_scale[d] = src_r.toughness_scale[c]
+    dst_r.clock[d] = src_r.clock[c]
+    dst_r.just_fractured[d] = src_r.just_fractured[c]
+    dst_r.piece[d] = src_r.piece[c]
 
 
 @wp.kernel
@@ -603,7 +585,7 @@ def clone_apply(t: Members, r: Rows, w: Work):
     if p >= t.active[PARTICLES] or w.particle_flag[p] == 0:
         return
     clone = t.active[PARTICLES] + w.particle_scan[p]
-    copy_particle_rows(p, clone, t, r)
+    copy_particle(t, r, p, t, r, clone)
     w.root[clone] = p
     for j in range(t.particle_offsets[p], t.particle_offsets[p + 1]):
         k = t.particle_members[j]
@@ -675,7 +657,7 @@ def outlier_apply(t: Members, r: Rows, w: Work):
     for j in range(t.particle_offsets[rt], t.particle_offsets[rt + 1]):
         k = t.particle_members[j]
         if t.member_particle[k] == p and w.member_outlier[k] != 0:
-            copy_particle_rows(p, clone, t, r)
+            copy_particle(t, r, p, t, r, clone)
             w.root[clone] = rt
             t.member_particle[k] = clone
             clone += 1
@@ -736,9 +718,10 @@ def particle_keep(t: Members, w: Work):
 
 # -- 4. compaction ------------------------------------------------------------------------------
 @wp.kernel
-def scatter_members(t: Members, w: Work, s: Staged):
+def scatter_members(t: Members, w: Work, st: Members):
     """Each surviving membership to its place in the compacted cluster CSR (clusters in order,
-    members in their old order within a cluster); `member_target` = that place."""
+    members in their old order within a cluster) in the staged arrays `st`; `member_target` =
+    that place."""
     k = wp.tid()
     w.member_target[k] = -1
     if k >= t.active[MEMBERS]:
@@ -752,117 +735,94 @@ def scatter_members(t: Members, w: Work, s: Staged):
         rank = w.member_rank[k]
     pos = w.cluster_scan2[d] + rank
     p = t.member_particle[k]
-    s.member_particle[pos] = w.particle_scan[p]
-    s.member_cluster[pos] = nd
-    s.member_mass[pos] = t.member_mass[k] * w.particle_scale[p]
+    st.member_particle[pos] = w.particle_scan[p]
+    st.member_cluster[pos] = nd
+    st.member_mass[pos] = t.member_mass[k] * w.particle_scale[p]
     w.member_target[k] = pos
 
 
 @wp.kernel
-def gather_particles(t: Members, r: Rows, w: Work, s: Staged):
-    """Each surviving particle to its compacted row: its state and rest rows, its memberships
-    in ascending cluster order (particle CSR) and its mass as their sum."""
+def gather_particles(t: Members, r: Rows, w: Work, st: Members, sr: Rows):
+    """Each surviving particle to its compacted row of the staged arrays: its state and rest
+    rows, its memberships in ascending cluster order (particle CSR) and its mass as their sum."""
     p = wp.tid()
     n_live = t.active[PARTICLES] + w.counters[CLONES] + w.counters[OUTLIERS]
     if p >= n_live or w.particle_flag[p] == 0:
         return
     i = w.particle_scan[p]
     start = w.particle_scan2[p]
-    s.particle_offsets[i] = start
+    st.particle_offsets[i] = start
     if i == w.counters[KEPT_PARTICLES] - 1:
-        s.particle_offsets[i + 1] = start + w.particle_value[p]
-    s.q[i] = r.q[p]
-    s.qd[i] = r.qd[p]
-    s.flags[i] = r.flags[p]
-    s.fragment[i] = r.fragment[p]
-    s.rest_positions[i] = t.rest_positions[p]
-    s.particle_radius[i] = t.particle_radius[p]
-    s.particle_body[i] = t.particle_body[p]
+        st.particle_offsets[i + 1] = start + w.particle_value[p]
+    copy_particle(t, r, p, st, sr, i)
     rt = root_of(p, t, w)
     n = int(0)
     for j in range(t.particle_offsets[rt], t.particle_offsets[rt + 1]):
         k = t.particle_members[j]
         if t.member_particle[k] == p and w.member_target[k] >= 0:
             pos = w.member_target[k]
-            key = s.member_cluster[pos]
+            key = st.member_cluster[pos]
             # insertion into the sorted run [start, start + n)
             h = start + n
-            while h > start and s.member_cluster[s.particle_members[h - 1]] > key:
-                s.particle_members[h] = s.particle_members[h - 1]
+            while h > start and st.member_cluster[st.particle_members[h - 1]] > key:
+                st.particle_members[h] = st.particle_members[h - 1]
                 h -= 1
-            s.particle_members[h] = pos
+            st.particle_members[h] = pos
             n += 1
     mass = float(0.0)
     for h in range(start, start + n):
-        mass += s.member_mass[s.particle_members[h]]
-    s.particle_mass[i] = mass
+        mass += st.member_mass[st.particle_members[h]]
+    st.particle_mass[i] = mass
 
 
 @wp.kernel
-def scatter_clusters(t: Members, r: Rows, w: Work, s: Staged):
+def scatter_clusters(t: Members, r: Rows, w: Work, st: Members, sr: Rows):
     """Each surviving cluster's rows to its compacted index, and the compacted CSR offsets."""
     c = wp.tid()
     if w.cluster_flag[c] == 0:
         return
     nc = w.cluster_scan[c]
-    s.cluster_offsets[nc] = w.cluster_scan2[c]
+    st.cluster_offsets[nc] = w.cluster_scan2[c]
     if nc == w.counters[KEPT_CLUSTERS] - 1:
-        s.cluster_offsets[nc + 1] = w.counters[KEPT_MEMBERS]
-    s.cluster_body[nc] = t.cluster_body[c]
-    s.fp[nc] = r.fp[c]
-    s.hardening[nc] = r.hardening[c]
-    s.toughness_scale[nc] = r.toughness_scale[c]
-    s.clock[nc] = r.clock[c]
-    s.just_fractured[nc] = r.just_fractured[c]
-    s.piece[nc] = r.piece[c]
+        st.cluster_offsets[nc + 1] = w.counters[KEPT_MEMBERS]
+    copy_cluster(t, r, c, st, sr, nc)
 
 
 @wp.kernel
-def commit_members(t: Members, s: Staged, w: Work):
+def commit_members(t: Members, st: Members, w: Work):
+    """The staged memberships back into the live arrays."""
     k = wp.tid()
     if k >= w.counters[KEPT_MEMBERS]:
         return
-    t.member_particle[k] = s.member_particle[k]
-    t.member_cluster[k] = s.member_cluster[k]
-    t.member_mass[k] = s.member_mass[k]
-    t.particle_members[k] = s.particle_members[k]
+    t.member_particle[k] = st.member_particle[k]
+    t.member_cluster[k] = st.member_cluster[k]
+    t.member_mass[k] = st.member_mass[k]
+    t.particle_members[k] = st.particle_members[k]
 
 
 @wp.kernel
-def commit_particles(t: Members, r: Rows, s: Staged, w: Work):
+def commit_particles(t: Members, r: Rows, st: Members, sr: Rows, w: Work):
+    """The staged particle rows and particle CSR offsets back into the live arrays."""
     i = wp.tid()
     n = w.counters[KEPT_PARTICLES]
     if i > n:
         return
-    t.particle_offsets[i] = s.particle_offsets[i] if i > 0 else 0
-    if i == n:
-        return
-    t.particle_mass[i] = s.particle_mass[i]
-    t.rest_positions[i] = s.rest_positions[i]
-    t.particle_radius[i] = s.particle_radius[i]
-    t.particle_body[i] = s.particle_body[i]
-    r.q[i] = s.q[i]
-    r.qd[i] = s.qd[i]
-    r.flags[i] = s.flags[i]
-    r.fragment[i] = s.fragment[i]
+    t.particle_offsets[i] = st.particle_offsets[i] if i > 0 else 0
+    if i < n:
+        t.particle_mass[i] = st.particle_mass[i]
+        copy_particle(st, sr, i, t, r, i)
 
 
 @wp.kernel
-def commit_clusters(t: Members, r: Rows, s: Staged, w: Work):
+def commit_clusters(t: Members, r: Rows, st: Members, sr: Rows, w: Work):
+    """The staged cluster rows and cluster CSR offsets back into the live arrays."""
     c = wp.tid()
     n = w.counters[KEPT_CLUSTERS]
     if c > n:
         return
-    t.cluster_offsets[c] = s.cluster_offsets[c] if c > 0 else 0
-    if c == n:
-        return
-    t.cluster_body[c] = s.cluster_body[c]
-    r.fp[c] = s.fp[c]
-    r.hardening[c] = s.hardening[c]
-    r.toughness_scale[c] = s.toughness_scale[c]
-    r.clock[c] = s.clock[c]
-    r.just_fractured[c] = s.just_fractured[c]
-    r.piece[c] = s.piece[c]
+    t.cluster_offsets[c] = st.cluster_offsets[c] if c > 0 else 0
+    if c < n:
+        copy_cluster(st, sr, c, t, r, c)
 
 
 @wp.kernel
