@@ -111,6 +111,23 @@ def test_lifetime_ends_the_interaction():
     assert abs(v[mask][:, 0].mean() - 0.5) > 0.05, "released particles no longer follow the grip"
 
 
+def test_step_without_a_control_keeps_the_interactions():
+    """`Solver.step(state)` after steps with a Control keeps that Control's interactions (the
+    grip keeps holding and moving its particles); another Control replaces them."""
+    from csm_ros.solver import Control
+
+    sim = bar("cpu", [{"type": "moving_plane", "name": "grip", "normal": (1.0, 0, 0), "offset": 0.3,
+                       "velocity": 0.5}])
+    mask = held(sim, (1, 0, 0), 0.3)
+    sim.step()
+    for _ in range(5):
+        sim.solver.step(sim.state)
+    v = sim.velocities()
+    np.testing.assert_allclose(v[mask, 0], 0.5, atol=1e-4)  # still driven by the grip
+    sim.solver.step(sim.state, Control())  # an explicitly empty control: the grip is gone
+    assert not (sim.state.particle_flags.numpy()[: sim.particle_count] & 1).any()
+
+
 @pytest.mark.parametrize("enable", ["at_load", "at_runtime"])
 def test_grip_straddling_clusters_are_ten_times_tougher(enable):
     """Also when fracture is switched on after the grips were uploaded (the multipliers are

@@ -1,6 +1,6 @@
 """The solver: pure Warp + NumPy, no ROS import.
 
-Model (static topology arrays) / State (dynamic arrays) / Control (queued commands) /
+Model (static description, capacities) / State (dynamic arrays and the topology) / Control (queued commands) /
 Solver (the step) are separate; `Simulation` bundles them for one scene.
 """
 

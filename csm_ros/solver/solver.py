@@ -116,7 +116,8 @@ class Solver:
         self._graph = None
         self._graph_key = None
         self._steps_unchanged = 0  # steps since the graph was last invalidated
-        self._control_version = -1
+        self._control_version = None  # (id of the Control, its version) last uploaded
+        self._control = Control()  # the Control of the last step (`step` without one reuses it)
         self._toughness_dirty = True
         self.tables = InteractionTables(model.device)
         self.materials = MaterialTable(model.device, model.body_material)
@@ -207,8 +208,8 @@ class Solver:
         """Upload the interaction tables when the interaction set changed; refresh the grip
         toughness multipliers when the grips or the topology changed."""
         interactions, version = control.snapshot()
-        if version != self._control_version:
-            self._control_version = version
+        if (id(control), version) != self._control_version:
+            self._control_version = (id(control), version)
             had_grips = self.tables.grips.count > 0
             counts = self.tables.counts
             if self.tables.upload(interactions) or self.tables.counts != counts:
@@ -227,9 +228,12 @@ class Solver:
 
     # -- the step -----------------------------------------------------------------------------
     def step(self, state, control: Control | None = None, *, profile: bool = False) -> StepReport:
-        """Advance `state` by ``params.solver_dt`` (in place)."""
+        """Advance `state` by ``params.solver_dt`` (in place) under `control`'s interactions and
+        impulses (None: the Control of the previous step, so its interactions stay in force; an
+        empty one before the first step)."""
         t0 = _time.perf_counter()
-        control = control if control is not None else Control()
+        control = control if control is not None else self._control
+        self._control = control
         self._prepare(state)
         p, m, t = self.params, self.model, state.topology
         dt = float(p.solver_dt)
