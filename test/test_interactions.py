@@ -54,7 +54,9 @@ def test_twisting_grip_rotates_at_its_angular_velocity(device):
                        {"type": "twisting_plane", "name": "hold", "normal": (-1.0, 0, 0), "offset": 0.35,
                         "angular_velocity": 0.0}])
     mask = held(sim, (1, 0, 0), 0.35)
+    other = held(sim, (-1, 0, 0), 0.35)
     x0 = sim.positions()[mask].astype(np.float64)
+    still = sim.positions()[other].astype(np.float64)
     steps = 45
     for _ in range(steps):
         sim.step()
@@ -65,8 +67,9 @@ def test_twisting_grip_rotates_at_its_angular_velocity(device):
     np.testing.assert_allclose(x1, x0 @ rot.T, atol=2e-4)
     # radii about the axis are kept (no outward spiral)
     np.testing.assert_allclose(np.linalg.norm(x1[:, 1:], axis=1), np.linalg.norm(x0[:, 1:], axis=1), atol=2e-4)
-    other = held(sim, (-1, 0, 0), 0.35)
-    np.testing.assert_allclose(sim.positions()[other], sim.state.particle_q.numpy()[: sim.particle_count][other])
+    # the grip with zero angular velocity holds its particles where they were
+    assert other.any()
+    np.testing.assert_allclose(sim.positions()[other], still, atol=2e-4)
 
 
 def test_tilting_plane_rotates_about_its_tilt_axis():
