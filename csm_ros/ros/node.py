@@ -138,7 +138,7 @@ class CsmNode(Node):
         self._points_pub = self.create_publisher(PointCloud2, "points", POINTS_QOS)
         self._events_pub = self.create_publisher(PointCloud2, "fracture_events", EVENTS_QOS)
         self._markers_pub = self.create_publisher(MarkerArray, "fracture_markers", EVENTS_QOS)
-        self._clock_pub = self.create_publisher(ClockMsg, "/clock", DEFAULT_QOS)
+        self._clock_pub = None  # created while output.publish_clock is on (`_clock_publisher`)
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", DEFAULT_QOS)
         self.create_subscription(Odometry, "impulse", self._on_impulse, DEFAULT_QOS)
         self.create_subscription(Odometry, "projectile", self._on_projectile, DEFAULT_QOS)
@@ -217,6 +217,9 @@ class CsmNode(Node):
                 if p.name not in SPEC_BY_NAME:
                     continue
                 value = validate_parameter(p)
+                if p.name == "scene" and value == self._scene_name and self._inbox_scene is None:
+                    self._pending_scene_check = None
+                    continue  # the scene it runs already: nothing to reload
                 if p.name == "scene":
                     checked, self._pending_scene_check = self._pending_scene_check, None
                     spec = checked[1] if checked and checked[0] == value else load_scene_spec(value)
@@ -301,6 +304,16 @@ class CsmNode(Node):
                                f"{sim.cluster_count} clusters on {sim.device}")
 
     # -- commands ---------------------------------------------------------------------------------
+    def _clock_publisher(self, enabled: bool):
+        """The /clock publisher while `output.publish_clock` is on (made on demand, destroyed when
+        it is switched off, so no /clock publisher exists otherwise); None when off."""
+        if enabled and self._clock_pub is None:
+            self._clock_pub = self.create_publisher(ClockMsg, "/clock", DEFAULT_QOS)
+        elif not enabled and self._clock_pub is not None:
+            self.destroy_publisher(self._clock_pub)
+            self._clock_pub = None
+        return self._clock_pub
+
     def _reject(self, topic: str, reason: str) -> None:
         with self._lock:
             self._rejected += 1
@@ -486,8 +499,9 @@ class CsmNode(Node):
         t0 = time.perf_counter()
         if want_points:
             self._staging.begin(sim)  # asynchronous on CUDA: overlaps with the publishes below
-        if p.output_publish_clock:
-            self._clock_pub.publish(ClockMsg(clock=header.stamp))
+        clock = self._clock_publisher(bool(p.output_publish_clock))
+        if clock is not None:
+            clock.publish(ClockMsg(clock=header.stamp))
         if report is not None and report.fractures:
             if self._events_pub.get_subscription_count() > 0:
                 self._events_pub.publish(fracture_events_to_cloud(header, report.fractures))

@@ -276,6 +276,38 @@ def test_device_switch_cpu_cuda_keeps_the_state(client, points, scene_file):
         pause(client, False)
 
 
+def test_setting_the_running_scene_changes_nothing(client, points, scene_file):
+    """`scene` set to the value it has (e.g. by a parameter load) does not reload: the
+    simulated time goes on."""
+    before = t_of(points.wait(lambda m: len(m) >= 2, 20)[-1].header.stamp)
+    points.clear()
+    (r,) = client.set_parameters(NODE, {"scene": str(scene_file)})
+    assert r.successful, r.reason
+    after = [t_of(m.header.stamp) for m in points.wait(lambda m: len(m) >= 60, 30)]
+    assert min(after) > before, (before, min(after))  # no restart from t = 0
+
+
+def test_clock_publisher_exists_only_while_enabled(client, points):
+    def publishers():
+        return len(client.node.get_publishers_info_by_topic("/clock"))
+
+    def wait_for(n):
+        deadline = time.monotonic() + 15
+        while publishers() != n:
+            assert time.monotonic() < deadline, f"/clock publishers: {publishers()} (want {n})"
+            time.sleep(0.1)
+
+    wait_for(1)
+    (r,) = client.set_parameters(NODE, {"output.publish_clock": False})
+    assert r.successful, r.reason
+    try:
+        wait_for(0)
+    finally:
+        (r,) = client.set_parameters(NODE, {"output.publish_clock": True})
+        assert r.successful, r.reason
+    wait_for(1)
+
+
 def test_scene_reload(client, points, tmp_path, scene_file):
     """A new scene brings its own settings; what the user set is kept; a bad scene is refused."""
     other = write_tiny_scene(tmp_path / "other.yaml", size=(0.6, 0.2, 0.2), params={"material.damping": 0.25})
