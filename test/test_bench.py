@@ -182,6 +182,9 @@ def test_node_end_to_end(tmp_path):
     assert r["clouds_received"] > 0 and r["points_per_cloud"] == load_scene(scene).particle_count
     assert r["steps_per_second_clock"] > 0 and 0 < r["received_over_steps"] <= 1.0 + 1e-9
     assert r["latency_matched"] > 0 and r["latency_step_end_to_receipt"]["median_ms"] > 0
+    # the frame is the step period at real time (1/60 s), and the late count a count of clouds
+    assert abs(r["frame_ms"] - 1e3 / 60) < 0.5
+    assert 0 <= r["clouds_late_over_one_frame"] <= r["clouds_received"]
     assert r["serialization"]["bytes"] > 28 * r["points_per_cloud"]
     assert r["shutdown"] == {"returncode": 0, "killed": False}
 

@@ -13,6 +13,8 @@ reports:
   time of the same stamp is staging + packing + publish + transport (system clock, same
   machine; taken from rclpy's message info, so executor delays in this process do not count);
 - latency from publish to receipt: the cloud's receipt minus its own source timestamp;
+- at a real-time factor: how late each cloud arrives against its stamp, relative to the
+  earliest one, and how many arrive more than one frame (the step period) late;
 - serialization cost: `rclpy.serialization.serialize_message` / `deserialize_message` of a
   received cloud.
 
@@ -293,7 +295,13 @@ def _analyse(points, clock, diags, window: float, rtf: float) -> dict:
     if rtf > 0 and points:
         delay = [1e-9 * rcv - st * 1e-9 / rtf for st, _src, rcv, _ in points]
         base = min(delay)
-        out["stamp_to_receipt_spread"] = summarize([1e3 * (d - base) for d in delay])
+        spread = [1e3 * (d - base) for d in delay]
+        out["stamp_to_receipt_spread"] = summarize(spread)
+        stamps = sorted(clock)
+        if len(stamps) > 2:
+            frame_ms = 1e-6 * float(sorted(b - a for a, b in zip(stamps, stamps[1:]))[len(stamps) // 2]) / rtf
+            out["frame_ms"] = frame_ms
+            out["clouds_late_over_one_frame"] = sum(1 for x in spread if x > frame_ms)
     return out
 
 
@@ -315,8 +323,11 @@ def node_text(r: dict) -> str:
              f"{r['latency_publish_to_receipt']['median_ms']:.3f} / {r['latency_publish_to_receipt']['p95_ms']:.3f}"]]
     if "stamp_to_receipt_spread" in r:
         sp = r["stamp_to_receipt_spread"]
-        rows.append(["stamp -> receipt spread over the fastest ms, median / p95",
-                     f"{sp['median_ms']:.3f} / {sp['p95_ms']:.3f}"])
+        rows.append(["stamp -> receipt spread over the fastest ms, median / p99 / max",
+                     f"{sp['median_ms']:.3f} / {sp['p99_ms']:.3f} / {sp['max_ms']:.3f}"])
+        if "frame_ms" in r:
+            rows.append([f"clouds later than one frame ({r['frame_ms']:.2f} ms) behind the fastest",
+                         r["clouds_late_over_one_frame"]])
     ser = r.get("serialization")
     if ser:
         rows += [["serialize ms per cloud, median", ser["serialize"]["median_ms"]],
