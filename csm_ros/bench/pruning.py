@@ -1,7 +1,7 @@
 """"Only what the scene needs" (DESIGN.md): what pruning saves, measured in one run.
 
 1. Stages: the scene with the pruned pipeline against the same scene with
-   ``force_all_stages=True`` (every stage on: plasticity, strain limiting, planes,
+   a benchmark-only solver subclass with every stage on (``Solver.ALL_STAGES``: plasticity, strain limiting, planes,
    projectiles, fracture). By default the scene is made elastic-only first (yield inf, flow
    rate 0, fracture off), so the pruned pipeline is the smallest one; the two simulations are
    stepped in alternating blocks so a shared machine's drift affects both alike.

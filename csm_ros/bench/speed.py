@@ -24,8 +24,23 @@ def build_simulation(scene, device: str, overrides: dict | None = None, *, force
     over = {"solver.device": device, **dict(overrides or {})}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        sim = Simulation(scene, scene_params(scene, overrides=over), force_all_stages=force_all_stages)
+        cls = all_stages_simulation() if force_all_stages else Simulation
+        sim = cls(scene, scene_params(scene, overrides=over))
     return sim, sorted({str(w.message) for w in caught})
+
+
+def all_stages_simulation():
+    """A `Simulation` whose solver runs every stage whatever the scene needs (to measure what
+    pruning saves); a benchmark-only subclass, so the solver's API has no such switch."""
+    from csm_ros.solver import Simulation, Solver
+
+    class AllStagesSolver(Solver):
+        ALL_STAGES = True
+
+    class AllStagesSimulation(Simulation):
+        SOLVER = AllStagesSolver
+
+    return AllStagesSimulation
 
 
 def alternating_variants(scene, device: str, variants: dict, *, steps: int, warmup: int, block: int):

@@ -4,7 +4,7 @@ Only what the scene needs: no plastic flow or commit when plasticity is off, no 
 limiting with zero iterations, no grip pass without grips, no contact loops without planes or
 cylinders, no projectile stage without projectiles, no collision stage for a single unbroken
 body (or with ``contact.collisions`` off), no fracture detection when fracture is off. `force_all` turns every
-stage on (used by the benchmark to measure what pruning saves).
+stage on (`Solver.ALL_STAGES`, set by the pruning benchmark's solver subclass).
 """
 
 from __future__ import annotations

@@ -71,11 +71,13 @@ class Simulation:
         device: resolved Warp device name (``cpu``, ``cuda:0`` ...).
     """
 
-    def __init__(self, scene, params=None, *, force_all_stages: bool = False):
+    #: The solver class this simulation steps with (a benchmark may substitute a subclass).
+    SOLVER = Solver
+
+    def __init__(self, scene, params=None):
         self.scene = scene
         self.params = params if params is not None else scene_params(scene)
         self.device = resolve_device(self.params.solver_device)
-        self.force_all_stages = force_all_stages
         self._initial_topology = cluster_bodies(scene)
         self._body_radius = body_radii(scene, float(self.params.contact_particle_radius))
         self.control = Control()
@@ -104,7 +106,7 @@ class Simulation:
         pieces = len(np.unique(host["particle_fragment"]))
         self.state = State.from_host(self.model, host, self._initial_topology,
                                      next_fragment_id=int(host["particle_fragment"].max(initial=-1)) + 1)
-        self.solver = Solver(self.model, self.params, force_all_stages=self.force_all_stages)
+        self.solver = self.SOLVER(self.model, self.params)
         self.solver.fragment_count = pieces
 
     # -- running ------------------------------------------------------------------------------
@@ -147,7 +149,7 @@ class Simulation:
         self.device = device
         self.params = apply_overrides(self.params, {"solver.device": device})
         fragments = self.solver.fragment_count
-        self.solver = Solver(self.model, self.params, force_all_stages=self.force_all_stages)
+        self.solver = self.SOLVER(self.model, self.params)
         self.solver.fragment_count = fragments
 
     # -- read-out -----------------------------------------------------------------------------

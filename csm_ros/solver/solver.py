@@ -108,10 +108,12 @@ CAPTURE_AFTER_STEPS = 2
 class Solver:
     """Stateless with respect to the scene: owns only scratch buffers and the captured graph."""
 
-    def __init__(self, model, params, *, force_all_stages: bool = False, use_graph: bool = True):
+    #: Every stage on whatever the scene needs (a benchmark's subclass sets it; `bench/pruning.py`).
+    ALL_STAGES = False
+
+    def __init__(self, model, params, *, use_graph: bool = True):
         self.model = model
         self.params = params
-        self.force_all_stages = force_all_stages
         self.use_graph = use_graph
         self._graph = None
         self._graph_key = None
@@ -176,10 +178,10 @@ class Solver:
         # with fracture, a single piece can break: the collision stage is there, gated on the
         # device by the piece count (FractureStage.multi_piece)
         pieces = self.fragment_count if hasattr(self, "fracture") else 1
-        if self.materials.fracture and not self.force_all_stages:
+        if self.materials.fracture and not self.ALL_STAGES:
             pieces = max(pieces, 2)
         pipe = build_pipeline(self.params, self.tables.counts, pieces,
-                              self.force_all_stages, plastic=self.materials.plastic, fracture=self.materials.fracture)
+                              self.ALL_STAGES, plastic=self.materials.plastic, fracture=self.materials.fracture)
         if pipe.collisions and self.collisions is None:
             self.collisions = CollisionStage(self.model)
         return pipe
