@@ -83,9 +83,10 @@ def test_zero_toughness_shatters_without_nan():
 def test_capacity_exhaustion_is_graceful():
     sim = pulled_bar("cpu", 0.0)
     sim.model.capacity_cap = 1.02  # almost no head-room for clones
-    with pytest.warns(RuntimeWarning, match="fracture buffers"):
+    with pytest.warns(RuntimeWarning, match="fracture buffers") as caught:
         run(sim, 40, check=True)
     assert sim.solver.fracture.exhausted
+    assert sum("fracture buffers" in str(w.message) for w in caught) == 1  # warned once, not every step
     run(sim, 5)  # the simulation goes on
     assert np.isfinite(sim.positions()).all()
 

@@ -308,11 +308,12 @@ class Solver:
         self.fracture.needs = None
         m = self.model
         caps = m.grown_capacities(need)
-        if caps is None:
-            warnings.warn("fracture buffers reached their cap: further fracture is disabled, simulation goes on",
-                          RuntimeWarning, stacklevel=3)
-            self.fracture.exhausted = True
-            self._invalidate_graph()
+        if caps is None:  # (outlier clones that do not fit are skipped: warned once)
+            if not self.fracture.exhausted:
+                warnings.warn("fracture buffers reached their cap: further fracture is disabled, simulation goes on",
+                              RuntimeWarning, stacklevel=3)
+                self.fracture.exhausted = True
+                self._invalidate_graph()
             return
         state.reallocate(m, caps)
         self.notify_model_changed()
