@@ -2,12 +2,12 @@
 
 `record` launches, inside the captured step and with no host round trip:
 
-* every step: the per-step counters, detection, the clusters' centres of mass and the outlier
-  distance test, the culling test;
+* every step: the per-step counters and one cluster pass (detection, the clusters' centres of
+  mass, the outlier distance test);
 * only with candidates (a device conditional): the selection, the splits and the crack clones;
 * only where the outlier test found one (a device conditional): which memberships split off;
-* only when something changed (a device conditional): outlier clones, compaction, rest data,
-  fragment labels and ids, the fracture events into a ring buffer.
+* only when something changed (a device conditional): outlier clones, culling of split halves,
+  compaction, rest data, fragment labels and ids, the fracture events into a ring buffer.
 
 `kernels/topology_change.py` and `kernels/pieces.py` hold the kernels and their order. At the
 end of the step the counters, the live counts and the event ring are copied to pinned host
@@ -32,7 +32,7 @@ from .conditional import run_if
 from .kernels import pieces as pk
 from .kernels.active import ACTIVE_SLOTS
 from .kernels import topology_change as tk
-from .kernels.fracture import detect_fracture
+from .kernels.fracture import Detection
 from .kernels.reductions import launch_per_cluster
 from .kernels.scan import Scanner
 from .splitting import RELATIVE_MIN_CLUSTER_MASS, FractureEvent
@@ -129,25 +129,20 @@ class FractureStage:
         r = state.rows_struct()
         x = state.particle_q
         wp.launch(tk.fracture_begin, dim=1, device=d, inputs=[self.counters, tk.PER_STEP_SLOTS])
-        wp.launch(detect_fracture, dim=C, device=d,
-                  inputs=[ta.active, solver.cluster_stretch, state.cluster_toughness_scale, ta.cluster_body,
-                          solver.materials.rows, float(params.fracture_toughness_boost),
-                          float(params.fracture_toughness_falloff), float(params.solver_dt),
-                          int(bool(params.fracture_delay_repeated)), int(self.exhausted)],
-                  outputs=[state.cluster_fracture_clock, state.cluster_just_fractured, self.cluster_excess,
-                           self.counters])
+        detection = Detection()
+        detection.boost, detection.falloff = float(params.fracture_toughness_boost), float(params.fracture_toughness_falloff)
+        detection.dt, detection.delay_repeated = float(params.solver_dt), int(bool(params.fracture_delay_repeated))
+        detection.exhausted = int(self.exhausted)
         threshold = float(params.fracture_outlier_threshold)
         threshold = threshold if np.isfinite(threshold) and threshold > 0.0 else 0.0
-        launch_per_cluster(tk.cluster_centres, C, device=d, inputs=[t, x, solver.materials.rows, threshold, w],
+        launch_per_cluster(tk.cluster_centres, C, device=d,
+                           inputs=[t, r, x, solver.materials.rows, threshold, solver.cluster_stretch, detection, w],
                            outputs=[])
         run_if(self.counters[tk.CANDIDATES:tk.CANDIDATES + 1],
                lambda: self._split(solver, state, params, t, r, w, threshold))
         run_if(self.counters[tk.OUTLIER_HINT:tk.OUTLIER_HINT + 1],
                lambda: wp.launch(tk.outlier_mark, dim=N, device=d, inputs=[t, w]))
-        wp.launch(tk.cull_check, dim=C, device=d,
-                  inputs=[t, w, int(params.fracture_min_cluster_size),
-                          float(RELATIVE_MIN_CLUSTER_MASS * m.total_mass)])
-        run_if(self.counters[tk.CHANGED:tk.CHANGED + 1], lambda: self._rebuild(state, t, r, w))
+        run_if(self.counters[tk.CHANGED:tk.CHANGED + 1], lambda: self._rebuild(state, params, t, r, w))
         # the host mirrors (pinned memory, asynchronous on a GPU)
         wp.copy(self._host_counters, self.counters)
         wp.copy(self._host_active, ta.active)
@@ -177,10 +172,14 @@ class FractureStage:
         self.scanner.exclusive_scan(w.particle_flag, w.particle_scan, self.counters, tk.CLONES)
         wp.launch(tk.clone_apply, dim=N, device=d, inputs=[t, r, w])
 
-    def _rebuild(self, state, t, r, w) -> None:
+    def _rebuild(self, state, params, t, r, w) -> None:
         m, d = self.model, self.model.device
         N, C, K = m.capacities
         st, sr, g = self.staged_topology, self.staged_rows, self.piece_work
+        # culling of the halves this step's splits made (only a split changes a cluster)
+        wp.launch(tk.cull_check, dim=C, device=d,
+                  inputs=[t, w, int(params.fracture_min_cluster_size),
+                          float(RELATIVE_MIN_CLUSTER_MASS * m.total_mass)])
         # outlier clones (marked by outlier_mark in a step whose outlier test found any)
         self.scanner.exclusive_scan(w.particle_value, w.particle_scan, self.counters, tk.OUTLIERS)
         wp.launch(tk.outlier_fits, dim=1, device=d, inputs=[t, w, N])

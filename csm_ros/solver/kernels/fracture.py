@@ -2,50 +2,48 @@
 
 A cluster is a candidate when its largest elastic principal stretch exceeds its toughness,
 sigma_1 - 1 > tau_c = tau_b * scale_c * (1 + boost * exp(-falloff * t_c)), and it is not waiting
-after a split (tau_b: the toughness of the cluster's body; `just_fractured`, cleared once sigma_1 - 1 <= tau_c). The candidate count
-gates the device topology change (`fracture.FractureStage`); nothing is read back.
+after a split (tau_b: the toughness of the cluster's body; `just_fractured`, cleared once sigma_1 - 1 <= tau_c). Evaluated by the
+fracture stage's cluster pass (`topology_change.cluster_centres`); the candidate count gates
+the device topology change (`fracture.FractureStage`); nothing is read back.
 """
 
 import warp as wp
 
-from ..materials import TOUGHNESS, MaterialRow
-from .active import CLUSTERS
+
+@wp.struct
+class Detection:
+    """The step's detection settings (fracture.* parameters)."""
+
+    boost: float
+    falloff: float
+    dt: float
+    delay_repeated: int
+    exhausted: int
 
 
-@wp.kernel
-def detect_fracture(
-    active: wp.array(dtype=int),
-    cluster_stretch: wp.array(dtype=float),
-    cluster_toughness_scale: wp.array(dtype=float),
-    cluster_body: wp.array(dtype=int),
-    material: wp.array(dtype=MaterialRow),
-    boost: float,
-    falloff: float,
-    dt: float,
-    delay_repeated: int,
-    exhausted: int,
-    # state (in/out)
+@wp.func
+def excess_over_toughness(
+    c: int,
+    stretch: float,
+    toughness: float,
+    scale: float,
+    d: Detection,
     cluster_fracture_clock: wp.array(dtype=float),
     cluster_just_fractured: wp.array(dtype=int),
-    # outputs
-    cluster_excess: wp.array(dtype=float),
-    candidate_count: wp.array(dtype=int),
 ):
-    c = wp.tid()
-    if c >= active[CLUSTERS]:
-        return
+    """sigma_1 - 1 - tau_c of cluster c if it is a candidate this step, else 0; advances its
+    fracture clock by dt and clears its waiting flag once its stretch is back under its
+    toughness (`toughness`: its body's; `scale`: its multiplier)."""
     clock = cluster_fracture_clock[c]
-    tau = material[cluster_body[c]][TOUGHNESS] * cluster_toughness_scale[c]
-    if boost > 0.0 and clock < 1.0e30:
-        tau = tau * (1.0 + boost * wp.exp(-falloff * clock))
-    excess = cluster_stretch[c] - 1.0 - tau
-    waiting = cluster_just_fractured[c] != 0 and delay_repeated != 0
+    tau = toughness * scale
+    if d.boost > 0.0 and clock < 1.0e30:
+        tau = tau * (1.0 + d.boost * wp.exp(-d.falloff * clock))
+    excess = stretch - 1.0 - tau
+    waiting = cluster_just_fractured[c] != 0 and d.delay_repeated != 0
     if waiting and excess <= 0.0:
         cluster_just_fractured[c] = 0
         waiting = False
-    if excess > 0.0 and not waiting and exhausted == 0:
-        cluster_excess[c] = excess
-        wp.atomic_add(candidate_count, 0, 1)
-    else:
-        cluster_excess[c] = 0.0
-    cluster_fracture_clock[c] = clock + dt
+    cluster_fracture_clock[c] = clock + d.dt
+    if excess > 0.0 and not waiting and d.exhausted == 0:
+        return excess
+    return 0.0

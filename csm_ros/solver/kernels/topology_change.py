@@ -3,18 +3,18 @@
 Every kernel here runs inside the captured step; `fracture.FractureStage` launches them in
 this order and skips the phases a step does not need with device conditionals:
 
-1. every step: `fracture_begin` (per-step counters), `cluster_centres` (current centres of
-   mass), detection (`kernels/fracture.py`);
+1. every step: `fracture_begin` (per-step counters), `cluster_centres` (detection,
+   `kernels/fracture.py`; current centres of mass; the outlier distance test);
 2. with candidates: the conflict-free selection (`select_best` / `select_decide` rounds until
    no candidate is undecided: exactly the greedy pick in decreasing excess, ties by cluster id,
    of clusters that share no particle), `split_clusters` (the plane through the centre of mass,
    new halves appended in cluster-id order, their rest data and ranks), crack propagation by
    cloning (`clone_count`, `clone_apply`: one clone per particle whose other clusters lie on
    the far side, clones appended in parent order);
-3. every step: the outlier test (in `cluster_centres`, and in `split_clusters` for the
-   halves), then, where it found one, `outlier_mark` and `outlier_apply`; culling
-   (`cull_check`) and the particles left in no cluster (`particle_keep`);
-4. when anything changed: compaction in order into staged `Members` / `Rows` arrays
+3. where the outlier test (in `cluster_centres`, and in `split_clusters` for the halves)
+   found one: `outlier_mark`;
+4. when anything changed: `outlier_apply`, culling of split halves (`cull_check`), the
+   particles left in no cluster (`particle_keep`), compaction in order into staged `Members` / `Rows` arrays
    (`scatter_members`, `gather_particles`, `scatter_clusters`), then `commit_*` back into the
    live arrays, `rederive_clusters`
    (rest offsets, A_qq pseudo-inverse, rank, width, rest sums), fragment labels and ids
@@ -29,8 +29,9 @@ adds of ints, scans): the same choices on CPU and CUDA.
 
 import warp as wp
 
-from ..materials import MAX_STRETCH, MaterialRow
+from ..materials import MAX_STRETCH, TOUGHNESS, MaterialRow
 from .active import CLUSTERS, MEMBERS, PARTICLES
+from .fracture import Detection, excess_over_toughness
 from .reductions import block_max, block_sum
 
 # -- counters (int [COUNTER_SLOTS]) ------------------------------------------------------------
@@ -246,11 +247,12 @@ def is_outlier(xp: wp.vec3d, com: wp.vec3d, q: wp.vec3, limit: float):
 
 
 @wp.kernel
-def cluster_centres(t: Members, x: wp.array(dtype=wp.vec3), material: wp.array(dtype=MaterialRow),
-                    threshold: float, w: Work):
-    """Centre of mass of every live cluster from the current positions [m] (float64), the
-    outlier distance test of its members (`member_outlier`, counted in `OUTLIER_HINT`), and the
-    per-step cluster scratch reset. One block per cluster (capacity)."""
+def cluster_centres(t: Members, r: Rows, x: wp.array(dtype=wp.vec3), material: wp.array(dtype=MaterialRow),
+                    threshold: float, stretch: wp.array(dtype=float), detection: Detection, w: Work):
+    """The fracture stage's cluster pass, one block per cluster (capacity): detection
+    (`kernels/fracture.py`: the excess of a candidate in `excess`, counted in `CANDIDATES`), the
+    centre of mass from the current positions [m] (float64), the outlier distance test of the
+    members (`member_outlier`, counted in `OUTLIER_HINT`), the per-step cluster scratch reset."""
     c, lane = wp.tid()
     live = c < t.active[CLUSTERS]
     start = int(0)
@@ -287,8 +289,14 @@ def cluster_centres(t: Members, x: wp.array(dtype=wp.vec3), material: wp.array(d
         w.partner[c] = -1
         w.touched[c] = 0
         w.status[c] = NOT_CANDIDATE
-        if live and w.excess[c] > 0.0:  # detection ran before this pass
+        excess = float(0.0)
+        if live:
+            excess = excess_over_toughness(c, stretch[c], material[t.cluster_body[c]][TOUGHNESS],
+                                           r.toughness_scale[c], detection, r.clock, r.just_fractured)
+        w.excess[c] = excess
+        if excess > 0.0:
             w.status[c] = UNDECIDED_CANDIDATE
+            wp.atomic_add(w.counters, CANDIDATES, 1)
 
 
 # -- 2. selection ------------------------------------------------------------------------------
