@@ -30,7 +30,6 @@ import warp as wp
 
 from .conditional import run_if
 from .kernels import pieces as pk
-from .kernels.active import ACTIVE_SLOTS
 from .kernels import topology_change as tk
 from .kernels.fracture import Detection
 from .kernels.reductions import launch_per_cluster
@@ -58,7 +57,9 @@ class FractureStage:
         self._results: dict[int, dict] = {}
         self._persist = {tk.STEP: int(state.step), tk.NEXT_FRAGMENT: int(state.next_fragment_id),
                          tk.PIECES: int(pieces), tk.MULTI_PIECE: int(pieces > 1),
-                         tk.REBUILD_REQUESTED: int(state.topology.lonely_count() > 0)}
+                         tk.REBUILD_REQUESTED: int(state.topology.lonely_count() > 0),
+                         tk.LIVE_PARTICLES: state.particle_count, tk.LIVE_CLUSTERS: state.cluster_count,
+                         tk.LIVE_MEMBERS: state.topology.membership_count}
         self._allocate()
 
     # -- buffers ------------------------------------------------------------------------------
@@ -111,7 +112,6 @@ class FractureStage:
         self.events = wp.zeros(ring, dtype=tk.Event, device=d)
         pinned = wp.get_device(d).is_cuda
         self._host_counters = wp.zeros(tk.COUNTER_SLOTS, dtype=int, device="cpu", pinned=pinned)
-        self._host_active = wp.zeros(ACTIVE_SLOTS, dtype=int, device="cpu", pinned=pinned)
         self._host_events = wp.zeros(ring, dtype=tk.Event, device="cpu", pinned=pinned)
         self._host_counters.numpy()[:] = init
         self._capacities = m.capacities
@@ -128,7 +128,7 @@ class FractureStage:
         t = ta.struct()
         r = state.rows_struct()
         x = state.particle_q
-        wp.launch(tk.fracture_begin, dim=1, device=d, inputs=[self.counters, tk.PER_STEP_SLOTS])
+        wp.launch(tk.fracture_begin, dim=1, device=d, inputs=[self.counters, tk.PER_STEP_SLOTS, ta.active])
         detection = Detection()
         detection.boost, detection.falloff = float(params.fracture_toughness_boost), float(params.fracture_toughness_falloff)
         detection.dt, detection.delay_repeated = float(params.solver_dt), int(bool(params.fracture_delay_repeated))
@@ -143,9 +143,9 @@ class FractureStage:
         run_if(self.counters[tk.OUTLIER_HINT:tk.OUTLIER_HINT + 1],
                lambda: wp.launch(tk.outlier_mark, dim=N, device=d, inputs=[t, w]))
         run_if(self.counters[tk.CHANGED:tk.CHANGED + 1], lambda: self._rebuild(state, params, t, r, w))
-        # the host mirrors (pinned memory, asynchronous on a GPU)
+        # the host mirrors (pinned memory, asynchronous on a GPU): counters (with the live
+        # counts) and the event ring
         wp.copy(self._host_counters, self.counters)
-        wp.copy(self._host_active, ta.active)
         wp.copy(self._host_events, self.events)
 
     def _split(self, solver, state, params, t, r, w, threshold: float) -> None:
@@ -240,7 +240,8 @@ class FractureStage:
         if self._copied is not None:
             wp.synchronize_event(self._copied)
         counters = self._host_counters.numpy().copy()
-        self._topology.set_counts(self._host_active.numpy(), counters[tk.CHANGED] > 0)
+        live = counters[[tk.LIVE_PARTICLES, tk.LIVE_CLUSTERS, tk.LIVE_MEMBERS]]
+        self._topology.set_counts(live, counters[tk.CHANGED] > 0)
         events = self._drain(counters)
         need_p, need_c = int(counters[tk.NEED_PARTICLES]), int(counters[tk.NEED_CLUSTERS])
         if need_p or need_c:

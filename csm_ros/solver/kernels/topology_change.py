@@ -75,7 +75,11 @@ TOTAL_SPLITS = wp.constant(22)
 REBUILD_REQUESTED = wp.constant(23)
 #: memberships beyond their outlier distance this step (the cluster pass's test)
 OUTLIER_HINT = wp.constant(24)
-COUNTER_SLOTS = 25
+#: persistent: the live counts (a copy of `active`, so one copy brings the host everything)
+LIVE_PARTICLES = wp.constant(25)
+LIVE_CLUSTERS = wp.constant(26)
+LIVE_MEMBERS = wp.constant(27)
+COUNTER_SLOTS = 28
 #: the per-step slots `fracture_begin` clears
 PER_STEP_SLOTS = 17
 
@@ -230,10 +234,14 @@ def sym_rank_and_pinv(a: wp.mat33d, mass: wp.float64):
 
 # -- 1. every step -----------------------------------------------------------------------------
 @wp.kernel
-def fracture_begin(counters: wp.array(dtype=int), per_step: int):
-    """Clear the per-step counters, count the step, adopt a requested rebuild (one thread)."""
+def fracture_begin(counters: wp.array(dtype=int), per_step: int, active: wp.array(dtype=int)):
+    """Clear the per-step counters, count the step, adopt a requested rebuild, copy the live
+    counts (one thread)."""
     for i in range(per_step):
         counters[i] = 0
+    counters[LIVE_PARTICLES] = active[PARTICLES]
+    counters[LIVE_CLUSTERS] = active[CLUSTERS]
+    counters[LIVE_MEMBERS] = active[MEMBERS]
     counters[OUTLIER_HINT] = 0
     counters[STEP] = counters[STEP] + 1
     counters[CHANGED] = counters[REBUILD_REQUESTED]
@@ -839,6 +847,9 @@ def commit_counts(t: Members, w: Work):
     t.active[PARTICLES] = w.counters[KEPT_PARTICLES]
     t.active[CLUSTERS] = w.counters[KEPT_CLUSTERS]
     t.active[MEMBERS] = w.counters[KEPT_MEMBERS]
+    w.counters[LIVE_PARTICLES] = w.counters[KEPT_PARTICLES]
+    w.counters[LIVE_CLUSTERS] = w.counters[KEPT_CLUSTERS]
+    w.counters[LIVE_MEMBERS] = w.counters[KEPT_MEMBERS]
     w.counters[TOTAL_SPLITS] = w.counters[TOTAL_SPLITS] + w.counters[SPLITS]
 
 
