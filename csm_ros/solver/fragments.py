@@ -3,7 +3,9 @@
 Two particles are in the same fragment when a chain of clusters, consecutive ones sharing a
 particle, links them: the fragments are the connected components of the bipartite
 particle-cluster membership graph, found on the graph of the clusters linked by shared
-particles. All functions are vectorised NumPy (no Python loop over particles or memberships).
+particles. All functions are vectorised NumPy (no Python loop over particles or memberships):
+the labels of a loaded scene, and the NumPy oracle of the device labelling and its stable ids
+(`kernels/pieces.py`).
 """
 
 from __future__ import annotations

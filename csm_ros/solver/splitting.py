@@ -1,9 +1,11 @@
-"""Host-side (NumPy) topology changes of ductile fracture (ALGORITHM.md §9, decisions 3, 6, 9).
+"""The NumPy oracle of the fracture topology change (ALGORITHM.md §9, decisions 3, 6, 9).
 
-The device detects fracture candidates (per cluster: largest elastic principal stretch
-sigma_1 of F^e, its world-space direction U[:, 0], excess sigma_1 - 1 - tau_c > 0). In a step
-that has candidates the caller hands them to `apply_fracture`, which returns a new, derived
-`Topology` plus the maps needed to carry per-particle and per-cluster state over to it.
+The solver changes the topology on the device (`kernels/topology_change.py`); this module does
+the same change on a host `Topology`, in float64 and plain NumPy, for the tests to check the
+kernels against (`test/test_fracture_device.py`). Given the candidates (per cluster: largest
+elastic principal stretch sigma_1 of F^e, its world-space direction, excess sigma_1 - 1 -
+tau_c > 0), `apply_fracture` returns a new, derived `Topology` plus the maps needed to carry
+per-particle and per-cluster state over to it.
 
 Pipeline of `apply_fracture` (one call per fracturing step, "topology rebuilt once per step"):
 

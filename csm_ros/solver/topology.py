@@ -1,8 +1,9 @@
 """Host-side (NumPy) particle-cluster topology: the membership CSR in both directions.
 
-`Topology` is the ground truth of which particle belongs to which cluster with what weight
-and rest offset. The device `Model` is uploaded from it; fracture edits it on the host (only
-in a step that fractured) and re-uploads. All arrays are NumPy; float64 for geometry.
+`Topology` says which particle belongs to which cluster with what weight and rest offset. A
+scene's topology is built here and uploaded once to the state's device arrays
+(`topology_arrays.TopologyArrays`), which fracture then edits on the device; `host()` downloads
+a `Topology` again on demand. All arrays are NumPy; float64 for geometry.
 """
 
 from __future__ import annotations
