@@ -40,10 +40,6 @@ from .splitting import RELATIVE_MIN_CLUSTER_MASS, FractureEvent
 EVENT_RING_MIN, EVENT_RING_MAX = 256, 4096
 
 
-def _capture_while(condition: wp.array, body) -> None:
-    wp.capture_while(condition, body)
-
-
 class FractureStage:
     """Owns the scratch of the device topology change, the event ring and the host mirrors."""
 
@@ -158,7 +154,7 @@ class FractureStage:
             wp.launch(tk.select_best, dim=N, device=d, inputs=[t, w])
             launch_per_cluster(tk.select_decide, C, device=d, inputs=[t, w, self.counters[tk.UNDECIDED:]],
                                outputs=[])
-        _capture_while(self.counters[tk.UNDECIDED:tk.UNDECIDED + 1], round_)
+        wp.capture_while(self.counters[tk.UNDECIDED:tk.UNDECIDED + 1], round_)
         wp.launch(tk.chosen_flags, dim=C, device=d, inputs=[t, w])
         self.scanner.exclusive_scan(w.cluster_flag, w.cluster_scan, self.counters, tk.CHOSEN)
         self.scanner.exclusive_scan(w.cluster_value, w.cluster_scan2, self.counters, tk.CLONE_BOUND)
@@ -210,7 +206,7 @@ class FractureStage:
             wp.launch(pk.link_round_start, dim=1, device=d, inputs=[w])
             wp.launch(pk.link_hook, dim=N, device=d, inputs=[t, g, w])
             wp.launch(pk.link_compress, dim=C, device=d, inputs=[t, g])
-        _capture_while(self.counters[tk.LINKING:tk.LINKING + 1], link_round)
+        wp.capture_while(self.counters[tk.LINKING:tk.LINKING + 1], link_round)
         wp.launch(pk.piece_sizes, dim=N, device=d, inputs=[t, g])
         wp.launch(pk.piece_claims, dim=C, device=d, inputs=[t, r, g])
         wp.launch(pk.piece_winners, dim=C, device=d, inputs=[t, r, g])
