@@ -14,11 +14,11 @@ this order and skips the phases a step does not need with device conditionals:
 3. where the outlier test (in `cluster_centres`, and in `split_clusters` for the halves)
    found one: `outlier_mark`;
 4. when anything changed: `outlier_apply`, culling of split halves (`cull_check`), the
-   particles left in no cluster (`particle_keep`), compaction in order into staged `Members` / `Rows` arrays
-   (`scatter_members`, `gather_particles`, `scatter_clusters`), then `commit_*` back into the
-   live arrays, `rederive_clusters`
-   (rest offsets, A_qq pseudo-inverse, rank, width, rest sums), fragment labels and ids
-   (`kernels/pieces.py`) and the fracture events (`write_events`).
+   particles left in no cluster (`particle_keep`), compaction in order into staged `Members` /
+   `Rows` arrays (`scatter_members`, `gather_particles`, `scatter_clusters`), the fracture
+   events (`write_events`), `commit_*` back into the live arrays, `rederive_clusters` (rest
+   offsets, A_qq pseudo-inverse, rank, width, rest sums), fragment labels and ids
+   (`kernels/pieces.py`).
 
 Memberships are never created: a split relabels the cluster of the moved ones (c -> c'), a
 clone relabels the particle (i -> i'), culling drops whole clusters. Particle masses are the
