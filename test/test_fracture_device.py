@@ -108,11 +108,11 @@ def change_once(sim):
 
 
 def step_and_compare(sim, steps):
-    total, checked = 0, 0
+    """`steps` steps, each followed by one oracle-checked change; returns the events made."""
+    total = 0
     for _ in range(steps):
         sim.step()
         total += change_once(sim)
-        checked += 1
     return total
 
 
@@ -152,8 +152,8 @@ def test_device_change_matches_oracle_on_bundled_scene(name, steps):
             break
     assert events >= 1, f"{name}: no fracture in {steps} steps"
     roomy(sim)
-    # from the first fracture on, every change agrees with the oracle
-    assert step_and_compare(sim, 6) >= 0
+    # from the first fracture on, every change agrees with the oracle (change_once asserts it)
+    step_and_compare(sim, 6)
 
 
 @pytest.mark.parametrize("device", DEVICES)

@@ -30,6 +30,7 @@ adds of ints, scans): the same choices on CPU and CUDA.
 import warp as wp
 
 from ..materials import MAX_STRETCH, TOUGHNESS, MaterialRow
+from ..topology import PINV_ABSOLUTE_SPREAD, PINV_RELATIVE_TOL
 from .active import CLUSTERS, MEMBERS, PARTICLES
 from .fracture import Detection, excess_over_toughness
 from .reductions import block_max, block_sum
@@ -69,8 +70,7 @@ STEP = wp.constant(19)
 PIECES = wp.constant(20)
 #: 1 when there is more than one piece (collisions look for contacts)
 MULTI_PIECE = wp.constant(21)
-#: splits over the whole run
-TOTAL_SPLITS = wp.constant(22)
+#: (slot 22 unused)
 #: persistent: 1 asks the next step to rebuild (particles in no cluster at upload)
 REBUILD_REQUESTED = wp.constant(23)
 #: memberships beyond their outlier distance this step (the cluster pass's test)
@@ -89,9 +89,9 @@ UNDECIDED_CANDIDATE = wp.constant(1)
 CHOSEN_CANDIDATE = wp.constant(2)
 REJECTED_CANDIDATE = wp.constant(3)
 
-#: Pseudo-inverse thresholds (topology.PINV_RELATIVE_TOL, PINV_ABSOLUTE_SPREAD squared).
-PINV_RELATIVE = wp.constant(wp.float64(1.0e-6))
-PINV_SPREAD2 = wp.constant(wp.float64(1.0e-12))
+#: Pseudo-inverse thresholds: those of the host derivation (topology.py), the spread squared.
+PINV_RELATIVE = wp.constant(wp.float64(PINV_RELATIVE_TOL))
+PINV_SPREAD2 = wp.constant(wp.float64(PINV_ABSOLUTE_SPREAD ** 2))
 
 
 @wp.struct
@@ -850,7 +850,6 @@ def commit_counts(t: Members, w: Work):
     w.counters[LIVE_PARTICLES] = w.counters[KEPT_PARTICLES]
     w.counters[LIVE_CLUSTERS] = w.counters[KEPT_CLUSTERS]
     w.counters[LIVE_MEMBERS] = w.counters[KEPT_MEMBERS]
-    w.counters[TOTAL_SPLITS] = w.counters[TOTAL_SPLITS] + w.counters[SPLITS]
 
 
 @wp.kernel
