@@ -54,7 +54,7 @@ REFERENCE_KEYS: dict[str, str] = {
     "kernel weight": "read as kernelWeight (kernelWeight wins if both are given)",
     "blackhole": "ClusteringSpec.blackhole (1.0)",
     "clusterOverlap": "extra.cluster_overlap (unused by the reference) (0.0)",
-    "dt": "params solver.dt (1/60)",
+    "dt": "params solver.dt (1/60) and material.rate_step (the step its constants act per)",
     "numConstraintIters": "params solver.constraint_iterations (5)",
     "alpha": "params material.stiffness (1.0)",
     "omega": "params solver.relaxation (1.0)",
@@ -363,6 +363,8 @@ def _params(r: _Reader) -> dict[str, Any]:
     for key, name, default in _DYNAMICS:
         values[name] = (key, r.get_number(key, default, integer=isinstance(default, int),
                                           allow_inf=default == INF or key == "yield"))
+    # the reference applies every per-step constant (alpha, damping, nu, hardening) per its dt
+    values["material.rate_step"] = ("dt", values["solver.dt"][1])
     stretch_key = "gamma" if "gamma" in r.doc else "maxStretch"
     values["material.max_stretch"] = (stretch_key, r.get_number(stretch_key, 0.1))
     values["material.flow_rate"] = ("nu", r.get_number("nu", 0.0))  # nu == 0: plasticity off

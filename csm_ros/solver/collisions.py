@@ -115,10 +115,11 @@ class CollisionStage:
         if self._x.shape[0] != m.particle_capacity or self._center.shape[0] != m.cluster_capacity:
             self._allocate()
 
-    def run(self, solver, state, h: float, pieces_apart: wp.array | None = None) -> None:
-        """One substep's broad phase and (where pieces came near) contacts. `pieces_apart`: int [1]
-        device flag, 0 while the state is a single piece (the broad phase then does nothing);
-        None: always look."""
+    def run(self, solver, state, h: float, pieces_apart: wp.array | None = None, h_vel: float | None = None) -> None:
+        """One substep (h [s]) of broad phase and (where pieces came near) contacts. `pieces_apart`:
+        int [1] device flag, 0 while the state is a single piece (the broad phase then does
+        nothing); None: always look. `h_vel` [s]: the time a contact push turns into velocity
+        over (default h; longer in the first substep after a longer one, see `Solver`)."""
         m, t = self.model, state.topology
         max_radius = float(m.max_particle_radius)
         if max_radius <= 0.0:
@@ -133,9 +134,9 @@ class CollisionStage:
         launch_per_cluster(flag_clusters_near_other_pieces, C, device=m.device,
                            inputs=[t.active, apart, self._center, self._radius, self._piece, 2.0 * max_radius],
                            outputs=[self.cluster_near, self.near_count])
-        run_if(self.near_count, lambda: self._contacts(solver, state, h, max_radius))
+        run_if(self.near_count, lambda: self._contacts(solver, state, h, h_vel or h, max_radius))
 
-    def _contacts(self, solver, state, h: float, max_radius: float) -> None:
+    def _contacts(self, solver, state, h: float, h_vel: float, max_radius: float) -> None:
         """Particle grid, contacts and their impulses through the clusters (flagged only)."""
         m, t, p, pl = self.model, state.topology, solver.params, solver.tables.planes
         N, C = m.capacities[:2]
@@ -146,7 +147,7 @@ class CollisionStage:
                                 state.particle_fragment, t.particle_body, state.particle_flags, t.particle_offsets,
                                 t.particle_members, t.member_cluster, self.cluster_near, max_radius,
                                 SELF_CONTACT_REST_GAP, PIECE_CONTACT_SCALE, float(p.contact_friction),
-                                float(p.contact_restitution), 1.0 / h, MAX_PUSH],
+                                float(p.contact_restitution), 1.0 / h_vel, MAX_PUSH],
                         outputs=[self._x, self._dv])
         launch_per_cluster(cluster_contact_impulses, C, device=m.device,
                            inputs=[t.active, t.cluster_offsets, t.member_particle, t.member_mass, t.cluster_mass64,

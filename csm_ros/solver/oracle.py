@@ -25,7 +25,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .params import REFERENCE_DT, plasticity_enabled
+from .params import plasticity_enabled
 from .topology import Topology
 
 #: Smallest signed singular value of F^e for which plastic flow is computed (ALGORITHM.md §7).
@@ -150,9 +150,10 @@ def plastic_update(frame: ClusterFrame, fp: np.ndarray, hardening: np.ndarray, p
 
     Flow (sigma3 >= 1e-4 and eps > yield + K alpha): F^p <- V diag(fhat^gamma) V^T F^p with
     fhat = sigma / cbrt(sigma1 sigma2 sigma3), eps = |fhat - 1|,
-    gamma = min(1, nu (h / dt0) (eps - lambda_e) / eps). Always alpha += |sigma - 1| h / dt0.
+    gamma = min(1, nu (h / dt0) (eps - lambda_e) / eps). Always alpha += |sigma - 1| h / dt0
+    (dt0 = ``material.rate_step``).
     """
-    scale = h / REFERENCE_DT
+    scale = h / params.material_rate_step
     sigma, V = frame.sigma, frame.V
     fp_new = fp.copy()
     ok = sigma[:, 2] >= PLASTIC_MIN_SINGULAR_VALUE
@@ -171,6 +172,20 @@ def plastic_update(frame: ClusterFrame, fp: np.ndarray, hardening: np.ndarray, p
             fp_new[idx] = (Vf * stretch[:, None, :]) @ np.swapaxes(Vf, 1, 2) @ fp[idx]
     hard_new = hardening + np.linalg.norm(sigma - 1.0, axis=1) * scale
     return fp_new, hard_new
+
+
+def material_per_substep(params, h: float) -> tuple[float, float]:
+    """Stiffness and damping for a substep of h seconds from their values per rate step dt0.
+
+    The undamped goal pull with stiffness a per step is a discrete oscillator turning by
+    2 asin(sqrt(a) / 2) per step; a substep of h keeps its angular frequency (and turns by at
+    most a quarter period); the damping leaves the same fraction (1 - d) of relative velocity
+    per dt0."""
+    r = h / params.material_rate_step
+    a = min(params.material_stiffness, 2.0)
+    turn = min(r * 2.0 * np.arcsin(np.sqrt(a) / 2.0), np.pi / 2.0)
+    d = params.material_damping
+    return 4.0 * np.sin(turn / 2.0) ** 2, (1.0 if d >= 1.0 else 1.0 - (1.0 - d) ** r)
 
 
 def _unclustered(topo: Topology) -> np.ndarray:
@@ -282,7 +297,8 @@ def oracle_substep(topo: Topology, s: OracleState, params, h: float, planes: Seq
 
     # 3. integrate
     grav = np.asarray(params.solver_gravity, dtype=np.float64)
-    v_new = v0 + h * grav + (params.material_stiffness / h) * (g - x0) + params.material_damping * (u - v0)
+    alpha, damping = material_per_substep(params, h)
+    v_new = v0 + h * grav + (alpha / h) * (g - x0) + damping * (u - v0)
     v = v0.copy()
     dyn = np.ones(N, dtype=bool) if kinematic is None else ~np.asarray(kinematic, dtype=bool)
     v[dyn] = v_new[dyn]

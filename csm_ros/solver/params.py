@@ -15,8 +15,9 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-#: Reference time step of the published scenes [s]; rate-like material constants
-#: (flow rate, hardening accumulation) are expressed per this step (ALGORITHM.md §17.5).
+#: Reference time step of the published scenes [s]: the default `material.rate_step`, the step
+#: the per-step material constants (stiffness, damping, flow rate, hardening accumulation,
+#: projectile momentum) are defined for; other substeps convert them (`materials.py`).
 REFERENCE_DT = 1.0 / 60.0
 
 
@@ -72,10 +73,14 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("solver.seed", "int", 0, "1", "random seed of the clustering (k-means seeding)", 0, 2**31 - 1,
               read_only=True),
     ParamSpec("material.stiffness", "float", 1.0, "1",
-              "shape-matching stiffness alpha: fraction of the goal offset turned into velocity per step",
-              0.0, 2.0),
+              "shape-matching stiffness alpha: fraction of the goal offset turned into velocity per "
+              "material.rate_step (converted exactly to each substep)", 0.0, 2.0),
     ParamSpec("material.damping", "float", 0.0, "1",
-              "fraction of the velocity relative to the cluster velocity removed per step", 0.0, 1.0),
+              "fraction of the velocity relative to the cluster velocity removed per material.rate_step",
+              0.0, 1.0),
+    ParamSpec("material.rate_step", "float", REFERENCE_DT, "s",
+              "time step the per-step material constants refer to (stiffness, damping, flow rate, "
+              "hardening, projectile momentum); substeps of another length convert them", 1e-5, 1.0),
     ParamSpec("material.max_stretch", "float", 0.1, "1",
               "strain limit gamma: allowed distance from the goal relative to the cluster rest radius",
               0.0, 10.0),
@@ -83,7 +88,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "plastic yield: deviatoric elastic strain above which the material flows; inf disables plasticity",
               0.0, INF, structural=True),
     ParamSpec("material.flow_rate", "float", 0.0, "1",
-              "plastic flow rate nu per reference step (1/60 s); 0 disables plasticity", 0.0, 100.0,
+              "plastic flow rate nu per material.rate_step; 0 disables plasticity", 0.0, 100.0,
               structural=True),
     ParamSpec("material.hardening", "float", 0.0, "1",
               "plastic hardening K: yield increase per unit accumulated strain", -10.0, 100.0),

@@ -12,11 +12,21 @@ This is what the ROS node and the benchmarks drive::
 Parameter changes (`set_params`) take effect at the next step; a change of
 ``solver.device`` migrates the whole state (topology, positions, velocities, plastic state,
 fragments, commands) to the new device.
+
+Non-finite states: every step ends with a device check of the positions and velocities
+(`kernels/health.py`). When it finds an inf or NaN, the simulation goes back to its last
+checkpoint (a host copy taken before the first step and before every parameter change, so
+at most one per step) with the parameters in force then: the change that preceded the
+failure is refused, the step's report carries a `Recovery`, a RuntimeWarning says what
+happened and `recoveries` counts it. Commands (impulses, interactions) are not undone.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
+import warnings
+from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
@@ -25,7 +35,7 @@ from .collisions import body_spacing
 from .control import Control
 from .interactions import BarrierPlane, Projectile, interaction_from_spec
 from .model import Model, cluster_bodies, resolve_device
-from .params import SimParams, apply_overrides
+from .params import PARAM_SPECS, SimParams, apply_overrides
 from .solver import Solver, StepReport
 from .state import State, initial_host_state
 
@@ -41,6 +51,47 @@ def scene_interactions(scene) -> dict:
     for spec in scene.interactions:
         out[spec["name"]] = interaction_from_spec(spec)
     return out
+
+
+@dataclass
+class Snapshot:
+    """Host copy of everything a simulation needs to continue from one step boundary.
+
+    Attributes:
+        host: live rows of the state arrays (`State.to_host`).
+        topology: the host `Topology` those rows belong to.
+        time: simulated time [s]; step: steps taken; next_fragment_id: next unused fragment id.
+        fragments: separate pieces; params: the parameters in force.
+    """
+
+    host: dict
+    topology: object
+    time: float
+    step: int
+    next_fragment_id: int
+    fragments: int
+    params: object
+
+
+@dataclass
+class Recovery:
+    """What the non-finite policy did after a step (see the module docstring).
+
+    Attributes:
+        step: the step whose state was non-finite; time: its end time [s].
+        restored_step: the step the checkpoint was taken at (the simulation continues from it).
+        reverted: dotted parameter name -> (refused value, restored value).
+    """
+
+    step: int
+    time: float
+    restored_step: int
+    reverted: dict
+
+    def describe(self) -> str:
+        refused = ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in self.reverted.items()) or "no parameter change"
+        return (f"non-finite positions or velocities after step {self.step} (t = {self.time:.4g} s): restored the "
+                f"checkpoint of step {self.restored_step}; reverted: {refused}")
 
 
 #: Default collision radius in median particle spacings of the body.
@@ -78,6 +129,13 @@ class Simulation:
         self.scene = scene
         self.params = params if params is not None else scene_params(scene)
         self.device = resolve_device(self.params.solver_device)
+        #: Check every step for a non-finite state and recover (module docstring); False skips
+        #: the check's read-back.
+        self.guard = True
+        #: Number of recoveries from a non-finite state; `last_recovery`: the latest `Recovery`.
+        self.recoveries = 0
+        self.last_recovery: Recovery | None = None
+        self._checkpoint: Snapshot | None = None
         self._initial_topology = cluster_bodies(scene)
         self._body_radius = body_radii(scene, float(self.params.contact_particle_radius))
         self.control = Control()
@@ -111,11 +169,56 @@ class Simulation:
 
     # -- running ------------------------------------------------------------------------------
     def step(self, *, profile: bool = False) -> StepReport:
-        return self.solver.step(self.state, self.control, profile=profile)
+        """Advance one step of ``solver.dt``; with `guard`, recover from a non-finite result
+        (the report's ``recovery`` is then set)."""
+        if self.guard and self._checkpoint is None:
+            self._checkpoint = self.snapshot()
+        report = self.solver.step(self.state, self.control, profile=profile)
+        if self.guard and self.solver.nonfinite():
+            report.recovery = self._recover()
+        return report
+
+    def _recover(self) -> Recovery:
+        snap = self._checkpoint
+        reverted = {}
+        for spec in PARAM_SPECS:
+            new, old = self.params.get(spec.name), snap.params.get(spec.name)
+            if new != old and spec.name != "solver.device":
+                reverted[spec.name] = (new, old)
+        rec = Recovery(self.state.step, self.state.time, snap.step, reverted)
+        self.restore(snap)
+        self.recoveries += 1
+        self.last_recovery = rec
+        warnings.warn(rec.describe(), RuntimeWarning, stacklevel=3)
+        return rec
+
+    def snapshot(self) -> Snapshot:
+        """A host copy of the state at this step boundary (`restore` continues from it)."""
+        if self.solver.fracture is not None:
+            self.state.next_fragment_id = self.solver.fracture.pieces()[1]
+        s = self.state
+        return Snapshot(s.to_host(), s.topology.host(), s.time, s.step, s.next_fragment_id,
+                        self.solver.fragment_count, self.params)
+
+    def restore(self, snap: Snapshot, device: str | None = None) -> None:
+        """Continue from `snap` (on `device`, default the current one) with its parameters; the
+        control (interactions, queued impulses) stays as it is."""
+        device = resolve_device(device or self.device)
+        if device != self.model.device:
+            self.model = self.model.to_device(device)
+        self.state = State.from_host(self.model, snap.host, snap.topology, snap.time, snap.step, snap.next_fragment_id)
+        self.device = device
+        self.params = apply_overrides(snap.params, {"solver.device": device})
+        self.solver = self.SOLVER(self.model, self.params)
+        self.solver.fragment_count = snap.fragments
 
     def set_params(self, params) -> None:
-        """Adopt new parameters at the next step (migrating if the device changed)."""
+        """Adopt new parameters at the next step (migrating if the device changed). With
+        `guard`, the state before the change is kept as the checkpoint to recover to."""
         device = resolve_device(params.solver_device)
+        if self.guard and params != self.params and (self._checkpoint is None
+                                                     or self._checkpoint.step != self.state.step):
+            self._checkpoint = self.snapshot()
         self.params = params
         if device != self.device:
             self.to_device(device)
@@ -135,22 +238,12 @@ class Simulation:
                 self.control.remove(name)
         for name, item in self._scene_interactions.items():
             self.control.add(name, copy.deepcopy(item))
+        self._checkpoint = None
         self._build_initial()
 
     def to_device(self, device: str) -> None:
         """Move model, state and solver to `device`, carrying every live value."""
-        device = resolve_device(device)
-        host, topology = self.state.to_host(), self.state.topology.host()
-        if self.solver.fracture is not None:
-            self.state.next_fragment_id = self.solver.fracture.pieces()[1]
-        time, step, next_id = self.state.time, self.state.step, self.state.next_fragment_id
-        self.model = self.model.to_device(device)
-        self.state = State.from_host(self.model, host, topology, time, step, next_id)
-        self.device = device
-        self.params = apply_overrides(self.params, {"solver.device": device})
-        fragments = self.solver.fragment_count
-        self.solver = self.SOLVER(self.model, self.params)
-        self.solver.fragment_count = fragments
+        self.restore(self.snapshot(), device)
 
     # -- read-out -----------------------------------------------------------------------------
     @property

@@ -27,15 +27,16 @@ from .fracture import FractureStage
 from .interactions import InteractionTables
 from .kernels.contact import push_out_of_projectiles
 from .kernels.grips import drive_grips, grip_toughness_scale
+from .kernels.health import flag_nonfinite
 from .kernels import topology_change as ftk
 from .kernels.impulse import apply_impulse
 from .kernels.integrate import commit_plastic, finish_substep
 from .kernels.output import particle_output_fields
 from .kernels.reductions import launch_per_cluster
 from .kernels.shape_matching import integrate_goals, match_clusters
-from .materials import MaterialTable
+from .materials import MaterialTable, substep_ratio
 from .kernels.strain_limit import strain_limit_clusters, strain_limit_particles
-from .params import REFERENCE_DT, SPEC_BY_NAME
+from .params import SPEC_BY_NAME
 from .pipeline import Pipeline, build_pipeline
 
 
@@ -53,6 +54,8 @@ class StepReport:
         launch: how the device part ran: "graph" (a captured graph replayed), "capture" (captured
             this step, then launched), "eager" (kernel by kernel: profiling, graphs off, or
             the CAPTURE_AFTER_STEPS steps after a change).
+        recovery: set by `Simulation.step` when the step ended non-finite and the simulation
+            went back to its checkpoint (`simulation.Recovery`), else None.
 
     With fracture on, `fractures` and the counts come from the step's device counters: the
     first read waits (on a GPU) for the step's copy to the host, so a caller that only times
@@ -64,6 +67,7 @@ class StepReport:
         self.step, self.time, self.wall_ms = step, time, wall_ms
         self.stages, self.timings, self.launch = stages, timings if timings is not None else {}, launch
         self._fractures, self._counts, self._resolve = fractures or [], counts, resolve
+        self.recovery = None
 
     def _resolved(self) -> None:
         if self._resolve is not None:
@@ -121,6 +125,7 @@ class Solver:
         self._control_version = None  # (id of the Control, its version) last uploaded
         self._control = Control()  # the Control of the last step (`step` without one reuses it)
         self._toughness_dirty = True
+        self._last_substep = None  # length of the last substep run [s] (see `_run_substeps`)
         self.tables = InteractionTables(model.device)
         self.materials = MaterialTable(model.device, model.body_material)
         self.materials.update(params)
@@ -205,6 +210,8 @@ class Solver:
         self.cluster_stretch_dir = wp.zeros(C, dtype=wp.vec3, device=d)
         self._particle_cluster = wp.zeros(N, dtype=int, device=d)
         self._particle_strain = wp.zeros(N, dtype=float, device=d)
+        if not hasattr(self, "_nonfinite"):  # (kept across reallocations: it may already be set)
+            self._nonfinite = wp.zeros(1, dtype=int, device=d)
 
     def _sync_control(self, state, control: Control) -> None:
         """Upload the interaction tables when the interaction set changed; refresh the grip
@@ -325,9 +332,16 @@ class Solver:
         pieces = int(c[ftk.PIECES]) if c is not None else self.fragment_count
         return events, (state.particle_count, state.cluster_count, pieces)
 
+    def nonfinite(self) -> bool:
+        """Whether a step so far left an inf or NaN in a live position or velocity (the device
+        flag of `kernels/health.py`, set at the end of every step; reading it synchronises)."""
+        return bool(self._nonfinite.numpy()[0])
+
     def _run_device_step(self, state, timings: dict | None) -> None:
         """Everything that runs on the device in one step (captured as one graph)."""
         self._run_substeps(state, timings)
+        wp.launch(flag_nonfinite, dim=self.model.particle_capacity, device=self.model.device,
+                  inputs=[state.topology.active, state.particle_q, state.particle_qd], outputs=[self._nonfinite])
         if self._fracturing():
             if timings is None:
                 self.fracture.record(self, state, self.params)
@@ -349,7 +363,7 @@ class Solver:
         p, m, t, pipe = self.params, self.model, state.topology, self.pipeline
         n_sub = int(p.solver_substeps)
         h = float(p.solver_dt) / n_sub
-        dt_ratio = h / REFERENCE_DT
+        dt_ratio = substep_ratio(p)  # rate-like constants are per material.rate_step
         plastic = 1 if pipe.plastic else 0
         # launched over the capacities: the kernels skip rows past the live counts (t.active)
         N, C, dev = m.particle_capacity, m.cluster_capacity, m.device
@@ -374,7 +388,14 @@ class Solver:
         x, v = state.particle_q, state.particle_qd
         g, pl, cy, pr = self.tables.grips, self.tables.planes, self.tables.cylinders, self.tables.projectiles
         mat = self.materials.rows
-        for _ in range(n_sub):
+        # Positions corrected in a substep (strain limiting, contacts) turn into velocity over the
+        # substep, except in the first substep after a longer one (a shorter dt): the error it
+        # corrects built up over the longer substep, and dividing it by the short one would
+        # turn a residual into a kick (1e-4 s after a 0.05 s step: 500x the velocity).
+        h_first = max(h, self._last_substep or h)
+        self._last_substep = h
+        for sub in range(n_sub):
+            h_vel = h_first if sub == 0 else h
             if pipe.grips:
                 timed("grips", lambda: wp.launch(
                     drive_grips, dim=N, device=dev,
@@ -428,7 +449,7 @@ class Solver:
                     timed("strain_limit", iteration)
             timed("finish_substep", lambda: wp.launch(
                 finish_substep, dim=N, device=dev,
-                inputs=[active, x, self._x_corr, state.particle_flags, 1.0 / h, h, state.sim_time, pl.struct, cy.struct,
+                inputs=[active, x, self._x_corr, state.particle_flags, 1.0 / h_vel, h, state.sim_time, pl.struct, cy.struct,
                         float(p.contact_friction), float(p.contact_restitution)],
                 outputs=[x, v]))
             if pipe.projectiles:
@@ -438,7 +459,7 @@ class Solver:
                     outputs=[x, v]))
             if pipe.collisions:
                 apart = self.fracture.multi_piece if self._fracturing() else None
-                timed("collisions", lambda: self.collisions.run(self, state, h, apart))
+                timed("collisions", lambda: self.collisions.run(self, state, h, apart, h_vel))
             if pipe.plastic and C > 0:
                 timed("commit_plastic", lambda: wp.launch(
                     commit_plastic, dim=C, device=dev,

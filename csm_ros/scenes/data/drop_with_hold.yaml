@@ -10,6 +10,7 @@ description: hollow ball dropped onto a soft bar held at both ends; the bar sags
 params:
   solver.dt: 0.016666666666666666
   solver.substeps: 2
+  material.rate_step: 0.008333333333333333   # materials defined per substep (1/120 s)
   solver.constraint_iterations: 8
   solver.relaxation: 0.3
   solver.gravity: [0.0, -1.0, 0.0]

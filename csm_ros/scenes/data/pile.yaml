@@ -10,6 +10,7 @@ description: four bodies with different materials falling onto each other and th
 params:
   solver.dt: 0.016666666666666666
   solver.substeps: 3
+  material.rate_step: 0.005555555555555556   # materials defined per substep (1/180 s)
   solver.constraint_iterations: 4
   solver.relaxation: 0.5
   solver.gravity: [0.0, -9.81, 0.0]
