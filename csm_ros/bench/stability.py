@@ -532,6 +532,40 @@ def _spin_fracture(device, steps):
     return Setup(sim, initial_terms(sim), notes="spinning at 30 rad/s with toughness 0.1: flies apart")
 
 
+def _fractured_in_a_box(device, steps):
+    b = box_body(size=(0.6, 0.3, 0.3), n_clusters=12, radius=0.15)
+    walls = [StaticPlane(normal=tuple(sign * np.eye(3)[axis]), offset=-0.5, name=f"wall_{axis}_{int(sign)}")
+             for axis in range(3) for sign in (1.0, -1.0)]
+    sim = make_sim(SceneSpec("fractured_in_a_box", [b], planes=walls), device,
+                   **{"solver.gravity": NO_G, "fracture.enabled": True, "fracture.toughness": 0.05,
+                      "material.damping": 0.0, "contact.restitution": 0.5})
+    x = b.positions - b.positions.mean(0)
+    set_state(sim, velocities=np.cross(np.array([0.0, 20.0, 0.0]), x))
+    settle = 120  # steps of fracture; then the pieces only collide with each other and the walls
+    seen = {}
+
+    def per_step(sim, k):
+        if k == settle:
+            sim.update_params(**{"fracture.enabled": False})
+            seen["start"] = kinetic_energy(sim)
+            seen["pieces"] = sim.solver.fragment_count
+        elif k > settle and k % 50 == 0:
+            seen["peak"] = max(seen.get("peak", 0.0), kinetic_energy(sim))
+
+    def check(sim):
+        notes = []
+        if seen.get("pieces", 1) < 3:
+            notes.append(f"only {seen.get('pieces')} pieces: nothing to collide")
+        # static walls and contacts do no work: after the fracture the kinetic energy may only
+        # fall (5 % for the elastic energy still stored in the pieces)
+        if seen.get("peak", 0.0) > 1.05 * seen.get("start", 0.0):
+            notes.append(f"kinetic energy grew from {seen['start']:.4g} J to {seen['peak']:.4g} J without external work")
+        return notes
+
+    return Setup(sim, initial_terms(sim), per_step=per_step, check=check,
+                 notes="shattered by a 20 rad/s spin inside six walls, then fracture off: pieces collide, no gravity")
+
+
 def _tiny_body(device, steps):
     pts = lattice((1e-4, 1e-4, 1e-4), 2.5e-5, jitter=0.2)
     sim = make_sim(SceneSpec("tiny_body", [body(pts, n_clusters=4, radius=6e-5)]), device, **{"solver.gravity": NO_G})
@@ -593,6 +627,8 @@ CASES: list[Case] = [
     Case("overrelaxed_stiffness_2", "stiffness 2, no damping, no strain limit", _overrelaxed, 300),
     Case("plastic_softening", "yield 0, flow rate 100, hardening -10", _plastic, 300),
     Case("spin_fracture", "30 rad/s spin while fracturing", _spin_fracture, 200, allow_warning="fracture buffers"),
+    Case("fractured_contacts_1e5", "pieces colliding in a closed box, 1e5 steps (pytest: 1e4)", _fractured_in_a_box,
+         100_000, test_steps=10_000, check_every=100, allow_warning="fracture buffers"),
     Case("tiny_body", "a body 0.1 mm across", _tiny_body, 300),
     Case("huge_body", "a body 100 m across at 1 km", _huge_body, 200),
     Case("params_low_end", "every parameter at the low end of its range", _param_ends("low"), 60),

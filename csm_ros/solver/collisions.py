@@ -12,7 +12,7 @@ import numpy as np
 import warp as wp
 
 from .kernels.collision import (apply_contact_impulses, cluster_bounds, cluster_contact_impulses, collide_particles,
-                                flag_clusters_near_other_pieces)
+                                flag_clusters_near_other_pieces, flag_particles_near)
 from .conditional import run_if
 from .kernels.reductions import launch_per_cluster
 from .particle_grid import ParticleGridBuilder
@@ -108,6 +108,12 @@ class CollisionStage:
         self.near_count = wp.zeros(1, dtype=int, device=m.device)
         self._always = wp.ones(1, dtype=int, device=m.device)
         self._cluster_dv = wp.zeros(C, dtype=wp.vec3, device=m.device)
+        self._cluster_dw = wp.zeros(C, dtype=wp.vec3, device=m.device)
+        self._cluster_com = wp.zeros(C, dtype=wp.vec3, device=m.device)
+        self._particle_near = wp.zeros(m.particle_capacity, dtype=int, device=m.device)
+        self._push_scale = wp.ones(m.particle_capacity, dtype=float, device=m.device)
+        #: int [1]: particles whose summed contact push reached the cap in the last contact pass
+        self.capped = wp.zeros(1, dtype=int, device=m.device)
 
     def fit_capacity(self) -> None:
         """Reallocate for the model's current capacities (outside the captured step)."""
@@ -142,19 +148,29 @@ class CollisionStage:
         N, C = m.capacities[:2]
         x, v = state.particle_q, state.particle_qd
         self.grid.build(x, t.active, 2.0 * max_radius)
-        wp.launch_tiled(collide_particles, dim=[N], block_dim=CONTACT_LANES, device=m.device,
-                        inputs=[t.active, self.grid.grid, x, v, t.rest_positions, t.particle_radius, t.particle_mass,
-                                state.particle_fragment, t.particle_body, state.particle_flags, t.particle_offsets,
-                                t.particle_members, t.member_cluster, self.cluster_near, max_radius,
-                                SELF_CONTACT_REST_GAP, PIECE_CONTACT_SCALE, float(p.contact_friction),
-                                float(p.contact_restitution), 1.0 / h_vel, MAX_PUSH],
-                        outputs=[self._x, self._dv])
+        wp.launch(flag_particles_near, dim=N, device=m.device,
+                  inputs=[t.active, t.particle_offsets, t.particle_members, t.member_cluster, self.cluster_near],
+                  outputs=[self._particle_near])
+        self.capped.zero_()
+
+        def contact_pass(scaled: int) -> None:
+            wp.launch_tiled(collide_particles, dim=[N], block_dim=CONTACT_LANES, device=m.device,
+                            inputs=[t.active, self.grid.grid, x, v, t.rest_positions, t.particle_radius,
+                                    t.particle_mass, state.particle_fragment, t.particle_body, state.particle_flags,
+                                    self._particle_near, max_radius, SELF_CONTACT_REST_GAP, PIECE_CONTACT_SCALE,
+                                    float(p.contact_friction), float(p.contact_restitution), 1.0 / h_vel, MAX_PUSH,
+                                    scaled],
+                            outputs=[self._x, self._dv, self._push_scale, self.capped])
+
+        contact_pass(0)
+        # again, pairs scaled alike, only where a push reached the cap (the kernel's docstring)
+        run_if(self.capped, lambda: contact_pass(1), graph_node=False)
         launch_per_cluster(cluster_contact_impulses, C, device=m.device,
                            inputs=[t.active, t.cluster_offsets, t.member_particle, t.member_mass, t.cluster_mass64,
-                                   self.cluster_near, self._dv],
-                           outputs=[self._cluster_dv])
+                                   self.cluster_near, x, self._dv],
+                           outputs=[self._cluster_dv, self._cluster_dw, self._cluster_com])
         wp.launch(apply_contact_impulses, dim=N, device=m.device,
                   inputs=[t.active, t.particle_offsets, t.particle_members, t.member_cluster, t.member_share,
-                          self.cluster_near, self._cluster_dv, self._dv, OWN_SHARE, state.particle_flags, self._x,
+                          self._particle_near, self._cluster_dv, self._cluster_dw, self._cluster_com, self._dv, OWN_SHARE, state.particle_flags, self._x,
                           state.sim_time, h, pl.struct, float(p.contact_friction), float(p.contact_restitution)],
                   outputs=[x, v])

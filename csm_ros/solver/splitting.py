@@ -406,7 +406,9 @@ def apply_fracture(
             np.asarray(max_stretch, np.float64)
         body = np.asarray(topo.particle_body, np.int64)[root[mp]]
         gamma_m = gamma[0] if np.ndim(max_stretch) == 0 else gamma[body]
-        out = (n_i[mp] > 1) & (dist > (1.0 + gamma_m) * outlier_threshold * column_norms(q.T))
+        # (a cluster of one member has none: distance and offset are both round-off there)
+        size = np.bincount(mc, minlength=C)
+        out = (n_i[mp] > 1) & (size[mc] > 1) & (dist > (1.0 + gamma_m) * outlier_threshold * column_norms(q.T))
         if out.any():
             # A particle whose memberships are all outliers keeps the one of its highest
             # cluster (the reference visits clusters in order and stops at n_i == 1).

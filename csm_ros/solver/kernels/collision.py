@@ -18,9 +18,12 @@ bodies, the fragments of one body and a body folding onto itself alike:
   fraction of its sliding velocity. Corrections from several contacts add up (Jacobi), the
   total push capped at one collision radius per substep, so overlapping starts separate without
   exploding;
+* every pair's momentum exchange is equal and opposite (the reduced mass), so a pass conserves
+  momentum; the cap applies to the pair terms of both particles alike (`collide_particles`);
 * the velocity change is applied through the particle's clusters (`cluster_contact_impulses`,
-  `apply_contact_impulses`): each cluster gets the mass-weighted mean change of its members and
-  every member the blend of its clusters' changes. The impulse then moves the clusters it hits,
+  `apply_contact_impulses`): each cluster takes the rigid-body response (linear and angular) to
+  its members' changes and every member the blend of its clusters' responses, which keeps the
+  momentum and angular momentum of the changes. The impulse then moves the clusters it hits,
   as it would a rigid body, instead of only the touching surface particles, whose change the
   next shape-matching pass would pull straight back (bodies resting on each other then sink);
 * the planes are applied again, so no contact pushes a particle through the ground.
@@ -136,10 +139,7 @@ def collide_particles(
     particle_fragment: wp.array(dtype=int),
     particle_body: wp.array(dtype=int),
     particle_flags: wp.array(dtype=int),
-    particle_offsets: wp.array(dtype=int),
-    particle_members: wp.array(dtype=int),
-    member_cluster: wp.array(dtype=int),
-    cluster_near: wp.array(dtype=int),
+    particle_near: wp.array(dtype=int),
     max_radius: float,
     self_gap: float,
     piece_scale: float,
@@ -147,28 +147,38 @@ def collide_particles(
     restitution: float,
     inv_h: float,
     max_push: float,
+    scaled: int,
     # outputs
     x_out: wp.array(dtype=wp.vec3),
     dv_out: wp.array(dtype=wp.vec3),
+    push_scale: wp.array(dtype=float),
+    capped: wp.array(dtype=int),
 ):
     """One Jacobi pass of particle contacts: corrected positions x_out [m] and each particle's
     contact velocity change dv_out [m/s] (applied through its clusters by
     `apply_contact_impulses`). One block per particle (`CONTACT_LANES` lanes on CUDA): the
     lanes share the up to 27 grid cells around it and their sums are reduced block-wide (a
     thread walking all the cells alone leaves the GPU waiting on memory); on the CPU one lane
-    walks them in order."""
+    walks them in order.
+
+    Every pair term is equal and opposite in momentum (m_i share_i = m_j share_j, the reduced
+    mass), so a pass conserves linear momentum exactly up to round-off, provided both
+    particles of a pair take part (`particle_near` is tested for both) and are scaled alike:
+    with ``scaled == 0`` the terms are unscaled, `push_scale` receives each particle's cap
+    factor (its summed push limited to `max_push` collision radii) and `capped[0]` counts the
+    particles over the cap; the pass is then repeated with ``scaled == 1``, every pair scaled
+    by the smaller factor of its two particles."""
     i, lane = wp.tid()
-    if i >= active[PARTICLES]:
+    if i >= active[PARTICLES] or (scaled != 0 and capped[0] == 0):  # (nothing over the cap: done)
         return
     xi = x[i]
     flags = particle_flags[i]
-    near = int(0)
-    for k in range(particle_offsets[i], particle_offsets[i + 1]):
-        near = near | cluster_near[member_cluster[particle_members[k]]]
-    if (flags & 1) != 0 or near == 0:
+    if (flags & 1) != 0 or particle_near[i] == 0:
         if lane == 0:
             dv_out[i] = wp.vec3(0.0)
             x_out[i] = xi
+            if scaled == 0:
+                push_scale[i] = 1.0
         return
     vi = v[i]
     ri = particle_radius[i]
@@ -178,7 +188,6 @@ def collide_particles(
     rsi = rest_positions[i]
     dx = wp.vec3(0.0)
     dv = wp.vec3(0.0)
-    contacts = float(0.0)
     reach = wp.vec3(ri + max_radius)
     reach2 = (ri + max_radius) * (ri + max_radius)
     lo = cell_of(grid, xi - reach)
@@ -215,7 +224,7 @@ def collide_particles(
             if dist2 >= reach2:  # out of reach of any particle (most candidates): nothing else to load
                 continue
             j = grid.particles[k - 1]
-            if j == i:
+            if j == i or particle_near[j] == 0:
                 continue
             dmin = ri + particle_radius[j]
             if dist2 >= dmin * dmin or dist2 < 1.0e-24:
@@ -238,6 +247,8 @@ def collide_particles(
             share = particle_mass[j] / (mi + particle_mass[j])
             if (particle_flags[j] & 1) != 0:
                 share = 1.0
+            if scaled != 0:
+                share *= wp.min(push_scale[i], push_scale[j])
             push = share * wp.min(dmin - dist, 0.5 * dmin)
             dx += push * n
             vr = vi - v[j]
@@ -248,23 +259,44 @@ def collide_particles(
             dv += (push * inv_h) * n
             if vn < 0.0:
                 dv += share * (-restitution * vn * n - friction * (vr - vn * n))
-            contacts = 1.0
-    contacts = block_max(contacts)
     dx = block_sum(dx)
     dv = block_sum(dv)
     if lane != 0:
         return
-    dv_out[i] = wp.vec3(0.0)
-    x_out[i] = xi
-    if contacts > 0.0:
-        # contacts add up (a particle resting in a hollow is held by all of them); the total
-        # push is capped at half a contact distance per substep
-        push = wp.length(dx)
-        scale = 1.0
-        if push > max_push * ri:
-            scale = max_push * ri / push
-        x_out[i] = xi + scale * dx
-        dv_out[i] = scale * dv
+    # contacts add up (a particle resting in a hollow is held by all of them); the total push
+    # is capped at `max_push` collision radii per substep: the position at once, the velocity
+    # (which carries momentum) by the pair-wise rescaled pass
+    push = wp.length(dx)
+    scale = float(1.0)
+    if push > max_push * ri:
+        scale = max_push * ri / push
+    x_out[i] = xi + scale * dx
+    dv_out[i] = dv
+    if scaled == 0:
+        push_scale[i] = scale
+        if scale < 1.0:
+            wp.atomic_add(capped, 0, 1)
+
+
+@wp.kernel
+def flag_particles_near(
+    active: wp.array(dtype=int),
+    particle_offsets: wp.array(dtype=int),
+    particle_members: wp.array(dtype=int),
+    member_cluster: wp.array(dtype=int),
+    cluster_near: wp.array(dtype=int),
+    # output
+    particle_near: wp.array(dtype=int),
+):
+    """1 for particles in a cluster the broad phase flagged, else 0: the particles that take
+    part in contacts (both of a pair must, or the pair's impulse would be one-sided)."""
+    p = wp.tid()
+    if p >= active[PARTICLES]:
+        return
+    near = int(0)
+    for k in range(particle_offsets[p], particle_offsets[p + 1]):
+        near = near | cluster_near[member_cluster[particle_members[k]]]
+    particle_near[p] = near
 
 
 @wp.kernel
@@ -275,22 +307,57 @@ def cluster_contact_impulses(
     member_mass: wp.array(dtype=float),
     cluster_mass64: wp.array(dtype=wp.float64),
     cluster_near: wp.array(dtype=int),
+    x: wp.array(dtype=wp.vec3),
     dv: wp.array(dtype=wp.vec3),
-    # output
+    # outputs
     cluster_dv: wp.array(dtype=wp.vec3),
+    cluster_dw: wp.array(dtype=wp.vec3),
+    cluster_com: wp.array(dtype=wp.vec3),
 ):
-    """Mass-weighted mean contact velocity change of every cluster's members [m/s] (zero for
-    clusters the broad phase did not flag). One block per cluster."""
+    """The rigid-body response of every cluster to its members' contact velocity changes
+    (zero for clusters the broad phase did not flag): the linear change [m/s] (their total
+    momentum over the cluster mass) and the angular change [rad/s] (their angular momentum
+    about the centre `cluster_com` [m], through the cluster's inertia tensor, regularised for
+    flat or collinear clusters), so the response carries the members' momentum and angular
+    momentum exactly. Member masses are the effective ones (w_ic-shared). One block per cluster."""
     c, lane = wp.tid()
     if c >= active[CLUSTERS]:
         return
     if cluster_near[c] == 0:
         if lane == 0:
             cluster_dv[c] = wp.vec3(0.0)
+            cluster_dw[c] = wp.vec3(0.0)
         return
-    mean = cluster_mean(c, lane, cluster_offsets, member_particle, member_mass, cluster_mass64, dv)
-    if lane == 0:
-        cluster_dv[c] = mean
+    com = cluster_mean(c, lane, cluster_offsets, member_particle, member_mass, cluster_mass64, x)
+    momentum = wp.vec3(0.0)
+    spin = wp.vec3(0.0)
+    inertia = wp.mat33(0.0)
+    m = cluster_offsets[c] + lane
+    while m < cluster_offsets[c + 1]:
+        p = member_particle[m]
+        w = member_mass[m]
+        r = x[p] - com
+        momentum += w * dv[p]
+        spin += w * wp.cross(r, dv[p])
+        inertia += w * (wp.dot(r, r) * wp.identity(n=3, dtype=float) - wp.outer(r, r))
+        m += wp.block_dim()
+    momentum = block_sum(momentum)
+    spin = block_sum(spin)
+    inertia = block_sum(inertia)
+    if lane != 0:
+        return
+    total = float(cluster_mass64[c])
+    cluster_com[c] = com
+    if total <= 0.0:
+        cluster_dv[c] = wp.vec3(0.0)
+        cluster_dw[c] = wp.vec3(0.0)
+        return
+    cluster_dv[c] = momentum / total
+    trace = inertia[0, 0] + inertia[1, 1] + inertia[2, 2]
+    if trace <= 0.0:
+        cluster_dw[c] = wp.vec3(0.0)
+        return
+    cluster_dw[c] = wp.inverse(inertia + (1.0e-6 * trace) * wp.identity(n=3, dtype=float)) @ spin
 
 
 @wp.kernel
@@ -300,8 +367,10 @@ def apply_contact_impulses(
     particle_members: wp.array(dtype=int),
     member_cluster: wp.array(dtype=int),
     member_share: wp.array(dtype=float),
-    cluster_near: wp.array(dtype=int),
+    particle_near: wp.array(dtype=int),
     cluster_dv: wp.array(dtype=wp.vec3),
+    cluster_dw: wp.array(dtype=wp.vec3),
+    cluster_com: wp.array(dtype=wp.vec3),
     own_dv: wp.array(dtype=wp.vec3),
     own_share: float,
     particle_flags: wp.array(dtype=int),
@@ -315,25 +384,26 @@ def apply_contact_impulses(
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
 ):
-    """Take the contact-corrected position and add the blended contact velocity change of the
-    particle's clusters, sum_c (w_ic / W_i) dv_c: a contact impulse moves the whole cluster it
-    hits (as a rigid body would) instead of only the touching surface particles, whose change
-    shape matching would pull straight back. Conserves momentum: sum_i m_i sum_c s_ic dv_c =
-    sum_c M_c dv_c = sum of the particles' own changes. Then the planes again (at sim_time + h)."""
+    """Take the contact-corrected position and add the blended rigid response of the particle's
+    clusters, sum_c (w_ic / W_i) (dv_c + dw_c x (x_p - com_c)) (`cluster_contact_impulses`): a
+    contact impulse moves and turns the whole cluster it hits, as a rigid body, instead of
+    only the touching surface particles, whose change shape matching would pull straight back.
+    Conserves momentum and angular momentum: summed over particles, the responses of a
+    cluster carry exactly its members' momentum and angular momentum (the centre is the
+    effective-mass centre). Then the planes again (at sim_time + h)."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
     flags = particle_flags[p]
-    near = int(0)
+    if particle_near[p] == 0 or (flags & 1) != 0:
+        return
     dv = wp.vec3(0.0)
+    xp = x[p]
     for k in range(particle_offsets[p], particle_offsets[p + 1]):
         m = particle_members[k]
         c = member_cluster[m]
-        near = near | cluster_near[c]
-        dv += member_share[m] * cluster_dv[c]
-    if near == 0 or (flags & 1) != 0:
-        return
+        dv += member_share[m] * (cluster_dv[c] + wp.cross(cluster_dw[c], xp - cluster_com[c]))
     dv = own_share * own_dv[p] + (1.0 - own_share) * dv
-    xp, vp = plane_contacts(x_contact[p], v[p] + dv, flags, sim_time[0] + h, planes, friction, restitution)
-    x[p] = xp
-    v[p] = vp
+    xn, vn = plane_contacts(x_contact[p], v[p] + dv, flags, sim_time[0] + h, planes, friction, restitution)
+    x[p] = xn
+    v[p] = vn

@@ -250,7 +250,8 @@ def fracture_begin(counters: wp.array(dtype=int), per_step: int, active: wp.arra
 
 @wp.func
 def is_outlier(xp: wp.vec3d, com: wp.vec3d, q: wp.vec3, limit: float):
-    """|x_i - xbar_c| > limit |q_ic| with limit = (1 + gamma) threshold (§9.5; 0 disables)."""
+    """|x_i - xbar_c| > limit |q_ic| with limit = (1 + gamma) threshold (§9.5; 0 disables: the
+    callers pass 0 for a cluster of one member, whose distance and offset are both round-off)."""
     return limit > 0.0 and wp.length(xp - com) > wp.float64(limit) * wp.float64(wp.length(q))
 
 
@@ -277,7 +278,7 @@ def cluster_centres(t: Members, r: Rows, x: wp.array(dtype=wp.vec3), material: w
     mass = t.cluster_mass64[c] if live else wp.float64(0.0)
     com = s / mass if mass > wp.float64(0.0) else wp.vec3d(0.0)
     limit = float(0.0)
-    if live:
+    if live and end - start > 1:  # (a single member is its cluster's centre: no outliers)
         limit = (1.0 + material[t.cluster_body[c]][MAX_STRETCH]) * threshold
     n_out = int(0)
     m = start + lane
@@ -467,17 +468,22 @@ def split_clusters(t: Members, r: Rows, w: Work, x: wp.array(dtype=wp.vec3),
         p = t.member_particle[m]
         rp = wp.vec3d(t.rest_positions[p])
         com = com0
+        half_limit = limit
         if t.member_cluster[m] == c_new:
             q = rp - rb1
             a1 += mu * wp.outer(q, q)
             com = com1
+            if pos_before < 2:
+                half_limit = 0.0  # (a single member is its half's centre: no outliers)
         else:
             q = rp - rb0
             a0 += mu * wp.outer(q, q)
+            if neg_before < 2:
+                half_limit = 0.0
         q32 = wp.vec3(q)
         t.member_rest_offset[m] = q32
         flag = 0
-        if is_outlier(wp.vec3d(x[p]), com, q32, limit):
+        if is_outlier(wp.vec3d(x[p]), com, q32, half_limit):
             flag = 1
             n_out += 1
         w.member_outlier[m] = flag
