@@ -19,7 +19,7 @@ setup(
     ],
     # ROS 2 itself is not listed: on a ROS install it comes from the distribution (rosdep),
     # on the pip path from requirements-ros.txt.
-    install_requires=["setuptools", "numpy", "pyyaml", "warp-lang>=1.19", "trimesh", "matplotlib"],
+    install_requires=["setuptools", "numpy", "pyyaml", "warp-lang>=1.19", "trimesh", "matplotlib", "viser", "rosbags"],
     zip_safe=True,
     maintainer="csm_ros developers",
     maintainer_email="csm_ros@example.com",
@@ -32,6 +32,8 @@ setup(
             "csm_snapshot = csm_ros.ros.snapshot:main",
             "csm_bench = csm_ros.bench.cli:main",
             "csm_sim = csm_ros.headless:main",
+            "csm_view = csm_ros.view.viewer:main",
+            "csm_record = csm_ros.ros.recording:main",
         ],
     },
 )
