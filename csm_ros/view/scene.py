@@ -1,7 +1,7 @@
 """The viser scene of `csm_view`, kept in step with the stream.
 
-Scene tree: ``/body`` (the `points` cloud, coloured by fragment), ``/fractures`` (recent
-fracture locations, `FRACTURE_RGB`, shown `fracture_lifetime` seconds), ``/markers/<ns>/<id>``
+Scene tree: ``/body`` (the `points` cloud, coloured by fragment), ``/fractures`` (spheres at
+recent fracture locations, `FRACTURE_RGB`, shown `fracture_lifetime` seconds), ``/markers/<ns>/<id>``
 (the ``fracture_markers`` shapes, each for its marker lifetime). Every method is called from
 one thread (the viewer's executor).
 """
@@ -12,6 +12,7 @@ import time
 from typing import Callable, Sequence
 
 import numpy as np
+import trimesh
 
 from csm_ros.view.colors import FRACTURE_RGB
 from csm_ros.view.shapes import Delete, Shape, is_expired
@@ -21,8 +22,13 @@ UP_AXES = {f"{sign}{axis}": (1.0 if sign == "+" else -1.0) * np.eye(3)[i]
            for i, axis in enumerate("xyz") for sign in "+-"}
 #: Vertical field of view of viser's camera [rad].
 FOV = np.deg2rad(75.0)
-#: Fracture points are drawn this many times the body's point size.
-FRACTURE_POINT_SCALE = 2.5
+#: A fracture location is a sphere of this many times the body's point size in radius (it
+#: lies inside the body, so it must stick out of it to be seen).
+FRACTURE_RADIUS_SCALE = 2.5
+#: Unit sphere mesh of the fracture locations: vertices float32 [V, 3], faces int32 [F, 3].
+_SPHERE = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+_SPHERE_VERTICES = np.asarray(_SPHERE.vertices, np.float32)
+_SPHERE_FACES = np.asarray(_SPHERE.faces, np.int32)
 
 
 def point_size_for(xyz: np.ndarray) -> float:
@@ -137,10 +143,12 @@ class ViewScene:
                 self._fracture_handle.remove()
                 self._fracture_handle = None
             return
-        colors = np.tile(np.asarray(FRACTURE_RGB, np.uint8), (len(self._fracture_xyz), 1))
-        self._fracture_handle = self.server.scene.add_point_cloud(
-            "/fractures", self._fracture_xyz, colors, point_size=FRACTURE_POINT_SCALE * (self.point_size or 0.05),
-            point_shape="circle", point_shading="flat", precision="float32")
+        k = len(self._fracture_xyz)
+        wxyz = np.tile(np.array([1.0, 0.0, 0.0, 0.0], np.float32), (k, 1))
+        radius = np.full(k, FRACTURE_RADIUS_SCALE * (self.point_size or 0.05), np.float32)
+        self._fracture_handle = self.server.scene.add_batched_meshes_simple(
+            "/fractures", _SPHERE_VERTICES, _SPHERE_FACES, wxyz, self._fracture_xyz, batched_scales=radius,
+            batched_colors=FRACTURE_RGB, cast_shadow=False, receive_shadow=False)
 
     # -- markers ----------------------------------------------------------------------------------
     def apply(self, actions: Sequence[Shape | Delete]) -> None:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 
 import rclpy
 from rclpy.executors import ExternalShutdownException
@@ -47,6 +48,7 @@ class ViewerNode(Node):
         super().__init__(NODE_NAME, **kwargs)
         self.scene = scene
         self.rejected = 0
+        self._warned: dict[str, tuple[float, int]] = {}  # topic -> (last warning [s], skipped since)
         self._pending: PointCloud2 | None = None
         self._status = scene.server.gui.add_markdown("waiting for a cloud on "
                                                      f"`{self.resolve_topic_name('points')}`")
@@ -57,9 +59,16 @@ class ViewerNode(Node):
         self.create_timer(1.0 / rate, self._update)
 
     def _reject(self, topic: str, reason: str) -> None:
+        """Count a message that cannot be shown; warn at most every `WARN_PERIOD` s per topic."""
         self.rejected += 1
-        self.get_logger().warning(f"rejected a message on {self.resolve_topic_name(topic)}: {reason}",
-                                  throttle_duration_sec=WARN_PERIOD)
+        now = time.monotonic()
+        last, skipped = self._warned.get(topic, (float("-inf"), 0))
+        if now - last < WARN_PERIOD:
+            self._warned[topic] = (last, skipped + 1)
+            return
+        more = f" ({skipped} more since the last warning)" if skipped else ""
+        self.get_logger().warning(f"rejected a message on {self.resolve_topic_name(topic)}: {reason}{more}")
+        self._warned[topic] = (now, 0)
 
     def _on_points(self, msg: PointCloud2) -> None:
         self._pending = msg  # the newest wins; decoded at the next update
