@@ -3,6 +3,7 @@ hash conversions, and a few seconds recorded from the real node."""
 
 from __future__ import annotations
 
+import signal
 import sys
 import time
 from datetime import datetime
@@ -112,6 +113,20 @@ def test_refuses_an_existing_output(tmp_path):
     finally:
         proc.kill()
     assert proc.proc.returncode != 0 and "exists already" in proc.output()
+
+
+def test_sigterm_closes_the_bag(tmp_path):
+    out = tmp_path / "bag"
+    proc = NodeProcess([sys.executable, "-m", "csm_ros.ros.recording", "-o", str(out), "--topics", "nothing_here"])
+    try:
+        assert proc.wait_output("writing", 60), proc.output()
+        rc = proc.stop(signal.SIGTERM)
+    finally:
+        proc.kill()
+    assert rc == 0, proc.output()
+    assert "never published: /nothing_here" in proc.output()
+    messages, conns, meta = read_bag(out)  # a complete, empty bag
+    assert messages == {} and conns == {} and meta["message_count"] == 0
 
 
 # -- recording the real node ---------------------------------------------------------------------------

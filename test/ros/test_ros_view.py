@@ -230,3 +230,26 @@ def test_lifetime_duration_fields():
     m = mk.fracture_marker(Header(), 0, (0, 0, 0), (0, 0, 1))
     m.lifetime = Duration(sec=3, nanosec=250_000_000)
     assert marker_to_shape(m).lifetime == pytest.approx(3.25)
+
+
+def test_viewer_and_recorder_follow_namespace_and_remapping(server, tmp_path):
+    import rclpy
+
+    from csm_ros.ros.recording import DEFAULT_TOPICS, BagWriter, Recorder
+    from csm_ros.view.viewer import ViewerNode
+
+    ctx = rclpy.Context()
+    rclpy.init(args=["--ros-args", "-r", "__ns:=/lab", "-r", "fracture_markers:=/other/markers"], context=ctx)
+    bag = BagWriter(tmp_path / "bag")
+    try:
+        viewer = ViewerNode(ViewScene(server), context=ctx)
+        assert {s.topic_name for s in viewer.subscriptions} == {"/lab/points", "/lab/fracture_events",
+                                                                 "/other/markers"}
+        recorder = Recorder(bag, DEFAULT_TOPICS, context=ctx)
+        assert recorder.waiting | set(recorder.recording) == {
+            "/lab/points", "/lab/fracture_events", "/other/markers", "/clock", "/diagnostics"}
+        viewer.destroy_node()
+        recorder.destroy_node()
+    finally:
+        bag.close()
+        rclpy.try_shutdown(context=ctx)
