@@ -111,6 +111,8 @@ class BagWriter:
         self.typestore = get_typestore(Stores.ROS2_JAZZY)
         self._writer = Writer(Path(path), version=BAG_VERSION,
                               storage_plugin=StoragePlugin[storage.upper()])
+        # a non-empty map: rosbag2 reads custom_data (metadata version >= 6) as a string map
+        self._writer.set_custom_data("recorded_by", NODE_NAME)
         self._writer.open()
         self._connections: dict[str, object] = {}
         self.counts: dict[str, int] = {}

@@ -78,6 +78,7 @@ def test_bag_writer_round_trip(tmp_path, storage):
 
     messages, conns, meta = read_bag(tmp_path / "bag")
     assert meta["version"] == BAG_VERSION and meta["storage_identifier"] == storage
+    assert meta["custom_data"] == {"recorded_by": "csm_record"}
     assert conns["/points"].digest == digest == JAZZY.hash_rihs01("sensor_msgs/msg/PointCloud2")
     assert conns["/points"].ext.serialization_format == "cdr"
     assert conns["/points"].ext.offered_qos_profiles == [qos]
