@@ -25,10 +25,11 @@ def fragment_colors(fragment: np.ndarray) -> np.ndarray:
 
 def point_colors(points: np.ndarray) -> np.ndarray:
     """uint8 [N, 3] colours of a decoded cloud (structured array, `cloud_to_array`): by
-    `fragment` when present, else the packed `rgb` field, else `FALLBACK_RGB`."""
+    a scalar `fragment` field when present, else a scalar 4-byte packed `rgb` field, else
+    `FALLBACK_RGB`."""
     names = points.dtype.names or ()
-    if "fragment" in names:
+    if "fragment" in names and points.dtype["fragment"].shape == ():
         return fragment_colors(points["fragment"])
-    if "rgb" in names:
+    if "rgb" in names and points.dtype["rgb"].shape == () and points.dtype["rgb"].itemsize == 4:
         return unpack_rgb(points["rgb"])
     return np.tile(np.asarray(FALLBACK_RGB, np.uint8), (len(points), 1))

@@ -20,6 +20,9 @@ def cloud_xyz(points: np.ndarray) -> np.ndarray:
     missing = [n for n in XYZ if n not in names]
     if missing:
         raise ValueError(f"cloud has no field {', '.join(missing)} (fields: {', '.join(names) or 'none'})")
+    for n in XYZ:
+        if points.dtype[n].shape != ():
+            raise ValueError(f"field {n} has count {points.dtype[n].shape[0]}; x, y and z must be scalars")
     return np.stack([points[n] for n in XYZ], axis=-1).astype(np.float32, copy=False)
 
 

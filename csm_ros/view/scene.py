@@ -3,7 +3,8 @@
 Scene tree: ``/body`` (the `points` cloud, coloured by fragment), ``/fractures`` (spheres at
 recent fracture locations, `FRACTURE_RGB`, shown `fracture_lifetime` seconds), ``/markers/<ns>/<id>``
 (the ``fracture_markers`` shapes, each for its marker lifetime). Every method is called from
-one thread (the viewer's executor).
+the viewer's executor thread, except `frame`, which the page's "Frame body" button also calls
+from viser's thread (it only reads the latest cloud and moves cameras).
 """
 
 from __future__ import annotations

@@ -42,7 +42,8 @@ WARN_PERIOD = 5.0
 
 
 class ViewerNode(Node):
-    """Feeds a `ViewScene` from the stream (all callbacks on one executor thread)."""
+    """Feeds a `ViewScene` from the stream (all callbacks on one executor thread). A message
+    that cannot be shown is counted in `rejected` and logged (`_reject`); none ends the viewer."""
 
     def __init__(self, scene: ViewScene, *, rate: float = 30.0, **kwargs):
         super().__init__(NODE_NAME, **kwargs)
@@ -76,30 +77,39 @@ class ViewerNode(Node):
     def _on_events(self, msg: PointCloud2) -> None:
         try:
             self.scene.add_fractures(fracture_locations(msg))
-        except ValueError as e:
-            self._reject("fracture_events", str(e))
+        except Exception as e:  # noqa: BLE001 - a malformed message must not end the viewer
+            self._reject("fracture_events", _reason(e))
 
     def _on_markers(self, msg: MarkerArray) -> None:
-        actions, rejected = marker_actions(msg)
+        try:
+            actions, rejected = marker_actions(msg)
+            self.scene.apply(actions)
+        except Exception as e:  # noqa: BLE001 - a malformed message must not end the viewer
+            actions, rejected = [], [_reason(e)]
         for reason in rejected:
             self._reject("fracture_markers", reason)
-        self.scene.apply(actions)
 
     def _update(self) -> None:
         msg, self._pending = self._pending, None
         if msg is not None:
             try:
                 xyz, colors = points_for_view(msg)
-            except ValueError as e:
-                self._reject("points", str(e))
-            else:
                 self.scene.show_points(xyz, colors)
+            except Exception as e:  # noqa: BLE001 - a malformed message must not end the viewer
+                self._reject("points", _reason(e))
+            else:
                 t = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
                 self._status.content = (f"t = {t:.3f} s, {len(xyz)} points, "
                                         f"{self.scene.fracture_count} recent fractures")
                 if self.scene.clouds_shown == 1:
                     self.get_logger().info(f"first cloud: {len(xyz)} points in frame '{msg.header.frame_id}'")
         self.scene.expire()
+
+
+def _reason(error: Exception) -> str:
+    """The reason of a rejection: the message of a ValueError (the decoders' own), else the
+    exception type too."""
+    return str(error) if type(error) is ValueError else f"{type(error).__name__}: {error}"
 
 
 def _parse(argv):

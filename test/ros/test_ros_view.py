@@ -56,6 +56,8 @@ def test_colors_without_fragment_use_rgb_then_fallback():
     assert [_hex(c) for c in point_colors(only_rgb)] == [0x112233, 0x445566, 0, 0xFFFFFF]
     plain = np.zeros(3, np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4")]))
     assert (point_colors(plain) == np.array(FALLBACK_RGB, np.uint8)).all()
+    odd = np.zeros(3, np.dtype([("x", "<f4"), ("fragment", "<i4", (2,)), ("rgb", "<f8")]))  # not usable
+    assert point_colors(odd).shape == (3, 3) and (point_colors(odd) == np.array(FALLBACK_RGB, np.uint8)).all()
 
 
 def test_non_finite_points_are_left_out():
@@ -77,6 +79,13 @@ def test_malformed_clouds_are_refused_with_a_reason():
     short.data = bytes(short.data)[:100]
     with pytest.raises(ValueError, match="too few"):
         points_for_view(short)
+    vector = np.zeros(3, np.dtype([("x", "<f4", (3,)), ("y", "<f4"), ("z", "<f4")]))
+    vec_msg = array_to_cloud(Header(), np.zeros(3, np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4")])))
+    vec_msg.fields[0].count, vec_msg.point_step = 3, vector.dtype.itemsize
+    vec_msg.fields[1].offset, vec_msg.fields[2].offset = 12, 16
+    vec_msg.row_step, vec_msg.data = vector.dtype.itemsize * 3, vector.tobytes()
+    with pytest.raises(ValueError, match="field x has count 3"):
+        points_for_view(vec_msg)
     bad = PointCloud2(height=1, width=1, point_step=4, row_step=4, data=b"\0\0\0\0")
     bad.fields = [PointField(name="x", offset=0, datatype=99, count=1)]
     with pytest.raises(ValueError, match="unknown datatype"):
