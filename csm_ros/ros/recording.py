@@ -188,7 +188,8 @@ class Recorder(Node):
 
 
 def _parse(argv):
-    ap = argparse.ArgumentParser(prog="csm_record", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="csm_record", description="Record the csm_node stream to a rosbag2 "
+                                 "(Jazzy format, mcap or sqlite3) with the rosbags library.")
     ap.add_argument("-o", "--output", default=None,
                     help="bag directory to create (default csm_YYYY_MM_DD-HH_MM_SS; must not exist)")
     ap.add_argument("--topics", nargs="+", default=list(DEFAULT_TOPICS),

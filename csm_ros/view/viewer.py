@@ -37,6 +37,8 @@ NODE_NAME = "csm_view"
 #: Same QoS as the node's publishers: reliable; the cloud keeps only the newest.
 POINTS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2, reliability=ReliabilityPolicy.RELIABLE)
 EVENTS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
+#: Addresses that keep the web server on this machine.
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
 #: Seconds between two warnings about the same topic.
 WARN_PERIOD = 5.0
 
@@ -113,7 +115,8 @@ def _reason(error: Exception) -> str:
 
 
 def _parse(argv):
-    ap = argparse.ArgumentParser(prog="csm_view", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="csm_view", description="A live 3D view of the csm_node stream "
+                                 "in a web browser (viser), for machines without RViz.")
     ap.add_argument("--host", default="127.0.0.1", help="address the web server binds to (default 127.0.0.1)")
     ap.add_argument("--port", type=int, default=8080,
                     help="web server port (default 8080; the next free one if taken; 0 picks any)")
@@ -128,6 +131,8 @@ def _parse(argv):
         ap.error("--rate must be > 0")
     if opts.point_size is not None and not opts.point_size > 0.0:
         ap.error("--point-size must be > 0")
+    if not opts.fracture_lifetime >= 0.0:
+        ap.error("--fracture-lifetime must be >= 0")
     return opts
 
 
@@ -151,6 +156,8 @@ def main(args=None) -> None:
             node.get_logger().info(f"{VARIABLE} was '{replaced}'; the viewer keeps discovery on LOCALHOST")
         node.get_logger().info(f"serving http://{server.get_host()}:{server.get_port()} "
                                f"(points from {node.resolve_topic_name('points')})")
+        if opts.host not in LOOPBACK:
+            node.get_logger().warning(f"--host {opts.host}: the view is reachable from other machines")
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
