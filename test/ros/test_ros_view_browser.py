@@ -38,10 +38,17 @@ def palette_rgb(index: int) -> tuple[int, int, int]:
     return (v >> 16) & 0xFF, (v >> 8) & 0xFF, v & 0xFF
 
 
+#: Chromium stays on this machine: no host name but 127.0.0.1 resolves (so the page must come
+#: whole from the viewer) and its background services are off.
+OFFLINE = ["--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1", "--disable-background-networking",
+           "--disable-component-update", "--disable-sync", "--disable-domain-reliability", "--no-pings",
+           "--disable-breakpad", "--no-first-run"]
+
+
 def screenshot(url: str, path, profile) -> np.ndarray:
     """uint8 [H, W, 3] screenshot of `url` by headless Chromium with software WebGL."""
     cmd = [CHROMIUM, "--headless=new", "--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader",
-           "--enable-unsafe-swiftshader", f"--user-data-dir={profile}", "--no-first-run",
+           "--enable-unsafe-swiftshader", f"--user-data-dir={profile}", *OFFLINE,
            "--window-size=800,600", f"--virtual-time-budget={PAGE_TIME_MS}", f"--screenshot={path}", url]
     proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=60)
     assert proc.returncode == 0 and path.exists(), proc.stdout[-2000:]
