@@ -17,7 +17,7 @@ import pytest
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
-from std_srvs.srv import SetBool
+from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import MarkerArray
 
 from csm_ros.ros import markers as mk
@@ -114,9 +114,11 @@ def test_browser_shows_the_body_its_fragments_and_fractures(scene_file, tmp_path
         assert viewer.wait_output("rejected a message on /fracture_events: cloud has no field z", 10), viewer.output()
         assert viewer.wait_output("rejected a message on /fracture_markers", 10), viewer.output()
 
-        # tear the bar (as test_ros_node does), pause once it is in pieces, look again
+        # tear the bar (as test_ros_node does), stepping the paused node until it is in pieces
         points = client.listen(PointCloud2, "points")
         events = client.listen(PointCloud2, "fracture_events")
+        points.wait(timeout=20)  # connected
+        assert client.call(SetBool, "/csm_node/pause", SetBool.Request(data=True)).success
         impulse = Odometry()
         impulse.header.frame_id = "world"
         impulse.pose.pose.position.x = 0.5
@@ -124,9 +126,16 @@ def test_browser_shows_the_body_its_fragments_and_fractures(scene_file, tmp_path
         impulse.twist.twist.linear.x = 5.0
         impulse.pose.covariance = [0.45] + [0.0] * 35
         client.publisher(Odometry, "impulse").publish(impulse)
-        events.wait(lambda m: any(len(cloud_to_array(e)) for e in m), 30)
-        points.wait(lambda m: len(np.unique(cloud_to_array(m[-1])["fragment"])) > 1, 20)
-        assert client.call(SetBool, "/csm_node/pause", SetBool.Request(data=True)).success
+        time.sleep(0.3)  # delivered before the next step
+        for _ in range(120):
+            n = len(points.messages)
+            assert client.call(Trigger, "/csm_node/step").success
+            cloud = points.wait(lambda m: len(m) > n, 10)[-1]
+            if len(np.unique(cloud_to_array(cloud)["fragment"])) > 1:
+                break
+        else:
+            pytest.fail("the bar did not break within 120 steps")
+        assert any(len(cloud_to_array(e)) for e in events.wait(timeout=10))
         time.sleep(0.5)  # the viewer draws the last cloud
         torn = screenshot(url, tmp_path / "torn.png", tmp_path / "profile")
         assert pixels(torn, body_rgb) > 200
