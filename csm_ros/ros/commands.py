@@ -10,8 +10,10 @@ Conventions (SI units, REP-103):
 - every coordinate, velocity and radius must be finite and at most 1e6 in magnitude
   (`csm_ros.solver.control.MAX_MAGNITUDE`: the device computes in float32).
 
-- ``header.frame_id`` must be empty (meaning the simulation frame) or the simulation frame
-  (`output.frame_id`); there is no tf lookup, so any other frame is refused.
+- ``header.frame_id`` empty means the simulation frame (`output.frame_id`). Another frame is
+  looked up through tf (`lookup`, see `csm_ros.ros.frames`: positions get rotation and
+  translation, velocities and normals the rotation) where tf2_ros is importable; without it
+  (the pip path) any other frame is refused ("no tf lookup").
 - ``pose.pose.position``: impulse centre / projectile start / point on the plane [m].
 - ``twist.twist.linear``: velocity change [m/s] (impulse), projectile velocity [m/s], plane
   velocity [m/s]; ``twist.twist.angular``: angular velocity change about the impulse centre
@@ -33,10 +35,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable, ClassVar
 
 import numpy as np
 
+from csm_ros.ros.frames import RigidTransform, transform_command
 from csm_ros.solver.control import MAX_MAGNITUDE, CommandError
+
+#: ``lookup(target_frame, source_frame) -> RigidTransform`` (raises CommandError), or None: no tf.
+Lookup = Callable[[str, str], RigidTransform] | None
 
 __all__ = ["CommandError", "ImpulseCommand", "InteractionCommand", "PlaneCommand", "PlaneRemovalCommand",
            "ProjectileCommand", "impulse_from_odometry", "interaction_from_string", "plane_from_odometry",
@@ -53,6 +60,10 @@ class ImpulseCommand:
         linear: (3,) velocity change [m/s].
         angular: (3,) angular velocity change about `center` [rad/s].
     """
+
+    topic: ClassVar[str] = "impulse"
+    POINTS: ClassVar[tuple[str, ...]] = ("center",)
+    VECTORS: ClassVar[tuple[str, ...]] = ("linear", "angular")
 
     center: tuple[float, float, float]
     radius: float
@@ -71,6 +82,10 @@ class ProjectileCommand:
         momentum_scale: fraction of the projectile velocity given to touched particles [1].
     """
 
+    topic: ClassVar[str] = "projectile"
+    POINTS: ClassVar[tuple[str, ...]] = ("start",)
+    VECTORS: ClassVar[tuple[str, ...]] = ("velocity",)
+
     start: tuple[float, float, float]
     velocity: tuple[float, float, float]
     radius: float
@@ -88,6 +103,10 @@ class PlaneCommand:
         velocity: (3,) plane velocity [m/s].
     """
 
+    topic: ClassVar[str] = "plane"
+    POINTS: ClassVar[tuple[str, ...]] = ("point",)
+    VECTORS: ClassVar[tuple[str, ...]] = ("normal", "velocity")
+
     name: str
     point: tuple[float, float, float]
     normal: tuple[float, float, float]
@@ -98,6 +117,7 @@ class PlaneCommand:
 class InteractionCommand:
     """Add or replace a named interaction (`spec`: a scene-format mapping), or remove `name`."""
 
+    topic: ClassVar[str] = "interaction"
     spec: dict
     remove: str | None = None
 
@@ -106,6 +126,7 @@ class InteractionCommand:
 class PlaneRemovalCommand:
     """Remove the barrier plane `name` (refused later if no such plane exists)."""
 
+    topic: ClassVar[str] = "plane"
     name: str
 
 
@@ -118,11 +139,28 @@ def _vec(v, what: str) -> tuple[float, float, float]:
     return out
 
 
-def _check_frame(msg, frame_id: str) -> None:
-    got = msg.header.frame_id.lstrip("/")
-    if got and got != frame_id.lstrip("/"):
+def _frame_transform(msg, frame_id: str, lookup: Lookup) -> RigidTransform | None:
+    """The transform from the message's frame to `frame_id` (None: already in it)."""
+    got, sim = msg.header.frame_id.lstrip("/"), frame_id.lstrip("/")
+    if not got or got == sim:
+        return None
+    if lookup is None:
         raise CommandError(f"unknown frame '{msg.header.frame_id}' (commands are taken in "
                            f"'{frame_id}' or with an empty frame_id; no tf lookup)")
+    return lookup(sim, got)
+
+
+def _in_frame(command, transform: RigidTransform | None):
+    """`command` in the simulation frame; the magnitudes are checked again after the transform."""
+    if transform is None:
+        return command
+    command = transform_command(command, transform)
+    for name in command.POINTS + command.VECTORS:
+        value = getattr(command, name)
+        if max(abs(c) for c in value) > MAX_MAGNITUDE:
+            raise CommandError(f"{name} in '{type(command).__name__}' is beyond {MAX_MAGNITUDE:g} after the "
+                               f"transform: {value}")
+    return command
 
 
 def _radius(msg, default: float) -> float:
@@ -158,30 +196,30 @@ def quaternion_z_axis(q) -> tuple[float, float, float]:
     return tuple(float(c) for c in axis)
 
 
-def impulse_from_odometry(msg, *, frame_id: str, radius: float) -> ImpulseCommand:
+def impulse_from_odometry(msg, *, frame_id: str, radius: float, lookup: Lookup = None) -> ImpulseCommand:
     """Validate an `impulse` message; `radius` is the `impulse.radius` parameter [m]."""
-    _check_frame(msg, frame_id)
+    transform = _frame_transform(msg, frame_id, lookup)
     center = _vec(msg.pose.pose.position, "impulse position")
     linear = _vec(msg.twist.twist.linear, "impulse twist.linear")
     angular = _vec(msg.twist.twist.angular, "impulse twist.angular")
-    return ImpulseCommand(center, _radius(msg, radius), linear, angular)
+    return _in_frame(ImpulseCommand(center, _radius(msg, radius), linear, angular), transform)
 
 
-def projectile_from_odometry(msg, *, frame_id: str, radius: float,
-                             momentum_scale: float) -> ProjectileCommand:
+def projectile_from_odometry(msg, *, frame_id: str, radius: float, momentum_scale: float,
+                             lookup: Lookup = None) -> ProjectileCommand:
     """Validate a `projectile` message; `radius` and `momentum_scale` are the parameters."""
-    _check_frame(msg, frame_id)
+    transform = _frame_transform(msg, frame_id, lookup)
     start = _vec(msg.pose.pose.position, "projectile position")
     velocity = _vec(msg.twist.twist.linear, "projectile twist.linear")
     if not math.isfinite(momentum_scale) or momentum_scale < 0.0 or momentum_scale > MAX_MAGNITUDE:
         raise CommandError(f"momentum scale {momentum_scale} is not a number in [0, {MAX_MAGNITUDE:g}]")
-    return ProjectileCommand(start, velocity, _radius(msg, radius), float(momentum_scale))
+    return _in_frame(ProjectileCommand(start, velocity, _radius(msg, radius), float(momentum_scale)), transform)
 
 
-def plane_from_odometry(msg, *, frame_id: str) -> PlaneCommand | PlaneRemovalCommand:
+def plane_from_odometry(msg, *, frame_id: str, lookup: Lookup = None) -> PlaneCommand | PlaneRemovalCommand:
     """Validate a `plane` message (name in child_frame_id, normal = orientation z axis; an
     all-zero orientation asks to remove the plane)."""
-    _check_frame(msg, frame_id)
+    transform = _frame_transform(msg, frame_id, lookup)
     name = msg.child_frame_id.strip()
     if not name:
         raise CommandError("unknown plane: child_frame_id (the plane name) is empty")
@@ -191,7 +229,7 @@ def plane_from_odometry(msg, *, frame_id: str) -> PlaneCommand | PlaneRemovalCom
     point = _vec(msg.pose.pose.position, "plane position")
     velocity = _vec(msg.twist.twist.linear, "plane twist.linear")
     normal = quaternion_z_axis(msg.pose.pose.orientation)
-    return PlaneCommand(name, point, normal, velocity)
+    return _in_frame(PlaneCommand(name, point, normal, velocity), transform)
 
 
 def interaction_from_string(text: str) -> InteractionCommand:

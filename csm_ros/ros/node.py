@@ -8,7 +8,11 @@ and ``plane``; serves ``~/reset``, ``~/pause`` and ``~/step``. All names are rel
 Threads: the executor (main thread) runs subscriptions, services, parameter callbacks and the
 1 Hz diagnostics timer; one simulation thread steps the solver, paces it and publishes the
 per-step topics. They meet only at step boundaries, through a lock-protected inbox
-(parameter changes, commands, reset/step requests), so a running step is never disturbed.
+(parameter changes, commands, reset/pause/step requests), so a running step is never disturbed;
+a service answers once the simulation thread has acted on it.
+
+Warp's own output (init banner, module loads, warnings) goes through the node's logger,
+prefixed "Warp": info at DEBUG, warnings at WARN.
 """
 
 from __future__ import annotations
@@ -16,12 +20,14 @@ from __future__ import annotations
 import sys
 import threading
 import time
+import warnings
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import rclpy
+import warp as wp
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry
@@ -29,6 +35,7 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import PointCloud2
@@ -37,6 +44,7 @@ from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
 from csm_ros.ros import commands as cmd
+from csm_ros.ros import frames
 from csm_ros.ros import markers as mk
 from csm_ros.ros.parameters import descriptor_for, to_parameter, to_ros_value, validate_parameter
 from csm_ros.ros.pacing import Pacer, RateMeter
@@ -48,15 +56,15 @@ from csm_ros.solver.params import PARAM_SPECS, SPEC_BY_NAME, ParamError, apply_o
 
 NODE_NAME = "csm_node"
 
-#: QoS of the point cloud (RViz subscribes reliable; best-effort subscribers are served too).
-POINTS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2, reliability=ReliabilityPolicy.RELIABLE,
-                        durability=DurabilityPolicy.VOLATILE)
-#: QoS of fracture events and markers: keep a burst of fractures.
-EVENTS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
-                        durability=DurabilityPolicy.VOLATILE)
-#: QoS of /clock, /diagnostics and the command subscriptions.
+#: QoS of /clock and /diagnostics. The streamed topics take theirs from the parameters
+#: (`output.points_*`: reliable, keep-last 2; `output.events_*`: reliable, keep-last 100, so a
+#: burst of fractures is kept), the command subscriptions reliable, keep-last `commands.queue_depth`.
 DEFAULT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
+#: Topics of the commands, counted apart in /diagnostics.
+COMMAND_TOPICS = ("impulse", "projectile", "plane", "interaction")
+#: Parameters of the static transform of the simulation frame.
+FRAME_PARAMS = {"output.frame_id", "output.parent_frame_id", "output.frame_translation", "output.frame_rotation"}
 
 #: How long a service waits for the simulation thread to act [s] (a scene reload may be slow).
 SERVICE_TIMEOUT = 120.0
@@ -66,6 +74,65 @@ KEEP_UP_FRACTION = 0.9
 MARKER_PERIOD = 0.1
 #: ... and all scene markers at least this often (late RViz subscribers see them too) [s, wall].
 MARKER_REFRESH = 1.0
+
+
+def qos_profile(reliability: str, depth: int) -> QoSProfile:
+    """A volatile keep-last QoS; `reliability` is ``"reliable"`` or ``"best_effort"``."""
+    policy = ReliabilityPolicy.RELIABLE if reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth), reliability=policy,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def double_from_text(param: Parameter) -> Parameter:
+    """A STRING value of a double parameter that spells a float (``inf``, ``-inf``, ``1e-05``,
+    YAML's ``.inf``) as a DOUBLE parameter; any other parameter unchanged.
+
+    `ros2 param load` (rclpy's `parameter_dict_from_yaml_file`) reads the file with YAML, turns
+    each value back into text with ``str`` and guesses its type from that text with YAML again:
+    a dumped ``.inf`` becomes ``'inf'`` and ``1.0e-05`` becomes ``'1e-05'``, both strings to
+    YAML 1.1, so rclpy's type check would refuse them before the node sees them.
+    """
+    spec = SPEC_BY_NAME.get(param.name)
+    if spec is None or spec.kind != "float" or param.type_ != Parameter.Type.STRING:
+        return param
+    text = param.value.strip().lower()
+    if text.lstrip("+-") in (".inf", ".nan"):
+        text = text.replace(".", "", 1)
+    try:
+        value = float(text)
+    except ValueError:
+        return param
+    return Parameter(param.name, Parameter.Type.DOUBLE, value)
+
+
+class WarpToRos:
+    """A Warp logger (`wp.set_logger`) writing through a ROS logger: Warp's info and debug
+    (banner, "Module ... load" lines) at DEBUG, its warnings at WARN, its errors at ERROR.
+    Each level has its own call site (rclpy refuses a severity change at one call site)."""
+
+    def __init__(self, logger):
+        self.logger = logger
+
+    def debug(self, message: str) -> None:
+        self.logger.debug(f"Warp: {message}")
+
+    def info(self, message: str) -> None:
+        self.logger.debug(f"Warp: {message.rstrip()}")
+
+    def warning(self, message: str, category=None, stacklevel: int = 1) -> None:
+        self.logger.warning(f"Warp {getattr(category, '__name__', 'Warning')}: {message}")
+
+    def error(self, message: str) -> None:
+        self.logger.error(f"Warp: {message}")
+
+
+def route_library_output(logger) -> None:
+    """Warp's output and Python warnings go through `logger` (a ROS logger), not raw stdout."""
+    wp.set_logger(WarpToRos(logger))
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        logger.warning(f"{category.__name__}: {message} ({filename}:{lineno})")
+    warnings.showwarning = show
 
 
 def stamp(t: float) -> Time:
@@ -100,6 +167,7 @@ class CsmNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__(NODE_NAME, **kwargs)
+        route_library_output(self.get_logger())
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -112,6 +180,9 @@ class CsmNode(Node):
         self._paused = False
         self._rejected = 0
         self._last_rejection = ""
+        #: per command topic: [accepted, rejected]
+        self._command_counts = {topic: [0, 0] for topic in COMMAND_TOPICS}
+        self._captures = 0
         self._fractures_total = 0
         self._status = "starting"
         self._meter = RateMeter()
@@ -135,18 +206,30 @@ class CsmNode(Node):
         self.sim = self._build_initial_simulation()
         self._status = "running"
 
-        self._points_pub = self.create_publisher(PointCloud2, "points", POINTS_QOS)
-        self._events_pub = self.create_publisher(PointCloud2, "fracture_events", EVENTS_QOS)
-        self._markers_pub = self.create_publisher(MarkerArray, "fracture_markers", EVENTS_QOS)
+        p = self.sim.params
+        points_qos = qos_profile(p.output_points_reliability, p.output_points_depth)
+        events_qos = qos_profile(p.output_events_reliability, p.output_events_depth)
+        commands_qos = qos_profile("reliable", p.commands_queue_depth)
+        self._points_pub = self.create_publisher(PointCloud2, "points", points_qos)
+        self._events_pub = self.create_publisher(PointCloud2, "fracture_events", events_qos)
+        self._markers_pub = self.create_publisher(MarkerArray, "fracture_markers", events_qos)
         self._clock_pub = None  # created while output.publish_clock is on (`_clock_publisher`)
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", DEFAULT_QOS)
-        self.create_subscription(Odometry, "impulse", self._on_impulse, DEFAULT_QOS)
-        self.create_subscription(Odometry, "projectile", self._on_projectile, DEFAULT_QOS)
-        self.create_subscription(Odometry, "plane", self._on_plane, DEFAULT_QOS)
-        self.create_subscription(String, "interaction", self._on_interaction, DEFAULT_QOS)
+        self.create_subscription(Odometry, "impulse", self._on_impulse, commands_qos)
+        self.create_subscription(Odometry, "projectile", self._on_projectile, commands_qos)
+        self.create_subscription(Odometry, "plane", self._on_plane, commands_qos)
+        self.create_subscription(String, "interaction", self._on_interaction, commands_qos)
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_service(SetBool, "~/pause", self._on_pause)
         self.create_service(Trigger, "~/step", self._on_step)
+        self._tf = frames.tf_support(self)
+        if self._tf is None:
+            self.get_logger().info(
+                "tf2_ros is not importable (no tf2 wheels on the pip path): commands are taken only in "
+                f"'{p.output_frame_id}' or with an empty frame_id (no tf lookup), and no static transform "
+                "is published")
+        self._publish_frame()
+        self.add_pre_set_parameters_callback(lambda params: [double_from_text(q) for q in params])
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._accept_parameters)
         self._echo_guard = self.create_guard_condition(self._echo_parameters)
@@ -224,10 +307,17 @@ class CsmNode(Node):
                     checked, self._pending_scene_check = self._pending_scene_check, None
                     spec = checked[1] if checked and checked[0] == value else load_scene_spec(value)
                     self._inbox_scene = (value, spec)
-                else:
+                elif not self._same_value(p.name, value, self._inbox_params.get(p.name, self.sim.params.get(p.name))):
                     self._inbox_params[p.name] = value
                     self._explicit.add(p.name)
         self._wake.set()
+
+    def _same_value(self, name: str, value, current) -> bool:
+        """Whether setting `name` to `value` changes nothing (a device name resolving to the
+        device it runs on counts as the same)."""
+        if name == "solver.device":
+            return self._check_device(value) == self._check_device(current)
+        return value == current
 
     def _echo_parameters(self) -> None:
         """Guard-condition callback (executor thread): mirror values the simulation changed
@@ -251,15 +341,16 @@ class CsmNode(Node):
         with self._lock:
             changes, self._inbox_params = self._inbox_params, {}
             scene, self._inbox_scene = self._inbox_scene, None
-        if not changes and scene is None:
-            return
         sim = self.sim
         if scene is not None:
             self._reload_scene(scene, changes)
             return
+        # a value set and set back before this boundary is no change (no migration, no recapture)
+        changes = {k: v for k, v in changes.items() if not self._same_value(k, v, sim.params.get(k))}
+        if not changes:
+            return
         new = apply_overrides(sim.params, changes)
         if "solver.device" in changes:
-            # Always migrate, even to the same device (cpu -> cpu), so the path is exercised.
             old_device = sim.device
             sim.to_device(self._check_device(new.solver_device))
             self.get_logger().info(f"migrated the simulation from {old_device} to {sim.device}")
@@ -268,10 +359,27 @@ class CsmNode(Node):
             self._restart_pacing()
         if self._needs_marker_refresh(changes):
             self._last_control_version = -1
+        if FRAME_PARAMS & set(changes):
+            self._publish_frame()
 
     @staticmethod
     def _needs_marker_refresh(changes) -> bool:
         return "output.frame_id" in changes
+
+    def _publish_frame(self) -> None:
+        """The static transform output.parent_frame_id -> output.frame_id on /tf_static (latched),
+        where tf2_ros is importable and a parent is set."""
+        p = self.sim.params
+        parent, child = str(p.output_parent_frame_id).lstrip("/"), str(p.output_frame_id).lstrip("/")
+        if self._tf is None or not parent:
+            if parent:
+                self.get_logger().warning(f"output.parent_frame_id '{parent}': no static transform without tf2_ros")
+            return
+        if parent == child:
+            self.get_logger().warning(f"output.parent_frame_id equals output.frame_id ('{child}'): no transform")
+            return
+        self._tf.broadcaster.sendTransform(
+            frames.static_transform(parent, child, p.output_frame_translation, p.output_frame_rotation))
 
     def _reload_scene(self, scene, changes: dict) -> None:
         """Replace the simulation: defaults < the new scene's values < what the user set."""
@@ -299,6 +407,7 @@ class CsmNode(Node):
                                and s.name not in changes and params.get(s.name) != old.params.get(s.name)})
         self._echo_guard.trigger()
         self._after_restart()
+        self._publish_frame()
         self._status = "running"
         self.get_logger().info(f"loaded scene '{spec.name}': {sim.particle_count} particles, "
                                f"{sim.cluster_count} clusters on {sim.device}")
@@ -317,8 +426,9 @@ class CsmNode(Node):
     def _reject(self, topic: str, reason: str) -> None:
         with self._lock:
             self._rejected += 1
+            self._command_counts[topic][1] += 1
             self._last_rejection = f"{topic}: {reason}"
-        self.get_logger().warning(f"rejected {topic} command: {reason}")
+        self.get_logger().warning(f"rejected a command on '{topic}': {reason}")
 
     def _queue(self, command) -> None:
         with self._lock:
@@ -328,10 +438,13 @@ class CsmNode(Node):
     def _param(self, name: str):
         return self.get_parameter(name).value
 
+    def _lookup(self):
+        return self._tf.lookup if self._tf is not None else None
+
     def _on_impulse(self, msg: Odometry) -> None:
         try:
             self._queue(cmd.impulse_from_odometry(msg, frame_id=self._param("output.frame_id"),
-                                                  radius=self._param("impulse.radius")))
+                                                  radius=self._param("impulse.radius"), lookup=self._lookup()))
         except CommandError as e:
             self._reject("impulse", str(e))
 
@@ -339,13 +452,13 @@ class CsmNode(Node):
         try:
             self._queue(cmd.projectile_from_odometry(
                 msg, frame_id=self._param("output.frame_id"), radius=self._param("projectile.radius"),
-                momentum_scale=self._param("projectile.momentum_scale")))
+                momentum_scale=self._param("projectile.momentum_scale"), lookup=self._lookup()))
         except CommandError as e:
             self._reject("projectile", str(e))
 
     def _on_plane(self, msg: Odometry) -> None:
         try:
-            self._queue(cmd.plane_from_odometry(msg, frame_id=self._param("output.frame_id")))
+            self._queue(cmd.plane_from_odometry(msg, frame_id=self._param("output.frame_id"), lookup=self._lookup()))
         except CommandError as e:
             self._reject("plane", str(e))
 
@@ -376,7 +489,10 @@ class CsmNode(Node):
                 else:
                     control.set_plane(c.name, c.point, c.normal, c.velocity, time=self.sim.time)
             except CommandError as e:
-                self._reject(type(c).__name__.replace("Command", "").lower(), str(e))
+                self._reject(c.topic, str(e))
+            else:
+                with self._lock:
+                    self._command_counts[c.topic][0] += 1
 
     # -- services ---------------------------------------------------------------------------------
     def _submit(self, kind: str) -> _Request:
@@ -394,11 +510,9 @@ class CsmNode(Node):
         return response
 
     def _on_pause(self, request, response):
-        with self._lock:
-            self._paused = bool(request.data)
-        self._wake.set()
-        response.success = True
-        response.message = ("paused" if request.data else "running") + f" at t={self.sim.time:.6f} s"
+        """Answers once the simulation thread has finished the step in flight (if any)."""
+        req = self._submit("pause" if request.data else "resume")
+        response.success, response.message = req.success, req.message
         return response
 
     def _on_step(self, request, response):
@@ -421,9 +535,10 @@ class CsmNode(Node):
                 with self._lock:
                     requests = list(self._requests)
                     self._requests.clear()
-                    paused = self._paused
                 for req in requests:
                     self._serve(req)
+                with self._lock:
+                    paused = self._paused
                 if paused:
                     was_paused = True
                     self._wake.wait(0.05)
@@ -451,8 +566,14 @@ class CsmNode(Node):
         try:
             if req.kind == "reset":
                 self.sim.reset()
+                self._fractures_total, self._report = 0, None
                 self._after_restart()
                 req.success, req.message = True, f"reset scene '{self.sim.scene.name}' to t=0"
+            elif req.kind in ("pause", "resume"):
+                with self._lock:
+                    self._paused = req.kind == "pause"
+                req.success = True
+                req.message = ("paused" if self._paused else "running") + f" at t={self.sim.time:.6f} s"
             elif req.kind == "step":
                 report = self._step_once()
                 req.success, req.message = True, f"step {report.step}, t={report.time:.6f} s"
@@ -480,6 +601,7 @@ class CsmNode(Node):
         t_before = sim.time
         report = sim.step()
         self._report = report
+        self._captures += report.launch == "capture"
         self._fractures_total += len(report.fractures)
         self._meter.add_step(sim.time - t_before, report.wall_ms, len(report.fractures))
         self._publish_state(report=report)
@@ -586,6 +708,8 @@ class CsmNode(Node):
         p = sim.params
         with self._lock:
             paused, rejected, last_rejection = self._paused, self._rejected, self._last_rejection
+            counts = {topic: tuple(c) for topic, c in self._command_counts.items()}
+        interactions = self.sim.control.snapshot()[0].values()
         target = float(p.solver_realtime_factor)
         achieved = stats["realtime_factor"]
         status = DiagnosticStatus()
@@ -628,6 +752,11 @@ class CsmNode(Node):
             "fractures_total": self._fractures_total,
             "rejected_commands": rejected,
             "last_rejection": last_rejection,
+            **{f"commands_{topic}_{what}": c[i] for topic, c in counts.items()
+               for i, what in enumerate(("accepted", "rejected"))},
+            "interactions": len(interactions),
+            "projectiles": sum(isinstance(i, Projectile) for i in interactions),
+            "graph_captures": self._captures,
             "particle_buffer_use": f"{sim.particle_count / max(getattr(model, 'particle_capacity', 1), 1):.3f}",
             "cluster_buffer_use": f"{sim.cluster_count / max(getattr(model, 'cluster_capacity', 1), 1):.3f}",
             "points_subscribers": self._points_pub.get_subscription_count(),

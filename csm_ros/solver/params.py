@@ -119,6 +119,23 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("output.frame_id", "str", "world", "-", "frame_id of published clouds and markers"),
     ParamSpec("output.publish_every", "int", 1, "1", "publish the point cloud every N steps", 1, 10000),
     ParamSpec("output.publish_clock", "bool", True, "-", "publish simulation time on /clock"),
+    ParamSpec("output.parent_frame_id", "str", "", "-",
+              "parent frame of output.frame_id on /tf_static (needs tf2_ros); empty publishes no transform"),
+    ParamSpec("output.frame_translation", "vec3", (0.0, 0.0, 0.0), "m",
+              "origin of output.frame_id in output.parent_frame_id", -1e6, 1e6),
+    ParamSpec("output.frame_rotation", "vec3", (0.0, 0.0, 0.0), "rad",
+              "roll, pitch, yaw (fixed axes x, y, z) of output.frame_id in output.parent_frame_id", -10.0, 10.0),
+    ParamSpec("output.points_reliability", "str", "reliable", "-", "QoS reliability of points",
+              choices=("reliable", "best_effort"), read_only=True),
+    ParamSpec("output.points_depth", "int", 2, "1", "QoS keep-last depth of points", 1, 1000, read_only=True),
+    ParamSpec("output.events_reliability", "str", "reliable", "-",
+              "QoS reliability of fracture_events and fracture_markers", choices=("reliable", "best_effort"),
+              read_only=True),
+    ParamSpec("output.events_depth", "int", 100, "1", "QoS keep-last depth of fracture_events and fracture_markers",
+              1, 10000, read_only=True),
+    ParamSpec("commands.queue_depth", "int", 100, "1",
+              "keep-last depth of each command subscription (impulse, projectile, plane, interaction)", 1, 100000,
+              read_only=True),
 )
 
 SPEC_BY_NAME: dict[str, ParamSpec] = {s.name: s for s in PARAM_SPECS}
