@@ -599,6 +599,10 @@ class CsmNode(Node):
         self._apply_commands()
         sim = self.sim
         t_before = sim.time
+        # /clock for the step's end time goes out before the step runs, so every consumer has the
+        # time before the step's cloud (a step later): an executor that finds a cloud and its
+        # /clock waiting together may take the cloud first (rclpy takes them in creation order).
+        self._publish_clock(t_before + float(sim.params.solver_dt))
         report = sim.step()
         self._report = report
         self._captures += report.launch == "capture"
@@ -610,8 +614,14 @@ class CsmNode(Node):
     def _header(self) -> Header:
         return Header(stamp=stamp(self.sim.time), frame_id=str(self.sim.params.output_frame_id))
 
+    def _publish_clock(self, t: float) -> None:
+        clock = self._clock_publisher(bool(self.sim.params.output_publish_clock))
+        if clock is not None and not self._stop.is_set():
+            clock.publish(ClockMsg(clock=stamp(t)))
+
     def _publish_state(self, report=None, first: bool = False) -> None:
-        """Per-step output: /clock, points (when subscribed), fracture events and markers."""
+        """Per-step output: points (when subscribed), fracture events and markers; `first` (the
+        initial state) also /clock, which a step publishes before it runs (`_step_once`)."""
         sim, p = self.sim, self.sim.params
         if self._stop.is_set():
             return
@@ -621,9 +631,8 @@ class CsmNode(Node):
         t0 = time.perf_counter()
         if want_points:
             self._staging.begin(sim)  # asynchronous on CUDA: overlaps with the publishes below
-        clock = self._clock_publisher(bool(p.output_publish_clock))
-        if clock is not None:
-            clock.publish(ClockMsg(clock=header.stamp))
+        if first:
+            self._publish_clock(sim.time)
         if report is not None and report.fractures:
             if self._events_pub.get_subscription_count() > 0:
                 self._events_pub.publish(fracture_events_to_cloud(header, report.fractures))

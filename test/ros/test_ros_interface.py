@@ -1,0 +1,270 @@
+"""The node's interface details (issues 15 and 16), on the real `csm_node` in a subprocess:
+parameter dump/load round trip, /clock before the cloud, QoS parameters, per-topic command
+counts, the command queue, reset and pause semantics, and Warp's output.
+
+The node publishes `points` best-effort here (`output.points_reliability:=best_effort`), so the
+cloud listeners of this module are best-effort too.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import threading
+import time
+
+import pytest
+import yaml
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry
+from rcl_interfaces.srv import ListParameters
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import String
+from std_srvs.srv import SetBool, Trigger
+
+from ros_testing import Client, running_node
+from scene_files import write_tiny_scene
+from test_ros_node import diag_values, fresh_diag, odom, t_of
+
+NODE = "/csm_node"
+BEST_EFFORT = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+
+@pytest.fixture(scope="module")
+def node(tmp_path_factory):
+    scene = write_tiny_scene(tmp_path_factory.mktemp("scenes") / "tiny.yaml")
+    yield from running_node("-p", f"scene:={scene}", "-p", "solver.device:=cpu",
+                            "-p", "output.points_reliability:=best_effort")
+
+
+@pytest.fixture(scope="module")
+def client(node):
+    c = Client("csm_interface_client")
+    yield c
+    c.close()
+
+
+@pytest.fixture(scope="module")
+def diagnostics(client):
+    return client.listen(DiagnosticArray, "/diagnostics")
+
+
+@pytest.fixture(scope="module")
+def points(client):
+    return client.listen(PointCloud2, "points", BEST_EFFORT)
+
+
+def call_pause(client, on: bool) -> str:
+    r = client.call(SetBool, f"{NODE}/pause", SetBool.Request(data=on))
+    assert r.success, r.message
+    return r.message
+
+
+# -- Warp's output -----------------------------------------------------------------------------------
+def test_no_raw_warp_output(node, points):
+    points.wait(lambda m: len(m) >= 5, 30)  # the kernels have loaded by now
+    out = node.output()
+    raw = [line for line in out.splitlines()
+           if re.match(r"Module \S+ .*load on device", line) or re.match(r"Warp \S+ initialized", line)]
+    assert not raw, raw[:5]
+    assert "tf2_ros is not importable" in out or "tf2_ros" not in out
+    assert out.count("no tf lookup") <= 1  # said once
+
+
+# -- parameters ----------------------------------------------------------------------------------------
+def dump_parameters(client, node_name: str) -> str:
+    """The text `ros2 param dump` writes: ``{node: {ros__parameters: {nested by dots}}}`` through
+    ``yaml.dump(default_flow_style=False)``."""
+    names = client.call(ListParameters, f"{node_name}/list_parameters").result.names
+    values = client.get_parameters(node_name, list(names))
+    tree: dict = {}
+    for name in sorted(names):
+        *groups, leaf = name.split(".")
+        level = tree
+        for g in groups:
+            level = level.setdefault(g, {})
+        value = values[name]
+        level[leaf] = list(value) if not isinstance(value, (str, bool, int, float)) else value  # arrays as lists
+    return yaml.dump({node_name: {"ros__parameters": tree}}, default_flow_style=False)
+
+
+def test_parameter_dump_then_load_changes_nothing(client, node, diagnostics, tmp_path):
+    """A runtime dump loaded back the way `ros2 param load` does (rclpy's
+    `load_parameter_file`: YAML, then ``str`` and a YAML type guess per value) succeeds for every
+    writable parameter, leaves the values as they are, and neither migrates nor recaptures."""
+    text = dump_parameters(client, NODE)
+    assert "toughness_falloff: .inf" in text
+    path = tmp_path / "dump.yaml"
+    path.write_text(text)
+    before = fresh_diag(diagnostics)
+    pc = client.parameters(NODE)
+    from ros_testing import wait_future
+    results = wait_future(pc.load_parameter_file(str(path)), 30).results
+    from rclpy.parameter import parameter_dict_from_yaml_file
+    names = list(parameter_dict_from_yaml_file(str(path)))
+    read_only = {"solver.seed", "contact.particle_radius", "start_type_description_service",
+                 "output.points_reliability", "output.points_depth", "output.events_reliability",
+                 "output.events_depth", "commands.queue_depth"}
+    failed = {n: r.reason for n, r in zip(names, results) if not r.successful}
+    assert set(failed) <= read_only, failed
+    assert all("read-only" in reason for reason in failed.values()), failed
+    assert client.get_parameters(NODE, ["fracture.toughness_falloff"])["fracture.toughness_falloff"] == math.inf
+    after = diagnostics.wait(lambda m: int(diag_values(m[-1])["step"]) > int(before["step"]) + 60, 20)[-1]
+    after = diag_values(after)
+    assert after["graph_captures"] == before["graph_captures"], (before["graph_captures"], after["graph_captures"])
+    assert float(after["sim_time_s"]) > float(before["sim_time_s"])
+    assert "migrated" not in node.output()
+
+
+def test_each_current_value_changes_nothing(client, node, diagnostics):
+    """dt, device, stiffness, gravity and realtime factor set to what they are: no recapture."""
+    names = ["solver.dt", "solver.device", "material.stiffness", "solver.gravity", "solver.realtime_factor"]
+    current = client.get_parameters(NODE, names)
+    before = fresh_diag(diagnostics)
+    for name in names:
+        (r,) = client.set_parameters(NODE, {name: current[name]})
+        assert r.successful, (name, r.reason)
+    after = diag_values(diagnostics.wait(lambda m: int(diag_values(m[-1])["step"]) > int(before["step"]) + 60, 20)[-1])
+    assert after["graph_captures"] == before["graph_captures"]
+    assert "migrated" not in node.output()
+
+
+# -- /clock before the cloud ---------------------------------------------------------------------------
+def test_clock_published_before_its_cloud(client, node):
+    """Every cloud's /clock (same stamp) is published before the cloud (DDS source timestamps)
+    and seen first by a subscriber whose /clock subscription is older than its cloud
+    subscription. A subscriber with the opposite order may see the pair the other way round when
+    both wait at once (rclpy's executor takes ready subscriptions in creation order): the node
+    publishes /clock before the step runs to make that rare; it is measured, not asserted."""
+    got = {"points_first": [], "clock": [], "clock_first": []}
+    lock = threading.Lock()
+    seen = iter(range(10**9))
+
+    def keep(kind, stamp_of):
+        def cb(msg, info):
+            with lock:
+                got[kind].append((round(t_of(stamp_of(msg)), 6), info["source_timestamp"], next(seen)))
+        return cb
+    cloud = lambda m: m.header.stamp  # noqa: E731
+    subs = [client.node.create_subscription(PointCloud2, "points", keep("points_first", cloud), BEST_EFFORT),
+            client.node.create_subscription(Clock, "/clock", keep("clock", lambda m: m.clock), 100),
+            client.node.create_subscription(PointCloud2, "points", keep("clock_first", cloud), BEST_EFFORT)]
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            with lock:
+                if min(len(got["points_first"]), len(got["clock_first"])) >= 150:
+                    break
+            time.sleep(0.1)
+    finally:
+        for s in subs:
+            client.node.destroy_subscription(s)
+    with lock:
+        clocks = {t: (src, order) for t, src, order in got["clock"]}
+        first_clock = got["clock"][0][2]
+        runs = {k: [c for c in got[k] if c[2] > first_clock] for k in ("points_first", "clock_first")}
+    for kind, clouds in runs.items():
+        assert len(clouds) >= 100, kind
+        missing = [t for t, _, _ in clouds if t not in clocks]
+        assert not missing, f"{kind}: {len(missing)} clouds without their /clock, e.g. {missing[:3]}"
+        published_first = [t for t, src, _ in clouds if clocks[t][0] > src]
+        assert not published_first, f"{len(published_first)} of {len(clouds)} clouds published before their /clock"
+    seen_first = {k: sum(clocks[t][1] > order for t, _, order in clouds) for k, clouds in runs.items()}
+    print(f"clouds seen before their /clock: {seen_first['clock_first']} of {len(runs['clock_first'])} "
+          f"(clock subscription first), {seen_first['points_first']} of {len(runs['points_first'])} "
+          "(cloud subscription first)")
+    assert seen_first["clock_first"] == 0
+
+
+# -- QoS -----------------------------------------------------------------------------------------------
+def test_best_effort_points(client, points):
+    """`output.points_reliability:=best_effort`: a best-effort subscriber gets clouds, a
+    reliable one does not match the publisher."""
+    (info,) = client.node.get_publishers_info_by_topic("/points")
+    assert info.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
+    points.wait(lambda m: len(m) >= 5, 20)
+    reliable = client.listen(PointCloud2, "points")
+    time.sleep(2.0)
+    assert not reliable.messages
+    client.node.destroy_subscription(reliable.sub)
+
+
+# -- commands ------------------------------------------------------------------------------------------
+def test_commands_counted_per_topic(client, node, diagnostics):
+    before = fresh_diag(diagnostics)
+    impulse = client.publisher(Odometry, "impulse")
+    plane = client.publisher(Odometry, "plane")
+    for _ in range(3):
+        impulse.publish(odom(lin=(0.0, 0.1, 0.0), radius=0.05))
+    impulse.publish(odom(frame="map"))  # refused when parsed
+    plane.publish(odom(child="no_such_plane", quat=(0.0, 0.0, 0.0, 0.0)))  # refused when applied
+    plane.publish(odom(child="wall", pos=(0.0, -2.0, 0.0), quat=(-0.7071068, 0.0, 0.0, 0.7071068)))
+
+    def counts(d):
+        return {k: int(d[k]) for k in d if k.startswith("commands_")}
+    want = counts(before)
+    want["commands_impulse_accepted"] += 3
+    want["commands_impulse_rejected"] += 1
+    want["commands_plane_rejected"] += 1
+    want["commands_plane_accepted"] += 1
+    msgs = diagnostics.wait(lambda m: counts(diag_values(m[-1])) == want, 15)
+    d = diag_values(msgs[-1])
+    assert int(d["interactions"]) == int(before["interactions"]) + 1
+    assert int(d["rejected_commands"]) == int(before["rejected_commands"]) + 2
+    out = node.output()
+    assert "rejected a command on 'plane': " in out and "planeremoval" not in out
+    plane.publish(odom(child="wall", quat=(0.0, 0.0, 0.0, 0.0)))  # remove it again
+    diagnostics.wait(lambda m: int(diag_values(m[-1])["interactions"]) == int(before["interactions"]), 10)
+
+
+def test_command_burst_is_kept(client, diagnostics):
+    """100 impulses published at once all arrive (`commands.queue_depth` 100; the old 10 lost most)."""
+    before = int(fresh_diag(diagnostics)["commands_impulse_accepted"])
+    pub = client.publisher(Odometry, "impulse", QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                                                            reliability=ReliabilityPolicy.RELIABLE))
+    msg = odom(lin=(0.0, 0.001, 0.0), radius=0.05)
+    for _ in range(100):
+        pub.publish(msg)
+    deadline = time.monotonic() + 10
+    got = before
+    while time.monotonic() < deadline and got < before + 100:
+        got = int(fresh_diag(diagnostics)["commands_impulse_accepted"])
+    assert got == before + 100, f"{got - before} of 100 accepted"
+
+
+# -- reset and pause -----------------------------------------------------------------------------------
+def test_reset_zeroes_the_fracture_count(client, diagnostics):
+    client.publisher(Odometry, "impulse").publish(odom(pos=(0.5, 0.0, 0.0), lin=(5.0, 0.0, 0.0), radius=0.45))
+    diagnostics.wait(lambda m: int(diag_values(m[-1])["fractures_total"]) > 0, 20)
+    r = client.call(Trigger, f"{NODE}/reset")
+    assert r.success, r.message
+    d = fresh_diag(diagnostics)  # two periods after the reset
+    assert d["fractures_total"] == "0" and d["fragments"] == "1"
+    assert float(d["sim_time_s"]) < 3.0
+
+
+def test_pause_answers_after_the_step_in_flight(client, diagnostics):
+    """Running as fast as possible (a step is nearly always in flight): once pause has
+    answered, simulated time stands at the time the answer gives."""
+    clock = client.listen(Clock, "/clock", QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                                                      reliability=ReliabilityPolicy.RELIABLE))
+    (r,) = client.set_parameters(NODE, {"solver.realtime_factor": 0.0})
+    assert r.successful, r.reason
+    try:
+        for _ in range(5):
+            clock.wait(lambda m: len(m) > 20, 10)
+            message = call_pause(client, True)
+            t = float(re.search(r"t=([0-9.]+) s", message).group(1))
+            time.sleep(0.3)  # every /clock of the paused state has arrived
+            last = t_of(clock.messages[-1].clock)
+            assert abs(last - t) < 1e-6, f"paused at t={t}, but /clock went on to {last}"
+            d = fresh_diag(diagnostics)
+            assert abs(float(d["sim_time_s"]) - t) < 1e-6 and d["paused"] == "True"
+            clock.clear()
+            call_pause(client, False)
+    finally:
+        client.set_parameters(NODE, {"solver.realtime_factor": 1.0})
+        call_pause(client, False)
+        client.node.destroy_subscription(clock.sub)
