@@ -16,6 +16,8 @@ setup(
         ("share/" + package_name, ["package.xml"]),
         ("share/" + package_name + "/config", glob("config/*.yaml")),
         ("share/" + package_name + "/msg_examples", glob("msg_examples/*.yaml")),
+        ("share/" + package_name + "/launch", glob("launch/*.launch.py")),
+        ("share/" + package_name + "/rviz", glob("rviz/*.rviz")),
     ],
     # ROS 2 itself is not listed: on a ROS install it comes from the distribution (rosdep),
     # on the pip path from requirements-ros.txt.

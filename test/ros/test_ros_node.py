@@ -239,7 +239,8 @@ def test_unavailable_cuda_device_refused(client):
 
 
 def test_device_switch_keeps_the_state(client, points, scene_file):
-    """Migrating mid-run (cpu -> cpu here) continues exactly where the old device stopped."""
+    """`solver.device` set to the device it runs on (cpu here) changes nothing: the state goes
+    on exactly (the cpu <-> cuda migration is the next test, on a GPU machine)."""
     pause(client, True)
     try:
         reset(client)
