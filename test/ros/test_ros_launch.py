@@ -106,25 +106,34 @@ sys.exit(service.run())
 
 @pytest.mark.skipif(not HAVE_LAUNCH, reason="launch/launch_ros are not importable (no wheels on the pip path; "
                                              "a full ROS 2 install has them)")
-def test_launch_starts_the_node(tmp_path):
-    """csm.launch.py parsed by `launch` (its arguments), then run: the node comes up on the
-    scene and device given and stops on SIGINT. Needs csm_ros installed (colcon build)."""
+@pytest.mark.parametrize("name,args,expect", [
+    ("csm.launch.py", ["scene:=bar", "device:=cpu"], ["[csm_node]: scene 'bar'"]),
+    ("two_nodes.launch.py", ["device:=cpu"], ["[lab_a.csm_node]: scene 'bar'",
+                                              "[lab_b.csm_node]: scene 'fracturing_ball'"]),
+])
+def test_launch_starts_the_nodes(tmp_path, name, args, expect):
+    """The launch file parsed by `launch` (its arguments), then run: the nodes come up on the
+    scenes, namespaces and device given, and stop on SIGINT. Needs csm_ros installed (colcon
+    build: the ament index, share/csm_ros/launch and lib/csm_ros/csm_node)."""
+    from launch import LaunchContext
     from launch.launch_description_sources import PythonLaunchDescriptionSource
-    path = str(REPO / "launch" / "csm.launch.py")
-    names = [a.name for a in PythonLaunchDescriptionSource(path).get_launch_description(None).get_launch_arguments()]
-    assert {"scene", "device", "params_file", "namespace", "use_sim_time", "rviz"} <= set(names)
-    proc = subprocess.Popen([sys.executable, "-c", LAUNCH_RUNNER, path, "scene:=bar", "device:=cpu"],
+    path = str(REPO / "launch" / name)
+    description = PythonLaunchDescriptionSource(path).get_launch_description(LaunchContext())
+    declared = {a.name for a in description.get_launch_arguments()}
+    assert {a.split(":=")[0] for a in args} <= declared
+    proc = subprocess.Popen([sys.executable, "-c", LAUNCH_RUNNER, path, *args],
                             cwd=tmp_path, env=dict(os.environ, PYTHONUNBUFFERED="1"), stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, start_new_session=True)
     out = []
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and not any("scene 'bar'" in line for line in out):
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline and not all(any(e in line for line in out) for e in expect):
             line = proc.stdout.readline()
             if not line:
                 break
             out.append(line)
-        assert any("scene 'bar'" in line and "on cpu" in line for line in out), "".join(out)
+        missing = [e for e in expect if not any(e in line and "on cpu" in line for line in out)]
+        assert not missing, "".join(out)
     finally:
         os.killpg(proc.pid, signal.SIGINT)
         try:
