@@ -35,7 +35,6 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import PointCloud2
@@ -46,7 +45,8 @@ from visualization_msgs.msg import Marker, MarkerArray
 from csm_ros.ros import commands as cmd
 from csm_ros.ros import frames
 from csm_ros.ros import markers as mk
-from csm_ros.ros.parameters import descriptor_for, to_parameter, to_ros_value, validate_parameter
+from csm_ros.ros.parameters import (descriptor_for, double_from_text, to_parameter, to_ros_value,
+                                    validate_parameter)
 from csm_ros.ros.pacing import Pacer, RateMeter
 from csm_ros.ros.pointcloud import POINT_DTYPE, fracture_events_to_cloud, points_to_cloud
 from csm_ros.ros.staging import PointStaging
@@ -81,28 +81,6 @@ def qos_profile(reliability: str, depth: int) -> QoSProfile:
     policy = ReliabilityPolicy.RELIABLE if reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth), reliability=policy,
                       durability=DurabilityPolicy.VOLATILE)
-
-
-def double_from_text(param: Parameter) -> Parameter:
-    """A STRING value of a double parameter that spells a float (``inf``, ``-inf``, ``1e-05``,
-    YAML's ``.inf``) as a DOUBLE parameter; any other parameter unchanged.
-
-    `ros2 param load` (rclpy's `parameter_dict_from_yaml_file`) reads the file with YAML, turns
-    each value back into text with ``str`` and guesses its type from that text with YAML again:
-    a dumped ``.inf`` becomes ``'inf'`` and ``1.0e-05`` becomes ``'1e-05'``, both strings to
-    YAML 1.1, so rclpy's type check would refuse them before the node sees them.
-    """
-    spec = SPEC_BY_NAME.get(param.name)
-    if spec is None or spec.kind != "float" or param.type_ != Parameter.Type.STRING:
-        return param
-    text = param.value.strip().lower()
-    if text.lstrip("+-") in (".inf", ".nan"):
-        text = text.replace(".", "", 1)
-    try:
-        value = float(text)
-    except ValueError:
-        return param
-    return Parameter(param.name, Parameter.Type.DOUBLE, value)
 
 
 class WarpToRos:

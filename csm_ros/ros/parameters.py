@@ -109,6 +109,28 @@ def to_parameter(name: str, value: Any) -> Parameter:
     return Parameter(name, _PARAM_TYPE[ros_type(spec)], to_ros_value(name, value))
 
 
+def double_from_text(param: Parameter) -> Parameter:
+    """A STRING value of a double parameter that spells a float (``inf``, ``-inf``, ``1e-05``,
+    YAML's ``.inf``) as a DOUBLE parameter; any other parameter unchanged.
+
+    `ros2 param load` (rclpy's `parameter_dict_from_yaml_file`) reads the file with YAML, turns
+    each value back into text with ``str`` and guesses its type from that text with YAML again:
+    a dumped ``.inf`` becomes ``'inf'`` and ``1.0e-05`` becomes ``'1e-05'``, both strings to
+    YAML 1.1, so rclpy's type check would refuse them before the node sees them.
+    """
+    spec = SPEC_BY_NAME.get(param.name)
+    if spec is None or spec.kind != "float" or param.type_ != Parameter.Type.STRING:
+        return param
+    text = param.value.strip().lower()
+    if text.lstrip("+-") in (".inf", ".nan"):
+        text = text.replace(".", "", 1)
+    try:
+        value = float(text)
+    except ValueError:
+        return param
+    return Parameter(param.name, Parameter.Type.DOUBLE, value)
+
+
 def validate_parameter(param: Parameter) -> Any:
     """The SimParams value of a ROS parameter, or `ParamError` with the reason.
 

@@ -15,7 +15,7 @@ from csm_ros.ros.commands import (CommandError, impulse_from_odometry, plane_fro
                                   projectile_from_odometry)
 from csm_ros.ros.frames import (TfLookup, from_transform_msg, quaternion_from_rpy, rotation_from_quaternion,
                                 static_transform)
-from csm_ros.ros.node import double_from_text
+from csm_ros.ros.parameters import double_from_text
 from test_ros_node import odom
 
 #: robot frame in the simulation frame: turned 90 degrees about z, origin at (1, 2, 3)

@@ -8,6 +8,7 @@ cloud listeners of this module are best-effort too.
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import re
 import threading
@@ -69,8 +70,8 @@ def test_no_raw_warp_output(node, points):
     raw = [line for line in out.splitlines()
            if re.match(r"Module \S+ .*load on device", line) or re.match(r"Warp \S+ initialized", line)]
     assert not raw, raw[:5]
-    assert "tf2_ros is not importable" in out or "tf2_ros" not in out
-    assert out.count("no tf lookup") <= 1  # said once
+    if importlib.util.find_spec("tf2_ros") is None:  # the pip path: said once, at start-up
+        assert out.count("tf2_ros is not importable") == 1
 
 
 # -- parameters ----------------------------------------------------------------------------------------

@@ -141,3 +141,24 @@ def test_launch_starts_the_nodes(tmp_path, name, args, expect):
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(10)
+
+
+@pytest.mark.skipif(not HAVE_LAUNCH, reason="launch/launch_ros are not importable (no wheels on the pip path; "
+                                             "a full ROS 2 install has them)")
+def test_rviz_argument_adds_rviz_with_the_config():
+    """rviz:=true adds rviz2 with share/csm_ros/rviz/csm.rviz next to the node (built, not run:
+    rviz2 is not a dependency)."""
+    from launch import LaunchContext
+    from launch.launch_description_sources import PythonLaunchDescriptionSource
+    source = PythonLaunchDescriptionSource(str(REPO / "launch" / "csm.launch.py"))
+    description = source.get_launch_description(LaunchContext())
+    context = LaunchContext()
+    for a in description.get_launch_arguments():
+        context.launch_configurations[a.name] = a.default_value[0].perform(context) if a.default_value else ""
+    context.launch_configurations.update({"rviz": "true", "namespace": "lab", "scene": "bar", "publish_clock": "false"})
+    (opaque,) = [e for e in description.entities if type(e).__name__ == "OpaqueFunction"]
+    node, rviz = opaque.execute(context)
+    assert node.node_package == "csm_ros" and node.node_executable == "csm_node"
+    assert rviz.node_package == "rviz2"
+    args = [s.text for part in rviz.cmd for s in part if hasattr(s, "text")]  # the plain-text arguments
+    assert any(a.endswith("share/csm_ros/rviz/csm.rviz") for a in args), args
