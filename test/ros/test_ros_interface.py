@@ -130,6 +130,13 @@ def test_each_current_value_changes_nothing(client, node, diagnostics):
     after = diag_values(diagnostics.wait(lambda m: int(diag_values(m[-1])["step"]) > int(before["step"]) + 60, 20)[-1])
     assert after["graph_captures"] == before["graph_captures"]
     assert "migrated" not in node.output()
+    # the control: a new value is captured anew
+    (r,) = client.set_parameters(NODE, {"material.stiffness": current["material.stiffness"] * 0.5})
+    assert r.successful, r.reason
+    try:
+        diagnostics.wait(lambda m: int(diag_values(m[-1])["graph_captures"]) > int(after["graph_captures"]), 20)
+    finally:
+        client.set_parameters(NODE, {"material.stiffness": current["material.stiffness"]})
 
 
 # -- /clock before the cloud ---------------------------------------------------------------------------
