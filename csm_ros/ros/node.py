@@ -577,9 +577,9 @@ class CsmNode(Node):
         self._apply_commands()
         sim = self.sim
         t_before = sim.time
-        # /clock for the step's end time goes out before the step runs, so every consumer has the
-        # time before the step's cloud (a step later): an executor that finds a cloud and its
-        # /clock waiting together may take the cloud first (rclpy takes them in creation order).
+        # /clock for the step's end time goes out before the step runs: the step's cloud follows it
+        # by the step's computation, so a subscriber seldom finds both waiting at once (rclpy's
+        # executor then takes them in the order the subscriptions were created).
         self._publish_clock(t_before + float(sim.params.solver_dt))
         report = sim.step()
         self._report = report
