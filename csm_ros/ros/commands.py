@@ -158,8 +158,8 @@ def _in_frame(command, transform: RigidTransform | None):
     for name in command.POINTS + command.VECTORS:
         value = getattr(command, name)
         if max(abs(c) for c in value) > MAX_MAGNITUDE:
-            raise CommandError(f"{name} in '{type(command).__name__}' is beyond {MAX_MAGNITUDE:g} after the "
-                               f"transform: {value}")
+            raise CommandError(f"{command.topic} {name}: |value| must be <= {MAX_MAGNITUDE:g} (SI units) in the "
+                               f"simulation frame, got {value} after the transform")
     return command
 
 

@@ -89,7 +89,7 @@ def test_simulation_frame_and_unknown_frame(lookup):
 
 def test_transformed_magnitude_is_checked_again():
     far = TfLookup(FakeBuffer("world", "far", (9.9e5, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)))
-    with pytest.raises(CommandError, match="after the transform"):
+    with pytest.raises(CommandError, match="in the simulation frame, got .* after the transform"):
         impulse_from_odometry(odom(pos=(2e4, 0.0, 0.0), frame="far"), frame_id="world", radius=0.1, lookup=far)
 
 
