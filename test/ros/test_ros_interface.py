@@ -276,3 +276,15 @@ def test_pause_answers_after_the_step_in_flight(client, diagnostics):
         client.set_parameters(NODE, {"solver.realtime_factor": 1.0})
         call_pause(client, False)
         client.node.destroy_subscription(clock.sub)
+
+
+def test_diagnostics_keys_are_documented(diagnostics):
+    from ros_testing import REPO
+    text = (REPO / "docs" / "NODE.md").read_text()
+    section = text[text.index("## Diagnostics"):]
+    section = section[:section.index("\n## ", 3)]
+    documented = set(re.findall(r"`([a-z_]+)`", section))
+    topics = re.findall(r"`([a-z]+)`", section[section.index("commands_<topic>_rejected"):])[:4]
+    documented |= {f"commands_{t}_{w}" for t in topics for w in ("accepted", "rejected")}
+    keys = set(fresh_diag(diagnostics)) - {"_level", "_message"}
+    assert keys <= documented, keys - documented
