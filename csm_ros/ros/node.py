@@ -76,6 +76,10 @@ MARKER_PERIOD = 0.1
 MARKER_REFRESH = 1.0
 
 
+#: Seconds /diagnostics stays at ERROR after a recovery from a non-finite state.
+RECOVERY_ERROR_S = 5.0
+
+
 def qos_profile(reliability: str, depth: int) -> QoSProfile:
     """A volatile keep-last QoS; `reliability` is ``"reliable"`` or ``"best_effort"``."""
     policy = ReliabilityPolicy.RELIABLE if reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
@@ -162,6 +166,8 @@ class CsmNode(Node):
         self._command_counts = {topic: [0, 0] for topic in COMMAND_TOPICS}
         self._captures = 0
         self._fractures_total = 0
+        self._recoveries = 0  # non-finite states recovered from (`Simulation` docstring)
+        self._last_recovery: tuple[float, str] | None = None  # (wall time, what was done)
         self._status = "starting"
         self._meter = RateMeter()
         self._pacer = Pacer()
@@ -582,12 +588,26 @@ class CsmNode(Node):
         # executor then takes them in the order the subscriptions were created).
         self._publish_clock(t_before + float(sim.params.solver_dt))
         report = sim.step()
+        if report.recovery is not None:
+            self._recovered(report.recovery)
         self._report = report
         self._captures += report.launch == "capture"
         self._fractures_total += len(report.fractures)
         self._meter.add_step(sim.time - t_before, report.wall_ms, len(report.fractures))
         self._publish_state(report=report)
         return report
+
+    def _recovered(self, recovery) -> None:
+        """A step ended non-finite and the simulation went back to its checkpoint: say so (log
+        and /diagnostics ERROR for `RECOVERY_ERROR_S`) and mirror the reverted parameters."""
+        text = recovery.describe()
+        self._recoveries += 1
+        self._last_recovery = (time.monotonic(), text)
+        self.get_logger().error(text)
+        if recovery.reverted:
+            with self._lock:
+                self._echo.update({name: old for name, (_, old) in recovery.reverted.items()})
+            self._echo_guard.trigger()
 
     def _header(self) -> Header:
         return Header(stamp=stamp(self.sim.time), frame_id=str(self.sim.params.output_frame_id))
@@ -703,8 +723,11 @@ class CsmNode(Node):
         status.name = f"{self.get_fully_qualified_name()}: simulation"
         status.hardware_id = str(sim.device)
         status.level = DiagnosticStatus.OK
+        recent = self._last_recovery
         if self._status.startswith("failed"):
             status.level, status.message = DiagnosticStatus.ERROR, self._status
+        elif recent is not None and time.monotonic() - recent[0] < RECOVERY_ERROR_S:
+            status.level, status.message = DiagnosticStatus.ERROR, recent[1]
         elif self._status != "running":
             status.message = self._status
         elif paused:
@@ -744,6 +767,8 @@ class CsmNode(Node):
             "interactions": len(interactions),
             "projectiles": sum(isinstance(i, Projectile) for i in interactions),
             "graph_captures": self._captures,
+            "nonfinite_recoveries": self._recoveries,
+            "last_recovery": recent[1] if recent is not None else "",
             "particle_buffer_use": f"{sim.particle_count / max(getattr(model, 'particle_capacity', 1), 1):.3f}",
             "cluster_buffer_use": f"{sim.cluster_count / max(getattr(model, 'cluster_capacity', 1), 1):.3f}",
             "points_subscribers": self._points_pub.get_subscription_count(),
