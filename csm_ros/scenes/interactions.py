@@ -122,8 +122,8 @@ def validate_interaction(file, key: str, item: Any, default_name: str) -> dict[s
     scale = 1.0
     for field, (fkind, default) in fields.items():
         fkey = f"{key}.{field}"
-        if field not in item:
-            if fkind == "point":
+        if field not in item or (fkind == "point" and item[field] is None):
+            if fkind == "point":  # (None, as a validated spec holds it: the default point)
                 out[field] = None
                 continue
             if default is None:

@@ -81,12 +81,20 @@ class Control:
     #: Projectiles farther than this from the origin are dropped [m].
     PROJECTILE_RANGE = 1.0e4
 
-    def __init__(self):
+    def __init__(self, *, projectile_lifetime: float = math.inf, max_projectiles: int | None = None):
         self._lock = threading.Lock()
         self.impulses: list[Impulse] = []
         self.interactions: dict[str, object] = {}
         self.version = 0  # bumps whenever the interaction set changes (the solver re-uploads)
         self._serial = 0
+        #: Simulated time of the last step boundary [s]: the default time of timed commands.
+        self.time = 0.0
+        #: Projectiles are dropped this long after their birth [s] (`projectile.lifetime`).
+        self.projectile_lifetime = float(projectile_lifetime)
+        #: At most this many projectiles at once; more are refused (`projectile.max_count`; None: no cap).
+        self.max_projectiles = max_projectiles
+        #: Projectiles dropped so far because their lifetime ended or they left the scene.
+        self.expired_projectiles = 0
 
     # -- impulses -----------------------------------------------------------------------------
     def add_impulse(self, center, radius, linear, angular=(0.0, 0.0, 0.0)) -> None:
@@ -109,8 +117,9 @@ class Control:
             self.interactions[name] = interaction
             self.version += 1
 
-    def add_spec(self, spec: dict, time: float = 0.0) -> str:
-        """Add a scene-format interaction dict (validated like a scene file). Returns its name."""
+    def add_spec(self, spec: dict, time: float | None = None) -> str:
+        """Add a scene-format interaction dict (validated like a scene file) born at simulated
+        time `time` [s] (default: the current step boundary, `time`). Returns its name."""
         from csm_ros.scenes.errors import SceneError
         from csm_ros.scenes.interactions import validate_interaction
 
@@ -119,8 +128,28 @@ class Control:
                                                                                  if isinstance(spec, dict) else "item"))
         except SceneError as exc:
             raise CommandError(f"{exc.key}: {exc.reason}") from None
-        self.add(spec["name"], interaction_from_spec(spec, birth=time))
+        item = interaction_from_spec(spec, birth=self._time(time))
+        if isinstance(item, Projectile):
+            self._check_projectile_cap(spec["name"])
+        self.add(spec["name"], item)
         return spec["name"]
+
+    def _time(self, time: float | None) -> float:
+        if time is None:
+            return self.time
+        t = _number("time", time)
+        if not math.isfinite(t):
+            raise CommandError(f"time: must be finite, got {time!r}")
+        return t
+
+    def _check_projectile_cap(self, name: str) -> None:
+        cap = self.max_projectiles
+        if cap is None or isinstance(self.interactions.get(name), Projectile):
+            return  # (replacing a projectile by name adds none)
+        count = sum(isinstance(v, Projectile) for v in self.snapshot()[0].values())
+        if count >= cap:
+            raise CommandError(f"projectile: {count} projectiles fly already (projectile.max_count = {cap}); "
+                               "raise it or wait for projectile.lifetime to end some")
 
     def remove(self, name: str) -> None:
         with self._lock:
@@ -140,21 +169,24 @@ class Control:
                 if name not in self.interactions:
                     return name
 
-    def add_projectile(self, start, velocity, radius, momentum_scale=0.0, time: float = 0.0,
+    def add_projectile(self, start, velocity, radius, momentum_scale=0.0, time: float | None = None,
                        name: str | None = None) -> str:
-        """Spawn a sphere at `start` [m] (at simulated time `time`) flying with `velocity` [m/s]."""
+        """Spawn a sphere at `start` [m] at simulated time `time` [s] (default: the current step
+        boundary) flying with `velocity` [m/s]. Refused beyond `max_projectiles`."""
         ms = _number("projectile.momentum_scale", momentum_scale)
         if not math.isfinite(ms) or ms < 0.0 or ms > MAX_MAGNITUDE:
             raise CommandError(f"projectile.momentum_scale: must be finite, >= 0 and <= {MAX_MAGNITUDE:g}, "
                                f"got {momentum_scale!r}")
         pr = Projectile(_vec("projectile.start", start), _vec("projectile.velocity", velocity),
-                        _positive("projectile.radius", radius), ms, _number("projectile.time", time))
+                        _positive("projectile.radius", radius), ms, self._time(time))
         name = name or self._next_name("projectile")
+        self._check_projectile_cap(name)
         self.add(name, pr)
         return name
 
-    def set_plane(self, name: str, point, normal, velocity=(0.0, 0.0, 0.0), time: float = 0.0) -> bool:
-        """Add or move the barrier plane `name` through `point` [m] at simulated time `time`.
+    def set_plane(self, name: str, point, normal, velocity=(0.0, 0.0, 0.0), time: float | None = None) -> bool:
+        """Add or move the barrier plane `name` through `point` [m] at simulated time `time` [s]
+        (default: the current step boundary).
         A moving plane grip of that name is re-aimed instead (its held set, by rest position,
         is kept; its velocity becomes the normal part of `velocity`). Returns True if new."""
         if not isinstance(name, str) or not name.strip():
@@ -171,7 +203,7 @@ class Control:
             return False
         if current is not None and not isinstance(current, BarrierPlane):
             raise CommandError(f"plane: '{name}' is a {type(current).__name__.lower()}, not a plane")
-        self.add(name, BarrierPlane(point, normal, velocity, _number("plane.time", time)))
+        self.add(name, BarrierPlane(point, normal, velocity, self._time(time)))
         return current is None
 
     def remove_plane(self, name: str) -> None:
@@ -184,14 +216,18 @@ class Control:
 
     # -- per step -----------------------------------------------------------------------------
     def advance(self, time: float) -> None:
-        """Drop projectiles that left the scene (`time`: simulated time after the step [s])."""
+        """At a step boundary (`time`: simulated time after the step [s]): drop projectiles whose
+        lifetime ended or that left the scene."""
         with self._lock:
+            self.time = float(time)
             gone = [k for k, v in self.interactions.items() if isinstance(v, Projectile)
-                    and float(np.max(np.abs(v.center_at(time)))) > self.PROJECTILE_RANGE]
+                    and (time - v.birth > self.projectile_lifetime
+                         or float(np.max(np.abs(v.center_at(time)))) > self.PROJECTILE_RANGE)]
             for k in gone:
                 del self.interactions[k]
             if gone:
                 self.version += 1
+                self.expired_projectiles += len(gone)
 
     def snapshot(self) -> tuple[dict, int]:
         """A consistent copy of the interaction dict and its version."""

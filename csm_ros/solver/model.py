@@ -107,16 +107,21 @@ def copy_rows(dst: wp.array, src: np.ndarray) -> None:
     wp.copy(dst, wp.array(np.ascontiguousarray(src), dtype=dst.dtype, device="cpu", copy=False), count=n)
 
 
-def cluster_bodies(scene) -> Topology:
-    """Cluster every body of a `SceneSpec` on its own (or take its explicit clusters)."""
+def cluster_bodies(scene, seed: int = 0) -> Topology:
+    """Cluster every body of a `SceneSpec` on its own (or take its explicit clusters); `seed`
+    (``solver.seed``) is added to each body's own clustering seed, so 0 keeps the scene's
+    clustering and another value draws another one."""
     bodies = []
     for body in scene.bodies:
         clusters = body.clusters
         if clusters is None:
+            from dataclasses import replace
+
             from .clustering import cluster_particles
 
+            spec = replace(body.clustering, seed=int(body.clustering.seed) + int(seed)) if seed else body.clustering
             clusters = cluster_particles(np.asarray(body.positions, np.float64), np.asarray(body.masses, np.float64),
-                                         body.clustering)
+                                         spec)
         bodies.append((body.positions, body.masses, clusters))
     topo = topology_from_bodies(bodies)
     bad = np.flatnonzero(topo.cluster_rank < 2)

@@ -136,9 +136,10 @@ class Simulation:
         self.recoveries = 0
         self.last_recovery: Recovery | None = None
         self._checkpoint: Snapshot | None = None
-        self._initial_topology = cluster_bodies(scene)
+        self._initial_topology = cluster_bodies(scene, int(self.params.solver_seed))
         self._body_radius = body_radii(scene, float(self.params.contact_particle_radius))
         self.control = Control()
+        self._limit_projectiles()
         self._scene_interactions = scene_interactions(scene)
         for name, item in self._scene_interactions.items():
             self.control.add(name, item)
@@ -166,6 +167,7 @@ class Simulation:
                                      next_fragment_id=int(host["particle_fragment"].max(initial=-1)) + 1)
         self.solver = self.SOLVER(self.model, self.params)
         self.solver.fragment_count = pieces
+        self.control.time = self.state.time
 
     # -- running ------------------------------------------------------------------------------
     def step(self, *, profile: bool = False) -> StepReport:
@@ -192,6 +194,10 @@ class Simulation:
         warnings.warn(rec.describe(), RuntimeWarning, stacklevel=3)
         return rec
 
+    def _limit_projectiles(self) -> None:
+        self.control.projectile_lifetime = float(self.params.projectile_lifetime)
+        self.control.max_projectiles = int(self.params.projectile_max_count)
+
     def snapshot(self) -> Snapshot:
         """A host copy of the state at this step boundary (`restore` continues from it)."""
         if self.solver.fracture is not None:
@@ -211,6 +217,8 @@ class Simulation:
         self.params = apply_overrides(snap.params, {"solver.device": device})
         self.solver = self.SOLVER(self.model, self.params)
         self.solver.fragment_count = snap.fragments
+        self.control.time = snap.time
+        self._limit_projectiles()
 
     def set_params(self, params) -> None:
         """Adopt new parameters at the next step (migrating if the device changed). With
@@ -220,6 +228,7 @@ class Simulation:
                                                      or self._checkpoint.step != self.state.step):
             self._checkpoint = self.snapshot()
         self.params = params
+        self._limit_projectiles()
         if device != self.device:
             self.to_device(device)
         self.solver.notify_params_changed(params)

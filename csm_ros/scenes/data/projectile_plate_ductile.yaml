@@ -1,7 +1,8 @@
 # Ductile plate shot through: the same held 1 x 0.667 x 0.067 m plate and projectile as
 # projectile_plate_brittle, but the material flows plastically (yield 0.013, flow rate 100,
-# hardening 0.02) with toughness 0.06 (boost 3, falloff 0.05/s), so the plate dents and tears
-# a plug out around the projectile, in fewer fragments than the brittle one. Mirrors the
+# hardening 0.02) with toughness 0.05 (boost 3, falloff 0.05/s), so the plate dents and tears
+# a plug out around the projectile, in fewer fragments than the brittle one (toughness 0.045-0.06
+# all tear it here: 0.05 sits inside that range, not on its edge). Mirrors the
 # reference projectilePlateDuctileStrong.json (20335 particles, 63 clusters r = 0.1125 m,
 # damping 0.6, no gravity; its toughness 0.025 shatters this plate into hundreds of pieces);
 # the plate here is sampled procedurally.
@@ -19,7 +20,7 @@ params:
   material.flow_rate: 100.0
   material.hardening: 0.02
   fracture.enabled: true
-  fracture.toughness: 0.06
+  fracture.toughness: 0.05
   fracture.toughness_boost: 3.0
   fracture.toughness_falloff: 0.05
 bodies:
