@@ -171,8 +171,9 @@ def test_anisotropic_spin_conserves_angular_momentum(device):
     v[: len(x)] = np.cross([0.0, 0.0, 2.0], x - (m[:, None] * x).sum(0) / m.sum())
     sim.state.particle_qd.assign(v)
     L0, E0 = angular_momentum_and_energy()
-    for _ in range(2000):
+    for _ in range(3000):
         sim.step()
     L1, E1 = angular_momentum_and_energy()
-    assert abs(L1[2] - L0[2]) < 1e-3 * abs(L0[2])
+    # measured 2.2e-5 at worst over 3000 steps (docs/DECISIONS.md 1); 1e-4 leaves round-off margin
+    assert abs(L1[2] - L0[2]) < 1e-4 * abs(L0[2])
     assert E1 <= 1.001 * E0  # no energy gain

@@ -9,26 +9,9 @@ bug are strict xfails with the bug in the reason.
 
 from __future__ import annotations
 
-import subprocess
-from pathlib import Path
-
 import pytest
 
-from csm_ros.bench.stability import CASES, SAFETY, run_case
-
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _landed(prefix: str) -> bool:
-    try:
-        log = subprocess.run(["git", "log", "--format=%s"], cwd=REPO, capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return False
-    return any(line.startswith(prefix) for line in log.stdout.splitlines())
-
-
-#: Cases that need a feature which may not have landed yet -> (commit subject prefix, reason).
-NEEDS = {"twist_ten_turns": ("Interactions:", "twisting planes not landed")}
+from csm_ros.bench.stability import CASES, PEAK_MARGIN, SAFETY, run_case
 
 
 def _params():
@@ -37,8 +20,6 @@ def _params():
         marks = []
         if case.known_bug:
             marks.append(pytest.mark.xfail(strict=True, reason=case.known_bug))
-        elif case.name in NEEDS and not _landed(NEEDS[case.name][0]):
-            marks.append(pytest.mark.xfail(reason=NEEDS[case.name][1]))
         out.append(pytest.param(case, id=case.name, marks=marks))
     return out
 
@@ -51,7 +32,8 @@ def test_stability_case(case):
     assert r["finite"], f"{where}: non-finite positions or velocities at step {r['first_nonfinite_step']}"
     assert r["energy_ok"], (f"{where}: kinetic energy {r['max_kinetic_energy']:.4g} J above the bound "
                             f"{r['energy_bound']:.4g} J (ratio {r['energy_ratio']:.3g} at step {r.get('ratio_step')}, "
-                            f"safety factor {SAFETY:g}; terms {r.get('energy_terms')})")
+                            f"safety factor {SAFETY:g}; terms {r.get('energy_terms')}) or above "
+                            f"{PEAK_MARGIN:g}x the observed peak ({r['peak_bound']})")
     assert r["checks_ok"], f"{where}: {r['check_notes']}"
     assert r["expected_warning_seen"], f"{where}: expected a RuntimeWarning containing {case.expect_warning!r}"
     assert not r["unexpected_warnings"], f"{where}: {r['unexpected_warnings']}"

@@ -41,6 +41,8 @@ from csm_ros.solver.params import PARAM_SPECS
 
 #: Safety factor on the physically argued kinetic-energy bound.
 SAFETY = 2.0
+#: Allowed factor over a case's `Case.observed_peak` (round-off and CPU differences stay far below it).
+PEAK_MARGIN = 5.0
 #: Mass of every particle in the generated bodies [kg].
 PARTICLE_MASS = 0.01
 G = (0.0, -9.81, 0.0)
@@ -140,6 +142,10 @@ class Case:
         allow_warning: a RuntimeWarning message part the run may produce (or None).
         check_every: kinetic energy and finiteness are checked every this many steps.
         known_bug: a solver bug this case reproduces (the test expects it to fail); None.
+        observed_peak: for cases whose physical bound lies far above what the run reaches (the
+            energy of a driver or impulse spread over the whole mass), the largest kinetic
+            energy measured [J] (benchmarks/STABILITY.md); the run must stay below
+            `PEAK_MARGIN` times it, so an explosion well inside the physical bound still fails.
     """
 
     name: str
@@ -151,6 +157,7 @@ class Case:
     allow_warning: str | None = None
     check_every: int = 1
     known_bug: str | None = None
+    observed_peak: float | None = None
 
 
 def make_sim(scene: SceneSpec, device: str, **overrides):
@@ -439,6 +446,22 @@ def _params_every_step(device, steps):
                  notes=f"{len(PARAM_SWEEP) + 2} parameters set to random in-range values before every step")
 
 
+def _dt_flip(pair):
+    def build(device, steps):
+        b = box_body(size=(0.6, 0.3, 0.3), n_clusters=6, radius=0.2)
+        sim = make_sim(SceneSpec("dt_flip", [b], planes=[ground(-0.5)]), device,
+                       **{"solver.gravity": G, "material.damping": 0.1, "solver.constraint_iterations": 8,
+                          "solver.relaxation": 0.3})
+
+        def per_step(sim, k):
+            sim.update_params(**{"solver.dt": pair[k % 2]})
+
+        return Setup(sim, initial_terms(sim), ground_height=height_above(sim, -0.5), per_step=per_step,
+                     check=lambda sim: [] if sim.recoveries == 0 else [f"{sim.recoveries} non-finite recoveries"],
+                     notes=f"dt switched between {pair[0]:g} and {pair[1]:g} s every step, falling onto the ground")
+    return build
+
+
 def _enormous_projectile(device, steps):
     b = box_body()
     sim = make_sim(SceneSpec("enormous_projectile", [b]), device, **{"solver.gravity": NO_G})
@@ -619,6 +642,8 @@ CASES: list[Case] = [
     Case("elastic_1e5_steps", "1e5 elastic steps (pytest: 1e4)", _long_elastic, 100_000, test_steps=10_000,
          check_every=10),
     Case("params_every_step", "parameters changed every step while fracturing", _params_every_step, 200),
+    Case("dt_flip_60_600_hz", "dt 1/60 <-> 1/600 s every step", _dt_flip((1 / 60, 1 / 600)), 800),
+    Case("dt_flip_1e-4_0.05_s", "dt 1e-4 <-> 0.05 s every step", _dt_flip((1e-4, 0.05)), 400),
     Case("enormous_projectile", "an enormous projectile (r = 10 m)", _enormous_projectile, 120),
     Case("many_projectiles", "40 projectiles at once", _many_projectiles, 120),
     Case("inside_plane", "a body starting inside the ground plane", _inside_plane, 200),
@@ -696,7 +721,9 @@ def run_case(name: str, device: str = "cpu", steps: int | None = None) -> dict:
     out["unexpected_warnings"] = [w for w in seen if w.startswith("RuntimeWarning")
                                   and not any(m in w for m in allowed)]
     out["known_bug"] = case.known_bug
-    out["energy_ok"] = out["finite"] and out["energy_ratio"] <= 1.0
+    out["peak_bound"] = None if case.observed_peak is None else PEAK_MARGIN * case.observed_peak
+    out["energy_ok"] = out["finite"] and out["energy_ratio"] <= 1.0 and (
+        out["peak_bound"] is None or out["max_kinetic_energy"] <= out["peak_bound"])
     out["checks_ok"] = not out["check_notes"]
     out["passed"] = bool(out["error"] is None and out["finite"] and out["energy_ok"] and out["checks_ok"]
                          and out["expected_warning_seen"] and not out["unexpected_warnings"])

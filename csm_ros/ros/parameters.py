@@ -9,6 +9,8 @@ check of `validate_value` in every case and returns its reason.
 
 from __future__ import annotations
 
+import re
+
 import math
 from typing import Any, Iterable
 
@@ -164,10 +166,14 @@ def sim_overrides(params: Iterable[Parameter]) -> dict[str, Any]:
     return out
 
 
-def markdown_table() -> str:
-    """The README's parameter table (name, type, units, default, valid values, meaning)."""
+def markdown_table(brief: bool = False) -> str:
+    """The parameter table of docs/NODE.md (name, type, units, default, valid values, meaning);
+    `brief`: the README's (name, default, valid values with units, the meaning's first clause)."""
     ros_names = {"float": "double", "int": "integer", "bool": "bool", "str": "string", "vec3": "double[3]"}
-    rows = ["| parameter | type | units | default | valid | meaning |", "|---|---|---|---|---|---|"]
+    if brief:
+        rows = ["| parameter | default | valid [units] | meaning |", "|---|---|---|---|"]
+    else:
+        rows = ["| parameter | type | units | default | valid | meaning |", "|---|---|---|---|---|---|"]
     for s in PARAM_SPECS:
         default = s.default
         if s.kind == "float":
@@ -178,10 +184,17 @@ def markdown_table() -> str:
             default = str(default).lower()
         flags = " (read-only)" if s.read_only else ""
         valid = range_text(s).replace("|", "\\|")
-        rows.append(f"| `{s.name}` | {ros_names[s.kind]} | {s.units} | {default} | {valid} | "
-                    f"{s.description}{flags} |")
+        if brief:
+            units = "" if s.units in ("-", "1") else f" {s.units}"
+            meaning = re.split(r"; |: ", s.description)[0]
+            rows.append(f"| `{s.name}` | {default} | {valid}{units} | {meaning}{flags} |")
+        else:
+            rows.append(f"| `{s.name}` | {ros_names[s.kind]} | {s.units} | {default} | {valid} | "
+                        f"{s.description}{flags} |")
     return "\n".join(rows)
 
 
 if __name__ == "__main__":
-    print(markdown_table())
+    import sys
+
+    print(markdown_table(brief="--brief" in sys.argv[1:]))

@@ -1,7 +1,8 @@
 # A hollow ball dropped on the ground: a spherical shell (outer radius 0.5 m, inner 0.4 m,
 # 5098 particles) starts at y = 0.4 m, falls 1.9 m under gravity -10 m/s^2 onto the ground
-# plane y = -2 m (about 6 m/s at impact) and breaks into brittle fragments (toughness 0.045,
-# boost 1, falloff 0.5/s). Mirrors the reference fracturingBall.json (sphericalShell5k,
+# plane y = -2 m (about 6 m/s at impact) and breaks into brittle fragments (toughness 0.035,
+# boost 1, falloff 0.5/s: a few large pieces and chips for every clustering seed tried, 0-2;
+# at 0.045 it only chips, on the edge of that regime). Mirrors the reference fracturingBall.json (sphericalShell5k,
 # 30 clusters r = 0.24 m, alpha 0.3, omega 0.2, 8 iterations, maxStretch 0.1, damping 0.18;
 # its toughness 0.22 only squashes this shell); the shell here is sampled procedurally.
 name: fracturing_ball
@@ -16,7 +17,7 @@ params:
   material.max_stretch: 0.1
   material.flow_rate: 0.0
   fracture.enabled: true
-  fracture.toughness: 0.045
+  fracture.toughness: 0.035
   fracture.toughness_boost: 1.0
   fracture.toughness_falloff: 0.5
 bodies:
