@@ -95,3 +95,16 @@ def test_markdown_table_lists_every_parameter():
     for s in PARAM_SPECS:
         assert f"| `{s.name}` |" in table
     assert all(line.count("|") - line.count("\\|") == 7 for line in table.splitlines())
+
+
+def test_readme_and_node_docs_hold_the_current_parameter_tables():
+    """The README's brief table and docs/NODE.md's full one are the generated ones (regenerate
+    with ``python -m csm_ros.ros.parameters [--brief]``)."""
+    from pathlib import Path
+
+    from csm_ros.ros.parameters import markdown_table
+    root = Path(__file__).resolve().parents[2]
+    brief = markdown_table(brief=True)
+    assert all(line.count("|") - line.count("\\|") == 5 for line in brief.splitlines())
+    assert brief in (root / "README.md").read_text(encoding="utf-8")
+    assert markdown_table() in (root / "docs" / "NODE.md").read_text(encoding="utf-8")
