@@ -41,7 +41,8 @@ from csm_ros.solver.params import PARAM_SPECS
 
 #: Safety factor on the physically argued kinetic-energy bound.
 SAFETY = 2.0
-#: Allowed factor over a case's `Case.observed_peak` (round-off and CPU differences stay far below it).
+#: Allowed factor over a case's `Case.observed_peak` (peaks measured 2026-12-17 at 210fc7d on the CPU;
+#: round-off and CPU differences stay far below it).
 PEAK_MARGIN = 5.0
 #: Mass of every particle in the generated bodies [kg].
 PARTICLE_MASS = 0.01
@@ -634,26 +635,26 @@ CASES: list[Case] = [
     Case("coincident_particles", "30 particles at the same point", _coincident, 300),
     Case("collapsed_to_point", "all particles start at one point", _collapsed, 300),
     Case("large_dt_stiffness_1", "dt = 0.05 s at stiffness 1", _large_dt, 400),
-    Case("impulse_1e3", "a 1e3 m/s impulse", _impulse, 200),
+    Case("impulse_1e3", "a 1e3 m/s impulse", _impulse, 200, observed_peak=1.08e4),
     Case("shatter_toughness_0", "toughness 0: shatter, buffers exhausted", _shatter, 200,
          expect_warning="fracture buffers"),
-    Case("planes_closing_zero_gap", "two planes closing on a body to zero gap", _planes_closing, 120),
-    Case("twist_ten_turns", "ten full turns of twist", _twist, 600),
+    Case("planes_closing_zero_gap", "two planes closing on a body to zero gap", _planes_closing, 120, observed_peak=2.43),
+    Case("twist_ten_turns", "ten full turns of twist", _twist, 600, observed_peak=7.7),
     Case("elastic_1e5_steps", "1e5 elastic steps (pytest: 1e4)", _long_elastic, 100_000, test_steps=10_000,
          check_every=10),
-    Case("params_every_step", "parameters changed every step while fracturing", _params_every_step, 200),
+    Case("params_every_step", "parameters changed every step while fracturing", _params_every_step, 200, observed_peak=9.14),
     Case("dt_flip_60_600_hz", "dt 1/60 <-> 1/600 s every step", _dt_flip((1 / 60, 1 / 600)), 800),
     Case("dt_flip_1e-4_0.05_s", "dt 1e-4 <-> 0.05 s every step", _dt_flip((1e-4, 0.05)), 400),
     Case("enormous_projectile", "an enormous projectile (r = 10 m)", _enormous_projectile, 120),
-    Case("many_projectiles", "40 projectiles at once", _many_projectiles, 120),
+    Case("many_projectiles", "40 projectiles at once", _many_projectiles, 120, observed_peak=29.8),
     Case("inside_plane", "a body starting inside the ground plane", _inside_plane, 200),
-    Case("ground_impact_100", "100 m/s into the ground", _ground_impact, 120),
+    Case("ground_impact_100", "100 m/s into the ground", _ground_impact, 120, observed_peak=13.7),
     Case("initial_stretch", "initial stretch (3, 0.3, 1)", _stretched, 300),
     Case("overrelaxed_stiffness_2", "stiffness 2, no damping, no strain limit", _overrelaxed, 300),
-    Case("plastic_softening", "yield 0, flow rate 100, hardening -10", _plastic, 300),
+    Case("plastic_softening", "yield 0, flow rate 100, hardening -10", _plastic, 300, observed_peak=6.36),
     Case("spin_fracture", "30 rad/s spin while fracturing", _spin_fracture, 200, allow_warning="fracture buffers"),
     Case("fractured_contacts_1e5", "pieces colliding in a closed box, 1e5 steps (pytest: 1e4)", _fractured_in_a_box,
-         100_000, test_steps=10_000, check_every=100, allow_warning="fracture buffers"),
+         100_000, test_steps=10_000, check_every=100, allow_warning="fracture buffers", observed_peak=0.644),
     Case("tiny_body", "a body 0.1 mm across", _tiny_body, 300),
     Case("huge_body", "a body 100 m across at 1 km", _huge_body, 200),
     Case("params_low_end", "every parameter at the low end of its range", _param_ends("low"), 60),
