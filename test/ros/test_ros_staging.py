@@ -50,12 +50,14 @@ def test_staging_matches_solver_readout(scene, device):
     # fracture grows the particle count: the buffers follow
     n0 = sim.particle_count
     sim.control.add_impulse((0.5, 0.0, 0.0), 0.45, (5.0, 0.0, 0.0))
+    grew = False
     for _ in range(20):
         sim.step()
         staging.begin(sim)
         host = staging.finish()
-    assert sim.particle_count >= n0
-    check_equal(sim, host)
+        grew |= len(host["positions"]) != n0
+        check_equal(sim, host)  # every step: the staged copy follows the live count
+    assert grew and sim.particle_count > n0, "the impulse did not fracture the bar: nothing tested"
 
 
 @pytest.mark.parametrize("device", DEVICES)
