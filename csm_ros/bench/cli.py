@@ -7,7 +7,8 @@
     csm_bench pruning   --scene NAME [--device DEV]
     csm_bench graph     --scene NAME [--device DEV] [--steps N]
     csm_bench node      --scene broken_heart --seconds S [--realtime-factor F]
-    csm_bench stability | accuracy   (provided by csm_ros/bench/stability.py, accuracy.py)
+    csm_bench conformance [--profile reference_2016|csm] [--run TEXT] [--frames N]
+    csm_bench stability | accuracy | conformance   (csm_ros/bench/stability.py, accuracy.py, conformance.py)
 
 NAME: a bundled scene (``broken_heart``, ``bar``), a .yaml / reference .json file, or
 ``ref:NAME`` for a reference scene (``ref:brokenHeart``). Every subcommand prints a table under
@@ -31,6 +32,7 @@ wp.config.quiet = True
 EXTERNAL_SUBCOMMANDS = {
     "stability": "csm_ros.bench.stability",
     "accuracy": "csm_ros.bench.accuracy",
+    "conformance": "csm_ros.bench.conformance",
 }
 
 

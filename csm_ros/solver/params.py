@@ -69,6 +69,9 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "simulated seconds per wall-clock second; 0 runs as fast as possible", 0.0, 1000.0),
     ParamSpec("solver.gravity", "vec3", (0.0, -9.81, 0.0), "m/s^2", "gravitational acceleration",
               -1000.0, 1000.0),
+    ParamSpec("solver.profile", "str", "csm", "-",
+              "step variant: csm (this project's step) or reference_2016 (the 2016 reference code's step, "
+              "for comparison with its runs; docs/PROFILES.md)", choices=("csm", "reference_2016"), structural=True),
     ParamSpec("solver.seed", "int", 0, "1", "random seed of the clustering (k-means seeding)", 0, 2**31 - 1,
               read_only=True),
     ParamSpec("material.stiffness", "float", 1.0, "1",

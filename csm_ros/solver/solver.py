@@ -26,9 +26,10 @@ from .control import Control
 from .fracture import FractureStage
 from .interactions import InteractionTables
 from .kernels.contact import push_out_of_projectiles
-from .kernels.grips import drive_grips, grip_toughness_scale
+from .kernels.grips import GRIP_CHORD, GRIP_FLAGS_ONLY, GRIP_TANGENT, drive_grips, grip_toughness_scale
 from .kernels import topology_change as ftk
 from .kernels.impulse import apply_impulse
+from .kernels.profile import REFERENCE_2016, profile_code
 from .kernels.integrate import commit_plastic, finish_substep
 from .kernels.output import particle_output_fields
 from .kernels.reductions import launch_per_cluster
@@ -349,7 +350,10 @@ class Solver:
         p, m, t, pipe = self.params, self.model, state.topology, self.pipeline
         n_sub = int(p.solver_substeps)
         h = float(p.solver_dt) / n_sub
-        dt_ratio = h / REFERENCE_DT
+        profile = profile_code(p)
+        reference = profile == REFERENCE_2016
+        # the reference's rates are per step, whatever its length (docs/PROFILES.md)
+        dt_ratio = 1.0 if reference else h / REFERENCE_DT
         plastic = 1 if pipe.plastic else 0
         # launched over the capacities: the kernels skip rows past the live counts (t.active)
         N, C, dev = m.particle_capacity, m.cluster_capacity, m.device
@@ -374,17 +378,20 @@ class Solver:
         x, v = state.particle_q, state.particle_qd
         g, pl, cy, pr = self.tables.grips, self.tables.planes, self.tables.cylinders, self.tables.projectiles
         mat = self.materials.rows
+        def grips(mode):
+            timed("grips", lambda: wp.launch(
+                drive_grips, dim=N, device=dev,
+                inputs=[active, t.rest_positions, g.struct, state.sim_time, h, mode],
+                outputs=[x, v, state.particle_flags]))
+
         for _ in range(n_sub):
-            if pipe.grips:
-                timed("grips", lambda: wp.launch(
-                    drive_grips, dim=N, device=dev,
-                    inputs=[active, t.rest_positions, g.struct, state.sim_time, h],
-                    outputs=[x, v, state.particle_flags]))
+            if pipe.grips:  # reference_2016: the velocities are set at the end of the substep
+                grips(GRIP_FLAGS_ONLY if reference else GRIP_CHORD)
             if C > 0:
                 timed("match_clusters", lambda: launch_per_cluster(
                     match_clusters, C, device=dev,
                     inputs=[active] + cluster_model + [x, v, state.cluster_fp, state.cluster_hardening,
-                                                       t.cluster_body, mat, plastic, dt_ratio],
+                                                       t.cluster_body, mat, plastic, dt_ratio, profile],
                     outputs=[self._cluster_com, self._cluster_qbar, self._cluster_vel, self._cluster_transform,
                              self._cluster_fp_new, self._cluster_hardening_new, self.cluster_stretch,
                              self.cluster_stretch_dir]))
@@ -401,7 +408,8 @@ class Solver:
                     def cluster_pass(it=it):
                         launch_per_cluster(strain_limit_clusters, C, device=dev,
                                            inputs=[active] + cluster_model + [t.cluster_width, x, state.cluster_fp,
-                                                                              plastic, t.cluster_body, mat, it],
+                                                                              plastic, t.cluster_body, mat, it,
+                                                                              profile],
                                            outputs=[self._cluster_com, self._cluster_qbar, self._cluster_transform,
                                                     self._cluster_shift, self._cluster_spin, self._cluster_binds,
                                                     binding])
@@ -413,7 +421,7 @@ class Solver:
                                                                       self._cluster_shift, self._cluster_spin,
                                                                       self._cluster_binds, binding, it,
                                                                       state.particle_flags, t.cluster_body, mat,
-                                                                      float(p.solver_relaxation), x],
+                                                                      float(p.solver_relaxation), profile, x],
                                   outputs=[x, self._x_corr])
 
                     def iteration(it=it, cluster_pass=cluster_pass, particle_pass=particle_pass):
@@ -429,12 +437,14 @@ class Solver:
             timed("finish_substep", lambda: wp.launch(
                 finish_substep, dim=N, device=dev,
                 inputs=[active, x, self._x_corr, state.particle_flags, 1.0 / h, h, state.sim_time, pl.struct, cy.struct,
-                        float(p.contact_friction), float(p.contact_restitution)],
+                        float(p.contact_friction), float(p.contact_restitution), profile],
                 outputs=[x, v]))
+            if pipe.grips and reference:
+                grips(GRIP_TANGENT)
             if pipe.projectiles:
                 timed("projectiles", lambda: wp.launch(
                     push_out_of_projectiles, dim=N, device=dev,
-                    inputs=[active, pr.struct, state.sim_time, h, dt_ratio],
+                    inputs=[active, pr.struct, state.sim_time, h, dt_ratio, profile],
                     outputs=[x, v]))
             if pipe.collisions:
                 apart = self.fracture.multi_piece if self._fracturing() else None

@@ -3,11 +3,18 @@
 Each contact projects the particle out of the obstacle and changes its velocity relative to
 the obstacle's surface velocity u: the approaching normal part is reflected with
 `restitution` (0: removed) and a `friction` fraction of the tangential part is removed.
+
+Profile ``reference_2016`` (`kernels/profile.py`), as the reference code (ALGORITHM.md 10.1,
+10.2, 10.5, 10.6): a plane contact pushes the particle 1e-5 m past a static plane (onto a
+moving plane's back side), removes its whole normal velocity (approaching or not) and keeps
+(1 - friction) of the rest, in the world frame; a cylinder adds 2 m/s outwards; a projectile
+only adds momentum_scale x its velocity per step.
 """
 
 import warp as wp
 
 from .active import PARTICLES
+from .profile import CSM, REFERENCE_2016
 from .tables import CylinderTable, PlaneTable, ProjectileTable
 
 
@@ -22,8 +29,29 @@ def contact_velocity(v: wp.vec3, u: wp.vec3, n: wp.vec3, friction: float, restit
     return u + (1.0 - friction) * vt + vn * n
 
 
+#: Distance [m] a reference_2016 contact pushes a particle past a static plane.
+REFERENCE_PLANE_EPSILON = 1.0e-5
+#: Outward speed [m/s] a reference_2016 cylinder contact adds.
+REFERENCE_CYLINDER_KICK = 2.0
+
+
 @wp.func
 def plane_contacts(
+    xp: wp.vec3,
+    vp: wp.vec3,
+    flags: int,
+    time: float,
+    planes: PlaneTable,
+    friction: float,
+    restitution: float,
+):
+    """`plane_contacts_as` with the csm profile."""
+    return plane_contacts_as(CSM, xp, vp, flags, time, planes, friction, restitution)
+
+
+@wp.func
+def plane_contacts_as(
+    profile: int,
     xp: wp.vec3,
     vp: wp.vec3,
     flags: int,
@@ -44,8 +72,15 @@ def plane_contacts(
             u = planes.velocity[k]
             gap = wp.dot(n, xp) - (planes.offset[k] + wp.dot(n, u) * (time - planes.start[k]))
             if gap < 0.0:
-                xp = xp - gap * n
-                vp = contact_velocity(vp, u, n, friction, restitution)
+                if profile == REFERENCE_2016:
+                    push = float(0.0)
+                    if planes.skip_grip[k] < 0:
+                        push = REFERENCE_PLANE_EPSILON
+                    xp = xp + (push - gap) * n
+                    vp = (1.0 - friction) * (vp - wp.dot(vp, n) * n)
+                else:
+                    xp = xp - gap * n
+                    vp = contact_velocity(vp, u, n, friction, restitution)
     return xp, vp
 
 
@@ -56,8 +91,10 @@ def cylinder_contacts(
     cylinders: CylinderTable,
     friction: float,
     restitution: float,
+    profile: int,
 ):
-    """Infinite static cylinders: project onto the surface radially (no velocity kick)."""
+    """Infinite static cylinders: project onto the surface radially (no velocity kick; profile
+    reference_2016: the velocity gains `REFERENCE_CYLINDER_KICK` outwards instead)."""
     for k in range(cylinders.count):
         a = cylinders.axis[k]
         s = cylinders.support[k]
@@ -71,7 +108,10 @@ def cylinder_contacts(
                 n = d / dist
             n = wp.normalize(n - wp.dot(n, a) * a + 1.0e-12 * wp.vec3(1.0, 0.0, 0.0))
             xp = xp + (radius - dist) * n
-            vp = contact_velocity(vp, wp.vec3(0.0), n, friction, restitution)
+            if profile == REFERENCE_2016:
+                vp = vp + REFERENCE_CYLINDER_KICK * n
+            else:
+                vp = contact_velocity(vp, wp.vec3(0.0), n, friction, restitution)
     return xp, vp
 
 
@@ -82,18 +122,22 @@ def push_out_of_projectiles(
     sim_time: wp.array(dtype=float),
     h: float,
     dt_ratio: float,
+    profile: int,
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
 ):
     """Sphere projectiles moving at constant velocity (centre at the end of the substep):
     particles inside are moved to the surface, lose their velocity into the sphere relative to
-    it, and gain momentum_scale x velocity per reference step of contact (10.5, decision 8)."""
+    it, and gain momentum_scale x velocity per reference step of contact (10.5, decision 8).
+    Profile reference_2016: the centre at the start of the step, and no velocity is removed."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
     xp = x[p]
     vp = v[p]
     time = sim_time[0] + h
+    if profile == REFERENCE_2016:
+        time = sim_time[0]
     for k in range(projectiles.count):
         w = projectiles.velocity[k]
         c = projectiles.start[k] + (time - projectiles.birth[k]) * w
@@ -106,7 +150,7 @@ def push_out_of_projectiles(
                 n = d / dist
             xp = c + radius * n
             rel = wp.dot(vp - w, n)
-            if rel < 0.0:
+            if rel < 0.0 and profile != REFERENCE_2016:
                 vp = vp - rel * n
             vp = vp + projectiles.scale[k] * dt_ratio * w
     x[p] = xp

@@ -5,6 +5,12 @@ constraint planes that hold the particles beyond them.
 live grip (``dot(n, r) > offset``, the first such grip wins) becomes kinematic and gets the
 grip's velocity; every other particle is released. Flags: bit 0 kinematic, bits 1.. the index
 of the holding grip plus one (0: none), so contact planes can skip a grip's own particles.
+
+Profile ``reference_2016`` (`kernels/profile.py`): the reference sets a grip's velocity at the
+end of a step (S13), after the positions it then advances in the next step's integration, so
+the solver launches `drive_grips` twice per substep: at the start with `GRIP_FLAGS_ONLY` (which
+particles are held) and at the end with `GRIP_TANGENT` (the velocities, twisting and tilting
+as the tangent omega a x (x - c) of the rotation, which drifts outwards as the reference's does).
 """
 
 import warp as wp
@@ -16,6 +22,12 @@ GRIP_MOVING = wp.constant(0)
 GRIP_TWISTING = wp.constant(1)
 GRIP_TILTING = wp.constant(2)
 GRIP_CONSTRAINT = wp.constant(3)
+
+#: `drive_grips` modes: flags and the exact-chord velocity (csm); flags only; flags and the
+#: tangent velocity (the last two: profile reference_2016).
+GRIP_CHORD = wp.constant(0)
+GRIP_FLAGS_ONLY = wp.constant(1)
+GRIP_TANGENT = wp.constant(2)
 
 
 @wp.func
@@ -34,6 +46,7 @@ def drive_grips(
     grips: GripTable,
     sim_time: wp.array(dtype=float),
     h: float,
+    mode: int,
     # state (in/out)
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
@@ -41,7 +54,8 @@ def drive_grips(
 ):
     """Velocity [m/s] of held particles for the substep of length h [s]: moving planes V n;
     twisting/tilting the chord (R(omega h) (x - c) + c - x) / h of the exact rotation about the
-    axis through c; constraint planes pin x to its rest position with v = 0."""
+    axis through c (mode `GRIP_TANGENT`: omega a x (x - c)); constraint planes pin x to its rest
+    position with v = 0. Mode `GRIP_FLAGS_ONLY` sets only the flags."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
@@ -51,12 +65,16 @@ def drive_grips(
         particle_flags[p] = 0
         return
     particle_flags[p] = 1 | ((k + 1) << 1)
+    if mode == GRIP_FLAGS_ONLY:
+        return
     kind = grips.kind[k]
     if kind == GRIP_MOVING:
         v[p] = grips.speed[k] * grips.normal[k]
     elif kind == GRIP_CONSTRAINT:
         x[p] = r
         v[p] = wp.vec3(0.0)
+    elif mode == GRIP_TANGENT:
+        v[p] = grips.speed[k] * wp.cross(grips.axis[k], x[p] - grips.center[k])
     else:
         c = grips.center[k]
         q = wp.quat_from_axis_angle(grips.axis[k], grips.speed[k] * h)

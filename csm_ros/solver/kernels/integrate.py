@@ -3,7 +3,8 @@
 import warp as wp
 
 from .active import CLUSTERS, PARTICLES
-from .contact import cylinder_contacts, plane_contacts
+from .contact import cylinder_contacts, plane_contacts_as
+from .profile import REFERENCE_2016
 from .tables import CylinderTable, PlaneTable
 
 
@@ -20,20 +21,25 @@ def finish_substep(
     cylinders: CylinderTable,
     friction: float,
     restitution: float,
+    profile: int,
     # outputs
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
 ):
     """S7 + S13 obstacles (decision 8): v += (strain-limiting displacement)/h, which equals
-    (x - x_old)/h without its float32 round-off; then planes (at the end-of-substep time) and
-    cylinders, see `kernels/contact.py`."""
+    (x - x_old)/h without its float32 round-off; then planes (at the end-of-substep time;
+    profile reference_2016: at the start-of-step time, as its grips) and cylinders, see
+    `kernels/contact.py`."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
     xp = x_src[p]
     vp = v[p] + x_correction[p] * inv_h
-    xp, vp = plane_contacts(xp, vp, particle_flags[p], sim_time[0] + h, planes, friction, restitution)
-    xp, vp = cylinder_contacts(xp, vp, cylinders, friction, restitution)
+    time = sim_time[0] + h
+    if profile == REFERENCE_2016:
+        time = sim_time[0]
+    xp, vp = plane_contacts_as(profile, xp, vp, particle_flags[p], time, planes, friction, restitution)
+    xp, vp = cylinder_contacts(xp, vp, cylinders, friction, restitution, profile)
     x[p] = xp
     v[p] = vp
 

@@ -9,9 +9,16 @@ reference step once its deviation from identity exceeds the (hardened) yield:
 (V on the left as well: the same goal transform R^e F^p as the reference's
 det(V) diag(.) V^T F^p, with F^p staying in the rest frame.) The hardening variable grows
 by |sigma - 1| dt/dt0.
+
+The ``reference_2016`` profile (`kernels/profile.py`) keeps the reference's left factor,
+F^p_new = diag(fhat^gamma) V^T F^p (det V = 1 here), which leaves R^e F^p unchanged but sets
+the intermediate frame, and so the right singular vectors the reference uses as fracture
+normals; the caller passes dt_ratio = 1 (per step, as the reference).
 """
 
 import warp as wp
+
+from .profile import REFERENCE_2016
 
 #: Clusters flatter than this smallest singular value skip the flow update.
 FLAT_SIGMA = 1.0e-4
@@ -27,11 +34,12 @@ def plastic_update(
     flow_rate: float,
     hardening: float,
     dt_ratio: float,
+    profile: int,
 ):
     """Return (F^p_new, hardening_state_new) for one cluster.
 
     sigma: signed singular values of F^e; v: its right singular vectors; fp: current F^p;
-    dt_ratio: substep / reference step (1/60 s).
+    dt_ratio: substep / reference step (1/60 s); profile: `kernels/profile.py` code.
     """
     fp_new = fp
     if sigma[2] >= FLAT_SIGMA:
@@ -43,6 +51,9 @@ def plastic_update(
         if eps > yield_eff and eps > 0.0:
             gamma = wp.min(1.0, flow_rate * dt_ratio * (eps - yield_eff) / eps)
             d = wp.vec3(wp.pow(fhat[0], gamma), wp.pow(fhat[1], gamma), wp.pow(fhat[2], gamma))
-            fp_new = v @ wp.diag(d) @ wp.transpose(v) @ fp
+            if profile == REFERENCE_2016:
+                fp_new = wp.diag(d) @ wp.transpose(v) @ fp
+            else:
+                fp_new = v @ wp.diag(d) @ wp.transpose(v) @ fp
     strain = wp.length(sigma - wp.vec3(1.0))
     return fp_new, hardening_state + strain * dt_ratio

@@ -13,6 +13,7 @@ from ..materials import DAMPING, FLOW_RATE, HARDENING, STIFFNESS, YIELD, Materia
 from .active import CLUSTERS, PARTICLES
 from .linalg import polar_rotation, safe_inverse, signed_svd
 from .plasticity import plastic_update
+from .profile import REFERENCE_2016
 from .reductions import block_sum
 
 
@@ -121,6 +122,16 @@ def cluster_mean(
     return wp.vec3(acc / total)
 
 
+@wp.func
+def reference_goal_rotation(u: wp.mat33, sigma: wp.vec3, v: wp.mat33):
+    """U V^T of an unsigned SVD of F^e (the 2016 reference's goal rotation, no reflection fix),
+    from its signed SVD (U, sigma, V proper): U diag(1, 1, sign sigma_2) V^T."""
+    s = float(1.0)
+    if sigma[2] < 0.0:
+        s = -1.0
+    return u @ wp.diag(wp.vec3(1.0, 1.0, s)) @ wp.transpose(v)
+
+
 @wp.kernel
 def match_clusters(
     active: wp.array(dtype=int),
@@ -143,6 +154,7 @@ def match_clusters(
     material: wp.array(dtype=MaterialRow),
     plastic: int,
     dt_ratio: float,
+    profile: int,
     # outputs
     cluster_com: wp.array(dtype=wp.vec3d),
     cluster_qbar: wp.array(dtype=wp.vec3),
@@ -158,7 +170,11 @@ def match_clusters(
     F^e = A_pq A_qq^-1 (F^p)^-1; the goal rotation is that of the polar decomposition of
     A_pq (F^p)^T (the best match of the plastic rest shape), so the goal forces of a cluster
     exert no torque and angular momentum is conserved (the reference rotates by the polar
-    factor of F^e, which does not for anisotropic clusters)."""
+    factor of F^e, which does not for anisotropic clusters).
+
+    Profile ``reference_2016``: the goal rotation is U V^T of the SVD of F^e without the
+    reflection fix (a reflection for an inverted cluster), times F^p; the stretch direction
+    (fracture normal) is the right singular vector V_1, as the reference uses it."""
     c, lane = wp.tid()
     if c >= active[CLUSTERS]:
         return
@@ -172,21 +188,30 @@ def match_clusters(
     if plastic != 0:
         f = f @ safe_inverse(fp)
     u, sigma, vv = signed_svd(f)
-    if plastic != 0:
+    r = wp.identity(n=3, dtype=float)
+    if profile == REFERENCE_2016:
+        r = reference_goal_rotation(u, sigma, vv)
+    elif plastic != 0:
         r = polar_rotation(apq @ wp.transpose(fp))
+    else:
+        r = polar_rotation(apq)
+    if plastic != 0:
         mat = material[cluster_body[c]]
         fp_new, h_new = plastic_update(sigma, vv, fp, cluster_hardening[c], mat[YIELD], mat[FLOW_RATE],
-                                       mat[HARDENING], dt_ratio)
+                                       mat[HARDENING], dt_ratio, profile)
         cluster_transform[c] = r @ fp
         cluster_fp_new[c] = fp_new
         cluster_hardening_new[c] = h_new
     else:
-        cluster_transform[c] = polar_rotation(apq)
+        cluster_transform[c] = r
     cluster_com[c] = com
     cluster_qbar[c] = qbar
     cluster_vel[c] = vel
     cluster_stretch[c] = sigma[0]
-    cluster_stretch_dir[c] = wp.vec3(u[0, 0], u[1, 0], u[2, 0])
+    if profile == REFERENCE_2016:
+        cluster_stretch_dir[c] = wp.vec3(vv[0, 0], vv[1, 0], vv[2, 0])
+    else:
+        cluster_stretch_dir[c] = wp.vec3(u[0, 0], u[1, 0], u[2, 0])
 
 
 @wp.kernel

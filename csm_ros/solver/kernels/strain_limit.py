@@ -11,13 +11,18 @@ turns it, so strain limiting conserves linear and angular momentum (the referenc
 neither). An iteration that finds nothing beyond the limit changes nothing, so the following
 iterations of the substep are skipped too: their kernels return at once when the count of the
 iteration before is 0 (`conditional.run_if` with ``graph_node=False``).
+
+Profile ``reference_2016`` (`kernels/profile.py`): the goal rotation is the polar factor
+(reflection-corrected) of F^e = A_pq A_qq^-1 (F^p)^-1, the corrections are blended as they are
+(no rigid part removed) and gripped particles are limited too, as in the reference.
 """
 
 import warp as wp
 
 from ..materials import MAX_STRETCH, MaterialRow
 from .active import CLUSTERS, PARTICLES
-from .linalg import polar_rotation
+from .linalg import polar_rotation, safe_inverse
+from .profile import REFERENCE_2016
 from .reductions import block_max, block_sum
 from .shape_matching import cluster_frame, offset_from
 
@@ -61,6 +66,7 @@ def strain_limit_clusters(
     cluster_body: wp.array(dtype=int),
     material: wp.array(dtype=MaterialRow),
     iteration: int,
+    profile: int,
     # outputs
     cluster_com: wp.array(dtype=wp.vec3d),
     cluster_qbar: wp.array(dtype=wp.vec3),
@@ -88,10 +94,17 @@ def strain_limit_clusters(
                                    cluster_mass64, cluster_mq, x)
     fp = cluster_fp[c]
     t = wp.identity(n=3, dtype=float)
-    if plastic != 0:
+    if profile == REFERENCE_2016:
+        f = apq @ cluster_aqq_inv[c]
+        if plastic != 0:
+            t = polar_rotation(f @ safe_inverse(fp)) @ fp
+        else:
+            t = polar_rotation(f)
+    elif plastic != 0:
         t = polar_rotation(apq @ wp.transpose(fp)) @ fp
     else:
         t = polar_rotation(apq)
+    rigid_part = profile != REFERENCE_2016
     width = cluster_width[c]
     max_stretch = material[cluster_body[c]][MAX_STRETCH]
     # the inertia tensor is needed only where the limit binds: accumulated in this loop when the
@@ -115,12 +128,14 @@ def strain_limit_clusters(
         shift += d
         pd = wp.vec3d(to_com)
         torque -= wp.cross(pd, wp.vec3d(d))
-        if binds_before != 0:
+        if binds_before != 0 and rigid_part:
             inertia += member_inertia(member_mass[m], pd)
         m += wp.block_dim()
     beyond = block_max(beyond)
     spin = wp.vec3(0.0)
-    if beyond > 0.0:  # the same in every lane; otherwise every d is zero: no shift, no spin
+    if not rigid_part:
+        shift = wp.vec3(0.0)
+    if beyond > 0.0 and rigid_part:  # the same in every lane; otherwise every d is zero: no shift, no spin
         shift = block_sum(shift)
         torque = block_sum(torque)
         if binds_before == 0:
@@ -168,6 +183,7 @@ def strain_limit_particles(
     cluster_body: wp.array(dtype=int),
     material: wp.array(dtype=MaterialRow),
     relaxation: float,
+    profile: int,
     # state
     x_in: wp.array(dtype=wp.vec3),
     # outputs
@@ -176,7 +192,8 @@ def strain_limit_particles(
 ):
     """x_out = x_in + relaxation * blended displacement; the displacement is also added to
     `x_correction` [m], from which the velocity update is computed (no position round trip).
-    Kinematic (gripped) particles are not moved, so grips follow their prescribed motion.
+    Kinematic (gripped) particles are not moved, so grips follow their prescribed motion
+    (profile ``reference_2016``: they are, as in the reference).
     A particle reads only its own position (the cluster quantities come from the cluster
     pass), so x_out may be x_in: the Jacobi iteration runs in place. Clusters where the limit
     does not bind contribute exactly zero and are skipped, and so is the whole pass when
@@ -187,7 +204,7 @@ def strain_limit_particles(
     if binding[iteration] == 0:
         return
     xp = x_in[p]
-    if (particle_flags[p] & 1) != 0:
+    if (particle_flags[p] & 1) != 0 and profile != REFERENCE_2016:
         x_out[p] = xp
         return
     start = particle_offsets[p]

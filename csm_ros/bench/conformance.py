@@ -1,0 +1,202 @@
+"""``csm_bench conformance``: positions and fracture statistics against the reference's own runs.
+
+For every run under the reference ``runs/`` folder (beside ``scenes/``: ``NAME.npz`` with
+positions at frames 0, 5, ..., 120, 200, 300 and the reference's frame-0 clusters,
+``NAME_frames.csv``, ``NAME_summary.txt``) the scene ``inputFiles/NAME.json`` is loaded, its
+body is given the reference's clusters exactly (members and raw weights; rest offsets, masses
+and A_qq are derived from them as the reference does), and it runs one step per frame with the
+chosen solver profile (``solver.profile``: ``reference_2016`` or ``csm``). Printed per matched
+frame: the relative RMS error (RMS particle distance / frame-0 bounding-box diagonal), while
+the particle count equals the reference's; then the topology-change statistics side by side
+(first change frame, number of change frames, particles and clusters at frames 120/200/300).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .scene_source import SceneUnavailable, load_bench_scene, reference_dir
+
+#: Frames whose particle and cluster counts are compared.
+COUNT_FRAMES = (120, 200, 300)
+PROFILES = ("reference_2016", "csm")
+
+
+def runs_dir() -> Path | None:
+    """The reference ``runs/`` folder (beside the scenes folder), or None when absent."""
+    scenes = reference_dir()
+    if scenes is None:
+        return None
+    for c in (scenes.parent / "runs", scenes / "runs"):
+        if c.is_dir():
+            return c
+    return None
+
+
+def run_names(root: Path, pattern: str | None = None) -> list[str]:
+    """Names of the runs in `root` (an ``.npz`` each), optionally those containing `pattern`."""
+    names = sorted(p.stem for p in root.glob("*.npz"))
+    return [n for n in names if pattern is None or pattern in n]
+
+
+def load_run(root: Path, name: str) -> dict:
+    """The reference run `name`: frames {frame: float32 [P, 3]}, the frame-0 `ClusterSet`,
+    per-frame counts {frame: (particles, clusters)} and the topology-change frames."""
+    from csm_ros.scenes import ClusterSet
+
+    data = np.load(root / f"{name}.npz")
+    frames = {int(k[2:]): data[k] for k in data.files if k.startswith("x_")}
+    clusters = ClusterSet(offsets=np.asarray(data["cluster_offsets"], np.int64),
+                          particles=np.asarray(data["cluster_members"], np.int64),
+                          weights=np.asarray(data["cluster_weights"], np.float64))
+    counts = {0: (len(frames[0]), clusters.cluster_count)}
+    csv_path = root / f"{name}_frames.csv"
+    if csv_path.is_file():
+        with open(csv_path, newline="", encoding="utf-8") as f:
+            for row in csv.DictReader(f):
+                counts[int(row["frame"])] = (int(row["particles"]), int(row["clusters"]))
+    changes = []
+    summary = root / f"{name}_summary.txt"
+    if summary.is_file():
+        changes = [int(m.group(1)) for m in re.finditer(r"change frame=(\d+)", summary.read_text(encoding="utf-8"))]
+    return {"frames": frames, "clusters": clusters, "counts": counts, "changes": changes}
+
+
+def change_stats(counts: dict[int, tuple[int, int]], changes: list[int] | None = None) -> dict:
+    """First change frame, number of change frames, counts at `COUNT_FRAMES` from per-frame counts
+    (`changes`: the change frames when listed separately)."""
+    if changes is None:
+        frames = sorted(counts)
+        changes = [f for a, f in zip(frames, frames[1:]) if counts[f] != counts[a]]
+    out = {"first_change": changes[0] if changes else None, "change_frames": len(changes)}
+    for f in COUNT_FRAMES:
+        out[f"particles_{f}"], out[f"clusters_{f}"] = counts.get(f, (None, None))
+    return out
+
+
+def relative_rms(x: np.ndarray, ref: np.ndarray, diag: float) -> float:
+    """RMS particle distance between x and ref [P, 3] divided by `diag`."""
+    d = np.asarray(x, np.float64) - np.asarray(ref, np.float64)
+    return float(np.sqrt(np.mean(np.sum(d * d, axis=1))) / diag)
+
+
+def conformance_scene(name: str, clusters, profile: str, device: str):
+    """The reference scene `name` with `clusters` imported and `profile` set: (scene, params, notes)."""
+    from csm_ros.solver.simulation import scene_params
+
+    scene, notes = load_bench_scene(f"ref:{name}")
+    if len(scene.bodies) != 1:
+        raise SceneUnavailable(f"{name}: {len(scene.bodies)} bodies; the runs hold one body's clusters")
+    scene.bodies[0].clusters = clusters
+    params = scene_params(scene, overrides={"solver.device": device, "solver.profile": profile})
+    return scene, params, notes
+
+
+def run_conformance_one(root: Path, name: str, *, profile: str, device: str, frames: int) -> dict:
+    """One run: per-frame errors while the particle count matches, and the change statistics."""
+    from csm_ros.solver import Simulation
+
+    ref = load_run(root, name)
+    scene, params, notes = conformance_scene(name, ref["clusters"], profile, device)
+    sim = Simulation(scene, params)
+    x0 = ref["frames"][0]
+    if sim.particle_count != len(x0):
+        raise SceneUnavailable(f"{name}: {sim.particle_count} particles, the reference has {len(x0)}")
+    lo, hi = x0.min(axis=0), x0.max(axis=0)
+    diag = float(np.linalg.norm(hi - lo))
+    last = min(frames, max(ref["frames"]))
+    errors, counts = {}, {0: (sim.particle_count, sim.cluster_count)}
+    errors[0] = relative_rms(sim.positions(), x0, diag)
+    t0 = time.perf_counter()
+    for f in range(1, last + 1):
+        report = sim.step()
+        counts[f] = (report.particle_count, report.cluster_count)
+        if f in ref["frames"] and counts[f][0] == len(ref["frames"][f]) and counts[f][0] == len(x0):
+            errors[f] = relative_rms(sim.positions(), ref["frames"][f], diag)
+    wall = time.perf_counter() - t0
+    ours = change_stats(counts)
+    theirs = change_stats({f: c for f, c in ref["counts"].items() if f <= last}, [c for c in ref["changes"] if c <= last])
+    first = theirs["first_change"]
+    before = [e for f, e in errors.items() if first is None or f < first]
+    return {
+        "run": name, "profile": profile, "frames": last, "particles": len(x0), "clusters": ref["clusters"].cluster_count,
+        "bbox_diagonal": diag, "errors": {int(f): e for f, e in sorted(errors.items())},
+        "max_error_before_change": max(before) if before else None,
+        "ours": ours, "reference": theirs, "wall_s": wall, "notes": notes,
+    }
+
+
+def run_conformance(*, profiles, device: str, frames: int, pattern: str | None = None) -> dict:
+    root = runs_dir()
+    if root is None:
+        return {"available": False, "runs": [],
+                "message": "reference runs not found: no runs/ folder beside the reference scenes "
+                           "(../shared/reference or CSM_REFERENCE_DIR)"}
+    rows = []
+    for name in run_names(root, pattern):
+        for profile in profiles:
+            try:
+                r = run_conformance_one(root, name, profile=profile, device=device, frames=frames)
+            except SceneUnavailable as exc:
+                rows.append({"run": name, "profile": profile, "skipped": str(exc)})
+                print(f"# {name}: skipped ({exc})", flush=True)
+                continue
+            rows.append(r)
+            print(f"# {name} [{profile}]: worst error before the first change {r['max_error_before_change']:.3g}, "
+                  f"{r['wall_s']:.1f} s", flush=True)
+    return {"available": True, "device": device, "frames": frames, "runs": rows}
+
+
+def conformance_text(result: dict) -> str:
+    from .report import fmt, table
+
+    if not result["available"]:
+        return f"# {result['message']}"
+    parts = []
+    done = [r for r in result["runs"] if "skipped" not in r]
+    frames = sorted({f for r in done for f in r["errors"]})
+    if done:
+        cols = ["frame"] + [f"{r['run']} [{r['profile']}]" for r in done]
+        rows = [[f] + [r["errors"].get(f, float("nan")) for r in done] for f in frames]
+        parts.append("relative RMS error (RMS distance / frame-0 bbox diagonal; '-': counts differ)")
+        parts.append(table(cols, rows))
+        keys = ["first_change", "change_frames"] + [f"{k}_{f}" for f in COUNT_FRAMES for k in ("particles", "clusters")]
+        srows = []
+        for r in done:
+            srows.append([r["run"], r["profile"], fmt(r["max_error_before_change"])] +
+                         [f"{fmt(r['ours'][k])} / {fmt(r['reference'][k])}" for k in keys])
+        parts.append("\ntopology changes (ours / reference)")
+        parts.append(table(["run", "profile", "worst error before change"] + keys, srows))
+    for r in result["runs"]:
+        if "skipped" in r:
+            parts.append(f"# {r['run']} [{r['profile']}]: skipped ({r['skipped']})")
+    return "\n".join(parts)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--profile", action="append", choices=PROFILES, default=None,
+                        help="solver profile (repeat for several; default reference_2016)")
+    parser.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N | auto")
+    parser.add_argument("--frames", type=int, default=300, help="frames to run (the runs hold up to 300)")
+    parser.add_argument("--run", default=None, metavar="TEXT", help="only runs whose name contains TEXT")
+    parser.add_argument("--json", metavar="PATH", help="also write the result as JSON to PATH")
+
+
+def main(args) -> int:
+    import sys
+
+    from csm_ros.solver.model import resolve_device
+
+    from .provenance import run_header
+    from .report import emit
+
+    dev = resolve_device(args.device)
+    r = run_conformance(profiles=args.profile or ["reference_2016"], device=dev, frames=args.frames, pattern=args.run)
+    emit(run_header(sys.argv[1:], [dev]), conformance_text(r), r, args.json)
+    return 0
