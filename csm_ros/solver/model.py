@@ -50,17 +50,25 @@ class Model:
         total_mass: the scene's mass [kg] (the scale of the culling threshold).
         body_radius: host float64 [B] collision radius of every body [m]; max_particle_radius [m].
         body_material: host list [B] of each body's own ``material.*`` / ``fracture.*`` overrides.
+        body_cluster_radius: host float64 [B] clustering radius h of every body [m] (the proxy
+            sphere radius of the reference_2016 self-collision; 0 when not known).
+        cluster_collision_blend: beta of the reference_2016 self-collision [1] (the reference
+            scenes' collisionRestitution, 0.5).
     Planes and every other interaction live in `Control` (they are addressable at runtime).
     """
 
     def __init__(self, topology: Topology, device: str, body_radius=None,
-                 capacity: tuple[int, int, int] | None = None, body_material=None):
+                 capacity: tuple[int, int, int] | None = None, body_material=None, body_cluster_radius=None,
+                 cluster_collision_blend: float = 0.5):
         self.device = device
         bodies = int(np.max(topology.particle_body)) + 1 if topology.particle_count else 1
         self.body_radius = (np.zeros(bodies) if body_radius is None else
                             np.asarray(body_radius, np.float64).reshape(-1))
         self.max_particle_radius = float(self.body_radius.max()) if len(self.body_radius) else 0.0
         self.body_material = list(body_material) if body_material is not None else [{} for _ in range(bodies)]
+        self.body_cluster_radius = (np.zeros(bodies) if body_cluster_radius is None else
+                                    np.asarray(body_cluster_radius, np.float64).reshape(-1))
+        self.cluster_collision_blend = float(cluster_collision_blend)
         if capacity is None:
             capacity = tuple(max(16, int(math.ceil(CAPACITY_HEADROOM * n))) for n in
                              (topology.particle_count, topology.cluster_count, topology.membership_count))

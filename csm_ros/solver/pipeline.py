@@ -4,7 +4,9 @@ Only what the scene needs: no plastic flow or commit when plasticity is off, no 
 limiting with zero iterations, no grip pass without grips, no contact loops without planes or
 cylinders, no projectile stage without projectiles, no collision stage for a single unbroken
 body (or with ``contact.collisions`` off), no fracture detection when fracture is off. `force_all` turns every
-stage on (`Solver.ALL_STAGES`, set by the pruning benchmark's solver subclass).
+stage on (`Solver.ALL_STAGES`, set by the pruning benchmark's solver subclass). Profile
+``reference_2016`` replaces the collision stage between pieces by the reference's cluster-proxy
+self-collision (`self_collisions`, on with ``contact.collisions``).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ class Pipeline:
     projectiles: bool
     collisions: bool
     fracture: bool
+    self_collisions: bool = False
 
     @property
     def stages(self) -> tuple[str, ...]:
@@ -30,6 +33,8 @@ class Pipeline:
         names += ["match_clusters", "integrate_goals"]
         if self.strain_limit:
             names += ["strain_limit"]
+        if self.self_collisions:
+            names += ["self_collisions"]
         names += ["finish_substep"]
         if self.projectiles:
             names += ["projectiles"]
@@ -50,12 +55,14 @@ def build_pipeline(params, counts: tuple[int, int, int, int], pieces: int = 1, f
     if force_all:
         return Pipeline(True, True, True, True, True, True, True)
     grips, planes, cylinders, projectiles = counts
+    reference = params.solver_profile == "reference_2016"
     return Pipeline(
         plastic=plasticity_enabled(params) if plastic is None else plastic,
         strain_limit=params.solver_constraint_iterations > 0,
         grips=grips > 0,
         obstacles=planes + cylinders > 0,
         projectiles=projectiles > 0,
-        collisions=bool(params.contact_collisions) and pieces > 1,
+        collisions=bool(params.contact_collisions) and pieces > 1 and not reference,
         fracture=fracture_enabled(params) if fracture is None else fracture,
+        self_collisions=bool(params.contact_collisions) and reference,
     )

@@ -101,7 +101,9 @@ class Simulation:
 
     def _build_initial(self) -> None:
         self.model = Model(self._initial_topology, self.device, self._body_radius,
-                           body_material=[b.material for b in self.scene.bodies])
+                           body_material=[b.material for b in self.scene.bodies],
+                           body_cluster_radius=[b.clustering.neighbor_radius for b in self.scene.bodies],
+                           cluster_collision_blend=float(self.scene.extra.get("collision_restitution", 0.5)))
         host = self._initial_host()
         pieces = len(np.unique(host["particle_fragment"]))
         self.state = State.from_host(self.model, host, self._initial_topology,

@@ -38,6 +38,7 @@ from .materials import MaterialTable
 from .kernels.strain_limit import strain_limit_clusters, strain_limit_particles
 from .params import REFERENCE_DT, SPEC_BY_NAME
 from .pipeline import Pipeline, build_pipeline
+from .reference_collisions import ReferenceCollisionStage
 
 
 class StepReport:
@@ -128,6 +129,7 @@ class Solver:
         self._allocate_scratch()
         self.fracture = None  # the FractureStage, made by `attach` when a step first needs it
         self.collisions = None
+        self.self_collisions = None  # reference_2016 profile only
         self._fragment_count = 1
         self.pipeline = self._build_pipeline()
 
@@ -185,6 +187,8 @@ class Solver:
                               self.ALL_STAGES, plastic=self.materials.plastic, fracture=self.materials.fracture)
         if pipe.collisions and self.collisions is None:
             self.collisions = CollisionStage(self.model)
+        if pipe.self_collisions and self.self_collisions is None:
+            self.self_collisions = ReferenceCollisionStage(self.model)
         return pipe
 
     # -- buffers ------------------------------------------------------------------------------
@@ -434,6 +438,8 @@ class Solver:
                             run_if(binding[it - 1:it], cluster_pass, graph_node=False)
                         run_if(binding[it:it + 1], particle_pass, graph_node=False)
                     timed("strain_limit", iteration)
+            if pipe.self_collisions:  # after the velocity update (S12), so it moves positions only
+                timed("self_collisions", lambda: self.self_collisions.run(state))
             timed("finish_substep", lambda: wp.launch(
                 finish_substep, dim=N, device=dev,
                 inputs=[active, x, self._x_corr, state.particle_flags, 1.0 / h, h, state.sim_time, pl.struct, cy.struct,
