@@ -10,10 +10,10 @@ no plastic factor); if |y| < rho it is moved towards the closer of z = xbar_d + 
 and z' = xbar_d + h_d (x_i - xbar_d)/|x_i - xbar_d|: x_i <- beta z + (1 - beta) x_i. Positions
 only: the solver runs it after the velocity update, so the move never becomes velocity.
 
-Where this differs from the reference (docs/PROFILES.md): the reference walks cluster pairs
-in its grid order and moves particles in place; here every particle applies its own
-corrections in the order (its clusters ascending, then d ascending) from the cluster data of
-the start of the pass, which is the same set of corrections. Pairs with a cluster that has
+The reference walks the candidate cluster pairs (i < j, sorted) and moves particles in place;
+the cluster data stay those of the start of the pass, so a particle's result depends only on
+the order of its own corrections: here every particle applies them in the same pair order.
+Where this differs from the reference (docs/PROFILES.md): pairs with a cluster that has
 split are skipped (the reference keeps split halves and their former neighbours as neighbours
 through particle lineage and adds half-spaces to the proxies, neither of which is stored
 here), and a proxy d needs at least `MIN_PROXY_MEMBERS` members (the reference tests only the
@@ -87,6 +87,26 @@ def reference_neighbours(
             neighbours[b * stride + a] = 1
 
 
+@wp.func
+def proxy_pair(
+    c: int,
+    d: int,
+    cluster_offsets: wp.array(dtype=int),
+    cluster_width: wp.array(dtype=float),
+    cluster_clock: wp.array(dtype=float),
+    cluster_com: wp.array(dtype=wp.vec3d),
+    neighbours: wp.array(dtype=int),
+    stride: int,
+):
+    """Whether members of cluster c are tested against the proxy of d: not neighbours,
+    neither has split, d has `MIN_PROXY_MEMBERS` members, |xbar_c - xbar_d| < h_c + h_d."""
+    if d == c or neighbours[c * stride + d] != 0 or cluster_clock[c] < 1.0e30 or cluster_clock[d] < 1.0e30:
+        return False
+    if cluster_offsets[d + 1] - cluster_offsets[d] < MIN_PROXY_MEMBERS:
+        return False
+    return wp.length(wp.vec3(cluster_com[c] - cluster_com[d])) < cluster_width[c] + cluster_width[d]
+
+
 @wp.kernel
 def reference_self_collide(
     active: wp.array(dtype=int),
@@ -107,42 +127,52 @@ def reference_self_collide(
     # state (in/out: a particle reads only its own position)
     x: wp.array(dtype=wp.vec3),
 ):
-    """The corrections of particle p against every proxy it may touch (module docstring);
+    """The corrections of particle p against every proxy it may touch (module docstring), in
+    the reference's order: by the cluster pair (smaller index, larger index) ascending.
     body_proxy_radius [m] per body, blend = beta (collisionRestitution)."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
     n_clusters = active[CLUSTERS]
+    start = particle_offsets[p]
+    end = particle_offsets[p + 1]
     xp = x[p]
     moved = int(0)
-    for j in range(particle_offsets[p], particle_offsets[p + 1]):
-        c = member_cluster[particle_members[j]]
-        if cluster_clock[c] < 1.0e30:
+    last = int(-1)
+    none = n_clusters * stride + n_clusters
+    while True:
+        # the next pair (c of p, proxy d) in key order
+        best = none
+        best_d = int(-1)
+        for j in range(start, end):
+            c = member_cluster[particle_members[j]]
+            for d in range(n_clusters):
+                key = wp.min(c, d) * stride + wp.max(c, d)
+                if key > last and key < best:
+                    if proxy_pair(c, d, cluster_offsets, cluster_width, cluster_clock, cluster_com, neighbours,
+                                  stride):
+                        best = key
+                        best_d = d
+        if best_d < 0:
+            break
+        last = best
+        d = best_d
+        com_d = wp.vec3(cluster_com[d])
+        h_d = cluster_width[d]
+        rel = xp - com_d
+        dist = wp.length(rel)
+        if dist >= h_d or dist <= 0.0:
             continue
-        com_c = wp.vec3(cluster_com[c])
-        for d in range(n_clusters):
-            if d == c or neighbours[c * stride + d] != 0 or cluster_clock[d] < 1.0e30:
-                continue
-            if cluster_offsets[d + 1] - cluster_offsets[d] < MIN_PROXY_MEMBERS:
-                continue
-            com_d = wp.vec3(cluster_com[d])
-            h_d = cluster_width[d]
-            if wp.length(com_c - com_d) >= cluster_width[c] + h_d:
-                continue
-            rel = xp - com_d
-            dist = wp.length(rel)
-            if dist >= h_d or dist <= 0.0:
-                continue
-            y = cluster_transform_inv[d] @ rel
-            ylen = wp.length(y)
-            rho = body_proxy_radius[cluster_body[d]]
-            if ylen >= rho or ylen <= 0.0:
-                continue
-            z = com_d + cluster_transform[d] @ (y * (rho / ylen))
-            z2 = com_d + rel * (h_d / dist)
-            if wp.length_sq(z2 - xp) < wp.length_sq(z - xp):
-                z = z2
-            xp = blend * z + (1.0 - blend) * xp
-            moved = 1
+        y = cluster_transform_inv[d] @ rel
+        ylen = wp.length(y)
+        rho = body_proxy_radius[cluster_body[d]]
+        if ylen >= rho or ylen <= 0.0:
+            continue
+        z = com_d + cluster_transform[d] @ (y * (rho / ylen))
+        z2 = com_d + rel * (h_d / dist)
+        if wp.length_sq(z2 - xp) < wp.length_sq(z - xp):
+            z = z2
+        xp = blend * z + (1.0 - blend) * xp
+        moved = 1
     if moved != 0:
         x[p] = xp
