@@ -32,6 +32,7 @@ from .conditional import run_if
 from .kernels import pieces as pk
 from .kernels import topology_change as tk
 from .kernels.fracture import Detection
+from .kernels.profile import profile_code
 from .kernels.reductions import launch_per_cluster
 from .kernels.scan import Scanner
 from .splitting import RELATIVE_MIN_CLUSTER_MASS, FractureEvent
@@ -129,10 +130,12 @@ class FractureStage:
         detection.boost, detection.falloff = float(params.fracture_toughness_boost), float(params.fracture_toughness_falloff)
         detection.dt, detection.delay_repeated = float(params.solver_dt), int(bool(params.fracture_delay_repeated))
         detection.exhausted = int(self.exhausted)
+        detection.profile = profile_code(params)
         threshold = float(params.fracture_outlier_threshold)
         threshold = threshold if np.isfinite(threshold) and threshold > 0.0 else 0.0
         launch_per_cluster(tk.cluster_centres, C, device=d,
-                           inputs=[t, r, x, solver.materials.rows, threshold, solver.cluster_stretch, detection, w],
+                           inputs=[t, r, x, solver.materials.rows, threshold, solver.cluster_stretch, detection, w,
+                                   solver.cluster_stretch_dir],
                            outputs=[])
         run_if(self.counters[tk.CANDIDATES:tk.CANDIDATES + 1],
                lambda: self._split(solver, state, params, t, r, w, threshold))

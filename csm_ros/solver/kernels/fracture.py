@@ -5,9 +5,15 @@ sigma_1 - 1 > tau_c = tau_b * scale_c * (1 + boost * exp(-falloff * t_c)), and i
 after a split (tau_b: the toughness of the cluster's body; `just_fractured`, cleared once sigma_1 - 1 <= tau_c). Evaluated by the
 fracture stage's cluster pass (`topology_change.cluster_centres`); the candidate count gates
 the device topology change (`fracture.FractureStage`); nothing is read back.
+
+Profile ``reference_2016`` (`kernels/profile.py`): the criterion is |sigma_1 - 1| > tau_c (it
+also fires on compression), and a candidate is tested again on the positions at the end of the
+step, whose largest right singular vector is then the split normal (`topology_change.cluster_centres`).
 """
 
 import warp as wp
+
+from .profile import REFERENCE_2016
 
 
 @wp.struct
@@ -19,6 +25,24 @@ class Detection:
     dt: float
     delay_repeated: int
     exhausted: int
+    profile: int
+
+
+@wp.func
+def cluster_toughness(clock: float, toughness: float, scale: float, d: Detection):
+    """tau_c of a cluster whose fracture clock reads `clock` [s]."""
+    tau = toughness * scale
+    if d.boost > 0.0 and clock < 1.0e30:
+        tau = tau * (1.0 + d.boost * wp.exp(-d.falloff * clock))
+    return tau
+
+
+@wp.func
+def stretch_deviation(stretch: float, d: Detection):
+    """sigma_1 - 1 (profile reference_2016: |sigma_1 - 1|)."""
+    if d.profile == REFERENCE_2016:
+        return wp.abs(stretch - 1.0)
+    return stretch - 1.0
 
 
 @wp.func
@@ -35,10 +59,8 @@ def excess_over_toughness(
     fracture clock by dt and clears its waiting flag once its stretch is back under its
     toughness (`toughness`: its body's; `scale`: its multiplier)."""
     clock = cluster_fracture_clock[c]
-    tau = toughness * scale
-    if d.boost > 0.0 and clock < 1.0e30:
-        tau = tau * (1.0 + d.boost * wp.exp(-d.falloff * clock))
-    excess = stretch - 1.0 - tau
+    tau = cluster_toughness(clock, toughness, scale, d)
+    excess = stretch_deviation(stretch, d) - tau
     waiting = cluster_just_fractured[c] != 0 and d.delay_repeated != 0
     if waiting and excess <= 0.0:
         cluster_just_fractured[c] = 0

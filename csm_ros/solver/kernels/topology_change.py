@@ -32,7 +32,10 @@ import warp as wp
 from ..materials import MAX_STRETCH, TOUGHNESS, MaterialRow
 from ..topology import PINV_ABSOLUTE_SPREAD, PINV_RELATIVE_TOL
 from .active import CLUSTERS, MEMBERS, PARTICLES
-from .fracture import Detection, excess_over_toughness
+from .fracture import Detection, cluster_toughness, excess_over_toughness, stretch_deviation
+from .linalg import safe_inverse, signed_svd
+from .profile import REFERENCE_2016
+from .shape_matching import cluster_frame
 from .reductions import block_max, block_sum
 
 # -- counters (int [COUNTER_SLOTS]) ------------------------------------------------------------
@@ -256,13 +259,22 @@ def is_outlier(xp: wp.vec3d, com: wp.vec3d, q: wp.vec3, limit: float):
 
 @wp.kernel
 def cluster_centres(t: Members, r: Rows, x: wp.array(dtype=wp.vec3), material: wp.array(dtype=MaterialRow),
-                    threshold: float, stretch: wp.array(dtype=float), detection: Detection, w: Work):
+                    threshold: float, stretch: wp.array(dtype=float), detection: Detection, w: Work,
+                    stretch_dir: wp.array(dtype=wp.vec3)):
     """The fracture stage's cluster pass, one block per cluster (capacity): detection
     (`kernels/fracture.py`: the excess of a candidate in `excess`, counted in `CANDIDATES`), the
     centre of mass from the current positions [m] (float64), the outlier distance test of the
-    members (`member_outlier`, counted in `OUTLIER_HINT`), the per-step cluster scratch reset."""
+    members (`member_outlier`, counted in `OUTLIER_HINT`), the per-step cluster scratch reset.
+    Profile reference_2016: a candidate stays one only if its elastic deformation from the
+    current positions still deviates by at least tau_c, and its `stretch_dir` becomes that
+    deformation's largest right singular vector (the reference's S8 re-test)."""
     c, lane = wp.tid()
     live = c < t.active[CLUSTERS]
+    retest = live and detection.profile == REFERENCE_2016
+    apq = wp.mat33(0.0)
+    if retest:
+        frame_com, apq, frame_qbar = cluster_frame(c, lane, t.cluster_offsets, t.member_particle, t.member_mass,
+                                                   t.member_rest_offset, t.cluster_mass64, t.cluster_mq, x)
     start = int(0)
     end = int(0)
     if live:
@@ -299,8 +311,15 @@ def cluster_centres(t: Members, r: Rows, x: wp.array(dtype=wp.vec3), material: w
         w.status[c] = NOT_CANDIDATE
         excess = float(0.0)
         if live:
-            excess = excess_over_toughness(c, stretch[c], material[t.cluster_body[c]][TOUGHNESS],
-                                           r.toughness_scale[c], detection, r.clock, r.just_fractured)
+            toughness = material[t.cluster_body[c]][TOUGHNESS]
+            excess = excess_over_toughness(c, stretch[c], toughness, r.toughness_scale[c], detection, r.clock,
+                                           r.just_fractured)
+            if retest and excess > 0.0:
+                u, sigma, v = signed_svd(apq @ t.cluster_aqq_inv[c] @ safe_inverse(r.fp[c]))
+                tau = cluster_toughness(r.clock[c] - detection.dt, toughness, r.toughness_scale[c], detection)
+                if stretch_deviation(sigma[0], detection) < tau:
+                    excess = 0.0
+                stretch_dir[c] = wp.vec3(v[0, 0], v[1, 0], v[2, 0])
         w.excess[c] = excess
         if excess > 0.0:
             w.status[c] = UNDECIDED_CANDIDATE
