@@ -202,9 +202,11 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
     from factories import box_scene
 
     from csm_ros.solver import Simulation, scene_params
+    from csm_ros.solver.kernels.profile import PROFILE_CODES
     from csm_ros.solver.kernels.reductions import launch_per_cluster
     from csm_ros.solver.kernels.strain_limit import strain_limit_clusters, strain_limit_particles
 
+    CSM = PROFILE_CODES["csm"]
     scene = box_scene(size=(0.6, 0.2, 0.2), spacing=0.05, n_clusters=4, seed=1)
     over = {"solver.device": "cpu", "solver.gravity": (0.0, 0.0, 0.0), "material.max_stretch": 0.1}
     sim = Simulation(scene, scene_params(scene, overrides=over))
@@ -219,7 +221,7 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
     def cluster_pass(binding, it):
         launch_per_cluster(strain_limit_clusters, sim.model.cluster_capacity, device="cpu",
                            inputs=[m.active] + cluster_model + [m.cluster_width, st.particle_q, st.cluster_fp, 0,
-                                                                m.cluster_body, sv.materials.rows, it],
+                                                                m.cluster_body, sv.materials.rows, it, CSM],
                            outputs=[sv._cluster_com, sv._cluster_qbar, sv._cluster_transform, sv._cluster_shift,
                                     sv._cluster_spin, sv._cluster_binds, binding])
 
@@ -229,7 +231,7 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
                   inputs=[m.active, m.particle_offsets, m.particle_members, m.member_cluster, m.member_share,
                           m.member_rest_offset, m.cluster_width, sv._cluster_com, sv._cluster_qbar,
                           sv._cluster_transform, sv._cluster_shift, sv._cluster_spin, sv._cluster_binds, binding, it,
-                          st.particle_flags, m.cluster_body, sv.materials.rows, 1.0, st.particle_q],
+                          st.particle_flags, m.cluster_body, sv.materials.rows, 1.0, CSM, st.particle_q],
                   outputs=[out, wp.zeros_like(st.particle_q)])
         return out.numpy()[: m.particle_count]
 
