@@ -15,6 +15,10 @@ CASES = {
                            "solver.relaxation": 0.5},
     "ground_contact": {"contact.friction": 0.3, "contact.restitution": 0.2},
 }
+#: The same cases with the 2016 reference's step (docs/PROFILES.md), followed by the oracle on
+#: its own terms.
+CASES.update({f"reference_2016_{name}": {**over, "solver.profile": "reference_2016"}
+              for name, over in list(CASES.items())})
 
 
 def _devices():
@@ -28,7 +32,7 @@ def _devices():
 @pytest.mark.parametrize("case", list(CASES))
 @pytest.mark.parametrize("seed", [0, 1])
 def test_warp_step_matches_oracle(case, seed, device):
-    planes = [ground(-0.12)] if case == "ground_contact" else []
+    planes = [ground(-0.12)] if case.endswith("ground_contact") else []
     scene = box_scene(seed=seed, n_clusters=6, planes=planes)
     params = scene_params(scene, overrides={"solver.device": device, **CASES[case]})
     sim = Simulation(scene, params)
@@ -60,4 +64,6 @@ def test_warp_step_matches_oracle(case, seed, device):
     if params.material_flow_rate > 0:
         fp = sim.state.cluster_fp.numpy()[: topo.cluster_count]
         assert not np.allclose(ref.fp, np.eye(3), atol=1e-3), "the plastic case must actually flow"
+        if params.solver_profile == "reference_2016":  # its left factor is any rotation (signs of V):
+            fp, ref.fp = np.swapaxes(fp, 1, 2) @ fp, np.swapaxes(ref.fp, 1, 2) @ ref.fp  # compare F^pT F^p
         assert np.abs(fp - ref.fp).max() < 1e-4

@@ -15,6 +15,12 @@ Per substep of length h = dt / substeps:
     6. static plane contacts;
     7. commit of the plastic state.
 
+With ``solver.profile`` = ``reference_2016`` it follows the 2016 reference code instead
+(ALGORITHM.md sections 6-8 and 10.1 as written there, docs/PROFILES.md): goal rotation U V^T of
+the SVD of F^e without reflection fix, strain-limiting rotation the polar factor of F^e,
+strain-limiting corrections blended as they are, plastic flow diag(fhat^gamma) V^T F^p with
+per-step rates, plane contacts 1e-5 m past the plane with the whole normal velocity removed.
+
 Shapes: N particles, C clusters, K memberships (see `Topology`).
 """
 
@@ -26,6 +32,14 @@ from typing import Sequence
 import numpy as np
 
 from .params import REFERENCE_DT, plasticity_enabled
+
+#: How far [m] a reference_2016 plane contact pushes a particle past the plane (ALGORITHM.md 10.1).
+REFERENCE_PLANE_EPSILON = 1e-5
+
+
+def is_reference(params) -> bool:
+    """Whether `params` select the reference_2016 profile."""
+    return params.solver_profile == "reference_2016"
 from .topology import Topology
 
 #: Smallest signed singular value of F^e for which plastic flow is computed (ALGORITHM.md §7).
@@ -72,8 +86,11 @@ class ClusterFrame:
         sigma: [C, 3] signed singular values, sigma1 >= sigma2 >= |sigma3|, sign(det Fe) on sigma3.
         R: [C, 3, 3] goal rotation: the rotation of the polar decomposition of A_pq (F^p)^T (of
             A_pq when not plastic), i.e. the rotation that best matches the (plastic) rest shape,
-            which makes the goal forces of every cluster torque-free (det +1).
+            which makes the goal forces of every cluster torque-free (det +1); reference_2016:
+            U V^T of an SVD of F^e with singular values >= 0 (a reflection when det F^e < 0).
         T: [C, 3, 3] goal transform R F^p if plastic, else R.
+        T_limit: [C, 3, 3] strain-limiting transform: T; reference_2016: the polar rotation of
+            F^e (det +1), times F^p if plastic.
     """
 
     com: np.ndarray
@@ -84,6 +101,7 @@ class ClusterFrame:
     V: np.ndarray
     R: np.ndarray
     T: np.ndarray
+    T_limit: np.ndarray
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -124,10 +142,12 @@ def cluster_centres(topo: Topology, x: np.ndarray) -> np.ndarray:
     return s / np.where(M > 0.0, M, 1.0)[:, None]
 
 
-def cluster_frames(topo: Topology, x: np.ndarray, fp: np.ndarray, plastic: bool) -> ClusterFrame:
+def cluster_frames(topo: Topology, x: np.ndarray, fp: np.ndarray, plastic: bool, reference: bool = False
+                   ) -> ClusterFrame:
     """Centres, deformation gradients and goal transforms of every cluster for positions x [N,3] m.
 
-    fp: [C, 3, 3] plastic deformation used when `plastic` (ignored otherwise).
+    fp: [C, 3, 3] plastic deformation used when `plastic` (ignored otherwise); reference: the
+    reference_2016 rotations (see `ClusterFrame`).
     """
     C = topo.cluster_count
     com = cluster_centres(topo, x)
@@ -138,10 +158,18 @@ def cluster_frames(topo: Topology, x: np.ndarray, fp: np.ndarray, plastic: bool)
     F = apq @ topo.cluster_aqq_inv
     Fe = F @ np.linalg.inv(fp) if plastic else F
     U, sigma, V = signed_svd(Fe)
-    Ur, _, Vr = signed_svd(apq @ np.swapaxes(fp, 1, 2) if plastic else apq)
-    R = Ur @ np.swapaxes(Vr, 1, 2)
+    if reference:
+        u, _, vh = np.linalg.svd(Fe)  # singular values >= 0, no reflection fix
+        R = u @ vh
+        polar = U @ np.swapaxes(V, 1, 2)
+        T_limit = polar @ fp if plastic else polar
+    else:
+        Ur, _, Vr = signed_svd(apq @ np.swapaxes(fp, 1, 2) if plastic else apq)
+        R = Ur @ np.swapaxes(Vr, 1, 2)
     T = R @ fp if plastic else R
-    return ClusterFrame(com=com, F=F, Fe=Fe, U=U, sigma=sigma, V=V, R=R, T=T)
+    if not reference:
+        T_limit = T
+    return ClusterFrame(com=com, F=F, Fe=Fe, U=U, sigma=sigma, V=V, R=R, T=T, T_limit=T_limit)
 
 
 def plastic_update(frame: ClusterFrame, fp: np.ndarray, hardening: np.ndarray, params, h: float
@@ -151,8 +179,10 @@ def plastic_update(frame: ClusterFrame, fp: np.ndarray, hardening: np.ndarray, p
     Flow (sigma3 >= 1e-4 and eps > yield + K alpha): F^p <- V diag(fhat^gamma) V^T F^p with
     fhat = sigma / cbrt(sigma1 sigma2 sigma3), eps = |fhat - 1|,
     gamma = min(1, nu (h / dt0) (eps - lambda_e) / eps). Always alpha += |sigma - 1| h / dt0.
+    reference_2016: F^p <- diag(fhat^gamma) V^T F^p and h / dt0 replaced by 1 (per step).
     """
-    scale = h / REFERENCE_DT
+    reference = is_reference(params)
+    scale = 1.0 if reference else h / REFERENCE_DT
     sigma, V = frame.sigma, frame.V
     fp_new = fp.copy()
     ok = sigma[:, 2] >= PLASTIC_MIN_SINGULAR_VALUE
@@ -168,7 +198,8 @@ def plastic_update(frame: ClusterFrame, fp: np.ndarray, hardening: np.ndarray, p
             gamma = np.minimum(1.0, params.material_flow_rate * scale * (e - l) / e)
             stretch = fhat[flow] ** gamma[:, None]
             Vf = V[idx]
-            fp_new[idx] = (Vf * stretch[:, None, :]) @ np.swapaxes(Vf, 1, 2) @ fp[idx]
+            flow_t = stretch[:, :, None] * np.swapaxes(Vf, 1, 2)  # diag(fhat^gamma) V^T
+            fp_new[idx] = (flow_t if reference else Vf @ flow_t) @ fp[idx]
     hard_new = hardening + np.linalg.norm(sigma - 1.0, axis=1) * scale
     return fp_new, hard_new
 
@@ -183,13 +214,15 @@ def strain_limit_iteration(topo: Topology, x: np.ndarray, fp: np.ndarray, params
     """One Jacobi strain-limiting iteration; returns new positions [N, 3] m (x is not modified).
 
     Each cluster's corrections are shifted by their effective-mass-weighted mean, so the
-    iteration changes no cluster's centre of mass and conserves linear momentum exactly.
+    iteration changes no cluster's centre of mass and conserves linear momentum exactly
+    (reference_2016: the corrections are blended as they are).
     """
     N = topo.particle_count
-    fr = cluster_frames(topo, x, fp, plastic)
+    reference = is_reference(params)
+    fr = cluster_frames(topo, x, fp, plastic, reference)
     c = topo.member_cluster
     xi = x[topo.member_particle]
-    y = np.einsum("kij,kj->ki", fr.T[c], topo.member_rest_offset) + fr.com[c]
+    y = np.einsum("kij,kj->ki", fr.T_limit[c], topo.member_rest_offset) + fr.com[c]
     hc = topo.cluster_width[c]
     dist = np.linalg.norm(y - xi, axis=1)
     rho = np.where(hc > 0.0, dist / np.where(hc > 0.0, hc, 1.0), 0.0)
@@ -197,6 +230,18 @@ def strain_limit_iteration(topo: Topology, x: np.ndarray, fp: np.ndarray, params
     pull = (hc > 0.0) & (rho > gam)
     factor = np.where(pull, gam / np.where(pull, rho, 1.0), 1.0)
     z = np.where(pull[:, None], y + factor[:, None] * (xi - y), xi)
+    if not reference:
+        z = _without_rigid_part(topo, fr, xi, z)
+    ghat = _segment_sum(topo.member_share[:, None] * z, topo.member_particle, N)
+    free = _unclustered(topo)
+    ghat[free] = x[free]
+    w = params.solver_relaxation
+    return w * ghat + (1.0 - w) * x
+
+
+def _without_rigid_part(topo: Topology, fr: ClusterFrame, xi: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Strain-limited member positions z [K, 3] m less each cluster's rigid part of z - xi."""
+    c = topo.member_cluster
     # momentum-conserving correction: remove each cluster's rigid part of the displacements,
     # the mass-weighted mean shift and the rotation with the same angular impulse
     mu = topo.member_mass
@@ -213,12 +258,7 @@ def strain_limit_iteration(topo: Topology, x: np.ndarray, fp: np.ndarray, params
     ok = (tr > 0) & (np.linalg.det(inertia) > 1e-4 * tr ** 3)
     spin = np.zeros((C, 3))
     spin[ok] = np.linalg.solve(inertia[ok], torque[ok][:, :, None])[:, :, 0]
-    z = z - mean[c] - np.cross(spin[c], p)
-    ghat = _segment_sum(topo.member_share[:, None] * z, topo.member_particle, N)
-    free = _unclustered(topo)
-    ghat[free] = x[free]
-    w = params.solver_relaxation
-    return w * ghat + (1.0 - w) * x
+    return z - mean[c] - np.cross(spin[c], p)
 
 
 def apply_planes(x: np.ndarray, v: np.ndarray, planes: Sequence, params) -> None:
@@ -226,8 +266,10 @@ def apply_planes(x: np.ndarray, v: np.ndarray, planes: Sequence, params) -> None
 
     len(planes) passes (at least one); per pass, planes in order. Approaching normal velocity is
     reflected with the restitution coefficient, tangential velocity scaled by (1 - friction).
-    x, v: [N, 3] in m and m/s.
+    reference_2016: pushed `REFERENCE_PLANE_EPSILON` past the plane, the whole normal velocity
+    removed. x, v: [N, 3] in m and m/s.
     """
+    reference = is_reference(params)
     if len(planes) == 0:
         return
     e = params.contact_restitution
@@ -240,12 +282,14 @@ def apply_planes(x: np.ndarray, v: np.ndarray, planes: Sequence, params) -> None
             hit = dist < d
             if not np.any(hit):
                 continue
-            x[hit] += (d - dist[hit])[:, None] * n
+            x[hit] += ((REFERENCE_PLANE_EPSILON if reference else 0.0) + d - dist[hit])[:, None] * n
             vh = v[hit]
             vn = vh @ n
             vt = vh - vn[:, None] * n
-            approaching = vn < 0.0
-            vn = np.where(approaching, -e * vn, vn)
+            if reference:
+                vn = np.zeros_like(vn)
+            else:
+                vn = np.where(vn < 0.0, -e * vn, vn)
             vt = (1.0 - mu) * vt
             v[hit] = vt + vn[:, None] * n
 
@@ -263,7 +307,7 @@ def oracle_substep(topo: Topology, s: OracleState, params, h: float, planes: Seq
     q = topo.member_rest_offset
 
     # 1. cluster pass (start-of-substep state)
-    fr = cluster_frames(topo, x0, s.fp, plastic)
+    fr = cluster_frames(topo, x0, s.fp, plastic, is_reference(params))
     M = topo.cluster_mass
     vbar = _segment_sum(topo.member_mass[:, None] * v0[p], c, topo.cluster_count)
     vbar /= np.where(M > 0.0, M, 1.0)[:, None]
