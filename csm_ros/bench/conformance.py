@@ -9,6 +9,9 @@ chosen solver profile (``solver.profile``: ``reference_2016`` or ``csm``). Print
 frame: the relative RMS error (RMS particle distance / frame-0 bounding-box diagonal), while
 the particle count equals the reference's; then the topology-change statistics side by side
 (first change frame, number of change frames, particles and clusters at frames 120/200/300).
+Fracture is chaotic (a split's outcome depends on round-off), so with ``--repeats N`` the run
+is repeated N - 1 times from positions perturbed by `PERTURBATION` x the bounding-box diagonal
+(Gaussian, seeds 1..N-1) and the statistics of every repeat are listed with their range.
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ from .scene_source import SceneUnavailable, load_bench_scene, reference_dir
 #: Frames whose particle and cluster counts are compared.
 COUNT_FRAMES = (120, 200, 300)
 PROFILES = ("reference_2016", "csm")
+#: Standard deviation of the start-position perturbation of a repeat, relative to the diagonal.
+PERTURBATION = 1e-7
 
 
 def runs_dir() -> Path | None:
@@ -98,8 +103,10 @@ def conformance_scene(name: str, clusters, profile: str, device: str):
     return scene, params, notes
 
 
-def run_conformance_one(root: Path, name: str, *, profile: str, device: str, frames: int) -> dict:
-    """One run: per-frame errors while the particle count matches, and the change statistics."""
+def run_conformance_one(root: Path, name: str, *, profile: str, device: str, frames: int,
+                        perturb_seed: int | None = None) -> dict:
+    """One run: per-frame errors while the particle count matches, and the change statistics
+    (`perturb_seed`: start from positions perturbed by `PERTURBATION`, see the module docstring)."""
     from csm_ros.solver import Simulation
 
     ref = load_run(root, name)
@@ -110,6 +117,11 @@ def run_conformance_one(root: Path, name: str, *, profile: str, device: str, fra
         raise SceneUnavailable(f"{name}: {sim.particle_count} particles, the reference has {len(x0)}")
     lo, hi = x0.min(axis=0), x0.max(axis=0)
     diag = float(np.linalg.norm(hi - lo))
+    if perturb_seed is not None:
+        n = sim.particle_count
+        x = sim.state.particle_q.numpy()
+        x[:n] += np.random.default_rng(perturb_seed).normal(scale=PERTURBATION * diag, size=(n, 3))
+        sim.state.particle_q.assign(x)
     last = min(frames, max(ref["frames"]))
     errors, counts = {}, {0: (sim.particle_count, sim.cluster_count)}
     errors[0] = relative_rms(sim.positions(), x0, diag)
@@ -132,7 +144,7 @@ def run_conformance_one(root: Path, name: str, *, profile: str, device: str, fra
     }
 
 
-def run_conformance(*, profiles, device: str, frames: int, pattern: str | None = None) -> dict:
+def run_conformance(*, profiles, device: str, frames: int, pattern: str | None = None, repeats: int = 1) -> dict:
     root = runs_dir()
     if root is None:
         return {"available": False, "runs": [],
@@ -147,10 +159,14 @@ def run_conformance(*, profiles, device: str, frames: int, pattern: str | None =
                 rows.append({"run": name, "profile": profile, "skipped": str(exc)})
                 print(f"# {name}: skipped ({exc})", flush=True)
                 continue
+            if r["reference"]["first_change"] is not None and repeats > 1:
+                r["repeats"] = [r["ours"]] + [
+                    run_conformance_one(root, name, profile=profile, device=device, frames=frames,
+                                        perturb_seed=k)["ours"] for k in range(1, repeats)]
             rows.append(r)
             print(f"# {name} [{profile}]: worst error before the first change {r['max_error_before_change']:.3g}, "
                   f"{r['wall_s']:.1f} s", flush=True)
-    return {"available": True, "device": device, "frames": frames, "runs": rows}
+    return {"available": True, "device": device, "frames": frames, "repeats": repeats, "runs": rows}
 
 
 def conformance_text(result: dict) -> str:
@@ -173,6 +189,19 @@ def conformance_text(result: dict) -> str:
                          [f"{fmt(r['ours'][k])} / {fmt(r['reference'][k])}" for k in keys])
         parts.append("\ntopology changes (ours / reference)")
         parts.append(table(["run", "profile", "worst error before change"] + keys, srows))
+        for r in done:
+            if "repeats" not in r:
+                continue
+            rows = [[k + 1] + [rep[key] for key in keys] for k, rep in enumerate(r["repeats"])]
+            spans = []
+            for key in keys:
+                vals = [rep[key] for rep in r["repeats"] if rep[key] is not None]
+                spans.append(f"{min(vals)}..{max(vals)}" if vals else "-")
+            rows.append(["range"] + spans)
+            rows.append(["reference"] + [r["reference"][key] for key in keys])
+            parts.append(f"\n{r['run']} [{r['profile']}]: {len(r['repeats'])} runs (1: unperturbed; others from "
+                         f"positions perturbed by {PERTURBATION:g} x the diagonal)")
+            parts.append(table(["run"] + keys, rows))
     for r in result["runs"]:
         if "skipped" in r:
             parts.append(f"# {r['run']} [{r['profile']}]: skipped ({r['skipped']})")
@@ -185,6 +214,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N | auto")
     parser.add_argument("--frames", type=int, default=300, help="frames to run (the runs hold up to 300)")
     parser.add_argument("--run", default=None, metavar="TEXT", help="only runs whose name contains TEXT")
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="runs with a topology change: repeat from perturbed starts, fracture statistics of each")
     parser.add_argument("--json", metavar="PATH", help="also write the result as JSON to PATH")
 
 
@@ -197,6 +228,7 @@ def main(args) -> int:
     from .report import emit
 
     dev = resolve_device(args.device)
-    r = run_conformance(profiles=args.profile or ["reference_2016"], device=dev, frames=args.frames, pattern=args.run)
+    r = run_conformance(profiles=args.profile or ["reference_2016"], device=dev, frames=args.frames, pattern=args.run,
+                        repeats=max(1, args.repeats))
     emit(run_header(sys.argv[1:], [dev]), conformance_text(r), r, args.json)
     return 0
