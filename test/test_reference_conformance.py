@@ -84,3 +84,54 @@ def test_conformance_without_runs(monkeypatch, tmp_path):
     r = cf.run_conformance(profiles=["csm"], device="cpu", frames=5)
     assert not r["available"] and "runs" in r["message"]
     assert cf.conformance_text(r).startswith("#")
+
+
+# ------------------------------------------------------------------ profile switches (no data)
+
+def _bar(profile, interactions, **over):
+    from factories import box_scene
+
+    from csm_ros.solver import Simulation, scene_params
+
+    scene = box_scene(size=(1.0, 0.2, 0.2), spacing=0.05, n_clusters=8, seed=1)
+    scene.interactions = list(interactions)
+    params = {"solver.device": "cpu", "solver.gravity": (0.0, -9.81, 0.0), "material.stiffness": 0.5,
+              "solver.profile": profile, **over}
+    return Simulation(scene, scene_params(scene, overrides=params))
+
+
+@pytest.mark.parametrize("profile", ["csm", "reference_2016"])
+def test_grip_timing(profile):
+    """csm moves a grip in the step that sets its velocity; the reference sets it at the end of
+    the step, so its grip stands still in the first step and lags one step behind after."""
+    sim = _bar(profile, [{"type": "moving_plane", "name": "grip", "normal": (1.0, 0, 0), "offset": 0.35,
+                          "velocity": 0.3}], **{"solver.constraint_iterations": 0})
+    rest = sim.state.topology.rest_positions.numpy()[: sim.particle_count]
+    mask = rest[:, 0] > 0.35
+    x0 = sim.positions()
+    steps = 10
+    for _ in range(steps):
+        sim.step()
+    moved = (sim.positions() - x0)[mask, 0]
+    lag = 1 if profile == "reference_2016" else 0
+    np.testing.assert_allclose(moved, 0.3 * (steps - lag) / 60.0, atol=1e-5)
+
+
+@pytest.mark.parametrize("profile", ["csm", "reference_2016"])
+def test_moving_plane_release_after_lifetime(profile):
+    """csm releases a moving plane's particles after its lifetime; the reference keeps them
+    kinematic: they coast with their last velocity (no gravity)."""
+    sim = _bar(profile, [{"type": "moving_plane", "name": "grip", "normal": (1.0, 0, 0), "offset": 0.35,
+                          "velocity": 0.3, "lifetime": 0.1}], **{"solver.constraint_iterations": 0})
+    rest = sim.state.topology.rest_positions.numpy()[: sim.particle_count]
+    mask = rest[:, 0] > 0.35
+    for _ in range(20):
+        sim.step()
+    flags = sim.state.particle_flags.numpy()[: sim.particle_count][mask] & 1
+    v = sim.velocities()[mask]
+    if profile == "reference_2016":
+        assert flags.all()
+        np.testing.assert_allclose(v, np.tile([0.3, 0.0, 0.0], (mask.sum(), 1)), atol=1e-5)
+    else:
+        assert not flags.any()
+        assert v[:, 1].mean() < -0.5  # falling

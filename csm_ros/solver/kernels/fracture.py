@@ -30,8 +30,11 @@ class Detection:
 
 @wp.func
 def cluster_toughness(clock: float, toughness: float, scale: float, d: Detection):
-    """tau_c of a cluster whose fracture clock reads `clock` [s]."""
+    """tau_c of a cluster whose fracture clock reads `clock` [s] (profile reference_2016: a
+    boost replaces the grip multiplier `scale`, as the reference's S1 overwrites it)."""
     tau = toughness * scale
+    if d.boost > 0.0 and d.profile == REFERENCE_2016:
+        tau = toughness
     if d.boost > 0.0 and clock < 1.0e30:
         tau = tau * (1.0 + d.boost * wp.exp(-d.falloff * clock))
     return tau

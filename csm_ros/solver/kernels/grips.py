@@ -33,10 +33,35 @@ GRIP_TANGENT = wp.constant(2)
 @wp.func
 def holding_grip(r: wp.vec3, time: float, grips: GripTable):
     """Index of the first live grip holding rest position r [m], or -1."""
+    return holding_grip_as(r, time, grips, 0)
+
+
+@wp.func
+def holding_grip_as(r: wp.vec3, time: float, grips: GripTable, keep_moving: int):
+    """`holding_grip`; with `keep_moving`, a moving plane past its lifetime still holds (the
+    reference never releases them, ALGORITHM.md pitfall 13)."""
     for k in range(grips.count):
-        if time >= grips.start[k] and time <= grips.end[k] and wp.dot(grips.normal[k], r) > grips.offset[k]:
+        live = time >= grips.start[k] and time <= grips.end[k]
+        if keep_moving != 0 and grips.kind[k] == GRIP_MOVING and time >= grips.start[k]:
+            live = True
+        if live and wp.dot(grips.normal[k], r) > grips.offset[k]:
             return k
     return -1
+
+
+@wp.func
+def grip_motion(k: int, grips: GripTable, r: wp.vec3, xp: wp.vec3, h: float, mode: int):
+    """(position [m], velocity [m/s]) of a particle held by grip k (see `drive_grips`)."""
+    kind = grips.kind[k]
+    if kind == GRIP_MOVING:
+        return xp, grips.speed[k] * grips.normal[k]
+    if kind == GRIP_CONSTRAINT:
+        return r, wp.vec3(0.0)
+    c = grips.center[k]
+    if mode == GRIP_TANGENT:
+        return xp, grips.speed[k] * wp.cross(grips.axis[k], xp - c)
+    q = wp.quat_from_axis_angle(grips.axis[k], grips.speed[k] * h)
+    return xp, (c + wp.quat_rotate(q, xp - c) - xp) / h
 
 
 @wp.kernel
@@ -55,31 +80,31 @@ def drive_grips(
     """Velocity [m/s] of held particles for the substep of length h [s]: moving planes V n;
     twisting/tilting the chord (R(omega h) (x - c) + c - x) / h of the exact rotation about the
     axis through c (mode `GRIP_TANGENT`: omega a x (x - c)); constraint planes pin x to its rest
-    position with v = 0. Mode `GRIP_FLAGS_ONLY` sets only the flags."""
+    position with v = 0. Mode `GRIP_FLAGS_ONLY` sets only the flags, and keeps the particles of
+    a moving plane past its lifetime kinematic (they coast: no velocity is set any more)."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
     r = rest_positions[p]
-    k = holding_grip(r, sim_time[0], grips)
+    if mode == GRIP_TANGENT:  # the end of a reference_2016 step: velocities of live grips only
+        k = holding_grip(r, sim_time[0], grips)
+        if k >= 0:
+            xp, vp = grip_motion(k, grips, r, x[p], h, mode)
+            x[p] = xp
+            v[p] = vp
+        return
+    keep = 0
+    if mode == GRIP_FLAGS_ONLY:
+        keep = 1
+    k = holding_grip_as(r, sim_time[0], grips, keep)
     if k < 0:
         particle_flags[p] = 0
         return
     particle_flags[p] = 1 | ((k + 1) << 1)
-    if mode == GRIP_FLAGS_ONLY:
-        return
-    kind = grips.kind[k]
-    if kind == GRIP_MOVING:
-        v[p] = grips.speed[k] * grips.normal[k]
-    elif kind == GRIP_CONSTRAINT:
-        x[p] = r
-        v[p] = wp.vec3(0.0)
-    elif mode == GRIP_TANGENT:
-        v[p] = grips.speed[k] * wp.cross(grips.axis[k], x[p] - grips.center[k])
-    else:
-        c = grips.center[k]
-        q = wp.quat_from_axis_angle(grips.axis[k], grips.speed[k] * h)
-        xp = x[p]
-        v[p] = (c + wp.quat_rotate(q, xp - c) - xp) / h
+    if mode == GRIP_CHORD:
+        xp, vp = grip_motion(k, grips, r, x[p], h, mode)
+        x[p] = xp
+        v[p] = vp
 
 
 @wp.kernel
