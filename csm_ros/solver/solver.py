@@ -29,9 +29,9 @@ from .kernels.contact import push_out_of_projectiles
 from .kernels.grips import GRIP_CHORD, GRIP_FLAGS_ONLY, GRIP_TANGENT, drive_grips, grip_toughness_scale
 from .kernels import topology_change as ftk
 from .kernels.impulse import apply_impulse
-from .kernels.profile import REFERENCE_2016, profile_code
 from .kernels.integrate import commit_plastic, finish_substep
 from .kernels.output import particle_output_fields
+from .kernels.profile import REFERENCE_2016, profile_code
 from .kernels.reductions import launch_per_cluster
 from .kernels.shape_matching import integrate_goals, match_clusters
 from .materials import MaterialTable
@@ -382,6 +382,7 @@ class Solver:
         x, v = state.particle_q, state.particle_qd
         g, pl, cy, pr = self.tables.grips, self.tables.planes, self.tables.cylinders, self.tables.projectiles
         mat = self.materials.rows
+
         def grips(mode):
             timed("grips", lambda: wp.launch(
                 drive_grips, dim=N, device=dev,
@@ -438,7 +439,7 @@ class Solver:
                             run_if(binding[it - 1:it], cluster_pass, graph_node=False)
                         run_if(binding[it:it + 1], particle_pass, graph_node=False)
                     timed("strain_limit", iteration)
-            if pipe.self_collisions:  # after the velocity update (S12), so it moves positions only
+            if pipe.self_collisions:  # S12: its moves are not in _x_corr, so they never become velocity
                 timed("self_collisions", lambda: self.self_collisions.run(state))
             timed("finish_substep", lambda: wp.launch(
                 finish_substep, dim=N, device=dev,
