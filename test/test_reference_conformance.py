@@ -35,9 +35,8 @@ def _worst(root, name, profile, frames):
 
 
 # (run, frames, bound on the worst relative RMS error of the reference_2016 profile): measured
-# 3.5e-7, 4.8e-6 (impact at frame 42, squash and bounce) and 4.0e-5 (float32
-# round-off grows in this plastic scene: a 3e-7 m perturbation of the start grows alike), see
-# docs/PROFILES.md
+# 3.5e-7, 4.8e-6 (impact at frame 42, squash and bounce) and 4.0e-5 (float32 round-off grows
+# in this plastic scene: a start perturbed by 3e-8 m grows alike), see docs/PROFILES.md
 @pytest.mark.parametrize("name, frames, bound", [
     ("cubeTwistPlastic", 300, 1e-5),
     ("ballDrop", 300, 1e-4),
