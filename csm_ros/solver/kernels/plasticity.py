@@ -25,6 +25,24 @@ FLAT_SIGMA = 1.0e-4
 
 
 @wp.func
+def reference_right_vectors(v: wp.mat33):
+    """V with each column's largest-magnitude entry made positive: the sign convention of the
+    reference's SVD (Eigen's Jacobi SVD accumulates V from the identity and then sorts its
+    columns, so a nearly diagonal F^e gives a permutation with positive entries; det may be -1).
+    The proper V of `signed_svd` differs from it by column signs."""
+    out = v
+    for j in range(3):
+        big = v[0, j]
+        for i in range(1, 3):
+            if wp.abs(v[i, j]) > wp.abs(big):
+                big = v[i, j]
+        if big < 0.0:
+            for i in range(3):
+                out[i, j] = -v[i, j]
+    return out
+
+
+@wp.func
 def plastic_update(
     sigma: wp.vec3,
     v: wp.mat33,
@@ -52,7 +70,8 @@ def plastic_update(
             gamma = wp.min(1.0, flow_rate * dt_ratio * (eps - yield_eff) / eps)
             d = wp.vec3(wp.pow(fhat[0], gamma), wp.pow(fhat[1], gamma), wp.pow(fhat[2], gamma))
             if profile == REFERENCE_2016:
-                fp_new = wp.diag(d) @ wp.transpose(v) @ fp
+                ve = reference_right_vectors(v)
+                fp_new = wp.determinant(ve) * (wp.diag(d) @ wp.transpose(ve) @ fp)
             else:
                 fp_new = v @ wp.diag(d) @ wp.transpose(v) @ fp
     strain = wp.length(sigma - wp.vec3(1.0))
