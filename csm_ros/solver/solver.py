@@ -26,18 +26,20 @@ from .control import Control
 from .fracture import FractureStage
 from .interactions import InteractionTables
 from .kernels.contact import push_out_of_projectiles
-from .kernels.grips import drive_grips, grip_toughness_scale
+from .kernels.grips import GRIP_CHORD, GRIP_FLAGS_ONLY, GRIP_TANGENT, drive_grips, grip_toughness_scale
 from .kernels.health import flag_nonfinite
 from .kernels import topology_change as ftk
 from .kernels.impulse import apply_impulse
 from .kernels.integrate import commit_plastic, finish_substep
 from .kernels.output import particle_output_fields
+from .kernels.profile import REFERENCE_2016, profile_code
 from .kernels.reductions import launch_per_cluster
 from .kernels.shape_matching import integrate_goals, match_clusters
 from .materials import MaterialTable, substep_ratio
 from .kernels.strain_limit import strain_limit_clusters, strain_limit_particles
 from .params import SPEC_BY_NAME
 from .pipeline import Pipeline, build_pipeline
+from .reference_collisions import ReferenceCollisionStage
 
 
 class StepReport:
@@ -132,6 +134,7 @@ class Solver:
         self._allocate_scratch()
         self.fracture = None  # the FractureStage, made by `attach` when a step first needs it
         self.collisions = None
+        self.self_collisions = None  # reference_2016 profile only
         self._fragment_count = 1
         self.pipeline = self._build_pipeline()
 
@@ -189,6 +192,8 @@ class Solver:
                               self.ALL_STAGES, plastic=self.materials.plastic, fracture=self.materials.fracture)
         if pipe.collisions and self.collisions is None:
             self.collisions = CollisionStage(self.model)
+        if pipe.self_collisions and self.self_collisions is None:
+            self.self_collisions = ReferenceCollisionStage(self.model)
         return pipe
 
     # -- buffers ------------------------------------------------------------------------------
@@ -363,7 +368,11 @@ class Solver:
         p, m, t, pipe = self.params, self.model, state.topology, self.pipeline
         n_sub = int(p.solver_substeps)
         h = float(p.solver_dt) / n_sub
-        dt_ratio = substep_ratio(p)  # rate-like constants are per material.rate_step
+        profile = profile_code(p)
+        reference = profile == REFERENCE_2016
+        # rate-like constants are per material.rate_step; the reference's per step, whatever its
+        # length (docs/PROFILES.md)
+        dt_ratio = 1.0 if reference else substep_ratio(p)
         plastic = 1 if pipe.plastic else 0
         # launched over the capacities: the kernels skip rows past the live counts (t.active)
         N, C, dev = m.particle_capacity, m.cluster_capacity, m.device
@@ -388,6 +397,13 @@ class Solver:
         x, v = state.particle_q, state.particle_qd
         g, pl, cy, pr = self.tables.grips, self.tables.planes, self.tables.cylinders, self.tables.projectiles
         mat = self.materials.rows
+
+        def grips(mode):
+            timed("grips", lambda: wp.launch(
+                drive_grips, dim=N, device=dev,
+                inputs=[active, t.rest_positions, g.struct, state.sim_time, h, mode],
+                outputs=[x, v, state.particle_flags]))
+
         # Positions corrected in a substep (strain limiting, contacts) turn into velocity over the
         # substep, except in the first substep after a longer one (a shorter dt): the error it
         # corrects built up over the longer substep, and dividing it by the short one would
@@ -396,16 +412,13 @@ class Solver:
         self._last_substep = h
         for sub in range(n_sub):
             h_vel = h_first if sub == 0 else h
-            if pipe.grips:
-                timed("grips", lambda: wp.launch(
-                    drive_grips, dim=N, device=dev,
-                    inputs=[active, t.rest_positions, g.struct, state.sim_time, h],
-                    outputs=[x, v, state.particle_flags]))
+            if pipe.grips:  # reference_2016: the velocities are set at the end of the substep
+                grips(GRIP_FLAGS_ONLY if reference else GRIP_CHORD)
             if C > 0:
                 timed("match_clusters", lambda: launch_per_cluster(
                     match_clusters, C, device=dev,
                     inputs=[active] + cluster_model + [x, v, state.cluster_fp, state.cluster_hardening,
-                                                       t.cluster_body, mat, plastic, dt_ratio],
+                                                       t.cluster_body, mat, plastic, dt_ratio, profile],
                     outputs=[self._cluster_com, self._cluster_qbar, self._cluster_vel, self._cluster_transform,
                              self._cluster_fp_new, self._cluster_hardening_new, self.cluster_stretch,
                              self.cluster_stretch_dir]))
@@ -422,7 +435,8 @@ class Solver:
                     def cluster_pass(it=it):
                         launch_per_cluster(strain_limit_clusters, C, device=dev,
                                            inputs=[active] + cluster_model + [t.cluster_width, x, state.cluster_fp,
-                                                                              plastic, t.cluster_body, mat, it],
+                                                                              plastic, t.cluster_body, mat, it,
+                                                                              profile],
                                            outputs=[self._cluster_com, self._cluster_qbar, self._cluster_transform,
                                                     self._cluster_shift, self._cluster_spin, self._cluster_binds,
                                                     binding])
@@ -434,7 +448,7 @@ class Solver:
                                                                       self._cluster_shift, self._cluster_spin,
                                                                       self._cluster_binds, binding, it,
                                                                       state.particle_flags, t.cluster_body, mat,
-                                                                      float(p.solver_relaxation), x],
+                                                                      float(p.solver_relaxation), profile, x],
                                   outputs=[x, self._x_corr])
 
                     def iteration(it=it, cluster_pass=cluster_pass, particle_pass=particle_pass):
@@ -447,15 +461,19 @@ class Solver:
                             run_if(binding[it - 1:it], cluster_pass, graph_node=False)
                         run_if(binding[it:it + 1], particle_pass, graph_node=False)
                     timed("strain_limit", iteration)
+            if pipe.self_collisions:  # S12: its moves are not in _x_corr, so they never become velocity
+                timed("self_collisions", lambda: self.self_collisions.run(state))
             timed("finish_substep", lambda: wp.launch(
                 finish_substep, dim=N, device=dev,
                 inputs=[active, x, self._x_corr, state.particle_flags, 1.0 / h_vel, h, state.sim_time, pl.struct, cy.struct,
-                        float(p.contact_friction), float(p.contact_restitution)],
+                        float(p.contact_friction), float(p.contact_restitution), profile],
                 outputs=[x, v]))
+            if pipe.grips and reference:
+                grips(GRIP_TANGENT)
             if pipe.projectiles:
                 timed("projectiles", lambda: wp.launch(
                     push_out_of_projectiles, dim=N, device=dev,
-                    inputs=[active, pr.struct, state.sim_time, h, dt_ratio],
+                    inputs=[active, pr.struct, state.sim_time, h, dt_ratio, profile],
                     outputs=[x, v]))
             if pipe.collisions:
                 apart = self.fracture.multi_piece if self._fracturing() else None

@@ -1,0 +1,136 @@
+"""The reference_2016 profile against the 2016 reference code's own runs (csm_bench conformance).
+
+Short windows of the runs in ../shared/reference/runs (positions are compared only before the
+first topology change; fracture is chaotic and is compared statistically by the benchmark, not
+here). Skipped when the reference data is absent.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from csm_ros.bench import conformance as cf  # noqa: E402
+from csm_ros.solver.params import ParamError, SimParams, apply_overrides  # noqa: E402
+
+
+def _runs():
+    root = cf.runs_dir()
+    if root is None:
+        pytest.skip("reference runs not found (../shared/reference/runs beside the reference scenes, or "
+                    "CSM_REFERENCE_DIR): they ship with the CI workspace only")
+    return root
+
+
+def _worst(root, name, profile, frames):
+    r = cf.run_conformance_one(root, name, profile=profile, device="cpu", frames=frames)
+    expected = [f for f in cf.load_run(root, name)["frames"] if 0 < f <= frames]
+    assert sorted(f for f in r["errors"] if f > 0) == sorted(expected)  # all matched: no topology change
+    return max(r["errors"][f] for f in expected), r
+
+
+# (run, frames, bound on the worst relative RMS error of the reference_2016 profile): measured
+# 3.5e-7, 4.8e-6 (impact at frame 42, squash and bounce) and 4.0e-5 (float32 round-off grows
+# in this plastic scene: a start perturbed by 3e-8 m grows alike), see docs/PROFILES.md
+@pytest.mark.parametrize("name, frames, bound", [
+    ("cubeTwistPlastic", 300, 1e-5),
+    ("ballDrop", 300, 1e-4),
+    ("brokenHeart", 30, 1e-4),
+])
+def test_reference_profile_follows_the_reference_run(name, frames, bound):
+    root = _runs()
+    worst, r = _worst(root, name, "reference_2016", frames)
+    assert worst <= bound, r["errors"]
+
+
+def test_csm_profile_differs_from_the_reference_run():
+    """The switch does something: this project's step is farther from the reference's."""
+    root = _runs()
+    ours, _ = _worst(root, "cubeTwistPlastic", "csm", 20)
+    ref, _ = _worst(root, "cubeTwistPlastic", "reference_2016", 20)
+    assert ours > 100 * ref
+
+
+def test_change_stats_from_counts():
+    counts = {0: (10, 2), 1: (10, 2), 2: (12, 3), 3: (12, 3), 120: (15, 4)}
+    s = cf.change_stats(counts)
+    assert s["first_change"] == 2 and s["change_frames"] == 2
+    assert (s["particles_120"], s["clusters_120"]) == (15, 4) and s["particles_300"] is None
+    assert cf.change_stats(counts, [7])["first_change"] == 7
+
+
+def test_relative_rms():
+    a = np.zeros((4, 3))
+    b = np.zeros((4, 3))
+    b[:, 0] = 2.0
+    assert cf.relative_rms(a, b, 4.0) == pytest.approx(0.5)
+
+
+def test_profile_parameter():
+    assert SimParams().solver_profile == "csm"
+    assert apply_overrides(SimParams(), {"solver.profile": "reference_2016"}).solver_profile == "reference_2016"
+    with pytest.raises(ParamError):
+        apply_overrides(SimParams(), {"solver.profile": "reference"})
+
+
+def test_conformance_without_runs(monkeypatch, tmp_path):
+    monkeypatch.setenv("CSM_REFERENCE_DIR", str(tmp_path / "nowhere"))
+    r = cf.run_conformance(profiles=["csm"], device="cpu", frames=5)
+    assert not r["available"] and "runs" in r["message"]
+    assert cf.conformance_text(r).startswith("#")
+
+
+# ------------------------------------------------------------------ profile switches (no data)
+
+def _bar(profile, interactions, **over):
+    from factories import box_scene
+
+    from csm_ros.solver import Simulation, scene_params
+
+    scene = box_scene(size=(1.0, 0.2, 0.2), spacing=0.05, n_clusters=8, seed=1)
+    scene.interactions = list(interactions)
+    params = {"solver.device": "cpu", "solver.gravity": (0.0, -9.81, 0.0), "material.stiffness": 0.5,
+              "solver.profile": profile, **over}
+    return Simulation(scene, scene_params(scene, overrides=params))
+
+
+@pytest.mark.parametrize("profile", ["csm", "reference_2016"])
+def test_grip_timing(profile):
+    """csm moves a grip in the step that sets its velocity; the reference sets it at the end of
+    the step, so its grip stands still in the first step and lags one step behind after."""
+    sim = _bar(profile, [{"type": "moving_plane", "name": "grip", "normal": (1.0, 0, 0), "offset": 0.35,
+                          "velocity": 0.3}], **{"solver.constraint_iterations": 0})
+    rest = sim.state.topology.rest_positions.numpy()[: sim.particle_count]
+    mask = rest[:, 0] > 0.35
+    x0 = sim.positions()
+    steps = 10
+    for _ in range(steps):
+        sim.step()
+    moved = (sim.positions() - x0)[mask, 0]
+    lag = 1 if profile == "reference_2016" else 0
+    np.testing.assert_allclose(moved, 0.3 * (steps - lag) / 60.0, atol=1e-5)
+
+
+@pytest.mark.parametrize("profile", ["csm", "reference_2016"])
+def test_moving_plane_release_after_lifetime(profile):
+    """csm releases a moving plane's particles after its lifetime; the reference keeps them
+    kinematic: they coast with their last velocity (no gravity)."""
+    sim = _bar(profile, [{"type": "moving_plane", "name": "grip", "normal": (1.0, 0, 0), "offset": 0.35,
+                          "velocity": 0.3, "lifetime": 0.1}], **{"solver.constraint_iterations": 0})
+    rest = sim.state.topology.rest_positions.numpy()[: sim.particle_count]
+    mask = rest[:, 0] > 0.35
+    for _ in range(20):
+        sim.step()
+    flags = sim.state.particle_flags.numpy()[: sim.particle_count][mask] & 1
+    v = sim.velocities()[mask]
+    if profile == "reference_2016":
+        assert flags.all()
+        np.testing.assert_allclose(v, np.tile([0.3, 0.0, 0.0], (mask.sum(), 1)), atol=1e-5)
+    else:
+        assert not flags.any()
+        assert v[:, 1].mean() < -0.5  # falling
