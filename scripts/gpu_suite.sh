@@ -26,7 +26,7 @@ nvidia-smi -L 2>/dev/null | tee "$res/device.txt"
 git log -1 --format='commit %h %cI' 2>/dev/null | tee -a "$res/device.txt"
 if [[ "$what" == fracture ]]; then
   stage "CUDA fracture tests"
-  timeout 300 $py -m pytest -q -p no:cacheprovider -k cuda -rfs test/test_fracture_device.py test/test_fracture.py \
+  timeout 300 $py -m pytest -q -p no:cacheprovider -k cuda -rfs test/test_fracture_device.py test/test_fracture.py test/test_contact_conservation.py \
     test/test_solver_graph.py 2>&1 | grep -v '^Module' | tail -30 | tee "$res/pytest_fracture_cuda.txt"
   save
   stage "fracture scenes"

@@ -180,7 +180,9 @@ def test_node_end_to_end(tmp_path):
                                   "--startup-timeout", "30"])
     assert code == 0
     assert r["clouds_received"] > 0 and r["points_per_cloud"] == load_scene(scene).particle_count
-    assert r["steps_per_second_clock"] > 0 and 0 < r["received_over_steps"] <= 1.0 + 1e-9
+    # at most every step's cloud (one more or less at either end of the window: the clock of a
+    # step goes out before the step, its cloud after it)
+    assert r["steps_per_second_clock"] > 0 and 0 < r["received_over_steps"] <= 1.0 + 2.0 / r["steps_seen_on_clock"]
     assert r["latency_matched"] > 0 and r["latency_step_end_to_receipt"]["median_ms"] > 0
     # the frame is the step period at real time (1/60 s), and the late count a count of clouds
     assert abs(r["frame_ms"] - 1e3 / 60) < 0.5

@@ -7,11 +7,12 @@ reports:
 
 - received cloud rate against the step rate (``/clock`` is published every step; the node's
   own ``steps_per_second`` from its diagnostics is reported beside it);
-- latency from step end to receipt: the node publishes ``/clock`` right after a step and the
-  cloud of the same step after staging and packing, both stamped with the step's simulation
-  time; the middleware's receipt time of the cloud minus the clock message's source (write)
-  time of the same stamp is staging + packing + publish + transport (system clock, same
-  machine; taken from rclpy's message info, so executor delays in this process do not count);
+- latency from the clock to receipt: the node publishes ``/clock`` of a step's end time just
+  before it runs the step, and the cloud of the same step after it, staged and packed, both
+  stamped with that time; the middleware's receipt time of the cloud minus the clock message's
+  source (write) time of the same stamp is step + staging + packing + publish + transport
+  (system clock, same machine; taken from rclpy's message info, so executor delays in this
+  process do not count; the key keeps its name ``latency_step_end_to_receipt``);
 - latency from publish to receipt: the cloud's receipt minus its own source timestamp;
 - at a real-time factor: how late each cloud arrives against its stamp, relative to the
   earliest one, and how many arrive more than one frame (the step period) late;
