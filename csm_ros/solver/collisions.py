@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .kernels.collision import (apply_contact_impulses, cluster_bounds, cluster_contact_impulses, collide_particles,
+from .kernels.collision import (CONTACTS_MARK, CONTACTS_RESCALED, CONTACTS_UNSCALED, apply_contact_impulses,
+                                cluster_bounds, cluster_contact_impulses, collide_particles,
                                 flag_clusters_near_other_pieces, flag_particles_near)
 from .conditional import run_if
 from .kernels.reductions import launch_per_cluster
@@ -112,6 +113,7 @@ class CollisionStage:
         self._cluster_com = wp.zeros(C, dtype=wp.vec3, device=m.device)
         self._particle_near = wp.zeros(m.particle_capacity, dtype=int, device=m.device)
         self._push_scale = wp.ones(m.particle_capacity, dtype=float, device=m.device)
+        self._rescale = wp.zeros(m.particle_capacity, dtype=int, device=m.device)
         #: int [1]: particles whose summed contact push reached the cap in the last contact pass
         self.capped = wp.zeros(1, dtype=int, device=m.device)
 
@@ -153,18 +155,23 @@ class CollisionStage:
                   outputs=[self._particle_near])
         self.capped.zero_()
 
-        def contact_pass(scaled: int) -> None:
+        def contact_pass(mode: int) -> None:
             wp.launch_tiled(collide_particles, dim=[N], block_dim=CONTACT_LANES, device=m.device,
                             inputs=[t.active, self.grid.grid, x, v, t.rest_positions, t.particle_radius,
                                     t.particle_mass, state.particle_fragment, t.particle_body, state.particle_flags,
                                     self._particle_near, max_radius, SELF_CONTACT_REST_GAP, PIECE_CONTACT_SCALE,
                                     float(p.contact_friction), float(p.contact_restitution), 1.0 / h_vel, MAX_PUSH,
-                                    scaled],
-                            outputs=[self._x, self._dv, self._push_scale, self.capped])
+                                    mode],
+                            outputs=[self._x, self._dv, self._push_scale, self.capped, self._rescale])
 
-        contact_pass(0)
-        # again, pairs scaled alike, only where a push reached the cap (the kernel's docstring)
-        run_if(self.capped, lambda: contact_pass(1), graph_node=False)
+        def capped_pairs() -> None:
+            self._rescale.zero_()
+            contact_pass(CONTACTS_MARK)
+            contact_pass(CONTACTS_RESCALED)
+
+        contact_pass(CONTACTS_UNSCALED)
+        # where a push reached the cap: its pairs again, scaled alike (the kernel's docstring)
+        run_if(self.capped, capped_pairs, graph_node=False)
         launch_per_cluster(cluster_contact_impulses, C, device=m.device,
                            inputs=[t.active, t.cluster_offsets, t.member_particle, t.member_mass, t.cluster_mass64,
                                    self.cluster_near, x, self._dv],

@@ -127,6 +127,13 @@ def flag_clusters_near_other_pieces(
             wp.atomic_add(near_count, 0, 1)
 
 
+#: `collide_particles` modes: the unscaled pass, marking the contacts of particles over the push
+#: cap, the pair-wise rescaled pass of the marked particles.
+CONTACTS_UNSCALED = wp.constant(0)
+CONTACTS_MARK = wp.constant(1)
+CONTACTS_RESCALED = wp.constant(2)
+
+
 @wp.kernel
 def collide_particles(
     active: wp.array(dtype=int),
@@ -147,12 +154,13 @@ def collide_particles(
     restitution: float,
     inv_h: float,
     max_push: float,
-    scaled: int,
+    mode: int,
     # outputs
     x_out: wp.array(dtype=wp.vec3),
     dv_out: wp.array(dtype=wp.vec3),
     push_scale: wp.array(dtype=float),
     capped: wp.array(dtype=int),
+    rescale: wp.array(dtype=int),
 ):
     """One Jacobi pass of particle contacts: corrected positions x_out [m] and each particle's
     contact velocity change dv_out [m/s] (applied through its clusters by
@@ -163,21 +171,28 @@ def collide_particles(
 
     Every pair term is equal and opposite in momentum (m_i share_i = m_j share_j, the reduced
     mass), so a pass conserves linear momentum exactly up to round-off, provided both
-    particles of a pair take part (`particle_near` is tested for both) and are scaled alike:
-    with ``scaled == 0`` the terms are unscaled, `push_scale` receives each particle's cap
-    factor (its summed push limited to `max_push` collision radii) and `capped[0]` counts the
-    particles over the cap; the pass is then repeated with ``scaled == 1``, every pair scaled
-    by the smaller factor of its two particles."""
+    particles of a pair take part (`particle_near` is tested for both) and are scaled alike.
+    `mode` (`CONTACTS_UNSCALED`, `CONTACTS_MARK`, `CONTACTS_RESCALED`): unscaled terms, with
+    each particle's cap factor (its summed push limited to `max_push` collision radii) in
+    `push_scale` and the particles over the cap counted in `capped[0]`; then, only when some
+    are, every particle over the cap marks itself and its contacts in `rescale`, and the marked
+    ones are computed again with every pair scaled by the smaller factor of its two particles
+    (the others keep their unscaled result, which that gives too): the cost of the cap stays
+    with the few particles that reach it."""
     i, lane = wp.tid()
-    if i >= active[PARTICLES] or (scaled != 0 and capped[0] == 0):  # (nothing over the cap: done)
+    if i >= active[PARTICLES] or (mode != CONTACTS_UNSCALED and capped[0] == 0):  # (nothing over the cap)
         return
+    if (mode == CONTACTS_MARK and push_scale[i] >= 1.0) or (mode == CONTACTS_RESCALED and rescale[i] == 0):
+        return
+    if mode == CONTACTS_MARK and lane == 0:
+        rescale[i] = 1
     xi = x[i]
     flags = particle_flags[i]
     if (flags & 1) != 0 or particle_near[i] == 0:
         if lane == 0:
             dv_out[i] = wp.vec3(0.0)
             x_out[i] = xi
-            if scaled == 0:
+            if mode == CONTACTS_UNSCALED:
                 push_scale[i] = 1.0
         return
     vi = v[i]
@@ -242,12 +257,15 @@ def collide_particles(
                     dmin = wp.min(piece_scale * dmin, rest_dist)
                     if dist2 >= dmin * dmin:
                         continue
+            if mode == CONTACTS_MARK:
+                rescale[j] = 1  # (every marking thread stores the same value)
+                continue
             dist = wp.sqrt(dist2)
             n = d / dist
             share = particle_mass[j] / (mi + particle_mass[j])
             if (particle_flags[j] & 1) != 0:
                 share = 1.0
-            if scaled != 0:
+            if mode == CONTACTS_RESCALED:
                 share *= wp.min(push_scale[i], push_scale[j])
             push = share * wp.min(dmin - dist, 0.5 * dmin)
             dx += push * n
@@ -259,6 +277,8 @@ def collide_particles(
             dv += (push * inv_h) * n
             if vn < 0.0:
                 dv += share * (-restitution * vn * n - friction * (vr - vn * n))
+    if mode == CONTACTS_MARK:
+        return  # (every lane of the block: the mode is the block's)
     dx = block_sum(dx)
     dv = block_sum(dv)
     if lane != 0:
@@ -272,7 +292,7 @@ def collide_particles(
         scale = max_push * ri / push
     x_out[i] = xi + scale * dx
     dv_out[i] = dv
-    if scaled == 0:
+    if mode == CONTACTS_UNSCALED:
         push_scale[i] = scale
         if scale < 1.0:
             wp.atomic_add(capped, 0, 1)
