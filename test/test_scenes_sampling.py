@@ -81,6 +81,21 @@ def test_heart_matches_reference_heart_extent():
     assert np.abs(bottom[:, 0]).max() < 0.1  # the tip
 
 
+def test_heart_has_the_reference_notch_and_a_rounded_rim():
+    """The outline's top notch lies 0.14 of the height below the lobes (at y = 0.324 m of 0.45 m);
+    the heart is 0.24 m deep in the middle and thins towards its outline."""
+    inside = shapes.heart().inside
+
+    def depth(x, y):
+        z = np.linspace(0.0, 0.12, 241)
+        return 2.0 * z[inside(np.stack([np.full_like(z, x), np.full_like(z, y), z], axis=1))].max(initial=0.0)
+
+    at = lambda *p: inside(np.array(p, dtype=np.float64))  # noqa: E731
+    assert at((0.0, 0.31, 0.0), (0.25, 0.44, 0.0)).all() and not at((0.0, 0.34, 0.0)).any()
+    assert depth(0.0, 0.0) == pytest.approx(0.24) and depth(-0.2, 0.2) > 0.23  # near-constant depth
+    assert 0.1 < depth(0.45, 0.2) < 0.18 and depth(0.0, 0.3) < 0.15  # the rim is rounded
+
+
 def test_bad_arguments():
     shape = shapes.sphere(0.5)
     with pytest.raises(ValueError, match="exactly one"):

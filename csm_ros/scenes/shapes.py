@@ -14,12 +14,25 @@ from typing import Callable
 
 import numpy as np
 
-#: Bounding box of the implicit heart (X^2 + 9/4 Y^2 + Z^2 - 1)^3 - X^2 Z^3 - 9/80 Y^2 Z^3 <= 0
-#: (found numerically): |X| <= 1.13903, |Y| <= 0.67813, -1 <= Z <= 1.23665.
-_HEART_X = 1.13903
-_HEART_Y = 0.67813
-_HEART_Z_LO = -1.0
-_HEART_Z_HI = 1.23665
+#: The heart's outline is the 2D implicit heart (u^2 + v^2 - 1)^3 - K u^2 v^3 <= 0 (lobes towards
+#: +v). K = 1 is the classic curve; K = 5/3 deepens the top notch to 0.140 of the height, as in
+#: the reference heart-bn.txt sample. The outline is star-shaped about (0, _HEART_V_CENTRE) (every
+#: ray from there crosses it once) and spans, found numerically, |u| <= 1.204271 (at v = 0.671)
+#: and -1 <= v <= 1.326254 (at |u| = 0.616; the notch is at v = 1, the tip at v = -1).
+_HEART_K = 5.0 / 3.0
+_HEART_U = 1.204271
+_HEART_V_LO = -1.0
+_HEART_V_HI = 1.326254
+_HEART_V_CENTRE = 0.2
+#: Vertices of the polygon that approximates the outline for the rim (chord error < 0.1 mm at
+#: the default size), and nodes of the in-plane distance grid along x.
+_HEART_OUTLINE_VERTICES = 384
+_HEART_GRID_NODES = 128
+#: In-plane width of the rounded rim as a fraction of the outline's inradius (the largest distance
+#: from inside to the outline): the depth is full (size z) deeper than this and falls off as a
+#: quarter ellipse to 0 at the outline: at its widest (y = 0.2 m) the default heart is 0.14 m deep
+#: 5 cm in from its side and 0.19 m at 10 cm (the reference: 0.12-0.15 and 0.17-0.19).
+_HEART_RIM = 0.8
 
 #: Default heart size [m] (x width, y height, z depth): the extent of the reference
 #: ``heart-bn.txt`` sample (lobes up along +y, thin along z).
@@ -105,28 +118,85 @@ def shell(inner: float, outer: float) -> Shape:
 
 
 def heart(size=HEART_SIZE, scale: float = 1.0) -> Shape:
-    """Heart from the implicit surface (X^2 + 9/4 Y^2 + Z^2 - 1)^3 - X^2 Z^3 - 9/80 Y^2 Z^3 <= 0.
+    """Heart: the 2D outline (u^2 + v^2 - 1)^3 - 5/3 u^2 v^3 <= 0 extruded along z, with a rim
+    rounded off as a quarter ellipse (see `_HEART_RIM`), like the reference heart-bn.txt sample.
 
-    Oriented like the reference heart: lobes towards +y, tip towards -y, flat along z. The
-    implicit X, Z (up), Y (depth) axes are stretched so the bounding box is ``scale * size``
-    (x width, y height, z depth) [m], centred at the origin.
+    Lobes towards +y, tip towards -y, flat along z. The outline's u, v axes are stretched so the
+    bounding box is ``scale * size`` (x width, y height, z depth) [m], centred at the origin.
     """
     s = _vec3("size", size) * _positive("scale", scale)
     half = 0.5 * s
-    kx = (2.0 * _HEART_X) / s[0]
-    ky = (_HEART_Z_HI - _HEART_Z_LO) / s[1]
-    kz = (2.0 * _HEART_Y) / s[2]
-    z_mid = 0.5 * (_HEART_Z_HI + _HEART_Z_LO)
+    ku = (2.0 * _HEART_U) / s[0]
+    kv = (_HEART_V_HI - _HEART_V_LO) / s[1]
+    v_mid = 0.5 * (_HEART_V_HI + _HEART_V_LO)
+
+    def outline(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Implicit outline value at in-plane points [m]: <= 0 inside."""
+        u, v = x * ku, y * kv + v_mid
+        u2 = u * u
+        a = u2 + v * v - 1.0
+        return a * a * a - _HEART_K * u2 * v * v * v
+
+    depth = _signed_distance_grid(outline, _heart_outline(outline, (0.0, (_HEART_V_CENTRE - v_mid) / kv)),
+                                  half[:2], _HEART_GRID_NODES)
+    rim = _HEART_RIM * depth.max_value
 
     def inside(p: np.ndarray) -> np.ndarray:
-        X = p[:, 0] * kx
-        Z = p[:, 1] * ky + z_mid
-        Y = p[:, 2] * kz
-        x2, y2, z3 = X * X, Y * Y, Z * Z * Z
-        a = x2 + 2.25 * y2 + Z * Z - 1.0
-        return a * a * a - x2 * z3 - (9.0 / 80.0) * y2 * z3 <= 0.0
+        t = np.clip(depth(p[:, 0], p[:, 1]) / rim, 0.0, 1.0)
+        return (outline(p[:, 0], p[:, 1]) <= 0.0) & (np.abs(p[:, 2]) <= half[2] * np.sqrt(t * (2.0 - t)))
 
     return Shape("heart", inside, tuple(-half), tuple(half))
+
+
+def _heart_outline(outline: Callable[[np.ndarray, np.ndarray], np.ndarray], centre) -> np.ndarray:
+    """Polygon [k, 2] [m] on the curve ``outline == 0``, by bisection along rays from `centre`
+    (the region must be star-shaped about it)."""
+    angle = np.linspace(0.0, 2.0 * np.pi, _HEART_OUTLINE_VERTICES, endpoint=False)
+    direction = np.stack([np.sin(angle), np.cos(angle)], axis=1)
+    reach = np.full(len(angle), 0.0)
+    beyond = np.full(len(angle), 10.0 * float(np.hypot(*centre) + 1.0))
+    for _ in range(60):
+        r = 0.5 * (reach + beyond)
+        ok = outline(centre[0] + r * direction[:, 0], centre[1] + r * direction[:, 1]) <= 0.0
+        reach, beyond = np.where(ok, r, reach), np.where(ok, beyond, r)
+    return np.asarray(centre) + reach[:, None] * direction
+
+
+class _GridFunction:
+    """Bilinear interpolation of `values` [nx, ny] given at nodes spaced `step` (2,) [m] from `low`."""
+
+    def __init__(self, values: np.ndarray, low: np.ndarray, step: np.ndarray):
+        self.values, self.low, self.step = values, low, step
+        self.max_value = float(values.max())
+
+    def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        n = np.array(self.values.shape) - 1
+        fx = np.clip((x - self.low[0]) / self.step[0], 0.0, n[0])
+        fy = np.clip((y - self.low[1]) / self.step[1], 0.0, n[1])
+        i, j = np.minimum(fx.astype(np.int64), n[0] - 1), np.minimum(fy.astype(np.int64), n[1] - 1)
+        a, b = fx - i, fy - j
+        f = self.values
+        return ((1 - a) * ((1 - b) * f[i, j] + b * f[i, j + 1])
+                + a * ((1 - b) * f[i + 1, j] + b * f[i + 1, j + 1]))
+
+
+def _signed_distance_grid(outline, polygon: np.ndarray, half: np.ndarray, nodes: int) -> _GridFunction:
+    """In-plane distance [m] to the closed `polygon` [k, 2] (positive where ``outline <= 0``) on a
+    grid over ``-half .. half`` with `nodes` intervals along x (and as many per metre along y)."""
+    counts = (nodes, max(2, round(nodes * half[1] / half[0])))
+    axes = [np.linspace(-h, h, c + 1) for h, c in zip(half, counts)]
+    gx, gy = np.meshgrid(*axes, indexing="ij")
+    points = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    edge = np.roll(polygon, -1, axis=0) - polygon
+    edge_len2 = np.einsum("ij,ij->i", edge, edge)
+    dist = np.empty(len(points))
+    for start in range(0, len(points), 1024):
+        d = points[start:start + 1024, None, :] - polygon[None]
+        t = np.clip(np.einsum("pkj,kj->pk", d, edge) / edge_len2, 0.0, 1.0)
+        d -= t[..., None] * edge
+        dist[start:start + 1024] = np.sqrt(np.einsum("pkj,pkj->pk", d, d).min(axis=1))
+    dist = np.where(outline(points[:, 0], points[:, 1]) <= 0.0, dist, -dist).reshape(gx.shape)
+    return _GridFunction(dist, -half, np.array([ax[1] - ax[0] for ax in axes]))
 
 
 #: Shape constructors by the ``type`` name used in scene files.
