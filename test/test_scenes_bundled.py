@@ -102,6 +102,24 @@ def test_every_bundled_scene_has_a_config():
 
 # -- behaviour ----------------------------------------------------------------------------------
 
+def test_broken_heart_tears_into_two_halves_through_the_middle():
+    """The real scene for 8 s (issue 14): as the reference brokenHeart.json does in the paper, the
+    grips pull the heart into two halves, one on each side of x = 0, split near the middle rather
+    than a piece torn off at a grip (the grips hold |x| > 0.4 m)."""
+    sim = simulation("broken_heart")
+    run(sim, 8.0)
+    fragment = sim.point_fields()["fragment"]
+    rest_x = sim.state.topology.rest_positions.numpy()[: sim.particle_count, 0].astype(np.float64)
+    ids, counts = np.unique(fragment, return_counts=True)
+    halves = ids[np.argsort(counts)[::-1][:2]]
+    sizes = [np.count_nonzero(fragment == i) for i in halves]
+    assert len(ids) >= 2 and min(sizes) >= 0.3 * sim.particle_count, f"not two halves: {sorted(counts)[::-1][:4]}"
+    sides = [np.sign(np.median(rest_x[fragment == i])) for i in halves]
+    assert sides[0] * sides[1] < 0, "both large pieces lie on the same side"
+    for i, side in zip(halves, sides):  # (at rest) no more than 1 % of a half lies 0.25 m past x = 0
+        assert np.quantile(-side * rest_x[fragment == i], 0.99) < 0.25
+
+
 def test_twisting_bar_turns_its_ends_at_omega_and_stays_one_piece():
     """The real scene for 2 s: the held ends turn at 0.3 rad/s in opposite senses about x."""
     sim = simulation("twisting_bar")
