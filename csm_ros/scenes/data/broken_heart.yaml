@@ -1,6 +1,10 @@
-# Default scene: a heart pulled apart along +-x by two moving planes until it tears.
-# Comparable to the reference brokenHeart.json (Jones et al. I3D 2016; 20132 particles,
-# 100 clusters); the heart here is generated procedurally from an implicit surface.
+# Default scene: a heart pulled apart along +-x by two moving planes until it tears into two
+# halves through the middle (by about 3-4.5 s), as the reference brokenHeart.json does (Jones et
+# al. I3D 2016; same parameters, 20132 particles, 100 clusters) but for 2 strain-limiting
+# iterations instead of 4 (the outcome is the same). The heart is generated procedurally: a 2D
+# heart outline with the reference's top notch, 0.24 m deep, its rim rounded (shapes.heart), so
+# it has the reference's distribution of material along x: level over the middle 0.5 m, not
+# peaked at x = 0 (a heart thickest in the middle tears a small piece off at a grip instead).
 name: broken_heart
 description: plastic heart pulled apart by two grips; ductile fracture, no gravity
 params:
