@@ -137,8 +137,9 @@ def heart(size=HEART_SIZE, scale: float = 1.0) -> Shape:
         a = u2 + v * v - 1.0
         return a * a * a - _HEART_K * u2 * v * v * v
 
-    depth = _signed_distance_grid(outline, _heart_outline(outline, (0.0, (_HEART_V_CENTRE - v_mid) / kv)),
-                                  half[:2], _HEART_GRID_NODES)
+    polygon = _star_outline(outline, (0.0, (_HEART_V_CENTRE - v_mid) / kv), 2.0 * float(np.hypot(*half[:2])),
+                            _HEART_OUTLINE_VERTICES)
+    depth = _signed_distance_grid(outline, polygon, half[:2], _HEART_GRID_NODES)
     rim = _HEART_RIM * depth.max_value
 
     def inside(p: np.ndarray) -> np.ndarray:
@@ -148,13 +149,15 @@ def heart(size=HEART_SIZE, scale: float = 1.0) -> Shape:
     return Shape("heart", inside, tuple(-half), tuple(half))
 
 
-def _heart_outline(outline: Callable[[np.ndarray, np.ndarray], np.ndarray], centre) -> np.ndarray:
-    """Polygon [k, 2] [m] on the curve ``outline == 0``, by bisection along rays from `centre`
-    (the region must be star-shaped about it)."""
-    angle = np.linspace(0.0, 2.0 * np.pi, _HEART_OUTLINE_VERTICES, endpoint=False)
+def _star_outline(outline: Callable[[np.ndarray, np.ndarray], np.ndarray], centre, radius: float,
+                  vertices: int) -> np.ndarray:
+    """Polygon [vertices, 2] [m] on the curve ``outline == 0``, by bisection along rays from
+    `centre` [m]; the region ``outline <= 0`` must be star-shaped about it and lie within
+    `radius` [m] of it."""
+    angle = np.linspace(0.0, 2.0 * np.pi, vertices, endpoint=False)
     direction = np.stack([np.sin(angle), np.cos(angle)], axis=1)
-    reach = np.full(len(angle), 0.0)
-    beyond = np.full(len(angle), 10.0 * float(np.hypot(*centre) + 1.0))
+    reach = np.zeros(len(angle))
+    beyond = np.full(len(angle), radius)
     for _ in range(60):
         r = 0.5 * (reach + beyond)
         ok = outline(centre[0] + r * direction[:, 0], centre[1] + r * direction[:, 1]) <= 0.0
