@@ -142,14 +142,25 @@ def test_twisting_bar_turns_its_ends_at_omega_and_stays_one_piece():
     assert fragment_sizes(sim).tolist() == [sim.particle_count]
 
 
-def test_twisting_bar_fracture_breaks_into_two_or_more_fragments():
-    """Issue 3 acceptance test on the real bundled scene (5317 particles, 50 clusters), 7 s."""
+def test_twisting_bar_fracture_tears_through_its_twisted_middle():
+    """Issue 3 acceptance test on the real bundled scene (5317 particles, 50 clusters), 7 s: the
+    bar comes apart between the grips (|x| > 0.7 m held), each grip keeping a large piece that
+    reaches into the twisted part, not a bar that only sheds chips or tears at a grip."""
     sim = simulation("twisting_bar_fracture")
     assert sim.solver.pipeline.fracture and sim.solver.pipeline.plastic
     run(sim, 7.0)
-    sizes = fragment_sizes(sim)
-    assert len(sizes) >= 2
-    assert sizes[1] >= 0.02 * sizes.sum(), f"only chips broke off: {sizes[:5].tolist()}"
+    fragment = sim.point_fields()["fragment"]
+    rest_x = sim.state.topology.rest_positions.numpy()[: sim.particle_count, 0].astype(np.float64)
+    ends = []
+    for side in (1.0, -1.0):  # the piece holding most of this grip's particles
+        held = fragment[side * rest_x > 0.7]
+        ids, counts = np.unique(held, return_counts=True)
+        ends.append(ids[np.argmax(counts)])
+    assert ends[0] != ends[1], f"the bar is not torn through: {fragment_sizes(sim)[:5].tolist()}"
+    for piece in ends:
+        x = np.abs(rest_x[fragment == piece])
+        assert len(x) >= 0.15 * sim.particle_count, f"only chips broke off: {fragment_sizes(sim)[:5].tolist()}"
+        assert np.quantile(x, 0.01) < 0.6, "torn at a grip"
 
 
 def test_projectile_plates_brittle_shatters_more_than_ductile():
