@@ -41,7 +41,7 @@ import numpy as np
 from .timing import summarize, synchronize
 
 #: Scenes of the published accuracy table and the simulated duration of each [s]: up to a
-#: little after the first fracture of the scene's own setting (broken heart ~1.17 s, ball
+#: little after the first fracture of the scene's own setting (broken heart ~1.05 s, ball
 #: ~0.72 s, brittle plate ~0.37 s); the twisting bar does not fracture (2 s of its 10 s twist).
 DEFAULT_SCENES = {
     "broken_heart": 1.5,
