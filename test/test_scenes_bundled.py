@@ -248,3 +248,30 @@ def test_pile_bodies_rest_on_each_other_without_interpenetrating():
                 assert deep <= 0.01 * (a.stop - a.start), \
                     f"{deep} particles of {sim.scene.bodies[i].name} lie deeper than a spacing in {sim.scene.bodies[j].name}"
     assert len(np.unique(frag)) >= len(slices)
+
+
+def test_bar_falls_onto_the_ground_and_comes_to_rest_in_shape():
+    """The real scene for 4 s: the elastic bar falls 0.8 m, lands without passing the ground
+    plane, comes to rest on it and keeps its shape (elastic: the rest shape, rigidly moved)."""
+    sim = simulation("bar")
+    ground = sim.scene.planes[0].offset
+    rest = sim.state.topology.rest_positions.numpy()[: sim.particle_count].astype(np.float64)
+    lowest = np.inf
+
+    def watch(s):
+        nonlocal lowest
+        lowest = min(lowest, float(s.positions()[:, 1].min()))
+
+    run(sim, 4.0, watch)
+    x = sim.positions().astype(np.float64)
+    v = sim.velocities().astype(np.float64)
+    assert lowest >= ground - 0.02, f"through the ground: y min {lowest:.3f} m"
+    assert x[:, 1].min() < ground + 0.02, "it did not land"
+    assert np.sqrt((v * v).sum(1).mean()) < 0.1, "not at rest (it lands at about 4 m/s)"
+    # best rigid fit of the rest shape (Kabsch): an elastic bar is back in shape up to a few mm
+    a, b = rest - rest.mean(0), x - x.mean(0)
+    u, _, vt = np.linalg.svd(a.T @ b)
+    d = np.sign(np.linalg.det(u @ vt))
+    r = u @ np.diag([1.0, 1.0, d]) @ vt
+    shape_error = np.sqrt((((a @ r) - b) ** 2).sum(1).mean())
+    assert shape_error < 0.01, f"not back in shape: RMS {shape_error:.4f} m from the rigidly moved rest shape"
