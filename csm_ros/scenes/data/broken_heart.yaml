@@ -1,7 +1,8 @@
 # Default scene: a heart pulled apart along +-x by two moving planes until it tears into two
 # halves through the middle (by about 3-4.5 s), as the reference brokenHeart.json does (Jones et
-# al. I3D 2016; same parameters, 20132 particles, 100 clusters) but for 2 strain-limiting
-# iterations instead of 4 (the outcome is the same). The heart is generated procedurally: a 2D
+# al. I3D 2016; same parameters, 20132 particles, 100 clusters) but for 1 strain-limiting
+# iteration instead of 4 (the cheapest setting on the Pareto front of benchmarks/ACCURACY.md:
+# the same error as 2-8; halves for clustering seeds 0-2 with 1, 2 and 4). The heart is generated procedurally: a 2D
 # heart outline with the reference's top notch, 0.24 m deep, its rim rounded (shapes.heart), so
 # it has the reference's distribution of material along x: level over the middle 0.5 m, not
 # peaked at x = 0 (a heart thickest in the middle tears a small piece off at a grip instead).
@@ -9,7 +10,7 @@ name: broken_heart
 description: plastic heart pulled apart by two grips; ductile fracture, no gravity
 params:
   solver.dt: 0.016666666666666666
-  solver.constraint_iterations: 2
+  solver.constraint_iterations: 1
   solver.relaxation: 0.3
   solver.gravity: [0.0, 0.0, 0.0]
   material.stiffness: 0.8
