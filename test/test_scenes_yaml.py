@@ -67,9 +67,9 @@ def test_broken_heart_matches_reference_setup(heart):
     assert np.allclose(body.positions.max(0) - body.positions.min(0), [1.0, 0.9, 0.24], atol=0.03)
     assert body.clustering.n_clusters == 100 and body.clustering.neighbor_radius == 0.09
     p = heart.params
-    # the reference runs 4 strain-limiting iterations; 2 give the same error and tear here
-    # (benchmarks/ACCURACY.md, "Recommended defaults")
-    assert (p["material.stiffness"], p["solver.relaxation"], p["solver.constraint_iterations"]) == (0.8, 0.3, 2)
+    # the reference runs 4 strain-limiting iterations; 1 gives the same error and the same
+    # halves here (benchmarks/ACCURACY.md, the re-run with materials per rate step)
+    assert (p["material.stiffness"], p["solver.relaxation"], p["solver.constraint_iterations"]) == (0.8, 0.3, 1)
     assert (p["material.max_stretch"], p["material.damping"], p["fracture.toughness"]) == (0.5, 0.5, 0.12)
     assert (p["material.yield"], p["material.flow_rate"], p["material.hardening"]) == (0.0, 10.0, 0.05)
     assert p["solver.gravity"] == (0.0, 0.0, 0.0) and p["fracture.enabled"] is True
