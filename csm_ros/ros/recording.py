@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
+import threading
 import time
 from datetime import datetime
 from pathlib import Path
@@ -213,7 +215,14 @@ def main(args=None) -> None:
     if output.exists():
         sys.exit(f"csm_record: {output} exists already; give another --output")
     replaced = keep_discovery_local()
-    rclpy.init(args=argv)
+    # SIGTERM ends the loop at a spin boundary (rclpy's own handler would shut the context down
+    # under a running spin_once, which then fails to build its wait set); Ctrl-C raises
+    # KeyboardInterrupt as usual
+    from rclpy.signals import SignalHandlerOptions
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     bag = BagWriter(output, opts.storage)
     node = None
     code = 0
@@ -226,7 +235,7 @@ def main(args=None) -> None:
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         end = time.monotonic() + opts.duration if opts.duration else None
-        while rclpy.ok() and (end is None or time.monotonic() < end):
+        while rclpy.ok() and not stop.is_set() and (end is None or time.monotonic() < end):
             executor.spin_once(timeout_sec=0.05 if end is None else max(0.0, min(0.05, end - time.monotonic())))
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
