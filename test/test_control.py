@@ -73,7 +73,7 @@ def test_projectile_cap_refuses_more_and_a_flood_stays_bounded():
     sim.control.add_projectile((0.0, 2.0, 0.0), (0.0, 1.0, 0.0), 0.01)
 
 
-@pytest.mark.parametrize("name", list_scenes())
+@pytest.mark.parametrize("name", [n for n in list_scenes() if load_scene(n).interactions])
 def test_a_scenes_own_interaction_specs_can_be_added_back(name):
     """Loaded specs hold ``center: None`` for the default axis point; add_spec refused them."""
     control = Control()

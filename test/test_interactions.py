@@ -11,7 +11,7 @@ import warp as wp
 from csm_ros.scenes.spec import BodySpec, SceneSpec
 from csm_ros.solver import Simulation, scene_params
 from csm_ros.solver.control import CommandError
-from factories import box_scene, deep_inside, ground, lattice_box, range_clusters
+from factories import box_scene, ground, lattice_box, range_clusters
 
 wp.init()
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else [])

@@ -100,7 +100,7 @@ def _stretched_box_motion(substeps: int, seconds: float = 0.5, per_substep: bool
 def test_refinement_converges_to_one_motion():
     """Doubling the substeps converges at first order (each halving of h about halves the
     distance to the finest run); with the constants acting per substep (the old definition)
-    more substeps made a stiffer material (tending to a rigid body), 4-14x farther from its
+    more substeps made a stiffer material (tending to a rigid body), 5-14x farther from its
     own finest run."""
     def errors(per_substep):
         fine = _stretched_box_motion(32, per_substep=per_substep)

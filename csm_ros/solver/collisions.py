@@ -132,7 +132,7 @@ class CollisionStage:
         max_radius = float(m.max_particle_radius)
         if max_radius <= 0.0:
             return
-        x, v = state.particle_q, state.particle_qd
+        x = state.particle_q
         # launched over the capacities: the kernels skip rows past the live counts (t.active)
         C = m.cluster_capacity
         apart = self._always if pieces_apart is None else pieces_apart

@@ -24,7 +24,6 @@ happened and `recoveries` counts it. Commands (impulses, interactions) are not u
 from __future__ import annotations
 
 import copy
-import dataclasses
 import warnings
 from dataclasses import dataclass
 

@@ -22,7 +22,6 @@ from rcl_interfaces.srv import ListParameters
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import PointCloud2
-from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 
 from ros_testing import Client, running_node
