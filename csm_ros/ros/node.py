@@ -766,6 +766,7 @@ class CsmNode(Node):
                for i, what in enumerate(("accepted", "rejected"))},
             "interactions": len(interactions),
             "projectiles": sum(isinstance(i, Projectile) for i in interactions),
+            "projectiles_expired": sim.control.expired_projectiles,
             "graph_captures": self._captures,
             "nonfinite_recoveries": self._recoveries,
             "last_recovery": recent[1] if recent is not None else "",

@@ -81,7 +81,7 @@ class Control:
     #: Projectiles farther than this from the origin are dropped [m].
     PROJECTILE_RANGE = 1.0e4
 
-    def __init__(self, *, projectile_lifetime: float = math.inf, max_projectiles: int | None = None):
+    def __init__(self):
         self._lock = threading.Lock()
         self.impulses: list[Impulse] = []
         self.interactions: dict[str, object] = {}
@@ -90,9 +90,9 @@ class Control:
         #: Simulated time of the last step boundary [s]: the default time of timed commands.
         self.time = 0.0
         #: Projectiles are dropped this long after their birth [s] (`projectile.lifetime`).
-        self.projectile_lifetime = float(projectile_lifetime)
+        self.projectile_lifetime = math.inf
         #: At most this many projectiles at once; more are refused (`projectile.max_count`; None: no cap).
-        self.max_projectiles = max_projectiles
+        self.max_projectiles: int | None = None
         #: Projectiles dropped so far because their lifetime ended or they left the scene.
         self.expired_projectiles = 0
 
