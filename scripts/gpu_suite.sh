@@ -4,7 +4,8 @@
 # `source .gpuw/2/unpack.sh` (scripts/gpu_stage.sh). Results go to ${RESULTS:-gpu_out}/; when
 # $OUT is set, they are also packed into $OUT/gpu_results.tgz after every stage, so a run cut
 # short still returns what it finished. Stages run most important first, each under a timeout.
-# Usage: scripts/gpu_suite.sh [tests|bench|ros|fracture|all]
+# Usage: scripts/gpu_suite.sh [tests|bench|ros|fracture|precision|node|all]
+#   precision: the CUDA tests of both solver.precision builds, float32 against float64 step costs.
 #   fracture: the device topology change's CUDA tests and the fracture scenes' step costs
 #   (600 steps each, fracture included), the quickest check of the fracture work.
 set -uo pipefail
@@ -37,6 +38,20 @@ if [[ "$what" == fracture ]]; then
   timeout 100 $py scripts/gpu_kernel_times.py --device cuda:0 broken_heart:75 twisting_bar_fracture:260 \
     2>&1 | grep -v '^Module' | tee "$res/kernel_times.txt"
   save
+fi
+if [[ "$what" == precision ]]; then
+  stage "CUDA tests in both precisions"
+  timeout 300 $py -m pytest -q -p no:cacheprovider -k cuda -rfs test/test_solver_oracle.py test/test_fracture_device.py \
+    test/test_fracture.py test/test_solver_graph.py 2>&1 | grep -v '^Module' | tail -30 | tee "$res/pytest_precision_cuda.txt"
+  save
+  stage "speed, float32 against float64"
+  for scene in broken_heart twisting_bar_fracture; do
+    for prec in float32 float64; do
+      bench "speed_${scene}_${prec}_cuda" 120 speed --scene "$scene" --device cuda:0 --steps 600 --warmup 20 --precision "$prec"
+    done
+  done
+  stage "conformance (needs ../shared/reference: skipped without it)"
+  bench conformance_cuda 200 conformance --device cuda:0 --run brokenHeart --frames 120 --precision float32 --precision float64
 fi
 if [[ "$what" == node ]]; then
   stage "node, broken heart at real time for 60 s"

@@ -21,9 +21,9 @@ wp.init()
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else [])
 
 
-def pulled_box(device, seed, toughness=0.08, plastic=False):
+def pulled_box(device, seed, toughness=0.08, plastic=False, precision="float32"):
     scene = box_scene(size=(1.0, 0.25, 0.2), spacing=0.05, n_clusters=14, seed=seed)
-    over = {"solver.device": device, "solver.gravity": (0, 0, 0), "fracture.enabled": True,
+    over = {"solver.device": device, "solver.precision": precision, "solver.gravity": (0, 0, 0), "fracture.enabled": True,
             "fracture.toughness": toughness, "material.stiffness": 0.5, "material.damping": 0.1}
     if plastic:
         over.update({"material.yield": 0.05, "material.flow_rate": 0.5})
@@ -122,6 +122,15 @@ def test_device_change_matches_oracle_on_random_pulled_boxes(device, seed):
     sim = pulled_box(device, seed, plastic=bool(seed % 2))
     events = step_and_compare(sim, 25)
     assert events >= 1  # the boxes are pulled apart hard enough to split
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("seed", [0, 1])
+def test_float64_change_matches_oracle(device, seed):
+    """The same kernels built in float64 (`solver.precision`) make the same topology changes."""
+    sim = pulled_box(device, seed, plastic=bool(seed % 2), precision="float64")
+    assert sim.state.particle_q.dtype == wp.vec3d and sim.state.topology.member_mass.dtype == wp.float64
+    assert step_and_compare(sim, 25) >= 1
 
 
 @pytest.mark.parametrize("device", DEVICES)

@@ -28,13 +28,19 @@ def _devices():
     return ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else [])
 
 
+#: Positions after one step and after three, relative: float32 rounding (the oracle contract),
+#: and in float64 precision the same kernels to round-off of double.
+TOLERANCES = {"float32": ((1, 1e-5), (3, 1e-4)), "float64": ((1, 1e-11), (3, 1e-10))}
+
+
 @pytest.mark.parametrize("device", _devices())
 @pytest.mark.parametrize("case", list(CASES))
 @pytest.mark.parametrize("seed", [0, 1])
-def test_warp_step_matches_oracle(case, seed, device):
+@pytest.mark.parametrize("precision", list(TOLERANCES))
+def test_warp_step_matches_oracle(case, seed, device, precision):
     planes = [ground(-0.12)] if case.endswith("ground_contact") else []
     scene = box_scene(seed=seed, n_clusters=6, planes=planes)
-    params = scene_params(scene, overrides={"solver.device": device, **CASES[case]})
+    params = scene_params(scene, overrides={"solver.device": device, "solver.precision": precision, **CASES[case]})
     sim = Simulation(scene, params)
     rng = np.random.default_rng(100 + seed)
     # a random smooth deformation plus noise and a random velocity field
@@ -42,13 +48,13 @@ def test_warp_step_matches_oracle(case, seed, device):
     a = np.eye(3) + 0.15 * rng.standard_normal((3, 3))
     x = x0 @ a.T + 0.01 * rng.standard_normal(x0.shape)
     v = 0.5 * rng.standard_normal(x0.shape)
-    sim.state.particle_q.assign(np.vstack([x, np.zeros((sim.model.particle_capacity - len(x), 3))]).astype(np.float32))
-    sim.state.particle_qd.assign(np.vstack([v, np.zeros((sim.model.particle_capacity - len(v), 3))]).astype(np.float32))
+    real = sim.model.precision.np_real
+    sim.state.particle_q.assign(np.vstack([x, np.zeros((sim.model.particle_capacity - len(x), 3))]).astype(real))
+    sim.state.particle_qd.assign(np.vstack([v, np.zeros((sim.model.particle_capacity - len(v), 3))]).astype(real))
     topo = sim.state.topology.host()
-    ref = OracleState.initial(topo, x=x.astype(np.float32), v=v.astype(np.float32))
+    ref = OracleState.initial(topo, x=x.astype(real), v=v.astype(real))
     oracle_planes = [(np.asarray(p.normal, float), float(p.offset)) for p in planes]
-    # one step to 1e-5 relative (the oracle contract), then a few more to 1e-4 (float32 drift)
-    for n_steps, tol in ((1, 1e-5), (3, 1e-4)):
+    for n_steps, tol in TOLERANCES[precision]:
         while sim.step_count < n_steps:
             sim.step()
             ref = oracle_step(topo, ref, params, planes=oracle_planes)
@@ -66,4 +72,4 @@ def test_warp_step_matches_oracle(case, seed, device):
         assert not np.allclose(ref.fp, np.eye(3), atol=1e-3), "the plastic case must actually flow"
         if params.solver_profile == "reference_2016":  # its left factor is any rotation (signs of V):
             fp, ref.fp = np.swapaxes(fp, 1, 2) @ fp, np.swapaxes(ref.fp, 1, 2) @ ref.fp  # compare F^pT F^p
-        assert np.abs(fp - ref.fp).max() < 1e-4
+        assert np.abs(fp - ref.fp).max() < (1e-4 if precision == "float32" else 1e-9)

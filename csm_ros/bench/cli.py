@@ -91,7 +91,8 @@ def cmd_speed(args, argv) -> int:
     dev = _device(args.device)
     steps = args.steps if args.steps else (200 if dev.startswith("cuda") else 100)
     r = run_speed(args.scene, dev, steps=steps, warmup=args.warmup,
-                  profile_steps=args.profile_steps if args.profile else 0)
+                  profile_steps=args.profile_steps if args.profile else 0,
+                  overrides={"solver.precision": args.precision} if args.precision != "float32" else None)
     emit(run_header(argv, [dev]), speed_text(r), r, args.json)
     return 0
 
@@ -236,6 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--warmup", type=_nonneg_int, default=10, help="untimed steps first (compile, graph capture)")
     p.add_argument("--profile", action="store_true", help="add a per-stage breakdown from a profiled pass")
     p.add_argument("--profile-steps", type=_positive(int), default=20, help="steps of the profiled pass")
+    p.add_argument("--precision", choices=("float32", "float64"), default="float32", help="solver.precision")
     p.set_defaults(handler=cmd_speed)
 
     p = subs.add_parser("scale", parents=[common, kernels], help="size sweep on synthetic bodies")

@@ -5,7 +5,8 @@ positions at frames 0, 5, ..., 120, 200, 300 and the reference's frame-0 cluster
 ``NAME_frames.csv``, ``NAME_summary.txt``) the scene ``inputFiles/NAME.json`` is loaded, its
 body is given the reference's clusters exactly (members and raw weights; rest offsets, masses
 and A_qq are derived from them as the reference does), and it runs one step per frame with the
-chosen solver profile (``solver.profile``: ``reference_2016`` or ``csm``). Printed per matched
+chosen solver profile (``solver.profile``: ``reference_2016`` or ``csm``) and precision
+(``solver.precision``: ``float32`` or ``float64``; the reference runs in double). Printed per matched
 frame: the relative RMS error (RMS particle distance / frame-0 bounding-box diagonal), while
 the particle count equals the reference's; then the topology-change statistics side by side
 (first change frame, number of change frames, particles and clusters at frames 120/200/300).
@@ -29,6 +30,7 @@ from .scene_source import SceneUnavailable, load_bench_scene, reference_dir
 #: Frames whose particle and cluster counts are compared.
 COUNT_FRAMES = (120, 200, 300)
 PROFILES = ("reference_2016", "csm")
+PRECISIONS = ("float32", "float64")
 #: Standard deviation of the start-position perturbation of a repeat, relative to the diagonal.
 PERTURBATION = 1e-7
 
@@ -91,26 +93,28 @@ def relative_rms(x: np.ndarray, ref: np.ndarray, diag: float) -> float:
     return float(np.sqrt(np.mean(np.sum(d * d, axis=1))) / diag)
 
 
-def conformance_scene(name: str, clusters, profile: str, device: str):
-    """The reference scene `name` with `clusters` imported and `profile` set: (scene, params, notes)."""
+def conformance_scene(name: str, clusters, profile: str, device: str, precision: str = "float32"):
+    """The reference scene `name` with `clusters` imported, `profile` and `precision` set:
+    (scene, params, notes)."""
     from csm_ros.solver.simulation import scene_params
 
     scene, notes = load_bench_scene(f"ref:{name}")
     if len(scene.bodies) != 1:
         raise SceneUnavailable(f"{name}: {len(scene.bodies)} bodies; the runs hold one body's clusters")
     scene.bodies[0].clusters = clusters
-    params = scene_params(scene, overrides={"solver.device": device, "solver.profile": profile})
+    params = scene_params(scene, overrides={"solver.device": device, "solver.profile": profile,
+                                            "solver.precision": precision})
     return scene, params, notes
 
 
 def run_conformance_one(root: Path, name: str, *, profile: str, device: str, frames: int,
-                        perturb_seed: int | None = None) -> dict:
+                        perturb_seed: int | None = None, precision: str = "float32") -> dict:
     """One run: per-frame errors while the particle count matches, and the change statistics
     (`perturb_seed`: start from positions perturbed by `PERTURBATION`, see the module docstring)."""
     from csm_ros.solver import Simulation
 
     ref = load_run(root, name)
-    scene, params, notes = conformance_scene(name, ref["clusters"], profile, device)
+    scene, params, notes = conformance_scene(name, ref["clusters"], profile, device, precision)
     sim = Simulation(scene, params)
     x0 = ref["frames"][0]
     if sim.particle_count != len(x0):
@@ -137,14 +141,15 @@ def run_conformance_one(root: Path, name: str, *, profile: str, device: str, fra
     first = theirs["first_change"]
     before = [e for f, e in errors.items() if first is None or f < first]
     return {
-        "run": name, "profile": profile, "frames": last, "particles": len(x0), "clusters": ref["clusters"].cluster_count,
+        "run": name, "profile": profile, "precision": precision, "frames": last, "particles": len(x0), "clusters": ref["clusters"].cluster_count,
         "bbox_diagonal": diag, "errors": {int(f): e for f, e in sorted(errors.items())},
         "max_error_before_change": max(before) if before else None,
         "ours": ours, "reference": theirs, "wall_s": wall, "notes": notes,
     }
 
 
-def run_conformance(*, profiles, device: str, frames: int, pattern: str | None = None, repeats: int = 1) -> dict:
+def run_conformance(*, profiles, device: str, frames: int, pattern: str | None = None, repeats: int = 1,
+                    precisions=("float32",)) -> dict:
     root = runs_dir()
     if root is None:
         return {"available": False, "runs": [],
@@ -153,20 +158,28 @@ def run_conformance(*, profiles, device: str, frames: int, pattern: str | None =
     rows = []
     for name in run_names(root, pattern):
         for profile in profiles:
-            try:
-                r = run_conformance_one(root, name, profile=profile, device=device, frames=frames)
-            except SceneUnavailable as exc:
-                rows.append({"run": name, "profile": profile, "skipped": str(exc)})
-                print(f"# {name}: skipped ({exc})", flush=True)
-                continue
-            if r["reference"]["first_change"] is not None and repeats > 1:
-                r["repeats"] = [r["ours"]] + [
-                    run_conformance_one(root, name, profile=profile, device=device, frames=frames,
-                                        perturb_seed=k)["ours"] for k in range(1, repeats)]
-            rows.append(r)
-            print(f"# {name} [{profile}]: worst error before the first change {r['max_error_before_change']:.3g}, "
-                  f"{r['wall_s']:.1f} s", flush=True)
+            for precision in precisions:
+                label = variant(profile, precision)
+                try:
+                    r = run_conformance_one(root, name, profile=profile, device=device, frames=frames,
+                                            precision=precision)
+                except SceneUnavailable as exc:
+                    rows.append({"run": name, "profile": profile, "precision": precision, "skipped": str(exc)})
+                    print(f"# {name}: skipped ({exc})", flush=True)
+                    continue
+                if r["reference"]["first_change"] is not None and repeats > 1:
+                    r["repeats"] = [r["ours"]] + [
+                        run_conformance_one(root, name, profile=profile, device=device, frames=frames,
+                                            perturb_seed=k, precision=precision)["ours"] for k in range(1, repeats)]
+                rows.append(r)
+                print(f"# {name} [{label}]: worst error before the first change "
+                      f"{r['max_error_before_change']:.3g}, {r['wall_s']:.1f} s", flush=True)
     return {"available": True, "device": device, "frames": frames, "repeats": repeats, "runs": rows}
+
+
+def variant(profile: str, precision: str) -> str:
+    """How a run's profile and precision are labelled (the precision only when not float32)."""
+    return profile if precision == "float32" else f"{profile} {precision}"
 
 
 def conformance_text(result: dict) -> str:
@@ -178,14 +191,14 @@ def conformance_text(result: dict) -> str:
     done = [r for r in result["runs"] if "skipped" not in r]
     frames = sorted({f for r in done for f in r["errors"]})
     if done:
-        cols = ["frame"] + [f"{r['run']} [{r['profile']}]" for r in done]
+        cols = ["frame"] + [f"{r['run']} [{variant(r['profile'], r['precision'])}]" for r in done]
         rows = [[f] + [r["errors"].get(f, float("nan")) for r in done] for f in frames]
         parts.append("relative RMS error (RMS distance / frame-0 bbox diagonal; '-': counts differ)")
         parts.append(table(cols, rows))
         keys = ["first_change", "change_frames"] + [f"{k}_{f}" for f in COUNT_FRAMES for k in ("particles", "clusters")]
         srows = []
         for r in done:
-            srows.append([r["run"], r["profile"], fmt(r["max_error_before_change"])] +
+            srows.append([r["run"], variant(r["profile"], r["precision"]), fmt(r["max_error_before_change"])] +
                          [f"{fmt(r['ours'][k])} / {fmt(r['reference'][k])}" for k in keys])
         parts.append("\ntopology changes (ours / reference)")
         parts.append(table(["run", "profile", "worst error before change"] + keys, srows))
@@ -199,18 +212,20 @@ def conformance_text(result: dict) -> str:
                 spans.append(f"{min(vals)}..{max(vals)}" if vals else "-")
             rows.append(["range"] + spans)
             rows.append(["reference"] + [r["reference"][key] for key in keys])
-            parts.append(f"\n{r['run']} [{r['profile']}]: {len(r['repeats'])} runs (1: unperturbed; others from "
+            parts.append(f"\n{r['run']} [{variant(r['profile'], r['precision'])}]: {len(r['repeats'])} runs (1: unperturbed; others from "
                          f"positions perturbed by {PERTURBATION:g} x the diagonal)")
             parts.append(table(["run"] + keys, rows))
     for r in result["runs"]:
         if "skipped" in r:
-            parts.append(f"# {r['run']} [{r['profile']}]: skipped ({r['skipped']})")
+            parts.append(f"# {r['run']} [{variant(r['profile'], r['precision'])}]: skipped ({r['skipped']})")
     return "\n".join(parts)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--profile", action="append", choices=PROFILES, default=None,
                         help="solver profile (repeat for several; default reference_2016)")
+    parser.add_argument("--precision", action="append", choices=PRECISIONS, default=None,
+                        help="solver.precision (repeat for both; default float32)")
     parser.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N | auto")
     parser.add_argument("--frames", type=int, default=300, help="frames to run (the runs hold up to 300)")
     parser.add_argument("--run", default=None, metavar="TEXT", help="only runs whose name contains TEXT")
@@ -229,6 +244,6 @@ def main(args) -> int:
 
     dev = resolve_device(args.device)
     r = run_conformance(profiles=args.profile or ["reference_2016"], device=dev, frames=args.frames, pattern=args.run,
-                        repeats=max(1, args.repeats))
+                        repeats=max(1, args.repeats), precisions=args.precision or ["float32"])
     emit(run_header(sys.argv[1:], [dev]), conformance_text(r), r, args.json)
     return 0

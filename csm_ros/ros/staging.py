@@ -24,7 +24,8 @@ class PointStaging:
         self._pending: tuple | None = None
 
     def _ensure(self, device, n: int, sources: dict[str, wp.array]) -> None:
-        if device == self._device and n <= self._capacity:
+        same_types = all(k in self._host and self._host[k].dtype == a.dtype for k, a in sources.items())
+        if device == self._device and n <= self._capacity and same_types:
             return
         cap = max(n, int(self._capacity * 1.5) if device == self._device else n, 1)
         self._host = {k: wp.empty(cap, dtype=a.dtype, device="cpu", pinned=True) for k, a in sources.items()}
@@ -46,8 +47,8 @@ class PointStaging:
         self._pending = ("pinned", n, self._host)
 
     def finish(self) -> dict[str, np.ndarray]:
-        """Wait for the copies of `begin` and return host views: positions float32 [N, 3],
-        fragment int32 [N], cluster int32 [N], strain float32 [N] (valid until the next `begin`)."""
+        """Wait for the copies of `begin` and return host views: positions float32 [N, 3]
+        (float64 in float64 precision), fragment int32 [N], cluster int32 [N], strain float32 [N] (or float64) (valid until the next `begin`)."""
         if self._pending is None:
             raise RuntimeError("finish() without begin()")
         kind, n, arrays = self._pending

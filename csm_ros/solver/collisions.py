@@ -11,10 +11,8 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .kernels.collision import (CONTACTS_MARK, CONTACTS_RESCALED, CONTACTS_UNSCALED, apply_contact_impulses,
-                                cluster_bounds, cluster_contact_impulses, collide_particles,
-                                flag_clusters_near_other_pieces, flag_particles_near)
 from .conditional import run_if
+from .kernels.collision import CONTACTS_MARK, CONTACTS_RESCALED, CONTACTS_UNSCALED
 from .kernels.reductions import launch_per_cluster
 from .particle_grid import ParticleGridBuilder
 
@@ -98,21 +96,23 @@ class CollisionStage:
 
     def _allocate(self) -> None:
         m = self.model
-        self.grid = ParticleGridBuilder(m.particle_capacity, m.device)
-        self._x = wp.zeros(m.particle_capacity, dtype=wp.vec3, device=m.device)
-        self._dv = wp.zeros(m.particle_capacity, dtype=wp.vec3, device=m.device)
+        real, vec3 = m.precision.real, m.precision.vec3
+        self.k = m.precision.kernels("collision")
+        self.grid = ParticleGridBuilder(m.particle_capacity, m.device, m.precision)
+        self._x = wp.zeros(m.particle_capacity, dtype=vec3, device=m.device)
+        self._dv = wp.zeros(m.particle_capacity, dtype=vec3, device=m.device)
         C = m.cluster_capacity
-        self._center = wp.zeros(C, dtype=wp.vec3, device=m.device)
-        self._radius = wp.zeros(C, dtype=float, device=m.device)
+        self._center = wp.zeros(C, dtype=vec3, device=m.device)
+        self._radius = wp.zeros(C, dtype=real, device=m.device)
         self._piece = wp.zeros(C, dtype=int, device=m.device)
         self.cluster_near = wp.zeros(C, dtype=int, device=m.device)
         self.near_count = wp.zeros(1, dtype=int, device=m.device)
         self._always = wp.ones(1, dtype=int, device=m.device)
-        self._cluster_dv = wp.zeros(C, dtype=wp.vec3, device=m.device)
-        self._cluster_dw = wp.zeros(C, dtype=wp.vec3, device=m.device)
-        self._cluster_com = wp.zeros(C, dtype=wp.vec3, device=m.device)
+        self._cluster_dv = wp.zeros(C, dtype=vec3, device=m.device)
+        self._cluster_dw = wp.zeros(C, dtype=vec3, device=m.device)
+        self._cluster_com = wp.zeros(C, dtype=vec3, device=m.device)
         self._particle_near = wp.zeros(m.particle_capacity, dtype=int, device=m.device)
-        self._push_scale = wp.ones(m.particle_capacity, dtype=float, device=m.device)
+        self._push_scale = wp.ones(m.particle_capacity, dtype=real, device=m.device)
         self._rescale = wp.zeros(m.particle_capacity, dtype=int, device=m.device)
         #: int [1]: particles whose summed contact push reached the cap in the last contact pass
         self.capped = wp.zeros(1, dtype=int, device=m.device)
@@ -136,10 +136,10 @@ class CollisionStage:
         # launched over the capacities: the kernels skip rows past the live counts (t.active)
         C = m.cluster_capacity
         apart = self._always if pieces_apart is None else pieces_apart
-        launch_per_cluster(cluster_bounds, C, device=m.device,
+        launch_per_cluster(self.k.cluster_bounds, C, device=m.device,
                            inputs=[t.active, apart, t.cluster_offsets, t.member_particle, x, state.particle_fragment],
                            outputs=[self._center, self._radius, self._piece, self.near_count])
-        launch_per_cluster(flag_clusters_near_other_pieces, C, device=m.device,
+        launch_per_cluster(self.k.flag_clusters_near_other_pieces, C, device=m.device,
                            inputs=[t.active, apart, self._center, self._radius, self._piece, 2.0 * max_radius],
                            outputs=[self.cluster_near, self.near_count])
         run_if(self.near_count, lambda: self._contacts(solver, state, h, h_vel or h, max_radius))
@@ -150,13 +150,13 @@ class CollisionStage:
         N, C = m.capacities[:2]
         x, v = state.particle_q, state.particle_qd
         self.grid.build(x, t.active, 2.0 * max_radius)
-        wp.launch(flag_particles_near, dim=N, device=m.device,
+        wp.launch(self.k.flag_particles_near, dim=N, device=m.device,
                   inputs=[t.active, t.particle_offsets, t.particle_members, t.member_cluster, self.cluster_near],
                   outputs=[self._particle_near])
         self.capped.zero_()
 
         def contact_pass(mode: int) -> None:
-            wp.launch_tiled(collide_particles, dim=[N], block_dim=CONTACT_LANES, device=m.device,
+            wp.launch_tiled(self.k.collide_particles, dim=[N], block_dim=CONTACT_LANES, device=m.device,
                             inputs=[t.active, self.grid.grid, x, v, t.rest_positions, t.particle_radius,
                                     t.particle_mass, state.particle_fragment, t.particle_body, state.particle_flags,
                                     self._particle_near, max_radius, SELF_CONTACT_REST_GAP, PIECE_CONTACT_SCALE,
@@ -172,11 +172,11 @@ class CollisionStage:
         contact_pass(CONTACTS_UNSCALED)
         # where a push reached the cap: its pairs again, scaled alike (the kernel's docstring)
         run_if(self.capped, capped_pairs, graph_node=False)
-        launch_per_cluster(cluster_contact_impulses, C, device=m.device,
+        launch_per_cluster(self.k.cluster_contact_impulses, C, device=m.device,
                            inputs=[t.active, t.cluster_offsets, t.member_particle, t.member_mass, t.cluster_mass64,
                                    self.cluster_near, x, self._dv],
                            outputs=[self._cluster_dv, self._cluster_dw, self._cluster_com])
-        wp.launch(apply_contact_impulses, dim=N, device=m.device,
+        wp.launch(self.k.apply_contact_impulses, dim=N, device=m.device,
                   inputs=[t.active, t.particle_offsets, t.particle_members, t.member_cluster, t.member_share,
                           self._particle_near, self._cluster_dv, self._cluster_dw, self._cluster_com, self._dv, OWN_SHARE, state.particle_flags, self._x,
                           state.sim_time, h, pl.struct, float(p.contact_friction), float(p.contact_restitution)],

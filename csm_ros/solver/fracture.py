@@ -29,9 +29,7 @@ import numpy as np
 import warp as wp
 
 from .conditional import run_if
-from .kernels import pieces as pk
 from .kernels import topology_change as tk
-from .kernels.fracture import Detection
 from .kernels.profile import profile_code
 from .kernels.reductions import launch_per_cluster
 from .kernels.scan import Scanner
@@ -46,6 +44,9 @@ class FractureStage:
 
     def __init__(self, model, state, pieces: int):
         self.model = model
+        # the kernels and structs of the model's precision (the constants are the same in all)
+        self.tk, self.pk = model.precision.kernels("topology_change"), model.precision.kernels("pieces")
+        self.detection_type = model.precision.kernels("fracture").Detection
         self.exhausted = False
         self.needs = None
         self._last_head = 0
@@ -61,7 +62,8 @@ class FractureStage:
 
     # -- buffers ------------------------------------------------------------------------------
     def _allocate(self) -> None:
-        m, d = self.model, self.model.device
+        m, d, tk, pk = self.model, self.model.device, self.tk, self.pk
+        real, vec3 = m.precision.real, m.precision.vec3
         N, C, K = m.capacities
         old = self.counters.numpy() if hasattr(self, "counters") else None
         self.counters = wp.zeros(tk.COUNTER_SLOTS, dtype=int, device=d)
@@ -72,18 +74,18 @@ class FractureStage:
             for slot, value in self._persist.items():
                 init[slot] = value
         self.counters.assign(init)
-        self.cluster_excess = wp.zeros(C, dtype=float, device=d)
+        self.cluster_excess = wp.zeros(C, dtype=real, device=d)
         w = tk.Work()
         w.counters = self.counters
         w.excess = self.cluster_excess
         for name, dtype, n in (("status", int, C), ("parent", int, C), ("partner", int, C), ("com", wp.vec3d, C),
-                               ("touched", int, C), ("new_count", int, C), ("new_mass", float, C),
+                               ("touched", int, C), ("new_count", int, C), ("new_mass", real, C),
                                ("new_rank", int, C), ("cluster_flag", int, C), ("cluster_value", int, C),
-                               ("cluster_scan", int, C), ("cluster_scan2", int, C), ("event_location", wp.vec3, C),
-                               ("event_normal", wp.vec3, C), ("event_stretch", float, C), ("event_rank", int, C), ("performed", int, C),
+                               ("cluster_scan", int, C), ("cluster_scan2", int, C), ("event_location", vec3, C),
+                               ("event_normal", vec3, C), ("event_stretch", real, C), ("event_rank", int, C), ("performed", int, C),
                                ("best", int, N), ("root", int, N), ("particle_flag", int, N),
                                ("particle_value", int, N), ("particle_scan", int, N), ("particle_scan2", int, N),
-                               ("particle_scale", float, N), ("member_rank", int, K), ("member_flag", int, K), ("member_outlier", int, K),
+                               ("particle_scale", real, N), ("member_rank", int, K), ("member_flag", int, K), ("member_outlier", int, K),
                                ("member_target", int, K)):
             setattr(w, name, wp.zeros(n, dtype=dtype, device=d))
         self.work = w
@@ -120,13 +122,13 @@ class FractureStage:
 
     # -- the device part (inside the captured step) -------------------------------------------
     def record(self, solver, state, params) -> None:
-        m, d, w, ta = self.model, self.model.device, self.work, state.topology
+        m, d, w, ta, tk = self.model, self.model.device, self.work, state.topology, self.tk
         N, C, K = m.capacities
         t = ta.struct()
         r = state.rows_struct()
         x = state.particle_q
         wp.launch(tk.fracture_begin, dim=1, device=d, inputs=[self.counters, tk.PER_STEP_SLOTS, ta.active])
-        detection = Detection()
+        detection = self.detection_type()
         detection.boost, detection.falloff = float(params.fracture_toughness_boost), float(params.fracture_toughness_falloff)
         detection.dt, detection.delay_repeated = float(params.solver_dt), int(bool(params.fracture_delay_repeated))
         detection.exhausted = int(self.exhausted)
@@ -148,7 +150,7 @@ class FractureStage:
         wp.copy(self._host_events, self.events)
 
     def _split(self, solver, state, params, t, r, w, threshold: float) -> None:
-        m, d = self.model, self.model.device
+        m, d, tk = self.model, self.model.device, self.tk
         N, C, K = m.capacities
         wp.launch(tk.selection_start, dim=1, device=d, inputs=[w])
 
@@ -172,7 +174,7 @@ class FractureStage:
         wp.launch(tk.clone_apply, dim=N, device=d, inputs=[t, r, w])
 
     def _rebuild(self, state, params, t, r, w) -> None:
-        m, d = self.model, self.model.device
+        m, d, tk, pk = self.model, self.model.device, self.tk, self.pk
         N, C, K = m.capacities
         st, sr, g = self.staged_topology, self.staged_rows, self.piece_work
         # culling of the halves this step's splits made (only a split changes a cluster)

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from .kernels.tables import CylinderTable, GripTable, PlaneTable, ProjectileTable
+from .precision import SINGLE, numpy_scalar
 
 #: Grip kind codes shared with `kernels/grips.py`.
 GRIP_KINDS = {"moving_plane": 0, "twisting_plane": 1, "tilting_plane": 2, "constraint_plane": 3}
@@ -172,7 +172,7 @@ class _Table:
         if n:
             for name, values in rows.items():
                 dst = getattr(self, name)
-                np_dtype = np.int32 if dst.dtype == wp.int32 else np.float32
+                np_dtype = numpy_scalar(dst.dtype)
                 wp.copy(dst, wp.array(np.asarray(values, np_dtype), dtype=dst.dtype, device="cpu"), count=n)
         return grown
 
@@ -189,11 +189,12 @@ class InteractionTables:
     projectiles (S): start vec3 [m], velocity vec3 [m/s], radius [m], scale [1], birth [s].
     """
 
-    def __init__(self, device):
-        self.grips = _Table(device, GripTable)
-        self.planes = _Table(device, PlaneTable)
-        self.cylinders = _Table(device, CylinderTable)
-        self.projectiles = _Table(device, ProjectileTable)
+    def __init__(self, device, precision=SINGLE):
+        tables = precision.kernels("tables")
+        self.grips = _Table(device, tables.GripTable)
+        self.planes = _Table(device, tables.PlaneTable)
+        self.cylinders = _Table(device, tables.CylinderTable)
+        self.projectiles = _Table(device, tables.ProjectileTable)
 
     def upload(self, interactions: dict) -> bool:
         """Pack `interactions` (name -> object, in order). Returns True if any array was reallocated."""

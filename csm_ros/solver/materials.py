@@ -21,12 +21,9 @@ import numpy as np
 import warp as wp
 
 from .params import BODY_PARAMS, apply_overrides, fracture_enabled, plasticity_enabled
+from .precision import SINGLE
 
-#: One row per body: [stiffness, damping, max_stretch, yield, flow_rate, hardening, toughness, pad].
-MaterialRow = wp.types.vector(length=8, dtype=wp.float32)
-STIFFNESS, DAMPING, MAX_STRETCH, YIELD, FLOW_RATE, HARDENING, TOUGHNESS = (wp.constant(i) for i in range(7))
-
-__all__ = ["BODY_PARAMS", "MaterialRow", "MaterialTable", "body_params", "material_rows", "substep_damping",
+__all__ = ["BODY_PARAMS", "MaterialTable", "body_params", "material_rows", "substep_damping",
            "substep_stiffness"]
 
 
@@ -64,12 +61,12 @@ def body_params(params, overrides: list[dict]) -> list:
 
 
 def material_rows(per_body: list) -> np.ndarray:
-    """float32 [B, 8] rows of `MaterialRow` for the substep ``solver.dt / solver.substeps`` of
+    """float64 [B, 8] rows of `kernels.material_row.MaterialRow` for the substep ``solver.dt / solver.substeps`` of
     each body's parameters (stiffness and damping converted to it); a body without plastic flow
     gets flow rate 0 and a body that cannot fracture toughness +inf (so the kernels need no
     extra flags). Flow rate and hardening stay per rate step: the kernels scale them by
     `substep_ratio`."""
-    rows = np.zeros((len(per_body), 8), np.float32)
+    rows = np.zeros((len(per_body), 8), np.float64)
     for b, p in enumerate(per_body):
         plastic = plasticity_enabled(p)
         ratio = substep_ratio(p)
@@ -83,8 +80,9 @@ def material_rows(per_body: list) -> np.ndarray:
 class MaterialTable:
     """The device table (`rows`: MaterialRow [B]) and what the pipeline needs to know of it."""
 
-    def __init__(self, device, overrides: list[dict]):
+    def __init__(self, device, overrides: list[dict], precision=SINGLE):
         self.device = device
+        self.precision = precision
         self.overrides = [dict(o or {}) for o in overrides]
         self.rows = None
         self.plastic = False
@@ -94,4 +92,5 @@ class MaterialTable:
         per_body = body_params(params, self.overrides)
         self.plastic = any(plasticity_enabled(p) for p in per_body)
         self.fracture = any(fracture_enabled(p) for p in per_body)
-        self.rows = wp.array(material_rows(per_body), dtype=MaterialRow, device=self.device)
+        row = self.precision.kernels("material_row").MaterialRow
+        self.rows = wp.array(material_rows(per_body).astype(self.precision.np_real), dtype=row, device=self.device)

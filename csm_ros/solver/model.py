@@ -15,6 +15,7 @@ import warnings
 import numpy as np
 import warp as wp
 
+from .precision import numpy_scalar, precision_of
 from .topology import Topology, topology_from_bodies
 
 #: Initial head-room of the particle / cluster / membership buffers over the scene's counts.
@@ -44,6 +45,7 @@ class Model:
 
     Attributes:
         device: Warp device name.
+        precision: the `Precision` of the arrays and kernels (``solver.precision``).
         particle_capacity, cluster_capacity, membership_capacity: buffer rows (`capacities`).
         initial_counts: (particles, clusters, memberships) of the scene as loaded.
         capacity_cap: buffers never grow beyond this multiple of the initial counts.
@@ -59,8 +61,9 @@ class Model:
 
     def __init__(self, topology: Topology, device: str, body_radius=None,
                  capacity: tuple[int, int, int] | None = None, body_material=None, body_cluster_radius=None,
-                 cluster_collision_blend: float = 0.5):
+                 cluster_collision_blend: float = 0.5, precision: str = "float32"):
         self.device = device
+        self.precision = precision_of(precision)
         bodies = int(np.max(topology.particle_body)) + 1 if topology.particle_count else 1
         self.body_radius = (np.zeros(bodies) if body_radius is None else
                             np.asarray(body_radius, np.float64).reshape(-1))
@@ -95,10 +98,13 @@ class Model:
             caps[i] = min(caps[i], max(limit[i], self.capacities[i]))
         return tuple(caps)
 
-    def to_device(self, device: str) -> "Model":
-        """The same description (radii, materials, capacities, cap) on another device."""
+    def to_device(self, device: str, precision: str | None = None) -> "Model":
+        """The same description (radii, materials, capacities, cap) on another device (and in
+        another precision)."""
         m = copy.copy(self)
         m.device = device
+        if precision is not None:
+            m.precision = precision_of(precision)
         return m
 
 
@@ -112,7 +118,8 @@ def copy_rows(dst: wp.array, src: np.ndarray) -> None:
     if dst.device.is_cpu:
         dst.numpy()[:n] = src
         return
-    wp.copy(dst, wp.array(np.ascontiguousarray(src), dtype=dst.dtype, device="cpu", copy=False), count=n)
+    host = np.ascontiguousarray(src, dtype=numpy_scalar(dst.dtype))
+    wp.copy(dst, wp.array(host, dtype=dst.dtype, device="cpu", copy=False), count=n)
 
 
 def cluster_bodies(scene, seed: int = 0) -> Topology:

@@ -73,6 +73,10 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("solver.profile", "str", "csm", "-",
               "step variant: csm (this project's step) or reference_2016 (the 2016 reference code's step, "
               "for comparison with its runs; docs/PROFILES.md)", choices=("csm", "reference_2016"), structural=True),
+    ParamSpec("solver.precision", "str", "float32", "-",
+              "floating-point precision of the state and the kernels: float32, or float64 (slower; follows the "
+              "double-precision reference code, docs/PROFILES.md); switching migrates the state",
+              choices=("float32", "float64")),
     ParamSpec("solver.seed", "int", 0, "1",
               "added to every body's clustering seed (k-means seeding); 0 keeps the scene's clusters", 0, 2**31 - 1,
               read_only=True),

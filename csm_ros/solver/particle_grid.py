@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import warp as wp
 
-from .kernels.particle_grid import (MAX_SCAN_BLOCKS, SCAN_BLOCK, ParticleGrid, add_block_starts, clear_cells,
-                                    count_particles, order_cells, scan_blocks, scan_cells, scatter_particles)
+from .kernels.particle_grid import MAX_SCAN_BLOCKS, SCAN_BLOCK
+from .precision import SINGLE
 
 #: Cells per axis (they wrap around, so the grid need not cover the scene): the smallest of these
 #: whose cube holds at least half the particle capacity.
@@ -21,24 +21,26 @@ def grid_dim(particle_capacity: int) -> int:
 
 
 class ParticleGridBuilder:
-    """A grid for up to `capacity` particles on `device`; `grid` is the struct kernels query."""
+    """A grid for up to `capacity` particles on `device` (positions in `precision`); `grid` is
+    the struct kernels query."""
 
-    def __init__(self, capacity: int, device):
+    def __init__(self, capacity: int, device, precision=SINGLE):
         self.device = device
+        self.k = k = precision.kernels("particle_grid")
         # on the CPU the serial count already leaves every cell in id order
         self._order_cells = wp.get_device(device).is_cuda
         self.capacity = int(capacity)
         dim = grid_dim(self.capacity)
         if dim ** 3 % SCAN_BLOCK or dim ** 3 // SCAN_BLOCK > MAX_SCAN_BLOCKS:
             raise ValueError(f"{dim}**3 cells do not split into at most {MAX_SCAN_BLOCKS} scan blocks of {SCAN_BLOCK}")
-        g = ParticleGrid()
+        g = k.ParticleGrid()
         g.dim = dim
         g.inv_width = 1.0
         g.count = wp.zeros(dim ** 3, dtype=int, device=device)
         g.start = wp.zeros(dim ** 3, dtype=int, device=device)
         g.block_start = wp.zeros(MAX_SCAN_BLOCKS, dtype=int, device=device)
         g.particles = wp.zeros(self.capacity, dtype=int, device=device)
-        g.positions = wp.zeros(self.capacity, dtype=wp.vec3, device=device)
+        g.positions = wp.zeros(self.capacity, dtype=precision.vec3, device=device)
         self.grid = g
         self._block_total = wp.zeros(MAX_SCAN_BLOCKS, dtype=int, device=device)
         self._key = wp.zeros(self.capacity, dtype=int, device=device)
@@ -51,22 +53,22 @@ class ParticleGridBuilder:
 
         x: vec3 [>= capacity]; active: int device array whose element 0 is the live particle
         count (<= capacity; read on the device, so a captured build follows it: `state.topology.active`)."""
-        g, d = self.grid, self.device
+        g, d, k = self.grid, self.device, self.k
         if x.shape[0] < self.capacity:
             raise ValueError(f"{x.shape[0]} positions for a grid of capacity {self.capacity}: "
                              "pass capacity-sized arrays")
         g.inv_width = 1.0 / float(cell_width)
         cells = g.dim ** 3
-        wp.launch(clear_cells, dim=cells, inputs=[g], device=d)
-        wp.launch(count_particles, dim=self.capacity, inputs=[active, g, x], outputs=[self._key, self._slot],
+        wp.launch(k.clear_cells, dim=cells, inputs=[g], device=d)
+        wp.launch(k.count_particles, dim=self.capacity, inputs=[active, g, x], outputs=[self._key, self._slot],
                   device=d)
-        wp.launch_tiled(scan_cells, dim=[cells // SCAN_BLOCK], inputs=[g.count], outputs=[g.start, self._block_total],
+        wp.launch_tiled(k.scan_cells, dim=[cells // SCAN_BLOCK], inputs=[g.count], outputs=[g.start, self._block_total],
                         block_dim=SCAN_THREADS, device=d)
-        wp.launch_tiled(scan_blocks, dim=[1], inputs=[self._block_total], outputs=[g.block_start],
+        wp.launch_tiled(k.scan_blocks, dim=[1], inputs=[self._block_total], outputs=[g.block_start],
                         block_dim=SCAN_THREADS, device=d)
-        wp.launch(add_block_starts, dim=cells, inputs=[g], device=d)
-        wp.launch(scatter_particles, dim=self.capacity,
+        wp.launch(k.add_block_starts, dim=cells, inputs=[g], device=d)
+        wp.launch(k.scatter_particles, dim=self.capacity,
                   inputs=[active, g, x, self._key, self._slot, int(not self._order_cells)],
                   outputs=[self._unordered], device=d)
         if self._order_cells:
-            wp.launch(order_cells, dim=self.capacity, inputs=[active, g, x, self._key, self._unordered], device=d)
+            wp.launch(k.order_cells, dim=self.capacity, inputs=[active, g, x, self._key, self._unordered], device=d)

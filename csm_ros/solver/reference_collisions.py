@@ -7,7 +7,6 @@ import numpy as np
 import warp as wp
 
 from .kernels.reductions import launch_per_cluster
-from .kernels.reference_collision import reference_cluster_transforms, reference_neighbours, reference_self_collide
 
 
 class ReferenceCollisionStage:
@@ -26,25 +25,27 @@ class ReferenceCollisionStage:
         C, d = m.cluster_capacity, m.device
         self._capacity = C
         self.com = wp.zeros(C, dtype=wp.vec3d, device=d)
-        self.transform = wp.zeros(C, dtype=wp.mat33, device=d)
-        self.transform_inv = wp.zeros(C, dtype=wp.mat33, device=d)
+        self.transform = wp.zeros(C, dtype=m.precision.mat33, device=d)
+        self.transform_inv = wp.zeros(C, dtype=m.precision.mat33, device=d)
         self.neighbours = wp.zeros(C * C, dtype=int, device=d)
-        radius = np.asarray(m.body_cluster_radius, np.float32).reshape(-1)
-        self.body_radius = wp.array(radius if len(radius) else np.zeros(1, np.float32), dtype=float, device=d)
+        radius = np.asarray(m.body_cluster_radius, m.precision.np_real).reshape(-1)
+        self.body_radius = wp.array(radius if len(radius) else np.zeros(1, m.precision.np_real),
+                                    dtype=m.precision.real, device=d)
 
     def run(self, state) -> None:
         m, t, x = self.model, state.topology, state.particle_q
         N, C, dev = m.particle_capacity, m.cluster_capacity, m.device
         self.fit_capacity()
-        launch_per_cluster(reference_cluster_transforms, C, device=dev,
+        k = m.precision.kernels("reference_collision")
+        launch_per_cluster(k.reference_cluster_transforms, C, device=dev,
                            inputs=[t.active, t.cluster_offsets, t.member_particle, t.member_mass, t.member_rest_offset,
                                    t.cluster_mass64, t.cluster_mq, t.cluster_aqq_inv, x],
                            outputs=[self.com, self.transform, self.transform_inv])
         self.neighbours.zero_()
-        wp.launch(reference_neighbours, dim=N, device=dev,
+        wp.launch(k.reference_neighbours, dim=N, device=dev,
                   inputs=[t.active, t.particle_offsets, t.particle_members, t.member_cluster, C],
                   outputs=[self.neighbours])
-        wp.launch(reference_self_collide, dim=N, device=dev,
+        wp.launch(k.reference_self_collide, dim=N, device=dev,
                   inputs=[t.active, t.particle_offsets, t.particle_members, t.member_cluster, t.cluster_offsets,
                           t.cluster_width, t.cluster_body, state.cluster_fracture_clock, self.com, self.transform,
                           self.transform_inv, self.neighbours, C, self.body_radius,

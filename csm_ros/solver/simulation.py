@@ -10,7 +10,7 @@ This is what the ROS node and the benchmarks drive::
     xyz = sim.positions()               # float32 [N, 3] host copy [m]
 
 Parameter changes (`set_params`) take effect at the next step; a change of
-``solver.device`` migrates the whole state (topology, positions, velocities, plastic state,
+``solver.device`` or ``solver.precision`` migrates the whole state (topology, positions, velocities, plastic state,
 fragments, commands) to the new device.
 
 Non-finite states: every step ends with a device check of the positions and velocities
@@ -161,7 +161,8 @@ class Simulation:
         self.model = Model(self._initial_topology, self.device, self._body_radius,
                            body_material=[b.material for b in self.scene.bodies],
                            body_cluster_radius=[b.clustering.neighbor_radius for b in self.scene.bodies],
-                           cluster_collision_blend=float(self.scene.extra.get("collision_restitution", 0.5)))
+                           cluster_collision_blend=float(self.scene.extra.get("collision_restitution", 0.5)),
+                           precision=self.params.solver_precision)
         host = self._initial_host()
         pieces = len(np.unique(host["particle_fragment"]))
         self.state = State.from_host(self.model, host, self._initial_topology,
@@ -208,11 +209,12 @@ class Simulation:
                         self.solver.fragment_count, self.params)
 
     def restore(self, snap: Snapshot, device: str | None = None) -> None:
-        """Continue from `snap` (on `device`, default the current one) with its parameters; the
-        control (interactions, queued impulses) stays as it is."""
+        """Continue from `snap` (on `device`, default the current one) with its parameters (in
+        its ``solver.precision``); the control (interactions, queued impulses) stays as it is."""
         device = resolve_device(device or self.device)
-        if device != self.model.device:
-            self.model = self.model.to_device(device)
+        precision = snap.params.solver_precision
+        if device != self.model.device or precision != self.model.precision.name:
+            self.model = self.model.to_device(device, precision)
         self.state = State.from_host(self.model, snap.host, snap.topology, snap.time, snap.step, snap.next_fragment_id)
         self.device = device
         self.params = apply_overrides(snap.params, {"solver.device": device})
@@ -222,7 +224,8 @@ class Simulation:
         self._limit_projectiles()
 
     def set_params(self, params) -> None:
-        """Adopt new parameters at the next step (migrating if the device changed). With
+        """Adopt new parameters at the next step (migrating if the device or the precision
+        changed). With
         `guard`, the state before the change is kept as the checkpoint to recover to."""
         device = resolve_device(params.solver_device)
         if self.guard and params != self.params and (self._checkpoint is None
@@ -230,7 +233,7 @@ class Simulation:
             self._checkpoint = self.snapshot()
         self.params = params
         self._limit_projectiles()
-        if device != self.device:
+        if device != self.device or params.solver_precision != self.model.precision.name:
             self.to_device(device)
         self.solver.notify_params_changed(params)
 

@@ -25,18 +25,11 @@ from .conditional import run_if
 from .control import Control
 from .fracture import FractureStage
 from .interactions import InteractionTables
-from .kernels.contact import push_out_of_projectiles
-from .kernels.grips import GRIP_CHORD, GRIP_FLAGS_ONLY, GRIP_TANGENT, drive_grips, grip_toughness_scale
-from .kernels.health import flag_nonfinite
 from .kernels import topology_change as ftk
-from .kernels.impulse import apply_impulse
-from .kernels.integrate import commit_plastic, finish_substep
-from .kernels.output import particle_output_fields
+from .kernels.grips import GRIP_CHORD, GRIP_FLAGS_ONLY, GRIP_TANGENT
 from .kernels.profile import REFERENCE_2016, profile_code
 from .kernels.reductions import launch_per_cluster
-from .kernels.shape_matching import integrate_goals, match_clusters
 from .materials import MaterialTable, substep_ratio
-from .kernels.strain_limit import strain_limit_clusters, strain_limit_particles
 from .params import SPEC_BY_NAME
 from .pipeline import Pipeline, build_pipeline
 from .reference_collisions import ReferenceCollisionStage
@@ -101,11 +94,6 @@ class StepReport:
 GRIP_TOUGHNESS_SCALE = 10.0
 
 
-@wp.kernel
-def _advance_time(sim_time: wp.array(dtype=float), h: float):
-    sim_time[0] = sim_time[0] + h
-
-
 #: Steps without a parameter or interaction-set change before the step is captured (again) as a
 #: graph; until then it runs eagerly.
 CAPTURE_AFTER_STEPS = 2
@@ -128,8 +116,8 @@ class Solver:
         self._control = Control()  # the Control of the last step (`step` without one reuses it)
         self._toughness_dirty = True
         self._last_substep = None  # length of the last substep run [s] (see `_run_substeps`)
-        self.tables = InteractionTables(model.device)
-        self.materials = MaterialTable(model.device, model.body_material)
+        self.tables = InteractionTables(model.device, model.precision)
+        self.materials = MaterialTable(model.device, model.body_material, model.precision)
         self.materials.update(params)
         self._allocate_scratch()
         self.fracture = None  # the FractureStage, made by `attach` when a step first needs it
@@ -199,22 +187,23 @@ class Solver:
     # -- buffers ------------------------------------------------------------------------------
     def _allocate_scratch(self) -> None:
         d, N, C = self.model.device, self.model.particle_capacity, self.model.cluster_capacity
-        self._x_corr = wp.zeros(N, dtype=wp.vec3, device=d)
+        real, vec3, mat33 = self.model.precision.real, self.model.precision.vec3, self.model.precision.mat33
+        self._x_corr = wp.zeros(N, dtype=vec3, device=d)
         # per strain-limiting iteration: number of clusters where the limit binds
         self._strain_binding = wp.zeros(int(SPEC_BY_NAME["solver.constraint_iterations"].high), dtype=int, device=d)
         self._cluster_com = wp.zeros(C, dtype=wp.vec3d, device=d)
-        self._cluster_qbar = wp.zeros(C, dtype=wp.vec3, device=d)
-        self._cluster_vel = wp.zeros(C, dtype=wp.vec3, device=d)
-        self._cluster_transform = wp.zeros(C, dtype=wp.mat33, device=d)
-        self._cluster_shift = wp.zeros(C, dtype=wp.vec3, device=d)
-        self._cluster_spin = wp.zeros(C, dtype=wp.vec3, device=d)
+        self._cluster_qbar = wp.zeros(C, dtype=vec3, device=d)
+        self._cluster_vel = wp.zeros(C, dtype=vec3, device=d)
+        self._cluster_transform = wp.zeros(C, dtype=mat33, device=d)
+        self._cluster_shift = wp.zeros(C, dtype=vec3, device=d)
+        self._cluster_spin = wp.zeros(C, dtype=vec3, device=d)
         self._cluster_binds = wp.zeros(C, dtype=int, device=d)
-        self._cluster_fp_new = wp.zeros(C, dtype=wp.mat33, device=d)
-        self._cluster_hardening_new = wp.zeros(C, dtype=float, device=d)
-        self.cluster_stretch = wp.ones(C, dtype=float, device=d)
-        self.cluster_stretch_dir = wp.zeros(C, dtype=wp.vec3, device=d)
+        self._cluster_fp_new = wp.zeros(C, dtype=mat33, device=d)
+        self._cluster_hardening_new = wp.zeros(C, dtype=real, device=d)
+        self.cluster_stretch = wp.ones(C, dtype=real, device=d)
+        self.cluster_stretch_dir = wp.zeros(C, dtype=vec3, device=d)
         self._particle_cluster = wp.zeros(N, dtype=int, device=d)
-        self._particle_strain = wp.zeros(N, dtype=float, device=d)
+        self._particle_strain = wp.zeros(N, dtype=real, device=d)
         if not hasattr(self, "_nonfinite"):  # (kept across reallocations: it may already be set)
             self._nonfinite = wp.zeros(1, dtype=int, device=d)
 
@@ -234,7 +223,7 @@ class Solver:
             self._toughness_dirty = True
         if self._toughness_dirty and self.pipeline.fracture and state.cluster_count:
             g, m, t = self.tables.grips, self.model, state.topology
-            wp.launch(grip_toughness_scale, dim=t.cluster_count, device=m.device,
+            wp.launch(m.precision.kernels("grips").grip_toughness_scale, dim=t.cluster_count, device=m.device,
                       inputs=[t.cluster_offsets, t.member_particle, t.rest_positions, g.struct, float(state.time),
                               GRIP_TOUGHNESS_SCALE],
                       outputs=[state.cluster_toughness_scale])
@@ -253,10 +242,11 @@ class Solver:
         dt = float(p.solver_dt)
         timings: dict[str, float] = {}
         launch = "eager"
+        vec3 = m.precision.vec3
         for imp in control.take_impulses():
-            wp.launch(apply_impulse, dim=t.particle_count, device=m.device,
-                      inputs=[state.particle_q, wp.vec3(*imp.center), float(imp.radius), wp.vec3(*imp.linear),
-                              wp.vec3(*imp.angular)],
+            wp.launch(m.precision.kernels("impulse").apply_impulse, dim=t.particle_count, device=m.device,
+                      inputs=[state.particle_q, vec3(*imp.center), float(imp.radius), vec3(*imp.linear),
+                              vec3(*imp.angular)],
                       outputs=[state.particle_qd])
         self._sync_control(state, control)
         if profile:
@@ -345,7 +335,7 @@ class Solver:
     def _run_device_step(self, state, timings: dict | None) -> None:
         """Everything that runs on the device in one step (captured as one graph)."""
         self._run_substeps(state, timings)
-        wp.launch(flag_nonfinite, dim=self.model.particle_capacity, device=self.model.device,
+        wp.launch(self.model.precision.kernels("health").flag_nonfinite, dim=self.model.particle_capacity, device=self.model.device,
                   inputs=[state.topology.active, state.particle_q, state.particle_qd], outputs=[self._nonfinite])
         if self._fracturing():
             if timings is None:
@@ -377,6 +367,13 @@ class Solver:
         # launched over the capacities: the kernels skip rows past the live counts (t.active)
         N, C, dev = m.particle_capacity, m.cluster_capacity, m.device
         active = t.active
+        kernels = m.precision.kernels
+        drive_grips = kernels("grips").drive_grips
+        match_clusters, integrate_goals = kernels("shape_matching").match_clusters, kernels("shape_matching").integrate_goals
+        strain_limit = kernels("strain_limit")
+        strain_limit_clusters, strain_limit_particles = strain_limit.strain_limit_clusters, strain_limit.strain_limit_particles
+        integrate = kernels("integrate")
+        push_out_of_projectiles = kernels("contact").push_out_of_projectiles
 
         def timed(name, fn):
             if timings is None:
@@ -426,7 +423,7 @@ class Solver:
                 integrate_goals, dim=N, device=dev,
                 inputs=[active] + goal_model + [self._cluster_com, self._cluster_qbar, self._cluster_vel,
                                                 self._cluster_transform, state.particle_flags, t.particle_body, mat,
-                                                wp.vec3(*p.solver_gravity), h],
+                                                m.precision.vec3(*p.solver_gravity), h],
                 outputs=[x, v, self._x_corr]))
             if pipe.strain_limit and C > 0:
                 binding = self._strain_binding
@@ -464,7 +461,7 @@ class Solver:
             if pipe.self_collisions:  # S12: its moves are not in _x_corr, so they never become velocity
                 timed("self_collisions", lambda: self.self_collisions.run(state))
             timed("finish_substep", lambda: wp.launch(
-                finish_substep, dim=N, device=dev,
+                integrate.finish_substep, dim=N, device=dev,
                 inputs=[active, x, self._x_corr, state.particle_flags, 1.0 / h_vel, h, state.sim_time, pl.struct, cy.struct,
                         float(p.contact_friction), float(p.contact_restitution), profile],
                 outputs=[x, v]))
@@ -480,10 +477,10 @@ class Solver:
                 timed("collisions", lambda: self.collisions.run(self, state, h, apart, h_vel))
             if pipe.plastic and C > 0:
                 timed("commit_plastic", lambda: wp.launch(
-                    commit_plastic, dim=C, device=dev,
+                    integrate.commit_plastic, dim=C, device=dev,
                     inputs=[active, self._cluster_fp_new, self._cluster_hardening_new],
                     outputs=[state.cluster_fp, state.cluster_hardening]))
-            wp.launch(_advance_time, dim=1, device=dev, inputs=[state.sim_time, h])
+            wp.launch(integrate.advance_time, dim=1, device=dev, inputs=[state.sim_time, h])
 
     def last_substep_work(self) -> dict:
         """What the last substep had to do (a diagnostic; reads device counters, so it
@@ -499,7 +496,7 @@ class Solver:
         """Device arrays (dominant cluster int [N], strain float [N]) from the last matching pass."""
         m, t = self.model, state.topology
         if t.particle_count:
-            wp.launch(particle_output_fields, dim=t.particle_count, device=m.device,
+            wp.launch(m.precision.kernels("output").particle_output_fields, dim=t.particle_count, device=m.device,
                       inputs=[t.particle_offsets, t.particle_members, t.member_cluster, t.member_share,
                               self.cluster_stretch],
                       outputs=[self._particle_cluster, self._particle_strain])

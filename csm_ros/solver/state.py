@@ -11,13 +11,17 @@ from .topology_arrays import TopologyArrays
 #: particle_flags bit: the particle is kinematic (driven by a grip, skips shape matching).
 FLAG_KINEMATIC = 1
 
-#: Per-particle state arrays and their Warp dtypes.
-PARTICLE_FIELDS = {"particle_q": wp.vec3, "particle_qd": wp.vec3, "particle_flags": int,
-                   "particle_fragment": int}
-#: Per-cluster state arrays and their Warp dtypes.
-CLUSTER_FIELDS = {"cluster_fp": wp.mat33, "cluster_hardening": float, "cluster_toughness_scale": float,
-                  "cluster_fracture_clock": float, "cluster_just_fractured": int, "cluster_piece": int,
+#: Per-particle state arrays and their types (``vec3``, ``mat33``, ``real``: of the model's precision).
+PARTICLE_FIELDS = {"particle_q": "vec3", "particle_qd": "vec3", "particle_flags": int, "particle_fragment": int}
+#: Per-cluster state arrays and their types.
+CLUSTER_FIELDS = {"cluster_fp": "mat33", "cluster_hardening": "real", "cluster_toughness_scale": "real",
+                  "cluster_fracture_clock": "real", "cluster_just_fractured": int, "cluster_piece": int,
                   "piece_fragment": int}
+
+
+def field_dtype(model, kind):
+    """The Warp dtype of a state field of type `kind` in the model's precision."""
+    return getattr(model.precision, kind) if isinstance(kind, str) else kind
 
 
 class State:
@@ -25,7 +29,7 @@ class State:
 
     Attributes:
         topology: the particle-cluster topology on the device (`TopologyArrays`; fracture edits it).
-        particle_q: vec3 [N] positions [m].
+        particle_q: vec3 [N] positions [m] (vec3d in float64 precision, like every real field).
         particle_qd: vec3 [N] velocities [m/s].
         particle_flags: int [N] bit flags (`FLAG_KINEMATIC`).
         particle_fragment: int [N] stable id of the connected piece the particle belongs to.
@@ -44,11 +48,12 @@ class State:
     def __init__(self, model, device: str | None = None):
         device = device or model.device
         self.device = device
-        for name, dtype in PARTICLE_FIELDS.items():
-            setattr(self, name, wp.zeros(model.particle_capacity, dtype=dtype, device=device))
-        for name, dtype in CLUSTER_FIELDS.items():
-            setattr(self, name, wp.zeros(model.cluster_capacity, dtype=dtype, device=device))
-        self.sim_time = wp.zeros(1, dtype=float, device=device)
+        for name, kind in PARTICLE_FIELDS.items():
+            setattr(self, name, wp.zeros(model.particle_capacity, dtype=field_dtype(model, kind), device=device))
+        for name, kind in CLUSTER_FIELDS.items():
+            setattr(self, name, wp.zeros(model.cluster_capacity, dtype=field_dtype(model, kind), device=device))
+        self.sim_time = wp.zeros(1, dtype=model.precision.real, device=device)
+        self.precision = model.precision
         self.topology = TopologyArrays(model)
         self.time = 0.0
         self.step = 0
@@ -68,18 +73,16 @@ class State:
 
     def load_host(self, model, host: dict[str, np.ndarray]) -> None:
         """Replace the live rows by `host` arrays, reallocating when the model's capacity changed."""
-        for name, dtype in list(PARTICLE_FIELDS.items()) + list(CLUSTER_FIELDS.items()):
+        for name, kind in list(PARTICLE_FIELDS.items()) + list(CLUSTER_FIELDS.items()):
             cap = model.particle_capacity if name in PARTICLE_FIELDS else model.cluster_capacity
             if getattr(self, name).shape[0] != cap:
-                setattr(self, name, wp.zeros(cap, dtype=dtype, device=self.device))
+                setattr(self, name, wp.zeros(cap, dtype=field_dtype(model, kind), device=self.device))
             copy_rows(getattr(self, name), np.asarray(host[name]))
 
     def rows_struct(self):
         """The rows that travel with particles and clusters through a topology change, as one
         kernel argument (`kernels.topology_change.Rows`)."""
-        from .kernels.topology_change import Rows
-
-        r = Rows()
+        r = self.precision.kernels("topology_change").Rows()
         r.q, r.qd, r.flags, r.fragment = self.particle_q, self.particle_qd, self.particle_flags, self.particle_fragment
         r.fp, r.hardening, r.toughness_scale = self.cluster_fp, self.cluster_hardening, self.cluster_toughness_scale
         r.clock, r.just_fractured, r.piece = self.cluster_fracture_clock, self.cluster_just_fractured, self.cluster_piece
@@ -113,21 +116,21 @@ class State:
 
 def initial_host_state(topology, positions: np.ndarray, velocities: np.ndarray,
                        toughness_scale: np.ndarray | float = 1.0) -> dict:
-    """Host arrays of a fresh state of the host `Topology`: F^p = I, no hardening, never
-    fractured, pieces labelled (`fragments.initial_pieces`)."""
+    """Host arrays (float64 where real) of a fresh state of the host `Topology`: F^p = I, no
+    hardening, never fractured, pieces labelled (`fragments.initial_pieces`)."""
     from .fragments import initial_pieces
 
     N, C = topology.particle_count, topology.cluster_count
     fragment, cluster_piece, piece_fragment, _ = initial_pieces(topology)
     return {
-        "particle_q": np.asarray(positions, np.float32).reshape(N, 3),
-        "particle_qd": np.asarray(velocities, np.float32).reshape(N, 3),
+        "particle_q": np.asarray(positions, np.float64).reshape(N, 3),
+        "particle_qd": np.asarray(velocities, np.float64).reshape(N, 3),
         "particle_flags": np.zeros(N, np.int32),
         "particle_fragment": fragment,
-        "cluster_fp": np.tile(np.eye(3, dtype=np.float32), (C, 1, 1)),
-        "cluster_hardening": np.zeros(C, np.float32),
-        "cluster_toughness_scale": np.broadcast_to(np.asarray(toughness_scale, np.float32), (C,)).copy(),
-        "cluster_fracture_clock": np.full(C, np.inf, np.float32),
+        "cluster_fp": np.tile(np.eye(3), (C, 1, 1)),
+        "cluster_hardening": np.zeros(C),
+        "cluster_toughness_scale": np.broadcast_to(np.asarray(toughness_scale, np.float64), (C,)).copy(),
+        "cluster_fracture_clock": np.full(C, np.inf),
         "cluster_just_fractured": np.zeros(C, np.int32),
         "cluster_piece": cluster_piece,
         "piece_fragment": piece_fragment,

@@ -5,8 +5,9 @@ the step (`fracture.FractureStage`), and the host copy is downloaded only when a
 (`host`). The arrays are capacity-sized (`Model` capacities); the kernels of a step launch over
 the capacities and skip the rows past the live counts, which they read from the device array
 `active` (`kernels/active.py`), so a captured step survives every topology change that fits
-the buffers. The host's live counts mirror `active`, copied after each step. All geometry is
-float32 on the device.
+the buffers. The host's live counts mirror `active`, copied after each step. The geometry is in
+the model's precision (`precision.Precision`: float32 unless ``solver.precision`` says float64);
+"float", "vec3" and "mat33" below are of that precision.
 """
 
 from __future__ import annotations
@@ -16,8 +17,6 @@ import warp as wp
 
 from .kernels.active import ACTIVE_SLOTS
 from .kernels.reductions import launch_per_cluster
-from .kernels.shape_matching import cluster_rest_sums
-from .kernels.topology_change import Members
 from .model import copy_rows
 from .topology import Topology
 
@@ -40,7 +39,7 @@ class TopologyArrays:
     Cluster arrays (capacity C, live `cluster_count`):
         cluster_offsets: int [C + 1] cluster -> membership CSR offsets.
         cluster_mass: float [C] M_c [kg]; cluster_mass64: float64 [C] M_c as the float64 sum of
-            the stored float32 effective masses [kg].
+            the stored effective masses [kg].
         cluster_mq: vec3d [C] sum_i mu_ic q_ic [kg m] (zero up to round-off).
         cluster_aqq_inv: mat33 [C] pseudo-inverse of A_qq [1/(kg m^2)].
         cluster_width: float [C] rest radius h_c [m].
@@ -54,6 +53,7 @@ class TopologyArrays:
 
     def __init__(self, model, topology: Topology | None = None):
         self.device = model.device
+        self.precision = model.precision
         self._body_radius = np.asarray(model.body_radius, np.float64)
         self._pending = None
         self._stale = False
@@ -63,34 +63,35 @@ class TopologyArrays:
 
     # -- allocation ---------------------------------------------------------------------------
     def _allocate(self, capacities) -> None:
-        d = self.device
+        d, real, vec3 = self.device, self.precision.real, self.precision.vec3
         N, C, K = self.capacities = tuple(int(c) for c in capacities)
-        self.particle_mass = wp.zeros(N, dtype=float, device=d)
+        self.particle_mass = wp.zeros(N, dtype=real, device=d)
         self.particle_offsets = wp.zeros(N + 1, dtype=int, device=d)
-        self.rest_positions = wp.zeros(N, dtype=wp.vec3, device=d)
-        self.particle_radius = wp.zeros(N, dtype=float, device=d)
+        self.rest_positions = wp.zeros(N, dtype=vec3, device=d)
+        self.particle_radius = wp.zeros(N, dtype=real, device=d)
         self.particle_body = wp.zeros(N, dtype=int, device=d)
         self.cluster_body = wp.zeros(C, dtype=int, device=d)
         self.member_particle = wp.zeros(K, dtype=int, device=d)
         self.member_cluster = wp.zeros(K, dtype=int, device=d)
-        self.member_mass = wp.zeros(K, dtype=float, device=d)
-        self.member_share = wp.zeros(K, dtype=float, device=d)
-        self.member_rest_offset = wp.zeros(K, dtype=wp.vec3, device=d)
+        self.member_mass = wp.zeros(K, dtype=real, device=d)
+        self.member_share = wp.zeros(K, dtype=real, device=d)
+        self.member_rest_offset = wp.zeros(K, dtype=vec3, device=d)
         self.particle_members = wp.zeros(K, dtype=int, device=d)
         self.cluster_offsets = wp.zeros(C + 1, dtype=int, device=d)
-        self.cluster_mass = wp.zeros(C, dtype=float, device=d)
+        self.cluster_mass = wp.zeros(C, dtype=real, device=d)
         self.cluster_mass64 = wp.zeros(C, dtype=wp.float64, device=d)
         self.cluster_mq = wp.zeros(C, dtype=wp.vec3d, device=d)
-        self.cluster_aqq_inv = wp.zeros(C, dtype=wp.mat33, device=d)
-        self.cluster_width = wp.zeros(C, dtype=float, device=d)
+        self.cluster_aqq_inv = wp.zeros(C, dtype=self.precision.mat33, device=d)
+        self.cluster_width = wp.zeros(C, dtype=real, device=d)
         self.cluster_rank = wp.zeros(C, dtype=int, device=d)
         self.active = wp.zeros(ACTIVE_SLOTS, dtype=int, device=d)
+        Members = self.precision.kernels("topology_change").Members
         members = Members()
         for name in Members.vars:
             setattr(members, name, getattr(self, name))
         self._struct = members
 
-    def struct(self) -> Members:
+    def struct(self):
         """The arrays as one kernel argument (`kernels.topology_change.Members`)."""
         return self._struct
 
@@ -113,17 +114,18 @@ class TopologyArrays:
         radius = self._body_radius
         self._host, self._stale, self._pending = t, False, None
         self._counts = (t.particle_count, t.cluster_count, t.membership_count)
-        # the solver's particle mass is the sum of its memberships' float32 effective masses, so
+        real = self.precision.np_real
+        # the solver's particle mass is the sum of its memberships' stored effective masses, so
         # that m_i (w_ic / W_i) = mu_ic holds exactly for the stored values (momentum balance)
-        mu32 = t.member_mass.astype(np.float32)
-        m_eff = np.bincount(t.member_particle, weights=mu32.astype(np.float64), minlength=t.particle_count)
+        mu = t.member_mass.astype(real)
+        m_eff = np.bincount(t.member_particle, weights=mu.astype(np.float64), minlength=t.particle_count)
         covered = np.bincount(t.member_particle, minlength=t.particle_count) > 0
-        copy_rows(self.particle_mass, np.where(covered, m_eff, t.masses).astype(np.float32))
+        copy_rows(self.particle_mass, np.where(covered, m_eff, t.masses).astype(real))
         copy_rows(self.particle_offsets, t.particle_offsets.astype(np.int32))
-        copy_rows(self.rest_positions, t.rest_positions.astype(np.float32))
+        copy_rows(self.rest_positions, t.rest_positions.astype(real))
         body = np.asarray(t.particle_body, np.int64)
         if len(radius) and len(body):
-            copy_rows(self.particle_radius, radius[body].astype(np.float32))
+            copy_rows(self.particle_radius, radius[body].astype(real))
         copy_rows(self.particle_body, body.astype(np.int32))
         first = t.member_particle[t.cluster_offsets[:-1][np.diff(t.cluster_offsets) > 0]]
         cluster_body = np.zeros(t.cluster_count, np.int64)
@@ -131,18 +133,18 @@ class TopologyArrays:
         copy_rows(self.cluster_body, cluster_body.astype(np.int32))
         copy_rows(self.member_particle, t.member_particle.astype(np.int32))
         copy_rows(self.member_cluster, t.member_cluster.astype(np.int32))
-        copy_rows(self.member_mass, mu32)
-        copy_rows(self.member_share, t.member_share.astype(np.float32))
-        copy_rows(self.member_rest_offset, t.member_rest_offset.astype(np.float32))
+        copy_rows(self.member_mass, mu)
+        copy_rows(self.member_share, t.member_share.astype(real))
+        copy_rows(self.member_rest_offset, t.member_rest_offset.astype(real))
         copy_rows(self.particle_members, t.particle_members.astype(np.int32))
         copy_rows(self.cluster_offsets, t.cluster_offsets.astype(np.int32))
-        copy_rows(self.cluster_mass, t.cluster_mass.astype(np.float32))
-        copy_rows(self.cluster_aqq_inv, t.cluster_aqq_inv.astype(np.float32))
-        copy_rows(self.cluster_width, t.cluster_width.astype(np.float32))
+        copy_rows(self.cluster_mass, t.cluster_mass.astype(real))
+        copy_rows(self.cluster_aqq_inv, t.cluster_aqq_inv.astype(real))
+        copy_rows(self.cluster_width, t.cluster_width.astype(real))
         copy_rows(self.cluster_rank, t.cluster_rank.astype(np.int32))
         copy_rows(self.active, np.array([t.particle_count, t.cluster_count, t.membership_count], np.int32))
         if t.cluster_count:
-            launch_per_cluster(cluster_rest_sums, t.cluster_count, device=self.device,
+            launch_per_cluster(self.precision.kernels("shape_matching").cluster_rest_sums, t.cluster_count, device=self.device,
                                inputs=[self.cluster_offsets, self.member_mass, self.member_rest_offset],
                                outputs=[self.cluster_mass64, self.cluster_mq])
 

@@ -58,3 +58,9 @@ def commit_plastic(
         return
     fp[c] = fp_new[c]
     hardening_state[c] = hardening_new[c]
+
+
+@wp.kernel
+def advance_time(sim_time: wp.array(dtype=float), h: float):
+    """The device clock [s] (one thread): sim_time[0] += h."""
+    sim_time[0] = sim_time[0] + h

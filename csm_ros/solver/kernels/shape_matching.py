@@ -9,7 +9,7 @@ CPU and CUDA.
 
 import warp as wp
 
-from ..materials import DAMPING, FLOW_RATE, HARDENING, STIFFNESS, YIELD, MaterialRow
+from .material_row import DAMPING, FLOW_RATE, HARDENING, STIFFNESS, YIELD, MaterialRow
 from .active import CLUSTERS, PARTICLES
 from .linalg import polar_rotation, safe_inverse, signed_svd
 from .plasticity import plastic_update

@@ -19,7 +19,7 @@ Profile ``reference_2016`` (`kernels/profile.py`): the goal rotation is the pola
 
 import warp as wp
 
-from ..materials import MAX_STRETCH, MaterialRow
+from .material_row import MAX_STRETCH, MaterialRow
 from .active import CLUSTERS, PARTICLES
 from .linalg import polar_rotation, safe_inverse
 from .profile import REFERENCE_2016

@@ -29,7 +29,7 @@ adds of ints, scans): the same choices on CPU and CUDA.
 
 import warp as wp
 
-from ..materials import MAX_STRETCH, TOUGHNESS, MaterialRow
+from .material_row import MAX_STRETCH, TOUGHNESS, MaterialRow
 from ..topology import PINV_ABSOLUTE_SPREAD, PINV_RELATIVE_TOL
 from .active import CLUSTERS, MEMBERS, PARTICLES
 from .fracture import Detection, cluster_toughness, excess_over_toughness, stretch_deviation
