@@ -44,6 +44,29 @@ DEFAULT_PICTURE = (2.0, ("3d", "xy"))
 MAX_DRAWN = 8000
 
 
+def draw_pieces(positions: np.ndarray, pieces: np.ndarray, path: Path, *, views: tuple[str, str],
+                title: str, dpi: int = 80) -> int:
+    """Write the PNG `path` of `positions` coloured by piece id `pieces` in `views`, framed on
+    the bulk of the particles and drawn from at most `MAX_DRAWN` of them; returns how many
+    particles fell outside the view (noted under `title`)."""
+    colors = fragment_colors(pieces)
+    # the view spans the bulk of the particles: a few fast chips far away would shrink the rest
+    low, high = np.percentile(positions, 0.2, axis=0), np.percentile(positions, 99.8, axis=0)
+    pad = 0.15 * (high - low).max()
+    low, high = low - pad, high + pad
+    shown = np.all((positions >= low) & (positions <= high), axis=1)
+    outside = int((~shown).sum())
+    positions, colors = positions[shown], colors[shown]
+    if len(positions) > MAX_DRAWN:
+        keep = np.sort(np.random.default_rng(0).choice(len(positions), MAX_DRAWN, replace=False))
+        positions, colors = positions[keep], colors[keep]
+    if outside:
+        title += f"\n{outside} particle{'s' if outside != 1 else ''} outside the view"
+    render_points(positions, str(path), colors=colors, views=views,
+                  title=title, size_inches=5.0, dpi=dpi, bounds=(low, high))
+    return outside
+
+
 def render_scene(name: str, out_dir: Path, *, sim_time: float | None = None, device: str = "cpu",
                  dpi: int = 80) -> dict:
     """Run bundled scene `name` for `sim_time` [s] (default: `PICTURE_TIMES`) and write
@@ -63,24 +86,10 @@ def render_scene(name: str, out_dir: Path, *, sim_time: float | None = None, dev
     positions = sim.positions()
     if not np.all(np.isfinite(positions)):
         raise RuntimeError(f"{name}: non-finite positions at t = {sim.time:.3f} s")
-    colors = fragment_colors(fields["fragment"])
-    # the view spans the bulk of the particles: a few fast chips far away would shrink the rest
-    low, high = np.percentile(positions, 0.2, axis=0), np.percentile(positions, 99.8, axis=0)
-    pad = 0.15 * (high - low).max()
-    low, high = low - pad, high + pad
-    shown = np.all((positions >= low) & (positions <= high), axis=1)
-    outside = int((~shown).sum())
-    positions, colors = positions[shown], colors[shown]
-    if len(positions) > MAX_DRAWN:
-        keep = np.sort(np.random.default_rng(0).choice(len(positions), MAX_DRAWN, replace=False))
-        positions, colors = positions[keep], colors[keep]
     path = out_dir / f"{name}.png"
     title = (f"{name}   t = {sim.time:.2f} s   {fragments} fragment{'s' if fragments != 1 else ''}   "
              f"({sim.particle_count} particles, {sim.cluster_count} clusters)")
-    if outside:
-        title += f"\n{outside} particle{'s' if outside != 1 else ''} outside the view"
-    render_points(positions, str(path), colors=colors, views=views,
-                  title=title, size_inches=5.0, dpi=dpi, bounds=(low, high))
+    outside = draw_pieces(positions, fields["fragment"], path, views=views, title=title, dpi=dpi)
     return {"scene": name, "time": sim.time, "steps": steps, "fragments": fragments,
             "particles": sim.particle_count, "clusters": sim.cluster_count,
             "ms_per_step": 1e3 * wall / max(steps, 1), "fractures_last_step": len(report.fractures) if report else 0,
