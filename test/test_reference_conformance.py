@@ -27,16 +27,17 @@ def _runs():
     return root
 
 
-def _worst(root, name, profile, frames):
-    r = cf.run_conformance_one(root, name, profile=profile, device="cpu", frames=frames)
+def _worst(root, name, profile, frames, precision="float32"):
+    r = cf.run_conformance_one(root, name, profile=profile, device="cpu", frames=frames, precision=precision)
     expected = [f for f in cf.load_run(root, name)["frames"] if 0 < f <= frames]
     assert sorted(f for f in r["errors"] if f > 0) == sorted(expected)  # all matched: no topology change
     return max(r["errors"][f] for f in expected), r
 
 
-# (run, frames, bound on the worst relative RMS error of the reference_2016 profile): measured
-# 3.5e-7, 4.8e-6 (impact at frame 42, squash and bounce) and 4.0e-5 (float32 round-off grows
-# in this plastic scene: a start perturbed by 3e-8 m grows alike), see docs/PROFILES.md
+# (run, frames, bound on the worst relative RMS error of the reference_2016 profile in float32):
+# measured 3.5e-7, 4.8e-6 (impact at frame 42, squash and bounce) and 6e-6 (float32 round-off
+# grows in this plastic scene, 2.1e-4 at frame 60: a start perturbed by 3e-8 m grows alike; in
+# float64 it follows to the end, below), see docs/PROFILES.md
 @pytest.mark.parametrize("name, frames, bound", [
     ("cubeTwistPlastic", 300, 1e-5),
     ("ballDrop", 300, 1e-4),
@@ -46,6 +47,27 @@ def test_reference_profile_follows_the_reference_run(name, frames, bound):
     root = _runs()
     worst, r = _worst(root, name, "reference_2016", frames)
     assert worst <= bound, r["errors"]
+
+
+# float64 (`solver.precision`): measured 6.6e-9 and 6.8e-9, the float32 rounding of the stored
+# reference positions; brokenHeart through frame 61, the last before its first split
+@pytest.mark.parametrize("name, frames, bound", [
+    ("cubeTwistPlastic", 300, 1e-7),
+    ("brokenHeart", 61, 1e-7),
+])
+def test_reference_profile_in_float64_follows_the_reference_run(name, frames, bound):
+    root = _runs()
+    worst, r = _worst(root, name, "reference_2016", frames, "float64")
+    assert worst <= bound, r["errors"]
+
+
+def test_reference_profile_in_float64_splits_first_when_the_reference_does():
+    """brokenHeart's first topology change (the reference's: frame 62) within +-2 frames."""
+    root = _runs()
+    r = cf.run_conformance_one(root, "brokenHeart", profile="reference_2016", device="cpu", frames=65,
+                               precision="float64")
+    assert r["reference"]["first_change"] == 62
+    assert r["ours"]["first_change"] is not None and abs(r["ours"]["first_change"] - 62) <= 2
 
 
 def test_csm_profile_differs_from_the_reference_run():
