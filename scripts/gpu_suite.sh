@@ -45,10 +45,8 @@ if [[ "$what" == precision ]]; then
     test/test_fracture.py test/test_solver_graph.py 2>&1 | grep -v '^Module' | tail -30 | tee "$res/pytest_precision_cuda.txt"
   save
   stage "speed, float32 against float64"
-  for scene in broken_heart twisting_bar_fracture; do
-    for prec in float32 float64; do
-      bench "speed_${scene}_${prec}_cuda" 120 speed --scene "$scene" --device cuda:0 --steps 600 --warmup 20 --precision "$prec"
-    done
+  for scene in broken_heart twisting_bar_fracture bar; do
+    bench "precision_${scene}_cuda" 150 precision --scene "$scene" --device cuda:0 --steps 600 --warmup 20
   done
   stage "conformance (needs ../shared/reference: skipped without it)"
   bench conformance_cuda 200 conformance --device cuda:0 --run brokenHeart --frames 120 --precision float32 --precision float64

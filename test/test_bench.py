@@ -208,6 +208,18 @@ def test_cluster_block_option(tmp_path, monkeypatch):
             cli.main(["speed", "--scene", str(scene), "--device", "cpu", "--cluster-block", bad])
 
 
+def test_precision_float64_against_float32(tmp_path):
+    scene = tiny_scene(tmp_path / "tiny.yaml")
+    code, r = run_json(tmp_path, ["precision", "--scene", str(scene), "--device", "cpu", "--steps", "8",
+                                  "--warmup", "2", "--block", "2"])
+    assert code == 0
+    for p in ("float32", "float64"):
+        check_stats(r["steps"][p], count=8)
+    assert r["ratio_mean"] == pytest.approx(r["steps"]["float64"]["mean_ms"] / r["steps"]["float32"]["mean_ms"])
+    # the same motion, apart by float32 round-off only
+    assert r["max_position_difference_m"] is not None and 0.0 < r["max_position_difference_m"] < 1e-3
+
+
 def test_graph_replay_against_eager(tmp_path):
     scene = tiny_scene(tmp_path / "tiny.yaml")
     code, r = run_json(tmp_path, ["graph", "--scene", str(scene), "--device", "cpu", "--steps", "8",

@@ -6,6 +6,7 @@
     csm_bench reference [--device DEV] [--steps N] [--filter GLOB]
     csm_bench pruning   --scene NAME [--device DEV]
     csm_bench graph     --scene NAME [--device DEV] [--steps N]
+    csm_bench precision --scene NAME [--device DEV] [--steps N]   (float64 against float32)
     csm_bench node      --scene broken_heart --seconds S [--realtime-factor F]
     csm_bench conformance [--profile reference_2016|csm] [--run TEXT] [--frames N]
     csm_bench stability | accuracy | conformance   (csm_ros/bench/stability.py, accuracy.py, conformance.py)
@@ -160,6 +161,17 @@ def cmd_graph(args, argv) -> int:
     return 0
 
 
+def cmd_precision(args, argv) -> int:
+    from .precision import precision_text, run_precision
+    from .provenance import run_header
+    from .report import emit
+
+    dev = _device(args.device)
+    r = run_precision(args.scene, dev, steps=args.steps, warmup=args.warmup, block=args.block)
+    emit(run_header(argv, [dev]), precision_text(r), r, args.json)
+    return 0
+
+
 def cmd_node(args, argv) -> int:
     from .node_e2e import node_text, run_node
     from .provenance import run_header
@@ -278,6 +290,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = _alternating_parser(subs, "graph", [common, kernels], "graph replay against launching every kernel",
                             scene="broken_heart", steps=300, warmup=10, block=10)
     p.set_defaults(handler=cmd_graph)
+
+    p = _alternating_parser(subs, "precision", [common, kernels], "solver.precision float64 against float32",
+                            scene="broken_heart", steps=300, warmup=10, block=10)
+    p.set_defaults(handler=cmd_precision)
 
     p = subs.add_parser("node", parents=[common], help="the real node end to end with one subscriber")
     p.add_argument("--scene", default="broken_heart")

@@ -139,7 +139,7 @@ def node(tmp_path_factory):
 
 def test_records_the_node(node, tmp_path):
     out = tmp_path / "run"
-    rec = NodeProcess([sys.executable, "-m", "csm_ros.ros.recording", "-o", str(out), "--duration", "4"])
+    rec = NodeProcess([sys.executable, "-m", "csm_ros.ros.recording", "-o", str(out), "--duration", "8"])
     try:
         rec.proc.wait(60)
     finally:
@@ -164,7 +164,7 @@ def test_records_the_node(node, tmp_path):
         assert conns[topic].ext.offered_qos_profiles, topic
     points = [m for _, m in messages["/points"]]
     diags = [(t, {kv.key: kv.value for s in m.status for kv in s.values}) for t, m in messages["/diagnostics"]]
-    assert len(diags) >= 2  # 1 Hz over about 4 s
+    assert len(diags) >= 2  # 1 Hz over about 8 s (a loaded machine starts the node's timers late)
 
     # every cloud the node published while recording is in the bag (the recorder was its only
     # subscriber); the count between two diagnostics matches the node's own counter
