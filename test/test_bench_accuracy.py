@@ -38,8 +38,8 @@ def test_coarser_substeps_have_larger_error(result):
         e1, e2, e4 = (by[(s, it)]["error_rms"] for s in (1, 2, 4))
         assert e1 > e2 > e4 > 0.0, (it, e1, e2, e4)
     assert result["reference"]["error_rms"] == 0.0
-    # the reference is the scene's own setting (1 substep, 4 iterations) x16 substeps, x4 iterations
-    assert result["own_setting"] == "s1 i4" and result["reference_setting"] == "s16 i16"
+    # the reference is the scene's own setting (1 substep, 4 iterations) x16 substeps, x4 iterations, float64
+    assert result["own_setting"] == "s1 i4" and result["reference_setting"] == "s16 i16 f64"
 
 
 def test_result_fields_and_json(result, tmp_path):
@@ -51,39 +51,33 @@ def test_result_fields_and_json(result, tmp_path):
     data = json.loads(path.read_text())
     assert set(data) == {"header", "result"}
     r = data["result"]
-    for key in ("scene", "device", "duration_s", "dt_s", "diagonal_m", "reference", "runs", "float64",
-                "float64_note", "recommended", "own_setting", "reference_setting"):
+    for key in ("scene", "device", "duration_s", "dt_s", "diagonal_m", "reference", "runs", "recommended",
+                "own_setting", "reference_setting"):
         assert key in r, key
-    assert len(r["runs"]) == 6
+    assert len(r["runs"]) == 6 + 3  # s1,2,4 x i1,4 in float32, s1,2,4 at the own i4 in float64
     for run in r["runs"]:
         for key in ("setting", "substeps", "iterations", "precision", "error_rms", "error_max", "matched_steps",
                     "ms_per_simulated_s", "first_fracture_s", "fractures", "fragments_end", "pareto", "finite"):
             assert key in run, key
         assert run["ms_per_simulated_s"] > 0 and run["finite"]
     assert any(run["pareto"] for run in r["runs"])
-    # no interactions: the float64 oracle row exists, and float32 agrees with it far below the
-    # discretisation error
-    f64 = r["float64"]
-    assert f64 is not None and f64["precision"] == "float64"
-    assert f64["float32_vs_float64_rms"] < 1e-4
-    assert abs(f64["error_rms"] - next(x for x in r["runs"] if x["own"])["error_rms"]) < 1e-3
+    assert r["reference"]["precision"] == "float64"
+    # float64 rows: the same discretisation as the float32 rows of their setting, so nearly the
+    # same error (round-off is far below it in this smooth scene), and still converging
+    by = {(x["substeps"], x["iterations"], x["precision"]): x for x in r["runs"]}
+    for s in (1, 2, 4):
+        e32, e64 = by[(s, 4, "float32")]["error_rms"], by[(s, 4, "float64")]["error_rms"]
+        assert abs(e32 - e64) < 0.1 * e32, (s, e32, e64)
+    assert by[(1, 4, "float64")]["error_rms"] > by[(2, 4, "float64")]["error_rms"] > by[(4, 4, "float64")]["error_rms"]
     assert r["recommended"]["setting"] in {x["setting"] for x in r["runs"]}
 
 
 def test_markdown_and_plot(result, tmp_path):
     md = accuracy.accuracy_markdown(result)
-    assert md.count("\n") == len(result["runs"]) + 3  # header, rule, reference, runs, float64
+    assert md.count("\n") == len(result["runs"]) + 2  # header, rule, reference, runs
     png = tmp_path / "p.png"
     accuracy.plot_accuracy(result, str(png))
     assert png.stat().st_size > 1000
-
-
-def test_float64_unavailable_with_interactions():
-    scene = tiny_scene()
-    scene.interactions.append({"type": "moving_plane", "name": "g", "normal": [1, 0, 0], "offset": 0.2,
-                               "velocity": 0.0})
-    assert "interactions" in accuracy.float64_unavailable_reason(scene)
-    assert accuracy.float64_unavailable_reason(tiny_scene()) is None
 
 
 def test_pareto_front():

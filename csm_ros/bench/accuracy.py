@@ -1,9 +1,9 @@
 """``csm_bench accuracy``: speed against error of the solver settings, and physical checks.
 
 For one scene (or several), a converged reference run (``solver.substeps`` x16 at the same
-published ``solver.dt``, so every published step is a matched time, and x4
-``solver.constraint_iterations``) is compared with a sweep over substeps and constraint
-iterations (and precision where it applies):
+published ``solver.dt``, so every published step is a matched time, x4
+``solver.constraint_iterations``, in float64) is compared with a sweep over substeps and
+constraint iterations in float32 and over substeps in float64 (at the scene's own iterations):
 
 * error: RMS particle distance to the reference at the matched published steps, relative to
   the diagonal of the scene's initial bounding box, up to the first fracture of either run
@@ -13,11 +13,10 @@ iterations (and precision where it applies):
 * speed: wall milliseconds per simulated second on the same device, every step timed between
   device synchronisations (`timing.synchronize`), in the same process as the reference.
 
-Precision: the Warp kernels are float32 (cluster centres and goal offsets accumulate in
-float64, README "Algorithm notes" 4); there is no float64 build of the kernels. Where a scene
-has no interactions and no per-body materials (static planes allowed), the NumPy float64 oracle
-(`csm_ros.solver.oracle`, no fracture) runs the scene's own setting up to the reference's first
-fracture and gives a ``float64`` row; elsewhere the result says why there is none.
+Precision: ``solver.precision`` float32 (the default) or float64 (the same kernels built in
+double, `csm_ros.solver.precision`), for every scene, fracture included. The reference is float64
+so that the float32 rows' error includes their round-off; the float64 rows show where the error
+is discretisation and where it is round-off.
 
 ``--physics`` runs the physical checks on small bodies built in code instead: linear and
 angular momentum drift in free flight, rigid-rotation error at stiffness 1, elastic recovery
@@ -66,7 +65,7 @@ class Setting:
     Attributes:
         substeps: ``solver.substeps`` (the substep length is ``solver.dt / substeps``).
         iterations: ``solver.constraint_iterations``.
-        precision: ``"float32"`` (the Warp kernels) or ``"float64"`` (the NumPy oracle).
+        precision: ``solver.precision``, ``"float32"`` or ``"float64"``.
     """
 
     substeps: int
@@ -78,7 +77,8 @@ class Setting:
         return f"s{self.substeps} i{self.iterations}" + ("" if self.precision == "float32" else " f64")
 
     def overrides(self) -> dict:
-        return {"solver.substeps": int(self.substeps), "solver.constraint_iterations": int(self.iterations)}
+        return {"solver.substeps": int(self.substeps), "solver.constraint_iterations": int(self.iterations),
+                "solver.precision": self.precision}
 
 
 # -------------------------------------------------------------------------------------------------
@@ -111,30 +111,19 @@ def scene_setting(scene) -> Setting:
 
 
 def reference_setting(own: Setting) -> Setting:
-    """Substeps x16 (capped at the parameter's maximum, 64 x16 would exceed it) and iterations x4."""
+    """Substeps x16 (capped at the parameter's maximum, 64 x16 would exceed it) and iterations x4,
+    in float64."""
     from csm_ros.solver.params import SPEC_BY_NAME
 
     top_s = int(SPEC_BY_NAME["solver.substeps"].high)
     top_i = int(SPEC_BY_NAME["solver.constraint_iterations"].high)
     return Setting(min(top_s, own.substeps * REFERENCE_SUBSTEP_FACTOR),
-                   min(top_i, own.iterations * REFERENCE_ITERATION_FACTOR))
+                   min(top_i, own.iterations * REFERENCE_ITERATION_FACTOR), "float64")
 
 
 def bbox_diagonal(x: np.ndarray) -> float:
     """Diagonal of the axis-aligned bounding box of points x [n, 3] [m]."""
     return float(np.linalg.norm(x.max(0) - x.min(0))) if len(x) else 0.0
-
-
-def float64_unavailable_reason(scene) -> str | None:
-    """None when the float64 oracle can run `scene` (up to its first fracture), else why not."""
-    if scene.interactions:
-        kinds = sorted({str(i.get("type", "?")) for i in scene.interactions})
-        return f"the scene has interactions ({', '.join(kinds)}), which the float64 oracle does not model"
-    if any(b.material for b in scene.bodies):
-        return "the scene has per-body materials, which the float64 oracle does not model"
-    if len(scene.bodies) > 1:
-        return "the scene has several bodies (particle collisions), which the float64 oracle does not model"
-    return None
 
 
 def _make_sim(scene, device: str, setting: Setting):
@@ -235,59 +224,6 @@ def position_error(sq_errors: dict[int, float], reference: dict, run: dict, diag
     }
 
 
-def run_float64(scene, setting: Setting, *, device: str, steps: int, reference: dict,
-                float32_run: dict | None = None, record_every: int = 1) -> dict:
-    """The NumPy float64 oracle at `setting` for up to `steps` steps (stopping before the
-    reference's first fracture: the oracle does not fracture). Errors against the reference and,
-    with `float32_run` (its positions kept), against the float32 Warp run of the same setting."""
-    from csm_ros.solver.oracle import OracleState, oracle_step
-
-    sim = _make_sim(scene, device, Setting(setting.substeps, setting.iterations))
-    params, topo = sim.params, sim.state.topology.host()
-    state = OracleState.initial(topo, x=sim.positions().astype(np.float64), v=sim.velocities().astype(np.float64))
-    planes = []
-    for p in scene.planes:
-        n = np.asarray(p.normal, np.float64)
-        planes.append((n / np.linalg.norm(n), float(p.offset) * float(np.linalg.norm(n))))
-    stop = reference.get("first_fracture_step") or (steps + 1)
-    n_steps = min(int(steps), stop - 1)
-    diag = reference["diagonal_m"]
-    sq_ref: dict[int, float] = {}
-    sq_f32: dict[int, float] = {}
-    t = time.perf_counter()
-    step_ms = []
-    for k in range(1, n_steps + 1):
-        t = time.perf_counter()
-        state = oracle_step(topo, state, params, planes=planes)
-        step_ms.append(1e3 * (time.perf_counter() - t))
-        if k % record_every == 0:
-            if k in reference["positions"]:
-                d = state.x - reference["positions"][k]
-                sq_ref[k] = float(np.mean(np.sum(d * d, axis=1)))
-            if float32_run is not None and k in float32_run.get("positions", {}):
-                d = state.x - float32_run["positions"][k]
-                sq_f32[k] = float(np.mean(np.sum(d * d, axis=1)))
-    dt = float(params.solver_dt)
-    simulated_s = n_steps * dt
-    out = {
-        "setting": Setting(setting.substeps, setting.iterations, "float64").label,
-        "substeps": setting.substeps, "iterations": setting.iterations, "precision": "float64",
-        "steps": n_steps, "dt_s": dt, "simulated_s": simulated_s, "wall_ms": float(sum(step_ms)),
-        "ms_per_simulated_s": float(sum(step_ms)) / simulated_s if simulated_s else math.nan,
-        "step_ms": summarize(step_ms), "first_fracture_step": None, "first_fracture_s": None,
-        "fractures": None, "fragments_end": None, "particles_end": int(topo.particle_count),
-        "finite": bool(np.isfinite(state.x).all()), "diagonal_m": diag,
-        "note": "NumPy float64 oracle on the host (no fracture): run up to the reference's first fracture",
-    }
-    out.update(position_error(sq_ref, reference, {"dt_s": dt, "first_fracture_step": None}, diag))
-    if float32_run is not None:
-        cmp = position_error(sq_f32, {"first_fracture_step": float32_run.get("first_fracture_step")},
-                             {"dt_s": dt, "first_fracture_step": None}, diag)
-        out["float32_vs_float64_rms"] = cmp["error_rms"]
-        out["float32_vs_float64_max"] = cmp["error_max"]
-    return out
-
-
 def pareto_front(points: list[tuple[float, float]]) -> list[int]:
     """Indices of the points (cost, error) not dominated by another (lower or equal in both,
     lower in one). NaN points are never on the front."""
@@ -306,12 +242,12 @@ def run_accuracy(scene, *, device: str = "cpu", duration: float | None = None,
                  substeps=DEFAULT_SUBSTEPS, iterations=DEFAULT_ITERATIONS, record_every: int = 1,
                  float64: bool = True, tolerance: float = DEFAULT_TOLERANCE, warmup: bool = True,
                  timing_repeats: int = 2, log=print) -> dict:
-    """Reference run, sweep and (where it applies) float64 row of one scene; see the module doc.
+    """Reference run and sweep (with `float64`: also float64 at every substep count) of one
+    scene; see the module doc.
 
     `scene`: a bench scene name or a `SceneSpec`. `duration` [s]: simulated time of every run
     (default: `DEFAULT_SCENES` or 1 s). Returns a dict with ``reference``, ``runs`` (the sweep,
-    each with errors and ``pareto``), ``float64`` (a row or None) with ``float64_note``, the
-    scene's own setting and the recommended one. Every sweep setting is run `timing_repeats`
+    each with errors and ``pareto``, float32 and float64 rows alike), the scene's own setting and the recommended one. Every sweep setting is run `timing_repeats`
     times (later passes in reverse order, timing only) and its speed is the fastest pass, so a
     burst of load on a shared machine does not move a point; the reference is timed once.
     """
@@ -327,6 +263,8 @@ def run_accuracy(scene, *, device: str = "cpu", duration: float | None = None,
     grid = [Setting(s, i) for s in substeps for i in iterations]
     if own not in grid:
         grid.append(own)
+    if float64:
+        grid += [Setting(s, own.iterations, "float64") for s in substeps]
     t_start = time.perf_counter()
     if warmup:  # load / compile every kernel module the runs use, untimed
         run_setting(spec, Setting(1, 1), device=device, steps=steps)
@@ -336,13 +274,9 @@ def run_accuracy(scene, *, device: str = "cpu", duration: float | None = None,
     log(f"# {name}: reference {ref_setting.label}: {ref['ms_per_simulated_s']:.0f} ms/sim-s, "
         f"first fracture {ref['first_fracture_s']}", flush=True)
     runs = []
-    own_run = None
     for s in grid:
-        r = run_setting(spec, s, device=device, steps=steps, reference=ref, record_every=record_every,
-                        keep_positions=(s == own and float64))
+        r = run_setting(spec, s, device=device, steps=steps, reference=ref, record_every=record_every)
         runs.append(r)
-        if s == own:
-            own_run = r
         log(f"# {name}: {s.label}: error {r['error_rms']:.3g} over {r['matched_steps']} steps, "
             f"{r['ms_per_simulated_s']:.0f} ms/sim-s", flush=True)
     for rep in range(1, int(timing_repeats)):
@@ -358,15 +292,7 @@ def run_accuracy(scene, *, device: str = "cpu", duration: float | None = None,
     front = pareto_front([(r["ms_per_simulated_s"], r["error_rms"]) for r in runs])
     for i, r in enumerate(runs):
         r["pareto"] = i in front
-        r["own"] = (r["substeps"], r["iterations"]) == (own.substeps, own.iterations)
-    f64, f64_note = None, float64_unavailable_reason(spec)
-    if float64 and f64_note is None:
-        f64 = run_float64(spec, own, device=device, steps=steps, reference=ref, float32_run=own_run,
-                          record_every=record_every)
-        f64_note = (f"float64 NumPy oracle at the scene's own setting ({own.label}), "
-                    f"{f64['steps']} steps up to the reference's first fracture")
-    elif not float64:
-        f64_note = "float64 row not requested (--no-float64)"
+        r["own"] = (r["substeps"], r["iterations"], r["precision"]) == (own.substeps, own.iterations, own.precision)
     for r in runs:
         r.pop("positions", None)
     positions = ref.pop("positions")
@@ -376,7 +302,7 @@ def run_accuracy(scene, *, device: str = "cpu", duration: float | None = None,
         "scene": name, "device": device, "duration_s": steps * dt, "steps": steps, "dt_s": dt,
         "record_every": record_every, "particles": int(ref["particles_end"]) if not ref["fractures"] else None,
         "diagonal_m": ref["diagonal_m"], "own_setting": own.label, "reference_setting": ref_setting.label,
-        "reference": ref, "runs": runs, "float64": f64, "float64_note": f64_note,
+        "reference": ref, "runs": runs,
         "tolerance": tolerance, "recommended": recommended, "load_notes": notes, "timing_repeats": int(timing_repeats),
         "bench_wall_s": time.perf_counter() - t_start,
     }
@@ -425,8 +351,6 @@ def accuracy_rows(result: dict) -> list[list]:
     ref = result["reference"]
     rows = [_row(dict(ref, setting=ref["setting"] + " (ref)"))]
     rows += [_row(r) for r in result["runs"]]
-    if result.get("float64"):
-        rows.append(_row(result["float64"]))
     return rows
 
 
@@ -438,12 +362,8 @@ def accuracy_text(result: dict) -> str:
              f"bounding-box diagonal {r['diagonal_m']:.3g} m; own setting {r['own_setting']}, "
              f"reference {r['reference_setting']}",
              table(COLUMNS, accuracy_rows(r)),
-             f"errors relative to the diagonal, at matched steps before the first fracture of either run; "
-             f"* = Pareto front (error vs ms per simulated second)",
-             f"float64: {r['float64_note']}"]
-    if r.get("float64") and "float32_vs_float64_rms" in r["float64"]:
-        lines.append(f"float32 Warp vs float64 oracle at {r['own_setting']}: RMS {r['float64']['float32_vs_float64_rms']:.3g}, "
-                     f"max {r['float64']['float32_vs_float64_max']:.3g} of the diagonal")
+             "errors relative to the diagonal, at matched steps before the first fracture of either run; "
+             "* = Pareto front (error vs ms per simulated second)"]
     rec = r["recommended"]
     lines.append(f"recommended: {rec['setting']} ({rec['reason']})")
     return "\n".join(lines)
@@ -466,7 +386,8 @@ def plot_accuracy(result: dict, path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    runs = [r for r in result["runs"] if math.isfinite(r["error_rms"]) and r["error_rms"] > 0]
+    every = [r for r in result["runs"] if math.isfinite(r["error_rms"]) and r["error_rms"] > 0]
+    runs = [r for r in every if r["precision"] == "float32"]
     fig, ax = plt.subplots(figsize=(6.4, 4.6), dpi=120)
     iters = sorted({r["iterations"] for r in runs})
     markers = dict(zip(iters, "os^Dv<>p"))
@@ -479,7 +400,13 @@ def plot_accuracy(result: dict, path: str) -> None:
         ax.plot([], [], "o", color=f"C{int(math.log2(s)) % 10}", label=f"{s} substep{'s' if s > 1 else ''}")
     for i in iters:
         ax.plot([], [], markers[i], color="gray", label=f"{i} iteration{'s' if i > 1 else ''}")
-    front = sorted((r for r in runs if r.get("pareto")), key=lambda r: r["ms_per_simulated_s"])
+    doubles = sorted((r for r in every if r["precision"] == "float64"), key=lambda r: r["substeps"])
+    for r in doubles:
+        ax.scatter(r["ms_per_simulated_s"], r["error_rms"], marker="x", s=40, zorder=3,
+                   color=f"C{int(math.log2(r['substeps'])) % 10}")
+    if doubles:
+        ax.plot([], [], "x", color="gray", label=f"float64, {doubles[0]['iterations']} iterations")
+    front = sorted((r for r in every if r.get("pareto")), key=lambda r: r["ms_per_simulated_s"])
     if front:
         ax.plot([r["ms_per_simulated_s"] for r in front], [r["error_rms"] for r in front], "-", color="k",
                 lw=1.2, zorder=2, label="Pareto front")
@@ -487,10 +414,6 @@ def plot_accuracy(result: dict, path: str) -> None:
         if r.get("own") or r.get("pareto"):
             ax.annotate(r["setting"] + (" (own)" if r.get("own") else ""), (r["ms_per_simulated_s"], r["error_rms"]),
                         fontsize=7, xytext=(4, 3), textcoords="offset points")
-    f64 = result.get("float64")
-    if f64 and math.isfinite(f64.get("error_rms", math.nan)) and f64["error_rms"] > 0:
-        ax.scatter(f64["ms_per_simulated_s"], f64["error_rms"], marker="x", color="k", s=40, zorder=3,
-                   label=f"{f64['setting']} (NumPy)")
     ref = result["reference"]
     ax.axvline(ref["ms_per_simulated_s"], color="gray", ls=":", lw=1,
                label=f"reference {ref['setting']} (error 0)")
@@ -726,7 +649,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="RMS error / diagonal the recommended setting must meet")
     parser.add_argument("--timing-repeats", type=int, default=2,
                         help="timed passes over the sweep; the fastest counts (the reference is timed once)")
-    parser.add_argument("--no-float64", action="store_true", help="skip the float64 oracle row")
+    parser.add_argument("--no-float64", action="store_true", help="no float64 rows (the reference stays float64)")
     parser.add_argument("--plot", metavar="PATH", default=None,
                         help="Pareto PNG; with several scenes PATH must contain {scene}")
     parser.add_argument("--markdown", metavar="PATH", default=None, help="write the Markdown tables to PATH")
