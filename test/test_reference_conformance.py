@@ -49,11 +49,14 @@ def test_reference_profile_follows_the_reference_run(name, frames, bound):
     assert worst <= bound, r["errors"]
 
 
-# float64 (`solver.precision`): measured 6.6e-9 and 6.8e-9, the float32 rounding of the stored
-# reference positions; brokenHeart through frame 61, the last before its first split
+# float64 (`solver.precision`): measured 6.6e-9, 6.8e-9 and 2.1e-8 (the float32 rounding of the
+# stored reference positions); brokenHeart through frame 61, the last before its first split;
+# ballDrop through frame 50, when a cluster lies flat on the plane (det F = +-1e-30: whether its
+# goal is a rotation or a reflection is round-off, in the reference too; docs/PROFILES.md)
 @pytest.mark.parametrize("name, frames, bound", [
     ("cubeTwistPlastic", 300, 1e-7),
     ("brokenHeart", 61, 1e-7),
+    ("ballDrop", 50, 1e-7),
 ])
 def test_reference_profile_in_float64_follows_the_reference_run(name, frames, bound):
     root = _runs()

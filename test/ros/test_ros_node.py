@@ -254,6 +254,25 @@ def test_device_switch_keeps_the_state(client, points, scene_file):
         pause(client, False)
 
 
+def test_precision_switch_keeps_the_state(client, points, scene_file):
+    """`solver.precision` float64 mid-run: the node goes on from the same state in double and
+    publishes the same motion (to float32 round-off); back to float32 afterwards."""
+    pause(client, True)
+    try:
+        reset(client)
+        step(client)
+        (r,) = client.set_parameters(NODE, {"solver.precision": "float64"})
+        assert r.successful, r.reason
+        step(client)
+        step(client)
+        got = xyz(cloud_at(points, 3 * DT))
+        np.testing.assert_allclose(got, reference_positions(scene_file, 3), atol=1e-5)
+        assert client.get_parameters(NODE, ["solver.precision"])["solver.precision"] == "float64"
+    finally:
+        client.set_parameters(NODE, {"solver.precision": "float32"})
+        pause(client, False)
+
+
 def test_device_switch_cpu_cuda_keeps_the_state(client, points, scene_file):
     """cpu -> cuda:0 -> cpu mid-run: positions continue from where the old device stopped."""
     import warp as wp
