@@ -23,13 +23,18 @@ bench() {  # bench NAME TIMEOUT ARGS...: csm_bench ARGS, text to NAME.txt, JSON 
   timeout "$limit" $py -m csm_ros.bench.cli "$@" --json "$res/$name.json" 2>&1 | grep -v '^Module' | tee "$res/$name.txt"
   save
 }
+cuda_tests() {  # cuda_tests NAME TIMEOUT FILES...: the `cuda` cases of FILES, summary to NAME.txt
+  local name="$1" limit="$2"; shift 2
+  timeout "$limit" $py -m pytest -q -p no:cacheprovider -k cuda -rfs "$@" 2>&1 | grep -v '^Module' | tail -30 \
+    | tee "$res/$name.txt"
+  save
+}
 nvidia-smi -L 2>/dev/null | tee "$res/device.txt"
 git log -1 --format='commit %h %cI' 2>/dev/null | tee -a "$res/device.txt"
 if [[ "$what" == fracture ]]; then
   stage "CUDA fracture tests"
-  timeout 300 $py -m pytest -q -p no:cacheprovider -k cuda -rfs test/test_fracture_device.py test/test_fracture.py test/test_contact_conservation.py \
-    test/test_solver_graph.py 2>&1 | grep -v '^Module' | tail -30 | tee "$res/pytest_fracture_cuda.txt"
-  save
+  cuda_tests pytest_fracture_cuda 300 test/test_fracture_device.py test/test_fracture.py \
+    test/test_contact_conservation.py test/test_solver_graph.py
   stage "fracture scenes"
   for scene in broken_heart twisting_bar_fracture fracturing_ball; do
     bench "speed_${scene}_cuda" 120 speed --scene "$scene" --device cuda:0 --steps 600 --warmup 20
@@ -41,9 +46,8 @@ if [[ "$what" == fracture ]]; then
 fi
 if [[ "$what" == precision ]]; then
   stage "CUDA tests in both precisions"
-  timeout 300 $py -m pytest -q -p no:cacheprovider -k cuda -rfs test/test_solver_oracle.py test/test_fracture_device.py \
-    test/test_fracture.py test/test_solver_graph.py 2>&1 | grep -v '^Module' | tail -30 | tee "$res/pytest_precision_cuda.txt"
-  save
+  cuda_tests pytest_precision_cuda 300 test/test_solver_oracle.py test/test_fracture_device.py test/test_fracture.py \
+    test/test_solver_graph.py
   stage "speed, float32 against float64"
   for scene in broken_heart twisting_bar_fracture bar; do
     bench "precision_${scene}_cuda" 150 precision --scene "$scene" --device cuda:0 --steps 600 --warmup 20

@@ -34,33 +34,24 @@ def _worst(root, name, profile, frames, precision="float32"):
     return max(r["errors"][f] for f in expected), r
 
 
-# (run, frames, bound on the worst relative RMS error of the reference_2016 profile in float32):
-# measured 3.5e-7, 4.8e-6 (impact at frame 42, squash and bounce) and 6e-6 (float32 round-off
-# grows in this plastic scene, 2.1e-4 at frame 60: a start perturbed by 3e-8 m grows alike; in
-# float64 it follows to the end, below), see docs/PROFILES.md
-@pytest.mark.parametrize("name, frames, bound", [
-    ("cubeTwistPlastic", 300, 1e-5),
-    ("ballDrop", 300, 1e-4),
-    ("brokenHeart", 30, 1e-4),
+# (run, precision, frames, bound on the worst relative RMS error of the reference_2016 profile).
+# float32: measured 3.5e-7, 4.8e-6 (impact at frame 42, squash and bounce) and 6e-6 (float32
+# round-off grows in this plastic scene, 2.1e-4 at frame 60: a start perturbed by 3e-8 m grows
+# alike). float64: measured 6.6e-9, 6.8e-9 and 2.1e-8 (the float32 rounding of the stored
+# reference positions); brokenHeart through frame 61, the last before its first split; ballDrop
+# through frame 50, when a cluster lies flat on the plane (det F = +-1e-30: whether its goal is a
+# rotation or a reflection is round-off, in the reference too). See docs/PROFILES.md.
+@pytest.mark.parametrize("name, precision, frames, bound", [
+    ("cubeTwistPlastic", "float32", 300, 1e-5),
+    ("ballDrop", "float32", 300, 1e-4),
+    ("brokenHeart", "float32", 30, 1e-4),
+    ("cubeTwistPlastic", "float64", 300, 1e-7),
+    ("brokenHeart", "float64", 61, 1e-7),
+    ("ballDrop", "float64", 50, 1e-7),
 ])
-def test_reference_profile_follows_the_reference_run(name, frames, bound):
+def test_reference_profile_follows_the_reference_run(name, precision, frames, bound):
     root = _runs()
-    worst, r = _worst(root, name, "reference_2016", frames)
-    assert worst <= bound, r["errors"]
-
-
-# float64 (`solver.precision`): measured 6.6e-9, 6.8e-9 and 2.1e-8 (the float32 rounding of the
-# stored reference positions); brokenHeart through frame 61, the last before its first split;
-# ballDrop through frame 50, when a cluster lies flat on the plane (det F = +-1e-30: whether its
-# goal is a rotation or a reflection is round-off, in the reference too; docs/PROFILES.md)
-@pytest.mark.parametrize("name, frames, bound", [
-    ("cubeTwistPlastic", 300, 1e-7),
-    ("brokenHeart", 61, 1e-7),
-    ("ballDrop", 50, 1e-7),
-])
-def test_reference_profile_in_float64_follows_the_reference_run(name, frames, bound):
-    root = _runs()
-    worst, r = _worst(root, name, "reference_2016", frames, "float64")
+    worst, r = _worst(root, name, "reference_2016", frames, precision)
     assert worst <= bound, r["errors"]
 
 

@@ -238,39 +238,34 @@ def test_unavailable_cuda_device_refused(client):
     assert not r.successful and "not available" in r.reason
 
 
-def test_device_switch_keeps_the_state(client, points, scene_file):
-    """`solver.device` set to the device it runs on (cpu here) changes nothing: the state goes
-    on exactly (the cpu <-> cuda migration is the next test, on a GPU machine)."""
+def _switch_keeps_the_state(client, points, scene_file, name, value, restore, atol):
+    """After one step, set parameter `name` to `value`, two more steps: the node publishes the
+    state an uninterrupted run reaches (to `atol` m); `restore` set back afterwards."""
     pause(client, True)
     try:
         reset(client)
         step(client)
-        (r,) = client.set_parameters(NODE, {"solver.device": "cpu"})
+        (r,) = client.set_parameters(NODE, {name: value})
         assert r.successful, r.reason
         step(client)
         step(client)
-        np.testing.assert_allclose(xyz(cloud_at(points, 3 * DT)), reference_positions(scene_file, 3), atol=1e-6)
+        np.testing.assert_allclose(xyz(cloud_at(points, 3 * DT)), reference_positions(scene_file, 3), atol=atol)
+        assert client.get_parameters(NODE, [name])[name] == value
     finally:
+        client.set_parameters(NODE, {name: restore})
         pause(client, False)
+
+
+def test_device_switch_keeps_the_state(client, points, scene_file):
+    """`solver.device` set to the device it runs on (cpu here) changes nothing: the state goes
+    on exactly (the cpu <-> cuda migration is the next test, on a GPU machine)."""
+    _switch_keeps_the_state(client, points, scene_file, "solver.device", "cpu", "cpu", 1e-6)
 
 
 def test_precision_switch_keeps_the_state(client, points, scene_file):
     """`solver.precision` float64 mid-run: the node goes on from the same state in double and
     publishes the same motion (to float32 round-off); back to float32 afterwards."""
-    pause(client, True)
-    try:
-        reset(client)
-        step(client)
-        (r,) = client.set_parameters(NODE, {"solver.precision": "float64"})
-        assert r.successful, r.reason
-        step(client)
-        step(client)
-        got = xyz(cloud_at(points, 3 * DT))
-        np.testing.assert_allclose(got, reference_positions(scene_file, 3), atol=1e-5)
-        assert client.get_parameters(NODE, ["solver.precision"])["solver.precision"] == "float64"
-    finally:
-        client.set_parameters(NODE, {"solver.precision": "float32"})
-        pause(client, False)
+    _switch_keeps_the_state(client, points, scene_file, "solver.precision", "float64", "float32", 1e-5)
 
 
 def test_device_switch_cpu_cuda_keeps_the_state(client, points, scene_file):
