@@ -154,6 +154,25 @@ def test_grip_straddling_clusters_are_ten_times_tougher(enable):
     np.testing.assert_array_equal(scale, np.where(both, 10.0, 1.0))
 
 
+def test_buffer_growth_keeps_the_toughness_multipliers():
+    """The multipliers are state rows that a split half inherits (ALGORITHM.md 9.2): growing
+    the buffers must not recompute them from the grips (that took the x10 from the halves of
+    split straddling clusters)."""
+    sim = bar("cpu", [{"type": "moving_plane", "name": "grip", "normal": (1.0, 0, 0), "offset": 0.2,
+                       "velocity": 0.0}], **{"fracture.enabled": True, "fracture.toughness": 0.5})
+    sim.step()
+    n = sim.cluster_count
+    inherited = sim.state.cluster_toughness_scale.numpy().copy()
+    inherited[:n] = 10.0  # as if every cluster were a half of a straddling one
+    sim.state.cluster_toughness_scale.assign(inherited)
+    m = sim.model
+    sim.state.reallocate(m, tuple(2 * c for c in m.capacities))
+    sim.solver.notify_model_changed()
+    sim.step()
+    assert sim.cluster_count == n
+    np.testing.assert_array_equal(sim.state.cluster_toughness_scale.numpy()[:n], 10.0)
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_moving_barrier_plane_pushes_the_body_at_its_speed(device):
     sim = bar(device)

@@ -165,7 +165,8 @@ class Solver:
             self.fracture.fit_capacity()
         if self.collisions is not None:
             self.collisions.fit_capacity()
-        self._toughness_dirty = True
+        # (the grip toughness multipliers are rows of the state, kept by the reallocation: a
+        # recomputation would take the x10 from the halves of split straddling clusters, §9.2)
 
     @property
     def fragment_count(self) -> int:
@@ -220,7 +221,7 @@ class Solver:
 
     def _sync_control(self, state, control: Control) -> None:
         """Upload the interaction tables when the interaction set changed; refresh the grip
-        toughness multipliers when the grips or the topology changed."""
+        toughness multipliers then (a split half inherits its cluster's, `copy_cluster`)."""
         interactions, version = control.snapshot()
         if (id(control), version) != self._control_version:
             self._control_version = (id(control), version)
