@@ -5,11 +5,15 @@
 # at 0.045 it only chips, on the edge of that regime). Mirrors the reference fracturingBall.json (sphericalShell5k,
 # 30 clusters r = 0.24 m, alpha 0.3, omega 0.2, 8 iterations, maxStretch 0.1, damping 0.18;
 # its toughness 0.22 only squashes this shell); the shell here is sampled procedurally.
+# 2 substeps and 2 strain-limiting iterations: the cheapest setting within 1 % of the diagonal
+# of a converged run (0.80 %; 1 substep with 8 iterations, the reference's, is at 1.7 %), chosen
+# from the Pareto front of benchmarks/ACCURACY.md; a few large pieces for seeds 0-2 with it too.
 name: fracturing_ball
 description: hollow ball dropped onto the ground, breaking on impact (brittle fracture)
 params:
   solver.dt: 0.016666666666666666
-  solver.constraint_iterations: 8
+  solver.substeps: 2
+  solver.constraint_iterations: 2
   solver.relaxation: 0.2
   solver.gravity: [0.0, -10.0, 0.0]
   material.stiffness: 0.3

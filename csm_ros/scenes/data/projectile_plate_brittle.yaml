@@ -5,12 +5,14 @@
 # a few pieces here), so it shatters into several
 # fragments. Mirrors the reference projectilePlateBrittleStrong.json (20335 particles,
 # 63 clusters r = 0.1125 m, alpha 1, omega 0.3, 4 iterations, maxStretch 0.2, damping 0.5,
-# delayRepeatedFracture off, no gravity); the plate here is sampled procedurally.
+# delayRepeatedFracture off, no gravity); the plate here is sampled procedurally. 1 strain-
+# limiting iteration (the reference's 4 give the same error against a converged run, 19 % slower;
+# benchmarks/ACCURACY.md): a hole and a plug for seeds 0-2 with it too.
 name: projectile_plate_brittle
 description: elastic plate held at two edges, shattered by a projectile (brittle fracture)
 params:
   solver.dt: 0.016666666666666666
-  solver.constraint_iterations: 4
+  solver.constraint_iterations: 1
   solver.relaxation: 0.3
   solver.gravity: [0.0, 0.0, 0.0]
   material.stiffness: 1.0
