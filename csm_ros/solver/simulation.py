@@ -7,7 +7,7 @@ This is what the ROS node and the benchmarks drive::
 
     sim = Simulation(load_scene("bar"))
     report = sim.step()                 # advances solver.dt
-    xyz = sim.positions()               # float32 [N, 3] host copy [m]
+    xyz = sim.positions()               # float32 [N, 3] host copy [m] (float64 in float64 precision)
 
 Parameter changes (`set_params`) take effect at the next step; a change of
 ``solver.device`` or ``solver.precision`` migrates the whole state (topology, positions, velocities, plastic state,
@@ -276,11 +276,11 @@ class Simulation:
         return self.state.cluster_count
 
     def positions(self) -> np.ndarray:
-        """float32 [N, 3] particle positions [m] (host copy)."""
+        """float32 [N, 3] particle positions [m] (host copy; float64 in float64 precision)."""
         return self.state.particle_q.numpy()[: self.state.particle_count].copy()
 
     def velocities(self) -> np.ndarray:
-        """float32 [N, 3] particle velocities [m/s] (host copy)."""
+        """float32 [N, 3] particle velocities [m/s] (host copy; float64 in float64 precision)."""
         return self.state.particle_qd.numpy()[: self.state.particle_count].copy()
 
     def output_arrays(self) -> dict[str, wp.array]:
