@@ -30,6 +30,34 @@ def held(sim, normal, offset):
     return rest @ np.asarray(normal, float) > offset
 
 
+def test_restore_keeps_the_toughness_multipliers_and_a_grip_change_recomputes_them():
+    """A restore, a device or precision switch builds a new solver; the multipliers it finds are
+    the state's (inherited by split halves) and stay. Changing the grips recomputes them, and so
+    does a reset."""
+    sim = bar("cpu", [{"type": "moving_plane", "name": "grip", "normal": (1.0, 0, 0), "offset": 0.2,
+                       "velocity": 0.0}], **{"fracture.enabled": True, "fracture.toughness": 0.5})
+    sim.step()
+    n = sim.cluster_count
+    computed = sim.state.cluster_toughness_scale.numpy()[:n].copy()
+    assert set(np.unique(computed)) == {1.0, 10.0}
+    inherited = sim.state.cluster_toughness_scale.numpy().copy()
+    inherited[:n] = 10.0  # as if every cluster were a half of a straddling one
+    sim.state.cluster_toughness_scale.assign(inherited)
+    sim.restore(sim.snapshot())
+    sim.step()
+    sim.update_params(**{"solver.precision": "float64"})
+    sim.step()
+    np.testing.assert_array_equal(sim.state.cluster_toughness_scale.numpy()[:n], 10.0)
+    sim.control.add_spec({"type": "moving_plane", "name": "grip", "normal": (1.0, 0, 0), "offset": 0.25,
+                          "velocity": 0.0}, time=sim.time)  # the grip moved: recomputed
+    sim.step()
+    assert set(np.unique(sim.state.cluster_toughness_scale.numpy()[:n])) == {1.0, 10.0}
+    sim.state.cluster_toughness_scale.assign(inherited)
+    sim.reset()
+    sim.step()
+    np.testing.assert_array_equal(sim.state.cluster_toughness_scale.numpy()[:n], computed)
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_moving_plane_moves_its_particles_at_its_speed(device):
     sim = bar(device, [{"type": "moving_plane", "name": "grip", "normal": (1.0, 0, 0), "offset": 0.35,

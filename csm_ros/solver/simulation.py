@@ -61,6 +61,7 @@ class Snapshot:
         topology: the host `Topology` those rows belong to.
         time: simulated time [s]; step: steps taken; next_fragment_id: next unused fragment id.
         fragments: separate pieces; params: the parameters in force.
+        toughness_key: `State.toughness_key` (the grips the toughness multipliers belong to).
     """
 
     host: dict
@@ -70,6 +71,7 @@ class Snapshot:
     next_fragment_id: int
     fragments: int
     params: object
+    toughness_key: tuple | None = None
 
 
 @dataclass
@@ -206,7 +208,7 @@ class Simulation:
             self.state.next_fragment_id = self.solver.fracture.pieces()[1]
         s = self.state
         return Snapshot(s.to_host(), s.topology.host(), s.time, s.step, s.next_fragment_id,
-                        self.solver.fragment_count, self.params)
+                        self.solver.fragment_count, self.params, s.toughness_key)
 
     def restore(self, snap: Snapshot, device: str | None = None) -> None:
         """Continue from `snap` (on `device`, default the current one) with its parameters (in
@@ -216,6 +218,7 @@ class Simulation:
         if device != self.model.device or precision != self.model.precision.name:
             self.model = self.model.to_device(device, precision)
         self.state = State.from_host(self.model, snap.host, snap.topology, snap.time, snap.step, snap.next_fragment_id)
+        self.state.toughness_key = snap.toughness_key
         self.device = device
         self.params = apply_overrides(snap.params, {"solver.device": device})
         self.solver = self.SOLVER(self.model, self.params)

@@ -114,7 +114,7 @@ class Solver:
         self._steps_unchanged = 0  # steps since the graph was last invalidated
         self._control_version = None  # (id of the Control, its version) last uploaded
         self._control = Control()  # the Control of the last step (`step` without one reuses it)
-        self._toughness_dirty = True
+        self._toughness_dirty = False  # set when the grips differ from those of state.toughness_key
         self._last_substep = None  # length of the last substep run [s] (see `_run_substeps`)
         self.tables = InteractionTables(model.device, model.precision)
         self.materials = MaterialTable(model.device, model.body_material, model.precision)
@@ -212,8 +212,9 @@ class Solver:
         """Upload the interaction tables when the interaction set changed; refresh the grip
         toughness multipliers then (a split half inherits its cluster's, `copy_cluster`)."""
         interactions, version = control.snapshot()
-        if (id(control), version) != self._control_version:
-            self._control_version = (id(control), version)
+        key = (id(control), version)
+        if key != self._control_version:
+            self._control_version = key
             had_grips = self.tables.grips.count > 0
             counts = self.tables.counts
             if self.tables.upload(interactions) or self.tables.counts != counts:
@@ -221,7 +222,10 @@ class Solver:
                 self._invalidate_graph()
             if had_grips and self.tables.grips.count == 0:
                 state.particle_flags.zero_()  # release everything the removed grips held
-            self._toughness_dirty = True
+            # the multipliers are state (a split half inherits its cluster's): recomputed only
+            # when the interactions differ from those they were computed for, not because this
+            # solver is new (a restore, a device or precision switch)
+            self._toughness_dirty = state.toughness_key != key
         if self._toughness_dirty and self.pipeline.fracture and state.cluster_count:
             g, m, t = self.tables.grips, self.model, state.topology
             wp.launch(m.precision.kernels("grips").grip_toughness_scale, dim=t.cluster_count, device=m.device,
@@ -229,6 +233,7 @@ class Solver:
                               GRIP_TOUGHNESS_SCALE],
                       outputs=[state.cluster_toughness_scale])
             self._toughness_dirty = False  # (kept while no fracture stage ran it: switching fracture on applies it)
+            state.toughness_key = key
 
     # -- the step -----------------------------------------------------------------------------
     def step(self, state, control: Control | None = None, *, profile: bool = False) -> StepReport:

@@ -43,6 +43,8 @@ class State:
             root indices only; `kernels/pieces.py`).
         sim_time: float [1] device copy of the simulated time, advanced inside the step [s].
         time: simulated time [s]; step: steps taken; next_fragment_id: next unused fragment id.
+        toughness_key: the (control, version) whose grips `cluster_toughness_scale` was computed
+            for (None: not yet); the solver recomputes it only for other grips.
     """
 
     def __init__(self, model, device: str | None = None):
@@ -58,6 +60,7 @@ class State:
         self.time = 0.0
         self.step = 0
         self.next_fragment_id = 1
+        self.toughness_key = None
 
     @classmethod
     def from_host(cls, model, host: dict[str, np.ndarray], topology, time: float = 0.0, step: int = 0,
