@@ -35,15 +35,17 @@ def _worst(root, name, profile, frames, precision="float32"):
 
 
 # (run, precision, frames, bound on the worst relative RMS error of the reference_2016 profile).
-# float32: measured 3.5e-7, 4.8e-6 (impact at frame 42, squash and bounce) and 6e-6 (float32
-# round-off grows in this plastic scene, 2.1e-4 at frame 60: a start perturbed by 3e-8 m grows
-# alike). float64: measured 6.6e-9, 6.8e-9 and 2.1e-8 (the float32 rounding of the stored
-# reference positions); brokenHeart through frame 61, the last before its first split; ballDrop
-# through frame 50, when a cluster lies flat on the plane (det F = +-1e-30: whether its goal is a
-# rotation or a reflection is round-off, in the reference too). See docs/PROFILES.md.
+# float32: measured 3.5e-7, 6.5e-7 (impact at frame 42, squash) and 6e-6 (float32 round-off
+# grows in this plastic scene, 2.1e-4 at frame 60: a start perturbed by 3e-8 m grows alike).
+# float64: measured 6.6e-9, 6.8e-9 and 2.1e-8 (the float32 rounding of the stored reference
+# positions). brokenHeart through frame 61, the last before its first split; ballDrop through
+# frame 50 in both precisions: then a cluster lies flat on the plane (det F = +-1e-30), and
+# whether its goal is a rotation or a reflection is round-off, in the reference too, so beyond
+# it the outcome may differ by CPU (float32 here follows the reference to frame 300, 4.8e-6:
+# docs/PROFILES.md).
 @pytest.mark.parametrize("name, precision, frames, bound", [
     ("cubeTwistPlastic", "float32", 300, 1e-5),
-    ("ballDrop", "float32", 300, 1e-4),
+    ("ballDrop", "float32", 50, 1e-5),
     ("brokenHeart", "float32", 30, 1e-4),
     ("cubeTwistPlastic", "float64", 300, 1e-7),
     ("brokenHeart", "float64", 61, 1e-7),

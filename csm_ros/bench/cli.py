@@ -27,6 +27,8 @@ import sys
 
 import warp as wp
 
+from csm_ros.solver.params import PRECISIONS
+
 wp.config.quiet = True
 
 #: Subcommands implemented in their own modules by other parts of the project, loaded lazily.
@@ -249,7 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--warmup", type=_nonneg_int, default=10, help="untimed steps first (compile, graph capture)")
     p.add_argument("--profile", action="store_true", help="add a per-stage breakdown from a profiled pass")
     p.add_argument("--profile-steps", type=_positive(int), default=20, help="steps of the profiled pass")
-    p.add_argument("--precision", choices=("float32", "float64"), default="float32", help="solver.precision")
+    p.add_argument("--precision", choices=PRECISIONS, default="float32", help="solver.precision")
     p.set_defaults(handler=cmd_speed)
 
     p = subs.add_parser("scale", parents=[common, kernels], help="size sweep on synthetic bodies")

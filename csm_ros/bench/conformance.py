@@ -25,12 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
+from csm_ros.solver.params import PRECISIONS
+
 from .scene_source import SceneUnavailable, load_bench_scene, reference_dir
 
 #: Frames whose particle and cluster counts are compared.
 COUNT_FRAMES = (120, 200, 300)
 PROFILES = ("reference_2016", "csm")
-PRECISIONS = ("float32", "float64")
 #: Standard deviation of the start-position perturbation of a repeat, relative to the diagonal.
 PERTURBATION = 1e-7
 

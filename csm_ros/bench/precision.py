@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from csm_ros.solver.params import PRECISIONS
+
 from .scene_source import load_bench_scene
 from .speed import alternating_variants
-
-PRECISIONS = ("float32", "float64")
 
 
 def run_precision(scene_name: str, device: str, *, steps: int, warmup: int, block: int = 10) -> dict:

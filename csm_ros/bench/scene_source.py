@@ -38,7 +38,7 @@ def reference_dir() -> Path | None:
 def reference_missing_message() -> str:
     env = os.environ.get("CSM_REFERENCE_DIR")
     if env:
-        return f"reference scenes not found: CSM_REFERENCE_DIR has no inputFiles/ folder (nor scenes/inputFiles/)"
+        return "reference scenes not found: CSM_REFERENCE_DIR has no inputFiles/ folder (nor scenes/inputFiles/)"
     return ("reference scenes not found: ../shared/reference/scenes/inputFiles next to the checkout is absent "
             "(../shared is not on this machine); set CSM_REFERENCE_DIR to use another copy")
 

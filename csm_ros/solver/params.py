@@ -54,6 +54,8 @@ class ParamSpec:
 
 
 INF = math.inf
+#: The values of ``solver.precision`` (`precision.Precision`).
+PRECISIONS = ("float32", "float64")
 
 PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("scene", "str", "broken_heart", "-",
@@ -76,7 +78,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("solver.precision", "str", "float32", "-",
               "floating-point precision of the state and the kernels: float32, or float64 (slower; follows the "
               "double-precision reference code, docs/PROFILES.md); switching migrates the state",
-              choices=("float32", "float64")),
+              choices=PRECISIONS),
     ParamSpec("solver.seed", "int", 0, "1",
               "added to every body's clustering seed (k-means seeding); 0 keeps the scene's clusters", 0, 2**31 - 1,
               read_only=True),

@@ -37,8 +37,8 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-#: The values of ``solver.precision``.
-PRECISIONS = ("float32", "float64")
+from .params import PRECISIONS
+
 
 _SINGLE = "csm_ros.solver.kernels"
 _DOUBLE = "csm_ros.solver.kernels_f64"

@@ -74,7 +74,7 @@ class Topology:
         With `recentre`, rest offsets are recomputed as q_ic = r_i - rbar_c with the
         effective-mass-weighted rest centre rbar_c (the 2016 reference, ALGORITHM.md §5).
         """
-        N, C, K = self.particle_count, self.cluster_count, self.membership_count
+        N, C = self.particle_count, self.cluster_count
         counts = np.diff(self.cluster_offsets)
         self.member_cluster = np.repeat(np.arange(C, dtype=np.int64), counts)
         W = np.bincount(self.member_particle, weights=self.member_weight, minlength=N).astype(np.float64)

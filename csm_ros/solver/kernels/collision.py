@@ -34,6 +34,7 @@ import warp as wp
 from .active import CLUSTERS, PARTICLES
 from .contact import plane_contacts
 from .particle_grid import ParticleGrid, cell_index, cell_of, wrap, wrap_step
+from .profile import CSM
 from .reductions import block_max, block_sum
 from .shape_matching import cluster_mean
 from .tables import PlaneTable
@@ -424,6 +425,6 @@ def apply_contact_impulses(
         c = member_cluster[m]
         dv += member_share[m] * (cluster_dv[c] + wp.cross(cluster_dw[c], xp - cluster_com[c]))
     dv = own_share * own_dv[p] + (1.0 - own_share) * dv
-    xn, vn = plane_contacts(x_contact[p], v[p] + dv, flags, sim_time[0] + h, planes, friction, restitution)
+    xn, vn = plane_contacts(CSM, x_contact[p], v[p] + dv, flags, sim_time[0] + h, planes, friction, restitution)
     x[p] = xn
     v[p] = vn

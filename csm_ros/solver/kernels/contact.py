@@ -14,7 +14,7 @@ only adds momentum_scale x its velocity per step.
 import warp as wp
 
 from .active import PARTICLES
-from .profile import CSM, REFERENCE_2016
+from .profile import REFERENCE_2016
 from .tables import CylinderTable, PlaneTable, ProjectileTable
 
 
@@ -37,20 +37,6 @@ REFERENCE_CYLINDER_KICK = 2.0
 
 @wp.func
 def plane_contacts(
-    xp: wp.vec3,
-    vp: wp.vec3,
-    flags: int,
-    time: float,
-    planes: PlaneTable,
-    friction: float,
-    restitution: float,
-):
-    """`plane_contacts_as` with the csm profile."""
-    return plane_contacts_as(CSM, xp, vp, flags, time, planes, friction, restitution)
-
-
-@wp.func
-def plane_contacts_as(
     profile: int,
     xp: wp.vec3,
     vp: wp.vec3,

@@ -3,7 +3,7 @@
 import warp as wp
 
 from .active import CLUSTERS, PARTICLES
-from .contact import cylinder_contacts, plane_contacts_as
+from .contact import cylinder_contacts, plane_contacts
 from .profile import REFERENCE_2016
 from .tables import CylinderTable, PlaneTable
 
@@ -38,7 +38,7 @@ def finish_substep(
     time = sim_time[0] + h
     if profile == REFERENCE_2016:
         time = sim_time[0]
-    xp, vp = plane_contacts_as(profile, xp, vp, particle_flags[p], time, planes, friction, restitution)
+    xp, vp = plane_contacts(profile, xp, vp, particle_flags[p], time, planes, friction, restitution)
     xp, vp = cylinder_contacts(xp, vp, cylinders, friction, restitution, profile)
     x[p] = xp
     v[p] = vp
