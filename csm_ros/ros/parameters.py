@@ -168,13 +168,16 @@ def sim_overrides(params: Iterable[Parameter]) -> dict[str, Any]:
 
 def markdown_table(brief: bool = False) -> str:
     """The parameter table of docs/NODE.md (name, type, units, default, valid values, meaning);
-    `brief`: the README's (name, default, valid values with units, the meaning's first clause)."""
+    `brief`: the README's (the parameters that can change while running: name, default, valid
+    values with units, the meaning's first clause)."""
     ros_names = {"float": "double", "int": "integer", "bool": "bool", "str": "string", "vec3": "double[3]"}
     if brief:
         rows = ["| parameter | default | valid [units] | meaning |", "|---|---|---|---|"]
     else:
         rows = ["| parameter | type | units | default | valid | meaning |", "|---|---|---|---|---|---|"]
     for s in PARAM_SPECS:
+        if brief and s.read_only:
+            continue
         default = s.default
         if s.kind == "float":
             default = _fmt(default)
@@ -187,6 +190,8 @@ def markdown_table(brief: bool = False) -> str:
         if brief:
             units = "" if s.units in ("-", "1") else f" {s.units}"
             meaning = re.split(r"; |: ", s.description)[0]
+            if meaning.count("(") > meaning.count(")"):  # the clause ended inside a parenthesis
+                meaning = meaning[:meaning.rindex(" (")]
             rows.append(f"| `{s.name}` | {default} | {valid}{units} | {meaning}{flags} |")
         else:
             rows.append(f"| `{s.name}` | {ros_names[s.kind]} | {s.units} | {default} | {valid} | "
