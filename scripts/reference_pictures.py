@@ -9,7 +9,8 @@ reference scene NAME either a folder ``NAME/`` as ``refDump`` writes it (``x_NNN
 as ``to_npz.py`` packs it. Each picture shows the dumped frame nearest to the scene's picture
 time (`scene_pictures.PICTURE_TIMES`, in the same two views) coloured by piece. The dump holds
 positions only, so pieces are the connected groups of particles closer than `PIECE_GAP`
-particle spacings (the median nearest-neighbour distance at frame 0), the largest first::
+particle spacings (the median nearest-neighbour distance at frame 0, `collisions.body_spacing`), the
+largest first::
 
     scripts/reference_pictures.py DUMPS                   # every mirrored scene found in DUMPS
     scripts/reference_pictures.py DUMPS broken_heart -o /tmp/pictures
@@ -29,6 +30,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "scripts"))
 
 from scene_pictures import DEFAULT_PICTURE, PICTURE_TIMES, draw_pieces  # noqa: E402
+
+from csm_ros.solver.collisions import body_spacing  # noqa: E402
 
 #: bundled scene -> the reference scene file it mirrors (inputFiles/<name>.json)
 REFERENCE_SCENES = {
@@ -122,18 +125,6 @@ def _close_pairs(x: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(firsts), np.concatenate(seconds)
 
 
-def particle_spacing(x: np.ndarray, sample: int = 1000) -> float:
-    """Median nearest-neighbour distance of (a fixed random sample of) the points of `x`."""
-    rng = np.random.default_rng(0)
-    picked = x if len(x) <= sample else x[rng.choice(len(x), sample, replace=False)]
-    nearest = np.empty(len(picked))
-    for k in range(0, len(picked), 25):
-        d2 = ((picked[k:k + 25, None, :] - x[None, :, :]) ** 2).sum(axis=-1)
-        d2[d2 == 0.0] = np.inf  # the point itself (and exact duplicates)
-        nearest[k:k + 25] = np.sqrt(d2.min(axis=1))
-    return float(np.median(nearest[np.isfinite(nearest)]))
-
-
 def pieces_by_distance(x: np.ndarray, radius: float) -> np.ndarray:
     """Piece id of each point: connected groups of points closer than `radius`, numbered by
     decreasing size (0: the largest)."""
@@ -169,7 +160,7 @@ def render_reference(name: str, dumps: Path, out_dir: Path, *, dpi: int = 80) ->
     x = dump.positions(frame)
     if not np.all(np.isfinite(x)):
         raise RuntimeError(f"{ref}: non-finite positions at frame {frame}")
-    spacing = particle_spacing(dump.positions(0) if 0 in dump.frames else x)
+    spacing = body_spacing(dump.positions(0) if 0 in dump.frames else x)
     pieces = pieces_by_distance(x, PIECE_GAP * spacing)
     sizes = np.bincount(pieces)
     count, large = len(sizes), int((sizes >= LARGE_PIECE).sum())

@@ -33,7 +33,6 @@ def test_pieces_by_distance_separates_blocks_largest_first(rp):
     pieces = rp.pieces_by_distance(x, 1.5 * 0.05)
     assert np.bincount(pieces).tolist() == [64, 27, 1]
     assert set(pieces[27:91]) == {0} and set(pieces[:27]) == {1}
-    assert rp.particle_spacing(x[:91]) == pytest.approx(0.05)
 
 
 def test_a_made_up_heart_dump_gives_a_picture_with_two_pieces(rp, tmp_path):
@@ -53,6 +52,7 @@ def test_a_made_up_heart_dump_gives_a_picture_with_two_pieces(rp, tmp_path):
     assert [p.name for p in out.iterdir()] == ["broken_heart.png"]  # only scenes with a dump
     s = rp.render_reference("broken_heart", tmp_path / "dumps", out)
     assert (s["frame"], s["pieces"], s["clusters"], s["particles"]) == (480, 2, 7, 432)
+    assert s["spacing"] == pytest.approx(0.05)  # of the frame-0 lattice
 
 
 def test_missing_dumps_are_a_clear_error(rp, tmp_path, capsys):
