@@ -80,6 +80,18 @@ def test_zero_toughness_shatters_without_nan():
     assert np.isfinite(sim.velocities()).all()
 
 
+def test_boost_with_infinite_falloff_is_no_boost():
+    """A boost that falls off infinitely fast is gone at once: halves split again as without
+    one (exp(-inf * 0) is NaN: it kept the new halves from splitting in the step after their
+    split)."""
+    plain = run(pulled_bar("cpu", 0.05, **{"fracture.toughness_boost": 0.0, "fracture.delay_repeated": False}), 40)
+    boosted = run(pulled_bar("cpu", 0.05, **{"fracture.toughness_boost": 5.0,
+                                              "fracture.toughness_falloff": float("inf"),
+                                              "fracture.delay_repeated": False}), 40)
+    assert len(plain) > 3
+    assert [(e.step, e.cluster) for e in boosted] == [(e.step, e.cluster) for e in plain]
+
+
 def test_capacity_exhaustion_is_graceful():
     sim = pulled_bar("cpu", 0.0)
     sim.model.capacity_cap = 1.02  # almost no head-room for clones

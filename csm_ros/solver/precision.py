@@ -12,16 +12,17 @@ the scalar types replaced (`DoubleKernels`):
   type definition becomes ``wp.float64``;
 * module-level Python floats (tolerances a kernel reads as constants) become ``wp.float64``.
 
-``wp.float32``, ``wp.vec3f`` and ``wp.mat33f`` stay single precision in both builds (the
-published per-particle fields), and what a kernel already accumulates in ``wp.float64`` /
-``wp.vec3d`` stays so. There is one source of every kernel; the host code takes its kernels
+Explicitly sized types are left as written: ``wp.float32``, ``wp.vec3f`` and ``wp.mat33f``
+would stay single precision in both builds (no kernel uses them today), and what a kernel
+already accumulates in ``wp.float64`` / ``wp.vec3d`` stays so. There is one source of every kernel; the host code takes its kernels
 and array types from the model's `Precision` (``model.precision``).
 
 Why double precision: float32 positions are the noise floor of a chaotic run. On the
 reference's brokenHeart run (a plastic heart pulled apart) a half-ulp perturbation of the
 start grows to 1.7e-4 of the body's size in 60 frames, so no float32 step can follow the
 double-precision reference C++ that closely (docs/PROFILES.md). float64 costs memory and
-bandwidth: about 2x on the CPU, more on GPUs with reduced float64 throughput.
+bandwidth: on the CPU it measured 0.93-0.98x of the float32 step time (benchmarks/RESULTS.md,
+`csm_bench precision`); on a GPU the cost follows its float64 throughput.
 """
 
 from __future__ import annotations

@@ -35,7 +35,8 @@ def cluster_toughness(clock: float, toughness: float, scale: float, d: Detection
     tau = toughness * scale
     if d.boost > 0.0 and d.profile == REFERENCE_2016:
         tau = toughness
-    if d.boost > 0.0 and clock < 1.0e30:
+    # an infinite falloff is a boost that is gone at once (exp(-inf * 0) would be NaN)
+    if d.boost > 0.0 and clock < 1.0e30 and d.falloff < 1.0e30:
         tau = tau * (1.0 + d.boost * wp.exp(-d.falloff * clock))
     return tau
 
