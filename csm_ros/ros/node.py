@@ -233,6 +233,9 @@ class CsmNode(Node):
         scene_name = self.declare_parameter("scene", scene_spec.default, descriptor_for(scene_spec)).value
         scene = load_scene_spec(scene_name)
         self._scene_name = scene_name
+        # the scene the simulation runs once the queued reload (if any) is done, and whether the
+        # simulation thread is loading one now (`_accept_parameters` compares with these)
+        self._scene_wanted, self._scene_loading = scene_name, False
         base = scene_params(scene)
         values = {"scene": scene_name}
         for spec in PARAM_SPECS:
@@ -284,11 +287,15 @@ class CsmNode(Node):
                 if p.name not in SPEC_BY_NAME:
                     continue
                 value = validate_parameter(p)
-                if p.name == "scene" and value == self._scene_name and self._inbox_scene is None:
-                    self._pending_scene_check = None
-                    continue  # the scene it runs already: nothing to reload
                 if p.name == "scene":
                     checked, self._pending_scene_check = self._pending_scene_check, None
+                    if value == self._scene_wanted:
+                        continue  # the scene it runs, or is about to run, already: nothing to reload
+                    self._scene_wanted = value
+                    if value == self._scene_name and not self._scene_loading:
+                        self._inbox_scene = None  # set back before the boundary: no change
+                        continue
+                    # (while a reload runs, setting the old scene back queues it again)
                     spec = checked[1] if checked and checked[0] == value else load_scene_spec(value)
                     self._inbox_scene = (value, spec)
                 elif not self._same_value(p.name, value, self._inbox_params.get(p.name, self.sim.params.get(p.name))):
@@ -325,9 +332,14 @@ class CsmNode(Node):
         with self._lock:
             changes, self._inbox_params = self._inbox_params, {}
             scene, self._inbox_scene = self._inbox_scene, None
+            self._scene_loading = scene is not None
         sim = self.sim
         if scene is not None:
-            self._reload_scene(scene, changes)
+            try:
+                self._reload_scene(scene, changes)
+            finally:
+                with self._lock:
+                    self._scene_loading = False
             return
         # a value set and set back before this boundary is no change (no migration, no recapture)
         changes = {k: v for k, v in changes.items() if not self._same_value(k, v, sim.params.get(k))}
@@ -381,6 +393,8 @@ class CsmNode(Node):
             with self._lock:
                 self._echo["scene"] = self._scene_name
                 self._inbox_params = {**changes, **self._inbox_params}
+                if self._inbox_scene is None:  # (nothing newer queued meanwhile)
+                    self._scene_wanted = self._scene_name
             self._echo_guard.trigger()
             self._status = "running"
             return

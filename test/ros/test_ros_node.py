@@ -351,6 +351,25 @@ def test_scene_reload(client, points, tmp_path, scene_file):
         time.sleep(0.1)
 
 
+def test_scene_set_back_while_loading_is_not_lost(client, points, tmp_path, scene_file):
+    """`scene` set to another scene and, while that one loads, back: the node ends up running
+    the scene the parameter names (the set back used to be taken for "no change")."""
+    from csm_ros.scenes import load_scene
+    big = write_tiny_scene(tmp_path / "big.yaml", size=(3.2, 1.2, 1.2))  # ~37k particles: ~1 s to load
+    n_first = load_scene(str(scene_file)).particle_count
+    (r,) = client.set_parameters(NODE, {"scene": str(big)})
+    assert r.successful, r.reason
+    time.sleep(0.2)  # the simulation thread has taken the reload (a step takes milliseconds)
+    (r,) = client.set_parameters(NODE, {"scene": str(scene_file)})
+    assert r.successful, r.reason
+    assert client.get_parameters(NODE, ["scene"])["scene"] == str(scene_file)
+    points.clear()
+    msgs = points.wait(lambda m: len(m) >= 1 and m[-1].width == n_first, 60)
+    time.sleep(1.0)  # nothing else queued: the first scene stays
+    assert points.messages[-1].width == n_first and msgs
+    assert client.get_parameters(NODE, ["scene"])["scene"] == str(scene_file)
+
+
 # -- commands ----------------------------------------------------------------------------------------
 def odom(pos=(0.0, 0.0, 0.0), lin=(0.0, 0.0, 0.0), frame="world", child="", quat=(0.0, 0.0, 0.0, 1.0),
          radius=0.0) -> Odometry:
