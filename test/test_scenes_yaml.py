@@ -330,3 +330,37 @@ def test_garbage_text_raises_only_scene_error(text):
 @given(st.sampled_from([BODY]), st.integers(0, len(BODY) - 1), st.text(max_size=6))
 def test_mutated_valid_scene_raises_only_scene_error(body, pos, junk):
     _only_scene_error(body[:pos] + junk + body[pos:])
+
+
+def test_scene_total_particle_cap(tmp_path, monkeypatch):
+    """The particle cap holds for the whole scene: a body that would take the scene past it is
+    refused with the cap and what was left for it, before its slow sampling steps."""
+    from csm_ros.scenes import yaml_scene
+    one = load_scene(_write(tmp_path, BODY, "one.yaml")).particle_count
+    monkeypatch.setattr(yaml_scene, "MAX_SCENE_PARTICLES", int(2.5 * one))
+    two = BODY + BODY.replace("bodies:\n", "").replace("name: cube", "name: cube2")
+    assert load_scene(_write(tmp_path, two, "two.yaml")).particle_count == 2 * one
+    three = two + BODY.replace("bodies:\n", "").replace("name: cube", "name: cube3")
+    with pytest.raises(SceneError) as err:
+        load_scene(_write(tmp_path, three, "three.yaml"))
+    msg = str(err.value)
+    assert "bodies[2]" in msg and f"at most {int(2.5 * one)} particles" in msg and f"{int(0.5 * one)} are left" in msg
+    counted = BODY.replace("spacing: 0.05", f"count: {3 * one}")
+    with pytest.raises(SceneError, match=rf"bodies\[0\]\.count.*{3 * one} particles \(a scene holds at most"):
+        load_scene(_write(tmp_path, counted, "counted.yaml"))
+
+
+def test_a_scene_too_large_for_the_device_is_refused_before_clustering(tmp_path, monkeypatch):
+    from csm_ros.solver import Simulation, model, scene_params
+    scene = load_scene(_write(tmp_path, BODY))
+    monkeypatch.setattr(model, "available_memory", lambda device: 1_000_000)
+    monkeypatch.setattr("csm_ros.solver.simulation.cluster_bodies",
+                        lambda *a: pytest.fail("clustered before the memory check"))
+    with pytest.raises(model.SceneTooLarge, match=f"{scene.particle_count} particles needs about .* GB on cpu"):
+        Simulation(scene, scene_params(scene, overrides={"solver.device": "cpu"}))
+
+
+def test_available_memory_reads_the_host():
+    from csm_ros.solver import model
+    have = model.available_memory("cpu")
+    assert have is None or 1e7 < have < 1e15

@@ -38,6 +38,12 @@ MIN_DISTANCE = 0.5
 #: Refuse lattices with more cells than this (a spacing far too small for the volume).
 MAX_CELLS = 4_000_000
 
+
+
+class TooManyParticles(ValueError):
+    """A sample would hold more particles than its `max_count`."""
+
+
 # Half of the 26-neighbourhood (each unordered pair of cells once).
 _HALF_STENCIL = np.array(
     [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) > (0, 0, 0)],
@@ -54,6 +60,7 @@ def sample_volume(
     count: int | None = None,
     seed: int = 0,
     relax_iterations: int = RELAX_ITERATIONS,
+    max_count: int | None = None,
 ) -> np.ndarray:
     """Sample the volume ``{x in box : inside(x)}`` with evenly spaced particles.
 
@@ -64,12 +71,15 @@ def sample_volume(
         count: exact number of particles wanted; give this or `spacing`.
         seed: random seed; equal inputs and seed give identical output.
         relax_iterations: relaxation sweeps (0: plain stratified jitter, no minimum distance).
+        max_count: refuse (ValueError, before the relaxation, which is the slow part) a sample
+            of more particles than this.
 
     Returns:
         float64 [n, 3] positions.
 
     Raises:
-        ValueError: bad arguments, a spacing too small for the box, or an empty volume.
+        ValueError: bad arguments, a spacing too small for the box, an empty volume, or more
+            than `max_count` particles.
     """
     lo, hi = _check_bounds(bounds_min, bounds_max)
     if (spacing is None) == (count is None):
@@ -78,11 +88,13 @@ def sample_volume(
         spacing = float(spacing)
         if not np.isfinite(spacing) or spacing <= 0.0:
             raise ValueError(f"spacing must be a finite number > 0, got {spacing!r}")
-        return _relaxed_sample(inside, lo, hi, spacing, seed, relax_iterations)
+        return _relaxed_sample(inside, lo, hi, spacing, seed, relax_iterations, max_count)
 
     if isinstance(count, bool) or int(count) != count or count < 1:
         raise ValueError(f"count must be a positive integer, got {count!r}")
     count = int(count)
+    if max_count is not None and count > max_count:
+        raise TooManyParticles(f"{count} particles asked for, more than the {max_count} allowed")
     spacing = solve_spacing(inside, lo, hi, count, seed)
     for _ in range(8):
         points = _relaxed_sample(inside, lo, hi, spacing, seed, relax_iterations)
@@ -148,10 +160,12 @@ def _stratified(inside: InsideTest, lo, hi, spacing: float, seed: int):
     return points[keep], cells[keep], dims, origin
 
 
-def _relaxed_sample(inside, lo, hi, spacing, seed, iterations) -> np.ndarray:
+def _relaxed_sample(inside, lo, hi, spacing, seed, iterations, max_count=None) -> np.ndarray:
     points, cells, dims, origin = _stratified(inside, lo, hi, spacing, seed)
     if len(points) == 0:
         raise ValueError(f"no particle fits in the volume at spacing {spacing:g}")
+    if max_count is not None and len(points) > max_count:
+        raise TooManyParticles(f"spacing {spacing:g} gives {len(points)} particles, more than the {max_count} allowed")
     if iterations > 0 and len(points) > 1:
         points = _relax(inside, points, cells, dims, origin, spacing, iterations)
         points = _drop_too_close(points, MIN_DISTANCE * spacing)
@@ -329,12 +343,13 @@ def sample_mesh(
     count: int | None = None,
     seed: int = 0,
     relax_iterations: int = RELAX_ITERATIONS,
+    max_count: int | None = None,
 ) -> np.ndarray:
     """Sample the solid bounded by a closed mesh (see `sample_volume`; units of the mesh file).
 
     Args:
         path_or_mesh: mesh file path or a `trimesh.Trimesh`; must be watertight.
-        spacing, count, seed, relax_iterations: as for `sample_volume`.
+        spacing, count, seed, relax_iterations, max_count: as for `sample_volume`.
 
     Returns:
         float64 [n, 3] positions in the mesh's coordinates.
@@ -347,5 +362,5 @@ def sample_mesh(
     pad = 1e-9 * float(np.max(hi - lo))
     return sample_volume(
         inside, lo - pad, hi + pad, spacing=spacing, count=count, seed=seed,
-        relax_iterations=relax_iterations,
+        relax_iterations=relax_iterations, max_count=max_count,
     )

@@ -74,8 +74,10 @@ from .spec import BodySpec, ClusteringSpec, SceneSpec, StaticPlane
 
 #: Default particle mass [kg] (the reference default).
 DEFAULT_MASS = 0.1
-#: Largest particle count a body may request.
-MAX_BODY_PARTICLES = 4_000_000
+#: Largest particle count of a scene, all bodies together (each body is checked against what
+#: the bodies before it left, before its slow sampling steps; the device's memory is checked
+#: again when a simulation is built, `solver.model.check_memory`).
+MAX_SCENE_PARTICLES = 4_000_000
 
 KERNELS = ("invsq", "box", "poly6", "blend")
 ALGORITHMS = ("fuzzy", "kmeans", "random")
@@ -94,6 +96,11 @@ _SHAPE_KEYS = {
     "shell": {"inner": True, "outer": True},
     "heart": {"size": False, "scale": False},
 }
+
+
+def _over_budget(budget: int) -> str:
+    return (f" (a scene holds at most {MAX_SCENE_PARTICLES} particles in all; "
+            f"{max(budget, 0)} are left for this body)")
 
 
 class _StrictLoader(yaml.SafeLoader):
@@ -152,8 +159,11 @@ def scene_from_dict(doc: Any, path: str | os.PathLike) -> SceneSpec:
     if not isinstance(bodies_doc, list) or not bodies_doc:
         raise SceneError(path, "bodies", "expected a non-empty list of bodies")
     bodies: list[BodySpec] = []
+    total = 0
     for i, item in enumerate(bodies_doc):
-        bodies.append(_body(path, base, f"bodies[{i}]", item, {b.name for b in bodies}))
+        bodies.append(_body(path, base, f"bodies[{i}]", item, {b.name for b in bodies},
+                            budget=MAX_SCENE_PARTICLES - total))
+        total += len(bodies[-1].positions)
 
     used_names: set[str] = set()
     planes = []
@@ -271,7 +281,8 @@ def _resolve(base: Path, value: Any, file, key: str) -> Path:
     return p
 
 
-def _body(file, base: Path, key: str, item: Any, used: set[str]) -> BodySpec:
+def _body(file, base: Path, key: str, item: Any, used: set[str], budget: int = MAX_SCENE_PARTICLES) -> BodySpec:
+    """One body of the scene; `budget`: the particles the scene has left for it."""
     _check_keys(file, key, item, _BODY_KEYS)
     sources = [s for s in _SOURCES if s in item]
     if len(sources) != 1:
@@ -291,8 +302,8 @@ def _body(file, base: Path, key: str, item: Any, used: set[str]) -> BodySpec:
         spacing = check_float(file, f"{key}.spacing", item["spacing"], low=0.0, strict_low=True)
     if "count" in item:
         count = _int(file, f"{key}.count", item["count"], 1)
-        if count > MAX_BODY_PARTICLES:
-            raise SceneError(file, f"{key}.count", f"at most {MAX_BODY_PARTICLES} particles per body")
+        if count > budget:
+            raise SceneError(file, f"{key}.count", f"{count} particles{_over_budget(budget)}")
     scale = 1.0
     if "scale" in item:
         scale = check_float(file, f"{key}.scale", item["scale"], low=0.0, strict_low=True)
@@ -312,7 +323,9 @@ def _body(file, base: Path, key: str, item: Any, used: set[str]) -> BodySpec:
         default_name = shape.name
         try:
             positions = sampling.sample_volume(shape.inside, shape.bounds_min, shape.bounds_max,
-                                               spacing=spacing, count=count, seed=seed)
+                                               spacing=spacing, count=count, seed=seed, max_count=budget)
+        except sampling.TooManyParticles as exc:
+            raise SceneError(file, key, f"{exc}{_over_budget(budget)}") from None
         except ValueError as exc:
             raise SceneError(file, key, f"cannot sample the shape: {exc}") from None
     elif source == "mesh":
@@ -320,13 +333,17 @@ def _body(file, base: Path, key: str, item: Any, used: set[str]) -> BodySpec:
         default_name = mesh_path.stem
         try:
             positions = sampling.sample_mesh(mesh_path, spacing=None if spacing is None else spacing / scale,
-                                             count=count, seed=seed)
+                                             count=count, seed=seed, max_count=budget)
+        except sampling.TooManyParticles as exc:
+            raise SceneError(file, skey, f"'{item['mesh']}': {exc}{_over_budget(budget)}") from None
         except ValueError as exc:
             raise SceneError(file, skey, f"'{item['mesh']}': {exc}") from None
     else:
         particle_path = _resolve(base, item["particles"], file, skey)
         default_name = particle_path.stem
         positions = read_particle_file(particle_path, scene_file=file, key=skey)
+    if len(positions) > budget:
+        raise SceneError(file, skey, f"{len(positions)} particles{_over_budget(budget)}")
     with np.errstate(over="ignore", invalid="ignore"):
         positions = positions * scale + np.asarray(center)
     n = len(positions)

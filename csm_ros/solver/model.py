@@ -24,6 +24,51 @@ CAPACITY_HEADROOM = 1.5
 CAPACITY_CAP = 8.0
 
 
+#: Upper estimate of the memory one particle of a scene takes on its device [bytes]: the
+#: arrays of state, topology and solver measured 280-580 B per particle on the bundled scenes
+#: (with the initial head-room), times about four for buffer growth under fracture, the host
+#: checkpoint and the contact grid.
+BYTES_PER_PARTICLE = 2048
+#: Fraction of a device's available memory a scene may plan to use.
+MEMORY_FRACTION = 0.8
+
+
+class SceneTooLarge(ValueError):
+    """A scene needs more memory than its device has (`check_memory`)."""
+
+
+def available_memory(device: str) -> int | None:
+    """Bytes the device can still give [B]: a CUDA device's free memory, the host's
+    MemAvailable for ``cpu`` (None where it cannot be read)."""
+    d = wp.get_device(device)
+    if d.is_cuda:
+        return int(d.free_memory)
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        import os
+        return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(particle_count: int, device: str) -> None:
+    """Refuse (`SceneTooLarge`, before anything is clustered or allocated) a scene of
+    `particle_count` particles whose estimated memory (`BYTES_PER_PARTICLE`) exceeds
+    `MEMORY_FRACTION` of what `device` has available."""
+    need = int(particle_count) * BYTES_PER_PARTICLE
+    have = available_memory(device)
+    if have is not None and need > MEMORY_FRACTION * have:
+        fit = int(MEMORY_FRACTION * have / BYTES_PER_PARTICLE)
+        raise SceneTooLarge(f"a scene of {particle_count} particles needs about {need / 1e9:.1f} GB on {device}, "
+                            f"which has {have / 1e9:.1f} GB available (about {fit} particles fit)")
+
+
 def resolve_device(name: str) -> str:
     """Map ``auto`` / ``cpu`` / ``cuda`` / ``cuda:N`` to an available Warp device name."""
     wp.init()

@@ -33,7 +33,7 @@ import warp as wp
 from .collisions import body_spacing
 from .control import Control
 from .interactions import BarrierPlane, Projectile, interaction_from_spec
-from .model import Model, cluster_bodies, resolve_device
+from .model import Model, check_memory, cluster_bodies, resolve_device
 from .params import PARAM_SPECS, SimParams, apply_overrides
 from .solver import Solver, StepReport
 from .state import State, initial_host_state
@@ -137,6 +137,7 @@ class Simulation:
         self.recoveries = 0
         self.last_recovery: Recovery | None = None
         self._checkpoint: Snapshot | None = None
+        check_memory(sum(len(b.positions) for b in scene.bodies), self.device)
         self._initial_topology = cluster_bodies(scene, int(self.params.solver_seed))
         self._body_radius = body_radii(scene, float(self.params.contact_particle_radius))
         self.control = Control()
