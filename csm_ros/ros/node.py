@@ -45,6 +45,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from csm_ros.ros import commands as cmd
 from csm_ros.ros import frames
 from csm_ros.ros import markers as mk
+from csm_ros.ros.intake import CommandIntake
 from csm_ros.ros.parameters import (descriptor_for, double_from_text, to_parameter, to_ros_value,
                                     validate_parameter)
 from csm_ros.ros.pacing import Pacer, RateMeter
@@ -160,10 +161,6 @@ class CsmNode(Node):
         self._echo: dict[str, Any] = {}
         self._internal_set = False
         self._paused = False
-        self._rejected = 0
-        self._last_rejection = ""
-        #: per command topic: [accepted, rejected]
-        self._command_counts = {topic: [0, 0] for topic in COMMAND_TOPICS}
         self._captures = 0
         self._fractures_total = 0
         self._recoveries = 0  # non-finite states recovered from (`Simulation` docstring)
@@ -191,6 +188,8 @@ class CsmNode(Node):
         self._status = "running"
 
         p = self.sim.params
+        self._intake = CommandIntake(COMMAND_TOPICS, p.commands_max_rate, p.commands_queue_depth,
+                                     self.get_logger().warning)
         points_qos = qos_profile(p.output_points_reliability, p.output_points_depth)
         events_qos = qos_profile(p.output_events_reliability, p.output_events_depth)
         commands_qos = qos_profile("reliable", p.commands_queue_depth)
@@ -351,6 +350,8 @@ class CsmNode(Node):
             sim.to_device(self._check_device(new.solver_device))
             self.get_logger().info(f"migrated the simulation from {old_device} to {sim.device}")
         sim.set_params(new)
+        if "commands.max_rate" in changes:
+            self._intake.configure(new.commands_max_rate, new.commands_queue_depth)
         if "solver.realtime_factor" in changes:
             self._restart_pacing()
         if self._needs_marker_refresh(changes):
@@ -422,11 +423,7 @@ class CsmNode(Node):
         return self._clock_pub
 
     def _reject(self, topic: str, reason: str) -> None:
-        with self._lock:
-            self._rejected += 1
-            self._command_counts[topic][1] += 1
-            self._last_rejection = f"{topic}: {reason}"
-        self.get_logger().warning(f"rejected a command on '{topic}': {reason}")
+        self._intake.reject(topic, reason)
 
     def _queue(self, command) -> None:
         with self._lock:
@@ -440,6 +437,8 @@ class CsmNode(Node):
         return self._tf.lookup if self._tf is not None else None
 
     def _on_impulse(self, msg: Odometry) -> None:
+        if not self._intake.admit("impulse"):
+            return
         try:
             self._queue(cmd.impulse_from_odometry(msg, frame_id=self._param("output.frame_id"),
                                                   radius=self._param("impulse.radius"), lookup=self._lookup()))
@@ -447,6 +446,8 @@ class CsmNode(Node):
             self._reject("impulse", str(e))
 
     def _on_projectile(self, msg: Odometry) -> None:
+        if not self._intake.admit("projectile"):
+            return
         try:
             self._queue(cmd.projectile_from_odometry(
                 msg, frame_id=self._param("output.frame_id"), radius=self._param("projectile.radius"),
@@ -455,12 +456,16 @@ class CsmNode(Node):
             self._reject("projectile", str(e))
 
     def _on_plane(self, msg: Odometry) -> None:
+        if not self._intake.admit("plane"):
+            return
         try:
             self._queue(cmd.plane_from_odometry(msg, frame_id=self._param("output.frame_id"), lookup=self._lookup()))
         except CommandError as e:
             self._reject("plane", str(e))
 
     def _on_interaction(self, msg: String) -> None:
+        if not self._intake.admit("interaction"):
+            return
         try:
             self._queue(cmd.interaction_from_string(msg.data))
         except CommandError as e:
@@ -489,8 +494,7 @@ class CsmNode(Node):
             except CommandError as e:
                 self._reject(c.topic, str(e))
             else:
-                with self._lock:
-                    self._command_counts[c.topic][0] += 1
+                self._intake.accept(c.topic)
 
     # -- services ---------------------------------------------------------------------------------
     def _submit(self, kind: str) -> _Request:
@@ -728,8 +732,8 @@ class CsmNode(Node):
         sim = self.sim
         p = sim.params
         with self._lock:
-            paused, rejected, last_rejection = self._paused, self._rejected, self._last_rejection
-            counts = {topic: tuple(c) for topic, c in self._command_counts.items()}
+            paused = self._paused
+        intake = self._intake.counts()
         interactions = self.sim.control.snapshot()[0].values()
         target = float(p.solver_realtime_factor)
         achieved = stats["realtime_factor"]
@@ -774,10 +778,10 @@ class CsmNode(Node):
             "fragments": report.fragment_count if report is not None else 1,
             "fractures_last_period": stats["fractures"],
             "fractures_total": self._fractures_total,
-            "rejected_commands": rejected,
-            "last_rejection": last_rejection,
-            **{f"commands_{topic}_{what}": c[i] for topic, c in counts.items()
-               for i, what in enumerate(("accepted", "rejected"))},
+            "rejected_commands": intake["rejected"],
+            "last_rejection": intake["last_rejection"],
+            **{f"commands_{topic}_{what}": c[i] for topic, c in intake["topics"].items()
+               for i, what in enumerate(("accepted", "rejected", "rate_limited", "received"))},
             "interactions": len(interactions),
             "projectiles": sum(isinstance(i, Projectile) for i in interactions),
             "projectiles_expired": sim.control.expired_projectiles,

@@ -155,6 +155,9 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("commands.queue_depth", "int", 100, "1",
               "keep-last depth of each command subscription (impulse, projectile, plane, interaction)", 1, 100000,
               read_only=True),
+    ParamSpec("commands.max_rate", "float", 1000.0, "1/s",
+              "most commands per second taken on each command topic (bursts of up to commands.queue_depth); "
+              "the rest are rejected and counted", 0.1, 1.0e6),
 )
 
 SPEC_BY_NAME: dict[str, ParamSpec] = {s.name: s for s in PARAM_SPECS}

@@ -216,6 +216,8 @@ def test_commands_counted_per_topic(client, node, diagnostics):
     want["commands_impulse_rejected"] += 1
     want["commands_plane_rejected"] += 1
     want["commands_plane_accepted"] += 1
+    want["commands_impulse_received"] += 4
+    want["commands_plane_received"] += 2
     msgs = diagnostics.wait(lambda m: counts(diag_values(m[-1])) == want, 15)
     d = diag_values(msgs[-1])
     assert int(d["interactions"]) == int(before["interactions"]) + 1
@@ -239,6 +241,43 @@ def test_command_burst_is_kept(client, diagnostics):
     while time.monotonic() < deadline and got < before + 100:
         got = int(fresh_diag(diagnostics)["commands_impulse_accepted"])
     assert got == before + 100, f"{got - before} of 100 accepted"
+
+
+def test_a_flood_is_counted_rate_limited_and_keeps_the_step_rate(client, diagnostics):
+    """3000 projectiles published at once with a 200/s rate limit: every command the node
+    received is accepted or rejected (most by the rate limit, the rest past projectile.max_count),
+    the log does not get a line per rejection, and the simulation keeps stepping."""
+    clock = client.listen(Clock, "/clock", QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                                                      reliability=ReliabilityPolicy.RELIABLE))
+    (r,) = client.set_parameters(NODE, {"commands.max_rate": 200.0})
+    assert r.successful, r.reason
+    try:
+        def rate(window=2.0):
+            clock.clear()
+            time.sleep(window)
+            return len(clock.messages) / window
+        before_rate = rate()
+        before = fresh_diag(diagnostics)
+        pub = client.publisher(Odometry, "projectile", QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5000,
+                                                                   reliability=ReliabilityPolicy.RELIABLE))
+        msg = odom(pos=(0.0, 3.0, 0.0), lin=(0.0, 1.0, 0.0), radius=0.01)  # flying away from the bar
+        for _ in range(3000):
+            pub.publish(msg)
+        during = rate()
+        print(f"steps/s before {before_rate:.1f}, in the 2 s after the flood {during:.1f}")
+        assert during >= 0.75 * before_rate  # (target 0.9, docs/NODE.md; margin for a loaded CI machine)
+
+        def delta(d, what):
+            return int(d[f"commands_projectile_{what}"]) - int(before[f"commands_projectile_{what}"])
+        msgs = diagnostics.wait(lambda m: delta(diag_values(m[-1]), "received") ==
+                                delta(diag_values(m[-1]), "accepted") + delta(diag_values(m[-1]), "rejected")
+                                and delta(diag_values(m[-1]), "received") > 100, 20)
+        d = diag_values(msgs[-1])
+        assert delta(d, "received") <= 3000 and delta(d, "rate_limited") > 0
+        assert delta(d, "accepted") <= 100 + 200 * 10  # the burst, then the rate (at most ~10 s elapsed)
+    finally:
+        client.set_parameters(NODE, {"commands.max_rate": 1000.0})
+        client.node.destroy_subscription(clock.sub)
 
 
 # -- reset and pause -----------------------------------------------------------------------------------
@@ -285,6 +324,6 @@ def test_diagnostics_keys_are_documented(diagnostics):
     section = section[:section.index("\n## ", 3)]
     documented = set(re.findall(r"`([a-z_]+)`", section))
     topics = re.findall(r"`([a-z]+)`", section[section.index("commands_<topic>_rejected"):])[:4]
-    documented |= {f"commands_{t}_{w}" for t in topics for w in ("accepted", "rejected")}
+    documented |= {f"commands_{t}_{w}" for t in topics for w in ("accepted", "rejected", "rate_limited", "received")}
     keys = set(fresh_diag(diagnostics)) - {"_level", "_message"}
     assert keys <= documented, keys - documented
