@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import time
 import warnings
@@ -42,7 +43,7 @@ LOAD_SECONDS = 10.0
 #: Particles in the particle file the generated scenes point to.
 FILE_PARTICLES = 24
 
-FUZZ = settings(max_examples=120, deadline=None)
+FUZZ = settings(max_examples=int(os.environ.get("CSM_FUZZ_EXAMPLES", 120)), deadline=None)
 
 # Values that break loaders: wrong types, non-finite, extreme magnitudes, big integers that
 # float() cannot convert, empty containers.

@@ -221,6 +221,12 @@ def test_particle_file_reading(tmp_path):
     ({"particleFiles": ["inputFiles/p.txt"], "movingPlanes": [{"normal": [1, 0, 0], "velocity": [1, 2]}]},
      "movingPlanes[0].velocity", "expected a number"),
     ({"particleFiles": ["inputFiles/p.txt"], "initialStretch": [1, -1, 1]}, "initialStretch", "> 0"),
+    # errors of obstacle fields name the file's keys, not the fields they are read into
+    ({"particleFiles": ["inputFiles/p.txt"], "cylinders": [{"normal": [0, 1, 0], "supportPoint": [1e308, 0, 0],
+                                                            "radius": 0.1}]}, "cylinders[0].supportPoint", "<= 1e+06"),
+    ({"particleFiles": ["inputFiles/p.txt"], "twistingPlanes": [{"normal": [1, 0, 0], "angularVelocity": 1e300}]},
+     "twistingPlanes[0].angularVelocity", "<= 1e+06"),
+    ({"particleFiles": ["inputFiles/p.txt"], "constraintPlanes": [{"x": 1e300}]}, "constraintPlanes[0].x", "1e+06"),
     ('{"particleFiles": [', "(file)", "invalid JSON"),
     ("[1, 2]", "(file)", "JSON object"),
 ])

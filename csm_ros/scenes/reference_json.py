@@ -451,5 +451,14 @@ def _interactions(r: _Reader, used: set[str]) -> list[dict[str, Any]]:
             name = f"{kind}_{sum(1 for s in out if s['type'] == kind)}"
             used.add(name)
             spec["name"] = name
-            out.append(validate_interaction(r.path, key, spec, name))
+            try:
+                out.append(validate_interaction(r.path, key, spec, name))
+            except SceneError as exc:  # name the file's key, not the field it was read into
+                file_key = {f"{key}.{field}": f"{key}.{sub}" for sub, (field, _) in fields.items()}
+                if kind == "constraint_plane":  # (x became the plane's offset)
+                    file_key = {f"{key}.offset": f"{key}.x", f"{key}.normal": f"{key}.x"}
+                own = next((k for k in file_key if exc.key == k or exc.key.startswith(k + "[")), None)
+                if own is None:
+                    raise
+                raise SceneError(exc.file, file_key[own] + exc.key[len(own):], exc.reason) from None
     return out
