@@ -24,6 +24,8 @@ ARGUMENTS = {
     "use_sim_time": ("false", "true | false: the node (and RViz) on /clock time"),
     "publish_clock": ("true", "true | false (parameter output.publish_clock); false for all but one simulation"),
     "rviz": ("false", "true | false: start RViz2 with share/csm_ros/rviz/csm.rviz"),
+    "status_interval": ("10.0", "seconds between the node's INFO status lines (parameter output.status_interval); "
+                                "0: none"),
 }
 
 #: launch argument -> node parameter it sets (the test checks these against the node's parameters)
@@ -32,6 +34,7 @@ NODE_PARAMETERS = {
     "device": "solver.device",
     "use_sim_time": "use_sim_time",
     "publish_clock": "output.publish_clock",
+    "status_interval": "output.status_interval",
 }
 
 BOOLEAN = ("use_sim_time", "publish_clock", "rviz")
@@ -45,6 +48,10 @@ def _actions(context):
     parameters = [value["params_file"]] if value["params_file"] else []
     overrides = {NODE_PARAMETERS[name]: value[name] for name in ("scene", "device") if value[name]}
     overrides.update({NODE_PARAMETERS[name]: value[name].lower() == "true" for name in ("use_sim_time", "publish_clock")})
+    try:
+        overrides[NODE_PARAMETERS["status_interval"]] = float(value["status_interval"])
+    except ValueError:
+        raise ValueError(f"launch argument status_interval:={value['status_interval']} is not a number") from None
     parameters.append(overrides)
     actions = [Node(package="csm_ros", executable="csm_node", name="csm_node", namespace=value["namespace"],
                     parameters=parameters, output="screen", emulate_tty=True)]

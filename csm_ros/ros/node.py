@@ -163,6 +163,7 @@ class CsmNode(Node):
         self._paused = False
         self._captures = 0
         self._fractures_total = 0
+        self._last_status_log = -float("inf")  # monotonic time of the last status line [s]
         self._recoveries = 0  # non-finite states recovered from (`Simulation` docstring)
         self._last_recovery: tuple[float, str] | None = None  # (wall time, what was done)
         self._status = "starting"
@@ -568,7 +569,6 @@ class CsmNode(Node):
         try:
             if req.kind == "reset":
                 self.sim.reset()
-                self._fractures_total, self._report = 0, None
                 self._after_restart()
                 req.success, req.message = True, f"reset scene '{self.sim.scene.name}' to t=0"
             elif req.kind in ("pause", "resume"):
@@ -589,6 +589,8 @@ class CsmNode(Node):
         self._due = 0.0
 
     def _after_restart(self) -> None:
+        """After a reset or a scene reload: the counts of the old run end with it."""
+        self._fractures_total, self._report = 0, None
         self._restart_pacing()
         self._last_control_version = -1
         self._fracture_marker_id = 0
@@ -798,7 +800,12 @@ class CsmNode(Node):
         msg.header.stamp = stamp(sim.time)
         msg.status = [status]
         self._diag_pub.publish(msg)
-        # the one-line status of the main job, once a second
+        # the one-line status of the main job, every output.status_interval seconds (0: never)
+        interval = float(p.output_status_interval)
+        now = time.monotonic()
+        if interval <= 0.0 or now - self._last_status_log < interval - 0.5:
+            return
+        self._last_status_log = now
         self.get_logger().info(
             f"t={sim.time:.3f} s  steps/s={stats['steps_per_second']:.1f}  rtf={achieved:.3f}  "
             f"particles={sim.particle_count}  clusters={sim.cluster_count}  fragments={values['fragments']}  "

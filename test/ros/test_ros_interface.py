@@ -291,6 +291,40 @@ def test_reset_zeroes_the_fracture_count(client, diagnostics):
     assert float(d["sim_time_s"]) < 3.0
 
 
+def test_scene_change_zeroes_the_fracture_count(client, diagnostics, tmp_path):
+    client.publisher(Odometry, "impulse").publish(odom(pos=(0.5, 0.0, 0.0), lin=(5.0, 0.0, 0.0), radius=0.45))
+    diagnostics.wait(lambda m: int(diag_values(m[-1])["fractures_total"]) > 0, 20)
+    first = client.get_parameters(NODE, ["scene"])["scene"]
+    other = write_tiny_scene(tmp_path / "other.yaml", size=(0.6, 0.2, 0.2))
+    (r,) = client.set_parameters(NODE, {"scene": str(other)})
+    assert r.successful, r.reason
+    try:
+        d = diagnostics.wait(lambda m: diag_values(m[-1])["scene"] == "other", 30)[-1]
+        assert diag_values(d)["fractures_total"] == "0"
+    finally:
+        (r,) = client.set_parameters(NODE, {"scene": first})
+        assert r.successful, r.reason
+        diagnostics.wait(lambda m: diag_values(m[-1])["scene"] == "tiny", 30)
+
+
+def test_status_line_interval(client, node):
+    def status_lines():
+        return len(re.findall(r"\]: t=[0-9.]+ s  steps/s=", node.output()))
+    (r,) = client.set_parameters(NODE, {"output.status_interval": 0.0})
+    assert r.successful, r.reason
+    try:
+        time.sleep(1.5)
+        quiet = status_lines()
+        time.sleep(3.0)
+        assert status_lines() == quiet  # none while 0
+        (r,) = client.set_parameters(NODE, {"output.status_interval": 1.0})
+        assert r.successful, r.reason
+        time.sleep(3.5)
+        assert status_lines() >= quiet + 2
+    finally:
+        client.set_parameters(NODE, {"output.status_interval": 1.0})
+
+
 def test_pause_answers_after_the_step_in_flight(client, diagnostics):
     """Running as fast as possible (a step is nearly always in flight): once pause has
     answered, simulated time stands at the time the answer gives."""
