@@ -22,8 +22,9 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
-  <exec_depend>python3-warp-lang-pip</exec_depend>
   <exec_depend>python3-trimesh-pip</exec_depend>
+  <exec_depend>python3-rosbags-pip</exec_depend>
+  <!-- warp-lang and viser have no rosdep keys: pip-installed (README, "On a full ROS 2 Jazzy install") -->
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>

@@ -1,0 +1,60 @@
+"""package.xml names only rosdep keys that exist, and every runtime dependency is installed by
+one of the README's two routes on a ROS install (rosdep, or its pip line)."""
+
+from __future__ import annotations
+
+import re
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+#: requirements.txt name -> the rosdep key that installs it on a ROS install (None: pip)
+ROSDEP_OF = {"numpy": "python3-numpy", "pyyaml": "python3-yaml", "matplotlib": "python3-matplotlib",
+             "trimesh": "python3-trimesh-pip", "rosbags": "python3-rosbags-pip", "warp-lang": None, "viser": None,
+             "pytest": "python3-pytest", "hypothesis": "python3-hypothesis"}
+
+
+def vendored_keys() -> set[str]:
+    lines = (ROOT / "test" / "data" / "rosdep_keys_jazzy.txt").read_text(encoding="utf-8").splitlines()
+    return {line.strip() for line in lines if line.strip() and not line.startswith("#")}
+
+
+def manifest_depends() -> dict[str, set[str]]:
+    root = ET.parse(ROOT / "package.xml").getroot()
+    out: dict[str, set[str]] = {}
+    for el in root:
+        if el.tag.endswith("depend"):
+            out.setdefault(el.tag, set()).add(el.text.strip())
+    return out
+
+
+def requirements() -> dict[str, str]:
+    out = {}
+    for line in (ROOT / "requirements.txt").read_text(encoding="utf-8").splitlines():
+        line = line.split("#")[0].strip()
+        if line:
+            name, _, version = line.partition("==")
+            out[name.strip().lower()] = version.strip()
+    return out
+
+
+def test_every_dependency_key_exists_in_rosdistro():
+    keys = vendored_keys()
+    assert len(keys) > 3000  # the lists, not a stub
+    missing = {k for names in manifest_depends().values() for k in names if k not in keys}
+    assert not missing, f"not rosdep keys (ros/rosdistro rosdep/*.yaml, jazzy/distribution.yaml): {missing}"
+
+
+def test_every_requirement_is_installed_by_rosdep_or_the_readme_pip_line():
+    depends = set().union(*manifest_depends().values())
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    pip_lines = [line for line in readme.splitlines() if "pip install" in line and "venv" in line]
+    assert pip_lines, "the README's ROS install recipe has no pip line"
+    for name, version in requirements().items():
+        assert name in ROSDEP_OF, f"{name}: say how a ROS install gets it (ROSDEP_OF)"
+        key = ROSDEP_OF[name]
+        if key is not None:
+            assert key in depends, f"{name}: package.xml lacks {key}"
+        else:
+            assert any(re.search(rf"\b{re.escape(name)}=={re.escape(version)}\b", line) for line in pip_lines), \
+                f"{name}=={version} is not on the README's pip line"
