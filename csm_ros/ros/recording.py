@@ -13,8 +13,11 @@ receive time of this node's clock (sim time with ``-p use_sim_time:=true``).
 
 Topics (default: ``points``, ``fracture_events``, ``fracture_markers``, ``/clock``,
 ``/diagnostics``) are relative names, so namespacing and remapping work; one without a
-publisher yet is subscribed as soon as it appears. Recording stops after `--duration` seconds
-of wall time (0: on Ctrl-C or SIGTERM); the bag is closed cleanly either way.
+publisher yet is subscribed as soon as it appears. Recording stops `--duration` seconds of wall
+time after the first subscription matched a publisher (so the bag spans the duration asked
+for; 0: on Ctrl-C or SIGTERM; with no publisher within `MATCH_TIMEOUT` it stops with a
+warning); the bag is closed cleanly either way, its metadata naming the ROS distribution
+(``$ROS_DISTRO``, else ``jazzy``: the library writing it would say ``rosbags``).
 """
 
 from __future__ import annotations
@@ -48,6 +51,15 @@ BAG_VERSION = 9
 DEPTH = 100
 #: How often topics without a publisher are looked for [s].
 DISCOVERY_PERIOD = 0.2
+#: With `--duration`, the longest wait for a first publisher [s] before giving up.
+MATCH_TIMEOUT = 30.0
+
+
+def ros_distro() -> str:
+    """The ROS distribution the bag is written for: ``$ROS_DISTRO``, else ``jazzy`` (the
+    type store and the pip wheels are Jazzy's)."""
+    import os
+    return os.environ.get("ROS_DISTRO") or "jazzy"
 
 
 def default_output(now: datetime | None = None) -> str:
@@ -110,6 +122,7 @@ class BagWriter:
         from rosbags.typesys import Stores, get_typestore
         if storage not in STORAGES:
             raise ValueError(f"unknown storage '{storage}' (use {', '.join(STORAGES)})")
+        self.path, self.storage = Path(path), storage
         self.typestore = get_typestore(Stores.ROS2_JAZZY)
         self._writer = Writer(Path(path), version=BAG_VERSION,
                               storage_plugin=StoragePlugin[storage.upper()])
@@ -141,6 +154,24 @@ class BagWriter:
         if self._writer is not None:
             self._writer.close()
             self._writer = None
+            self._write_distro(ros_distro())
+
+    def _write_distro(self, distro: str) -> None:
+        """Name `distro` in metadata.yaml (and, for sqlite3, in the database's schema and
+        metadata tables) where the library wrote its own name."""
+        import sqlite3
+
+        import yaml
+        meta = self.path / "metadata.yaml"
+        doc = yaml.safe_load(meta.read_text(encoding="utf-8"))
+        doc["rosbag2_bagfile_information"]["ros_distro"] = distro
+        meta.write_text(yaml.safe_dump(doc, default_flow_style=False), encoding="utf-8")
+        if self.storage == "sqlite3":
+            for db in self.path.glob("*.db3"):
+                with sqlite3.connect(db) as conn:
+                    conn.execute("UPDATE schema SET ros_distro = ?", (distro,))
+                    conn.execute("UPDATE metadata SET metadata = replace(metadata, 'ros_distro: rosbags', ?)",
+                                 (f"ros_distro: {distro}",))
 
 
 class Recorder(Node):
@@ -182,11 +213,16 @@ class Recorder(Node):
                                       f"the Jazzy definition's {digest} (not a Jazzy publisher?)")
         self._subs.append(self.create_subscription(
             cls, topic, lambda data, t=topic: self._on_message(t, data), subscription_qos(offered), raw=True))
+        self._subs[-1].csm_topic = topic
         self.recording[topic] = msgtype
         self.get_logger().info(f"recording {topic} ({msgtype})")
 
     def _on_message(self, topic: str, data: bytes) -> None:
         self.bag.write(topic, self.get_clock().now().nanoseconds, data)
+
+    def matched(self) -> bool:
+        """Whether some recorded subscription has matched a publisher."""
+        return any(sub.get_publisher_count() > 0 for sub in self._subs)
 
 
 def _parse(argv):
@@ -234,8 +270,17 @@ def main(args=None) -> None:
         log.info(f"writing {output} ({opts.storage})" + (f" for {opts.duration:g} s" if opts.duration else ""))
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        end = time.monotonic() + opts.duration if opts.duration else None
+        end = None  # with --duration: duration seconds after the first subscription matched
+        give_up = time.monotonic() + max(MATCH_TIMEOUT, opts.duration)
         while rclpy.ok() and not stop.is_set() and (end is None or time.monotonic() < end):
+            if opts.duration and end is None:
+                if node.matched():
+                    end = time.monotonic() + opts.duration
+                    log.info(f"subscriptions matched: recording for {opts.duration:g} s")
+                elif time.monotonic() > give_up:
+                    log.warning(f"no publisher of {', '.join(opts.topics)} within "
+                                f"{max(MATCH_TIMEOUT, opts.duration):.0f} s; stopping")
+                    break
             executor.spin_once(timeout_sec=0.05 if end is None else max(0.0, min(0.05, end - time.monotonic())))
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

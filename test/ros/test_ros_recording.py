@@ -50,7 +50,8 @@ def t_of(stamp) -> float:
 
 # -- the writer on its own ---------------------------------------------------------------------------
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
-def test_bag_writer_round_trip(tmp_path, storage):
+def test_bag_writer_round_trip(tmp_path, storage, monkeypatch):
+    monkeypatch.delenv("ROS_DISTRO", raising=False)
     rng = np.random.default_rng(0)
     pos = rng.normal(size=(40, 3)).astype(np.float32)
     frag = rng.integers(0, 3, 40).astype(np.int32)
@@ -79,6 +80,14 @@ def test_bag_writer_round_trip(tmp_path, storage):
     messages, conns, meta = read_bag(tmp_path / "bag")
     assert meta["version"] == BAG_VERSION and meta["storage_identifier"] == storage
     assert meta["custom_data"] == {"recorded_by": "csm_record"}
+    assert meta["ros_distro"] == "jazzy"  # (the library writes its own name there)
+    if storage == "sqlite3":
+        import sqlite3
+        (db,) = (tmp_path / "bag").glob("*.db3")
+        with sqlite3.connect(db) as conn:
+            assert conn.execute("SELECT ros_distro FROM schema").fetchall() == [("jazzy",)]
+            (stored,) = conn.execute("SELECT metadata FROM metadata").fetchone()
+            assert "ros_distro: jazzy" in stored
     assert conns["/points"].digest == digest == JAZZY.hash_rihs01("sensor_msgs/msg/PointCloud2")
     assert conns["/points"].ext.serialization_format == "cdr"
     assert conns["/points"].ext.offered_qos_profiles == [qos]
@@ -188,3 +197,20 @@ def test_records_the_node(node, tmp_path):
     assert bag_times == sorted(bag_times)
     clock = [t_of(m.clock) for _, m in messages["/clock"]]
     assert len(clock) >= len(points) - 2 and np.all(np.diff(clock) > 0)
+
+
+def test_a_sqlite3_recording_spans_its_duration(node, tmp_path):
+    """--duration counts from when the subscriptions matched, so the bag spans it (it used to
+    count from start-up: 2.4 s of 4 were kept)."""
+    out = tmp_path / "short"
+    rec = NodeProcess([sys.executable, "-m", "csm_ros.ros.recording", "-o", str(out), "--duration", "4",
+                       "--storage", "sqlite3", "--topics", "points", "/clock"])
+    try:
+        rec.proc.wait(60)
+    finally:
+        rec.kill()
+    assert rec.proc.returncode == 0, rec.output()
+    messages, conns, meta = read_bag(out)
+    assert meta["storage_identifier"] == "sqlite3"
+    times = np.array([t for t, _ in messages["/clock"]]) * 1e-9
+    assert times.max() - times.min() >= 3.5, (times.min(), times.max())
