@@ -36,7 +36,7 @@ def pulled_box(device, seed, toughness=0.08, plastic=False, precision="float32")
     return roomy(sim)
 
 
-def roomy(sim, factor=4):
+def roomy(sim, factor=8):
     """Reallocate with `factor` times the capacities, so no compared change is deferred for
     growth (a change that does not fit is deferred by design: `test_growth_defers_then_splits`)."""
     m, state = sim.model, sim.state
@@ -59,6 +59,7 @@ def change_once(sim):
     stage.record(solver, state, params)
     stage.step_submitted(state)
     stage.resolve()
+    assert stage.needs is None, f"the change was deferred for growth ({stage.needs}): give the test more room"
     excess = stage.cluster_excess.numpy()[: topo.cluster_count]
     cands = [Candidate(int(c), normal[c], float(stretch[c]), float(excess[c])) for c in np.flatnonzero(excess > 0)]
     gamma = np.array([float(params.material_max_stretch)] * (int(topo.particle_body.max()) + 1))

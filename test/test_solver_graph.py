@@ -218,20 +218,25 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
     cluster_model = [m.cluster_offsets, m.member_particle, m.member_mass, m.member_rest_offset, m.cluster_mass,
                      m.cluster_mass64, m.cluster_mq, m.cluster_aqq_inv]
 
+    still = wp.zeros_like(st.particle_q)  # velocities and corrections: the start positions are x
+    DT = 1.0 / 60.0
+
     def cluster_pass(binding, it):
         launch_per_cluster(strain_limit_clusters, sim.model.cluster_capacity, device="cpu",
-                           inputs=[m.active] + cluster_model + [m.cluster_width, st.particle_q, st.cluster_fp, 0,
-                                                                m.cluster_body, sv.materials.rows, it, CSM],
+                           inputs=[m.active] + cluster_model + [m.cluster_width, st.particle_q, still, still, DT,
+                                                                st.cluster_fp, 0, m.cluster_body, sv.materials.rows,
+                                                                it, CSM],
                            outputs=[sv._cluster_com, sv._cluster_qbar, sv._cluster_transform, sv._cluster_shift,
-                                    sv._cluster_spin, sv._cluster_binds, binding])
+                                    sv._cluster_spin, sv._cluster_start_com, sv._cluster_binds, binding])
 
     def particle_pass(binding, it):
         out = wp.zeros_like(st.particle_q)
         wp.launch(strain_limit_particles, dim=sim.model.particle_capacity, device="cpu",
                   inputs=[m.active, m.particle_offsets, m.particle_members, m.member_cluster, m.member_share,
                           m.member_rest_offset, m.cluster_width, sv._cluster_com, sv._cluster_qbar,
-                          sv._cluster_transform, sv._cluster_shift, sv._cluster_spin, sv._cluster_binds, binding, it,
-                          st.particle_flags, m.cluster_body, sv.materials.rows, 1.0, CSM, st.particle_q],
+                          sv._cluster_transform, sv._cluster_shift, sv._cluster_spin, sv._cluster_start_com,
+                          sv._cluster_binds, binding, it, st.particle_flags, still, DT, m.cluster_body,
+                          sv.materials.rows, 1.0, CSM, st.particle_q],
                   outputs=[out, wp.zeros_like(st.particle_q)])
         return out.numpy()[: m.particle_count]
 

@@ -150,6 +150,38 @@ def test_projectile_pushes_particles_with_the_right_sign(device):
     assert np.isfinite(sim.positions()).all()
 
 
+@pytest.mark.parametrize("substeps", [1, 4])
+def test_fast_spin_keeps_its_angular_momentum(substeps):
+    """A body spinning freely at 50 rad/s (48 degrees per step at 60 Hz) stretches against the
+    strain limit: the limit's pull is internal about the substep's start positions, so the spin
+    stays (it lost 74 % in 2 s when the pull was balanced about the predicted positions)."""
+    from factories import box_scene
+
+    scene = box_scene(size=(0.6, 0.3, 0.3), spacing=0.05, n_clusters=8, seed=1)
+    sim = Simulation(scene, scene_params(scene, overrides={"solver.device": "cpu", "solver.gravity": (0, 0, 0),
+                                                          "material.stiffness": 1.0, "solver.substeps": substeps}))
+    m = sim.state.topology.particle_mass.numpy()[: sim.particle_count].astype(np.float64)
+
+    def angular_momentum():
+        x, v = sim.positions().astype(np.float64), sim.velocities().astype(np.float64)
+        c = (m[:, None] * x).sum(0) / m.sum()
+        return (m[:, None] * np.cross(x - c, v)).sum(0)
+
+    x = sim.positions().astype(np.float64)
+    v = np.zeros((sim.model.particle_capacity, 3), np.float32)
+    v[: len(x)] = np.cross([0.0, 0.0, 50.0], x - (m[:, None] * x).sum(0) / m.sum())
+    sim.state.particle_qd.assign(v)
+    L0 = angular_momentum()
+    binds = 0
+    for _ in range(120):
+        sim.step()
+        binds += sim.solver.last_substep_work()["strain_iterations"] > 0
+    L1 = angular_momentum()
+    assert binds > 60  # the strain limit works in most steps (the case this is about)
+    assert abs(L1[2] - L0[2]) < 0.01 * abs(L0[2])
+    assert np.linalg.norm(L1[:2]) < 0.01 * abs(L0[2])
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_anisotropic_spin_conserves_angular_momentum(device):
     """A flat, elongated body with few (anisotropic) clusters spinning freely: the goal rotation

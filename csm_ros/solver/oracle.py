@@ -225,12 +225,14 @@ def _unclustered(topo: Topology) -> np.ndarray:
     return (counts == 0) | ~(topo.particle_total_weight > 0.0)
 
 
-def strain_limit_iteration(topo: Topology, x: np.ndarray, fp: np.ndarray, params, plastic: bool) -> np.ndarray:
+def strain_limit_iteration(topo: Topology, x: np.ndarray, fp: np.ndarray, params, plastic: bool,
+                           x_start: np.ndarray | None = None) -> np.ndarray:
     """One Jacobi strain-limiting iteration; returns new positions [N, 3] m (x is not modified).
 
-    Each cluster's corrections are shifted by their effective-mass-weighted mean, so the
-    iteration changes no cluster's centre of mass and conserves linear momentum exactly
-    (reference_2016: the corrections are blended as they are).
+    Each cluster's corrections lose their rigid part (the effective-mass-weighted mean and the
+    rotation with the same angular impulse about the substep's start positions `x_start`
+    [N, 3] m, default x), so the iteration moves and turns no cluster and conserves linear and
+    angular momentum (reference_2016: the corrections are blended as they are).
     """
     N = topo.particle_count
     reference = is_reference(params)
@@ -246,7 +248,7 @@ def strain_limit_iteration(topo: Topology, x: np.ndarray, fp: np.ndarray, params
     factor = np.where(pull, gam / np.where(pull, rho, 1.0), 1.0)
     z = np.where(pull[:, None], y + factor[:, None] * (xi - y), xi)
     if not reference:
-        z = _without_rigid_part(topo, fr, xi, z)
+        z = _without_rigid_part(topo, xi, z, (x if x_start is None else x_start)[topo.member_particle])
     ghat = _segment_sum(topo.member_share[:, None] * z, topo.member_particle, N)
     free = _unclustered(topo)
     ghat[free] = x[free]
@@ -254,8 +256,9 @@ def strain_limit_iteration(topo: Topology, x: np.ndarray, fp: np.ndarray, params
     return w * ghat + (1.0 - w) * x
 
 
-def _without_rigid_part(topo: Topology, fr: ClusterFrame, xi: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """Strain-limited member positions z [K, 3] m less each cluster's rigid part of z - xi."""
+def _without_rigid_part(topo: Topology, xi: np.ndarray, z: np.ndarray, x0: np.ndarray) -> np.ndarray:
+    """Strain-limited member positions z [K, 3] m less each cluster's rigid part of z - xi, the
+    rotation taken about the members' start positions x0 [K, 3] m."""
     c = topo.member_cluster
     # momentum-conserving correction: remove each cluster's rigid part of the displacements,
     # the mass-weighted mean shift and the rotation with the same angular impulse
@@ -265,7 +268,8 @@ def _without_rigid_part(topo: Topology, fr: ClusterFrame, xi: np.ndarray, z: np.
     mean = _segment_sum(mu[:, None] * dz, c, C)
     m_c = topo.cluster_mass
     mean = mean / np.where(m_c > 0, m_c, 1.0)[:, None]
-    p = xi - fr.com[c]
+    com0 = _segment_sum(mu[:, None] * x0, c, C) / np.where(m_c > 0, m_c, 1.0)[:, None]
+    p = x0 - com0[c]
     torque = _segment_sum(mu[:, None] * np.cross(p, dz), c, C)
     pp = np.einsum("ki,kj->kij", p, p)
     inertia = _segment_sum(mu[:, None, None] * (np.einsum("ki,ki->k", p, p)[:, None, None] * np.eye(3) - pp), c, C)
@@ -351,7 +355,7 @@ def oracle_substep(topo: Topology, s: OracleState, params, h: float, planes: Seq
 
     # 4. strain limiting (old plastic state)
     for _ in range(int(params.solver_constraint_iterations)):
-        x = strain_limit_iteration(topo, x, s.fp, params, plastic)
+        x = strain_limit_iteration(topo, x, s.fp, params, plastic, x_start=x_old)
 
     # 5. velocities from positions
     v = (x - x_old) / h

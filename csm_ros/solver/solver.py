@@ -198,6 +198,7 @@ class Solver:
         self._cluster_transform = wp.zeros(C, dtype=mat33, device=d)
         self._cluster_shift = wp.zeros(C, dtype=vec3, device=d)
         self._cluster_spin = wp.zeros(C, dtype=vec3, device=d)
+        self._cluster_start_com = wp.zeros(C, dtype=wp.vec3d, device=d)
         self._cluster_binds = wp.zeros(C, dtype=int, device=d)
         self._cluster_fp_new = wp.zeros(C, dtype=mat33, device=d)
         self._cluster_hardening_new = wp.zeros(C, dtype=real, device=d)
@@ -437,20 +438,21 @@ class Solver:
                 for it in range(int(p.solver_constraint_iterations)):
                     def cluster_pass(it=it):
                         launch_per_cluster(strain_limit_clusters, C, device=dev,
-                                           inputs=[active] + cluster_model + [t.cluster_width, x, state.cluster_fp,
-                                                                              plastic, t.cluster_body, mat, it,
-                                                                              profile],
+                                           inputs=[active] + cluster_model + [t.cluster_width, x, v, self._x_corr, h,
+                                                                              state.cluster_fp, plastic, t.cluster_body,
+                                                                              mat, it, profile],
                                            outputs=[self._cluster_com, self._cluster_qbar, self._cluster_transform,
-                                                    self._cluster_shift, self._cluster_spin, self._cluster_binds,
-                                                    binding])
+                                                    self._cluster_shift, self._cluster_spin,
+                                                    self._cluster_start_com, self._cluster_binds, binding])
 
                     def particle_pass(it=it):
                         wp.launch(strain_limit_particles, dim=N, device=dev,
                                   inputs=[active] + particle_model + [t.cluster_width, self._cluster_com,
                                                                       self._cluster_qbar, self._cluster_transform,
                                                                       self._cluster_shift, self._cluster_spin,
-                                                                      self._cluster_binds, binding, it,
-                                                                      state.particle_flags, t.cluster_body, mat,
+                                                                      self._cluster_start_com, self._cluster_binds,
+                                                                      binding, it, state.particle_flags, v, h,
+                                                                      t.cluster_body, mat,
                                                                       float(p.solver_relaxation), profile, x],
                                   outputs=[x, self._x_corr])
 

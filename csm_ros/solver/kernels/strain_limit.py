@@ -8,7 +8,11 @@ count of the clusters where the limit binds) followed, only if that count is not
 part: the mass-weighted mean shift and the small rotation with the same angular impulse). The
 correction is then internal to every cluster: it neither moves a cluster's centre of mass nor
 turns it, so strain limiting conserves linear and angular momentum (the reference's does
-neither). An iteration that finds nothing beyond the limit changes nothing, so the following
+neither). The angular impulse is taken about the positions at the start of the substep,
+x - x_correction - h v, not the predicted ones: the velocity update turns the correction into
+v + dx / h, whose angular momentum sum m x_start x dv is what a step conserves; measured about
+the predicted positions, the pull of a fast-spinning cluster (whose linear prediction reads as
+stretch) removed spin every substep (83 % of a body's angular momentum in 2 s at 50 rad/s). An iteration that finds nothing beyond the limit changes nothing, so the following
 iterations of the substep are skipped too: their kernels return at once when the count of the
 iteration before is 0 (`conditional.run_if` with ``graph_node=False``).
 
@@ -61,6 +65,9 @@ def strain_limit_clusters(
     # state
     cluster_width: wp.array(dtype=float),
     x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    x_correction: wp.array(dtype=wp.vec3),
+    h: float,
     cluster_fp: wp.array(dtype=wp.mat33),
     plastic: int,
     cluster_body: wp.array(dtype=int),
@@ -73,13 +80,16 @@ def strain_limit_clusters(
     cluster_transform: wp.array(dtype=wp.mat33),
     cluster_shift: wp.array(dtype=wp.vec3),
     cluster_spin: wp.array(dtype=wp.vec3),
+    cluster_start_com: wp.array(dtype=wp.vec3d),
     cluster_binds: wp.array(dtype=int),
     binding: wp.array(dtype=int),
 ):
     """Goal transform of every cluster and the rigid part of its members' corrections: the
     mass-weighted mean `cluster_shift` [m] and the rotation `cluster_spin` [rad] with
-    I spin = sum mu p x d (I: the cluster's inertia tensor about its centre, p = x - xbar).
-    `cluster_binds[c]` (in: the previous pass's, a hint; out) is 1 where a member is beyond the
+    I spin = sum mu p x d, about the substep's start positions (p = x_start - xbar_start,
+    x_start = x - x_correction - h v; I: the cluster's inertia tensor there, xbar_start
+    `cluster_start_com` [m]; v [m/s] the substep's velocities, h [s] its length).
+    `cluster_binds[c]` (out) is 1 where a member is beyond the
     limit, else 0 (then every correction of the cluster is exactly zero); `binding[iteration]`
     (zeroed by the caller) counts those clusters, so when it stays 0 nothing moves in this
     iteration, and the pass of the next iteration returns at once (as does this one when
@@ -107,42 +117,42 @@ def strain_limit_clusters(
     rigid_part = profile != REFERENCE_2016
     width = cluster_width[c]
     max_stretch = material[cluster_body[c]][MAX_STRETCH]
-    # the inertia tensor is needed only where the limit binds: accumulated in this loop when the
-    # cluster bound in the previous pass (it mostly still does), else in a second loop if it
-    # turns out to bind now; the same sums either way
-    binds_before = cluster_binds[c]
     shift = wp.vec3(0.0)
-    torque = wp.vec3d(0.0)
-    inertia = wp.mat33d(0.0)
+    start_sum = wp.vec3d(0.0)
     beyond = float(0.0)
     start = cluster_offsets[c]
     end = cluster_offsets[c + 1]
     m = start + lane
     while m < end:
-        to_com = offset_from(com, x[member_particle[m]])  # xbar - x = -p
-        offset = t @ (member_rest_offset[m] - qbar) + to_com
+        p = member_particle[m]
+        offset = t @ (member_rest_offset[m] - qbar) + offset_from(com, x[p])
         dz = limit_displacement(offset, width, max_stretch)
         if wp.length_sq(dz) > 0.0:
             beyond = 1.0
-        d = member_mass[m] * dz
-        shift += d
-        pd = wp.vec3d(to_com)
-        torque -= wp.cross(pd, wp.vec3d(d))
-        if binds_before != 0 and rigid_part:
-            inertia += member_inertia(member_mass[m], pd)
+        shift += member_mass[m] * dz
+        start_sum += wp.float64(member_mass[m]) * wp.vec3d(x[p] - x_correction[p] - h * v[p])
         m += wp.block_dim()
     beyond = block_max(beyond)
     spin = wp.vec3(0.0)
+    start_com = com
     if not rigid_part:
         shift = wp.vec3(0.0)
     if beyond > 0.0 and rigid_part:  # the same in every lane; otherwise every d is zero: no shift, no spin
+        # (only where the limit binds: the angular impulse about the start positions, a second pass)
         shift = block_sum(shift)
+        start_com = block_sum(start_sum) / cluster_mass64[c]
+        torque = wp.vec3d(0.0)
+        inertia = wp.mat33d(0.0)
+        m = start + lane
+        while m < end:
+            p = member_particle[m]
+            offset = t @ (member_rest_offset[m] - qbar) + offset_from(com, x[p])
+            d = member_mass[m] * limit_displacement(offset, width, max_stretch)
+            pk = wp.vec3d(x[p] - x_correction[p] - h * v[p]) - start_com
+            torque += wp.cross(pk, wp.vec3d(d))
+            inertia += member_inertia(member_mass[m], pk)
+            m += wp.block_dim()
         torque = block_sum(torque)
-        if binds_before == 0:
-            m = start + lane
-            while m < end:
-                inertia += member_inertia(member_mass[m], wp.vec3d(offset_from(com, x[member_particle[m]])))
-                m += wp.block_dim()
         inertia = block_sum(inertia)
         tr = wp.trace(inertia)
         if tr > wp.float64(0.0) and wp.determinant(inertia) > wp.float64(1.0e-4) * tr * tr * tr:
@@ -158,6 +168,7 @@ def strain_limit_clusters(
     cluster_transform[c] = t
     cluster_shift[c] = shift / cluster_mass[c]
     cluster_spin[c] = spin
+    cluster_start_com[c] = start_com
 
 
 @wp.kernel
@@ -175,10 +186,13 @@ def strain_limit_particles(
     cluster_transform: wp.array(dtype=wp.mat33),
     cluster_shift: wp.array(dtype=wp.vec3),
     cluster_spin: wp.array(dtype=wp.vec3),
+    cluster_start_com: wp.array(dtype=wp.vec3d),
     cluster_binds: wp.array(dtype=int),
     binding: wp.array(dtype=int),
     iteration: int,
     particle_flags: wp.array(dtype=int),
+    v: wp.array(dtype=wp.vec3),
+    h: float,
     # parameters
     cluster_body: wp.array(dtype=int),
     material: wp.array(dtype=MaterialRow),
@@ -210,15 +224,16 @@ def strain_limit_particles(
     start = particle_offsets[p]
     end = particle_offsets[p + 1]
     acc = wp.vec3(0.0)
+    x_start = xp - x_correction[p] - h * v[p]
     for k in range(start, end):
         m = particle_members[k]
         c = member_cluster[m]
         if cluster_binds[c] == 0:
             continue
-        to_com = offset_from(cluster_com[c], xp)
-        offset = cluster_transform[c] @ (member_rest_offset[m] - cluster_qbar[c]) + to_com
+        offset = cluster_transform[c] @ (member_rest_offset[m] - cluster_qbar[c]) + offset_from(cluster_com[c], xp)
         gamma = material[cluster_body[c]][MAX_STRETCH]
-        rigid = cluster_shift[c] - wp.cross(cluster_spin[c], to_com)  # shift + spin x p
+        # shift + spin x p_start (zero for reference_2016)
+        rigid = cluster_shift[c] - wp.cross(cluster_spin[c], offset_from(cluster_start_com[c], x_start))
         acc += member_share[m] * (limit_displacement(offset, cluster_width[c], gamma) - rigid)
     dx = relaxation * acc
     x_out[p] = xp + dx
