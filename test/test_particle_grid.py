@@ -70,9 +70,8 @@ def test_grid_size_follows_capacity_and_refuses_short_arrays():
     import csm_ros.solver.particle_grid as pg
 
     try:
-        pg.GRID_DIMS = (12,)  # 1728 cells: not a whole number of scan blocks
-        with pytest.raises(ValueError, match="scan blocks"):
-            ParticleGridBuilder(10, "cpu")
+        pg.GRID_DIMS = (12,)  # 1728 cells: the scan takes any cell count
+        assert ParticleGridBuilder(10, "cpu").grid.dim == 12
     finally:
         pg.GRID_DIMS = GRID_DIMS
     builder = ParticleGridBuilder(10, "cpu")

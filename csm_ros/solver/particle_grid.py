@@ -1,18 +1,16 @@
 """`ParticleGridBuilder`: owns the arrays of a `kernels.particle_grid.ParticleGrid` and rebuilds
-it (seven launches, all capturable; see that module for the method)."""
+it (five launches on CUDA, all capturable; see that module for the method)."""
 
 from __future__ import annotations
 
 import warp as wp
 
-from .kernels.particle_grid import MAX_SCAN_BLOCKS, SCAN_BLOCK
+from .kernels.scan import Scanner
 from .precision import SINGLE
 
 #: Cells per axis (they wrap around, so the grid need not cover the scene): the smallest of these
 #: whose cube holds at least half the particle capacity.
 GRID_DIMS = (16, 32, 64)
-#: Threads per block of the scan on CUDA.
-SCAN_THREADS = 256
 
 
 def grid_dim(particle_capacity: int) -> int:
@@ -31,18 +29,16 @@ class ParticleGridBuilder:
         self._order_cells = wp.get_device(device).is_cuda
         self.capacity = int(capacity)
         dim = grid_dim(self.capacity)
-        if dim ** 3 % SCAN_BLOCK or dim ** 3 // SCAN_BLOCK > MAX_SCAN_BLOCKS:
-            raise ValueError(f"{dim}**3 cells do not split into at most {MAX_SCAN_BLOCKS} scan blocks of {SCAN_BLOCK}")
         g = k.ParticleGrid()
         g.dim = dim
         g.inv_width = 1.0
         g.count = wp.zeros(dim ** 3, dtype=int, device=device)
         g.start = wp.zeros(dim ** 3, dtype=int, device=device)
-        g.block_start = wp.zeros(MAX_SCAN_BLOCKS, dtype=int, device=device)
         g.particles = wp.zeros(self.capacity, dtype=int, device=device)
         g.positions = wp.zeros(self.capacity, dtype=precision.vec3, device=device)
         self.grid = g
-        self._block_total = wp.zeros(MAX_SCAN_BLOCKS, dtype=int, device=device)
+        self._scanner = Scanner(dim ** 3, device)
+        self._total = wp.zeros(1, dtype=int, device=device)  # (the scan's total: the live particles)
         self._key = wp.zeros(self.capacity, dtype=int, device=device)
         self._slot = wp.zeros(self.capacity, dtype=int, device=device)
         # CUDA: the scattered ids (atomic slots, any order) before `order_cells` sorts each cell
@@ -62,11 +58,7 @@ class ParticleGridBuilder:
         wp.launch(k.clear_cells, dim=cells, inputs=[g], device=d)
         wp.launch(k.count_particles, dim=self.capacity, inputs=[active, g, x], outputs=[self._key, self._slot],
                   device=d)
-        wp.launch_tiled(k.scan_cells, dim=[cells // SCAN_BLOCK], inputs=[g.count], outputs=[g.start, self._block_total],
-                        block_dim=SCAN_THREADS, device=d)
-        wp.launch_tiled(k.scan_blocks, dim=[1], inputs=[self._block_total], outputs=[g.block_start],
-                        block_dim=SCAN_THREADS, device=d)
-        wp.launch(k.add_block_starts, dim=cells, inputs=[g], device=d)
+        self._scanner.exclusive_scan(g.count, g.start, self._total, 0)
         wp.launch(k.scatter_particles, dim=self.capacity,
                   inputs=[active, g, x, self._key, self._slot, int(not self._order_cells)],
                   outputs=[self._unordered], device=d)

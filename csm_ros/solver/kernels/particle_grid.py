@@ -13,9 +13,8 @@ larger than ``dim * w`` only shares cells: more candidates, never missed ones). 
 
 1. `clear_cells`: zero the per-cell counts;
 2. `count_particles`: each particle's cell and its slot in the cell (atomic count);
-3. `scan_cells`, `scan_blocks` and `add_block_starts`: exclusive prefix sum of the counts, in
-   blocks of `SCAN_BLOCK` cells, then over the block totals (two tile scans, no host round
-   trip), then each cell's block offset added: `start` is the cell's first slot;
+3. the exclusive prefix sum of the counts (`kernels/scan.py`, one launch on CUDA, no host
+   round trip): `start` is the cell's first slot;
 4. `scatter_particles`: particle ids (and positions) into cell order;
 5. `order_cells` (CUDA only): each cell's ids in ascending order (each particle counts the
    smaller ids of its cell), so the contact sums run in the same order every step and on
@@ -32,17 +31,11 @@ import warp as wp
 
 from .active import PARTICLES
 
-#: Cells per scan block (the tile of `scan_cells`); the cell count is a multiple of it.
-SCAN_BLOCK = 1024
-#: Largest number of scan blocks (`scan_blocks` scans their totals in one tile).
-MAX_SCAN_BLOCKS = 256
-
 
 @wp.struct
 class ParticleGrid:
     """Device view of the grid: `inv_width` = 1 / cell width [1/m], `dim` cells per axis,
     `count` / `start` [dim**3] particles per cell and the cell's first slot in `particles`,
-    `block_start` [dim**3 / SCAN_BLOCK] the scan blocks' offsets (build scratch),
     `particles` [N] the particle ids in cell order, `positions` [N] their positions [m] at the
     build (a query reads a cell's positions contiguously, and the ids only of those in reach)."""
 
@@ -50,7 +43,6 @@ class ParticleGrid:
     dim: int
     count: wp.array(dtype=int)
     start: wp.array(dtype=int)
-    block_start: wp.array(dtype=int)
     particles: wp.array(dtype=int)
     positions: wp.array(dtype=wp.vec3)
 
@@ -107,35 +99,6 @@ def count_particles(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.array
     key = cell_key(grid, cell_of(grid, x[p]))
     particle_key[p] = key
     particle_slot[p] = wp.atomic_add(grid.count, key, 1)
-
-
-@wp.kernel
-def scan_cells(count: wp.array(dtype=int),
-               # outputs
-               start: wp.array(dtype=int), block_total: wp.array(dtype=int)):
-    """Exclusive prefix of the counts [cells] within each block of SCAN_BLOCK cells, and the
-    block totals (the grid's `count` and `start`; tiles take plain arrays)."""
-    b, lane = wp.tid()
-    counts = wp.tile_load(count, shape=SCAN_BLOCK, offset=b * SCAN_BLOCK)
-    wp.tile_store(start, wp.tile_scan_exclusive(counts), offset=b * SCAN_BLOCK)
-    total = wp.tile_sum(counts)[0]
-    if lane == 0:
-        block_total[b] = total
-
-
-@wp.kernel
-def scan_blocks(block_total: wp.array(dtype=int),
-                # output
-                block_start: wp.array(dtype=int)):
-    """Offsets of the scan blocks: exclusive prefix of their totals (one tile)."""
-    totals = wp.tile_load(block_total, shape=MAX_SCAN_BLOCKS)
-    wp.tile_store(block_start, wp.tile_scan_exclusive(totals))
-
-
-@wp.kernel
-def add_block_starts(grid: ParticleGrid):
-    key = wp.tid()
-    grid.start[key] = grid.start[key] + grid.block_start[key // SCAN_BLOCK]
 
 
 @wp.kernel

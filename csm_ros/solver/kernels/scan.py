@@ -1,19 +1,34 @@
 """Exclusive prefix sums of int32 device arrays that can sit inside a captured step.
 
-`exclusive_scan` writes ``out[i] = sum(values[:i])`` over the whole array and the grand total
-into ``total[slot]``, with no allocation and no host round trip, so it runs inside a CUDA
-graph's conditional node (where `wp.utils.array_scan`'s CUB scratch memory cannot be held)
-and inside Warp's CPU replay. Integer sums: the same result on every device.
+`Scanner.exclusive_scan` writes ``out[i] = sum(values[:i])`` and the grand total into
+``total[slot]``, with no allocation and no host round trip, so it runs inside a CUDA graph's
+conditional node (where `wp.utils.array_scan`'s CUB scratch memory cannot be held) and inside
+Warp's CPU replay. Integer sums: the same result on every device. Every scan of the solver
+goes through it (the fracture stage's and the particle grid's).
 
-CUDA: one block of `SCAN_BLOCK` lanes per chunk scans its chunk in shared memory
-(`wp.tile_scan_exclusive`) and writes the chunk total; one block scans the chunk totals; a
-last pass adds each chunk's offset. CPU: one thread walks the array (the cheapest there).
+CUDA, one launch (`_scan_one_pass`, a single pass with decoupled look-back): each block of
+`SCAN_BLOCK` lanes takes the next chunk in the order the blocks start (a ticket, so a block
+only ever waits for blocks already running), scans it in shared memory, publishes its chunk
+total, then walks back over the earlier chunks' published values until it meets one that
+carries its whole prefix (most often the chunk just before), and publishes its own. A status
+word packs the value and its kind (``value * 4 + flag``: the two travel in one atomic), so the
+sums must stay below 2**29. The last block to finish writes the total and zeroes the status
+words and tickets for the next scan, so nothing needs clearing between scans.
+
+CPU: one thread walks the array (`_scan_serial`, the cheapest there). `exclusive_scan` with
+``method="one_pass"`` runs the CUDA kernel on the CPU too (one lane per block there, so every
+element is a chunk; `SCAN_BLOCK` lanes with `warp.config.enable_cpu_blocks`): the tests' check
+of its look-back logic.
 """
 
 import warp as wp
 
 #: Elements per chunk (one block of this many lanes per chunk on CUDA).
 SCAN_BLOCK = 256
+#: Status flags of a chunk (low two bits of its status word; the value is the word >> 2).
+_AGGREGATE, _INCLUSIVE = 1, 2
+#: Largest sum a scan can carry (the status word holds value * 4).
+SCAN_MAX_SUM = (1 << 29) - 1
 
 
 @wp.kernel
@@ -27,49 +42,66 @@ def _scan_serial(values: wp.array(dtype=int), count: int, out: wp.array(dtype=in
     total[slot] = running
 
 
+@wp.func
+def _broadcast(lane: int, value: int):
+    """Lane 0's `value` in every lane of the block (the others contribute 0 to a tile sum)."""
+    v = int(0)
+    if lane == 0:
+        v = value
+    return wp.tile_sum(wp.tile(v))[0]
+
+
 @wp.kernel
-def _scan_chunks(values: wp.array(dtype=int), count: int, out: wp.array(dtype=int),
-                 chunk_total: wp.array(dtype=int)):
-    chunk, lane = wp.tid()
+def _scan_one_pass(values: wp.array(dtype=int), count: int, blocks: int,
+                   # outputs
+                   out: wp.array(dtype=int), total: wp.array(dtype=int), slot: int,
+                   # scratch, zero on entry and left zero: [blocks] status words, [2] tickets
+                   status: wp.array(dtype=int), tickets: wp.array(dtype=int)):
+    _, lane = wp.tid()
+    ticket = int(0)
+    if lane == 0:
+        ticket = wp.atomic_add(tickets, 0, 1)
+    chunk = _broadcast(lane, ticket)
     i = chunk * wp.block_dim() + lane
     v = int(0)
     if i < count:
         v = values[i]
     t = wp.tile(v)
     prefix = wp.untile(wp.tile_scan_exclusive(t))
-    s = wp.tile_sum(t)[0]
-    if i < count:
-        out[i] = prefix
+    aggregate = wp.tile_sum(t)[0]
+    offset = int(0)
     if lane == 0:
-        chunk_total[chunk] = s
-
-
-@wp.kernel
-def _scan_totals(chunk_total: wp.array(dtype=int), chunks: int, chunk_offset: wp.array(dtype=int),
-                 total: wp.array(dtype=int), slot: int):
-    _, lane = wp.tid()
-    carry = int(0)
-    base = int(0)
-    while base < chunks:
-        i = base + lane
-        v = int(0)
-        if i < chunks:
-            v = chunk_total[i]
-        t = wp.tile(v)
-        prefix = wp.untile(wp.tile_scan_exclusive(t))
-        if i < chunks:
-            chunk_offset[i] = carry + prefix
-        carry += wp.tile_sum(t)[0]
-        base += wp.block_dim()
-    if lane == 0:
-        total[slot] = carry
-
-
-@wp.kernel
-def _scan_add(chunk_offset: wp.array(dtype=int), count: int, out: wp.array(dtype=int)):
-    i = wp.tid()
+        if chunk == 0:
+            wp.atomic_add(status, 0, aggregate * 4 + _INCLUSIVE)
+        else:
+            wp.atomic_add(status, chunk, aggregate * 4 + _AGGREGATE)
+            j = chunk - 1
+            while j >= 0:
+                s = wp.atomic_add(status, j, 0)  # (an atomic read: never cached, never torn)
+                while s == 0:
+                    s = wp.atomic_add(status, j, 0)
+                offset += s >> 2
+                if (s & 3) == _INCLUSIVE:
+                    j = -1
+                else:
+                    j -= 1
+            # AGGREGATE -> INCLUSIVE in one atomic: a reader sees one or the other, whole
+            wp.atomic_add(status, chunk, (offset + aggregate) * 4 + _INCLUSIVE - (aggregate * 4 + _AGGREGATE))
+    offset = _broadcast(lane, offset)
     if i < count:
-        out[i] = out[i] + chunk_offset[i // SCAN_BLOCK]
+        out[i] = offset + prefix
+    done = int(0)
+    if lane == 0:
+        done = wp.atomic_add(tickets, 1, 1)
+    if _broadcast(lane, done) == blocks - 1:  # every other block has finished its look-back
+        if lane == 0:
+            total[slot] = wp.atomic_add(status, blocks - 1, 0) >> 2
+            tickets[0] = 0
+            tickets[1] = 0
+        k = lane
+        while k < blocks:
+            status[k] = 0
+            k += wp.block_dim()
 
 
 class Scanner:
@@ -78,22 +110,28 @@ class Scanner:
     def __init__(self, capacity: int, device):
         self.capacity = int(capacity)
         self.device = wp.get_device(device)
-        chunks = max(1, (self.capacity + SCAN_BLOCK - 1) // SCAN_BLOCK)
-        self._chunk_total = wp.zeros(chunks, dtype=int, device=self.device)
-        self._chunk_offset = wp.zeros(chunks, dtype=int, device=self.device)
+        # [chunks] status words (on the CPU, where one-pass scans are only for tests, made by the first)
+        self._status = None if self.device.is_cpu else wp.zeros(max(1, -(-self.capacity // SCAN_BLOCK)), dtype=int,
+                                                                 device=self.device)
+        self._tickets = wp.zeros(2, dtype=int, device=self.device)
 
-    def exclusive_scan(self, values: wp.array, out: wp.array, total: wp.array, slot: int, count: int | None = None):
+    def exclusive_scan(self, values: wp.array, out: wp.array, total: wp.array, slot: int, count: int | None = None,
+                       *, method: str | None = None):
         """out[i] = sum(values[:i]) for i < count (default: the whole array, at most `capacity`);
-        total[slot] = sum(values[:count]). int32 arrays on this scanner's device."""
+        total[slot] = sum(values[:count]) (below `SCAN_MAX_SUM`). int32 arrays on this scanner's
+        device. `method`: "serial" or "one_pass" (default: serial on the CPU, one pass on CUDA)."""
         n = int(values.shape[0] if count is None else count)
         if n > self.capacity:
             raise ValueError(f"scan of {n} elements exceeds the scanner capacity {self.capacity}")
-        if self.device.is_cpu:
+        method = method or ("serial" if self.device.is_cpu else "one_pass")
+        if method == "serial":
             wp.launch(_scan_serial, dim=1, device=self.device, inputs=[values, n], outputs=[out, total, slot])
             return
-        chunks = max(1, (n + SCAN_BLOCK - 1) // SCAN_BLOCK)
-        wp.launch_tiled(_scan_chunks, dim=[chunks], block_dim=SCAN_BLOCK, device=self.device,
-                        inputs=[values, n], outputs=[out, self._chunk_total])
-        wp.launch_tiled(_scan_totals, dim=[1], block_dim=SCAN_BLOCK, device=self.device,
-                        inputs=[self._chunk_total, chunks], outputs=[self._chunk_offset, total, slot])
-        wp.launch(_scan_add, dim=n, device=self.device, inputs=[self._chunk_offset, n], outputs=[out])
+        if method != "one_pass":
+            raise ValueError(f"unknown scan method {method!r}")
+        lanes = SCAN_BLOCK if self.device.is_cuda or wp.config.enable_cpu_blocks else 1
+        blocks = max(1, -(-n // lanes))
+        if self._status is None:
+            self._status = wp.zeros(max(1, -(-self.capacity // lanes)), dtype=int, device=self.device)
+        wp.launch_tiled(_scan_one_pass, dim=[blocks], block_dim=SCAN_BLOCK, device=self.device,
+                        inputs=[values, n, blocks], outputs=[out, total, slot, self._status, self._tickets])
