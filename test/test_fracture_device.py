@@ -55,8 +55,11 @@ def change_once(sim):
     rows = state.to_host()
     stretch = solver.cluster_stretch.numpy()[: topo.cluster_count].copy()
     normal = solver.cluster_stretch_dir.numpy()[: topo.cluster_count].astype(np.float64)
-    state.step += 1
+    solver.mirror.before_launch(state.step)
     stage.record(solver, state, params)
+    solver.mirror.record(solver._nonfinite, stage.counters)  # (the end of a step: its mirror row)
+    solver.mirror.submitted(True)
+    state.step += 1
     stage.step_submitted(state)
     stage.resolve()
     excess = stage.cluster_excess.numpy()[: topo.cluster_count]

@@ -10,11 +10,13 @@
   compaction, rest data, fragment labels and ids, the fracture events into a ring buffer.
 
 `kernels/topology_change.py` and `kernels/pieces.py` hold the kernels and their order. At the
-end of the step the counters, the live counts and the event ring are copied to pinned host
-memory (asynchronously on a GPU); `resolve` waits for that copy only when the host asks for the
-step's events or counts. A step whose changes would not fit the buffers changes nothing and
-records what it needed; `prepare` (before the next step, outside the graph) grows the buffers,
-up to the model's cap, past which fracture stops with a warning.
+end of the step the event ring is copied to pinned host memory and the counters (with the live
+counts) travel in the step's row of the solver's `mirror.StepMirror`, both asynchronously on a
+GPU; the solver hands each row to `adopt` once it has arrived (never waiting for it between
+steps), and `resolve` waits only when the host asks for the latest step's events or counts. A
+step whose changes would not fit the buffers changes nothing and records what it needed; the
+solver grows the buffers before they fill (`Solver._prepare`, outside the graph), up to the
+model's cap, past which fracture stops with a warning.
 
 Several fractures in one step (decision 9): candidates are taken in decreasing excess (ties by
 cluster id); a candidate sharing a particle with an already chosen one waits for the next step.
@@ -42,17 +44,18 @@ EVENT_RING_MIN, EVENT_RING_MAX = 256, 4096
 class FractureStage:
     """Owns the scratch of the device topology change, the event ring and the host mirrors."""
 
-    def __init__(self, model, state, pieces: int):
+    def __init__(self, model, state, pieces: int, resolve=None):
         self.model = model
+        #: waits for every submitted step's row and adopts it (the solver's `resolve`)
+        self._resolve_rows = resolve
         # the kernels and structs of the model's precision (the constants are the same in all)
         self.tk, self.pk = model.precision.kernels("topology_change"), model.precision.kernels("pieces")
         self.detection_type = model.precision.kernels("fracture").Detection
         self.exhausted = False
         self.needs = None
         self._last_head = 0
-        self._copied = None
-        self._pending = False
         self._results: dict[int, dict] = {}
+        self._topology = state.topology
         self._persist = {tk.STEP: int(state.step), tk.NEXT_FRAGMENT: int(state.next_fragment_id),
                          tk.PIECES: int(pieces), tk.MULTI_PIECE: int(pieces > 1),
                          tk.REBUILD_REQUESTED: int(state.topology.lonely_count() > 0),
@@ -110,9 +113,8 @@ class FractureStage:
         ring = int(min(EVENT_RING_MAX, max(EVENT_RING_MIN, C)))
         self.events = wp.zeros(ring, dtype=tk.Event, device=d)
         pinned = wp.get_device(d).is_cuda
-        self._host_counters = wp.zeros(tk.COUNTER_SLOTS, dtype=int, device="cpu", pinned=pinned)
         self._host_events = wp.zeros(ring, dtype=tk.Event, device="cpu", pinned=pinned)
-        self._host_counters.numpy()[:] = init
+        self.last_counters = init.copy()  # the counters of the last adopted step
         self._capacities = m.capacities
 
     def fit_capacity(self) -> None:
@@ -144,9 +146,8 @@ class FractureStage:
         run_if(self.counters[tk.OUTLIER_HINT:tk.OUTLIER_HINT + 1],
                lambda: wp.launch(tk.outlier_mark, dim=N, device=d, inputs=[t, w]))
         run_if(self.counters[tk.CHANGED:tk.CHANGED + 1], lambda: self._rebuild(state, params, t, r, w))
-        # the host mirrors (pinned memory, asynchronous on a GPU): counters (with the live
-        # counts) and the event ring
-        wp.copy(self._host_counters, self.counters)
+        # the event ring to its host mirror (pinned memory, asynchronous on a GPU), before the
+        # step's mirror row (`Solver._run_device_step`): a row that has arrived has its events
         wp.copy(self._host_events, self.events)
 
     def _split(self, solver, state, params, t, r, w, threshold: float) -> None:
@@ -223,24 +224,14 @@ class FractureStage:
 
     # -- the host part (after the step) --------------------------------------------------------
     def step_submitted(self, state) -> None:
-        """`state`'s step was launched with its copies to the mirrors enqueued after it."""
-        d = wp.get_device(self.model.device)
-        self._copied = wp.record_event() if d.is_cuda else None
-        self._pending = True
-        self._pending_step = int(state.step)
+        """`state`'s step was launched: its live counts are pending until its row is adopted."""
         self._topology = state.topology
         self._topology.mark_pending(self)
 
-    def resolve(self) -> None:
-        """Wait for the last step's copies and adopt them: the live counts, the new events, what
-        a step that did not fit needed (`needs`, for `Solver` to grow the buffers). The mirrors
-        are overwritten by the next step, so the solver resolves before launching it."""
-        if not self._pending:
-            return
-        self._pending = False
-        if self._copied is not None:
-            wp.synchronize_event(self._copied)
-        counters = self._host_counters.numpy().copy()
+    def adopt(self, step: int, counters: np.ndarray) -> None:
+        """Take in the counters of step `step` (its mirror row, in step order): the live counts,
+        the new events, what a step that did not fit needed (`needs`, for `Solver` to grow the
+        buffers)."""
         live = counters[[tk.LIVE_PARTICLES, tk.LIVE_CLUSTERS, tk.LIVE_MEMBERS]]
         self._topology.set_counts(live, counters[tk.CHANGED] > 0)
         events = self._drain(counters)
@@ -248,14 +239,20 @@ class FractureStage:
         if need_p or need_c:
             m = self.model
             self.needs = (max(need_p, m.particle_capacity), max(need_c, m.cluster_capacity), m.membership_capacity)
-        self._results[self._pending_step] = {"events": events, "counters": counters}
-        for old in [k for k in self._results if k < self._pending_step - 16]:
+        self.last_counters = counters
+        self._results[step] = {"events": events, "counters": counters}
+        for old in [k for k in self._results if k < step - 16]:
             del self._results[old]
 
+    def resolve(self) -> None:
+        """Wait for every submitted step and adopt its counters (through the solver)."""
+        if self._resolve_rows is not None:
+            self._resolve_rows()
+
     def result(self, step: int) -> dict | None:
-        """{"events": [FractureEvent], "counters": int array} of step `step` (resolving the last
-        step if needed); None once it is too old."""
-        if self._pending and self._pending_step == step:
+        """{"events": [FractureEvent], "counters": int array} of step `step` (waiting for it if
+        its row has not been adopted yet); None once it is too old."""
+        if step not in self._results:
             self.resolve()
         return self._results.get(step)
 
@@ -277,9 +274,9 @@ class FractureStage:
         return out
 
     def pieces(self) -> tuple[int, int]:
-        """(live pieces, next unused fragment id) as of the last resolved step."""
+        """(live pieces, next unused fragment id) after the last submitted step (waits for it)."""
         self.resolve()
-        c = self._host_counters.numpy()
+        c = self.last_counters
         return int(c[tk.PIECES]), int(c[tk.NEXT_FRAGMENT])
 
     @property

@@ -17,8 +17,17 @@ Non-finite states: every step ends with a device check of the positions and velo
 (`kernels/health.py`). When it finds an inf or NaN, the simulation goes back to its last
 checkpoint (a host copy taken before the first step and before every parameter change, so
 at most one per step) with the parameters in force then: the change that preceded the
-failure is refused, the step's report carries a `Recovery`, a RuntimeWarning says what
-happened and `recoveries` counts it. Commands (impulses, interactions) are not undone.
+failure is refused, the report of the step during which the host learnt of it carries a
+`Recovery`, a RuntimeWarning says what happened and `recoveries` counts it. Commands
+(impulses, interactions) are not undone.
+
+The host does not wait for a step to learn whether it stayed finite: the flag travels in the
+step's row of the solver's `mirror.StepMirror`, read once it has arrived. On the CPU that is
+right after the step; on a GPU up to `mirror.MAX_LEAD` steps later, so the steps submitted
+after the failing one are discarded with it (the checkpoint is older than all of them). A
+checkpoint is only ever taken of a state known to be finite: a parameter change first waits
+for the steps in flight and, if one of them failed, recovers before it applies (the refused
+change reverted, the new one kept; the next step's report carries that `Recovery`).
 """
 
 from __future__ import annotations
@@ -137,6 +146,7 @@ class Simulation:
         self.recoveries = 0
         self.last_recovery: Recovery | None = None
         self._checkpoint: Snapshot | None = None
+        self._unreported: Recovery | None = None  # a recovery made outside a step, for the next report
         self._initial_topology = cluster_bodies(scene, int(self.params.solver_seed))
         self._body_radius = body_radii(scene, float(self.params.contact_particle_radius))
         self.control = Control()
@@ -180,18 +190,23 @@ class Simulation:
         if self.guard and self._checkpoint is None:
             self._checkpoint = self.snapshot()
         report = self.solver.step(self.state, self.control, profile=profile)
-        if self.guard and self.solver.nonfinite():
-            report.recovery = self._recover()
+        if self.guard:
+            bad = self.solver.first_nonfinite_step()  # (never waits: the rows that have arrived)
+            if bad is not None:
+                report.recovery = self._recover(bad)
+            elif self._unreported is not None:
+                report.recovery, self._unreported = self._unreported, None
         return report
 
-    def _recover(self) -> Recovery:
+    def _recover(self, bad_step: int) -> Recovery:
         snap = self._checkpoint
         reverted = {}
         for spec in PARAM_SPECS:
             new, old = self.params.get(spec.name), snap.params.get(spec.name)
             if new != old and spec.name != "solver.device":
                 reverted[spec.name] = (new, old)
-        rec = Recovery(self.state.step, self.state.time, snap.step, reverted)
+        dt = float(self.params.solver_dt)
+        rec = Recovery(bad_step, self.state.time - dt * (self.state.step - bad_step), snap.step, reverted)
         self.restore(snap)
         self.recoveries += 1
         self.last_recovery = rec
@@ -231,6 +246,13 @@ class Simulation:
         changed). With
         `guard`, the state before the change is kept as the checkpoint to recover to."""
         device = resolve_device(params.solver_device)
+        if self.guard and params != self.params and self._checkpoint is not None and self.solver.nonfinite():
+            # a step in flight failed: recover first (refusing the change it ran under), then
+            # apply what this call changes on top of the restored parameters
+            failed = self.params
+            self._unreported = self._recover(self.solver.first_nonfinite_step())
+            params = apply_overrides(self.params, {spec.name: params.get(spec.name) for spec in PARAM_SPECS
+                                                   if params.get(spec.name) != failed.get(spec.name)})
         if self.guard and params != self.params and (self._checkpoint is None
                                                      or self._checkpoint.step != self.state.step):
             self._checkpoint = self.snapshot()

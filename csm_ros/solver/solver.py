@@ -30,6 +30,7 @@ from .kernels.grips import GRIP_CHORD, GRIP_FLAGS_ONLY, GRIP_TANGENT
 from .kernels.profile import REFERENCE_2016, profile_code
 from .kernels.reductions import launch_per_cluster
 from .materials import MaterialTable, substep_ratio
+from .mirror import StepMirror
 from .params import SPEC_BY_NAME
 from .pipeline import Pipeline, build_pipeline
 from .reference_collisions import ReferenceCollisionStage
@@ -120,6 +121,9 @@ class Solver:
         self.materials = MaterialTable(model.device, model.body_material, model.precision)
         self.materials.update(params)
         self._allocate_scratch()
+        #: the steps' rows on the host (non-finite flag, fracture counters), read without waiting
+        self.mirror = StepMirror(model.device, ftk.COUNTER_SLOTS, model.precision)
+        self._first_nonfinite = None  # the first step whose row showed a non-finite state
         self.fracture = None  # the FractureStage, made by `attach` when a step first needs it
         self.collisions = None
         self.self_collisions = None  # reference_2016 profile only
@@ -255,6 +259,7 @@ class Solver:
                               vec3(*imp.angular)],
                       outputs=[state.particle_qd])
         self._sync_control(state, control)
+        self.mirror.before_launch(state.step)
         if profile:
             self._run_device_step(state, timings)
         elif self.use_graph and (self._graph is not None or self._steps_unchanged >= CAPTURE_AFTER_STEPS):
@@ -280,6 +285,7 @@ class Solver:
                 self._run_device_step(state, None)
         else:
             self._run_device_step(state, None)
+        self.mirror.submitted(self._fracturing())
         self._advance_state_clock(state, dt)
         control.advance(state.time)
         self._steps_unchanged += 1
@@ -297,7 +303,7 @@ class Solver:
     def attach(self, state, pieces: int) -> None:
         """Make the fracture stage for `state` (its step count and fragment ids) with `pieces`
         separate pieces to start from; called by `Simulation` and by `step` if needed."""
-        self.fracture = FractureStage(self.model, state, pieces)
+        self.fracture = FractureStage(self.model, state, pieces, resolve=self.resolve)
         self._fragment_count = int(pieces)
         self.pipeline = self._build_pipeline()
         self._invalidate_graph()
@@ -305,14 +311,16 @@ class Solver:
     def _prepare(self, state) -> None:
         """Before a step, outside the graph: adopt the last step's device counters and grow the
         buffers a change that did not fit asked for (or stop fracture at the cap)."""
+        self._adopt(self.mirror.throttle())
         if self.pipeline.fracture and self.fracture is None:
             self.attach(state, self._fragment_count)
         if self.fracture is None:
             return
-        self.fracture.resolve()
         need = self.fracture.needs
         if need is None:
             return
+        self.resolve()  # (the steps in flight first: the buffers are about to move)
+        need = self.fracture.needs
         self.fracture.needs = None
         m = self.model
         caps = m.grown_capacities(need)
@@ -333,10 +341,31 @@ class Solver:
         pieces = int(c[ftk.PIECES]) if c is not None else self.fragment_count
         return events, (state.particle_count, state.cluster_count, pieces)
 
+    # -- what the host learns from the steps (`mirror.StepMirror`) -----------------------------
+    def _adopt(self, rows) -> None:
+        for step, row, fracturing in rows:
+            if self._first_nonfinite is None and self.mirror.nonfinite(row):
+                self._first_nonfinite = step
+            if fracturing and self.fracture is not None:
+                self.fracture.adopt(step, self.mirror.counters(row))
+
+    def resolve(self) -> None:
+        """Wait for every submitted step and adopt its row (counts, events, the non-finite flag)."""
+        self._adopt(self.mirror.resolve())
+
+    def first_nonfinite_step(self) -> int | None:
+        """The first step whose state held an inf or NaN in a live position or velocity, among the
+        steps whose rows have arrived (the device flag of `kernels/health.py`, set at the end of
+        every step); never waits, so on a GPU it lags the submitted steps by up to
+        `mirror.MAX_LEAD` (on the CPU by none). None: none so far."""
+        self._adopt(self.mirror.poll())
+        return self._first_nonfinite
+
     def nonfinite(self) -> bool:
-        """Whether a step so far left an inf or NaN in a live position or velocity (the device
-        flag of `kernels/health.py`, set at the end of every step; reading it synchronises)."""
-        return bool(self._nonfinite.numpy()[0])
+        """Whether a step so far left an inf or NaN in a live position or velocity (waits for
+        every submitted step)."""
+        self.resolve()
+        return self._first_nonfinite is not None
 
     def _run_device_step(self, state, timings: dict | None) -> None:
         """Everything that runs on the device in one step (captured as one graph)."""
@@ -352,6 +381,7 @@ class Solver:
                 self.fracture.record(self, state, self.params)
                 wp.synchronize_device(self.model.device)
                 timings["fracture"] = 1e3 * (_time.perf_counter() - t)
+        self.mirror.record(self._nonfinite, self.fracture.counters if self._fracturing() else None)
 
     @staticmethod
     def _advance_state_clock(state, dt: float) -> None:

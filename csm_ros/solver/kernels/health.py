@@ -23,3 +23,27 @@ def flag_nonfinite(
     s = a[0] + a[1] + a[2] + b[0] + b[1] + b[2]
     if not wp.isfinite(s):
         nonfinite[0] = 1
+
+
+@wp.kernel
+def write_mirror_row(
+    nonfinite: wp.array(dtype=int),
+    counters: wp.array(dtype=int),
+    counter_count: int,
+    rows: int,
+    width: int,
+    # outputs
+    step_counter: wp.array(dtype=int),
+    ring: wp.array(dtype=int),
+):
+    """The end of a step (one thread): count it and write its row of the host mirror's ring,
+    ``ring[(step % rows) * width :]`` = step, the non-finite flag, `counter_count` counters
+    (the fracture stage's), step again (`mirror.StepMirror`)."""
+    step = step_counter[0] + 1
+    step_counter[0] = step
+    base = (step % rows) * width
+    ring[base] = step
+    ring[base + 1] = nonfinite[0]
+    for k in range(counter_count):
+        ring[base + 2 + k] = counters[k]
+    ring[base + width - 1] = step
