@@ -1,0 +1,172 @@
+"""The host learns what a step did without waiting for it (`solver/mirror.py`).
+
+* A free-running loop of replayed steps reads nothing from the device between steps: every
+  array read and every synchronisation is counted (Warp's own functions, patched), and none
+  happens but the reads of the pinned mirrors the rows arrive in.
+* The non-finite flag read late (the GPU's asynchrony emulated on the CPU with
+  `StepMirror.visible_lag`) still restores a finite checkpoint, refuses the change that caused
+  the failure and discards the steps submitted after the failing one.
+"""
+
+import warnings
+
+import numpy as np
+import pytest
+import warp as wp
+
+from factories import box_scene, ground
+from test_fracture import DEVICES, pulled_bar
+
+from csm_ros.solver import Simulation, scene_params
+from csm_ros.solver.mirror import MAX_LEAD, StepMirror
+from csm_ros.solver.solver import CAPTURE_AFTER_STEPS
+
+
+def dropped_box(device="cpu", **params):
+    scene = box_scene(size=(0.6, 0.3, 0.3), spacing=0.06, n_clusters=6, planes=[ground(-0.5)],
+                      params={"solver.device": device, "material.stiffness": 1.0, "material.damping": 0.1,
+                              "material.max_stretch": 0.1, "solver.constraint_iterations": 8, **params})
+    return Simulation(scene, scene_params(scene))
+
+
+class DeviceReads:
+    """Counts, while active, every `wp.array.numpy()` of an array other than `allowed` and every
+    Warp synchronisation (device, stream, event, all)."""
+
+    def __init__(self, monkeypatch, allowed):
+        self.allowed = {id(a) for a in allowed}
+        self.reads: list[str] = []
+        self.active = False
+        numpy = wp.array.numpy
+
+        def counted_numpy(arr):
+            if self.active and id(arr) not in self.allowed:
+                self.reads.append(f"numpy() of {arr.dtype} [{arr.shape}] on {arr.device}")
+            return numpy(arr)
+        monkeypatch.setattr(wp.array, "numpy", counted_numpy)
+        for name in ("synchronize", "synchronize_device", "synchronize_stream", "synchronize_event"):
+            original = getattr(wp, name)
+
+            def counted(*a, _name=name, _original=original, **k):
+                if self.active:
+                    self.reads.append(_name)
+                return _original(*a, **k)
+            monkeypatch.setattr(wp, name, counted)
+
+
+def mirror_buffers(sim):
+    out = list(sim.solver.mirror.host_buffers())
+    if sim.solver.fracture is not None:
+        out.append(sim.solver.fracture._host_events)
+    return out
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("case", ["elastic", "fracture"])
+def test_free_running_loop_reads_nothing_from_the_device_between_steps(monkeypatch, device, case):
+    if case == "elastic":
+        sim = dropped_box(device)
+    else:
+        sim = pulled_bar(device, 0.05)
+        m = sim.model  # room for every split of the loop: no growth inside it
+        sim.state.reallocate(m, tuple(4 * c for c in m.capacities))
+        sim.solver.notify_model_changed()
+    for _ in range(CAPTURE_AFTER_STEPS + 2):
+        sim.step()
+    reads = DeviceReads(monkeypatch, mirror_buffers(sim))
+    waits = sim.solver.mirror.waits
+    reports = []
+    reads.active = True
+    for _ in range(40):
+        reports.append(sim.step())
+    reads.active = False
+    assert reads.reads == []
+    assert {r.launch for r in reports} == {"graph"}
+    assert sim.solver.mirror.waits == waits  # (throttle waits may happen on a GPU: the device is then busy)
+    assert sim.solver.mirror.in_flight <= MAX_LEAD
+    fractures = sum(len(r.fractures) for r in reports)  # (resolving the reports afterwards waits)
+    if case == "fracture":
+        assert fractures > 0 and sim.solver.fracture.needs is None
+    assert all(r.recovery is None for r in reports) and np.isfinite(sim.positions()).all()
+
+
+def test_rows_arrive_in_order_and_none_is_lost_however_late():
+    """Rows read late (up to the lead) come back in step order, each once, with its own step."""
+    sim = dropped_box()
+    mirror = sim.solver.mirror
+    seen = []
+    real_adopt = sim.solver._adopt
+
+    def adopt(rows):
+        seen.extend(step for step, _, _ in rows)
+        real_adopt(rows)
+    sim.solver._adopt = adopt
+    try:
+        StepMirror.visible_lag = MAX_LEAD - 1
+        for _ in range(12):
+            sim.step()
+            assert mirror.in_flight <= MAX_LEAD
+        sim.solver.resolve()
+    finally:
+        StepMirror.visible_lag = 0
+    assert seen == list(range(1, 13))
+
+
+@pytest.mark.parametrize("lag", [1, 2])
+def test_a_late_nonfinite_flag_restores_the_checkpoint_and_refuses_the_change(monkeypatch, lag):
+    """A step that turns the state non-finite (forced), seen `lag` steps late: the simulation
+    goes back to the checkpoint of the last change (older than the failing step), reverts the
+    change and discards the steps it ran after the failing one."""
+    monkeypatch.setattr(StepMirror, "visible_lag", lag)
+    sim = dropped_box()
+    for _ in range(5):
+        sim.step()
+    before = sim.positions()
+    sim.update_params(**{"material.stiffness": 0.5})
+    v = sim.state.particle_qd.numpy()
+    v[3] = (np.inf, 0.0, np.nan)
+    sim.state.particle_qd.assign(v)  # as if a kernel had blown up in the coming step (6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        for _ in range(lag):  # steps 6 .. 5 + lag: the flag of step 6 has not arrived yet
+            assert sim.step().recovery is None
+    with pytest.warns(RuntimeWarning, match="non-finite.*step 6 .*checkpoint of step 5.*material.stiffness"):
+        report = sim.step()
+    rec = report.recovery
+    assert rec is not None and rec.step == 6 and rec.restored_step == 5
+    assert report.step == 6 + lag  # the report of the step during which the host learnt of it
+    assert rec.reverted == {"material.stiffness": (0.5, 1.0)}
+    assert sim.recoveries == 1 and sim.params.material_stiffness == 1.0
+    assert sim.step_count == 5 and np.array_equal(sim.positions(), before)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        for _ in range(2 * lag + 3):
+            assert sim.step().recovery is None
+    assert np.isfinite(sim.positions()).all() and sim.step_count == 5 + 2 * lag + 3
+
+
+def test_a_change_while_a_failed_step_is_in_flight_recovers_first(monkeypatch):
+    """A parameter change made before the host has seen that a step failed: the change the
+    failure ran under is refused, the new change applies to the restored state, and the next
+    step's report carries the recovery; no checkpoint of the non-finite state is ever taken."""
+    monkeypatch.setattr(StepMirror, "visible_lag", 2)
+    sim = dropped_box()
+    for _ in range(5):
+        sim.step()
+    before = sim.positions()
+    sim.update_params(**{"material.stiffness": 0.5})
+    v = sim.state.particle_qd.numpy()
+    v[0] = (np.nan, 0.0, 0.0)
+    sim.state.particle_qd.assign(v)
+    assert sim.step().recovery is None  # step 6 failed; its flag is still in flight
+    with pytest.warns(RuntimeWarning, match="non-finite.*step 6 .*checkpoint of step 5"):
+        sim.update_params(**{"material.damping": 0.2})
+    assert sim.params.material_stiffness == 1.0 and sim.params.material_damping == 0.2
+    assert sim.step_count == 5 and np.array_equal(sim.positions(), before)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        report = sim.step()
+        assert report.recovery is not None and report.recovery.reverted == {"material.stiffness": (0.5, 1.0)}
+        for _ in range(6):
+            assert sim.step().recovery is None
+    assert np.isfinite(sim.positions()).all() and sim.recoveries == 1
