@@ -1,6 +1,6 @@
 """``csm_bench``: benchmarks of the clustered-shape-matching solver and node.
 
-    csm_bench speed     --scene NAME --device DEV --steps N [--warmup W] [--profile]
+    csm_bench speed     --scene NAME --device DEV --steps N [--warmup W] [--profile] [--free-running]
     csm_bench scale     --device DEV [--sizes 20k,80k,...] [--steps N] [--plot PATH]
     csm_bench compare   --scene NAME
     csm_bench reference [--device DEV] [--steps N] [--filter GLOB]
@@ -95,7 +95,8 @@ def cmd_speed(args, argv) -> int:
     steps = args.steps if args.steps else (200 if dev.startswith("cuda") else 100)
     r = run_speed(args.scene, dev, steps=steps, warmup=args.warmup,
                   profile_steps=args.profile_steps if args.profile else 0,
-                  overrides={"solver.precision": args.precision} if args.precision != "float32" else None)
+                  overrides={"solver.precision": args.precision} if args.precision != "float32" else None,
+                  free_running=args.free_running)
     emit(run_header(argv, [dev]), speed_text(r), r, args.json)
     return 0
 
@@ -252,6 +253,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--profile", action="store_true", help="add a per-stage breakdown from a profiled pass")
     p.add_argument("--profile-steps", type=_positive(int), default=20, help="steps of the profiled pass")
     p.add_argument("--precision", choices=PRECISIONS, default="float32", help="solver.precision")
+    p.add_argument("--free-running", action="store_true",
+                   help="also time the steps free-running (a second run: no synchronisation or read between steps)")
     p.set_defaults(handler=cmd_speed)
 
     p = subs.add_parser("scale", parents=[common, kernels], help="size sweep on synthetic bodies")

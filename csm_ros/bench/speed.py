@@ -5,6 +5,12 @@ kernels (one graph launch) and any host work of fracture, not only the submissio
 per-stage breakdown comes from a separate pass of ``Simulation.step(profile=True)``, which
 synchronises around every stage (and skips the CUDA graph), so its total is larger than an
 unprofiled step; its shares are what it is for.
+
+Free-running mode (``--free-running``): a second simulation of the scene, warmed up alike, runs
+the same number of steps with no synchronisation and no report read between them - the way a
+loop that only steps runs - timed as one span from a synchronised start to a synchronised end;
+its ms per step against the synchronised mean is what the host's running ahead of the device
+(`solver/mirror.py`) gains.
 """
 
 from __future__ import annotations
@@ -13,7 +19,7 @@ import time
 import warnings
 
 from .scene_source import load_bench_scene
-from .timing import interleaved, summarize, time_calls
+from .timing import interleaved, summarize, synchronize, time_calls
 
 
 def build_simulation(scene, device: str, overrides: dict | None = None, *, force_all_stages: bool = False):
@@ -114,8 +120,34 @@ def profile_stages(sim, steps: int) -> dict:
             "fractures": fractures}
 
 
+def measure_free_running(scene, device: str, *, steps: int, warmup: int = 10, overrides: dict | None = None) -> dict:
+    """`steps` steps of a fresh simulation of `scene` (after `warmup`), nothing read and nothing
+    synchronised between them: {"steps", "total_ms", "ms_per_step", "fractures" (resolved after
+    the span), "throttle_waits" (waits for the device to catch up, `mirror.MAX_LEAD`), "waits"
+    (waits for a step's row: 0 in a loop that reads nothing), "launches" (launch kinds)}."""
+    sim, _ = build_simulation(scene, device, overrides)
+    for _ in range(int(warmup)):
+        sim.step()
+    mirror = sim.solver.mirror
+    throttle0, waits0 = mirror.throttle_waits, mirror.waits
+    reports = []
+    synchronize(sim.device)
+    t = time.perf_counter()
+    for _ in range(int(steps)):
+        reports.append(sim.step())
+    synchronize(sim.device)
+    total = 1e3 * (time.perf_counter() - t)
+    launches: dict[str, int] = {}
+    for r in reports:
+        launches[r.launch] = launches.get(r.launch, 0) + 1
+    return {"steps": int(steps), "total_ms": total, "ms_per_step": total / max(1, int(steps)),
+            "throttle_waits": mirror.throttle_waits - throttle0, "waits": mirror.waits - waits0,
+            "fractures": sum(len(r.fractures) for r in reports), "launches": launches}
+
+
 def measure_speed(scene, device: str, *, steps: int, warmup: int = 10, profile_steps: int = 0,
-                  overrides: dict | None = None, budget_s: float = float("inf"), source: str = "") -> dict:
+                  overrides: dict | None = None, budget_s: float = float("inf"), source: str = "",
+                  free_running: bool = False) -> dict:
     """Time `steps` steps of `scene` on `device` after `warmup` untimed ones (which also
     compile kernels and capture the CUDA graph). Counts are live particles and clusters."""
     t0 = time.perf_counter()
@@ -150,6 +182,10 @@ def measure_speed(scene, device: str, *, steps: int, warmup: int = 10, profile_s
         "sim_time_s": float(sim.time),
         "notes": notes,
     }
+    if free_running:
+        free = measure_free_running(scene, device, steps=len(samples), warmup=warmup, overrides=overrides)
+        free["synchronised_over_free"] = result["step"]["mean_ms"] / free["ms_per_step"] if free["ms_per_step"] else 0.0
+        result["free_running"] = free
     if profile_steps:
         result["profile"] = profile_stages(sim, profile_steps)
         result["particles_after_profile"] = sim.particle_count
@@ -158,10 +194,10 @@ def measure_speed(scene, device: str, *, steps: int, warmup: int = 10, profile_s
 
 
 def run_speed(scene_name: str, device: str, *, steps: int, warmup: int, profile_steps: int,
-              overrides: dict | None = None) -> dict:
+              overrides: dict | None = None, free_running: bool = False) -> dict:
     scene, load_notes = load_bench_scene(scene_name)
     result = measure_speed(scene, device, steps=steps, warmup=warmup, profile_steps=profile_steps,
-                           overrides=overrides, source=scene_name)
+                           overrides=overrides, source=scene_name, free_running=free_running)
     result["notes"] = sorted(set(load_notes) | set(result["notes"]))
     return result
 
@@ -188,6 +224,12 @@ def speed_text(r: dict) -> str:
             lines.append(table([label, "steps", "ms mean", "median", "p99", "max"],
                                [[k, v["count"], v["mean_ms"], v["median_ms"], v.get("p99_ms"), v["max_ms"]]
                                 for k, v in r[key].items()]))
+    free = r.get("free_running")
+    if free:
+        lines.append(f"\nfree-running (a second run, nothing read or synchronised between steps): {free['steps']} steps "
+                     f"in {free['total_ms']:.2f} ms, {free['ms_per_step']:.4f} ms/step; synchronised mean / "
+                     f"free-running = {free['synchronised_over_free']:.2f}x; waits for the device to catch up: "
+                     f"{free['throttle_waits']}, for a step's row: {free['waits']}; fractures {free['fractures']}")
     prof = r.get("profile")
     if prof:
         total = prof["total_median_ms"] or float("nan")

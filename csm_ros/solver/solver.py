@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import time as _time
 import warnings
+import weakref
 
 import numpy as np
 import warp as wp
@@ -53,9 +54,10 @@ class StepReport:
         recovery: set by `Simulation.step` when the step ended non-finite and the simulation
             went back to its checkpoint (`simulation.Recovery`), else None.
 
-    With fracture on, `fractures` and the counts come from the step's device counters: the
-    first read waits (on a GPU) for the step's copy to the host, so a caller that only times
-    steps never synchronises.
+    With fracture on, `fractures` and the counts come from the step's row of the solver's
+    `mirror.StepMirror`: filled in as soon as that row has arrived (the solver reads rows
+    without waiting, between later steps); a read before that waits (on a GPU) for the step,
+    so a caller that only steps never synchronises.
     """
 
     def __init__(self, step: int, time: float, wall_ms: float, *, stages: tuple = (), timings: dict | None = None,
@@ -124,6 +126,7 @@ class Solver:
         #: the steps' rows on the host (non-finite flag, fracture counters), read without waiting
         self.mirror = StepMirror(model.device, ftk.COUNTER_SLOTS, model.precision)
         self._first_nonfinite = None  # the first step whose row showed a non-finite state
+        self._open_reports: dict = {}  # step -> weak reference to its StepReport, until its row arrives
         self.fracture = None  # the FractureStage, made by `attach` when a step first needs it
         self.collisions = None
         self.self_collisions = None  # reference_2016 profile only
@@ -292,8 +295,10 @@ class Solver:
         wall_ms = 1e3 * (_time.perf_counter() - t0)
         if self._fracturing():
             self.fracture.step_submitted(state)
-            return StepReport(state.step, state.time, wall_ms, stages=self.pipeline.stages, timings=timings,
-                              launch=launch, resolve=lambda step=state.step: self._step_result(state, step))
+            report = StepReport(state.step, state.time, wall_ms, stages=self.pipeline.stages, timings=timings,
+                                launch=launch, resolve=lambda step=state.step: self._step_result(step))
+            self._open_reports[state.step] = weakref.ref(report)
+            return report
         return StepReport(state.step, state.time, wall_ms, stages=self.pipeline.stages, timings=timings,
                           launch=launch, counts=(t.particle_count, t.cluster_count, self.fragment_count))
 
@@ -334,12 +339,12 @@ class Solver:
         state.reallocate(m, caps)
         self.notify_model_changed()
 
-    def _step_result(self, state, step: int):
+    def _step_result(self, step: int):
         res = self.fracture.result(step)
-        events = res["events"] if res is not None else []
-        c = res["counters"] if res is not None else None
-        pieces = int(c[ftk.PIECES]) if c is not None else self.fragment_count
-        return events, (state.particle_count, state.cluster_count, pieces)
+        if res is None:
+            return [], (0, 0, self.fragment_count)
+        c = res["counters"]
+        return res["events"], (int(c[ftk.LIVE_PARTICLES]), int(c[ftk.LIVE_CLUSTERS]), int(c[ftk.PIECES]))
 
     # -- what the host learns from the steps (`mirror.StepMirror`) -----------------------------
     def _adopt(self, rows) -> None:
@@ -348,6 +353,10 @@ class Solver:
                 self._first_nonfinite = step
             if fracturing and self.fracture is not None:
                 self.fracture.adopt(step, self.mirror.counters(row))
+                ref = self._open_reports.pop(step, None)
+                report = ref() if ref is not None else None
+                if report is not None:
+                    report._resolved()  # (its events and counts are here now: no wait)
 
     def resolve(self) -> None:
         """Wait for every submitted step and adopt its row (counts, events, the non-finite flag)."""
