@@ -48,37 +48,44 @@ def ensure_ros_env() -> dict:
 
 # -- the cost of one cloud ------------------------------------------------------------------------
 def publish_path_cost(sim, repeats: int) -> dict:
-    """Time the node's per-cloud path on `sim` without a ROS graph: staging (device-to-host
-    copy, `csm_ros.ros.staging.PointStaging`), packing (`points_to_cloud` into a reused buffer)
-    and serialization. Returns per-call summaries [ms] and the message size [bytes]."""
+    """Time the node's per-cloud path on `sim` without a ROS graph: staging (the cloud packed on
+    the device and copied to the host, `csm_ros.ros.staging.CloudStaging`), the message around
+    its bytes (`packed_points_to_cloud`) and serialization; and, as ``fields``, the per-field
+    path the node used before (`PointStaging`: four copies, then `points_to_cloud`). Returns
+    per-call summaries [ms] and the message size [bytes]."""
     import numpy as np
     from rclpy.serialization import deserialize_message, serialize_message
     from sensor_msgs.msg import PointCloud2
     from std_msgs.msg import Header
 
-    from csm_ros.ros.pointcloud import POINT_DTYPE, points_to_cloud
-    from csm_ros.ros.staging import PointStaging
+    from csm_ros.ros.pointcloud import FRAGMENT_PALETTE, POINT_DTYPE, packed_points_to_cloud, points_to_cloud
+    from csm_ros.ros.staging import CloudStaging, PointStaging
 
     from .timing import synchronize
 
-    staging = PointStaging()
+    staging, fields_staging = CloudStaging(FRAGMENT_PALETTE), PointStaging()
     buffer = np.empty(sim.particle_count, POINT_DTYPE)
     header = Header(frame_id="world")
-    stage_ms, pack_ms, ser_ms, de_ms = [], [], [], []
+    stage_ms, pack_ms, ser_ms, de_ms, fields_ms = [], [], [], [], []
     msg = data = None
     for _ in range(int(repeats)):
         synchronize(sim.device)
         t0 = time.perf_counter()
         staging.begin(sim)
-        host = staging.finish()
+        packed = staging.finish()
         t1 = time.perf_counter()
-        msg = points_to_cloud(header, host["positions"], host["fragment"], host["cluster"], host["strain"],
-                              out=buffer)
+        msg = packed_points_to_cloud(header, packed, len(packed) // POINT_DTYPE.itemsize)
         t2 = time.perf_counter()
         data = serialize_message(msg)
         t3 = time.perf_counter()
         deserialize_message(data, PointCloud2)
         t4 = time.perf_counter()
+        synchronize(sim.device)
+        t5 = time.perf_counter()
+        fields_staging.begin(sim)
+        host = fields_staging.finish()
+        points_to_cloud(header, host["positions"], host["fragment"], host["cluster"], host["strain"], out=buffer)
+        fields_ms.append(1e3 * (time.perf_counter() - t5))
         stage_ms.append(1e3 * (t1 - t0))
         pack_ms.append(1e3 * (t2 - t1))
         ser_ms.append(1e3 * (t3 - t2))
@@ -86,7 +93,8 @@ def publish_path_cost(sim, repeats: int) -> dict:
     total = [a + b for a, b in zip(stage_ms, pack_ms)]
     return {"points": int(msg.width) if msg is not None else 0, "bytes": len(data) if data is not None else 0,
             "staging": summarize(stage_ms), "packing": summarize(pack_ms), "staging_and_packing": summarize(total),
-            "serialize": summarize(ser_ms), "deserialize": summarize(de_ms)}
+            "serialize": summarize(ser_ms), "deserialize": summarize(de_ms),
+            "fields_staging_and_packing": summarize(fields_ms)}
 
 
 def serialization_cost(msg, repeats: int) -> dict:

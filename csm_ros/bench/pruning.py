@@ -73,7 +73,7 @@ def pruning_text(r: dict) -> str:
     pub = r.get("publishing", {})
     if pub.get("available"):
         rows = [["staging (device -> host)", pub["staging"]["median_ms"], pub["staging"]["p95_ms"]],
-                ["packing (points_to_cloud)", pub["packing"]["median_ms"], pub["packing"]["p95_ms"]],
+                ["message (packed_points_to_cloud)", pub["packing"]["median_ms"], pub["packing"]["p95_ms"]],
                 ["staging + packing (skipped without subscriber)", pub["staging_and_packing"]["median_ms"],
                  pub["staging_and_packing"]["p95_ms"]],
                 ["serialize_message (done by rclpy on publish)", pub["serialize"]["median_ms"],

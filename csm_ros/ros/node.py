@@ -48,8 +48,9 @@ from csm_ros.ros import markers as mk
 from csm_ros.ros.parameters import (descriptor_for, double_from_text, to_parameter, to_ros_value,
                                     validate_parameter)
 from csm_ros.ros.pacing import Pacer, RateMeter
-from csm_ros.ros.pointcloud import POINT_DTYPE, fracture_events_to_cloud, points_to_cloud
-from csm_ros.ros.staging import PointStaging
+from csm_ros.ros.pointcloud import (FRAGMENT_PALETTE, POINT_DTYPE, fracture_events_to_cloud,
+                                    packed_points_to_cloud)
+from csm_ros.ros.staging import CloudStaging
 from csm_ros.solver.control import CommandError
 from csm_ros.solver.interactions import BarrierPlane, Cylinder, Grip, Projectile
 from csm_ros.solver.params import PARAM_SPECS, SPEC_BY_NAME, ParamError, apply_overrides
@@ -172,8 +173,7 @@ class CsmNode(Node):
         self._meter = RateMeter()
         self._pacer = Pacer()
         self._due = 0.0  # monotonic time [s] at which the next step is due
-        self._staging = PointStaging()
-        self._cloud_buffer = np.empty(0, POINT_DTYPE)
+        self._staging = CloudStaging(FRAGMENT_PALETTE)  # the cloud packed on the device, one copy
         self._marker_ids = {mk.NS_PLANES: 0, mk.NS_PROJECTILES: 0, mk.NS_CYLINDERS: 0}
         self._fracture_marker_id = 0
         self._last_marker_wall = 0.0
@@ -637,12 +637,8 @@ class CsmNode(Node):
             self._publish_fracture_markers(header, report.fractures)
         self._publish_scene_markers(header)
         if want_points:
-            host = self._staging.finish()
-            n = len(host["positions"])
-            if len(self._cloud_buffer) < n:
-                self._cloud_buffer = np.empty(max(n, int(1.25 * n)), POINT_DTYPE)
-            self._points_pub.publish(points_to_cloud(header, host["positions"], host["fragment"],
-                                                     host["cluster"], host["strain"], out=self._cloud_buffer))
+            data = self._staging.finish()
+            self._points_pub.publish(packed_points_to_cloud(header, data, len(data) // POINT_DTYPE.itemsize))
             self._clouds_published += 1
             self._meter.add_publish(1e3 * (time.perf_counter() - t0))
 

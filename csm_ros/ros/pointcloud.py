@@ -17,6 +17,7 @@ Layouts (little-endian, every field 4 bytes, height 1, dense):
 
 from __future__ import annotations
 
+import array
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -88,6 +89,34 @@ def array_to_cloud(header: Header, points: np.ndarray) -> PointCloud2:
     msg.row_step = msg.point_step * msg.width
     msg.is_dense = True
     msg.data = points.tobytes()
+    return msg
+
+
+_POINT_FIELDS: list | None = None
+
+
+def packed_points_to_cloud(header: Header, data, count: int) -> PointCloud2:
+    """The `points` message from points already packed in the `POINT_DTYPE` layout (`data`: a
+    bytes-like object of ``28 * count`` bytes, e.g. `staging.CloudStaging.finish`): one copy of
+    the bytes into the message, no per-field work (the same message as `points_to_cloud`)."""
+    global _POINT_FIELDS
+    if _POINT_FIELDS is None:
+        _POINT_FIELDS = point_fields(POINT_DTYPE)
+    data = memoryview(data).cast("B")
+    if len(data) != count * POINT_DTYPE.itemsize:
+        raise ValueError(f"{len(data)} bytes for {count} points of {POINT_DTYPE.itemsize} bytes")
+    buf = array.array("B")
+    buf.frombytes(data)
+    msg = PointCloud2()
+    msg.header = header
+    msg.height = 1
+    msg.width = int(count)
+    msg.fields = list(_POINT_FIELDS)
+    msg.is_bigendian = False
+    msg.point_step = POINT_DTYPE.itemsize
+    msg.row_step = POINT_DTYPE.itemsize * int(count)
+    msg.is_dense = True
+    msg.data = buf
     return msg
 
 

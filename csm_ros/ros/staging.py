@@ -1,4 +1,9 @@
-"""Device-to-host staging of the per-particle output arrays.
+"""Device-to-host staging of the published particles.
+
+`CloudStaging` (what the node uses): the cloud is packed on the device into its wire layout
+(`Simulation.packed_points`, one launch) and comes over in one asynchronous copy into a pinned
+buffer; `finish` hands back its bytes, ready to be the message's data. `PointStaging`: the four
+per-particle arrays, copied one by one (for consumers that want the fields).
 
 On CUDA the copies go into pinned host buffers, enqueued asynchronously on the device's
 stream behind the step; `PointStaging.begin` returns at once and `finish` waits on a CUDA
@@ -11,6 +16,45 @@ from __future__ import annotations
 
 import numpy as np
 import warp as wp
+
+
+class CloudStaging:
+    """A reusable pinned buffer for the packed cloud of N particles (28 bytes each)."""
+
+    def __init__(self, palette: np.ndarray):
+        self._palette = np.asarray(palette, "<u4")
+        self._host = None
+        self._event = None
+        self._pending: tuple | None = None
+
+    def begin(self, sim) -> None:
+        """Pack `sim`'s live particles on its device and start their copy to the host."""
+        packed, n = sim.packed_points(self._palette)
+        device = wp.get_device(sim.device)
+        if not device.is_cuda or n == 0:
+            self._pending = ("host", n, packed)
+            return
+        if self._host is None or self._host.shape[0] < n or self._host.dtype != packed.dtype \
+                or self._event.device != device:
+            cap = max(n, int(1.25 * n))
+            self._host = wp.empty(cap, dtype=packed.dtype, device="cpu", pinned=True)
+            self._event = wp.Event(device)
+        wp.copy(self._host, packed, count=n)
+        device.stream.record_event(self._event)
+        self._pending = ("pinned", n, self._host)
+
+    def finish(self) -> np.ndarray:
+        """Wait for the copy of `begin`; uint8 [28 N] view of the packed points (valid until
+        the next `begin`)."""
+        if self._pending is None:
+            raise RuntimeError("finish() without begin()")
+        kind, n, buf = self._pending
+        self._pending = None
+        if kind == "pinned":
+            wp.synchronize_event(self._event)
+        if n == 0:
+            return np.empty(0, np.uint8)
+        return buf.numpy()[:n].view(np.uint8).reshape(-1)
 
 
 class PointStaging:

@@ -317,6 +317,16 @@ class Simulation:
         return {"positions": self.state.particle_q, "fragment": self.state.particle_fragment,
                 "cluster": cluster, "strain": strain}
 
+    def packed_points(self, palette: np.ndarray) -> tuple[wp.array, int]:
+        """The live particles packed on the device in the published PointCloud2 layout
+        (`kernels/output.CloudPoint`, 28 bytes a point, `ros/pointcloud.POINT_DTYPE`): (device
+        array, live count); only its first `count` rows are this step's. `palette`: uint32 [P]
+        0x00RRGGBB colours cycled by fragment id."""
+        key = (self.device, np.asarray(palette, "<u4").tobytes())
+        if getattr(self, "_palette", (None,))[0] != key:
+            self._palette = (key, wp.array(np.asarray(palette, "<u4").view("<i4"), dtype=wp.int32, device=self.device))
+        return self.solver.pack_points(self.state, self._palette[1])
+
     def point_fields(self) -> dict[str, np.ndarray]:
         """Per-particle output fields (host copies): ``fragment`` int32 [N], ``cluster`` int32 [N]
         (dominant cluster), ``strain`` float32 [N] (largest elastic stretch - 1, blended)."""

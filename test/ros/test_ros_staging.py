@@ -81,3 +81,47 @@ def test_device_switch_keeps_state(scene, target):
     assert sim.step_count == 3 and sim.time == pytest.approx(ref.time)
     tol = 0.0 if target == "cpu" else 1e-4
     np.testing.assert_allclose(sim.positions(), ref.positions(), atol=tol)
+
+
+@pytest.mark.parametrize("precision", ["float32", "float64"])
+@pytest.mark.parametrize("device", DEVICES)
+def test_device_packed_cloud_is_byte_for_byte_the_fields_cloud(scene, device, precision):
+    """The cloud packed on the device (`CloudStaging`, one copy) has exactly the bytes of the
+    per-field packing (`points_to_cloud` of the solver's read-out), before and after fracture
+    changes the particle count, with negative fragment or cluster ids too."""
+    from std_msgs.msg import Header
+
+    from csm_ros.ros.pointcloud import FRAGMENT_PALETTE, POINT_DTYPE, packed_points_to_cloud, points_to_cloud
+    from csm_ros.ros.staging import CloudStaging
+    from csm_ros.solver import Simulation, scene_params
+
+    sim = Simulation(scene, scene_params(scene, overrides={"solver.device": device, "solver.precision": precision}))
+    staging = CloudStaging(FRAGMENT_PALETTE)
+    header = Header(frame_id="world")
+    sim.control.add_impulse((0.5, 0.0, 0.0), 0.45, (5.0, 0.0, 0.0))
+    counts = set()
+    for k in range(12):
+        sim.step()
+        if k == 6:  # fragment ids as the palette index must take them: also negative ones
+            f = sim.state.particle_fragment.numpy()
+            f[: 3] = (-1, -13, 25)
+            sim.state.particle_fragment.assign(f)
+        staging.begin(sim)
+        data = staging.finish()
+        n = sim.particle_count
+        assert len(data) == n * POINT_DTYPE.itemsize
+        fields = sim.point_fields()
+        want = points_to_cloud(header, sim.positions().astype(np.float32), fields["fragment"], fields["cluster"],
+                               fields["strain"].astype(np.float32))
+        got = packed_points_to_cloud(header, data, n)
+        assert bytes(got.data) == bytes(want.data)
+        assert [(f.name, f.offset, f.datatype, f.count) for f in got.fields] == \
+               [(f.name, f.offset, f.datatype, f.count) for f in want.fields]
+        assert (got.width, got.point_step, got.row_step, got.is_bigendian, got.is_dense) == \
+               (want.width, want.point_step, want.row_step, want.is_bigendian, want.is_dense)
+        counts.add(n)
+    assert len(counts) > 1, "the impulse did not fracture the bar: the count never changed"
+    if device.startswith("cuda"):
+        assert staging._host.pinned
+    with pytest.raises(RuntimeError):
+        CloudStaging(FRAGMENT_PALETTE).finish()
