@@ -58,7 +58,7 @@ def change_once(sim):
     solver.mirror.before_launch(state.step)
     stage.record(solver, state, params)
     solver.mirror.record(solver._nonfinite, stage.counters)  # (the end of a step: its mirror row)
-    solver.mirror.submitted(True)
+    solver.mirror.submitted(stage.host_events)
     state.step += 1
     stage.step_submitted(state)
     stage.resolve()

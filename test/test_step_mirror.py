@@ -30,17 +30,17 @@ def dropped_box(device="cpu", **params):
 
 
 class DeviceReads:
-    """Counts, while active, every `wp.array.numpy()` of an array other than `allowed` and every
-    Warp synchronisation (device, stream, event, all)."""
+    """Counts, while active, every `wp.array.numpy()` of an array that `allowed()` (called at
+    each read) does not list, and every Warp synchronisation (device, stream, event, all)."""
 
     def __init__(self, monkeypatch, allowed):
-        self.allowed = {id(a) for a in allowed}
+        self.allowed = allowed
         self.reads: list[str] = []
         self.active = False
         numpy = wp.array.numpy
 
         def counted_numpy(arr):
-            if self.active and id(arr) not in self.allowed:
+            if self.active and not any(arr is a for a in self.allowed()):
                 self.reads.append(f"numpy() of {arr.dtype} [{arr.shape}] on {arr.device}")
             return numpy(arr)
         monkeypatch.setattr(wp.array, "numpy", counted_numpy)
@@ -55,38 +55,41 @@ class DeviceReads:
 
 
 def mirror_buffers(sim):
+    """The host mirrors the solver reads between steps: the step rows' and the event rings
+    (the current one and those of steps still in flight)."""
     out = list(sim.solver.mirror.host_buffers())
     if sim.solver.fracture is not None:
-        out.append(sim.solver.fracture._host_events)
+        out.append(sim.solver.fracture.host_events)
+    out += [tag for _, _, tag in sim.solver.mirror._in_flight if tag is not None]
     return out
 
 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("case", ["elastic", "fracture"])
 def test_free_running_loop_reads_nothing_from_the_device_between_steps(monkeypatch, device, case):
-    if case == "elastic":
-        sim = dropped_box(device)
-    else:
-        sim = pulled_bar(device, 0.05)
-        m = sim.model  # room for every split of the loop: no growth inside it
-        sim.state.reallocate(m, tuple(4 * c for c in m.capacities))
-        sim.solver.notify_model_changed()
+    """Steps replayed from the graph read nothing; with fracture, not even across a buffer
+    growth (the buffers grow ahead of need, their copies follow the steps on the device)."""
+    sim = dropped_box(device) if case == "elastic" else pulled_bar(device, 0.05)
     for _ in range(CAPTURE_AFTER_STEPS + 2):
         sim.step()
-    reads = DeviceReads(monkeypatch, mirror_buffers(sim))
+    reads = DeviceReads(monkeypatch, lambda: mirror_buffers(sim))
     waits = sim.solver.mirror.waits
+    grown = sim.solver.fracture.grown if case == "fracture" else 0
     reports = []
     reads.active = True
-    for _ in range(40):
+    for _ in range(60):
         reports.append(sim.step())
     reads.active = False
     assert reads.reads == []
-    assert {r.launch for r in reports} == {"graph"}
     assert sim.solver.mirror.waits == waits  # (throttle waits may happen on a GPU: the device is then busy)
     assert sim.solver.mirror.in_flight <= MAX_LEAD
+    launches = [r.launch for r in reports]
     fractures = sum(len(r.fractures) for r in reports)  # (resolving the reports afterwards waits)
-    if case == "fracture":
-        assert fractures > 0 and sim.solver.fracture.needs is None
+    if case == "elastic":
+        assert set(launches) == {"graph"}
+    else:
+        assert fractures > 0 and sim.solver.fracture.grown > grown  # it grew inside the loop
+        assert launches.count("graph") >= 50
     assert all(r.recovery is None for r in reports) and np.isfinite(sim.positions()).all()
 
 

@@ -532,6 +532,8 @@ class CsmNode(Node):
                     self._restart_pacing()
                     was_paused = False
                 now = time.monotonic()
+                if now < self._due and self.sim.prepare_step():
+                    continue  # early: the next step's buffer growth or graph capture done now, off the step
                 if now < self._due:  # early: sleep, but wake for commands, parameters, services
                     self._wake.wait(self._due - now)
                     self._wake.clear()

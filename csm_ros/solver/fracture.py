@@ -52,6 +52,7 @@ class FractureStage:
         self.tk, self.pk = model.precision.kernels("topology_change"), model.precision.kernels("pieces")
         self.detection_type = model.precision.kernels("fracture").Detection
         self.exhausted = False
+        self.grown = 0  # buffer growths so far (`Solver._prepare`)
         self.needs = None
         self._last_head = 0
         self._results: dict[int, dict] = {}
@@ -68,15 +69,13 @@ class FractureStage:
         m, d, tk, pk = self.model, self.model.device, self.tk, self.pk
         real, vec3 = m.precision.real, m.precision.vec3
         N, C, K = m.capacities
-        old = self.counters.numpy() if hasattr(self, "counters") else None
-        self.counters = wp.zeros(tk.COUNTER_SLOTS, dtype=int, device=d)
-        init = np.zeros(tk.COUNTER_SLOTS, np.int32)
-        if old is not None:
-            init[tk.PER_STEP_SLOTS:] = old[tk.PER_STEP_SLOTS:]
-        else:
+        if not hasattr(self, "counters"):  # (the counters do not depend on the capacities: kept)
+            self.counters = wp.zeros(tk.COUNTER_SLOTS, dtype=int, device=d)
+            init = np.zeros(tk.COUNTER_SLOTS, np.int32)
             for slot, value in self._persist.items():
                 init[slot] = value
-        self.counters.assign(init)
+            self.counters.assign(init)
+            self.last_counters = init.copy()  # the counters of the last adopted step
         self.cluster_excess = wp.zeros(C, dtype=real, device=d)
         w = tk.Work()
         w.counters = self.counters
@@ -114,7 +113,6 @@ class FractureStage:
         self.events = wp.zeros(ring, dtype=tk.Event, device=d)
         pinned = wp.get_device(d).is_cuda
         self._host_events = wp.zeros(ring, dtype=tk.Event, device="cpu", pinned=pinned)
-        self.last_counters = init.copy()  # the counters of the last adopted step
         self._capacities = m.capacities
 
     def fit_capacity(self) -> None:
@@ -228,13 +226,19 @@ class FractureStage:
         self._topology = state.topology
         self._topology.mark_pending(self)
 
-    def adopt(self, step: int, counters: np.ndarray) -> None:
+    @property
+    def host_events(self) -> wp.array:
+        """The host mirror the current event ring is copied to (a step's row is adopted with the
+        mirror its step copied into: a reallocation makes a new one while steps are in flight)."""
+        return self._host_events
+
+    def adopt(self, step: int, counters: np.ndarray, host_events: wp.array | None = None) -> None:
         """Take in the counters of step `step` (its mirror row, in step order): the live counts,
-        the new events, what a step that did not fit needed (`needs`, for `Solver` to grow the
-        buffers)."""
+        the new events (from `host_events`, default the current mirror), what a step that did
+        not fit needed (`needs`, for `Solver` to grow the buffers)."""
         live = counters[[tk.LIVE_PARTICLES, tk.LIVE_CLUSTERS, tk.LIVE_MEMBERS]]
         self._topology.set_counts(live, counters[tk.CHANGED] > 0)
-        events = self._drain(counters)
+        events = self._drain(counters, self._host_events if host_events is None else host_events)
         need_p, need_c = int(counters[tk.NEED_PARTICLES]), int(counters[tk.NEED_CLUSTERS])
         if need_p or need_c:
             m = self.model
@@ -256,9 +260,9 @@ class FractureStage:
             self.resolve()
         return self._results.get(step)
 
-    def _drain(self, counters) -> list:
+    def _drain(self, counters, host_events) -> list:
         head = int(counters[tk.EVENT_HEAD])
-        ring = self._host_events.numpy()
+        ring = host_events.numpy()
         n = head - self._last_head
         out = []
         if n > len(ring):

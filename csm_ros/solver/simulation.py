@@ -198,6 +198,13 @@ class Simulation:
                 report.recovery, self._unreported = self._unreported, None
         return report
 
+    def prepare_step(self) -> bool:
+        """Do now what the next step would do before it launches - adopt the rows of the steps
+        that have finished, grow the buffers if due, capture the step graph if due - so the
+        step itself only launches (`Solver.prepare`). For a caller with time to spare (the node
+        between frames); returns whether there was anything to do."""
+        return self.solver.prepare(self.state)
+
     def _recover(self, bad_step: int) -> Recovery:
         snap = self._checkpoint
         reverted = {}

@@ -101,6 +101,10 @@ GRIP_TOUGHNESS_SCALE = 10.0
 #: graph; until then it runs eagerly.
 CAPTURE_AFTER_STEPS = 2
 
+#: With fracture, the buffers grow (doubling, within the model's cap) as soon as a live count
+#: passes this fraction of its capacity, before a split needs the room.
+GROW_AT = 0.75
+
 
 class Solver:
     """Stateless with respect to the scene: owns only scratch buffers and the captured graph."""
@@ -265,30 +269,22 @@ class Solver:
         self.mirror.before_launch(state.step)
         if profile:
             self._run_device_step(state, timings)
-        elif self.use_graph and (self._graph is not None or self._steps_unchanged >= CAPTURE_AFTER_STEPS):
-            key = (id(state), m.capacities)
-            if self._graph is None or self._graph_key != key:
+        else:
+            launch = "capture" if self._capture(state) else ("graph" if self._graph is not None else "eager")
+            ran = False
+            if self._graph is not None:
                 try:
-                    with wp.ScopedCapture(device=m.device) as capture:
-                        self._run_device_step(state, None)
                     # the first launch instantiates the graph: a graph CUDA cannot instantiate
                     # fails here, before anything ran
-                    wp.capture_launch(capture.graph)
-                    self._graph, self._graph_key, launch = capture.graph, key, "capture"
-                except Exception as exc:  # a stage that cannot be captured: step without a graph
-                    warnings.warn(f"graph capture failed ({type(exc).__name__}: {exc}); stepping without "
-                                  "a graph", RuntimeWarning, stacklevel=2)
-                    self.use_graph, self._graph = False, None
-            if launch == "capture":
-                pass  # the step ran as the new graph's first launch
-            elif self._graph is not None:
-                wp.capture_launch(self._graph)
-                launch = "graph"
-            else:
+                    wp.capture_launch(self._graph)
+                    ran = True
+                except Exception as exc:
+                    self._graph_failed(exc)
+                    launch = "eager"
+            if not ran:
                 self._run_device_step(state, None)
-        else:
-            self._run_device_step(state, None)
-        self.mirror.submitted(self._fracturing())
+        # (a fracturing step's row comes back with the event mirror its step copies into)
+        self.mirror.submitted(self.fracture.host_events if self._fracturing() else None)
         self._advance_state_clock(state, dt)
         control.advance(state.time)
         self._steps_unchanged += 1
@@ -313,31 +309,86 @@ class Solver:
         self.pipeline = self._build_pipeline()
         self._invalidate_graph()
 
-    def _prepare(self, state) -> None:
-        """Before a step, outside the graph: adopt the last step's device counters and grow the
-        buffers a change that did not fit asked for (or stop fracture at the cap)."""
+    def prepare(self, state) -> bool:
+        """What the next step needs done outside the graph, done now: adopt the rows that have
+        arrived, grow the buffers if they are due, capture the step graph if it is due (not
+        launched). `step` does it first anyway; a caller with time to spare before the next step
+        (the node, between frames) calls it then, so the step itself only launches. Returns
+        whether it grew the buffers or captured a graph."""
+        grew = self._prepare(state, spread=False)
+        return self._capture(state) or grew
+
+    def _prepare(self, state, spread: bool = True) -> bool:
+        """Before a step, outside the graph: adopt the rows that have arrived, then grow the
+        buffers when a live count passed `GROW_AT` of its capacity or a change did not fit (or
+        stop fracture at the cap). Growing waits for nothing: the copies follow the steps in
+        flight on the device. With `spread` (inside `step`) the step after a growth runs
+        eagerly and the next one captures the new graph, so the two costs fall on two steps
+        (`prepare` captures at once instead). Returns whether it grew."""
         self._adopt(self.mirror.throttle())
         if self.pipeline.fracture and self.fracture is None:
             self.attach(state, self._fragment_count)
         if self.fracture is None:
-            return
-        need = self.fracture.needs
-        if need is None:
-            return
-        self.resolve()  # (the steps in flight first: the buffers are about to move)
-        need = self.fracture.needs
-        self.fracture.needs = None
+            return False
+        need, self.fracture.needs = self.fracture.needs, None
         m = self.model
-        caps = m.grown_capacities(need)
-        if caps is None:  # (outlier clones that do not fit are skipped: warned once)
+        caps = m.grown_capacities(need) if need is not None else None
+        if need is not None and caps is None:  # (outlier clones that do not fit are skipped: warned once)
             if not self.fracture.exhausted:
                 warnings.warn("fracture buffers reached their cap: further fracture is disabled, simulation goes on",
                               RuntimeWarning, stacklevel=3)
                 self.fracture.exhausted = True
                 self._invalidate_graph()
-            return
+            return False
+        if caps is None and not self.fracture.exhausted:
+            caps = self._room_ahead()
+        if caps is None or caps == m.capacities:
+            return False
         state.reallocate(m, caps)
         self.notify_model_changed()
+        self.fracture.grown += 1
+        self._graph = None  # captured again when due (spread: not before the next step)
+        if spread:
+            self._steps_unchanged = min(self._steps_unchanged, CAPTURE_AFTER_STEPS - 1)
+        return True
+
+    def _room_ahead(self) -> tuple | None:
+        """Grown capacities when a live count (of the last adopted step) passed `GROW_AT` of its
+        capacity, within the cap; None when none did or the cap leaves no more room."""
+        m, c = self.model, self.fracture.last_counters
+        live = (int(c[ftk.LIVE_PARTICLES]), int(c[ftk.LIVE_CLUSTERS]), int(c[ftk.LIVE_MEMBERS]))
+        caps = m.capacities
+        if all(n <= GROW_AT * cap for n, cap in zip(live, caps)):
+            return None
+        limit = [max(16, int(m.capacity_cap * n)) for n in m.initial_counts]
+        want = tuple(min(limit[i], int(live[i] / GROW_AT) + 1) if live[i] > GROW_AT * caps[i] else caps[i]
+                     for i in range(3))
+        grown = m.grown_capacities(want)
+        return grown if grown is not None and grown != caps else None
+
+    def _capture(self, state) -> bool:
+        """Capture the step graph for `state` when it is due and missing (not launched); True
+        if it captured. A stage that cannot be captured turns graphs off (with a warning)."""
+        m = self.model
+        if not self.use_graph or (self._graph is None and self._steps_unchanged < CAPTURE_AFTER_STEPS):
+            return False
+        key = (id(state), m.capacities)
+        if self._graph is not None and self._graph_key == key:
+            return False
+        self._graph = None
+        try:
+            with wp.ScopedCapture(device=m.device) as capture:
+                self._run_device_step(state, None)
+        except Exception as exc:  # a stage that cannot be captured: step without a graph
+            self._graph_failed(exc)
+            return False
+        self._graph, self._graph_key = capture.graph, key
+        return True
+
+    def _graph_failed(self, exc) -> None:
+        warnings.warn(f"graph capture failed ({type(exc).__name__}: {exc}); stepping without a graph", RuntimeWarning,
+                      stacklevel=4)
+        self.use_graph, self._graph = False, None
 
     def _step_result(self, step: int):
         res = self.fracture.result(step)
@@ -348,11 +399,11 @@ class Solver:
 
     # -- what the host learns from the steps (`mirror.StepMirror`) -----------------------------
     def _adopt(self, rows) -> None:
-        for step, row, fracturing in rows:
+        for step, row, host_events in rows:
             if self._first_nonfinite is None and self.mirror.nonfinite(row):
                 self._first_nonfinite = step
-            if fracturing and self.fracture is not None:
-                self.fracture.adopt(step, self.mirror.counters(row))
+            if host_events is not None and self.fracture is not None:
+                self.fracture.adopt(step, self.mirror.counters(row), host_events)
                 ref = self._open_reports.pop(step, None)
                 report = ref() if ref is not None else None
                 if report is not None:

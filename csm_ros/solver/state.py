@@ -101,12 +101,17 @@ class State:
         return out
 
     def reallocate(self, model, capacities) -> None:
-        """Grow every buffer to `capacities` (set on `model`), keeping the live rows (outside
-        the captured step)."""
-        host = self.to_host()
+        """Grow every buffer to `capacities` (set on `model`), keeping the contents (outside the
+        captured step): each array copied whole on the device, in stream order behind the steps
+        in flight, so nothing waits for them (rows past the live counts are dead either way)."""
         model.particle_capacity, model.cluster_capacity, model.membership_capacity = capacities
         self.topology.reallocate(capacities)
-        self.load_host(model, host)
+        for name, kind in list(PARTICLE_FIELDS.items()) + list(CLUSTER_FIELDS.items()):
+            old = getattr(self, name)
+            new = wp.zeros(model.particle_capacity if name in PARTICLE_FIELDS else model.cluster_capacity,
+                           dtype=field_dtype(model, kind), device=self.device)
+            wp.copy(new, old, count=min(old.shape[0], new.shape[0]))
+            setattr(self, name, new)
 
     @property
     def particle_count(self) -> int:

@@ -100,10 +100,16 @@ class TopologyArrays:
         return topology.particle_count <= N and topology.cluster_count <= C and topology.membership_count <= K
 
     def reallocate(self, capacities) -> None:
-        """New buffers of `capacities` holding the current topology (outside the captured step)."""
-        topo = self.host()
+        """New buffers of `capacities` (at least the current ones) holding the current topology
+        (outside the captured step): each array copied whole on the device, in stream order
+        behind the steps in flight, so nothing waits for them and the host needs no count."""
+        old = {name: getattr(self, name) for name in self._array_names()}
         self._allocate(capacities)
-        self.upload(topo)
+        for name, arr in old.items():
+            wp.copy(getattr(self, name), arr, count=min(arr.shape[0], getattr(self, name).shape[0]))
+
+    def _array_names(self) -> list[str]:
+        return [k for k, v in vars(self).items() if isinstance(v, wp.array)]
 
     # -- upload / download --------------------------------------------------------------------
     def upload(self, topology: Topology) -> None:

@@ -1,0 +1,57 @@
+"""Buffer growth ahead of need (`Solver._prepare`, `GROW_AT`): the buffers grow while a live
+count passes a fraction of its capacity, so no split ever waits for room, and the growth and
+the new graph's capture never fall on the same step (nor, with `Simulation.prepare_step`
+called between steps as the node does, on any step)."""
+
+import pytest
+
+from test_fracture import DEVICES, pulled_bar
+
+from csm_ros.solver.kernels import topology_change as tk
+from csm_ros.solver.solver import GROW_AT
+
+
+def run(sim, steps, prepare):
+    out = []
+    for _ in range(steps):
+        caps = sim.model.capacities
+        report = sim.step()
+        counters = sim.solver.fracture.result(report.step)["counters"]
+        if prepare:
+            sim.prepare_step()
+        out.append({"launch": report.launch, "grew": sim.model.capacities != caps, "caps": caps,
+                    "need": int(counters[tk.NEED_PARTICLES]) + int(counters[tk.NEED_CLUSTERS]),
+                    "live": (int(counters[tk.LIVE_PARTICLES]), int(counters[tk.LIVE_CLUSTERS]),
+                             int(counters[tk.LIVE_MEMBERS])), "fractures": len(report.fractures)})
+    return out
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_capacity_grows_before_a_split_needs_it(device):
+    sim = pulled_bar(device, 0.05)
+    steps = run(sim, 60, prepare=False)
+    assert sim.solver.fracture.grown >= 3 and sum(s["fractures"] for s in steps) > 40
+    assert all(s["need"] == 0 for s in steps), "a split waited for room"
+    for s in steps:  # every step ran within its capacities, with room to spare but at growth
+        assert all(n <= cap for n, cap in zip(s["live"], sim.model.capacities))
+    for i, s in enumerate(steps):
+        if s["grew"]:  # the growth step ran eagerly; the capture came with a later step
+            assert s["launch"] == "eager", i
+    captures = [i for i, s in enumerate(steps) if s["launch"] == "capture"]
+    assert all(not steps[i]["grew"] for i in captures)
+    assert sum(s["launch"] == "graph" for s in steps) >= 45
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_growth_and_capture_between_steps_cost_no_step(device):
+    """With `prepare_step` after every step (the node calls it while it waits for the next
+    frame) every step after the first graph is a replay: growth and capture happen between."""
+    sim = pulled_bar(device, 0.05)
+    steps = run(sim, 60, prepare=True)
+    first = next(i for i, s in enumerate(steps) if s["launch"] == "graph")
+    assert first <= 3
+    assert {s["launch"] for s in steps[first:]} == {"graph"}
+    assert sim.solver.fracture.grown >= 3 and all(s["need"] == 0 for s in steps)
+    # the growth kept ahead: every live count stayed within GROW_AT of the capacity in force
+    # before the step, but for the step that grew (at most one step's splits past it)
+    assert all(s["grew"] or all(n <= GROW_AT * cap + 8 for n, cap in zip(s["live"], s["caps"])) for s in steps)
