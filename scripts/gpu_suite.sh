@@ -4,7 +4,11 @@
 # `source .gpuw/2/unpack.sh` (scripts/gpu_stage.sh). Results go to ${RESULTS:-gpu_out}/; when
 # $OUT is set, they are also packed into $OUT/gpu_results.tgz after every stage, so a run cut
 # short still returns what it finished. Stages run most important first, each under a timeout.
-# Usage: scripts/gpu_suite.sh [tests|bench|ros|fracture|precision|node|all]
+# Usage: scripts/gpu_suite.sh [tests|bench|ros|fracture|precision|node|step|all]
+#   step: the host-free step and the stream (issue 21, items 4 and 5): the CUDA tests of the
+#   one-pass scan, the step mirror, growth ahead of need and the device-packed cloud; every
+#   fracture scene and the elastic bar synchronised and free-running (600 steps after 20); the
+#   publish path of broken_heart. About 5 minutes; `node` then gives the node at real time.
 #   precision: the CUDA tests of both solver.precision builds, float32 against float64 step costs.
 #   fracture: the device topology change's CUDA tests and the fracture scenes' step costs
 #   (600 steps each, fracture included), the quickest check of the fracture work.
@@ -54,6 +58,17 @@ if [[ "$what" == precision ]]; then
   done
   stage "conformance (needs ../shared/reference: skipped without it)"
   bench conformance_cuda 200 conformance --device cuda:0 --run brokenHeart --frames 120 --precision float32 --precision float64
+fi
+if [[ "$what" == step ]]; then
+  stage "CUDA tests of the host-free step and the device-packed cloud"
+  cuda_tests pytest_step_cuda 300 test/test_scan.py test/test_step_mirror.py test/test_growth_ahead.py \
+    test/ros/test_ros_staging.py test/test_solver_graph.py test/test_fracture_device.py
+  stage "speed, synchronised and free-running"
+  for scene in broken_heart twisting_bar_fracture fracturing_ball bar; do
+    bench "step_${scene}_cuda" 120 speed --scene "$scene" --device cuda:0 --steps 600 --warmup 20 --free-running
+  done
+  stage "publish path (device-packed cloud)"
+  bench publish_broken_heart_cuda 90 pruning --scene broken_heart --device cuda:0
 fi
 if [[ "$what" == node ]]; then
   stage "node, broken heart at real time for 60 s"

@@ -78,6 +78,9 @@ def pruning_text(r: dict) -> str:
                  pub["staging_and_packing"]["p95_ms"]],
                 ["serialize_message (done by rclpy on publish)", pub["serialize"]["median_ms"],
                  pub["serialize"]["p95_ms"]]]
+        if "fields_staging_and_packing" in pub:
+            f = pub["fields_staging_and_packing"]
+            rows.append(["(for comparison: per-field staging + points_to_cloud)", f["median_ms"], f["p95_ms"]])
         out.append(f"\npublishing one cloud of {pub['points']} points ({pub['bytes']} bytes serialized):")
         out.append(table(["path", "ms median", "p95"], rows))
         out.append(f"no subscriber: none of it runs; saving {pub['saving_ms']:.3f} ms per step "

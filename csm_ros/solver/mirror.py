@@ -50,6 +50,7 @@ class StepMirror:
         self._kernel = precision.kernels("health").write_mirror_row
         self._ring = wp.zeros(MIRROR_ROWS * self.width, dtype=int, device=self.device)
         self._host = wp.zeros(MIRROR_ROWS * self.width, dtype=int, device="cpu", pinned=self.device.is_cuda)
+        self._host_view = self._host.numpy()  # (a NumPy view of the pinned memory, made once)
         self._step_counter = wp.zeros(1, dtype=int, device=self.device)
         self._no_counters = wp.zeros(1, dtype=int, device=self.device)
         self._next_step = None  # index of the next step the device counter will count (host's view)
@@ -129,7 +130,7 @@ class StepMirror:
         return self._read_through(step)
 
     def _read_through(self, newest: int) -> list:
-        host = self._host.numpy()
+        host = self._host_view
         out = []
         while self._in_flight and self._in_flight[0][0] <= newest:
             step, _, tag = self._in_flight.popleft()
