@@ -532,8 +532,11 @@ class CsmNode(Node):
                     self._restart_pacing()
                     was_paused = False
                 now = time.monotonic()
-                if now < self._due and self.sim.prepare_step():
-                    continue  # early: the next step's buffer growth or graph capture done now, off the step
+                if now < self._due:  # early: the next step's buffer growth or graph capture now, off the step
+                    done = self.sim.prepare_step()
+                    self._captures += "capture" in done
+                    if done:
+                        continue
                 if now < self._due:  # early: sleep, but wake for commands, parameters, services
                     self._wake.wait(self._due - now)
                     self._wake.clear()
@@ -640,9 +643,12 @@ class CsmNode(Node):
         self._publish_scene_markers(header)
         if want_points:
             data = self._staging.finish()
-            self._points_pub.publish(packed_points_to_cloud(header, data, len(data) // POINT_DTYPE.itemsize))
-            self._clouds_published += 1
-            self._meter.add_publish(1e3 * (time.perf_counter() - t0))
+            # (on a GPU the host learns of a non-finite step late: the copy that just finished
+            # came after the step's row, so a failed step is known here and its cloud withheld)
+            if not sim.failed_unrecovered():
+                self._points_pub.publish(packed_points_to_cloud(header, data, len(data) // POINT_DTYPE.itemsize))
+                self._clouds_published += 1
+                self._meter.add_publish(1e3 * (time.perf_counter() - t0))
 
     def _marker_sizes(self) -> tuple[float, float]:
         """Plane square and fracture disc sizes [m] from the scene's initial extent."""

@@ -198,11 +198,18 @@ class Simulation:
                 report.recovery, self._unreported = self._unreported, None
         return report
 
-    def prepare_step(self) -> bool:
+    def failed_unrecovered(self) -> bool:
+        """Whether a step already submitted left a non-finite state that the next step will
+        recover from (never waits: the steps whose rows have arrived; with `guard` only). A
+        consumer about to publish the current state skips it then."""
+        return self.guard and self.solver.first_nonfinite_step() is not None
+
+    def prepare_step(self) -> str:
         """Do now what the next step would do before it launches - adopt the rows of the steps
         that have finished, grow the buffers if due, capture the step graph if due - so the
         step itself only launches (`Solver.prepare`). For a caller with time to spare (the node
-        between frames); returns whether there was anything to do."""
+        between frames); returns what it did ("" if nothing, else "grow", "capture" or
+        "grow+capture")."""
         return self.solver.prepare(self.state)
 
     def _recover(self, bad_step: int) -> Recovery:

@@ -309,14 +309,15 @@ class Solver:
         self.pipeline = self._build_pipeline()
         self._invalidate_graph()
 
-    def prepare(self, state) -> bool:
+    def prepare(self, state) -> str:
         """What the next step needs done outside the graph, done now: adopt the rows that have
         arrived, grow the buffers if they are due, capture the step graph if it is due (not
         launched). `step` does it first anyway; a caller with time to spare before the next step
         (the node, between frames) calls it then, so the step itself only launches. Returns
-        whether it grew the buffers or captured a graph."""
+        what it did: "", "grow", "capture" or "grow+capture"."""
         grew = self._prepare(state, spread=False)
-        return self._capture(state) or grew
+        captured = self._capture(state)
+        return "+".join(name for name, done in (("grow", grew), ("capture", captured)) if done)
 
     def _prepare(self, state, spread: bool = True) -> bool:
         """Before a step, outside the graph: adopt the rows that have arrived, then grow the
