@@ -5,10 +5,11 @@
 # $OUT is set, they are also packed into $OUT/gpu_results.tgz after every stage, so a run cut
 # short still returns what it finished. Stages run most important first, each under a timeout.
 # Usage: scripts/gpu_suite.sh [tests|bench|ros|fracture|precision|node|step|all]
-#   step: the host-free step and the stream (issue 21, items 4 and 5): the CUDA tests of the
-#   one-pass scan, the step mirror, growth ahead of need and the device-packed cloud; every
-#   fracture scene and the elastic bar synchronised and free-running (600 steps after 20); the
-#   publish path of broken_heart. About 5 minutes; `node` then gives the node at real time.
+#   step: the host-free step (issue 21, item 4): the CUDA tests of the one-pass scan, the step
+#   mirror, growth ahead of need, the device-packed cloud, graph replay and the device topology
+#   change; every fracture scene and the elastic bar synchronised and free-running (600 steps
+#   after 20). At most 9 minutes (about 5). `node` then gives the stream (item 5): the node at
+#   real time for 60 s and the publish path of broken_heart, at most 5 minutes.
 #   precision: the CUDA tests of both solver.precision builds, float32 against float64 step costs.
 #   fracture: the device topology change's CUDA tests and the fracture scenes' step costs
 #   (600 steps each, fracture included), the quickest check of the fracture work.
@@ -61,18 +62,18 @@ if [[ "$what" == precision ]]; then
 fi
 if [[ "$what" == step ]]; then
   stage "CUDA tests of the host-free step and the device-packed cloud"
-  cuda_tests pytest_step_cuda 300 test/test_scan.py test/test_step_mirror.py test/test_growth_ahead.py \
+  cuda_tests pytest_step_cuda 240 test/test_scan.py test/test_step_mirror.py test/test_growth_ahead.py \
     test/ros/test_ros_staging.py test/test_solver_graph.py test/test_fracture_device.py
   stage "speed, synchronised and free-running"
   for scene in broken_heart twisting_bar_fracture fracturing_ball bar; do
-    bench "step_${scene}_cuda" 120 speed --scene "$scene" --device cuda:0 --steps 600 --warmup 20 --free-running
+    bench "step_${scene}_cuda" 75 speed --scene "$scene" --device cuda:0 --steps 600 --warmup 20 --free-running
   done
-  stage "publish path (device-packed cloud)"
-  bench publish_broken_heart_cuda 90 pruning --scene broken_heart --device cuda:0
 fi
 if [[ "$what" == node ]]; then
   stage "node, broken heart at real time for 60 s"
   bench node_broken_heart_cuda_60s 150 node --scene broken_heart --device cuda:0 --seconds 60
+  stage "publish path (device-packed cloud against the per-field path)"
+  bench publish_broken_heart_cuda 90 pruning --scene broken_heart --device cuda:0
   bench speed_bar_cuda 60 speed --scene bar --device cuda:0 --steps 600 --warmup 20
 fi
 if [[ "$what" == tests || "$what" == all ]]; then
