@@ -9,7 +9,15 @@ the parameters or of the set of planes/projectiles the step runs eagerly and is 
 once `CAPTURE_AFTER_STEPS` steps have passed without one. A topology change (fracture) is part
 of the graph: the kernels launch over the buffer capacities and read the live counts from
 `state.topology.active` (`kernels/active.py`); only a reallocation of the buffers (outside the
-capture, before a step) makes the step be captured again.
+capture, before a step) makes the step be captured again. The buffers grow ahead of need
+(`GROW_AT`), by copies on the device that wait for nothing.
+
+The host never waits for a step it has submitted: each step ends with its row of the
+`mirror.StepMirror` (the non-finite flag, the fracture counters) copied asynchronously to
+pinned memory, and the solver adopts the rows that have arrived before later steps, running at
+most `mirror.MAX_LEAD` steps ahead of the device. What needs the latest step (a live count, a
+report's events, a read-out) waits for it then. `prepare` does the next step's host work
+(growth, capture) ahead of time, for a caller with time to spare between steps.
 """
 
 from __future__ import annotations
@@ -131,6 +139,7 @@ class Solver:
         self.mirror = StepMirror(model.device, ftk.COUNTER_SLOTS, model.precision)
         self._first_nonfinite = None  # the first step whose row showed a non-finite state
         self._open_reports: dict = {}  # step -> weak reference to its StepReport, until its row arrives
+        self._cloud = None  # the packed output points (`pack_points`), made when first asked for
         self.fracture = None  # the FractureStage, made by `attach` when a step first needs it
         self.collisions = None
         self.self_collisions = None  # reference_2016 profile only
@@ -605,7 +614,7 @@ class Solver:
         0x00RRGGBB fragment colours. Reads the live count (waits, on a GPU, for the last step)."""
         m, t = self.model, state.topology
         kernels = m.precision.kernels("output")
-        if getattr(self, "_cloud", None) is None or self._cloud.shape[0] != m.particle_capacity:
+        if self._cloud is None or self._cloud.shape[0] != m.particle_capacity:
             self._cloud = wp.zeros(m.particle_capacity, dtype=kernels.CloudPoint, device=m.device)
         n = t.particle_count
         if n:
