@@ -73,15 +73,21 @@ def test_free_running_loop_reads_nothing_from_the_device_between_steps(monkeypat
     for _ in range(CAPTURE_AFTER_STEPS + 2):
         sim.step()
     reads = DeviceReads(monkeypatch, lambda: mirror_buffers(sim))
-    waits = sim.solver.mirror.waits
+    waits, throttled = sim.solver.mirror.waits, sim.solver.mirror.throttle_waits
     grown = sim.solver.fracture.grown if case == "fracture" else 0
     reports = []
     reads.active = True
     for _ in range(60):
         reports.append(sim.step())
     reads.active = False
-    assert reads.reads == []
-    assert sim.solver.mirror.waits == waits  # (throttle waits may happen on a GPU: the device is then busy)
+    # the one wait allowed: on a GPU, when the host is MAX_LEAD steps ahead, for the oldest of
+    # them (the device still has the others queued, so it never idles); never on the CPU
+    throttled = sim.solver.mirror.throttle_waits - throttled
+    assert [r for r in reads.reads if r != "synchronize_event"] == []
+    assert reads.reads.count("synchronize_event") == throttled
+    assert sim.solver.mirror.waits == waits
+    if device == "cpu":
+        assert throttled == 0
     assert sim.solver.mirror.in_flight <= MAX_LEAD
     launches = [r.launch for r in reports]
     fractures = sum(len(r.fractures) for r in reports)  # (resolving the reports afterwards waits)
