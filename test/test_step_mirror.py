@@ -179,3 +179,34 @@ def test_a_change_while_a_failed_step_is_in_flight_recovers_first(monkeypatch):
         for _ in range(6):
             assert sim.step().recovery is None
     assert np.isfinite(sim.positions()).all() and sim.recoveries == 1
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_recovery_from_the_flag_however_late_it_arrives(device):
+    """On every device, with the real asynchrony (none on the CPU, up to `MAX_LEAD` steps on a
+    GPU): a failing step is found within `MAX_LEAD` further steps without any wait, and the
+    recovery restores the checkpoint, reverts the change and reports the failing step."""
+    sim = dropped_box(device)
+    for _ in range(5):
+        sim.step()
+    before = sim.positions()
+    sim.update_params(**{"material.stiffness": 0.5})
+    v = sim.state.particle_qd.numpy()
+    v[3] = (np.nan, 0.0, 0.0)
+    sim.state.particle_qd.assign(v)
+    mirror = sim.solver.mirror
+    waits = mirror.waits
+    recovery = None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for _ in range(MAX_LEAD + 1):
+            recovery = sim.step().recovery
+            if recovery is not None:
+                break
+    assert recovery is not None and recovery.step == 6 and recovery.restored_step == 5
+    assert recovery.reverted == {"material.stiffness": (0.5, 1.0)}
+    assert mirror.waits == waits  # found without waiting for a step
+    assert sim.step_count == 5 and np.array_equal(sim.positions(), before)
+    for _ in range(5):
+        assert sim.step().recovery is None
+    assert np.isfinite(sim.positions()).all()
