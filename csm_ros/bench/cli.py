@@ -254,7 +254,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--profile-steps", type=_positive(int), default=20, help="steps of the profiled pass")
     p.add_argument("--precision", choices=PRECISIONS, default="float32", help="solver.precision")
     p.add_argument("--free-running", action="store_true",
-                   help="also time the steps free-running (a second run: no synchronisation or read between steps)")
+                   help="also time the steps free-running (a run of its own: no synchronisation or read between steps)")
     p.set_defaults(handler=cmd_speed)
 
     p = subs.add_parser("scale", parents=[common, kernels], help="size sweep on synthetic bodies")

@@ -6,8 +6,8 @@ per-stage breakdown comes from a separate pass of ``Simulation.step(profile=True
 synchronises around every stage (and skips the CUDA graph), so its total is larger than an
 unprofiled step; its shares are what it is for.
 
-Free-running mode (``--free-running``): a second simulation of the scene, warmed up alike, runs
-the same number of steps with no synchronisation and no report read between them - the way a
+Free-running mode (``--free-running``): another simulation of the scene (made, timed and
+dropped before the synchronised one), warmed up alike, runs the same number of steps with no synchronisation and no report read between them - the way a
 loop that only steps runs - timed as one span from a synchronised start to a synchronised end;
 its ms per step against the synchronised mean is what the host's running ahead of the device
 (`solver/mirror.py`) gains.
@@ -150,6 +150,8 @@ def measure_speed(scene, device: str, *, steps: int, warmup: int = 10, profile_s
                   free_running: bool = False) -> dict:
     """Time `steps` steps of `scene` on `device` after `warmup` untimed ones (which also
     compile kernels and capture the CUDA graph). Counts are live particles and clusters."""
+    # free-running first, on a simulation of its own that is gone before the timed one is made
+    free = measure_free_running(scene, device, steps=steps, warmup=warmup, overrides=overrides) if free_running else None
     t0 = time.perf_counter()
     sim, notes = build_simulation(scene, device, overrides)
     setup_s = time.perf_counter() - t0
@@ -182,8 +184,7 @@ def measure_speed(scene, device: str, *, steps: int, warmup: int = 10, profile_s
         "sim_time_s": float(sim.time),
         "notes": notes,
     }
-    if free_running:
-        free = measure_free_running(scene, device, steps=len(samples), warmup=warmup, overrides=overrides)
+    if free is not None:
         free["synchronised_over_free"] = result["step"]["mean_ms"] / free["ms_per_step"] if free["ms_per_step"] else 0.0
         result["free_running"] = free
     if profile_steps:
@@ -226,7 +227,7 @@ def speed_text(r: dict) -> str:
                                 for k, v in r[key].items()]))
     free = r.get("free_running")
     if free:
-        lines.append(f"\nfree-running (a second run, nothing read or synchronised between steps): {free['steps']} steps "
+        lines.append(f"\nfree-running (its own run, before the synchronised one; nothing read or synchronised between steps): {free['steps']} steps "
                      f"in {free['total_ms']:.2f} ms, {free['ms_per_step']:.4f} ms/step; synchronised mean / "
                      f"free-running = {free['synchronised_over_free']:.2f}x; waits for the device to catch up: "
                      f"{free['throttle_waits']}, for a step's row: {free['waits']}; fractures {free['fractures']}")
