@@ -1,7 +1,7 @@
-"""Buffer growth ahead of need (`Solver._prepare`, `GROW_AT`): the buffers grow while a live
-count passes a fraction of its capacity, so no split ever waits for room, and the growth and
-the new graph's capture never fall on the same step (nor, with `Simulation.prepare_step`
-called between steps as the node does, on any step)."""
+"""Buffer growth ahead of need (`Solver._grow_if_due`, `GROW_AT`): the buffers grow while a live
+count passes a fraction of its capacity, so no split ever waits for room; the growth follows a
+step's launch and the next step captures the new graph, so no step runs eagerly for it (and
+with `Simulation.prepare_step` called between steps, as the node does, no step pays either)."""
 
 import pytest
 
@@ -34,12 +34,13 @@ def test_capacity_grows_before_a_split_needs_it(device):
     assert all(s["need"] == 0 for s in steps), "a split waited for room"
     for s in steps:  # every step ran within its capacities, with room to spare but at growth
         assert all(n <= cap for n, cap in zip(s["live"], sim.model.capacities))
-    for i, s in enumerate(steps):
-        if s["grew"]:  # the growth step ran eagerly; the capture came with a later step
-            assert s["launch"] == "eager", i
+    for i, s in enumerate(steps[:-1]):
+        if s["grew"] and s["launch"] == "graph":  # grown after its launch: the next step captures
+            assert steps[i + 1]["launch"] == "capture", i
     captures = [i for i, s in enumerate(steps) if s["launch"] == "capture"]
-    assert all(not steps[i]["grew"] for i in captures)
-    assert sum(s["launch"] == "graph" for s in steps) >= 45
+    assert len(captures) <= sim.solver.fracture.grown + 1  # the first, then one per growth
+    assert "eager" not in {s["launch"] for s in steps[2:]}  # (no step runs eagerly for a growth)
+    assert sum(s["launch"] == "graph" for s in steps) >= 50
 
 
 @pytest.mark.parametrize("device", DEVICES)

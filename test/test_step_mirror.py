@@ -54,14 +54,22 @@ class DeviceReads:
             monkeypatch.setattr(wp, name, counted)
 
 
-def mirror_buffers(sim):
-    """The host mirrors the solver reads between steps: the step rows' and the event rings
-    (the current one and those of steps still in flight)."""
-    out = list(sim.solver.mirror.host_buffers())
+def mirror_buffers(sim, monkeypatch):
+    """A function listing the host mirrors the solver reads between steps: the step rows' and
+    every event ring mirror made so far (a growth makes a new one while the old one still has
+    the rows of steps in flight)."""
+    from csm_ros.solver.fracture import FractureStage
+
+    made = []
+    allocate = FractureStage._allocate
+
+    def recorded(stage):
+        allocate(stage)
+        made.append(stage.host_events)
+    monkeypatch.setattr(FractureStage, "_allocate", recorded)
     if sim.solver.fracture is not None:
-        out.append(sim.solver.fracture.host_events)
-    out += [tag for _, _, tag in sim.solver.mirror._in_flight if tag is not None]
-    return out
+        made.append(sim.solver.fracture.host_events)
+    return lambda: list(sim.solver.mirror.host_buffers()) + made
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -72,7 +80,7 @@ def test_free_running_loop_reads_nothing_from_the_device_between_steps(monkeypat
     sim = dropped_box(device) if case == "elastic" else pulled_bar(device, 0.05)
     for _ in range(CAPTURE_AFTER_STEPS + 2):
         sim.step()
-    reads = DeviceReads(monkeypatch, lambda: mirror_buffers(sim))
+    reads = DeviceReads(monkeypatch, mirror_buffers(sim, monkeypatch))
     waits, throttled = sim.solver.mirror.waits, sim.solver.mirror.throttle_waits
     grown = sim.solver.fracture.grown if case == "fracture" else 0
     reports = []

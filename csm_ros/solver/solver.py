@@ -9,8 +9,8 @@ the parameters or of the set of planes/projectiles the step runs eagerly and is 
 once `CAPTURE_AFTER_STEPS` steps have passed without one. A topology change (fracture) is part
 of the graph: the kernels launch over the buffer capacities and read the live counts from
 `state.topology.active` (`kernels/active.py`); only a reallocation of the buffers (outside the
-capture, before a step) makes the step be captured again. The buffers grow ahead of need
-(`GROW_AT`), by copies on the device that wait for nothing.
+capture, after a step's launch) makes the next step be captured again. The buffers grow
+ahead of need (`GROW_AT`), by copies on the device that wait for nothing.
 
 The host never waits for a step it has submitted: each step ends with its row of the
 `mirror.StepMirror` (the non-finite flag, the fracture counters) copied asynchronously to
@@ -297,9 +297,15 @@ class Solver:
         self._advance_state_clock(state, dt)
         control.advance(state.time)
         self._steps_unchanged += 1
-        wall_ms = 1e3 * (_time.perf_counter() - t0)
         if self._fracturing():
             self.fracture.step_submitted(state)
+        # growth after the launch, on the rows arrived so far (on the CPU this step's): its
+        # copies follow this step on the device and the next step captures the new graph, so
+        # no step runs eagerly for it
+        self._adopt(self.mirror.poll())
+        self._grow_if_due(state)
+        wall_ms = 1e3 * (_time.perf_counter() - t0)
+        if self._fracturing():
             report = StepReport(state.step, state.time, wall_ms, stages=self.pipeline.stages, timings=timings,
                                 launch=launch, resolve=lambda step=state.step: self._step_result(step))
             self._open_reports[state.step] = weakref.ref(report)
@@ -324,20 +330,24 @@ class Solver:
         launched). `step` does it first anyway; a caller with time to spare before the next step
         (the node, between frames) calls it then, so the step itself only launches. Returns
         what it did: "", "grow", "capture" or "grow+capture"."""
-        grew = self._prepare(state, spread=False)
+        self._prepare(state)
+        grew = self._grow_if_due(state)
         captured = self._capture(state)
         return "+".join(name for name, done in (("grow", grew), ("capture", captured)) if done)
 
-    def _prepare(self, state, spread: bool = True) -> bool:
-        """Before a step, outside the graph: adopt the rows that have arrived, then grow the
-        buffers when a live count passed `GROW_AT` of its capacity or a change did not fit (or
-        stop fracture at the cap). Growing waits for nothing: the copies follow the steps in
-        flight on the device. With `spread` (inside `step`) the step after a growth runs
-        eagerly and the next one captures the new graph, so the two costs fall on two steps
-        (`prepare` captures at once instead). Returns whether it grew."""
+    def _prepare(self, state) -> None:
+        """Before a step, outside the graph: adopt the rows that have arrived (waiting only when
+        `mirror.MAX_LEAD` steps are in flight) and make the fracture stage if it is missing."""
         self._adopt(self.mirror.throttle())
         if self.pipeline.fracture and self.fracture is None:
             self.attach(state, self._fragment_count)
+
+    def _grow_if_due(self, state) -> bool:
+        """Outside the graph (after a step's launch, or between steps): grow the buffers when a
+        live count of the last adopted step passed `GROW_AT` of its capacity or a change did
+        not fit (or stop fracture at the cap). Growing waits for nothing: the copies follow the
+        steps in flight on the device. The graph is captured again when next due. Returns
+        whether it grew."""
         if self.fracture is None:
             return False
         need, self.fracture.needs = self.fracture.needs, None
@@ -357,9 +367,7 @@ class Solver:
         state.reallocate(m, caps)
         self.notify_model_changed()
         self.fracture.grown += 1
-        self._graph = None  # captured again when due (spread: not before the next step)
-        if spread:
-            self._steps_unchanged = min(self._steps_unchanged, CAPTURE_AFTER_STEPS - 1)
+        self._graph = None  # (its buffers are gone: captured again when next due)
         return True
 
     def _room_ahead(self) -> tuple | None:
