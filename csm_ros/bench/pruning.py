@@ -73,11 +73,14 @@ def pruning_text(r: dict) -> str:
     pub = r.get("publishing", {})
     if pub.get("available"):
         rows = [["staging (device -> host)", pub["staging"]["median_ms"], pub["staging"]["p95_ms"]],
-                ["packing (points_to_cloud)", pub["packing"]["median_ms"], pub["packing"]["p95_ms"]],
+                ["message (packed_points_to_cloud)", pub["packing"]["median_ms"], pub["packing"]["p95_ms"]],
                 ["staging + packing (skipped without subscriber)", pub["staging_and_packing"]["median_ms"],
                  pub["staging_and_packing"]["p95_ms"]],
                 ["serialize_message (done by rclpy on publish)", pub["serialize"]["median_ms"],
                  pub["serialize"]["p95_ms"]]]
+        if "fields_staging_and_packing" in pub:
+            f = pub["fields_staging_and_packing"]
+            rows.append(["(for comparison: per-field staging + points_to_cloud)", f["median_ms"], f["p95_ms"]])
         out.append(f"\npublishing one cloud of {pub['points']} points ({pub['bytes']} bytes serialized):")
         out.append(table(["path", "ms median", "p95"], rows))
         out.append(f"no subscriber: none of it runs; saving {pub['saving_ms']:.3f} ms per step "

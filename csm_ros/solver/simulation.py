@@ -17,8 +17,17 @@ Non-finite states: every step ends with a device check of the positions and velo
 (`kernels/health.py`). When it finds an inf or NaN, the simulation goes back to its last
 checkpoint (a host copy taken before the first step and before every parameter change, so
 at most one per step) with the parameters in force then: the change that preceded the
-failure is refused, the step's report carries a `Recovery`, a RuntimeWarning says what
-happened and `recoveries` counts it. Commands (impulses, interactions) are not undone.
+failure is refused, the report of the step during which the host learnt of it carries a
+`Recovery`, a RuntimeWarning says what happened and `recoveries` counts it. Commands
+(impulses, interactions) are not undone.
+
+The host does not wait for a step to learn whether it stayed finite: the flag travels in the
+step's row of the solver's `mirror.StepMirror`, read once it has arrived. On the CPU that is
+right after the step; on a GPU up to `mirror.MAX_LEAD` steps later, so the steps submitted
+after the failing one are discarded with it (the checkpoint is older than all of them). A
+checkpoint is only ever taken of a state known to be finite: a parameter change first waits
+for the steps in flight and, if one of them failed, recovers before it applies (the refused
+change reverted, the new one kept; the next step's report carries that `Recovery`).
 """
 
 from __future__ import annotations
@@ -137,6 +146,7 @@ class Simulation:
         self.recoveries = 0
         self.last_recovery: Recovery | None = None
         self._checkpoint: Snapshot | None = None
+        self._unreported: Recovery | None = None  # a recovery made outside a step, for the next report
         check_memory(sum(len(b.positions) for b in scene.bodies), self.device)
         self._initial_topology = cluster_bodies(scene, int(self.params.solver_seed))
         self._body_radius = body_radii(scene, float(self.params.contact_particle_radius))
@@ -181,18 +191,37 @@ class Simulation:
         if self.guard and self._checkpoint is None:
             self._checkpoint = self.snapshot()
         report = self.solver.step(self.state, self.control, profile=profile)
-        if self.guard and self.solver.nonfinite():
-            report.recovery = self._recover()
+        if self.guard:
+            bad = self.solver.first_nonfinite_step()  # (never waits: the rows that have arrived)
+            if bad is not None:
+                report.recovery = self._recover(bad)
+            elif self._unreported is not None:
+                report.recovery, self._unreported = self._unreported, None
         return report
 
-    def _recover(self) -> Recovery:
+    def failed_unrecovered(self) -> bool:
+        """Whether a step already submitted left a non-finite state that the next step will
+        recover from (never waits: the steps whose rows have arrived; with `guard` only). A
+        consumer about to publish the current state skips it then."""
+        return self.guard and self.solver.first_nonfinite_step() is not None
+
+    def prepare_step(self) -> str:
+        """Do now what the next step would do before it launches - adopt the rows of the steps
+        that have finished, grow the buffers if due, capture the step graph if due - so the
+        step itself only launches (`Solver.prepare`). For a caller with time to spare (the node
+        between frames); returns what it did ("" if nothing, else "grow", "capture" or
+        "grow+capture")."""
+        return self.solver.prepare(self.state)
+
+    def _recover(self, bad_step: int) -> Recovery:
         snap = self._checkpoint
         reverted = {}
         for spec in PARAM_SPECS:
             new, old = self.params.get(spec.name), snap.params.get(spec.name)
             if new != old and spec.name != "solver.device":
                 reverted[spec.name] = (new, old)
-        rec = Recovery(self.state.step, self.state.time, snap.step, reverted)
+        dt = float(self.params.solver_dt)
+        rec = Recovery(bad_step, self.state.time - dt * (self.state.step - bad_step), snap.step, reverted)
         self.restore(snap)
         self.recoveries += 1
         self.last_recovery = rec
@@ -232,6 +261,13 @@ class Simulation:
         changed). With
         `guard`, the state before the change is kept as the checkpoint to recover to."""
         device = resolve_device(params.solver_device)
+        if self.guard and params != self.params and self._checkpoint is not None and self.solver.nonfinite():
+            # a step in flight failed: recover first (refusing the change it ran under), then
+            # apply what this call changes on top of the restored parameters
+            failed = self.params
+            self._unreported = self._recover(self.solver.first_nonfinite_step())
+            params = apply_overrides(self.params, {spec.name: params.get(spec.name) for spec in PARAM_SPECS
+                                                   if params.get(spec.name) != failed.get(spec.name)})
         if self.guard and params != self.params and (self._checkpoint is None
                                                      or self._checkpoint.step != self.state.step):
             self._checkpoint = self.snapshot()
@@ -295,6 +331,16 @@ class Simulation:
         cluster, strain = self.solver.particle_fields(self.state)
         return {"positions": self.state.particle_q, "fragment": self.state.particle_fragment,
                 "cluster": cluster, "strain": strain}
+
+    def packed_points(self, palette: np.ndarray) -> tuple[wp.array, int]:
+        """The live particles packed on the device in the published PointCloud2 layout
+        (`kernels/output.CloudPoint`, 28 bytes a point, `ros/pointcloud.POINT_DTYPE`): (device
+        array, live count); only its first `count` rows are this step's. `palette`: uint32 [P]
+        0x00RRGGBB colours cycled by fragment id."""
+        key = (self.device, np.asarray(palette, "<u4").tobytes())
+        if getattr(self, "_palette", (None,))[0] != key:
+            self._palette = (key, wp.array(np.asarray(palette, "<u4").view("<i4"), dtype=wp.int32, device=self.device))
+        return self.solver.pack_points(self.state, self._palette[1])
 
     def point_fields(self) -> dict[str, np.ndarray]:
         """Per-particle output fields (host copies): ``fragment`` int32 [N], ``cluster`` int32 [N]

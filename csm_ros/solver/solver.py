@@ -9,13 +9,22 @@ the parameters or of the set of planes/projectiles the step runs eagerly and is 
 once `CAPTURE_AFTER_STEPS` steps have passed without one. A topology change (fracture) is part
 of the graph: the kernels launch over the buffer capacities and read the live counts from
 `state.topology.active` (`kernels/active.py`); only a reallocation of the buffers (outside the
-capture, before a step) makes the step be captured again.
+capture, after a step's launch) makes the next step be captured again. The buffers grow
+ahead of need (`GROW_AT`), by copies on the device that wait for nothing.
+
+The host never waits for a step it has submitted: each step ends with its row of the
+`mirror.StepMirror` (the non-finite flag, the fracture counters) copied asynchronously to
+pinned memory, and the solver adopts the rows that have arrived before later steps, running at
+most `mirror.MAX_LEAD` steps ahead of the device. What needs the latest step (a live count, a
+report's events, a read-out) waits for it then. `prepare` does the next step's host work
+(growth, capture) ahead of time, for a caller with time to spare between steps.
 """
 
 from __future__ import annotations
 
 import time as _time
 import warnings
+import weakref
 
 import numpy as np
 import warp as wp
@@ -30,6 +39,7 @@ from .kernels.grips import GRIP_CHORD, GRIP_FLAGS_ONLY, GRIP_TANGENT
 from .kernels.profile import REFERENCE_2016, profile_code
 from .kernels.reductions import launch_per_cluster
 from .materials import MaterialTable, substep_ratio
+from .mirror import StepMirror
 from .params import SPEC_BY_NAME
 from .pipeline import Pipeline, build_pipeline
 from .reference_collisions import ReferenceCollisionStage
@@ -52,9 +62,10 @@ class StepReport:
         recovery: set by `Simulation.step` when the step ended non-finite and the simulation
             went back to its checkpoint (`simulation.Recovery`), else None.
 
-    With fracture on, `fractures` and the counts come from the step's device counters: the
-    first read waits (on a GPU) for the step's copy to the host, so a caller that only times
-    steps never synchronises.
+    With fracture on, `fractures` and the counts come from the step's row of the solver's
+    `mirror.StepMirror`: filled in as soon as that row has arrived (the solver reads rows
+    without waiting, between later steps); a read before that waits (on a GPU) for the step,
+    so a caller that only steps never synchronises.
     """
 
     def __init__(self, step: int, time: float, wall_ms: float, *, stages: tuple = (), timings: dict | None = None,
@@ -98,6 +109,10 @@ GRIP_TOUGHNESS_SCALE = 10.0
 #: graph; until then it runs eagerly.
 CAPTURE_AFTER_STEPS = 2
 
+#: With fracture, the buffers grow (doubling, within the model's cap) as soon as a live count
+#: passes this fraction of its capacity, before a split needs the room.
+GROW_AT = 0.75
+
 
 class Solver:
     """Stateless with respect to the scene: owns only scratch buffers and the captured graph."""
@@ -120,6 +135,11 @@ class Solver:
         self.materials = MaterialTable(model.device, model.body_material, model.precision)
         self.materials.update(params)
         self._allocate_scratch()
+        #: the steps' rows on the host (non-finite flag, fracture counters), read without waiting
+        self.mirror = StepMirror(model.device, ftk.COUNTER_SLOTS, model.precision)
+        self._first_nonfinite = None  # the first step whose row showed a non-finite state
+        self._open_reports: dict = {}  # step -> weak reference to its StepReport, until its row arrives
+        self._cloud = None  # the packed output points (`pack_points`), made when first asked for
         self.fracture = None  # the FractureStage, made by `attach` when a step first needs it
         self.collisions = None
         self.self_collisions = None  # reference_2016 profile only
@@ -256,39 +276,41 @@ class Solver:
                               vec3(*imp.angular)],
                       outputs=[state.particle_qd])
         self._sync_control(state, control)
+        self.mirror.before_launch(state.step)
         if profile:
             self._run_device_step(state, timings)
-        elif self.use_graph and (self._graph is not None or self._steps_unchanged >= CAPTURE_AFTER_STEPS):
-            key = (id(state), m.capacities)
-            if self._graph is None or self._graph_key != key:
+        else:
+            launch = "capture" if self._capture(state) else ("graph" if self._graph is not None else "eager")
+            ran = False
+            if self._graph is not None:
                 try:
-                    with wp.ScopedCapture(device=m.device) as capture:
-                        self._run_device_step(state, None)
                     # the first launch instantiates the graph: a graph CUDA cannot instantiate
                     # fails here, before anything ran
-                    wp.capture_launch(capture.graph)
-                    self._graph, self._graph_key, launch = capture.graph, key, "capture"
-                except Exception as exc:  # a stage that cannot be captured: step without a graph
-                    warnings.warn(f"graph capture failed ({type(exc).__name__}: {exc}); stepping without "
-                                  "a graph", RuntimeWarning, stacklevel=2)
-                    self.use_graph, self._graph = False, None
-            if launch == "capture":
-                pass  # the step ran as the new graph's first launch
-            elif self._graph is not None:
-                wp.capture_launch(self._graph)
-                launch = "graph"
-            else:
+                    wp.capture_launch(self._graph)
+                    ran = True
+                except Exception as exc:
+                    self._graph_failed(exc)
+                    launch = "eager"
+            if not ran:
                 self._run_device_step(state, None)
-        else:
-            self._run_device_step(state, None)
+        # (a fracturing step's row comes back with the event mirror its step copies into)
+        self.mirror.submitted(self.fracture.host_events if self._fracturing() else None)
         self._advance_state_clock(state, dt)
         control.advance(state.time)
         self._steps_unchanged += 1
-        wall_ms = 1e3 * (_time.perf_counter() - t0)
         if self._fracturing():
             self.fracture.step_submitted(state)
-            return StepReport(state.step, state.time, wall_ms, stages=self.pipeline.stages, timings=timings,
-                              launch=launch, resolve=lambda step=state.step: self._step_result(state, step))
+        # growth after the launch, on the rows arrived so far (on the CPU this step's): its
+        # copies follow this step on the device and the next step captures the new graph, so
+        # no step runs eagerly for it
+        self._adopt(self.mirror.poll())
+        self._grow_if_due(state)
+        wall_ms = 1e3 * (_time.perf_counter() - t0)
+        if self._fracturing():
+            report = StepReport(state.step, state.time, wall_ms, stages=self.pipeline.stages, timings=timings,
+                                launch=launch, resolve=lambda step=state.step: self._step_result(step))
+            self._open_reports[state.step] = weakref.ref(report)
+            return report
         return StepReport(state.step, state.time, wall_ms, stages=self.pipeline.stages, timings=timings,
                           launch=launch, counts=(t.particle_count, t.cluster_count, self.fragment_count))
 
@@ -298,46 +320,131 @@ class Solver:
     def attach(self, state, pieces: int) -> None:
         """Make the fracture stage for `state` (its step count and fragment ids) with `pieces`
         separate pieces to start from; called by `Simulation` and by `step` if needed."""
-        self.fracture = FractureStage(self.model, state, pieces)
+        self.fracture = FractureStage(self.model, state, pieces, resolve=self.resolve)
         self._fragment_count = int(pieces)
         self.pipeline = self._build_pipeline()
         self._invalidate_graph()
 
+    def prepare(self, state) -> str:
+        """What the next step needs done outside the graph, done now: adopt the rows that have
+        arrived, grow the buffers if they are due, capture the step graph if it is due (not
+        launched). `step` does it first anyway; a caller with time to spare before the next step
+        (the node, between frames) calls it then, so the step itself only launches. Returns
+        what it did: "", "grow", "capture" or "grow+capture"."""
+        self._prepare(state)
+        grew = self._grow_if_due(state)
+        captured = self._capture(state)
+        return "+".join(name for name, done in (("grow", grew), ("capture", captured)) if done)
+
     def _prepare(self, state) -> None:
-        """Before a step, outside the graph: adopt the last step's device counters and grow the
-        buffers a change that did not fit asked for (or stop fracture at the cap)."""
+        """Before a step, outside the graph: adopt the rows that have arrived (waiting only when
+        `mirror.MAX_LEAD` steps are in flight) and make the fracture stage if it is missing."""
+        self._adopt(self.mirror.throttle())
         if self.pipeline.fracture and self.fracture is None:
             self.attach(state, self._fragment_count)
+
+    def _grow_if_due(self, state) -> bool:
+        """Outside the graph (after a step's launch, or between steps): grow the buffers when a
+        live count of the last adopted step passed `GROW_AT` of its capacity or a change did
+        not fit (or stop fracture at the cap). Growing waits for nothing: the copies follow the
+        steps in flight on the device. The graph is captured again when next due. Returns
+        whether it grew."""
         if self.fracture is None:
-            return
-        self.fracture.resolve()
-        need = self.fracture.needs
-        if need is None:
-            return
-        self.fracture.needs = None
+            return False
+        need, self.fracture.needs = self.fracture.needs, None
         m = self.model
-        caps = m.grown_capacities(need)
-        if caps is None:  # (outlier clones that do not fit are skipped: warned once)
+        caps = m.grown_capacities(need) if need is not None else None
+        if need is not None and caps is None:  # (outlier clones that do not fit are skipped: warned once)
             if not self.fracture.exhausted:
                 warnings.warn("fracture buffers reached their cap: further fracture is disabled, simulation goes on",
                               RuntimeWarning, stacklevel=3)
                 self.fracture.exhausted = True
                 self._invalidate_graph()
-            return
+            return False
+        if caps is None and not self.fracture.exhausted:
+            caps = self._room_ahead()
+        if caps is None or caps == m.capacities:
+            return False
         state.reallocate(m, caps)
         self.notify_model_changed()
+        self.fracture.grown += 1
+        self._graph = None  # (its buffers are gone: captured again when next due)
+        return True
 
-    def _step_result(self, state, step: int):
+    def _room_ahead(self) -> tuple | None:
+        """Grown capacities when a live count (of the last adopted step) passed `GROW_AT` of its
+        capacity, within the cap; None when none did or the cap leaves no more room."""
+        m, c = self.model, self.fracture.last_counters
+        live = (int(c[ftk.LIVE_PARTICLES]), int(c[ftk.LIVE_CLUSTERS]), int(c[ftk.LIVE_MEMBERS]))
+        caps = m.capacities
+        if all(n <= GROW_AT * cap for n, cap in zip(live, caps)):
+            return None
+        limit = [max(16, int(m.capacity_cap * n)) for n in m.initial_counts]
+        want = tuple(min(limit[i], int(live[i] / GROW_AT) + 1) if live[i] > GROW_AT * caps[i] else caps[i]
+                     for i in range(3))
+        grown = m.grown_capacities(want)
+        return grown if grown is not None and grown != caps else None
+
+    def _capture(self, state) -> bool:
+        """Capture the step graph for `state` when it is due and missing (not launched); True
+        if it captured. A stage that cannot be captured turns graphs off (with a warning)."""
+        m = self.model
+        if not self.use_graph or (self._graph is None and self._steps_unchanged < CAPTURE_AFTER_STEPS):
+            return False
+        key = (id(state), m.capacities)
+        if self._graph is not None and self._graph_key == key:
+            return False
+        self._graph = None
+        try:
+            with wp.ScopedCapture(device=m.device) as capture:
+                self._run_device_step(state, None)
+        except Exception as exc:  # a stage that cannot be captured: step without a graph
+            self._graph_failed(exc)
+            return False
+        self._graph, self._graph_key = capture.graph, key
+        return True
+
+    def _graph_failed(self, exc) -> None:
+        warnings.warn(f"graph capture failed ({type(exc).__name__}: {exc}); stepping without a graph", RuntimeWarning,
+                      stacklevel=4)
+        self.use_graph, self._graph = False, None
+
+    def _step_result(self, step: int):
         res = self.fracture.result(step)
-        events = res["events"] if res is not None else []
-        c = res["counters"] if res is not None else None
-        pieces = int(c[ftk.PIECES]) if c is not None else self.fragment_count
-        return events, (state.particle_count, state.cluster_count, pieces)
+        if res is None:
+            return [], (0, 0, self.fragment_count)
+        c = res["counters"]
+        return res["events"], (int(c[ftk.LIVE_PARTICLES]), int(c[ftk.LIVE_CLUSTERS]), int(c[ftk.PIECES]))
+
+    # -- what the host learns from the steps (`mirror.StepMirror`) -----------------------------
+    def _adopt(self, rows) -> None:
+        for step, row, host_events in rows:
+            if self._first_nonfinite is None and self.mirror.nonfinite(row):
+                self._first_nonfinite = step
+            if host_events is not None and self.fracture is not None:
+                self.fracture.adopt(step, self.mirror.counters(row), host_events)
+                ref = self._open_reports.pop(step, None)
+                report = ref() if ref is not None else None
+                if report is not None:
+                    report._resolved()  # (its events and counts are here now: no wait)
+
+    def resolve(self) -> None:
+        """Wait for every submitted step and adopt its row (counts, events, the non-finite flag)."""
+        self._adopt(self.mirror.resolve())
+
+    def first_nonfinite_step(self) -> int | None:
+        """The first step whose state held an inf or NaN in a live position or velocity, among the
+        steps whose rows have arrived (the device flag of `kernels/health.py`, set at the end of
+        every step); never waits, so on a GPU it lags the submitted steps by up to
+        `mirror.MAX_LEAD` (on the CPU by none). None: none so far."""
+        self._adopt(self.mirror.poll())
+        return self._first_nonfinite
 
     def nonfinite(self) -> bool:
-        """Whether a step so far left an inf or NaN in a live position or velocity (the device
-        flag of `kernels/health.py`, set at the end of every step; reading it synchronises)."""
-        return bool(self._nonfinite.numpy()[0])
+        """Whether a step so far left an inf or NaN in a live position or velocity (waits for
+        every submitted step)."""
+        self.resolve()
+        return self._first_nonfinite is not None
 
     def _run_device_step(self, state, timings: dict | None) -> None:
         """Everything that runs on the device in one step (captured as one graph)."""
@@ -353,6 +460,7 @@ class Solver:
                 self.fracture.record(self, state, self.params)
                 wp.synchronize_device(self.model.device)
                 timings["fracture"] = 1e3 * (_time.perf_counter() - t)
+        self.mirror.record(self._nonfinite, self.fracture.counters if self._fracturing() else None)
 
     @staticmethod
     def _advance_state_clock(state, dt: float) -> None:
@@ -509,3 +617,19 @@ class Solver:
                               self.cluster_stretch],
                       outputs=[self._particle_cluster, self._particle_strain])
         return self._particle_cluster, self._particle_strain
+
+    def pack_points(self, state, palette: wp.array) -> tuple[wp.array, int]:
+        """The live particles in the published wire layout (`kernels/output.CloudPoint`, one
+        launch): (capacity-sized device array, live count). `palette`: int32 [P] device array of
+        0x00RRGGBB fragment colours. Reads the live count (waits, on a GPU, for the last step)."""
+        m, t = self.model, state.topology
+        kernels = m.precision.kernels("output")
+        if self._cloud is None or self._cloud.shape[0] != m.particle_capacity:
+            self._cloud = wp.zeros(m.particle_capacity, dtype=kernels.CloudPoint, device=m.device)
+        n = t.particle_count
+        if n:
+            wp.launch(kernels.pack_cloud_points, dim=n, device=m.device,
+                      inputs=[t.particle_offsets, t.particle_members, t.member_cluster, t.member_share,
+                              self.cluster_stretch, state.particle_q, state.particle_fragment, palette],
+                      outputs=[self._cloud])
+        return self._cloud, n
