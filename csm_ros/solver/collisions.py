@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from . import host_threads
 from .conditional import run_if
 from .kernels.collision import CONTACTS_MARK, CONTACTS_RESCALED, CONTACTS_UNSCALED
 from .kernels.reductions import launch_per_cluster
@@ -150,13 +151,13 @@ class CollisionStage:
         N, C = m.capacities[:2]
         x, v = state.particle_q, state.particle_qd
         self.grid.build(x, t.active, 2.0 * max_radius)
-        wp.launch(self.k.flag_particles_near, dim=N, device=m.device,
+        host_threads.launch(self.k.flag_particles_near, dim=N, device=m.device,
                   inputs=[t.active, t.particle_offsets, t.particle_members, t.member_cluster, self.cluster_near],
                   outputs=[self._particle_near])
         self.capped.zero_()
 
         def contact_pass(mode: int) -> None:
-            wp.launch_tiled(self.k.collide_particles, dim=[N], block_dim=CONTACT_LANES, device=m.device,
+            host_threads.launch(self.k.collide_particles, dim=[N], block_dim=CONTACT_LANES, device=m.device,
                             inputs=[t.active, self.grid.grid, x, v, t.rest_positions, t.particle_radius,
                                     t.particle_mass, state.particle_fragment, t.particle_body, state.particle_flags,
                                     self._particle_near, max_radius, SELF_CONTACT_REST_GAP, PIECE_CONTACT_SCALE,
@@ -176,7 +177,7 @@ class CollisionStage:
                            inputs=[t.active, t.cluster_offsets, t.member_particle, t.member_mass, t.cluster_mass64,
                                    self.cluster_near, x, self._dv],
                            outputs=[self._cluster_dv, self._cluster_dw, self._cluster_com])
-        wp.launch(self.k.apply_contact_impulses, dim=N, device=m.device,
+        host_threads.launch(self.k.apply_contact_impulses, dim=N, device=m.device,
                   inputs=[t.active, t.particle_offsets, t.particle_members, t.member_cluster, t.member_share,
                           self._particle_near, self._cluster_dv, self._cluster_dw, self._cluster_com, self._dv, OWN_SHARE, state.particle_flags, self._x,
                           state.sim_time, h, pl.struct, float(p.contact_friction), float(p.contact_restitution)],

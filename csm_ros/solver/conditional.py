@@ -15,6 +15,8 @@ from typing import Callable
 
 import warp as wp
 
+from . import host_threads
+
 
 def run_if(condition: wp.array, fn: Callable[[], None], *, graph_node: bool = True) -> None:
     """Run `fn` when ``condition[0] != 0`` (int32 device array); `fn` must be a no-op otherwise.
@@ -26,7 +28,9 @@ def run_if(condition: wp.array, fn: Callable[[], None], *, graph_node: bool = Tr
     skipped from the host.
     """
     device = condition.device
-    if device.is_cpu or (device.is_capturing and graph_node):
+    if device.is_cpu:
+        host_threads.run_if(condition, fn)  # (every host thread's graph: the same conditional)
+    elif device.is_capturing and graph_node:
         wp.capture_if(condition, on_true=fn)
     else:
         fn()

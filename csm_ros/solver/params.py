@@ -79,6 +79,9 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "floating-point precision of the state and the kernels: float32, or float64 (slower; follows the "
               "double-precision reference code, docs/PROFILES.md); switching migrates the state",
               choices=PRECISIONS),
+    ParamSpec("solver.cpu_threads", "int", 0, "1",
+              "host threads of a CPU step (0: every core this process may run on; 1: one thread); results "
+              "do not depend on it; ignored on CUDA", 0, 1024),
     ParamSpec("solver.seed", "int", 0, "1",
               "added to every body's clustering seed (k-means seeding); 0 keeps the scene's clusters", 0, 2**31 - 1,
               read_only=True),

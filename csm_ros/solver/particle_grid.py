@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import warp as wp
 
+from . import host_threads
 from .kernels.particle_grid import MAX_SCAN_BLOCKS, SCAN_BLOCK
 from .precision import SINGLE
 
@@ -59,15 +60,15 @@ class ParticleGridBuilder:
                              "pass capacity-sized arrays")
         g.inv_width = 1.0 / float(cell_width)
         cells = g.dim ** 3
-        wp.launch(k.clear_cells, dim=cells, inputs=[g], device=d)
-        wp.launch(k.count_particles, dim=self.capacity, inputs=[active, g, x], outputs=[self._key, self._slot],
+        host_threads.launch(k.clear_cells, dim=cells, inputs=[g], device=d)
+        host_threads.launch(k.count_particles, dim=self.capacity, inputs=[active, g, x], outputs=[self._key, self._slot],
                   device=d)
         wp.launch_tiled(k.scan_cells, dim=[cells // SCAN_BLOCK], inputs=[g.count], outputs=[g.start, self._block_total],
                         block_dim=SCAN_THREADS, device=d)
         wp.launch_tiled(k.scan_blocks, dim=[1], inputs=[self._block_total], outputs=[g.block_start],
                         block_dim=SCAN_THREADS, device=d)
-        wp.launch(k.add_block_starts, dim=cells, inputs=[g], device=d)
-        wp.launch(k.scatter_particles, dim=self.capacity,
+        host_threads.launch(k.add_block_starts, dim=cells, inputs=[g], device=d)
+        host_threads.launch(k.scatter_particles, dim=self.capacity,
                   inputs=[active, g, x, self._key, self._slot, int(not self._order_cells)],
                   outputs=[self._unordered], device=d)
         if self._order_cells:

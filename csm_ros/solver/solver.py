@@ -23,6 +23,7 @@ import warp as wp
 from .collisions import CollisionStage
 from .conditional import run_if
 from .control import Control
+from . import host_threads
 from .fracture import FractureStage
 from .interactions import InteractionTables
 from .kernels import topology_change as ftk
@@ -258,15 +259,15 @@ class Solver:
         if profile:
             self._run_device_step(state, timings)
         elif self.use_graph and (self._graph is not None or self._steps_unchanged >= CAPTURE_AFTER_STEPS):
-            key = (id(state), m.capacities)
+            threads = self.cpu_threads_for()
+            key = (id(state), m.capacities, threads)
             if self._graph is None or self._graph_key != key:
                 try:
-                    with wp.ScopedCapture(device=m.device) as capture:
-                        self._run_device_step(state, None)
+                    graph = host_threads.capture(m.device, threads, lambda: self._run_device_step(state, None))
                     # the first launch instantiates the graph: a graph CUDA cannot instantiate
                     # fails here, before anything ran
-                    wp.capture_launch(capture.graph)
-                    self._graph, self._graph_key, launch = capture.graph, key, "capture"
+                    host_threads.capture_launch(graph)
+                    self._graph, self._graph_key, launch = graph, key, "capture"
                 except Exception as exc:  # a stage that cannot be captured: step without a graph
                     warnings.warn(f"graph capture failed ({type(exc).__name__}: {exc}); stepping without "
                                   "a graph", RuntimeWarning, stacklevel=2)
@@ -274,7 +275,7 @@ class Solver:
             if launch == "capture":
                 pass  # the step ran as the new graph's first launch
             elif self._graph is not None:
-                wp.capture_launch(self._graph)
+                host_threads.capture_launch(self._graph)
                 launch = "graph"
             else:
                 self._run_device_step(state, None)
@@ -290,6 +291,13 @@ class Solver:
                               launch=launch, resolve=lambda step=state.step: self._step_result(state, step))
         return StepReport(state.step, state.time, wall_ms, stages=self.pipeline.stages, timings=timings,
                           launch=launch, counts=(t.particle_count, t.cluster_count, self.fragment_count))
+
+    def cpu_threads_for(self) -> int:
+        """Host threads a captured CPU step runs on (``solver.cpu_threads``, fewer for
+        a small scene: `host_threads.threads_for`); 1 on CUDA."""
+        if not wp.get_device(self.model.device).is_cpu:
+            return 1
+        return host_threads.threads_for(int(self.params.solver_cpu_threads), self.model.particle_capacity)
 
     def _fracturing(self) -> bool:
         return self.pipeline.fracture and self.fracture is not None
@@ -341,11 +349,12 @@ class Solver:
     def _run_device_step(self, state, timings: dict | None) -> None:
         """Everything that runs on the device in one step (captured as one graph)."""
         self._run_substeps(state, timings)
-        wp.launch(self.model.precision.kernels("health").flag_nonfinite, dim=self.model.particle_capacity, device=self.model.device,
+        host_threads.launch(self.model.precision.kernels("health").flag_nonfinite, dim=self.model.particle_capacity, device=self.model.device,
                   inputs=[state.topology.active, state.particle_q, state.particle_qd], outputs=[self._nonfinite])
         if self._fracturing():
             if timings is None:
-                self.fracture.record(self, state, self.params)
+                with host_threads.serial():  # (its rounds loop on the device: one host thread)
+                    self.fracture.record(self, state, self.params)
             else:
                 wp.synchronize_device(self.model.device)
                 t = _time.perf_counter()
@@ -402,7 +411,7 @@ class Solver:
         mat = self.materials.rows
 
         def grips(mode):
-            timed("grips", lambda: wp.launch(
+            timed("grips", lambda: host_threads.launch(
                 drive_grips, dim=N, device=dev,
                 inputs=[active, t.rest_positions, g.struct, state.sim_time, h, mode],
                 outputs=[x, v, state.particle_flags]))
@@ -425,7 +434,7 @@ class Solver:
                     outputs=[self._cluster_com, self._cluster_qbar, self._cluster_vel, self._cluster_transform,
                              self._cluster_fp_new, self._cluster_hardening_new, self.cluster_stretch,
                              self.cluster_stretch_dir]))
-            timed("integrate_goals", lambda: wp.launch(
+            timed("integrate_goals", lambda: host_threads.launch(
                 integrate_goals, dim=N, device=dev,
                 inputs=[active] + goal_model + [self._cluster_com, self._cluster_qbar, self._cluster_vel,
                                                 self._cluster_transform, state.particle_flags, t.particle_body, mat,
@@ -445,7 +454,7 @@ class Solver:
                                                     binding])
 
                     def particle_pass(it=it):
-                        wp.launch(strain_limit_particles, dim=N, device=dev,
+                        host_threads.launch(strain_limit_particles, dim=N, device=dev,
                                   inputs=[active] + particle_model + [t.cluster_width, self._cluster_com,
                                                                       self._cluster_qbar, self._cluster_transform,
                                                                       self._cluster_shift, self._cluster_spin,
@@ -466,7 +475,7 @@ class Solver:
                     timed("strain_limit", iteration)
             if pipe.self_collisions:  # S12: its moves are not in _x_corr, so they never become velocity
                 timed("self_collisions", lambda: self.self_collisions.run(state))
-            timed("finish_substep", lambda: wp.launch(
+            timed("finish_substep", lambda: host_threads.launch(
                 integrate.finish_substep, dim=N, device=dev,
                 inputs=[active, x, self._x_corr, state.particle_flags, 1.0 / h_vel, h, state.sim_time, pl.struct, cy.struct,
                         float(p.contact_friction), float(p.contact_restitution), profile],
@@ -474,7 +483,7 @@ class Solver:
             if pipe.grips and reference:
                 grips(GRIP_TANGENT)
             if pipe.projectiles:
-                timed("projectiles", lambda: wp.launch(
+                timed("projectiles", lambda: host_threads.launch(
                     push_out_of_projectiles, dim=N, device=dev,
                     inputs=[active, pr.struct, state.sim_time, h, dt_ratio, profile],
                     outputs=[x, v]))
@@ -482,7 +491,7 @@ class Solver:
                 apart = self.fracture.multi_piece if self._fracturing() else None
                 timed("collisions", lambda: self.collisions.run(self, state, h, apart, h_vel))
             if pipe.plastic and C > 0:
-                timed("commit_plastic", lambda: wp.launch(
+                timed("commit_plastic", lambda: host_threads.launch(
                     integrate.commit_plastic, dim=C, device=dev,
                     inputs=[active, self._cluster_fp_new, self._cluster_hardening_new],
                     outputs=[state.cluster_fp, state.cluster_hardening]))

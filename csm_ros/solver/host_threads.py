@@ -1,0 +1,610 @@
+"""Host threads: the CPU step spread over a pool of threads (``solver.cpu_threads``).
+
+A Warp CPU launch runs its ``dim`` threads one after another on the calling thread, and costs
+about 15-20 ns per thread of its launch dimension whatever the thread does. This module makes
+the heavy passes of a CPU step run on several cores and only over the live rows:
+
+**Row-range kernels.** `launch` (the launch call of the step's passes, in place of
+``wp.launch`` / ``wp.launch_tiled``) runs a CPU kernel through its *row-range variant*, built
+once per kernel module from the kernel's own source (`RowKernels`, the same idea as the
+float64 build of `precision`): the kernel body becomes a ``@wp.func`` of the row index (``p =
+wp.tid()`` becomes a parameter; a cluster kernel's ``c, lane = wp.tid()`` gets ``lane = 0`` and
+``wp.block_dim()`` 1, what the CPU ran before: blocks one lane wide), and a new kernel of launch
+dimension 1 loops that function over rows ``[n * part / parts, n * (part + 1) / parts)``. When
+the body starts with ``if p >= active[SLOT]: return`` (the live-count guard of `kernels/active`)
+the loop bound is ``min(dim, active[SLOT])``, read on the device at run time: the loop covers
+the live rows only, and a captured step still follows a fracture. Every row computes what the
+original kernel computed for it, with the same code, so the results do not depend on the
+number of parts (bit for bit), and one part reproduces the original kernel.
+
+**One graph per thread.** With ``cpu_threads`` = T > 1, `capture` records the step T times
+(recording does not run anything on the CPU: Warp's APIC records launches into a byte
+stream): part 0 by running the step's Python code, which also records everything that does
+not go through `launch` (memsets, scans, the fracture stage, kernels that must run alone);
+parts 1..T-1 by replaying the *program* part 0 logged: each split launch with that part's row
+range, each barrier, each `run_if` with its program. `ThreadedGraph.launch` replays part 0's
+graph on the calling thread and part k's on pool thread k at the same time (a ctypes call:
+the GIL is released, the replay is native; replays of different graphs share nothing but the
+kernels' code). Between dependent passes the graphs hold a *spin barrier* (`spin_barrier`, a
+one-thread kernel whose body is native C++ with ``__atomic`` builtins: generation counting,
+so it works across replays; it yields the core after a short spin, so an oversubscribed host
+still progresses). A split launch is preceded by a barrier unless nothing was recorded since
+the previous barrier (the APIC operation count tells), and followed by one; anything part 0
+runs alone therefore sits between two barriers every part passes. A `run_if` condition is read
+by every part between two barriers, so all parts take the same branch.
+
+**What runs alone.** Warp's CPU ``atomic_add/min/max`` are plain read-modify-writes, so a
+kernel that calls an atomic (directly or in a function it calls) or updates an array element
+in place (``a[i] += x`` is an atomic) runs on part 0 over all its rows, except the kernels of
+`FLAG_ATOMIC_KERNELS`, whose atomics only raise a counter that is read as "nonzero" (a lost
+increment cannot turn a nonzero count into zero). Kernels whose index is not a plain
+``wp.tid()`` assignment, launches of few rows (`MIN_ROWS_PER_PART`), everything inside a
+`serial` block (the fracture stage: its rounds loop with ``wp.capture_while``) and the eager
+(uncaptured) steps run on the calling thread. A small scene (fewer than
+`PARTICLES_PER_THREAD` particles per thread) uses fewer threads (`threads_for`).
+
+CUDA launches are exactly ``wp.launch`` / ``wp.launch_tiled`` as before; ``cpu_threads`` is
+ignored there.
+"""
+
+from __future__ import annotations
+
+import ast
+import ctypes
+import inspect
+import linecache
+import os
+import sys
+import textwrap
+import threading
+from contextlib import contextmanager
+
+import warp as wp
+
+#: Kernels whose atomics only raise a "nonzero" flag or counter (safe on several threads).
+FLAG_ATOMIC_KERNELS = frozenset({
+    "strain_limit_clusters",  # binding[iteration] += 1 where the limit binds: read as nonzero
+    "flag_clusters_near_other_pieces",  # near_count[0] += 1: read as nonzero (run_if)
+    "collide_particles",  # capped[0] += 1: read as nonzero (run_if)
+})
+#: Fewest rows per part for a kernel of one thread per row (a particle pass: tens of ns per
+#: row); a kernel of one block per row (a cluster pass: microseconds per row) splits at 2.
+MIN_ROWS_PER_PART = 2048
+#: A scene with fewer live particles than this per thread uses fewer threads.
+PARTICLES_PER_THREAD = 2500
+
+
+def default_threads() -> int:
+    """The cores this process may run on (its affinity mask; else ``os.cpu_count()``)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def threads_for(cpu_threads: int, particles: int) -> int:
+    """Threads a step of `particles` particles uses when ``solver.cpu_threads`` is
+    `cpu_threads` (0: `default_threads`)."""
+    t = int(cpu_threads) if int(cpu_threads) > 0 else default_threads()
+    return max(1, min(t, int(particles) // PARTICLES_PER_THREAD))
+
+
+# -- the spin barrier ---------------------------------------------------------------------------
+_BARRIER_SNIPPET = r"""
+#if !defined(__CUDA_ARCH__)
+    int* s = state.data;  // [0] arrivals, [1] generation, [2] timed out
+    const int gen = __atomic_load_n(s + 1, __ATOMIC_ACQUIRE);
+    if (__atomic_add_fetch(s, 1, __ATOMIC_ACQ_REL) == parts) {
+        __atomic_store_n(s, 0, __ATOMIC_RELAXED);
+        __atomic_store_n(s + 1, gen + 1, __ATOMIC_RELEASE);
+    } else {
+        long long spins = 0;
+        while (__atomic_load_n(s + 1, __ATOMIC_ACQUIRE) == gen) {
+            ++spins;
+            if (spins < 4096) {
+#if defined(__x86_64__) || defined(__i386__)
+                __builtin_ia32_pause();
+#elif defined(__aarch64__)
+                __builtin_arm_yield();
+#endif
+            } else {
+                // give the core to a thread that has not arrived yet (sched_yield, passed in
+                // as an address: the JIT-compiled kernel declares no libc function itself)
+                if (yield_fn != 0)
+                    ((void (*)())yield_fn)();
+                if (spins > 4096 + 20000000LL) {  // a part never came (a bug): do not hang
+                    __atomic_store_n(s + 2, 1, __ATOMIC_RELEASE);
+                    break;
+                }
+            }
+        }
+    }
+#endif
+"""
+
+
+@wp.func_native(_BARRIER_SNIPPET)
+def _spin_wait(state: wp.array(dtype=wp.int32), parts: int, yield_fn: wp.uint64): ...
+
+
+@wp.kernel
+def spin_barrier(state: wp.array(dtype=wp.int32), parts: int, yield_fn: wp.uint64):
+    """Wait until `parts` threads reached this barrier (``state``: int [3], zero at first;
+    `yield_fn`: the address of ``sched_yield``, 0 for none)."""
+    _spin_wait(state, parts, yield_fn)
+
+
+def _sched_yield_address() -> int:
+    try:
+        return int(ctypes.cast(ctypes.CDLL(None).sched_yield, ctypes.c_void_p).value or 0)
+    except (AttributeError, OSError):
+        return 0
+
+
+_YIELD = wp.uint64(_sched_yield_address())
+
+
+# -- row-range kernels --------------------------------------------------------------------------
+class RowKernel:
+    """The row-range variant of one kernel (`kernel`) and how it may be split."""
+
+    def __init__(self, kernel, rows_kernel, *, splittable: bool, per_block: bool):
+        self.kernel = kernel
+        self.rows = rows_kernel
+        self.splittable = splittable
+        self.per_block = per_block  # one block (a cluster) per row
+
+    def min_rows(self) -> int:
+        return 2 if self.per_block else MIN_ROWS_PER_PART
+
+
+def _is_call(node, attr: str) -> bool:
+    f = node.func if isinstance(node, ast.Call) else None
+    return (isinstance(f, ast.Attribute) and f.attr == attr and isinstance(f.value, ast.Name)
+            and f.value.id == "wp")
+
+
+#: Block-wide reductions (`kernels/reductions.py`): over one lane (the CPU) the value itself.
+_ONE_LANE_REDUCTIONS = ("block_sum", "block_max")
+
+
+class _OneLane(ast.NodeTransformer):
+    """``block_sum(v)`` / ``block_max(v)`` -> ``v``: Warp's CPU reduction over a block of one
+    lane returns its input (``tile_reduce_impl``'s block-dim-1 path), but it goes through a
+    shared tile, whose storage pointer is a static of the compiled module: two threads running
+    kernels of one module at once would share it."""
+
+    def visit_Call(self, node):
+        self.generic_visit(node)
+        if isinstance(node.func, ast.Name) and node.func.id in _ONE_LANE_REDUCTIONS and len(node.args) == 1:
+            return node.args[0]
+        return node
+
+
+class _RowBody(ast.NodeTransformer):
+    """``wp.tid()`` -> the row name, ``wp.block_dim()`` -> 1 (CPU blocks are one lane wide)."""
+
+    def __init__(self, row: str):
+        self.row = row
+
+    def visit_Call(self, node):
+        self.generic_visit(node)
+        if _is_call(node, "tid"):
+            return ast.copy_location(ast.Name(self.row, ast.Load()), node)
+        if _is_call(node, "block_dim"):
+            return ast.copy_location(ast.Constant(1), node)
+        return node
+
+
+def _decorator(node) -> str | None:
+    """``"func"`` / ``"kernel"`` for a ``@wp.func`` / ``@wp.kernel`` definition, else None."""
+    for dec in node.decorator_list:
+        call = isinstance(dec, ast.Call)
+        d = dec.func if call else dec
+        if isinstance(d, ast.Attribute) and isinstance(d.value, ast.Name) and d.value.id == "wp":
+            if d.attr == "kernel" or (d.attr == "func" and not call):
+                return d.attr
+    return None
+
+
+def _warp_function(namespace: dict, node):
+    """The user ``wp.Function`` a call node names in `namespace`, or None."""
+    f = node.func
+    obj = None
+    if isinstance(f, ast.Name):
+        obj = namespace.get(f.id)
+    elif isinstance(f, ast.Attribute) and isinstance(f.value, ast.Name) and f.value.id != "wp":
+        obj = getattr(namespace.get(f.value.id), f.attr, None)
+    if isinstance(obj, wp.Function) and getattr(obj, "func", None) is not None and obj.native_snippet is None:
+        return obj
+    return None
+
+
+def _scan_calls(tree, namespace: dict, seen: set) -> tuple[bool, bool]:
+    """(atomics, tiles): whether a definition, or a user function it calls, uses an atomic (or
+    updates an array element in place) / a tile operation."""
+    atomics = tiles = False
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call):
+            f = node.func
+            if isinstance(f, ast.Attribute) and isinstance(f.value, ast.Name) and f.value.id == "wp":
+                atomics |= f.attr.startswith("atomic_")
+                tiles |= f.attr.startswith("tile") or f.attr == "untile"
+            fn = _warp_function(namespace, node)
+            if fn is not None and id(fn) not in seen:
+                seen.add(id(fn))
+                try:
+                    sub = ast.parse(textwrap.dedent(inspect.getsource(fn.func)))
+                except (OSError, TypeError):
+                    return True, True
+                a, t = _scan_calls(sub, fn.func.__globals__, seen)
+                atomics, tiles = atomics or a, tiles or t
+        elif isinstance(node, ast.AugAssign) and isinstance(node.target, ast.Subscript):
+            atomics = True
+    return atomics, tiles
+
+
+def _live_bound(stmt, row: str, args: set):
+    """``ARR[SLOT]`` when `stmt` is ``if row >= ARR[SLOT] (or ...): return``, else None."""
+    if not (isinstance(stmt, ast.If) and not stmt.orelse and len(stmt.body) == 1
+            and isinstance(stmt.body[0], ast.Return) and stmt.body[0].value is None):
+        return None
+    test = stmt.test
+    if isinstance(test, ast.BoolOp) and isinstance(test.op, ast.Or):
+        test = test.values[0]
+    if (isinstance(test, ast.Compare) and len(test.ops) == 1 and isinstance(test.ops[0], ast.GtE)
+            and isinstance(test.left, ast.Name) and test.left.id == row
+            and isinstance(test.comparators[0], ast.Subscript)
+            and isinstance(test.comparators[0].value, ast.Name) and test.comparators[0].value.id in args):
+        return test.comparators[0]
+    return None
+
+
+def _row_defs(fn: ast.FunctionDef):
+    """(source of the row function and the rows kernel of kernel definition `fn` (one-lane
+    already), per_block), or None when its index is not a plain ``wp.tid()`` assignment."""
+    body = list(fn.body)
+    if body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant):
+        body = body[1:]  # the docstring
+    per_block = False
+    lane = None
+    row = None
+    for i, stmt in enumerate(body):
+        if isinstance(stmt, ast.Assign) and len(stmt.targets) == 1 and _is_call(stmt.value, "tid"):
+            t = stmt.targets[0]
+            if isinstance(t, ast.Name):
+                row = t.id
+            elif (isinstance(t, ast.Tuple) and len(t.elts) == 2
+                  and all(isinstance(e, ast.Name) for e in t.elts)):
+                row, lane, per_block = t.elts[0].id, t.elts[1].id, True
+            else:
+                return None
+            del body[i]
+            break
+    tids = sum(1 for s in body for n in ast.walk(s) if isinstance(n, ast.Call) and _is_call(n, "tid"))
+    if row is None:
+        if tids == 0:
+            return None
+        row = "rows_tid_"  # wp.tid() used inside expressions (``a[wp.tid()] = 0``)
+    elif tids:
+        return None
+    if lane is not None and lane != "_":
+        body.insert(0, ast.parse(f"{lane} = int(0)").body[0])
+    body = [_RowBody(row).visit(s) for s in body]
+    arg_names = [a.arg for a in fn.args.args]
+    bound = next((b for b in (_live_bound(s, row, set(arg_names)) for s in body[:3]) if b is not None), None)
+    name = fn.name
+    fdef = ast.FunctionDef(name=f"{name}__row", args=ast.arguments(
+        posonlyargs=[], args=list(fn.args.args) + [ast.arg(row, ast.Name("int", ast.Load()))], kwonlyargs=[],
+        kw_defaults=[], defaults=[]), body=body or [ast.Pass()], decorator_list=[ast.parse("wp.func").body[0].value],
+        returns=None, type_params=[])
+    call_args = ", ".join(arg_names)
+    limit = f"    rows_count_ = wp.min(rows_count_, {ast.unparse(bound)})\n" if bound is not None else ""
+    rows = (f"@wp.kernel\n"
+            f"def {name}__rows({', '.join(ast.unparse(a) for a in fn.args.args)}, rows_n_: int, rows_part_: int,"
+            f" rows_parts_: int):\n"
+            f"    rows_count_ = rows_n_\n{limit}"
+            f"    rows_first_ = (rows_count_ * rows_part_) // rows_parts_\n"
+            f"    rows_last_ = (rows_count_ * (rows_part_ + 1)) // rows_parts_\n"
+            f"    for rows_i_ in range(rows_first_, rows_last_):\n"
+            f"        {name}__row({call_args}{', ' if call_args else ''}rows_i_)\n")
+    return ast.unparse(ast.fix_missing_locations(fdef)) + "\n\n\n" + rows, per_block
+
+
+_rows_lock = threading.RLock()
+_namespaces: dict[str, dict] = {}  # kernel module name -> the namespace of its row-range build
+_rows: dict[int, RowKernel | None] = {}
+
+
+def _rows_namespace(module) -> dict:
+    """The row-range build of kernel module `module`: its ``@wp.func`` definitions one lane
+    wide (`_OneLane`), a row function and a rows kernel per kernel, executed in a copy of the
+    module's namespace (structs and constants stay the module's own) as the Warp module
+    ``<module>__rows``; imported functions of sibling modules are replaced by their builds."""
+    name = module.__name__
+    if name in _namespaces:
+        return _namespaces[name]
+    package = name.rpartition(".")[0]
+    namespace = dict(vars(module))
+    namespace["__name__"] = f"{name}__rows"
+    namespace["wp"] = wp
+    for key, value in list(namespace.items()):
+        owner = getattr(getattr(value, "func", None), "__module__", None) if isinstance(value, wp.Function) else None
+        if owner and owner != name and owner.rpartition(".")[0] == package and owner in sys.modules:
+            namespace[key] = _rows_namespace(sys.modules[owner]).get(value.func.__name__, value)
+    tree = ast.parse(inspect.getsource(module))
+    funcs, kernels = [], []
+    for node in tree.body:
+        kind = _decorator(node) if isinstance(node, ast.FunctionDef) else None
+        if kind == "func":
+            funcs.append(ast.unparse(ast.fix_missing_locations(_OneLane().visit(node))))
+        elif kind == "kernel":
+            node = _OneLane().visit(node)
+            got = _row_defs(node)
+            if got is not None:
+                kernels.append((node, got))
+    source = "\n\n\n".join(funcs + [src for _, (src, _) in kernels]) + "\n"
+    filename = f"<row-range build of {name}>"
+    linecache.cache[filename] = (len(source), None, source.splitlines(True), filename)
+    exec(compile(source, filename, "exec"), namespace)
+    options = wp.get_module(name).options
+    wp.get_module(f"{name}__rows").options.update(
+        {k: options[k] for k in ("enable_backward", "fast_math", "mode") if k in options})
+    info = {}
+    for node, (_, per_block) in kernels:
+        atomics, tiles = _scan_calls(node, namespace, set())
+        if not tiles:
+            info[node.name] = (namespace[f"{node.name}__rows"], (not atomics) or node.name in FLAG_ATOMIC_KERNELS,
+                               per_block)
+    namespace["__row_kernels__"] = info
+    _namespaces[name] = namespace
+    return namespace
+
+
+def row_kernel(kernel) -> RowKernel | None:
+    """The row-range variant of `kernel` (None: it has none and launches as written). The
+    variants of all kernels of the kernel's module are built together, into one Warp module
+    (one compilation)."""
+    got = _rows.get(id(kernel), False)
+    if got is not False:
+        return got
+    with _rows_lock:
+        module = sys.modules.get(kernel.func.__module__)
+        rk = None
+        if module is not None and getattr(module, kernel.func.__name__, None) is kernel:
+            try:
+                got = _rows_namespace(module)["__row_kernels__"].get(kernel.func.__name__)
+            except (OSError, TypeError, SyntaxError):
+                got = None
+            if got is not None:
+                rk = RowKernel(kernel, got[0], splittable=got[1], per_block=got[2])
+        _rows[id(kernel)] = rk
+        return rk
+
+
+# -- recording the parts ------------------------------------------------------------------------
+class _Split:
+    __slots__ = ("rows", "args", "n", "parts", "device")
+
+    def __init__(self, rows, args, n, parts, device):
+        self.rows, self.args, self.n, self.parts, self.device = rows, args, n, parts, device
+
+    def launch(self, part: int) -> None:
+        if part < self.parts:
+            wp.launch(self.rows, dim=1, inputs=[*self.args, self.n, part, self.parts], device=self.device)
+
+
+class _Barrier:
+    __slots__ = ()
+
+
+class _If:
+    __slots__ = ("condition", "program")
+
+    def __init__(self, condition, program):
+        self.condition, self.program = condition, program
+
+
+class _Recorder:
+    """Part 0's capture: logs the program the other parts replay."""
+
+    def __init__(self, parts: int, barrier: wp.array, device):
+        self.parts, self.state, self.device = parts, barrier, device
+        self.program: list = []
+        self.serial = 0  # depth of `serial` blocks
+        self._count_at_barrier = -1  # APIC operation count right after the last barrier
+
+    def _op_count(self) -> int:
+        from warp._src.context import runtime  # noqa: PLC0415
+        cap = runtime._apic_capture
+        return int(runtime.core.wp_apic_get_operation_count(cap.apic_state)) if cap is not None else -2
+
+    def barrier(self, *, if_needed: bool = False) -> None:
+        if if_needed and self._op_count() == self._count_at_barrier:
+            return
+        wp.launch(spin_barrier, dim=1, inputs=[self.state, self.parts, _YIELD], device=self.device)
+        self.program.append(_Barrier())
+        self._count_at_barrier = self._op_count()
+
+    def split(self, rk: RowKernel, args: list, n: int, parts: int) -> None:
+        self.barrier(if_needed=True)
+        item = _Split(rk.rows, args, n, parts, self.device)
+        item.launch(0)
+        self.program.append(item)
+        self.barrier()
+
+
+_recorder: _Recorder | None = None  # set while part 0 of a threaded step is captured
+
+
+def _replay(program: list, part: int, state: wp.array, parts: int, device) -> None:
+    for item in program:
+        if isinstance(item, _Split):
+            item.launch(part)
+        elif isinstance(item, _Barrier):
+            wp.launch(spin_barrier, dim=1, inputs=[state, parts, _YIELD], device=device)
+        else:
+            wp.capture_if(item.condition, on_true=lambda sub=item.program: _replay(sub, part, state, parts, device))
+
+
+def launch(kernel, dim, *, inputs=(), outputs=(), device=None, block_dim: int | None = None) -> None:
+    """Launch `kernel` over `dim` rows like ``wp.launch`` (``wp.launch_tiled`` with
+    `block_dim`). On CUDA exactly that; on the CPU through the kernel's row-range variant:
+    over the live rows, and split over the threads of a threaded capture (module docstring)."""
+    dev = wp.get_device(device)
+    rk = row_kernel(kernel) if dev.is_cpu else None
+    n = dim if isinstance(dim, int) else (int(dim[0]) if len(dim) == 1 else None)
+    if rk is None or n is None:
+        if block_dim is None:
+            wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=dev)
+        else:
+            wp.launch_tiled(kernel, dim=dim, inputs=inputs, outputs=outputs, device=dev, block_dim=block_dim)
+        return
+    args = [*inputs, *outputs]
+    rec = _recorder
+    if rec is not None and not rec.serial and rk.splittable:
+        parts = min(rec.parts, n // rk.min_rows())
+        if parts > 1:
+            rec.split(rk, args, int(n), parts)
+            return
+    wp.launch(rk.rows, dim=1, inputs=[*args, int(n), 0, 1], device=dev)
+
+
+def run_if(condition: wp.array, fn) -> None:
+    """``wp.capture_if(condition, on_true=fn)`` on the CPU; inside a threaded capture every part
+    records the same conditional (read between barriers)."""
+    rec = _recorder
+    if rec is None or rec.serial:
+        wp.capture_if(condition, on_true=fn)
+        return
+    rec.barrier(if_needed=True)
+    outer, sub = rec.program, []
+    rec.program = sub
+    try:
+        wp.capture_if(condition, on_true=fn)
+    finally:
+        rec.program = outer
+    outer.append(_If(condition, sub))
+    rec.barrier()
+
+
+@contextmanager
+def serial():
+    """Launches inside run on one thread (part 0) over all their rows, as written."""
+    rec = _recorder
+    if rec is not None:
+        rec.serial += 1
+    try:
+        yield
+    finally:
+        if rec is not None:
+            rec.serial -= 1
+
+
+# -- the pool and the threaded graph ------------------------------------------------------------
+class _Pool:
+    """Worker threads that replay graphs (one per worker) when asked."""
+
+    def __init__(self):
+        self._workers: list = []
+        self._lock = threading.Lock()
+
+    def ensure(self, count: int) -> None:
+        with self._lock:
+            while len(self._workers) < count:
+                w = _Worker(len(self._workers) + 1)
+                self._workers.append(w)
+
+    def run(self, states: list, own) -> list:
+        """Replay ``states[k]`` (APIC recording states) on worker k+1 and `own()` here."""
+        self.ensure(len(states))
+        workers = self._workers[:len(states)]
+        for w in workers:
+            w.wait_idle()
+        for w, s in zip(workers, states):
+            w.submit(s)
+        own()
+        return workers
+
+
+class _Worker:
+    def __init__(self, index: int):
+        from warp._src.context import runtime  # noqa: PLC0415
+        self._replay = runtime.core.wp_apic_cpu_replay_state
+        self._go = threading.Event()
+        self._idle = threading.Event()
+        self._idle.set()
+        self._state = None
+        self.ok = True
+        self.thread = threading.Thread(target=self._loop, name=f"csm-host-{index}", daemon=True)
+        self.thread.start()
+
+    def submit(self, state) -> None:
+        self._idle.clear()
+        self._state = state
+        self._go.set()
+
+    def wait_idle(self) -> None:
+        self._idle.wait()
+
+    def _loop(self) -> None:
+        while True:
+            self._go.wait()
+            self._go.clear()
+            self.ok = bool(self._replay(self._state))  # (ctypes: without the GIL)
+            self._state = None
+            self._idle.set()
+
+
+_pool = _Pool()
+
+
+class ThreadedGraph:
+    """A captured step as one graph per thread (`capture`); `launch` replays them together."""
+
+    def __init__(self, graphs: list, barrier: wp.array):
+        self.graphs, self.barrier = graphs, barrier
+        self.parts = len(graphs)
+
+    def launch(self) -> None:
+        workers = _pool.run([g.apic_state for g in self.graphs[1:]], lambda: wp.capture_launch(self.graphs[0]))
+        for w in workers:
+            w.wait_idle()  # (before the graphs can be released)
+        if not all(w.ok for w in workers):
+            raise RuntimeError("a host thread failed to replay its part of the step")
+        if self.barrier.numpy()[2]:
+            raise RuntimeError("a host-thread barrier timed out (the parts of the step disagree)")
+
+
+def capture(device, threads: int, fn):
+    """Capture `fn` (the device part of a step) as a graph: ``wp.ScopedCapture`` on CUDA or with
+    one thread, else a `ThreadedGraph` of `threads` parts."""
+    global _recorder
+    dev = wp.get_device(device)
+    if dev.is_cuda or threads <= 1:
+        with wp.ScopedCapture(device=dev) as cap:
+            fn()
+        return cap.graph
+    barrier = wp.zeros(3, dtype=wp.int32, device=dev)
+    rec = _Recorder(threads, barrier, dev)
+    _recorder = rec
+    try:
+        with wp.ScopedCapture(device=dev) as cap:
+            fn()
+            rec.barrier(if_needed=True)  # everyone finishes the step together
+    finally:
+        _recorder = None
+    graphs = [cap.graph]
+    for part in range(1, threads):
+        with wp.ScopedCapture(device=dev) as cap:
+            _replay(rec.program, part, barrier, threads, dev)
+        graphs.append(cap.graph)
+    return ThreadedGraph(graphs, barrier)
+
+
+def capture_launch(graph) -> None:
+    """Launch a graph from `capture`."""
+    if isinstance(graph, ThreadedGraph):
+        graph.launch()
+    else:
+        wp.capture_launch(graph)
