@@ -7,6 +7,7 @@
     csm_bench pruning   --scene NAME [--device DEV]
     csm_bench graph     --scene NAME [--device DEV] [--steps N]
     csm_bench precision --scene NAME [--device DEV] [--steps N]   (float64 against float32)
+    csm_bench threads   [--scenes A,B] [--threads 1,2,4,N] [--steps N]   (CPU host-thread scaling)
     csm_bench node      --scene broken_heart --seconds S [--realtime-factor F]
     csm_bench conformance [--profile reference_2016|csm] [--run TEXT] [--frames N]
     csm_bench stability | accuracy | conformance   (csm_ros/bench/stability.py, accuracy.py, conformance.py)
@@ -174,6 +175,28 @@ def cmd_precision(args, argv) -> int:
     return 0
 
 
+def cmd_threads(args, argv) -> int:
+    from .provenance import run_header
+    from .report import emit
+    from .threads import DEFAULT_SCENES, default_thread_counts, run_threads, threads_text
+
+    scenes = [s for s in (args.scenes or ",".join(DEFAULT_SCENES)).split(",") if s]
+    threads = args.threads or default_thread_counts()
+    r = run_threads(scenes, threads, steps=args.steps, warmup=args.warmup, block=args.block)
+    emit(run_header(argv, ["cpu"]), threads_text(r), r, args.json)
+    return 0
+
+
+def _thread_counts(text: str) -> list[int]:
+    try:
+        out = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: thread counts are integers, e.g. 1,2,4,16") from None
+    if not out or any(t < 1 for t in out):
+        raise argparse.ArgumentTypeError(f"{text!r}: give thread counts of at least 1")
+    return out
+
+
 def cmd_node(args, argv) -> int:
     from .node_e2e import node_text, run_node
     from .provenance import run_header
@@ -296,6 +319,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = _alternating_parser(subs, "precision", [common, kernels], "solver.precision float64 against float32",
                             scene="broken_heart", steps=300, warmup=10, block=10)
     p.set_defaults(handler=cmd_precision)
+
+    p = subs.add_parser("threads", parents=[common, kernels],
+                        help="CPU step time at 1, 2, 4, ... N host threads (solver.cpu_threads), alternating")
+    p.add_argument("--scenes", default=None, help="comma-separated scenes (default: every bundled scene)")
+    p.add_argument("--threads", type=_thread_counts, default=None,
+                   help="thread counts, the first is the baseline (default: 1, 2, 4, ... every core)")
+    p.add_argument("--steps", type=_positive(int), default=200, help="timed steps of each thread count")
+    p.add_argument("--warmup", type=_nonneg_int, default=20)
+    p.add_argument("--block", type=_positive(int), default=10, help="steps per alternating block")
+    p.set_defaults(handler=cmd_threads)
 
     p = subs.add_parser("node", parents=[common], help="the real node end to end with one subscriber")
     p.add_argument("--scene", default="broken_heart")

@@ -28,6 +28,7 @@ import warnings
 import numpy as np
 import warp as wp
 
+from . import host_threads
 from .conditional import run_if
 from .kernels import topology_change as tk
 from .kernels.profile import profile_code
@@ -159,7 +160,8 @@ class FractureStage:
             wp.launch(tk.select_best, dim=N, device=d, inputs=[t, w])
             launch_per_cluster(tk.select_decide, C, device=d, inputs=[t, w, self.counters[tk.UNDECIDED:]],
                                outputs=[])
-        wp.capture_while(self.counters[tk.UNDECIDED:tk.UNDECIDED + 1], round_)
+        with host_threads.serial():  # (a device-side loop: on one host thread)
+            wp.capture_while(self.counters[tk.UNDECIDED:tk.UNDECIDED + 1], round_)
         wp.launch(tk.chosen_flags, dim=C, device=d, inputs=[t, w])
         self.scanner.exclusive_scan(w.cluster_flag, w.cluster_scan, self.counters, tk.CHOSEN)
         self.scanner.exclusive_scan(w.cluster_value, w.cluster_scan2, self.counters, tk.CLONE_BOUND)
@@ -169,7 +171,7 @@ class FractureStage:
                                    int(bool(params.fracture_delay_repeated)), solver.materials.rows, threshold],
                            outputs=[])
         wp.launch(tk.hole_clusters, dim=C, device=d, inputs=[t, w])
-        wp.launch(tk.clone_count, dim=N, device=d, inputs=[t, state.particle_q, w])
+        host_threads.launch(tk.clone_count, dim=N, device=d, inputs=[t, state.particle_q, w])
         self.scanner.exclusive_scan(w.particle_flag, w.particle_scan, self.counters, tk.CLONES)
         wp.launch(tk.clone_apply, dim=N, device=d, inputs=[t, r, w])
 
@@ -194,14 +196,14 @@ class FractureStage:
         self.scanner.exclusive_scan(w.particle_flag, w.particle_scan, self.counters, tk.KEPT_PARTICLES)
         self.scanner.exclusive_scan(w.particle_value, w.particle_scan2, self.scan_total, 1)
         # compaction into the staged arrays, then back
-        wp.launch(tk.scatter_members, dim=K, device=d, inputs=[t, w, st])
-        wp.launch(tk.gather_particles, dim=N, device=d, inputs=[t, r, w, st, sr])
-        wp.launch(tk.scatter_clusters, dim=C, device=d, inputs=[t, r, w, st, sr])
+        host_threads.launch(tk.scatter_members, dim=K, device=d, inputs=[t, w, st])
+        host_threads.launch(tk.gather_particles, dim=N, device=d, inputs=[t, r, w, st, sr])
+        host_threads.launch(tk.scatter_clusters, dim=C, device=d, inputs=[t, r, w, st, sr])
         wp.launch(tk.write_events, dim=C, device=d, inputs=[w, state.sim_time, self.events])
         wp.launch(tk.advance_event_head, dim=1, device=d, inputs=[w])
-        wp.launch(tk.commit_members, dim=K, device=d, inputs=[t, st, w])
-        wp.launch(tk.commit_particles, dim=N + 1, device=d, inputs=[t, r, st, sr, w])
-        wp.launch(tk.commit_clusters, dim=C + 1, device=d, inputs=[t, r, st, sr, w])
+        host_threads.launch(tk.commit_members, dim=K, device=d, inputs=[t, st, w])
+        host_threads.launch(tk.commit_particles, dim=N + 1, device=d, inputs=[t, r, st, sr, w])
+        host_threads.launch(tk.commit_clusters, dim=C + 1, device=d, inputs=[t, r, st, sr, w])
         wp.launch(tk.commit_counts, dim=1, device=d, inputs=[t, w])
         launch_per_cluster(tk.rederive_clusters, C, device=d, inputs=[t], outputs=[])
         # fragments
@@ -211,7 +213,8 @@ class FractureStage:
             wp.launch(pk.link_round_start, dim=1, device=d, inputs=[w])
             wp.launch(pk.link_hook, dim=N, device=d, inputs=[t, g, w])
             wp.launch(pk.link_compress, dim=C, device=d, inputs=[t, g])
-        wp.capture_while(self.counters[tk.LINKING:tk.LINKING + 1], link_round)
+        with host_threads.serial():  # (a device-side loop: on one host thread)
+            wp.capture_while(self.counters[tk.LINKING:tk.LINKING + 1], link_round)
         wp.launch(pk.piece_sizes, dim=N, device=d, inputs=[t, g])
         wp.launch(pk.piece_claims, dim=C, device=d, inputs=[t, r, g])
         wp.launch(pk.piece_winners, dim=C, device=d, inputs=[t, r, g])

@@ -67,11 +67,14 @@ FLAG_ATOMIC_KERNELS = frozenset({
     "flag_clusters_near_other_pieces",  # near_count[0] += 1: read as nonzero (run_if)
     "collide_particles",  # capped[0] += 1: read as nonzero (run_if)
 })
+#: Launch CPU kernels through their row-range variants (False: as written, one thread; for
+#: comparisons).
+ROW_KERNELS = True
 #: Fewest rows per part for a kernel of one thread per row (a particle pass: tens of ns per
 #: row); a kernel of one block per row (a cluster pass: microseconds per row) splits at 2.
-MIN_ROWS_PER_PART = 2048
+MIN_ROWS_PER_PART = 512
 #: A scene with fewer live particles than this per thread uses fewer threads.
-PARTICLES_PER_THREAD = 2500
+PARTICLES_PER_THREAD = 1000
 
 
 def default_threads() -> int:
@@ -142,6 +145,19 @@ def _sched_yield_address() -> int:
 
 
 _YIELD = wp.uint64(_sched_yield_address())
+
+
+@wp.func_native("""
+#if !defined(__CUDA_ARCH__)
+    return __atomic_fetch_add(claims.data + slot, chunk, __ATOMIC_RELAXED);
+#else
+    return 0;
+#endif
+""")
+def rows_claim(claims: wp.array(dtype=wp.int32), slot: int, chunk: int) -> int:
+    """The first of the next `chunk` rows of a split launch (``claims[slot]`` counts the rows
+    handed out, a real atomic: Warp's CPU ``atomic_add`` is not one)."""
+    ...
 
 
 # -- row-range kernels --------------------------------------------------------------------------
@@ -300,14 +316,22 @@ def _row_defs(fn: ast.FunctionDef):
         returns=None, type_params=[])
     call_args = ", ".join(arg_names)
     limit = f"    rows_count_ = wp.min(rows_count_, {ast.unparse(bound)})\n" if bound is not None else ""
+    call = f"{name}__row({call_args}{', ' if call_args else ''}rows_i_)"
     rows = (f"@wp.kernel\n"
             f"def {name}__rows({', '.join(ast.unparse(a) for a in fn.args.args)}, rows_n_: int, rows_part_: int,"
-            f" rows_parts_: int):\n"
+            f" rows_parts_: int, rows_claims_: wp.array(dtype=wp.int32), rows_slot_: int, rows_chunk_: int):\n"
             f"    rows_count_ = rows_n_\n{limit}"
-            f"    rows_first_ = (rows_count_ * rows_part_) // rows_parts_\n"
-            f"    rows_last_ = (rows_count_ * (rows_part_ + 1)) // rows_parts_\n"
-            f"    for rows_i_ in range(rows_first_, rows_last_):\n"
-            f"        {name}__row({call_args}{', ' if call_args else ''}rows_i_)\n")
+            f"    if rows_slot_ < 0:\n"
+            f"        rows_first_ = (rows_count_ * rows_part_) // rows_parts_\n"
+            f"        rows_last_ = (rows_count_ * (rows_part_ + 1)) // rows_parts_\n"
+            f"        for rows_i_ in range(rows_first_, rows_last_):\n"
+            f"            {call}\n"
+            f"    else:\n"
+            f"        rows_first_ = rows_claim(rows_claims_, rows_slot_, rows_chunk_)\n"
+            f"        while rows_first_ < rows_count_:\n"
+            f"            for rows_i_ in range(rows_first_, wp.min(rows_first_ + rows_chunk_, rows_count_)):\n"
+            f"                {call}\n"
+            f"            rows_first_ = rows_claim(rows_claims_, rows_slot_, rows_chunk_)\n")
     return ast.unparse(ast.fix_missing_locations(fdef)) + "\n\n\n" + rows, per_block
 
 
@@ -328,6 +352,7 @@ def _rows_namespace(module) -> dict:
     namespace = dict(vars(module))
     namespace["__name__"] = f"{name}__rows"
     namespace["wp"] = wp
+    namespace["rows_claim"] = rows_claim
     for key, value in list(namespace.items()):
         owner = getattr(getattr(value, "func", None), "__module__", None) if isinstance(value, wp.Function) else None
         if owner and owner != name and owner.rpartition(".")[0] == package and owner in sys.modules:
@@ -383,15 +408,37 @@ def row_kernel(kernel) -> RowKernel | None:
 
 
 # -- recording the parts ------------------------------------------------------------------------
-class _Split:
-    __slots__ = ("rows", "args", "n", "parts", "device")
+#: Row-claim slots of a threaded graph (one per split launch; beyond them: static row ranges).
+CLAIM_SLOTS = 4096
+#: Claims per thread of a split launch of one thread per row (a block-per-row launch claims one row at a time).
+CLAIMS_PER_THREAD = 8
 
-    def __init__(self, rows, args, n, parts, device):
-        self.rows, self.args, self.n, self.parts, self.device = rows, args, n, parts, device
+_no_claims: dict = {}
+
+
+def _static_claims(device) -> wp.array:
+    """A placeholder claims array for launches with static row ranges (slot -1)."""
+    key = str(device)
+    if key not in _no_claims:
+        _no_claims[key] = wp.zeros(1, dtype=wp.int32, device=device)
+    return _no_claims[key]
+
+
+class _Split:
+    """One split launch: the parts claim chunks of rows from ``claims[slot]`` (dynamic, so a
+    pass whose work sits in a few rows, the contacts of one impact, still spreads)."""
+
+    __slots__ = ("rows", "args", "n", "parts", "device", "claims", "slot", "chunk")
+
+    def __init__(self, rk: RowKernel, args, n, parts, device, claims, slot):
+        self.rows, self.args, self.n, self.parts, self.device = rk.rows, args, n, parts, device
+        self.claims, self.slot = (claims, slot) if slot < claims.shape[0] else (_static_claims(device), -1)
+        self.chunk = 1 if rk.per_block else max(32, n // (parts * CLAIMS_PER_THREAD))
 
     def launch(self, part: int) -> None:
         if part < self.parts:
-            wp.launch(self.rows, dim=1, inputs=[*self.args, self.n, part, self.parts], device=self.device)
+            wp.launch(self.rows, dim=1, inputs=[*self.args, self.n, part, self.parts, self.claims, self.slot,
+                                                self.chunk], device=self.device)
 
 
 class _Barrier:
@@ -410,7 +457,9 @@ class _Recorder:
 
     def __init__(self, parts: int, barrier: wp.array, device):
         self.parts, self.state, self.device = parts, barrier, device
+        self.claims = wp.zeros(CLAIM_SLOTS, dtype=wp.int32, device=device)
         self.program: list = []
+        self.splits = 0
         self.serial = 0  # depth of `serial` blocks
         self._count_at_barrier = -1  # APIC operation count right after the last barrier
 
@@ -428,7 +477,8 @@ class _Recorder:
 
     def split(self, rk: RowKernel, args: list, n: int, parts: int) -> None:
         self.barrier(if_needed=True)
-        item = _Split(rk.rows, args, n, parts, self.device)
+        item = _Split(rk, args, n, parts, self.device, self.claims, self.splits)
+        self.splits += 1
         item.launch(0)
         self.program.append(item)
         self.barrier()
@@ -452,7 +502,7 @@ def launch(kernel, dim, *, inputs=(), outputs=(), device=None, block_dim: int | 
     `block_dim`). On CUDA exactly that; on the CPU through the kernel's row-range variant:
     over the live rows, and split over the threads of a threaded capture (module docstring)."""
     dev = wp.get_device(device)
-    rk = row_kernel(kernel) if dev.is_cpu else None
+    rk = row_kernel(kernel) if dev.is_cpu and ROW_KERNELS else None
     n = dim if isinstance(dim, int) else (int(dim[0]) if len(dim) == 1 else None)
     if rk is None or n is None:
         if block_dim is None:
@@ -467,7 +517,7 @@ def launch(kernel, dim, *, inputs=(), outputs=(), device=None, block_dim: int | 
         if parts > 1:
             rec.split(rk, args, int(n), parts)
             return
-    wp.launch(rk.rows, dim=1, inputs=[*args, int(n), 0, 1], device=dev)
+    wp.launch(rk.rows, dim=1, inputs=[*args, int(n), 0, 1, _static_claims(dev), -1, 1], device=dev)
 
 
 def run_if(condition: wp.array, fn) -> None:
@@ -559,12 +609,27 @@ class _Worker:
 _pool = _Pool()
 
 
+def _count(program: list) -> tuple[int, int]:
+    splits = barriers = 0
+    for item in program:
+        if isinstance(item, _Split):
+            splits += 1
+        elif isinstance(item, _Barrier):
+            barriers += 1
+        else:
+            s, b = _count(item.program)
+            splits, barriers = splits + s, barriers + b
+    return splits, barriers
+
+
 class ThreadedGraph:
     """A captured step as one graph per thread (`capture`); `launch` replays them together."""
 
-    def __init__(self, graphs: list, barrier: wp.array):
-        self.graphs, self.barrier = graphs, barrier
+    def __init__(self, graphs: list, barrier: wp.array, claims: wp.array, program: list):
+        self.graphs, self.barrier, self.claims = graphs, barrier, claims
         self.parts = len(graphs)
+        #: split launches and barriers per replay at most (all conditional branches taken)
+        self.splits, self.barriers = _count(program)
 
     def launch(self) -> None:
         workers = _pool.run([g.apic_state for g in self.graphs[1:]], lambda: wp.capture_launch(self.graphs[0]))
@@ -590,6 +655,7 @@ def capture(device, threads: int, fn):
     _recorder = rec
     try:
         with wp.ScopedCapture(device=dev) as cap:
+            rec.claims.zero_()  # (before the first barrier: no part claims rows before it)
             fn()
             rec.barrier(if_needed=True)  # everyone finishes the step together
     finally:
@@ -599,7 +665,7 @@ def capture(device, threads: int, fn):
         with wp.ScopedCapture(device=dev) as cap:
             _replay(rec.program, part, barrier, threads, dev)
         graphs.append(cap.graph)
-    return ThreadedGraph(graphs, barrier)
+    return ThreadedGraph(graphs, barrier, rec.claims, rec.program)
 
 
 def capture_launch(graph) -> None:

@@ -1,0 +1,137 @@
+"""The CPU step on several host threads (``solver.cpu_threads``, `solver.host_threads`).
+
+Every row of a split pass computes what the one-thread kernel computes for it, with the same
+code; the only atomics run on several threads raise "nonzero" counters. So a step's result does
+not depend on the thread count, bit for bit: each bundled fracture scene is stepped at 1, 2 and
+4 threads (through splits, collisions and the fracture stage) and the states are compared
+exactly. The row-range kernels at one thread also reproduce the kernels as written.
+"""
+
+import os
+
+import numpy as np
+import pytest
+import warp as wp
+
+from csm_ros.bench.scene_source import load_bench_scene
+from csm_ros.bench.speed import build_simulation
+from csm_ros.solver import host_threads
+from csm_ros.solver.params import ParamError, SimParams, apply_overrides
+
+#: The bundled scenes with fracture, and steps that take each a few steps past its first split.
+FRACTURE_SCENES = {"twisting_bar_fracture": 245, "projectile_plate_brittle": 30, "projectile_plate_ductile": 105,
+                   "fracturing_ball": 50, "broken_heart": 70}
+
+
+@pytest.fixture
+def split_small(monkeypatch):
+    """Split every pass even in small test scenes (the production thresholds keep small
+    launches on one thread)."""
+    monkeypatch.setattr(host_threads, "PARTICLES_PER_THREAD", 1)
+    monkeypatch.setattr(host_threads, "MIN_ROWS_PER_PART", 64)
+
+
+def _run(scene_name: str, steps: int, threads: int, *, row_kernels: bool = True):
+    host_threads.ROW_KERNELS = row_kernels
+    try:
+        scene, _ = load_bench_scene(scene_name)
+        sim, _ = build_simulation(scene, "cpu", {"solver.cpu_threads": threads})
+        fractures = sum(len(sim.step().fractures) for _ in range(steps))
+        graph = sim.solver._graph
+        parts = graph.parts if isinstance(graph, host_threads.ThreadedGraph) else 1
+        splits = graph.splits if isinstance(graph, host_threads.ThreadedGraph) else 0
+        return {"x": sim.positions(), "v": sim.velocities(), "counts": (sim.particle_count, sim.cluster_count),
+                "fractures": fractures, "parts": parts, "splits": splits, "graph": graph is not None}
+    finally:
+        host_threads.ROW_KERNELS = True
+
+
+def _same(a, b) -> bool:
+    return a["counts"] == b["counts"] and np.array_equal(a["x"], b["x"]) and np.array_equal(a["v"], b["v"])
+
+
+@pytest.mark.parametrize("scene_name", sorted(FRACTURE_SCENES))
+def test_fracture_scene_is_bit_identical_at_1_2_and_4_threads(scene_name, split_small):
+    steps = FRACTURE_SCENES[scene_name]
+    runs = {t: _run(scene_name, steps, t) for t in (1, 2, 4)}
+    for t, r in runs.items():
+        assert r["graph"] and r["parts"] == t  # replayed as a graph of t parts
+    assert runs[4]["splits"] > 10  # the passes really were split
+    assert runs[1]["fractures"] > 0  # the fracture stage ran its split passes too
+    assert runs[1]["fractures"] == runs[2]["fractures"] == runs[4]["fractures"]
+    assert _same(runs[1], runs[2]) and _same(runs[1], runs[4])
+
+
+def test_row_kernels_reproduce_the_kernels_as_written():
+    """One thread through the row-range variants (live rows only, block reductions over one
+    lane) ends bit for bit where the kernels launched as written over the capacities do."""
+    a = _run("broken_heart", 30, 1, row_kernels=True)
+    b = _run("broken_heart", 30, 1, row_kernels=False)
+    assert a["fractures"] == b["fractures"] and _same(a, b)
+
+
+def test_cpu_threads_parameter_validation():
+    p = SimParams()
+    assert p.solver_cpu_threads == 0  # every core
+    assert apply_overrides(p, {"solver.cpu_threads": 3}).solver_cpu_threads == 3
+    assert apply_overrides(p, {"solver.cpu_threads": 2.0}).solver_cpu_threads == 2
+    for bad in (-1, 1025, 1.5, "2", True):
+        with pytest.raises(ParamError):
+            apply_overrides(p, {"solver.cpu_threads": bad})
+
+
+def test_default_threads_follow_the_affinity_mask():
+    try:
+        expected = len(os.sched_getaffinity(0))
+    except AttributeError:
+        expected = os.cpu_count()
+    assert host_threads.default_threads() == expected
+    assert host_threads.threads_for(0, 10**9) == expected
+    assert host_threads.threads_for(5, 10**9) == 5
+    assert host_threads.threads_for(8, 2 * host_threads.PARTICLES_PER_THREAD) == 2  # a small scene uses fewer
+    assert host_threads.threads_for(8, 10) == 1
+
+
+def test_cpu_threads_change_at_run_time(split_small):
+    """A running simulation switched from 1 to 3 threads and back is captured again with that
+    many parts and stays bit-identical to one that never switched."""
+    scene, _ = load_bench_scene("projectile_plate_brittle")
+    fixed, _ = build_simulation(scene, "cpu", {"solver.cpu_threads": 1})
+    switched, _ = build_simulation(scene, "cpu", {"solver.cpu_threads": 1})
+    parts = []
+    for k in range(36):
+        if k in (12, 24):
+            switched.update_params(**{"solver.cpu_threads": 3 if k == 12 else 1})
+        fixed.step()
+        switched.step()
+        g = switched.solver._graph
+        parts.append(g.parts if isinstance(g, host_threads.ThreadedGraph) else (1 if g is not None else 0))
+    assert 3 in parts[12:24] and parts[-1] == 1 and 3 not in parts[:12]
+    assert np.array_equal(fixed.positions(), switched.positions())
+    assert np.array_equal(fixed.velocities(), switched.velocities())
+
+
+def test_cuda_launch_path_is_the_plain_launch(monkeypatch):
+    """On CUDA `host_threads.launch` is ``wp.launch`` / ``wp.launch_tiled`` with the same
+    arguments (no row variant, no extra argument); checked by recording the calls."""
+    calls = []
+    monkeypatch.setattr(wp, "launch", lambda *a, **kw: calls.append(("launch", a, kw)))
+    monkeypatch.setattr(wp, "launch_tiled", lambda *a, **kw: calls.append(("tiled", a, kw)))
+
+    class FakeCuda:
+        is_cpu, is_cuda = False, True
+
+    monkeypatch.setattr(host_threads.wp, "get_device", lambda d=None: FakeCuda())
+    from csm_ros.solver.kernels import health, shape_matching
+    host_threads.launch(health.flag_nonfinite, dim=7, inputs=[1, 2, 3], outputs=[4], device="cuda:0")
+    host_threads.launch(shape_matching.match_clusters, [5], inputs=[1], outputs=[2], device="cuda:0", block_dim=128)
+    assert calls[0][0] == "launch" and calls[0][1] == (health.flag_nonfinite,)
+    assert calls[0][2]["dim"] == 7 and calls[0][2]["inputs"] == [1, 2, 3] and calls[0][2]["outputs"] == [4]
+    assert calls[1][0] == "tiled" and calls[1][2]["block_dim"] == 128 and calls[1][2]["dim"] == [5]
+
+
+def test_kernels_with_atomics_or_tiles_are_not_split():
+    from csm_ros.solver.kernels import particle_grid, scan, strain_limit
+    assert not host_threads.row_kernel(particle_grid.count_particles).splittable  # atomic slots
+    assert host_threads.row_kernel(strain_limit.strain_limit_clusters).splittable  # a "nonzero" counter only
+    assert host_threads.row_kernel(scan._scan_chunks) is None  # tile scan: launched as written
