@@ -44,7 +44,7 @@ def run_threads_scene(scene_name: str, threads: list[int], *, steps: int, warmup
                 and np.array_equal(sim.positions(), base.positions())
                 and np.array_equal(sim.velocities(), base.velocities()))
         rows.append({
-            "cpu_threads": int(t), "threads_used": int(sim.solver.cpu_threads_for(sim.state)), "step": s,
+            "cpu_threads": int(t), "threads_used": int(sim.solver.cpu_threads_for()), "step": s,
             "speedup_median": b["median_ms"] / s["median_ms"], "speedup_mean": b["mean_ms"] / s["mean_ms"],
             "same_state_as_first": bool(same),
         })

@@ -173,7 +173,7 @@ class FractureStage:
         wp.launch(tk.hole_clusters, dim=C, device=d, inputs=[t, w])
         host_threads.launch(tk.clone_count, dim=N, device=d, inputs=[t, state.particle_q, w])
         self.scanner.exclusive_scan(w.particle_flag, w.particle_scan, self.counters, tk.CLONES)
-        wp.launch(tk.clone_apply, dim=N, device=d, inputs=[t, r, w])
+        host_threads.launch(tk.clone_apply, dim=N, device=d, inputs=[t, r, w])
 
     def _rebuild(self, state, params, t, r, w) -> None:
         m, d, tk, pk = self.model, self.model.device, self.tk, self.pk
@@ -186,7 +186,7 @@ class FractureStage:
         # outlier clones (marked by outlier_mark in a step whose outlier test found any)
         self.scanner.exclusive_scan(w.particle_value, w.particle_scan, self.counters, tk.OUTLIERS)
         wp.launch(tk.outlier_fits, dim=1, device=d, inputs=[t, w, N])
-        wp.launch(tk.outlier_apply, dim=N, device=d, inputs=[t, r, w])
+        host_threads.launch(tk.outlier_apply, dim=N, device=d, inputs=[t, r, w])
         # which clusters and particles stay, and where they go
         wp.launch(tk.performed_flags, dim=C, device=d, inputs=[t, w])
         self.scanner.exclusive_scan(w.performed, w.event_rank, self.scan_total, 0)
@@ -222,7 +222,7 @@ class FractureStage:
         self.scanner.exclusive_scan(g.fresh, g.fresh_rank, self.scan_total, 2)
         wp.launch(pk.piece_ids, dim=C, device=d, inputs=[t, r, g, w, state.piece_fragment])
         wp.launch(pk.piece_commit, dim=C, device=d, inputs=[t, r, g, w, self.scan_total, 2, state.piece_fragment])
-        wp.launch(pk.particle_fragments, dim=N, device=d, inputs=[t, r, g])
+        host_threads.launch(pk.particle_fragments, dim=N, device=d, inputs=[t, r, g])
 
     # -- the host part (after the step) --------------------------------------------------------
     def step_submitted(self, state) -> None:

@@ -50,6 +50,7 @@ ignored there.
 from __future__ import annotations
 
 import ast
+import atexit
 import ctypes
 import inspect
 import linecache
@@ -66,6 +67,7 @@ FLAG_ATOMIC_KERNELS = frozenset({
     "strain_limit_clusters",  # binding[iteration] += 1 where the limit binds: read as nonzero
     "flag_clusters_near_other_pieces",  # near_count[0] += 1: read as nonzero (run_if)
     "collide_particles",  # capped[0] += 1: read as nonzero (run_if)
+    "cluster_centres",  # counters[CANDIDATES], counters[OUTLIER_HINT]: read as nonzero (run_if, outlier_fits)
 })
 #: Launch CPU kernels through their row-range variants (False: as written, one thread; for
 #: comparisons).
@@ -74,7 +76,7 @@ ROW_KERNELS = True
 #: row); a kernel of one block per row (a cluster pass: microseconds per row) splits at 2.
 MIN_ROWS_PER_PART = 512
 #: A scene with fewer live particles than this per thread uses fewer threads.
-PARTICLES_PER_THREAD = 1000
+PARTICLES_PER_THREAD = 1500
 
 
 def default_threads() -> int:
@@ -92,7 +94,37 @@ def threads_for(cpu_threads: int, particles: int) -> int:
     return max(1, min(t, int(particles) // PARTICLES_PER_THREAD))
 
 
-# -- the spin barrier ---------------------------------------------------------------------------
+# -- the spin barrier and the start signal ------------------------------------------------------
+#: How a waiting thread waits (native C++, `_WAIT_SNIPPET`): ``__builtin_ia32_pause`` for the
+#: first `SPIN_PAUSES` polls, then ``sched_yield`` for `SPIN_YIELDS` more, then ``usleep`` of
+#: `SLEEP_US` between polls (an idle pool then costs little CPU; a step starting after such a
+#: pause waits up to that long for the threads). The libc functions come in as addresses: the
+#: JIT-compiled kernel declares none itself.
+SPIN_PAUSES = 4096
+SPIN_YIELDS = 2048
+SLEEP_US = 200
+#: A barrier gives up (and the step raises) after this many sleeps (about a minute): a part
+#: that never comes is a bug, and hanging the process would hide it.
+BARRIER_SLEEPS = 300000
+
+_WAIT_SNIPPET = r"""
+        ++polls;
+        if (polls < spin_pauses) {
+#if defined(__x86_64__) || defined(__i386__)
+            __builtin_ia32_pause();
+#elif defined(__aarch64__)
+            __builtin_arm_yield();
+#endif
+        } else if (polls < spin_pauses + spin_yields) {
+            if (yield_fn != 0)
+                ((void (*)())yield_fn)();
+        } else {
+            if (sleep_fn != 0)
+                ((void (*)(unsigned int))sleep_fn)((unsigned int)sleep_us);
+            ++sleeps;
+        }
+"""
+
 _BARRIER_SNIPPET = r"""
 #if !defined(__CUDA_ARCH__)
     int* s = state.data;  // [0] arrivals, [1] generation, [2] timed out
@@ -101,50 +133,100 @@ _BARRIER_SNIPPET = r"""
         __atomic_store_n(s, 0, __ATOMIC_RELAXED);
         __atomic_store_n(s + 1, gen + 1, __ATOMIC_RELEASE);
     } else {
-        long long spins = 0;
+        long long polls = 0, sleeps = 0;
         while (__atomic_load_n(s + 1, __ATOMIC_ACQUIRE) == gen) {
-            ++spins;
-            if (spins < 4096) {
-#if defined(__x86_64__) || defined(__i386__)
-                __builtin_ia32_pause();
-#elif defined(__aarch64__)
-                __builtin_arm_yield();
-#endif
-            } else {
-                // give the core to a thread that has not arrived yet (sched_yield, passed in
-                // as an address: the JIT-compiled kernel declares no libc function itself)
-                if (yield_fn != 0)
-                    ((void (*)())yield_fn)();
-                if (spins > 4096 + 20000000LL) {  // a part never came (a bug): do not hang
-                    __atomic_store_n(s + 2, 1, __ATOMIC_RELEASE);
-                    break;
-                }
+""" + _WAIT_SNIPPET + r"""
+            if (sleeps > give_up) {  // a part never came (a bug): do not hang
+                __atomic_store_n(s + 2, 1, __ATOMIC_RELEASE);
+                break;
             }
         }
     }
 #endif
 """
 
+_START_SNIPPET = r"""
+#if !defined(__CUDA_ARCH__)
+    // go: [0] launches, [1] releases, then per part [launches seen, releases seen]
+    int* g = go.data;
+    int* seen = g + 2 + 2 * part;
+    long long polls = 0, sleeps = 0;
+    int result = 0;
+    for (;;) {
+        const int launches = __atomic_load_n(g, __ATOMIC_ACQUIRE);
+        if (launches != seen[0]) {
+            seen[0] = launches;
+            result = 1;
+            break;
+        }
+        const int releases = __atomic_load_n(g + 1, __ATOMIC_ACQUIRE);
+        if (releases != seen[1]) {
+            seen[1] = releases;
+            break;
+        }
+""" + _WAIT_SNIPPET + r"""
+    }
+    run.data[0] = result;
+#endif
+"""
+
 
 @wp.func_native(_BARRIER_SNIPPET)
-def _spin_wait(state: wp.array(dtype=wp.int32), parts: int, yield_fn: wp.uint64): ...
+def _barrier_wait(state: wp.array(dtype=wp.int32), parts: int, yield_fn: wp.uint64, sleep_fn: wp.uint64,
+                  spin_pauses: int, spin_yields: int, sleep_us: int, give_up: int): ...
+
+
+@wp.func_native(_START_SNIPPET)
+def _start_wait(go: wp.array(dtype=wp.int32), part: int, run: wp.array(dtype=wp.int32), yield_fn: wp.uint64,
+                sleep_fn: wp.uint64, spin_pauses: int, spin_yields: int, sleep_us: int): ...
+
+
+@wp.func_native("""
+#if !defined(__CUDA_ARCH__)
+    __atomic_add_fetch(go.data + slot, 1, __ATOMIC_ACQ_REL);
+#endif
+""")
+def _signal(go: wp.array(dtype=wp.int32), slot: int): ...
 
 
 @wp.kernel
-def spin_barrier(state: wp.array(dtype=wp.int32), parts: int, yield_fn: wp.uint64):
-    """Wait until `parts` threads reached this barrier (``state``: int [3], zero at first;
-    `yield_fn`: the address of ``sched_yield``, 0 for none)."""
-    _spin_wait(state, parts, yield_fn)
+def spin_barrier(state: wp.array(dtype=wp.int32), parts: int, yield_fn: wp.uint64, sleep_fn: wp.uint64,
+                 spin_pauses: int, spin_yields: int, sleep_us: int, give_up: int):
+    """Wait until `parts` threads reached this barrier (``state``: int [3], zero at first)."""
+    _barrier_wait(state, parts, yield_fn, sleep_fn, spin_pauses, spin_yields, sleep_us, give_up)
 
 
-def _sched_yield_address() -> int:
+@wp.kernel
+def wait_for_start(go: wp.array(dtype=wp.int32), part: int, run: wp.array(dtype=wp.int32), yield_fn: wp.uint64,
+                   sleep_fn: wp.uint64, spin_pauses: int, spin_yields: int, sleep_us: int):
+    """A pool thread's wait for the next launch of its graph (``run[0] = 1``) or its release
+    (``run[0] = 0``)."""
+    _start_wait(go, part, run, yield_fn, sleep_fn, spin_pauses, spin_yields, sleep_us)
+
+
+@wp.kernel
+def signal(go: wp.array(dtype=wp.int32), slot: int):
+    """``go[slot] += 1`` (a real atomic): starts (slot 0) or releases (slot 1) the pool threads."""
+    _signal(go, slot)
+
+
+def _libc_address(name: str) -> int:
     try:
-        return int(ctypes.cast(ctypes.CDLL(None).sched_yield, ctypes.c_void_p).value or 0)
+        return int(ctypes.cast(getattr(ctypes.CDLL(None), name), ctypes.c_void_p).value or 0)
     except (AttributeError, OSError):
         return 0
 
 
-_YIELD = wp.uint64(_sched_yield_address())
+_YIELD = wp.uint64(_libc_address("sched_yield"))
+_SLEEP = wp.uint64(_libc_address("usleep"))
+
+
+def _wait_args() -> list:
+    return [_YIELD, _SLEEP, int(SPIN_PAUSES), int(SPIN_YIELDS), int(SLEEP_US)]
+
+
+def _barrier(state: wp.array, parts: int, device) -> None:
+    wp.launch(spin_barrier, dim=1, inputs=[state, parts, *_wait_args(), int(BARRIER_SLEEPS)], device=device)
 
 
 @wp.func_native("""
@@ -471,7 +553,7 @@ class _Recorder:
     def barrier(self, *, if_needed: bool = False) -> None:
         if if_needed and self._op_count() == self._count_at_barrier:
             return
-        wp.launch(spin_barrier, dim=1, inputs=[self.state, self.parts, _YIELD], device=self.device)
+        _barrier(self.state, self.parts, self.device)
         self.program.append(_Barrier())
         self._count_at_barrier = self._op_count()
 
@@ -492,7 +574,7 @@ def _replay(program: list, part: int, state: wp.array, parts: int, device) -> No
         if isinstance(item, _Split):
             item.launch(part)
         elif isinstance(item, _Barrier):
-            wp.launch(spin_barrier, dim=1, inputs=[state, parts, _YIELD], device=device)
+            _barrier(state, parts, device)
         else:
             wp.capture_if(item.condition, on_true=lambda sub=item.program: _replay(sub, part, state, parts, device))
 
@@ -552,61 +634,77 @@ def serial():
 
 
 # -- the pool and the threaded graph ------------------------------------------------------------
-class _Pool:
-    """Worker threads that replay graphs (one per worker) when asked."""
-
-    def __init__(self):
-        self._workers: list = []
-        self._lock = threading.Lock()
-
-    def ensure(self, count: int) -> None:
-        with self._lock:
-            while len(self._workers) < count:
-                w = _Worker(len(self._workers) + 1)
-                self._workers.append(w)
-
-    def run(self, states: list, own) -> list:
-        """Replay ``states[k]`` (APIC recording states) on worker k+1 and `own()` here."""
-        self.ensure(len(states))
-        workers = self._workers[:len(states)]
-        for w in workers:
-            w.wait_idle()
-        for w, s in zip(workers, states):
-            w.submit(s)
-        own()
-        return workers
-
-
 class _Worker:
+    """Pool thread `index`: replays part `index` of the graph it is given. That graph loops on
+    the device (``wp.capture_while``): wait for the start signal, run the part, wait again; so
+    a step costs the thread no Python and no GIL. The replay returns when the graph releases it
+    (`ThreadedGraph.release`), and the thread waits for its next graph."""
+
     def __init__(self, index: int):
         from warp._src.context import runtime  # noqa: PLC0415
+        self.index = index
         self._replay = runtime.core.wp_apic_cpu_replay_state
-        self._go = threading.Event()
-        self._idle = threading.Event()
-        self._idle.set()
-        self._state = None
+        self._cond = threading.Condition()
+        self.graph = None  # the graph whose part this thread runs (kept alive while it does)
+        self.busy = False  # inside a replay
         self.ok = True
         self.thread = threading.Thread(target=self._loop, name=f"csm-host-{index}", daemon=True)
         self.thread.start()
 
-    def submit(self, state) -> None:
-        self._idle.clear()
-        self._state = state
-        self._go.set()
+    def assign(self, graph) -> None:
+        with self._cond:
+            self.graph = graph
+            self._cond.notify()
 
-    def wait_idle(self) -> None:
-        self._idle.wait()
+    def wait_free(self) -> None:
+        with self._cond:
+            while self.busy:
+                self._cond.wait()
 
     def _loop(self) -> None:
         while True:
-            self._go.wait()
-            self._go.clear()
-            self.ok = bool(self._replay(self._state))  # (ctypes: without the GIL)
-            self._state = None
-            self._idle.set()
+            with self._cond:
+                while self.graph is None:
+                    self._cond.wait()
+                graph = self.graph
+                self.busy = True
+            ok = bool(self._replay(graph.graphs[self.index].apic_state))  # (ctypes: without the GIL)
+            with self._cond:
+                self.ok = self.ok and ok
+                self.busy = False
+                if self.graph is graph:
+                    self.graph = None
+                self._cond.notify_all()
+
+
+class _Pool:
+    def __init__(self):
+        self.workers: list[_Worker] = []
+        self._lock = threading.Lock()
+
+    def workers_for(self, graph) -> list:
+        """Workers 1..parts-1 running `graph` (releasing the graphs they ran before)."""
+        with self._lock:
+            while len(self.workers) < graph.parts - 1:
+                self.workers.append(_Worker(len(self.workers) + 1))
+            out = self.workers[:graph.parts - 1]
+        for w in out:
+            if w.graph is not graph:
+                if w.graph is not None:
+                    w.graph.release()
+                w.wait_free()
+                w.assign(graph)
+        return out
+
+    def release_all(self) -> None:
+        for w in list(self.workers):
+            if w.graph is not None:
+                w.graph.release()
+            w.wait_free()
 
 
 _pool = _Pool()
+atexit.register(_pool.release_all)
 
 
 def _count(program: list) -> tuple[int, int]:
@@ -623,22 +721,37 @@ def _count(program: list) -> tuple[int, int]:
 
 
 class ThreadedGraph:
-    """A captured step as one graph per thread (`capture`); `launch` replays them together."""
+    """A captured step as one graph per thread (`capture`); `launch` runs them together:
+    part 0 here, part k on pool thread k, which keeps waiting inside its graph for the next
+    launch until `release`."""
 
-    def __init__(self, graphs: list, barrier: wp.array, claims: wp.array, program: list):
-        self.graphs, self.barrier, self.claims = graphs, barrier, claims
+    def __init__(self, graphs: list, barrier: wp.array, claims: wp.array, go: wp.array, program: list):
+        self.graphs, self.barrier, self.claims, self.go = graphs, barrier, claims, go
         self.parts = len(graphs)
+        self._go = go.numpy()
+        self._flags = barrier.numpy()
         #: split launches and barriers per replay at most (all conditional branches taken)
         self.splits, self.barriers = _count(program)
 
     def launch(self) -> None:
-        workers = _pool.run([g.apic_state for g in self.graphs[1:]], lambda: wp.capture_launch(self.graphs[0]))
-        for w in workers:
-            w.wait_idle()  # (before the graphs can be released)
-        if not all(w.ok for w in workers):
-            raise RuntimeError("a host thread failed to replay its part of the step")
-        if self.barrier.numpy()[2]:
-            raise RuntimeError("a host-thread barrier timed out (the parts of the step disagree)")
+        workers = _pool.workers_for(self)
+        wp.capture_launch(self.graphs[0])  # (signals the pool threads first)
+        if self._flags[2] or not all(w.ok for w in workers):
+            raise RuntimeError("the host threads of a step disagreed (a barrier timed out or a replay failed)")
+
+    def release(self) -> None:
+        """Let the pool threads waiting in this graph return (they take the next graph given)."""
+        wp.launch(signal, dim=1, inputs=[self.go, 1], device=self.go.device)
+
+
+def _worker_body(program: list, part: int, barrier: wp.array, parts: int, device, go: wp.array) -> None:
+    """Part `part`'s graph: wait for a launch, run the part, again, until released."""
+    alive = wp.ones(1, dtype=wp.int32, device=device)
+
+    def once():
+        wp.launch(wait_for_start, dim=1, inputs=[go, part, alive, *_wait_args()], device=device)
+        wp.capture_if(alive, on_true=lambda: _replay(program, part, barrier, parts, device))
+    wp.capture_while(alive, once)
 
 
 def capture(device, threads: int, fn):
@@ -650,11 +763,14 @@ def capture(device, threads: int, fn):
         with wp.ScopedCapture(device=dev) as cap:
             fn()
         return cap.graph
+    _pool.release_all()  # (the pool threads leave the graphs they wait in: those may be dropped now)
     barrier = wp.zeros(3, dtype=wp.int32, device=dev)
+    go = wp.zeros(2 + 2 * threads, dtype=wp.int32, device=dev)
     rec = _Recorder(threads, barrier, dev)
     _recorder = rec
     try:
         with wp.ScopedCapture(device=dev) as cap:
+            wp.launch(signal, dim=1, inputs=[go, 0], device=dev)  # start the pool threads' parts
             rec.claims.zero_()  # (before the first barrier: no part claims rows before it)
             fn()
             rec.barrier(if_needed=True)  # everyone finishes the step together
@@ -663,9 +779,9 @@ def capture(device, threads: int, fn):
     graphs = [cap.graph]
     for part in range(1, threads):
         with wp.ScopedCapture(device=dev) as cap:
-            _replay(rec.program, part, barrier, threads, dev)
+            _worker_body(rec.program, part, barrier, threads, dev, go)
         graphs.append(cap.graph)
-    return ThreadedGraph(graphs, barrier, rec.claims, rec.program)
+    return ThreadedGraph(graphs, barrier, rec.claims, go, rec.program)
 
 
 def capture_launch(graph) -> None:

@@ -259,7 +259,7 @@ class Solver:
         if profile:
             self._run_device_step(state, timings)
         elif self.use_graph and (self._graph is not None or self._steps_unchanged >= CAPTURE_AFTER_STEPS):
-            threads = self.cpu_threads_for(state)
+            threads = self.cpu_threads_for()
             key = (id(state), m.capacities, threads)
             if self._graph is None or self._graph_key != key:
                 try:
@@ -292,13 +292,13 @@ class Solver:
         return StepReport(state.step, state.time, wall_ms, stages=self.pipeline.stages, timings=timings,
                           launch=launch, counts=(t.particle_count, t.cluster_count, self.fragment_count))
 
-    def cpu_threads_for(self, state=None) -> int:
-        """Host threads a captured CPU step of `state` runs on (``solver.cpu_threads``, fewer for
-        a small scene: `host_threads.threads_for`); 1 on CUDA."""
+    def cpu_threads_for(self) -> int:
+        """Host threads a captured CPU step runs on (``solver.cpu_threads``, fewer for a small
+        scene: `host_threads.threads_for` of the particle capacity, which changes only with a
+        reallocation, so a fracture does not make the step be captured again); 1 on CUDA."""
         if not wp.get_device(self.model.device).is_cpu:
             return 1
-        particles = state.particle_count if state is not None else self.model.particle_capacity
-        return host_threads.threads_for(int(self.params.solver_cpu_threads), particles)
+        return host_threads.threads_for(int(self.params.solver_cpu_threads), self.model.particle_capacity)
 
     def _fracturing(self) -> bool:
         return self.pipeline.fracture and self.fracture is not None
