@@ -38,7 +38,7 @@ def device_name(device: str) -> str:
     d = wp.get_device(device)
     if d.is_cuda:
         return str(d.name)
-    return f"{cpu_model()} ({cpu_count()} cores visible; Warp CPU kernels are single-threaded)"
+    return f"{cpu_model()} ({cpu_count()} cores visible; the CPU step uses solver.cpu_threads of them)"
 
 
 def cuda_available() -> bool:

@@ -2,46 +2,57 @@
 
 A Warp CPU launch runs its ``dim`` threads one after another on the calling thread, and costs
 about 15-20 ns per thread of its launch dimension whatever the thread does. This module makes
-the heavy passes of a CPU step run on several cores and only over the live rows:
+the heavy passes of a CPU step run on several cores, and only over the live rows.
 
 **Row-range kernels.** `launch` (the launch call of the step's passes, in place of
-``wp.launch`` / ``wp.launch_tiled``) runs a CPU kernel through its *row-range variant*, built
-once per kernel module from the kernel's own source (`RowKernels`, the same idea as the
-float64 build of `precision`): the kernel body becomes a ``@wp.func`` of the row index (``p =
-wp.tid()`` becomes a parameter; a cluster kernel's ``c, lane = wp.tid()`` gets ``lane = 0`` and
-``wp.block_dim()`` 1, what the CPU ran before: blocks one lane wide), and a new kernel of launch
-dimension 1 loops that function over rows ``[n * part / parts, n * (part + 1) / parts)``. When
-the body starts with ``if p >= active[SLOT]: return`` (the live-count guard of `kernels/active`)
-the loop bound is ``min(dim, active[SLOT])``, read on the device at run time: the loop covers
-the live rows only, and a captured step still follows a fracture. Every row computes what the
-original kernel computed for it, with the same code, so the results do not depend on the
-number of parts (bit for bit), and one part reproduces the original kernel.
+``wp.launch`` / ``wp.launch_tiled``) runs a CPU kernel through its *row-range variant*. The
+variants of a kernel module are built once, from the module's own source, into the Warp module
+``<module>__rows`` (`_rows_namespace`; the same idea as the float64 build of `precision`):
+every ``@wp.func`` is copied with the block reductions ``block_sum(v)`` / ``block_max(v)``
+replaced by ``v`` (over the one lane of a CPU block Warp returns its input; the shared tile it
+goes through hangs off a static pointer of the compiled module, which two threads would share),
+and every kernel body becomes a ``@wp.func`` of the row index (``p = wp.tid()`` becomes a
+parameter; a cluster kernel's ``c, lane = wp.tid()`` gets ``lane = 0`` and ``wp.block_dim()``
+1, what the CPU ran before). A new kernel of launch dimension 1 loops that function over rows.
+When the body starts with ``if p >= active[SLOT]: return`` (the live-count guard of
+`kernels/active`) the loop ends at ``min(dim, active[SLOT])``, read on the device when it runs:
+the loop covers the live rows only, and a captured step still follows a fracture. Every row
+computes what the original kernel computed for it, with the same code, so results do not
+depend on the thread count (bit for bit), and one thread reproduces the original kernels.
 
-**One graph per thread.** With ``cpu_threads`` = T > 1, `capture` records the step T times
-(recording does not run anything on the CPU: Warp's APIC records launches into a byte
-stream): part 0 by running the step's Python code, which also records everything that does
-not go through `launch` (memsets, scans, the fracture stage, kernels that must run alone);
-parts 1..T-1 by replaying the *program* part 0 logged: each split launch with that part's row
-range, each barrier, each `run_if` with its program. `ThreadedGraph.launch` replays part 0's
-graph on the calling thread and part k's on pool thread k at the same time (a ctypes call:
-the GIL is released, the replay is native; replays of different graphs share nothing but the
-kernels' code). Between dependent passes the graphs hold a *spin barrier* (`spin_barrier`, a
-one-thread kernel whose body is native C++ with ``__atomic`` builtins: generation counting,
-so it works across replays; it yields the core after a short spin, so an oversubscribed host
-still progresses). A split launch is preceded by a barrier unless nothing was recorded since
-the previous barrier (the APIC operation count tells), and followed by one; anything part 0
-runs alone therefore sits between two barriers every part passes. A `run_if` condition is read
-by every part between two barriers, so all parts take the same branch.
+**One graph per thread.** With T > 1 threads, `capture` records the step T times (recording
+runs nothing on the CPU: Warp's APIC records launches into a byte stream). Part 0 runs the
+step's Python code, which also records everything that does not go through `launch` (memsets,
+copies, scans, device loops, kernels that must run alone); it logs a *program* of its split
+launches, barriers and `run_if` conditionals, and parts 1..T-1 record that program with their
+own part index. In a split launch the parts claim chunks of rows from a counter (a real
+atomic, `rows_claim`: dynamic, so the contacts of one impact, a few hundred rows in 20 000,
+still spread). Between dependent passes every part's graph holds a *spin barrier*
+(`spin_barrier`: native C++ with ``__atomic`` builtins, generation counting, so it works
+across replays). A split launch is preceded by a barrier unless nothing was recorded since the
+previous barrier (the APIC operation count tells), and followed by one: anything part 0 runs
+alone sits between two barriers that every part passes. A `run_if` condition is read by every
+part between two barriers, so all parts take the same branch.
+
+**The pool.** Pool thread k replays part k (a ctypes call: without the GIL). Its graph is a
+device-side loop (``wp.capture_while``): wait for the start signal (`wait_for_start`; part 0's
+graph raises it first), run the part, wait again. So a step costs the pool threads no Python
+and no GIL, and starting T threads costs about a microsecond. A thread leaves its graph when
+another graph needs it or a new one is captured (`ThreadedGraph.release`). Waiting threads
+pause-spin, then ``sched_yield``, then ``usleep`` between polls (`SPIN_PAUSES`, `SPIN_YIELDS`,
+`SLEEP_US`; the libc functions come in as addresses), so an idle pool costs little CPU and an
+oversubscribed host still progresses.
 
 **What runs alone.** Warp's CPU ``atomic_add/min/max`` are plain read-modify-writes, so a
-kernel that calls an atomic (directly or in a function it calls) or updates an array element
-in place (``a[i] += x`` is an atomic) runs on part 0 over all its rows, except the kernels of
-`FLAG_ATOMIC_KERNELS`, whose atomics only raise a counter that is read as "nonzero" (a lost
-increment cannot turn a nonzero count into zero). Kernels whose index is not a plain
-``wp.tid()`` assignment, launches of few rows (`MIN_ROWS_PER_PART`), everything inside a
-`serial` block (the fracture stage: its rounds loop with ``wp.capture_while``) and the eager
-(uncaptured) steps run on the calling thread. A small scene (fewer than
-`PARTICLES_PER_THREAD` particles per thread) uses fewer threads (`threads_for`).
+kernel that uses an atomic (itself or in a function it calls) or updates an array element in
+place (``a[i] += x``) runs on part 0 over all its rows, except the kernels of
+`FLAG_ATOMIC_KERNELS`, whose atomics only raise a counter read as "nonzero" (a lost increment
+cannot turn a nonzero count into zero; the counter's value can then differ between thread
+counts, never what the step does). Kernels with other tile operations, kernels whose index is
+not a plain ``wp.tid()`` assignment, launches of few rows (`MIN_ROWS_PER_PART`), everything in
+a `serial` block (the fracture stage's device loops) and the eager (uncaptured) steps run on
+the calling thread. A small scene (fewer than `PARTICLES_PER_THREAD` particles of capacity per
+thread) uses fewer threads (`threads_for`).
 
 CUDA launches are exactly ``wp.launch`` / ``wp.launch_tiled`` as before; ``cpu_threads`` is
 ignored there.
