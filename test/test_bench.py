@@ -230,3 +230,29 @@ def test_graph_replay_against_eager(tmp_path):
     assert r["graph_replayed"] and r["same_particle_count"]
     assert r["max_position_difference_m"] == 0.0  # the replayed step is the eager step
     assert r["ratio_eager_over_graph"] == pytest.approx(r["eager"]["median_ms"] / r["graph"]["median_ms"])
+
+
+def test_threads_scaling(tmp_path):
+    scene = tiny_scene(tmp_path / "tiny.yaml")
+    code, r = run_json(tmp_path, ["threads", "--scenes", str(scene), "--threads", "1,2", "--steps", "6",
+                                  "--warmup", "3", "--block", "2"])
+    assert code == 0 and r["threads"] == [1, 2]
+    (sc,) = r["scenes"]
+    assert sc["particles"] == load_scene(scene).particle_count
+    assert [run["cpu_threads"] for run in sc["runs"]] == [1, 2]
+    for run in sc["runs"]:
+        check_stats(run["step"], count=6)
+        assert run["same_state_as_first"]  # the thread count changes no result
+        assert run["threads_used"] == 1  # a 500-particle box is too small to split
+        assert run["step"]["p99_ms"] <= run["step"]["max_ms"]
+    first = sc["runs"][0]
+    assert first["speedup_median"] == 1.0 and first["speedup_mean"] == 1.0
+    second = sc["runs"][1]
+    assert second["speedup_median"] == pytest.approx(first["step"]["median_ms"] / second["step"]["median_ms"])
+
+
+def test_threads_rejects_bad_thread_counts(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["threads", "--threads", "0,2"])
+    with pytest.raises(SystemExit):
+        cli.main(["threads", "--threads", "two"])

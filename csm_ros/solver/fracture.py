@@ -143,7 +143,7 @@ class FractureStage:
         run_if(self.counters[tk.CANDIDATES:tk.CANDIDATES + 1],
                lambda: self._split(solver, state, params, t, r, w, threshold))
         run_if(self.counters[tk.OUTLIER_HINT:tk.OUTLIER_HINT + 1],
-               lambda: wp.launch(tk.outlier_mark, dim=N, device=d, inputs=[t, w]))
+               lambda: host_threads.launch(tk.outlier_mark, dim=N, device=d, inputs=[t, w]))
         run_if(self.counters[tk.CHANGED:tk.CHANGED + 1], lambda: self._rebuild(state, params, t, r, w))
         # the host mirrors (pinned memory, asynchronous on a GPU): counters (with the live
         # counts) and the event ring
@@ -180,7 +180,7 @@ class FractureStage:
         N, C, K = m.capacities
         st, sr, g = self.staged_topology, self.staged_rows, self.piece_work
         # culling of the halves this step's splits made (only a split changes a cluster)
-        wp.launch(tk.cull_check, dim=C, device=d,
+        host_threads.launch(tk.cull_check, dim=C, device=d,
                   inputs=[t, w, int(params.fracture_min_cluster_size),
                           float(RELATIVE_MIN_CLUSTER_MASS * m.total_mass)])
         # outlier clones (marked by outlier_mark in a step whose outlier test found any)
@@ -192,7 +192,7 @@ class FractureStage:
         self.scanner.exclusive_scan(w.performed, w.event_rank, self.scan_total, 0)
         self.scanner.exclusive_scan(w.cluster_flag, w.cluster_scan, self.counters, tk.KEPT_CLUSTERS)
         self.scanner.exclusive_scan(w.cluster_value, w.cluster_scan2, self.counters, tk.KEPT_MEMBERS)
-        wp.launch(tk.particle_keep, dim=N, device=d, inputs=[t, w])
+        host_threads.launch(tk.particle_keep, dim=N, device=d, inputs=[t, w])
         self.scanner.exclusive_scan(w.particle_flag, w.particle_scan, self.counters, tk.KEPT_PARTICLES)
         self.scanner.exclusive_scan(w.particle_value, w.particle_scan2, self.scan_total, 1)
         # compaction into the staged arrays, then back

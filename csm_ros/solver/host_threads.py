@@ -40,8 +40,10 @@ graph raises it first), run the part, wait again. So a step costs the pool threa
 and no GIL, and starting T threads costs about a microsecond. A thread leaves its graph when
 another graph needs it or a new one is captured (`ThreadedGraph.release`). Waiting threads
 pause-spin, then ``sched_yield``, then ``usleep`` between polls (`SPIN_PAUSES`, `SPIN_YIELDS`,
-`SLEEP_US`; the libc functions come in as addresses), so an idle pool costs little CPU and an
-oversubscribed host still progresses.
+`SLEEP_US`, ten times longer after a second; the libc functions come in as addresses), so an
+idle pool costs little CPU and an oversubscribed host still progresses. One threaded step runs
+at a time in the process (`_Pool.lock`: simulations stepped from several Python threads share
+the pool).
 
 **What runs alone.** Warp's CPU ``atomic_add/min/max`` are plain read-modify-writes, so a
 kernel that uses an atomic (itself or in a function it calls) or updates an array element in
@@ -55,7 +57,8 @@ the calling thread. A small scene (fewer than `PARTICLES_PER_THREAD` particles o
 thread) uses fewer threads (`threads_for`).
 
 CUDA launches are exactly ``wp.launch`` / ``wp.launch_tiled`` as before; ``cpu_threads`` is
-ignored there.
+ignored there. So are CPU blocks wider than one lane (``warp.config.enable_cpu_blocks``): the
+kernels then launch as written, on one thread.
 """
 
 from __future__ import annotations
@@ -79,6 +82,9 @@ FLAG_ATOMIC_KERNELS = frozenset({
     "flag_clusters_near_other_pieces",  # near_count[0] += 1: read as nonzero (run_if)
     "collide_particles",  # capped[0] += 1: read as nonzero (run_if)
     "cluster_centres",  # counters[CANDIDATES], counters[OUTLIER_HINT]: read as nonzero (run_if, outlier_fits)
+    "outlier_mark",  # counters[CHANGED]: read as nonzero (run_if)
+    "cull_check",  # counters[CULLED] (not read), counters[CHANGED]: read as nonzero
+    "particle_keep",  # counters[REMOVED]: read as nonzero (whether a step removed particles)
 })
 #: Launch CPU kernels through their row-range variants (False: as written, one thread; for
 #: comparisons).
@@ -114,9 +120,10 @@ def threads_for(cpu_threads: int, particles: int) -> int:
 SPIN_PAUSES = 4096
 SPIN_YIELDS = 2048
 SLEEP_US = 200
-#: A barrier gives up (and the step raises) after this many sleeps (about a minute): a part
-#: that never comes is a bug, and hanging the process would hide it.
-BARRIER_SLEEPS = 300000
+#: A barrier gives up (and the step raises) after this many sleeps (about a minute; after the
+#: first 5000 a sleep is ten times longer): a part that never comes is a bug, and hanging the
+#: process would hide it.
+BARRIER_SLEEPS = 35000
 
 _WAIT_SNIPPET = r"""
         ++polls;
@@ -130,8 +137,9 @@ _WAIT_SNIPPET = r"""
             if (yield_fn != 0)
                 ((void (*)())yield_fn)();
         } else {
+            // idle for long (a paused simulation, another device): poll ten times slower
             if (sleep_fn != 0)
-                ((void (*)(unsigned int))sleep_fn)((unsigned int)sleep_us);
+                ((void (*)(unsigned int))sleep_fn)((unsigned int)(sleeps < 5000 ? sleep_us : 10 * sleep_us));
             ++sleeps;
         }
 """
@@ -595,7 +603,9 @@ def launch(kernel, dim, *, inputs=(), outputs=(), device=None, block_dim: int | 
     `block_dim`). On CUDA exactly that; on the CPU through the kernel's row-range variant:
     over the live rows, and split over the threads of a threaded capture (module docstring)."""
     dev = wp.get_device(device)
-    rk = row_kernel(kernel) if dev.is_cpu and ROW_KERNELS else None
+    # (with ``warp.config.enable_cpu_blocks`` a CPU block has many lanes: launched as written)
+    rows = dev.is_cpu and ROW_KERNELS and not getattr(wp.config, "enable_cpu_blocks", False)
+    rk = row_kernel(kernel) if rows else None
     n = dim if isinstance(dim, int) else (int(dim[0]) if len(dim) == 1 else None)
     if rk is None or n is None:
         if block_dim is None:
@@ -692,6 +702,8 @@ class _Pool:
     def __init__(self):
         self.workers: list[_Worker] = []
         self._lock = threading.Lock()
+        #: held while a threaded step runs or is captured (one at a time in the process)
+        self.lock = threading.RLock()
 
     def workers_for(self, graph) -> list:
         """Workers 1..parts-1 running `graph` (releasing the graphs they ran before)."""
@@ -708,10 +720,11 @@ class _Pool:
         return out
 
     def release_all(self) -> None:
-        for w in list(self.workers):
-            if w.graph is not None:
-                w.graph.release()
-            w.wait_free()
+        with self.lock:
+            for w in list(self.workers):
+                if w.graph is not None:
+                    w.graph.release()
+                w.wait_free()
 
 
 _pool = _Pool()
@@ -745,8 +758,9 @@ class ThreadedGraph:
         self.splits, self.barriers = _count(program)
 
     def launch(self) -> None:
-        workers = _pool.workers_for(self)
-        wp.capture_launch(self.graphs[0])  # (signals the pool threads first)
+        with _pool.lock:
+            workers = _pool.workers_for(self)
+            wp.capture_launch(self.graphs[0])  # (signals the pool threads first)
         if self._flags[2] or not all(w.ok for w in workers):
             raise RuntimeError("the host threads of a step disagreed (a barrier timed out or a replay failed)")
 
@@ -768,12 +782,17 @@ def _worker_body(program: list, part: int, barrier: wp.array, parts: int, device
 def capture(device, threads: int, fn):
     """Capture `fn` (the device part of a step) as a graph: ``wp.ScopedCapture`` on CUDA or with
     one thread, else a `ThreadedGraph` of `threads` parts."""
-    global _recorder
     dev = wp.get_device(device)
     if dev.is_cuda or threads <= 1:
         with wp.ScopedCapture(device=dev) as cap:
             fn()
         return cap.graph
+    with _pool.lock:
+        return _capture_threaded(dev, threads, fn)
+
+
+def _capture_threaded(dev, threads: int, fn):
+    global _recorder
     _pool.release_all()  # (the pool threads leave the graphs they wait in: those may be dropped now)
     barrier = wp.zeros(3, dtype=wp.int32, device=dev)
     go = wp.zeros(2 + 2 * threads, dtype=wp.int32, device=dev)
