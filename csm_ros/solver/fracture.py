@@ -157,11 +157,10 @@ class FractureStage:
 
         def round_():
             wp.launch(_zero_first, dim=1, device=d, inputs=[self.counters, tk.UNDECIDED])
-            wp.launch(tk.select_best, dim=N, device=d, inputs=[t, w])
+            host_threads.launch(tk.select_best, dim=N, device=d, inputs=[t, w])
             launch_per_cluster(tk.select_decide, C, device=d, inputs=[t, w, self.counters[tk.UNDECIDED:]],
                                outputs=[])
-        with host_threads.serial():  # (a device-side loop: on one host thread)
-            wp.capture_while(self.counters[tk.UNDECIDED:tk.UNDECIDED + 1], round_)
+        host_threads.capture_while(self.counters[tk.UNDECIDED:tk.UNDECIDED + 1], round_)
         wp.launch(tk.chosen_flags, dim=C, device=d, inputs=[t, w])
         self.scanner.exclusive_scan(w.cluster_flag, w.cluster_scan, self.counters, tk.CHOSEN)
         self.scanner.exclusive_scan(w.cluster_value, w.cluster_scan2, self.counters, tk.CLONE_BOUND)

@@ -553,6 +553,13 @@ class _If:
         self.condition, self.program = condition, program
 
 
+class _While:
+    __slots__ = ("condition", "program")
+
+    def __init__(self, condition, program):
+        self.condition, self.program = condition, program
+
+
 class _Recorder:
     """Part 0's capture: logs the program the other parts replay."""
 
@@ -594,6 +601,8 @@ def _replay(program: list, part: int, state: wp.array, parts: int, device) -> No
             item.launch(part)
         elif isinstance(item, _Barrier):
             _barrier(state, parts, device)
+        elif isinstance(item, _While):
+            wp.capture_while(item.condition, lambda sub=item.program: _replay(sub, part, state, parts, device))
         else:
             wp.capture_if(item.condition, on_true=lambda sub=item.program: _replay(sub, part, state, parts, device))
 
@@ -638,6 +647,36 @@ def run_if(condition: wp.array, fn) -> None:
     finally:
         rec.program = outer
     outer.append(_If(condition, sub))
+    rec.barrier()
+
+
+def capture_while(condition: wp.array, fn) -> None:
+    """``wp.capture_while(condition, fn)``; inside a threaded capture every part records the
+    same loop: each round starts with a barrier (every part has read the condition) and ends
+    with one (every write of the round is done before the condition is read again), after
+    which part 0 resets the row counters of the round's split launches."""
+    rec = _recorder
+    if rec is None or rec.serial or not condition.device.is_cpu:
+        wp.capture_while(condition, fn)
+        return
+    rec.barrier(if_needed=True)
+    outer, sub = rec.program, []
+
+    def body():
+        rec.barrier()
+        first = rec.splits
+        fn()
+        rec.barrier(if_needed=True)
+        if rec.splits > first and first < rec.claims.shape[0]:
+            # the next round's splits claim their rows again: part 0 resets their counters
+            # (between this barrier and the next round's first)
+            rec.claims[first:min(rec.splits, rec.claims.shape[0])].zero_()
+    rec.program = sub
+    try:
+        wp.capture_while(condition, body)
+    finally:
+        rec.program = outer
+    outer.append(_While(condition, sub))
     rec.barrier()
 
 
