@@ -24,8 +24,8 @@ depend on the thread count (bit for bit), and one thread reproduces the original
 runs nothing on the CPU: Warp's APIC records launches into a byte stream). Part 0 runs the
 step's Python code, which also records everything that does not go through `launch` (memsets,
 copies, scans, device loops, kernels that must run alone); it logs a *program* of its split
-launches, barriers and `run_if` conditionals, and parts 1..T-1 record that program with their
-own part index. In a split launch the parts claim chunks of rows from a counter (a real
+launches, barriers, `run_if` conditionals and `capture_while` loops, and parts 1..T-1 record
+that program with their own part index. In a split launch the parts claim chunks of rows from a counter (a real
 atomic, `rows_claim`: dynamic, so the contacts of one impact, a few hundred rows in 20 000,
 still spread). Between dependent passes every part's graph holds a *spin barrier*
 (`spin_barrier`: native C++ with ``__atomic`` builtins, generation counting, so it works
@@ -52,8 +52,8 @@ place (``a[i] += x``) runs on part 0 over all its rows, except the kernels of
 cannot turn a nonzero count into zero; the counter's value can then differ between thread
 counts, never what the step does). Kernels with other tile operations, kernels whose index is
 not a plain ``wp.tid()`` assignment, launches of few rows (`MIN_ROWS_PER_PART`), everything in
-a `serial` block (the fracture stage's device loops) and the eager (uncaptured) steps run on
-the calling thread. A small scene (fewer than `PARTICLES_PER_THREAD` particles of capacity per
+a `serial` block (the fracture stage's fragment-labelling loop) and the eager (uncaptured)
+steps run on the calling thread. A small scene (fewer than `PARTICLES_PER_THREAD` particles of capacity per
 thread) uses fewer threads (`threads_for`).
 
 CUDA launches are exactly ``wp.launch`` / ``wp.launch_tiled`` as before; ``cpu_threads`` is
