@@ -39,9 +39,8 @@ device-side loop (``wp.capture_while``): wait for the start signal (`wait_for_st
 graph raises it first), run the part, wait again. So a step costs the pool threads no Python
 and no GIL, and starting T threads costs about a microsecond. A thread leaves its graph when
 another graph needs it or a new one is captured (`ThreadedGraph.release`). Waiting threads
-pause-spin, then ``sched_yield``, then ``usleep`` between polls (`SPIN_PAUSES`, `SPIN_YIELDS`,
-`SLEEP_US`, ten times longer after a second; the libc functions come in as addresses), so an
-idle pool costs little CPU and an oversubscribed host still progresses. One threaded step runs
+pause-spin briefly, then sleep on a futex until woken (`SPIN_PAUSES`), so an idle pool costs
+no CPU and an oversubscribed host loses no time slices to spinning. One threaded step runs
 at a time in the process (`_Pool.lock`: simulations stepped from several Python threads share
 the pool).
 
@@ -112,50 +111,71 @@ def threads_for(cpu_threads: int, particles: int) -> int:
 
 
 # -- the spin barrier and the start signal ------------------------------------------------------
-#: How a waiting thread waits (native C++, `_WAIT_SNIPPET`): ``__builtin_ia32_pause`` for the
-#: first `SPIN_PAUSES` polls, then ``sched_yield`` for `SPIN_YIELDS` more, then ``usleep`` of
-#: `SLEEP_US` between polls (an idle pool then costs little CPU; a step starting after such a
-#: pause waits up to that long for the threads). The libc functions come in as addresses: the
-#: JIT-compiled kernel declares none itself.
-SPIN_PAUSES = 4096
-SPIN_YIELDS = 2048
-SLEEP_US = 200
-#: A barrier gives up (and the step raises) after this many sleeps (about a minute; after the
-#: first 5000 a sleep is ten times longer): a part that never comes is a bug, and hanging the
-#: process would hide it.
-BARRIER_SLEEPS = 35000
+#: How a waiting thread waits (native C++): ``__builtin_ia32_pause`` for the first
+#: `SPIN_PAUSES` polls (`START_SPIN_PAUSES` for a pool thread waiting for the next step, so
+#: that steps run back to back find it awake), then it sleeps on a futex (Linux; 1 ms
+#: time-outs, woken by the last arrival or the start signal): an idle pool costs no CPU, and
+#: an oversubscribed host (a shared machine) loses no time slices to spinning threads. Off
+#: Linux, or without libc's ``syscall``, it keeps polling with ``sched_yield``. The libc
+#: functions come in as addresses: the JIT-compiled kernel declares none itself.
+SPIN_PAUSES = 2048
+START_SPIN_PAUSES = 32768
+#: A barrier gives up (and the step raises) after this many 1 ms sleeps: a part that never
+#: comes is a bug, and hanging the process would hide it.
+BARRIER_SLEEPS = 60000
 
-_WAIT_SNIPPET = r"""
-        ++polls;
-        if (polls < spin_pauses) {
-#if defined(__x86_64__) || defined(__i386__)
-            __builtin_ia32_pause();
+_NATIVE_WAIT = r"""
+#if !defined(__CUDA_ARCH__)
+#if defined(__x86_64__)
+#define CSM_SYS_FUTEX 202
 #elif defined(__aarch64__)
-            __builtin_arm_yield();
+#define CSM_SYS_FUTEX 98
 #endif
-        } else if (polls < spin_pauses + spin_yields) {
-            if (yield_fn != 0)
-                ((void (*)())yield_fn)();
-        } else {
-            // idle for long (a paused simulation, another device): poll ten times slower
-            if (sleep_fn != 0)
-                ((void (*)(unsigned int))sleep_fn)((unsigned int)(sleeps < 5000 ? sleep_us : 10 * sleep_us));
-            ++sleeps;
-        }
+#if defined(__x86_64__) || defined(__i386__)
+#define CSM_PAUSE() __builtin_ia32_pause()
+#elif defined(__aarch64__)
+#define CSM_PAUSE() __builtin_arm_yield()
+#else
+#define CSM_PAUSE()
+#endif
+typedef long (*csm_syscall_t)(long, ...);
+typedef void (*csm_yield_t)();  // (the result is not read)
+struct csm_timespec { long sec; long nsec; };
+#endif
 """
 
-_BARRIER_SNIPPET = r"""
+_BARRIER_SNIPPET = _NATIVE_WAIT + r"""
 #if !defined(__CUDA_ARCH__)
-    int* s = state.data;  // [0] arrivals, [1] generation, [2] timed out
-    const int gen = __atomic_load_n(s + 1, __ATOMIC_ACQUIRE);
+    int* s = state.data;  // [0] arrivals, [1] generation, [2] timed out, [3] sleepers
+    const int gen = __atomic_load_n(s + 1, __ATOMIC_SEQ_CST);
     if (__atomic_add_fetch(s, 1, __ATOMIC_ACQ_REL) == parts) {
         __atomic_store_n(s, 0, __ATOMIC_RELAXED);
-        __atomic_store_n(s + 1, gen + 1, __ATOMIC_RELEASE);
+        __atomic_store_n(s + 1, gen + 1, __ATOMIC_SEQ_CST);
+#if defined(CSM_SYS_FUTEX)
+        if (__atomic_load_n(s + 3, __ATOMIC_SEQ_CST) > 0 && syscall_fn != 0)
+            ((csm_syscall_t)syscall_fn)((long)CSM_SYS_FUTEX, (long)(s + 1), (long)129 /* FUTEX_WAKE_PRIVATE */, (long)0x7fffffff, (long)0, (long)0, (long)0);
+#endif
     } else {
-        long long polls = 0, sleeps = 0;
+        int polls = 0, sleeps = 0;
         while (__atomic_load_n(s + 1, __ATOMIC_ACQUIRE) == gen) {
-""" + _WAIT_SNIPPET + r"""
-            if (sleeps > give_up) {  // a part never came (a bug): do not hang
+            if (polls < spin_pauses) {
+                ++polls;
+                CSM_PAUSE();
+                continue;
+            }
+#if defined(CSM_SYS_FUTEX)
+            if (syscall_fn != 0) {
+                __atomic_add_fetch(s + 3, 1, __ATOMIC_SEQ_CST);
+                if (__atomic_load_n(s + 1, __ATOMIC_SEQ_CST) == gen) {
+                    struct csm_timespec ts = {0, 1000000};
+                    ((csm_syscall_t)syscall_fn)((long)CSM_SYS_FUTEX, (long)(s + 1), (long)128 /* FUTEX_WAIT_PRIVATE */, (long)gen, (long)&ts, (long)0, (long)0);
+                }
+                __atomic_sub_fetch(s + 3, 1, __ATOMIC_SEQ_CST);
+            } else
+#endif
+            if (yield_fn != 0)
+                ((csm_yield_t)yield_fn)();
+            if (++sleeps > give_up) {  // a part never came (a bug): do not hang
                 __atomic_store_n(s + 2, 1, __ATOMIC_RELEASE);
                 break;
             }
@@ -164,15 +184,15 @@ _BARRIER_SNIPPET = r"""
 #endif
 """
 
-_START_SNIPPET = r"""
+_START_SNIPPET = _NATIVE_WAIT + r"""
 #if !defined(__CUDA_ARCH__)
-    // go: [0] launches, [1] releases, then per part [launches seen, releases seen]
+    // go: [0] launches, [1] releases, [2] sleepers, then per part [launches seen, releases seen]
     int* g = go.data;
-    int* seen = g + 2 + 2 * part;
-    long long polls = 0, sleeps = 0;
+    int* seen = g + 4 + 2 * part;
+    int polls = 0;
     int result = 0;
     for (;;) {
-        const int launches = __atomic_load_n(g, __ATOMIC_ACQUIRE);
+        const int launches = __atomic_load_n(g, __ATOMIC_SEQ_CST);
         if (launches != seen[0]) {
             seen[0] = launches;
             result = 1;
@@ -183,50 +203,75 @@ _START_SNIPPET = r"""
             seen[1] = releases;
             break;
         }
-""" + _WAIT_SNIPPET + r"""
+        if (polls < spin_pauses) {
+            ++polls;
+            CSM_PAUSE();
+            continue;
+        }
+#if defined(CSM_SYS_FUTEX)
+        if (syscall_fn != 0) {
+            __atomic_add_fetch(g + 2, 1, __ATOMIC_SEQ_CST);
+            if (__atomic_load_n(g, __ATOMIC_SEQ_CST) == launches && __atomic_load_n(g + 1, __ATOMIC_SEQ_CST) == releases) {
+                struct csm_timespec ts = {0, 1000000};
+                ((csm_syscall_t)syscall_fn)((long)CSM_SYS_FUTEX, (long)g, (long)128 /* FUTEX_WAIT_PRIVATE */, (long)launches, (long)&ts, (long)0, (long)0);
+            }
+            __atomic_sub_fetch(g + 2, 1, __ATOMIC_SEQ_CST);
+            continue;
+        }
+#endif
+        if (yield_fn != 0)
+            ((csm_yield_t)yield_fn)();
     }
     run.data[0] = result;
 #endif
 """
 
+_SIGNAL_SNIPPET = _NATIVE_WAIT + r"""
+#if !defined(__CUDA_ARCH__)
+    int* g = go.data;
+    __atomic_add_fetch(g + slot, 1, __ATOMIC_SEQ_CST);
+#if defined(CSM_SYS_FUTEX)
+    if (__atomic_load_n(g + 2, __ATOMIC_SEQ_CST) > 0 && syscall_fn != 0)
+        ((csm_syscall_t)syscall_fn)((long)CSM_SYS_FUTEX, (long)g, (long)129 /* FUTEX_WAKE_PRIVATE */, (long)0x7fffffff, (long)0, (long)0, (long)0);
+#endif
+#endif
+"""
+
 
 @wp.func_native(_BARRIER_SNIPPET)
-def _barrier_wait(state: wp.array(dtype=wp.int32), parts: int, yield_fn: wp.uint64, sleep_fn: wp.uint64,
-                  spin_pauses: int, spin_yields: int, sleep_us: int, give_up: int): ...
+def _barrier_wait(state: wp.array(dtype=wp.int32), parts: int, syscall_fn: wp.uint64, yield_fn: wp.uint64,
+                  spin_pauses: int, give_up: int): ...
 
 
 @wp.func_native(_START_SNIPPET)
-def _start_wait(go: wp.array(dtype=wp.int32), part: int, run: wp.array(dtype=wp.int32), yield_fn: wp.uint64,
-                sleep_fn: wp.uint64, spin_pauses: int, spin_yields: int, sleep_us: int): ...
+def _start_wait(go: wp.array(dtype=wp.int32), part: int, run: wp.array(dtype=wp.int32), syscall_fn: wp.uint64,
+                yield_fn: wp.uint64, spin_pauses: int): ...
 
 
-@wp.func_native("""
-#if !defined(__CUDA_ARCH__)
-    __atomic_add_fetch(go.data + slot, 1, __ATOMIC_ACQ_REL);
-#endif
-""")
-def _signal(go: wp.array(dtype=wp.int32), slot: int): ...
+@wp.func_native(_SIGNAL_SNIPPET)
+def _signal(go: wp.array(dtype=wp.int32), slot: int, syscall_fn: wp.uint64): ...
 
 
 @wp.kernel
-def spin_barrier(state: wp.array(dtype=wp.int32), parts: int, yield_fn: wp.uint64, sleep_fn: wp.uint64,
-                 spin_pauses: int, spin_yields: int, sleep_us: int, give_up: int):
-    """Wait until `parts` threads reached this barrier (``state``: int [3], zero at first)."""
-    _barrier_wait(state, parts, yield_fn, sleep_fn, spin_pauses, spin_yields, sleep_us, give_up)
+def spin_barrier(state: wp.array(dtype=wp.int32), parts: int, syscall_fn: wp.uint64, yield_fn: wp.uint64,
+                 spin_pauses: int, give_up: int):
+    """Wait until `parts` threads reached this barrier (``state``: int [4], zero at first)."""
+    _barrier_wait(state, parts, syscall_fn, yield_fn, spin_pauses, give_up)
 
 
 @wp.kernel
-def wait_for_start(go: wp.array(dtype=wp.int32), part: int, run: wp.array(dtype=wp.int32), yield_fn: wp.uint64,
-                   sleep_fn: wp.uint64, spin_pauses: int, spin_yields: int, sleep_us: int):
+def wait_for_start(go: wp.array(dtype=wp.int32), part: int, run: wp.array(dtype=wp.int32), syscall_fn: wp.uint64,
+                   yield_fn: wp.uint64, spin_pauses: int):
     """A pool thread's wait for the next launch of its graph (``run[0] = 1``) or its release
     (``run[0] = 0``)."""
-    _start_wait(go, part, run, yield_fn, sleep_fn, spin_pauses, spin_yields, sleep_us)
+    _start_wait(go, part, run, syscall_fn, yield_fn, spin_pauses)
 
 
 @wp.kernel
-def signal(go: wp.array(dtype=wp.int32), slot: int):
-    """``go[slot] += 1`` (a real atomic): starts (slot 0) or releases (slot 1) the pool threads."""
-    _signal(go, slot)
+def signal(go: wp.array(dtype=wp.int32), slot: int, syscall_fn: wp.uint64):
+    """``go[slot] += 1`` (a real atomic), waking the pool threads: starts (slot 0) or releases
+    (slot 1) them."""
+    _signal(go, slot, syscall_fn)
 
 
 def _libc_address(name: str) -> int:
@@ -236,16 +281,13 @@ def _libc_address(name: str) -> int:
         return 0
 
 
+_SYSCALL = wp.uint64(_libc_address("syscall") if sys.platform.startswith("linux") else 0)
 _YIELD = wp.uint64(_libc_address("sched_yield"))
-_SLEEP = wp.uint64(_libc_address("usleep"))
-
-
-def _wait_args() -> list:
-    return [_YIELD, _SLEEP, int(SPIN_PAUSES), int(SPIN_YIELDS), int(SLEEP_US)]
 
 
 def _barrier(state: wp.array, parts: int, device) -> None:
-    wp.launch(spin_barrier, dim=1, inputs=[state, parts, *_wait_args(), int(BARRIER_SLEEPS)], device=device)
+    wp.launch(spin_barrier, dim=1, inputs=[state, parts, _SYSCALL, _YIELD, int(SPIN_PAUSES), int(BARRIER_SLEEPS)],
+              device=device)
 
 
 @wp.func_native("""
@@ -805,7 +847,7 @@ class ThreadedGraph:
 
     def release(self) -> None:
         """Let the pool threads waiting in this graph return (they take the next graph given)."""
-        wp.launch(signal, dim=1, inputs=[self.go, 1], device=self.go.device)
+        wp.launch(signal, dim=1, inputs=[self.go, 1, _SYSCALL], device=self.go.device)
 
 
 def _worker_body(program: list, part: int, barrier: wp.array, parts: int, device, go: wp.array) -> None:
@@ -813,7 +855,8 @@ def _worker_body(program: list, part: int, barrier: wp.array, parts: int, device
     alive = wp.ones(1, dtype=wp.int32, device=device)
 
     def once():
-        wp.launch(wait_for_start, dim=1, inputs=[go, part, alive, *_wait_args()], device=device)
+        wp.launch(wait_for_start, dim=1, inputs=[go, part, alive, _SYSCALL, _YIELD, int(START_SPIN_PAUSES)],
+                  device=device)
         wp.capture_if(alive, on_true=lambda: _replay(program, part, barrier, parts, device))
     wp.capture_while(alive, once)
 
@@ -833,13 +876,13 @@ def capture(device, threads: int, fn):
 def _capture_threaded(dev, threads: int, fn):
     global _recorder
     _pool.release_all()  # (the pool threads leave the graphs they wait in: those may be dropped now)
-    barrier = wp.zeros(3, dtype=wp.int32, device=dev)
-    go = wp.zeros(2 + 2 * threads, dtype=wp.int32, device=dev)
+    barrier = wp.zeros(4, dtype=wp.int32, device=dev)
+    go = wp.zeros(4 + 2 * threads, dtype=wp.int32, device=dev)
     rec = _Recorder(threads, barrier, dev)
     _recorder = rec
     try:
         with wp.ScopedCapture(device=dev) as cap:
-            wp.launch(signal, dim=1, inputs=[go, 0], device=dev)  # start the pool threads' parts
+            wp.launch(signal, dim=1, inputs=[go, 0, _SYSCALL], device=dev)  # start the pool threads' parts
             rec.claims.zero_()  # (before the first barrier: no part claims rows before it)
             fn()
             rec.barrier(if_needed=True)  # everyone finishes the step together
