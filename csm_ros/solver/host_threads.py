@@ -770,10 +770,15 @@ class _Worker:
                     self._cond.wait()
                 graph = self.graph
                 self.busy = True
+                releases = graph.releases
             ok = bool(self._replay(graph.graphs[self.index].apic_state))  # (ctypes: without the GIL)
             with self._cond:
-                self.ok = self.ok and ok
                 self.busy = False
+                if self.graph is graph and graph.releases == releases:
+                    # returned unasked: Warp ends a device loop after 2**24 rounds (steps), or the
+                    # replay failed (then part 0's next barrier times out and the step raises)
+                    self.ok = self.ok and ok
+                    continue
                 if self.graph is graph:
                     self.graph = None
                 self._cond.notify_all()
@@ -833,6 +838,7 @@ class ThreadedGraph:
     def __init__(self, graphs: list, barrier: wp.array, claims: wp.array, go: wp.array, program: list):
         self.graphs, self.barrier, self.claims, self.go = graphs, barrier, claims, go
         self.parts = len(graphs)
+        self.releases = 0  # `release` calls so far
         self._go = go.numpy()
         self._flags = barrier.numpy()
         #: split launches and barriers per replay at most (all conditional branches taken)
@@ -840,13 +846,14 @@ class ThreadedGraph:
 
     def launch(self) -> None:
         with _pool.lock:
-            workers = _pool.workers_for(self)
+            _pool.workers_for(self)
             wp.capture_launch(self.graphs[0])  # (signals the pool threads first)
-        if self._flags[2] or not all(w.ok for w in workers):
-            raise RuntimeError("the host threads of a step disagreed (a barrier timed out or a replay failed)")
+        if self._flags[2]:
+            raise RuntimeError("the host threads of a step disagreed (a barrier timed out)")
 
     def release(self) -> None:
         """Let the pool threads waiting in this graph return (they take the next graph given)."""
+        self.releases += 1
         wp.launch(signal, dim=1, inputs=[self.go, 1, _SYSCALL], device=self.go.device)
 
 
