@@ -52,8 +52,8 @@ cannot turn a nonzero count into zero; the counter's value can then differ betwe
 counts, never what the step does). Kernels with other tile operations, kernels whose index is
 not a plain ``wp.tid()`` assignment, launches of few rows (`MIN_ROWS_PER_PART`), everything in
 a `serial` block (the fracture stage's fragment-labelling loop) and the eager (uncaptured)
-steps run on the calling thread. A small scene (fewer than `PARTICLES_PER_THREAD` particles of capacity per
-thread) uses fewer threads (`threads_for`).
+steps run on the calling thread. A small scene uses fewer threads (`PARTICLES_PER_THREAD` particles of
+capacity per thread), one below `SERIAL_BELOW_PARTICLES` (`threads_for`).
 
 CUDA launches are exactly ``wp.launch`` / ``wp.launch_tiled`` as before; ``cpu_threads`` is
 ignored there. So are CPU blocks wider than one lane (``warp.config.enable_cpu_blocks``): the
@@ -91,8 +91,12 @@ ROW_KERNELS = True
 #: Fewest rows per part for a kernel of one thread per row (a particle pass: tens of ns per
 #: row); a kernel of one block per row (a cluster pass: microseconds per row) splits at 2.
 MIN_ROWS_PER_PART = 512
-#: A scene with fewer live particles than this per thread uses fewer threads.
+#: A scene with fewer particles (of buffer capacity) than this per thread uses fewer threads.
 PARTICLES_PER_THREAD = 1500
+#: A scene with fewer particles (of buffer capacity, 1.5x the live ones at first) than this
+#: runs on one thread: its step (about 0.5-2.5 ms for the 5 000-particle bars) gains little,
+#: and on a shared machine a descheduled thread stalls every barrier of it.
+SERIAL_BELOW_PARTICLES = 10000
 
 
 def default_threads() -> int:
@@ -107,6 +111,8 @@ def threads_for(cpu_threads: int, particles: int) -> int:
     """Threads a step of `particles` particles uses when ``solver.cpu_threads`` is
     `cpu_threads` (0: `default_threads`)."""
     t = int(cpu_threads) if int(cpu_threads) > 0 else default_threads()
+    if int(particles) < SERIAL_BELOW_PARTICLES:
+        return 1
     return max(1, min(t, int(particles) // PARTICLES_PER_THREAD))
 
 
