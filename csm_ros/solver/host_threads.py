@@ -663,7 +663,10 @@ def launch(kernel, dim, *, inputs=(), outputs=(), device=None, block_dim: int | 
     # (with ``warp.config.enable_cpu_blocks`` a CPU block has many lanes: launched as written)
     rows = dev.is_cpu and ROW_KERNELS and not getattr(wp.config, "enable_cpu_blocks", False)
     rk = row_kernel(kernel) if rows else None
-    n = dim if isinstance(dim, int) else (int(dim[0]) if len(dim) == 1 else None)
+    if isinstance(dim, (list, tuple)):
+        n = int(dim[0]) if len(dim) == 1 else None
+    else:
+        n = int(dim)
     if rk is None or n is None:
         if block_dim is None:
             wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=dev)
@@ -845,7 +848,6 @@ class ThreadedGraph:
         self.graphs, self.barrier, self.claims, self.go = graphs, barrier, claims, go
         self.parts = len(graphs)
         self.releases = 0  # `release` calls so far
-        self._go = go.numpy()
         self._flags = barrier.numpy()
         #: split launches and barriers per replay at most (all conditional branches taken)
         self.splits, self.barriers = _count(program)
