@@ -30,6 +30,7 @@ import warnings
 import numpy as np
 import warp as wp
 
+from . import host_threads
 from .conditional import run_if
 from .kernels import topology_change as tk
 from .kernels.profile import profile_code
@@ -142,7 +143,7 @@ class FractureStage:
         run_if(self.counters[tk.CANDIDATES:tk.CANDIDATES + 1],
                lambda: self._split(solver, state, params, t, r, w, threshold))
         run_if(self.counters[tk.OUTLIER_HINT:tk.OUTLIER_HINT + 1],
-               lambda: wp.launch(tk.outlier_mark, dim=N, device=d, inputs=[t, w]))
+               lambda: host_threads.launch(tk.outlier_mark, dim=N, device=d, inputs=[t, w]))
         run_if(self.counters[tk.CHANGED:tk.CHANGED + 1], lambda: self._rebuild(state, params, t, r, w))
         # the event ring to its host mirror (pinned memory, asynchronous on a GPU), before the
         # step's mirror row (`Solver._run_device_step`): a row that has arrived has its events
@@ -155,10 +156,10 @@ class FractureStage:
 
         def round_():
             wp.launch(_zero_first, dim=1, device=d, inputs=[self.counters, tk.UNDECIDED])
-            wp.launch(tk.select_best, dim=N, device=d, inputs=[t, w])
+            host_threads.launch(tk.select_best, dim=N, device=d, inputs=[t, w])
             launch_per_cluster(tk.select_decide, C, device=d, inputs=[t, w, self.counters[tk.UNDECIDED:]],
                                outputs=[])
-        wp.capture_while(self.counters[tk.UNDECIDED:tk.UNDECIDED + 1], round_)
+        host_threads.capture_while(self.counters[tk.UNDECIDED:tk.UNDECIDED + 1], round_)
         wp.launch(tk.chosen_flags, dim=C, device=d, inputs=[t, w])
         self.scanner.exclusive_scan(w.cluster_flag, w.cluster_scan, self.counters, tk.CHOSEN)
         self.scanner.exclusive_scan(w.cluster_value, w.cluster_scan2, self.counters, tk.CLONE_BOUND)
@@ -168,39 +169,39 @@ class FractureStage:
                                    int(bool(params.fracture_delay_repeated)), solver.materials.rows, threshold],
                            outputs=[])
         wp.launch(tk.hole_clusters, dim=C, device=d, inputs=[t, w])
-        wp.launch(tk.clone_count, dim=N, device=d, inputs=[t, state.particle_q, w])
+        host_threads.launch(tk.clone_count, dim=N, device=d, inputs=[t, state.particle_q, w])
         self.scanner.exclusive_scan(w.particle_flag, w.particle_scan, self.counters, tk.CLONES)
-        wp.launch(tk.clone_apply, dim=N, device=d, inputs=[t, r, w])
+        host_threads.launch(tk.clone_apply, dim=N, device=d, inputs=[t, r, w])
 
     def _rebuild(self, state, params, t, r, w) -> None:
         m, d, tk, pk = self.model, self.model.device, self.tk, self.pk
         N, C, K = m.capacities
         st, sr, g = self.staged_topology, self.staged_rows, self.piece_work
         # culling of the halves this step's splits made (only a split changes a cluster)
-        wp.launch(tk.cull_check, dim=C, device=d,
+        host_threads.launch(tk.cull_check, dim=C, device=d,
                   inputs=[t, w, int(params.fracture_min_cluster_size),
                           float(RELATIVE_MIN_CLUSTER_MASS * m.total_mass)])
         # outlier clones (marked by outlier_mark in a step whose outlier test found any)
         self.scanner.exclusive_scan(w.particle_value, w.particle_scan, self.counters, tk.OUTLIERS)
         wp.launch(tk.outlier_fits, dim=1, device=d, inputs=[t, w, N])
-        wp.launch(tk.outlier_apply, dim=N, device=d, inputs=[t, r, w])
+        host_threads.launch(tk.outlier_apply, dim=N, device=d, inputs=[t, r, w])
         # which clusters and particles stay, and where they go
         wp.launch(tk.performed_flags, dim=C, device=d, inputs=[t, w])
         self.scanner.exclusive_scan(w.performed, w.event_rank, self.scan_total, 0)
         self.scanner.exclusive_scan(w.cluster_flag, w.cluster_scan, self.counters, tk.KEPT_CLUSTERS)
         self.scanner.exclusive_scan(w.cluster_value, w.cluster_scan2, self.counters, tk.KEPT_MEMBERS)
-        wp.launch(tk.particle_keep, dim=N, device=d, inputs=[t, w])
+        host_threads.launch(tk.particle_keep, dim=N, device=d, inputs=[t, w])
         self.scanner.exclusive_scan(w.particle_flag, w.particle_scan, self.counters, tk.KEPT_PARTICLES)
         self.scanner.exclusive_scan(w.particle_value, w.particle_scan2, self.scan_total, 1)
         # compaction into the staged arrays, then back
-        wp.launch(tk.scatter_members, dim=K, device=d, inputs=[t, w, st])
-        wp.launch(tk.gather_particles, dim=N, device=d, inputs=[t, r, w, st, sr])
-        wp.launch(tk.scatter_clusters, dim=C, device=d, inputs=[t, r, w, st, sr])
+        host_threads.launch(tk.scatter_members, dim=K, device=d, inputs=[t, w, st])
+        host_threads.launch(tk.gather_particles, dim=N, device=d, inputs=[t, r, w, st, sr])
+        host_threads.launch(tk.scatter_clusters, dim=C, device=d, inputs=[t, r, w, st, sr])
         wp.launch(tk.write_events, dim=C, device=d, inputs=[w, state.sim_time, self.events])
         wp.launch(tk.advance_event_head, dim=1, device=d, inputs=[w])
-        wp.launch(tk.commit_members, dim=K, device=d, inputs=[t, st, w])
-        wp.launch(tk.commit_particles, dim=N + 1, device=d, inputs=[t, r, st, sr, w])
-        wp.launch(tk.commit_clusters, dim=C + 1, device=d, inputs=[t, r, st, sr, w])
+        host_threads.launch(tk.commit_members, dim=K, device=d, inputs=[t, st, w])
+        host_threads.launch(tk.commit_particles, dim=N + 1, device=d, inputs=[t, r, st, sr, w])
+        host_threads.launch(tk.commit_clusters, dim=C + 1, device=d, inputs=[t, r, st, sr, w])
         wp.launch(tk.commit_counts, dim=1, device=d, inputs=[t, w])
         launch_per_cluster(tk.rederive_clusters, C, device=d, inputs=[t], outputs=[])
         # fragments
@@ -210,7 +211,8 @@ class FractureStage:
             wp.launch(pk.link_round_start, dim=1, device=d, inputs=[w])
             wp.launch(pk.link_hook, dim=N, device=d, inputs=[t, g, w])
             wp.launch(pk.link_compress, dim=C, device=d, inputs=[t, g])
-        wp.capture_while(self.counters[tk.LINKING:tk.LINKING + 1], link_round)
+        with host_threads.serial():  # (a device-side loop: on one host thread)
+            wp.capture_while(self.counters[tk.LINKING:tk.LINKING + 1], link_round)
         wp.launch(pk.piece_sizes, dim=N, device=d, inputs=[t, g])
         wp.launch(pk.piece_claims, dim=C, device=d, inputs=[t, r, g])
         wp.launch(pk.piece_winners, dim=C, device=d, inputs=[t, r, g])
@@ -218,7 +220,7 @@ class FractureStage:
         self.scanner.exclusive_scan(g.fresh, g.fresh_rank, self.scan_total, 2)
         wp.launch(pk.piece_ids, dim=C, device=d, inputs=[t, r, g, w, state.piece_fragment])
         wp.launch(pk.piece_commit, dim=C, device=d, inputs=[t, r, g, w, self.scan_total, 2, state.piece_fragment])
-        wp.launch(pk.particle_fragments, dim=N, device=d, inputs=[t, r, g])
+        host_threads.launch(pk.particle_fragments, dim=N, device=d, inputs=[t, r, g])
 
     # -- the host part (after the step) --------------------------------------------------------
     def step_submitted(self, state) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import warp as wp
 
+from . import host_threads
 from .kernels.scan import Scanner
 from .precision import SINGLE
 
@@ -55,11 +56,11 @@ class ParticleGridBuilder:
                              "pass capacity-sized arrays")
         g.inv_width = 1.0 / float(cell_width)
         cells = g.dim ** 3
-        wp.launch(k.clear_cells, dim=cells, inputs=[g], device=d)
-        wp.launch(k.count_particles, dim=self.capacity, inputs=[active, g, x], outputs=[self._key, self._slot],
+        host_threads.launch(k.clear_cells, dim=cells, inputs=[g], device=d)
+        host_threads.launch(k.count_particles, dim=self.capacity, inputs=[active, g, x], outputs=[self._key, self._slot],
                   device=d)
         self._scanner.exclusive_scan(g.count, g.start, self._total, 0)
-        wp.launch(k.scatter_particles, dim=self.capacity,
+        host_threads.launch(k.scatter_particles, dim=self.capacity,
                   inputs=[active, g, x, self._key, self._slot, int(not self._order_cells)],
                   outputs=[self._unordered], device=d)
         if self._order_cells:
