@@ -21,6 +21,8 @@ constraint_plane   normal*, offset* [m] (held particles are clamped at their res
 barrier_plane      point* [m], normal* (into the allowed side), velocity ((0,0,0)) [m/s]
 projectile         start* [m], velocity* [m/s] (vec3), radius* (>= 0) [m], momentum_scale (0)
 cylinder           axis* (unit), support_point* [m], radius* (>= 0) [m] (infinite cylinder)
+collider           shape*, dimensions* [m], position, orientation, grasp ...: a kinematic
+                   shape on a frame, see `csm_ros.scenes.colliders`
 =================  ==========================================================================
 """
 
@@ -107,9 +109,13 @@ def validate_interaction(file, key: str, item: Any, default_name: str) -> dict[s
     if not isinstance(item, dict):
         raise SceneError(file, key, f"expected a mapping with a 'type', got {item!r}")
     kind = item.get("type")
+    if kind == "collider":  # a kinematic shape on a frame (`colliders.py`)
+        from .colliders import validate_collider
+
+        return validate_collider(file, key, item, default_name)
     if kind not in INTERACTION_FIELDS:
         raise SceneError(file, f"{key}.type",
-                         f"expected one of {', '.join(INTERACTION_FIELDS)}, got {kind!r}")
+                         f"expected one of {', '.join(INTERACTION_FIELDS)}, collider, got {kind!r}")
     fields = INTERACTION_FIELDS[kind]
     for k in item:
         if k not in fields and k not in ("type", "name"):

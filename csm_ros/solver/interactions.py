@@ -141,6 +141,10 @@ def interaction_from_spec(spec: dict, birth: float = 0.0):
     if kind == "projectile":
         return Projectile(np.asarray(spec["start"], np.float64), np.asarray(spec["velocity"], np.float64),
                           float(spec["radius"]), float(spec.get("momentum_scale", 0.0)), birth)
+    if kind == "collider":
+        from .colliders import collider_from_spec
+
+        return collider_from_spec(spec)
     raise ValueError(f"unknown interaction type {kind!r}")
 
 

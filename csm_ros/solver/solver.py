@@ -20,6 +20,7 @@ import warnings
 import numpy as np
 import warp as wp
 
+from .colliders import Collider, ColliderStage
 from .collisions import CollisionStage
 from .conditional import run_if
 from .control import Control
@@ -123,6 +124,7 @@ class Solver:
         self.fracture = None  # the FractureStage, made by `attach` when a step first needs it
         self.collisions = None
         self.self_collisions = None  # reference_2016 profile only
+        self.collider_stage = None  # kinematic colliders (`colliders.py`), made when a scene first has one
         self._fragment_count = 1
         self.pipeline = self._build_pipeline()
 
@@ -153,6 +155,8 @@ class Solver:
             self.fracture.fit_capacity()
         if self.collisions is not None:
             self.collisions.fit_capacity()
+        if self.collider_stage is not None:
+            self.collider_stage.fit_capacity()
         # (the grip toughness multipliers are rows of the state, kept by the reallocation: a
         # recomputation would take the x10 from the halves of split straddling clusters, §9.2)
 
@@ -221,6 +225,7 @@ class Solver:
             if self.tables.upload(interactions) or self.tables.counts != counts:
                 self.pipeline = self._build_pipeline()
                 self._invalidate_graph()
+            self._sync_colliders(state, interactions)
             if had_grips and self.tables.grips.count == 0:
                 state.particle_flags.zero_()  # release everything the removed grips held
             # the multipliers are state (a split half inherits its cluster's): recomputed only
@@ -235,6 +240,18 @@ class Solver:
                       outputs=[state.cluster_toughness_scale])
             self._toughness_dirty = False  # (kept while no fracture stage ran it: switching fracture on applies it)
             state.toughness_key = key
+
+    def _sync_colliders(self, state, interactions: dict) -> None:
+        """Upload a changed collider set; a new count or reallocated arrays recapture the step."""
+        colliders = {k: v for k, v in interactions.items() if isinstance(v, Collider)}
+        stage = self.collider_stage
+        if stage is None and not colliders:
+            return
+        if stage is None:
+            stage = self.collider_stage = ColliderStage(self.model)
+        count = stage.count
+        if stage.sync(colliders, state) or stage.count != count:
+            self._invalidate_graph()
 
     # -- the step -----------------------------------------------------------------------------
     def step(self, state, control: Control | None = None, *, profile: bool = False) -> StepReport:
@@ -256,6 +273,8 @@ class Solver:
                               vec3(*imp.angular)],
                       outputs=[state.particle_qd])
         self._sync_control(state, control)
+        if self.collider_stage is not None:  # this step's poses, read by the captured kernels
+            self.collider_stage.prepare(state.time, dt, int(p.solver_substeps))
         if profile:
             self._run_device_step(state, timings)
         elif self.use_graph and (self._graph is not None or self._steps_unchanged >= CAPTURE_AFTER_STEPS):
@@ -282,6 +301,8 @@ class Solver:
         else:
             self._run_device_step(state, None)
         self._advance_state_clock(state, dt)
+        if self.collider_stage is not None:
+            self.collider_stage.advance(state.time)
         control.advance(state.time)
         self._steps_unchanged += 1
         wall_ms = 1e3 * (_time.perf_counter() - t0)
@@ -341,7 +362,12 @@ class Solver:
 
     def _run_device_step(self, state, timings: dict | None) -> None:
         """Everything that runs on the device in one step (captured as one graph)."""
+        colliders = self.collider_stage if self.collider_stage is not None and self.collider_stage.count else None
+        if colliders is not None:
+            colliders.begin_step()
         self._run_substeps(state, timings)
+        if colliders is not None and self.pipeline.fracture:
+            colliders.end_step(self, state, GRIP_TOUGHNESS_SCALE)
         wp.launch(self.model.precision.kernels("health").flag_nonfinite, dim=self.model.particle_capacity, device=self.model.device,
                   inputs=[state.topology.active, state.particle_q, state.particle_qd], outputs=[self._nonfinite])
         if self._fracturing():
@@ -473,6 +499,8 @@ class Solver:
                 inputs=[active, x, self._x_corr, state.particle_flags, 1.0 / h_vel, h, state.sim_time, pl.struct, cy.struct,
                         float(p.contact_friction), float(p.contact_restitution), profile],
                 outputs=[x, v]))
+            if self.collider_stage is not None and self.collider_stage.count:
+                timed("colliders", lambda sub=sub: self.collider_stage.run(self, state, sub, n_sub))
             if pipe.grips and reference:
                 grips(GRIP_TANGENT)
             if pipe.projectiles:

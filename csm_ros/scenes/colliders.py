@@ -1,0 +1,87 @@
+"""Schema of collider interactions (``type: collider`` in a scene's ``interactions`` list, on the
+node's ``interaction`` topic and in the ``colliders`` parameter).
+
+=============  ===============================================================================
+field          meaning (default; ``*`` required)
+=============  ===============================================================================
+shape*         ``sphere``, ``capsule``, ``box`` or ``cylinder`` (or a shape_msgs/SolidPrimitive
+               type code: 1 box, 2 sphere, 3 cylinder)
+dimensions*    SolidPrimitive dimensions [m]: box [x, y, z] full lengths; sphere [radius];
+               cylinder [height, radius] (axis z); capsule [height between the cap centres,
+               radius] (axis z)
+position       initial origin of the collider frame in the simulation frame ((0, 0, 0)) [m]
+orientation    initial orientation, quaternion x y z w ((0, 0, 0, 1))
+frame_id       the collider's frame, the wrench's frame_id (the collider's name)
+parent_frame   the frame pose samples must be given in ("": the node's output.frame_id)
+grasp          hold the particles it touches (false)
+friction       fraction of the tangential velocity removed on contact (0.6) [1]
+restitution    normal restitution (0) [1]
+max_future     pose stamps further than this ahead of the simulated time are refused (1) [s]
+=============  ===============================================================================
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from .errors import SceneError
+from .interactions import check_float, check_vec3
+
+SHAPE_DIMENSIONS = {"box": 3, "sphere": 1, "cylinder": 2, "capsule": 2}
+SOLID_PRIMITIVE_TYPES = {1: "box", 2: "sphere", 3: "cylinder"}
+FIELDS = ("shape", "dimensions", "position", "orientation", "frame_id", "parent_frame", "grasp", "friction",
+          "restitution", "max_future")
+#: Largest collider dimension or coordinate [m].
+MAX_SIZE = 1.0e4
+
+
+def validate_collider(file, key: str, item: dict, default_name: str) -> dict[str, Any]:
+    """Check one collider mapping and return its canonical dict (module docstring)."""
+    for k in item:
+        if k not in FIELDS and k not in ("type", "name"):
+            raise SceneError(file, f"{key}.{k}", f"unknown key for collider (allowed: name, {', '.join(FIELDS)})")
+    name = item.get("name", default_name)
+    if not isinstance(name, str) or not name or "/" in name or " " in name:
+        raise SceneError(file, f"{key}.name", f"expected a non-empty name without '/' or spaces, got {name!r}")
+    shape = item.get("shape")
+    if isinstance(shape, int) and not isinstance(shape, bool):
+        shape = SOLID_PRIMITIVE_TYPES.get(shape, shape)
+    if shape not in SHAPE_DIMENSIONS:
+        raise SceneError(file, f"{key}.shape", f"expected one of {', '.join(SHAPE_DIMENSIONS)} (or SolidPrimitive "
+                                               f"type 1, 2, 3), got {item.get('shape')!r}")
+    dims = item.get("dimensions")
+    n = SHAPE_DIMENSIONS[shape]
+    if not isinstance(dims, (list, tuple)) or len(dims) != n:
+        raise SceneError(file, f"{key}.dimensions", f"a {shape} needs {n} dimension(s), got {dims!r}")
+    dims = tuple(check_float(file, f"{key}.dimensions[{i}]", d, low=0.0, strict_low=True) for i, d in enumerate(dims))
+    if max(dims) > MAX_SIZE:
+        raise SceneError(file, f"{key}.dimensions", f"must be <= {MAX_SIZE:g} m, got {list(dims)}")
+    position = check_vec3(file, f"{key}.position", item.get("position", (0.0, 0.0, 0.0)))
+    if max(abs(c) for c in position) > 1.0e6:
+        raise SceneError(file, f"{key}.position", f"|value| must be <= 1e6 m, got {list(position)}")
+    q = item.get("orientation", (0.0, 0.0, 0.0, 1.0))
+    if not isinstance(q, (list, tuple)) or len(q) != 4:
+        raise SceneError(file, f"{key}.orientation", f"expected a quaternion [x, y, z, w], got {q!r}")
+    q = tuple(check_float(file, f"{key}.orientation[{i}]", c) for i, c in enumerate(q))
+    norm = math.sqrt(sum(c * c for c in q))
+    if not 1e-6 < norm < 1e6:
+        raise SceneError(file, f"{key}.orientation", f"cannot be normalised (norm {norm:g})")
+    out: dict[str, Any] = {"type": "collider", "name": name, "shape": shape, "dimensions": dims,
+                           "position": position, "orientation": tuple(c / norm for c in q)}
+    for field in ("frame_id", "parent_frame"):
+        value = item.get(field, "")
+        if not isinstance(value, str):
+            raise SceneError(file, f"{key}.{field}", f"expected a string, got {value!r}")
+        out[field] = value
+    grasp = item.get("grasp", False)
+    if not isinstance(grasp, bool):
+        raise SceneError(file, f"{key}.grasp", f"expected true or false, got {grasp!r}")
+    out["grasp"] = grasp
+    out["friction"] = check_float(file, f"{key}.friction", item.get("friction", 0.6), low=0.0)
+    out["restitution"] = check_float(file, f"{key}.restitution", item.get("restitution", 0.0), low=0.0)
+    for field in ("friction", "restitution"):
+        if out[field] > 1.0:
+            raise SceneError(file, f"{key}.{field}", f"must be <= 1, got {out[field]!r}")
+    out["max_future"] = check_float(file, f"{key}.max_future", item.get("max_future", 1.0), low=0.0)
+    return out

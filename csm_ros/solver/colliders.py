@@ -1,0 +1,404 @@
+"""Kinematic colliders attached to frames: a robot's links touching, pushing and grasping bodies.
+
+A `Collider` is a sphere, capsule, box or cylinder (shape_msgs/SolidPrimitive dimensions, as
+MoveIt's collision objects use) in its own frame, whose pose in the simulation frame comes from
+pose samples (`Collider.accept_pose`: a geometry_msgs/PoseStamped per collider on the node).
+Colliders are named interactions of the `Control` (added, replaced and removed like planes);
+their poses and grasp flags change without changing the interaction set, so the captured step
+stays valid: `ColliderStage.prepare` writes each step's start and end poses into one
+preallocated device array before the step, and the captured kernels read it.
+
+Motion: the pose at simulated time t interpolates the last two accepted samples (linear in
+position, normalised linear in orientation) and holds the newest after its stamp. A step moves
+a collider from its pose at the step's start to its pose at the step's end with the constant
+velocity that implies; substeps see the interpolated pose (`kernels/colliders.py`).
+
+Samples are refused (`PoseRefused`, counted per reason in `Collider.refused`) when a value is
+not finite, the orientation cannot be normalised, the frame is not the collider's parent frame,
+the stamp is older than the newest accepted one, or the stamp lies more than `max_future`
+seconds after the current simulated time.
+
+Feedback: the momentum the body's particles gave each collider over the step and its moment
+about the collider frame's origin (device float64 sums, read on demand by `wrenches`, which
+waits for the step), divided by the step length: the net force and torque the body exerted.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from .precision import numpy_scalar
+
+#: Shape names -> kernel codes (`kernels/colliders.py`).
+SHAPES = {"sphere": 0, "capsule": 1, "box": 2, "cylinder": 3}
+#: shape_msgs/SolidPrimitive type codes accepted for a shape (BOX 1, SPHERE 2, CYLINDER 3).
+SOLID_PRIMITIVE_TYPES = {1: "box", 2: "sphere", 3: "cylinder"}
+#: Dimensions per shape, SolidPrimitive order: box [x, y, z] full lengths; sphere [radius];
+#: cylinder [height, radius] along z; capsule [height of the cylindrical part, radius].
+SHAPE_DIMENSIONS = {"box": 3, "sphere": 1, "cylinder": 2, "capsule": 2}
+#: Refusal reasons of pose samples.
+REFUSALS = ("not_finite", "bad_orientation", "unknown_frame", "out_of_order", "future")
+#: The swept test follows a collider's straight relative motion up to this many times its
+#: thinnest half-size per substep (sphere tracing), and its rotation while the turn of its
+#: farthest point stays within `SUBSTEP_TURN_LIMIT` thinnest half-sizes (the path between the
+#: substep's poses is taken straight); past either a warning is logged once per collider.
+SUBSTEP_MOTION_LIMIT = 16.0
+SUBSTEP_TURN_LIMIT = 1.0
+
+
+class PoseRefused(ValueError):
+    """A pose sample was refused; `reason` is one of `REFUSALS`."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+def half_size(shape: str, dimensions) -> np.ndarray:
+    """The kernel's size vector [m] (see `kernels.colliders.ColliderTable`)."""
+    d = [float(x) for x in dimensions]
+    if shape == "box":
+        return 0.5 * np.asarray(d, np.float64)
+    if shape == "sphere":
+        return np.array([d[0], 0.0, 0.0])
+    return np.array([d[1], 0.5 * d[0], 0.0])  # cylinder, capsule: [height, radius]
+
+
+def thinnest(shape: str, dimensions) -> float:
+    """The smallest half-size [m] of a shape (what a per-substep motion is compared with)."""
+    s = half_size(shape, dimensions)
+    if shape == "box":
+        return float(s.min())
+    if shape == "cylinder":
+        return float(min(s[0], s[1]))
+    return float(s[0])
+
+
+def extent(shape: str, dimensions) -> float:
+    """Distance [m] from the collider's origin to its farthest surface point."""
+    s = half_size(shape, dimensions)
+    if shape == "box":
+        return float(np.linalg.norm(s))
+    if shape == "sphere":
+        return float(s[0])
+    if shape == "capsule":
+        return float(s[0] + s[1])
+    return float(math.hypot(s[0], s[1]))
+
+
+def _quat(value) -> np.ndarray:
+    q = np.asarray(value, np.float64).reshape(4)
+    return q
+
+
+@dataclass
+class Collider:
+    """A kinematic shape attached to a frame.
+
+    Attributes:
+        shape: one of `SHAPES`.
+        dimensions: SolidPrimitive dimensions [m] (`SHAPE_DIMENSIONS`).
+        position, orientation: the initial pose in the simulation frame [m], quaternion x y z w.
+        frame_id: the collider's own frame (its wrench is stamped in it; default: its name).
+        parent_frame: the frame poses must be given in ("": any, else the simulation frame).
+        grasp: holds the particles it touches while on (`set_grasp`).
+        friction, restitution: contact coefficients [1].
+        max_future: pose stamps more than this after the current simulated time are refused [s].
+        refused: refused pose samples per reason.
+    """
+
+    shape: str
+    dimensions: tuple
+    position: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    orientation: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 0.0, 1.0]))
+    frame_id: str = ""
+    parent_frame: str = ""
+    grasp: bool = False
+    friction: float = 0.5
+    restitution: float = 0.0
+    max_future: float = 1.0
+
+    def __post_init__(self):
+        q = _quat(self.orientation)
+        self.position = np.asarray(self.position, np.float64).reshape(3)
+        self.orientation = q / np.linalg.norm(q)
+        self.refused = {r: 0 for r in REFUSALS}
+        #: accepted samples, oldest first: (time [s], position, orientation); at most two kept
+        self.samples = [(-math.inf, self.position.copy(), self.orientation.copy())]
+        self.accepted = 0
+        self.now = 0.0  # simulated time of the last step boundary [s] (set by the stage)
+        self.warned_fast = False
+
+    # -- commands ------------------------------------------------------------------------------
+    def accept_pose(self, position, orientation, stamp: float | None = None, frame: str | None = None) -> None:
+        """Take a pose sample (simulation frame, at simulated time `stamp` [s]; None: reach it
+        at the end of the next step). Raises `PoseRefused` (and counts it) when refused."""
+        try:
+            self._check(position, orientation, stamp, frame)
+        except PoseRefused as exc:
+            self.refused[exc.reason] += 1
+            raise
+        p = np.asarray(position, np.float64).reshape(3)
+        q = _quat(orientation)
+        q = q / np.linalg.norm(q)
+        t = self.now if stamp is None else float(stamp)
+        t_prev = max(self.samples[-1][0], self.now)
+        p_prev, q_prev = self.pose_at(t_prev)
+        if float(q @ q_prev) < 0.0:  # the same rotation, on the interpolation's side
+            q = -q
+        # from the pose it has now (or at the newest sample, if that is ahead) to the new one;
+        # a stamp not ahead of it is reached at the end of the next step
+        self.samples = [(t_prev, p_prev, q_prev), (t, p, q)] if t > t_prev else [(t, p, q)]
+        self.accepted += 1
+
+    def _check(self, position, orientation, stamp, frame) -> None:
+        try:
+            p = np.asarray(position, np.float64).reshape(3)
+            q = np.asarray(orientation, np.float64).reshape(4)
+            t = 0.0 if stamp is None else float(stamp)
+        except (TypeError, ValueError, OverflowError):
+            raise PoseRefused("not_finite", "pose: expected 3 + 4 numbers and a numeric stamp") from None
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q)) and math.isfinite(t)):
+            raise PoseRefused("not_finite", f"pose: values must be finite (position {p.tolist()}, "
+                                            f"orientation {q.tolist()}, stamp {t})")
+        if float(np.max(np.abs(p))) > 1.0e6:
+            raise PoseRefused("not_finite", f"pose: |position| must be <= 1e6 m, got {p.tolist()}")
+        n = float(np.linalg.norm(q))
+        if not 0.5 < n < 2.0:
+            raise PoseRefused("bad_orientation", f"pose: orientation must be a unit quaternion, norm {n:g}")
+        if frame is not None and self.parent_frame and frame not in ("", self.parent_frame):
+            raise PoseRefused("unknown_frame", f"pose: frame '{frame}' is not '{self.parent_frame}' "
+                                               "(no transform to it)")
+        if stamp is not None:
+            if t < self.samples[-1][0]:
+                raise PoseRefused("out_of_order", f"pose: stamp {t:.6f} s is older than the last accepted "
+                                                  f"{self.samples[-1][0]:.6f} s")
+            if t > self.now + self.max_future:
+                raise PoseRefused("future", f"pose: stamp {t:.6f} s is more than {self.max_future:g} s after "
+                                            f"the simulated time {self.now:.6f} s")
+
+    def set_grasp(self, on: bool) -> None:
+        """Grasp on: hold what it touches from the next step; off: release what it holds."""
+        self.grasp = bool(on)
+
+    # -- motion --------------------------------------------------------------------------------
+    def pose_at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(position [m], unit quaternion xyzw) at simulated time t [s]."""
+        (ta, pa, qa), (tb, pb, qb) = self.samples[0], self.samples[-1]
+        if len(self.samples) == 1 or t >= tb:
+            return pb, qb
+        if t <= ta:
+            return pa, qa
+        a = (t - ta) / (tb - ta)
+        q = (1.0 - a) * qa + a * qb
+        return (1.0 - a) * pa + a * pb, q / np.linalg.norm(q)
+
+
+def collider_from_spec(spec: dict) -> Collider:
+    """The `Collider` of a validated scene dict (`csm_ros.scenes.colliders`)."""
+    return Collider(spec["shape"], tuple(spec["dimensions"]), np.asarray(spec["position"], np.float64),
+                    np.asarray(spec["orientation"], np.float64), spec["frame_id"] or spec["name"],
+                    spec["parent_frame"], bool(spec["grasp"]), float(spec["friction"]),
+                    float(spec["restitution"]), float(spec["max_future"]))
+
+
+def angular_velocity(q0: np.ndarray, q1: np.ndarray, dt: float) -> np.ndarray:
+    """Constant angular velocity [rad/s] (world frame) turning q0 into q1 in dt [s]."""
+    x0, y0, z0, w0 = q0
+    x1, y1, z1, w1 = q1
+    # q1 * conj(q0)
+    w = w1 * w0 + x1 * x0 + y1 * y0 + z1 * z0
+    v = np.array([-w1 * x0 + x1 * w0 - y1 * z0 + z1 * y0,
+                  -w1 * y0 + y1 * w0 - z1 * x0 + x1 * z0,
+                  -w1 * z0 + z1 * w0 - x1 * y0 + y1 * x0])
+    if w < 0.0:
+        w, v = -w, -v
+    s = float(np.linalg.norm(v))
+    if s < 1e-15:
+        return np.zeros(3)
+    return (2.0 * math.atan2(s, w) / dt) * v / s
+
+
+def rotate_inv(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """v [.., 3] expressed in the frame of orientation q (xyzw)."""
+    x, y, z, w = q
+    r = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return np.asarray(v) @ r
+
+
+class Wrench:
+    """What the body exerted on one collider over the last step.
+
+    Attributes:
+        force, torque: world frame [N], [N m] (torque about the collider frame's origin).
+        force_local, torque_local: the same in the collider's frame at the step's end.
+        impulse, angular_impulse: force and torque times the step length [N s], [N m s].
+        touching: particles touching or held in the step's last substep.
+        held: particles the collider holds (grasp).
+    """
+
+    def __init__(self, impulse, angular_impulse, touching, held, dt, orientation):
+        self.impulse, self.angular_impulse = impulse, angular_impulse
+        self.force, self.torque = impulse / dt, angular_impulse / dt
+        self.force_local, self.torque_local = rotate_inv(orientation, self.force), rotate_inv(orientation, self.torque)
+        self.touching, self.held = int(touching), int(held)
+
+
+class ColliderStage:
+    """Device tables and per-particle grasp state of the colliders (the solver's collider stage)."""
+
+    def __init__(self, model):
+        from .interactions import _Table
+
+        self.model = model
+        d = model.device
+        k = model.precision.kernels("colliders")
+        self.kernels = k
+        self.table = _Table(d, k.ColliderTable)
+        self.names: list[str] = []
+        self.items: list[Collider] = []
+        self.capacity = 0
+        self._allocate_colliders(4)
+        self._allocate_particles()
+        self._state_id = None
+        self._dt = None
+        self._end_orientation: list[np.ndarray] = []
+
+    @property
+    def count(self) -> int:
+        return len(self.items)
+
+    def _allocate_colliders(self, capacity: int) -> None:
+        d, real = self.model.device, self.model.precision.real
+        self.capacity = capacity
+        self.motion = wp.zeros((capacity, self.kernels.MOTION_COLUMNS), dtype=real, device=d)
+        pinned = wp.get_device(d).is_cuda
+        self._motion_host = wp.zeros((capacity, self.kernels.MOTION_COLUMNS), dtype=real, device="cpu",
+                                     pinned=pinned)
+        self.impulse = wp.zeros(capacity, dtype=wp.vec3d, device=d)
+        self.moment = wp.zeros(capacity, dtype=wp.vec3d, device=d)
+        self.touching = wp.zeros(capacity, dtype=int, device=d)
+
+    def _allocate_particles(self) -> None:
+        m = self.model
+        N = m.particle_capacity
+        old = getattr(self, "grasp_slot", None)
+        slot = wp.zeros(N, dtype=int, device=m.device)
+        local = wp.zeros(N, dtype=m.precision.vec3, device=m.device)
+        if old is not None:
+            n = min(N, old.shape[0])
+            wp.copy(slot, old, count=n)
+            wp.copy(local, self.grasp_local, count=n)
+        self.grasp_slot, self.grasp_local = slot, local
+
+    def fit_capacity(self) -> None:
+        """The particle buffers follow the model's capacity (outside the captured step)."""
+        if self.grasp_slot.shape[0] != self.model.particle_capacity:
+            self._allocate_particles()
+
+    # -- outside the captured step -------------------------------------------------------------
+    def sync(self, colliders: dict, state) -> bool:
+        """A new collider set (name -> Collider, in order): upload the table, carry the held
+        particles of colliders that stay over to their new rows. Returns True if a device array
+        was reallocated (the captured step must be captured again)."""
+        if id(state) != self._state_id:  # another state (reset, restore): nothing is held
+            self._state_id = id(state)
+            self.grasp_slot.zero_()
+        names, items = list(colliders), list(colliders.values())
+        old = {n: i for i, n in enumerate(self.names)}
+        slot_map = [-1] * max(1, len(self.names))
+        for i, (n, c) in enumerate(zip(names, items)):
+            if n in old and self.items[old[n]] is c:
+                slot_map[old[n]] = i
+        if self.names and slot_map != list(range(len(self.names))):
+            m = self.model
+            wp.launch(self.kernels.remap_grasps, dim=m.particle_capacity, device=m.device,
+                      inputs=[state.topology.active, wp.array(slot_map, dtype=int, device=m.device)],
+                      outputs=[self.grasp_slot])
+        self.names, self.items = names, items
+        grown = False
+        if len(items) > self.capacity:
+            self._allocate_colliders(max(4, 2 * len(items)))
+            grown = True
+        grown |= self.table.upload({
+            "kind": [SHAPES[c.shape] for c in items], "size": [half_size(c.shape, c.dimensions) for c in items],
+            "friction": [c.friction for c in items], "restitution": [c.restitution for c in items]})
+        return grown
+
+    def prepare(self, t0: float, dt: float, substeps: int) -> None:
+        """Write the step's motion rows (start and end poses, velocities, grasp flags) into the
+        device array the captured kernels read."""
+        self._dt = dt
+        rows = np.zeros((self.capacity, self.kernels.MOTION_COLUMNS), np.float64)
+        self._end_orientation = []
+        for i, c in enumerate(self.items):
+            c.now = t0
+            p0, q0 = c.pose_at(t0)
+            p1, q1 = c.pose_at(t0 + dt)
+            if float(q0 @ q1) < 0.0:
+                q1 = -q1
+            lin = (p1 - p0) / dt
+            ang = angular_velocity(q0, q1, dt)
+            rows[i, 0:3], rows[i, 3:7], rows[i, 7:10], rows[i, 10:14] = p0, q0, p1, q1
+            rows[i, 14:17], rows[i, 17:20], rows[i, 20] = lin, ang, 1.0 if c.grasp else 0.0
+            self._end_orientation.append(q1)
+            if not c.warned_fast:
+                h = dt / substeps
+                linear = float(np.linalg.norm(lin)) * h
+                turn = float(np.linalg.norm(ang)) * h * extent(c.shape, c.dimensions)
+                thin = thinnest(c.shape, c.dimensions)
+                if linear > SUBSTEP_MOTION_LIMIT * thin or turn > SUBSTEP_TURN_LIMIT * thin:
+                    c.warned_fast = True
+                    warnings.warn(f"collider '{self.names[i]}' moves {linear:.3g} m and turns {turn:.3g} m per "
+                                  f"substep, past what the swept test follows ({SUBSTEP_MOTION_LIMIT:g} and "
+                                  f"{SUBSTEP_TURN_LIMIT:g} x its thinnest half-size {thin:.3g} m): thin bodies "
+                                  "may pass through it (raise solver.substeps or slow it down)",
+                                  RuntimeWarning, stacklevel=4)
+        host = self._motion_host
+        host.numpy()[:] = rows.astype(numpy_scalar(host.dtype))
+        wp.copy(self.motion, host)
+
+    def advance(self, t1: float) -> None:
+        for c in self.items:
+            c.now = t1
+
+    # -- inside the captured step --------------------------------------------------------------
+    def begin_step(self) -> None:
+        self.impulse.zero_()
+        self.moment.zero_()
+        self.touching.zero_()
+
+    def run(self, solver, state, sub: int, n_sub: int) -> None:
+        m, t = self.model, state.topology
+        wp.launch(self.kernels.collider_contacts, dim=m.particle_capacity, device=m.device,
+                  inputs=[t.active, t.particle_mass, self.table.struct, self.motion, sub / n_sub, (sub + 1) / n_sub,
+                          self._dt / n_sub, 1 if sub == n_sub - 1 else 0],
+                  outputs=[state.particle_q, state.particle_qd, self.grasp_slot, self.grasp_local,
+                           self.impulse, self.moment, self.touching])
+
+    def end_step(self, solver, state, scale: float) -> None:
+        m, t = self.model, state.topology
+        if m.cluster_capacity:
+            wp.launch(self.kernels.grasp_toughness, dim=m.cluster_capacity, device=m.device,
+                      inputs=[t.active, t.cluster_offsets, t.member_particle, self.grasp_slot, scale],
+                      outputs=[state.cluster_toughness_scale])
+
+    # -- feedback ------------------------------------------------------------------------------
+    def wrenches(self) -> dict[str, Wrench]:
+        """Per collider, what the body exerted on it in the last step (waits for the step)."""
+        if self._dt is None or not self.items:
+            return {}
+        n = len(self.items)
+        imp, mom, touch = self.impulse.numpy()[:n], self.moment.numpy()[:n], self.touching.numpy()[:n]
+        slots = self.grasp_slot.numpy()
+        held = np.bincount(slots[slots > 0] - 1, minlength=n)[:n]
+        return {name: Wrench(imp[i].astype(np.float64), mom[i].astype(np.float64), touch[i], held[i], self._dt,
+                             self._end_orientation[i] if i < len(self._end_orientation) else np.array([0, 0, 0, 1.0]))
+                for i, name in enumerate(self.names)}

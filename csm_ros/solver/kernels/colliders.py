@@ -1,0 +1,255 @@
+"""Kinematic colliders attached to frames (`solver/colliders.py`): contact, grasp, momentum exchange.
+
+Every collider is a shape in its own frame (z is the axis of capsules and cylinders, as in
+shape_msgs/SolidPrimitive) whose pose moves from the step's start pose to its end pose; a
+substep sees it at the interpolated pose of its end (position linear, orientation normalised
+linear interpolation), moving with the step's constant linear and angular velocity.
+
+A particle inside a collider is moved to its surface and its velocity relative to the surface
+velocity changes as at planes (`contact.contact_velocity`: restitution, friction). The push-out
+direction comes from a swept test: the particle's path over the substep relative to the
+collider (from ``x - h v`` in the start pose to ``x`` in the end pose) is traced (sphere tracing)
+and the particle is put at the first point of it on the surface, so a collider that moves
+farther than its thickness in a substep pushes particles ahead of it instead of jumping over
+them; a particle already inside at the start pose is carried from its surface point there. A grasping collider (motion column `M_GRASP` non-zero) holds each particle it
+touches at its position in the collider frame until the grasp is released.
+
+The momentum every contact and hold exchanges, ``m (v_before - v_after)`` (what the body gives
+the collider), and its moment about the collider frame's origin are summed per collider over the
+step in float64 (world frame); the touching particles of the last substep are counted.
+"""
+
+import warp as wp
+
+from .active import CLUSTERS, PARTICLES
+from .contact import contact_velocity
+
+COLLIDER_SPHERE = wp.constant(0)
+COLLIDER_CAPSULE = wp.constant(1)
+COLLIDER_BOX = wp.constant(2)
+COLLIDER_CYLINDER = wp.constant(3)
+
+#: Columns of a motion row: start position (3), start orientation xyzw (4), end position (3),
+#: end orientation (4), linear velocity (3), angular velocity (3), grasp flag (1).
+M_P0 = wp.constant(0)
+M_Q0 = wp.constant(3)
+M_P1 = wp.constant(7)
+M_Q1 = wp.constant(10)
+M_LIN = wp.constant(14)
+M_ANG = wp.constant(17)
+M_GRASP = wp.constant(20)
+MOTION_COLUMNS = 21
+
+#: Sphere-tracing steps of the swept test and the distance [m] at which a step counts as on the surface.
+SWEEP_STEPS = wp.constant(32)
+SWEEP_TOLERANCE = 1.0e-6
+
+
+@wp.struct
+class ColliderTable:
+    """Colliders: shape kind (COLLIDER_*), size [m] (sphere: (r, 0, 0); capsule: (r, half
+    length between the cap centres, 0); box: half extents; cylinder: (r, half height, 0)),
+    friction and restitution [1]."""
+
+    kind: wp.array(dtype=wp.int32)
+    size: wp.array(dtype=wp.vec3)
+    friction: wp.array(dtype=float)
+    restitution: wp.array(dtype=float)
+    count: int
+
+
+@wp.func
+def collider_distance(kind: int, size: wp.vec3, p: wp.vec3):
+    """(signed distance [m], outward unit normal) of local point p to the collider surface."""
+    if kind == COLLIDER_BOX:
+        q = wp.vec3(wp.abs(p[0]) - size[0], wp.abs(p[1]) - size[1], wp.abs(p[2]) - size[2])
+        s = wp.vec3(wp.sign(p[0]), wp.sign(p[1]), wp.sign(p[2]))
+        if q[0] < 0.0 and q[1] < 0.0 and q[2] < 0.0:
+            if q[0] >= q[1] and q[0] >= q[2]:
+                return q[0], wp.vec3(s[0], 0.0, 0.0)
+            if q[1] >= q[2]:
+                return q[1], wp.vec3(0.0, s[1], 0.0)
+            return q[2], wp.vec3(0.0, 0.0, s[2])
+        o = wp.vec3(wp.max(q[0], 0.0) * s[0], wp.max(q[1], 0.0) * s[1], wp.max(q[2], 0.0) * s[2])
+        return wp.length(o), wp.normalize(o)
+    if kind == COLLIDER_CYLINDER:
+        rho = wp.sqrt(p[0] * p[0] + p[1] * p[1])
+        radial = wp.vec3(1.0, 0.0, 0.0)
+        if rho > 0.0:
+            radial = wp.vec3(p[0] / rho, p[1] / rho, 0.0)
+        axial = wp.vec3(0.0, 0.0, wp.sign(p[2]))
+        dr = rho - size[0]
+        dz = wp.abs(p[2]) - size[1]
+        if dr < 0.0 and dz < 0.0:
+            if dr >= dz:
+                return dr, radial
+            return dz, axial
+        o = wp.max(dr, 0.0) * radial + wp.max(dz, 0.0) * axial
+        return wp.length(o), wp.normalize(o)
+    c = wp.vec3(0.0)
+    if kind == COLLIDER_CAPSULE:
+        c = wp.vec3(0.0, 0.0, wp.clamp(p[2], -size[1], size[1]))
+    d = p - c
+    r = wp.length(d)
+    n = wp.vec3(0.0, 0.0, 1.0)
+    if r > 0.0:
+        n = d / r
+    return r - size[0], n
+
+
+@wp.func
+def motion_vec(motion: wp.array2d(dtype=float), k: int, col: int):
+    return wp.vec3(motion[k, col], motion[k, col + 1], motion[k, col + 2])
+
+
+@wp.func
+def motion_quat(motion: wp.array2d(dtype=float), k: int, col: int):
+    return wp.quat(motion[k, col], motion[k, col + 1], motion[k, col + 2], motion[k, col + 3])
+
+
+@wp.func
+def collider_pose(motion: wp.array2d(dtype=float), k: int, a: float):
+    """(origin [m], orientation) of collider k at fraction a of the step."""
+    c = (1.0 - a) * motion_vec(motion, k, M_P0) + a * motion_vec(motion, k, M_P1)
+    q = wp.normalize((1.0 - a) * motion_quat(motion, k, M_Q0) + a * motion_quat(motion, k, M_Q1))
+    return c, q
+
+
+@wp.func
+def exchange(k: int, m: float, v_before: wp.vec3, v_after: wp.vec3, r: wp.vec3, touch: int,
+             impulse: wp.array(dtype=wp.vec3d), moment: wp.array(dtype=wp.vec3d), touching: wp.array(dtype=int)):
+    """Adds what the particle gave collider k: momentum m (v_before - v_after) at arm r."""
+    j = m * (v_before - v_after)
+    wp.atomic_add(impulse, k, wp.vec3d(j))
+    wp.atomic_add(moment, k, wp.vec3d(wp.cross(r, j)))
+    if touch != 0:
+        wp.atomic_add(touching, k, 1)
+
+
+@wp.kernel
+def collider_contacts(
+    active: wp.array(dtype=int),
+    particle_mass: wp.array(dtype=float),
+    colliders: ColliderTable,
+    motion: wp.array2d(dtype=float),
+    a0: float,
+    a1: float,
+    h: float,
+    touch: int,
+    # state (in/out)
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    grasp_slot: wp.array(dtype=int),
+    grasp_local: wp.array(dtype=wp.vec3),
+    # outputs (accumulated)
+    impulse: wp.array(dtype=wp.vec3d),
+    moment: wp.array(dtype=wp.vec3d),
+    touching: wp.array(dtype=int),
+):
+    """End of a substep (fractions a0 -> a1 of the step): held particles follow their collider,
+    the others are pushed out of every collider (see the module docstring). touch: count the
+    touching particles (the last substep)."""
+    p = wp.tid()
+    if p >= active[PARTICLES]:
+        return
+    xp = x[p]
+    vp = v[p]
+    m = particle_mass[p]
+    g = grasp_slot[p] - 1
+    if g >= 0:
+        if g < colliders.count and motion[g, M_GRASP] != 0.0:
+            c, q = collider_pose(motion, g, a1)
+            target = c + wp.quat_rotate(q, grasp_local[p])
+            u = motion_vec(motion, g, M_LIN) + wp.cross(motion_vec(motion, g, M_ANG), target - c)
+            exchange(g, m, vp, u, target - c, touch, impulse, moment, touching)
+            x[p] = target
+            v[p] = u
+            return
+        grasp_slot[p] = 0  # released
+    for k in range(colliders.count):
+        kind = colliders.kind[k]
+        size = colliders.size[k]
+        c1, q1 = collider_pose(motion, k, a1)
+        local = wp.quat_rotate_inv(q1, xp - c1)
+        d, nl = collider_distance(kind, size, local)
+        # the particle's path over the substep relative to the collider: from where it was at
+        # the substep's start (x - h v) in the start pose to where it is in the end pose
+        c0, q0 = collider_pose(motion, k, a0)
+        before = wp.quat_rotate_inv(q0, xp - h * vp - c0)
+        d0, n0 = collider_distance(kind, size, before)
+        path = local - before
+        length = wp.length(path)
+        if d >= 0.0 and d0 + d >= length:  # (the distance is 1-Lipschitz: no point of the path inside)
+            continue
+        surface = local - d * nl
+        hit = int(0)
+        if d0 < 0.0:  # inside already at the start: carried from its surface point there
+            surface = before - d0 * n0
+            hit = 1
+        elif length > 0.0:  # sphere tracing to the first point of the path on the surface
+            direction = path / length
+            s = float(0.0)
+            for _i in range(SWEEP_STEPS):
+                point = before + s * direction
+                dm, nm = collider_distance(kind, size, point)
+                if dm <= SWEEP_TOLERANCE:
+                    surface = point - dm * nm
+                    hit = 1
+                    break
+                s = s + dm
+                if s > length:
+                    break
+        if hit == 0 and d >= 0.0:
+            continue
+        ds, nl = collider_distance(kind, size, surface)
+        xn = c1 + wp.quat_rotate(q1, surface)
+        n = wp.quat_rotate(q1, nl)
+        u = motion_vec(motion, k, M_LIN) + wp.cross(motion_vec(motion, k, M_ANG), xn - c1)
+        vn = contact_velocity(vp, u, n, colliders.friction[k], colliders.restitution[k])
+        if motion[k, M_GRASP] != 0.0:
+            vn = u
+            grasp_slot[p] = k + 1
+            grasp_local[p] = surface
+        exchange(k, m, vp, vn, xn - c1, touch, impulse, moment, touching)
+        xp = xn
+        vp = vn
+        if motion[k, M_GRASP] != 0.0:
+            break
+    x[p] = xp
+    v[p] = vp
+
+
+@wp.kernel
+def remap_grasps(active: wp.array(dtype=int), slot_map: wp.array(dtype=int), grasp_slot: wp.array(dtype=int)):
+    """After a change of the collider set: held slot s + 1 becomes slot_map[s] + 1 (-1: released)."""
+    p = wp.tid()
+    if p >= active[PARTICLES]:
+        return
+    g = grasp_slot[p] - 1
+    if g >= 0:
+        grasp_slot[p] = slot_map[g] + 1
+
+
+@wp.kernel
+def grasp_toughness(
+    active: wp.array(dtype=int),
+    cluster_offsets: wp.array(dtype=int),
+    member_particle: wp.array(dtype=int),
+    grasp_slot: wp.array(dtype=int),
+    scale: float,
+    cluster_toughness_scale: wp.array(dtype=float),
+):
+    """The grip rule for grasps: a cluster with held and free members gets at least `scale`
+    times its toughness (the multiplier stays until the grip rule recomputes it)."""
+    c = wp.tid()
+    if c >= active[CLUSTERS]:
+        return
+    held = int(0)
+    free = int(0)
+    for i in range(cluster_offsets[c], cluster_offsets[c + 1]):
+        if grasp_slot[member_particle[i]] > 0:
+            held = 1
+        else:
+            free = 1
+    if held != 0 and free != 0:
+        cluster_toughness_scale[c] = wp.max(cluster_toughness_scale[c], scale)

@@ -1,0 +1,268 @@
+"""Kinematic colliders on frames (solver/colliders.py): contact, momentum exchange, grasp, poses."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+from csm_ros.scenes.errors import SceneError
+from csm_ros.scenes.interactions import validate_interaction
+from csm_ros.solver import CommandError, Simulation, scene_params
+from csm_ros.solver.colliders import Collider, PoseRefused
+from csm_ros.solver.interactions import Grip
+from factories import box_scene
+
+
+def make(size=(0.3, 0.2, 0.2), spacing=0.05, clusters=4, **params):
+    scene = box_scene(size=size, spacing=spacing, n_clusters=clusters, params={"solver.device": "cpu", **params})
+    return Simulation(scene, scene_params(scene))
+
+
+def masses(sim):
+    return sim.state.topology.particle_mass.numpy()[:sim.state.particle_count].astype(np.float64)
+
+
+def momentum(sim):
+    return (masses(sim)[:, None] * sim.velocities()).sum(0)
+
+
+def test_impulse_on_a_collider_equals_the_momentum_the_body_lost():
+    """A sphere with friction and restitution hits a free body (no gravity, float64): each
+    step, the body's momentum change is minus the collider's impulse, to 1e-4 of it; about a
+    static collider the same holds for the angular impulse and the body's angular momentum."""
+    sim = make(**{"solver.precision": "float64", "solver.gravity": (0.0, 0.0, 0.0), "solver.substeps": 4})
+    ball = Collider("sphere", (0.1,), position=(-0.4, 0.02, 0.01), friction=0.3, restitution=0.2)
+    sim.control.add("ball", ball)
+    dt = sim.params.solver_dt
+    checked = 0
+    for _ in range(40):
+        t1 = sim.time + dt
+        ball.accept_pose((-0.4 + 2.0 * t1, 0.02, 0.01), (0.0, 0.0, 0.0, 1.0), t1)
+        p0 = momentum(sim)
+        sim.step()
+        w = sim.solver.collider_stage.wrenches()["ball"]
+        dp = momentum(sim) - p0
+        j = np.linalg.norm(w.impulse)
+        if j > 0.0:  # (touching counts the last substep only)
+            assert np.linalg.norm(dp + w.impulse) <= 1e-4 * j
+            np.testing.assert_allclose(w.force * dt, w.impulse)
+            checked += 1
+        else:
+            assert np.linalg.norm(dp) < 1e-9
+    assert checked >= 3  # the ball touched the body for several steps
+
+    # angular: a tilted static box under a falling, spinning body
+    sim = make(**{"solver.precision": "float64", "solver.gravity": (0.0, 0.0, 0.0)})
+    q = (0.0, 0.0, math.sin(0.15), math.cos(0.15))
+    sim.control.add("ramp", Collider("box", (1.0, 0.2, 1.0), position=(0.1, -0.25, 0.0), orientation=q))
+    v = np.zeros((sim.model.particle_capacity, 3))
+    x = sim.positions()
+    v[:len(x)] = np.cross((0.0, 0.0, 2.0), x) + (0.0, -1.0, 0.0)
+    sim.state.particle_qd.assign(v)
+    origin = np.array([0.1, -0.25, 0.0])
+
+    def angular():
+        return (masses(sim)[:, None] * np.cross(sim.positions() - origin, sim.velocities())).sum(0)
+    touched = 0
+    for _ in range(20):
+        l0 = angular()
+        sim.step()
+        w = sim.solver.collider_stage.wrenches()["ramp"]
+        if w.touching:
+            touched += 1
+            # (1e-2 only: moving a particle out of the box moves its momentum's arm too)
+            assert np.linalg.norm(angular() - l0 + w.angular_impulse) <= 1e-2 * np.linalg.norm(w.angular_impulse)
+            # (the local torque is the world torque in the box's frame: same length)
+            assert np.linalg.norm(w.torque_local) == pytest.approx(np.linalg.norm(w.torque))
+    assert touched >= 3
+
+
+def test_body_resting_on_a_box_collider_reads_its_weight():
+    sim = make(size=(0.3, 0.1, 0.3))
+    sim.control.add("table", Collider("box", (1.0, 0.2, 1.0), position=(0.0, -0.2, 0.0)))
+    weight = masses(sim).sum() * 9.81
+    forces, counts = [], []
+    for i in range(240):
+        sim.step()
+        if i >= 120:
+            w = sim.solver.collider_stage.wrenches()["table"]
+            forces.append(w.force)
+            counts.append(w.touching)
+    f = np.mean(forces, axis=0)
+    assert f[1] == pytest.approx(-weight, rel=0.02)  # the body pushes the table down with m g
+    assert abs(f[0]) < 0.02 * weight and abs(f[2]) < 0.02 * weight
+    assert min(counts) > 0
+    assert sim.positions()[:, 1].min() > -0.1 - 1e-3  # on the top face, not in it
+
+
+def plate(**params):
+    return make(size=(0.4, 0.04, 0.4), spacing=0.04, clusters=6, **{"solver.gravity": (0.0, 0.0, 0.0), **params})
+
+
+@pytest.mark.parametrize("shape,dims", [("sphere", (0.06,)), ("box", (0.12, 0.12, 0.12))])
+def test_a_fast_collider_does_not_pass_through_a_thin_plate(shape, dims):
+    """At 10 m/s a 6 cm sphere moves 17 cm per step, more than its diameter, through a plate
+    of two particle layers: the swept test pushes the plate ahead of it."""
+    sim = plate()
+    c = Collider(shape, dims, position=(0.0, -0.3, 0.0))
+    sim.control.add("fast", c)
+    dt = sim.params.solver_dt
+    for _ in range(6):
+        t1 = sim.time + dt
+        c.accept_pose((0.0, -0.3 + 10.0 * t1, 0.0), (0.0, 0.0, 0.0, 1.0), t1)
+        sim.step()
+    centre = -0.3 + 10.0 * sim.time
+    x = sim.positions()
+    axis = np.hypot(x[:, 0], x[:, 2]) < 0.03
+    assert axis.sum() >= 2
+    assert (x[axis, 1] > centre).all(), "plate particles on the path ended up behind the collider"
+    sim = plate()
+    c = Collider(shape, dims, position=(0.0, -0.3, 0.0))
+    sim.control.add("fast", c)
+    with pytest.warns(RuntimeWarning, match="per substep"):  # 60 m/s: past what the sweep follows
+        for _ in range(2):
+            t1 = sim.time + dt
+            c.accept_pose((0.0, -0.3 + 60.0 * t1, 0.0), (0.0, 0.0, 0.0, 1.0), t1)
+            sim.step()
+
+
+def fingers(sim, x=-0.3, gap=0.1, grasp=True):
+    """Two finger boxes above and below the bar's left end, touching its surface."""
+    out = []
+    for name, sign in (("top", 1.0), ("bottom", -1.0)):
+        c = Collider("box", (0.16, 0.05, 0.2), position=(x, sign * (0.5 * gap + 0.025 - 0.012), 0.0), grasp=grasp)
+        sim.control.add(name, c)
+        out.append(c)
+    return out
+
+
+def move(sim, colliders, offset, seconds, start=None):
+    dt = sim.params.solver_dt
+    base = [c.pose_at(sim.time)[0].copy() for c in colliders]
+    t0 = sim.time
+    report = []
+    while sim.time < t0 + seconds - 1e-9:
+        t1 = sim.time + dt
+        a = min(1.0, (t1 - t0) / seconds)
+        for c, b in zip(colliders, base):
+            c.accept_pose(b + a * np.asarray(offset), (0.0, 0.0, 0.0, 1.0), t1)
+        r = sim.step()
+        report.append((r, sim.solver.collider_stage.wrenches()))
+    return report
+
+
+def test_grasped_bar_lifts():
+    sim = make(size=(0.8, 0.1, 0.1), spacing=0.04, clusters=8, **{"material.stiffness": 0.5})
+    top, bottom = fingers(sim)
+    rest = sim.positions().copy()
+    move(sim, [top, bottom], (0.0, 0.3, 0.0), 0.5)
+    move(sim, [top, bottom], (0.0, 0.0, 0.0), 0.5)
+    x = sim.positions()
+    held = sim.solver.collider_stage.grasp_slot.numpy()[:len(x)] > 0
+    assert held.sum() >= 4
+    assert np.median(x[held, 1] - rest[held, 1]) > 0.25  # the held end went up with the fingers
+    assert x[:, 1].mean() > -0.5  # the bar hangs from them (free fall: -4.9 m)
+    w = sim.solver.collider_stage.wrenches()
+    total = w["top"].force + w["bottom"].force
+    assert total[1] < -0.3 * masses(sim).sum() * 9.81  # the fingers carry (part of) its weight
+    # released: nothing is held; the fingers taken away: it falls
+    top.set_grasp(False)
+    bottom.set_grasp(False)
+    sim.step()
+    assert (sim.solver.collider_stage.grasp_slot.numpy()[:len(x)] == 0).all()
+    sim.control.remove("top")
+    sim.control.remove("bottom")
+    for _ in range(30):
+        sim.step()
+    assert sim.positions()[:, 1].mean() < x[:, 1].mean() - 0.5
+
+
+def test_grasped_bar_tears_and_the_force_drops():
+    """Fingers grasp one end of a bar anchored at the other and pull it at 0.6 m/s: the force
+    on them rises, the bar tears, the force drops while they go on pulling the torn piece."""
+    scene = box_scene(size=(1.2, 0.2, 0.2), spacing=0.04, n_clusters=16, seed=2, radius=0.22,
+                      params={"solver.device": "cpu", "solver.gravity": (0.0, 0.0, 0.0), "fracture.enabled": True,
+                              "fracture.toughness": 0.05, "material.stiffness": 0.5, "material.damping": 0.5})
+    sim = Simulation(scene, scene_params(scene))
+    assert sim.solver.fragment_count == 1
+    sim.control.add("anchor", Grip("constraint_plane", np.array([1.0, 0.0, 0.0]), 0.45))
+    top, bottom = fingers(sim, x=-0.5, gap=0.2)
+    steps = move(sim, [top, bottom], (-0.9, 0.0, 0.0), 1.5)
+    pull = np.array([(w["top"].force + w["bottom"].force)[0] for _, w in steps])  # the bar pulls them to +x
+    peak = int(np.argmax(pull))
+    assert pull[peak] > 10.0 and peak < 30
+    assert np.abs(pull[45:85]).mean() < 0.25 * pull[peak]  # torn: the piece follows, nothing holds it back
+    assert sim.solver.fragment_count > 1
+    x = sim.positions()
+    xs = np.sort(x[:, 0])
+    assert np.diff(xs).max() > 0.2  # a gap across the bar
+    held = sim.solver.collider_stage.grasp_slot.numpy()[:len(x)] > 0
+    assert x[held, 0].max() < -1.0 and x[:, 0].max() > 0.5  # the piece went with the fingers, the rest stayed
+
+
+def test_grasp_toughens_straddling_clusters():
+    sim = make(size=(0.8, 0.1, 0.1), spacing=0.04, clusters=8,
+               **{"solver.gravity": (0.0, 0.0, 0.0), "fracture.enabled": True, "fracture.toughness": 10.0})
+    fingers(sim)
+    sim.step()
+    scale = sim.state.cluster_toughness_scale.numpy()[:sim.state.cluster_count]
+    assert (scale == 10.0).any() and (scale == 1.0).any()
+
+
+def test_poses_are_validated_and_refusals_counted():
+    sim = make()
+    c = Collider("capsule", (0.1, 0.05), parent_frame="world", max_future=0.5)
+    sim.control.add("link", c)
+    sim.step()
+    c.accept_pose((0.0, 1.0, 0.0), (0.0, 0.0, 0.0, 1.0), 0.1, frame="world")
+    cases = [(((float("nan"), 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), 0.2, "world"), "not_finite"),
+             (((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0), 0.2, "world"), "bad_orientation"),
+             (((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), 0.2, "elbow"), "unknown_frame"),
+             (((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), 0.05, "world"), "out_of_order"),
+             (((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), 5.0, "world"), "future"),
+             (((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), float("inf"), "world"), "not_finite")]
+    for args, reason in cases:
+        with pytest.raises(PoseRefused) as exc:
+            c.accept_pose(*args)
+        assert exc.value.reason == reason
+    assert c.refused == {"not_finite": 2, "bad_orientation": 1, "unknown_frame": 1, "out_of_order": 1, "future": 1}
+    assert c.accepted == 1
+    # the accepted pose is reached at its stamp, interpolated from where the collider was
+    np.testing.assert_allclose(c.pose_at(0.1)[0], (0.0, 1.0, 0.0))
+    t = sim.time
+    np.testing.assert_allclose(c.pose_at(t + 0.5 * (0.1 - t))[0], (0.0, 0.5, 0.0), atol=1e-12)
+
+
+def test_pose_updates_keep_the_graph_and_set_changes_recapture():
+    sim = make(**{"solver.gravity": (0.0, 0.0, 0.0)})
+    c = Collider("sphere", (0.05,), position=(0.0, 1.0, 0.0))
+    sim.control.add("a", c)
+    launches = []
+    for i in range(8):
+        c.accept_pose((0.0, 1.0 + 0.01 * i, 0.0), (0.0, 0.0, 0.0, 1.0))
+        launches.append(sim.step().launch)
+    assert launches[-1] == "graph" and launches.count("capture") == 1
+    sim.control.add("b", Collider("cylinder", (0.2, 0.05), position=(0.0, 2.0, 0.0)))
+    assert sim.step().launch == "eager"
+
+
+def test_collider_specs_validate():
+    spec = validate_interaction(None, "i", {"type": "collider", "name": "finger", "shape": 1,
+                                             "dimensions": [0.1, 0.2, 0.3], "grasp": True}, "-")
+    assert spec["shape"] == "box" and spec["orientation"] == (0.0, 0.0, 0.0, 1.0) and spec["grasp"] is True
+    for bad, key in [({"shape": "cone", "dimensions": [1, 1]}, "shape"),
+                     ({"shape": "sphere", "dimensions": [0.1, 0.2]}, "dimensions"),
+                     ({"shape": "sphere", "dimensions": [-0.1]}, "dimensions"),
+                     ({"shape": "sphere", "dimensions": [0.1], "orientation": [0, 0, 0, 0]}, "orientation"),
+                     ({"shape": "sphere", "dimensions": [0.1], "grasp": "yes"}, "grasp"),
+                     ({"shape": "sphere", "dimensions": [0.1], "colour": 1}, "colour")]:
+        with pytest.raises(SceneError, match=key):
+            validate_interaction(None, "i", {"type": "collider", **bad}, "-")
+    sim = make()
+    name = sim.control.add_spec({"type": "collider", "shape": "sphere", "dimensions": [0.1]})
+    assert isinstance(sim.control.get(name), Collider)
+    with pytest.raises(CommandError):
+        sim.control.add_spec({"type": "collider", "shape": "sphere"})
