@@ -36,6 +36,7 @@ setup(
             "csm_sim = csm_ros.headless:main",
             "csm_view = csm_ros.view.viewer:main",
             "csm_record = csm_ros.ros.recording:main",
+            "csm_gripper = csm_ros.demo.gripper:main",
         ],
     },
 )

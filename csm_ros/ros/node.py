@@ -43,6 +43,7 @@ from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
 from csm_ros.ros import commands as cmd
+from csm_ros.ros.colliders import ColliderBridge
 from csm_ros.ros import frames
 from csm_ros.ros import markers as mk
 from csm_ros.ros.intake import CommandIntake
@@ -203,6 +204,7 @@ class CsmNode(Node):
         self.create_subscription(Odometry, "projectile", self._on_projectile, commands_qos)
         self.create_subscription(Odometry, "plane", self._on_plane, commands_qos)
         self.create_subscription(String, "interaction", self._on_interaction, commands_qos)
+        self._colliders = ColliderBridge(self)  # <collider>/pose, /grasp, /wrench (ros/colliders.py)
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_service(SetBool, "~/pause", self._on_pause)
         self.create_service(Trigger, "~/step", self._on_step)
@@ -248,7 +250,7 @@ class CsmNode(Node):
                 self._explicit.add(spec.name)
         self._check_device(values["solver.device"])
         params = apply_overrides(base, {k: v for k, v in values.items() if k != "scene"})
-        return Simulation(scene, params)
+        return add_parameter_colliders(Simulation(scene, params))
 
     @staticmethod
     def _check_device(name: str) -> str:
@@ -389,7 +391,7 @@ class CsmNode(Node):
             with self._lock:
                 kept = {k: old.params.get(k) for k in self._explicit}
             params = scene_params(spec, overrides={**kept, **changes})
-            sim = Simulation(spec, params)
+            sim = add_parameter_colliders(Simulation(spec, params))
         except Exception as e:  # noqa: BLE001 - keep running the old scene
             self.get_logger().error(f"could not load scene '{name}': {e}; keeping '{self._scene_name}'")
             with self._lock:
@@ -607,7 +609,9 @@ class CsmNode(Node):
         # by the step's computation, so a subscriber seldom finds both waiting at once (rclpy's
         # executor then takes them in the order the subscriptions were created).
         self._publish_clock(t_before + float(sim.params.solver_dt))
+        self._colliders.check()
         report = sim.step()
+        self._colliders.publish(sim)
         if report.recovery is not None:
             self._recovered(report.recovery)
         self._report = report
@@ -794,6 +798,7 @@ class CsmNode(Node):
             "cluster_buffer_use": f"{sim.cluster_count / max(getattr(model, 'cluster_capacity', 1), 1):.3f}",
             "points_subscribers": self._points_pub.get_subscription_count(),
             "clouds_published": self._clouds_published,
+            **self._colliders.diagnostics(),
         }
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         msg = DiagnosticArray()
@@ -828,6 +833,16 @@ class CsmNode(Node):
     def destroy_node(self):
         self.stop()
         return super().destroy_node()
+
+
+def add_parameter_colliders(sim):
+    """The colliders of the ``colliders`` parameter, added to `sim`'s interactions."""
+    from csm_ros.scenes.colliders import colliders_from_text
+    from csm_ros.solver.interactions import interaction_from_spec
+
+    for spec in colliders_from_text(str(sim.params.colliders)):
+        sim.control.add(spec["name"], interaction_from_spec(spec, birth=sim.time))
+    return sim
 
 
 def exit_code_for(error: Exception, context=None) -> int:

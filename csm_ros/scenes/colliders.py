@@ -85,3 +85,28 @@ def validate_collider(file, key: str, item: dict, default_name: str) -> dict[str
             raise SceneError(file, f"{key}.{field}", f"must be <= 1, got {out[field]!r}")
     out["max_future"] = check_float(file, f"{key}.max_future", item.get("max_future", 1.0), low=0.0)
     return out
+
+
+def colliders_from_text(text: str) -> list[dict]:
+    """The collider specs of a YAML list of collider mappings (the node's ``colliders``
+    parameter; ``type`` may be left out). Raises SceneError with the reason."""
+    import yaml
+
+    if not text.strip():
+        return []
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise SceneError(None, "colliders", f"not valid YAML: {str(exc).splitlines()[0]}") from None
+    if not isinstance(doc, list):
+        raise SceneError(None, "colliders", f"expected a list of collider mappings, got {type(doc).__name__}")
+    out = []
+    for i, item in enumerate(doc):
+        if not isinstance(item, dict):
+            raise SceneError(None, f"colliders[{i}]", f"expected a mapping, got {item!r}")
+        item = {k: v for k, v in item.items() if k != "type" or v != "collider"}
+        out.append(validate_collider(None, f"colliders[{i}]", item, f"collider_{i}"))
+    names = [c["name"] for c in out]
+    if len(set(names)) != len(names):
+        raise SceneError(None, "colliders", f"names must be unique, got {names}")
+    return out

@@ -189,8 +189,9 @@ class Collider:
     # -- motion --------------------------------------------------------------------------------
     def pose_at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(position [m], unit quaternion xyzw) at simulated time t [s]."""
-        (ta, pa, qa), (tb, pb, qb) = self.samples[0], self.samples[-1]
-        if len(self.samples) == 1 or t >= tb:
+        samples = self.samples  # (replaced whole by `accept_pose`, perhaps on another thread)
+        (ta, pa, qa), (tb, pb, qb) = samples[0], samples[-1]
+        if len(samples) == 1 or t >= tb:
             return pb, qb
         if t <= ta:
             return pa, qa

@@ -158,6 +158,9 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("commands.queue_depth", "int", 100, "1",
               "keep-last depth of each command subscription (impulse, projectile, plane, interaction)", 1, 100000,
               read_only=True),
+    ParamSpec("colliders", "str", "", "-",
+              "YAML list of kinematic colliders (fields of a scene's collider interaction, docs/SCENES.md) "
+              "added to every scene the node loads", read_only=True),
     ParamSpec("commands.max_rate", "float", 1000.0, "1/s",
               "most commands per second taken on each command topic (bursts of up to commands.queue_depth); "
               "the rest are rejected and counted", 0.1, 1.0e6),
@@ -210,6 +213,14 @@ def validate_value(name: str, value: Any) -> Any:
             raise ParamError(f"{name}: '{value}' is not one of {', '.join(spec.choices)}")
         if name == "solver.device":
             _check_device_name(value)
+        if name == "colliders":
+            from csm_ros.scenes.colliders import colliders_from_text
+            from csm_ros.scenes.errors import SceneError
+
+            try:
+                colliders_from_text(value)
+            except SceneError as exc:
+                raise ParamError(f"colliders: {exc.key}: {exc.reason}") from None
         return value
     if kind == "vec3":
         if isinstance(value, (str, bytes, dict)) or not hasattr(value, "__iter__"):

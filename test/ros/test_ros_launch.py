@@ -21,7 +21,7 @@ from csm_ros.ros.pointcloud import POINT_DTYPE
 from csm_ros.solver.params import SPEC_BY_NAME
 from ros_testing import REPO
 
-LAUNCH_FILES = ["csm.launch.py", "two_nodes.launch.py"]
+LAUNCH_FILES = ["csm.launch.py", "two_nodes.launch.py", "gripper.launch.py"]
 HAVE_LAUNCH = all(importlib.util.find_spec(m) is not None for m in ("launch", "launch_ros"))
 
 
@@ -62,6 +62,9 @@ def test_launch_arguments_match_the_node_parameters():
     assert sum(a.get("publish_clock", "true") == "true" for a in two.values()) == 1  # one /clock per domain
     from csm_ros.scenes import list_scenes
     assert all(a["scene"] in list_scenes() for a in two.values())
+    gripper = module_literals(REPO / "launch" / "gripper.launch.py")
+    assert gripper["SIMULATION"]["scene"] in list_scenes()
+    assert set(gripper["ARGUMENTS"]) <= set(args)  # handed on to csm.launch.py
 
 
 def test_rviz_config():
@@ -110,6 +113,7 @@ sys.exit(service.run())
     ("csm.launch.py", ["scene:=bar", "device:=cpu"], ["[csm_node]: scene 'bar'"]),
     ("two_nodes.launch.py", ["device:=cpu"], ["[lab_a.csm_node]: scene 'bar'",
                                               "[lab_b.csm_node]: scene 'fracturing_ball'"]),
+    ("gripper.launch.py", ["device:=cpu"], ["[csm_node]: scene 'gripper'", "[csm_gripper]: gripper script"]),
 ])
 def test_launch_starts_the_nodes(tmp_path, name, args, expect):
     """The launch file parsed by `launch` (its arguments), then run: the nodes come up on the
@@ -132,7 +136,8 @@ def test_launch_starts_the_nodes(tmp_path, name, args, expect):
             if not line:
                 break
             out.append(line)
-        missing = [e for e in expect if not any(e in line and "on cpu" in line for line in out)]
+        missing = [e for e in expect if not any(e in line and ("on cpu" in line or "csm_node" not in e)
+                                                for line in out)]
         assert not missing, "".join(out)
     finally:
         os.killpg(proc.pid, signal.SIGINT)

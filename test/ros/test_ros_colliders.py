@@ -1,0 +1,114 @@
+"""Colliders on the node: the scripted gripper (`csm_gripper`, another process) publishes the
+finger poses of the bundled `gripper` scene; the node publishes their wrenches, refuses bad
+pose samples and counts them in /diagnostics; the `colliders` parameter adds colliders."""
+
+from __future__ import annotations
+
+import math
+import sys
+
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped, WrenchStamped
+
+from ros_testing import REPO, Client, NodeProcess, running_node
+
+PROBE = "[{name: probe, shape: sphere, dimensions: [0.05], position: [0.0, 2.0, 0.0], parent_frame: lab}]"
+
+
+@pytest.fixture(scope="module")
+def node():
+    yield from running_node("-p", "scene:=gripper", "-p", "solver.device:=cpu", "-p", f"colliders:='{PROBE}'")
+
+
+@pytest.fixture(scope="module")
+def client(node):
+    c = Client()
+    yield c
+    c.close()
+
+
+@pytest.fixture(scope="module")
+def gripper(node):
+    proc = NodeProcess([sys.executable, "-m", "csm_ros.demo.gripper"])
+    try:
+        assert proc.wait_output("gripper script", 60), proc.output()
+        yield proc
+    finally:
+        try:
+            proc.stop()
+        finally:
+            proc.kill()
+
+
+def values(msg) -> dict:
+    return {kv.key: kv.value for kv in msg.status[0].values}
+
+
+def magnitude(w) -> float:
+    f = w.wrench.force
+    return math.sqrt(f.x * f.x + f.y * f.y + f.z * f.z)
+
+
+def stamp(msg) -> float:
+    return msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+
+
+def test_gripper_script_is_an_entry_point():
+    assert "csm_gripper = csm_ros.demo.gripper:main" in (REPO / "setup.py").read_text()
+
+
+def test_the_scripted_gripper_squeezes_the_ball_and_the_wrench_shows_it(node, client, gripper):
+    left = client.listen(WrenchStamped, "finger_left/wrench")
+    right = client.listen(WrenchStamped, "finger_right/wrench")
+    client.listen(WrenchStamped, "probe/wrench").wait(timeout=30)  # the parameter's collider has topics too
+    # the squeeze (script time 0.5 - 2.0 s): the ball pushes the fingers apart, left to +z
+    msgs = left.wait(lambda m: any(w.wrench.force.z > 0.05 for w in m), timeout=60)
+    assert all(w.header.frame_id == "finger_left" for w in msgs)
+    times = [stamp(w) for w in msgs]
+    assert times == sorted(times) and len(set(times)) == len(times)  # one per step, in simulation time
+    r = right.wait(lambda m: any(w.wrench.force.z < -0.05 for w in m), timeout=30)
+    assert r[-1].header.frame_id == "finger_right"
+    # opened again: no contact
+    left.clear()
+    left.wait(lambda m: len(m) > 10 and all(magnitude(w) == 0.0 for w in m[-10:]), timeout=60)
+
+
+def test_diagnostics_count_colliders_and_refused_poses(node, client, gripper):
+    diagnostics = client.listen(DiagnosticArray, "/diagnostics")
+    d = values(diagnostics.wait(timeout=20)[-1])
+    assert d["colliders"] == "3"
+    accepted = int(d["collider_poses_accepted"])
+    pub = client.publisher(PoseStamped, "probe/pose")
+    bad = []
+    for frame, xyz, q, sec in [("lab", (math.nan, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), 0),   # not finite
+                               ("elbow", (0.0, 1.0, 0.0), (0.0, 0.0, 0.0, 1.0), 0),      # unknown frame
+                               ("lab", (0.0, 1.0, 0.0), (0.0, 0.0, 0.0, 0.0), 0),        # no rotation
+                               ("lab", (0.0, 1.0, 0.0), (0.0, 0.0, 0.0, 1.0), 100000)]:  # far in the future
+        msg = PoseStamped()
+        msg.header.frame_id, msg.header.stamp.sec = frame, sec
+        msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = xyz
+        msg.pose.orientation.x, msg.pose.orientation.y, msg.pose.orientation.z, msg.pose.orientation.w = q
+        bad.append(msg)
+    for msg in bad:
+        pub.publish(msg)
+    ok = PoseStamped()
+    ok.header.frame_id = "lab"
+    ok.pose.position.y, ok.pose.orientation.w = 1.5, 1.0
+    pub.publish(ok)
+    old = PoseStamped()  # older than the accepted sample (stamped 1 ns)
+    old.header.frame_id, old.header.stamp.nanosec = "lab", 1
+    old.pose.orientation.w = 1.0
+    pub.publish(old)
+
+    def counted(m):
+        v = values(m[-1])
+        return (int(v["collider_poses_refused_not_finite"]) >= 1 and int(v["collider_poses_refused_unknown_frame"]) >= 1
+                and int(v["collider_poses_refused_bad_orientation"]) >= 1 and int(v["collider_poses_refused_future"]) >= 1
+                and int(v["collider_poses_refused_out_of_order"]) >= 1)
+    d = values(diagnostics.wait(counted, timeout=20)[-1])
+    assert int(d["collider_poses_refused"]) >= 5
+    assert int(d["collider_poses_accepted"]) > accepted  # the gripper's (and the valid probe pose)
+    assert "finger_left:" in d["collider_contacts"] and "probe:" in d["collider_contacts"]
+    for key in ("colliders_touching", "colliders_holding"):
+        assert int(d[key]) >= 0
