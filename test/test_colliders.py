@@ -266,3 +266,12 @@ def test_collider_specs_validate():
     assert isinstance(sim.control.get(name), Collider)
     with pytest.raises(CommandError):
         sim.control.add_spec({"type": "collider", "shape": "sphere"})
+
+
+def test_collider_benchmark_runs_and_the_colliders_touch():
+    from csm_ros.bench.colliders import run_colliders
+
+    r = run_colliders("bar", "cpu", count=4, steps=4, warmup=3, block=2)
+    assert r["colliders"] == 4 and r["colliders_touching"] == 4 and r["touching_particles"] > 4
+    assert r["launch"] == "graph"  # pose updates keep the captured step
+    assert r["own_ms"] > 0.0 and r["with_colliders"]["count"] >= 4

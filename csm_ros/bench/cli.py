@@ -36,6 +36,7 @@ EXTERNAL_SUBCOMMANDS = {
     "stability": "csm_ros.bench.stability",
     "accuracy": "csm_ros.bench.accuracy",
     "conformance": "csm_ros.bench.conformance",
+    "colliders": "csm_ros.bench.colliders",
 }
 
 

@@ -139,14 +139,11 @@ class Collider:
         """Take a pose sample (simulation frame, at simulated time `stamp` [s]; None: reach it
         at the end of the next step). Raises `PoseRefused` (and counts it) when refused."""
         try:
-            self._check(position, orientation, stamp, frame)
+            p, q, t = self._check(position, orientation, stamp, frame)
         except PoseRefused as exc:
             self.refused[exc.reason] += 1
             raise
-        p = np.asarray(position, np.float64).reshape(3)
-        q = _quat(orientation)
-        q = q / np.linalg.norm(q)
-        t = self.now if stamp is None else float(stamp)
+        t = self.now if t is None else t
         t_prev = max(self.samples[-1][0], self.now)
         p_prev, q_prev = self.pose_at(t_prev)
         if float(q @ q_prev) < 0.0:  # the same rotation, on the interpolation's side
@@ -156,31 +153,34 @@ class Collider:
         self.samples = [(t_prev, p_prev, q_prev), (t, p, q)] if t > t_prev else [(t, p, q)]
         self.accepted += 1
 
-    def _check(self, position, orientation, stamp, frame) -> None:
+    def _check(self, position, orientation, stamp, frame):
+        """(position, unit quaternion, stamp or None) of a valid sample; else `PoseRefused`."""
         try:
-            p = np.asarray(position, np.float64).reshape(3)
-            q = np.asarray(orientation, np.float64).reshape(4)
-            t = 0.0 if stamp is None else float(stamp)
+            px, py, pz = (float(v) for v in position)
+            qx, qy, qz, qw = (float(v) for v in orientation)
+            t = None if stamp is None else float(stamp)
         except (TypeError, ValueError, OverflowError):
             raise PoseRefused("not_finite", "pose: expected 3 + 4 numbers and a numeric stamp") from None
-        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q)) and math.isfinite(t)):
-            raise PoseRefused("not_finite", f"pose: values must be finite (position {p.tolist()}, "
-                                            f"orientation {q.tolist()}, stamp {t})")
-        if float(np.max(np.abs(p))) > 1.0e6:
-            raise PoseRefused("not_finite", f"pose: |position| must be <= 1e6 m, got {p.tolist()}")
-        n = float(np.linalg.norm(q))
+        values = (px, py, pz, qx, qy, qz, qw, 0.0 if t is None else t)
+        if not all(map(math.isfinite, values)):
+            raise PoseRefused("not_finite", f"pose: values must be finite (position {[px, py, pz]}, "
+                                            f"orientation {[qx, qy, qz, qw]}, stamp {t})")
+        if max(abs(px), abs(py), abs(pz)) > 1.0e6:
+            raise PoseRefused("not_finite", f"pose: |position| must be <= 1e6 m, got {[px, py, pz]}")
+        n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
         if not 0.5 < n < 2.0:
             raise PoseRefused("bad_orientation", f"pose: orientation must be a unit quaternion, norm {n:g}")
         if frame is not None and self.parent_frame and frame not in ("", self.parent_frame):
             raise PoseRefused("unknown_frame", f"pose: frame '{frame}' is not '{self.parent_frame}' "
                                                "(no transform to it)")
-        if stamp is not None:
+        if t is not None:
             if t < self.samples[-1][0]:
                 raise PoseRefused("out_of_order", f"pose: stamp {t:.6f} s is older than the last accepted "
                                                   f"{self.samples[-1][0]:.6f} s")
             if t > self.now + self.max_future:
                 raise PoseRefused("future", f"pose: stamp {t:.6f} s is more than {self.max_future:g} s after "
                                             f"the simulated time {self.now:.6f} s")
+        return np.array((px, py, pz)), np.array((qx / n, qy / n, qz / n, qw / n)), t
 
     def set_grasp(self, on: bool) -> None:
         """Grasp on: hold what it touches from the next step; off: release what it holds."""
@@ -223,6 +223,21 @@ def angular_velocity(q0: np.ndarray, q1: np.ndarray, dt: float) -> np.ndarray:
     if s < 1e-15:
         return np.zeros(3)
     return (2.0 * math.atan2(s, w) / dt) * v / s
+
+
+def angular_velocities(q0: np.ndarray, q1: np.ndarray, dt: float) -> np.ndarray:
+    """`angular_velocity` of rows of quaternions [n, 4] -> [n, 3]."""
+    x0, y0, z0, w0 = q0.T
+    x1, y1, z1, w1 = q1.T
+    w = w1 * w0 + x1 * x0 + y1 * y0 + z1 * z0
+    v = np.stack([-w1 * x0 + x1 * w0 - y1 * z0 + z1 * y0,
+                  -w1 * y0 + y1 * w0 - z1 * x0 + x1 * z0,
+                  -w1 * z0 + z1 * w0 - x1 * y0 + y1 * x0], axis=-1)
+    flip = np.where(w < 0.0, -1.0, 1.0)
+    w, v = w * flip, v * flip[:, None]
+    s = np.linalg.norm(v, axis=1)
+    scale = np.divide(2.0 * np.arctan2(s, w) / dt, s, out=np.zeros_like(s), where=s > 1e-15)
+    return v * scale[:, None]
 
 
 def rotate_inv(q: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -279,9 +294,10 @@ class ColliderStage:
     def _allocate_colliders(self, capacity: int) -> None:
         d, real = self.model.device, self.model.precision.real
         self.capacity = capacity
-        self.motion = wp.zeros((capacity, self.kernels.MOTION_COLUMNS), dtype=real, device=d)
+        # one row per collider and one for the box around their motion
+        self.motion = wp.zeros((capacity + 1, self.kernels.MOTION_COLUMNS), dtype=real, device=d)
         pinned = wp.get_device(d).is_cuda
-        self._motion_host = wp.zeros((capacity, self.kernels.MOTION_COLUMNS), dtype=real, device="cpu",
+        self._motion_host = wp.zeros((capacity + 1, self.kernels.MOTION_COLUMNS), dtype=real, device="cpu",
                                      pinned=pinned)
         self.impulse = wp.zeros(capacity, dtype=wp.vec3d, device=d)
         self.moment = wp.zeros(capacity, dtype=wp.vec3d, device=d)
@@ -324,6 +340,8 @@ class ColliderStage:
                       inputs=[state.topology.active, wp.array(slot_map, dtype=int, device=m.device)],
                       outputs=[self.grasp_slot])
         self.names, self.items = names, items
+        self._extent = np.array([extent(c.shape, c.dimensions) for c in items])
+        self._thinnest = np.array([thinnest(c.shape, c.dimensions) for c in items])
         grown = False
         if len(items) > self.capacity:
             self._allocate_colliders(max(4, 2 * len(items)))
@@ -334,34 +352,41 @@ class ColliderStage:
         return grown
 
     def prepare(self, t0: float, dt: float, substeps: int) -> None:
-        """Write the step's motion rows (start and end poses, velocities, grasp flags) into the
-        device array the captured kernels read."""
+        """Write the step's motion rows (start and end poses, velocities, grasp flags, reach)
+        and the box around everything the colliders sweep in the step (the row after the
+        last collider) into the device array the captured kernels read."""
         self._dt = dt
-        rows = np.zeros((self.capacity, self.kernels.MOTION_COLUMNS), np.float64)
-        self._end_orientation = []
+        n, h = len(self.items), dt / substeps
+        poses = np.empty((n, 2, 7))
         for i, c in enumerate(self.items):
             c.now = t0
-            p0, q0 = c.pose_at(t0)
-            p1, q1 = c.pose_at(t0 + dt)
-            if float(q0 @ q1) < 0.0:
-                q1 = -q1
-            lin = (p1 - p0) / dt
-            ang = angular_velocity(q0, q1, dt)
-            rows[i, 0:3], rows[i, 3:7], rows[i, 7:10], rows[i, 10:14] = p0, q0, p1, q1
-            rows[i, 14:17], rows[i, 17:20], rows[i, 20] = lin, ang, 1.0 if c.grasp else 0.0
-            self._end_orientation.append(q1)
+            poses[i, 0, :3], poses[i, 0, 3:] = c.pose_at(t0)
+            poses[i, 1, :3], poses[i, 1, 3:] = c.pose_at(t0 + dt)
+        p0, q0, p1, q1 = poses[:, 0, :3], poses[:, 0, 3:], poses[:, 1, :3], poses[:, 1, 3:]
+        q1 = np.where((np.einsum("ij,ij->i", q0, q1) < 0.0)[:, None], -q1, q1)
+        lin = (p1 - p0) / dt
+        ang = angular_velocities(q0, q1, dt)
+        speed, spin = np.linalg.norm(lin, axis=1), np.linalg.norm(ang, axis=1)
+        reach = self._extent * (1.0 + spin * h) + speed * h + 1e-6
+        rows = np.zeros((self.capacity + 1, self.kernels.MOTION_COLUMNS), np.float64)
+        rows[:n, 0:3], rows[:n, 3:7], rows[:n, 7:10], rows[:n, 10:14] = p0, q0, p1, q1
+        rows[:n, 14:17], rows[:n, 17:20], rows[:n, 21] = lin, ang, reach
+        rows[:n, 20] = [1.0 if c.grasp else 0.0 for c in self.items]
+        if n:  # (a particle outside this box touches no collider in the step)
+            rows[self.capacity, 0:3] = np.minimum(p0, p1).min(0) - (self._extent + speed * h).max() - 1e-6
+            rows[self.capacity, 3:6] = np.maximum(p0, p1).max(0) + (self._extent + speed * h).max() + 1e-6
+        self._end_orientation = list(q1)
+        fast = (speed * h > SUBSTEP_MOTION_LIMIT * self._thinnest) | \
+            (spin * h * self._extent > SUBSTEP_TURN_LIMIT * self._thinnest)
+        for i in np.flatnonzero(fast):
+            c = self.items[i]
             if not c.warned_fast:
-                h = dt / substeps
-                linear = float(np.linalg.norm(lin)) * h
-                turn = float(np.linalg.norm(ang)) * h * extent(c.shape, c.dimensions)
-                thin = thinnest(c.shape, c.dimensions)
-                if linear > SUBSTEP_MOTION_LIMIT * thin or turn > SUBSTEP_TURN_LIMIT * thin:
-                    c.warned_fast = True
-                    warnings.warn(f"collider '{self.names[i]}' moves {linear:.3g} m and turns {turn:.3g} m per "
-                                  f"substep, past what the swept test follows ({SUBSTEP_MOTION_LIMIT:g} and "
-                                  f"{SUBSTEP_TURN_LIMIT:g} x its thinnest half-size {thin:.3g} m): thin bodies "
-                                  "may pass through it (raise solver.substeps or slow it down)",
-                                  RuntimeWarning, stacklevel=4)
+                c.warned_fast = True
+                warnings.warn(f"collider '{self.names[i]}' moves {speed[i] * h:.3g} m and turns "
+                              f"{spin[i] * h * self._extent[i]:.3g} m per substep, past what the swept test "
+                              f"follows ({SUBSTEP_MOTION_LIMIT:g} and {SUBSTEP_TURN_LIMIT:g} x its thinnest "
+                              f"half-size {self._thinnest[i]:.3g} m): thin bodies may pass through it (raise "
+                              "solver.substeps or slow it down)", RuntimeWarning, stacklevel=4)
         host = self._motion_host
         host.numpy()[:] = rows.astype(numpy_scalar(host.dtype))
         wp.copy(self.motion, host)

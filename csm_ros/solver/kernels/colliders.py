@@ -30,7 +30,11 @@ COLLIDER_BOX = wp.constant(2)
 COLLIDER_CYLINDER = wp.constant(3)
 
 #: Columns of a motion row: start position (3), start orientation xyzw (4), end position (3),
-#: end orientation (4), linear velocity (3), angular velocity (3), grasp flag (1).
+#: end orientation (4), linear velocity (3), angular velocity (3), grasp flag (1), reach (1): the
+#: farthest a surface point gets from the origin plus how far any point moves in a substep [m]
+#: (the broad phase: a particle farther than reach + its own substep motion cannot touch). The
+#: row after the last collider holds the box (min x y z, max x y z) [m] around everything the
+#: colliders sweep in the step: a particle outside it (by more than its own motion) touches none.
 M_P0 = wp.constant(0)
 M_Q0 = wp.constant(3)
 M_P1 = wp.constant(7)
@@ -38,7 +42,8 @@ M_Q1 = wp.constant(10)
 M_LIN = wp.constant(14)
 M_ANG = wp.constant(17)
 M_GRASP = wp.constant(20)
-MOTION_COLUMNS = 21
+M_REACH = wp.constant(21)
+MOTION_COLUMNS = 22
 
 #: Sphere-tracing steps of the swept test and the distance [m] at which a step counts as on the surface.
 SWEEP_STEPS = wp.constant(32)
@@ -166,7 +171,15 @@ def collider_contacts(
             v[p] = u
             return
         grasp_slot[p] = 0  # released
+    own = h * wp.length(vp)
+    box = motion.shape[0] - 1  # the row of the box around every collider's motion in the step
+    if (xp[0] < motion[box, 0] - own or xp[1] < motion[box, 1] - own or xp[2] < motion[box, 2] - own
+            or xp[0] > motion[box, 3] + own or xp[1] > motion[box, 4] + own or xp[2] > motion[box, 5] + own):
+        return
     for k in range(colliders.count):
+        c1 = (1.0 - a1) * motion_vec(motion, k, M_P0) + a1 * motion_vec(motion, k, M_P1)
+        if wp.length(xp - c1) > motion[k, M_REACH] + own:
+            continue
         kind = colliders.kind[k]
         size = colliders.size[k]
         c1, q1 = collider_pose(motion, k, a1)

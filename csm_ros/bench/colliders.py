@@ -1,0 +1,120 @@
+"""What kinematic colliders cost: the scene alone against the scene with N colliders around its
+body, each moved every step (a pose sample per collider and step, as a robot streams them), in
+alternating blocks of steps. The colliders are spheres, capsules, boxes and cylinders spread
+over the body's top face, pressed 2 cm into it (no gravity in either variant), so each touches
+particles every step.
+
+The whole-step difference includes what the contacts make the rest of the step do (a body at
+rest skips its strain-limiting passes; one pressed by 16 colliders runs them), so the colliders'
+own cost is measured too: their stage in a profiled pass (the contact kernel of every substep,
+synchronised) plus the host work per step (the pose samples and the motion rows' upload,
+`ColliderStage.prepare`), as a share of the step with colliders.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .scene_source import load_bench_scene
+from .speed import build_simulation, profile_stages
+from .timing import interleaved, summarize, time_calls
+
+SHAPES = (("sphere", (0.08,)), ("capsule", (0.1, 0.06)), ("box", (0.12, 0.12, 0.12)), ("cylinder", (0.12, 0.06)))
+
+
+def add_colliders(sim, count: int) -> list:
+    """`count` colliders over the top of the body, touching it; returns (collider, base position)."""
+    from csm_ros.solver.colliders import Collider
+
+    x = sim.positions()
+    lo, hi = x.min(0), x.max(0)
+    out = []
+    for i in range(count):
+        shape, dims = SHAPES[i % len(SHAPES)]
+        a = (i + 0.5) / count
+        base = np.array([lo[0] + a * (hi[0] - lo[0]), hi[1] + 0.06 - 0.02, 0.5 * (lo[2] + hi[2])])
+        c = Collider(shape, dims, position=base)
+        sim.control.add(f"collider_{i}", c)
+        out.append((c, base))
+    return out
+
+
+def run_colliders(scene_name: str, device: str, *, count: int, steps: int, warmup: int, block: int) -> dict:
+    scene, notes = load_bench_scene(scene_name)
+    overrides = {"solver.gravity": (0.0, 0.0, 0.0)}
+    plain, more = build_simulation(scene, device, overrides)
+    notes = set(notes) | set(more)
+    with_colliders, more = build_simulation(scene, device, overrides)
+    notes |= set(more)
+    colliders = add_colliders(with_colliders, count)
+    dt = float(with_colliders.params.solver_dt)
+
+    def step_with_poses():
+        sim = with_colliders
+        t1 = sim.time + dt
+        for k, (c, base) in enumerate(colliders):  # small circles over the surface
+            phase = 2.0 * math.pi * (t1 + k / max(1, count))
+            c.accept_pose(base + 0.01 * np.array([math.cos(phase), 0.0, math.sin(phase)]), (0.0, 0.0, 0.0, 1.0), t1)
+        return sim.step()
+
+    for _ in range(int(warmup)):
+        plain.step()
+        step_with_poses()
+    rounds = max(1, -(-int(steps) // int(block)))
+    samples = interleaved({"plain": plain.step, "colliders": step_with_poses}, plain.device, rounds, block)
+    stats = {k: summarize(v) for k, v in samples.items()}
+    stage = with_colliders.solver.collider_stage
+    wrenches = stage.wrenches()
+    base_ms, ms = stats["plain"]["median_ms"], stats["colliders"]["median_ms"]
+    t1 = with_colliders.time + dt
+    poses_ms = summarize(time_calls(lambda: [c.accept_pose(b, (0.0, 0.0, 0.0, 1.0), t1) for c, b in colliders],
+                                    "cpu", 50))["median_ms"]
+    substeps = int(with_colliders.params.solver_substeps)
+    prepare_ms = summarize(time_calls(lambda: stage.prepare(with_colliders.time, dt, substeps), with_colliders.device,
+                                      50))["median_ms"]
+    profiled = profile_stages(with_colliders, 20)
+    kernel_ms = profiled["stage_median_ms"].get("colliders", 0.0)
+    own_ms = kernel_ms + prepare_ms + poses_ms
+    return {
+        "colliders_stage_ms": kernel_ms, "prepare_ms": prepare_ms, "poses_ms": poses_ms, "own_ms": own_ms,
+        "own_percent_of_step": 100.0 * own_ms / ms, "profiled": profiled,
+        "scene": scene.name, "device": plain.device, "particles": plain.particle_count,
+        "clusters": plain.cluster_count, "colliders": count,
+        "touching_particles": int(sum(w.touching for w in wrenches.values())),
+        "colliders_touching": int(sum(w.touching > 0 for w in wrenches.values())),
+        "plain": stats["plain"], "with_colliders": stats["colliders"],
+        "overhead_ms": ms - base_ms, "overhead_percent": 100.0 * (ms - base_ms) / base_ms,
+        "launch": with_colliders.solver.step(with_colliders.state).launch,
+        "notes": sorted(notes),
+    }
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--scene", default="bar")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--count", type=int, default=16, help="colliders")
+    p.add_argument("--steps", type=int, default=100, help="timed steps of each variant")
+    p.add_argument("--warmup", type=int, default=10)
+    p.add_argument("--block", type=int, default=5, help="steps per alternating block")
+    p.add_argument("--json", metavar="PATH", help="also write the result as JSON to PATH")
+
+
+def main(args) -> int:
+    import json
+
+    r = run_colliders(args.scene, args.device, count=args.count, steps=args.steps, warmup=args.warmup,
+                      block=args.block)
+    print(f"{r['scene']} on {r['device']}: {r['particles']} particles, {r['colliders']} colliders "
+          f"({r['colliders_touching']} touching {r['touching_particles']} particles), launch {r['launch']}")
+    print(f"  step without colliders: median {r['plain']['median_ms']:.3f} ms")
+    print(f"  step with colliders:    median {r['with_colliders']['median_ms']:.3f} ms "
+          f"(+{r['overhead_ms']:.3f} ms, {r['overhead_percent']:+.1f} %)")
+    print(f"  the colliders' own work: {r['own_ms']:.3f} ms = {r['own_percent_of_step']:.1f} % of the step "
+          f"(contact kernels {r['colliders_stage_ms']:.3f} ms profiled, motion upload {r['prepare_ms']:.3f} ms, "
+          f"{r['colliders']} pose samples {r['poses_ms']:.3f} ms)")
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as f:
+            json.dump(r, f, indent=2)
+    return 0
