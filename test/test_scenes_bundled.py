@@ -23,7 +23,7 @@ from factories import deep_inside
 ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = sorted((ROOT / "config").glob("*.yaml"))
 BUNDLED = ("bar", "broken_heart", "twisting_bar", "twisting_bar_fracture", "projectile_plate_brittle",
-           "projectile_plate_ductile", "fracturing_ball", "drop_with_hold", "pile")
+           "projectile_plate_ductile", "fracturing_ball", "drop_with_hold", "pile", "gripper")
 #: scene -> particle count of the reference scene it mirrors (its bodies' files)
 REFERENCE_COUNTS = {"twisting_bar": 5317, "twisting_bar_fracture": 5317, "projectile_plate_brittle": 20335,
                     "projectile_plate_ductile": 20335, "fracturing_ball": 5098, "drop_with_hold": 5317 + 5098}
@@ -275,3 +275,35 @@ def test_bar_falls_onto_the_ground_and_comes_to_rest_in_shape():
     r = u @ np.diag([1.0, 1.0, d]) @ vt
     shape_error = np.sqrt((((a @ r) - b) ** 2).sum(1).mean())
     assert shape_error < 0.01, f"not back in shape: RMS {shape_error:.4f} m from the rigidly moved rest shape"
+
+
+def test_gripper_script_squeezes_the_ball_then_tears_the_bar():
+    """The bundled gripper scene driven by csm_gripper's script (headless): the fingers feel the
+    ball, release it, grasp the bar's free end, the pull rises, the bar tears, the pull drops and
+    the torn piece goes up with the fingers."""
+    from csm_ros.demo.gripper import LEAD, duration, finger_poses
+
+    sim = simulation("gripper")
+    fingers = {n: sim.control.get(n) for n in ("finger_left", "finger_right")}
+    pull, squeeze, pieces = [], [], []
+    while sim.time < duration() - 1e-9:
+        positions, _ = finger_poses(sim.time + LEAD)
+        for name, c in fingers.items():
+            c.accept_pose(positions[name], (0.0, 0.0, 0.0, 1.0), sim.time + LEAD)
+            c.set_grasp(finger_poses(sim.time)[1])
+        sim.step()
+        w = sim.solver.collider_stage.wrenches()
+        pull.append((sim.time, w["finger_left"].force[0] + w["finger_right"].force[0]))
+        squeeze.append((sim.time, w["finger_left"].force[2] - w["finger_right"].force[2]))
+        pieces.append(sim.solver.fragment_count)
+    t, f = np.array(pull).T
+    ball = np.array([s for tt, s in squeeze if 0.5 < tt < 1.6])
+    assert ball.max() > 0.2  # the ball pushes the fingers apart
+    assert abs(np.array([s for tt, s in squeeze if 2.0 < tt < 3.4])).max() == 0.0  # released
+    grasped = (t > 3.5) & (t < 6.5)
+    peak = int(np.argmax(np.where(grasped, f, -np.inf)))
+    assert f[peak] > 0.3 and pieces[-1] > pieces[int(np.searchsorted(t, 3.5))]  # pulled, then torn
+    assert np.abs(f[(t > t[peak] + 1.0) & (t < 6.4)]).mean() < 0.5 * f[peak]  # the pull dropped
+    held = sim.solver.collider_stage.grasp_slot.numpy()[:sim.particle_count] > 0
+    x = sim.positions()
+    assert held.sum() >= 4 and x[held, 1].min() > 0.2  # the torn piece hangs from the raised fingers
