@@ -5,6 +5,8 @@ the soft ball, open, move to the bar's free end, close on it with grasp on and p
 from its held end until it tears. `GripperNode` publishes it: on every /clock message (the
 simulation time) it publishes each finger's PoseStamped for a little ahead (`LEAD`, so the
 node interpolates between samples) and its grasp flag, and logs the wrench the fingers feel.
+The script starts at the first /clock it receives (and again when the simulated time goes back:
+a reset), so it may start while the simulation runs.
 """
 
 from __future__ import annotations
@@ -71,15 +73,21 @@ def main(args=None) -> None:
             self.grasps = {f: self.create_publisher(Bool, f"{f}/grasp", 10) for f in FINGERS}
             self.peak = 0.0
             self.grasping = None
+            self.start, self.last = None, 0.0  # simulated time the script started at, the last /clock
             self.create_subscription(Clock, "/clock", self.on_clock, 10)
             for f in FINGERS:
                 self.create_subscription(WrenchStamped, f"{f}/wrench", self.on_wrench, 10)
             self.get_logger().info(f"gripper script of {duration():g} s, fingers {', '.join(FINGERS)}")
 
         def on_clock(self, msg: Clock) -> None:
-            t = msg.clock.sec + 1e-9 * msg.clock.nanosec
-            ahead = t + LEAD
-            positions, grasp = finger_poses(ahead)
+            now = msg.clock.sec + 1e-9 * msg.clock.nanosec
+            if self.start is None or now < self.last:  # first clock, or the simulation was reset
+                self.start = now
+                self.get_logger().info(f"script starts at simulated time {now:.3f} s")
+            self.last = now
+            t = now - self.start  # script time
+            ahead = now + LEAD
+            positions, grasp = finger_poses(t + LEAD)
             sec = int(math.floor(ahead))
             for f, p in positions.items():
                 pose = PoseStamped()

@@ -23,16 +23,56 @@ the executor's wait set.
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
-from geometry_msgs.msg import PoseStamped, WrenchStamped
-from std_msgs.msg import Bool
+from geometry_msgs.msg import Point, PoseStamped, Quaternion, WrenchStamped
+from std_msgs.msg import Bool, ColorRGBA
+from visualization_msgs.msg import Marker, MarkerArray
 
 from csm_ros.scenes.colliders import colliders_from_text  # noqa: F401 - the node's parameter
 from csm_ros.solver.colliders import REFUSALS, Collider, PoseRefused
 
 #: QoS depth of the pose and grasp subscriptions and the wrench publishers.
 DEPTH = 10
+#: Marker namespace of the colliders on ``fracture_markers`` (RViz and csm_view draw them).
+NS_COLLIDERS = "colliders"
+#: Shortest wall time between two collider marker updates [s].
+MARKER_PERIOD = 0.1
+#: Markers per collider (a capsule is a cylinder and two spheres).
+MARKERS_PER_COLLIDER = 3
+
+
+def collider_markers(header, index: int, item: Collider, position, orientation) -> list[Marker]:
+    """RViz markers of one collider at a pose (ids index * MARKERS_PER_COLLIDER + 0..2; a
+    grasping collider is drawn red, else green)."""
+    rgba = (0.9, 0.3, 0.2, 0.7) if item.grasp else (0.3, 0.8, 0.4, 0.6)
+    d = [float(v) for v in item.dimensions]
+    q = Quaternion(x=float(orientation[0]), y=float(orientation[1]), z=float(orientation[2]), w=float(orientation[3]))
+    parts = []  # (marker type, centre in the collider frame, scale)
+    if item.shape == "box":
+        parts.append((Marker.CUBE, (0.0, 0.0, 0.0), d))
+    elif item.shape == "sphere":
+        parts.append((Marker.SPHERE, (0.0, 0.0, 0.0), [2.0 * d[0]] * 3))
+    else:  # cylinder / capsule: [height, radius] along z
+        parts.append((Marker.CYLINDER, (0.0, 0.0, 0.0), [2.0 * d[1], 2.0 * d[1], d[0]]))
+        if item.shape == "capsule":
+            parts += [(Marker.SPHERE, (0.0, 0.0, s * 0.5 * d[0]), [2.0 * d[1]] * 3) for s in (1.0, -1.0)]
+    from csm_ros.solver.colliders import rotate_inv
+
+    out = []
+    for j, (kind, centre, scale) in enumerate(parts):
+        m = Marker(header=header, ns=NS_COLLIDERS, id=index * MARKERS_PER_COLLIDER + j, type=kind,
+                   action=Marker.ADD)
+        # centre in the world: the inverse of rotate_inv with the conjugate quaternion
+        conj = np.array([-orientation[0], -orientation[1], -orientation[2], orientation[3]])
+        c = np.asarray(position, np.float64) + rotate_inv(conj, np.asarray(centre, np.float64))
+        m.pose.position = Point(x=float(c[0]), y=float(c[1]), z=float(c[2]))
+        m.pose.orientation = q
+        m.scale.x, m.scale.y, m.scale.z = (float(v) for v in scale)
+        m.color = ColorRGBA(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
+        out.append(m)
+    return out
 
 
 def stamp_seconds(stamp) -> float | None:
@@ -57,6 +97,8 @@ class ColliderBridge:
         self._accepted_gone = 0
         self._seen: dict[str, Collider] = {}
         self._last: dict = {}  # the wrenches of the last step (simulation thread)
+        self._marker_wall = 0.0
+        self._marker_slots = 0  # marker ids in use (collider slots * MARKERS_PER_COLLIDER)
         self._guard = node.create_guard_condition(self._update_entities)
 
     # -- simulation thread ----------------------------------------------------------------------
@@ -76,7 +118,9 @@ class ColliderBridge:
             self._guard.trigger()
 
     def publish(self, sim) -> None:
-        """After a step: one WrenchStamped per collider."""
+        """After a step: one WrenchStamped per collider, and their markers (at most every
+        `MARKER_PERIOD`, while fracture_markers has subscribers)."""
+        self._publish_markers(sim)
         stage = sim.solver.collider_stage
         if stage is None or not stage.count:
             self._last = {}
@@ -97,6 +141,25 @@ class ColliderBridge:
             msg.wrench.force.x, msg.wrench.force.y, msg.wrench.force.z = (float(c) for c in f)
             msg.wrench.torque.x, msg.wrench.torque.y, msg.wrench.torque.z = (float(c) for c in m)
             pub.publish(msg)
+
+    def _publish_markers(self, sim) -> None:
+        pub = self.node._markers_pub
+        now = time.monotonic()
+        if pub.get_subscription_count() == 0 or now - self._marker_wall < MARKER_PERIOD:
+            return
+        self._marker_wall = now
+        header = self.node._header()
+        out = []
+        items = self.colliders()
+        for i, item in enumerate(items.values()):
+            p, q = item.pose_at(sim.time)
+            out += collider_markers(header, i, item, p, q)
+        used = {m.id for m in out}
+        out += [Marker(header=header, ns=NS_COLLIDERS, id=k, action=Marker.DELETE)
+                for k in range(self._marker_slots) if k not in used]
+        self._marker_slots = len(items) * MARKERS_PER_COLLIDER
+        if out:
+            pub.publish(MarkerArray(markers=out))
 
     # -- executor thread ------------------------------------------------------------------------
     def _update_entities(self) -> None:

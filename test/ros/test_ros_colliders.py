@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import math
 import sys
+import time
 
+import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, WrenchStamped
@@ -29,7 +31,17 @@ def client(node):
 
 
 @pytest.fixture(scope="module")
-def gripper(node):
+def wrenches(client):
+    """Listeners of both fingers' wrenches, connected before the gripper starts its script."""
+    out = {f: client.listen(WrenchStamped, f"{f}/wrench") for f in ("finger_left", "finger_right")}
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and not all(len(x.messages) > 0 for x in out.values()):
+        time.sleep(0.05)
+    return out
+
+
+@pytest.fixture(scope="module")
+def gripper(node, wrenches):
     proc = NodeProcess([sys.executable, "-m", "csm_ros.demo.gripper"])
     try:
         assert proc.wait_output("gripper script", 60), proc.output()
@@ -58,9 +70,8 @@ def test_gripper_script_is_an_entry_point():
     assert "csm_gripper = csm_ros.demo.gripper:main" in (REPO / "setup.py").read_text()
 
 
-def test_the_scripted_gripper_squeezes_the_ball_and_the_wrench_shows_it(node, client, gripper):
-    left = client.listen(WrenchStamped, "finger_left/wrench")
-    right = client.listen(WrenchStamped, "finger_right/wrench")
+def test_the_scripted_gripper_squeezes_the_ball_and_the_wrench_shows_it(node, client, wrenches, gripper):
+    left, right = wrenches["finger_left"], wrenches["finger_right"]
     client.listen(WrenchStamped, "probe/wrench").wait(timeout=30)  # the parameter's collider has topics too
     # the squeeze (script time 0.5 - 2.0 s): the ball pushes the fingers apart, left to +z
     msgs = left.wait(lambda m: any(w.wrench.force.z > 0.05 for w in m), timeout=60)
@@ -69,9 +80,15 @@ def test_the_scripted_gripper_squeezes_the_ball_and_the_wrench_shows_it(node, cl
     assert times == sorted(times) and len(set(times)) == len(times)  # one per step, in simulation time
     r = right.wait(lambda m: any(w.wrench.force.z < -0.05 for w in m), timeout=30)
     assert r[-1].header.frame_id == "finger_right"
-    # opened again: no contact
-    left.clear()
-    left.wait(lambda m: len(m) > 10 and all(magnitude(w) == 0.0 for w in m[-10:]), timeout=60)
+    # opened again: after the squeeze, a run of steps without contact
+
+    def released(m):
+        fz = np.array([w.wrench.force.z for w in m])
+        first = int(np.argmax(fz > 0.05))
+        free = np.abs(fz[first:]) == 0.0
+        run = np.convolve(free, np.ones(10), "valid") if len(free) >= 10 else np.zeros(1)
+        return fz.max() > 0.05 and run.max() == 10
+    left.wait(released, timeout=60)
 
 
 def test_diagnostics_count_colliders_and_refused_poses(node, client, gripper):
@@ -112,3 +129,23 @@ def test_diagnostics_count_colliders_and_refused_poses(node, client, gripper):
     assert "finger_left:" in d["collider_contacts"] and "probe:" in d["collider_contacts"]
     for key in ("colliders_touching", "colliders_holding"):
         assert int(d[key]) >= 0
+
+
+def test_collider_markers_move_with_the_fingers_and_csm_view_draws_them(node, client, gripper):
+    from visualization_msgs.msg import MarkerArray
+
+    from csm_ros.ros.colliders import NS_COLLIDERS
+    from csm_ros.view.shapes import marker_actions
+
+    markers = client.listen(MarkerArray, "fracture_markers")
+
+    def left(msgs):
+        return [m for a in msgs for m in a.markers if m.ns == NS_COLLIDERS and m.id == 0 and m.action == m.ADD]
+    # the script moved finger_left from its declared z = 0.25 m to the bar (0.055 m)
+    msgs = markers.wait(lambda m: any(abs(x.pose.position.z - 0.25) > 0.05 for x in left(m)), timeout=60)
+    assert all(x.type == x.CUBE and x.header.frame_id == "world" for x in left(msgs))
+    array = [a for a in msgs if any(m.ns == NS_COLLIDERS for m in a.markers)][-1]
+    shapes, rejected = marker_actions(array)
+    assert not rejected
+    kinds = {s.key: s.kind for s in shapes if hasattr(s, "kind")}
+    assert kinds[f"{NS_COLLIDERS}/0"] == "box" and kinds[f"{NS_COLLIDERS}/6"] == "sphere"  # finger, probe
