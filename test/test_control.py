@@ -79,7 +79,7 @@ def test_a_scenes_own_interaction_specs_can_be_added_back(name):
     control = Control()
     for spec in load_scene(name).interactions:
         added = control.add_spec(dict(spec, name=spec["name"] + "_again"))
-        assert type(control.get(added)).__name__ in ("Grip", "BarrierPlane", "Cylinder", "Projectile")
+        assert type(control.get(added)).__name__ in ("Grip", "BarrierPlane", "Cylinder", "Projectile", "Collider")
 
 
 def test_solver_seed_draws_another_clustering():

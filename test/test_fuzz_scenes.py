@@ -129,7 +129,7 @@ def param_values(draw, specs=PARAM_SPECS):
         if spec.kind == "bool":
             v = draw(st.booleans())
         elif spec.kind == "str":
-            v = draw(st.sampled_from(spec.choices)) if spec.choices else "map"
+            v = draw(st.sampled_from(spec.choices)) if spec.choices else ("" if spec.name == "colliders" else "map")
         elif spec.kind == "int":
             v = draw(st.integers(int(spec.low), int(min(spec.high, spec.low + 50))))
         elif spec.kind == "vec3":
