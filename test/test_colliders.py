@@ -80,9 +80,18 @@ def test_impulse_on_a_collider_equals_the_momentum_the_body_lost():
     assert touched >= 3
 
 
-def test_body_resting_on_a_box_collider_reads_its_weight():
+def mesh_collider(mesh, **kw) -> Collider:
+    return Collider("mesh", (), vertices=mesh.vertices, triangles=mesh.faces, **kw)
+
+
+@pytest.mark.parametrize("shape", ["box", "mesh"])
+def test_body_resting_on_a_box_collider_reads_its_weight(shape):
+    import trimesh
+
     sim = make(size=(0.3, 0.1, 0.3))
-    sim.control.add("table", Collider("box", (1.0, 0.2, 1.0), position=(0.0, -0.2, 0.0)))
+    table = Collider("box", (1.0, 0.2, 1.0), position=(0.0, -0.2, 0.0)) if shape == "box" else \
+        mesh_collider(trimesh.creation.box((1.0, 0.2, 1.0)), position=(0.0, -0.2, 0.0))
+    sim.control.add("table", table)
     weight = masses(sim).sum() * 9.81
     forces, counts = [], []
     for i in range(240):
@@ -102,12 +111,20 @@ def plate(**params):
     return make(size=(0.4, 0.04, 0.4), spacing=0.04, clusters=6, **{"solver.gravity": (0.0, 0.0, 0.0), **params})
 
 
-@pytest.mark.parametrize("shape,dims", [("sphere", (0.06,)), ("box", (0.12, 0.12, 0.12))])
+def fast_collider(shape, dims):
+    if shape == "mesh":
+        import trimesh
+
+        return mesh_collider(trimesh.creation.icosphere(2, radius=0.06), position=(0.0, -0.3, 0.0))
+    return Collider(shape, dims, position=(0.0, -0.3, 0.0))
+
+
+@pytest.mark.parametrize("shape,dims", [("sphere", (0.06,)), ("box", (0.12, 0.12, 0.12)), ("mesh", ())])
 def test_a_fast_collider_does_not_pass_through_a_thin_plate(shape, dims):
     """At 10 m/s a 6 cm sphere moves 17 cm per step, more than its diameter, through a plate
     of two particle layers: the swept test pushes the plate ahead of it."""
     sim = plate()
-    c = Collider(shape, dims, position=(0.0, -0.3, 0.0))
+    c = fast_collider(shape, dims)
     sim.control.add("fast", c)
     dt = sim.params.solver_dt
     for _ in range(6):
@@ -120,7 +137,7 @@ def test_a_fast_collider_does_not_pass_through_a_thin_plate(shape, dims):
     assert axis.sum() >= 2
     assert (x[axis, 1] > centre).all(), "plate particles on the path ended up behind the collider"
     sim = plate()
-    c = Collider(shape, dims, position=(0.0, -0.3, 0.0))
+    c = fast_collider(shape, dims)
     sim.control.add("fast", c)
     with pytest.warns(RuntimeWarning, match="per substep"):  # 60 m/s: past what the sweep follows
         for _ in range(2):
@@ -275,3 +292,25 @@ def test_collider_benchmark_runs_and_the_colliders_touch():
     assert r["colliders"] == 4 and r["colliders_touching"] == 4 and r["touching_particles"] > 4
     assert r["launch"] == "graph"  # pose updates keep the captured step
     assert r["own_ms"] > 0.0 and r["with_colliders"]["count"] >= 4
+
+
+def test_mesh_collider_specs(tmp_path):
+    import trimesh
+
+    trimesh.creation.icosphere(1, radius=0.1).export(tmp_path / "ball.stl")
+    spec = validate_interaction(tmp_path / "scene.yaml", "i", {"type": "collider", "name": "hand", "shape": "mesh",
+                                                                "mesh": "ball.stl", "scale": 2.0}, "-")
+    assert spec["shape"] == "mesh" and np.abs(spec["vertices"]).max() == pytest.approx(0.2)
+    c = sim_collider = make().control
+    name = c.add_spec({"type": "collider", "shape": "mesh", "vertices": [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]],
+                       "triangles": [[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]})
+    assert sim_collider.get(name).extent == pytest.approx(1.0)
+    open_mesh = trimesh.creation.box((1, 1, 1))
+    for bad, key in [({"vertices": open_mesh.vertices.tolist(), "triangles": open_mesh.faces[:-1].tolist()}, "closed"),
+                     ({"mesh": "missing.stl"}, "cannot read"),
+                     ({"mesh": "ball.stl", "dimensions": [1.0]}, "not for a mesh"),
+                     ({}, "needs a mesh file")]:
+        with pytest.raises(SceneError, match=key):
+            validate_interaction(tmp_path / "scene.yaml", "i", {"type": "collider", "shape": "mesh", **bad}, "-")
+    with pytest.raises(SceneError, match="only for shape mesh"):
+        validate_interaction(None, "i", {"type": "collider", "shape": "sphere", "dimensions": [0.1], "scale": 2}, "-")

@@ -50,7 +50,10 @@ def collider_markers(header, index: int, item: Collider, position, orientation) 
     d = [float(v) for v in item.dimensions]
     q = Quaternion(x=float(orientation[0]), y=float(orientation[1]), z=float(orientation[2]), w=float(orientation[3]))
     parts = []  # (marker type, centre in the collider frame, scale)
-    if item.shape == "box":
+    if item.shape == "mesh":  # drawn as its bounding box
+        lo, hi = item.vertices.min(0), item.vertices.max(0)
+        parts.append((Marker.CUBE, tuple(0.5 * (lo + hi)), list(hi - lo)))
+    elif item.shape == "box":
         parts.append((Marker.CUBE, (0.0, 0.0, 0.0), d))
     elif item.shape == "sphere":
         parts.append((Marker.SPHERE, (0.0, 0.0, 0.0), [2.0 * d[0]] * 3))

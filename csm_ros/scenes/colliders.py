@@ -4,11 +4,16 @@ node's ``interaction`` topic and in the ``colliders`` parameter).
 =============  ===============================================================================
 field          meaning (default; ``*`` required)
 =============  ===============================================================================
-shape*         ``sphere``, ``capsule``, ``box`` or ``cylinder`` (or a shape_msgs/SolidPrimitive
-               type code: 1 box, 2 sphere, 3 cylinder)
+shape*         ``sphere``, ``capsule``, ``box``, ``cylinder`` (or a shape_msgs/SolidPrimitive
+               type code: 1 box, 2 sphere, 3 cylinder) or ``mesh``
 dimensions*    SolidPrimitive dimensions [m]: box [x, y, z] full lengths; sphere [radius];
                cylinder [height, radius] (axis z); capsule [height between the cap centres,
-               radius] (axis z)
+               radius] (axis z); not for a mesh
+mesh           shape mesh: a closed triangle mesh file trimesh reads (OBJ, STL, PLY, ...;
+               relative to the scene file), in the collider frame [m] ...
+vertices,      ... or its vertices [[x, y, z], ...] [m] and triangles [[i, j, k], ...] (the
+triangles      fields of a shape_msgs/Mesh)
+scale          shape mesh: uniform scale of the vertices (1)
 position       initial origin of the collider frame in the simulation frame ((0, 0, 0)) [m]
 orientation    initial orientation, quaternion x y z w ((0, 0, 0, 1))
 frame_id       the collider's frame, the wrench's frame_id (the collider's name)
@@ -31,7 +36,9 @@ from .interactions import check_float, check_vec3
 SHAPE_DIMENSIONS = {"box": 3, "sphere": 1, "cylinder": 2, "capsule": 2}
 SOLID_PRIMITIVE_TYPES = {1: "box", 2: "sphere", 3: "cylinder"}
 FIELDS = ("shape", "dimensions", "position", "orientation", "frame_id", "parent_frame", "grasp", "friction",
-          "restitution", "max_future")
+          "restitution", "max_future", "mesh", "vertices", "triangles", "scale")
+#: Most triangles of a mesh collider.
+MAX_TRIANGLES = 200_000
 #: Largest collider dimension or coordinate [m].
 MAX_SIZE = 1.0e4
 
@@ -47,16 +54,27 @@ def validate_collider(file, key: str, item: dict, default_name: str) -> dict[str
     shape = item.get("shape")
     if isinstance(shape, int) and not isinstance(shape, bool):
         shape = SOLID_PRIMITIVE_TYPES.get(shape, shape)
-    if shape not in SHAPE_DIMENSIONS:
-        raise SceneError(file, f"{key}.shape", f"expected one of {', '.join(SHAPE_DIMENSIONS)} (or SolidPrimitive "
-                                               f"type 1, 2, 3), got {item.get('shape')!r}")
-    dims = item.get("dimensions")
-    n = SHAPE_DIMENSIONS[shape]
-    if not isinstance(dims, (list, tuple)) or len(dims) != n:
-        raise SceneError(file, f"{key}.dimensions", f"a {shape} needs {n} dimension(s), got {dims!r}")
-    dims = tuple(check_float(file, f"{key}.dimensions[{i}]", d, low=0.0, strict_low=True) for i, d in enumerate(dims))
-    if max(dims) > MAX_SIZE:
-        raise SceneError(file, f"{key}.dimensions", f"must be <= {MAX_SIZE:g} m, got {list(dims)}")
+    if shape not in SHAPE_DIMENSIONS and shape != "mesh":
+        raise SceneError(file, f"{key}.shape", f"expected one of {', '.join(SHAPE_DIMENSIONS)}, mesh (or "
+                                               f"SolidPrimitive type 1, 2, 3), got {item.get('shape')!r}")
+    mesh_keys = [k for k in ("mesh", "vertices", "triangles", "scale") if k in item]
+    if shape == "mesh":
+        if "dimensions" in item:
+            raise SceneError(file, f"{key}.dimensions", "not for a mesh (its size is its vertices')")
+        vertices, triangles = _mesh(file, key, item)
+        dims = ()
+    else:
+        if mesh_keys:
+            raise SceneError(file, f"{key}.{mesh_keys[0]}", f"only for shape mesh, not {shape}")
+        vertices = triangles = None
+        dims = item.get("dimensions")
+        n = SHAPE_DIMENSIONS[shape]
+        if not isinstance(dims, (list, tuple)) or len(dims) != n:
+            raise SceneError(file, f"{key}.dimensions", f"a {shape} needs {n} dimension(s), got {dims!r}")
+        dims = tuple(check_float(file, f"{key}.dimensions[{i}]", d, low=0.0, strict_low=True)
+                     for i, d in enumerate(dims))
+        if max(dims) > MAX_SIZE:
+            raise SceneError(file, f"{key}.dimensions", f"must be <= {MAX_SIZE:g} m, got {list(dims)}")
     position = check_vec3(file, f"{key}.position", item.get("position", (0.0, 0.0, 0.0)))
     if max(abs(c) for c in position) > 1.0e6:
         raise SceneError(file, f"{key}.position", f"|value| must be <= 1e6 m, got {list(position)}")
@@ -84,7 +102,56 @@ def validate_collider(file, key: str, item: dict, default_name: str) -> dict[str
         if out[field] > 1.0:
             raise SceneError(file, f"{key}.{field}", f"must be <= 1, got {out[field]!r}")
     out["max_future"] = check_float(file, f"{key}.max_future", item.get("max_future", 1.0), low=0.0)
+    if vertices is not None:
+        out["vertices"], out["triangles"] = vertices, triangles
     return out
+
+
+def _mesh(file, key: str, item: dict):
+    """(vertices [V, 3] float64, triangles [T, 3] int64) of a mesh collider, checked closed."""
+    import numpy as np
+    import trimesh
+
+    scale = check_float(file, f"{key}.scale", item.get("scale", 1.0), low=0.0, strict_low=True)
+    if "mesh" in item:
+        if "vertices" in item or "triangles" in item:
+            raise SceneError(file, f"{key}.mesh", "give a mesh file or vertices and triangles, not both")
+        name = item["mesh"]
+        if not isinstance(name, str) or not name:
+            raise SceneError(file, f"{key}.mesh", f"expected a file name, got {name!r}")
+        from pathlib import Path
+
+        path = Path(name)
+        if not path.is_absolute() and file is not None and str(file) != "<scene>":
+            path = Path(file).parent / path
+        try:
+            mesh = trimesh.load(str(path), force="mesh")
+        except Exception as exc:  # noqa: BLE001 - trimesh raises many kinds
+            raise SceneError(file, f"{key}.mesh", f"cannot read {path}: {exc}") from None
+    else:
+        if "vertices" not in item or "triangles" not in item:
+            raise SceneError(file, f"{key}.mesh", "shape mesh needs a mesh file or vertices and triangles")
+        try:
+            v = np.asarray(item["vertices"], np.float64).reshape(-1, 3)
+            t = np.asarray(item["triangles"], np.int64).reshape(-1, 3)
+        except (TypeError, ValueError):
+            raise SceneError(file, f"{key}.vertices", "expected [[x, y, z], ...] and [[i, j, k], ...]") from None
+        if not np.isfinite(v).all():
+            raise SceneError(file, f"{key}.vertices", "must be finite")
+        if len(t) and (t.min() < 0 or t.max() >= len(v)):
+            raise SceneError(file, f"{key}.triangles", f"indices must be in [0, {len(v) - 1}]")
+        mesh = trimesh.Trimesh(v, t, process=True)
+    if len(mesh.faces) == 0 or len(mesh.faces) > MAX_TRIANGLES:
+        raise SceneError(file, f"{key}.mesh", f"needs 1 to {MAX_TRIANGLES} triangles, got {len(mesh.faces)}")
+    if not mesh.is_watertight or not mesh.is_winding_consistent:
+        raise SceneError(file, f"{key}.mesh", "must be a closed, consistently wound triangle mesh (inside and "
+                                              "outside are told apart by its winding)")
+    if mesh.volume < 0.0:
+        mesh.invert()
+    v = np.asarray(mesh.vertices, np.float64) * scale
+    if np.abs(v).max() > MAX_SIZE:
+        raise SceneError(file, f"{key}.mesh", f"vertices must lie within {MAX_SIZE:g} m of the collider origin")
+    return v, np.asarray(mesh.faces, np.int64)
 
 
 def colliders_from_text(text: str) -> list[dict]:

@@ -35,12 +35,12 @@ import warp as wp
 from .precision import numpy_scalar
 
 #: Shape names -> kernel codes (`kernels/colliders.py`).
-SHAPES = {"sphere": 0, "capsule": 1, "box": 2, "cylinder": 3}
+SHAPES = {"sphere": 0, "capsule": 1, "box": 2, "cylinder": 3, "mesh": 4}
 #: shape_msgs/SolidPrimitive type codes accepted for a shape (BOX 1, SPHERE 2, CYLINDER 3).
 SOLID_PRIMITIVE_TYPES = {1: "box", 2: "sphere", 3: "cylinder"}
 #: Dimensions per shape, SolidPrimitive order: box [x, y, z] full lengths; sphere [radius];
 #: cylinder [height, radius] along z; capsule [height of the cylindrical part, radius].
-SHAPE_DIMENSIONS = {"box": 3, "sphere": 1, "cylinder": 2, "capsule": 2}
+SHAPE_DIMENSIONS = {"box": 3, "sphere": 1, "cylinder": 2, "capsule": 2, "mesh": 0}
 #: Refusal reasons of pose samples.
 REFUSALS = ("not_finite", "bad_orientation", "unknown_frame", "out_of_order", "future")
 #: The swept test follows a collider's straight relative motion up to this many times its
@@ -122,12 +122,27 @@ class Collider:
     friction: float = 0.5
     restitution: float = 0.0
     max_future: float = 1.0
+    #: shape "mesh": vertices [V, 3] [m] in the collider frame and triangles [T, 3] (indices) of a
+    #: closed, consistently wound mesh
+    vertices: np.ndarray | None = None
+    triangles: np.ndarray | None = None
 
     def __post_init__(self):
         q = _quat(self.orientation)
         self.position = np.asarray(self.position, np.float64).reshape(3)
         self.orientation = q / np.linalg.norm(q)
         self.refused = {r: 0 for r in REFUSALS}
+        if self.shape == "mesh":
+            self.vertices = np.asarray(self.vertices, np.float64).reshape(-1, 3)
+            self.triangles = np.asarray(self.triangles, np.int64).reshape(-1, 3)
+            box = 0.5 * (self.vertices.max(0) - self.vertices.min(0))
+            self.size = box
+            self.extent = float(np.linalg.norm(self.vertices, axis=1).max())
+            self.thinnest = float(box.min())
+        else:
+            self.size = half_size(self.shape, self.dimensions)
+            self.extent = extent(self.shape, self.dimensions)
+            self.thinnest = thinnest(self.shape, self.dimensions)
         #: accepted samples, oldest first: (time [s], position, orientation); at most two kept
         self.samples = [(-math.inf, self.position.copy(), self.orientation.copy())]
         self.accepted = 0
@@ -205,7 +220,8 @@ def collider_from_spec(spec: dict) -> Collider:
     return Collider(spec["shape"], tuple(spec["dimensions"]), np.asarray(spec["position"], np.float64),
                     np.asarray(spec["orientation"], np.float64), spec["frame_id"] or spec["name"],
                     spec["parent_frame"], bool(spec["grasp"]), float(spec["friction"]),
-                    float(spec["restitution"]), float(spec["max_future"]))
+                    float(spec["restitution"]), float(spec["max_future"]), spec.get("vertices"),
+                    spec.get("triangles"))
 
 
 def angular_velocity(q0: np.ndarray, q1: np.ndarray, dt: float) -> np.ndarray:
@@ -340,16 +356,25 @@ class ColliderStage:
                       inputs=[state.topology.active, wp.array(slot_map, dtype=int, device=m.device)],
                       outputs=[self.grasp_slot])
         self.names, self.items = names, items
-        self._extent = np.array([extent(c.shape, c.dimensions) for c in items])
-        self._thinnest = np.array([thinnest(c.shape, c.dimensions) for c in items])
+        self._extent = np.array([c.extent for c in items])
+        self._thinnest = np.array([c.thinnest for c in items])
+        self._meshes = {id(c): self._meshes[id(c)] if id(c) in getattr(self, "_meshes", {}) else self._mesh_of(c)
+                        for c in items if c.shape == "mesh"}
         grown = False
         if len(items) > self.capacity:
             self._allocate_colliders(max(4, 2 * len(items)))
             grown = True
         grown |= self.table.upload({
-            "kind": [SHAPES[c.shape] for c in items], "size": [half_size(c.shape, c.dimensions) for c in items],
+            "kind": [SHAPES[c.shape] for c in items], "size": [c.size for c in items],
+            "mesh": [self._meshes[id(c)].id if c.shape == "mesh" else 0 for c in items],
             "friction": [c.friction for c in items], "restitution": [c.restitution for c in items]})
         return grown
+
+    def _mesh_of(self, c: Collider):
+        """The Warp mesh (device BVH) of a mesh collider, kept while the collider is in the set."""
+        return wp.Mesh(points=wp.array(c.vertices.astype(np.float32), dtype=wp.vec3f, device=self.model.device),
+                       indices=wp.array(c.triangles.reshape(-1).astype(np.int32), dtype=wp.int32,
+                                        device=self.model.device))
 
     def prepare(self, t0: float, dt: float, substeps: int) -> None:
         """Write the step's motion rows (start and end poses, velocities, grasp flags, reach)

@@ -28,6 +28,7 @@ COLLIDER_SPHERE = wp.constant(0)
 COLLIDER_CAPSULE = wp.constant(1)
 COLLIDER_BOX = wp.constant(2)
 COLLIDER_CYLINDER = wp.constant(3)
+COLLIDER_MESH = wp.constant(4)
 
 #: Columns of a motion row: start position (3), start orientation xyzw (4), end position (3),
 #: end orientation (4), linear velocity (3), angular velocity (3), grasp flag (1), reach (1): the
@@ -53,19 +54,35 @@ SWEEP_TOLERANCE = 1.0e-6
 @wp.struct
 class ColliderTable:
     """Colliders: shape kind (COLLIDER_*), size [m] (sphere: (r, 0, 0); capsule: (r, half
-    length between the cap centres, 0); box: half extents; cylinder: (r, half height, 0)),
+    length between the cap centres, 0); box: half extents; cylinder: (r, half height, 0);
+    mesh: unused), the Warp mesh id of a closed triangle mesh (0 for the other shapes),
     friction and restitution [1]."""
 
     kind: wp.array(dtype=wp.int32)
     size: wp.array(dtype=wp.vec3)
+    mesh: wp.array(dtype=wp.uint64)
     friction: wp.array(dtype=float)
     restitution: wp.array(dtype=float)
     count: int
 
 
 @wp.func
-def collider_distance(kind: int, size: wp.vec3, p: wp.vec3):
-    """(signed distance [m], outward unit normal) of local point p to the collider surface."""
+def collider_distance(kind: int, size: wp.vec3, mesh: wp.uint64, p: wp.vec3):
+    """(signed distance [m], outward unit normal) of local point p to the collider surface (a
+    mesh: to its closest point, the sign from the mesh's winding; Warp's mesh queries are single
+    precision)."""
+    if kind == COLLIDER_MESH:
+        pf = wp.vec3f(p)
+        hit = wp.mesh_query_point_sign_normal(mesh, pf, wp.float32(1.0e6))
+        if not hit.result:
+            return 1.0e6, wp.vec3(0.0, 0.0, 1.0)
+        closest = wp.mesh_eval_position(mesh, hit.face, hit.u, hit.v)
+        gap = wp.vec3(pf - closest)
+        r = wp.length(gap)
+        sign = float(hit.sign)
+        if r > 0.0:
+            return sign * r, sign * gap / r
+        return 0.0, wp.vec3(wp.mesh_eval_face_normal(mesh, hit.face))
     if kind == COLLIDER_BOX:
         q = wp.vec3(wp.abs(p[0]) - size[0], wp.abs(p[1]) - size[1], wp.abs(p[2]) - size[2])
         s = wp.vec3(wp.sign(p[0]), wp.sign(p[1]), wp.sign(p[2]))
@@ -182,14 +199,15 @@ def collider_contacts(
             continue
         kind = colliders.kind[k]
         size = colliders.size[k]
+        mesh = colliders.mesh[k]
         c1, q1 = collider_pose(motion, k, a1)
         local = wp.quat_rotate_inv(q1, xp - c1)
-        d, nl = collider_distance(kind, size, local)
+        d, nl = collider_distance(kind, size, mesh, local)
         # the particle's path over the substep relative to the collider: from where it was at
         # the substep's start (x - h v) in the start pose to where it is in the end pose
         c0, q0 = collider_pose(motion, k, a0)
         before = wp.quat_rotate_inv(q0, xp - h * vp - c0)
-        d0, n0 = collider_distance(kind, size, before)
+        d0, n0 = collider_distance(kind, size, mesh, before)
         path = local - before
         length = wp.length(path)
         if d >= 0.0 and d0 + d >= length:  # (the distance is 1-Lipschitz: no point of the path inside)
@@ -204,7 +222,7 @@ def collider_contacts(
             s = float(0.0)
             for _i in range(SWEEP_STEPS):
                 point = before + s * direction
-                dm, nm = collider_distance(kind, size, point)
+                dm, nm = collider_distance(kind, size, mesh, point)
                 if dm <= SWEEP_TOLERANCE:
                     surface = point - dm * nm
                     hit = 1
@@ -214,7 +232,7 @@ def collider_contacts(
                     break
         if hit == 0 and d >= 0.0:
             continue
-        ds, nl = collider_distance(kind, size, surface)
+        ds, nl = collider_distance(kind, size, mesh, surface)
         xn = c1 + wp.quat_rotate(q1, surface)
         n = wp.quat_rotate(q1, nl)
         u = motion_vec(motion, k, M_LIN) + wp.cross(motion_vec(motion, k, M_ANG), xn - c1)
