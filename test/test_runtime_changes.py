@@ -60,6 +60,28 @@ def test_dt_switched_every_step_stays_finite_and_comes_to_rest(pair):
     assert potential < 0.6 * potential0  # it fell (from 0.3 m above the ground to resting on it)
 
 
+def test_runaway_state_from_dt_switched_between_its_bounds_is_recovered():
+    """With 4 substeps, solver.dt switched between its bounds (1e-5 s, 0.1 s) every step makes
+    the bar unstable while every value stays finite (kinetic energies of 1e78 J): speeds past
+    `MAX_SPEED` count as a failed step, so the simulation goes back and refuses the change."""
+    from csm_ros.scenes import load_scene
+    from csm_ros.solver.kernels.health import MAX_SPEED
+
+    scene = load_scene("bar")
+    sim = Simulation(scene, scene_params(scene, overrides={"solver.device": "cpu", "solver.substeps": 4}))
+    fastest = 0.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # (a warning per recovery)
+        for k in range(120):
+            sim.update_params(**{"solver.dt": 0.1 if k % 2 else 1e-5})
+            sim.step()
+            v = sim.velocities().astype(np.float64)
+            assert np.isfinite(v).all()
+            fastest = max(fastest, float(np.sqrt((v * v).sum(1)).max()))
+    assert sim.recoveries > 0  # it did run away (the case this is about) ...
+    assert fastest <= MAX_SPEED  # ... and no runaway state was kept
+
+
 def test_substep_material_conversion_keeps_frequency_and_decay():
     """At the rate step the given values; for a substep of r x the rate step a goal pull of the
     same angular frequency (the discrete oscillator cos(theta) = 1 - alpha/2 turns r theta per

@@ -14,7 +14,9 @@ Parameter changes (`set_params`) take effect at the next step; a change of
 fragments, commands) to the new device.
 
 Non-finite states: every step ends with a device check of the positions and velocities
-(`kernels/health.py`). When it finds an inf or NaN, the simulation goes back to its last
+(`kernels/health.py`). When it finds an inf or NaN, or a runaway state that is still finite (a
+particle faster than `health.MAX_SPEED` or farther than `health.MAX_DISTANCE` from the origin),
+the simulation goes back to its last
 checkpoint (a host copy taken before the first step and before every parameter change, so
 at most one per step) with the parameters in force then: the change that preceded the
 failure is refused, the report of the step during which the host learnt of it carries a
