@@ -65,3 +65,17 @@ def deep_inside(a: np.ndarray, b: np.ndarray, spacing: float) -> int:
     own = counts(b)
     full = np.median(own[own >= np.percentile(own, 75)])
     return int((counts(a) > 0.84 * full).sum())
+
+
+def poison_after_change(sim, steps: int = 5, particle: int = 3, change=None) -> "np.ndarray":
+    """Step `sim` `steps` times, make a parameter change (`change`, default material.stiffness
+    0.5), then put a NaN into one particle's velocity, as if a kernel of the coming step had
+    blown up. Returns the positions before the change."""
+    for _ in range(steps):
+        sim.step()
+    before = sim.positions()
+    sim.update_params(**(change or {"material.stiffness": 0.5}))
+    v = sim.state.particle_qd.numpy()
+    v[particle] = (np.nan, 0.0, 0.0)
+    sim.state.particle_qd.assign(v)
+    return before

@@ -14,7 +14,7 @@ from csm_ros.solver.materials import substep_damping, substep_stiffness
 from csm_ros.solver.oracle import material_per_substep
 from csm_ros.solver.params import SimParams, apply_overrides
 
-from factories import box_scene, ground
+from factories import box_scene, ground, poison_after_change
 
 G = 9.81
 
@@ -141,13 +141,7 @@ def test_nonfinite_state_is_restored_and_the_change_refused():
     is detected on the device after the step; the simulation continues from the checkpoint
     taken before the last parameter change, with that change reverted, and says so."""
     sim = dropped_box()
-    for _ in range(5):
-        sim.step()
-    before = sim.positions()
-    sim.update_params(**{"material.stiffness": 0.5})
-    v = sim.state.particle_qd.numpy()
-    v[3] = (np.inf, 0.0, np.nan)
-    sim.state.particle_qd.assign(v)  # as if a kernel had blown up in the coming step
+    before = poison_after_change(sim)  # as if a kernel had blown up in the coming step
     with pytest.warns(RuntimeWarning, match="non-finite.*step 6.*checkpoint of step 5.*material.stiffness"):
         report = sim.step()
     assert report.recovery is not None and report.recovery.restored_step == 5

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from factories import box_scene, ground
+from factories import box_scene, ground, poison_after_change
 from test_fracture import DEVICES, pulled_bar
 
 from csm_ros.solver import Simulation, scene_params
@@ -136,13 +136,7 @@ def test_a_late_nonfinite_flag_restores_the_checkpoint_and_refuses_the_change(mo
     change and discards the steps it ran after the failing one."""
     monkeypatch.setattr(StepMirror, "visible_lag", lag)
     sim = dropped_box()
-    for _ in range(5):
-        sim.step()
-    before = sim.positions()
-    sim.update_params(**{"material.stiffness": 0.5})
-    v = sim.state.particle_qd.numpy()
-    v[3] = (np.inf, 0.0, np.nan)
-    sim.state.particle_qd.assign(v)  # as if a kernel had blown up in the coming step (6)
+    before = poison_after_change(sim, particle=3)
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)
         for _ in range(lag):  # steps 6 .. 5 + lag: the flag of step 6 has not arrived yet
@@ -168,13 +162,7 @@ def test_a_change_while_a_failed_step_is_in_flight_recovers_first(monkeypatch):
     step's report carries the recovery; no checkpoint of the non-finite state is ever taken."""
     monkeypatch.setattr(StepMirror, "visible_lag", 2)
     sim = dropped_box()
-    for _ in range(5):
-        sim.step()
-    before = sim.positions()
-    sim.update_params(**{"material.stiffness": 0.5})
-    v = sim.state.particle_qd.numpy()
-    v[0] = (np.nan, 0.0, 0.0)
-    sim.state.particle_qd.assign(v)
+    before = poison_after_change(sim, particle=0)
     assert sim.step().recovery is None  # step 6 failed; its flag is still in flight
     with pytest.warns(RuntimeWarning, match="non-finite.*step 6 .*checkpoint of step 5"):
         sim.update_params(**{"material.damping": 0.2})
@@ -195,13 +183,7 @@ def test_recovery_from_the_flag_however_late_it_arrives(device):
     GPU): a failing step is found within `MAX_LEAD` further steps without any wait, and the
     recovery restores the checkpoint, reverts the change and reports the failing step."""
     sim = dropped_box(device)
-    for _ in range(5):
-        sim.step()
-    before = sim.positions()
-    sim.update_params(**{"material.stiffness": 0.5})
-    v = sim.state.particle_qd.numpy()
-    v[3] = (np.nan, 0.0, 0.0)
-    sim.state.particle_qd.assign(v)
+    before = poison_after_change(sim, particle=3)
     mirror = sim.solver.mirror
     waits = mirror.waits
     recovery = None
