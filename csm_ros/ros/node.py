@@ -83,11 +83,17 @@ MARKER_REFRESH = 1.0
 RECOVERY_ERROR_S = 5.0
 
 
-def qos_profile(reliability: str, depth: int) -> QoSProfile:
-    """A volatile keep-last QoS; `reliability` is ``"reliable"`` or ``"best_effort"``."""
+def qos_profile(reliability: str, depth: int, latched: bool = False) -> QoSProfile:
+    """A keep-last QoS; `reliability` is ``"reliable"`` or ``"best_effort"``; `latched`:
+    transient-local (late subscribers get the last `depth` messages), else volatile."""
     policy = ReliabilityPolicy.RELIABLE if reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth), reliability=policy,
-                      durability=DurabilityPolicy.VOLATILE)
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+
+
+#: While paused, the last cloud is published again this often [s] (a subscriber that joins then
+#: sees the state; a paused simulation publishes nothing else).
+PAUSED_REPUBLISH_S = 1.0
 
 
 class WarpToRos:
@@ -166,6 +172,7 @@ class CsmNode(Node):
         self._captures = 0
         self._fractures_total = 0
         self._last_status_log = -float("inf")  # monotonic time of the last status line [s]
+        self._last_paused_publish = -float("inf")  # monotonic time the paused state was last published [s]
         self._recoveries = 0  # non-finite states recovered from (`Simulation` docstring)
         self._last_recovery: tuple[float, str] | None = None  # (wall time, what was done)
         self._status = "starting"
@@ -192,12 +199,13 @@ class CsmNode(Node):
         p = self.sim.params
         self._intake = CommandIntake(COMMAND_TOPICS, p.commands_max_rate, p.commands_queue_depth,
                                      self.get_logger().warning)
-        points_qos = qos_profile(p.output_points_reliability, p.output_points_depth)
+        points_qos = qos_profile(p.output_points_reliability, p.output_points_depth, bool(p.output_points_latched))
         events_qos = qos_profile(p.output_events_reliability, p.output_events_depth)
+        markers_qos = qos_profile(p.output_events_reliability, p.output_events_depth, bool(p.output_markers_latched))
         commands_qos = qos_profile("reliable", p.commands_queue_depth)
         self._points_pub = self.create_publisher(PointCloud2, "points", points_qos)
         self._events_pub = self.create_publisher(PointCloud2, "fracture_events", events_qos)
-        self._markers_pub = self.create_publisher(MarkerArray, "fracture_markers", events_qos)
+        self._markers_pub = self.create_publisher(MarkerArray, "fracture_markers", markers_qos)
         self._clock_pub = None  # created while output.publish_clock is on (`_clock_publisher`)
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", DEFAULT_QOS)
         self.create_subscription(Odometry, "impulse", self._on_impulse, commands_qos)
@@ -546,6 +554,10 @@ class CsmNode(Node):
                     paused = self._paused
                 if paused:
                     was_paused = True
+                    now = time.monotonic()
+                    if now - self._last_paused_publish >= PAUSED_REPUBLISH_S:
+                        self._last_paused_publish = now
+                        self._publish_state(again=True)  # the paused state for late subscribers
                     self._wake.wait(0.05)
                     self._wake.clear()
                     continue
@@ -646,15 +658,16 @@ class CsmNode(Node):
         if clock is not None and not self._stop.is_set():
             clock.publish(ClockMsg(clock=stamp(t)))
 
-    def _publish_state(self, report=None, first: bool = False) -> None:
+    def _publish_state(self, report=None, first: bool = False, again: bool = False) -> None:
         """Per-step output: points (when subscribed), fracture events and markers; `first` (the
-        initial state) also /clock, which a step publishes before it runs (`_step_once`)."""
+        initial state) also /clock, which a step publishes before it runs (`_step_once`);
+        `again`: the current state's cloud once more (while paused), whatever the step."""
         sim, p = self.sim, self.sim.params
         if self._stop.is_set():
             return
         header = self._header()
         want_points = self._points_pub.get_subscription_count() > 0 and (
-            first or sim.step_count % int(p.output_publish_every) == 0)
+            first or again or sim.step_count % int(p.output_publish_every) == 0)
         t0 = time.perf_counter()
         if want_points:
             self._staging.begin(sim)  # asynchronous on CUDA: overlaps with the publishes below

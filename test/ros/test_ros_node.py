@@ -187,6 +187,26 @@ def test_pause_reset_step_publish_the_solver_state(client, points, scene_file):
     points.wait(lambda m: t_of(m[-1].header.stamp) > 10 * DT, 10)
 
 
+def test_a_late_joiner_while_paused_gets_the_cloud(client, points, scene_file):
+    """A subscriber that joins while the simulation is paused receives the paused state's cloud
+    within 3 s (it is published again about once a second); the markers are offered
+    transient local, so a late RViz gets the recent ones."""
+    from rclpy.qos import DurabilityPolicy
+    (info,) = client.node.get_publishers_info_by_topic("/fracture_markers")
+    assert info.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
+    (info,) = client.node.get_publishers_info_by_topic("/points")
+    assert info.qos_profile.durability == DurabilityPolicy.VOLATILE  # (output.points_latched: false)
+    pause(client, True)
+    try:
+        time.sleep(1.5)
+        paused_at = t_of(points.wait(lambda m: len(m) > 0, 10)[-1].header.stamp)
+        late = client.listen(PointCloud2, "points")
+        msgs = late.wait(lambda m: len(m) > 0, 3.0)
+        assert abs(t_of(msgs[-1].header.stamp) - paused_at) < 1e-9  # the paused state
+    finally:
+        pause(client, False)
+
+
 def test_step_refused_while_running(client):
     r = client.call(Trigger, f"{NODE}/step")
     assert not r.success and "pause" in r.message
