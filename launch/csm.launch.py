@@ -45,6 +45,9 @@ def _actions(context):
     for name in BOOLEAN:
         if value[name].lower() not in ("true", "false"):
             raise ValueError(f"launch argument {name}:={value[name]} is not true or false")
+    if value["rviz"].lower() == "true":  # before any node starts: none is left running if this fails
+        from csm_ros.ros.launch_checks import require_packages
+        require_packages(["rviz2"], "rviz:=true")
     parameters = [value["params_file"]] if value["params_file"] else []
     overrides = {NODE_PARAMETERS[name]: value[name] for name in ("scene", "device") if value[name]}
     overrides.update({NODE_PARAMETERS[name]: value[name].lower() == "true" for name in ("use_sim_time", "publish_clock")})

@@ -167,3 +167,21 @@ def test_rviz_argument_adds_rviz_with_the_config():
     assert rviz.node_package == "rviz2"
     args = [s.text for part in rviz.cmd for s in part if hasattr(s, "text")]  # the plain-text arguments
     assert any(a.endswith("share/csm_ros/rviz/csm.rviz") for a in args), args
+
+
+def test_rviz_is_checked_before_anything_starts():
+    """`rviz:=true` without rviz2 must fail before csm_node starts (it used to be left running):
+    the launch file asks `launch_checks.require_packages` first, and that names what is missing."""
+    from csm_ros.ros.launch_checks import missing_packages, require_packages
+    with pytest.raises(RuntimeError, match="rviz:=true needs the ROS package.*no_such_package_csm"):
+        require_packages(["no_such_package_csm"], "rviz:=true")
+    assert missing_packages(["no_such_package_csm"]) == ["no_such_package_csm"]
+    tree = ast.parse((REPO / "launch" / "csm.launch.py").read_text())
+    actions = next(n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef) and n.name == "_actions")
+    lines = {"check": None, "node": None}
+    for node in ast.walk(actions):
+        if isinstance(node, ast.Call) and getattr(node.func, "id", "") == "require_packages":
+            lines["check"] = node.lineno
+        if isinstance(node, ast.Call) and getattr(node.func, "id", "") == "Node" and lines["node"] is None:
+            lines["node"] = node.lineno
+    assert lines["check"] is not None and lines["node"] is not None and lines["check"] < lines["node"]
