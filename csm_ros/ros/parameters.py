@@ -166,17 +166,22 @@ def sim_overrides(params: Iterable[Parameter]) -> dict[str, Any]:
     return out
 
 
+#: Parameter groups the README's brief table leaves to docs/NODE.md (the node's interface settings).
+BRIEF_LEFT_OUT = ("output.", "commands.")
+
+
 def markdown_table(brief: bool = False) -> str:
     """The parameter table of docs/NODE.md (name, type, units, default, valid values, meaning);
-    `brief`: the README's (the parameters that can change while running: name, default, valid
-    values with units, the meaning's first clause)."""
+    `brief`: the README's (the simulation parameters that can change while running, not the
+    output.* / commands.* interface settings: name, default, valid values with units, the
+    meaning's first clause)."""
     ros_names = {"float": "double", "int": "integer", "bool": "bool", "str": "string", "vec3": "double[3]"}
     if brief:
         rows = ["| parameter | default | valid [units] | meaning |", "|---|---|---|---|"]
     else:
         rows = ["| parameter | type | units | default | valid | meaning |", "|---|---|---|---|---|---|"]
     for s in PARAM_SPECS:
-        if brief and s.read_only:
+        if brief and (s.read_only or s.name.startswith(BRIEF_LEFT_OUT)):
             continue
         default = s.default
         if s.kind == "float":
