@@ -9,9 +9,9 @@ import time
 import numpy as np
 import warp as wp
 
-from csm_ros.scenes.spec import BodySpec, SceneSpec
 from csm_ros.solver import Simulation, scene_params
-from csm_ros.solver.clustering import grid_clusters
+from csm_ros.solver.topology.clustering import grid_clusters
+from csm_ros.spec.scene import BodySpec, SceneSpec
 
 
 def body(n, n_clusters):

@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT / "scripts"))
 
 from scene_pictures import DEFAULT_PICTURE, PICTURE_TIMES, draw_pieces  # noqa: E402
 
-from csm_ros.solver.collisions import body_spacing  # noqa: E402
+from csm_ros.solver.contact.collisions import body_spacing  # noqa: E402
 
 #: bundled scene -> the reference scene file it mirrors (inputFiles/<name>.json)
 REFERENCE_SCENES = {

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from csm_ros.scenes.spec import BodySpec, ClusterSet, SceneSpec, StaticPlane
+from csm_ros.spec.scene import BodySpec, ClusterSet, SceneSpec, StaticPlane
 
 
 def range_clusters(points: np.ndarray, centres: np.ndarray, radius: float) -> ClusterSet:

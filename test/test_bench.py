@@ -85,7 +85,7 @@ def test_speed(tmp_path):
 
 
 def test_speed_capture_after_option(tmp_path):
-    from csm_ros.solver import solver
+    from csm_ros.solver.step import solver
 
     scene = tiny_scene(tmp_path / "tiny.yaml")
     default = solver.CAPTURE_AFTER_STEPS

@@ -87,8 +87,8 @@ def test_block_dim_is_real_with_cpu_blocks(tmp_path):
 def test_every_kernel_module_compiles_for_cuda(tmp_path):
     names = [m.name for m in pkgutil.iter_modules(kernels_pkg.__path__)]
     modules = [importlib.import_module(f"csm_ros.solver.kernels.{n}") for n in names]
-    modules.append(importlib.import_module("csm_ros.solver.solver"))
-    modules.append(importlib.import_module("csm_ros.solver.fracture"))
+    modules.append(importlib.import_module("csm_ros.solver.step.solver"))
+    modules.append(importlib.import_module("csm_ros.solver.topology.fracture"))
     compiled = []
     for mod in modules:
         if not any(isinstance(v, wp.Kernel) for v in vars(mod).values()):

@@ -1,4 +1,4 @@
-"""Tests of csm_ros.solver.clustering (ALGORITHM.md section 4). CPU only, NumPy only."""
+"""Tests of csm_ros.solver.topology.clustering (ALGORITHM.md section 4). CPU only, NumPy only."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from csm_ros.scenes.spec import ClusterSet, ClusteringSpec
-from csm_ros.solver.clustering import (
+from csm_ros.spec.scene import ClusterSet, ClusteringSpec
+from csm_ros.solver.topology.clustering import (
     ClusteringError,
     cluster_particles,
     cluster_particles_with_info,

@@ -1,4 +1,4 @@
-"""Kinematic colliders on frames (solver/colliders.py): contact, momentum exchange, grasp, poses."""
+"""Kinematic colliders on frames (solver/contact/colliders.py): contact, momentum exchange, grasp, poses."""
 
 from __future__ import annotations
 
@@ -8,11 +8,11 @@ import warnings
 import numpy as np
 import pytest
 
-from csm_ros.scenes.errors import SceneError
-from csm_ros.scenes.interactions import validate_interaction
 from csm_ros.solver import CommandError, Simulation, scene_params
-from csm_ros.solver.colliders import Collider, PoseRefused
-from csm_ros.solver.interactions import Grip
+from csm_ros.solver.commands.interactions import Grip
+from csm_ros.solver.contact.colliders import Collider, PoseRefused
+from csm_ros.spec.errors import SceneError
+from csm_ros.spec.interactions import validate_interaction
 from factories import box_scene
 
 

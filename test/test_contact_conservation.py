@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import warp as wp
 
-from csm_ros.scenes.spec import BodySpec, SceneSpec
 from csm_ros.solver import Simulation, scene_params
+from csm_ros.spec.scene import BodySpec, SceneSpec
 from factories import lattice_box, range_clusters
 
 wp.init()

@@ -8,9 +8,9 @@ import pytest
 
 from csm_ros.scenes import load_scene
 from csm_ros.scenes.library import list_scenes
-from csm_ros.scenes.spec import BodySpec, ClusteringSpec, SceneSpec
 from csm_ros.solver import CommandError, Control, Simulation, scene_params
-from csm_ros.solver.interactions import Projectile
+from csm_ros.solver.commands.interactions import Projectile
+from csm_ros.spec.scene import BodySpec, ClusteringSpec, SceneSpec
 from factories import box_scene
 
 

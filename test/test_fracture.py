@@ -5,7 +5,7 @@ import pytest
 import warp as wp
 
 from csm_ros.solver import Simulation, scene_params
-from csm_ros.solver.splitting import check_topology
+from csm_ros.solver.topology.splitting import check_topology
 from factories import box_scene
 
 wp.init()

@@ -13,8 +13,8 @@ import warp as wp
 
 from csm_ros.scenes import load_scene
 from csm_ros.solver import Simulation, scene_params
-from csm_ros.solver.fragments import carry_piece_ids
-from csm_ros.solver.splitting import Candidate, apply_fracture, check_topology
+from csm_ros.solver.topology.fragments import carry_piece_ids
+from csm_ros.solver.topology.splitting import Candidate, apply_fracture, check_topology
 from factories import box_scene
 
 wp.init()

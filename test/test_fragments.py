@@ -1,4 +1,4 @@
-"""Tests of fragment labelling and stable fragment ids (csm_ros.solver.fragments)."""
+"""Tests of fragment labelling and stable fragment ids (csm_ros.solver.topology.fragments)."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ import pytest
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from csm_ros.solver.fragments import carry_piece_ids, initial_pieces, label_fragments  # noqa: E402
-from csm_ros.solver.splitting import Candidate, apply_fracture, check_topology  # noqa: E402
-from csm_ros.solver.topology import Topology  # noqa: E402
+from csm_ros.solver.topology.fragments import carry_piece_ids, initial_pieces, label_fragments  # noqa: E402
+from csm_ros.solver.topology.splitting import Candidate, apply_fracture, check_topology  # noqa: E402
+from csm_ros.solver.topology.topology import Topology  # noqa: E402
 
 SPACING = 0.1  # [m]
 KW = dict(outlier_threshold=2.0, max_stretch=0.1, min_cluster_size=4)
@@ -86,7 +86,7 @@ def test_disjoint_pieces_and_free_particle():
 @pytest.mark.parametrize("mask_clusters", [2048, 0], ids=["mask", "sort"])
 def test_labels_match_bfs_on_random_graphs(monkeypatch, mask_clusters):
     """Both ways of deduplicating the cluster links (a C x C mask, a sort for many clusters)."""
-    import csm_ros.solver.fragments as fragments
+    import csm_ros.solver.topology.fragments as fragments
 
     monkeypatch.setattr(fragments, "_MASK_CLUSTERS", mask_clusters)
     rng = np.random.default_rng(0)

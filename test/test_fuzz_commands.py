@@ -23,8 +23,8 @@ from nav_msgs.msg import Odometry
 from csm_ros.ros.commands import (CommandError, ImpulseCommand, PlaneCommand, PlaneRemovalCommand,
                                   ProjectileCommand, impulse_from_odometry, plane_from_odometry,
                                   projectile_from_odometry)
-from csm_ros.solver.control import Control
-from csm_ros.solver.params import PARAM_SPECS, SPEC_BY_NAME, ParamError, validate_value
+from csm_ros.solver.commands.control import Control
+from csm_ros.spec.params import PARAM_SPECS, SPEC_BY_NAME, ParamError, validate_value
 
 FRAME = "world"
 FUZZ = settings(max_examples=300, deadline=None)

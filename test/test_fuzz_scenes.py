@@ -27,14 +27,14 @@ from hypothesis import strategies as st
 
 from csm_ros.scenes import SceneError, SceneSpec, load_scene
 from csm_ros.scenes.cluster_file import read_cluster_file
-from csm_ros.scenes.errors import WHOLE_FILE
-from csm_ros.scenes.interactions import INTERACTION_FIELDS
 from csm_ros.scenes.particle_file import read_particle_file, write_particle_file
-from csm_ros.scenes.spec import ClusterSet
-from csm_ros.solver.params import PARAM_SPECS
+from csm_ros.spec.errors import WHOLE_FILE
+from csm_ros.spec.interactions import INTERACTION_FIELDS
+from csm_ros.spec.params import PARAM_SPECS
+from csm_ros.spec.scene import ClusterSet
 
 try:  # parameters a body may override (per-body materials)
-    from csm_ros.solver.params import BODY_PARAMS
+    from csm_ros.spec.params import BODY_PARAMS
 except ImportError:
     BODY_PARAMS = tuple(s.name for s in PARAM_SPECS if s.name.startswith(("material.", "fracture.")))
 

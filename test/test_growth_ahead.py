@@ -8,7 +8,7 @@ import pytest
 from test_fracture import DEVICES, pulled_bar
 
 from csm_ros.solver.kernels import topology_change as tk
-from csm_ros.solver.solver import GROW_AT
+from csm_ros.solver.step.solver import GROW_AT
 
 
 def run(sim, steps, prepare):

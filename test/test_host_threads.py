@@ -15,8 +15,8 @@ import warp as wp
 
 from csm_ros.bench.scene_source import load_bench_scene
 from csm_ros.bench.speed import build_simulation
-from csm_ros.solver import host_threads
-from csm_ros.solver.params import ParamError, SimParams, apply_overrides
+from csm_ros.solver.step import host_threads
+from csm_ros.spec.params import ParamError, SimParams, apply_overrides
 
 #: The bundled scenes with fracture, and steps that take each a few steps past its first split.
 FRACTURE_SCENES = {"twisting_bar_fracture": 245, "projectile_plate_brittle": 30, "projectile_plate_ductile": 105,

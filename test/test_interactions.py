@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import warp as wp
 
-from csm_ros.scenes.spec import BodySpec, SceneSpec
 from csm_ros.solver import Simulation, scene_params
-from csm_ros.solver.control import CommandError
+from csm_ros.solver.commands.control import CommandError
+from csm_ros.spec.scene import BodySpec, SceneSpec
 from factories import box_scene, ground, lattice_box, range_clusters
 
 wp.init()
@@ -419,7 +419,7 @@ def _brute_spacing(x, samples=2048, seed=0):
 def test_body_spacing_matches_the_brute_force_search(shape):
     """The grid search behind the contact radii gives the brute-force answer, also for flat,
     degenerate, clumped and duplicated point sets (its fall-back path)."""
-    from csm_ros.solver.collisions import body_spacing
+    from csm_ros.solver.contact.collisions import body_spacing
 
     rng = np.random.default_rng(3)
     x = {"box": lambda: rng.random((3000, 3)),

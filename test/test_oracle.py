@@ -1,4 +1,4 @@
-"""Self-consistency tests of the NumPy float64 oracle step (csm_ros.solver.oracle)."""
+"""Self-consistency tests of the NumPy float64 oracle step (csm_ros.solver.oracles.step)."""
 
 from __future__ import annotations
 
@@ -10,14 +10,14 @@ import pytest
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from csm_ros.solver.oracle import (  # noqa: E402
+from csm_ros.solver.oracles.step import (  # noqa: E402
     OracleState,
     cluster_frames,
     oracle_step,
     signed_svd,
 )
-from csm_ros.solver.params import REFERENCE_DT, SimParams  # noqa: E402
-from csm_ros.solver.topology import Topology  # noqa: E402
+from csm_ros.solver.topology.topology import Topology  # noqa: E402
+from csm_ros.spec.params import REFERENCE_DT, SimParams  # noqa: E402
 
 
 def make_topology(n: int = 80, n_clusters: int = 5, seed: int = 0, extra_free: int = 0) -> Topology:

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from csm_ros.solver.particle_grid import GRID_DIMS, ParticleGridBuilder, grid_dim
+from csm_ros.solver.contact.particle_grid import GRID_DIMS, ParticleGridBuilder, grid_dim
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else [])
 
@@ -67,7 +67,7 @@ def test_grid_query_finds_what_brute_force_finds(device, extent):
 def test_grid_size_follows_capacity_and_refuses_short_arrays():
     assert [grid_dim(c) for c in (100, 8192, 9000, 65536, 10 ** 7)] == [16, 16, 32, 32, 64]
     assert grid_dim(10 ** 7) == GRID_DIMS[-1]
-    import csm_ros.solver.particle_grid as pg
+    import csm_ros.solver.contact.particle_grid as pg
 
     try:
         pg.GRID_DIMS = (12,)  # 1728 cells: the scan takes any cell count

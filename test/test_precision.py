@@ -10,8 +10,8 @@ import warp as wp
 import csm_ros.solver.kernels as kernel_package
 from csm_ros.scenes import load_scene
 from csm_ros.solver import Simulation, scene_params
-from csm_ros.solver.params import ParamError, SimParams, apply_overrides
-from csm_ros.solver.precision import DOUBLE, SINGLE, double_source, precision_of
+from csm_ros.solver.data.precision import DOUBLE, SINGLE, double_source, precision_of
+from csm_ros.spec.params import ParamError, SimParams, apply_overrides
 from factories import box_scene
 
 wp.init()

@@ -16,7 +16,7 @@ import pytest
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from csm_ros.bench import conformance as cf  # noqa: E402
-from csm_ros.solver.params import ParamError, SimParams, apply_overrides  # noqa: E402
+from csm_ros.spec.params import ParamError, SimParams, apply_overrides  # noqa: E402
 
 
 def _runs():

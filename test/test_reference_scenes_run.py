@@ -15,7 +15,7 @@ import pytest
 from csm_ros.scenes import load_scene
 from csm_ros.scenes.reference_json import parse_reference_json
 from csm_ros.solver import Simulation, scene_params
-from csm_ros.solver.interactions import BarrierPlane, Cylinder, Grip, Projectile
+from csm_ros.solver.commands.interactions import BarrierPlane, Cylinder, Grip, Projectile
 from test_scenes_reference import INPUT, REFERENCE_DIR, _reference_scenes
 
 SCENES = _reference_scenes()

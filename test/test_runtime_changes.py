@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from csm_ros.solver import Simulation, scene_params
-from csm_ros.solver.materials import substep_damping, substep_stiffness
-from csm_ros.solver.oracle import material_per_substep
-from csm_ros.solver.params import SimParams, apply_overrides
+from csm_ros.solver.data.materials import substep_damping, substep_stiffness
+from csm_ros.solver.oracles.step import material_per_substep
+from csm_ros.spec.params import SimParams, apply_overrides
 
 from factories import box_scene, ground, poison_after_change
 

@@ -17,7 +17,7 @@ from csm_ros.scenes import list_scenes, load_scene, scene_path
 from csm_ros.scenes.library import DATA_DIR
 from csm_ros.scenes.yaml_scene import scene_from_dict
 from csm_ros.solver import Simulation, scene_params
-from csm_ros.solver.collisions import body_spacing
+from csm_ros.solver.contact.collisions import body_spacing
 from factories import deep_inside
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -21,7 +21,7 @@ from csm_ros.scenes import SceneError, SceneSpec, list_scenes, load_scene, scene
 from csm_ros.scenes.cluster_file import write_cluster_file  # noqa: E402
 from csm_ros.scenes.particle_file import write_particle_file  # noqa: E402
 from csm_ros.scenes.shapes import write_test_mesh  # noqa: E402
-from csm_ros.scenes.spec import ClusterSet  # noqa: E402
+from csm_ros.spec.scene import ClusterSet  # noqa: E402
 
 BODY = """\
 bodies:
@@ -216,7 +216,7 @@ ERROR_CASES = [
     (BODY.replace("size: [0.4, 0.4, 0.4]", "size: [0.4, 0.4]"), "bodies[0].shape.size", "3 numbers"),
     (BODY.replace("size: [0.4, 0.4, 0.4]", "size: [0.4, 0, 0.4]"), "bodies[0].shape.size[1]", "> 0"),
     ("bodies: [{shape: {type: shell, inner: 0.5, outer: 0.4}, spacing: 0.1, clustering: {n_clusters: 1, neighbor_radius: 1}}]",
-     "bodies[0].shape.inner", "< outer"),
+     "bodies[0].shape", "must be < outer"),
     ("bodies: [{shape: {type: sphere, radius: 0.1}, spacing: 10, clustering: {n_clusters: 1, neighbor_radius: 1}}]",
      "bodies[0]", "no particle"),
     ("bodies: []\n", "bodies", "non-empty"),
@@ -351,16 +351,17 @@ def test_scene_total_particle_cap(tmp_path, monkeypatch):
 
 
 def test_a_scene_too_large_for_the_device_is_refused_before_clustering(tmp_path, monkeypatch):
-    from csm_ros.solver import Simulation, model, scene_params
+    from csm_ros.solver import Simulation, scene_params
+    from csm_ros.solver.data import model
     scene = load_scene(_write(tmp_path, BODY))
     monkeypatch.setattr(model, "available_memory", lambda device: 1_000_000)
-    monkeypatch.setattr("csm_ros.solver.simulation.cluster_bodies",
+    monkeypatch.setattr("csm_ros.solver.step.simulation.cluster_bodies",
                         lambda *a: pytest.fail("clustered before the memory check"))
     with pytest.raises(model.SceneTooLarge, match=f"{scene.particle_count} particles needs about .* GB on cpu"):
         Simulation(scene, scene_params(scene, overrides={"solver.device": "cpu"}))
 
 
 def test_available_memory_reads_the_host():
-    from csm_ros.solver import model
+    from csm_ros.solver.data import model
     have = model.available_memory("cpu")
     assert have is None or 1e7 < have < 1e15

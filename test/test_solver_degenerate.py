@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import warp as wp
 
-from csm_ros.scenes.spec import BodySpec, ClusterSet, SceneSpec
 from csm_ros.solver import Simulation, scene_params
 from csm_ros.solver.kernels.linalg import polar_rotation, signed_svd
+from csm_ros.spec.scene import BodySpec, ClusterSet, SceneSpec
 
 wp.init()
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else [])

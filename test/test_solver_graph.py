@@ -79,7 +79,7 @@ def test_capture_waits_until_nothing_changes():
     from factories import box_scene
 
     from csm_ros.solver import Simulation, scene_params
-    from csm_ros.solver.solver import CAPTURE_AFTER_STEPS
+    from csm_ros.solver.step.solver import CAPTURE_AFTER_STEPS
 
     scene = box_scene(size=(0.4, 0.2, 0.2), spacing=0.05, n_clusters=3, seed=1)
     sim = Simulation(scene, scene_params(scene, overrides={"solver.device": "cpu"}))
@@ -99,7 +99,7 @@ def test_capture_waits_until_nothing_changes():
 def test_run_if_on_the_cpu_skips_only_when_the_count_is_zero():
     import warp as wp
 
-    from csm_ros.solver.conditional import run_if
+    from csm_ros.solver.step.conditional import run_if
 
     calls = []
     flag = wp.zeros(1, dtype=int, device="cpu")
@@ -115,7 +115,7 @@ def test_a_graph_that_cannot_launch_falls_back_to_eager_steps(monkeypatch):
     was lost (same positions as a simulation that never used a graph)."""
     import warp as wp
 
-    from csm_ros.solver.solver import CAPTURE_AFTER_STEPS
+    from csm_ros.solver.step.solver import CAPTURE_AFTER_STEPS
 
     replayed, eager = two_boxes("cpu", gap=0.3)[0], two_boxes("cpu", gap=0.3)[0]
     eager.solver.use_graph = False

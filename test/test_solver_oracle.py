@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from csm_ros.solver import Simulation, scene_params
-from csm_ros.solver.oracle import OracleState, oracle_step
+from csm_ros.solver.oracles.step import OracleState, oracle_step
 from factories import box_scene, ground
 
 CASES = {

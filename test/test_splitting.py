@@ -1,4 +1,4 @@
-"""Tests of the host-side fracture topology edits (csm_ros.solver.splitting)."""
+"""Tests of the host-side fracture topology edits (csm_ros.solver.topology.splitting)."""
 
 from __future__ import annotations
 
@@ -10,13 +10,13 @@ import pytest
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from csm_ros.solver.splitting import (  # noqa: E402
+from csm_ros.solver.topology.splitting import (  # noqa: E402
     Candidate,
     apply_fracture,
     check_topology,
     select_candidates,
 )
-from csm_ros.solver.topology import Topology  # noqa: E402
+from csm_ros.solver.topology.topology import Topology  # noqa: E402
 
 SPACING = 0.1  # [m]
 KW = dict(outlier_threshold=2.0, max_stretch=0.1, min_cluster_size=4)
@@ -409,7 +409,7 @@ def test_fast_host_helpers_give_numpys_results():
     replacements of ``np.argsort(kind="stable")`` and ``np.linalg.norm(axis=1)``; `segment_sums`,
     `weighted_means` and `member_columns` give the per-cluster sums and means of a weighted
     ``bincount`` to round-off (pairwise instead of in-order sums), 0 for empty clusters."""
-    from csm_ros.solver.topology import column_norms, member_columns, segment_sums, stable_argsort, weighted_means
+    from csm_ros.solver.topology.topology import column_norms, member_columns, segment_sums, stable_argsort, weighted_means
 
     rng = np.random.default_rng(4)
     for bound in (7, 1 << 16, 70000):  # 16-bit keys, the largest 16-bit bound, wider keys

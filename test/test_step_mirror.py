@@ -1,4 +1,4 @@
-"""The host learns what a step did without waiting for it (`solver/mirror.py`).
+"""The host learns what a step did without waiting for it (`solver/step/mirror.py`).
 
 * A free-running loop of replayed steps reads nothing from the device between steps: every
   array read and every synchronisation is counted (Warp's own functions, patched), and none
@@ -18,8 +18,8 @@ from factories import box_scene, ground, poison_after_change
 from test_fracture import DEVICES, pulled_bar
 
 from csm_ros.solver import Simulation, scene_params
-from csm_ros.solver.mirror import MAX_LEAD, StepMirror
-from csm_ros.solver.solver import CAPTURE_AFTER_STEPS
+from csm_ros.solver.step.mirror import MAX_LEAD, StepMirror
+from csm_ros.solver.step.solver import CAPTURE_AFTER_STEPS
 
 
 def dropped_box(device="cpu", **params):
@@ -58,7 +58,7 @@ def mirror_buffers(sim, monkeypatch):
     """A function listing the host mirrors the solver reads between steps: the step rows' and
     every event ring mirror made so far (a growth makes a new one while the old one still has
     the rows of steps in flight)."""
-    from csm_ros.solver.fracture import FractureStage
+    from csm_ros.solver.topology.fracture import FractureStage
 
     made = []
     allocate = FractureStage._allocate

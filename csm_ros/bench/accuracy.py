@@ -14,7 +14,7 @@ constraint iterations in float32 and over substeps in float64 (at the scene's ow
   device synchronisations (`timing.synchronize`), in the same process as the reference.
 
 Precision: ``solver.precision`` float32 (the default) or float64 (the same kernels built in
-double, `csm_ros.solver.precision`), for every scene, fracture included. The reference is float64
+double, `csm_ros.solver.data.precision`), for every scene, fracture included. The reference is float64
 so that the float32 rows' error includes their round-off; the float64 rows show where the error
 is discretisation and where it is round-off.
 
@@ -113,7 +113,7 @@ def scene_setting(scene) -> Setting:
 def reference_setting(own: Setting) -> Setting:
     """Substeps x16 (capped at the parameter's maximum, 64 x16 would exceed it) and iterations x4,
     in float64."""
-    from csm_ros.solver.params import SPEC_BY_NAME
+    from csm_ros.spec.params import SPEC_BY_NAME
 
     top_s = int(SPEC_BY_NAME["solver.substeps"].high)
     top_i = int(SPEC_BY_NAME["solver.constraint_iterations"].high)
@@ -252,7 +252,7 @@ def run_accuracy(scene, *, device: str = "cpu", duration: float | None = None,
     burst of load on a shared machine does not move a point; the reference is timed once.
     """
     spec, name, notes = _load(scene)
-    from csm_ros.solver.model import resolve_device
+    from csm_ros.solver.data.model import resolve_device
 
     device = resolve_device(device)
     duration = float(duration if duration is not None else DEFAULT_SCENES.get(name, 1.0))
@@ -437,7 +437,7 @@ def plot_accuracy(result: dict, path: str) -> None:
 
 def _box_sim(device: str, size, spacing: float, n_clusters: int, radius: float, *, initial_stretch=(1, 1, 1),
              seed: int = 0, **overrides):
-    from csm_ros.scenes.spec import SceneSpec
+    from csm_ros.spec.scene import SceneSpec
 
     from .stability import box_body, make_sim
 
@@ -584,7 +584,7 @@ def check_long_energy(device: str = "cpu", steps: int = 10_000, sample_every: in
 
 def run_physics(device: str = "cpu", *, scale: float = 1.0) -> dict:
     """All physical checks; `scale` multiplies every step count (tests use a small one)."""
-    from csm_ros.solver.model import resolve_device
+    from csm_ros.solver.data.model import resolve_device
 
     device = resolve_device(device)
     n = lambda k: max(10, int(round(k * scale)))  # noqa: E731

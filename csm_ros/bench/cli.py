@@ -28,7 +28,7 @@ import sys
 
 import warp as wp
 
-from csm_ros.solver.params import PRECISIONS
+from csm_ros.spec.params import PRECISIONS
 
 wp.config.quiet = True
 
@@ -42,7 +42,7 @@ EXTERNAL_SUBCOMMANDS = {
 
 
 def _device(name: str) -> str:
-    from csm_ros.solver.model import resolve_device
+    from csm_ros.solver.data.model import resolve_device
 
     return resolve_device(name)
 
@@ -267,7 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
                               "csm_ros.solver.kernels.reductions.CLUSTER_BLOCK)")
     kernels.add_argument("--capture-after", type=_nonneg_int, default=None, metavar="N",
                          help="steps without a change before the step is captured as a graph again "
-                              "(default: csm_ros.solver.solver.CAPTURE_AFTER_STEPS)")
+                              "(default: csm_ros.solver.step.solver.CAPTURE_AFTER_STEPS)")
 
     p = subs.add_parser("speed", parents=[common, kernels], help="ms per step of one scene, per-stage breakdown")
     p.add_argument("--scene", default="broken_heart", help="bundled name, .yaml/.json file or ref:NAME")
@@ -361,7 +361,7 @@ def main(argv: list[str] | None = None) -> int:
 
         reductions.CLUSTER_BLOCK = int(args.cluster_block)  # read at every cluster-kernel launch
     if getattr(args, "capture_after", None) is not None:
-        from csm_ros.solver import solver
+        from csm_ros.solver.step import solver
 
         solver.CAPTURE_AFTER_STEPS = int(args.capture_after)  # read at every step
     try:

@@ -26,7 +26,7 @@ SHAPES = (("sphere", (0.08,)), ("capsule", (0.1, 0.06)), ("box", (0.12, 0.12, 0.
 
 def add_colliders(sim, count: int) -> list:
     """`count` colliders over the top of the body, touching it; returns (collider, base position)."""
-    from csm_ros.solver.colliders import Collider
+    from csm_ros.solver.contact.colliders import Collider
 
     x = sim.positions()
     lo, hi = x.min(0), x.max(0)

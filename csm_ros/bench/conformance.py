@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from csm_ros.solver.params import PRECISIONS
+from csm_ros.spec.params import PRECISIONS
 
 from .scene_source import SceneUnavailable, load_bench_scene, reference_dir
 
@@ -97,7 +97,7 @@ def relative_rms(x: np.ndarray, ref: np.ndarray, diag: float) -> float:
 def conformance_scene(name: str, clusters, profile: str, device: str, precision: str = "float32"):
     """The reference scene `name` with `clusters` imported, `profile` and `precision` set:
     (scene, params, notes)."""
-    from csm_ros.solver.simulation import scene_params
+    from csm_ros.solver.step.simulation import scene_params
 
     scene, notes = load_bench_scene(f"ref:{name}")
     if len(scene.bodies) != 1:
@@ -238,7 +238,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args) -> int:
     import sys
 
-    from csm_ros.solver.model import resolve_device
+    from csm_ros.solver.data.model import resolve_device
 
     from .provenance import run_header
     from .report import emit

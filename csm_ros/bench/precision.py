@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from csm_ros.solver.params import PRECISIONS
+from csm_ros.spec.params import PRECISIONS
 
 from .scene_source import load_bench_scene
 from .speed import alternating_variants

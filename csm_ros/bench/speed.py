@@ -10,7 +10,7 @@ Free-running mode (``--free-running``): another simulation of the scene (made, t
 dropped before the synchronised one), warmed up alike, runs the same number of steps with no synchronisation and no report read between them - the way a
 loop that only steps runs - timed as one span from a synchronised start to a synchronised end;
 its ms per step against the synchronised mean is what the host's running ahead of the device
-(`solver/mirror.py`) gains.
+(`solver/step/mirror.py`) gains.
 """
 
 from __future__ import annotations

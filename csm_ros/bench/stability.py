@@ -36,8 +36,8 @@ from typing import Callable
 
 import numpy as np
 
-from csm_ros.scenes.spec import BodySpec, ClusteringSpec, ClusterSet, SceneSpec, StaticPlane
-from csm_ros.solver.params import PARAM_SPECS
+from csm_ros.spec.params import PARAM_SPECS
+from csm_ros.spec.scene import BodySpec, ClusteringSpec, ClusterSet, SceneSpec, StaticPlane
 
 #: Safety factor on the physically argued kinetic-energy bound.
 SAFETY = 2.0

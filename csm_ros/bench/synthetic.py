@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from csm_ros.scenes.spec import BodySpec, SceneSpec
-from csm_ros.solver.clustering import grid_clusters
+from csm_ros.solver.topology.clustering import grid_clusters
+from csm_ros.spec.scene import BodySpec, SceneSpec
 
 #: Bar extent [m].
 BAR_SIZE = (4.0, 1.0, 1.0)

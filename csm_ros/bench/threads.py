@@ -18,7 +18,7 @@ DEFAULT_SCENES = ("bar", "broken_heart", "projectile_plate_brittle", "projectile
 
 def default_thread_counts(most: int | None = None) -> list[int]:
     """1, 2, 4, ... up to `most` (default: the cores this process may use), `most` included."""
-    from csm_ros.solver.host_threads import default_threads
+    from csm_ros.solver.step.host_threads import default_threads
 
     most = int(most or default_threads())
     out, t = [], 1

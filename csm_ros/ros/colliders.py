@@ -1,4 +1,4 @@
-"""The node's side of the kinematic colliders (`csm_ros.solver.colliders`).
+"""The node's side of the kinematic colliders (`csm_ros.solver.contact.colliders`).
 
 For every collider of the running simulation (declared in the scene, in the ``colliders``
 parameter, or on the ``interaction`` topic) the node has
@@ -30,8 +30,8 @@ from geometry_msgs.msg import Point, PoseStamped, Quaternion, WrenchStamped
 from std_msgs.msg import Bool, ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
-from csm_ros.scenes.colliders import colliders_from_text  # noqa: F401 - the node's parameter
-from csm_ros.solver.colliders import REFUSALS, Collider, PoseRefused
+from csm_ros.solver.contact.colliders import REFUSALS, Collider, PoseRefused
+from csm_ros.spec.colliders import colliders_from_text  # noqa: F401 - the node's parameter
 
 #: QoS depth of the pose and grasp subscriptions and the wrench publishers.
 DEPTH = 10
@@ -61,7 +61,7 @@ def collider_markers(header, index: int, item: Collider, position, orientation) 
         parts.append((Marker.CYLINDER, (0.0, 0.0, 0.0), [2.0 * d[1], 2.0 * d[1], d[0]]))
         if item.shape == "capsule":
             parts += [(Marker.SPHERE, (0.0, 0.0, s * 0.5 * d[0]), [2.0 * d[1]] * 3) for s in (1.0, -1.0)]
-    from csm_ros.solver.colliders import rotate_inv
+    from csm_ros.solver.contact.colliders import rotate_inv
 
     out = []
     for j, (kind, centre, scale) in enumerate(parts):

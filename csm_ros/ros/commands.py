@@ -8,7 +8,7 @@ the command, so a bad command never stops the simulation.
 Conventions (SI units, REP-103):
 
 - every coordinate, velocity and radius must be finite and at most 1e6 in magnitude
-  (`csm_ros.solver.control.MAX_MAGNITUDE`: the device computes in float32).
+  (`csm_ros.solver.commands.control.MAX_MAGNITUDE`: the device computes in float32).
 
 - ``header.frame_id`` empty means the simulation frame (`output.frame_id`). Another frame is
   looked up through tf (`lookup`, see `csm_ros.ros.frames`: positions get rotation and
@@ -26,7 +26,7 @@ Conventions (SI units, REP-103):
   default) uses the `impulse.radius` / `projectile.radius` parameter; negative is refused.
 
 The `interaction` topic (std_msgs/String) takes one YAML (or JSON) mapping in the scene-file
-format of `csm_ros.scenes.interactions` (``type``, ``name`` and the type's fields): a new name
+format of `csm_ros.spec.interactions` (``type``, ``name`` and the type's fields): a new name
 adds the interaction, an existing name replaces it, and ``{name: NAME, remove: true}`` removes
 it. The fields are validated when the simulation thread applies it (as a scene file's are).
 """
@@ -40,7 +40,7 @@ from typing import Callable, ClassVar
 import numpy as np
 
 from csm_ros.ros.frames import RigidTransform, transform_command
-from csm_ros.solver.control import MAX_MAGNITUDE, CommandError
+from csm_ros.solver.commands.control import MAX_MAGNITUDE, CommandError
 
 #: ``lookup(target_frame, source_frame) -> RigidTransform`` (raises CommandError), or None: no tf.
 Lookup = Callable[[str, str], RigidTransform] | None

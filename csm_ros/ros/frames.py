@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from geometry_msgs.msg import TransformStamped
 
-from csm_ros.solver.control import CommandError
+from csm_ros.solver.commands.control import CommandError
 
 
 @dataclass(frozen=True)

@@ -43,9 +43,9 @@ from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
 from csm_ros.ros import commands as cmd
-from csm_ros.ros.colliders import ColliderBridge
 from csm_ros.ros import frames
 from csm_ros.ros import markers as mk
+from csm_ros.ros.colliders import ColliderBridge
 from csm_ros.ros.intake import CommandIntake
 from csm_ros.ros.parameters import (descriptor_for, double_from_text, to_parameter, to_ros_value,
                                     validate_parameter)
@@ -53,9 +53,9 @@ from csm_ros.ros.pacing import Pacer, RateMeter
 from csm_ros.ros.pointcloud import (FRAGMENT_PALETTE, POINT_DTYPE, fracture_events_to_cloud,
                                     packed_points_to_cloud)
 from csm_ros.ros.staging import CloudStaging
-from csm_ros.solver.control import CommandError
-from csm_ros.solver.interactions import BarrierPlane, Cylinder, Grip, Projectile
-from csm_ros.solver.params import PARAM_SPECS, SPEC_BY_NAME, ParamError, apply_overrides
+from csm_ros.solver.commands.control import CommandError
+from csm_ros.solver.commands.interactions import BarrierPlane, Cylinder, Grip, Projectile
+from csm_ros.spec.params import PARAM_SPECS, SPEC_BY_NAME, ParamError, apply_overrides
 
 NODE_NAME = "csm_node"
 
@@ -139,7 +139,7 @@ def load_scene_spec(name: str):
 
 
 def scene_error_types() -> tuple[type, ...]:
-    from csm_ros.scenes.errors import SceneError
+    from csm_ros.spec.errors import SceneError
     return (SceneError, OSError, ValueError)
 
 
@@ -262,7 +262,7 @@ class CsmNode(Node):
 
     @staticmethod
     def _check_device(name: str) -> str:
-        from csm_ros.solver.model import resolve_device
+        from csm_ros.solver.data.model import resolve_device
         try:
             return resolve_device(name)
         except (ValueError, RuntimeError) as e:
@@ -854,8 +854,8 @@ class CsmNode(Node):
 
 def add_parameter_colliders(sim):
     """The colliders of the ``colliders`` parameter, added to `sim`'s interactions."""
-    from csm_ros.scenes.colliders import colliders_from_text
-    from csm_ros.solver.interactions import interaction_from_spec
+    from csm_ros.solver.commands.interactions import interaction_from_spec
+    from csm_ros.spec.colliders import colliders_from_text
 
     for spec in colliders_from_text(str(sim.params.colliders)):
         sim.control.add(spec["name"], interaction_from_spec(spec, birth=sim.time))

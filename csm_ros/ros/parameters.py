@@ -1,4 +1,4 @@
-"""ROS parameter descriptors and validation generated from `csm_ros.solver.params.PARAM_SPECS`.
+"""ROS parameter descriptors and validation generated from `csm_ros.spec.params.PARAM_SPECS`.
 
 `PARAM_SPECS` is the single source: each spec becomes one declared parameter whose descriptor
 carries the description with units, the range (where ROS can express it) and the read-only
@@ -18,7 +18,7 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
                                 ParameterType)
 from rclpy.parameter import Parameter
 
-from csm_ros.solver.params import PARAM_SPECS, SPEC_BY_NAME, ParamError, ParamSpec, validate_value
+from csm_ros.spec.params import PARAM_SPECS, SPEC_BY_NAME, ParamError, ParamSpec, validate_value
 
 _ROS_TYPE = {
     "float": ParameterType.PARAMETER_DOUBLE,

@@ -11,9 +11,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from .errors import SceneError
+from csm_ros.spec.errors import SceneError
+from csm_ros.spec.scene import BodySpec, ClusteringSpec, ClusterSet, SceneSpec, StaticPlane
 from .library import DEFAULT_SCENE, list_scenes, scene_path
-from .spec import BodySpec, ClusteringSpec, ClusterSet, SceneSpec, StaticPlane
 
 __all__ = [
     "DEFAULT_SCENE", "BodySpec", "ClusterSet", "ClusteringSpec", "SceneError", "SceneSpec",

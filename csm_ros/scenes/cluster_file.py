@@ -40,8 +40,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import WHOLE_FILE, SceneError
-from .spec import ClusterSet
+from csm_ros.spec.errors import WHOLE_FILE, SceneError
+from csm_ros.spec.scene import ClusterSet
 
 FORMAT_NAME = "csm_clusters"
 FORMAT_VERSION = 1

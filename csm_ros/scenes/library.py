@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .errors import SceneError
+from csm_ros.spec.errors import SceneError
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
 #: The scene loaded when none is named.

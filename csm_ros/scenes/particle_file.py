@@ -13,7 +13,7 @@ import warnings
 
 import numpy as np
 
-from .errors import SceneError
+from csm_ros.spec.errors import SceneError
 
 
 def read_particle_file(path: str | os.PathLike, *, scene_file=None, key: str = "particles") -> np.ndarray:

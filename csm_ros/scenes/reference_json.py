@@ -30,11 +30,11 @@ from typing import Any
 
 import numpy as np
 
-from ..solver.params import ParamError, validate_value
-from .errors import WHOLE_FILE, SceneError
-from .interactions import check_unit, validate_interaction
+from csm_ros.spec.errors import WHOLE_FILE, SceneError
+from csm_ros.spec.interactions import check_unit, validate_interaction
+from csm_ros.spec.params import ParamError, validate_value
+from csm_ros.spec.scene import BodySpec, ClusteringSpec, SceneSpec, StaticPlane
 from .particle_file import read_particle_file
-from .spec import BodySpec, ClusteringSpec, SceneSpec, StaticPlane
 
 INF = math.inf
 

@@ -9,7 +9,7 @@ Schema (``*`` = required)::
 
     name: broken_heart             # default: the file name without suffix
     description: free text         # optional, ignored
-    params:                        # dotted names of csm_ros.solver.params.PARAM_SPECS
+    params:                        # dotted names of csm_ros.spec.params.PARAM_SPECS
       solver.dt: 0.0166667         #   (all but 'scene'), checked with validate_value
       material.stiffness: 0.8
     bodies:                        # * non-empty list
@@ -46,7 +46,7 @@ Schema (``*`` = required)::
           material.yield: 0.0
     planes:                        # static half-spaces dot(normal, x) >= offset
       - {name: ground, normal: [0, 1, 0], offset: -1.0}   # normal normalised, offset / |normal|
-    interactions:                  # see csm_ros.scenes.interactions for every type's fields
+    interactions:                  # see csm_ros.spec.interactions for every type's fields
       - {type: moving_plane, name: right_grip, normal: [1, 0, 0], offset: 0.4, velocity: 0.1}
     initial_stretch: [1, 1, 1]     # per-axis scale of the initial positions, each > 0
 
@@ -64,13 +64,13 @@ from typing import Any
 import numpy as np
 import yaml
 
-from ..solver.params import BODY_PARAMS, SPEC_BY_NAME, ParamError, validate_value
+from csm_ros.spec.errors import WHOLE_FILE, SceneError
+from csm_ros.spec.interactions import check_float, check_unit, check_vec3, is_number, validate_interaction
+from csm_ros.spec.params import BODY_PARAMS, SPEC_BY_NAME, ParamError, validate_value
+from csm_ros.spec.scene import BodySpec, ClusteringSpec, SceneSpec, StaticPlane
 from . import sampling, shapes
 from .cluster_file import read_cluster_file
-from .errors import WHOLE_FILE, SceneError
-from .interactions import check_float, check_unit, check_vec3, is_number, validate_interaction
 from .particle_file import read_particle_file
-from .spec import BodySpec, ClusteringSpec, SceneSpec, StaticPlane
 
 #: Default particle mass [kg] (the reference default).
 DEFAULT_MASS = 0.1
@@ -258,7 +258,7 @@ def _params(file, key: str, value: Any, allowed=None) -> dict[str, Any]:
     for name, v in value.items():
         pkey = f"{key}.{name}"
         if not isinstance(name, str) or name not in SPEC_BY_NAME or name == "scene":
-            raise SceneError(file, pkey, "unknown parameter (see csm_ros.solver.params.PARAM_SPECS)")
+            raise SceneError(file, pkey, "unknown parameter (see csm_ros.spec.params.PARAM_SPECS)")
         if allowed is not None and name not in allowed:
             raise SceneError(file, pkey, f"only {', '.join(allowed)} can be set per body")
         try:
@@ -390,7 +390,7 @@ def _shape(file, key: str, value: Any) -> shapes.Shape:
         else:
             args[k] = check_float(file, fkey, v, low=0.0, strict_low=True)
     if kind == "shell" and args["inner"] >= args["outer"]:
-        raise SceneError(file, f"{key}.inner", f"must be < outer ({args['outer']!r}), got {args['inner']!r}")
+        raise SceneError(file, key, f"inner ({args['inner']!r}) must be < outer ({args['outer']!r})")
     return shapes.SHAPES[kind](**args)
 
 

@@ -38,7 +38,7 @@ def test_example_parses_and_validates(topic):
     cmd = validate(msg)
     assert cmd is not None
     if topic == "interaction":  # the spec is valid for the solver's Control too
-        from csm_ros.solver.control import Control
+        from csm_ros.solver.commands.control import Control
         control = Control()
         assert control.add_spec(cmd.spec) == "twist" and control.get("twist").speed == 0.5
     if topic == "plane":

@@ -23,7 +23,7 @@ from sensor_msgs.msg import PointCloud2
 from csm_ros.ros.commands import (CommandError, impulse_from_odometry, plane_from_odometry,
                                   projectile_from_odometry)
 from csm_ros.ros.pointcloud import cloud_to_array
-from csm_ros.solver.params import PARAM_SPECS
+from csm_ros.spec.params import PARAM_SPECS
 from ros_testing import Client, process_alive, running_node
 from scene_files import write_tiny_scene
 

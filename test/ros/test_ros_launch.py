@@ -18,7 +18,7 @@ import pytest
 import yaml
 
 from csm_ros.ros.pointcloud import POINT_DTYPE
-from csm_ros.solver.params import SPEC_BY_NAME
+from csm_ros.spec.params import SPEC_BY_NAME
 from ros_testing import REPO
 
 LAUNCH_FILES = ["csm.launch.py", "two_nodes.launch.py", "gripper.launch.py"]

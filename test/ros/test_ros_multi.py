@@ -12,7 +12,7 @@ from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import SetBool
 
 from csm_ros.ros.parameters import validate_parameter
-from csm_ros.solver.params import SPEC_BY_NAME
+from csm_ros.spec.params import SPEC_BY_NAME
 from ros_testing import REPO, Client, NodeProcess, node_command, process_alive
 from scene_files import write_tiny_scene
 

@@ -8,7 +8,7 @@ from rclpy.parameter import Parameter
 
 from csm_ros.ros.parameters import (descriptor_for, descriptors, sim_overrides, to_parameter, to_ros_value,
                                     validate_parameter)
-from csm_ros.solver.params import PARAM_SPECS, SPEC_BY_NAME, ParamError, SimParams
+from csm_ros.spec.params import PARAM_SPECS, SPEC_BY_NAME, ParamError, SimParams
 
 DESIGN_NAMES = """scene solver.device solver.dt solver.substeps solver.constraint_iterations solver.realtime_factor
 solver.gravity material.stiffness material.damping material.max_stretch material.yield material.flow_rate

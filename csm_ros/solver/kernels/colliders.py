@@ -1,4 +1,4 @@
-"""Kinematic colliders attached to frames (`solver/colliders.py`): contact, grasp, momentum exchange.
+"""Kinematic colliders attached to frames (`solver/contact/colliders.py`): contact, grasp, momentum exchange.
 
 Every collider is a shape in its own frame (z is the axis of capsules and cylinders, as in
 shape_msgs/SolidPrimitive) whose pose moves from the step's start pose to its end pose; a

@@ -35,5 +35,5 @@ def block_max(value: float):
 def launch_per_cluster(kernel, clusters: int, inputs, outputs, device) -> None:
     """Launch a cluster kernel with one block of `CLUSTER_BLOCK` lanes per cluster (on the CPU:
     over the live clusters, split over the host threads, `host_threads.launch`)."""
-    from ..host_threads import launch  # noqa: PLC0415 (the kernel package imports no host module at load)
+    from csm_ros.solver.step.host_threads import launch  # noqa: PLC0415 (the kernel package imports no host module at load)
     launch(kernel, [int(clusters)], inputs=inputs, outputs=outputs, device=device, block_dim=CLUSTER_BLOCK)

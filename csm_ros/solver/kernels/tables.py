@@ -1,4 +1,4 @@
-"""Device views of the interaction tables (packed by `solver/interactions.py`), as Warp structs
+"""Device views of the interaction tables (packed by `solver/commands/interactions.py`), as Warp structs
 so every kernel takes a table as one argument. Kernels loop over ``count`` rows."""
 
 import warp as wp

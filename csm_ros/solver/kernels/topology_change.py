@@ -29,14 +29,14 @@ adds of ints, scans): the same choices on CPU and CUDA.
 
 import warp as wp
 
-from .material_row import MAX_STRETCH, TOUGHNESS, MaterialRow
-from ..topology import PINV_ABSOLUTE_SPREAD, PINV_RELATIVE_TOL
+from csm_ros.solver.topology.topology import PINV_ABSOLUTE_SPREAD, PINV_RELATIVE_TOL
 from .active import CLUSTERS, MEMBERS, PARTICLES
 from .fracture import Detection, cluster_toughness, excess_over_toughness, stretch_deviation
 from .linalg import safe_inverse, signed_svd
+from .material_row import MAX_STRETCH, TOUGHNESS, MaterialRow
 from .profile import REFERENCE_2016
-from .shape_matching import cluster_frame
 from .reductions import block_max, block_sum
+from .shape_matching import cluster_frame
 
 # -- counters (int [COUNTER_SLOTS]) ------------------------------------------------------------
 #: candidates found by detection this step

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .model import copy_rows
-from .topology_arrays import TopologyArrays
+from csm_ros.solver.data.model import copy_rows
+from csm_ros.solver.topology.topology_arrays import TopologyArrays
 
 #: particle_flags bit: the particle is kinematic (driven by a grip, skips shape matching).
 FLAG_KINEMATIC = 1
@@ -126,7 +126,7 @@ def initial_host_state(topology, positions: np.ndarray, velocities: np.ndarray,
                        toughness_scale: np.ndarray | float = 1.0) -> dict:
     """Host arrays (float64 where real) of a fresh state of the host `Topology`: F^p = I, no
     hardening, never fractured, pieces labelled (`fragments.initial_pieces`)."""
-    from .fragments import initial_pieces
+    from csm_ros.solver.topology.fragments import initial_pieces
 
     N, C = topology.particle_count, topology.cluster_count
     fragment, cluster_piece, piece_fragment, _ = initial_pieces(topology)

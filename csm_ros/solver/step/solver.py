@@ -29,22 +29,22 @@ import weakref
 import numpy as np
 import warp as wp
 
-from .colliders import Collider, ColliderStage
-from .collisions import CollisionStage
-from .conditional import run_if
-from .control import Control
-from . import host_threads
-from .fracture import FractureStage
-from .interactions import InteractionTables
-from .kernels import topology_change as ftk
-from .kernels.grips import GRIP_CHORD, GRIP_FLAGS_ONLY, GRIP_TANGENT
-from .kernels.profile import REFERENCE_2016, profile_code
-from .kernels.reductions import launch_per_cluster
-from .materials import MaterialTable, substep_ratio
-from .mirror import StepMirror
-from .params import SPEC_BY_NAME
-from .pipeline import Pipeline, build_pipeline
-from .reference_collisions import ReferenceCollisionStage
+from csm_ros.solver.commands.control import Control
+from csm_ros.solver.commands.interactions import InteractionTables
+from csm_ros.solver.contact.colliders import Collider, ColliderStage
+from csm_ros.solver.contact.collisions import CollisionStage
+from csm_ros.solver.contact.reference_collisions import ReferenceCollisionStage
+from csm_ros.solver.data.materials import MaterialTable, substep_ratio
+from csm_ros.solver.kernels import topology_change as ftk
+from csm_ros.solver.kernels.grips import GRIP_CHORD, GRIP_FLAGS_ONLY, GRIP_TANGENT
+from csm_ros.solver.kernels.profile import REFERENCE_2016, profile_code
+from csm_ros.solver.kernels.reductions import launch_per_cluster
+from csm_ros.solver.step import host_threads
+from csm_ros.solver.step.conditional import run_if
+from csm_ros.solver.step.mirror import StepMirror
+from csm_ros.solver.step.pipeline import Pipeline, build_pipeline
+from csm_ros.solver.topology.fracture import FractureStage
+from csm_ros.spec.params import SPEC_BY_NAME
 
 
 class StepReport:

@@ -20,8 +20,8 @@ import math
 import numpy as np
 import warp as wp
 
-from .params import BODY_PARAMS, apply_overrides, fracture_enabled, plasticity_enabled
-from .precision import SINGLE
+from csm_ros.solver.data.precision import SINGLE
+from csm_ros.spec.params import BODY_PARAMS, apply_overrides, fracture_enabled, plasticity_enabled
 
 __all__ = ["BODY_PARAMS", "MaterialTable", "body_params", "material_rows", "substep_damping",
            "substep_stiffness"]

@@ -30,13 +30,13 @@ import warnings
 import numpy as np
 import warp as wp
 
-from . import host_threads
-from .conditional import run_if
-from .kernels import topology_change as tk
-from .kernels.profile import profile_code
-from .kernels.reductions import launch_per_cluster
-from .kernels.scan import Scanner
-from .splitting import RELATIVE_MIN_CLUSTER_MASS, FractureEvent
+from csm_ros.solver.kernels import topology_change as tk
+from csm_ros.solver.kernels.profile import profile_code
+from csm_ros.solver.kernels.reductions import launch_per_cluster
+from csm_ros.solver.kernels.scan import Scanner
+from csm_ros.solver.step import host_threads
+from csm_ros.solver.step.conditional import run_if
+from csm_ros.solver.topology.splitting import RELATIVE_MIN_CLUSTER_MASS, FractureEvent
 
 #: Event ring length bounds (the ring holds at least one step's worth of splits).
 EVENT_RING_MIN, EVENT_RING_MAX = 256, 4096

@@ -17,7 +17,7 @@ from typing import Callable
 
 import warp as wp
 
-from . import host_threads
+from csm_ros.solver.step import host_threads
 
 
 def run_if(condition: wp.array, fn: Callable[[], None], *, graph_node: bool = True) -> None:

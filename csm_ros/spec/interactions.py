@@ -22,7 +22,7 @@ barrier_plane      point* [m], normal* (into the allowed side), velocity ((0,0,0
 projectile         start* [m], velocity* [m/s] (vec3), radius* (>= 0) [m], momentum_scale (0)
 cylinder           axis* (unit), support_point* [m], radius* (>= 0) [m] (infinite cylinder)
 collider           shape*, dimensions* [m], position, orientation, grasp ...: a kinematic
-                   shape on a frame, see `csm_ros.scenes.colliders`
+                   shape on a frame, see `csm_ros.spec.colliders`
 =================  ==========================================================================
 """
 
@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from .errors import SceneError
+from csm_ros.spec.errors import SceneError
 
 # field kinds: "unit" (vec3, normalised), "vec3", "float", "nonneg" (float >= 0),
 # "lifetime" (float >= 0, inf allowed), "point" (optional vec3, default None)
@@ -110,7 +110,7 @@ def validate_interaction(file, key: str, item: Any, default_name: str) -> dict[s
         raise SceneError(file, key, f"expected a mapping with a 'type', got {item!r}")
     kind = item.get("type")
     if kind == "collider":  # a kinematic shape on a frame (`colliders.py`)
-        from .colliders import validate_collider
+        from csm_ros.spec.colliders import validate_collider
 
         return validate_collider(file, key, item, default_name)
     if kind not in INTERACTION_FIELDS:

@@ -59,7 +59,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from csm_ros.scenes.spec import ClusterSet, ClusteringSpec
+from csm_ros.spec.scene import ClusterSet, ClusteringSpec
 
 #: Kernels offered (ALGORITHM.md 4.1); fcm (4) is not offered (decision 7).
 KERNELS = ("invsq", "box", "poly6", "blend")

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .topology import Topology
+from csm_ros.solver.topology.topology import Topology
 
 
 def _compress(parent: np.ndarray) -> np.ndarray:

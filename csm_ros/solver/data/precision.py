@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .params import PRECISIONS
+from csm_ros.spec.params import PRECISIONS
 
 
 _SINGLE = "csm_ros.solver.kernels"

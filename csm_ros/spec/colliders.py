@@ -30,8 +30,8 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from .errors import SceneError
-from .interactions import check_float, check_vec3
+from csm_ros.spec.errors import SceneError
+from csm_ros.spec.interactions import check_float, check_vec3
 
 SHAPE_DIMENSIONS = {"box": 3, "sphere": 1, "cylinder": 2, "capsule": 2}
 SOLID_PRIMITIVE_TYPES = {1: "box", 2: "sphere", 3: "cylinder"}

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .params import fracture_enabled, plasticity_enabled
+from csm_ros.spec.params import fracture_enabled, plasticity_enabled
 
 
 @dataclass(frozen=True)

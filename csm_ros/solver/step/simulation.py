@@ -41,13 +41,13 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .collisions import body_spacing
-from .control import Control
-from .interactions import BarrierPlane, Projectile, interaction_from_spec
-from .model import Model, check_memory, cluster_bodies, resolve_device
-from .params import PARAM_SPECS, SimParams, apply_overrides
-from .solver import Solver, StepReport
-from .state import State, initial_host_state
+from csm_ros.solver.commands.control import Control
+from csm_ros.solver.commands.interactions import BarrierPlane, Projectile, interaction_from_spec
+from csm_ros.solver.contact.collisions import body_spacing
+from csm_ros.solver.data.model import Model, check_memory, cluster_bodies, resolve_device
+from csm_ros.solver.data.state import State, initial_host_state
+from csm_ros.solver.step.solver import Solver, StepReport
+from csm_ros.spec.params import PARAM_SPECS, SimParams, apply_overrides
 
 wp.config.quiet = True
 

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .topology import (Topology, cluster_aqq, column_norms, member_columns, pseudo_inverse_sym, segment_sums,
+from csm_ros.solver.topology.topology import (Topology, cluster_aqq, column_norms, member_columns, pseudo_inverse_sym, segment_sums,
                        stable_argsort, weighted_means)
 
 #: A cluster whose mass is below this fraction of the total mass is culled. The reference

@@ -15,6 +15,9 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from csm_ros.spec.colliders import colliders_from_text
+from csm_ros.spec.errors import SceneError
+
 #: Reference time step of the published scenes [s]: the default `material.rate_step`, the step
 #: the per-step material constants (stiffness, damping, flow rate, hardening accumulation,
 #: projectile momentum) are defined for; other substeps convert them (`materials.py`).
@@ -222,9 +225,6 @@ def validate_value(name: str, value: Any) -> Any:
         if name == "solver.device":
             _check_device_name(value)
         if name == "colliders":
-            from csm_ros.scenes.colliders import colliders_from_text
-            from csm_ros.scenes.errors import SceneError
-
             try:
                 colliders_from_text(value)
             except SceneError as exc:

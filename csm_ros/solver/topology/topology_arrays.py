@@ -15,10 +15,10 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .kernels.active import ACTIVE_SLOTS
-from .kernels.reductions import launch_per_cluster
-from .model import copy_rows
-from .topology import Topology
+from csm_ros.solver.data.model import copy_rows
+from csm_ros.solver.kernels.active import ACTIVE_SLOTS
+from csm_ros.solver.kernels.reductions import launch_per_cluster
+from csm_ros.solver.topology.topology import Topology
 
 
 class TopologyArrays:

@@ -31,7 +31,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .params import plasticity_enabled
+from csm_ros.spec.params import plasticity_enabled
 
 #: How far [m] a reference_2016 plane contact pushes a particle past the plane (ALGORITHM.md 10.1).
 REFERENCE_PLANE_EPSILON = 1e-5
@@ -40,7 +40,7 @@ REFERENCE_PLANE_EPSILON = 1e-5
 def is_reference(params) -> bool:
     """Whether `params` select the reference_2016 profile."""
     return params.solver_profile == "reference_2016"
-from .topology import Topology
+from csm_ros.solver.topology.topology import Topology
 
 #: Smallest signed singular value of F^e for which plastic flow is computed (ALGORITHM.md §7).
 PLASTIC_MIN_SINGULAR_VALUE = 1e-4

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from .precision import SINGLE, numpy_scalar
+from csm_ros.solver.data.precision import SINGLE, numpy_scalar
 
 #: Grip kind codes shared with `kernels/grips.py`.
 GRIP_KINDS = {"moving_plane": 0, "twisting_plane": 1, "tilting_plane": 2, "constraint_plane": 3}
@@ -121,7 +121,7 @@ class Projectile:
 
 
 def interaction_from_spec(spec: dict, birth: float = 0.0):
-    """The interaction object of one validated scene dict (`csm_ros.scenes.interactions`)."""
+    """The interaction object of one validated scene dict (`csm_ros.spec.interactions`)."""
     kind = spec["type"]
     if kind in GRIP_KINDS:
         n = np.asarray(spec["normal"], np.float64)
@@ -142,7 +142,7 @@ def interaction_from_spec(spec: dict, birth: float = 0.0):
         return Projectile(np.asarray(spec["start"], np.float64), np.asarray(spec["velocity"], np.float64),
                           float(spec["radius"]), float(spec.get("momentum_scale", 0.0)), birth)
     if kind == "collider":
-        from .colliders import collider_from_spec
+        from csm_ros.solver.contact.colliders import collider_from_spec
 
         return collider_from_spec(spec)
     raise ValueError(f"unknown interaction type {kind!r}")

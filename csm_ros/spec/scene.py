@@ -1,7 +1,7 @@
 """Plain data describing a scene before it is turned into a solver model.
 
 Every loader (YAML scene files, the reference JSON format, procedural generators) produces a
-`SceneSpec`; `csm_ros.solver.model.build_model` turns it into device arrays. Nothing here
+`SceneSpec`; `csm_ros.solver.data.model.build_model` turns it into device arrays. Nothing here
 imports Warp or ROS. Units are SI: positions [m], masses [kg], velocities [m/s].
 """
 
@@ -73,7 +73,7 @@ class BodySpec:
         positions: float64 [n, 3] rest (= initial) positions [m].
         masses: float64 [n] particle masses [kg].
         velocity: initial velocity of every particle [m/s].
-        clustering: parameters for `csm_ros.solver.clustering.cluster_particles`.
+        clustering: parameters for `csm_ros.solver.topology.clustering.cluster_particles`.
         clusters: explicit clusters (body-local indices); when given, clustering is skipped and
             these are used exactly.
         material: per-body overrides of ``material.*`` / ``fracture.*`` parameters (dotted names).
@@ -111,7 +111,7 @@ class SceneSpec:
         name: scene name.
         bodies: the deformable bodies (each clustered on its own).
         params: dotted parameter overrides (``"solver.dt": 0.01``), validated against
-            `csm_ros.solver.params.PARAM_SPECS`.
+            `csm_ros.spec.params.PARAM_SPECS`.
         planes: static planes.
         interactions: further scripted interactions (moving / twisting / tilting / constraint
             planes, projectiles, cylinders), each a dict with a ``type`` key; used by the

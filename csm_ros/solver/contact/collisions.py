@@ -11,11 +11,11 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from . import host_threads
-from .conditional import run_if
-from .kernels.collision import CONTACTS_MARK, CONTACTS_RESCALED, CONTACTS_UNSCALED
-from .kernels.reductions import launch_per_cluster
-from .particle_grid import ParticleGridBuilder
+from csm_ros.solver.contact.particle_grid import ParticleGridBuilder
+from csm_ros.solver.kernels.collision import CONTACTS_MARK, CONTACTS_RESCALED, CONTACTS_UNSCALED
+from csm_ros.solver.kernels.reductions import launch_per_cluster
+from csm_ros.solver.step import host_threads
+from csm_ros.solver.step.conditional import run_if
 
 #: Same-fragment pairs collide only if they were this many contact distances apart at rest.
 SELF_CONTACT_REST_GAP = 2.5

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from .precision import numpy_scalar
+from csm_ros.solver.data.precision import numpy_scalar
 
 #: Shape names -> kernel codes (`kernels/colliders.py`).
 SHAPES = {"sphere": 0, "capsule": 1, "box": 2, "cylinder": 3, "mesh": 4}
@@ -216,7 +216,7 @@ class Collider:
 
 
 def collider_from_spec(spec: dict) -> Collider:
-    """The `Collider` of a validated scene dict (`csm_ros.scenes.colliders`)."""
+    """The `Collider` of a validated scene dict (`csm_ros.spec.colliders`)."""
     return Collider(spec["shape"], tuple(spec["dimensions"]), np.asarray(spec["position"], np.float64),
                     np.asarray(spec["orientation"], np.float64), spec["frame_id"] or spec["name"],
                     spec["parent_frame"], bool(spec["grasp"]), float(spec["friction"]),
@@ -287,7 +287,7 @@ class ColliderStage:
     """Device tables and per-particle grasp state of the colliders (the solver's collider stage)."""
 
     def __init__(self, model):
-        from .interactions import _Table
+        from csm_ros.solver.commands.interactions import _Table
 
         self.model = model
         d = model.device

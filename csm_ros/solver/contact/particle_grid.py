@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import warp as wp
 
-from . import host_threads
-from .kernels.scan import Scanner
-from .precision import SINGLE
+from csm_ros.solver.data.precision import SINGLE
+from csm_ros.solver.kernels.scan import Scanner
+from csm_ros.solver.step import host_threads
 
 #: Cells per axis (they wrap around, so the grid need not cover the scene): the smallest of these
 #: whose cube holds at least half the particle capacity.

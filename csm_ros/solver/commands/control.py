@@ -12,7 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .interactions import BarrierPlane, Grip, Projectile, interaction_from_spec
+from csm_ros.solver.commands.interactions import BarrierPlane, Grip, Projectile, interaction_from_spec
+from csm_ros.spec.errors import SceneError
+from csm_ros.spec.interactions import validate_interaction
 
 
 class CommandError(ValueError):
@@ -120,9 +122,6 @@ class Control:
     def add_spec(self, spec: dict, time: float | None = None) -> str:
         """Add a scene-format interaction dict (validated like a scene file) born at simulated
         time `time` [s] (default: the current step boundary, `time`). Returns its name."""
-        from csm_ros.scenes.errors import SceneError
-        from csm_ros.scenes.interactions import validate_interaction
-
         try:
             spec = validate_interaction(None, "interaction", spec, self._next_name(str(spec.get("type", "item"))
                                                                                  if isinstance(spec, dict) else "item"))

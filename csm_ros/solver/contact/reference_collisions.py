@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .kernels.reductions import launch_per_cluster
+from csm_ros.solver.kernels.reductions import launch_per_cluster
 
 
 class ReferenceCollisionStage:

@@ -15,8 +15,8 @@ import warnings
 import numpy as np
 import warp as wp
 
-from .precision import numpy_scalar, precision_of
-from .topology import Topology, topology_from_bodies
+from csm_ros.solver.data.precision import numpy_scalar, precision_of
+from csm_ros.solver.topology.topology import Topology, topology_from_bodies
 
 #: Initial head-room of the particle / cluster / membership buffers over the scene's counts.
 CAPACITY_HEADROOM = 1.5
@@ -177,7 +177,7 @@ def cluster_bodies(scene, seed: int = 0) -> Topology:
         if clusters is None:
             from dataclasses import replace
 
-            from .clustering import cluster_particles
+            from csm_ros.solver.topology.clustering import cluster_particles
 
             spec = replace(body.clustering, seed=int(body.clustering.seed) + int(seed)) if seed else body.clustering
             clusters = cluster_particles(np.asarray(body.positions, np.float64), np.asarray(body.masses, np.float64),

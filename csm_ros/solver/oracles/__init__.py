@@ -1,0 +1,2 @@
+"""The NumPy float64 oracles the Warp kernels are tested against: `step` (one clustered shape
+matching time step, no fracture)."""
