@@ -3,6 +3,7 @@
 - `csm_ros.spec` (the shared vocabulary) imports neither the solver, the scene loaders nor Warp;
 - `csm_ros.solver` imports no ROS and not `csm_ros.scenes` (it takes specs, never files);
 - `csm_ros.scenes` imports no ROS and not the solver (only the vocabulary);
+- `csm_ros.runner` (the node's simulation thread) imports no ROS;
 - nothing outside `csm_ros.ros`, `csm_ros.demo`, `csm_ros.view` and the benchmarks imports ROS.
 """
 
@@ -44,6 +45,7 @@ def _files(sub: str) -> list[Path]:
     ("spec", ("csm_ros.solver", "csm_ros.scenes", "csm_ros.ros", "warp")),
     ("solver", ("csm_ros.scenes", "csm_ros.ros")),
     ("scenes", ("csm_ros.solver", "csm_ros.ros")),
+    ("runner", ("csm_ros.ros",)),
 ])
 def test_layer_imports(sub, forbidden):
     bad = []

@@ -131,7 +131,7 @@ class ColliderBridge:
         wrenches = self._last = stage.wrenches()
         with self._lock:
             pubs = dict(self._pubs)
-        t = self.node._header().stamp
+        t = self.node.stream.header(sim).stamp
         for name, w in wrenches.items():
             pub = pubs.get(name)
             item = sim.control.get(name)
@@ -146,12 +146,12 @@ class ColliderBridge:
             pub.publish(msg)
 
     def _publish_markers(self, sim) -> None:
-        pub = self.node._markers_pub
+        pub = self.node.stream.markers_pub
         now = time.monotonic()
         if pub.get_subscription_count() == 0 or now - self._marker_wall < MARKER_PERIOD:
             return
         self._marker_wall = now
-        header = self.node._header()
+        header = self.node.stream.header(sim)
         out = []
         items = self.colliders()
         for i, item in enumerate(items.values()):

@@ -1,6 +1,7 @@
 """Validation of the command topics (`impulse`, `projectile`, `plane`, all nav_msgs/Odometry).
 
-Each ``*_from_odometry`` function turns a message into a plain command tuple or raises
+Each ``*_from_odometry`` function turns a message into a plain command (with an
+``apply(control, time)`` the simulation thread calls at a step boundary) or raises
 `CommandError` whose message is the reason the command was refused. Nothing here touches
 the solver or ROS graph: the node logs the reason, counts it in its diagnostics and drops
 the command, so a bad command never stops the simulation.
@@ -70,6 +71,10 @@ class ImpulseCommand:
     linear: tuple[float, float, float]
     angular: tuple[float, float, float]
 
+    def apply(self, control, time: float) -> None:
+        """Queue it in `control` (`csm_ros.solver.commands.control.Control`); `time` [s] unused."""
+        control.add_impulse(self.center, self.radius, self.linear, self.angular)
+
 
 @dataclass(frozen=True)
 class ProjectileCommand:
@@ -90,6 +95,10 @@ class ProjectileCommand:
     velocity: tuple[float, float, float]
     radius: float
     momentum_scale: float
+
+    def apply(self, control, time: float) -> None:
+        """Launch it from `start` at simulated time `time` [s]."""
+        control.add_projectile(self.start, self.velocity, self.radius, self.momentum_scale, time=time)
 
 
 @dataclass(frozen=True)
@@ -112,6 +121,10 @@ class PlaneCommand:
     normal: tuple[float, float, float]
     velocity: tuple[float, float, float]
 
+    def apply(self, control, time: float) -> None:
+        """Create or move the plane as of simulated time `time` [s]."""
+        control.set_plane(self.name, self.point, self.normal, self.velocity, time=time)
+
 
 @dataclass(frozen=True)
 class InteractionCommand:
@@ -121,6 +134,13 @@ class InteractionCommand:
     spec: dict
     remove: str | None = None
 
+    def apply(self, control, time: float) -> None:
+        """Remove `remove`, or add / replace `spec` born at simulated time `time` [s]."""
+        if self.remove is not None:
+            control.remove(self.remove)
+        else:
+            control.add_spec(self.spec, time=time)
+
 
 @dataclass(frozen=True)
 class PlaneRemovalCommand:
@@ -128,6 +148,10 @@ class PlaneRemovalCommand:
 
     topic: ClassVar[str] = "plane"
     name: str
+
+    def apply(self, control, time: float) -> None:
+        """Remove the plane (`CommandError` if there is none of that name)."""
+        control.remove_plane(self.name)
 
 
 def _vec(v, what: str) -> tuple[float, float, float]:

@@ -1,8 +1,8 @@
-"""Command admission (csm_ros.ros.intake): rate limits, one count per command, quiet logs."""
+"""Command admission (csm_ros.runner.intake): rate limits, one count per command, quiet logs."""
 
 from __future__ import annotations
 
-from csm_ros.ros.intake import LOG_INTERVAL, CommandIntake, RateLimit
+from csm_ros.runner.intake import LOG_INTERVAL, CommandIntake, RateLimit
 
 
 class FakeClock:

@@ -6,7 +6,7 @@ from std_msgs.msg import Header
 from visualization_msgs.msg import Marker
 
 from csm_ros.ros import markers as mk
-from csm_ros.ros.pacing import Pacer, RateMeter
+from csm_ros.runner.pacing import Pacer, RateMeter
 
 
 def _rotate_z(q):

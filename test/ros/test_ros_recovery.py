@@ -65,9 +65,9 @@ def test_a_nonfinite_state_is_restored_reported_and_the_change_reverted(node_and
         v = node.sim.state.particle_qd.numpy()
         v[0] = np.nan
         node.sim.state.particle_qd.assign(v)
-        if wait(lambda: node._recoveries > 0, 0.5):
+        if wait(lambda: node.runner.snapshot.recoveries > 0, 0.5):
             break
-    assert node._recoveries >= 1
+    assert node.runner.snapshot.recoveries >= 1
     assert wait(lambda: node.get_parameter("material.stiffness").value == 1.0, 10), "ROS parameter not reverted"
     n = len(got["clouds"])
     assert wait(lambda: len(got["clouds"]) > n + 5, 10)

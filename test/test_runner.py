@@ -1,0 +1,207 @@
+"""The node's simulation thread without ROS (`csm_ros.runner`): inbox, requests, snapshots.
+
+A recording `Outputs` stands in for the ROS publishers, so these run without a ROS graph.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+
+import pytest
+
+from csm_ros.runner.runner import Runner, build_simulation
+from csm_ros.runner.snapshot import Snapshot
+from csm_ros.scenes import load_scene
+from csm_ros.solver import scene_params
+from csm_ros.solver.commands.control import CommandError
+
+
+class Recorder:
+    """`Outputs` that records what the runner called, and on which thread."""
+
+    def __init__(self):
+        self.calls: list[tuple[str, str]] = []
+        self.mirrored: dict = {}
+        self.failures: list[str] = []
+        self.steps = 0
+
+    def _note(self, what):
+        self.calls.append((what, threading.current_thread().name))
+
+    def restarted(self, sim):
+        self._note("restarted")
+
+    def before_step(self, sim, t_end):
+        self._note("before_step")
+
+    def after_step(self, sim, report):
+        self.steps += 1
+        self._note("after_step")
+
+    def paused(self, sim):
+        self._note("paused")
+
+    def params_changed(self, sim, changes):
+        self._note("params_changed")
+
+    def mirror(self, values):
+        self.mirrored.update(values)
+
+    def failed(self, message):
+        self.failures.append(message)
+
+
+class Log:
+    def __init__(self):
+        self.lines = []
+
+    def info(self, m):
+        self.lines.append(("info", m))
+
+    def warning(self, m):
+        self.lines.append(("warning", m))
+
+    def error(self, m):
+        self.lines.append(("error", m))
+
+
+def wait(cond, timeout=30.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return cond()
+
+
+@pytest.fixture
+def runner():
+    scene = load_scene("bar")
+    sim = build_simulation(scene, scene_params(scene, overrides={"solver.realtime_factor": 0.0}))
+    out, log = Recorder(), Log()
+    r = Runner(sim, "bar", outputs=out, logger=log, load_scene=load_scene)
+    r.start()
+    yield r, out, log
+    r.stop()
+
+
+class Impulse:
+    """A command as the ROS layer makes them: `topic` and `apply(control, time)`."""
+
+    topic = "impulse"
+
+    def __init__(self, fail=False):
+        self.fail, self.applied_at = fail, None
+
+    def apply(self, control, t):
+        if self.fail:
+            raise CommandError("refused on purpose")
+        self.applied_at = t
+        control.add_impulse((0.0, 0.0, 0.0), 1.0, (0.0, 0.0, 0.1), (0.0, 0.0, 0.0))
+
+
+def test_steps_publish_frozen_snapshots_on_the_simulation_thread(runner):
+    r, out, _ = runner
+    assert wait(lambda: r.snapshot.step >= 5)
+    snap = r.snapshot
+    assert isinstance(snap, Snapshot) and snap.scene == "bar" and snap.particles > 0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        snap.step = 0
+    assert {thread for _, thread in out.calls} == {"csm_sim"}
+    assert out.calls[0][0] == "restarted"
+
+
+def test_parameters_and_commands_are_taken_at_a_step_boundary(runner):
+    r, out, _ = runner
+    r.change({"material.stiffness": 0.25})
+    assert wait(lambda: r.snapshot.params.material_stiffness == 0.25)
+    good, bad = Impulse(), Impulse(fail=True)
+    r.queue(good)
+    r.queue(bad)
+    assert wait(lambda: r.intake.counts()["topics"]["impulse"][:2] == (1, 1))
+    assert good.applied_at is not None
+    assert "refused on purpose" in r.intake.counts()["last_rejection"]
+
+
+def test_pause_step_and_reset_requests(runner):
+    r, out, _ = runner
+    assert r.submit("pause").success
+    assert r.snapshot.paused
+    before = r.snapshot.step
+    req = r.submit("step")
+    assert req.success and r.snapshot.step == before + 1
+    time.sleep(0.2)
+    assert r.snapshot.step == before + 1  # paused: no step of its own
+    assert r.submit("reset").success and r.snapshot.step == 0 and r.snapshot.fractures_total == 0
+    assert not r.submit("bogus").success
+    assert r.submit("resume").success
+    assert wait(lambda: r.snapshot.step > 2)
+
+
+def test_a_scene_set_back_before_the_boundary_is_no_change(runner):
+    r, out, _ = runner
+    assert r.submit("pause").success
+    r.change_scene("pile")
+    r.change_scene("bar")
+    assert r.submit("step").success
+    assert r.snapshot.scene == "bar"
+    r.change_scene("pile")
+    assert r.submit("step").success
+    assert wait(lambda: r.snapshot.scene == "pile")
+
+
+def test_a_scene_that_cannot_load_keeps_the_old_one_and_mirrors_its_name(runner):
+    r, out, log = runner
+    r.change_scene("broken", spec=object())  # not a SceneSpec: the build fails on the thread
+    assert wait(lambda: out.mirrored.get("scene") == "bar")
+    assert r.snapshot.scene == "bar" and r.snapshot.status == "running"
+    assert any(level == "error" and "could not load scene" in m for level, m in log.lines)
+
+
+def test_the_diagnostics_side_never_resolves_the_fracture_stage(monkeypatch):
+    """The executor builds /diagnostics from snapshots only: a step's lazy fracture results are
+    resolved on the simulation thread (the old node resolved them from its timer, racing the
+    step; issue 24 bug 5)."""
+    from csm_ros.solver.step.solver import StepReport
+
+    threads = set()
+    original = StepReport._resolved
+
+    def resolved(self):
+        threads.add(threading.current_thread().name)
+        return original(self)
+
+    monkeypatch.setattr(StepReport, "_resolved", resolved)
+    scene = load_scene("twisting_bar_fracture")
+    sim = build_simulation(scene, scene_params(scene, overrides={"solver.realtime_factor": 0.0}))
+    r = Runner(sim, "twisting_bar_fracture", outputs=Recorder(), logger=Log(), load_scene=load_scene)
+    r.start()
+    try:
+        assert wait(lambda: r.snapshot.step >= 5)
+        for _ in range(20):  # what the diagnostics timer reads, from this (another) thread
+            snap = r.snapshot
+            assert snap.fragments >= 1 and snap.fractures_total >= 0
+    finally:
+        r.stop()
+    assert threads == {"csm_sim"}
+
+
+def test_a_failing_step_stops_the_thread_and_reports(monkeypatch):
+    scene = load_scene("bar")
+    sim = build_simulation(scene, scene_params(scene, overrides={"solver.realtime_factor": 0.0}))
+    out = Recorder()
+    r = Runner(sim, "bar", outputs=out, logger=Log(), load_scene=load_scene)
+
+    def boom(*a, **k):
+        raise RuntimeError("device lost")
+
+    monkeypatch.setattr(sim, "step", boom)
+    r.start()
+    try:
+        assert wait(lambda: out.failures)
+        assert "device lost" in out.failures[0] and r.failed
+        assert r.snapshot.status.startswith("failed")
+    finally:
+        r.stop()
