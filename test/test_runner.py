@@ -140,15 +140,18 @@ def test_pause_step_and_reset_requests(runner):
     assert wait(lambda: r.snapshot.step > 2)
 
 
-def test_a_scene_set_back_before_the_boundary_is_no_change(runner):
+def test_a_scene_set_back_ends_on_the_scene_set_last(runner):
+    """Set another scene and the running one back: whether the boundary came between the two
+    (a reload of 'pile', then of 'bar') or not (no reload), it ends on 'bar' (issue 24 bug 8)."""
     r, out, _ = runner
     assert r.submit("pause").success
     r.change_scene("pile")
     r.change_scene("bar")
+    assert wait(lambda: r.snapshot.scene == "bar" and r.snapshot.status == "running")
+    time.sleep(0.3)  # (a queued reload would have started by now)
     assert r.submit("step").success
-    assert r.snapshot.scene == "bar"
+    assert r.snapshot.scene == "bar" and r.snapshot.status == "running"
     r.change_scene("pile")
-    assert r.submit("step").success
     assert wait(lambda: r.snapshot.scene == "pile")
 
 
