@@ -18,6 +18,7 @@ from factories import box_scene, ground, poison_after_change
 from test_fracture import DEVICES, pulled_bar
 
 from csm_ros.solver import Simulation, scene_params
+from csm_ros.solver.contact.colliders import Collider
 from csm_ros.solver.step.mirror import MAX_LEAD, StepMirror
 from csm_ros.solver.step.solver import CAPTURE_AFTER_STEPS
 
@@ -72,21 +73,48 @@ def mirror_buffers(sim, monkeypatch):
     return lambda: list(sim.solver.mirror.host_buffers()) + made
 
 
+def with_colliders(device):
+    """The dropped box over a static box collider, with a grasping sphere moved into its top
+    face by a pose sample every step (as a robot streams them)."""
+    sim = dropped_box(device)
+    sim.control.add("table", Collider("box", (1.0, 0.2, 1.0), position=(0.0, -0.35, 0.0)))
+    finger = Collider("sphere", (0.06,), position=(0.0, 0.25, 0.0), grasp=True)
+    sim.control.add("finger", finger)
+    dt = sim.params.solver_dt
+
+    def step():
+        t1 = sim.time + dt
+        finger.accept_pose((0.0, max(0.0, 0.25 - 0.5 * t1), 0.0), (0.0, 0.0, 0.0, 1.0), t1)
+        report = sim.step()
+        arrived.extend(sim.solver.collider_stage.take_arrived())  # what the node publishes
+        return report
+    arrived = []
+    return sim, step, arrived
+
+
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("case", ["elastic", "fracture"])
+@pytest.mark.parametrize("case", ["elastic", "fracture", "colliders"])
 def test_free_running_loop_reads_nothing_from_the_device_between_steps(monkeypatch, device, case):
     """Steps replayed from the graph read nothing; with fracture, not even across a buffer
-    growth (the buffers grow ahead of need, their copies follow the steps on the device)."""
-    sim = dropped_box(device) if case == "elastic" else pulled_bar(device, 0.05)
+    growth (the buffers grow ahead of need, their copies follow the steps on the device);
+    with colliders moved every step, neither for their poses nor for their wrenches, which
+    arrive for every step, with its index and end time."""
+    arrived = None
+    if case == "colliders":
+        sim, step, arrived = with_colliders(device)
+    else:
+        sim = dropped_box(device) if case == "elastic" else pulled_bar(device, 0.05)
+        step = sim.step
     for _ in range(CAPTURE_AFTER_STEPS + 2):
-        sim.step()
+        step()
     reads = DeviceReads(monkeypatch, mirror_buffers(sim, monkeypatch))
     waits, throttled = sim.solver.mirror.waits, sim.solver.mirror.throttle_waits
     grown = sim.solver.fracture.grown if case == "fracture" else 0
+    first = sim.step_count + 1
     reports = []
     reads.active = True
     for _ in range(60):
-        reports.append(sim.step())
+        reports.append(step())
     reads.active = False
     # the one wait allowed: on a GPU, when the host is MAX_LEAD steps ahead, for the oldest of
     # them (the device still has the others queued, so it never idles); never on the CPU
@@ -99,7 +127,16 @@ def test_free_running_loop_reads_nothing_from_the_device_between_steps(monkeypat
     assert sim.solver.mirror.in_flight <= MAX_LEAD
     launches = [r.launch for r in reports]
     fractures = sum(len(r.fractures) for r in reports)  # (resolving the reports afterwards waits)
-    if case == "elastic":
+    if arrived is not None:
+        sim.solver.resolve()
+        arrived += sim.solver.collider_stage.take_arrived()
+        got = [a for a in arrived if a.step >= first]
+        dt = sim.params.solver_dt
+        assert [a.step for a in got] == list(range(first, first + 60))
+        assert all(a.time == pytest.approx(a.step * dt, abs=1e-9) for a in got)
+        assert sum(a.wrenches["table"].touching > 0 for a in got) > 30  # the box landed on the table
+        assert max(a.wrenches["finger"].held for a in got) > 0  # and the finger holds its top
+    if case in ("elastic", "colliders"):
         assert set(launches) == {"graph"}
     else:
         assert fractures > 0 and sim.solver.fracture.grown > grown  # it grew inside the loop
@@ -200,3 +237,42 @@ def test_recovery_from_the_flag_however_late_it_arrives(device):
     for _ in range(5):
         assert sim.step().recovery is None
     assert np.isfinite(sim.positions()).all()
+
+
+@pytest.mark.parametrize("lag", [1, 2])
+def test_collider_wrenches_read_late_carry_their_own_step(monkeypatch, lag):
+    """With the rows arriving `lag` steps late, each step's wrenches still arrive once, in
+    order, stamped with their own step and end time, and equal to those of the same run read
+    at once (the lag changes when the host reads, not what the device computed)."""
+    def run():
+        sim, step, arrived = with_colliders("cpu")
+        for _ in range(40):
+            step()
+        sim.solver.resolve()
+        arrived += sim.solver.collider_stage.take_arrived()
+        return sim, arrived
+    _, at_once = run()
+    monkeypatch.setattr(StepMirror, "visible_lag", lag)
+    late_sim, late = run()
+    assert [a.step for a in late] == list(range(1, 41)) == [a.step for a in at_once]
+    dt = late_sim.params.solver_dt
+    for a, b in zip(late, at_once):
+        assert a.time == pytest.approx(a.step * dt, abs=1e-9) and a.time == b.time
+        for name in ("table", "finger"):
+            np.testing.assert_allclose(a.wrenches[name].force, b.wrenches[name].force, rtol=1e-9, atol=1e-12)
+            assert (a.wrenches[name].touching, a.wrenches[name].held) == (b.wrenches[name].touching,
+                                                                          b.wrenches[name].held)
+    forces = np.array([a.wrenches["table"].force[1] for a in late])
+    assert np.ptp(forces) > 0.0  # the steps differ (a landing), so a wrong step would show
+
+
+def test_collider_wrenches_arrive_lagged_while_stepping(monkeypatch):
+    """While stepping with rows `MAX_LEAD - 1` steps late, after step k the newest wrenches
+    are those of step k - lag (the host never waited for them)."""
+    monkeypatch.setattr(StepMirror, "visible_lag", MAX_LEAD - 1)
+    sim, step, arrived = with_colliders("cpu")
+    for _ in range(10):
+        step()
+        latest = sim.solver.collider_stage.latest
+        assert (latest.step if latest is not None else 0) == max(0, sim.step_count - (MAX_LEAD - 1))
+    assert sim.solver.mirror.waits == 0

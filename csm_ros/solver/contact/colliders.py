@@ -18,21 +18,35 @@ not finite, the orientation cannot be normalised, the frame is not the collider'
 the stamp is older than the newest accepted one, or the stamp lies more than `max_future`
 seconds after the current simulated time.
 
+Velocity: the contacts see the collider's surface move with the linear and angular velocity
+of the step's poses, or, once it has had a twist sample (`Collider.accept_twist`: a
+geometry_msgs/TwistStamped per collider on the node), with the newest twist stamped at or
+before the step's end (the poses still place it). Twists are refused and counted like poses
+(`Collider.twist_refused`).
+
 Feedback: the momentum the body's particles gave each collider over the step and its moment
-about the collider frame's origin (device float64 sums, read on demand by `wrenches`, which
-waits for the step), divided by the step length: the net force and torque the body exerted.
+about the collider frame's origin (device float64 sums), divided by the step length: the net
+force and torque the body exerted. The host never reads them between steps: the end of every
+step writes each collider's row of the step's slot of a device ring (`WRENCH_COLUMNS`, one
+slot per row of the step mirror, `step.mirror`) and copies the ring asynchronously to pinned
+host memory, inside the captured step; when the solver adopts the step's mirror row (on a GPU
+up to `mirror.MAX_LEAD` steps later, on the CPU at once) the stage reads the step's slot
+(`adopt`) and keeps it, with the step's index and end time, for `take_arrived` and `wrenches`.
 """
 
 from __future__ import annotations
 
 import math
 import warnings
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 import warp as wp
 
 from csm_ros.solver.data.precision import numpy_scalar
+from csm_ros.solver.step import host_threads
+from csm_ros.solver.step.mirror import MIRROR_ROWS
 
 #: Shape names -> kernel codes (`kernels/colliders.py`).
 SHAPES = {"sphere": 0, "capsule": 1, "box": 2, "cylinder": 3, "mesh": 4}
@@ -43,6 +57,15 @@ SOLID_PRIMITIVE_TYPES = {1: "box", 2: "sphere", 3: "cylinder"}
 SHAPE_DIMENSIONS = {"box": 3, "sphere": 1, "cylinder": 2, "capsule": 2, "mesh": 0}
 #: Refusal reasons of pose samples.
 REFUSALS = ("not_finite", "bad_orientation", "unknown_frame", "out_of_order", "future")
+#: Refusal reasons of twist samples.
+TWIST_REFUSALS = ("not_finite", "unknown_frame", "out_of_order", "future")
+#: Where a collider's poses come from: its ``<collider>/pose`` topic, or TF (its frame_id
+#: looked up in the simulation frame, where tf2_ros is importable).
+POSE_SOURCES = ("topic", "tf")
+#: Twist samples kept per collider (the newest; older ones stop mattering once a newer one is in force).
+MAX_TWISTS = 16
+#: Steps whose wrenches `ColliderStage.take_arrived` keeps for a reader that has not taken them.
+ARRIVED_KEPT = 2 * MIRROR_ROWS
 #: The swept test follows a collider's straight relative motion up to this many times its
 #: thinnest half-size per substep (sphere tracing), and its rotation while the turn of its
 #: farthest point stays within `SUBSTEP_TURN_LIMIT` thinnest half-sizes (the path between the
@@ -108,8 +131,10 @@ class Collider:
         parent_frame: the frame poses must be given in ("": any, else the simulation frame).
         grasp: holds the particles it touches while on (`set_grasp`).
         friction, restitution: contact coefficients [1].
-        max_future: pose stamps more than this after the current simulated time are refused [s].
+        max_future: pose and twist stamps more than this after the current simulated time are refused [s].
+        pose_source: one of `POSE_SOURCES` (the node's business: "tf" makes it follow frame_id).
         refused: refused pose samples per reason.
+        twist_refused, twists_accepted: refused twist samples per reason, accepted twist samples.
     """
 
     shape: str
@@ -126,12 +151,17 @@ class Collider:
     #: closed, consistently wound mesh
     vertices: np.ndarray | None = None
     triangles: np.ndarray | None = None
+    pose_source: str = "topic"
 
     def __post_init__(self):
         q = _quat(self.orientation)
         self.position = np.asarray(self.position, np.float64).reshape(3)
         self.orientation = q / np.linalg.norm(q)
         self.refused = {r: 0 for r in REFUSALS}
+        self.twist_refused = {r: 0 for r in TWIST_REFUSALS}
+        self.twists_accepted = 0
+        #: accepted twist samples, oldest first: (time [s], linear [m/s], angular [rad/s]), world frame
+        self.twists: list = []
         if self.shape == "mesh":
             self.vertices = np.asarray(self.vertices, np.float64).reshape(-1, 3)
             self.triangles = np.asarray(self.triangles, np.int64).reshape(-1, 3)
@@ -197,6 +227,52 @@ class Collider:
                                             f"the simulated time {self.now:.6f} s")
         return np.array((px, py, pz)), np.array((qx / n, qy / n, qz / n, qw / n)), t
 
+    def accept_twist(self, linear, angular, stamp: float | None = None, frame: str | None = None) -> None:
+        """Take a twist sample: the linear velocity [m/s] of the collider frame's origin and its
+        angular velocity [rad/s], both in the simulation frame, in force from simulated time
+        `stamp` [s] (None: from the next step) until a newer one. Raises `PoseRefused` (and
+        counts it in `twist_refused`) when refused: not finite, another frame than the parent
+        frame, older than the newest accepted twist, more than `max_future` ahead."""
+        try:
+            lin = np.array([float(v) for v in linear], np.float64).reshape(3)
+            ang = np.array([float(v) for v in angular], np.float64).reshape(3)
+            t = None if stamp is None else float(stamp)
+        except (TypeError, ValueError, OverflowError):
+            self.twist_refused["not_finite"] += 1
+            raise PoseRefused("not_finite", "twist: expected 3 + 3 numbers and a numeric stamp") from None
+        reason = None
+        if not (np.isfinite(lin).all() and np.isfinite(ang).all() and (t is None or math.isfinite(t))):
+            reason = "not_finite", f"twist: values must be finite (linear {lin.tolist()}, angular {ang.tolist()}, stamp {t})"
+        elif max(np.abs(lin).max(), np.abs(ang).max()) > 1.0e6:
+            reason = "not_finite", f"twist: |value| must be <= 1e6, got linear {lin.tolist()}, angular {ang.tolist()}"
+        elif frame is not None and self.parent_frame and frame not in ("", self.parent_frame):
+            reason = "unknown_frame", f"twist: frame '{frame}' is not '{self.parent_frame}' (no transform to it)"
+        elif t is not None and self.twists and t < self.twists[-1][0]:
+            reason = "out_of_order", (f"twist: stamp {t:.6f} s is older than the last accepted "
+                                      f"{self.twists[-1][0]:.6f} s")
+        elif t is not None and t > self.now + self.max_future:
+            reason = "future", (f"twist: stamp {t:.6f} s is more than {self.max_future:g} s after the simulated "
+                                f"time {self.now:.6f} s")
+        if reason is not None:
+            self.twist_refused[reason[0]] += 1
+            raise PoseRefused(*reason)
+        t = self.now if t is None else t
+        self.twists = (self.twists + [(t, lin, ang)])[-MAX_TWISTS:]
+        self.twists_accepted += 1
+
+    def twist_at(self, t: float):
+        """(linear [m/s], angular [rad/s]) of the newest twist stamped at or before t [s]; None
+        if it has had no twist sample (its velocity then comes from its poses). Before its first
+        twist's stamp: that twist."""
+        twists = self.twists
+        if not twists:
+            return None
+        due = [w for w in twists if w[0] <= t + 1e-12]
+        tw = due[-1] if due else twists[0]
+        if due and len(due) > 1:  # the older ones no longer matter
+            self.twists = twists[len(due) - 1:]
+        return tw[1], tw[2]
+
     def set_grasp(self, on: bool) -> None:
         """Grasp on: hold what it touches from the next step; off: release what it holds."""
         self.grasp = bool(on)
@@ -221,7 +297,7 @@ def collider_from_spec(spec: dict) -> Collider:
                     np.asarray(spec["orientation"], np.float64), spec["frame_id"] or spec["name"],
                     spec["parent_frame"], bool(spec["grasp"]), float(spec["friction"]),
                     float(spec["restitution"]), float(spec["max_future"]), spec.get("vertices"),
-                    spec.get("triangles"))
+                    spec.get("triangles"), spec.get("pose_source", "topic"))
 
 
 def angular_velocity(q0: np.ndarray, q1: np.ndarray, dt: float) -> np.ndarray:
@@ -283,6 +359,16 @@ class Wrench:
         self.touching, self.held = int(touching), int(held)
 
 
+@dataclass
+class StepWrenches:
+    """The wrenches of one step: its index, its simulated end time [s] and, per collider name,
+    its `Wrench`."""
+
+    step: int
+    time: float
+    wrenches: dict
+
+
 class ColliderStage:
     """Device tables and per-particle grasp state of the colliders (the solver's collider stage)."""
 
@@ -302,6 +388,10 @@ class ColliderStage:
         self._state_id = None
         self._dt = None
         self._end_orientation: list[np.ndarray] = []
+        self._motion_turn = 0  # the pinned motion buffer the next `prepare` fills
+        self._in_flight: deque = deque()  # (step, end time, dt, names, end orientations, ring, host view)
+        self._arrived: deque = deque(maxlen=ARRIVED_KEPT)  # StepWrenches not taken yet, oldest first
+        self.latest: StepWrenches | None = None  # the newest step whose wrenches arrived
 
     @property
     def count(self) -> int:
@@ -313,11 +403,20 @@ class ColliderStage:
         # one row per collider and one for the box around their motion
         self.motion = wp.zeros((capacity + 1, self.kernels.MOTION_COLUMNS), dtype=real, device=d)
         pinned = wp.get_device(d).is_cuda
-        self._motion_host = wp.zeros((capacity + 1, self.kernels.MOTION_COLUMNS), dtype=real, device="cpu",
-                                     pinned=pinned)
+        # pinned sources of the motion upload, used in turn: a step's copy may still be queued
+        # (the host runs up to MAX_LEAD steps ahead) when the next step's rows are written
+        self._motion_host = [wp.zeros((capacity + 1, self.kernels.MOTION_COLUMNS), dtype=real, device="cpu",
+                                      pinned=pinned) for _ in range(MIRROR_ROWS if pinned else 1)]
+        self._motion_views = [h.numpy() for h in self._motion_host]  # (NumPy views, made once)
         self.impulse = wp.zeros(capacity, dtype=wp.vec3d, device=d)
         self.moment = wp.zeros(capacity, dtype=wp.vec3d, device=d)
         self.touching = wp.zeros(capacity, dtype=int, device=d)
+        self.held = wp.zeros(capacity, dtype=int, device=d)
+        # the wrench rows of the last MIRROR_ROWS steps (slot step % MIRROR_ROWS) and their pinned copy
+        shape = (MIRROR_ROWS, capacity, self.kernels.WRENCH_COLUMNS)
+        self.wrench_ring = wp.zeros(shape, dtype=wp.float64, device=d)
+        self._wrench_host = wp.zeros(shape, dtype=wp.float64, device="cpu", pinned=pinned)
+        self._wrench_view = self._wrench_host.numpy()
 
     def _allocate_particles(self) -> None:
         m = self.model
@@ -396,6 +495,10 @@ class ColliderStage:
         rows = np.zeros((self.capacity + 1, self.kernels.MOTION_COLUMNS), np.float64)
         rows[:n, 0:3], rows[:n, 3:7], rows[:n, 7:10], rows[:n, 10:14] = p0, q0, p1, q1
         rows[:n, 14:17], rows[:n, 17:20], rows[:n, 21] = lin, ang, reach
+        for i, c in enumerate(self.items):  # the surface velocity of a collider with twists
+            twist = c.twist_at(t0 + dt) if c.twists else None
+            if twist is not None:
+                rows[i, 14:17], rows[i, 17:20] = twist
         rows[:n, 20] = [1.0 if c.grasp else 0.0 for c in self.items]
         if n:  # (a particle outside this box touches no collider in the step)
             rows[self.capacity, 0:3] = np.minimum(p0, p1).min(0) - (self._extent + speed * h).max() - 1e-6
@@ -412,8 +515,10 @@ class ColliderStage:
                               f"follows ({SUBSTEP_MOTION_LIMIT:g} and {SUBSTEP_TURN_LIMIT:g} x its thinnest "
                               f"half-size {self._thinnest[i]:.3g} m): thin bodies may pass through it (raise "
                               "solver.substeps or slow it down)", RuntimeWarning, stacklevel=4)
-        host = self._motion_host
-        host.numpy()[:] = rows.astype(numpy_scalar(host.dtype))
+        k = self._motion_turn % len(self._motion_host)
+        self._motion_turn += 1
+        host, view = self._motion_host[k], self._motion_views[k]
+        view[:] = rows.astype(numpy_scalar(host.dtype))
         wp.copy(self.motion, host)
 
     def advance(self, t1: float) -> None:
@@ -425,6 +530,7 @@ class ColliderStage:
         self.impulse.zero_()
         self.moment.zero_()
         self.touching.zero_()
+        self.held.zero_()
 
     def run(self, solver, state, sub: int, n_sub: int) -> None:
         m, t = self.model, state.topology
@@ -441,15 +547,51 @@ class ColliderStage:
                       inputs=[t.active, t.cluster_offsets, t.member_particle, self.grasp_slot, scale],
                       outputs=[state.cluster_toughness_scale])
 
-    # -- feedback ------------------------------------------------------------------------------
+    def record(self, state, step_counter: wp.array) -> None:
+        """End of the step (inside the captured step): count the held particles, write the
+        step's slot of the wrench ring (its index from the step mirror's device counter) and
+        copy the ring to pinned host memory (asynchronous on a GPU)."""
+        m = self.model
+        host_threads.launch(self.kernels.count_held, dim=m.particle_capacity, device=m.device,
+                            inputs=[state.topology.active, self.grasp_slot], outputs=[self.held])
+        host_threads.launch(self.kernels.write_wrench_rows, dim=self.capacity, device=m.device,
+                            inputs=[step_counter, len(self.items), MIRROR_ROWS, self.impulse, self.moment,
+                                    self.touching, self.held],
+                            outputs=[self.wrench_ring])
+        wp.copy(self._wrench_host, self.wrench_ring)
+
+    # -- feedback (host) -----------------------------------------------------------------------
+    def submitted(self, step: int, time: float) -> None:
+        """The step `step` (ending at simulated time `time` [s]) was launched with this collider
+        set: remember what its wrench rows need to become `Wrench`es."""
+        self._in_flight.append((int(step), float(time), self._dt, list(self.names), list(self._end_orientation),
+                                self.wrench_ring, self._wrench_view))
+
+    def adopt(self, step: int) -> None:
+        """The step mirror's row of `step` arrived (so did the step's wrench copy): read the
+        step's slot of the pinned ring (no device access)."""
+        while self._in_flight and self._in_flight[0][0] < step:  # (steps discarded unread)
+            self._in_flight.popleft()
+        if not self._in_flight or self._in_flight[0][0] != step:
+            return
+        _, time, dt, names, orientations, _, view = self._in_flight.popleft()
+        rows = view[step % MIRROR_ROWS, :len(names)]
+        if len(names) and not (rows[:, self.kernels.W_STEP] == step).all():
+            raise RuntimeError(f"collider wrench rows of step {step} were overwritten before the host read them")
+        wrenches = {name: Wrench(rows[i, 1:4].copy(), rows[i, 4:7].copy(), rows[i, 7], rows[i, 8], dt, orientations[i])
+                    for i, name in enumerate(names)}
+        self.latest = StepWrenches(step, time, wrenches)
+        self._arrived.append(self.latest)
+
+    def take_arrived(self) -> list[StepWrenches]:
+        """The steps whose wrenches arrived since the last call, oldest first (at most
+        `ARRIVED_KEPT`: older ones not taken are dropped)."""
+        out = list(self._arrived)
+        self._arrived.clear()
+        return out
+
     def wrenches(self) -> dict[str, Wrench]:
-        """Per collider, what the body exerted on it in the last step (waits for the step)."""
-        if self._dt is None or not self.items:
-            return {}
-        n = len(self.items)
-        imp, mom, touch = self.impulse.numpy()[:n], self.moment.numpy()[:n], self.touching.numpy()[:n]
-        slots = self.grasp_slot.numpy()
-        held = np.bincount(slots[slots > 0] - 1, minlength=n)[:n]
-        return {name: Wrench(imp[i].astype(np.float64), mom[i].astype(np.float64), touch[i], held[i], self._dt,
-                             self._end_orientation[i] if i < len(self._end_orientation) else np.array([0, 0, 0, 1.0]))
-                for i, name in enumerate(self.names)}
+        """Per collider, what the body exerted on it in the newest step whose wrenches arrived
+        (on the CPU the last step; on a GPU `Solver.resolve` first for the last step); never
+        reads the device."""
+        return self.latest.wrenches if self.latest is not None else {}

@@ -16,7 +16,9 @@ touches at its position in the collider frame until the grasp is released.
 
 The momentum every contact and hold exchanges, ``m (v_before - v_after)`` (what the body gives
 the collider), and its moment about the collider frame's origin are summed per collider over the
-step in float64 (world frame); the touching particles of the last substep are counted.
+step in float64 (world frame); the touching particles of the last substep are counted. At the
+end of the step (`count_held`, `write_wrench_rows`) the held particles are counted and every
+collider's row of the step's wrench ring is written on the device (`ColliderStage.record`).
 """
 
 import warp as wp
@@ -45,6 +47,15 @@ M_ANG = wp.constant(17)
 M_GRASP = wp.constant(20)
 M_REACH = wp.constant(21)
 MOTION_COLUMNS = 22
+
+#: Columns of a wrench row (float64): step index, impulse xyz [N s], moment xyz [N m s] (world
+#: frame, about the collider frame's origin), touching particles, held particles.
+W_STEP = wp.constant(0)
+W_IMPULSE = wp.constant(1)
+W_MOMENT = wp.constant(4)
+W_TOUCHING = wp.constant(7)
+W_HELD = wp.constant(8)
+WRENCH_COLUMNS = 9
 
 #: Sphere-tracing steps of the swept test and the distance [m] at which a step counts as on the surface.
 SWEEP_STEPS = wp.constant(32)
@@ -284,3 +295,44 @@ def grasp_toughness(
             free = 1
     if held != 0 and free != 0:
         cluster_toughness_scale[c] = wp.max(cluster_toughness_scale[c], scale)
+
+
+@wp.kernel
+def count_held(active: wp.array(dtype=int), grasp_slot: wp.array(dtype=int), held: wp.array(dtype=int)):
+    """End of a step: held[k] += 1 for every particle collider k holds."""
+    p = wp.tid()
+    if p >= active[PARTICLES]:
+        return
+    g = grasp_slot[p] - 1
+    if g >= 0:
+        wp.atomic_add(held, g, 1)
+
+
+@wp.kernel
+def write_wrench_rows(
+    step_counter: wp.array(dtype=int),
+    count: int,
+    rows: int,
+    impulse: wp.array(dtype=wp.vec3d),
+    moment: wp.array(dtype=wp.vec3d),
+    touching: wp.array(dtype=int),
+    held: wp.array(dtype=int),
+    # outputs
+    ring: wp.array3d(dtype=wp.float64),
+):
+    """End of a step (one thread per collider slot): collider k's row of the step's slot of the
+    wrench ring, ``ring[step % rows, k]`` (columns W_*); the step index is the step mirror's
+    device counter, already counted for this step (`mirror.StepMirror.record`)."""
+    k = wp.tid()
+    if k >= count:
+        return
+    step = step_counter[0]
+    r = step % rows
+    ring[r, k, W_STEP] = wp.float64(step)
+    j = impulse[k]
+    a = moment[k]
+    for i in range(3):
+        ring[r, k, W_IMPULSE + i] = j[i]
+        ring[r, k, W_MOMENT + i] = a[i]
+    ring[r, k, W_TOUCHING] = wp.float64(touching[k])
+    ring[r, k, W_HELD] = wp.float64(held[k])

@@ -71,6 +71,12 @@ class StepMirror:
                   outputs=[self._step_counter, self._ring])
         wp.copy(self._host, self._ring)
 
+    @property
+    def step_counter(self) -> wp.array:
+        """The device counter of the steps (int32 [1]): after `record`, the index of the step
+        being recorded (what other rows written later in the step are stamped with)."""
+        return self._step_counter
+
     # -- around the launch (host) -------------------------------------------------------------
     def before_launch(self, step: int) -> None:
         """The next launch makes step ``step + 1``: align the device's step counter with the

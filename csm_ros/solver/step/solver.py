@@ -13,7 +13,8 @@ capture, after a step's launch) makes the next step be captured again. The buffe
 ahead of need (`GROW_AT`), by copies on the device that wait for nothing.
 
 The host never waits for a step it has submitted: each step ends with its row of the
-`mirror.StepMirror` (the non-finite flag, the fracture counters) copied asynchronously to
+`mirror.StepMirror` (the non-finite flag, the fracture counters; the colliders' wrench rows
+beside it, `ColliderStage.record`) copied asynchronously to
 pinned memory, and the solver adopts the rows that have arrived before later steps, running at
 most `mirror.MAX_LEAD` steps ahead of the device. What needs the latest step (a live count, a
 report's events, a read-out) waits for it then. `prepare` does the next step's host work
@@ -318,6 +319,8 @@ class Solver:
         self._advance_state_clock(state, dt)
         if self.collider_stage is not None:
             self.collider_stage.advance(state.time)
+            if self.collider_stage.count:
+                self.collider_stage.submitted(state.step, state.time)
         control.advance(state.time)
         self._steps_unchanged += 1
         if self._fracturing():
@@ -451,6 +454,8 @@ class Solver:
         for step, row, host_events in rows:
             if self._first_nonfinite is None and self.mirror.nonfinite(row):
                 self._first_nonfinite = step
+            if self.collider_stage is not None:
+                self.collider_stage.adopt(step)
             if host_events is not None and self.fracture is not None:
                 self.fracture.adopt(step, self.mirror.counters(row), host_events)
                 ref = self._open_reports.pop(step, None)
@@ -496,6 +501,8 @@ class Solver:
                 wp.synchronize_device(self.model.device)
                 timings["fracture"] = 1e3 * (_time.perf_counter() - t)
         self.mirror.record(self._nonfinite, self.fracture.counters if self._fracturing() else None)
+        if colliders is not None:  # (after the mirror's row: its device counter has this step's index)
+            colliders.record(state, self.mirror.step_counter)
 
     @staticmethod
     def _advance_state_clock(state, dt: float) -> None:
