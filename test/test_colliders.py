@@ -314,3 +314,57 @@ def test_mesh_collider_specs(tmp_path):
             validate_interaction(tmp_path / "scene.yaml", "i", {"type": "collider", "shape": "mesh", **bad}, "-")
     with pytest.raises(SceneError, match="only for shape mesh"):
         validate_interaction(None, "i", {"type": "collider", "shape": "sphere", "dimensions": [0.1], "scale": 2}, "-")
+
+
+def test_solid_primitive_and_mesh_message_forms():
+    """SolidPrimitive type codes (BOX 1, SPHERE 2, CYLINDER 3; CONE 4 and PRISM 5 refused with
+    the reason) with dimensions in its order, a shape_msgs/Mesh in its message form, and the
+    pose source."""
+    def spec(**item):
+        return validate_interaction(None, "i", {"type": "collider", "name": "c", **item}, "-")
+    assert spec(shape=2, dimensions=[0.1])["shape"] == "sphere"
+    cyl = spec(shape=3, dimensions=[0.4, 0.1])  # CYLINDER_HEIGHT, CYLINDER_RADIUS
+    assert cyl["shape"] == "cylinder" and cyl["dimensions"] == (0.4, 0.1) and cyl["pose_source"] == "topic"
+    for code, name in ((4, "CONE"), (5, "PRISM")):
+        with pytest.raises(SceneError, match=f"{name}.*give it as a mesh"):
+            spec(shape=code, dimensions=[0.4, 0.1])
+    with pytest.raises(SceneError, match="expected one of"):
+        spec(shape=7, dimensions=[0.1])
+    tetra = spec(shape="mesh", vertices=[{"x": 0, "y": 0, "z": 0}, {"x": 1, "y": 0, "z": 0}, {"x": 0, "y": 1, "z": 0},
+                                          {"x": 0, "y": 0, "z": 1}],
+                 triangles=[{"vertex_indices": [0, 2, 1]}, {"vertex_indices": [0, 1, 3]},
+                            {"vertex_indices": [0, 3, 2]}, {"vertex_indices": [1, 2, 3]}])
+    assert tetra["vertices"].shape == (4, 3) and tetra["triangles"].shape == (4, 3)
+    with pytest.raises(SceneError, match="vertices"):
+        spec(shape="mesh", vertices=[{"x": 0, "y": 0}], triangles=[{"vertex_indices": [0, 0, 0]}])
+    assert spec(shape=1, dimensions=[1, 1, 1], pose_source="tf")["pose_source"] == "tf"
+    with pytest.raises(SceneError, match="pose_source"):
+        spec(shape=1, dimensions=[1, 1, 1], pose_source="odometry")
+    sim = make()
+    name = sim.control.add_spec({"type": "collider", "shape": 2, "dimensions": [0.1], "pose_source": "tf",
+                                 "frame_id": "tool0"})
+    c = sim.control.get(name)
+    assert c.pose_source == "tf" and c.frame_id == "tool0"
+
+
+@pytest.mark.parametrize("with_twist", [False, True])
+def test_a_twist_sets_the_surface_velocity_the_contacts_see(with_twist):
+    """A grasping box that does not move (no pose samples): the particles it holds move with
+    the surface velocity, zero from its poses, the twist's once it has one (linear plus
+    angular about its origin)."""
+    sim = make(**{"solver.gravity": (0.0, 0.0, 0.0)})
+    hand = Collider("box", (0.2, 0.2, 0.4), position=(0.15, 0.0, 0.0), grasp=True)
+    sim.control.add("hand", hand)
+    lin, ang = np.array([0.3, 0.0, 0.0]), np.array([0.0, 0.0, 0.5])
+    if with_twist:
+        hand.accept_twist(lin, ang, 0.0)
+    for _ in range(3):
+        sim.step()
+    w = sim.solver.collider_stage.wrenches()["hand"]
+    x = sim.positions()
+    held = sim.solver.collider_stage.grasp_slot.numpy()[:len(x)] > 0
+    assert w.held == held.sum() > 3
+    v = sim.velocities()[held]
+    expected = (lin + np.cross(ang, x[held] - hand.position)) if with_twist else np.zeros_like(v)
+    np.testing.assert_allclose(v, expected, atol=1e-4)
+    assert hand.twists_accepted == (1 if with_twist else 0)

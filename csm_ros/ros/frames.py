@@ -107,12 +107,16 @@ class TfLookup:
         self._latest = time_type()
 
     def __call__(self, target: str, source: str) -> RigidTransform:
+        return from_transform_msg(self.stamped(target, source))
+
+    def stamped(self, target: str, source: str) -> TransformStamped:
+        """The latest transform from `source` to `target` as the buffer has it (its stamp
+        included); CommandError when there is none (unknown frame, no connection)."""
         from rclpy.duration import Duration
         try:
-            msg = self.buffer.lookup_transform(target, source, self._latest, Duration())
+            return self.buffer.lookup_transform(target, source, self._latest, Duration())
         except Exception as e:  # noqa: BLE001 - tf2's lookup, connectivity and extrapolation errors
             raise CommandError(f"no transform from '{source}' to '{target}': {e}") from None
-        return from_transform_msg(msg)
 
 
 @dataclass(frozen=True)

@@ -5,18 +5,22 @@ node's ``interaction`` topic and in the ``colliders`` parameter).
 field          meaning (default; ``*`` required)
 =============  ===============================================================================
 shape*         ``sphere``, ``capsule``, ``box``, ``cylinder`` (or a shape_msgs/SolidPrimitive
-               type code: 1 box, 2 sphere, 3 cylinder) or ``mesh``
+               type code: 1 box, 2 sphere, 3 cylinder; 4 cone and 5 prism are refused) or ``mesh``
 dimensions*    SolidPrimitive dimensions [m]: box [x, y, z] full lengths; sphere [radius];
                cylinder [height, radius] (axis z); capsule [height between the cap centres,
                radius] (axis z); not for a mesh
 mesh           shape mesh: a closed triangle mesh file trimesh reads (OBJ, STL, PLY, ...;
                relative to the scene file), in the collider frame [m] ...
 vertices,      ... or its vertices [[x, y, z], ...] [m] and triangles [[i, j, k], ...] (the
-triangles      fields of a shape_msgs/Mesh)
+triangles      fields of a shape_msgs/Mesh; its message form is taken too: vertices
+               [{x:, y:, z:}, ...], triangles [{vertex_indices: [i, j, k]}, ...])
 scale          shape mesh: uniform scale of the vertices (1)
 position       initial origin of the collider frame in the simulation frame ((0, 0, 0)) [m]
 orientation    initial orientation, quaternion x y z w ((0, 0, 0, 1))
-frame_id       the collider's frame, the wrench's frame_id (the collider's name)
+frame_id       the collider's frame, the wrench's frame_id (the collider's name); with
+               pose_source tf, the TF frame it follows
+pose_source    where its poses come from: ``topic`` (``<collider>/pose``) or ``tf`` (its
+               frame_id looked up in the simulation frame, where tf2_ros is importable) (topic)
 parent_frame   the frame pose samples must be given in ("": the node's output.frame_id)
 grasp          hold the particles it touches (false)
 friction       fraction of the tangential velocity removed on contact (0.6) [1]
@@ -35,8 +39,12 @@ from csm_ros.spec.interactions import check_float, check_vec3
 
 SHAPE_DIMENSIONS = {"box": 3, "sphere": 1, "cylinder": 2, "capsule": 2}
 SOLID_PRIMITIVE_TYPES = {1: "box", 2: "sphere", 3: "cylinder"}
-FIELDS = ("shape", "dimensions", "position", "orientation", "frame_id", "parent_frame", "grasp", "friction",
-          "restitution", "max_future", "mesh", "vertices", "triangles", "scale")
+#: SolidPrimitive types that are not supported, with why.
+UNSUPPORTED_PRIMITIVES = {4: "CONE (not a collider shape: give it as a mesh)",
+                          5: "PRISM (not a collider shape: give it as a mesh)"}
+POSE_SOURCES = ("topic", "tf")
+FIELDS = ("shape", "dimensions", "position", "orientation", "frame_id", "parent_frame", "pose_source", "grasp",
+          "friction", "restitution", "max_future", "mesh", "vertices", "triangles", "scale")
 #: Most triangles of a mesh collider.
 MAX_TRIANGLES = 200_000
 #: Largest collider dimension or coordinate [m].
@@ -53,6 +61,9 @@ def validate_collider(file, key: str, item: dict, default_name: str) -> dict[str
         raise SceneError(file, f"{key}.name", f"expected a non-empty name without '/' or spaces, got {name!r}")
     shape = item.get("shape")
     if isinstance(shape, int) and not isinstance(shape, bool):
+        if shape in UNSUPPORTED_PRIMITIVES:
+            raise SceneError(file, f"{key}.shape", f"SolidPrimitive type {shape} is {UNSUPPORTED_PRIMITIVES[shape]}; "
+                                                   "supported: 1 BOX, 2 SPHERE, 3 CYLINDER")
         shape = SOLID_PRIMITIVE_TYPES.get(shape, shape)
     if shape not in SHAPE_DIMENSIONS and shape != "mesh":
         raise SceneError(file, f"{key}.shape", f"expected one of {', '.join(SHAPE_DIMENSIONS)}, mesh (or "
@@ -96,6 +107,10 @@ def validate_collider(file, key: str, item: dict, default_name: str) -> dict[str
     if not isinstance(grasp, bool):
         raise SceneError(file, f"{key}.grasp", f"expected true or false, got {grasp!r}")
     out["grasp"] = grasp
+    source = item.get("pose_source", "topic")
+    if source not in POSE_SOURCES:
+        raise SceneError(file, f"{key}.pose_source", f"expected one of {', '.join(POSE_SOURCES)}, got {source!r}")
+    out["pose_source"] = source
     out["friction"] = check_float(file, f"{key}.friction", item.get("friction", 0.6), low=0.0)
     out["restitution"] = check_float(file, f"{key}.restitution", item.get("restitution", 0.0), low=0.0)
     for field in ("friction", "restitution"):
@@ -132,9 +147,9 @@ def _mesh(file, key: str, item: dict):
         if "vertices" not in item or "triangles" not in item:
             raise SceneError(file, f"{key}.mesh", "shape mesh needs a mesh file or vertices and triangles")
         try:
-            v = np.asarray(item["vertices"], np.float64).reshape(-1, 3)
-            t = np.asarray(item["triangles"], np.int64).reshape(-1, 3)
-        except (TypeError, ValueError):
+            v = np.asarray([_point(p) for p in item["vertices"]], np.float64).reshape(-1, 3)
+            t = np.asarray([_triangle(k) for k in item["triangles"]], np.int64).reshape(-1, 3)
+        except (TypeError, ValueError, KeyError):
             raise SceneError(file, f"{key}.vertices", "expected [[x, y, z], ...] and [[i, j, k], ...]") from None
         if not np.isfinite(v).all():
             raise SceneError(file, f"{key}.vertices", "must be finite")
@@ -152,6 +167,16 @@ def _mesh(file, key: str, item: dict):
     if np.abs(v).max() > MAX_SIZE:
         raise SceneError(file, f"{key}.mesh", f"vertices must lie within {MAX_SIZE:g} m of the collider origin")
     return v, np.asarray(mesh.faces, np.int64)
+
+
+def _point(p):
+    """[x, y, z] of a vertex: a list, or a geometry_msgs/Point mapping {x:, y:, z:}."""
+    return [p["x"], p["y"], p["z"]] if isinstance(p, dict) else p
+
+
+def _triangle(k):
+    """[i, j, k] of a triangle: a list, or a shape_msgs/MeshTriangle mapping {vertex_indices: [...]}."""
+    return k["vertex_indices"] if isinstance(k, dict) else k
 
 
 def colliders_from_text(text: str) -> list[dict]:

@@ -59,9 +59,6 @@ SHAPE_DIMENSIONS = {"box": 3, "sphere": 1, "cylinder": 2, "capsule": 2, "mesh": 
 REFUSALS = ("not_finite", "bad_orientation", "unknown_frame", "out_of_order", "future")
 #: Refusal reasons of twist samples.
 TWIST_REFUSALS = ("not_finite", "unknown_frame", "out_of_order", "future")
-#: Where a collider's poses come from: its ``<collider>/pose`` topic, or TF (its frame_id
-#: looked up in the simulation frame, where tf2_ros is importable).
-POSE_SOURCES = ("topic", "tf")
 #: Twist samples kept per collider (the newest; older ones stop mattering once a newer one is in force).
 MAX_TWISTS = 16
 #: Steps whose wrenches `ColliderStage.take_arrived` keeps for a reader that has not taken them.
@@ -132,7 +129,8 @@ class Collider:
         grasp: holds the particles it touches while on (`set_grasp`).
         friction, restitution: contact coefficients [1].
         max_future: pose and twist stamps more than this after the current simulated time are refused [s].
-        pose_source: one of `POSE_SOURCES` (the node's business: "tf" makes it follow frame_id).
+        pose_source: "topic" or "tf" (`csm_ros.spec.colliders.POSE_SOURCES`; the node's business:
+            "tf" makes it follow its frame_id).
         refused: refused pose samples per reason.
         twist_refused, twists_accepted: refused twist samples per reason, accepted twist samples.
     """
