@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseStamped, WrenchStamped
+from geometry_msgs.msg import PoseStamped, TwistStamped, WrenchStamped
 
 from ros_testing import REPO, Client, NodeProcess, running_node
 
@@ -117,14 +117,24 @@ def test_diagnostics_count_colliders_and_refused_poses(node, client, gripper):
     old.header.frame_id, old.header.stamp.nanosec = "lab", 1
     old.pose.orientation.w = 1.0
     pub.publish(old)
+    twists = client.publisher(TwistStamped, "probe/twist")
+    for frame, lin, sec in [("lab", (0.1, 0.0, 0.0), 0), ("lab", (math.nan, 0.0, 0.0), 0),
+                            ("elbow", (0.0, 0.0, 0.0), 0), ("lab", (0.0, 0.0, 0.0), 100000)]:
+        msg = TwistStamped()
+        msg.header.frame_id, msg.header.stamp.sec = frame, sec
+        msg.twist.linear.x, msg.twist.linear.y, msg.twist.linear.z = lin
+        twists.publish(msg)
 
     def counted(m):
         v = values(m[-1])
         return (int(v["collider_poses_refused_not_finite"]) >= 1 and int(v["collider_poses_refused_unknown_frame"]) >= 1
                 and int(v["collider_poses_refused_bad_orientation"]) >= 1 and int(v["collider_poses_refused_future"]) >= 1
-                and int(v["collider_poses_refused_out_of_order"]) >= 1)
+                and int(v["collider_poses_refused_out_of_order"]) >= 1 and int(v["collider_twists_accepted"]) >= 1
+                and int(v["collider_twists_refused_not_finite"]) >= 1
+                and int(v["collider_twists_refused_unknown_frame"]) >= 1
+                and int(v["collider_twists_refused_future"]) >= 1)
     d = values(diagnostics.wait(counted, timeout=20)[-1])
-    assert int(d["collider_poses_refused"]) >= 5
+    assert int(d["collider_poses_refused"]) >= 5 and int(d["collider_twists_refused"]) >= 3
     assert int(d["collider_poses_accepted"]) > accepted  # the gripper's (and the valid probe pose)
     assert "finger_left:" in d["collider_contacts"] and "probe:" in d["collider_contacts"]
     for key in ("colliders_touching", "colliders_holding"):
@@ -149,3 +159,31 @@ def test_collider_markers_move_with_the_fingers_and_csm_view_draws_them(node, cl
     assert not rejected
     kinds = {s.key: s.kind for s in shapes if hasattr(s, "kind")}
     assert kinds[f"{NS_COLLIDERS}/0"] == "box" and kinds[f"{NS_COLLIDERS}/6"] == "sphere"  # finger, probe
+
+
+def test_colliders_added_and_removed_with_markers(node, client, gripper):
+    """colliders/add: a CUBE marker declares a collider (its topics appear, its wrench comes
+    every step); a marker no collider can be made of is rejected and counted with the
+    interaction commands; DELETE removes the collider."""
+    from visualization_msgs.msg import Marker
+
+    diagnostics = client.listen(DiagnosticArray, "/diagnostics")
+    before = values(diagnostics.wait(timeout=20)[-1])
+    pub = client.publisher(Marker, "colliders/add")
+    cube = Marker(ns="block", type=Marker.CUBE, action=Marker.ADD, text="{friction: 0.2}")
+    cube.header.frame_id = "world"
+    cube.pose.position.y, cube.pose.orientation.w = 3.0, 1.0
+    cube.scale.x = cube.scale.y = cube.scale.z = 0.1
+    wrench = client.listen(WrenchStamped, "block/wrench")
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and not wrench.messages:
+        pub.publish(cube)  # (until the subscription is matched)
+        time.sleep(0.2)
+    assert wrench.wait(timeout=10)[-1].header.frame_id == "block"
+    pub.publish(Marker(ns="arrow", type=Marker.ARROW, action=Marker.ADD))
+    rejected = int(before["commands_interaction_rejected"])
+    d = values(diagnostics.wait(lambda m: values(m[-1])["colliders"] == "4" and
+                                int(values(m[-1])["commands_interaction_rejected"]) > rejected, timeout=20)[-1])
+    assert "not a collider shape" in d["last_rejection"]
+    pub.publish(Marker(ns="block", action=Marker.DELETE))
+    diagnostics.wait(lambda m: values(m[-1])["colliders"] == "3", timeout=20)
