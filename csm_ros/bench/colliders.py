@@ -1,6 +1,8 @@
 """What kinematic colliders cost: the scene alone against the scene with N colliders around its
 body, each moved every step (a pose sample per collider and step, as a robot streams them), in
-alternating blocks of steps. The colliders are spheres, capsules, boxes and cylinders spread
+alternating blocks of steps, each step's wrenches taken as the node takes them (after their
+rows arrived: no host read between steps). It prints the step time of both variants (mean,
+median, p99, max). The colliders are spheres, capsules, boxes and cylinders spread
 over the body's top face, pressed 2 cm into it (no gravity in either variant), so each touches
 particles every step.
 
@@ -57,7 +59,9 @@ def run_colliders(scene_name: str, device: str, *, count: int, steps: int, warmu
         for k, (c, base) in enumerate(colliders):  # small circles over the surface
             phase = 2.0 * math.pi * (t1 + k / max(1, count))
             c.accept_pose(base + 0.01 * np.array([math.cos(phase), 0.0, math.sin(phase)]), (0.0, 0.0, 0.0, 1.0), t1)
-        return sim.step()
+        report = sim.step()
+        sim.solver.collider_stage.take_arrived()  # the wrenches of the steps arrived (what the node publishes)
+        return report
 
     for _ in range(int(warmup)):
         plain.step()
@@ -66,6 +70,7 @@ def run_colliders(scene_name: str, device: str, *, count: int, steps: int, warmu
     samples = interleaved({"plain": plain.step, "colliders": step_with_poses}, plain.device, rounds, block)
     stats = {k: summarize(v) for k, v in samples.items()}
     stage = with_colliders.solver.collider_stage
+    with_colliders.solver.resolve()
     wrenches = stage.wrenches()
     base_ms, ms = stats["plain"]["median_ms"], stats["colliders"]["median_ms"]
     t1 = with_colliders.time + dt
@@ -108,9 +113,11 @@ def main(args) -> int:
                       block=args.block)
     print(f"{r['scene']} on {r['device']}: {r['particles']} particles, {r['colliders']} colliders "
           f"({r['colliders_touching']} touching {r['touching_particles']} particles), launch {r['launch']}")
-    print(f"  step without colliders: median {r['plain']['median_ms']:.3f} ms")
-    print(f"  step with colliders:    median {r['with_colliders']['median_ms']:.3f} ms "
-          f"(+{r['overhead_ms']:.3f} ms, {r['overhead_percent']:+.1f} %)")
+    for label, key, count in (("step, 0 colliders:", "plain", 0), ("step, N colliders:", "with_colliders", r["colliders"])):
+        t = r[key]
+        print(f"  {label.replace('N', str(count))} mean {t['mean_ms']:.3f}  median {t['median_ms']:.3f}  "
+              f"p99 {t['p99_ms']:.3f}  max {t['max_ms']:.3f} ms  ({t['count']} steps)")
+    print(f"  median difference: +{r['overhead_ms']:.3f} ms ({r['overhead_percent']:+.1f} % of the step without)")
     print(f"  the colliders' own work: {r['own_ms']:.3f} ms = {r['own_percent_of_step']:.1f} % of the step "
           f"(contact kernels {r['colliders_stage_ms']:.3f} ms profiled, motion upload {r['prepare_ms']:.3f} ms, "
           f"{r['colliders']} pose samples {r['poses_ms']:.3f} ms)")

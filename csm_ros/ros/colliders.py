@@ -10,7 +10,7 @@ parameter, on the ``interaction`` topic or on ``colliders/add``) the node has
   are refused and counted (/diagnostics ``collider_poses_refused*``).
 * TF instead of the pose topic for a collider with ``pose_source: tf``, where tf2_ros is
   importable (not on the pip path): its ``frame_id`` is looked up in the simulation frame
-  (the latest transform, never blocking) on the executor thread, ``colliders.tf_rate`` times a
+  (the latest transform, never blocking) on the executor thread, ``collider_poses.tf_rate`` times a
   second (`poll_tf`); a transform that is new (another stamp, or another value of a static
   one) becomes a pose sample, checked like those of the topic; a lookup that fails (unknown
   frame, no connection) counts as ``unknown_frame``. Without tf2_ros such a collider stays
@@ -334,7 +334,7 @@ class ColliderBridge:
                     node.create_subscription(Bool, f"{name}/grasp", lambda msg, n=name: self._on_grasp(n, msg), DEPTH))
                 self._pubs[name] = node.create_publisher(WrenchStamped, f"{name}/wrench", DEPTH)
         if tf and self._tf_timer is None:
-            self._tf_timer = node.create_timer(1.0 / float(node.sim.params.colliders_tf_rate), self._poll_tf)
+            self._tf_timer = node.create_timer(1.0 / float(node.sim.params.collider_poses_tf_rate), self._poll_tf)
         elif not tf and self._tf_timer is not None:
             node.destroy_timer(self._tf_timer)
             self._tf_timer = None

@@ -172,7 +172,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("colliders", "str", "", "-",
               "YAML list of kinematic colliders (fields of a scene's collider interaction, docs/SCENES.md) "
               "added to every scene the node loads", read_only=True),
-    ParamSpec("colliders.tf_rate", "float", 100.0, "1/s",
+    ParamSpec("collider_poses.tf_rate", "float", 100.0, "1/s",
               "how often the poses of colliders with pose_source tf are looked up (where tf2_ros is importable)",
               1.0, 1000.0, read_only=True),
     ParamSpec("commands.max_rate", "float", 1000.0, "1/s",

@@ -106,8 +106,8 @@ def test_parameter_dump_then_load_changes_nothing(client, node, diagnostics, tmp
     names = list(parameter_dict_from_yaml_file(str(path)))
     read_only = {"solver.seed", "contact.particle_radius", "start_type_description_service",
                  "output.points_reliability", "output.points_depth", "output.events_reliability",
-                 "output.events_depth", "commands.queue_depth", "colliders", "output.points_latched",
-                 "output.markers_latched"}
+                 "output.events_depth", "commands.queue_depth", "colliders", "collider_poses.tf_rate",
+                 "output.points_latched", "output.markers_latched"}
     failed = {n: r.reason for n, r in zip(names, results) if not r.successful}
     assert set(failed) <= read_only, failed
     assert all("read-only" in reason for reason in failed.values()), failed
