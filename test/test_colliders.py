@@ -350,7 +350,7 @@ def test_solid_primitive_and_mesh_message_forms():
 @pytest.mark.parametrize("with_twist", [False, True])
 def test_a_twist_sets_the_surface_velocity_the_contacts_see(with_twist):
     """A grasping box that does not move (no pose samples): the particles it holds move with
-    the surface velocity, zero from its poses, the twist's once it has one (linear plus
+    the surface velocity, zero from its poses, the twist's while one is in force (linear plus
     angular about its origin)."""
     sim = make(**{"solver.gravity": (0.0, 0.0, 0.0)})
     hand = Collider("box", (0.2, 0.2, 0.4), position=(0.15, 0.0, 0.0), grasp=True)

@@ -17,8 +17,8 @@ parameter, on the ``interaction`` topic or on ``colliders/add``) the node has
   where it was declared (one warning).
 * ``<collider>/twist`` (geometry_msgs/TwistStamped, subscribed): the velocity of the collider
   frame's origin and its angular velocity in the simulation frame, in force from its stamp;
-  once a collider has had one, the contacts see its surface move with the newest twist instead
-  of the velocity of its poses (`twist_sample`). Refused and counted like poses (not finite,
+  while one is in force, the contacts see the collider's surface move with the newest twist
+  instead of the velocity of its poses (`twist_sample`). Refused and counted like poses (not finite,
   unknown frame, out of order, far future: /diagnostics ``collider_twists_refused*``).
 * ``<collider>/grasp`` (std_msgs/Bool, subscribed): grasp on / off.
 * ``<collider>/wrench`` (geometry_msgs/WrenchStamped, published for every step): the net force
@@ -363,23 +363,28 @@ class ColliderBridge:
         except CommandError as e:
             node._reject("interaction", str(e))
 
-    def _on_twist(self, name: str, msg: TwistStamped) -> None:
+    def _sample_target(self, name: str) -> Collider | None:
+        """The collider a sample on one of `name`'s topics is for (None, counted: it is gone)."""
         item = self.node.sim.control.get(name)
         if not isinstance(item, Collider):
             self.unknown += 1
-            return
+            return None
         self._track(name, item)
+        return item
+
+    def _on_twist(self, name: str, msg: TwistStamped) -> None:
+        item = self._sample_target(name)
+        if item is None:
+            return
         try:
             twist_sample(item, msg, str(self.node.sim.params.output_frame_id))
         except PoseRefused as exc:
             self.node.get_logger().warning(f"{name}/twist refused: {exc}", throttle_duration_sec=5.0)
 
     def _on_pose(self, name: str, msg: PoseStamped) -> None:
-        item = self.node.sim.control.get(name)
-        if not isinstance(item, Collider):
-            self.unknown += 1
+        item = self._sample_target(name)
+        if item is None:
             return
-        self._track(name, item)
         reason = _frame_refusal(item, msg.header.frame_id, str(self.node.sim.params.output_frame_id), f"{name}/pose")
         if reason is not None:
             item.refused["unknown_frame"] += 1

@@ -109,10 +109,12 @@ def test_twist_messages_are_taken_and_bad_ones_refused_and_counted():
     twist_sample(c, twist((1.0, 0.0, 0.0), t=0.5), "world")
     twist_sample(c, twist((2.0, 0.0, 0.0), (0.0, 0.0, 1.0), t=0.6, frame="lab"), "world")
     assert c.twists_accepted == 2
+    assert c.twist_at(0.4) is None  # none in force yet: the velocity comes from the poses
     lin, ang = c.twist_at(0.55)
     np.testing.assert_allclose(lin, (1.0, 0.0, 0.0))
     lin, ang = c.twist_at(0.7)
-    np.testing.assert_allclose(lin, (2.0, 0.0, 0.0)) and np.testing.assert_allclose(ang, (0.0, 0.0, 1.0))
+    np.testing.assert_allclose(lin, (2.0, 0.0, 0.0))
+    np.testing.assert_allclose(ang, (0.0, 0.0, 1.0))
     for msg, reason in [(twist((math.nan, 0.0, 0.0)), "not_finite"), (twist(ang=(math.inf, 0.0, 0.0)), "not_finite"),
                         (twist(frame="elbow"), "unknown_frame"), (twist(t=0.55), "out_of_order"),
                         (twist(t=1000.0), "future")]:

@@ -19,7 +19,7 @@ the stamp is older than the newest accepted one, or the stamp lies more than `ma
 seconds after the current simulated time.
 
 Velocity: the contacts see the collider's surface move with the linear and angular velocity
-of the step's poses, or, once it has had a twist sample (`Collider.accept_twist`: a
+of the step's poses, or, while a twist sample is in force (`Collider.accept_twist`: a
 geometry_msgs/TwistStamped per collider on the node), with the newest twist stamped at or
 before the step's end (the poses still place it). Twists are refused and counted like poses
 (`Collider.twist_refused`).
@@ -260,16 +260,14 @@ class Collider:
 
     def twist_at(self, t: float):
         """(linear [m/s], angular [rad/s]) of the newest twist stamped at or before t [s]; None
-        if it has had no twist sample (its velocity then comes from its poses). Before its first
-        twist's stamp: that twist."""
+        if none is in force yet (its velocity then comes from its poses)."""
         twists = self.twists
-        if not twists:
-            return None
         due = [w for w in twists if w[0] <= t + 1e-12]
-        tw = due[-1] if due else twists[0]
-        if due and len(due) > 1:  # the older ones no longer matter
+        if not due:
+            return None
+        if len(due) > 1:  # the older ones no longer matter
             self.twists = twists[len(due) - 1:]
-        return tw[1], tw[2]
+        return due[-1][1], due[-1][2]
 
     def set_grasp(self, on: bool) -> None:
         """Grasp on: hold what it touches from the next step; off: release what it holds."""
@@ -493,7 +491,7 @@ class ColliderStage:
         rows = np.zeros((self.capacity + 1, self.kernels.MOTION_COLUMNS), np.float64)
         rows[:n, 0:3], rows[:n, 3:7], rows[:n, 7:10], rows[:n, 10:14] = p0, q0, p1, q1
         rows[:n, 14:17], rows[:n, 17:20], rows[:n, 21] = lin, ang, reach
-        for i, c in enumerate(self.items):  # the surface velocity of a collider with twists
+        for i, c in enumerate(self.items):  # the surface velocity of a collider with a twist in force
             twist = c.twist_at(t0 + dt) if c.twists else None
             if twist is not None:
                 rows[i, 14:17], rows[i, 17:20] = twist
