@@ -334,7 +334,8 @@ class ColliderBridge:
                     node.create_subscription(Bool, f"{name}/grasp", lambda msg, n=name: self._on_grasp(n, msg), DEPTH))
                 self._pubs[name] = node.create_publisher(WrenchStamped, f"{name}/wrench", DEPTH)
         if tf and self._tf_timer is None:
-            self._tf_timer = node.create_timer(1.0 / float(node.sim.params.collider_poses_tf_rate), self._poll_tf)
+            rate = float(node.runner.snapshot.params.collider_poses_tf_rate)
+            self._tf_timer = node.create_timer(1.0 / rate, self._poll_tf)
         elif not tf and self._tf_timer is not None:
             node.destroy_timer(self._tf_timer)
             self._tf_timer = None
@@ -351,17 +352,15 @@ class ColliderBridge:
         colliders = self.colliders()
         for name, item in colliders.items():
             self._track(name, item)
-        for reason in poll_tf(colliders, lookup, str(self.node.sim.params.output_frame_id), self._tf_taken):
+        for reason in poll_tf(colliders, lookup, self._sim_frame(), self._tf_taken):
             log.warning(f"collider pose refused: {reason}", throttle_duration_sec=5.0)
 
     def _on_add(self, msg: Marker) -> None:
-        node = self.node
-        if not node._intake.admit("interaction"):
-            return
-        try:
-            node._queue(spec_from_marker(msg))
-        except CommandError as e:
-            node._reject("interaction", str(e))
+        self.node._take("interaction", lambda: spec_from_marker(msg))
+
+    def _sim_frame(self) -> str:
+        """The simulation frame (`output.frame_id`) as the last snapshot has it."""
+        return str(self.node.runner.snapshot.params.output_frame_id)
 
     def _sample_target(self, name: str) -> Collider | None:
         """The collider a sample on one of `name`'s topics is for (None, counted: it is gone)."""
@@ -377,7 +376,7 @@ class ColliderBridge:
         if item is None:
             return
         try:
-            twist_sample(item, msg, str(self.node.sim.params.output_frame_id))
+            twist_sample(item, msg, self._sim_frame())
         except PoseRefused as exc:
             self.node.get_logger().warning(f"{name}/twist refused: {exc}", throttle_duration_sec=5.0)
 
@@ -385,7 +384,7 @@ class ColliderBridge:
         item = self._sample_target(name)
         if item is None:
             return
-        reason = _frame_refusal(item, msg.header.frame_id, str(self.node.sim.params.output_frame_id), f"{name}/pose")
+        reason = _frame_refusal(item, msg.header.frame_id, self._sim_frame(), f"{name}/pose")
         if reason is not None:
             item.refused["unknown_frame"] += 1
             self.node.get_logger().warning(reason, throttle_duration_sec=5.0)
