@@ -15,7 +15,8 @@ from geometry_msgs.msg import PoseStamped, TwistStamped, WrenchStamped
 
 from ros_testing import REPO, Client, NodeProcess, running_node
 
-PROBE = "[{name: probe, shape: sphere, dimensions: [0.05], position: [0.0, 2.0, 0.0], parent_frame: lab}]"
+PROBE = ("[{name: probe, shape: sphere, dimensions: [0.05], position: [0.0, 2.0, 0.0], parent_frame: lab}, "
+         "{name: wrist, shape: sphere, dimensions: [0.02], position: [0.0, 3.0, 0.0], pose_source: tf}]")
 
 
 @pytest.fixture(scope="module")
@@ -94,7 +95,7 @@ def test_the_scripted_gripper_squeezes_the_ball_and_the_wrench_shows_it(node, cl
 def test_diagnostics_count_colliders_and_refused_poses(node, client, gripper):
     diagnostics = client.listen(DiagnosticArray, "/diagnostics")
     d = values(diagnostics.wait(timeout=20)[-1])
-    assert d["colliders"] == "3"
+    assert d["colliders"] == "4"
     accepted = int(d["collider_poses_accepted"])
     pub = client.publisher(PoseStamped, "probe/pose")
     bad = []
@@ -182,8 +183,24 @@ def test_colliders_added_and_removed_with_markers(node, client, gripper):
     assert wrench.wait(timeout=10)[-1].header.frame_id == "block"
     pub.publish(Marker(ns="arrow", type=Marker.ARROW, action=Marker.ADD))
     rejected = int(before["commands_interaction_rejected"])
-    d = values(diagnostics.wait(lambda m: values(m[-1])["colliders"] == "4" and
+    d = values(diagnostics.wait(lambda m: values(m[-1])["colliders"] == "5" and
                                 int(values(m[-1])["commands_interaction_rejected"]) > rejected, timeout=20)[-1])
     assert "not a collider shape" in d["last_rejection"]
     pub.publish(Marker(ns="block", action=Marker.DELETE))
-    diagnostics.wait(lambda m: values(m[-1])["colliders"] == "3", timeout=20)
+    diagnostics.wait(lambda m: values(m[-1])["colliders"] == "4", timeout=20)
+
+
+def test_a_tf_collider_is_looked_up_or_said_to_stay(node, client):
+    """pose_source tf: the node's TF timer runs for it. On the pip path (no tf2_ros) it warns
+    once and leaves the collider where it was declared; with tf2_ros, its frame (published by
+    no one here) is unknown, and every lookup is counted as an unknown_frame refusal."""
+    import importlib.util
+
+    client.listen(WrenchStamped, "wrist/wrench").wait(timeout=30)  # (its topics exist like any collider's)
+    if importlib.util.find_spec("tf2_ros") is None:
+        assert node.wait_output("pose_source tf stay where they were declared", 20), node.output()[-2000:]
+        time.sleep(0.5)  # (several timer periods)
+        assert node.output().count("pose_source tf stay where they were declared") == 1
+    else:
+        diagnostics = client.listen(DiagnosticArray, "/diagnostics")
+        diagnostics.wait(lambda m: int(values(m[-1])["collider_poses_refused_unknown_frame"]) > 5, timeout=20)

@@ -50,8 +50,6 @@ from csm_ros.solver.step.mirror import MIRROR_ROWS
 
 #: Shape names -> kernel codes (`kernels/colliders.py`).
 SHAPES = {"sphere": 0, "capsule": 1, "box": 2, "cylinder": 3, "mesh": 4}
-#: shape_msgs/SolidPrimitive type codes accepted for a shape (BOX 1, SPHERE 2, CYLINDER 3).
-SOLID_PRIMITIVE_TYPES = {1: "box", 2: "sphere", 3: "cylinder"}
 #: Dimensions per shape, SolidPrimitive order: box [x, y, z] full lengths; sphere [radius];
 #: cylinder [height, radius] along z; capsule [height of the cylindrical part, radius].
 SHAPE_DIMENSIONS = {"box": 3, "sphere": 1, "cylinder": 2, "capsule": 2, "mesh": 0}
