@@ -24,7 +24,7 @@ from csm_ros.ros.commands import (CommandError, ImpulseCommand, PlaneCommand, Pl
                                   ProjectileCommand, impulse_from_odometry, plane_from_odometry,
                                   projectile_from_odometry)
 from csm_ros.solver.commands.control import Control
-from csm_ros.spec.params import PARAM_SPECS, SPEC_BY_NAME, ParamError, validate_value
+from csm_ros.spec.params import PARAM_SPECS, SPEC_BY_NAME, VECTOR_LENGTH, ParamError, validate_value
 
 FRAME = "world"
 FUZZ = settings(max_examples=300, deadline=None)
@@ -294,7 +294,7 @@ def _in_range(spec, v) -> bool:
 @settings(max_examples=600, deadline=None)
 @given(spec=st.sampled_from(PARAM_SPECS), value=VALUES)
 def test_param_values_fuzz(spec, value):
-    if spec.kind == "vec3" and isinstance(value, str):
+    if spec.kind in VECTOR_LENGTH and isinstance(value, str):
         return  # known: a string is read as its characters (see test_param_string_as_vec3)
     try:
         out = validate_value(spec.name, value)
@@ -314,18 +314,19 @@ def test_param_values_fuzz(spec, value):
         assert type(out) is float and _in_range(spec, out) and not isinstance(value, bool)
         assert math.isfinite(out) or (out == math.inf and spec.high == math.inf)
     else:
-        assert type(out) is tuple and len(out) == 3
+        assert type(out) is tuple and len(out) == VECTOR_LENGTH[spec.kind]
         assert all(type(x) is float and _in_range(spec, x) and math.isfinite(x) for x in out)
+        assert spec.kind != "quat" or any(out)
 
 
-@pytest.mark.parametrize("name", [s.name for s in PARAM_SPECS if s.kind in ("float", "int", "vec3")])
+@pytest.mark.parametrize("name", [s.name for s in PARAM_SPECS if s.kind in ("float", "int", "vec3", "quat")])
 @pytest.mark.parametrize("end", ["low", "high"])
 def test_param_range_ends_accepted_and_beyond_refused(name, end):
     spec = SPEC_BY_NAME[name]
     bound = getattr(spec, end)
     if bound is None or not math.isfinite(bound):
         pytest.skip("no finite bound")
-    wrap = (lambda v: (v, v, v)) if spec.kind == "vec3" else (lambda v: v)
+    wrap = (lambda v: (v,) * VECTOR_LENGTH[spec.kind]) if spec.kind in VECTOR_LENGTH else (lambda v: v)
     validate_value(name, wrap(int(bound) if spec.kind == "int" else float(bound)))
     beyond = bound - 1 if end == "low" else bound + 1
     if spec.kind == "float":

@@ -36,7 +36,7 @@ from typing import Callable
 
 import numpy as np
 
-from csm_ros.spec.params import PARAM_SPECS
+from csm_ros.spec.params import PARAM_SPECS, VECTOR_LENGTH
 from csm_ros.spec.scene import BodySpec, ClusteringSpec, ClusterSet, SceneSpec, StaticPlane
 
 #: Safety factor on the physically argued kinetic-energy bound.
@@ -617,7 +617,7 @@ def _param_ends(end: str):
             v = spec.low if end == "low" else spec.high
             if spec.kind == "int":
                 v = int(v)
-            values[spec.name] = (float(v),) * 3 if spec.kind == "vec3" else v
+            values[spec.name] = (float(v),) * VECTOR_LENGTH[spec.kind] if spec.kind in VECTOR_LENGTH else v
         b = box_body(size=(0.4, 0.2, 0.2), n_clusters=6, radius=0.15, velocity=(0.0, -1.0, 0.0))
         sim = make_sim(SceneSpec(f"params_{end}", [b], planes=[ground(-0.3)]), device, **values)
         return Setup(sim, initial_terms(sim),

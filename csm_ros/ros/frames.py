@@ -21,6 +21,7 @@ import numpy as np
 from geometry_msgs.msg import TransformStamped
 
 from csm_ros.solver.commands.control import CommandError
+from csm_ros.solver.sensors.depth import quaternion_matrix
 
 
 @dataclass(frozen=True)
@@ -46,16 +47,10 @@ class RigidTransform:
 
 def rotation_from_quaternion(x: float, y: float, z: float, w: float) -> np.ndarray:
     """(3, 3) rotation matrix of a quaternion (normalised here; zero or non-finite refused)."""
-    q = np.array([x, y, z, w], np.float64)
-    n = np.linalg.norm(q)
-    if not np.isfinite(n) or n < 1e-12:
-        raise CommandError(f"transform rotation {tuple(q)} is not a rotation")
-    x, y, z, w = q / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    try:
+        return quaternion_matrix((x, y, z, w))
+    except ValueError:
+        raise CommandError(f"transform rotation {(float(x), float(y), float(z), float(w))} is not a rotation") from None
 
 
 def quaternion_from_rpy(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:

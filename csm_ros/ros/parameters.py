@@ -18,7 +18,7 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
                                 ParameterType)
 from rclpy.parameter import Parameter
 
-from csm_ros.spec.params import PARAM_SPECS, SPEC_BY_NAME, ParamError, ParamSpec, validate_value
+from csm_ros.spec.params import PARAM_SPECS, SPEC_BY_NAME, VECTOR_LENGTH, ParamError, ParamSpec, validate_value
 
 _ROS_TYPE = {
     "float": ParameterType.PARAMETER_DOUBLE,
@@ -26,6 +26,7 @@ _ROS_TYPE = {
     "bool": ParameterType.PARAMETER_BOOL,
     "str": ParameterType.PARAMETER_STRING,
     "vec3": ParameterType.PARAMETER_DOUBLE_ARRAY,
+    "quat": ParameterType.PARAMETER_DOUBLE_ARRAY,
 }
 
 _PARAM_TYPE = {
@@ -59,7 +60,7 @@ def range_text(spec: ParamSpec) -> str:
     fmt = (lambda v: str(int(v)) if math.isfinite(v) else _fmt(v)) if spec.kind == "int" else _fmt
     lo = fmt(spec.low) if spec.low is not None else "-inf"
     hi = fmt(spec.high) if spec.high is not None else "inf"
-    each = "each component in " if spec.kind == "vec3" else ""
+    each = "each component in " if spec.kind in VECTOR_LENGTH else ""
     return f"{each}[{lo}, {hi}]"
 
 
@@ -73,6 +74,8 @@ def descriptor_for(spec: ParamSpec) -> ParameterDescriptor:
     constraints = [f"valid: {range_text(spec)}"]
     if spec.kind == "vec3":
         constraints.append("3 values (x, y, z)")
+    elif spec.kind == "quat":
+        constraints.append("4 values (x, y, z, w), not all zero; normalised where used")
     if spec.read_only:
         constraints.append("read-only: set at startup (command line or params file)")
     if spec.structural:
@@ -94,9 +97,9 @@ def descriptors() -> dict[str, ParameterDescriptor]:
 
 
 def to_ros_value(name: str, value: Any) -> Any:
-    """A SimParams value as a ROS parameter value (vec3 -> list of floats)."""
+    """A SimParams value as a ROS parameter value (vec3, quat -> list of floats)."""
     spec = SPEC_BY_NAME[name]
-    if spec.kind == "vec3":
+    if spec.kind in VECTOR_LENGTH:
         return [float(v) for v in value]
     if spec.kind == "float":
         return float(value)
@@ -148,7 +151,7 @@ def validate_parameter(param: Parameter) -> Any:
             if expected in (Parameter.Type.DOUBLE, Parameter.Type.DOUBLE_ARRAY) else ""
         raise ParamError(f"{param.name}: expected type {expected.name}, got {param.type_.name}{hint}")
     value = param.value
-    if spec.kind == "vec3":
+    if spec.kind in VECTOR_LENGTH:
         value = tuple(value)
     return validate_value(param.name, value)
 
@@ -167,7 +170,7 @@ def sim_overrides(params: Iterable[Parameter]) -> dict[str, Any]:
 
 
 #: Parameter groups the README's brief table leaves to docs/NODE.md (the node's interface settings).
-BRIEF_LEFT_OUT = ("output.", "commands.")
+BRIEF_LEFT_OUT = ("output.", "commands.", "camera.")
 
 
 def markdown_table(brief: bool = False) -> str:
@@ -175,7 +178,8 @@ def markdown_table(brief: bool = False) -> str:
     `brief`: the README's (the simulation parameters that can change while running, not the
     output.* / commands.* interface settings: name, default, valid values with units, the
     meaning's first clause)."""
-    ros_names = {"float": "double", "int": "integer", "bool": "bool", "str": "string", "vec3": "double[3]"}
+    ros_names = {"float": "double", "int": "integer", "bool": "bool", "str": "string", "vec3": "double[3]",
+                 "quat": "double[4]"}
     if brief:
         rows = ["| parameter | default | valid [units] | meaning |", "|---|---|---|---|"]
     else:
@@ -186,7 +190,7 @@ def markdown_table(brief: bool = False) -> str:
         default = s.default
         if s.kind == "float":
             default = _fmt(default)
-        elif s.kind == "vec3":
+        elif s.kind in VECTOR_LENGTH:
             default = "[" + ", ".join(_fmt(v) for v in default) + "]"
         elif s.kind == "bool":
             default = str(default).lower()

@@ -8,7 +8,10 @@ Layouts (little-endian, every field 4 bytes, height 1, dense):
 
 - particles (`POINT_DTYPE`, 28 bytes): x, y, z FLOAT32 [m] at offsets 0/4/8, fragment INT32
   (connected piece) at 12, cluster INT32 (dominant cluster) at 16, strain FLOAT32 [1] at 20,
-  rgb FLOAT32 at 24 (0x00RRGGBB bits, the PCL/RViz convention).
+  rgb FLOAT32 at 24 (0x00RRGGBB bits, the PCL/RViz convention). ``output.points_fields``
+  narrows it (`POINT_LAYOUTS`): ``xyz`` (12 bytes), ``xyz_fragment`` (16 bytes), ``all``.
+- organized depth-camera clouds (`XYZ_DTYPE`, 12 bytes, height x width): x, y, z FLOAT32 [m]
+  in the camera's optical frame, NaN for pixels that saw nothing (`is_dense` false).
 - fracture events (`EVENT_DTYPE`, 36 bytes): x, y, z FLOAT32 [m] (location), nx, ny, nz
   FLOAT32 (unit crack-plane normal), cluster INT32 (the split cluster, -1 if culled),
   new_cluster INT32 (the appended half, -1 if culled), stretch FLOAT32 [1] (the largest
@@ -47,6 +50,16 @@ def _packed_dtype(fields: Sequence[tuple[str, str]]) -> np.dtype:
 #: One published particle.
 POINT_DTYPE = _packed_dtype([("x", "f4"), ("y", "f4"), ("z", "f4"), ("fragment", "i4"),
                              ("cluster", "i4"), ("strain", "f4"), ("rgb", "f4")])
+
+#: x, y, z only (``output.points_fields: xyz`` and the organized depth cloud).
+XYZ_DTYPE = _packed_dtype([("x", "f4"), ("y", "f4"), ("z", "f4")])
+
+#: ``output.points_fields`` -> the packed layout of one point.
+POINT_LAYOUTS = {
+    "xyz": XYZ_DTYPE,
+    "xyz_fragment": _packed_dtype([("x", "f4"), ("y", "f4"), ("z", "f4"), ("fragment", "i4")]),
+    "all": POINT_DTYPE,
+}
 
 #: One fracture event.
 EVENT_DTYPE = _packed_dtype([("x", "f4"), ("y", "f4"), ("z", "f4"), ("nx", "f4"), ("ny", "f4"),
@@ -92,30 +105,53 @@ def array_to_cloud(header: Header, points: np.ndarray) -> PointCloud2:
     return msg
 
 
-_POINT_FIELDS: list | None = None
+_LAYOUT_FIELDS: dict = {}
 
 
-def packed_points_to_cloud(header: Header, data, count: int) -> PointCloud2:
-    """The `points` message from points already packed in the `POINT_DTYPE` layout (`data`: a
-    bytes-like object of ``28 * count`` bytes, e.g. `staging.CloudStaging.finish`): one copy of
-    the bytes into the message, no per-field work (the same message as `points_to_cloud`)."""
-    global _POINT_FIELDS
-    if _POINT_FIELDS is None:
-        _POINT_FIELDS = point_fields(POINT_DTYPE)
+def narrow_points(data, fields: str = "all") -> np.ndarray:
+    """uint8 bytes of points packed in `POINT_DTYPE` (`data`: bytes-like, 28 per point) narrowed
+    to the layout ``POINT_LAYOUTS[fields]`` (a copy per kept field; ``all`` returns `data`)."""
+    if fields not in POINT_LAYOUTS:
+        raise ValueError(f"unknown points_fields '{fields}' (use {', '.join(POINT_LAYOUTS)})")
+    raw = np.frombuffer(memoryview(data).cast("B"), np.uint8)
+    if fields == "all":
+        return raw
+    full = raw.view(POINT_DTYPE)
+    layout = POINT_LAYOUTS[fields]
+    out = np.empty(len(full), layout)
+    for name in layout.names:
+        out[name] = full[name]
+    return out.view(np.uint8)
+
+
+def packed_points_to_cloud(header: Header, data, count: int, fields: str = "all", *, width: int | None = None,
+                           dense: bool = True) -> PointCloud2:
+    """The `points` message from points already packed in the ``POINT_LAYOUTS[fields]`` layout
+    (`data`: a bytes-like object of ``point_step * count`` bytes, e.g. `staging.CloudStaging.finish`
+    through `narrow_points`): one copy of the bytes into the message, no per-field work (for
+    ``all`` the same message as `points_to_cloud`). `width`: an organized cloud of
+    ``count / width`` rows (default: one row); `dense`: no invalid (NaN) points."""
+    layout = POINT_LAYOUTS[fields]
+    if fields not in _LAYOUT_FIELDS:
+        _LAYOUT_FIELDS[fields] = point_fields(layout)
     data = memoryview(data).cast("B")
-    if len(data) != count * POINT_DTYPE.itemsize:
-        raise ValueError(f"{len(data)} bytes for {count} points of {POINT_DTYPE.itemsize} bytes")
+    step = layout.itemsize
+    if len(data) != count * step:
+        raise ValueError(f"{len(data)} bytes for {count} points of {step} bytes")
+    width = int(count) if width is None else int(width)
+    if width <= 0 and count or (width and count % width):
+        raise ValueError(f"{count} points do not make rows of {width}")
     buf = array.array("B")
     buf.frombytes(data)
     msg = PointCloud2()
     msg.header = header
-    msg.height = 1
-    msg.width = int(count)
-    msg.fields = list(_POINT_FIELDS)
+    msg.height = int(count) // width if width else 1
+    msg.width = width
+    msg.fields = list(_LAYOUT_FIELDS[fields])
     msg.is_bigendian = False
-    msg.point_step = POINT_DTYPE.itemsize
-    msg.row_step = POINT_DTYPE.itemsize * int(count)
-    msg.is_dense = True
+    msg.point_step = step
+    msg.row_step = step * width
+    msg.is_dense = bool(dense)
     msg.data = buf
     return msg
 

@@ -27,34 +27,42 @@ class CloudStaging:
         self._event = None
         self._pending: tuple | None = None
 
-    def begin(self, sim) -> None:
-        """Pack `sim`'s live particles on its device and start their copy to the host."""
+    def begin(self, sim, mask: wp.array | None = None) -> None:
+        """Pack `sim`'s live particles on its device and start their copy to the host; `mask`:
+        an optional int device array [>= N] (e.g. `sensors.surface.SurfaceSelector.flags`), only
+        the particles whose entry is nonzero are kept (selected on the host, after the copy)."""
         packed, n = sim.packed_points(self._palette)
         device = wp.get_device(sim.device)
         if not device.is_cuda or n == 0:
-            self._pending = ("host", n, packed)
+            self._pending = ("host", n, packed, mask)
             return
         if self._host is None or self._host.shape[0] < n or self._host.dtype != packed.dtype \
                 or self._event.device != device:
             cap = max(n, int(1.25 * n))
             self._host = wp.empty(cap, dtype=packed.dtype, device="cpu", pinned=True)
+            self._host_mask = wp.empty(cap, dtype=int, device="cpu", pinned=True)
             self._event = wp.Event(device)
         wp.copy(self._host, packed, count=n)
+        if mask is not None:
+            wp.copy(self._host_mask, mask, count=n)
         device.stream.record_event(self._event)
-        self._pending = ("pinned", n, self._host)
+        self._pending = ("pinned", n, self._host, None if mask is None else self._host_mask)
 
     def finish(self) -> np.ndarray:
-        """Wait for the copy of `begin`; uint8 [28 N] view of the packed points (valid until
-        the next `begin`)."""
+        """Wait for the copy of `begin`; uint8 [28 M] view of the packed points (M = N, or the
+        masked ones; valid until the next `begin`)."""
         if self._pending is None:
             raise RuntimeError("finish() without begin()")
-        kind, n, buf = self._pending
+        kind, n, buf, mask = self._pending
         self._pending = None
         if kind == "pinned":
             wp.synchronize_event(self._event)
         if n == 0:
             return np.empty(0, np.uint8)
-        return buf.numpy()[:n].view(np.uint8).reshape(-1)
+        points = buf.numpy()[:n]
+        if mask is not None:
+            points = points[mask.numpy()[:n] != 0]
+        return points.view(np.uint8).reshape(-1)
 
 
 class PointStaging:

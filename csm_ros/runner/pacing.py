@@ -4,6 +4,7 @@
 (simulated seconds per wall second). When the solver falls behind by more than `max_lag`
 wall seconds it re-anchors instead of catching up, so a slow solver never builds a backlog:
 it simply runs as fast as it can and the diagnostics report the lower achieved factor.
+`SimTimeGate` paces publications at a rate in simulated time.
 """
 
 from __future__ import annotations
@@ -101,3 +102,33 @@ class RateMeter:
             }
             self._clear(now)
         return out
+
+
+class SimTimeGate:
+    """Lets publications through at `rate` per second of simulated time (``output.points_rate``,
+    ``camera.rate``): on a fixed schedule 1/rate s apart from the first one, so the mean rate is
+    `rate` even when it is not a divisor of the step rate (with dt = 1/60 s and 25 Hz, every 2nd
+    or 3rd step); at most one per step (a rate above the step rate gives every step). Simulated
+    time going back (a reset, a reload) starts the schedule again."""
+
+    def __init__(self):
+        self._next: float | None = None
+        self._prev = -float("inf")
+
+    def due(self, sim_time: float, rate: float) -> bool:
+        """Whether a publication at `sim_time` [s] is due at `rate` [Hz] (> 0); records it if so."""
+        t, period = float(sim_time), 1.0 / float(rate)
+        restart = self._next is None or t < self._prev
+        self._prev = t
+        if restart:
+            self._next = t + period
+            return True
+        if t < self._next - 1e-9 * max(1.0, abs(t)):
+            return False
+        self._next += period
+        if self._next <= t:  # fell behind the schedule (a rate above the step rate, a pause)
+            self._next = t + period
+        return True
+
+    def restart(self) -> None:
+        self._next, self._prev = None, -float("inf")

@@ -30,7 +30,8 @@ class ParamSpec:
 
     Attributes:
         name: dotted name, e.g. ``"material.stiffness"``.
-        kind: one of ``"float"``, ``"int"``, ``"bool"``, ``"str"``, ``"vec3"``.
+        kind: one of ``"float"``, ``"int"``, ``"bool"``, ``"str"``, ``"vec3"``, ``"quat"`` (4 numbers
+            x, y, z, w, not all zero; normalised where used).
         default: default value.
         units: SI units (``"1"`` for dimensionless).
         description: one-line meaning.
@@ -142,7 +143,21 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("impulse.radius", "float", 0.1, "m", "radius of particles affected by an impulse command",
               1e-4, 100.0),
     ParamSpec("output.frame_id", "str", "world", "-", "frame_id of published clouds and markers"),
-    ParamSpec("output.publish_every", "int", 1, "1", "publish the point cloud every N steps", 1, 10000),
+    ParamSpec("output.publish_every", "int", 1, "1",
+              "publish the point cloud every N steps (when output.points_rate is 0)", 1, 10000),
+    ParamSpec("output.points_rate", "float", 0.0, "Hz",
+              "point clouds per second of simulated time (the latest step's cloud once 1/rate s of simulation "
+              "time passed since the last one; at most one a step); 0: every output.publish_every steps", 0.0, 1000.0),
+    ParamSpec("output.points_fields", "str", "all", "-",
+              "fields of each point: xyz (12 bytes), xyz_fragment (+ fragment, 16 bytes), all (+ cluster, strain, "
+              "rgb, 28 bytes)", choices=("xyz", "xyz_fragment", "all")),
+    ParamSpec("output.points_surface_only", "bool", False, "-",
+              "publish only the particles on the outer surface of their fragment (what a depth sensor sees; "
+              "recomputed on the device when the topology changes)"),
+    ParamSpec("output.points_qos", "str", "default", "-",
+              "QoS preset of points: default (output.points_reliability, output.points_depth, output.points_latched) "
+              "or sensor_data (best effort, keep last 5, volatile)", choices=("default", "sensor_data"),
+              read_only=True),
     ParamSpec("output.publish_clock", "bool", True, "-", "publish simulation time on /clock"),
     ParamSpec("output.parent_frame_id", "str", "", "-",
               "parent frame of output.frame_id on /tf_static (needs tf2_ros); empty publishes no transform"),
@@ -166,6 +181,29 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               read_only=True),
     ParamSpec("output.events_depth", "int", 100, "1", "QoS keep-last depth of fracture_events and fracture_markers",
               1, 10000, read_only=True),
+    ParamSpec("camera.enabled", "bool", False, "-",
+              "publish the virtual depth camera (camera/depth/image, camera/depth/camera_info)"),
+    ParamSpec("camera.rate", "float", 10.0, "Hz", "depth images per second of simulated time", 0.01, 1000.0),
+    ParamSpec("camera.width", "int", 320, "px", "image width", 1, 4096),
+    ParamSpec("camera.height", "int", 240, "px", "image height", 1, 4096),
+    ParamSpec("camera.fx", "float", 300.0, "px", "focal length along x", 1e-3, 1e6),
+    ParamSpec("camera.fy", "float", 300.0, "px", "focal length along y", 1e-3, 1e6),
+    ParamSpec("camera.cx", "float", 159.5, "px", "principal point x (pixel centres at integers)", -1e6, 1e6),
+    ParamSpec("camera.cy", "float", 119.5, "px", "principal point y (pixel centres at integers)", -1e6, 1e6),
+    ParamSpec("camera.position", "vec3", (0.0, 0.0, 3.0), "m",
+              "optical centre in output.frame_id", -1e6, 1e6),
+    ParamSpec("camera.orientation", "quat", (1.0, 0.0, 0.0, 0.0), "1",
+              "quaternion x, y, z, w of the optical frame (z forward, x right, y down) in output.frame_id; "
+              "(1, 0, 0, 0) looks along -z with +y up", -1.0, 1.0),
+    ParamSpec("camera.frame_id", "str", "camera_depth_optical_frame", "-",
+              "frame_id of the image, camera_info and organized cloud (the optical frame)"),
+    ParamSpec("camera.near", "float", 0.05, "m", "nearest depth kept (below camera.far)", 1e-6, 1e6),
+    ParamSpec("camera.far", "float", 100.0, "m", "farthest depth kept (above camera.near)", 1e-6, 1e6),
+    ParamSpec("camera.organized_cloud", "bool", False, "-",
+              "also publish camera/depth/points: an organized PointCloud2 (width x height, x y z, NaN where empty)"),
+    ParamSpec("camera.qos", "str", "default", "-",
+              "QoS preset of the camera topics: default (reliable, keep last 2, volatile) or sensor_data (best "
+              "effort, keep last 5, volatile)", choices=("default", "sensor_data"), read_only=True),
     ParamSpec("commands.queue_depth", "int", 100, "1",
               "keep-last depth of each command subscription (impulse, projectile, plane, interaction)", 1, 100000,
               read_only=True),
@@ -187,8 +225,12 @@ BODY_PARAMS = ("material.stiffness", "material.damping", "material.max_stretch",
                "material.flow_rate", "material.hardening", "fracture.toughness", "fracture.enabled")
 
 
+#: Number of components of the vector kinds.
+VECTOR_LENGTH = {"vec3": 3, "quat": 4}
+
+
 def _field(spec: ParamSpec):
-    if spec.kind == "vec3":
+    if spec.kind in VECTOR_LENGTH:
         return field(default_factory=lambda d=spec.default: tuple(float(x) for x in d))
     return field(default=spec.default)
 
@@ -233,20 +275,23 @@ def validate_value(name: str, value: Any) -> Any:
             except SceneError as exc:
                 raise ParamError(f"colliders: {exc.key}: {exc.reason}") from None
         return value
-    if kind == "vec3":
+    if kind in VECTOR_LENGTH:
+        length = VECTOR_LENGTH[kind]
         if isinstance(value, (str, bytes, dict)) or not hasattr(value, "__iter__"):
-            raise ParamError(f"{name}: expected 3 numbers, got {value!r}")
+            raise ParamError(f"{name}: expected {length} numbers, got {value!r}")
         try:
             items = list(value)
             if any(isinstance(v, (bool, str, bytes)) for v in items):
                 raise TypeError
             vec = tuple(float(v) for v in items)
         except (TypeError, ValueError, OverflowError):
-            raise ParamError(f"{name}: expected 3 finite numbers, got {value!r}") from None
-        if len(vec) != 3:
-            raise ParamError(f"{name}: expected 3 numbers, got {len(vec)}")
+            raise ParamError(f"{name}: expected {length} finite numbers, got {value!r}") from None
+        if len(vec) != length:
+            raise ParamError(f"{name}: expected {length} numbers, got {len(vec)}")
         for v in vec:
             _check_range(spec, v)
+        if kind == "quat" and math.sqrt(sum(v * v for v in vec)) < 1e-6:
+            raise ParamError(f"{name}: {vec} is not a rotation (a zero quaternion)")
         return vec
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ParamError(f"{name}: expected a number, got {value!r}")
@@ -300,6 +345,13 @@ def _attr_to_name(attr: str) -> str:
         if s.attr == attr:
             return s.name
     raise ParamError(f"unknown parameter '{attr}'")
+
+
+def check_consistent(params) -> None:
+    """Raise `ParamError` when parameters that are valid one by one do not fit together
+    (camera.near must be below camera.far)."""
+    if not params.camera_near < params.camera_far:
+        raise ParamError(f"camera.near ({params.camera_near} m) must be below camera.far ({params.camera_far} m)")
 
 
 def plasticity_enabled(params) -> bool:

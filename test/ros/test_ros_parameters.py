@@ -32,7 +32,8 @@ def test_descriptor(spec):
     assert d.read_only == spec.read_only
     expected_type = {"float": ParameterType.PARAMETER_DOUBLE, "int": ParameterType.PARAMETER_INTEGER,
                      "bool": ParameterType.PARAMETER_BOOL, "str": ParameterType.PARAMETER_STRING,
-                     "vec3": ParameterType.PARAMETER_DOUBLE_ARRAY}[spec.kind]
+                     "vec3": ParameterType.PARAMETER_DOUBLE_ARRAY,
+                     "quat": ParameterType.PARAMETER_DOUBLE_ARRAY}[spec.kind]
     assert d.type == expected_type
     finite = spec.low is not None and spec.high is not None and math.isfinite(spec.low) and math.isfinite(spec.high)
     if spec.kind == "float" and finite:
