@@ -181,20 +181,23 @@ def test_surface_of_a_box_and_after_a_split(device):
     flags = sel.flags(sim).numpy()[:n].astype(bool)
     rest = sim.state.topology.rest_positions.numpy()[:n].astype(np.float64)
     lo, hi = rest.min(0), rest.max(0)
-    on_face = np.any((np.abs(rest - lo) < 1e-6) | (np.abs(rest - hi) < 1e-6), axis=1)
-    assert np.all(flags[on_face])  # every face particle
-    assert not np.any(flags[~on_face])  # no interior one
+    layer = np.round(np.minimum(rest - lo, hi - rest) / spacing).astype(int).min(1)  # 0: on a face
+    assert np.all(flags[layer == 0])  # every face particle
+    assert not np.any(flags[layer >= 2])  # no interior one
+    assert np.sum(flags[layer == 1]) <= 8  # of the layer below the faces at most its 8 corners
     assert sel.computations == 1
     sel.flags(sim)
     assert sel.computations == 1  # nothing changed: not computed again
-    # a split through x = 0.025 (between two lattice planes): the two new faces appear
-    frag = (rest[:, 0] - lo[0] > 0.275).astype(np.int32)
+    # a split between the lattice planes x - lo = 0.25 and 0.30: the two new faces appear
+    x = rest[:, 0] - lo[0]
+    frag = (x > 0.275).astype(np.int32)
     fragment = sim.state.particle_fragment
     fragment.assign(np.concatenate([frag, fragment.numpy()[n:]]))
     sim.solver.fragment_count = 2
     flags2 = sel.flags(sim).numpy()[:n].astype(bool)
     assert sel.computations == 2
-    cut = np.isclose(rest[:, 0] - lo[0], 0.25, atol=1e-6) | np.isclose(rest[:, 0] - lo[0], 0.30, atol=1e-6)
-    assert np.all(flags2[cut]) and not np.any(flags[cut & ~on_face])
-    assert not np.any(flags2[~on_face & ~cut])
+    cut = np.isclose(x, 0.25, atol=1e-6) | np.isclose(x, 0.30, atol=1e-6)
+    assert np.all(flags2[cut]) and not np.any(flags[cut & (layer >= 2)])
+    layer2 = np.minimum(layer, np.round(np.minimum(np.abs(x - 0.25), np.abs(x - 0.30)) / spacing).astype(int))
+    assert not np.any(flags2[layer2 >= 2])
     assert np.array_equal(flags2, _brute_surface(rest, frag, spacing))

@@ -20,10 +20,11 @@ from __future__ import annotations
 import array
 
 import numpy as np
+from geometry_msgs.msg import TransformStamped
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_msgs.msg import Header
 
-from csm_ros.ros.pacing import SimTimeGate
+from csm_ros.runner.pacing import SimTimeGate
 from csm_ros.ros.pointcloud import packed_points_to_cloud
 from csm_ros.solver.sensors.depth import CameraSpec, DepthCamera, DepthFrame
 
@@ -73,6 +74,20 @@ def organized_cloud_msg(header: Header, points: np.ndarray) -> PointCloud2:
     data = np.ascontiguousarray(points, "<f4").reshape(-1).view(np.uint8)
     return packed_points_to_cloud(header, data, h * w, "xyz", width=w, dense=False) if h * w else \
         packed_points_to_cloud(header, b"", 0, "xyz")
+
+
+def camera_transform(p) -> TransformStamped:
+    """The static transform output.frame_id -> camera.frame_id of the camera's pose
+    (``camera.position``, ``camera.orientation`` normalised) for /tf_static."""
+    msg = TransformStamped()
+    msg.header.frame_id = str(p.output_frame_id).lstrip("/")
+    msg.child_frame_id = str(p.camera_frame_id).lstrip("/")
+    t = msg.transform.translation
+    t.x, t.y, t.z = (float(v) for v in p.camera_position)
+    q = np.asarray(p.camera_orientation, np.float64)
+    r = msg.transform.rotation
+    r.x, r.y, r.z, r.w = (float(v) for v in q / np.linalg.norm(q))
+    return msg
 
 
 class CameraOutput:
@@ -127,6 +142,12 @@ class CameraOutput:
             self._points_pub.publish(organized_cloud_msg(header, frame.points))
         self.images_published += 1
         return frame
+
+    def discard(self) -> None:
+        """Drop what `begin` started without publishing it (a step that failed)."""
+        if self._pending is not None:
+            self._pending = None
+            self._camera.finish()
 
     def restart(self) -> None:
         """After a reset or a reload: the next step's image is due at once."""

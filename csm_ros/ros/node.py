@@ -45,7 +45,7 @@ from csm_ros.ros.stream import DEFAULT_QOS, StreamPublishers, qos_profile
 from csm_ros.runner.runner import Runner, build_simulation, check_device
 from csm_ros.solver import scene_params
 from csm_ros.solver.commands.control import CommandError
-from csm_ros.spec.params import PARAM_SPECS, SPEC_BY_NAME, ParamError, apply_overrides
+from csm_ros.spec.params import PARAM_SPECS, SPEC_BY_NAME, ParamError, apply_overrides, check_consistent
 
 NODE_NAME = "csm_node"
 
@@ -158,6 +158,7 @@ class CsmNode(Node):
                 explicit.add(spec.name)
         check_device(values["solver.device"])
         params = apply_overrides(base, {k: v for k, v in values.items() if k != "scene"})
+        check_consistent(params)
         return build_simulation(scene, params), scene_name, explicit
 
     # -- parameters -------------------------------------------------------------------------------
@@ -178,6 +179,11 @@ class CsmNode(Node):
                 return SetParametersResult(successful=False, reason=str(e))
             except scene_error_types() as e:
                 return SetParametersResult(successful=False, reason=f"scene: {e}")
+        try:  # values that fit one by one must also fit together (camera.near < camera.far)
+            check_consistent(self.runner.snapshot.params.replace(**{
+                p.name: validate_parameter(p) for p in params if p.name in SPEC_BY_NAME and p.name != "scene"}))
+        except ParamError as e:
+            return SetParametersResult(successful=False, reason=str(e))
         return SetParametersResult(successful=True)
 
     def _accept_parameters(self, params) -> None:
@@ -287,7 +293,8 @@ class CsmNode(Node):
         snap = self.runner.snapshot
         stats = self.runner.meter.take()
         outputs = {"points_subscribers": self.stream.points_subscribers(),
-                   "clouds_published": self.stream.clouds_published, **self.colliders.diagnostics()}
+                   "clouds_published": self.stream.clouds_published,
+                   "camera_images_published": self.stream.camera.images_published, **self.colliders.diagnostics()}
         self._diag_pub.publish(diagnostics_message(f"{self.get_fully_qualified_name()}: simulation", snap, stats,
                                                    self.runner.intake.counts(), outputs))
         # the one-line status of the main job, every output.status_interval seconds (0: never)

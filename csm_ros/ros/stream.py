@@ -1,5 +1,5 @@
 """The per-step topics of `csm_node`: ``points``, ``fracture_events``, ``fracture_markers``,
-``/clock`` and the static frame on ``/tf_static``.
+``/clock``, the depth camera's (`csm_ros.ros.camera`) and the static frames on ``/tf_static``.
 
 `StreamPublishers` is the runner's `Outputs` (`csm_ros.runner.runner`): every method runs on the
 simulation thread, between steps, so it may read the simulation; nothing here runs on the
@@ -20,10 +20,13 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from csm_ros.ros import frames
 from csm_ros.ros import markers as mk
-from csm_ros.ros.pointcloud import (FRAGMENT_PALETTE, POINT_DTYPE, fracture_events_to_cloud,
+from csm_ros.ros.camera import CameraOutput, camera_transform
+from csm_ros.ros.pointcloud import (FRAGMENT_PALETTE, POINT_LAYOUTS, fracture_events_to_cloud, narrow_points,
                                     packed_points_to_cloud)
 from csm_ros.ros.staging import CloudStaging
+from csm_ros.runner.pacing import SimTimeGate
 from csm_ros.solver.commands.interactions import BarrierPlane, Cylinder, Grip, Projectile
+from csm_ros.solver.sensors.surface import SurfaceSelector
 
 #: QoS of /clock and /diagnostics. The streamed topics take theirs from the parameters
 #: (`output.points_*`: reliable, keep-last 2; `output.events_*`: reliable, keep-last 100, so a
@@ -31,7 +34,8 @@ from csm_ros.solver.commands.interactions import BarrierPlane, Cylinder, Grip, P
 DEFAULT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
 #: Parameters of the static transform of the simulation frame.
-FRAME_PARAMS = {"output.frame_id", "output.parent_frame_id", "output.frame_translation", "output.frame_rotation"}
+FRAME_PARAMS = {"output.frame_id", "output.parent_frame_id", "output.frame_translation", "output.frame_rotation",
+                "camera.enabled", "camera.position", "camera.orientation", "camera.frame_id"}
 #: Moving projectile and plane markers are refreshed at most this often [s, wall] ...
 MARKER_PERIOD = 0.1
 #: ... and all scene markers at least this often (late RViz subscribers see them too) [s, wall].
@@ -44,6 +48,24 @@ def qos_profile(reliability: str, depth: int, latched: bool = False) -> QoSProfi
     policy = ReliabilityPolicy.RELIABLE if reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth), reliability=policy,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+
+
+#: The ``sensor_data`` preset (``output.points_qos``, ``camera.qos``): best effort, keep last 5,
+#: volatile (rclpy's qos_profile_sensor_data).
+SENSOR_DATA_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5, reliability=ReliabilityPolicy.BEST_EFFORT,
+                             durability=DurabilityPolicy.VOLATILE)
+
+
+def points_qos(p) -> QoSProfile:
+    """QoS of ``points``: the ``sensor_data`` preset, or the ``output.points_*`` settings."""
+    if p.output_points_qos == "sensor_data":
+        return SENSOR_DATA_QOS
+    return qos_profile(p.output_points_reliability, p.output_points_depth, bool(p.output_points_latched))
+
+
+def camera_qos(p) -> QoSProfile:
+    """QoS of the camera topics: ``sensor_data``, or reliable, keep last 2, volatile."""
+    return SENSOR_DATA_QOS if p.camera_qos == "sensor_data" else qos_profile("reliable", 2)
 
 
 def stamp(t: float) -> Time:
@@ -59,9 +81,10 @@ class StreamPublishers:
     def __init__(self, node, params):
         self.node = node
         p = params
-        self._points_pub = node.create_publisher(
-            PointCloud2, "points", qos_profile(p.output_points_reliability, p.output_points_depth,
-                                               bool(p.output_points_latched)))
+        self._points_pub = node.create_publisher(PointCloud2, "points", points_qos(p))
+        self._points_gate = SimTimeGate()  # output.points_rate
+        self._surface = SurfaceSelector()  # output.points_surface_only
+        self.camera = CameraOutput(node, camera_qos(p))
         self._events_pub = node.create_publisher(
             PointCloud2, "fracture_events", qos_profile(p.output_events_reliability, p.output_events_depth))
         self.markers_pub = node.create_publisher(
@@ -95,6 +118,9 @@ class StreamPublishers:
     # -- Outputs ----------------------------------------------------------------------------------
     def restarted(self, sim) -> None:
         self._last_control_version = -1
+        self._points_gate.restart()
+        self._surface.invalidate()
+        self.camera.restart()
         self._fracture_marker_id = 0
         if self.markers_pub.get_subscription_count() > 0:
             self.markers_pub.publish(mk.marker_array([mk.delete_all(self.header(sim))]))
@@ -129,19 +155,23 @@ class StreamPublishers:
 
     # -- publishing -------------------------------------------------------------------------------
     def publish_frame(self, p) -> None:
-        """The static transform output.parent_frame_id -> output.frame_id on /tf_static (latched),
-        where tf2_ros is importable and a parent is set."""
+        """The static transforms on /tf_static (latched), where tf2_ros is importable:
+        output.parent_frame_id -> output.frame_id where a parent is set, and output.frame_id ->
+        camera.frame_id (the camera's pose) while the camera is on; sent together, so neither
+        replaces the other."""
         parent, child = str(p.output_parent_frame_id).lstrip("/"), str(p.output_frame_id).lstrip("/")
         log = self.node.get_logger()
-        if self._tf is None or not parent:
-            if parent:
-                log.warning(f"output.parent_frame_id '{parent}': no static transform without tf2_ros")
-            return
-        if parent == child:
+        out = []
+        if parent and self._tf is None:
+            log.warning(f"output.parent_frame_id '{parent}': no static transform without tf2_ros")
+        elif parent == child and parent:
             log.warning(f"output.parent_frame_id equals output.frame_id ('{child}'): no transform")
-            return
-        self._tf.broadcaster.sendTransform(
-            frames.static_transform(parent, child, p.output_frame_translation, p.output_frame_rotation))
+        elif parent:
+            out.append(frames.static_transform(parent, child, p.output_frame_translation, p.output_frame_rotation))
+        if p.camera_enabled and self._tf is not None and str(p.camera_frame_id).lstrip("/") != child:
+            out.append(camera_transform(p))
+        if out:
+            self._tf.broadcaster.sendTransform(out)
 
     def _clock_publisher(self, enabled: bool):
         """The /clock publisher while `output.publish_clock` is on (made on demand, destroyed when
@@ -169,11 +199,13 @@ class StreamPublishers:
         if self.node.runner_stopping():
             return
         header = self.header(sim)
-        want_points = self._points_pub.get_subscription_count() > 0 and (
-            first or again or sim.step_count % int(p.output_publish_every) == 0)
+        want_points = self._points_pub.get_subscription_count() > 0 and (first or again or self._points_due(sim))
         t0 = time.perf_counter()
-        if want_points:
-            self._staging.begin(sim)  # asynchronous on CUDA: overlaps with the publishes below
+        if report is not None and report.fractures:
+            self._surface.invalidate()
+        if want_points:  # asynchronous on CUDA: overlaps with the publishes below
+            self._staging.begin(sim, self._surface.flags(sim) if p.output_points_surface_only else None)
+        self.camera.begin(sim, force=first or again)  # (likewise)
         if first:
             self._publish_clock(sim, sim.time)
         if report is not None and report.fractures:
@@ -186,9 +218,24 @@ class StreamPublishers:
             # (on a GPU the host learns of a non-finite step late: the copy that just finished
             # came after the step's row, so a failed step is known here and its cloud withheld)
             if not sim.failed_unrecovered():
-                self._points_pub.publish(packed_points_to_cloud(header, data, len(data) // POINT_DTYPE.itemsize))
+                fields = str(p.output_points_fields)
+                data = narrow_points(data, fields)
+                self._points_pub.publish(packed_points_to_cloud(header, data, len(data) // POINT_LAYOUTS[fields].itemsize,
+                                                                fields))
                 self.clouds_published += 1
                 self.node.runner.meter.add_publish(1e3 * (time.perf_counter() - t0))
+        if not sim.failed_unrecovered():
+            self.camera.finish(Header(stamp=header.stamp, frame_id=str(p.camera_frame_id)))
+        else:
+            self.camera.discard()
+
+    def _points_due(self, sim) -> bool:
+        """A cloud after this step: every output.publish_every steps, or at output.points_rate
+        (simulated time) when that is above 0."""
+        p = sim.params
+        if float(p.output_points_rate) > 0.0:
+            return self._points_gate.due(sim.time, float(p.output_points_rate))
+        return sim.step_count % int(p.output_publish_every) == 0
 
     def _marker_sizes(self, sim) -> tuple[float, float]:
         """Plane square and fracture disc sizes [m] from the scene's initial extent."""

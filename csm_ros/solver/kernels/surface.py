@@ -1,15 +1,19 @@
 """Surface particles of the bodies and their fragments (`sensors/surface.py`, the surface-only cloud).
 
 Particle i is on the surface when, among the particles of its own fragment within `reach` body
-spacings of it in the *rest* configuration, fewer than `min_neighbours` are found, or their
-centroid lies more than `offset` spacings from it. Inside a body the neighbourhood is full and
-symmetric (centroid offset about 0, 18 neighbours within 1.5 spacings on a cubic lattice); on a
-face half of it is missing (offset about 0.38 spacings on a cubic lattice, 3/8 of the reach for
-a uniform density), on an edge or a corner more; a one-layer sheet is symmetric in its plane but
-has few neighbours. Rest positions make the test independent of the deformation (a continuous
-deformation maps the rest surface onto the deformed one), so it changes only with the topology:
-a fracture moves particles into new fragments, and the faces of the crack lose their neighbours
-across it.
+spacings (the median nearest-neighbour distance) of it in the *rest* configuration, fewer than
+`min_neighbours` are found, or their centroid lies more than `offset` spacings from it. Inside
+a body the neighbourhood is full and symmetric: the centroid offset is 0 on a lattice and noise
+on the bundled scenes' irregular samplings (2.5 spacings: about 45 neighbours, offsets at most
+0.34 spacings more than 2.5 spacings inside the tiny test bar and `bar`). On a face half of it
+is missing: 3/8 of the reach for a uniform density, 0.69 spacings or more for 99 % of the
+particles within 0.3 spacings of a face of those boxes; the particles about one spacing inside
+have 0.25-0.4, so the selected layer is about one spacing thick. Fragments of a few particles
+have too few neighbours and are all surface. (A sheet one particle thick with more than
+`min_neighbours` neighbours in its plane would be taken for interior: none of the scenes has
+one.) Rest positions make the test independent of the deformation (a continuous deformation maps
+the rest surface onto the deformed one), so it changes only with the topology: a fracture moves
+particles into new fragments, and the faces of the crack lose their neighbours across it.
 """
 
 import warp as wp

@@ -20,11 +20,11 @@ from csm_ros.solver.contact.particle_grid import ParticleGridBuilder
 from csm_ros.solver.step import host_threads
 
 #: Neighbourhood radius [body spacings].
-REACH = 1.5
+REACH = 2.5
 #: Centroid offset above which a particle is on the surface [body spacings].
-OFFSET = 0.25
-#: Fewer same-fragment neighbours within `REACH` than this: on the surface (thin parts).
-MIN_NEIGHBOURS = 10
+OFFSET = 0.5
+#: Fewer same-fragment neighbours within `REACH` than this: on the surface (small fragments).
+MIN_NEIGHBOURS = 12
 #: Steps after which the flags are computed again even if no count changed.
 REFRESH_STEPS = 60
 
