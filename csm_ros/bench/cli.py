@@ -11,6 +11,7 @@
     csm_bench node      --scene broken_heart --seconds S [--realtime-factor F]
     csm_bench conformance [--profile reference_2016|csm] [--run TEXT] [--frames N]
     csm_bench stability | accuracy | conformance   (csm_ros/bench/stability.py, accuracy.py, conformance.py)
+    csm_bench sensors   --scene NAME [--device DEV] [--width W --height H]   (depth camera, surface cloud)
 
 NAME: a bundled scene (``broken_heart``, ``bar``), a .yaml / reference .json file, or
 ``ref:NAME`` for a reference scene (``ref:brokenHeart``). Every subcommand prints a table under
@@ -38,6 +39,7 @@ EXTERNAL_SUBCOMMANDS = {
     "accuracy": "csm_ros.bench.accuracy",
     "conformance": "csm_ros.bench.conformance",
     "colliders": "csm_ros.bench.colliders",
+    "sensors": "csm_ros.bench.sensors",
 }
 
 

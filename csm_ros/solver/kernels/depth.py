@@ -47,10 +47,16 @@ class PinholeCamera:
 
 
 @wp.func
+def pixel_ray(cam: PinholeCamera, i: int, j: int):
+    """The ray of pixel (i, j) in the camera frame, scaled to optical z = 1."""
+    return wp.vec3((float(i) - cam.cx) / cam.fx, (float(j) - cam.cy) / cam.fy, 1.0)
+
+
+@wp.func
 def ray_sphere_depth(cam: PinholeCamera, i: int, j: int, c: wp.vec3, r: float):
     """Depth [m] (optical z) of the first intersection of pixel (i, j)'s ray with the sphere of
     centre c (camera frame) and radius r; -1 when the ray misses it."""
-    d = wp.vec3((float(i) - cam.cx) / cam.fx, (float(j) - cam.cy) / cam.fy, 1.0)
+    d = pixel_ray(cam, i, j)
     a = wp.dot(d, d)
     b = wp.dot(d, c)
     disc = b * b - a * (wp.dot(c, c) - r * r)
@@ -128,6 +134,4 @@ def depth_resolve(
         if key == EMPTY_KEY:
             points[k] = wp.vec3(nan, nan, nan)
         else:
-            i = k % cam.width
-            j = k / cam.width
-            points[k] = wp.vec3((float(i) - cam.cx) / cam.fx * z, (float(j) - cam.cy) / cam.fy * z, z)
+            points[k] = pixel_ray(cam, k % cam.width, k / cam.width) * z
