@@ -26,7 +26,7 @@ OFFSET = 0.5
 #: Fewer same-fragment neighbours within `REACH` than this: on the surface (small fragments).
 MIN_NEIGHBOURS = 12
 #: Steps after which the flags are computed again even if no count changed.
-REFRESH_STEPS = 60
+REFRESH_STEPS = 600
 
 
 class SurfaceSelector:
