@@ -201,3 +201,23 @@ def test_surface_of_a_box_and_after_a_split(device):
     layer2 = np.minimum(layer, np.round(np.minimum(np.abs(x - 0.25), np.abs(x - 0.30)) / spacing).astype(int))
     assert not np.any(flags2[layer2 >= 2])
     assert np.array_equal(flags2, _brute_surface(rest, frag, spacing))
+
+
+def test_bench_sensors_smoke(tmp_path):
+    """`csm_bench sensors` on a small box: every variant timed, the camera sees the body, the
+    surface cloud is a part of the particles."""
+    import json
+
+    from csm_ros.bench import cli
+    path = tmp_path / "box.yaml"
+    path.write_text("name: box\nparams:\n    solver.gravity: [0.0, 0.0, 0.0]\nbodies:\n  - name: box\n"
+                    "    shape: {type: box, size: [0.4, 0.3, 0.3]}\n    spacing: 0.05\n    mass: 0.01\n"
+                    "    clustering: {n_clusters: 4, neighbor_radius: 0.25}\n")
+    out = tmp_path / "r.json"
+    assert cli.main(["sensors", "--scene", str(path), "--device", "cpu", "--width", "40", "--height", "30",
+                     "--rounds", "2", "--block", "2", "--warmup", "1", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert set(r["stats"]) == {"step", "camera", "surface_flags", "cloud_all", "cloud_surface"}
+    for s in r["stats"].values():
+        assert s["count"] == 4 and 0 < s["median_ms"] <= s["max_ms"]
+    assert r["pixels_hit"] > 0 and 0 < r["surface_points"] < r["particles"]

@@ -14,4 +14,7 @@
 - `particle_grid` and `collision`: the contact grid, the broad phase and the particle contacts.
 - `fracture`: fracture detection; `grips`: grip planes; `impulse`: commanded impulses.
 - `tables`: the device tables of the interactions; `output`: the published per-particle fields.
+- `depth`: the virtual depth camera (particles splatted as spheres); `surface`: the surface
+  particles of each fragment (the surface-only cloud). Both run outside the step
+  (`csm_ros/solver/sensors`).
 """
