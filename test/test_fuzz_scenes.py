@@ -134,6 +134,9 @@ def param_values(draw, specs=PARAM_SPECS):
             v = draw(st.integers(int(spec.low), int(min(spec.high, spec.low + 50))))
         elif spec.kind == "vec3":
             v = draw(st.lists(_floats(spec.low, spec.high), min_size=3, max_size=3))
+        elif spec.kind == "quat":
+            v = draw(st.lists(_floats(spec.low, spec.high), min_size=4, max_size=4).filter(
+                lambda q: sum(x * x for x in q) > 1e-6))
         else:
             hi = spec.high if math.isfinite(spec.high) else spec.low + 10.0
             v = draw(_floats(spec.low, hi))
