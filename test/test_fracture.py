@@ -12,8 +12,8 @@ wp.init()
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else [])
 
 
-def pulled_bar(device, toughness, speed=1.5, plastic=False, **extra):
-    scene = box_scene(size=(1.2, 0.2, 0.2), spacing=0.04, n_clusters=12, seed=2)
+def pulled_bar(device, toughness, speed=1.5, plastic=False, size=(1.2, 0.2, 0.2), **extra):
+    scene = box_scene(size=size, spacing=0.04, n_clusters=12, seed=2)
     over = {"solver.device": device, "solver.gravity": (0, 0, 0), "fracture.enabled": True,
             "fracture.toughness": toughness, "material.stiffness": 0.5, "material.damping": 0.1, **extra}
     if plastic:

@@ -160,13 +160,17 @@ def test_depth_camera_follows_a_simulation(device):
 
 # -- surface selection ----------------------------------------------------------------------------
 def _brute_surface(rest, fragment, spacing):
+    """The rule of `kernels/surface.py` by brute force (every pair, in chunks of rows)."""
     from csm_ros.solver.sensors.surface import MIN_NEIGHBOURS, OFFSET, REACH
-    d = rest[None, :, :] - rest[:, None, :]
-    near = ((d ** 2).sum(-1) <= (REACH * spacing) ** 2) & (fragment[None, :] == fragment[:, None])
-    np.fill_diagonal(near, False)
-    count = near.sum(1)
-    offset = np.linalg.norm((d * near[..., None]).sum(1), axis=1)
-    return (count < MIN_NEIGHBOURS) | (offset > OFFSET * spacing * count)
+    out = np.zeros(len(rest), bool)
+    for a in range(0, len(rest), 256):
+        d = rest[None, :, :] - rest[a:a + 256, None, :]
+        near = ((d ** 2).sum(-1) <= (REACH * spacing) ** 2) & (fragment[None, :] == fragment[a:a + 256, None])
+        near[np.arange(near.shape[0]), np.arange(a, a + near.shape[0])] = False
+        count = near.sum(1)
+        offset = np.linalg.norm(np.einsum("ij,ijk->ik", near.astype(np.float64), d), axis=1)
+        out[a:a + 256] = (count < MIN_NEIGHBOURS) | (offset > OFFSET * spacing * count)
+    return out
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -221,3 +225,37 @@ def test_bench_sensors_smoke(tmp_path):
     for s in r["stats"].values():
         assert s["count"] == 4 and 0 < s["median_ms"] <= s["max_ms"]
     assert r["pixels_hit"] > 0 and 0 < r["surface_points"] < r["particles"]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_surface_after_a_real_fracture(device):
+    """A bar pulled apart (the fracture test's set-up): after it breaks, the selection is
+    computed again, equals the rule on the new fragments, and the particles it adds lie at the
+    crack (near a fracture event along the bar), not elsewhere."""
+    from csm_ros.solver.contact.collisions import body_spacing
+    from csm_ros.solver.sensors.surface import SurfaceSelector
+    from test_fracture import pulled_bar
+    sim = pulled_bar(device, 0.1, size=(1.2, 0.44, 0.44))  # thick enough to have an inside
+    sel = SurfaceSelector()
+    n0 = sim.particle_count
+    before = sel.flags(sim).numpy()[:n0].astype(bool)
+    events = []
+    for _ in range(60):
+        events += sim.step().fractures
+        if sim.solver.fragment_count >= 2:
+            break
+    assert sim.solver.fragment_count >= 2 and events
+    n = sim.particle_count
+    after = sel.flags(sim).numpy()[:n].astype(bool)
+    assert sel.computations == 2
+    rest = sim.state.topology.rest_positions.numpy()[:n].astype(np.float64)
+    frag = sim.state.particle_fragment.numpy()[:n]
+    spacing = body_spacing(sim.scene.bodies[0].positions)
+    assert np.array_equal(after, _brute_surface(rest, frag, spacing))
+    # particles that kept their row (no cloning before them) and became surface: at the crack
+    m = min(n0, n)
+    new = np.flatnonzero(after[:m] & ~before[:m])
+    assert len(new) >= 10
+    cracks = np.array([e.location[0] for e in events])
+    near = np.min(np.abs(rest[new, 0][:, None] - cracks[None, :]), axis=1) < 0.25
+    assert near.mean() > 0.8
