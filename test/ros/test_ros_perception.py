@@ -219,6 +219,15 @@ def test_surface_cloud_sensor_qos_fields_and_rate(client, scene_file):
     assert np.allclose(np.diff(stamps), 0.1, atol=1.5 / 60)  # output.points_rate 10 Hz of simulated time
 
 
+def test_camera_images_counted_in_diagnostics(client):
+    from diagnostic_msgs.msg import DiagnosticArray
+    diagnostics = client.listen(DiagnosticArray, "/diagnostics")
+    msg = diagnostics.wait(lambda m: len(m) >= 2, 20)[-1]
+    (status,) = [st for st in msg.status if st.name.startswith(NODE + ":")]
+    values = {kv.key: kv.value for kv in status.values}
+    assert int(values["camera_images_published"]) >= 4  # (the image test before this one saw 4)
+
+
 def test_camera_parameters_refused_together(client):
     (result,) = client.set_parameters(NODE, {"camera.near": 500.0})
     assert not result.successful and "camera.far" in result.reason
