@@ -104,10 +104,9 @@ def test_parameter_dump_then_load_changes_nothing(client, node, diagnostics, tmp
     results = wait_future(pc.load_parameter_file(str(path)), 30).results
     from rclpy.parameter import parameter_dict_from_yaml_file
     names = list(parameter_dict_from_yaml_file(str(path)))
-    read_only = {"solver.seed", "contact.particle_radius", "start_type_description_service",
-                 "output.points_reliability", "output.points_depth", "output.events_reliability",
-                 "output.events_depth", "commands.queue_depth", "colliders", "collider_poses.tf_rate",
-                 "output.points_latched", "output.markers_latched"}
+    from csm_ros.spec.params import PARAM_SPECS
+    read_only = {s.name for s in PARAM_SPECS if s.read_only} | {"start_type_description_service"}
+    assert {"solver.seed", "output.points_depth", "camera.qos"} <= read_only
     failed = {n: r.reason for n, r in zip(names, results) if not r.successful}
     assert set(failed) <= read_only, failed
     assert all("read-only" in reason for reason in failed.values()), failed
