@@ -73,10 +73,10 @@ def mirror_buffers(sim, monkeypatch):
     return lambda: list(sim.solver.mirror.host_buffers()) + made
 
 
-def with_colliders(device):
+def with_colliders(device, **params):
     """The dropped box over a static box collider, with a grasping sphere moved into its top
     face by a pose sample every step (as a robot streams them)."""
-    sim = dropped_box(device)
+    sim = dropped_box(device, **params)
     sim.control.add("table", Collider("box", (1.0, 0.2, 1.0), position=(0.0, -0.35, 0.0)))
     finger = Collider("sphere", (0.06,), position=(0.0, 0.25, 0.0), grasp=True)
     sim.control.add("finger", finger)
@@ -98,12 +98,14 @@ def test_free_running_loop_reads_nothing_from_the_device_between_steps(monkeypat
     """Steps replayed from the graph read nothing; with fracture, not even across a buffer
     growth (the buffers grow ahead of need, their copies follow the steps on the device);
     with colliders moved every step, neither for their poses nor for their wrenches, which
-    arrive for every step, with its index and end time."""
+    arrive for every step, with its index and end time; nor when checkpoints are taken
+    (device copies, every 0.1 s here: several in the loop)."""
     arrived = None
+    every = {"solver.checkpoint_interval": 0.1}
     if case == "colliders":
-        sim, step, arrived = with_colliders(device)
+        sim, step, arrived = with_colliders(device, **every)
     else:
-        sim = dropped_box(device) if case == "elastic" else pulled_bar(device, 0.05)
+        sim = dropped_box(device, **every) if case == "elastic" else pulled_bar(device, 0.05, **every)
         step = sim.step
     for _ in range(CAPTURE_AFTER_STEPS + 2):
         step()
@@ -111,6 +113,7 @@ def test_free_running_loop_reads_nothing_from_the_device_between_steps(monkeypat
     waits, throttled = sim.solver.mirror.waits, sim.solver.mirror.throttle_waits
     grown = sim.solver.fracture.grown if case == "fracture" else 0
     first = sim.step_count + 1
+    taken = sim.checkpoints.taken
     reports = []
     reads.active = True
     for _ in range(60):
@@ -125,6 +128,7 @@ def test_free_running_loop_reads_nothing_from_the_device_between_steps(monkeypat
     if device == "cpu":
         assert throttled == 0
     assert sim.solver.mirror.in_flight <= MAX_LEAD
+    assert sim.checkpoints.taken - taken >= 5  # (60 steps of 1/60 s)
     launches = [r.launch for r in reports]
     fractures = sum(len(r.fractures) for r in reports)  # (resolving the reports afterwards waits)
     if arrived is not None:

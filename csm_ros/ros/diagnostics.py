@@ -70,6 +70,8 @@ def diagnostic_values(snap: Snapshot, stats: dict, intake: dict, outputs: dict) 
         "graph_captures": snap.graph_captures,
         "nonfinite_recoveries": snap.recoveries,
         "last_recovery": snap.last_recovery[1] if snap.last_recovery is not None else "",
+        "last_recovery_back_s": f"{snap.last_recovery_back[0]:.6f}",
+        "last_recovery_back_steps": snap.last_recovery_back[1],
         "particle_buffer_use": f"{snap.particles / max(snap.particle_capacity, 1):.3f}",
         "cluster_buffer_use": f"{snap.clusters / max(snap.cluster_capacity, 1):.3f}",
         **outputs,

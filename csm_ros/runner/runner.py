@@ -128,6 +128,7 @@ class Runner:
         self._fragments = 1
         self._recoveries = 0
         self._last_recovery: tuple[float, str] | None = None
+        self._last_recovery_back = (0.0, 0)  # (simulated seconds [s], steps) the latest recovery went back
         self._status = "running"
         self._scene_name = scene_name
         # the scene it runs once the queued reload (if any) is done, and whether one is loading now
@@ -225,7 +226,8 @@ class Runner:
             cluster_capacity=int(getattr(model, "cluster_capacity", 1)), fractures_total=self._fractures_total,
             interactions=len(interactions), projectiles=sum(isinstance(i, Projectile) for i in interactions),
             projectiles_expired=sim.control.expired_projectiles, graph_captures=self._captures,
-            recoveries=self._recoveries, last_recovery=self._last_recovery, fell_behind=self.pacer.behind_count)
+            recoveries=self._recoveries, last_recovery=self._last_recovery, fell_behind=self.pacer.behind_count,
+            last_recovery_back=self._last_recovery_back)
 
     def _publish_snapshot(self) -> None:
         self.snapshot = self._snapshot()
@@ -404,6 +406,9 @@ class Runner:
         text = recovery.describe()
         self._recoveries += 1
         self._last_recovery = (time.monotonic(), text)
+        # (the simulated time, /clock and every stamp continue from the restored time: they run
+        # back by back_s, which this log line and /diagnostics say; docs/NODE.md)
+        self._last_recovery_back = (float(recovery.back_s), int(recovery.back_steps))
         self.log.error(text)
         if recovery.reverted:
             self.outputs.mirror({name: old for name, (_, old) in recovery.reverted.items()})

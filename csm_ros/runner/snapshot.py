@@ -29,6 +29,9 @@ class Snapshot:
         graph_captures: CUDA graph captures so far (0 on the CPU).
         recoveries: non-finite or runaway states recovered from.
         last_recovery: (monotonic wall time [s], description) of the latest recovery, or None.
+        last_recovery_back: how far back the latest recovery went: (simulated seconds [s],
+            steps); (0.0, 0) before the first. The simulated time, /clock and the stamps
+            continue from the restored time (docs/NODE.md "Non-finite states").
         fell_behind: how often pacing gave up catching up with the wall clock.
     """
 
@@ -52,3 +55,4 @@ class Snapshot:
     recoveries: int
     last_recovery: tuple[float, str] | None
     fell_behind: int
+    last_recovery_back: tuple[float, int] = (0.0, 0)

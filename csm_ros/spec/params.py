@@ -86,6 +86,10 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("solver.cpu_threads", "int", 0, "1",
               "host threads of a CPU step (0: every core this process may run on; 1: one thread); results "
               "do not depend on it; ignored on CUDA", 0, 1024),
+    ParamSpec("solver.checkpoint_interval", "float", 1.0, "s",
+              "simulated time between the checkpoints (device copies of the state) that a recovery from a "
+              "non-finite or runaway state goes back to; 0: as often as the device lets the host confirm them",
+              0.0, 3600.0),
     ParamSpec("solver.seed", "int", 0, "1",
               "added to every body's clustering seed (k-means seeding); 0 keeps the scene's clusters", 0, 2**31 - 1,
               read_only=True),

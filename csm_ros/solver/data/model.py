@@ -167,6 +167,12 @@ def copy_rows(dst: wp.array, src: np.ndarray) -> None:
     wp.copy(dst, wp.array(host, dtype=dst.dtype, device="cpu", copy=False), count=n)
 
 
+def copy_prefix(dst: wp.array, src: wp.array) -> None:
+    """Copy the leading ``min(len(dst), len(src))`` rows of the device array `src` into `dst`
+    (same device and dtype): one copy in stream order on a GPU, nothing waits for it."""
+    wp.copy(dst, src, count=min(dst.shape[0], src.shape[0]))
+
+
 def cluster_bodies(scene, seed: int = 0) -> Topology:
     """Cluster every body of a `SceneSpec` on its own (or take its explicit clusters); `seed`
     (``solver.seed``) is added to each body's own clustering seed, so 0 keeps the scene's

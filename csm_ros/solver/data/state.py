@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from csm_ros.solver.data.model import copy_rows
+from csm_ros.solver.data.model import copy_prefix, copy_rows
 from csm_ros.solver.topology.topology_arrays import TopologyArrays
 
 #: particle_flags bit: the particle is kinematic (driven by a grip, skips shape matching).
@@ -110,8 +110,17 @@ class State:
             old = getattr(self, name)
             new = wp.zeros(model.particle_capacity if name in PARTICLE_FIELDS else model.cluster_capacity,
                            dtype=field_dtype(model, kind), device=self.device)
-            wp.copy(new, old, count=min(old.shape[0], new.shape[0]))
+            copy_prefix(new, old)
             setattr(self, name, new)
+
+    def copy_from(self, other: "State") -> None:
+        """Make this state's device arrays (and its topology's) a copy of `other`'s - a state
+        of the same device, precision and capacities - by device-to-device copies in stream
+        order (nothing waits for them; the host fields and live counts are not copied: the
+        caller keeps those). A checkpoint (`step/checkpoint.py`) is taken this way."""
+        for name in list(PARTICLE_FIELDS) + list(CLUSTER_FIELDS) + ["sim_time"]:
+            copy_prefix(getattr(self, name), getattr(other, name))
+        self.topology.copy_from(other.topology)
 
     @property
     def particle_count(self) -> int:

@@ -16,20 +16,27 @@ fragments, commands) to the new device.
 Non-finite states: every step ends with a device check of the positions and velocities
 (`kernels/health.py`). When it finds an inf or NaN, or a runaway state that is still finite (a
 particle faster than `health.MAX_SPEED` or farther than `health.MAX_DISTANCE` from the origin),
-the simulation goes back to its last
-checkpoint (a host copy taken before the first step and before every parameter change, so
-at most one per step) with the parameters in force then: the change that preceded the
-failure is refused, the report of the step during which the host learnt of it carries a
-`Recovery`, a RuntimeWarning says what happened and `recoveries` counts it. Commands
-(impulses, interactions) are not undone.
+the simulation goes back to its last confirmed checkpoint (`step/checkpoint.py`: device copies
+of the whole state, topology included, taken before the first step, before every parameter
+change and every ``solver.checkpoint_interval`` seconds of simulated time) with the parameters
+in force then: a change made since is refused, the report of the step during which the host
+learnt of it carries a `Recovery` (how far back it went, in seconds and steps), a
+RuntimeWarning says what happened and `recoveries` counts it. Commands (impulses,
+interactions) are not undone. The simulated time continues from the restored time: it runs
+back by `Recovery.back_s` (a consumer that published it, as the node does on /clock, says so).
+A step that is rolled back because it failed (the failing step and those submitted after it)
+reports no fracture events; its report, if it is the one carrying the `Recovery`, has the
+restored state's counts.
 
 The host does not wait for a step to learn whether it stayed finite: the flag travels in the
 step's row of the solver's `mirror.StepMirror`, read once it has arrived. On the CPU that is
 right after the step; on a GPU up to `mirror.MAX_LEAD` steps later, so the steps submitted
 after the failing one are discarded with it (the checkpoint is older than all of them). A
-checkpoint is only ever taken of a state known to be finite: a parameter change first waits
-for the steps in flight and, if one of them failed, recovers before it applies (the refused
-change reverted, the new one kept; the next step's report carries that `Recovery`).
+recovery only ever goes back to a checkpoint of a state known to be finite: a periodic one is
+pending until its step's row has arrived finite (`checkpoint.Checkpoints`); a parameter change
+first waits for the steps in flight and, if one of them failed, recovers before it applies
+(the refused change reverted, the new one kept; the next step's report carries that
+`Recovery`).
 """
 
 from __future__ import annotations
@@ -46,6 +53,7 @@ from csm_ros.solver.commands.interactions import BarrierPlane, Projectile, inter
 from csm_ros.solver.contact.collisions import body_spacing
 from csm_ros.solver.data.model import Model, check_memory, cluster_bodies, resolve_device
 from csm_ros.solver.data.state import State, initial_host_state
+from csm_ros.solver.step.checkpoint import Checkpoints, Snapshot
 from csm_ros.solver.step.solver import Solver, StepReport
 from csm_ros.spec.params import PARAM_SPECS, SimParams, apply_overrides
 
@@ -64,46 +72,42 @@ def scene_interactions(scene) -> dict:
 
 
 @dataclass
-class Snapshot:
-    """Host copy of everything a simulation needs to continue from one step boundary.
-
-    Attributes:
-        host: live rows of the state arrays (`State.to_host`).
-        topology: the host `Topology` those rows belong to.
-        time: simulated time [s]; step: steps taken; next_fragment_id: next unused fragment id.
-        fragments: separate pieces; params: the parameters in force.
-        toughness_key: `State.toughness_key` (the grips the toughness multipliers belong to).
-    """
-
-    host: dict
-    topology: object
-    time: float
-    step: int
-    next_fragment_id: int
-    fragments: int
-    params: object
-    toughness_key: tuple | None = None
-
-
-@dataclass
 class Recovery:
     """What the non-finite policy did after a step (see the module docstring).
 
     Attributes:
-        step: the step whose state was non-finite; time: its end time [s].
-        restored_step: the step the checkpoint was taken at (the simulation continues from it).
+        step: the step whose state was non-finite (or ran away); time: its end time [s].
+        restored_step: the step the checkpoint was taken at (the simulation continues from it);
+            restored_time: its time [s].
         reverted: dotted parameter name -> (refused value, restored value).
+        from_step: the newest step submitted when the host learnt of the failure (on a GPU up to
+            `mirror.MAX_LEAD` steps after `step`); from_time: its end time [s], the latest
+            simulated time a consumer may have published.
     """
 
     step: int
     time: float
     restored_step: int
     reverted: dict
+    restored_time: float = 0.0
+    from_step: int = -1
+    from_time: float = 0.0
+
+    @property
+    def back_steps(self) -> int:
+        """Steps the simulation went back (from `from_step` to `restored_step`)."""
+        return max(self.from_step, self.step) - self.restored_step
+
+    @property
+    def back_s(self) -> float:
+        """Simulated time the simulation went back [s] (from `from_time` to `restored_time`)."""
+        return max(self.from_time, self.time) - self.restored_time
 
     def describe(self) -> str:
         refused = ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in self.reverted.items()) or "no parameter change"
-        return (f"non-finite positions or velocities after step {self.step} (t = {self.time:.4g} s): restored the "
-                f"checkpoint of step {self.restored_step}; reverted: {refused}")
+        return (f"non-finite or runaway positions or velocities after step {self.step} (t = {self.time:.4g} s): "
+                f"restored the checkpoint of step {self.restored_step} (t = {self.restored_time:.4g} s), "
+                f"{self.back_s:.4g} s and {self.back_steps} steps back; reverted: {refused}")
 
 
 #: Default collision radius in median particle spacings of the body.
@@ -147,7 +151,8 @@ class Simulation:
         #: Number of recoveries from a non-finite state; `last_recovery`: the latest `Recovery`.
         self.recoveries = 0
         self.last_recovery: Recovery | None = None
-        self._checkpoint: Snapshot | None = None
+        #: the checkpoints a recovery goes back to (`step/checkpoint.py`)
+        self.checkpoints = Checkpoints()
         self._unreported: Recovery | None = None  # a recovery made outside a step, for the next report
         check_memory(sum(len(b.positions) for b in scene.bodies), self.device)
         self._initial_topology = cluster_bodies(scene, int(self.params.solver_seed))
@@ -190,15 +195,19 @@ class Simulation:
     def step(self, *, profile: bool = False) -> StepReport:
         """Advance one step of ``solver.dt``; with `guard`, recover from a non-finite result
         (the report's ``recovery`` is then set)."""
-        if self.guard and self._checkpoint is None:
-            self._checkpoint = self.snapshot()
+        if self.guard and self.checkpoints.confirmed is None:
+            self.checkpoints.take(self, confirmed=True)
         report = self.solver.step(self.state, self.control, profile=profile)
         if self.guard:
             bad = self.solver.first_nonfinite_step()  # (never waits: the rows that have arrived)
             if bad is not None:
                 report.recovery = self._recover(bad)
-            elif self._unreported is not None:
-                report.recovery, self._unreported = self._unreported, None
+                # (this step is discarded with the failing one: no events, the restored counts)
+                report.discard((self.state.particle_count, self.state.cluster_count, self.solver.fragment_count))
+            else:
+                if self._unreported is not None:
+                    report.recovery, self._unreported = self._unreported, None
+                self.checkpoints.update(self, float(self.params.solver_checkpoint_interval))
         return report
 
     def failed_unrecovered(self) -> bool:
@@ -216,14 +225,17 @@ class Simulation:
         return self.solver.prepare(self.state)
 
     def _recover(self, bad_step: int) -> Recovery:
-        snap = self._checkpoint
+        """Go back to the confirmed checkpoint (the pending one is of a discarded state)."""
+        self.checkpoints.discard_pending()
+        snap = self.checkpoints.confirmed.snapshot()  # (the one host read of a recovery)
         reverted = {}
         for spec in PARAM_SPECS:
             new, old = self.params.get(spec.name), snap.params.get(spec.name)
             if new != old and spec.name != "solver.device":
                 reverted[spec.name] = (new, old)
         dt = float(self.params.solver_dt)
-        rec = Recovery(bad_step, self.state.time - dt * (self.state.step - bad_step), snap.step, reverted)
+        rec = Recovery(bad_step, self.state.time - dt * (self.state.step - bad_step), snap.step, reverted,
+                       restored_time=snap.time, from_step=self.state.step, from_time=self.state.time)
         self.restore(snap)
         self.recoveries += 1
         self.last_recovery = rec
@@ -263,16 +275,17 @@ class Simulation:
         changed). With
         `guard`, the state before the change is kept as the checkpoint to recover to."""
         device = resolve_device(params.solver_device)
-        if self.guard and params != self.params and self._checkpoint is not None and self.solver.nonfinite():
+        if self.guard and params != self.params and self.checkpoints.confirmed is not None and self.solver.nonfinite():
             # a step in flight failed: recover first (refusing the change it ran under), then
             # apply what this call changes on top of the restored parameters
             failed = self.params
             self._unreported = self._recover(self.solver.first_nonfinite_step())
             params = apply_overrides(self.params, {spec.name: params.get(spec.name) for spec in PARAM_SPECS
                                                    if params.get(spec.name) != failed.get(spec.name)})
-        if self.guard and params != self.params and (self._checkpoint is None
-                                                     or self._checkpoint.step != self.state.step):
-            self._checkpoint = self.snapshot()
+        if self.guard and params != self.params:
+            # (`nonfinite` above waited for every step in flight: they all ended finite)
+            self.checkpoints.confirm_all()
+            self.checkpoints.take(self, confirmed=True)
         self.params = params
         self._limit_projectiles()
         if device != self.device or params.solver_precision != self.model.precision.name:
@@ -293,7 +306,7 @@ class Simulation:
                 self.control.remove(name)
         for name, item in self._scene_interactions.items():
             self.control.add(name, copy.deepcopy(item))
-        self._checkpoint = None
+        self.checkpoints.clear()
         self._build_initial()
 
     def to_device(self, device: str) -> None:

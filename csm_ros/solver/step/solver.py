@@ -78,6 +78,11 @@ class StepReport:
         self._fractures, self._counts, self._resolve = fractures or [], counts, resolve
         self.recovery = None
 
+    def discard(self, counts: tuple) -> None:
+        """The step was rolled back (`Simulation`): it reports no fracture events and `counts`
+        (particles, clusters, fragments) of the state the simulation continues from."""
+        self._fractures, self._counts, self._resolve = [], tuple(counts), None
+
     def _resolved(self) -> None:
         if self._resolve is not None:
             resolve, self._resolve = self._resolve, None
@@ -443,11 +448,14 @@ class Solver:
         self.use_graph, self._graph = False, None
 
     def _step_result(self, step: int):
+        """(events, counts) of step `step`; a step at or after the first non-finite one is
+        discarded by the recovery (`Simulation`), so it reports no events."""
         res = self.fracture.result(step)
         if res is None:
             return [], (0, 0, self.fragment_count)
         c = res["counters"]
-        return res["events"], (int(c[ftk.LIVE_PARTICLES]), int(c[ftk.LIVE_CLUSTERS]), int(c[ftk.PIECES]))
+        events = res["events"] if self._first_nonfinite is None or step < self._first_nonfinite else []
+        return events, (int(c[ftk.LIVE_PARTICLES]), int(c[ftk.LIVE_CLUSTERS]), int(c[ftk.PIECES]))
 
     # -- what the host learns from the steps (`mirror.StepMirror`) -----------------------------
     def _adopt(self, rows) -> None:

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from csm_ros.solver.data.model import copy_rows
+from csm_ros.solver.data.model import copy_prefix, copy_rows
 from csm_ros.solver.kernels.active import ACTIVE_SLOTS
 from csm_ros.solver.kernels.reductions import launch_per_cluster
 from csm_ros.solver.topology.topology import Topology
@@ -106,7 +106,20 @@ class TopologyArrays:
         old = {name: getattr(self, name) for name in self._array_names()}
         self._allocate(capacities)
         for name, arr in old.items():
-            wp.copy(getattr(self, name), arr, count=min(arr.shape[0], getattr(self, name).shape[0]))
+            copy_prefix(getattr(self, name), arr)
+
+    def copy_from(self, other: "TopologyArrays") -> None:
+        """Copy every device array of `other` (same device, precision and capacities) into this
+        one's, in stream order (no wait); the host's live counts are left as they are (a
+        checkpoint sets them from its copy of `active` when it is read, `adopt_device_counts`)."""
+        for name in self._array_names():
+            copy_prefix(getattr(self, name), getattr(other, name))
+
+    def adopt_device_counts(self) -> None:
+        """Read the live counts from `active` (a host read: waits for the copies into it) and mark
+        the host topology stale, so `host` downloads the arrays."""
+        self._pending = None
+        self.set_counts(self.active.numpy(), True)
 
     def _array_names(self) -> list[str]:
         return [k for k, v in vars(self).items() if isinstance(v, wp.array)]

@@ -1,0 +1,184 @@
+"""Checkpoints: what a recovery from a non-finite or runaway state goes back to (`Simulation`).
+
+A checkpoint is a second `State` on the simulation's device, with the same capacities, that the
+live state - particles, clusters and the whole device topology with its live counts (`active`) -
+is copied into by device-to-device copies queued behind the step (`State.copy_from`), plus a
+copy of the fracture stage's counters (next fragment id, pieces) and the host values of that
+step boundary (time, step, parameters). Taking one reads nothing from the device and waits for
+nothing, so the free-running loop stays host-free (`mirror.py`); only a recovery reads it back
+(`Checkpoint.snapshot`, a host copy that `Simulation.restore` continues from).
+
+Two slots: the *confirmed* checkpoint, of a step the host knows ended finite, and a *pending*
+one, taken after a step whose mirror row has not arrived yet (on a GPU up to `mirror.MAX_LEAD`
+steps later). The pending one becomes the confirmed one once that row shows a finite state; if
+the row shows the failure, the pending copy is of a discarded state and is never used. A new
+checkpoint is taken every ``solver.checkpoint_interval`` seconds of simulated time (once the
+previous one is confirmed), so a recovery goes back at most about the interval plus
+`mirror.MAX_LEAD` steps; also before every parameter change (the host has then waited for the
+steps in flight, so it is confirmed at once) and before the first step.
+
+Buffer growth and topology changes (fracture) keep a checkpoint valid: it holds its own copy of
+the topology and of the capacities it was taken at; a slot is reallocated when the live state's
+device, precision or capacities differ from its own, and a recovery re-uploads the checkpoint's
+topology into the live buffers (which are at least as large).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import warp as wp
+
+from csm_ros.solver.data.state import State
+from csm_ros.solver.kernels import topology_change as ftk
+
+
+@dataclass
+class Snapshot:
+    """Host copy of everything a simulation needs to continue from one step boundary.
+
+    Attributes:
+        host: live rows of the state arrays (`State.to_host`).
+        topology: the host `Topology` those rows belong to.
+        time: simulated time [s]; step: steps taken; next_fragment_id: next unused fragment id.
+        fragments: separate pieces; params: the parameters in force.
+        toughness_key: `State.toughness_key` (the grips the toughness multipliers belong to).
+    """
+
+    host: dict
+    topology: object
+    time: float
+    step: int
+    next_fragment_id: int
+    fragments: int
+    params: object
+    toughness_key: tuple | None = None
+
+
+class Checkpoint:
+    """One slot: a device copy of a state at a step boundary.
+
+    Attributes:
+        state: the device copy (`State` of the slot's device, precision and capacities; its host
+            live counts are set only when it is read back).
+        counters: int [ftk.COUNTER_SLOTS] copy of the fracture stage's counters, or None when
+            the simulation had no fracture stage (then `next_fragment_id` and `fragments` hold
+            the host values).
+        time: simulated time [s]; step: steps taken; params: the parameters in force;
+        toughness_key: `State.toughness_key`; next_fragment_id, fragments: see `counters`.
+    """
+
+    def __init__(self, model):
+        self.state = State(model)
+        self.capacities = tuple(model.capacities)
+        self.counters = None
+        self.has_counters = False
+        self.time, self.step, self.params = 0.0, 0, None
+        self.toughness_key, self.next_fragment_id, self.fragments = None, 1, 1
+
+    def fits(self, model) -> bool:
+        """Whether this slot can take a copy of a state of `model` (device, precision, capacities)."""
+        return (self.state.device == model.device and self.state.precision.name == model.precision.name
+                and self.capacities == tuple(model.capacities))
+
+    def take(self, state, solver, params) -> None:
+        """Copy `state` (and `solver`'s fracture counters) into this slot: device copies only."""
+        self.state.copy_from(state)
+        fracture = solver.fracture
+        self.has_counters = fracture is not None
+        if fracture is not None:
+            if self.counters is None:
+                self.counters = wp.zeros(ftk.COUNTER_SLOTS, dtype=int, device=state.device)
+            wp.copy(self.counters, fracture.counters)
+        else:
+            self.next_fragment_id, self.fragments = int(state.next_fragment_id), int(solver.fragment_count)
+        self.time, self.step, self.params, self.toughness_key = state.time, state.step, params, state.toughness_key
+
+    def snapshot(self) -> Snapshot:
+        """The host copy of this checkpoint (reads the device: a recovery's work, never a step's)."""
+        s = self.state
+        s.topology.adopt_device_counts()
+        next_id, pieces = self.next_fragment_id, self.fragments
+        if self.has_counters:
+            c = self.counters.numpy()
+            next_id, pieces = int(c[ftk.NEXT_FRAGMENT]), int(c[ftk.PIECES])
+        return Snapshot(s.to_host(), s.topology.host(), self.time, self.step, next_id, pieces, self.params,
+                        self.toughness_key)
+
+
+class Checkpoints:
+    """The confirmed and the pending checkpoint of a simulation (module docstring).
+
+    Attributes:
+        taken: checkpoints taken so far (for the tests and the benchmarks).
+    """
+
+    def __init__(self):
+        self._slots: list[Checkpoint | None] = [None, None]
+        self._confirmed: int | None = None  # slot index of the confirmed checkpoint
+        self._pending: int | None = None  # slot index of a checkpoint whose step's row is awaited
+        self.taken = 0
+
+    def clear(self) -> None:
+        """Forget every checkpoint (a reset: the next step takes a new one first)."""
+        self._confirmed = self._pending = None
+
+    @property
+    def confirmed(self) -> Checkpoint | None:
+        """The newest checkpoint of a state known to be finite (None before the first)."""
+        return self._slots[self._confirmed] if self._confirmed is not None else None
+
+    @property
+    def latest_time(self) -> float | None:
+        """Simulated time [s] of the newest checkpoint, pending or confirmed (None: none)."""
+        index = self._pending if self._pending is not None else self._confirmed
+        return self._slots[index].time if index is not None else None
+
+    def take(self, sim, *, confirmed: bool) -> None:
+        """Copy `sim`'s state into the slot that is not the confirmed one; `confirmed`: the caller
+        knows the state is finite (it waited for every step), else it is pending until
+        `update` sees its step's row. Nothing is taken when the confirmed checkpoint is already of
+        this step (so the parameters of the first of several changes at one step are kept)."""
+        current = self.confirmed
+        if current is not None and current.step == sim.state.step and current.time == sim.state.time:
+            self._pending = None
+            return
+        index = 1 if self._confirmed == 0 else 0
+        slot = self._slots[index]
+        if slot is None or not slot.fits(sim.model):
+            slot = self._slots[index] = Checkpoint(sim.model)
+            slot.capacities = tuple(sim.model.capacities)
+        slot.take(sim.state, sim.solver, sim.params)
+        self.taken += 1
+        if confirmed:
+            self._confirmed, self._pending = index, None
+        else:
+            self._pending = index
+
+    def update(self, sim, interval: float) -> None:
+        """After a step that did not fail (host values only, no device read): confirm the pending
+        checkpoint once its step's row has arrived finite, and take a new pending one when the
+        newest is `interval` seconds of simulated time old or older (and none is pending)."""
+        if self._pending is not None:
+            last_read = sim.solver.mirror.last_read
+            if last_read is None or last_read < self._slots[self._pending].step:
+                return
+            self._confirmed, self._pending = self._pending, None
+        latest = self.latest_time
+        dt = float(sim.params.solver_dt)
+        if latest is None or sim.state.time - latest >= interval - 0.5 * dt:
+            self.take(sim, confirmed=False)
+
+    def discard_pending(self) -> None:
+        """The pending checkpoint is of a state that failed (or was discarded): drop it."""
+        self._pending = None
+
+    def confirm_all(self) -> None:
+        """Every submitted step is known to be finite (the host waited for them): confirm the
+        pending checkpoint."""
+        if self._pending is not None:
+            self._confirmed, self._pending = self._pending, None
+
+    def __len__(self) -> int:
+        return int(self._confirmed is not None) + int(self._pending is not None)
+

@@ -1,0 +1,132 @@
+"""Recovery from a non-finite state goes back a bounded distance (`step/checkpoint.py`).
+
+* A NaN after 5 s of simulated time without any parameter change goes back at most about
+  ``solver.checkpoint_interval`` (not to t = 0), and the `Recovery` says exactly how far.
+* A checkpoint stays valid across buffer growth and topology changes (fracture) between it and
+  the failure: the recovery restores the state of its step exactly.
+* A step rolled back because it failed reports no fracture events (issue 24, bug 2).
+"""
+
+import warnings
+
+import numpy as np
+import pytest
+
+from test_fracture import DEVICES, pulled_bar
+from test_step_mirror import dropped_box
+
+from csm_ros.solver.step.mirror import MAX_LEAD, StepMirror
+from csm_ros.solver.topology.splitting import check_topology
+
+
+def poison_velocity(sim, particle: int = 3) -> None:
+    """Put a NaN into one particle's velocity, as if a kernel of the coming step had blown up."""
+    v = sim.state.particle_qd.numpy()
+    v[particle] = (np.nan, 0.0, 0.0)
+    sim.state.particle_qd.assign(v)
+
+
+def step_until_recovery(sim, steps: int = MAX_LEAD + 1):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for _ in range(steps):
+            report = sim.step()
+            if report.recovery is not None:
+                return report
+    raise AssertionError(f"no recovery within {steps} steps")
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_nan_after_five_seconds_goes_back_within_the_interval(device):
+    """Without parameter changes, a failure at t = 5 s restores a checkpoint at most one
+    interval (plus the steps the host may run ahead of the device before it can confirm one)
+    older than the failing step, not the initial state; the reported distance is the distance
+    the simulation really went back, in seconds and steps."""
+    sim = dropped_box(device)
+    interval, dt = float(sim.params.solver_checkpoint_interval), float(sim.params.solver_dt)
+    assert interval == 1.0  # (the default)
+    positions = {}
+    for _ in range(300):  # 5 s
+        sim.step()
+        if sim.step_count > 300 - 2 * interval / dt:
+            positions[sim.step_count] = sim.positions()
+    assert sim.recoveries == 0
+    poison_velocity(sim)
+    report = step_until_recovery(sim)
+    rec = report.recovery
+    slack = (MAX_LEAD + 1) * dt + 1e-9
+    assert rec.step == 301 and rec.reverted == {}
+    assert rec.restored_step > 0 and rec.time - rec.restored_time <= interval + slack
+    assert rec.restored_time >= 5.0 - interval - slack
+    # the simulation is where the recovery says, and the distance is from the newest step
+    assert sim.step_count == rec.restored_step and sim.time == pytest.approx(rec.restored_time, abs=1e-12)
+    assert rec.from_step == report.step and rec.back_steps == report.step - sim.step_count
+    assert rec.back_s == pytest.approx(report.time - sim.time, abs=1e-9)
+    assert rec.back_s == pytest.approx(rec.back_steps * dt, rel=1e-6)
+    assert f"{rec.back_steps} steps back" in rec.describe()
+    assert np.array_equal(sim.positions(), positions[rec.restored_step])
+    assert sim.recoveries == 1
+    for _ in range(10):
+        assert sim.step().recovery is None
+    assert np.isfinite(sim.positions()).all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_checkpoint_survives_buffer_growth_and_topology_changes(device):
+    """Fail right after the buffers grew and the topology changed since the newest confirmed
+    checkpoint: the recovery restores that checkpoint's state exactly (positions, counts, a
+    consistent topology) into the grown buffers, and the simulation goes on fracturing."""
+    sim = pulled_bar(device, 0.05, **{"solver.checkpoint_interval": 0.25})
+    positions, counts = {}, {}
+    found = False
+    for _ in range(200):
+        report = sim.step()
+        positions[sim.step_count] = sim.positions()
+        counts[sim.step_count] = (report.particle_count, report.cluster_count)
+        ckpt = sim.checkpoints.confirmed
+        if ckpt.step > 0 and ckpt.capacities != sim.model.capacities and counts.get(ckpt.step) != counts[sim.step_count]:
+            found = True
+            break
+    assert found, "the bar never grew its buffers after a checkpoint"
+    grown = sim.model.capacities
+    restored = ckpt.step
+    poison_velocity(sim, particle=0)
+    rec = step_until_recovery(sim).recovery
+    assert rec.restored_step == restored and sim.step_count == restored
+    assert sim.model.capacities == grown  # (restored into the grown buffers)
+    assert (sim.particle_count, sim.cluster_count) == counts[restored]
+    assert np.array_equal(sim.positions(), positions[restored])
+    assert check_topology(sim.state.topology.host()) == []
+    events = 0
+    for _ in range(40):
+        report = sim.step()
+        assert report.recovery is None
+        events += len(report.fractures)
+    assert np.isfinite(sim.positions()).all() and sim.recoveries == 1
+    assert sim.step_count == restored + 40
+
+
+@pytest.mark.parametrize("lag", [0, 2])
+def test_a_rolled_back_step_reports_no_fractures(monkeypatch, lag):
+    """A step that fractured but failed (its non-finite flag forced, seen `lag` steps late)
+    is discarded with the steps after it: none of their reports has fracture events, the one
+    carrying the recovery has the restored state's counts."""
+    sim = pulled_bar("cpu", 0.05)
+    for _ in range(60):
+        before = sim.snapshot()
+        if sim.step().fractures:
+            break
+    else:
+        raise AssertionError("the bar never fractured")
+    sim.restore(before)  # (the step that fractures comes next)
+    monkeypatch.setattr(StepMirror, "visible_lag", lag)
+    failing = sim.solver
+    failing._nonfinite.fill_(1)  # (as if the coming step had left a NaN)
+    reports = [sim.step() for _ in range(lag)]
+    reports.append(step_until_recovery(sim, 1))
+    assert failing.fracture.result(before.step + 1)["events"]  # the discarded step did fracture
+    assert [r.fractures for r in reports] == [[]] * (lag + 1)
+    last = reports[-1]
+    assert last.recovery.step == before.step + 1
+    assert (last.particle_count, last.cluster_count, last.fragment_count) == (
+        sim.particle_count, sim.cluster_count, sim.solver.fragment_count)
