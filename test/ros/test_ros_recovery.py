@@ -78,6 +78,12 @@ def test_a_nonfinite_state_is_restored_reported_and_the_change_reverted(node_and
             s = msg.status[0]
             values = {kv.key: kv.value for kv in s.values}
             if s.level == DiagnosticStatus.ERROR and "non-finite" in s.message and int(values["nonfinite_recoveries"]) >= 1:
+                # how far back it went: at least the failing step, at most the interval and the lead
+                back_s, back_steps = float(values["last_recovery_back_s"]), int(values["last_recovery_back_steps"])
+                dt = float(values["dt_s"])
+                assert 1 <= back_steps and back_s == pytest.approx(back_steps * dt, rel=1e-3)
+                assert back_s <= float(node.sim.params.solver_checkpoint_interval) + 5 * dt
+                assert f"{back_steps} steps back" in s.message
                 return True
         return False
 
