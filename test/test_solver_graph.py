@@ -251,3 +251,40 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
     cluster_pass(binding, 1)
     assert binding.numpy()[1] > 0  # (nothing moved in between: the same clusters bind)
     assert np.array_equal(particle_pass(binding, 2), np.zeros_like(live))  # binding[2] == 0: nothing written
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_eager_steps_take_the_graphs_branches(device):
+    """Steps that are not replayed from the graph (the first two, and two after each parameter
+    change) take the branches the graph takes (`conditional.run_if`: on CUDA the eager path is
+    `wp.capture_if`, which reads the condition; on the CPU the host reads it in both): with
+    fracture on but nothing breaking, a run whose parameter changes keep it eager a third of
+    the time follows the run replayed from its graph to round-off, and neither rewrites the rest
+    data (the topology rebuild, which re-derives every cluster's rest offsets at round-off, runs
+    only when the topology changed: here never)."""
+    def build():
+        return pulled_bar(device, 1.0e6, speed=0.3)  # (stretches, never breaks)
+
+    replayed, changed = build(), build()
+    topo = replayed.state.topology
+    rest = topo.member_rest_offset.numpy().copy()
+    mq, aqq = topo.cluster_mq.numpy().copy(), topo.cluster_aqq_inv.numpy().copy()
+    counts = (replayed.particle_count, replayed.cluster_count)
+    launches = {"replayed": [], "changed": []}
+    for k in range(90):
+        launches["replayed"].append(replayed.step().launch)
+        if k % 5 == 0:  # (a change that leaves the physics alone; it forces eager steps)
+            changed.update_params(**{"output.publish_every": 1 + (k // 5) % 2})
+        launches["changed"].append(changed.step().launch)
+    assert launches["replayed"].count("graph") >= 85
+    assert launches["changed"].count("eager") >= 30
+    for sim in (replayed, changed):
+        assert sim.solver.fracture is not None and sim.solver.pipeline.fracture  # (the stage ran)
+        assert (sim.particle_count, sim.cluster_count) == counts
+        t = sim.state.topology
+        assert np.array_equal(t.member_rest_offset.numpy(), rest)
+        assert np.array_equal(t.cluster_mq.numpy(), mq) and np.array_equal(t.cluster_aqq_inv.numpy(), aqq)
+    xa, xb = replayed.positions(), changed.positions()
+    extent = float(np.ptp(xa, axis=0).max())
+    assert np.abs(xa - xb).max() <= 100 * np.finfo(np.float32).eps * extent
+    assert np.abs(xa - build().positions()).max() > 0.01  # (the bar did move: the runs are not trivially equal)
