@@ -1,5 +1,7 @@
 """Physical properties of the Warp step (CPU in CI; every case on every available device)."""
 
+import math
+
 import numpy as np
 import pytest
 import warp as wp
@@ -182,15 +184,64 @@ def test_fast_spin_keeps_its_angular_momentum(substeps):
     assert np.linalg.norm(L1[:2]) < 0.01 * abs(L0[2])
 
 
+#: Round-off constant K of the goal rotation's angle error per cluster and step, δθ = K eps32,
+#: per device (see `test_anisotropic_spin_conserves_angular_momentum`): measured 0.96 on the
+#: CPU with serial sums and 0.95 with CUDA's 128-lane tree order (CSM_CPU_BLOCKS=1,
+#: `scripts/spin_roundoff.py`, 41 runs); taken as 1 on the CPU and 1.5 on CUDA, whose FMA
+#: contraction and own SVD rounding were not measured there.
+SPIN_ROUNDOFF_K = {"cpu": 1.0, "cuda": 1.5}
+#: The spinning body's stiffness α and spin rate ω [rad/s].
+SPIN_STIFFNESS, SPIN_RATE = 0.5, 2.0
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_anisotropic_spin_conserves_angular_momentum(device):
     """A flat, elongated body with few (anisotropic) clusters spinning freely: the goal rotation
-    is the best-matching rotation of each cluster, so goal forces exert no torque."""
-    from factories import box_scene
+    is the best-matching rotation of each cluster, so goal forces exert no torque and L_z is
+    conserved up to round-off. The bound is that round-off's (issue 24, bug 6):
 
+    Each step, every cluster's goal rotation (the polar factor of its float32 A_pq, a block sum
+    over its n_c = 74-195 memberships: serial on the CPU, a 128-lane tree on CUDA) is off by an
+    angle δθ ≈ K eps32 (eps32 = 1.19e-7), which adds about α I_c δθ / h to the cluster's angular
+    momentum (stiffness α = 0.5, h = dt = 1/60 s). Relative to L = I ω (ω = 2 rad/s) and with
+    the C = 3 clusters' errors independent, a step changes L_z by ε ≈ (α / (h ω)) K eps32 / √C
+    = 15 K eps32 / √3 ≈ 1.0e-6 K, of either sign. The body turns, so the rounding of successive
+    steps decorrelates and n steps add as a random walk: σ_n = √n ε ≈ 5.7e-5 K at n = 3000.
+    (N enters through n_c: a serial float32 sum's error grows like √n_c eps32 of its terms, a
+    tree's like √log2(n_c); A_pq's terms have both signs, and either order stays within a few
+    eps32 of the sum, so the order changes the realisation, not the scale.) Measured on the CPU
+    (`scripts/spin_roundoff.py`, 41 runs whose initial velocities differ by one float32 ulp):
+    the RMS drift grows like √n (checked every 300 steps), with K = 0.96 (serial sums) and
+    K = 0.95 (CSM_CPU_BLOCKS=1: CUDA's tree order); worst of 41: 1.5e-4 and 1.2e-4. The H100's
+    1.50e-4 (issue 24: 2.34e-5 of |L_z| = 0.156) is 2.7 σ at K = 1, as large as the CPU's own
+    worst: round-off explains it, CUDA's order of sums no more than the CPU's; the former
+    bound, 1e-4 of one run, sat at 1.8 σ and held on the CPU by the luck of one realisation.
+
+    So: four runs one ulp apart, their RMS drift bounded at 3 σ_n with the device's K
+    (`SPIN_ROUNDOFF_K`): under the random-walk model a false failure has probability about 3e-7
+    (χ²_4 > 36). A torque from a wrong goal rotation (the reference's, DECISIONS.md 1: kinetic
+    energy x47 in 3000 steps) changes L by order one, and a systematic bias, growing like n, is
+    caught above about 6e-8 L per step."""
+    steps, runs = 3000, 4
+    drifts = []
+    for run in range(runs):
+        drift, e0, e1 = spin_drift(device, run, steps)
+        drifts.append(drift)
+        assert e1 <= 1.001 * e0  # no energy gain
+    sigma = spin_roundoff_sigma(device, steps)
+    rms = math.sqrt(np.mean(np.square(drifts)))
+    print(f"angular momentum drift over {steps} steps: {drifts}, RMS {rms:.3g}, sigma model {sigma:.3g}")
+    assert rms < 3.0 * sigma, (drifts, sigma)
+
+
+def spin_drift(device: str, run: int = 0, steps: int = 3000) -> tuple[float, float, float]:
+    """The spinning body of `test_anisotropic_spin_conserves_angular_momentum` (run 0 as built,
+    run k > 0 with its initial velocities one float32 ulp off, seeded by k), stepped `steps`
+    times: (relative change of L_z, kinetic energy before [J], after [J]).
+    `scripts/spin_roundoff.py` measures the round-off constant K with it."""
     scene = box_scene(size=(0.6, 0.2, 0.1), spacing=0.05, n_clusters=3, seed=4)
     sim = Simulation(scene, scene_params(scene, overrides={"solver.device": device, "solver.gravity": (0, 0, 0),
-                                                          "material.stiffness": 0.5}))
+                                                          "material.stiffness": SPIN_STIFFNESS}))
     m = sim.state.topology.particle_mass.numpy()[: sim.particle_count].astype(np.float64)
 
     def angular_momentum_and_energy():
@@ -200,12 +251,22 @@ def test_anisotropic_spin_conserves_angular_momentum(device):
 
     x = sim.positions().astype(np.float64)
     v = np.zeros((sim.model.particle_capacity, 3), np.float32)
-    v[: len(x)] = np.cross([0.0, 0.0, 2.0], x - (m[:, None] * x).sum(0) / m.sum())
+    v[: len(x)] = np.cross([0.0, 0.0, SPIN_RATE], x - (m[:, None] * x).sum(0) / m.sum())
+    if run:  # (one ulp apart: another realisation of the same round-off)
+        noise = np.random.default_rng(run).standard_normal((len(x), 3))
+        v[: len(x)] *= (1.0 + np.finfo(np.float32).eps * noise).astype(np.float32)
     sim.state.particle_qd.assign(v)
     L0, E0 = angular_momentum_and_energy()
-    for _ in range(3000):
+    for _ in range(steps):
         sim.step()
     L1, E1 = angular_momentum_and_energy()
-    # measured 2.2e-5 at worst over 3000 steps (docs/DECISIONS.md 1); 1e-4 leaves round-off margin
-    assert abs(L1[2] - L0[2]) < 1e-4 * abs(L0[2])
-    assert E1 <= 1.001 * E0  # no energy gain
+    return float((L1[2] - L0[2]) / abs(L0[2])), float(E0), float(E1)
+
+
+def spin_roundoff_sigma(device: str, steps: int, k: float | None = None) -> float:
+    """σ_n of the docstring above: √n (α / (h ω)) K eps32 / √C for the spinning body (K: the
+    device's `SPIN_ROUNDOFF_K` unless given)."""
+    if k is None:
+        k = SPIN_ROUNDOFF_K["cuda" if device.startswith("cuda") else "cpu"]
+    h, clusters = 1.0 / 60.0, 3  # (the default solver.dt; the scene's clusters)
+    return math.sqrt(steps) * SPIN_STIFFNESS / (h * SPIN_RATE) * k * float(np.finfo(np.float32).eps) / math.sqrt(clusters)
