@@ -1,6 +1,6 @@
 """Recovery from a non-finite state goes back a bounded distance (`step/checkpoint.py`).
 
-* A NaN after 5 s of simulated time without any parameter change goes back at most about
+* A NaN at 5.5 s of simulated time without any parameter change goes back at most about
   ``solver.checkpoint_interval`` (not to t = 0), and the `Recovery` says exactly how far.
 * A checkpoint stays valid across buffer growth and topology changes (fracture) between it and
   the failure: the recovery restores the state of its step exactly.
@@ -36,28 +36,34 @@ def step_until_recovery(sim, steps: int = MAX_LEAD + 1):
     raise AssertionError(f"no recovery within {steps} steps")
 
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_nan_after_five_seconds_goes_back_within_the_interval(device):
-    """Without parameter changes, a failure at t = 5 s restores a checkpoint at most one
+#: (device, rows seen this many steps late: a GPU's asynchrony emulated on the CPU)
+CASES = [("cpu", 0), ("cpu", 2)] + [(d, 0) for d in DEVICES if d != "cpu"]
+
+
+@pytest.mark.parametrize("device, lag", CASES)
+def test_nan_after_5_s_goes_back_within_the_interval(monkeypatch, device, lag):
+    """Without parameter changes, a failure at t = 5.5 s restores a checkpoint at most one
     interval (plus the steps the host may run ahead of the device before it can confirm one)
     older than the failing step, not the initial state; the reported distance is the distance
     the simulation really went back, in seconds and steps."""
+    monkeypatch.setattr(StepMirror, "visible_lag", lag)
     sim = dropped_box(device)
     interval, dt = float(sim.params.solver_checkpoint_interval), float(sim.params.solver_dt)
     assert interval == 1.0  # (the default)
     positions = {}
-    for _ in range(300):  # 5 s
+    steps = 330  # 5.5 s (between two checkpoints)
+    for _ in range(steps):
         sim.step()
-        if sim.step_count > 300 - 2 * interval / dt:
+        if sim.step_count > steps - 2 * interval / dt:
             positions[sim.step_count] = sim.positions()
     assert sim.recoveries == 0
     poison_velocity(sim)
     report = step_until_recovery(sim)
     rec = report.recovery
     slack = (MAX_LEAD + 1) * dt + 1e-9
-    assert rec.step == 301 and rec.reverted == {}
+    assert rec.step == steps + 1 and rec.reverted == {}
     assert rec.restored_step > 0 and rec.time - rec.restored_time <= interval + slack
-    assert rec.restored_time >= 5.0 - interval - slack
+    assert rec.restored_time >= steps * dt - interval - slack
     # the simulation is where the recovery says, and the distance is from the newest step
     assert sim.step_count == rec.restored_step and sim.time == pytest.approx(rec.restored_time, abs=1e-12)
     assert rec.from_step == report.step and rec.back_steps == report.step - sim.step_count

@@ -11,7 +11,8 @@ nothing, so the free-running loop stays host-free (`mirror.py`); only a recovery
 Two slots: the *confirmed* checkpoint, of a step the host knows ended finite, and a *pending*
 one, taken after a step whose mirror row has not arrived yet (on a GPU up to `mirror.MAX_LEAD`
 steps later). The pending one becomes the confirmed one once that row shows a finite state; if
-the row shows the failure, the pending copy is of a discarded state and is never used. A new
+the row shows the failure, the pending copy is of a discarded state and is never used (on the
+CPU the row is there at once, so a checkpoint is confirmed as soon as it is taken). A new
 checkpoint is taken every ``solver.checkpoint_interval`` seconds of simulated time (once the
 previous one is confirmed), so a recovery goes back at most about the interval plus
 `mirror.MAX_LEAD` steps; also before every parameter change (the host has then waited for the
@@ -158,20 +159,30 @@ class Checkpoints:
     def update(self, sim, interval: float) -> None:
         """After a step that did not fail (host values only, no device read): confirm the pending
         checkpoint once its step's row has arrived finite, and take a new pending one when the
-        newest is `interval` seconds of simulated time old or older (and none is pending)."""
+        newest is `interval` seconds of simulated time old or older and none is pending (on the
+        CPU, where the step's row is already there, it is confirmed at once)."""
+        last_read = sim.solver.mirror.last_read
+        self.settle(last_read)
         if self._pending is not None:
-            last_read = sim.solver.mirror.last_read
-            if last_read is None or last_read < self._slots[self._pending].step:
-                return
-            self._confirmed, self._pending = self._pending, None
+            return
         latest = self.latest_time
-        dt = float(sim.params.solver_dt)
-        if latest is None or sim.state.time - latest >= interval - 0.5 * dt:
+        if latest is None or sim.state.time - latest >= interval - 0.5 * float(sim.params.solver_dt):
             self.take(sim, confirmed=False)
+            self.settle(last_read)
 
-    def discard_pending(self) -> None:
-        """The pending checkpoint is of a state that failed (or was discarded): drop it."""
-        self._pending = None
+    def settle(self, last_read: int | None, first_bad: int | None = None) -> None:
+        """Decide the pending checkpoint from the rows read so far: `last_read`, the newest step
+        whose row was read; `first_bad`, the first step whose row showed a failure (None: none).
+        A checkpoint of a step before the failure is confirmed (its row was read, and was
+        finite), one of the failing step or later is discarded, one whose row has not arrived
+        stays pending."""
+        if self._pending is None:
+            return
+        step = self._slots[self._pending].step
+        if first_bad is not None and step >= first_bad:
+            self._pending = None
+        elif first_bad is not None or (last_read is not None and last_read >= step):
+            self._confirmed, self._pending = self._pending, None
 
     def confirm_all(self) -> None:
         """Every submitted step is known to be finite (the host waited for them): confirm the

@@ -225,8 +225,8 @@ class Simulation:
         return self.solver.prepare(self.state)
 
     def _recover(self, bad_step: int) -> Recovery:
-        """Go back to the confirmed checkpoint (the pending one is of a discarded state)."""
-        self.checkpoints.discard_pending()
+        """Go back to the newest checkpoint of a step before `bad_step` (`Checkpoints.settle`)."""
+        self.checkpoints.settle(self.solver.mirror.last_read, bad_step)
         snap = self.checkpoints.confirmed.snapshot()  # (the one host read of a recovery)
         reverted = {}
         for spec in PARAM_SPECS:
