@@ -27,8 +27,8 @@ CAPACITY_CAP = 8.0
 #: Upper estimate of the memory one particle of a scene takes on its device [bytes]: the
 #: arrays of state, topology and solver measured 280-580 B per particle on the bundled scenes
 #: (with the initial head-room), times about four for buffer growth under fracture, the two
-#: device checkpoints (`step/checkpoint.py`: about 300-600 B per particle together) and the
-#: contact grid.
+#: device checkpoints (`step/checkpoint.py`: 400-490 B per particle together, measured on
+#: broken_heart and bar) and the contact grid.
 BYTES_PER_PARTICLE = 2048
 #: Fraction of a device's available memory a scene may plan to use.
 MEMORY_FRACTION = 0.8
