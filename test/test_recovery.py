@@ -112,12 +112,12 @@ def test_checkpoint_survives_buffer_growth_and_topology_changes(device):
     assert sim.step_count == restored + 40
 
 
-@pytest.mark.parametrize("lag", [0, 2])
-def test_a_rolled_back_step_reports_no_fractures(monkeypatch, lag):
-    """A step that fractured but failed (its non-finite flag forced, seen `lag` steps late)
-    is discarded with the steps after it: none of their reports has fracture events, the one
-    carrying the recovery has the restored state's counts."""
-    sim = pulled_bar("cpu", 0.05)
+@pytest.mark.parametrize("device, lag", CASES)
+def test_a_rolled_back_step_reports_no_fractures(monkeypatch, device, lag):
+    """A step that fractured but failed (its non-finite flag forced, seen `lag` steps late on
+    the CPU, whenever it arrives on a GPU) is discarded with the steps after it: none of their
+    reports has fracture events, the one carrying the recovery has the restored state's counts."""
+    sim = pulled_bar(device, 0.05)
     for _ in range(60):
         before = sim.snapshot()
         if sim.step().fractures:
@@ -128,10 +128,16 @@ def test_a_rolled_back_step_reports_no_fractures(monkeypatch, lag):
     monkeypatch.setattr(StepMirror, "visible_lag", lag)
     failing = sim.solver
     failing._nonfinite.fill_(1)  # (as if the coming step had left a NaN)
-    reports = [sim.step() for _ in range(lag)]
-    reports.append(step_until_recovery(sim, 1))
+    reports = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        while not reports or reports[-1].recovery is None:
+            assert len(reports) <= MAX_LEAD, "no recovery"
+            reports.append(sim.step())
+    if device == "cpu":
+        assert len(reports) == lag + 1
     assert failing.fracture.result(before.step + 1)["events"]  # the discarded step did fracture
-    assert [r.fractures for r in reports] == [[]] * (lag + 1)
+    assert [r.fractures for r in reports] == [[]] * len(reports)
     last = reports[-1]
     assert last.recovery.step == before.step + 1
     assert (last.particle_count, last.cluster_count, last.fragment_count) == (
