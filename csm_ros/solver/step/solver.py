@@ -63,7 +63,9 @@ class StepReport:
             this step, then launched), "eager" (kernel by kernel: profiling, graphs off, or
             the CAPTURE_AFTER_STEPS steps after a change).
         recovery: set by `Simulation.step` when the step ended non-finite and the simulation
-            went back to its checkpoint (`simulation.Recovery`), else None.
+            went back to its checkpoint (`simulation.Recovery`: how far back in ``back_s``
+            seconds and ``back_steps`` steps), else None; such a step reports no fracture
+            events and the counts of the restored state (`discard`).
 
     With fracture on, `fractures` and the counts come from the step's row of the solver's
     `mirror.StepMirror`: filled in as soon as that row has arrived (the solver reads rows
