@@ -26,8 +26,9 @@ CAPACITY_CAP = 8.0
 
 #: Upper estimate of the memory one particle of a scene takes on its device [bytes]: the
 #: arrays of state, topology and solver measured 280-580 B per particle on the bundled scenes
-#: (with the initial head-room), times about four for buffer growth under fracture, the host
-#: checkpoint and the contact grid.
+#: (with the initial head-room), times about four for buffer growth under fracture, the two
+#: device checkpoints (`step/checkpoint.py`: 400-490 B per particle together, measured on
+#: broken_heart and bar) and the contact grid.
 BYTES_PER_PARTICLE = 2048
 #: Fraction of a device's available memory a scene may plan to use.
 MEMORY_FRACTION = 0.8
@@ -165,6 +166,12 @@ def copy_rows(dst: wp.array, src: np.ndarray) -> None:
         return
     host = np.ascontiguousarray(src, dtype=numpy_scalar(dst.dtype))
     wp.copy(dst, wp.array(host, dtype=dst.dtype, device="cpu", copy=False), count=n)
+
+
+def copy_prefix(dst: wp.array, src: wp.array) -> None:
+    """Copy the leading ``min(len(dst), len(src))`` rows of the device array `src` into `dst`
+    (same device and dtype): one copy in stream order on a GPU, nothing waits for it."""
+    wp.copy(dst, src, count=min(dst.shape[0], src.shape[0]))
 
 
 def cluster_bodies(scene, seed: int = 0) -> Topology:

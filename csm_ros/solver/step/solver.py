@@ -63,7 +63,9 @@ class StepReport:
             this step, then launched), "eager" (kernel by kernel: profiling, graphs off, or
             the CAPTURE_AFTER_STEPS steps after a change).
         recovery: set by `Simulation.step` when the step ended non-finite and the simulation
-            went back to its checkpoint (`simulation.Recovery`), else None.
+            went back to its checkpoint (`simulation.Recovery`: how far back in ``back_s``
+            seconds and ``back_steps`` steps), else None; such a step reports no fracture
+            events and the counts of the restored state (`discard`).
 
     With fracture on, `fractures` and the counts come from the step's row of the solver's
     `mirror.StepMirror`: filled in as soon as that row has arrived (the solver reads rows
@@ -77,6 +79,11 @@ class StepReport:
         self.stages, self.timings, self.launch = stages, timings if timings is not None else {}, launch
         self._fractures, self._counts, self._resolve = fractures or [], counts, resolve
         self.recovery = None
+
+    def discard(self, counts: tuple) -> None:
+        """The step was rolled back (`Simulation`): it reports no fracture events and `counts`
+        (particles, clusters, fragments) of the state the simulation continues from."""
+        self._fractures, self._counts, self._resolve = [], tuple(counts), None
 
     def _resolved(self) -> None:
         if self._resolve is not None:
@@ -443,11 +450,14 @@ class Solver:
         self.use_graph, self._graph = False, None
 
     def _step_result(self, step: int):
+        """(events, counts) of step `step`; a step at or after the first non-finite one is
+        discarded by the recovery (`Simulation`), so it reports no events."""
         res = self.fracture.result(step)
         if res is None:
             return [], (0, 0, self.fragment_count)
         c = res["counters"]
-        return res["events"], (int(c[ftk.LIVE_PARTICLES]), int(c[ftk.LIVE_CLUSTERS]), int(c[ftk.PIECES]))
+        events = res["events"] if self._first_nonfinite is None or step < self._first_nonfinite else []
+        return events, (int(c[ftk.LIVE_PARTICLES]), int(c[ftk.LIVE_CLUSTERS]), int(c[ftk.PIECES]))
 
     # -- what the host learns from the steps (`mirror.StepMirror`) -----------------------------
     def _adopt(self, rows) -> None:
