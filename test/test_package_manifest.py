@@ -58,3 +58,34 @@ def test_every_requirement_is_installed_by_rosdep_or_the_readme_pip_line():
         else:
             assert any(re.search(rf"\b{re.escape(name)}=={re.escape(version)}\b", line) for line in pip_lines), \
                 f"{name}=={version} is not on the README's pip line"
+
+
+#: imported module -> its rosdep key, where the two names differ
+KEY_OF_MODULE = {"yaml": "python3-yaml", "numpy": "python3-numpy", "matplotlib": "python3-matplotlib",
+                 "trimesh": "python3-trimesh-pip", "rosbags": "python3-rosbags-pip"}
+
+
+def imported_modules(paths) -> set[str]:
+    """Top-level names of the modules the files import (``import a.b`` and ``from a.b import c``: ``a``)."""
+    import ast
+    names = set()
+    for path in paths:
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                names |= {alias.name.split(".")[0] for alias in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names.add(node.module.split(".")[0])
+    return names
+
+
+def test_every_imported_ros_package_is_an_exec_depend():
+    """Each ROS package (or rosdep-keyed library) the installed code and launch files import is an
+    exec_depend of package.xml, not only reached through another package's dependencies."""
+    import sys
+    files = sorted((ROOT / "csm_ros").rglob("*.py")) + sorted((ROOT / "launch").glob("*.launch.py"))
+    modules = imported_modules(files) - set(sys.stdlib_module_names) - {"csm_ros"}
+    assert {"rclpy", "launch_ros", "numpy"} <= modules  # the scan sees imports, not a stub
+    keys = vendored_keys()
+    needed = {KEY_OF_MODULE.get(m, m) for m in modules} & keys
+    declared = manifest_depends().get("exec_depend", set())
+    assert not needed - declared, f"imported but not exec_depend in package.xml: {sorted(needed - declared)}"

@@ -11,6 +11,7 @@ from __future__ import annotations
 import importlib.util
 import math
 import re
+import signal
 import threading
 import time
 
@@ -24,7 +25,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import SetBool, Trigger
 
-from ros_testing import Client, running_node
+from ros_testing import Client, NodeProcess, node_command, running_node
 from scene_files import write_tiny_scene
 from test_ros_node import diag_values, fresh_diag, odom, t_of
 
@@ -136,6 +137,48 @@ def test_each_current_value_changes_nothing(client, node, diagnostics):
         diagnostics.wait(lambda m: int(diag_values(m[-1])["graph_captures"]) > int(after["graph_captures"]), 20)
     finally:
         client.set_parameters(NODE, {"material.stiffness": current["material.stiffness"]})
+
+
+def test_a_dump_loads_back_at_start_up(client, node, tmp_path):
+    """A dump given to a new node with ``--params-file`` (rcl's YAML parser, then the node's
+    start-up checks) loads every value back: the dump itself (``.inf``, strings, integers) and,
+    edited into it, a quaternion (``camera.orientation``) and 3-vectors that are not the defaults.
+    The copy runs in its own namespace with /diagnostics and /clock remapped (no crosstalk)."""
+    tree = yaml.safe_load(dump_parameters(client, NODE))[NODE]["ros__parameters"]
+    edits = {("camera", "orientation"): [0.0, 0.7071067811865476, 0.0, 0.7071067811865476],
+             ("camera", "position"): [0.25, 1.5, -2.0], ("output", "frame_rotation"): [0.1, 0.0, -0.2],
+             ("solver", "gravity"): [0.0, -9.0, 0.5], ("output", "points_fields"): "xyz_fragment"}
+    for (group, leaf), value in edits.items():
+        assert tree[group][leaf] != value  # a change the copy must show
+        tree[group][leaf] = value
+    copy = "/copy/csm_copy"
+    path = tmp_path / "dump.yaml"
+    path.write_text(yaml.dump({copy: {"ros__parameters": tree}}, default_flow_style=False))
+    proc = NodeProcess(node_command("-r", "__node:=csm_copy", "-r", "__ns:=/copy", "--params-file", str(path),
+                                    "-r", "/diagnostics:=/copy/diagnostics", "-r", "/clock:=/copy/clock"))
+    try:
+        assert proc.wait_output("particles", 120), proc.output()
+        loaded = yaml.safe_load(dump_parameters(client, copy))[copy]["ros__parameters"]
+    finally:
+        try:
+            rc = proc.stop(signal.SIGTERM)
+        finally:
+            proc.kill()
+    assert rc == 0, proc.output()[-3000:]
+    want, got = _flat(tree), _flat(loaded)
+    differ = {n: (v, got.get(n)) for n, v in want.items() if got.get(n) != v}
+    assert not differ and got.keys() == want.keys(), (differ, got.keys() ^ want.keys())
+
+
+def _flat(tree: dict, prefix: str = "") -> dict:
+    """``{a: {b: v}}`` -> ``{"a.b": v}`` (a dump's nesting back to parameter names)."""
+    out = {}
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
 
 
 # -- /clock before the cloud ---------------------------------------------------------------------------
