@@ -55,9 +55,21 @@ def test_every_requirement_is_installed_by_rosdep_or_the_readme_pip_line():
         key = ROSDEP_OF[name]
         if key is not None:
             assert key in depends, f"{name}: package.xml lacks {key}"
-        else:
+        if key is None or key.endswith("-pip"):  # pip keys: rosdep's system pip is refused (PEP 668)
             assert any(re.search(rf"\b{re.escape(name)}=={re.escape(version)}\b", line) for line in pip_lines), \
                 f"{name}=={version} is not on the README's pip line"
+
+
+def test_the_readme_rosdep_line_skips_the_pip_keys():
+    """rosdep installs a ``-pip`` key with the system's pip, which Ubuntu 24.04 refuses (PEP 668,
+    externally managed): the README's rosdep line skips each one (the pip line installs it)."""
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    lines = [line for line in readme.splitlines() if "rosdep install --from-paths" in line]
+    assert len(lines) == 1, lines
+    skipped = set(re.search(r'--skip-keys "([^"]*)"', lines[0]).group(1).split())
+    pip_keys = {k for k in manifest_depends().get("exec_depend", set()) if k.endswith("-pip")}
+    assert pip_keys, "package.xml has no pip key (then this test has nothing to check)"
+    assert pip_keys <= skipped, f"rosdep would pip-install system-wide: {sorted(pip_keys - skipped)}"
 
 
 #: imported module -> its rosdep key, where the two names differ
