@@ -150,9 +150,13 @@ def test_launch_starts_the_nodes(tmp_path, name, args, expect):
 
 @pytest.mark.skipif(not HAVE_LAUNCH, reason="launch/launch_ros are not importable (no wheels on the pip path; "
                                              "a full ROS 2 install has them)")
-def test_rviz_argument_adds_rviz_with_the_config():
+def test_rviz_argument_adds_rviz_with_the_config(monkeypatch):
     """rviz:=true adds rviz2 with share/csm_ros/rviz/csm.rviz next to the node (built, not run:
-    rviz2 is not a dependency)."""
+    rviz2 is not a dependency, so its presence check is made to pass here; that check itself is
+    the next test's)."""
+    import csm_ros.ros.launch_checks as launch_checks
+    asked = []
+    monkeypatch.setattr(launch_checks, "require_packages", lambda names, why: asked.append((list(names), why)))
     from launch import LaunchContext
     from launch.launch_description_sources import PythonLaunchDescriptionSource
     source = PythonLaunchDescriptionSource(str(REPO / "launch" / "csm.launch.py"))
@@ -163,6 +167,7 @@ def test_rviz_argument_adds_rviz_with_the_config():
     context.launch_configurations.update({"rviz": "true", "namespace": "lab", "scene": "bar", "publish_clock": "false"})
     (opaque,) = [e for e in description.entities if type(e).__name__ == "OpaqueFunction"]
     node, rviz = opaque.execute(context)
+    assert asked == [(["rviz2"], "rviz:=true")]
     assert node.node_package == "csm_ros" and node.node_executable == "csm_node"
     assert rviz.node_package == "rviz2"
     args = [s.text for part in rviz.cmd for s in part if hasattr(s, "text")]  # the plain-text arguments
