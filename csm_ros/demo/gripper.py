@@ -109,6 +109,8 @@ def main(args=None) -> None:
                     self.get_logger().info(f"{msg.header.frame_id}: peak force {magnitude:.2f} N",
                                            throttle_duration_sec=0.5)
 
+    from csm_ros.ros.entry import ros_only_arguments
+    args = ros_only_arguments("csm_gripper", "Scripted two-finger gripper for csm_node's gripper scene.", args)
     rclpy.init(args=args)
     node = None
     try:

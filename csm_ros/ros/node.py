@@ -331,6 +331,8 @@ def exit_code_for(error: Exception, context=None) -> int:
 
 def main(args=None) -> None:
     """Console entry point `csm_node` (clean exit on Ctrl-C and SIGTERM)."""
+    from csm_ros.ros.entry import ros_only_arguments
+    args = ros_only_arguments("csm_node", "Stream a clustered-shape-matching simulation over ROS 2.", args)
     rclpy.init(args=args)
     node = None
     code = 0
