@@ -303,22 +303,31 @@ def test_two_bodies_dropped_onto_each_other_do_not_interpenetrate(device):
     assert np.isfinite(x).all()
 
 
-def test_contact_pass_runs_only_while_the_broad_phase_flags_clusters():
-    """Far apart, no cluster is flagged and the contact pass (grid build, contacts, impulses) is
-    skipped; once the falling box comes near the lower one, clusters of both are flagged."""
-    sim, spacing, n_low = two_boxes("cpu", gap=1.0, **{"solver.gravity": (0.0, -9.81, 0.0)})
+def test_contact_pass_runs_only_while_the_broad_phase_flags_particles():
+    """Far apart, no particle is flagged and the contact passes (contacts, impulses) are
+    skipped; once the falling box comes near the lower one, particles of both are flagged
+    (those within reach of the other body: once it rests, not the far side of the lower box),
+    and clusters of both take the impulses."""
+    sim, spacing, n_low = two_boxes("cpu", gap=0.5, **{"solver.gravity": (0.0, -9.81, 0.0)})
     stage = sim.solver.collisions
-    counts = []
+    flags = []
     for _ in range(60):
         sim.step()
-        counts.append(int(stage.near_count.numpy()[0]))
-        near = stage.cluster_near.numpy()[:sim.cluster_count]
-        assert counts[-1] == int(near.sum())
-    assert counts[0] == 0
-    assert max(counts) > 0
-    near = stage.cluster_near.numpy()[:sim.cluster_count]
-    body = sim.state.topology.host().particle_body[sim.state.topology.host().member_particle[sim.state.topology.host().cluster_offsets[:-1]]]
-    assert set(body[near > 0].tolist()) == {0, 1}  # flagged on both sides of the contact
+        near = stage.particle_near.numpy()[:sim.particle_count]
+        flags.append(int(stage.near_any.numpy()[0]))
+        assert flags[-1] == int(near.any())
+        touching = stage.contact_weight.numpy()[:sim.particle_count] * near > 0
+        if touching.any():
+            assert touching[:n_low].any() and touching[n_low:].any()  # both sides of every contact
+    # resting on it at the end (slow): the far side of the lower box takes no part
+    low = sim.positions()[:n_low, 1]
+    assert not near[:n_low][low < low.min() + spacing].any()
+    assert flags[0] == 0
+    assert max(flags) > 0
+    cluster_near = stage.cluster_near.numpy()[:sim.cluster_count]
+    host = sim.state.topology.host()
+    body = host.particle_body[host.member_particle[host.cluster_offsets[:-1]]]
+    assert set(body[cluster_near > 0].tolist()) == {0, 1}  # impulses on both sides
 
 
 def test_without_collisions_the_bodies_pass_through():

@@ -42,7 +42,7 @@ def test_graph_replay_matches_eager_steps(device, case):
     else:
         np.testing.assert_allclose(xa, xb, atol=1e-5)
     if case == "collisions":
-        assert replayed.solver.collisions.near_count.numpy()[0] > 0  # the contact pass ran
+        assert replayed.solver.collisions.near_any.numpy()[0] > 0  # the contact pass ran
     else:
         assert replayed.solver.fragment_count >= 2
 

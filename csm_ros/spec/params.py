@@ -126,7 +126,8 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "members farther than this multiple of their rest offset are split off", 0.0, 1000.0),
     ParamSpec("fracture.min_cluster_size", "int", 4, "1", "clusters with fewer members are culled", 1, 1000),
     ParamSpec("contact.friction", "float", 0.6, "1",
-              "fraction of tangential velocity removed on contact (planes, cylinders, particle collisions)",
+              "fraction of tangential velocity removed on contact (planes, cylinders, pieces of one body); "
+              "Coulomb coefficient between bodies",
               0.0, 1.0),
     ParamSpec("contact.restitution", "float", 0.0, "1", "normal restitution coefficient of contacts",
               0.0, 1.0),

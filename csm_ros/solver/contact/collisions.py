@@ -1,9 +1,10 @@
-"""The collision stage: cluster broad phase, a uniform grid of the particles and one contact
-pass per substep.
+"""The collision stage: a particle grid, a broad phase on its cells and the contact passes,
+every substep in which pieces are apart.
 
 See `kernels/collision.py` for the contact model and `kernels/particle_grid.py` for the grid.
-The grid is rebuilt from the current positions in every substep that has contacts to look for
-(cell size: the largest contact distance), inside the captured step.
+The grid is rebuilt from the current positions in every such substep (cell size: the largest
+contact distance), inside the captured step; the broad phase reads only the cells, and the
+contact passes run only when it flagged a particle.
 """
 
 from __future__ import annotations
@@ -11,8 +12,8 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from csm_ros.solver.contact.particle_grid import ParticleGridBuilder
-from csm_ros.solver.kernels.collision import CONTACTS_MARK, CONTACTS_RESCALED, CONTACTS_UNSCALED
+from csm_ros.solver.contact.particle_grid import ParticleGridBuilder, grid_dims
+from csm_ros.solver.kernels.collision import CONTACTS_COUNT, CONTACTS_IMPULSE, SPEED_LEVELS
 from csm_ros.solver.kernels.reductions import launch_per_cluster
 from csm_ros.solver.step import host_threads
 from csm_ros.solver.step.conditional import run_if
@@ -22,12 +23,35 @@ SELF_CONTACT_REST_GAP = 2.5
 #: Contact distance between fragments of one body relative to that between bodies (the
 #: default radii: 0.5 / 0.75 of the particle spacing; simulation.CONTACT_RADIUS_FACTOR).
 PIECE_CONTACT_SCALE = 2.0 / 3.0
-#: Largest total contact push of a particle per substep, in collision radii.
-MAX_PUSH = 1.0
-#: Fraction of a contact's velocity change the touching particle keeps; the rest goes to its clusters.
+#: Largest overlap of a pair [contact distances] that turns into separating velocity.
+MAX_PUSH = 0.5
+#: Largest gap [contact distances] a speculative contact closes in one substep: the search
+#: reach grows by at most this (a grid query then spans up to 2 * (1 + this) + 1 cells per axis,
+#: which must not exceed the smallest grid dimension, `particle_grid.MIN_DIM`).
+SPECULATIVE_REACH = 6.5
+#: Fraction of an overlap per substep that becomes separating velocity.
+SEPARATION = 0.2
+#: Fraction of a contact's velocity change between pieces of one body the touching particle
+#: keeps; the rest goes to its clusters (`kernels/collision.py`).
 OWN_SHARE = 0.5
-#: Threads per particle of the contact pass on CUDA (they share the <= 27 cells around it).
+#: Fraction of an overlap removed per substep by moving the clusters (no velocity).
+SHIFT = 0.1
+#: How long [s] a piece found resting on the ground (directly or through others) counts as
+#: supported (`kernels/collision.py`, shock propagation).
+SUPPORT_MEMORY = 0.5
+#: Gap [contact distances] a slow particle's search reach covers beyond the contact distance
+#: where another body is near: particles slower than what closes half of it in a substep
+#: (relative to the mean velocity) find each other's speculative contacts; faster ones look
+#: farther and mark their partners (`kernels/collision.py`, `mark_fast_partners`).
+SLOW_GAP = 0.25
+#: A grid the bodies outgrew is sized anew only if an outgrown axis grows by at least this.
+REGRID_GAIN = 1.25
+#: On CUDA the grid's bounding box is checked every this many steps (a lagged pinned copy).
+REGRID_CHECK_EVERY = 30
+#: Threads per particle of the contact passes on CUDA (they share the cells around it).
 CONTACT_LANES = 32
+#: Threads of the one-block mean velocity on CUDA.
+SPEED_LANES = 1024
 
 
 def body_spacing(positions: np.ndarray, samples: int = 2048, seed: int = 0) -> float:
@@ -84,101 +108,240 @@ def body_spacing(positions: np.ndarray, samples: int = 2048, seed: int = 0) -> f
 
 
 class CollisionStage:
-    """Owns the particle grid and the output buffers of the contact pass.
+    """Owns the particle grid and the buffers of the contact passes.
 
-    Every substep: cluster bounding spheres and the broad phase; the rest (grid build, contacts,
-    impulses) runs only when the broad phase flagged a cluster (`conditional.run_if` on
-    `near_count`, a conditional node inside the captured graph), so pieces that are apart,
-    and a single unbroken body, cost only the broad phase."""
+    Every substep with pieces apart: grid, cell fragment ranges, speed bound and the broad
+    phase over the particles (linear in them, no pair of clusters is compared); the contact
+    passes, cluster responses and impulses run only when it flagged a particle
+    (`conditional.run_if` on `near_any`, a conditional node inside the captured graph)."""
 
     def __init__(self, model):
         self.model = model
-        self._allocate()
+        self._allocate(model.extent)
 
-    def _allocate(self) -> None:
+    def cell_width(self) -> float:
+        """Width [m] of the grid's cells: a slow particle's reach (with one body, the contact
+        distance: pieces of one body only touch), so its search stays within the 27 cells
+        around its own."""
+        m = self.model
+        return (1.0 + (SLOW_GAP if len(m.body_radius) > 1 else 0.0)) * 2.0 * float(m.max_particle_radius)
+
+    def _allocate(self, extent) -> None:
         m = self.model
         real, vec3 = m.precision.real, m.precision.vec3
         self.k = m.precision.kernels("collision")
-        self.grid = ParticleGridBuilder(m.particle_capacity, m.device, m.precision)
-        self._x = wp.zeros(m.particle_capacity, dtype=vec3, device=m.device)
-        self._dv = wp.zeros(m.particle_capacity, dtype=vec3, device=m.device)
-        C = m.cluster_capacity
-        self._center = wp.zeros(C, dtype=vec3, device=m.device)
-        self._radius = wp.zeros(C, dtype=real, device=m.device)
-        self._piece = wp.zeros(C, dtype=int, device=m.device)
+        N, C = m.particle_capacity, m.cluster_capacity
+        self._allocate_grid(extent)
+        self._regrid_checks = 0
+        #: host mirror of the grid's bounding box on CUDA (pinned; copied every `REGRID_CHECK_EVERY` steps)
+        self._bounds_host = (wp.zeros(2, dtype=vec3, device="cpu", pinned=True)
+                             if wp.get_device(m.device).is_cuda else None)
+        self._broad_near = wp.zeros(N, dtype=int, device=m.device)
+        self._broad_level = wp.zeros(N, dtype=int, device=m.device)
+        self._marks = wp.zeros((SPEED_LEVELS, N), dtype=int, device=m.device)
+        self._reach = wp.zeros(N, dtype=real, device=m.device)
+        self._hit = wp.zeros(N, dtype=int, device=m.device)
+        self._body_contact = wp.zeros(N, dtype=int, device=m.device)
+        self._mean_velocity = wp.zeros(1, dtype=vec3, device=m.device)
+        self._dv = wp.zeros(N, dtype=vec3, device=m.device)
+        self._dx = wp.zeros(N, dtype=vec3, device=m.device)
+        self._dv_own = wp.zeros(N, dtype=vec3, device=m.device)
+        self._dx_own = wp.zeros(N, dtype=vec3, device=m.device)
+        self._inv_mass = wp.zeros(N, dtype=m.precision.mat33, device=m.device)
+        self._inv_mass_linear = wp.zeros(N, dtype=real, device=m.device)
+        #: float [N]: summed contact weights (`kernels/collision.py`) of every flagged particle in the last pass
+        self.contact_weight = wp.zeros(N, dtype=real, device=m.device)
+        #: int [N]: 1 for the particles the broad phase let take part in the last substep
+        self.particle_near = wp.zeros(N, dtype=int, device=m.device)
+        #: int [1]: 1 if the broad phase flagged any particle in the last substep
+        self.near_any = wp.zeros(1, dtype=int, device=m.device)
+        #: int [C]: 1 for the clusters with a member in contact in the last contact pass
         self.cluster_near = wp.zeros(C, dtype=int, device=m.device)
-        self.near_count = wp.zeros(1, dtype=int, device=m.device)
-        self._always = wp.ones(1, dtype=int, device=m.device)
+        self._cluster_load = wp.zeros(C, dtype=real, device=m.device)
         self._cluster_dv = wp.zeros(C, dtype=vec3, device=m.device)
         self._cluster_dw = wp.zeros(C, dtype=vec3, device=m.device)
+        self._cluster_dx = wp.zeros(C, dtype=vec3, device=m.device)
+        self._cluster_dtheta = wp.zeros(C, dtype=vec3, device=m.device)
         self._cluster_com = wp.zeros(C, dtype=vec3, device=m.device)
-        self._particle_near = wp.zeros(m.particle_capacity, dtype=int, device=m.device)
-        self._push_scale = wp.ones(m.particle_capacity, dtype=real, device=m.device)
-        self._rescale = wp.zeros(m.particle_capacity, dtype=int, device=m.device)
-        #: int [1]: particles whose summed contact push reached the cap in the last contact pass
+        self._cluster_inv_inertia = wp.zeros(C, dtype=m.precision.mat33, device=m.device)
+        self._cluster_lever = wp.zeros(C, dtype=vec3, device=m.device)
+        #: float [N] (two): the last time [s] each fragment (by id modulo N) was found resting on
+        #: a plane or a kinematic particle, directly or through other pieces (shock
+        #: propagation), as of the last contact substep; and the one the current substep fills
+        self.fragment_support = wp.full(N, -1.0e30, dtype=real, device=m.device)
+        self._support_next = wp.full(N, -1.0e30, dtype=real, device=m.device)
+        #: int [1]: 1 if a particle's summed contact push reached the cap in the last contact pass
         self.capped = wp.zeros(1, dtype=int, device=m.device)
+
+    def _grid_reach(self) -> int:
+        """Cells a query reaches beyond a particle's own, at most (speculative reach between
+        bodies; with one body, one)."""
+        m = self.model
+        if len(m.body_radius) < 2:
+            return 1
+        return int(np.ceil((1.0 + SPECULATIVE_REACH) * 2.0 * float(m.max_particle_radius) / self.cell_width()))
+
+    def _allocate_grid(self, extent) -> None:
+        """The particle grid and the per-cell arrays, for bodies of `extent` [m] per axis."""
+        m = self.model
+        self._extent = np.asarray(extent, np.float64)
+        width = self.cell_width()
+        dims = grid_dims(m.particle_capacity, extent, width, self._grid_reach()) if width > 0.0 else None
+        self.grid = ParticleGridBuilder(m.particle_capacity, m.device, m.precision, dims)
+        cells = self.grid.cells
+        self._cell_min = wp.zeros(cells, dtype=int, device=m.device)
+        self._cell_max = wp.zeros(cells, dtype=int, device=m.device)
+        self._cell_body_min = wp.zeros(cells, dtype=int, device=m.device)
+        self._cell_body_max = wp.zeros(cells, dtype=int, device=m.device)
+        self._cell_mixed = wp.zeros(cells, dtype=int, device=m.device)
+        self._cell_home_min = wp.zeros(cells, dtype=wp.vec3i, device=m.device)
+        self._cell_home_max = wp.zeros(cells, dtype=wp.vec3i, device=m.device)
+
+    def regrid_if_outgrown(self) -> bool:
+        """Outside the captured step: when the last grid build's bounding box no longer fits
+        inside the grid (cells of two copies would be shared), size the grid for it anew
+        (`particle_grid.grid_dims`, with head-room) if that makes an outgrown axis at least
+        `REGRID_GAIN` times longer; True if it did (the caller drops the captured step). On CUDA
+        the box is read from a pinned copy made every `REGRID_CHECK_EVERY` calls (lagged, no
+        synchronisation)."""
+        width = self.cell_width()
+        if width <= 0.0:
+            return False
+        g = self.grid.grid
+        if self._bounds_host is None:
+            box = g.bounds.numpy()
+        else:
+            self._regrid_checks += 1
+            if self._regrid_checks % REGRID_CHECK_EVERY:
+                return False
+            box = self._bounds_host.numpy().copy()  # (the copy made at the previous check)
+            wp.copy(self._bounds_host, g.bounds)
+        lo, hi = np.asarray(box, np.float64)
+        span = hi - lo
+        if not np.isfinite(span).all():
+            return False
+        reach = self._grid_reach()
+        usable = (np.asarray(self.grid.dims, np.float64) - 2 * reach - 1) * width
+        outgrown = span > usable
+        if not outgrown.any():
+            return False
+        dims = grid_dims(self.model.particle_capacity, np.maximum(self.model.extent, span), width, reach)
+        gain = np.asarray(dims, np.float64) / np.asarray(self.grid.dims, np.float64)
+        if not (gain[outgrown] >= REGRID_GAIN).any():
+            return False  # (at the cell budget: the grid stays, the farthest pieces share cells)
+        self._allocate_grid(np.maximum(self.model.extent, span))
+        return True
 
     def fit_capacity(self) -> None:
         """Reallocate for the model's current capacities (outside the captured step)."""
         m = self.model
-        if self._x.shape[0] != m.particle_capacity or self._center.shape[0] != m.cluster_capacity:
-            self._allocate()
+        if self._dv.shape[0] != m.particle_capacity or self.cluster_near.shape[0] != m.cluster_capacity:
+            self._allocate(self._extent)  # (the extent the grid was last sized for)
 
     def run(self, solver, state, h: float, pieces_apart: wp.array | None = None, h_vel: float | None = None) -> None:
         """One substep (h [s]) of broad phase and (where pieces came near) contacts. `pieces_apart`:
-        int [1] device flag, 0 while the state is a single piece (the broad phase then does
-        nothing); None: always look. `h_vel` [s]: the time a contact push turns into velocity
-        over (default h; longer in the first substep after a longer one, see `Solver`)."""
-        m, t = self.model, state.topology
-        max_radius = float(m.max_particle_radius)
+        int [1] device flag, 0 while the state is a single piece (then nothing runs); None:
+        always look. `h_vel` [s]: the time an overlap push turns into velocity over (default h;
+        longer in the first substep after a longer one, see `Solver`)."""
+        max_radius = float(self.model.max_particle_radius)
         if max_radius <= 0.0:
             return
-        x = state.particle_q
-        # launched over the capacities: the kernels skip rows past the live counts (t.active)
-        C = m.cluster_capacity
-        apart = self._always if pieces_apart is None else pieces_apart
-        launch_per_cluster(self.k.cluster_bounds, C, device=m.device,
-                           inputs=[t.active, apart, t.cluster_offsets, t.member_particle, x, state.particle_fragment],
-                           outputs=[self._center, self._radius, self._piece, self.near_count])
-        launch_per_cluster(self.k.flag_clusters_near_other_pieces, C, device=m.device,
-                           inputs=[t.active, apart, self._center, self._radius, self._piece, 2.0 * max_radius],
-                           outputs=[self.cluster_near, self.near_count])
-        run_if(self.near_count, lambda: self._contacts(solver, state, h, h_vel or h, max_radius))
+        self.near_any.zero_()
+        if pieces_apart is None:
+            self._look(solver, state, h, h_vel or h, max_radius)
+        else:
+            run_if(pieces_apart, lambda: self._look(solver, state, h, h_vel or h, max_radius))
 
-    def _contacts(self, solver, state, h: float, h_vel: float, max_radius: float) -> None:
-        """Particle grid, contacts and their impulses through the clusters (flagged only)."""
-        m, t, p, pl = self.model, state.topology, solver.params, solver.tables.planes
+    def _look(self, solver, state, h: float, h_vel: float, max_radius: float) -> None:
+        """Grid, cell fragment ranges, speed bound and the broad phase; contacts if it flagged any."""
+        m, t, k = self.model, state.topology, self.k
+        N = m.particle_capacity
+        x, v = state.particle_q, state.particle_qd
+        margin = SPECULATIVE_REACH * 2.0 * max_radius
+        bodies = len(m.body_radius)
+        self.grid.build(x, t.active, self.cell_width())
+        g = self.grid.grid
+        host_threads.launch(k.mean_velocity, dim=[1], block_dim=SPEED_LANES, device=m.device, inputs=[t.active, v],
+                        outputs=[self._mean_velocity])
+        homes = [self._cell_home_min, self._cell_home_max]
+        host_threads.launch(k.cell_pieces, dim=N, device=m.device, inputs=[t.active, g, state.particle_fragment, t.particle_body],
+                  outputs=[self._cell_min, self._cell_max, self._cell_body_min, self._cell_body_max] + homes)
+        host_threads.launch(k.flag_mixed_cells, dim=N, device=m.device,
+                  inputs=[t.active, g, self._cell_min, self._cell_max] + homes, outputs=[self._cell_mixed])
+        slow = SLOW_GAP * 2.0 * max_radius / (2.0 * h)
+        speeds = [slow, max_radius, h, margin]
+        pieces = [t.particle_radius, state.particle_fragment, t.particle_body]
+        host_threads.launch(k.flag_contact_particles, dim=N, device=m.device,
+                  inputs=[t.active, g, x, v] + pieces + [self._cell_min, self._cell_max, self._cell_body_min,
+                                                       self._cell_body_max, self._cell_mixed] + homes
+                  + [self._mean_velocity, bodies] + speeds,
+                  outputs=[self._broad_near, self._broad_level])
+        self._marks.zero_()
+        host_threads.launch(k.mark_fast_partners, dim=N, device=m.device,
+                  inputs=[t.active, g, x, v] + pieces + [self._cell_min, self._cell_max, self._broad_near,
+                                                       self._broad_level] + speeds,
+                  outputs=[self._marks])
+        host_threads.launch(k.merge_marks, dim=N, device=m.device,
+                  inputs=[t.active, t.particle_radius, self._broad_near, self._broad_level, self._marks] + speeds,
+                  outputs=[self.particle_near, self._reach, self.near_any])
+        run_if(self.near_any, lambda: self._contacts(solver, state, h, h_vel, max_radius, margin))
+
+    def _contacts(self, solver, state, h: float, h_vel: float, max_radius: float, margin: float) -> None:
+        """Contact counts and pushes, effective masses, impulses and their rigid responses."""
+        m, t, p, pl, k = self.model, state.topology, solver.params, solver.tables.planes, self.k
         N, C = m.capacities[:2]
         x, v = state.particle_q, state.particle_qd
-        self.grid.build(x, t.active, 2.0 * max_radius)
-        host_threads.launch(self.k.flag_particles_near, dim=N, device=m.device,
-                  inputs=[t.active, t.particle_offsets, t.particle_members, t.member_cluster, self.cluster_near],
-                  outputs=[self._particle_near])
+        friction, restitution = float(p.contact_friction), float(p.contact_restitution)
         self.capped.zero_()
+        self.cluster_near.zero_()
+        wp.copy(self.fragment_support, self._support_next)
+        gravity = np.asarray(p.solver_gravity, np.float64)
+        g = float(np.linalg.norm(gravity))
+        up = m.precision.vec3(*(-gravity / g if g > 0.0 else np.zeros(3)))
 
         def contact_pass(mode: int) -> None:
-            host_threads.launch(self.k.collide_particles, dim=[N], block_dim=CONTACT_LANES, device=m.device,
+            host_threads.launch(k.collide_particles, dim=[N], block_dim=CONTACT_LANES, device=m.device,
                             inputs=[t.active, self.grid.grid, x, v, t.rest_positions, t.particle_radius,
                                     t.particle_mass, state.particle_fragment, t.particle_body, state.particle_flags,
-                                    self._particle_near, max_radius, SELF_CONTACT_REST_GAP, PIECE_CONTACT_SCALE,
-                                    float(p.contact_friction), float(p.contact_restitution), 1.0 / h_vel, MAX_PUSH,
-                                    mode],
-                            outputs=[self._x, self._dv, self._push_scale, self.capped, self._rescale])
+                                    self.particle_near, self._inv_mass, self._inv_mass_linear, self._reach,
+                                    self.fragment_support, state.sim_time, SUPPORT_MEMORY, up, max_radius,
+                                    SELF_CONTACT_REST_GAP, PIECE_CONTACT_SCALE, friction, restitution, h,
+                                    1.0 / h_vel, margin, MAX_PUSH, SEPARATION, SHIFT, OWN_SHARE, mode],
+                            outputs=[self.contact_weight, self._body_contact, self._dv, self._dx, self._dv_own, self._dx_own,
+                                     self.capped,
+                                     self._support_next])
 
-        def capped_pairs() -> None:
-            self._rescale.zero_()
-            contact_pass(CONTACTS_MARK)
-            contact_pass(CONTACTS_RESCALED)
-
-        contact_pass(CONTACTS_UNSCALED)
-        # where a push reached the cap: its pairs again, scaled alike (the kernel's docstring)
-        run_if(self.capped, capped_pairs, graph_node=False)
-        launch_per_cluster(self.k.cluster_contact_impulses, C, device=m.device,
-                           inputs=[t.active, t.cluster_offsets, t.member_particle, t.member_mass, t.cluster_mass64,
-                                   self.cluster_near, x, self._dv],
-                           outputs=[self._cluster_dv, self._cluster_dw, self._cluster_com])
-        host_threads.launch(self.k.apply_contact_impulses, dim=N, device=m.device,
+        contact_pass(CONTACTS_COUNT)
+        host_threads.launch(k.flag_contact_clusters, dim=N, device=m.device,
+                  inputs=[t.active, t.particle_offsets, t.particle_members, t.member_cluster, self.particle_near,
+                          self.contact_weight],
+                  outputs=[self.cluster_near])
+        launch_per_cluster(k.cluster_contact_load, C, device=m.device,
+                           inputs=[t.active, t.cluster_offsets, t.member_particle, t.member_mass, t.member_share,
+                                   t.cluster_mass64, self.cluster_near, self.particle_near, self.contact_weight, x],
+                           outputs=[self._cluster_load, self._cluster_com, self._cluster_inv_inertia,
+                                    self._cluster_lever])
+        host_threads.launch(k.contact_mass, dim=N, device=m.device,
                   inputs=[t.active, t.particle_offsets, t.particle_members, t.member_cluster, t.member_share,
-                          self._particle_near, self._cluster_dv, self._cluster_dw, self._cluster_com, self._dv, OWN_SHARE, state.particle_flags, self._x,
-                          state.sim_time, h, pl.struct, float(p.contact_friction), float(p.contact_restitution)],
-                  outputs=[x, v])
+                          t.cluster_mass, state.particle_flags, self.particle_near, self.contact_weight,
+                          self._body_contact, x,
+                          self._cluster_load, self._cluster_com, self._cluster_inv_inertia, self._cluster_lever],
+                  outputs=[self._inv_mass, self._inv_mass_linear])
+        contact_pass(CONTACTS_IMPULSE)
+        launch_per_cluster(k.cluster_contact_impulses, C, device=m.device,
+                           inputs=[t.active, t.cluster_offsets, t.member_particle, t.member_mass, t.cluster_mass64,
+                                   self.cluster_near, self.particle_near, self.contact_weight, x, self._dv, self._dx,
+                                   self._cluster_com, self._cluster_inv_inertia],
+                           outputs=[self._cluster_dv, self._cluster_dw, self._cluster_dx, self._cluster_dtheta])
+        self._hit.zero_()
+        launch_per_cluster(k.flag_hit_particles, C, device=m.device,
+                           inputs=[t.active, t.cluster_offsets, t.member_particle, self.cluster_near],
+                           outputs=[self._hit])
+        host_threads.launch(k.apply_contact_impulses, dim=N, device=m.device,
+                  inputs=[t.active, t.particle_offsets, t.particle_members, t.member_cluster, t.member_share,
+                          self._hit, self.particle_near, self.contact_weight, self._dv_own, self._dx_own,
+                          self.cluster_near, self._cluster_dv, self._cluster_dw,
+                          self._cluster_dx, self._cluster_dtheta, self._cluster_com, state.particle_flags,
+                          state.particle_fragment, t.particle_radius, state.sim_time, h, pl.struct, friction,
+                          restitution, int(g > 0.0 and len(m.body_radius) > 1)],
+                  outputs=[x, v, self._support_next])

@@ -1,138 +1,493 @@
 """Particle collisions between separate pieces (ALGORITHM.md 10.8, replaced; see below).
 
 The reference projects particles into the collision proxies of non-neighbouring clusters. Here
-contacts are particle-particle through a uniform grid (`kernels/particle_grid.py`), which handles separate
-bodies, the fragments of one body and a body folding onto itself alike:
+contacts are particle-particle through a uniform grid (`kernels/particle_grid.py`), which
+handles separate bodies, the fragments of one body and a body folding onto itself alike. One
+substep of the stage (`collisions.CollisionStage` launches the kernels in this order):
 
-* particles i and j touch when ``|x_i - x_j| < r_i + r_j`` (collision radii);
-* broad phase: only particles of clusters whose bounding spheres come near a cluster of another
-  fragment look for contacts (`flag_clusters_near_other_pieces`), so a torn body pays only
-  along its cracks;
-* a pair of *different* fragments collides unless the two were (nearly) the same point at rest
-  (clones made by a split share their rest position);
-* a pair of the *same* fragment collides only when it was at least `self_gap` contact distances
-  apart at rest, so shape-matching neighbours never push each other;
-* the overlap is removed in the ratio of the masses (kinematic particles do not move) and the
-  push also becomes a velocity change (push / h, as position-based dynamics does); an
-  approaching pair also gets `restitution` of its normal velocity back and loses a `friction`
-  fraction of its sliding velocity. Corrections from several contacts add up (Jacobi), the
-  total push capped at one collision radius per substep, so overlapping starts separate without
-  exploding;
-* every pair's momentum exchange is equal and opposite (the reduced mass), so a pass conserves
-  momentum; the cap applies to the pair terms of both particles alike (`collide_particles`);
-* the velocity change is applied through the particle's clusters (`cluster_contact_impulses`,
-  `apply_contact_impulses`): each cluster takes the rigid-body response (linear and angular) to
-  its members' changes and every member the blend of its clusters' responses, which keeps the
-  momentum and angular momentum of the changes. The impulse then moves the clusters it hits,
-  as it would a rigid body, instead of only the touching surface particles, whose change the
-  next shape-matching pass would pull straight back (bodies resting on each other then sink);
+* broad phase, linear in the particles, no pair of clusters compared: the grid is built (cells
+  as wide as a slow particle's reach), every occupied cell records the ranges of fragment and
+  body ids among its particles and of the copies of the wrapped cell they lie in
+  (`cell_pieces`), and whether its 27 cells hold more than one fragment (`flag_mixed_cells`);
+  a particle takes part only if a cell within its reach holds another body, or another
+  fragment (`flag_contact_particles`; a slow particle in an unmixed cell is done at once), so
+  a torn body pays only along its cracks and bodies apart pay for the broad phase alone;
+* reach and speculative contacts: particles i and j touch when ``|x_i - x_j| < d_ij``
+  (``d_ij = r_i + r_j``, collision radii); particles of two bodies are also a *speculative*
+  contact when apart but closing fast enough to touch within the substep h: gap
+  ``g = |x_i - x_j| - d_ij < min(h * max(-v_n, 0), margin)`` (`margin`: `SPECULATIVE_REACH`
+  contact distances; a pair closing faster is caught once it is that near). A pair closes at
+  most at twice the faster particle's speed relative to the mean velocity u (`mean_velocity`);
+  each particle's speed class (`speed_level`, doubling bounds above the slow one) sets how far
+  it looks (`speculative_reach`), and a fast particle marks the slower particles of other
+  bodies within its reach with its class (`mark_fast_partners`, `merge_marks`), so both
+  particles of every pair look far enough to find it, while pieces that move together, and
+  slow scenes, keep small reaches;
+* pair rules: pieces of one body touch at `piece_scale` of the contact distance and never
+  closer than their rest distance (a crack opens freely and closes back to where it was;
+  clones made by a split, closer than `CLONE_GAP` contact distances at rest, never touch);
+  pairs of one fragment collide only when at least `self_gap` contact distances apart at
+  rest, so shape-matching neighbours never push each other; both particles of a pair must
+  take part (`particle_near`), or its impulse would be one-sided;
+* between bodies, an impulse per pair on the relative normal velocity ``v_n``: a speculative
+  pair gets ``-g / h - v_n`` (it closes exactly its gap in the next substep: a fast impact
+  stops at the surface), a touching one ``max(separation * overlap / h, -(1 + e) v_n)`` (at
+  least the approach removed, `restitution` e of it given back; a little of the overlap
+  becomes velocity) and `shift_rate` of its overlap removed by moving the clusters, which
+  adds no velocity; Coulomb friction removes the sliding velocity up to `friction` times the
+  normal impulse. The impulse acts on the particle's clusters as rigid bodies
+  (`cluster_contact_impulses`, `apply_contact_impulses`) and uses their mass and inertia split
+  among the contacts on them (`cluster_contact_load`, `contact_mass`: each contact weighted by
+  the share of the approach it removes, `contact_weight_of`), so one pass stops a body, not
+  only its touching particles, whose change the next shape-matching pass would pull straight
+  back; several contacts on one cluster share its mass instead of each stopping it alone;
+* shock propagation: a body resting (normal within 60 degrees of up) on a piece that rests on
+  the ground, directly or through others (`fragment_support`, remembered `support_memory`
+  seconds), sees it as immovable and takes the whole impulse, the supporting particle only its
+  horizontal part (the ground takes the vertical one): a stack is held in one pass instead of
+  a pass per body. Only with gravity;
+* pieces of one body touch as position-based dynamics on their particles: the overlap pushed
+  out in the ratio of the masses (capped at one collision radius per substep) and turned into
+  velocity, at least the approach removed, and a `friction` fraction of the sliding velocity;
+  `own_share` of the velocity change stays on the particle, the rest goes through its
+  clusters with the particle's own mass (mass-split impulses kicked the pressing faces of a
+  fresh crack open and tore the pieces further);
+* every pair's impulse is equal and opposite (both particles compute it from the same
+  symmetric inputs; the vertical part taken by a support is the exception), and the rigid
+  responses of the clusters carry exactly the momentum and angular momentum of their members'
+  changes, so a pass conserves momentum and, without friction, angular momentum, up to
+  round-off;
 * the planes are applied again, so no contact pushes a particle through the ground.
+
+Threads: every kernel writes only its own index (particle, cell or cluster), except the
+"anything there" outputs that every writer gives the same value (`near_any`, `capped`,
+`cluster_near`, `particle_hit`, `marks`: 1; `support_next`: the current time), and
+`mean_velocity`, one block that must run as one thread on the CPU.
 """
 
 import warp as wp
 
 from .active import CLUSTERS, PARTICLES
 from .contact import plane_contacts
-from .particle_grid import ParticleGrid, cell_index, cell_of, wrap, wrap_step
+from .particle_grid import ParticleGrid, cell_index, cell_key, cell_of, wrap, wrap_step
 from .profile import CSM
 from .reductions import block_max, block_sum
 from .shape_matching import cluster_mean
 from .tables import PlaneTable
 
+#: `collide_particles` modes: count the contacts of every particle and push the positions, then
+#: the velocity impulses (which need every particle's count: the effective masses).
+CONTACTS_COUNT = wp.constant(0)
+CONTACTS_IMPULSE = wp.constant(1)
+@wp.func
+def cell_counts(grid: ParticleGrid, key: int, home: wp.vec3i, cell_home_min: wp.array(dtype=wp.vec3i),
+                cell_home_max: wp.array(dtype=wp.vec3i)):
+    """Whether the cell `key`, looked at as its copy with unwrapped coordinates `home`, may
+    hold particles there: occupied, and `home` within the range of its particles' copies
+    (exact for one or two copies per axis)."""
+    if grid.count[key] == 0:
+        return False
+    lo = cell_home_min[key]
+    hi = cell_home_max[key]
+    return (home[0] >= lo[0] and home[0] <= hi[0] and home[1] >= lo[1] and home[1] <= hi[1]
+            and home[2] >= lo[2] and home[2] <= hi[2])
+
+
+#: Pieces of one body closer than this many contact distances at rest are clones of one
+#: particle (or nearly): they never touch.
+CLONE_GAP = wp.constant(0.25)
+
+
+#: Speed classes above the slow one (`speed_level`): class k reaches 2**k times farther.
+SPEED_LEVELS = wp.constant(5)
+#: A pair rests one particle on the other when its normal is within 60 degrees of up.
+SUPPORT_SLOPE = wp.constant(0.5)
+
+
+@wp.func
+def supported_at(stamp: float, now: float, memory: float):
+    """Whether a piece last found supported at time `stamp` [s] counts as supported at `now`:
+    for `memory` [s] after (a resting piece that bounces for a moment keeps its support)."""
+    return stamp <= now and now - stamp <= memory
+
+
+@wp.func
+def on_plane(xp: wp.vec3, radius: float, time: float, planes: PlaneTable):
+    """1 if a live plane lies within `radius` [m] below the particle at `xp` [m], else 0."""
+    for k in range(planes.count):
+        if time >= planes.start[k] and time <= planes.end[k]:
+            n = planes.normal[k]
+            gap = wp.dot(n, xp) - (planes.offset[k] + wp.dot(n, planes.velocity[k]) * (time - planes.start[k]))
+            if gap < radius:
+                return 1
+    return 0
+
 
 @wp.kernel
-def cluster_bounds(
+def cell_pieces(
     active: wp.array(dtype=int),
-    pieces_apart: wp.array(dtype=int),
-    cluster_offsets: wp.array(dtype=int),
-    member_particle: wp.array(dtype=int),
-    x: wp.array(dtype=wp.vec3),
+    grid: ParticleGrid,
     particle_fragment: wp.array(dtype=int),
+    particle_body: wp.array(dtype=int),
     # outputs
-    bound_center: wp.array(dtype=wp.vec3),
-    bound_radius: wp.array(dtype=float),
-    cluster_piece: wp.array(dtype=int),
-    near_count: wp.array(dtype=int),
+    cell_piece_min: wp.array(dtype=int),
+    cell_piece_max: wp.array(dtype=int),
+    cell_body_min: wp.array(dtype=int),
+    cell_body_max: wp.array(dtype=int),
+    cell_home_min: wp.array(dtype=wp.vec3i),
+    cell_home_max: wp.array(dtype=wp.vec3i),
 ):
-    """Bounding sphere [m] of every cluster's members (centred on their mean) and the fragment
-    the cluster belongs to; radius -1 for an empty cluster. One block per cluster. Clears
-    `near_count`; does nothing while ``pieces_apart[0] == 0`` (a single piece: nothing can
-    collide, so the broad phase flags nothing either)."""
-    c, lane = wp.tid()
-    if c == 0 and lane == 0:
-        near_count[0] = 0
-    if c >= active[CLUSTERS] or pieces_apart[0] == 0:
+    """Smallest and largest fragment id and body index among the particles of every occupied
+    cell [cells], and the range of unwrapped coordinates of the copies of the wrapped cell
+    its particles lie in (`cell_home_min`, `cell_home_max`, per axis: the broad phase skips a
+    cell looked at as a copy outside that range, so pieces a grid period apart do not count
+    as near) (cells left empty by the last build keep stale values: readers test ``grid.count``). One
+    thread per slot of the grid's cell order; the first slot of each cell writes it."""
+    k = wp.tid()
+    if k >= active[PARTICLES]:
         return
-    start = cluster_offsets[c]
-    end = cluster_offsets[c + 1]
-    center = wp.vec3(0.0)
-    m = start + lane
-    while m < end:
-        center += x[member_particle[m]]
-        m += wp.block_dim()
-    center = block_sum(center) / float(wp.max(end - start, 1))
-    radius = float(0.0)
-    m = start + lane
-    while m < end:
-        radius = wp.max(radius, wp.length(x[member_particle[m]] - center))
-        m += wp.block_dim()
-    radius = block_max(radius)
-    if lane != 0:
+    home = cell_of(grid, grid.positions[k])
+    key = cell_key(grid, home)
+    if grid.start[key] != k:
         return
-    if end <= start:
-        bound_center[c] = wp.vec3(0.0)
-        bound_radius[c] = -1.0
-        cluster_piece[c] = -1
-        return
-    bound_center[c] = center
-    bound_radius[c] = radius
-    cluster_piece[c] = particle_fragment[member_particle[start]]
+    p = grid.particles[k]
+    home_lo = home
+    home_hi = home
+    lo = particle_fragment[p]
+    hi = lo
+    blo = particle_body[p]
+    bhi = blo
+    end = k + grid.count[key]
+    s = k + 1
+    while s < end:
+        p = grid.particles[s]
+        f = particle_fragment[p]
+        lo = wp.min(lo, f)
+        hi = wp.max(hi, f)
+        bd = particle_body[p]
+        blo = wp.min(blo, bd)
+        bhi = wp.max(bhi, bd)
+        at = cell_of(grid, grid.positions[s])
+        home_lo = wp.vec3i(wp.min(home_lo[0], at[0]), wp.min(home_lo[1], at[1]), wp.min(home_lo[2], at[2]))
+        home_hi = wp.vec3i(wp.max(home_hi[0], at[0]), wp.max(home_hi[1], at[1]), wp.max(home_hi[2], at[2]))
+        s += 1
+    cell_home_min[key] = home_lo
+    cell_home_max[key] = home_hi
+    cell_piece_min[key] = lo
+    cell_piece_max[key] = hi
+    cell_body_min[key] = blo
+    cell_body_max[key] = bhi
 
 
 @wp.kernel
-def flag_clusters_near_other_pieces(
+def mean_velocity(
     active: wp.array(dtype=int),
-    pieces_apart: wp.array(dtype=int),
-    bound_center: wp.array(dtype=wp.vec3),
-    bound_radius: wp.array(dtype=float),
-    cluster_piece: wp.array(dtype=int),
+    v: wp.array(dtype=wp.vec3),
+    # output
+    velocity: wp.array(dtype=wp.vec3),
+):
+    """The mean particle velocity u [m/s] into ``velocity[0]``, the frame the speeds of the
+    speculative reach are measured in (``|v_i - v_j| <= |v_i - u| + |v_j - u|``: small for
+    pieces that move together). One block, its lanes strided over the particles (on the CPU
+    one lane walks them all; it must stay on one thread)."""
+    i, lane = wp.tid()
+    count = active[PARTICLES]
+    total = wp.vec3(0.0)
+    p = lane
+    while p < count:
+        total += v[p]
+        p += wp.block_dim()
+    total = block_sum(total)
+    if lane == 0:
+        velocity[0] = total / float(wp.max(count, 1))
+
+
+@wp.func
+def speed_level(speed: float, slow: float):
+    """Speed class of a particle moving at `speed` [m/s] relative to the mean velocity: 0 up
+    to `slow` [m/s], else the smallest k <= `SPEED_LEVELS` with speed <= slow * 2**k."""
+    k = int(0)
+    bound = slow
+    while speed > bound and k < SPEED_LEVELS:
+        k += 1
+        bound *= 2.0
+    return k
+
+
+@wp.func
+def speculative_reach(level: int, slow: float, h: float, margin: float):
+    """How much farther [m] than the contact distance a particle of speed class `level` looks
+    for contacts: twice what its class's bound speed closes in a substep h [s] (a pair closes
+    at most at the sum of its two speeds, at most twice the faster one's), at most `margin`;
+    nothing for class -1 (no other body in reach: pieces of one body only touch)."""
+    if level < 0:
+        return 0.0
+    bound = slow
+    for _k in range(level):
+        bound *= 2.0
+    return wp.min(2.0 * h * bound, margin)
+
+
+@wp.kernel
+def flag_mixed_cells(
+    active: wp.array(dtype=int),
+    grid: ParticleGrid,
+    cell_piece_min: wp.array(dtype=int),
+    cell_piece_max: wp.array(dtype=int),
+    cell_home_min: wp.array(dtype=wp.vec3i),
+    cell_home_max: wp.array(dtype=wp.vec3i),
+    # output
+    cell_mixed: wp.array(dtype=int),
+):
+    """1 for an occupied cell whose 27 cells (itself and its neighbours) hold more than one
+    fragment, else 0 (bodies are fragments too): a slow particle, whose reach stays within one
+    cell width, in a cell with 0 cannot touch another piece. One thread per slot of the
+    grid's cell order; the first slot of each cell writes it."""
+    k = wp.tid()
+    if k >= active[PARTICLES]:
+        return
+    c0 = cell_of(grid, grid.positions[k])
+    key = cell_key(grid, c0)
+    if grid.start[key] != k:
+        return
+    lo = cell_piece_min[key]
+    hi = cell_piece_max[key]
+    wa = wrap(grid, c0[0] - 1, 0)
+    for a in range(3):
+        wb = wrap(grid, c0[1] - 1, 1)
+        for b in range(3):
+            wc = wrap(grid, c0[2] - 1, 2)
+            for c in range(3):
+                other = cell_index(grid, wa, wb, wc)
+                home = wp.vec3i(c0[0] - 1 + a, c0[1] - 1 + b, c0[2] - 1 + c)
+                if cell_counts(grid, other, home, cell_home_min, cell_home_max):
+                    lo = wp.min(lo, cell_piece_min[other])
+                    hi = wp.max(hi, cell_piece_max[other])
+                wc = wrap_step(grid, wc, 1, 2)
+            wb = wrap_step(grid, wb, 1, 1)
+        wa = wrap_step(grid, wa, 1, 0)
+    mixed = int(0)
+    if lo < hi:
+        mixed = 1
+    cell_mixed[key] = mixed
+
+
+@wp.func
+def cell_gap2(grid: ParticleGrid, x: wp.vec3, ca: int, cb: int, cc: int):
+    """Squared distance [m^2] from x to the cell with unwrapped coordinates (ca, cb, cc)."""
+    w = 1.0 / grid.inv_width
+    x = x - grid.lower[0]
+    dx = wp.max(wp.max(float(ca) * w - x[0], x[0] - float(ca + 1) * w), 0.0)
+    dy = wp.max(wp.max(float(cb) * w - x[1], x[1] - float(cb + 1) * w), 0.0)
+    dz = wp.max(wp.max(float(cc) * w - x[2], x[2] - float(cc + 1) * w), 0.0)
+    return dx * dx + dy * dy + dz * dz
+
+
+@wp.kernel
+def flag_contact_particles(
+    active: wp.array(dtype=int),
+    grid: ParticleGrid,
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    particle_radius: wp.array(dtype=float),
+    particle_fragment: wp.array(dtype=int),
+    particle_body: wp.array(dtype=int),
+    cell_piece_min: wp.array(dtype=int),
+    cell_piece_max: wp.array(dtype=int),
+    cell_body_min: wp.array(dtype=int),
+    cell_body_max: wp.array(dtype=int),
+    cell_mixed: wp.array(dtype=int),
+    cell_home_min: wp.array(dtype=wp.vec3i),
+    cell_home_max: wp.array(dtype=wp.vec3i),
+    velocity: wp.array(dtype=wp.vec3),
+    bodies: int,
+    slow: float,
+    max_radius: float,
+    h: float,
     margin: float,
     # outputs
-    cluster_near: wp.array(dtype=int),
-    near_count: wp.array(dtype=int),
+    broad_near: wp.array(dtype=int),
+    broad_level: wp.array(dtype=int),
 ):
-    """Broad phase: 1 for clusters whose bounding sphere (grown by `margin` [m]) overlaps a
-    cluster of another fragment, else 0; `near_count[0]` (zeroed by the caller) counts the
-    flagged clusters. Only particles of flagged clusters look for contacts. One block per
-    cluster; its lanes share the other clusters. Nothing while ``pieces_apart[0] == 0``."""
-    c, lane = wp.tid()
-    if c >= active[CLUSTERS] or pieces_apart[0] == 0:
+    """Broad phase: 1 in `broad_near` for particles with a cell of another body within their
+    reach ``r_i + max_radius + speculative_reach`` [m] of their speed class, or one of another
+    fragment within ``r_i + max_radius``, else 0; `broad_level` the class the particle searches
+    with (-1 unless another body is near; with one body, `bodies` < 2, -1 from the start). A slow particle in a cell of one piece all around
+    (`flag_mixed_cells`) is done at once. Reads only cells (their fragment and body ranges),
+    not particles; stops at the first cell that decides. `mark_fast_partners` adds the
+    particles a faster one can reach."""
+    i = wp.tid()
+    if i >= active[PARTICLES]:
         return
-    near = float(0.0)
-    rc = bound_radius[c]
-    pc = cluster_piece[c]
-    xc = bound_center[c]
-    cluster_count = active[CLUSTERS]
-    d = lane
-    while d < cluster_count and rc >= 0.0 and near == 0.0:
-        if cluster_piece[d] != pc and bound_radius[d] >= 0.0:
-            reach = rc + bound_radius[d] + margin
-            dd = xc - bound_center[d]
-            if wp.dot(dd, dd) < reach * reach:
-                near = 1.0
-        d += wp.block_dim()
-    near = block_max(near)
-    if lane == 0:
-        cluster_near[c] = int(near)
-        if near > 0.0:
-            wp.atomic_add(near_count, 0, 1)
+    xi = x[i]
+    fi = particle_fragment[i]
+    bi = particle_body[i]
+    level = speed_level(wp.length(v[i] - velocity[0]), slow)
+    if bodies < 2:
+        level = -1
+    if level <= 0 and cell_mixed[cell_key(grid, cell_of(grid, xi))] == 0:
+        broad_near[i] = 0  # slow, and one piece all around (`flag_mixed_cells`)
+        broad_level[i] = -1
+        return
+    base = particle_radius[i] + max_radius
+    r = base + speculative_reach(level, slow, h, margin)
+    rp = base
+    lo = cell_of(grid, xi - wp.vec3(r))
+    hi = cell_of(grid, xi + wp.vec3(r))
+    prune = hi[0] - lo[0] > 2 or hi[1] - lo[1] > 2 or hi[2] - lo[2] > 2
+    # a piece decides only where no body can be in reach; otherwise look on for a body
+    piece_decides = level < 0
+    piece = int(0)
+    body = int(0)
+    a = int(0)
+    wa = wrap(grid, lo[0], 0)
+    while a <= hi[0] - lo[0] and body == 0 and not (piece != 0 and piece_decides):
+        wb = wrap(grid, lo[1], 1)
+        b = int(0)
+        while b <= hi[1] - lo[1] and body == 0 and not (piece != 0 and piece_decides):
+            wc = wrap(grid, lo[2], 2)
+            c = int(0)
+            while c <= hi[2] - lo[2]:
+                key = cell_index(grid, wa, wb, wc)
+                if cell_counts(grid, key, wp.vec3i(lo[0] + a, lo[1] + b, lo[2] + c), cell_home_min, cell_home_max):
+                    gap2 = float(0.0)  # (a box of at most 3 cells a side: every cell counts)
+                    if prune:
+                        gap2 = cell_gap2(grid, xi, lo[0] + a, lo[1] + b, lo[2] + c)
+                    if gap2 < r * r and (cell_body_min[key] != bi or cell_body_max[key] != bi):
+                        body = 1
+                        break
+                    if piece == 0 and gap2 < rp * rp and (cell_piece_min[key] != fi or cell_piece_max[key] != fi):
+                        piece = 1
+                        if piece_decides:
+                            break
+                wc = wrap_step(grid, wc, 1, 2)
+                c += 1
+            wb = wrap_step(grid, wb, 1, 1)
+            b += 1
+        wa = wrap_step(grid, wa, 1, 0)
+        a += 1
+    near = int(0)
+    if body != 0 or piece != 0:
+        near = 1
+    if body == 0:
+        level = -1
+    broad_near[i] = near
+    broad_level[i] = level
 
 
-#: `collide_particles` modes: the unscaled pass, marking the contacts of particles over the push
-#: cap, the pair-wise rescaled pass of the marked particles.
-CONTACTS_UNSCALED = wp.constant(0)
-CONTACTS_MARK = wp.constant(1)
-CONTACTS_RESCALED = wp.constant(2)
+@wp.kernel
+def mark_fast_partners(
+    active: wp.array(dtype=int),
+    grid: ParticleGrid,
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    particle_radius: wp.array(dtype=float),
+    particle_fragment: wp.array(dtype=int),
+    particle_body: wp.array(dtype=int),
+    cell_piece_min: wp.array(dtype=int),
+    cell_piece_max: wp.array(dtype=int),
+    broad_near: wp.array(dtype=int),
+    broad_level: wp.array(dtype=int),
+    slow: float,
+    max_radius: float,
+    h: float,
+    margin: float,
+    # output
+    marks: wp.array2d(dtype=int),
+):
+    """Every flagged particle faster than `slow` with another body in reach marks, in row
+    ``k - 1`` of `marks` [SPEED_LEVELS, N] (zeroed by the caller), the particles of other bodies
+    within its reach (k its search class, `broad_level`): they may be its speculative contacts,
+    so they must take part and look as far (`merge_marks`). Writes only 1s (any thread order
+    gives the same marks)."""
+    i = wp.tid()
+    if i >= active[PARTICLES] or broad_near[i] == 0:
+        return
+    level = broad_level[i]
+    if level <= 0:
+        return
+    xi = x[i]
+    fi = particle_fragment[i]
+    bi = particle_body[i]
+    base = particle_radius[i] + max_radius
+    r = base + speculative_reach(level, slow, h, margin)
+    lo = cell_of(grid, xi - wp.vec3(r))
+    hi = cell_of(grid, xi + wp.vec3(r))
+    wa = wrap(grid, lo[0], 0)
+    for a in range(hi[0] - lo[0] + 1):
+        wb = wrap(grid, lo[1], 1)
+        for b in range(hi[1] - lo[1] + 1):
+            wc = wrap(grid, lo[2], 2)
+            for c in range(hi[2] - lo[2] + 1):
+                key = cell_index(grid, wa, wb, wc)
+                k = grid.start[key]
+                end = k + grid.count[key]
+                if end > k and ((cell_piece_min[key] == fi and cell_piece_max[key] == fi)
+                                or cell_gap2(grid, xi, lo[0] + a, lo[1] + b, lo[2] + c) >= r * r):
+                    end = k  # only its own fragment there, or out of reach
+                while k < end:
+                    d = xi - grid.positions[k]
+                    dist2 = wp.dot(d, d)
+                    if dist2 < r * r:
+                        j = grid.particles[k]
+                        if particle_body[j] != bi:
+                            marks[level - 1, j] = 1
+                    k += 1
+                wc = wrap_step(grid, wc, 1, 2)
+            wb = wrap_step(grid, wb, 1, 1)
+        wa = wrap_step(grid, wa, 1, 0)
+
+
+@wp.kernel
+def merge_marks(
+    active: wp.array(dtype=int),
+    particle_radius: wp.array(dtype=float),
+    broad_near: wp.array(dtype=int),
+    broad_level: wp.array(dtype=int),
+    marks: wp.array2d(dtype=int),
+    slow: float,
+    max_radius: float,
+    h: float,
+    margin: float,
+    # outputs
+    particle_near: wp.array(dtype=int),
+    particle_reach: wp.array(dtype=float),
+    near_any: wp.array(dtype=int),
+):
+    """The particles that take part in contacts (flagged by the broad phase or marked by a
+    faster one) and their search reach [m]: ``r_i + max_radius + speculative_reach`` of the
+    highest search class among their own (if flagged) and their marks'. Every pair that can touch within
+    the substep is then within the reach of both its particles."""
+    i = wp.tid()
+    if i >= active[PARTICLES]:
+        return
+    near = broad_near[i]
+    level = int(-1)
+    if near != 0:
+        level = broad_level[i]
+    for k in range(SPEED_LEVELS):
+        if marks[k, i] != 0:
+            near = 1
+            level = wp.max(level, k + 1)
+    particle_near[i] = near
+    if near != 0:
+        particle_reach[i] = particle_radius[i] + max_radius + speculative_reach(level, slow, h, margin)
+        near_any[0] = 1
+
+
+@wp.func
+def contact_weight_of(change: float, vn: float):
+    """Weight of a contact in the mass splitting: the fraction of the approach speed -vn
+    [m/s] its relative velocity change [m/s] removes, at most 1 (1 if not approaching)."""
+    if vn >= 0.0:
+        return 1.0
+    return wp.min(change / (-vn), 1.0)
+
+
+@wp.func
+def pair_inverse_mass(n: wp.vec3, rotational: wp.mat33, linear: float):
+    """A particle's effective inverse mass [1/kg] along the contact normal n (`contact_mass`)."""
+    return linear + wp.max(wp.dot(n, rotational @ n), -0.5 * linear)
 
 
 @wp.kernel
@@ -148,53 +503,67 @@ def collide_particles(
     particle_body: wp.array(dtype=int),
     particle_flags: wp.array(dtype=int),
     particle_near: wp.array(dtype=int),
+    inv_mass_eff: wp.array(dtype=wp.mat33),
+    inv_mass_linear: wp.array(dtype=float),
+    particle_reach: wp.array(dtype=float),
+    fragment_support: wp.array(dtype=float),
+    sim_time: wp.array(dtype=float),
+    support_memory: float,
+    up: wp.vec3,
     max_radius: float,
     self_gap: float,
     piece_scale: float,
     friction: float,
     restitution: float,
-    inv_h: float,
+    h: float,
+    inv_h_vel: float,
+    margin: float,
     max_push: float,
+    separation: float,
+    shift_rate: float,
+    own_share: float,
     mode: int,
     # outputs
-    x_out: wp.array(dtype=wp.vec3),
+    contact_weight: wp.array(dtype=float),
+    body_contact: wp.array(dtype=int),
     dv_out: wp.array(dtype=wp.vec3),
-    push_scale: wp.array(dtype=float),
+    dx_out: wp.array(dtype=wp.vec3),
+    dv_own: wp.array(dtype=wp.vec3),
+    dx_own: wp.array(dtype=wp.vec3),
     capped: wp.array(dtype=int),
-    rescale: wp.array(dtype=int),
+    support_next: wp.array(dtype=float),
 ):
-    """One Jacobi pass of particle contacts: corrected positions x_out [m] and each particle's
-    contact velocity change dv_out [m/s] (applied through its clusters by
-    `apply_contact_impulses`). One block per particle (`CONTACT_LANES` lanes on CUDA): the
-    lanes share the up to 27 grid cells around it and their sums are reduced block-wide (a
-    thread walking all the cells alone leaves the GPU waiting on memory); on the CPU one lane
-    walks them in order.
+    """One Jacobi pass of particle contacts over the particles the broad phase flagged, each
+    looking within its `particle_reach` [m] (the module docstring has the model). `mode`
+    `CONTACTS_COUNT`: each particle's summed contact weight `contact_weight` (touching or
+    speculative contacts, `contact_weight_of`); `CONTACTS_IMPULSE`: from the pair impulses with
+    the effective inverse masses (`inv_mass_linear` [1/kg] and the rotational tensor
+    `inv_mass_eff`, `contact_mass`) the velocity change dv_out [m/s] and position change
+    dx_out [m] (moving the clusters, no velocity) to be applied through its clusters, and the
+    change the particle keeps from contacts with pieces of its body, dv_own [m/s] and dx_own
+    [m]; `capped[0]` set to 1 where an overlap beyond `max_push` contact distances was
+    limited; `support_next` stamped with the time for the fragments that rest on a supported
+    piece. Both passes find the same pairs from the same inputs.
 
-    Every pair term is equal and opposite in momentum (m_i share_i = m_j share_j, the reduced
-    mass), so a pass conserves linear momentum exactly up to round-off, provided both
-    particles of a pair take part (`particle_near` is tested for both) and are scaled alike.
-    `mode` (`CONTACTS_UNSCALED`, `CONTACTS_MARK`, `CONTACTS_RESCALED`): unscaled terms, with
-    each particle's cap factor (its summed push limited to `max_push` collision radii) in
-    `push_scale` and the particles over the cap counted in `capped[0]`; then, only when some
-    are, every particle over the cap marks itself and its contacts in `rescale`, and the marked
-    ones are computed again with every pair scaled by the smaller factor of its two particles
-    (the others keep their unscaled result, which that gives too): the cost of the cap stays
-    with the few particles that reach it."""
+    One block per particle (`CONTACT_LANES` lanes on CUDA): the lanes share the grid cells
+    around it and their sums are reduced block-wide (a thread walking all the cells alone
+    leaves the GPU waiting on memory); on the CPU one lane walks them in order."""
     i, lane = wp.tid()
-    if i >= active[PARTICLES] or (mode != CONTACTS_UNSCALED and capped[0] == 0):  # (nothing over the cap)
+    if i >= active[PARTICLES]:
         return
-    if (mode == CONTACTS_MARK and push_scale[i] >= 1.0) or (mode == CONTACTS_RESCALED and rescale[i] == 0):
+    if particle_near[i] == 0:
         return
-    if mode == CONTACTS_MARK and lane == 0:
-        rescale[i] = 1
+    if mode == CONTACTS_IMPULSE and body_contact[i] == 0:
+        return  # (no contact with another body: the counting pass did the pieces)
     xi = x[i]
-    flags = particle_flags[i]
-    if (flags & 1) != 0 or particle_near[i] == 0:
+    if (particle_flags[i] & 1) != 0:  # kinematic: its partners see it, it does not move
         if lane == 0:
+            contact_weight[i] = 0.0
+            body_contact[i] = 0
             dv_out[i] = wp.vec3(0.0)
-            x_out[i] = xi
-            if mode == CONTACTS_UNSCALED:
-                push_scale[i] = 1.0
+            dx_out[i] = wp.vec3(0.0)
+            dv_own[i] = wp.vec3(0.0)
+            dx_own[i] = wp.vec3(0.0)
         return
     vi = v[i]
     ri = particle_radius[i]
@@ -202,25 +571,37 @@ def collide_particles(
     fi = particle_fragment[i]
     bi = particle_body[i]
     rsi = rest_positions[i]
-    dx = wp.vec3(0.0)
+    wi = inv_mass_eff[i]
+    li = inv_mass_linear[i]
+    nsupport = fragment_support.shape[0]
+    now = sim_time[0] + h
+    rests = int(0)
     dv = wp.vec3(0.0)
-    reach = wp.vec3(ri + max_radius)
-    reach2 = (ri + max_radius) * (ri + max_radius)
-    lo = cell_of(grid, xi - reach)
-    hi = cell_of(grid, xi + reach)
+    dx = wp.vec3(0.0)
+    own = wp.vec3(0.0)
+    own_dx = wp.vec3(0.0)
+    weight = float(0.0)
+    bodies_touched = int(0)
+    r = particle_reach[i]
+    reach2 = r * r
+    lo = cell_of(grid, xi - wp.vec3(r))
+    hi = cell_of(grid, xi + wp.vec3(r))
     ny = hi[1] - lo[1] + 1
     nz = hi[2] - lo[2] + 1
     cells = (hi[0] - lo[0] + 1) * ny * nz
+    # (with at most 3 cells a side every cell of the box has points in reach: no test)
+    prune = hi[0] - lo[0] > 2 or ny > 3 or nz > 3
     # cell t of the box in x-major order, as box coordinates (a, b, c) advanced by the lane
     # stride with carries: no integer division or modulo inside the loop (on one CPU lane they
     # cost more than the distance tests)
     stride = wp.block_dim()
     sa, sb, sc = stride / (ny * nz), (stride / nz) % ny, stride % nz
     a, b, c = lane / (ny * nz), (lane / nz) % ny, lane % nz
-    w0, w1, w2 = wrap(grid, lo[0]), wrap(grid, lo[1]), wrap(grid, lo[2])
+    w0, w1, w2 = wrap(grid, lo[0], 0), wrap(grid, lo[1], 1), wrap(grid, lo[2], 2)
     t = lane
     while t < cells:
-        key = cell_index(grid, wrap_step(grid, w0, a), wrap_step(grid, w1, b), wrap_step(grid, w2, c))
+        key = cell_index(grid, wrap_step(grid, w0, a, 0), wrap_step(grid, w1, b, 1), wrap_step(grid, w2, c, 2))
+        ca, cb, cc = a, b, c
         t += stride
         c += sc
         if c >= nz:
@@ -233,91 +614,296 @@ def collide_particles(
         a += sa
         k = grid.start[key]
         end = k + grid.count[key]
+        if prune and end > k and cell_gap2(grid, xi, lo[0] + ca, lo[1] + cb, lo[2] + cc) >= reach2:
+            end = k  # the cell lies out of reach (a corner of a box of 4 or more cells a side)
         while k < end:  # (a while loop: cheaper than range() with run-time bounds)
             d = xi - grid.positions[k]  # (the cell's positions are contiguous: the build copied them)
             k += 1
             dist2 = wp.dot(d, d)
-            if dist2 >= reach2:  # out of reach of any particle (most candidates): nothing else to load
+            if dist2 >= reach2:  # out of reach (most candidates): nothing else to load
                 continue
             j = grid.particles[k - 1]
-            if j == i or particle_near[j] == 0:
+            if j == i or particle_near[j] == 0 or dist2 < 1.0e-24:
                 continue
             dmin = ri + particle_radius[j]
-            if dist2 >= dmin * dmin or dist2 < 1.0e-24:
-                continue
-            if particle_body[j] == bi:
-                rest_dist = wp.length(rsi - rest_positions[j])
-                if particle_fragment[j] == fi:
-                    if rest_dist < self_gap * dmin:
+            fj = particle_fragment[j]
+            same_body = particle_body[j] == bi
+            if same_body:
+                if dist2 >= dmin * dmin:
+                    continue  # (pieces of one body touch at most at the contact distance)
+                if fj == fi:
+                    rd = rsi - rest_positions[j]
+                    if wp.dot(rd, rd) < (self_gap * dmin) * (self_gap * dmin):
                         continue
                 else:
-                    # pieces of one body touch at `piece_scale` of the body contact distance
-                    # and never closer than their rest distance (a crack opens freely and
-                    # closes back to where it was; clones made by the split never collide
-                    # with each other)
-                    dmin = wp.min(piece_scale * dmin, rest_dist)
-                    if dist2 >= dmin * dmin:
+                    # pieces of one body touch at `piece_scale` of the contact distance and
+                    # never closer than their rest distance (a crack opens freely and closes
+                    # back to where it was); clones made by a split, whose rest distance is a
+                    # fraction of the contact distance, never touch
+                    rest_dist = wp.length(rsi - rest_positions[j])
+                    if rest_dist < CLONE_GAP * dmin:
                         continue
-            if mode == CONTACTS_MARK:
-                rescale[j] = 1  # (every marking thread stores the same value)
+                    dmin = wp.min(piece_scale * dmin, rest_dist)
+                if dist2 >= dmin * dmin:
+                    continue
+                if mode == CONTACTS_IMPULSE:
+                    continue  # (done in the counting pass)
+                # pieces of one body: as position-based dynamics, mostly the particles (shape
+                # matching spreads it): the overlap pushed out in the ratio of the masses and
+                # turned into velocity, at least the approach removed, `own_share` of it kept
+                # by the particle (`dv_own`, `dx_own`) and the rest applied through its
+                # clusters with the particle's own mass; a crack whose faces press after a
+                # split would be kicked open at once, and torn further, by the mass-split
+                # impulses of bodies, which move the clusters
+                dist = wp.sqrt(dist2)
+                n = d / dist
+                vr = vi - v[j]
+                vn = wp.dot(vr, n)
+                share = particle_mass[j] / (mi + particle_mass[j])
+                if (particle_flags[j] & 1) != 0:
+                    share = 1.0
+                overlap = dmin - dist
+                if overlap > max_push * dmin:
+                    overlap = max_push * dmin
+                    capped[0] = 1
+                push = share * overlap
+                own_dx += push * n
+                pbd = wp.max(push * inv_h_vel, -share * (1.0 + restitution) * vn) * n
+                if vn < 0.0:  # friction: that fraction of the sliding velocity
+                    pbd -= (share * friction) * (vr - vn * n)
+                own += own_share * pbd
+                dv += (1.0 - own_share) * pbd  # (through the clusters, with the particle's mass)
+                weight += 1.0
+                continue
+            if dist2 >= (dmin + margin) * (dmin + margin):
                 continue
             dist = wp.sqrt(dist2)
             n = d / dist
-            share = particle_mass[j] / (mi + particle_mass[j])
-            if (particle_flags[j] & 1) != 0:
-                share = 1.0
-            if mode == CONTACTS_RESCALED:
-                share *= wp.min(push_scale[i], push_scale[j])
-            push = share * wp.min(dmin - dist, 0.5 * dmin)
-            dx += push * n
             vr = vi - v[j]
             vn = wp.dot(vr, n)
-            # the push becomes velocity (position-based contact: it carries the momentum
-            # exchange into the bodies), plus restitution of the approach and friction on
-            # the sliding part
-            dv += (push * inv_h) * n
-            if vn < 0.0:
-                dv += share * (-restitution * vn * n - friction * (vr - vn * n))
-    if mode == CONTACTS_MARK:
-        return  # (every lane of the block: the mode is the block's)
-    dx = block_sum(dx)
-    dv = block_sum(dv)
-    if lane != 0:
+            gap = dist - dmin
+            if gap >= wp.min(h * wp.max(-vn, 0.0), margin):
+                continue  # apart and not closing the gap within the substep
+            # shock propagation: a particle resting on a supported piece (one that rests on the
+            # ground, directly or through others: `fragment_support`, from the last substep)
+            # sees that piece as immovable: the pair impulse is computed without the lower
+            # particle's inverse mass and the lower one takes only its horizontal part (the
+            # ground takes the vertical one), so a stack is held in one pass instead of a pass
+            # per body; the only pairs whose impulse is not equal and opposite (horizontally
+            # it is: gravity is vertical)
+            upward = wp.dot(n, up)
+            supported = int(0)  # 1: j supports i; -1: i supports j
+            if upward > SUPPORT_SLOPE and supported_at(fragment_support[fj % nsupport], now, support_memory):
+                supported = 1
+                rests = 1
+            elif -upward > SUPPORT_SLOPE and supported_at(fragment_support[fi % nsupport], now, support_memory):
+                supported = -1
+            if supported != 0:
+                n = float(supported) * up
+                vn = wp.dot(vr, n)
+                gap = wp.dot(d, n) - dmin * upward * float(supported)
+            change = -gap / h - vn  # speculative: close exactly the gap in the next substep
+            shift = float(0.0)
+            if gap < 0.0:
+                overlap = -gap
+                if overlap > max_push * dmin:
+                    overlap = max_push * dmin
+                    capped[0] = 1
+                change = wp.max(separation * overlap * inv_h_vel, -(1.0 + restitution) * vn)
+                shift = shift_rate * overlap
+            if change <= 0.0 and shift <= 0.0:
+                continue
+            if mode == CONTACTS_COUNT:
+                # the pair's weight in the mass splitting: the fraction of the approach it
+                # removes (1 for touching pairs; a speculative pair far behind the front of a
+                # fast impact needs little and takes little of the cluster's mass)
+                weight += contact_weight_of(change, vn)
+                bodies_touched = 1
+                continue
+            wj = pair_inverse_mass(n, inv_mass_eff[j], inv_mass_linear[j])
+            wo = pair_inverse_mass(n, wi, li)
+            if supported > 0:
+                wj = 0.0
+            elif supported < 0:
+                wo = 0.0
+            w = wo + wj
+            if w <= 0.0:
+                continue
+            if shift > 0.0:
+                ds = (shift / w) * n
+                if supported < 0:
+                    ds -= wp.dot(ds, up) * up
+                dx += ds / mi
+            if change <= 0.0:
+                continue
+            impulse = change / w
+            vt = vr - vn * n
+            slide = wp.length(vt)
+            dp = impulse * n
+            if slide > 0.0:
+                dp -= (wp.min(slide / w, friction * impulse) / slide) * vt
+            if supported < 0:
+                dp -= wp.dot(dp, up) * up
+            dv += dp / mi
+    if mode == CONTACTS_COUNT:
+        weight = block_sum(weight)
+        bodies_touched = block_sum(bodies_touched)
+        dv = block_sum(dv)
+        own = block_sum(own)
+        own_dx = block_sum(own_dx)
+        if lane == 0:
+            contact_weight[i] = weight
+            body_contact[i] = bodies_touched
+            # the pieces' parts: through the clusters (`dv_out`, completed by the impulse pass)
+            # and kept (the summed push capped at one collision radius per substep)
+            dv_out[i] = dv
+            dx_out[i] = wp.vec3(0.0)
+            push = wp.length(own_dx)
+            if push > ri:
+                own_dx *= ri / push
+            dv_own[i] = own
+            dx_own[i] = own_dx
         return
-    # contacts add up (a particle resting in a hollow is held by all of them); the total push
-    # is capped at `max_push` collision radii per substep: the position at once, the velocity
-    # (which carries momentum) by the pair-wise rescaled pass
-    push = wp.length(dx)
-    scale = float(1.0)
-    if push > max_push * ri:
-        scale = max_push * ri / push
-    x_out[i] = xi + scale * dx
-    dv_out[i] = dv
-    if mode == CONTACTS_UNSCALED:
-        push_scale[i] = scale
-        if scale < 1.0:
-            wp.atomic_add(capped, 0, 1)
+    dv = block_sum(dv)
+    dx = block_sum(dx)
+    rests = block_sum(rests)
+    if lane == 0:
+        dv_out[i] = dv_out[i] + dv
+        dx_out[i] = dx
+        if rests > 0:
+            support_next[fi % nsupport] = now
 
 
 @wp.kernel
-def flag_particles_near(
+def flag_contact_clusters(
     active: wp.array(dtype=int),
     particle_offsets: wp.array(dtype=int),
     particle_members: wp.array(dtype=int),
     member_cluster: wp.array(dtype=int),
-    cluster_near: wp.array(dtype=int),
-    # output
     particle_near: wp.array(dtype=int),
+    contact_weight: wp.array(dtype=float),
+    # output
+    cluster_near: wp.array(dtype=int),
 ):
-    """1 for particles in a cluster the broad phase flagged, else 0: the particles that take
-    part in contacts (both of a pair must, or the pair's impulse would be one-sided)."""
+    """1 into `cluster_near` (zeroed by the caller) for every cluster of a particle with
+    contacts: the clusters whose rigid response the contact impulses drive."""
     p = wp.tid()
-    if p >= active[PARTICLES]:
+    if p >= active[PARTICLES] or particle_near[p] == 0 or contact_weight[p] <= 0.0:
         return
-    near = int(0)
     for k in range(particle_offsets[p], particle_offsets[p + 1]):
-        near = near | cluster_near[member_cluster[particle_members[k]]]
-    particle_near[p] = near
+        cluster_near[member_cluster[particle_members[k]]] = 1
+
+
+@wp.kernel
+def cluster_contact_load(
+    active: wp.array(dtype=int),
+    cluster_offsets: wp.array(dtype=int),
+    member_particle: wp.array(dtype=int),
+    member_mass: wp.array(dtype=float),
+    member_share: wp.array(dtype=float),
+    cluster_mass64: wp.array(dtype=wp.float64),
+    cluster_near: wp.array(dtype=int),
+    particle_near: wp.array(dtype=int),
+    contact_weight: wp.array(dtype=float),
+    x: wp.array(dtype=wp.vec3),
+    # outputs
+    cluster_load: wp.array(dtype=float),
+    cluster_com: wp.array(dtype=wp.vec3),
+    cluster_inv_inertia: wp.array(dtype=wp.mat33),
+    cluster_lever: wp.array(dtype=wp.vec3),
+):
+    """Rigid-body data of the clusters with a member in contact: K_c, the share-weighted
+    contact count of their members (the contacts that split the cluster's mass), the centre
+    `cluster_com` [m] of the effective masses and the inverse inertia tensor [1/(kg m^2)] about
+    it (regularised for flat or collinear clusters; zero for a massless one) and the mean lever
+    `cluster_lever` [m] of its contacts (their count-weighted centroid minus the centre). One block per
+    cluster; the others return at once (their values are never read)."""
+    c, lane = wp.tid()
+    if c >= active[CLUSTERS] or cluster_near[c] == 0:
+        return
+    com = cluster_mean(c, lane, cluster_offsets, member_particle, member_mass, cluster_mass64, x)
+    load = float(0.0)
+    lever = wp.vec3(0.0)
+    inertia = wp.mat33(0.0)
+    m = cluster_offsets[c] + lane
+    while m < cluster_offsets[c + 1]:
+        p = member_particle[m]
+        r = x[p] - com
+        if particle_near[p] != 0:
+            k = member_share[m] * contact_weight[p]
+            load += k
+            lever += k * r
+        inertia += member_mass[m] * (wp.dot(r, r) * wp.identity(n=3, dtype=float) - wp.outer(r, r))
+        m += wp.block_dim()
+    load = block_sum(load)
+    lever = block_sum(lever)
+    inertia = block_sum(inertia)
+    if lane != 0:
+        return
+    cluster_load[c] = load
+    cluster_com[c] = com
+    cluster_lever[c] = lever / wp.max(load, 1.0e-12)
+    trace = inertia[0, 0] + inertia[1, 1] + inertia[2, 2]
+    if trace <= 0.0:
+        cluster_inv_inertia[c] = wp.mat33(0.0)
+    else:
+        cluster_inv_inertia[c] = wp.inverse(inertia + (1.0e-6 * trace) * wp.identity(n=3, dtype=float))
+
+
+@wp.func
+def cross_matrix(r: wp.vec3):
+    """[r]x: the matrix of the cross product r x ."""
+    return wp.mat33(0.0, -r[2], r[1], r[2], 0.0, -r[0], -r[1], r[0], 0.0)
+
+
+@wp.kernel
+def contact_mass(
+    active: wp.array(dtype=int),
+    particle_offsets: wp.array(dtype=int),
+    particle_members: wp.array(dtype=int),
+    member_cluster: wp.array(dtype=int),
+    member_share: wp.array(dtype=float),
+    cluster_mass: wp.array(dtype=float),
+    particle_flags: wp.array(dtype=int),
+    particle_near: wp.array(dtype=int),
+    contact_weight: wp.array(dtype=float),
+    body_contact: wp.array(dtype=int),
+    x: wp.array(dtype=wp.vec3),
+    cluster_load: wp.array(dtype=float),
+    cluster_com: wp.array(dtype=wp.vec3),
+    cluster_inv_inertia: wp.array(dtype=wp.mat33),
+    cluster_lever: wp.array(dtype=wp.vec3),
+    # outputs
+    inv_mass_eff: wp.array(dtype=wp.mat33),
+    inv_mass_linear: wp.array(dtype=float),
+):
+    """Effective inverse mass of every flagged particle in its contacts: the velocity change of
+    the particle per unit impulse when every contact on its clusters pushes alike, the
+    clusters moving as rigid bodies (the row sum of the contacts' coupling, which splits a
+    cluster's mass among its K_c contacts): `inv_mass_linear` [1/kg] sum_c s_ic K_c / M_c and
+    the rotational tensor `inv_mass_eff` [1/kg] sum_c s_ic K_c [r]x^T I_c^-1 [rbar_c]x,
+    r = x_p - com_c, rbar_c the mean lever of the cluster's contacts (`cluster_contact_load`);
+    a pair along n uses the linear part plus n^T W n, at least half the linear part. Zero for
+    kinematic particles and those without contacts; not written for those without a contact
+    with another body (only those impulses read it)."""
+    p = wp.tid()
+    if p >= active[PARTICLES] or particle_near[p] == 0 or body_contact[p] == 0:
+        return
+    w = wp.mat33(0.0)
+    linear = float(0.0)
+    if contact_weight[p] > 0.0 and (particle_flags[p] & 1) == 0:
+        xp = x[p]
+        for k in range(particle_offsets[p], particle_offsets[p + 1]):
+            m = particle_members[k]
+            c = member_cluster[m]
+            total = cluster_mass[c]
+            if total > 0.0:
+                load = member_share[m] * cluster_load[c]
+                linear += load / total
+                w += load * (wp.transpose(cross_matrix(xp - cluster_com[c])) @ cluster_inv_inertia[c]
+                             @ cross_matrix(cluster_lever[c]))
+    inv_mass_eff[p] = w
+    inv_mass_linear[p] = linear
 
 
 @wp.kernel
@@ -328,57 +914,82 @@ def cluster_contact_impulses(
     member_mass: wp.array(dtype=float),
     cluster_mass64: wp.array(dtype=wp.float64),
     cluster_near: wp.array(dtype=int),
+    particle_near: wp.array(dtype=int),
+    contact_weight: wp.array(dtype=float),
     x: wp.array(dtype=wp.vec3),
     dv: wp.array(dtype=wp.vec3),
+    dx: wp.array(dtype=wp.vec3),
+    cluster_com: wp.array(dtype=wp.vec3),
+    cluster_inv_inertia: wp.array(dtype=wp.mat33),
     # outputs
     cluster_dv: wp.array(dtype=wp.vec3),
     cluster_dw: wp.array(dtype=wp.vec3),
-    cluster_com: wp.array(dtype=wp.vec3),
+    cluster_dx: wp.array(dtype=wp.vec3),
+    cluster_dtheta: wp.array(dtype=wp.vec3),
 ):
-    """The rigid-body response of every cluster to its members' contact velocity changes
-    (zero for clusters the broad phase did not flag): the linear change [m/s] (their total
-    momentum over the cluster mass) and the angular change [rad/s] (their angular momentum
-    about the centre `cluster_com` [m], through the cluster's inertia tensor, regularised for
-    flat or collinear clusters), so the response carries the members' momentum and angular
-    momentum exactly. Member masses are the effective ones (w_ic-shared). One block per cluster."""
+    """The rigid-body response of every cluster with a member in contact to its members'
+    contact velocity changes (members without contacts add nothing, so `dv` is read only
+    where `contact_weight` > 0): the linear change [m/s] (their total momentum over the
+    cluster mass) and the angular change [rad/s] (their angular momentum about the centre
+    `cluster_com` [m], through the inverse inertia of `cluster_contact_load`), so the response
+    carries the members' momentum and angular momentum exactly. Member masses are the
+    effective ones (w_ic-shared). One block per cluster."""
     c, lane = wp.tid()
-    if c >= active[CLUSTERS]:
+    if c >= active[CLUSTERS] or cluster_near[c] == 0:
         return
-    if cluster_near[c] == 0:
-        if lane == 0:
-            cluster_dv[c] = wp.vec3(0.0)
-            cluster_dw[c] = wp.vec3(0.0)
-        return
-    com = cluster_mean(c, lane, cluster_offsets, member_particle, member_mass, cluster_mass64, x)
+    com = cluster_com[c]
     momentum = wp.vec3(0.0)
     spin = wp.vec3(0.0)
-    inertia = wp.mat33(0.0)
+    moved = wp.vec3(0.0)
+    turned = wp.vec3(0.0)
     m = cluster_offsets[c] + lane
     while m < cluster_offsets[c + 1]:
         p = member_particle[m]
-        w = member_mass[m]
-        r = x[p] - com
-        momentum += w * dv[p]
-        spin += w * wp.cross(r, dv[p])
-        inertia += w * (wp.dot(r, r) * wp.identity(n=3, dtype=float) - wp.outer(r, r))
+        if particle_near[p] != 0 and contact_weight[p] > 0.0:
+            w = member_mass[m]
+            r = x[p] - com
+            momentum += w * dv[p]
+            spin += w * wp.cross(r, dv[p])
+            moved += w * dx[p]
+            turned += w * wp.cross(r, dx[p])
         m += wp.block_dim()
     momentum = block_sum(momentum)
     spin = block_sum(spin)
-    inertia = block_sum(inertia)
+    moved = block_sum(moved)
+    turned = block_sum(turned)
     if lane != 0:
         return
     total = float(cluster_mass64[c])
-    cluster_com[c] = com
     if total <= 0.0:
         cluster_dv[c] = wp.vec3(0.0)
         cluster_dw[c] = wp.vec3(0.0)
+        cluster_dx[c] = wp.vec3(0.0)
+        cluster_dtheta[c] = wp.vec3(0.0)
         return
     cluster_dv[c] = momentum / total
-    trace = inertia[0, 0] + inertia[1, 1] + inertia[2, 2]
-    if trace <= 0.0:
-        cluster_dw[c] = wp.vec3(0.0)
+    cluster_dw[c] = cluster_inv_inertia[c] @ spin
+    cluster_dx[c] = moved / total
+    cluster_dtheta[c] = cluster_inv_inertia[c] @ turned
+
+
+@wp.kernel
+def flag_hit_particles(
+    active: wp.array(dtype=int),
+    cluster_offsets: wp.array(dtype=int),
+    member_particle: wp.array(dtype=int),
+    cluster_near: wp.array(dtype=int),
+    # output
+    particle_hit: wp.array(dtype=int),
+):
+    """1 into `particle_hit` (zeroed by the caller) for every member of a cluster with contacts:
+    the particles the rigid responses move. One block per cluster; the others return at once."""
+    c, lane = wp.tid()
+    if c >= active[CLUSTERS] or cluster_near[c] == 0:
         return
-    cluster_dw[c] = wp.inverse(inertia + (1.0e-6 * trace) * wp.identity(n=3, dtype=float)) @ spin
+    m = cluster_offsets[c] + lane
+    while m < cluster_offsets[c + 1]:
+        particle_hit[member_particle[m]] = 1
+        m += wp.block_dim()
 
 
 @wp.kernel
@@ -388,43 +999,63 @@ def apply_contact_impulses(
     particle_members: wp.array(dtype=int),
     member_cluster: wp.array(dtype=int),
     member_share: wp.array(dtype=float),
+    particle_hit: wp.array(dtype=int),
     particle_near: wp.array(dtype=int),
+    contact_weight: wp.array(dtype=float),
+    dv_own: wp.array(dtype=wp.vec3),
+    dx_own: wp.array(dtype=wp.vec3),
+    cluster_near: wp.array(dtype=int),
     cluster_dv: wp.array(dtype=wp.vec3),
     cluster_dw: wp.array(dtype=wp.vec3),
+    cluster_dx: wp.array(dtype=wp.vec3),
+    cluster_dtheta: wp.array(dtype=wp.vec3),
     cluster_com: wp.array(dtype=wp.vec3),
-    own_dv: wp.array(dtype=wp.vec3),
-    own_share: float,
     particle_flags: wp.array(dtype=int),
-    x_contact: wp.array(dtype=wp.vec3),
+    particle_fragment: wp.array(dtype=int),
+    particle_radius: wp.array(dtype=float),
     sim_time: wp.array(dtype=float),
     h: float,
     planes: PlaneTable,
     friction: float,
     restitution: float,
-    # state (in/out)
+    support: int,
+    # state (in/out) and output
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
+    support_next: wp.array(dtype=float),
 ):
-    """Take the contact-corrected position and add the blended rigid response of the particle's
-    clusters, sum_c (w_ic / W_i) (dv_c + dw_c x (x_p - com_c)) (`cluster_contact_impulses`): a
-    contact impulse moves and turns the whole cluster it hits, as a rigid body, instead of
-    only the touching surface particles, whose change shape matching would pull straight back.
-    Conserves momentum and angular momentum: summed over particles, the responses of a
-    cluster carry exactly its members' momentum and angular momentum (the centre is the
-    effective-mass centre). Then the planes again (at sim_time + h)."""
+    """Take the contact-pushed position (of the particles that took part) and add the blended
+    rigid response of the particle's clusters, sum_c (w_ic / W_i) (dv_c + dw_c x (x_p - com_c))
+    (`cluster_contact_impulses`): a contact impulse moves and turns the whole cluster it hits,
+    as a rigid body, instead of only the touching surface particles, whose change shape
+    matching would pull straight back. Conserves momentum and angular momentum: summed over
+    particles, the responses of a cluster carry exactly its members' momentum and angular
+    momentum (the centre is the effective-mass centre). Then the planes again (at sim_time + h).
+    A particle with contacts with pieces of its own body adds the change it keeps (`dv_own`,
+    `dx_own`); particles in no cluster with contacts (`particle_hit` 0) are left as they are.
+    With `support` (gravity and several bodies), every particle on a plane (or kinematic)
+    stamps the time into its fragment's `support_next` (shock propagation, `collide_particles`)."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
     flags = particle_flags[p]
-    if particle_near[p] == 0 or (flags & 1) != 0:
+    if (flags & 1) != 0 or on_plane(x[p], particle_radius[p], sim_time[0] + h, planes) != 0:
+        support_next[particle_fragment[p] % support_next.shape[0]] = sim_time[0] + h
+    if (flags & 1) != 0:
         return
     dv = wp.vec3(0.0)
+    dx = wp.vec3(0.0)
     xp = x[p]
     for k in range(particle_offsets[p], particle_offsets[p + 1]):
         m = particle_members[k]
         c = member_cluster[m]
-        dv += member_share[m] * (cluster_dv[c] + wp.cross(cluster_dw[c], xp - cluster_com[c]))
-    dv = own_share * own_dv[p] + (1.0 - own_share) * dv
-    xn, vn = plane_contacts(CSM, x_contact[p], v[p] + dv, flags, sim_time[0] + h, planes, friction, restitution)
+        if cluster_near[c] != 0:
+            r = xp - cluster_com[c]
+            dv += member_share[m] * (cluster_dv[c] + wp.cross(cluster_dw[c], r))
+            dx += member_share[m] * (cluster_dx[c] + wp.cross(cluster_dtheta[c], r))
+    if particle_near[p] != 0 and contact_weight[p] > 0.0:
+        dv += dv_own[p]  # (its contacts with other pieces of its body)
+        dx += dx_own[p]
+    xn, vn = plane_contacts(CSM, xp + dx, v[p] + dv, flags, sim_time[0] + h, planes, friction, restitution)
     x[p] = xn
     v[p] = vn

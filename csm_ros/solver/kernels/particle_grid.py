@@ -8,9 +8,14 @@ sort allocates scratch memory; and a graph replaying a build drifted from eager 
 after 45 steps, when a second simulation built its own grid between the replays - identical
 when the two ran one after the other - most likely through the sort's shared scratch.)
 
-Layout: cells of width `w` [m] wrap around modulo `dim` per axis (`dim**3` cells, so a scene
-larger than ``dim * w`` only shares cells: more candidates, never missed ones). A rebuild
+Layout: cells of width `w` [m], `dims` = (nx, ny, nz) per axis, starting at the corner
+`lower[0]` [m] (set on the device at every rebuild, `grid_lower`: the grid is centred on the
+live particles' bounding box, so it follows the bodies without a host read). The dims are chosen
+on the host for the bodies' extent with head-room (`contact.particle_grid.grid_dims`); a point
+outside the box ``lower + dims * w`` wraps around modulo `dims` per axis (a scene that spread
+beyond the grid only shares cells: more candidates, never missed ones). A rebuild
 
+0. `grid_lower`: the bounding box of the live particles, the grid's corner from it;
 1. `clear_cells`: zero the per-cell counts;
 2. `count_particles`: each particle's cell and its slot in the cell (atomic count);
 3. the exclusive prefix sum of the counts (`kernels/scan.py`, one launch on CUDA, no host
@@ -22,7 +27,7 @@ larger than ``dim * w`` only shares cells: more candidates, never missed ones). 
    the final array).
 
 A query of radius r <= w around x visits the cells overlapping the box [x - r, x + r] (2 or 3
-per axis, distinct because ``dim >= 3``): `cell_of` gives the corner cells, `wrap` their
+per axis, distinct because every dim is at least 3): `cell_of` gives the corner cells, `wrap` their
 coordinates, `wrap_step` the coordinates of the others, `cell_index` the cell, whose particles are
 ``particles[start[c] : start[c] + count[c]]``.
 """
@@ -30,17 +35,22 @@ coordinates, `wrap_step` the coordinates of the others, `cell_index` the cell, w
 import warp as wp
 
 from .active import PARTICLES
+from .reductions import block_max
 
 
 @wp.struct
 class ParticleGrid:
-    """Device view of the grid: `inv_width` = 1 / cell width [1/m], `dim` cells per axis,
-    `count` / `start` [dim**3] particles per cell and the cell's first slot in `particles`,
-    `particles` [N] the particle ids in cell order, `positions` [N] their positions [m] at the
-    build (a query reads a cell's positions contiguously, and the ids only of those in reach)."""
+    """Device view of the grid: `inv_width` = 1 / cell width [1/m], `dims` cells per axis,
+    `lower` [1] the corner of cell (0, 0, 0) [m], `count` / `start` [nx * ny * nz] particles per
+    cell and the cell's first slot in `particles`, `particles` [N] the particle ids in cell
+    order, `positions` [N] their positions [m] at the build (a query reads a cell's positions
+    contiguously, and the ids only of those in reach), `bounds` [2] the live particles'
+    bounding box (min, max corner [m]) at the build."""
 
     inv_width: float
-    dim: int
+    dims: wp.vec3i
+    lower: wp.array(dtype=wp.vec3)
+    bounds: wp.array(dtype=wp.vec3)
     count: wp.array(dtype=int)
     start: wp.array(dtype=int)
     particles: wp.array(dtype=int)
@@ -50,38 +60,73 @@ class ParticleGrid:
 @wp.func
 def cell_of(grid: ParticleGrid, x: wp.vec3):
     """Integer cell coordinates of a point (unwrapped)."""
-    s = x * grid.inv_width
+    s = (x - grid.lower[0]) * grid.inv_width
     return wp.vec3i(int(wp.floor(s[0])), int(wp.floor(s[1])), int(wp.floor(s[2])))
 
 
 @wp.func
-def wrap(grid: ParticleGrid, i: int):
-    """Cell coordinate `i` of one axis wrapped into [0, dim)."""
-    r = i % grid.dim
+def wrap(grid: ParticleGrid, i: int, axis: int):
+    """Cell coordinate `i` of axis `axis` wrapped into [0, dims[axis])."""
+    n = grid.dims[axis]
+    r = i % n
     if r < 0:
-        r += grid.dim
+        r += n
     return r
 
 
 @wp.func
-def wrap_step(grid: ParticleGrid, w: int, d: int):
-    """Wrapped coordinate `w` (in [0, dim)) moved by 0 <= d < dim cells, wrapped again (no modulo)."""
+def wrap_step(grid: ParticleGrid, w: int, d: int, axis: int):
+    """Wrapped coordinate `w` (in [0, dims[axis])) moved by 0 <= d < dims[axis] cells, wrapped
+    again (no modulo)."""
     r = w + d
-    if r >= grid.dim:
-        r -= grid.dim
+    if r >= grid.dims[axis]:
+        r -= grid.dims[axis]
     return r
 
 
 @wp.func
 def cell_index(grid: ParticleGrid, wx: int, wy: int, wz: int):
     """Index of the cell with wrapped coordinates (wx, wy, wz)."""
-    return (wx * grid.dim + wy) * grid.dim + wz
+    return (wx * grid.dims[1] + wy) * grid.dims[2] + wz
 
 
 @wp.func
 def cell_key(grid: ParticleGrid, c: wp.vec3i):
     """Index of the cell with (unwrapped) coordinates `c`."""
-    return cell_index(grid, wrap(grid, c[0]), wrap(grid, c[1]), wrap(grid, c[2]))
+    return cell_index(grid, wrap(grid, c[0], 0), wrap(grid, c[1], 1), wrap(grid, c[2], 2))
+
+
+@wp.kernel
+def grid_lower(active: wp.array(dtype=int), x: wp.array(dtype=wp.vec3), grid: ParticleGrid):
+    """The bounding box of the live particles into ``grid.bounds`` and the grid's corner into
+    ``grid.lower[0]``: the grid ``dims * w`` centred on the box (a cell boundary on a multiple
+    of the cell width, so the cells of a resting scene do not shift with round-off). One block,
+    its lanes strided over the particles (on the CPU one lane walks them all)."""
+    i, lane = wp.tid()
+    count = active[PARTICLES]
+    big = float(1.0e30)
+    lo = wp.vec3(big)
+    hi = wp.vec3(-big)
+    p = lane
+    while p < count:
+        xp = x[p]
+        lo = wp.min(lo, xp)
+        hi = wp.max(hi, xp)
+        p += wp.block_dim()
+    lo = -wp.vec3(block_max(-lo[0]), block_max(-lo[1]), block_max(-lo[2]))
+    hi = wp.vec3(block_max(hi[0]), block_max(hi[1]), block_max(hi[2]))
+    if lane == 0:
+        if count == 0:
+            lo = wp.vec3(0.0)
+            hi = wp.vec3(0.0)
+        grid.bounds[0] = lo
+        grid.bounds[1] = hi
+        w = 1.0 / grid.inv_width
+        centre = 0.5 * (lo + hi) * grid.inv_width
+        corner = wp.vec3(wp.floor(centre[0] - 0.5 * float(grid.dims[0])),
+                         wp.floor(centre[1] - 0.5 * float(grid.dims[1])),
+                         wp.floor(centre[2] - 0.5 * float(grid.dims[2])))
+        grid.lower[0] = corner * w
 
 
 @wp.kernel

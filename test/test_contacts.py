@@ -1,0 +1,244 @@
+"""Contacts that hold (`kernels/collision.py`): a stack of bodies stays at rest, a fast head-on
+impact stops at the surface, and the broad phase plus speculative reach find every pair a
+brute-force search over all particle pairs finds.
+
+Bodies are built as the bundled scenes build theirs (a YAML-style scene document: sampled
+shapes, fuzzy clustering), small enough for the CPU.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from csm_ros.scenes.yaml_scene import scene_from_dict
+from csm_ros.solver import Simulation, scene_params
+from csm_ros.solver.contact import collisions
+from csm_ros.solver.contact.collisions import body_spacing
+from csm_ros.solver.kernels import collision as kernels
+from csm_ros.solver.step.simulation import CONTACT_RADIUS_FACTOR
+from factories import deep_inside
+
+SPACING = 0.04  # [m], sampling spacing of the bodies
+
+
+def box_body(name, size, center, seed, velocity=(0.0, 0.0, 0.0)):
+    return {"name": name, "shape": {"type": "box", "size": list(size)}, "spacing": SPACING, "seed": seed,
+            "center": list(center), "mass": 0.1, "velocity": list(velocity),
+            "clustering": {"n_clusters": 8, "neighbor_radius": 0.2, "kernel": "invsq", "algorithm": "fuzzy",
+                           "seed": 0}}
+
+
+def scene(bodies, substeps, gravity, planes=()):
+    doc = {"name": "contacts", "bodies": bodies, "planes": list(planes),
+           "params": {"solver.device": "cpu", "solver.dt": 1.0 / 60.0, "solver.substeps": substeps,
+                      "material.rate_step": 1.0 / 60.0 / substeps, "solver.gravity": list(gravity),
+                      "material.stiffness": 1.0, "material.damping": 0.3, "solver.constraint_iterations": 4,
+                      "contact.friction": 0.6, "contact.restitution": 0.0}}
+    return scene_from_dict(doc, "contacts.yaml")
+
+
+def body_slices(sim):
+    sizes = np.cumsum([0] + [len(b.positions) for b in sim.scene.bodies])
+    return [slice(a, b) for a, b in zip(sizes[:-1], sizes[1:])]
+
+
+def test_five_bodies_stacked_at_rest_stay_put():
+    """Five boxes (320 particles each) stacked on the ground, each resting at the contact
+    distance on the one below, for 30 s. Before the contact rewrite the stack collapsed or slid
+    apart within seconds (kinetic energy up to 0.19 of m g h). Now: after the first second, in
+    which the soft boxes sag under the weight above them (an elastic transient, ~1.5e-3 m g h
+    at its peak), the kinetic energy stays below 1e-3 of m g h (h: the stack's height); no
+    particle goes through the ground, none lies deeper than a spacing in another body, no body
+    sinks by more than a spacing after the first second, and none moves sideways by more than a
+    quarter of its width (measured: the top box creeps by up to ~5 cm over the 30 s, the
+    sideways part of the pushes between its bumpy particle surface and the one below that
+    friction does not hold; a box that slides off moves by more than half its width)."""
+    size = (0.32, 0.2, 0.32)
+    sc = scene([box_body(f"box{i}", size, (0.0, 0.1 + 0.3 * i, 0.0), seed=i) for i in range(5)], substeps=3,
+               gravity=(0.0, -9.81, 0.0), planes=[{"name": "ground", "normal": [0, 1, 0], "offset": 0.0}])
+    top = sc.bodies[0].positions[:, 1].max()
+    for b in sc.bodies[1:]:  # at rest on the body below: exactly the contact distance apart
+        gap = 2.0 * CONTACT_RADIUS_FACTOR * body_spacing(b.positions)
+        b.positions[:, 1] += top + gap - b.positions[:, 1].min()
+        top = b.positions[:, 1].max()
+    sim = Simulation(sc, scene_params(sc))
+    assert sim.solver.pipeline.collisions
+    parts = body_slices(sim)
+    n = sim.particle_count
+    mass = sim.state.topology.particle_mass.numpy()[:n].astype(np.float64)
+    x0 = sim.positions().astype(np.float64)
+    mgh = mass.sum() * 9.81 * (x0[:, 1].max() - x0[:, 1].min())
+    settled_at, worst = 60, 0.0
+    for step in range(1800):
+        sim.step()
+        v = sim.velocities().astype(np.float64)
+        if step + 1 >= settled_at:
+            worst = max(worst, 0.5 * float((mass * (v * v).sum(1)).sum()) / mgh)
+        if step + 1 == settled_at:
+            heights = [sim.positions()[s, 1].mean() for s in parts]
+        if step % 300 == 299 or step == 1799:
+            x = sim.positions().astype(np.float64)
+            assert x[:, 1].min() >= -1e-4, "a particle went through the ground"
+            for lower, upper in zip(parts[:-1], parts[1:]):
+                assert deep_inside(x[upper], x[lower], SPACING) == 0 and deep_inside(x[lower], x[upper], SPACING) == 0
+    assert worst < 1e-3, f"kinetic energy reached {worst:.2e} of m g h after the first second"
+    x = sim.positions().astype(np.float64)
+    for s, h in zip(parts, heights):
+        assert abs(x[s, 1].mean() - h) < SPACING, "a body sank (or rose)"
+        assert np.abs(x[s][:, [0, 2]].mean(0) - x0[s][:, [0, 2]].mean(0)).max() < 0.25 * size[0], "a body slid"
+    assert all(x[b, 1].mean() > x[a, 1].mean() + 0.8 * size[1] for a, b in zip(parts[:-1], parts[1:]))
+
+
+@pytest.mark.parametrize("substeps", [1, 4])
+def test_head_on_impact_at_10_m_s_each_stops_at_the_surface(substeps):
+    """Two 0.24 m boxes meet head-on at 10 m/s each (0.33 m of relative motion per step with one
+    substep, more than a box is long). Before the rewrite they interpenetrated by about five
+    particle spacings (three with 4 substeps). Speculative contacts stop them at the surface:
+    no particle of either box ever gets more than a spacing past the other's front, none lies
+    deeper than a spacing in the other; they did meet, and the total momentum stays zero."""
+    size = (0.24, 0.24, 0.24)
+    sc = scene([box_body("a", size, (-0.45, 0.0, 0.0), 0, (10.0, 0.0, 0.0)),
+                box_body("b", size, (0.45, 0.0, 0.0), 1, (-10.0, 0.0, 0.0))], substeps=substeps, gravity=(0, 0, 0))
+    sim = Simulation(sc, scene_params(sc))
+    a, b = body_slices(sim)
+    n = sim.particle_count
+    mass = sim.state.topology.particle_mass.numpy()[:n].astype(np.float64)
+    spacing = body_spacing(sc.bodies[0].positions)
+    reach, closest = -np.inf, np.inf
+    for _ in range(40):
+        sim.step()
+        x = sim.positions().astype(np.float64)
+        reach = max(reach, x[a, 0].max() - x[b, 0].min())  # > 0: a's front past b's
+        closest = min(closest, x[b, 0].min() - x[a, 0].max())
+        assert deep_inside(x[a], x[b], spacing) == 0 and deep_inside(x[b], x[a], spacing) == 0
+    assert reach < spacing, f"penetration {reach / spacing:.2f} spacings"
+    assert closest < 2.0 * spacing, "the boxes never met"
+    v = sim.velocities().astype(np.float64)
+    assert np.abs((mass[:, None] * v).sum(0)).max() <= 1e-4 * float((mass * 10.0).sum())
+    assert np.abs(v[:, 0]).max() < 5.0  # stopped, not passed through each other
+
+
+def brute_force_pairs(x, v, radius, rest, fragment, body, h, margin, near, tol):
+    """Pairs (i < j) the contact passes must find, by the rules of `collide_particles`, in
+    float64 over all pairs: (robust, borderline) boolean matrices [n, n]; borderline pairs lie
+    within `tol` [m] of a threshold, where float32 may decide either way."""
+    d = x[:, None, :] - x[None, :, :]
+    dist = np.linalg.norm(d, axis=2)
+    np.fill_diagonal(dist, np.inf)
+    dmin = radius[:, None] + radius[None, :]
+    rest_dist = np.linalg.norm(rest[:, None, :] - rest[None, :, :], axis=2)
+    same_body = body[:, None] == body[None, :]
+    same_piece = fragment[:, None] == fragment[None, :]
+    pair_dmin = np.where(same_body & ~same_piece, np.minimum(collisions.PIECE_CONTACT_SCALE * dmin, rest_dist), dmin)
+    n = d / dist[..., None]
+    closing = np.maximum(-((v[:, None, :] - v[None, :, :]) * n).sum(-1), 0.0)
+    allowed = np.where(same_body, 0.0, np.minimum(h * closing, margin))  # (pieces of one body only touch)
+    value = allowed - (dist - pair_dmin)  # > 0: a contact (touching or speculative)
+    rule = np.ones_like(value)  # > 0: the pair rules allow it
+    rule = np.where(same_body & same_piece, rest_dist - collisions.SELF_CONTACT_REST_GAP * dmin, rule)
+    rule = np.where(same_body & ~same_piece, rest_dist - kernels.CLONE_GAP * dmin, rule)
+    both = near[:, None] & near[None, :]
+    needs_near = same_body & same_piece  # same-fragment pairs count only where both take part
+    ok = (~needs_near) | both
+    robust = (value > tol) & (rule > tol) & ok
+    border = (np.abs(value) <= tol) | (np.abs(rule) <= tol)
+    return robust, border & ok
+
+
+def check_against_brute_force(sim, min_pairs):
+    """Run one collision stage on the current state and compare its pairs with brute force."""
+    n = sim.particle_count
+    topo = sim.state.topology
+    body = topo.particle_body.numpy()[:n]
+    fragment = sim.state.particle_fragment.numpy()[:n]
+    h = sim.params.solver_dt / sim.params.solver_substeps
+    stage = sim.solver.collisions
+    x, v = sim.positions().astype(np.float64), sim.velocities().astype(np.float64)
+    stage.run(sim.solver, sim.state, h)
+    near = stage.particle_near.numpy()[:n] > 0
+    weight = stage.contact_weight.numpy()[:n]
+    reach = stage._reach.numpy()[:n].astype(np.float64)
+    max_radius = float(sim.model.max_particle_radius)
+    margin = collisions.SPECULATIVE_REACH * 2.0 * max_radius
+    robust, border = brute_force_pairs(x, v, topo.particle_radius.numpy()[:n].astype(np.float64),
+                                       topo.rest_positions.numpy()[:n].astype(np.float64), fragment, body, h,
+                                       margin, near, tol=1e-5)
+    i, j = np.nonzero(robust)
+    assert len(i) > min_pairs, "the layout has too few contacts to test anything"
+    other = fragment[i] != fragment[j]
+    assert near[i[other]].all(), "the broad phase missed a particle of a pair of pieces"
+    dist = np.linalg.norm(x[i] - x[j], axis=1)
+    assert (dist < reach[i] - 1e-6).all(), "a pair lies beyond the search reach of one of its particles"
+    expected = np.zeros(n, bool)
+    expected[i] = True
+    possible = expected | border.any(axis=1)
+    found = near & (weight > 0)
+    assert (found | ~expected).all(), f"{int((expected & ~found).sum())} particles' contacts missed"
+    assert (possible | ~found).all(), f"{int((found & ~possible).sum())} particles with contacts brute force has not"
+    return i, j, fragment, body
+
+
+def set_state(sim, fragment=None, velocity=None, squeeze=None):
+    n, cap = sim.particle_count, sim.model.particle_capacity
+    if fragment is not None:
+        f = sim.state.particle_fragment.numpy()
+        f[:n] = fragment
+        sim.state.particle_fragment.assign(f)
+    if velocity is not None:
+        v = np.zeros((cap, 3), np.float32)
+        v[:n] = velocity
+        sim.state.particle_qd.assign(v)
+    if squeeze is not None:
+        q = sim.state.particle_q.numpy()
+        for s in body_slices(sim):  # squeezed (not its rest shape): its pieces press on each other
+            q[s] = q[s].mean(0) + squeeze * (q[s] - q[s].mean(0))
+        sim.state.particle_q.assign(q)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_broad_phase_finds_every_pair_brute_force_finds(seed):
+    """Random layouts of three boxes near and into each other, each squeezed by 10 % and cut in
+    two fragments by a random plane, with random velocities per fragment (up to 4 m/s, so
+    several speed classes): every pair a brute-force search finds (touching or speculative,
+    between bodies or pieces of one body) has both particles flagged and within both their
+    search reaches, and the contact pass counts contacts for exactly the particles of such
+    pairs (pairs within 1e-5 m of a threshold may go either way)."""
+    rng = np.random.default_rng(seed)
+    bodies = [box_body(f"b{k}", (0.2, 0.2, 0.2), rng.uniform(-0.15, 0.15, 3), seed=10 * seed + k) for k in range(3)]
+    sc = scene(bodies, substeps=1, gravity=(0, 0, 0))
+    sim = Simulation(sc, scene_params(sc))
+    n = sim.particle_count
+    x = sim.positions().astype(np.float64)
+    fragment = np.empty(n, np.int32)
+    velocity = np.empty((n, 3), np.float32)
+    for k, s in enumerate(body_slices(sim)):
+        side = ((x[s] - x[s].mean(0)) @ rng.normal(size=3) > 0).astype(np.int32)
+        fragment[s] = 2 * k + side
+        for f in (0, 1):
+            velocity[s][side == f] = rng.uniform(-4.0, 4.0, 3)
+    velocity += rng.normal(0.0, 0.2, velocity.shape).astype(np.float32)
+    set_state(sim, fragment, velocity, squeeze=0.9)
+    i, j, fragment, body = check_against_brute_force(sim, min_pairs=50)
+    assert np.unique(fragment[i]).size >= 4 and (body[i] != body[j]).any() and (body[i] == body[j]).any()
+
+
+def test_a_fast_small_body_marks_the_slow_particles_it_can_reach():
+    """A small box flies at 8 m/s at a large one at rest, 0.12 m away: the large box's particles
+    are slow (the mean velocity is nearly theirs), their own reach does not get to the small
+    box; the fast particles mark them, and brute force agrees on every speculative pair."""
+    sc = scene([box_body("slab", (0.48, 0.2, 0.48), (0.0, 0.0, 0.0), 0),
+                box_body("pebble", (0.08, 0.08, 0.08), (0.0, 0.1 + 0.12 + 0.04, 0.0), 1)], substeps=1,
+               gravity=(0, 0, 0))
+    sim = Simulation(sc, scene_params(sc))
+    slab, pebble = body_slices(sim)
+    x = sim.positions()
+    assert x[pebble, 1].min() - x[slab, 1].max() > 0.1
+    velocity = np.zeros((sim.particle_count, 3), np.float32)
+    velocity[pebble, 1] = -8.0
+    set_state(sim, velocity=velocity)
+    i, j, fragment, body = check_against_brute_force(sim, min_pairs=5)
+    assert (body[i] != body[j]).all()
+    assert sim.solver.collisions._marks.numpy()[:, slab].any(), "no slow particle was marked"
+
+
