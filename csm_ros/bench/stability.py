@@ -642,7 +642,10 @@ CASES: list[Case] = [
     Case("twist_ten_turns", "ten full turns of twist", _twist, 600, observed_peak=7.7),
     Case("elastic_1e5_steps", "1e5 elastic steps (pytest: 1e4)", _long_elastic, 100_000, test_steps=10_000,
          check_every=10),
-    Case("params_every_step", "parameters changed every step while fracturing", _params_every_step, 200, observed_peak=9.14),
+    # (issue 21: the pieces break further under the new contacts and reach the fracture
+    # buffers' cap within the 200 steps; peak kinetic energy 22.8 J, was 9.14 J)
+    Case("params_every_step", "parameters changed every step while fracturing", _params_every_step, 200,
+         allow_warning="fracture buffers", observed_peak=22.8),
     Case("dt_flip_60_600_hz", "dt 1/60 <-> 1/600 s every step", _dt_flip((1 / 60, 1 / 600)), 800),
     Case("dt_flip_1e-4_0.05_s", "dt 1e-4 <-> 0.05 s every step", _dt_flip((1e-4, 0.05)), 400),
     Case("enormous_projectile", "an enormous projectile (r = 10 m)", _enormous_projectile, 120),
