@@ -13,8 +13,9 @@ import pytest
 
 from csm_ros.scenes.yaml_scene import scene_from_dict
 from csm_ros.solver import Simulation, scene_params
-from csm_ros.solver.contact import collisions
+from csm_ros.solver.contact import collisions, particle_grid
 from csm_ros.solver.contact.collisions import body_spacing
+from csm_ros.solver.contact.particle_grid import grid_dims
 from csm_ros.solver.kernels import collision as kernels
 from csm_ros.solver.step.simulation import CONTACT_RADIUS_FACTOR
 from factories import deep_inside
@@ -242,3 +243,60 @@ def test_a_fast_small_body_marks_the_slow_particles_it_can_reach():
     assert sim.solver.collisions._marks.numpy()[:, slab].any(), "no slow particle was marked"
 
 
+
+
+def test_grid_dims_follow_the_extent_within_the_cell_budget():
+    """Twice the extent plus the reach per axis (at least `MIN_DIM`); beyond the cell budget
+    the axes shrink alike, never below `MIN_DIM`."""
+    assert grid_dims(10 ** 6, (1.0, 0.5, 0.1), 0.02, 3) == (107, 57, 17)
+    dims = grid_dims(10_000, (1.0, 0.5, 0.1), 0.02, 3)
+    assert np.prod(dims) <= particle_grid.CELLS_PER_PARTICLE * 10_000
+    assert dims[0] > dims[1] > dims[2] >= particle_grid.MIN_DIM
+    assert grid_dims(10, (0.0, 0.0, 0.0), 0.02) == (particle_grid.MIN_DIM,) * 3
+    assert np.prod(grid_dims(10, (5.0, 5.0, 5.0), 0.02, 3)) <= particle_grid.MIN_DIM ** 3
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_pieces_far_apart_flag_only_the_particles_near_another_piece(seed, monkeypatch):
+    """Two boxes pressed into each other and a third cut in two, then moved two periods of a
+    16-cell wrapped grid away along x (where a wrapped grid made every cell of the first two
+    look mixed with the third's): the grid is sized anew for the wider box, brute force agrees
+    on every pair, and a flagged particle has a particle of another piece within its largest
+    reach plus a cell diagonal (the far side of every box takes no part)."""
+    monkeypatch.setattr(particle_grid, "CELLS_PER_PARTICLE", 200)  # (a small scene: room for the wide layout)
+    rng = np.random.default_rng(seed)
+    centers = [(0.0, 0.0, 0.0), (0.17 + rng.uniform(0.0, 0.02), rng.uniform(-0.05, 0.05), 0.0), (0.6, 0.0, 0.0)]
+    bodies = [box_body(f"b{k}", (0.2, 0.2, 0.2), c, seed=10 * seed + k) for k, c in enumerate(centers)]
+    sc = scene(bodies, substeps=1, gravity=(0, 0, 0))
+    sim = Simulation(sc, scene_params(sc))
+    stage = sim.solver.collisions
+    n = sim.particle_count
+    x = sim.positions().astype(np.float64)
+    slices = body_slices(sim)
+    fragment = np.arange(n, dtype=np.int32) * 0
+    for k, s in enumerate(slices):
+        fragment[s] = 2 * k
+    third = slices[2]
+    fragment[third] += ((x[third] - x[third].mean(0)) @ rng.normal(size=3) > 0).astype(np.int32)
+    set_state(sim, fragment, np.zeros((n, 3), np.float32))
+    width = stage.cell_width()
+    q = sim.state.particle_q.numpy()
+    q[third] += (32 * width, 0.0, 0.0)  # (two periods of 16 cells)
+    q[third] = q[third].mean(0) + 0.9 * (q[third] - q[third].mean(0))  # (its pieces press on each other)
+    sim.state.particle_q.assign(q)
+    before = stage.grid.dims
+    stage.run(sim.solver, sim.state, sim.params.solver_dt)  # (the build measures the new bounding box)
+    assert stage.regrid_if_outgrown() and stage.grid.dims[0] > before[0]
+    assert not stage.regrid_if_outgrown()  # (it fits now)
+    i, j, fragment, body = check_against_brute_force(sim, min_pairs=20)
+    assert (body[i] != body[j]).any() and (fragment[i] // 2 == 2).any()
+    near = stage.particle_near.numpy()[:n] > 0
+    x = sim.positions().astype(np.float64)
+    r = sim.state.topology.particle_radius.numpy()[:n].astype(np.float64)
+    max_radius = float(sim.model.max_particle_radius)
+    bound = r + max_radius + collisions.SPECULATIVE_REACH * 2.0 * max_radius + np.sqrt(3.0) * width
+    d = np.linalg.norm(x[:, None] - x[None], axis=2)
+    other = fragment[:, None] != fragment[None, :]
+    has_other = (np.where(other, d, np.inf) < bound[:, None]).any(axis=1)
+    assert near.any() and not (near & ~has_other).any(), f"{int((near & ~has_other).sum())} flagged far from any piece"
+    assert (~near).sum() > n // 5, "the particles far from another piece must not take part"
