@@ -261,8 +261,9 @@ class CollisionStage:
         bodies = len(m.body_radius)
         self.grid.build(x, t.active, self.cell_width())
         g = self.grid.grid
-        host_threads.launch(k.mean_velocity, dim=[1], block_dim=SPEED_LANES, device=m.device, inputs=[t.active, v],
-                        outputs=[self._mean_velocity])
+        if bodies > 1:  # (with one body pieces only touch: no speed classes, no marks)
+            host_threads.launch(k.mean_velocity, dim=[1], block_dim=SPEED_LANES, device=m.device,
+                                inputs=[t.active, v], outputs=[self._mean_velocity])
         homes = [self._cell_home_min, self._cell_home_max]
         host_threads.launch(k.cell_pieces, dim=N, device=m.device, inputs=[t.active, g, state.particle_fragment, t.particle_body],
                   outputs=[self._cell_min, self._cell_max, self._cell_body_min, self._cell_body_max] + homes)
@@ -276,11 +277,12 @@ class CollisionStage:
                                                        self._cell_body_max, self._cell_mixed] + homes
                   + [self._mean_velocity, bodies] + speeds,
                   outputs=[self._broad_near, self._broad_level])
-        self._marks.zero_()
-        host_threads.launch(k.mark_fast_partners, dim=N, device=m.device,
-                  inputs=[t.active, g, x, v] + pieces + [self._cell_min, self._cell_max, self._broad_near,
-                                                       self._broad_level] + speeds,
-                  outputs=[self._marks])
+        if bodies > 1:  # (`_marks` stays zero with one body)
+            self._marks.zero_()
+            host_threads.launch(k.mark_fast_partners, dim=N, device=m.device,
+                                inputs=[t.active, g, x, v] + pieces + [self._cell_min, self._cell_max,
+                                                                     self._broad_near, self._broad_level] + speeds,
+                                outputs=[self._marks])
         host_threads.launch(k.merge_marks, dim=N, device=m.device,
                   inputs=[t.active, t.particle_radius, self._broad_near, self._broad_level, self._marks] + speeds,
                   outputs=[self.particle_near, self._reach, self.near_any])

@@ -252,20 +252,27 @@ def flag_mixed_cells(
         return
     lo = cell_piece_min[key]
     hi = cell_piece_max[key]
+    a = int(0)
     wa = wrap(grid, c0[0] - 1, 0)
-    for a in range(3):
+    while a < 3 and lo == hi:
+        b = int(0)
         wb = wrap(grid, c0[1] - 1, 1)
-        for b in range(3):
+        while b < 3 and lo == hi:
             wc = wrap(grid, c0[2] - 1, 2)
+            row = cell_index(grid, wa, wb, 0)
             for c in range(3):
-                other = cell_index(grid, wa, wb, wc)
-                home = wp.vec3i(c0[0] - 1 + a, c0[1] - 1 + b, c0[2] - 1 + c)
-                if cell_counts(grid, other, home, cell_home_min, cell_home_max):
-                    lo = wp.min(lo, cell_piece_min[other])
-                    hi = wp.max(hi, cell_piece_max[other])
+                other = row + wc
+                if cell_piece_min[other] != lo or cell_piece_max[other] != hi:
+                    # (a stale range of an empty cell, or a copy of the cell elsewhere, does not count)
+                    home = wp.vec3i(c0[0] - 1 + a, c0[1] - 1 + b, c0[2] - 1 + c)
+                    if cell_counts(grid, other, home, cell_home_min, cell_home_max):
+                        lo = wp.min(lo, cell_piece_min[other])
+                        hi = wp.max(hi, cell_piece_max[other])
                 wc = wrap_step(grid, wc, 1, 2)
             wb = wrap_step(grid, wb, 1, 1)
+            b += 1
         wa = wrap_step(grid, wa, 1, 0)
+        a += 1
     mixed = int(0)
     if lo < hi:
         mixed = 1
@@ -1039,10 +1046,14 @@ def apply_contact_impulses(
     if p >= active[PARTICLES]:
         return
     flags = particle_flags[p]
-    if (flags & 1) != 0 or on_plane(x[p], particle_radius[p], sim_time[0] + h, planes) != 0:
-        support_next[particle_fragment[p] % support_next.shape[0]] = sim_time[0] + h
+    if support != 0:
+        if (flags & 1) != 0 or on_plane(x[p], particle_radius[p], sim_time[0] + h, planes) != 0:
+            support_next[particle_fragment[p] % support_next.shape[0]] = sim_time[0] + h
     if (flags & 1) != 0:
         return
+    own = particle_near[p] != 0 and contact_weight[p] > 0.0
+    if particle_hit[p] == 0 and not own:
+        return  # (no contact moved it: as it was, planes included)
     dv = wp.vec3(0.0)
     dx = wp.vec3(0.0)
     xp = x[p]
@@ -1053,7 +1064,7 @@ def apply_contact_impulses(
             r = xp - cluster_com[c]
             dv += member_share[m] * (cluster_dv[c] + wp.cross(cluster_dw[c], r))
             dx += member_share[m] * (cluster_dx[c] + wp.cross(cluster_dtheta[c], r))
-    if particle_near[p] != 0 and contact_weight[p] > 0.0:
+    if own:
         dv += dv_own[p]  # (its contacts with other pieces of its body)
         dx += dx_own[p]
     xn, vn = plane_contacts(CSM, xp + dx, v[p] + dv, flags, sim_time[0] + h, planes, friction, restitution)
