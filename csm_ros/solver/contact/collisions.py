@@ -39,6 +39,10 @@ SHIFT = 0.1
 #: How long [s] a piece found resting on the ground (directly or through others) counts as
 #: supported (`kernels/collision.py`, shock propagation).
 SUPPORT_MEMORY = 0.5
+#: A pair resting on a supported piece takes the support rule (shock propagation) only while it
+#: approaches slower than what gravity adds in this many substeps; an impact meets the support
+#: as a body that moves (`kernels/collision.py`).
+REST_SUBSTEPS = 10.0
 #: Gap [contact distances] a slow particle's search reach covers beyond the contact distance
 #: where another body is near: particles slower than what closes half of it in a substep
 #: (relative to the mean velocity) find each other's speculative contacts; faster ones look
@@ -170,6 +174,10 @@ class CollisionStage:
         #: propagation), as of the last contact substep; and the one the current substep fills
         self.fragment_support = wp.full(N, -1.0e30, dtype=real, device=m.device)
         self._support_next = wp.full(N, -1.0e30, dtype=real, device=m.device)
+        #: float [N] (two): the same for the fragments found on a plane or kinematic particle
+        #: themselves (they support impacts too; the others only resting pairs)
+        self.fragment_ground = wp.full(N, -1.0e30, dtype=real, device=m.device)
+        self._ground_next = wp.full(N, -1.0e30, dtype=real, device=m.device)
         #: int [1]: 1 if a particle's summed contact push reached the cap in the last contact pass
         self.capped = wp.zeros(1, dtype=int, device=m.device)
 
@@ -297,6 +305,7 @@ class CollisionStage:
         self.capped.zero_()
         self.cluster_near.zero_()
         wp.copy(self.fragment_support, self._support_next)
+        wp.copy(self.fragment_ground, self._ground_next)
         gravity = np.asarray(p.solver_gravity, np.float64)
         g = float(np.linalg.norm(gravity))
         up = m.precision.vec3(*(-gravity / g if g > 0.0 else np.zeros(3)))
@@ -306,7 +315,9 @@ class CollisionStage:
                             inputs=[t.active, self.grid.grid, x, v, t.rest_positions, t.particle_radius,
                                     t.particle_mass, state.particle_fragment, t.particle_body, state.particle_flags,
                                     self.particle_near, self._inv_mass, self._inv_mass_linear, self._reach,
-                                    self.fragment_support, state.sim_time, SUPPORT_MEMORY, up, max_radius,
+                                    self.fragment_support, self.fragment_ground, state.sim_time, SUPPORT_MEMORY,
+                                    REST_SUBSTEPS * g * h, up,
+                                    max_radius,
                                     SELF_CONTACT_REST_GAP, PIECE_CONTACT_SCALE, friction, restitution, h,
                                     1.0 / h_vel, margin, MAX_PUSH, SEPARATION, SHIFT, OWN_SHARE, mode],
                             outputs=[self.contact_weight, self._body_contact, self._dv, self._dx, self._dv_own, self._dx_own,
@@ -346,4 +357,4 @@ class CollisionStage:
                           self._cluster_dx, self._cluster_dtheta, self._cluster_com, state.particle_flags,
                           state.particle_fragment, t.particle_radius, state.sim_time, h, pl.struct, friction,
                           restitution, int(g > 0.0 and len(m.body_radius) > 1)],
-                  outputs=[x, v, self._support_next])
+                  outputs=[x, v, self._support_next, self._ground_next])

@@ -514,8 +514,10 @@ def collide_particles(
     inv_mass_linear: wp.array(dtype=float),
     particle_reach: wp.array(dtype=float),
     fragment_support: wp.array(dtype=float),
+    fragment_ground: wp.array(dtype=float),
     sim_time: wp.array(dtype=float),
     support_memory: float,
+    rest_speed: float,
     up: wp.vec3,
     max_radius: float,
     self_gap: float,
@@ -700,10 +702,15 @@ def collide_particles(
             # it is: gravity is vertical)
             upward = wp.dot(n, up)
             supported = int(0)  # 1: j supports i; -1: i supports j
-            if upward > SUPPORT_SLOPE and supported_at(fragment_support[fj % nsupport], now, support_memory):
+            # (a piece supported only through others supports a resting pair, not an impact: a
+            # body falling onto a soft one meets it as a body that gives)
+            resting = -vn <= rest_speed
+            if upward > SUPPORT_SLOPE and (supported_at(fragment_ground[fj % nsupport], now, support_memory) or (
+                    resting and supported_at(fragment_support[fj % nsupport], now, support_memory))):
                 supported = 1
                 rests = 1
-            elif -upward > SUPPORT_SLOPE and supported_at(fragment_support[fi % nsupport], now, support_memory):
+            elif -upward > SUPPORT_SLOPE and (supported_at(fragment_ground[fi % nsupport], now, support_memory) or (
+                    resting and supported_at(fragment_support[fi % nsupport], now, support_memory))):
                 supported = -1
             if supported != 0:
                 n = float(supported) * up
@@ -1026,10 +1033,11 @@ def apply_contact_impulses(
     friction: float,
     restitution: float,
     support: int,
-    # state (in/out) and output
+    # state (in/out) and outputs
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
     support_next: wp.array(dtype=float),
+    ground_next: wp.array(dtype=float),
 ):
     """Take the contact-pushed position (of the particles that took part) and add the blended
     rigid response of the particle's clusters, sum_c (w_ic / W_i) (dv_c + dw_c x (x_p - com_c))
@@ -1041,7 +1049,8 @@ def apply_contact_impulses(
     A particle with contacts with pieces of its own body adds the change it keeps (`dv_own`,
     `dx_own`); particles in no cluster with contacts (`particle_hit` 0) are left as they are.
     With `support` (gravity and several bodies), every particle on a plane (or kinematic)
-    stamps the time into its fragment's `support_next` (shock propagation, `collide_particles`)."""
+    stamps the time into its fragment's `support_next` and `ground_next` (shock propagation,
+    `collide_particles`)."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
@@ -1049,6 +1058,7 @@ def apply_contact_impulses(
     if support != 0:
         if (flags & 1) != 0 or on_plane(x[p], particle_radius[p], sim_time[0] + h, planes) != 0:
             support_next[particle_fragment[p] % support_next.shape[0]] = sim_time[0] + h
+            ground_next[particle_fragment[p] % ground_next.shape[0]] = sim_time[0] + h
     if (flags & 1) != 0:
         return
     own = particle_near[p] != 0 and contact_weight[p] > 0.0
