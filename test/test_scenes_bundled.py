@@ -219,9 +219,9 @@ def test_drop_with_hold_ball_lands_on_the_sagging_bar_without_passing_through():
     np.testing.assert_allclose(x[bar][ends], rest[bar][ends], atol=1e-3)  # the grips hold
 
 
-@pytest.mark.xfail(strict=True, reason="issue 21 contacts: the brittle cube (toughness 0.02) breaks on landing, "
-                   "as the mass-split impulses stop its touching clusters within a substep; at 0.03 it survives, "
-                   "but the soft ball and then the cube sink into the slab (open, see docs/DECISIONS.md 6)")
+@pytest.mark.xfail(strict=True, reason="issue 21 contacts: the brittle cube now lands whole, but it rests on two "
+                   "points of the balls (a line along x), tips over towards -z and slides down between them within "
+                   "the 3 s (open, see docs/DECISIONS.md 6)")
 def test_pile_bodies_rest_on_each_other_without_interpenetrating():
     """The real scene for 3 s: four bodies with their own materials settle in a pile."""
     sim = simulation("pile")

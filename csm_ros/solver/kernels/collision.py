@@ -45,7 +45,9 @@ substep of the stage (`collisions.CollisionStage` launches the kernels in this o
   the ground, directly or through others (`fragment_support`, remembered `support_memory`
   seconds), sees it as immovable and takes the whole impulse, the supporting particle only its
   horizontal part (the ground takes the vertical one): a stack is held in one pass instead of
-  a pass per body. Only with gravity;
+  a pass per body. A pair approaching faster than `rest_speed` (an impact) takes the rule only
+  from a piece on the ground itself (`fragment_ground`): a body falling onto one that rests on
+  others meets it as a body that gives. Only with gravity;
 * pieces of one body touch as position-based dynamics on their particles: the overlap pushed
   out in the ratio of the masses (capped at one collision radius per substep) and turned into
   velocity, at least the approach removed, and a `friction` fraction of the sliding velocity;
