@@ -197,10 +197,8 @@ class CollisionStage:
         dims = grid_dims(m.particle_capacity, extent, width, self._grid_reach()) if width > 0.0 else None
         self.grid = ParticleGridBuilder(m.particle_capacity, m.device, m.precision, dims)
         cells = self.grid.cells
-        self._cell_min = wp.zeros(cells, dtype=int, device=m.device)
-        self._cell_max = wp.zeros(cells, dtype=int, device=m.device)
-        self._cell_body_min = wp.zeros(cells, dtype=int, device=m.device)
-        self._cell_body_max = wp.zeros(cells, dtype=int, device=m.device)
+        self._cell_piece = wp.zeros(cells, dtype=wp.vec2i, device=m.device)  # (smallest, largest fragment id)
+        self._cell_body = wp.zeros(cells, dtype=wp.vec2i, device=m.device)  # (smallest, largest body)
         self._cell_mixed = wp.zeros(cells, dtype=int, device=m.device)
         self._cell_home_min = wp.zeros(cells, dtype=wp.vec3i, device=m.device)
         self._cell_home_max = wp.zeros(cells, dtype=wp.vec3i, device=m.device)
@@ -274,26 +272,26 @@ class CollisionStage:
                                 inputs=[t.active, v], outputs=[self._mean_velocity])
         homes = [self._cell_home_min, self._cell_home_max]
         host_threads.launch(k.cell_pieces, dim=N, device=m.device, inputs=[t.active, g, state.particle_fragment, t.particle_body],
-                  outputs=[self._cell_min, self._cell_max, self._cell_body_min, self._cell_body_max] + homes)
+                  outputs=[self._cell_piece, self._cell_body] + homes)
         host_threads.launch(k.flag_mixed_cells, dim=N, device=m.device,
-                  inputs=[t.active, g, self._cell_min, self._cell_max] + homes, outputs=[self._cell_mixed])
+                  inputs=[t.active, g, self._cell_piece] + homes, outputs=[self._cell_mixed])
         slow = SLOW_GAP * 2.0 * max_radius / (2.0 * h)
         speeds = [slow, max_radius, h, margin]
         pieces = [t.particle_radius, state.particle_fragment, t.particle_body]
         host_threads.launch(k.flag_contact_particles, dim=N, device=m.device,
-                  inputs=[t.active, g, x, v] + pieces + [self._cell_min, self._cell_max, self._cell_body_min,
-                                                       self._cell_body_max, self._cell_mixed] + homes
+                  inputs=[t.active, g, x, v] + pieces + [self._cell_piece, self._cell_body, self._cell_mixed] + homes
                   + [self._mean_velocity, bodies] + speeds,
-                  outputs=[self._broad_near, self._broad_level])
-        if bodies > 1:  # (`_marks` stays zero with one body)
+                  outputs=[self._broad_near, self._broad_level, self.particle_near, self._reach, self.near_any])
+        if bodies > 1:  # (with one body the broad phase wrote what the marks would give)
             self._marks.zero_()
             host_threads.launch(k.mark_fast_partners, dim=N, device=m.device,
-                                inputs=[t.active, g, x, v] + pieces + [self._cell_min, self._cell_max,
-                                                                     self._broad_near, self._broad_level] + speeds,
+                                inputs=[t.active, g, x, v] + pieces + [self._cell_piece, self._broad_near,
+                                                                     self._broad_level] + speeds,
                                 outputs=[self._marks])
-        host_threads.launch(k.merge_marks, dim=N, device=m.device,
-                  inputs=[t.active, t.particle_radius, self._broad_near, self._broad_level, self._marks] + speeds,
-                  outputs=[self.particle_near, self._reach, self.near_any])
+            host_threads.launch(k.merge_marks, dim=N, device=m.device,
+                                inputs=[t.active, t.particle_radius, self._broad_near, self._broad_level,
+                                        self._marks] + speeds,
+                                outputs=[self.particle_near, self._reach, self.near_any])
         run_if(self.near_any, lambda: self._contacts(solver, state, h, h_vel, max_radius, margin))
 
     def _contacts(self, solver, state, h: float, h_vel: float, max_radius: float, margin: float) -> None:

@@ -132,10 +132,8 @@ def cell_pieces(
     particle_fragment: wp.array(dtype=int),
     particle_body: wp.array(dtype=int),
     # outputs
-    cell_piece_min: wp.array(dtype=int),
-    cell_piece_max: wp.array(dtype=int),
-    cell_body_min: wp.array(dtype=int),
-    cell_body_max: wp.array(dtype=int),
+    cell_piece: wp.array(dtype=wp.vec2i),
+    cell_body: wp.array(dtype=wp.vec2i),
     cell_home_min: wp.array(dtype=wp.vec3i),
     cell_home_max: wp.array(dtype=wp.vec3i),
 ):
@@ -175,10 +173,8 @@ def cell_pieces(
         s += 1
     cell_home_min[key] = home_lo
     cell_home_max[key] = home_hi
-    cell_piece_min[key] = lo
-    cell_piece_max[key] = hi
-    cell_body_min[key] = blo
-    cell_body_max[key] = bhi
+    cell_piece[key] = wp.vec2i(lo, hi)
+    cell_body[key] = wp.vec2i(blo, bhi)
 
 
 @wp.kernel
@@ -234,8 +230,7 @@ def speculative_reach(level: int, slow: float, h: float, margin: float):
 def flag_mixed_cells(
     active: wp.array(dtype=int),
     grid: ParticleGrid,
-    cell_piece_min: wp.array(dtype=int),
-    cell_piece_max: wp.array(dtype=int),
+    cell_piece: wp.array(dtype=wp.vec2i),
     cell_home_min: wp.array(dtype=wp.vec3i),
     cell_home_max: wp.array(dtype=wp.vec3i),
     # output
@@ -252,8 +247,9 @@ def flag_mixed_cells(
     key = cell_key(grid, c0)
     if grid.start[key] != k:
         return
-    lo = cell_piece_min[key]
-    hi = cell_piece_max[key]
+    own = cell_piece[key]
+    lo = own[0]
+    hi = own[1]
     a = int(0)
     wa = wrap(grid, c0[0] - 1, 0)
     while a < 3 and lo == hi:
@@ -264,12 +260,13 @@ def flag_mixed_cells(
             row = cell_index(grid, wa, wb, 0)
             for c in range(3):
                 other = row + wc
-                if cell_piece_min[other] != lo or cell_piece_max[other] != hi:
+                there = cell_piece[other]
+                if there[0] != lo or there[1] != hi:
                     # (a stale range of an empty cell, or a copy of the cell elsewhere, does not count)
                     home = wp.vec3i(c0[0] - 1 + a, c0[1] - 1 + b, c0[2] - 1 + c)
                     if cell_counts(grid, other, home, cell_home_min, cell_home_max):
-                        lo = wp.min(lo, cell_piece_min[other])
-                        hi = wp.max(hi, cell_piece_max[other])
+                        lo = wp.min(lo, there[0])
+                        hi = wp.max(hi, there[1])
                 wc = wrap_step(grid, wc, 1, 2)
             wb = wrap_step(grid, wb, 1, 1)
             b += 1
@@ -301,10 +298,8 @@ def flag_contact_particles(
     particle_radius: wp.array(dtype=float),
     particle_fragment: wp.array(dtype=int),
     particle_body: wp.array(dtype=int),
-    cell_piece_min: wp.array(dtype=int),
-    cell_piece_max: wp.array(dtype=int),
-    cell_body_min: wp.array(dtype=int),
-    cell_body_max: wp.array(dtype=int),
+    cell_piece: wp.array(dtype=wp.vec2i),
+    cell_body: wp.array(dtype=wp.vec2i),
     cell_mixed: wp.array(dtype=int),
     cell_home_min: wp.array(dtype=wp.vec3i),
     cell_home_max: wp.array(dtype=wp.vec3i),
@@ -317,6 +312,9 @@ def flag_contact_particles(
     # outputs
     broad_near: wp.array(dtype=int),
     broad_level: wp.array(dtype=int),
+    particle_near: wp.array(dtype=int),
+    particle_reach: wp.array(dtype=float),
+    near_any: wp.array(dtype=int),
 ):
     """Broad phase: 1 in `broad_near` for particles with a cell of another body within their
     reach ``r_i + max_radius + speculative_reach`` [m] of their speed class, or one of another
@@ -324,7 +322,8 @@ def flag_contact_particles(
     with (-1 unless another body is near; with one body, `bodies` < 2, -1 from the start). A slow particle in a cell of one piece all around
     (`flag_mixed_cells`) is done at once. Reads only cells (their fragment and body ranges),
     not particles; stops at the first cell that decides. `mark_fast_partners` adds the
-    particles a faster one can reach."""
+    particles a faster one can reach; with one body (no marks) this kernel also writes what
+    `merge_marks` would: `particle_near`, `particle_reach` and `near_any`."""
     i = wp.tid()
     if i >= active[PARTICLES]:
         return
@@ -337,6 +336,8 @@ def flag_contact_particles(
     if level <= 0 and cell_mixed[cell_key(grid, cell_of(grid, xi))] == 0:
         broad_near[i] = 0  # slow, and one piece all around (`flag_mixed_cells`)
         broad_level[i] = -1
+        if bodies < 2:
+            particle_near[i] = 0
         return
     base = particle_radius[i] + max_radius
     r = base + speculative_reach(level, slow, h, margin)
@@ -362,10 +363,12 @@ def flag_contact_particles(
                     gap2 = float(0.0)  # (a box of at most 3 cells a side: every cell counts)
                     if prune:
                         gap2 = cell_gap2(grid, xi, lo[0] + a, lo[1] + b, lo[2] + c)
-                    if gap2 < r * r and (cell_body_min[key] != bi or cell_body_max[key] != bi):
+                    cb = cell_body[key]
+                    if gap2 < r * r and (cb[0] != bi or cb[1] != bi):
                         body = 1
                         break
-                    if piece == 0 and gap2 < rp * rp and (cell_piece_min[key] != fi or cell_piece_max[key] != fi):
+                    cp = cell_piece[key]
+                    if piece == 0 and gap2 < rp * rp and (cp[0] != fi or cp[1] != fi):
                         piece = 1
                         if piece_decides:
                             break
@@ -382,6 +385,11 @@ def flag_contact_particles(
         level = -1
     broad_near[i] = near
     broad_level[i] = level
+    if bodies < 2:
+        particle_near[i] = near
+        if near != 0:
+            particle_reach[i] = base
+            near_any[0] = 1
 
 
 @wp.kernel
@@ -393,8 +401,7 @@ def mark_fast_partners(
     particle_radius: wp.array(dtype=float),
     particle_fragment: wp.array(dtype=int),
     particle_body: wp.array(dtype=int),
-    cell_piece_min: wp.array(dtype=int),
-    cell_piece_max: wp.array(dtype=int),
+    cell_piece: wp.array(dtype=wp.vec2i),
     broad_near: wp.array(dtype=int),
     broad_level: wp.array(dtype=int),
     slow: float,
@@ -431,7 +438,7 @@ def mark_fast_partners(
                 key = cell_index(grid, wa, wb, wc)
                 k = grid.start[key]
                 end = k + grid.count[key]
-                if end > k and ((cell_piece_min[key] == fi and cell_piece_max[key] == fi)
+                if end > k and ((cell_piece[key][0] == fi and cell_piece[key][1] == fi)
                                 or cell_gap2(grid, xi, lo[0] + a, lo[1] + b, lo[2] + c) >= r * r):
                     end = k  # only its own fragment there, or out of reach
                 while k < end:
