@@ -52,7 +52,7 @@ def surface_flags(
     for a in range(lo[0], hi[0] + 1):
         for b in range(lo[1], hi[1] + 1):
             for c in range(lo[2], hi[2] + 1):
-                key = cell_index(grid, wrap(grid, a), wrap(grid, b), wrap(grid, c))
+                key = cell_index(grid, wrap(grid, a, 0), wrap(grid, b, 1), wrap(grid, c, 2))
                 k = grid.start[key]
                 end = k + grid.count[key]
                 while k < end:
