@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import warp as wp
 
 from csm_ros.scenes.yaml_scene import scene_from_dict
 from csm_ros.solver import Simulation, scene_params
 from csm_ros.solver.contact import collisions, particle_grid
 from csm_ros.solver.contact.collisions import body_spacing
-from csm_ros.solver.contact.particle_grid import grid_dims
 from csm_ros.solver.kernels import collision as kernels
 from csm_ros.solver.step.simulation import CONTACT_RADIUS_FACTOR
 from factories import deep_inside
@@ -245,23 +245,39 @@ def test_a_fast_small_body_marks_the_slow_particles_it_can_reach():
 
 
 
-def test_grid_dims_follow_the_extent_within_the_cell_budget():
-    """Twice the extent plus the reach per axis (at least `MIN_DIM`); beyond the cell budget
-    the axes shrink alike, never below `MIN_DIM`."""
-    assert grid_dims(10 ** 6, (1.0, 0.5, 0.1), 0.02, 3) == (107, 57, 17)
-    dims = grid_dims(10_000, (1.0, 0.5, 0.1), 0.02, 3)
-    assert np.prod(dims) <= particle_grid.CELLS_PER_PARTICLE * 10_000
-    assert dims[0] > dims[1] > dims[2] >= particle_grid.MIN_DIM
-    assert grid_dims(10, (0.0, 0.0, 0.0), 0.02) == (particle_grid.MIN_DIM,) * 3
-    assert np.prod(grid_dims(10, (5.0, 5.0, 5.0), 0.02, 3)) <= particle_grid.MIN_DIM ** 3
+@pytest.mark.parametrize("extent, capacity", [((1.0, 0.5, 0.1), 10 ** 6), ((1.0, 0.5, 0.1), 10_000),
+                                               ((0.0, 0.0, 0.0), 10), ((5.0, 5.0, 5.0), 10)])
+def test_the_grid_spans_the_bounding_box_within_its_cells(extent, capacity):
+    """Each build sizes the grid on the device: the bounding box plus the reach on each side
+    per axis (at least `MIN_DIM`), centred on the box; beyond the allocated cells the axes
+    shrink alike, never below `MIN_DIM`."""
+    width, reach = 0.02, 3
+    rng = np.random.default_rng(0)
+    n = min(64, capacity)
+    x = rng.random((n, 3)) * np.asarray(extent) + (0.3, -1.0, 2.0)
+    x[:2] = np.asarray((0.3, -1.0, 2.0)) + np.array([[0.0, 0.0, 0.0], extent])  # (the box's corners)
+    builder = particle_grid.ParticleGridBuilder(capacity, "cpu", reach=reach)
+    q = np.zeros((capacity, 3), np.float32)
+    q[:n] = x
+    builder.build(wp.array(q, dtype=wp.vec3, device="cpu"), wp.array([n, 0, 0, 0], dtype=int, device="cpu"), width)
+    dims = np.asarray(builder.dims)
+    least = int(particle_grid.SINGLE.kernels("particle_grid").MIN_DIM)
+    want = np.maximum(np.ceil(np.asarray(extent) / width - 1e-4) + 2 * reach + 1, least)
+    assert (dims >= least).all() and np.prod(dims) <= builder.cells
+    if np.prod(want) <= builder.cells:
+        assert np.abs(dims - want).max() <= 1, (dims, want)
+        lower = builder.grid.lower.numpy()[0]
+        assert ((x[:n] - lower) / width >= reach - 1).all() and ((x[:n] - lower) / width <= dims - reach + 1).all()
+    else:
+        assert (dims < want).any() and np.prod(dims) > 0.5 * builder.cells
 
 
 @pytest.mark.parametrize("seed", [3, 4])
 def test_pieces_far_apart_flag_only_the_particles_near_another_piece(seed, monkeypatch):
     """Two boxes pressed into each other and a third cut in two, then moved two periods of a
     16-cell wrapped grid away along x (where a wrapped grid made every cell of the first two
-    look mixed with the third's): the grid is sized anew for the wider box, brute force agrees
-    on every pair, and a flagged particle has a particle of another piece within its largest
+    look mixed with the third's): the next build spans the wider box, brute force agrees on
+    every pair, and a flagged particle has a particle of another piece within its largest
     reach plus a cell diagonal (the far side of every box takes no part)."""
     monkeypatch.setattr(particle_grid, "CELLS_PER_PARTICLE", 200)  # (a small scene: room for the wide layout)
     rng = np.random.default_rng(seed)
@@ -280,15 +296,14 @@ def test_pieces_far_apart_flag_only_the_particles_near_another_piece(seed, monke
     fragment[third] += ((x[third] - x[third].mean(0)) @ rng.normal(size=3) > 0).astype(np.int32)
     set_state(sim, fragment, np.zeros((n, 3), np.float32))
     width = stage.cell_width()
+    stage.run(sim.solver, sim.state, sim.params.solver_dt)
+    before = stage.grid.dims  # (the three boxes side by side)
     q = sim.state.particle_q.numpy()
     q[third] += (32 * width, 0.0, 0.0)  # (two periods of 16 cells)
     q[third] = q[third].mean(0) + 0.9 * (q[third] - q[third].mean(0))  # (its pieces press on each other)
     sim.state.particle_q.assign(q)
-    before = stage.grid.dims
-    stage.run(sim.solver, sim.state, sim.params.solver_dt)  # (the build measures the new bounding box)
-    assert stage.regrid_if_outgrown() and stage.grid.dims[0] > before[0]
-    assert not stage.regrid_if_outgrown()  # (it fits now)
     i, j, fragment, body = check_against_brute_force(sim, min_pairs=20)
+    assert stage.grid.dims[0] >= before[0] + 32  # (the build followed the wider box)
     assert (body[i] != body[j]).any() and (fragment[i] // 2 == 2).any()
     near = stage.particle_near.numpy()[:n] > 0
     x = sim.positions().astype(np.float64)

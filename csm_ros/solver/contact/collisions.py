@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from csm_ros.solver.contact.particle_grid import ParticleGridBuilder, grid_dims
+from csm_ros.solver.contact.particle_grid import ParticleGridBuilder
 from csm_ros.solver.kernels.collision import CONTACTS_COUNT, CONTACTS_IMPULSE, SPEED_LEVELS
 from csm_ros.solver.kernels.reductions import launch_per_cluster
 from csm_ros.solver.step import host_threads
@@ -27,7 +27,7 @@ PIECE_CONTACT_SCALE = 2.0 / 3.0
 MAX_PUSH = 0.5
 #: Largest gap [contact distances] a speculative contact closes in one substep: the search
 #: reach grows by at most this (a grid query then spans up to 2 * (1 + this) + 1 cells per axis,
-#: which must not exceed the smallest grid dimension, `particle_grid.MIN_DIM`).
+#: which must not exceed the fewest cells per axis, `kernels/particle_grid.MIN_DIM`).
 SPECULATIVE_REACH = 6.5
 #: Fraction of an overlap per substep that becomes separating velocity.
 SEPARATION = 0.2
@@ -48,10 +48,6 @@ REST_SUBSTEPS = 10.0
 #: (relative to the mean velocity) find each other's speculative contacts; faster ones look
 #: farther and mark their partners (`kernels/collision.py`, `mark_fast_partners`).
 SLOW_GAP = 0.25
-#: A grid the bodies outgrew is sized anew only if an outgrown axis grows by at least this.
-REGRID_GAIN = 1.25
-#: On CUDA the grid's bounding box is checked every this many steps (a lagged pinned copy).
-REGRID_CHECK_EVERY = 30
 #: Threads per particle of the contact passes on CUDA (they share the cells around it).
 CONTACT_LANES = 32
 #: Threads of the one-block mean velocity on CUDA.
@@ -121,7 +117,7 @@ class CollisionStage:
 
     def __init__(self, model):
         self.model = model
-        self._allocate(model.extent)
+        self._allocate()
 
     def cell_width(self) -> float:
         """Width [m] of the grid's cells: a slow particle's reach (with one body, the contact
@@ -130,16 +126,20 @@ class CollisionStage:
         m = self.model
         return (1.0 + (SLOW_GAP if len(m.body_radius) > 1 else 0.0)) * 2.0 * float(m.max_particle_radius)
 
-    def _allocate(self, extent) -> None:
+    def _allocate(self) -> None:
         m = self.model
         real, vec3 = m.precision.real, m.precision.vec3
         self.k = m.precision.kernels("collision")
         N, C = m.particle_capacity, m.cluster_capacity
-        self._allocate_grid(extent)
-        self._regrid_checks = 0
-        #: host mirror of the grid's bounding box on CUDA (pinned; copied every `REGRID_CHECK_EVERY` steps)
-        self._bounds_host = (wp.zeros(2, dtype=vec3, device="cpu", pinned=True)
-                             if wp.get_device(m.device).is_cuda else None)
+        # (the grid spans the bodies' bounding box, chosen on the device at every build: it
+        # follows them as they spread, within CELLS_PER_PARTICLE cells per particle)
+        self.grid = ParticleGridBuilder(N, m.device, m.precision, reach=self._grid_reach())
+        cells = self.grid.cells
+        self._cell_piece = wp.zeros(cells, dtype=wp.vec2i, device=m.device)  # (smallest, largest fragment id)
+        self._cell_body = wp.zeros(cells, dtype=wp.vec2i, device=m.device)  # (smallest, largest body)
+        self._cell_mixed = wp.zeros(cells, dtype=int, device=m.device)
+        self._cell_home_min = wp.zeros(cells, dtype=wp.vec3i, device=m.device)
+        self._cell_home_max = wp.zeros(cells, dtype=wp.vec3i, device=m.device)
         self._broad_near = wp.zeros(N, dtype=int, device=m.device)
         self._broad_level = wp.zeros(N, dtype=int, device=m.device)
         self._marks = wp.zeros((SPEED_LEVELS, N), dtype=int, device=m.device)
@@ -189,60 +189,11 @@ class CollisionStage:
             return 1
         return int(np.ceil((1.0 + SPECULATIVE_REACH) * 2.0 * float(m.max_particle_radius) / self.cell_width()))
 
-    def _allocate_grid(self, extent) -> None:
-        """The particle grid and the per-cell arrays, for bodies of `extent` [m] per axis."""
-        m = self.model
-        self._extent = np.asarray(extent, np.float64)
-        width = self.cell_width()
-        dims = grid_dims(m.particle_capacity, extent, width, self._grid_reach()) if width > 0.0 else None
-        self.grid = ParticleGridBuilder(m.particle_capacity, m.device, m.precision, dims)
-        cells = self.grid.cells
-        self._cell_piece = wp.zeros(cells, dtype=wp.vec2i, device=m.device)  # (smallest, largest fragment id)
-        self._cell_body = wp.zeros(cells, dtype=wp.vec2i, device=m.device)  # (smallest, largest body)
-        self._cell_mixed = wp.zeros(cells, dtype=int, device=m.device)
-        self._cell_home_min = wp.zeros(cells, dtype=wp.vec3i, device=m.device)
-        self._cell_home_max = wp.zeros(cells, dtype=wp.vec3i, device=m.device)
-
-    def regrid_if_outgrown(self) -> bool:
-        """Outside the captured step: when the last grid build's bounding box no longer fits
-        inside the grid (cells of two copies would be shared), size the grid for it anew
-        (`particle_grid.grid_dims`, with head-room) if that makes an outgrown axis at least
-        `REGRID_GAIN` times longer; True if it did (the caller drops the captured step). On CUDA
-        the box is read from a pinned copy made every `REGRID_CHECK_EVERY` calls (lagged, no
-        synchronisation)."""
-        width = self.cell_width()
-        if width <= 0.0:
-            return False
-        g = self.grid.grid
-        if self._bounds_host is None:
-            box = g.bounds.numpy()
-        else:
-            self._regrid_checks += 1
-            if self._regrid_checks % REGRID_CHECK_EVERY:
-                return False
-            box = self._bounds_host.numpy().copy()  # (the copy made at the previous check)
-            wp.copy(self._bounds_host, g.bounds)
-        lo, hi = np.asarray(box, np.float64)
-        span = hi - lo
-        if not np.isfinite(span).all():
-            return False
-        reach = self._grid_reach()
-        usable = (np.asarray(self.grid.dims, np.float64) - 2 * reach - 1) * width
-        outgrown = span > usable
-        if not outgrown.any():
-            return False
-        dims = grid_dims(self.model.particle_capacity, np.maximum(self.model.extent, span), width, reach)
-        gain = np.asarray(dims, np.float64) / np.asarray(self.grid.dims, np.float64)
-        if not (gain[outgrown] >= REGRID_GAIN).any():
-            return False  # (at the cell budget: the grid stays, the farthest pieces share cells)
-        self._allocate_grid(np.maximum(self.model.extent, span))
-        return True
-
     def fit_capacity(self) -> None:
         """Reallocate for the model's current capacities (outside the captured step)."""
         m = self.model
         if self._dv.shape[0] != m.particle_capacity or self.cluster_near.shape[0] != m.cluster_capacity:
-            self._allocate(self._extent)  # (the extent the grid was last sized for)
+            self._allocate()
 
     def run(self, solver, state, h: float, pieces_apart: wp.array | None = None, h_vel: float | None = None) -> None:
         """One substep (h [s]) of broad phase and (where pieces came near) contacts. `pieces_apart`:

@@ -125,9 +125,6 @@ class Model:
         self.capacity_cap = CAPACITY_CAP
         self.particle_capacity, self.cluster_capacity, self.membership_capacity = capacity
         self.total_mass = float(np.sum(topology.masses))
-        rest = np.asarray(topology.rest_positions, np.float64).reshape(-1, 3)
-        #: host float64 [3]: the bodies' extent at rest per axis [m] (sizes the contact grid)
-        self.extent = rest.max(axis=0) - rest.min(axis=0) if len(rest) else np.zeros(3)
 
     @property
     def capacities(self) -> tuple[int, int, int]:

@@ -8,14 +8,15 @@ sort allocates scratch memory; and a graph replaying a build drifted from eager 
 after 45 steps, when a second simulation built its own grid between the replays - identical
 when the two ran one after the other - most likely through the sort's shared scratch.)
 
-Layout: cells of width `w` [m], `dims` = (nx, ny, nz) per axis, starting at the corner
-`lower[0]` [m] (set on the device at every rebuild, `grid_lower`: the grid is centred on the
-live particles' bounding box, so it follows the bodies without a host read). The dims are chosen
-on the host for the bodies' extent with head-room (`contact.particle_grid.grid_dims`); a point
-outside the box ``lower + dims * w`` wraps around modulo `dims` per axis (a scene that spread
-beyond the grid only shares cells: more candidates, never missed ones). A rebuild
+Layout: cells of width `w` [m], `shape` = (nx, ny, nz) per axis, starting at the corner
+`lower[0]` [m]; both are chosen on the device at every rebuild (`grid_lower`): the grid spans the
+live particles' bounding box plus the query reach on each side, within the `cells` the builder
+allocated (the axes shrink alike when the box needs more, never below `MIN_DIM`), so it follows
+the bodies as they move and spread without a host read or a new allocation. A point outside
+the box ``lower + shape * w`` (a scene larger than the cell budget) wraps around modulo
+`shape` per axis: it only shares cells, more candidates, never missed ones. A rebuild
 
-0. `grid_lower`: the bounding box of the live particles, the grid's corner from it;
+0. `grid_lower`: the bounding box of the live particles, the grid's shape and corner from it;
 1. `clear_cells`: zero the per-cell counts;
 2. `count_particles`: each particle's cell and its slot in the cell (atomic count);
 3. the exclusive prefix sum of the counts (`kernels/scan.py`, one launch on CUDA, no host
@@ -27,7 +28,7 @@ beyond the grid only shares cells: more candidates, never missed ones). A rebuil
    the final array).
 
 A query of radius r <= w around x visits the cells overlapping the box [x - r, x + r] (2 or 3
-per axis, distinct because every dim is at least 3): `cell_of` gives the corner cells, `wrap` their
+per axis, distinct because every axis has at least `MIN_DIM` cells): `cell_of` gives the corner cells, `wrap` their
 coordinates, `wrap_step` the coordinates of the others, `cell_index` the cell, whose particles are
 ``particles[start[c] : start[c] + count[c]]``.
 """
@@ -38,17 +39,26 @@ from .active import PARTICLES
 from .reductions import block_max
 
 
+#: Fewest cells per axis: a query of the contacts spans at most this many cells per axis
+#: (`contact.collisions.SPECULATIVE_REACH`), and wrapped cells must stay distinct within it.
+MIN_DIM = wp.constant(16)
+
+
 @wp.struct
 class ParticleGrid:
-    """Device view of the grid: `inv_width` = 1 / cell width [1/m], `dims` cells per axis,
-    `lower` [1] the corner of cell (0, 0, 0) [m], `count` / `start` [nx * ny * nz] particles per
-    cell and the cell's first slot in `particles`, `particles` [N] the particle ids in cell
-    order, `positions` [N] their positions [m] at the build (a query reads a cell's positions
-    contiguously, and the ids only of those in reach), `bounds` [2] the live particles'
-    bounding box (min, max corner [m]) at the build."""
+    """Device view of the grid: `inv_width` = 1 / cell width [1/m], `cells` the cells allocated,
+    `reach` the cells a query reaches beyond a particle's own (room kept around the bounding
+    box), `shape` [1] the cells per axis of the last build, `lower` [1] the corner of cell
+    (0, 0, 0) [m], `bounds` [2] the live particles' bounding box (min, max corner [m]) at the
+    build, `count` / `start` [cells] particles per cell and the cell's first slot in
+    `particles`, `particles` [N] the particle ids in cell order, `positions` [N] their positions
+    [m] at the build (a query reads a cell's positions contiguously, and the ids only of those
+    in reach)."""
 
     inv_width: float
-    dims: wp.vec3i
+    cells: int
+    reach: int
+    shape: wp.array(dtype=wp.vec3i)
     lower: wp.array(dtype=wp.vec3)
     bounds: wp.array(dtype=wp.vec3)
     count: wp.array(dtype=int)
@@ -66,8 +76,8 @@ def cell_of(grid: ParticleGrid, x: wp.vec3):
 
 @wp.func
 def wrap(grid: ParticleGrid, i: int, axis: int):
-    """Cell coordinate `i` of axis `axis` wrapped into [0, dims[axis])."""
-    n = grid.dims[axis]
+    """Cell coordinate `i` of axis `axis` wrapped into [0, shape[axis])."""
+    n = grid.shape[0][axis]
     r = i % n
     if r < 0:
         r += n
@@ -76,18 +86,20 @@ def wrap(grid: ParticleGrid, i: int, axis: int):
 
 @wp.func
 def wrap_step(grid: ParticleGrid, w: int, d: int, axis: int):
-    """Wrapped coordinate `w` (in [0, dims[axis])) moved by 0 <= d < dims[axis] cells, wrapped
-    again (no modulo)."""
+    """Wrapped coordinate `w` (in [0, shape[axis])) moved by 0 <= d < shape[axis] cells,
+    wrapped again (no modulo)."""
     r = w + d
-    if r >= grid.dims[axis]:
-        r -= grid.dims[axis]
+    n = grid.shape[0][axis]
+    if r >= n:
+        r -= n
     return r
 
 
 @wp.func
 def cell_index(grid: ParticleGrid, wx: int, wy: int, wz: int):
     """Index of the cell with wrapped coordinates (wx, wy, wz)."""
-    return (wx * grid.dims[1] + wy) * grid.dims[2] + wz
+    n = grid.shape[0]
+    return (wx * n[1] + wy) * n[2] + wz
 
 
 @wp.func
@@ -96,12 +108,40 @@ def cell_key(grid: ParticleGrid, c: wp.vec3i):
     return cell_index(grid, wrap(grid, c[0], 0), wrap(grid, c[1], 1), wrap(grid, c[2], 2))
 
 
+@wp.func
+def grid_shape(extent: wp.vec3, reach: int, cells: int):
+    """Cells per axis for a bounding box of `extent` cells [3]: the extent plus `reach` cells on
+    each side and one, at least `MIN_DIM`; when that needs more than `cells` (at least
+    ``MIN_DIM**3``), the axes shrink alike, the longest first where `MIN_DIM` stops the others."""
+    n = wp.vec3i(0)
+    for a in range(3):
+        e = extent[a]
+        if not (e < 1.0e7):  # (a huge or non-finite box: as large as an axis may be)
+            e = 1.0e7
+        n[a] = wp.max(MIN_DIM, int(wp.ceil(e)) + 2 * reach + 1)
+    total = float(n[0]) * float(n[1]) * float(n[2])
+    if total > float(cells):
+        scale = wp.pow(float(cells) / total, 1.0 / 3.0)
+        for a in range(3):
+            n[a] = wp.max(MIN_DIM, int(wp.floor(float(n[a]) * scale)))
+        for _k in range(3):  # (MIN_DIM may leave too many: the longest axes give way)
+            if n[0] * n[1] * n[2] > cells:
+                a = int(0)
+                if n[1] > n[a]:
+                    a = 1
+                if n[2] > n[a]:
+                    a = 2
+                n[a] = wp.max(MIN_DIM, cells / (n[0] * n[1] * n[2] / n[a]))
+    return n
+
+
 @wp.kernel
 def grid_lower(active: wp.array(dtype=int), x: wp.array(dtype=wp.vec3), grid: ParticleGrid):
-    """The bounding box of the live particles into ``grid.bounds`` and the grid's corner into
-    ``grid.lower[0]``: the grid ``dims * w`` centred on the box (a cell boundary on a multiple
-    of the cell width, so the cells of a resting scene do not shift with round-off). One block,
-    its lanes strided over the particles (on the CPU one lane walks them all)."""
+    """The bounding box of the live particles into ``grid.bounds``, the grid's shape for it into
+    ``grid.shape[0]`` (`grid_shape`) and its corner into ``grid.lower[0]``: the grid centred on
+    the box, on a multiple of the cell width (the cells of a resting scene do not shift with
+    round-off). One block, its lanes strided over the particles (on the CPU one lane walks them
+    all)."""
     i, lane = wp.tid()
     count = active[PARTICLES]
     big = float(1.0e30)
@@ -121,12 +161,12 @@ def grid_lower(active: wp.array(dtype=int), x: wp.array(dtype=wp.vec3), grid: Pa
             hi = wp.vec3(0.0)
         grid.bounds[0] = lo
         grid.bounds[1] = hi
-        w = 1.0 / grid.inv_width
+        n = grid_shape((hi - lo) * grid.inv_width, grid.reach, grid.cells)
+        grid.shape[0] = n
         centre = 0.5 * (lo + hi) * grid.inv_width
-        corner = wp.vec3(wp.floor(centre[0] - 0.5 * float(grid.dims[0])),
-                         wp.floor(centre[1] - 0.5 * float(grid.dims[1])),
-                         wp.floor(centre[2] - 0.5 * float(grid.dims[2])))
-        grid.lower[0] = corner * w
+        corner = wp.vec3(wp.floor(centre[0] - 0.5 * float(n[0])), wp.floor(centre[1] - 0.5 * float(n[1])),
+                         wp.floor(centre[2] - 0.5 * float(n[2])))
+        grid.lower[0] = corner / grid.inv_width
 
 
 @wp.kernel

@@ -16,7 +16,7 @@ import numpy as np
 import warp as wp
 
 from csm_ros.solver.contact.collisions import body_spacing
-from csm_ros.solver.contact.particle_grid import ParticleGridBuilder, grid_dims
+from csm_ros.solver.contact.particle_grid import ParticleGridBuilder
 from csm_ros.solver.step import host_threads
 
 #: Neighbourhood radius [body spacings].
@@ -53,9 +53,7 @@ class SurfaceSelector:
         spacing = np.where(spacing > 0, spacing, max(float(spacing.max()), 1e-6))
         self._spacing = wp.array(spacing.astype(m.precision.np_real), dtype=m.precision.real, device=sim.device)
         self._cell = REACH * float(spacing.max())
-        # (the rest positions do not move: cells for their extent)
-        self._grid = ParticleGridBuilder(m.particle_capacity, sim.device, m.precision,
-                                         grid_dims(m.particle_capacity, m.extent, self._cell, 1))
+        self._grid = ParticleGridBuilder(m.particle_capacity, sim.device, m.precision)
         self._flags = wp.zeros(m.particle_capacity, dtype=int, device=sim.device)
         self._k = m.precision.kernels("surface")
         self._stale = True

@@ -337,7 +337,6 @@ class Solver:
         # no step runs eagerly for it
         self._adopt(self.mirror.poll())
         self._grow_if_due(state)
-        self._regrid_if_due()
         wall_ms = 1e3 * (_time.perf_counter() - t0)
         if self._fracturing():
             report = StepReport(state.step, state.time, wall_ms, stages=self.pipeline.stages, timings=timings,
@@ -410,14 +409,6 @@ class Solver:
         self.notify_model_changed()
         self.fracture.grown += 1
         self._graph = None  # (its buffers are gone: captured again when next due)
-        return True
-
-    def _regrid_if_due(self) -> bool:
-        """Outside the graph: a contact grid the bodies outgrew is sized anew
-        (`CollisionStage.regrid_if_outgrown`); the graph is captured again when next due."""
-        if self.collisions is None or not self.pipeline.collisions or not self.collisions.regrid_if_outgrown():
-            return False
-        self._graph = None
         return True
 
     def _room_ahead(self) -> tuple | None:
