@@ -82,7 +82,9 @@ def test_checkpoint_survives_buffer_growth_and_topology_changes(device):
     """Fail right after the buffers grew and the topology changed since the newest confirmed
     checkpoint: the recovery restores that checkpoint's state exactly (positions, counts, a
     consistent topology) into the grown buffers, and the simulation goes on fracturing."""
-    sim = pulled_bar(device, 0.05, **{"solver.checkpoint_interval": 0.25})
+    # (a checkpoint every 2 steps: the bar's buffers grow within its first dozen steps, how often
+    # after which step depends on how the tear goes, which depends on the contacts)
+    sim = pulled_bar(device, 0.05, **{"solver.checkpoint_interval": 2.0 / 60.0})
     positions, counts = {}, {}
     found = False
     for _ in range(200):
