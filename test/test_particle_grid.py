@@ -1,27 +1,36 @@
 """The contact grid (`ParticleGridBuilder`): every particle sits in its own cell in id order, and
 walking the cells around a point (as the contact kernel does) finds exactly the particles a
-brute-force search finds, also for scenes wider than the wrapped grid and after rebuilds with
-other counts. The kernel's own walk is exercised by the collision tests."""
+brute-force search finds, also for scenes wider than the cells allow (the grid wraps) and after
+rebuilds with other counts. The kernel's own walk is exercised by the collision tests."""
 
 import numpy as np
 import pytest
 import warp as wp
 
-from csm_ros.solver.contact.particle_grid import GRID_DIMS, ParticleGridBuilder, grid_dim
+from csm_ros.solver.contact import particle_grid
+from csm_ros.solver.contact.particle_grid import ParticleGridBuilder
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else [])
 
 
-def grid_neighbours(g, x, width, radius):
+def cell_coordinates(builder, x, width):
+    """Unwrapped cell coordinates [n, 3] of points x [m] in the last build (its corner)."""
+    lower = builder.grid.lower.numpy()[0].astype(np.float64)
+    return np.floor((x - lower) / width).astype(np.int64)
+
+
+def grid_neighbours(builder, x, width, radius):
     """Neighbours within `radius` of every point, read from the built grid's arrays the way the
-    contact kernel walks them: the cells overlapping [x - r, x + r], wrapped modulo dim."""
+    contact kernel walks them: the cells overlapping [x - r, x + r], wrapped modulo the shape."""
+    g, shape = builder.grid, np.asarray(builder.dims)
     count, start, particles = g.count.numpy(), g.start.numpy(), g.particles.numpy()
-    lo = np.floor((x - radius) / width).astype(np.int64)
-    hi = np.floor((x + radius) / width).astype(np.int64)
+    lo = cell_coordinates(builder, x - radius, width)
+    hi = cell_coordinates(builder, x + radius, width)
     out = []
     for i in range(len(x)):
-        axes = [np.arange(lo[i, a], hi[i, a] + 1) % g.dim for a in range(3)]
-        cells = ((axes[0][:, None, None] * g.dim + axes[1][None, :, None]) * g.dim + axes[2][None, None, :]).ravel()
+        axes = [np.arange(lo[i, a], hi[i, a] + 1) % shape[a] for a in range(3)]
+        cells = ((axes[0][:, None, None] * shape[1] + axes[1][None, :, None]) * shape[2]
+                 + axes[2][None, None, :]).ravel()
         cand = np.concatenate([particles[start[c]: start[c] + count[c]] for c in cells])
         assert len(cand) == len(set(cand))  # no cell visited twice
         d = np.linalg.norm(x[cand] - x[i], axis=1)
@@ -36,7 +45,7 @@ def brute_force(x, radius):
 
 
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("extent", [0.5, 8.0])  # inside the grid / wrapping around it many times
+@pytest.mark.parametrize("extent", [0.5, 8.0])  # inside the grid / wrapping around it several times
 def test_grid_query_finds_what_brute_force_finds(device, extent):
     rng = np.random.default_rng(3)
     capacity, width = 3000, 0.1
@@ -51,29 +60,27 @@ def test_grid_query_finds_what_brute_force_finds(device, extent):
         count, particles = g.count.numpy(), g.particles.numpy()[:n]
         assert count.sum() == n
         start = g.start.numpy()
-        key = np.floor(x.astype(np.float64) / width).astype(np.int64) % g.dim
-        key = (key[:, 0] * g.dim + key[:, 1]) * g.dim + key[:, 2]
+        shape = np.asarray(builder.dims)
+        assert np.prod(shape) <= builder.cells and (shape >= 16).all()
+        key = cell_coordinates(builder, x.astype(np.float64), width) % shape
+        key = (key[:, 0] * shape[1] + key[:, 1]) * shape[2] + key[:, 2]
         for c in np.flatnonzero(count)[:400]:
             ids = particles[start[c]: start[c] + count[c]]
             assert list(ids) == sorted(np.flatnonzero(key == c))  # the cell's particles, in id order
         radius = 0.06
         x64 = x.astype(np.float64)
-        found = grid_neighbours(g, x64, width, radius)
+        found = grid_neighbours(builder, x64, width, radius)
         expected = brute_force(x64, radius)
         assert found == expected
         assert sum(len(e) for e in expected) > n // 10  # the close pairs were found
 
 
-def test_grid_size_follows_capacity_and_refuses_short_arrays():
-    assert [grid_dim(c) for c in (100, 8192, 9000, 65536, 10 ** 7)] == [16, 16, 32, 32, 64]
-    assert grid_dim(10 ** 7) == GRID_DIMS[-1]
-    import csm_ros.solver.contact.particle_grid as pg
-
-    try:
-        pg.GRID_DIMS = (12,)  # 1728 cells: the scan takes any cell count
-        assert ParticleGridBuilder(10, "cpu").grid.dim == 12
-    finally:
-        pg.GRID_DIMS = GRID_DIMS
+def test_grid_cells_follow_capacity_and_refuse_short_arrays():
+    """`CELLS_PER_PARTICLE` cells per particle of capacity, at least 16**3 (the fewest per axis,
+    cubed); positions must cover the capacity."""
+    per = particle_grid.CELLS_PER_PARTICLE
+    assert [ParticleGridBuilder(c, "cpu").cells for c in (10, 1000, 5000)] == [16 ** 3, 16 ** 3, per * 5000]
+    assert ParticleGridBuilder(10, "cpu", cells=20000).cells == 20000
     builder = ParticleGridBuilder(10, "cpu")
     with pytest.raises(ValueError, match="capacity"):  # positions must cover the capacity
         builder.build(wp.zeros(5, dtype=wp.vec3, device="cpu"), wp.array([5], dtype=int, device="cpu"), 0.1)
