@@ -1,5 +1,5 @@
 """`ParticleGridBuilder`: owns the arrays of a `kernels.particle_grid.ParticleGrid` and rebuilds
-it (five launches on CUDA, all capturable; see that module for the method)."""
+it (six launches on CUDA, all capturable; see that module for the method)."""
 
 from __future__ import annotations
 
@@ -9,41 +9,51 @@ from csm_ros.solver.data.precision import SINGLE
 from csm_ros.solver.kernels.scan import Scanner
 from csm_ros.solver.step import host_threads
 
-#: Cells per axis (they wrap around, so the grid need not cover the scene): the smallest of these
-#: whose cube holds at least half the particle capacity.
-GRID_DIMS = (16, 32, 64)
-
-
-def grid_dim(particle_capacity: int) -> int:
-    """Cells per axis of a grid for `particle_capacity` particles."""
-    return next((d for d in GRID_DIMS if 2 * d ** 3 >= particle_capacity), GRID_DIMS[-1])
+#: Threads of the one-block bounding box on CUDA.
+BOUNDS_LANES = 1024
+#: Cells of the grid per particle of capacity: clearing and scanning them costs about 5 ns a
+#: cell per rebuild on one CPU core; the grid spans the bodies' bounding box within them.
+CELLS_PER_PARTICLE = 4
 
 
 class ParticleGridBuilder:
     """A grid for up to `capacity` particles on `device` (positions in `precision`); `grid` is
-    the struct kernels query."""
+    the struct kernels query. `reach`: the cells a query reaches beyond a particle's own (the
+    room kept around the bounding box); `cells`: the cells allocated (default
+    ``max(CELLS_PER_PARTICLE * capacity, MIN_DIM**3)``). Each build chooses the grid's shape
+    and corner for the particles' bounding box on the device (`kernels/particle_grid.py`)."""
 
-    def __init__(self, capacity: int, device, precision=SINGLE):
+    def __init__(self, capacity: int, device, precision=SINGLE, reach: int = 1, cells: int | None = None):
         self.device = device
         self.k = k = precision.kernels("particle_grid")
         # on the CPU the serial count already leaves every cell in id order
         self._order_cells = wp.get_device(device).is_cuda
         self.capacity = int(capacity)
-        dim = grid_dim(self.capacity)
+        least = int(k.MIN_DIM) ** 3
+        self.cells = max(int(cells) if cells is not None else CELLS_PER_PARTICLE * self.capacity, least)
         g = k.ParticleGrid()
-        g.dim = dim
         g.inv_width = 1.0
-        g.count = wp.zeros(dim ** 3, dtype=int, device=device)
-        g.start = wp.zeros(dim ** 3, dtype=int, device=device)
+        g.cells = self.cells
+        g.reach = int(reach)
+        g.shape = wp.array([wp.vec3i(int(k.MIN_DIM), int(k.MIN_DIM), int(k.MIN_DIM))], dtype=wp.vec3i, device=device)
+        g.lower = wp.zeros(1, dtype=precision.vec3, device=device)
+        g.bounds = wp.zeros(2, dtype=precision.vec3, device=device)
+        g.count = wp.zeros(self.cells, dtype=int, device=device)
+        g.start = wp.zeros(self.cells, dtype=int, device=device)
         g.particles = wp.zeros(self.capacity, dtype=int, device=device)
         g.positions = wp.zeros(self.capacity, dtype=precision.vec3, device=device)
         self.grid = g
-        self._scanner = Scanner(dim ** 3, device)
+        self._scanner = Scanner(self.cells, device)
         self._total = wp.zeros(1, dtype=int, device=device)  # (the scan's total: the live particles)
         self._key = wp.zeros(self.capacity, dtype=int, device=device)
         self._slot = wp.zeros(self.capacity, dtype=int, device=device)
         # CUDA: the scattered ids (atomic slots, any order) before `order_cells` sorts each cell
         self._unordered = wp.zeros(self.capacity, dtype=int, device=device) if self._order_cells else g.particles
+
+    @property
+    def dims(self) -> tuple[int, int, int]:
+        """Cells per axis of the last build (a host read: synchronises on CUDA)."""
+        return tuple(int(n) for n in self.grid.shape.numpy()[0])
 
     def build(self, x: wp.array, active: wp.array, cell_width: float) -> None:
         """Sort the first ``active[0]`` positions x [m] into cells `cell_width` [m] wide.
@@ -55,8 +65,8 @@ class ParticleGridBuilder:
             raise ValueError(f"{x.shape[0]} positions for a grid of capacity {self.capacity}: "
                              "pass capacity-sized arrays")
         g.inv_width = 1.0 / float(cell_width)
-        cells = g.dim ** 3
-        host_threads.launch(k.clear_cells, dim=cells, inputs=[g], device=d)
+        host_threads.launch(k.grid_lower, dim=[1], inputs=[active, x, g], device=d, block_dim=BOUNDS_LANES)
+        host_threads.launch(k.clear_cells, dim=self.cells, inputs=[g], device=d)
         host_threads.launch(k.count_particles, dim=self.capacity, inputs=[active, g, x], outputs=[self._key, self._slot],
                   device=d)
         self._scanner.exclusive_scan(g.count, g.start, self._total, 0)

@@ -658,7 +658,7 @@ class Solver:
         limit binding, and ``contacts``, whether the contact pass ran (pieces came near)."""
         iters = int(self.params.solver_constraint_iterations)
         binding = self._strain_binding.numpy()[:iters] if self.pipeline.strain_limit else np.zeros(0)
-        near = self.collisions.near_count.numpy()[0] if self.pipeline.collisions and self.collisions else 0
+        near = self.collisions.near_any.numpy()[0] if self.pipeline.collisions and self.collisions else 0
         return {"strain_iterations": int(np.count_nonzero(binding)), "contacts": bool(near > 0)}
 
     # -- output -------------------------------------------------------------------------------
