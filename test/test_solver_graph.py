@@ -193,10 +193,11 @@ def test_rows_past_the_live_counts_are_never_read(case):
 
 
 def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothing():
-    """On CUDA the passes of a strain-limiting iteration are launched unconditionally and read
-    the binding counts themselves: a particle pass with ``binding[it] == 0`` leaves the
-    positions alone, and a cluster pass after an iteration with ``binding[it - 1] == 0`` counts
-    nothing (checked here by launching the kernels directly)."""
+    """On CUDA the launches of strain limiting are unconditional and read the binding counts
+    themselves: an iteration after one with ``binding[it - 1] == 0`` writes and counts nothing,
+    the finishing pass with ``binding[0] == 0`` leaves the positions alone, and after an
+    iteration that found nothing it moves the last result into place (checked by launching the
+    kernels directly)."""
     import warp as wp
 
     from factories import box_scene
@@ -204,7 +205,7 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
     from csm_ros.solver import Simulation, scene_params
     from csm_ros.solver.kernels.profile import PROFILE_CODES
     from csm_ros.solver.kernels.reductions import launch_per_cluster
-    from csm_ros.solver.kernels.strain_limit import strain_limit_clusters, strain_limit_particles
+    from csm_ros.solver.kernels.strain_limit import strain_limit_clusters, strain_limit_finish, strain_limit_iteration
 
     CSM = PROFILE_CODES["csm"]
     scene = box_scene(size=(0.6, 0.2, 0.2), spacing=0.05, n_clusters=4, seed=1)
@@ -219,6 +220,8 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
                      m.cluster_mass64, m.cluster_mq, m.cluster_aqq_inv]
 
     still = wp.zeros_like(st.particle_q)  # velocities and corrections: the start positions are x
+    sets = ([sv._cluster_com, sv._cluster_qbar, sv._cluster_transform, sv._cluster_shift, sv._cluster_spin,
+             sv._cluster_start_com, sv._cluster_binds], sv._sl_clusters)
     DT = 1.0 / 60.0
 
     def cluster_pass(binding, it):
@@ -226,31 +229,45 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
                            inputs=[m.active] + cluster_model + [m.cluster_width, st.particle_q, still, still, DT,
                                                                 st.cluster_fp, 0, m.cluster_body, sv.materials.rows,
                                                                 it, CSM],
-                           outputs=[sv._cluster_com, sv._cluster_qbar, sv._cluster_transform, sv._cluster_shift,
-                                    sv._cluster_spin, sv._cluster_start_com, sv._cluster_binds, binding])
+                           outputs=sets[0] + [binding])
 
-    def particle_pass(binding, it):
-        out = wp.zeros_like(st.particle_q)
-        wp.launch(strain_limit_particles, dim=sim.model.particle_capacity, device="cpu",
+    def iteration_pass(binding, it, x_b, xc_b):
+        launch_per_cluster(strain_limit_iteration, sim.model.cluster_capacity, device="cpu",
+                           inputs=[m.active] + cluster_model + [m.particle_offsets, m.particle_members, m.member_cluster,
+                                                                m.member_share, m.cluster_width, still, DT,
+                                                                st.cluster_fp, 0, st.particle_flags, m.cluster_body,
+                                                                sv.materials.rows, 1.0, it, CSM]
+                           + sets[0] + [st.particle_q, still],
+                           outputs=[x_b, xc_b] + sets[1] + [binding])
+
+    def finish(binding, iterations, x_b, xc_b):
+        wp.launch(strain_limit_finish, dim=sim.model.particle_capacity, device="cpu",
                   inputs=[m.active, m.particle_offsets, m.particle_members, m.member_cluster, m.member_share,
-                          m.member_rest_offset, m.cluster_width, sv._cluster_com, sv._cluster_qbar,
-                          sv._cluster_transform, sv._cluster_shift, sv._cluster_spin, sv._cluster_start_com,
-                          sv._cluster_binds, binding, it, st.particle_flags, still, DT, m.cluster_body,
-                          sv.materials.rows, 1.0, CSM, st.particle_q],
-                  outputs=[out, wp.zeros_like(st.particle_q)])
-        return out.numpy()[: m.particle_count]
+                          m.member_rest_offset, m.cluster_width] + sets[(iterations - 1) % 2]
+                  + [binding, iterations, st.particle_flags, still, DT, m.cluster_body, sv.materials.rows, 1.0, CSM,
+                     x_b, xc_b],
+                  outputs=[st.particle_q, wp.zeros_like(st.particle_q)])
 
     live = x[: m.particle_count]
     binding = wp.zeros(4, dtype=int, device="cpu")
     cluster_pass(binding, 1)  # binding[0] == 0: iteration 1 has nothing to do
     assert binding.numpy().tolist() == [0, 0, 0, 0]
+    before = st.particle_q.numpy().copy()
+    x_b, xc_b = wp.zeros_like(st.particle_q), wp.zeros_like(st.particle_q)
+    iteration_pass(binding, 1, x_b, xc_b)  # binding[0] == 0: returns at once
+    assert binding.numpy().tolist() == [0, 0, 0, 0] and not x_b.numpy().any()
+    finish(binding, 2, x_b, xc_b)  # nothing bound: nothing written
+    assert np.array_equal(st.particle_q.numpy(), before)
     cluster_pass(binding, 0)
     assert binding.numpy()[0] > 0
-    moved = particle_pass(binding, 0)
+    iteration_pass(binding, 1, x_b, xc_b)  # the particle part of iteration 0, the cluster part of 1
+    moved = x_b.numpy()[: m.particle_count]
     assert np.abs(moved - live).max() > 1e-3  # the limit binds: particles move
-    cluster_pass(binding, 1)
-    assert binding.numpy()[1] > 0  # (nothing moved in between: the same clusters bind)
-    assert np.array_equal(particle_pass(binding, 2), np.zeros_like(live))  # binding[2] == 0: nothing written
+    assert binding.numpy()[1] > 0
+    binding.assign(np.array([binding.numpy()[0], 0, 0, 0], np.int32))  # iteration 1 moved nothing
+    finish(binding, 2, x_b, xc_b)  # the result of iteration 0 (buffer SL_B) moves into place
+    assert np.array_equal(st.particle_q.numpy()[: m.particle_count], moved)
+
 
 
 @pytest.mark.parametrize("device", DEVICES)

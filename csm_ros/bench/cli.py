@@ -8,6 +8,7 @@
     csm_bench graph     --scene NAME [--device DEV] [--steps N]
     csm_bench precision --scene NAME [--device DEV] [--steps N]   (float64 against float32)
     csm_bench threads   [--scenes A,B] [--threads 1,2,4,N] [--steps N]   (CPU host-thread scaling)
+    csm_bench launches  --scene NAME [--device DEV]   (device operations per step, as a CUDA graph records them)
     csm_bench node      --scene broken_heart --seconds S [--realtime-factor F]
     csm_bench conformance [--profile reference_2016|csm] [--run TEXT] [--frames N]
     csm_bench stability | accuracy | conformance   (csm_ros/bench/stability.py, accuracy.py, conformance.py)
@@ -191,6 +192,17 @@ def cmd_threads(args, argv) -> int:
     return 0
 
 
+def cmd_launches(args, argv) -> int:
+    from .launches import launches_text, run_launches
+    from .provenance import run_header
+    from .report import emit
+
+    dev = _device(args.device)
+    r = run_launches(args.scene, dev, warmup=args.warmup, steps=args.steps)
+    emit(run_header(argv, [dev]), launches_text(r), r, args.json)
+    return 0
+
+
 def _thread_counts(text: str) -> list[int]:
     try:
         out = [int(x) for x in text.split(",") if x.strip()]
@@ -335,6 +347,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--warmup", type=_nonneg_int, default=20)
     p.add_argument("--block", type=_positive(int), default=10, help="steps per alternating block")
     p.set_defaults(handler=cmd_threads)
+
+    p = subs.add_parser("launches", parents=[common],
+                        help="device operations per step (the launch sequence a CUDA graph of the step records)")
+    p.add_argument("--scene", default="bar")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--steps", type=_positive(int), default=3, help="steps counted")
+    p.add_argument("--warmup", type=_nonneg_int, default=20)
+    p.set_defaults(handler=cmd_launches)
 
     p = subs.add_parser("node", parents=[common], help="the real node end to end with one subscriber")
     p.add_argument("--scene", default="broken_heart")

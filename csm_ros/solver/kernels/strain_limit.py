@@ -1,11 +1,12 @@
 """Strain limiting (ALGORITHM.md section 8): Jacobi iterations pulling each particle back
 within `max_stretch` x cluster rest radius of its per-cluster goal.
 
-One iteration = `strain_limit_clusters` (one block per cluster: goal transform of every
-cluster from the current positions, the mass-weighted mean of its members' corrections, and a
-count of the clusters where the limit binds) followed, only if that count is not zero, by
-`strain_limit_particles` (blend of the per-cluster corrections, each less its cluster's rigid
-part: the mass-weighted mean shift and the small rotation with the same angular impulse). The
+One iteration = a cluster part (`cluster_limit`, one block per cluster: goal transform of
+every cluster from the current positions, the mass-weighted mean of its members' corrections,
+and a count of the clusters where the limit binds) followed, only if that count is not zero, by
+a particle part (`particle_limit`: blend of the per-cluster corrections, each less its
+cluster's rigid part: the mass-weighted mean shift and the small rotation with the same angular
+impulse). The
 correction is then internal to every cluster: it neither moves a cluster's centre of mass nor
 turns it, so strain limiting conserves linear and angular momentum (the reference's does
 neither). The angular impulse is taken about the positions at the start of the substep,
@@ -15,6 +16,17 @@ the predicted positions, the pull of a fast-spinning cluster (whose linear predi
 stretch) removed spin every substep (83 % of a body's angular momentum in 2 s at 50 rad/s). An iteration that finds nothing beyond the limit changes nothing, so the following
 iterations of the substep are skipped too: their kernels return at once when the count of the
 iteration before is 0 (`conditional.run_if` with ``graph_node=False``).
+
+Launches (issue 21: the GPU step costs what its launches cost): n iterations take n + 1, not
+2 n. `strain_limit_clusters` is the cluster part of the first; `strain_limit_iteration` runs
+the particle part of iteration k - 1 for the members of its cluster (every block computes
+the same value for a particle it shares with another, from the same inputs, so the duplicate
+writes agree bit for bit) and then the cluster part of iteration k on them; `strain_limit_finish`
+runs the particle part of the last iteration, or moves the result of the last one that ran
+into place. The positions and corrections alternate between two buffers (`SL_A`, `SL_B`:
+iteration k reads one and writes the other), and so do the cluster quantities, so no block
+reads what another overwrites in the same launch; the result is the same, bit for bit, as one
+launch per part.
 
 Profile ``reference_2016`` (`kernels/profile.py`): the goal rotation is the polar factor
 (reflection-corrected) of F^e = A_pq A_qq^-1 (F^p)^-1, the corrections are blended as they are
@@ -50,10 +62,10 @@ def member_inertia(mass: float, p: wp.vec3d):
     return wp.float64(mass) * (wp.dot(p, p) * wp.identity(n=3, dtype=wp.float64) - wp.outer(p, p))
 
 
-@wp.kernel
-def strain_limit_clusters(
-    active: wp.array(dtype=int),
-    # model
+@wp.func
+def cluster_limit(
+    c: int,
+    lane: int,
     cluster_offsets: wp.array(dtype=int),
     member_particle: wp.array(dtype=int),
     member_mass: wp.array(dtype=float),
@@ -62,7 +74,6 @@ def strain_limit_clusters(
     cluster_mass64: wp.array(dtype=wp.float64),
     cluster_mq: wp.array(dtype=wp.vec3d),
     cluster_aqq_inv: wp.array(dtype=wp.mat33),
-    # state
     cluster_width: wp.array(dtype=float),
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
@@ -74,7 +85,6 @@ def strain_limit_clusters(
     material: wp.array(dtype=MaterialRow),
     iteration: int,
     profile: int,
-    # outputs
     cluster_com: wp.array(dtype=wp.vec3d),
     cluster_qbar: wp.array(dtype=wp.vec3),
     cluster_transform: wp.array(dtype=wp.mat33),
@@ -84,22 +94,8 @@ def strain_limit_clusters(
     cluster_binds: wp.array(dtype=int),
     binding: wp.array(dtype=int),
 ):
-    """Goal transform of every cluster and the rigid part of its members' corrections: the
-    mass-weighted mean `cluster_shift` [m] and the rotation `cluster_spin` [rad] with
-    I spin = sum mu p x d, about the substep's start positions (p = x_start - xbar_start,
-    x_start = x - x_correction - h v; I: the cluster's inertia tensor there, xbar_start
-    `cluster_start_com` [m]; v [m/s] the substep's velocities, h [s] its length).
-    `cluster_binds[c]` (out) is 1 where a member is beyond the
-    limit, else 0 (then every correction of the cluster is exactly zero); `binding[iteration]`
-    (zeroed by the caller) counts those clusters, so when it stays 0 nothing moves in this
-    iteration, and the pass of the next iteration returns at once (as does this one when
-    ``binding[iteration - 1]`` is 0: an iteration after one that moved nothing finds the same)."""
-    c, lane = wp.tid()
-    if c >= active[CLUSTERS]:
-        return
-    if iteration > 0:
-        if binding[iteration - 1] == 0:
-            return
+    """The cluster part of an iteration for cluster c (every lane of its block calls it;
+    lane 0 writes the outputs): see `strain_limit_clusters`."""
     com, apq, qbar = cluster_frame(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset,
                                    cluster_mass64, cluster_mq, x)
     fp = cluster_fp[c]
@@ -171,10 +167,67 @@ def strain_limit_clusters(
     cluster_start_com[c] = start_com
 
 
+
+
 @wp.kernel
-def strain_limit_particles(
+def strain_limit_clusters(
     active: wp.array(dtype=int),
     # model
+    cluster_offsets: wp.array(dtype=int),
+    member_particle: wp.array(dtype=int),
+    member_mass: wp.array(dtype=float),
+    member_rest_offset: wp.array(dtype=wp.vec3),
+    cluster_mass: wp.array(dtype=float),
+    cluster_mass64: wp.array(dtype=wp.float64),
+    cluster_mq: wp.array(dtype=wp.vec3d),
+    cluster_aqq_inv: wp.array(dtype=wp.mat33),
+    # state
+    cluster_width: wp.array(dtype=float),
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    x_correction: wp.array(dtype=wp.vec3),
+    h: float,
+    cluster_fp: wp.array(dtype=wp.mat33),
+    plastic: int,
+    cluster_body: wp.array(dtype=int),
+    material: wp.array(dtype=MaterialRow),
+    iteration: int,
+    profile: int,
+    # outputs
+    cluster_com: wp.array(dtype=wp.vec3d),
+    cluster_qbar: wp.array(dtype=wp.vec3),
+    cluster_transform: wp.array(dtype=wp.mat33),
+    cluster_shift: wp.array(dtype=wp.vec3),
+    cluster_spin: wp.array(dtype=wp.vec3),
+    cluster_start_com: wp.array(dtype=wp.vec3d),
+    cluster_binds: wp.array(dtype=int),
+    binding: wp.array(dtype=int),
+):
+    """Goal transform of every cluster and the rigid part of its members' corrections: the
+    mass-weighted mean `cluster_shift` [m] and the rotation `cluster_spin` [rad] with
+    I spin = sum mu p x d, about the substep's start positions (p = x_start - xbar_start,
+    x_start = x - x_correction - h v; I: the cluster's inertia tensor there, xbar_start
+    `cluster_start_com` [m]; v [m/s] the substep's velocities, h [s] its length).
+    `cluster_binds[c]` (out) is 1 where a member is beyond the
+    limit, else 0 (then every correction of the cluster is exactly zero); `binding[iteration]`
+    (zeroed by the caller) counts those clusters, so when it stays 0 nothing moves in this
+    iteration, and the pass of the next iteration returns at once (as does this one when
+    ``binding[iteration - 1]`` is 0: an iteration after one that moved nothing finds the same)."""
+    c, lane = wp.tid()
+    if c >= active[CLUSTERS]:
+        return
+    if iteration > 0:
+        if binding[iteration - 1] == 0:
+            return
+    cluster_limit(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset, cluster_mass,
+                  cluster_mass64, cluster_mq, cluster_aqq_inv, cluster_width, x, v, x_correction, h, cluster_fp,
+                  plastic, cluster_body, material, iteration, profile, cluster_com, cluster_qbar, cluster_transform,
+                  cluster_shift, cluster_spin, cluster_start_com, cluster_binds, binding)
+
+
+@wp.func
+def particle_limit(
+    p: int,
     particle_offsets: wp.array(dtype=int),
     particle_members: wp.array(dtype=int),
     member_cluster: wp.array(dtype=int),
@@ -188,43 +241,26 @@ def strain_limit_particles(
     cluster_spin: wp.array(dtype=wp.vec3),
     cluster_start_com: wp.array(dtype=wp.vec3d),
     cluster_binds: wp.array(dtype=int),
-    binding: wp.array(dtype=int),
-    iteration: int,
     particle_flags: wp.array(dtype=int),
     v: wp.array(dtype=wp.vec3),
     h: float,
-    # parameters
     cluster_body: wp.array(dtype=int),
     material: wp.array(dtype=MaterialRow),
     relaxation: float,
     profile: int,
-    # state
     x_in: wp.array(dtype=wp.vec3),
-    # outputs
-    x_out: wp.array(dtype=wp.vec3),
-    x_correction: wp.array(dtype=wp.vec3),
+    x_correction_in: wp.array(dtype=wp.vec3),
 ):
-    """x_out = x_in + relaxation * blended displacement; the displacement is also added to
-    `x_correction` [m], from which the velocity update is computed (no position round trip).
-    Kinematic (gripped) particles are not moved, so grips follow their prescribed motion
-    (profile ``reference_2016``: they are, as in the reference).
-    A particle reads only its own position (the cluster quantities come from the cluster
-    pass), so x_out may be x_in: the Jacobi iteration runs in place. Clusters where the limit
-    does not bind contribute exactly zero and are skipped, and so is the whole pass when
-    ``binding[iteration]`` is 0 (x_out must then be x_in)."""
-    p = wp.tid()
-    if p >= active[PARTICLES]:
-        return
-    if binding[iteration] == 0:
-        return
+    """Particle p after the particle part of an iteration: (position [m], position correction
+    of the substep so far [m]) from its position and correction before it and the cluster
+    quantities of the iteration's cluster part; see `strain_limit_finish`."""
     xp = x_in[p]
     if (particle_flags[p] & 1) != 0 and profile != REFERENCE_2016:
-        x_out[p] = xp
-        return
+        return xp, x_correction_in[p]
     start = particle_offsets[p]
     end = particle_offsets[p + 1]
     acc = wp.vec3(0.0)
-    x_start = xp - x_correction[p] - h * v[p]
+    x_start = xp - x_correction_in[p] - h * v[p]
     for k in range(start, end):
         m = particle_members[k]
         c = member_cluster[m]
@@ -236,5 +272,164 @@ def strain_limit_particles(
         rigid = cluster_shift[c] - wp.cross(cluster_spin[c], offset_from(cluster_start_com[c], x_start))
         acc += member_share[m] * (limit_displacement(offset, cluster_width[c], gamma) - rigid)
     dx = relaxation * acc
-    x_out[p] = xp + dx
-    x_correction[p] = x_correction[p] + dx
+    return xp + dx, x_correction_in[p] + dx
+
+
+@wp.kernel
+def strain_limit_iteration(
+    active: wp.array(dtype=int),
+    # model
+    cluster_offsets: wp.array(dtype=int),
+    member_particle: wp.array(dtype=int),
+    member_mass: wp.array(dtype=float),
+    member_rest_offset: wp.array(dtype=wp.vec3),
+    cluster_mass: wp.array(dtype=float),
+    cluster_mass64: wp.array(dtype=wp.float64),
+    cluster_mq: wp.array(dtype=wp.vec3d),
+    cluster_aqq_inv: wp.array(dtype=wp.mat33),
+    particle_offsets: wp.array(dtype=int),
+    particle_members: wp.array(dtype=int),
+    member_cluster: wp.array(dtype=int),
+    member_share: wp.array(dtype=float),
+    # state
+    cluster_width: wp.array(dtype=float),
+    v: wp.array(dtype=wp.vec3),
+    h: float,
+    cluster_fp: wp.array(dtype=wp.mat33),
+    plastic: int,
+    particle_flags: wp.array(dtype=int),
+    cluster_body: wp.array(dtype=int),
+    material: wp.array(dtype=MaterialRow),
+    relaxation: float,
+    iteration: int,
+    profile: int,
+    # the cluster part of iteration - 1, and the positions / corrections before its particle part
+    com_in: wp.array(dtype=wp.vec3d),
+    qbar_in: wp.array(dtype=wp.vec3),
+    transform_in: wp.array(dtype=wp.mat33),
+    shift_in: wp.array(dtype=wp.vec3),
+    spin_in: wp.array(dtype=wp.vec3),
+    start_com_in: wp.array(dtype=wp.vec3d),
+    binds_in: wp.array(dtype=int),
+    x_in: wp.array(dtype=wp.vec3),
+    x_correction_in: wp.array(dtype=wp.vec3),
+    # outputs: the positions / corrections after it, the cluster part of iteration
+    x_out: wp.array(dtype=wp.vec3),
+    x_correction_out: wp.array(dtype=wp.vec3),
+    com_out: wp.array(dtype=wp.vec3d),
+    qbar_out: wp.array(dtype=wp.vec3),
+    transform_out: wp.array(dtype=wp.mat33),
+    shift_out: wp.array(dtype=wp.vec3),
+    spin_out: wp.array(dtype=wp.vec3),
+    start_com_out: wp.array(dtype=wp.vec3d),
+    binds_out: wp.array(dtype=int),
+    binding: wp.array(dtype=int),
+):
+    """Iteration `iteration` >= 1 for cluster c: the particle part of iteration - 1 for its
+    members (x_in, x_correction_in [m] -> x_out, x_correction_out [m], from the *_in cluster
+    quantities), then the cluster part of `iteration` from the new positions (*_out, and
+    ``binding[iteration]``). Returns at once when ``binding[iteration - 1]`` is 0 (nothing
+    moved: the following iterations find the same). x_out must not be x_in."""
+    c, lane = wp.tid()
+    if c >= active[CLUSTERS]:
+        return
+    if binding[iteration - 1] == 0:
+        return
+    start = cluster_offsets[c]
+    end = cluster_offsets[c + 1]
+    m = start + lane
+    while m < end:
+        p = member_particle[m]
+        xp, xc = particle_limit(p, particle_offsets, particle_members, member_cluster, member_share,
+                                member_rest_offset, cluster_width, com_in, qbar_in, transform_in, shift_in, spin_in,
+                                start_com_in, binds_in, particle_flags, v, h, cluster_body, material, relaxation,
+                                profile, x_in, x_correction_in)
+        x_out[p] = xp
+        x_correction_out[p] = xc
+        m += wp.block_dim()
+    # (a reduction: also the barrier after which every lane reads what the others wrote)
+    block_max(float(0.0))
+    cluster_limit(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset, cluster_mass,
+                  cluster_mass64, cluster_mq, cluster_aqq_inv, cluster_width, x_out, v, x_correction_out, h,
+                  cluster_fp, plastic, cluster_body, material, iteration, profile, com_out, qbar_out,
+                  transform_out, shift_out, spin_out, start_com_out, binds_out, binding)
+
+
+#: Which of the two buffers iteration k's particle part writes: `SL_B` for even k, `SL_A` for
+#: odd (`SL_A`: the state's positions and the substep's corrections; the cluster part of
+#: iteration k writes the cluster quantities of buffer k % 2).
+SL_A = 0
+SL_B = 1
+
+
+@wp.kernel
+def strain_limit_finish(
+    active: wp.array(dtype=int),
+    # model
+    particle_offsets: wp.array(dtype=int),
+    particle_members: wp.array(dtype=int),
+    member_cluster: wp.array(dtype=int),
+    member_share: wp.array(dtype=float),
+    member_rest_offset: wp.array(dtype=wp.vec3),
+    cluster_width: wp.array(dtype=float),
+    # the cluster part of the last iteration
+    cluster_com: wp.array(dtype=wp.vec3d),
+    cluster_qbar: wp.array(dtype=wp.vec3),
+    cluster_transform: wp.array(dtype=wp.mat33),
+    cluster_shift: wp.array(dtype=wp.vec3),
+    cluster_spin: wp.array(dtype=wp.vec3),
+    cluster_start_com: wp.array(dtype=wp.vec3d),
+    cluster_binds: wp.array(dtype=int),
+    binding: wp.array(dtype=int),
+    iterations: int,
+    particle_flags: wp.array(dtype=int),
+    v: wp.array(dtype=wp.vec3),
+    h: float,
+    cluster_body: wp.array(dtype=int),
+    material: wp.array(dtype=MaterialRow),
+    relaxation: float,
+    profile: int,
+    # buffer SL_B (the other is x / x_correction)
+    x_b: wp.array(dtype=wp.vec3),
+    x_correction_b: wp.array(dtype=wp.vec3),
+    # outputs: buffer SL_A
+    x: wp.array(dtype=wp.vec3),
+    x_correction: wp.array(dtype=wp.vec3),
+):
+    """The end of strain limiting for particle p: x, x_correction [m] (buffer `SL_A`) become
+    the positions and corrections after the last particle part that ran. With ``n =
+    iterations`` and j the iterations whose count ``binding[j]`` is not 0 (a prefix 0..L-1):
+    L = n runs the particle part of iteration n - 1 (its input in buffer (n - 1) % 2, the
+    cluster arguments those of iteration n - 1); L < n copies buffer L % 2 (the output of
+    iteration L - 1) when it is `SL_B`. Particles of no cluster were not moved."""
+    p = wp.tid()
+    if p >= active[PARTICLES]:
+        return
+    if particle_offsets[p + 1] == particle_offsets[p]:
+        return
+    lead = int(0)
+    for j in range(iterations):
+        if binding[j] != 0 and lead == j:
+            lead = j + 1
+    if lead == 0:
+        return
+    if lead == iterations:
+        if (iterations - 1) % 2 == SL_A:
+            xp, xc = particle_limit(p, particle_offsets, particle_members, member_cluster, member_share,
+                                    member_rest_offset, cluster_width, cluster_com, cluster_qbar,
+                                    cluster_transform, cluster_shift, cluster_spin, cluster_start_com,
+                                    cluster_binds, particle_flags, v, h, cluster_body, material, relaxation,
+                                    profile, x, x_correction)
+            x[p] = xp
+            x_correction[p] = xc
+        else:
+            xp, xc = particle_limit(p, particle_offsets, particle_members, member_cluster, member_share,
+                                    member_rest_offset, cluster_width, cluster_com, cluster_qbar,
+                                    cluster_transform, cluster_shift, cluster_spin, cluster_start_com,
+                                    cluster_binds, particle_flags, v, h, cluster_body, material, relaxation,
+                                    profile, x_b, x_correction_b)
+            x[p] = xp
+            x_correction[p] = xc
+    elif lead % 2 == SL_B:
+        x[p] = x_b[p]
+        x_correction[p] = x_correction_b[p]

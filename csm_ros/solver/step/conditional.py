@@ -13,11 +13,27 @@ rest data at round-off) would make a GPU trajectory depend on when parameters ch
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from typing import Callable
 
 import warp as wp
 
 from csm_ros.solver.step import host_threads
+
+_as_on_cuda = 0  # > 0 inside `as_on_cuda`
+
+
+@contextmanager
+def as_on_cuda():
+    """Inside, a CPU step runs the ``graph_node=False`` bodies unconditionally, as a CUDA step
+    does (an exact no-op when their condition is 0): the launch sequence of a CPU step is then
+    the one a CUDA graph records (`csm_ros.bench.launches`)."""
+    global _as_on_cuda
+    _as_on_cuda += 1
+    try:
+        yield
+    finally:
+        _as_on_cuda -= 1
 
 
 def run_if(condition: wp.array, fn: Callable[[], None], *, graph_node: bool = True) -> None:
@@ -32,7 +48,7 @@ def run_if(condition: wp.array, fn: Callable[[], None], *, graph_node: bool = Tr
     graph's branch (`wp.capture_if` outside a capture).
     """
     device = condition.device
-    if device.is_cpu:
+    if device.is_cpu and not (_as_on_cuda and not graph_node):
         host_threads.run_if(condition, fn)  # (every host thread's graph: the same conditional)
     elif graph_node:
         wp.capture_if(condition, on_true=fn)  # (a graph node while capturing, else the branch taken)

@@ -233,6 +233,14 @@ class Solver:
         self._cluster_spin = wp.zeros(C, dtype=vec3, device=d)
         self._cluster_start_com = wp.zeros(C, dtype=wp.vec3d, device=d)
         self._cluster_binds = wp.zeros(C, dtype=int, device=d)
+        # strain limiting's second buffer (`kernels/strain_limit.py`, SL_B): positions,
+        # corrections and the cluster quantities of every other iteration
+        self._sl_x = wp.zeros(N, dtype=vec3, device=d)
+        self._sl_x_corr = wp.zeros(N, dtype=vec3, device=d)
+        self._sl_clusters = [wp.zeros(C, dtype=wp.vec3d, device=d), wp.zeros(C, dtype=vec3, device=d),
+                             wp.zeros(C, dtype=mat33, device=d), wp.zeros(C, dtype=vec3, device=d),
+                             wp.zeros(C, dtype=vec3, device=d), wp.zeros(C, dtype=wp.vec3d, device=d),
+                             wp.zeros(C, dtype=int, device=d)]
         self._cluster_fp_new = wp.zeros(C, dtype=mat33, device=d)
         self._cluster_hardening_new = wp.zeros(C, dtype=real, device=d)
         self.cluster_stretch = wp.ones(C, dtype=real, device=d)
@@ -538,7 +546,6 @@ class Solver:
         drive_grips = kernels("grips").drive_grips
         match_clusters, integrate_goals = kernels("shape_matching").match_clusters, kernels("shape_matching").integrate_goals
         strain_limit = kernels("strain_limit")
-        strain_limit_clusters, strain_limit_particles = strain_limit.strain_limit_clusters, strain_limit.strain_limit_particles
         integrate = kernels("integrate")
         push_out_of_projectiles = kernels("contact").push_out_of_projectiles
 
@@ -595,37 +602,45 @@ class Solver:
             if pipe.strain_limit and C > 0:
                 binding = self._strain_binding
                 timed("strain_limit", binding.zero_)  # one counter per iteration
-                for it in range(int(p.solver_constraint_iterations)):
-                    def cluster_pass(it=it):
-                        launch_per_cluster(strain_limit_clusters, C, device=dev,
-                                           inputs=[active] + cluster_model + [t.cluster_width, x, v, self._x_corr, h,
-                                                                              state.cluster_fp, plastic, t.cluster_body,
-                                                                              mat, it, profile],
-                                           outputs=[self._cluster_com, self._cluster_qbar, self._cluster_transform,
-                                                    self._cluster_shift, self._cluster_spin,
-                                                    self._cluster_start_com, self._cluster_binds, binding])
+                iterations = int(p.solver_constraint_iterations)
+                # the cluster quantities of buffers SL_A / SL_B (strain_limit.py: n iterations, n + 1 launches)
+                sets = ([self._cluster_com, self._cluster_qbar, self._cluster_transform, self._cluster_shift,
+                         self._cluster_spin, self._cluster_start_com, self._cluster_binds], self._sl_clusters)
+                xs = ([x, self._x_corr], [self._sl_x, self._sl_x_corr])
+                width_mat = [t.cluster_width, v, h, state.cluster_fp, plastic, state.particle_flags, t.cluster_body,
+                             mat, float(p.solver_relaxation)]
 
-                    def particle_pass(it=it):
-                        host_threads.launch(strain_limit_particles, dim=N, device=dev,
-                                  inputs=[active] + particle_model + [t.cluster_width, self._cluster_com,
-                                                                      self._cluster_qbar, self._cluster_transform,
-                                                                      self._cluster_shift, self._cluster_spin,
-                                                                      self._cluster_start_com, self._cluster_binds,
-                                                                      binding, it, state.particle_flags, v, h,
-                                                                      t.cluster_body, mat,
-                                                                      float(p.solver_relaxation), profile, x],
-                                  outputs=[x, self._x_corr])
+                def first_pass():
+                    launch_per_cluster(strain_limit.strain_limit_clusters, C, device=dev,
+                                       inputs=[active] + cluster_model + [t.cluster_width, x, v, self._x_corr, h,
+                                                                          state.cluster_fp, plastic, t.cluster_body,
+                                                                          mat, 0, profile],
+                                       outputs=sets[0] + [binding])
 
-                    def iteration(it=it, cluster_pass=cluster_pass, particle_pass=particle_pass):
-                        # an iteration that moved nothing leaves the positions as they were: the
-                        # next one would find the same, so its passes return at once (the kernels
-                        # read the counters; on the CPU they are not even launched)
-                        if it == 0:
-                            cluster_pass()
-                        else:
-                            run_if(binding[it - 1:it], cluster_pass, graph_node=False)
-                        run_if(binding[it:it + 1], particle_pass, graph_node=False)
-                    timed("strain_limit", iteration)
+                def iteration(it):
+                    launch_per_cluster(strain_limit.strain_limit_iteration, C, device=dev,
+                                       inputs=[active] + cluster_model + particle_model[:4] + width_mat
+                                       + [it, profile] + sets[(it - 1) % 2] + xs[(it - 1) % 2],
+                                       outputs=xs[it % 2] + sets[it % 2] + [binding])
+
+                def finish():
+                    host_threads.launch(strain_limit.strain_limit_finish, dim=N, device=dev,
+                                        inputs=[active] + particle_model + [t.cluster_width]
+                                        + sets[(iterations - 1) % 2] + [binding, iterations, state.particle_flags, v,
+                                                                         h, t.cluster_body, mat,
+                                                                         float(p.solver_relaxation), profile]
+                                        + xs[1],
+                                        outputs=xs[0])
+
+                def limit():
+                    # an iteration that moved nothing leaves the positions as they were: the
+                    # next one would find the same, so its launch returns at once (the kernels
+                    # read the counters; on the CPU they are not even launched)
+                    first_pass()
+                    for it in range(1, iterations):
+                        run_if(binding[it - 1:it], lambda it=it: iteration(it), graph_node=False)
+                    run_if(binding[0:1], finish, graph_node=False)
+                timed("strain_limit", limit)
             if pipe.self_collisions:  # S12: its moves are not in _x_corr, so they never become velocity
                 timed("self_collisions", lambda: self.self_collisions.run(state))
             timed("finish_substep", lambda: host_threads.launch(

@@ -1,0 +1,55 @@
+"""The launch sequence of a step (what its CUDA graph records, counted on the CPU by
+`csm_ros.bench.launches`): structural bounds, not timings (issue 21: on a GPU a step costs
+what its launches cost)."""
+
+import pytest
+
+from csm_ros.bench.launches import count_step_operations
+from csm_ros.bench.speed import build_simulation, load_bench_scene
+
+#: Kernel launches per step of the bundled elastic bar (1 substep, 8 strain-limiting
+#: iterations): matching, goals, 8 + 1 strain limiting, finish, clock, health, mirror row.
+BAR_LAUNCHES = 15
+
+
+def _bar(overrides=None):
+    scene, _ = load_bench_scene("bar")
+    sim, _ = build_simulation(scene, "cpu", overrides)
+    for _ in range(3):
+        sim.step()
+    return sim
+
+
+def test_elastic_bar_step_launches_at_most_the_stated_number():
+    sim = _bar()
+    (count,) = count_step_operations(sim, 1)
+    assert int(sim.params.solver_constraint_iterations) == 8
+    assert count.kinds["launch"] <= BAR_LAUNCHES, dict(count.kernels)
+    assert count.total() <= BAR_LAUNCHES + 2, dict(count.kinds)  # (+ the mirror row's copy, the counters' memset)
+
+
+@pytest.mark.parametrize("iterations", [1, 2, 5])
+def test_strain_limiting_takes_one_launch_per_iteration_and_one_more(iterations):
+    """n iterations: the first cluster pass, n - 1 fused iterations and the finishing pass,
+    whether or not the limit binds (on CUDA they launch unconditionally)."""
+    sim = _bar({"solver.constraint_iterations": iterations})
+    (count,) = count_step_operations(sim, 1)
+    k = count.kernels
+    limit = sum(n for name, n in k.items() if name.startswith("strain_limit"))
+    assert limit == iterations + 1, dict(k)
+    assert sum(n for name, n in k.items() if name.startswith("strain_limit_iteration")) == iterations - 1
+
+
+def test_counting_leaves_the_trajectory_alone():
+    """The counted (eager) steps give the same state as replayed ones: a counter that changed
+    what it counts would count something else."""
+    import numpy as np
+
+    a, b = _bar(), _bar()
+    count_step_operations(a, 2)
+    for _ in range(2):
+        b.step()
+    for _ in range(3):  # (a captures its graph again)
+        a.step()
+        b.step()
+    assert np.array_equal(a.positions(), b.positions())
