@@ -50,7 +50,7 @@ def ensure_ros_env() -> dict:
 def publish_path_cost(sim, repeats: int) -> dict:
     """Time the node's per-cloud path on `sim` without a ROS graph: staging (the cloud packed on
     the device and copied to the host, `csm_ros.ros.staging.CloudStaging`), the message around
-    its bytes (`packed_points_to_cloud`) and serialization; and, as ``fields``, the per-field
+    its bytes (`packed_points_to_cloud`, one message filled again, as the node does) and serialization; and, as ``fields``, the per-field
     path the node used before (`PointStaging`: four copies, then `points_to_cloud`). Returns
     per-call summaries [ms] and the message size [bytes]."""
     import numpy as np
@@ -74,7 +74,7 @@ def publish_path_cost(sim, repeats: int) -> dict:
         staging.begin(sim)
         packed = staging.finish()
         t1 = time.perf_counter()
-        msg = packed_points_to_cloud(header, packed, len(packed) // POINT_DTYPE.itemsize)
+        msg = packed_points_to_cloud(header, packed, len(packed) // POINT_DTYPE.itemsize, out=msg)
         t2 = time.perf_counter()
         data = serialize_message(msg)
         t3 = time.perf_counter()

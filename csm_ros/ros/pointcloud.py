@@ -125,25 +125,40 @@ def narrow_points(data, fields: str = "all") -> np.ndarray:
 
 
 def packed_points_to_cloud(header: Header, data, count: int, fields: str = "all", *, width: int | None = None,
-                           dense: bool = True) -> PointCloud2:
+                           dense: bool = True, out: PointCloud2 | None = None) -> PointCloud2:
     """The `points` message from points already packed in the ``POINT_LAYOUTS[fields]`` layout
     (`data`: a bytes-like object of ``point_step * count`` bytes, e.g. `staging.CloudStaging.finish`
     through `narrow_points`): one copy of the bytes into the message, no per-field work (for
     ``all`` the same message as `points_to_cloud`). `width`: an organized cloud of
-    ``count / width`` rows (default: one row); `dense`: no invalid (NaN) points."""
+    ``count / width`` rows (default: one row); `dense`: no invalid (NaN) points.
+
+    `out`: a message this function made before, filled again in place (its data buffer is
+    reused, resized only when the size changes; for a publisher that serializes the message
+    before it is filled again, as rclpy's ``publish`` does). Returns the message."""
     layout = POINT_LAYOUTS[fields]
     if fields not in _LAYOUT_FIELDS:
         _LAYOUT_FIELDS[fields] = point_fields(layout)
-    data = memoryview(data).cast("B")
     step = layout.itemsize
-    if len(data) != count * step:
-        raise ValueError(f"{len(data)} bytes for {count} points of {step} bytes")
     width = int(count) if width is None else int(width)
     if width <= 0 and count or (width and count % width):
         raise ValueError(f"{count} points do not make rows of {width}")
-    buf = array.array("B")
-    buf.frombytes(data)
-    msg = PointCloud2()
+    with memoryview(data) as view:
+        src = view.cast("B")
+        if len(src) != count * step:
+            raise ValueError(f"{len(src)} bytes for {count} points of {step} bytes")
+        if out is None:
+            buf = array.array("B")
+            buf.frombytes(src)
+            msg = PointCloud2()
+            msg.data = buf
+        else:
+            msg, buf = out, out.data
+            if len(buf) > len(src):
+                del buf[len(src):]
+            elif len(buf) < len(src):
+                buf.frombytes(bytes(len(src) - len(buf)))
+            with memoryview(buf) as dst:
+                dst[:] = src
     msg.header = header
     msg.height = int(count) // width if width else 1
     msg.width = width
@@ -152,7 +167,6 @@ def packed_points_to_cloud(header: Header, data, count: int, fields: str = "all"
     msg.point_step = step
     msg.row_step = step * width
     msg.is_dense = bool(dense)
-    msg.data = buf
     return msg
 
 

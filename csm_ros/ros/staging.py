@@ -19,11 +19,17 @@ import warp as wp
 
 
 class CloudStaging:
-    """A reusable pinned buffer for the packed cloud of N particles (28 bytes each)."""
+    """A reusable pinned buffer for the packed cloud (28 bytes a particle).
+
+    `begin` enqueues the packing and the copy behind the step and returns: nothing on the host
+    waits for the step there (the packing kernel reads the live count on the device, and the
+    copy covers the capacity). `finish` waits for the copy and only then reads the live count,
+    which by then costs no further wait."""
 
     def __init__(self, palette: np.ndarray):
         self._palette = np.asarray(palette, "<u4")
         self._host = None
+        self._host_mask = None
         self._event = None
         self._pending: tuple | None = None
 
@@ -31,32 +37,33 @@ class CloudStaging:
         """Pack `sim`'s live particles on its device and start their copy to the host; `mask`:
         an optional int device array [>= N] (e.g. `sensors.surface.SurfaceSelector.flags`), only
         the particles whose entry is nonzero are kept (selected on the host, after the copy)."""
-        packed, n = sim.packed_points(self._palette)
+        packed = sim.packed_points(self._palette)
         device = wp.get_device(sim.device)
-        if not device.is_cuda or n == 0:
-            self._pending = ("host", n, packed, mask)
+        if not device.is_cuda:
+            self._pending = ("host", sim, packed, mask)
             return
-        if self._host is None or self._host.shape[0] < n or self._host.dtype != packed.dtype \
+        rows = packed.shape[0]
+        if self._host is None or self._host.shape[0] < rows or self._host.dtype != packed.dtype \
                 or self._event.device != device:
-            cap = max(n, int(1.25 * n))
-            self._host = wp.empty(cap, dtype=packed.dtype, device="cpu", pinned=True)
-            self._host_mask = wp.empty(cap, dtype=int, device="cpu", pinned=True)
+            self._host = wp.empty(rows, dtype=packed.dtype, device="cpu", pinned=True)
+            self._host_mask = wp.empty(rows, dtype=int, device="cpu", pinned=True)
             self._event = wp.Event(device)
-        wp.copy(self._host, packed, count=n)
+        wp.copy(self._host, packed, count=rows)
         if mask is not None:
-            wp.copy(self._host_mask, mask, count=n)
+            wp.copy(self._host_mask, mask, count=min(rows, mask.shape[0]))
         device.stream.record_event(self._event)
-        self._pending = ("pinned", n, self._host, None if mask is None else self._host_mask)
+        self._pending = ("pinned", sim, self._host, None if mask is None else self._host_mask)
 
     def finish(self) -> np.ndarray:
-        """Wait for the copy of `begin`; uint8 [28 M] view of the packed points (M = N, or the
-        masked ones; valid until the next `begin`)."""
+        """Wait for the copy of `begin`; uint8 [28 M] view of the packed points (M = N, the
+        live count, or the masked ones; valid until the next `begin`)."""
         if self._pending is None:
             raise RuntimeError("finish() without begin()")
-        kind, n, buf, mask = self._pending
+        kind, sim, buf, mask = self._pending
         self._pending = None
         if kind == "pinned":
             wp.synchronize_event(self._event)
+        n = int(sim.particle_count)  # (the copy came after the step: its count has arrived)
         if n == 0:
             return np.empty(0, np.uint8)
         points = buf.numpy()[:n]

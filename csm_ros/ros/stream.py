@@ -92,6 +92,7 @@ class StreamPublishers:
                                                          bool(p.output_markers_latched)))
         self._clock_pub = None  # created while output.publish_clock is on (`_clock_publisher`)
         self._staging = CloudStaging(FRAGMENT_PALETTE)  # the cloud packed on the device, one copy
+        self._cloud_msg = None  # the points message, made once and filled again every cloud
         self._marker_ids = {mk.NS_PLANES: 0, mk.NS_PROJECTILES: 0, mk.NS_CYLINDERS: 0}
         self._fracture_marker_id = 0
         self._last_marker_wall = 0.0
@@ -201,14 +202,19 @@ class StreamPublishers:
         header = self.header(sim)
         want_points = self._points_pub.get_subscription_count() > 0 and (first or again or self._points_due(sim))
         t0 = time.perf_counter()
-        if report is not None and report.fractures:
+        surface_only = bool(p.output_points_surface_only)
+        # (reading a report's fractures waits, on a GPU, for its step: without surface_only
+        # the cloud's packing and copy are queued first, so the wait overlaps them)
+        if surface_only and report is not None and report.fractures:
             self._surface.invalidate()
         if want_points:  # asynchronous on CUDA: overlaps with the publishes below
-            self._staging.begin(sim, self._surface.flags(sim) if p.output_points_surface_only else None)
+            self._staging.begin(sim, self._surface.flags(sim) if surface_only else None)
         self.camera.begin(sim, force=first or again)  # (likewise)
         if first:
             self._publish_clock(sim, sim.time)
         if report is not None and report.fractures:
+            if not surface_only:
+                self._surface.invalidate()
             if self._events_pub.get_subscription_count() > 0:
                 self._events_pub.publish(fracture_events_to_cloud(header, report.fractures))
             self._publish_fracture_markers(sim, header, report.fractures)
@@ -220,8 +226,9 @@ class StreamPublishers:
             if not sim.failed_unrecovered():
                 fields = str(p.output_points_fields)
                 data = narrow_points(data, fields)
-                self._points_pub.publish(packed_points_to_cloud(header, data, len(data) // POINT_LAYOUTS[fields].itemsize,
-                                                                fields))
+                self._cloud_msg = packed_points_to_cloud(header, data, len(data) // POINT_LAYOUTS[fields].itemsize,
+                                                         fields, out=self._cloud_msg)  # (one message, filled again)
+                self._points_pub.publish(self._cloud_msg)
                 self.clouds_published += 1
                 self.node.runner.meter.add_publish(1e3 * (time.perf_counter() - t0))
         if not sim.failed_unrecovered():

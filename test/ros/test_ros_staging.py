@@ -100,6 +100,7 @@ def test_device_packed_cloud_is_byte_for_byte_the_fields_cloud(scene, device, pr
     header = Header(frame_id="world")
     sim.control.add_impulse((0.5, 0.0, 0.0), 0.45, (5.0, 0.0, 0.0))
     counts = set()
+    reused = None  # one message filled again every step, as the node does
     for k in range(12):
         sim.step()
         if k == 6:  # fragment ids as the palette index must take them: also negative ones
@@ -115,12 +116,21 @@ def test_device_packed_cloud_is_byte_for_byte_the_fields_cloud(scene, device, pr
                                fields["strain"].astype(np.float32))
         got = packed_points_to_cloud(header, data, n)
         assert bytes(got.data) == bytes(want.data)
+        reused_before = reused
+        reused = packed_points_to_cloud(header, data, n, out=reused)
+        assert reused_before is None or reused is reused_before
+        assert bytes(reused.data) == bytes(want.data) and reused.width == n and reused.row_step == want.row_step
         assert [(f.name, f.offset, f.datatype, f.count) for f in got.fields] == \
                [(f.name, f.offset, f.datatype, f.count) for f in want.fields]
         assert (got.width, got.point_step, got.row_step, got.is_bigendian, got.is_dense) == \
                (want.width, want.point_step, want.row_step, want.is_bigendian, want.is_dense)
         counts.add(n)
     assert len(counts) > 1, "the impulse did not fracture the bar: the count never changed"
+    # a smaller cloud into the same message after a larger one: the buffer shrinks to it
+    small = packed_points_to_cloud(header, data[: 5 * POINT_DTYPE.itemsize], 5, out=reused)
+    assert small is reused and bytes(small.data) == bytes(data[: 5 * POINT_DTYPE.itemsize]) and small.width == 5
+    with pytest.raises(ValueError):
+        packed_points_to_cloud(header, data[:10], 5, out=reused)
     if device.startswith("cuda"):
         assert staging._host.pinned
     with pytest.raises(RuntimeError):

@@ -2,6 +2,8 @@
 
 import warp as wp
 
+from .active import PARTICLES
+
 
 @wp.func
 def dominant_cluster_and_strain(particle_offsets: wp.array(dtype=int), particle_members: wp.array(dtype=int),
@@ -60,6 +62,7 @@ class CloudPoint:
 
 @wp.kernel
 def pack_cloud_points(
+    active: wp.array(dtype=int),
     particle_offsets: wp.array(dtype=int),
     particle_members: wp.array(dtype=int),
     member_cluster: wp.array(dtype=int),
@@ -73,8 +76,11 @@ def pack_cloud_points(
 ):
     """Every live particle in its published layout (one thread per particle): positions [m]
     rounded to float32, fragment, dominant cluster and strain, and the colour of its fragment
-    (``palette[fragment mod len(palette)]``, as `ros/pointcloud.fragment_rgb`)."""
+    (``palette[fragment mod len(palette)]``, as `ros/pointcloud.fragment_rgb`). Launched over
+    the capacity: the live count is read here, so packing waits for no step on the host."""
     p = wp.tid()
+    if p >= active[PARTICLES]:
+        return
     best, strain = dominant_cluster_and_strain(particle_offsets, particle_members, member_cluster, member_share,
                                                cluster_stretch, p)
     q = x[p]

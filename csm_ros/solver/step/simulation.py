@@ -347,15 +347,18 @@ class Simulation:
         return {"positions": self.state.particle_q, "fragment": self.state.particle_fragment,
                 "cluster": cluster, "strain": strain}
 
-    def packed_points(self, palette: np.ndarray) -> tuple[wp.array, int]:
+    def packed_points(self, palette: np.ndarray) -> wp.array:
         """The live particles packed on the device in the published PointCloud2 layout
-        (`kernels/output.CloudPoint`, 28 bytes a point, `ros/pointcloud.POINT_DTYPE`): (device
-        array, live count); only its first `count` rows are this step's. `palette`: uint32 [P]
-        0x00RRGGBB colours cycled by fragment id."""
-        key = (self.device, np.asarray(palette, "<u4").tobytes())
-        if getattr(self, "_palette", (None,))[0] != key:
-            self._palette = (key, wp.array(np.asarray(palette, "<u4").view("<i4"), dtype=wp.int32, device=self.device))
-        return self.solver.pack_points(self.state, self._palette[1])
+        (`kernels/output.CloudPoint`, 28 bytes a point, `ros/pointcloud.POINT_DTYPE`): a
+        capacity-sized device array whose first `particle_count` rows are this step's, packed
+        behind the step without waiting for it (read the count once the rows are needed).
+        `palette`: uint32 [P] 0x00RRGGBB colours cycled by fragment id (uploaded once per
+        palette object and device)."""
+        cached = getattr(self, "_palette", None)
+        if cached is None or cached[0] is not palette or cached[1] != self.device:
+            colours = wp.array(np.asarray(palette, "<u4").view("<i4"), dtype=wp.int32, device=self.device)
+            self._palette = cached = (palette, self.device, colours)
+        return self.solver.pack_points(self.state, cached[2])
 
     def point_fields(self) -> dict[str, np.ndarray]:
         """Per-particle output fields (host copies): ``fragment`` int32 [N], ``cluster`` int32 [N]

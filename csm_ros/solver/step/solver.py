@@ -687,18 +687,18 @@ class Solver:
                       outputs=[self._particle_cluster, self._particle_strain])
         return self._particle_cluster, self._particle_strain
 
-    def pack_points(self, state, palette: wp.array) -> tuple[wp.array, int]:
+    def pack_points(self, state, palette: wp.array) -> wp.array:
         """The live particles in the published wire layout (`kernels/output.CloudPoint`, one
-        launch): (capacity-sized device array, live count). `palette`: int32 [P] device array of
-        0x00RRGGBB fragment colours. Reads the live count (waits, on a GPU, for the last step)."""
+        launch over the capacity; the kernel reads the live count, so nothing waits on the
+        host): a capacity-sized device array whose first ``state.particle_count`` rows are
+        this step's. `palette`: int32 [P] device array of 0x00RRGGBB fragment colours."""
         m, t = self.model, state.topology
         kernels = m.precision.kernels("output")
         if self._cloud is None or self._cloud.shape[0] != m.particle_capacity:
             self._cloud = wp.zeros(m.particle_capacity, dtype=kernels.CloudPoint, device=m.device)
-        n = t.particle_count
-        if n:
-            wp.launch(kernels.pack_cloud_points, dim=n, device=m.device,
-                      inputs=[t.particle_offsets, t.particle_members, t.member_cluster, t.member_share,
-                              self.cluster_stretch, state.particle_q, state.particle_fragment, palette],
-                      outputs=[self._cloud])
-        return self._cloud, n
+        host_threads.launch(kernels.pack_cloud_points, dim=m.particle_capacity, device=m.device,
+                            inputs=[t.active, t.particle_offsets, t.particle_members, t.member_cluster,
+                                    t.member_share, self.cluster_stretch, state.particle_q, state.particle_fragment,
+                                    palette],
+                            outputs=[self._cloud])
+        return self._cloud
