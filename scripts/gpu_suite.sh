@@ -4,7 +4,12 @@
 # `source .gpuw/2/unpack.sh` (scripts/gpu_stage.sh). Results go to ${RESULTS:-gpu_out}/; when
 # $OUT is set, they are also packed into $OUT/gpu_results.tgz after every stage, so a run cut
 # short still returns what it finished. Stages run most important first, each under a timeout.
-# Usage: scripts/gpu_suite.sh [tests|bench|ros|fracture|precision|node|step|all]
+# Usage: scripts/gpu_suite.sh [tests|bench|ros|fracture|precision|node|step|launches|all]
+#   launches: the GPU step at its launch count (issue 21, item 4), no tests: the device
+#   operations per step counted on CUDA (`csm_bench launches`, as on the CPU), every fracture
+#   scene and the elastic bar synchronised and free-running (600 steps after 20), the kernel
+#   times, the cluster block sweep. At most 9 minutes (a cold kernel cache: about 5). Then
+#   `node` in a second call on the same machine.
 #   step: the host-free step (issue 21, item 4): the CUDA tests of the one-pass scan, the step
 #   mirror, growth ahead of need, the device-packed cloud, graph replay and the device topology
 #   change; every fracture scene and the elastic bar synchronised and free-running (600 steps
@@ -67,6 +72,25 @@ if [[ "$what" == step ]]; then
   stage "speed, synchronised and free-running"
   for scene in broken_heart twisting_bar_fracture fracturing_ball bar; do
     bench "step_${scene}_cuda" 75 speed --scene "$scene" --device cuda:0 --steps 600 --warmup 20 --free-running
+  done
+fi
+if [[ "$what" == launches ]]; then
+  stage "device operations per step, counted on CUDA"
+  for scene in bar broken_heart; do
+    bench "launches_${scene}_cuda" 150 launches --scene "$scene" --device cuda:0
+  done
+  stage "speed, synchronised and free-running"
+  for scene in bar broken_heart twisting_bar_fracture fracturing_ball; do
+    bench "step_${scene}_cuda" 120 speed --scene "$scene" --device cuda:0 --steps 600 --warmup 20 --free-running
+  done
+  stage "kernel times"
+  timeout 100 $py scripts/gpu_kernel_times.py --device cuda:0 2>&1 | grep -v '^Module' | tee "$res/kernel_times.txt"
+  save
+  stage "cluster block sweep"
+  for b in 64 128 256; do
+    for scene in broken_heart bar; do
+      bench "speed_${scene}_cuda_block$b" 45 speed --scene "$scene" --device cuda:0 --steps 300 --warmup 20 --cluster-block "$b"
+    done
   done
 fi
 if [[ "$what" == node ]]; then

@@ -25,7 +25,7 @@ def test_elastic_bar_step_launches_at_most_the_stated_number():
     (count,) = count_step_operations(sim, 1)
     assert int(sim.params.solver_constraint_iterations) == 8
     assert count.kinds["launch"] <= BAR_LAUNCHES, dict(count.kernels)
-    assert count.total() <= BAR_LAUNCHES + 2, dict(count.kinds)  # (+ the mirror row's copy, the counters' memset)
+    assert count.total() <= BAR_LAUNCHES + 1, dict(count.kinds)  # (+ the mirror row's copy)
 
 
 @pytest.mark.parametrize("iterations", [1, 2, 5])

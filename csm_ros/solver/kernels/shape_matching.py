@@ -164,9 +164,11 @@ def match_clusters(
     cluster_hardening_new: wp.array(dtype=float),
     cluster_stretch: wp.array(dtype=float),
     cluster_stretch_dir: wp.array(dtype=wp.vec3),
+    substep_counters: wp.array(dtype=int),
 ):
     """S3 of ALGORITHM.md: centre, velocity, goal transform, plastic update (with the material of
-    the cluster's body), largest stretch. Stretch, flow and fracture use the elastic deformation
+    the cluster's body), largest stretch. Cluster 0 also zeroes `substep_counters` (the
+    strain-limiting counts of the substep, counted by later launches: no memset of their own). Stretch, flow and fracture use the elastic deformation
     F^e = A_pq A_qq^-1 (F^p)^-1; the goal rotation is that of the polar decomposition of
     A_pq (F^p)^T (the best match of the plastic rest shape), so the goal forces of a cluster
     exert no torque and angular momentum is conserved (the reference rotates by the polar
@@ -183,6 +185,9 @@ def match_clusters(
     vel = cluster_mean(c, lane, cluster_offsets, member_particle, member_mass, cluster_mass64, v)
     if lane != 0:
         return
+    if c == 0:
+        for i in range(substep_counters.shape[0]):
+            substep_counters[i] = 0
     f = apq @ cluster_aqq_inv[c]
     fp = cluster_fp[c]
     if plastic != 0:

@@ -641,8 +641,12 @@ def outlier_mark(t: Members, w: Work):
     found a membership beyond its outlier distance, `member_outlier`): a membership of a
     particle in more than one cluster that failed the test is split off into a clone of its
     own; when all of a particle's memberships failed, the one of its highest cluster stays.
-    Counts per particle in `particle_value` (clears the flags it does not keep)."""
+    Counts per particle in `particle_value` (clears the flags it does not keep). Returns at
+    once in a step whose count `OUTLIER_HINT` is 0 (launched unconditionally on a GPU: cheaper
+    than a conditional graph node for one launch, `conditional.run_if`)."""
     p = wp.tid()
+    if w.counters[OUTLIER_HINT] == 0:
+        return
     n_live = t.active[PARTICLES] + w.counters[CLONES]
     w.particle_value[p] = 0
     if p >= n_live:

@@ -592,7 +592,7 @@ class Solver:
                                                        t.cluster_body, mat, plastic, dt_ratio, profile],
                     outputs=[self._cluster_com, self._cluster_qbar, self._cluster_vel, self._cluster_transform,
                              self._cluster_fp_new, self._cluster_hardening_new, self.cluster_stretch,
-                             self.cluster_stretch_dir]))
+                             self.cluster_stretch_dir, self._strain_binding]))
             timed("integrate_goals", lambda: host_threads.launch(
                 integrate_goals, dim=N, device=dev,
                 inputs=[active] + goal_model + [self._cluster_com, self._cluster_qbar, self._cluster_vel,
@@ -600,8 +600,7 @@ class Solver:
                                                 m.precision.vec3(*p.solver_gravity), h],
                 outputs=[x, v, self._x_corr]))
             if pipe.strain_limit and C > 0:
-                binding = self._strain_binding
-                timed("strain_limit", binding.zero_)  # one counter per iteration
+                binding = self._strain_binding  # one counter per iteration, zeroed by match_clusters
                 iterations = int(p.solver_constraint_iterations)
                 # the cluster quantities of buffers SL_A / SL_B (strain_limit.py: n iterations, n + 1 launches)
                 sets = ([self._cluster_com, self._cluster_qbar, self._cluster_transform, self._cluster_shift,

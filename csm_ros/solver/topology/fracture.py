@@ -143,7 +143,7 @@ class FractureStage:
         run_if(self.counters[tk.CANDIDATES:tk.CANDIDATES + 1],
                lambda: self._split(solver, state, params, t, r, w, threshold))
         run_if(self.counters[tk.OUTLIER_HINT:tk.OUTLIER_HINT + 1],
-               lambda: host_threads.launch(tk.outlier_mark, dim=N, device=d, inputs=[t, w]))
+               lambda: host_threads.launch(tk.outlier_mark, dim=N, device=d, inputs=[t, w]), graph_node=False)
         run_if(self.counters[tk.CHANGED:tk.CHANGED + 1], lambda: self._rebuild(state, params, t, r, w))
         # the event ring to its host mirror (pinned memory, asynchronous on a GPU), before the
         # step's mirror row (`Solver._run_device_step`): a row that has arrived has its events
