@@ -688,16 +688,18 @@ class Solver:
 
     def pack_points(self, state, palette: wp.array) -> wp.array:
         """The live particles in the published wire layout (`kernels/output.CloudPoint`, one
-        launch over the capacity; the kernel reads the live count, so nothing waits on the
-        host): a capacity-sized device array whose first ``state.particle_count`` rows are
+        launch; on a GPU over the capacity, the kernel reading the live count, so nothing waits
+        on the host): a capacity-sized device array whose first ``state.particle_count`` rows are
         this step's. `palette`: int32 [P] device array of 0x00RRGGBB fragment colours."""
         m, t = self.model, state.topology
         kernels = m.precision.kernels("output")
         if self._cloud is None or self._cloud.shape[0] != m.particle_capacity:
             self._cloud = wp.zeros(m.particle_capacity, dtype=kernels.CloudPoint, device=m.device)
-        host_threads.launch(kernels.pack_cloud_points, dim=m.particle_capacity, device=m.device,
-                            inputs=[t.active, t.particle_offsets, t.particle_members, t.member_cluster,
-                                    t.member_share, self.cluster_stretch, state.particle_q, state.particle_fragment,
-                                    palette],
-                            outputs=[self._cloud])
+        # (on the CPU the live count costs no wait: launched over it, not over the capacity)
+        rows = t.particle_count if wp.get_device(m.device).is_cpu else m.particle_capacity
+        if rows:
+            wp.launch(kernels.pack_cloud_points, dim=rows, device=m.device,
+                      inputs=[t.active, t.particle_offsets, t.particle_members, t.member_cluster, t.member_share,
+                              self.cluster_stretch, state.particle_q, state.particle_fragment, palette],
+                      outputs=[self._cloud])
         return self._cloud
