@@ -4,12 +4,12 @@
 # `source .gpuw/2/unpack.sh` (scripts/gpu_stage.sh). Results go to ${RESULTS:-gpu_out}/; when
 # $OUT is set, they are also packed into $OUT/gpu_results.tgz after every stage, so a run cut
 # short still returns what it finished. Stages run most important first, each under a timeout.
-# Usage: scripts/gpu_suite.sh [tests|bench|ros|fracture|precision|node|step|launches|all]
+# Usage: scripts/gpu_suite.sh [tests|bench|ros|fracture|precision|node|step|launches|sweep|all]
 #   launches: the GPU step at its launch count (issue 21, item 4), no tests: the device
 #   operations per step counted on CUDA (`csm_bench launches`, as on the CPU), every fracture
 #   scene and the elastic bar synchronised and free-running (600 steps after 20), the kernel
-#   times, the cluster block sweep. At most 9 minutes (a cold kernel cache: about 5). Then
-#   `node` in a second call on the same machine.
+#   times. At most 9 minutes (a cold kernel cache: about 5). Then `node` and `sweep` (the
+#   cluster kernels at 32-256 threads a block) in a second call on the same machine.
 #   step: the host-free step (issue 21, item 4): the CUDA tests of the one-pass scan, the step
 #   mirror, growth ahead of need, the device-packed cloud, graph replay and the device topology
 #   change; every fracture scene and the elastic bar synchronised and free-running (600 steps
@@ -32,6 +32,19 @@ bench() {  # bench NAME TIMEOUT ARGS...: csm_bench ARGS, text to NAME.txt, JSON 
   echo "+ csm_bench $*"
   timeout "$limit" $py -m csm_ros.bench.cli "$@" --json "$res/$name.json" 2>&1 | grep -v '^Module' | tee "$res/$name.txt"
   save
+}
+# With BASE=DIR (a baseline's csm_ros/ and scripts/, e.g. another commit's `git archive`),
+# `both` runs a benchmark with this tree and then with the baseline (NAME_base), on the same
+# machine in the same call, so the two compare.
+both() {
+  local name="$1" limit="$2"; shift 2
+  bench "$name" "$limit" "$@"
+  if [ -n "${BASE:-}" ]; then
+    echo "+ (baseline $BASE) csm_bench $*"
+    (cd "$BASE" && PYTHONPATH="${PYTHONPATH//$PWD/$BASE}" timeout "$limit" $py -m csm_ros.bench.cli "$@" \
+      --json "$OLDPWD/$res/${name}_base.json" 2>&1 | grep -v '^Module' | tee "$OLDPWD/$res/${name}_base.txt")
+    save
+  fi
 }
 cuda_tests() {  # cuda_tests NAME TIMEOUT FILES...: the `cuda` cases of FILES, summary to NAME.txt
   local name="$1" limit="$2"; shift 2
@@ -75,19 +88,24 @@ if [[ "$what" == step ]]; then
   done
 fi
 if [[ "$what" == launches ]]; then
-  stage "device operations per step, counted on CUDA"
-  for scene in bar broken_heart; do
-    bench "launches_${scene}_cuda" 150 launches --scene "$scene" --device cuda:0
-  done
   stage "speed, synchronised and free-running"
   for scene in bar broken_heart twisting_bar_fracture fracturing_ball; do
-    bench "step_${scene}_cuda" 120 speed --scene "$scene" --device cuda:0 --steps 600 --warmup 20 --free-running
+    both "step_${scene}_cuda" 150 speed --scene "$scene" --device cuda:0 --steps 600 --warmup 20 --free-running
   done
+  stage "device operations per step, counted on CUDA"
+  for scene in bar broken_heart; do
+    bench "launches_${scene}_cuda" 60 launches --scene "$scene" --device cuda:0
+  done
+  stage "one strain-limiting iteration against eight (the bar)"
+  bench step_bar_iterations1_cuda 45 speed --scene bar --device cuda:0 --steps 600 --warmup 20 --free-running \
+    --set solver.constraint_iterations=1
   stage "kernel times"
   timeout 100 $py scripts/gpu_kernel_times.py --device cuda:0 2>&1 | grep -v '^Module' | tee "$res/kernel_times.txt"
   save
+fi
+if [[ "$what" == sweep ]]; then
   stage "cluster block sweep"
-  for b in 64 128 256; do
+  for b in 32 64 128 256; do
     for scene in broken_heart bar; do
       bench "speed_${scene}_cuda_block$b" 45 speed --scene "$scene" --device cuda:0 --steps 300 --warmup 20 --cluster-block "$b"
     done
@@ -95,7 +113,7 @@ if [[ "$what" == launches ]]; then
 fi
 if [[ "$what" == node ]]; then
   stage "node, broken heart at real time for 60 s"
-  bench node_broken_heart_cuda_60s 150 node --scene broken_heart --device cuda:0 --seconds 60
+  both node_broken_heart_cuda_60s 150 node --scene broken_heart --device cuda:0 --seconds 60
   stage "publish path (device-packed cloud against the per-field path)"
   bench publish_broken_heart_cuda 90 pruning --scene broken_heart --device cuda:0
   bench speed_bar_cuda 60 speed --scene bar --device cuda:0 --steps 600 --warmup 20

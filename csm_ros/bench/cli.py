@@ -98,10 +98,12 @@ def cmd_speed(args, argv) -> int:
 
     dev = _device(args.device)
     steps = args.steps if args.steps else (200 if dev.startswith("cuda") else 100)
+    overrides = dict(args.set or [])
+    if args.precision != "float32":
+        overrides["solver.precision"] = args.precision
     r = run_speed(args.scene, dev, steps=steps, warmup=args.warmup,
                   profile_steps=args.profile_steps if args.profile else 0,
-                  overrides={"solver.precision": args.precision} if args.precision != "float32" else None,
-                  free_running=args.free_running)
+                  overrides=overrides or None, free_running=args.free_running)
     emit(run_header(argv, [dev]), speed_text(r), r, args.json)
     return 0
 
@@ -203,6 +205,24 @@ def cmd_launches(args, argv) -> int:
     return 0
 
 
+def _setting(text: str) -> tuple:
+    """NAME=VALUE of a node/solver parameter (`csm_ros.spec.params`), the value as its type."""
+    from csm_ros.spec.params import SPEC_BY_NAME
+
+    name, sep, value = text.partition("=")
+    spec = SPEC_BY_NAME.get(name.strip())
+    if not sep or spec is None:
+        raise argparse.ArgumentTypeError(f"{text!r}: give NAME=VALUE with NAME a parameter, e.g. "
+                                         "solver.constraint_iterations=1")
+    kind = type(spec.default)
+    try:
+        if kind is bool:
+            return spec.name, value.strip().lower() in ("1", "true", "yes", "on")
+        return spec.name, kind(value) if kind in (int, float, str) else value
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: {value!r} is not a {kind.__name__}") from None
+
+
 def _thread_counts(text: str) -> list[int]:
     try:
         out = [int(x) for x in text.split(",") if x.strip()]
@@ -293,6 +313,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--precision", choices=PRECISIONS, default="float32", help="solver.precision")
     p.add_argument("--free-running", action="store_true",
                    help="also time the steps free-running (a run of its own: no synchronisation or read between steps)")
+    p.add_argument("--set", type=_setting, action="append", metavar="NAME=VALUE",
+                   help="a parameter for the scene (repeatable), e.g. solver.constraint_iterations=1")
     p.set_defaults(handler=cmd_speed)
 
     p = subs.add_parser("scale", parents=[common, kernels], help="size sweep on synthetic bodies")
