@@ -21,7 +21,7 @@
 set -uo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
-res="${RESULTS:-gpu_out}"; mkdir -p "$res"
+res="${RESULTS:-gpu_out}"; mkdir -p "$res"; res="$(cd "$res" && pwd)"
 what="${1:-all}"
 py="${PYTHON:-python3}"
 t0=$(date +%s)
@@ -42,7 +42,7 @@ both() {
   if [ -n "${BASE:-}" ]; then
     echo "+ (baseline $BASE) csm_bench $*"
     (cd "$BASE" && PYTHONPATH="${PYTHONPATH//$PWD/$BASE}" timeout "$limit" $py -m csm_ros.bench.cli "$@" \
-      --json "$OLDPWD/$res/${name}_base.json" 2>&1 | grep -v '^Module' | tee "$OLDPWD/$res/${name}_base.txt")
+      --json "$res/${name}_base.json" 2>&1 | grep -v '^Module' | tee "$res/${name}_base.txt")
     save
   fi
 }
