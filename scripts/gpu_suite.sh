@@ -4,12 +4,14 @@
 # `source .gpuw/2/unpack.sh` (scripts/gpu_stage.sh). Results go to ${RESULTS:-gpu_out}/; when
 # $OUT is set, they are also packed into $OUT/gpu_results.tgz after every stage, so a run cut
 # short still returns what it finished. Stages run most important first, each under a timeout.
-# Usage: scripts/gpu_suite.sh [tests|bench|ros|fracture|precision|node|step|launches|sweep|all]
-#   launches: the GPU step at its launch count (issue 21, item 4), no tests: the device
-#   operations per step counted on CUDA (`csm_bench launches`, as on the CPU), every fracture
-#   scene and the elastic bar synchronised and free-running (600 steps after 20), the kernel
-#   times. At most 9 minutes (a cold kernel cache: about 5). Then `node` and `sweep` (the
-#   cluster kernels at 32-256 threads a block) in a second call on the same machine.
+# Usage: scripts/gpu_suite.sh [tests|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
+#   launches: the GPU step at its launch count (issue 21, item 4), no tests: every fracture
+#   scene and the elastic bar synchronised and free-running (600 steps after 20; with BASE,
+#   the baseline too), the device operations per step counted on CUDA (`csm_bench launches`,
+#   as on the CPU), the bar with one strain-limiting iteration, the kernel times. At most 9
+#   minutes (a cold kernel cache: about 5). issue21: the same with the node (broken heart at
+#   real time for 60 s, and the baseline's) after the speeds, for one call. sweep: the
+#   cluster kernels at 32-256 threads a block.
 #   step: the host-free step (issue 21, item 4): the CUDA tests of the one-pass scan, the step
 #   mirror, growth ahead of need, the device-packed cloud, graph replay and the device topology
 #   change; every fracture scene and the elastic bar synchronised and free-running (600 steps
@@ -87,11 +89,17 @@ if [[ "$what" == step ]]; then
     bench "step_${scene}_cuda" 75 speed --scene "$scene" --device cuda:0 --steps 600 --warmup 20 --free-running
   done
 fi
-if [[ "$what" == launches ]]; then
+if [[ "$what" == launches || "$what" == issue21 ]]; then
   stage "speed, synchronised and free-running"
   for scene in bar broken_heart twisting_bar_fracture fracturing_ball; do
     both "step_${scene}_cuda" 150 speed --scene "$scene" --device cuda:0 --steps 600 --warmup 20 --free-running
   done
+fi
+if [[ "$what" == issue21 ]]; then
+  stage "node, broken heart at real time for 60 s"
+  both node_broken_heart_cuda_60s 150 node --scene broken_heart --device cuda:0 --seconds 60
+fi
+if [[ "$what" == launches || "$what" == issue21 ]]; then
   stage "device operations per step, counted on CUDA"
   for scene in bar broken_heart; do
     bench "launches_${scene}_cuda" 60 launches --scene "$scene" --device cuda:0
