@@ -30,14 +30,15 @@ def test_elastic_bar_step_launches_at_most_the_stated_number():
 
 @pytest.mark.parametrize("iterations", [1, 2, 5])
 def test_strain_limiting_takes_one_launch_per_iteration_and_one_more(iterations):
-    """n iterations: the first cluster pass, n - 1 fused iterations and the finishing pass,
-    whether or not the limit binds (on CUDA they launch unconditionally)."""
+    """n iterations: n cluster launches (from the second on, each with the particle part of
+    the iteration before) and the finishing pass, whether or not the limit binds (on CUDA they
+    launch unconditionally)."""
     sim = _bar({"solver.constraint_iterations": iterations})
     (count,) = count_step_operations(sim, 1)
     k = count.kernels
     limit = sum(n for name, n in k.items() if name.startswith("strain_limit"))
     assert limit == iterations + 1, dict(k)
-    assert sum(n for name, n in k.items() if name.startswith("strain_limit_iteration")) == iterations - 1
+    assert sum(n for name, n in k.items() if name.startswith("strain_limit_iteration")) == iterations
 
 
 def test_counting_leaves_the_trajectory_alone():

@@ -205,7 +205,7 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
     from csm_ros.solver import Simulation, scene_params
     from csm_ros.solver.kernels.profile import PROFILE_CODES
     from csm_ros.solver.kernels.reductions import launch_per_cluster
-    from csm_ros.solver.kernels.strain_limit import strain_limit_clusters, strain_limit_finish, strain_limit_iteration
+    from csm_ros.solver.kernels.strain_limit import strain_limit_finish, strain_limit_iteration
 
     CSM = PROFILE_CODES["csm"]
     scene = box_scene(size=(0.6, 0.2, 0.2), spacing=0.05, n_clusters=4, seed=1)
@@ -224,28 +224,24 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
              sv._cluster_start_com, sv._cluster_binds], sv._sl_clusters)
     DT = 1.0 / 60.0
 
-    def cluster_pass(binding, it):
-        launch_per_cluster(strain_limit_clusters, sim.model.cluster_capacity, device="cpu",
-                           inputs=[m.active] + cluster_model + [m.cluster_width, st.particle_q, still, still, DT,
-                                                                st.cluster_fp, 0, m.cluster_body, sv.materials.rows,
-                                                                it, CSM],
-                           outputs=sets[0] + [binding])
+    def cluster_pass(binding, it):  # the cluster part alone: in place, from sets[0] into sets[0]
+        iteration_pass(binding, it, st.particle_q, still, sets_in=sets[0], sets_out=sets[0])
 
-    def iteration_pass(binding, it, x_b, xc_b):
+    def iteration_pass(binding, it, x_b, xc_b, sets_in=None, sets_out=None):
         launch_per_cluster(strain_limit_iteration, sim.model.cluster_capacity, device="cpu",
                            inputs=[m.active] + cluster_model + [m.particle_offsets, m.particle_members, m.member_cluster,
                                                                 m.member_share, m.cluster_width, still, DT,
                                                                 st.cluster_fp, 0, st.particle_flags, m.cluster_body,
                                                                 sv.materials.rows, 1.0, it, CSM]
-                           + sets[0] + [st.particle_q, still],
-                           outputs=[x_b, xc_b] + sets[1] + [binding])
+                           + (sets_in or sets[0]) + [st.particle_q, still],
+                           outputs=[x_b, xc_b] + (sets_out or sets[1]) + [binding])
 
     def finish(binding, iterations, x_b, xc_b):
         wp.launch(strain_limit_finish, dim=sim.model.particle_capacity, device="cpu",
                   inputs=[m.active, m.particle_offsets, m.particle_members, m.member_cluster, m.member_share,
                           m.member_rest_offset, m.cluster_width] + sets[(iterations - 1) % 2]
-                  + [binding, iterations, st.particle_flags, still, DT, m.cluster_body, sv.materials.rows, 1.0, CSM,
-                     x_b, xc_b],
+                  + [binding, iterations, st.particle_flags, still, DT, m.cluster_body, sv.materials.rows, 1.0, CSM]
+                  + ([st.particle_q, still] if (iterations - 1) % 2 == 0 else [x_b, xc_b]) + [x_b, xc_b],
                   outputs=[st.particle_q, wp.zeros_like(st.particle_q)])
 
     live = x[: m.particle_count]

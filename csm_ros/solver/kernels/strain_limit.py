@@ -18,10 +18,11 @@ iterations of the substep are skipped too: their kernels return at once when the
 iteration before is 0 (`conditional.run_if` with ``graph_node=False``).
 
 Launches (issue 21: the GPU step costs what its launches cost): n iterations take n + 1, not
-2 n. `strain_limit_clusters` is the cluster part of the first; `strain_limit_iteration` runs
-the particle part of iteration k - 1 for the members of its cluster (every block computes
+2 n. `strain_limit_iteration` k >= 1 runs the particle part of iteration k - 1 for the members
+of its cluster (every block computes
 the same value for a particle it shares with another, from the same inputs, so the duplicate
-writes agree bit for bit) and then the cluster part of iteration k on them; `strain_limit_finish`
+writes agree bit for bit) and then the cluster part of iteration k on them (k = 0: the cluster
+part alone); `strain_limit_finish`
 runs the particle part of the last iteration, or moves the result of the last one that ran
 into place. The positions and corrections alternate between two buffers (`SL_A`, `SL_B`:
 iteration k reads one and writes the other), and so do the cluster quantities, so no block
@@ -60,169 +61,6 @@ def limit_displacement(goal_offset: wp.vec3, width: float, max_stretch: float):
 def member_inertia(mass: float, p: wp.vec3d):
     """Inertia tensor [kg m^2] of a point mass at offset p from the centre: m (|p|^2 I - p p^T)."""
     return wp.float64(mass) * (wp.dot(p, p) * wp.identity(n=3, dtype=wp.float64) - wp.outer(p, p))
-
-
-@wp.func
-def cluster_limit(
-    c: int,
-    lane: int,
-    cluster_offsets: wp.array(dtype=int),
-    member_particle: wp.array(dtype=int),
-    member_mass: wp.array(dtype=float),
-    member_rest_offset: wp.array(dtype=wp.vec3),
-    cluster_mass: wp.array(dtype=float),
-    cluster_mass64: wp.array(dtype=wp.float64),
-    cluster_mq: wp.array(dtype=wp.vec3d),
-    cluster_aqq_inv: wp.array(dtype=wp.mat33),
-    cluster_width: wp.array(dtype=float),
-    x: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
-    x_correction: wp.array(dtype=wp.vec3),
-    h: float,
-    cluster_fp: wp.array(dtype=wp.mat33),
-    plastic: int,
-    cluster_body: wp.array(dtype=int),
-    material: wp.array(dtype=MaterialRow),
-    iteration: int,
-    profile: int,
-    cluster_com: wp.array(dtype=wp.vec3d),
-    cluster_qbar: wp.array(dtype=wp.vec3),
-    cluster_transform: wp.array(dtype=wp.mat33),
-    cluster_shift: wp.array(dtype=wp.vec3),
-    cluster_spin: wp.array(dtype=wp.vec3),
-    cluster_start_com: wp.array(dtype=wp.vec3d),
-    cluster_binds: wp.array(dtype=int),
-    binding: wp.array(dtype=int),
-):
-    """The cluster part of an iteration for cluster c (every lane of its block calls it;
-    lane 0 writes the outputs): see `strain_limit_clusters`."""
-    com, apq, qbar = cluster_frame(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset,
-                                   cluster_mass64, cluster_mq, x)
-    fp = cluster_fp[c]
-    t = wp.identity(n=3, dtype=float)
-    if profile == REFERENCE_2016:
-        f = apq @ cluster_aqq_inv[c]
-        if plastic != 0:
-            t = polar_rotation(f @ safe_inverse(fp)) @ fp
-        else:
-            t = polar_rotation(f)
-    elif plastic != 0:
-        t = polar_rotation(apq @ wp.transpose(fp)) @ fp
-    else:
-        t = polar_rotation(apq)
-    rigid_part = profile != REFERENCE_2016
-    width = cluster_width[c]
-    max_stretch = material[cluster_body[c]][MAX_STRETCH]
-    shift = wp.vec3(0.0)
-    start_sum = wp.vec3d(0.0)
-    beyond = float(0.0)
-    start = cluster_offsets[c]
-    end = cluster_offsets[c + 1]
-    m = start + lane
-    while m < end:
-        p = member_particle[m]
-        offset = t @ (member_rest_offset[m] - qbar) + offset_from(com, x[p])
-        dz = limit_displacement(offset, width, max_stretch)
-        if wp.length_sq(dz) > 0.0:
-            beyond = 1.0
-        shift += member_mass[m] * dz
-        start_sum += wp.float64(member_mass[m]) * wp.vec3d(x[p] - x_correction[p] - h * v[p])
-        m += wp.block_dim()
-    beyond = block_max(beyond)
-    spin = wp.vec3(0.0)
-    start_com = com
-    if not rigid_part:
-        shift = wp.vec3(0.0)
-    if beyond > 0.0 and rigid_part:  # the same in every lane; otherwise every d is zero: no shift, no spin
-        # (only where the limit binds: the angular impulse about the start positions, a second pass)
-        shift = block_sum(shift)
-        start_com = block_sum(start_sum) / cluster_mass64[c]
-        torque = wp.vec3d(0.0)
-        inertia = wp.mat33d(0.0)
-        m = start + lane
-        while m < end:
-            p = member_particle[m]
-            offset = t @ (member_rest_offset[m] - qbar) + offset_from(com, x[p])
-            d = member_mass[m] * limit_displacement(offset, width, max_stretch)
-            pk = wp.vec3d(x[p] - x_correction[p] - h * v[p]) - start_com
-            torque += wp.cross(pk, wp.vec3d(d))
-            inertia += member_inertia(member_mass[m], pk)
-            m += wp.block_dim()
-        torque = block_sum(torque)
-        inertia = block_sum(inertia)
-        tr = wp.trace(inertia)
-        if tr > wp.float64(0.0) and wp.determinant(inertia) > wp.float64(1.0e-4) * tr * tr * tr:
-            spin = wp.vec3(wp.inverse(inertia) @ torque)
-    if lane != 0:
-        return
-    cluster_binds[c] = 0
-    if beyond > 0.0:
-        cluster_binds[c] = 1
-        wp.atomic_add(binding, iteration, 1)
-    cluster_com[c] = com
-    cluster_qbar[c] = qbar
-    cluster_transform[c] = t
-    cluster_shift[c] = shift / cluster_mass[c]
-    cluster_spin[c] = spin
-    cluster_start_com[c] = start_com
-
-
-
-
-@wp.kernel
-def strain_limit_clusters(
-    active: wp.array(dtype=int),
-    # model
-    cluster_offsets: wp.array(dtype=int),
-    member_particle: wp.array(dtype=int),
-    member_mass: wp.array(dtype=float),
-    member_rest_offset: wp.array(dtype=wp.vec3),
-    cluster_mass: wp.array(dtype=float),
-    cluster_mass64: wp.array(dtype=wp.float64),
-    cluster_mq: wp.array(dtype=wp.vec3d),
-    cluster_aqq_inv: wp.array(dtype=wp.mat33),
-    # state
-    cluster_width: wp.array(dtype=float),
-    x: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
-    x_correction: wp.array(dtype=wp.vec3),
-    h: float,
-    cluster_fp: wp.array(dtype=wp.mat33),
-    plastic: int,
-    cluster_body: wp.array(dtype=int),
-    material: wp.array(dtype=MaterialRow),
-    iteration: int,
-    profile: int,
-    # outputs
-    cluster_com: wp.array(dtype=wp.vec3d),
-    cluster_qbar: wp.array(dtype=wp.vec3),
-    cluster_transform: wp.array(dtype=wp.mat33),
-    cluster_shift: wp.array(dtype=wp.vec3),
-    cluster_spin: wp.array(dtype=wp.vec3),
-    cluster_start_com: wp.array(dtype=wp.vec3d),
-    cluster_binds: wp.array(dtype=int),
-    binding: wp.array(dtype=int),
-):
-    """Goal transform of every cluster and the rigid part of its members' corrections: the
-    mass-weighted mean `cluster_shift` [m] and the rotation `cluster_spin` [rad] with
-    I spin = sum mu p x d, about the substep's start positions (p = x_start - xbar_start,
-    x_start = x - x_correction - h v; I: the cluster's inertia tensor there, xbar_start
-    `cluster_start_com` [m]; v [m/s] the substep's velocities, h [s] its length).
-    `cluster_binds[c]` (out) is 1 where a member is beyond the
-    limit, else 0 (then every correction of the cluster is exactly zero); `binding[iteration]`
-    (zeroed by the caller) counts those clusters, so when it stays 0 nothing moves in this
-    iteration, and the pass of the next iteration returns at once (as does this one when
-    ``binding[iteration - 1]`` is 0: an iteration after one that moved nothing finds the same)."""
-    c, lane = wp.tid()
-    if c >= active[CLUSTERS]:
-        return
-    if iteration > 0:
-        if binding[iteration - 1] == 0:
-            return
-    cluster_limit(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset, cluster_mass,
-                  cluster_mass64, cluster_mq, cluster_aqq_inv, cluster_width, x, v, x_correction, h, cluster_fp,
-                  plastic, cluster_body, material, iteration, profile, cluster_com, cluster_qbar, cluster_transform,
-                  cluster_shift, cluster_spin, cluster_start_com, cluster_binds, binding)
 
 
 @wp.func
@@ -303,7 +141,7 @@ def strain_limit_iteration(
     relaxation: float,
     iteration: int,
     profile: int,
-    # the cluster part of iteration - 1, and the positions / corrections before its particle part
+    # iteration >= 1: the cluster part of iteration - 1, the positions / corrections before its particle part
     com_in: wp.array(dtype=wp.vec3d),
     qbar_in: wp.array(dtype=wp.vec3),
     transform_in: wp.array(dtype=wp.mat33),
@@ -313,46 +151,126 @@ def strain_limit_iteration(
     binds_in: wp.array(dtype=int),
     x_in: wp.array(dtype=wp.vec3),
     x_correction_in: wp.array(dtype=wp.vec3),
-    # outputs: the positions / corrections after it, the cluster part of iteration
-    x_out: wp.array(dtype=wp.vec3),
-    x_correction_out: wp.array(dtype=wp.vec3),
-    com_out: wp.array(dtype=wp.vec3d),
-    qbar_out: wp.array(dtype=wp.vec3),
-    transform_out: wp.array(dtype=wp.mat33),
-    shift_out: wp.array(dtype=wp.vec3),
-    spin_out: wp.array(dtype=wp.vec3),
-    start_com_out: wp.array(dtype=wp.vec3d),
-    binds_out: wp.array(dtype=int),
+    # outputs: the positions / corrections after it (iteration 0: read), this iteration's cluster part
+    x: wp.array(dtype=wp.vec3),
+    x_correction: wp.array(dtype=wp.vec3),
+    cluster_com: wp.array(dtype=wp.vec3d),
+    cluster_qbar: wp.array(dtype=wp.vec3),
+    cluster_transform: wp.array(dtype=wp.mat33),
+    cluster_shift: wp.array(dtype=wp.vec3),
+    cluster_spin: wp.array(dtype=wp.vec3),
+    cluster_start_com: wp.array(dtype=wp.vec3d),
+    cluster_binds: wp.array(dtype=int),
     binding: wp.array(dtype=int),
 ):
-    """Iteration `iteration` >= 1 for cluster c: the particle part of iteration - 1 for its
-    members (x_in, x_correction_in [m] -> x_out, x_correction_out [m], from the *_in cluster
-    quantities), then the cluster part of `iteration` from the new positions (*_out, and
-    ``binding[iteration]``). Returns at once when ``binding[iteration - 1]`` is 0 (nothing
-    moved: the following iterations find the same). x_out must not be x_in."""
+    """Goal transform of every cluster and the rigid part of its members' corrections: the
+    mass-weighted mean `cluster_shift` [m] and the rotation `cluster_spin` [rad] with
+    I spin = sum mu p x d, about the substep's start positions (p = x_start - xbar_start,
+    x_start = x - x_correction - h v; I: the cluster's inertia tensor there, xbar_start
+    `cluster_start_com` [m]; v [m/s] the substep's velocities, h [s] its length).
+    `cluster_binds[c]` (out) is 1 where a member is beyond the
+    limit, else 0 (then every correction of the cluster is exactly zero); `binding[iteration]`
+    (zeroed by the caller) counts those clusters, so when it stays 0 nothing moves in this
+    iteration, and the pass of the next iteration returns at once (as does this one when
+    ``binding[iteration - 1]`` is 0: an iteration after one that moved nothing finds the same).
+
+    Iteration >= 1 first runs the particle part of iteration - 1 for the cluster's members
+    (x_in, x_correction_in [m] -> x, x_correction, from the *_in cluster quantities; x must not
+    be x_in), then the cluster part on the new positions. Iteration 0 has no particle part
+    before it: it reads x and x_correction (the *_in arguments are not read)."""
     c, lane = wp.tid()
     if c >= active[CLUSTERS]:
         return
-    if binding[iteration - 1] == 0:
-        return
+    if iteration > 0:
+        if binding[iteration - 1] == 0:
+            return
+        start = cluster_offsets[c]
+        end = cluster_offsets[c + 1]
+        m = start + lane
+        while m < end:
+            p = member_particle[m]
+            xp, xc = particle_limit(p, particle_offsets, particle_members, member_cluster, member_share,
+                                    member_rest_offset, cluster_width, com_in, qbar_in, transform_in, shift_in, spin_in,
+                                    start_com_in, binds_in, particle_flags, v, h, cluster_body, material, relaxation,
+                                    profile, x_in, x_correction_in)
+            x[p] = xp
+            x_correction[p] = xc
+            m += wp.block_dim()
+        # (a reduction: also the barrier after which every lane reads what the others wrote)
+        block_max(float(0.0))
+    com, apq, qbar = cluster_frame(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset,
+                                   cluster_mass64, cluster_mq, x)
+    fp = cluster_fp[c]
+    t = wp.identity(n=3, dtype=float)
+    if profile == REFERENCE_2016:
+        f = apq @ cluster_aqq_inv[c]
+        if plastic != 0:
+            t = polar_rotation(f @ safe_inverse(fp)) @ fp
+        else:
+            t = polar_rotation(f)
+    elif plastic != 0:
+        t = polar_rotation(apq @ wp.transpose(fp)) @ fp
+    else:
+        t = polar_rotation(apq)
+    rigid_part = profile != REFERENCE_2016
+    width = cluster_width[c]
+    max_stretch = material[cluster_body[c]][MAX_STRETCH]
+    shift = wp.vec3(0.0)
+    start_sum = wp.vec3d(0.0)
+    beyond = float(0.0)
     start = cluster_offsets[c]
     end = cluster_offsets[c + 1]
     m = start + lane
     while m < end:
         p = member_particle[m]
-        xp, xc = particle_limit(p, particle_offsets, particle_members, member_cluster, member_share,
-                                member_rest_offset, cluster_width, com_in, qbar_in, transform_in, shift_in, spin_in,
-                                start_com_in, binds_in, particle_flags, v, h, cluster_body, material, relaxation,
-                                profile, x_in, x_correction_in)
-        x_out[p] = xp
-        x_correction_out[p] = xc
+        offset = t @ (member_rest_offset[m] - qbar) + offset_from(com, x[p])
+        dz = limit_displacement(offset, width, max_stretch)
+        if wp.length_sq(dz) > 0.0:
+            beyond = 1.0
+        shift += member_mass[m] * dz
+        start_sum += wp.float64(member_mass[m]) * wp.vec3d(x[p] - x_correction[p] - h * v[p])
         m += wp.block_dim()
-    # (a reduction: also the barrier after which every lane reads what the others wrote)
-    block_max(float(0.0))
-    cluster_limit(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset, cluster_mass,
-                  cluster_mass64, cluster_mq, cluster_aqq_inv, cluster_width, x_out, v, x_correction_out, h,
-                  cluster_fp, plastic, cluster_body, material, iteration, profile, com_out, qbar_out,
-                  transform_out, shift_out, spin_out, start_com_out, binds_out, binding)
+    beyond = block_max(beyond)
+    spin = wp.vec3(0.0)
+    start_com = com
+    if not rigid_part:
+        shift = wp.vec3(0.0)
+    if beyond > 0.0 and rigid_part:  # the same in every lane; otherwise every d is zero: no shift, no spin
+        # (only where the limit binds: the angular impulse about the start positions, a second pass)
+        shift = block_sum(shift)
+        start_com = block_sum(start_sum) / cluster_mass64[c]
+        torque = wp.vec3d(0.0)
+        inertia = wp.mat33d(0.0)
+        m = start + lane
+        while m < end:
+            p = member_particle[m]
+            offset = t @ (member_rest_offset[m] - qbar) + offset_from(com, x[p])
+            d = member_mass[m] * limit_displacement(offset, width, max_stretch)
+            pk = wp.vec3d(x[p] - x_correction[p] - h * v[p]) - start_com
+            torque += wp.cross(pk, wp.vec3d(d))
+            inertia += member_inertia(member_mass[m], pk)
+            m += wp.block_dim()
+        torque = block_sum(torque)
+        inertia = block_sum(inertia)
+        tr = wp.trace(inertia)
+        if tr > wp.float64(0.0) and wp.determinant(inertia) > wp.float64(1.0e-4) * tr * tr * tr:
+            spin = wp.vec3(wp.inverse(inertia) @ torque)
+    if lane != 0:
+        return
+    cluster_binds[c] = 0
+    if beyond > 0.0:
+        cluster_binds[c] = 1
+        wp.atomic_add(binding, iteration, 1)
+    cluster_com[c] = com
+    cluster_qbar[c] = qbar
+    cluster_transform[c] = t
+    cluster_shift[c] = shift / cluster_mass[c]
+    cluster_spin[c] = spin
+    cluster_start_com[c] = start_com
+
+
+
+
 
 
 #: Which of the two buffers iteration k's particle part writes: `SL_B` for even k, `SL_A` for
@@ -389,7 +307,10 @@ def strain_limit_finish(
     material: wp.array(dtype=MaterialRow),
     relaxation: float,
     profile: int,
-    # buffer SL_B (the other is x / x_correction)
+    # the positions / corrections before the last particle part (buffer (iterations - 1) % 2)
+    x_in: wp.array(dtype=wp.vec3),
+    x_correction_in: wp.array(dtype=wp.vec3),
+    # buffer SL_B
     x_b: wp.array(dtype=wp.vec3),
     x_correction_b: wp.array(dtype=wp.vec3),
     # outputs: buffer SL_A
@@ -399,9 +320,9 @@ def strain_limit_finish(
     """The end of strain limiting for particle p: x, x_correction [m] (buffer `SL_A`) become
     the positions and corrections after the last particle part that ran. With ``n =
     iterations`` and j the iterations whose count ``binding[j]`` is not 0 (a prefix 0..L-1):
-    L = n runs the particle part of iteration n - 1 (its input in buffer (n - 1) % 2, the
-    cluster arguments those of iteration n - 1); L < n copies buffer L % 2 (the output of
-    iteration L - 1) when it is `SL_B`. Particles of no cluster were not moved."""
+    L = n runs the particle part of iteration n - 1 (from x_in, x_correction_in and the
+    cluster arguments, those of iteration n - 1; x_in may be x); L < n copies buffer L % 2 (the
+    output of iteration L - 1) when it is `SL_B`. Particles of no cluster were not moved."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
@@ -411,25 +332,13 @@ def strain_limit_finish(
     for j in range(iterations):
         if binding[j] != 0 and lead == j:
             lead = j + 1
-    if lead == 0:
-        return
     if lead == iterations:
-        if (iterations - 1) % 2 == SL_A:
-            xp, xc = particle_limit(p, particle_offsets, particle_members, member_cluster, member_share,
-                                    member_rest_offset, cluster_width, cluster_com, cluster_qbar,
-                                    cluster_transform, cluster_shift, cluster_spin, cluster_start_com,
-                                    cluster_binds, particle_flags, v, h, cluster_body, material, relaxation,
-                                    profile, x, x_correction)
-            x[p] = xp
-            x_correction[p] = xc
-        else:
-            xp, xc = particle_limit(p, particle_offsets, particle_members, member_cluster, member_share,
-                                    member_rest_offset, cluster_width, cluster_com, cluster_qbar,
-                                    cluster_transform, cluster_shift, cluster_spin, cluster_start_com,
-                                    cluster_binds, particle_flags, v, h, cluster_body, material, relaxation,
-                                    profile, x_b, x_correction_b)
-            x[p] = xp
-            x_correction[p] = xc
-    elif lead % 2 == SL_B:
+        xp, xc = particle_limit(p, particle_offsets, particle_members, member_cluster, member_share,
+                                member_rest_offset, cluster_width, cluster_com, cluster_qbar, cluster_transform,
+                                cluster_shift, cluster_spin, cluster_start_com, cluster_binds, particle_flags, v, h,
+                                cluster_body, material, relaxation, profile, x_in, x_correction_in)
+        x[p] = xp
+        x_correction[p] = xc
+    elif lead > 0 and lead % 2 == SL_B:
         x[p] = x_b[p]
         x_correction[p] = x_correction_b[p]

@@ -77,8 +77,7 @@ import warp as wp
 
 #: Kernels whose atomics only raise a "nonzero" flag or counter (safe on several threads).
 FLAG_ATOMIC_KERNELS = frozenset({
-    "strain_limit_clusters",  # binding[iteration] += 1 where the limit binds: read as nonzero
-    "strain_limit_iteration",  # the same
+    "strain_limit_iteration",  # binding[iteration] += 1 where the limit binds: read as nonzero
     "flag_clusters_near_other_pieces",  # near_count[0] += 1: read as nonzero (run_if)
     "collide_particles",  # capped[0] += 1: read as nonzero (run_if)
     "cluster_centres",  # counters[CANDIDATES], counters[OUTLIER_HINT]: read as nonzero (run_if, outlier_fits)

@@ -609,33 +609,26 @@ class Solver:
                 width_mat = [t.cluster_width, v, h, state.cluster_fp, plastic, state.particle_flags, t.cluster_body,
                              mat, float(p.solver_relaxation)]
 
-                def first_pass():
-                    launch_per_cluster(strain_limit.strain_limit_clusters, C, device=dev,
-                                       inputs=[active] + cluster_model + [t.cluster_width, x, v, self._x_corr, h,
-                                                                          state.cluster_fp, plastic, t.cluster_body,
-                                                                          mat, 0, profile],
-                                       outputs=sets[0] + [binding])
-
-                def iteration(it):
+                def iteration(it):  # (it = 0: the cluster part alone; its *_in arguments are not read)
+                    before = max(it - 1, 0) % 2
                     launch_per_cluster(strain_limit.strain_limit_iteration, C, device=dev,
                                        inputs=[active] + cluster_model + particle_model[:4] + width_mat
-                                       + [it, profile] + sets[(it - 1) % 2] + xs[(it - 1) % 2],
+                                       + [it, profile] + sets[before] + xs[before],
                                        outputs=xs[it % 2] + sets[it % 2] + [binding])
 
                 def finish():
+                    last = (iterations - 1) % 2
                     host_threads.launch(strain_limit.strain_limit_finish, dim=N, device=dev,
-                                        inputs=[active] + particle_model + [t.cluster_width]
-                                        + sets[(iterations - 1) % 2] + [binding, iterations, state.particle_flags, v,
-                                                                         h, t.cluster_body, mat,
-                                                                         float(p.solver_relaxation), profile]
-                                        + xs[1],
+                                        inputs=[active] + particle_model + [t.cluster_width] + sets[last]
+                                        + [binding, iterations, state.particle_flags, v, h, t.cluster_body, mat,
+                                           float(p.solver_relaxation), profile] + xs[last] + xs[1],
                                         outputs=xs[0])
 
                 def limit():
                     # an iteration that moved nothing leaves the positions as they were: the
                     # next one would find the same, so its launch returns at once (the kernels
                     # read the counters; on the CPU they are not even launched)
-                    first_pass()
+                    iteration(0)
                     for it in range(1, iterations):
                         run_if(binding[it - 1:it], lambda it=it: iteration(it), graph_node=False)
                     run_if(binding[0:1], finish, graph_node=False)
