@@ -137,5 +137,5 @@ def test_cuda_launch_path_is_the_plain_launch(monkeypatch):
 def test_kernels_with_atomics_or_tiles_are_not_split():
     from csm_ros.solver.kernels import particle_grid, scan, strain_limit
     assert not host_threads.row_kernel(particle_grid.count_particles).splittable  # atomic slots
-    assert host_threads.row_kernel(strain_limit.strain_limit_clusters).splittable  # a "nonzero" counter only
+    assert host_threads.row_kernel(strain_limit.strain_limit_iteration).splittable  # a "nonzero" counter only
     assert host_threads.row_kernel(scan._scan_one_pass) is None  # tile scan: launched as written

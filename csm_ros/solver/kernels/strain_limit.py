@@ -1,33 +1,32 @@
 """Strain limiting (ALGORITHM.md section 8): Jacobi iterations pulling each particle back
 within `max_stretch` x cluster rest radius of its per-cluster goal.
 
-One iteration = a cluster part (`cluster_limit`, one block per cluster: goal transform of
-every cluster from the current positions, the mass-weighted mean of its members' corrections,
-and a count of the clusters where the limit binds) followed, only if that count is not zero, by
-a particle part (`particle_limit`: blend of the per-cluster corrections, each less its
-cluster's rigid part: the mass-weighted mean shift and the small rotation with the same angular
-impulse). The
+One iteration = a cluster part (one block per cluster: goal transform of every cluster from
+the current positions, the mass-weighted mean of its members' corrections, and a count of the
+clusters where the limit binds) followed, only if that count is not zero, by a particle part
+(`particle_limit`: blend of the per-cluster corrections, each less its cluster's rigid part:
+the mass-weighted mean shift and the small rotation with the same angular impulse). The
 correction is then internal to every cluster: it neither moves a cluster's centre of mass nor
 turns it, so strain limiting conserves linear and angular momentum (the reference's does
 neither). The angular impulse is taken about the positions at the start of the substep,
 x - x_correction - h v, not the predicted ones: the velocity update turns the correction into
 v + dx / h, whose angular momentum sum m x_start x dv is what a step conserves; measured about
 the predicted positions, the pull of a fast-spinning cluster (whose linear prediction reads as
-stretch) removed spin every substep (83 % of a body's angular momentum in 2 s at 50 rad/s). An iteration that finds nothing beyond the limit changes nothing, so the following
-iterations of the substep are skipped too: their kernels return at once when the count of the
-iteration before is 0 (`conditional.run_if` with ``graph_node=False``).
+stretch) removed spin every substep (83 % of a body's angular momentum in 2 s at 50 rad/s).
+An iteration that finds nothing beyond the limit changes nothing, so the following iterations
+of the substep are skipped too: their kernels return at once when the count of the iteration
+before is 0 (`conditional.run_if` with ``graph_node=False``).
 
-Launches (issue 21: the GPU step costs what its launches cost): n iterations take n + 1, not
-2 n. `strain_limit_iteration` k >= 1 runs the particle part of iteration k - 1 for the members
-of its cluster (every block computes
-the same value for a particle it shares with another, from the same inputs, so the duplicate
-writes agree bit for bit) and then the cluster part of iteration k on them (k = 0: the cluster
-part alone); `strain_limit_finish`
-runs the particle part of the last iteration, or moves the result of the last one that ran
-into place. The positions and corrections alternate between two buffers (`SL_A`, `SL_B`:
-iteration k reads one and writes the other), and so do the cluster quantities, so no block
-reads what another overwrites in the same launch; the result is the same, bit for bit, as one
-launch per part.
+Launches (issue 21: on a GPU a step costs what its launches cost): n iterations take n + 1,
+not 2 n. `strain_limit_iteration` k (k >= 1) runs the particle part of iteration k - 1 for the
+members of its cluster (every block computes the same value for a particle it shares with
+another, from the same inputs, so the duplicate writes agree bit for bit), then the cluster
+part of iteration k on them (k = 0: the cluster part alone); `strain_limit_finish` runs the
+particle part of the last iteration, or moves the result of the last one that ran into place.
+The positions and corrections alternate between two buffers (`SL_A`, `SL_B`: iteration k
+reads one and writes the other), and so do the cluster quantities, so no block reads what
+another overwrites in the same launch; the result is the same, bit for bit, as one launch per
+part.
 
 Profile ``reference_2016`` (`kernels/profile.py`): the goal rotation is the polar factor
 (reflection-corrected) of F^e = A_pq A_qq^-1 (F^p)^-1, the corrections are blended as they are
