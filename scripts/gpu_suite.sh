@@ -83,7 +83,7 @@ fi
 if [[ "$what" == step ]]; then
   stage "CUDA tests of the host-free step and the device-packed cloud"
   cuda_tests pytest_step_cuda 240 test/test_scan.py test/test_step_mirror.py test/test_growth_ahead.py \
-    test/ros/test_ros_staging.py test/test_solver_graph.py test/test_fracture_device.py
+    test/ros/test_ros_staging.py test/test_solver_graph.py test/test_fracture_device.py test/test_launch_count.py
   stage "speed, synchronised and free-running"
   for scene in broken_heart twisting_bar_fracture fracturing_ball bar; do
     bench "step_${scene}_cuda" 75 speed --scene "$scene" --device cuda:0 --steps 600 --warmup 20 --free-running
@@ -130,7 +130,7 @@ if [[ "$what" == tests || "$what" == all ]]; then
   stage "CUDA tests"
   xd=""; $py -c "import xdist" 2>/dev/null && xd="-n 6"
   timeout 240 $py -m pytest -q -p no:cacheprovider $xd -k cuda -rfs test/test_solver_oracle.py test/test_solver_physics.py \
-    test/test_solver_degenerate.py test/test_fracture.py test/test_fracture_device.py test/test_interactions.py test/test_solver_graph.py test/test_particle_grid.py 2>&1 | grep -v '^Module' \
+    test/test_solver_degenerate.py test/test_fracture.py test/test_fracture_device.py test/test_interactions.py test/test_solver_graph.py test/test_particle_grid.py test/test_launch_count.py 2>&1 | grep -v '^Module' \
     | tail -40 | tee "$res/pytest_cuda.txt"
   save
 fi

@@ -3,25 +3,31 @@
 what its launches cost)."""
 
 import pytest
+import warp as wp
 
 from csm_ros.bench.launches import count_step_operations
 from csm_ros.bench.speed import build_simulation, load_bench_scene
+
+wp.init()
+DEVICES = ["cpu"] + [f"cuda:{i}" for i in range(min(1, wp.get_cuda_device_count()))]
 
 #: Kernel launches per step of the bundled elastic bar (1 substep, 8 strain-limiting
 #: iterations): matching, goals, 8 + 1 strain limiting, finish, clock, health, mirror row.
 BAR_LAUNCHES = 15
 
 
-def _bar(overrides=None):
+def _bar(overrides=None, device="cpu"):
     scene, _ = load_bench_scene("bar")
-    sim, _ = build_simulation(scene, "cpu", overrides)
+    sim, _ = build_simulation(scene, device, overrides)
     for _ in range(3):
         sim.step()
     return sim
 
 
-def test_elastic_bar_step_launches_at_most_the_stated_number():
-    sim = _bar()
+@pytest.mark.parametrize("device", DEVICES)
+def test_elastic_bar_step_launches_at_most_the_stated_number(device):
+    """On CUDA the same count as on the CPU: the sequence the step's graph records."""
+    sim = _bar(device=device)
     (count,) = count_step_operations(sim, 1)
     assert int(sim.params.solver_constraint_iterations) == 8
     assert count.kinds["launch"] <= BAR_LAUNCHES, dict(count.kernels)
