@@ -220,8 +220,7 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
                      m.cluster_mass64, m.cluster_mq, m.cluster_aqq_inv]
 
     still = wp.zeros_like(st.particle_q)  # velocities and corrections: the start positions are x
-    sets = ([sv._cluster_com, sv._cluster_qbar, sv._cluster_transform, sv._cluster_shift, sv._cluster_spin,
-             sv._cluster_start_com, sv._cluster_binds], sv._sl_clusters)
+    sets = [[limit] for limit in sv._limit_clusters]  # the cluster quantities of buffers SL_A, SL_B
     DT = 1.0 / 60.0
 
     def cluster_pass(binding, it):  # the cluster part alone: in place, from sets[0] into sets[0]

@@ -62,6 +62,22 @@ def member_inertia(mass: float, p: wp.vec3d):
     return wp.float64(mass) * (wp.dot(p, p) * wp.identity(n=3, dtype=wp.float64) - wp.outer(p, p))
 
 
+@wp.struct
+class LimitClusters:
+    """The cluster part of a strain-limiting iteration, one row per cluster: centre xbar [m]
+    (float64), rest-offset mean qbar [m], goal transform, the rigid part of the members'
+    corrections (mean shift [m], spin [rad], about the start centre [m], float64) and whether
+    the limit binds (1) or not (0). Two of them alternate (buffers `SL_A`, `SL_B`)."""
+
+    com: wp.array(dtype=wp.vec3d)
+    qbar: wp.array(dtype=wp.vec3)
+    transform: wp.array(dtype=wp.mat33)
+    shift: wp.array(dtype=wp.vec3)
+    spin: wp.array(dtype=wp.vec3)
+    start_com: wp.array(dtype=wp.vec3d)
+    binds: wp.array(dtype=int)
+
+
 @wp.func
 def particle_limit(
     p: int,
@@ -71,13 +87,7 @@ def particle_limit(
     member_share: wp.array(dtype=float),
     member_rest_offset: wp.array(dtype=wp.vec3),
     cluster_width: wp.array(dtype=float),
-    cluster_com: wp.array(dtype=wp.vec3d),
-    cluster_qbar: wp.array(dtype=wp.vec3),
-    cluster_transform: wp.array(dtype=wp.mat33),
-    cluster_shift: wp.array(dtype=wp.vec3),
-    cluster_spin: wp.array(dtype=wp.vec3),
-    cluster_start_com: wp.array(dtype=wp.vec3d),
-    cluster_binds: wp.array(dtype=int),
+    clusters: LimitClusters,
     particle_flags: wp.array(dtype=int),
     v: wp.array(dtype=wp.vec3),
     h: float,
@@ -101,12 +111,12 @@ def particle_limit(
     for k in range(start, end):
         m = particle_members[k]
         c = member_cluster[m]
-        if cluster_binds[c] == 0:
+        if clusters.binds[c] == 0:
             continue
-        offset = cluster_transform[c] @ (member_rest_offset[m] - cluster_qbar[c]) + offset_from(cluster_com[c], xp)
+        offset = clusters.transform[c] @ (member_rest_offset[m] - clusters.qbar[c]) + offset_from(clusters.com[c], xp)
         gamma = material[cluster_body[c]][MAX_STRETCH]
         # shift + spin x p_start (zero for reference_2016)
-        rigid = cluster_shift[c] - wp.cross(cluster_spin[c], offset_from(cluster_start_com[c], x_start))
+        rigid = clusters.shift[c] - wp.cross(clusters.spin[c], offset_from(clusters.start_com[c], x_start))
         acc += member_share[m] * (limit_displacement(offset, cluster_width[c], gamma) - rigid)
     dx = relaxation * acc
     return xp + dx, x_correction_in[p] + dx
@@ -141,40 +151,28 @@ def strain_limit_iteration(
     iteration: int,
     profile: int,
     # iteration >= 1: the cluster part of iteration - 1, the positions / corrections before its particle part
-    com_in: wp.array(dtype=wp.vec3d),
-    qbar_in: wp.array(dtype=wp.vec3),
-    transform_in: wp.array(dtype=wp.mat33),
-    shift_in: wp.array(dtype=wp.vec3),
-    spin_in: wp.array(dtype=wp.vec3),
-    start_com_in: wp.array(dtype=wp.vec3d),
-    binds_in: wp.array(dtype=int),
+    clusters_in: LimitClusters,
     x_in: wp.array(dtype=wp.vec3),
     x_correction_in: wp.array(dtype=wp.vec3),
     # outputs: the positions / corrections after it (iteration 0: read), this iteration's cluster part
     x: wp.array(dtype=wp.vec3),
     x_correction: wp.array(dtype=wp.vec3),
-    cluster_com: wp.array(dtype=wp.vec3d),
-    cluster_qbar: wp.array(dtype=wp.vec3),
-    cluster_transform: wp.array(dtype=wp.mat33),
-    cluster_shift: wp.array(dtype=wp.vec3),
-    cluster_spin: wp.array(dtype=wp.vec3),
-    cluster_start_com: wp.array(dtype=wp.vec3d),
-    cluster_binds: wp.array(dtype=int),
+    clusters: LimitClusters,
     binding: wp.array(dtype=int),
 ):
     """Goal transform of every cluster and the rigid part of its members' corrections: the
-    mass-weighted mean `cluster_shift` [m] and the rotation `cluster_spin` [rad] with
+    mass-weighted mean ``clusters.shift`` [m] and the rotation ``clusters.spin`` [rad] with
     I spin = sum mu p x d, about the substep's start positions (p = x_start - xbar_start,
     x_start = x - x_correction - h v; I: the cluster's inertia tensor there, xbar_start
-    `cluster_start_com` [m]; v [m/s] the substep's velocities, h [s] its length).
-    `cluster_binds[c]` (out) is 1 where a member is beyond the
+    ``clusters.start_com`` [m]; v [m/s] the substep's velocities, h [s] its length).
+    ``clusters.binds[c]`` (out) is 1 where a member is beyond the
     limit, else 0 (then every correction of the cluster is exactly zero); `binding[iteration]`
     (zeroed by the caller) counts those clusters, so when it stays 0 nothing moves in this
     iteration, and the pass of the next iteration returns at once (as does this one when
     ``binding[iteration - 1]`` is 0: an iteration after one that moved nothing finds the same).
 
     Iteration >= 1 first runs the particle part of iteration - 1 for the cluster's members
-    (x_in, x_correction_in [m] -> x, x_correction, from the *_in cluster quantities; x must not
+    (x_in, x_correction_in [m] -> x, x_correction, from `clusters_in`; x must not
     be x_in), then the cluster part on the new positions. Iteration 0 has no particle part
     before it: it reads x and x_correction (the *_in arguments are not read)."""
     c, lane = wp.tid()
@@ -189,9 +187,8 @@ def strain_limit_iteration(
         while m < end:
             p = member_particle[m]
             xp, xc = particle_limit(p, particle_offsets, particle_members, member_cluster, member_share,
-                                    member_rest_offset, cluster_width, com_in, qbar_in, transform_in, shift_in, spin_in,
-                                    start_com_in, binds_in, particle_flags, v, h, cluster_body, material, relaxation,
-                                    profile, x_in, x_correction_in)
+                                    member_rest_offset, cluster_width, clusters_in, particle_flags, v, h, cluster_body,
+                                    material, relaxation, profile, x_in, x_correction_in)
             x[p] = xp
             x_correction[p] = xc
             m += wp.block_dim()
@@ -256,16 +253,16 @@ def strain_limit_iteration(
             spin = wp.vec3(wp.inverse(inertia) @ torque)
     if lane != 0:
         return
-    cluster_binds[c] = 0
+    clusters.binds[c] = 0
     if beyond > 0.0:
-        cluster_binds[c] = 1
+        clusters.binds[c] = 1
         wp.atomic_add(binding, iteration, 1)
-    cluster_com[c] = com
-    cluster_qbar[c] = qbar
-    cluster_transform[c] = t
-    cluster_shift[c] = shift / cluster_mass[c]
-    cluster_spin[c] = spin
-    cluster_start_com[c] = start_com
+    clusters.com[c] = com
+    clusters.qbar[c] = qbar
+    clusters.transform[c] = t
+    clusters.shift[c] = shift / cluster_mass[c]
+    clusters.spin[c] = spin
+    clusters.start_com[c] = start_com
 
 
 
@@ -290,13 +287,7 @@ def strain_limit_finish(
     member_rest_offset: wp.array(dtype=wp.vec3),
     cluster_width: wp.array(dtype=float),
     # the cluster part of the last iteration
-    cluster_com: wp.array(dtype=wp.vec3d),
-    cluster_qbar: wp.array(dtype=wp.vec3),
-    cluster_transform: wp.array(dtype=wp.mat33),
-    cluster_shift: wp.array(dtype=wp.vec3),
-    cluster_spin: wp.array(dtype=wp.vec3),
-    cluster_start_com: wp.array(dtype=wp.vec3d),
-    cluster_binds: wp.array(dtype=int),
+    clusters: LimitClusters,
     binding: wp.array(dtype=int),
     iterations: int,
     particle_flags: wp.array(dtype=int),
@@ -320,7 +311,7 @@ def strain_limit_finish(
     the positions and corrections after the last particle part that ran. With ``n =
     iterations`` and j the iterations whose count ``binding[j]`` is not 0 (a prefix 0..L-1):
     L = n runs the particle part of iteration n - 1 (from x_in, x_correction_in and the
-    cluster arguments, those of iteration n - 1; x_in may be x); L < n copies buffer L % 2 (the
+    `clusters` of iteration n - 1; x_in may be x); L < n copies buffer L % 2 (the
     output of iteration L - 1) when it is `SL_B`. Particles of no cluster were not moved."""
     p = wp.tid()
     if p >= active[PARTICLES]:
@@ -333,9 +324,8 @@ def strain_limit_finish(
             lead = j + 1
     if lead == iterations:
         xp, xc = particle_limit(p, particle_offsets, particle_members, member_cluster, member_share,
-                                member_rest_offset, cluster_width, cluster_com, cluster_qbar, cluster_transform,
-                                cluster_shift, cluster_spin, cluster_start_com, cluster_binds, particle_flags, v, h,
-                                cluster_body, material, relaxation, profile, x_in, x_correction_in)
+                                member_rest_offset, cluster_width, clusters, particle_flags, v, h, cluster_body,
+                                material, relaxation, profile, x_in, x_correction_in)
         x[p] = xp
         x_correction[p] = xc
     elif lead > 0 and lead % 2 == SL_B:

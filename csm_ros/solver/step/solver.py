@@ -233,18 +233,26 @@ class Solver:
         self._cluster_spin = wp.zeros(C, dtype=vec3, device=d)
         self._cluster_start_com = wp.zeros(C, dtype=wp.vec3d, device=d)
         self._cluster_binds = wp.zeros(C, dtype=int, device=d)
-        # strain limiting's second buffer (`kernels/strain_limit.py`, SL_B): positions,
-        # corrections and the cluster quantities of every other iteration
+        # strain limiting's second buffer (`kernels/strain_limit.py`, SL_B): positions and
+        # corrections of every other iteration (its cluster quantities: `_limit_clusters`)
         self._sl_x = wp.zeros(N, dtype=vec3, device=d)
         self._sl_x_corr = wp.zeros(N, dtype=vec3, device=d)
-        self._sl_clusters = [wp.zeros(C, dtype=wp.vec3d, device=d), wp.zeros(C, dtype=vec3, device=d),
-                             wp.zeros(C, dtype=mat33, device=d), wp.zeros(C, dtype=vec3, device=d),
-                             wp.zeros(C, dtype=vec3, device=d), wp.zeros(C, dtype=wp.vec3d, device=d),
-                             wp.zeros(C, dtype=int, device=d)]
         self._cluster_fp_new = wp.zeros(C, dtype=mat33, device=d)
         self._cluster_hardening_new = wp.zeros(C, dtype=real, device=d)
         self.cluster_stretch = wp.ones(C, dtype=real, device=d)
         self.cluster_stretch_dir = wp.zeros(C, dtype=vec3, device=d)
+        # the cluster quantities of strain limiting's buffers SL_A (the matching pass's arrays
+        # and the rigid parts) and SL_B
+        limit = self.model.precision.kernels("strain_limit").LimitClusters
+        self._limit_clusters = (limit(), limit())
+        for k, sl in enumerate(self._limit_clusters):
+            sl.com = self._cluster_com if k == 0 else wp.zeros(C, dtype=wp.vec3d, device=d)
+            sl.qbar = self._cluster_qbar if k == 0 else wp.zeros(C, dtype=vec3, device=d)
+            sl.transform = self._cluster_transform if k == 0 else wp.zeros(C, dtype=mat33, device=d)
+            sl.shift = self._cluster_shift if k == 0 else wp.zeros(C, dtype=vec3, device=d)
+            sl.spin = self._cluster_spin if k == 0 else wp.zeros(C, dtype=vec3, device=d)
+            sl.start_com = self._cluster_start_com if k == 0 else wp.zeros(C, dtype=wp.vec3d, device=d)
+            sl.binds = self._cluster_binds if k == 0 else wp.zeros(C, dtype=int, device=d)
         self._particle_cluster = wp.zeros(N, dtype=int, device=d)
         self._particle_strain = wp.zeros(N, dtype=real, device=d)
         if not hasattr(self, "_nonfinite"):  # (kept across reallocations: it may already be set)
@@ -602,9 +610,8 @@ class Solver:
             if pipe.strain_limit and C > 0:
                 binding = self._strain_binding  # one counter per iteration, zeroed by match_clusters
                 iterations = int(p.solver_constraint_iterations)
-                # the cluster quantities of buffers SL_A / SL_B (strain_limit.py: n iterations, n + 1 launches)
-                sets = ([self._cluster_com, self._cluster_qbar, self._cluster_transform, self._cluster_shift,
-                         self._cluster_spin, self._cluster_start_com, self._cluster_binds], self._sl_clusters)
+                # buffers SL_A / SL_B (strain_limit.py: n iterations, n + 1 launches)
+                sets = [[limit] for limit in self._limit_clusters]
                 xs = ([x, self._x_corr], [self._sl_x, self._sl_x_corr])
                 width_mat = [t.cluster_width, v, h, state.cluster_fp, plastic, state.particle_flags, t.cluster_body,
                              mat, float(p.solver_relaxation)]
