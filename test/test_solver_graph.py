@@ -264,7 +264,6 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
     assert np.array_equal(st.particle_q.numpy()[: m.particle_count], moved)
 
 
-
 @pytest.mark.parametrize("device", DEVICES)
 def test_eager_steps_take_the_graphs_branches(device):
     """Steps that are not replayed from the graph (the first two, and two after each parameter
