@@ -8,6 +8,7 @@
     csm_bench graph     --scene NAME [--device DEV] [--steps N]
     csm_bench precision --scene NAME [--device DEV] [--steps N]   (float64 against float32)
     csm_bench threads   [--scenes A,B] [--threads 1,2,4,N] [--steps N]   (CPU host-thread scaling)
+    csm_bench launches  --scene NAME [--device DEV]   (device operations per step, as a CUDA graph records them)
     csm_bench node      --scene broken_heart --seconds S [--realtime-factor F]
     csm_bench conformance [--profile reference_2016|csm] [--run TEXT] [--frames N]
     csm_bench stability | accuracy | conformance   (csm_ros/bench/stability.py, accuracy.py, conformance.py)
@@ -97,10 +98,12 @@ def cmd_speed(args, argv) -> int:
 
     dev = _device(args.device)
     steps = args.steps if args.steps else (200 if dev.startswith("cuda") else 100)
+    overrides = dict(args.set or [])
+    if args.precision != "float32":
+        overrides["solver.precision"] = args.precision
     r = run_speed(args.scene, dev, steps=steps, warmup=args.warmup,
                   profile_steps=args.profile_steps if args.profile else 0,
-                  overrides={"solver.precision": args.precision} if args.precision != "float32" else None,
-                  free_running=args.free_running)
+                  overrides=overrides or None, free_running=args.free_running)
     emit(run_header(argv, [dev]), speed_text(r), r, args.json)
     return 0
 
@@ -189,6 +192,35 @@ def cmd_threads(args, argv) -> int:
     r = run_threads(scenes, threads, steps=args.steps, warmup=args.warmup, block=args.block)
     emit(run_header(argv, ["cpu"]), threads_text(r), r, args.json)
     return 0
+
+
+def cmd_launches(args, argv) -> int:
+    from .launches import launches_text, run_launches
+    from .provenance import run_header
+    from .report import emit
+
+    dev = _device(args.device)
+    r = run_launches(args.scene, dev, warmup=args.warmup, steps=args.steps)
+    emit(run_header(argv, [dev]), launches_text(r), r, args.json)
+    return 0
+
+
+def _setting(text: str) -> tuple:
+    """NAME=VALUE of a node/solver parameter (`csm_ros.spec.params`), the value as its type."""
+    from csm_ros.spec.params import SPEC_BY_NAME
+
+    name, sep, value = text.partition("=")
+    spec = SPEC_BY_NAME.get(name.strip())
+    if not sep or spec is None:
+        raise argparse.ArgumentTypeError(f"{text!r}: give NAME=VALUE with NAME a parameter, e.g. "
+                                         "solver.constraint_iterations=1")
+    kind = type(spec.default)
+    try:
+        if kind is bool:
+            return spec.name, value.strip().lower() in ("1", "true", "yes", "on")
+        return spec.name, kind(value) if kind in (int, float, str) else value
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: {value!r} is not a {kind.__name__}") from None
 
 
 def _thread_counts(text: str) -> list[int]:
@@ -281,6 +313,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--precision", choices=PRECISIONS, default="float32", help="solver.precision")
     p.add_argument("--free-running", action="store_true",
                    help="also time the steps free-running (a run of its own: no synchronisation or read between steps)")
+    p.add_argument("--set", type=_setting, action="append", metavar="NAME=VALUE",
+                   help="a parameter for the scene (repeatable), e.g. solver.constraint_iterations=1")
     p.set_defaults(handler=cmd_speed)
 
     p = subs.add_parser("scale", parents=[common, kernels], help="size sweep on synthetic bodies")
@@ -335,6 +369,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--warmup", type=_nonneg_int, default=20)
     p.add_argument("--block", type=_positive(int), default=10, help="steps per alternating block")
     p.set_defaults(handler=cmd_threads)
+
+    p = subs.add_parser("launches", parents=[common],
+                        help="device operations per step (the launch sequence a CUDA graph of the step records)")
+    p.add_argument("--scene", default="bar")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--steps", type=_positive(int), default=3, help="steps counted")
+    p.add_argument("--warmup", type=_nonneg_int, default=20)
+    p.set_defaults(handler=cmd_launches)
 
     p = subs.add_parser("node", parents=[common], help="the real node end to end with one subscriber")
     p.add_argument("--scene", default="broken_heart")

@@ -233,10 +233,26 @@ class Solver:
         self._cluster_spin = wp.zeros(C, dtype=vec3, device=d)
         self._cluster_start_com = wp.zeros(C, dtype=wp.vec3d, device=d)
         self._cluster_binds = wp.zeros(C, dtype=int, device=d)
+        # strain limiting's second buffer (`kernels/strain_limit.py`, SL_B): positions and
+        # corrections of every other iteration (its cluster quantities: `_limit_clusters`)
+        self._sl_x = wp.zeros(N, dtype=vec3, device=d)
+        self._sl_x_corr = wp.zeros(N, dtype=vec3, device=d)
         self._cluster_fp_new = wp.zeros(C, dtype=mat33, device=d)
         self._cluster_hardening_new = wp.zeros(C, dtype=real, device=d)
         self.cluster_stretch = wp.ones(C, dtype=real, device=d)
         self.cluster_stretch_dir = wp.zeros(C, dtype=vec3, device=d)
+        # the cluster quantities of strain limiting's buffers SL_A (the matching pass's arrays
+        # and the rigid parts) and SL_B
+        limit = self.model.precision.kernels("strain_limit").LimitClusters
+        self._limit_clusters = (limit(), limit())
+        for k, sl in enumerate(self._limit_clusters):
+            sl.com = self._cluster_com if k == 0 else wp.zeros(C, dtype=wp.vec3d, device=d)
+            sl.qbar = self._cluster_qbar if k == 0 else wp.zeros(C, dtype=vec3, device=d)
+            sl.transform = self._cluster_transform if k == 0 else wp.zeros(C, dtype=mat33, device=d)
+            sl.shift = self._cluster_shift if k == 0 else wp.zeros(C, dtype=vec3, device=d)
+            sl.spin = self._cluster_spin if k == 0 else wp.zeros(C, dtype=vec3, device=d)
+            sl.start_com = self._cluster_start_com if k == 0 else wp.zeros(C, dtype=wp.vec3d, device=d)
+            sl.binds = self._cluster_binds if k == 0 else wp.zeros(C, dtype=int, device=d)
         self._particle_cluster = wp.zeros(N, dtype=int, device=d)
         self._particle_strain = wp.zeros(N, dtype=real, device=d)
         if not hasattr(self, "_nonfinite"):  # (kept across reallocations: it may already be set)
@@ -538,7 +554,6 @@ class Solver:
         drive_grips = kernels("grips").drive_grips
         match_clusters, integrate_goals = kernels("shape_matching").match_clusters, kernels("shape_matching").integrate_goals
         strain_limit = kernels("strain_limit")
-        strain_limit_clusters, strain_limit_particles = strain_limit.strain_limit_clusters, strain_limit.strain_limit_particles
         integrate = kernels("integrate")
         push_out_of_projectiles = kernels("contact").push_out_of_projectiles
 
@@ -585,7 +600,7 @@ class Solver:
                                                        t.cluster_body, mat, plastic, dt_ratio, profile],
                     outputs=[self._cluster_com, self._cluster_qbar, self._cluster_vel, self._cluster_transform,
                              self._cluster_fp_new, self._cluster_hardening_new, self.cluster_stretch,
-                             self.cluster_stretch_dir]))
+                             self.cluster_stretch_dir, self._strain_binding]))
             timed("integrate_goals", lambda: host_threads.launch(
                 integrate_goals, dim=N, device=dev,
                 inputs=[active] + goal_model + [self._cluster_com, self._cluster_qbar, self._cluster_vel,
@@ -593,39 +608,38 @@ class Solver:
                                                 m.precision.vec3(*p.solver_gravity), h],
                 outputs=[x, v, self._x_corr]))
             if pipe.strain_limit and C > 0:
-                binding = self._strain_binding
-                timed("strain_limit", binding.zero_)  # one counter per iteration
-                for it in range(int(p.solver_constraint_iterations)):
-                    def cluster_pass(it=it):
-                        launch_per_cluster(strain_limit_clusters, C, device=dev,
-                                           inputs=[active] + cluster_model + [t.cluster_width, x, v, self._x_corr, h,
-                                                                              state.cluster_fp, plastic, t.cluster_body,
-                                                                              mat, it, profile],
-                                           outputs=[self._cluster_com, self._cluster_qbar, self._cluster_transform,
-                                                    self._cluster_shift, self._cluster_spin,
-                                                    self._cluster_start_com, self._cluster_binds, binding])
+                binding = self._strain_binding  # one counter per iteration, zeroed by match_clusters
+                iterations = int(p.solver_constraint_iterations)
+                # buffers SL_A / SL_B (strain_limit.py: n iterations, n + 1 launches)
+                sets = [[limit] for limit in self._limit_clusters]
+                xs = ([x, self._x_corr], [self._sl_x, self._sl_x_corr])
+                width_mat = [t.cluster_width, v, h, state.cluster_fp, plastic, state.particle_flags, t.cluster_body,
+                             mat, float(p.solver_relaxation)]
 
-                    def particle_pass(it=it):
-                        host_threads.launch(strain_limit_particles, dim=N, device=dev,
-                                  inputs=[active] + particle_model + [t.cluster_width, self._cluster_com,
-                                                                      self._cluster_qbar, self._cluster_transform,
-                                                                      self._cluster_shift, self._cluster_spin,
-                                                                      self._cluster_start_com, self._cluster_binds,
-                                                                      binding, it, state.particle_flags, v, h,
-                                                                      t.cluster_body, mat,
-                                                                      float(p.solver_relaxation), profile, x],
-                                  outputs=[x, self._x_corr])
+                def iteration(it):  # (it = 0: the cluster part alone; its *_in arguments are not read)
+                    before = max(it - 1, 0) % 2
+                    launch_per_cluster(strain_limit.strain_limit_iteration, C, device=dev,
+                                       inputs=[active] + cluster_model + particle_model[:4] + width_mat
+                                       + [it, profile] + sets[before] + xs[before],
+                                       outputs=xs[it % 2] + sets[it % 2] + [binding])
 
-                    def iteration(it=it, cluster_pass=cluster_pass, particle_pass=particle_pass):
-                        # an iteration that moved nothing leaves the positions as they were: the
-                        # next one would find the same, so its passes return at once (the kernels
-                        # read the counters; on the CPU they are not even launched)
-                        if it == 0:
-                            cluster_pass()
-                        else:
-                            run_if(binding[it - 1:it], cluster_pass, graph_node=False)
-                        run_if(binding[it:it + 1], particle_pass, graph_node=False)
-                    timed("strain_limit", iteration)
+                def finish():
+                    last = (iterations - 1) % 2
+                    host_threads.launch(strain_limit.strain_limit_finish, dim=N, device=dev,
+                                        inputs=[active] + particle_model + [t.cluster_width] + sets[last]
+                                        + [binding, iterations, state.particle_flags, v, h, t.cluster_body, mat,
+                                           float(p.solver_relaxation), profile] + xs[last] + xs[1],
+                                        outputs=xs[0])
+
+                def limit():
+                    # an iteration that moved nothing leaves the positions as they were: the
+                    # next one would find the same, so its launch returns at once (the kernels
+                    # read the counters; on the CPU they are not even launched)
+                    iteration(0)
+                    for it in range(1, iterations):
+                        run_if(binding[it - 1:it], lambda it=it: iteration(it), graph_node=False)
+                    run_if(binding[0:1], finish, graph_node=False)
+                timed("strain_limit", limit)
             if pipe.self_collisions:  # S12: its moves are not in _x_corr, so they never become velocity
                 timed("self_collisions", lambda: self.self_collisions.run(state))
             timed("finish_substep", lambda: host_threads.launch(
@@ -672,18 +686,20 @@ class Solver:
                       outputs=[self._particle_cluster, self._particle_strain])
         return self._particle_cluster, self._particle_strain
 
-    def pack_points(self, state, palette: wp.array) -> tuple[wp.array, int]:
+    def pack_points(self, state, palette: wp.array) -> wp.array:
         """The live particles in the published wire layout (`kernels/output.CloudPoint`, one
-        launch): (capacity-sized device array, live count). `palette`: int32 [P] device array of
-        0x00RRGGBB fragment colours. Reads the live count (waits, on a GPU, for the last step)."""
+        launch; on a GPU over the capacity, the kernel reading the live count, so nothing waits
+        on the host): a capacity-sized device array whose first ``state.particle_count`` rows are
+        this step's. `palette`: int32 [P] device array of 0x00RRGGBB fragment colours."""
         m, t = self.model, state.topology
         kernels = m.precision.kernels("output")
         if self._cloud is None or self._cloud.shape[0] != m.particle_capacity:
             self._cloud = wp.zeros(m.particle_capacity, dtype=kernels.CloudPoint, device=m.device)
-        n = t.particle_count
-        if n:
-            wp.launch(kernels.pack_cloud_points, dim=n, device=m.device,
-                      inputs=[t.particle_offsets, t.particle_members, t.member_cluster, t.member_share,
+        # (on the CPU the live count costs no wait: launched over it, not over the capacity)
+        rows = t.particle_count if wp.get_device(m.device).is_cpu else m.particle_capacity
+        if rows:
+            wp.launch(kernels.pack_cloud_points, dim=rows, device=m.device,
+                      inputs=[t.active, t.particle_offsets, t.particle_members, t.member_cluster, t.member_share,
                               self.cluster_stretch, state.particle_q, state.particle_fragment, palette],
                       outputs=[self._cloud])
-        return self._cloud, n
+        return self._cloud
