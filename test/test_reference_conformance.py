@@ -152,3 +152,44 @@ def test_moving_plane_release_after_lifetime(profile):
     else:
         assert not flags.any()
         assert v[:, 1].mean() < -0.5  # falling
+
+
+#: Reference-run excerpts kept with the tests (frames 0 and 30 of runs not shipped in
+#: ../shared/reference/runs, made with ../shared/tools/refcpp; the scene files still come from
+#: ../shared).
+FIXTURE_RUNS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "reference_runs")
+
+
+def test_reference_profile_proxies_have_the_radius_of_the_final_clustering_attempt():
+    """cubeBendPlastic's clustering fails at h = 0.15 and succeeds at 1.25 h (the reference's
+    too): the self-collision proxies take the radius that made the clusters, not the spec's.
+    At 0.15 one particle is left uncorrected in frame 29 where the reference pushes it out of a
+    proxy sphere (1.6e-5 of the diagonal, all others below 4e-8)."""
+    from pathlib import Path
+
+    from csm_ros.bench.scene_source import SceneUnavailable
+
+    root = Path(FIXTURE_RUNS)
+    ref = cf.load_run(root, "cubeBendPlastic")
+    try:
+        scene, params, _ = cf.conformance_scene("cubeBendPlastic", None, "reference_2016", "cpu", "float64")
+    except SceneUnavailable as exc:
+        pytest.skip(f"reference scenes not found ({exc}): they ship with the CI workspace only")
+    spec_radius = scene.bodies[0].clustering.neighbor_radius
+    assert ref["clusters"].neighbor_radius == pytest.approx(1.25 * spec_radius)  # read from the summary
+
+    from csm_ros.solver import Simulation
+
+    own = Simulation(scene, params)  # our own clustering retries like the reference's
+    assert own.model.body_cluster_radius[0] == pytest.approx(1.25 * spec_radius)
+
+    sim = Simulation(*cf.conformance_scene("cubeBendPlastic", ref["clusters"], "reference_2016", "cpu",
+                                           "float64")[:2])
+    x0 = ref["frames"][0].astype(np.float64)
+    diag = float(np.linalg.norm(x0.max(axis=0) - x0.min(axis=0)))
+    for _ in range(30):
+        sim.step()
+    assert sim.particle_count == len(x0)
+    dist = np.linalg.norm(sim.positions() - ref["frames"][30].astype(np.float64), axis=1) / diag
+    assert np.sqrt(np.mean(dist ** 2)) <= 1e-7
+    assert dist.max() <= 1e-6, int(np.argmax(dist))  # every particle, the one pushed in frame 29 included

@@ -54,7 +54,8 @@ def run_names(root: Path, pattern: str | None = None) -> list[str]:
 
 
 def load_run(root: Path, name: str) -> dict:
-    """The reference run `name`: frames {frame: float32 [P, 3]}, the frame-0 `ClusterSet`,
+    """The reference run `name`: frames {frame: float32 [P, 3]}, the frame-0 `ClusterSet` (with
+    the radius of the reference's final clustering attempt where the summary names it),
     per-frame counts {frame: (particles, clusters)} and the topology-change frames."""
     from csm_ros.scenes import ClusterSet
 
@@ -72,7 +73,12 @@ def load_run(root: Path, name: str) -> dict:
     changes = []
     summary = root / f"{name}_summary.txt"
     if summary.is_file():
-        changes = [int(m.group(1)) for m in re.finditer(r"change frame=(\d+)", summary.read_text(encoding="utf-8"))]
+        text = summary.read_text(encoding="utf-8")
+        changes = [int(m.group(1)) for m in re.finditer(r"change frame=(\d+)", text)]
+        # the radius of the reference's last clustering attempt (its proxy spheres' radius)
+        radius = re.search(r"neighborRadius\(final\)=([0-9.eE+-]+)", text)
+        if radius:
+            clusters.neighbor_radius = float(radius.group(1))
     return {"frames": frames, "clusters": clusters, "counts": counts, "changes": changes}
 
 

@@ -22,11 +22,16 @@ class ClusterSet:
             ``particles[offsets[c]:offsets[c+1]]``.
         particles: int64 [membership_count], body-local particle indices.
         weights: float64 [membership_count], raw kernel weights w_ic > 0 (not normalised).
+        neighbor_radius: radius h [m] of the clustering attempt that made these clusters (a
+            failed attempt is retried with a larger one, ALGORITHM.md 4.6), or None when not
+            known (the body's `ClusteringSpec.neighbor_radius` stands in). The reference_2016
+            proxy spheres have this radius.
     """
 
     offsets: np.ndarray
     particles: np.ndarray
     weights: np.ndarray
+    neighbor_radius: float | None = None
 
     @property
     def cluster_count(self) -> int:

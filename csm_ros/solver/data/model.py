@@ -174,11 +174,13 @@ def copy_prefix(dst: wp.array, src: wp.array) -> None:
     wp.copy(dst, src, count=min(dst.shape[0], src.shape[0]))
 
 
-def cluster_bodies(scene, seed: int = 0) -> Topology:
+def cluster_bodies(scene, seed: int = 0) -> tuple[Topology, list[float]]:
     """Cluster every body of a `SceneSpec` on its own (or take its explicit clusters); `seed`
     (``solver.seed``) is added to each body's own clustering seed, so 0 keeps the scene's
-    clustering and another value draws another one."""
-    bodies = []
+    clustering and another value draws another one. Returns the topology and every body's
+    clustering radius [m]: that of the attempt that made its clusters (a retried clustering
+    ends with a larger one), the spec's where the clusters do not say."""
+    bodies, radii = [], []
     for body in scene.bodies:
         clusters = body.clusters
         if clusters is None:
@@ -190,9 +192,11 @@ def cluster_bodies(scene, seed: int = 0) -> Topology:
             clusters = cluster_particles(np.asarray(body.positions, np.float64), np.asarray(body.masses, np.float64),
                                          spec)
         bodies.append((body.positions, body.masses, clusters))
+        radius = clusters.neighbor_radius
+        radii.append(float(body.clustering.neighbor_radius if radius is None else radius))
     topo = topology_from_bodies(bodies)
     bad = np.flatnonzero(topo.cluster_rank < 2)
     if len(bad):
         warnings.warn(f"{len(bad)} cluster(s) with a rank < 2 rest shape (collinear or coincident members) "
                       "are kept but cannot resist deformation", stacklevel=2)
-    return topo
+    return topo, radii

@@ -155,7 +155,7 @@ class Simulation:
         self.checkpoints = Checkpoints()
         self._unreported: Recovery | None = None  # a recovery made outside a step, for the next report
         check_memory(sum(len(b.positions) for b in scene.bodies), self.device)
-        self._initial_topology = cluster_bodies(scene, int(self.params.solver_seed))
+        self._initial_topology, self._cluster_radius = cluster_bodies(scene, int(self.params.solver_seed))
         self._body_radius = body_radii(scene, float(self.params.contact_particle_radius))
         self.control = Control()
         self._limit_projectiles()
@@ -180,7 +180,7 @@ class Simulation:
     def _build_initial(self) -> None:
         self.model = Model(self._initial_topology, self.device, self._body_radius,
                            body_material=[b.material for b in self.scene.bodies],
-                           body_cluster_radius=[b.clustering.neighbor_radius for b in self.scene.bodies],
+                           body_cluster_radius=self._cluster_radius,
                            cluster_collision_blend=float(self.scene.extra.get("collision_restitution", 0.5)),
                            precision=self.params.solver_precision)
         host = self._initial_host()

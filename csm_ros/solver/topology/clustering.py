@@ -451,7 +451,8 @@ def cluster_particles(positions: np.ndarray, masses: np.ndarray, spec: Clusterin
 
     Returns:
         ClusterSet: offsets int64 [C+1], particles int64 (ascending within each cluster),
-        raw kernel weights float64 > 0. Every particle is in at least one cluster.
+        raw kernel weights float64 > 0, and the radius h [m] of the attempt that made them.
+        Every particle is in at least one cluster.
 
     Raises:
         ClusteringError: no attempt covered every particle within the retry limits.
@@ -499,6 +500,7 @@ def cluster_particles_with_info(
         if ok:
             cs, kept, covered = _memberships(grid, centres, h, spec.kernel, spec.kernel_weight, n)
             if covered:
+                cs.neighbor_radius = float(h)
                 info = ClusteringInfo(kept, iterations, attempt, n_clusters, h)
                 return cs, info
         # Retry with more clusters and a larger radius (section 4.6).
