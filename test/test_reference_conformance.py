@@ -193,3 +193,29 @@ def test_reference_profile_proxies_have_the_radius_of_the_final_clustering_attem
     dist = np.linalg.norm(sim.positions() - ref["frames"][30].astype(np.float64), axis=1) / diag
     assert np.sqrt(np.mean(dist ** 2)) <= 1e-7
     assert dist.max() <= 1e-6, int(np.argmax(dist))  # every particle, the one pushed in frame 29 included
+
+
+def test_reference_profile_tests_outliers_before_the_contacts():
+    """fracturingBall hits the plane at frame 44: the reference tests its outliers before its
+    obstacle pass and clones one particle (frame 45, in each of 10 runs from perturbed starts);
+    tested after the plane's push, the members it moved onto the plane made 31 clones in
+    frames 44-47. Before the first split (frame 90) no change is a tie of round-off."""
+    from pathlib import Path
+
+    from csm_ros.bench.scene_source import SceneUnavailable
+    from csm_ros.solver import Simulation
+
+    root = Path(FIXTURE_RUNS)
+    ref = cf.load_run(root, "fracturingBall")
+    assert ref["changes"][0] == 45 and ref["counts"][60][0] == len(ref["frames"][0]) + 1
+    for precision in ("float64", "float32"):
+        try:
+            scene, params, _ = cf.conformance_scene("fracturingBall", ref["clusters"], "reference_2016", "cpu",
+                                                    precision)
+        except SceneUnavailable as exc:
+            pytest.skip(f"reference scenes not found ({exc}): they ship with the CI workspace only")
+        sim = Simulation(scene, params)
+        counts = [sim.step().particle_count for _ in range(60)]
+        first = next(f for f, n in enumerate(counts, 1) if n != len(ref["frames"][0]))
+        assert abs(first - 45) <= 2, (precision, counts)
+        assert counts[-1] - len(ref["frames"][0]) <= 3, (precision, counts)

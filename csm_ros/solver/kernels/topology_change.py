@@ -259,16 +259,17 @@ def is_outlier(xp: wp.vec3d, com: wp.vec3d, q: wp.vec3, limit: float):
 
 
 @wp.kernel
-def cluster_centres(t: Members, r: Rows, x: wp.array(dtype=wp.vec3), material: wp.array(dtype=MaterialRow),
-                    threshold: float, stretch: wp.array(dtype=float), detection: Detection, w: Work,
-                    stretch_dir: wp.array(dtype=wp.vec3)):
+def cluster_centres(t: Members, r: Rows, x: wp.array(dtype=wp.vec3), fp: wp.array(dtype=wp.mat33),
+                    material: wp.array(dtype=MaterialRow), threshold: float, stretch: wp.array(dtype=float),
+                    detection: Detection, w: Work, stretch_dir: wp.array(dtype=wp.vec3)):
     """The fracture stage's cluster pass, one block per cluster (capacity): detection
     (`kernels/fracture.py`: the excess of a candidate in `excess`, counted in `CANDIDATES`), the
     centre of mass from the current positions [m] (float64), the outlier distance test of the
     members (`member_outlier`, counted in `OUTLIER_HINT`), the per-step cluster scratch reset.
     Profile reference_2016: a candidate stays one only if its elastic deformation from the
     current positions still deviates by at least tau_c, and its `stretch_dir` becomes that
-    deformation's largest right singular vector (the reference's S8 re-test)."""
+    deformation's largest right singular vector (the reference's S8 re-test). `x` [m] and `fp`
+    (F^p) are the positions and plastic deformations the stage tests (`FractureStage.record`)."""
     c, lane = wp.tid()
     live = c < t.active[CLUSTERS]
     retest = live and detection.profile == REFERENCE_2016
@@ -316,7 +317,7 @@ def cluster_centres(t: Members, r: Rows, x: wp.array(dtype=wp.vec3), material: w
             excess = excess_over_toughness(c, stretch[c], toughness, r.toughness_scale[c], detection, r.clock,
                                            r.just_fractured)
             if retest and excess > 0.0:
-                u, sigma, v = signed_svd(apq @ t.cluster_aqq_inv[c] @ safe_inverse(r.fp[c]))
+                u, sigma, v = signed_svd(apq @ t.cluster_aqq_inv[c] @ safe_inverse(fp[c]))
                 tau = cluster_toughness(r.clock[c] - detection.dt, toughness, r.toughness_scale[c], detection)
                 if stretch_deviation(sigma[0], detection) < tau:
                     excess = 0.0

@@ -223,6 +223,10 @@ class Solver:
         d, N, C = self.model.device, self.model.particle_capacity, self.model.cluster_capacity
         real, vec3, mat33 = self.model.precision.real, self.model.precision.vec3, self.model.precision.mat33
         self._x_corr = wp.zeros(N, dtype=vec3, device=d)
+        # profile reference_2016: the positions and F^p its fracture stage tests (those before the
+        # last substep's contacts and plastic commit, `_fracture_inputs`)
+        self._x_fracture = wp.zeros(N, dtype=vec3, device=d)
+        self._fp_fracture = wp.zeros(C, dtype=mat33, device=d)
         # per strain-limiting iteration: number of clusters where the limit binds
         self._strain_binding = wp.zeros(int(SPEC_BY_NAME["solver.constraint_iterations"].high), dtype=int, device=d)
         self._cluster_com = wp.zeros(C, dtype=wp.vec3d, device=d)
@@ -503,16 +507,30 @@ class Solver:
                   inputs=[state.topology.active, state.particle_q, state.particle_qd], outputs=[self._nonfinite])
         if self._fracturing():
             if timings is None:
-                self.fracture.record(self, state, self.params)
+                self.fracture.record(self, state, self.params, *self._fracture_inputs())
             else:
                 wp.synchronize_device(self.model.device)
                 t = _time.perf_counter()
-                self.fracture.record(self, state, self.params)
+                self.fracture.record(self, state, self.params, *self._fracture_inputs())
                 wp.synchronize_device(self.model.device)
                 timings["fracture"] = 1e3 * (_time.perf_counter() - t)
         self.mirror.record(self._nonfinite, self.fracture.counters if self._fracturing() else None)
         if colliders is not None:  # (after the mirror's row: its device counter has this step's index)
             colliders.record(state, self.mirror.step_counter)
+
+    def _tests_before_contacts(self) -> bool:
+        """Whether the fracture stage tests the state from before the contacts and the plastic
+        commit (profile reference_2016: the reference fractures, and tests its outliers, after
+        strain limiting and before its self-collision and obstacle passes, with the old F^p;
+        the csm profile tests the end of the step)."""
+        return profile_code(self.params) == REFERENCE_2016 and self._fracturing()
+
+    def _fracture_inputs(self) -> tuple:
+        """(positions, F^p) for `FractureStage.record`: the copies made in the last substep, or
+        (None, None) for the state's own."""
+        if self._tests_before_contacts():
+            return self._x_fracture, self._fp_fracture
+        return None, None
 
     @staticmethod
     def _advance_state_clock(state, dt: float) -> None:
@@ -626,6 +644,9 @@ class Solver:
                             run_if(binding[it - 1:it], cluster_pass, graph_node=False)
                         run_if(binding[it:it + 1], particle_pass, graph_node=False)
                     timed("strain_limit", iteration)
+            last = sub == n_sub - 1
+            if last and self._tests_before_contacts():
+                wp.copy(self._x_fracture, x)
             if pipe.self_collisions:  # S12: its moves are not in _x_corr, so they never become velocity
                 timed("self_collisions", lambda: self.self_collisions.run(state))
             timed("finish_substep", lambda: host_threads.launch(
@@ -645,6 +666,8 @@ class Solver:
             if pipe.collisions:
                 apart = self.fracture.multi_piece if self._fracturing() else None
                 timed("collisions", lambda: self.collisions.run(self, state, h, apart, h_vel))
+            if last and self._tests_before_contacts():
+                wp.copy(self._fp_fracture, state.cluster_fp)
             if pipe.plastic and C > 0:
                 timed("commit_plastic", lambda: host_threads.launch(
                     integrate.commit_plastic, dim=C, device=dev,

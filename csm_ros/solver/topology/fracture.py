@@ -122,12 +122,17 @@ class FractureStage:
             self._allocate()
 
     # -- the device part (inside the captured step) -------------------------------------------
-    def record(self, solver, state, params) -> None:
+    def record(self, solver, state, params, x=None, fp=None) -> None:
+        """Record the stage. `x` float [N, 3] positions [m] and `fp` [C] F^p that detection, the
+        outlier test and the split planes read (default: the state's, those of the end of the
+        step; the reference_2016 profile passes those from before its contacts and its plastic
+        commit, where the reference fractures: `Solver._fracture_inputs`)."""
         m, d, w, ta, tk = self.model, self.model.device, self.work, state.topology, self.tk
         N, C, K = m.capacities
         t = ta.struct()
         r = state.rows_struct()
-        x = state.particle_q
+        x = state.particle_q if x is None else x
+        fp = state.cluster_fp if fp is None else fp
         wp.launch(tk.fracture_begin, dim=1, device=d, inputs=[self.counters, tk.PER_STEP_SLOTS, ta.active])
         detection = self.detection_type()
         detection.boost, detection.falloff = float(params.fracture_toughness_boost), float(params.fracture_toughness_falloff)
@@ -137,11 +142,11 @@ class FractureStage:
         threshold = float(params.fracture_outlier_threshold)
         threshold = threshold if np.isfinite(threshold) and threshold > 0.0 else 0.0
         launch_per_cluster(tk.cluster_centres, C, device=d,
-                           inputs=[t, r, x, solver.materials.rows, threshold, solver.cluster_stretch, detection, w,
-                                   solver.cluster_stretch_dir],
+                           inputs=[t, r, x, fp, solver.materials.rows, threshold, solver.cluster_stretch, detection,
+                                   w, solver.cluster_stretch_dir],
                            outputs=[])
         run_if(self.counters[tk.CANDIDATES:tk.CANDIDATES + 1],
-               lambda: self._split(solver, state, params, t, r, w, threshold))
+               lambda: self._split(solver, state, params, t, r, w, threshold, x))
         run_if(self.counters[tk.OUTLIER_HINT:tk.OUTLIER_HINT + 1],
                lambda: host_threads.launch(tk.outlier_mark, dim=N, device=d, inputs=[t, w]))
         run_if(self.counters[tk.CHANGED:tk.CHANGED + 1], lambda: self._rebuild(state, params, t, r, w))
@@ -149,7 +154,7 @@ class FractureStage:
         # step's mirror row (`Solver._run_device_step`): a row that has arrived has its events
         wp.copy(self._host_events, self.events)
 
-    def _split(self, solver, state, params, t, r, w, threshold: float) -> None:
+    def _split(self, solver, state, params, t, r, w, threshold: float, x) -> None:
         m, d, tk = self.model, self.model.device, self.tk
         N, C, K = m.capacities
         wp.launch(tk.selection_start, dim=1, device=d, inputs=[w])
@@ -165,11 +170,11 @@ class FractureStage:
         self.scanner.exclusive_scan(w.cluster_value, w.cluster_scan2, self.counters, tk.CLONE_BOUND)
         wp.launch(tk.split_fits, dim=1, device=d, inputs=[t, w, N, C])
         launch_per_cluster(tk.split_clusters, C, device=d,
-                           inputs=[t, r, w, state.particle_q, solver.cluster_stretch, solver.cluster_stretch_dir,
+                           inputs=[t, r, w, x, solver.cluster_stretch, solver.cluster_stretch_dir,
                                    int(bool(params.fracture_delay_repeated)), solver.materials.rows, threshold],
                            outputs=[])
         wp.launch(tk.hole_clusters, dim=C, device=d, inputs=[t, w])
-        host_threads.launch(tk.clone_count, dim=N, device=d, inputs=[t, state.particle_q, w])
+        host_threads.launch(tk.clone_count, dim=N, device=d, inputs=[t, x, w])
         self.scanner.exclusive_scan(w.particle_flag, w.particle_scan, self.counters, tk.CLONES)
         host_threads.launch(tk.clone_apply, dim=N, device=d, inputs=[t, r, w])
 
