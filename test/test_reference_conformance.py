@@ -7,6 +7,7 @@ here). Skipped when the reference data is absent.
 
 from __future__ import annotations
 
+import functools
 import os
 import sys
 
@@ -195,27 +196,50 @@ def test_reference_profile_proxies_have_the_radius_of_the_final_clustering_attem
     assert dist.max() <= 1e-6, int(np.argmax(dist))  # every particle, the one pushed in frame 29 included
 
 
-def test_reference_profile_tests_outliers_before_the_contacts():
-    """fracturingBall hits the plane at frame 44: the reference tests its outliers before its
-    obstacle pass and clones one particle (frame 45, in each of 10 runs from perturbed starts);
-    tested after the plane's push, the members it moved onto the plane made 31 clones in
-    frames 44-47. Before the first split (frame 90) no change is a tie of round-off."""
+@functools.lru_cache(maxsize=None)
+def _fracturing_ball(precision: str, frames: int = 100):
+    """(reference run, our particle and cluster counts after frames 1..`frames`) of the
+    reference_2016 profile on fracturingBall with the reference's clusters."""
     from pathlib import Path
 
     from csm_ros.bench.scene_source import SceneUnavailable
     from csm_ros.solver import Simulation
 
-    root = Path(FIXTURE_RUNS)
-    ref = cf.load_run(root, "fracturingBall")
-    assert ref["changes"][0] == 45 and ref["counts"][60][0] == len(ref["frames"][0]) + 1
-    for precision in ("float64", "float32"):
-        try:
-            scene, params, _ = cf.conformance_scene("fracturingBall", ref["clusters"], "reference_2016", "cpu",
-                                                    precision)
-        except SceneUnavailable as exc:
-            pytest.skip(f"reference scenes not found ({exc}): they ship with the CI workspace only")
-        sim = Simulation(scene, params)
-        counts = [sim.step().particle_count for _ in range(60)]
-        first = next(f for f, n in enumerate(counts, 1) if n != len(ref["frames"][0]))
-        assert abs(first - 45) <= 2, (precision, counts)
-        assert counts[-1] - len(ref["frames"][0]) <= 3, (precision, counts)
+    ref = cf.load_run(Path(FIXTURE_RUNS), "fracturingBall")
+    try:
+        scene, params, _ = cf.conformance_scene("fracturingBall", ref["clusters"], "reference_2016", "cpu", precision)
+    except SceneUnavailable as exc:
+        pytest.skip(f"reference scenes not found ({exc}): they ship with the CI workspace only")
+    sim = Simulation(scene, params)
+    counts = [(r.particle_count, r.cluster_count) for r in (sim.step() for _ in range(frames))]
+    return ref, counts
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_reference_profile_tests_outliers_before_the_contacts(precision):
+    """fracturingBall hits the plane at frame 44: the reference tests its outliers before its
+    obstacle pass and clones one particle (frame 45, in each of 10 runs from perturbed starts);
+    tested after the plane's push, the members it moved onto the plane made 31 clones in
+    frames 44-47. Before the first split (frame 90) no change is a tie of round-off."""
+    ref, counts = _fracturing_ball(precision)
+    n0 = len(ref["frames"][0])
+    assert ref["changes"][0] == 45 and ref["counts"][60][0] == n0 + 1
+    first = next(f for f, (n, _) in enumerate(counts, 1) if n != n0)
+    assert abs(first - 45) <= 2, counts[:60]
+    assert counts[59][0] - n0 <= 3, counts[:60]
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_reference_profile_splits_every_candidate_of_a_step(precision):
+    """After the first crack (frame 90) the reference splits two clusters sharing particles in
+    frame 91 (in each of its 10 perturbed runs: 5419 particles and 35 clusters at 91, 5480 and
+    37 at 100). One split per set of conflicting candidates, the other waiting for the next
+    step, made that second split a step late (5350 particles at 91 in ascending order, 5361
+    in decreasing order and 35 clusters at 100); split in turn within the step, in ascending
+    excess as the reference, the counts stay within 0.5 % and a cluster of the reference's."""
+    ref, counts = _fracturing_ball(precision)
+    for frame in (91, 100):
+        particles, clusters = ref["counts"][frame]
+        ours = counts[frame - 1]
+        assert abs(ours[1] - clusters) <= 1, (frame, counts[88:])
+        assert abs(ours[0] - particles) <= 0.005 * particles, (frame, counts[88:])

@@ -16,7 +16,7 @@ PARTICLE_FIELDS = {"particle_q": "vec3", "particle_qd": "vec3", "particle_flags"
 #: Per-cluster state arrays and their types.
 CLUSTER_FIELDS = {"cluster_fp": "mat33", "cluster_hardening": "real", "cluster_toughness_scale": "real",
                   "cluster_fracture_clock": "real", "cluster_just_fractured": int, "cluster_piece": int,
-                  "piece_fragment": int}
+                  "piece_fragment": int, "cluster_split_pending": "real"}
 
 
 def field_dtype(model, kind):
@@ -41,6 +41,9 @@ class State:
         cluster_piece: int [C] root cluster of the cluster's piece at the last fragment labelling.
         piece_fragment: int [C] fragment id of the piece rooted at each cluster index (read at
             root indices only; `kernels/pieces.py`).
+        cluster_split_pending: float [C] profile reference_2016, within a step's fracture
+            stage: the excess [1] of a candidate whose split waits for a conflicting one of
+            the same step to be done (its next round), else 0.
         sim_time: float [1] device copy of the simulated time, advanced inside the step [s].
         time: simulated time [s]; step: steps taken; next_fragment_id: next unused fragment id.
         toughness_key: the (control, version) whose grips `cluster_toughness_scale` was computed
@@ -89,6 +92,7 @@ class State:
         r.q, r.qd, r.flags, r.fragment = self.particle_q, self.particle_qd, self.particle_flags, self.particle_fragment
         r.fp, r.hardening, r.toughness_scale = self.cluster_fp, self.cluster_hardening, self.cluster_toughness_scale
         r.clock, r.just_fractured, r.piece = self.cluster_fracture_clock, self.cluster_just_fractured, self.cluster_piece
+        r.pending = self.cluster_split_pending
         return r
 
     def to_host(self) -> dict[str, np.ndarray]:
@@ -151,4 +155,5 @@ def initial_host_state(topology, positions: np.ndarray, velocities: np.ndarray,
         "cluster_just_fractured": np.zeros(C, np.int32),
         "cluster_piece": cluster_piece,
         "piece_fragment": piece_fragment,
+        "cluster_split_pending": np.zeros(C),
     }

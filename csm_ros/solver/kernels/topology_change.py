@@ -73,7 +73,9 @@ STEP = wp.constant(19)
 PIECES = wp.constant(20)
 #: 1 when there is more than one piece (collisions look for contacts)
 MULTI_PIECE = wp.constant(21)
-#: (slot 22 unused)
+#: the round of the step's topology change (profile reference_2016: candidates deferred by a
+#: conflicting split of the same step are split in further rounds)
+ROUND = wp.constant(22)
 #: persistent: 1 asks the next step to rebuild (particles in no cluster at upload)
 REBUILD_REQUESTED = wp.constant(23)
 #: memberships beyond their outlier distance this step (the cluster pass's test)
@@ -82,7 +84,11 @@ OUTLIER_HINT = wp.constant(24)
 LIVE_PARTICLES = wp.constant(25)
 LIVE_CLUSTERS = wp.constant(26)
 LIVE_MEMBERS = wp.constant(27)
-COUNTER_SLOTS = 28
+#: candidates of this round deferred to the next (profile reference_2016)
+DEFERRED = wp.constant(28)
+#: 1 when an earlier round of this step changed the topology
+STEP_CHANGED = wp.constant(29)
+COUNTER_SLOTS = 30
 #: the per-step slots `fracture_begin` clears
 PER_STEP_SLOTS = 17
 
@@ -138,6 +144,7 @@ class Rows:
     clock: wp.array(dtype=float)
     just_fractured: wp.array(dtype=int)
     piece: wp.array(dtype=int)
+    pending: wp.array(dtype=float)
 
 
 @wp.struct
@@ -202,10 +209,14 @@ def root_of(p: int, t: Members, w: Work):
 
 
 @wp.func
-def better(a: int, b: int, excess: wp.array(dtype=float)):
-    """Candidate a goes before b: larger excess, ties by smaller cluster id."""
+def better(a: int, b: int, excess: wp.array(dtype=float), ascending: int):
+    """Candidate a goes before b: larger excess (`ascending`: smaller, the reference's order),
+    ties by smaller cluster id."""
     ea = excess[a]
     eb = excess[b]
+    if ascending != 0:
+        ea = -ea
+        eb = -eb
     return ea > eb or (ea == eb and a < b)
 
 
@@ -246,6 +257,9 @@ def fracture_begin(counters: wp.array(dtype=int), per_step: int, active: wp.arra
     counters[LIVE_CLUSTERS] = active[CLUSTERS]
     counters[LIVE_MEMBERS] = active[MEMBERS]
     counters[OUTLIER_HINT] = 0
+    counters[ROUND] = 0
+    counters[DEFERRED] = 0
+    counters[STEP_CHANGED] = 0
     counters[STEP] = counters[STEP] + 1
     counters[CHANGED] = counters[REBUILD_REQUESTED]
     counters[REBUILD_REQUESTED] = 0
@@ -268,7 +282,8 @@ def cluster_centres(t: Members, r: Rows, x: wp.array(dtype=wp.vec3), fp: wp.arra
     members (`member_outlier`, counted in `OUTLIER_HINT`), the per-step cluster scratch reset.
     Profile reference_2016: a candidate stays one only if its elastic deformation from the
     current positions still deviates by at least tau_c, and its `stretch_dir` becomes that
-    deformation's largest right singular vector (the reference's S8 re-test). `x` [m] and `fp`
+    deformation's largest right singular vector (the reference's S8 re-test); in a later round
+    of the step (`ROUND` > 0) the candidates are those deferred (`Rows.pending`). `x` [m] and `fp`
     (F^p) are the positions and plastic deformations the stage tests (`FractureStage.record`)."""
     c, lane = wp.tid()
     live = c < t.active[CLUSTERS]
@@ -314,8 +329,12 @@ def cluster_centres(t: Members, r: Rows, x: wp.array(dtype=wp.vec3), fp: wp.arra
         excess = float(0.0)
         if live:
             toughness = material[t.cluster_body[c]][TOUGHNESS]
-            excess = excess_over_toughness(c, stretch[c], toughness, r.toughness_scale[c], detection, r.clock,
-                                           r.just_fractured)
+            if w.counters[ROUND] == 0:
+                excess = excess_over_toughness(c, stretch[c], toughness, r.toughness_scale[c], detection, r.clock,
+                                               r.just_fractured)
+            else:  # a later round: the candidates a conflicting split deferred, nothing new
+                excess = r.pending[c]
+            r.pending[c] = 0.0
             if retest and excess > 0.0:
                 u, sigma, v = signed_svd(apq @ t.cluster_aqq_inv[c] @ safe_inverse(fp[c]))
                 tau = cluster_toughness(r.clock[c] - detection.dt, toughness, r.toughness_scale[c], detection)
@@ -335,8 +354,9 @@ def selection_start(w: Work):
 
 
 @wp.kernel
-def select_best(t: Members, w: Work):
-    """Per particle: the best candidate among its clusters that is undecided or chosen."""
+def select_best(t: Members, w: Work, ascending: int):
+    """Per particle: the best candidate among its clusters that is undecided or chosen
+    (`better`)."""
     p = wp.tid()
     if p >= t.active[PARTICLES]:
         return
@@ -345,7 +365,7 @@ def select_best(t: Members, w: Work):
         d = t.member_cluster[t.particle_members[j]]
         s = w.status[d]
         if s == UNDECIDED_CANDIDATE or s == CHOSEN_CANDIDATE:
-            if best < 0 or better(d, best, w.excess):
+            if best < 0 or better(d, best, w.excess, ascending):
                 best = d
     w.best[p] = best
 
@@ -376,6 +396,43 @@ def select_decide(t: Members, w: Work, round_counter: wp.array(dtype=int)):
             w.status[c] = CHOSEN_CANDIDATE
         else:
             wp.atomic_add(round_counter, 0, 1)
+
+
+@wp.kernel
+def defer_rejected(t: Members, r: Rows, w: Work):
+    """Profile reference_2016, per cluster (after `split_fits`): a candidate that lost to a
+    conflicting chosen one is split in the next round of this step (the reference splits
+    every candidate in turn): its excess goes to `Rows.pending`, counted in `DEFERRED`."""
+    c = wp.tid()
+    if w.counters[GO] == 0 or c >= t.active[CLUSTERS] or w.status[c] != REJECTED_CANDIDATE:
+        return
+    r.pending[c] = w.excess[c]
+    wp.atomic_add(w.counters, DEFERRED, 1)
+
+
+@wp.kernel
+def next_round(counters: wp.array(dtype=int), per_round: int):
+    """Start a further round of the step's topology change (one thread): the per-round slots
+    cleared (what a round needed and did not fit is kept), what the earlier rounds changed kept
+    in `STEP_CHANGED`."""
+    if counters[CHANGED] != 0:
+        counters[STEP_CHANGED] = 1
+    need_p = counters[NEED_PARTICLES]
+    need_c = counters[NEED_CLUSTERS]
+    for i in range(per_round):
+        counters[i] = 0
+    counters[NEED_PARTICLES] = need_p
+    counters[NEED_CLUSTERS] = need_c
+    counters[OUTLIER_HINT] = 0
+    counters[DEFERRED] = 0
+    counters[ROUND] = counters[ROUND] + 1
+
+
+@wp.kernel
+def finish_rounds(counters: wp.array(dtype=int)):
+    """After the last round (one thread): `CHANGED` says whether any round changed the topology."""
+    if counters[STEP_CHANGED] != 0 and counters[CHANGED] == 0:
+        counters[CHANGED] = 1
 
 
 @wp.kernel
@@ -617,6 +674,7 @@ def copy_cluster(src_t: Members, src_r: Rows, c: int, dst_t: Members, dst_r: Row
     dst_r.clock[d] = src_r.clock[c]
     dst_r.just_fractured[d] = src_r.just_fractured[c]
     dst_r.piece[d] = src_r.piece[c]
+    dst_r.pending[d] = src_r.pending[c]
 
 
 @wp.kernel
@@ -646,7 +704,7 @@ def outlier_mark(t: Members, w: Work):
     p = wp.tid()
     n_live = t.active[PARTICLES] + w.counters[CLONES]
     w.particle_value[p] = 0
-    if p >= n_live:
+    if p >= n_live or w.counters[DEFERRED] != 0:  # (outliers after the step's last splits)
         return
     rt = root_of(p, t, w)
     deg = int(0)

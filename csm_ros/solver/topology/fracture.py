@@ -141,27 +141,39 @@ class FractureStage:
         detection.profile = profile_code(params)
         threshold = float(params.fracture_outlier_threshold)
         threshold = threshold if np.isfinite(threshold) and threshold > 0.0 else 0.0
-        launch_per_cluster(tk.cluster_centres, C, device=d,
-                           inputs=[t, r, x, fp, solver.materials.rows, threshold, solver.cluster_stretch, detection,
-                                   w, solver.cluster_stretch_dir],
-                           outputs=[])
-        run_if(self.counters[tk.CANDIDATES:tk.CANDIDATES + 1],
-               lambda: self._split(solver, state, params, t, r, w, threshold, x))
-        run_if(self.counters[tk.OUTLIER_HINT:tk.OUTLIER_HINT + 1],
-               lambda: host_threads.launch(tk.outlier_mark, dim=N, device=d, inputs=[t, w]))
-        run_if(self.counters[tk.CHANGED:tk.CHANGED + 1], lambda: self._rebuild(state, params, t, r, w))
+        reference = detection.profile == tk.REFERENCE_2016
+
+        def round_():
+            launch_per_cluster(tk.cluster_centres, C, device=d,
+                               inputs=[t, r, x, fp, solver.materials.rows, threshold, solver.cluster_stretch,
+                                       detection, w, solver.cluster_stretch_dir],
+                               outputs=[])
+            run_if(self.counters[tk.CANDIDATES:tk.CANDIDATES + 1],
+                   lambda: self._split(solver, state, params, t, r, w, threshold, x, reference))
+            run_if(self.counters[tk.OUTLIER_HINT:tk.OUTLIER_HINT + 1],
+                   lambda: host_threads.launch(tk.outlier_mark, dim=N, device=d, inputs=[t, w]))
+            run_if(self.counters[tk.CHANGED:tk.CHANGED + 1], lambda: self._rebuild(state, params, t, r, w))
+
+        round_()
+        if reference:  # candidates a conflicting split deferred: split in turn, in further rounds
+
+            def later_round():
+                wp.launch(tk.next_round, dim=1, device=d, inputs=[self.counters, tk.PER_STEP_SLOTS])
+                round_()
+            host_threads.capture_while(self.counters[tk.DEFERRED:tk.DEFERRED + 1], later_round)
+            wp.launch(tk.finish_rounds, dim=1, device=d, inputs=[self.counters])
         # the event ring to its host mirror (pinned memory, asynchronous on a GPU), before the
         # step's mirror row (`Solver._run_device_step`): a row that has arrived has its events
         wp.copy(self._host_events, self.events)
 
-    def _split(self, solver, state, params, t, r, w, threshold: float, x) -> None:
+    def _split(self, solver, state, params, t, r, w, threshold: float, x, reference: bool) -> None:
         m, d, tk = self.model, self.model.device, self.tk
         N, C, K = m.capacities
         wp.launch(tk.selection_start, dim=1, device=d, inputs=[w])
 
         def round_():
             wp.launch(_zero_first, dim=1, device=d, inputs=[self.counters, tk.UNDECIDED])
-            host_threads.launch(tk.select_best, dim=N, device=d, inputs=[t, w])
+            host_threads.launch(tk.select_best, dim=N, device=d, inputs=[t, w, int(reference)])
             launch_per_cluster(tk.select_decide, C, device=d, inputs=[t, w, self.counters[tk.UNDECIDED:]],
                                outputs=[])
         host_threads.capture_while(self.counters[tk.UNDECIDED:tk.UNDECIDED + 1], round_)
@@ -169,6 +181,8 @@ class FractureStage:
         self.scanner.exclusive_scan(w.cluster_flag, w.cluster_scan, self.counters, tk.CHOSEN)
         self.scanner.exclusive_scan(w.cluster_value, w.cluster_scan2, self.counters, tk.CLONE_BOUND)
         wp.launch(tk.split_fits, dim=1, device=d, inputs=[t, w, N, C])
+        if reference:
+            wp.launch(tk.defer_rejected, dim=C, device=d, inputs=[t, r, w])
         launch_per_cluster(tk.split_clusters, C, device=d,
                            inputs=[t, r, w, x, solver.cluster_stretch, solver.cluster_stretch_dir,
                                    int(bool(params.fracture_delay_repeated)), solver.materials.rows, threshold],
