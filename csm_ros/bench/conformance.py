@@ -94,6 +94,61 @@ def change_stats(counts: dict[int, tuple[int, int]], changes: list[int] | None =
     return out
 
 
+#: The first change of one of our runs must lie within this many frames of the reference's.
+FIRST_CHANGE_MARGIN = 2
+#: The keys judged against the reference's own spread (besides the first change).
+SPREAD_KEYS = ("particles_300", "clusters_300")
+
+
+def load_spread(folder: Path, name: str, frames: int) -> tuple[list[dict], list[str]]:
+    """The change statistics of the reference's own repeated runs of `name` (e.g. from
+    perturbed starts): one per sub-folder of ``folder/name`` holding a refDump output
+    (``frames.csv``, ``summary.txt``: ../shared/tools/refcpp). Returns (statistics, notes on
+    folders left out: a run that ended before `frames`)."""
+    base = folder / name
+    stats, notes = [], []
+    if not base.is_dir():
+        return stats, notes
+    for d in sorted(p for p in base.iterdir() if (p / "frames.csv").is_file()):
+        counts = {}
+        with open(d / "frames.csv", newline="", encoding="utf-8") as f:
+            for row in csv.DictReader(f):
+                counts[int(row["frame"])] = (int(row["particles"]), int(row["clusters"]))
+        if max(counts, default=0) < frames:
+            notes.append(f"{d.name}: ended at frame {max(counts, default=0)}")
+            continue
+        summary = (d / "summary.txt").read_text(encoding="utf-8") if (d / "summary.txt").is_file() else ""
+        changes = [int(m.group(1)) for m in re.finditer(r"change frame=(\d+)", summary)]
+        stats.append(change_stats({f: c for f, c in counts.items() if f <= frames},
+                                  [c for c in changes if c <= frames]))
+    return stats, notes
+
+
+def spread_verdict(ours: list[dict], theirs: list[dict]) -> dict:
+    """Each of our runs against the reference's own runs: the first change within
+    `FIRST_CHANGE_MARGIN` frames of theirs (none where none of theirs changes), and each of
+    `SPREAD_KEYS` within their range. Returns {key: [lo, hi] of theirs, "<key>_inside": how
+    many of ours are inside, "runs": len(ours), "inside": all of ours inside on every key}."""
+    out = {"runs": len(ours), "reference_runs": len(theirs)}
+    firsts = [t["first_change"] for t in theirs]
+    changed = [f for f in firsts if f is not None]
+
+    def first_ok(f):
+        if not changed:
+            return f is None
+        return f is not None and min(changed) - FIRST_CHANGE_MARGIN <= f <= max(changed) + FIRST_CHANGE_MARGIN
+    out["first_change"] = [min(changed), max(changed)] if changed else None
+    out["first_change_inside"] = sum(first_ok(o["first_change"]) for o in ours)
+    for key in SPREAD_KEYS:
+        vals = [t[key] for t in theirs if t[key] is not None]
+        lo, hi = (min(vals), max(vals)) if vals else (None, None)
+        out[key] = [lo, hi]
+        out[f"{key}_inside"] = sum(lo is not None and o[key] is not None and lo <= o[key] <= hi for o in ours)
+    out["inside"] = bool(ours) and bool(theirs) and all(
+        out[f"{k}_inside"] == len(ours) for k in ("first_change",) + SPREAD_KEYS)
+    return out
+
+
 def relative_rms(x: np.ndarray, ref: np.ndarray, diag: float) -> float:
     """RMS particle distance between x and ref [P, 3] divided by `diag`."""
     d = np.asarray(x, np.float64) - np.asarray(ref, np.float64)
@@ -156,7 +211,9 @@ def run_conformance_one(root: Path, name: str, *, profile: str, device: str, fra
 
 
 def run_conformance(*, profiles, device: str, frames: int, pattern: str | None = None, repeats: int = 1,
-                    precisions=("float32",)) -> dict:
+                    precisions=("float32",), spread: Path | None = None) -> dict:
+    """Every run (and profile, precision); `spread`: a folder of the reference's own repeated
+    runs (`load_spread`), which our repeats are judged against (`spread_verdict`)."""
     root = runs_dir()
     if root is None:
         return {"available": False, "runs": [],
@@ -174,14 +231,20 @@ def run_conformance(*, profiles, device: str, frames: int, pattern: str | None =
                     rows.append({"run": name, "profile": profile, "precision": precision, "skipped": str(exc)})
                     print(f"# {name}: skipped ({exc})", flush=True)
                     continue
-                if r["reference"]["first_change"] is not None and repeats > 1:
+                theirs, notes = load_spread(spread, name, r["frames"]) if spread is not None else ([], [])
+                if (r["reference"]["first_change"] is not None or theirs) and repeats > 1:
                     r["repeats"] = [r["ours"]] + [
                         run_conformance_one(root, name, profile=profile, device=device, frames=frames,
                                             perturb_seed=k, precision=precision)["ours"] for k in range(1, repeats)]
+                if theirs:
+                    r["reference_spread"] = theirs
+                    r["spread_notes"] = notes
+                    r["verdict"] = spread_verdict(r.get("repeats", [r["ours"]]), theirs)
                 rows.append(r)
                 print(f"# {name} [{label}]: worst error before the first change "
                       f"{r['max_error_before_change']:.3g}, {r['wall_s']:.1f} s", flush=True)
-    return {"available": True, "device": device, "frames": frames, "repeats": repeats, "runs": rows}
+    return {"available": True, "device": device, "frames": frames, "repeats": repeats, "perturbation": PERTURBATION,
+            "first_change_margin": FIRST_CHANGE_MARGIN, "runs": rows}
 
 
 def variant(profile: str, precision: str) -> str:
@@ -222,6 +285,20 @@ def conformance_text(result: dict) -> str:
             parts.append(f"\n{r['run']} [{variant(r['profile'], r['precision'])}]: {len(r['repeats'])} runs (1: unperturbed; others from "
                          f"positions perturbed by {PERTURBATION:g} x the diagonal)")
             parts.append(table(["run"] + keys, rows))
+    judged = [r for r in done if "verdict" in r]
+    if judged:
+        cols = ["run", "profile", "first change (theirs)", "inside"] + \
+            [f"{k} (theirs)" for k in SPREAD_KEYS] + [f"{k} inside" for k in SPREAD_KEYS] + ["verdict"]
+        rows = []
+        for r in judged:
+            v = r["verdict"]
+            span = lambda x: "-" if x is None else f"{x[0]}..{x[1]}"  # noqa: E731
+            rows.append([r["run"], variant(r["profile"], r["precision"]), span(v["first_change"]),
+                         f"{v['first_change_inside']}/{v['runs']}"] + [span(v[k]) for k in SPREAD_KEYS] +
+                        [f"{v[k + '_inside']}/{v['runs']}" for k in SPREAD_KEYS] + ["inside" if v["inside"] else "not inside"])
+        parts.append(f"\nagainst the reference's own runs (theirs: {judged[0]['verdict']['reference_runs']} or as listed; first change "
+                     f"within {FIRST_CHANGE_MARGIN} frames of theirs, counts within their range)")
+        parts.append(table(cols, rows))
     for r in result["runs"]:
         if "skipped" in r:
             parts.append(f"# {r['run']} [{variant(r['profile'], r['precision'])}]: skipped ({r['skipped']})")
@@ -238,6 +315,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run", default=None, metavar="TEXT", help="only runs whose name contains TEXT")
     parser.add_argument("--repeats", type=int, default=1,
                         help="runs with a topology change: repeat from perturbed starts, fracture statistics of each")
+    parser.add_argument("--reference-spread", metavar="DIR", default=None,
+                        help="folder of the reference's own repeated runs, DIR/NAME/<run>/frames.csv and summary.txt "
+                             "(refDump outputs, e.g. from perturbed starts): our repeats are judged against their spread")
     parser.add_argument("--json", metavar="PATH", help="also write the result as JSON to PATH")
 
 
@@ -251,6 +331,7 @@ def main(args) -> int:
 
     dev = resolve_device(args.device)
     r = run_conformance(profiles=args.profile or ["reference_2016"], device=dev, frames=args.frames, pattern=args.run,
-                        repeats=max(1, args.repeats), precisions=args.precision or ["float32"])
+                        repeats=max(1, args.repeats), precisions=args.precision or ["float32"],
+                        spread=Path(args.reference_spread) if args.reference_spread else None)
     emit(run_header(sys.argv[1:], [dev]), conformance_text(r), r, args.json)
     return 0
