@@ -243,3 +243,27 @@ def test_reference_profile_splits_every_candidate_of_a_step(precision):
         ours = counts[frame - 1]
         assert abs(ours[1] - clusters) <= 1, (frame, counts[88:])
         assert abs(ours[0] - particles) <= 0.005 * particles, (frame, counts[88:])
+
+
+def test_spread_of_the_reference_runs_and_the_verdict(tmp_path):
+    """`load_spread` reads refDump outputs (frames.csv, summary.txt), leaves out a run that ended
+    early; `spread_verdict` counts our runs inside the reference's range."""
+    def dump(name, rows, changes):
+        d = tmp_path / "ball" / name
+        d.mkdir(parents=True)
+        (d / "frames.csv").write_text("frame,ms,particles,clusters,finite,maxAbsPos,maxSpeed\n" +
+                                      "".join(f"{f},1,{p},{c},1,1,1\n" for f, p, c in rows))
+        (d / "summary.txt").write_text("".join(f"HL change frame={f} particles 1->2 clusters 1->1 ms=1\n" for f in changes))
+    dump("s0", [(1, 10, 2), (2, 12, 3), (300, 14, 4)], [2])
+    dump("s1", [(1, 10, 2), (3, 12, 3), (300, 16, 5)], [3])
+    dump("s2", [(1, 10, 2), (200, 12, 3)], [100])  # ended before frame 300
+    theirs, notes = cf.load_spread(tmp_path, "ball", 300)
+    assert [t["first_change"] for t in theirs] == [2, 3] and len(notes) == 1 and "s2" in notes[0]
+    ours = [{"first_change": 5, "particles_300": 15, "clusters_300": 4},   # inside (3 + 2 frames)
+            {"first_change": 6, "particles_300": 17, "clusters_300": 5}]   # late, too many particles
+    v = cf.spread_verdict(ours, theirs)
+    assert v["first_change"] == [2, 3] and v["particles_300"] == [14, 16] and v["clusters_300"] == [4, 5]
+    assert (v["first_change_inside"], v["particles_300_inside"], v["clusters_300_inside"]) == (1, 1, 2)
+    assert not v["inside"] and cf.spread_verdict(ours[:1], theirs)["inside"]
+    none = [{"first_change": None, "particles_300": 10, "clusters_300": 2}]
+    assert cf.spread_verdict(none, none)["inside"] and not cf.spread_verdict(ours[:1], none)["inside"]
