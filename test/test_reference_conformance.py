@@ -267,3 +267,28 @@ def test_spread_of_the_reference_runs_and_the_verdict(tmp_path):
     assert not v["inside"] and cf.spread_verdict(ours[:1], theirs)["inside"]
     none = [{"first_change": None, "particles_300": 10, "clusters_300": 2}]
     assert cf.spread_verdict(none, none)["inside"] and not cf.spread_verdict(ours[:1], none)["inside"]
+
+
+def test_reference_profile_splits_a_clique_of_candidates_in_one_step():
+    """cubeSplitter, frame 31: six candidates that all share particles; the reference splits
+    them one after another in that step (34 -> 40 clusters, in each of its 10 perturbed runs).
+    Each further round must test the rows it inherited (the clones made by the earlier rounds
+    and the compacted clusters): reading the positions copied before the first round by their
+    old indices, three of the six failed their re-test and waited for later steps (37, 38, 39
+    clusters at frames 31-33)."""
+    from pathlib import Path
+
+    from csm_ros.bench.scene_source import SceneUnavailable
+    from csm_ros.solver import Simulation
+
+    ref = cf.load_run(Path(FIXTURE_RUNS), "cubeSplitter")
+    try:
+        scene, params, _ = cf.conformance_scene("cubeSplitter", ref["clusters"], "reference_2016", "cpu", "float64")
+    except SceneUnavailable as exc:
+        pytest.skip(f"reference scenes not found ({exc}): they ship with the CI workspace only")
+    sim = Simulation(scene, params)
+    counts = [(r.particle_count, r.cluster_count) for r in (sim.step() for _ in range(32))]
+    assert ref["counts"][31][1] - ref["counts"][30][1] == 6
+    particles, clusters = ref["counts"][32]
+    assert abs(counts[31][1] - clusters) <= 1, counts[24:]
+    assert abs(counts[31][0] - particles) <= 0.03 * particles, counts[24:]

@@ -93,6 +93,7 @@ class State:
         r.fp, r.hardening, r.toughness_scale = self.cluster_fp, self.cluster_hardening, self.cluster_toughness_scale
         r.clock, r.just_fractured, r.piece = self.cluster_fracture_clock, self.cluster_just_fractured, self.cluster_piece
         r.pending = self.cluster_split_pending
+        r.q_test, r.fp_test = self.particle_q, self.cluster_fp  # (the fracture stage may point them elsewhere)
         return r
 
     def to_host(self) -> dict[str, np.ndarray]:

@@ -145,6 +145,10 @@ class Rows:
     just_fractured: wp.array(dtype=int)
     piece: wp.array(dtype=int)
     pending: wp.array(dtype=float)
+    # what the stage tests (`FractureStage.record`: the state's q and fp, or the reference_2016
+    # profile's copies from before the contacts), carried along so a later round reads them
+    q_test: wp.array(dtype=wp.vec3)
+    fp_test: wp.array(dtype=wp.mat33)
 
 
 @wp.struct
@@ -656,6 +660,7 @@ def clone_count(t: Members, x: wp.array(dtype=wp.vec3), w: Work):
 def copy_particle(src_t: Members, src_r: Rows, i: int, dst_t: Members, dst_r: Rows, j: int):
     """The rows that travel with a particle (state and rest data; not its mass), i -> j."""
     dst_r.q[j] = src_r.q[i]
+    dst_r.q_test[j] = src_r.q_test[i]
     dst_r.qd[j] = src_r.qd[i]
     dst_r.flags[j] = src_r.flags[i]
     dst_r.fragment[j] = src_r.fragment[i]
@@ -669,6 +674,7 @@ def copy_cluster(src_t: Members, src_r: Rows, c: int, dst_t: Members, dst_r: Row
     """The rows that travel with a cluster (its body and state), c -> d."""
     dst_t.cluster_body[d] = src_t.cluster_body[c]
     dst_r.fp[d] = src_r.fp[c]
+    dst_r.fp_test[d] = src_r.fp_test[c]
     dst_r.hardening[d] = src_r.hardening[c]
     dst_r.toughness_scale[d] = src_r.toughness_scale[c]
     dst_r.clock[d] = src_r.clock[c]

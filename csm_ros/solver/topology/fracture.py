@@ -100,7 +100,7 @@ class FractureStage:
         for name, var in tk.Members.vars.items():
             setattr(st, name, wp.zeros(sizes.get(name, 0), dtype=var.type.dtype, device=d))
         for name, var in tk.Rows.vars.items():
-            setattr(sr, name, wp.zeros(N if name in ("q", "qd", "flags", "fragment") else C, dtype=var.type.dtype,
+            setattr(sr, name, wp.zeros(N if name in ("q", "qd", "flags", "fragment", "q_test") else C, dtype=var.type.dtype,
                                        device=d))
         self.staged_topology, self.staged_rows = st, sr
         g = pk.PieceWork()
@@ -133,6 +133,7 @@ class FractureStage:
         r = state.rows_struct()
         x = state.particle_q if x is None else x
         fp = state.cluster_fp if fp is None else fp
+        r.q_test, r.fp_test = x, fp
         wp.launch(tk.fracture_begin, dim=1, device=d, inputs=[self.counters, tk.PER_STEP_SLOTS, ta.active])
         detection = self.detection_type()
         detection.boost, detection.falloff = float(params.fracture_toughness_boost), float(params.fracture_toughness_falloff)
