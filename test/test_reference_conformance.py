@@ -264,7 +264,11 @@ def test_spread_of_the_reference_runs_and_the_verdict(tmp_path):
     v = cf.spread_verdict(ours, theirs)
     assert v["first_change"] == [2, 3] and v["particles_300"] == [14, 16] and v["clusters_300"] == [4, 5]
     assert (v["first_change_inside"], v["particles_300_inside"], v["clusters_300_inside"]) == (1, 1, 2)
-    assert not v["inside"] and cf.spread_verdict(ours[:1], theirs)["inside"]
+    assert v["particles_300_median"] == 16 and not v["inside"]  # (the late first change)
+    assert cf.spread_verdict(ours[:1], theirs)["inside"]
+    late = [dict(o, first_change=3) for o in ours] + [{"first_change": 3, "particles_300": 20, "clusters_300": 9}]
+    assert not cf.spread_verdict(late, theirs)["inside"]  # median 17 particles: above their 16
+    assert cf.spread_verdict(late[:2], theirs)["inside"]  # median 16
     none = [{"first_change": None, "particles_300": 10, "clusters_300": 2}]
     assert cf.spread_verdict(none, none)["inside"] and not cf.spread_verdict(ours[:1], none)["inside"]
 

@@ -125,10 +125,14 @@ def load_spread(folder: Path, name: str, frames: int) -> tuple[list[dict], list[
 
 
 def spread_verdict(ours: list[dict], theirs: list[dict]) -> dict:
-    """Each of our runs against the reference's own runs: the first change within
-    `FIRST_CHANGE_MARGIN` frames of theirs (none where none of theirs changes), and each of
-    `SPREAD_KEYS` within their range. Returns {key: [lo, hi] of theirs, "<key>_inside": how
-    many of ours are inside, "runs": len(ours), "inside": all of ours inside on every key}."""
+    """Our runs against the reference's own runs: how many of ours have their first change within
+    `FIRST_CHANGE_MARGIN` frames of theirs (none where none of theirs changes) and each of
+    `SPREAD_KEYS` within their range, and the median of ours per key. ``inside``: the first
+    change of every one of ours within the margin and, for each key, the median of ours within
+    their range (a range of 10 samples holds a whole second sample of 10 from the same
+    distribution only about a quarter of the time, so every run inside would be too strict).
+    Returns {key: [lo, hi] of theirs, "<key>_inside": count, "<key>_median": ours, "runs",
+    "reference_runs", "inside"}."""
     out = {"runs": len(ours), "reference_runs": len(theirs)}
     firsts = [t["first_change"] for t in theirs]
     changed = [f for f in firsts if f is not None]
@@ -139,13 +143,17 @@ def spread_verdict(ours: list[dict], theirs: list[dict]) -> dict:
         return f is not None and min(changed) - FIRST_CHANGE_MARGIN <= f <= max(changed) + FIRST_CHANGE_MARGIN
     out["first_change"] = [min(changed), max(changed)] if changed else None
     out["first_change_inside"] = sum(first_ok(o["first_change"]) for o in ours)
+    inside = bool(ours) and bool(theirs) and out["first_change_inside"] == len(ours)
     for key in SPREAD_KEYS:
         vals = [t[key] for t in theirs if t[key] is not None]
         lo, hi = (min(vals), max(vals)) if vals else (None, None)
+        mine = [o[key] for o in ours if o[key] is not None]
+        median = float(np.median(mine)) if mine else None
         out[key] = [lo, hi]
         out[f"{key}_inside"] = sum(lo is not None and o[key] is not None and lo <= o[key] <= hi for o in ours)
-    out["inside"] = bool(ours) and bool(theirs) and all(
-        out[f"{k}_inside"] == len(ours) for k in ("first_change",) + SPREAD_KEYS)
+        out[f"{key}_median"] = median
+        inside = inside and lo is not None and median is not None and lo <= median <= hi
+    out["inside"] = inside
     return out
 
 
@@ -288,16 +296,17 @@ def conformance_text(result: dict) -> str:
     judged = [r for r in done if "verdict" in r]
     if judged:
         cols = ["run", "profile", "first change (theirs)", "inside"] + \
-            [f"{k} (theirs)" for k in SPREAD_KEYS] + [f"{k} inside" for k in SPREAD_KEYS] + ["verdict"]
+            [f"{k} (theirs)" for k in SPREAD_KEYS] + [f"{k} ours: inside, median" for k in SPREAD_KEYS] + ["verdict"]
         rows = []
         for r in judged:
             v = r["verdict"]
             span = lambda x: "-" if x is None else f"{x[0]}..{x[1]}"  # noqa: E731
             rows.append([r["run"], variant(r["profile"], r["precision"]), span(v["first_change"]),
                          f"{v['first_change_inside']}/{v['runs']}"] + [span(v[k]) for k in SPREAD_KEYS] +
-                        [f"{v[k + '_inside']}/{v['runs']}" for k in SPREAD_KEYS] + ["inside" if v["inside"] else "not inside"])
-        parts.append(f"\nagainst the reference's own runs (theirs: {judged[0]['verdict']['reference_runs']} or as listed; first change "
-                     f"within {FIRST_CHANGE_MARGIN} frames of theirs, counts within their range)")
+                        [f"{v[k + '_inside']}/{v['runs']}, {v[k + '_median']:g}" for k in SPREAD_KEYS] +
+                        ["inside" if v["inside"] else "not inside"])
+        parts.append(f"\nagainst the reference's own runs (theirs: {judged[0]['verdict']['reference_runs']} or as listed; inside: "
+                     f"every first change within {FIRST_CHANGE_MARGIN} frames of theirs, our median count within their range)")
         parts.append(table(cols, rows))
     for r in result["runs"]:
         if "skipped" in r:
