@@ -7,6 +7,7 @@ here). Skipped when the reference data is absent.
 
 from __future__ import annotations
 
+import functools
 import os
 import sys
 
@@ -152,3 +153,146 @@ def test_moving_plane_release_after_lifetime(profile):
     else:
         assert not flags.any()
         assert v[:, 1].mean() < -0.5  # falling
+
+
+#: Reference-run excerpts kept with the tests (frames 0 and 30 of runs not shipped in
+#: ../shared/reference/runs, made with ../shared/tools/refcpp; the scene files still come from
+#: ../shared).
+FIXTURE_RUNS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "reference_runs")
+
+
+def test_reference_profile_proxies_have_the_radius_of_the_final_clustering_attempt():
+    """cubeBendPlastic's clustering fails at h = 0.15 and succeeds at 1.25 h (the reference's
+    too): the self-collision proxies take the radius that made the clusters, not the spec's.
+    At 0.15 one particle is left uncorrected in frame 29 where the reference pushes it out of a
+    proxy sphere (1.6e-5 of the diagonal, all others below 4e-8)."""
+    from pathlib import Path
+
+    from csm_ros.bench.scene_source import SceneUnavailable
+
+    root = Path(FIXTURE_RUNS)
+    ref = cf.load_run(root, "cubeBendPlastic")
+    try:
+        scene, params, _ = cf.conformance_scene("cubeBendPlastic", None, "reference_2016", "cpu", "float64")
+    except SceneUnavailable as exc:
+        pytest.skip(f"reference scenes not found ({exc}): they ship with the CI workspace only")
+    spec_radius = scene.bodies[0].clustering.neighbor_radius
+    assert ref["clusters"].neighbor_radius == pytest.approx(1.25 * spec_radius)  # read from the summary
+
+    from csm_ros.solver import Simulation
+
+    own = Simulation(scene, params)  # our own clustering retries like the reference's
+    assert own.model.body_cluster_radius[0] == pytest.approx(1.25 * spec_radius)
+
+    sim = Simulation(*cf.conformance_scene("cubeBendPlastic", ref["clusters"], "reference_2016", "cpu",
+                                           "float64")[:2])
+    x0 = ref["frames"][0].astype(np.float64)
+    diag = float(np.linalg.norm(x0.max(axis=0) - x0.min(axis=0)))
+    for _ in range(30):
+        sim.step()
+    assert sim.particle_count == len(x0)
+    dist = np.linalg.norm(sim.positions() - ref["frames"][30].astype(np.float64), axis=1) / diag
+    assert np.sqrt(np.mean(dist ** 2)) <= 1e-7
+    assert dist.max() <= 1e-6, int(np.argmax(dist))  # every particle, the one pushed in frame 29 included
+
+
+@functools.lru_cache(maxsize=None)
+def _fracturing_ball(precision: str, frames: int = 100):
+    """(reference run, our particle and cluster counts after frames 1..`frames`) of the
+    reference_2016 profile on fracturingBall with the reference's clusters."""
+    from pathlib import Path
+
+    from csm_ros.bench.scene_source import SceneUnavailable
+    from csm_ros.solver import Simulation
+
+    ref = cf.load_run(Path(FIXTURE_RUNS), "fracturingBall")
+    try:
+        scene, params, _ = cf.conformance_scene("fracturingBall", ref["clusters"], "reference_2016", "cpu", precision)
+    except SceneUnavailable as exc:
+        pytest.skip(f"reference scenes not found ({exc}): they ship with the CI workspace only")
+    sim = Simulation(scene, params)
+    counts = [(r.particle_count, r.cluster_count) for r in (sim.step() for _ in range(frames))]
+    return ref, counts
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_reference_profile_tests_outliers_before_the_contacts(precision):
+    """fracturingBall hits the plane at frame 44: the reference tests its outliers before its
+    obstacle pass and clones one particle (frame 45, in each of 10 runs from perturbed starts);
+    tested after the plane's push, the members it moved onto the plane made 31 clones in
+    frames 44-47. Before the first split (frame 90) no change is a tie of round-off."""
+    ref, counts = _fracturing_ball(precision)
+    n0 = len(ref["frames"][0])
+    assert ref["changes"][0] == 45 and ref["counts"][60][0] == n0 + 1
+    first = next(f for f, (n, _) in enumerate(counts, 1) if n != n0)
+    assert abs(first - 45) <= 2, counts[:60]
+    assert counts[59][0] - n0 <= 3, counts[:60]
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_reference_profile_splits_every_candidate_of_a_step(precision):
+    """After the first crack (frame 90) the reference splits two clusters sharing particles in
+    frame 91 (in each of its 10 perturbed runs: 5419 particles and 35 clusters at 91, 5480 and
+    37 at 100). One split per set of conflicting candidates, the other waiting for the next
+    step, made that second split a step late (5350 particles at 91 in ascending order, 5361
+    in decreasing order and 35 clusters at 100); split in turn within the step, in ascending
+    excess as the reference, the counts stay within 0.5 % and a cluster of the reference's."""
+    ref, counts = _fracturing_ball(precision)
+    for frame in (91, 100):
+        particles, clusters = ref["counts"][frame]
+        ours = counts[frame - 1]
+        assert abs(ours[1] - clusters) <= 1, (frame, counts[88:])
+        assert abs(ours[0] - particles) <= 0.005 * particles, (frame, counts[88:])
+
+
+def test_spread_of_the_reference_runs_and_the_verdict(tmp_path):
+    """`load_spread` reads refDump outputs (frames.csv, summary.txt), leaves out a run that ended
+    early; `spread_verdict` counts our runs inside the reference's range."""
+    def dump(name, rows, changes):
+        d = tmp_path / "ball" / name
+        d.mkdir(parents=True)
+        (d / "frames.csv").write_text("frame,ms,particles,clusters,finite,maxAbsPos,maxSpeed\n" +
+                                      "".join(f"{f},1,{p},{c},1,1,1\n" for f, p, c in rows))
+        (d / "summary.txt").write_text("".join(f"HL change frame={f} particles 1->2 clusters 1->1 ms=1\n" for f in changes))
+    dump("s0", [(1, 10, 2), (2, 12, 3), (300, 14, 4)], [2])
+    dump("s1", [(1, 10, 2), (3, 12, 3), (300, 16, 5)], [3])
+    dump("s2", [(1, 10, 2), (200, 12, 3)], [100])  # ended before frame 300
+    theirs, notes = cf.load_spread(tmp_path, "ball", 300)
+    assert [t["first_change"] for t in theirs] == [2, 3] and len(notes) == 1 and "s2" in notes[0]
+    ours = [{"first_change": 5, "particles_300": 15, "clusters_300": 4},   # inside (3 + 2 frames)
+            {"first_change": 6, "particles_300": 17, "clusters_300": 5}]   # late, too many particles
+    v = cf.spread_verdict(ours, theirs)
+    assert v["first_change"] == [2, 3] and v["particles_300"] == [14, 16] and v["clusters_300"] == [4, 5]
+    assert (v["first_change_inside"], v["particles_300_inside"], v["clusters_300_inside"]) == (1, 1, 2)
+    assert v["particles_300_median"] == 16 and not v["inside"]  # (the late first change)
+    assert cf.spread_verdict(ours[:1], theirs)["inside"]
+    late = [dict(o, first_change=3) for o in ours] + [{"first_change": 3, "particles_300": 20, "clusters_300": 9}]
+    assert not cf.spread_verdict(late, theirs)["inside"]  # median 17 particles: above their 16
+    assert cf.spread_verdict(late[:2], theirs)["inside"]  # median 16
+    none = [{"first_change": None, "particles_300": 10, "clusters_300": 2}]
+    assert cf.spread_verdict(none, none)["inside"] and not cf.spread_verdict(ours[:1], none)["inside"]
+
+
+def test_reference_profile_splits_a_clique_of_candidates_in_one_step():
+    """cubeSplitter, frame 31: six candidates that all share particles; the reference splits
+    them one after another in that step (34 -> 40 clusters, in each of its 10 perturbed runs).
+    Each further round must test the rows it inherited (the clones made by the earlier rounds
+    and the compacted clusters): reading the positions copied before the first round by their
+    old indices, three of the six failed their re-test and waited for later steps (37, 38, 39
+    clusters at frames 31-33)."""
+    from pathlib import Path
+
+    from csm_ros.bench.scene_source import SceneUnavailable
+    from csm_ros.solver import Simulation
+
+    ref = cf.load_run(Path(FIXTURE_RUNS), "cubeSplitter")
+    try:
+        scene, params, _ = cf.conformance_scene("cubeSplitter", ref["clusters"], "reference_2016", "cpu", "float64")
+    except SceneUnavailable as exc:
+        pytest.skip(f"reference scenes not found ({exc}): they ship with the CI workspace only")
+    sim = Simulation(scene, params)
+    counts = [(r.particle_count, r.cluster_count) for r in (sim.step() for _ in range(32))]
+    assert ref["counts"][31][1] - ref["counts"][30][1] == 6
+    particles, clusters = ref["counts"][32]
+    assert abs(counts[31][1] - clusters) <= 1, counts[24:]
+    assert abs(counts[31][0] - particles) <= 0.03 * particles, counts[24:]

@@ -100,7 +100,7 @@ class FractureStage:
         for name, var in tk.Members.vars.items():
             setattr(st, name, wp.zeros(sizes.get(name, 0), dtype=var.type.dtype, device=d))
         for name, var in tk.Rows.vars.items():
-            setattr(sr, name, wp.zeros(N if name in ("q", "qd", "flags", "fragment") else C, dtype=var.type.dtype,
+            setattr(sr, name, wp.zeros(N if name in ("q", "qd", "flags", "fragment", "q_test") else C, dtype=var.type.dtype,
                                        device=d))
         self.staged_topology, self.staged_rows = st, sr
         g = pk.PieceWork()
@@ -122,12 +122,18 @@ class FractureStage:
             self._allocate()
 
     # -- the device part (inside the captured step) -------------------------------------------
-    def record(self, solver, state, params) -> None:
+    def record(self, solver, state, params, x=None, fp=None) -> None:
+        """Record the stage. `x` float [N, 3] positions [m] and `fp` [C] F^p that detection, the
+        outlier test and the split planes read (default: the state's, those of the end of the
+        step; the reference_2016 profile passes those from before its contacts and its plastic
+        commit, where the reference fractures: `Solver._fracture_inputs`)."""
         m, d, w, ta, tk = self.model, self.model.device, self.work, state.topology, self.tk
         N, C, K = m.capacities
         t = ta.struct()
         r = state.rows_struct()
-        x = state.particle_q
+        x = state.particle_q if x is None else x
+        fp = state.cluster_fp if fp is None else fp
+        r.q_test, r.fp_test = x, fp
         wp.launch(tk.fracture_begin, dim=1, device=d, inputs=[self.counters, tk.PER_STEP_SLOTS, ta.active])
         detection = self.detection_type()
         detection.boost, detection.falloff = float(params.fracture_toughness_boost), float(params.fracture_toughness_falloff)
@@ -136,27 +142,39 @@ class FractureStage:
         detection.profile = profile_code(params)
         threshold = float(params.fracture_outlier_threshold)
         threshold = threshold if np.isfinite(threshold) and threshold > 0.0 else 0.0
-        launch_per_cluster(tk.cluster_centres, C, device=d,
-                           inputs=[t, r, x, solver.materials.rows, threshold, solver.cluster_stretch, detection, w,
-                                   solver.cluster_stretch_dir],
-                           outputs=[])
-        run_if(self.counters[tk.CANDIDATES:tk.CANDIDATES + 1],
-               lambda: self._split(solver, state, params, t, r, w, threshold))
-        run_if(self.counters[tk.OUTLIER_HINT:tk.OUTLIER_HINT + 1],
-               lambda: host_threads.launch(tk.outlier_mark, dim=N, device=d, inputs=[t, w]), graph_node=False)
-        run_if(self.counters[tk.CHANGED:tk.CHANGED + 1], lambda: self._rebuild(state, params, t, r, w))
+        reference = detection.profile == tk.REFERENCE_2016
+
+        def round_():
+            launch_per_cluster(tk.cluster_centres, C, device=d,
+                               inputs=[t, r, x, fp, solver.materials.rows, threshold, solver.cluster_stretch,
+                                       detection, w, solver.cluster_stretch_dir],
+                               outputs=[])
+            run_if(self.counters[tk.CANDIDATES:tk.CANDIDATES + 1],
+                   lambda: self._split(solver, state, params, t, r, w, threshold, x, reference))
+            run_if(self.counters[tk.OUTLIER_HINT:tk.OUTLIER_HINT + 1],
+                   lambda: host_threads.launch(tk.outlier_mark, dim=N, device=d, inputs=[t, w]), graph_node=False)
+            run_if(self.counters[tk.CHANGED:tk.CHANGED + 1], lambda: self._rebuild(state, params, t, r, w))
+
+        round_()
+        if reference:  # candidates a conflicting split deferred: split in turn, in further rounds
+
+            def later_round():
+                wp.launch(tk.next_round, dim=1, device=d, inputs=[self.counters, tk.PER_STEP_SLOTS])
+                round_()
+            host_threads.capture_while(self.counters[tk.DEFERRED:tk.DEFERRED + 1], later_round)
+            wp.launch(tk.finish_rounds, dim=1, device=d, inputs=[self.counters])
         # the event ring to its host mirror (pinned memory, asynchronous on a GPU), before the
         # step's mirror row (`Solver._run_device_step`): a row that has arrived has its events
         wp.copy(self._host_events, self.events)
 
-    def _split(self, solver, state, params, t, r, w, threshold: float) -> None:
+    def _split(self, solver, state, params, t, r, w, threshold: float, x, reference: bool) -> None:
         m, d, tk = self.model, self.model.device, self.tk
         N, C, K = m.capacities
         wp.launch(tk.selection_start, dim=1, device=d, inputs=[w])
 
         def round_():
             wp.launch(_zero_first, dim=1, device=d, inputs=[self.counters, tk.UNDECIDED])
-            host_threads.launch(tk.select_best, dim=N, device=d, inputs=[t, w])
+            host_threads.launch(tk.select_best, dim=N, device=d, inputs=[t, w, int(reference)])
             launch_per_cluster(tk.select_decide, C, device=d, inputs=[t, w, self.counters[tk.UNDECIDED:]],
                                outputs=[])
         host_threads.capture_while(self.counters[tk.UNDECIDED:tk.UNDECIDED + 1], round_)
@@ -164,12 +182,14 @@ class FractureStage:
         self.scanner.exclusive_scan(w.cluster_flag, w.cluster_scan, self.counters, tk.CHOSEN)
         self.scanner.exclusive_scan(w.cluster_value, w.cluster_scan2, self.counters, tk.CLONE_BOUND)
         wp.launch(tk.split_fits, dim=1, device=d, inputs=[t, w, N, C])
+        if reference:
+            wp.launch(tk.defer_rejected, dim=C, device=d, inputs=[t, r, w])
         launch_per_cluster(tk.split_clusters, C, device=d,
-                           inputs=[t, r, w, state.particle_q, solver.cluster_stretch, solver.cluster_stretch_dir,
+                           inputs=[t, r, w, x, solver.cluster_stretch, solver.cluster_stretch_dir,
                                    int(bool(params.fracture_delay_repeated)), solver.materials.rows, threshold],
                            outputs=[])
         wp.launch(tk.hole_clusters, dim=C, device=d, inputs=[t, w])
-        host_threads.launch(tk.clone_count, dim=N, device=d, inputs=[t, state.particle_q, w])
+        host_threads.launch(tk.clone_count, dim=N, device=d, inputs=[t, x, w])
         self.scanner.exclusive_scan(w.particle_flag, w.particle_scan, self.counters, tk.CLONES)
         host_threads.launch(tk.clone_apply, dim=N, device=d, inputs=[t, r, w])
 
