@@ -29,22 +29,15 @@ class Pipeline:
 
     @property
     def stages(self) -> tuple[str, ...]:
-        names = ["grips"] if self.grips else []
-        names += ["match_clusters", "integrate_goals"]
-        if self.strain_limit:
-            names += ["strain_limit"]
-        if self.self_collisions:
-            names += ["self_collisions"]
-        names += ["finish_substep"]
-        if self.projectiles:
-            names += ["projectiles"]
-        if self.collisions:
-            names += ["collisions"]
-        if self.plastic:
-            names += ["commit_plastic"]
-        if self.fracture:
-            names += ["fracture"]
-        return tuple(names)
+        """Names of the stages a step runs, in order: those of a substep
+        (`substep.substep_stages`), then ``fracture``."""
+        from csm_ros.solver.step.substep import substep_stages
+
+        names: list[str] = []
+        for stage in substep_stages(self, clusters=True, reference=False, colliders=False, fracture_inputs=False):
+            if stage.name is not None and stage.name not in names:
+                names.append(stage.name)
+        return tuple(names + (["fracture"] if self.fracture else []))
 
 
 def build_pipeline(params, counts: tuple[int, int, int, int], pieces: int = 1, force_all: bool = False, *,

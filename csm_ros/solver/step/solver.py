@@ -37,13 +37,11 @@ from csm_ros.solver.contact.collisions import CollisionStage
 from csm_ros.solver.contact.reference_collisions import ReferenceCollisionStage
 from csm_ros.solver.data.materials import MaterialTable, substep_ratio
 from csm_ros.solver.kernels import topology_change as ftk
-from csm_ros.solver.kernels.grips import GRIP_CHORD, GRIP_FLAGS_ONLY, GRIP_TANGENT
 from csm_ros.solver.kernels.profile import REFERENCE_2016, profile_code
-from csm_ros.solver.kernels.reductions import launch_per_cluster
 from csm_ros.solver.step import host_threads
-from csm_ros.solver.step.conditional import run_if
 from csm_ros.solver.step.mirror import StepMirror
 from csm_ros.solver.step.pipeline import Pipeline, build_pipeline
+from csm_ros.solver.step.substep import Substep, substep_stages
 from csm_ros.solver.topology.fracture import FractureStage
 from csm_ros.spec.params import SPEC_BY_NAME
 
@@ -556,51 +554,24 @@ class Solver:
             state.sim_time.fill_(state.time)
 
     def _run_substeps(self, state, timings: dict | None) -> None:
+        """The substeps of one step: the stages of `substep.substep_stages`, in order, each
+        timed under its name when `timings` is a dict (profiled: synchronised around each)."""
         p, m, t, pipe = self.params, self.model, state.topology, self.pipeline
         n_sub = int(p.solver_substeps)
         h = float(p.solver_dt) / n_sub
         profile = profile_code(p)
         reference = profile == REFERENCE_2016
-        # rate-like constants are per material.rate_step; the reference's per step, whatever its
-        # length (docs/PROFILES.md)
-        dt_ratio = 1.0 if reference else substep_ratio(p)
-        plastic = 1 if pipe.plastic else 0
-        # launched over the capacities: the kernels skip rows past the live counts (t.active)
-        N, C, dev = m.particle_capacity, m.cluster_capacity, m.device
-        active = t.active
-        kernels = m.precision.kernels
-        drive_grips = kernels("grips").drive_grips
-        match_clusters, integrate_goals = kernels("shape_matching").match_clusters, kernels("shape_matching").integrate_goals
-        strain_limit = kernels("strain_limit")
-        integrate = kernels("integrate")
-        push_out_of_projectiles = kernels("contact").push_out_of_projectiles
-
-        def timed(name, fn):
-            if timings is None:
-                fn()
-                return
-            wp.synchronize_device(dev)
-            t = _time.perf_counter()
-            fn()
-            wp.synchronize_device(dev)
-            timings[name] = timings.get(name, 0.0) + 1e3 * (_time.perf_counter() - t)
-
-        cluster_model = [t.cluster_offsets, t.member_particle, t.member_mass, t.member_rest_offset, t.cluster_mass,
-                         t.cluster_mass64, t.cluster_mq, t.cluster_aqq_inv]
-        particle_model = [t.particle_offsets, t.particle_members, t.member_cluster, t.member_share,
-                          t.member_rest_offset]
-        goal_model = [t.particle_offsets, t.particle_members, t.member_cluster, t.member_mass,
-                      t.member_rest_offset, t.particle_mass]
-        x, v = state.particle_q, state.particle_qd
-        g, pl, cy, pr = self.tables.grips, self.tables.planes, self.tables.cylinders, self.tables.projectiles
-        mat = self.materials.rows
-
-        def grips(mode):
-            timed("grips", lambda: host_threads.launch(
-                drive_grips, dim=N, device=dev,
-                inputs=[active, t.rest_positions, g.struct, state.sim_time, h, mode],
-                outputs=[x, v, state.particle_flags]))
-
+        dev = m.device
+        stages = substep_stages(pipe, clusters=m.cluster_capacity > 0, reference=reference,
+                                colliders=self.collider_stage is not None and self.collider_stage.count > 0,
+                                fracture_inputs=self._tests_before_contacts())
+        models = dict(
+            cluster_model=[t.cluster_offsets, t.member_particle, t.member_mass, t.member_rest_offset, t.cluster_mass,
+                           t.cluster_mass64, t.cluster_mq, t.cluster_aqq_inv],
+            particle_model=[t.particle_offsets, t.particle_members, t.member_cluster, t.member_share,
+                            t.member_rest_offset],
+            goal_model=[t.particle_offsets, t.particle_members, t.member_cluster, t.member_mass,
+                        t.member_rest_offset, t.particle_mass])
         # Positions corrected in a substep (strain limiting, contacts) turn into velocity over the
         # substep, except in the first substep after a longer one (a shorter dt): the error it
         # corrects built up over the longer substep, and dividing it by the short one would
@@ -608,86 +579,19 @@ class Solver:
         h_first = max(h, self._last_substep or h)
         self._last_substep = h
         for sub in range(n_sub):
-            h_vel = h_first if sub == 0 else h
-            if pipe.grips:  # reference_2016: the velocities are set at the end of the substep
-                grips(GRIP_FLAGS_ONLY if reference else GRIP_CHORD)
-            if C > 0:
-                timed("match_clusters", lambda: launch_per_cluster(
-                    match_clusters, C, device=dev,
-                    inputs=[active] + cluster_model + [x, v, state.cluster_fp, state.cluster_hardening,
-                                                       t.cluster_body, mat, plastic, dt_ratio, profile],
-                    outputs=[self._cluster_com, self._cluster_qbar, self._cluster_vel, self._cluster_transform,
-                             self._cluster_fp_new, self._cluster_hardening_new, self.cluster_stretch,
-                             self.cluster_stretch_dir, self._strain_binding]))
-            timed("integrate_goals", lambda: host_threads.launch(
-                integrate_goals, dim=N, device=dev,
-                inputs=[active] + goal_model + [self._cluster_com, self._cluster_qbar, self._cluster_vel,
-                                                self._cluster_transform, state.particle_flags, t.particle_body, mat,
-                                                m.precision.vec3(*p.solver_gravity), h],
-                outputs=[x, v, self._x_corr]))
-            if pipe.strain_limit and C > 0:
-                binding = self._strain_binding  # one counter per iteration, zeroed by match_clusters
-                iterations = int(p.solver_constraint_iterations)
-                # buffers SL_A / SL_B (strain_limit.py: n iterations, n + 1 launches)
-                sets = [[limit] for limit in self._limit_clusters]
-                xs = ([x, self._x_corr], [self._sl_x, self._sl_x_corr])
-                width_mat = [t.cluster_width, v, h, state.cluster_fp, plastic, state.particle_flags, t.cluster_body,
-                             mat, float(p.solver_relaxation)]
-
-                def iteration(it):  # (it = 0: the cluster part alone; its *_in arguments are not read)
-                    before = max(it - 1, 0) % 2
-                    launch_per_cluster(strain_limit.strain_limit_iteration, C, device=dev,
-                                       inputs=[active] + cluster_model + particle_model[:4] + width_mat
-                                       + [it, profile] + sets[before] + xs[before],
-                                       outputs=xs[it % 2] + sets[it % 2] + [binding])
-
-                def finish():
-                    last = (iterations - 1) % 2
-                    host_threads.launch(strain_limit.strain_limit_finish, dim=N, device=dev,
-                                        inputs=[active] + particle_model + [t.cluster_width] + sets[last]
-                                        + [binding, iterations, state.particle_flags, v, h, t.cluster_body, mat,
-                                           float(p.solver_relaxation), profile] + xs[last] + xs[1],
-                                        outputs=xs[0])
-
-                def limit():
-                    # an iteration that moved nothing leaves the positions as they were: the
-                    # next one would find the same, so its launch returns at once (the kernels
-                    # read the counters; on the CPU they are not even launched)
-                    iteration(0)
-                    for it in range(1, iterations):
-                        run_if(binding[it - 1:it], lambda it=it: iteration(it), graph_node=False)
-                    run_if(binding[0:1], finish, graph_node=False)
-                timed("strain_limit", limit)
-            last = sub == n_sub - 1
-            if last and self._tests_before_contacts():
-                wp.copy(self._x_fracture, x)
-            if pipe.self_collisions:  # S12: its moves are not in _x_corr, so they never become velocity
-                timed("self_collisions", lambda: self.self_collisions.run(state))
-            timed("finish_substep", lambda: host_threads.launch(
-                integrate.finish_substep, dim=N, device=dev,
-                inputs=[active, x, self._x_corr, state.particle_flags, 1.0 / h_vel, h, state.sim_time, pl.struct, cy.struct,
-                        float(p.contact_friction), float(p.contact_restitution), profile],
-                outputs=[x, v]))
-            if self.collider_stage is not None and self.collider_stage.count:
-                timed("colliders", lambda sub=sub: self.collider_stage.run(self, state, sub, n_sub))
-            if pipe.grips and reference:
-                grips(GRIP_TANGENT)
-            if pipe.projectiles:
-                timed("projectiles", lambda: host_threads.launch(
-                    push_out_of_projectiles, dim=N, device=dev,
-                    inputs=[active, pr.struct, state.sim_time, h, dt_ratio, profile],
-                    outputs=[x, v]))
-            if pipe.collisions:
-                apart = self.fracture.multi_piece if self._fracturing() else None
-                timed("collisions", lambda: self.collisions.run(self, state, h, apart, h_vel))
-            if last and self._tests_before_contacts():
-                wp.copy(self._fp_fracture, state.cluster_fp)
-            if pipe.plastic and C > 0:
-                timed("commit_plastic", lambda: host_threads.launch(
-                    integrate.commit_plastic, dim=C, device=dev,
-                    inputs=[active, self._cluster_fp_new, self._cluster_hardening_new],
-                    outputs=[state.cluster_fp, state.cluster_hardening]))
-            wp.launch(integrate.advance_time, dim=1, device=dev, inputs=[state.sim_time, h])
+            # rate-like constants are per material.rate_step; the reference's per step, whatever
+            # its length (docs/PROFILES.md)
+            s = Substep(self, state, sub, n_sub, h, h_first if sub == 0 else h, profile, reference,
+                        1.0 if reference else substep_ratio(p), 1 if pipe.plastic else 0, **models)
+            for stage in stages:
+                if timings is None or stage.name is None:
+                    stage.run(s)
+                    continue
+                wp.synchronize_device(dev)
+                t0 = _time.perf_counter()
+                stage.run(s)
+                wp.synchronize_device(dev)
+                timings[stage.name] = timings.get(stage.name, 0.0) + 1e3 * (_time.perf_counter() - t0)
 
     def last_substep_work(self) -> dict:
         """What the last substep had to do (a diagnostic; reads device counters, so it

@@ -1,0 +1,302 @@
+"""The stages of one substep, as objects with one interface.
+
+`substep_stages` turns the step's `Pipeline` into the ordered list of stages a substep runs;
+`Solver._run_substeps` calls ``stage.run(s)`` for each, with one `Substep` per substep (what
+every stage reads: the state, the substep's index and length, the profile, the kernel argument
+lists). A stage reads nothing else and keeps no state between substeps, so the list is built
+when the step is recorded (eagerly or into its graph) and the order of the list is the order of
+ALGORITHM.md's substep (docs/PROFILES.md for the reference_2016 variant):
+
+    grips (hold flags; csm: chord velocities) -> match_clusters -> integrate_goals ->
+    strain_limit -> [fracture inputs: positions] -> self_collisions -> finish_substep ->
+    colliders -> grips (reference_2016: tangent velocities) -> projectiles -> collisions ->
+    [fracture inputs: F^p] -> commit_plastic -> advance_time
+
+Stages with a `name` are timed under it when the step is profiled (`StepReport.timings`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import warp as wp
+
+from csm_ros.solver.kernels.grips import GRIP_CHORD, GRIP_FLAGS_ONLY, GRIP_TANGENT
+from csm_ros.solver.kernels.reductions import launch_per_cluster
+from csm_ros.solver.step import host_threads
+from csm_ros.solver.step.conditional import run_if
+
+
+@dataclass
+class Substep:
+    """What the stages of one substep read.
+
+    Attributes:
+        solver: the `Solver` (its scratch buffers, tables, materials and contact stages).
+        state: the `State` stepped in place.
+        index, count: this substep's index and the number of substeps in the step.
+        h: substep length [s]; h_vel: the length position corrections are divided by to give
+            velocity [s] (the previous substep's in the first substep after a longer one).
+        profile: `kernels.profile` code; reference: whether it is reference_2016.
+        dt_ratio: substep length over material.rate_step (1 in reference_2016) [1].
+        plastic: 1 when the pipeline has plastic flow, else 0.
+        cluster_model, particle_model, goal_model: the topology arrays the cluster, particle and
+            goal kernels take, in their argument order.
+    """
+
+    solver: Any
+    state: Any
+    index: int
+    count: int
+    h: float
+    h_vel: float
+    profile: int
+    reference: bool
+    dt_ratio: float
+    plastic: int
+    cluster_model: list
+    particle_model: list
+    goal_model: list
+
+    @property
+    def last(self) -> bool:
+        return self.index == self.count - 1
+
+    def kernels(self, module: str):
+        return self.solver.model.precision.kernels(module)
+
+
+class Stage:
+    """One pass of a substep: `run(s)` records its launches for the `Substep` `s`."""
+
+    #: name under which a profiled step times it (None: not timed)
+    name: str | None = None
+
+    def run(self, s: Substep) -> None:
+        raise NotImplementedError
+
+
+class DriveGrips(Stage):
+    """Grip planes: flag the held particles and set their motion (`kernels/grips.py`).
+    `tangent`: the reference_2016 pass after the contacts (tangent velocities); otherwise the
+    pass at the start of the substep (csm: chord velocities; reference_2016: flags only)."""
+
+    name = "grips"
+
+    def __init__(self, *, tangent: bool = False):
+        self.tangent = tangent
+
+    def run(self, s: Substep) -> None:
+        sol, st, t = s.solver, s.state, s.state.topology
+        mode = GRIP_TANGENT if self.tangent else (GRIP_FLAGS_ONLY if s.reference else GRIP_CHORD)
+        host_threads.launch(s.kernels("grips").drive_grips, dim=sol.model.particle_capacity, device=sol.model.device,
+                            inputs=[t.active, t.rest_positions, sol.tables.grips.struct, st.sim_time, s.h, mode],
+                            outputs=[st.particle_q, st.particle_qd, st.particle_flags])
+
+
+class MatchClusters(Stage):
+    """The cluster pass of shape matching: centres, velocities, goal rotations, plastic flow
+    (not committed), stretch (`kernels/shape_matching.py`)."""
+
+    name = "match_clusters"
+
+    def run(self, s: Substep) -> None:
+        sol, st, t = s.solver, s.state, s.state.topology
+        launch_per_cluster(
+            s.kernels("shape_matching").match_clusters, sol.model.cluster_capacity, device=sol.model.device,
+            inputs=[t.active] + s.cluster_model + [st.particle_q, st.particle_qd, st.cluster_fp, st.cluster_hardening,
+                                                   t.cluster_body, sol.materials.rows, s.plastic, s.dt_ratio,
+                                                   s.profile],
+            outputs=[sol._cluster_com, sol._cluster_qbar, sol._cluster_vel, sol._cluster_transform,
+                     sol._cluster_fp_new, sol._cluster_hardening_new, sol.cluster_stretch,
+                     sol.cluster_stretch_dir, sol._strain_binding])
+
+
+class IntegrateGoals(Stage):
+    """Blended goal positions and velocities, then symplectic Euler towards them."""
+
+    name = "integrate_goals"
+
+    def run(self, s: Substep) -> None:
+        sol, st, t = s.solver, s.state, s.state.topology
+        m = sol.model
+        host_threads.launch(
+            s.kernels("shape_matching").integrate_goals, dim=m.particle_capacity, device=m.device,
+            inputs=[t.active] + s.goal_model + [sol._cluster_com, sol._cluster_qbar, sol._cluster_vel,
+                                                sol._cluster_transform, st.particle_flags, t.particle_body,
+                                                sol.materials.rows, m.precision.vec3(*sol.params.solver_gravity), s.h],
+            outputs=[st.particle_q, st.particle_qd, sol._x_corr])
+
+
+class StrainLimit(Stage):
+    """Jacobi strain limiting: n iterations in n + 1 launches (`kernels/strain_limit.py`); an
+    iteration that moved nothing ends the loop (its launches return at once: they read the
+    counters; on the CPU they are not even launched)."""
+
+    name = "strain_limit"
+
+    def run(self, s: Substep) -> None:
+        sol, st, t, p = s.solver, s.state, s.state.topology, s.solver.params
+        m = sol.model
+        strain_limit = s.kernels("strain_limit")
+        binding = sol._strain_binding  # one counter per iteration, zeroed by match_clusters
+        iterations = int(p.solver_constraint_iterations)
+        # buffers SL_A / SL_B (strain_limit.py: n iterations, n + 1 launches)
+        sets = [[limit] for limit in sol._limit_clusters]
+        xs = ([st.particle_q, sol._x_corr], [sol._sl_x, sol._sl_x_corr])
+        width_mat = [t.cluster_width, st.particle_qd, s.h, st.cluster_fp, s.plastic, st.particle_flags,
+                     t.cluster_body, sol.materials.rows, float(p.solver_relaxation)]
+
+        def iteration(it):  # (it = 0: the cluster part alone; its *_in arguments are not read)
+            before = max(it - 1, 0) % 2
+            launch_per_cluster(strain_limit.strain_limit_iteration, m.cluster_capacity, device=m.device,
+                               inputs=[t.active] + s.cluster_model + s.particle_model[:4] + width_mat
+                               + [it, s.profile] + sets[before] + xs[before],
+                               outputs=xs[it % 2] + sets[it % 2] + [binding])
+
+        def finish():
+            last = (iterations - 1) % 2
+            host_threads.launch(strain_limit.strain_limit_finish, dim=m.particle_capacity, device=m.device,
+                                inputs=[t.active] + s.particle_model + [t.cluster_width] + sets[last]
+                                + [binding, iterations, st.particle_flags, st.particle_qd, s.h, t.cluster_body,
+                                   sol.materials.rows, float(p.solver_relaxation), s.profile] + xs[last] + xs[1],
+                                outputs=xs[0])
+
+        iteration(0)
+        for it in range(1, iterations):
+            run_if(binding[it - 1:it], lambda it=it: iteration(it), graph_node=False)
+        run_if(binding[0:1], finish, graph_node=False)
+
+
+class KeepFractureInputs(Stage):
+    """In the last substep, a copy of what the fracture stage tests (reference_2016: it tests
+    the state from before its contacts and plastic commit, `Solver._fracture_inputs`):
+    the positions (`what` = "positions") or F^p (`what` = "fp")."""
+
+    def __init__(self, what: str):
+        self.what = what
+
+    def run(self, s: Substep) -> None:
+        if not s.last:
+            return
+        if self.what == "positions":
+            wp.copy(s.solver._x_fracture, s.state.particle_q)
+        else:
+            wp.copy(s.solver._fp_fracture, s.state.cluster_fp)
+
+
+class SelfCollisions(Stage):
+    """reference_2016's cluster-proxy self-collision (its moves are not in the correction
+    buffer, so they never become velocity; S12)."""
+
+    name = "self_collisions"
+
+    def run(self, s: Substep) -> None:
+        s.solver.self_collisions.run(s.state)
+
+
+class FinishSubstep(Stage):
+    """Velocities from the position change, plane and cylinder contacts (`kernels/integrate.py`)."""
+
+    name = "finish_substep"
+
+    def run(self, s: Substep) -> None:
+        sol, st, p = s.solver, s.state, s.solver.params
+        m, tables = sol.model, sol.tables
+        host_threads.launch(
+            s.kernels("integrate").finish_substep, dim=m.particle_capacity, device=m.device,
+            inputs=[st.topology.active, st.particle_q, sol._x_corr, st.particle_flags, 1.0 / s.h_vel, s.h, st.sim_time,
+                    tables.planes.struct, tables.cylinders.struct, float(p.contact_friction),
+                    float(p.contact_restitution), s.profile],
+            outputs=[st.particle_q, st.particle_qd])
+
+
+class Colliders(Stage):
+    """Kinematic colliders against the particles (`contact/colliders.py`)."""
+
+    name = "colliders"
+
+    def run(self, s: Substep) -> None:
+        s.solver.collider_stage.run(s.solver, s.state, s.index, s.count)
+
+
+class Projectiles(Stage):
+    """Projectile spheres against the particles (`kernels/contact.py`)."""
+
+    name = "projectiles"
+
+    def run(self, s: Substep) -> None:
+        sol, st = s.solver, s.state
+        m = sol.model
+        host_threads.launch(s.kernels("contact").push_out_of_projectiles, dim=m.particle_capacity, device=m.device,
+                            inputs=[st.topology.active, sol.tables.projectiles.struct, st.sim_time, s.h, s.dt_ratio,
+                                    s.profile],
+                            outputs=[st.particle_q, st.particle_qd])
+
+
+class Collisions(Stage):
+    """Contacts between bodies and fragments (`contact/collisions.py`), gated on the device by
+    the piece count when fracture is on."""
+
+    name = "collisions"
+
+    def run(self, s: Substep) -> None:
+        sol = s.solver
+        apart = sol.fracture.multi_piece if sol._fracturing() else None
+        sol.collisions.run(sol, s.state, s.h, apart, s.h_vel)
+
+
+class CommitPlastic(Stage):
+    """Commit the plastic state the cluster pass computed."""
+
+    name = "commit_plastic"
+
+    def run(self, s: Substep) -> None:
+        sol, st = s.solver, s.state
+        m = sol.model
+        host_threads.launch(s.kernels("integrate").commit_plastic, dim=m.cluster_capacity, device=m.device,
+                            inputs=[st.topology.active, sol._cluster_fp_new, sol._cluster_hardening_new],
+                            outputs=[st.cluster_fp, st.cluster_hardening])
+
+
+class AdvanceTime(Stage):
+    """The device clock by one substep."""
+
+    def run(self, s: Substep) -> None:
+        wp.launch(s.kernels("integrate").advance_time, dim=1, device=s.solver.model.device,
+                  inputs=[s.state.sim_time, s.h])
+
+
+def substep_stages(pipe, *, clusters: bool, reference: bool, colliders: bool, fracture_inputs: bool) -> list[Stage]:
+    """The stages of a substep for the `Pipeline` `pipe`: `clusters`, whether any cluster
+    capacity exists; `reference`, profile reference_2016; `colliders`, whether kinematic
+    colliders are declared; `fracture_inputs`, whether the fracture stage tests copies from
+    before the contacts (`Solver._tests_before_contacts`)."""
+    out: list[Stage] = []
+    if pipe.grips:
+        out.append(DriveGrips())
+    if clusters:
+        out.append(MatchClusters())
+    out.append(IntegrateGoals())
+    if pipe.strain_limit and clusters:
+        out.append(StrainLimit())
+    if fracture_inputs:
+        out.append(KeepFractureInputs("positions"))
+    if pipe.self_collisions:
+        out.append(SelfCollisions())
+    out.append(FinishSubstep())
+    if colliders:
+        out.append(Colliders())
+    if pipe.grips and reference:
+        out.append(DriveGrips(tangent=True))
+    if pipe.projectiles:
+        out.append(Projectiles())
+    if pipe.collisions:
+        out.append(Collisions())
+    if fracture_inputs:
+        out.append(KeepFractureInputs("fp"))
+    if pipe.plastic and clusters:
+        out.append(CommitPlastic())
+    out.append(AdvanceTime())
+    return out
