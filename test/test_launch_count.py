@@ -1,12 +1,14 @@
 """The launch sequence of a step (what its CUDA graph records, counted on the CPU by
 `csm_ros.bench.launches`): structural bounds, not timings (issue 21: on a GPU a step costs
-what its launches cost)."""
+what its launches cost). Strain limiting takes its GPU form here on every device
+(`StrainLimit.fused`); the CPU's own form is counted apart."""
 
 import pytest
 import warp as wp
 
 from csm_ros.bench.launches import count_step_operations
 from csm_ros.bench.speed import build_simulation, load_bench_scene
+from csm_ros.solver.step.substep import StrainLimit
 
 wp.init()
 DEVICES = ["cpu"] + [f"cuda:{i}" for i in range(min(1, wp.get_cuda_device_count()))]
@@ -14,6 +16,11 @@ DEVICES = ["cpu"] + [f"cuda:{i}" for i in range(min(1, wp.get_cuda_device_count(
 #: Kernel launches per step of the bundled elastic bar (1 substep, 8 strain-limiting
 #: iterations): matching, goals, 8 + 1 strain limiting, finish, clock, health, mirror row.
 BAR_LAUNCHES = 15
+
+
+@pytest.fixture(autouse=True)
+def gpu_form(monkeypatch):
+    monkeypatch.setattr(StrainLimit, "fused", True)
 
 
 def _bar(overrides=None, device="cpu"):
@@ -45,6 +52,18 @@ def test_strain_limiting_takes_one_launch_per_iteration_and_one_more(iterations)
     limit = sum(n for name, n in k.items() if name.startswith("strain_limit"))
     assert limit == iterations + 1, dict(k)
     assert sum(n for name, n in k.items() if name.startswith("strain_limit_iteration")) == iterations
+
+
+@pytest.mark.parametrize("iterations", [1, 3])
+def test_the_cpu_form_takes_two_launches_per_iteration(iterations, monkeypatch):
+    """The CPU's form: each iteration's cluster part, then its particle part (once per particle,
+    not once per membership)."""
+    monkeypatch.setattr(StrainLimit, "fused", False)
+    sim = _bar({"solver.constraint_iterations": iterations})
+    (count,) = count_step_operations(sim, 1)
+    k = count.kernels
+    assert sum(n for name, n in k.items() if name.startswith("strain_limit_iteration")) == iterations, dict(k)
+    assert sum(n for name, n in k.items() if name.startswith("strain_limit_finish")) == iterations, dict(k)
 
 
 def test_counting_leaves_the_trajectory_alone():

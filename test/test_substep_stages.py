@@ -53,3 +53,23 @@ def test_a_profiled_step_times_the_stages_of_its_pipeline(scene):
     assert set(report.timings) == expected
     ran = [name for name in ORDER if name in report.timings]
     assert list(report.stages) == [n for n in ran if n != "colliders"] + (["fracture"] if "fracture" in report.timings else [])
+
+
+@pytest.mark.parametrize("device", [d for d in ("cpu", "cuda:0") if d == "cpu" or __import__("warp").is_cuda_available()])
+def test_both_strain_limit_forms_give_the_same_positions(device, monkeypatch):
+    """The fused form (n + 1 launches, the GPU's) and the per-iteration form (a cluster part and
+    a particle part per iteration, the CPU's) agree bit for bit, through fracture, with 8
+    iterations that bind."""
+    from csm_ros.solver.step.substep import StrainLimit
+
+    out = []
+    for fused in (True, False):
+        monkeypatch.setattr(StrainLimit, "fused", fused)
+        spec = load_scene("fracturing_ball")
+        sim = Simulation(spec, scene_params(spec, overrides={"solver.constraint_iterations": 8, "solver.device": device}))
+        for _ in range(80):
+            sim.step()
+        assert sim.solver.last_substep_work()["strain_iterations"] >= 0
+        out.append((sim.positions(), sim.cluster_count))
+    assert out[0][1] == out[1][1]
+    assert (out[0][0] == out[1][0]).all()

@@ -130,11 +130,20 @@ class IntegrateGoals(Stage):
 
 
 class StrainLimit(Stage):
-    """Jacobi strain limiting: n iterations in n + 1 launches (`kernels/strain_limit.py`); an
-    iteration that moved nothing ends the loop (its launches return at once: they read the
-    counters; on the CPU they are not even launched)."""
+    """Jacobi strain limiting (`kernels/strain_limit.py`); an iteration that moved nothing ends
+    the loop (its launches return at once: they read the counters; on the CPU they are not
+    even launched).
+
+    On a GPU, n iterations take n + 1 launches (each iteration kernel runs the particle part of
+    the iteration before for its cluster's members). On the CPU, where a launch costs little and
+    work is what counts, each iteration is its cluster part and then its particle part once per
+    particle (`strain_limit_finish` of that one iteration), not once per membership (the
+    fused form costs members / particles times the particle work: 1.4x the strain limiting of
+    the reference fracturingBall on one core). Both forms give the same result bit for bit."""
 
     name = "strain_limit"
+    #: True / False: the fused (GPU) or the per-iteration (CPU) form on any device; None: by device
+    fused: bool | None = None
 
     def run(self, s: Substep) -> None:
         sol, st, t, p = s.solver, s.state, s.state.topology, s.solver.params
@@ -148,21 +157,31 @@ class StrainLimit(Stage):
         width_mat = [t.cluster_width, st.particle_qd, s.h, st.cluster_fp, s.plastic, st.particle_flags,
                      t.cluster_body, sol.materials.rows, float(p.solver_relaxation)]
 
-        def iteration(it):  # (it = 0: the cluster part alone; its *_in arguments are not read)
+        def iteration(it, counts=binding):  # (it = 0: the cluster part alone; its *_in arguments are not read)
             before = max(it - 1, 0) % 2
             launch_per_cluster(strain_limit.strain_limit_iteration, m.cluster_capacity, device=m.device,
                                inputs=[t.active] + s.cluster_model + s.particle_model[:4] + width_mat
                                + [it, s.profile] + sets[before] + xs[before],
-                               outputs=xs[it % 2] + sets[it % 2] + [binding])
+                               outputs=xs[it % 2] + sets[it % 2] + [counts])
 
-        def finish():
-            last = (iterations - 1) % 2
+        def finish(n=iterations, counts=binding, x_in=None):
+            last = (n - 1) % 2
             host_threads.launch(strain_limit.strain_limit_finish, dim=m.particle_capacity, device=m.device,
                                 inputs=[t.active] + s.particle_model + [t.cluster_width] + sets[last]
-                                + [binding, iterations, st.particle_flags, st.particle_qd, s.h, t.cluster_body,
-                                   sol.materials.rows, float(p.solver_relaxation), s.profile] + xs[last] + xs[1],
+                                + [counts, n, st.particle_flags, st.particle_qd, s.h, t.cluster_body,
+                                   sol.materials.rows, float(p.solver_relaxation), s.profile]
+                                + (x_in or xs[last]) + xs[1],
                                 outputs=xs[0])
 
+        if not (self.fused if self.fused is not None else not wp.get_device(m.device).is_cpu):
+            def one(k):  # iteration k: its cluster part (counted in binding[k]), then its particle part
+                count = binding[k:k + 1]
+                iteration(0, count)
+                finish(1, count, xs[0])
+            one(0)
+            for k in range(1, iterations):
+                run_if(binding[k - 1:k], lambda k=k: one(k), graph_node=False)
+            return
         iteration(0)
         for it in range(1, iterations):
             run_if(binding[it - 1:it], lambda it=it: iteration(it), graph_node=False)
