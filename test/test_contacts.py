@@ -1,6 +1,7 @@
-"""Contacts that hold (`kernels/collision.py`): a stack of bodies stays at rest, a fast head-on
-impact stops at the surface, and the broad phase plus speculative reach find every pair a
-brute-force search over all particle pairs finds.
+"""Contacts that hold (`kernels/collision.py`): a stack of bodies stays at rest, a soft ball
+rests on a slab without sinking into it, a fast head-on impact stops at the surface, and the
+broad phase plus speculative reach find every pair a brute-force search over all particle
+pairs finds.
 
 Bodies are built as the bundled scenes build theirs (a YAML-style scene document: sampled
 shapes, fuzzy clustering), small enough for the CPU.
@@ -21,6 +22,8 @@ from csm_ros.solver.step.simulation import CONTACT_RADIUS_FACTOR
 from factories import deep_inside
 
 SPACING = 0.04  # [m], sampling spacing of the bodies
+wp.init()
+DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else [])
 
 
 def box_body(name, size, center, seed, velocity=(0.0, 0.0, 0.0)):
@@ -89,6 +92,52 @@ def test_five_bodies_stacked_at_rest_stay_put():
         assert abs(x[s, 1].mean() - h) < SPACING, "a body sank (or rose)"
         assert np.abs(x[s][:, [0, 2]].mean(0) - x0[s][:, [0, 2]].mean(0)).max() < 0.25 * size[0], "a body slid"
     assert all(x[b, 1].mean() > x[a, 1].mean() + 0.8 * size[1] for a, b in zip(parts[:-1], parts[1:]))
+
+
+def soft_ball(name, radius, center, seed):
+    """A soft elastic ball as the bundled pile's (stiffness 0.15, 12 fuzzy clusters)."""
+    return {"name": name, "shape": {"type": "sphere", "radius": radius}, "spacing": SPACING, "seed": seed,
+            "center": list(center), "mass": 0.1,
+            "clustering": {"n_clusters": 12, "neighbor_radius": 0.15, "kernel": "invsq", "algorithm": "fuzzy",
+                           "seed": 0},
+            "material": {"material.stiffness": 0.15, "material.damping": 0.2, "material.max_stretch": 0.3}}
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_a_soft_ball_resting_on_a_slab_and_on_the_ground_stays_outside_them(device):
+    """A soft ball (0.25 m, ~1000 particles) at rest at the contact distance on a stiff slab
+    (0.8 x 0.16 x 0.8 m) that lies on the ground, and a second one on the ground beside it, for
+    10 s. Before resting contacts projected deep particles out (`collisions.REST_DEPTH`), the
+    ball on the slab sank into it: from the third second on 3-5 % of its particles lay deeper
+    than a spacing in the slab (and 1 % of the slab's in it), its centre 0.56-0.62 of its
+    radius above the slab's top. Now, checked every second: at most 1 % of either body lies
+    deeper than a spacing in the other (measured: none), no particle goes through the ground,
+    and the ball stays on the slab, its centre more than 0.8 of its radius above the slab's
+    top (measured: 0.87 to 0.95)."""
+    radius, thickness = 0.25, 0.16
+    slab = box_body("slab", (0.8, thickness, 0.8), (0.0, 0.5 * thickness, 0.0), seed=0)
+    sc = scene([slab, soft_ball("on_slab", radius, (0.0, 0.5, 0.0), 1),
+                soft_ball("on_ground", radius, (0.75, 0.5, 0.0), 2)], substeps=3, gravity=(0.0, -9.81, 0.0),
+               planes=[{"name": "ground", "normal": [0, 1, 0], "offset": 0.0}])
+    gap = 2.0 * CONTACT_RADIUS_FACTOR * SPACING
+    top = sc.bodies[0].positions[:, 1].max()
+    lifts = [top + gap, 0.5 * SPACING]  # on the slab at the contact distance; on the ground
+    for b, floor in zip(sc.bodies[1:], lifts):
+        b.positions[:, 1] += floor - b.positions[:, 1].min()
+    sim = Simulation(sc, scene_params(sc, overrides={"solver.device": device}))
+    slab_part, on_slab, on_ground = body_slices(sim)
+    for second in range(10):
+        for _ in range(60):
+            sim.step()
+        x = sim.positions().astype(np.float64)
+        assert x[:, 1].min() >= -1e-4, f"a particle went through the ground by {second + 1} s"
+        sunk = deep_inside(x[on_slab], x[slab_part], SPACING)
+        lifted = deep_inside(x[slab_part], x[on_slab], SPACING)
+        assert sunk <= 0.01 * (on_slab.stop - on_slab.start), f"{sunk} particles of the ball lie deep in the slab at {second + 1} s"
+        assert lifted <= 0.01 * (slab_part.stop - slab_part.start), f"{lifted} slab particles lie deep in the ball at {second + 1} s"
+        height = x[on_slab, 1].mean() - x[slab_part, 1].max()
+        assert height > 0.8 * radius, f"the ball's centre is {height:.3f} m above the slab's top at {second + 1} s"
+    assert x[on_ground, 1].mean() > 0.4 * radius, "the ball on the ground lost its shape"
 
 
 @pytest.mark.parametrize("substeps", [1, 4])

@@ -36,6 +36,10 @@ SEPARATION = 0.2
 OWN_SHARE = 0.5
 #: Fraction of an overlap removed per substep by moving the clusters (no velocity).
 SHIFT = 0.1
+#: Deepest vertical overlap [contact distances] a particle keeps with a supported piece it
+#: rests on (shock propagation): the rest is projected out of the particle alone, no velocity,
+#: as the ground plane does (`kernels/collision.py`, resting depth).
+REST_DEPTH = 0.25
 #: How long [s] a piece found resting on the ground (directly or through others) counts as
 #: supported (`kernels/collision.py`, shock propagation).
 SUPPORT_MEMORY = 0.5
@@ -268,7 +272,7 @@ class CollisionStage:
                                     REST_SUBSTEPS * g * h, up,
                                     max_radius,
                                     SELF_CONTACT_REST_GAP, PIECE_CONTACT_SCALE, friction, restitution, h,
-                                    1.0 / h_vel, margin, MAX_PUSH, SEPARATION, SHIFT, OWN_SHARE, mode],
+                                    1.0 / h_vel, margin, MAX_PUSH, SEPARATION, SHIFT, REST_DEPTH, OWN_SHARE, mode],
                             outputs=[self.contact_weight, self._body_contact, self._dv, self._dx, self._dv_own, self._dx_own,
                                      self.capped,
                                      self._support_next])

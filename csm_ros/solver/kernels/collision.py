@@ -48,6 +48,13 @@ substep of the stage (`collisions.CollisionStage` launches the kernels in this o
   a pass per body. A pair approaching faster than `rest_speed` (an impact) takes the rule only
   from a piece on the ground itself (`fragment_ground`): a body falling onto one that rests on
   others meets it as a body that gives. Only with gravity;
+* resting depth: a particle resting on a supported piece is, beyond `rest_depth` contact
+  distances of vertical overlap (the deepest of its supported pairs), projected up out of it on
+  its own, position only, as the ground plane projects it. The impulses move clusters rigidly,
+  so they hold a body's mean but not the part of the overlap by which a soft body's particles
+  are pressed in relative to their clusters (the weight above, passed on by shape matching):
+  that part grew until particles slipped between the support's particles, where the pair
+  normals turn sideways, out of the support rule (a soft ball sank into a slab by 1 cm/s);
 * pieces of one body touch as position-based dynamics on their particles: the overlap pushed
   out in the ratio of the masses (capped at one collision radius per substep) and turned into
   velocity, at least the approach removed, and a `friction` fraction of the sliding velocity;
@@ -539,6 +546,7 @@ def collide_particles(
     max_push: float,
     separation: float,
     shift_rate: float,
+    rest_depth: float,
     own_share: float,
     mode: int,
     # outputs
@@ -561,7 +569,8 @@ def collide_particles(
     change the particle keeps from contacts with pieces of its body, dv_own [m/s] and dx_own
     [m]; `capped[0]` set to 1 where an overlap beyond `max_push` contact distances was
     limited; `support_next` stamped with the time for the fragments that rest on a supported
-    piece. Both passes find the same pairs from the same inputs.
+    piece; a resting particle's vertical overlap with a supported piece beyond `rest_depth`
+    contact distances added to `dx_own` (its own position, no velocity). Both passes find the same pairs from the same inputs.
 
     One block per particle (`CONTACT_LANES` lanes on CUDA): the lanes share the grid cells
     around it and their sums are reduced block-wide (a thread walking all the cells alone
@@ -600,6 +609,7 @@ def collide_particles(
     own_dx = wp.vec3(0.0)
     weight = float(0.0)
     bodies_touched = int(0)
+    lift = float(0.0)
     r = particle_reach[i]
     reach2 = r * r
     lo = cell_of(grid, xi - wp.vec3(r))
@@ -743,6 +753,8 @@ def collide_particles(
                 weight += contact_weight_of(change, vn)
                 bodies_touched = 1
                 continue
+            if supported > 0 and gap < -rest_depth * dmin:  # (resting depth: the particle alone)
+                lift = wp.max(lift, -gap - rest_depth * dmin)
             wj = pair_inverse_mass(n, inv_mass_eff[j], inv_mass_linear[j])
             wo = pair_inverse_mass(n, wi, li)
             if supported > 0:
@@ -790,9 +802,12 @@ def collide_particles(
     dv = block_sum(dv)
     dx = block_sum(dx)
     rests = block_sum(rests)
+    lift = block_max(lift)
     if lane == 0:
         dv_out[i] = dv_out[i] + dv
         dx_out[i] = dx
+        if lift > 0.0:
+            dx_own[i] = dx_own[i] + lift * up
         if rests > 0:
             support_next[fi % nsupport] = now
 
