@@ -219,17 +219,20 @@ def test_drop_with_hold_ball_lands_on_the_sagging_bar_without_passing_through():
     np.testing.assert_allclose(x[bar][ends], rest[bar][ends], atol=1e-3)  # the grips hold
 
 
-@pytest.mark.xfail(strict=True, reason="issue 21 contacts: the brittle cube now lands whole, but it rests on two "
-                   "points of the balls (a line along x), tips over towards -z and slides down between them within "
-                   "the 3 s (open, see docs/DECISIONS.md 6)")
 def test_pile_bodies_rest_on_each_other_without_interpenetrating():
-    """The real scene for 3 s: four bodies with their own materials settle in a pile."""
+    """The real scene for 6 s: four bodies with their own materials settle in a pile. The
+    slab lands on the ground, the balls on the slab, the cube whole in the saddle between the
+    two balls, where it stays (the soft ball gives under it: a cradle, not two points of
+    contact); nothing sinks into what it rests on (measured: no particle deeper than a spacing
+    in another body at any whole second from 1 s to 12 s; over seconds 2-12 the cube's centre
+    sinks by about 1.5 mm/s and the plastic shell creeps outwards by about 5 mm/s under the
+    cube's wedge)."""
     sim = simulation("pile")
     assert sim.solver.pipeline.collisions and sim.solver.pipeline.plastic
     assert len({tuple(sorted(b.material.items())) for b in sim.scene.bodies}) == len(sim.scene.bodies)
     slices = body_slices(sim)
     spacing = max(body_spacing(b.positions) for b in sim.scene.bodies)
-    run(sim, 2.5)
+    run(sim, 5.5)
     centroids = [sim.positions()[s].mean(0) for s in slices]
     run(sim, 0.5)
     frag = sim.point_fields()["fragment"]
@@ -238,8 +241,8 @@ def test_pile_bodies_rest_on_each_other_without_interpenetrating():
         pytest.fail("a pile body fractured; this test expects the bodies to stay whole")
     assert x[:, 1].min() >= -1e-4
     # settled: no body's centre rose or sank by 5 cm over the last 0.5 s (particle velocities are
-    # no measure here: contact corrections keep ~3% of the particles at up to ~3 m/s, and the
-    # cube still creeps down its saddle by about 2 cm per 0.5 s)
+    # no measure here: contact corrections keep a few percent of the particles moving, and the
+    # cube still creeps down its saddle by a few mm per 0.5 s)
     moved = [abs(x[s, 1].mean() - c[1]) for s, c in zip(slices, centroids)]
     assert max(moved) < 0.05, f"the pile has not come to rest: {np.round(moved, 3).tolist()}"
     top = [x[s, 1].max() for s in slices]

@@ -3,8 +3,10 @@
 # ball and a plastic hollow ball (which keeps the dents of its landing), and a stiff cube with a
 # low toughness (0.02) dropped into the saddle between the two balls. Each body is clustered on
 # its own; particle collisions between bodies keep them apart (3 substeps; with 2 the cube's
-# landing breaks it). In the spirit of the reference bunniesCrash.json (several
-# bodies colliding); the bodies here are procedural shapes.
+# landing breaks it). The pile comes to rest within about 2 s: the cube lands whole and stays
+# in the saddle, cradled by the soft ball, and no body sinks into the one it rests on (the
+# plastic shell creeps outwards under the cube's wedge by a few mm/s). In the spirit of the
+# reference bunniesCrash.json (several bodies colliding); the bodies here are procedural shapes.
 name: pile
 description: four bodies with different materials falling onto each other and the ground
 params:
