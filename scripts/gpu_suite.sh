@@ -4,7 +4,9 @@
 # `source .gpuw/2/unpack.sh` (scripts/gpu_stage.sh). Results go to ${RESULTS:-gpu_out}/; when
 # $OUT is set, they are also packed into $OUT/gpu_results.tgz after every stage, so a run cut
 # short still returns what it finished. Stages run most important first, each under a timeout.
-# Usage: scripts/gpu_suite.sh [tests|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
+# Usage: scripts/gpu_suite.sh [tests|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
+#   robots: 16 colliders' share of the step (issue 22), the depth camera (issue 23), the host's
+#   CPU threads at 1, 4 and 16 (issue 21).
 #   launches: the GPU step at its launch count (issue 21, item 4), no tests: every fracture
 #   scene and the elastic bar synchronised and free-running (600 steps after 20; with BASE,
 #   the baseline too), the device operations per step counted on CUDA (`csm_bench launches`,
@@ -127,12 +129,22 @@ if [[ "$what" == node ]]; then
   bench speed_bar_cuda 60 speed --scene bar --device cuda:0 --steps 600 --warmup 20
 fi
 if [[ "$what" == tests || "$what" == all ]]; then
-  stage "CUDA tests"
+  stage "CUDA tests (the GPU code of the latest work first; -v streamed, so a timeout keeps what ran)"
   xd=""; $py -c "import xdist" 2>/dev/null && xd="-n 6"
-  timeout 240 $py -m pytest -q -p no:cacheprovider $xd -k cuda -rfs test/test_solver_oracle.py test/test_solver_physics.py \
-    test/test_solver_degenerate.py test/test_fracture.py test/test_fracture_device.py test/test_interactions.py test/test_solver_graph.py test/test_particle_grid.py test/test_launch_count.py 2>&1 | grep -v '^Module' \
-    | tail -40 | tee "$res/pytest_cuda.txt"
+  timeout 330 $py -m pytest -v -p no:cacheprovider $xd -k cuda -rfE test/test_substep_stages.py test/test_launch_count.py \
+    test/test_solver_oracle.py test/test_contacts.py test/test_step_mirror.py test/test_recovery.py test/test_solver_graph.py \
+    test/test_sensors.py test/test_particle_grid.py test/test_colliders.py test/test_interactions.py \
+    test/test_fracture_device.py test/test_solver_physics.py test/test_fracture.py test/test_scan.py test/test_growth_ahead.py \
+    test/ros/test_ros_staging.py test/ros/test_ros_perception.py test/test_precision.py test/test_solver_degenerate.py \
+    2>&1 | grep -v '^Module' > "$res/pytest_cuda.log"
+  grep -E "FAILED|ERROR" "$res/pytest_cuda.log" | head -30; tail -5 "$res/pytest_cuda.log" | tee "$res/pytest_cuda.txt"
   save
+fi
+if [[ "$what" == robots || "$what" == all ]]; then
+  stage "16 colliders, the depth camera, the CPU threads of this host"
+  bench colliders_cuda 60 colliders --device cuda:0 --count 16 --steps 300
+  bench sensors_heart_cuda 60 sensors --scene broken_heart --device cuda:0 --rounds 4
+  bench threads_cpu 120 threads --scenes broken_heart,projectile_plate_brittle --threads 1,4,16 --steps 100 --warmup 60
 fi
 if [[ "$what" == bench || "$what" == all ]]; then
   stage "kernel times"
