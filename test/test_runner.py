@@ -208,3 +208,38 @@ def test_a_failing_step_stops_the_thread_and_reports(monkeypatch):
         assert r.snapshot.status.startswith("failed")
     finally:
         r.stop()
+
+
+def test_fracture_counts_are_taken_when_a_step_has_arrived_never_waited_for(monkeypatch):
+    """On a GPU a step's results reach the host steps later; reading them earlier waits for the
+    device. The runner counts a step's fractures once its report has arrived, and never makes
+    it wait."""
+    from csm_ros.solver.step.solver import StepReport
+
+    scene = load_scene("bar")
+    sim = build_simulation(scene, scene_params(scene, overrides={"solver.realtime_factor": 0.0}))
+    waited_on, issued = [], []
+
+    def step(*a, **k):
+        def resolve():
+            waited_on.append(threading.current_thread().name)
+            return ["event"], (sim.particle_count, sim.cluster_count, 2)
+        report = StepReport(len(issued) + 1, 0.0, 0.1, resolve=resolve)
+        issued.append(report)
+        return report
+
+    monkeypatch.setattr(sim, "step", step)
+    r = Runner(sim, "bar", outputs=Recorder(), logger=Log(), load_scene=load_scene)
+    r.start()
+    try:
+        assert wait(lambda: len(issued) >= 5)
+        assert r.submit("pause").success
+        assert r.snapshot.fractures_total == 0 and r.snapshot.fragments == 1
+        arrived = list(issued)
+        for report in arrived:  # (what the solver does when a step's row comes in)
+            report._resolved()
+        assert r.submit("step").success
+        assert r.snapshot.fractures_total == len(arrived) and r.snapshot.fragments == 2
+    finally:
+        r.stop()
+    assert "csm_sim" not in waited_on

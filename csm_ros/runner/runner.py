@@ -126,6 +126,7 @@ class Runner:
         self._captures = 0
         self._fractures_total = 0
         self._fragments = 1
+        self._arriving: deque = deque()  # reports of steps whose results are not on the host yet
         self._recoveries = 0
         self._last_recovery: tuple[float, str] | None = None
         self._last_recovery_back = (0.0, 0)  # (simulated seconds [s], steps) the latest recovery went back
@@ -368,6 +369,7 @@ class Runner:
     def _after_restart(self) -> None:
         """After a reset or a scene reload: the counts of the old run end with it."""
         self._fractures_total, self._fragments = 0, 1
+        self._arriving.clear()
         self._restart_pacing()
         self._publish_snapshot()
         self.outputs.restarted(self.sim)
@@ -393,12 +395,23 @@ class Runner:
         if report.recovery is not None:
             self._recovered(report.recovery)
         self._captures += report.launch == "capture"
-        self._fractures_total += len(report.fractures)
-        self._fragments = report.fragment_count
-        self.meter.add_step(sim.time - t_before, report.wall_ms, len(report.fractures))
+        self._arriving.append(report)
+        self.meter.add_step(sim.time - t_before, report.wall_ms, self._count_arrived())
         self._publish_snapshot()
         self.outputs.after_step(sim, report)
         return report
+
+    def _count_arrived(self) -> int:
+        """Fold the fracture counts of the steps whose results have reached the host (on a GPU
+        up to `mirror.MAX_LEAD` steps late; reading one earlier would wait for its step) into
+        the totals; returns how many fractures they had."""
+        n = 0
+        while self._arriving and self._arriving[0].arrived:
+            report = self._arriving.popleft()
+            n += len(report.fractures)
+            self._fragments = report.fragment_count
+        self._fractures_total += n
+        return n
 
     def _recovered(self, recovery) -> None:
         """A step ended non-finite and the simulation went back to its checkpoint: log it, count

@@ -24,7 +24,9 @@ class Snapshot:
         params: the `SimParams` in effect (frozen).
         particles, clusters, fragments: live counts after the step.
         particle_capacity, cluster_capacity: buffer capacities (growth ahead of need).
-        fractures_total: fracture events since the start, the last reset or scene change.
+        fractures_total: fracture events since the start, the last reset or scene change, of the
+            steps whose results have reached the host (on a GPU up to `mirror.MAX_LEAD` steps late);
+            fragments likewise.
         interactions, projectiles, projectiles_expired: the command inbox's interaction counts.
         graph_captures: CUDA graph captures so far (0 on the CPU).
         recoveries: non-finite or runaway states recovered from.

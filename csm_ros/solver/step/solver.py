@@ -89,6 +89,11 @@ class StepReport:
             self._fractures, self._counts = resolve()
 
     @property
+    def arrived(self) -> bool:
+        """Whether the step's results are on the host (reading them then waits for nothing)."""
+        return self._resolve is None
+
+    @property
     def fractures(self) -> list:
         self._resolved()
         return self._fractures
@@ -359,7 +364,10 @@ class Solver:
         if self._fracturing():
             report = StepReport(state.step, state.time, wall_ms, stages=self.pipeline.stages, timings=timings,
                                 launch=launch, resolve=lambda step=state.step: self._step_result(step))
-            self._open_reports[state.step] = weakref.ref(report)
+            if self.fracture.has_result(state.step):
+                report._resolved()  # (its row is in already, on the CPU at once: no wait)
+            else:
+                self._open_reports[state.step] = weakref.ref(report)  # resolved when its row arrives
             return report
         return StepReport(state.step, state.time, wall_ms, stages=self.pipeline.stages, timings=timings,
                           launch=launch, counts=(t.particle_count, t.cluster_count, self.fragment_count))

@@ -275,6 +275,10 @@ class FractureStage:
         if self._resolve_rows is not None:
             self._resolve_rows()
 
+    def has_result(self, step: int) -> bool:
+        """Whether step `step`'s row has been adopted (`result` then waits for nothing)."""
+        return step in self._results
+
     def result(self, step: int) -> dict | None:
         """{"events": [FractureEvent], "counters": int array} of step `step` (waiting for it if
         its row has not been adopted yet); None once it is too old."""
