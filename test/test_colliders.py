@@ -7,6 +7,7 @@ import warnings
 
 import numpy as np
 import pytest
+import warp as wp
 
 from csm_ros.solver import CommandError, Simulation, scene_params
 from csm_ros.solver.commands.interactions import Grip
@@ -15,9 +16,11 @@ from csm_ros.spec.errors import SceneError
 from csm_ros.spec.interactions import validate_interaction
 from factories import box_scene
 
+DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else [])
 
-def make(size=(0.3, 0.2, 0.2), spacing=0.05, clusters=4, **params):
-    scene = box_scene(size=size, spacing=spacing, n_clusters=clusters, params={"solver.device": "cpu", **params})
+
+def make(size=(0.3, 0.2, 0.2), spacing=0.05, clusters=4, device="cpu", **params):
+    scene = box_scene(size=size, spacing=spacing, n_clusters=clusters, params={"solver.device": device, **params})
     return Simulation(scene, scene_params(scene))
 
 
@@ -29,11 +32,12 @@ def momentum(sim):
     return (masses(sim)[:, None] * sim.velocities()).sum(0)
 
 
-def test_impulse_on_a_collider_equals_the_momentum_the_body_lost():
+@pytest.mark.parametrize("device", DEVICES)
+def test_impulse_on_a_collider_equals_the_momentum_the_body_lost(device):
     """A sphere with friction and restitution hits a free body (no gravity, float64): each
     step, the body's momentum change is minus the collider's impulse, to 1e-4 of it; about a
     static collider the same holds for the angular impulse and the body's angular momentum."""
-    sim = make(**{"solver.precision": "float64", "solver.gravity": (0.0, 0.0, 0.0), "solver.substeps": 4})
+    sim = make(device=device, **{"solver.precision": "float64", "solver.gravity": (0.0, 0.0, 0.0), "solver.substeps": 4})
     ball = Collider("sphere", (0.1,), position=(-0.4, 0.02, 0.01), friction=0.3, restitution=0.2)
     sim.control.add("ball", ball)
     dt = sim.params.solver_dt
@@ -264,6 +268,54 @@ def test_pose_updates_keep_the_graph_and_set_changes_recapture():
     assert launches[-1] == "graph" and launches.count("capture") == 1
     sim.control.add("b", Collider("cylinder", (0.2, 0.05), position=(0.0, 2.0, 0.0)))
     assert sim.step().launch == "eager"
+
+
+def quat_about_z(angle):
+    return (0.0, 0.0, math.sin(0.5 * angle), math.cos(0.5 * angle))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_the_step_moves_each_collider_along_its_track(device):
+    """The motion rows the captured step computes on the device (`collider_motion`) hold each
+    collider's poses at the step's start and end as the host interpolates them, the velocities
+    they imply (or the twist in force), the reach and the box around them; a pose without a
+    stamp is reached at the end of the next step, from where the collider was."""
+    sim = make(device=device, **{"solver.gravity": (0.0, 0.0, 0.0), "solver.substeps": 2})
+    far = (3.0, 3.0, 3.0)
+    turning = Collider("box", (0.1, 0.2, 0.3), position=far)
+    sliding = Collider("capsule", (0.1, 0.05), position=(-3.0, 3.0, 3.0))
+    pushed = Collider("sphere", (0.05,), position=(3.0, -3.0, 3.0))
+    for name, c in (("turning", turning), ("sliding", sliding), ("pushed", pushed)):
+        sim.control.add(name, c)
+    sim.step()
+    dt = float(sim.params.solver_dt)
+    stage = sim.solver.collider_stage
+    for k in range(3):
+        t0 = sim.time
+        turning.accept_pose(far, quat_about_z(0.3 * (k + 1)), t0 + 2.5 * dt)  # ahead: part of it per step
+        sliding.accept_pose((-3.0, 3.0 + 0.01 * (k + 1), 3.0), (0.0, 0.0, 0.0, 1.0))  # unstamped: the next step
+        pushed.accept_twist((0.0, 0.0, 0.5), (0.0, 0.0, 0.0), t0)
+        expected = [(c.pose_at(t0), c.pose_at(t0 + dt)) for c in (turning, sliding, pushed)]
+        sim.step()
+        sim.solver.resolve()
+        rows = stage.motion.numpy().astype(np.float64)
+        for i, ((p0, q0), (p1, q1)) in enumerate(expected):
+            if q0 @ q1 < 0.0:
+                q1 = -q1
+            np.testing.assert_allclose(rows[i, 0:3], p0, atol=1e-6)
+            np.testing.assert_allclose(rows[i, 3:7], q0, atol=1e-6)
+            np.testing.assert_allclose(rows[i, 7:10], p1, atol=1e-6)
+            np.testing.assert_allclose(rows[i, 10:14], q1, atol=1e-6)
+        np.testing.assert_allclose(rows[1, 7:10], (-3.0, 3.0 + 0.01 * (k + 1), 3.0), atol=1e-6)
+        np.testing.assert_allclose(rows[1, 14:17], (0.0, 0.01 / dt if k == 0 else 0.01 / dt, 0.0), rtol=1e-4)
+        spin = rows[0, 17:20]
+        angle = 2.0 * math.atan2(rows[0, 12], rows[0, 13]) - 2.0 * math.atan2(rows[0, 5], rows[0, 6])
+        np.testing.assert_allclose(spin, (0.0, 0.0, angle / dt), rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(rows[2, 14:17], (0.0, 0.0, 0.5), atol=1e-6)  # the twist in force
+        assert rows[0, 21] > turning.extent and rows[1, 21] > sliding.extent
+        box = rows[stage.capacity]
+        assert (box[0:3] < np.array([-3.0, -3.0, 3.0])).all() and (box[3:6] > np.array([3.0, 3.0 + 0.01 * (k + 1), 3.0])).all()
+    np.testing.assert_allclose(sliding.pose_at(sim.time)[0], (-3.0, 3.03, 3.0), atol=1e-12)
 
 
 def test_collider_specs_validate():

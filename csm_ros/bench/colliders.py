@@ -8,9 +8,12 @@ particles every step.
 
 The whole-step difference includes what the contacts make the rest of the step do (a body at
 rest skips its strain-limiting passes; one pressed by 16 colliders runs them), so the colliders'
-own cost is measured too: their stage in a profiled pass (the contact kernel of every substep,
-synchronised) plus the host work per step (the pose samples and the motion rows' upload,
-`ColliderStage.prepare`), as a share of the step with colliders.
+own cost is measured too, as a share of the step with colliders: the device work of their
+kernels (on a GPU the kernels' device time from Warp's CUDA activity timing of eager steps,
+which run the kernels a replayed graph runs; on the CPU their stage in a profiled pass) plus
+the simulation thread's host work per step (`ColliderStage.prepare`: the sample rows and their
+upload). Taking the pose samples (`Collider.accept_pose`, on the node's executor thread, not
+the simulation thread) is timed apart.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import warp as wp
 
 from .scene_source import load_bench_scene
 from .speed import build_simulation, profile_stages
@@ -74,16 +78,23 @@ def run_colliders(scene_name: str, device: str, *, count: int, steps: int, warmu
     wrenches = stage.wrenches()
     base_ms, ms = stats["plain"]["median_ms"], stats["colliders"]["median_ms"]
     t1 = with_colliders.time + dt
-    poses_ms = summarize(time_calls(lambda: [c.accept_pose(b, (0.0, 0.0, 0.0, 1.0), t1) for c, b in colliders],
-                                    "cpu", 50))["median_ms"]
+    samples = [(tuple(b), (0.0, 0.0, 0.0, 1.0)) for _, b in colliders]
+    intake_ms = summarize(time_calls(lambda: [c.accept_pose(p, q, t1) for (c, _), (p, q) in zip(colliders, samples)],
+                                     "cpu", 50))["median_ms"]
     substeps = int(with_colliders.params.solver_substeps)
     prepare_ms = summarize(time_calls(lambda: stage.prepare(with_colliders.time, dt, substeps), with_colliders.device,
                                       50))["median_ms"]
     profiled = profile_stages(with_colliders, 20)
-    kernel_ms = profiled["stage_median_ms"].get("colliders", 0.0)
-    own_ms = kernel_ms + prepare_ms + poses_ms
+    if wp.get_device(with_colliders.device).is_cuda:
+        kernel_ms, device_step_ms = device_share(with_colliders, step_with_poses, 10)
+        kernel_source = "device time of the collider kernels (CUDA activity timing)"
+    else:
+        kernel_ms, device_step_ms = profiled["stage_median_ms"].get("colliders", 0.0), None
+        kernel_source = "the colliders stage, profiled"
+    own_ms = kernel_ms + prepare_ms
     return {
-        "colliders_stage_ms": kernel_ms, "prepare_ms": prepare_ms, "poses_ms": poses_ms, "own_ms": own_ms,
+        "colliders_stage_ms": kernel_ms, "kernel_source": kernel_source, "device_step_ms": device_step_ms,
+        "prepare_ms": prepare_ms, "intake_ms": intake_ms, "own_ms": own_ms,
         "own_percent_of_step": 100.0 * own_ms / ms, "profiled": profiled,
         "scene": scene.name, "device": plain.device, "particles": plain.particle_count,
         "clusters": plain.cluster_count, "colliders": count,
@@ -94,6 +105,30 @@ def run_colliders(scene_name: str, device: str, *, count: int, steps: int, warmu
         "launch": with_colliders.solver.step(with_colliders.state).launch,
         "notes": sorted(notes),
     }
+
+
+#: The kernels of the collider stage (`kernels/colliders.py`), by the names Warp's timing gives them.
+COLLIDER_KERNELS = ("collider_motion", "collider_contacts", "count_held", "write_wrench_rows", "grasp_toughness")
+
+
+def device_share(sim, step, steps: int) -> tuple[float, float]:
+    """(device time [ms] of the collider kernels per step, device time of everything per step)
+    over `steps` eager steps of `step` on a CUDA device (the kernels a replayed graph runs)."""
+    use_graph = sim.solver.use_graph
+    sim.solver.use_graph = False
+    try:
+        wp.synchronize_device(sim.device)
+        wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+        for _ in range(int(steps)):
+            step()
+        wp.synchronize_device(sim.device)
+        results = wp.timing_end()
+    finally:
+        sim.solver.use_graph = use_graph
+    # (kernel activities are named "forward kernel <name>_<hash>")
+    own = sum(r.elapsed for r in results
+              if r.name.startswith("forward kernel ") and r.name[15:].rsplit("_", 1)[0] in COLLIDER_KERNELS)
+    return own / steps, sum(r.elapsed for r in results) / steps
 
 
 def add_arguments(p) -> None:
@@ -119,8 +154,10 @@ def main(args) -> int:
               f"p99 {t['p99_ms']:.3f}  max {t['max_ms']:.3f} ms  ({t['count']} steps)")
     print(f"  median difference: +{r['overhead_ms']:.3f} ms ({r['overhead_percent']:+.1f} % of the step without)")
     print(f"  the colliders' own work: {r['own_ms']:.3f} ms = {r['own_percent_of_step']:.1f} % of the step "
-          f"(contact kernels {r['colliders_stage_ms']:.3f} ms profiled, motion upload {r['prepare_ms']:.3f} ms, "
-          f"{r['colliders']} pose samples {r['poses_ms']:.3f} ms)")
+          f"({r['kernel_source']} {r['colliders_stage_ms']:.3f} ms"
+          + (f" of {r['device_step_ms']:.3f} ms device time per step" if r["device_step_ms"] else "")
+          + f"; the sample upload {r['prepare_ms']:.3f} ms on the simulation thread)")
+    print(f"  taking {r['colliders']} pose samples (the executor thread): {r['intake_ms']:.3f} ms")
     if args.json:
         with open(args.json, "w", encoding="utf-8") as f:
             json.dump(r, f, indent=2)

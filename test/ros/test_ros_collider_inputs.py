@@ -85,7 +85,7 @@ def test_a_collider_on_tf_follows_its_frame_and_bad_lookups_are_counted():
     np.testing.assert_allclose(o, q, atol=1e-12)
     # the stage drives the device rows with it: the motion row's end position is the frame's
     stage = sim.solver.collider_stage
-    np.testing.assert_allclose(stage._motion_views[0][stage.names.index("link"), 7:10], (0.2, 1.0, 0.0), atol=1e-6)
+    np.testing.assert_allclose(stage.motion.numpy()[stage.names.index("link"), 7:10], (0.2, 1.0, 0.0), atol=1e-6)
     tf.set("link", (0.0, 1.0, 0.0), t=sim.time + 1000.0)  # far in the future
     reasons = poll_tf(sim.control.of_type(Collider), lookup, "world", taken)
     assert link.refused["future"] == 1 and any("link (tf)" in r for r in reasons)

@@ -5,11 +5,17 @@ MoveIt's collision objects use) in its own frame, whose pose in the simulation f
 pose samples (`Collider.accept_pose`: a geometry_msgs/PoseStamped per collider on the node).
 Colliders are named interactions of the `Control` (added, replaced and removed like planes);
 their poses and grasp flags change without changing the interaction set, so the captured step
-stays valid: `ColliderStage.prepare` writes each step's start and end poses into one
-preallocated device array before the step, and the captured kernels read it.
+stays valid: before each step `ColliderStage.prepare` writes every collider's track (the segment
+between its last two samples), the twist in force and the grasp flag into a pinned buffer that
+is copied asynchronously to a preallocated device array, and the captured step itself turns
+them into the step's start and end poses, velocities and broad-phase bounds
+(`kernels.colliders.collider_motion`): the host does no per-collider arithmetic per step.
 
 Motion: the pose at simulated time t interpolates the last two accepted samples (linear in
-position, normalised linear in orientation) and holds the newest after its stamp. A step moves
+position, normalised linear in orientation) and holds the newest after its stamp. A sample
+without a stamp, or stamped no later than the newest one and the current time (a late
+sample), is reached at the end of the next step from where the collider is then, so a late
+pose stream still moves the collider with a velocity instead of making it jump. A step moves
 a collider from its pose at the step's start to its pose at the step's end with the constant
 velocity that implies; substeps see the interpolated pose (`kernels/colliders.py`).
 
@@ -44,7 +50,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from csm_ros.solver.data.precision import numpy_scalar
+from csm_ros.solver.kernels.reductions import launch_per_cluster
 from csm_ros.solver.step import host_threads
 from csm_ros.solver.step.mirror import MIRROR_ROWS
 
@@ -66,6 +72,10 @@ ARRIVED_KEPT = 2 * MIRROR_ROWS
 #: farthest point stays within `SUBSTEP_TURN_LIMIT` thinnest half-sizes (the path between the
 #: substep's poses is taken straight); past either a warning is logged once per collider.
 SUBSTEP_MOTION_LIMIT = 16.0
+#: `Collider.track`: the stamps [s] of the segment's first and second pose, then each pose's
+#: position [m] and quaternion (xyzw) at these offsets
+T_A, T_B, P_A, Q_A, P_B, Q_B = 0, 1, 2, 5, 9, 12
+TRACK_COLUMNS = 16
 SUBSTEP_TURN_LIMIT = 1.0
 
 
@@ -169,30 +179,42 @@ class Collider:
             self.size = half_size(self.shape, self.dimensions)
             self.extent = extent(self.shape, self.dimensions)
             self.thinnest = thinnest(self.shape, self.dimensions)
-        #: accepted samples, oldest first: (time [s], position, orientation); at most two kept
-        self.samples = [(-math.inf, self.position.copy(), self.orientation.copy())]
+        #: the motion: the segment between the last two accepted samples, `TRACK_COLUMNS` floats
+        #: (replaced whole by `accept_pose`, perhaps on another thread; read by the stage's `prepare`)
+        start = (*self.position.tolist(), *self.orientation.tolist())
+        self.track = (-math.inf, -math.inf, *start, *start)
         self.accepted = 0
         self.now = 0.0  # simulated time of the last step boundary [s] (set by the stage)
+        self.step_dt = 0.0  # step and substep length of the last step [s] (set by the stage)
+        self.substep = 0.0
         self.warned_fast = False
 
     # -- commands ------------------------------------------------------------------------------
     def accept_pose(self, position, orientation, stamp: float | None = None, frame: str | None = None) -> None:
-        """Take a pose sample (simulation frame, at simulated time `stamp` [s]; None: reach it
-        at the end of the next step). Raises `PoseRefused` (and counts it) when refused."""
+        """Take a pose sample (simulation frame, at simulated time `stamp` [s]; None, or a stamp
+        not ahead of the collider's newest sample and of now: reach it at the end of the next
+        step, from where the collider is now). Raises `PoseRefused` (and counts it) when
+        refused. Warns once when the motion is faster than the swept test follows."""
         try:
             p, q, t = self._check(position, orientation, stamp, frame)
         except PoseRefused as exc:
             self.refused[exc.reason] += 1
             raise
-        t = self.now if t is None else t
-        t_prev = max(self.samples[-1][0], self.now)
-        p_prev, q_prev = self.pose_at(t_prev)
-        if float(q @ q_prev) < 0.0:  # the same rotation, on the interpolation's side
-            q = -q
-        # from the pose it has now (or at the newest sample, if that is ahead) to the new one;
-        # a stamp not ahead of it is reached at the end of the next step
-        self.samples = [(t_prev, p_prev, q_prev), (t, p, q)] if t > t_prev else [(t, p, q)]
+        track = self.track
+        t_prev = max(track[T_B], self.now)
+        if t is not None and t > t_prev:  # from its pose then (its newest sample's) to the new one
+            p_prev, q_prev = track[P_B:P_B + 3], track[Q_B:Q_B + 4]
+            duration = t - t_prev
+        else:  # unstamped or not ahead: from its pose now, reached at the end of the next step
+            p_now, q_now = self.pose_at(self.now)
+            p_prev, q_prev = tuple(p_now.tolist()), tuple(q_now.tolist())
+            t_prev, t, duration = self.now, self.now + self.step_dt, self.step_dt
+        dot = sum(a * b for a, b in zip(q, q_prev))
+        if dot < 0.0:  # the same rotation, on the interpolation's side
+            q, dot = tuple(-v for v in q), -dot
+        self.track = (t_prev, t, *p_prev, *q_prev, *p, *q)
         self.accepted += 1
+        self._warn_if_fast(math.dist(p, p_prev), 2.0 * math.acos(min(1.0, dot)), duration)
 
     def _check(self, position, orientation, stamp, frame):
         """(position, unit quaternion, stamp or None) of a valid sample; else `PoseRefused`."""
@@ -215,13 +237,13 @@ class Collider:
             raise PoseRefused("unknown_frame", f"pose: frame '{frame}' is not '{self.parent_frame}' "
                                                "(no transform to it)")
         if t is not None:
-            if t < self.samples[-1][0]:
+            if t < self.track[T_B]:
                 raise PoseRefused("out_of_order", f"pose: stamp {t:.6f} s is older than the last accepted "
-                                                  f"{self.samples[-1][0]:.6f} s")
+                                                  f"{self.track[T_B]:.6f} s")
             if t > self.now + self.max_future:
                 raise PoseRefused("future", f"pose: stamp {t:.6f} s is more than {self.max_future:g} s after "
                                             f"the simulated time {self.now:.6f} s")
-        return np.array((px, py, pz)), np.array((qx / n, qy / n, qz / n, qw / n)), t
+        return (px, py, pz), (qx / n, qy / n, qz / n, qw / n), t
 
     def accept_twist(self, linear, angular, stamp: float | None = None, frame: str | None = None) -> None:
         """Take a twist sample: the linear velocity [m/s] of the collider frame's origin and its
@@ -273,16 +295,32 @@ class Collider:
 
     # -- motion --------------------------------------------------------------------------------
     def pose_at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """(position [m], unit quaternion xyzw) at simulated time t [s]."""
-        samples = self.samples  # (replaced whole by `accept_pose`, perhaps on another thread)
-        (ta, pa, qa), (tb, pb, qb) = samples[0], samples[-1]
-        if len(samples) == 1 or t >= tb:
+        """(position [m], unit quaternion xyzw) at simulated time t [s] (the host's copy of
+        what `kernels.colliders.track_pose` computes on the device for the step)."""
+        track = self.track  # (replaced whole by `accept_pose`, perhaps on another thread)
+        pa, qa = np.array(track[P_A:P_A + 3]), np.array(track[Q_A:Q_A + 4])
+        pb, qb = np.array(track[P_B:P_B + 3]), np.array(track[Q_B:Q_B + 4])
+        if t >= track[T_B]:
             return pb, qb
-        if t <= ta:
+        if t <= track[T_A]:
             return pa, qa
-        a = (t - ta) / (tb - ta)
+        a = (t - track[T_A]) / (track[T_B] - track[T_A])
         q = (1.0 - a) * qa + a * qb
         return (1.0 - a) * pa + a * pb, q / np.linalg.norm(q)
+
+    def _warn_if_fast(self, distance: float, turn: float, duration: float) -> None:
+        """Warn once when a segment moves `distance` [m] and turns `turn` [rad] in `duration`
+        [s] faster than the swept test follows at the substep length of the last step."""
+        h = self.substep
+        if self.warned_fast or h <= 0.0 or duration <= 0.0:
+            return
+        move, sweep = distance / duration * h, turn / duration * h * self.extent
+        if move > SUBSTEP_MOTION_LIMIT * self.thinnest or sweep > SUBSTEP_TURN_LIMIT * self.thinnest:
+            self.warned_fast = True
+            warnings.warn(f"collider '{self.frame_id or self.shape}' moves {move:.3g} m and turns {sweep:.3g} m per "
+                          f"substep, past what the swept test follows ({SUBSTEP_MOTION_LIMIT:g} and "
+                          f"{SUBSTEP_TURN_LIMIT:g} x its thinnest half-size {self.thinnest:.3g} m): thin bodies may "
+                          "pass through it (raise solver.substeps or slow it down)", RuntimeWarning, stacklevel=3)
 
 
 def collider_from_spec(spec: dict) -> Collider:
@@ -292,38 +330,6 @@ def collider_from_spec(spec: dict) -> Collider:
                     spec["parent_frame"], bool(spec["grasp"]), float(spec["friction"]),
                     float(spec["restitution"]), float(spec["max_future"]), spec.get("vertices"),
                     spec.get("triangles"), spec.get("pose_source", "topic"))
-
-
-def angular_velocity(q0: np.ndarray, q1: np.ndarray, dt: float) -> np.ndarray:
-    """Constant angular velocity [rad/s] (world frame) turning q0 into q1 in dt [s]."""
-    x0, y0, z0, w0 = q0
-    x1, y1, z1, w1 = q1
-    # q1 * conj(q0)
-    w = w1 * w0 + x1 * x0 + y1 * y0 + z1 * z0
-    v = np.array([-w1 * x0 + x1 * w0 - y1 * z0 + z1 * y0,
-                  -w1 * y0 + y1 * w0 - z1 * x0 + x1 * z0,
-                  -w1 * z0 + z1 * w0 - x1 * y0 + y1 * x0])
-    if w < 0.0:
-        w, v = -w, -v
-    s = float(np.linalg.norm(v))
-    if s < 1e-15:
-        return np.zeros(3)
-    return (2.0 * math.atan2(s, w) / dt) * v / s
-
-
-def angular_velocities(q0: np.ndarray, q1: np.ndarray, dt: float) -> np.ndarray:
-    """`angular_velocity` of rows of quaternions [n, 4] -> [n, 3]."""
-    x0, y0, z0, w0 = q0.T
-    x1, y1, z1, w1 = q1.T
-    w = w1 * w0 + x1 * x0 + y1 * y0 + z1 * z0
-    v = np.stack([-w1 * x0 + x1 * w0 - y1 * z0 + z1 * y0,
-                  -w1 * y0 + y1 * w0 - z1 * x0 + x1 * z0,
-                  -w1 * z0 + z1 * w0 - x1 * y0 + y1 * x0], axis=-1)
-    flip = np.where(w < 0.0, -1.0, 1.0)
-    w, v = w * flip, v * flip[:, None]
-    s = np.linalg.norm(v, axis=1)
-    scale = np.divide(2.0 * np.arctan2(s, w) / dt, s, out=np.zeros_like(s), where=s > 1e-15)
-    return v * scale[:, None]
 
 
 def rotate_inv(q: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -381,9 +387,8 @@ class ColliderStage:
         self._allocate_particles()
         self._state_id = None
         self._dt = None
-        self._end_orientation: list[np.ndarray] = []
-        self._motion_turn = 0  # the pinned motion buffer the next `prepare` fills
-        self._in_flight: deque = deque()  # (step, end time, dt, names, end orientations, ring, host view)
+        self._sample_turn = 0  # the pinned sample buffer the next `prepare` fills
+        self._in_flight: deque = deque()  # (step, end time, dt, names, ring, host view)
         self._arrived: deque = deque(maxlen=ARRIVED_KEPT)  # StepWrenches not taken yet, oldest first
         self.latest: StepWrenches | None = None  # the newest step whose wrenches arrived
 
@@ -394,14 +399,15 @@ class ColliderStage:
     def _allocate_colliders(self, capacity: int) -> None:
         d, real = self.model.device, self.model.precision.real
         self.capacity = capacity
-        # one row per collider and one for the box around their motion
+        # one row per collider and one for the box around their motion (the step's times)
         self.motion = wp.zeros((capacity + 1, self.kernels.MOTION_COLUMNS), dtype=real, device=d)
+        self.samples = wp.zeros((capacity + 1, self.kernels.SAMPLE_COLUMNS), dtype=wp.float64, device=d)
         pinned = wp.get_device(d).is_cuda
-        # pinned sources of the motion upload, used in turn: a step's copy may still be queued
+        # pinned sources of the sample upload, used in turn: a step's copy may still be queued
         # (the host runs up to MAX_LEAD steps ahead) when the next step's rows are written
-        self._motion_host = [wp.zeros((capacity + 1, self.kernels.MOTION_COLUMNS), dtype=real, device="cpu",
+        self._sample_host = [wp.zeros((capacity + 1, self.kernels.SAMPLE_COLUMNS), dtype=wp.float64, device="cpu",
                                       pinned=pinned) for _ in range(MIRROR_ROWS if pinned else 1)]
-        self._motion_views = [h.numpy() for h in self._motion_host]  # (NumPy views, made once)
+        self._sample_views = [h.numpy() for h in self._sample_host]  # (NumPy views, made once)
         self.impulse = wp.zeros(capacity, dtype=wp.vec3d, device=d)
         self.moment = wp.zeros(capacity, dtype=wp.vec3d, device=d)
         self.touching = wp.zeros(capacity, dtype=int, device=d)
@@ -450,7 +456,6 @@ class ColliderStage:
                       outputs=[self.grasp_slot])
         self.names, self.items = names, items
         self._extent = np.array([c.extent for c in items])
-        self._thinnest = np.array([c.thinnest for c in items])
         self._meshes = {id(c): self._meshes[id(c)] if id(c) in getattr(self, "_meshes", {}) else self._mesh_of(c)
                         for c in items if c.shape == "mesh"}
         grown = False
@@ -470,50 +475,27 @@ class ColliderStage:
                                         device=self.model.device))
 
     def prepare(self, t0: float, dt: float, substeps: int) -> None:
-        """Write the step's motion rows (start and end poses, velocities, grasp flags, reach)
-        and the box around everything the colliders sweep in the step (the row after the
-        last collider) into the device array the captured kernels read."""
+        """Write the step's sample rows (every collider's track, twist in force, grasp flag and
+        extent, and the step's start time t0 [s], length dt [s] and substep length) into the
+        pinned buffer whose copy the captured step's `collider_motion` turns into motion rows."""
         self._dt = dt
         n, h = len(self.items), dt / substeps
-        poses = np.empty((n, 2, 7))
+        k = self._sample_turn % len(self._sample_host)
+        self._sample_turn += 1
+        host, view = self._sample_host[k], self._sample_views[k]
+        if n:
+            view[:n, :TRACK_COLUMNS] = [c.track for c in self.items]
+            view[:n, self.kernels.S_TWIST] = 0.0
+            view[:n, self.kernels.S_GRASP] = [c.grasp for c in self.items]
+            view[:n, self.kernels.S_EXTENT] = self._extent
         for i, c in enumerate(self.items):
-            c.now = t0
-            poses[i, 0, :3], poses[i, 0, 3:] = c.pose_at(t0)
-            poses[i, 1, :3], poses[i, 1, 3:] = c.pose_at(t0 + dt)
-        p0, q0, p1, q1 = poses[:, 0, :3], poses[:, 0, 3:], poses[:, 1, :3], poses[:, 1, 3:]
-        q1 = np.where((np.einsum("ij,ij->i", q0, q1) < 0.0)[:, None], -q1, q1)
-        lin = (p1 - p0) / dt
-        ang = angular_velocities(q0, q1, dt)
-        speed, spin = np.linalg.norm(lin, axis=1), np.linalg.norm(ang, axis=1)
-        reach = self._extent * (1.0 + spin * h) + speed * h + 1e-6
-        rows = np.zeros((self.capacity + 1, self.kernels.MOTION_COLUMNS), np.float64)
-        rows[:n, 0:3], rows[:n, 3:7], rows[:n, 7:10], rows[:n, 10:14] = p0, q0, p1, q1
-        rows[:n, 14:17], rows[:n, 17:20], rows[:n, 21] = lin, ang, reach
-        for i, c in enumerate(self.items):  # the surface velocity of a collider with a twist in force
+            c.now, c.step_dt, c.substep = t0, dt, h
             twist = c.twist_at(t0 + dt) if c.twists else None
-            if twist is not None:
-                rows[i, 14:17], rows[i, 17:20] = twist
-        rows[:n, 20] = [1.0 if c.grasp else 0.0 for c in self.items]
-        if n:  # (a particle outside this box touches no collider in the step)
-            rows[self.capacity, 0:3] = np.minimum(p0, p1).min(0) - (self._extent + speed * h).max() - 1e-6
-            rows[self.capacity, 3:6] = np.maximum(p0, p1).max(0) + (self._extent + speed * h).max() + 1e-6
-        self._end_orientation = list(q1)
-        fast = (speed * h > SUBSTEP_MOTION_LIMIT * self._thinnest) | \
-            (spin * h * self._extent > SUBSTEP_TURN_LIMIT * self._thinnest)
-        for i in np.flatnonzero(fast):
-            c = self.items[i]
-            if not c.warned_fast:
-                c.warned_fast = True
-                warnings.warn(f"collider '{self.names[i]}' moves {speed[i] * h:.3g} m and turns "
-                              f"{spin[i] * h * self._extent[i]:.3g} m per substep, past what the swept test "
-                              f"follows ({SUBSTEP_MOTION_LIMIT:g} and {SUBSTEP_TURN_LIMIT:g} x its thinnest "
-                              f"half-size {self._thinnest[i]:.3g} m): thin bodies may pass through it (raise "
-                              "solver.substeps or slow it down)", RuntimeWarning, stacklevel=4)
-        k = self._motion_turn % len(self._motion_host)
-        self._motion_turn += 1
-        host, view = self._motion_host[k], self._motion_views[k]
-        view[:] = rows.astype(numpy_scalar(host.dtype))
-        wp.copy(self.motion, host)
+            if twist is not None:  # (the surface velocity of a collider with a twist in force)
+                s = self.kernels.S_TWIST_LIN
+                view[i, self.kernels.S_TWIST], view[i, s:s + 3], view[i, s + 3:s + 6] = 1.0, *twist
+        view[self.capacity, 0:3] = (t0, dt, h)
+        wp.copy(self.samples, host)
 
     def advance(self, t1: float) -> None:
         for c in self.items:
@@ -521,10 +503,9 @@ class ColliderStage:
 
     # -- inside the captured step --------------------------------------------------------------
     def begin_step(self) -> None:
-        self.impulse.zero_()
-        self.moment.zero_()
-        self.touching.zero_()
-        self.held.zero_()
+        m = self.model
+        launch_per_cluster(self.kernels.collider_motion, 1, device=m.device, inputs=[self.samples, len(self.items)],
+                           outputs=[self.motion, self.impulse, self.moment, self.touching, self.held])
 
     def run(self, solver, state, sub: int, n_sub: int) -> None:
         m, t = self.model, state.topology
@@ -550,7 +531,7 @@ class ColliderStage:
                             inputs=[state.topology.active, self.grasp_slot], outputs=[self.held])
         host_threads.launch(self.kernels.write_wrench_rows, dim=self.capacity, device=m.device,
                             inputs=[step_counter, len(self.items), MIRROR_ROWS, self.impulse, self.moment,
-                                    self.touching, self.held],
+                                    self.touching, self.held, self.motion],
                             outputs=[self.wrench_ring])
         wp.copy(self._wrench_host, self.wrench_ring)
 
@@ -558,8 +539,8 @@ class ColliderStage:
     def submitted(self, step: int, time: float) -> None:
         """The step `step` (ending at simulated time `time` [s]) was launched with this collider
         set: remember what its wrench rows need to become `Wrench`es."""
-        self._in_flight.append((int(step), float(time), self._dt, list(self.names), list(self._end_orientation),
-                                self.wrench_ring, self._wrench_view))
+        self._in_flight.append((int(step), float(time), self._dt, list(self.names), self.wrench_ring,
+                                self._wrench_view))
 
     def adopt(self, step: int) -> None:
         """The step mirror's row of `step` arrived (so did the step's wrench copy): read the
@@ -568,11 +549,14 @@ class ColliderStage:
             self._in_flight.popleft()
         if not self._in_flight or self._in_flight[0][0] != step:
             return
-        _, time, dt, names, orientations, _, view = self._in_flight.popleft()
+        _, time, dt, names, _, view = self._in_flight.popleft()
         rows = view[step % MIRROR_ROWS, :len(names)]
         if len(names) and not (rows[:, self.kernels.W_STEP] == step).all():
             raise RuntimeError(f"collider wrench rows of step {step} were overwritten before the host read them")
-        wrenches = {name: Wrench(rows[i, 1:4].copy(), rows[i, 4:7].copy(), rows[i, 7], rows[i, 8], dt, orientations[i])
+        k = self.kernels
+        wrenches = {name: Wrench(rows[i, k.W_IMPULSE:k.W_IMPULSE + 3].copy(), rows[i, k.W_MOMENT:k.W_MOMENT + 3].copy(),
+                                 rows[i, k.W_TOUCHING], rows[i, k.W_HELD], dt,
+                                 rows[i, k.W_ORIENTATION:k.W_ORIENTATION + 4].copy())
                     for i, name in enumerate(names)}
         self.latest = StepWrenches(step, time, wrenches)
         self._arrived.append(self.latest)

@@ -25,6 +25,7 @@ import warp as wp
 
 from .active import CLUSTERS, PARTICLES
 from .contact import contact_velocity
+from .reductions import block_max
 
 COLLIDER_SPHERE = wp.constant(0)
 COLLIDER_CAPSULE = wp.constant(1)
@@ -48,14 +49,35 @@ M_GRASP = wp.constant(20)
 M_REACH = wp.constant(21)
 MOTION_COLUMNS = 22
 
+#: Columns of a sample row (float64, written by the host before each step, `ColliderStage.prepare`):
+#: the collider's track (`contact.colliders.Collider.track`: stamps [s] of the segment's first and
+#: second pose, then each pose's position [m] and quaternion xyzw), whether a twist is in force (1)
+#: and its linear [m/s] and angular [rad/s] velocity, the grasp flag, the collider's extent [m].
+#: The row after the last collider slot holds the step's start time [s], length [s] and substep
+#: length [s] (columns 0, 1, 2).
+S_TA = wp.constant(0)
+S_TB = wp.constant(1)
+S_PA = wp.constant(2)
+S_QA = wp.constant(5)
+S_PB = wp.constant(9)
+S_QB = wp.constant(12)
+S_TWIST = wp.constant(16)
+S_TWIST_LIN = wp.constant(17)
+S_TWIST_ANG = wp.constant(20)
+S_GRASP = wp.constant(23)
+S_EXTENT = wp.constant(24)
+SAMPLE_COLUMNS = 25
+
 #: Columns of a wrench row (float64): step index, impulse xyz [N s], moment xyz [N m s] (world
-#: frame, about the collider frame's origin), touching particles, held particles.
+#: frame, about the collider frame's origin), touching particles, held particles, the collider's
+#: orientation xyzw at the step's end (the frame its local wrench is expressed in).
 W_STEP = wp.constant(0)
 W_IMPULSE = wp.constant(1)
 W_MOMENT = wp.constant(4)
 W_TOUCHING = wp.constant(7)
 W_HELD = wp.constant(8)
-WRENCH_COLUMNS = 9
+W_ORIENTATION = wp.constant(9)
+WRENCH_COLUMNS = 13
 
 #: Sphere-tracing steps of the swept test and the distance [m] at which a step counts as on the surface.
 SWEEP_STEPS = wp.constant(32)
@@ -146,6 +168,127 @@ def collider_pose(motion: wp.array2d(dtype=float), k: int, a: float):
     c = (1.0 - a) * motion_vec(motion, k, M_P0) + a * motion_vec(motion, k, M_P1)
     q = wp.normalize((1.0 - a) * motion_quat(motion, k, M_Q0) + a * motion_quat(motion, k, M_Q1))
     return c, q
+
+
+@wp.func
+def sample_vec(samples: wp.array2d(dtype=wp.float64), k: int, col: int):
+    return wp.vec3d(samples[k, col], samples[k, col + 1], samples[k, col + 2])
+
+
+@wp.func
+def sample_quat(samples: wp.array2d(dtype=wp.float64), k: int, col: int):
+    return wp.quatd(samples[k, col], samples[k, col + 1], samples[k, col + 2], samples[k, col + 3])
+
+
+@wp.func
+def track_pose(samples: wp.array2d(dtype=wp.float64), k: int, t: wp.float64):
+    """(position [m], unit quaternion) of collider k's track at simulated time t [s]: its first
+    pose before the segment, its second after it, linear in position and normalised linear in
+    orientation between them (`contact.colliders.Collider.pose_at`)."""
+    ta = samples[k, S_TA]
+    tb = samples[k, S_TB]
+    if t >= tb:
+        return sample_vec(samples, k, S_PB), sample_quat(samples, k, S_QB)
+    if t <= ta:
+        return sample_vec(samples, k, S_PA), sample_quat(samples, k, S_QA)
+    a = (t - ta) / (tb - ta)
+    one = wp.float64(1.0)
+    p = (one - a) * sample_vec(samples, k, S_PA) + a * sample_vec(samples, k, S_PB)
+    q = wp.normalize((one - a) * sample_quat(samples, k, S_QA) + a * sample_quat(samples, k, S_QB))
+    return p, q
+
+
+@wp.func
+def turn_rate(q0: wp.quatd, q1: wp.quatd, dt: wp.float64):
+    """Constant angular velocity [rad/s] (world frame) turning q0 into q1 (xyzw) in dt [s]."""
+    w = q1[3] * q0[3] + q1[0] * q0[0] + q1[1] * q0[1] + q1[2] * q0[2]  # q1 conj(q0)
+    v = wp.vec3d(-q1[3] * q0[0] + q1[0] * q0[3] - q1[1] * q0[2] + q1[2] * q0[1],
+                 -q1[3] * q0[1] + q1[1] * q0[3] - q1[2] * q0[0] + q1[0] * q0[2],
+                 -q1[3] * q0[2] + q1[2] * q0[3] - q1[0] * q0[1] + q1[1] * q0[0])
+    if w < wp.float64(0.0):
+        w = -w
+        v = -v
+    s = wp.length(v)
+    if s < wp.float64(1.0e-15):
+        return wp.vec3d(wp.float64(0.0))
+    return (wp.float64(2.0) * wp.atan2(s, w) / dt / s) * v
+
+
+@wp.func
+def put_vec(motion: wp.array2d(dtype=float), k: int, col: int, v: wp.vec3d):
+    for i in range(3):
+        motion[k, col + i] = float(v[i])
+
+
+@wp.kernel
+def collider_motion(
+    samples: wp.array2d(dtype=wp.float64),
+    count: int,
+    # outputs
+    motion: wp.array2d(dtype=float),
+    impulse: wp.array(dtype=wp.vec3d),
+    moment: wp.array(dtype=wp.vec3d),
+    touching: wp.array(dtype=int),
+    held: wp.array(dtype=int),
+):
+    """Start of a step (inside the captured step; one block, `reductions.launch_per_cluster`
+    with one "cluster", its lanes over the collider slots): every collider's motion row from
+    its sample row (start and end poses of its track at the step's start and end, the end
+    orientation on the start's side, the velocities they imply or its twist, the grasp flag,
+    the reach: extent (1 + spin h) + speed h), then the box row around what they all sweep
+    (columns M_*; the times from the sample row after the last slot); the step's sums
+    (impulse, moment, touching and held counts) start at zero for every slot."""
+    _block, lane = wp.tid()
+    box = motion.shape[0] - 1
+    t0 = samples[box, 0]
+    dt = samples[box, 1]
+    h = samples[box, 2]
+    big = float(1.0e30)
+    lo = wp.vec3(big)
+    hi = wp.vec3(-big)
+    margin = float(0.0)
+    k = lane
+    while k < impulse.shape[0]:
+        impulse[k] = wp.vec3d(wp.float64(0.0))
+        moment[k] = wp.vec3d(wp.float64(0.0))
+        touching[k] = 0
+        held[k] = 0
+        if k < count:
+            p0, q0 = track_pose(samples, k, t0)
+            p1, q1 = track_pose(samples, k, t0 + dt)
+            if wp.dot(q0, q1) < wp.float64(0.0):
+                q1 = -q1
+            lin = (p1 - p0) / dt
+            ang = turn_rate(q0, q1, dt)
+            extent = samples[k, S_EXTENT]
+            speed = wp.length(lin)
+            reach = extent * (wp.float64(1.0) + wp.length(ang) * h) + speed * h + wp.float64(1.0e-6)
+            if samples[k, S_TWIST] != wp.float64(0.0):  # the surface velocity of a twist in force
+                lin = sample_vec(samples, k, S_TWIST_LIN)
+                ang = sample_vec(samples, k, S_TWIST_ANG)
+            put_vec(motion, k, M_P0, p0)
+            put_vec(motion, k, M_P1, p1)
+            for i in range(4):
+                motion[k, M_Q0 + i] = float(q0[i])
+                motion[k, M_Q1 + i] = float(q1[i])
+            put_vec(motion, k, M_LIN, lin)
+            put_vec(motion, k, M_ANG, ang)
+            motion[k, M_GRASP] = float(samples[k, S_GRASP])
+            motion[k, M_REACH] = float(reach)
+            lo = wp.min(lo, wp.vec3(wp.min(p0, p1)))
+            hi = wp.max(hi, wp.vec3(wp.max(p0, p1)))
+            margin = wp.max(margin, float(extent + speed * h))
+        k += wp.block_dim()
+    # (every lane reaches every reduction)
+    lo = -wp.vec3(block_max(-lo[0]), block_max(-lo[1]), block_max(-lo[2]))
+    hi = wp.vec3(block_max(hi[0]), block_max(hi[1]), block_max(hi[2]))
+    pad = wp.vec3(block_max(margin) + float(1.0e-6))
+    if lane == 0 and count > 0:  # (a particle outside this box touches no collider in the step)
+        lo = lo - pad
+        hi = hi + pad
+        for i in range(3):
+            motion[box, i] = lo[i]
+            motion[box, 3 + i] = hi[i]
 
 
 @wp.func
@@ -317,6 +460,7 @@ def write_wrench_rows(
     moment: wp.array(dtype=wp.vec3d),
     touching: wp.array(dtype=int),
     held: wp.array(dtype=int),
+    motion: wp.array2d(dtype=float),
     # outputs
     ring: wp.array3d(dtype=wp.float64),
 ):
@@ -336,3 +480,5 @@ def write_wrench_rows(
         ring[r, k, W_MOMENT + i] = a[i]
     ring[r, k, W_TOUCHING] = wp.float64(touching[k])
     ring[r, k, W_HELD] = wp.float64(held[k])
+    for i in range(4):
+        ring[r, k, W_ORIENTATION + i] = wp.float64(motion[k, M_Q1 + i])
