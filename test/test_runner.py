@@ -243,3 +243,33 @@ def test_fracture_counts_are_taken_when_a_step_has_arrived_never_waited_for(monk
     finally:
         r.stop()
     assert "csm_sim" not in waited_on
+
+
+def test_arrivals_are_taken_in_order_and_only_once_arrived():
+    """`Arrivals` hands out reports oldest first up to the first not yet arrived (reading it
+    would wait for the device), and all of them when asked to wait (paused)."""
+    from csm_ros.runner.arrivals import Arrivals
+    from csm_ros.solver.step.solver import StepReport
+
+    waited = []
+
+    def report(step):
+        def resolve():
+            waited.append(step)
+            return [f"event {step}"], (1, 1, 1)
+        return StepReport(step, 0.1 * step, 0.1, resolve=resolve)
+
+    arrivals = Arrivals()
+    reports = [report(k) for k in range(1, 5)]
+    for r in reports:
+        arrivals.add(r)
+    assert arrivals.take() == [] and waited == []
+    reports[0]._resolved()
+    reports[2]._resolved()  # (arrived out of order: still taken after the second)
+    assert arrivals.take() == [reports[0]] and len(arrivals) == 3
+    reports[1]._resolved()
+    assert arrivals.take() == [reports[1], reports[2]] and waited == [1, 3, 2]
+    assert arrivals.take(wait=True) == [reports[3]] and [e for r in reports for e in r.fractures][-1] == "event 4"
+    arrivals.add(report(5))
+    arrivals.clear()
+    assert len(arrivals) == 0 and arrivals.take(wait=True) == []

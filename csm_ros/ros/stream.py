@@ -24,6 +24,7 @@ from csm_ros.ros.camera import CameraOutput, camera_transform
 from csm_ros.ros.pointcloud import (FRAGMENT_PALETTE, POINT_LAYOUTS, fracture_events_to_cloud, narrow_points,
                                     packed_points_to_cloud)
 from csm_ros.ros.staging import CloudStaging
+from csm_ros.runner.arrivals import Arrivals
 from csm_ros.runner.pacing import SimTimeGate
 from csm_ros.solver.commands.interactions import BarrierPlane, Cylinder, Grip, Projectile
 from csm_ros.solver.sensors.surface import SurfaceSelector
@@ -95,6 +96,7 @@ class StreamPublishers:
         self._cloud_msg = None  # the points message, made once and filled again every cloud
         self._marker_ids = {mk.NS_PLANES: 0, mk.NS_PROJECTILES: 0, mk.NS_CYLINDERS: 0}
         self._fracture_marker_id = 0
+        self._arriving = Arrivals()  # step reports whose fractures are not published yet
         self._last_marker_wall = 0.0
         self._last_control_version = -1
         self._marker_subscribers = 0
@@ -123,6 +125,7 @@ class StreamPublishers:
         self._surface.invalidate()
         self.camera.restart()
         self._fracture_marker_id = 0
+        self._arriving.clear()
         if self.markers_pub.get_subscription_count() > 0:
             self.markers_pub.publish(mk.marker_array([mk.delete_all(self.header(sim))]))
         self._marker_ids = {mk.NS_PLANES: 0, mk.NS_PROJECTILES: 0, mk.NS_CYLINDERS: 0}
@@ -203,21 +206,25 @@ class StreamPublishers:
         want_points = self._points_pub.get_subscription_count() > 0 and (first or again or self._points_due(sim))
         t0 = time.perf_counter()
         surface_only = bool(p.output_points_surface_only)
-        # (reading a report's fractures waits, on a GPU, for its step: without surface_only
-        # the cloud's packing and copy are queued first, so the wait overlaps them)
-        if surface_only and report is not None and report.fractures:
-            self._surface.invalidate()
+        if report is not None:
+            self._arriving.add(report)
+        # the steps whose results have reached the host (on a GPU up to `mirror.MAX_LEAD` steps
+        # late: reading one earlier would wait for its step; while paused nothing comes later,
+        # so they are taken whole)
+        arrived = self._arriving.take(wait=again)
+        if any(r.fractures for r in arrived):
+            self._surface.invalidate()  # (surface-only clouds follow a topology change as soon as it is known)
         if want_points:  # asynchronous on CUDA: overlaps with the publishes below
             self._staging.begin(sim, self._surface.flags(sim) if surface_only else None)
         self.camera.begin(sim, force=first or again)  # (likewise)
         if first:
             self._publish_clock(sim, sim.time)
-        if report is not None and report.fractures:
-            if not surface_only:
-                self._surface.invalidate()
-            if self._events_pub.get_subscription_count() > 0:
-                self._events_pub.publish(fracture_events_to_cloud(header, report.fractures))
-            self._publish_fracture_markers(sim, header, report.fractures)
+        for r in arrived:  # each step's events stamped with its own end time
+            if r.fractures:
+                step_header = Header(stamp=stamp(r.time), frame_id=header.frame_id)
+                if self._events_pub.get_subscription_count() > 0:
+                    self._events_pub.publish(fracture_events_to_cloud(step_header, r.fractures))
+                self._publish_fracture_markers(sim, step_header, r.fractures)
         self._publish_scene_markers(sim, header)
         if want_points:
             data = self._staging.finish()

@@ -21,6 +21,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
 
+from csm_ros.runner.arrivals import Arrivals
 from csm_ros.runner.intake import CommandIntake
 from csm_ros.runner.pacing import Pacer, RateMeter
 from csm_ros.runner.snapshot import Snapshot
@@ -126,7 +127,7 @@ class Runner:
         self._captures = 0
         self._fractures_total = 0
         self._fragments = 1
-        self._arriving: deque = deque()  # reports of steps whose results are not on the host yet
+        self._arriving = Arrivals()  # reports of steps whose results are not on the host yet
         self._recoveries = 0
         self._last_recovery: tuple[float, str] | None = None
         self._last_recovery_back = (0.0, 0)  # (simulated seconds [s], steps) the latest recovery went back
@@ -395,7 +396,7 @@ class Runner:
         if report.recovery is not None:
             self._recovered(report.recovery)
         self._captures += report.launch == "capture"
-        self._arriving.append(report)
+        self._arriving.add(report)
         self.meter.add_step(sim.time - t_before, report.wall_ms, self._count_arrived())
         self._publish_snapshot()
         self.outputs.after_step(sim, report)
@@ -406,8 +407,7 @@ class Runner:
         up to `mirror.MAX_LEAD` steps late; reading one earlier would wait for its step) into
         the totals; returns how many fractures they had."""
         n = 0
-        while self._arriving and self._arriving[0].arrived:
-            report = self._arriving.popleft()
+        for report in self._arriving.take():
             n += len(report.fractures)
             self._fragments = report.fragment_count
         self._fractures_total += n
