@@ -64,6 +64,12 @@ class Precision:
     mat33: type
     np_real: type
 
+    @property
+    def proxy_planes(self) -> type:
+        """The matrix type of a self-collision proxy's half-spaces in this precision
+        (`kernels/reference_collision.ProxyPlanes`)."""
+        return self.kernels("reference_collision").ProxyPlanes
+
     def kernels(self, module: str):
         """The kernel module `module` (e.g. ``"shape_matching"``) built in this precision."""
         return importlib.import_module(f"{_SINGLE if self.name == 'float32' else _DOUBLE}.{module}")

@@ -12,11 +12,14 @@ from csm_ros.solver.topology.topology_arrays import TopologyArrays
 FLAG_KINEMATIC = 1
 
 #: Per-particle state arrays and their types (``vec3``, ``mat33``, ``real``: of the model's precision).
-PARTICLE_FIELDS = {"particle_q": "vec3", "particle_qd": "vec3", "particle_flags": int, "particle_fragment": int}
+PARTICLE_FIELDS = {"particle_q": "vec3", "particle_qd": "vec3", "particle_flags": int, "particle_fragment": int,
+                   "particle_lineage": int}
 #: Per-cluster state arrays and their types.
 CLUSTER_FIELDS = {"cluster_fp": "mat33", "cluster_hardening": "real", "cluster_toughness_scale": "real",
                   "cluster_fracture_clock": "real", "cluster_just_fractured": int, "cluster_piece": int,
-                  "piece_fragment": int, "cluster_split_pending": "real"}
+                  "piece_fragment": int, "cluster_split_pending": "real", "cluster_sibling": int,
+                  "cluster_proxy_centre": "vec3", "cluster_proxy_planes": "proxy_planes",
+                  "cluster_proxy_plane_count": int}
 
 
 def field_dtype(model, kind):
@@ -33,6 +36,9 @@ class State:
         particle_qd: vec3 [N] velocities [m/s].
         particle_flags: int [N] bit flags (`FLAG_KINEMATIC`).
         particle_fragment: int [N] stable id of the connected piece the particle belongs to.
+        particle_lineage: int [N] the index at upload of the particle a particle was cloned
+            from (its own index for an original; the reference's particle id, which its
+            self-collision reads: `kernels/reference_collision.py`).
         cluster_fp: mat33 [C] plastic deformation F^p (identity at rest).
         cluster_hardening: float [C] accumulated plastic strain (hardening variable).
         cluster_toughness_scale: float [C] toughness multiplier (10 for clusters straddling a grip plane, else 1).
@@ -93,6 +99,9 @@ class State:
         r.fp, r.hardening, r.toughness_scale = self.cluster_fp, self.cluster_hardening, self.cluster_toughness_scale
         r.clock, r.just_fractured, r.piece = self.cluster_fracture_clock, self.cluster_just_fractured, self.cluster_piece
         r.pending = self.cluster_split_pending
+        r.lineage, r.sibling = self.particle_lineage, self.cluster_sibling
+        r.proxy_centre, r.proxy_planes = self.cluster_proxy_centre, self.cluster_proxy_planes
+        r.proxy_plane_count = self.cluster_proxy_plane_count
         r.q_test, r.fp_test = self.particle_q, self.cluster_fp  # (the fracture stage may point them elsewhere)
         return r
 
@@ -142,8 +151,13 @@ def initial_host_state(topology, positions: np.ndarray, velocities: np.ndarray,
     hardening, never fractured, pieces labelled (`fragments.initial_pieces`)."""
     from csm_ros.solver.topology.fragments import initial_pieces
 
+    from csm_ros.solver.kernels.reference_collision import MAX_PROXY_PLANES
+    from csm_ros.solver.topology.topology import member_columns, weighted_means
+
     N, C = topology.particle_count, topology.cluster_count
     fragment, cluster_piece, piece_fragment, _ = initial_pieces(topology)
+    rest_com = weighted_means(member_columns(topology.rest_positions, topology.member_particle),
+                              np.asarray(topology.member_mass, np.float64), topology.cluster_offsets)
     return {
         "particle_q": np.asarray(positions, np.float64).reshape(N, 3),
         "particle_qd": np.asarray(velocities, np.float64).reshape(N, 3),
@@ -157,4 +171,9 @@ def initial_host_state(topology, positions: np.ndarray, velocities: np.ndarray,
         "cluster_piece": cluster_piece,
         "piece_fragment": piece_fragment,
         "cluster_split_pending": np.zeros(C),
+        "particle_lineage": np.arange(N, dtype=np.int32),
+        "cluster_sibling": np.full(C, -1, np.int32),
+        "cluster_proxy_centre": rest_com.reshape(C, 3),
+        "cluster_proxy_planes": np.zeros((C, MAX_PROXY_PLANES, 4)),
+        "cluster_proxy_plane_count": np.zeros(C, np.int32),
     }

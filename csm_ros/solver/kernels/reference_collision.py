@@ -3,30 +3,61 @@
 between pieces: `collisions.py`).
 
 Every cluster d is a proxy in its rest space: the sphere of radius rho (the body's clustering
-radius) around its rest centre. A particle i of a cluster c that does not share a particle with
-d (no common member: not neighbours), with |xbar_c - xbar_d| < h_c + h_d and |x_i - xbar_d| < h_d
-(h: rest radii), is mapped to d's rest space with y = A_d^-1 (x_i - xbar_d) (A_d = A_pq A_qq^-1,
-no plastic factor); if |y| < rho it is moved towards the closer of z = xbar_d + A_d rho y/|y|
-and z' = xbar_d + h_d (x_i - xbar_d)/|x_i - xbar_d|: x_i <- beta z + (1 - beta) x_i. Positions
-only: the solver runs it after the velocity update, so the move never becomes velocity.
+radius) around its proxy centre s_d, cut by its half-spaces {y: n_k . y + d_k < 0}
+(`ProxyPlanes`; a split adds the plane through the old rest centre of mass to both halves,
+§9.2, `add_proxy_plane`). The centre and the planes are in absolute rest coordinates and
+travel with the cluster: a half keeps the sphere centre of the cluster it came from.
+
+A particle i of a cluster c that is not a neighbour of d, with |xbar_c - xbar_d| < h_c + h_d
+and |x_i - xbar_d| < h_d (h: rest radii), is mapped to d's rest space with
+y = rbar_d + A_d^-1 (x_i - xbar_d) (A_d = A_pq A_qq^-1, no plastic factor, rbar_d the rest
+centre of mass). No contact if |y - s_d| >= rho or y is on the outer side of a plane
+(n_k . y + d_k >= 0); else y* is the radial projection onto the sphere, or the projection onto
+the plane of smallest depth when that is shallower. x_i moves towards the closer of
+z = xbar_d + A_d (y* - rbar_d) and z' = xbar_d + h_d (x_i - xbar_d)/|x_i - xbar_d|:
+x_i <- beta z + (1 - beta) x_i. Positions only: the solver runs it after the velocity update,
+so the move never becomes velocity.
+
+Neighbours (never tested against each other): two clusters holding particles of one lineage
+(`particle_lineage`: a clone keeps its parent's, the reference's particle id, so the pieces
+of a crack keep their old neighbours), and the two halves of a cluster's last split as long as
+neither has split again (`cluster_sibling` pointing at each other; §9.4). A pair (c, d) is
+skipped when the one of larger index has fewer than `MIN_PROXY_MEMBERS` members, in both
+directions (the reference tests the second cluster of its sorted pair).
 
 The reference walks the candidate cluster pairs (i < j, sorted) and moves particles in place;
 the cluster data stay those of the start of the pass, so a particle's result depends only on
 the order of its own corrections: here every particle applies them in the same pair order.
-Where this differs from the reference (docs/PROFILES.md): pairs with a cluster that has
-split are skipped (the reference keeps split halves and their former neighbours as neighbours
-through particle lineage and adds half-spaces to the proxies, neither of which is stored
-here), and a proxy d needs at least `MIN_PROXY_MEMBERS` members (the reference tests only the
-second cluster of a pair).
 """
 
 import warp as wp
 
 from .active import CLUSTERS, PARTICLES
+from .reductions import block_sum
 from .shape_matching import cluster_frame
 
 #: Clusters with fewer members are not used as proxies (the reference's limit).
 MIN_PROXY_MEMBERS = 10
+#: Half-spaces a proxy holds (one per split in its cluster's lineage); a split of a cluster
+#: whose proxy is full adds none (counted, `topology_change.PLANES_DROPPED`).
+MAX_PROXY_PLANES = 16
+
+#: The half-spaces of one proxy: rows (n_x, n_y, n_z, d), rest space [1, 1, 1, m].
+ProxyPlanes = wp.types.matrix(shape=(MAX_PROXY_PLANES, 4), dtype=float)
+
+
+@wp.func
+def add_proxy_plane(planes: ProxyPlanes, count: int, n: wp.vec3, offset: float):
+    """`planes` with the half-space (n, offset) appended as row `count` -> (planes, count + 1);
+    unchanged when full."""
+    if count >= MAX_PROXY_PLANES:
+        return planes, count
+    out = planes
+    out[count, 0] = n[0]
+    out[count, 1] = n[1]
+    out[count, 2] = n[2]
+    out[count, 3] = offset
+    return out, count + 1
 
 
 @wp.kernel
@@ -39,33 +70,69 @@ def reference_cluster_transforms(
     cluster_mass64: wp.array(dtype=wp.float64),
     cluster_mq: wp.array(dtype=wp.vec3d),
     cluster_aqq_inv: wp.array(dtype=wp.mat33),
+    rest_positions: wp.array(dtype=wp.vec3),
     x: wp.array(dtype=wp.vec3),
     # outputs
     cluster_com: wp.array(dtype=wp.vec3d),
+    cluster_rest_com: wp.array(dtype=wp.vec3d),
     cluster_transform: wp.array(dtype=wp.mat33),
     cluster_transform_inv: wp.array(dtype=wp.mat33),
 ):
-    """Per cluster (one block): centre of mass [m], A = A_pq A_qq^-1 and its inverse (zero
-    when singular) from the current positions (S11)."""
+    """Per cluster (one block): centre of mass [m], rest centre of mass [m], A = A_pq A_qq^-1
+    and its inverse (zero when singular) from the current positions (S11)."""
     c, lane = wp.tid()
     if c >= active[CLUSTERS]:
         return
     com, apq, qbar = cluster_frame(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset,
                                    cluster_mass64, cluster_mq, x)
+    sr = wp.vec3d(0.0)
+    m = cluster_offsets[c] + lane
+    while m < cluster_offsets[c + 1]:
+        sr += wp.float64(member_mass[m]) * wp.vec3d(rest_positions[member_particle[m]])
+        m += wp.block_dim()
+    sr = block_sum(sr)
     if lane != 0:
         return
     a = apq @ cluster_aqq_inv[c]
     inv = wp.mat33(0.0)
     if wp.abs(wp.determinant(a)) > 1.0e-12:
         inv = wp.inverse(a)
+    mass = cluster_mass64[c]
     cluster_com[c] = com
+    cluster_rest_com[c] = sr / mass if mass > wp.float64(0.0) else wp.vec3d(0.0)
     cluster_transform[c] = a
     cluster_transform_inv[c] = inv
 
 
 @wp.kernel
-def reference_neighbours(
+def lineage_count(active: wp.array(dtype=int), lineage: wp.array(dtype=int), counts: wp.array(dtype=int)):
+    """counts[L] = number of live particles of lineage L (`counts` zeroed by the caller)."""
+    p = wp.tid()
+    if p >= active[PARTICLES]:
+        return
+    wp.atomic_add(counts, lineage[p], 1)
+
+
+@wp.kernel
+def lineage_fill(active: wp.array(dtype=int), lineage: wp.array(dtype=int), starts: wp.array(dtype=int),
+                 cursor: wp.array(dtype=int), order: wp.array(dtype=int)):
+    """order[starts[L] ...] = the particles of lineage L (in any order: only the set is read;
+    `cursor` zeroed by the caller)."""
+    p = wp.tid()
+    if p >= active[PARTICLES]:
+        return
+    lin = lineage[p]
+    k = wp.atomic_add(cursor, lin, 1)
+    order[starts[lin] + k] = p
+
+
+@wp.kernel
+def lineage_neighbours(
     active: wp.array(dtype=int),
+    lineage: wp.array(dtype=int),
+    starts: wp.array(dtype=int),
+    counts: wp.array(dtype=int),
+    order: wp.array(dtype=int),
     particle_offsets: wp.array(dtype=int),
     particle_members: wp.array(dtype=int),
     member_cluster: wp.array(dtype=int),
@@ -73,18 +140,20 @@ def reference_neighbours(
     # output (zeroed by the caller)
     neighbours: wp.array(dtype=int),
 ):
-    """neighbours[a * stride + b] = 1 for every pair of clusters a, b sharing a particle."""
+    """neighbours[a * stride + b] = 1 for every cluster a of particle p and every cluster b
+    of a particle of p's lineage (p included), a != b."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
-    start = particle_offsets[p]
-    end = particle_offsets[p + 1]
-    for j in range(start, end):
-        a = member_cluster[particle_members[j]]
-        for k in range(j + 1, end):
-            b = member_cluster[particle_members[k]]
-            neighbours[a * stride + b] = 1
-            neighbours[b * stride + a] = 1
+    lin = lineage[p]
+    for g in range(starts[lin], starts[lin] + counts[lin]):
+        q = order[g]
+        for j in range(particle_offsets[p], particle_offsets[p + 1]):
+            a = member_cluster[particle_members[j]]
+            for k in range(particle_offsets[q], particle_offsets[q + 1]):
+                b = member_cluster[particle_members[k]]
+                if a != b:
+                    neighbours[a * stride + b] = 1
 
 
 @wp.func
@@ -93,16 +162,20 @@ def proxy_pair(
     d: int,
     cluster_offsets: wp.array(dtype=int),
     cluster_width: wp.array(dtype=float),
-    cluster_clock: wp.array(dtype=float),
+    cluster_sibling: wp.array(dtype=int),
     cluster_com: wp.array(dtype=wp.vec3d),
     neighbours: wp.array(dtype=int),
     stride: int,
 ):
-    """Whether members of cluster c are tested against the proxy of d: not neighbours,
-    neither has split, d has `MIN_PROXY_MEMBERS` members, |xbar_c - xbar_d| < h_c + h_d."""
-    if d == c or neighbours[c * stride + d] != 0 or cluster_clock[c] < 1.0e30 or cluster_clock[d] < 1.0e30:
+    """Whether members of cluster c are tested against the proxy of d: not neighbours (no
+    common lineage, not the two halves of a split), the one of larger index has
+    `MIN_PROXY_MEMBERS` members, |xbar_c - xbar_d| < h_c + h_d."""
+    if d == c or neighbours[c * stride + d] != 0:
         return False
-    if cluster_offsets[d + 1] - cluster_offsets[d] < MIN_PROXY_MEMBERS:
+    if cluster_sibling[c] == d and cluster_sibling[d] == c:
+        return False
+    e = wp.max(c, d)
+    if cluster_offsets[e + 1] - cluster_offsets[e] < MIN_PROXY_MEMBERS:
         return False
     return wp.length(wp.vec3(cluster_com[c] - cluster_com[d])) < cluster_width[c] + cluster_width[d]
 
@@ -116,8 +189,12 @@ def reference_self_collide(
     cluster_offsets: wp.array(dtype=int),
     cluster_width: wp.array(dtype=float),
     cluster_body: wp.array(dtype=int),
-    cluster_clock: wp.array(dtype=float),
+    cluster_sibling: wp.array(dtype=int),
+    proxy_centre: wp.array(dtype=wp.vec3),
+    proxy_planes: wp.array(dtype=ProxyPlanes),
+    proxy_plane_count: wp.array(dtype=int),
     cluster_com: wp.array(dtype=wp.vec3d),
+    cluster_rest_com: wp.array(dtype=wp.vec3d),
     cluster_transform: wp.array(dtype=wp.mat33),
     cluster_transform_inv: wp.array(dtype=wp.mat33),
     neighbours: wp.array(dtype=int),
@@ -149,7 +226,7 @@ def reference_self_collide(
             for d in range(n_clusters):
                 key = wp.min(c, d) * stride + wp.max(c, d)
                 if key > last and key < best:
-                    if proxy_pair(c, d, cluster_offsets, cluster_width, cluster_clock, cluster_com, neighbours,
+                    if proxy_pair(c, d, cluster_offsets, cluster_width, cluster_sibling, cluster_com, neighbours,
                                   stride):
                         best = key
                         best_d = d
@@ -163,12 +240,31 @@ def reference_self_collide(
         dist = wp.length(rel)
         if dist >= h_d or dist <= 0.0:
             continue
+        # rest space, relative to the rest centre of mass rbar_d
         y = cluster_transform_inv[d] @ rel
-        ylen = wp.length(y)
+        rbar = wp.vec3(cluster_rest_com[d])
+        centre = proxy_centre[d] - rbar
         rho = body_proxy_radius[cluster_body[d]]
-        if ylen >= rho or ylen <= 0.0:
+        off = y - centre
+        olen = wp.length(off)
+        if olen >= rho or olen <= 0.0:
             continue
-        z = com_d + cluster_transform[d] @ (y * (rho / ylen))
+        target = centre + off * (rho / olen)
+        depth = rho - olen
+        inside = int(1)
+        planes = proxy_planes[d]
+        for k in range(proxy_plane_count[d]):
+            n = wp.vec3(planes[k, 0], planes[k, 1], planes[k, 2])
+            side = wp.dot(n, y) + planes[k, 3] + wp.dot(n, rbar)
+            if side >= 0.0:
+                inside = 0
+                break
+            if -side < depth:
+                depth = -side
+                target = y - side * n
+        if inside == 0:
+            continue
+        z = com_d + cluster_transform[d] @ target
         z2 = com_d + rel * (h_d / dist)
         if wp.length_sq(z2 - xp) < wp.length_sq(z - xp):
             z = z2

@@ -35,6 +35,7 @@ from .fracture import Detection, cluster_toughness, excess_over_toughness, stret
 from .linalg import safe_inverse, signed_svd
 from .material_row import MAX_STRETCH, TOUGHNESS, MaterialRow
 from .profile import REFERENCE_2016
+from .reference_collision import ProxyPlanes, add_proxy_plane
 from .reductions import block_max, block_sum
 from .shape_matching import cluster_frame
 
@@ -88,7 +89,9 @@ LIVE_MEMBERS = wp.constant(27)
 DEFERRED = wp.constant(28)
 #: 1 when an earlier round of this step changed the topology
 STEP_CHANGED = wp.constant(29)
-COUNTER_SLOTS = 30
+#: persistent: split half-spaces not added to a full self-collision proxy (profile reference_2016)
+PLANES_DROPPED = wp.constant(30)
+COUNTER_SLOTS = 31
 #: the per-step slots `fracture_begin` clears
 PER_STEP_SLOTS = 17
 
@@ -149,6 +152,12 @@ class Rows:
     # profile's copies from before the contacts), carried along so a later round reads them
     q_test: wp.array(dtype=wp.vec3)
     fp_test: wp.array(dtype=wp.mat33)
+    # the self-collision's lineage and proxies (`kernels/reference_collision.py`)
+    lineage: wp.array(dtype=int)
+    sibling: wp.array(dtype=int)
+    proxy_centre: wp.array(dtype=wp.vec3)
+    proxy_planes: wp.array(dtype=ProxyPlanes)
+    proxy_plane_count: wp.array(dtype=int)
 
 
 @wp.struct
@@ -172,6 +181,7 @@ class Work:
     cluster_scan2: wp.array(dtype=int)
     event_location: wp.array(dtype=wp.vec3)
     event_normal: wp.array(dtype=wp.vec3)
+    plane_normal: wp.array(dtype=wp.vec3)
     event_stretch: wp.array(dtype=float)
     event_rank: wp.array(dtype=int)
     performed: wp.array(dtype=int)
@@ -330,6 +340,7 @@ def cluster_centres(t: Members, r: Rows, x: wp.array(dtype=wp.vec3), fp: wp.arra
         w.partner[c] = -1
         w.touched[c] = 0
         w.status[c] = NOT_CANDIDATE
+        w.plane_normal[c] = wp.vec3(0.0)
         excess = float(0.0)
         if live:
             toughness = material[t.cluster_body[c]][TOUGHNESS]
@@ -340,11 +351,18 @@ def cluster_centres(t: Members, r: Rows, x: wp.array(dtype=wp.vec3), fp: wp.arra
                 excess = r.pending[c]
             r.pending[c] = 0.0
             if retest and excess > 0.0:
-                u, sigma, v = signed_svd(apq @ t.cluster_aqq_inv[c] @ safe_inverse(fp[c]))
+                a = apq @ t.cluster_aqq_inv[c]
+                u, sigma, v = signed_svd(a @ safe_inverse(fp[c]))
                 tau = cluster_toughness(r.clock[c] - detection.dt, toughness, r.toughness_scale[c], detection)
                 if stretch_deviation(sigma[0], detection) < tau:
                     excess = 0.0
-                stretch_dir[c] = wp.vec3(v[0, 0], v[1, 0], v[2, 0])
+                v1 = wp.vec3(v[0, 0], v[1, 0], v[2, 0])
+                stretch_dir[c] = v1
+                plane = wp.vec3(0.0)
+                if wp.abs(wp.determinant(a)) > 0.0:
+                    plane = wp.inverse(a) @ v1
+                    plane = plane / wp.length(plane) if wp.length(plane) > 0.0 else wp.vec3(0.0)
+                w.plane_normal[c] = plane
         w.excess[c] = excess
         if excess > 0.0:
             w.status[c] = UNDECIDED_CANDIDATE
@@ -594,6 +612,23 @@ def split_clusters(t: Members, r: Rows, w: Work, x: wp.array(dtype=wp.vec3),
         w.event_stretch[c] = stretch[c]
         # c' inherits c's state; both halves restart their toughness clock (and wait)
         copy_cluster(t, r, c, t, r, c_new)
+        # the halves are each other's sibling; profile reference_2016: each proxy gets the
+        # split plane through the old rest centre of mass, on its own side (normal n_r in rest
+        # space, `cluster_centres`; 2016: (n_r, -n_r . rbar) for c, the opposite for c')
+        r.sibling[c] = c_new
+        r.sibling[c_new] = c
+        nr = w.plane_normal[c]
+        if wp.length(nr) > 0.0:
+            offset = float(wp.dot(wp.vec3d(nr), (r0 + r1) / (m0 + m1)))
+            count = r.proxy_plane_count[c]
+            planes, n_planes = add_proxy_plane(r.proxy_planes[c], count, nr, -offset)
+            r.proxy_planes[c] = planes
+            r.proxy_plane_count[c] = n_planes
+            planes, n_planes = add_proxy_plane(r.proxy_planes[c_new], count, -nr, offset)
+            r.proxy_planes[c_new] = planes
+            r.proxy_plane_count[c_new] = n_planes
+            if n_planes == count:
+                wp.atomic_add(w.counters, PLANES_DROPPED, 1)
         r.clock[c] = 0.0
         r.clock[c_new] = 0.0
         if delay_repeated != 0:
@@ -667,6 +702,7 @@ def copy_particle(src_t: Members, src_r: Rows, i: int, dst_t: Members, dst_r: Ro
     dst_t.rest_positions[j] = src_t.rest_positions[i]
     dst_t.particle_radius[j] = src_t.particle_radius[i]
     dst_t.particle_body[j] = src_t.particle_body[i]
+    dst_r.lineage[j] = src_r.lineage[i]
 
 
 @wp.func
@@ -681,6 +717,10 @@ def copy_cluster(src_t: Members, src_r: Rows, c: int, dst_t: Members, dst_r: Row
     dst_r.just_fractured[d] = src_r.just_fractured[c]
     dst_r.piece[d] = src_r.piece[c]
     dst_r.pending[d] = src_r.pending[c]
+    dst_r.sibling[d] = src_r.sibling[c]
+    dst_r.proxy_centre[d] = src_r.proxy_centre[c]
+    dst_r.proxy_planes[d] = src_r.proxy_planes[c]
+    dst_r.proxy_plane_count[d] = src_r.proxy_plane_count[c]
 
 
 @wp.kernel
@@ -887,7 +927,8 @@ def gather_particles(t: Members, r: Rows, w: Work, st: Members, sr: Rows):
 
 @wp.kernel
 def scatter_clusters(t: Members, r: Rows, w: Work, st: Members, sr: Rows):
-    """Each surviving cluster's rows to its compacted index, and the compacted CSR offsets."""
+    """Each surviving cluster's rows to its compacted index (its sibling's index too: -1 when
+    culled), and the compacted CSR offsets."""
     c = wp.tid()
     if w.cluster_flag[c] == 0:
         return
@@ -896,6 +937,11 @@ def scatter_clusters(t: Members, r: Rows, w: Work, st: Members, sr: Rows):
     if nc == w.counters[KEPT_CLUSTERS] - 1:
         st.cluster_offsets[nc + 1] = w.counters[KEPT_MEMBERS]
     copy_cluster(t, r, c, st, sr, nc)
+    s = r.sibling[c]
+    sr.sibling[nc] = -1
+    if s >= 0:
+        if w.cluster_flag[s] != 0:
+            sr.sibling[nc] = w.cluster_scan[s]
 
 
 @wp.kernel

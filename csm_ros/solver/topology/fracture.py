@@ -85,7 +85,7 @@ class FractureStage:
                                ("touched", int, C), ("new_count", int, C), ("new_mass", real, C),
                                ("new_rank", int, C), ("cluster_flag", int, C), ("cluster_value", int, C),
                                ("cluster_scan", int, C), ("cluster_scan2", int, C), ("event_location", vec3, C),
-                               ("event_normal", vec3, C), ("event_stretch", real, C), ("event_rank", int, C), ("performed", int, C),
+                               ("event_normal", vec3, C), ("plane_normal", vec3, C), ("event_stretch", real, C), ("event_rank", int, C), ("performed", int, C),
                                ("best", int, N), ("root", int, N), ("particle_flag", int, N),
                                ("particle_value", int, N), ("particle_scan", int, N), ("particle_scan2", int, N),
                                ("particle_scale", real, N), ("member_rank", int, K), ("member_flag", int, K), ("member_outlier", int, K),
@@ -100,7 +100,7 @@ class FractureStage:
         for name, var in tk.Members.vars.items():
             setattr(st, name, wp.zeros(sizes.get(name, 0), dtype=var.type.dtype, device=d))
         for name, var in tk.Rows.vars.items():
-            setattr(sr, name, wp.zeros(N if name in ("q", "qd", "flags", "fragment", "q_test") else C, dtype=var.type.dtype,
+            setattr(sr, name, wp.zeros(N if name in ("q", "qd", "flags", "fragment", "q_test", "lineage") else C, dtype=var.type.dtype,
                                        device=d))
         self.staged_topology, self.staged_rows = st, sr
         g = pk.PieceWork()
