@@ -21,24 +21,23 @@ def _names(stages):
 def test_a_bare_pipeline_runs_only_the_core_stages():
     pipe = Pipeline(plastic=False, strain_limit=False, grips=False, obstacles=False, projectiles=False,
                     collisions=False, fracture=False)
-    stages = substep_stages(pipe, clusters=True, reference=False, colliders=False, fracture_inputs=False)
+    stages = substep_stages(pipe, clusters=True, reference=False, colliders=False, fracture_in_substep=False)
     assert _names(stages) == ["MatchClusters", "IntegrateGoals", "FinishSubstep", "AdvanceTime"]
     assert pipe.stages == ("match_clusters", "integrate_goals", "finish_substep")
 
 
 def test_reference_2016_order_with_everything_on():
     pipe = Pipeline(True, True, True, True, True, False, True, self_collisions=True)
-    stages = substep_stages(pipe, clusters=True, reference=True, colliders=True, fracture_inputs=True)
-    assert _names(stages) == ["DriveGrips", "MatchClusters", "IntegrateGoals", "StrainLimit", "KeepFractureInputs",
+    stages = substep_stages(pipe, clusters=True, reference=True, colliders=True, fracture_in_substep=True)
+    assert _names(stages) == ["DriveGrips", "MatchClusters", "IntegrateGoals", "StrainLimit", "FractureInSubstep",
                               "SelfCollisions", "FinishSubstep", "Colliders", "DriveGrips", "Projectiles",
-                              "KeepFractureInputs", "CommitPlastic", "AdvanceTime"]
+                              "CommitPlastic", "AdvanceTime"]
     assert [s.tangent for s in stages if type(s).__name__ == "DriveGrips"] == [False, True]
-    assert [s.what for s in stages if type(s).__name__ == "KeepFractureInputs"] == ["positions", "fp"]
 
 
 def test_no_clusters_no_cluster_passes():
     pipe = Pipeline(True, True, False, False, False, False, False)
-    assert _names(substep_stages(pipe, clusters=False, reference=False, colliders=False, fracture_inputs=False)) == [
+    assert _names(substep_stages(pipe, clusters=False, reference=False, colliders=False, fracture_in_substep=False)) == [
         "IntegrateGoals", "FinishSubstep", "AdvanceTime"]
 
 

@@ -102,7 +102,8 @@ class State:
         r.lineage, r.sibling = self.particle_lineage, self.cluster_sibling
         r.proxy_centre, r.proxy_planes = self.cluster_proxy_centre, self.cluster_proxy_planes
         r.proxy_plane_count = self.cluster_proxy_plane_count
-        r.q_test, r.fp_test = self.particle_q, self.cluster_fp  # (the fracture stage may point them elsewhere)
+        # (the fracture stage points these at the solver's uncommitted plastic state)
+        r.fp_new, r.hardening_new = self.cluster_fp, self.cluster_hardening
         return r
 
     def to_host(self) -> dict[str, np.ndarray]:

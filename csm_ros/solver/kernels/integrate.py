@@ -45,6 +45,23 @@ def finish_substep(
 
 
 @wp.kernel
+def correction_velocity(
+    active: wp.array(dtype=int),
+    inv_h: float,
+    # in/out
+    x_correction: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+):
+    """S7 alone (profile reference_2016 before its fracture stage): v += (strain-limiting
+    displacement)/h, and the displacement consumed (zeroed), so `finish_substep` adds nothing."""
+    p = wp.tid()
+    if p >= active[PARTICLES]:
+        return
+    v[p] = v[p] + x_correction[p] * inv_h
+    x_correction[p] = wp.vec3(0.0)
+
+
+@wp.kernel
 def commit_plastic(
     active: wp.array(dtype=int),
     fp_new: wp.array(dtype=wp.mat33),

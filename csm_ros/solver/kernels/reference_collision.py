@@ -79,7 +79,9 @@ def reference_cluster_transforms(
     cluster_transform_inv: wp.array(dtype=wp.mat33),
 ):
     """Per cluster (one block): centre of mass [m], rest centre of mass [m], A = A_pq A_qq^-1
-    and its inverse (zero when singular) from the current positions (S11)."""
+    and its inverse (zero when singular: the proxy then touches nothing; the reference's
+    inverse of a flattened cluster maps every point far outside its sphere) from the current
+    positions (S11)."""
     c, lane = wp.tid()
     if c >= active[CLUSTERS]:
         return
@@ -95,7 +97,7 @@ def reference_cluster_transforms(
         return
     a = apq @ cluster_aqq_inv[c]
     inv = wp.mat33(0.0)
-    if wp.abs(wp.determinant(a)) > 1.0e-12:
+    if wp.determinant(a) != 0.0:
         inv = wp.inverse(a)
     mass = cluster_mass64[c]
     cluster_com[c] = com
@@ -241,7 +243,10 @@ def reference_self_collide(
         if dist >= h_d or dist <= 0.0:
             continue
         # rest space, relative to the rest centre of mass rbar_d
-        y = cluster_transform_inv[d] @ rel
+        inv = cluster_transform_inv[d]
+        if wp.determinant(inv) == 0.0:
+            continue
+        y = inv @ rel
         rbar = wp.vec3(cluster_rest_com[d])
         centre = proxy_centre[d] - rbar
         rho = body_proxy_radius[cluster_body[d]]

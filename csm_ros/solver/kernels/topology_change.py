@@ -148,10 +148,10 @@ class Rows:
     just_fractured: wp.array(dtype=int)
     piece: wp.array(dtype=int)
     pending: wp.array(dtype=float)
-    # what the stage tests (`FractureStage.record`: the state's q and fp, or the reference_2016
-    # profile's copies from before the contacts), carried along so a later round reads them
-    q_test: wp.array(dtype=wp.vec3)
-    fp_test: wp.array(dtype=wp.mat33)
+    # the step's uncommitted plastic state (the solver's matching-pass output: reference_2016
+    # commits it after its fracture stage)
+    fp_new: wp.array(dtype=wp.mat33)
+    hardening_new: wp.array(dtype=float)
     # the self-collision's lineage and proxies (`kernels/reference_collision.py`)
     lineage: wp.array(dtype=int)
     sibling: wp.array(dtype=int)
@@ -393,9 +393,12 @@ def select_best(t: Members, w: Work, ascending: int):
 
 
 @wp.kernel
-def select_decide(t: Members, w: Work, round_counter: wp.array(dtype=int)):
+def select_decide(t: Members, w: Work, round_counter: wp.array(dtype=int), ascending: int):
     """Per undecided candidate (one block): chosen when it is the best at all its particles,
-    rejected when one of its particles belongs to a chosen candidate, else undecided."""
+    rejected when one of its particles belongs to a chosen candidate, else undecided.
+    `ascending` (profile reference_2016, which splits every candidate in turn): rejected, i.e.
+    deferred to the next round, whenever it is not the best at all its particles, so that a
+    split never goes before an earlier candidate it shares a particle with."""
     c, lane = wp.tid()
     if c >= t.active[CLUSTERS] or w.status[c] != UNDECIDED_CANDIDATE:
         return
@@ -416,6 +419,8 @@ def select_decide(t: Members, w: Work, round_counter: wp.array(dtype=int)):
             w.status[c] = REJECTED_CANDIDATE
         elif wait == 0:
             w.status[c] = CHOSEN_CANDIDATE
+        elif ascending != 0:
+            w.status[c] = REJECTED_CANDIDATE
         else:
             wp.atomic_add(round_counter, 0, 1)
 
@@ -695,7 +700,6 @@ def clone_count(t: Members, x: wp.array(dtype=wp.vec3), w: Work):
 def copy_particle(src_t: Members, src_r: Rows, i: int, dst_t: Members, dst_r: Rows, j: int):
     """The rows that travel with a particle (state and rest data; not its mass), i -> j."""
     dst_r.q[j] = src_r.q[i]
-    dst_r.q_test[j] = src_r.q_test[i]
     dst_r.qd[j] = src_r.qd[i]
     dst_r.flags[j] = src_r.flags[i]
     dst_r.fragment[j] = src_r.fragment[i]
@@ -710,7 +714,8 @@ def copy_cluster(src_t: Members, src_r: Rows, c: int, dst_t: Members, dst_r: Row
     """The rows that travel with a cluster (its body and state), c -> d."""
     dst_t.cluster_body[d] = src_t.cluster_body[c]
     dst_r.fp[d] = src_r.fp[c]
-    dst_r.fp_test[d] = src_r.fp_test[c]
+    dst_r.fp_new[d] = src_r.fp_new[c]
+    dst_r.hardening_new[d] = src_r.hardening_new[c]
     dst_r.hardening[d] = src_r.hardening[c]
     dst_r.toughness_scale[d] = src_r.toughness_scale[c]
     dst_r.clock[d] = src_r.clock[c]

@@ -34,7 +34,7 @@ class Pipeline:
         from csm_ros.solver.step.substep import substep_stages
 
         names: list[str] = []
-        for stage in substep_stages(self, clusters=True, reference=False, colliders=False, fracture_inputs=False):
+        for stage in substep_stages(self, clusters=True, reference=False, colliders=False, fracture_in_substep=False):
             if stage.name is not None and stage.name not in names:
                 names.append(stage.name)
         return tuple(names + (["fracture"] if self.fracture else []))

@@ -226,10 +226,6 @@ class Solver:
         d, N, C = self.model.device, self.model.particle_capacity, self.model.cluster_capacity
         real, vec3, mat33 = self.model.precision.real, self.model.precision.vec3, self.model.precision.mat33
         self._x_corr = wp.zeros(N, dtype=vec3, device=d)
-        # profile reference_2016: the positions and F^p its fracture stage tests (those before the
-        # last substep's contacts and plastic commit, `_fracture_inputs`)
-        self._x_fracture = wp.zeros(N, dtype=vec3, device=d)
-        self._fp_fracture = wp.zeros(C, dtype=mat33, device=d)
         # per strain-limiting iteration: number of clusters where the limit binds
         self._strain_binding = wp.zeros(int(SPEC_BY_NAME["solver.constraint_iterations"].high), dtype=int, device=d)
         self._cluster_com = wp.zeros(C, dtype=wp.vec3d, device=d)
@@ -527,32 +523,25 @@ class Solver:
             colliders.end_step(self, state, GRIP_TOUGHNESS_SCALE)
         host_threads.launch(self.model.precision.kernels("health").flag_nonfinite, dim=self.model.particle_capacity, device=self.model.device,
                   inputs=[state.topology.active, state.particle_q, state.particle_qd], outputs=[self._nonfinite])
-        if self._fracturing():
+        if self._fracturing() and not self._fractures_in_substep():
             if timings is None:
-                self.fracture.record(self, state, self.params, *self._fracture_inputs())
+                self.fracture.record(self, state, self.params)
             else:
                 wp.synchronize_device(self.model.device)
                 t = _time.perf_counter()
-                self.fracture.record(self, state, self.params, *self._fracture_inputs())
+                self.fracture.record(self, state, self.params)
                 wp.synchronize_device(self.model.device)
                 timings["fracture"] = 1e3 * (_time.perf_counter() - t)
         self.mirror.record(self._nonfinite, self.fracture.counters if self._fracturing() else None)
         if colliders is not None:  # (after the mirror's row: its device counter has this step's index)
             colliders.record(state, self.mirror.step_counter)
 
-    def _tests_before_contacts(self) -> bool:
-        """Whether the fracture stage tests the state from before the contacts and the plastic
-        commit (profile reference_2016: the reference fractures, and tests its outliers, after
-        strain limiting and before its self-collision and obstacle passes, with the old F^p;
-        the csm profile tests the end of the step)."""
+    def _fractures_in_substep(self) -> bool:
+        """Whether the fracture stage runs inside the last substep, after strain limiting and
+        the velocity update (profile reference_2016: the reference fractures, and tests its
+        outliers, there, with the old F^p, and its self-collision and obstacle passes act on
+        the new topology; the csm profile fractures at the end of the step)."""
         return profile_code(self.params) == REFERENCE_2016 and self._fracturing()
-
-    def _fracture_inputs(self) -> tuple:
-        """(positions, F^p) for `FractureStage.record`: the copies made in the last substep, or
-        (None, None) for the state's own."""
-        if self._tests_before_contacts():
-            return self._x_fracture, self._fp_fracture
-        return None, None
 
     @staticmethod
     def _advance_state_clock(state, dt: float) -> None:
@@ -572,7 +561,7 @@ class Solver:
         dev = m.device
         stages = substep_stages(pipe, clusters=m.cluster_capacity > 0, reference=reference,
                                 colliders=self.collider_stage is not None and self.collider_stage.count > 0,
-                                fracture_inputs=self._tests_before_contacts())
+                                fracture_in_substep=self._fractures_in_substep())
         models = dict(
             cluster_model=[t.cluster_offsets, t.member_particle, t.member_mass, t.member_rest_offset, t.cluster_mass,
                            t.cluster_mass64, t.cluster_mq, t.cluster_aqq_inv],

@@ -8,9 +8,9 @@ when the step is recorded (eagerly or into its graph) and the order of the list 
 ALGORITHM.md's substep (docs/PROFILES.md for the reference_2016 variant):
 
     grips (hold flags; csm: chord velocities) -> match_clusters -> integrate_goals ->
-    strain_limit -> [fracture inputs: positions] -> self_collisions -> finish_substep ->
-    colliders -> grips (reference_2016: tangent velocities) -> projectiles -> collisions ->
-    [fracture inputs: F^p] -> commit_plastic -> advance_time
+    strain_limit -> [reference_2016 with fracture, last substep: velocity update, fracture] ->
+    self_collisions -> finish_substep -> colliders -> grips (reference_2016: tangent velocities)
+    -> projectiles -> collisions -> commit_plastic -> advance_time
 
 Stages with a `name` are timed under it when the step is profiled (`StepReport.timings`).
 """
@@ -188,21 +188,23 @@ class StrainLimit(Stage):
         run_if(binding[0:1], finish, graph_node=False)
 
 
-class KeepFractureInputs(Stage):
-    """In the last substep, a copy of what the fracture stage tests (reference_2016: it tests
-    the state from before its contacts and plastic commit, `Solver._fracture_inputs`):
-    the positions (`what` = "positions") or F^p (`what` = "fp")."""
+class FractureInSubstep(Stage):
+    """reference_2016 (`Solver._fractures_in_substep`), in the last substep: the velocity update
+    (the strain-limiting displacement over the substep, S7, consumed: `finish_substep` then adds
+    nothing), then the whole fracture stage (`topology/fracture.py`) on the positions after
+    strain limiting and the old F^p, before the self-collision and the obstacles, which then
+    act on the new topology (the reference's `World::timestep` order)."""
 
-    def __init__(self, what: str):
-        self.what = what
+    name = "fracture"
 
     def run(self, s: Substep) -> None:
         if not s.last:
             return
-        if self.what == "positions":
-            wp.copy(s.solver._x_fracture, s.state.particle_q)
-        else:
-            wp.copy(s.solver._fp_fracture, s.state.cluster_fp)
+        sol, st = s.solver, s.state
+        m = sol.model
+        host_threads.launch(s.kernels("integrate").correction_velocity, dim=m.particle_capacity, device=m.device,
+                            inputs=[st.topology.active, 1.0 / s.h_vel], outputs=[sol._x_corr, st.particle_qd])
+        sol.fracture.record(sol, st, sol.params)
 
 
 class SelfCollisions(Stage):
@@ -287,11 +289,11 @@ class AdvanceTime(Stage):
                   inputs=[s.state.sim_time, s.h])
 
 
-def substep_stages(pipe, *, clusters: bool, reference: bool, colliders: bool, fracture_inputs: bool) -> list[Stage]:
+def substep_stages(pipe, *, clusters: bool, reference: bool, colliders: bool, fracture_in_substep: bool) -> list[Stage]:
     """The stages of a substep for the `Pipeline` `pipe`: `clusters`, whether any cluster
     capacity exists; `reference`, profile reference_2016; `colliders`, whether kinematic
-    colliders are declared; `fracture_inputs`, whether the fracture stage tests copies from
-    before the contacts (`Solver._tests_before_contacts`)."""
+    colliders are declared; `fracture_in_substep`, whether the fracture stage runs after
+    strain limiting (`Solver._fractures_in_substep`; else the solver runs it after the step)."""
     out: list[Stage] = []
     if pipe.grips:
         out.append(DriveGrips())
@@ -300,8 +302,8 @@ def substep_stages(pipe, *, clusters: bool, reference: bool, colliders: bool, fr
     out.append(IntegrateGoals())
     if pipe.strain_limit and clusters:
         out.append(StrainLimit())
-    if fracture_inputs:
-        out.append(KeepFractureInputs("positions"))
+    if fracture_in_substep:
+        out.append(FractureInSubstep())
     if pipe.self_collisions:
         out.append(SelfCollisions())
     out.append(FinishSubstep())
@@ -313,8 +315,6 @@ def substep_stages(pipe, *, clusters: bool, reference: bool, colliders: bool, fr
         out.append(Projectiles())
     if pipe.collisions:
         out.append(Collisions())
-    if fracture_inputs:
-        out.append(KeepFractureInputs("fp"))
     if pipe.plastic and clusters:
         out.append(CommitPlastic())
     out.append(AdvanceTime())

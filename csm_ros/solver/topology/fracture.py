@@ -100,7 +100,7 @@ class FractureStage:
         for name, var in tk.Members.vars.items():
             setattr(st, name, wp.zeros(sizes.get(name, 0), dtype=var.type.dtype, device=d))
         for name, var in tk.Rows.vars.items():
-            setattr(sr, name, wp.zeros(N if name in ("q", "qd", "flags", "fragment", "q_test", "lineage") else C, dtype=var.type.dtype,
+            setattr(sr, name, wp.zeros(N if name in ("q", "qd", "flags", "fragment", "lineage") else C, dtype=var.type.dtype,
                                        device=d))
         self.staged_topology, self.staged_rows = st, sr
         g = pk.PieceWork()
@@ -122,18 +122,17 @@ class FractureStage:
             self._allocate()
 
     # -- the device part (inside the captured step) -------------------------------------------
-    def record(self, solver, state, params, x=None, fp=None) -> None:
-        """Record the stage. `x` float [N, 3] positions [m] and `fp` [C] F^p that detection, the
-        outlier test and the split planes read (default: the state's, those of the end of the
-        step; the reference_2016 profile passes those from before its contacts and its plastic
-        commit, where the reference fractures: `Solver._fracture_inputs`)."""
+    def record(self, solver, state, params) -> None:
+        """Record the stage on the state's positions and F^p (csm: at the end of the step;
+        reference_2016: after strain limiting, before its contacts and plastic commit,
+        `Solver._fractures_in_substep`). The solver's uncommitted plastic state of the step
+        travels with the clusters."""
         m, d, w, ta, tk = self.model, self.model.device, self.work, state.topology, self.tk
         N, C, K = m.capacities
         t = ta.struct()
         r = state.rows_struct()
-        x = state.particle_q if x is None else x
-        fp = state.cluster_fp if fp is None else fp
-        r.q_test, r.fp_test = x, fp
+        r.fp_new, r.hardening_new = solver._cluster_fp_new, solver._cluster_hardening_new
+        x, fp = state.particle_q, state.cluster_fp
         wp.launch(tk.fracture_begin, dim=1, device=d, inputs=[self.counters, tk.PER_STEP_SLOTS, ta.active])
         detection = self.detection_type()
         detection.boost, detection.falloff = float(params.fracture_toughness_boost), float(params.fracture_toughness_falloff)
@@ -175,8 +174,8 @@ class FractureStage:
         def round_():
             wp.launch(_zero_first, dim=1, device=d, inputs=[self.counters, tk.UNDECIDED])
             host_threads.launch(tk.select_best, dim=N, device=d, inputs=[t, w, int(reference)])
-            launch_per_cluster(tk.select_decide, C, device=d, inputs=[t, w, self.counters[tk.UNDECIDED:]],
-                               outputs=[])
+            launch_per_cluster(tk.select_decide, C, device=d,
+                               inputs=[t, w, self.counters[tk.UNDECIDED:], int(reference)], outputs=[])
         host_threads.capture_while(self.counters[tk.UNDECIDED:tk.UNDECIDED + 1], round_)
         wp.launch(tk.chosen_flags, dim=C, device=d, inputs=[t, w])
         self.scanner.exclusive_scan(w.cluster_flag, w.cluster_scan, self.counters, tk.CHOSEN)
