@@ -296,3 +296,54 @@ def test_reference_profile_splits_a_clique_of_candidates_in_one_step():
     particles, clusters = ref["counts"][32]
     assert abs(counts[31][1] - clusters) <= 1, counts[24:]
     assert abs(counts[31][0] - particles) <= 0.03 * particles, counts[24:]
+
+
+def test_reference_profile_self_collides_split_halves_as_the_reference():
+    """cubeSplitter: the first splits (frames 26-30) are followed in frame 31 by six splits in
+    one step; the reference's ten perturbed runs all make 8252 particles there (clones of the
+    crack), and the same counts to frame 40. Its self-collision acts after the step's splits,
+    on the new halves: their proxies are cut by the split plane (through the old rest centre
+    of mass, each half on its own side), the halves never collide with each other, and a clone
+    keeps its parent's id, so the clusters of a crack's two sides stay neighbours. With the
+    halves left out of the self-collision and the splits made after it, the split of frame 30
+    came a step late and frame 31 made 8150 particles (-1.2 %); the counts now stay within
+    0.1 % of the reference's at every frame to 40."""
+    from pathlib import Path
+
+    from csm_ros.bench.scene_source import SceneUnavailable
+    from csm_ros.solver import Simulation
+
+    ref = cf.load_run(Path(FIXTURE_RUNS), "cubeSplitter")
+    try:
+        scene, params, _ = cf.conformance_scene("cubeSplitter", ref["clusters"], "reference_2016", "cpu", "float64")
+    except SceneUnavailable as exc:
+        pytest.skip(f"reference scenes not found ({exc}): they ship with the CI workspace only")
+    sim = Simulation(scene, params)
+    n0 = sim.particle_count
+    for frame in range(1, 41):
+        r = sim.step()
+        particles, clusters = ref["counts"][frame]
+        assert abs(r.particle_count - particles) <= 0.001 * particles, (frame, r.particle_count, particles)
+        assert abs(r.cluster_count - clusters) <= 1, (frame, r.cluster_count, clusters)
+        if frame == 26:  # the first split: 30 -> 31 clusters
+            host = sim.state.to_host()
+            t = sim.state.topology.host()
+            halves = [c for c in range(t.cluster_count) if host["cluster_sibling"][c] >= 0]
+            assert len(halves) == 2 and host["cluster_sibling"][halves[0]] == halves[1]
+            assert host["cluster_sibling"][halves[1]] == halves[0]
+            lineage = host["particle_lineage"]
+            assert lineage.max() < n0 and len(np.unique(lineage)) == n0  # every clone keeps a parent's id
+            planes = host["cluster_proxy_planes"]
+            assert [int(host["cluster_proxy_plane_count"][c]) for c in halves] == [1, 1]
+            (n_a, d_a), (n_b, d_b) = [(planes[c][0, :3], planes[c][0, 3]) for c in halves]
+            np.testing.assert_allclose(n_a, -n_b, atol=1e-12)
+            assert abs(d_a + d_b) <= 1e-12 and abs(np.linalg.norm(n_a) - 1.0) <= 1e-12
+            # each half's rest centre of mass on its own (inner) side, the old one on the plane
+            rest = [np.average(t.rest_positions[t.member_particle[t.cluster_offsets[c]:t.cluster_offsets[c + 1]]],
+                               axis=0, weights=t.member_mass[t.cluster_offsets[c]:t.cluster_offsets[c + 1]])
+                    for c in halves]
+            mass = [t.member_mass[t.cluster_offsets[c]:t.cluster_offsets[c + 1]].sum() for c in halves]
+            old = (mass[0] * rest[0] + mass[1] * rest[1]) / (mass[0] + mass[1])
+            assert n_a @ rest[0] + d_a < 0.0 and n_b @ rest[1] + d_b < 0.0
+            assert abs(n_a @ old + d_a) <= 1e-9
+            np.testing.assert_allclose(host["cluster_proxy_centre"][halves[0]], host["cluster_proxy_centre"][halves[1]])
