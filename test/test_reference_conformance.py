@@ -273,6 +273,22 @@ def test_spread_of_the_reference_runs_and_the_verdict(tmp_path):
     assert cf.spread_verdict(none, none)["inside"] and not cf.spread_verdict(ours[:1], none)["inside"]
 
 
+def _fixture_simulation(name: str, precision: str = "float64"):
+    """(reference run excerpt `name` of FIXTURE_RUNS, a reference_2016 `Simulation` of its scene
+    with its clusters); skips when the reference scenes are absent."""
+    from pathlib import Path
+
+    from csm_ros.bench.scene_source import SceneUnavailable
+    from csm_ros.solver import Simulation
+
+    ref = cf.load_run(Path(FIXTURE_RUNS), name)
+    try:
+        scene, params, _ = cf.conformance_scene(name, ref["clusters"], "reference_2016", "cpu", precision)
+    except SceneUnavailable as exc:
+        pytest.skip(f"reference scenes not found ({exc}): they ship with the CI workspace only")
+    return ref, Simulation(scene, params)
+
+
 def test_reference_profile_splits_a_clique_of_candidates_in_one_step():
     """cubeSplitter, frame 31: six candidates that all share particles; the reference splits
     them one after another in that step (34 -> 40 clusters, in each of its 10 perturbed runs).
@@ -280,17 +296,7 @@ def test_reference_profile_splits_a_clique_of_candidates_in_one_step():
     and the compacted clusters): reading the positions copied before the first round by their
     old indices, three of the six failed their re-test and waited for later steps (37, 38, 39
     clusters at frames 31-33)."""
-    from pathlib import Path
-
-    from csm_ros.bench.scene_source import SceneUnavailable
-    from csm_ros.solver import Simulation
-
-    ref = cf.load_run(Path(FIXTURE_RUNS), "cubeSplitter")
-    try:
-        scene, params, _ = cf.conformance_scene("cubeSplitter", ref["clusters"], "reference_2016", "cpu", "float64")
-    except SceneUnavailable as exc:
-        pytest.skip(f"reference scenes not found ({exc}): they ship with the CI workspace only")
-    sim = Simulation(scene, params)
+    ref, sim = _fixture_simulation("cubeSplitter")
     counts = [(r.particle_count, r.cluster_count) for r in (sim.step() for _ in range(32))]
     assert ref["counts"][31][1] - ref["counts"][30][1] == 6
     particles, clusters = ref["counts"][32]
@@ -308,17 +314,7 @@ def test_reference_profile_self_collides_split_halves_as_the_reference():
     halves left out of the self-collision and the splits made after it, the split of frame 30
     came a step late and frame 31 made 8150 particles (-1.2 %); the counts now stay within
     0.1 % of the reference's at every frame to 40."""
-    from pathlib import Path
-
-    from csm_ros.bench.scene_source import SceneUnavailable
-    from csm_ros.solver import Simulation
-
-    ref = cf.load_run(Path(FIXTURE_RUNS), "cubeSplitter")
-    try:
-        scene, params, _ = cf.conformance_scene("cubeSplitter", ref["clusters"], "reference_2016", "cpu", "float64")
-    except SceneUnavailable as exc:
-        pytest.skip(f"reference scenes not found ({exc}): they ship with the CI workspace only")
-    sim = Simulation(scene, params)
+    ref, sim = _fixture_simulation("cubeSplitter")
     n0 = sim.particle_count
     for frame in range(1, 41):
         r = sim.step()
