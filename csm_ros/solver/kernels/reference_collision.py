@@ -33,8 +33,7 @@ the order of its own corrections: here every particle applies them in the same p
 import warp as wp
 
 from .active import CLUSTERS, PARTICLES
-from .reductions import block_sum
-from .shape_matching import cluster_frame
+from .shape_matching import cluster_frame, cluster_mean
 
 #: Clusters with fewer members are not used as proxies (the reference's limit).
 MIN_PROXY_MEMBERS = 10
@@ -87,21 +86,15 @@ def reference_cluster_transforms(
         return
     com, apq, qbar = cluster_frame(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset,
                                    cluster_mass64, cluster_mq, x)
-    sr = wp.vec3d(0.0)
-    m = cluster_offsets[c] + lane
-    while m < cluster_offsets[c + 1]:
-        sr += wp.float64(member_mass[m]) * wp.vec3d(rest_positions[member_particle[m]])
-        m += wp.block_dim()
-    sr = block_sum(sr)
+    rest_com = cluster_mean(c, lane, cluster_offsets, member_particle, member_mass, cluster_mass64, rest_positions)
     if lane != 0:
         return
     a = apq @ cluster_aqq_inv[c]
     inv = wp.mat33(0.0)
     if wp.determinant(a) != 0.0:
         inv = wp.inverse(a)
-    mass = cluster_mass64[c]
     cluster_com[c] = com
-    cluster_rest_com[c] = sr / mass if mass > wp.float64(0.0) else wp.vec3d(0.0)
+    cluster_rest_com[c] = wp.vec3d(rest_com)
     cluster_transform[c] = a
     cluster_transform_inv[c] = inv
 

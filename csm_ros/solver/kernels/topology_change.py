@@ -34,6 +34,7 @@ from .active import CLUSTERS, MEMBERS, PARTICLES
 from .fracture import Detection, cluster_toughness, excess_over_toughness, stretch_deviation
 from .linalg import safe_inverse, signed_svd
 from .material_row import MAX_STRETCH, TOUGHNESS, MaterialRow
+from .plasticity import reference_right_vectors
 from .profile import REFERENCE_2016
 from .reference_collision import ProxyPlanes, add_proxy_plane
 from .reductions import block_max, block_sum
@@ -356,6 +357,8 @@ def cluster_centres(t: Members, r: Rows, x: wp.array(dtype=wp.vec3), fp: wp.arra
                 tau = cluster_toughness(r.clock[c] - detection.dt, toughness, r.toughness_scale[c], detection)
                 if stretch_deviation(sigma[0], detection) < tau:
                     excess = 0.0
+                # the reference's column signs (which side keeps the cluster's index)
+                v = reference_right_vectors(v)
                 v1 = wp.vec3(v[0, 0], v[1, 0], v[2, 0])
                 stretch_dir[c] = v1
                 plane = wp.vec3(0.0)
