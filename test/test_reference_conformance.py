@@ -343,3 +343,25 @@ def test_reference_profile_self_collides_split_halves_as_the_reference():
             assert n_a @ rest[0] + d_a < 0.0 and n_b @ rest[1] + d_b < 0.0
             assert abs(n_a @ old + d_a) <= 1e-9
             np.testing.assert_allclose(host["cluster_proxy_centre"][halves[0]], host["cluster_proxy_centre"][halves[1]])
+
+
+def test_reference_profile_follows_the_reference_through_the_splits_of_a_bent_bar():
+    """cubeBendAndBreak (a bar bent by tilting planes, no plastic flow): 8 topology changes by
+    frame 210 (splits at 108-205, two of them in frame 181, a cull in 210), and the reference's
+    ten perturbed runs agree on every count. The positions at frame 210 are the reference's to
+    round-off, matched particle to nearest particle (clones are numbered differently). With
+    the split normal's column sign of our SVD instead of the reference's, the other half kept
+    the cluster's index, the self-collision took its pairs in another order from the split of
+    frame 200, and positions parted in frame 202 (7e-4 m, 1.8e-3 m by frame 205)."""
+    ref, sim = _fixture_simulation("cubeBendAndBreak")
+    x0 = ref["frames"][0].astype(np.float64)
+    diag = float(np.linalg.norm(x0.max(axis=0) - x0.min(axis=0)))
+    for frame in range(1, 211):
+        r = sim.step()
+        particles, clusters = ref["counts"][frame]
+        assert abs(r.particle_count - particles) <= 0.001 * particles, (frame, r.particle_count, particles)
+        assert abs(r.cluster_count - clusters) <= 1, (frame, r.cluster_count, clusters)
+    x, y = sim.positions(), ref["frames"][210].astype(np.float64)
+    assert len(x) == len(y)
+    nearest = np.array([np.sqrt(((y - p) ** 2).sum(axis=1).min()) for p in x]) / diag
+    assert nearest.max() <= 1e-6, (nearest.max(), int(nearest.argmax()))
