@@ -48,8 +48,8 @@ class ReferenceCollisionStage:
         self.fit_capacity()
         k = m.precision.kernels("reference_collision")
         launch_per_cluster(k.reference_cluster_transforms, C, device=dev,
-                           inputs=[t.active, t.cluster_offsets, t.member_particle, t.member_mass, t.member_rest_offset,
-                                   t.cluster_mass64, t.cluster_mq, t.cluster_aqq_inv, t.rest_positions, x],
+                           inputs=[t.active, t.cluster_offsets, t.member_particle, t.member_mass, t.cluster_mass64,
+                                   t.cluster_aqq_inv, t.rest_positions, x],
                            outputs=[self.com, self.rest_com, self.transform, self.transform_inv])
         lineage = state.particle_lineage
         self.lineage_counts.zero_()

@@ -33,7 +33,7 @@ the order of its own corrections: here every particle applies them in the same p
 import warp as wp
 
 from .active import CLUSTERS, PARTICLES
-from .shape_matching import cluster_frame, cluster_mean
+from .shape_matching import centred_frame
 
 #: Clusters with fewer members are not used as proxies (the reference's limit).
 MIN_PROXY_MEMBERS = 10
@@ -65,9 +65,7 @@ def reference_cluster_transforms(
     cluster_offsets: wp.array(dtype=int),
     member_particle: wp.array(dtype=int),
     member_mass: wp.array(dtype=float),
-    member_rest_offset: wp.array(dtype=wp.vec3),
     cluster_mass64: wp.array(dtype=wp.float64),
-    cluster_mq: wp.array(dtype=wp.vec3d),
     cluster_aqq_inv: wp.array(dtype=wp.mat33),
     rest_positions: wp.array(dtype=wp.vec3),
     x: wp.array(dtype=wp.vec3),
@@ -80,13 +78,12 @@ def reference_cluster_transforms(
     """Per cluster (one block): centre of mass [m], rest centre of mass [m], A = A_pq A_qq^-1
     and its inverse (zero when singular: the proxy then touches nothing; the reference's
     inverse of a flattened cluster maps every point far outside its sphere) from the current
-    positions (S11)."""
+    positions (S11), with the reference's arithmetic (`centred_frame`)."""
     c, lane = wp.tid()
     if c >= active[CLUSTERS]:
         return
-    com, apq, qbar = cluster_frame(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset,
-                                   cluster_mass64, cluster_mq, x)
-    rest_com = cluster_mean(c, lane, cluster_offsets, member_particle, member_mass, cluster_mass64, rest_positions)
+    com, apq, rest_com = centred_frame(c, lane, cluster_offsets, member_particle, member_mass, cluster_mass64,
+                                       rest_positions, x)
     if lane != 0:
         return
     a = apq @ cluster_aqq_inv[c]
@@ -94,7 +91,7 @@ def reference_cluster_transforms(
     if wp.determinant(a) != 0.0:
         inv = wp.inverse(a)
     cluster_com[c] = com
-    cluster_rest_com[c] = wp.vec3d(rest_com)
+    cluster_rest_com[c] = rest_com
     cluster_transform[c] = a
     cluster_transform_inv[c] = inv
 

@@ -100,6 +100,57 @@ def offset_from(com: wp.vec3d, xp: wp.vec3):
 
 
 @wp.func
+def centred_frame(
+    c: int,
+    lane: int,
+    cluster_offsets: wp.array(dtype=int),
+    member_particle: wp.array(dtype=int),
+    member_mass: wp.array(dtype=float),
+    cluster_mass64: wp.array(dtype=wp.float64),
+    rest_positions: wp.array(dtype=wp.vec3),
+    x: wp.array(dtype=wp.vec3),
+):
+    """Centre of mass xbar [m], A_pq [kg m^2] and rest centre of mass rbar [m] (both float64)
+    of cluster c with the 2016 reference's arithmetic (profile reference_2016): the centres
+    first, then A_pq = sum (mu (x - xbar)) (r - rbar)^T, in member order (block-wide).
+
+    The same as `cluster_frame` but for round-off, and that round-off decides a tie: when
+    every member of a cluster lies on a plane at one height (pushed onto a static plane),
+    that row of A_pq is only the rounding of xbar times sum mu (r - rbar), about 1e-30, and
+    its sign makes the goal U V^T a rotation or a reflection. The shifted sums of
+    `cluster_frame` give exactly 0 there; these give the reference's residue (fracturingBall's
+    shell after its impact follows the reference to 1e-13 through such a cluster)."""
+    start = cluster_offsets[c]
+    end = cluster_offsets[c + 1]
+    sx = wp.vec3d(0.0)
+    sr = wp.vec3d(0.0)
+    m = start + lane
+    while m < end:
+        mu = wp.float64(member_mass[m])
+        p = member_particle[m]
+        sx += mu * wp.vec3d(x[p])
+        sr += mu * wp.vec3d(rest_positions[p])
+        m += wp.block_dim()
+    sx = block_sum(sx)
+    sr = block_sum(sr)
+    mass = cluster_mass64[c]
+    if mass <= wp.float64(0.0):
+        return wp.vec3d(0.0), wp.mat33(0.0), wp.vec3d(0.0)
+    com = sx / mass
+    rest_com = sr / mass
+    apq = wp.mat33(0.0)
+    m = start + lane
+    while m < end:
+        p = member_particle[m]
+        d = wp.vec3(wp.vec3d(x[p]) - com)
+        q = wp.vec3(wp.vec3d(rest_positions[p]) - rest_com)
+        apq += wp.outer(member_mass[m] * d, q)
+        m += wp.block_dim()
+    apq = block_sum(apq)
+    return com, apq, rest_com
+
+
+@wp.func
 def cluster_mean(
     c: int,
     lane: int,
@@ -149,6 +200,7 @@ def match_clusters(
     v: wp.array(dtype=wp.vec3),
     cluster_fp: wp.array(dtype=wp.mat33),
     cluster_hardening: wp.array(dtype=float),
+    rest_positions: wp.array(dtype=wp.vec3),
     # parameters
     cluster_body: wp.array(dtype=int),
     material: wp.array(dtype=MaterialRow),
@@ -180,8 +232,17 @@ def match_clusters(
     c, lane = wp.tid()
     if c >= active[CLUSTERS]:
         return
-    com, apq, qbar = cluster_frame(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset,
-                                   cluster_mass64, cluster_mq, x)
+    com = wp.vec3d(0.0)
+    apq = wp.mat33(0.0)
+    qbar = wp.vec3(0.0)
+    if profile == REFERENCE_2016:
+        com, apq, rest_com = centred_frame(c, lane, cluster_offsets, member_particle, member_mass, cluster_mass64,
+                                           rest_positions, x)
+        if cluster_mass64[c] > wp.float64(0.0):
+            qbar = wp.vec3(cluster_mq[c] / cluster_mass64[c])
+    else:
+        com, apq, qbar = cluster_frame(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset,
+                                       cluster_mass64, cluster_mq, x)
     vel = cluster_mean(c, lane, cluster_offsets, member_particle, member_mass, cluster_mass64, v)
     if lane != 0:
         return

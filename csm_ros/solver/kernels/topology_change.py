@@ -38,7 +38,7 @@ from .plasticity import reference_right_vectors
 from .profile import REFERENCE_2016
 from .reference_collision import ProxyPlanes, add_proxy_plane
 from .reductions import block_max, block_sum
-from .shape_matching import cluster_frame
+from .shape_matching import centred_frame
 
 # -- counters (int [COUNTER_SLOTS]) ------------------------------------------------------------
 #: candidates found by detection this step
@@ -305,8 +305,8 @@ def cluster_centres(t: Members, r: Rows, x: wp.array(dtype=wp.vec3), fp: wp.arra
     retest = live and detection.profile == REFERENCE_2016
     apq = wp.mat33(0.0)
     if retest:
-        frame_com, apq, frame_qbar = cluster_frame(c, lane, t.cluster_offsets, t.member_particle, t.member_mass,
-                                                   t.member_rest_offset, t.cluster_mass64, t.cluster_mq, x)
+        frame_com, apq, frame_rest_com = centred_frame(c, lane, t.cluster_offsets, t.member_particle, t.member_mass,
+                                                       t.cluster_mass64, t.rest_positions, x)
     start = int(0)
     end = int(0)
     if live:

@@ -106,7 +106,7 @@ class MatchClusters(Stage):
         launch_per_cluster(
             s.kernels("shape_matching").match_clusters, sol.model.cluster_capacity, device=sol.model.device,
             inputs=[t.active] + s.cluster_model + [st.particle_q, st.particle_qd, st.cluster_fp, st.cluster_hardening,
-                                                   t.cluster_body, sol.materials.rows, s.plastic, s.dt_ratio,
+                                                   t.rest_positions, t.cluster_body, sol.materials.rows, s.plastic, s.dt_ratio,
                                                    s.profile],
             outputs=[sol._cluster_com, sol._cluster_qbar, sol._cluster_vel, sol._cluster_transform,
                      sol._cluster_fp_new, sol._cluster_hardening_new, sol.cluster_stretch,
