@@ -13,6 +13,7 @@ import sys
 
 import numpy as np
 import pytest
+import warp as wp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -39,18 +40,19 @@ def _worst(root, name, profile, frames, precision="float32"):
 # float32: measured 3.5e-7, 6.5e-7 (impact at frame 42, squash) and 6e-6 (float32 round-off
 # grows in this plastic scene, 2.1e-4 at frame 60: a start perturbed by 3e-8 m grows alike).
 # float64: measured 6.6e-9, 6.8e-9 and 2.1e-8 (the float32 rounding of the stored reference
-# positions). brokenHeart through frame 61, the last before its first split; ballDrop through
-# frame 50 in both precisions: then a cluster lies flat on the plane (det F = +-1e-30), and
-# whether its goal is a rotation or a reflection is round-off, in the reference too, so beyond
-# it the outcome may differ by CPU (float32 here follows the reference to frame 300, 4.8e-6:
-# docs/PROFILES.md).
+# positions). brokenHeart through frame 61, the last before its first split. ballDrop: at the
+# end of frame 50 a cluster lies flat on the plane (det F = +-1e-30), and whether its goal is a
+# rotation or a reflection is the round-off of its A_pq; float64 follows the reference through
+# it to frame 300 (2.0e-8) since A_pq is summed with the reference's arithmetic
+# (`shape_matching.centred_frame`; before: 3.5e-4 from frame 51), float32 through frame 50 only
+# (here it follows to frame 300, 4.8e-6, but its outcome there may differ by CPU).
 @pytest.mark.parametrize("name, precision, frames, bound", [
     ("cubeTwistPlastic", "float32", 300, 1e-5),
     ("ballDrop", "float32", 50, 1e-5),
     ("brokenHeart", "float32", 30, 1e-4),
     ("cubeTwistPlastic", "float64", 300, 1e-7),
     ("brokenHeart", "float64", 61, 1e-7),
-    ("ballDrop", "float64", 50, 1e-7),
+    ("ballDrop", "float64", 300, 1e-7),
 ])
 def test_reference_profile_follows_the_reference_run(name, precision, frames, bound):
     root = _runs()
@@ -273,9 +275,9 @@ def test_spread_of_the_reference_runs_and_the_verdict(tmp_path):
     assert cf.spread_verdict(none, none)["inside"] and not cf.spread_verdict(ours[:1], none)["inside"]
 
 
-def _fixture_simulation(name: str, precision: str = "float64"):
+def _fixture_simulation(name: str, precision: str = "float64", device: str = "cpu"):
     """(reference run excerpt `name` of FIXTURE_RUNS, a reference_2016 `Simulation` of its scene
-    with its clusters); skips when the reference scenes are absent."""
+    with its clusters on `device`); skips when the reference scenes are absent."""
     from pathlib import Path
 
     from csm_ros.bench.scene_source import SceneUnavailable
@@ -283,7 +285,7 @@ def _fixture_simulation(name: str, precision: str = "float64"):
 
     ref = cf.load_run(Path(FIXTURE_RUNS), name)
     try:
-        scene, params, _ = cf.conformance_scene(name, ref["clusters"], "reference_2016", "cpu", precision)
+        scene, params, _ = cf.conformance_scene(name, ref["clusters"], "reference_2016", device, precision)
     except SceneUnavailable as exc:
         pytest.skip(f"reference scenes not found ({exc}): they ship with the CI workspace only")
     return ref, Simulation(scene, params)
@@ -304,7 +306,8 @@ def test_reference_profile_splits_a_clique_of_candidates_in_one_step():
     assert abs(counts[31][0] - particles) <= 0.03 * particles, counts[24:]
 
 
-def test_reference_profile_self_collides_split_halves_as_the_reference():
+@pytest.mark.parametrize("device", ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else []))
+def test_reference_profile_self_collides_split_halves_as_the_reference(device):
     """cubeSplitter: the first splits (frames 26-30) are followed in frame 31 by six splits in
     one step; the reference's ten perturbed runs all make 8252 particles there (clones of the
     crack), and the same counts to frame 40. Its self-collision acts after the step's splits,
@@ -313,8 +316,9 @@ def test_reference_profile_self_collides_split_halves_as_the_reference():
     keeps its parent's id, so the clusters of a crack's two sides stay neighbours. With the
     halves left out of the self-collision and the splits made after it, the split of frame 30
     came a step late and frame 31 made 8150 particles (-1.2 %); the counts now stay within
-    0.1 % of the reference's at every frame to 40."""
-    ref, sim = _fixture_simulation("cubeSplitter")
+    0.1 % of the reference's at every frame to 40 (on CUDA too, whose block sums round
+    otherwise: the reference's ten runs agree, this is no tie)."""
+    ref, sim = _fixture_simulation("cubeSplitter", device=device)
     n0 = sim.particle_count
     for frame in range(1, 41):
         r = sim.step()
