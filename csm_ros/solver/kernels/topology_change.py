@@ -476,6 +476,22 @@ def chosen_flags(t: Members, w: Work):
 
 
 @wp.kernel
+def chosen_order(t: Members, w: Work):
+    """Profile reference_2016, per chosen cluster (after the scan of `chosen_flags`): its rank
+    among the chosen ones in the reference's order of processing (ascending excess, ties by
+    cluster id, `better`) into `cluster_scan`, so the new halves are appended as the
+    reference appends them (the order of the self-collision pairs follows the indices)."""
+    c = wp.tid()
+    if c >= t.active[CLUSTERS] or w.status[c] != CHOSEN_CANDIDATE:
+        return
+    rank = int(0)
+    for d in range(t.active[CLUSTERS]):
+        if d != c and w.status[d] == CHOSEN_CANDIDATE and better(d, c, w.excess, 1):
+            rank += 1
+    w.cluster_scan[c] = rank
+
+
+@wp.kernel
 def split_fits(t: Members, w: Work, particle_capacity: int, cluster_capacity: int):
     """Whether this step's splits fit the buffers (one thread); else record what they need."""
     n = w.counters[CHOSEN]

@@ -179,6 +179,8 @@ class FractureStage:
         host_threads.capture_while(self.counters[tk.UNDECIDED:tk.UNDECIDED + 1], round_)
         wp.launch(tk.chosen_flags, dim=C, device=d, inputs=[t, w])
         self.scanner.exclusive_scan(w.cluster_flag, w.cluster_scan, self.counters, tk.CHOSEN)
+        if reference:  # the halves in the reference's order of processing
+            host_threads.launch(tk.chosen_order, dim=C, device=d, inputs=[t, w])
         self.scanner.exclusive_scan(w.cluster_value, w.cluster_scan2, self.counters, tk.CLONE_BOUND)
         wp.launch(tk.split_fits, dim=1, device=d, inputs=[t, w, N, C])
         if reference:
