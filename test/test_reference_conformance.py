@@ -369,3 +369,43 @@ def test_reference_profile_follows_the_reference_through_the_splits_of_a_bent_ba
     assert len(x) == len(y)
     nearest = np.array([np.sqrt(((y - p) ** 2).sum(axis=1).min()) for p in x]) / diag
     assert nearest.max() <= 1e-6, (nearest.max(), int(nearest.argmax()))
+
+
+#: (F^e, the first column of V of Eigen 3.4's JacobiSVD of it), computed with Eigen. The first
+#: three are matrices whose V1 is not "largest entry positive" (`reference_right_vectors`).
+EIGEN_V1 = [
+    ([[1.002388, -0.11258, -0.089977], [-0.413572, 0.757946, 0.496217], [-0.20137, -0.316228, 1.101198]],
+     [0.6423142427, -0.210207541024, -0.737051696506]),
+    ([[0.857785, 0.154356, -0.039621], [-0.116644, 0.898256, -0.389915], [-0.433159, 0.238294, 0.942629]],
+     [0.64188038764, 0.101694968655, -0.760031381795]),
+    ([[0.751814, -0.091376, -0.308067], [-0.386858, 0.985547, 0.264862], [-0.458812, 0.001052, 0.805013]],
+     [-0.651952766839, 0.505709493565, 0.564991591025]),
+    ([[1.000369, 0.089624, -0.082241], [-0.267178, 0.863599, -0.297494], [0.018043, 0.402065, 0.852338]],
+     [0.853480218206, -0.513390730972, -0.089450961335]),
+    ([[0.813858, 0.146953, 0.107066], [0.031624, 0.72086, -0.008776], [0.208591, -0.403264, 0.862715]],
+     [0.392899867745, -0.53315520245, 0.749249774125]),
+    ([[0.429633, -0.386861, -0.552521], [-0.070527, 0.619766, 0.081379], [0.047025, -0.056079, 0.244972]],
+     [-0.420749996727, 0.71110411475, 0.56329421996]),
+]
+
+
+@pytest.mark.parametrize("device", ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else []))
+def test_split_normal_has_the_sign_of_the_reference_svd(device):
+    """The reference splits along V1 of Eigen's Jacobi SVD, and its sign decides which half keeps
+    the cluster's index (and so the order of the self-collision pairs: fracturingBall's split of
+    cluster 37 in frame 141 kept the other half with "largest entry positive").
+    `linalg.jacobi_right_vectors` gives Eigen's V, signs included."""
+    from csm_ros.solver.data.precision import DOUBLE
+
+    k = DOUBLE.kernels("linalg")
+
+    @wp.kernel
+    def first_columns(a: wp.array(dtype=wp.mat33d), out: wp.array(dtype=wp.vec3d)):
+        i = wp.tid()
+        v = k.jacobi_right_vectors(a[i])
+        out[i] = wp.vec3d(v[0, 0], v[1, 0], v[2, 0])
+
+    a = wp.array(np.array([m for m, _ in EIGEN_V1]), dtype=wp.mat33d, device=device)
+    out = wp.zeros(len(EIGEN_V1), dtype=wp.vec3d, device=device)
+    wp.launch(first_columns, dim=len(EIGEN_V1), inputs=[a], outputs=[out], device=device)
+    np.testing.assert_allclose(out.numpy(), np.array([v for _, v in EIGEN_V1]), atol=1e-9)

@@ -32,9 +32,8 @@ import warp as wp
 from csm_ros.solver.topology.topology import PINV_ABSOLUTE_SPREAD, PINV_RELATIVE_TOL
 from .active import CLUSTERS, MEMBERS, PARTICLES
 from .fracture import Detection, cluster_toughness, excess_over_toughness, stretch_deviation
-from .linalg import safe_inverse, signed_svd
+from .linalg import jacobi_right_vectors, safe_inverse, signed_svd
 from .material_row import MAX_STRETCH, TOUGHNESS, MaterialRow
-from .plasticity import reference_right_vectors
 from .profile import REFERENCE_2016
 from .reference_collision import ProxyPlanes, add_proxy_plane
 from .reductions import block_max, block_sum
@@ -353,12 +352,13 @@ def cluster_centres(t: Members, r: Rows, x: wp.array(dtype=wp.vec3), fp: wp.arra
             r.pending[c] = 0.0
             if retest and excess > 0.0:
                 a = apq @ t.cluster_aqq_inv[c]
-                u, sigma, v = signed_svd(a @ safe_inverse(fp[c]))
+                fe = a @ safe_inverse(fp[c])
+                u, sigma, v = signed_svd(fe)
                 tau = cluster_toughness(r.clock[c] - detection.dt, toughness, r.toughness_scale[c], detection)
                 if stretch_deviation(sigma[0], detection) < tau:
                     excess = 0.0
-                # the reference's column signs (which side keeps the cluster's index)
-                v = reference_right_vectors(v)
+                # V1 with the sign of the reference's SVD (which side keeps the cluster's index)
+                v = jacobi_right_vectors(fe)
                 v1 = wp.vec3(v[0, 0], v[1, 0], v[2, 0])
                 stretch_dir[c] = v1
                 plane = wp.vec3(0.0)
