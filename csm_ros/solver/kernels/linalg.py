@@ -66,13 +66,7 @@ def _rotate_rows(m: wp.mat33, p: int, q: int, c: float, s: float):
 @wp.func
 def _rotate_columns(m: wp.mat33, p: int, q: int, c: float, s: float):
     """Columns p, q of m times the rotation (c, s) on the right: x <- c x - s y, y <- s x + c y."""
-    out = m
-    for i in range(3):
-        x = m[i, p]
-        y = m[i, q]
-        out[i, p] = c * x - s * y
-        out[i, q] = s * x + c * y
-    return out
+    return wp.transpose(_rotate_rows(wp.transpose(m), p, q, c, -s))
 
 
 @wp.func
