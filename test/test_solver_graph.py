@@ -231,15 +231,14 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
                            inputs=[m.active] + cluster_model + [m.particle_offsets, m.particle_members, m.member_cluster,
                                                                 m.member_share, m.cluster_width, still, DT,
                                                                 st.cluster_fp, 0, st.particle_flags, m.cluster_body,
-                                                                sv.materials.rows, 1.0, it, CSM]
+                                                                sv.materials.rows, 1.0, it, int(it == 0), CSM]
                            + (sets_in or sets[0]) + [st.particle_q, still],
-                           outputs=[x_b, xc_b] + (sets_out or sets[1]) + [binding])
+                           outputs=[x_b, xc_b] + (sets_out or sets[1]) + [sv._limit_start, binding])
 
     def finish(binding, iterations, x_b, xc_b):
         wp.launch(strain_limit_finish, dim=sim.model.particle_capacity, device="cpu",
-                  inputs=[m.active, m.particle_offsets, m.particle_members, m.member_cluster, m.member_share,
-                          m.member_rest_offset, m.cluster_width] + sets[(iterations - 1) % 2]
-                  + [binding, iterations, st.particle_flags, still, DT, m.cluster_body, sv.materials.rows, 1.0, CSM]
+                  inputs=[m.active, m.particle_offsets, m.particle_members, m.member_cluster, m.member_share]
+                  + sets[(iterations - 1) % 2] + [sv._limit_start, binding, iterations, st.particle_flags, 1.0, CSM]
                   + ([st.particle_q, still] if (iterations - 1) % 2 == 0 else [x_b, xc_b]) + [x_b, xc_b],
                   outputs=[st.particle_q, wp.zeros_like(st.particle_q)])
 

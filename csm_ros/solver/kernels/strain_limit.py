@@ -57,25 +57,36 @@ def limit_displacement(goal_offset: wp.vec3, width: float, max_stretch: float):
 
 
 @wp.func
-def member_inertia(mass: float, p: wp.vec3d):
-    """Inertia tensor [kg m^2] of a point mass at offset p from the centre: m (|p|^2 I - p p^T)."""
-    return wp.float64(mass) * (wp.dot(p, p) * wp.identity(n=3, dtype=wp.float64) - wp.outer(p, p))
+def member_inertia(mass: float, p: wp.vec3):
+    """Inertia tensor [kg m^2] of a point mass at offset p [m] from the centre,
+    m (|p|^2 I - p p^T), in float64."""
+    q = wp.vec3d(p)
+    return wp.float64(mass) * (wp.dot(q, q) * wp.identity(n=3, dtype=wp.float64) - wp.outer(q, q))
 
 
 @wp.struct
 class LimitClusters:
-    """The cluster part of a strain-limiting iteration, one row per cluster: centre xbar [m]
-    (float64), rest-offset mean qbar [m], goal transform, the rigid part of the members'
-    corrections (mean shift [m], spin [rad], about the start centre [m], float64) and whether
-    the limit binds (1) or not (0). Two of them alternate (buffers `SL_A`, `SL_B`)."""
+    """The cluster part of a strain-limiting iteration: per cluster the rigid part of its
+    members' corrections (mean shift [m], spin [rad]) and whether the limit binds (1) or not
+    (0); per membership (cluster CSR order) the limit displacement dz [m] (zero where the member
+    is inside its sphere). Two of them alternate (buffers `SL_A`, `SL_B`)."""
 
-    com: wp.array(dtype=wp.vec3d)
-    qbar: wp.array(dtype=wp.vec3)
-    transform: wp.array(dtype=wp.mat33)
     shift: wp.array(dtype=wp.vec3)
     spin: wp.array(dtype=wp.vec3)
-    start_com: wp.array(dtype=wp.vec3d)
     binds: wp.array(dtype=int)
+    displacement: wp.array(dtype=wp.vec3)
+
+
+@wp.struct
+class LimitStart:
+    """What a substep's strain limiting takes from its start positions x_start = x -
+    x_correction - h v (computed by its first iteration; they do not change between
+    iterations): per membership the start offset p = x_start - xbar_start [m] from the
+    cluster's start centre, per cluster the map from torque to spin, I^-1 [1 / (kg m^2)] of the
+    inertia tensor I about xbar_start (zero for a degenerate cluster: no spin)."""
+
+    offset: wp.array(dtype=wp.vec3)
+    spin_map: wp.array(dtype=wp.mat33)
 
 
 @wp.func
@@ -85,39 +96,32 @@ def particle_limit(
     particle_members: wp.array(dtype=int),
     member_cluster: wp.array(dtype=int),
     member_share: wp.array(dtype=float),
-    member_rest_offset: wp.array(dtype=wp.vec3),
-    cluster_width: wp.array(dtype=float),
     clusters: LimitClusters,
+    start: LimitStart,
     particle_flags: wp.array(dtype=int),
-    v: wp.array(dtype=wp.vec3),
-    h: float,
-    cluster_body: wp.array(dtype=int),
-    material: wp.array(dtype=MaterialRow),
     relaxation: float,
     profile: int,
     x_in: wp.array(dtype=wp.vec3),
     x_correction_in: wp.array(dtype=wp.vec3),
 ):
     """Particle p after the particle part of an iteration: (position [m], position correction
-    of the substep so far [m]) from its position and correction before it and the cluster
-    quantities of the iteration's cluster part; see `strain_limit_finish`."""
+    of the substep so far [m]) from its position and correction before it and the cluster part
+    of the iteration (each membership's displacement less its cluster's rigid part, shift +
+    spin x p, blended by share); see `strain_limit_finish`."""
     xp = x_in[p]
-    if (particle_flags[p] & 1) != 0 and profile != REFERENCE_2016:
+    rigid_part = profile != REFERENCE_2016
+    if (particle_flags[p] & 1) != 0 and rigid_part:
         return xp, x_correction_in[p]
-    start = particle_offsets[p]
-    end = particle_offsets[p + 1]
     acc = wp.vec3(0.0)
-    x_start = xp - x_correction_in[p] - h * v[p]
-    for k in range(start, end):
+    for k in range(particle_offsets[p], particle_offsets[p + 1]):
         m = particle_members[k]
         c = member_cluster[m]
         if clusters.binds[c] == 0:
             continue
-        offset = clusters.transform[c] @ (member_rest_offset[m] - clusters.qbar[c]) + offset_from(clusters.com[c], xp)
-        gamma = material[cluster_body[c]][MAX_STRETCH]
-        # shift + spin x p_start (zero for reference_2016)
-        rigid = clusters.shift[c] - wp.cross(clusters.spin[c], offset_from(clusters.start_com[c], x_start))
-        acc += member_share[m] * (limit_displacement(offset, cluster_width[c], gamma) - rigid)
+        d = clusters.displacement[m]
+        if rigid_part:
+            d = d - clusters.shift[c] - wp.cross(clusters.spin[c], start.offset[m])
+        acc += member_share[m] * d
     dx = relaxation * acc
     return xp + dx, x_correction_in[p] + dx
 
@@ -149,6 +153,7 @@ def strain_limit_iteration(
     material: wp.array(dtype=MaterialRow),
     relaxation: float,
     iteration: int,
+    first: int,
     profile: int,
     # iteration >= 1: the cluster part of iteration - 1, the positions / corrections before its particle part
     clusters_in: LimitClusters,
@@ -158,18 +163,26 @@ def strain_limit_iteration(
     x: wp.array(dtype=wp.vec3),
     x_correction: wp.array(dtype=wp.vec3),
     clusters: LimitClusters,
+    start: LimitStart,
     binding: wp.array(dtype=int),
 ):
-    """Goal transform of every cluster and the rigid part of its members' corrections: the
+    """Goal transform of every cluster, each member's limit displacement
+    ``clusters.displacement`` [m] and the rigid part of the members' corrections: the
     mass-weighted mean ``clusters.shift`` [m] and the rotation ``clusters.spin`` [rad] with
-    I spin = sum mu p x d, about the substep's start positions (p = x_start - xbar_start,
-    x_start = x - x_correction - h v; I: the cluster's inertia tensor there, xbar_start
-    ``clusters.start_com`` [m]; v [m/s] the substep's velocities, h [s] its length).
-    ``clusters.binds[c]`` (out) is 1 where a member is beyond the
-    limit, else 0 (then every correction of the cluster is exactly zero); `binding[iteration]`
-    (zeroed by the caller) counts those clusters, so when it stays 0 nothing moves in this
-    iteration, and the pass of the next iteration returns at once (as does this one when
-    ``binding[iteration - 1]`` is 0: an iteration after one that moved nothing finds the same).
+    I spin = sum mu p x dz, about the substep's start positions (p = x_start - xbar_start,
+    x_start = x - x_correction - h v; I: the cluster's inertia tensor there; v [m/s] the
+    substep's velocities, h [s] its length). ``first`` = 1 (the substep's first iteration;
+    profile csm) computes ``start`` (p per membership, I^-1 per cluster) first; later
+    iterations read it (x_start does not change between the iterations of a substep: x and
+    x_correction move by the same corrections). ``clusters.binds[c]`` (out) is 1 where a
+    member is beyond the limit, else 0 (then every correction of the cluster is exactly zero);
+    `binding[iteration]` (zeroed by the caller) counts those clusters, so when it stays 0
+    nothing moves in this iteration, and the pass of the next iteration returns at once (as
+    does this one when ``binding[iteration - 1]`` is 0: an iteration after one that moved
+    nothing finds the same).
+
+    Two member loops: the frame (centre, A_pq) and the limit (displacement, shift, torque);
+    the first iteration adds two for the start positions (their centre; p and I).
 
     Iteration >= 1 first runs the particle part of iteration - 1 for the cluster's members
     (x_in, x_correction_in [m] -> x, x_correction, from `clusters_in`; x must not
@@ -178,22 +191,51 @@ def strain_limit_iteration(
     c, lane = wp.tid()
     if c >= active[CLUSTERS]:
         return
+    start_m = cluster_offsets[c]
+    end_m = cluster_offsets[c + 1]
     if iteration > 0:
         if binding[iteration - 1] == 0:
             return
-        start = cluster_offsets[c]
-        end = cluster_offsets[c + 1]
-        m = start + lane
-        while m < end:
+        m = start_m + lane
+        while m < end_m:
             p = member_particle[m]
             xp, xc = particle_limit(p, particle_offsets, particle_members, member_cluster, member_share,
-                                    member_rest_offset, cluster_width, clusters_in, particle_flags, v, h, cluster_body,
-                                    material, relaxation, profile, x_in, x_correction_in)
+                                    clusters_in, start, particle_flags, relaxation, profile, x_in, x_correction_in)
             x[p] = xp
             x_correction[p] = xc
             m += wp.block_dim()
         # (a reduction: also the barrier after which every lane reads what the others wrote)
         block_max(float(0.0))
+    rigid_part = profile != REFERENCE_2016
+    spin_map = wp.mat33(0.0)
+    if first != 0 and rigid_part:
+        # the start positions: their centre, then each member's offset from it and the inertia
+        start_sum = wp.vec3d(0.0)
+        m = start_m + lane
+        while m < end_m:
+            p = member_particle[m]
+            start_sum += wp.float64(member_mass[m]) * wp.vec3d(x[p] - x_correction[p] - h * v[p])
+            m += wp.block_dim()
+        start_sum = block_sum(start_sum)
+        start_com = wp.vec3d(0.0)
+        if cluster_mass64[c] > wp.float64(0.0):
+            start_com = start_sum / cluster_mass64[c]
+        inertia = wp.mat33d(0.0)
+        m = start_m + lane
+        while m < end_m:
+            p = member_particle[m]
+            pk = wp.vec3(wp.vec3d(x[p] - x_correction[p] - h * v[p]) - start_com)
+            start.offset[m] = pk
+            inertia += member_inertia(member_mass[m], pk)
+            m += wp.block_dim()
+        inertia = block_sum(inertia)
+        tr = wp.trace(inertia)
+        if tr > wp.float64(0.0) and wp.determinant(inertia) > wp.float64(1.0e-4) * tr * tr * tr:
+            spin_map = wp.mat33(wp.inverse(inertia))
+        if lane == 0:
+            start.spin_map[c] = spin_map
+    elif rigid_part:
+        spin_map = start.spin_map[c]
     com, apq, qbar = cluster_frame(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset,
                                    cluster_mass64, cluster_mq, x)
     fp = cluster_fp[c]
@@ -208,65 +250,45 @@ def strain_limit_iteration(
         t = polar_rotation(apq @ wp.transpose(fp)) @ fp
     else:
         t = polar_rotation(apq)
-    rigid_part = profile != REFERENCE_2016
     width = cluster_width[c]
     max_stretch = material[cluster_body[c]][MAX_STRETCH]
-    shift = wp.vec3(0.0)
-    start_sum = wp.vec3d(0.0)
+    # (members well inside the sphere skip the square root: |offset|^2 below this)
+    inside = float(0.0)
+    if width > 0.0:
+        inside = (1.0 - 1.0e-4) * (max_stretch * width) * (max_stretch * width)
+    shift = wp.vec3d(0.0)
+    torque = wp.vec3d(0.0)
     beyond = float(0.0)
-    start = cluster_offsets[c]
-    end = cluster_offsets[c + 1]
-    m = start + lane
-    while m < end:
-        p = member_particle[m]
-        offset = t @ (member_rest_offset[m] - qbar) + offset_from(com, x[p])
-        dz = limit_displacement(offset, width, max_stretch)
-        if wp.length_sq(dz) > 0.0:
-            beyond = 1.0
-        shift += member_mass[m] * dz
-        start_sum += wp.float64(member_mass[m]) * wp.vec3d(x[p] - x_correction[p] - h * v[p])
+    m = start_m + lane
+    while m < end_m:
+        offset = t @ (member_rest_offset[m] - qbar) + offset_from(com, x[member_particle[m]])
+        dz = wp.vec3(0.0)
+        if width > 0.0 and wp.length_sq(offset) > inside:
+            dz = limit_displacement(offset, width, max_stretch)
+            if wp.length_sq(dz) > 0.0:
+                beyond = 1.0
+                d = member_mass[m] * dz
+                shift += wp.vec3d(d)
+                if rigid_part:
+                    torque += wp.vec3d(wp.cross(start.offset[m], d))
+        clusters.displacement[m] = dz
         m += wp.block_dim()
     beyond = block_max(beyond)
     spin = wp.vec3(0.0)
-    start_com = com
-    if not rigid_part:
-        shift = wp.vec3(0.0)
-    if beyond > 0.0 and rigid_part:  # the same in every lane; otherwise every d is zero: no shift, no spin
-        # (only where the limit binds: the angular impulse about the start positions, a second pass)
+    if beyond > 0.0 and rigid_part:  # the same in every lane; otherwise every dz is zero: no shift, no spin
         shift = block_sum(shift)
-        start_com = block_sum(start_sum) / cluster_mass64[c]
-        torque = wp.vec3d(0.0)
-        inertia = wp.mat33d(0.0)
-        m = start + lane
-        while m < end:
-            p = member_particle[m]
-            offset = t @ (member_rest_offset[m] - qbar) + offset_from(com, x[p])
-            d = member_mass[m] * limit_displacement(offset, width, max_stretch)
-            pk = wp.vec3d(x[p] - x_correction[p] - h * v[p]) - start_com
-            torque += wp.cross(pk, wp.vec3d(d))
-            inertia += member_inertia(member_mass[m], pk)
-            m += wp.block_dim()
-        torque = block_sum(torque)
-        inertia = block_sum(inertia)
-        tr = wp.trace(inertia)
-        if tr > wp.float64(0.0) and wp.determinant(inertia) > wp.float64(1.0e-4) * tr * tr * tr:
-            spin = wp.vec3(wp.inverse(inertia) @ torque)
+        spin = spin_map @ wp.vec3(block_sum(torque))
+    else:
+        shift = wp.vec3d(0.0)
     if lane != 0:
         return
     clusters.binds[c] = 0
     if beyond > 0.0:
         clusters.binds[c] = 1
         wp.atomic_add(binding, iteration, 1)
-    clusters.com[c] = com
-    clusters.qbar[c] = qbar
-    clusters.transform[c] = t
-    clusters.shift[c] = shift / cluster_mass[c]
+        shift = shift / cluster_mass64[c]
+    clusters.shift[c] = wp.vec3(shift)
     clusters.spin[c] = spin
-    clusters.start_com[c] = start_com
-
-
-
-
 
 
 #: Which of the two buffers iteration k's particle part writes: `SL_B` for even k, `SL_A` for
@@ -284,17 +306,12 @@ def strain_limit_finish(
     particle_members: wp.array(dtype=int),
     member_cluster: wp.array(dtype=int),
     member_share: wp.array(dtype=float),
-    member_rest_offset: wp.array(dtype=wp.vec3),
-    cluster_width: wp.array(dtype=float),
-    # the cluster part of the last iteration
+    # the cluster part of the last iteration and the substep's start offsets
     clusters: LimitClusters,
+    start: LimitStart,
     binding: wp.array(dtype=int),
     iterations: int,
     particle_flags: wp.array(dtype=int),
-    v: wp.array(dtype=wp.vec3),
-    h: float,
-    cluster_body: wp.array(dtype=int),
-    material: wp.array(dtype=MaterialRow),
     relaxation: float,
     profile: int,
     # the positions / corrections before the last particle part (buffer (iterations - 1) % 2)
@@ -323,9 +340,8 @@ def strain_limit_finish(
         if binding[j] != 0 and lead == j:
             lead = j + 1
     if lead == iterations:
-        xp, xc = particle_limit(p, particle_offsets, particle_members, member_cluster, member_share,
-                                member_rest_offset, cluster_width, clusters, particle_flags, v, h, cluster_body,
-                                material, relaxation, profile, x_in, x_correction_in)
+        xp, xc = particle_limit(p, particle_offsets, particle_members, member_cluster, member_share, clusters,
+                                start, particle_flags, relaxation, profile, x_in, x_correction_in)
         x[p] = xp
         x_correction[p] = xc
     elif lead > 0 and lead % 2 == SL_B:

@@ -180,7 +180,8 @@ class Solver:
         """The topology was re-uploaded (and possibly reallocated). The captured step stays
         valid unless the buffers were reallocated (the graph key holds the capacities)."""
         if self._x_corr.shape[0] != self.model.particle_capacity or \
-                self._cluster_com.shape[0] != self.model.cluster_capacity:
+                self._cluster_com.shape[0] != self.model.cluster_capacity or \
+                self._limit_start.offset.shape[0] != self.model.membership_capacity:
             self._allocate_scratch()
         # buffers follow the capacities here, outside the captured step (no allocation in a graph)
         if self.fracture is not None:
@@ -224,6 +225,7 @@ class Solver:
     # -- buffers ------------------------------------------------------------------------------
     def _allocate_scratch(self) -> None:
         d, N, C = self.model.device, self.model.particle_capacity, self.model.cluster_capacity
+        K = self.model.membership_capacity
         real, vec3, mat33 = self.model.precision.real, self.model.precision.vec3, self.model.precision.mat33
         self._x_corr = wp.zeros(N, dtype=vec3, device=d)
         # profile reference_2016: the positions and F^p its fracture stage tests (those before the
@@ -236,10 +238,6 @@ class Solver:
         self._cluster_qbar = wp.zeros(C, dtype=vec3, device=d)
         self._cluster_vel = wp.zeros(C, dtype=vec3, device=d)
         self._cluster_transform = wp.zeros(C, dtype=mat33, device=d)
-        self._cluster_shift = wp.zeros(C, dtype=vec3, device=d)
-        self._cluster_spin = wp.zeros(C, dtype=vec3, device=d)
-        self._cluster_start_com = wp.zeros(C, dtype=wp.vec3d, device=d)
-        self._cluster_binds = wp.zeros(C, dtype=int, device=d)
         # strain limiting's second buffer (`kernels/strain_limit.py`, SL_B): positions and
         # corrections of every other iteration (its cluster quantities: `_limit_clusters`)
         self._sl_x = wp.zeros(N, dtype=vec3, device=d)
@@ -248,18 +246,18 @@ class Solver:
         self._cluster_hardening_new = wp.zeros(C, dtype=real, device=d)
         self.cluster_stretch = wp.ones(C, dtype=real, device=d)
         self.cluster_stretch_dir = wp.zeros(C, dtype=vec3, device=d)
-        # the cluster quantities of strain limiting's buffers SL_A (the matching pass's arrays
-        # and the rigid parts) and SL_B
-        limit = self.model.precision.kernels("strain_limit").LimitClusters
-        self._limit_clusters = (limit(), limit())
-        for k, sl in enumerate(self._limit_clusters):
-            sl.com = self._cluster_com if k == 0 else wp.zeros(C, dtype=wp.vec3d, device=d)
-            sl.qbar = self._cluster_qbar if k == 0 else wp.zeros(C, dtype=vec3, device=d)
-            sl.transform = self._cluster_transform if k == 0 else wp.zeros(C, dtype=mat33, device=d)
-            sl.shift = self._cluster_shift if k == 0 else wp.zeros(C, dtype=vec3, device=d)
-            sl.spin = self._cluster_spin if k == 0 else wp.zeros(C, dtype=vec3, device=d)
-            sl.start_com = self._cluster_start_com if k == 0 else wp.zeros(C, dtype=wp.vec3d, device=d)
-            sl.binds = self._cluster_binds if k == 0 else wp.zeros(C, dtype=int, device=d)
+        # strain limiting's cluster quantities of buffers SL_A and SL_B (per cluster and per
+        # membership) and the start offsets of a substep (`kernels/strain_limit.py`)
+        kernels = self.model.precision.kernels("strain_limit")
+        self._limit_clusters = (kernels.LimitClusters(), kernels.LimitClusters())
+        for sl in self._limit_clusters:
+            sl.shift = wp.zeros(C, dtype=vec3, device=d)
+            sl.spin = wp.zeros(C, dtype=vec3, device=d)
+            sl.binds = wp.zeros(C, dtype=int, device=d)
+            sl.displacement = wp.zeros(K, dtype=vec3, device=d)
+        self._limit_start = kernels.LimitStart()
+        self._limit_start.offset = wp.zeros(K, dtype=vec3, device=d)
+        self._limit_start.spin_map = wp.zeros(C, dtype=mat33, device=d)
         self._particle_cluster = wp.zeros(N, dtype=int, device=d)
         self._particle_strain = wp.zeros(N, dtype=real, device=d)
         if not hasattr(self, "_nonfinite"):  # (kept across reallocations: it may already be set)

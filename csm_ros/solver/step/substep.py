@@ -153,30 +153,30 @@ class StrainLimit(Stage):
         iterations = int(p.solver_constraint_iterations)
         # buffers SL_A / SL_B (strain_limit.py: n iterations, n + 1 launches)
         sets = [[limit] for limit in sol._limit_clusters]
+        start = sol._limit_start  # the substep's start offsets, written by its first iteration
         xs = ([st.particle_q, sol._x_corr], [sol._sl_x, sol._sl_x_corr])
         width_mat = [t.cluster_width, st.particle_qd, s.h, st.cluster_fp, s.plastic, st.particle_flags,
                      t.cluster_body, sol.materials.rows, float(p.solver_relaxation)]
 
-        def iteration(it, counts=binding):  # (it = 0: the cluster part alone; its *_in arguments are not read)
+        def iteration(it, counts=binding, first=None):  # (it = 0: the cluster part alone; its *_in arguments are not read)
             before = max(it - 1, 0) % 2
             launch_per_cluster(strain_limit.strain_limit_iteration, m.cluster_capacity, device=m.device,
                                inputs=[t.active] + s.cluster_model + s.particle_model[:4] + width_mat
-                               + [it, s.profile] + sets[before] + xs[before],
-                               outputs=xs[it % 2] + sets[it % 2] + [counts])
+                               + [it, int(it == 0 if first is None else first), s.profile] + sets[before] + xs[before],
+                               outputs=xs[it % 2] + sets[it % 2] + [start, counts])
 
         def finish(n=iterations, counts=binding, x_in=None):
             last = (n - 1) % 2
             host_threads.launch(strain_limit.strain_limit_finish, dim=m.particle_capacity, device=m.device,
-                                inputs=[t.active] + s.particle_model + [t.cluster_width] + sets[last]
-                                + [counts, n, st.particle_flags, st.particle_qd, s.h, t.cluster_body,
-                                   sol.materials.rows, float(p.solver_relaxation), s.profile]
+                                inputs=[t.active] + s.particle_model[:4] + sets[last]
+                                + [start, counts, n, st.particle_flags, float(p.solver_relaxation), s.profile]
                                 + (x_in or xs[last]) + xs[1],
                                 outputs=xs[0])
 
         if not (self.fused if self.fused is not None else not wp.get_device(m.device).is_cpu):
             def one(k):  # iteration k: its cluster part (counted in binding[k]), then its particle part
                 count = binding[k:k + 1]
-                iteration(0, count)
+                iteration(0, count, first=k == 0)
                 finish(1, count, xs[0])
             one(0)
             for k in range(1, iterations):
