@@ -220,25 +220,26 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
                      m.cluster_mass64, m.cluster_mq, m.cluster_aqq_inv]
 
     still = wp.zeros_like(st.particle_q)  # velocities and corrections: the start positions are x
-    sets = [[limit] for limit in sv._limit_clusters]  # the cluster quantities of buffers SL_A, SL_B
+    corrections = sv._limit_corrections  # the member corrections of buffers SL_A, SL_B
+    start = [sv._limit_start_offset, sv._limit_spin_map, sv._limit_start_lever]
     DT = 1.0 / 60.0
 
-    def cluster_pass(binding, it):  # the cluster part alone: in place, from sets[0] into sets[0]
-        iteration_pass(binding, it, st.particle_q, still, sets_in=sets[0], sets_out=sets[0])
+    def cluster_pass(binding, it):  # the cluster part alone: in place, from SL_A into SL_A
+        iteration_pass(binding, it, st.particle_q, still, into=0)
 
-    def iteration_pass(binding, it, x_b, xc_b, sets_in=None, sets_out=None):
+    def iteration_pass(binding, it, x_b, xc_b, into=1):
         launch_per_cluster(strain_limit_iteration, sim.model.cluster_capacity, device="cpu",
-                           inputs=[m.active] + cluster_model + [m.particle_offsets, m.particle_members, m.member_cluster,
-                                                                m.member_share, m.cluster_width, still, DT,
-                                                                st.cluster_fp, 0, st.particle_flags, m.cluster_body,
-                                                                sv.materials.rows, 1.0, it, int(it == 0), CSM]
-                           + (sets_in or sets[0]) + [st.particle_q, still],
-                           outputs=[x_b, xc_b] + (sets_out or sets[1]) + [sv._limit_start, binding])
+                           inputs=[m.active] + cluster_model + [m.particle_offsets, m.particle_members, m.member_share,
+                                                                m.cluster_width, still, DT, st.cluster_fp, 0,
+                                                                st.particle_flags, m.cluster_body, sv.materials.rows,
+                                                                1.0, it, int(it == 0), CSM, corrections[0],
+                                                                st.particle_q, still],
+                           outputs=[x_b, xc_b, corrections[into]] + start + [binding])
 
     def finish(binding, iterations, x_b, xc_b):
         wp.launch(strain_limit_finish, dim=sim.model.particle_capacity, device="cpu",
-                  inputs=[m.active, m.particle_offsets, m.particle_members, m.member_cluster, m.member_share]
-                  + sets[(iterations - 1) % 2] + [sv._limit_start, binding, iterations, st.particle_flags, 1.0, CSM]
+                  inputs=[m.active, m.particle_offsets, m.particle_members, corrections[(iterations - 1) % 2], binding,
+                          iterations, st.particle_flags, 1.0, CSM]
                   + ([st.particle_q, still] if (iterations - 1) % 2 == 0 else [x_b, xc_b]) + [x_b, xc_b],
                   outputs=[st.particle_q, wp.zeros_like(st.particle_q)])
 

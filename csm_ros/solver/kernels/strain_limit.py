@@ -44,16 +44,12 @@ from .shape_matching import cluster_frame, offset_from
 
 
 @wp.func
-def limit_displacement(goal_offset: wp.vec3, width: float, max_stretch: float):
-    """Displacement [m] pulling a particle onto the sphere of radius max_stretch * width around
-    its goal, given goal_offset = goal - x [m]; exactly zero when it is inside the sphere."""
-    dz = wp.vec3(0.0)
-    if width > 0.0:
-        d = -goal_offset
-        rho = wp.length(d) / width
-        if rho > max_stretch:
-            dz = (max_stretch / rho - 1.0) * d
-    return dz
+def limit_factor(length: float, radius: float):
+    """f with limit displacement f * (goal - x) [m] pulling a particle at distance `length` [m]
+    from its goal onto the sphere of `radius` [m] around it: 1 - radius / length beyond the
+    sphere, exactly zero on or inside it (a select, not a branch: members inside and outside
+    alternate unpredictably)."""
+    return wp.where(length > radius, 1.0 - radius / length, 0.0)
 
 
 @wp.func
@@ -64,40 +60,12 @@ def member_inertia(mass: float, p: wp.vec3):
     return wp.float64(mass) * (wp.dot(q, q) * wp.identity(n=3, dtype=wp.float64) - wp.outer(q, q))
 
 
-@wp.struct
-class LimitClusters:
-    """The cluster part of a strain-limiting iteration: per cluster the rigid part of its
-    members' corrections (mean shift [m], spin [rad]) and whether the limit binds (1) or not
-    (0); per membership (cluster CSR order) the limit displacement dz [m] (zero where the member
-    is inside its sphere). Two of them alternate (buffers `SL_A`, `SL_B`)."""
-
-    shift: wp.array(dtype=wp.vec3)
-    spin: wp.array(dtype=wp.vec3)
-    binds: wp.array(dtype=int)
-    displacement: wp.array(dtype=wp.vec3)
-
-
-@wp.struct
-class LimitStart:
-    """What a substep's strain limiting takes from its start positions x_start = x -
-    x_correction - h v (computed by its first iteration; they do not change between
-    iterations): per membership the start offset p = x_start - xbar_start [m] from the
-    cluster's start centre, per cluster the map from torque to spin, I^-1 [1 / (kg m^2)] of the
-    inertia tensor I about xbar_start (zero for a degenerate cluster: no spin)."""
-
-    offset: wp.array(dtype=wp.vec3)
-    spin_map: wp.array(dtype=wp.mat33)
-
-
 @wp.func
 def particle_limit(
     p: int,
     particle_offsets: wp.array(dtype=int),
     particle_members: wp.array(dtype=int),
-    member_cluster: wp.array(dtype=int),
-    member_share: wp.array(dtype=float),
-    clusters: LimitClusters,
-    start: LimitStart,
+    member_correction: wp.array(dtype=wp.vec3),
     particle_flags: wp.array(dtype=int),
     relaxation: float,
     profile: int,
@@ -105,23 +73,15 @@ def particle_limit(
     x_correction_in: wp.array(dtype=wp.vec3),
 ):
     """Particle p after the particle part of an iteration: (position [m], position correction
-    of the substep so far [m]) from its position and correction before it and the cluster part
-    of the iteration (each membership's displacement less its cluster's rigid part, shift +
-    spin x p, blended by share); see `strain_limit_finish`."""
+    of the substep so far [m]) from its position and correction before it and the iteration's
+    `member_correction` [m] (cluster CSR order; share-weighted, rigid part removed), summed
+    over p's memberships; see `strain_limit_finish`."""
     xp = x_in[p]
-    rigid_part = profile != REFERENCE_2016
-    if (particle_flags[p] & 1) != 0 and rigid_part:
+    if (particle_flags[p] & 1) != 0 and profile != REFERENCE_2016:
         return xp, x_correction_in[p]
     acc = wp.vec3(0.0)
     for k in range(particle_offsets[p], particle_offsets[p + 1]):
-        m = particle_members[k]
-        c = member_cluster[m]
-        if clusters.binds[c] == 0:
-            continue
-        d = clusters.displacement[m]
-        if rigid_part:
-            d = d - clusters.shift[c] - wp.cross(clusters.spin[c], start.offset[m])
-        acc += member_share[m] * d
+        acc += member_correction[particle_members[k]]
     dx = relaxation * acc
     return xp + dx, x_correction_in[p] + dx
 
@@ -140,7 +100,6 @@ def strain_limit_iteration(
     cluster_aqq_inv: wp.array(dtype=wp.mat33),
     particle_offsets: wp.array(dtype=int),
     particle_members: wp.array(dtype=int),
-    member_cluster: wp.array(dtype=int),
     member_share: wp.array(dtype=float),
     # state
     cluster_width: wp.array(dtype=float),
@@ -155,87 +114,103 @@ def strain_limit_iteration(
     iteration: int,
     first: int,
     profile: int,
-    # iteration >= 1: the cluster part of iteration - 1, the positions / corrections before its particle part
-    clusters_in: LimitClusters,
+    # iteration >= 1: the member corrections of iteration - 1, the positions / corrections before its particle part
+    member_correction_in: wp.array(dtype=wp.vec3),
     x_in: wp.array(dtype=wp.vec3),
     x_correction_in: wp.array(dtype=wp.vec3),
-    # outputs: the positions / corrections after it (iteration 0: read), this iteration's cluster part
+    # outputs: the positions / corrections after it (iteration 0: read), this iteration's member corrections
     x: wp.array(dtype=wp.vec3),
     x_correction: wp.array(dtype=wp.vec3),
-    clusters: LimitClusters,
-    start: LimitStart,
+    member_correction: wp.array(dtype=wp.vec3),
+    # the substep's start offsets [m] (per membership), torque-to-spin maps and start centres (per cluster)
+    start_offset: wp.array(dtype=wp.vec3),
+    spin_map: wp.array(dtype=wp.mat33),
+    start_lever: wp.array(dtype=wp.vec3),
     binding: wp.array(dtype=int),
 ):
-    """Goal transform of every cluster, each member's limit displacement
-    ``clusters.displacement`` [m] and the rigid part of the members' corrections: the
-    mass-weighted mean ``clusters.shift`` [m] and the rotation ``clusters.spin`` [rad] with
-    I spin = sum mu p x dz, about the substep's start positions (p = x_start - xbar_start,
+    """The cluster part of an iteration: goal transform of every cluster, each member's limit
+    displacement dz [m] and the share-weighted correction ``member_correction[m]`` = share
+    (dz - shift - spin x p) [m] that the particle part sums, less the rigid part of the
+    cluster's displacements: their mass-weighted mean (shift [m]) and the rotation (spin [rad])
+    with I spin = sum mu p x dz, about the substep's start positions (p = x_start - xbar_start,
     x_start = x - x_correction - h v; I: the cluster's inertia tensor there; v [m/s] the
-    substep's velocities, h [s] its length). ``first`` = 1 (the substep's first iteration;
-    profile csm) computes ``start`` (p per membership, I^-1 per cluster) first; later
-    iterations read it (x_start does not change between the iterations of a substep: x and
-    x_correction move by the same corrections). ``clusters.binds[c]`` (out) is 1 where a
-    member is beyond the limit, else 0 (then every correction of the cluster is exactly zero);
-    `binding[iteration]` (zeroed by the caller) counts those clusters, so when it stays 0
-    nothing moves in this iteration, and the pass of the next iteration returns at once (as
-    does this one when ``binding[iteration - 1]`` is 0: an iteration after one that moved
-    nothing finds the same).
+    substep's velocities, h [s] its length). Profile reference_2016: share dz (no rigid part).
 
-    Two member loops: the frame (centre, A_pq) and the limit (displacement, shift, torque);
-    the first iteration adds two for the start positions (their centre; p and I).
+    ``first`` = 1 (the substep's first iteration) computes the start offsets p
+    (``start_offset``) and ``spin_map`` = I^-1 (zero for a degenerate cluster) first; later
+    iterations read them (x_start does not change between the iterations of a substep: x and
+    x_correction move by the same corrections).
+
+    Member loops: the frame (centre, A_pq), the limit (dz, mean, torque) and, where the limit
+    binds, the rigid part's removal; the first iteration adds two for the start positions
+    (their centre; p and I).
+
+    `binding[iteration]` (zeroed by the caller) counts the clusters where a member is beyond
+    the limit (elsewhere every correction is exactly zero), so when it stays 0 nothing moves in
+    this iteration, and the pass of the next iteration returns at once (as does this one when
+    ``binding[iteration - 1]`` is 0: an iteration after one that moved nothing finds the same).
 
     Iteration >= 1 first runs the particle part of iteration - 1 for the cluster's members
-    (x_in, x_correction_in [m] -> x, x_correction, from `clusters_in`; x must not
-    be x_in), then the cluster part on the new positions. Iteration 0 has no particle part
-    before it: it reads x and x_correction (the *_in arguments are not read)."""
+    (x_in, x_correction_in [m] -> x, x_correction, from `member_correction_in`; x must not be
+    x_in), then the cluster part on the new positions. Iteration 0 has no particle part before
+    it: it reads x and x_correction (the *_in arguments are not read)."""
     c, lane = wp.tid()
     if c >= active[CLUSTERS]:
         return
-    start_m = cluster_offsets[c]
-    end_m = cluster_offsets[c + 1]
+    start = cluster_offsets[c]
+    end = cluster_offsets[c + 1]
     if iteration > 0:
         if binding[iteration - 1] == 0:
             return
-        m = start_m + lane
-        while m < end_m:
+        m = start + lane
+        while m < end:
             p = member_particle[m]
-            xp, xc = particle_limit(p, particle_offsets, particle_members, member_cluster, member_share,
-                                    clusters_in, start, particle_flags, relaxation, profile, x_in, x_correction_in)
+            xp, xc = particle_limit(p, particle_offsets, particle_members, member_correction_in, particle_flags,
+                                    relaxation, profile, x_in, x_correction_in)
             x[p] = xp
             x_correction[p] = xc
             m += wp.block_dim()
         # (a reduction: also the barrier after which every lane reads what the others wrote)
         block_max(float(0.0))
     rigid_part = profile != REFERENCE_2016
-    spin_map = wp.mat33(0.0)
+    turn = wp.mat33(0.0)
+    lever = wp.vec3(0.0)
     if first != 0 and rigid_part:
-        # the start positions: their centre, then each member's offset from it and the inertia
-        start_sum = wp.vec3d(0.0)
-        m = start_m + lane
-        while m < end_m:
+        # the start positions, one pass: each member's offset y from the first member's, the
+        # centre r = sum mu y / M and the inertia about it from sum mu y y^T (parallel axes;
+        # float64 sums: |y| is at most the cluster's size, r within it, little cancels)
+        x_ref = wp.vec3(0.0)
+        if end > start:
+            first_p = member_particle[start]
+            x_ref = x[first_p] - x_correction[first_p] - h * v[first_p]
+        sum_y = wp.vec3d(0.0)
+        sum_yy = wp.mat33d(0.0)
+        m = start + lane
+        while m < end:
             p = member_particle[m]
-            start_sum += wp.float64(member_mass[m]) * wp.vec3d(x[p] - x_correction[p] - h * v[p])
+            y = x[p] - x_correction[p] - h * v[p] - x_ref
+            start_offset[m] = y
+            mu_y = wp.float64(member_mass[m]) * wp.vec3d(y)
+            sum_y += mu_y
+            sum_yy += wp.outer(mu_y, wp.vec3d(y))
             m += wp.block_dim()
-        start_sum = block_sum(start_sum)
-        start_com = wp.vec3d(0.0)
-        if cluster_mass64[c] > wp.float64(0.0):
-            start_com = start_sum / cluster_mass64[c]
-        inertia = wp.mat33d(0.0)
-        m = start_m + lane
-        while m < end_m:
-            p = member_particle[m]
-            pk = wp.vec3(wp.vec3d(x[p] - x_correction[p] - h * v[p]) - start_com)
-            start.offset[m] = pk
-            inertia += member_inertia(member_mass[m], pk)
-            m += wp.block_dim()
-        inertia = block_sum(inertia)
-        tr = wp.trace(inertia)
-        if tr > wp.float64(0.0) and wp.determinant(inertia) > wp.float64(1.0e-4) * tr * tr * tr:
-            spin_map = wp.mat33(wp.inverse(inertia))
+        sum_y = block_sum(sum_y)
+        sum_yy = block_sum(sum_yy)
+        mass = cluster_mass64[c]
+        if mass > wp.float64(0.0):
+            r = sum_y / mass
+            spread = sum_yy - mass * wp.outer(r, r)
+            inertia = wp.trace(spread) * wp.identity(n=3, dtype=wp.float64) - spread
+            tr = wp.trace(inertia)
+            if tr > wp.float64(0.0) and wp.determinant(inertia) > wp.float64(1.0e-4) * tr * tr * tr:
+                turn = wp.mat33(wp.inverse(inertia))
+            lever = wp.vec3(r)
         if lane == 0:
-            start.spin_map[c] = spin_map
+            spin_map[c] = turn
+            start_lever[c] = lever
     elif rigid_part:
-        spin_map = start.spin_map[c]
+        turn = spin_map[c]
+        lever = start_lever[c]
     com, apq, qbar = cluster_frame(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset,
                                    cluster_mass64, cluster_mq, x)
     fp = cluster_fp[c]
@@ -251,44 +226,52 @@ def strain_limit_iteration(
     else:
         t = polar_rotation(apq)
     width = cluster_width[c]
-    max_stretch = material[cluster_body[c]][MAX_STRETCH]
-    # (members well inside the sphere skip the square root: |offset|^2 below this)
-    inside = float(0.0)
-    if width > 0.0:
-        inside = (1.0 - 1.0e-4) * (max_stretch * width) * (max_stretch * width)
+    radius = material[cluster_body[c]][MAX_STRETCH] * width
+    if width <= 0.0:
+        radius = float(1.0e30)  # no limit
+    # goal - x = T q + g - (x - x0), g = (xbar - x0) - T qbar, in float32 relative to the first
+    # member x0 (cluster_frame's shift): the rigid part removed below makes the corrections
+    # balance whatever their rounding, so no float64 is needed here
+    x0 = wp.vec3(0.0)
+    if end > start:
+        x0 = x[member_particle[start]]
+    g = wp.vec3(com - wp.vec3d(x0)) - t @ qbar
     shift = wp.vec3d(0.0)
     torque = wp.vec3d(0.0)
     beyond = float(0.0)
-    m = start_m + lane
-    while m < end_m:
-        offset = t @ (member_rest_offset[m] - qbar) + offset_from(com, x[member_particle[m]])
-        dz = wp.vec3(0.0)
-        if width > 0.0 and wp.length_sq(offset) > inside:
-            dz = limit_displacement(offset, width, max_stretch)
-            if wp.length_sq(dz) > 0.0:
-                beyond = 1.0
-                d = member_mass[m] * dz
-                shift += wp.vec3d(d)
-                if rigid_part:
-                    torque += wp.vec3d(wp.cross(start.offset[m], d))
-        clusters.displacement[m] = dz
+    m = start + lane
+    while m < end:
+        offset = t @ member_rest_offset[m] + g - (x[member_particle[m]] - x0)
+        pull = limit_factor(wp.length(offset), radius)
+        beyond = wp.max(beyond, pull)
+        member_correction[m] = pull * offset
         m += wp.block_dim()
     beyond = block_max(beyond)
-    spin = wp.vec3(0.0)
+    if beyond > 0.0:
+        m = start + lane
+        if rigid_part:
+            while m < end:
+                d = member_mass[m] * member_correction[m]
+                shift += wp.vec3d(d)
+                torque += wp.vec3d(wp.cross(start_offset[m], d))
+                m += wp.block_dim()
+        else:
+            while m < end:
+                member_correction[m] = member_share[m] * member_correction[m]
+                m += wp.block_dim()
     if beyond > 0.0 and rigid_part:  # the same in every lane; otherwise every dz is zero: no shift, no spin
         shift = block_sum(shift)
-        spin = spin_map @ wp.vec3(block_sum(torque))
-    else:
-        shift = wp.vec3d(0.0)
-    if lane != 0:
-        return
-    clusters.binds[c] = 0
-    if beyond > 0.0:
-        clusters.binds[c] = 1
+        mean = wp.vec3(shift / cluster_mass64[c])
+        # the torque about the start centre x_ref + r: sum mu (y - r) x dz
+        spin = turn @ wp.vec3(block_sum(torque) - wp.cross(wp.vec3d(lever), shift))
+        # share (dz - mean - spin x (y - r))
+        rigid = mean - wp.cross(spin, lever)
+        m = start + lane
+        while m < end:
+            member_correction[m] = member_share[m] * (member_correction[m] - rigid - wp.cross(spin, start_offset[m]))
+            m += wp.block_dim()
+    if lane == 0 and beyond > 0.0:
         wp.atomic_add(binding, iteration, 1)
-        shift = shift / cluster_mass64[c]
-    clusters.shift[c] = wp.vec3(shift)
-    clusters.spin[c] = spin
 
 
 #: Which of the two buffers iteration k's particle part writes: `SL_B` for even k, `SL_A` for
@@ -304,11 +287,8 @@ def strain_limit_finish(
     # model
     particle_offsets: wp.array(dtype=int),
     particle_members: wp.array(dtype=int),
-    member_cluster: wp.array(dtype=int),
-    member_share: wp.array(dtype=float),
-    # the cluster part of the last iteration and the substep's start offsets
-    clusters: LimitClusters,
-    start: LimitStart,
+    # the member corrections of the last iteration
+    member_correction: wp.array(dtype=wp.vec3),
     binding: wp.array(dtype=int),
     iterations: int,
     particle_flags: wp.array(dtype=int),
@@ -328,7 +308,7 @@ def strain_limit_finish(
     the positions and corrections after the last particle part that ran. With ``n =
     iterations`` and j the iterations whose count ``binding[j]`` is not 0 (a prefix 0..L-1):
     L = n runs the particle part of iteration n - 1 (from x_in, x_correction_in and the
-    `clusters` of iteration n - 1; x_in may be x); L < n copies buffer L % 2 (the
+    `member_correction` of iteration n - 1; x_in may be x); L < n copies buffer L % 2 (the
     output of iteration L - 1) when it is `SL_B`. Particles of no cluster were not moved."""
     p = wp.tid()
     if p >= active[PARTICLES]:
@@ -340,8 +320,8 @@ def strain_limit_finish(
         if binding[j] != 0 and lead == j:
             lead = j + 1
     if lead == iterations:
-        xp, xc = particle_limit(p, particle_offsets, particle_members, member_cluster, member_share, clusters,
-                                start, particle_flags, relaxation, profile, x_in, x_correction_in)
+        xp, xc = particle_limit(p, particle_offsets, particle_members, member_correction, particle_flags, relaxation,
+                                profile, x_in, x_correction_in)
         x[p] = xp
         x_correction[p] = xc
     elif lead > 0 and lead % 2 == SL_B:

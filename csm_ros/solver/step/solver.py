@@ -181,7 +181,7 @@ class Solver:
         valid unless the buffers were reallocated (the graph key holds the capacities)."""
         if self._x_corr.shape[0] != self.model.particle_capacity or \
                 self._cluster_com.shape[0] != self.model.cluster_capacity or \
-                self._limit_start.offset.shape[0] != self.model.membership_capacity:
+                self._limit_start_offset.shape[0] != self.model.membership_capacity:
             self._allocate_scratch()
         # buffers follow the capacities here, outside the captured step (no allocation in a graph)
         if self.fracture is not None:
@@ -239,25 +239,20 @@ class Solver:
         self._cluster_vel = wp.zeros(C, dtype=vec3, device=d)
         self._cluster_transform = wp.zeros(C, dtype=mat33, device=d)
         # strain limiting's second buffer (`kernels/strain_limit.py`, SL_B): positions and
-        # corrections of every other iteration (its cluster quantities: `_limit_clusters`)
+        # corrections of every other iteration (its member corrections: `_limit_corrections`)
         self._sl_x = wp.zeros(N, dtype=vec3, device=d)
         self._sl_x_corr = wp.zeros(N, dtype=vec3, device=d)
         self._cluster_fp_new = wp.zeros(C, dtype=mat33, device=d)
         self._cluster_hardening_new = wp.zeros(C, dtype=real, device=d)
         self.cluster_stretch = wp.ones(C, dtype=real, device=d)
         self.cluster_stretch_dir = wp.zeros(C, dtype=vec3, device=d)
-        # strain limiting's cluster quantities of buffers SL_A and SL_B (per cluster and per
-        # membership) and the start offsets of a substep (`kernels/strain_limit.py`)
-        kernels = self.model.precision.kernels("strain_limit")
-        self._limit_clusters = (kernels.LimitClusters(), kernels.LimitClusters())
-        for sl in self._limit_clusters:
-            sl.shift = wp.zeros(C, dtype=vec3, device=d)
-            sl.spin = wp.zeros(C, dtype=vec3, device=d)
-            sl.binds = wp.zeros(C, dtype=int, device=d)
-            sl.displacement = wp.zeros(K, dtype=vec3, device=d)
-        self._limit_start = kernels.LimitStart()
-        self._limit_start.offset = wp.zeros(K, dtype=vec3, device=d)
-        self._limit_start.spin_map = wp.zeros(C, dtype=mat33, device=d)
+        # strain limiting (`kernels/strain_limit.py`): the member corrections of buffers SL_A
+        # and SL_B, and what a substep takes from its start positions (member offsets, the
+        # clusters' torque-to-spin maps)
+        self._limit_corrections = (wp.zeros(K, dtype=vec3, device=d), wp.zeros(K, dtype=vec3, device=d))
+        self._limit_start_offset = wp.zeros(K, dtype=vec3, device=d)
+        self._limit_spin_map = wp.zeros(C, dtype=mat33, device=d)
+        self._limit_start_lever = wp.zeros(C, dtype=vec3, device=d)
         self._particle_cluster = wp.zeros(N, dtype=int, device=d)
         self._particle_strain = wp.zeros(N, dtype=real, device=d)
         if not hasattr(self, "_nonfinite"):  # (kept across reallocations: it may already be set)

@@ -151,9 +151,10 @@ class StrainLimit(Stage):
         strain_limit = s.kernels("strain_limit")
         binding = sol._strain_binding  # one counter per iteration, zeroed by match_clusters
         iterations = int(p.solver_constraint_iterations)
-        # buffers SL_A / SL_B (strain_limit.py: n iterations, n + 1 launches)
-        sets = [[limit] for limit in sol._limit_clusters]
-        start = sol._limit_start  # the substep's start offsets, written by its first iteration
+        # buffers SL_A / SL_B (strain_limit.py: n iterations, n + 1 launches), each with its
+        # member corrections; the substep's start offsets, written by its first iteration
+        corrections = sol._limit_corrections
+        start = [sol._limit_start_offset, sol._limit_spin_map, sol._limit_start_lever]
         xs = ([st.particle_q, sol._x_corr], [sol._sl_x, sol._sl_x_corr])
         width_mat = [t.cluster_width, st.particle_qd, s.h, st.cluster_fp, s.plastic, st.particle_flags,
                      t.cluster_body, sol.materials.rows, float(p.solver_relaxation)]
@@ -161,15 +162,17 @@ class StrainLimit(Stage):
         def iteration(it, counts=binding, first=None):  # (it = 0: the cluster part alone; its *_in arguments are not read)
             before = max(it - 1, 0) % 2
             launch_per_cluster(strain_limit.strain_limit_iteration, m.cluster_capacity, device=m.device,
-                               inputs=[t.active] + s.cluster_model + s.particle_model[:4] + width_mat
-                               + [it, int(it == 0 if first is None else first), s.profile] + sets[before] + xs[before],
-                               outputs=xs[it % 2] + sets[it % 2] + [start, counts])
+                               inputs=[t.active] + s.cluster_model + [t.particle_offsets, t.particle_members,
+                                                                      t.member_share] + width_mat
+                               + [it, int(it == 0 if first is None else first), s.profile, corrections[before]]
+                               + xs[before],
+                               outputs=xs[it % 2] + [corrections[it % 2]] + start + [counts])
 
         def finish(n=iterations, counts=binding, x_in=None):
             last = (n - 1) % 2
             host_threads.launch(strain_limit.strain_limit_finish, dim=m.particle_capacity, device=m.device,
-                                inputs=[t.active] + s.particle_model[:4] + sets[last]
-                                + [start, counts, n, st.particle_flags, float(p.solver_relaxation), s.profile]
+                                inputs=[t.active, t.particle_offsets, t.particle_members, corrections[last], counts, n,
+                                        st.particle_flags, float(p.solver_relaxation), s.profile]
                                 + (x_in or xs[last]) + xs[1],
                                 outputs=xs[0])
 
