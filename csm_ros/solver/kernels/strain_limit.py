@@ -1,21 +1,35 @@
 """Strain limiting (ALGORITHM.md section 8): Jacobi iterations pulling each particle back
 within `max_stretch` x cluster rest radius of its per-cluster goal.
 
-One iteration = a cluster part (one block per cluster: goal transform of every cluster from
-the current positions, the mass-weighted mean of its members' corrections, and a count of the
-clusters where the limit binds) followed, only if that count is not zero, by a particle part
-(`particle_limit`: blend of the per-cluster corrections, each less its cluster's rigid part:
-the mass-weighted mean shift and the small rotation with the same angular impulse). The
-correction is then internal to every cluster: it neither moves a cluster's centre of mass nor
-turns it, so strain limiting conserves linear and angular momentum (the reference's does
-neither). The angular impulse is taken about the positions at the start of the substep,
-x - x_correction - h v, not the predicted ones: the velocity update turns the correction into
-v + dx / h, whose angular momentum sum m x_start x dv is what a step conserves; measured about
-the predicted positions, the pull of a fast-spinning cluster (whose linear prediction reads as
-stretch) removed spin every substep (83 % of a body's angular momentum in 2 s at 50 rad/s).
+One iteration = a cluster part (one block per cluster, `strain_limit_iteration`) followed,
+only if some cluster binds, by a particle part (`particle_limit`). The cluster part computes
+the goal transform from the current positions, each member's limit displacement dz (zero
+inside the sphere), the rigid part of those displacements (the mass-weighted mean shift and the
+small rotation with the same angular impulse) and stores, per membership, the correction
+share (dz - shift - spin x p) (`member_correction`, cluster CSR order); the particle part only
+sums a particle's corrections over its memberships. The correction is then internal to every
+cluster: it neither moves a cluster's centre of mass nor turns it, so strain limiting conserves
+linear and angular momentum (the reference's does neither). The angular impulse is taken about
+the positions at the start of the substep, x_start = x - x_correction - h v, not the predicted
+ones: the velocity update turns the correction into v + dx / h, whose angular momentum sum
+m x_start x dv is what a step conserves; measured about the predicted positions, the pull of a
+fast-spinning cluster (whose linear prediction reads as stretch) removed spin every substep
+(83 % of a body's angular momentum in 2 s at 50 rad/s). x_start does not change between the
+iterations of a substep (x and x_correction move by the same corrections), so its offsets p
+and each cluster's inverse inertia are computed once, by the substep's first iteration.
 An iteration that finds nothing beyond the limit changes nothing, so the following iterations
 of the substep are skipped too: their kernels return at once when the count of the iteration
 before is 0 (`conditional.run_if` with ``graph_node=False``).
+
+Cost (issue 21; on the CPU the work is compute bound, one membership at a time): per iteration
+the cluster part walks its members four times, each walk short so that the processor overlaps
+many members: the frame (centre and A_pq, `cluster_frame`), the limit (goal offset, in float32
+relative to the cluster's first member, and dz: a square root and a division, no branch), the
+sums for the rigid part (mass-weighted dz and its torque, float64: the torque about the start
+centre is the torque about the first member's start position less r x shift, so p needs no
+per-member subtraction) and the removal of the rigid part; the particle part reads one vec3 per
+membership. The substep's first iteration adds one walk for the start offsets (their centre and
+inertia from float64 sums of mu y and mu y y^T about the first member, parallel axes).
 
 Launches (issue 21: on a GPU a step costs what its launches cost): n iterations take n + 1,
 not 2 n. `strain_limit_iteration` k (k >= 1) runs the particle part of iteration k - 1 for the
@@ -24,13 +38,14 @@ another, from the same inputs, so the duplicate writes agree bit for bit), then 
 part of iteration k on them (k = 0: the cluster part alone); `strain_limit_finish` runs the
 particle part of the last iteration, or moves the result of the last one that ran into place.
 The positions and corrections alternate between two buffers (`SL_A`, `SL_B`: iteration k
-reads one and writes the other), and so do the cluster quantities, so no block reads what
+reads one and writes the other), and so do the member corrections, so no block reads what
 another overwrites in the same launch; the result is the same, bit for bit, as one launch per
-part.
+part (the CPU's form, `substep.StrainLimit`).
 
 Profile ``reference_2016`` (`kernels/profile.py`): the goal rotation is the polar factor
 (reflection-corrected) of F^e = A_pq A_qq^-1 (F^p)^-1, the corrections are blended as they are
-(no rigid part removed) and gripped particles are limited too, as in the reference.
+(share dz, no rigid part removed, no start offsets) and gripped particles are limited too, as
+in the reference.
 """
 
 import warp as wp
@@ -122,7 +137,8 @@ def strain_limit_iteration(
     x: wp.array(dtype=wp.vec3),
     x_correction: wp.array(dtype=wp.vec3),
     member_correction: wp.array(dtype=wp.vec3),
-    # the substep's start offsets [m] (per membership), torque-to-spin maps and start centres (per cluster)
+    # the substep's start offsets y [m] (per membership), torque-to-spin maps I^-1 [1 / (kg m^2)]
+    # and start centres r [m] relative to the first member (per cluster)
     start_offset: wp.array(dtype=wp.vec3),
     spin_map: wp.array(dtype=wp.mat33),
     start_lever: wp.array(dtype=wp.vec3),
@@ -136,14 +152,15 @@ def strain_limit_iteration(
     x_start = x - x_correction - h v; I: the cluster's inertia tensor there; v [m/s] the
     substep's velocities, h [s] its length). Profile reference_2016: share dz (no rigid part).
 
-    ``first`` = 1 (the substep's first iteration) computes the start offsets p
-    (``start_offset``) and ``spin_map`` = I^-1 (zero for a degenerate cluster) first; later
-    iterations read them (x_start does not change between the iterations of a substep: x and
-    x_correction move by the same corrections).
+    ``first`` = 1 (the substep's first iteration) computes the start offsets y = x_start -
+    x_start[first member] (``start_offset``; p = y - r), r (``start_lever``) and ``spin_map`` =
+    I^-1 (zero for a degenerate cluster) first; later iterations read them (x_start does not
+    change between the iterations of a substep: x and x_correction move by the same
+    corrections). reference_2016 needs none of them.
 
-    Member loops: the frame (centre, A_pq), the limit (dz, mean, torque) and, where the limit
-    binds, the rigid part's removal; the first iteration adds two for the start positions
-    (their centre; p and I).
+    Member loops: the frame (centre, A_pq), the limit (dz), and where the limit binds the sums
+    (mean, torque) and the rigid part's removal; the first iteration adds one for the start
+    positions (p about the first member, their centre ``start_lever`` r and I).
 
     `binding[iteration]` (zeroed by the caller) counts the clusters where a member is beyond
     the limit (elsewhere every correction is exactly zero), so when it stays 0 nothing moves in

@@ -137,9 +137,9 @@ class StrainLimit(Stage):
     On a GPU, n iterations take n + 1 launches (each iteration kernel runs the particle part of
     the iteration before for its cluster's members). On the CPU, where a launch costs little and
     work is what counts, each iteration is its cluster part and then its particle part once per
-    particle (`strain_limit_finish` of that one iteration), not once per membership (the
-    fused form costs members / particles times the particle work: 1.4x the strain limiting of
-    the reference fracturingBall on one core). Both forms give the same result bit for bit."""
+    particle (`strain_limit_finish` of that one iteration), not once per membership as the
+    fused form does. The substep's first iteration computes what later ones take from the
+    start positions (`first`). Both forms give the same result bit for bit."""
 
     name = "strain_limit"
     #: True / False: the fused (GPU) or the per-iteration (CPU) form on any device; None: by device
