@@ -221,7 +221,7 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
 
     still = wp.zeros_like(st.particle_q)  # velocities and corrections: the start positions are x
     corrections = sv._limit_corrections  # the member corrections of buffers SL_A, SL_B
-    start = [sv._limit_start_offset, sv._limit_spin_map, sv._limit_start_lever]
+    start = [sv._limit_start_offset, sv._limit_spin_map, sv._limit_start_lever, sv._limit_start_ready]
     DT = 1.0 / 60.0
 
     def cluster_pass(binding, it):  # the cluster part alone: in place, from SL_A into SL_A

@@ -16,7 +16,7 @@ m x_start x dv is what a step conserves; measured about the predicted positions,
 fast-spinning cluster (whose linear prediction reads as stretch) removed spin every substep
 (83 % of a body's angular momentum in 2 s at 50 rad/s). x_start does not change between the
 iterations of a substep (x and x_correction move by the same corrections), so its offsets p
-and each cluster's inverse inertia are computed once, by the substep's first iteration.
+and each cluster's inverse inertia are computed once per substep, where the cluster first binds.
 An iteration that finds nothing beyond the limit changes nothing, so the following iterations
 of the substep are skipped too: their kernels return at once when the count of the iteration
 before is 0 (`conditional.run_if` with ``graph_node=False``).
@@ -28,8 +28,9 @@ relative to the cluster's first member, and dz: a square root and a division, no
 sums for the rigid part (mass-weighted dz and its torque, float64: the torque about the start
 centre is the torque about the first member's start position less r x shift, so p needs no
 per-member subtraction) and the removal of the rigid part; the particle part reads one vec3 per
-membership. The substep's first iteration adds one walk for the start offsets (their centre and
-inertia from float64 sums of mu y and mu y y^T about the first member, parallel axes).
+membership. The first iteration of a substep where a cluster binds adds one walk for its start
+offsets (their centre and inertia from float64 sums of mu y and mu y y^T about the first
+member, parallel axes); a substep where the limit never binds computes none.
 
 Launches (issue 21: on a GPU a step costs what its launches cost): n iterations take n + 1,
 not 2 n. `strain_limit_iteration` k (k >= 1) runs the particle part of iteration k - 1 for the
@@ -68,14 +69,6 @@ def limit_factor(length: float, radius: float):
 
 
 @wp.func
-def member_inertia(mass: float, p: wp.vec3):
-    """Inertia tensor [kg m^2] of a point mass at offset p [m] from the centre,
-    m (|p|^2 I - p p^T), in float64."""
-    q = wp.vec3d(p)
-    return wp.float64(mass) * (wp.dot(q, q) * wp.identity(n=3, dtype=wp.float64) - wp.outer(q, q))
-
-
-@wp.func
 def particle_limit(
     p: int,
     particle_offsets: wp.array(dtype=int),
@@ -99,6 +92,58 @@ def particle_limit(
         acc += member_correction[particle_members[k]]
     dx = relaxation * acc
     return xp + dx, x_correction_in[p] + dx
+
+
+@wp.func
+def start_offsets(
+    c: int,
+    lane: int,
+    start: int,
+    end: int,
+    member_particle: wp.array(dtype=int),
+    member_mass: wp.array(dtype=float),
+    cluster_mass64: wp.array(dtype=wp.float64),
+    v: wp.array(dtype=wp.vec3),
+    h: float,
+    x: wp.array(dtype=wp.vec3),
+    x_correction: wp.array(dtype=wp.vec3),
+    start_offset: wp.array(dtype=wp.vec3),
+):
+    """Cluster c's start positions x_start = x - x_correction - h v in one member walk: writes
+    each member's offset y = x_start - x_start[first member] [m] to ``start_offset`` and returns
+    (I^-1 [1 / (kg m^2)], zero for a degenerate cluster; r [m]), the inertia tensor about the
+    start centre x_start[first member] + r, r = sum mu y / M, from float64 sums of mu y and
+    mu y y^T (parallel axes: |y| is at most the cluster's size and r lies within it, so little
+    cancels). Block-wide: every lane gets the result."""
+    x_ref = wp.vec3(0.0)
+    if end > start:
+        first_p = member_particle[start]
+        x_ref = x[first_p] - x_correction[first_p] - h * v[first_p]
+    sum_y = wp.vec3d(0.0)
+    sum_yy = wp.mat33d(0.0)
+    m = start + lane
+    while m < end:
+        p = member_particle[m]
+        y = x[p] - x_correction[p] - h * v[p] - x_ref
+        start_offset[m] = y
+        mu_y = wp.float64(member_mass[m]) * wp.vec3d(y)
+        sum_y += mu_y
+        sum_yy += wp.outer(mu_y, wp.vec3d(y))
+        m += wp.block_dim()
+    sum_y = block_sum(sum_y)
+    sum_yy = block_sum(sum_yy)
+    turn = wp.mat33(0.0)
+    lever = wp.vec3(0.0)
+    mass = cluster_mass64[c]
+    if mass > wp.float64(0.0):
+        r = sum_y / mass
+        spread = sum_yy - mass * wp.outer(r, r)
+        inertia = wp.trace(spread) * wp.identity(n=3, dtype=wp.float64) - spread
+        tr = wp.trace(inertia)
+        if tr > wp.float64(0.0) and wp.determinant(inertia) > wp.float64(1.0e-4) * tr * tr * tr:
+            turn = wp.mat33(wp.inverse(inertia))
+        lever = wp.vec3(r)
+    return turn, lever
 
 
 @wp.kernel
@@ -137,11 +182,12 @@ def strain_limit_iteration(
     x: wp.array(dtype=wp.vec3),
     x_correction: wp.array(dtype=wp.vec3),
     member_correction: wp.array(dtype=wp.vec3),
-    # the substep's start offsets y [m] (per membership), torque-to-spin maps I^-1 [1 / (kg m^2)]
-    # and start centres r [m] relative to the first member (per cluster)
+    # the substep's start offsets y [m] (per membership), torque-to-spin maps I^-1 [1 / (kg m^2)],
+    # start centres r [m] relative to the first member and whether they are set (per cluster)
     start_offset: wp.array(dtype=wp.vec3),
     spin_map: wp.array(dtype=wp.mat33),
     start_lever: wp.array(dtype=wp.vec3),
+    start_ready: wp.array(dtype=int),
     binding: wp.array(dtype=int),
 ):
     """The cluster part of an iteration: goal transform of every cluster, each member's limit
@@ -152,15 +198,16 @@ def strain_limit_iteration(
     x_start = x - x_correction - h v; I: the cluster's inertia tensor there; v [m/s] the
     substep's velocities, h [s] its length). Profile reference_2016: share dz (no rigid part).
 
-    ``first`` = 1 (the substep's first iteration) computes the start offsets y = x_start -
-    x_start[first member] (``start_offset``; p = y - r), r (``start_lever``) and ``spin_map`` =
-    I^-1 (zero for a degenerate cluster) first; later iterations read them (x_start does not
-    change between the iterations of a substep: x and x_correction move by the same
-    corrections). reference_2016 needs none of them.
+    The start offsets y = x_start - x_start[first member] (``start_offset``; p = y - r), r
+    (``start_lever``) and ``spin_map`` = I^-1 (zero for a degenerate cluster) are computed
+    where a cluster first binds in the substep (`start_offsets`; ``start_ready[c]`` = 1 from
+    then on, reset by the substep's first iteration, ``first`` = 1), and read by its later
+    iterations: x_start does not change between the iterations of a substep (x and
+    x_correction move by the same corrections). reference_2016 needs none of them.
 
     Member loops: the frame (centre, A_pq), the limit (dz), and where the limit binds the sums
-    (mean, torque) and the rigid part's removal; the first iteration adds one for the start
-    positions (p about the first member, their centre ``start_lever`` r and I).
+    (mean, torque) and the rigid part's removal (and, the first time in the substep, the start
+    offsets).
 
     `binding[iteration]` (zeroed by the caller) counts the clusters where a member is beyond
     the limit (elsewhere every correction is exactly zero), so when it stays 0 nothing moves in
@@ -190,44 +237,10 @@ def strain_limit_iteration(
         # (a reduction: also the barrier after which every lane reads what the others wrote)
         block_max(float(0.0))
     rigid_part = profile != REFERENCE_2016
-    turn = wp.mat33(0.0)
-    lever = wp.vec3(0.0)
-    if first != 0 and rigid_part:
-        # the start positions, one pass: each member's offset y from the first member's, the
-        # centre r = sum mu y / M and the inertia about it from sum mu y y^T (parallel axes;
-        # float64 sums: |y| is at most the cluster's size, r within it, little cancels)
-        x_ref = wp.vec3(0.0)
-        if end > start:
-            first_p = member_particle[start]
-            x_ref = x[first_p] - x_correction[first_p] - h * v[first_p]
-        sum_y = wp.vec3d(0.0)
-        sum_yy = wp.mat33d(0.0)
-        m = start + lane
-        while m < end:
-            p = member_particle[m]
-            y = x[p] - x_correction[p] - h * v[p] - x_ref
-            start_offset[m] = y
-            mu_y = wp.float64(member_mass[m]) * wp.vec3d(y)
-            sum_y += mu_y
-            sum_yy += wp.outer(mu_y, wp.vec3d(y))
-            m += wp.block_dim()
-        sum_y = block_sum(sum_y)
-        sum_yy = block_sum(sum_yy)
-        mass = cluster_mass64[c]
-        if mass > wp.float64(0.0):
-            r = sum_y / mass
-            spread = sum_yy - mass * wp.outer(r, r)
-            inertia = wp.trace(spread) * wp.identity(n=3, dtype=wp.float64) - spread
-            tr = wp.trace(inertia)
-            if tr > wp.float64(0.0) and wp.determinant(inertia) > wp.float64(1.0e-4) * tr * tr * tr:
-                turn = wp.mat33(wp.inverse(inertia))
-            lever = wp.vec3(r)
-        if lane == 0:
-            spin_map[c] = turn
-            start_lever[c] = lever
-    elif rigid_part:
-        turn = spin_map[c]
-        lever = start_lever[c]
+    # (the start offsets of this substep: computed when the cluster first binds in it)
+    ready = int(0)
+    if first == 0:
+        ready = start_ready[c]
     com, apq, qbar = cluster_frame(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset,
                                    cluster_mass64, cluster_mq, x)
     fp = cluster_fp[c]
@@ -264,19 +277,22 @@ def strain_limit_iteration(
         member_correction[m] = pull * offset
         m += wp.block_dim()
     beyond = block_max(beyond)
-    if beyond > 0.0:
-        m = start + lane
-        if rigid_part:
-            while m < end:
-                d = member_mass[m] * member_correction[m]
-                shift += wp.vec3d(d)
-                torque += wp.vec3d(wp.cross(start_offset[m], d))
-                m += wp.block_dim()
-        else:
-            while m < end:
-                member_correction[m] = member_share[m] * member_correction[m]
-                m += wp.block_dim()
+    turn = wp.mat33(0.0)
+    lever = wp.vec3(0.0)
     if beyond > 0.0 and rigid_part:  # the same in every lane; otherwise every dz is zero: no shift, no spin
+        if ready != 0:
+            turn = spin_map[c]
+            lever = start_lever[c]
+        else:
+            turn, lever = start_offsets(c, lane, start, end, member_particle, member_mass, cluster_mass64, v, h, x,
+                                        x_correction, start_offset)
+        # (a walk of its own: short dependency chains, see the module docstring)
+        m = start + lane
+        while m < end:
+            d = member_mass[m] * member_correction[m]
+            shift += wp.vec3d(d)
+            torque += wp.vec3d(wp.cross(start_offset[m], d))
+            m += wp.block_dim()
         shift = block_sum(shift)
         mean = wp.vec3(shift / cluster_mass64[c])
         # the torque about the start centre x_ref + r: sum mu (y - r) x dz
@@ -287,8 +303,19 @@ def strain_limit_iteration(
         while m < end:
             member_correction[m] = member_share[m] * (member_correction[m] - rigid - wp.cross(spin, start_offset[m]))
             m += wp.block_dim()
-    if lane == 0 and beyond > 0.0:
-        wp.atomic_add(binding, iteration, 1)
+    elif beyond > 0.0:
+        m = start + lane
+        while m < end:
+            member_correction[m] = member_share[m] * member_correction[m]
+            m += wp.block_dim()
+    if lane == 0:
+        if beyond > 0.0:
+            wp.atomic_add(binding, iteration, 1)
+            if rigid_part and ready == 0:
+                spin_map[c] = turn
+                start_lever[c] = lever
+                ready = 1
+        start_ready[c] = ready
 
 
 #: Which of the two buffers iteration k's particle part writes: `SL_B` for even k, `SL_A` for

@@ -247,12 +247,13 @@ class Solver:
         self.cluster_stretch = wp.ones(C, dtype=real, device=d)
         self.cluster_stretch_dir = wp.zeros(C, dtype=vec3, device=d)
         # strain limiting (`kernels/strain_limit.py`): the member corrections of buffers SL_A
-        # and SL_B, and what a substep takes from its start positions (member offsets, the
-        # clusters' torque-to-spin maps)
+        # and SL_B, and what a substep takes from its start positions (member offsets; per
+        # cluster the torque-to-spin map, the start centre and whether they are set)
         self._limit_corrections = (wp.zeros(K, dtype=vec3, device=d), wp.zeros(K, dtype=vec3, device=d))
         self._limit_start_offset = wp.zeros(K, dtype=vec3, device=d)
         self._limit_spin_map = wp.zeros(C, dtype=mat33, device=d)
         self._limit_start_lever = wp.zeros(C, dtype=vec3, device=d)
+        self._limit_start_ready = wp.zeros(C, dtype=int, device=d)
         self._particle_cluster = wp.zeros(N, dtype=int, device=d)
         self._particle_strain = wp.zeros(N, dtype=real, device=d)
         if not hasattr(self, "_nonfinite"):  # (kept across reallocations: it may already be set)

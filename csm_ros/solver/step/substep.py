@@ -154,7 +154,8 @@ class StrainLimit(Stage):
         # buffers SL_A / SL_B (strain_limit.py: n iterations, n + 1 launches), each with its
         # member corrections; the substep's start offsets, written by its first iteration
         corrections = sol._limit_corrections
-        start = [sol._limit_start_offset, sol._limit_spin_map, sol._limit_start_lever]
+        start = [sol._limit_start_offset, sol._limit_spin_map, sol._limit_start_lever,
+                 sol._limit_start_ready]
         xs = ([st.particle_q, sol._x_corr], [sol._sl_x, sol._sl_x_corr])
         width_mat = [t.cluster_width, st.particle_qd, s.h, st.cluster_fp, s.plastic, st.particle_flags,
                      t.cluster_body, sol.materials.rows, float(p.solver_relaxation)]
