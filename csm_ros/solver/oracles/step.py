@@ -225,16 +225,14 @@ def _unclustered(topo: Topology) -> np.ndarray:
     return (counts == 0) | ~(topo.particle_total_weight > 0.0)
 
 
-def strain_limit_iteration(topo: Topology, x: np.ndarray, fp: np.ndarray, params, plastic: bool,
-                           x_start: np.ndarray | None = None) -> np.ndarray:
-    """One Jacobi strain-limiting iteration; returns new positions [N, 3] m (x is not modified).
-
-    Each cluster's corrections lose their rigid part (the effective-mass-weighted mean and the
-    rotation with the same angular impulse about the substep's start positions `x_start`
-    [N, 3] m, default x), so the iteration moves and turns no cluster and conserves linear and
-    angular momentum (reference_2016: the corrections are blended as they are).
-    """
-    N = topo.particle_count
+def member_limit_corrections(topo: Topology, x: np.ndarray, fp: np.ndarray, params, plastic: bool,
+                             x_start: np.ndarray | None = None) -> np.ndarray:
+    """Each membership's strain-limiting correction z - x_i [K, 3] m (cluster CSR order) of one
+    Jacobi iteration from positions x [N, 3] m: the pull onto the sphere of radius gamma h_c
+    around the member's goal, less its cluster's rigid part (the effective-mass-weighted mean
+    and the rotation with the same angular impulse about the substep's start positions
+    `x_start` [N, 3] m, default x), so it moves and turns no cluster (reference_2016: as they
+    are, no rigid part removed)."""
     reference = is_reference(params)
     fr = cluster_frames(topo, x, fp, plastic, reference)
     c = topo.member_cluster
@@ -249,7 +247,21 @@ def strain_limit_iteration(topo: Topology, x: np.ndarray, fp: np.ndarray, params
     z = np.where(pull[:, None], y + factor[:, None] * (xi - y), xi)
     if not reference:
         z = _without_rigid_part(topo, xi, z, (x if x_start is None else x_start)[topo.member_particle])
-    ghat = _segment_sum(topo.member_share[:, None] * z, topo.member_particle, N)
+    return z - xi
+
+
+def strain_limit_iteration(topo: Topology, x: np.ndarray, fp: np.ndarray, params, plastic: bool,
+                           x_start: np.ndarray | None = None) -> np.ndarray:
+    """One Jacobi strain-limiting iteration; returns new positions [N, 3] m (x is not modified).
+
+    Each particle moves by the share-weighted blend of its memberships' corrections
+    (`member_limit_corrections`: each cluster's lose their rigid part, so the iteration moves
+    and turns no cluster and conserves linear and angular momentum; reference_2016: blended as
+    they are), times the relaxation.
+    """
+    N = topo.particle_count
+    dz = member_limit_corrections(topo, x, fp, params, plastic, x_start)
+    ghat = x + _segment_sum(topo.member_share[:, None] * dz, topo.member_particle, N)
     free = _unclustered(topo)
     ghat[free] = x[free]
     w = params.solver_relaxation
