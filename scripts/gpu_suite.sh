@@ -4,7 +4,9 @@
 # `source .gpuw/2/unpack.sh` (scripts/gpu_stage.sh). Results go to ${RESULTS:-gpu_out}/; when
 # $OUT is set, they are also packed into $OUT/gpu_results.tgz after every stage, so a run cut
 # short still returns what it finished. Stages run most important first, each under a timeout.
-# Usage: scripts/gpu_suite.sh [tests|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
+# Usage: scripts/gpu_suite.sh [tests|final|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
+#   final: after `tests`, one call: 16 colliders, the fracture scenes and the bar synchronised and
+#   free-running, the node for 30 s, the host threads (`scripts/thread_probe.py`).
 #   robots: 16 colliders' share of the step (issue 22), the depth camera (issue 23), the host's
 #   CPU threads at 1, 4 and 16 (issue 21).
 #   launches: the GPU step at its launch count (issue 21, item 4), no tests: every fracture
@@ -127,6 +129,21 @@ if [[ "$what" == node ]]; then
   stage "publish path (device-packed cloud against the per-field path)"
   bench publish_broken_heart_cuda 90 pruning --scene broken_heart --device cuda:0
   bench speed_bar_cuda 60 speed --scene bar --device cuda:0 --steps 600 --warmup 20
+fi
+if [[ "$what" == final ]]; then
+  # one call of at most ~7 minutes after `tests`: what the open issues still need measured
+  stage "16 colliders (issue 22)"
+  bench colliders_cuda 70 colliders --device cuda:0 --count 16 --steps 200
+  stage "steps, synchronised and free-running (issue 21)"
+  for scene in broken_heart fracturing_ball twisting_bar_fracture bar; do
+    bench "step_${scene}_cuda" 60 speed --scene "$scene" --device cuda:0 --steps 400 --warmup 20 --free-running
+  done
+  stage "node, broken heart at real time for 30 s (issue 21, the stream)"
+  bench node_broken_heart_cuda_30s 80 node --scene broken_heart --device cuda:0 --seconds 30
+  stage "host threads of this CPU (issue 21)"
+  timeout 110 $py scripts/thread_probe.py --threads 1,8,16 --spins 2048 --steps 80 --warmup 60 2>&1 \
+    | grep -v '^Module' | tee "$res/thread_probe.txt"
+  save
 fi
 if [[ "$what" == tests || "$what" == all ]]; then
   stage "CUDA tests (the GPU code of the latest work first; -v streamed, so a timeout keeps what ran)"

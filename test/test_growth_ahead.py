@@ -7,8 +7,18 @@ import pytest
 
 from test_fracture import DEVICES, pulled_bar
 
+from csm_ros.solver.data import model as model_module
 from csm_ros.solver.kernels import topology_change as tk
 from csm_ros.solver.step.solver import GROW_AT
+
+
+SHIPPED_CPU_CLUSTER_HEADROOM = model_module.CPU_CLUSTER_HEADROOM
+
+
+@pytest.fixture(autouse=True)
+def small_cluster_buffers(monkeypatch):
+    """The CPU's cluster buffers start at the GPU's head-room here, so they grow as on a GPU."""
+    monkeypatch.setattr(model_module, "CPU_CLUSTER_HEADROOM", model_module.CAPACITY_HEADROOM)
 
 
 def run(sim, steps, prepare):
@@ -56,3 +66,16 @@ def test_growth_and_capture_between_steps_cost_no_step(device):
     # the growth kept ahead: every live count stayed within GROW_AT of the capacity in force
     # before the step, but for the step that grew (at most one step's splits past it)
     assert all(s["grew"] or all(n <= GROW_AT * cap + 8 for n, cap in zip(s["live"], s["caps"])) for s in steps)
+
+
+def test_cpu_cluster_buffers_start_at_their_cap_and_never_grow(monkeypatch):
+    """On the CPU the cluster buffers start at `CAPACITY_CAP` times the scene's clusters (a CPU
+    pass covers live rows only, and a growth costs a capture): the fracturing bar that grows
+    them three times with the GPU's head-room grows none of them."""
+    monkeypatch.setattr(model_module, "CPU_CLUSTER_HEADROOM", SHIPPED_CPU_CLUSTER_HEADROOM)
+    sim = pulled_bar("cpu", 0.05)
+    clusters = sim.model.cluster_capacity
+    assert clusters >= model_module.CAPACITY_CAP * sim.model.initial_counts[1]
+    steps = run(sim, 60, prepare=False)
+    assert sum(s["fractures"] for s in steps) > 40 and all(s["need"] == 0 for s in steps)
+    assert sim.model.cluster_capacity == clusters

@@ -78,10 +78,14 @@ def test_nan_after_5_s_goes_back_within_the_interval(monkeypatch, device, lag):
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_checkpoint_survives_buffer_growth_and_topology_changes(device):
+def test_checkpoint_survives_buffer_growth_and_topology_changes(device, monkeypatch):
     """Fail right after the buffers grew and the topology changed since the newest confirmed
     checkpoint: the recovery restores that checkpoint's state exactly (positions, counts, a
     consistent topology) into the grown buffers, and the simulation goes on fracturing."""
+    from csm_ros.solver.data import model as model_module
+
+    # (the CPU's cluster buffers start at the GPU's head-room here, so they grow as on a GPU)
+    monkeypatch.setattr(model_module, "CPU_CLUSTER_HEADROOM", model_module.CAPACITY_HEADROOM)
     # (a checkpoint every 2 steps: the bar's buffers grow within its first dozen steps, how often
     # after which step depends on how the tear goes, which depends on the contacts)
     sim = pulled_bar(device, 0.05, **{"solver.checkpoint_interval": 2.0 / 60.0})

@@ -75,7 +75,8 @@ def test_strain_limiting_stops_early_only_when_nothing_binds(device):
 
 def test_capture_waits_until_nothing_changes():
     """A step is captured only after CAPTURE_AFTER_STEPS unchanged steps, and again after every
-    parameter or interaction change, so changes every step never cost a capture per step."""
+    change of what it records (here a structural parameter), so changes every step never cost
+    a capture per step."""
     from factories import box_scene
 
     from csm_ros.solver import Simulation, scene_params
@@ -86,7 +87,8 @@ def test_capture_waits_until_nothing_changes():
     captured, launches = [], []
     for k in range(2 * CAPTURE_AFTER_STEPS + 3):
         if k == CAPTURE_AFTER_STEPS + 2:
-            sim.set_params(sim.params)  # a parameter change invalidates the graph
+            # a structural parameter invalidates the graph (another launch count)
+            sim.update_params(**{"solver.constraint_iterations": int(sim.params.solver_constraint_iterations) + 1})
         launches.append(sim.step().launch)
         captured.append(sim.solver._graph is not None)
     n = CAPTURE_AFTER_STEPS
@@ -94,6 +96,60 @@ def test_capture_waits_until_nothing_changes():
     assert captured[n + 2:2 * n + 2] == [False] * n and captured[2 * n + 2]
     # the step report says how each step ran
     assert launches == ["eager"] * n + ["capture", "graph"] + ["eager"] * n + ["capture"]
+
+
+#: Values of live parameters (`device_params.LIVE`) for `test_live_parameters_keep_the_graph_and_act_as_in_an_eager_step`.
+LIVE_CHANGES = {"material.stiffness": 0.35, "material.damping": 0.12, "material.max_stretch": 0.04,
+                "material.yield": 0.02, "material.flow_rate": 0.9, "material.hardening": 0.3,
+                "material.rate_step": 1.0 / 90.0, "fracture.toughness": 0.03, "fracture.toughness_boost": 3.0,
+                "fracture.toughness_falloff": 20.0, "fracture.delay_repeated": False}
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("name", sorted(LIVE_CHANGES))
+def test_live_parameters_keep_the_graph_and_act_as_in_an_eager_step(name, device):
+    """A change of a parameter the kernels read from the device rows keeps the captured step
+    (no capture, no eager step after it), and the replayed step takes the new value: it ends
+    where a simulation stepped kernel by kernel with the same change ends (bit for bit on the
+    CPU; on a GPU to round-off: the contacts between the fragments sum in no fixed order)."""
+    from csm_ros.solver.data.device_params import LIVE
+
+    assert name in LIVE
+    extra = {"fracture.toughness_boost": 1.0, "fracture.toughness_falloff": 10.0}
+    sims = [pulled_bar(device, 0.05, speed=1.0, plastic=True, **extra) for _ in range(3)]
+    sims[1].solver.use_graph = False  # (sims[2]: without the change)
+    for sim in sims:
+        for _ in range(6):
+            sim.step()
+    assert sims[0].solver._graph is not None
+    for sim in sims[:2]:
+        sim.update_params(**{name: LIVE_CHANGES[name]})
+    launches = [sims[0].step().launch for _ in range(8)]
+    for _ in range(8):
+        sims[1].step()
+        sims[2].step()
+    assert launches[0] == "graph" and "eager" not in launches  # (a capture may follow a buffer growth)
+
+    def plastic_state(sim):
+        return sim.state.cluster_fp.numpy()[:sim.cluster_count]
+
+    changed = (sims[0].cluster_count != sims[2].cluster_count
+               or not np.array_equal(plastic_state(sims[0]), plastic_state(sims[2])))
+    assert changed or not np.array_equal(sims[0].positions(), sims[2].positions())  # (the change acts)
+    assert sims[0].params.get(name) == LIVE_CHANGES[name]
+    if device == "cpu":
+        np.testing.assert_array_equal(plastic_state(sims[0]), plastic_state(sims[1]))
+        np.testing.assert_array_equal(sims[0].positions(), sims[1].positions())
+        np.testing.assert_array_equal(sims[0].velocities(), sims[1].velocities())
+    else:  # (the rows the replayed graph reads hold the new values)
+        from csm_ros.solver.data.device_params import step_row
+        from csm_ros.solver.data.materials import body_params, material_rows
+
+        dp = sims[0].solver.device_params
+        np.testing.assert_allclose(dp.step.numpy()[0], step_row(sims[0].params), rtol=1e-6)
+        np.testing.assert_allclose(dp.materials.numpy(), material_rows(body_params(sims[0].params, dp.overrides)),
+                                   rtol=1e-6)
+        assert np.isfinite(sims[0].positions()).all()
 
 
 def test_run_if_on_the_cpu_skips_only_when_the_count_is_zero():
@@ -231,7 +287,7 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
                            inputs=[m.active] + cluster_model + [m.particle_offsets, m.particle_members, m.member_cluster,
                                                                 m.member_share, m.cluster_width, still, DT,
                                                                 st.cluster_fp, 0, st.particle_flags, m.cluster_body,
-                                                                sv.materials.rows, 1.0, it, CSM]
+                                                                sv.device_params.materials, 1.0, it, CSM]
                            + (sets_in or sets[0]) + [st.particle_q, still],
                            outputs=[x_b, xc_b] + (sets_out or sets[1]) + [binding])
 
@@ -239,7 +295,7 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
         wp.launch(strain_limit_finish, dim=sim.model.particle_capacity, device="cpu",
                   inputs=[m.active, m.particle_offsets, m.particle_members, m.member_cluster, m.member_share,
                           m.member_rest_offset, m.cluster_width] + sets[(iterations - 1) % 2]
-                  + [binding, iterations, st.particle_flags, still, DT, m.cluster_body, sv.materials.rows, 1.0, CSM]
+                  + [binding, iterations, st.particle_flags, still, DT, m.cluster_body, sv.device_params.materials, 1.0, CSM]
                   + ([st.particle_q, still] if (iterations - 1) % 2 == 0 else [x_b, xc_b]) + [x_b, xc_b],
                   outputs=[st.particle_q, wp.zeros_like(st.particle_q)])
 
@@ -284,8 +340,8 @@ def test_eager_steps_take_the_graphs_branches(device):
     launches = {"replayed": [], "changed": []}
     for k in range(90):
         launches["replayed"].append(replayed.step().launch)
-        if k % 5 == 0:  # (a change that leaves the physics alone; it forces eager steps)
-            changed.update_params(**{"output.publish_every": 1 + (k // 5) % 2})
+        if k % 5 == 0:  # (a structural change that leaves the physics alone; it forces eager steps)
+            changed.update_params(**{"solver.seed": 1 + (k // 5) % 2})
         launches["changed"].append(changed.step().launch)
     assert launches["replayed"].count("graph") >= 85
     assert launches["changed"].count("eager") >= 30

@@ -120,7 +120,8 @@ def test_parameter_dump_then_load_changes_nothing(client, node, diagnostics, tmp
 
 
 def test_each_current_value_changes_nothing(client, node, diagnostics):
-    """dt, device, stiffness, gravity and realtime factor set to what they are: no recapture."""
+    """dt, device, stiffness, gravity and realtime factor set to what they are: no recapture; a
+    new stiffness (a live parameter) neither; a new iteration count (structural) recaptures."""
     names = ["solver.dt", "solver.device", "material.stiffness", "solver.gravity", "solver.realtime_factor"]
     current = client.get_parameters(NODE, names)
     before = fresh_diag(diagnostics)
@@ -130,13 +131,20 @@ def test_each_current_value_changes_nothing(client, node, diagnostics):
     after = diag_values(diagnostics.wait(lambda m: int(diag_values(m[-1])["step"]) > int(before["step"]) + 60, 20)[-1])
     assert after["graph_captures"] == before["graph_captures"]
     assert "migrated" not in node.output()
-    # the control: a new value is captured anew
+    # a new stiffness goes into the device rows (no capture); a new iteration count is captured anew
     (r,) = client.set_parameters(NODE, {"material.stiffness": current["material.stiffness"] * 0.5})
     assert r.successful, r.reason
+    iterations = client.get_parameters(NODE, ["solver.constraint_iterations"])["solver.constraint_iterations"]
     try:
-        diagnostics.wait(lambda m: int(diag_values(m[-1])["graph_captures"]) > int(after["graph_captures"]), 20)
+        live = diag_values(diagnostics.wait(
+            lambda m: int(diag_values(m[-1])["step"]) > int(after["step"]) + 60, 20)[-1])
+        assert live["graph_captures"] == after["graph_captures"]
+        (r,) = client.set_parameters(NODE, {"solver.constraint_iterations": iterations + 1})
+        assert r.successful, r.reason
+        diagnostics.wait(lambda m: int(diag_values(m[-1])["graph_captures"]) > int(live["graph_captures"]), 20)
     finally:
-        client.set_parameters(NODE, {"material.stiffness": current["material.stiffness"]})
+        client.set_parameters(NODE, {"material.stiffness": current["material.stiffness"],
+                                     "solver.constraint_iterations": iterations})
 
 
 def test_a_dump_loads_back_at_start_up(client, node, tmp_path):

@@ -511,7 +511,7 @@ class ColliderStage:
         m, t = self.model, state.topology
         wp.launch(self.kernels.collider_contacts, dim=m.particle_capacity, device=m.device,
                   inputs=[t.active, t.particle_mass, self.table.struct, self.motion, sub / n_sub, (sub + 1) / n_sub,
-                          self._dt / n_sub, 1 if sub == n_sub - 1 else 0],
+                          solver.device_params.step, 1 if sub == n_sub - 1 else 0],
                   outputs=[state.particle_q, state.particle_qd, self.grasp_slot, self.grasp_local,
                            self.impulse, self.moment, self.touching])
 

@@ -18,13 +18,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import warp as wp
 
-from csm_ros.solver.data.precision import SINGLE
 from csm_ros.spec.params import BODY_PARAMS, apply_overrides, fracture_enabled, plasticity_enabled
 
-__all__ = ["BODY_PARAMS", "MaterialTable", "body_params", "material_rows", "substep_damping",
-           "substep_stiffness"]
+__all__ = ["BODY_PARAMS", "body_params", "material_rows", "substep_damping", "substep_ratio", "substep_stiffness"]
 
 
 def substep_stiffness(alpha: float, ratio: float) -> float:
@@ -75,22 +72,3 @@ def material_rows(per_body: list) -> np.ndarray:
                        p.material_yield if plastic else math.inf, p.material_flow_rate if plastic else 0.0,
                        p.material_hardening, p.fracture_toughness if fracture_enabled(p) else math.inf)
     return rows
-
-
-class MaterialTable:
-    """The device table (`rows`: MaterialRow [B]) and what the pipeline needs to know of it."""
-
-    def __init__(self, device, overrides: list[dict], precision=SINGLE):
-        self.device = device
-        self.precision = precision
-        self.overrides = [dict(o or {}) for o in overrides]
-        self.rows = None
-        self.plastic = False
-        self.fracture = False
-
-    def update(self, params) -> None:
-        per_body = body_params(params, self.overrides)
-        self.plastic = any(plasticity_enabled(p) for p in per_body)
-        self.fracture = any(fracture_enabled(p) for p in per_body)
-        row = self.precision.kernels("material_row").MaterialRow
-        self.rows = wp.array(material_rows(per_body).astype(self.precision.np_real), dtype=row, device=self.device)

@@ -20,6 +20,11 @@ from csm_ros.solver.topology.topology import Topology, topology_from_bodies
 
 #: Initial head-room of the particle / cluster / membership buffers over the scene's counts.
 CAPACITY_HEADROOM = 1.5
+#: On the CPU the cluster buffers start at the cap (`CAPACITY_CAP`): a CPU pass covers the live
+#: rows only, so unused clusters cost nothing but a little memory (a few hundred bytes each),
+#: while each growth of them costs a capture of the step (about 30 ms, and about 20 ms more
+#: per extra host thread): fracture scenes grew their clusters one to four times.
+CPU_CLUSTER_HEADROOM = 8.0
 #: Buffers never grow beyond this multiple of the scene's initial counts (fracture then stops).
 CAPACITY_CAP = 8.0
 
@@ -119,8 +124,10 @@ class Model:
                                     np.asarray(body_cluster_radius, np.float64).reshape(-1))
         self.cluster_collision_blend = float(cluster_collision_blend)
         if capacity is None:
-            capacity = tuple(max(16, int(math.ceil(CAPACITY_HEADROOM * n))) for n in
-                             (topology.particle_count, topology.cluster_count, topology.membership_count))
+            cluster_headroom = CPU_CLUSTER_HEADROOM if wp.get_device(device).is_cpu else CAPACITY_HEADROOM
+            capacity = tuple(max(16, int(math.ceil(headroom * n))) for n, headroom in
+                             ((topology.particle_count, CAPACITY_HEADROOM), (topology.cluster_count, cluster_headroom),
+                              (topology.membership_count, CAPACITY_HEADROOM)))
         self.initial_counts = (topology.particle_count, topology.cluster_count, topology.membership_count)
         self.capacity_cap = CAPACITY_CAP
         self.particle_capacity, self.cluster_capacity, self.membership_capacity = capacity

@@ -26,6 +26,7 @@ import warp as wp
 from .active import CLUSTERS, PARTICLES
 from .contact import contact_velocity
 from .reductions import block_max
+from .step_row import SUB_H, StepRow
 
 COLLIDER_SPHERE = wp.constant(0)
 COLLIDER_CAPSULE = wp.constant(1)
@@ -310,7 +311,7 @@ def collider_contacts(
     motion: wp.array2d(dtype=float),
     a0: float,
     a1: float,
-    h: float,
+    step: wp.array(dtype=StepRow),
     touch: int,
     # state (in/out)
     x: wp.array(dtype=wp.vec3),
@@ -324,10 +325,11 @@ def collider_contacts(
 ):
     """End of a substep (fractions a0 -> a1 of the step): held particles follow their collider,
     the others are pushed out of every collider (see the module docstring). touch: count the
-    touching particles (the last substep)."""
+    touching particles (the last substep); h from the step row."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
+    h = step[0][SUB_H]
     xp = x[p]
     vp = v[p]
     m = particle_mass[p]

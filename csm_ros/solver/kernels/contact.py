@@ -15,6 +15,7 @@ import warp as wp
 
 from .active import PARTICLES
 from .profile import REFERENCE_2016
+from .step_row import DT_RATIO, SUB_H, StepRow
 from .tables import CylinderTable, PlaneTable, ProjectileTable
 
 
@@ -106,8 +107,7 @@ def push_out_of_projectiles(
     active: wp.array(dtype=int),
     projectiles: ProjectileTable,
     sim_time: wp.array(dtype=float),
-    h: float,
-    dt_ratio: float,
+    step: wp.array(dtype=StepRow),
     profile: int,
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
@@ -121,7 +121,8 @@ def push_out_of_projectiles(
         return
     xp = x[p]
     vp = v[p]
-    time = sim_time[0] + h
+    dt_ratio = step[0][DT_RATIO]
+    time = sim_time[0] + step[0][SUB_H]
     if profile == REFERENCE_2016:
         time = sim_time[0]
     for k in range(projectiles.count):

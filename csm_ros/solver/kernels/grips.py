@@ -16,6 +16,7 @@ as the tangent omega a x (x - c) of the rotation, which drifts outwards as the r
 import warp as wp
 
 from .active import PARTICLES
+from .step_row import SUB_H, StepRow
 from .tables import GripTable
 
 GRIP_MOVING = wp.constant(0)
@@ -70,14 +71,14 @@ def drive_grips(
     rest_positions: wp.array(dtype=wp.vec3),
     grips: GripTable,
     sim_time: wp.array(dtype=float),
-    h: float,
+    step: wp.array(dtype=StepRow),
     mode: int,
     # state (in/out)
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
     particle_flags: wp.array(dtype=int),
 ):
-    """Velocity [m/s] of held particles for the substep of length h [s]: moving planes V n;
+    """Velocity [m/s] of held particles for the substep of length h [s] (the step row's): moving planes V n;
     twisting/tilting the chord (R(omega h) (x - c) + c - x) / h of the exact rotation about the
     axis through c (mode `GRIP_TANGENT`: omega a x (x - c)); constraint planes pin x to its rest
     position with v = 0. Mode `GRIP_FLAGS_ONLY` sets only the flags, and keeps the particles of
@@ -85,6 +86,7 @@ def drive_grips(
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
+    h = step[0][SUB_H]
     r = rest_positions[p]
     if mode == GRIP_TANGENT:  # the end of a reference_2016 step: velocities of live grips only
         k = holding_grip(r, sim_time[0], grips)

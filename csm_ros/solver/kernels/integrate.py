@@ -5,6 +5,7 @@ import warp as wp
 from .active import CLUSTERS, PARTICLES
 from .contact import cylinder_contacts, plane_contacts
 from .profile import REFERENCE_2016
+from .step_row import FRICTION, INV_H, RESTITUTION, SUB_H, StepRow, inv_h_vel
 from .tables import CylinderTable, PlaneTable
 
 
@@ -14,13 +15,12 @@ def finish_substep(
     x_src: wp.array(dtype=wp.vec3),
     x_correction: wp.array(dtype=wp.vec3),
     particle_flags: wp.array(dtype=int),
-    inv_h: float,
-    h: float,
+    step: wp.array(dtype=StepRow),
+    first: int,
+    last_inv_h: wp.array(dtype=float),
     sim_time: wp.array(dtype=float),
     planes: PlaneTable,
     cylinders: CylinderTable,
-    friction: float,
-    restitution: float,
     profile: int,
     # outputs
     x: wp.array(dtype=wp.vec3),
@@ -29,13 +29,17 @@ def finish_substep(
     """S7 + S13 obstacles (decision 8): v += (strain-limiting displacement)/h, which equals
     (x - x_old)/h without its float32 round-off; then planes (at the end-of-substep time;
     profile reference_2016: at the start-of-step time, as its grips) and cylinders, see
-    `kernels/contact.py`."""
+    `kernels/contact.py`. h, friction and restitution from the step row; `first`: the step's
+    first substep (`step_row.inv_h_vel`)."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
+    row = step[0]
+    friction = row[FRICTION]
+    restitution = row[RESTITUTION]
     xp = x_src[p]
-    vp = v[p] + x_correction[p] * inv_h
-    time = sim_time[0] + h
+    vp = v[p] + x_correction[p] * inv_h_vel(row, first, last_inv_h)
+    time = sim_time[0] + row[SUB_H]
     if profile == REFERENCE_2016:
         time = sim_time[0]
     xp, vp = plane_contacts(profile, xp, vp, particle_flags[p], time, planes, friction, restitution)
@@ -61,6 +65,8 @@ def commit_plastic(
 
 
 @wp.kernel
-def advance_time(sim_time: wp.array(dtype=float), h: float):
-    """The device clock [s] (one thread): sim_time[0] += h."""
-    sim_time[0] = sim_time[0] + h
+def advance_time(sim_time: wp.array(dtype=float), step: wp.array(dtype=StepRow), last_inv_h: wp.array(dtype=float)):
+    """The device clock [s] (one thread): sim_time[0] += h; last_inv_h[0] = 1 / h [1/s] (what
+    the next step's first substep compares with, `step_row.inv_h_vel`)."""
+    sim_time[0] = sim_time[0] + step[0][SUB_H]
+    last_inv_h[0] = step[0][INV_H]

@@ -15,6 +15,7 @@ from .linalg import polar_rotation, safe_inverse, signed_svd
 from .plasticity import plastic_update
 from .profile import REFERENCE_2016
 from .reductions import block_sum
+from .step_row import DT_RATIO, SUB_H, StepRow, row_gravity
 
 
 @wp.kernel
@@ -153,7 +154,7 @@ def match_clusters(
     cluster_body: wp.array(dtype=int),
     material: wp.array(dtype=MaterialRow),
     plastic: int,
-    dt_ratio: float,
+    step: wp.array(dtype=StepRow),
     profile: int,
     # outputs
     cluster_com: wp.array(dtype=wp.vec3d),
@@ -203,7 +204,7 @@ def match_clusters(
     if plastic != 0:
         mat = material[cluster_body[c]]
         fp_new, h_new = plastic_update(sigma, vv, fp, cluster_hardening[c], mat[YIELD], mat[FLOW_RATE],
-                                       mat[HARDENING], dt_ratio, profile)
+                                       mat[HARDENING], step[0][DT_RATIO], profile)
         cluster_transform[c] = r @ fp
         cluster_fp_new[c] = fp_new
         cluster_hardening_new[c] = h_new
@@ -237,8 +238,7 @@ def integrate_goals(
     # parameters
     particle_body: wp.array(dtype=int),
     material: wp.array(dtype=MaterialRow),
-    gravity: wp.vec3,
-    h: float,
+    step: wp.array(dtype=StepRow),
     # state (in/out) and outputs
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
@@ -253,6 +253,9 @@ def integrate_goals(
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
+    row = step[0]
+    h = row[SUB_H]
+    gravity = row_gravity(row)
     xp = x[p]
     vp = v[p]
     start = particle_offsets[p]

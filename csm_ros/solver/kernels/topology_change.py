@@ -31,10 +31,11 @@ import warp as wp
 
 from csm_ros.solver.topology.topology import PINV_ABSOLUTE_SPREAD, PINV_RELATIVE_TOL
 from .active import CLUSTERS, MEMBERS, PARTICLES
-from .fracture import Detection, cluster_toughness, excess_over_toughness, stretch_deviation
+from .fracture import cluster_toughness, excess_over_toughness, stretch_deviation
 from .linalg import safe_inverse, signed_svd
 from .material_row import MAX_STRETCH, TOUGHNESS, MaterialRow
 from .profile import REFERENCE_2016
+from .step_row import DELAY_REPEATED, STEP_DT, StepRow
 from .reductions import block_max, block_sum
 from .shape_matching import cluster_frame
 
@@ -279,7 +280,8 @@ def is_outlier(xp: wp.vec3d, com: wp.vec3d, q: wp.vec3, limit: float):
 @wp.kernel
 def cluster_centres(t: Members, r: Rows, x: wp.array(dtype=wp.vec3), fp: wp.array(dtype=wp.mat33),
                     material: wp.array(dtype=MaterialRow), threshold: float, stretch: wp.array(dtype=float),
-                    detection: Detection, w: Work, stretch_dir: wp.array(dtype=wp.vec3)):
+                    step: wp.array(dtype=StepRow), exhausted: int, profile: int, w: Work,
+                    stretch_dir: wp.array(dtype=wp.vec3)):
     """The fracture stage's cluster pass, one block per cluster (capacity): detection
     (`kernels/fracture.py`: the excess of a candidate in `excess`, counted in `CANDIDATES`), the
     centre of mass from the current positions [m] (float64), the outlier distance test of the
@@ -288,10 +290,11 @@ def cluster_centres(t: Members, r: Rows, x: wp.array(dtype=wp.vec3), fp: wp.arra
     current positions still deviates by at least tau_c, and its `stretch_dir` becomes that
     deformation's largest right singular vector (the reference's S8 re-test); in a later round
     of the step (`ROUND` > 0) the candidates are those deferred (`Rows.pending`). `x` [m] and `fp`
-    (F^p) are the positions and plastic deformations the stage tests (`FractureStage.record`)."""
+    (F^p) are the positions and plastic deformations the stage tests (`FractureStage.record`);
+    `step`: the step row (toughness boost, falloff, dt, delay; `kernels/step_row.py`)."""
     c, lane = wp.tid()
     live = c < t.active[CLUSTERS]
-    retest = live and detection.profile == REFERENCE_2016
+    retest = live and profile == REFERENCE_2016
     apq = wp.mat33(0.0)
     if retest:
         frame_com, apq, frame_qbar = cluster_frame(c, lane, t.cluster_offsets, t.member_particle, t.member_mass,
@@ -334,15 +337,16 @@ def cluster_centres(t: Members, r: Rows, x: wp.array(dtype=wp.vec3), fp: wp.arra
         if live:
             toughness = material[t.cluster_body[c]][TOUGHNESS]
             if w.counters[ROUND] == 0:
-                excess = excess_over_toughness(c, stretch[c], toughness, r.toughness_scale[c], detection, r.clock,
-                                               r.just_fractured)
+                excess = excess_over_toughness(c, stretch[c], toughness, r.toughness_scale[c], step[0], profile,
+                                               exhausted, r.clock, r.just_fractured)
             else:  # a later round: the candidates a conflicting split deferred, nothing new
                 excess = r.pending[c]
             r.pending[c] = 0.0
             if retest and excess > 0.0:
                 u, sigma, v = signed_svd(apq @ t.cluster_aqq_inv[c] @ safe_inverse(fp[c]))
-                tau = cluster_toughness(r.clock[c] - detection.dt, toughness, r.toughness_scale[c], detection)
-                if stretch_deviation(sigma[0], detection) < tau:
+                tau = cluster_toughness(r.clock[c] - step[0][STEP_DT], toughness, r.toughness_scale[c], step[0],
+                                        profile)
+                if stretch_deviation(sigma[0], profile) < tau:
                     excess = 0.0
                 stretch_dir[c] = wp.vec3(v[0, 0], v[1, 0], v[2, 0])
         w.excess[c] = excess
@@ -464,7 +468,7 @@ def split_fits(t: Members, w: Work, particle_capacity: int, cluster_capacity: in
 
 @wp.kernel
 def split_clusters(t: Members, r: Rows, w: Work, x: wp.array(dtype=wp.vec3),
-                   stretch: wp.array(dtype=float), stretch_dir: wp.array(dtype=wp.vec3), delay_repeated: int,
+                   stretch: wp.array(dtype=float), stretch_dir: wp.array(dtype=wp.vec3), step: wp.array(dtype=StepRow),
                    material: wp.array(dtype=MaterialRow), threshold: float):
     """Split every chosen cluster c (one block each) by the plane through its centre of mass
     with the candidate normal (§9.2): members with (x - xbar).n >= 0 move to c' = C + rank.
@@ -596,7 +600,7 @@ def split_clusters(t: Members, r: Rows, w: Work, x: wp.array(dtype=wp.vec3),
         copy_cluster(t, r, c, t, r, c_new)
         r.clock[c] = 0.0
         r.clock[c_new] = 0.0
-        if delay_repeated != 0:
+        if step[0][DELAY_REPEATED] != 0.0:
             r.just_fractured[c] = 1
             r.just_fractured[c_new] = 1
         wp.atomic_add(w.counters, SPLITS, 1)

@@ -35,7 +35,7 @@ from csm_ros.solver.commands.interactions import InteractionTables
 from csm_ros.solver.contact.colliders import Collider, ColliderStage
 from csm_ros.solver.contact.collisions import CollisionStage
 from csm_ros.solver.contact.reference_collisions import ReferenceCollisionStage
-from csm_ros.solver.data.materials import MaterialTable, substep_ratio
+from csm_ros.solver.data.device_params import DeviceParams, structure_changed
 from csm_ros.solver.kernels import topology_change as ftk
 from csm_ros.solver.kernels.profile import REFERENCE_2016, profile_code
 from csm_ros.solver.step import host_threads
@@ -143,10 +143,13 @@ class Solver:
         self._control_version = None  # (id of the Control, its version) last uploaded
         self._control = Control()  # the Control of the last step (`step` without one reuses it)
         self._toughness_dirty = False  # set when the grips differ from those of state.toughness_key
-        self._last_substep = None  # length of the last substep run [s] (see `_run_substeps`)
+        self._last_substep = None  # length of the last substep run [s] (the contacts' h_vel, `_run_substeps`)
         self.tables = InteractionTables(model.device, model.precision)
-        self.materials = MaterialTable(model.device, model.body_material, model.precision)
-        self.materials.update(params)
+        #: the parameters the kernels read (material rows, the step row), rewritten in place
+        self.device_params = DeviceParams(model.device, model.body_material, model.precision)
+        self.device_params.update(params)
+        #: 1 / the last substep's length [1/s] (+inf before the first; `step_row.inv_h_vel`)
+        self._last_inv_h = wp.full(1, float("inf"), dtype=model.precision.real, device=model.device)
         self._allocate_scratch()
         #: the steps' rows on the host (non-finite flag, fracture counters), read without waiting
         self.mirror = StepMirror(model.device, ftk.COUNTER_SLOTS, model.precision)
@@ -170,11 +173,15 @@ class Solver:
         self._steps_unchanged = 0
 
     def notify_params_changed(self, params) -> None:
-        """New parameter values take effect at the next step; rebuild the stage list."""
+        """New parameter values take effect at the next step: the device rows are rewritten in
+        place (`data/device_params.py`), and the captured step is kept unless the change alters
+        what it records (a parameter that is not `device_params.LIVE`, or the stage list)."""
+        old, old_pipeline = self.params, self.pipeline
         self.params = params
-        self.materials.update(params)
+        self.device_params.update(params)
         self.pipeline = self._build_pipeline()
-        self._invalidate_graph()
+        if structure_changed(old, params) or self.pipeline != old_pipeline:
+            self._invalidate_graph()
 
     def notify_model_changed(self) -> None:
         """The topology was re-uploaded (and possibly reallocated). The captured step stays
@@ -211,10 +218,10 @@ class Solver:
         # with fracture, a single piece can break: the collision stage is there, gated on the
         # device by the piece count (FractureStage.multi_piece)
         pieces = self.fragment_count if hasattr(self, "fracture") else 1
-        if self.materials.fracture and not self.ALL_STAGES:
+        if self.device_params.fracture and not self.ALL_STAGES:
             pieces = max(pieces, 2)
         pipe = build_pipeline(self.params, self.tables.counts, pieces,
-                              self.ALL_STAGES, plastic=self.materials.plastic, fracture=self.materials.fracture)
+                              self.ALL_STAGES, plastic=self.device_params.plastic, fracture=self.device_params.fracture)
         if pipe.collisions and self.collisions is None:
             self.collisions = CollisionStage(self.model)
         if pipe.self_collisions and self.self_collisions is None:
@@ -590,7 +597,7 @@ class Solver:
             # rate-like constants are per material.rate_step; the reference's per step, whatever
             # its length (docs/PROFILES.md)
             s = Substep(self, state, sub, n_sub, h, h_first if sub == 0 else h, profile, reference,
-                        1.0 if reference else substep_ratio(p), 1 if pipe.plastic else 0, **models)
+                        1 if pipe.plastic else 0, **models)
             for stage in stages:
                 if timings is None or stage.name is None:
                     stage.run(s)

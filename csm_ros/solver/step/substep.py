@@ -39,7 +39,6 @@ class Substep:
         h: substep length [s]; h_vel: the length position corrections are divided by to give
             velocity [s] (the previous substep's in the first substep after a longer one).
         profile: `kernels.profile` code; reference: whether it is reference_2016.
-        dt_ratio: substep length over material.rate_step (1 in reference_2016) [1].
         plastic: 1 when the pipeline has plastic flow, else 0.
         cluster_model, particle_model, goal_model: the topology arrays the cluster, particle and
             goal kernels take, in their argument order.
@@ -53,7 +52,6 @@ class Substep:
     h_vel: float
     profile: int
     reference: bool
-    dt_ratio: float
     plastic: int
     cluster_model: list
     particle_model: list
@@ -91,7 +89,8 @@ class DriveGrips(Stage):
         sol, st, t = s.solver, s.state, s.state.topology
         mode = GRIP_TANGENT if self.tangent else (GRIP_FLAGS_ONLY if s.reference else GRIP_CHORD)
         host_threads.launch(s.kernels("grips").drive_grips, dim=sol.model.particle_capacity, device=sol.model.device,
-                            inputs=[t.active, t.rest_positions, sol.tables.grips.struct, st.sim_time, s.h, mode],
+                            inputs=[t.active, t.rest_positions, sol.tables.grips.struct, st.sim_time, sol.device_params.step,
+                                    mode],
                             outputs=[st.particle_q, st.particle_qd, st.particle_flags])
 
 
@@ -106,8 +105,8 @@ class MatchClusters(Stage):
         launch_per_cluster(
             s.kernels("shape_matching").match_clusters, sol.model.cluster_capacity, device=sol.model.device,
             inputs=[t.active] + s.cluster_model + [st.particle_q, st.particle_qd, st.cluster_fp, st.cluster_hardening,
-                                                   t.cluster_body, sol.materials.rows, s.plastic, s.dt_ratio,
-                                                   s.profile],
+                                                   t.cluster_body, sol.device_params.materials, s.plastic,
+                                                   sol.device_params.step, s.profile],
             outputs=[sol._cluster_com, sol._cluster_qbar, sol._cluster_vel, sol._cluster_transform,
                      sol._cluster_fp_new, sol._cluster_hardening_new, sol.cluster_stretch,
                      sol.cluster_stretch_dir, sol._strain_binding])
@@ -125,7 +124,7 @@ class IntegrateGoals(Stage):
             s.kernels("shape_matching").integrate_goals, dim=m.particle_capacity, device=m.device,
             inputs=[t.active] + s.goal_model + [sol._cluster_com, sol._cluster_qbar, sol._cluster_vel,
                                                 sol._cluster_transform, st.particle_flags, t.particle_body,
-                                                sol.materials.rows, m.precision.vec3(*sol.params.solver_gravity), s.h],
+                                                sol.device_params.materials, sol.device_params.step],
             outputs=[st.particle_q, st.particle_qd, sol._x_corr])
 
 
@@ -155,7 +154,7 @@ class StrainLimit(Stage):
         sets = [[limit] for limit in sol._limit_clusters]
         xs = ([st.particle_q, sol._x_corr], [sol._sl_x, sol._sl_x_corr])
         width_mat = [t.cluster_width, st.particle_qd, s.h, st.cluster_fp, s.plastic, st.particle_flags,
-                     t.cluster_body, sol.materials.rows, float(p.solver_relaxation)]
+                     t.cluster_body, sol.device_params.materials, float(p.solver_relaxation)]
 
         def iteration(it, counts=binding):  # (it = 0: the cluster part alone; its *_in arguments are not read)
             before = max(it - 1, 0) % 2
@@ -169,7 +168,7 @@ class StrainLimit(Stage):
             host_threads.launch(strain_limit.strain_limit_finish, dim=m.particle_capacity, device=m.device,
                                 inputs=[t.active] + s.particle_model + [t.cluster_width] + sets[last]
                                 + [counts, n, st.particle_flags, st.particle_qd, s.h, t.cluster_body,
-                                   sol.materials.rows, float(p.solver_relaxation), s.profile]
+                                   sol.device_params.materials, float(p.solver_relaxation), s.profile]
                                 + (x_in or xs[last]) + xs[1],
                                 outputs=xs[0])
 
@@ -221,13 +220,13 @@ class FinishSubstep(Stage):
     name = "finish_substep"
 
     def run(self, s: Substep) -> None:
-        sol, st, p = s.solver, s.state, s.solver.params
+        sol, st = s.solver, s.state
         m, tables = sol.model, sol.tables
         host_threads.launch(
             s.kernels("integrate").finish_substep, dim=m.particle_capacity, device=m.device,
-            inputs=[st.topology.active, st.particle_q, sol._x_corr, st.particle_flags, 1.0 / s.h_vel, s.h, st.sim_time,
-                    tables.planes.struct, tables.cylinders.struct, float(p.contact_friction),
-                    float(p.contact_restitution), s.profile],
+            inputs=[st.topology.active, st.particle_q, sol._x_corr, st.particle_flags, sol.device_params.step,
+                    1 if s.index == 0 else 0, sol._last_inv_h, st.sim_time, tables.planes.struct,
+                    tables.cylinders.struct, s.profile],
             outputs=[st.particle_q, st.particle_qd])
 
 
@@ -249,7 +248,7 @@ class Projectiles(Stage):
         sol, st = s.solver, s.state
         m = sol.model
         host_threads.launch(s.kernels("contact").push_out_of_projectiles, dim=m.particle_capacity, device=m.device,
-                            inputs=[st.topology.active, sol.tables.projectiles.struct, st.sim_time, s.h, s.dt_ratio,
+                            inputs=[st.topology.active, sol.tables.projectiles.struct, st.sim_time, sol.device_params.step,
                                     s.profile],
                             outputs=[st.particle_q, st.particle_qd])
 
@@ -284,7 +283,7 @@ class AdvanceTime(Stage):
 
     def run(self, s: Substep) -> None:
         wp.launch(s.kernels("integrate").advance_time, dim=1, device=s.solver.model.device,
-                  inputs=[s.state.sim_time, s.h])
+                  inputs=[s.state.sim_time, s.solver.device_params.step, s.solver._last_inv_h])
 
 
 def substep_stages(pipe, *, clusters: bool, reference: bool, colliders: bool, fracture_inputs: bool) -> list[Stage]:

@@ -51,7 +51,6 @@ class FractureStage:
         self._resolve_rows = resolve
         # the kernels and structs of the model's precision (the constants are the same in all)
         self.tk, self.pk = model.precision.kernels("topology_change"), model.precision.kernels("pieces")
-        self.detection_type = model.precision.kernels("fracture").Detection
         self.exhausted = False
         self.grown = 0  # buffer growths so far (`Solver._prepare`)
         self.needs = None
@@ -135,19 +134,16 @@ class FractureStage:
         fp = state.cluster_fp if fp is None else fp
         r.q_test, r.fp_test = x, fp
         wp.launch(tk.fracture_begin, dim=1, device=d, inputs=[self.counters, tk.PER_STEP_SLOTS, ta.active])
-        detection = self.detection_type()
-        detection.boost, detection.falloff = float(params.fracture_toughness_boost), float(params.fracture_toughness_falloff)
-        detection.dt, detection.delay_repeated = float(params.solver_dt), int(bool(params.fracture_delay_repeated))
-        detection.exhausted = int(self.exhausted)
-        detection.profile = profile_code(params)
+        profile = profile_code(params)
         threshold = float(params.fracture_outlier_threshold)
         threshold = threshold if np.isfinite(threshold) and threshold > 0.0 else 0.0
-        reference = detection.profile == tk.REFERENCE_2016
+        reference = profile == tk.REFERENCE_2016
 
         def round_():
             launch_per_cluster(tk.cluster_centres, C, device=d,
-                               inputs=[t, r, x, fp, solver.materials.rows, threshold, solver.cluster_stretch,
-                                       detection, w, solver.cluster_stretch_dir],
+                               inputs=[t, r, x, fp, solver.device_params.materials, threshold, solver.cluster_stretch,
+                                       solver.device_params.step, int(self.exhausted), profile, w,
+                                       solver.cluster_stretch_dir],
                                outputs=[])
             run_if(self.counters[tk.CANDIDATES:tk.CANDIDATES + 1],
                    lambda: self._split(solver, state, params, t, r, w, threshold, x, reference))
@@ -186,7 +182,7 @@ class FractureStage:
             wp.launch(tk.defer_rejected, dim=C, device=d, inputs=[t, r, w])
         launch_per_cluster(tk.split_clusters, C, device=d,
                            inputs=[t, r, w, x, solver.cluster_stretch, solver.cluster_stretch_dir,
-                                   int(bool(params.fracture_delay_repeated)), solver.materials.rows, threshold],
+                                   solver.device_params.step, solver.device_params.materials, threshold],
                            outputs=[])
         wp.launch(tk.hole_clusters, dim=C, device=d, inputs=[t, w])
         host_threads.launch(tk.clone_count, dim=N, device=d, inputs=[t, x, w])
