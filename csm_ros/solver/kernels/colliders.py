@@ -56,17 +56,8 @@ MOTION_COLUMNS = 22
 #: and its linear [m/s] and angular [rad/s] velocity, the grasp flag, the collider's extent [m].
 #: The row after the last collider slot holds the step's start time [s], length [s] and substep
 #: length [s] (columns 0, 1, 2).
-S_TA = wp.constant(0)
-S_TB = wp.constant(1)
-S_PA = wp.constant(2)
-S_QA = wp.constant(5)
-S_PB = wp.constant(9)
-S_QB = wp.constant(12)
-S_TWIST = wp.constant(16)
-S_TWIST_LIN = wp.constant(17)
-S_TWIST_ANG = wp.constant(20)
-S_GRASP = wp.constant(23)
-S_EXTENT = wp.constant(24)
+(S_TA, S_TB, S_PA, S_QA, S_PB, S_QB, S_TWIST, S_TWIST_LIN, S_TWIST_ANG, S_GRASP, S_EXTENT) = (
+    wp.constant(i) for i in (0, 1, 2, 5, 9, 12, 16, 17, 20, 23, 24))
 SAMPLE_COLUMNS = 25
 
 #: Columns of a wrench row (float64): step index, impulse xyz [N s], moment xyz [N m s] (world
