@@ -72,7 +72,7 @@ class Limit:
             inputs=[t.active, t.cluster_offsets, t.member_particle, t.member_mass, t.member_rest_offset,
                     t.cluster_mass, t.cluster_mass64, t.cluster_mq, t.cluster_aqq_inv, t.particle_offsets,
                     t.particle_members, t.member_share, t.cluster_width, st.particle_qd, H, st.cluster_fp, 0,
-                    st.particle_flags, t.cluster_body, sv.materials.rows, 1.0, 0, int(first), self.profile,
+                    st.particle_flags, t.cluster_body, sv.device_params.materials, 1.0, 0, int(first), self.profile,
                     sv._limit_corrections[0]] + xs,
             outputs=xs + [sv._limit_corrections[0], sv._limit_start_offset, sv._limit_spin_map,
                           sv._limit_start_lever, sv._limit_start_ready, sv._strain_binding])

@@ -10,7 +10,8 @@ substep and a later one), the frame walk alone (`cluster_frame`) and one particl
 graph but the whole stage's holds 4 repetitions; ms per repetition, in CPU time of the calling
 thread (a CPU graph replays on it), so that time slices taken by other processes on a shared
 core do not count. ``--before``: the kernel signatures of main before
-the change (2e1e7c3..1b7fc22: `LimitClusters` structs, no start offsets).
+the change (2e1e7c3..1b7fc22: `LimitClusters` structs, no start offsets; the material rows and
+`Substep.dt_ratio` of before 520ae67 are taken where they exist).
 """
 import sys
 import time
@@ -25,7 +26,7 @@ from csm_ros.solver.kernels.reductions import launch_per_cluster
 from csm_ros.solver.kernels.shape_matching import cluster_frame
 from csm_ros.solver.step import host_threads
 from csm_ros.solver.step import substep as sub
-from csm_ros.solver.step.solver import profile_code, substep_ratio
+from csm_ros.solver.step.solver import profile_code
 
 wp.config.quiet = True
 REPS, TRIES = 4, 60
@@ -69,6 +70,7 @@ def main() -> None:
     h = float(p.solver_dt) / n_sub
     prof = profile_code(p)
     ref = prof == REFERENCE_2016
+    materials = sol.device_params.materials if hasattr(sol, "device_params") else sol.materials.rows
     models = dict(
         cluster_model=[t.cluster_offsets, t.member_particle, t.member_mass, t.member_rest_offset, t.cluster_mass,
                        t.cluster_mass64, t.cluster_mq, t.cluster_aqq_inv],
@@ -76,8 +78,11 @@ def main() -> None:
                         t.member_rest_offset],
         goal_model=[t.particle_offsets, t.particle_members, t.member_cluster, t.member_mass, t.member_rest_offset,
                     t.particle_mass])
-    s = sub.Substep(sol, st, 0, n_sub, h, h, prof, ref, 1.0 if ref else substep_ratio(p),
-                    1 if sol.pipeline.plastic else 0, **models)
+    extra = {}
+    if "dt_ratio" in sub.Substep.__dataclass_fields__:  # (before 520ae67)
+        from csm_ros.solver.step.solver import substep_ratio  # noqa: PLC0415
+        extra["dt_ratio"] = 1.0 if ref else substep_ratio(p)
+    s = sub.Substep(sol, st, 0, n_sub, h, h, prof, ref, plastic=1 if sol.pipeline.plastic else 0, **extra, **models)
     sub.MatchClusters().run(s)
     sub.IntegrateGoals().run(s)
     saved = [wp.clone(a) for a in (st.particle_q, sol._x_corr)]
@@ -91,7 +96,7 @@ def main() -> None:
     binding = sol._strain_binding
     xs = ([st.particle_q, sol._x_corr], [sol._sl_x, sol._sl_x_corr])
     width_mat = [t.cluster_width, st.particle_qd, s.h, st.cluster_fp, s.plastic, st.particle_flags,
-                 t.cluster_body, sol.materials.rows, float(p.solver_relaxation)]
+                 t.cluster_body, materials, float(p.solver_relaxation)]
 
     def whole():  # (one repetition: a graph that outlasts a time slice of the shared machine is always cut)
         restore()
@@ -112,7 +117,7 @@ def main() -> None:
                 host_threads.launch(slk.strain_limit_finish, dim=m.particle_capacity, device=m.device,
                                     inputs=[t.active] + s.particle_model + [t.cluster_width] + sets[0]
                                     + [binding[0:1], 1, st.particle_flags, st.particle_qd, s.h, t.cluster_body,
-                                       sol.materials.rows, float(p.solver_relaxation), s.profile] + xs[0] + xs[1],
+                                       materials, float(p.solver_relaxation), s.profile] + xs[0] + xs[1],
                                     outputs=list(xs[1]))
     else:
         corr = sol._limit_corrections
