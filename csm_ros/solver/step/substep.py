@@ -137,8 +137,8 @@ class StrainLimit(Stage):
     the iteration before for its cluster's members). On the CPU, where a launch costs little and
     work is what counts, each iteration is its cluster part and then its particle part once per
     particle (`strain_limit_finish` of that one iteration), not once per membership as the
-    fused form does. The substep's first iteration computes what later ones take from the
-    start positions (`first`). Both forms give the same result bit for bit."""
+    fused form does. A cluster's start offsets are computed where it first binds in the substep
+    (the first iteration, `first`, resets them). Both forms give the same result bit for bit."""
 
     name = "strain_limit"
     #: True / False: the fused (GPU) or the per-iteration (CPU) form on any device; None: by device
@@ -151,7 +151,7 @@ class StrainLimit(Stage):
         binding = sol._strain_binding  # one counter per iteration, zeroed by match_clusters
         iterations = int(p.solver_constraint_iterations)
         # buffers SL_A / SL_B (strain_limit.py: n iterations, n + 1 launches), each with its
-        # member corrections; the substep's start offsets, written by its first iteration
+        # member corrections; the substep's start offsets (set where a cluster first binds)
         corrections = sol._limit_corrections
         start = [sol._limit_start_offset, sol._limit_spin_map, sol._limit_start_lever,
                  sol._limit_start_ready]
