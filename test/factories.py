@@ -79,3 +79,16 @@ def poison_after_change(sim, steps: int = 5, particle: int = 3, change=None) -> 
     v[particle] = (np.nan, 0.0, 0.0)
     sim.state.particle_qd.assign(v)
     return before
+
+
+def step_row_for(sim, h: float, relaxation: float = 1.0):
+    """A step row (`kernels/step_row.py`) of `sim`'s parameters with substep length `h` [s]
+    and strain-limiting `relaxation`, on its device: for launching a kernel on its own."""
+    import warp as wp
+
+    from csm_ros.solver.data.device_params import step_row
+    from csm_ros.spec.params import apply_overrides
+
+    params = apply_overrides(sim.params, {"solver.dt": h * int(sim.params.solver_substeps), "solver.relaxation": relaxation})
+    row = sim.model.precision.kernels("step_row").StepRow
+    return wp.array(step_row(params)[None, :].astype(sim.model.precision.np_real), dtype=row, device=sim.model.device)

@@ -102,7 +102,7 @@ def test_capture_waits_until_nothing_changes():
 LIVE_CHANGES = {"material.stiffness": 0.35, "material.damping": 0.12, "material.max_stretch": 0.04,
                 "material.yield": 0.02, "material.flow_rate": 0.9, "material.hardening": 0.3,
                 "material.rate_step": 1.0 / 90.0, "fracture.toughness": 0.03, "fracture.toughness_boost": 3.0,
-                "fracture.toughness_falloff": 20.0, "fracture.delay_repeated": False}
+                "fracture.toughness_falloff": 20.0, "fracture.delay_repeated": False, "solver.relaxation": 0.6}
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -256,7 +256,7 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
     kernels directly)."""
     import warp as wp
 
-    from factories import box_scene
+    from factories import box_scene, step_row_for
 
     from csm_ros.solver import Simulation, scene_params
     from csm_ros.solver.kernels.profile import PROFILE_CODES
@@ -278,7 +278,7 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
     still = wp.zeros_like(st.particle_q)  # velocities and corrections: the start positions are x
     corrections = sv._limit_corrections  # the member corrections of buffers SL_A, SL_B
     start = [sv._limit_start_offset, sv._limit_spin_map, sv._limit_start_lever, sv._limit_start_ready]
-    DT = 1.0 / 60.0
+    row = step_row_for(sim, 1.0 / 60.0)  # (h, relaxation 1)
 
     def cluster_pass(binding, it):  # the cluster part alone: in place, from SL_A into SL_A
         iteration_pass(binding, it, st.particle_q, still, into=0)
@@ -286,16 +286,16 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
     def iteration_pass(binding, it, x_b, xc_b, into=1):
         launch_per_cluster(strain_limit_iteration, sim.model.cluster_capacity, device="cpu",
                            inputs=[m.active] + cluster_model + [m.particle_offsets, m.particle_members, m.member_share,
-                                                                m.cluster_width, still, DT, st.cluster_fp, 0,
+                                                                m.cluster_width, still, row, st.cluster_fp, 0,
                                                                 st.particle_flags, m.cluster_body, sv.device_params.materials,
-                                                                1.0, it, int(it == 0), CSM, corrections[0],
+                                                                it, int(it == 0), CSM, corrections[0],
                                                                 st.particle_q, still],
                            outputs=[x_b, xc_b, corrections[into]] + start + [binding])
 
     def finish(binding, iterations, x_b, xc_b):
         wp.launch(strain_limit_finish, dim=sim.model.particle_capacity, device="cpu",
                   inputs=[m.active, m.particle_offsets, m.particle_members, corrections[(iterations - 1) % 2], binding,
-                          iterations, st.particle_flags, 1.0, CSM]
+                          iterations, st.particle_flags, row, CSM]
                   + ([st.particle_q, still] if (iterations - 1) % 2 == 0 else [x_b, xc_b]) + [x_b, xc_b],
                   outputs=[st.particle_q, wp.zeros_like(st.particle_q)])
 

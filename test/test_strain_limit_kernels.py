@@ -17,7 +17,7 @@ from csm_ros.solver import Simulation, scene_params
 from csm_ros.solver.kernels.profile import PROFILE_CODES
 from csm_ros.solver.kernels.reductions import launch_per_cluster
 from csm_ros.solver.oracles.step import member_limit_corrections
-from factories import box_scene
+from factories import box_scene, step_row_for
 
 H = 1.0 / 60.0
 
@@ -71,8 +71,9 @@ class Limit:
             device=sim.model.device,
             inputs=[t.active, t.cluster_offsets, t.member_particle, t.member_mass, t.member_rest_offset,
                     t.cluster_mass, t.cluster_mass64, t.cluster_mq, t.cluster_aqq_inv, t.particle_offsets,
-                    t.particle_members, t.member_share, t.cluster_width, st.particle_qd, H, st.cluster_fp, 0,
-                    st.particle_flags, t.cluster_body, sv.device_params.materials, 1.0, 0, int(first), self.profile,
+                    t.particle_members, t.member_share, t.cluster_width, st.particle_qd, step_row_for(sim, H),
+                    st.cluster_fp, 0, st.particle_flags, t.cluster_body, sv.device_params.materials, 0, int(first),
+                    self.profile,
                     sv._limit_corrections[0]] + xs,
             outputs=xs + [sv._limit_corrections[0], sv._limit_start_offset, sv._limit_spin_map,
                           sv._limit_start_lever, sv._limit_start_ready, sv._strain_binding])
@@ -85,7 +86,8 @@ class Limit:
         wp.launch(sim.model.precision.kernels("strain_limit").strain_limit_finish, dim=sim.model.particle_capacity,
                   device=sim.model.device,
                   inputs=[t.active, t.particle_offsets, t.particle_members, sv._limit_corrections[0],
-                          sv._strain_binding, 1, st.particle_flags, 1.0, self.profile] + xs + [sv._sl_x, sv._sl_x_corr],
+                          sv._strain_binding, 1, st.particle_flags, step_row_for(sim, H), self.profile] + xs
+                  + [sv._sl_x, sv._sl_x_corr],
                   outputs=xs)
         return sim.positions().astype(np.float64)
 

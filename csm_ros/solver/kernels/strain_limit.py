@@ -57,6 +57,7 @@ from .linalg import polar_rotation, safe_inverse
 from .profile import REFERENCE_2016
 from .reductions import block_max, block_sum
 from .shape_matching import cluster_frame, offset_from
+from .step_row import RELAXATION, SUB_H, StepRow
 
 
 @wp.func
@@ -164,13 +165,12 @@ def strain_limit_iteration(
     # state
     cluster_width: wp.array(dtype=float),
     v: wp.array(dtype=wp.vec3),
-    h: float,
+    step: wp.array(dtype=StepRow),
     cluster_fp: wp.array(dtype=wp.mat33),
     plastic: int,
     particle_flags: wp.array(dtype=int),
     cluster_body: wp.array(dtype=int),
     material: wp.array(dtype=MaterialRow),
-    relaxation: float,
     iteration: int,
     first: int,
     profile: int,
@@ -217,10 +217,13 @@ def strain_limit_iteration(
     Iteration >= 1 first runs the particle part of iteration - 1 for the cluster's members
     (x_in, x_correction_in [m] -> x, x_correction, from `member_correction_in`; x must not be
     x_in), then the cluster part on the new positions. Iteration 0 has no particle part before
-    it: it reads x and x_correction (the *_in arguments are not read)."""
+    it: it reads x and x_correction (the *_in arguments are not read). The substep length h and
+    the relaxation come from the step row (`step_row.py`)."""
     c, lane = wp.tid()
     if c >= active[CLUSTERS]:
         return
+    h = step[0][SUB_H]
+    relaxation = step[0][RELAXATION]
     start = cluster_offsets[c]
     end = cluster_offsets[c + 1]
     if iteration > 0:
@@ -336,7 +339,7 @@ def strain_limit_finish(
     binding: wp.array(dtype=int),
     iterations: int,
     particle_flags: wp.array(dtype=int),
-    relaxation: float,
+    step: wp.array(dtype=StepRow),
     profile: int,
     # the positions / corrections before the last particle part (buffer (iterations - 1) % 2)
     x_in: wp.array(dtype=wp.vec3),
@@ -364,8 +367,8 @@ def strain_limit_finish(
         if binding[j] != 0 and lead == j:
             lead = j + 1
     if lead == iterations:
-        xp, xc = particle_limit(p, particle_offsets, particle_members, member_correction, particle_flags, relaxation,
-                                profile, x_in, x_correction_in)
+        xp, xc = particle_limit(p, particle_offsets, particle_members, member_correction, particle_flags,
+                                step[0][RELAXATION], profile, x_in, x_correction_in)
         x[p] = xp
         x_correction[p] = xc
     elif lead > 0 and lead % 2 == SL_B:

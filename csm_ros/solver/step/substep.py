@@ -156,8 +156,8 @@ class StrainLimit(Stage):
         start = [sol._limit_start_offset, sol._limit_spin_map, sol._limit_start_lever,
                  sol._limit_start_ready]
         xs = ([st.particle_q, sol._x_corr], [sol._sl_x, sol._sl_x_corr])
-        width_mat = [t.cluster_width, st.particle_qd, s.h, st.cluster_fp, s.plastic, st.particle_flags,
-                     t.cluster_body, sol.device_params.materials, float(p.solver_relaxation)]
+        width_mat = [t.cluster_width, st.particle_qd, sol.device_params.step, st.cluster_fp, s.plastic,
+                     st.particle_flags, t.cluster_body, sol.device_params.materials]
 
         def iteration(it, counts=binding, first=None):  # (it = 0: the cluster part alone; its *_in arguments are not read)
             before = max(it - 1, 0) % 2
@@ -172,7 +172,7 @@ class StrainLimit(Stage):
             last = (n - 1) % 2
             host_threads.launch(strain_limit.strain_limit_finish, dim=m.particle_capacity, device=m.device,
                                 inputs=[t.active, t.particle_offsets, t.particle_members, corrections[last], counts, n,
-                                        st.particle_flags, float(p.solver_relaxation), s.profile]
+                                        st.particle_flags, sol.device_params.step, s.profile]
                                 + (x_in or xs[last]) + xs[1],
                                 outputs=xs[0])
 

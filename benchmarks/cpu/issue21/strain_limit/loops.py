@@ -11,7 +11,9 @@ graph but the whole stage's holds 4 repetitions; ms per repetition, in CPU time 
 thread (a CPU graph replays on it), so that time slices taken by other processes on a shared
 core do not count. ``--before``: the kernel signatures of main before
 the change (2e1e7c3..1b7fc22: `LimitClusters` structs, no start offsets; the material rows and
-`Substep.dt_ratio` of before 520ae67 are taken where they exist).
+`Substep.dt_ratio` of before 520ae67 are taken where they exist). A record of how the numbers of
+RESULTS.md "Issue 21: strain limiting" were taken: it calls the kernels with the signatures of
+commits up to de4a519 (later ones read h and the relaxation from the step row).
 """
 import sys
 import time
