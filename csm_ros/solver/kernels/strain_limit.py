@@ -1,21 +1,36 @@
 """Strain limiting (ALGORITHM.md section 8): Jacobi iterations pulling each particle back
 within `max_stretch` x cluster rest radius of its per-cluster goal.
 
-One iteration = a cluster part (one block per cluster: goal transform of every cluster from
-the current positions, the mass-weighted mean of its members' corrections, and a count of the
-clusters where the limit binds) followed, only if that count is not zero, by a particle part
-(`particle_limit`: blend of the per-cluster corrections, each less its cluster's rigid part:
-the mass-weighted mean shift and the small rotation with the same angular impulse). The
-correction is then internal to every cluster: it neither moves a cluster's centre of mass nor
-turns it, so strain limiting conserves linear and angular momentum (the reference's does
-neither). The angular impulse is taken about the positions at the start of the substep,
-x - x_correction - h v, not the predicted ones: the velocity update turns the correction into
-v + dx / h, whose angular momentum sum m x_start x dv is what a step conserves; measured about
-the predicted positions, the pull of a fast-spinning cluster (whose linear prediction reads as
-stretch) removed spin every substep (83 % of a body's angular momentum in 2 s at 50 rad/s).
+One iteration = a cluster part (one block per cluster, `strain_limit_iteration`) followed,
+only if some cluster binds, by a particle part (`particle_limit`). The cluster part computes
+the goal transform from the current positions, each member's limit displacement dz (zero
+inside the sphere), the rigid part of those displacements (the mass-weighted mean shift and the
+small rotation with the same angular impulse) and stores, per membership, the correction
+share (dz - shift - spin x p) (`member_correction`, cluster CSR order); the particle part only
+sums a particle's corrections over its memberships. The correction is then internal to every
+cluster: it neither moves a cluster's centre of mass nor turns it, so strain limiting conserves
+linear and angular momentum (the reference's does neither). The angular impulse is taken about
+the positions at the start of the substep, x_start = x - x_correction - h v, not the predicted
+ones: the velocity update turns the correction into v + dx / h, whose angular momentum sum
+m x_start x dv is what a step conserves; measured about the predicted positions, the pull of a
+fast-spinning cluster (whose linear prediction reads as stretch) removed spin every substep
+(83 % of a body's angular momentum in 2 s at 50 rad/s). x_start does not change between the
+iterations of a substep (x and x_correction move by the same corrections), so its offsets p
+and each cluster's inverse inertia are computed once per substep, where the cluster first binds.
 An iteration that finds nothing beyond the limit changes nothing, so the following iterations
 of the substep are skipped too: their kernels return at once when the count of the iteration
 before is 0 (`conditional.run_if` with ``graph_node=False``).
+
+Cost (issue 21; on the CPU the work is compute bound, one membership at a time): per iteration
+the cluster part walks its members four times, each walk short so that the processor overlaps
+many members: the frame (centre and A_pq, `cluster_frame`), the limit (goal offset, in float32
+relative to the cluster's first member, and dz: a square root and a division, no branch), the
+sums for the rigid part (mass-weighted dz and its torque, float64: the torque about the start
+centre is the torque about the first member's start position less r x shift, so p needs no
+per-member subtraction) and the removal of the rigid part; the particle part reads one vec3 per
+membership. The first iteration of a substep where a cluster binds adds one walk for its start
+offsets (their centre and inertia from float64 sums of mu y and mu y y^T about the first
+member, parallel axes); a substep where the limit never binds computes none.
 
 Launches (issue 21: on a GPU a step costs what its launches cost): n iterations take n + 1,
 not 2 n. `strain_limit_iteration` k (k >= 1) runs the particle part of iteration k - 1 for the
@@ -24,13 +39,14 @@ another, from the same inputs, so the duplicate writes agree bit for bit), then 
 part of iteration k on them (k = 0: the cluster part alone); `strain_limit_finish` runs the
 particle part of the last iteration, or moves the result of the last one that ran into place.
 The positions and corrections alternate between two buffers (`SL_A`, `SL_B`: iteration k
-reads one and writes the other), and so do the cluster quantities, so no block reads what
+reads one and writes the other), and so do the member corrections, so no block reads what
 another overwrites in the same launch; the result is the same, bit for bit, as one launch per
-part.
+part (the CPU's form, `substep.StrainLimit`).
 
 Profile ``reference_2016`` (`kernels/profile.py`): the goal rotation is the polar factor
 (reflection-corrected) of F^e = A_pq A_qq^-1 (F^p)^-1, the corrections are blended as they are
-(no rigid part removed) and gripped particles are limited too, as in the reference.
+(share dz, no rigid part removed, no start offsets) and gripped particles are limited too, as
+in the reference.
 """
 
 import warp as wp
@@ -41,41 +57,16 @@ from .linalg import polar_rotation, safe_inverse
 from .profile import REFERENCE_2016
 from .reductions import block_max, block_sum
 from .shape_matching import cluster_frame, offset_from
+from .step_row import RELAXATION, SUB_H, StepRow
 
 
 @wp.func
-def limit_displacement(goal_offset: wp.vec3, width: float, max_stretch: float):
-    """Displacement [m] pulling a particle onto the sphere of radius max_stretch * width around
-    its goal, given goal_offset = goal - x [m]; exactly zero when it is inside the sphere."""
-    dz = wp.vec3(0.0)
-    if width > 0.0:
-        d = -goal_offset
-        rho = wp.length(d) / width
-        if rho > max_stretch:
-            dz = (max_stretch / rho - 1.0) * d
-    return dz
-
-
-@wp.func
-def member_inertia(mass: float, p: wp.vec3d):
-    """Inertia tensor [kg m^2] of a point mass at offset p from the centre: m (|p|^2 I - p p^T)."""
-    return wp.float64(mass) * (wp.dot(p, p) * wp.identity(n=3, dtype=wp.float64) - wp.outer(p, p))
-
-
-@wp.struct
-class LimitClusters:
-    """The cluster part of a strain-limiting iteration, one row per cluster: centre xbar [m]
-    (float64), rest-offset mean qbar [m], goal transform, the rigid part of the members'
-    corrections (mean shift [m], spin [rad], about the start centre [m], float64) and whether
-    the limit binds (1) or not (0). Two of them alternate (buffers `SL_A`, `SL_B`)."""
-
-    com: wp.array(dtype=wp.vec3d)
-    qbar: wp.array(dtype=wp.vec3)
-    transform: wp.array(dtype=wp.mat33)
-    shift: wp.array(dtype=wp.vec3)
-    spin: wp.array(dtype=wp.vec3)
-    start_com: wp.array(dtype=wp.vec3d)
-    binds: wp.array(dtype=int)
+def limit_factor(length: float, radius: float):
+    """f with limit displacement f * (goal - x) [m] pulling a particle at distance `length` [m]
+    from its goal onto the sphere of `radius` [m] around it: 1 - radius / length beyond the
+    sphere, exactly zero on or inside it (a select, not a branch: members inside and outside
+    alternate unpredictably)."""
+    return wp.where(length > radius, 1.0 - radius / length, 0.0)
 
 
 @wp.func
@@ -83,43 +74,77 @@ def particle_limit(
     p: int,
     particle_offsets: wp.array(dtype=int),
     particle_members: wp.array(dtype=int),
-    member_cluster: wp.array(dtype=int),
-    member_share: wp.array(dtype=float),
-    member_rest_offset: wp.array(dtype=wp.vec3),
-    cluster_width: wp.array(dtype=float),
-    clusters: LimitClusters,
+    member_correction: wp.array(dtype=wp.vec3),
     particle_flags: wp.array(dtype=int),
-    v: wp.array(dtype=wp.vec3),
-    h: float,
-    cluster_body: wp.array(dtype=int),
-    material: wp.array(dtype=MaterialRow),
     relaxation: float,
     profile: int,
     x_in: wp.array(dtype=wp.vec3),
     x_correction_in: wp.array(dtype=wp.vec3),
 ):
     """Particle p after the particle part of an iteration: (position [m], position correction
-    of the substep so far [m]) from its position and correction before it and the cluster
-    quantities of the iteration's cluster part; see `strain_limit_finish`."""
+    of the substep so far [m]) from its position and correction before it and the iteration's
+    `member_correction` [m] (cluster CSR order; share-weighted, rigid part removed), summed
+    over p's memberships; see `strain_limit_finish`."""
     xp = x_in[p]
     if (particle_flags[p] & 1) != 0 and profile != REFERENCE_2016:
         return xp, x_correction_in[p]
-    start = particle_offsets[p]
-    end = particle_offsets[p + 1]
     acc = wp.vec3(0.0)
-    x_start = xp - x_correction_in[p] - h * v[p]
-    for k in range(start, end):
-        m = particle_members[k]
-        c = member_cluster[m]
-        if clusters.binds[c] == 0:
-            continue
-        offset = clusters.transform[c] @ (member_rest_offset[m] - clusters.qbar[c]) + offset_from(clusters.com[c], xp)
-        gamma = material[cluster_body[c]][MAX_STRETCH]
-        # shift + spin x p_start (zero for reference_2016)
-        rigid = clusters.shift[c] - wp.cross(clusters.spin[c], offset_from(clusters.start_com[c], x_start))
-        acc += member_share[m] * (limit_displacement(offset, cluster_width[c], gamma) - rigid)
+    for k in range(particle_offsets[p], particle_offsets[p + 1]):
+        acc += member_correction[particle_members[k]]
     dx = relaxation * acc
     return xp + dx, x_correction_in[p] + dx
+
+
+@wp.func
+def start_offsets(
+    c: int,
+    lane: int,
+    start: int,
+    end: int,
+    member_particle: wp.array(dtype=int),
+    member_mass: wp.array(dtype=float),
+    cluster_mass64: wp.array(dtype=wp.float64),
+    v: wp.array(dtype=wp.vec3),
+    h: float,
+    x: wp.array(dtype=wp.vec3),
+    x_correction: wp.array(dtype=wp.vec3),
+    start_offset: wp.array(dtype=wp.vec3),
+):
+    """Cluster c's start positions x_start = x - x_correction - h v in one member walk: writes
+    each member's offset y = x_start - x_start[first member] [m] to ``start_offset`` and returns
+    (I^-1 [1 / (kg m^2)], zero for a degenerate cluster; r [m]), the inertia tensor about the
+    start centre x_start[first member] + r, r = sum mu y / M, from float64 sums of mu y and
+    mu y y^T (parallel axes: |y| is at most the cluster's size and r lies within it, so little
+    cancels). Block-wide: every lane gets the result."""
+    x_ref = wp.vec3(0.0)
+    if end > start:
+        first_p = member_particle[start]
+        x_ref = x[first_p] - x_correction[first_p] - h * v[first_p]
+    sum_y = wp.vec3d(0.0)
+    sum_yy = wp.mat33d(0.0)
+    m = start + lane
+    while m < end:
+        p = member_particle[m]
+        y = x[p] - x_correction[p] - h * v[p] - x_ref
+        start_offset[m] = y
+        mu_y = wp.float64(member_mass[m]) * wp.vec3d(y)
+        sum_y += mu_y
+        sum_yy += wp.outer(mu_y, wp.vec3d(y))
+        m += wp.block_dim()
+    sum_y = block_sum(sum_y)
+    sum_yy = block_sum(sum_yy)
+    turn = wp.mat33(0.0)
+    lever = wp.vec3(0.0)
+    mass = cluster_mass64[c]
+    if mass > wp.float64(0.0):
+        r = sum_y / mass
+        spread = sum_yy - mass * wp.outer(r, r)
+        inertia = wp.trace(spread) * wp.identity(n=3, dtype=wp.float64) - spread
+        tr = wp.trace(inertia)
+        if tr > wp.float64(0.0) and wp.determinant(inertia) > wp.float64(1.0e-4) * tr * tr * tr:
+            turn = wp.mat33(wp.inverse(inertia))
+        lever = wp.vec3(r)
+    return turn, lever
 
 
 @wp.kernel
@@ -136,64 +161,89 @@ def strain_limit_iteration(
     cluster_aqq_inv: wp.array(dtype=wp.mat33),
     particle_offsets: wp.array(dtype=int),
     particle_members: wp.array(dtype=int),
-    member_cluster: wp.array(dtype=int),
     member_share: wp.array(dtype=float),
     # state
     cluster_width: wp.array(dtype=float),
     v: wp.array(dtype=wp.vec3),
-    h: float,
+    step: wp.array(dtype=StepRow),
     cluster_fp: wp.array(dtype=wp.mat33),
     plastic: int,
     particle_flags: wp.array(dtype=int),
     cluster_body: wp.array(dtype=int),
     material: wp.array(dtype=MaterialRow),
-    relaxation: float,
     iteration: int,
+    first: int,
     profile: int,
-    # iteration >= 1: the cluster part of iteration - 1, the positions / corrections before its particle part
-    clusters_in: LimitClusters,
+    # iteration >= 1: the member corrections of iteration - 1, the positions / corrections before its particle part
+    member_correction_in: wp.array(dtype=wp.vec3),
     x_in: wp.array(dtype=wp.vec3),
     x_correction_in: wp.array(dtype=wp.vec3),
-    # outputs: the positions / corrections after it (iteration 0: read), this iteration's cluster part
+    # outputs: the positions / corrections after it (iteration 0: read), this iteration's member corrections
     x: wp.array(dtype=wp.vec3),
     x_correction: wp.array(dtype=wp.vec3),
-    clusters: LimitClusters,
+    member_correction: wp.array(dtype=wp.vec3),
+    # the substep's start offsets y [m] (per membership), torque-to-spin maps I^-1 [1 / (kg m^2)],
+    # start centres r [m] relative to the first member and whether they are set (per cluster)
+    start_offset: wp.array(dtype=wp.vec3),
+    spin_map: wp.array(dtype=wp.mat33),
+    start_lever: wp.array(dtype=wp.vec3),
+    start_ready: wp.array(dtype=int),
     binding: wp.array(dtype=int),
 ):
-    """Goal transform of every cluster and the rigid part of its members' corrections: the
-    mass-weighted mean ``clusters.shift`` [m] and the rotation ``clusters.spin`` [rad] with
-    I spin = sum mu p x d, about the substep's start positions (p = x_start - xbar_start,
-    x_start = x - x_correction - h v; I: the cluster's inertia tensor there, xbar_start
-    ``clusters.start_com`` [m]; v [m/s] the substep's velocities, h [s] its length).
-    ``clusters.binds[c]`` (out) is 1 where a member is beyond the
-    limit, else 0 (then every correction of the cluster is exactly zero); `binding[iteration]`
-    (zeroed by the caller) counts those clusters, so when it stays 0 nothing moves in this
-    iteration, and the pass of the next iteration returns at once (as does this one when
+    """The cluster part of an iteration: goal transform of every cluster, each member's limit
+    displacement dz [m] and the share-weighted correction ``member_correction[m]`` = share
+    (dz - shift - spin x p) [m] that the particle part sums, less the rigid part of the
+    cluster's displacements: their mass-weighted mean (shift [m]) and the rotation (spin [rad])
+    with I spin = sum mu p x dz, about the substep's start positions (p = x_start - xbar_start,
+    x_start = x - x_correction - h v; I: the cluster's inertia tensor there; v [m/s] the
+    substep's velocities, h [s] its length). Profile reference_2016: share dz (no rigid part).
+
+    The start offsets y = x_start - x_start[first member] (``start_offset``; p = y - r), r
+    (``start_lever``) and ``spin_map`` = I^-1 (zero for a degenerate cluster) are computed
+    where a cluster first binds in the substep (`start_offsets`; ``start_ready[c]`` = 1 from
+    then on, reset by the substep's first iteration, ``first`` = 1), and read by its later
+    iterations: x_start does not change between the iterations of a substep (x and
+    x_correction move by the same corrections). reference_2016 needs none of them.
+
+    Member loops: the frame (centre, A_pq), the limit (dz), and where the limit binds the sums
+    (mean, torque) and the rigid part's removal (and, the first time in the substep, the start
+    offsets).
+
+    `binding[iteration]` (zeroed by the caller) counts the clusters where a member is beyond
+    the limit (elsewhere every correction is exactly zero), so when it stays 0 nothing moves in
+    this iteration, and the pass of the next iteration returns at once (as does this one when
     ``binding[iteration - 1]`` is 0: an iteration after one that moved nothing finds the same).
 
     Iteration >= 1 first runs the particle part of iteration - 1 for the cluster's members
-    (x_in, x_correction_in [m] -> x, x_correction, from `clusters_in`; x must not
-    be x_in), then the cluster part on the new positions. Iteration 0 has no particle part
-    before it: it reads x and x_correction (the *_in arguments are not read)."""
+    (x_in, x_correction_in [m] -> x, x_correction, from `member_correction_in`; x must not be
+    x_in), then the cluster part on the new positions. Iteration 0 has no particle part before
+    it: it reads x and x_correction (the *_in arguments are not read). The substep length h and
+    the relaxation come from the step row (`step_row.py`)."""
     c, lane = wp.tid()
     if c >= active[CLUSTERS]:
         return
+    h = step[0][SUB_H]
+    relaxation = step[0][RELAXATION]
+    start = cluster_offsets[c]
+    end = cluster_offsets[c + 1]
     if iteration > 0:
         if binding[iteration - 1] == 0:
             return
-        start = cluster_offsets[c]
-        end = cluster_offsets[c + 1]
         m = start + lane
         while m < end:
             p = member_particle[m]
-            xp, xc = particle_limit(p, particle_offsets, particle_members, member_cluster, member_share,
-                                    member_rest_offset, cluster_width, clusters_in, particle_flags, v, h, cluster_body,
-                                    material, relaxation, profile, x_in, x_correction_in)
+            xp, xc = particle_limit(p, particle_offsets, particle_members, member_correction_in, particle_flags,
+                                    relaxation, profile, x_in, x_correction_in)
             x[p] = xp
             x_correction[p] = xc
             m += wp.block_dim()
         # (a reduction: also the barrier after which every lane reads what the others wrote)
         block_max(float(0.0))
+    rigid_part = profile != REFERENCE_2016
+    # (the start offsets of this substep: computed when the cluster first binds in it)
+    ready = int(0)
+    if first == 0:
+        ready = start_ready[c]
     com, apq, qbar = cluster_frame(c, lane, cluster_offsets, member_particle, member_mass, member_rest_offset,
                                    cluster_mass64, cluster_mq, x)
     fp = cluster_fp[c]
@@ -208,65 +258,67 @@ def strain_limit_iteration(
         t = polar_rotation(apq @ wp.transpose(fp)) @ fp
     else:
         t = polar_rotation(apq)
-    rigid_part = profile != REFERENCE_2016
     width = cluster_width[c]
-    max_stretch = material[cluster_body[c]][MAX_STRETCH]
-    shift = wp.vec3(0.0)
-    start_sum = wp.vec3d(0.0)
+    radius = material[cluster_body[c]][MAX_STRETCH] * width
+    if width <= 0.0:
+        radius = float(1.0e30)  # no limit
+    # goal - x = T q + g - (x - x0), g = (xbar - x0) - T qbar, in float32 relative to the first
+    # member x0 (cluster_frame's shift): the rigid part removed below makes the corrections
+    # balance whatever their rounding, so no float64 is needed here
+    x0 = wp.vec3(0.0)
+    if end > start:
+        x0 = x[member_particle[start]]
+    g = wp.vec3(com - wp.vec3d(x0)) - t @ qbar
+    shift = wp.vec3d(0.0)
+    torque = wp.vec3d(0.0)
     beyond = float(0.0)
-    start = cluster_offsets[c]
-    end = cluster_offsets[c + 1]
     m = start + lane
     while m < end:
-        p = member_particle[m]
-        offset = t @ (member_rest_offset[m] - qbar) + offset_from(com, x[p])
-        dz = limit_displacement(offset, width, max_stretch)
-        if wp.length_sq(dz) > 0.0:
-            beyond = 1.0
-        shift += member_mass[m] * dz
-        start_sum += wp.float64(member_mass[m]) * wp.vec3d(x[p] - x_correction[p] - h * v[p])
+        offset = t @ member_rest_offset[m] + g - (x[member_particle[m]] - x0)
+        pull = limit_factor(wp.length(offset), radius)
+        beyond = wp.max(beyond, pull)
+        member_correction[m] = pull * offset
         m += wp.block_dim()
     beyond = block_max(beyond)
-    spin = wp.vec3(0.0)
-    start_com = com
-    if not rigid_part:
-        shift = wp.vec3(0.0)
-    if beyond > 0.0 and rigid_part:  # the same in every lane; otherwise every d is zero: no shift, no spin
-        # (only where the limit binds: the angular impulse about the start positions, a second pass)
-        shift = block_sum(shift)
-        start_com = block_sum(start_sum) / cluster_mass64[c]
-        torque = wp.vec3d(0.0)
-        inertia = wp.mat33d(0.0)
+    turn = wp.mat33(0.0)
+    lever = wp.vec3(0.0)
+    if beyond > 0.0 and rigid_part:  # the same in every lane; otherwise every dz is zero: no shift, no spin
+        if ready != 0:
+            turn = spin_map[c]
+            lever = start_lever[c]
+        else:
+            turn, lever = start_offsets(c, lane, start, end, member_particle, member_mass, cluster_mass64, v, h, x,
+                                        x_correction, start_offset)
+        # (a walk of its own: short dependency chains, see the module docstring)
         m = start + lane
         while m < end:
-            p = member_particle[m]
-            offset = t @ (member_rest_offset[m] - qbar) + offset_from(com, x[p])
-            d = member_mass[m] * limit_displacement(offset, width, max_stretch)
-            pk = wp.vec3d(x[p] - x_correction[p] - h * v[p]) - start_com
-            torque += wp.cross(pk, wp.vec3d(d))
-            inertia += member_inertia(member_mass[m], pk)
+            d = member_mass[m] * member_correction[m]
+            shift += wp.vec3d(d)
+            torque += wp.vec3d(wp.cross(start_offset[m], d))
             m += wp.block_dim()
-        torque = block_sum(torque)
-        inertia = block_sum(inertia)
-        tr = wp.trace(inertia)
-        if tr > wp.float64(0.0) and wp.determinant(inertia) > wp.float64(1.0e-4) * tr * tr * tr:
-            spin = wp.vec3(wp.inverse(inertia) @ torque)
-    if lane != 0:
-        return
-    clusters.binds[c] = 0
-    if beyond > 0.0:
-        clusters.binds[c] = 1
-        wp.atomic_add(binding, iteration, 1)
-    clusters.com[c] = com
-    clusters.qbar[c] = qbar
-    clusters.transform[c] = t
-    clusters.shift[c] = shift / cluster_mass[c]
-    clusters.spin[c] = spin
-    clusters.start_com[c] = start_com
-
-
-
-
+        shift = block_sum(shift)
+        mean = wp.vec3(shift / cluster_mass64[c])
+        # the torque about the start centre x_ref + r: sum mu (y - r) x dz
+        spin = turn @ wp.vec3(block_sum(torque) - wp.cross(wp.vec3d(lever), shift))
+        # share (dz - mean - spin x (y - r))
+        rigid = mean - wp.cross(spin, lever)
+        m = start + lane
+        while m < end:
+            member_correction[m] = member_share[m] * (member_correction[m] - rigid - wp.cross(spin, start_offset[m]))
+            m += wp.block_dim()
+    elif beyond > 0.0:
+        m = start + lane
+        while m < end:
+            member_correction[m] = member_share[m] * member_correction[m]
+            m += wp.block_dim()
+    if lane == 0:
+        if beyond > 0.0:
+            wp.atomic_add(binding, iteration, 1)
+            if rigid_part and ready == 0:
+                spin_map[c] = turn
+                start_lever[c] = lever
+                ready = 1
+        start_ready[c] = ready
 
 
 #: Which of the two buffers iteration k's particle part writes: `SL_B` for even k, `SL_A` for
@@ -282,20 +334,12 @@ def strain_limit_finish(
     # model
     particle_offsets: wp.array(dtype=int),
     particle_members: wp.array(dtype=int),
-    member_cluster: wp.array(dtype=int),
-    member_share: wp.array(dtype=float),
-    member_rest_offset: wp.array(dtype=wp.vec3),
-    cluster_width: wp.array(dtype=float),
-    # the cluster part of the last iteration
-    clusters: LimitClusters,
+    # the member corrections of the last iteration
+    member_correction: wp.array(dtype=wp.vec3),
     binding: wp.array(dtype=int),
     iterations: int,
     particle_flags: wp.array(dtype=int),
-    v: wp.array(dtype=wp.vec3),
-    h: float,
-    cluster_body: wp.array(dtype=int),
-    material: wp.array(dtype=MaterialRow),
-    relaxation: float,
+    step: wp.array(dtype=StepRow),
     profile: int,
     # the positions / corrections before the last particle part (buffer (iterations - 1) % 2)
     x_in: wp.array(dtype=wp.vec3),
@@ -311,7 +355,7 @@ def strain_limit_finish(
     the positions and corrections after the last particle part that ran. With ``n =
     iterations`` and j the iterations whose count ``binding[j]`` is not 0 (a prefix 0..L-1):
     L = n runs the particle part of iteration n - 1 (from x_in, x_correction_in and the
-    `clusters` of iteration n - 1; x_in may be x); L < n copies buffer L % 2 (the
+    `member_correction` of iteration n - 1; x_in may be x); L < n copies buffer L % 2 (the
     output of iteration L - 1) when it is `SL_B`. Particles of no cluster were not moved."""
     p = wp.tid()
     if p >= active[PARTICLES]:
@@ -323,9 +367,8 @@ def strain_limit_finish(
         if binding[j] != 0 and lead == j:
             lead = j + 1
     if lead == iterations:
-        xp, xc = particle_limit(p, particle_offsets, particle_members, member_cluster, member_share,
-                                member_rest_offset, cluster_width, clusters, particle_flags, v, h, cluster_body,
-                                material, relaxation, profile, x_in, x_correction_in)
+        xp, xc = particle_limit(p, particle_offsets, particle_members, member_correction, particle_flags,
+                                step[0][RELAXATION], profile, x_in, x_correction_in)
         x[p] = xp
         x_correction[p] = xc
     elif lead > 0 and lead % 2 == SL_B:

@@ -35,7 +35,7 @@ from csm_ros.solver.commands.interactions import InteractionTables
 from csm_ros.solver.contact.colliders import Collider, ColliderStage
 from csm_ros.solver.contact.collisions import CollisionStage
 from csm_ros.solver.contact.reference_collisions import ReferenceCollisionStage
-from csm_ros.solver.data.materials import MaterialTable, substep_ratio
+from csm_ros.solver.data.device_params import DeviceParams, structure_changed
 from csm_ros.solver.kernels import topology_change as ftk
 from csm_ros.solver.kernels.profile import REFERENCE_2016, profile_code
 from csm_ros.solver.step import host_threads
@@ -143,10 +143,13 @@ class Solver:
         self._control_version = None  # (id of the Control, its version) last uploaded
         self._control = Control()  # the Control of the last step (`step` without one reuses it)
         self._toughness_dirty = False  # set when the grips differ from those of state.toughness_key
-        self._last_substep = None  # length of the last substep run [s] (see `_run_substeps`)
+        self._last_substep = None  # length of the last substep run [s] (the contacts' h_vel, `_run_substeps`)
         self.tables = InteractionTables(model.device, model.precision)
-        self.materials = MaterialTable(model.device, model.body_material, model.precision)
-        self.materials.update(params)
+        #: the parameters the kernels read (material rows, the step row), rewritten in place
+        self.device_params = DeviceParams(model.device, model.body_material, model.precision)
+        self.device_params.update(params)
+        #: 1 / the last substep's length [1/s] (+inf before the first; `step_row.inv_h_vel`)
+        self._last_inv_h = wp.full(1, float("inf"), dtype=model.precision.real, device=model.device)
         self._allocate_scratch()
         #: the steps' rows on the host (non-finite flag, fracture counters), read without waiting
         self.mirror = StepMirror(model.device, ftk.COUNTER_SLOTS, model.precision)
@@ -170,17 +173,22 @@ class Solver:
         self._steps_unchanged = 0
 
     def notify_params_changed(self, params) -> None:
-        """New parameter values take effect at the next step; rebuild the stage list."""
+        """New parameter values take effect at the next step: the device rows are rewritten in
+        place (`data/device_params.py`), and the captured step is kept unless the change alters
+        what it records (a parameter that is not `device_params.LIVE`, or the stage list)."""
+        old, old_pipeline = self.params, self.pipeline
         self.params = params
-        self.materials.update(params)
+        self.device_params.update(params)
         self.pipeline = self._build_pipeline()
-        self._invalidate_graph()
+        if structure_changed(old, params) or self.pipeline != old_pipeline:
+            self._invalidate_graph()
 
     def notify_model_changed(self) -> None:
         """The topology was re-uploaded (and possibly reallocated). The captured step stays
         valid unless the buffers were reallocated (the graph key holds the capacities)."""
         if self._x_corr.shape[0] != self.model.particle_capacity or \
-                self._cluster_com.shape[0] != self.model.cluster_capacity:
+                self._cluster_com.shape[0] != self.model.cluster_capacity or \
+                self._limit_start_offset.shape[0] != self.model.membership_capacity:
             self._allocate_scratch()
         # buffers follow the capacities here, outside the captured step (no allocation in a graph)
         if self.fracture is not None:
@@ -211,10 +219,10 @@ class Solver:
         # with fracture, a single piece can break: the collision stage is there, gated on the
         # device by the piece count (FractureStage.multi_piece)
         pieces = self.fragment_count if hasattr(self, "fracture") else 1
-        if self.materials.fracture and not self.ALL_STAGES:
+        if self.device_params.fracture and not self.ALL_STAGES:
             pieces = max(pieces, 2)
         pipe = build_pipeline(self.params, self.tables.counts, pieces,
-                              self.ALL_STAGES, plastic=self.materials.plastic, fracture=self.materials.fracture)
+                              self.ALL_STAGES, plastic=self.device_params.plastic, fracture=self.device_params.fracture)
         if pipe.collisions and self.collisions is None:
             self.collisions = CollisionStage(self.model)
         if pipe.self_collisions and self.self_collisions is None:
@@ -224,6 +232,7 @@ class Solver:
     # -- buffers ------------------------------------------------------------------------------
     def _allocate_scratch(self) -> None:
         d, N, C = self.model.device, self.model.particle_capacity, self.model.cluster_capacity
+        K = self.model.membership_capacity
         real, vec3, mat33 = self.model.precision.real, self.model.precision.vec3, self.model.precision.mat33
         self._x_corr = wp.zeros(N, dtype=vec3, device=d)
         # per strain-limiting iteration: number of clusters where the limit binds
@@ -232,30 +241,22 @@ class Solver:
         self._cluster_qbar = wp.zeros(C, dtype=vec3, device=d)
         self._cluster_vel = wp.zeros(C, dtype=vec3, device=d)
         self._cluster_transform = wp.zeros(C, dtype=mat33, device=d)
-        self._cluster_shift = wp.zeros(C, dtype=vec3, device=d)
-        self._cluster_spin = wp.zeros(C, dtype=vec3, device=d)
-        self._cluster_start_com = wp.zeros(C, dtype=wp.vec3d, device=d)
-        self._cluster_binds = wp.zeros(C, dtype=int, device=d)
         # strain limiting's second buffer (`kernels/strain_limit.py`, SL_B): positions and
-        # corrections of every other iteration (its cluster quantities: `_limit_clusters`)
+        # corrections of every other iteration (its member corrections: `_limit_corrections`)
         self._sl_x = wp.zeros(N, dtype=vec3, device=d)
         self._sl_x_corr = wp.zeros(N, dtype=vec3, device=d)
         self._cluster_fp_new = wp.zeros(C, dtype=mat33, device=d)
         self._cluster_hardening_new = wp.zeros(C, dtype=real, device=d)
         self.cluster_stretch = wp.ones(C, dtype=real, device=d)
         self.cluster_stretch_dir = wp.zeros(C, dtype=vec3, device=d)
-        # the cluster quantities of strain limiting's buffers SL_A (the matching pass's arrays
-        # and the rigid parts) and SL_B
-        limit = self.model.precision.kernels("strain_limit").LimitClusters
-        self._limit_clusters = (limit(), limit())
-        for k, sl in enumerate(self._limit_clusters):
-            sl.com = self._cluster_com if k == 0 else wp.zeros(C, dtype=wp.vec3d, device=d)
-            sl.qbar = self._cluster_qbar if k == 0 else wp.zeros(C, dtype=vec3, device=d)
-            sl.transform = self._cluster_transform if k == 0 else wp.zeros(C, dtype=mat33, device=d)
-            sl.shift = self._cluster_shift if k == 0 else wp.zeros(C, dtype=vec3, device=d)
-            sl.spin = self._cluster_spin if k == 0 else wp.zeros(C, dtype=vec3, device=d)
-            sl.start_com = self._cluster_start_com if k == 0 else wp.zeros(C, dtype=wp.vec3d, device=d)
-            sl.binds = self._cluster_binds if k == 0 else wp.zeros(C, dtype=int, device=d)
+        # strain limiting (`kernels/strain_limit.py`): the member corrections of buffers SL_A
+        # and SL_B, and what a substep takes from its start positions (member offsets; per
+        # cluster the torque-to-spin map, the start centre and whether they are set)
+        self._limit_corrections = (wp.zeros(K, dtype=vec3, device=d), wp.zeros(K, dtype=vec3, device=d))
+        self._limit_start_offset = wp.zeros(K, dtype=vec3, device=d)
+        self._limit_spin_map = wp.zeros(C, dtype=mat33, device=d)
+        self._limit_start_lever = wp.zeros(C, dtype=vec3, device=d)
+        self._limit_start_ready = wp.zeros(C, dtype=int, device=d)
         self._particle_cluster = wp.zeros(N, dtype=int, device=d)
         self._particle_strain = wp.zeros(N, dtype=real, device=d)
         if not hasattr(self, "_nonfinite"):  # (kept across reallocations: it may already be set)
@@ -579,7 +580,7 @@ class Solver:
             # rate-like constants are per material.rate_step; the reference's per step, whatever
             # its length (docs/PROFILES.md)
             s = Substep(self, state, sub, n_sub, h, h_first if sub == 0 else h, profile, reference,
-                        1.0 if reference else substep_ratio(p), 1 if pipe.plastic else 0, **models)
+                        1 if pipe.plastic else 0, **models)
             for stage in stages:
                 if timings is None or stage.name is None:
                     stage.run(s)

@@ -39,7 +39,6 @@ class Substep:
         h: substep length [s]; h_vel: the length position corrections are divided by to give
             velocity [s] (the previous substep's in the first substep after a longer one).
         profile: `kernels.profile` code; reference: whether it is reference_2016.
-        dt_ratio: substep length over material.rate_step (1 in reference_2016) [1].
         plastic: 1 when the pipeline has plastic flow, else 0.
         cluster_model, particle_model, goal_model: the topology arrays the cluster, particle and
             goal kernels take, in their argument order.
@@ -53,7 +52,6 @@ class Substep:
     h_vel: float
     profile: int
     reference: bool
-    dt_ratio: float
     plastic: int
     cluster_model: list
     particle_model: list
@@ -91,7 +89,8 @@ class DriveGrips(Stage):
         sol, st, t = s.solver, s.state, s.state.topology
         mode = GRIP_TANGENT if self.tangent else (GRIP_FLAGS_ONLY if s.reference else GRIP_CHORD)
         host_threads.launch(s.kernels("grips").drive_grips, dim=sol.model.particle_capacity, device=sol.model.device,
-                            inputs=[t.active, t.rest_positions, sol.tables.grips.struct, st.sim_time, s.h, mode],
+                            inputs=[t.active, t.rest_positions, sol.tables.grips.struct, st.sim_time, sol.device_params.step,
+                                    mode],
                             outputs=[st.particle_q, st.particle_qd, st.particle_flags])
 
 
@@ -106,8 +105,8 @@ class MatchClusters(Stage):
         launch_per_cluster(
             s.kernels("shape_matching").match_clusters, sol.model.cluster_capacity, device=sol.model.device,
             inputs=[t.active] + s.cluster_model + [st.particle_q, st.particle_qd, st.cluster_fp, st.cluster_hardening,
-                                                   t.rest_positions, t.cluster_body, sol.materials.rows, s.plastic, s.dt_ratio,
-                                                   s.profile],
+                                                   t.rest_positions, t.cluster_body, sol.device_params.materials,
+                                                   s.plastic, sol.device_params.step, s.profile],
             outputs=[sol._cluster_com, sol._cluster_qbar, sol._cluster_vel, sol._cluster_transform,
                      sol._cluster_fp_new, sol._cluster_hardening_new, sol.cluster_stretch,
                      sol.cluster_stretch_dir, sol._strain_binding])
@@ -125,7 +124,7 @@ class IntegrateGoals(Stage):
             s.kernels("shape_matching").integrate_goals, dim=m.particle_capacity, device=m.device,
             inputs=[t.active] + s.goal_model + [sol._cluster_com, sol._cluster_qbar, sol._cluster_vel,
                                                 sol._cluster_transform, st.particle_flags, t.particle_body,
-                                                sol.materials.rows, m.precision.vec3(*sol.params.solver_gravity), s.h],
+                                                sol.device_params.materials, sol.device_params.step],
             outputs=[st.particle_q, st.particle_qd, sol._x_corr])
 
 
@@ -137,9 +136,9 @@ class StrainLimit(Stage):
     On a GPU, n iterations take n + 1 launches (each iteration kernel runs the particle part of
     the iteration before for its cluster's members). On the CPU, where a launch costs little and
     work is what counts, each iteration is its cluster part and then its particle part once per
-    particle (`strain_limit_finish` of that one iteration), not once per membership (the
-    fused form costs members / particles times the particle work: 1.4x the strain limiting of
-    the reference fracturingBall on one core). Both forms give the same result bit for bit."""
+    particle (`strain_limit_finish` of that one iteration), not once per membership as the
+    fused form does. A cluster's start offsets are computed where it first binds in the substep
+    (the first iteration, `first`, resets them). Both forms give the same result bit for bit."""
 
     name = "strain_limit"
     #: True / False: the fused (GPU) or the per-iteration (CPU) form on any device; None: by device
@@ -151,32 +150,36 @@ class StrainLimit(Stage):
         strain_limit = s.kernels("strain_limit")
         binding = sol._strain_binding  # one counter per iteration, zeroed by match_clusters
         iterations = int(p.solver_constraint_iterations)
-        # buffers SL_A / SL_B (strain_limit.py: n iterations, n + 1 launches)
-        sets = [[limit] for limit in sol._limit_clusters]
+        # buffers SL_A / SL_B (strain_limit.py: n iterations, n + 1 launches), each with its
+        # member corrections; the substep's start offsets (set where a cluster first binds)
+        corrections = sol._limit_corrections
+        start = [sol._limit_start_offset, sol._limit_spin_map, sol._limit_start_lever,
+                 sol._limit_start_ready]
         xs = ([st.particle_q, sol._x_corr], [sol._sl_x, sol._sl_x_corr])
-        width_mat = [t.cluster_width, st.particle_qd, s.h, st.cluster_fp, s.plastic, st.particle_flags,
-                     t.cluster_body, sol.materials.rows, float(p.solver_relaxation)]
+        width_mat = [t.cluster_width, st.particle_qd, sol.device_params.step, st.cluster_fp, s.plastic,
+                     st.particle_flags, t.cluster_body, sol.device_params.materials]
 
-        def iteration(it, counts=binding):  # (it = 0: the cluster part alone; its *_in arguments are not read)
+        def iteration(it, counts=binding, first=None):  # (it = 0: the cluster part alone; its *_in arguments are not read)
             before = max(it - 1, 0) % 2
             launch_per_cluster(strain_limit.strain_limit_iteration, m.cluster_capacity, device=m.device,
-                               inputs=[t.active] + s.cluster_model + s.particle_model[:4] + width_mat
-                               + [it, s.profile] + sets[before] + xs[before],
-                               outputs=xs[it % 2] + sets[it % 2] + [counts])
+                               inputs=[t.active] + s.cluster_model + [t.particle_offsets, t.particle_members,
+                                                                      t.member_share] + width_mat
+                               + [it, int(it == 0 if first is None else first), s.profile, corrections[before]]
+                               + xs[before],
+                               outputs=xs[it % 2] + [corrections[it % 2]] + start + [counts])
 
         def finish(n=iterations, counts=binding, x_in=None):
             last = (n - 1) % 2
             host_threads.launch(strain_limit.strain_limit_finish, dim=m.particle_capacity, device=m.device,
-                                inputs=[t.active] + s.particle_model + [t.cluster_width] + sets[last]
-                                + [counts, n, st.particle_flags, st.particle_qd, s.h, t.cluster_body,
-                                   sol.materials.rows, float(p.solver_relaxation), s.profile]
+                                inputs=[t.active, t.particle_offsets, t.particle_members, corrections[last], counts, n,
+                                        st.particle_flags, sol.device_params.step, s.profile]
                                 + (x_in or xs[last]) + xs[1],
                                 outputs=xs[0])
 
         if not (self.fused if self.fused is not None else not wp.get_device(m.device).is_cpu):
             def one(k):  # iteration k: its cluster part (counted in binding[k]), then its particle part
                 count = binding[k:k + 1]
-                iteration(0, count)
+                iteration(0, count, first=k == 0)
                 finish(1, count, xs[0])
             one(0)
             for k in range(1, iterations):
@@ -203,7 +206,8 @@ class FractureInSubstep(Stage):
         sol, st = s.solver, s.state
         m = sol.model
         host_threads.launch(s.kernels("integrate").correction_velocity, dim=m.particle_capacity, device=m.device,
-                            inputs=[st.topology.active, 1.0 / s.h_vel], outputs=[sol._x_corr, st.particle_qd])
+                            inputs=[st.topology.active, sol.device_params.step, 1 if s.index == 0 else 0,
+                                    sol._last_inv_h], outputs=[sol._x_corr, st.particle_qd])
         sol.fracture.record(sol, st, sol.params)
 
 
@@ -223,13 +227,13 @@ class FinishSubstep(Stage):
     name = "finish_substep"
 
     def run(self, s: Substep) -> None:
-        sol, st, p = s.solver, s.state, s.solver.params
+        sol, st = s.solver, s.state
         m, tables = sol.model, sol.tables
         host_threads.launch(
             s.kernels("integrate").finish_substep, dim=m.particle_capacity, device=m.device,
-            inputs=[st.topology.active, st.particle_q, sol._x_corr, st.particle_flags, 1.0 / s.h_vel, s.h, st.sim_time,
-                    tables.planes.struct, tables.cylinders.struct, float(p.contact_friction),
-                    float(p.contact_restitution), s.profile],
+            inputs=[st.topology.active, st.particle_q, sol._x_corr, st.particle_flags, sol.device_params.step,
+                    1 if s.index == 0 else 0, sol._last_inv_h, st.sim_time, tables.planes.struct,
+                    tables.cylinders.struct, s.profile],
             outputs=[st.particle_q, st.particle_qd])
 
 
@@ -251,7 +255,7 @@ class Projectiles(Stage):
         sol, st = s.solver, s.state
         m = sol.model
         host_threads.launch(s.kernels("contact").push_out_of_projectiles, dim=m.particle_capacity, device=m.device,
-                            inputs=[st.topology.active, sol.tables.projectiles.struct, st.sim_time, s.h, s.dt_ratio,
+                            inputs=[st.topology.active, sol.tables.projectiles.struct, st.sim_time, sol.device_params.step,
                                     s.profile],
                             outputs=[st.particle_q, st.particle_qd])
 
@@ -286,7 +290,7 @@ class AdvanceTime(Stage):
 
     def run(self, s: Substep) -> None:
         wp.launch(s.kernels("integrate").advance_time, dim=1, device=s.solver.model.device,
-                  inputs=[s.state.sim_time, s.h])
+                  inputs=[s.state.sim_time, s.solver.device_params.step, s.solver._last_inv_h])
 
 
 def substep_stages(pipe, *, clusters: bool, reference: bool, colliders: bool, fracture_in_substep: bool) -> list[Stage]:
