@@ -111,7 +111,7 @@ def test_order_cells_sorts_every_cell_whatever_order_the_scatter_left():
     assert not np.array_equal(shuffled, ordered)
     g.particles.zero_()
     g.positions.zero_()
-    wp.launch(order_cells, dim=n, inputs=[active, g, xw, builder._key, wp.array(shuffled, dtype=int, device="cpu")],
+    wp.launch(order_cells, dim=n, inputs=[active, g, xw, wp.array(shuffled, dtype=int, device="cpu")],
               device="cpu")
     np.testing.assert_array_equal(g.particles.numpy(), ordered)
     np.testing.assert_array_equal(g.positions.numpy()[:n], x[ordered])

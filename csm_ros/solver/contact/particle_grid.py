@@ -1,5 +1,6 @@
 """`ParticleGridBuilder`: owns the arrays of a `kernels.particle_grid.ParticleGrid` and rebuilds
-it (six launches on CUDA, all capturable; see that module for the method)."""
+it (eight launches and a memset on CUDA, all capturable, each over the particles or the
+occupied cells, none over all the cells; see that module for the method)."""
 
 from __future__ import annotations
 
@@ -11,8 +12,8 @@ from csm_ros.solver.step import host_threads
 
 #: Threads of the one-block bounding box on CUDA.
 BOUNDS_LANES = 1024
-#: Cells of the grid per particle of capacity: clearing and scanning them costs about 5 ns a
-#: cell per rebuild on one CPU core; the grid spans the bodies' bounding box within them.
+#: Cells of the grid per particle of capacity (a rebuild touches only the occupied ones); the grid
+#: spans the bodies' bounding box within them.
 CELLS_PER_PARTICLE = 4
 
 
@@ -42,11 +43,16 @@ class ParticleGridBuilder:
         g.start = wp.zeros(self.cells, dtype=int, device=device)
         g.particles = wp.zeros(self.capacity, dtype=int, device=device)
         g.positions = wp.zeros(self.capacity, dtype=precision.vec3, device=device)
+        g.keys = wp.zeros(self.capacity, dtype=int, device=device)
+        g.occupied = wp.zeros(self.capacity, dtype=int, device=device)
+        g.used = wp.zeros(1, dtype=int, device=device)
         self.grid = g
-        self._scanner = Scanner(self.cells, device)
+        self._scanner = Scanner(self.capacity, device)
         self._total = wp.zeros(1, dtype=int, device=device)  # (the scan's total: the live particles)
-        self._key = wp.zeros(self.capacity, dtype=int, device=device)
         self._slot = wp.zeros(self.capacity, dtype=int, device=device)
+        self._built = wp.zeros(1, dtype=int, device=device)  # (the particles of the last build)
+        self._cell_count = wp.zeros(self.capacity, dtype=int, device=device)  # [occupied cells]
+        self._cell_start = wp.zeros(self.capacity, dtype=int, device=device)
         # CUDA: the scattered ids (atomic slots, any order) before `order_cells` sorts each cell
         self._unordered = wp.zeros(self.capacity, dtype=int, device=device) if self._order_cells else g.particles
 
@@ -65,13 +71,16 @@ class ParticleGridBuilder:
             raise ValueError(f"{x.shape[0]} positions for a grid of capacity {self.capacity}: "
                              "pass capacity-sized arrays")
         g.inv_width = 1.0 / float(cell_width)
+        n = self.capacity
+        host_threads.launch(k.clear_cells, dim=n, inputs=[self._built, g], device=d)
         host_threads.launch(k.grid_lower, dim=[1], inputs=[active, x, g], device=d, block_dim=BOUNDS_LANES)
-        host_threads.launch(k.clear_cells, dim=self.cells, inputs=[g], device=d)
-        host_threads.launch(k.count_particles, dim=self.capacity, inputs=[active, g, x], outputs=[self._key, self._slot],
-                  device=d)
-        self._scanner.exclusive_scan(g.count, g.start, self._total, 0)
-        host_threads.launch(k.scatter_particles, dim=self.capacity,
-                  inputs=[active, g, x, self._key, self._slot, int(not self._order_cells)],
-                  outputs=[self._unordered], device=d)
+        g.used.zero_()
+        host_threads.launch(k.count_particles, dim=n, inputs=[active, g, x], outputs=[self._slot, self._built],
+                            device=d)
+        host_threads.launch(k.occupied_counts, dim=n, inputs=[g], outputs=[self._cell_count], device=d)
+        self._scanner.exclusive_scan(self._cell_count, self._cell_start, self._total, 0, live=(g.used, 0))
+        host_threads.launch(k.occupied_starts, dim=n, inputs=[g, self._cell_start], device=d)
+        host_threads.launch(k.scatter_particles, dim=n, inputs=[active, g, x, self._slot, int(not self._order_cells)],
+                            outputs=[self._unordered], device=d)
         if self._order_cells:
-            wp.launch(k.order_cells, dim=self.capacity, inputs=[active, g, x, self._key, self._unordered], device=d)
+            wp.launch(k.order_cells, dim=n, inputs=[active, g, x, self._unordered], device=d)

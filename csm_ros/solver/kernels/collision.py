@@ -134,7 +134,6 @@ def on_plane(xp: wp.vec3, radius: float, time: float, planes: PlaneTable):
 
 @wp.kernel
 def cell_pieces(
-    active: wp.array(dtype=int),
     grid: ParticleGrid,
     particle_fragment: wp.array(dtype=int),
     particle_body: wp.array(dtype=int),
@@ -149,14 +148,13 @@ def cell_pieces(
     its particles lie in (`cell_home_min`, `cell_home_max`, per axis: the broad phase skips a
     cell looked at as a copy outside that range, so pieces a grid period apart do not count
     as near) (cells left empty by the last build keep stale values: readers test ``grid.count``). One
-    thread per slot of the grid's cell order; the first slot of each cell writes it."""
-    k = wp.tid()
-    if k >= active[PARTICLES]:
+    thread per occupied cell (``grid.occupied``)."""
+    c = wp.tid()
+    if c >= grid.used[0]:
         return
+    key = grid.occupied[c]
+    k = grid.start[key]
     home = cell_of(grid, grid.positions[k])
-    key = cell_key(grid, home)
-    if grid.start[key] != k:
-        return
     p = grid.particles[k]
     home_lo = home
     home_hi = home
@@ -235,7 +233,6 @@ def speculative_reach(level: int, slow: float, h: float, margin: float):
 
 @wp.kernel
 def flag_mixed_cells(
-    active: wp.array(dtype=int),
     grid: ParticleGrid,
     cell_piece: wp.array(dtype=wp.vec2i),
     cell_home_min: wp.array(dtype=wp.vec3i),
@@ -245,15 +242,13 @@ def flag_mixed_cells(
 ):
     """1 for an occupied cell whose 27 cells (itself and its neighbours) hold more than one
     fragment, else 0 (bodies are fragments too): a slow particle, whose reach stays within one
-    cell width, in a cell with 0 cannot touch another piece. One thread per slot of the
-    grid's cell order; the first slot of each cell writes it."""
-    k = wp.tid()
-    if k >= active[PARTICLES]:
+    cell width, in a cell with 0 cannot touch another piece. One thread per occupied cell
+    (``grid.occupied``)."""
+    t = wp.tid()
+    if t >= grid.used[0]:
         return
-    c0 = cell_of(grid, grid.positions[k])
-    key = cell_key(grid, c0)
-    if grid.start[key] != k:
-        return
+    key = grid.occupied[t]
+    c0 = cell_of(grid, grid.positions[grid.start[key]])
     own = cell_piece[key]
     lo = own[0]
     hi = own[1]
@@ -340,7 +335,7 @@ def flag_contact_particles(
     level = speed_level(wp.length(v[i] - velocity[0]), slow)
     if bodies < 2:
         level = -1
-    if level <= 0 and cell_mixed[cell_key(grid, cell_of(grid, xi))] == 0:
+    if level <= 0 and cell_mixed[grid.keys[i]] == 0:
         broad_near[i] = 0  # slow, and one piece all around (`flag_mixed_cells`)
         broad_level[i] = -1
         if bodies < 2:

@@ -14,13 +14,19 @@ live particles' bounding box plus the query reach on each side, within the `cell
 allocated (the axes shrink alike when the box needs more, never below `MIN_DIM`), so it follows
 the bodies as they move and spread without a host read or a new allocation. A point outside
 the box ``lower + shape * w`` (a scene larger than the cell budget) wraps around modulo
-`shape` per axis: it only shares cells, more candidates, never missed ones. A rebuild
+`shape` per axis: it only shares cells, more candidates, never missed ones. A rebuild costs what
+the particles occupy, not the cells allocated (the grid's box holds up to 4 cells per particle,
+mostly empty):
 
-0. `grid_lower`: the bounding box of the live particles, the grid's shape and corner from it;
-1. `clear_cells`: zero the per-cell counts;
-2. `count_particles`: each particle's cell and its slot in the cell (atomic count);
-3. the exclusive prefix sum of the counts (`kernels/scan.py`, one launch on CUDA, no host
-   round trip): `start` is the cell's first slot;
+0. `clear_cells`: zero the counts of the cells the last build's particles occupied (their keys,
+   `keys`; a fresh grid is zero);
+1. `grid_lower`: the bounding box of the live particles, the grid's shape and corner from it;
+2. `count_particles`: each particle's cell (`keys`) and its slot in the cell (atomic count); the
+   first particle of a cell appends it to `occupied` (`used[0]` cells);
+3. `occupied_counts`, the exclusive prefix sum of the occupied cells' counts (`kernels/scan.py`,
+   over `used[0]` entries, no host round trip) and `occupied_starts`: `start` is the cell's
+   first slot (the cells lie in `particles` in the order of `occupied`: on the CPU, where the
+   count runs serially, that of their first particle);
 4. `scatter_particles`: particle ids (and positions) into cell order;
 5. `order_cells` (CUDA only): each cell's ids in ascending order (each particle counts the
    smaller ids of its cell), so the contact sums run in the same order every step and on
@@ -53,7 +59,8 @@ class ParticleGrid:
     build, `count` / `start` [cells] particles per cell and the cell's first slot in
     `particles`, `particles` [N] the particle ids in cell order, `positions` [N] their positions
     [m] at the build (a query reads a cell's positions contiguously, and the ids only of those
-    in reach)."""
+    in reach), `keys` [N] each particle's cell (by particle id), `occupied` [N] the occupied
+    cells, `used` [1] how many (passes over cells run over these, not over all `cells`)."""
 
     inv_width: float
     cells: int
@@ -65,6 +72,9 @@ class ParticleGrid:
     start: wp.array(dtype=int)
     particles: wp.array(dtype=int)
     positions: wp.array(dtype=wp.vec3)
+    keys: wp.array(dtype=int)
+    occupied: wp.array(dtype=int)
+    used: wp.array(dtype=int)
 
 
 @wp.func
@@ -170,32 +180,65 @@ def grid_lower(active: wp.array(dtype=int), x: wp.array(dtype=wp.vec3), grid: Pa
 
 
 @wp.kernel
-def clear_cells(grid: ParticleGrid):
-    grid.count[wp.tid()] = 0
+def clear_cells(built: wp.array(dtype=int), grid: ParticleGrid):
+    """Zero the count of the cell of every particle of the last build (`built[0]` of them), so
+    every count is zero again (a fresh grid starts zero)."""
+    p = wp.tid()
+    if p >= built[0]:
+        return
+    grid.count[grid.keys[p]] = 0
 
 
 @wp.kernel
 def count_particles(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.array(dtype=wp.vec3),
                     # outputs
-                    particle_key: wp.array(dtype=int), particle_slot: wp.array(dtype=int)):
+                    particle_slot: wp.array(dtype=int), built: wp.array(dtype=int)):
+    """Each live particle's cell into ``grid.keys`` and its slot in the cell; a cell's first
+    particle appends the cell to ``grid.occupied`` (``grid.used[0]``, zeroed by the caller);
+    `built[0]`: the particles counted (the next build clears their cells)."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
     key = cell_key(grid, cell_of(grid, x[p]))
-    particle_key[p] = key
-    particle_slot[p] = wp.atomic_add(grid.count, key, 1)
+    grid.keys[p] = key
+    slot = wp.atomic_add(grid.count, key, 1)
+    particle_slot[p] = slot
+    if slot == 0:
+        grid.occupied[wp.atomic_add(grid.used, 0, 1)] = key
+    if p == 0:
+        built[0] = active[PARTICLES]
+
+
+@wp.kernel
+def occupied_counts(grid: ParticleGrid,
+                    # output
+                    counts: wp.array(dtype=int)):
+    """The particle count of every occupied cell, in the order of ``grid.occupied``."""
+    c = wp.tid()
+    if c >= grid.used[0]:
+        return
+    counts[c] = grid.count[grid.occupied[c]]
+
+
+@wp.kernel
+def occupied_starts(grid: ParticleGrid, starts: wp.array(dtype=int)):
+    """Every occupied cell's first slot (`starts`, the scan of `occupied_counts`) into ``grid.start``."""
+    c = wp.tid()
+    if c >= grid.used[0]:
+        return
+    grid.start[grid.occupied[c]] = starts[c]
 
 
 @wp.kernel
 def scatter_particles(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.array(dtype=wp.vec3),
-                      particle_key: wp.array(dtype=int), particle_slot: wp.array(dtype=int), final: int,
+                      particle_slot: wp.array(dtype=int), final: int,
                       # output
                       cell_particles: wp.array(dtype=int)):
     """Ids into their slots; with `final` (no `order_cells` to follow) the positions too."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
-    k = grid.start[particle_key[p]] + particle_slot[p]
+    k = grid.start[grid.keys[p]] + particle_slot[p]
     cell_particles[k] = p
     if final != 0:
         grid.positions[k] = x[p]
@@ -203,14 +246,14 @@ def scatter_particles(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.arr
 
 @wp.kernel
 def order_cells(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.array(dtype=wp.vec3),
-                particle_key: wp.array(dtype=int), unordered: wp.array(dtype=int)):
+                unordered: wp.array(dtype=int)):
     """Each cell's particle ids in ascending order: a particle's place in its cell is the number
     of smaller ids among the cell's (`unordered`: the scattered ids). One thread per particle,
     so a crowded cell costs its length, not its square."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
-    key = particle_key[p]
+    key = grid.keys[p]
     first = grid.start[key]
     end = first + grid.count[key]
     rank = int(0)

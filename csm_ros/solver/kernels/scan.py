@@ -32,10 +32,10 @@ SCAN_MAX_SUM = (1 << 29) - 1
 
 
 @wp.kernel
-def _scan_serial(values: wp.array(dtype=int), count: int, out: wp.array(dtype=int), total: wp.array(dtype=int),
-                 slot: int):
+def _scan_serial(values: wp.array(dtype=int), count: int, live: wp.array(dtype=int), live_slot: int,
+                 out: wp.array(dtype=int), total: wp.array(dtype=int), slot: int):
     running = int(0)
-    for i in range(count):
+    for i in range(wp.min(count, live[live_slot])):
         v = values[i]
         out[i] = running
         running += v
@@ -52,7 +52,7 @@ def _broadcast(lane: int, value: int):
 
 
 @wp.kernel
-def _scan_one_pass(values: wp.array(dtype=int), count: int, blocks: int,
+def _scan_one_pass(values: wp.array(dtype=int), count: int, live: wp.array(dtype=int), live_slot: int, blocks: int,
                    # outputs
                    out: wp.array(dtype=int), total: wp.array(dtype=int), slot: int,
                    # scratch, zero on entry and left zero: [blocks] status words, [2] tickets
@@ -62,9 +62,10 @@ def _scan_one_pass(values: wp.array(dtype=int), count: int, blocks: int,
     if lane == 0:
         ticket = wp.atomic_add(tickets, 0, 1)
     chunk = _broadcast(lane, ticket)
+    live_count = wp.min(count, live[live_slot])
     i = chunk * wp.block_dim() + lane
     v = int(0)
-    if i < count:
+    if i < live_count:
         v = values[i]
     t = wp.tile(v)
     prefix = wp.untile(wp.tile_scan_exclusive(t))
@@ -88,7 +89,7 @@ def _scan_one_pass(values: wp.array(dtype=int), count: int, blocks: int,
             # AGGREGATE -> INCLUSIVE in one atomic: a reader sees one or the other, whole
             wp.atomic_add(status, chunk, (offset + aggregate) * 4 + _INCLUSIVE - (aggregate * 4 + _AGGREGATE))
     offset = _broadcast(lane, offset)
-    if i < count:
+    if i < live_count:
         out[i] = offset + prefix
     done = int(0)
     if lane == 0:
@@ -114,18 +115,24 @@ class Scanner:
         self._status = None if self.device.is_cpu else wp.zeros(max(1, -(-self.capacity // SCAN_BLOCK)), dtype=int,
                                                                  device=self.device)
         self._tickets = wp.zeros(2, dtype=int, device=self.device)
+        self._unbounded = wp.array([SCAN_MAX_SUM], dtype=int, device=self.device)  # (no live count)
 
     def exclusive_scan(self, values: wp.array, out: wp.array, total: wp.array, slot: int, count: int | None = None,
-                       *, method: str | None = None):
+                       *, live: tuple[wp.array, int] | None = None, method: str | None = None):
         """out[i] = sum(values[:i]) for i < count (default: the whole array, at most `capacity`);
         total[slot] = sum(values[:count]) (below `SCAN_MAX_SUM`). int32 arrays on this scanner's
-        device. `method`: "serial" or "one_pass" (default: serial on the CPU, one pass on CUDA)."""
+        device. `live`: (int device array, index): the scan covers only the first
+        ``min(count, array[index])`` elements, read on the device when it runs (a live row count:
+        a captured scan follows it; `out` past it is left as it was). `method`: "serial" or
+        "one_pass" (default: serial on the CPU, one pass on CUDA)."""
         n = int(values.shape[0] if count is None else count)
         if n > self.capacity:
             raise ValueError(f"scan of {n} elements exceeds the scanner capacity {self.capacity}")
+        live_array, live_slot = live if live is not None else (self._unbounded, 0)
         method = method or ("serial" if self.device.is_cpu else "one_pass")
         if method == "serial":
-            wp.launch(_scan_serial, dim=1, device=self.device, inputs=[values, n], outputs=[out, total, slot])
+            wp.launch(_scan_serial, dim=1, device=self.device, inputs=[values, n, live_array, int(live_slot)],
+                      outputs=[out, total, slot])
             return
         if method != "one_pass":
             raise ValueError(f"unknown scan method {method!r}")
@@ -134,4 +141,4 @@ class Scanner:
         if self._status is None:
             self._status = wp.zeros(max(1, -(-self.capacity // lanes)), dtype=int, device=self.device)
         wp.launch_tiled(_scan_one_pass, dim=[blocks], block_dim=SCAN_BLOCK, device=self.device,
-                        inputs=[values, n, blocks], outputs=[out, total, slot, self._status, self._tickets])
+                        inputs=[values, n, live_array, int(live_slot), blocks], outputs=[out, total, slot, self._status, self._tickets])
