@@ -70,7 +70,7 @@ substep of the stage (`collisions.CollisionStage` launches the kernels in this o
 
 Threads: every kernel writes only its own index (particle, cell or cluster), except the
 "anything there" outputs that every writer gives the same value (`near_any`, `capped`,
-`cluster_near`, `particle_hit`, `marks`: 1; `support_next`: the current time), and
+`cluster_near`, `particle_hit`, `marks`, `cell_mixed` in `flag_mixed_cells`: 1; `support_next`: the current time), and
 `mean_velocity`, one block that must run as one thread on the CPU.
 """
 
@@ -142,13 +142,15 @@ def cell_pieces(
     cell_body: wp.array(dtype=wp.vec2i),
     cell_home_min: wp.array(dtype=wp.vec3i),
     cell_home_max: wp.array(dtype=wp.vec3i),
+    cell_mixed: wp.array(dtype=int),
 ):
     """Smallest and largest fragment id and body index among the particles of every occupied
     cell [cells], and the range of unwrapped coordinates of the copies of the wrapped cell
     its particles lie in (`cell_home_min`, `cell_home_max`, per axis: the broad phase skips a
     cell looked at as a copy outside that range, so pieces a grid period apart do not count
-    as near) (cells left empty by the last build keep stale values: readers test ``grid.count``). One
-    thread per occupied cell (``grid.occupied``)."""
+    as near) (cells left empty by the last build keep stale values: readers test ``grid.count``),
+    and `cell_mixed` 1 for a cell of several fragments, else 0 (`flag_mixed_cells` completes
+    it). One thread per occupied cell (``grid.occupied``)."""
     c = wp.tid()
     if c >= grid.used[0]:
         return
@@ -180,6 +182,10 @@ def cell_pieces(
     cell_home_max[key] = home_hi
     cell_piece[key] = wp.vec2i(lo, hi)
     cell_body[key] = wp.vec2i(blo, bhi)
+    several = int(0)
+    if lo < hi:
+        several = 1
+    cell_mixed[key] = several
 
 
 @wp.kernel
@@ -235,49 +241,53 @@ def speculative_reach(level: int, slow: float, h: float, margin: float):
 def flag_mixed_cells(
     grid: ParticleGrid,
     cell_piece: wp.array(dtype=wp.vec2i),
-    cell_home_min: wp.array(dtype=wp.vec3i),
-    cell_home_max: wp.array(dtype=wp.vec3i),
     # output
     cell_mixed: wp.array(dtype=int),
 ):
-    """1 for an occupied cell whose 27 cells (itself and its neighbours) hold more than one
-    fragment, else 0 (bodies are fragments too): a slow particle, whose reach stays within one
-    cell width, in a cell with 0 cannot touch another piece. One thread per occupied cell
-    (``grid.occupied``)."""
+    """1 in `cell_mixed` for every occupied cell whose 27 cells (itself and its neighbours) may
+    hold more than one fragment (bodies are fragments too): a slow particle, whose reach stays
+    within one cell width, in a cell left 0 cannot touch another piece. `cell_pieces` wrote 1
+    for the cells of several fragments and 0 for the others; here every occupied cell compares
+    its fragment range with those of its 13 forward neighbours (the other 13 compare with it)
+    and marks both where they differ. A neighbour counts whichever copy of a wrapped cell it
+    is, so a grid that wraps may mark more cells than it needs (the broad phase then walks
+    those particles' cells and tests the copies: the same result, a little more work). One
+    thread per occupied cell (``grid.occupied``); writes only 1s to other cells."""
     t = wp.tid()
     if t >= grid.used[0]:
         return
     key = grid.occupied[t]
-    c0 = cell_of(grid, grid.positions[grid.start[key]])
+    n = grid.shape[0]
     own = cell_piece[key]
-    lo = own[0]
-    hi = own[1]
-    a = int(0)
-    wa = wrap(grid, c0[0] - 1, 0)
-    while a < 3 and lo == hi:
-        b = int(0)
-        wb = wrap(grid, c0[1] - 1, 1)
-        while b < 3 and lo == hi:
-            wc = wrap(grid, c0[2] - 1, 2)
+    w2 = key % n[2]
+    w1 = (key / n[2]) % n[1]
+    w0 = key / (n[2] * n[1])
+    mixed = int(0)
+    for a in range(2):
+        wa = wrap_step(grid, w0, a, 0)
+        for b in range(3):
+            if a == 0 and b == 0:
+                continue  # (the row (0, -1, *) is behind)
+            wb = wrap_step(grid, w1, (b + n[1] - 1) % n[1], 1)
+            if a == 0 and b == 1:
+                # (0, 0, +1) only; (0, +1, *) follows
+                other = cell_index(grid, wa, wb, wrap_step(grid, w2, 1, 2))
+                there = cell_piece[other]
+                if grid.count[other] > 0 and (there[0] != own[0] or there[1] != own[1]):
+                    mixed = 1
+                    cell_mixed[other] = 1
+                continue
+            wc = wrap_step(grid, w2, n[2] - 1, 2)
             row = cell_index(grid, wa, wb, 0)
-            for c in range(3):
+            for _c in range(3):
                 other = row + wc
                 there = cell_piece[other]
-                if there[0] != lo or there[1] != hi:
-                    # (a stale range of an empty cell, or a copy of the cell elsewhere, does not count)
-                    home = wp.vec3i(c0[0] - 1 + a, c0[1] - 1 + b, c0[2] - 1 + c)
-                    if cell_counts(grid, other, home, cell_home_min, cell_home_max):
-                        lo = wp.min(lo, there[0])
-                        hi = wp.max(hi, there[1])
+                if grid.count[other] > 0 and (there[0] != own[0] or there[1] != own[1]):
+                    mixed = 1
+                    cell_mixed[other] = 1
                 wc = wrap_step(grid, wc, 1, 2)
-            wb = wrap_step(grid, wb, 1, 1)
-            b += 1
-        wa = wrap_step(grid, wa, 1, 0)
-        a += 1
-    mixed = int(0)
-    if lo < hi:
-        mixed = 1
-    cell_mixed[key] = mixed
+    if mixed != 0:
+        cell_mixed[key] = 1
 
 
 @wp.func
