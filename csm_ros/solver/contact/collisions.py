@@ -226,9 +226,9 @@ class CollisionStage:
             host_threads.launch(k.mean_velocity, dim=[1], block_dim=SPEED_LANES, device=m.device,
                                 inputs=[t.active, v], outputs=[self._mean_velocity])
         homes = [self._cell_home_min, self._cell_home_max]
-        host_threads.launch(k.cell_pieces, dim=N, device=m.device, inputs=[g, state.particle_fragment, t.particle_body],
+        host_threads.launch(k.cell_pieces, dim=N, device=m.device, inputs=[g.used, g, state.particle_fragment, t.particle_body],
                   outputs=[self._cell_piece, self._cell_body] + homes + [self._cell_mixed])
-        host_threads.launch(k.flag_mixed_cells, dim=N, device=m.device, inputs=[g, self._cell_piece],
+        host_threads.launch(k.flag_mixed_cells, dim=N, device=m.device, inputs=[g.used, g, self._cell_piece],
                             outputs=[self._cell_mixed])
         slow = SLOW_GAP * 2.0 * max_radius / (2.0 * h)
         speeds = [slow, max_radius, h, margin]

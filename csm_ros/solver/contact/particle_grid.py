@@ -77,9 +77,9 @@ class ParticleGridBuilder:
         g.used.zero_()
         host_threads.launch(k.count_particles, dim=n, inputs=[active, g, x], outputs=[self._slot, self._built],
                             device=d)
-        host_threads.launch(k.occupied_counts, dim=n, inputs=[g], outputs=[self._cell_count], device=d)
+        host_threads.launch(k.occupied_counts, dim=n, inputs=[g.used, g], outputs=[self._cell_count], device=d)
         self._scanner.exclusive_scan(self._cell_count, self._cell_start, self._total, 0, live=(g.used, 0))
-        host_threads.launch(k.occupied_starts, dim=n, inputs=[g, self._cell_start], device=d)
+        host_threads.launch(k.occupied_starts, dim=n, inputs=[g.used, g, self._cell_start], device=d)
         host_threads.launch(k.scatter_particles, dim=n, inputs=[active, g, x, self._slot, int(not self._order_cells)],
                             outputs=[self._unordered], device=d)
         if self._order_cells:

@@ -134,6 +134,7 @@ def on_plane(xp: wp.vec3, radius: float, time: float, planes: PlaneTable):
 
 @wp.kernel
 def cell_pieces(
+    used: wp.array(dtype=int),
     grid: ParticleGrid,
     particle_fragment: wp.array(dtype=int),
     particle_body: wp.array(dtype=int),
@@ -152,7 +153,7 @@ def cell_pieces(
     and `cell_mixed` 1 for a cell of several fragments, else 0 (`flag_mixed_cells` completes
     it). One thread per occupied cell (``grid.occupied``)."""
     c = wp.tid()
-    if c >= grid.used[0]:
+    if c >= used[0]:
         return
     key = grid.occupied[c]
     k = grid.start[key]
@@ -239,6 +240,7 @@ def speculative_reach(level: int, slow: float, h: float, margin: float):
 
 @wp.kernel
 def flag_mixed_cells(
+    used: wp.array(dtype=int),
     grid: ParticleGrid,
     cell_piece: wp.array(dtype=wp.vec2i),
     # output
@@ -254,7 +256,7 @@ def flag_mixed_cells(
     those particles' cells and tests the copies: the same result, a little more work). One
     thread per occupied cell (``grid.occupied``); writes only 1s to other cells."""
     t = wp.tid()
-    if t >= grid.used[0]:
+    if t >= used[0]:
         return
     key = grid.occupied[t]
     n = grid.shape[0]

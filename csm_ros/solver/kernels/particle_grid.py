@@ -210,21 +210,22 @@ def count_particles(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.array
 
 
 @wp.kernel
-def occupied_counts(grid: ParticleGrid,
+def occupied_counts(used: wp.array(dtype=int), grid: ParticleGrid,
                     # output
                     counts: wp.array(dtype=int)):
-    """The particle count of every occupied cell, in the order of ``grid.occupied``."""
+    """The particle count of every occupied cell, in the order of ``grid.occupied`` (`used`:
+    ``grid.used``, an argument of its own, so the CPU's row loop stops at its count)."""
     c = wp.tid()
-    if c >= grid.used[0]:
+    if c >= used[0]:
         return
     counts[c] = grid.count[grid.occupied[c]]
 
 
 @wp.kernel
-def occupied_starts(grid: ParticleGrid, starts: wp.array(dtype=int)):
+def occupied_starts(used: wp.array(dtype=int), grid: ParticleGrid, starts: wp.array(dtype=int)):
     """Every occupied cell's first slot (`starts`, the scan of `occupied_counts`) into ``grid.start``."""
     c = wp.tid()
-    if c >= grid.used[0]:
+    if c >= used[0]:
         return
     grid.start[grid.occupied[c]] = starts[c]
 

@@ -408,22 +408,19 @@ def _scan_calls(tree, namespace: dict, seen: set) -> tuple[bool, bool]:
 
 
 def _live_bound(stmt, row: str, args: set):
-    """``ARR[SLOT]`` when `stmt` is ``if row >= ARR[SLOT] (or ...): return`` (ARR an array
-    argument or an array field of a struct argument), else None."""
+    """``ARR[SLOT]`` when `stmt` is ``if row >= ARR[SLOT] (or ...): return``, else None."""
     if not (isinstance(stmt, ast.If) and not stmt.orelse and len(stmt.body) == 1
             and isinstance(stmt.body[0], ast.Return) and stmt.body[0].value is None):
         return None
     test = stmt.test
     if isinstance(test, ast.BoolOp) and isinstance(test.op, ast.Or):
         test = test.values[0]
-    if not (isinstance(test, ast.Compare) and len(test.ops) == 1 and isinstance(test.ops[0], ast.GtE)
+    if (isinstance(test, ast.Compare) and len(test.ops) == 1 and isinstance(test.ops[0], ast.GtE)
             and isinstance(test.left, ast.Name) and test.left.id == row
-            and isinstance(test.comparators[0], ast.Subscript)):
-        return None
-    arr = test.comparators[0].value
-    if isinstance(arr, ast.Attribute):  # (an array field of a struct argument: ``grid.used[0]``)
-        arr = arr.value
-    return test.comparators[0] if isinstance(arr, ast.Name) and arr.id in args else None
+            and isinstance(test.comparators[0], ast.Subscript)
+            and isinstance(test.comparators[0].value, ast.Name) and test.comparators[0].value.id in args):
+        return test.comparators[0]
+    return None
 
 
 def _row_defs(fn: ast.FunctionDef):
