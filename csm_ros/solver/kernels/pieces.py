@@ -3,8 +3,12 @@
 Pieces are the connected components of the graph of clusters linked by a shared particle
 (`fragments.py` is the NumPy oracle). Union-find over the clusters: every particle hooks the
 root of each of its clusters under the smaller root (`atomic_min`), pointer jumping
-compresses the trees, and the rounds repeat until no hook changes anything; the root of a
-component is then its smallest cluster index, whatever the order of the hooks (deterministic).
+compresses the trees, and the rounds repeat while a hook may have been lost: one that found
+its root already hooked elsewhere by another thread (the value `atomic_min` returns is not the
+root itself). A hook that found its root in place joined the two trees for good, so a round
+without such a race has joined every linked pair: one round on the CPU, whose labelling runs
+on one thread (before, a second round only confirmed the first). The root of a component is
+then its smallest cluster index, whatever the order of the hooks (deterministic).
 
 Stable ids: every cluster carries the root index its piece had at the previous labelling
 (`Rows.piece`, halves inherit it from the split cluster), and ``piece_fragment[root]`` is that
@@ -60,7 +64,9 @@ def link_round_start(w: Work):
 
 @wp.kernel
 def link_hook(t: Members, g: PieceWork, w: Work):
-    """Per particle: hook the roots of its clusters under the smallest of them."""
+    """Per particle: hook the roots of its clusters under the smallest of them; raise `LINKING`
+    (another round) where a root was hooked elsewhere meanwhile (a concurrent hook: the union
+    may be incomplete)."""
     i = wp.tid()
     if i >= t.active[PARTICLES]:
         return
@@ -73,8 +79,9 @@ def link_hook(t: Members, g: PieceWork, w: Work):
         b = find_root(g.link, t.member_cluster[t.particle_members[j]])
         if a != b:
             lo = wp.min(a, b)
-            wp.atomic_min(g.link, wp.max(a, b), lo)
-            w.counters[LINKING] = 1
+            hi = wp.max(a, b)
+            if wp.atomic_min(g.link, hi, lo) != hi:
+                w.counters[LINKING] = 1
             a = lo
 
 
