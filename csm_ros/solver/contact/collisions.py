@@ -233,11 +233,16 @@ class CollisionStage:
         slow = SLOW_GAP * 2.0 * max_radius / (2.0 * h)
         speeds = [slow, max_radius, h, margin]
         pieces = [t.particle_radius, state.particle_fragment, t.particle_body]
-        host_threads.launch(k.flag_contact_particles, dim=N, device=m.device,
-                  inputs=[t.active, g, x, v] + pieces + [self._cell_piece, self._cell_body, self._cell_mixed] + homes
-                  + [self._mean_velocity, bodies] + speeds,
-                  outputs=[self._broad_near, self._broad_level, self.particle_near, self._reach, self.near_any])
-        if bodies > 1:  # (with one body the broad phase wrote what the marks would give)
+        cells = [self._cell_piece, self._cell_body, self._cell_mixed] + homes
+        if bodies < 2:  # (pieces only touch: the particles of the marked cells, no speed classes)
+            self.particle_near.zero_()
+            host_threads.launch(k.flag_piece_particles, dim=N, device=m.device,
+                                inputs=[g.used, g] + pieces + cells + [max_radius],
+                                outputs=[self.particle_near, self._reach, self.near_any])
+        else:
+            host_threads.launch(k.flag_contact_particles, dim=N, device=m.device,
+                                inputs=[t.active, g, x, v] + pieces + cells + [self._mean_velocity] + speeds,
+                                outputs=[self._broad_near, self._broad_level])
             self._marks.zero_()
             host_threads.launch(k.mark_fast_partners, dim=N, device=m.device,
                                 inputs=[t.active, g, x, v] + pieces + [self._cell_piece, self._broad_near,

@@ -303,72 +303,35 @@ def cell_gap2(grid: ParticleGrid, x: wp.vec3, ca: int, cb: int, cc: int):
     return dx * dx + dy * dy + dz * dz
 
 
-@wp.kernel
-def flag_contact_particles(
-    active: wp.array(dtype=int),
+@wp.func
+def search_cells(
     grid: ParticleGrid,
-    x: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
-    particle_radius: wp.array(dtype=float),
-    particle_fragment: wp.array(dtype=int),
-    particle_body: wp.array(dtype=int),
+    xi: wp.vec3,
+    fi: int,
+    bi: int,
+    r: float,
+    rp: float,
+    piece_decides: int,
     cell_piece: wp.array(dtype=wp.vec2i),
     cell_body: wp.array(dtype=wp.vec2i),
-    cell_mixed: wp.array(dtype=int),
     cell_home_min: wp.array(dtype=wp.vec3i),
     cell_home_max: wp.array(dtype=wp.vec3i),
-    velocity: wp.array(dtype=wp.vec3),
-    bodies: int,
-    slow: float,
-    max_radius: float,
-    h: float,
-    margin: float,
-    # outputs
-    broad_near: wp.array(dtype=int),
-    broad_level: wp.array(dtype=int),
-    particle_near: wp.array(dtype=int),
-    particle_reach: wp.array(dtype=float),
-    near_any: wp.array(dtype=int),
 ):
-    """Broad phase: 1 in `broad_near` for particles with a cell of another body within their
-    reach ``r_i + max_radius + speculative_reach`` [m] of their speed class, or one of another
-    fragment within ``r_i + max_radius``, else 0; `broad_level` the class the particle searches
-    with (-1 unless another body is near; with one body, `bodies` < 2, -1 from the start). A slow particle in a cell of one piece all around
-    (`flag_mixed_cells`) is done at once. Reads only cells (their fragment and body ranges),
-    not particles; stops at the first cell that decides. `mark_fast_partners` adds the
-    particles a faster one can reach; with one body (no marks) this kernel also writes what
-    `merge_marks` would: `particle_near`, `particle_reach` and `near_any`."""
-    i = wp.tid()
-    if i >= active[PARTICLES]:
-        return
-    xi = x[i]
-    fi = particle_fragment[i]
-    bi = particle_body[i]
-    level = speed_level(wp.length(v[i] - velocity[0]), slow)
-    if bodies < 2:
-        level = -1
-    if level <= 0 and cell_mixed[grid.keys[i]] == 0:
-        broad_near[i] = 0  # slow, and one piece all around (`flag_mixed_cells`)
-        broad_level[i] = -1
-        if bodies < 2:
-            particle_near[i] = 0
-        return
-    base = particle_radius[i] + max_radius
-    r = base + speculative_reach(level, slow, h, margin)
-    rp = base
+    """The broad phase's walk over the cells around a particle at xi [m] of fragment fi and
+    body bi: (1 if a cell within `r` [m] holds another body, 1 if one within `rp` [m] holds
+    another fragment), reading only cell ranges; stops at the first cell that decides (a body;
+    a fragment where `piece_decides`, i.e. no body can be in reach)."""
     lo = cell_of(grid, xi - wp.vec3(r))
     hi = cell_of(grid, xi + wp.vec3(r))
     prune = hi[0] - lo[0] > 2 or hi[1] - lo[1] > 2 or hi[2] - lo[2] > 2
-    # a piece decides only where no body can be in reach; otherwise look on for a body
-    piece_decides = level < 0
     piece = int(0)
     body = int(0)
     a = int(0)
     wa = wrap(grid, lo[0], 0)
-    while a <= hi[0] - lo[0] and body == 0 and not (piece != 0 and piece_decides):
+    while a <= hi[0] - lo[0] and body == 0 and not (piece != 0 and piece_decides != 0):
         wb = wrap(grid, lo[1], 1)
         b = int(0)
-        while b <= hi[1] - lo[1] and body == 0 and not (piece != 0 and piece_decides):
+        while b <= hi[1] - lo[1] and body == 0 and not (piece != 0 and piece_decides != 0):
             wc = wrap(grid, lo[2], 2)
             c = int(0)
             while c <= hi[2] - lo[2]:
@@ -384,7 +347,7 @@ def flag_contact_particles(
                     cp = cell_piece[key]
                     if piece == 0 and gap2 < rp * rp and (cp[0] != fi or cp[1] != fi):
                         piece = 1
-                        if piece_decides:
+                        if piece_decides != 0:
                             break
                 wc = wrap_step(grid, wc, 1, 2)
                 c += 1
@@ -392,18 +355,102 @@ def flag_contact_particles(
             b += 1
         wa = wrap_step(grid, wa, 1, 0)
         a += 1
+    return wp.vec2i(body, piece)
+
+
+@wp.kernel
+def flag_contact_particles(
+    active: wp.array(dtype=int),
+    grid: ParticleGrid,
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    particle_radius: wp.array(dtype=float),
+    particle_fragment: wp.array(dtype=int),
+    particle_body: wp.array(dtype=int),
+    cell_piece: wp.array(dtype=wp.vec2i),
+    cell_body: wp.array(dtype=wp.vec2i),
+    cell_mixed: wp.array(dtype=int),
+    cell_home_min: wp.array(dtype=wp.vec3i),
+    cell_home_max: wp.array(dtype=wp.vec3i),
+    velocity: wp.array(dtype=wp.vec3),
+    slow: float,
+    max_radius: float,
+    h: float,
+    margin: float,
+    # outputs
+    broad_near: wp.array(dtype=int),
+    broad_level: wp.array(dtype=int),
+):
+    """Broad phase between bodies (a scene of several; one body: `flag_piece_particles`): 1 in
+    `broad_near` for particles with a cell of another body within their reach
+    ``r_i + max_radius + speculative_reach`` [m] of their speed class, or one of another
+    fragment within ``r_i + max_radius``, else 0; `broad_level` the class the particle searches
+    with (-1 unless another body is near). A slow particle in a cell of one piece all around
+    (`flag_mixed_cells`) is done at once. Reads only cells (`search_cells`), not particles.
+    `mark_fast_partners` adds the particles a faster one can reach, `merge_marks` writes who
+    takes part."""
+    i = wp.tid()
+    if i >= active[PARTICLES]:
+        return
+    level = speed_level(wp.length(v[i] - velocity[0]), slow)
+    if level <= 0 and cell_mixed[grid.keys[i]] == 0:
+        broad_near[i] = 0  # slow, and one piece all around (`flag_mixed_cells`)
+        broad_level[i] = -1
+        return
+    base = particle_radius[i] + max_radius
+    found = search_cells(grid, x[i], particle_fragment[i], particle_body[i], base + speculative_reach(level, slow, h, margin),
+                         base, 0, cell_piece, cell_body, cell_home_min, cell_home_max)
     near = int(0)
-    if body != 0 or piece != 0:
+    if found[0] != 0 or found[1] != 0:
         near = 1
-    if body == 0:
+    if found[0] == 0:
         level = -1
     broad_near[i] = near
     broad_level[i] = level
-    if bodies < 2:
-        particle_near[i] = near
-        if near != 0:
+
+
+@wp.kernel
+def flag_piece_particles(
+    used: wp.array(dtype=int),
+    grid: ParticleGrid,
+    particle_radius: wp.array(dtype=float),
+    particle_fragment: wp.array(dtype=int),
+    particle_body: wp.array(dtype=int),
+    cell_piece: wp.array(dtype=wp.vec2i),
+    cell_body: wp.array(dtype=wp.vec2i),
+    cell_mixed: wp.array(dtype=int),
+    cell_home_min: wp.array(dtype=wp.vec3i),
+    cell_home_max: wp.array(dtype=wp.vec3i),
+    max_radius: float,
+    # outputs
+    particle_near: wp.array(dtype=int),
+    particle_reach: wp.array(dtype=float),
+    near_any: wp.array(dtype=int),
+):
+    """Broad phase of a scene of one body (pieces only touch: no speed classes, no marks): 1 in
+    `particle_near` for the particles with a cell of another fragment within
+    ``r_i + max_radius`` [m] (their `particle_reach`), `near_any` 1 if any. One thread per
+    occupied cell (`used`: ``grid.used``); only the cells `flag_mixed_cells` marked have
+    particles to test (the caller zeroes `particle_near`), so the pass costs what lies along
+    the cracks."""
+    t = wp.tid()
+    if t >= used[0]:
+        return
+    key = grid.occupied[t]
+    if cell_mixed[key] == 0:
+        return
+    s = grid.start[key]
+    end = s + grid.count[key]
+    while s < end:
+        i = grid.particles[s]
+        base = particle_radius[i] + max_radius
+        found = search_cells(grid, grid.positions[s], particle_fragment[i], particle_body[i], base, base, 1,
+                             cell_piece, cell_body, cell_home_min, cell_home_max)
+        if found[1] != 0:
+            particle_near[i] = 1
             particle_reach[i] = base
             near_any[0] = 1
+        s += 1
 
 
 @wp.kernel
