@@ -158,6 +158,12 @@ def cell_pieces(
     key = grid.occupied[c]
     k = grid.start[key]
     home = cell_of(grid, grid.positions[k])
+    # (every particle inside the grid's box, the common case: all of a cell's in one copy)
+    first = cell_of(grid, grid.bounds[0])
+    last = cell_of(grid, grid.bounds[1])
+    n = grid.shape[0]
+    wraps = (first[0] < 0 or first[1] < 0 or first[2] < 0 or last[0] >= n[0] or last[1] >= n[1]
+             or last[2] >= n[2])
     p = grid.particles[k]
     home_lo = home
     home_hi = home
@@ -175,9 +181,10 @@ def cell_pieces(
         bd = particle_body[p]
         blo = wp.min(blo, bd)
         bhi = wp.max(bhi, bd)
-        at = cell_of(grid, grid.positions[s])
-        home_lo = wp.vec3i(wp.min(home_lo[0], at[0]), wp.min(home_lo[1], at[1]), wp.min(home_lo[2], at[2]))
-        home_hi = wp.vec3i(wp.max(home_hi[0], at[0]), wp.max(home_hi[1], at[1]), wp.max(home_hi[2], at[2]))
+        if wraps:
+            at = cell_of(grid, grid.positions[s])
+            home_lo = wp.vec3i(wp.min(home_lo[0], at[0]), wp.min(home_lo[1], at[1]), wp.min(home_lo[2], at[2]))
+            home_hi = wp.vec3i(wp.max(home_hi[0], at[0]), wp.max(home_hi[1], at[1]), wp.max(home_hi[2], at[2]))
         s += 1
     cell_home_min[key] = home_lo
     cell_home_max[key] = home_hi
@@ -270,12 +277,16 @@ def flag_mixed_cells(
         for b in range(3):
             if a == 0 and b == 0:
                 continue  # (the row (0, -1, *) is behind)
-            wb = wrap_step(grid, w1, (b + n[1] - 1) % n[1], 1)
+            wb = w1
+            if b == 0:
+                wb = wrap_step(grid, w1, n[1] - 1, 1)
+            elif b == 2:
+                wb = wrap_step(grid, w1, 1, 1)
             if a == 0 and b == 1:
                 # (0, 0, +1) only; (0, +1, *) follows
                 other = cell_index(grid, wa, wb, wrap_step(grid, w2, 1, 2))
                 there = cell_piece[other]
-                if grid.count[other] > 0 and (there[0] != own[0] or there[1] != own[1]):
+                if (there[0] != own[0] or there[1] != own[1]) and grid.count[other] > 0:
                     mixed = 1
                     cell_mixed[other] = 1
                 continue
@@ -284,7 +295,7 @@ def flag_mixed_cells(
             for _c in range(3):
                 other = row + wc
                 there = cell_piece[other]
-                if grid.count[other] > 0 and (there[0] != own[0] or there[1] != own[1]):
+                if (there[0] != own[0] or there[1] != own[1]) and grid.count[other] > 0:
                     mixed = 1
                     cell_mixed[other] = 1
                 wc = wrap_step(grid, wc, 1, 2)

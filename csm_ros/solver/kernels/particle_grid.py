@@ -88,6 +88,8 @@ def cell_of(grid: ParticleGrid, x: wp.vec3):
 def wrap(grid: ParticleGrid, i: int, axis: int):
     """Cell coordinate `i` of axis `axis` wrapped into [0, shape[axis])."""
     n = grid.shape[0][axis]
+    if i >= 0 and i < n:
+        return i  # (inside the grid's box, the common case: no integer division)
     r = i % n
     if r < 0:
         r += n
