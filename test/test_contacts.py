@@ -364,3 +364,92 @@ def test_pieces_far_apart_flag_only_the_particles_near_another_piece(seed, monke
     has_other = (np.where(other, d, np.inf) < bound[:, None]).any(axis=1)
     assert near.any() and not (near & ~has_other).any(), f"{int((near & ~has_other).sum())} flagged far from any piece"
     assert (~near).sum() > n // 5, "the particles far from another piece must not take part"
+
+
+@pytest.mark.parametrize("seed, wrapped", [(5, False), (6, False), (7, True)])
+def test_one_body_broad_phase_finds_every_pair_of_pieces(seed, wrapped, monkeypatch):
+    """A single body (the broad phase of pieces only, `flag_piece_particles`: the particles of
+    the cells beside another fragment) cut in three fragments by two random planes and squeezed
+    by 10 %, so its pieces press on each other; with `wrapped`, one fragment moved 20 cell
+    widths away in a grid of 16 cells a side (it wraps onto the others' cells). Brute force
+    agrees on every pair, and (without wrapping) every flagged particle has a particle of
+    another fragment within the cells its reach overlaps (the inside of each piece takes no
+    part)."""
+    if wrapped:
+        monkeypatch.setattr(particle_grid, "CELLS_PER_PARTICLE", 1)  # (16**3 cells: the layout wraps)
+    rng = np.random.default_rng(seed)
+    sc = scene([box_body("block", (0.56, 0.4, 0.4), (0.0, 0.0, 0.0), seed)], substeps=1, gravity=(0, 0, 0))
+    params = scene_params(sc, overrides={"fracture.enabled": True, "fracture.toughness": 1e6})
+    sim = Simulation(sc, params)
+    stage = sim.solver.collisions
+    assert stage is not None and len(sim.model.body_radius) == 1
+    n = sim.particle_count
+    x = sim.positions().astype(np.float64)
+    c = x.mean(0)
+    fragment = ((x - c) @ rng.normal(size=3) > 0).astype(np.int32)
+    fragment += 2 * ((x - c - rng.uniform(-0.05, 0.05, 3)) @ rng.normal(size=3) > 0).astype(np.int32)
+    assert np.unique(fragment).size >= 3
+    set_state(sim, fragment, np.zeros((n, 3), np.float32), squeeze=0.9)
+    width = stage.cell_width()
+    if wrapped:
+        q = sim.state.particle_q.numpy()
+        moved = np.flatnonzero(fragment == fragment.max())
+        q[moved] += (20 * width, 0.0, 0.0)
+        sim.state.particle_q.assign(q)
+    i, j, fragment, body = check_against_brute_force(sim, min_pairs=20)
+    if wrapped:  # (wrapped cells mix far copies: more candidates, never a missed pair)
+        assert stage.grid.dims[0] < 30  # (the grid could not span the box: it wrapped)
+        return
+    near = stage.particle_near.numpy()[:n] > 0
+    x = sim.positions().astype(np.float64)
+    r = sim.state.topology.particle_radius.numpy()[:n].astype(np.float64)
+    # (a cell of another fragment overlaps the box of half-side r + max_radius around the
+    # particle: that fragment's particle lies within the box widened by a cell per axis)
+    bound = np.sqrt(3.0) * (r + float(sim.model.max_particle_radius) + width)
+    d = np.linalg.norm(x[:, None] - x[None], axis=2)
+    has_other = (np.where(fragment[:, None] != fragment[None, :], d, np.inf) < bound[:, None]).any(axis=1)
+    assert near.any() and not (near & ~has_other).any(), f"{int((near & ~has_other).sum())} flagged far from any piece"
+    assert (~near).sum() > n // 10, "the particles inside the pieces must not take part"
+
+
+def test_mixed_cells_are_the_cells_with_another_fragment_around():
+    """`flag_mixed_cells` (each occupied cell against its 13 forward neighbours, marking both)
+    marks exactly the occupied cells whose 27 cells hold more than one fragment (a grid that
+    does not wrap), from random fragment layouts with crowded and lone cells."""
+    rng = np.random.default_rng(11)
+    n, width = 3000, 0.05
+    x = rng.uniform(-0.3, 0.3, size=(n, 3)).astype(np.float32)
+    x[:600] = rng.uniform(0.0, 0.049, size=(600, 3))  # (one crowded cell region)
+    fragment = (rng.random(n) < 0.02).astype(np.int32) * rng.integers(1, 5, n).astype(np.int32)
+    fragment[x[:, 0] > 0.2] = 7  # (a block of one other fragment)
+    body = np.zeros(n, np.int32)
+    k = kernels
+    builder = particle_grid.ParticleGridBuilder(n, "cpu", reach=1)
+    active = wp.array([n, 0, 0], dtype=int, device="cpu")
+    builder.build(wp.array(x, dtype=wp.vec3, device="cpu"), active, width)
+    g = builder.grid
+    cells = builder.cells
+    piece, bodies = wp.zeros(cells, dtype=wp.vec2i, device="cpu"), wp.zeros(cells, dtype=wp.vec2i, device="cpu")
+    homes = [wp.zeros(cells, dtype=wp.vec3i, device="cpu") for _ in range(2)]
+    mixed = wp.zeros(cells, dtype=int, device="cpu")
+    frag, bod = wp.array(fragment, dtype=int, device="cpu"), wp.array(body, dtype=int, device="cpu")
+    wp.launch(k.cell_pieces, dim=n, inputs=[g.used, g, frag, bod], outputs=[piece, bodies] + homes + [mixed], device="cpu")
+    wp.launch(k.flag_mixed_cells, dim=n, inputs=[g.used, g, piece], outputs=[mixed], device="cpu")
+    dims = np.asarray(builder.dims)
+    lower = g.lower.numpy()[0].astype(np.float64)
+    cell = np.floor((x.astype(np.float64) - lower) / width).astype(np.int64)
+    assert (cell >= 0).all() and (cell < dims).all()  # (no wrapping)
+    occupied = {}
+    for p, cc in enumerate(map(tuple, cell)):
+        occupied.setdefault(cc, set()).add(int(fragment[p]))
+    expected = {}
+    for cc in occupied:
+        around = set()
+        for off in np.ndindex(3, 3, 3):
+            around |= occupied.get(tuple(np.asarray(cc) + np.asarray(off) - 1), set())
+        expected[cc] = len(around) > 1
+    m = mixed.numpy()
+    got = {cc: bool(m[(cc[0] * dims[1] + cc[1]) * dims[2] + cc[2]]) for cc in occupied}
+    assert got == expected
+    assert 0 < sum(expected.values()) < len(expected)
+    assert int(g.used.numpy()[0]) == len(occupied)

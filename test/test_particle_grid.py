@@ -50,7 +50,7 @@ def test_grid_query_finds_what_brute_force_finds(device, extent):
     rng = np.random.default_rng(3)
     capacity, width = 3000, 0.1
     builder = ParticleGridBuilder(capacity, device)
-    for n in (2500, 1200):  # a rebuild with fewer particles leaves nothing stale
+    for n in (2500, 1200, 2900):  # a rebuild with fewer, then more particles leaves nothing stale
         x = rng.uniform(-extent / 2, extent / 2, size=(n, 3)).astype(np.float32)
         x[: n // 10] = x[n // 10: 2 * (n // 10)] + rng.normal(0, 0.01, size=(n // 10, 3))  # close pairs
         xs = wp.zeros(capacity, dtype=wp.vec3, device=device)
@@ -58,7 +58,9 @@ def test_grid_query_finds_what_brute_force_finds(device, extent):
         builder.build(xs, wp.array([n], dtype=int, device=device), width)  # the live count, on the device
         g = builder.grid
         count, particles = g.count.numpy(), g.particles.numpy()[:n]
-        assert count.sum() == n
+        assert count.sum() == n  # (every cell of the last build cleared: only this build's counts)
+        used = int(g.used.numpy()[0])
+        assert sorted(g.occupied.numpy()[:used]) == list(np.flatnonzero(count))  # (each occupied cell once)
         start = g.start.numpy()
         shape = np.asarray(builder.dims)
         assert np.prod(shape) <= builder.cells and (shape >= 16).all()

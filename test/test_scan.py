@@ -1,6 +1,7 @@
 """The exclusive scan of `kernels/scan.py` against NumPy's cumulative sum: every size class
 around the chunk boundaries, both methods, repeated scans on one scanner (the one-pass scan
-leaves its scratch zeroed for the next), a scan of a prefix, inside a captured graph."""
+leaves its scratch zeroed for the next), a scan of a prefix, of a live count held on the device,
+inside a captured graph."""
 
 import os
 import subprocess
@@ -60,6 +61,35 @@ def test_scan_of_a_prefix_leaves_the_rest(device):
         assert int(total.numpy()[0]) == int(v[:count].sum())
     with pytest.raises(ValueError, match="capacity"):
         Scanner(4, device).exclusive_scan(wp.zeros(5, dtype=int, device=device), out, total, 0)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_scan_of_a_live_count_follows_the_device_value(device):
+    """`live=(array, slot)`: the scan covers the first ``min(count, array[slot])`` elements, read
+    on the device when it runs, so one capture follows a count that changes between replays;
+    the rest of `out` is left as it was, the total is the live elements' sum."""
+    rng = np.random.default_rng(6)
+    n = 3 * SCAN_BLOCK + 9
+    for method in methods(device):
+        scanner = Scanner(n, device)
+        values = wp.zeros(n, dtype=int, device=device)
+        out = wp.zeros(n, dtype=int, device=device)
+        total = wp.zeros(2, dtype=int, device=device)
+        live = wp.zeros(3, dtype=int, device=device)
+        scanner.exclusive_scan(values, out, total, 1, live=(live, 2), method=method)  # (loads the module)
+        with wp.ScopedCapture(device=device) as capture:
+            scanner.exclusive_scan(values, out, total, 1, live=(live, 2), method=method)
+        for count in (0, 1, SCAN_BLOCK, SCAN_BLOCK + 1, 2 * SCAN_BLOCK + 7, n, n + 50):
+            v = rng.integers(0, 9, n).astype(np.int32)
+            values.assign(v)
+            out.fill_(-1)
+            live.assign(np.array([5, 5, count], np.int32))
+            wp.capture_launch(capture.graph)
+            m = min(count, n)
+            got = out.numpy()
+            np.testing.assert_array_equal(got[:m], expected(v[:m])[:m], err_msg=f"{method} live={count}")
+            assert (got[m:] == -1).all()
+            assert int(total.numpy()[1]) == int(v[:m].sum())
 
 
 @pytest.mark.parametrize("device", DEVICES)
