@@ -115,9 +115,12 @@ class CollisionStage:
     """Owns the particle grid and the buffers of the contact passes.
 
     Every substep with pieces apart: grid, cell fragment ranges, speed bound and the broad
-    phase over the particles (linear in them, no pair of clusters is compared); the contact
-    passes, cluster responses and impulses run only when it flagged a particle
-    (`conditional.run_if` on `near_any`, a conditional node inside the captured graph)."""
+    phase over the particles (linear in them, no pair of clusters is compared; with one body
+    over the particles of the cells beside another fragment); the contact passes, cluster
+    responses and impulses run only when it flagged a particle (`conditional.run_if` on
+    `near_any`, a conditional node inside the captured graph); with one body the impulse pass
+    between bodies and its effective masses are left out (pieces of one body are done in the
+    counting pass)."""
 
     def __init__(self, model):
         self.model = model
@@ -292,13 +295,14 @@ class CollisionStage:
                                    t.cluster_mass64, self.cluster_near, self.particle_near, self.contact_weight, x],
                            outputs=[self._cluster_load, self._cluster_com, self._cluster_inv_inertia,
                                     self._cluster_lever])
-        host_threads.launch(k.contact_mass, dim=N, device=m.device,
-                  inputs=[t.active, t.particle_offsets, t.particle_members, t.member_cluster, t.member_share,
-                          t.cluster_mass, state.particle_flags, self.particle_near, self.contact_weight,
-                          self._body_contact, x,
-                          self._cluster_load, self._cluster_com, self._cluster_inv_inertia, self._cluster_lever],
-                  outputs=[self._inv_mass, self._inv_mass_linear])
-        contact_pass(CONTACTS_IMPULSE)
+        if len(m.body_radius) > 1:  # (pieces of one body only: the counting pass did all their contacts)
+            host_threads.launch(k.contact_mass, dim=N, device=m.device,
+                                inputs=[t.active, t.particle_offsets, t.particle_members, t.member_cluster,
+                                        t.member_share, t.cluster_mass, state.particle_flags, self.particle_near,
+                                        self.contact_weight, self._body_contact, x, self._cluster_load,
+                                        self._cluster_com, self._cluster_inv_inertia, self._cluster_lever],
+                                outputs=[self._inv_mass, self._inv_mass_linear])
+            contact_pass(CONTACTS_IMPULSE)
         launch_per_cluster(k.cluster_contact_impulses, C, device=m.device,
                            inputs=[t.active, t.cluster_offsets, t.member_particle, t.member_mass, t.cluster_mass64,
                                    self.cluster_near, self.particle_near, self.contact_weight, x, self._dv, self._dx,
@@ -316,3 +320,4 @@ class CollisionStage:
                           state.particle_fragment, t.particle_radius, state.sim_time, h, pl.struct, friction,
                           restitution, int(g > 0.0 and len(m.body_radius) > 1)],
                   outputs=[x, v, self._support_next, self._ground_next])
+

@@ -10,8 +10,10 @@ substep of the stage (`collisions.CollisionStage` launches the kernels in this o
   body ids among its particles and of the copies of the wrapped cell they lie in
   (`cell_pieces`), and whether its 27 cells hold more than one fragment (`flag_mixed_cells`);
   a particle takes part only if a cell within its reach holds another body, or another
-  fragment (`flag_contact_particles`; a slow particle in an unmixed cell is done at once), so
-  a torn body pays only along its cracks and bodies apart pay for the broad phase alone;
+  fragment (`flag_contact_particles`; a slow particle in an unmixed cell is done at once; in a
+  scene of one body only the particles of the mixed cells are looked at, `flag_piece_particles`),
+  so a torn body pays only along its cracks and bodies apart pay for the broad phase alone (the
+  grid and the cell passes run over the particles and the occupied cells, never all cells);
 * reach and speculative contacts: particles i and j touch when ``|x_i - x_j| < d_ij``
   (``d_ij = r_i + r_j``, collision radii); particles of two bodies are also a *speculative*
   contact when apart but closing fast enough to touch within the substep h: gap
