@@ -429,12 +429,14 @@ def test_mixed_cells_are_the_cells_with_another_fragment_around():
     builder.build(wp.array(x, dtype=wp.vec3, device="cpu"), active, width)
     g = builder.grid
     cells = builder.cells
-    piece, bodies = wp.zeros(cells, dtype=wp.vec2i, device="cpu"), wp.zeros(cells, dtype=wp.vec2i, device="cpu")
-    homes = [wp.zeros(cells, dtype=wp.vec3i, device="cpu") for _ in range(2)]
-    mixed = wp.zeros(cells, dtype=int, device="cpu")
+    ranges = k.CellRanges()
+    for name, dtype in (("piece", wp.vec2i), ("body", wp.vec2i), ("home_min", wp.vec3i), ("home_max", wp.vec3i),
+                        ("mixed", int)):
+        setattr(ranges, name, wp.zeros(cells, dtype=dtype, device="cpu"))
     frag, bod = wp.array(fragment, dtype=int, device="cpu"), wp.array(body, dtype=int, device="cpu")
-    wp.launch(k.cell_pieces, dim=n, inputs=[g.used, g, frag, bod], outputs=[piece, bodies] + homes + [mixed], device="cpu")
-    wp.launch(k.flag_mixed_cells, dim=n, inputs=[g.used, g, piece], outputs=[mixed], device="cpu")
+    wp.launch(k.cell_pieces, dim=n, inputs=[g.used, g, frag, bod], outputs=[ranges], device="cpu")
+    wp.launch(k.flag_mixed_cells, dim=n, inputs=[g.used, g], outputs=[ranges], device="cpu")
+    mixed = ranges.mixed
     dims = np.asarray(builder.dims)
     lower = g.lower.numpy()[0].astype(np.float64)
     cell = np.floor((x.astype(np.float64) - lower) / width).astype(np.int64)

@@ -142,11 +142,10 @@ class CollisionStage:
         # follows them as they spread, within CELLS_PER_PARTICLE cells per particle)
         self.grid = ParticleGridBuilder(N, m.device, m.precision, reach=self._grid_reach())
         cells = self.grid.cells
-        self._cell_piece = wp.zeros(cells, dtype=wp.vec2i, device=m.device)  # (smallest, largest fragment id)
-        self._cell_body = wp.zeros(cells, dtype=wp.vec2i, device=m.device)  # (smallest, largest body)
-        self._cell_mixed = wp.zeros(cells, dtype=int, device=m.device)
-        self._cell_home_min = wp.zeros(cells, dtype=wp.vec3i, device=m.device)
-        self._cell_home_max = wp.zeros(cells, dtype=wp.vec3i, device=m.device)
+        self._cells = self.k.CellRanges()
+        for name, dtype in (("piece", wp.vec2i), ("body", wp.vec2i), ("home_min", wp.vec3i), ("home_max", wp.vec3i),
+                            ("mixed", int)):
+            setattr(self._cells, name, wp.zeros(cells, dtype=dtype, device=m.device))
         self._broad_near = wp.zeros(N, dtype=int, device=m.device)
         self._broad_level = wp.zeros(N, dtype=int, device=m.device)
         self._marks = wp.zeros((SPEED_LEVELS, N), dtype=int, device=m.device)
@@ -228,28 +227,26 @@ class CollisionStage:
         if bodies > 1:  # (with one body pieces only touch: no speed classes, no marks)
             host_threads.launch(k.mean_velocity, dim=[1], block_dim=SPEED_LANES, device=m.device,
                                 inputs=[t.active, v], outputs=[self._mean_velocity])
-        homes = [self._cell_home_min, self._cell_home_max]
+        cells = self._cells
         host_threads.launch(k.cell_pieces, dim=N, device=m.device, inputs=[g.used, g, state.particle_fragment, t.particle_body],
-                  outputs=[self._cell_piece, self._cell_body] + homes + [self._cell_mixed])
-        host_threads.launch(k.flag_mixed_cells, dim=N, device=m.device, inputs=[g.used, g, self._cell_piece],
-                            outputs=[self._cell_mixed])
+                            outputs=[cells])
+        host_threads.launch(k.flag_mixed_cells, dim=N, device=m.device, inputs=[g.used, g], outputs=[cells])
         slow = SLOW_GAP * 2.0 * max_radius / (2.0 * h)
         speeds = [slow, max_radius, h, margin]
         pieces = [t.particle_radius, state.particle_fragment, t.particle_body]
-        cells = [self._cell_piece, self._cell_body, self._cell_mixed] + homes
         if bodies < 2:  # (pieces only touch: the particles of the marked cells, no speed classes)
             self.particle_near.zero_()
             host_threads.launch(k.flag_piece_particles, dim=N, device=m.device,
-                                inputs=[g.used, g] + pieces + cells + [max_radius],
+                                inputs=[g.used, g] + pieces + [cells, max_radius],
                                 outputs=[self.particle_near, self._reach, self.near_any])
         else:
             host_threads.launch(k.flag_contact_particles, dim=N, device=m.device,
-                                inputs=[t.active, g, x, v] + pieces + cells + [self._mean_velocity] + speeds,
+                                inputs=[t.active, g, x, v] + pieces + [cells, self._mean_velocity] + speeds,
                                 outputs=[self._broad_near, self._broad_level])
             self._marks.zero_()
             host_threads.launch(k.mark_fast_partners, dim=N, device=m.device,
-                                inputs=[t.active, g, x, v] + pieces + [self._cell_piece, self._broad_near,
-                                                                     self._broad_level] + speeds,
+                                inputs=[t.active, g, x, v] + pieces + [cells, self._broad_near, self._broad_level]
+                                + speeds,
                                 outputs=[self._marks])
             host_threads.launch(k.merge_marks, dim=N, device=m.device,
                                 inputs=[t.active, t.particle_radius, self._broad_near, self._broad_level,

@@ -72,7 +72,7 @@ substep of the stage (`collisions.CollisionStage` launches the kernels in this o
 
 Threads: every kernel writes only its own index (particle, cell or cluster), except the
 "anything there" outputs that every writer gives the same value (`near_any`, `capped`,
-`cluster_near`, `particle_hit`, `marks`, `cell_mixed` in `flag_mixed_cells`: 1; `support_next`: the current time), and
+`cluster_near`, `particle_hit`, `marks`, ``cells.mixed`` in `flag_mixed_cells`: 1; `support_next`: the current time), and
 `mean_velocity`, one block that must run as one thread on the CPU.
 """
 
@@ -90,16 +90,30 @@ from .tables import PlaneTable
 #: the velocity impulses (which need every particle's count: the effective masses).
 CONTACTS_COUNT = wp.constant(0)
 CONTACTS_IMPULSE = wp.constant(1)
+@wp.struct
+class CellRanges:
+    """What the broad phase keeps per cell of the grid [cells] (written for the occupied cells
+    of the last build; a reader tests ``grid.count``): `piece` the smallest and largest
+    fragment id among its particles, `body` the same for their body index, `home_min` /
+    `home_max` the range of unwrapped coordinates of the copies of the wrapped cell they lie in
+    (per axis), `mixed` 1 where its 27 cells may hold more than one fragment."""
+
+    piece: wp.array(dtype=wp.vec2i)
+    body: wp.array(dtype=wp.vec2i)
+    home_min: wp.array(dtype=wp.vec3i)
+    home_max: wp.array(dtype=wp.vec3i)
+    mixed: wp.array(dtype=int)
+
+
 @wp.func
-def cell_counts(grid: ParticleGrid, key: int, home: wp.vec3i, cell_home_min: wp.array(dtype=wp.vec3i),
-                cell_home_max: wp.array(dtype=wp.vec3i)):
+def cell_counts(grid: ParticleGrid, key: int, home: wp.vec3i, cells: CellRanges):
     """Whether the cell `key`, looked at as its copy with unwrapped coordinates `home`, may
     hold particles there: occupied, and `home` within the range of its particles' copies
     (exact for one or two copies per axis)."""
     if grid.count[key] == 0:
         return False
-    lo = cell_home_min[key]
-    hi = cell_home_max[key]
+    lo = cells.home_min[key]
+    hi = cells.home_max[key]
     return (home[0] >= lo[0] and home[0] <= hi[0] and home[1] >= lo[1] and home[1] <= hi[1]
             and home[2] >= lo[2] and home[2] <= hi[2])
 
@@ -141,19 +155,15 @@ def cell_pieces(
     particle_fragment: wp.array(dtype=int),
     particle_body: wp.array(dtype=int),
     # outputs
-    cell_piece: wp.array(dtype=wp.vec2i),
-    cell_body: wp.array(dtype=wp.vec2i),
-    cell_home_min: wp.array(dtype=wp.vec3i),
-    cell_home_max: wp.array(dtype=wp.vec3i),
-    cell_mixed: wp.array(dtype=int),
+    cells: CellRanges,
 ):
-    """Smallest and largest fragment id and body index among the particles of every occupied
-    cell [cells], and the range of unwrapped coordinates of the copies of the wrapped cell
-    its particles lie in (`cell_home_min`, `cell_home_max`, per axis: the broad phase skips a
-    cell looked at as a copy outside that range, so pieces a grid period apart do not count
-    as near) (cells left empty by the last build keep stale values: readers test ``grid.count``),
-    and `cell_mixed` 1 for a cell of several fragments, else 0 (`flag_mixed_cells` completes
-    it). One thread per occupied cell (``grid.occupied``)."""
+    """`CellRanges` of every occupied cell: the smallest and largest fragment id and body index
+    among its particles, and the range of unwrapped coordinates of the copies of the wrapped
+    cell its particles lie in (`home_min`, `home_max`, per axis: the broad phase skips a cell
+    looked at as a copy outside that range, so pieces a grid period apart do not count as near)
+    (cells left empty by the last build keep stale values: readers test ``grid.count``), and
+    `mixed` 1 for a cell of several fragments, else 0 (`flag_mixed_cells` completes it). One
+    thread per occupied cell (``grid.occupied``)."""
     c = wp.tid()
     if c >= used[0]:
         return
@@ -188,14 +198,14 @@ def cell_pieces(
             home_lo = wp.vec3i(wp.min(home_lo[0], at[0]), wp.min(home_lo[1], at[1]), wp.min(home_lo[2], at[2]))
             home_hi = wp.vec3i(wp.max(home_hi[0], at[0]), wp.max(home_hi[1], at[1]), wp.max(home_hi[2], at[2]))
         s += 1
-    cell_home_min[key] = home_lo
-    cell_home_max[key] = home_hi
-    cell_piece[key] = wp.vec2i(lo, hi)
-    cell_body[key] = wp.vec2i(blo, bhi)
+    cells.home_min[key] = home_lo
+    cells.home_max[key] = home_hi
+    cells.piece[key] = wp.vec2i(lo, hi)
+    cells.body[key] = wp.vec2i(blo, bhi)
     several = int(0)
     if lo < hi:
         several = 1
-    cell_mixed[key] = several
+    cells.mixed[key] = several
 
 
 @wp.kernel
@@ -251,11 +261,10 @@ def speculative_reach(level: int, slow: float, h: float, margin: float):
 def flag_mixed_cells(
     used: wp.array(dtype=int),
     grid: ParticleGrid,
-    cell_piece: wp.array(dtype=wp.vec2i),
-    # output
-    cell_mixed: wp.array(dtype=int),
+    # in and out
+    cells: CellRanges,
 ):
-    """1 in `cell_mixed` for every occupied cell whose 27 cells (itself and its neighbours) may
+    """1 in ``cells.mixed`` for every occupied cell whose 27 cells (itself and its neighbours) may
     hold more than one fragment (bodies are fragments too): a slow particle, whose reach stays
     within one cell width, in a cell left 0 cannot touch another piece. `cell_pieces` wrote 1
     for the cells of several fragments and 0 for the others; here every occupied cell compares
@@ -269,7 +278,7 @@ def flag_mixed_cells(
         return
     key = grid.occupied[t]
     n = grid.shape[0]
-    own = cell_piece[key]
+    own = cells.piece[key]
     w2 = key % n[2]
     w1 = (key / n[2]) % n[1]
     w0 = key / (n[2] * n[1])
@@ -287,22 +296,22 @@ def flag_mixed_cells(
             if a == 0 and b == 1:
                 # (0, 0, +1) only; (0, +1, *) follows
                 other = cell_index(grid, wa, wb, wrap_step(grid, w2, 1, 2))
-                there = cell_piece[other]
+                there = cells.piece[other]
                 if (there[0] != own[0] or there[1] != own[1]) and grid.count[other] > 0:
                     mixed = 1
-                    cell_mixed[other] = 1
+                    cells.mixed[other] = 1
                 continue
             wc = wrap_step(grid, w2, n[2] - 1, 2)
             row = cell_index(grid, wa, wb, 0)
             for _c in range(3):
                 other = row + wc
-                there = cell_piece[other]
+                there = cells.piece[other]
                 if (there[0] != own[0] or there[1] != own[1]) and grid.count[other] > 0:
                     mixed = 1
-                    cell_mixed[other] = 1
+                    cells.mixed[other] = 1
                 wc = wrap_step(grid, wc, 1, 2)
     if mixed != 0:
-        cell_mixed[key] = 1
+        cells.mixed[key] = 1
 
 
 @wp.func
@@ -325,10 +334,7 @@ def search_cells(
     r: float,
     rp: float,
     piece_decides: int,
-    cell_piece: wp.array(dtype=wp.vec2i),
-    cell_body: wp.array(dtype=wp.vec2i),
-    cell_home_min: wp.array(dtype=wp.vec3i),
-    cell_home_max: wp.array(dtype=wp.vec3i),
+    cells: CellRanges,
 ):
     """The broad phase's walk over the cells around a particle at xi [m] of fragment fi and
     body bi: (1 if a cell within `r` [m] holds another body, 1 if one within `rp` [m] holds
@@ -349,15 +355,15 @@ def search_cells(
             c = int(0)
             while c <= hi[2] - lo[2]:
                 key = cell_index(grid, wa, wb, wc)
-                if cell_counts(grid, key, wp.vec3i(lo[0] + a, lo[1] + b, lo[2] + c), cell_home_min, cell_home_max):
+                if cell_counts(grid, key, wp.vec3i(lo[0] + a, lo[1] + b, lo[2] + c), cells):
                     gap2 = float(0.0)  # (a box of at most 3 cells a side: every cell counts)
                     if prune:
                         gap2 = cell_gap2(grid, xi, lo[0] + a, lo[1] + b, lo[2] + c)
-                    cb = cell_body[key]
+                    cb = cells.body[key]
                     if gap2 < r * r and (cb[0] != bi or cb[1] != bi):
                         body = 1
                         break
-                    cp = cell_piece[key]
+                    cp = cells.piece[key]
                     if piece == 0 and gap2 < rp * rp and (cp[0] != fi or cp[1] != fi):
                         piece = 1
                         if piece_decides != 0:
@@ -380,11 +386,7 @@ def flag_contact_particles(
     particle_radius: wp.array(dtype=float),
     particle_fragment: wp.array(dtype=int),
     particle_body: wp.array(dtype=int),
-    cell_piece: wp.array(dtype=wp.vec2i),
-    cell_body: wp.array(dtype=wp.vec2i),
-    cell_mixed: wp.array(dtype=int),
-    cell_home_min: wp.array(dtype=wp.vec3i),
-    cell_home_max: wp.array(dtype=wp.vec3i),
+    cells: CellRanges,
     velocity: wp.array(dtype=wp.vec3),
     slow: float,
     max_radius: float,
@@ -406,13 +408,13 @@ def flag_contact_particles(
     if i >= active[PARTICLES]:
         return
     level = speed_level(wp.length(v[i] - velocity[0]), slow)
-    if level <= 0 and cell_mixed[grid.keys[i]] == 0:
+    if level <= 0 and cells.mixed[grid.keys[i]] == 0:
         broad_near[i] = 0  # slow, and one piece all around (`flag_mixed_cells`)
         broad_level[i] = -1
         return
     base = particle_radius[i] + max_radius
     found = search_cells(grid, x[i], particle_fragment[i], particle_body[i], base + speculative_reach(level, slow, h, margin),
-                         base, 0, cell_piece, cell_body, cell_home_min, cell_home_max)
+                         base, 0, cells)
     near = int(0)
     if found[0] != 0 or found[1] != 0:
         near = 1
@@ -429,11 +431,7 @@ def flag_piece_particles(
     particle_radius: wp.array(dtype=float),
     particle_fragment: wp.array(dtype=int),
     particle_body: wp.array(dtype=int),
-    cell_piece: wp.array(dtype=wp.vec2i),
-    cell_body: wp.array(dtype=wp.vec2i),
-    cell_mixed: wp.array(dtype=int),
-    cell_home_min: wp.array(dtype=wp.vec3i),
-    cell_home_max: wp.array(dtype=wp.vec3i),
+    cells: CellRanges,
     max_radius: float,
     # outputs
     particle_near: wp.array(dtype=int),
@@ -450,15 +448,14 @@ def flag_piece_particles(
     if t >= used[0]:
         return
     key = grid.occupied[t]
-    if cell_mixed[key] == 0:
+    if cells.mixed[key] == 0:
         return
     s = grid.start[key]
     end = s + grid.count[key]
     while s < end:
         i = grid.particles[s]
         base = particle_radius[i] + max_radius
-        found = search_cells(grid, grid.positions[s], particle_fragment[i], particle_body[i], base, base, 1,
-                             cell_piece, cell_body, cell_home_min, cell_home_max)
+        found = search_cells(grid, grid.positions[s], particle_fragment[i], particle_body[i], base, base, 1, cells)
         if found[1] != 0:
             particle_near[i] = 1
             particle_reach[i] = base
@@ -475,7 +472,7 @@ def mark_fast_partners(
     particle_radius: wp.array(dtype=float),
     particle_fragment: wp.array(dtype=int),
     particle_body: wp.array(dtype=int),
-    cell_piece: wp.array(dtype=wp.vec2i),
+    cells: CellRanges,
     broad_near: wp.array(dtype=int),
     broad_level: wp.array(dtype=int),
     slow: float,
@@ -512,7 +509,7 @@ def mark_fast_partners(
                 key = cell_index(grid, wa, wb, wc)
                 k = grid.start[key]
                 end = k + grid.count[key]
-                if end > k and ((cell_piece[key][0] == fi and cell_piece[key][1] == fi)
+                if end > k and ((cells.piece[key][0] == fi and cells.piece[key][1] == fi)
                                 or cell_gap2(grid, xi, lo[0] + a, lo[1] + b, lo[2] + c) >= r * r):
                     end = k  # only its own fragment there, or out of reach
                 while k < end:
