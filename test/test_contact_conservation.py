@@ -51,7 +51,7 @@ def test_a_contact_pass_conserves_momentum_and_angular_momentum(device, friction
     capped = []
     for _ in range(4):
         m, x0, v0 = host(sim)
-        solver.collisions.run(solver, state, 1.0 / 60.0)
+        solver.collisions.run(solver, state)
         capped.append(int(solver.collisions.capped.numpy()[0]))
         _, _, v1 = host(sim)
         dv = v1 - v0

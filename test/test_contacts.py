@@ -205,7 +205,7 @@ def check_against_brute_force(sim, min_pairs):
     h = sim.params.solver_dt / sim.params.solver_substeps
     stage = sim.solver.collisions
     x, v = sim.positions().astype(np.float64), sim.velocities().astype(np.float64)
-    stage.run(sim.solver, sim.state, h)
+    stage.run(sim.solver, sim.state)
     near = stage.particle_near.numpy()[:n] > 0
     weight = stage.contact_weight.numpy()[:n]
     reach = stage._reach.numpy()[:n].astype(np.float64)
@@ -345,7 +345,7 @@ def test_pieces_far_apart_flag_only_the_particles_near_another_piece(seed, monke
     fragment[third] += ((x[third] - x[third].mean(0)) @ rng.normal(size=3) > 0).astype(np.int32)
     set_state(sim, fragment, np.zeros((n, 3), np.float32))
     width = stage.cell_width()
-    stage.run(sim.solver, sim.state, sim.params.solver_dt)
+    stage.run(sim.solver, sim.state)
     before = stage.grid.dims  # (the three boxes side by side)
     q = sim.state.particle_q.numpy()
     q[third] += (32 * width, 0.0, 0.0)  # (two periods of 16 cells)

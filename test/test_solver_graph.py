@@ -102,7 +102,9 @@ def test_capture_waits_until_nothing_changes():
 LIVE_CHANGES = {"material.stiffness": 0.35, "material.damping": 0.12, "material.max_stretch": 0.04,
                 "material.yield": 0.02, "material.flow_rate": 0.9, "material.hardening": 0.3,
                 "material.rate_step": 1.0 / 90.0, "fracture.toughness": 0.03, "fracture.toughness_boost": 3.0,
-                "fracture.toughness_falloff": 20.0, "fracture.delay_repeated": False, "solver.relaxation": 0.6}
+                "fracture.toughness_falloff": 20.0, "fracture.delay_repeated": False, "solver.relaxation": 0.6,
+                "solver.dt": 1.0 / 90.0, "solver.gravity": (0.0, -4.0, 1.0), "contact.friction": 0.1,
+                "contact.restitution": 0.4}
 
 
 @pytest.mark.parametrize("device", DEVICES)

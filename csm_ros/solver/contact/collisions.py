@@ -201,21 +201,22 @@ class CollisionStage:
         if self._dv.shape[0] != m.particle_capacity or self.cluster_near.shape[0] != m.cluster_capacity:
             self._allocate()
 
-    def run(self, solver, state, h: float, pieces_apart: wp.array | None = None, h_vel: float | None = None) -> None:
-        """One substep (h [s]) of broad phase and (where pieces came near) contacts. `pieces_apart`:
-        int [1] device flag, 0 while the state is a single piece (then nothing runs); None:
-        always look. `h_vel` [s]: the time an overlap push turns into velocity over (default h;
-        longer in the first substep after a longer one, see `Solver`)."""
+    def run(self, solver, state, pieces_apart: wp.array | None = None, first: bool = True) -> None:
+        """One substep of broad phase and (where pieces came near) contacts; h, gravity and the
+        contact coefficients come from the solver's step row (`kernels/step_row.py`).
+        `pieces_apart`: int [1] device flag, 0 while the state is a single piece (then nothing
+        runs); None: always look. `first`: the step's first substep (whose overlap pushes turn
+        into velocity over a longer substep before it, `step_row.substep_inv_h_vel`)."""
         max_radius = float(self.model.max_particle_radius)
         if max_radius <= 0.0:
             return
         self.near_any.zero_()
         if pieces_apart is None:
-            self._look(solver, state, h, h_vel or h, max_radius)
+            self._look(solver, state, first, max_radius)
         else:
-            run_if(pieces_apart, lambda: self._look(solver, state, h, h_vel or h, max_radius))
+            run_if(pieces_apart, lambda: self._look(solver, state, first, max_radius))
 
-    def _look(self, solver, state, h: float, h_vel: float, max_radius: float) -> None:
+    def _look(self, solver, state, first: bool, max_radius: float) -> None:
         """Grid, cell fragment ranges, speed bound and the broad phase; contacts if it flagged any."""
         m, t, k = self.model, state.topology, self.k
         N = m.particle_capacity
@@ -231,8 +232,7 @@ class CollisionStage:
         host_threads.launch(k.cell_pieces, dim=N, device=m.device, inputs=[g.used, g, state.particle_fragment, t.particle_body],
                             outputs=[cells])
         host_threads.launch(k.flag_mixed_cells, dim=N, device=m.device, inputs=[g.used, g], outputs=[cells])
-        slow = SLOW_GAP * 2.0 * max_radius / (2.0 * h)
-        speeds = [slow, max_radius, h, margin]
+        speeds = [solver.device_params.step, SLOW_GAP, max_radius, margin]
         pieces = [t.particle_radius, state.particle_fragment, t.particle_body]
         if bodies < 2:  # (pieces only touch: the particles of the marked cells, no speed classes)
             self.particle_near.zero_()
@@ -252,21 +252,18 @@ class CollisionStage:
                                 inputs=[t.active, t.particle_radius, self._broad_near, self._broad_level,
                                         self._marks] + speeds,
                                 outputs=[self.particle_near, self._reach, self.near_any])
-        run_if(self.near_any, lambda: self._contacts(solver, state, h, h_vel, max_radius, margin))
+        run_if(self.near_any, lambda: self._contacts(solver, state, first, max_radius, margin))
 
-    def _contacts(self, solver, state, h: float, h_vel: float, max_radius: float, margin: float) -> None:
+    def _contacts(self, solver, state, first: bool, max_radius: float, margin: float) -> None:
         """Contact counts and pushes, effective masses, impulses and their rigid responses."""
-        m, t, p, pl, k = self.model, state.topology, solver.params, solver.tables.planes, self.k
+        m, t, pl, k = self.model, state.topology, solver.tables.planes, self.k
         N, C = m.capacities[:2]
         x, v = state.particle_q, state.particle_qd
-        friction, restitution = float(p.contact_friction), float(p.contact_restitution)
+        step = solver.device_params.step
         self.capped.zero_()
         self.cluster_near.zero_()
         wp.copy(self.fragment_support, self._support_next)
         wp.copy(self.fragment_ground, self._ground_next)
-        gravity = np.asarray(p.solver_gravity, np.float64)
-        g = float(np.linalg.norm(gravity))
-        up = m.precision.vec3(*(-gravity / g if g > 0.0 else np.zeros(3)))
 
         def contact_pass(mode: int) -> None:
             host_threads.launch(k.collide_particles, dim=[N], block_dim=CONTACT_LANES, device=m.device,
@@ -274,10 +271,9 @@ class CollisionStage:
                                     t.particle_mass, state.particle_fragment, t.particle_body, state.particle_flags,
                                     self.particle_near, self._inv_mass, self._inv_mass_linear, self._reach,
                                     self.fragment_support, self.fragment_ground, state.sim_time, SUPPORT_MEMORY,
-                                    REST_SUBSTEPS * g * h, up,
-                                    max_radius,
-                                    SELF_CONTACT_REST_GAP, PIECE_CONTACT_SCALE, friction, restitution, h,
-                                    1.0 / h_vel, margin, MAX_PUSH, SEPARATION, SHIFT, REST_DEPTH, OWN_SHARE, mode],
+                                    REST_SUBSTEPS, max_radius, SELF_CONTACT_REST_GAP, PIECE_CONTACT_SCALE, step,
+                                    int(first), solver._last_inv_h, margin, MAX_PUSH, SEPARATION, SHIFT, REST_DEPTH,
+                                    OWN_SHARE, mode],
                             outputs=[self.contact_weight, self._body_contact, self._dv, self._dx, self._dv_own, self._dx_own,
                                      self.capped,
                                      self._support_next])
@@ -314,7 +310,7 @@ class CollisionStage:
                           self._hit, self.particle_near, self.contact_weight, self._dv_own, self._dx_own,
                           self.cluster_near, self._cluster_dv, self._cluster_dw,
                           self._cluster_dx, self._cluster_dtheta, self._cluster_com, state.particle_flags,
-                          state.particle_fragment, t.particle_radius, state.sim_time, h, pl.struct, friction,
-                          restitution, int(g > 0.0 and len(m.body_radius) > 1)],
+                          state.particle_fragment, t.particle_radius, state.sim_time, step, pl.struct,
+                          int(len(m.body_radius) > 1)],
                   outputs=[x, v, self._support_next, self._ground_next])
 

@@ -31,7 +31,7 @@ from csm_ros.spec.params import PARAM_SPECS, fracture_enabled, plasticity_enable
 LIVE = frozenset(
     {f"material.{k}" for k in ("stiffness", "damping", "rate_step", "max_stretch", "yield", "flow_rate", "hardening")}
     | {"fracture.toughness", "fracture.toughness_boost", "fracture.toughness_falloff", "fracture.delay_repeated",
-       "solver.relaxation",
+       "solver.relaxation", "solver.dt", "solver.gravity", "contact.friction", "contact.restitution",
        "solver.realtime_factor", "solver.checkpoint_interval", "projectile.radius", "projectile.lifetime",
        "projectile.momentum_scale", "impulse.radius"}
     | {spec.name for spec in PARAM_SPECS if spec.name.split(".")[0] in ("output", "camera", "commands", "colliders",

@@ -84,6 +84,7 @@ from .particle_grid import ParticleGrid, cell_index, cell_key, cell_of, wrap, wr
 from .profile import CSM
 from .reductions import block_max, block_sum
 from .shape_matching import cluster_mean
+from .step_row import FRICTION, RESTITUTION, SUB_H, StepRow, row_gravity, substep_inv_h_vel
 from .tables import PlaneTable
 
 #: `collide_particles` modes: count the contacts of every particle and push the positions, then
@@ -388,9 +389,9 @@ def flag_contact_particles(
     particle_body: wp.array(dtype=int),
     cells: CellRanges,
     velocity: wp.array(dtype=wp.vec3),
-    slow: float,
+    step: wp.array(dtype=StepRow),
+    slow_gap: float,
     max_radius: float,
-    h: float,
     margin: float,
     # outputs
     broad_near: wp.array(dtype=int),
@@ -407,6 +408,8 @@ def flag_contact_particles(
     i = wp.tid()
     if i >= active[PARTICLES]:
         return
+    h = step[0][SUB_H]
+    slow = slow_gap * 2.0 * max_radius / (2.0 * h)  # [m/s] (`speed_level`)
     level = speed_level(wp.length(v[i] - velocity[0]), slow)
     if level <= 0 and cells.mixed[grid.keys[i]] == 0:
         broad_near[i] = 0  # slow, and one piece all around (`flag_mixed_cells`)
@@ -475,9 +478,9 @@ def mark_fast_partners(
     cells: CellRanges,
     broad_near: wp.array(dtype=int),
     broad_level: wp.array(dtype=int),
-    slow: float,
+    step: wp.array(dtype=StepRow),
+    slow_gap: float,
     max_radius: float,
-    h: float,
     margin: float,
     # output
     marks: wp.array2d(dtype=int),
@@ -493,6 +496,8 @@ def mark_fast_partners(
     level = broad_level[i]
     if level <= 0:
         return
+    h = step[0][SUB_H]
+    slow = slow_gap * 2.0 * max_radius / (2.0 * h)  # [m/s] (`speed_level`)
     xi = x[i]
     fi = particle_fragment[i]
     bi = particle_body[i]
@@ -532,9 +537,9 @@ def merge_marks(
     broad_near: wp.array(dtype=int),
     broad_level: wp.array(dtype=int),
     marks: wp.array2d(dtype=int),
-    slow: float,
+    step: wp.array(dtype=StepRow),
+    slow_gap: float,
     max_radius: float,
-    h: float,
     margin: float,
     # outputs
     particle_near: wp.array(dtype=int),
@@ -548,6 +553,8 @@ def merge_marks(
     i = wp.tid()
     if i >= active[PARTICLES]:
         return
+    h = step[0][SUB_H]
+    slow = slow_gap * 2.0 * max_radius / (2.0 * h)  # [m/s] (`speed_level`)
     near = broad_near[i]
     level = int(-1)
     if near != 0:
@@ -597,15 +604,13 @@ def collide_particles(
     fragment_ground: wp.array(dtype=float),
     sim_time: wp.array(dtype=float),
     support_memory: float,
-    rest_speed: float,
-    up: wp.vec3,
+    rest_substeps: float,
     max_radius: float,
     self_gap: float,
     piece_scale: float,
-    friction: float,
-    restitution: float,
-    h: float,
-    inv_h_vel: float,
+    step: wp.array(dtype=StepRow),
+    first: int,
+    last_inv_h: wp.array(dtype=float),
     margin: float,
     max_push: float,
     separation: float,
@@ -638,12 +643,28 @@ def collide_particles(
 
     One block per particle (`CONTACT_LANES` lanes on CUDA): the lanes share the grid cells
     around it and their sums are reduced block-wide (a thread walking all the cells alone
-    leaves the GPU waiting on memory); on the CPU one lane walks them in order."""
+    leaves the GPU waiting on memory); on the CPU one lane walks them in order.
+
+    From the step row: h, friction, restitution, the velocity length of the substep
+    (`step_row.substep_inv_h_vel`; `first`: the step's first substep), gravity: `up` (against it) and
+    the resting speed ``rest_substeps g h`` (an approach slower than what gravity adds in that
+    many substeps rests)."""
     i, lane = wp.tid()
     if i >= active[PARTICLES]:
         return
     if particle_near[i] == 0:
         return
+    row = step[0]
+    h = row[SUB_H]
+    friction = row[FRICTION]
+    restitution = row[RESTITUTION]
+    inv_h_vel = substep_inv_h_vel(row, first, last_inv_h)
+    gravity = row_gravity(row)
+    g = wp.length(gravity)
+    up = wp.vec3(0.0)
+    if g > 0.0:
+        up = -gravity / g
+    rest_speed = rest_substeps * g * h
     if mode == CONTACTS_IMPULSE and body_contact[i] == 0:
         return  # (no contact with another body: the counting pass did the pieces)
     xi = x[i]
@@ -1116,11 +1137,9 @@ def apply_contact_impulses(
     particle_fragment: wp.array(dtype=int),
     particle_radius: wp.array(dtype=float),
     sim_time: wp.array(dtype=float),
-    h: float,
+    step: wp.array(dtype=StepRow),
     planes: PlaneTable,
-    friction: float,
-    restitution: float,
-    support: int,
+    several_bodies: int,
     # state (in/out) and outputs
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
@@ -1136,12 +1155,19 @@ def apply_contact_impulses(
     momentum (the centre is the effective-mass centre). Then the planes again (at sim_time + h).
     A particle with contacts with pieces of its own body adds the change it keeps (`dv_own`,
     `dx_own`); particles in no cluster with contacts (`particle_hit` 0) are left as they are.
-    With `support` (gravity and several bodies), every particle on a plane (or kinematic)
-    stamps the time into its fragment's `support_next` and `ground_next` (shock propagation,
-    `collide_particles`)."""
+    With gravity and `several_bodies` (shock propagation, `collide_particles`), every particle
+    on a plane (or kinematic) stamps the time into its fragment's `support_next` and
+    `ground_next`. h, friction, restitution and gravity from the step row."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
+    row = step[0]
+    h = row[SUB_H]
+    friction = row[FRICTION]
+    restitution = row[RESTITUTION]
+    support = int(0)
+    if several_bodies != 0 and wp.length_sq(row_gravity(row)) > 0.0:
+        support = 1
     flags = particle_flags[p]
     if support != 0:
         if (flags & 1) != 0 or on_plane(x[p], particle_radius[p], sim_time[0] + h, planes) != 0:

@@ -5,7 +5,7 @@ import warp as wp
 from .active import CLUSTERS, PARTICLES
 from .contact import cylinder_contacts, plane_contacts
 from .profile import REFERENCE_2016
-from .step_row import FRICTION, INV_H, RESTITUTION, SUB_H, StepRow, inv_h_vel
+from .step_row import FRICTION, INV_H, RESTITUTION, SUB_H, StepRow, substep_inv_h_vel
 from .tables import CylinderTable, PlaneTable
 
 
@@ -30,7 +30,7 @@ def finish_substep(
     (x - x_old)/h without its float32 round-off; then planes (at the end-of-substep time;
     profile reference_2016: at the start-of-step time, as its grips) and cylinders, see
     `kernels/contact.py`. h, friction and restitution from the step row; `first`: the step's
-    first substep (`step_row.inv_h_vel`)."""
+    first substep (`step_row.substep_inv_h_vel`)."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
@@ -38,7 +38,7 @@ def finish_substep(
     friction = row[FRICTION]
     restitution = row[RESTITUTION]
     xp = x_src[p]
-    vp = v[p] + x_correction[p] * inv_h_vel(row, first, last_inv_h)
+    vp = v[p] + x_correction[p] * substep_inv_h_vel(row, first, last_inv_h)
     time = sim_time[0] + row[SUB_H]
     if profile == REFERENCE_2016:
         time = sim_time[0]
@@ -67,6 +67,6 @@ def commit_plastic(
 @wp.kernel
 def advance_time(sim_time: wp.array(dtype=float), step: wp.array(dtype=StepRow), last_inv_h: wp.array(dtype=float)):
     """The device clock [s] (one thread): sim_time[0] += h; last_inv_h[0] = 1 / h [1/s] (what
-    the next step's first substep compares with, `step_row.inv_h_vel`)."""
+    the next step's first substep compares with, `step_row.substep_inv_h_vel`)."""
     sim_time[0] = sim_time[0] + step[0][SUB_H]
     last_inv_h[0] = step[0][INV_H]

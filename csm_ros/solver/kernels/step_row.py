@@ -18,7 +18,7 @@ StepRow = wp.types.vector(length=13, dtype=float)
 
 
 @wp.func
-def inv_h_vel(row: StepRow, first: int, last_inv_h: wp.array(dtype=float)):
+def substep_inv_h_vel(row: StepRow, first: int, last_inv_h: wp.array(dtype=float)):
     """1 / the length [1/s] position corrections of a substep are divided by to give velocity:
     1 / h, except in the first substep of a step after a longer substep (a shorter dt), whose
     corrections built up over the longer one: 1 / that length (`last_inv_h`, written by

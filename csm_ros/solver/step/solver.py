@@ -143,12 +143,11 @@ class Solver:
         self._control_version = None  # (id of the Control, its version) last uploaded
         self._control = Control()  # the Control of the last step (`step` without one reuses it)
         self._toughness_dirty = False  # set when the grips differ from those of state.toughness_key
-        self._last_substep = None  # length of the last substep run [s] (the contacts' h_vel, `_run_substeps`)
         self.tables = InteractionTables(model.device, model.precision)
         #: the parameters the kernels read (material rows, the step row), rewritten in place
         self.device_params = DeviceParams(model.device, model.body_material, model.precision)
         self.device_params.update(params)
-        #: 1 / the last substep's length [1/s] (+inf before the first; `step_row.inv_h_vel`)
+        #: 1 / the last substep's length [1/s] (+inf before the first; `step_row.substep_inv_h_vel`)
         self._last_inv_h = wp.full(1, float("inf"), dtype=model.precision.real, device=model.device)
         self._allocate_scratch()
         #: the steps' rows on the host (non-finite flag, fracture counters), read without waiting
@@ -567,7 +566,6 @@ class Solver:
         timed under its name when `timings` is a dict (profiled: synchronised around each)."""
         p, m, t, pipe = self.params, self.model, state.topology, self.pipeline
         n_sub = int(p.solver_substeps)
-        h = float(p.solver_dt) / n_sub
         profile = profile_code(p)
         reference = profile == REFERENCE_2016
         dev = m.device
@@ -581,17 +579,13 @@ class Solver:
                             t.member_rest_offset],
             goal_model=[t.particle_offsets, t.particle_members, t.member_cluster, t.member_mass,
                         t.member_rest_offset, t.particle_mass])
-        # Positions corrected in a substep (strain limiting, contacts) turn into velocity over the
-        # substep, except in the first substep after a longer one (a shorter dt): the error it
-        # corrects built up over the longer substep, and dividing it by the short one would
-        # turn a residual into a kick (1e-4 s after a 0.05 s step: 500x the velocity).
-        h_first = max(h, self._last_substep or h)
-        self._last_substep = h
+        # (Positions corrected in a substep, by strain limiting and contacts, turn into velocity
+        # over the substep, except in the first substep after a longer one, a shorter dt: the
+        # error it corrects built up over the longer substep, and dividing it by the short one
+        # would turn a residual into a kick, 1e-4 s after a 0.05 s step 500x the velocity. The
+        # kernels take that length from the device, `step_row.substep_inv_h_vel`.)
         for sub in range(n_sub):
-            # rate-like constants are per material.rate_step; the reference's per step, whatever
-            # its length (docs/PROFILES.md)
-            s = Substep(self, state, sub, n_sub, h, h_first if sub == 0 else h, profile, reference,
-                        1 if pipe.plastic else 0, **models)
+            s = Substep(self, state, sub, n_sub, profile, reference, 1 if pipe.plastic else 0, **models)
             for stage in stages:
                 if timings is None or stage.name is None:
                     stage.run(s)

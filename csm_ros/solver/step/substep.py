@@ -35,9 +35,9 @@ class Substep:
     Attributes:
         solver: the `Solver` (its scratch buffers, tables, materials and contact stages).
         state: the `State` stepped in place.
-        index, count: this substep's index and the number of substeps in the step.
-        h: substep length [s]; h_vel: the length position corrections are divided by to give
-            velocity [s] (the previous substep's in the first substep after a longer one).
+        index, count: this substep's index and the number of substeps in the step (its length,
+            and every other parameter value, the kernels read from the solver's
+            `device_params`).
         profile: `kernels.profile` code; reference: whether it is reference_2016.
         plastic: 1 when the pipeline has plastic flow, else 0.
         cluster_model, particle_model, goal_model: the topology arrays the cluster, particle and
@@ -48,8 +48,6 @@ class Substep:
     state: Any
     index: int
     count: int
-    h: float
-    h_vel: float
     profile: int
     reference: bool
     plastic: int
@@ -266,7 +264,7 @@ class Collisions(Stage):
     def run(self, s: Substep) -> None:
         sol = s.solver
         apart = sol.fracture.multi_piece if sol._fracturing() else None
-        sol.collisions.run(sol, s.state, s.h, apart, s.h_vel)
+        sol.collisions.run(sol, s.state, apart, first=s.index == 0)
 
 
 class CommitPlastic(Stage):

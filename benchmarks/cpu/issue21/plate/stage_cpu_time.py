@@ -25,7 +25,10 @@ for _ in range(reps + 3):  # (the first three: warm caches)
     wp.copy(state.particle_q, x0)
     wp.copy(state.particle_qd, v0)
     t = time.thread_time()
-    stage.run(sim.solver, state, h)
+    try:
+        stage.run(sim.solver, state)  # (h from the step row: after 4de0fe4)
+    except TypeError:
+        stage.run(sim.solver, state, h)  # (the stage's signature up to 4de0fe4)
     ms.append(1e3 * (time.thread_time() - t))
 ms = np.asarray(ms[3:])
 n = sim.particle_count
