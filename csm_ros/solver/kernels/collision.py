@@ -10,8 +10,10 @@ substep of the stage (`collisions.CollisionStage` launches the kernels in this o
   body ids among its particles and of the copies of the wrapped cell they lie in
   (`cell_pieces`), and whether its 27 cells hold more than one fragment (`flag_mixed_cells`);
   a particle takes part only if a cell within its reach holds another body, or another
-  fragment (`flag_contact_particles`; a slow particle in an unmixed cell is done at once), so
-  a torn body pays only along its cracks and bodies apart pay for the broad phase alone;
+  fragment (`flag_contact_particles`; a slow particle in an unmixed cell is done at once; in a
+  scene of one body only the particles of the mixed cells are looked at, `flag_piece_particles`),
+  so a torn body pays only along its cracks and bodies apart pay for the broad phase alone (the
+  grid and the cell passes run over the particles and the occupied cells, never all cells);
 * reach and speculative contacts: particles i and j touch when ``|x_i - x_j| < d_ij``
   (``d_ij = r_i + r_j``, collision radii); particles of two bodies are also a *speculative*
   contact when apart but closing fast enough to touch within the substep h: gap
@@ -70,7 +72,7 @@ substep of the stage (`collisions.CollisionStage` launches the kernels in this o
 
 Threads: every kernel writes only its own index (particle, cell or cluster), except the
 "anything there" outputs that every writer gives the same value (`near_any`, `capped`,
-`cluster_near`, `particle_hit`, `marks`: 1; `support_next`: the current time), and
+`cluster_near`, `particle_hit`, `marks`, ``cells.mixed`` in `flag_mixed_cells`: 1; `support_next`: the current time), and
 `mean_velocity`, one block that must run as one thread on the CPU.
 """
 
@@ -82,22 +84,37 @@ from .particle_grid import ParticleGrid, cell_index, cell_key, cell_of, wrap, wr
 from .profile import CSM
 from .reductions import block_max, block_sum
 from .shape_matching import cluster_mean
+from .step_row import FRICTION, RESTITUTION, SUB_H, StepRow, row_gravity, substep_inv_h_vel
 from .tables import PlaneTable
 
 #: `collide_particles` modes: count the contacts of every particle and push the positions, then
 #: the velocity impulses (which need every particle's count: the effective masses).
 CONTACTS_COUNT = wp.constant(0)
 CONTACTS_IMPULSE = wp.constant(1)
+@wp.struct
+class CellRanges:
+    """What the broad phase keeps per cell of the grid [cells] (written for the occupied cells
+    of the last build; a reader tests ``grid.count``): `piece` the smallest and largest
+    fragment id among its particles, `body` the same for their body index, `home_min` /
+    `home_max` the range of unwrapped coordinates of the copies of the wrapped cell they lie in
+    (per axis), `mixed` 1 where its 27 cells may hold more than one fragment."""
+
+    piece: wp.array(dtype=wp.vec2i)
+    body: wp.array(dtype=wp.vec2i)
+    home_min: wp.array(dtype=wp.vec3i)
+    home_max: wp.array(dtype=wp.vec3i)
+    mixed: wp.array(dtype=int)
+
+
 @wp.func
-def cell_counts(grid: ParticleGrid, key: int, home: wp.vec3i, cell_home_min: wp.array(dtype=wp.vec3i),
-                cell_home_max: wp.array(dtype=wp.vec3i)):
+def cell_counts(grid: ParticleGrid, key: int, home: wp.vec3i, cells: CellRanges):
     """Whether the cell `key`, looked at as its copy with unwrapped coordinates `home`, may
     hold particles there: occupied, and `home` within the range of its particles' copies
     (exact for one or two copies per axis)."""
     if grid.count[key] == 0:
         return False
-    lo = cell_home_min[key]
-    hi = cell_home_max[key]
+    lo = cells.home_min[key]
+    hi = cells.home_max[key]
     return (home[0] >= lo[0] and home[0] <= hi[0] and home[1] >= lo[1] and home[1] <= hi[1]
             and home[2] >= lo[2] and home[2] <= hi[2])
 
@@ -134,29 +151,32 @@ def on_plane(xp: wp.vec3, radius: float, time: float, planes: PlaneTable):
 
 @wp.kernel
 def cell_pieces(
-    active: wp.array(dtype=int),
+    used: wp.array(dtype=int),
     grid: ParticleGrid,
     particle_fragment: wp.array(dtype=int),
     particle_body: wp.array(dtype=int),
     # outputs
-    cell_piece: wp.array(dtype=wp.vec2i),
-    cell_body: wp.array(dtype=wp.vec2i),
-    cell_home_min: wp.array(dtype=wp.vec3i),
-    cell_home_max: wp.array(dtype=wp.vec3i),
+    cells: CellRanges,
 ):
-    """Smallest and largest fragment id and body index among the particles of every occupied
-    cell [cells], and the range of unwrapped coordinates of the copies of the wrapped cell
-    its particles lie in (`cell_home_min`, `cell_home_max`, per axis: the broad phase skips a
-    cell looked at as a copy outside that range, so pieces a grid period apart do not count
-    as near) (cells left empty by the last build keep stale values: readers test ``grid.count``). One
-    thread per slot of the grid's cell order; the first slot of each cell writes it."""
-    k = wp.tid()
-    if k >= active[PARTICLES]:
+    """`CellRanges` of every occupied cell: the smallest and largest fragment id and body index
+    among its particles, and the range of unwrapped coordinates of the copies of the wrapped
+    cell its particles lie in (`home_min`, `home_max`, per axis: the broad phase skips a cell
+    looked at as a copy outside that range, so pieces a grid period apart do not count as near)
+    (cells left empty by the last build keep stale values: readers test ``grid.count``), and
+    `mixed` 1 for a cell of several fragments, else 0 (`flag_mixed_cells` completes it). One
+    thread per occupied cell (``grid.occupied``)."""
+    c = wp.tid()
+    if c >= used[0]:
         return
+    key = grid.occupied[c]
+    k = grid.start[key]
     home = cell_of(grid, grid.positions[k])
-    key = cell_key(grid, home)
-    if grid.start[key] != k:
-        return
+    # (every particle inside the grid's box, the common case: all of a cell's in one copy)
+    first = cell_of(grid, grid.bounds[0])
+    last = cell_of(grid, grid.bounds[1])
+    n = grid.shape[0]
+    wraps = (first[0] < 0 or first[1] < 0 or first[2] < 0 or last[0] >= n[0] or last[1] >= n[1]
+             or last[2] >= n[2])
     p = grid.particles[k]
     home_lo = home
     home_hi = home
@@ -174,14 +194,19 @@ def cell_pieces(
         bd = particle_body[p]
         blo = wp.min(blo, bd)
         bhi = wp.max(bhi, bd)
-        at = cell_of(grid, grid.positions[s])
-        home_lo = wp.vec3i(wp.min(home_lo[0], at[0]), wp.min(home_lo[1], at[1]), wp.min(home_lo[2], at[2]))
-        home_hi = wp.vec3i(wp.max(home_hi[0], at[0]), wp.max(home_hi[1], at[1]), wp.max(home_hi[2], at[2]))
+        if wraps:
+            at = cell_of(grid, grid.positions[s])
+            home_lo = wp.vec3i(wp.min(home_lo[0], at[0]), wp.min(home_lo[1], at[1]), wp.min(home_lo[2], at[2]))
+            home_hi = wp.vec3i(wp.max(home_hi[0], at[0]), wp.max(home_hi[1], at[1]), wp.max(home_hi[2], at[2]))
         s += 1
-    cell_home_min[key] = home_lo
-    cell_home_max[key] = home_hi
-    cell_piece[key] = wp.vec2i(lo, hi)
-    cell_body[key] = wp.vec2i(blo, bhi)
+    cells.home_min[key] = home_lo
+    cells.home_max[key] = home_hi
+    cells.piece[key] = wp.vec2i(lo, hi)
+    cells.body[key] = wp.vec2i(blo, bhi)
+    several = int(0)
+    if lo < hi:
+        several = 1
+    cells.mixed[key] = several
 
 
 @wp.kernel
@@ -235,54 +260,59 @@ def speculative_reach(level: int, slow: float, h: float, margin: float):
 
 @wp.kernel
 def flag_mixed_cells(
-    active: wp.array(dtype=int),
+    used: wp.array(dtype=int),
     grid: ParticleGrid,
-    cell_piece: wp.array(dtype=wp.vec2i),
-    cell_home_min: wp.array(dtype=wp.vec3i),
-    cell_home_max: wp.array(dtype=wp.vec3i),
-    # output
-    cell_mixed: wp.array(dtype=int),
+    # in and out
+    cells: CellRanges,
 ):
-    """1 for an occupied cell whose 27 cells (itself and its neighbours) hold more than one
-    fragment, else 0 (bodies are fragments too): a slow particle, whose reach stays within one
-    cell width, in a cell with 0 cannot touch another piece. One thread per slot of the
-    grid's cell order; the first slot of each cell writes it."""
-    k = wp.tid()
-    if k >= active[PARTICLES]:
+    """1 in ``cells.mixed`` for every occupied cell whose 27 cells (itself and its neighbours) may
+    hold more than one fragment (bodies are fragments too): a slow particle, whose reach stays
+    within one cell width, in a cell left 0 cannot touch another piece. `cell_pieces` wrote 1
+    for the cells of several fragments and 0 for the others; here every occupied cell compares
+    its fragment range with those of its 13 forward neighbours (the other 13 compare with it)
+    and marks both where they differ. A neighbour counts whichever copy of a wrapped cell it
+    is, so a grid that wraps may mark more cells than it needs (the broad phase then walks
+    those particles' cells and tests the copies: the same result, a little more work). One
+    thread per occupied cell (``grid.occupied``); writes only 1s to other cells."""
+    t = wp.tid()
+    if t >= used[0]:
         return
-    c0 = cell_of(grid, grid.positions[k])
-    key = cell_key(grid, c0)
-    if grid.start[key] != k:
-        return
-    own = cell_piece[key]
-    lo = own[0]
-    hi = own[1]
-    a = int(0)
-    wa = wrap(grid, c0[0] - 1, 0)
-    while a < 3 and lo == hi:
-        b = int(0)
-        wb = wrap(grid, c0[1] - 1, 1)
-        while b < 3 and lo == hi:
-            wc = wrap(grid, c0[2] - 1, 2)
-            row = cell_index(grid, wa, wb, 0)
-            for c in range(3):
-                other = row + wc
-                there = cell_piece[other]
-                if there[0] != lo or there[1] != hi:
-                    # (a stale range of an empty cell, or a copy of the cell elsewhere, does not count)
-                    home = wp.vec3i(c0[0] - 1 + a, c0[1] - 1 + b, c0[2] - 1 + c)
-                    if cell_counts(grid, other, home, cell_home_min, cell_home_max):
-                        lo = wp.min(lo, there[0])
-                        hi = wp.max(hi, there[1])
-                wc = wrap_step(grid, wc, 1, 2)
-            wb = wrap_step(grid, wb, 1, 1)
-            b += 1
-        wa = wrap_step(grid, wa, 1, 0)
-        a += 1
+    key = grid.occupied[t]
+    n = grid.shape[0]
+    own = cells.piece[key]
+    w2 = key % n[2]
+    w1 = (key / n[2]) % n[1]
+    w0 = key / (n[2] * n[1])
     mixed = int(0)
-    if lo < hi:
-        mixed = 1
-    cell_mixed[key] = mixed
+    for a in range(2):
+        wa = wrap_step(grid, w0, a, 0)
+        for b in range(3):
+            if a == 0 and b == 0:
+                continue  # (the row (0, -1, *) is behind)
+            wb = w1
+            if b == 0:
+                wb = wrap_step(grid, w1, n[1] - 1, 1)
+            elif b == 2:
+                wb = wrap_step(grid, w1, 1, 1)
+            if a == 0 and b == 1:
+                # (0, 0, +1) only; (0, +1, *) follows
+                other = cell_index(grid, wa, wb, wrap_step(grid, w2, 1, 2))
+                there = cells.piece[other]
+                if (there[0] != own[0] or there[1] != own[1]) and grid.count[other] > 0:
+                    mixed = 1
+                    cells.mixed[other] = 1
+                continue
+            wc = wrap_step(grid, w2, n[2] - 1, 2)
+            row = cell_index(grid, wa, wb, 0)
+            for _c in range(3):
+                other = row + wc
+                there = cells.piece[other]
+                if (there[0] != own[0] or there[1] != own[1]) and grid.count[other] > 0:
+                    mixed = 1
+                    cells.mixed[other] = 1
+                wc = wrap_step(grid, wc, 1, 2)
+    if mixed != 0:
+        cells.mixed[key] = 1
 
 
 @wp.func
@@ -296,6 +326,58 @@ def cell_gap2(grid: ParticleGrid, x: wp.vec3, ca: int, cb: int, cc: int):
     return dx * dx + dy * dy + dz * dz
 
 
+@wp.func
+def search_cells(
+    grid: ParticleGrid,
+    xi: wp.vec3,
+    fi: int,
+    bi: int,
+    r: float,
+    rp: float,
+    piece_decides: int,
+    cells: CellRanges,
+):
+    """The broad phase's walk over the cells around a particle at xi [m] of fragment fi and
+    body bi: (1 if a cell within `r` [m] holds another body, 1 if one within `rp` [m] holds
+    another fragment), reading only cell ranges; stops at the first cell that decides (a body;
+    a fragment where `piece_decides`, i.e. no body can be in reach)."""
+    lo = cell_of(grid, xi - wp.vec3(r))
+    hi = cell_of(grid, xi + wp.vec3(r))
+    prune = hi[0] - lo[0] > 2 or hi[1] - lo[1] > 2 or hi[2] - lo[2] > 2
+    piece = int(0)
+    body = int(0)
+    a = int(0)
+    wa = wrap(grid, lo[0], 0)
+    while a <= hi[0] - lo[0] and body == 0 and not (piece != 0 and piece_decides != 0):
+        wb = wrap(grid, lo[1], 1)
+        b = int(0)
+        while b <= hi[1] - lo[1] and body == 0 and not (piece != 0 and piece_decides != 0):
+            wc = wrap(grid, lo[2], 2)
+            c = int(0)
+            while c <= hi[2] - lo[2]:
+                key = cell_index(grid, wa, wb, wc)
+                if cell_counts(grid, key, wp.vec3i(lo[0] + a, lo[1] + b, lo[2] + c), cells):
+                    gap2 = float(0.0)  # (a box of at most 3 cells a side: every cell counts)
+                    if prune:
+                        gap2 = cell_gap2(grid, xi, lo[0] + a, lo[1] + b, lo[2] + c)
+                    cb = cells.body[key]
+                    if gap2 < r * r and (cb[0] != bi or cb[1] != bi):
+                        body = 1
+                        break
+                    cp = cells.piece[key]
+                    if piece == 0 and gap2 < rp * rp and (cp[0] != fi or cp[1] != fi):
+                        piece = 1
+                        if piece_decides != 0:
+                            break
+                wc = wrap_step(grid, wc, 1, 2)
+                c += 1
+            wb = wrap_step(grid, wb, 1, 1)
+            b += 1
+        wa = wrap_step(grid, wa, 1, 0)
+        a += 1
+    return wp.vec2i(body, piece)
+
+
 @wp.kernel
 def flag_contact_particles(
     active: wp.array(dtype=int),
@@ -305,98 +387,83 @@ def flag_contact_particles(
     particle_radius: wp.array(dtype=float),
     particle_fragment: wp.array(dtype=int),
     particle_body: wp.array(dtype=int),
-    cell_piece: wp.array(dtype=wp.vec2i),
-    cell_body: wp.array(dtype=wp.vec2i),
-    cell_mixed: wp.array(dtype=int),
-    cell_home_min: wp.array(dtype=wp.vec3i),
-    cell_home_max: wp.array(dtype=wp.vec3i),
+    cells: CellRanges,
     velocity: wp.array(dtype=wp.vec3),
-    bodies: int,
-    slow: float,
+    step: wp.array(dtype=StepRow),
+    slow_gap: float,
     max_radius: float,
-    h: float,
     margin: float,
     # outputs
     broad_near: wp.array(dtype=int),
     broad_level: wp.array(dtype=int),
+):
+    """Broad phase between bodies (a scene of several; one body: `flag_piece_particles`): 1 in
+    `broad_near` for particles with a cell of another body within their reach
+    ``r_i + max_radius + speculative_reach`` [m] of their speed class, or one of another
+    fragment within ``r_i + max_radius``, else 0; `broad_level` the class the particle searches
+    with (-1 unless another body is near). A slow particle in a cell of one piece all around
+    (`flag_mixed_cells`) is done at once. Reads only cells (`search_cells`), not particles.
+    `mark_fast_partners` adds the particles a faster one can reach, `merge_marks` writes who
+    takes part."""
+    i = wp.tid()
+    if i >= active[PARTICLES]:
+        return
+    h = step[0][SUB_H]
+    slow = slow_gap * 2.0 * max_radius / (2.0 * h)  # [m/s] (`speed_level`)
+    level = speed_level(wp.length(v[i] - velocity[0]), slow)
+    if level <= 0 and cells.mixed[grid.keys[i]] == 0:
+        broad_near[i] = 0  # slow, and one piece all around (`flag_mixed_cells`)
+        broad_level[i] = -1
+        return
+    base = particle_radius[i] + max_radius
+    found = search_cells(grid, x[i], particle_fragment[i], particle_body[i], base + speculative_reach(level, slow, h, margin),
+                         base, 0, cells)
+    near = int(0)
+    if found[0] != 0 or found[1] != 0:
+        near = 1
+    if found[0] == 0:
+        level = -1
+    broad_near[i] = near
+    broad_level[i] = level
+
+
+@wp.kernel
+def flag_piece_particles(
+    used: wp.array(dtype=int),
+    grid: ParticleGrid,
+    particle_radius: wp.array(dtype=float),
+    particle_fragment: wp.array(dtype=int),
+    particle_body: wp.array(dtype=int),
+    cells: CellRanges,
+    max_radius: float,
+    # outputs
     particle_near: wp.array(dtype=int),
     particle_reach: wp.array(dtype=float),
     near_any: wp.array(dtype=int),
 ):
-    """Broad phase: 1 in `broad_near` for particles with a cell of another body within their
-    reach ``r_i + max_radius + speculative_reach`` [m] of their speed class, or one of another
-    fragment within ``r_i + max_radius``, else 0; `broad_level` the class the particle searches
-    with (-1 unless another body is near; with one body, `bodies` < 2, -1 from the start). A slow particle in a cell of one piece all around
-    (`flag_mixed_cells`) is done at once. Reads only cells (their fragment and body ranges),
-    not particles; stops at the first cell that decides. `mark_fast_partners` adds the
-    particles a faster one can reach; with one body (no marks) this kernel also writes what
-    `merge_marks` would: `particle_near`, `particle_reach` and `near_any`."""
-    i = wp.tid()
-    if i >= active[PARTICLES]:
+    """Broad phase of a scene of one body (pieces only touch: no speed classes, no marks): 1 in
+    `particle_near` for the particles with a cell of another fragment within
+    ``r_i + max_radius`` [m] (their `particle_reach`), `near_any` 1 if any. One thread per
+    occupied cell (`used`: ``grid.used``); only the cells `flag_mixed_cells` marked have
+    particles to test (the caller zeroes `particle_near`), so the pass costs what lies along
+    the cracks."""
+    t = wp.tid()
+    if t >= used[0]:
         return
-    xi = x[i]
-    fi = particle_fragment[i]
-    bi = particle_body[i]
-    level = speed_level(wp.length(v[i] - velocity[0]), slow)
-    if bodies < 2:
-        level = -1
-    if level <= 0 and cell_mixed[cell_key(grid, cell_of(grid, xi))] == 0:
-        broad_near[i] = 0  # slow, and one piece all around (`flag_mixed_cells`)
-        broad_level[i] = -1
-        if bodies < 2:
-            particle_near[i] = 0
+    key = grid.occupied[t]
+    if cells.mixed[key] == 0:
         return
-    base = particle_radius[i] + max_radius
-    r = base + speculative_reach(level, slow, h, margin)
-    rp = base
-    lo = cell_of(grid, xi - wp.vec3(r))
-    hi = cell_of(grid, xi + wp.vec3(r))
-    prune = hi[0] - lo[0] > 2 or hi[1] - lo[1] > 2 or hi[2] - lo[2] > 2
-    # a piece decides only where no body can be in reach; otherwise look on for a body
-    piece_decides = level < 0
-    piece = int(0)
-    body = int(0)
-    a = int(0)
-    wa = wrap(grid, lo[0], 0)
-    while a <= hi[0] - lo[0] and body == 0 and not (piece != 0 and piece_decides):
-        wb = wrap(grid, lo[1], 1)
-        b = int(0)
-        while b <= hi[1] - lo[1] and body == 0 and not (piece != 0 and piece_decides):
-            wc = wrap(grid, lo[2], 2)
-            c = int(0)
-            while c <= hi[2] - lo[2]:
-                key = cell_index(grid, wa, wb, wc)
-                if cell_counts(grid, key, wp.vec3i(lo[0] + a, lo[1] + b, lo[2] + c), cell_home_min, cell_home_max):
-                    gap2 = float(0.0)  # (a box of at most 3 cells a side: every cell counts)
-                    if prune:
-                        gap2 = cell_gap2(grid, xi, lo[0] + a, lo[1] + b, lo[2] + c)
-                    cb = cell_body[key]
-                    if gap2 < r * r and (cb[0] != bi or cb[1] != bi):
-                        body = 1
-                        break
-                    cp = cell_piece[key]
-                    if piece == 0 and gap2 < rp * rp and (cp[0] != fi or cp[1] != fi):
-                        piece = 1
-                        if piece_decides:
-                            break
-                wc = wrap_step(grid, wc, 1, 2)
-                c += 1
-            wb = wrap_step(grid, wb, 1, 1)
-            b += 1
-        wa = wrap_step(grid, wa, 1, 0)
-        a += 1
-    near = int(0)
-    if body != 0 or piece != 0:
-        near = 1
-    if body == 0:
-        level = -1
-    broad_near[i] = near
-    broad_level[i] = level
-    if bodies < 2:
-        particle_near[i] = near
-        if near != 0:
+    s = grid.start[key]
+    end = s + grid.count[key]
+    while s < end:
+        i = grid.particles[s]
+        base = particle_radius[i] + max_radius
+        found = search_cells(grid, grid.positions[s], particle_fragment[i], particle_body[i], base, base, 1, cells)
+        if found[1] != 0:
+            particle_near[i] = 1
             particle_reach[i] = base
             near_any[0] = 1
+        s += 1
 
 
 @wp.kernel
@@ -408,12 +475,12 @@ def mark_fast_partners(
     particle_radius: wp.array(dtype=float),
     particle_fragment: wp.array(dtype=int),
     particle_body: wp.array(dtype=int),
-    cell_piece: wp.array(dtype=wp.vec2i),
+    cells: CellRanges,
     broad_near: wp.array(dtype=int),
     broad_level: wp.array(dtype=int),
-    slow: float,
+    step: wp.array(dtype=StepRow),
+    slow_gap: float,
     max_radius: float,
-    h: float,
     margin: float,
     # output
     marks: wp.array2d(dtype=int),
@@ -429,6 +496,8 @@ def mark_fast_partners(
     level = broad_level[i]
     if level <= 0:
         return
+    h = step[0][SUB_H]
+    slow = slow_gap * 2.0 * max_radius / (2.0 * h)  # [m/s] (`speed_level`)
     xi = x[i]
     fi = particle_fragment[i]
     bi = particle_body[i]
@@ -445,7 +514,7 @@ def mark_fast_partners(
                 key = cell_index(grid, wa, wb, wc)
                 k = grid.start[key]
                 end = k + grid.count[key]
-                if end > k and ((cell_piece[key][0] == fi and cell_piece[key][1] == fi)
+                if end > k and ((cells.piece[key][0] == fi and cells.piece[key][1] == fi)
                                 or cell_gap2(grid, xi, lo[0] + a, lo[1] + b, lo[2] + c) >= r * r):
                     end = k  # only its own fragment there, or out of reach
                 while k < end:
@@ -468,9 +537,9 @@ def merge_marks(
     broad_near: wp.array(dtype=int),
     broad_level: wp.array(dtype=int),
     marks: wp.array2d(dtype=int),
-    slow: float,
+    step: wp.array(dtype=StepRow),
+    slow_gap: float,
     max_radius: float,
-    h: float,
     margin: float,
     # outputs
     particle_near: wp.array(dtype=int),
@@ -484,6 +553,8 @@ def merge_marks(
     i = wp.tid()
     if i >= active[PARTICLES]:
         return
+    h = step[0][SUB_H]
+    slow = slow_gap * 2.0 * max_radius / (2.0 * h)  # [m/s] (`speed_level`)
     near = broad_near[i]
     level = int(-1)
     if near != 0:
@@ -533,15 +604,13 @@ def collide_particles(
     fragment_ground: wp.array(dtype=float),
     sim_time: wp.array(dtype=float),
     support_memory: float,
-    rest_speed: float,
-    up: wp.vec3,
+    rest_substeps: float,
     max_radius: float,
     self_gap: float,
     piece_scale: float,
-    friction: float,
-    restitution: float,
-    h: float,
-    inv_h_vel: float,
+    step: wp.array(dtype=StepRow),
+    first: int,
+    last_inv_h: wp.array(dtype=float),
     margin: float,
     max_push: float,
     separation: float,
@@ -574,12 +643,28 @@ def collide_particles(
 
     One block per particle (`CONTACT_LANES` lanes on CUDA): the lanes share the grid cells
     around it and their sums are reduced block-wide (a thread walking all the cells alone
-    leaves the GPU waiting on memory); on the CPU one lane walks them in order."""
+    leaves the GPU waiting on memory); on the CPU one lane walks them in order.
+
+    From the step row: h, friction, restitution, the velocity length of the substep
+    (`step_row.substep_inv_h_vel`; `first`: the step's first substep), gravity: `up` (against it) and
+    the resting speed ``rest_substeps g h`` (an approach slower than what gravity adds in that
+    many substeps rests)."""
     i, lane = wp.tid()
     if i >= active[PARTICLES]:
         return
     if particle_near[i] == 0:
         return
+    row = step[0]
+    h = row[SUB_H]
+    friction = row[FRICTION]
+    restitution = row[RESTITUTION]
+    inv_h_vel = substep_inv_h_vel(row, first, last_inv_h)
+    gravity = row_gravity(row)
+    g = wp.length(gravity)
+    up = wp.vec3(0.0)
+    if g > 0.0:
+        up = -gravity / g
+    rest_speed = rest_substeps * g * h
     if mode == CONTACTS_IMPULSE and body_contact[i] == 0:
         return  # (no contact with another body: the counting pass did the pieces)
     xi = x[i]
@@ -1052,11 +1137,9 @@ def apply_contact_impulses(
     particle_fragment: wp.array(dtype=int),
     particle_radius: wp.array(dtype=float),
     sim_time: wp.array(dtype=float),
-    h: float,
+    step: wp.array(dtype=StepRow),
     planes: PlaneTable,
-    friction: float,
-    restitution: float,
-    support: int,
+    several_bodies: int,
     # state (in/out) and outputs
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
@@ -1072,12 +1155,19 @@ def apply_contact_impulses(
     momentum (the centre is the effective-mass centre). Then the planes again (at sim_time + h).
     A particle with contacts with pieces of its own body adds the change it keeps (`dv_own`,
     `dx_own`); particles in no cluster with contacts (`particle_hit` 0) are left as they are.
-    With `support` (gravity and several bodies), every particle on a plane (or kinematic)
-    stamps the time into its fragment's `support_next` and `ground_next` (shock propagation,
-    `collide_particles`)."""
+    With gravity and `several_bodies` (shock propagation, `collide_particles`), every particle
+    on a plane (or kinematic) stamps the time into its fragment's `support_next` and
+    `ground_next`. h, friction, restitution and gravity from the step row."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
+    row = step[0]
+    h = row[SUB_H]
+    friction = row[FRICTION]
+    restitution = row[RESTITUTION]
+    support = int(0)
+    if several_bodies != 0 and wp.length_sq(row_gravity(row)) > 0.0:
+        support = 1
     flags = particle_flags[p]
     if support != 0:
         if (flags & 1) != 0 or on_plane(x[p], particle_radius[p], sim_time[0] + h, planes) != 0:
