@@ -64,7 +64,7 @@ def correction_velocity(
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
-    v[p] = v[p] + x_correction[p] * inv_h_vel(step[0], first, last_inv_h)
+    v[p] = v[p] + x_correction[p] * substep_inv_h_vel(step[0], first, last_inv_h)
     x_correction[p] = wp.vec3(0.0)
 
 
