@@ -133,25 +133,26 @@ fi
 if [[ "$what" == final ]]; then
   # one call of at most ~7 minutes after `tests`: what the open issues still need measured
   stage "16 colliders (issue 22)"
-  bench colliders_cuda 70 colliders --device cuda:0 --count 16 --steps 200
+  bench colliders_cuda 60 colliders --device cuda:0 --count 16 --steps 200
   stage "steps, synchronised and free-running (issue 21)"
-  for scene in broken_heart fracturing_ball twisting_bar_fracture bar; do
-    bench "step_${scene}_cuda" 60 speed --scene "$scene" --device cuda:0 --steps 400 --warmup 20 --free-running
+  for scene in broken_heart fracturing_ball bar; do
+    bench "step_${scene}_cuda" 50 speed --scene "$scene" --device cuda:0 --steps 400 --warmup 20 --free-running
   done
   stage "node, broken heart at real time for 30 s (issue 21, the stream)"
-  bench node_broken_heart_cuda_30s 80 node --scene broken_heart --device cuda:0 --seconds 30
+  bench node_broken_heart_cuda_30s 70 node --scene broken_heart --device cuda:0 --seconds 30
   stage "host threads of this CPU (issue 21)"
-  timeout 110 $py scripts/thread_probe.py --threads 1,8,16 --spins 2048 --steps 80 --warmup 60 2>&1 \
+  timeout 90 $py scripts/thread_probe.py --threads 1,8,16 --spins 2048 --steps 80 --warmup 60 2>&1 \
     | grep -v '^Module' | tee "$res/thread_probe.txt"
   save
 fi
 if [[ "$what" == tests || "$what" == all ]]; then
   stage "CUDA tests (the GPU code of the latest work first; -v streamed, so a timeout keeps what ran)"
   xd=""; $py -c "import xdist" 2>/dev/null && xd="-n 6"
-  timeout 330 $py -m pytest -v -p no:cacheprovider $xd -k cuda -rfE test/test_substep_stages.py test/test_launch_count.py \
-    test/test_solver_oracle.py test/test_contacts.py test/test_step_mirror.py test/test_recovery.py test/test_solver_graph.py \
-    test/test_sensors.py test/test_particle_grid.py test/test_colliders.py test/test_interactions.py \
-    test/test_fracture_device.py test/test_solver_physics.py test/test_fracture.py test/test_scan.py test/test_growth_ahead.py \
+  timeout ${TESTS_LIMIT:-330} $py -m pytest -v -p no:cacheprovider $xd -k cuda -rfE test/test_strain_limit_kernels.py \
+    test/test_colliders.py test/test_solver_graph.py test/test_contacts.py test/test_particle_grid.py test/test_scan.py \
+    test/test_fragments.py test/test_contact_conservation.py test/test_substep_stages.py test/test_launch_count.py \
+    test/test_solver_oracle.py test/test_step_mirror.py test/test_recovery.py test/test_sensors.py test/test_interactions.py \
+    test/test_fracture_device.py test/test_solver_physics.py test/test_fracture.py test/test_growth_ahead.py \
     test/ros/test_ros_staging.py test/ros/test_ros_perception.py test/test_precision.py test/test_solver_degenerate.py \
     2>&1 | grep -v '^Module' > "$res/pytest_cuda.log"
   grep -E "FAILED|ERROR" "$res/pytest_cuda.log" | head -30; tail -5 "$res/pytest_cuda.log" | tee "$res/pytest_cuda.txt"

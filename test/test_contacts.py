@@ -33,9 +33,9 @@ def box_body(name, size, center, seed, velocity=(0.0, 0.0, 0.0)):
                            "seed": 0}}
 
 
-def scene(bodies, substeps, gravity, planes=()):
+def scene(bodies, substeps, gravity, planes=(), device="cpu"):
     doc = {"name": "contacts", "bodies": bodies, "planes": list(planes),
-           "params": {"solver.device": "cpu", "solver.dt": 1.0 / 60.0, "solver.substeps": substeps,
+           "params": {"solver.device": device, "solver.dt": 1.0 / 60.0, "solver.substeps": substeps,
                       "material.rate_step": 1.0 / 60.0 / substeps, "solver.gravity": list(gravity),
                       "material.stiffness": 1.0, "material.damping": 0.3, "solver.constraint_iterations": 4,
                       "contact.friction": 0.6, "contact.restitution": 0.0}}
@@ -246,8 +246,9 @@ def set_state(sim, fragment=None, velocity=None, squeeze=None):
         sim.state.particle_q.assign(q)
 
 
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_broad_phase_finds_every_pair_brute_force_finds(seed):
+def test_broad_phase_finds_every_pair_brute_force_finds(seed, device):
     """Random layouts of three boxes near and into each other, each squeezed by 10 % and cut in
     two fragments by a random plane, with random velocities per fragment (up to 4 m/s, so
     several speed classes): every pair a brute-force search finds (touching or speculative,
@@ -256,7 +257,7 @@ def test_broad_phase_finds_every_pair_brute_force_finds(seed):
     pairs (pairs within 1e-5 m of a threshold may go either way)."""
     rng = np.random.default_rng(seed)
     bodies = [box_body(f"b{k}", (0.2, 0.2, 0.2), rng.uniform(-0.15, 0.15, 3), seed=10 * seed + k) for k in range(3)]
-    sc = scene(bodies, substeps=1, gravity=(0, 0, 0))
+    sc = scene(bodies, substeps=1, gravity=(0, 0, 0), device=device)
     sim = Simulation(sc, scene_params(sc))
     n = sim.particle_count
     x = sim.positions().astype(np.float64)
@@ -366,8 +367,9 @@ def test_pieces_far_apart_flag_only_the_particles_near_another_piece(seed, monke
     assert (~near).sum() > n // 5, "the particles far from another piece must not take part"
 
 
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("seed, wrapped", [(5, False), (6, False), (7, True)])
-def test_one_body_broad_phase_finds_every_pair_of_pieces(seed, wrapped, monkeypatch):
+def test_one_body_broad_phase_finds_every_pair_of_pieces(seed, wrapped, device, monkeypatch):
     """A single body (the broad phase of pieces only, `flag_piece_particles`: the particles of
     the cells beside another fragment) cut in three fragments by two random planes and squeezed
     by 10 %, so its pieces press on each other; with `wrapped`, one fragment moved 20 cell
@@ -378,7 +380,8 @@ def test_one_body_broad_phase_finds_every_pair_of_pieces(seed, wrapped, monkeypa
     if wrapped:
         monkeypatch.setattr(particle_grid, "CELLS_PER_PARTICLE", 1)  # (16**3 cells: the layout wraps)
     rng = np.random.default_rng(seed)
-    sc = scene([box_body("block", (0.56, 0.4, 0.4), (0.0, 0.0, 0.0), seed)], substeps=1, gravity=(0, 0, 0))
+    sc = scene([box_body("block", (0.56, 0.4, 0.4), (0.0, 0.0, 0.0), seed)], substeps=1, gravity=(0, 0, 0),
+               device=device)
     params = scene_params(sc, overrides={"fracture.enabled": True, "fracture.toughness": 1e6})
     sim = Simulation(sc, params)
     stage = sim.solver.collisions
