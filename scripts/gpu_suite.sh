@@ -150,7 +150,8 @@ if [[ "$what" == tests || "$what" == all ]]; then
   xd=""; $py -c "import xdist" 2>/dev/null && xd="-n 6"
   timeout ${TESTS_LIMIT:-330} $py -m pytest -v -p no:cacheprovider $xd -k cuda -rfE test/test_strain_limit_kernels.py \
     test/test_colliders.py test/test_solver_graph.py test/test_contacts.py test/test_particle_grid.py test/test_scan.py \
-    test/test_fragments.py test/test_contact_conservation.py test/test_substep_stages.py test/test_launch_count.py \
+    test/test_fragments.py test/test_contact_conservation.py test/test_reference_conformance.py test/test_substep_stages.py \
+    test/test_launch_count.py \
     test/test_solver_oracle.py test/test_step_mirror.py test/test_recovery.py test/test_sensors.py test/test_interactions.py \
     test/test_fracture_device.py test/test_solver_physics.py test/test_fracture.py test/test_growth_ahead.py \
     test/ros/test_ros_staging.py test/ros/test_ros_perception.py test/test_precision.py test/test_solver_degenerate.py \
