@@ -232,7 +232,10 @@ class CollisionStage:
         host_threads.launch(k.cell_pieces, dim=N, device=m.device, inputs=[g.used, g, state.particle_fragment, t.particle_body],
                             outputs=[cells])
         host_threads.launch(k.flag_mixed_cells, dim=N, device=m.device, inputs=[g.used, g], outputs=[cells])
-        speeds = [solver.device_params.step, SLOW_GAP, max_radius, margin]
+        classes = k.SpeedClasses()
+        classes.step, classes.slow_gap, classes.max_radius, classes.margin = (solver.device_params.step, SLOW_GAP,
+                                                                              max_radius, margin)
+        speeds = [classes]
         pieces = [t.particle_radius, state.particle_fragment, t.particle_body]
         if bodies < 2:  # (pieces only touch: the particles of the marked cells, no speed classes)
             self.particle_near.zero_()

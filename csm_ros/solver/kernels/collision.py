@@ -232,12 +232,30 @@ def mean_velocity(
         velocity[0] = total / float(wp.max(count, 1))
 
 
+@wp.struct
+class SpeedClasses:
+    """What the broad phase's speed classes read: the step row (the substep length h), the gap
+    (`collisions.SLOW_GAP`, in contact distances per two substeps) below which a particle is
+    slow, the largest particle radius [m] and the speculative margin [m]."""
+
+    step: wp.array(dtype=StepRow)
+    slow_gap: float
+    max_radius: float
+    margin: float
+
+
 @wp.func
-def speed_level(speed: float, slow: float):
+def slow_speed(classes: SpeedClasses):
+    """The speed [m/s] up to which a particle is in class 0: the slow gap over two substeps."""
+    return classes.slow_gap * 2.0 * classes.max_radius / (2.0 * classes.step[0][SUB_H])
+
+
+@wp.func
+def speed_level(speed: float, classes: SpeedClasses):
     """Speed class of a particle moving at `speed` [m/s] relative to the mean velocity: 0 up
-    to `slow` [m/s], else the smallest k <= `SPEED_LEVELS` with speed <= slow * 2**k."""
+    to `slow_speed` [m/s], else the smallest k <= `SPEED_LEVELS` with speed <= slow * 2**k."""
     k = int(0)
-    bound = slow
+    bound = slow_speed(classes)
     while speed > bound and k < SPEED_LEVELS:
         k += 1
         bound *= 2.0
@@ -245,17 +263,17 @@ def speed_level(speed: float, slow: float):
 
 
 @wp.func
-def speculative_reach(level: int, slow: float, h: float, margin: float):
+def speculative_reach(level: int, classes: SpeedClasses):
     """How much farther [m] than the contact distance a particle of speed class `level` looks
     for contacts: twice what its class's bound speed closes in a substep h [s] (a pair closes
-    at most at the sum of its two speeds, at most twice the faster one's), at most `margin`;
+    at most at the sum of its two speeds, at most twice the faster one's), at most the margin;
     nothing for class -1 (no other body in reach: pieces of one body only touch)."""
     if level < 0:
         return 0.0
-    bound = slow
+    bound = slow_speed(classes)
     for _k in range(level):
         bound *= 2.0
-    return wp.min(2.0 * h * bound, margin)
+    return wp.min(2.0 * classes.step[0][SUB_H] * bound, classes.margin)
 
 
 @wp.kernel
@@ -389,10 +407,7 @@ def flag_contact_particles(
     particle_body: wp.array(dtype=int),
     cells: CellRanges,
     velocity: wp.array(dtype=wp.vec3),
-    step: wp.array(dtype=StepRow),
-    slow_gap: float,
-    max_radius: float,
-    margin: float,
+    classes: SpeedClasses,
     # outputs
     broad_near: wp.array(dtype=int),
     broad_level: wp.array(dtype=int),
@@ -408,15 +423,14 @@ def flag_contact_particles(
     i = wp.tid()
     if i >= active[PARTICLES]:
         return
-    h = step[0][SUB_H]
-    slow = slow_gap * 2.0 * max_radius / (2.0 * h)  # [m/s] (`speed_level`)
-    level = speed_level(wp.length(v[i] - velocity[0]), slow)
+    max_radius = classes.max_radius
+    level = speed_level(wp.length(v[i] - velocity[0]), classes)
     if level <= 0 and cells.mixed[grid.keys[i]] == 0:
         broad_near[i] = 0  # slow, and one piece all around (`flag_mixed_cells`)
         broad_level[i] = -1
         return
     base = particle_radius[i] + max_radius
-    found = search_cells(grid, x[i], particle_fragment[i], particle_body[i], base + speculative_reach(level, slow, h, margin),
+    found = search_cells(grid, x[i], particle_fragment[i], particle_body[i], base + speculative_reach(level, classes),
                          base, 0, cells)
     near = int(0)
     if found[0] != 0 or found[1] != 0:
@@ -478,10 +492,7 @@ def mark_fast_partners(
     cells: CellRanges,
     broad_near: wp.array(dtype=int),
     broad_level: wp.array(dtype=int),
-    step: wp.array(dtype=StepRow),
-    slow_gap: float,
-    max_radius: float,
-    margin: float,
+    classes: SpeedClasses,
     # output
     marks: wp.array2d(dtype=int),
 ):
@@ -496,13 +507,12 @@ def mark_fast_partners(
     level = broad_level[i]
     if level <= 0:
         return
-    h = step[0][SUB_H]
-    slow = slow_gap * 2.0 * max_radius / (2.0 * h)  # [m/s] (`speed_level`)
+    max_radius = classes.max_radius
     xi = x[i]
     fi = particle_fragment[i]
     bi = particle_body[i]
     base = particle_radius[i] + max_radius
-    r = base + speculative_reach(level, slow, h, margin)
+    r = base + speculative_reach(level, classes)
     lo = cell_of(grid, xi - wp.vec3(r))
     hi = cell_of(grid, xi + wp.vec3(r))
     wa = wrap(grid, lo[0], 0)
@@ -537,10 +547,7 @@ def merge_marks(
     broad_near: wp.array(dtype=int),
     broad_level: wp.array(dtype=int),
     marks: wp.array2d(dtype=int),
-    step: wp.array(dtype=StepRow),
-    slow_gap: float,
-    max_radius: float,
-    margin: float,
+    classes: SpeedClasses,
     # outputs
     particle_near: wp.array(dtype=int),
     particle_reach: wp.array(dtype=float),
@@ -553,8 +560,7 @@ def merge_marks(
     i = wp.tid()
     if i >= active[PARTICLES]:
         return
-    h = step[0][SUB_H]
-    slow = slow_gap * 2.0 * max_radius / (2.0 * h)  # [m/s] (`speed_level`)
+    max_radius = classes.max_radius
     near = broad_near[i]
     level = int(-1)
     if near != 0:
@@ -565,7 +571,7 @@ def merge_marks(
             level = wp.max(level, k + 1)
     particle_near[i] = near
     if near != 0:
-        particle_reach[i] = particle_radius[i] + max_radius + speculative_reach(level, slow, h, margin)
+        particle_reach[i] = particle_radius[i] + max_radius + speculative_reach(level, classes)
         near_any[0] = 1
 
 
