@@ -167,14 +167,13 @@ class CollisionStage:
         self.near_any = wp.zeros(1, dtype=int, device=m.device)
         #: int [C]: 1 for the clusters with a member in contact in the last contact pass
         self.cluster_near = wp.zeros(C, dtype=int, device=m.device)
-        self._cluster_load = wp.zeros(C, dtype=real, device=m.device)
-        self._cluster_dv = wp.zeros(C, dtype=vec3, device=m.device)
-        self._cluster_dw = wp.zeros(C, dtype=vec3, device=m.device)
-        self._cluster_dx = wp.zeros(C, dtype=vec3, device=m.device)
-        self._cluster_dtheta = wp.zeros(C, dtype=vec3, device=m.device)
-        self._cluster_com = wp.zeros(C, dtype=vec3, device=m.device)
-        self._cluster_inv_inertia = wp.zeros(C, dtype=m.precision.mat33, device=m.device)
-        self._cluster_lever = wp.zeros(C, dtype=vec3, device=m.device)
+        self._rigid = self.k.ContactClusters()  # (rigid-body data and response of the clusters in contact)
+        self._response = self.k.ClusterResponse()
+        for table, name, dtype in ((self._rigid, "load", real), (self._rigid, "com", vec3),
+                                   (self._rigid, "inv_inertia", m.precision.mat33), (self._rigid, "lever", vec3),
+                                   (self._response, "dv", vec3), (self._response, "dw", vec3),
+                                   (self._response, "dx", vec3), (self._response, "dtheta", vec3)):
+            setattr(table, name, wp.zeros(C, dtype=dtype, device=m.device))
         #: float [N] (two): the last time [s] each fragment (by id modulo N) was found resting on
         #: a plane or a kinematic particle, directly or through other pieces (shock
         #: propagation), as of the last contact substep; and the one the current substep fills
@@ -289,21 +288,19 @@ class CollisionStage:
         launch_per_cluster(k.cluster_contact_load, C, device=m.device,
                            inputs=[t.active, t.cluster_offsets, t.member_particle, t.member_mass, t.member_share,
                                    t.cluster_mass64, self.cluster_near, self.particle_near, self.contact_weight, x],
-                           outputs=[self._cluster_load, self._cluster_com, self._cluster_inv_inertia,
-                                    self._cluster_lever])
+                           outputs=[self._rigid])
         if len(m.body_radius) > 1:  # (pieces of one body only: the counting pass did all their contacts)
             host_threads.launch(k.contact_mass, dim=N, device=m.device,
                                 inputs=[t.active, t.particle_offsets, t.particle_members, t.member_cluster,
                                         t.member_share, t.cluster_mass, state.particle_flags, self.particle_near,
-                                        self.contact_weight, self._body_contact, x, self._cluster_load,
-                                        self._cluster_com, self._cluster_inv_inertia, self._cluster_lever],
+                                        self.contact_weight, self._body_contact, x, self._rigid],
                                 outputs=[self._inv_mass, self._inv_mass_linear])
             contact_pass(CONTACTS_IMPULSE)
         launch_per_cluster(k.cluster_contact_impulses, C, device=m.device,
                            inputs=[t.active, t.cluster_offsets, t.member_particle, t.member_mass, t.cluster_mass64,
                                    self.cluster_near, self.particle_near, self.contact_weight, x, self._dv, self._dx,
-                                   self._cluster_com, self._cluster_inv_inertia],
-                           outputs=[self._cluster_dv, self._cluster_dw, self._cluster_dx, self._cluster_dtheta])
+                                   self._rigid],
+                           outputs=[self._response])
         self._hit.zero_()
         launch_per_cluster(k.flag_hit_particles, C, device=m.device,
                            inputs=[t.active, t.cluster_offsets, t.member_particle, self.cluster_near],
@@ -311,8 +308,7 @@ class CollisionStage:
         host_threads.launch(k.apply_contact_impulses, dim=N, device=m.device,
                   inputs=[t.active, t.particle_offsets, t.particle_members, t.member_cluster, t.member_share,
                           self._hit, self.particle_near, self.contact_weight, self._dv_own, self._dx_own,
-                          self.cluster_near, self._cluster_dv, self._cluster_dw,
-                          self._cluster_dx, self._cluster_dtheta, self._cluster_com, state.particle_flags,
+                          self.cluster_near, self._response, self._rigid, state.particle_flags,
                           state.particle_fragment, t.particle_radius, state.sim_time, step, pl.struct,
                           int(len(m.body_radius) > 1)],
                   outputs=[x, v, self._support_next, self._ground_next])

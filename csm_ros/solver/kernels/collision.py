@@ -106,6 +106,31 @@ class CellRanges:
     mixed: wp.array(dtype=int)
 
 
+@wp.struct
+class ContactClusters:
+    """Rigid-body data of the clusters with a member in contact [C] (`cluster_contact_load`):
+    `load` K_c (the share-weighted contact count of their members), `com` [m] the centre of
+    their effective masses, `inv_inertia` [1/(kg m^2)] the inverse inertia tensor about it,
+    `lever` [m] the count-weighted centroid of their contacts minus the centre."""
+
+    load: wp.array(dtype=float)
+    com: wp.array(dtype=wp.vec3)
+    inv_inertia: wp.array(dtype=wp.mat33)
+    lever: wp.array(dtype=wp.vec3)
+
+
+@wp.struct
+class ClusterResponse:
+    """The rigid response of the clusters with a member in contact [C]
+    (`cluster_contact_impulses`): velocity change `dv` [m/s], angular velocity change `dw`
+    [rad/s], displacement `dx` [m] and turn `dtheta` [rad]."""
+
+    dv: wp.array(dtype=wp.vec3)
+    dw: wp.array(dtype=wp.vec3)
+    dx: wp.array(dtype=wp.vec3)
+    dtheta: wp.array(dtype=wp.vec3)
+
+
 @wp.func
 def cell_counts(grid: ParticleGrid, key: int, home: wp.vec3i, cells: CellRanges):
     """Whether the cell `key`, looked at as its copy with unwrapped coordinates `home`, may
@@ -936,16 +961,13 @@ def cluster_contact_load(
     contact_weight: wp.array(dtype=float),
     x: wp.array(dtype=wp.vec3),
     # outputs
-    cluster_load: wp.array(dtype=float),
-    cluster_com: wp.array(dtype=wp.vec3),
-    cluster_inv_inertia: wp.array(dtype=wp.mat33),
-    cluster_lever: wp.array(dtype=wp.vec3),
+    rigid: ContactClusters,
 ):
     """Rigid-body data of the clusters with a member in contact: K_c, the share-weighted
     contact count of their members (the contacts that split the cluster's mass), the centre
-    `cluster_com` [m] of the effective masses and the inverse inertia tensor [1/(kg m^2)] about
+    `rigid.com` [m] of the effective masses and the inverse inertia tensor [1/(kg m^2)] about
     it (regularised for flat or collinear clusters; zero for a massless one) and the mean lever
-    `cluster_lever` [m] of its contacts (their count-weighted centroid minus the centre). One block per
+    `rigid.lever` [m] of its contacts (their count-weighted centroid minus the centre). One block per
     cluster; the others return at once (their values are never read)."""
     c, lane = wp.tid()
     if c >= active[CLUSTERS] or cluster_near[c] == 0:
@@ -969,14 +991,14 @@ def cluster_contact_load(
     inertia = block_sum(inertia)
     if lane != 0:
         return
-    cluster_load[c] = load
-    cluster_com[c] = com
-    cluster_lever[c] = lever / wp.max(load, 1.0e-12)
+    rigid.load[c] = load
+    rigid.com[c] = com
+    rigid.lever[c] = lever / wp.max(load, 1.0e-12)
     trace = inertia[0, 0] + inertia[1, 1] + inertia[2, 2]
     if trace <= 0.0:
-        cluster_inv_inertia[c] = wp.mat33(0.0)
+        rigid.inv_inertia[c] = wp.mat33(0.0)
     else:
-        cluster_inv_inertia[c] = wp.inverse(inertia + (1.0e-6 * trace) * wp.identity(n=3, dtype=float))
+        rigid.inv_inertia[c] = wp.inverse(inertia + (1.0e-6 * trace) * wp.identity(n=3, dtype=float))
 
 
 @wp.func
@@ -998,10 +1020,7 @@ def contact_mass(
     contact_weight: wp.array(dtype=float),
     body_contact: wp.array(dtype=int),
     x: wp.array(dtype=wp.vec3),
-    cluster_load: wp.array(dtype=float),
-    cluster_com: wp.array(dtype=wp.vec3),
-    cluster_inv_inertia: wp.array(dtype=wp.mat33),
-    cluster_lever: wp.array(dtype=wp.vec3),
+    rigid: ContactClusters,
     # outputs
     inv_mass_eff: wp.array(dtype=wp.mat33),
     inv_mass_linear: wp.array(dtype=float),
@@ -1027,10 +1046,10 @@ def contact_mass(
             c = member_cluster[m]
             total = cluster_mass[c]
             if total > 0.0:
-                load = member_share[m] * cluster_load[c]
+                load = member_share[m] * rigid.load[c]
                 linear += load / total
-                w += load * (wp.transpose(cross_matrix(xp - cluster_com[c])) @ cluster_inv_inertia[c]
-                             @ cross_matrix(cluster_lever[c]))
+                w += load * (wp.transpose(cross_matrix(xp - rigid.com[c])) @ rigid.inv_inertia[c]
+                             @ cross_matrix(rigid.lever[c]))
     inv_mass_eff[p] = w
     inv_mass_linear[p] = linear
 
@@ -1048,25 +1067,21 @@ def cluster_contact_impulses(
     x: wp.array(dtype=wp.vec3),
     dv: wp.array(dtype=wp.vec3),
     dx: wp.array(dtype=wp.vec3),
-    cluster_com: wp.array(dtype=wp.vec3),
-    cluster_inv_inertia: wp.array(dtype=wp.mat33),
-    # outputs
-    cluster_dv: wp.array(dtype=wp.vec3),
-    cluster_dw: wp.array(dtype=wp.vec3),
-    cluster_dx: wp.array(dtype=wp.vec3),
-    cluster_dtheta: wp.array(dtype=wp.vec3),
+    rigid: ContactClusters,
+    # output
+    response: ClusterResponse,
 ):
     """The rigid-body response of every cluster with a member in contact to its members'
     contact velocity changes (members without contacts add nothing, so `dv` is read only
     where `contact_weight` > 0): the linear change [m/s] (their total momentum over the
     cluster mass) and the angular change [rad/s] (their angular momentum about the centre
-    `cluster_com` [m], through the inverse inertia of `cluster_contact_load`), so the response
+    `rigid.com` [m], through the inverse inertia of `cluster_contact_load`), so the response
     carries the members' momentum and angular momentum exactly. Member masses are the
     effective ones (w_ic-shared). One block per cluster."""
     c, lane = wp.tid()
     if c >= active[CLUSTERS] or cluster_near[c] == 0:
         return
-    com = cluster_com[c]
+    com = rigid.com[c]
     momentum = wp.vec3(0.0)
     spin = wp.vec3(0.0)
     moved = wp.vec3(0.0)
@@ -1090,15 +1105,15 @@ def cluster_contact_impulses(
         return
     total = float(cluster_mass64[c])
     if total <= 0.0:
-        cluster_dv[c] = wp.vec3(0.0)
-        cluster_dw[c] = wp.vec3(0.0)
-        cluster_dx[c] = wp.vec3(0.0)
-        cluster_dtheta[c] = wp.vec3(0.0)
+        response.dv[c] = wp.vec3(0.0)
+        response.dw[c] = wp.vec3(0.0)
+        response.dx[c] = wp.vec3(0.0)
+        response.dtheta[c] = wp.vec3(0.0)
         return
-    cluster_dv[c] = momentum / total
-    cluster_dw[c] = cluster_inv_inertia[c] @ spin
-    cluster_dx[c] = moved / total
-    cluster_dtheta[c] = cluster_inv_inertia[c] @ turned
+    response.dv[c] = momentum / total
+    response.dw[c] = rigid.inv_inertia[c] @ spin
+    response.dx[c] = moved / total
+    response.dtheta[c] = rigid.inv_inertia[c] @ turned
 
 
 @wp.kernel
@@ -1134,11 +1149,8 @@ def apply_contact_impulses(
     dv_own: wp.array(dtype=wp.vec3),
     dx_own: wp.array(dtype=wp.vec3),
     cluster_near: wp.array(dtype=int),
-    cluster_dv: wp.array(dtype=wp.vec3),
-    cluster_dw: wp.array(dtype=wp.vec3),
-    cluster_dx: wp.array(dtype=wp.vec3),
-    cluster_dtheta: wp.array(dtype=wp.vec3),
-    cluster_com: wp.array(dtype=wp.vec3),
+    response: ClusterResponse,
+    rigid: ContactClusters,
     particle_flags: wp.array(dtype=int),
     particle_fragment: wp.array(dtype=int),
     particle_radius: wp.array(dtype=float),
@@ -1191,9 +1203,9 @@ def apply_contact_impulses(
         m = particle_members[k]
         c = member_cluster[m]
         if cluster_near[c] != 0:
-            r = xp - cluster_com[c]
-            dv += member_share[m] * (cluster_dv[c] + wp.cross(cluster_dw[c], r))
-            dx += member_share[m] * (cluster_dx[c] + wp.cross(cluster_dtheta[c], r))
+            r = xp - rigid.com[c]
+            dv += member_share[m] * (response.dv[c] + wp.cross(response.dw[c], r))
+            dx += member_share[m] * (response.dx[c] + wp.cross(response.dtheta[c], r))
     if own:
         dv += dv_own[p]  # (its contacts with other pieces of its body)
         dx += dx_own[p]
