@@ -107,14 +107,24 @@ LIVE_CHANGES = {"material.stiffness": 0.35, "material.damping": 0.12, "material.
                 "contact.restitution": 0.4}
 
 
+#: Those of `LIVE_CHANGES` whose effect on the stretched, yielding bar below does not hinge on a
+#: fracture or contact decision (which differs between CPUs in a chaotic run): their change
+#: must show in the state on any CPU.
+ALWAYS_ACTING = {"material.stiffness", "material.damping", "material.max_stretch", "material.yield",
+                 "material.flow_rate", "material.hardening", "material.rate_step", "solver.relaxation", "solver.dt",
+                 "solver.gravity"}
+
+
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("name", sorted(LIVE_CHANGES))
 def test_live_parameters_keep_the_graph_and_act_as_in_an_eager_step(name, device):
     """A change of a parameter the kernels read from the device rows keeps the captured step
-    (no capture, no eager step after it), and the replayed step takes the new value: it ends
-    where a simulation stepped kernel by kernel with the same change ends (bit for bit on the
-    CPU; on a GPU to round-off: the contacts between the fragments sum in no fixed order)."""
-    from csm_ros.solver.data.device_params import LIVE
+    (no capture, no eager step after it), the rows the replayed step reads hold the new value,
+    and on the CPU the replayed step ends bit for bit where a simulation stepped kernel by
+    kernel with the same change ends (on a GPU the contacts between the fragments sum in no
+    fixed order); a change of `ALWAYS_ACTING` shows in the state."""
+    from csm_ros.solver.data.device_params import LIVE, step_row
+    from csm_ros.solver.data.materials import body_params, material_rows
 
     assert name in LIVE
     extra = {"fracture.toughness_boost": 1.0, "fracture.toughness_falloff": 10.0}
@@ -131,27 +141,24 @@ def test_live_parameters_keep_the_graph_and_act_as_in_an_eager_step(name, device
         sims[1].step()
         sims[2].step()
     assert launches[0] == "graph" and "eager" not in launches  # (a capture may follow a buffer growth)
+    assert sims[0].params.get(name) == LIVE_CHANGES[name]
+    dp = sims[0].solver.device_params
+    np.testing.assert_allclose(dp.step.numpy()[0], step_row(sims[0].params), rtol=1e-6)
+    np.testing.assert_allclose(dp.materials.numpy(), material_rows(body_params(sims[0].params, dp.overrides)),
+                               rtol=1e-6)
+    assert np.isfinite(sims[0].positions()).all()
 
     def plastic_state(sim):
         return sim.state.cluster_fp.numpy()[:sim.cluster_count]
 
-    changed = (sims[0].cluster_count != sims[2].cluster_count
-               or not np.array_equal(plastic_state(sims[0]), plastic_state(sims[2])))
-    assert changed or not np.array_equal(sims[0].positions(), sims[2].positions())  # (the change acts)
-    assert sims[0].params.get(name) == LIVE_CHANGES[name]
+    if name in ALWAYS_ACTING:
+        changed = (sims[0].cluster_count != sims[2].cluster_count
+                   or not np.array_equal(plastic_state(sims[0]), plastic_state(sims[2])))
+        assert changed or not np.array_equal(sims[0].positions(), sims[2].positions())
     if device == "cpu":
         np.testing.assert_array_equal(plastic_state(sims[0]), plastic_state(sims[1]))
         np.testing.assert_array_equal(sims[0].positions(), sims[1].positions())
         np.testing.assert_array_equal(sims[0].velocities(), sims[1].velocities())
-    else:  # (the rows the replayed graph reads hold the new values)
-        from csm_ros.solver.data.device_params import step_row
-        from csm_ros.solver.data.materials import body_params, material_rows
-
-        dp = sims[0].solver.device_params
-        np.testing.assert_allclose(dp.step.numpy()[0], step_row(sims[0].params), rtol=1e-6)
-        np.testing.assert_allclose(dp.materials.numpy(), material_rows(body_params(sims[0].params, dp.overrides)),
-                                   rtol=1e-6)
-        assert np.isfinite(sims[0].positions()).all()
 
 
 def test_run_if_on_the_cpu_skips_only_when_the_count_is_zero():
