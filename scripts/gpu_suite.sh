@@ -6,7 +6,7 @@
 # short still returns what it finished. Stages run most important first, each under a timeout.
 # Usage: scripts/gpu_suite.sh [tests|final|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
 #   final: after `tests`, one call: 16 colliders, the fracture scenes and the bar synchronised and
-#   free-running, the node for 30 s, the host threads (`scripts/thread_probe.py`).
+#   free-running, the node for 60 s, the host threads (`scripts/thread_probe.py`).
 #   robots: 16 colliders' share of the step (issue 22), the depth camera (issue 23), the host's
 #   CPU threads at 1, 4 and 16 (issue 21).
 #   launches: the GPU step at its launch count (issue 21, item 4), no tests: every fracture
@@ -135,11 +135,11 @@ if [[ "$what" == final ]]; then
   stage "16 colliders (issue 22)"
   bench colliders_cuda 60 colliders --device cuda:0 --count 16 --steps 200
   stage "steps, synchronised and free-running (issue 21)"
-  for scene in broken_heart fracturing_ball bar; do
+  for scene in broken_heart twisting_bar_fracture fracturing_ball bar; do
     bench "step_${scene}_cuda" 50 speed --scene "$scene" --device cuda:0 --steps 400 --warmup 20 --free-running
   done
-  stage "node, broken heart at real time for 30 s (issue 21, the stream)"
-  bench node_broken_heart_cuda_30s 70 node --scene broken_heart --device cuda:0 --seconds 30
+  stage "node, broken heart at real time for 60 s (issue 21, the stream)"
+  bench node_broken_heart_cuda_60s 100 node --scene broken_heart --device cuda:0 --seconds 60
   stage "host threads of this CPU (issue 21)"
   timeout 90 $py scripts/thread_probe.py --threads 1,8,16 --spins 2048 --steps 80 --warmup 60 2>&1 \
     | grep -v '^Module' | tee "$res/thread_probe.txt"
