@@ -17,6 +17,7 @@ from csm_ros.scenes.yaml_scene import scene_from_dict
 from csm_ros.solver import Simulation, scene_params
 from csm_ros.solver.contact import collisions, particle_grid
 from csm_ros.solver.contact.collisions import body_spacing
+from csm_ros.solver.data.precision import SINGLE
 from csm_ros.solver.kernels import collision as kernels
 from csm_ros.solver.step.simulation import CONTACT_RADIUS_FACTOR
 from factories import deep_inside
@@ -274,6 +275,31 @@ def test_broad_phase_finds_every_pair_brute_force_finds(seed, device):
     assert np.unique(fragment[i]).size >= 4 and (body[i] != body[j]).any() and (body[i] == body[j]).any()
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_a_body_folded_onto_itself_keeps_its_self_contacts(device):
+    """A bar cut in three slabs, the outer two one fragment, its right end moved onto the left
+    slab beside the middle one: pairs of one fragment far apart at rest now overlap (a body
+    folded onto itself), next to another fragment, so the broad phase flags them. The contact
+    pass, which rejects its own fragment's candidates near at rest early and skips whole cells
+    of them (`cell_skips`), finds every pair brute force finds, these self-contacts among
+    them."""
+    sc = scene([box_body("bar", (0.4, 0.1, 0.1), (0.0, 0.0, 0.0), 0),
+                box_body("far", (0.08, 0.08, 0.08), (0.0, 1.0, 0.0), 1)], substeps=1, gravity=(0, 0, 0), device=device)
+    sim = Simulation(sc, scene_params(sc))
+    x = sim.positions().astype(np.float64)
+    bar, far = body_slices(sim)
+    fragment = np.where(np.abs(x[:, 0]) < 0.05, 1, 0).astype(np.int32)
+    fragment[far] = 2
+    set_state(sim, fragment, np.zeros_like(x, dtype=np.float32))
+    q = sim.state.particle_q.numpy()
+    right = np.flatnonzero((x[:, 0] > 0.13) & (np.arange(len(x)) < bar.stop))
+    q[right, 0] -= 0.25 - 0.3 * SPACING  # (onto the left slab, between its particles)
+    sim.state.particle_q.assign(q)
+    i, j, fragment, body = check_against_brute_force(sim, min_pairs=20)
+    folded = (fragment[i] == fragment[j]) & (np.isin(i, right) != np.isin(j, right))
+    assert folded.sum() >= 10, "the layout has too few self-contacts to test them"
+
+
 def test_a_fast_small_body_marks_the_slow_particles_it_can_reach():
     """A small box flies at 8 m/s at a large one at rest, 0.12 m away: the large box's particles
     are slow (the mean velocity is nearly theirs), their own reach does not get to the small
@@ -432,12 +458,10 @@ def test_mixed_cells_are_the_cells_with_another_fragment_around():
     builder.build(wp.array(x, dtype=wp.vec3, device="cpu"), active, width)
     g = builder.grid
     cells = builder.cells
-    ranges = k.CellRanges()
-    for name, dtype in (("piece", wp.vec2i), ("body", wp.vec2i), ("home_min", wp.vec3i), ("home_max", wp.vec3i),
-                        ("mixed", int)):
-        setattr(ranges, name, wp.zeros(cells, dtype=dtype, device="cpu"))
+    ranges = collisions.cell_ranges(k, cells, "cpu", SINGLE)
     frag, bod = wp.array(fragment, dtype=int, device="cpu"), wp.array(body, dtype=int, device="cpu")
-    wp.launch(k.cell_pieces, dim=n, inputs=[g.used, g, frag, bod], outputs=[ranges], device="cpu")
+    rest, radius = wp.zeros(n, dtype=wp.vec3, device="cpu"), wp.zeros(n, dtype=float, device="cpu")
+    wp.launch(k.cell_pieces, dim=n, inputs=[g.used, g, frag, bod, rest, radius], outputs=[ranges], device="cpu")
     wp.launch(k.flag_mixed_cells, dim=n, inputs=[g.used, g], outputs=[ranges], device="cpu")
     mixed = ranges.mixed
     dims = np.asarray(builder.dims)

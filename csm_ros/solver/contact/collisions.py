@@ -111,6 +111,17 @@ def body_spacing(positions: np.ndarray, samples: int = 2048, seed: int = 0) -> f
     return float(np.sqrt(np.median(finite))) if len(finite) else 0.0
 
 
+def cell_ranges(kernels, cells: int, device, precision):
+    """A zeroed `kernels/collision.CellRanges` for a grid of `cells` cells (`kernels`: the
+    collision module of the solver's precision)."""
+    ranges = kernels.CellRanges()
+    for name, dtype in (("piece", wp.vec2i), ("body", wp.vec2i), ("home_min", wp.vec3i), ("home_max", wp.vec3i),
+                        ("mixed", int), ("rest_min", precision.vec3), ("rest_max", precision.vec3),
+                        ("radius_min", precision.real)):
+        setattr(ranges, name, wp.zeros(cells, dtype=dtype, device=device))
+    return ranges
+
+
 class CollisionStage:
     """Owns the particle grid and the buffers of the contact passes.
 
@@ -142,10 +153,7 @@ class CollisionStage:
         # follows them as they spread, within CELLS_PER_PARTICLE cells per particle)
         self.grid = ParticleGridBuilder(N, m.device, m.precision, reach=self._grid_reach())
         cells = self.grid.cells
-        self._cells = self.k.CellRanges()
-        for name, dtype in (("piece", wp.vec2i), ("body", wp.vec2i), ("home_min", wp.vec3i), ("home_max", wp.vec3i),
-                            ("mixed", int)):
-            setattr(self._cells, name, wp.zeros(cells, dtype=dtype, device=m.device))
+        self._cells = cell_ranges(self.k, cells, m.device, m.precision)
         self._broad_near = wp.zeros(N, dtype=int, device=m.device)
         self._broad_level = wp.zeros(N, dtype=int, device=m.device)
         self._marks = wp.zeros((SPEED_LEVELS, N), dtype=int, device=m.device)
@@ -228,7 +236,9 @@ class CollisionStage:
             host_threads.launch(k.mean_velocity, dim=[1], block_dim=SPEED_LANES, device=m.device,
                                 inputs=[t.active, v], outputs=[self._mean_velocity])
         cells = self._cells
-        host_threads.launch(k.cell_pieces, dim=N, device=m.device, inputs=[g.used, g, state.particle_fragment, t.particle_body],
+        host_threads.launch(k.cell_pieces, dim=N, device=m.device,
+                            inputs=[g.used, g, state.particle_fragment, t.particle_body, t.rest_positions,
+                                    t.particle_radius],
                             outputs=[cells])
         host_threads.launch(k.flag_mixed_cells, dim=N, device=m.device, inputs=[g.used, g], outputs=[cells])
         classes = k.SpeedClasses()
@@ -271,7 +281,7 @@ class CollisionStage:
             host_threads.launch(k.collide_particles, dim=[N], block_dim=CONTACT_LANES, device=m.device,
                             inputs=[t.active, self.grid.grid, x, v, t.rest_positions, t.particle_radius,
                                     t.particle_mass, state.particle_fragment, t.particle_body, state.particle_flags,
-                                    self.particle_near, self._inv_mass, self._inv_mass_linear, self._reach,
+                                    self.particle_near, self._cells, self._inv_mass, self._inv_mass_linear, self._reach,
                                     self.fragment_support, self.fragment_ground, state.sim_time, SUPPORT_MEMORY,
                                     REST_SUBSTEPS, max_radius, SELF_CONTACT_REST_GAP, PIECE_CONTACT_SCALE, step,
                                     int(first), solver._last_inv_h, margin, MAX_PUSH, SEPARATION, SHIFT, REST_DEPTH,

@@ -97,13 +97,18 @@ class CellRanges:
     of the last build; a reader tests ``grid.count``): `piece` the smallest and largest
     fragment id among its particles, `body` the same for their body index, `home_min` /
     `home_max` the range of unwrapped coordinates of the copies of the wrapped cell they lie in
-    (per axis), `mixed` 1 where its 27 cells may hold more than one fragment."""
+    (per axis), `mixed` 1 where its 27 cells may hold more than one fragment, `rest_min` /
+    `rest_max` [m] the bounding box of its particles' rest positions and `radius_min` [m] their
+    smallest collision radius (`cell_skips`)."""
 
     piece: wp.array(dtype=wp.vec2i)
     body: wp.array(dtype=wp.vec2i)
     home_min: wp.array(dtype=wp.vec3i)
     home_max: wp.array(dtype=wp.vec3i)
     mixed: wp.array(dtype=int)
+    rest_min: wp.array(dtype=wp.vec3)
+    rest_max: wp.array(dtype=wp.vec3)
+    radius_min: wp.array(dtype=float)
 
 
 @wp.struct
@@ -180,11 +185,16 @@ def cell_pieces(
     grid: ParticleGrid,
     particle_fragment: wp.array(dtype=int),
     particle_body: wp.array(dtype=int),
+    rest_positions: wp.array(dtype=wp.vec3),
+    particle_radius: wp.array(dtype=float),
     # outputs
     cells: CellRanges,
 ):
     """`CellRanges` of every occupied cell: the smallest and largest fragment id and body index
-    among its particles, and the range of unwrapped coordinates of the copies of the wrapped
+    among its particles, the bounding box of their rest positions and their smallest collision
+    radius (the contact passes skip, at once, a cell of their own fragment whose particles all
+    lie too near at rest to touch: `cell_skips`, most of the cells a particle along a crack
+    walks), and the range of unwrapped coordinates of the copies of the wrapped
     cell its particles lie in (`home_min`, `home_max`, per axis: the broad phase skips a cell
     looked at as a copy outside that range, so pieces a grid period apart do not count as near)
     (cells left empty by the last build keep stale values: readers test ``grid.count``), and
@@ -209,6 +219,9 @@ def cell_pieces(
     hi = lo
     blo = particle_body[p]
     bhi = blo
+    rest_lo = rest_positions[p]
+    rest_hi = rest_lo
+    radius = particle_radius[p]
     end = k + grid.count[key]
     s = k + 1
     while s < end:
@@ -219,6 +232,10 @@ def cell_pieces(
         bd = particle_body[p]
         blo = wp.min(blo, bd)
         bhi = wp.max(bhi, bd)
+        rest = rest_positions[p]
+        rest_lo = wp.min(rest_lo, rest)
+        rest_hi = wp.max(rest_hi, rest)
+        radius = wp.min(radius, particle_radius[p])
         if wraps:
             at = cell_of(grid, grid.positions[s])
             home_lo = wp.vec3i(wp.min(home_lo[0], at[0]), wp.min(home_lo[1], at[1]), wp.min(home_lo[2], at[2]))
@@ -228,10 +245,32 @@ def cell_pieces(
     cells.home_max[key] = home_hi
     cells.piece[key] = wp.vec2i(lo, hi)
     cells.body[key] = wp.vec2i(blo, bhi)
+    cells.rest_min[key] = rest_lo
+    cells.rest_max[key] = rest_hi
+    cells.radius_min[key] = radius
     several = int(0)
     if lo < hi:
         several = 1
     cells.mixed[key] = several
+
+
+@wp.func
+def cell_skips(cells: CellRanges, key: int, fi: int, rest: wp.vec3, ri: float, self_gap: float):
+    """Whether a particle of fragment `fi` with rest position `rest` [m] and collision radius
+    `ri` [m] can touch no particle of the occupied cell `key`: the cell holds only its own
+    fragment, and its rest box (`cell_pieces`) lies wholly within ``self_gap (ri +
+    radius_min)`` of `rest` (a pair of one fragment collides only at least `self_gap`
+    contact distances apart at rest). Skips exactly the cells whose every candidate the
+    pair rules would skip."""
+    piece = cells.piece[key]
+    if piece[0] != fi or piece[1] != fi:
+        return False
+    a = cells.rest_min[key] - rest
+    b = cells.rest_max[key] - rest
+    far = wp.vec3(wp.max(wp.abs(a[0]), wp.abs(b[0])), wp.max(wp.abs(a[1]), wp.abs(b[1])),
+                  wp.max(wp.abs(a[2]), wp.abs(b[2])))
+    gap = self_gap * (ri + cells.radius_min[key])
+    return wp.dot(far, far) < gap * gap
 
 
 @wp.kernel
@@ -628,6 +667,7 @@ def collide_particles(
     particle_body: wp.array(dtype=int),
     particle_flags: wp.array(dtype=int),
     particle_near: wp.array(dtype=int),
+    cells: CellRanges,
     inv_mass_eff: wp.array(dtype=wp.mat33),
     inv_mass_linear: wp.array(dtype=float),
     particle_reach: wp.array(dtype=float),
@@ -732,7 +772,7 @@ def collide_particles(
     hi = cell_of(grid, xi + wp.vec3(r))
     ny = hi[1] - lo[1] + 1
     nz = hi[2] - lo[2] + 1
-    cells = (hi[0] - lo[0] + 1) * ny * nz
+    box_cells = (hi[0] - lo[0] + 1) * ny * nz
     # (with at most 3 cells a side every cell of the box has points in reach: no test)
     prune = hi[0] - lo[0] > 2 or ny > 3 or nz > 3
     # cell t of the box in x-major order, as box coordinates (a, b, c) advanced by the lane
@@ -743,7 +783,7 @@ def collide_particles(
     a, b, c = lane / (ny * nz), (lane / nz) % ny, lane % nz
     w0, w1, w2 = wrap(grid, lo[0], 0), wrap(grid, lo[1], 1), wrap(grid, lo[2], 2)
     t = lane
-    while t < cells:
+    while t < box_cells:
         key = cell_index(grid, wrap_step(grid, w0, a, 0), wrap_step(grid, w1, b, 1), wrap_step(grid, w2, c, 2))
         ca, cb, cc = a, b, c
         t += stride
@@ -760,6 +800,8 @@ def collide_particles(
         end = k + grid.count[key]
         if prune and end > k and cell_gap2(grid, xi, lo[0] + ca, lo[1] + cb, lo[2] + cc) >= reach2:
             end = k  # the cell lies out of reach (a corner of a box of 4 or more cells a side)
+        if end > k and cell_skips(cells, key, fi, rsi, ri, self_gap):
+            end = k  # (its own fragment, all too near at rest to touch: most cells along a crack)
         while k < end:  # (a while loop: cheaper than range() with run-time bounds)
             d = xi - grid.positions[k]  # (the cell's positions are contiguous: the build copied them)
             k += 1
