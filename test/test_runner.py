@@ -273,3 +273,28 @@ def test_arrivals_are_taken_in_order_and_only_once_arrived():
     arrivals.add(report(5))
     arrivals.clear()
     assert len(arrivals) == 0 and arrivals.take(wait=True) == []
+
+
+def test_dropped_proxy_planes_reach_the_snapshot_from_the_device_counter():
+    """The count of split planes a full reference_2016 self-collision proxy could not take is
+    a persistent device counter: it survives the per-step reset of the fracture counters,
+    comes back with each step's mirror row, and is what the runner's snapshot reports
+    (/diagnostics `proxy_planes_dropped`)."""
+    from csm_ros.solver.kernels import topology_change as tk
+
+    scene = load_scene("twisting_bar_fracture")
+    sim = build_simulation(scene, scene_params(scene, overrides={"solver.realtime_factor": 0.0,
+                                                                  "solver.profile": "reference_2016"}))
+    sim.step()
+    assert sim.planes_dropped == 0
+    counters = sim.solver.fracture.counters
+    c = counters.numpy()
+    c[tk.PLANES_DROPPED] = 3  # (as three splits of clusters with full proxies would leave it)
+    counters.assign(c)
+    r = Runner(sim, "twisting_bar_fracture", outputs=Recorder(), logger=Log(), load_scene=load_scene)
+    r.start()
+    try:
+        assert wait(lambda: r.snapshot is not None and r.snapshot.step >= 3)
+        assert r.snapshot.planes_dropped == 3
+    finally:
+        r.stop()

@@ -69,6 +69,7 @@ def diagnostic_values(snap: Snapshot, stats: dict, intake: dict, outputs: dict) 
         "projectiles_expired": snap.projectiles_expired,
         "graph_captures": snap.graph_captures,
         "nonfinite_recoveries": snap.recoveries,
+        "proxy_planes_dropped": snap.planes_dropped,
         "last_recovery": snap.last_recovery[1] if snap.last_recovery is not None else "",
         "last_recovery_back_s": f"{snap.last_recovery_back[0]:.6f}",
         "last_recovery_back_steps": snap.last_recovery_back[1],

@@ -30,6 +30,8 @@ class Snapshot:
         interactions, projectiles, projectiles_expired: the command inbox's interaction counts.
         graph_captures: CUDA graph captures so far (0 on the CPU).
         recoveries: non-finite or runaway states recovered from.
+        planes_dropped: split half-spaces a full self-collision proxy could not take
+            (`Simulation.planes_dropped`; profile reference_2016).
         last_recovery: (monotonic wall time [s], description) of the latest recovery, or None.
         last_recovery_back: how far back the latest recovery went: (simulated seconds [s],
             steps); (0.0, 0) before the first. The simulated time, /clock and the stamps
@@ -55,6 +57,7 @@ class Snapshot:
     projectiles_expired: int
     graph_captures: int
     recoveries: int
+    planes_dropped: int
     last_recovery: tuple[float, str] | None
     fell_behind: int
     last_recovery_back: tuple[float, int] = (0.0, 0)

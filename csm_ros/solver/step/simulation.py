@@ -330,6 +330,12 @@ class Simulation:
     def cluster_count(self) -> int:
         return self.state.cluster_count
 
+    @property
+    def planes_dropped(self) -> int:
+        """Split half-spaces a full self-collision proxy (16 per cluster) could not take so far
+        (profile reference_2016: those splits collide as if uncut; 0 on the other profile)."""
+        return self.solver.planes_dropped
+
     def positions(self) -> np.ndarray:
         """float32 [N, 3] particle positions [m] (host copy; float64 in float64 precision)."""
         return self.state.particle_q.numpy()[: self.state.particle_count].copy()

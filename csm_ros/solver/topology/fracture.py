@@ -307,6 +307,12 @@ class FractureStage:
         return int(c[tk.PIECES]), int(c[tk.NEXT_FRAGMENT])
 
     @property
+    def planes_dropped(self) -> int:
+        """Split half-spaces not added to a full self-collision proxy so far (profile
+        reference_2016; `kernels/reference_collision.py`), as of the last adopted step (no wait)."""
+        return int(self.last_counters[tk.PLANES_DROPPED])
+
+    @property
     def multi_piece(self) -> wp.array:
         """int [1] device flag: more than one piece (collisions look for contacts)."""
         return self.counters[tk.MULTI_PIECE:tk.MULTI_PIECE + 1]
