@@ -13,7 +13,8 @@ from csm_ros.solver.step import host_threads
 
 class ReferenceCollisionStage:
     """Per step: every cluster's centres and A = A_pq A_qq^-1 (and inverse), the clusters that
-    hold particles of one lineage, then the particles' proxy corrections (positions only)."""
+    hold particles of one lineage, each cluster's proxy partners, then the particles' proxy
+    corrections (positions only)."""
 
     def __init__(self, model):
         self.model = model
@@ -31,6 +32,8 @@ class ReferenceCollisionStage:
         self.transform = wp.zeros(C, dtype=m.precision.mat33, device=d)
         self.transform_inv = wp.zeros(C, dtype=m.precision.mat33, device=d)
         self.neighbours = wp.zeros(C * C, dtype=int, device=d)
+        self.partners = wp.zeros(C * C, dtype=int, device=d)
+        self.partner_count = wp.zeros(C, dtype=int, device=d)
         # particles grouped by lineage (a lineage id is below the particle capacity)
         self.lineage_counts = wp.zeros(N, dtype=int, device=d)
         self.lineage_starts = wp.zeros(N, dtype=int, device=d)
@@ -63,11 +66,14 @@ class ReferenceCollisionStage:
                             inputs=[t.active, lineage, self.lineage_starts, self.lineage_counts, self.lineage_order,
                                     t.particle_offsets, t.particle_members, t.member_cluster, C],
                             outputs=[self.neighbours])
+        host_threads.launch(k.proxy_partners, dim=C, device=dev,
+                            inputs=[t.active, t.cluster_offsets, t.cluster_width, state.cluster_sibling, self.com,
+                                    self.neighbours, C],
+                            outputs=[self.partners, self.partner_count])
         host_threads.launch(k.reference_self_collide, dim=N, device=dev,
                             inputs=[t.active, t.particle_offsets, t.particle_members, t.member_cluster,
-                                    t.cluster_offsets, t.cluster_width, t.cluster_body, state.cluster_sibling,
-                                    state.cluster_proxy_centre, state.cluster_proxy_planes,
-                                    state.cluster_proxy_plane_count, self.com, self.rest_com, self.transform,
-                                    self.transform_inv, self.neighbours, C, self.body_radius,
+                                    t.cluster_width, t.cluster_body, state.cluster_proxy_centre,
+                                    state.cluster_proxy_planes, state.cluster_proxy_plane_count, self.com, self.rest_com, self.transform,
+                                    self.transform_inv, self.partners, self.partner_count, C, self.body_radius,
                                     m.cluster_collision_blend],
                             outputs=[x])

@@ -173,15 +173,65 @@ def proxy_pair(
 
 
 @wp.kernel
+def proxy_partners(
+    active: wp.array(dtype=int),
+    cluster_offsets: wp.array(dtype=int),
+    cluster_width: wp.array(dtype=float),
+    cluster_sibling: wp.array(dtype=int),
+    cluster_com: wp.array(dtype=wp.vec3d),
+    neighbours: wp.array(dtype=int),
+    stride: int,
+    # outputs
+    partners: wp.array(dtype=int),
+    partner_count: wp.array(dtype=int),
+):
+    """Every cluster c's proxy partners (`proxy_pair`, a symmetric relation), ascending:
+    ``partners[c * stride + k]`` for k < ``partner_count[c]``. For a fixed c the pair key
+    ``min(c, d) * stride + max(c, d)`` grows with d, so the list is also in key order: a
+    particle's corrections walk its clusters' lists merged (`reference_self_collide`) instead
+    of testing every cluster for every pair. One thread per cluster."""
+    c = wp.tid()
+    n_clusters = active[CLUSTERS]
+    if c >= n_clusters:
+        return
+    count = int(0)
+    for d in range(n_clusters):
+        if proxy_pair(c, d, cluster_offsets, cluster_width, cluster_sibling, cluster_com, neighbours, stride):
+            partners[c * stride + count] = d
+            count += 1
+    partner_count[c] = count
+
+
+@wp.func
+def pair_key(c: int, d: int, stride: int):
+    """The reference's order of cluster pairs: (smaller index, larger index) ascending."""
+    return wp.min(c, d) * stride + wp.max(c, d)
+
+
+@wp.func
+def next_partner(c: int, last: int, partners: wp.array(dtype=int), partner_count: wp.array(dtype=int),
+                 stride: int):
+    """Index into `partners` of cluster c's first partner whose pair key exceeds `last`
+    (``c * stride + partner_count[c]`` when none): a binary search of its key-ordered list."""
+    lo = c * stride
+    hi = lo + partner_count[c]
+    while lo < hi:
+        mid = (lo + hi) / 2
+        if pair_key(c, partners[mid], stride) > last:
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
+
+
+@wp.kernel
 def reference_self_collide(
     active: wp.array(dtype=int),
     particle_offsets: wp.array(dtype=int),
     particle_members: wp.array(dtype=int),
     member_cluster: wp.array(dtype=int),
-    cluster_offsets: wp.array(dtype=int),
     cluster_width: wp.array(dtype=float),
     cluster_body: wp.array(dtype=int),
-    cluster_sibling: wp.array(dtype=int),
     proxy_centre: wp.array(dtype=wp.vec3),
     proxy_planes: wp.array(dtype=ProxyPlanes),
     proxy_plane_count: wp.array(dtype=int),
@@ -189,7 +239,8 @@ def reference_self_collide(
     cluster_rest_com: wp.array(dtype=wp.vec3d),
     cluster_transform: wp.array(dtype=wp.mat33),
     cluster_transform_inv: wp.array(dtype=wp.mat33),
-    neighbours: wp.array(dtype=int),
+    partners: wp.array(dtype=int),
+    partner_count: wp.array(dtype=int),
     stride: int,
     body_proxy_radius: wp.array(dtype=float),
     blend: float,
@@ -197,7 +248,9 @@ def reference_self_collide(
     x: wp.array(dtype=wp.vec3),
 ):
     """The corrections of particle p against every proxy it may touch (module docstring), in
-    the reference's order: by the cluster pair (smaller index, larger index) ascending.
+    the reference's order: by the cluster pair (smaller index, larger index) ascending, the
+    next pair found among the key-ordered partner lists of p's clusters (`proxy_partners`;
+    the two clusters of a pair never both hold p: they would be neighbours).
     body_proxy_radius [m] per body, blend = beta (collisionRestitution)."""
     p = wp.tid()
     if p >= active[PARTICLES]:
@@ -215,13 +268,13 @@ def reference_self_collide(
         best_d = int(-1)
         for j in range(start, end):
             c = member_cluster[particle_members[j]]
-            for d in range(n_clusters):
-                key = wp.min(c, d) * stride + wp.max(c, d)
-                if key > last and key < best:
-                    if proxy_pair(c, d, cluster_offsets, cluster_width, cluster_sibling, cluster_com, neighbours,
-                                  stride):
-                        best = key
-                        best_d = d
+            k = next_partner(c, last, partners, partner_count, stride)
+            if k < c * stride + partner_count[c]:
+                d = partners[k]
+                key = pair_key(c, d, stride)
+                if key < best:
+                    best = key
+                    best_d = d
         if best_d < 0:
             break
         last = best
