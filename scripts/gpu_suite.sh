@@ -4,9 +4,10 @@
 # `source .gpuw/2/unpack.sh` (scripts/gpu_stage.sh). Results go to ${RESULTS:-gpu_out}/; when
 # $OUT is set, they are also packed into $OUT/gpu_results.tgz after every stage, so a run cut
 # short still returns what it finished. Stages run most important first, each under a timeout.
-# Usage: scripts/gpu_suite.sh [tests|final|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
+# Usage: scripts/gpu_suite.sh [tests|final|cores|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
 #   final: after `tests`, one call: 16 colliders, the fracture scenes and the bar synchronised and
-#   free-running, the node for 60 s, the host threads (`scripts/thread_probe.py`).
+#   free-running, the node for 60 s. cores: the host threads (`scripts/thread_probe.py` at 1, 8
+#   and 16) and every bundled scene on 1 and 4 threads.
 #   robots: 16 colliders' share of the step (issue 22), the depth camera (issue 23), the host's
 #   CPU threads at 1, 4 and 16 (issue 21).
 #   launches: the GPU step at its launch count (issue 21, item 4), no tests: every fracture
@@ -140,10 +141,15 @@ if [[ "$what" == final ]]; then
   done
   stage "node, broken heart at real time for 60 s (issue 21, the stream)"
   bench node_broken_heart_cuda_60s 100 node --scene broken_heart --device cuda:0 --seconds 60
-  stage "host threads of this CPU (issue 21)"
-  timeout 90 $py scripts/thread_probe.py --threads 1,8,16 --spins 2048 --steps 80 --warmup 60 2>&1 \
+fi
+if [[ "$what" == cores ]]; then
+  # the host's CPU cores (issue 21): scaling to 16 threads, and every bundled scene on 4
+  stage "host threads of this CPU"
+  timeout 150 $py scripts/thread_probe.py --threads 1,8,16 --spins 2048 --steps 80 --warmup 60 2>&1 \
     | grep -v '^Module' | tee "$res/thread_probe.txt"
   save
+  stage "every bundled scene on 1 and 4 threads (real time at 60 Hz: max step <= 16.7 ms)"
+  bench threads_4_cpu 300 threads --threads 1,4 --steps 300 --warmup 60
 fi
 if [[ "$what" == tests || "$what" == all ]]; then
   stage "CUDA tests (the GPU code of the latest work first; -v streamed, so a timeout keeps what ran)"
