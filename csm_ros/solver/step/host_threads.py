@@ -188,56 +188,62 @@ _BARRIER_SNIPPET = _NATIVE_WAIT + r"""
 #endif
 """
 
-_START_SNIPPET = _NATIVE_WAIT + r"""
+#: The pool's mailbox words (`_Pool.go`): `GO_STRIDE` ints per part k (its own cache line),
+#: from ``GO_STRIDE * k``: [0] events (starts and the exit; the futex word), [1] exit asked,
+#: [2] sleeping, [3] a replay failed, [4] events seen.
+GO_STRIDE = 16
+#: The most parts a threaded graph has (``solver.cpu_threads`` is at most 1024).
+MAX_PARTS = 1024
+
+_WORKER_SNIPPET = _NATIVE_WAIT + r"""
 #if !defined(__CUDA_ARCH__)
-    // go: [0] launches, [1] releases, [2] sleepers, then per part [launches seen, releases seen]
-    int* g = go.data;
-    int* seen = g + 4 + 2 * part;
-    int polls = 0;
-    int result = 0;
+    typedef bool (*csm_replay_t)(void*);
+    int* w = go.data + 16 * part;  // (GO_STRIDE)
     for (;;) {
-        const int launches = __atomic_load_n(g, __ATOMIC_SEQ_CST);
-        if (launches != seen[0]) {
-            seen[0] = launches;
-            result = 1;
-            break;
-        }
-        const int releases = __atomic_load_n(g + 1, __ATOMIC_ACQUIRE);
-        if (releases != seen[1]) {
-            seen[1] = releases;
-            break;
-        }
-        if (polls < spin_pauses) {
-            ++polls;
-            CSM_PAUSE();
-            continue;
-        }
-#if defined(CSM_SYS_FUTEX)
-        if (syscall_fn != 0) {
-            __atomic_add_fetch(g + 2, 1, __ATOMIC_SEQ_CST);
-            if (__atomic_load_n(g, __ATOMIC_SEQ_CST) == launches && __atomic_load_n(g + 1, __ATOMIC_SEQ_CST) == releases) {
-                struct csm_timespec ts = {0, 1000000};
-                ((csm_syscall_t)syscall_fn)((long)CSM_SYS_FUTEX, (long)g, (long)128 /* FUTEX_WAIT_PRIVATE */, (long)launches, (long)&ts, (long)0, (long)0);
+        int polls = 0;
+        int events;
+        while ((events = __atomic_load_n(w, __ATOMIC_ACQUIRE)) == w[4]) {
+            if (polls < spin_pauses) {
+                ++polls;
+                CSM_PAUSE();
+                continue;
             }
-            __atomic_sub_fetch(g + 2, 1, __ATOMIC_SEQ_CST);
-            continue;
-        }
+#if defined(CSM_SYS_FUTEX)
+            if (syscall_fn != 0) {
+                __atomic_add_fetch(w + 2, 1, __ATOMIC_SEQ_CST);
+                if (__atomic_load_n(w, __ATOMIC_SEQ_CST) == w[4]) {
+                    struct csm_timespec ts = {0, 100000000};
+                    ((csm_syscall_t)syscall_fn)((long)CSM_SYS_FUTEX, (long)w, (long)128 /* FUTEX_WAIT_PRIVATE */, (long)w[4], (long)&ts, (long)0, (long)0);
+                }
+                __atomic_sub_fetch(w + 2, 1, __ATOMIC_SEQ_CST);
+                continue;
+            }
 #endif
-        if (yield_fn != 0)
-            ((csm_yield_t)yield_fn)();
+            if (yield_fn != 0)
+                ((csm_yield_t)yield_fn)();
+        }
+        w[4] = events;
+        if (__atomic_load_n(w + 1, __ATOMIC_ACQUIRE) != 0)
+            break;  // the pool is shutting down
+        void* graph = (void*)mailbox.data[part];  // (written before the start: see the signal)
+        if (graph != 0 && !((csm_replay_t)replay_fn)(graph))
+            __atomic_store_n(w + 3, 1, __ATOMIC_RELEASE);
     }
-    run.data[0] = result;
 #endif
 """
 
 _SIGNAL_SNIPPET = _NATIVE_WAIT + r"""
 #if !defined(__CUDA_ARCH__)
-    int* g = go.data;
-    __atomic_add_fetch(g + slot, 1, __ATOMIC_SEQ_CST);
+    for (int k = first; k < last; ++k) {
+        int* w = go.data + 16 * k;  // (GO_STRIDE)
+        if (exit_)
+            __atomic_store_n(w + 1, 1, __ATOMIC_SEQ_CST);
+        __atomic_add_fetch(w, 1, __ATOMIC_SEQ_CST);
 #if defined(CSM_SYS_FUTEX)
-    if (__atomic_load_n(g + 2, __ATOMIC_SEQ_CST) > 0 && syscall_fn != 0)
-        ((csm_syscall_t)syscall_fn)((long)CSM_SYS_FUTEX, (long)g, (long)129 /* FUTEX_WAKE_PRIVATE */, (long)0x7fffffff, (long)0, (long)0, (long)0);
+        if (__atomic_load_n(w + 2, __ATOMIC_SEQ_CST) > 0 && syscall_fn != 0)
+            ((csm_syscall_t)syscall_fn)((long)CSM_SYS_FUTEX, (long)w, (long)129 /* FUTEX_WAKE_PRIVATE */, (long)1, (long)0, (long)0, (long)0);
 #endif
+    }
 #endif
 """
 
@@ -247,13 +253,13 @@ def _barrier_wait(state: wp.array(dtype=wp.int32), parts: int, syscall_fn: wp.ui
                   spin_pauses: int, give_up: int): ...
 
 
-@wp.func_native(_START_SNIPPET)
-def _start_wait(go: wp.array(dtype=wp.int32), part: int, run: wp.array(dtype=wp.int32), syscall_fn: wp.uint64,
-                yield_fn: wp.uint64, spin_pauses: int): ...
+@wp.func_native(_WORKER_SNIPPET)
+def _worker_loop(go: wp.array(dtype=wp.int32), part: int, mailbox: wp.array(dtype=wp.uint64), replay_fn: wp.uint64,
+                 syscall_fn: wp.uint64, yield_fn: wp.uint64, spin_pauses: int): ...
 
 
 @wp.func_native(_SIGNAL_SNIPPET)
-def _signal(go: wp.array(dtype=wp.int32), slot: int, syscall_fn: wp.uint64): ...
+def _signal(go: wp.array(dtype=wp.int32), first: int, last: int, exit_: int, syscall_fn: wp.uint64): ...
 
 
 @wp.kernel
@@ -264,18 +270,19 @@ def spin_barrier(state: wp.array(dtype=wp.int32), parts: int, syscall_fn: wp.uin
 
 
 @wp.kernel
-def wait_for_start(go: wp.array(dtype=wp.int32), part: int, run: wp.array(dtype=wp.int32), syscall_fn: wp.uint64,
-                   yield_fn: wp.uint64, spin_pauses: int):
-    """A pool thread's wait for the next launch of its graph (``run[0] = 1``) or its release
-    (``run[0] = 0``)."""
-    _start_wait(go, part, run, syscall_fn, yield_fn, spin_pauses)
+def worker_loop(go: wp.array(dtype=wp.int32), part: int, mailbox: wp.array(dtype=wp.uint64), replay_fn: wp.uint64,
+                syscall_fn: wp.uint64, yield_fn: wp.uint64, spin_pauses: int):
+    """Pool thread `part`'s life: wait for a start (``go``'s events word of the part), replay
+    the graph ``mailbox[part]`` names (an APIC state, through `replay_fn`), wait again; return
+    when the pool shuts down."""
+    _worker_loop(go, part, mailbox, replay_fn, syscall_fn, yield_fn, spin_pauses)
 
 
 @wp.kernel
-def signal(go: wp.array(dtype=wp.int32), slot: int, syscall_fn: wp.uint64):
-    """``go[slot] += 1`` (a real atomic), waking the pool threads: starts (slot 0) or releases
-    (slot 1) them."""
-    _signal(go, slot, syscall_fn)
+def signal(go: wp.array(dtype=wp.int32), first: int, last: int, exit_: int, syscall_fn: wp.uint64):
+    """Start pool threads `first`..`last` - 1 (a real atomic on each one's events word, and a
+    wake if it sleeps); with `exit_`, shut them down instead."""
+    _signal(go, first, last, exit_, syscall_fn)
 
 
 def _libc_address(name: str) -> int:
@@ -465,20 +472,18 @@ def _row_defs(fn: ast.FunctionDef):
     limit = f"    rows_count_ = wp.min(rows_count_, {ast.unparse(bound)})\n" if bound is not None else ""
     call = f"{name}__row({call_args}{', ' if call_args else ''}rows_i_)"
     rows = (f"@wp.kernel\n"
-            f"def {name}__rows({', '.join(ast.unparse(a) for a in fn.args.args)}, rows_n_: int, rows_part_: int,"
-            f" rows_parts_: int, rows_claims_: wp.array(dtype=wp.int32), rows_slot_: int, rows_chunk_: int):\n"
+            f"def {name}__rows({', '.join(ast.unparse(a) for a in fn.args.args)}, rows_n_: int, rows_parts_: int,"
+            f" rows_claims_: wp.array(dtype=wp.int32), rows_slot_: int, rows_chunk_: int):\n"
             f"    rows_count_ = rows_n_\n{limit}"
             f"    if rows_slot_ < 0:\n"
-            f"        rows_first_ = (rows_count_ * rows_part_) // rows_parts_\n"
-            f"        rows_last_ = (rows_count_ * (rows_part_ + 1)) // rows_parts_\n"
-            f"        for rows_i_ in range(rows_first_, rows_last_):\n"
+            f"        for rows_i_ in range(0, rows_count_):\n"
             f"            {call}\n"
-            f"    else:\n"
-            f"        rows_first_ = rows_claim(rows_claims_, rows_slot_, rows_chunk_)\n"
+            f"    elif rows_claim(rows_claims_, 2 * rows_slot_ + 1, 1) < rows_parts_:\n"
+            f"        rows_first_ = rows_claim(rows_claims_, 2 * rows_slot_, rows_chunk_)\n"
             f"        while rows_first_ < rows_count_:\n"
             f"            for rows_i_ in range(rows_first_, wp.min(rows_first_ + rows_chunk_, rows_count_)):\n"
             f"                {call}\n"
-            f"            rows_first_ = rows_claim(rows_claims_, rows_slot_, rows_chunk_)\n")
+            f"            rows_first_ = rows_claim(rows_claims_, 2 * rows_slot_, rows_chunk_)\n")
     return ast.unparse(ast.fix_missing_locations(fdef)) + "\n\n\n" + rows, per_block
 
 
@@ -555,7 +560,8 @@ def row_kernel(kernel) -> RowKernel | None:
 
 
 # -- recording the parts ------------------------------------------------------------------------
-#: Row-claim slots of a threaded graph (one per split launch; beyond them: static row ranges).
+#: Split launches of a threaded graph that claim rows (two counters each: the rows handed out and
+#: the threads that came); a launch beyond them runs on part 0 alone.
 CLAIM_SLOTS = 4096
 #: Claims per thread of a split launch of one thread per row (a block-per-row launch claims one row at a time).
 CLAIMS_PER_THREAD = 8
@@ -564,7 +570,7 @@ _no_claims: dict = {}
 
 
 def _static_claims(device) -> wp.array:
-    """A placeholder claims array for launches with static row ranges (slot -1)."""
+    """A placeholder claims array for launches that are not split (slot -1)."""
     key = str(device)
     if key not in _no_claims:
         _no_claims[key] = wp.zeros(1, dtype=wp.int32, device=device)
@@ -572,20 +578,21 @@ def _static_claims(device) -> wp.array:
 
 
 class _Split:
-    """One split launch: the parts claim chunks of rows from ``claims[slot]`` (dynamic, so a
-    pass whose work sits in a few rows, the contacts of one impact, still spreads)."""
+    """One split launch, the same in every part's graph: the first `parts` threads to arrive
+    (``claims[2 * slot + 1]`` counts them) claim chunks of rows from ``claims[2 * slot]``
+    (dynamic, so a pass whose work sits in a few rows, the contacts of one impact, still
+    spreads); a later one returns at once."""
 
     __slots__ = ("rows", "args", "n", "parts", "device", "claims", "slot", "chunk")
 
     def __init__(self, rk: RowKernel, args, n, parts, device, claims, slot):
         self.rows, self.args, self.n, self.parts, self.device = rk.rows, args, n, parts, device
-        self.claims, self.slot = (claims, slot) if slot < claims.shape[0] else (_static_claims(device), -1)
+        self.claims, self.slot = claims, slot
         self.chunk = 1 if rk.per_block else max(32, n // (parts * CLAIMS_PER_THREAD))
 
-    def launch(self, part: int) -> None:
-        if part < self.parts:
-            wp.launch(self.rows, dim=1, inputs=[*self.args, self.n, part, self.parts, self.claims, self.slot,
-                                                self.chunk], device=self.device)
+    def launch(self) -> None:
+        wp.launch(self.rows, dim=1, inputs=[*self.args, self.n, self.parts, self.claims, self.slot, self.chunk],
+                  device=self.device)
 
 
 class _Barrier:
@@ -611,7 +618,7 @@ class _Recorder:
 
     def __init__(self, parts: int, barrier: wp.array, device):
         self.parts, self.state, self.device = parts, barrier, device
-        self.claims = wp.zeros(CLAIM_SLOTS, dtype=wp.int32, device=device)
+        self.claims = wp.zeros(2 * CLAIM_SLOTS, dtype=wp.int32, device=device)
         self.program: list = []
         self.splits = 0
         self.serial = 0  # depth of `serial` blocks
@@ -629,28 +636,33 @@ class _Recorder:
         self.program.append(_Barrier())
         self._count_at_barrier = self._op_count()
 
-    def split(self, rk: RowKernel, args: list, n: int, parts: int) -> None:
+    def split(self, rk: RowKernel, args: list, n: int, parts: int) -> bool:
+        """Record a split launch (False: no claim slot is left, the caller launches it alone)."""
+        if self.splits >= CLAIM_SLOTS:
+            return False
         self.barrier(if_needed=True)
         item = _Split(rk, args, n, parts, self.device, self.claims, self.splits)
         self.splits += 1
-        item.launch(0)
+        item.launch()
         self.program.append(item)
         self.barrier()
+        return True
 
 
 _recorder: _Recorder | None = None  # set while part 0 of a threaded step is captured
 
 
-def _replay(program: list, part: int, state: wp.array, parts: int, device) -> None:
+def _replay(program: list, state: wp.array, parts: int, device) -> None:
+    """Record `program` (part 0's log) again: the graph every other part runs."""
     for item in program:
         if isinstance(item, _Split):
-            item.launch(part)
+            item.launch()
         elif isinstance(item, _Barrier):
             _barrier(state, parts, device)
         elif isinstance(item, _While):
-            wp.capture_while(item.condition, lambda sub=item.program: _replay(sub, part, state, parts, device))
+            wp.capture_while(item.condition, lambda sub=item.program: _replay(sub, state, parts, device))
         else:
-            wp.capture_if(item.condition, on_true=lambda sub=item.program: _replay(sub, part, state, parts, device))
+            wp.capture_if(item.condition, on_true=lambda sub=item.program: _replay(sub, state, parts, device))
 
 
 def launch(kernel, dim, *, inputs=(), outputs=(), device=None, block_dim: int | None = None) -> None:
@@ -675,10 +687,9 @@ def launch(kernel, dim, *, inputs=(), outputs=(), device=None, block_dim: int | 
     rec = _recorder
     if rec is not None and not rec.serial and rk.splittable:
         parts = min(rec.parts, n // rk.min_rows())
-        if parts > 1:
-            rec.split(rk, args, int(n), parts)
+        if parts > 1 and rec.split(rk, args, int(n), parts):
             return
-    wp.launch(rk.rows, dim=1, inputs=[*args, int(n), 0, 1, _static_claims(dev), -1, 1], device=dev)
+    wp.launch(rk.rows, dim=1, inputs=[*args, int(n), 1, _static_claims(dev), -1, 1], device=dev)
 
 
 def run_if(condition: wp.array, fn) -> None:
@@ -716,10 +727,10 @@ def capture_while(condition: wp.array, fn) -> None:
         first = rec.splits
         fn()
         rec.barrier(if_needed=True)
-        if rec.splits > first and first < rec.claims.shape[0]:
+        if rec.splits > first:
             # the next round's splits claim their rows again: part 0 resets their counters
             # (between this barrier and the next round's first)
-            rec.claims[first:min(rec.splits, rec.claims.shape[0])].zero_()
+            rec.claims[2 * first:2 * rec.splits].zero_()
     rec.program = sub
     try:
         wp.capture_while(condition, body)
@@ -743,85 +754,80 @@ def serial():
 
 
 # -- the pool and the threaded graph ------------------------------------------------------------
-class _Worker:
-    """Pool thread `index`: replays part `index` of the graph it is given. That graph loops on
-    the device (``wp.capture_while``): wait for the start signal, run the part, wait again; so
-    a step costs the thread no Python and no GIL. The replay returns when the graph releases it
-    (`ThreadedGraph.release`), and the thread waits for its next graph."""
+def _address(value) -> int:
+    return int(getattr(value, "value", value) or 0)
 
-    def __init__(self, index: int):
+
+class _Worker:
+    """Pool thread `index` (part `index` of every threaded graph): it replays, once, a graph of
+    one `worker_loop` launch recorded for it (a ctypes call: without the GIL), which runs the
+    graph its mailbox names at each start signal until the pool shuts down. So a step costs
+    the thread no Python and no GIL, and handing it another graph is a mailbox write."""
+
+    def __init__(self, index: int, loop_graph):
         from warp._src.context import runtime  # noqa: PLC0415
         self.index = index
+        self.loop = loop_graph
         self._replay = runtime.core.wp_apic_cpu_replay_state
-        self._cond = threading.Condition()
-        self.graph = None  # the graph whose part this thread runs (kept alive while it does)
-        self.busy = False  # inside a replay
-        self.ok = True
-        self.thread = threading.Thread(target=self._loop, name=f"csm-host-{index}", daemon=True)
+        self.thread = threading.Thread(target=self._run, name=f"csm-host-{index}", daemon=True)
         self.thread.start()
 
-    def assign(self, graph) -> None:
-        with self._cond:
-            self.graph = graph
-            self._cond.notify()
-
-    def wait_free(self) -> None:
-        with self._cond:
-            while self.busy:
-                self._cond.wait()
-
-    def _loop(self) -> None:
-        while True:
-            with self._cond:
-                while self.graph is None:
-                    self._cond.wait()
-                graph = self.graph
-                self.busy = True
-                releases = graph.releases
-            ok = bool(self._replay(graph.graphs[self.index].apic_state))  # (ctypes: without the GIL)
-            with self._cond:
-                self.busy = False
-                if self.graph is graph and graph.releases == releases:
-                    # returned unasked: Warp ends a device loop after 2**24 rounds (steps), or the
-                    # replay failed (then part 0's next barrier times out and the step raises)
-                    self.ok = self.ok and ok
-                    continue
-                if self.graph is graph:
-                    self.graph = None
-                self._cond.notify_all()
+    def _run(self) -> None:
+        self._replay(self.loop.apic_state)  # (returns when the pool shuts down)
 
 
 class _Pool:
+    """The pool threads, their mailbox words (`go`, `GO_STRIDE` ints a part) and mailboxes (the
+    APIC state each replays at its next start)."""
+
     def __init__(self):
         self.workers: list[_Worker] = []
-        self._lock = threading.Lock()
+        self.go = None
+        self.mailbox = None
+        self._mail = None  # numpy view of `mailbox`
+        self.assigned: list = []  # graph of each part's mailbox (kept alive while named there)
         #: held while a threaded step runs or is captured (one at a time in the process)
         self.lock = threading.RLock()
 
-    def workers_for(self, graph) -> list:
-        """Workers 1..parts-1 running `graph` (releasing the graphs they ran before)."""
-        with self._lock:
-            while len(self.workers) < graph.parts - 1:
-                self.workers.append(_Worker(len(self.workers) + 1))
-            out = self.workers[:graph.parts - 1]
-        for w in out:
-            if w.graph is not graph:
-                if w.graph is not None:
-                    w.graph.release()
-                w.wait_free()
-                w.assign(graph)
-        return out
+    def grow(self, parts: int, device) -> None:
+        """Start pool threads up to part `parts` - 1 (outside a capture: each records its loop)."""
+        from warp._src.context import runtime  # noqa: PLC0415
+        if self.go is None:
+            self.go = wp.zeros(GO_STRIDE * MAX_PARTS, dtype=wp.int32, device="cpu")
+            self.mailbox = wp.zeros(MAX_PARTS, dtype=wp.uint64, device="cpu")
+            self._mail = self.mailbox.numpy()
+            self.assigned = [None] * MAX_PARTS
+        replay_fn = wp.uint64(_address(ctypes.cast(runtime.core.wp_apic_cpu_replay_state, ctypes.c_void_p)))
+        while len(self.workers) < parts - 1:
+            k = len(self.workers) + 1
+            with wp.ScopedCapture(device=device) as cap:
+                wp.launch(worker_loop, dim=1, inputs=[self.go, k, self.mailbox, replay_fn, _SYSCALL, _YIELD,
+                                                      int(START_SPIN_PAUSES)], device=device)
+            self.workers.append(_Worker(k, cap.graph))
 
-    def release_all(self) -> None:
+    def assign(self, graph) -> None:
+        """Name `graph`'s worker part in the mailboxes of parts 1..parts-1 (they are waiting: the
+        last step passed its final barrier, and they read the mailbox only after a start)."""
+        state = graph.worker_state
+        for k in range(1, graph.parts):
+            if self.assigned[k] is not graph:
+                self._mail[k] = state
+                self.assigned[k] = graph
+
+    def failed(self, parts: int) -> bool:
+        go = self.go.numpy()
+        return bool(go[GO_STRIDE * 1 + 3:GO_STRIDE * parts:GO_STRIDE].any())
+
+    def shut_down(self) -> None:
         with self.lock:
-            for w in list(self.workers):
-                if w.graph is not None:
-                    w.graph.release()
-                w.wait_free()
+            if self.workers:
+                wp.launch(signal, dim=1, inputs=[self.go, 1, len(self.workers) + 1, 1, _SYSCALL], device="cpu")
+                for w in self.workers:
+                    w.thread.join(timeout=1.0)
 
 
 _pool = _Pool()
-atexit.register(_pool.release_all)
+atexit.register(_pool.shut_down)
 
 
 def _count(program: list) -> tuple[int, int]:
@@ -838,40 +844,25 @@ def _count(program: list) -> tuple[int, int]:
 
 
 class ThreadedGraph:
-    """A captured step as one graph per thread (`capture`); `launch` runs them together:
-    part 0 here, part k on pool thread k, which keeps waiting inside its graph for the next
-    launch until `release`."""
+    """A captured step of `parts` parts (`capture`): part 0's graph (the whole step) and one
+    graph that every other part runs (its split launches and barriers). `launch` runs them
+    together: part 0 here, part k on pool thread k."""
 
-    def __init__(self, graphs: list, barrier: wp.array, claims: wp.array, go: wp.array, program: list):
-        self.graphs, self.barrier, self.claims, self.go = graphs, barrier, claims, go
-        self.parts = len(graphs)
-        self.releases = 0  # `release` calls so far
+    def __init__(self, part0, workers, parts: int, barrier: wp.array, claims: wp.array, program: list):
+        self.graphs = (part0, workers)
+        self.worker_state = _address(workers.apic_state)
+        self.barrier, self.claims, self.parts = barrier, claims, parts
         self._flags = barrier.numpy()
         #: split launches and barriers per replay at most (all conditional branches taken)
         self.splits, self.barriers = _count(program)
 
     def launch(self) -> None:
         with _pool.lock:
-            _pool.workers_for(self)
-            wp.capture_launch(self.graphs[0])  # (signals the pool threads first)
+            _pool.assign(self)
+            wp.capture_launch(self.graphs[0])  # (starts the pool threads' parts first)
         if self._flags[2]:
-            raise RuntimeError("the host threads of a step disagreed (a barrier timed out)")
-
-    def release(self) -> None:
-        """Let the pool threads waiting in this graph return (they take the next graph given)."""
-        self.releases += 1
-        wp.launch(signal, dim=1, inputs=[self.go, 1, _SYSCALL], device=self.go.device)
-
-
-def _worker_body(program: list, part: int, barrier: wp.array, parts: int, device, go: wp.array) -> None:
-    """Part `part`'s graph: wait for a launch, run the part, again, until released."""
-    alive = wp.ones(1, dtype=wp.int32, device=device)
-
-    def once():
-        wp.launch(wait_for_start, dim=1, inputs=[go, part, alive, _SYSCALL, _YIELD, int(START_SPIN_PAUSES)],
-                  device=device)
-        wp.capture_if(alive, on_true=lambda: _replay(program, part, barrier, parts, device))
-    wp.capture_while(alive, once)
+            bad = " (a pool thread's replay failed)" if _pool.failed(self.parts) else ""
+            raise RuntimeError(f"the host threads of a step disagreed (a barrier timed out){bad}")
 
 
 def capture(device, threads: int, fn):
@@ -888,25 +879,22 @@ def capture(device, threads: int, fn):
 
 def _capture_threaded(dev, threads: int, fn):
     global _recorder
-    _pool.release_all()  # (the pool threads leave the graphs they wait in: those may be dropped now)
+    _pool.grow(threads, dev)
     barrier = wp.zeros(4, dtype=wp.int32, device=dev)
-    go = wp.zeros(4 + 2 * threads, dtype=wp.int32, device=dev)
     rec = _Recorder(threads, barrier, dev)
     _recorder = rec
     try:
         with wp.ScopedCapture(device=dev) as cap:
-            wp.launch(signal, dim=1, inputs=[go, 0, _SYSCALL], device=dev)  # start the pool threads' parts
+            wp.launch(signal, dim=1, inputs=[_pool.go, 1, threads, 0, _SYSCALL], device=dev)  # start parts 1..
             rec.claims.zero_()  # (before the first barrier: no part claims rows before it)
             fn()
             rec.barrier(if_needed=True)  # everyone finishes the step together
     finally:
         _recorder = None
-    graphs = [cap.graph]
-    for part in range(1, threads):
-        with wp.ScopedCapture(device=dev) as cap:
-            _worker_body(rec.program, part, barrier, threads, dev, go)
-        graphs.append(cap.graph)
-    return ThreadedGraph(graphs, barrier, rec.claims, go, rec.program)
+    part0 = cap.graph
+    with wp.ScopedCapture(device=dev) as cap:
+        _replay(rec.program, barrier, threads, dev)
+    return ThreadedGraph(part0, cap.graph, threads, barrier, rec.claims, rec.program)
 
 
 def capture_launch(graph) -> None:
