@@ -3,8 +3,10 @@
 Every row of a split pass computes what the one-thread kernel computes for it, with the same
 code; the only atomics run on several threads raise "nonzero" counters. So a step's result does
 not depend on the thread count, bit for bit: each bundled fracture scene is stepped at 1, 2 and
-4 threads (through splits, collisions and the fracture stage) and the states are compared
-exactly. The row-range kernels at one thread also reproduce the kernels as written.
+3 threads, the three simulations in turn (through splits, collisions and the fracture stage, the
+pool threads switching between the 2- and 3-part graphs every step), and the states are compared
+exactly. The row-range kernels at one thread also reproduce the kernels as written. A threaded
+step is recorded once for the pool, whatever the thread count.
 """
 
 import os
@@ -32,20 +34,34 @@ def split_small(monkeypatch):
     monkeypatch.setattr(host_threads, "MIN_ROWS_PER_PART", 64)
 
 
+def _result(sim, fractures: int) -> dict:
+    sim.prepare_step()  # (a growth in the last step drops the graph; the next capture is due)
+    graph = sim.solver._graph
+    parts = graph.parts if isinstance(graph, host_threads.ThreadedGraph) else 1
+    splits = graph.splits if isinstance(graph, host_threads.ThreadedGraph) else 0
+    return {"x": sim.positions(), "v": sim.velocities(), "counts": (sim.particle_count, sim.cluster_count),
+            "fractures": fractures, "parts": parts, "splits": splits, "graph": graph is not None}
+
+
 def _run(scene_name: str, steps: int, threads: int, *, row_kernels: bool = True):
     host_threads.ROW_KERNELS = row_kernels
     try:
         scene, _ = load_bench_scene(scene_name)
         sim, _ = build_simulation(scene, "cpu", {"solver.cpu_threads": threads})
-        fractures = sum(len(sim.step().fractures) for _ in range(steps))
-        sim.prepare_step()  # (a growth in the last step drops the graph; the next capture is due)
-        graph = sim.solver._graph
-        parts = graph.parts if isinstance(graph, host_threads.ThreadedGraph) else 1
-        splits = graph.splits if isinstance(graph, host_threads.ThreadedGraph) else 0
-        return {"x": sim.positions(), "v": sim.velocities(), "counts": (sim.particle_count, sim.cluster_count),
-                "fractures": fractures, "parts": parts, "splits": splits, "graph": graph is not None}
+        return _result(sim, sum(len(sim.step().fractures) for _ in range(steps)))
     finally:
         host_threads.ROW_KERNELS = True
+
+
+def _run_in_turn(scene_name: str, steps: int, threads: tuple) -> dict:
+    """One simulation per thread count, stepped in turn (so the pool switches graphs every step)."""
+    scene, _ = load_bench_scene(scene_name)
+    sims = {t: build_simulation(scene, "cpu", {"solver.cpu_threads": t})[0] for t in threads}
+    fractures = dict.fromkeys(threads, 0)
+    for _ in range(steps):
+        for t, sim in sims.items():
+            fractures[t] += len(sim.step().fractures)
+    return {t: _result(sim, fractures[t]) for t, sim in sims.items()}
 
 
 def _same(a, b) -> bool:
@@ -53,15 +69,50 @@ def _same(a, b) -> bool:
 
 
 @pytest.mark.parametrize("scene_name", sorted(FRACTURE_SCENES))
-def test_fracture_scene_is_bit_identical_at_1_2_and_4_threads(scene_name, split_small):
+def test_fracture_scene_is_bit_identical_at_1_2_and_3_threads(scene_name, split_small):
     steps = FRACTURE_SCENES[scene_name]
-    runs = {t: _run(scene_name, steps, t) for t in (1, 2, 4)}
+    runs = _run_in_turn(scene_name, steps, (1, 2, 3))
     for t, r in runs.items():
         assert r["graph"] and r["parts"] == t  # replayed as a graph of t parts
-    assert runs[4]["splits"] > 10  # the passes really were split
+    assert runs[3]["splits"] > 10  # the passes really were split
     assert runs[1]["fractures"] > 0  # the fracture stage ran its split passes too
-    assert runs[1]["fractures"] == runs[2]["fractures"] == runs[4]["fractures"]
-    assert _same(runs[1], runs[2]) and _same(runs[1], runs[4])
+    assert runs[1]["fractures"] == runs[2]["fractures"] == runs[3]["fractures"]
+    assert _same(runs[1], runs[2]) and _same(runs[1], runs[3])
+
+
+def test_threaded_step_is_recorded_once_whatever_the_thread_count(split_small, monkeypatch):
+    """Capturing a step of T threads records two graphs (part 0's, and one that every pool
+    thread replays) with the same launches at T = 2, 3, 5 and 8: the recording does not grow
+    with the thread count. Counted by wrapping ``wp.ScopedCapture`` and ``wp.launch``."""
+    scene, _ = load_bench_scene("projectile_plate_brittle")
+    sim, _ = build_simulation(scene, "cpu", {"solver.cpu_threads": 1})
+    for _ in range(3):
+        sim.step()
+    solver, state, device = sim.solver, sim.state, wp.get_device("cpu")
+    host_threads._pool.grow(8, device)  # (a pool thread's own loop is recorded once, when it starts)
+    counts = {"captures": 0, "launches": 0}
+    real_capture, real_launch = wp.ScopedCapture, wp.launch
+
+    class CountingCapture(real_capture):
+        def __enter__(self):
+            counts["captures"] += 1
+            return super().__enter__()
+
+    def counting_launch(*args, **kwargs):
+        counts["launches"] += 1
+        return real_launch(*args, **kwargs)
+
+    monkeypatch.setattr(wp, "ScopedCapture", CountingCapture)
+    monkeypatch.setattr(wp, "launch", counting_launch)
+    recorded = {}
+    for t in (1, 2, 3, 5, 8):
+        counts.update(captures=0, launches=0)
+        graph = host_threads.capture(device, t, lambda: solver._run_device_step(state, None))
+        recorded[t] = (counts["captures"], counts["launches"], getattr(graph, "splits", 0))
+    assert recorded[1][0] == 1 and recorded[2][0] == 2
+    assert recorded[2][2] > 10  # (the step really was split)
+    assert recorded[2][1] > recorded[1][1] + recorded[2][2]  # part 0's splits and barriers, then the pool's graph
+    assert recorded[3] == recorded[5] == recorded[8] == recorded[2]
 
 
 def test_row_kernels_reproduce_the_kernels_as_written():

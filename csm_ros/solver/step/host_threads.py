@@ -20,29 +20,37 @@ the loop covers the live rows only, and a captured step still follows a fracture
 computes what the original kernel computed for it, with the same code, so results do not
 depend on the thread count (bit for bit), and one thread reproduces the original kernels.
 
-**One graph per thread.** With T > 1 threads, `capture` records the step T times (recording
-runs nothing on the CPU: Warp's APIC records launches into a byte stream). Part 0 runs the
-step's Python code, which also records everything that does not go through `launch` (memsets,
-copies, scans, device loops, kernels that must run alone); it logs a *program* of its split
-launches, barriers, `run_if` conditionals and `capture_while` loops, and parts 1..T-1 record
-that program with their own part index. In a split launch the parts claim chunks of rows from a counter (a real
-atomic, `rows_claim`: dynamic, so the contacts of one impact, a few hundred rows in 20 000,
-still spread). Between dependent passes every part's graph holds a *spin barrier*
-(`spin_barrier`: native C++ with ``__atomic`` builtins, generation counting, so it works
-across replays). A split launch is preceded by a barrier unless nothing was recorded since the
-previous barrier (the APIC operation count tells), and followed by one: anything part 0 runs
-alone sits between two barriers that every part passes. A `run_if` condition is read by every
-part between two barriers, so all parts take the same branch.
+**One graph for the pool.** With T > 1 threads, `capture` records two graphs, whatever T
+(recording runs nothing on the CPU: Warp's APIC records launches into a byte stream, at tens
+of microseconds per launch). Part 0's graph is the step: its Python code also records
+everything that does not go through `launch` (memsets, copies, scans, device loops, kernels
+that must run alone); it logs a *program* of its split launches, barriers, `run_if`
+conditionals and `capture_while` loops, and that program, recorded once more, is the graph
+that every other part replays (all at once, each on its own thread: a replay only reads its
+graph). Nothing in it names a part: in a split launch the first `parts` threads to arrive
+(an arrival counter per launch) claim chunks of rows from a row counter (real atomics,
+`rows_claim`: dynamic, so the contacts of one impact, a few hundred rows in 20 000, still
+spread), and a later one returns at once. Between dependent passes both graphs hold a *spin
+barrier* (`spin_barrier`: native C++ with ``__atomic`` builtins, generation counting, so it
+works across replays) that all T parts pass. A split launch is preceded by a barrier unless
+nothing was recorded since the previous barrier (the APIC operation count tells), and followed
+by one: anything part 0 runs alone sits between two barriers that every part passes. A
+`run_if` condition is read by every part between two barriers, so all parts take the same
+branch.
 
-**The pool.** Pool thread k replays part k (a ctypes call: without the GIL). Its graph is a
-device-side loop (``wp.capture_while``): wait for the start signal (`wait_for_start`; part 0's
-graph raises it first), run the part, wait again. So a step costs the pool threads no Python
-and no GIL, and starting T threads costs about a microsecond. A thread leaves its graph when
-another graph needs it or a new one is captured (`ThreadedGraph.release`). Waiting threads
-pause-spin briefly, then sleep on a futex until woken (`SPIN_PAUSES`), so an idle pool costs
-no CPU and an oversubscribed host loses no time slices to spinning. One threaded step runs
-at a time in the process (`_Pool.lock`: simulations stepped from several Python threads share
-the pool).
+**The pool.** Pool thread k (part k of every threaded graph) replays, once for its life, a
+graph of one `worker_loop` launch recorded for it when it starts (a ctypes call: without the
+GIL): wait for a start on its own word of the pool's mailbox words (`_Pool.go`), replay the
+graph its mailbox names (through Warp's own CPU replay function), wait again. Part 0's graph
+starts parts 1..T-1 first (`signal`), after `ThreadedGraph.launch` wrote its other graph into
+their mailboxes (a write, only where another graph was named: a pool thread reads its
+mailbox only after a start, and between steps every part has passed the last barrier). So a
+step costs the pool threads no Python and no GIL, starting T threads costs about a
+microsecond, and switching between graphs of several simulations costs nothing. Waiting
+threads pause-spin briefly, then sleep on a futex until woken (`SPIN_PAUSES`), so an idle pool
+costs no CPU and an oversubscribed host loses no time slices to spinning. One threaded step
+runs at a time in the process (`_Pool.lock`: simulations stepped from several Python threads
+share the pool).
 
 **What runs alone.** Warp's CPU ``atomic_add/min/max`` are plain read-modify-writes, so a
 kernel that uses an atomic (itself or in a function it calls) or updates an array element in
@@ -117,8 +125,10 @@ def threads_for(cpu_threads: int, particles: int) -> int:
 # -- the spin barrier and the start signal ------------------------------------------------------
 #: How a waiting thread waits (native C++): ``__builtin_ia32_pause`` for the first
 #: `SPIN_PAUSES` polls (`START_SPIN_PAUSES` for a pool thread waiting for the next step, so
-#: that steps run back to back find it awake), then it sleeps on a futex (Linux; 1 ms
-#: time-outs, woken by the last arrival or the start signal): an idle pool costs no CPU, and
+#: that steps run back to back find it awake), then it sleeps on a futex (Linux; woken by the
+#: last arrival or the start signal; time-outs of 1 ms at a barrier, 100 ms between steps,
+#: where the start word itself is the futex word, so no wake is missed): an idle pool costs
+#: no CPU, and
 #: an oversubscribed host (a shared machine) loses no time slices to spinning threads. Off
 #: Linux, or without libc's ``syscall``, it keeps polling with ``sched_yield``. The libc
 #: functions come in as addresses: the JIT-compiled kernel declares none itself.
