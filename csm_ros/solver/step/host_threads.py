@@ -155,6 +155,35 @@ _NATIVE_WAIT = r"""
 typedef long (*csm_syscall_t)(long, ...);
 typedef void (*csm_yield_t)();  // (the result is not read)
 struct csm_timespec { long sec; long nsec; };
+// Wait while *word == value: pause-spin `spins` polls, then sleep on the futex of `word` (time-out
+// `nsec`; `*sleepers` counts the sleepers, so a waker makes the system call only when one sleeps)
+// or yield. False when it gave up after `give_up` sleeps (-1: never gives up).
+auto csm_wait = [](int* word, int value, int* sleepers, int spins, long nsec, int give_up,
+                   unsigned long long syscall_fn, unsigned long long yield_fn) -> bool {
+    int polls = 0, sleeps = 0;
+    while (__atomic_load_n(word, __ATOMIC_ACQUIRE) == value) {
+        if (polls < spins) {
+            ++polls;
+            CSM_PAUSE();
+            continue;
+        }
+#if defined(CSM_SYS_FUTEX)
+        if (syscall_fn != 0) {
+            __atomic_add_fetch(sleepers, 1, __ATOMIC_SEQ_CST);
+            if (__atomic_load_n(word, __ATOMIC_SEQ_CST) == value) {
+                struct csm_timespec ts = {0, nsec};
+                ((csm_syscall_t)syscall_fn)((long)CSM_SYS_FUTEX, (long)word, (long)128 /* FUTEX_WAIT_PRIVATE */, (long)value, (long)&ts, (long)0, (long)0);
+            }
+            __atomic_sub_fetch(sleepers, 1, __ATOMIC_SEQ_CST);
+        } else
+#endif
+        if (yield_fn != 0)
+            ((csm_yield_t)yield_fn)();
+        if (give_up >= 0 && ++sleeps > give_up)
+            return false;
+    }
+    return true;
+};
 #endif
 """
 
@@ -169,31 +198,8 @@ _BARRIER_SNIPPET = _NATIVE_WAIT + r"""
         if (__atomic_load_n(s + 3, __ATOMIC_SEQ_CST) > 0 && syscall_fn != 0)
             ((csm_syscall_t)syscall_fn)((long)CSM_SYS_FUTEX, (long)(s + 1), (long)129 /* FUTEX_WAKE_PRIVATE */, (long)0x7fffffff, (long)0, (long)0, (long)0);
 #endif
-    } else {
-        int polls = 0, sleeps = 0;
-        while (__atomic_load_n(s + 1, __ATOMIC_ACQUIRE) == gen) {
-            if (polls < spin_pauses) {
-                ++polls;
-                CSM_PAUSE();
-                continue;
-            }
-#if defined(CSM_SYS_FUTEX)
-            if (syscall_fn != 0) {
-                __atomic_add_fetch(s + 3, 1, __ATOMIC_SEQ_CST);
-                if (__atomic_load_n(s + 1, __ATOMIC_SEQ_CST) == gen) {
-                    struct csm_timespec ts = {0, 1000000};
-                    ((csm_syscall_t)syscall_fn)((long)CSM_SYS_FUTEX, (long)(s + 1), (long)128 /* FUTEX_WAIT_PRIVATE */, (long)gen, (long)&ts, (long)0, (long)0);
-                }
-                __atomic_sub_fetch(s + 3, 1, __ATOMIC_SEQ_CST);
-            } else
-#endif
-            if (yield_fn != 0)
-                ((csm_yield_t)yield_fn)();
-            if (++sleeps > give_up) {  // a part never came (a bug): do not hang
-                __atomic_store_n(s + 2, 1, __ATOMIC_RELEASE);
-                break;
-            }
-        }
+    } else if (!csm_wait(s + 1, gen, s + 3, spin_pauses, 1000000L, give_up, syscall_fn, yield_fn)) {
+        __atomic_store_n(s + 2, 1, __ATOMIC_RELEASE);  // a part never came (a bug): do not hang
     }
 #endif
 """
@@ -210,28 +216,8 @@ _WORKER_SNIPPET = _NATIVE_WAIT + r"""
     typedef bool (*csm_replay_t)(void*);
     int* w = go.data + 16 * part;  // (GO_STRIDE)
     for (;;) {
-        int polls = 0;
-        int events;
-        while ((events = __atomic_load_n(w, __ATOMIC_ACQUIRE)) == w[4]) {
-            if (polls < spin_pauses) {
-                ++polls;
-                CSM_PAUSE();
-                continue;
-            }
-#if defined(CSM_SYS_FUTEX)
-            if (syscall_fn != 0) {
-                __atomic_add_fetch(w + 2, 1, __ATOMIC_SEQ_CST);
-                if (__atomic_load_n(w, __ATOMIC_SEQ_CST) == w[4]) {
-                    struct csm_timespec ts = {0, 100000000};
-                    ((csm_syscall_t)syscall_fn)((long)CSM_SYS_FUTEX, (long)w, (long)128 /* FUTEX_WAIT_PRIVATE */, (long)w[4], (long)&ts, (long)0, (long)0);
-                }
-                __atomic_sub_fetch(w + 2, 1, __ATOMIC_SEQ_CST);
-                continue;
-            }
-#endif
-            if (yield_fn != 0)
-                ((csm_yield_t)yield_fn)();
-        }
+        csm_wait(w, w[4], w + 2, spin_pauses, 100000000L, -1, syscall_fn, yield_fn);
+        const int events = __atomic_load_n(w, __ATOMIC_ACQUIRE);
         w[4] = events;
         if (__atomic_load_n(w + 1, __ATOMIC_ACQUIRE) != 0)
             break;  // the pool is shutting down
