@@ -13,12 +13,15 @@ from csm_ros.solver.step.solver import GROW_AT
 
 
 SHIPPED_CPU_CLUSTER_HEADROOM = model_module.CPU_CLUSTER_HEADROOM
+SHIPPED_CPU_PARTICLE_HEADROOM = model_module.CPU_PARTICLE_HEADROOM
 
 
 @pytest.fixture(autouse=True)
 def small_cluster_buffers(monkeypatch):
-    """The CPU's cluster buffers start at the GPU's head-room here, so they grow as on a GPU."""
+    """The CPU's cluster and particle buffers start at the GPU's head-room here, so they grow as
+    on a GPU."""
     monkeypatch.setattr(model_module, "CPU_CLUSTER_HEADROOM", model_module.CAPACITY_HEADROOM)
+    monkeypatch.setattr(model_module, "CPU_PARTICLE_HEADROOM", model_module.CAPACITY_HEADROOM)
 
 
 def run(sim, steps, prepare):
@@ -79,3 +82,24 @@ def test_cpu_cluster_buffers_start_at_their_cap_and_never_grow(monkeypatch):
     steps = run(sim, 60, prepare=False)
     assert sum(s["fractures"] for s in steps) > 40 and all(s["need"] == 0 for s in steps)
     assert sim.model.cluster_capacity == clusters
+
+
+def test_cpu_particle_buffers_leave_the_plate_room_to_shatter(monkeypatch):
+    """On the CPU the particle buffers start at `CPU_PARTICLE_HEADROOM` (2x) the scene's
+    particles: the brittle plate, which outgrew the GPU's 1.5x head-room in its first 30 steps
+    (its outlier clones and fragment duplicates peak at about 1.3x), shatters through 60 steps
+    without a growth, so without a capture after the first."""
+    from csm_ros.bench.scene_source import load_bench_scene
+    from csm_ros.bench.speed import build_simulation
+
+    monkeypatch.setattr(model_module, "CPU_CLUSTER_HEADROOM", SHIPPED_CPU_CLUSTER_HEADROOM)
+    monkeypatch.setattr(model_module, "CPU_PARTICLE_HEADROOM", SHIPPED_CPU_PARTICLE_HEADROOM)
+    scene, _ = load_bench_scene("projectile_plate_brittle")
+    sim, _ = build_simulation(scene, "cpu", {"solver.cpu_threads": 1})
+    assert SHIPPED_CPU_PARTICLE_HEADROOM >= 2.0
+    assert sim.model.particle_capacity >= SHIPPED_CPU_PARTICLE_HEADROOM * sim.particle_count
+    caps = sim.model.capacities
+    reports = [sim.step() for _ in range(60)]
+    assert sum(len(r.fractures) for r in reports) > 0 and sim.particle_count > 1.1 * sim.model.initial_counts[0]
+    assert sim.model.capacities == caps and sim.solver.fracture.grown == 0
+    assert [r.launch for r in reports].count("capture") == 1

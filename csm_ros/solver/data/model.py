@@ -25,6 +25,13 @@ CAPACITY_HEADROOM = 1.5
 #: while each growth of them costs a capture of the step (about 30 ms, and about 20 ms more
 #: per extra host thread): fracture scenes grew their clusters one to four times.
 CPU_CLUSTER_HEADROOM = 8.0
+#: On the CPU the particle buffers start at twice the scene's particles: the bundled plates peak
+#: at 1.27-1.30 times their particles (outlier clones and fragment duplicates), past
+#: `step.solver.GROW_AT` of the 1.5x head-room, so they grew (and captured the step) once in their first
+#: 25-110 steps; at 2x they never grow, for about 1 % more step time on a scene that never
+#: needed the room (broken_heart, one core; benchmarks/cpu/issue21/onegraph). The fracturing
+#: ball and the twisting bar (peaks 1.6 and 1.9 times) still grow once.
+CPU_PARTICLE_HEADROOM = 2.0
 #: Buffers never grow beyond this multiple of the scene's initial counts (fracture then stops).
 CAPACITY_CAP = 8.0
 
@@ -124,9 +131,11 @@ class Model:
                                     np.asarray(body_cluster_radius, np.float64).reshape(-1))
         self.cluster_collision_blend = float(cluster_collision_blend)
         if capacity is None:
-            cluster_headroom = CPU_CLUSTER_HEADROOM if wp.get_device(device).is_cpu else CAPACITY_HEADROOM
+            cpu = wp.get_device(device).is_cpu
+            cluster_headroom = CPU_CLUSTER_HEADROOM if cpu else CAPACITY_HEADROOM
+            particle_headroom = CPU_PARTICLE_HEADROOM if cpu else CAPACITY_HEADROOM
             capacity = tuple(max(16, int(math.ceil(headroom * n))) for n, headroom in
-                             ((topology.particle_count, CAPACITY_HEADROOM), (topology.cluster_count, cluster_headroom),
+                             ((topology.particle_count, particle_headroom), (topology.cluster_count, cluster_headroom),
                               (topology.membership_count, CAPACITY_HEADROOM)))
         self.initial_counts = (topology.particle_count, topology.cluster_count, topology.membership_count)
         self.capacity_cap = CAPACITY_CAP

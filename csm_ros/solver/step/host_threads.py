@@ -97,12 +97,13 @@ ROW_KERNELS = True
 #: Fewest rows per part for a kernel of one thread per row (a particle pass: tens of ns per
 #: row); a kernel of one block per row (a cluster pass: microseconds per row) splits at 2.
 MIN_ROWS_PER_PART = 512
-#: A scene with fewer particles (of buffer capacity) than this per thread uses fewer threads.
-PARTICLES_PER_THREAD = 1500
-#: A scene with fewer particles (of buffer capacity, 1.5x the live ones at first) than this
-#: runs on one thread: its step (about 0.5-2.5 ms for the 5 000-particle bars) gains little,
-#: and on a shared machine a descheduled thread stalls every barrier of it.
-SERIAL_BELOW_PARTICLES = 10000
+#: A scene with fewer particles (of buffer capacity, `model.CPU_PARTICLE_HEADROOM` = 2x the
+#: live ones at first) than this per thread uses fewer threads (1000 live particles a thread).
+PARTICLES_PER_THREAD = 2000
+#: A scene with fewer particles (of buffer capacity, 2x the live ones at first) than this runs
+#: on one thread: its step (about 0.5-2.5 ms for the 5 000-particle bars) gains little, and on
+#: a shared machine a descheduled thread stalls every barrier of it.
+SERIAL_BELOW_PARTICLES = 13500
 
 
 def default_threads() -> int:
