@@ -18,6 +18,8 @@ from __future__ import annotations
 import time
 import warnings
 
+from csm_ros.runner import heap
+
 from .scene_source import load_bench_scene
 from .timing import interleaved, summarize, synchronize, time_calls
 
@@ -63,6 +65,7 @@ def alternating_variants(scene, device: str, variants: dict, *, steps: int, warm
         for _ in range(int(warmup)):
             sim.step()
         sims[name] = sim
+    heap.settle()  # (as the node does after a capture: no full collection inside the timed steps)
     rounds = max(1, -(-int(steps) // int(block)))
     first = next(iter(sims.values()))
     samples = interleaved({k: s.step for k, s in sims.items()}, first.device, rounds, block)
@@ -128,6 +131,7 @@ def measure_free_running(scene, device: str, *, steps: int, warmup: int = 10, ov
     sim, _ = build_simulation(scene, device, overrides)
     for _ in range(int(warmup)):
         sim.step()
+    heap.settle()
     mirror = sim.solver.mirror
     throttle0, waits0 = mirror.throttle_waits, mirror.waits
     reports = []
@@ -159,6 +163,7 @@ def measure_speed(scene, device: str, *, steps: int, warmup: int = 10, profile_s
     counter = FractureCounter(sim)
     for _ in range(int(warmup)):
         counter.step()
+    heap.settle()
     warm_fractures, counter.fractures, counter.kinds = counter.fractures, 0, []
     samples = time_calls(counter.step, sim.device, steps, budget_s=budget_s, after=counter.record_work)
     replayed = [(ms, w) for ms, k, w in zip(samples, counter.kinds, counter.work) if k == "graph"]

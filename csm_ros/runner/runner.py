@@ -21,6 +21,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
 
+from csm_ros.runner import heap
 from csm_ros.runner.arrivals import Arrivals
 from csm_ros.runner.intake import CommandIntake
 from csm_ros.runner.pacing import Pacer, RateMeter
@@ -262,7 +263,9 @@ class Runner:
                 now = time.monotonic()
                 if now < self._due:  # early: the next step's buffer growth or graph capture now, off the step
                     done = self.sim.prepare_step()
-                    self._captures += "capture" in done
+                    if "capture" in done:
+                        self._captures += 1
+                        heap.settle()  # (the set-up's objects out of later full collections)
                     if done:
                         continue
                 if now < self._due:  # early: sleep, but wake for commands, parameters, services
