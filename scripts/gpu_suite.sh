@@ -6,8 +6,8 @@
 # short still returns what it finished. Stages run most important first, each under a timeout.
 # Usage: scripts/gpu_suite.sh [tests|final|cores|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
 #   final: after `tests`, one call: 16 colliders, the fracture scenes and the bar synchronised and
-#   free-running, the node for 60 s. cores: the host threads (`scripts/thread_probe.py` at 1, 8
-#   and 16) and every bundled scene on 1 and 4 threads.
+#   free-running, the node for 60 s. cores: the host threads (`scripts/thread_probe.py` at 1,
+#   2, 4, 8 and 16) and every bundled scene on 1 and 4 threads.
 #   robots: 16 colliders' share of the step (issue 22), the depth camera (issue 23), the host's
 #   CPU threads at 1, 4 and 16 (issue 21).
 #   launches: the GPU step at its launch count (issue 21, item 4), no tests: every fracture
@@ -144,8 +144,8 @@ if [[ "$what" == final ]]; then
 fi
 if [[ "$what" == cores ]]; then
   # the host's CPU cores (issue 21): scaling to 16 threads, and every bundled scene on 4
-  stage "host threads of this CPU"
-  timeout 150 $py scripts/thread_probe.py --threads 1,8,16 --spins 2048 --steps 80 --warmup 60 2>&1 \
+  stage "host threads of this CPU (captures, then steps)"
+  timeout 200 $py scripts/thread_probe.py --threads 1,2,4,8,16 --spins 2048 --steps 80 --warmup 60 2>&1 \
     | grep -v '^Module' | tee "$res/thread_probe.txt"
   save
   stage "every bundled scene on 1 and 4 threads (real time at 60 Hz: max step <= 16.7 ms)"
