@@ -393,51 +393,6 @@ def test_pieces_far_apart_flag_only_the_particles_near_another_piece(seed, monke
     assert (~near).sum() > n // 5, "the particles far from another piece must not take part"
 
 
-@pytest.mark.parametrize("wrapped", [False, True])
-def test_piece_blocks_leave_out_the_inside_of_pieces_and_change_no_contact(wrapped, monkeypatch):
-    """A body of one piece cut off a corner and squeezed (its pieces press on each other): the
-    CPU's piece blocks (`kernels/piece_blocks.py`) build the contact grid over part of the
-    particles only, every particle that takes part among them, and the stage's results
-    (flags, contact weights, the positions and velocities it writes) are bit for bit those
-    of the grid over every particle; a grid that wraps takes every particle in."""
-    if wrapped:
-        monkeypatch.setattr(particle_grid, "CELLS_PER_PARTICLE", 1)  # (16**3 cells: the layout wraps)
-    sc = scene([box_body("block", (0.56, 0.4, 0.4), (0.0, 0.0, 0.0), 3)], substeps=1, gravity=(0, 0, 0))
-    sim = Simulation(sc, scene_params(sc, overrides={"fracture.enabled": True, "fracture.toughness": 1e6}))
-    stage = sim.solver.collisions
-    assert stage._blocks is not None  # (one body, on the CPU)
-    n = sim.particle_count
-    x = sim.positions().astype(np.float64)
-    fragment = ((x - x.min(0)).sum(1) < 0.12).astype(np.int32)  # (a corner)
-    set_state(sim, fragment, np.zeros((n, 3), np.float32), squeeze=0.9)
-    if wrapped:
-        q = sim.state.particle_q.numpy()
-        q[np.flatnonzero(fragment == 1)] += (20 * stage.cell_width(), 0.0, 0.0)
-        sim.state.particle_q.assign(q)
-    q0, v0 = sim.state.particle_q.numpy().copy(), sim.state.particle_qd.numpy().copy()
-
-    def run():
-        sim.state.particle_q.assign(q0)
-        sim.state.particle_qd.assign(v0)
-        stage.run(sim.solver, sim.state)
-        return [a.numpy()[:n].copy() for a in (stage.particle_near, stage.contact_weight, sim.state.particle_q,
-                                                sim.state.particle_qd)]
-
-    with_blocks = run()
-    include = stage._include.numpy()[:n] > 0
-    near = with_blocks[0] > 0
-    monkeypatch.setattr(stage, "_blocks", None)
-    every = run()
-    assert near.sum() >= 20, "the layout has too few contacts to test anything"
-    assert (include | ~near).all()
-    for a, b in zip(with_blocks, every):
-        assert np.array_equal(a, b)
-    if wrapped:
-        assert include.all()
-    else:
-        assert include.mean() < 0.5, f"{include.mean():.2f} of the particles in the grid"
-
-
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("seed, wrapped", [(5, False), (6, False), (7, True)])
 def test_one_body_broad_phase_finds_every_pair_of_pieces(seed, wrapped, device, monkeypatch):

@@ -111,23 +111,6 @@ def body_spacing(positions: np.ndarray, samples: int = 2048, seed: int = 0) -> f
     return float(np.sqrt(np.median(finite))) if len(finite) else 0.0
 
 
-def piece_blocks(block_kernels, particles: int, cells: int, device):
-    """Empty `kernels/piece_blocks.PieceBlocks` for `particles` particles and a grid of up to
-    `cells` cells (`block_kernels`: the module of the solver's precision)."""
-    w = int(block_kernels.BLOCK_CELLS)
-    # (blocks per axis round the grid's cells up: at most (n / w + 1) per axis of n >= MIN_DIM)
-    count = 2 * (cells // w ** 3) + 64
-    b = block_kernels.PieceBlocks()
-    b.lo = wp.full(count, int(block_kernels.EMPTY_LO), dtype=int, device=device)
-    b.hi = wp.full(count, -1, dtype=int, device=device)
-    b.mixed = wp.zeros(count, dtype=int, device=device)
-    b.key = wp.zeros(particles, dtype=int, device=device)
-    b.occupied = wp.zeros(particles, dtype=int, device=device)
-    b.used = wp.zeros(1, dtype=int, device=device)
-    b.wraps = wp.zeros(1, dtype=int, device=device)
-    return b
-
-
 def cell_ranges(kernels, cells: int, device, precision):
     """A zeroed `kernels/collision.CellRanges` for a grid of `cells` cells (`kernels`: the
     collision module of the solver's precision)."""
@@ -170,13 +153,6 @@ class CollisionStage:
         # follows them as they spread, within CELLS_PER_PARTICLE cells per particle)
         self.grid = ParticleGridBuilder(N, m.device, m.precision, reach=self._grid_reach())
         cells = self.grid.cells
-        # (piece blocks: one body on the CPU, where every pass the grid saves costs its rows; on
-        # CUDA the passes are parallel and the blocks would add five launches per substep)
-        self._blocks = None
-        if len(m.body_radius) < 2 and not wp.get_device(m.device).is_cuda:
-            self._block_kernels = m.precision.kernels("piece_blocks")
-            self._blocks = piece_blocks(self._block_kernels, N, cells, m.device)
-            self._include = wp.zeros(N, dtype=int, device=m.device)
         self._cells = cell_ranges(self.k, cells, m.device, m.precision)
         self._broad_near = wp.zeros(N, dtype=int, device=m.device)
         self._broad_level = wp.zeros(N, dtype=int, device=m.device)
@@ -254,12 +230,7 @@ class CollisionStage:
         x, v = state.particle_q, state.particle_qd
         margin = SPECULATIVE_REACH * 2.0 * max_radius
         bodies = len(m.body_radius)
-        if self._blocks is None:
-            self.grid.build(x, t.active, self.cell_width())
-        else:  # (only the particles of blocks where another fragment may be near)
-            self.grid.bound(x, t.active, self.cell_width())
-            self._mark_blocks(state)
-            self.grid.fill(x, t.active, self._include)
+        self.grid.build(x, t.active, self.cell_width())
         g = self.grid.grid
         if bodies > 1:  # (with one body pieces only touch: no speed classes, no marks)
             host_threads.launch(k.mean_velocity, dim=[1], block_dim=SPEED_LANES, device=m.device,
@@ -294,21 +265,6 @@ class CollisionStage:
                                         self._marks] + speeds,
                                 outputs=[self.particle_near, self._reach, self.near_any])
         run_if(self.near_any, lambda: self._contacts(solver, state, first, max_radius, margin))
-
-    def _mark_blocks(self, state) -> None:
-        """`_include` 1 for the particles of piece blocks that may hold another fragment within
-        `BLOCK_CELLS` cells (`kernels/piece_blocks.py`; after the grid's `bound`)."""
-        b, t, d = self._blocks, state.topology, self.model.device
-        kb = self._block_kernels
-        N = self.model.particle_capacity
-        host_threads.launch(kb.blocks_clear, dim=N, device=d, inputs=[b.used, b])
-        b.used.zero_()
-        b.wraps.zero_()
-        g = self.grid.grid
-        host_threads.launch(kb.blocks_bin, dim=N, device=d, inputs=[t.active, g, state.particle_q,
-                                                                    state.particle_fragment, b])
-        host_threads.launch(kb.blocks_mixed, dim=N, device=d, inputs=[b.used, g, b])
-        host_threads.launch(kb.blocks_include, dim=N, device=d, inputs=[t.active, b], outputs=[self._include])
 
     def _contacts(self, solver, state, first: bool, max_radius: float, margin: float) -> None:
         """Contact counts and pushes, effective masses, impulses and their rigid responses."""

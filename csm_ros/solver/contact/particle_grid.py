@@ -66,30 +66,17 @@ class ParticleGridBuilder:
 
         x: vec3 [>= capacity]; active: int device array whose element 0 is the live particle
         count (<= capacity; read on the device, so a captured build follows it: `state.topology.active`)."""
-        self.bound(x, active, cell_width)
-        self.fill(x, active)
-
-    def bound(self, x: wp.array, active: wp.array, cell_width: float) -> None:
-        """The first half of `build`: the last build's cells cleared, and the grid's shape and
-        corner for the live particles' bounding box (``grid.shape``, ``grid.lower``, read by
-        `cell_of`); `fill` then sorts the particles in."""
         g, d, k = self.grid, self.device, self.k
         if x.shape[0] < self.capacity:
             raise ValueError(f"{x.shape[0]} positions for a grid of capacity {self.capacity}: "
                              "pass capacity-sized arrays")
         g.inv_width = 1.0 / float(cell_width)
-        host_threads.launch(k.clear_cells, dim=self.capacity, inputs=[self._built, g], device=d)
-        host_threads.launch(k.grid_lower, dim=[1], inputs=[active, x, g], device=d, block_dim=BOUNDS_LANES)
-
-    def fill(self, x: wp.array, active: wp.array, include: wp.array | None = None) -> None:
-        """The second half of `build` (after `bound`): the particles sorted into the cells; with
-        `include` (int [capacity]) only those whose flag is set (the others in no cell, key -1)."""
-        g, d, k = self.grid, self.device, self.k
         n = self.capacity
+        host_threads.launch(k.clear_cells, dim=n, inputs=[self._built, g], device=d)
+        host_threads.launch(k.grid_lower, dim=[1], inputs=[active, x, g], device=d, block_dim=BOUNDS_LANES)
         g.used.zero_()
-        mask = include if include is not None else self._built
-        host_threads.launch(k.count_particles, dim=n, inputs=[active, g, x, mask, int(include is not None)],
-                            outputs=[self._slot, self._built], device=d)
+        host_threads.launch(k.count_particles, dim=n, inputs=[active, g, x], outputs=[self._slot, self._built],
+                            device=d)
         host_threads.launch(k.occupied_counts, dim=n, inputs=[g.used, g], outputs=[self._cell_count], device=d)
         self._scanner.exclusive_scan(self._cell_count, self._cell_start, self._total, 0, live=(g.used, 0))
         host_threads.launch(k.occupied_starts, dim=n, inputs=[g.used, g, self._cell_start], device=d)

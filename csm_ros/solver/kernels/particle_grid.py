@@ -22,8 +22,7 @@ mostly empty):
    `keys`; a fresh grid is zero);
 1. `grid_lower`: the bounding box of the live particles, the grid's shape and corner from it;
 2. `count_particles`: each particle's cell (`keys`) and its slot in the cell (atomic count); the
-   first particle of a cell appends it to `occupied` (`used[0]` cells); a build may leave
-   particles out (their `include` flag unset: key -1, in no cell);
+   first particle of a cell appends it to `occupied` (`used[0]` cells);
 3. `occupied_counts`, the exclusive prefix sum of the occupied cells' counts (`kernels/scan.py`,
    over `used[0]` entries, no host round trip) and `occupied_starts`: `start` is the cell's
    first slot (the cells lie in `particles` in the order of `occupied`: on the CPU, where the
@@ -184,32 +183,23 @@ def grid_lower(active: wp.array(dtype=int), x: wp.array(dtype=wp.vec3), grid: Pa
 
 @wp.kernel
 def clear_cells(built: wp.array(dtype=int), grid: ParticleGrid):
-    """Zero the count of the cell of every particle of the last build (`built[0]` of them; a
-    particle it left out has key -1), so every count is zero again (a fresh grid starts zero)."""
+    """Zero the count of the cell of every particle of the last build (`built[0]` of them), so
+    every count is zero again (a fresh grid starts zero)."""
     p = wp.tid()
     if p >= built[0]:
         return
-    key = grid.keys[p]
-    if key >= 0:
-        grid.count[key] = 0
+    grid.count[grid.keys[p]] = 0
 
 
 @wp.kernel
 def count_particles(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.array(dtype=wp.vec3),
-                    include: wp.array(dtype=int), masked: int,
                     # outputs
                     particle_slot: wp.array(dtype=int), built: wp.array(dtype=int)):
     """Each live particle's cell into ``grid.keys`` and its slot in the cell; a cell's first
     particle appends the cell to ``grid.occupied`` (``grid.used[0]``, zeroed by the caller);
-    `built[0]`: the particles looked at (the next build clears their cells). With `masked`,
-    only the particles whose `include` flag is set go into the grid (the others get key -1)."""
+    `built[0]`: the particles counted (the next build clears their cells)."""
     p = wp.tid()
     if p >= active[PARTICLES]:
-        return
-    if p == 0:
-        built[0] = active[PARTICLES]
-    if masked != 0 and include[p] == 0:
-        grid.keys[p] = -1
         return
     key = cell_key(grid, cell_of(grid, x[p]))
     grid.keys[p] = key
@@ -217,6 +207,8 @@ def count_particles(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.array
     particle_slot[p] = slot
     if slot == 0:
         grid.occupied[wp.atomic_add(grid.used, 0, 1)] = key
+    if p == 0:
+        built[0] = active[PARTICLES]
 
 
 @wp.kernel
@@ -249,10 +241,7 @@ def scatter_particles(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.arr
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
-    key = grid.keys[p]
-    if key < 0:
-        return  # (left out of this build)
-    k = grid.start[key] + particle_slot[p]
+    k = grid.start[grid.keys[p]] + particle_slot[p]
     cell_particles[k] = p
     if final != 0:
         grid.positions[k] = x[p]
@@ -268,8 +257,6 @@ def order_cells(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.array(dty
     if p >= active[PARTICLES]:
         return
     key = grid.keys[p]
-    if key < 0:
-        return  # (left out of this build)
     first = grid.start[key]
     end = first + grid.count[key]
     rank = int(0)
