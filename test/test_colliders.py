@@ -47,6 +47,7 @@ def test_impulse_on_a_collider_equals_the_momentum_the_body_lost(device):
         ball.accept_pose((-0.4 + 2.0 * t1, 0.02, 0.01), (0.0, 0.0, 0.0, 1.0), t1)
         p0 = momentum(sim)
         sim.step()
+        sim.solver.resolve()  # (on a GPU the step's wrench row arrives later)
         w = sim.solver.collider_stage.wrenches()["ball"]
         dp = momentum(sim) - p0
         j = np.linalg.norm(w.impulse)

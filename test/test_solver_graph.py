@@ -117,15 +117,19 @@ ALWAYS_ACTING = {"material.stiffness", "material.damping", "material.max_stretch
 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("name", sorted(LIVE_CHANGES))
-def test_live_parameters_keep_the_graph_and_act_as_in_an_eager_step(name, device):
+def test_live_parameters_keep_the_graph_and_act_as_in_an_eager_step(name, device, monkeypatch):
     """A change of a parameter the kernels read from the device rows keeps the captured step
     (no capture, no eager step after it), the rows the replayed step reads hold the new value,
     and on the CPU the replayed step ends bit for bit where a simulation stepped kernel by
     kernel with the same change ends (on a GPU the contacts between the fragments sum in no
-    fixed order); a change of `ALWAYS_ACTING` shows in the state."""
+    fixed order); a change of `ALWAYS_ACTING` shows in the state. (The buffers start with room
+    for the bar's fractures, so no growth recaptures the step: on a GPU, at 1.5x, they grew
+    within the first six steps.)"""
+    from csm_ros.solver.data import model
     from csm_ros.solver.data.device_params import LIVE, step_row
     from csm_ros.solver.data.materials import body_params, material_rows
 
+    monkeypatch.setattr(model, "CAPACITY_HEADROOM", 4.0)
     assert name in LIVE
     extra = {"fracture.toughness_boost": 1.0, "fracture.toughness_falloff": 10.0}
     sims = [pulled_bar(device, 0.05, speed=1.0, plastic=True, **extra) for _ in range(3)]
