@@ -45,16 +45,23 @@ def find_root(link: wp.array(dtype=int), c: int):
 
 
 @wp.kernel
-def link_init(t: Members, g: PieceWork, w: Work):
+def link_init(t: Members, r: Rows, g: PieceWork, w: Work):
+    """Per live cluster: its own root, no size, no fresh id; the claim slots the roots will
+    read (at the old piece index, `Rows.piece`) cleared; row 0 starts the loop's counters."""
     c = wp.tid()
-    g.link[c] = c
-    g.size[c] = 0
-    g.best_size[c] = 0
-    g.best_root[c] = 2147483647
-    g.fresh[c] = 0
+    if c >= wp.max(t.active[CLUSTERS], 1):
+        return
     if c == 0:
         w.counters[LINKING] = 1
         w.counters[PIECES] = 0
+    if c >= t.active[CLUSTERS]:
+        return
+    g.link[c] = c
+    g.size[c] = 0
+    g.fresh[c] = 0
+    old = r.piece[c]  # (several clusters of one old piece write the same values)
+    g.best_size[old] = 0
+    g.best_root[old] = 2147483647
 
 
 @wp.kernel
@@ -146,6 +153,8 @@ def piece_commit(t: Members, r: Rows, g: PieceWork, w: Work, fresh_total: wp.arr
                  piece_fragment: wp.array(dtype=int)):
     """Adopt the new labelling: every cluster's root, the root -> id table, the counters."""
     c = wp.tid()
+    if c >= wp.max(t.active[CLUSTERS], 1):
+        return
     if c == 0:
         w.counters[NEXT_FRAGMENT] = w.counters[NEXT_FRAGMENT] + fresh_total[slot]
         w.counters[MULTI_PIECE] = 1 if w.counters[PIECES] > 1 else 0

@@ -31,11 +31,21 @@ _AGGREGATE, _INCLUSIVE = 1, 2
 SCAN_MAX_SUM = (1 << 29) - 1
 
 
+@wp.func
+def _live_count(count: int, live: wp.array(dtype=int), live_slots: wp.vec3i):
+    """min(count, the sum of ``live`` at the slots of `live_slots` that are >= 0)."""
+    n = int(0)
+    for k in range(3):
+        if live_slots[k] >= 0:
+            n += live[live_slots[k]]
+    return wp.min(count, n)
+
+
 @wp.kernel
-def _scan_serial(values: wp.array(dtype=int), count: int, live: wp.array(dtype=int), live_slot: int,
+def _scan_serial(values: wp.array(dtype=int), count: int, live: wp.array(dtype=int), live_slots: wp.vec3i,
                  out: wp.array(dtype=int), total: wp.array(dtype=int), slot: int):
     running = int(0)
-    for i in range(wp.min(count, live[live_slot])):
+    for i in range(_live_count(count, live, live_slots)):
         v = values[i]
         out[i] = running
         running += v
@@ -52,7 +62,7 @@ def _broadcast(lane: int, value: int):
 
 
 @wp.kernel
-def _scan_one_pass(values: wp.array(dtype=int), count: int, live: wp.array(dtype=int), live_slot: int, blocks: int,
+def _scan_one_pass(values: wp.array(dtype=int), count: int, live: wp.array(dtype=int), live_slots: wp.vec3i, blocks: int,
                    # outputs
                    out: wp.array(dtype=int), total: wp.array(dtype=int), slot: int,
                    # scratch, zero on entry and left zero: [blocks] status words, [2] tickets
@@ -62,7 +72,7 @@ def _scan_one_pass(values: wp.array(dtype=int), count: int, live: wp.array(dtype
     if lane == 0:
         ticket = wp.atomic_add(tickets, 0, 1)
     chunk = _broadcast(lane, ticket)
-    live_count = wp.min(count, live[live_slot])
+    live_count = _live_count(count, live, live_slots)
     i = chunk * wp.block_dim() + lane
     v = int(0)
     if i < live_count:
@@ -118,20 +128,25 @@ class Scanner:
         self._unbounded = wp.array([SCAN_MAX_SUM], dtype=int, device=self.device)  # (no live count)
 
     def exclusive_scan(self, values: wp.array, out: wp.array, total: wp.array, slot: int, count: int | None = None,
-                       *, live: tuple[wp.array, int] | None = None, method: str | None = None):
+                       *, live: tuple[wp.array, int | tuple[int, ...]] | None = None, method: str | None = None):
         """out[i] = sum(values[:i]) for i < count (default: the whole array, at most `capacity`);
         total[slot] = sum(values[:count]) (below `SCAN_MAX_SUM`). int32 arrays on this scanner's
-        device. `live`: (int device array, index): the scan covers only the first
-        ``min(count, array[index])`` elements, read on the device when it runs (a live row count:
-        a captured scan follows it; `out` past it is left as it was). `method`: "serial" or
-        "one_pass" (default: serial on the CPU, one pass on CUDA)."""
+        device. `live`: (int device array, index or up to 3 indices): the scan covers only the
+        first ``min(count, sum of the array at those indices)`` elements, read on the device when
+        it runs (a live row count, or a live count plus the rows a pass appended: a captured scan
+        follows it; `out` past it is left as it was). `method`: "serial" or "one_pass" (default:
+        serial on the CPU, one pass on CUDA)."""
         n = int(values.shape[0] if count is None else count)
         if n > self.capacity:
             raise ValueError(f"scan of {n} elements exceeds the scanner capacity {self.capacity}")
-        live_array, live_slot = live if live is not None else (self._unbounded, 0)
+        live_array, live_slots = live if live is not None else (self._unbounded, 0)
+        live_slots = (int(live_slots),) if isinstance(live_slots, int) else tuple(int(k) for k in live_slots)
+        if not 1 <= len(live_slots) <= 3 or min(live_slots) < 0:
+            raise ValueError(f"live count slots {live_slots}: one to three indices >= 0")
+        slots = wp.vec3i(*(live_slots + (-1,) * (3 - len(live_slots))))
         method = method or ("serial" if self.device.is_cpu else "one_pass")
         if method == "serial":
-            wp.launch(_scan_serial, dim=1, device=self.device, inputs=[values, n, live_array, int(live_slot)],
+            wp.launch(_scan_serial, dim=1, device=self.device, inputs=[values, n, live_array, slots],
                       outputs=[out, total, slot])
             return
         if method != "one_pass":
@@ -141,4 +156,4 @@ class Scanner:
         if self._status is None:
             self._status = wp.zeros(max(1, -(-self.capacity // lanes)), dtype=int, device=self.device)
         wp.launch_tiled(_scan_one_pass, dim=[blocks], block_dim=SCAN_BLOCK, device=self.device,
-                        inputs=[values, n, live_array, int(live_slot), blocks], outputs=[out, total, slot, self._status, self._tickets])
+                        inputs=[values, n, live_array, slots, blocks], outputs=[out, total, slot, self._status, self._tickets])

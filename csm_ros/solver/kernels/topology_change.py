@@ -292,7 +292,7 @@ def cluster_centres(t: Members, r: Rows, x: wp.array(dtype=wp.vec3), fp: wp.arra
                     material: wp.array(dtype=MaterialRow), threshold: float, stretch: wp.array(dtype=float),
                     step: wp.array(dtype=StepRow), exhausted: int, profile: int, w: Work,
                     stretch_dir: wp.array(dtype=wp.vec3)):
-    """The fracture stage's cluster pass, one block per cluster (capacity): detection
+    """The fracture stage's cluster pass, one block per live cluster: detection
     (`kernels/fracture.py`: the excess of a candidate in `excess`, counted in `CANDIDATES`), the
     centre of mass from the current positions [m] (float64), the outlier distance test of the
     members (`member_outlier`, counted in `OUTLIER_HINT`), the per-step cluster scratch reset.
@@ -303,27 +303,25 @@ def cluster_centres(t: Members, r: Rows, x: wp.array(dtype=wp.vec3), fp: wp.arra
     (F^p) are the positions and plastic deformations the stage tests (`FractureStage.record`);
     `step`: the step row (toughness boost, falloff, dt, delay; `kernels/step_row.py`)."""
     c, lane = wp.tid()
-    live = c < t.active[CLUSTERS]
-    retest = live and profile == REFERENCE_2016
+    if c >= t.active[CLUSTERS]:
+        return
+    retest = profile == REFERENCE_2016
     apq = wp.mat33(0.0)
     if retest:
         frame_com, apq, frame_rest_com = centred_frame(c, lane, t.cluster_offsets, t.member_particle, t.member_mass,
                                                        t.cluster_mass64, t.rest_positions, x)
-    start = int(0)
-    end = int(0)
-    if live:
-        start = t.cluster_offsets[c]
-        end = t.cluster_offsets[c + 1]
+    start = t.cluster_offsets[c]
+    end = t.cluster_offsets[c + 1]
     s = wp.vec3d(0.0)
     m = start + lane
     while m < end:
         s += wp.float64(t.member_mass[m]) * wp.vec3d(x[t.member_particle[m]])
         m += wp.block_dim()
     s = block_sum(s)
-    mass = t.cluster_mass64[c] if live else wp.float64(0.0)
+    mass = t.cluster_mass64[c]
     com = s / mass if mass > wp.float64(0.0) else wp.vec3d(0.0)
     limit = float(0.0)
-    if live and end - start > 1:  # (a single member is its cluster's centre: no outliers)
+    if end - start > 1:  # (a single member is its cluster's centre: no outliers)
         limit = (1.0 + material[t.cluster_body[c]][MAX_STRETCH]) * threshold
     n_out = int(0)
     m = start + lane
@@ -345,31 +343,30 @@ def cluster_centres(t: Members, r: Rows, x: wp.array(dtype=wp.vec3), fp: wp.arra
         w.status[c] = NOT_CANDIDATE
         w.plane_normal[c] = wp.vec3(0.0)
         excess = float(0.0)
-        if live:
-            toughness = material[t.cluster_body[c]][TOUGHNESS]
-            if w.counters[ROUND] == 0:
-                excess = excess_over_toughness(c, stretch[c], toughness, r.toughness_scale[c], step[0], profile,
-                                               exhausted, r.clock, r.just_fractured)
-            else:  # a later round: the candidates a conflicting split deferred, nothing new
-                excess = r.pending[c]
-            r.pending[c] = 0.0
-            if retest and excess > 0.0:
-                a = apq @ t.cluster_aqq_inv[c]
-                fe = a @ safe_inverse(fp[c])
-                u, sigma, v = signed_svd(fe)
-                tau = cluster_toughness(r.clock[c] - step[0][STEP_DT], toughness, r.toughness_scale[c], step[0],
-                                        profile)
-                if stretch_deviation(sigma[0], profile) < tau:
-                    excess = 0.0
-                # V1 with the sign of the reference's SVD (which side keeps the cluster's index)
-                v = jacobi_right_vectors(fe)
-                v1 = wp.vec3(v[0, 0], v[1, 0], v[2, 0])
-                stretch_dir[c] = v1
-                plane = wp.vec3(0.0)
-                if wp.abs(wp.determinant(a)) > 0.0:
-                    plane = wp.inverse(a) @ v1
-                    plane = plane / wp.length(plane) if wp.length(plane) > 0.0 else wp.vec3(0.0)
-                w.plane_normal[c] = plane
+        toughness = material[t.cluster_body[c]][TOUGHNESS]
+        if w.counters[ROUND] == 0:
+            excess = excess_over_toughness(c, stretch[c], toughness, r.toughness_scale[c], step[0], profile,
+                                           exhausted, r.clock, r.just_fractured)
+        else:  # a later round: the candidates a conflicting split deferred, nothing new
+            excess = r.pending[c]
+        r.pending[c] = 0.0
+        if retest and excess > 0.0:
+            a = apq @ t.cluster_aqq_inv[c]
+            fe = a @ safe_inverse(fp[c])
+            u, sigma, v = signed_svd(fe)
+            tau = cluster_toughness(r.clock[c] - step[0][STEP_DT], toughness, r.toughness_scale[c], step[0],
+                                    profile)
+            if stretch_deviation(sigma[0], profile) < tau:
+                excess = 0.0
+            # V1 with the sign of the reference's SVD (which side keeps the cluster's index)
+            v = jacobi_right_vectors(fe)
+            v1 = wp.vec3(v[0, 0], v[1, 0], v[2, 0])
+            stretch_dir[c] = v1
+            plane = wp.vec3(0.0)
+            if wp.abs(wp.determinant(a)) > 0.0:
+                plane = wp.inverse(a) @ v1
+                plane = plane / wp.length(plane) if wp.length(plane) > 0.0 else wp.vec3(0.0)
+            w.plane_normal[c] = plane
         w.excess[c] = excess
         if excess > 0.0:
             w.status[c] = UNDECIDED_CANDIDATE
@@ -438,7 +435,7 @@ def defer_rejected(t: Members, r: Rows, w: Work):
     conflicting chosen one is split in the next round of this step (the reference splits
     every candidate in turn): its excess goes to `Rows.pending`, counted in `DEFERRED`."""
     c = wp.tid()
-    if w.counters[GO] == 0 or c >= t.active[CLUSTERS] or w.status[c] != REJECTED_CANDIDATE:
+    if c >= t.active[CLUSTERS] or w.counters[GO] == 0 or w.status[c] != REJECTED_CANDIDATE:
         return
     r.pending[c] = w.excess[c]
     wp.atomic_add(w.counters, DEFERRED, 1)
@@ -471,10 +468,12 @@ def finish_rounds(counters: wp.array(dtype=int)):
 
 @wp.kernel
 def chosen_flags(t: Members, w: Work):
-    """Per cluster (capacity): 1 for a chosen cluster, and its member count (the bound on the
-    clones its split can make)."""
+    """Per live cluster: 1 for a chosen cluster, and its member count (the bound on the clones
+    its split can make)."""
     c = wp.tid()
-    chosen = c < t.active[CLUSTERS] and w.status[c] == CHOSEN_CANDIDATE
+    if c >= t.active[CLUSTERS]:
+        return
+    chosen = w.status[c] == CHOSEN_CANDIDATE
     w.cluster_flag[c] = 1 if chosen else 0
     w.cluster_value[c] = t.cluster_offsets[c + 1] - t.cluster_offsets[c] if chosen else 0
 
@@ -518,7 +517,7 @@ def split_clusters(t: Members, r: Rows, w: Work, x: wp.array(dtype=wp.vec3),
     members' positions within their half, the event data, c's state rows into c', and the
     outlier test of the members against their half (`member_outlier`)."""
     c, lane = wp.tid()
-    if w.counters[GO] == 0 or c >= t.active[CLUSTERS] or w.status[c] != CHOSEN_CANDIDATE:
+    if c >= t.active[CLUSTERS] or w.counters[GO] == 0 or w.status[c] != CHOSEN_CANDIDATE:
         return
     n = wp.vec3d(stretch_dir[c])
     norm = wp.length(n)
@@ -671,7 +670,7 @@ def hole_clusters(t: Members, w: Work):
     """The c' slot of a chosen cluster that could not be split (one side empty) stays an empty
     cluster until culling drops it."""
     c = wp.tid()
-    if w.counters[GO] == 0 or c >= t.active[CLUSTERS] or w.status[c] != CHOSEN_CANDIDATE or w.partner[c] >= 0:
+    if c >= t.active[CLUSTERS] or w.counters[GO] == 0 or w.status[c] != CHOSEN_CANDIDATE or w.partner[c] >= 0:
         return
     hole = t.active[CLUSTERS] + w.cluster_scan[c]
     w.touched[hole] = 1
@@ -685,11 +684,12 @@ def hole_clusters(t: Members, w: Work):
 def clone_count(t: Members, x: wp.array(dtype=wp.vec3), w: Work):
     """Crack propagation (§9.3), per particle: a member of a split cluster whose other clusters
     have their centre on the other side of the plane gets one clone taking those memberships
-    (marked in `member_flag`); `particle_flag` = 1 for a particle that is cloned."""
+    (marked in `member_flag`); `particle_flag` = 1 for a particle that is cloned (live particles:
+    the scan of the flags stops at their count)."""
     p = wp.tid()
-    w.particle_flag[p] = 0
     if p >= t.active[PARTICLES]:
         return
+    w.particle_flag[p] = 0
     split = int(-1)
     side = int(0)
     for j in range(t.particle_offsets[p], t.particle_offsets[p + 1]):
@@ -778,11 +778,11 @@ def outlier_mark(t: Members, w: Work):
     once in a step whose count `OUTLIER_HINT` is 0 (launched unconditionally on a GPU: cheaper
     than a conditional graph node for one launch, `conditional.run_if`)."""
     p = wp.tid()
-    if w.counters[OUTLIER_HINT] == 0:
-        return
     n_live = t.active[PARTICLES] + w.counters[CLONES]
+    if p >= n_live or w.counters[OUTLIER_HINT] == 0:
+        return
     w.particle_value[p] = 0
-    if p >= n_live or w.counters[DEFERRED] != 0:  # (outliers after the step's last splits)
+    if w.counters[DEFERRED] != 0:  # (outliers after the step's last splits)
         return
     rt = root_of(p, t, w)
     deg = int(0)
@@ -849,10 +849,11 @@ def cull_check(t: Members, w: Work, min_size: int, min_mass: float):
     runtime change of the minimum size applies to the halves made from then on).
     `cluster_flag` = 1 for a cluster that stays, `cluster_value` its member count."""
     c = wp.tid()
-    n_clusters = t.active[CLUSTERS] + w.counters[CHOSEN] * w.counters[GO]
+    if c >= t.active[CLUSTERS] + w.counters[CHOSEN]:  # (the rows the scans of the flags cover)
+        return
     w.cluster_flag[c] = 0
     w.cluster_value[c] = 0
-    if c >= n_clusters:
+    if c >= t.active[CLUSTERS] + w.counters[CHOSEN] * w.counters[GO]:
         return
     count = t.cluster_offsets[c + 1] - t.cluster_offsets[c]
     if w.touched[c] != 0 and (w.new_count[c] < min_size or w.new_rank[c] < 2 or w.new_mass[c] <= min_mass):
@@ -870,10 +871,10 @@ def particle_keep(t: Members, w: Work):
     memberships' effective masses to the particle's mass in `particle_scale`."""
     p = wp.tid()
     n_live = t.active[PARTICLES] + w.counters[CLONES] + w.counters[OUTLIERS]
-    w.particle_flag[p] = 0
-    w.particle_value[p] = 0
     if p >= n_live:
         return
+    w.particle_flag[p] = 0
+    w.particle_value[p] = 0
     rt = root_of(p, t, w)
     total = float(0.0)
     kept = float(0.0)
@@ -901,9 +902,9 @@ def scatter_members(t: Members, w: Work, st: Members):
     members in their old order within a cluster) in the staged arrays `st`; `member_target` =
     that place."""
     k = wp.tid()
-    w.member_target[k] = -1
     if k >= t.active[MEMBERS]:
         return
+    w.member_target[k] = -1
     d = t.member_cluster[k]
     if w.cluster_flag[d] == 0:
         return
@@ -958,7 +959,7 @@ def scatter_clusters(t: Members, r: Rows, w: Work, st: Members, sr: Rows):
     """Each surviving cluster's rows to its compacted index (its sibling's index too: -1 when
     culled), and the compacted CSR offsets."""
     c = wp.tid()
-    if w.cluster_flag[c] == 0:
+    if c >= t.active[CLUSTERS] + w.counters[CHOSEN] or w.cluster_flag[c] == 0:
         return
     nc = w.cluster_scan[c]
     st.cluster_offsets[nc] = w.cluster_scan2[c]
@@ -1072,20 +1073,23 @@ def rederive_clusters(t: Members):
 
 @wp.kernel
 def performed_flags(t: Members, w: Work):
-    """1 for a cluster split this step (before compaction, capacity; scanned into `event_rank`)."""
+    """1 for a cluster split this step (live clusters before compaction; scanned into
+    `event_rank`)."""
     c = wp.tid()
+    if c >= t.active[CLUSTERS]:
+        return
     w.performed[c] = 0
     if w.partner[c] >= 0 and w.parent[c] == c:
         w.performed[c] = 1
 
 
 @wp.kernel
-def write_events(w: Work, sim_time: wp.array(dtype=float), events: wp.array(dtype=Event)):
+def write_events(t: Members, w: Work, sim_time: wp.array(dtype=float), events: wp.array(dtype=Event)):
     """One event per split of this step into the ring (`EVENT_HEAD` + its rank in cluster
     order, `event_rank`), with the halves' compacted indices (-1 for a culled half); reads
     the cull flags and compacted indices (`cluster_flag`, `cluster_scan`)."""
     c = wp.tid()
-    if w.partner[c] < 0 or w.parent[c] != c:
+    if c >= t.active[CLUSTERS] or w.partner[c] < 0 or w.parent[c] != c:
         return
     slot = (w.counters[EVENT_HEAD] + w.event_rank[c]) % events.shape[0]
     half = w.partner[c]

@@ -15,7 +15,9 @@ and every kernel body becomes a ``@wp.func`` of the row index (``p = wp.tid()`` 
 parameter; a cluster kernel's ``c, lane = wp.tid()`` gets ``lane = 0`` and ``wp.block_dim()``
 1, what the CPU ran before). A new kernel of launch dimension 1 loops that function over rows.
 When the body starts with ``if p >= active[SLOT]: return`` (the live-count guard of
-`kernels/active`) the loop ends at ``min(dim, active[SLOT])``, read on the device when it runs:
+`kernels/active`; any bound that does not read the row, ``t.active[SLOT]``, a counter sum, may
+stand there, after assignments of plain names that do not read it either, `_live_bound`) the
+loop ends at ``min(dim, active[SLOT])``, read on the device when it runs:
 the loop covers the live rows only, and a captured step still follows a fracture. Every row
 computes what the original kernel computed for it, with the same code, so results do not
 depend on the thread count (bit for bit), and one thread reproduces the original kernels.
@@ -411,19 +413,45 @@ def _scan_calls(tree, namespace: dict, seen: set) -> tuple[bool, bool]:
     return atomics, tiles
 
 
-def _live_bound(stmt, row: str, args: set):
-    """``ARR[SLOT]`` when `stmt` is ``if row >= ARR[SLOT] (or ...): return``, else None."""
-    if not (isinstance(stmt, ast.If) and not stmt.orelse and len(stmt.body) == 1
-            and isinstance(stmt.body[0], ast.Return) and stmt.body[0].value is None):
+def _names(node) -> set:
+    return {n.id for n in ast.walk(node) if isinstance(n, ast.Name)}
+
+
+def _calls_atomic(node) -> bool:
+    return any(isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute) and n.func.attr.startswith("atomic_")
+               for n in ast.walk(node))
+
+
+def _live_bound(body: list, row: str):
+    """(prefix, bound) when `body` starts with row-independent assignments to plain names (the
+    prefix, e.g. ``n_live = t.active[PARTICLES] + w.counters[CLONES]``) followed by the guard
+    ``if row >= BOUND (or ...): return`` (or ``row > B``: BOUND = B + 1) whose BOUND does not
+    read the row; else None. Rows at or past BOUND do nothing, so the rows kernel stops there."""
+    prefix = []
+    for stmt in body:
+        if (isinstance(stmt, ast.If) and not stmt.orelse and len(stmt.body) == 1
+                and isinstance(stmt.body[0], ast.Return) and stmt.body[0].value is None):
+            test = stmt.test
+            if isinstance(test, ast.BoolOp) and isinstance(test.op, ast.Or):
+                test = test.values[0]
+            if (isinstance(test, ast.Compare) and len(test.ops) == 1 and isinstance(test.ops[0], (ast.GtE, ast.Gt))
+                    and isinstance(test.left, ast.Name) and test.left.id == row
+                    and row not in _names(test.comparators[0]) and not _calls_atomic(test.comparators[0])):
+                bound = test.comparators[0]
+                if isinstance(test.ops[0], ast.Gt):
+                    bound = ast.BinOp(bound, ast.Add(), ast.Constant(1))
+                needed, kept = _names(bound), []
+                for pre in reversed(prefix):  # (only the assignments the bound reads)
+                    if pre.targets[0].id in needed:
+                        kept.insert(0, pre)
+                        needed |= _names(pre.value)
+                return kept, bound
+            return None
+        if (isinstance(stmt, ast.Assign) and len(stmt.targets) == 1 and isinstance(stmt.targets[0], ast.Name)
+                and stmt.targets[0].id != row and row not in _names(stmt.value) and not _calls_atomic(stmt.value)):
+            prefix.append(stmt)
+            continue
         return None
-    test = stmt.test
-    if isinstance(test, ast.BoolOp) and isinstance(test.op, ast.Or):
-        test = test.values[0]
-    if (isinstance(test, ast.Compare) and len(test.ops) == 1 and isinstance(test.ops[0], ast.GtE)
-            and isinstance(test.left, ast.Name) and test.left.id == row
-            and isinstance(test.comparators[0], ast.Subscript)
-            and isinstance(test.comparators[0].value, ast.Name) and test.comparators[0].value.id in args):
-        return test.comparators[0]
     return None
 
 
@@ -459,14 +487,17 @@ def _row_defs(fn: ast.FunctionDef):
         body.insert(0, ast.parse(f"{lane} = int(0)").body[0])
     body = [_RowBody(row).visit(s) for s in body]
     arg_names = [a.arg for a in fn.args.args]
-    bound = next((b for b in (_live_bound(s, row, set(arg_names)) for s in body[:3]) if b is not None), None)
+    bound = _live_bound(body, row)
     name = fn.name
     fdef = ast.FunctionDef(name=f"{name}__row", args=ast.arguments(
         posonlyargs=[], args=list(fn.args.args) + [ast.arg(row, ast.Name("int", ast.Load()))], kwonlyargs=[],
         kw_defaults=[], defaults=[]), body=body or [ast.Pass()], decorator_list=[ast.parse("wp.func").body[0].value],
         returns=None, type_params=[])
     call_args = ", ".join(arg_names)
-    limit = f"    rows_count_ = wp.min(rows_count_, {ast.unparse(bound)})\n" if bound is not None else ""
+    limit = ""
+    if bound is not None:
+        limit = "".join(f"    {ast.unparse(stmt)}\n" for stmt in bound[0])
+        limit += f"    rows_count_ = wp.min(rows_count_, {ast.unparse(bound[1])})\n"
     call = f"{name}__row({call_args}{', ' if call_args else ''}rows_i_)"
     rows = (f"@wp.kernel\n"
             f"def {name}__rows({', '.join(ast.unparse(a) for a in fn.args.args)}, rows_n_: int, rows_parts_: int,"

@@ -173,21 +173,23 @@ class FractureStage:
             launch_per_cluster(tk.select_decide, C, device=d,
                                inputs=[t, w, self.counters[tk.UNDECIDED:], int(reference)], outputs=[])
         host_threads.capture_while(self.counters[tk.UNDECIDED:tk.UNDECIDED + 1], round_)
-        wp.launch(tk.chosen_flags, dim=C, device=d, inputs=[t, w])
-        self.scanner.exclusive_scan(w.cluster_flag, w.cluster_scan, self.counters, tk.CHOSEN)
+        # (the passes cover the live rows, the scans stop at their counts: `_live_rows`)
+        clusters, particles = self._live_rows(tk.LIVE_CLUSTERS), self._live_rows(tk.LIVE_PARTICLES)
+        host_threads.launch(tk.chosen_flags, dim=C, device=d, inputs=[t, w])
+        self.scanner.exclusive_scan(w.cluster_flag, w.cluster_scan, self.counters, tk.CHOSEN, live=clusters)
         if reference:  # the halves in the reference's order of processing
             host_threads.launch(tk.chosen_order, dim=C, device=d, inputs=[t, w])
-        self.scanner.exclusive_scan(w.cluster_value, w.cluster_scan2, self.counters, tk.CLONE_BOUND)
+        self.scanner.exclusive_scan(w.cluster_value, w.cluster_scan2, self.counters, tk.CLONE_BOUND, live=clusters)
         wp.launch(tk.split_fits, dim=1, device=d, inputs=[t, w, N, C])
         if reference:
-            wp.launch(tk.defer_rejected, dim=C, device=d, inputs=[t, r, w])
+            host_threads.launch(tk.defer_rejected, dim=C, device=d, inputs=[t, r, w])
         launch_per_cluster(tk.split_clusters, C, device=d,
                            inputs=[t, r, w, x, solver.cluster_stretch, solver.cluster_stretch_dir,
                                    solver.device_params.step, solver.device_params.materials, threshold],
                            outputs=[])
-        wp.launch(tk.hole_clusters, dim=C, device=d, inputs=[t, w])
+        host_threads.launch(tk.hole_clusters, dim=C, device=d, inputs=[t, w])
         host_threads.launch(tk.clone_count, dim=N, device=d, inputs=[t, x, w])
-        self.scanner.exclusive_scan(w.particle_flag, w.particle_scan, self.counters, tk.CLONES)
+        self.scanner.exclusive_scan(w.particle_flag, w.particle_scan, self.counters, tk.CLONES, live=particles)
         host_threads.launch(tk.clone_apply, dim=N, device=d, inputs=[t, r, w])
 
     def _rebuild(self, state, params, t, r, w) -> None:
@@ -199,45 +201,60 @@ class FractureStage:
                   inputs=[t, w, int(params.fracture_min_cluster_size),
                           float(RELATIVE_MIN_CLUSTER_MASS * m.total_mass)])
         # outlier clones (marked by outlier_mark in a step whose outlier test found any)
-        self.scanner.exclusive_scan(w.particle_value, w.particle_scan, self.counters, tk.OUTLIERS)
+        # (the live rows before the change, the split halves, the clones: `_live_rows`)
+        clusters = self._live_rows(tk.LIVE_CLUSTERS)
+        halves = self._live_rows(tk.LIVE_CLUSTERS, tk.CHOSEN)
+        cloned = self._live_rows(tk.LIVE_PARTICLES, tk.CLONES)
+        particles = self._live_rows(tk.LIVE_PARTICLES, tk.CLONES, tk.OUTLIERS)
+        self.scanner.exclusive_scan(w.particle_value, w.particle_scan, self.counters, tk.OUTLIERS, live=cloned)
         wp.launch(tk.outlier_fits, dim=1, device=d, inputs=[t, w, N])
         host_threads.launch(tk.outlier_apply, dim=N, device=d, inputs=[t, r, w])
         # which clusters and particles stay, and where they go
-        wp.launch(tk.performed_flags, dim=C, device=d, inputs=[t, w])
-        self.scanner.exclusive_scan(w.performed, w.event_rank, self.scan_total, 0)
-        self.scanner.exclusive_scan(w.cluster_flag, w.cluster_scan, self.counters, tk.KEPT_CLUSTERS)
-        self.scanner.exclusive_scan(w.cluster_value, w.cluster_scan2, self.counters, tk.KEPT_MEMBERS)
+        host_threads.launch(tk.performed_flags, dim=C, device=d, inputs=[t, w])
+        self.scanner.exclusive_scan(w.performed, w.event_rank, self.scan_total, 0, live=clusters)
+        self.scanner.exclusive_scan(w.cluster_flag, w.cluster_scan, self.counters, tk.KEPT_CLUSTERS, live=halves)
+        self.scanner.exclusive_scan(w.cluster_value, w.cluster_scan2, self.counters, tk.KEPT_MEMBERS, live=halves)
         host_threads.launch(tk.particle_keep, dim=N, device=d, inputs=[t, w])
-        self.scanner.exclusive_scan(w.particle_flag, w.particle_scan, self.counters, tk.KEPT_PARTICLES)
-        self.scanner.exclusive_scan(w.particle_value, w.particle_scan2, self.scan_total, 1)
+        self.scanner.exclusive_scan(w.particle_flag, w.particle_scan, self.counters, tk.KEPT_PARTICLES, live=particles)
+        self.scanner.exclusive_scan(w.particle_value, w.particle_scan2, self.scan_total, 1, live=particles)
         # compaction into the staged arrays, then back
         host_threads.launch(tk.scatter_members, dim=K, device=d, inputs=[t, w, st])
         host_threads.launch(tk.gather_particles, dim=N, device=d, inputs=[t, r, w, st, sr])
         host_threads.launch(tk.scatter_clusters, dim=C, device=d, inputs=[t, r, w, st, sr])
-        wp.launch(tk.write_events, dim=C, device=d, inputs=[w, state.sim_time, self.events])
+        host_threads.launch(tk.write_events, dim=C, device=d, inputs=[t, w, state.sim_time, self.events])
         wp.launch(tk.advance_event_head, dim=1, device=d, inputs=[w])
         host_threads.launch(tk.commit_members, dim=K, device=d, inputs=[t, st, w])
         host_threads.launch(tk.commit_particles, dim=N + 1, device=d, inputs=[t, r, st, sr, w])
         host_threads.launch(tk.commit_clusters, dim=C + 1, device=d, inputs=[t, r, st, sr, w])
         wp.launch(tk.commit_counts, dim=1, device=d, inputs=[t, w])
         launch_per_cluster(tk.rederive_clusters, C, device=d, inputs=[t], outputs=[])
-        # fragments
-        wp.launch(pk.link_init, dim=C, device=d, inputs=[t, g, w])
+        # fragments (over the new live rows: `commit_counts` wrote them into the counters too)
+        host_threads.launch(pk.link_init, dim=C, device=d, inputs=[t, r, g, w])
 
         def link_round():
             wp.launch(pk.link_round_start, dim=1, device=d, inputs=[w])
-            wp.launch(pk.link_hook, dim=N, device=d, inputs=[t, g, w])
-            wp.launch(pk.link_compress, dim=C, device=d, inputs=[t, g])
+            host_threads.launch(pk.link_hook, dim=N, device=d, inputs=[t, g, w])
+            host_threads.launch(pk.link_compress, dim=C, device=d, inputs=[t, g])
         with host_threads.serial():  # (a device-side loop: on one host thread)
             wp.capture_while(self.counters[tk.LINKING:tk.LINKING + 1], link_round)
-        wp.launch(pk.piece_sizes, dim=N, device=d, inputs=[t, g])
-        wp.launch(pk.piece_claims, dim=C, device=d, inputs=[t, r, g])
-        wp.launch(pk.piece_winners, dim=C, device=d, inputs=[t, r, g])
-        wp.launch(pk.piece_fresh, dim=C, device=d, inputs=[t, r, g, w])
-        self.scanner.exclusive_scan(g.fresh, g.fresh_rank, self.scan_total, 2)
-        wp.launch(pk.piece_ids, dim=C, device=d, inputs=[t, r, g, w, state.piece_fragment])
-        wp.launch(pk.piece_commit, dim=C, device=d, inputs=[t, r, g, w, self.scan_total, 2, state.piece_fragment])
+        host_threads.launch(pk.piece_sizes, dim=N, device=d, inputs=[t, g])
+        host_threads.launch(pk.piece_claims, dim=C, device=d, inputs=[t, r, g])
+        host_threads.launch(pk.piece_winners, dim=C, device=d, inputs=[t, r, g])
+        host_threads.launch(pk.piece_fresh, dim=C, device=d, inputs=[t, r, g, w])
+        self.scanner.exclusive_scan(g.fresh, g.fresh_rank, self.scan_total, 2, live=self._live_rows(tk.LIVE_CLUSTERS))
+        host_threads.launch(pk.piece_ids, dim=C, device=d, inputs=[t, r, g, w, state.piece_fragment])
+        host_threads.launch(pk.piece_commit, dim=C, device=d,
+                            inputs=[t, r, g, w, self.scan_total, 2, state.piece_fragment])
         host_threads.launch(pk.particle_fragments, dim=N, device=d, inputs=[t, r, g])
+
+    def _live_rows(self, *slots: int) -> tuple:
+        """A scan's live bound (`Scanner.exclusive_scan`): the sum of these counter slots, read on
+        the device when the scan runs. The counters' live counts equal ``active`` from
+        `fracture_begin` to `commit_counts` (which updates both); CHOSEN: the split halves,
+        appended after the live clusters; CLONES, OUTLIERS: the clones, after the live particles.
+        The passes whose flags a scan sums cover the same rows and leave the rows past them as
+        they were."""
+        return self.counters, slots
 
     # -- the host part (after the step) --------------------------------------------------------
     def step_submitted(self, state) -> None:
