@@ -190,6 +190,7 @@ class Work:
     best: wp.array(dtype=int)
     root: wp.array(dtype=int)
     particle_flag: wp.array(dtype=int)
+    clone_flag: wp.array(dtype=int)  # (0 outside `clone_count` .. `clone_apply`)
     particle_value: wp.array(dtype=int)
     particle_scan: wp.array(dtype=int)
     particle_scan2: wp.array(dtype=int)
@@ -198,7 +199,6 @@ class Work:
     member_rank: wp.array(dtype=int)
     member_flag: wp.array(dtype=int)
     member_outlier: wp.array(dtype=int)
-    member_target: wp.array(dtype=int)
 
 
 @wp.struct
@@ -381,19 +381,25 @@ def selection_start(w: Work):
 
 @wp.kernel
 def select_best(t: Members, w: Work, ascending: int):
-    """Per particle: the best candidate among its clusters that is undecided or chosen
-    (`better`)."""
-    p = wp.tid()
-    if p >= t.active[PARTICLES]:
+    """Per undecided candidate (one block), for each of its particles: the best candidate among
+    the particle's clusters that is undecided or chosen (`better`). `select_decide` reads
+    `best` only at these particles (a particle of two undecided candidates gets the same value
+    from both)."""
+    c, lane = wp.tid()
+    if c >= t.active[CLUSTERS] or w.status[c] != UNDECIDED_CANDIDATE:
         return
-    best = int(-1)
-    for j in range(t.particle_offsets[p], t.particle_offsets[p + 1]):
-        d = t.member_cluster[t.particle_members[j]]
-        s = w.status[d]
-        if s == UNDECIDED_CANDIDATE or s == CHOSEN_CANDIDATE:
-            if best < 0 or better(d, best, w.excess, ascending):
-                best = d
-    w.best[p] = best
+    m = t.cluster_offsets[c] + lane
+    while m < t.cluster_offsets[c + 1]:
+        p = t.member_particle[m]
+        best = int(-1)
+        for j in range(t.particle_offsets[p], t.particle_offsets[p + 1]):
+            d = t.member_cluster[t.particle_members[j]]
+            s = w.status[d]
+            if s == UNDECIDED_CANDIDATE or s == CHOSEN_CANDIDATE:
+                if best < 0 or better(d, best, w.excess, ascending):
+                    best = d
+        w.best[p] = best
+        m += wp.block_dim()
 
 
 @wp.kernel
@@ -682,41 +688,37 @@ def hole_clusters(t: Members, w: Work):
 
 @wp.kernel
 def clone_count(t: Members, x: wp.array(dtype=wp.vec3), w: Work):
-    """Crack propagation (§9.3), per particle: a member of a split cluster whose other clusters
-    have their centre on the other side of the plane gets one clone taking those memberships
-    (marked in `member_flag`); `particle_flag` = 1 for a particle that is cloned (live particles:
-    the scan of the flags stops at their count)."""
-    p = wp.tid()
-    if p >= t.active[PARTICLES]:
+    """Crack propagation (§9.3), per split cluster c (one block; the members of its CSR range,
+    now in c or c'): a particle whose other clusters have their centre on the other side of the
+    plane gets one clone taking those memberships (marked in `member_flag`); `clone_flag` = 1
+    for a particle that is cloned (the split clusters are particle-disjoint: each particle is
+    visited once; `clone_apply` clears the flags again, so they are 0 outside this pass)."""
+    c, lane = wp.tid()
+    if c >= t.active[CLUSTERS] or w.partner[c] < 0:
         return
-    w.particle_flag[p] = 0
-    split = int(-1)
-    side = int(0)
-    for j in range(t.particle_offsets[p], t.particle_offsets[p + 1]):
-        k = t.particle_members[j]
-        d = t.member_cluster[k]
-        o = w.parent[d]
-        if w.partner[o] >= 0:
-            split = o
-            if d != o:
-                side = 1
-    moved = int(0)
-    for j in range(t.particle_offsets[p], t.particle_offsets[p + 1]):
-        k = t.particle_members[j]
-        w.member_flag[k] = 0
-        if split >= 0:
+    xbar = wp.vec3d(w.event_location[c])
+    n = wp.vec3d(w.event_normal[c])
+    m = t.cluster_offsets[c] + lane
+    while m < t.cluster_offsets[c + 1]:
+        p = t.member_particle[m]
+        side = int(0)
+        if t.member_cluster[m] != c:
+            side = 1
+        moved = int(0)
+        for j in range(t.particle_offsets[p], t.particle_offsets[p + 1]):
+            k = t.particle_members[j]
+            w.member_flag[k] = 0
             d = t.member_cluster[k]
             if w.partner[w.parent[d]] < 0:
-                xbar = wp.vec3d(w.event_location[split])
-                n = wp.vec3d(w.event_normal[split])
                 far = int(0)
                 if wp.dot(w.com[d] - xbar, n) >= wp.float64(0.0):
                     far = 1
                 if far != side:
                     w.member_flag[k] = 1
                     moved += 1
-    if moved > 0:
-        w.particle_flag[p] = 1
+        if moved > 0:
+            w.clone_flag[p] = 1
+        m += wp.block_dim()
 
 
 @wp.func
@@ -753,18 +755,25 @@ def copy_cluster(src_t: Members, src_r: Rows, c: int, dst_t: Members, dst_r: Row
 
 @wp.kernel
 def clone_apply(t: Members, r: Rows, w: Work):
-    """Create the clones counted by `clone_count` at N + rank (parent order) and re-point the
-    memberships they take."""
-    p = wp.tid()
-    if p >= t.active[PARTICLES] or w.particle_flag[p] == 0:
+    """Per split cluster (one block): create the clones `clone_count` flagged among its particles
+    at N + rank (parent order, the scan of `clone_flag`), re-point the memberships they take
+    (all in clusters that were not split) and clear the flags."""
+    c, lane = wp.tid()
+    if c >= t.active[CLUSTERS] or w.partner[c] < 0:
         return
-    clone = t.active[PARTICLES] + w.particle_scan[p]
-    copy_particle(t, r, p, t, r, clone)
-    w.root[clone] = p
-    for j in range(t.particle_offsets[p], t.particle_offsets[p + 1]):
-        k = t.particle_members[j]
-        if w.member_flag[k] != 0:
-            t.member_particle[k] = clone
+    m = t.cluster_offsets[c] + lane
+    while m < t.cluster_offsets[c + 1]:
+        p = t.member_particle[m]
+        if w.clone_flag[p] != 0:
+            w.clone_flag[p] = 0
+            clone = t.active[PARTICLES] + w.particle_scan[p]
+            copy_particle(t, r, p, t, r, clone)
+            w.root[clone] = p
+            for j in range(t.particle_offsets[p], t.particle_offsets[p + 1]):
+                k = t.particle_members[j]
+                if w.member_flag[k] != 0:
+                    t.member_particle[k] = clone
+        m += wp.block_dim()
 
 
 # -- 3. every step: outliers, culling, particles in no cluster ---------------------------------
@@ -824,24 +833,6 @@ def outlier_fits(t: Members, w: Work, particle_capacity: int):
 
 
 @wp.kernel
-def outlier_apply(t: Members, r: Rows, w: Work):
-    """Create the outlier clones at N1 + rank (parent order, then the parent's membership order)."""
-    p = wp.tid()
-    n_live = t.active[PARTICLES] + w.counters[CLONES]
-    if p >= n_live or w.particle_value[p] == 0 or w.counters[OUTLIERS] == 0:
-        return
-    rt = root_of(p, t, w)
-    clone = n_live + w.particle_scan[p]
-    for j in range(t.particle_offsets[rt], t.particle_offsets[rt + 1]):
-        k = t.particle_members[j]
-        if t.member_particle[k] == p and w.member_outlier[k] != 0:
-            copy_particle(t, r, p, t, r, clone)
-            w.root[clone] = rt
-            t.member_particle[k] = clone
-            clone += 1
-
-
-@wp.kernel
 def cull_check(t: Members, w: Work, min_size: int, min_mass: float):
     """Culling (§9.6), per cluster (after the splits): a half made by this step's splits with
     fewer than `min_size` members, a rank < 2 rest shape or a mass <= `min_mass` [kg] (only a
@@ -864,18 +855,13 @@ def cull_check(t: Members, w: Work, min_size: int, min_mass: float):
         w.cluster_value[c] = w.new_count[c] if w.touched[c] != 0 else count
 
 
-@wp.kernel
-def particle_keep(t: Members, w: Work):
-    """Per particle (after all clones): stays if one of its clusters stays; `particle_flag`,
-    its surviving membership count in `particle_value`, the factor re-normalising those
-    memberships' effective masses to the particle's mass in `particle_scale`."""
-    p = wp.tid()
-    n_live = t.active[PARTICLES] + w.counters[CLONES] + w.counters[OUTLIERS]
-    if p >= n_live:
-        return
+@wp.func
+def keep_particle(t: Members, w: Work, p: int, rt: int):
+    """Whether particle p (memberships listed in the CSR row of rt) stays: one of its clusters
+    stays (`particle_flag`); its surviving membership count (`particle_value`) and the factor
+    re-normalising those memberships' effective masses to its mass (`particle_scale`)."""
     w.particle_flag[p] = 0
     w.particle_value[p] = 0
-    rt = root_of(p, t, w)
     total = float(0.0)
     kept = float(0.0)
     n_kept = int(0)
@@ -895,35 +881,40 @@ def particle_keep(t: Members, w: Work):
         wp.atomic_add(w.counters, REMOVED, 1)
 
 
-# -- 4. compaction ------------------------------------------------------------------------------
 @wp.kernel
-def scatter_members(t: Members, w: Work, st: Members):
-    """Each surviving membership to its place in the compacted cluster CSR (clusters in order,
-    members in their old order within a cluster) in the staged arrays `st`; `member_target` =
-    that place."""
-    k = wp.tid()
-    if k >= t.active[MEMBERS]:
+def particle_keep(t: Members, r: Rows, w: Work):
+    """Per particle before the outlier clones (after culling): its outlier clones, counted by
+    `outlier_mark`, at N1 + rank (parent order, then the parent's membership order; one
+    membership each), then whether it and each of its clones stays (`keep_particle`, once
+    every membership of the particle is in place)."""
+    p = wp.tid()
+    n_live = t.active[PARTICLES] + w.counters[CLONES]
+    if p >= n_live:
         return
-    w.member_target[k] = -1
-    d = t.member_cluster[k]
-    if w.cluster_flag[d] == 0:
-        return
-    nd = w.cluster_scan[d]
-    rank = k - t.cluster_offsets[d]
-    if w.touched[d] != 0:
-        rank = w.member_rank[k]
-    pos = w.cluster_scan2[d] + rank
-    p = t.member_particle[k]
-    st.member_particle[pos] = w.particle_scan[p]
-    st.member_cluster[pos] = nd
-    st.member_mass[pos] = t.member_mass[k] * w.particle_scale[p]
-    w.member_target[k] = pos
+    rt = root_of(p, t, w)
+    if w.particle_value[p] != 0 and w.counters[OUTLIERS] != 0:
+        clone = n_live + w.particle_scan[p]
+        for j in range(t.particle_offsets[rt], t.particle_offsets[rt + 1]):
+            k = t.particle_members[j]
+            if t.member_particle[k] == p and w.member_outlier[k] != 0:
+                copy_particle(t, r, p, t, r, clone)
+                w.root[clone] = rt
+                t.member_particle[k] = clone
+                keep_particle(t, w, clone, rt)
+                clone += 1
+    keep_particle(t, w, p, rt)
 
 
+# -- 4. compaction ------------------------------------------------------------------------------
 @wp.kernel
 def gather_particles(t: Members, r: Rows, w: Work, st: Members, sr: Rows):
     """Each surviving particle to its compacted row of the staged arrays: its state and rest
-    rows, its memberships in ascending cluster order (particle CSR) and its mass as their sum."""
+    rows (only where the row moves: the compaction keeps the rows before the first removed
+    particle where they are, `commit_particles`); each of its surviving memberships to its place
+    in the compacted cluster CSR (clusters in order, members in their old order within a
+    cluster, a split half's in `member_rank` order) with its compacted particle, cluster and
+    re-normalised effective mass; those places in ascending cluster order (particle CSR); its
+    mass as their sum. (Every membership belongs to one particle: its row writes it.)"""
     p = wp.tid()
     n_live = t.active[PARTICLES] + w.counters[CLONES] + w.counters[OUTLIERS]
     if p >= n_live or w.particle_flag[p] == 0:
@@ -933,14 +924,23 @@ def gather_particles(t: Members, r: Rows, w: Work, st: Members, sr: Rows):
     st.particle_offsets[i] = start
     if i == w.counters[KEPT_PARTICLES] - 1:
         st.particle_offsets[i + 1] = start + w.particle_value[p]
-    copy_particle(t, r, p, st, sr, i)
+    if i != p:
+        copy_particle(t, r, p, st, sr, i)
     rt = root_of(p, t, w)
     n = int(0)
+    scale = w.particle_scale[p]
     for j in range(t.particle_offsets[rt], t.particle_offsets[rt + 1]):
         k = t.particle_members[j]
-        if t.member_particle[k] == p and w.member_target[k] >= 0:
-            pos = w.member_target[k]
-            key = st.member_cluster[pos]
+        d = t.member_cluster[k]
+        if t.member_particle[k] == p and w.cluster_flag[d] != 0:
+            key = w.cluster_scan[d]
+            rank = k - t.cluster_offsets[d]
+            if w.touched[d] != 0:
+                rank = w.member_rank[k]
+            pos = w.cluster_scan2[d] + rank
+            st.member_particle[pos] = i
+            st.member_cluster[pos] = key
+            st.member_mass[pos] = t.member_mass[k] * scale
             # insertion into the sorted run [start, start + n)
             h = start + n
             while h > start and st.member_cluster[st.particle_members[h - 1]] > key:
@@ -974,20 +974,9 @@ def scatter_clusters(t: Members, r: Rows, w: Work, st: Members, sr: Rows):
 
 
 @wp.kernel
-def commit_members(t: Members, st: Members, w: Work):
-    """The staged memberships back into the live arrays."""
-    k = wp.tid()
-    if k >= w.counters[KEPT_MEMBERS]:
-        return
-    t.member_particle[k] = st.member_particle[k]
-    t.member_cluster[k] = st.member_cluster[k]
-    t.member_mass[k] = st.member_mass[k]
-    t.particle_members[k] = st.particle_members[k]
-
-
-@wp.kernel
 def commit_particles(t: Members, r: Rows, st: Members, sr: Rows, w: Work):
-    """The staged particle rows and particle CSR offsets back into the live arrays."""
+    """The staged particle rows and particle CSR offsets back into the live arrays (the state
+    and rest rows only where they moved: row i stays where particle i is kept at i)."""
     i = wp.tid()
     n = w.counters[KEPT_PARTICLES]
     if i > n:
@@ -995,7 +984,8 @@ def commit_particles(t: Members, r: Rows, st: Members, sr: Rows, w: Work):
     t.particle_offsets[i] = st.particle_offsets[i] if i > 0 else 0
     if i < n:
         t.particle_mass[i] = st.particle_mass[i]
-        copy_particle(st, sr, i, t, r, i)
+        if w.particle_flag[i] == 0 or w.particle_scan[i] != i:
+            copy_particle(st, sr, i, t, r, i)
 
 
 @wp.kernel
@@ -1022,11 +1012,13 @@ def commit_counts(t: Members, w: Work):
 
 
 @wp.kernel
-def rederive_clusters(t: Members):
-    """Rest data of every live cluster from its (compacted) memberships (ALGORITHM.md §5, 2016:
+def rederive_clusters(t: Members, st: Members):
+    """The staged memberships of every live cluster (after `commit_clusters` and
+    `commit_counts`) back into the live arrays (and the same range of the particle CSR: the
+    clusters' ranges cover it once), then its rest data from them (ALGORITHM.md §5, 2016:
     q_ic = r_i - rbar_c): the effective shares mu/m, mass M (float32 and the float64 sum of the
     stored float32 mu), rest offsets, sum mu q, width h_c = max |q|, A_qq's pseudo-inverse and
-    rank. One block per cluster (capacity)."""
+    rank. One block per live cluster."""
     c, lane = wp.tid()
     if c >= t.active[CLUSTERS]:
         return
@@ -1036,6 +1028,10 @@ def rederive_clusters(t: Members):
     sr = wp.vec3d(0.0)
     m = start + lane
     while m < end:
+        t.member_particle[m] = st.member_particle[m]
+        t.member_cluster[m] = st.member_cluster[m]
+        t.member_mass[m] = st.member_mass[m]
+        t.particle_members[m] = st.particle_members[m]
         p = t.member_particle[m]
         mu = t.member_mass[m]
         t.member_share[m] = mu / t.particle_mass[p]

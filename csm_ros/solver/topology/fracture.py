@@ -85,10 +85,9 @@ class FractureStage:
                                ("new_rank", int, C), ("cluster_flag", int, C), ("cluster_value", int, C),
                                ("cluster_scan", int, C), ("cluster_scan2", int, C), ("event_location", vec3, C),
                                ("event_normal", vec3, C), ("plane_normal", vec3, C), ("event_stretch", real, C), ("event_rank", int, C), ("performed", int, C),
-                               ("best", int, N), ("root", int, N), ("particle_flag", int, N),
+                               ("best", int, N), ("root", int, N), ("particle_flag", int, N), ("clone_flag", int, N),
                                ("particle_value", int, N), ("particle_scan", int, N), ("particle_scan2", int, N),
-                               ("particle_scale", real, N), ("member_rank", int, K), ("member_flag", int, K), ("member_outlier", int, K),
-                               ("member_target", int, K)):
+                               ("particle_scale", real, N), ("member_rank", int, K), ("member_flag", int, K), ("member_outlier", int, K)):
             setattr(w, name, wp.zeros(n, dtype=dtype, device=d))
         self.work = w
         # the compacted arrays (only the fields the compaction writes are buffer-sized)
@@ -169,7 +168,7 @@ class FractureStage:
 
         def round_():
             wp.launch(_zero_first, dim=1, device=d, inputs=[self.counters, tk.UNDECIDED])
-            host_threads.launch(tk.select_best, dim=N, device=d, inputs=[t, w, int(reference)])
+            launch_per_cluster(tk.select_best, C, device=d, inputs=[t, w, int(reference)], outputs=[])
             launch_per_cluster(tk.select_decide, C, device=d,
                                inputs=[t, w, self.counters[tk.UNDECIDED:], int(reference)], outputs=[])
         host_threads.capture_while(self.counters[tk.UNDECIDED:tk.UNDECIDED + 1], round_)
@@ -188,9 +187,9 @@ class FractureStage:
                                    solver.device_params.step, solver.device_params.materials, threshold],
                            outputs=[])
         host_threads.launch(tk.hole_clusters, dim=C, device=d, inputs=[t, w])
-        host_threads.launch(tk.clone_count, dim=N, device=d, inputs=[t, x, w])
-        self.scanner.exclusive_scan(w.particle_flag, w.particle_scan, self.counters, tk.CLONES, live=particles)
-        host_threads.launch(tk.clone_apply, dim=N, device=d, inputs=[t, r, w])
+        launch_per_cluster(tk.clone_count, C, device=d, inputs=[t, x, w], outputs=[])
+        self.scanner.exclusive_scan(w.clone_flag, w.particle_scan, self.counters, tk.CLONES, live=particles)
+        launch_per_cluster(tk.clone_apply, C, device=d, inputs=[t, r, w], outputs=[])
 
     def _rebuild(self, state, params, t, r, w) -> None:
         m, d, tk, pk = self.model, self.model.device, self.tk, self.pk
@@ -208,26 +207,24 @@ class FractureStage:
         particles = self._live_rows(tk.LIVE_PARTICLES, tk.CLONES, tk.OUTLIERS)
         self.scanner.exclusive_scan(w.particle_value, w.particle_scan, self.counters, tk.OUTLIERS, live=cloned)
         wp.launch(tk.outlier_fits, dim=1, device=d, inputs=[t, w, N])
-        host_threads.launch(tk.outlier_apply, dim=N, device=d, inputs=[t, r, w])
         # which clusters and particles stay, and where they go
         host_threads.launch(tk.performed_flags, dim=C, device=d, inputs=[t, w])
         self.scanner.exclusive_scan(w.performed, w.event_rank, self.scan_total, 0, live=clusters)
         self.scanner.exclusive_scan(w.cluster_flag, w.cluster_scan, self.counters, tk.KEPT_CLUSTERS, live=halves)
         self.scanner.exclusive_scan(w.cluster_value, w.cluster_scan2, self.counters, tk.KEPT_MEMBERS, live=halves)
-        host_threads.launch(tk.particle_keep, dim=N, device=d, inputs=[t, w])
+        # outlier clones and which particles stay (after the culling's flags)
+        host_threads.launch(tk.particle_keep, dim=N, device=d, inputs=[t, r, w])
         self.scanner.exclusive_scan(w.particle_flag, w.particle_scan, self.counters, tk.KEPT_PARTICLES, live=particles)
         self.scanner.exclusive_scan(w.particle_value, w.particle_scan2, self.scan_total, 1, live=particles)
         # compaction into the staged arrays, then back
-        host_threads.launch(tk.scatter_members, dim=K, device=d, inputs=[t, w, st])
         host_threads.launch(tk.gather_particles, dim=N, device=d, inputs=[t, r, w, st, sr])
         host_threads.launch(tk.scatter_clusters, dim=C, device=d, inputs=[t, r, w, st, sr])
         host_threads.launch(tk.write_events, dim=C, device=d, inputs=[t, w, state.sim_time, self.events])
         wp.launch(tk.advance_event_head, dim=1, device=d, inputs=[w])
-        host_threads.launch(tk.commit_members, dim=K, device=d, inputs=[t, st, w])
         host_threads.launch(tk.commit_particles, dim=N + 1, device=d, inputs=[t, r, st, sr, w])
         host_threads.launch(tk.commit_clusters, dim=C + 1, device=d, inputs=[t, r, st, sr, w])
         wp.launch(tk.commit_counts, dim=1, device=d, inputs=[t, w])
-        launch_per_cluster(tk.rederive_clusters, C, device=d, inputs=[t], outputs=[])
+        launch_per_cluster(tk.rederive_clusters, C, device=d, inputs=[t, st], outputs=[])
         # fragments (over the new live rows: `commit_counts` wrote them into the counters too)
         host_threads.launch(pk.link_init, dim=C, device=d, inputs=[t, r, g, w])
 
