@@ -131,6 +131,7 @@ class Members:
     cluster_aqq_inv: wp.array(dtype=wp.mat33)
     cluster_width: wp.array(dtype=float)
     cluster_rank: wp.array(dtype=int)
+    cluster_derived: wp.array(dtype=int)
 
 
 @wp.struct
@@ -186,6 +187,7 @@ class Work:
     event_stretch: wp.array(dtype=float)
     event_rank: wp.array(dtype=int)
     performed: wp.array(dtype=int)
+    cluster_dirty: wp.array(dtype=int)  # (compacted index: rest data to compute again)
     # particles
     best: wp.array(dtype=int)
     root: wp.array(dtype=int)
@@ -753,6 +755,18 @@ def copy_cluster(src_t: Members, src_r: Rows, c: int, dst_t: Members, dst_r: Row
     dst_r.proxy_plane_count[d] = src_r.proxy_plane_count[c]
 
 
+@wp.func
+def copy_rest_data(src: Members, c: int, dst: Members, d: int):
+    """A cluster's rest data (`rederive_clusters`' outputs), c -> d."""
+    dst.cluster_mass[d] = src.cluster_mass[c]
+    dst.cluster_mass64[d] = src.cluster_mass64[c]
+    dst.cluster_mq[d] = src.cluster_mq[c]
+    dst.cluster_aqq_inv[d] = src.cluster_aqq_inv[c]
+    dst.cluster_width[d] = src.cluster_width[c]
+    dst.cluster_rank[d] = src.cluster_rank[c]
+    dst.cluster_derived[d] = src.cluster_derived[c]
+
+
 @wp.kernel
 def clone_apply(t: Members, r: Rows, w: Work):
     """Per split cluster (one block): create the clones `clone_count` flagged among its particles
@@ -941,6 +955,9 @@ def gather_particles(t: Members, r: Rows, w: Work, st: Members, sr: Rows):
             st.member_particle[pos] = i
             st.member_cluster[pos] = key
             st.member_mass[pos] = t.member_mass[k] * scale
+            st.member_rest_offset[pos] = t.member_rest_offset[k]
+            if scale != 1.0:  # (its effective mass changes: the cluster's rest data with it)
+                w.cluster_dirty[key] = 1
             # insertion into the sorted run [start, start + n)
             h = start + n
             while h > start and st.member_cluster[st.particle_members[h - 1]] > key:
@@ -956,8 +973,10 @@ def gather_particles(t: Members, r: Rows, w: Work, st: Members, sr: Rows):
 
 @wp.kernel
 def scatter_clusters(t: Members, r: Rows, w: Work, st: Members, sr: Rows):
-    """Each surviving cluster's rows to its compacted index (its sibling's index too: -1 when
-    culled), and the compacted CSR offsets."""
+    """Each surviving cluster's rows and rest data to its compacted index (its sibling's index
+    too: -1 when culled), and the compacted CSR offsets; `cluster_dirty` (compacted index) = 1
+    for a split half and a cluster not derived on the device yet (before `gather_particles`,
+    which adds the clusters whose effective masses change)."""
     c = wp.tid()
     if c >= t.active[CLUSTERS] + w.counters[CHOSEN] or w.cluster_flag[c] == 0:
         return
@@ -966,6 +985,10 @@ def scatter_clusters(t: Members, r: Rows, w: Work, st: Members, sr: Rows):
     if nc == w.counters[KEPT_CLUSTERS] - 1:
         st.cluster_offsets[nc + 1] = w.counters[KEPT_MEMBERS]
     copy_cluster(t, r, c, st, sr, nc)
+    copy_rest_data(t, c, st, nc)
+    w.cluster_dirty[nc] = 0
+    if w.touched[c] != 0 or t.cluster_derived[c] == 0:
+        w.cluster_dirty[nc] = 1
     s = r.sibling[c]
     sr.sibling[nc] = -1
     if s >= 0:
@@ -998,6 +1021,7 @@ def commit_clusters(t: Members, r: Rows, st: Members, sr: Rows, w: Work):
     t.cluster_offsets[c] = st.cluster_offsets[c] if c > 0 else 0
     if c < n:
         copy_cluster(st, sr, c, t, r, c)
+        copy_rest_data(st, c, t, c)
 
 
 @wp.kernel
@@ -1012,18 +1036,22 @@ def commit_counts(t: Members, w: Work):
 
 
 @wp.kernel
-def rederive_clusters(t: Members, st: Members):
+def rederive_clusters(t: Members, st: Members, w: Work):
     """The staged memberships of every live cluster (after `commit_clusters` and
     `commit_counts`) back into the live arrays (and the same range of the particle CSR: the
-    clusters' ranges cover it once), then its rest data from them (ALGORITHM.md §5, 2016:
-    q_ic = r_i - rbar_c): the effective shares mu/m, mass M (float32 and the float64 sum of the
-    stored float32 mu), rest offsets, sum mu q, width h_c = max |q|, A_qq's pseudo-inverse and
-    rank. One block per live cluster."""
+    clusters' ranges cover it once) with their effective shares mu/m, then the rest data of a
+    cluster marked in `cluster_dirty` from them (ALGORITHM.md §5, 2016: q_ic = r_i - rbar_c):
+    mass M (float32 and the float64 sum of the stored float32 mu), rest offsets, sum mu q,
+    width h_c = max |q|, A_qq's pseudo-inverse and rank. Another cluster's are those computed
+    here before from the same memberships (`TopologyArrays.cluster_derived`): its rest offsets
+    come back from the staged arrays, the rest from `commit_clusters`. One block per live
+    cluster."""
     c, lane = wp.tid()
     if c >= t.active[CLUSTERS]:
         return
     start = t.cluster_offsets[c]
     end = t.cluster_offsets[c + 1]
+    dirty = w.cluster_dirty[c]
     mass = wp.float64(0.0)
     sr = wp.vec3d(0.0)
     m = start + lane
@@ -1035,9 +1063,14 @@ def rederive_clusters(t: Members, st: Members):
         p = t.member_particle[m]
         mu = t.member_mass[m]
         t.member_share[m] = mu / t.particle_mass[p]
-        mass += wp.float64(mu)
-        sr += wp.float64(mu) * wp.vec3d(t.rest_positions[p])
+        if dirty != 0:
+            mass += wp.float64(mu)
+            sr += wp.float64(mu) * wp.vec3d(t.rest_positions[p])
+        else:
+            t.member_rest_offset[m] = st.member_rest_offset[m]
         m += wp.block_dim()
+    if dirty == 0:
+        return
     mass = block_sum(mass)
     sr = block_sum(sr)
     rbar = sr / mass
@@ -1065,6 +1098,7 @@ def rederive_clusters(t: Members, st: Members):
         t.cluster_aqq_inv[c] = wp.mat33(inv)
         t.cluster_width[c] = width
         t.cluster_rank[c] = rank
+        t.cluster_derived[c] = 1
 
 
 @wp.kernel

@@ -84,7 +84,7 @@ class FractureStage:
                                ("touched", int, C), ("new_count", int, C), ("new_mass", real, C),
                                ("new_rank", int, C), ("cluster_flag", int, C), ("cluster_value", int, C),
                                ("cluster_scan", int, C), ("cluster_scan2", int, C), ("event_location", vec3, C),
-                               ("event_normal", vec3, C), ("plane_normal", vec3, C), ("event_stretch", real, C), ("event_rank", int, C), ("performed", int, C),
+                               ("event_normal", vec3, C), ("plane_normal", vec3, C), ("event_stretch", real, C), ("event_rank", int, C), ("performed", int, C), ("cluster_dirty", int, C),
                                ("best", int, N), ("root", int, N), ("particle_flag", int, N), ("clone_flag", int, N),
                                ("particle_value", int, N), ("particle_scan", int, N), ("particle_scan2", int, N),
                                ("particle_scale", real, N), ("member_rank", int, K), ("member_flag", int, K), ("member_outlier", int, K)):
@@ -93,8 +93,10 @@ class FractureStage:
         # the compacted arrays (only the fields the compaction writes are buffer-sized)
         st, sr = tk.Members(), tk.Rows()
         sizes = {"member_particle": K, "member_cluster": K, "member_mass": K, "particle_members": K,
-                 "particle_offsets": N + 1, "particle_mass": N, "rest_positions": N, "particle_radius": N,
-                 "particle_body": N, "cluster_offsets": C + 1, "cluster_body": C}
+                 "member_rest_offset": K, "particle_offsets": N + 1, "particle_mass": N, "rest_positions": N,
+                 "particle_radius": N, "particle_body": N, "cluster_offsets": C + 1, "cluster_body": C,
+                 "cluster_mass": C, "cluster_mass64": C, "cluster_mq": C, "cluster_aqq_inv": C, "cluster_width": C,
+                 "cluster_rank": C, "cluster_derived": C}
         for name, var in tk.Members.vars.items():
             setattr(st, name, wp.zeros(sizes.get(name, 0), dtype=var.type.dtype, device=d))
         for name, var in tk.Rows.vars.items():
@@ -217,14 +219,14 @@ class FractureStage:
         self.scanner.exclusive_scan(w.particle_flag, w.particle_scan, self.counters, tk.KEPT_PARTICLES, live=particles)
         self.scanner.exclusive_scan(w.particle_value, w.particle_scan2, self.scan_total, 1, live=particles)
         # compaction into the staged arrays, then back
-        host_threads.launch(tk.gather_particles, dim=N, device=d, inputs=[t, r, w, st, sr])
         host_threads.launch(tk.scatter_clusters, dim=C, device=d, inputs=[t, r, w, st, sr])
+        host_threads.launch(tk.gather_particles, dim=N, device=d, inputs=[t, r, w, st, sr])
         host_threads.launch(tk.write_events, dim=C, device=d, inputs=[t, w, state.sim_time, self.events])
         wp.launch(tk.advance_event_head, dim=1, device=d, inputs=[w])
         host_threads.launch(tk.commit_particles, dim=N + 1, device=d, inputs=[t, r, st, sr, w])
         host_threads.launch(tk.commit_clusters, dim=C + 1, device=d, inputs=[t, r, st, sr, w])
         wp.launch(tk.commit_counts, dim=1, device=d, inputs=[t, w])
-        launch_per_cluster(tk.rederive_clusters, C, device=d, inputs=[t, st], outputs=[])
+        launch_per_cluster(tk.rederive_clusters, C, device=d, inputs=[t, st, w], outputs=[])
         # fragments (over the new live rows: `commit_counts` wrote them into the counters too)
         host_threads.launch(pk.link_init, dim=C, device=d, inputs=[t, r, g, w])
 

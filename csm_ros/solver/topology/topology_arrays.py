@@ -44,6 +44,10 @@ class TopologyArrays:
         cluster_aqq_inv: mat33 [C] pseudo-inverse of A_qq [1/(kg m^2)].
         cluster_width: float [C] rest radius h_c [m].
         cluster_rank: int [C] rank of A_qq (3 for a solid cluster; halves below 2 are culled).
+        cluster_derived: int [C] 1 when the cluster's rest data (shares aside) were last computed
+            on the device from its current memberships (`topology_change.rederive_clusters`),
+            0 after an upload: a topology change computes them again only for clusters whose
+            memberships changed and for those not derived yet (the values are the same).
         cluster_body: int [C] body index (a cluster never spans bodies).
     Live counts:
         active: int [3] particles, clusters, memberships on the device; `particle_count`,
@@ -84,6 +88,7 @@ class TopologyArrays:
         self.cluster_aqq_inv = wp.zeros(C, dtype=self.precision.mat33, device=d)
         self.cluster_width = wp.zeros(C, dtype=real, device=d)
         self.cluster_rank = wp.zeros(C, dtype=int, device=d)
+        self.cluster_derived = wp.zeros(C, dtype=int, device=d)
         self.active = wp.zeros(ACTIVE_SLOTS, dtype=int, device=d)
         Members = self.precision.kernels("topology_change").Members
         members = Members()
@@ -161,6 +166,7 @@ class TopologyArrays:
         copy_rows(self.cluster_aqq_inv, t.cluster_aqq_inv.astype(real))
         copy_rows(self.cluster_width, t.cluster_width.astype(real))
         copy_rows(self.cluster_rank, t.cluster_rank.astype(np.int32))
+        copy_rows(self.cluster_derived, np.zeros(t.cluster_count, np.int32))  # (host-derived)
         copy_rows(self.active, np.array([t.particle_count, t.cluster_count, t.membership_count], np.int32))
         if t.cluster_count:
             launch_per_cluster(self.precision.kernels("shape_matching").cluster_rest_sums, t.cluster_count, device=self.device,
