@@ -193,6 +193,8 @@ class Work:
     root: wp.array(dtype=int)
     particle_flag: wp.array(dtype=int)
     clone_flag: wp.array(dtype=int)  # (0 outside `clone_count` .. `clone_apply`)
+    split_member: wp.array(dtype=int)  # (0 outside `clone_count` .. `particle_keep`)
+    particle_fast: wp.array(dtype=int)
     particle_value: wp.array(dtype=int)
     particle_scan: wp.array(dtype=int)
     particle_scan2: wp.array(dtype=int)
@@ -201,6 +203,7 @@ class Work:
     member_rank: wp.array(dtype=int)
     member_flag: wp.array(dtype=int)
     member_outlier: wp.array(dtype=int)
+    member_target: wp.array(dtype=int)
 
 
 @wp.struct
@@ -694,7 +697,8 @@ def clone_count(t: Members, x: wp.array(dtype=wp.vec3), w: Work):
     now in c or c'): a particle whose other clusters have their centre on the other side of the
     plane gets one clone taking those memberships (marked in `member_flag`); `clone_flag` = 1
     for a particle that is cloned (the split clusters are particle-disjoint: each particle is
-    visited once; `clone_apply` clears the flags again, so they are 0 outside this pass)."""
+    visited once; `clone_apply` clears the flags again, so they are 0 outside this pass);
+    `split_member` = 1 for every particle of the cluster (cleared by `particle_keep`)."""
     c, lane = wp.tid()
     if c >= t.active[CLUSTERS] or w.partner[c] < 0:
         return
@@ -720,6 +724,7 @@ def clone_count(t: Members, x: wp.array(dtype=wp.vec3), w: Work):
                     moved += 1
         if moved > 0:
             w.clone_flag[p] = 1
+        w.split_member[p] = 1
         m += wp.block_dim()
 
 
@@ -874,6 +879,7 @@ def keep_particle(t: Members, w: Work, p: int, rt: int):
     """Whether particle p (memberships listed in the CSR row of rt) stays: one of its clusters
     stays (`particle_flag`); its surviving membership count (`particle_value`) and the factor
     re-normalising those memberships' effective masses to its mass (`particle_scale`)."""
+    w.particle_fast[p] = 0
     w.particle_flag[p] = 0
     w.particle_value[p] = 0
     total = float(0.0)
@@ -900,13 +906,34 @@ def particle_keep(t: Members, r: Rows, w: Work):
     """Per particle before the outlier clones (after culling): its outlier clones, counted by
     `outlier_mark`, at N1 + rank (parent order, then the parent's membership order; one
     membership each), then whether it and each of its clones stays (`keep_particle`, once
-    every membership of the particle is in place)."""
+    every membership of the particle is in place). A particle the change left alone (no
+    member of a split cluster, whose halves are the only clusters culling drops, no clone,
+    no outlier clone) keeps all its memberships: it stays with the mass it has (a factor of
+    exactly 1, the sum over its memberships divided by itself), `particle_fast` = 1 (a
+    particle in no cluster, only at upload, goes)."""
     p = wp.tid()
     n_live = t.active[PARTICLES] + w.counters[CLONES]
     if p >= n_live:
         return
+    outliers = w.particle_value[p] != 0 and w.counters[OUTLIERS] != 0
+    if p < t.active[PARTICLES]:
+        split = w.split_member[p]
+        if split != 0:
+            w.split_member[p] = 0
+        elif not outliers:
+            n = t.particle_offsets[p + 1] - t.particle_offsets[p]
+            w.particle_value[p] = n
+            if n > 0:
+                w.particle_flag[p] = 1
+                w.particle_scale[p] = 1.0
+                w.particle_fast[p] = 1
+            else:
+                w.particle_flag[p] = 0
+                w.particle_fast[p] = 0
+                wp.atomic_add(w.counters, REMOVED, 1)
+            return
     rt = root_of(p, t, w)
-    if w.particle_value[p] != 0 and w.counters[OUTLIERS] != 0:
+    if outliers:
         clone = n_live + w.particle_scan[p]
         for j in range(t.particle_offsets[rt], t.particle_offsets[rt + 1]):
             k = t.particle_members[j]
@@ -921,14 +948,42 @@ def particle_keep(t: Members, r: Rows, w: Work):
 
 # -- 4. compaction ------------------------------------------------------------------------------
 @wp.kernel
+def scatter_members(t: Members, w: Work, st: Members):
+    """Each surviving membership to its place in the compacted cluster CSR (clusters in order,
+    members in their old order within a cluster, a split half's in `member_rank` order) in the
+    staged arrays `st`, with its compacted particle, cluster, re-normalised effective mass and
+    rest offset; `member_target` = that place (-1: culled). A cluster whose effective masses
+    change is marked in `cluster_dirty` (after `scatter_clusters`)."""
+    k = wp.tid()
+    if k >= t.active[MEMBERS]:
+        return
+    w.member_target[k] = -1
+    d = t.member_cluster[k]
+    if w.cluster_flag[d] == 0:
+        return
+    nd = w.cluster_scan[d]
+    rank = k - t.cluster_offsets[d]
+    if w.touched[d] != 0:
+        rank = w.member_rank[k]
+    pos = w.cluster_scan2[d] + rank
+    p = t.member_particle[k]
+    scale = w.particle_scale[p]
+    st.member_particle[pos] = w.particle_scan[p]
+    st.member_cluster[pos] = nd
+    st.member_mass[pos] = t.member_mass[k] * scale
+    st.member_rest_offset[pos] = t.member_rest_offset[k]
+    if scale != 1.0:  # (the cluster's rest data change with its effective masses)
+        w.cluster_dirty[nd] = 1
+    w.member_target[k] = pos
+
+
+@wp.kernel
 def gather_particles(t: Members, r: Rows, w: Work, st: Members, sr: Rows):
     """Each surviving particle to its compacted row of the staged arrays: its state and rest
     rows (only where the row moves: the compaction keeps the rows before the first removed
-    particle where they are, `commit_particles`); each of its surviving memberships to its place
-    in the compacted cluster CSR (clusters in order, members in their old order within a
-    cluster, a split half's in `member_rank` order) with its compacted particle, cluster and
-    re-normalised effective mass; those places in ascending cluster order (particle CSR); its
-    mass as their sum. (Every membership belongs to one particle: its row writes it.)"""
+    particle where they are, `commit_particles`), its memberships' places in ascending cluster
+    order (particle CSR) and its mass as the sum of their effective masses. A particle the
+    change left alone (`particle_fast`) keeps its memberships and their order."""
     p = wp.tid()
     n_live = t.active[PARTICLES] + w.counters[CLONES] + w.counters[OUTLIERS]
     if p >= n_live or w.particle_flag[p] == 0:
@@ -940,24 +995,22 @@ def gather_particles(t: Members, r: Rows, w: Work, st: Members, sr: Rows):
         st.particle_offsets[i + 1] = start + w.particle_value[p]
     if i != p:
         copy_particle(t, r, p, st, sr, i)
+    mass = float(0.0)
+    if w.particle_fast[p] != 0:
+        first = t.particle_offsets[p]
+        for j in range(first, t.particle_offsets[p + 1]):
+            pos = w.member_target[t.particle_members[j]]
+            st.particle_members[start + j - first] = pos
+            mass += st.member_mass[pos]
+        st.particle_mass[i] = mass
+        return
     rt = root_of(p, t, w)
     n = int(0)
-    scale = w.particle_scale[p]
     for j in range(t.particle_offsets[rt], t.particle_offsets[rt + 1]):
         k = t.particle_members[j]
-        d = t.member_cluster[k]
-        if t.member_particle[k] == p and w.cluster_flag[d] != 0:
-            key = w.cluster_scan[d]
-            rank = k - t.cluster_offsets[d]
-            if w.touched[d] != 0:
-                rank = w.member_rank[k]
-            pos = w.cluster_scan2[d] + rank
-            st.member_particle[pos] = i
-            st.member_cluster[pos] = key
-            st.member_mass[pos] = t.member_mass[k] * scale
-            st.member_rest_offset[pos] = t.member_rest_offset[k]
-            if scale != 1.0:  # (its effective mass changes: the cluster's rest data with it)
-                w.cluster_dirty[key] = 1
+        if t.member_particle[k] == p and w.member_target[k] >= 0:
+            pos = w.member_target[k]
+            key = st.member_cluster[pos]
             # insertion into the sorted run [start, start + n)
             h = start + n
             while h > start and st.member_cluster[st.particle_members[h - 1]] > key:
@@ -965,7 +1018,6 @@ def gather_particles(t: Members, r: Rows, w: Work, st: Members, sr: Rows):
                 h -= 1
             st.particle_members[h] = pos
             n += 1
-    mass = float(0.0)
     for h in range(start, start + n):
         mass += st.member_mass[st.particle_members[h]]
     st.particle_mass[i] = mass

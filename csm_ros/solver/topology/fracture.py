@@ -86,8 +86,10 @@ class FractureStage:
                                ("cluster_scan", int, C), ("cluster_scan2", int, C), ("event_location", vec3, C),
                                ("event_normal", vec3, C), ("plane_normal", vec3, C), ("event_stretch", real, C), ("event_rank", int, C), ("performed", int, C), ("cluster_dirty", int, C),
                                ("best", int, N), ("root", int, N), ("particle_flag", int, N), ("clone_flag", int, N),
+                               ("split_member", int, N), ("particle_fast", int, N),
                                ("particle_value", int, N), ("particle_scan", int, N), ("particle_scan2", int, N),
-                               ("particle_scale", real, N), ("member_rank", int, K), ("member_flag", int, K), ("member_outlier", int, K)):
+                               ("particle_scale", real, N), ("member_rank", int, K), ("member_flag", int, K), ("member_outlier", int, K),
+                               ("member_target", int, K)):
             setattr(w, name, wp.zeros(n, dtype=dtype, device=d))
         self.work = w
         # the compacted arrays (only the fields the compaction writes are buffer-sized)
@@ -220,6 +222,7 @@ class FractureStage:
         self.scanner.exclusive_scan(w.particle_value, w.particle_scan2, self.scan_total, 1, live=particles)
         # compaction into the staged arrays, then back
         host_threads.launch(tk.scatter_clusters, dim=C, device=d, inputs=[t, r, w, st, sr])
+        host_threads.launch(tk.scatter_members, dim=K, device=d, inputs=[t, w, st])
         host_threads.launch(tk.gather_particles, dim=N, device=d, inputs=[t, r, w, st, sr])
         host_threads.launch(tk.write_events, dim=C, device=d, inputs=[t, w, state.sim_time, self.events])
         wp.launch(tk.advance_event_head, dim=1, device=d, inputs=[w])
