@@ -3,12 +3,15 @@
 Pieces are the connected components of the graph of clusters linked by a shared particle
 (`fragments.py` is the NumPy oracle). Union-find over the clusters: every particle hooks the
 root of each of its clusters under the smaller root (`atomic_min`), pointer jumping
-compresses the trees, and the rounds repeat while a hook may have been lost: one that found
-its root already hooked elsewhere by another thread (the value `atomic_min` returns is not the
-root itself). A hook that found its root in place joined the two trees for good, so a round
-without such a race has joined every linked pair: one round on the CPU, whose labelling runs
-on one thread (before, a second round only confirmed the first). The root of a component is
-then its smallest cluster index, whatever the order of the hooks (deterministic).
+compresses the trees, and every root search halves the path it walks (each node it passes is
+re-pointed to its grandparent: an ancestor, so a tree only gets flatter and stays joined).
+The rounds repeat while a hook may have been lost: one that found its root already hooked
+elsewhere by another thread (the value `atomic_min` returns is not the root itself; a halving
+store can overwrite only such a hook, since a node it re-points is no root any more). A hook
+that found its root in place joined the two trees for good, so a round without such a race
+has joined every linked pair: one round on the CPU, whose labelling runs on one thread
+(before, a second round only confirmed the first). The root of a component is then its
+smallest cluster index, whatever the order of the hooks (deterministic).
 
 Stable ids: every cluster carries the root index its piece had at the previous labelling
 (`Rows.piece`, halves inherit it from the split cluster), and ``piece_fragment[root]`` is that
@@ -40,7 +43,9 @@ class PieceWork:
 def find_root(link: wp.array(dtype=int), c: int):
     r = c
     while link[r] != r:
-        r = link[r]
+        up = link[link[r]]
+        link[r] = up
+        r = up
     return r
 
 
