@@ -7,6 +7,8 @@ the result with the oracle applied to the same inputs: the same particles, clust
 memberships, events and fragment ids, masses to float32 rounding, mass conserved.
 """
 
+import warnings
+
 import numpy as np
 import pytest
 import warp as wp
@@ -241,3 +243,39 @@ def test_long_run_keeps_csr_consistent_and_mass_conserved():
             assert now < mass
         mass = now
     assert conserved >= 60
+
+
+def test_rest_data_kept_through_changes_equal_a_fresh_derivation():
+    """A topology change derives the rest data again only for the split halves, the clusters
+    whose effective masses changed and those not derived on the device yet
+    (`TopologyArrays.cluster_derived`); every other cluster keeps the rest data it carried
+    through the compaction, which must be exactly what deriving every cluster again gives."""
+    from csm_ros.solver.kernels import topology_change as tk
+    from csm_ros.solver.kernels.reductions import launch_per_cluster
+
+    scene = load_scene("fracturing_ball")
+    # (large halves culled: their particles' other memberships get new effective masses)
+    sim = Simulation(scene, scene_params(scene, overrides={"solver.device": "cpu", "fracture.min_cluster_size": 40}))
+    changes = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # (a recovery from a non-finite state fails the test)
+        for _ in range(160):
+            sim.step()
+            sim.solver.fracture.resolve()
+            changes += int(sim.solver.fracture.last_counters[tk.CHANGED] > 0)
+    assert changes >= 3
+    stage, ta = sim.solver.fracture, sim.state.topology
+    C, K = ta.cluster_count, ta.membership_count
+    derived = ta.cluster_derived.numpy()[:C]
+    assert derived.all()  # (every cluster derived at the first change, then carried or derived again)
+    per_cluster = ("cluster_mass", "cluster_mass64", "cluster_mq", "cluster_aqq_inv", "cluster_width", "cluster_rank")
+    per_member = ("member_share", "member_rest_offset", "member_particle", "member_mass")
+    kept = {n: getattr(ta, n).numpy()[:C].copy() for n in per_cluster}
+    kept |= {n: getattr(ta, n).numpy()[:K].copy() for n in per_member}
+    stage.work.cluster_dirty.fill_(1)
+    t = ta.struct()
+    launch_per_cluster(stage.tk.rederive_clusters, C, device="cpu", inputs=[t, t, stage.work], outputs=[])
+    for n in per_cluster:
+        np.testing.assert_array_equal(getattr(ta, n).numpy()[:C], kept[n], err_msg=n)
+    for n in per_member:
+        np.testing.assert_array_equal(getattr(ta, n).numpy()[:K], kept[n], err_msg=n)

@@ -9,7 +9,9 @@ exactly. The row-range kernels at one thread also reproduce the kernels as writt
 step is recorded once for the pool, whatever the thread count.
 """
 
+import ast
 import os
+import textwrap
 
 import numpy as np
 import pytest
@@ -121,6 +123,34 @@ def test_row_kernels_reproduce_the_kernels_as_written():
     a = _run("broken_heart", 30, 1, row_kernels=True)
     b = _run("broken_heart", 30, 1, row_kernels=False)
     assert a["fractures"] == b["fractures"] and _same(a, b)
+
+
+def _rows_loop(source: str) -> str:
+    """The rows kernel of a kernel definition (source text), up to its row loop."""
+    fn = host_threads._OneLane().visit(ast.parse(textwrap.dedent(source)).body[0])
+    rows = host_threads._row_defs(fn)[0]
+    return rows[rows.index("def k__rows"):rows.index("if rows_slot_")]
+
+
+def test_live_bound_follows_the_guard_after_plain_assignments():
+    """The rows kernel stops at the bound of a guard ``if row >= BOUND (or ...): return`` (or
+    ``row > B``: B + 1) that does not read the row: ``t.active[...]``, a sum of counters, a name
+    assigned before it by statements that do not read the row (kept where the bound reads
+    them). A statement that reads the row before the guard (a clear of rows past the bound)
+    leaves the loop over every row."""
+    head = "@wp.kernel\ndef k(t: Members, w: Work):\n    p = wp.tid()\n"
+    loop = _rows_loop(head + "    n_live = t.active[PARTICLES] + w.counters[CLONES]\n    other = w.counters[0]\n"
+                             "    if p >= n_live or w.flag[p] == 0:\n        return\n    w.flag[p] = other\n")
+    assert "n_live = t.active[PARTICLES] + w.counters[CLONES]" in loop and "other" not in loop
+    assert "rows_count_ = wp.min(rows_count_, n_live)" in loop
+    loop = _rows_loop(head + "    n = w.counters[KEPT]\n    if p > n:\n        return\n    w.flag[p] = 1\n")
+    assert "rows_count_ = wp.min(rows_count_, n + 1)" in loop
+    loop = _rows_loop(head + "    if p >= wp.max(t.active[CLUSTERS], 1):\n        return\n    w.flag[p] = 1\n")
+    assert "rows_count_ = wp.min(rows_count_, wp.max(t.active[CLUSTERS], 1))" in loop
+    for unbounded in ("    w.flag[p] = 0\n    if p >= t.active[PARTICLES]:\n        return\n",
+                      "    q = p + 1\n    if p >= t.active[PARTICLES]:\n        return\n",
+                      "    if p >= t.active[PARTICLES] + p:\n        return\n"):
+        assert "wp.min(rows_count_" not in _rows_loop(head + unbounded + "    w.flag[p] = 1\n"), unbounded
 
 
 def test_cpu_threads_parameter_validation():

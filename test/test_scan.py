@@ -1,7 +1,7 @@
 """The exclusive scan of `kernels/scan.py` against NumPy's cumulative sum: every size class
 around the chunk boundaries, both methods, repeated scans on one scanner (the one-pass scan
-leaves its scratch zeroed for the next), a scan of a prefix, of a live count held on the device,
-inside a captured graph."""
+leaves its scratch zeroed for the next), a scan of a prefix, of a live count held on the device
+(or a sum of such counts), inside a captured graph."""
 
 import os
 import subprocess
@@ -90,6 +90,36 @@ def test_scan_of_a_live_count_follows_the_device_value(device):
             np.testing.assert_array_equal(got[:m], expected(v[:m])[:m], err_msg=f"{method} live={count}")
             assert (got[m:] == -1).all()
             assert int(total.numpy()[1]) == int(v[:m].sum())
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_scan_of_a_sum_of_live_counts(device):
+    """`live=(array, (i, j, k))`: the scan covers ``min(count, array[i] + array[j] + array[k])``
+    elements (a live count plus the rows a pass appended after it), read on the device; up to
+    three slots, none negative."""
+    rng = np.random.default_rng(8)
+    n = 2 * SCAN_BLOCK + 5
+    for method in methods(device):
+        scanner = Scanner(n, device)
+        values = wp.zeros(n, dtype=int, device=device)
+        out = wp.zeros(n, dtype=int, device=device)
+        total = wp.zeros(1, dtype=int, device=device)
+        live = wp.zeros(4, dtype=int, device=device)
+        for counts, slots in (((0, 0, 0, 9), (0, 1, 2)), ((3, 0, 4, 9), (0, 1, 2)), ((SCAN_BLOCK, 1, 7, 2), (0, 3)),
+                              ((n, 5, 5, 0), (0, 1, 2)), ((1, 2, 3, 4), (3,))):
+            v = rng.integers(0, 9, n).astype(np.int32)
+            values.assign(v)
+            out.fill_(-1)
+            live.assign(np.array(counts, np.int32))
+            scanner.exclusive_scan(values, out, total, 0, live=(live, slots), method=method)
+            m = min(n, sum(counts[k] for k in slots))
+            got = out.numpy()
+            np.testing.assert_array_equal(got[:m], expected(v[:m])[:m], err_msg=f"{method} {counts} {slots}")
+            assert (got[m:] == -1).all()
+            assert int(total.numpy()[0]) == int(v[:m].sum())
+        for bad in ((0, 1, 2, 3), (), (-1,)):
+            with pytest.raises(ValueError, match="slots"):
+                scanner.exclusive_scan(values, out, total, 0, live=(live, bad), method=method)
 
 
 @pytest.mark.parametrize("device", DEVICES)
