@@ -5,20 +5,29 @@ this order and skips the phases a step does not need with device conditionals:
 
 1. every step: `fracture_begin` (per-step counters), `cluster_centres` (detection,
    `kernels/fracture.py`; current centres of mass; the outlier distance test);
-2. with candidates: the conflict-free selection (`select_best` / `select_decide` rounds until
-   no candidate is undecided: exactly the greedy pick in decreasing excess, ties by cluster id,
-   of clusters that share no particle), `split_clusters` (the plane through the centre of mass,
-   new halves appended in cluster-id order, their rest data and ranks), crack propagation by
-   cloning (`clone_count`, `clone_apply`: one clone per particle whose other clusters lie on
-   the far side, clones appended in parent order);
+2. with candidates: the conflict-free selection (`select_best` / `select_decide` rounds over
+   the undecided candidates until none is left: exactly the greedy pick in decreasing excess,
+   ties by cluster id, of clusters that share no particle), `split_clusters` (the plane through
+   the centre of mass, new halves appended in cluster-id order, their rest data and ranks),
+   crack propagation by cloning over the split clusters' particles (`clone_count`,
+   `clone_apply`: one clone per particle whose other clusters lie on the far side, clones
+   appended in parent order);
 3. where the outlier test (in `cluster_centres`, and in `split_clusters` for the halves)
    found one: `outlier_mark`;
-4. when anything changed: `outlier_apply`, culling of split halves (`cull_check`), the
+4. when anything changed: culling of split halves (`cull_check`), the outlier clones and the
    particles left in no cluster (`particle_keep`), compaction in order into staged `Members` /
-   `Rows` arrays (`scatter_members`, `gather_particles`, `scatter_clusters`), the fracture
-   events (`write_events`), `commit_*` back into the live arrays, `rederive_clusters` (rest
-   offsets, A_qq pseudo-inverse, rank, width, rest sums), fragment labels and ids
-   (`kernels/pieces.py`).
+   `Rows` arrays (`scatter_clusters`, `scatter_members`, `gather_particles`), the fracture
+   events (`write_events`), `commit_*` back into the live arrays, `rederive_clusters` (the
+   memberships back, their shares; rest offsets, A_qq pseudo-inverse, rank, width, rest sums
+   of the clusters whose memberships changed), fragment labels and ids (`kernels/pieces.py`).
+
+On the CPU every pass covers the live rows only (the guard each kernel starts with,
+`host_threads.launch`), the rows a pass appended after them (``t.active[...]`` plus
+`CHOSEN` halves, `CLONES` / `OUTLIERS` clones) or the clusters and particles the change
+touches (the candidates, the split clusters' members); the scans stop at the same counts
+(`FractureStage._live_rows`), so a pass leaves the rows past its bound as they were and no
+reader looks there. A particle or cluster the change left alone skips the work that would
+reproduce what it has (`particle_keep`'s fast path, `TopologyArrays.cluster_derived`).
 
 Memberships are never created: a split relabels the cluster of the moved ones (c -> c'), a
 clone relabels the particle (i -> i'), culling drops whole clusters. Particle masses are the
