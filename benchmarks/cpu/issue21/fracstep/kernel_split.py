@@ -28,6 +28,8 @@ on = [False]
 step_tot = collections.Counter()
 stage = [False]
 stage_tot = [0.0, 0]
+stage_kernels = collections.Counter()  # the stage's kernels, summed over the changing steps
+step_stage = collections.Counter()
 record = FractureStage.record
 
 
@@ -40,25 +42,6 @@ def recording(self, *a, **k):
 
 
 FractureStage.record = recording
-
-
-def wrap(fn, label):
-    def w(*a, **k):
-        if not on[0]:
-            return fn(*a, **k)
-        key = label(a, k)
-        t = time.thread_time()
-        on[0] = False
-        try:
-            return fn(*a, **k)
-        finally:
-            on[0] = True
-            dt = time.thread_time() - t
-            step_tot[key] += dt
-            if stage[0]:
-                stage_tot[0] += dt
-                stage_tot[1] += 1
-    return w
 
 
 kname = lambda a, k: getattr(a[0], "key", str(a[0])).split(".")[-1].replace("__rows", "") if a else "?"  # noqa: E731
@@ -83,6 +66,7 @@ def native(*a, **k):
     if stage[0]:
         stage_tot[0] += dt
         stage_tot[1] += 1
+        step_stage[key] += dt
 
 
 wp.launch = native  # (wp.launch_tiled ends in it too)
@@ -100,6 +84,9 @@ for _ in range(steps):
     dt = time.thread_time() - t0
     sim.solver.fracture.resolve()
     changed = bool(sim.solver.fracture.last_counters[tk.CHANGED])
+    if changed:
+        stage_kernels.update(step_stage)
+    step_stage.clear()
     groups[changed].update(step_tot)
     count[changed] += 1
     step_cpu[changed] += dt
@@ -119,3 +106,6 @@ for changed in (True, False):
         n = np.mean([c for _, c in stage_ms[changed]])
         print(f"fracture stage kernels, {'changing' if changed else 'quiet'} steps: mean {a.mean():.3f} median "
               f"{np.median(a):.3f} p99 {np.percentile(a, 99):.3f} max {a.max():.3f} ms ({n:.1f} launches per step)")
+print("fracture stage kernels per changing step (ms):")
+for k, v in sorted(stage_kernels.items(), key=lambda kv: -kv[1]):
+    print(f"  {k:34s} {1e3 * v / nc:8.3f}")
