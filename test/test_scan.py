@@ -64,62 +64,39 @@ def test_scan_of_a_prefix_leaves_the_rest(device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_scan_of_a_live_count_follows_the_device_value(device):
+@pytest.mark.parametrize("slots", [2, (0, 2), (0, 1, 2)])
+def test_scan_of_a_live_count_follows_the_device_value(device, slots):
     """`live=(array, slot)`: the scan covers the first ``min(count, array[slot])`` elements, read
     on the device when it runs, so one capture follows a count that changes between replays;
-    the rest of `out` is left as it was, the total is the live elements' sum."""
+    the rest of `out` is left as it was, the total is the live elements' sum. With up to three
+    slots the count is their sum (a live count plus the rows a pass appended after it)."""
     rng = np.random.default_rng(6)
     n = 3 * SCAN_BLOCK + 9
+    fixed = (5, 2, 0)  # (live[0], live[1]; live[2] is the count that changes)
+    add = sum(fixed[k] for k in ((slots,) if isinstance(slots, int) else slots) if k < 2)
     for method in methods(device):
         scanner = Scanner(n, device)
         values = wp.zeros(n, dtype=int, device=device)
         out = wp.zeros(n, dtype=int, device=device)
         total = wp.zeros(2, dtype=int, device=device)
         live = wp.zeros(3, dtype=int, device=device)
-        scanner.exclusive_scan(values, out, total, 1, live=(live, 2), method=method)  # (loads the module)
+        scanner.exclusive_scan(values, out, total, 1, live=(live, slots), method=method)  # (loads the module)
         with wp.ScopedCapture(device=device) as capture:
-            scanner.exclusive_scan(values, out, total, 1, live=(live, 2), method=method)
+            scanner.exclusive_scan(values, out, total, 1, live=(live, slots), method=method)
         for count in (0, 1, SCAN_BLOCK, SCAN_BLOCK + 1, 2 * SCAN_BLOCK + 7, n, n + 50):
             v = rng.integers(0, 9, n).astype(np.int32)
             values.assign(v)
             out.fill_(-1)
-            live.assign(np.array([5, 5, count], np.int32))
+            live.assign(np.array([fixed[0], fixed[1], count], np.int32))
             wp.capture_launch(capture.graph)
-            m = min(count, n)
+            m = min(count + add, n)
             got = out.numpy()
             np.testing.assert_array_equal(got[:m], expected(v[:m])[:m], err_msg=f"{method} live={count}")
             assert (got[m:] == -1).all()
             assert int(total.numpy()[1]) == int(v[:m].sum())
-
-
-@pytest.mark.parametrize("device", DEVICES)
-def test_scan_of_a_sum_of_live_counts(device):
-    """`live=(array, (i, j, k))`: the scan covers ``min(count, array[i] + array[j] + array[k])``
-    elements (a live count plus the rows a pass appended after it), read on the device; up to
-    three slots, none negative."""
-    rng = np.random.default_rng(8)
-    n = 2 * SCAN_BLOCK + 5
-    for method in methods(device):
-        scanner = Scanner(n, device)
-        values = wp.zeros(n, dtype=int, device=device)
-        out = wp.zeros(n, dtype=int, device=device)
-        total = wp.zeros(1, dtype=int, device=device)
-        live = wp.zeros(4, dtype=int, device=device)
-        for counts, slots in (((0, 0, 0, 9), (0, 1, 2)), ((3, 0, 4, 9), (0, 1, 2)), ((SCAN_BLOCK, 1, 7, 2), (0, 3)),
-                              ((n, 5, 5, 0), (0, 1, 2)), ((1, 2, 3, 4), (3,))):
-            v = rng.integers(0, 9, n).astype(np.int32)
-            values.assign(v)
-            out.fill_(-1)
-            live.assign(np.array(counts, np.int32))
-            scanner.exclusive_scan(values, out, total, 0, live=(live, slots), method=method)
-            m = min(n, sum(counts[k] for k in slots))
-            got = out.numpy()
-            np.testing.assert_array_equal(got[:m], expected(v[:m])[:m], err_msg=f"{method} {counts} {slots}")
-            assert (got[m:] == -1).all()
-            assert int(total.numpy()[0]) == int(v[:m].sum())
-        for bad in ((0, 1, 2, 3), (), (-1,)):
-            with pytest.raises(ValueError, match="slots"):
-                scanner.exclusive_scan(values, out, total, 0, live=(live, bad), method=method)
+    for bad in ((0, 1, 2, 0), (), (-1,)):
+        with pytest.raises(ValueError, match="slots"):
+            scanner.exclusive_scan(values, out, total, 0, live=(live, bad))
 
 
 @pytest.mark.parametrize("device", DEVICES)

@@ -203,6 +203,8 @@ class Work:
     particle_flag: wp.array(dtype=int)
     clone_flag: wp.array(dtype=int)  # (0 outside `clone_count` .. `clone_apply`)
     split_member: wp.array(dtype=int)  # (0 outside `clone_count` .. `particle_keep`)
+    outlier_count: wp.array(dtype=int)  # (0 outside `outlier_mark` .. `particle_keep`)
+    outlier_keep: wp.array(dtype=int)
     particle_fast: wp.array(dtype=int)
     particle_value: wp.array(dtype=int)
     particle_scan: wp.array(dtype=int)
@@ -535,7 +537,8 @@ def split_clusters(t: Members, r: Rows, w: Work, x: wp.array(dtype=wp.vec3),
     with the candidate normal (§9.2): members with (x - xbar).n >= 0 move to c' = C + rank.
     Writes the halves' centres, rest offsets, member counts, masses and A_qq ranks, the
     members' positions within their half, the event data, c's state rows into c', and the
-    outlier test of the members against their half (`member_outlier`)."""
+    outlier test of the members against their half (`member_outlier`). A chosen cluster with an
+    empty side is not split: its c' slot becomes an empty cluster that culling drops."""
     c, lane = wp.tid()
     if c >= t.active[CLUSTERS] or w.counters[GO] == 0 or w.status[c] != CHOSEN_CANDIDATE:
         return
@@ -568,6 +571,13 @@ def split_clusters(t: Members, r: Rows, w: Work, x: wp.array(dtype=wp.vec3),
         neg_before += valid - total
         base += wp.block_dim()
     if not ok or pos_before == 0 or neg_before == 0:
+        if lane == 0:  # (not split: the c' slot stays an empty cluster until culling drops it)
+            hole = t.active[CLUSTERS] + w.cluster_scan[c]
+            w.touched[hole] = 1
+            w.new_count[hole] = 0
+            w.new_mass[hole] = 0.0
+            w.new_rank[hole] = 0
+            w.parent[hole] = hole
         return
     c_new = t.active[CLUSTERS] + w.cluster_scan[c]
     # per-side sums: mass, centre, rest centre
@@ -686,21 +696,6 @@ def split_clusters(t: Members, r: Rows, w: Work, x: wp.array(dtype=wp.vec3),
 
 
 @wp.kernel
-def hole_clusters(t: Members, w: Work):
-    """The c' slot of a chosen cluster that could not be split (one side empty) stays an empty
-    cluster until culling drops it."""
-    c = wp.tid()
-    if c >= t.active[CLUSTERS] or w.counters[GO] == 0 or w.status[c] != CHOSEN_CANDIDATE or w.partner[c] >= 0:
-        return
-    hole = t.active[CLUSTERS] + w.cluster_scan[c]
-    w.touched[hole] = 1
-    w.new_count[hole] = 0
-    w.new_mass[hole] = 0.0
-    w.new_rank[hole] = 0
-    w.parent[hole] = hole
-
-
-@wp.kernel
 def clone_count(t: Members, x: wp.array(dtype=wp.vec3), w: Work):
     """Crack propagation (§9.3), per split cluster c (one block; the members of its CSR range,
     now in c or c'): a particle whose other clusters have their centre on the other side of the
@@ -807,45 +802,51 @@ def clone_apply(t: Members, r: Rows, w: Work):
 # -- 3. every step: outliers, culling, particles in no cluster ---------------------------------
 @wp.kernel
 def outlier_mark(t: Members, w: Work):
-    """Outliers (§9.5), per particle (after the split clones; only in a step whose cluster pass
-    found a membership beyond its outlier distance, `member_outlier`): a membership of a
-    particle in more than one cluster that failed the test is split off into a clone of its
-    own; when all of a particle's memberships failed, the one of its highest cluster stays.
-    Counts per particle in `particle_value` (clears the flags it does not keep). Returns at
-    once in a step whose count `OUTLIER_HINT` is 0 (launched unconditionally on a GPU: cheaper
-    than a conditional graph node for one launch, `conditional.run_if`)."""
-    p = wp.tid()
-    n_live = t.active[PARTICLES] + w.counters[CLONES]
-    if p >= n_live or w.counters[OUTLIER_HINT] == 0:
-        return
-    w.particle_value[p] = 0
-    if w.counters[DEFERRED] != 0:  # (outliers after the step's last splits)
-        return
-    rt = root_of(p, t, w)
-    deg = int(0)
-    n_out = int(0)
-    top = int(-1)
-    top_cluster = int(-1)
-    for j in range(t.particle_offsets[rt], t.particle_offsets[rt + 1]):
-        k = t.particle_members[j]
-        if t.member_particle[k] == p:
-            deg += 1
-            if w.member_outlier[k] != 0:
-                n_out += 1
-                if t.member_cluster[k] > top_cluster:
-                    top_cluster = t.member_cluster[k]
-                    top = k
-    if n_out == 0:
-        return
-    if deg < 2:
-        w.member_outlier[top] = 0
-        return
-    if n_out == deg:
-        w.member_outlier[top] = 0
-        n_out -= 1
-    w.particle_value[p] = n_out
-    if n_out > 0:
-        wp.atomic_add(w.counters, CHANGED, 1)
+    """Outliers (§9.5), over the memberships that failed the test (`member_outlier`, in the
+    cluster pass and `split_clusters`; after the split clones), one block per cluster of the
+    change's CSR ranges: a membership of a particle in more than one cluster that failed the
+    test is split off into a clone of its own; when all of a particle's memberships failed, the
+    one of its highest cluster stays (`outlier_keep`). The particle's first failed membership
+    (in its CSR row, which no lane changes here) counts them for it in `outlier_count` (0
+    outside this pass and `particle_keep`, which clears it). Returns at once in a step whose
+    count `OUTLIER_HINT` is 0 (launched unconditionally on a GPU: cheaper than a conditional
+    graph node for one launch, `conditional.run_if`)."""
+    c, lane = wp.tid()
+    if c >= t.active[CLUSTERS] or w.counters[OUTLIER_HINT] == 0 or w.counters[DEFERRED] != 0:
+        return  # (DEFERRED: outliers after the step's last splits)
+    m = t.cluster_offsets[c] + lane
+    while m < t.cluster_offsets[c + 1]:
+        if w.member_outlier[m] != 0:
+            p = t.member_particle[m]
+            rt = root_of(p, t, w)
+            first = int(-1)
+            deg = int(0)
+            n_out = int(0)
+            top = int(-1)
+            top_cluster = int(-1)
+            for j in range(t.particle_offsets[rt], t.particle_offsets[rt + 1]):
+                k = t.particle_members[j]
+                if t.member_particle[k] == p:
+                    deg += 1
+                    if w.member_outlier[k] != 0:
+                        if first < 0:
+                            first = k
+                        n_out += 1
+                        if t.member_cluster[k] > top_cluster:
+                            top_cluster = t.member_cluster[k]
+                            top = k
+            if first == m:
+                keep = int(-1)
+                if deg < 2:
+                    n_out = 0
+                elif n_out == deg:
+                    keep = top
+                    n_out -= 1
+                if n_out > 0:
+                    w.outlier_count[p] = n_out
+                    w.outlier_keep[p] = keep
+                    wp.atomic_add(w.counters, CHANGED, 1)
+        m += wp.block_dim()
 
 
 @wp.kernel
@@ -866,12 +867,18 @@ def cull_check(t: Members, w: Work, min_size: int, min_mass: float):
     fewer than `min_size` members, a rank < 2 rest shape or a mass <= `min_mass` [kg] (only a
     split changes a cluster's members, so the other clusters are as they were accepted; a
     runtime change of the minimum size applies to the halves made from then on).
-    `cluster_flag` = 1 for a cluster that stays, `cluster_value` its member count."""
+    `cluster_flag` = 1 for a cluster that stays, `cluster_value` its member count; `performed`
+    = 1 for a cluster split this step (the live clusters before the change; scanned into
+    `event_rank`)."""
     c = wp.tid()
     if c >= t.active[CLUSTERS] + w.counters[CHOSEN]:  # (the rows the scans of the flags cover)
         return
     w.cluster_flag[c] = 0
     w.cluster_value[c] = 0
+    if c < t.active[CLUSTERS]:
+        w.performed[c] = 0
+        if w.partner[c] >= 0 and w.parent[c] == c:
+            w.performed[c] = 1
     if c >= t.active[CLUSTERS] + w.counters[CHOSEN] * w.counters[GO]:
         return
     count = t.cluster_offsets[c + 1] - t.cluster_offsets[c]
@@ -924,7 +931,10 @@ def particle_keep(t: Members, r: Rows, w: Work):
     n_live = t.active[PARTICLES] + w.counters[CLONES]
     if p >= n_live:
         return
-    outliers = w.particle_value[p] != 0 and w.counters[OUTLIERS] != 0
+    n_out = w.outlier_count[p]
+    if n_out != 0:
+        w.outlier_count[p] = 0
+    outliers = n_out != 0 and w.counters[OUTLIERS] != 0
     if p < t.active[PARTICLES]:
         split = w.split_member[p]
         if split != 0:
@@ -946,7 +956,7 @@ def particle_keep(t: Members, r: Rows, w: Work):
         clone = n_live + w.particle_scan[p]
         for j in range(t.particle_offsets[rt], t.particle_offsets[rt + 1]):
             k = t.particle_members[j]
-            if t.member_particle[k] == p and w.member_outlier[k] != 0:
+            if t.member_particle[k] == p and w.member_outlier[k] != 0 and k != w.outlier_keep[p]:
                 copy_particle(t, r, p, t, r, clone)
                 w.root[clone] = rt
                 t.member_particle[k] = clone
@@ -1160,18 +1170,6 @@ def rederive_clusters(t: Members, st: Members, w: Work):
         t.cluster_width[c] = width
         t.cluster_rank[c] = rank
         t.cluster_derived[c] = 1
-
-
-@wp.kernel
-def performed_flags(t: Members, w: Work):
-    """1 for a cluster split this step (live clusters before compaction; scanned into
-    `event_rank`)."""
-    c = wp.tid()
-    if c >= t.active[CLUSTERS]:
-        return
-    w.performed[c] = 0
-    if w.partner[c] >= 0 and w.parent[c] == c:
-        w.performed[c] = 1
 
 
 @wp.kernel

@@ -87,6 +87,7 @@ class FractureStage:
                                ("event_normal", vec3, C), ("plane_normal", vec3, C), ("event_stretch", real, C), ("event_rank", int, C), ("performed", int, C), ("cluster_dirty", int, C),
                                ("best", int, N), ("root", int, N), ("particle_flag", int, N), ("clone_flag", int, N),
                                ("split_member", int, N), ("particle_fast", int, N),
+                               ("outlier_count", int, N), ("outlier_keep", int, N),
                                ("particle_value", int, N), ("particle_scan", int, N), ("particle_scan2", int, N),
                                ("particle_scale", real, N), ("member_rank", int, K), ("member_flag", int, K), ("member_outlier", int, K),
                                ("member_target", int, K)):
@@ -150,7 +151,7 @@ class FractureStage:
             run_if(self.counters[tk.CANDIDATES:tk.CANDIDATES + 1],
                    lambda: self._split(solver, state, params, t, r, w, threshold, x, reference))
             run_if(self.counters[tk.OUTLIER_HINT:tk.OUTLIER_HINT + 1],
-                   lambda: host_threads.launch(tk.outlier_mark, dim=N, device=d, inputs=[t, w]), graph_node=False)
+                   lambda: launch_per_cluster(tk.outlier_mark, C, device=d, inputs=[t, w], outputs=[]), graph_node=False)
             run_if(self.counters[tk.CHANGED:tk.CHANGED + 1], lambda: self._rebuild(state, params, t, r, w))
 
         round_()
@@ -190,7 +191,6 @@ class FractureStage:
                            inputs=[t, r, w, x, solver.cluster_stretch, solver.cluster_stretch_dir,
                                    solver.device_params.step, solver.device_params.materials, threshold],
                            outputs=[])
-        host_threads.launch(tk.hole_clusters, dim=C, device=d, inputs=[t, w])
         launch_per_cluster(tk.clone_count, C, device=d, inputs=[t, x, w], outputs=[])
         self.scanner.exclusive_scan(w.clone_flag, w.particle_scan, self.counters, tk.CLONES, live=particles)
         launch_per_cluster(tk.clone_apply, C, device=d, inputs=[t, r, w], outputs=[])
@@ -209,10 +209,9 @@ class FractureStage:
         halves = self._live_rows(tk.LIVE_CLUSTERS, tk.CHOSEN)
         cloned = self._live_rows(tk.LIVE_PARTICLES, tk.CLONES)
         particles = self._live_rows(tk.LIVE_PARTICLES, tk.CLONES, tk.OUTLIERS)
-        self.scanner.exclusive_scan(w.particle_value, w.particle_scan, self.counters, tk.OUTLIERS, live=cloned)
+        self.scanner.exclusive_scan(w.outlier_count, w.particle_scan, self.counters, tk.OUTLIERS, live=cloned)
         wp.launch(tk.outlier_fits, dim=1, device=d, inputs=[t, w, N])
         # which clusters and particles stay, and where they go
-        host_threads.launch(tk.performed_flags, dim=C, device=d, inputs=[t, w])
         self.scanner.exclusive_scan(w.performed, w.event_rank, self.scan_total, 0, live=clusters)
         self.scanner.exclusive_scan(w.cluster_flag, w.cluster_scan, self.counters, tk.KEPT_CLUSTERS, live=halves)
         self.scanner.exclusive_scan(w.cluster_value, w.cluster_scan2, self.counters, tk.KEPT_MEMBERS, live=halves)
