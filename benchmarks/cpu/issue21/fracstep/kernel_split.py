@@ -45,31 +45,30 @@ FractureStage.record = recording
 
 
 kname = lambda a, k: getattr(a[0], "key", str(a[0])).split(".")[-1].replace("__rows", "") if a else "?"  # noqa: E731
-launch = wp.launch
+def timed_native(launch):
+    """`launch` (wp.launch or wp.launch_tiled) with its arguments packed first (untimed) and
+    only the native call timed: what a replayed step runs."""
+    def native(*a, **k):
+        if not on[0] or k.get("record_cmd"):
+            return launch(*a, **k)
+        key = kname(a, k)
+        on[0] = False
+        try:
+            cmd = launch(*a, record_cmd=True, **k)
+            t = time.thread_time()
+            cmd.launch()
+            dt = time.thread_time() - t
+        finally:
+            on[0] = True
+        step_tot[key] += dt
+        if stage[0]:
+            stage_tot[0] += dt
+            stage_tot[1] += 1
+            step_stage[key] += dt
+    return native
 
 
-def native(*a, **k):
-    """wp.launch with its arguments packed first (untimed) and only the native call timed:
-    what a replayed step runs (`host_threads.launch` and the scans end in wp.launch)."""
-    if not on[0] or k.get("record_cmd"):
-        return launch(*a, **k)
-    key = kname(a, k)
-    on[0] = False
-    try:
-        cmd = launch(*a, record_cmd=True, **k)
-        t = time.thread_time()
-        cmd.launch()
-        dt = time.thread_time() - t
-    finally:
-        on[0] = True
-    step_tot[key] += dt
-    if stage[0]:
-        stage_tot[0] += dt
-        stage_tot[1] += 1
-        step_stage[key] += dt
-
-
-wp.launch = native  # (wp.launch_tiled ends in it too)
+wp.launch, wp.launch_tiled = timed_native(wp.launch), timed_native(wp.launch_tiled)
 groups = {True: collections.Counter(), False: collections.Counter()}
 count = {True: 0, False: 0}
 step_cpu = {True: 0.0, False: 0.0}
