@@ -30,6 +30,11 @@ stage = [False]
 stage_tot = [0.0, 0]
 stage_kernels = collections.Counter()  # the stage's kernels, summed over the changing steps
 step_stage = collections.Counter()
+step_launches = collections.Counter()
+stage_launches = collections.Counter()  # (changing steps)
+#: one-thread bookkeeping kernels of the stage: their time is the cost of a launch itself
+BOOKKEEPING = ("fracture_begin", "selection_start", "_zero_first", "split_fits", "outlier_fits", "link_round_start",
+               "commit_counts", "advance_event_head", "next_round", "finish_rounds")
 record = FractureStage.record
 
 
@@ -65,6 +70,7 @@ def timed_native(launch):
             stage_tot[0] += dt
             stage_tot[1] += 1
             step_stage[key] += dt
+            step_launches[key] += 1
     return native
 
 
@@ -85,7 +91,9 @@ for _ in range(steps):
     changed = bool(sim.solver.fracture.last_counters[tk.CHANGED])
     if changed:
         stage_kernels.update(step_stage)
+        stage_launches.update(step_launches)
     step_stage.clear()
+    step_launches.clear()
     groups[changed].update(step_tot)
     count[changed] += 1
     step_cpu[changed] += dt
@@ -105,6 +113,13 @@ for changed in (True, False):
         n = np.mean([c for _, c in stage_ms[changed]])
         print(f"fracture stage kernels, {'changing' if changed else 'quiet'} steps: mean {a.mean():.3f} median "
               f"{np.median(a):.3f} p99 {np.percentile(a, 99):.3f} max {a.max():.3f} ms ({n:.1f} launches per step)")
+book = [k for k in BOOKKEEPING if stage_launches[k]]
+if book and stage_ms[True]:
+    per_launch = sum(stage_kernels[k] for k in book) / sum(stage_launches[k] for k in book)
+    a = np.array([m - 1e3 * per_launch * c for m, c in stage_ms[True]])
+    print(f"a launch's own cost (the one-thread bookkeeping kernels): {1e6 * per_launch:.2f} us; fracture stage "
+          f"kernels net of it, changing steps: mean {a.mean():.3f} median {np.median(a):.3f} "
+          f"p99 {np.percentile(a, 99):.3f} max {a.max():.3f} ms")
 print("fracture stage kernels per changing step (ms):")
 for k, v in sorted(stage_kernels.items(), key=lambda kv: -kv[1]):
     print(f"  {k:34s} {1e3 * v / nc:8.3f}")
