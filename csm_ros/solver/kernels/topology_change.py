@@ -101,7 +101,10 @@ DEFERRED = wp.constant(28)
 STEP_CHANGED = wp.constant(29)
 #: persistent: split half-spaces not added to a full self-collision proxy (profile reference_2016)
 PLANES_DROPPED = wp.constant(30)
-COUNTER_SLOTS = 31
+#: the rows the scan of `outlier_count` covers: the particles before the outlier clones when
+#: `outlier_mark` found a membership to split off, else 0 (nothing to scan)
+OUTLIER_ROWS = wp.constant(31)
+COUNTER_SLOTS = 32
 #: the per-step slots `fracture_begin` clears
 PER_STEP_SLOTS = 17
 
@@ -288,6 +291,7 @@ def fracture_begin(counters: wp.array(dtype=int), per_step: int, active: wp.arra
     counters[LIVE_CLUSTERS] = active[CLUSTERS]
     counters[LIVE_MEMBERS] = active[MEMBERS]
     counters[OUTLIER_HINT] = 0
+    counters[OUTLIER_ROWS] = 0
     counters[ROUND] = 0
     counters[DEFERRED] = 0
     counters[STEP_CHANGED] = 0
@@ -477,6 +481,7 @@ def next_round(counters: wp.array(dtype=int), per_round: int):
     counters[NEED_PARTICLES] = need_p
     counters[NEED_CLUSTERS] = need_c
     counters[OUTLIER_HINT] = 0
+    counters[OUTLIER_ROWS] = 0
     counters[DEFERRED] = 0
     counters[ROUND] = counters[ROUND] + 1
 
@@ -845,6 +850,7 @@ def outlier_mark(t: Members, w: Work):
                 if n_out > 0:
                     w.outlier_count[p] = n_out
                     w.outlier_keep[p] = keep
+                    w.counters[OUTLIER_ROWS] = t.active[PARTICLES] + w.counters[CLONES]  # (the same value from all)
                     wp.atomic_add(w.counters, CHANGED, 1)
         m += wp.block_dim()
 

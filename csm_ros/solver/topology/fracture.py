@@ -204,12 +204,13 @@ class FractureStage:
                   inputs=[t, w, int(params.fracture_min_cluster_size),
                           float(RELATIVE_MIN_CLUSTER_MASS * m.total_mass)])
         # outlier clones (marked by outlier_mark in a step whose outlier test found any)
-        # (the live rows before the change, the split halves, the clones: `_live_rows`)
+        # (the live rows before the change, the split halves, the clones: `_live_rows`; the
+        # outlier counts only where `outlier_mark` found any)
         clusters = self._live_rows(tk.LIVE_CLUSTERS)
         halves = self._live_rows(tk.LIVE_CLUSTERS, tk.CHOSEN)
-        cloned = self._live_rows(tk.LIVE_PARTICLES, tk.CLONES)
         particles = self._live_rows(tk.LIVE_PARTICLES, tk.CLONES, tk.OUTLIERS)
-        self.scanner.exclusive_scan(w.outlier_count, w.particle_scan, self.counters, tk.OUTLIERS, live=cloned)
+        self.scanner.exclusive_scan(w.outlier_count, w.particle_scan, self.counters, tk.OUTLIERS,
+                                    live=self._live_rows(tk.OUTLIER_ROWS))
         wp.launch(tk.outlier_fits, dim=1, device=d, inputs=[t, w, N])
         # which clusters and particles stay, and where they go
         self.scanner.exclusive_scan(w.performed, w.event_rank, self.scan_total, 0, live=clusters)
