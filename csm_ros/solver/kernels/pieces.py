@@ -3,12 +3,15 @@
 Pieces are the connected components of the graph of clusters linked by a shared particle
 (`fragments.py` is the NumPy oracle). Union-find over the clusters: every particle hooks the
 root of each of its clusters under the smaller root (`atomic_min`), pointer jumping
-compresses the trees, and the rounds repeat while a hook may have been lost: one that found
-its root already hooked elsewhere by another thread (the value `atomic_min` returns is not the
-root itself). A hook that found its root in place joined the two trees for good, so a round
-without such a race has joined every linked pair: one round on the CPU, whose labelling runs
-on one thread (before, a second round only confirmed the first). The root of a component is
-then its smallest cluster index, whatever the order of the hooks (deterministic).
+compresses the trees, and every root search halves the path it walks (each node it passes is
+re-pointed to its grandparent: an ancestor, so a tree only gets flatter and stays joined).
+The rounds repeat while a hook may have been lost: one that found its root already hooked
+elsewhere by another thread (the value `atomic_min` returns is not the root itself; a halving
+store can overwrite only such a hook, since a node it re-points is no root any more). A hook
+that found its root in place joined the two trees for good, so a round without such a race
+has joined every linked pair: one round on the CPU, whose labelling runs on one thread
+(before, a second round only confirmed the first). The root of a component is then its
+smallest cluster index, whatever the order of the hooks (deterministic).
 
 Stable ids: every cluster carries the root index its piece had at the previous labelling
 (`Rows.piece`, halves inherit it from the split cluster), and ``piece_fragment[root]`` is that
@@ -40,21 +43,30 @@ class PieceWork:
 def find_root(link: wp.array(dtype=int), c: int):
     r = c
     while link[r] != r:
-        r = link[r]
+        up = link[link[r]]
+        link[r] = up
+        r = up
     return r
 
 
 @wp.kernel
-def link_init(t: Members, g: PieceWork, w: Work):
+def link_init(t: Members, r: Rows, g: PieceWork, w: Work):
+    """Per live cluster: its own root, no size, no fresh id; the claim slots the roots will
+    read (at the old piece index, `Rows.piece`) cleared; row 0 starts the loop's counters."""
     c = wp.tid()
-    g.link[c] = c
-    g.size[c] = 0
-    g.best_size[c] = 0
-    g.best_root[c] = 2147483647
-    g.fresh[c] = 0
+    if c >= wp.max(t.active[CLUSTERS], 1):
+        return
     if c == 0:
         w.counters[LINKING] = 1
         w.counters[PIECES] = 0
+    if c >= t.active[CLUSTERS]:
+        return
+    g.link[c] = c
+    g.size[c] = 0
+    g.fresh[c] = 0
+    old = r.piece[c]  # (several clusters of one old piece write the same values)
+    g.best_size[old] = 0
+    g.best_root[old] = 2147483647
 
 
 @wp.kernel
@@ -146,6 +158,8 @@ def piece_commit(t: Members, r: Rows, g: PieceWork, w: Work, fresh_total: wp.arr
                  piece_fragment: wp.array(dtype=int)):
     """Adopt the new labelling: every cluster's root, the root -> id table, the counters."""
     c = wp.tid()
+    if c >= wp.max(t.active[CLUSTERS], 1):
+        return
     if c == 0:
         w.counters[NEXT_FRAGMENT] = w.counters[NEXT_FRAGMENT] + fresh_total[slot]
         w.counters[MULTI_PIECE] = 1 if w.counters[PIECES] > 1 else 0

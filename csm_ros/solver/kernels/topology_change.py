@@ -5,20 +5,29 @@ this order and skips the phases a step does not need with device conditionals:
 
 1. every step: `fracture_begin` (per-step counters), `cluster_centres` (detection,
    `kernels/fracture.py`; current centres of mass; the outlier distance test);
-2. with candidates: the conflict-free selection (`select_best` / `select_decide` rounds until
-   no candidate is undecided: exactly the greedy pick in decreasing excess, ties by cluster id,
-   of clusters that share no particle), `split_clusters` (the plane through the centre of mass,
-   new halves appended in cluster-id order, their rest data and ranks), crack propagation by
-   cloning (`clone_count`, `clone_apply`: one clone per particle whose other clusters lie on
-   the far side, clones appended in parent order);
+2. with candidates: the conflict-free selection (`select_best` / `select_decide` rounds over
+   the undecided candidates until none is left: exactly the greedy pick in decreasing excess,
+   ties by cluster id, of clusters that share no particle), `split_clusters` (the plane through
+   the centre of mass, new halves appended in cluster-id order, their rest data and ranks),
+   crack propagation by cloning over the split clusters' particles (`clone_count`,
+   `clone_apply`: one clone per particle whose other clusters lie on the far side, clones
+   appended in parent order);
 3. where the outlier test (in `cluster_centres`, and in `split_clusters` for the halves)
    found one: `outlier_mark`;
-4. when anything changed: `outlier_apply`, culling of split halves (`cull_check`), the
+4. when anything changed: culling of split halves (`cull_check`), the outlier clones and the
    particles left in no cluster (`particle_keep`), compaction in order into staged `Members` /
-   `Rows` arrays (`scatter_members`, `gather_particles`, `scatter_clusters`), the fracture
-   events (`write_events`), `commit_*` back into the live arrays, `rederive_clusters` (rest
-   offsets, A_qq pseudo-inverse, rank, width, rest sums), fragment labels and ids
-   (`kernels/pieces.py`).
+   `Rows` arrays (`scatter_clusters`, `scatter_members`, `gather_particles`), the fracture
+   events (`write_events`), `commit_*` back into the live arrays, `rederive_clusters` (the
+   memberships back, their shares; rest offsets, A_qq pseudo-inverse, rank, width, rest sums
+   of the clusters whose memberships changed), fragment labels and ids (`kernels/pieces.py`).
+
+On the CPU every pass covers the live rows only (the guard each kernel starts with,
+`host_threads.launch`), the rows a pass appended after them (``t.active[...]`` plus
+`CHOSEN` halves, `CLONES` / `OUTLIERS` clones) or the clusters and particles the change
+touches (the candidates, the split clusters' members); the scans stop at the same counts
+(`FractureStage._live_rows`), so a pass leaves the rows past its bound as they were and no
+reader looks there. A particle or cluster the change left alone skips the work that would
+reproduce what it has (`particle_keep`'s fast path, `TopologyArrays.cluster_derived`).
 
 Memberships are never created: a split relabels the cluster of the moved ones (c -> c'), a
 clone relabels the particle (i -> i'), culling drops whole clusters. Particle masses are the
@@ -92,7 +101,10 @@ DEFERRED = wp.constant(28)
 STEP_CHANGED = wp.constant(29)
 #: persistent: split half-spaces not added to a full self-collision proxy (profile reference_2016)
 PLANES_DROPPED = wp.constant(30)
-COUNTER_SLOTS = 31
+#: the rows the scan of `outlier_count` covers: the particles before the outlier clones when
+#: `outlier_mark` found a membership to split off, else 0 (nothing to scan)
+OUTLIER_ROWS = wp.constant(31)
+COUNTER_SLOTS = 32
 #: the per-step slots `fracture_begin` clears
 PER_STEP_SLOTS = 17
 
@@ -131,6 +143,7 @@ class Members:
     cluster_aqq_inv: wp.array(dtype=wp.mat33)
     cluster_width: wp.array(dtype=float)
     cluster_rank: wp.array(dtype=int)
+    cluster_derived: wp.array(dtype=int)
 
 
 @wp.struct
@@ -186,10 +199,16 @@ class Work:
     event_stretch: wp.array(dtype=float)
     event_rank: wp.array(dtype=int)
     performed: wp.array(dtype=int)
+    cluster_dirty: wp.array(dtype=int)  # (compacted index: rest data to compute again)
     # particles
     best: wp.array(dtype=int)
     root: wp.array(dtype=int)
     particle_flag: wp.array(dtype=int)
+    clone_flag: wp.array(dtype=int)  # (0 outside `clone_count` .. `clone_apply`)
+    split_member: wp.array(dtype=int)  # (0 outside `clone_count` .. `particle_keep`)
+    outlier_count: wp.array(dtype=int)  # (0 outside `outlier_mark` .. `particle_keep`)
+    outlier_keep: wp.array(dtype=int)
+    particle_fast: wp.array(dtype=int)
     particle_value: wp.array(dtype=int)
     particle_scan: wp.array(dtype=int)
     particle_scan2: wp.array(dtype=int)
@@ -272,6 +291,7 @@ def fracture_begin(counters: wp.array(dtype=int), per_step: int, active: wp.arra
     counters[LIVE_CLUSTERS] = active[CLUSTERS]
     counters[LIVE_MEMBERS] = active[MEMBERS]
     counters[OUTLIER_HINT] = 0
+    counters[OUTLIER_ROWS] = 0
     counters[ROUND] = 0
     counters[DEFERRED] = 0
     counters[STEP_CHANGED] = 0
@@ -292,7 +312,7 @@ def cluster_centres(t: Members, r: Rows, x: wp.array(dtype=wp.vec3), fp: wp.arra
                     material: wp.array(dtype=MaterialRow), threshold: float, stretch: wp.array(dtype=float),
                     step: wp.array(dtype=StepRow), exhausted: int, profile: int, w: Work,
                     stretch_dir: wp.array(dtype=wp.vec3)):
-    """The fracture stage's cluster pass, one block per cluster (capacity): detection
+    """The fracture stage's cluster pass, one block per live cluster: detection
     (`kernels/fracture.py`: the excess of a candidate in `excess`, counted in `CANDIDATES`), the
     centre of mass from the current positions [m] (float64), the outlier distance test of the
     members (`member_outlier`, counted in `OUTLIER_HINT`), the per-step cluster scratch reset.
@@ -303,27 +323,25 @@ def cluster_centres(t: Members, r: Rows, x: wp.array(dtype=wp.vec3), fp: wp.arra
     (F^p) are the positions and plastic deformations the stage tests (`FractureStage.record`);
     `step`: the step row (toughness boost, falloff, dt, delay; `kernels/step_row.py`)."""
     c, lane = wp.tid()
-    live = c < t.active[CLUSTERS]
-    retest = live and profile == REFERENCE_2016
+    if c >= t.active[CLUSTERS]:
+        return
+    retest = profile == REFERENCE_2016
     apq = wp.mat33(0.0)
     if retest:
         frame_com, apq, frame_rest_com = centred_frame(c, lane, t.cluster_offsets, t.member_particle, t.member_mass,
                                                        t.cluster_mass64, t.rest_positions, x)
-    start = int(0)
-    end = int(0)
-    if live:
-        start = t.cluster_offsets[c]
-        end = t.cluster_offsets[c + 1]
+    start = t.cluster_offsets[c]
+    end = t.cluster_offsets[c + 1]
     s = wp.vec3d(0.0)
     m = start + lane
     while m < end:
         s += wp.float64(t.member_mass[m]) * wp.vec3d(x[t.member_particle[m]])
         m += wp.block_dim()
     s = block_sum(s)
-    mass = t.cluster_mass64[c] if live else wp.float64(0.0)
+    mass = t.cluster_mass64[c]
     com = s / mass if mass > wp.float64(0.0) else wp.vec3d(0.0)
     limit = float(0.0)
-    if live and end - start > 1:  # (a single member is its cluster's centre: no outliers)
+    if end - start > 1:  # (a single member is its cluster's centre: no outliers)
         limit = (1.0 + material[t.cluster_body[c]][MAX_STRETCH]) * threshold
     n_out = int(0)
     m = start + lane
@@ -345,31 +363,30 @@ def cluster_centres(t: Members, r: Rows, x: wp.array(dtype=wp.vec3), fp: wp.arra
         w.status[c] = NOT_CANDIDATE
         w.plane_normal[c] = wp.vec3(0.0)
         excess = float(0.0)
-        if live:
-            toughness = material[t.cluster_body[c]][TOUGHNESS]
-            if w.counters[ROUND] == 0:
-                excess = excess_over_toughness(c, stretch[c], toughness, r.toughness_scale[c], step[0], profile,
-                                               exhausted, r.clock, r.just_fractured)
-            else:  # a later round: the candidates a conflicting split deferred, nothing new
-                excess = r.pending[c]
-            r.pending[c] = 0.0
-            if retest and excess > 0.0:
-                a = apq @ t.cluster_aqq_inv[c]
-                fe = a @ safe_inverse(fp[c])
-                u, sigma, v = signed_svd(fe)
-                tau = cluster_toughness(r.clock[c] - step[0][STEP_DT], toughness, r.toughness_scale[c], step[0],
-                                        profile)
-                if stretch_deviation(sigma[0], profile) < tau:
-                    excess = 0.0
-                # V1 with the sign of the reference's SVD (which side keeps the cluster's index)
-                v = jacobi_right_vectors(fe)
-                v1 = wp.vec3(v[0, 0], v[1, 0], v[2, 0])
-                stretch_dir[c] = v1
-                plane = wp.vec3(0.0)
-                if wp.abs(wp.determinant(a)) > 0.0:
-                    plane = wp.inverse(a) @ v1
-                    plane = plane / wp.length(plane) if wp.length(plane) > 0.0 else wp.vec3(0.0)
-                w.plane_normal[c] = plane
+        toughness = material[t.cluster_body[c]][TOUGHNESS]
+        if w.counters[ROUND] == 0:
+            excess = excess_over_toughness(c, stretch[c], toughness, r.toughness_scale[c], step[0], profile,
+                                           exhausted, r.clock, r.just_fractured)
+        else:  # a later round: the candidates a conflicting split deferred, nothing new
+            excess = r.pending[c]
+        r.pending[c] = 0.0
+        if retest and excess > 0.0:
+            a = apq @ t.cluster_aqq_inv[c]
+            fe = a @ safe_inverse(fp[c])
+            u, sigma, v = signed_svd(fe)
+            tau = cluster_toughness(r.clock[c] - step[0][STEP_DT], toughness, r.toughness_scale[c], step[0],
+                                    profile)
+            if stretch_deviation(sigma[0], profile) < tau:
+                excess = 0.0
+            # V1 with the sign of the reference's SVD (which side keeps the cluster's index)
+            v = jacobi_right_vectors(fe)
+            v1 = wp.vec3(v[0, 0], v[1, 0], v[2, 0])
+            stretch_dir[c] = v1
+            plane = wp.vec3(0.0)
+            if wp.abs(wp.determinant(a)) > 0.0:
+                plane = wp.inverse(a) @ v1
+                plane = plane / wp.length(plane) if wp.length(plane) > 0.0 else wp.vec3(0.0)
+            w.plane_normal[c] = plane
         w.excess[c] = excess
         if excess > 0.0:
             w.status[c] = UNDECIDED_CANDIDATE
@@ -384,19 +401,25 @@ def selection_start(w: Work):
 
 @wp.kernel
 def select_best(t: Members, w: Work, ascending: int):
-    """Per particle: the best candidate among its clusters that is undecided or chosen
-    (`better`)."""
-    p = wp.tid()
-    if p >= t.active[PARTICLES]:
+    """Per undecided candidate (one block), for each of its particles: the best candidate among
+    the particle's clusters that is undecided or chosen (`better`). `select_decide` reads
+    `best` only at these particles (a particle of two undecided candidates gets the same value
+    from both)."""
+    c, lane = wp.tid()
+    if c >= t.active[CLUSTERS] or w.status[c] != UNDECIDED_CANDIDATE:
         return
-    best = int(-1)
-    for j in range(t.particle_offsets[p], t.particle_offsets[p + 1]):
-        d = t.member_cluster[t.particle_members[j]]
-        s = w.status[d]
-        if s == UNDECIDED_CANDIDATE or s == CHOSEN_CANDIDATE:
-            if best < 0 or better(d, best, w.excess, ascending):
-                best = d
-    w.best[p] = best
+    m = t.cluster_offsets[c] + lane
+    while m < t.cluster_offsets[c + 1]:
+        p = t.member_particle[m]
+        best = int(-1)
+        for j in range(t.particle_offsets[p], t.particle_offsets[p + 1]):
+            d = t.member_cluster[t.particle_members[j]]
+            s = w.status[d]
+            if s == UNDECIDED_CANDIDATE or s == CHOSEN_CANDIDATE:
+                if best < 0 or better(d, best, w.excess, ascending):
+                    best = d
+        w.best[p] = best
+        m += wp.block_dim()
 
 
 @wp.kernel
@@ -438,7 +461,7 @@ def defer_rejected(t: Members, r: Rows, w: Work):
     conflicting chosen one is split in the next round of this step (the reference splits
     every candidate in turn): its excess goes to `Rows.pending`, counted in `DEFERRED`."""
     c = wp.tid()
-    if w.counters[GO] == 0 or c >= t.active[CLUSTERS] or w.status[c] != REJECTED_CANDIDATE:
+    if c >= t.active[CLUSTERS] or w.counters[GO] == 0 or w.status[c] != REJECTED_CANDIDATE:
         return
     r.pending[c] = w.excess[c]
     wp.atomic_add(w.counters, DEFERRED, 1)
@@ -458,6 +481,7 @@ def next_round(counters: wp.array(dtype=int), per_round: int):
     counters[NEED_PARTICLES] = need_p
     counters[NEED_CLUSTERS] = need_c
     counters[OUTLIER_HINT] = 0
+    counters[OUTLIER_ROWS] = 0
     counters[DEFERRED] = 0
     counters[ROUND] = counters[ROUND] + 1
 
@@ -471,10 +495,12 @@ def finish_rounds(counters: wp.array(dtype=int)):
 
 @wp.kernel
 def chosen_flags(t: Members, w: Work):
-    """Per cluster (capacity): 1 for a chosen cluster, and its member count (the bound on the
-    clones its split can make)."""
+    """Per live cluster: 1 for a chosen cluster, and its member count (the bound on the clones
+    its split can make)."""
     c = wp.tid()
-    chosen = c < t.active[CLUSTERS] and w.status[c] == CHOSEN_CANDIDATE
+    if c >= t.active[CLUSTERS]:
+        return
+    chosen = w.status[c] == CHOSEN_CANDIDATE
     w.cluster_flag[c] = 1 if chosen else 0
     w.cluster_value[c] = t.cluster_offsets[c + 1] - t.cluster_offsets[c] if chosen else 0
 
@@ -516,9 +542,10 @@ def split_clusters(t: Members, r: Rows, w: Work, x: wp.array(dtype=wp.vec3),
     with the candidate normal (§9.2): members with (x - xbar).n >= 0 move to c' = C + rank.
     Writes the halves' centres, rest offsets, member counts, masses and A_qq ranks, the
     members' positions within their half, the event data, c's state rows into c', and the
-    outlier test of the members against their half (`member_outlier`)."""
+    outlier test of the members against their half (`member_outlier`). A chosen cluster with an
+    empty side is not split: its c' slot becomes an empty cluster that culling drops."""
     c, lane = wp.tid()
-    if w.counters[GO] == 0 or c >= t.active[CLUSTERS] or w.status[c] != CHOSEN_CANDIDATE:
+    if c >= t.active[CLUSTERS] or w.counters[GO] == 0 or w.status[c] != CHOSEN_CANDIDATE:
         return
     n = wp.vec3d(stretch_dir[c])
     norm = wp.length(n)
@@ -549,6 +576,13 @@ def split_clusters(t: Members, r: Rows, w: Work, x: wp.array(dtype=wp.vec3),
         neg_before += valid - total
         base += wp.block_dim()
     if not ok or pos_before == 0 or neg_before == 0:
+        if lane == 0:  # (not split: the c' slot stays an empty cluster until culling drops it)
+            hole = t.active[CLUSTERS] + w.cluster_scan[c]
+            w.touched[hole] = 1
+            w.new_count[hole] = 0
+            w.new_mass[hole] = 0.0
+            w.new_rank[hole] = 0
+            w.parent[hole] = hole
         return
     c_new = t.active[CLUSTERS] + w.cluster_scan[c]
     # per-side sums: mass, centre, rest centre
@@ -667,56 +701,40 @@ def split_clusters(t: Members, r: Rows, w: Work, x: wp.array(dtype=wp.vec3),
 
 
 @wp.kernel
-def hole_clusters(t: Members, w: Work):
-    """The c' slot of a chosen cluster that could not be split (one side empty) stays an empty
-    cluster until culling drops it."""
-    c = wp.tid()
-    if w.counters[GO] == 0 or c >= t.active[CLUSTERS] or w.status[c] != CHOSEN_CANDIDATE or w.partner[c] >= 0:
-        return
-    hole = t.active[CLUSTERS] + w.cluster_scan[c]
-    w.touched[hole] = 1
-    w.new_count[hole] = 0
-    w.new_mass[hole] = 0.0
-    w.new_rank[hole] = 0
-    w.parent[hole] = hole
-
-
-@wp.kernel
 def clone_count(t: Members, x: wp.array(dtype=wp.vec3), w: Work):
-    """Crack propagation (§9.3), per particle: a member of a split cluster whose other clusters
-    have their centre on the other side of the plane gets one clone taking those memberships
-    (marked in `member_flag`); `particle_flag` = 1 for a particle that is cloned."""
-    p = wp.tid()
-    w.particle_flag[p] = 0
-    if p >= t.active[PARTICLES]:
+    """Crack propagation (§9.3), per split cluster c (one block; the members of its CSR range,
+    now in c or c'): a particle whose other clusters have their centre on the other side of the
+    plane gets one clone taking those memberships (marked in `member_flag`); `clone_flag` = 1
+    for a particle that is cloned (the split clusters are particle-disjoint: each particle is
+    visited once; `clone_apply` clears the flags again, so they are 0 outside this pass);
+    `split_member` = 1 for every particle of the cluster (cleared by `particle_keep`)."""
+    c, lane = wp.tid()
+    if c >= t.active[CLUSTERS] or w.partner[c] < 0:
         return
-    split = int(-1)
-    side = int(0)
-    for j in range(t.particle_offsets[p], t.particle_offsets[p + 1]):
-        k = t.particle_members[j]
-        d = t.member_cluster[k]
-        o = w.parent[d]
-        if w.partner[o] >= 0:
-            split = o
-            if d != o:
-                side = 1
-    moved = int(0)
-    for j in range(t.particle_offsets[p], t.particle_offsets[p + 1]):
-        k = t.particle_members[j]
-        w.member_flag[k] = 0
-        if split >= 0:
+    xbar = wp.vec3d(w.event_location[c])
+    n = wp.vec3d(w.event_normal[c])
+    m = t.cluster_offsets[c] + lane
+    while m < t.cluster_offsets[c + 1]:
+        p = t.member_particle[m]
+        side = int(0)
+        if t.member_cluster[m] != c:
+            side = 1
+        moved = int(0)
+        for j in range(t.particle_offsets[p], t.particle_offsets[p + 1]):
+            k = t.particle_members[j]
+            w.member_flag[k] = 0
             d = t.member_cluster[k]
             if w.partner[w.parent[d]] < 0:
-                xbar = wp.vec3d(w.event_location[split])
-                n = wp.vec3d(w.event_normal[split])
                 far = int(0)
                 if wp.dot(w.com[d] - xbar, n) >= wp.float64(0.0):
                     far = 1
                 if far != side:
                     w.member_flag[k] = 1
                     moved += 1
-    if moved > 0:
-        w.particle_flag[p] = 1
+        if moved > 0:
+            w.clone_flag[p] = 1
+        w.split_member[p] = 1
+        m += wp.block_dim()
 
 
 @wp.func
@@ -751,64 +769,90 @@ def copy_cluster(src_t: Members, src_r: Rows, c: int, dst_t: Members, dst_r: Row
     dst_r.proxy_plane_count[d] = src_r.proxy_plane_count[c]
 
 
+@wp.func
+def copy_rest_data(src: Members, c: int, dst: Members, d: int):
+    """A cluster's rest data (`rederive_clusters`' outputs), c -> d."""
+    dst.cluster_mass[d] = src.cluster_mass[c]
+    dst.cluster_mass64[d] = src.cluster_mass64[c]
+    dst.cluster_mq[d] = src.cluster_mq[c]
+    dst.cluster_aqq_inv[d] = src.cluster_aqq_inv[c]
+    dst.cluster_width[d] = src.cluster_width[c]
+    dst.cluster_rank[d] = src.cluster_rank[c]
+    dst.cluster_derived[d] = src.cluster_derived[c]
+
+
 @wp.kernel
 def clone_apply(t: Members, r: Rows, w: Work):
-    """Create the clones counted by `clone_count` at N + rank (parent order) and re-point the
-    memberships they take."""
-    p = wp.tid()
-    if p >= t.active[PARTICLES] or w.particle_flag[p] == 0:
+    """Per split cluster (one block): create the clones `clone_count` flagged among its particles
+    at N + rank (parent order, the scan of `clone_flag`), re-point the memberships they take
+    (all in clusters that were not split) and clear the flags."""
+    c, lane = wp.tid()
+    if c >= t.active[CLUSTERS] or w.partner[c] < 0:
         return
-    clone = t.active[PARTICLES] + w.particle_scan[p]
-    copy_particle(t, r, p, t, r, clone)
-    w.root[clone] = p
-    for j in range(t.particle_offsets[p], t.particle_offsets[p + 1]):
-        k = t.particle_members[j]
-        if w.member_flag[k] != 0:
-            t.member_particle[k] = clone
+    m = t.cluster_offsets[c] + lane
+    while m < t.cluster_offsets[c + 1]:
+        p = t.member_particle[m]
+        if w.clone_flag[p] != 0:
+            w.clone_flag[p] = 0
+            clone = t.active[PARTICLES] + w.particle_scan[p]
+            copy_particle(t, r, p, t, r, clone)
+            w.root[clone] = p
+            for j in range(t.particle_offsets[p], t.particle_offsets[p + 1]):
+                k = t.particle_members[j]
+                if w.member_flag[k] != 0:
+                    t.member_particle[k] = clone
+        m += wp.block_dim()
 
 
 # -- 3. every step: outliers, culling, particles in no cluster ---------------------------------
 @wp.kernel
 def outlier_mark(t: Members, w: Work):
-    """Outliers (§9.5), per particle (after the split clones; only in a step whose cluster pass
-    found a membership beyond its outlier distance, `member_outlier`): a membership of a
-    particle in more than one cluster that failed the test is split off into a clone of its
-    own; when all of a particle's memberships failed, the one of its highest cluster stays.
-    Counts per particle in `particle_value` (clears the flags it does not keep). Returns at
-    once in a step whose count `OUTLIER_HINT` is 0 (launched unconditionally on a GPU: cheaper
-    than a conditional graph node for one launch, `conditional.run_if`)."""
-    p = wp.tid()
-    if w.counters[OUTLIER_HINT] == 0:
-        return
-    n_live = t.active[PARTICLES] + w.counters[CLONES]
-    w.particle_value[p] = 0
-    if p >= n_live or w.counters[DEFERRED] != 0:  # (outliers after the step's last splits)
-        return
-    rt = root_of(p, t, w)
-    deg = int(0)
-    n_out = int(0)
-    top = int(-1)
-    top_cluster = int(-1)
-    for j in range(t.particle_offsets[rt], t.particle_offsets[rt + 1]):
-        k = t.particle_members[j]
-        if t.member_particle[k] == p:
-            deg += 1
-            if w.member_outlier[k] != 0:
-                n_out += 1
-                if t.member_cluster[k] > top_cluster:
-                    top_cluster = t.member_cluster[k]
-                    top = k
-    if n_out == 0:
-        return
-    if deg < 2:
-        w.member_outlier[top] = 0
-        return
-    if n_out == deg:
-        w.member_outlier[top] = 0
-        n_out -= 1
-    w.particle_value[p] = n_out
-    if n_out > 0:
-        wp.atomic_add(w.counters, CHANGED, 1)
+    """Outliers (§9.5), over the memberships that failed the test (`member_outlier`, in the
+    cluster pass and `split_clusters`; after the split clones), one block per cluster of the
+    change's CSR ranges: a membership of a particle in more than one cluster that failed the
+    test is split off into a clone of its own; when all of a particle's memberships failed, the
+    one of its highest cluster stays (`outlier_keep`). The particle's first failed membership
+    (in its CSR row, which no lane changes here) counts them for it in `outlier_count` (0
+    outside this pass and `particle_keep`, which clears it). Returns at once in a step whose
+    count `OUTLIER_HINT` is 0 (launched unconditionally on a GPU: cheaper than a conditional
+    graph node for one launch, `conditional.run_if`)."""
+    c, lane = wp.tid()
+    if c >= t.active[CLUSTERS] or w.counters[OUTLIER_HINT] == 0 or w.counters[DEFERRED] != 0:
+        return  # (DEFERRED: outliers after the step's last splits)
+    m = t.cluster_offsets[c] + lane
+    while m < t.cluster_offsets[c + 1]:
+        if w.member_outlier[m] != 0:
+            p = t.member_particle[m]
+            rt = root_of(p, t, w)
+            first = int(-1)
+            deg = int(0)
+            n_out = int(0)
+            top = int(-1)
+            top_cluster = int(-1)
+            for j in range(t.particle_offsets[rt], t.particle_offsets[rt + 1]):
+                k = t.particle_members[j]
+                if t.member_particle[k] == p:
+                    deg += 1
+                    if w.member_outlier[k] != 0:
+                        if first < 0:
+                            first = k
+                        n_out += 1
+                        if t.member_cluster[k] > top_cluster:
+                            top_cluster = t.member_cluster[k]
+                            top = k
+            if first == m:
+                keep = int(-1)
+                if deg < 2:
+                    n_out = 0
+                elif n_out == deg:
+                    keep = top
+                    n_out -= 1
+                if n_out > 0:
+                    w.outlier_count[p] = n_out
+                    w.outlier_keep[p] = keep
+                    w.counters[OUTLIER_ROWS] = t.active[PARTICLES] + w.counters[CLONES]  # (the same value from all)
+                    wp.atomic_add(w.counters, CHANGED, 1)
+        m += wp.block_dim()
 
 
 @wp.kernel
@@ -824,35 +868,24 @@ def outlier_fits(t: Members, w: Work, particle_capacity: int):
 
 
 @wp.kernel
-def outlier_apply(t: Members, r: Rows, w: Work):
-    """Create the outlier clones at N1 + rank (parent order, then the parent's membership order)."""
-    p = wp.tid()
-    n_live = t.active[PARTICLES] + w.counters[CLONES]
-    if p >= n_live or w.particle_value[p] == 0 or w.counters[OUTLIERS] == 0:
-        return
-    rt = root_of(p, t, w)
-    clone = n_live + w.particle_scan[p]
-    for j in range(t.particle_offsets[rt], t.particle_offsets[rt + 1]):
-        k = t.particle_members[j]
-        if t.member_particle[k] == p and w.member_outlier[k] != 0:
-            copy_particle(t, r, p, t, r, clone)
-            w.root[clone] = rt
-            t.member_particle[k] = clone
-            clone += 1
-
-
-@wp.kernel
 def cull_check(t: Members, w: Work, min_size: int, min_mass: float):
     """Culling (§9.6), per cluster (after the splits): a half made by this step's splits with
     fewer than `min_size` members, a rank < 2 rest shape or a mass <= `min_mass` [kg] (only a
     split changes a cluster's members, so the other clusters are as they were accepted; a
     runtime change of the minimum size applies to the halves made from then on).
-    `cluster_flag` = 1 for a cluster that stays, `cluster_value` its member count."""
+    `cluster_flag` = 1 for a cluster that stays, `cluster_value` its member count; `performed`
+    = 1 for a cluster split this step (the live clusters before the change; scanned into
+    `event_rank`)."""
     c = wp.tid()
-    n_clusters = t.active[CLUSTERS] + w.counters[CHOSEN] * w.counters[GO]
+    if c >= t.active[CLUSTERS] + w.counters[CHOSEN]:  # (the rows the scans of the flags cover)
+        return
     w.cluster_flag[c] = 0
     w.cluster_value[c] = 0
-    if c >= n_clusters:
+    if c < t.active[CLUSTERS]:
+        w.performed[c] = 0
+        if w.partner[c] >= 0 and w.parent[c] == c:
+            w.performed[c] = 1
+    if c >= t.active[CLUSTERS] + w.counters[CHOSEN] * w.counters[GO]:
         return
     count = t.cluster_offsets[c + 1] - t.cluster_offsets[c]
     if w.touched[c] != 0 and (w.new_count[c] < min_size or w.new_rank[c] < 2 or w.new_mass[c] <= min_mass):
@@ -863,18 +896,14 @@ def cull_check(t: Members, w: Work, min_size: int, min_mass: float):
         w.cluster_value[c] = w.new_count[c] if w.touched[c] != 0 else count
 
 
-@wp.kernel
-def particle_keep(t: Members, w: Work):
-    """Per particle (after all clones): stays if one of its clusters stays; `particle_flag`,
-    its surviving membership count in `particle_value`, the factor re-normalising those
-    memberships' effective masses to the particle's mass in `particle_scale`."""
-    p = wp.tid()
-    n_live = t.active[PARTICLES] + w.counters[CLONES] + w.counters[OUTLIERS]
+@wp.func
+def keep_particle(t: Members, w: Work, p: int, rt: int):
+    """Whether particle p (memberships listed in the CSR row of rt) stays: one of its clusters
+    stays (`particle_flag`); its surviving membership count (`particle_value`) and the factor
+    re-normalising those memberships' effective masses to its mass (`particle_scale`)."""
+    w.particle_fast[p] = 0
     w.particle_flag[p] = 0
     w.particle_value[p] = 0
-    if p >= n_live:
-        return
-    rt = root_of(p, t, w)
     total = float(0.0)
     kept = float(0.0)
     n_kept = int(0)
@@ -894,16 +923,66 @@ def particle_keep(t: Members, w: Work):
         wp.atomic_add(w.counters, REMOVED, 1)
 
 
+@wp.kernel
+def particle_keep(t: Members, r: Rows, w: Work):
+    """Per particle before the outlier clones (after culling): its outlier clones, counted by
+    `outlier_mark`, at N1 + rank (parent order, then the parent's membership order; one
+    membership each), then whether it and each of its clones stays (`keep_particle`, once
+    every membership of the particle is in place). A particle the change left alone (no
+    member of a split cluster, whose halves are the only clusters culling drops, no clone,
+    no outlier clone) keeps all its memberships: it stays with the mass it has (a factor of
+    exactly 1, the sum over its memberships divided by itself), `particle_fast` = 1 (a
+    particle in no cluster, only at upload, goes)."""
+    p = wp.tid()
+    n_live = t.active[PARTICLES] + w.counters[CLONES]
+    if p >= n_live:
+        return
+    n_out = w.outlier_count[p]
+    if n_out != 0:
+        w.outlier_count[p] = 0
+    outliers = n_out != 0 and w.counters[OUTLIERS] != 0
+    if p < t.active[PARTICLES]:
+        split = w.split_member[p]
+        if split != 0:
+            w.split_member[p] = 0
+        elif not outliers:
+            n = t.particle_offsets[p + 1] - t.particle_offsets[p]
+            w.particle_value[p] = n
+            if n > 0:
+                w.particle_flag[p] = 1
+                w.particle_scale[p] = 1.0
+                w.particle_fast[p] = 1
+            else:
+                w.particle_flag[p] = 0
+                w.particle_fast[p] = 0
+                wp.atomic_add(w.counters, REMOVED, 1)
+            return
+    rt = root_of(p, t, w)
+    if outliers:
+        clone = n_live + w.particle_scan[p]
+        for j in range(t.particle_offsets[rt], t.particle_offsets[rt + 1]):
+            k = t.particle_members[j]
+            if t.member_particle[k] == p and w.member_outlier[k] != 0 and k != w.outlier_keep[p]:
+                copy_particle(t, r, p, t, r, clone)
+                w.root[clone] = rt
+                t.member_particle[k] = clone
+                keep_particle(t, w, clone, rt)
+                clone += 1
+    keep_particle(t, w, p, rt)
+
+
 # -- 4. compaction ------------------------------------------------------------------------------
 @wp.kernel
 def scatter_members(t: Members, w: Work, st: Members):
     """Each surviving membership to its place in the compacted cluster CSR (clusters in order,
-    members in their old order within a cluster) in the staged arrays `st`; `member_target` =
-    that place."""
+    members in their old order within a cluster, a split half's in `member_rank` order) in the
+    staged arrays `st`, with its compacted particle, cluster, re-normalised effective mass and
+    rest offset; `member_target` = that place (-1: culled). A cluster whose effective masses
+    change is marked in `cluster_dirty` (after `scatter_clusters`)."""
     k = wp.tid()
-    w.member_target[k] = -1
     if k >= t.active[MEMBERS]:
         return
+    w.member_target[k] = -1
     d = t.member_cluster[k]
     if w.cluster_flag[d] == 0:
         return
@@ -913,16 +992,23 @@ def scatter_members(t: Members, w: Work, st: Members):
         rank = w.member_rank[k]
     pos = w.cluster_scan2[d] + rank
     p = t.member_particle[k]
+    scale = w.particle_scale[p]
     st.member_particle[pos] = w.particle_scan[p]
     st.member_cluster[pos] = nd
-    st.member_mass[pos] = t.member_mass[k] * w.particle_scale[p]
+    st.member_mass[pos] = t.member_mass[k] * scale
+    st.member_rest_offset[pos] = t.member_rest_offset[k]
+    if scale != 1.0:  # (the cluster's rest data change with its effective masses)
+        w.cluster_dirty[nd] = 1
     w.member_target[k] = pos
 
 
 @wp.kernel
 def gather_particles(t: Members, r: Rows, w: Work, st: Members, sr: Rows):
     """Each surviving particle to its compacted row of the staged arrays: its state and rest
-    rows, its memberships in ascending cluster order (particle CSR) and its mass as their sum."""
+    rows (only where the row moves: the compaction keeps the rows before the first removed
+    particle where they are, `commit_particles`), its memberships' places in ascending cluster
+    order (particle CSR) and its mass as the sum of their effective masses. A particle the
+    change left alone (`particle_fast`) keeps its memberships and their order."""
     p = wp.tid()
     n_live = t.active[PARTICLES] + w.counters[CLONES] + w.counters[OUTLIERS]
     if p >= n_live or w.particle_flag[p] == 0:
@@ -932,7 +1018,17 @@ def gather_particles(t: Members, r: Rows, w: Work, st: Members, sr: Rows):
     st.particle_offsets[i] = start
     if i == w.counters[KEPT_PARTICLES] - 1:
         st.particle_offsets[i + 1] = start + w.particle_value[p]
-    copy_particle(t, r, p, st, sr, i)
+    if i != p:
+        copy_particle(t, r, p, st, sr, i)
+    mass = float(0.0)
+    if w.particle_fast[p] != 0:
+        first = t.particle_offsets[p]
+        for j in range(first, t.particle_offsets[p + 1]):
+            pos = w.member_target[t.particle_members[j]]
+            st.particle_members[start + j - first] = pos
+            mass += st.member_mass[pos]
+        st.particle_mass[i] = mass
+        return
     rt = root_of(p, t, w)
     n = int(0)
     for j in range(t.particle_offsets[rt], t.particle_offsets[rt + 1]):
@@ -947,7 +1043,6 @@ def gather_particles(t: Members, r: Rows, w: Work, st: Members, sr: Rows):
                 h -= 1
             st.particle_members[h] = pos
             n += 1
-    mass = float(0.0)
     for h in range(start, start + n):
         mass += st.member_mass[st.particle_members[h]]
     st.particle_mass[i] = mass
@@ -955,16 +1050,22 @@ def gather_particles(t: Members, r: Rows, w: Work, st: Members, sr: Rows):
 
 @wp.kernel
 def scatter_clusters(t: Members, r: Rows, w: Work, st: Members, sr: Rows):
-    """Each surviving cluster's rows to its compacted index (its sibling's index too: -1 when
-    culled), and the compacted CSR offsets."""
+    """Each surviving cluster's rows and rest data to its compacted index (its sibling's index
+    too: -1 when culled), and the compacted CSR offsets; `cluster_dirty` (compacted index) = 1
+    for a split half and a cluster not derived on the device yet (before `gather_particles`,
+    which adds the clusters whose effective masses change)."""
     c = wp.tid()
-    if w.cluster_flag[c] == 0:
+    if c >= t.active[CLUSTERS] + w.counters[CHOSEN] or w.cluster_flag[c] == 0:
         return
     nc = w.cluster_scan[c]
     st.cluster_offsets[nc] = w.cluster_scan2[c]
     if nc == w.counters[KEPT_CLUSTERS] - 1:
         st.cluster_offsets[nc + 1] = w.counters[KEPT_MEMBERS]
     copy_cluster(t, r, c, st, sr, nc)
+    copy_rest_data(t, c, st, nc)
+    w.cluster_dirty[nc] = 0
+    if w.touched[c] != 0 or t.cluster_derived[c] == 0:
+        w.cluster_dirty[nc] = 1
     s = r.sibling[c]
     sr.sibling[nc] = -1
     if s >= 0:
@@ -973,20 +1074,9 @@ def scatter_clusters(t: Members, r: Rows, w: Work, st: Members, sr: Rows):
 
 
 @wp.kernel
-def commit_members(t: Members, st: Members, w: Work):
-    """The staged memberships back into the live arrays."""
-    k = wp.tid()
-    if k >= w.counters[KEPT_MEMBERS]:
-        return
-    t.member_particle[k] = st.member_particle[k]
-    t.member_cluster[k] = st.member_cluster[k]
-    t.member_mass[k] = st.member_mass[k]
-    t.particle_members[k] = st.particle_members[k]
-
-
-@wp.kernel
 def commit_particles(t: Members, r: Rows, st: Members, sr: Rows, w: Work):
-    """The staged particle rows and particle CSR offsets back into the live arrays."""
+    """The staged particle rows and particle CSR offsets back into the live arrays (the state
+    and rest rows only where they moved: row i stays where particle i is kept at i)."""
     i = wp.tid()
     n = w.counters[KEPT_PARTICLES]
     if i > n:
@@ -994,7 +1084,8 @@ def commit_particles(t: Members, r: Rows, st: Members, sr: Rows, w: Work):
     t.particle_offsets[i] = st.particle_offsets[i] if i > 0 else 0
     if i < n:
         t.particle_mass[i] = st.particle_mass[i]
-        copy_particle(st, sr, i, t, r, i)
+        if w.particle_flag[i] == 0 or w.particle_scan[i] != i:
+            copy_particle(st, sr, i, t, r, i)
 
 
 @wp.kernel
@@ -1007,6 +1098,7 @@ def commit_clusters(t: Members, r: Rows, st: Members, sr: Rows, w: Work):
     t.cluster_offsets[c] = st.cluster_offsets[c] if c > 0 else 0
     if c < n:
         copy_cluster(st, sr, c, t, r, c)
+        copy_rest_data(st, c, t, c)
 
 
 @wp.kernel
@@ -1021,26 +1113,41 @@ def commit_counts(t: Members, w: Work):
 
 
 @wp.kernel
-def rederive_clusters(t: Members):
-    """Rest data of every live cluster from its (compacted) memberships (ALGORITHM.md §5, 2016:
-    q_ic = r_i - rbar_c): the effective shares mu/m, mass M (float32 and the float64 sum of the
-    stored float32 mu), rest offsets, sum mu q, width h_c = max |q|, A_qq's pseudo-inverse and
-    rank. One block per cluster (capacity)."""
+def rederive_clusters(t: Members, st: Members, w: Work):
+    """The staged memberships of every live cluster (after `commit_clusters` and
+    `commit_counts`) back into the live arrays (and the same range of the particle CSR: the
+    clusters' ranges cover it once) with their effective shares mu/m, then the rest data of a
+    cluster marked in `cluster_dirty` from them (ALGORITHM.md §5, 2016: q_ic = r_i - rbar_c):
+    mass M (float32 and the float64 sum of the stored float32 mu), rest offsets, sum mu q,
+    width h_c = max |q|, A_qq's pseudo-inverse and rank. Another cluster's are those computed
+    here before from the same memberships (`TopologyArrays.cluster_derived`): its rest offsets
+    come back from the staged arrays, the rest from `commit_clusters`. One block per live
+    cluster."""
     c, lane = wp.tid()
     if c >= t.active[CLUSTERS]:
         return
     start = t.cluster_offsets[c]
     end = t.cluster_offsets[c + 1]
+    dirty = w.cluster_dirty[c]
     mass = wp.float64(0.0)
     sr = wp.vec3d(0.0)
     m = start + lane
     while m < end:
+        t.member_particle[m] = st.member_particle[m]
+        t.member_cluster[m] = st.member_cluster[m]
+        t.member_mass[m] = st.member_mass[m]
+        t.particle_members[m] = st.particle_members[m]
         p = t.member_particle[m]
         mu = t.member_mass[m]
         t.member_share[m] = mu / t.particle_mass[p]
-        mass += wp.float64(mu)
-        sr += wp.float64(mu) * wp.vec3d(t.rest_positions[p])
+        if dirty != 0:
+            mass += wp.float64(mu)
+            sr += wp.float64(mu) * wp.vec3d(t.rest_positions[p])
+        else:
+            t.member_rest_offset[m] = st.member_rest_offset[m]
         m += wp.block_dim()
+    if dirty == 0:
+        return
     mass = block_sum(mass)
     sr = block_sum(sr)
     rbar = sr / mass
@@ -1068,24 +1175,16 @@ def rederive_clusters(t: Members):
         t.cluster_aqq_inv[c] = wp.mat33(inv)
         t.cluster_width[c] = width
         t.cluster_rank[c] = rank
+        t.cluster_derived[c] = 1
 
 
 @wp.kernel
-def performed_flags(t: Members, w: Work):
-    """1 for a cluster split this step (before compaction, capacity; scanned into `event_rank`)."""
-    c = wp.tid()
-    w.performed[c] = 0
-    if w.partner[c] >= 0 and w.parent[c] == c:
-        w.performed[c] = 1
-
-
-@wp.kernel
-def write_events(w: Work, sim_time: wp.array(dtype=float), events: wp.array(dtype=Event)):
+def write_events(t: Members, w: Work, sim_time: wp.array(dtype=float), events: wp.array(dtype=Event)):
     """One event per split of this step into the ring (`EVENT_HEAD` + its rank in cluster
     order, `event_rank`), with the halves' compacted indices (-1 for a culled half); reads
     the cull flags and compacted indices (`cluster_flag`, `cluster_scan`)."""
     c = wp.tid()
-    if w.partner[c] < 0 or w.parent[c] != c:
+    if c >= t.active[CLUSTERS] or w.partner[c] < 0 or w.parent[c] != c:
         return
     slot = (w.counters[EVENT_HEAD] + w.event_rank[c]) % events.shape[0]
     half = w.partner[c]

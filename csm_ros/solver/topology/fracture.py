@@ -84,8 +84,10 @@ class FractureStage:
                                ("touched", int, C), ("new_count", int, C), ("new_mass", real, C),
                                ("new_rank", int, C), ("cluster_flag", int, C), ("cluster_value", int, C),
                                ("cluster_scan", int, C), ("cluster_scan2", int, C), ("event_location", vec3, C),
-                               ("event_normal", vec3, C), ("plane_normal", vec3, C), ("event_stretch", real, C), ("event_rank", int, C), ("performed", int, C),
-                               ("best", int, N), ("root", int, N), ("particle_flag", int, N),
+                               ("event_normal", vec3, C), ("plane_normal", vec3, C), ("event_stretch", real, C), ("event_rank", int, C), ("performed", int, C), ("cluster_dirty", int, C),
+                               ("best", int, N), ("root", int, N), ("particle_flag", int, N), ("clone_flag", int, N),
+                               ("split_member", int, N), ("particle_fast", int, N),
+                               ("outlier_count", int, N), ("outlier_keep", int, N),
                                ("particle_value", int, N), ("particle_scan", int, N), ("particle_scan2", int, N),
                                ("particle_scale", real, N), ("member_rank", int, K), ("member_flag", int, K), ("member_outlier", int, K),
                                ("member_target", int, K)):
@@ -94,8 +96,10 @@ class FractureStage:
         # the compacted arrays (only the fields the compaction writes are buffer-sized)
         st, sr = tk.Members(), tk.Rows()
         sizes = {"member_particle": K, "member_cluster": K, "member_mass": K, "particle_members": K,
-                 "particle_offsets": N + 1, "particle_mass": N, "rest_positions": N, "particle_radius": N,
-                 "particle_body": N, "cluster_offsets": C + 1, "cluster_body": C}
+                 "member_rest_offset": K, "particle_offsets": N + 1, "particle_mass": N, "rest_positions": N,
+                 "particle_radius": N, "particle_body": N, "cluster_offsets": C + 1, "cluster_body": C,
+                 "cluster_mass": C, "cluster_mass64": C, "cluster_mq": C, "cluster_aqq_inv": C, "cluster_width": C,
+                 "cluster_rank": C, "cluster_derived": C}
         for name, var in tk.Members.vars.items():
             setattr(st, name, wp.zeros(sizes.get(name, 0), dtype=var.type.dtype, device=d))
         for name, var in tk.Rows.vars.items():
@@ -147,7 +151,7 @@ class FractureStage:
             run_if(self.counters[tk.CANDIDATES:tk.CANDIDATES + 1],
                    lambda: self._split(solver, state, params, t, r, w, threshold, x, reference))
             run_if(self.counters[tk.OUTLIER_HINT:tk.OUTLIER_HINT + 1],
-                   lambda: host_threads.launch(tk.outlier_mark, dim=N, device=d, inputs=[t, w]), graph_node=False)
+                   lambda: launch_per_cluster(tk.outlier_mark, C, device=d, inputs=[t, w], outputs=[]), graph_node=False)
             run_if(self.counters[tk.CHANGED:tk.CHANGED + 1], lambda: self._rebuild(state, params, t, r, w))
 
         round_()
@@ -169,26 +173,27 @@ class FractureStage:
 
         def round_():
             wp.launch(_zero_first, dim=1, device=d, inputs=[self.counters, tk.UNDECIDED])
-            host_threads.launch(tk.select_best, dim=N, device=d, inputs=[t, w, int(reference)])
+            launch_per_cluster(tk.select_best, C, device=d, inputs=[t, w, int(reference)], outputs=[])
             launch_per_cluster(tk.select_decide, C, device=d,
                                inputs=[t, w, self.counters[tk.UNDECIDED:], int(reference)], outputs=[])
         host_threads.capture_while(self.counters[tk.UNDECIDED:tk.UNDECIDED + 1], round_)
-        wp.launch(tk.chosen_flags, dim=C, device=d, inputs=[t, w])
-        self.scanner.exclusive_scan(w.cluster_flag, w.cluster_scan, self.counters, tk.CHOSEN)
+        # (the passes cover the live rows, the scans stop at their counts: `_live_rows`)
+        clusters, particles = self._live_rows(tk.LIVE_CLUSTERS), self._live_rows(tk.LIVE_PARTICLES)
+        host_threads.launch(tk.chosen_flags, dim=C, device=d, inputs=[t, w])
+        self.scanner.exclusive_scan(w.cluster_flag, w.cluster_scan, self.counters, tk.CHOSEN, live=clusters)
         if reference:  # the halves in the reference's order of processing
             host_threads.launch(tk.chosen_order, dim=C, device=d, inputs=[t, w])
-        self.scanner.exclusive_scan(w.cluster_value, w.cluster_scan2, self.counters, tk.CLONE_BOUND)
+        self.scanner.exclusive_scan(w.cluster_value, w.cluster_scan2, self.counters, tk.CLONE_BOUND, live=clusters)
         wp.launch(tk.split_fits, dim=1, device=d, inputs=[t, w, N, C])
         if reference:
-            wp.launch(tk.defer_rejected, dim=C, device=d, inputs=[t, r, w])
+            host_threads.launch(tk.defer_rejected, dim=C, device=d, inputs=[t, r, w])
         launch_per_cluster(tk.split_clusters, C, device=d,
                            inputs=[t, r, w, x, solver.cluster_stretch, solver.cluster_stretch_dir,
                                    solver.device_params.step, solver.device_params.materials, threshold],
                            outputs=[])
-        wp.launch(tk.hole_clusters, dim=C, device=d, inputs=[t, w])
-        host_threads.launch(tk.clone_count, dim=N, device=d, inputs=[t, x, w])
-        self.scanner.exclusive_scan(w.particle_flag, w.particle_scan, self.counters, tk.CLONES)
-        host_threads.launch(tk.clone_apply, dim=N, device=d, inputs=[t, r, w])
+        launch_per_cluster(tk.clone_count, C, device=d, inputs=[t, x, w], outputs=[])
+        self.scanner.exclusive_scan(w.clone_flag, w.particle_scan, self.counters, tk.CLONES, live=particles)
+        launch_per_cluster(tk.clone_apply, C, device=d, inputs=[t, r, w], outputs=[])
 
     def _rebuild(self, state, params, t, r, w) -> None:
         m, d, tk, pk = self.model, self.model.device, self.tk, self.pk
@@ -199,45 +204,59 @@ class FractureStage:
                   inputs=[t, w, int(params.fracture_min_cluster_size),
                           float(RELATIVE_MIN_CLUSTER_MASS * m.total_mass)])
         # outlier clones (marked by outlier_mark in a step whose outlier test found any)
-        self.scanner.exclusive_scan(w.particle_value, w.particle_scan, self.counters, tk.OUTLIERS)
+        # (the live rows before the change, the split halves, the clones: `_live_rows`; the
+        # outlier counts only where `outlier_mark` found any)
+        clusters = self._live_rows(tk.LIVE_CLUSTERS)
+        halves = self._live_rows(tk.LIVE_CLUSTERS, tk.CHOSEN)
+        particles = self._live_rows(tk.LIVE_PARTICLES, tk.CLONES, tk.OUTLIERS)
+        self.scanner.exclusive_scan(w.outlier_count, w.particle_scan, self.counters, tk.OUTLIERS,
+                                    live=self._live_rows(tk.OUTLIER_ROWS))
         wp.launch(tk.outlier_fits, dim=1, device=d, inputs=[t, w, N])
-        host_threads.launch(tk.outlier_apply, dim=N, device=d, inputs=[t, r, w])
         # which clusters and particles stay, and where they go
-        wp.launch(tk.performed_flags, dim=C, device=d, inputs=[t, w])
-        self.scanner.exclusive_scan(w.performed, w.event_rank, self.scan_total, 0)
-        self.scanner.exclusive_scan(w.cluster_flag, w.cluster_scan, self.counters, tk.KEPT_CLUSTERS)
-        self.scanner.exclusive_scan(w.cluster_value, w.cluster_scan2, self.counters, tk.KEPT_MEMBERS)
-        host_threads.launch(tk.particle_keep, dim=N, device=d, inputs=[t, w])
-        self.scanner.exclusive_scan(w.particle_flag, w.particle_scan, self.counters, tk.KEPT_PARTICLES)
-        self.scanner.exclusive_scan(w.particle_value, w.particle_scan2, self.scan_total, 1)
+        self.scanner.exclusive_scan(w.performed, w.event_rank, self.scan_total, 0, live=clusters)
+        self.scanner.exclusive_scan(w.cluster_flag, w.cluster_scan, self.counters, tk.KEPT_CLUSTERS, live=halves)
+        self.scanner.exclusive_scan(w.cluster_value, w.cluster_scan2, self.counters, tk.KEPT_MEMBERS, live=halves)
+        # outlier clones and which particles stay (after the culling's flags)
+        host_threads.launch(tk.particle_keep, dim=N, device=d, inputs=[t, r, w])
+        self.scanner.exclusive_scan(w.particle_flag, w.particle_scan, self.counters, tk.KEPT_PARTICLES, live=particles)
+        self.scanner.exclusive_scan(w.particle_value, w.particle_scan2, self.scan_total, 1, live=particles)
         # compaction into the staged arrays, then back
+        host_threads.launch(tk.scatter_clusters, dim=C, device=d, inputs=[t, r, w, st, sr])
         host_threads.launch(tk.scatter_members, dim=K, device=d, inputs=[t, w, st])
         host_threads.launch(tk.gather_particles, dim=N, device=d, inputs=[t, r, w, st, sr])
-        host_threads.launch(tk.scatter_clusters, dim=C, device=d, inputs=[t, r, w, st, sr])
-        wp.launch(tk.write_events, dim=C, device=d, inputs=[w, state.sim_time, self.events])
+        host_threads.launch(tk.write_events, dim=C, device=d, inputs=[t, w, state.sim_time, self.events])
         wp.launch(tk.advance_event_head, dim=1, device=d, inputs=[w])
-        host_threads.launch(tk.commit_members, dim=K, device=d, inputs=[t, st, w])
         host_threads.launch(tk.commit_particles, dim=N + 1, device=d, inputs=[t, r, st, sr, w])
         host_threads.launch(tk.commit_clusters, dim=C + 1, device=d, inputs=[t, r, st, sr, w])
         wp.launch(tk.commit_counts, dim=1, device=d, inputs=[t, w])
-        launch_per_cluster(tk.rederive_clusters, C, device=d, inputs=[t], outputs=[])
-        # fragments
-        wp.launch(pk.link_init, dim=C, device=d, inputs=[t, g, w])
+        launch_per_cluster(tk.rederive_clusters, C, device=d, inputs=[t, st, w], outputs=[])
+        # fragments (over the new live rows: `commit_counts` wrote them into the counters too)
+        host_threads.launch(pk.link_init, dim=C, device=d, inputs=[t, r, g, w])
 
         def link_round():
             wp.launch(pk.link_round_start, dim=1, device=d, inputs=[w])
-            wp.launch(pk.link_hook, dim=N, device=d, inputs=[t, g, w])
-            wp.launch(pk.link_compress, dim=C, device=d, inputs=[t, g])
+            host_threads.launch(pk.link_hook, dim=N, device=d, inputs=[t, g, w])
+            host_threads.launch(pk.link_compress, dim=C, device=d, inputs=[t, g])
         with host_threads.serial():  # (a device-side loop: on one host thread)
             wp.capture_while(self.counters[tk.LINKING:tk.LINKING + 1], link_round)
-        wp.launch(pk.piece_sizes, dim=N, device=d, inputs=[t, g])
-        wp.launch(pk.piece_claims, dim=C, device=d, inputs=[t, r, g])
-        wp.launch(pk.piece_winners, dim=C, device=d, inputs=[t, r, g])
-        wp.launch(pk.piece_fresh, dim=C, device=d, inputs=[t, r, g, w])
-        self.scanner.exclusive_scan(g.fresh, g.fresh_rank, self.scan_total, 2)
-        wp.launch(pk.piece_ids, dim=C, device=d, inputs=[t, r, g, w, state.piece_fragment])
-        wp.launch(pk.piece_commit, dim=C, device=d, inputs=[t, r, g, w, self.scan_total, 2, state.piece_fragment])
+        host_threads.launch(pk.piece_sizes, dim=N, device=d, inputs=[t, g])
+        host_threads.launch(pk.piece_claims, dim=C, device=d, inputs=[t, r, g])
+        host_threads.launch(pk.piece_winners, dim=C, device=d, inputs=[t, r, g])
+        host_threads.launch(pk.piece_fresh, dim=C, device=d, inputs=[t, r, g, w])
+        self.scanner.exclusive_scan(g.fresh, g.fresh_rank, self.scan_total, 2, live=self._live_rows(tk.LIVE_CLUSTERS))
+        host_threads.launch(pk.piece_ids, dim=C, device=d, inputs=[t, r, g, w, state.piece_fragment])
+        host_threads.launch(pk.piece_commit, dim=C, device=d,
+                            inputs=[t, r, g, w, self.scan_total, 2, state.piece_fragment])
         host_threads.launch(pk.particle_fragments, dim=N, device=d, inputs=[t, r, g])
+
+    def _live_rows(self, *slots: int) -> tuple:
+        """A scan's live bound (`Scanner.exclusive_scan`): the sum of these counter slots, read on
+        the device when the scan runs. The counters' live counts equal ``active`` from
+        `fracture_begin` to `commit_counts` (which updates both); CHOSEN: the split halves,
+        appended after the live clusters; CLONES, OUTLIERS: the clones, after the live particles.
+        The passes whose flags a scan sums cover the same rows and leave the rows past them as
+        they were."""
+        return self.counters, slots
 
     # -- the host part (after the step) --------------------------------------------------------
     def step_submitted(self, state) -> None:
