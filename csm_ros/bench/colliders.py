@@ -86,15 +86,15 @@ def run_colliders(scene_name: str, device: str, *, count: int, steps: int, warmu
                                       50))["median_ms"]
     profiled = profile_stages(with_colliders, 20)
     if wp.get_device(with_colliders.device).is_cuda:
-        kernel_ms, device_step_ms = device_share(with_colliders, step_with_poses, 10)
+        kernel_ms, device_step_ms, activities = device_share(with_colliders, step_with_poses, 10)
         kernel_source = "device time of the collider kernels (CUDA activity timing)"
     else:
-        kernel_ms, device_step_ms = profiled["stage_median_ms"].get("colliders", 0.0), None
+        kernel_ms, device_step_ms, activities = profiled["stage_median_ms"].get("colliders", 0.0), None, {}
         kernel_source = "the colliders stage, profiled"
     own_ms = kernel_ms + prepare_ms
     return {
         "colliders_stage_ms": kernel_ms, "kernel_source": kernel_source, "device_step_ms": device_step_ms,
-        "prepare_ms": prepare_ms, "intake_ms": intake_ms, "own_ms": own_ms,
+        "prepare_ms": prepare_ms, "intake_ms": intake_ms, "own_ms": own_ms, "activities": activities,
         "own_percent_of_step": 100.0 * own_ms / ms, "profiled": profiled,
         "scene": scene.name, "device": plain.device, "particles": plain.particle_count,
         "clusters": plain.cluster_count, "colliders": count,
@@ -111,9 +111,10 @@ def run_colliders(scene_name: str, device: str, *, count: int, steps: int, warmu
 COLLIDER_KERNELS = ("collider_motion", "collider_contacts", "count_held", "write_wrench_rows", "grasp_toughness")
 
 
-def device_share(sim, step, steps: int) -> tuple[float, float]:
-    """(device time [ms] of the collider kernels per step, device time of everything per step)
-    over `steps` eager steps of `step` on a CUDA device (the kernels a replayed graph runs)."""
+def device_share(sim, step, steps: int) -> tuple[float, float, dict]:
+    """(device time [ms] of the collider kernels per step, device time of everything per step,
+    {activity: ms per step} of the ten costliest) over `steps` eager steps of `step` on a CUDA
+    device (the kernels a replayed graph runs)."""
     use_graph = sim.solver.use_graph
     sim.solver.use_graph = False
     try:
@@ -128,7 +129,11 @@ def device_share(sim, step, steps: int) -> tuple[float, float]:
     # (kernel activities are named "forward kernel <name>_<hash>")
     own = sum(r.elapsed for r in results
               if r.name.startswith("forward kernel ") and r.name[15:].rsplit("_", 1)[0] in COLLIDER_KERNELS)
-    return own / steps, sum(r.elapsed for r in results) / steps
+    by_name: dict[str, float] = {}
+    for r in results:
+        by_name[r.name] = by_name.get(r.name, 0.0) + r.elapsed / steps
+    top = dict(sorted(by_name.items(), key=lambda kv: -kv[1])[:10])
+    return own / steps, sum(r.elapsed for r in results) / steps, top
 
 
 def add_arguments(p) -> None:
@@ -158,6 +163,10 @@ def main(args) -> int:
           + (f" of {r['device_step_ms']:.3f} ms device time per step" if r["device_step_ms"] else "")
           + f"; the sample upload {r['prepare_ms']:.3f} ms on the simulation thread)")
     print(f"  taking {r['colliders']} pose samples (the executor thread): {r['intake_ms']:.3f} ms")
+    if r["activities"]:
+        print("  costliest device activities of an eager step with colliders (ms per step):")
+        for name, ms in r["activities"].items():
+            print(f"    {ms:8.4f}  {name}")
     if args.json:
         with open(args.json, "w", encoding="utf-8") as f:
             json.dump(r, f, indent=2)
