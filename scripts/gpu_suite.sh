@@ -4,7 +4,8 @@
 # `source .gpuw/2/unpack.sh` (scripts/gpu_stage.sh). Results go to ${RESULTS:-gpu_out}/; when
 # $OUT is set, they are also packed into $OUT/gpu_results.tgz after every stage, so a run cut
 # short still returns what it finished. Stages run most important first, each under a timeout.
-# Usage: scripts/gpu_suite.sh [tests|final|cores|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
+# Usage: scripts/gpu_suite.sh [tests|verify|final|cores|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
+#   verify: after merges, the CUDA cases of the latest changes and the colliders' activities.
 #   final: after `tests`, one call: 16 colliders, the fracture scenes and the bar synchronised and
 #   free-running, the node for 60 s. cores: the host threads (`scripts/thread_probe.py` at 1,
 #   2, 4, 8 and 16) and every bundled scene on 1 and 4 threads.
@@ -142,6 +143,21 @@ if [[ "$what" == final ]]; then
   stage "node, broken heart at real time for 60 s (issue 21, the stream)"
   bench node_broken_heart_cuda_60s 100 node --scene broken_heart --device cuda:0 --seconds 60
 fi
+if [[ "$what" == verify ]]; then
+  # after merges, one short call: the CUDA cases of the code changed since the last `tests`,
+  # then the colliders' device activities
+  stage "CUDA tests of the latest changes"
+  xd=""; $py -c "import xdist" 2>/dev/null && xd="-n 6"
+  files=""
+  for f in test/test_reference_collision.py test/test_fracture_device.py test/test_scan.py \
+      test/test_strain_limit_kernels.py test/test_strain_limit_sparse.py test/test_launch_count.py test/test_fracture.py \
+      test/test_growth_ahead.py test/test_contacts.py; do [ -f "$f" ] && files="$files $f"; done
+  timeout ${TESTS_LIMIT:-200} $py -m pytest -q -p no:cacheprovider $xd -k cuda -rfE $files \
+    2>&1 | grep -v '^Module' | tail -25 | tee "$res/pytest_verify_cuda.txt"
+  save
+  stage "16 colliders (issue 22), with the device activities"
+  bench colliders_cuda 60 colliders --device cuda:0 --count 16 --steps 200
+fi
 if [[ "$what" == cores ]]; then
   # the host's CPU cores (issue 21): scaling to 16 threads, and every bundled scene on 4
   stage "host threads of this CPU (captures, then steps)"
@@ -154,7 +170,8 @@ fi
 if [[ "$what" == tests || "$what" == all ]]; then
   stage "CUDA tests (the GPU code of the latest work first; -v streamed, so a timeout keeps what ran)"
   xd=""; $py -c "import xdist" 2>/dev/null && xd="-n 6"
-  timeout ${TESTS_LIMIT:-330} $py -m pytest -v -p no:cacheprovider $xd -k cuda -rfE test/test_strain_limit_kernels.py \
+  timeout ${TESTS_LIMIT:-330} $py -m pytest -v -p no:cacheprovider $xd -k cuda -rfE test/test_reference_collision.py \
+    test/test_strain_limit_kernels.py \
     test/test_colliders.py test/test_solver_graph.py test/test_contacts.py test/test_particle_grid.py test/test_scan.py \
     test/test_fragments.py test/test_contact_conservation.py test/test_reference_conformance.py test/test_substep_stages.py \
     test/test_launch_count.py \
