@@ -48,8 +48,8 @@ def test_capacity_grows_before_a_split_needs_it(device):
     for s in steps:  # every step ran within its capacities, with room to spare but at growth
         assert all(n <= cap for n, cap in zip(s["live"], sim.model.capacities))
     for i, s in enumerate(steps[:-1]):
-        if s["grew"] and s["launch"] == "graph":  # grown after its launch: the next step captures
-            assert steps[i + 1]["launch"] == "capture", i
+        if s["grew"]:  # grown before its launch: the step captured the new graph
+            assert s["launch"] == "capture", i
     captures = [i for i, s in enumerate(steps) if s["launch"] == "capture"]
     assert len(captures) <= sim.solver.fracture.grown + 1  # the first, then one per growth
     assert "eager" not in {s["launch"] for s in steps[2:]}  # (no step runs eagerly for a growth)

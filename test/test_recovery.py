@@ -106,7 +106,9 @@ def test_checkpoint_survives_buffer_growth_and_topology_changes(device, monkeypa
     poison_velocity(sim, particle=0)
     rec = step_until_recovery(sim).recovery
     assert rec.restored_step == restored and sim.step_count == restored
-    assert sim.model.capacities == grown  # (restored into the grown buffers)
+    # (restored into the buffers in force: the grown ones, or larger where the failing step
+    # grew them again before its launch)
+    assert all(c >= g for c, g in zip(sim.model.capacities, grown))
     assert (sim.particle_count, sim.cluster_count) == counts[restored]
     assert np.array_equal(sim.positions(), positions[restored])
     assert check_topology(sim.state.topology.host()) == []

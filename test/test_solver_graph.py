@@ -205,7 +205,7 @@ def test_a_graph_that_cannot_launch_falls_back_to_eager_steps(monkeypatch):
 def test_a_fracture_keeps_the_graph_unless_the_buffers_grow():
     """A step that splits clusters replays the same graph as a quiet one (the topology change
     is part of it, behind device conditionals); only a reallocation (capacity growth, done
-    after a step's launch, ahead of need) makes the next step capture it again."""
+    before a step's launch, ahead of need) makes that step capture it again."""
     sim = pulled_bar("cpu", 0.03, speed=0.5)  # splits from the second step on
     kinds, fractured, grown = [], [], []
     for _ in range(45):
@@ -216,9 +216,9 @@ def test_a_fracture_keeps_the_graph_unless_the_buffers_grow():
         grown.append(sim.model.capacities != caps)
     replayed = [k for k in range(len(kinds)) if fractured[k] and kinds[k] == "graph"]
     assert sum(fractured) >= 3 and len(replayed) >= 2
-    for k in range(1, len(kinds)):  # a capture follows eager steps (a change) or a growth, never a split alone
+    for k in range(1, len(kinds)):  # a capture follows eager steps (a change) or grows, never a split alone
         if kinds[k] == "capture":
-            assert kinds[k - 1] == "eager" or grown[k - 1]
+            assert kinds[k - 1] == "eager" or grown[k]
 
 
 @pytest.mark.parametrize("case", ["collisions", "fracture"])

@@ -9,7 +9,7 @@ the parameters or of the set of planes/projectiles the step runs eagerly and is 
 once `CAPTURE_AFTER_STEPS` steps have passed without one. A topology change (fracture) is part
 of the graph: the kernels launch over the buffer capacities and read the live counts from
 `state.topology.active` (`kernels/active.py`); only a reallocation of the buffers (outside the
-capture, after a step's launch) makes the next step be captured again. The buffers grow
+capture, before a step's launch or in `prepare`) makes the step be captured again. The buffers grow
 ahead of need (`GROW_AT`), by copies on the device that wait for nothing.
 
 The host never waits for a step it has submitted: each step ends with its row of the
@@ -316,6 +316,9 @@ class Solver:
         control = control if control is not None else self._control
         self._control = control
         self._prepare(state)
+        # (growth before the launch, on the rows arrived so far: the step then captures the new
+        # graph; a caller with time between steps has done it in `prepare`, off the step)
+        self._grow_if_due(state)
         p, m, t = self.params, self.model, state.topology
         dt = float(p.solver_dt)
         timings: dict[str, float] = {}
@@ -357,11 +360,7 @@ class Solver:
         self._steps_unchanged += 1
         if self._fracturing():
             self.fracture.step_submitted(state)
-        # growth after the launch, on the rows arrived so far (on the CPU this step's): its
-        # copies follow this step on the device and the next step captures the new graph, so
-        # no step runs eagerly for it
-        self._adopt(self.mirror.poll())
-        self._grow_if_due(state)
+        self._adopt(self.mirror.poll())  # (the rows arrived so far: on the CPU this step's)
         wall_ms = 1e3 * (_time.perf_counter() - t0)
         if self._fracturing():
             report = StepReport(state.step, state.time, wall_ms, stages=self.pipeline.stages, timings=timings,
@@ -412,7 +411,7 @@ class Solver:
             self.attach(state, self._fragment_count)
 
     def _grow_if_due(self, state) -> bool:
-        """Outside the graph (after a step's launch, or between steps): grow the buffers when a
+        """Outside the graph (before a step's launch, or between steps): grow the buffers when a
         live count of the last adopted step passed `GROW_AT` of its capacity or a change did
         not fit (or stop fracture at the cap). Growing waits for nothing: the copies follow the
         steps in flight on the device. The graph is captured again when next due. Returns
