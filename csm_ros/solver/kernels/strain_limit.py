@@ -70,6 +70,12 @@ def limit_factor(length: float, radius: float):
 
 
 @wp.func
+def unchanged(a: wp.vec3, b: wp.vec3):
+    """Whether vectors `a` and `b` are equal in every component (a NaN: not)."""
+    return a[0] == b[0] and a[1] == b[1] and a[2] == b[2]
+
+
+@wp.func
 def particle_limit(
     p: int,
     particle_offsets: wp.array(dtype=int),
@@ -174,6 +180,12 @@ def strain_limit_iteration(
     iteration: int,
     first: int,
     profile: int,
+    # sparse != 0 (the per-iteration form: iteration 0): whether each particle moved in the particle part
+    # before (`strain_limit_finish`; read when first is 0) and, per cluster, whether it bound where it was
+    # last computed (written)
+    sparse: int,
+    moved: wp.array(dtype=int),
+    bound: wp.array(dtype=int),
     # iteration >= 1: the member corrections of iteration - 1, the positions / corrections before its particle part
     member_correction_in: wp.array(dtype=wp.vec3),
     x_in: wp.array(dtype=wp.vec3),
@@ -239,6 +251,18 @@ def strain_limit_iteration(
             m += wp.block_dim()
         # (a reduction: also the barrier after which every lane reads what the others wrote)
         block_max(float(0.0))
+    elif sparse != 0 and first == 0 and bound[c] == 0:
+        # it did not bind where it was last computed and none of its members moved since: it
+        # would compute the same, all zero corrections (they are in member_correction already)
+        stirred = float(0.0)
+        m = start + lane
+        while m < end:
+            if moved[member_particle[m]] != 0:
+                stirred = 1.0
+                break
+            m += wp.block_dim()
+        if block_max(stirred) == 0.0:
+            return
     rigid_part = profile != REFERENCE_2016
     # (the start offsets of this substep: computed when the cluster first binds in it)
     ready = int(0)
@@ -319,6 +343,8 @@ def strain_limit_iteration(
                 start_lever[c] = lever
                 ready = 1
         start_ready[c] = ready
+        if sparse != 0:
+            bound[c] = wp.where(beyond > 0.0, 1, 0)
 
 
 #: Which of the two buffers iteration k's particle part writes: `SL_B` for even k, `SL_A` for
@@ -347,9 +373,11 @@ def strain_limit_finish(
     # buffer SL_B
     x_b: wp.array(dtype=wp.vec3),
     x_correction_b: wp.array(dtype=wp.vec3),
-    # outputs: buffer SL_A
+    sparse: int,
+    # outputs: buffer SL_A; sparse != 0: whether the last particle part moved p (x or x_correction)
     x: wp.array(dtype=wp.vec3),
     x_correction: wp.array(dtype=wp.vec3),
+    moved: wp.array(dtype=int),
 ):
     """The end of strain limiting for particle p: x, x_correction [m] (buffer `SL_A`) become
     the positions and corrections after the last particle part that ran. With ``n =
@@ -367,10 +395,14 @@ def strain_limit_finish(
         if binding[j] != 0 and lead == j:
             lead = j + 1
     if lead == iterations:
+        xo = x_in[p]
+        co = x_correction_in[p]
         xp, xc = particle_limit(p, particle_offsets, particle_members, member_correction, particle_flags,
                                 step[0][RELAXATION], profile, x_in, x_correction_in)
         x[p] = xp
         x_correction[p] = xc
+        if sparse != 0:
+            moved[p] = wp.where(unchanged(xp, xo) and unchanged(xc, co), 0, 1)
     elif lead > 0 and lead % 2 == SL_B:
         x[p] = x_b[p]
         x_correction[p] = x_correction_b[p]

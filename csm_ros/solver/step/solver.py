@@ -262,6 +262,11 @@ class Solver:
         self._limit_spin_map = wp.zeros(C, dtype=mat33, device=d)
         self._limit_start_lever = wp.zeros(C, dtype=vec3, device=d)
         self._limit_start_ready = wp.zeros(C, dtype=int, device=d)
+        # the per-iteration form (CPU): whether the last particle part moved each particle, and
+        # whether each cluster bound where it was last computed (only those and the clusters of
+        # moved particles are computed again)
+        self._limit_moved = wp.zeros(N, dtype=int, device=d)
+        self._limit_bound = wp.zeros(C, dtype=int, device=d)
         self._particle_cluster = wp.zeros(N, dtype=int, device=d)
         self._particle_strain = wp.zeros(N, dtype=real, device=d)
         if not hasattr(self, "_nonfinite"):  # (kept across reallocations: it may already be set)

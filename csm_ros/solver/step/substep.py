@@ -157,28 +157,31 @@ class StrainLimit(Stage):
         width_mat = [t.cluster_width, st.particle_qd, sol.device_params.step, st.cluster_fp, s.plastic,
                      st.particle_flags, t.cluster_body, sol.device_params.materials]
 
-        def iteration(it, counts=binding, first=None):  # (it = 0: the cluster part alone; its *_in arguments are not read)
+        # the per-iteration form's worklist: particles the last particle part moved, clusters that bound
+        moved, bound = sol._limit_moved, sol._limit_bound
+
+        def iteration(it, counts=binding, first=None, sparse=0):  # (it = 0: the cluster part alone; its *_in arguments are not read)
             before = max(it - 1, 0) % 2
             launch_per_cluster(strain_limit.strain_limit_iteration, m.cluster_capacity, device=m.device,
                                inputs=[t.active] + s.cluster_model + [t.particle_offsets, t.particle_members,
                                                                       t.member_share] + width_mat
-                               + [it, int(it == 0 if first is None else first), s.profile, corrections[before]]
-                               + xs[before],
+                               + [it, int(it == 0 if first is None else first), s.profile, sparse, moved, bound,
+                                  corrections[before]] + xs[before],
                                outputs=xs[it % 2] + [corrections[it % 2]] + start + [counts])
 
-        def finish(n=iterations, counts=binding, x_in=None):
+        def finish(n=iterations, counts=binding, x_in=None, sparse=0):
             last = (n - 1) % 2
             host_threads.launch(strain_limit.strain_limit_finish, dim=m.particle_capacity, device=m.device,
                                 inputs=[t.active, t.particle_offsets, t.particle_members, corrections[last], counts, n,
                                         st.particle_flags, sol.device_params.step, s.profile]
-                                + (x_in or xs[last]) + xs[1],
-                                outputs=xs[0])
+                                + (x_in or xs[last]) + xs[1] + [sparse],
+                                outputs=xs[0] + [moved])
 
         if not (self.fused if self.fused is not None else not wp.get_device(m.device).is_cpu):
             def one(k):  # iteration k: its cluster part (counted in binding[k]), then its particle part
                 count = binding[k:k + 1]
-                iteration(0, count, first=k == 0)
-                finish(1, count, xs[0])
+                iteration(0, count, first=k == 0, sparse=1)
+                finish(1, count, xs[0], sparse=1)
             one(0)
             for k in range(1, iterations):
                 run_if(binding[k - 1:k], lambda k=k: one(k), graph_node=False)
