@@ -70,12 +70,6 @@ def limit_factor(length: float, radius: float):
 
 
 @wp.func
-def unchanged(a: wp.vec3, b: wp.vec3):
-    """Whether vectors `a` and `b` are equal in every component (a NaN: not)."""
-    return a[0] == b[0] and a[1] == b[1] and a[2] == b[2]
-
-
-@wp.func
 def particle_limit(
     p: int,
     particle_offsets: wp.array(dtype=int),
@@ -99,6 +93,12 @@ def particle_limit(
         acc += member_correction[particle_members[k]]
     dx = relaxation * acc
     return xp + dx, x_correction_in[p] + dx
+
+
+@wp.func
+def unchanged(a: wp.vec3, b: wp.vec3):
+    """Whether vectors `a` and `b` are equal in every component (a NaN: not)."""
+    return a[0] == b[0] and a[1] == b[1] and a[2] == b[2]
 
 
 @wp.func
@@ -180,12 +180,14 @@ def strain_limit_iteration(
     iteration: int,
     first: int,
     profile: int,
-    # sparse != 0 (the per-iteration form: iteration 0): whether each particle moved in the particle part
-    # before (`strain_limit_finish`; read when first is 0) and, per cluster, whether it bound where it was
-    # last computed (written)
+    # sparse != 0 (the per-iteration form, iteration 0; `strain_limit_modes`): whether clusters that cannot
+    # bind are skipped (select[0]), whether the particle part before moved each particle, whether each cluster
+    # bound where it was last computed (written) and the members of the clusters that bind (set to 1)
     sparse: int,
+    select: wp.array(dtype=int),
     moved: wp.array(dtype=int),
     bound: wp.array(dtype=int),
+    touched: wp.array(dtype=int),
     # iteration >= 1: the member corrections of iteration - 1, the positions / corrections before its particle part
     member_correction_in: wp.array(dtype=wp.vec3),
     x_in: wp.array(dtype=wp.vec3),
@@ -251,7 +253,7 @@ def strain_limit_iteration(
             m += wp.block_dim()
         # (a reduction: also the barrier after which every lane reads what the others wrote)
         block_max(float(0.0))
-    elif sparse != 0 and first == 0 and bound[c] == 0:
+    elif sparse != 0 and select[0] != 0 and bound[c] == 0:
         # it did not bind where it was last computed and none of its members moved since: it
         # would compute the same, all zero corrections (they are in member_correction already)
         stirred = float(0.0)
@@ -335,6 +337,11 @@ def strain_limit_iteration(
         while m < end:
             member_correction[m] = member_share[m] * member_correction[m]
             m += wp.block_dim()
+    if beyond > 0.0 and sparse != 0:
+        m = start + lane
+        while m < end:
+            touched[member_particle[m]] = 1
+            m += wp.block_dim()
     if lane == 0:
         if beyond > 0.0:
             wp.atomic_add(binding, iteration, 1)
@@ -373,11 +380,9 @@ def strain_limit_finish(
     # buffer SL_B
     x_b: wp.array(dtype=wp.vec3),
     x_correction_b: wp.array(dtype=wp.vec3),
-    sparse: int,
-    # outputs: buffer SL_A; sparse != 0: whether the last particle part moved p (x or x_correction)
+    # outputs: buffer SL_A
     x: wp.array(dtype=wp.vec3),
     x_correction: wp.array(dtype=wp.vec3),
-    moved: wp.array(dtype=int),
 ):
     """The end of strain limiting for particle p: x, x_correction [m] (buffer `SL_A`) become
     the positions and corrections after the last particle part that ran. With ``n =
@@ -395,14 +400,100 @@ def strain_limit_finish(
         if binding[j] != 0 and lead == j:
             lead = j + 1
     if lead == iterations:
-        xo = x_in[p]
-        co = x_correction_in[p]
         xp, xc = particle_limit(p, particle_offsets, particle_members, member_correction, particle_flags,
                                 step[0][RELAXATION], profile, x_in, x_correction_in)
         x[p] = xp
         x_correction[p] = xc
-        if sparse != 0:
-            moved[p] = wp.where(unchanged(xp, xo) and unchanged(xc, co), 0, 1)
     elif lead > 0 and lead % 2 == SL_B:
         x[p] = x_b[p]
         x_correction[p] = x_correction_b[p]
+
+
+@wp.kernel
+def strain_limit_touched(
+    active: wp.array(dtype=int),
+    # model
+    particle_offsets: wp.array(dtype=int),
+    particle_members: wp.array(dtype=int),
+    # the iteration's member corrections and count
+    member_correction: wp.array(dtype=wp.vec3),
+    binding: wp.array(dtype=int),
+    particle_flags: wp.array(dtype=int),
+    step: wp.array(dtype=StepRow),
+    profile: int,
+    # the members of the clusters that bound in the iteration (marked by them; cleared here)
+    touched: wp.array(dtype=int),
+    # outputs (in place): positions and corrections [m]; whether p moved (x or x_correction changed)
+    x: wp.array(dtype=wp.vec3),
+    x_correction: wp.array(dtype=wp.vec3),
+    moved: wp.array(dtype=int),
+):
+    """The particle part of a sparse iteration of the per-iteration form (`strain_limit_modes`;
+    the same result as `strain_limit_finish` of that one iteration, bit for bit): a particle
+    that no binding cluster marked has only zero corrections, so it adds +0 without reading
+    them (`particle_limit`'s sum over no membership). Also records whether p moved, which the
+    next iteration's cluster part reads. Nothing when the iteration's count is 0."""
+    p = wp.tid()
+    if p >= active[PARTICLES]:
+        return
+    if particle_offsets[p + 1] == particle_offsets[p] or binding[0] == 0:
+        return
+    xo = x[p]
+    co = x_correction[p]
+    xp = xo
+    xc = co
+    if touched[p] != 0:
+        touched[p] = 0
+        xp, xc = particle_limit(p, particle_offsets, particle_members, member_correction, particle_flags,
+                                step[0][RELAXATION], profile, x, x_correction)
+    elif (particle_flags[p] & 1) == 0 or profile == REFERENCE_2016:
+        dx = step[0][RELAXATION] * wp.vec3(0.0)
+        xp = xo + dx
+        xc = co + dx
+    x[p] = xp
+    x_correction[p] = xc
+    moved[p] = wp.where(unchanged(xp, xo) and unchanged(xc, co), 0, 1)
+
+
+#: `strain_limit_modes`: per iteration k, ``modes[MODES * k + j]`` for j = `MODE_DENSE`,
+#: `MODE_SPARSE` (which of the two launches of the per-iteration form runs) and `MODE_SELECT`.
+MODES = 3
+MODE_DENSE = 0
+MODE_SPARSE = 1
+MODE_SELECT = 2
+
+
+@wp.kernel
+def strain_limit_modes(
+    active: wp.array(dtype=int),
+    binding: wp.array(dtype=int),
+    iteration: int,
+    hint: wp.array(dtype=int),
+    modes: wp.array(dtype=int),
+):
+    """How iteration k = ``iteration`` of the per-iteration form runs (one thread): sparse
+    (`strain_limit_iteration` and `strain_limit_finish` with ``sparse`` 1) after an iteration
+    where the limit bound in some clusters and not in others (0 < ``binding[k - 1]`` < live
+    clusters), else dense (``sparse`` 0: every cluster computed and every particle summing its
+    corrections, the form with nothing to skip and nothing to record). A sparse iteration skips
+    the clusters that cannot bind (``MODE_SELECT``) where the iteration before was sparse too
+    (its moved flags and each cluster's ``bound`` are then current). Iteration 0 takes the
+    mode that ``hint[0]`` holds: whether iteration 0 of the substep before left some cluster
+    unbound (written here at k = 1). Both modes give the same result, bit for bit, so a count
+    that lost an increment (host threads, `host_threads.FLAG_ATOMIC_KERNELS`) only picks the
+    other one."""
+    k = iteration
+    sparse = int(0)
+    select = int(0)
+    if k == 0:
+        sparse = hint[0]
+    else:
+        count = binding[k - 1]
+        if count > 0 and count < active[CLUSTERS]:
+            sparse = 1
+            select = modes[MODES * (k - 1) + MODE_SPARSE]
+        if k == 1:
+            hint[0] = wp.where(count < active[CLUSTERS], 1, 0)
+    modes[MODES * k + MODE_DENSE] = 1 - sparse
+    modes[MODES * k + MODE_SPARSE] = sparse
+    modes[MODES * k + MODE_SELECT] = select

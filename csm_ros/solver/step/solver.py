@@ -262,11 +262,17 @@ class Solver:
         self._limit_spin_map = wp.zeros(C, dtype=mat33, device=d)
         self._limit_start_lever = wp.zeros(C, dtype=vec3, device=d)
         self._limit_start_ready = wp.zeros(C, dtype=int, device=d)
-        # the per-iteration form (CPU): whether the last particle part moved each particle, and
+        # the per-iteration form (CPU): whether the last particle part moved each particle,
         # whether each cluster bound where it was last computed (only those and the clusters of
-        # moved particles are computed again)
+        # moved particles are computed again), and whether a particle is a member of a cluster
+        # that bound in the iteration (only those sum their corrections; zero between iterations)
         self._limit_moved = wp.zeros(N, dtype=int, device=d)
         self._limit_bound = wp.zeros(C, dtype=int, device=d)
+        self._limit_touched = wp.zeros(N, dtype=int, device=d)
+        iterations_max = int(SPEC_BY_NAME["solver.constraint_iterations"].high)
+        self._limit_modes = wp.zeros(3 * iterations_max, dtype=int, device=d)  # (strain_limit.MODES per iteration)
+        if not hasattr(self, "_limit_hint"):  # (any value is exact: kept across reallocations)
+            self._limit_hint = wp.zeros(1, dtype=int, device=d)
         self._particle_cluster = wp.zeros(N, dtype=int, device=d)
         self._particle_strain = wp.zeros(N, dtype=real, device=d)
         if not hasattr(self, "_nonfinite"):  # (kept across reallocations: it may already be set)

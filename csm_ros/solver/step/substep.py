@@ -157,34 +157,54 @@ class StrainLimit(Stage):
         width_mat = [t.cluster_width, st.particle_qd, sol.device_params.step, st.cluster_fp, s.plastic,
                      st.particle_flags, t.cluster_body, sol.device_params.materials]
 
-        # the per-iteration form's worklist: particles the last particle part moved, clusters that bound
-        moved, bound = sol._limit_moved, sol._limit_bound
+        # the per-iteration form's sparse iterations (`strain_limit_modes`): particles the
+        # particle part before moved, whether each cluster bound where last computed, members of
+        # the clusters that bind; the modes of the iterations and the hint for iteration 0
+        moved, bound, touched = sol._limit_moved, sol._limit_bound, sol._limit_touched
+        modes, hint = sol._limit_modes, sol._limit_hint
+        dense = 0  # (``sparse`` 0: the fused form and the dense iterations)
 
-        def iteration(it, counts=binding, first=None, sparse=0):  # (it = 0: the cluster part alone; its *_in arguments are not read)
+        def iteration(it, counts=binding, first=None, sparse=dense, select=modes):  # (it = 0: the cluster part alone; its *_in arguments are not read)
             before = max(it - 1, 0) % 2
             launch_per_cluster(strain_limit.strain_limit_iteration, m.cluster_capacity, device=m.device,
                                inputs=[t.active] + s.cluster_model + [t.particle_offsets, t.particle_members,
                                                                       t.member_share] + width_mat
-                               + [it, int(it == 0 if first is None else first), s.profile, sparse, moved, bound,
-                                  corrections[before]] + xs[before],
+                               + [it, int(it == 0 if first is None else first), s.profile, sparse, select, moved,
+                                  bound, touched, corrections[before]] + xs[before],
                                outputs=xs[it % 2] + [corrections[it % 2]] + start + [counts])
 
-        def finish(n=iterations, counts=binding, x_in=None, sparse=0):
+        def finish(n=iterations, counts=binding, x_in=None):
             last = (n - 1) % 2
             host_threads.launch(strain_limit.strain_limit_finish, dim=m.particle_capacity, device=m.device,
                                 inputs=[t.active, t.particle_offsets, t.particle_members, corrections[last], counts, n,
                                         st.particle_flags, sol.device_params.step, s.profile]
-                                + (x_in or xs[last]) + xs[1] + [sparse],
-                                outputs=xs[0] + [moved])
+                                + (x_in or xs[last]) + xs[1],
+                                outputs=xs[0])
 
         if not (self.fused if self.fused is not None else not wp.get_device(m.device).is_cpu):
-            def one(k):  # iteration k: its cluster part (counted in binding[k]), then its particle part
+            step_modes = strain_limit.MODES
+
+            def one(k, sparse):  # iteration k: its cluster part (counted in binding[k]), then its particle part
                 count = binding[k:k + 1]
-                iteration(0, count, first=k == 0, sparse=1)
-                finish(1, count, xs[0], sparse=1)
-            one(0)
+                row = step_modes * k + strain_limit.MODE_SELECT
+                iteration(0, count, first=k == 0, sparse=sparse, select=modes[row:row + 1])
+                if not sparse:
+                    finish(1, count, xs[0])
+                    return
+                host_threads.launch(strain_limit.strain_limit_touched, dim=m.particle_capacity, device=m.device,
+                                    inputs=[t.active, t.particle_offsets, t.particle_members, corrections[0], count,
+                                            st.particle_flags, sol.device_params.step, s.profile, touched],
+                                    outputs=xs[0] + [moved])
+
+            def choose(k):  # (dense or sparse: the same result)
+                host_threads.launch(strain_limit.strain_limit_modes, dim=1, device=m.device,
+                                    inputs=[t.active, binding, k, hint], outputs=[modes])
+                for mode in (strain_limit.MODE_DENSE, strain_limit.MODE_SPARSE):
+                    row = step_modes * k + mode
+                    run_if(modes[row:row + 1], lambda k=k, mode=mode: one(k, int(mode == strain_limit.MODE_SPARSE)))
+            choose(0)
             for k in range(1, iterations):
-                run_if(binding[k - 1:k], lambda k=k: one(k), graph_node=False)
+                run_if(binding[k - 1:k], lambda k=k: choose(k), graph_node=False)
             return
         iteration(0)
         for it in range(1, iterations):
