@@ -62,9 +62,12 @@ class Limit:
         full[: len(rows)] = rows
         array.assign(full.astype(self.real))
 
-    def cluster_part(self, first):
+    def cluster_part(self, first, sparse=0, select=None):
+        """(member corrections, count); ``sparse`` 1: a sparse iteration, skipping the
+        clusters that cannot bind where ``select`` (int array [1]) holds 1."""
         sim, t, st, sv = self.sim, self.sim.state.topology, self.sim.state, self.sim.solver
         sv._strain_binding.zero_()
+        select = sv._limit_modes if select is None else select
         xs = [st.particle_q, sv._x_corr]
         launch_per_cluster(
             sim.model.precision.kernels("strain_limit").strain_limit_iteration, sim.model.cluster_capacity,
@@ -73,7 +76,7 @@ class Limit:
                     t.cluster_mass, t.cluster_mass64, t.cluster_mq, t.cluster_aqq_inv, t.particle_offsets,
                     t.particle_members, t.member_share, t.cluster_width, st.particle_qd, step_row_for(sim, H),
                     st.cluster_fp, 0, st.particle_flags, t.cluster_body, sv.device_params.materials, 0, int(first),
-                    self.profile,
+                    self.profile, sparse, select, sv._limit_moved, sv._limit_bound, sv._limit_touched,
                     sv._limit_corrections[0]] + xs,
             outputs=xs + [sv._limit_corrections[0], sv._limit_start_offset, sv._limit_spin_map,
                           sv._limit_start_lever, sv._limit_start_ready, sv._strain_binding])

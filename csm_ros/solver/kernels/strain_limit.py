@@ -43,6 +43,26 @@ reads one and writes the other), and so do the member corrections, so no block r
 another overwrites in the same launch; the result is the same, bit for bit, as one launch per
 part (the CPU's form, `substep.StrainLimit`).
 
+Sparse iterations (the per-iteration form, the CPU's; issue 21). In iteration k >= 1 only a
+cluster that bound where it was last computed, or has a member that moved since, can give a
+non-zero correction: one whose members did not move computes exactly what it computed before,
+and if it did not bind then, every correction is exactly zero (`limit_factor`). An iteration
+after one where the limit bound in some clusters and not in others (0 < count < live clusters)
+is *sparse* (`strain_limit_modes`): `strain_limit_iteration` with ``sparse`` 1 returns at once
+for a cluster with ``bound[c]`` 0 and no member flagged in ``moved`` (``select``: where the
+iteration before was sparse too, so that both are current; else it computes every cluster),
+records ``bound[c]`` and marks the members of the clusters that bind (``touched``); its
+particle part, `strain_limit_touched`, sums the corrections of the marked particles only (an
+unmarked one adds +0: the bits of the sum of its zero corrections), clears the marks and
+flags in ``moved`` the particles whose position or correction changed. Other iterations are
+*dense*: the kernels with ``sparse`` 0, nothing skipped and nothing recorded (where every
+cluster binds, ref:fracturingBall, the marks and flags would cost about 4 % of the stage: the
+particle part reads and writes two more words per particle, the cluster part one per
+membership). Iteration 0 is sparse when iteration 0 of the substep before left some cluster
+unbound (``hint``). The result is the dense one bit for bit for finite positions (a cluster
+with a NaN member and no binding has NaN corrections, which a dense particle part sums into
+its members and a sparse one does not; the step's non-finite check reports both).
+
 Profile ``reference_2016`` (`kernels/profile.py`): the goal rotation is the polar factor
 (reflection-corrected) of F^e = A_pq A_qq^-1 (F^p)^-1, the corrections are blended as they are
 (share dz, no rigid part removed, no start offsets) and gripped particles are limited too, as

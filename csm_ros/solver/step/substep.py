@@ -135,12 +135,17 @@ class StrainLimit(Stage):
     the iteration before for its cluster's members). On the CPU, where a launch costs little and
     work is what counts, each iteration is its cluster part and then its particle part once per
     particle (`strain_limit_finish` of that one iteration), not once per membership as the
-    fused form does. A cluster's start offsets are computed where it first binds in the substep
-    (the first iteration, `first`, resets them). Both forms give the same result bit for bit."""
+    fused form does, and an iteration after one where the limit bound in some clusters and not
+    in others is *sparse* (`strain_limit_modes`): it computes only the clusters that can bind
+    and sums only the corrections of the members of those that do (`strain_limit_touched`).
+    A cluster's start offsets are computed where it first binds in the substep (the first
+    iteration, `first`, resets them). All forms give the same result bit for bit."""
 
     name = "strain_limit"
     #: True / False: the fused (GPU) or the per-iteration (CPU) form on any device; None: by device
     fused: bool | None = None
+    #: False: the per-iteration form runs every iteration dense (for comparisons)
+    sparse: bool = True
 
     def run(self, s: Substep) -> None:
         sol, st, t, p = s.solver, s.state, s.state.topology, s.solver.params
@@ -156,15 +161,13 @@ class StrainLimit(Stage):
         xs = ([st.particle_q, sol._x_corr], [sol._sl_x, sol._sl_x_corr])
         width_mat = [t.cluster_width, st.particle_qd, sol.device_params.step, st.cluster_fp, s.plastic,
                      st.particle_flags, t.cluster_body, sol.device_params.materials]
-
-        # the per-iteration form's sparse iterations (`strain_limit_modes`): particles the
-        # particle part before moved, whether each cluster bound where last computed, members of
-        # the clusters that bind; the modes of the iterations and the hint for iteration 0
+        # sparse iterations of the per-iteration form: whether the particle part before moved
+        # each particle, whether each cluster bound where last computed, the members of the
+        # clusters that bind; the modes of the iterations and the hint for iteration 0
         moved, bound, touched = sol._limit_moved, sol._limit_bound, sol._limit_touched
         modes, hint = sol._limit_modes, sol._limit_hint
-        dense = 0  # (``sparse`` 0: the fused form and the dense iterations)
 
-        def iteration(it, counts=binding, first=None, sparse=dense, select=modes):  # (it = 0: the cluster part alone; its *_in arguments are not read)
+        def iteration(it, counts=binding, first=None, sparse=0, select=modes):  # (it = 0: the cluster part alone; its *_in arguments are not read)
             before = max(it - 1, 0) % 2
             launch_per_cluster(strain_limit.strain_limit_iteration, m.cluster_capacity, device=m.device,
                                inputs=[t.active] + s.cluster_model + [t.particle_offsets, t.particle_members,
@@ -181,30 +184,30 @@ class StrainLimit(Stage):
                                 + (x_in or xs[last]) + xs[1],
                                 outputs=xs[0])
 
+        def one(k, sparse=0):  # the per-iteration form's iteration k (counted in binding[k])
+            count = binding[k:k + 1]
+            select = strain_limit.MODES * k + strain_limit.MODE_SELECT
+            iteration(0, count, first=k == 0, sparse=sparse, select=modes[select:select + 1])
+            if not sparse:
+                finish(1, count, xs[0])
+                return
+            host_threads.launch(strain_limit.strain_limit_touched, dim=m.particle_capacity, device=m.device,
+                                inputs=[t.active, t.particle_offsets, t.particle_members, corrections[0], count,
+                                        st.particle_flags, sol.device_params.step, s.profile, touched],
+                                outputs=xs[0] + [moved])
+
+        def either(k):  # dense or sparse, as `strain_limit_modes` decides on the device
+            host_threads.launch(strain_limit.strain_limit_modes, dim=1, device=m.device,
+                                inputs=[t.active, binding, k, hint], outputs=[modes])
+            for mode in (strain_limit.MODE_DENSE, strain_limit.MODE_SPARSE):
+                row = strain_limit.MODES * k + mode
+                run_if(modes[row:row + 1], lambda k=k, sparse=int(mode == strain_limit.MODE_SPARSE): one(k, sparse))
+
         if not (self.fused if self.fused is not None else not wp.get_device(m.device).is_cpu):
-            step_modes = strain_limit.MODES
-
-            def one(k, sparse):  # iteration k: its cluster part (counted in binding[k]), then its particle part
-                count = binding[k:k + 1]
-                row = step_modes * k + strain_limit.MODE_SELECT
-                iteration(0, count, first=k == 0, sparse=sparse, select=modes[row:row + 1])
-                if not sparse:
-                    finish(1, count, xs[0])
-                    return
-                host_threads.launch(strain_limit.strain_limit_touched, dim=m.particle_capacity, device=m.device,
-                                    inputs=[t.active, t.particle_offsets, t.particle_members, corrections[0], count,
-                                            st.particle_flags, sol.device_params.step, s.profile, touched],
-                                    outputs=xs[0] + [moved])
-
-            def choose(k):  # (dense or sparse: the same result)
-                host_threads.launch(strain_limit.strain_limit_modes, dim=1, device=m.device,
-                                    inputs=[t.active, binding, k, hint], outputs=[modes])
-                for mode in (strain_limit.MODE_DENSE, strain_limit.MODE_SPARSE):
-                    row = step_modes * k + mode
-                    run_if(modes[row:row + 1], lambda k=k, mode=mode: one(k, int(mode == strain_limit.MODE_SPARSE)))
-            choose(0)
+            each = either if self.sparse else one
+            each(0)
             for k in range(1, iterations):
-                run_if(binding[k - 1:k], lambda k=k: choose(k), graph_node=False)
+                run_if(binding[k - 1:k], lambda k=k: each(k), graph_node=False)
             return
         iteration(0)
         for it in range(1, iterations):

@@ -1,0 +1,131 @@
+"""Strain limiting's sparse iterations (issue 21): after an iteration where the limit bound in
+some clusters and not in others, the per-iteration form computes again only the clusters that
+bound where they were last computed or have a member that moved, and its particle part sums
+the corrections only of the members of clusters that bind (`kernels/strain_limit.py`,
+`strain_limit_modes`). A cluster it skips would compute exactly what it computed before (all
+zero corrections), so the result is the dense one bit for bit: the tests compare the two forms
+on one machine (the same code on the same inputs, not a chaotic run's outcome) and check that
+the skipping happens.
+"""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from csm_ros.solver import Simulation, scene_params
+from csm_ros.solver.kernels.active import ACTIVE_SLOTS, CLUSTERS
+from csm_ros.solver.step.substep import StrainLimit
+from factories import box_scene
+from test_strain_limit_kernels import Limit, _devices
+
+
+def _bar(device, profile, precision="float32", iterations=8):
+    """A bar of small clusters, stretched at one end and spinning: the limit binds in the
+    stretched clusters first, in the others later or never."""
+    scene = box_scene(size=(1.0, 0.2, 0.2), spacing=0.05, n_clusters=10, seed=3, radius=0.15)
+    over = {"solver.device": device, "solver.precision": precision, "solver.gravity": (0.0, 0.0, 0.0),
+            "material.max_stretch": 0.02, "solver.profile": profile, "solver.constraint_iterations": iterations}
+    sim = Simulation(scene, scene_params(scene, overrides=over))
+    x = sim.positions().astype(np.float64)
+    right = x[:, 0] > 0.3
+    x[right, 0] += 0.2 * (x[right, 0] - 0.3)
+    v = np.cross([0.0, 0.0, 1.5], x)
+    full = np.zeros((sim.state.particle_q.shape[0], 3))
+    real = sim.model.precision.np_real
+    full[: len(x)] = x
+    sim.state.particle_q.assign(full.astype(real))
+    full[: len(x)] = v
+    sim.state.particle_qd.assign(full.astype(real))
+    return sim
+
+
+@pytest.mark.parametrize("device", _devices())
+@pytest.mark.parametrize("profile", ["csm", "reference_2016"])
+@pytest.mark.parametrize("precision", ["float32", "float64"])
+def test_sparse_iterations_end_where_dense_ones_do_bit_for_bit(device, profile, precision, monkeypatch):
+    """Per-iteration form on every device, sparse (default) against every iteration dense:
+    the same positions and velocities bit for bit after steps where the limit binds in some
+    clusters only, with sparse iterations that skipped clusters (``MODE_SELECT``); every
+    member mark is cleared again at the end of each stage."""
+    from csm_ros.solver.kernels import strain_limit as sl
+
+    monkeypatch.setattr(StrainLimit, "fused", False)
+    sims = {}
+    selected = bound = 0
+    for sparse in (True, False):
+        monkeypatch.setattr(StrainLimit, "sparse", sparse)
+        sim = sims[sparse] = _bar(device, profile, precision)
+        for _ in range(6):
+            sim.step()
+            if sparse:
+                binding = sim.solver._strain_binding.numpy()[:8]
+                ran = np.concatenate([[True], binding[:-1] > 0])  # (the last substep's iterations)
+                modes = sim.solver._limit_modes.numpy()[: 8 * sl.MODES].reshape(8, sl.MODES)[ran]
+                selected += int(modes[:, sl.MODE_SELECT].sum())
+                bound += int(binding.sum())
+                assert (modes[:, sl.MODE_DENSE] + modes[:, sl.MODE_SPARSE] == 1).all()
+                assert not sim.solver._limit_touched.numpy().any()
+    assert bound > 0, "the limit must bind"
+    assert selected > 0, "some iteration must have skipped the clusters that cannot bind"
+    np.testing.assert_array_equal(sims[True].positions(), sims[False].positions())
+    np.testing.assert_array_equal(sims[True].velocities(), sims[False].velocities())
+
+
+@pytest.mark.parametrize("device", _devices())
+def test_a_sparse_iteration_computes_only_the_clusters_that_can_bind(device):
+    """The cluster part of a sparse iteration that skips (``select`` 1) leaves the member
+    corrections of a cluster alone unless it bound where last computed (``bound``) or one of
+    its members moved (``moved``); the clusters it computes count where they bind and record
+    it in ``bound``."""
+    lim = Limit(device, "float32", seed=3, one_end=True)
+    sv, topo = lim.sim.solver, lim.topo
+    C = topo.cluster_count
+    member_cluster = topo.member_cluster
+    select = wp.array([1], dtype=int, device=device)
+    poison = np.full((sv._limit_corrections[0].shape[0], 3), 7.0, np.float32)
+
+    def run(moved_particles, bound_clusters):
+        moved = np.zeros(sv._limit_moved.shape[0], np.int32)
+        moved[list(moved_particles)] = 1
+        sv._limit_moved.assign(moved)
+        bound = np.zeros(sv._limit_bound.shape[0], np.int32)
+        bound[list(bound_clusters)] = 1
+        sv._limit_bound.assign(bound)
+        sv._limit_corrections[0].assign(poison)
+        got, count = lim.cluster_part(0, sparse=1, select=select)
+        computed = {c for c in range(C) if not (got[member_cluster == c] == 7.0).all()}
+        return computed, count, sv._limit_bound.numpy()[:C].copy()
+
+    _, count = lim.cluster_part(1)  # (the substep's first iteration: every cluster, start offsets)
+    assert 0 < count < C, "the limit must bind in some clusters only"
+    computed, count, _ = run((), ())
+    assert computed == set() and count == 0  # nothing moved, nothing bound: every cluster skipped
+    p = int(topo.member_particle[np.flatnonzero(member_cluster == 0)[0]])
+    of_p = set(member_cluster[topo.member_particle == p].tolist())
+    other = next(c for c in range(C) if c not in of_p)
+    computed, count, bound = run({p}, {other})
+    assert computed == of_p | {other}
+    assert count == int(bound[sorted(computed)].sum())  # the computed ones record whether they bound
+
+
+def test_modes_pick_sparse_only_after_an_iteration_that_bound_in_some_clusters():
+    """`strain_limit_modes`: iteration 0 follows the hint (iteration 0 of the substep before
+    left some cluster unbound, written at iteration 1); a later one is sparse after a count
+    between 0 and the live cluster count exclusive, and skips clusters (select) only where
+    the iteration before was sparse too."""
+    from csm_ros.solver.kernels import strain_limit as sl
+
+    active = np.zeros(ACTIVE_SLOTS, np.int32)
+    active[CLUSTERS] = 5
+    active = wp.array(active, dtype=int, device="cpu")
+    binding = wp.array([5, 3, 2, 0, 0], dtype=int, device="cpu")
+    hint = wp.array([1], dtype=int, device="cpu")
+    modes = wp.full(5 * sl.MODES, 9, dtype=int, device="cpu")
+    for k in range(5):
+        wp.launch(sl.strain_limit_modes, dim=1, device="cpu", inputs=[active, binding, k, hint], outputs=[modes])
+    got = modes.numpy().reshape(5, sl.MODES)
+    sparse = got[:, sl.MODE_SPARSE].tolist()
+    assert sparse == [1, 0, 1, 1, 0]
+    assert (got[:, sl.MODE_DENSE] == 1 - got[:, sl.MODE_SPARSE]).all()
+    assert got[:, sl.MODE_SELECT].tolist() == [0, 0, 0, 1, 0]
+    assert hint.numpy()[0] == 0  # iteration 0 bound everywhere: the next substep starts dense
