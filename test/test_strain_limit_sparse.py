@@ -14,9 +14,10 @@ import warp as wp
 
 from csm_ros.solver import Simulation, scene_params
 from csm_ros.solver.kernels.active import ACTIVE_SLOTS, CLUSTERS
+from csm_ros.solver.kernels.profile import PROFILE_CODES
 from csm_ros.solver.step.substep import StrainLimit
-from factories import box_scene
-from test_strain_limit_kernels import Limit, _devices
+from factories import box_scene, step_row_for
+from test_strain_limit_kernels import H, Limit, _devices
 
 
 def _bar(device, profile, precision="float32", iterations=8):
@@ -39,14 +40,59 @@ def _bar(device, profile, precision="float32", iterations=8):
     return sim
 
 
+def _stage(lim, sparse):
+    """One strain-limiting stage of the per-iteration form on `lim`'s state (a `Limit`):
+    (positions, corrections of the substep, counts, modes of its iterations)."""
+    from csm_ros.solver.kernels import strain_limit as sl
+    from csm_ros.solver.step import substep as sub
+
+    sim = lim.sim
+    sol, st, t = sim.solver, sim.state, sim.state.topology
+    cluster_model = [t.cluster_offsets, t.member_particle, t.member_mass, t.member_rest_offset, t.cluster_mass,
+                     t.cluster_mass64, t.cluster_mq, t.cluster_aqq_inv]
+    s = sub.Substep(sol, st, 0, 1, lim.profile, lim.profile == PROFILE_CODES["reference_2016"], 0,
+                    cluster_model=cluster_model, particle_model=[], goal_model=[])
+    wp.copy(sol.device_params.step, step_row_for(sim, H))
+    sol._strain_binding.zero_()
+    stage = StrainLimit()
+    stage.fused, stage.sparse = False, sparse
+    stage.run(s)
+    n = int(sim.params.solver_constraint_iterations)
+    modes = sol._limit_modes.numpy()[: n * sl.MODES].reshape(n, sl.MODES)
+    return sim.positions(), sol._x_corr.numpy()[: sim.particle_count], sol._strain_binding.numpy()[:n], modes
+
+
 @pytest.mark.parametrize("device", _devices())
 @pytest.mark.parametrize("profile", ["csm", "reference_2016"])
 @pytest.mark.parametrize("precision", ["float32", "float64"])
-def test_sparse_iterations_end_where_dense_ones_do_bit_for_bit(device, profile, precision, monkeypatch):
-    """Per-iteration form on every device, sparse (default) against every iteration dense:
-    the same positions and velocities bit for bit after steps where the limit binds in some
-    clusters only, with sparse iterations that skipped clusters (``MODE_SELECT``); every
-    member mark is cleared again at the end of each stage."""
+@pytest.mark.parametrize("seed", [5, 8])
+def test_a_sparse_stage_ends_where_a_dense_one_does_bit_for_bit(device, profile, precision, seed):
+    """A bar stretched at one end, where clusters start to bind in later iterations (pulled by
+    their neighbours' corrections): the per-iteration form with sparse iterations that skip
+    clusters ends with the positions and corrections of the all-dense one, bit for bit, and
+    clears every member mark."""
+    from csm_ros.solver.kernels import strain_limit as sl
+
+    got = {}
+    for sparse in (True, False):
+        lim = Limit(device, precision, profile, seed=seed, one_end=True)
+        got[sparse] = _stage(lim, sparse)
+        if sparse:
+            assert not lim.sim.solver._limit_touched.numpy().any()
+    x, corr, binding, modes = got[True]
+    ran = np.concatenate([[True], binding[:-1] > 0])
+    assert binding[0] > 0 and modes[ran][:, sl.MODE_SELECT].any(), "some iteration must skip clusters"
+    assert (np.diff(got[False][2][binding > 0]) > 0).any(), "a cluster must start to bind in a later iteration"
+    np.testing.assert_array_equal(binding, got[False][2])
+    np.testing.assert_array_equal(x, got[False][0])
+    np.testing.assert_array_equal(corr, got[False][1])
+
+
+@pytest.mark.parametrize("device", _devices())
+def test_steps_with_sparse_iterations_end_where_dense_ones_do(device, monkeypatch):
+    """Whole steps (matching, goals, strain limiting; captured once the step settles), sparse
+    against every iteration dense: the same positions and velocities bit for bit, each
+    iteration that ran either dense or sparse, no member mark left after a step."""
     from csm_ros.solver.kernels import strain_limit as sl
 
     monkeypatch.setattr(StrainLimit, "fused", False)
@@ -54,7 +100,7 @@ def test_sparse_iterations_end_where_dense_ones_do_bit_for_bit(device, profile, 
     selected = bound = 0
     for sparse in (True, False):
         monkeypatch.setattr(StrainLimit, "sparse", sparse)
-        sim = sims[sparse] = _bar(device, profile, precision)
+        sim = sims[sparse] = _bar(device, "csm")
         for _ in range(6):
             sim.step()
             if sparse:
