@@ -301,8 +301,9 @@ def test_strain_limit_passes_return_at_once_after_an_iteration_that_moved_nothin
                            inputs=[m.active] + cluster_model + [m.particle_offsets, m.particle_members, m.member_share,
                                                                 m.cluster_width, still, row, st.cluster_fp, 0,
                                                                 st.particle_flags, m.cluster_body, sv.device_params.materials,
-                                                                it, int(it == 0), CSM, 0, sv._limit_modes,
-                                                                sv._limit_moved, sv._limit_bound, sv._limit_touched,
+                                                                it, int(it == 0), CSM, 0, 0, binding, sv._limit_hint,
+                                                                sv._limit_modes, sv._limit_moved, sv._limit_bound,
+                                                                sv._limit_touched,
                                                                 corrections[0],
                                                                 st.particle_q, still],
                            outputs=[x_b, xc_b, corrections[into]] + start + [binding])

@@ -62,12 +62,13 @@ class Limit:
         full[: len(rows)] = rows
         array.assign(full.astype(self.real))
 
-    def cluster_part(self, first, sparse=0, select=None):
-        """(member corrections, count); ``sparse`` 1: a sparse iteration, skipping the
-        clusters that cannot bind where ``select`` (int array [1]) holds 1."""
+    def cluster_part(self, first, sparse=0, nth=0, counts=None, modes=None):
+        """(member corrections, count); ``sparse`` 1: the substep's iteration `nth` of the
+        per-iteration form, its mode from `counts` and `modes` (`strain_limit.limit_mode`)."""
         sim, t, st, sv = self.sim, self.sim.state.topology, self.sim.state, self.sim.solver
         sv._strain_binding.zero_()
-        select = sv._limit_modes if select is None else select
+        counts = sv._strain_binding if counts is None else counts
+        modes = sv._limit_modes if modes is None else modes
         xs = [st.particle_q, sv._x_corr]
         launch_per_cluster(
             sim.model.precision.kernels("strain_limit").strain_limit_iteration, sim.model.cluster_capacity,
@@ -76,7 +77,8 @@ class Limit:
                     t.cluster_mass, t.cluster_mass64, t.cluster_mq, t.cluster_aqq_inv, t.particle_offsets,
                     t.particle_members, t.member_share, t.cluster_width, st.particle_qd, step_row_for(sim, H),
                     st.cluster_fp, 0, st.particle_flags, t.cluster_body, sv.device_params.materials, 0, int(first),
-                    self.profile, sparse, select, sv._limit_moved, sv._limit_bound, sv._limit_touched,
+                    self.profile, sparse, nth, counts, sv._limit_hint, modes, sv._limit_moved, sv._limit_bound,
+                    sv._limit_touched,
                     sv._limit_corrections[0]] + xs,
             outputs=xs + [sv._limit_corrections[0], sv._limit_start_offset, sv._limit_spin_map,
                           sv._limit_start_lever, sv._limit_start_ready, sv._strain_binding])

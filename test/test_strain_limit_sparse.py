@@ -2,7 +2,7 @@
 some clusters and not in others, the per-iteration form computes again only the clusters that
 bound where they were last computed or have a member that moved, and its particle part sums
 the corrections only of the members of clusters that bind (`kernels/strain_limit.py`,
-`strain_limit_modes`). A cluster it skips would compute exactly what it computed before (all
+`limit_mode`). A cluster it skips would compute exactly what it computed before (all
 zero corrections), so the result is the dense one bit for bit: the tests compare the two forms
 on one machine (the same code on the same inputs, not a chaotic run's outcome) and check that
 the skipping happens.
@@ -15,6 +15,7 @@ import warp as wp
 from csm_ros.solver import Simulation, scene_params
 from csm_ros.solver.kernels.active import ACTIVE_SLOTS, CLUSTERS
 from csm_ros.solver.kernels.profile import PROFILE_CODES
+from csm_ros.solver.kernels.strain_limit import limit_mode
 from csm_ros.solver.step.substep import StrainLimit
 from factories import box_scene, step_row_for
 from test_strain_limit_kernels import H, Limit, _devices
@@ -119,7 +120,7 @@ def test_steps_with_sparse_iterations_end_where_dense_ones_do(device, monkeypatc
 
 @pytest.mark.parametrize("device", _devices())
 def test_a_sparse_iteration_computes_only_the_clusters_that_can_bind(device):
-    """The cluster part of a sparse iteration that skips (``select`` 1) leaves the member
+    """The cluster part of a sparse iteration that skips (select) leaves the member
     corrections of a cluster alone unless it bound where last computed (``bound``) or one of
     its members moved (``moved``); the clusters it computes count where they bind and record
     it in ``bound``."""
@@ -127,7 +128,13 @@ def test_a_sparse_iteration_computes_only_the_clusters_that_can_bind(device):
     sv, topo = lim.sim.solver, lim.topo
     C = topo.cluster_count
     member_cluster = topo.member_cluster
-    select = wp.array([1], dtype=int, device=device)
+    from csm_ros.solver.kernels import strain_limit as sl
+
+    # iteration 1 after a sparse iteration 0 where some clusters bound: it skips
+    counts = wp.array([1, 0], dtype=int, device=device)
+    recorded = np.zeros(2 * sl.MODES, np.int32)
+    recorded[sl.MODE_SPARSE] = 1
+    modes = wp.array(recorded, dtype=int, device=device)
     poison = np.full((sv._limit_corrections[0].shape[0], 3), 7.0, np.float32)
 
     def run(moved_particles, bound_clusters):
@@ -138,7 +145,8 @@ def test_a_sparse_iteration_computes_only_the_clusters_that_can_bind(device):
         bound[list(bound_clusters)] = 1
         sv._limit_bound.assign(bound)
         sv._limit_corrections[0].assign(poison)
-        got, count = lim.cluster_part(0, sparse=1, select=select)
+        got, count = lim.cluster_part(0, sparse=1, nth=1, counts=counts, modes=modes)
+        assert modes.numpy()[sl.MODES + sl.MODE_SELECT] == 1  # (recorded by the first cluster)
         computed = {c for c in range(C) if not (got[member_cluster == c] == 7.0).all()}
         return computed, count, sv._limit_bound.numpy()[:C].copy()
 
@@ -154,24 +162,31 @@ def test_a_sparse_iteration_computes_only_the_clusters_that_can_bind(device):
     assert count == int(bound[sorted(computed)].sum())  # the computed ones record whether they bound
 
 
+@wp.kernel
+def _modes_of(counts: wp.array(dtype=int), active: wp.array(dtype=int), hint: wp.array(dtype=int),
+              modes: wp.array(dtype=int), out: wp.array(dtype=int)):
+    k = wp.tid()
+    sparse, select = limit_mode(k, counts, active, hint, modes)
+    out[2 * k] = sparse
+    out[2 * k + 1] = select
+
+
 def test_modes_pick_sparse_only_after_an_iteration_that_bound_in_some_clusters():
-    """`strain_limit_modes`: iteration 0 follows the hint (iteration 0 of the substep before
-    left some cluster unbound, written at iteration 1); a later one is sparse after a count
-    between 0 and the live cluster count exclusive, and skips clusters (select) only where
-    the iteration before was sparse too."""
+    """`limit_mode`: iteration 0 follows the hint; a later one is sparse after a count between
+    0 and the live cluster count exclusive, and skips clusters (select) only where the
+    iteration before was sparse too (as recorded in ``modes``)."""
     from csm_ros.solver.kernels import strain_limit as sl
 
     active = np.zeros(ACTIVE_SLOTS, np.int32)
     active[CLUSTERS] = 5
     active = wp.array(active, dtype=int, device="cpu")
-    binding = wp.array([5, 3, 2, 0, 0], dtype=int, device="cpu")
-    hint = wp.array([1], dtype=int, device="cpu")
-    modes = wp.full(5 * sl.MODES, 9, dtype=int, device="cpu")
-    for k in range(5):
-        wp.launch(sl.strain_limit_modes, dim=1, device="cpu", inputs=[active, binding, k, hint], outputs=[modes])
-    got = modes.numpy().reshape(5, sl.MODES)
-    sparse = got[:, sl.MODE_SPARSE].tolist()
-    assert sparse == [1, 0, 1, 1, 0]
-    assert (got[:, sl.MODE_DENSE] == 1 - got[:, sl.MODE_SPARSE]).all()
-    assert got[:, sl.MODE_SELECT].tolist() == [0, 0, 0, 1, 0]
-    assert hint.numpy()[0] == 0  # iteration 0 bound everywhere: the next substep starts dense
+    counts = wp.array([5, 3, 2, 0, 0], dtype=int, device="cpu")
+    recorded = np.zeros(5 * sl.MODES, np.int32)
+    recorded[sl.MODES * np.arange(5) + sl.MODE_SPARSE] = [1, 0, 1, 1, 0]  # (what the iterations recorded)
+    out = wp.zeros(10, dtype=int, device="cpu")
+    for hint in (1, 0):
+        wp.launch(_modes_of, dim=5, device="cpu", inputs=[counts, active, wp.array([hint], dtype=int, device="cpu"),
+                                                           wp.array(recorded, dtype=int, device="cpu")], outputs=[out])
+        got = out.numpy().reshape(5, 2)
+        assert got[:, 0].tolist() == [hint, 0, 1, 1, 0]
+        assert got[:, 1].tolist() == [0, 0, 0, 1, 0]

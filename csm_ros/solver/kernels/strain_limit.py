@@ -48,18 +48,21 @@ cluster that bound where it was last computed, or has a member that moved since,
 non-zero correction: one whose members did not move computes exactly what it computed before,
 and if it did not bind then, every correction is exactly zero (`limit_factor`). An iteration
 after one where the limit bound in some clusters and not in others (0 < count < live clusters)
-is *sparse* (`strain_limit_modes`): `strain_limit_iteration` with ``sparse`` 1 returns at once
-for a cluster with ``bound[c]`` 0 and no member flagged in ``moved`` (``select``: where the
-iteration before was sparse too, so that both are current; else it computes every cluster),
-records ``bound[c]`` and marks the members of the clusters that bind (``touched``); its
-particle part, `strain_limit_touched`, sums the corrections of the marked particles only (an
-unmarked one adds +0: the bits of the sum of its zero corrections), clears the marks and
-flags in ``moved`` the particles whose position or correction changed. Other iterations are
-*dense*: the kernels with ``sparse`` 0, nothing skipped and nothing recorded (where every
-cluster binds, ref:fracturingBall, the marks and flags would cost about 4 % of the stage: the
-particle part reads and writes two more words per particle, the cluster part one per
-membership). Iteration 0 is sparse when iteration 0 of the substep before left some cluster
-unbound (``hint``). The result is the dense one bit for bit for finite positions (a cluster
+is *sparse* (`limit_mode`, which `strain_limit_iteration` with ``sparse`` 1 evaluates per
+cluster from the counts): its cluster part returns at once for a cluster with ``bound[c]`` 0
+and no member flagged in ``moved`` (``select``: where the iteration before was sparse too, so
+that both are current; else it computes every cluster), records ``bound[c]`` and marks the
+members of the clusters that bind (``touched``); its particle part, `strain_limit_touched`,
+sums the corrections of the marked particles only (an unmarked one adds +0: the bits of the
+sum of its zero corrections), clears the marks and flags in ``moved`` the particles whose
+position or correction changed. Other iterations are *dense*: nothing skipped, nothing
+recorded, and `strain_limit_finish` as the particle part (where every cluster binds,
+ref:fracturingBall, the marks and flags would cost about 4 % of the stage: the particle part
+reads and writes two more words per particle, the cluster part one per membership). The
+first cluster records the mode (``modes``), which picks the particle part (two conditional
+launches: three launches per iteration on the CPU, each about 0.1 us in a replayed graph).
+Iteration 0 is sparse when iteration 0 of the substep before left some cluster unbound
+(``hint``). The result is the dense one bit for bit for finite positions (a cluster
 with a NaN member and no binding has NaN corrections, which a dense particle part sums into
 its members and a sparse one does not; the step's non-finite check reports both).
 
@@ -173,6 +176,36 @@ def start_offsets(
     return turn, lever
 
 
+#: The modes of the per-iteration form's iterations (`limit_mode`): for iteration k,
+#: ``modes[MODES * k + j]``, j = `MODE_DENSE` / `MODE_SPARSE` (1 for the one of its two particle
+#: parts that runs: `strain_limit_finish` / `strain_limit_touched`) and `MODE_SELECT` (whether
+#: it skipped the clusters that cannot bind).
+MODES = 3
+MODE_DENSE = 0
+MODE_SPARSE = 1
+MODE_SELECT = 2
+
+
+@wp.func
+def limit_mode(k: int, counts: wp.array(dtype=int), active: wp.array(dtype=int), hint: wp.array(dtype=int),
+               modes: wp.array(dtype=int)):
+    """(sparse, select) of iteration k of the per-iteration form: sparse after an iteration
+    where the limit bound in some clusters and not in others (0 < ``counts[k - 1]`` < live
+    clusters), else dense (every cluster computed, every particle summing its corrections:
+    nothing to skip, nothing to record); select, whether a sparse iteration skips the clusters
+    that cannot bind: where the iteration before was sparse too (``modes`` of k - 1, recorded
+    by it), so that its moved flags and each cluster's ``bound`` are current. Iteration 0 is
+    sparse as ``hint[0]`` says: whether iteration 0 of the substep before left some cluster
+    unbound (recorded at k = 1). Both modes give the same result, bit for bit, so a count that
+    lost an increment (host threads, `host_threads.FLAG_ATOMIC_KERNELS`) only picks the other."""
+    if k == 0:
+        return hint[0], 0
+    count = counts[k - 1]
+    if count > 0 and count < active[CLUSTERS]:
+        return 1, modes[MODES * (k - 1) + MODE_SPARSE]
+    return 0, 0
+
+
 @wp.kernel
 def strain_limit_iteration(
     active: wp.array(dtype=int),
@@ -200,11 +233,15 @@ def strain_limit_iteration(
     iteration: int,
     first: int,
     profile: int,
-    # sparse != 0 (the per-iteration form, iteration 0; `strain_limit_modes`): whether clusters that cannot
-    # bind are skipped (select[0]), whether the particle part before moved each particle, whether each cluster
-    # bound where it was last computed (written) and the members of the clusters that bind (set to 1)
+    # sparse != 0: the per-iteration form (iteration 0) deciding on the device whether this, the substep's
+    # iteration nth, is sparse (`limit_mode`; from the counts of the substep's iterations, the hint and the
+    # modes, which the first cluster records); whether the particle part before moved each particle, whether
+    # each cluster bound where it was last computed (written) and the members of the clusters that bind (set)
     sparse: int,
-    select: wp.array(dtype=int),
+    nth: int,
+    counts: wp.array(dtype=int),
+    hint: wp.array(dtype=int),
+    modes: wp.array(dtype=int),
     moved: wp.array(dtype=int),
     bound: wp.array(dtype=int),
     touched: wp.array(dtype=int),
@@ -260,6 +297,16 @@ def strain_limit_iteration(
     relaxation = step[0][RELAXATION]
     start = cluster_offsets[c]
     end = cluster_offsets[c + 1]
+    mode = int(0)
+    select = int(0)
+    if sparse != 0:
+        mode, select = limit_mode(nth, counts, active, hint, modes)
+        if c == 0 and lane == 0:  # (read by the run_if of the particle part, the next iteration, the next substep)
+            modes[MODES * nth + MODE_DENSE] = 1 - mode
+            modes[MODES * nth + MODE_SPARSE] = mode
+            modes[MODES * nth + MODE_SELECT] = select
+            if nth == 1:
+                hint[0] = wp.where(counts[0] < active[CLUSTERS], 1, 0)
     if iteration > 0:
         if binding[iteration - 1] == 0:
             return
@@ -273,7 +320,7 @@ def strain_limit_iteration(
             m += wp.block_dim()
         # (a reduction: also the barrier after which every lane reads what the others wrote)
         block_max(float(0.0))
-    elif sparse != 0 and select[0] != 0 and bound[c] == 0:
+    elif select != 0 and bound[c] == 0:
         # it did not bind where it was last computed and none of its members moved since: it
         # would compute the same, all zero corrections (they are in member_correction already)
         stirred = float(0.0)
@@ -357,7 +404,7 @@ def strain_limit_iteration(
         while m < end:
             member_correction[m] = member_share[m] * member_correction[m]
             m += wp.block_dim()
-    if beyond > 0.0 and sparse != 0:
+    if beyond > 0.0 and mode != 0:
         m = start + lane
         while m < end:
             touched[member_particle[m]] = 1
@@ -370,7 +417,7 @@ def strain_limit_iteration(
                 start_lever[c] = lever
                 ready = 1
         start_ready[c] = ready
-        if sparse != 0:
+        if mode != 0:
             bound[c] = wp.where(beyond > 0.0, 1, 0)
 
 
@@ -448,7 +495,7 @@ def strain_limit_touched(
     x_correction: wp.array(dtype=wp.vec3),
     moved: wp.array(dtype=int),
 ):
-    """The particle part of a sparse iteration of the per-iteration form (`strain_limit_modes`;
+    """The particle part of a sparse iteration of the per-iteration form (`limit_mode`;
     the same result as `strain_limit_finish` of that one iteration, bit for bit): a particle
     that no binding cluster marked has only zero corrections, so it adds +0 without reading
     them (`particle_limit`'s sum over no membership). Also records whether p moved, which the
@@ -473,47 +520,3 @@ def strain_limit_touched(
     x[p] = xp
     x_correction[p] = xc
     moved[p] = wp.where(unchanged(xp, xo) and unchanged(xc, co), 0, 1)
-
-
-#: `strain_limit_modes`: per iteration k, ``modes[MODES * k + j]`` for j = `MODE_DENSE`,
-#: `MODE_SPARSE` (which of the two launches of the per-iteration form runs) and `MODE_SELECT`.
-MODES = 3
-MODE_DENSE = 0
-MODE_SPARSE = 1
-MODE_SELECT = 2
-
-
-@wp.kernel
-def strain_limit_modes(
-    active: wp.array(dtype=int),
-    binding: wp.array(dtype=int),
-    iteration: int,
-    hint: wp.array(dtype=int),
-    modes: wp.array(dtype=int),
-):
-    """How iteration k = ``iteration`` of the per-iteration form runs (one thread): sparse
-    (`strain_limit_iteration` and `strain_limit_finish` with ``sparse`` 1) after an iteration
-    where the limit bound in some clusters and not in others (0 < ``binding[k - 1]`` < live
-    clusters), else dense (``sparse`` 0: every cluster computed and every particle summing its
-    corrections, the form with nothing to skip and nothing to record). A sparse iteration skips
-    the clusters that cannot bind (``MODE_SELECT``) where the iteration before was sparse too
-    (its moved flags and each cluster's ``bound`` are then current). Iteration 0 takes the
-    mode that ``hint[0]`` holds: whether iteration 0 of the substep before left some cluster
-    unbound (written here at k = 1). Both modes give the same result, bit for bit, so a count
-    that lost an increment (host threads, `host_threads.FLAG_ATOMIC_KERNELS`) only picks the
-    other one."""
-    k = iteration
-    sparse = int(0)
-    select = int(0)
-    if k == 0:
-        sparse = hint[0]
-    else:
-        count = binding[k - 1]
-        if count > 0 and count < active[CLUSTERS]:
-            sparse = 1
-            select = modes[MODES * (k - 1) + MODE_SPARSE]
-        if k == 1:
-            hint[0] = wp.where(count < active[CLUSTERS], 1, 0)
-    modes[MODES * k + MODE_DENSE] = 1 - sparse
-    modes[MODES * k + MODE_SPARSE] = sparse
-    modes[MODES * k + MODE_SELECT] = select

@@ -136,7 +136,7 @@ class StrainLimit(Stage):
     work is what counts, each iteration is its cluster part and then its particle part once per
     particle (`strain_limit_finish` of that one iteration), not once per membership as the
     fused form does, and an iteration after one where the limit bound in some clusters and not
-    in others is *sparse* (`strain_limit_modes`): it computes only the clusters that can bind
+    in others is *sparse* (`strain_limit.limit_mode`): it computes only the clusters that can bind
     and sums only the corrections of the members of those that do (`strain_limit_touched`).
     A cluster's start offsets are computed where it first binds in the substep (the first
     iteration, `first`, resets them). All forms give the same result bit for bit."""
@@ -161,19 +161,20 @@ class StrainLimit(Stage):
         xs = ([st.particle_q, sol._x_corr], [sol._sl_x, sol._sl_x_corr])
         width_mat = [t.cluster_width, st.particle_qd, sol.device_params.step, st.cluster_fp, s.plastic,
                      st.particle_flags, t.cluster_body, sol.device_params.materials]
-        # sparse iterations of the per-iteration form: whether the particle part before moved
-        # each particle, whether each cluster bound where last computed, the members of the
-        # clusters that bind; the modes of the iterations and the hint for iteration 0
+        # sparse iterations of the per-iteration form (`strain_limit.limit_mode`): whether the
+        # particle part before moved each particle, whether each cluster bound where last
+        # computed, the members of the clusters that bind; the modes of the iterations and the
+        # hint for iteration 0
         moved, bound, touched = sol._limit_moved, sol._limit_bound, sol._limit_touched
         modes, hint = sol._limit_modes, sol._limit_hint
 
-        def iteration(it, counts=binding, first=None, sparse=0, select=modes):  # (it = 0: the cluster part alone; its *_in arguments are not read)
+        def iteration(it, counts=binding, first=None, sparse=0, nth=0):  # (it = 0: the cluster part alone; its *_in arguments are not read)
             before = max(it - 1, 0) % 2
             launch_per_cluster(strain_limit.strain_limit_iteration, m.cluster_capacity, device=m.device,
                                inputs=[t.active] + s.cluster_model + [t.particle_offsets, t.particle_members,
                                                                       t.member_share] + width_mat
-                               + [it, int(it == 0 if first is None else first), s.profile, sparse, select, moved,
-                                  bound, touched, corrections[before]] + xs[before],
+                               + [it, int(it == 0 if first is None else first), s.profile, sparse, nth, binding, hint,
+                                  modes, moved, bound, touched, corrections[before]] + xs[before],
                                outputs=xs[it % 2] + [corrections[it % 2]] + start + [counts])
 
         def finish(n=iterations, counts=binding, x_in=None):
@@ -184,24 +185,21 @@ class StrainLimit(Stage):
                                 + (x_in or xs[last]) + xs[1],
                                 outputs=xs[0])
 
-        def one(k, sparse=0):  # the per-iteration form's iteration k (counted in binding[k])
+        def one(k):  # the per-iteration form's iteration k (counted in binding[k]), every cluster and particle
             count = binding[k:k + 1]
-            select = strain_limit.MODES * k + strain_limit.MODE_SELECT
-            iteration(0, count, first=k == 0, sparse=sparse, select=modes[select:select + 1])
-            if not sparse:
-                finish(1, count, xs[0])
-                return
-            host_threads.launch(strain_limit.strain_limit_touched, dim=m.particle_capacity, device=m.device,
-                                inputs=[t.active, t.particle_offsets, t.particle_members, corrections[0], count,
-                                        st.particle_flags, sol.device_params.step, s.profile, touched],
-                                outputs=xs[0] + [moved])
+            iteration(0, count, first=k == 0)
+            finish(1, count, xs[0])
 
-        def either(k):  # dense or sparse, as `strain_limit_modes` decides on the device
-            host_threads.launch(strain_limit.strain_limit_modes, dim=1, device=m.device,
-                                inputs=[t.active, binding, k, hint], outputs=[modes])
-            for mode in (strain_limit.MODE_DENSE, strain_limit.MODE_SPARSE):
-                row = strain_limit.MODES * k + mode
-                run_if(modes[row:row + 1], lambda k=k, sparse=int(mode == strain_limit.MODE_SPARSE): one(k, sparse))
+        def either(k):  # dense or sparse, as the cluster part decides on the device (`limit_mode`)
+            count = binding[k:k + 1]
+            iteration(0, count, first=k == 0, sparse=1, nth=k)
+            dense, sparse = (strain_limit.MODES * k + j for j in (strain_limit.MODE_DENSE, strain_limit.MODE_SPARSE))
+            run_if(modes[dense:dense + 1], lambda: finish(1, count, xs[0]))
+            run_if(modes[sparse:sparse + 1], lambda: host_threads.launch(
+                strain_limit.strain_limit_touched, dim=m.particle_capacity, device=m.device,
+                inputs=[t.active, t.particle_offsets, t.particle_members, corrections[0], count, st.particle_flags,
+                        sol.device_params.step, s.profile, touched],
+                outputs=xs[0] + [moved]))
 
         if not (self.fused if self.fused is not None else not wp.get_device(m.device).is_cpu):
             each = either if self.sparse else one
