@@ -171,10 +171,10 @@ def _modes_of(counts: wp.array(dtype=int), active: wp.array(dtype=int), hint: wp
     out[2 * k + 1] = select
 
 
-def test_modes_pick_sparse_only_after_an_iteration_that_bound_in_some_clusters():
-    """`limit_mode`: iteration 0 follows the hint; a later one is sparse after a count between
-    0 and the live cluster count exclusive, and skips clusters (select) only where the
-    iteration before was sparse too (as recorded in ``modes``)."""
+def test_modes_pick_sparse_only_after_an_iteration_that_left_clusters_unbound():
+    """`limit_mode`: iteration 0 follows the hint; a later one is sparse after a count above 0
+    that leaves more than an eighth of the live clusters unbound, and skips clusters (select)
+    only where the iteration before was sparse too (as recorded in ``modes``)."""
     from csm_ros.solver.kernels import strain_limit as sl
 
     active = np.zeros(ACTIVE_SLOTS, np.int32)
@@ -190,3 +190,10 @@ def test_modes_pick_sparse_only_after_an_iteration_that_bound_in_some_clusters()
         got = out.numpy().reshape(5, 2)
         assert got[:, 0].tolist() == [hint, 0, 1, 1, 0]
         assert got[:, 1].tolist() == [0, 0, 0, 1, 0]
+    active8 = np.zeros(ACTIVE_SLOTS, np.int32)
+    active8[CLUSTERS] = 8
+    counts = wp.array([7, 6, 0], dtype=int, device="cpu")  # 7 of 8 bound: dense; 6 of 8: sparse
+    wp.launch(_modes_of, dim=3, device="cpu", inputs=[counts, wp.array(active8, dtype=int, device="cpu"),
+                                                       wp.zeros(1, dtype=int, device="cpu"),
+                                                       wp.array(recorded, dtype=int, device="cpu")], outputs=[out])
+    assert out.numpy().reshape(5, 2)[1:3, 0].tolist() == [0, 1]

@@ -47,7 +47,7 @@ Sparse iterations (the per-iteration form, the CPU's; issue 21). In iteration k 
 cluster that bound where it was last computed, or has a member that moved since, can give a
 non-zero correction: one whose members did not move computes exactly what it computed before,
 and if it did not bind then, every correction is exactly zero (`limit_factor`). An iteration
-after one where the limit bound in some clusters and not in others (0 < count < live clusters)
+after one where the limit bound in some clusters and left more than an eighth of them unbound
 is *sparse* (`limit_mode`, which `strain_limit_iteration` with ``sparse`` 1 evaluates per
 cluster from the counts): its cluster part returns at once for a cluster with ``bound[c]`` 0
 and no member flagged in ``moved`` (``select``: where the iteration before was sparse too, so
@@ -61,8 +61,8 @@ ref:fracturingBall, the marks and flags would cost about 4 % of the stage: the p
 reads and writes two more words per particle, the cluster part one per membership). The
 first cluster records the mode (``modes``), which picks the particle part (two conditional
 launches: three launches per iteration on the CPU, each about 0.1 us in a replayed graph).
-Iteration 0 is sparse when iteration 0 of the substep before left some cluster unbound
-(``hint``). The result is the dense one bit for bit for finite positions (a cluster
+Iteration 0 is sparse when iteration 0 of the substep before left more than an eighth of the
+clusters unbound (``hint``). The result is the dense one bit for bit for finite positions (a cluster
 with a NaN member and no binding has NaN corrections, which a dense particle part sums into
 its members and a sparse one does not; the step's non-finite check reports both).
 
@@ -187,21 +187,30 @@ MODE_SELECT = 2
 
 
 @wp.func
+def few_bound(count: int, active: wp.array(dtype=int)):
+    """Whether `count` clusters binding leave more than an eighth of the live ones unbound:
+    then a sparse iteration skips enough to pay for its marks and flags (where 95 % bind,
+    fracturing_ball, it skips almost nothing and its stage took 2 % longer)."""
+    return 8 * count < 7 * active[CLUSTERS]
+
+
+@wp.func
 def limit_mode(k: int, counts: wp.array(dtype=int), active: wp.array(dtype=int), hint: wp.array(dtype=int),
                modes: wp.array(dtype=int)):
     """(sparse, select) of iteration k of the per-iteration form: sparse after an iteration
-    where the limit bound in some clusters and not in others (0 < ``counts[k - 1]`` < live
-    clusters), else dense (every cluster computed, every particle summing its corrections:
-    nothing to skip, nothing to record); select, whether a sparse iteration skips the clusters
-    that cannot bind: where the iteration before was sparse too (``modes`` of k - 1, recorded
-    by it), so that its moved flags and each cluster's ``bound`` are current. Iteration 0 is
-    sparse as ``hint[0]`` says: whether iteration 0 of the substep before left some cluster
-    unbound (recorded at k = 1). Both modes give the same result, bit for bit, so a count that
-    lost an increment (host threads, `host_threads.FLAG_ATOMIC_KERNELS`) only picks the other."""
+    where the limit bound in some clusters and left more than an eighth unbound (0 <
+    ``counts[k - 1]``, `few_bound`), else dense (every cluster computed, every particle summing
+    its corrections: nothing to skip, nothing to record); select, whether a sparse iteration
+    skips the clusters that cannot bind: where the iteration before was sparse too (``modes``
+    of k - 1, recorded by it), so that its moved flags and each cluster's ``bound`` are
+    current. Iteration 0 is sparse as ``hint[0]`` says: whether iteration 0 of the substep
+    before left more than an eighth unbound (recorded at k = 1). Both modes give the same
+    result, bit for bit, so a count that lost an increment (host threads,
+    `host_threads.FLAG_ATOMIC_KERNELS`) only picks the other."""
     if k == 0:
         return hint[0], 0
     count = counts[k - 1]
-    if count > 0 and count < active[CLUSTERS]:
+    if count > 0 and few_bound(count, active):
         return 1, modes[MODES * (k - 1) + MODE_SPARSE]
     return 0, 0
 
@@ -306,7 +315,7 @@ def strain_limit_iteration(
             modes[MODES * nth + MODE_SPARSE] = mode
             modes[MODES * nth + MODE_SELECT] = select
             if nth == 1:
-                hint[0] = wp.where(counts[0] < active[CLUSTERS], 1, 0)
+                hint[0] = wp.where(few_bound(counts[0], active), 1, 0)
     if iteration > 0:
         if binding[iteration - 1] == 0:
             return

@@ -135,9 +135,10 @@ class StrainLimit(Stage):
     the iteration before for its cluster's members). On the CPU, where a launch costs little and
     work is what counts, each iteration is its cluster part and then its particle part once per
     particle (`strain_limit_finish` of that one iteration), not once per membership as the
-    fused form does, and an iteration after one where the limit bound in some clusters and not
-    in others is *sparse* (`strain_limit.limit_mode`): it computes only the clusters that can bind
-    and sums only the corrections of the members of those that do (`strain_limit_touched`).
+    fused form does, and an iteration after one where the limit bound in some clusters and left
+    more than an eighth unbound is *sparse* (`strain_limit.limit_mode`): it computes only the
+    clusters that can bind and sums only the corrections of the members of those that do
+    (`strain_limit_touched`).
     A cluster's start offsets are computed where it first binds in the substep (the first
     iteration, `first`, resets them). All forms give the same result bit for bit."""
 
