@@ -3,7 +3,9 @@
 On a shared machine another process's time slices land in the wall clock of a step; a step of
 one host thread (`solver.cpu_threads` 1: run under ``taskset -c 1``) runs wholly on the calling
 thread, so its thread CPU time (`time.thread_time`) leaves them out (not the cache misses they
-cause). usage: python step_cpu_time.py SCENE WARMUP STEPS OUT.json"""
+cause). ``--settle``: the Python heap settled after the warm-up (`runner.heap.settle`, as
+csm_bench and the node do), so that no full garbage collection (50-100 ms) lands in a timed step.
+usage: python step_cpu_time.py SCENE WARMUP STEPS OUT.json [--settle]"""
 import json
 import sys
 import time
@@ -22,10 +24,15 @@ def stats(ms):
 
 
 name, warm, steps, out = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+settle = "--settle" in sys.argv[5:]
 scene, _ = load_bench_scene(name)
 sim, _ = build_simulation(scene, "cpu")
 for _ in range(warm):
     sim.step()
+if settle:
+    from csm_ros.runner import heap
+
+    heap.settle()
 wall, cpu, kinds = [], [], []
 for _ in range(steps):
     t, c = time.perf_counter(), time.thread_time()
