@@ -62,7 +62,8 @@ reads and writes two more words per particle, the cluster part one per membershi
 first cluster records the mode (``modes``), which picks the particle part (two conditional
 launches: three launches per iteration on the CPU, each about 0.1 us in a replayed graph).
 Iteration 0 is sparse when iteration 0 of the substep before left more than an eighth of the
-clusters unbound (``hint``). The result is the dense one bit for bit for finite positions (a cluster
+clusters unbound (``hint``, written after it by `strain_limit_hint`), so a substep of one
+iteration (broken_heart) sums only the corrections of the members of clusters that bind. The result is the dense one bit for bit for finite positions (a cluster
 with a NaN member and no binding has NaN corrections, which a dense particle part sums into
 its members and a sparse one does not; the step's non-finite check reports both).
 
@@ -204,7 +205,7 @@ def limit_mode(k: int, counts: wp.array(dtype=int), active: wp.array(dtype=int),
     skips the clusters that cannot bind: where the iteration before was sparse too (``modes``
     of k - 1, recorded by it), so that its moved flags and each cluster's ``bound`` are
     current. Iteration 0 is sparse as ``hint[0]`` says: whether iteration 0 of the substep
-    before left more than an eighth unbound (recorded at k = 1). Both modes give the same
+    before left more than an eighth unbound (`strain_limit_hint`). Both modes give the same
     result, bit for bit, so a count that lost an increment (host threads,
     `host_threads.FLAG_ATOMIC_KERNELS`) only picks the other."""
     if k == 0:
@@ -213,6 +214,14 @@ def limit_mode(k: int, counts: wp.array(dtype=int), active: wp.array(dtype=int),
     if count > 0 and few_bound(count, active):
         return 1, modes[MODES * (k - 1) + MODE_SPARSE]
     return 0, 0
+
+
+@wp.kernel
+def strain_limit_hint(active: wp.array(dtype=int), counts: wp.array(dtype=int), hint: wp.array(dtype=int)):
+    """After iteration 0 of the per-iteration form (one thread): ``hint[0]``, whether the next
+    substep's iteration 0 is sparse (`limit_mode`): whether this one left more than an eighth
+    of the clusters unbound."""
+    hint[0] = wp.where(few_bound(counts[0], active), 1, 0)
 
 
 @wp.kernel
@@ -310,12 +319,10 @@ def strain_limit_iteration(
     select = int(0)
     if sparse != 0:
         mode, select = limit_mode(nth, counts, active, hint, modes)
-        if c == 0 and lane == 0:  # (read by the run_if of the particle part, the next iteration, the next substep)
+        if c == 0 and lane == 0:  # (read by the run_if of the particle part and by the next iteration)
             modes[MODES * nth + MODE_DENSE] = 1 - mode
             modes[MODES * nth + MODE_SPARSE] = mode
             modes[MODES * nth + MODE_SELECT] = select
-            if nth == 1:
-                hint[0] = wp.where(few_bound(counts[0], active), 1, 0)
     if iteration > 0:
         if binding[iteration - 1] == 0:
             return

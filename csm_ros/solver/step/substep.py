@@ -194,6 +194,9 @@ class StrainLimit(Stage):
         def either(k):  # dense or sparse, as the cluster part decides on the device (`limit_mode`)
             count = binding[k:k + 1]
             iteration(0, count, first=k == 0, sparse=1, nth=k)
+            if k == 0:  # (the next substep's iteration 0 reads it)
+                host_threads.launch(strain_limit.strain_limit_hint, dim=1, device=m.device,
+                                    inputs=[t.active, binding], outputs=[hint])
             dense, sparse = (strain_limit.MODES * k + j for j in (strain_limit.MODE_DENSE, strain_limit.MODE_SPARSE))
             run_if(modes[dense:dense + 1], lambda: finish(1, count, xs[0]))
             run_if(modes[sparse:sparse + 1], lambda: host_threads.launch(
