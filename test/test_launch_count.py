@@ -57,13 +57,16 @@ def test_strain_limiting_takes_one_launch_per_iteration_and_one_more(iterations)
 @pytest.mark.parametrize("iterations", [1, 3])
 def test_the_cpu_form_takes_two_launches_per_iteration(iterations, monkeypatch):
     """The CPU's form: each iteration's cluster part, then its particle part (once per particle,
-    not once per membership)."""
+    not once per membership; `strain_limit_finish`, or `strain_limit_touched` in a sparse
+    iteration), and one launch after iteration 0 (`strain_limit_hint`)."""
     monkeypatch.setattr(StrainLimit, "fused", False)
     sim = _bar({"solver.constraint_iterations": iterations})
     (count,) = count_step_operations(sim, 1)
     k = count.kernels
     assert sum(n for name, n in k.items() if name.startswith("strain_limit_iteration")) == iterations, dict(k)
-    assert sum(n for name, n in k.items() if name.startswith("strain_limit_finish")) == iterations, dict(k)
+    particle_parts = ("strain_limit_finish", "strain_limit_touched")
+    assert sum(n for name, n in k.items() if name.startswith(particle_parts)) == iterations, dict(k)
+    assert sum(n for name, n in k.items() if name.startswith("strain_limit_hint")) == 1, dict(k)
 
 
 def test_counting_leaves_the_trajectory_alone():
