@@ -41,8 +41,9 @@ def launch(kernel, *a, **k):
                 tot["clusters_computed"] += C
             tot["sparse_iterations"] += int(bool(args["sparse"]) and bool(mode))
         elif key.startswith("strain_limit_touched"):
-            tot["particle_parts"] += 1; tot["particles_dense"] += P
-            tot["particles_summed"] += int((args["touched"].numpy()[:P] != 0).sum())
+            if int(args["binding"].numpy()[0]):
+                tot["particle_parts"] += 1; tot["particles_dense"] += P
+                tot["particles_summed"] += int((args["touched"].numpy()[:P] != 0).sum())
         else:
             if int(args["binding"].numpy()[0]):
                 tot["particle_parts"] += 1; tot["particles_dense"] += P; tot["particles_summed"] += P
