@@ -43,6 +43,30 @@ reads one and writes the other), and so do the member corrections, so no block r
 another overwrites in the same launch; the result is the same, bit for bit, as one launch per
 part (the CPU's form, `substep.StrainLimit`).
 
+Sparse iterations (the per-iteration form, the CPU's; issue 21). In iteration k >= 1 only a
+cluster that bound where it was last computed, or has a member that moved since, can give a
+non-zero correction: one whose members did not move computes exactly what it computed before,
+and if it did not bind then, every correction is exactly zero (`limit_factor`). An iteration
+after one where the limit bound in some clusters and left more than an eighth of them unbound
+is *sparse* (`limit_mode`, which `strain_limit_iteration` with ``sparse`` 1 evaluates per
+cluster from the counts): its cluster part returns at once for a cluster with ``bound[c]`` 0
+and no member flagged in ``moved`` (``select``: where the iteration before was sparse too, so
+that both are current; else it computes every cluster), records ``bound[c]`` and marks the
+members of the clusters that bind (``touched``); its particle part, `strain_limit_touched`,
+sums the corrections of the marked particles only (an unmarked one adds +0: the bits of the
+sum of its zero corrections), clears the marks and flags in ``moved`` the particles whose
+position or correction changed. Other iterations are *dense*: nothing skipped, nothing
+recorded, and `strain_limit_finish` as the particle part (where every cluster binds,
+ref:fracturingBall, the marks and flags would cost about 4 % of the stage: the particle part
+reads and writes two more words per particle, the cluster part one per membership). The
+first cluster records the mode (``modes``), which picks the particle part (two conditional
+launches: three launches per iteration on the CPU, each about 0.1 us in a replayed graph).
+Iteration 0 is sparse when iteration 0 of the substep before left more than an eighth of the
+clusters unbound (``hint``, written after it by `strain_limit_hint`), so a substep of one
+iteration (broken_heart) sums only the corrections of the members of clusters that bind. The result is the dense one bit for bit for finite positions (a cluster
+with a NaN member and no binding has NaN corrections, which a dense particle part sums into
+its members and a sparse one does not; the step's non-finite check reports both).
+
 Profile ``reference_2016`` (`kernels/profile.py`): the goal rotation is the polar factor
 (reflection-corrected) of F^e = A_pq A_qq^-1 (F^p)^-1, the corrections are blended as they are
 (share dz, no rigid part removed, no start offsets) and gripped particles are limited too, as
@@ -93,6 +117,12 @@ def particle_limit(
         acc += member_correction[particle_members[k]]
     dx = relaxation * acc
     return xp + dx, x_correction_in[p] + dx
+
+
+@wp.func
+def unchanged(a: wp.vec3, b: wp.vec3):
+    """Whether vectors `a` and `b` are equal in every component (a NaN: not)."""
+    return a[0] == b[0] and a[1] == b[1] and a[2] == b[2]
 
 
 @wp.func
@@ -147,6 +177,53 @@ def start_offsets(
     return turn, lever
 
 
+#: The modes of the per-iteration form's iterations (`limit_mode`): for iteration k,
+#: ``modes[MODES * k + j]``, j = `MODE_DENSE` / `MODE_SPARSE` (1 for the one of its two particle
+#: parts that runs: `strain_limit_finish` / `strain_limit_touched`) and `MODE_SELECT` (whether
+#: it skipped the clusters that cannot bind).
+MODES = 3
+MODE_DENSE = 0
+MODE_SPARSE = 1
+MODE_SELECT = 2
+
+
+@wp.func
+def few_bound(count: int, active: wp.array(dtype=int)):
+    """Whether `count` clusters binding leave more than an eighth of the live ones unbound:
+    then a sparse iteration skips enough to pay for its marks and flags (where 95 % bind,
+    fracturing_ball, it skips almost nothing and its stage took 2 % longer)."""
+    return 8 * count < 7 * active[CLUSTERS]
+
+
+@wp.func
+def limit_mode(k: int, counts: wp.array(dtype=int), active: wp.array(dtype=int), hint: wp.array(dtype=int),
+               modes: wp.array(dtype=int)):
+    """(sparse, select) of iteration k of the per-iteration form: sparse after an iteration
+    where the limit bound in some clusters and left more than an eighth unbound (0 <
+    ``counts[k - 1]``, `few_bound`), else dense (every cluster computed, every particle summing
+    its corrections: nothing to skip, nothing to record); select, whether a sparse iteration
+    skips the clusters that cannot bind: where the iteration before was sparse too (``modes``
+    of k - 1, recorded by it), so that its moved flags and each cluster's ``bound`` are
+    current. Iteration 0 is sparse as ``hint[0]`` says: whether iteration 0 of the substep
+    before left more than an eighth unbound (`strain_limit_hint`). Both modes give the same
+    result, bit for bit, so a count that lost an increment (host threads,
+    `host_threads.FLAG_ATOMIC_KERNELS`) only picks the other."""
+    if k == 0:
+        return hint[0], 0
+    count = counts[k - 1]
+    if count > 0 and few_bound(count, active):
+        return 1, modes[MODES * (k - 1) + MODE_SPARSE]
+    return 0, 0
+
+
+@wp.kernel
+def strain_limit_hint(active: wp.array(dtype=int), counts: wp.array(dtype=int), hint: wp.array(dtype=int)):
+    """After iteration 0 of the per-iteration form (one thread): ``hint[0]``, whether the next
+    substep's iteration 0 is sparse (`limit_mode`): whether this one left more than an eighth
+    of the clusters unbound."""
+    hint[0] = wp.where(few_bound(counts[0], active), 1, 0)
+
+
 @wp.kernel
 def strain_limit_iteration(
     active: wp.array(dtype=int),
@@ -174,6 +251,18 @@ def strain_limit_iteration(
     iteration: int,
     first: int,
     profile: int,
+    # sparse != 0: the per-iteration form (iteration 0) deciding on the device whether this, the substep's
+    # iteration nth, is sparse (`limit_mode`; from the counts of the substep's iterations, the hint and the
+    # modes, which the first cluster records); whether the particle part before moved each particle, whether
+    # each cluster bound where it was last computed (written) and the members of the clusters that bind (set)
+    sparse: int,
+    nth: int,
+    counts: wp.array(dtype=int),
+    hint: wp.array(dtype=int),
+    modes: wp.array(dtype=int),
+    moved: wp.array(dtype=int),
+    bound: wp.array(dtype=int),
+    touched: wp.array(dtype=int),
     # iteration >= 1: the member corrections of iteration - 1, the positions / corrections before its particle part
     member_correction_in: wp.array(dtype=wp.vec3),
     x_in: wp.array(dtype=wp.vec3),
@@ -226,6 +315,14 @@ def strain_limit_iteration(
     relaxation = step[0][RELAXATION]
     start = cluster_offsets[c]
     end = cluster_offsets[c + 1]
+    mode = int(0)
+    select = int(0)
+    if sparse != 0:
+        mode, select = limit_mode(nth, counts, active, hint, modes)
+        if c == 0 and lane == 0:  # (read by the run_if of the particle part and by the next iteration)
+            modes[MODES * nth + MODE_DENSE] = 1 - mode
+            modes[MODES * nth + MODE_SPARSE] = mode
+            modes[MODES * nth + MODE_SELECT] = select
     if iteration > 0:
         if binding[iteration - 1] == 0:
             return
@@ -239,6 +336,18 @@ def strain_limit_iteration(
             m += wp.block_dim()
         # (a reduction: also the barrier after which every lane reads what the others wrote)
         block_max(float(0.0))
+    elif select != 0 and bound[c] == 0:
+        # it did not bind where it was last computed and none of its members moved since: it
+        # would compute the same, all zero corrections (they are in member_correction already)
+        stirred = float(0.0)
+        m = start + lane
+        while m < end:
+            if moved[member_particle[m]] != 0:
+                stirred = 1.0
+                break
+            m += wp.block_dim()
+        if block_max(stirred) == 0.0:
+            return
     rigid_part = profile != REFERENCE_2016
     # (the start offsets of this substep: computed when the cluster first binds in it)
     ready = int(0)
@@ -311,6 +420,11 @@ def strain_limit_iteration(
         while m < end:
             member_correction[m] = member_share[m] * member_correction[m]
             m += wp.block_dim()
+    if beyond > 0.0 and mode != 0:
+        m = start + lane
+        while m < end:
+            touched[member_particle[m]] = 1
+            m += wp.block_dim()
     if lane == 0:
         if beyond > 0.0:
             wp.atomic_add(binding, iteration, 1)
@@ -319,6 +433,8 @@ def strain_limit_iteration(
                 start_lever[c] = lever
                 ready = 1
         start_ready[c] = ready
+        if mode != 0:
+            bound[c] = wp.where(beyond > 0.0, 1, 0)
 
 
 #: Which of the two buffers iteration k's particle part writes: `SL_B` for even k, `SL_A` for
@@ -374,3 +490,49 @@ def strain_limit_finish(
     elif lead > 0 and lead % 2 == SL_B:
         x[p] = x_b[p]
         x_correction[p] = x_correction_b[p]
+
+
+@wp.kernel
+def strain_limit_touched(
+    active: wp.array(dtype=int),
+    # model
+    particle_offsets: wp.array(dtype=int),
+    particle_members: wp.array(dtype=int),
+    # the iteration's member corrections and count
+    member_correction: wp.array(dtype=wp.vec3),
+    binding: wp.array(dtype=int),
+    particle_flags: wp.array(dtype=int),
+    step: wp.array(dtype=StepRow),
+    profile: int,
+    # the members of the clusters that bound in the iteration (marked by them; cleared here)
+    touched: wp.array(dtype=int),
+    # outputs (in place): positions and corrections [m]; whether p moved (x or x_correction changed)
+    x: wp.array(dtype=wp.vec3),
+    x_correction: wp.array(dtype=wp.vec3),
+    moved: wp.array(dtype=int),
+):
+    """The particle part of a sparse iteration of the per-iteration form (`limit_mode`;
+    the same result as `strain_limit_finish` of that one iteration, bit for bit): a particle
+    that no binding cluster marked has only zero corrections, so it adds +0 without reading
+    them (`particle_limit`'s sum over no membership). Also records whether p moved, which the
+    next iteration's cluster part reads. Nothing when the iteration's count is 0."""
+    p = wp.tid()
+    if p >= active[PARTICLES]:
+        return
+    if particle_offsets[p + 1] == particle_offsets[p] or binding[0] == 0:
+        return
+    xo = x[p]
+    co = x_correction[p]
+    xp = xo
+    xc = co
+    if touched[p] != 0:
+        touched[p] = 0
+        xp, xc = particle_limit(p, particle_offsets, particle_members, member_correction, particle_flags,
+                                step[0][RELAXATION], profile, x, x_correction)
+    elif (particle_flags[p] & 1) == 0 or profile == REFERENCE_2016:
+        dx = step[0][RELAXATION] * wp.vec3(0.0)
+        xp = xo + dx
+        xc = co + dx
+    x[p] = xp
+    x_correction[p] = xc
+    moved[p] = wp.where(unchanged(xp, xo) and unchanged(xc, co), 0, 1)

@@ -135,12 +135,18 @@ class StrainLimit(Stage):
     the iteration before for its cluster's members). On the CPU, where a launch costs little and
     work is what counts, each iteration is its cluster part and then its particle part once per
     particle (`strain_limit_finish` of that one iteration), not once per membership as the
-    fused form does. A cluster's start offsets are computed where it first binds in the substep
-    (the first iteration, `first`, resets them). Both forms give the same result bit for bit."""
+    fused form does, and an iteration after one where the limit bound in some clusters and left
+    more than an eighth unbound is *sparse* (`strain_limit.limit_mode`): it computes only the
+    clusters that can bind and sums only the corrections of the members of those that do
+    (`strain_limit_touched`).
+    A cluster's start offsets are computed where it first binds in the substep (the first
+    iteration, `first`, resets them). All forms give the same result bit for bit."""
 
     name = "strain_limit"
     #: True / False: the fused (GPU) or the per-iteration (CPU) form on any device; None: by device
     fused: bool | None = None
+    #: False: the per-iteration form runs every iteration dense (for comparisons)
+    sparse: bool = True
 
     def run(self, s: Substep) -> None:
         sol, st, t, p = s.solver, s.state, s.state.topology, s.solver.params
@@ -156,14 +162,20 @@ class StrainLimit(Stage):
         xs = ([st.particle_q, sol._x_corr], [sol._sl_x, sol._sl_x_corr])
         width_mat = [t.cluster_width, st.particle_qd, sol.device_params.step, st.cluster_fp, s.plastic,
                      st.particle_flags, t.cluster_body, sol.device_params.materials]
+        # sparse iterations of the per-iteration form (`strain_limit.limit_mode`): whether the
+        # particle part before moved each particle, whether each cluster bound where last
+        # computed, the members of the clusters that bind; the modes of the iterations and the
+        # hint for iteration 0
+        moved, bound, touched = sol._limit_moved, sol._limit_bound, sol._limit_touched
+        modes, hint = sol._limit_modes, sol._limit_hint
 
-        def iteration(it, counts=binding, first=None):  # (it = 0: the cluster part alone; its *_in arguments are not read)
+        def iteration(it, counts=binding, first=None, sparse=0, nth=0):  # (it = 0: the cluster part alone; its *_in arguments are not read)
             before = max(it - 1, 0) % 2
             launch_per_cluster(strain_limit.strain_limit_iteration, m.cluster_capacity, device=m.device,
                                inputs=[t.active] + s.cluster_model + [t.particle_offsets, t.particle_members,
                                                                       t.member_share] + width_mat
-                               + [it, int(it == 0 if first is None else first), s.profile, corrections[before]]
-                               + xs[before],
+                               + [it, int(it == 0 if first is None else first), s.profile, sparse, nth, binding, hint,
+                                  modes, moved, bound, touched, corrections[before]] + xs[before],
                                outputs=xs[it % 2] + [corrections[it % 2]] + start + [counts])
 
         def finish(n=iterations, counts=binding, x_in=None):
@@ -174,14 +186,30 @@ class StrainLimit(Stage):
                                 + (x_in or xs[last]) + xs[1],
                                 outputs=xs[0])
 
+        def one(k):  # the per-iteration form's iteration k (counted in binding[k]), every cluster and particle
+            count = binding[k:k + 1]
+            iteration(0, count, first=k == 0)
+            finish(1, count, xs[0])
+
+        def either(k):  # dense or sparse, as the cluster part decides on the device (`limit_mode`)
+            count = binding[k:k + 1]
+            iteration(0, count, first=k == 0, sparse=1, nth=k)
+            if k == 0:  # (the next substep's iteration 0 reads it)
+                host_threads.launch(strain_limit.strain_limit_hint, dim=1, device=m.device,
+                                    inputs=[t.active, binding], outputs=[hint])
+            dense, sparse = (strain_limit.MODES * k + j for j in (strain_limit.MODE_DENSE, strain_limit.MODE_SPARSE))
+            run_if(modes[dense:dense + 1], lambda: finish(1, count, xs[0]))
+            run_if(modes[sparse:sparse + 1], lambda: host_threads.launch(
+                strain_limit.strain_limit_touched, dim=m.particle_capacity, device=m.device,
+                inputs=[t.active, t.particle_offsets, t.particle_members, corrections[0], count, st.particle_flags,
+                        sol.device_params.step, s.profile, touched],
+                outputs=xs[0] + [moved]))
+
         if not (self.fused if self.fused is not None else not wp.get_device(m.device).is_cpu):
-            def one(k):  # iteration k: its cluster part (counted in binding[k]), then its particle part
-                count = binding[k:k + 1]
-                iteration(0, count, first=k == 0)
-                finish(1, count, xs[0])
-            one(0)
+            each = either if self.sparse else one
+            each(0)
             for k in range(1, iterations):
-                run_if(binding[k - 1:k], lambda k=k: one(k), graph_node=False)
+                run_if(binding[k - 1:k], lambda k=k: each(k), graph_node=False)
             return
         iteration(0)
         for it in range(1, iterations):
