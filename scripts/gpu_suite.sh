@@ -5,7 +5,7 @@
 # $OUT is set, they are also packed into $OUT/gpu_results.tgz after every stage, so a run cut
 # short still returns what it finished. Stages run most important first, each under a timeout.
 # Usage: scripts/gpu_suite.sh [tests|verify|final|cores|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
-#   verify: after merges, the CUDA cases of the latest changes and the colliders' activities.
+#   verify: after merges, the colliders' device activities and the CUDA cases of the latest changes.
 #   final: after `tests`, one call: 16 colliders, the fracture scenes and the bar synchronised and
 #   free-running, the node for 60 s. cores: the host threads (`scripts/thread_probe.py` at 1,
 #   2, 4, 8 and 16) and every bundled scene on 1 and 4 threads.
@@ -144,8 +144,10 @@ if [[ "$what" == final ]]; then
   bench node_broken_heart_cuda_60s 100 node --scene broken_heart --device cuda:0 --seconds 60
 fi
 if [[ "$what" == verify ]]; then
-  # after merges, one short call: the CUDA cases of the code changed since the last `tests`,
-  # then the colliders' device activities
+  # after merges, one short call: the colliders' device activities (issue 22), then the CUDA
+  # cases of the code changed since the last `tests`
+  stage "16 colliders (issue 22), with the device activities"
+  bench colliders_cuda 90 colliders --device cuda:0 --count 16 --steps 200
   stage "CUDA tests of the latest changes"
   xd=""; $py -c "import xdist" 2>/dev/null && xd="-n 6"
   files=""
@@ -155,8 +157,6 @@ if [[ "$what" == verify ]]; then
   timeout ${TESTS_LIMIT:-200} $py -m pytest -q -p no:cacheprovider $xd -k cuda -rfE $files \
     2>&1 | grep -v '^Module' | tail -25 | tee "$res/pytest_verify_cuda.txt"
   save
-  stage "16 colliders (issue 22), with the device activities"
-  bench colliders_cuda 60 colliders --device cuda:0 --count 16 --steps 200
 fi
 if [[ "$what" == cores ]]; then
   # the host's CPU cores (issue 21): scaling to 16 threads, and every bundled scene on 4
