@@ -458,7 +458,7 @@ def test_mixed_cells_are_the_cells_with_another_fragment_around():
     builder.build(wp.array(x, dtype=wp.vec3, device="cpu"), active, width)
     g = builder.grid
     cells = builder.cells
-    ranges = collisions.cell_ranges(k, cells, "cpu", SINGLE)
+    ranges = collisions.cell_ranges(cells, "cpu", SINGLE)
     frag, bod = wp.array(fragment, dtype=int, device="cpu"), wp.array(body, dtype=int, device="cpu")
     rest, radius = wp.zeros(n, dtype=wp.vec3, device="cpu"), wp.zeros(n, dtype=float, device="cpu")
     wp.launch(k.cell_pieces, dim=n, inputs=[g.used, g, frag, bod, rest, radius], outputs=[ranges], device="cpu")

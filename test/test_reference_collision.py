@@ -42,7 +42,7 @@ def test_partner_lists_hold_every_proxy_pair_in_key_order(device):
     c, d = np.meshgrid(np.arange(C), np.arange(C), indexing="ij")
     dist = np.linalg.norm(com[:, None, :] - com[None, :, :], axis=2)
     reach = width[:, None] + width[None, :]
-    mutual = (sibling[c] == d) & (sibling[np.clip(d, 0, C - 1)] == c)
+    mutual = (sibling[c] == d) & (sibling[d] == c)
     ok = (c != d) & ~neighbours & ~mutual & (members[np.maximum(c, d)] >= MIN_PROXY_MEMBERS)
     robust, border = ok & (dist < reach - 1e-6), ok & (np.abs(dist - reach) <= 1e-6)
     assert robust.sum() >= 4, "the layout has too few proxy pairs to test anything"

@@ -229,7 +229,8 @@ class Runner:
             cluster_capacity=int(getattr(model, "cluster_capacity", 1)), fractures_total=self._fractures_total,
             interactions=len(interactions), projectiles=sum(isinstance(i, Projectile) for i in interactions),
             projectiles_expired=sim.control.expired_projectiles, graph_captures=self._captures,
-            recoveries=self._recoveries, planes_dropped=sim.planes_dropped, last_recovery=self._last_recovery, fell_behind=self.pacer.behind_count,
+            recoveries=self._recoveries, planes_dropped=sim.planes_dropped, last_recovery=self._last_recovery,
+            fell_behind=self.pacer.behind_count,
             last_recovery_back=self._last_recovery_back)
 
     def _publish_snapshot(self) -> None:

@@ -111,10 +111,9 @@ def body_spacing(positions: np.ndarray, samples: int = 2048, seed: int = 0) -> f
     return float(np.sqrt(np.median(finite))) if len(finite) else 0.0
 
 
-def cell_ranges(kernels, cells: int, device, precision):
-    """A zeroed `kernels/collision.CellRanges` for a grid of `cells` cells (`kernels`: the
-    collision module of the solver's precision)."""
-    ranges = kernels.CellRanges()
+def cell_ranges(cells: int, device, precision):
+    """A zeroed `kernels/collision.CellRanges` of `precision` for a grid of `cells` cells."""
+    ranges = precision.kernels("collision").CellRanges()
     for name, dtype in (("piece", wp.vec2i), ("body", wp.vec2i), ("home_min", wp.vec3i), ("home_max", wp.vec3i),
                         ("mixed", int), ("rest_min", precision.vec3), ("rest_max", precision.vec3),
                         ("radius_min", precision.real)):
@@ -153,7 +152,7 @@ class CollisionStage:
         # follows them as they spread, within CELLS_PER_PARTICLE cells per particle)
         self.grid = ParticleGridBuilder(N, m.device, m.precision, reach=self._grid_reach())
         cells = self.grid.cells
-        self._cells = cell_ranges(self.k, cells, m.device, m.precision)
+        self._cells = cell_ranges(cells, m.device, m.precision)
         self._broad_near = wp.zeros(N, dtype=int, device=m.device)
         self._broad_level = wp.zeros(N, dtype=int, device=m.device)
         self._marks = wp.zeros((SPEED_LEVELS, N), dtype=int, device=m.device)

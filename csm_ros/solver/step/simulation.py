@@ -333,8 +333,10 @@ class Simulation:
     @property
     def planes_dropped(self) -> int:
         """Split half-spaces a full self-collision proxy (16 per cluster) could not take so far
-        (profile reference_2016: those splits collide as if uncut; 0 on the other profile)."""
-        return self.solver.planes_dropped
+        (profile reference_2016: those splits collide as if uncut; 0 on the other profile and
+        without fracture), as of the last step whose results arrived (no wait)."""
+        fracture = self.solver.fracture
+        return fracture.planes_dropped if fracture is not None else 0
 
     def positions(self) -> np.ndarray:
         """float32 [N, 3] particle positions [m] (host copy; float64 in float64 precision)."""

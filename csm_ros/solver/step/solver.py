@@ -206,12 +206,6 @@ class Solver:
             return self.fracture.pieces()[0]
         return self._fragment_count
 
-    @property
-    def planes_dropped(self) -> int:
-        """Split half-spaces a full self-collision proxy could not take (profile reference_2016),
-        as of the last step whose results arrived; 0 without fracture."""
-        return self.fracture.planes_dropped if self.fracture is not None else 0
-
     @fragment_count.setter
     def fragment_count(self, value: int) -> None:
         changed = (int(value) > 1) != (self._fragment_count > 1)
