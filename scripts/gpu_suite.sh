@@ -5,7 +5,8 @@
 # $OUT is set, they are also packed into $OUT/gpu_results.tgz after every stage, so a run cut
 # short still returns what it finished. Stages run most important first, each under a timeout.
 # Usage: scripts/gpu_suite.sh [tests|verify|final|cores|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
-#   verify: after merges, the colliders' device activities and the CUDA cases of the latest changes.
+#   verify: after merges, the colliders' device activities, the CUDA cases of the latest changes and
+#   the kernel times.
 #   final: after `tests`, one call: 16 colliders, the fracture scenes and the bar synchronised and
 #   free-running, the node for 60 s. cores: the host threads (`scripts/thread_probe.py` at 1,
 #   2, 4, 8 and 16) and every bundled scene on 1 and 4 threads.
@@ -156,6 +157,9 @@ if [[ "$what" == verify ]]; then
       test/test_growth_ahead.py test/test_contacts.py; do [ -f "$f" ] && files="$files $f"; done
   timeout ${TESTS_LIMIT:-200} $py -m pytest -q -p no:cacheprovider $xd -k cuda -rfE $files \
     2>&1 | grep -v '^Module' | tail -25 | tee "$res/pytest_verify_cuda.txt"
+  save
+  stage "kernel times (where the GPU step goes)"
+  timeout 100 $py scripts/gpu_kernel_times.py --device cuda:0 2>&1 | grep -v '^Module' | tee "$res/kernel_times.txt"
   save
 fi
 if [[ "$what" == cores ]]; then

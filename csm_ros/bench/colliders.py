@@ -85,6 +85,7 @@ def run_colliders(scene_name: str, device: str, *, count: int, steps: int, warmu
     prepare_ms = summarize(time_calls(lambda: stage.prepare(with_colliders.time, dt, substeps), with_colliders.device,
                                       50))["median_ms"]
     profiled = profile_stages(with_colliders, 20)
+    profiled_plain = profile_stages(plain, 20)
     if wp.get_device(with_colliders.device).is_cuda:
         kernel_ms, device_step_ms, activities = device_share(with_colliders, step_with_poses, 10)
         kernel_source = "device time of the collider kernels (CUDA activity timing)"
@@ -95,7 +96,7 @@ def run_colliders(scene_name: str, device: str, *, count: int, steps: int, warmu
     return {
         "colliders_stage_ms": kernel_ms, "kernel_source": kernel_source, "device_step_ms": device_step_ms,
         "prepare_ms": prepare_ms, "intake_ms": intake_ms, "own_ms": own_ms, "activities": activities,
-        "own_percent_of_step": 100.0 * own_ms / ms, "profiled": profiled,
+        "own_percent_of_step": 100.0 * own_ms / ms, "profiled": profiled, "profiled_plain": profiled_plain,
         "scene": scene.name, "device": plain.device, "particles": plain.particle_count,
         "clusters": plain.cluster_count, "colliders": count,
         "touching_particles": int(sum(w.touching for w in wrenches.values())),
@@ -109,6 +110,16 @@ def run_colliders(scene_name: str, device: str, *, count: int, steps: int, warmu
 
 #: The kernels of the collider stage (`kernels/colliders.py`), by the names Warp's timing gives them.
 COLLIDER_KERNELS = ("collider_motion", "collider_contacts", "count_held", "write_wrench_rows", "grasp_toughness")
+
+
+def activity_kernel(name: str) -> str:
+    """The kernel key of a CUDA activity named "forward kernel <key>_<hash>" (Warp's timing; the
+    hash is absent where a module strips it), or "" for a copy, a memset or a builtin kernel."""
+    if not name.startswith("forward kernel "):
+        return ""
+    key = name[len("forward kernel "):].removesuffix("_cuda_kernel_forward")
+    head, _, tail = key.rpartition("_")
+    return head if head and all(ch in "0123456789abcdef" for ch in tail) else key
 
 
 def device_share(sim, step, steps: int) -> tuple[float, float, dict]:
@@ -126,9 +137,7 @@ def device_share(sim, step, steps: int) -> tuple[float, float, dict]:
         results = wp.timing_end()
     finally:
         sim.solver.use_graph = use_graph
-    # (kernel activities are named "forward kernel <name>_<hash>")
-    own = sum(r.elapsed for r in results
-              if r.name.startswith("forward kernel ") and r.name[15:].rsplit("_", 1)[0] in COLLIDER_KERNELS)
+    own = sum(r.elapsed for r in results if activity_kernel(r.name) in COLLIDER_KERNELS)
     by_name: dict[str, float] = {}
     for r in results:
         by_name[r.name] = by_name.get(r.name, 0.0) + r.elapsed / steps
@@ -162,6 +171,9 @@ def main(args) -> int:
           f"({r['kernel_source']} {r['colliders_stage_ms']:.3f} ms"
           + (f" of {r['device_step_ms']:.3f} ms device time per step" if r["device_step_ms"] else "")
           + f"; the sample upload {r['prepare_ms']:.3f} ms on the simulation thread)")
+    stages, stages_plain = r["profiled"]["stage_median_ms"], r["profiled_plain"]["stage_median_ms"]
+    print("  profiled stages, median ms (0 colliders -> N): " + ", ".join(
+        f"{name} {stages_plain.get(name, 0.0):.3f} -> {ms:.3f}" for name, ms in stages.items()))
     print(f"  taking {r['colliders']} pose samples (the executor thread): {r['intake_ms']:.3f} ms")
     if r["activities"]:
         print("  costliest device activities of an eager step with colliders (ms per step):")
