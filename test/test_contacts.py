@@ -34,9 +34,9 @@ def box_body(name, size, center, seed, velocity=(0.0, 0.0, 0.0)):
                            "seed": 0}}
 
 
-def scene(bodies, substeps, gravity, planes=(), device="cpu"):
+def scene(bodies, substeps, gravity, planes=(), device="cpu", **params):
     doc = {"name": "contacts", "bodies": bodies, "planes": list(planes),
-           "params": {"solver.device": device, "solver.dt": 1.0 / 60.0, "solver.substeps": substeps,
+           "params": {**params, "solver.device": device, "solver.dt": 1.0 / 60.0, "solver.substeps": substeps,
                       "material.rate_step": 1.0 / 60.0 / substeps, "solver.gravity": list(gravity),
                       "material.stiffness": 1.0, "material.damping": 0.3, "solver.constraint_iterations": 4,
                       "contact.friction": 0.6, "contact.restitution": 0.0}}
@@ -198,7 +198,9 @@ def brute_force_pairs(x, v, radius, rest, fragment, body, h, margin, near, tol):
 
 
 def check_against_brute_force(sim, min_pairs):
-    """Run one collision stage on the current state and compare its pairs with brute force."""
+    """Run one collision stage on the current state and compare its pairs with brute force:
+    (i, j) of the robust pairs, the particles' fragments and bodies, and which particles have a
+    borderline pair (bool [n])."""
     n = sim.particle_count
     topo = sim.state.topology
     body = topo.particle_body.numpy()[:n]
@@ -227,7 +229,7 @@ def check_against_brute_force(sim, min_pairs):
     found = near & (weight > 0)
     assert (found | ~expected).all(), f"{int((expected & ~found).sum())} particles' contacts missed"
     assert (possible | ~found).all(), f"{int((found & ~possible).sum())} particles with contacts brute force has not"
-    return i, j, fragment, body
+    return i, j, fragment, body, border.any(axis=1)
 
 
 def set_state(sim, fragment=None, velocity=None, squeeze=None):
@@ -271,8 +273,46 @@ def test_broad_phase_finds_every_pair_brute_force_finds(seed, device):
             velocity[s][side == f] = rng.uniform(-4.0, 4.0, 3)
     velocity += rng.normal(0.0, 0.2, velocity.shape).astype(np.float32)
     set_state(sim, fragment, velocity, squeeze=0.9)
-    i, j, fragment, body = check_against_brute_force(sim, min_pairs=50)
+    i, j, fragment, body, _ = check_against_brute_force(sim, min_pairs=50)
     assert np.unique(fragment[i]).size >= 4 and (body[i] != body[j]).any() and (body[i] == body[j]).any()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_one_body_flags_exactly_the_particles_of_piece_contacts(seed, device):
+    """One box cut in three fragments by two random planes, the fragments pushed half a spacing
+    into each other and the positions jittered: the broad phase of a scene of one body flags
+    every particle of a pair of pieces brute force finds, and no other (pairs within 1e-5 m of
+    a threshold may go either way), so the contact pass runs along the pressing crack faces,
+    not along every crack."""
+    rng = np.random.default_rng(seed)
+    sc = scene([box_body("box", (0.32, 0.24, 0.24), (0.0, 0.0, 0.0), seed)], substeps=1, gravity=(0, 0, 0),
+               device=device, **{"fracture.enabled": True, "fracture.toughness": 1.0e6})  # (one body: contacts with fracture)
+    sim = Simulation(sc, scene_params(sc))
+    x = sim.positions().astype(np.float64)
+    fragment = np.zeros(len(x), np.int32)
+    q = sim.state.particle_q.numpy()
+    n = len(x)
+    for cut in (1, 2):
+        normal = rng.normal(size=3)
+        normal /= np.linalg.norm(normal)
+        side = (x - x.mean(0)) @ normal > rng.uniform(-0.04, 0.04)
+        fragment[side] += cut
+        q[:n][side] -= 0.5 * SPACING * normal  # (into the rest: its crack faces press)
+    q[:n] += rng.normal(0.0, 0.05 * SPACING, (n, 3))
+    sim.state.particle_q.assign(q)
+    set_state(sim, fragment, np.zeros((n, 3), np.float32))
+    i, j, fragment, body, borderline = check_against_brute_force(sim, min_pairs=30)
+    assert (fragment[i] != fragment[j]).all() and np.unique(fragment).size >= 3
+    near = sim.solver.collisions.particle_near.numpy()[:n] > 0
+    stage = sim.solver.collisions
+    partners = np.zeros(n, bool)
+    partners[i] = partners[j] = True
+    assert near[partners].all()
+    assert (partners | borderline | ~near).all(), \
+        f"{int((near & ~partners & ~borderline).sum())} particles flagged without a piece contact"
+    assert near.sum() < 0.5 * n, "the broad phase flagged most of the body"
+    assert stage.near_any.numpy()[0] == 1
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -295,7 +335,7 @@ def test_a_body_folded_onto_itself_keeps_its_self_contacts(device):
     right = np.flatnonzero((x[:, 0] > 0.13) & (np.arange(len(x)) < bar.stop))
     q[right, 0] -= 0.25 - 0.3 * SPACING  # (onto the left slab, between its particles)
     sim.state.particle_q.assign(q)
-    i, j, fragment, body = check_against_brute_force(sim, min_pairs=20)
+    i, j, fragment, body, _ = check_against_brute_force(sim, min_pairs=20)
     folded = (fragment[i] == fragment[j]) & (np.isin(i, right) != np.isin(j, right))
     assert folded.sum() >= 10, "the layout has too few self-contacts to test them"
 
@@ -314,7 +354,7 @@ def test_a_fast_small_body_marks_the_slow_particles_it_can_reach():
     velocity = np.zeros((sim.particle_count, 3), np.float32)
     velocity[pebble, 1] = -8.0
     set_state(sim, velocity=velocity)
-    i, j, fragment, body = check_against_brute_force(sim, min_pairs=5)
+    i, j, fragment, body, _ = check_against_brute_force(sim, min_pairs=5)
     assert (body[i] != body[j]).all()
     assert sim.solver.collisions._marks.numpy()[:, slab].any(), "no slow particle was marked"
 
@@ -378,7 +418,7 @@ def test_pieces_far_apart_flag_only_the_particles_near_another_piece(seed, monke
     q[third] += (32 * width, 0.0, 0.0)  # (two periods of 16 cells)
     q[third] = q[third].mean(0) + 0.9 * (q[third] - q[third].mean(0))  # (its pieces press on each other)
     sim.state.particle_q.assign(q)
-    i, j, fragment, body = check_against_brute_force(sim, min_pairs=20)
+    i, j, fragment, body, _ = check_against_brute_force(sim, min_pairs=20)
     assert stage.grid.dims[0] >= before[0] + 32  # (the build followed the wider box)
     assert (body[i] != body[j]).any() and (fragment[i] // 2 == 2).any()
     near = stage.particle_near.numpy()[:n] > 0
@@ -425,7 +465,7 @@ def test_one_body_broad_phase_finds_every_pair_of_pieces(seed, wrapped, device, 
         moved = np.flatnonzero(fragment == fragment.max())
         q[moved] += (20 * width, 0.0, 0.0)
         sim.state.particle_q.assign(q)
-    i, j, fragment, body = check_against_brute_force(sim, min_pairs=20)
+    i, j, fragment, body, _ = check_against_brute_force(sim, min_pairs=20)
     if wrapped:  # (wrapped cells mix far copies: more candidates, never a missed pair)
         assert stage.grid.dims[0] < 30  # (the grid could not span the box: it wrapped)
         return

@@ -248,11 +248,13 @@ class CollisionStage:
         if bodies < 2:  # (pieces only touch: the particles of the marked cells, no speed classes)
             self.particle_near.zero_()
             host_threads.launch(k.flag_piece_particles, dim=N, device=m.device,
-                                inputs=[g.used, g] + pieces + [cells, max_radius],
+                                inputs=[g.used, g, t.particle_radius, state.particle_fragment, t.rest_positions,
+                                        cells, max_radius, PIECE_CONTACT_SCALE],
                                 outputs=[self.particle_near, self._reach, self.near_any])
         else:
             host_threads.launch(k.flag_contact_particles, dim=N, device=m.device,
-                                inputs=[t.active, g, x, v] + pieces + [cells, self._mean_velocity] + speeds,
+                                inputs=[t.active, g, x, v] + pieces + [t.rest_positions, cells, self._mean_velocity]
+                                + speeds + [PIECE_CONTACT_SCALE],
                                 outputs=[self._broad_near, self._broad_level])
             self._marks.zero_()
             host_threads.launch(k.mark_fast_partners, dim=N, device=m.device,

@@ -9,11 +9,14 @@ substep of the stage (`collisions.CollisionStage` launches the kernels in this o
   as wide as a slow particle's reach), every occupied cell records the ranges of fragment and
   body ids among its particles and of the copies of the wrapped cell they lie in
   (`cell_pieces`), and whether its 27 cells hold more than one fragment (`flag_mixed_cells`);
-  a particle takes part only if a cell within its reach holds another body, or another
-  fragment (`flag_contact_particles`; a slow particle in an unmixed cell is done at once; in a
-  scene of one body only the particles of the mixed cells are looked at, `flag_piece_particles`),
-  so a torn body pays only along its cracks and bodies apart pay for the broad phase alone (the
-  grid and the cell passes run over the particles and the occupied cells, never all cells);
+  a particle takes part only if a cell within its reach holds another body, or it touches
+  another fragment of its body by the pair rules below (`touches_another_piece`: at most 2
+  cells a side, only the cells of other fragments read particle by particle), checked only in
+  the cells of mixed neighbourhoods (`flag_contact_particles`; a slow particle in an unmixed
+  cell is done at once; in a scene of one body `flag_piece_particles` over the mixed cells), so
+  a torn body pays for the contact passes only where its pieces press, not along every crack,
+  and bodies apart pay for the broad phase alone (the grid and the cell passes run over the
+  particles and the occupied cells, never all cells);
 * reach and speculative contacts: particles i and j touch when ``|x_i - x_j| < d_ij``
   (``d_ij = r_i + r_j``, collision radii); particles of two bodies are also a *speculative*
   contact when apart but closing fast enough to touch within the substep h: gap
@@ -409,55 +412,131 @@ def cell_gap2(grid: ParticleGrid, x: wp.vec3, ca: int, cb: int, cc: int):
 
 
 @wp.func
-def search_cells(
-    grid: ParticleGrid,
-    xi: wp.vec3,
-    fi: int,
-    bi: int,
-    r: float,
-    rp: float,
-    piece_decides: int,
-    cells: CellRanges,
-):
-    """The broad phase's walk over the cells around a particle at xi [m] of fragment fi and
-    body bi: (1 if a cell within `r` [m] holds another body, 1 if one within `rp` [m] holds
-    another fragment), reading only cell ranges; stops at the first cell that decides (a body;
-    a fragment where `piece_decides`, i.e. no body can be in reach)."""
+def body_in_reach(grid: ParticleGrid, xi: wp.vec3, bi: int, r: float, cells: CellRanges):
+    """The broad phase's walk between bodies: whether a cell within `r` [m] of a particle at
+    xi [m] of body bi holds another body, reading only cell ranges; stops at the first."""
     lo = cell_of(grid, xi - wp.vec3(r))
     hi = cell_of(grid, xi + wp.vec3(r))
     prune = hi[0] - lo[0] > 2 or hi[1] - lo[1] > 2 or hi[2] - lo[2] > 2
-    piece = int(0)
-    body = int(0)
-    a = int(0)
     wa = wrap(grid, lo[0], 0)
-    while a <= hi[0] - lo[0] and body == 0 and not (piece != 0 and piece_decides != 0):
+    for a in range(hi[0] - lo[0] + 1):
         wb = wrap(grid, lo[1], 1)
-        b = int(0)
-        while b <= hi[1] - lo[1] and body == 0 and not (piece != 0 and piece_decides != 0):
+        for b in range(hi[1] - lo[1] + 1):
             wc = wrap(grid, lo[2], 2)
-            c = int(0)
-            while c <= hi[2] - lo[2]:
+            for c in range(hi[2] - lo[2] + 1):
                 key = cell_index(grid, wa, wb, wc)
                 if cell_counts(grid, key, wp.vec3i(lo[0] + a, lo[1] + b, lo[2] + c), cells):
-                    gap2 = float(0.0)  # (a box of at most 3 cells a side: every cell counts)
-                    if prune:
-                        gap2 = cell_gap2(grid, xi, lo[0] + a, lo[1] + b, lo[2] + c)
                     cb = cells.body[key]
-                    if gap2 < r * r and (cb[0] != bi or cb[1] != bi):
-                        body = 1
-                        break
-                    cp = cells.piece[key]
-                    if piece == 0 and gap2 < rp * rp and (cp[0] != fi or cp[1] != fi):
-                        piece = 1
-                        if piece_decides != 0:
-                            break
+                    if cb[0] != bi or cb[1] != bi:
+                        # (a box of at most 3 cells a side: every cell counts)
+                        if not prune or cell_gap2(grid, xi, lo[0] + a, lo[1] + b, lo[2] + c) < r * r:
+                            return True
                 wc = wrap_step(grid, wc, 1, 2)
-                c += 1
             wb = wrap_step(grid, wb, 1, 1)
-            b += 1
         wa = wrap_step(grid, wa, 1, 0)
-        a += 1
-    return wp.vec2i(body, piece)
+    return False
+
+
+@wp.func
+def touches_another_piece(
+    grid: ParticleGrid,
+    xi: wp.vec3,
+    i: int,
+    fi: int,
+    ri: float,
+    rest_i: wp.vec3,
+    reach: float,
+    particle_radius: wp.array(dtype=float),
+    particle_fragment: wp.array(dtype=int),
+    rest_positions: wp.array(dtype=wp.vec3),
+    piece_scale: float,
+    cells: CellRanges,
+):
+    """Whether particle i (at xi [m], fragment fi, collision radius ri [m], rest position
+    rest_i [m]) touches a particle of another fragment of its body by the pair rules of
+    `collide_particles` (closer than ``min(piece_scale (r_i + r_j), |rest_i - rest_j|)``,
+    not a clone). `reach` [m]: ``piece_scale (r_i + max_radius)``, less than a cell, so at
+    most 2 cells a side are looked at; a cell of fragment fi alone is skipped without reading
+    its particles, and the walk stops at the first partner. The rule is symmetric: i's
+    partner finds i."""
+    lo = cell_of(grid, xi - wp.vec3(reach))
+    hi = cell_of(grid, xi + wp.vec3(reach))
+    reach2 = reach * reach
+    wa = wrap(grid, lo[0], 0)
+    for a in range(hi[0] - lo[0] + 1):
+        wb = wrap(grid, lo[1], 1)
+        for b in range(hi[1] - lo[1] + 1):
+            wc = wrap(grid, lo[2], 2)
+            for c in range(hi[2] - lo[2] + 1):
+                key = cell_index(grid, wa, wb, wc)
+                if cell_counts(grid, key, wp.vec3i(lo[0] + a, lo[1] + b, lo[2] + c), cells):
+                    cp = cells.piece[key]
+                    if cp[0] != fi or cp[1] != fi:
+                        k = grid.start[key]
+                        end = k + grid.count[key]
+                        while k < end:
+                            d = xi - grid.positions[k]
+                            k += 1
+                            dist2 = wp.dot(d, d)
+                            if dist2 >= reach2:
+                                continue
+                            j = grid.particles[k - 1]
+                            if j == i or particle_fragment[j] == fi:
+                                continue
+                            dmin = ri + particle_radius[j]
+                            rest_dist = wp.length(rest_i - rest_positions[j])
+                            if rest_dist < CLONE_GAP * dmin:
+                                continue  # (clones made by a split never touch)
+                            dmin = wp.min(piece_scale * dmin, rest_dist)
+                            if dist2 < dmin * dmin:
+                                return True
+                wc = wrap_step(grid, wc, 1, 2)
+            wb = wrap_step(grid, wb, 1, 1)
+        wa = wrap_step(grid, wa, 1, 0)
+    return False
+
+
+@wp.kernel
+def flag_piece_particles(
+    used: wp.array(dtype=int),
+    grid: ParticleGrid,
+    particle_radius: wp.array(dtype=float),
+    particle_fragment: wp.array(dtype=int),
+    rest_positions: wp.array(dtype=wp.vec3),
+    cells: CellRanges,
+    max_radius: float,
+    piece_scale: float,
+    # outputs
+    particle_near: wp.array(dtype=int),
+    particle_reach: wp.array(dtype=float),
+    near_any: wp.array(dtype=int),
+):
+    """Broad phase of a scene of one body (pieces only touch: no speed classes, no marks): 1 in
+    `particle_near` for the particles that touch another fragment (`touches_another_piece`:
+    the pair rule itself, so the contact pass runs for the particles of piece contacts and
+    their partners only, not for every particle along a crack), with search reach
+    ``r_i + max_radius`` [m] (`particle_reach`: a flagged particle's contacts with its own
+    fragment are found too), `near_any` 1 if any. One thread per occupied cell (`used`:
+    ``grid.used``); only the cells `flag_mixed_cells` marked have particles to test (the
+    caller zeroes `particle_near`), so the pass costs what lies along the cracks."""
+    t = wp.tid()
+    if t >= used[0]:
+        return
+    key = grid.occupied[t]
+    if cells.mixed[key] == 0:
+        return
+    s = grid.start[key]
+    end = s + grid.count[key]
+    while s < end:
+        i = grid.particles[s]
+        ri = particle_radius[i]
+        if touches_another_piece(grid, grid.positions[s], i, particle_fragment[i], ri, rest_positions[i],
+                                 piece_scale * (ri + max_radius), particle_radius, particle_fragment, rest_positions,
+                                 piece_scale, cells):
+            particle_near[i] = 1
+            particle_reach[i] = ri + max_radius
+            near_any[0] = 1
+        s += 1
 
 
 @wp.kernel
@@ -469,21 +548,23 @@ def flag_contact_particles(
     particle_radius: wp.array(dtype=float),
     particle_fragment: wp.array(dtype=int),
     particle_body: wp.array(dtype=int),
+    rest_positions: wp.array(dtype=wp.vec3),
     cells: CellRanges,
     velocity: wp.array(dtype=wp.vec3),
     classes: SpeedClasses,
+    piece_scale: float,
     # outputs
     broad_near: wp.array(dtype=int),
     broad_level: wp.array(dtype=int),
 ):
     """Broad phase between bodies (a scene of several; one body: `flag_piece_particles`): 1 in
     `broad_near` for particles with a cell of another body within their reach
-    ``r_i + max_radius + speculative_reach`` [m] of their speed class, or one of another
-    fragment within ``r_i + max_radius``, else 0; `broad_level` the class the particle searches
-    with (-1 unless another body is near). A slow particle in a cell of one piece all around
-    (`flag_mixed_cells`) is done at once. Reads only cells (`search_cells`), not particles.
-    `mark_fast_partners` adds the particles a faster one can reach, `merge_marks` writes who
-    takes part."""
+    ``r_i + max_radius + speculative_reach`` [m] of their speed class (`body_in_reach`: cells
+    only, not particles), or else touching another fragment of their body
+    (`touches_another_piece`), else 0; `broad_level` the class the particle searches with (-1
+    unless another body is near). A slow particle in a cell of one piece all around
+    (`flag_mixed_cells`) is done at once. `mark_fast_partners` adds the particles a faster one
+    can reach, `merge_marks` writes who takes part."""
     i = wp.tid()
     if i >= active[PARTICLES]:
         return
@@ -493,55 +574,18 @@ def flag_contact_particles(
         broad_near[i] = 0  # slow, and one piece all around (`flag_mixed_cells`)
         broad_level[i] = -1
         return
-    base = particle_radius[i] + max_radius
-    found = search_cells(grid, x[i], particle_fragment[i], particle_body[i], base + speculative_reach(level, classes),
-                         base, 0, cells)
+    ri = particle_radius[i]
+    base = ri + max_radius
     near = int(0)
-    if found[0] != 0 or found[1] != 0:
+    if body_in_reach(grid, x[i], particle_body[i], base + speculative_reach(level, classes), cells):
         near = 1
-    if found[0] == 0:
+    else:
         level = -1
+        if touches_another_piece(grid, x[i], i, particle_fragment[i], ri, rest_positions[i], piece_scale * base,
+                                 particle_radius, particle_fragment, rest_positions, piece_scale, cells):
+            near = 1
     broad_near[i] = near
     broad_level[i] = level
-
-
-@wp.kernel
-def flag_piece_particles(
-    used: wp.array(dtype=int),
-    grid: ParticleGrid,
-    particle_radius: wp.array(dtype=float),
-    particle_fragment: wp.array(dtype=int),
-    particle_body: wp.array(dtype=int),
-    cells: CellRanges,
-    max_radius: float,
-    # outputs
-    particle_near: wp.array(dtype=int),
-    particle_reach: wp.array(dtype=float),
-    near_any: wp.array(dtype=int),
-):
-    """Broad phase of a scene of one body (pieces only touch: no speed classes, no marks): 1 in
-    `particle_near` for the particles with a cell of another fragment within
-    ``r_i + max_radius`` [m] (their `particle_reach`), `near_any` 1 if any. One thread per
-    occupied cell (`used`: ``grid.used``); only the cells `flag_mixed_cells` marked have
-    particles to test (the caller zeroes `particle_near`), so the pass costs what lies along
-    the cracks."""
-    t = wp.tid()
-    if t >= used[0]:
-        return
-    key = grid.occupied[t]
-    if cells.mixed[key] == 0:
-        return
-    s = grid.start[key]
-    end = s + grid.count[key]
-    while s < end:
-        i = grid.particles[s]
-        base = particle_radius[i] + max_radius
-        found = search_cells(grid, grid.positions[s], particle_fragment[i], particle_body[i], base, base, 1, cells)
-        if found[1] != 0:
-            particle_near[i] = 1
-            particle_reach[i] = base
-            near_any[0] = 1
-        s += 1
 
 
 @wp.kernel
