@@ -84,22 +84,24 @@ def test_cpu_cluster_buffers_start_at_their_cap_and_never_grow(monkeypatch):
     assert sim.model.cluster_capacity == clusters
 
 
-def test_cpu_particle_buffers_leave_the_plate_room_to_shatter(monkeypatch):
-    """On the CPU the particle buffers start at `CPU_PARTICLE_HEADROOM` (2x) the scene's
-    particles: the brittle plate, which outgrew the GPU's 1.5x head-room in its first 30 steps
-    (its outlier clones and fragment duplicates peak at about 1.3x), shatters through 60 steps
-    without a growth, so without a capture after the first."""
+def test_cpu_particle_buffers_leave_the_ball_room_to_shatter(monkeypatch):
+    """On the CPU the particle buffers start at `CPU_PARTICLE_HEADROOM` (3x) the scene's
+    particles: the fracturing ball, whose outlier clones and fragment duplicates pass 1.5x its
+    particles within about 60 steps (past `GROW_AT` of a 2x head-room, where it grew and
+    captured the step again), shatters through 90 steps without a growth, so without a capture
+    after the first, and on as many host threads as before it shattered."""
     from csm_ros.bench.scene_source import load_bench_scene
     from csm_ros.bench.speed import build_simulation
 
     monkeypatch.setattr(model_module, "CPU_CLUSTER_HEADROOM", SHIPPED_CPU_CLUSTER_HEADROOM)
     monkeypatch.setattr(model_module, "CPU_PARTICLE_HEADROOM", SHIPPED_CPU_PARTICLE_HEADROOM)
-    scene, _ = load_bench_scene("projectile_plate_brittle")
-    sim, _ = build_simulation(scene, "cpu", {"solver.cpu_threads": 1})
-    assert SHIPPED_CPU_PARTICLE_HEADROOM >= 2.0
+    scene, _ = load_bench_scene("fracturing_ball")
+    sim, _ = build_simulation(scene, "cpu", {"solver.cpu_threads": 4})
     assert sim.model.particle_capacity >= SHIPPED_CPU_PARTICLE_HEADROOM * sim.particle_count
-    caps = sim.model.capacities
-    reports = [sim.step() for _ in range(60)]
-    assert sum(len(r.fractures) for r in reports) > 0 and sim.particle_count > 1.1 * sim.model.initial_counts[0]
+    caps, threads = sim.model.capacities, sim.solver.cpu_threads_for()
+    reports = [sim.step() for _ in range(90)]
+    assert sum(len(r.fractures) for r in reports) > 0
+    assert sim.particle_count > GROW_AT * 2.0 * sim.model.initial_counts[0], "the ball no longer needs the room"
     assert sim.model.capacities == caps and sim.solver.fracture.grown == 0
     assert [r.launch for r in reports].count("capture") == 1
+    assert sim.solver.cpu_threads_for() == threads

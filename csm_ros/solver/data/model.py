@@ -25,13 +25,14 @@ CAPACITY_HEADROOM = 1.5
 #: while each growth of them costs a capture of the step (about 30 ms, and about 20 ms more
 #: per extra host thread): fracture scenes grew their clusters one to four times.
 CPU_CLUSTER_HEADROOM = 8.0
-#: On the CPU the particle buffers start at twice the scene's particles: the bundled plates peak
-#: at 1.27-1.30 times their particles (outlier clones and fragment duplicates), past
-#: `step.solver.GROW_AT` of the 1.5x head-room, so they grew (and captured the step) once in their first
-#: 25-110 steps; at 2x they never grow, for about 1 % more step time on a scene that never
-#: needed the room (broken_heart, one core; benchmarks/cpu/issue21/onegraph). The fracturing
-#: ball and the twisting bar (peaks 1.6 and 1.9 times) still grow once.
-CPU_PARTICLE_HEADROOM = 2.0
+#: On the CPU the particle buffers start at three times the scene's particles: a growth costs a
+#: capture of the step (25 ms on one thread, 44-64 ms on 2-16: the one step of the fracturing
+#: ball and the twisting bar above 16.7 ms on 4 cores), and the fracture scenes peak at
+#: 1.09-1.92 times their particles (outlier clones and fragment duplicates: broken_heart 1.09,
+#: the plates 1.27-1.30, fracturing_ball 1.61, twisting_bar_fracture 1.92), which at 3x stays
+#: below `step.solver.GROW_AT` (2.25x). A CPU pass covers the live rows only, so the room costs
+#: little but memory (280-580 B a particle of capacity measured on the bundled scenes).
+CPU_PARTICLE_HEADROOM = 3.0
 #: Buffers never grow beyond this multiple of the scene's initial counts (fracture then stops).
 CAPACITY_CAP = 8.0
 

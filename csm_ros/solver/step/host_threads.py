@@ -62,8 +62,8 @@ cannot turn a nonzero count into zero; the counter's value can then differ betwe
 counts, never what the step does). Kernels with other tile operations, kernels whose index is
 not a plain ``wp.tid()`` assignment, launches of few rows (`MIN_ROWS_PER_PART`), everything in
 a `serial` block (the fracture stage's fragment-labelling loop) and the eager (uncaptured)
-steps run on the calling thread. A small scene uses fewer threads (`PARTICLES_PER_THREAD` particles of
-capacity per thread), one below `SERIAL_BELOW_PARTICLES` (`threads_for`).
+steps run on the calling thread. A small scene uses fewer threads (`PARTICLES_PER_THREAD` of its particles
+as loaded per thread), one below `SERIAL_BELOW_PARTICLES` (`threads_for`).
 
 CUDA launches are exactly ``wp.launch`` / ``wp.launch_tiled`` as before; ``cpu_threads`` is
 ignored there. So are CPU blocks wider than one lane (``warp.config.enable_cpu_blocks``): the
@@ -99,13 +99,13 @@ ROW_KERNELS = True
 #: Fewest rows per part for a kernel of one thread per row (a particle pass: tens of ns per
 #: row); a kernel of one block per row (a cluster pass: microseconds per row) splits at 2.
 MIN_ROWS_PER_PART = 512
-#: A scene with fewer particles (of buffer capacity, `model.CPU_PARTICLE_HEADROOM` = 2x the
-#: live ones at first) than this per thread uses fewer threads (1000 live particles a thread).
-PARTICLES_PER_THREAD = 2000
-#: A scene with fewer particles (of buffer capacity, 2x the live ones at first) than this runs
-#: on one thread: its step (about 0.5-2.5 ms for the 5 000-particle bars) gains little, and on
-#: a shared machine a descheduled thread stalls every barrier of it.
-SERIAL_BELOW_PARTICLES = 13500
+#: A scene with fewer particles (as loaded: `model.initial_counts`) than this per thread uses
+#: fewer threads.
+PARTICLES_PER_THREAD = 1000
+#: A scene with fewer particles (as loaded) than this runs on one thread: its step (about
+#: 0.5-2.5 ms for the 5 000-particle bars) gains little, and on a shared machine a descheduled
+#: thread stalls every barrier of it.
+SERIAL_BELOW_PARTICLES = 6750
 
 
 def default_threads() -> int:

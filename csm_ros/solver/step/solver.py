@@ -380,11 +380,11 @@ class Solver:
 
     def cpu_threads_for(self) -> int:
         """Host threads a captured CPU step runs on (``solver.cpu_threads``, fewer for a small
-        scene: `host_threads.threads_for` of the particle capacity, which changes only with a
-        reallocation, so a fracture does not make the step be captured again); 1 on CUDA."""
+        scene: `host_threads.threads_for` of the scene's particles as loaded, which neither a
+        fracture nor a buffer growth changes); 1 on CUDA."""
         if not wp.get_device(self.model.device).is_cpu:
             return 1
-        return host_threads.threads_for(int(self.params.solver_cpu_threads), self.model.particle_capacity)
+        return host_threads.threads_for(int(self.params.solver_cpu_threads), self.model.initial_counts[0])
 
     def _fracturing(self) -> bool:
         return self.pipeline.fracture and self.fracture is not None
