@@ -4,9 +4,10 @@
 # `source .gpuw/2/unpack.sh` (scripts/gpu_stage.sh). Results go to ${RESULTS:-gpu_out}/; when
 # $OUT is set, they are also packed into $OUT/gpu_results.tgz after every stage, so a run cut
 # short still returns what it finished. Stages run most important first, each under a timeout.
-# Usage: scripts/gpu_suite.sh [tests|verify|final|cores|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
+# Usage: scripts/gpu_suite.sh [tests|verify|speeds|final|cores|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
 #   verify: after merges, the colliders' device activities, the CUDA cases of the latest changes and
-#   the kernel times.
+#   the kernel times. speeds: then the GPU step of every fracture scene and the bar, and the host's
+#   threads (1, 4, 16) on the heart and the plate, 4 on the growing scenes.
 #   final: after `tests`, one call: 16 colliders, the fracture scenes and the bar synchronised and
 #   free-running, the node for 60 s. cores: the host threads (`scripts/thread_probe.py` at 1,
 #   2, 4, 8 and 16) and every bundled scene on 1 and 4 threads.
@@ -161,6 +162,16 @@ if [[ "$what" == verify ]]; then
   stage "kernel times (where the GPU step goes)"
   timeout 100 $py scripts/gpu_kernel_times.py --device cuda:0 2>&1 | grep -v '^Module' | tee "$res/kernel_times.txt"
   save
+fi
+if [[ "$what" == speeds ]]; then
+  # one call after `verify`: the GPU step (issue 21) and the host's cores on the heavy scenes
+  stage "steps, synchronised and free-running"
+  for scene in broken_heart twisting_bar_fracture fracturing_ball bar; do
+    bench "step_${scene}_cuda" 60 speed --scene "$scene" --device cuda:0 --steps 400 --warmup 20 --free-running
+  done
+  stage "host threads: 1, 4 and 16 on the heart and the plate; 4 on the growing scenes"
+  bench threads_16_cpu 150 threads --scenes broken_heart,projectile_plate_brittle --threads 1,4,16 --steps 100 --warmup 20
+  bench threads_4_growth_cpu 120 threads --scenes fracturing_ball,twisting_bar_fracture --threads 1,4 --steps 300 --warmup 20
 fi
 if [[ "$what" == cores ]]; then
   # the host's CPU cores (issue 21): scaling to 16 threads, and every bundled scene on 4
