@@ -301,27 +301,30 @@ def test_dropped_proxy_planes_reach_the_snapshot_from_the_device_counter():
 
 
 def test_the_heap_is_settled_after_each_capture(monkeypatch):
-    """After the step graph is captured (between frames) the runner collects once and freezes
-    the heap (`runner.heap.settle`), so no full collection walks the scene's objects inside a
-    later step; `settle` itself leaves the live objects frozen."""
+    """Before its first step (full) and after each capture of the step graph (between frames;
+    the younger generations only) the runner collects and freezes the heap
+    (`runner.heap.settle`), so no full collection walks the scene's objects inside a later
+    step; `settle` itself leaves the live objects frozen."""
     import gc
 
     from csm_ros.runner import heap
 
     calls = []
-    monkeypatch.setattr(heap, "settle", lambda: calls.append(1))
+    monkeypatch.setattr(heap, "settle", lambda full=True: calls.append(full))
     scene = load_scene("bar")
     sim = build_simulation(scene, scene_params(scene, overrides={"solver.realtime_factor": 1.0}))
     r = Runner(sim, "bar", outputs=Recorder(), logger=Log(), load_scene=load_scene)
     r.start()
     try:
         assert wait(lambda: r.snapshot is not None and r.snapshot.graph_captures >= 1)
-        assert len(calls) == r.snapshot.graph_captures
+        assert calls[0] is True and calls[1:].count(False) == r.snapshot.graph_captures
     finally:
         r.stop()
     monkeypatch.undo()
-    try:
-        heap.settle()
-        assert gc.get_freeze_count() > 0
-    finally:
-        gc.unfreeze()
+    for full in (True, False):
+        try:
+            gc.unfreeze()
+            heap.settle(full)
+            assert gc.get_freeze_count() > 0
+        finally:
+            gc.unfreeze()

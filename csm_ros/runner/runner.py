@@ -238,6 +238,7 @@ class Runner:
 
     def _run(self) -> None:
         try:
+            heap.settle()  # (the scene's objects out of later full collections, before the first frame)
             self.outputs.restarted(self.sim)
             was_paused = False
             while not self._stop.is_set():
@@ -266,7 +267,7 @@ class Runner:
                     done = self.sim.prepare_step()
                     if "capture" in done:
                         self._captures += 1
-                        heap.settle()  # (the set-up's objects out of later full collections)
+                        heap.settle(full=False)  # (the capture's objects out of later full collections)
                     if done:
                         continue
                 if now < self._due:  # early: sleep, but wake for commands, parameters, services
@@ -336,6 +337,7 @@ class Runner:
             self.outputs.mirror({"scene": self._scene_name})
             return
         self.sim = sim
+        heap.settle()  # (a scene load: the old scene's garbage freed, the new one's objects frozen)
         self._scene_name = name
         self._status = "running"
         self._after_restart()
