@@ -18,10 +18,12 @@ SHIPPED_CPU_PARTICLE_HEADROOM = model_module.CPU_PARTICLE_HEADROOM
 
 @pytest.fixture(autouse=True)
 def small_cluster_buffers(monkeypatch):
-    """The CPU's cluster and particle buffers start at the GPU's head-room here, so they grow as
-    on a GPU."""
+    """The buffers start at 1.5x the scene's rows here (the CPU's and a GPU's fracture spares
+    off), so they grow."""
     monkeypatch.setattr(model_module, "CPU_CLUSTER_HEADROOM", model_module.CAPACITY_HEADROOM)
     monkeypatch.setattr(model_module, "CPU_PARTICLE_HEADROOM", model_module.CAPACITY_HEADROOM)
+    monkeypatch.setattr(model_module, "GPU_SPARE_PARTICLES", 0)
+    monkeypatch.setattr(model_module, "GPU_SPARE_CLUSTERS", 0)
 
 
 def run(sim, steps, prepare):
@@ -105,3 +107,36 @@ def test_cpu_particle_buffers_leave_the_ball_room_to_shatter(monkeypatch):
     assert sim.model.capacities == caps and sim.solver.fracture.grown == 0
     assert [r.launch for r in reports].count("capture") == 1
     assert sim.solver.cpu_threads_for() == threads
+
+
+def test_initial_capacities_leave_small_fracture_scenes_room_on_a_gpu(monkeypatch):
+    """The initial head-room (`model.initial_capacities`): on the CPU 3x the particles and the
+    cluster cap; on a GPU 1.5x, and for a scene that can fracture at least the GPU spares
+    beyond its counts (the bundled fracture scenes' peaks: 1.9x the twisting bar's particles,
+    7.1x the fracturing ball's clusters, then fit below `GROW_AT`), while a large scene keeps
+    1.5x; memberships 1.5x everywhere."""
+    monkeypatch.undo()  # (the shipped head-room)
+    cap = model_module.initial_capacities
+    bar, ball, big = (5317, 50, 16855), (5098, 30, 10984), (1_000_000, 10_000, 3_000_000)
+    assert cap(bar, cpu=False, fracture=False) == (7976, 75, 25283)
+    n, c, m = cap(bar, cpu=False, fracture=True)
+    assert GROW_AT * n > 1.92 * bar[0] and m == 25283
+    n, c, m = cap(ball, cpu=False, fracture=True)
+    assert GROW_AT * c > 7.13 * ball[1] and GROW_AT * n > 1.61 * ball[0]
+    assert cap(big, cpu=False, fracture=True) == (1_500_000, 15_000, 4_500_000)
+    assert cap(bar, cpu=True, fracture=False) == cap(bar, cpu=True, fracture=True)
+    assert cap(bar, cpu=True, fracture=True)[:2] == (3 * 5317, 8 * 50)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_a_fracture_scene_gets_the_fracture_head_room(device, monkeypatch):
+    """`Simulation` tells the model whether a body can fracture: the buffers of the pulled bar
+    (fracture on) are `initial_capacities` of its counts with fracture, and without fracture
+    those without (on a GPU they differ)."""
+    monkeypatch.undo()  # (the shipped head-room)
+    caps = {}
+    for fracture in (True, False):
+        m = pulled_bar(device, 0.1, **({} if fracture else {"fracture.enabled": False})).model
+        caps[fracture] = m.capacities
+        assert m.capacities == model_module.initial_capacities(m.initial_counts, device == "cpu", fracture)
+    assert (caps[True] == caps[False]) == (device == "cpu")

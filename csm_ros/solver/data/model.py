@@ -35,6 +35,29 @@ CPU_CLUSTER_HEADROOM = 8.0
 CPU_PARTICLE_HEADROOM = 3.0
 #: Buffers never grow beyond this multiple of the scene's initial counts (fracture then stops).
 CAPACITY_CAP = 8.0
+#: On a GPU, a scene that can fracture starts with at least this many spare particles and
+#: clusters (beyond `CAPACITY_HEADROOM`): each growth costs a capture of the step (5-13 ms on
+#: the H200, the largest steps there), and the small fracture scenes outgrew 1.5x: the
+#: fracturing ball's clusters peak at 7.1x its 30 (three growths), the twisting bar's particles
+#: at 1.9x its 5 317. A spare row costs a GPU kernel launched over the capacity only the early
+#: return of its threads; a large scene keeps the proportional head-room (1M particles: 1.5M).
+GPU_SPARE_PARTICLES = 16384
+GPU_SPARE_CLUSTERS = 512
+
+
+def initial_capacities(counts, cpu: bool, fracture: bool) -> tuple[int, int, int]:
+    """(particle, cluster, membership) buffer rows for a scene of `counts` (particles,
+    clusters, memberships) on the CPU (`cpu`) or a GPU, where `fracture` says whether any body
+    can fracture (clones and split clusters add rows; memberships stay at most the scene's)."""
+    n, c, m = (int(x) for x in counts)
+    if cpu:
+        rows = (CPU_PARTICLE_HEADROOM * n, CPU_CLUSTER_HEADROOM * c, CAPACITY_HEADROOM * m)
+    elif fracture:
+        rows = (max(CAPACITY_HEADROOM * n, n + GPU_SPARE_PARTICLES), max(CAPACITY_HEADROOM * c, c + GPU_SPARE_CLUSTERS),
+                CAPACITY_HEADROOM * m)
+    else:
+        rows = (CAPACITY_HEADROOM * n, CAPACITY_HEADROOM * c, CAPACITY_HEADROOM * m)
+    return tuple(max(16, int(math.ceil(r))) for r in rows)
 
 
 #: Upper estimate of the memory one particle of a scene takes on its device [bytes]: the
@@ -115,12 +138,14 @@ class Model:
             sphere radius of the reference_2016 self-collision; 0 when not known).
         cluster_collision_blend: beta of the reference_2016 self-collision [1] (the reference
             scenes' collisionRestitution, 0.5).
+    `fracture` (construction only): whether a body can fracture, for the initial head-room
+    (`initial_capacities`); `capacity` overrides it.
     Planes and every other interaction live in `Control` (they are addressable at runtime).
     """
 
     def __init__(self, topology: Topology, device: str, body_radius=None,
                  capacity: tuple[int, int, int] | None = None, body_material=None, body_cluster_radius=None,
-                 cluster_collision_blend: float = 0.5, precision: str = "float32"):
+                 cluster_collision_blend: float = 0.5, precision: str = "float32", fracture: bool = False):
         self.device = device
         self.precision = precision_of(precision)
         bodies = int(np.max(topology.particle_body)) + 1 if topology.particle_count else 1
@@ -131,14 +156,9 @@ class Model:
         self.body_cluster_radius = (np.zeros(bodies) if body_cluster_radius is None else
                                     np.asarray(body_cluster_radius, np.float64).reshape(-1))
         self.cluster_collision_blend = float(cluster_collision_blend)
-        if capacity is None:
-            cpu = wp.get_device(device).is_cpu
-            cluster_headroom = CPU_CLUSTER_HEADROOM if cpu else CAPACITY_HEADROOM
-            particle_headroom = CPU_PARTICLE_HEADROOM if cpu else CAPACITY_HEADROOM
-            capacity = tuple(max(16, int(math.ceil(headroom * n))) for n, headroom in
-                             ((topology.particle_count, particle_headroom), (topology.cluster_count, cluster_headroom),
-                              (topology.membership_count, CAPACITY_HEADROOM)))
         self.initial_counts = (topology.particle_count, topology.cluster_count, topology.membership_count)
+        if capacity is None:
+            capacity = initial_capacities(self.initial_counts, wp.get_device(device).is_cpu, fracture)
         self.capacity_cap = CAPACITY_CAP
         self.particle_capacity, self.cluster_capacity, self.membership_capacity = capacity
         self.total_mass = float(np.sum(topology.masses))
