@@ -84,12 +84,24 @@ class FractureCounter:
         self.fractures = 0
         self.kinds: list[str] = []
         self.work: list[str] = []
+        self.events: list[int] = []  # fracture events of each step
+        self.grew: list[bool] = []  # whether the step grew the buffers
 
     def step(self):
+        caps = self.sim.model.capacities
         report = self.sim.step()
         self.fractures += len(report.fractures)
         self.kinds.append(report.launch + ("+fracture" if report.fractures else ""))
+        self.events.append(len(report.fractures))
+        self.grew.append(self.sim.model.capacities != caps)
         return report
+
+    def slowest(self, samples: list[float], count: int = 5) -> list[dict]:
+        """The `count` slowest of the timed steps (`samples` [ms], in the order stepped): index,
+        ms, kind, work, fracture events, growth."""
+        order = sorted(range(len(samples)), key=lambda i: -samples[i])[:count]
+        return [{"index": i, "ms": samples[i], "kind": self.kinds[i], "work": self.work[i] if i < len(self.work) else "",
+                 "events": self.events[i], "grew": self.grew[i]} for i in order]
 
     def record_work(self) -> None:
         w = self.sim.solver.last_substep_work()
@@ -164,7 +176,8 @@ def measure_speed(scene, device: str, *, steps: int, warmup: int = 10, profile_s
     for _ in range(int(warmup)):
         counter.step()
     heap.settle()
-    warm_fractures, counter.fractures, counter.kinds = counter.fractures, 0, []
+    warm_fractures, counter.fractures = counter.fractures, 0
+    counter.kinds, counter.events, counter.grew = [], [], []
     samples = time_calls(counter.step, sim.device, steps, budget_s=budget_s, after=counter.record_work)
     replayed = [(ms, w) for ms, k, w in zip(samples, counter.kinds, counter.work) if k == "graph"]
     result = {
@@ -178,6 +191,7 @@ def measure_speed(scene, device: str, *, steps: int, warmup: int = 10, profile_s
         "step": summarize(samples),
         "step_by_kind": by_kind(samples, counter.kinds),
         "replayed_by_work": by_kind([ms for ms, _ in replayed], [w for _, w in replayed]),
+        "slowest_steps": counter.slowest(samples),
         "steps_per_second": 1e3 / summarize(samples)["median_ms"] if samples else 0.0,
         "particles_before": before["particles"],
         "clusters_before": before["clusters"],
@@ -230,6 +244,11 @@ def speed_text(r: dict) -> str:
             lines.append(table([label, "steps", "ms mean", "median", "p99", "max"],
                                [[k, v["count"], v["mean_ms"], v["median_ms"], v.get("p99_ms"), v["max_ms"]]
                                 for k, v in r[key].items()]))
+    if r.get("slowest_steps"):
+        lines.append("\nslowest timed steps:")
+        lines.append(table(["step", "ms", "kind", "work", "fracture events", "buffers grew"],
+                           [[w["index"], w["ms"], w["kind"], w["work"], w["events"], "yes" if w["grew"] else "no"]
+                            for w in r["slowest_steps"]]))
     free = r.get("free_running")
     if free:
         lines.append(f"\nfree-running (its own run, before the synchronised one; nothing read or synchronised between steps): {free['steps']} steps "
