@@ -92,7 +92,11 @@ def test_boost_with_infinite_falloff_is_no_boost():
     assert [(e.step, e.cluster) for e in boosted] == [(e.step, e.cluster) for e in plain]
 
 
-def test_capacity_exhaustion_is_graceful():
+def test_capacity_exhaustion_is_graceful(monkeypatch):
+    from csm_ros.solver.data import model as model_module
+
+    for name in ("CPU_PARTICLE_HEADROOM", "CPU_CLUSTER_HEADROOM"):  # (buffers at the scene's counts)
+        monkeypatch.setattr(model_module, name, 1.0)
     sim = pulled_bar("cpu", 0.0)
     sim.model.capacity_cap = 1.02  # almost no head-room for clones
     with pytest.warns(RuntimeWarning, match="fracture buffers") as caught:
