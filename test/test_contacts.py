@@ -321,7 +321,7 @@ def test_a_body_folded_onto_itself_keeps_its_self_contacts(device):
     slab beside the middle one: pairs of one fragment far apart at rest now overlap (a body
     folded onto itself), next to another fragment, so the broad phase flags them. The contact
     pass, which rejects its own fragment's candidates near at rest early and skips whole cells
-    of them (`cell_skips`), finds every pair brute force finds, these self-contacts among
+    of them (`rest_near`), finds every pair brute force finds, these self-contacts among
     them."""
     sc = scene([box_body("bar", (0.4, 0.1, 0.1), (0.0, 0.0, 0.0), 0),
                 box_body("far", (0.08, 0.08, 0.08), (0.0, 1.0, 0.0), 1)], substeps=1, gravity=(0, 0, 0), device=device)
@@ -338,6 +338,49 @@ def test_a_body_folded_onto_itself_keeps_its_self_contacts(device):
     i, j, fragment, body, _ = check_against_brute_force(sim, min_pairs=20)
     folded = (fragment[i] == fragment[j]) & (np.isin(i, right) != np.isin(j, right))
     assert folded.sum() >= 10, "the layout has too few self-contacts to test them"
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("seed", [0, 1])
+def test_one_body_contact_pass_counts_every_pair_brute_force_finds(seed, device):
+    """A single bar (no other body: the pair rules of one body alone) cut in three slabs, the
+    outer two one fragment, its right end folded onto the left slab beside the middle one and
+    the positions jittered: pairs of one fragment far apart at rest overlap (self-contacts)
+    next to pairs of two fragments. The contact pass looks into a cell only as far as the
+    pairs there can touch (other fragments within `PIECE_CONTACT_SCALE` of the contact
+    distance, its own fragment only where far apart at rest); every pair of one body weighs 1
+    in the count, so each flagged particle's count is the number of its pairs brute force
+    finds (pairs within 1e-5 m of a threshold may go either way)."""
+    rng = np.random.default_rng(seed)
+    sc = scene([box_body("bar", (0.48, 0.2, 0.2), (0.0, 0.0, 0.0), seed)], substeps=1, gravity=(0, 0, 0),
+               device=device, **{"fracture.enabled": True, "fracture.toughness": 1.0e6})
+    sim = Simulation(sc, scene_params(sc))
+    assert len(sim.model.body_radius) == 1
+    n = sim.particle_count
+    x = sim.positions().astype(np.float64)
+    fragment = np.where(np.abs(x[:, 0] - rng.uniform(-0.01, 0.01)) < 0.05, 1, 0).astype(np.int32)
+    set_state(sim, fragment, np.zeros((n, 3), np.float32))
+    q = sim.state.particle_q.numpy()
+    right = np.flatnonzero(x[:, 0] > 0.13)
+    q[right, 0] -= 0.25 - 0.3 * SPACING  # (onto the left slab, between its particles)
+    q[:n] += rng.normal(0.0, 0.05 * SPACING, (n, 3))
+    sim.state.particle_q.assign(q)
+    x = sim.positions().astype(np.float64)  # (before the pass moves them)
+    i, j, fragment, body, _ = check_against_brute_force(sim, min_pairs=20)
+    stage = sim.solver.collisions
+    near = stage.particle_near.numpy()[:n] > 0
+    count = stage.contact_weight.numpy()[:n]
+    topo = sim.state.topology
+    robust, border = brute_force_pairs(x, np.zeros((n, 3)),
+                                       topo.particle_radius.numpy()[:n].astype(np.float64),
+                                       topo.rest_positions.numpy()[:n].astype(np.float64), fragment, body, 1.0,
+                                       0.0, near, tol=1e-5)
+    robust, border = robust & near[:, None] & near[None, :], border & near[:, None] & near[None, :]
+    least, most = robust.sum(axis=1), (robust | border).sum(axis=1)
+    assert ((count[near] >= least[near]) & (count[near] <= most[near])).all(), \
+        f"{int(((count < least) | (count > most))[near].sum())} flagged particles counted other pairs than brute force"
+    folded = (fragment[i] == fragment[j]) & (np.isin(i, right) != np.isin(j, right))
+    assert folded.sum() >= 10 and (fragment[i] != fragment[j]).sum() >= 10, "the layout tests too few pairs"
 
 
 def test_a_fast_small_body_marks_the_slow_particles_it_can_reach():

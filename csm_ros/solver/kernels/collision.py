@@ -33,7 +33,11 @@ substep of the stage (`collisions.CollisionStage` launches the kernels in this o
   clones made by a split, closer than `CLONE_GAP` contact distances at rest, never touch);
   pairs of one fragment collide only when at least `self_gap` contact distances apart at
   rest, so shape-matching neighbours never push each other; both particles of a pair must
-  take part (`particle_near`), or its impulse would be one-sided;
+  take part (`particle_near`), or its impulse would be one-sided; the contact pass looks
+  into a cell of its own body alone only as far as these rules reach there (other fragments
+  within `piece_scale` of the largest contact distance, its own fragment only where the
+  cell's rest box is not all within `self_gap` of it, `rest_near`): a particle along a
+  crack walks a third of the candidates of its full reach;
 * between bodies, an impulse per pair on the relative normal velocity ``v_n``: a speculative
   pair gets ``-g / h - v_n`` (it closes exactly its gap in the next substep: a fast impact
   stops at the surface), a touching one ``max(separation * overlap / h, -(1 + e) v_n)`` (at
@@ -102,7 +106,7 @@ class CellRanges:
     `home_max` the range of unwrapped coordinates of the copies of the wrapped cell they lie in
     (per axis), `mixed` 1 where its 27 cells may hold more than one fragment, `rest_min` /
     `rest_max` [m] the bounding box of its particles' rest positions and `radius_min` [m] their
-    smallest collision radius (`cell_skips`)."""
+    smallest collision radius (`rest_near`)."""
 
     piece: wp.array(dtype=wp.vec2i)
     body: wp.array(dtype=wp.vec2i)
@@ -196,7 +200,7 @@ def cell_pieces(
     """`CellRanges` of every occupied cell: the smallest and largest fragment id and body index
     among its particles, the bounding box of their rest positions and their smallest collision
     radius (the contact passes skip, at once, a cell of their own fragment whose particles all
-    lie too near at rest to touch: `cell_skips`, most of the cells a particle along a crack
+    lie too near at rest to touch: `rest_near`, most of the cells a particle along a crack
     walks), and the range of unwrapped coordinates of the copies of the wrapped
     cell its particles lie in (`home_min`, `home_max`, per axis: the broad phase skips a cell
     looked at as a copy outside that range, so pieces a grid period apart do not count as near)
@@ -258,16 +262,12 @@ def cell_pieces(
 
 
 @wp.func
-def cell_skips(cells: CellRanges, key: int, fi: int, rest: wp.vec3, ri: float, self_gap: float):
-    """Whether a particle of fragment `fi` with rest position `rest` [m] and collision radius
-    `ri` [m] can touch no particle of the occupied cell `key`: the cell holds only its own
-    fragment, and its rest box (`cell_pieces`) lies wholly within ``self_gap (ri +
-    radius_min)`` of `rest` (a pair of one fragment collides only at least `self_gap`
-    contact distances apart at rest). Skips exactly the cells whose every candidate the
-    pair rules would skip."""
-    piece = cells.piece[key]
-    if piece[0] != fi or piece[1] != fi:
-        return False
+def rest_near(cells: CellRanges, key: int, rest: wp.vec3, ri: float, self_gap: float):
+    """Whether the rest box of the occupied cell `key` (`cell_pieces`) lies wholly within
+    ``self_gap (ri + radius_min)`` of `rest` [m]: then a particle with that rest position and
+    collision radius `ri` [m] can touch no particle of its own fragment there (a pair of one
+    fragment collides only at least `self_gap` contact distances apart at rest). Exact: every
+    pair it rules out the pair rules would skip."""
     a = cells.rest_min[key] - rest
     b = cells.rest_max[key] - rest
     far = wp.vec3(wp.max(wp.abs(a[0]), wp.abs(b[0])), wp.max(wp.abs(a[1]), wp.abs(b[1])),
@@ -814,6 +814,13 @@ def collide_particles(
     reach2 = r * r
     lo = cell_of(grid, xi - wp.vec3(r))
     hi = cell_of(grid, xi + wp.vec3(r))
+    # the pair rules of one body reach less far: the cells within reach of pairs of one
+    # fragment and of other fragments (with a thousandth of a cell of slack against round-off)
+    self_reach = ri + max_radius
+    piece_reach = piece_scale * self_reach
+    u = (xi - grid.lower[0]) * grid.inv_width  # (xi in cells)
+    self_cells2 = (self_reach * grid.inv_width + 1.0e-3) * (self_reach * grid.inv_width + 1.0e-3)
+    piece_cells2 = (piece_reach * grid.inv_width + 1.0e-3) * (piece_reach * grid.inv_width + 1.0e-3)
     ny = hi[1] - lo[1] + 1
     nz = hi[2] - lo[2] + 1
     box_cells = (hi[0] - lo[0] + 1) * ny * nz
@@ -842,15 +849,42 @@ def collide_particles(
         a += sa
         k = grid.start[key]
         end = k + grid.count[key]
-        if prune and end > k and cell_gap2(grid, xi, lo[0] + ca, lo[1] + cb, lo[2] + cc) >= reach2:
-            end = k  # the cell lies out of reach (a corner of a box of 4 or more cells a side)
-        if end > k and cell_skips(cells, key, fi, rsi, ri, self_gap):
-            end = k  # (its own fragment, all too near at rest to touch: most cells along a crack)
+        cell_reach2 = reach2
+        if end > k:
+            cbody = cells.body[key]
+            at = wp.vec3i(lo[0] + ca, lo[1] + cb, lo[2] + cc)
+            if cbody[0] == bi and cbody[1] == bi:
+                # a cell of its own body alone holds only pairs of the pair rules of one body,
+                # looked for as far as they reach: other fragments within `piece_reach`, its
+                # own fragment within `self_reach` where not all too near at rest (`rest_near`:
+                # most of the cells a particle along a crack walks hold nothing it can touch)
+                cell_r = float(0.0)
+                g0 = wp.max(wp.max(float(at[0]) - u[0], u[0] - float(at[0] + 1)), 0.0)
+                g1 = wp.max(wp.max(float(at[1]) - u[1], u[1] - float(at[1] + 1)), 0.0)
+                g2 = wp.max(wp.max(float(at[2]) - u[2], u[2] - float(at[2] + 1)), 0.0)
+                gap2 = g0 * g0 + g1 * g1 + g2 * g2  # (to the cell [cells^2])
+                if gap2 < self_cells2:
+                    piece = cells.piece[key]
+                    near_piece = gap2 < piece_cells2
+                    if piece[0] > fi or piece[1] < fi:  # (its own fragment is not there)
+                        if near_piece:
+                            cell_r = piece_reach
+                    elif not rest_near(cells, key, rsi, ri, self_gap):
+                        cell_r = self_reach
+                    elif near_piece and (piece[0] != fi or piece[1] != fi):
+                        cell_r = piece_reach
+                if cell_r <= 0.0:
+                    end = k
+                else:
+                    cell_r = wp.min(cell_r, r)
+                    cell_reach2 = cell_r * cell_r
+            elif prune and cell_gap2(grid, xi, at[0], at[1], at[2]) >= reach2:
+                end = k  # the cell lies out of reach (a corner of a box of 4 or more cells a side)
         while k < end:  # (a while loop: cheaper than range() with run-time bounds)
             d = xi - grid.positions[k]  # (the cell's positions are contiguous: the build copied them)
             k += 1
             dist2 = wp.dot(d, d)
-            if dist2 >= reach2:  # out of reach (most candidates): nothing else to load
+            if dist2 >= cell_reach2:  # out of reach (most candidates): nothing else to load
                 continue
             j = grid.particles[k - 1]
             if j == i or particle_near[j] == 0 or dist2 < 1.0e-24:
