@@ -33,11 +33,7 @@ substep of the stage (`collisions.CollisionStage` launches the kernels in this o
   clones made by a split, closer than `CLONE_GAP` contact distances at rest, never touch);
   pairs of one fragment collide only when at least `self_gap` contact distances apart at
   rest, so shape-matching neighbours never push each other; both particles of a pair must
-  take part (`particle_near`), or its impulse would be one-sided; the contact pass looks
-  into a cell of its own body alone only as far as these rules reach there (other fragments
-  within `piece_scale` of the largest contact distance, its own fragment only where the
-  cell's rest box is not all within `self_gap` of it, `rest_near`): a particle along a
-  crack walks a third of the candidates of its full reach;
+  take part (`particle_near`), or its impulse would be one-sided;
 * between bodies, an impulse per pair on the relative normal velocity ``v_n``: a speculative
   pair gets ``-g / h - v_n`` (it closes exactly its gap in the next substep: a fast impact
   stops at the surface), a touching one ``max(separation * overlap / h, -(1 + e) v_n)`` (at
@@ -409,6 +405,14 @@ def cell_gap2(grid: ParticleGrid, x: wp.vec3, ca: int, cb: int, cc: int):
     dy = wp.max(wp.max(float(cb) * w - x[1], x[1] - float(cb + 1) * w), 0.0)
     dz = wp.max(wp.max(float(cc) * w - x[2], x[2] - float(cc + 1) * w), 0.0)
     return dx * dx + dy * dy + dz * dz
+
+
+@wp.func
+def axis_gap2(u: float, c: int):
+    """Squared distance [cells^2] along one axis from the coordinate `u` [cells] to the cell
+    `c` (the interval [c, c + 1])."""
+    e = wp.max(wp.max(float(c) - u, u - float(c + 1)), 0.0)
+    return e * e
 
 
 @wp.func
@@ -818,7 +822,6 @@ def collide_particles(
     # fragment and of other fragments (with a thousandth of a cell of slack against round-off)
     self_reach = ri + max_radius
     piece_reach = piece_scale * self_reach
-    u = (xi - grid.lower[0]) * grid.inv_width  # (xi in cells)
     self_cells2 = (self_reach * grid.inv_width + 1.0e-3) * (self_reach * grid.inv_width + 1.0e-3)
     piece_cells2 = (piece_reach * grid.inv_width + 1.0e-3) * (piece_reach * grid.inv_width + 1.0e-3)
     ny = hi[1] - lo[1] + 1
@@ -826,6 +829,12 @@ def collide_particles(
     box_cells = (hi[0] - lo[0] + 1) * ny * nz
     # (with at most 3 cells a side every cell of the box has points in reach: no test)
     prune = hi[0] - lo[0] > 2 or ny > 3 or nz > 3
+    # xi in cells from the box's corner, and (at most 3 cells a side) the squared distances to
+    # the box's cells per axis [cells^2], which cost more computed per cell than the cell's loads
+    du = (xi - grid.lower[0]) * grid.inv_width - wp.vec3(float(lo[0]), float(lo[1]), float(lo[2]))
+    gap_x = wp.vec3(axis_gap2(du[0], 0), axis_gap2(du[0], 1), axis_gap2(du[0], 2))
+    gap_y = wp.vec3(axis_gap2(du[1], 0), axis_gap2(du[1], 1), axis_gap2(du[1], 2))
+    gap_z = wp.vec3(axis_gap2(du[2], 0), axis_gap2(du[2], 1), axis_gap2(du[2], 2))
     # cell t of the box in x-major order, as box coordinates (a, b, c) advanced by the lane
     # stride with carries: no integer division or modulo inside the loop (on one CPU lane they
     # cost more than the distance tests)
@@ -852,17 +861,17 @@ def collide_particles(
         cell_reach2 = reach2
         if end > k:
             cbody = cells.body[key]
-            at = wp.vec3i(lo[0] + ca, lo[1] + cb, lo[2] + cc)
             if cbody[0] == bi and cbody[1] == bi:
                 # a cell of its own body alone holds only pairs of the pair rules of one body,
                 # looked for as far as they reach: other fragments within `piece_reach`, its
                 # own fragment within `self_reach` where not all too near at rest (`rest_near`:
                 # most of the cells a particle along a crack walks hold nothing it can touch)
                 cell_r = float(0.0)
-                g0 = wp.max(wp.max(float(at[0]) - u[0], u[0] - float(at[0] + 1)), 0.0)
-                g1 = wp.max(wp.max(float(at[1]) - u[1], u[1] - float(at[1] + 1)), 0.0)
-                g2 = wp.max(wp.max(float(at[2]) - u[2], u[2] - float(at[2] + 1)), 0.0)
-                gap2 = g0 * g0 + g1 * g1 + g2 * g2  # (to the cell [cells^2])
+                gap2 = float(0.0)  # (from xi to the cell [cells^2])
+                if prune:
+                    gap2 = axis_gap2(du[0], ca) + axis_gap2(du[1], cb) + axis_gap2(du[2], cc)
+                else:
+                    gap2 = gap_x[ca] + gap_y[cb] + gap_z[cc]
                 if gap2 < self_cells2:
                     piece = cells.piece[key]
                     near_piece = gap2 < piece_cells2
@@ -878,7 +887,7 @@ def collide_particles(
                 else:
                     cell_r = wp.min(cell_r, r)
                     cell_reach2 = cell_r * cell_r
-            elif prune and cell_gap2(grid, xi, at[0], at[1], at[2]) >= reach2:
+            elif prune and cell_gap2(grid, xi, lo[0] + ca, lo[1] + cb, lo[2] + cc) >= reach2:
                 end = k  # the cell lies out of reach (a corner of a box of 4 or more cells a side)
         while k < end:  # (a while loop: cheaper than range() with run-time bounds)
             d = xi - grid.positions[k]  # (the cell's positions are contiguous: the build copied them)
