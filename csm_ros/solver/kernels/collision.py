@@ -102,7 +102,7 @@ class CellRanges:
     `home_max` the range of unwrapped coordinates of the copies of the wrapped cell they lie in
     (per axis), `mixed` 1 where its 27 cells may hold more than one fragment, `rest_min` /
     `rest_max` [m] the bounding box of its particles' rest positions and `radius_min` [m] their
-    smallest collision radius (`cell_skips`)."""
+    smallest collision radius (`rest_near`)."""
 
     piece: wp.array(dtype=wp.vec2i)
     body: wp.array(dtype=wp.vec2i)
@@ -196,7 +196,7 @@ def cell_pieces(
     """`CellRanges` of every occupied cell: the smallest and largest fragment id and body index
     among its particles, the bounding box of their rest positions and their smallest collision
     radius (the contact passes skip, at once, a cell of their own fragment whose particles all
-    lie too near at rest to touch: `cell_skips`, most of the cells a particle along a crack
+    lie too near at rest to touch: `rest_near`, most of the cells a particle along a crack
     walks), and the range of unwrapped coordinates of the copies of the wrapped
     cell its particles lie in (`home_min`, `home_max`, per axis: the broad phase skips a cell
     looked at as a copy outside that range, so pieces a grid period apart do not count as near)
@@ -258,16 +258,12 @@ def cell_pieces(
 
 
 @wp.func
-def cell_skips(cells: CellRanges, key: int, fi: int, rest: wp.vec3, ri: float, self_gap: float):
-    """Whether a particle of fragment `fi` with rest position `rest` [m] and collision radius
-    `ri` [m] can touch no particle of the occupied cell `key`: the cell holds only its own
-    fragment, and its rest box (`cell_pieces`) lies wholly within ``self_gap (ri +
-    radius_min)`` of `rest` (a pair of one fragment collides only at least `self_gap`
-    contact distances apart at rest). Skips exactly the cells whose every candidate the
-    pair rules would skip."""
-    piece = cells.piece[key]
-    if piece[0] != fi or piece[1] != fi:
-        return False
+def rest_near(cells: CellRanges, key: int, rest: wp.vec3, ri: float, self_gap: float):
+    """Whether the rest box of the occupied cell `key` (`cell_pieces`) lies wholly within
+    ``self_gap (ri + radius_min)`` of `rest` [m]: then a particle with that rest position and
+    collision radius `ri` [m] can touch no particle of its own fragment there (a pair of one
+    fragment collides only at least `self_gap` contact distances apart at rest). Exact: every
+    pair it rules out the pair rules would skip."""
     a = cells.rest_min[key] - rest
     b = cells.rest_max[key] - rest
     far = wp.vec3(wp.max(wp.abs(a[0]), wp.abs(b[0])), wp.max(wp.abs(a[1]), wp.abs(b[1])),
@@ -409,6 +405,14 @@ def cell_gap2(grid: ParticleGrid, x: wp.vec3, ca: int, cb: int, cc: int):
     dy = wp.max(wp.max(float(cb) * w - x[1], x[1] - float(cb + 1) * w), 0.0)
     dz = wp.max(wp.max(float(cc) * w - x[2], x[2] - float(cc + 1) * w), 0.0)
     return dx * dx + dy * dy + dz * dz
+
+
+@wp.func
+def axis_gap2(u: float, c: int):
+    """Squared distance [cells^2] along one axis from the coordinate `u` [cells] to the cell
+    `c` (the interval [c, c + 1])."""
+    e = wp.max(wp.max(float(c) - u, u - float(c + 1)), 0.0)
+    return e * e
 
 
 @wp.func
@@ -814,11 +818,23 @@ def collide_particles(
     reach2 = r * r
     lo = cell_of(grid, xi - wp.vec3(r))
     hi = cell_of(grid, xi + wp.vec3(r))
+    # the pair rules of one body reach less far: the cells within reach of pairs of one
+    # fragment and of other fragments (with a thousandth of a cell of slack against round-off)
+    self_reach = ri + max_radius
+    piece_reach = piece_scale * self_reach
+    self_cells2 = (self_reach * grid.inv_width + 1.0e-3) * (self_reach * grid.inv_width + 1.0e-3)
+    piece_cells2 = (piece_reach * grid.inv_width + 1.0e-3) * (piece_reach * grid.inv_width + 1.0e-3)
     ny = hi[1] - lo[1] + 1
     nz = hi[2] - lo[2] + 1
     box_cells = (hi[0] - lo[0] + 1) * ny * nz
     # (with at most 3 cells a side every cell of the box has points in reach: no test)
     prune = hi[0] - lo[0] > 2 or ny > 3 or nz > 3
+    # xi in cells from the box's corner, and (at most 3 cells a side) the squared distances to
+    # the box's cells per axis [cells^2], which cost more computed per cell than the cell's loads
+    du = (xi - grid.lower[0]) * grid.inv_width - wp.vec3(float(lo[0]), float(lo[1]), float(lo[2]))
+    gap_x = wp.vec3(axis_gap2(du[0], 0), axis_gap2(du[0], 1), axis_gap2(du[0], 2))
+    gap_y = wp.vec3(axis_gap2(du[1], 0), axis_gap2(du[1], 1), axis_gap2(du[1], 2))
+    gap_z = wp.vec3(axis_gap2(du[2], 0), axis_gap2(du[2], 1), axis_gap2(du[2], 2))
     # cell t of the box in x-major order, as box coordinates (a, b, c) advanced by the lane
     # stride with carries: no integer division or modulo inside the loop (on one CPU lane they
     # cost more than the distance tests)
@@ -842,15 +858,42 @@ def collide_particles(
         a += sa
         k = grid.start[key]
         end = k + grid.count[key]
-        if prune and end > k and cell_gap2(grid, xi, lo[0] + ca, lo[1] + cb, lo[2] + cc) >= reach2:
-            end = k  # the cell lies out of reach (a corner of a box of 4 or more cells a side)
-        if end > k and cell_skips(cells, key, fi, rsi, ri, self_gap):
-            end = k  # (its own fragment, all too near at rest to touch: most cells along a crack)
+        cell_reach2 = reach2
+        if end > k:
+            cbody = cells.body[key]
+            if cbody[0] == bi and cbody[1] == bi:
+                # a cell of its own body alone holds only pairs of the pair rules of one body,
+                # looked for as far as they reach: other fragments within `piece_reach`, its
+                # own fragment within `self_reach` where not all too near at rest (`rest_near`:
+                # most of the cells a particle along a crack walks hold nothing it can touch)
+                cell_r = float(0.0)
+                gap2 = float(0.0)  # (from xi to the cell [cells^2])
+                if prune:
+                    gap2 = axis_gap2(du[0], ca) + axis_gap2(du[1], cb) + axis_gap2(du[2], cc)
+                else:
+                    gap2 = gap_x[ca] + gap_y[cb] + gap_z[cc]
+                if gap2 < self_cells2:
+                    piece = cells.piece[key]
+                    near_piece = gap2 < piece_cells2
+                    if piece[0] > fi or piece[1] < fi:  # (its own fragment is not there)
+                        if near_piece:
+                            cell_r = piece_reach
+                    elif not rest_near(cells, key, rsi, ri, self_gap):
+                        cell_r = self_reach
+                    elif near_piece and (piece[0] != fi or piece[1] != fi):
+                        cell_r = piece_reach
+                if cell_r <= 0.0:
+                    end = k
+                else:
+                    cell_r = wp.min(cell_r, r)
+                    cell_reach2 = cell_r * cell_r
+            elif prune and cell_gap2(grid, xi, lo[0] + ca, lo[1] + cb, lo[2] + cc) >= reach2:
+                end = k  # the cell lies out of reach (a corner of a box of 4 or more cells a side)
         while k < end:  # (a while loop: cheaper than range() with run-time bounds)
             d = xi - grid.positions[k]  # (the cell's positions are contiguous: the build copied them)
             k += 1
             dist2 = wp.dot(d, d)
-            if dist2 >= reach2:  # out of reach (most candidates): nothing else to load
+            if dist2 >= cell_reach2:  # out of reach (most candidates): nothing else to load
                 continue
             j = grid.particles[k - 1]
             if j == i or particle_near[j] == 0 or dist2 < 1.0e-24:
