@@ -525,9 +525,10 @@ def test_one_body_broad_phase_finds_every_pair_of_pieces(seed, wrapped, device, 
 
 
 def test_mixed_cells_are_the_cells_with_another_fragment_around():
-    """`flag_mixed_cells` (each occupied cell against its 13 forward neighbours, marking both)
-    marks exactly the occupied cells whose 27 cells hold more than one fragment (a grid that
-    does not wrap), from random fragment layouts with crowded and lone cells."""
+    """`compare_neighbour_cells` in mode `CELLS_MIXED` (each occupied cell against its 13 forward
+    neighbours, marking both) marks exactly the occupied cells whose 27 cells hold more than one
+    fragment (a grid that does not wrap), from random fragment layouts with crowded and lone
+    cells."""
     rng = np.random.default_rng(11)
     n, width = 3000, 0.05
     x = rng.uniform(-0.3, 0.3, size=(n, 3)).astype(np.float32)
@@ -545,7 +546,10 @@ def test_mixed_cells_are_the_cells_with_another_fragment_around():
     frag, bod = wp.array(fragment, dtype=int, device="cpu"), wp.array(body, dtype=int, device="cpu")
     rest, radius = wp.zeros(n, dtype=wp.vec3, device="cpu"), wp.zeros(n, dtype=float, device="cpu")
     wp.launch(k.cell_pieces, dim=n, inputs=[g.used, g, frag, bod, rest, radius], outputs=[ranges], device="cpu")
-    wp.launch(k.flag_mixed_cells, dim=n, inputs=[g.used, g], outputs=[ranges], device="cpu")
+    near, reach, near_any = (wp.zeros(n, dtype=int, device="cpu"), wp.zeros(n, dtype=float, device="cpu"),
+                             wp.zeros(1, dtype=int, device="cpu"))
+    wp.launch(k.compare_neighbour_cells, dim=n, inputs=[g.used, g, radius, frag, rest, 0.0, 1.0, k.CELLS_MIXED],
+              outputs=[ranges, near, reach, near_any], device="cpu")
     mixed = ranges.mixed
     dims = np.asarray(builder.dims)
     lower = g.lower.numpy()[0].astype(np.float64)

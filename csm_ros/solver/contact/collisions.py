@@ -13,7 +13,8 @@ import numpy as np
 import warp as wp
 
 from csm_ros.solver.contact.particle_grid import ParticleGridBuilder
-from csm_ros.solver.kernels.collision import CONTACTS_COUNT, CONTACTS_IMPULSE, SPEED_LEVELS
+from csm_ros.solver.kernels.collision import (CELLS_MIXED, CELLS_PIECE_PAIRS, CONTACTS_COUNT, CONTACTS_IMPULSE,
+                                              SPEED_LEVELS)
 from csm_ros.solver.kernels.reductions import launch_per_cluster
 from csm_ros.solver.step import host_threads
 from csm_ros.solver.step.conditional import run_if
@@ -239,19 +240,21 @@ class CollisionStage:
                             inputs=[g.used, g, state.particle_fragment, t.particle_body, t.rest_positions,
                                     t.particle_radius],
                             outputs=[cells])
-        host_threads.launch(k.flag_mixed_cells, dim=N, device=m.device, inputs=[g.used, g], outputs=[cells])
         classes = k.SpeedClasses()
         classes.step, classes.slow_gap, classes.max_radius, classes.margin = (solver.device_params.step, SLOW_GAP,
                                                                               max_radius, margin)
         speeds = [classes]
         pieces = [t.particle_radius, state.particle_fragment, t.particle_body]
-        if bodies < 2:  # (pieces only touch: the particles of the marked cells, no speed classes)
+        neighbours = [g.used, g, t.particle_radius, state.particle_fragment, t.rest_positions, max_radius,
+                      PIECE_CONTACT_SCALE]
+        near = [self.particle_near, self._reach, self.near_any]
+        if bodies < 2:  # (pieces only touch: the pairs across the cracks, no speed classes)
             self.particle_near.zero_()
-            host_threads.launch(k.flag_piece_particles, dim=N, device=m.device,
-                                inputs=[g.used, g, t.particle_radius, state.particle_fragment, t.rest_positions,
-                                        cells, max_radius, PIECE_CONTACT_SCALE],
-                                outputs=[self.particle_near, self._reach, self.near_any])
+            host_threads.launch(k.compare_neighbour_cells, dim=N, device=m.device,
+                                inputs=neighbours + [CELLS_PIECE_PAIRS], outputs=[cells] + near)
         else:
+            host_threads.launch(k.compare_neighbour_cells, dim=N, device=m.device,
+                                inputs=neighbours + [CELLS_MIXED], outputs=[cells] + near)
             host_threads.launch(k.flag_contact_particles, dim=N, device=m.device,
                                 inputs=[t.active, g, x, v] + pieces + [t.rest_positions, cells, self._mean_velocity]
                                 + speeds + [PIECE_CONTACT_SCALE],
@@ -264,7 +267,7 @@ class CollisionStage:
             host_threads.launch(k.merge_marks, dim=N, device=m.device,
                                 inputs=[t.active, t.particle_radius, self._broad_near, self._broad_level,
                                         self._marks] + speeds,
-                                outputs=[self.particle_near, self._reach, self.near_any])
+                                outputs=near)
         run_if(self.near_any, lambda: self._contacts(solver, state, first, max_radius, margin))
 
     def _contacts(self, solver, state, first: bool, max_radius: float, margin: float) -> None:

@@ -8,12 +8,13 @@ substep of the stage (`collisions.CollisionStage` launches the kernels in this o
 * broad phase, linear in the particles, no pair of clusters compared: the grid is built (cells
   as wide as a slow particle's reach), every occupied cell records the ranges of fragment and
   body ids among its particles and of the copies of the wrapped cell they lie in
-  (`cell_pieces`), and whether its 27 cells hold more than one fragment (`flag_mixed_cells`);
+  (`cell_pieces`), and whether its 27 cells hold more than one fragment (`compare_neighbour_cells`);
   a particle takes part only if a cell within its reach holds another body, or it touches
   another fragment of its body by the pair rules below (`touches_another_piece`: at most 2
   cells a side, only the cells of other fragments read particle by particle), checked only in
   the cells of mixed neighbourhoods (`flag_contact_particles`; a slow particle in an unmixed
-  cell is done at once; in a scene of one body `flag_piece_particles` over the mixed cells), so
+  cell is done at once; in a scene of one body `compare_neighbour_cells` tests the particle
+  pairs of neighbouring cells unless both hold one and the same fragment), so
   a torn body pays for the contact passes only where its pieces press, not along every crack,
   and bodies apart pay for the broad phase alone (the grid and the cell passes run over the
   particles and the occupied cells, never all cells);
@@ -75,7 +76,7 @@ substep of the stage (`collisions.CollisionStage` launches the kernels in this o
 
 Threads: every kernel writes only its own index (particle, cell or cluster), except the
 "anything there" outputs that every writer gives the same value (`near_any`, `capped`,
-`cluster_near`, `particle_hit`, `marks`, ``cells.mixed`` in `flag_mixed_cells`: 1; `support_next`: the current time), and
+`cluster_near`, `particle_hit`, `marks`, ``cells.mixed``, `particle_near` and `particle_reach` in `compare_neighbour_cells`: 1 and the reach; `support_next`: the current time), and
 `mean_velocity`, one block that must run as one thread on the CPU.
 """
 
@@ -201,7 +202,7 @@ def cell_pieces(
     cell its particles lie in (`home_min`, `home_max`, per axis: the broad phase skips a cell
     looked at as a copy outside that range, so pieces a grid period apart do not count as near)
     (cells left empty by the last build keep stale values: readers test ``grid.count``), and
-    `mixed` 1 for a cell of several fragments, else 0 (`flag_mixed_cells` completes it). One
+    `mixed` 1 for a cell of several fragments, else 0 (`compare_neighbour_cells` completes it). One
     thread per occupied cell (``grid.occupied``)."""
     c = wp.tid()
     if c >= used[0]:
@@ -339,63 +340,6 @@ def speculative_reach(level: int, classes: SpeedClasses):
     return wp.min(2.0 * classes.step[0][SUB_H] * bound, classes.margin)
 
 
-@wp.kernel
-def flag_mixed_cells(
-    used: wp.array(dtype=int),
-    grid: ParticleGrid,
-    # in and out
-    cells: CellRanges,
-):
-    """1 in ``cells.mixed`` for every occupied cell whose 27 cells (itself and its neighbours) may
-    hold more than one fragment (bodies are fragments too): a slow particle, whose reach stays
-    within one cell width, in a cell left 0 cannot touch another piece. `cell_pieces` wrote 1
-    for the cells of several fragments and 0 for the others; here every occupied cell compares
-    its fragment range with those of its 13 forward neighbours (the other 13 compare with it)
-    and marks both where they differ. A neighbour counts whichever copy of a wrapped cell it
-    is, so a grid that wraps may mark more cells than it needs (the broad phase then walks
-    those particles' cells and tests the copies: the same result, a little more work). One
-    thread per occupied cell (``grid.occupied``); writes only 1s to other cells."""
-    t = wp.tid()
-    if t >= used[0]:
-        return
-    key = grid.occupied[t]
-    n = grid.shape[0]
-    own = cells.piece[key]
-    w2 = key % n[2]
-    w1 = (key / n[2]) % n[1]
-    w0 = key / (n[2] * n[1])
-    mixed = int(0)
-    for a in range(2):
-        wa = wrap_step(grid, w0, a, 0)
-        for b in range(3):
-            if a == 0 and b == 0:
-                continue  # (the row (0, -1, *) is behind)
-            wb = w1
-            if b == 0:
-                wb = wrap_step(grid, w1, n[1] - 1, 1)
-            elif b == 2:
-                wb = wrap_step(grid, w1, 1, 1)
-            if a == 0 and b == 1:
-                # (0, 0, +1) only; (0, +1, *) follows
-                other = cell_index(grid, wa, wb, wrap_step(grid, w2, 1, 2))
-                there = cells.piece[other]
-                if (there[0] != own[0] or there[1] != own[1]) and grid.count[other] > 0:
-                    mixed = 1
-                    cells.mixed[other] = 1
-                continue
-            wc = wrap_step(grid, w2, n[2] - 1, 2)
-            row = cell_index(grid, wa, wb, 0)
-            for _c in range(3):
-                other = row + wc
-                there = cells.piece[other]
-                if (there[0] != own[0] or there[1] != own[1]) and grid.count[other] > 0:
-                    mixed = 1
-                    cells.mixed[other] = 1
-                wc = wrap_step(grid, wc, 1, 2)
-    if mixed != 0:
-        cells.mixed[key] = 1
-
-
 @wp.func
 def cell_gap2(grid: ParticleGrid, x: wp.vec3, ca: int, cb: int, cc: int):
     """Squared distance [m^2] from x to the cell with unwrapped coordinates (ca, cb, cc)."""
@@ -439,6 +383,20 @@ def body_in_reach(grid: ParticleGrid, xi: wp.vec3, bi: int, r: float, cells: Cel
             wb = wrap_step(grid, wb, 1, 1)
         wa = wrap_step(grid, wa, 1, 0)
     return False
+
+
+@wp.func
+def pieces_touch(dist2: float, ri: float, rj: float, rest_i: wp.vec3, rest_j: wp.vec3, piece_scale: float):
+    """The pair rule of two particles of different fragments of one body (`collide_particles`),
+    `dist2` [m^2] apart, of collision radii ri, rj [m] and rest positions rest_i, rest_j [m]:
+    closer than ``min(piece_scale (ri + rj), |rest_i - rest_j|)``, and not clones (closer
+    than ``CLONE_GAP (ri + rj)`` at rest: made by a split, they never touch). Symmetric."""
+    dmin = ri + rj
+    rest_dist = wp.length(rest_i - rest_j)
+    if rest_dist < CLONE_GAP * dmin:
+        return False
+    dmin = wp.min(piece_scale * dmin, rest_dist)
+    return dist2 < dmin * dmin
 
 
 @wp.func
@@ -487,12 +445,7 @@ def touches_another_piece(
                             j = grid.particles[k - 1]
                             if j == i or particle_fragment[j] == fi:
                                 continue
-                            dmin = ri + particle_radius[j]
-                            rest_dist = wp.length(rest_i - rest_positions[j])
-                            if rest_dist < CLONE_GAP * dmin:
-                                continue  # (clones made by a split never touch)
-                            dmin = wp.min(piece_scale * dmin, rest_dist)
-                            if dist2 < dmin * dmin:
+                            if pieces_touch(dist2, ri, particle_radius[j], rest_i, rest_positions[j], piece_scale):
                                 return True
                 wc = wrap_step(grid, wc, 1, 2)
             wb = wrap_step(grid, wb, 1, 1)
@@ -500,47 +453,158 @@ def touches_another_piece(
     return False
 
 
-@wp.kernel
-def flag_piece_particles(
-    used: wp.array(dtype=int),
+@wp.func
+def flag_touching_pairs(
     grid: ParticleGrid,
+    a_first: int,
+    a_end: int,
+    b_start: int,
+    b_end: int,
+    same: int,
     particle_radius: wp.array(dtype=float),
     particle_fragment: wp.array(dtype=int),
     rest_positions: wp.array(dtype=wp.vec3),
-    cells: CellRanges,
     max_radius: float,
     piece_scale: float,
     # outputs
     particle_near: wp.array(dtype=int),
     particle_reach: wp.array(dtype=float),
+):
+    """Flag both particles of every pair of pieces that touch (`pieces_touch`) between the grid
+    slots [a_first, a_end) and [b_start, b_end) (`same` 1: the slots of one cell, each pair
+    once); the first test, on the distance alone, is the rule's bound for any partner radius
+    (``piece_scale (r_i + max_radius)``). 1 if it flagged any."""
+    found = int(0)
+    s = a_first
+    while s < a_end:
+        xi = grid.positions[s]
+        i = grid.particles[s]
+        ri = particle_radius[i]
+        bound = piece_scale * (ri + max_radius)
+        bound2 = bound * bound
+        k = b_start
+        if same != 0:
+            k = s + 1
+        while k < b_end:
+            d = xi - grid.positions[k]
+            k += 1
+            dist2 = wp.dot(d, d)
+            if dist2 >= bound2:
+                continue
+            j = grid.particles[k - 1]
+            if particle_fragment[j] == particle_fragment[i]:
+                continue
+            if pieces_touch(dist2, ri, particle_radius[j], rest_positions[i], rest_positions[j], piece_scale):
+                particle_near[i] = 1
+                particle_reach[i] = ri + max_radius
+                particle_near[j] = 1
+                particle_reach[j] = particle_radius[j] + max_radius
+                found = 1
+        s += 1
+    return found
+
+
+#: `compare_neighbour_cells` modes: mark the mixed cells (a scene of several bodies), or flag the
+#: particles of the pairs of pieces that touch (a scene of one body).
+CELLS_MIXED = wp.constant(0)
+CELLS_PIECE_PAIRS = wp.constant(1)
+
+
+@wp.kernel
+def compare_neighbour_cells(
+    used: wp.array(dtype=int),
+    grid: ParticleGrid,
+    particle_radius: wp.array(dtype=float),
+    particle_fragment: wp.array(dtype=int),
+    rest_positions: wp.array(dtype=wp.vec3),
+    max_radius: float,
+    piece_scale: float,
+    mode: int,
+    # in and out, outputs
+    cells: CellRanges,
+    particle_near: wp.array(dtype=int),
+    particle_reach: wp.array(dtype=float),
     near_any: wp.array(dtype=int),
 ):
-    """Broad phase of a scene of one body (pieces only touch: no speed classes, no marks): 1 in
-    `particle_near` for the particles that touch another fragment (`touches_another_piece`:
-    the pair rule itself, so the contact pass runs for the particles of piece contacts and
-    their partners only, not for every particle along a crack), with search reach
+    """Every occupied cell against itself and its 13 forward neighbours (those after it in
+    x-major order: every pair of neighbouring cells is one cell and one of its forward
+    neighbours), by their fragment ranges (`cell_pieces`; bodies are fragments too). A
+    neighbour counts whichever copy of a wrapped cell it is (a grid that wraps compares more
+    cells than it needs: a little more work, the same result). One thread per occupied cell
+    (``grid.occupied``); writes only 1s (and the reach of flagged particles) to other rows.
+
+    `CELLS_MIXED` (a scene of several bodies): 1 in ``cells.mixed`` for every occupied cell
+    whose 27 cells may hold more than one fragment: a slow particle, whose reach stays within
+    one cell width, in a cell left 0 cannot touch another piece (`flag_contact_particles`).
+    `cell_pieces` wrote 1 for the cells of several fragments and 0 for the others; here both
+    cells of a neighbouring pair of different ranges are marked.
+
+    `CELLS_PIECE_PAIRS` (a scene of one body: pieces only touch, no speed classes, no marks):
+    the broad phase itself, 1 in `particle_near` for the particles that touch another
+    fragment by the pair rule (`pieces_touch`), so the contact pass runs for the particles of
+    piece contacts only, not for every particle along a crack, with search reach
     ``r_i + max_radius`` [m] (`particle_reach`: a flagged particle's contacts with its own
-    fragment are found too), `near_any` 1 if any. One thread per occupied cell (`used`:
-    ``grid.used``); only the cells `flag_mixed_cells` marked have particles to test (the
-    caller zeroes `particle_near`), so the pass costs what lies along the cracks."""
+    fragment are found too), `near_any` 1 if any (the caller zeroes `particle_near`). A pair
+    touches closer than a cell width (the contact distance), so it lies in one cell or in
+    two neighbouring ones: a cell tests the pairs within itself where it holds several
+    fragments, and those with each neighbour unless both hold one and the same fragment, so
+    the particle pairs read are those across the cracks (`flag_touching_pairs`; wrapped
+    copies only add candidates, which the distance rejects)."""
     t = wp.tid()
     if t >= used[0]:
         return
     key = grid.occupied[t]
-    if cells.mixed[key] == 0:
-        return
-    s = grid.start[key]
-    end = s + grid.count[key]
-    while s < end:
-        i = grid.particles[s]
-        ri = particle_radius[i]
-        if touches_another_piece(grid, grid.positions[s], i, particle_fragment[i], ri, rest_positions[i],
-                                 piece_scale * (ri + max_radius), particle_radius, particle_fragment, rest_positions,
-                                 piece_scale, cells):
-            particle_near[i] = 1
-            particle_reach[i] = ri + max_radius
+    n = grid.shape[0]
+    own = cells.piece[key]
+    several = own[0] != own[1]
+    first = grid.start[key]
+    end = first + grid.count[key]
+    found = int(0)
+    if several and mode == CELLS_PIECE_PAIRS:
+        found = flag_touching_pairs(grid, first, end, first, end, 1, particle_radius, particle_fragment,
+                                    rest_positions, max_radius, piece_scale, particle_near, particle_reach)
+    w2 = key % n[2]
+    w1 = (key / n[2]) % n[1]
+    w0 = key / (n[2] * n[1])
+    for a in range(2):
+        wa = wrap_step(grid, w0, a, 0)
+        for b in range(3):
+            if a == 0 and b == 0:
+                continue  # (the row (0, -1, *) is behind)
+            wb = w1
+            if b == 0:
+                wb = wrap_step(grid, w1, n[1] - 1, 1)
+            elif b == 2:
+                wb = wrap_step(grid, w1, 1, 1)
+            wc = wrap_step(grid, w2, n[2] - 1, 2)
+            row = cell_index(grid, wa, wb, 0)
+            for c in range(3):
+                if a == 0 and b == 1 and c < 2:
+                    wc = wrap_step(grid, wc, 1, 2)
+                    continue  # ((0, 0, +1) only in this row: (0, 0, -1) is behind)
+                other = row + wc
+                wc = wrap_step(grid, wc, 1, 2)
+                there = cells.piece[other]
+                differs = there[0] != own[0] or there[1] != own[1]
+                if not differs and not (several and mode == CELLS_PIECE_PAIRS):
+                    continue  # (one and the same fragment in both: no pair of pieces)
+                count = grid.count[other]
+                if count == 0:
+                    continue
+                if mode == CELLS_MIXED:
+                    found = 1
+                    cells.mixed[other] = 1
+                else:
+                    start = grid.start[other]
+                    if flag_touching_pairs(grid, first, end, start, start + count, 0, particle_radius,
+                                           particle_fragment, rest_positions, max_radius, piece_scale, particle_near,
+                                           particle_reach) != 0:
+                        found = 1
+    if found != 0:
+        if mode == CELLS_MIXED:
+            cells.mixed[key] = 1
+        else:
             near_any[0] = 1
-        s += 1
 
 
 @wp.kernel
@@ -561,13 +625,13 @@ def flag_contact_particles(
     broad_near: wp.array(dtype=int),
     broad_level: wp.array(dtype=int),
 ):
-    """Broad phase between bodies (a scene of several; one body: `flag_piece_particles`): 1 in
+    """Broad phase between bodies (a scene of several; one body: `compare_neighbour_cells`): 1 in
     `broad_near` for particles with a cell of another body within their reach
     ``r_i + max_radius + speculative_reach`` [m] of their speed class (`body_in_reach`: cells
     only, not particles), or else touching another fragment of their body
     (`touches_another_piece`), else 0; `broad_level` the class the particle searches with (-1
     unless another body is near). A slow particle in a cell of one piece all around
-    (`flag_mixed_cells`) is done at once. `mark_fast_partners` adds the particles a faster one
+    (`compare_neighbour_cells`) is done at once. `mark_fast_partners` adds the particles a faster one
     can reach, `merge_marks` writes who takes part."""
     i = wp.tid()
     if i >= active[PARTICLES]:
@@ -575,7 +639,7 @@ def flag_contact_particles(
     max_radius = classes.max_radius
     level = speed_level(wp.length(v[i] - velocity[0]), classes)
     if level <= 0 and cells.mixed[grid.keys[i]] == 0:
-        broad_near[i] = 0  # slow, and one piece all around (`flag_mixed_cells`)
+        broad_near[i] = 0  # slow, and one piece all around (`compare_neighbour_cells`)
         broad_level[i] = -1
         return
     ri = particle_radius[i]
