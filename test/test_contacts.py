@@ -545,7 +545,7 @@ def test_mixed_cells_are_the_cells_with_another_fragment_around():
     ranges = collisions.cell_ranges(cells, "cpu", SINGLE)
     frag, bod = wp.array(fragment, dtype=int, device="cpu"), wp.array(body, dtype=int, device="cpu")
     rest, radius = wp.zeros(n, dtype=wp.vec3, device="cpu"), wp.zeros(n, dtype=float, device="cpu")
-    wp.launch(k.cell_pieces, dim=n, inputs=[g.used, g, frag, bod, rest, radius], outputs=[ranges], device="cpu")
+    wp.launch(k.cell_pieces, dim=n, inputs=[g.used, g, frag, bod, rest, radius, 1], outputs=[ranges], device="cpu")
     near, reach, near_any = (wp.zeros(n, dtype=int, device="cpu"), wp.zeros(n, dtype=float, device="cpu"),
                              wp.zeros(1, dtype=int, device="cpu"))
     wp.launch(k.compare_neighbour_cells, dim=n, inputs=[g.used, g, radius, frag, rest, 0.0, 1.0, k.CELLS_MIXED],

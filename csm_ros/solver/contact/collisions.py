@@ -238,7 +238,7 @@ class CollisionStage:
         cells = self._cells
         host_threads.launch(k.cell_pieces, dim=N, device=m.device,
                             inputs=[g.used, g, state.particle_fragment, t.particle_body, t.rest_positions,
-                                    t.particle_radius],
+                                    t.particle_radius, int(bodies > 1)],
                             outputs=[cells])
         classes = k.SpeedClasses()
         classes.step, classes.slow_gap, classes.max_radius, classes.margin = (solver.device_params.step, SLOW_GAP,

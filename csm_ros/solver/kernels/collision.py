@@ -191,6 +191,7 @@ def cell_pieces(
     particle_body: wp.array(dtype=int),
     rest_positions: wp.array(dtype=wp.vec3),
     particle_radius: wp.array(dtype=float),
+    several_bodies: int,
     # outputs
     cells: CellRanges,
 ):
@@ -198,24 +199,28 @@ def cell_pieces(
     among its particles, the bounding box of their rest positions and their smallest collision
     radius (the contact passes skip, at once, a cell of their own fragment whose particles all
     lie too near at rest to touch: `rest_near`, most of the cells a particle along a crack
-    walks), and the range of unwrapped coordinates of the copies of the wrapped
-    cell its particles lie in (`home_min`, `home_max`, per axis: the broad phase skips a cell
-    looked at as a copy outside that range, so pieces a grid period apart do not count as near)
-    (cells left empty by the last build keep stale values: readers test ``grid.count``), and
-    `mixed` 1 for a cell of several fragments, else 0 (`compare_neighbour_cells` completes it). One
-    thread per occupied cell (``grid.occupied``)."""
+    walks); with `several_bodies` (the broad phase of one body reads neither) also the range
+    of the unwrapped coordinates of the copies of the wrapped cell they lie in (`home_min`,
+    `home_max`, per axis: the broad phase skips a cell looked at as a copy outside that range,
+    so pieces a grid period apart do not count as near) and `mixed` 1 for a cell of several
+    fragments, else 0 (`compare_neighbour_cells` completes it). Cells left empty by the last
+    build keep stale values: readers test ``grid.count``. One thread per occupied cell
+    (``grid.occupied``)."""
     c = wp.tid()
     if c >= used[0]:
         return
     key = grid.occupied[c]
     k = grid.start[key]
-    home = cell_of(grid, grid.positions[k])
+    home = wp.vec3i(0)
     # (every particle inside the grid's box, the common case: all of a cell's in one copy)
-    first = cell_of(grid, grid.bounds[0])
-    last = cell_of(grid, grid.bounds[1])
-    n = grid.shape[0]
-    wraps = (first[0] < 0 or first[1] < 0 or first[2] < 0 or last[0] >= n[0] or last[1] >= n[1]
-             or last[2] >= n[2])
+    wraps = False
+    if several_bodies != 0:
+        home = cell_of(grid, grid.positions[k])
+        first = cell_of(grid, grid.bounds[0])
+        last = cell_of(grid, grid.bounds[1])
+        n = grid.shape[0]
+        wraps = (first[0] < 0 or first[1] < 0 or first[2] < 0 or last[0] >= n[0] or last[1] >= n[1]
+                 or last[2] >= n[2])
     p = grid.particles[k]
     home_lo = home
     home_hi = home
@@ -233,25 +238,27 @@ def cell_pieces(
         f = particle_fragment[p]
         lo = wp.min(lo, f)
         hi = wp.max(hi, f)
-        bd = particle_body[p]
-        blo = wp.min(blo, bd)
-        bhi = wp.max(bhi, bd)
         rest = rest_positions[p]
         rest_lo = wp.min(rest_lo, rest)
         rest_hi = wp.max(rest_hi, rest)
         radius = wp.min(radius, particle_radius[p])
+        bd = particle_body[p]
+        blo = wp.min(blo, bd)
+        bhi = wp.max(bhi, bd)
         if wraps:
             at = cell_of(grid, grid.positions[s])
             home_lo = wp.vec3i(wp.min(home_lo[0], at[0]), wp.min(home_lo[1], at[1]), wp.min(home_lo[2], at[2]))
             home_hi = wp.vec3i(wp.max(home_hi[0], at[0]), wp.max(home_hi[1], at[1]), wp.max(home_hi[2], at[2]))
         s += 1
-    cells.home_min[key] = home_lo
-    cells.home_max[key] = home_hi
     cells.piece[key] = wp.vec2i(lo, hi)
     cells.body[key] = wp.vec2i(blo, bhi)
     cells.rest_min[key] = rest_lo
     cells.rest_max[key] = rest_hi
     cells.radius_min[key] = radius
+    if several_bodies == 0:
+        return
+    cells.home_min[key] = home_lo
+    cells.home_max[key] = home_hi
     several = int(0)
     if lo < hi:
         several = 1
@@ -1372,23 +1379,23 @@ def apply_contact_impulses(
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
-    row = step[0]
-    h = row[SUB_H]
-    friction = row[FRICTION]
-    restitution = row[RESTITUTION]
-    support = int(0)
-    if several_bodies != 0 and wp.length_sq(row_gravity(row)) > 0.0:
-        support = 1
     flags = particle_flags[p]
-    if support != 0:
-        if (flags & 1) != 0 or on_plane(x[p], particle_radius[p], sim_time[0] + h, planes) != 0:
-            support_next[particle_fragment[p] % support_next.shape[0]] = sim_time[0] + h
-            ground_next[particle_fragment[p] % ground_next.shape[0]] = sim_time[0] + h
+    if several_bodies != 0:
+        row = step[0]
+        h = row[SUB_H]
+        if wp.length_sq(row_gravity(row)) > 0.0:
+            if (flags & 1) != 0 or on_plane(x[p], particle_radius[p], sim_time[0] + h, planes) != 0:
+                support_next[particle_fragment[p] % support_next.shape[0]] = sim_time[0] + h
+                ground_next[particle_fragment[p] % ground_next.shape[0]] = sim_time[0] + h
     if (flags & 1) != 0:
         return
     own = particle_near[p] != 0 and contact_weight[p] > 0.0
     if particle_hit[p] == 0 and not own:
         return  # (no contact moved it: as it was, planes included)
+    row = step[0]
+    h = row[SUB_H]
+    friction = row[FRICTION]
+    restitution = row[RESTITUTION]
     dv = wp.vec3(0.0)
     dx = wp.vec3(0.0)
     xp = x[p]

@@ -47,11 +47,13 @@ def plane_contacts(
     friction: float,
     restitution: float,
 ):
-    """Every live plane in order, `planes.count` sweeps (a corner needs more than one);
-    planes whose `skip_grip` holds the particle (flags >> 1 == grip + 1) are skipped.
-    Returns the new position [m] and velocity [m/s]."""
+    """Every live plane in order, up to `planes.count` sweeps (a corner needs more than one; a
+    sweep in which no plane acted ends them: the next would see the same point); planes whose
+    `skip_grip` holds the particle (flags >> 1 == grip + 1) are skipped. Returns the new
+    position [m] and velocity [m/s]."""
     grip = (flags >> 1) - 1
     for _sweep in range(planes.count):
+        acted = int(0)
         for k in range(planes.count):
             if time < planes.start[k] or time > planes.end[k] or (grip >= 0 and planes.skip_grip[k] == grip):
                 continue
@@ -59,6 +61,7 @@ def plane_contacts(
             u = planes.velocity[k]
             gap = wp.dot(n, xp) - (planes.offset[k] + wp.dot(n, u) * (time - planes.start[k]))
             if gap < 0.0:
+                acted = 1
                 if profile == REFERENCE_2016:
                     push = float(0.0)
                     if planes.skip_grip[k] < 0:
@@ -68,6 +71,8 @@ def plane_contacts(
                 else:
                     xp = xp - gap * n
                     vp = contact_velocity(vp, u, n, friction, restitution)
+        if acted == 0:
+            break
     return xp, vp
 
 
