@@ -10,6 +10,8 @@ import warp as wp
 
 from csm_ros.solver import Simulation, scene_params
 from csm_ros.solver.commands.control import CommandError
+from csm_ros.solver.kernels.contact import contact_velocity, plane_contacts
+from csm_ros.solver.kernels.tables import PlaneTable
 from csm_ros.spec.scene import BodySpec, SceneSpec
 from factories import box_scene, ground, lattice_box, range_clusters
 
@@ -438,3 +440,83 @@ def test_body_spacing_matches_the_brute_force_search(shape):
          "duplicates": lambda: np.repeat(rng.random((300, 3)), 2, axis=0),
          "pair": lambda: np.array([[0.0, 0.0, 0.0], [1.0, 2.0, 3.0]])}[shape]()
     assert body_spacing(x) == pytest.approx(_brute_spacing(x), rel=1e-12)
+
+
+@wp.kernel
+def _planes_kernel(x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), flags: wp.array(dtype=int),
+                   planes: PlaneTable, time: float, friction: float, restitution: float,
+                   x_out: wp.array(dtype=wp.vec3), v_out: wp.array(dtype=wp.vec3)):
+    p = wp.tid()
+    xp, vp = plane_contacts(0, x[p], v[p], flags[p], time, planes, friction, restitution)
+    x_out[p] = xp
+    v_out[p] = vp
+
+
+@wp.kernel
+def _planes_every_sweep(x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), flags: wp.array(dtype=int),
+                        planes: PlaneTable, time: float, friction: float, restitution: float,
+                        x_out: wp.array(dtype=wp.vec3), v_out: wp.array(dtype=wp.vec3)):
+    """`plane_contacts` (profile csm) with every one of its `count` sweeps run, none ended early."""
+    p = wp.tid()
+    xp = x[p]
+    vp = v[p]
+    grip = (flags[p] >> 1) - 1
+    for _sweep in range(planes.count):
+        for k in range(planes.count):
+            if time < planes.start[k] or time > planes.end[k] or (grip >= 0 and planes.skip_grip[k] == grip):
+                continue
+            n = planes.normal[k]
+            u = planes.velocity[k]
+            gap = wp.dot(n, xp) - (planes.offset[k] + wp.dot(n, u) * (time - planes.start[k]))
+            if gap < 0.0:
+                xp = xp - gap * n
+                vp = contact_velocity(vp, u, n, friction, restitution)
+    x_out[p] = xp
+    v_out[p] = vp
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_plane_sweeps_end_when_no_plane_acts_and_resolve_a_wedge(device):
+    """Random points and velocities around a floor and the two walls of a wedge (one moving,
+    one that a grip's particles skip) and a plane not yet alive: `plane_contacts`, which ends
+    its sweeps at the first in which no plane acted, gives what running every sweep gives, a point outside every live
+    plane is left as it was, and the points inside both walls of the wedge end at most a
+    hundredth as deep in them (the corner takes several sweeps). Bit for bit: the sweeps it
+    leaves out act on nothing."""
+    rng = np.random.default_rng(3)
+    n = 4000
+    x = rng.uniform(-0.3, 0.3, (n, 3)).astype(np.float32)
+    v = rng.normal(0.0, 1.0, (n, 3)).astype(np.float32)
+    flags = np.where(rng.random(n) < 0.2, 1 | (1 << 1), 0).astype(np.int32)  # (a fifth held by grip 0)
+    s = math.sin(math.radians(60.0))
+    normals = np.array([(0.0, 1.0, 0.0), (s, 0.5, 0.0), (-s, 0.5, 0.0), (0.0, 0.0, 1.0)], np.float32)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    planes = {"normal": normals, "offset": np.array([-0.1, -0.05, -0.05, -0.2], np.float32),
+              "velocity": np.array([(0, 0, 0), (0, 0, 0), (0.0, 0.3, 0.0), (0, 0, 0)], np.float32),
+              "start": np.array([0.0, 0.0, 0.0, 5.0], np.float32), "end": np.array([1e30, 1e30, 1e30, 6.0], np.float32),
+              "skip_grip": np.array([-1, 0, -1, -1], np.int32)}
+    table = PlaneTable()
+    for name, values in planes.items():
+        dtype = wp.vec3 if values.ndim == 2 else (int if values.dtype == np.int32 else float)
+        setattr(table, name, wp.array(values, dtype=dtype, device=device))
+    table.count = len(normals)
+    time, friction, restitution = 0.1, 0.3, 0.2
+    inputs = [wp.array(x, dtype=wp.vec3, device=device), wp.array(v, dtype=wp.vec3, device=device),
+              wp.array(flags, dtype=int, device=device), table, time, friction, restitution]
+    results = []
+    for kernel in (_planes_kernel, _planes_every_sweep):
+        out = [wp.zeros(n, dtype=wp.vec3, device=device), wp.zeros(n, dtype=wp.vec3, device=device)]
+        wp.launch(kernel, dim=n, inputs=inputs, outputs=out, device=device)
+        results.append([a.numpy() for a in out])
+    (got_x, got_v), (want_x, want_v) = results
+    assert (got_x == want_x).all() and (got_v == want_v).all()
+    live = [0, 1, 2]
+    gaps = np.stack([want_x @ normals[k] - (planes["offset"][k] + normals[k] @ planes["velocity"][k] * time)
+                     for k in live], 1)
+    start = np.stack([x @ normals[k] - (planes["offset"][k] + normals[k] @ planes["velocity"][k] * time)
+                      for k in live], 1)
+    free = flags == 0
+    outside = (start >= 0.0).all(axis=1)
+    assert outside.sum() > 100 and (got_x[outside] == x[outside]).all() and (got_v[outside] == v[outside]).all()
+    corner = free & (start[:, 1] < 0.0) & (start[:, 2] < 0.0)
+    assert corner.sum() > 50 and gaps[corner][:, 1:].min() > 0.01 * start[corner][:, 1:].min()
