@@ -134,8 +134,10 @@ def push_out_of_projectiles(
         w = projectiles.velocity[k]
         c = projectiles.start[k] + (time - projectiles.birth[k]) * w
         d = xp - c
-        dist = wp.length(d)
         radius = projectiles.radius[k]
+        if wp.dot(d, d) > 1.00001 * (radius * radius):
+            continue  # (certainly outside: no square root)
+        dist = wp.length(d)
         if dist < radius:
             n = wp.vec3(0.0, 1.0, 0.0)
             if dist > 0.0:
