@@ -154,6 +154,20 @@ class CollisionStage:
         self.grid = ParticleGridBuilder(N, m.device, m.precision, reach=self._grid_reach())
         cells = self.grid.cells
         self._cells = cell_ranges(cells, m.device, m.precision)
+        # (one body: the fragments' boxes, and the grid takes only the particles near another's)
+        boxes = self._boxes = self.k.FragmentBoxes()
+        far = float(self.k.FAR)
+        boxes.lower = wp.full(N, vec3(far, far, far), dtype=vec3, device=m.device)
+        boxes.upper = wp.full(N, vec3(-far, -far, -far), dtype=vec3, device=m.device)
+        boxes.first = wp.full(N, 2147483647, dtype=int, device=m.device)
+        boxes.last = wp.full(N, -2147483647, dtype=int, device=m.device)
+        boxes.count = wp.zeros(N, dtype=int, device=m.device)
+        boxes.used = wp.zeros(N, dtype=int, device=m.device)
+        boxes.used_count = wp.zeros(1, dtype=int, device=m.device)
+        keep = self._keep = self.grid.k.GridFilter()
+        keep.on = 1
+        keep.lower = wp.zeros(N, dtype=vec3, device=m.device)
+        keep.upper = wp.zeros(N, dtype=vec3, device=m.device)
         self._broad_near = wp.zeros(N, dtype=int, device=m.device)
         self._broad_level = wp.zeros(N, dtype=int, device=m.device)
         self._marks = wp.zeros((SPEED_LEVELS, N), dtype=int, device=m.device)
@@ -230,7 +244,11 @@ class CollisionStage:
         x, v = state.particle_q, state.particle_qd
         margin = SPECULATIVE_REACH * 2.0 * max_radius
         bodies = len(m.body_radius)
-        self.grid.build(x, t.active, self.cell_width())
+        if bodies < 2:  # (pieces only touch: the grid needs only the particles near another fragment)
+            self._fragment_regions(state)
+            self.grid.build(x, t.active, self.cell_width(), keep=self._keep)
+        else:
+            self.grid.build(x, t.active, self.cell_width())
         g = self.grid.grid
         if bodies > 1:  # (with one body pieces only touch: no speed classes, no marks)
             host_threads.launch(k.mean_velocity, dim=[1], block_dim=SPEED_LANES, device=m.device,
@@ -269,6 +287,25 @@ class CollisionStage:
                                         self._marks] + speeds,
                                 outputs=near)
         run_if(self.near_any, lambda: self._contacts(solver, state, first, max_radius, margin))
+
+    def _fragment_regions(self, state) -> None:
+        """The boxes of the fragments and, per fragment, the box of its particles within a cell
+        width of another's (`kernels/collision.fragment_regions`): the grid's filter of a scene
+        of one body. A pair of pieces that touches lies closer than the contact distance (a cell
+        width), so both its particles are in the grid, and so is every partner of a particle
+        the broad phase flags (the contact pass pairs flagged particles only): the flags and
+        contacts are those of a grid of every particle, at the cost of the regions where
+        fragments meet."""
+        m, k = self.model, self.k
+        N = m.particle_capacity
+        boxes = self._boxes
+        host_threads.launch(k.clear_fragment_boxes, dim=N, device=m.device, inputs=[boxes])
+        boxes.used_count.zero_()
+        host_threads.launch(k.fragment_boxes, dim=N, device=m.device,
+                            inputs=[state.topology.active, state.particle_q, state.particle_fragment, boxes])
+        host_threads.launch(k.fragment_regions, dim=N, device=m.device, inputs=[boxes, self.cell_width()],
+                            outputs=[self._keep.lower, self._keep.upper])
+        self._keep.group = state.particle_fragment
 
     def _contacts(self, solver, state, first: bool, max_radius: float, margin: float) -> None:
         """Contact counts and pushes, effective masses, impulses and their rigid responses."""

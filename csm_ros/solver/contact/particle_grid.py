@@ -50,33 +50,39 @@ class ParticleGridBuilder:
         self._scanner = Scanner(self.capacity, device)
         self._total = wp.zeros(1, dtype=int, device=device)  # (the scan's total: the live particles)
         self._slot = wp.zeros(self.capacity, dtype=int, device=device)
-        self._built = wp.zeros(1, dtype=int, device=device)  # (the particles of the last build)
         self._cell_count = wp.zeros(self.capacity, dtype=int, device=device)  # [occupied cells]
         self._cell_start = wp.zeros(self.capacity, dtype=int, device=device)
         # CUDA: the scattered ids (atomic slots, any order) before `order_cells` sorts each cell
         self._unordered = wp.zeros(self.capacity, dtype=int, device=device) if self._order_cells else g.particles
+        self._keep_all = k.GridFilter()  # (no filter: every live particle)
+        self._keep_all.on = 0
+        self._keep_all.group = wp.zeros(1, dtype=int, device=device)
+        self._keep_all.lower = wp.zeros(1, dtype=precision.vec3, device=device)
+        self._keep_all.upper = wp.zeros(1, dtype=precision.vec3, device=device)
 
     @property
     def dims(self) -> tuple[int, int, int]:
         """Cells per axis of the last build (a host read: synchronises on CUDA)."""
         return tuple(int(n) for n in self.grid.shape.numpy()[0])
 
-    def build(self, x: wp.array, active: wp.array, cell_width: float) -> None:
+    def build(self, x: wp.array, active: wp.array, cell_width: float, keep=None) -> None:
         """Sort the first ``active[0]`` positions x [m] into cells `cell_width` [m] wide.
 
         x: vec3 [>= capacity]; active: int device array whose element 0 is the live particle
-        count (<= capacity; read on the device, so a captured build follows it: `state.topology.active`)."""
+        count (<= capacity; read on the device, so a captured build follows it: `state.topology.active`).
+        keep: a `kernels/particle_grid.GridFilter` (which particles the build takes; default
+        all). The grid's shape and corner follow every live particle whatever it takes."""
         g, d, k = self.grid, self.device, self.k
         if x.shape[0] < self.capacity:
             raise ValueError(f"{x.shape[0]} positions for a grid of capacity {self.capacity}: "
                              "pass capacity-sized arrays")
         g.inv_width = 1.0 / float(cell_width)
         n = self.capacity
-        host_threads.launch(k.clear_cells, dim=n, inputs=[self._built, g], device=d)
+        host_threads.launch(k.clear_cells, dim=n, inputs=[g.used, g], device=d)
         host_threads.launch(k.grid_lower, dim=[1], inputs=[active, x, g], device=d, block_dim=BOUNDS_LANES)
         g.used.zero_()
-        host_threads.launch(k.count_particles, dim=n, inputs=[active, g, x], outputs=[self._slot, self._built],
-                            device=d)
+        keep = keep if keep is not None else self._keep_all
+        host_threads.launch(k.count_particles, dim=n, inputs=[active, g, x, keep], outputs=[self._slot], device=d)
         host_threads.launch(k.occupied_counts, dim=n, inputs=[g.used, g], outputs=[self._cell_count], device=d)
         self._scanner.exclusive_scan(self._cell_count, self._cell_start, self._total, 0, live=(g.used, 0))
         host_threads.launch(k.occupied_starts, dim=n, inputs=[g.used, g, self._cell_start], device=d)

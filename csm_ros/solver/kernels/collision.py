@@ -84,7 +84,7 @@ import warp as wp
 
 from .active import CLUSTERS, PARTICLES
 from .contact import plane_contacts
-from .particle_grid import ParticleGrid, cell_index, cell_key, cell_of, wrap, wrap_step
+from .particle_grid import ParticleGrid, cell_index, cell_key, cell_of, group_slot, wrap, wrap_step
 from .profile import CSM
 from .reductions import block_max, block_sum
 from .shape_matching import cluster_mean
@@ -263,6 +263,103 @@ def cell_pieces(
     if lo < hi:
         several = 1
     cells.mixed[key] = several
+
+
+#: Fragments (slots of fragment ids) beyond which `fragment_regions` keeps every particle: its
+#: pairs of boxes cost their square.
+FRAGMENT_REGION_LIMIT = wp.constant(64)
+
+
+@wp.struct
+class FragmentBoxes:
+    """The bounding boxes of the fragments of the live particles (`fragment_boxes`), per slot
+    (`particle_grid.group_slot` of the fragment id; [slots], the particle capacity): `lower`,
+    `upper` [m] the box of its particles' positions, `first`, `last` the smallest and largest
+    fragment id among them (two fragments may share a slot), `count` its particles; `used`
+    [slots] the slots touched, in the order first touched (``used_count[0]`` of them)."""
+
+    lower: wp.array(dtype=wp.vec3)
+    upper: wp.array(dtype=wp.vec3)
+    first: wp.array(dtype=int)
+    last: wp.array(dtype=int)
+    count: wp.array(dtype=int)
+    used: wp.array(dtype=int)
+    used_count: wp.array(dtype=int)
+
+
+#: An empty box's corner, and the corner of a box that holds everything [m].
+FAR = wp.constant(1.0e30)
+
+
+@wp.kernel
+def clear_fragment_boxes(boxes: FragmentBoxes):
+    """Empty the boxes of the slots the last accumulation used (the caller then zeroes
+    ``used_count``; fresh boxes are empty). One thread per used slot."""
+    t = wp.tid()
+    if t >= boxes.used_count[0]:
+        return
+    s = boxes.used[t]
+    boxes.lower[s] = wp.vec3(FAR)
+    boxes.upper[s] = wp.vec3(-FAR)
+    boxes.first[s] = 2147483647
+    boxes.last[s] = -2147483647
+    boxes.count[s] = 0
+
+
+@wp.kernel
+def fragment_boxes(active: wp.array(dtype=int), x: wp.array(dtype=wp.vec3), particle_fragment: wp.array(dtype=int),
+                   boxes: FragmentBoxes):
+    """Every live particle into the box and id range of its fragment's slot (atomic minima and
+    maxima, exact in any order); the first particle of a slot appends it to ``boxes.used``."""
+    p = wp.tid()
+    if p >= active[PARTICLES]:
+        return
+    f = particle_fragment[p]
+    s = group_slot(f, boxes.count.shape[0])
+    xp = x[p]
+    wp.atomic_min(boxes.lower, s, xp)
+    wp.atomic_max(boxes.upper, s, xp)
+    wp.atomic_min(boxes.first, s, f)
+    wp.atomic_max(boxes.last, s, f)
+    if wp.atomic_add(boxes.count, s, 1) == 0:
+        boxes.used[wp.atomic_add(boxes.used_count, 0, 1)] = s
+
+
+@wp.kernel
+def fragment_regions(boxes: FragmentBoxes, reach: float,
+                     # outputs
+                     keep_lower: wp.array(dtype=wp.vec3), keep_upper: wp.array(dtype=wp.vec3)):
+    """For every used slot s, the box [`keep_lower[s]`, `keep_upper[s]`] [m] that holds each of
+    its particles within `reach` [m] of another fragment: the bounding box of the parts of its
+    box within `reach` of another slot's box (empty where none is). A particle outside it is
+    farther than `reach` from every particle of another fragment (it lies in its own box), so a
+    pair of pieces closer than `reach` has both its particles inside. The whole space for a
+    slot of two fragments, and for every slot beyond `FRAGMENT_REGION_LIMIT` slots. One thread
+    per used slot (a loop over the others)."""
+    t = wp.tid()
+    if t >= boxes.used_count[0]:
+        return
+    s = boxes.used[t]
+    n = boxes.used_count[0]
+    if n > FRAGMENT_REGION_LIMIT or boxes.first[s] != boxes.last[s]:
+        keep_lower[s] = wp.vec3(-FAR)
+        keep_upper[s] = wp.vec3(FAR)
+        return
+    own_lo = boxes.lower[s]
+    own_hi = boxes.upper[s]
+    lo = wp.vec3(FAR)
+    hi = wp.vec3(-FAR)
+    for u in range(n):
+        other = boxes.used[u]
+        if other == s:
+            continue
+        a = wp.max(own_lo, boxes.lower[other] - wp.vec3(reach))
+        b = wp.min(own_hi, boxes.upper[other] + wp.vec3(reach))
+        if a[0] <= b[0] and a[1] <= b[1] and a[2] <= b[2]:
+            lo = wp.min(lo, a)
+            hi = wp.max(hi, b)
+    keep_lower[s] = lo
+    keep_upper[s] = hi
 
 
 @wp.func

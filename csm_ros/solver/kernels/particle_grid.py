@@ -18,11 +18,13 @@ the box ``lower + shape * w`` (a scene larger than the cell budget) wraps around
 the particles occupy, not the cells allocated (the grid's box holds up to 4 cells per particle,
 mostly empty):
 
-0. `clear_cells`: zero the counts of the cells the last build's particles occupied (their keys,
-   `keys`; a fresh grid is zero);
+0. `clear_cells`: zero the counts of the cells the last build occupied (`occupied`; a fresh
+   grid is zero);
 1. `grid_lower`: the bounding box of the live particles, the grid's shape and corner from it;
 2. `count_particles`: each particle's cell (`keys`) and its slot in the cell (atomic count); the
-   first particle of a cell appends it to `occupied` (`used[0]` cells);
+   first particle of a cell appends it to `occupied` (`used[0]` cells); a `GridFilter` may
+   leave particles out (by a box per group of particles: key -1, in no cell), so a caller that
+   needs only some regions pays for those;
 3. `occupied_counts`, the exclusive prefix sum of the occupied cells' counts (`kernels/scan.py`,
    over `used[0]` entries, no host round trip) and `occupied_starts`: `start` is the cell's
    first slot (the cells lie in `particles` in the order of `occupied`: on the CPU, where the
@@ -75,6 +77,30 @@ class ParticleGrid:
     keys: wp.array(dtype=int)
     occupied: wp.array(dtype=int)
     used: wp.array(dtype=int)
+
+
+@wp.struct
+class GridFilter:
+    """Which live particles a build takes (`count_particles`): with `on` 0 every one; else
+    particle p only where its position lies within the box [`lower[s]`, `upper[s]`] [m] of its
+    group s (`group_slot` of ``group[p]``); the others get no cell (key -1) and are in no
+    query's candidates."""
+
+    on: int
+    group: wp.array(dtype=int)
+    lower: wp.array(dtype=wp.vec3)
+    upper: wp.array(dtype=wp.vec3)
+
+
+@wp.func
+def group_slot(group: int, slots: int):
+    """The slot [0, slots) of a group id (its remainder, never negative)."""
+    if group >= 0 and group < slots:
+        return group  # (the common case: no integer division)
+    r = group % slots
+    if r < 0:
+        r += slots
+    return r
 
 
 @wp.func
@@ -182,33 +208,42 @@ def grid_lower(active: wp.array(dtype=int), x: wp.array(dtype=wp.vec3), grid: Pa
 
 
 @wp.kernel
-def clear_cells(built: wp.array(dtype=int), grid: ParticleGrid):
-    """Zero the count of the cell of every particle of the last build (`built[0]` of them), so
-    every count is zero again (a fresh grid starts zero)."""
-    p = wp.tid()
-    if p >= built[0]:
+def clear_cells(used: wp.array(dtype=int), grid: ParticleGrid):
+    """Zero the count of every cell the last build occupied (``grid.occupied``, `used`: its
+    ``grid.used``, read before the next build zeroes it), so every count is zero again (a
+    fresh grid starts zero)."""
+    c = wp.tid()
+    if c >= used[0]:
         return
-    grid.count[grid.keys[p]] = 0
+    grid.count[grid.occupied[c]] = 0
 
 
 @wp.kernel
-def count_particles(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.array(dtype=wp.vec3),
-                    # outputs
-                    particle_slot: wp.array(dtype=int), built: wp.array(dtype=int)):
-    """Each live particle's cell into ``grid.keys`` and its slot in the cell; a cell's first
-    particle appends the cell to ``grid.occupied`` (``grid.used[0]``, zeroed by the caller);
-    `built[0]`: the particles counted (the next build clears their cells)."""
+def count_particles(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.array(dtype=wp.vec3), keep: GridFilter,
+                    # output
+                    particle_slot: wp.array(dtype=int)):
+    """Each live particle's cell into ``grid.keys`` and its slot in the cell (-1 for both where
+    `keep` leaves it out); a cell's first particle appends the cell to ``grid.occupied``
+    (``grid.used[0]``, zeroed by the caller)."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
-    key = cell_key(grid, cell_of(grid, x[p]))
+    xp = x[p]
+    if keep.on != 0:
+        s = group_slot(keep.group[p], keep.lower.shape[0])
+        lo = keep.lower[s]
+        hi = keep.upper[s]
+        if not (xp[0] >= lo[0] and xp[1] >= lo[1] and xp[2] >= lo[2] and xp[0] <= hi[0] and xp[1] <= hi[1]
+                and xp[2] <= hi[2]):
+            grid.keys[p] = -1
+            particle_slot[p] = -1
+            return
+    key = cell_key(grid, cell_of(grid, xp))
     grid.keys[p] = key
     slot = wp.atomic_add(grid.count, key, 1)
     particle_slot[p] = slot
     if slot == 0:
         grid.occupied[wp.atomic_add(grid.used, 0, 1)] = key
-    if p == 0:
-        built[0] = active[PARTICLES]
 
 
 @wp.kernel
@@ -237,11 +272,15 @@ def scatter_particles(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.arr
                       particle_slot: wp.array(dtype=int), final: int,
                       # output
                       cell_particles: wp.array(dtype=int)):
-    """Ids into their slots; with `final` (no `order_cells` to follow) the positions too."""
+    """Ids into their slots; with `final` (no `order_cells` to follow) the positions too
+    (particles left out of the build, key -1, have none)."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
-    k = grid.start[grid.keys[p]] + particle_slot[p]
+    key = grid.keys[p]
+    if key < 0:
+        return
+    k = grid.start[key] + particle_slot[p]
     cell_particles[k] = p
     if final != 0:
         grid.positions[k] = x[p]
@@ -257,6 +296,8 @@ def order_cells(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.array(dty
     if p >= active[PARTICLES]:
         return
     key = grid.keys[p]
+    if key < 0:
+        return  # (left out of the build)
     first = grid.start[key]
     end = first + grid.count[key]
     rank = int(0)
