@@ -524,6 +524,54 @@ def test_one_body_broad_phase_finds_every_pair_of_pieces(seed, wrapped, device, 
     assert (~near).sum() > n // 10, "the particles inside the pieces must not take part"
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_one_body_grid_holds_the_particles_near_another_fragment(device):
+    """A long bar cut in three fragments across its length, each end piece pushed a quarter of
+    a spacing into the middle one: the grid of the broad phase (`fragment_regions`) holds every
+    particle within a cell width of another fragment and leaves the far parts of the end
+    pieces out, and the broad phase and the contact pass give, bit for bit, what a grid of
+    every particle gives; fragments whose ids share a slot (ids f and f + capacity) are held
+    whole."""
+    sc = scene([box_body("bar", (1.6, 0.16, 0.16), (0.0, 0.0, 0.0), 5)], substeps=1, gravity=(0, 0, 0),
+               device=device, **{"fracture.enabled": True, "fracture.toughness": 1.0e6})
+    sim = Simulation(sc, scene_params(sc))
+    stage = sim.solver.collisions
+    n, cap = sim.particle_count, sim.model.particle_capacity
+    x = sim.positions().astype(np.float64)
+    fragment = np.digitize(x[:, 0], [-0.4, 0.4]).astype(np.int32)
+    q = sim.state.particle_q.numpy().copy()  # (the positions every run starts from)
+    q[:n][fragment == 0, 0] += 0.25 * SPACING
+    q[:n][fragment == 2, 0] -= 0.25 * SPACING
+    sim.state.particle_q.assign(q)
+    set_state(sim, fragment, np.zeros((n, 3), np.float32))
+    width = stage.cell_width()
+
+    def run(keep_on):
+        stage._keep.on = keep_on
+        sim.state.particle_q.assign(q)
+        sim.state.particle_qd.zero_()
+        stage.run(sim.solver, sim.state)
+        return ([a.numpy()[:n].copy() for a in (stage.particle_near, stage.contact_weight, sim.state.particle_q,
+                                                 sim.state.particle_qd)], stage.grid.grid.keys.numpy()[:n] >= 0)
+
+    filtered, kept = run(1)
+    full, kept_all = run(0)
+    assert kept_all.all()
+    for a, b in zip(filtered, full):
+        assert (a == b).all()
+    x = q[:n].astype(np.float64)
+    d = np.linalg.norm(x[:, None] - x[None], axis=2)
+    near_other = (np.where(fragment[:, None] != fragment[None, :], d, np.inf) < width).any(axis=1)
+    assert near_other.any() and kept[near_other].all(), "a particle near another fragment is not in the grid"
+    far = np.abs(x[:, 0]) > 0.6
+    assert far.sum() > n // 5 and not kept[far].any() and filtered[0].sum() > 0
+    shared = fragment.copy()
+    shared[fragment == 2] = cap  # (the slot of fragment 0)
+    set_state(sim, shared)
+    _, kept = run(1)
+    assert kept[fragment != 1].all()
+
+
 def test_mixed_cells_are_the_cells_with_another_fragment_around():
     """`compare_neighbour_cells` in mode `CELLS_MIXED` (each occupied cell against its 13 forward
     neighbours, marking both) marks exactly the occupied cells whose 27 cells hold more than one
