@@ -491,7 +491,7 @@ def _row_defs(fn: ast.FunctionDef):
     name = fn.name
     fdef = ast.FunctionDef(name=f"{name}__row", args=ast.arguments(
         posonlyargs=[], args=list(fn.args.args) + [ast.arg(row, ast.Name("int", ast.Load()))], kwonlyargs=[],
-        kw_defaults=[], defaults=[]), body=body or [ast.Pass()], decorator_list=[ast.parse("wp.func(inline=True)").body[0].value],
+        kw_defaults=[], defaults=[]), body=body or [ast.Pass()], decorator_list=[ast.parse("wp.func").body[0].value],
         returns=None, type_params=[])
     call_args = ", ".join(arg_names)
     limit = ""
