@@ -10,7 +10,7 @@ import warp as wp
 
 from csm_ros.solver import Simulation, scene_params
 from csm_ros.solver.commands.control import CommandError
-from csm_ros.solver.kernels.contact import contact_velocity, plane_contacts
+from csm_ros.solver.kernels.contact import plane_contacts, plane_sweep
 from csm_ros.solver.kernels.tables import PlaneTable
 from csm_ros.spec.scene import BodySpec, SceneSpec
 from factories import box_scene, ground, lattice_box, range_clusters
@@ -460,17 +460,9 @@ def _planes_every_sweep(x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), 
     p = wp.tid()
     xp = x[p]
     vp = v[p]
-    grip = (flags[p] >> 1) - 1
     for _sweep in range(planes.count):
-        for k in range(planes.count):
-            if time < planes.start[k] or time > planes.end[k] or (grip >= 0 and planes.skip_grip[k] == grip):
-                continue
-            n = planes.normal[k]
-            u = planes.velocity[k]
-            gap = wp.dot(n, xp) - (planes.offset[k] + wp.dot(n, u) * (time - planes.start[k]))
-            if gap < 0.0:
-                xp = xp - gap * n
-                vp = contact_velocity(vp, u, n, friction, restitution)
+        acted = int(0)
+        xp, vp, acted = plane_sweep(0, xp, vp, (flags[p] >> 1) - 1, time, planes, friction, restitution)
     x_out[p] = xp
     v_out[p] = vp
 

@@ -37,6 +37,41 @@ REFERENCE_CYLINDER_KICK = 2.0
 
 
 @wp.func
+def plane_sweep(
+    profile: int,
+    xp: wp.vec3,
+    vp: wp.vec3,
+    grip: int,
+    time: float,
+    planes: PlaneTable,
+    friction: float,
+    restitution: float,
+):
+    """One sweep of `plane_contacts`: every live plane in order, except those whose
+    `skip_grip` is `grip` (the particle's holding grip, -1: none). Returns the new position
+    [m], velocity [m/s] and 1 if a plane acted (else 0: the point was outside every one)."""
+    acted = int(0)
+    for k in range(planes.count):
+        if time < planes.start[k] or time > planes.end[k] or (grip >= 0 and planes.skip_grip[k] == grip):
+            continue
+        n = planes.normal[k]
+        u = planes.velocity[k]
+        gap = wp.dot(n, xp) - (planes.offset[k] + wp.dot(n, u) * (time - planes.start[k]))
+        if gap < 0.0:
+            acted = 1
+            if profile == REFERENCE_2016:
+                push = float(0.0)
+                if planes.skip_grip[k] < 0:
+                    push = REFERENCE_PLANE_EPSILON
+                xp = xp + (push - gap) * n
+                vp = (1.0 - friction) * (vp - wp.dot(vp, n) * n)
+            else:
+                xp = xp - gap * n
+                vp = contact_velocity(vp, u, n, friction, restitution)
+    return xp, vp, acted
+
+
+@wp.func
 def plane_contacts(
     profile: int,
     xp: wp.vec3,
@@ -47,30 +82,14 @@ def plane_contacts(
     friction: float,
     restitution: float,
 ):
-    """Every live plane in order, up to `planes.count` sweeps (a corner needs more than one; a
-    sweep in which no plane acted ends them: the next would see the same point); planes whose
-    `skip_grip` holds the particle (flags >> 1 == grip + 1) are skipped. Returns the new
+    """Up to `planes.count` sweeps of every live plane (`plane_sweep`; a corner needs more than
+    one; a sweep in which no plane acted ends them: the next would see the same point); planes
+    whose `skip_grip` holds the particle (flags >> 1 == grip + 1) are skipped. Returns the new
     position [m] and velocity [m/s]."""
     grip = (flags >> 1) - 1
     for _sweep in range(planes.count):
         acted = int(0)
-        for k in range(planes.count):
-            if time < planes.start[k] or time > planes.end[k] or (grip >= 0 and planes.skip_grip[k] == grip):
-                continue
-            n = planes.normal[k]
-            u = planes.velocity[k]
-            gap = wp.dot(n, xp) - (planes.offset[k] + wp.dot(n, u) * (time - planes.start[k]))
-            if gap < 0.0:
-                acted = 1
-                if profile == REFERENCE_2016:
-                    push = float(0.0)
-                    if planes.skip_grip[k] < 0:
-                        push = REFERENCE_PLANE_EPSILON
-                    xp = xp + (push - gap) * n
-                    vp = (1.0 - friction) * (vp - wp.dot(vp, n) * n)
-                else:
-                    xp = xp - gap * n
-                    vp = contact_velocity(vp, u, n, friction, restitution)
+        xp, vp, acted = plane_sweep(profile, xp, vp, grip, time, planes, friction, restitution)
         if acted == 0:
             break
     return xp, vp
