@@ -127,7 +127,8 @@ class CollisionStage:
 
     Every substep with pieces apart: grid, cell fragment ranges, speed bound and the broad
     phase over the particles (linear in them, no pair of clusters is compared; with one body
-    over the particles of the cells beside another fragment); the contact passes, cluster
+    a grid of the particles near another fragment's box, `_fragment_regions`, and the pairs of
+    its neighbouring cells across the cracks); the contact passes, cluster
     responses and impulses run only when it flagged a particle (`conditional.run_if` on
     `near_any`, a conditional node inside the captured graph); with one body the impulse pass
     between bodies and its effective masses are left out (pieces of one body are done in the

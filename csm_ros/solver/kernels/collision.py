@@ -8,16 +8,19 @@ substep of the stage (`collisions.CollisionStage` launches the kernels in this o
 * broad phase, linear in the particles, no pair of clusters compared: the grid is built (cells
   as wide as a slow particle's reach), every occupied cell records the ranges of fragment and
   body ids among its particles and of the copies of the wrapped cell they lie in
-  (`cell_pieces`), and whether its 27 cells hold more than one fragment (`compare_neighbour_cells`);
-  a particle takes part only if a cell within its reach holds another body, or it touches
-  another fragment of its body by the pair rules below (`touches_another_piece`: at most 2
-  cells a side, only the cells of other fragments read particle by particle), checked only in
-  the cells of mixed neighbourhoods (`flag_contact_particles`; a slow particle in an unmixed
-  cell is done at once; in a scene of one body `compare_neighbour_cells` tests the particle
-  pairs of neighbouring cells unless both hold one and the same fragment), so
-  a torn body pays for the contact passes only where its pieces press, not along every crack,
-  and bodies apart pay for the broad phase alone (the grid and the cell passes run over the
-  particles and the occupied cells, never all cells);
+  (`cell_pieces`), and whether its 27 cells hold more than one fragment
+  (`compare_neighbour_cells`, `CELLS_MIXED`); a particle takes part only if a cell within its
+  reach holds another body, or it touches another fragment of its body by the pair rules
+  below (`touches_another_piece`: at most 2 cells a side, only the cells of other fragments
+  read particle by particle), checked only in the cells of mixed neighbourhoods
+  (`flag_contact_particles`; a slow particle in an unmixed cell is done at once), so a torn
+  body pays for the contact passes only where its pieces press, not along every crack, and
+  bodies apart pay for the broad phase alone (the grid and the cell passes run over the
+  particles and the occupied cells, never all cells). A scene of one body (pieces only
+  touch) builds its grid over the particles within a cell width of another fragment's box
+  alone (`fragment_boxes`, `fragment_regions`: where fragments meet) and tests the particle
+  pairs of neighbouring cells unless both hold one and the same fragment
+  (`compare_neighbour_cells`, `CELLS_PIECE_PAIRS`);
 * reach and speculative contacts: particles i and j touch when ``|x_i - x_j| < d_ij``
   (``d_ij = r_i + r_j``, collision radii); particles of two bodies are also a *speculative*
   contact when apart but closing fast enough to touch within the substep h: gap
