@@ -531,7 +531,7 @@ def test_one_body_grid_holds_the_particles_near_another_fragment(device):
     particle within a cell width of another fragment and leaves the far parts of the end
     pieces out, and the broad phase and the contact pass give, bit for bit, what a grid of
     every particle gives; fragments whose ids share a slot (ids f and f + capacity) are held
-    whole."""
+    whole, and so is everything where there are more fragments than `FRAGMENT_REGION_LIMIT`."""
     sc = scene([box_body("bar", (1.6, 0.16, 0.16), (0.0, 0.0, 0.0), 5)], substeps=1, gravity=(0, 0, 0),
                device=device, **{"fracture.enabled": True, "fracture.toughness": 1.0e6})
     sim = Simulation(sc, scene_params(sc))
@@ -570,6 +570,10 @@ def test_one_body_grid_holds_the_particles_near_another_fragment(device):
     set_state(sim, shared)
     _, kept = run(1)
     assert kept[fragment != 1].all()
+    many = (np.arange(n) % (int(kernels.FRAGMENT_REGION_LIMIT) + 1)).astype(np.int32)
+    set_state(sim, many)  # (more fragments than the limit: every particle)
+    _, kept = run(1)
+    assert kept.all()
 
 
 def test_mixed_cells_are_the_cells_with_another_fragment_around():
