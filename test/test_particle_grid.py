@@ -117,3 +117,45 @@ def test_order_cells_sorts_every_cell_whatever_order_the_scatter_left():
               device="cpu")
     np.testing.assert_array_equal(g.particles.numpy(), ordered)
     np.testing.assert_array_equal(g.positions.numpy()[:n], x[ordered])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_a_filtered_build_from_group_boxes_keeps_the_grid_and_holds_the_kept_particles(device):
+    """A build that takes its bounding box from the boxes of groups of the particles
+    (`grid_lower_of_boxes`) places the same grid as one over the particles, bit for bit, and a
+    `GridFilter` (a box per group) leaves exactly the particles outside their group's box out
+    of every cell (key -1); the kept ones sit in their cells as before."""
+    rng = np.random.default_rng(7)
+    capacity, n, width, groups = 3000, 2600, 0.1, 5
+    x = rng.uniform(-0.8, 0.8, size=(n, 3)).astype(np.float32)
+    group = rng.integers(0, groups, n).astype(np.int32) + 3 * capacity  # (ids beyond the slots)
+    slot = group % capacity
+    used = np.unique(slot).astype(np.int32)
+    lower = np.zeros((capacity, 3), np.float32)
+    upper = np.zeros((capacity, 3), np.float32)
+    for s in used:
+        lower[s], upper[s] = x[slot == s].min(0), x[slot == s].max(0)
+    keep_lower, keep_upper = lower.copy(), upper.copy()
+    keep_upper[used, 0] = 0.5 * (lower[used, 0] + upper[used, 0])  # (each group's lower half in x)
+    xs = wp.array(np.vstack([x, np.zeros((capacity - n, 3), np.float32)]), dtype=wp.vec3, device=device)
+    active = wp.array([n], dtype=int, device=device)
+    arr = lambda a, t=wp.vec3: wp.array(a, dtype=t, device=device)
+    plain, boxed = ParticleGridBuilder(capacity, device), ParticleGridBuilder(capacity, device)
+    keep = boxed.k.GridFilter()
+    keep.on = 1
+    keep.group = arr(np.concatenate([group, np.zeros(capacity - n, np.int32)]), int)
+    keep.lower, keep.upper = arr(keep_lower), arr(keep_upper)
+    used_slots = arr(np.concatenate([used, np.zeros(capacity - len(used), np.int32)]), int)
+    plain.build(xs, active, width)
+    boxed.build(xs, active, width, keep=keep, boxes=(arr([len(used)], int), used_slots, arr(lower), arr(upper)))
+    for name in ("shape", "lower", "bounds"):
+        assert (getattr(plain.grid, name).numpy() == getattr(boxed.grid, name).numpy()).all(), name
+    kept = x[:, 0] <= keep_upper[slot, 0]
+    keys = boxed.grid.keys.numpy()[:n]
+    assert 0.3 * n < kept.sum() < 0.7 * n and ((keys >= 0) == kept).all()
+    assert (keys[kept] == plain.grid.keys.numpy()[:n][kept]).all()
+    count = boxed.grid.count.numpy()
+    assert count.sum() == kept.sum()
+    particles, start = boxed.grid.particles.numpy(), boxed.grid.start.numpy()
+    for c in np.flatnonzero(count)[:300]:
+        assert list(particles[start[c]: start[c] + count[c]]) == sorted(np.flatnonzero(kept & (keys == c)))

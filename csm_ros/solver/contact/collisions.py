@@ -247,7 +247,9 @@ class CollisionStage:
         bodies = len(m.body_radius)
         if bodies < 2:  # (pieces only touch: the grid needs only the particles near another fragment)
             self._fragment_regions(state)
-            self.grid.build(x, t.active, self.cell_width(), keep=self._keep)
+            b = self._boxes
+            self.grid.build(x, t.active, self.cell_width(), keep=self._keep,
+                            boxes=(b.used_count, b.used, b.lower, b.upper))
         else:
             self.grid.build(x, t.active, self.cell_width())
         g = self.grid.grid

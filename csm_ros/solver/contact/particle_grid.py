@@ -65,13 +65,16 @@ class ParticleGridBuilder:
         """Cells per axis of the last build (a host read: synchronises on CUDA)."""
         return tuple(int(n) for n in self.grid.shape.numpy()[0])
 
-    def build(self, x: wp.array, active: wp.array, cell_width: float, keep=None) -> None:
+    def build(self, x: wp.array, active: wp.array, cell_width: float, keep=None, boxes=None) -> None:
         """Sort the first ``active[0]`` positions x [m] into cells `cell_width` [m] wide.
 
         x: vec3 [>= capacity]; active: int device array whose element 0 is the live particle
         count (<= capacity; read on the device, so a captured build follows it: `state.topology.active`).
         keep: a `kernels/particle_grid.GridFilter` (which particles the build takes; default
-        all). The grid's shape and corner follow every live particle whatever it takes."""
+        all). The grid's shape and corner follow every live particle whatever it takes; boxes:
+        (count, used, lower, upper), the bounding boxes of groups that hold every live particle
+        (`kernels/particle_grid.grid_lower_of_boxes`), which then give them without a pass
+        over the particles."""
         g, d, k = self.grid, self.device, self.k
         if x.shape[0] < self.capacity:
             raise ValueError(f"{x.shape[0]} positions for a grid of capacity {self.capacity}: "
@@ -79,7 +82,10 @@ class ParticleGridBuilder:
         g.inv_width = 1.0 / float(cell_width)
         n = self.capacity
         host_threads.launch(k.clear_cells, dim=n, inputs=[g.used, g], device=d)
-        host_threads.launch(k.grid_lower, dim=[1], inputs=[active, x, g], device=d, block_dim=BOUNDS_LANES)
+        if boxes is None:
+            host_threads.launch(k.grid_lower, dim=[1], inputs=[active, x, g], device=d, block_dim=BOUNDS_LANES)
+        else:
+            host_threads.launch(k.grid_lower_of_boxes, dim=1, inputs=list(boxes) + [g], device=d)
         g.used.zero_()
         keep = keep if keep is not None else self._keep_all
         host_threads.launch(k.count_particles, dim=n, inputs=[active, g, x, keep], outputs=[self._slot], device=d)

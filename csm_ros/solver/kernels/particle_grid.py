@@ -20,7 +20,8 @@ mostly empty):
 
 0. `clear_cells`: zero the counts of the cells the last build occupied (`occupied`; a fresh
    grid is zero);
-1. `grid_lower`: the bounding box of the live particles, the grid's shape and corner from it;
+1. `grid_lower`: the bounding box of the live particles, the grid's shape and corner from it
+   (`grid_lower_of_boxes`: the same from boxes of groups of them a caller already has);
 2. `count_particles`: each particle's cell (`keys`) and its slot in the cell (atomic count); the
    first particle of a cell appends it to `occupied` (`used[0]` cells); a `GridFilter` may
    leave particles out (by a box per group of particles: key -1, in no cell), so a caller that
@@ -197,14 +198,42 @@ def grid_lower(active: wp.array(dtype=int), x: wp.array(dtype=wp.vec3), grid: Pa
         if count == 0:
             lo = wp.vec3(0.0)
             hi = wp.vec3(0.0)
-        grid.bounds[0] = lo
-        grid.bounds[1] = hi
-        n = grid_shape((hi - lo) * grid.inv_width, grid.reach, grid.cells)
-        grid.shape[0] = n
-        centre = 0.5 * (lo + hi) * grid.inv_width
-        corner = wp.vec3(wp.floor(centre[0] - 0.5 * float(n[0])), wp.floor(centre[1] - 0.5 * float(n[1])),
-                         wp.floor(centre[2] - 0.5 * float(n[2])))
-        grid.lower[0] = corner / grid.inv_width
+        place_grid(grid, lo, hi)
+
+
+@wp.func
+def place_grid(grid: ParticleGrid, lo: wp.vec3, hi: wp.vec3):
+    """The live particles' bounding box [lo, hi] [m] into ``grid.bounds``, the grid's shape for
+    it into ``grid.shape[0]`` and its corner into ``grid.lower[0]`` (`grid_lower`)."""
+    grid.bounds[0] = lo
+    grid.bounds[1] = hi
+    n = grid_shape((hi - lo) * grid.inv_width, grid.reach, grid.cells)
+    grid.shape[0] = n
+    centre = 0.5 * (lo + hi) * grid.inv_width
+    corner = wp.vec3(wp.floor(centre[0] - 0.5 * float(n[0])), wp.floor(centre[1] - 0.5 * float(n[1])),
+                     wp.floor(centre[2] - 0.5 * float(n[2])))
+    grid.lower[0] = corner / grid.inv_width
+
+
+@wp.kernel
+def grid_lower_of_boxes(count: wp.array(dtype=int), used: wp.array(dtype=int), lower: wp.array(dtype=wp.vec3),
+                        upper: wp.array(dtype=wp.vec3), grid: ParticleGrid):
+    """`grid_lower` from the bounding boxes [`lower[s]`, `upper[s]`] [m] of groups that hold
+    every live particle (`used`: the slots of the ``count[0]`` groups): the same box exactly
+    (minima and maxima in any order) without a pass over the particles. One thread."""
+    t = wp.tid()
+    n = count[0]
+    big = float(1.0e30)
+    lo = wp.vec3(big)
+    hi = wp.vec3(-big)
+    for k in range(t, n):
+        s = used[k]
+        lo = wp.min(lo, lower[s])
+        hi = wp.max(hi, upper[s])
+    if n == 0:
+        lo = wp.vec3(0.0)
+        hi = wp.vec3(0.0)
+    place_grid(grid, lo, hi)
 
 
 @wp.kernel
