@@ -479,8 +479,8 @@ def test_pieces_far_apart_flag_only_the_particles_near_another_piece(seed, monke
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("seed, wrapped", [(5, False), (6, False), (7, True)])
 def test_one_body_broad_phase_finds_every_pair_of_pieces(seed, wrapped, device, monkeypatch):
-    """A single body (the broad phase of pieces only, `flag_piece_particles`: the particles of
-    the cells beside another fragment) cut in three fragments by two random planes and squeezed
+    """A single body (the broad phase of pieces only, `compare_neighbour_cells` over the grid
+    of the regions where fragments meet) cut in three fragments by two random planes and squeezed
     by 10 %, so its pieces press on each other; with `wrapped`, one fragment moved 20 cell
     widths away in a grid of 16 cells a side (it wraps onto the others' cells). Brute force
     agrees on every pair, and (without wrapping) every flagged particle has a particle of
