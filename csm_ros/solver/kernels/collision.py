@@ -467,28 +467,31 @@ def axis_gap2(u: float, c: int):
 
 
 @wp.func
+def box_cell(grid: ParticleGrid, lo: wp.vec3i, span: wp.vec3i, t: int):
+    """Cell t (x-major) of the box of ``span`` cells a side from the cell `lo` (unwrapped
+    coordinates): (its key, its unwrapped coordinates). The broad-phase walks loop t over
+    ``span[0] span[1] span[2]`` cells."""
+    a = t / (span[1] * span[2])
+    b = (t / span[2]) % span[1]
+    home = wp.vec3i(lo[0] + a, lo[1] + b, lo[2] + t % span[2])
+    return cell_key(grid, home), home
+
+
+@wp.func
 def body_in_reach(grid: ParticleGrid, xi: wp.vec3, bi: int, r: float, cells: CellRanges):
     """The broad phase's walk between bodies: whether a cell within `r` [m] of a particle at
     xi [m] of body bi holds another body, reading only cell ranges; stops at the first."""
     lo = cell_of(grid, xi - wp.vec3(r))
-    hi = cell_of(grid, xi + wp.vec3(r))
-    prune = hi[0] - lo[0] > 2 or hi[1] - lo[1] > 2 or hi[2] - lo[2] > 2
-    wa = wrap(grid, lo[0], 0)
-    for a in range(hi[0] - lo[0] + 1):
-        wb = wrap(grid, lo[1], 1)
-        for b in range(hi[1] - lo[1] + 1):
-            wc = wrap(grid, lo[2], 2)
-            for c in range(hi[2] - lo[2] + 1):
-                key = cell_index(grid, wa, wb, wc)
-                if cell_counts(grid, key, wp.vec3i(lo[0] + a, lo[1] + b, lo[2] + c), cells):
-                    cb = cells.body[key]
-                    if cb[0] != bi or cb[1] != bi:
-                        # (a box of at most 3 cells a side: every cell counts)
-                        if not prune or cell_gap2(grid, xi, lo[0] + a, lo[1] + b, lo[2] + c) < r * r:
-                            return True
-                wc = wrap_step(grid, wc, 1, 2)
-            wb = wrap_step(grid, wb, 1, 1)
-        wa = wrap_step(grid, wa, 1, 0)
+    span = cell_of(grid, xi + wp.vec3(r)) - lo + wp.vec3i(1, 1, 1)
+    prune = span[0] > 3 or span[1] > 3 or span[2] > 3
+    for t in range(span[0] * span[1] * span[2]):
+        key, home = box_cell(grid, lo, span, t)
+        if cell_counts(grid, key, home, cells):
+            cb = cells.body[key]
+            if cb[0] != bi or cb[1] != bi:
+                # (a box of at most 3 cells a side: every cell counts)
+                if not prune or cell_gap2(grid, xi, home[0], home[1], home[2]) < r * r:
+                    return True
     return False
 
 
@@ -529,34 +532,26 @@ def touches_another_piece(
     its particles, and the walk stops at the first partner. The rule is symmetric: i's
     partner finds i."""
     lo = cell_of(grid, xi - wp.vec3(reach))
-    hi = cell_of(grid, xi + wp.vec3(reach))
+    span = cell_of(grid, xi + wp.vec3(reach)) - lo + wp.vec3i(1, 1, 1)
     reach2 = reach * reach
-    wa = wrap(grid, lo[0], 0)
-    for a in range(hi[0] - lo[0] + 1):
-        wb = wrap(grid, lo[1], 1)
-        for b in range(hi[1] - lo[1] + 1):
-            wc = wrap(grid, lo[2], 2)
-            for c in range(hi[2] - lo[2] + 1):
-                key = cell_index(grid, wa, wb, wc)
-                if cell_counts(grid, key, wp.vec3i(lo[0] + a, lo[1] + b, lo[2] + c), cells):
-                    cp = cells.piece[key]
-                    if cp[0] != fi or cp[1] != fi:
-                        k = grid.start[key]
-                        end = k + grid.count[key]
-                        while k < end:
-                            d = xi - grid.positions[k]
-                            k += 1
-                            dist2 = wp.dot(d, d)
-                            if dist2 >= reach2:
-                                continue
-                            j = grid.particles[k - 1]
-                            if j == i or particle_fragment[j] == fi:
-                                continue
-                            if pieces_touch(dist2, ri, particle_radius[j], rest_i, rest_positions[j], piece_scale):
-                                return True
-                wc = wrap_step(grid, wc, 1, 2)
-            wb = wrap_step(grid, wb, 1, 1)
-        wa = wrap_step(grid, wa, 1, 0)
+    for t in range(span[0] * span[1] * span[2]):
+        key, home = box_cell(grid, lo, span, t)
+        if cell_counts(grid, key, home, cells):
+            cp = cells.piece[key]
+            if cp[0] != fi or cp[1] != fi:
+                k = grid.start[key]
+                end = k + grid.count[key]
+                while k < end:
+                    d = xi - grid.positions[k]
+                    k += 1
+                    dist2 = wp.dot(d, d)
+                    if dist2 >= reach2:
+                        continue
+                    j = grid.particles[k - 1]
+                    if j == i or particle_fragment[j] == fi:
+                        continue
+                    if pieces_touch(dist2, ri, particle_radius[j], rest_i, rest_positions[j], piece_scale):
+                        return True
     return False
 
 
@@ -797,30 +792,22 @@ def mark_fast_partners(
     base = particle_radius[i] + max_radius
     r = base + speculative_reach(level, classes)
     lo = cell_of(grid, xi - wp.vec3(r))
-    hi = cell_of(grid, xi + wp.vec3(r))
-    wa = wrap(grid, lo[0], 0)
-    for a in range(hi[0] - lo[0] + 1):
-        wb = wrap(grid, lo[1], 1)
-        for b in range(hi[1] - lo[1] + 1):
-            wc = wrap(grid, lo[2], 2)
-            for c in range(hi[2] - lo[2] + 1):
-                key = cell_index(grid, wa, wb, wc)
-                k = grid.start[key]
-                end = k + grid.count[key]
-                if end > k and ((cells.piece[key][0] == fi and cells.piece[key][1] == fi)
-                                or cell_gap2(grid, xi, lo[0] + a, lo[1] + b, lo[2] + c) >= r * r):
-                    end = k  # only its own fragment there, or out of reach
-                while k < end:
-                    d = xi - grid.positions[k]
-                    dist2 = wp.dot(d, d)
-                    if dist2 < r * r:
-                        j = grid.particles[k]
-                        if particle_body[j] != bi:
-                            marks[level - 1, j] = 1
-                    k += 1
-                wc = wrap_step(grid, wc, 1, 2)
-            wb = wrap_step(grid, wb, 1, 1)
-        wa = wrap_step(grid, wa, 1, 0)
+    span = cell_of(grid, xi + wp.vec3(r)) - lo + wp.vec3i(1, 1, 1)
+    for t in range(span[0] * span[1] * span[2]):
+        key, home = box_cell(grid, lo, span, t)
+        k = grid.start[key]
+        end = k + grid.count[key]
+        if end > k and ((cells.piece[key][0] == fi and cells.piece[key][1] == fi)
+                        or cell_gap2(grid, xi, home[0], home[1], home[2]) >= r * r):
+            end = k  # only its own fragment there, or out of reach
+        while k < end:
+            d = xi - grid.positions[k]
+            dist2 = wp.dot(d, d)
+            if dist2 < r * r:
+                j = grid.particles[k]
+                if particle_body[j] != bi:
+                    marks[level - 1, j] = 1
+            k += 1
 
 
 @wp.kernel
