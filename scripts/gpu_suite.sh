@@ -155,7 +155,8 @@ if [[ "$what" == verify ]]; then
   files=""
   for f in test/test_reference_collision.py test/test_fracture_device.py test/test_scan.py \
       test/test_strain_limit_kernels.py test/test_strain_limit_sparse.py test/test_launch_count.py test/test_fracture.py \
-      test/test_growth_ahead.py test/test_contacts.py; do [ -f "$f" ] && files="$files $f"; done
+      test/test_growth_ahead.py test/test_contacts.py test/test_particle_grid.py test/test_interactions.py; do
+    [ -f "$f" ] && files="$files $f"; done
   timeout ${TESTS_LIMIT:-200} $py -m pytest -q -p no:cacheprovider $xd -k cuda -rfE $files \
     2>&1 | grep -v '^Module' | tail -25 | tee "$res/pytest_verify_cuda.txt"
   save
