@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # Pack what a GPU machine without a package index needs (warp-lang, trimesh, the ROS 2 wheels
-# for Python 3.12) into two xz parts of ~55 MB each, so a two-call device session can carry it:
-#   call 1 (carry .gpuw/1):  mkdir -p /tmp/w && cp .gpuw/1/* /tmp/w/
-#   call 2 (carry .gpuw/2):  source .gpuw/2/unpack.sh && scripts/gpu_suite.sh all
+# for Python 3.12) into three parts of at most ~44 MB, so that each call's carry plus the working
+# tree (about 11 MB) stays within the device's 64 MiB:
+#   call 1 (carry .gpuw/A):  mkdir -p /tmp/w && cp .gpuw/A/* /tmp/w/
+#   call 2 (carry .gpuw/B):  mkdir -p /tmp/w && cp .gpuw/B/* /tmp/w/
+#   call 3 (carry .gpuw/C):  source .gpuw/C/unpack.sh && scripts/gpu_suite.sh all
 # Needs the wheels staged by the workplace's gpu-wheels.sh (--ros) in .gpuwheels/ first.
 # .gpuw/ is kept out of git (.git/info/exclude).
 set -euo pipefail
@@ -30,19 +32,22 @@ done
 rm -rf "$work/rosp/include"
 tar -cf - -C "$work/site" . | xz -T0 -9 > "$work/site.tar.xz"
 tar -cf - -C "$work" rosp | xz -T0 -9 > "$work/ros.tar.xz"
-rm -rf .gpuw && mkdir -p .gpuw/1 .gpuw/2
-head -c 55500000 "$work/site.tar.xz" > .gpuw/1/site-a
-tail -c +55500001 "$work/site.tar.xz" > .gpuw/2/site-b
-cp "$work/ros.tar.xz" .gpuw/2/
-md5sum "$work/site.tar.xz" | cut -d' ' -f1 > .gpuw/2/site.md5
-cat > .gpuw/2/unpack.sh <<'UNPACK'
-# sourced on the GPU machine from the project root, after call 1 left /tmp/w/site-a
-cat /tmp/w/site-a .gpuw/2/site-b > /tmp/w/site.tar.xz
-test "$(md5sum /tmp/w/site.tar.xz | cut -d' ' -f1)" = "$(cat .gpuw/2/site.md5)" || { echo "site archive incomplete: repeat call 1"; return 3; }
-mkdir -p /tmp/site && tar -xJf /tmp/w/site.tar.xz -C /tmp/site && tar -xJf .gpuw/2/ros.tar.xz -C /tmp || return 3
+rm -rf .gpuw && mkdir -p .gpuw/A .gpuw/B .gpuw/C
+size=$(stat -c %s "$work/site.tar.xz"); third=$(( (size + 2) / 3 ))
+head -c "$third" "$work/site.tar.xz" > .gpuw/A/site-a1
+tail -c +$(( third + 1 )) "$work/site.tar.xz" | head -c "$third" > .gpuw/B/site-a2
+tail -c +$(( 2 * third + 1 )) "$work/site.tar.xz" > .gpuw/C/site-b
+cp "$work/ros.tar.xz" .gpuw/B/
+md5sum "$work/site.tar.xz" | cut -d' ' -f1 > .gpuw/C/site.md5
+cat > .gpuw/C/unpack.sh <<'UNPACK'
+# sourced on the GPU machine from the project root, after calls 1 and 2 left /tmp/w/site-a1,
+# /tmp/w/site-a2 and /tmp/w/ros.tar.xz
+cat /tmp/w/site-a1 /tmp/w/site-a2 .gpuw/C/site-b > /tmp/w/site.tar.xz
+test "$(md5sum /tmp/w/site.tar.xz | cut -d' ' -f1)" = "$(cat .gpuw/C/site.md5)" || { echo "site archive incomplete: repeat calls 1 and 2"; return 3; }
+mkdir -p /tmp/site && tar -xJf /tmp/w/site.tar.xz -C /tmp/site && tar -xJf /tmp/w/ros.tar.xz -C /tmp || return 3
 ros_sp=/tmp/rosp/lib/python3.12/site-packages
 export PYTHONPATH="/tmp/site:$ros_sp:$PWD"
 export LD_LIBRARY_PATH="/tmp/rosp/lib:$(ls -d "$ros_sp"/ros_*.libs | tr '\n' ':')${LD_LIBRARY_PATH:-}"
 export AMENT_PREFIX_PATH=/tmp/rosp _ROS_WHEELS_BOOTSTRAP_COMPLETE=1
 UNPACK
-du -sh .gpuw/1 .gpuw/2
+du -sh .gpuw/A .gpuw/B .gpuw/C

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The CUDA part of the test suite and the GPU benchmarks, for a machine with an NVIDIA GPU.
 # Run from the project root with warp-lang (and for `ros`, rclpy) importable, e.g. after
-# `source .gpuw/2/unpack.sh` (scripts/gpu_stage.sh). Results go to ${RESULTS:-gpu_out}/; when
+# `source .gpuw/C/unpack.sh` (scripts/gpu_stage.sh). Results go to ${RESULTS:-gpu_out}/; when
 # $OUT is set, they are also packed into $OUT/gpu_results.tgz after every stage, so a run cut
 # short still returns what it finished. Stages run most important first, each under a timeout.
 # Usage: scripts/gpu_suite.sh [tests|verify|speeds|final|cores|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
