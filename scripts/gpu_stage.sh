@@ -35,7 +35,7 @@ tar -cf - -C "$work" rosp | xz -T0 -9 > "$work/ros.tar.xz"
 rm -rf .gpuw && mkdir -p .gpuw/A .gpuw/B .gpuw/C
 size=$(stat -c %s "$work/site.tar.xz"); third=$(( (size + 2) / 3 ))
 head -c "$third" "$work/site.tar.xz" > .gpuw/A/site-a1
-tail -c +$(( third + 1 )) "$work/site.tar.xz" | head -c "$third" > .gpuw/B/site-a2
+head -c $(( 2 * third )) "$work/site.tar.xz" | tail -c +$(( third + 1 )) > .gpuw/B/site-a2  # (no SIGPIPE)
 tail -c +$(( 2 * third + 1 )) "$work/site.tar.xz" > .gpuw/C/site-b
 cp "$work/ros.tar.xz" .gpuw/B/
 md5sum "$work/site.tar.xz" | cut -d' ' -f1 > .gpuw/C/site.md5
