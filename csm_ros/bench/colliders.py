@@ -128,6 +128,7 @@ def device_share(sim, step, steps: int) -> tuple[float, float, dict]:
     device (the kernels a replayed graph runs)."""
     use_graph = sim.solver.use_graph
     sim.solver.use_graph = False
+    sim.solver._invalidate_graph()  # (else the captured graph replays: one "graph" activity a step)
     try:
         wp.synchronize_device(sim.device)
         wp.timing_begin(cuda_filter=wp.TIMING_ALL)
