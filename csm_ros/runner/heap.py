@@ -26,5 +26,5 @@ def settle(full: bool = True) -> None:
     """Collect garbage (every generation; ``full`` False: the two younger ones) and freeze what
     is left (call between steps, where a pause costs no step: full after a scene's set-up,
     young after a capture)."""
-    gc.collect() if full else gc.collect(1)
+    gc.collect(2 if full else 1)
     gc.freeze()

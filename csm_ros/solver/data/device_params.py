@@ -19,9 +19,9 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from csm_ros.solver.data.materials import body_params, material_rows, substep_ratio
+from csm_ros.solver.data.materials import body_params, fracture_possible, material_rows, substep_ratio
 from csm_ros.solver.data.precision import SINGLE
-from csm_ros.spec.params import PARAM_SPECS, fracture_enabled, plasticity_enabled
+from csm_ros.spec.params import PARAM_SPECS, plasticity_enabled
 
 #: Parameters a running simulation takes without capturing its step again: those the kernels
 #: read from the device rows, and those the step does not read at all (host-side settings, the
@@ -76,7 +76,7 @@ class DeviceParams:
         allocated (the first time: the captured step must be recorded then)."""
         per_body = body_params(params, self.overrides)
         self.plastic = any(plasticity_enabled(p) for p in per_body)
-        self.fracture = any(fracture_enabled(p) for p in per_body)
+        self.fracture = fracture_possible(params, self.overrides)
         mat = self.precision.kernels("material_row").MaterialRow
         row = self.precision.kernels("step_row").StepRow
         rows = material_rows(per_body).astype(self.precision.np_real)

@@ -57,6 +57,11 @@ def body_params(params, overrides: list[dict]) -> list:
     return [apply_overrides(params, o) if o else params for o in overrides] or [params]
 
 
+def fracture_possible(params, overrides: list[dict]) -> bool:
+    """Whether any body can fracture with `params` and its own `overrides`."""
+    return any(fracture_enabled(p) for p in body_params(params, overrides))
+
+
 def material_rows(per_body: list) -> np.ndarray:
     """float64 [B, 8] rows of `kernels.material_row.MaterialRow` for the substep ``solver.dt / solver.substeps`` of
     each body's parameters (stiffness and damping converted to it); a body without plastic flow

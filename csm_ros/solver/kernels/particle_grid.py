@@ -221,12 +221,11 @@ def grid_lower_of_boxes(count: wp.array(dtype=int), used: wp.array(dtype=int), l
     """`grid_lower` from the bounding boxes [`lower[s]`, `upper[s]`] [m] of groups that hold
     every live particle (`used`: the slots of the ``count[0]`` groups): the same box exactly
     (minima and maxima in any order) without a pass over the particles. One thread."""
-    t = wp.tid()
     n = count[0]
     big = float(1.0e30)
     lo = wp.vec3(big)
     hi = wp.vec3(-big)
-    for k in range(t, n):
+    for k in range(n):
         s = used[k]
         lo = wp.min(lo, lower[s])
         hi = wp.max(hi, upper[s])

@@ -51,12 +51,12 @@ import warp as wp
 from csm_ros.solver.commands.control import Control
 from csm_ros.solver.commands.interactions import BarrierPlane, Projectile, interaction_from_spec
 from csm_ros.solver.contact.collisions import body_spacing
-from csm_ros.solver.data.materials import body_params
+from csm_ros.solver.data.materials import fracture_possible
 from csm_ros.solver.data.model import Model, check_memory, cluster_bodies, resolve_device
 from csm_ros.solver.data.state import State, initial_host_state
 from csm_ros.solver.step.checkpoint import Checkpoints, Snapshot
 from csm_ros.solver.step.solver import Solver, StepReport
-from csm_ros.spec.params import PARAM_SPECS, SimParams, apply_overrides, fracture_enabled
+from csm_ros.spec.params import PARAM_SPECS, SimParams, apply_overrides
 
 wp.config.quiet = True
 
@@ -185,7 +185,7 @@ class Simulation:
                            body_cluster_radius=self._cluster_radius,
                            cluster_collision_blend=float(self.scene.extra.get("collision_restitution", 0.5)),
                            precision=self.params.solver_precision,
-                           fracture=any(fracture_enabled(p) for p in body_params(self.params, materials)))
+                           fracture=fracture_possible(self.params, materials))
         host = self._initial_host()
         pieces = len(np.unique(host["particle_fragment"]))
         self.state = State.from_host(self.model, host, self._initial_topology,
