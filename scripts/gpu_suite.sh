@@ -4,10 +4,11 @@
 # `source .gpuw/C/unpack.sh` (scripts/gpu_stage.sh). Results go to ${RESULTS:-gpu_out}/; when
 # $OUT is set, they are also packed into $OUT/gpu_results.tgz after every stage, so a run cut
 # short still returns what it finished. Stages run most important first, each under a timeout.
-# Usage: scripts/gpu_suite.sh [tests|verify|speeds|final|cores|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
+# Usage: scripts/gpu_suite.sh [tests|verify|speeds|gpusteps|final|cores|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
 #   verify: after merges, the colliders' device activities, the CUDA cases of the latest changes and
 #   the kernel times. speeds: then the GPU step of every fracture scene and the bar, and the host's
-#   threads (1, 4, 16) on the heart and the plate, 4 on the growing scenes.
+#   threads (1, 4, 16) on the heart and the plate, 4 on the growing scenes. gpusteps: the GPU
+#   steps of `speeds` alone.
 #   final: after `tests`, one call: 16 colliders, the fracture scenes and the bar synchronised and
 #   free-running, the node for 60 s. cores: the host threads (`scripts/thread_probe.py` at 1,
 #   2, 4, 8 and 16) and every bundled scene on 1 and 4 threads.
@@ -153,9 +154,9 @@ if [[ "$what" == verify ]]; then
   stage "CUDA tests of the latest changes"
   xd=""; $py -c "import xdist" 2>/dev/null && xd="-n 6"
   files=""
-  for f in test/test_reference_collision.py test/test_fracture_device.py test/test_scan.py \
-      test/test_strain_limit_kernels.py test/test_strain_limit_sparse.py test/test_launch_count.py test/test_fracture.py \
-      test/test_growth_ahead.py test/test_contacts.py test/test_particle_grid.py test/test_interactions.py; do
+  for f in test/test_host_mapped.py test/test_colliders.py test/test_step_mirror.py test/test_fracture_device.py \
+      test/test_solver_graph.py test/test_growth_ahead.py test/test_reference_collision.py test/test_fracture.py \
+      test/test_scan.py test/test_launch_count.py test/test_contacts.py test/test_particle_grid.py; do
     [ -f "$f" ] && files="$files $f"; done
   timeout ${TESTS_LIMIT:-200} $py -m pytest -q -p no:cacheprovider $xd -k cuda -rfE $files \
     2>&1 | grep -v '^Module' | tail -25 | tee "$res/pytest_verify_cuda.txt"
@@ -164,12 +165,14 @@ if [[ "$what" == verify ]]; then
   timeout 100 $py scripts/gpu_kernel_times.py --device cuda:0 2>&1 | grep -v '^Module' | tee "$res/kernel_times.txt"
   save
 fi
-if [[ "$what" == speeds ]]; then
-  # one call after `verify`: the GPU step (issue 21) and the host's cores on the heavy scenes
-  stage "steps, synchronised and free-running"
+if [[ "$what" == speeds || "$what" == gpusteps ]]; then
+  # one call after `verify`: the GPU step (issue 21) and (speeds) the host's cores on the heavy scenes
+  stage "steps, synchronised and free-running (with BASE, the baseline's after each)"
   for scene in broken_heart twisting_bar_fracture fracturing_ball bar; do
-    bench "step_${scene}_cuda" 60 speed --scene "$scene" --device cuda:0 --steps 400 --warmup 20 --free-running
+    both "step_${scene}_cuda" 60 speed --scene "$scene" --device cuda:0 --steps 400 --warmup 20 --free-running
   done
+fi
+if [[ "$what" == speeds ]]; then
   stage "host threads: 1, 4 and 16 on the heart and the plate; 4 on the growing scenes"
   bench threads_16_cpu 150 threads --scenes broken_heart,projectile_plate_brittle --threads 1,4,16 --steps 100 --warmup 20
   bench threads_4_growth_cpu 120 threads --scenes fracturing_ball,twisting_bar_fracture --threads 1,4 --steps 300 --warmup 20

@@ -82,7 +82,7 @@ def run_colliders(scene_name: str, device: str, *, count: int, steps: int, warmu
     intake_ms = summarize(time_calls(lambda: [c.accept_pose(p, q, t1) for (c, _), (p, q) in zip(colliders, samples)],
                                      "cpu", 50))["median_ms"]
     substeps = int(with_colliders.params.solver_substeps)
-    prepare_ms = summarize(time_calls(lambda: stage.prepare(with_colliders.time, dt, substeps), with_colliders.device,
+    prepare_ms = summarize(time_calls(lambda: stage.prepare(with_colliders.state.step, with_colliders.time, dt, substeps), with_colliders.device,
                                       50))["median_ms"]
     profiled = profile_stages(with_colliders, 20)
     profiled_plain = profile_stages(plain, 20)
@@ -109,7 +109,7 @@ def run_colliders(scene_name: str, device: str, *, count: int, steps: int, warmu
 
 
 #: The kernels of the collider stage (`kernels/colliders.py`), by the names Warp's timing gives them.
-COLLIDER_KERNELS = ("collider_motion", "collider_contacts", "count_held", "write_wrench_rows", "grasp_toughness")
+COLLIDER_KERNELS = ("collider_motion", "collider_contacts", "write_wrench_rows", "grasp_toughness")
 
 
 def activity_kernel(name: str) -> str:

@@ -6,10 +6,11 @@ pose samples (`Collider.accept_pose`: a geometry_msgs/PoseStamped per collider o
 Colliders are named interactions of the `Control` (added, replaced and removed like planes);
 their poses and grasp flags change without changing the interaction set, so the captured step
 stays valid: before each step `ColliderStage.prepare` writes every collider's track (the segment
-between its last two samples), the twist in force and the grasp flag into a pinned buffer that
-is copied asynchronously to a preallocated device array, and the captured step itself turns
-them into the step's start and end poses, velocities and broad-phase bounds
-(`kernels.colliders.collider_motion`): the host does no per-collider arithmetic per step.
+between its last two samples), the twist in force and the grasp flag into the step's slot of
+a ring of sample rows that the captured step reads where they lie (pinned host memory on a GPU,
+`step.mapped`: no copy), and the captured step itself turns them into the step's start and end
+poses, velocities and broad-phase bounds (`kernels.colliders.collider_motion`): the host does
+no per-collider arithmetic per step.
 
 Motion: the pose at simulated time t interpolates the last two accepted samples (linear in
 position, normalised linear in orientation) and holds the newest after its stamp. A sample
@@ -33,9 +34,9 @@ before the step's end (the poses still place it). Twists are refused and counted
 Feedback: the momentum the body's particles gave each collider over the step and its moment
 about the collider frame's origin (device float64 sums), divided by the step length: the net
 force and torque the body exerted. The host never reads them between steps: the end of every
-step writes each collider's row of the step's slot of a device ring (`WRENCH_COLUMNS`, one
-slot per row of the step mirror, `step.mirror`) and copies the ring asynchronously to pinned
-host memory, inside the captured step; when the solver adopts the step's mirror row (on a GPU
+step writes each collider's row of the step's slot of a ring (`WRENCH_COLUMNS`, one slot per
+row of the step mirror, `step.mirror`) that lies in pinned host memory on a GPU (`step.mapped`:
+the captured step writes it where the host reads it); when the solver adopts the step's mirror row (on a GPU
 up to `mirror.MAX_LEAD` steps later, on the CPU at once) the stage reads the step's slot
 (`adopt`) and keeps it, with the step's index and end time, for `take_arrived` and `wrenches`.
 """
@@ -52,6 +53,7 @@ import warp as wp
 
 from csm_ros.solver.kernels.reductions import launch_per_cluster
 from csm_ros.solver.step import host_threads
+from csm_ros.solver.step.mapped import HostMapped
 from csm_ros.solver.step.mirror import MIRROR_ROWS
 
 #: Shape names -> kernel codes (`kernels/colliders.py`).
@@ -387,8 +389,7 @@ class ColliderStage:
         self._allocate_particles()
         self._state_id = None
         self._dt = None
-        self._sample_turn = 0  # the pinned sample buffer the next `prepare` fills
-        self._in_flight: deque = deque()  # (step, end time, dt, names, ring, host view)
+        self._in_flight: deque = deque()  # (step, end time, dt, names, the wrench ring's host view)
         self._arrived: deque = deque(maxlen=ARRIVED_KEPT)  # StepWrenches not taken yet, oldest first
         self.latest: StepWrenches | None = None  # the newest step whose wrenches arrived
 
@@ -401,22 +402,17 @@ class ColliderStage:
         self.capacity = capacity
         # one row per collider and one for the box around their motion (the step's times)
         self.motion = wp.zeros((capacity + 1, self.kernels.MOTION_COLUMNS), dtype=real, device=d)
-        self.samples = wp.zeros((capacity + 1, self.kernels.SAMPLE_COLUMNS), dtype=wp.float64, device=d)
-        pinned = wp.get_device(d).is_cuda
-        # pinned sources of the sample upload, used in turn: a step's copy may still be queued
-        # (the host runs up to MAX_LEAD steps ahead) when the next step's rows are written
-        self._sample_host = [wp.zeros((capacity + 1, self.kernels.SAMPLE_COLUMNS), dtype=wp.float64, device="cpu",
-                                      pinned=pinned) for _ in range(MIRROR_ROWS if pinned else 1)]
-        self._sample_views = [h.numpy() for h in self._sample_host]  # (NumPy views, made once)
+        # the sample rows of the last MIRROR_ROWS steps (slot step % MIRROR_ROWS), written by the
+        # host and read by the captured step where they lie (`step.mapped`): a step's kernel may
+        # still be queued (the host runs up to MAX_LEAD steps ahead) when the next rows are written
+        self.samples = HostMapped((MIRROR_ROWS, capacity + 1, self.kernels.SAMPLE_COLUMNS), wp.float64, d)
         self.impulse = wp.zeros(capacity, dtype=wp.vec3d, device=d)
         self.moment = wp.zeros(capacity, dtype=wp.vec3d, device=d)
         self.touching = wp.zeros(capacity, dtype=int, device=d)
         self.held = wp.zeros(capacity, dtype=int, device=d)
-        # the wrench rows of the last MIRROR_ROWS steps (slot step % MIRROR_ROWS) and their pinned copy
-        shape = (MIRROR_ROWS, capacity, self.kernels.WRENCH_COLUMNS)
-        self.wrench_ring = wp.zeros(shape, dtype=wp.float64, device=d)
-        self._wrench_host = wp.zeros(shape, dtype=wp.float64, device="cpu", pinned=pinned)
-        self._wrench_view = self._wrench_host.numpy()
+        # the wrench rows of the last MIRROR_ROWS steps (slot step % MIRROR_ROWS), written by the
+        # captured step where the host reads them (`step.mapped`)
+        self.wrench_ring = HostMapped((MIRROR_ROWS, capacity, self.kernels.WRENCH_COLUMNS), wp.float64, d)
 
     def _allocate_particles(self) -> None:
         m = self.model
@@ -474,37 +470,39 @@ class ColliderStage:
                        indices=wp.array(c.triangles.reshape(-1).astype(np.int32), dtype=wp.int32,
                                         device=self.model.device))
 
-    def prepare(self, t0: float, dt: float, substeps: int) -> None:
-        """Write the step's sample rows (every collider's track, twist in force, grasp flag and
-        extent, and the step's start time t0 [s], length dt [s] and substep length) into the
-        pinned buffer whose copy the captured step's `collider_motion` turns into motion rows."""
+    def prepare(self, step: int, t0: float, dt: float, substeps: int) -> None:
+        """Write the sample rows of the step after step `step` (every collider's track, twist in
+        force, grasp flag and extent, and the step's start time t0 [s], length dt [s] and
+        substep length) into the slot its captured `collider_motion` reads and turns into
+        motion rows (the device's step counter then reads `step`, `mirror.StepMirror`)."""
         self._dt = dt
-        n, h = len(self.items), dt / substeps
-        k = self._sample_turn % len(self._sample_host)
-        self._sample_turn += 1
-        host, view = self._sample_host[k], self._sample_views[k]
+        n, h, k = len(self.items), dt / substeps, self.kernels
+        view = self.samples.view[int(step) % MIRROR_ROWS]
         if n:
             view[:n, :TRACK_COLUMNS] = [c.track for c in self.items]
-            view[:n, self.kernels.S_TWIST] = 0.0
-            view[:n, self.kernels.S_GRASP] = [c.grasp for c in self.items]
-            view[:n, self.kernels.S_EXTENT] = self._extent
+            view[:n, k.S_TWIST] = 0.0
+            view[:n, k.S_GRASP] = [c.grasp for c in self.items]
+            view[:n, k.S_EXTENT] = self._extent
         for i, c in enumerate(self.items):
             c.now, c.step_dt, c.substep = t0, dt, h
             twist = c.twist_at(t0 + dt) if c.twists else None
             if twist is not None:  # (the surface velocity of a collider with a twist in force)
-                s = self.kernels.S_TWIST_LIN
-                view[i, self.kernels.S_TWIST], view[i, s:s + 3], view[i, s + 3:s + 6] = 1.0, *twist
+                s = k.S_TWIST_LIN
+                view[i, k.S_TWIST], view[i, s:s + 3], view[i, s + 3:s + 6] = 1.0, *twist
         view[self.capacity, 0:3] = (t0, dt, h)
-        wp.copy(self.samples, host)
+        self.samples.upload(step)
 
     def advance(self, t1: float) -> None:
         for c in self.items:
             c.now = t1
 
     # -- inside the captured step --------------------------------------------------------------
-    def begin_step(self) -> None:
+    def begin_step(self, step_counter: wp.array) -> None:
+        """Start of the step (inside the captured step): the motion rows from the sample slot
+        of the step the device's step counter names (its value before this step's row)."""
         m = self.model
-        launch_per_cluster(self.kernels.collider_motion, 1, device=m.device, inputs=[self.samples, len(self.items)],
+        launch_per_cluster(self.kernels.collider_motion, 1, device=m.device,
+                           inputs=[self.samples.device_array, step_counter, len(self.items)],
                            outputs=[self.motion, self.impulse, self.moment, self.touching, self.held])
 
     def run(self, solver, state, sub: int, n_sub: int) -> None:
@@ -513,7 +511,7 @@ class ColliderStage:
                   inputs=[t.active, t.particle_mass, self.table.struct, self.motion, sub / n_sub, (sub + 1) / n_sub,
                           solver.device_params.step, 1 if sub == n_sub - 1 else 0],
                   outputs=[state.particle_q, state.particle_qd, self.grasp_slot, self.grasp_local,
-                           self.impulse, self.moment, self.touching])
+                           self.impulse, self.moment, self.touching, self.held])
 
     def end_step(self, solver, state, scale: float) -> None:
         m, t = self.model, state.topology
@@ -522,34 +520,30 @@ class ColliderStage:
                       inputs=[t.active, t.cluster_offsets, t.member_particle, self.grasp_slot, scale],
                       outputs=[state.cluster_toughness_scale])
 
-    def record(self, state, step_counter: wp.array) -> None:
-        """End of the step (inside the captured step): count the held particles, write the
-        step's slot of the wrench ring (its index from the step mirror's device counter) and
-        copy the ring to pinned host memory (asynchronous on a GPU)."""
+    def record(self, step_counter: wp.array) -> None:
+        """End of the step (inside the captured step): write the step's slot of the wrench ring
+        (its index from the step mirror's device counter), where the host reads it."""
         m = self.model
-        host_threads.launch(self.kernels.count_held, dim=m.particle_capacity, device=m.device,
-                            inputs=[state.topology.active, self.grasp_slot], outputs=[self.held])
         host_threads.launch(self.kernels.write_wrench_rows, dim=self.capacity, device=m.device,
                             inputs=[step_counter, len(self.items), MIRROR_ROWS, self.impulse, self.moment,
                                     self.touching, self.held, self.motion],
-                            outputs=[self.wrench_ring])
-        wp.copy(self._wrench_host, self.wrench_ring)
+                            outputs=[self.wrench_ring.device_array])
+        self.wrench_ring.download()
 
     # -- feedback (host) -----------------------------------------------------------------------
     def submitted(self, step: int, time: float) -> None:
         """The step `step` (ending at simulated time `time` [s]) was launched with this collider
         set: remember what its wrench rows need to become `Wrench`es."""
-        self._in_flight.append((int(step), float(time), self._dt, list(self.names), self.wrench_ring,
-                                self._wrench_view))
+        self._in_flight.append((int(step), float(time), self._dt, list(self.names), self.wrench_ring.view))
 
     def adopt(self, step: int) -> None:
-        """The step mirror's row of `step` arrived (so did the step's wrench copy): read the
-        step's slot of the pinned ring (no device access)."""
+        """The step mirror's row of `step` arrived (so did the step's wrench rows): read the
+        step's slot of the ring's host view (no device access)."""
         while self._in_flight and self._in_flight[0][0] < step:  # (steps discarded unread)
             self._in_flight.popleft()
         if not self._in_flight or self._in_flight[0][0] != step:
             return
-        _, time, dt, names, _, view = self._in_flight.popleft()
+        _, time, dt, names, view = self._in_flight.popleft()
         rows = view[step % MIRROR_ROWS, :len(names)]
         if len(names) and not (rows[:, self.kernels.W_STEP] == step).all():
             raise RuntimeError(f"collider wrench rows of step {step} were overwritten before the host read them")

@@ -16,9 +16,9 @@ touches at its position in the collider frame until the grasp is released.
 
 The momentum every contact and hold exchanges, ``m (v_before - v_after)`` (what the body gives
 the collider), and its moment about the collider frame's origin are summed per collider over the
-step in float64 (world frame); the touching particles of the last substep are counted. At the
-end of the step (`count_held`, `write_wrench_rows`) the held particles are counted and every
-collider's row of the step's wrench ring is written on the device (`ColliderStage.record`).
+step in float64 (world frame); the touching and the held particles of the last substep are
+counted. At the end of the step (`write_wrench_rows`) every collider's row of the step's wrench
+ring is written on the device (`ColliderStage.record`).
 """
 
 import warp as wp
@@ -163,58 +163,62 @@ def collider_pose(motion: wp.array2d(dtype=float), k: int, a: float):
 
 
 @wp.func
-def sample_vec(samples: wp.array2d(dtype=wp.float64), k: int, col: int):
-    return wp.vec3d(samples[k, col], samples[k, col + 1], samples[k, col + 2])
+def sample_vec(samples: wp.array3d(dtype=wp.float64), slot: int, k: int, col: int):
+    return wp.vec3d(samples[slot, k, col], samples[slot, k, col + 1], samples[slot, k, col + 2])
 
 
 @wp.func
-def sample_quat(samples: wp.array2d(dtype=wp.float64), k: int, col: int):
-    return wp.quatd(samples[k, col], samples[k, col + 1], samples[k, col + 2], samples[k, col + 3])
+def sample_quat(samples: wp.array3d(dtype=wp.float64), slot: int, k: int, col: int):
+    return wp.quat(float(samples[slot, k, col]), float(samples[slot, k, col + 1]), float(samples[slot, k, col + 2]),
+                   float(samples[slot, k, col + 3]))
 
 
 @wp.func
-def track_pose(samples: wp.array2d(dtype=wp.float64), k: int, t: wp.float64):
-    """(position [m], unit quaternion) of collider k's track at simulated time t [s]: its first
-    pose before the segment, its second after it, linear in position and normalised linear in
-    orientation between them (`contact.colliders.Collider.pose_at`)."""
-    ta = samples[k, S_TA]
-    tb = samples[k, S_TB]
+def track_pose(samples: wp.array3d(dtype=wp.float64), slot: int, k: int, t: wp.float64):
+    """(position [m] (float64), unit quaternion) of collider k's track at simulated time t [s]:
+    its first pose before the segment, its second after it, linear in position and normalised
+    linear in orientation between them (`contact.colliders.Collider.pose_at`). The times and
+    positions are float64 (a long run's clock); the orientation is the kernels' precision."""
+    ta = samples[slot, k, S_TA]
+    tb = samples[slot, k, S_TB]
+    a = wp.float64(0.0)
     if t >= tb:
-        return sample_vec(samples, k, S_PB), sample_quat(samples, k, S_QB)
-    if t <= ta:
-        return sample_vec(samples, k, S_PA), sample_quat(samples, k, S_QA)
-    a = (t - ta) / (tb - ta)
-    one = wp.float64(1.0)
-    p = (one - a) * sample_vec(samples, k, S_PA) + a * sample_vec(samples, k, S_PB)
-    q = wp.normalize((one - a) * sample_quat(samples, k, S_QA) + a * sample_quat(samples, k, S_QB))
+        a = wp.float64(1.0)
+    elif t > ta:
+        a = (t - ta) / (tb - ta)
+    pa = sample_vec(samples, slot, k, S_PA)
+    p = pa + a * (sample_vec(samples, slot, k, S_PB) - pa)
+    b = float(a)
+    q = wp.normalize((1.0 - b) * sample_quat(samples, slot, k, S_QA) + b * sample_quat(samples, slot, k, S_QB))
     return p, q
 
 
 @wp.func
-def turn_rate(q0: wp.quatd, q1: wp.quatd, dt: wp.float64):
+def turn_rate(q0: wp.quat, q1: wp.quat, dt: float):
     """Constant angular velocity [rad/s] (world frame) turning q0 into q1 (xyzw) in dt [s]."""
     w = q1[3] * q0[3] + q1[0] * q0[0] + q1[1] * q0[1] + q1[2] * q0[2]  # q1 conj(q0)
-    v = wp.vec3d(-q1[3] * q0[0] + q1[0] * q0[3] - q1[1] * q0[2] + q1[2] * q0[1],
-                 -q1[3] * q0[1] + q1[1] * q0[3] - q1[2] * q0[0] + q1[0] * q0[2],
-                 -q1[3] * q0[2] + q1[2] * q0[3] - q1[0] * q0[1] + q1[1] * q0[0])
-    if w < wp.float64(0.0):
+    v = wp.vec3(-q1[3] * q0[0] + q1[0] * q0[3] - q1[1] * q0[2] + q1[2] * q0[1],
+                -q1[3] * q0[1] + q1[1] * q0[3] - q1[2] * q0[0] + q1[0] * q0[2],
+                -q1[3] * q0[2] + q1[2] * q0[3] - q1[0] * q0[1] + q1[1] * q0[0])
+    if w < 0.0:
         w = -w
         v = -v
     s = wp.length(v)
-    if s < wp.float64(1.0e-15):
-        return wp.vec3d(wp.float64(0.0))
-    return (wp.float64(2.0) * wp.atan2(s, w) / dt / s) * v
+    if s < float(1.0e-15):
+        return wp.vec3(0.0)
+    return (2.0 * wp.atan2(s, w) / dt / s) * v
 
 
 @wp.func
-def put_vec(motion: wp.array2d(dtype=float), k: int, col: int, v: wp.vec3d):
+def put_vec(motion: wp.array2d(dtype=float), k: int, col: int, v: wp.vec3):
     for i in range(3):
-        motion[k, col + i] = float(v[i])
+        motion[k, col + i] = v[i]
 
 
 @wp.kernel
 def collider_motion(
-    samples: wp.array2d(dtype=wp.float64),
+    samples: wp.array3d(dtype=wp.float64),
+    step_counter: wp.array(dtype=int),
     count: int,
     # outputs
     motion: wp.array2d(dtype=float),
@@ -225,20 +229,22 @@ def collider_motion(
 ):
     """Start of a step (inside the captured step; one block, `reductions.launch_per_cluster`
     with one "cluster", its lanes over the collider slots): every collider's motion row from
-    its sample row (start and end poses of its track at the step's start and end, the end
-    orientation on the start's side, the velocities they imply or its twist, the grasp flag,
-    the reach: extent (1 + spin h) + speed h), then the box row around what they all sweep
-    (columns M_*; the times from the sample row after the last slot); the step's sums
-    (impulse, moment, touching and held counts) start at zero for every slot."""
+    its sample row in slot ``step_counter[0] % slots`` (the host's rows of this step: start
+    and end poses of its track at the step's start and end, the end orientation on the start's
+    side, the velocities they imply or its twist, the grasp flag, the reach: extent (1 + spin
+    h) + speed h), then the box row around what they all sweep (columns M_*; the times from the
+    sample row after the last slot); the step's sums (impulse, moment, touching and held
+    counts) start at zero for every slot."""
     _block, lane = wp.tid()
+    slot = step_counter[0] % samples.shape[0]
     box = motion.shape[0] - 1
-    t0 = samples[box, 0]
-    dt = samples[box, 1]
-    h = samples[box, 2]
+    t0 = samples[slot, box, 0]
+    dt = samples[slot, box, 1]
+    h = float(samples[slot, box, 2])
+    step_dt = float(dt)
     big = float(1.0e30)
     lo = wp.vec3(big)
     hi = wp.vec3(-big)
-    margin = float(0.0)
     k = lane
     while k < impulse.shape[0]:
         impulse[k] = wp.vec3d(wp.float64(0.0))
@@ -246,41 +252,40 @@ def collider_motion(
         touching[k] = 0
         held[k] = 0
         if k < count:
-            p0, q0 = track_pose(samples, k, t0)
-            p1, q1 = track_pose(samples, k, t0 + dt)
-            if wp.dot(q0, q1) < wp.float64(0.0):
+            p0, q0 = track_pose(samples, slot, k, t0)
+            p1, q1 = track_pose(samples, slot, k, t0 + dt)
+            if wp.dot(q0, q1) < 0.0:
                 q1 = -q1
-            lin = (p1 - p0) / dt
-            ang = turn_rate(q0, q1, dt)
-            extent = samples[k, S_EXTENT]
+            lin = wp.vec3((p1 - p0) / dt)
+            ang = turn_rate(q0, q1, step_dt)
+            extent = float(samples[slot, k, S_EXTENT])
             speed = wp.length(lin)
-            reach = extent * (wp.float64(1.0) + wp.length(ang) * h) + speed * h + wp.float64(1.0e-6)
-            if samples[k, S_TWIST] != wp.float64(0.0):  # the surface velocity of a twist in force
-                lin = sample_vec(samples, k, S_TWIST_LIN)
-                ang = sample_vec(samples, k, S_TWIST_ANG)
-            put_vec(motion, k, M_P0, p0)
-            put_vec(motion, k, M_P1, p1)
+            reach = extent * (1.0 + wp.length(ang) * h) + speed * h + float(1.0e-6)
+            if samples[slot, k, S_TWIST] != wp.float64(0.0):  # the surface velocity of a twist in force
+                lin = wp.vec3(sample_vec(samples, slot, k, S_TWIST_LIN))
+                ang = wp.vec3(sample_vec(samples, slot, k, S_TWIST_ANG))
+            a = wp.vec3(p0)
+            b = wp.vec3(p1)
+            put_vec(motion, k, M_P0, a)
+            put_vec(motion, k, M_P1, b)
             for i in range(4):
-                motion[k, M_Q0 + i] = float(q0[i])
-                motion[k, M_Q1 + i] = float(q1[i])
+                motion[k, M_Q0 + i] = q0[i]
+                motion[k, M_Q1 + i] = q1[i]
             put_vec(motion, k, M_LIN, lin)
             put_vec(motion, k, M_ANG, ang)
-            motion[k, M_GRASP] = float(samples[k, S_GRASP])
-            motion[k, M_REACH] = float(reach)
-            lo = wp.min(lo, wp.vec3(wp.min(p0, p1)))
-            hi = wp.max(hi, wp.vec3(wp.max(p0, p1)))
-            margin = wp.max(margin, float(extent + speed * h))
+            motion[k, M_GRASP] = float(samples[slot, k, S_GRASP])
+            motion[k, M_REACH] = reach
+            pad = wp.vec3(extent + speed * h)  # (what any of its points sweeps beyond its origin's path)
+            lo = wp.min(lo, wp.min(a, b) - pad)
+            hi = wp.max(hi, wp.max(a, b) + pad)
         k += wp.block_dim()
     # (every lane reaches every reduction)
     lo = -wp.vec3(block_max(-lo[0]), block_max(-lo[1]), block_max(-lo[2]))
     hi = wp.vec3(block_max(hi[0]), block_max(hi[1]), block_max(hi[2]))
-    pad = wp.vec3(block_max(margin) + float(1.0e-6))
     if lane == 0 and count > 0:  # (a particle outside this box touches no collider in the step)
-        lo = lo - pad
-        hi = hi + pad
         for i in range(3):
-            motion[box, i] = lo[i]
-            motion[box, 3 + i] = hi[i]
+            motion[box, i] = lo[i] - float(1.0e-6)
+            motion[box, 3 + i] = hi[i] + float(1.0e-6)
 
 
 @wp.func
@@ -313,10 +318,12 @@ def collider_contacts(
     impulse: wp.array(dtype=wp.vec3d),
     moment: wp.array(dtype=wp.vec3d),
     touching: wp.array(dtype=int),
+    held: wp.array(dtype=int),
 ):
     """End of a substep (fractions a0 -> a1 of the step): held particles follow their collider,
     the others are pushed out of every collider (see the module docstring). touch: count the
-    touching particles (the last substep); h from the step row."""
+    touching and the held particles (the last substep: what the step's wrench rows report);
+    h from the step row."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
@@ -331,6 +338,8 @@ def collider_contacts(
             target = c + wp.quat_rotate(q, grasp_local[p])
             u = motion_vec(motion, g, M_LIN) + wp.cross(motion_vec(motion, g, M_ANG), target - c)
             exchange(g, m, vp, u, target - c, touch, impulse, moment, touching)
+            if touch != 0:
+                wp.atomic_add(held, g, 1)
             x[p] = target
             v[p] = u
             return
@@ -392,6 +401,8 @@ def collider_contacts(
         xp = xn
         vp = vn
         if motion[k, M_GRASP] != 0.0:
+            if touch != 0:
+                wp.atomic_add(held, k, 1)
             break
     x[p] = xp
     v[p] = vp
@@ -431,17 +442,6 @@ def grasp_toughness(
             free = 1
     if held != 0 and free != 0:
         cluster_toughness_scale[c] = wp.max(cluster_toughness_scale[c], scale)
-
-
-@wp.kernel
-def count_held(active: wp.array(dtype=int), grasp_slot: wp.array(dtype=int), held: wp.array(dtype=int)):
-    """End of a step: held[k] += 1 for every particle collider k holds."""
-    p = wp.tid()
-    if p >= active[PARTICLES]:
-        return
-    g = grasp_slot[p] - 1
-    if g >= 0:
-        wp.atomic_add(held, g, 1)
 
 
 @wp.kernel

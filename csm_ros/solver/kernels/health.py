@@ -42,20 +42,18 @@ def write_mirror_row(
     nonfinite: wp.array(dtype=int),
     counters: wp.array(dtype=int),
     counter_count: int,
-    rows: int,
-    width: int,
     # outputs
     step_counter: wp.array(dtype=int),
-    ring: wp.array(dtype=int),
+    ring: wp.array2d(dtype=int),
 ):
-    """The end of a step (one thread): count it and write its row of the host mirror's ring,
-    ``ring[(step % rows) * width :]`` = step, the non-finite flag, `counter_count` counters
+    """The end of a step (one thread): count it and write its row of the host mirror's ring
+    [rows, width], ``ring[step % rows]`` = step, the non-finite flag, `counter_count` counters
     (the fracture stage's), step again (`mirror.StepMirror`)."""
     step = step_counter[0] + 1
     step_counter[0] = step
-    base = (step % rows) * width
-    ring[base] = step
-    ring[base + 1] = nonfinite[0]
+    r = step % ring.shape[0]
+    ring[r, 0] = step
+    ring[r, 1] = nonfinite[0]
     for k in range(counter_count):
-        ring[base + 2 + k] = counters[k]
-    ring[base + width - 1] = step
+        ring[r, 2 + k] = counters[k]
+    ring[r, ring.shape[1] - 1] = step

@@ -1,9 +1,9 @@
 """StepMirror: what the host learns from a step, without waiting for it.
 
 Every step ends (inside the captured graph) with one thread writing the step's row of a small
-ring on the device - its index, the non-finite flag, the fracture counters - and one
-asynchronous copy of the whole ring to pinned host memory (`kernels/health.py`,
-`write_mirror_row`). The row of step k sits at ``k % rows``, so one captured graph serves every
+ring - its index, the non-finite flag, the fracture counters - that lies in pinned host memory
+on CUDA, where the host reads it (`kernels/health.py`, `write_mirror_row`; `mapped`: no copy
+node; a device that does not map pinned memory copies the ring after the row instead). The row of step k sits at ``k % rows``, so one captured graph serves every
 step, and a row stays readable on the host until step ``k + rows`` overwrites it.
 
 The host never waits for the step it has just submitted. After each launch it records an event
@@ -25,6 +25,8 @@ from collections import deque
 import numpy as np
 import warp as wp
 
+from csm_ros.solver.step.mapped import HostMapped
+
 #: Steps the host may submit ahead of the last step whose row it has read (CUDA).
 MAX_LEAD = 3
 #: Rows of the ring (more than MAX_LEAD + 1, so a row is read before it is overwritten).
@@ -32,7 +34,7 @@ MIRROR_ROWS = MAX_LEAD + 2
 
 
 class StepMirror:
-    """The ring of step rows on the device, its pinned host copy and the steps in flight.
+    """The ring of step rows (host memory the device writes, `mapped`) and the steps in flight.
 
     Row layout (int32): [0] step index, [1] non-finite flag (sticky: 1 from the first step whose
     state held an inf or NaN), [2 : 2 + counter_slots] the fracture counters (zeros without
@@ -48,9 +50,8 @@ class StepMirror:
         self.counter_slots = int(counter_slots)
         self.width = self.counter_slots + 3
         self._kernel = precision.kernels("health").write_mirror_row
-        self._ring = wp.zeros(MIRROR_ROWS * self.width, dtype=int, device=self.device)
-        self._host = wp.zeros(MIRROR_ROWS * self.width, dtype=int, device="cpu", pinned=self.device.is_cuda)
-        self._host_view = self._host.numpy()  # (a NumPy view of the pinned memory, made once)
+        # (written by the captured step where the host reads it: pinned host memory on CUDA, `mapped`)
+        self._ring = HostMapped((MIRROR_ROWS, self.width), int, self.device)
         self._step_counter = wp.zeros(1, dtype=int, device=self.device)
         self._no_counters = wp.zeros(1, dtype=int, device=self.device)
         self._next_step = None  # index of the next step the device counter will count (host's view)
@@ -63,13 +64,12 @@ class StepMirror:
 
     # -- inside the step ----------------------------------------------------------------------
     def record(self, nonfinite: wp.array, counters: wp.array | None) -> None:
-        """The step's row and the copy of the ring to the host (inside the captured step)."""
+        """The step's row of the ring, where the host reads it (inside the captured step)."""
         n = self.counter_slots if counters is not None else 0
         wp.launch(self._kernel, dim=1, device=self.device,
-                  inputs=[nonfinite, counters if counters is not None else self._no_counters, n, MIRROR_ROWS,
-                          self.width],
-                  outputs=[self._step_counter, self._ring])
-        wp.copy(self._host, self._ring)
+                  inputs=[nonfinite, counters if counters is not None else self._no_counters, n],
+                  outputs=[self._step_counter, self._ring.device_array])
+        self._ring.download()
 
     @property
     def step_counter(self) -> wp.array:
@@ -136,12 +136,11 @@ class StepMirror:
         return self._read_through(step)
 
     def _read_through(self, newest: int) -> list:
-        host = self._host_view
+        host = self._ring.view
         out = []
         while self._in_flight and self._in_flight[0][0] <= newest:
             step, _, tag = self._in_flight.popleft()
-            base = (step % MIRROR_ROWS) * self.width
-            row = host[base:base + self.width].copy()
+            row = host[step % MIRROR_ROWS].copy()
             if row[0] != step or row[-1] != step:  # (cannot happen while throttle bounds the lead)
                 raise RuntimeError(f"step mirror row {step} was overwritten before the host read it")
             out.append((step, row, tag))
@@ -155,7 +154,7 @@ class StepMirror:
 
     def host_buffers(self) -> tuple:
         """The host arrays the solver reads between steps (pinned memory on CUDA)."""
-        return (self._host,)
+        return (self._ring.host_array,)
 
     @staticmethod
     def nonfinite(row: np.ndarray) -> bool:

@@ -336,7 +336,7 @@ class Solver:
                       outputs=[state.particle_qd])
         self._sync_control(state, control)
         if self.collider_stage is not None:  # this step's poses, read by the captured kernels
-            self.collider_stage.prepare(state.time, dt, int(p.solver_substeps))
+            self.collider_stage.prepare(state.step, state.time, dt, int(p.solver_substeps))
         self.mirror.before_launch(state.step)
         if profile:
             self._run_device_step(state, timings)
@@ -527,7 +527,7 @@ class Solver:
         """Everything that runs on the device in one step (captured as one graph)."""
         colliders = self.collider_stage if self.collider_stage is not None and self.collider_stage.count else None
         if colliders is not None:
-            colliders.begin_step()
+            colliders.begin_step(self.mirror.step_counter)
         self._run_substeps(state, timings)
         if colliders is not None and self.pipeline.fracture:
             colliders.end_step(self, state, GRIP_TOUGHNESS_SCALE)
@@ -544,7 +544,7 @@ class Solver:
                 timings["fracture"] = 1e3 * (_time.perf_counter() - t)
         self.mirror.record(self._nonfinite, self.fracture.counters if self._fracturing() else None)
         if colliders is not None:  # (after the mirror's row: its device counter has this step's index)
-            colliders.record(state, self.mirror.step_counter)
+            colliders.record(self.mirror.step_counter)
 
     def _fractures_in_substep(self) -> bool:
         """Whether the fracture stage runs inside the last substep, after strain limiting and

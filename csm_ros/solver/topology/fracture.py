@@ -10,9 +10,9 @@
   compaction, rest data, fragment labels and ids, the fracture events into a ring buffer.
 
 `kernels/topology_change.py` and `kernels/pieces.py` hold the kernels and their order. At the
-end of the step the event ring is copied to pinned host memory and the counters (with the live
-counts) travel in the step's row of the solver's `mirror.StepMirror`, both asynchronously on a
-GPU; the solver hands each row to `adopt` once it has arrived (never waiting for it between
+end of the step the event ring lies in pinned host memory on a GPU, where the kernels write it
+(`step.mapped`), and the counters (with the live counts) travel in the step's row of the
+solver's `mirror.StepMirror`; the solver hands each row to `adopt` once it has arrived (never waiting for it between
 steps), and `resolve` waits only when the host asks for the latest step's events or counts. A
 step whose changes would not fit the buffers changes nothing and records what it needed; the
 solver grows the buffers before they fill (`Solver._prepare`, outside the graph), up to the
@@ -36,6 +36,7 @@ from csm_ros.solver.kernels.reductions import launch_per_cluster
 from csm_ros.solver.kernels.scan import Scanner
 from csm_ros.solver.step import host_threads
 from csm_ros.solver.step.conditional import run_if
+from csm_ros.solver.step.mapped import HostMapped
 from csm_ros.solver.topology.splitting import RELATIVE_MIN_CLUSTER_MASS, FractureEvent
 
 #: Event ring length bounds (the ring holds at least one step's worth of splits).
@@ -114,9 +115,9 @@ class FractureStage:
         self.scan_total = wp.zeros(4, dtype=int, device=d)
         self.scanner = Scanner(max(N, C, K), d)
         ring = int(min(EVENT_RING_MAX, max(EVENT_RING_MIN, C)))
-        self.events = wp.zeros(ring, dtype=tk.Event, device=d)
-        pinned = wp.get_device(d).is_cuda
-        self._host_events = wp.zeros(ring, dtype=tk.Event, device="cpu", pinned=pinned)
+        # (written by the captured step where the host reads it: pinned host memory on CUDA, `step.mapped`)
+        self._event_ring = HostMapped(ring, tk.Event, d)
+        self.events = self._event_ring.device_array
         self._capacities = m.capacities
 
     def fit_capacity(self) -> None:
@@ -162,9 +163,9 @@ class FractureStage:
                 round_()
             host_threads.capture_while(self.counters[tk.DEFERRED:tk.DEFERRED + 1], later_round)
             wp.launch(tk.finish_rounds, dim=1, device=d, inputs=[self.counters])
-        # the event ring to its host mirror (pinned memory, asynchronous on a GPU), before the
-        # step's mirror row (`Solver._run_device_step`): a row that has arrived has its events
-        wp.copy(self._host_events, self.events)
+        # the event ring where the host reads it (a copy only where pinned memory is not mapped),
+        # before the step's mirror row (`Solver._run_device_step`): a row that has arrived has its events
+        self._event_ring.download()
 
     def _split(self, solver, state, params, t, r, w, threshold: float, x, reference: bool) -> None:
         m, d, tk = self.model, self.model.device, self.tk
@@ -266,9 +267,9 @@ class FractureStage:
 
     @property
     def host_events(self) -> wp.array:
-        """The host mirror the current event ring is copied to (a step's row is adopted with the
-        mirror its step copied into: a reallocation makes a new one while steps are in flight)."""
-        return self._host_events
+        """The host array of the current event ring (a step's row is adopted with the ring its
+        step wrote: a reallocation makes a new one while steps are in flight)."""
+        return self._event_ring.host_array
 
     def adopt(self, step: int, counters: np.ndarray, host_events: wp.array | None = None) -> None:
         """Take in the counters of step `step` (its mirror row, in step order): the live counts,
@@ -276,7 +277,7 @@ class FractureStage:
         not fit needed (`needs`, for `Solver` to grow the buffers)."""
         live = counters[[tk.LIVE_PARTICLES, tk.LIVE_CLUSTERS, tk.LIVE_MEMBERS]]
         self._topology.set_counts(live, counters[tk.CHANGED] > 0)
-        events = self._drain(counters, self._host_events if host_events is None else host_events)
+        events = self._drain(counters, self.host_events if host_events is None else host_events)
         need_p, need_c = int(counters[tk.NEED_PARTICLES]), int(counters[tk.NEED_CLUSTERS])
         if need_p or need_c:
             m = self.model
