@@ -42,9 +42,13 @@ md5sum "$work/site.tar.xz" | cut -d' ' -f1 > .gpuw/C/site.md5
 cat > .gpuw/C/unpack.sh <<'UNPACK'
 # sourced on the GPU machine from the project root, after calls 1 and 2 left /tmp/w/site-a1,
 # /tmp/w/site-a2 and /tmp/w/ros.tar.xz
-cat /tmp/w/site-a1 /tmp/w/site-a2 .gpuw/C/site-b > /tmp/w/site.tar.xz
-test "$(md5sum /tmp/w/site.tar.xz | cut -d' ' -f1)" = "$(cat .gpuw/C/site.md5)" || { echo "site archive incomplete: repeat calls 1 and 2"; return 3; }
-mkdir -p /tmp/site && tar -xJf /tmp/w/site.tar.xz -C /tmp/site && tar -xJf /tmp/w/ros.tar.xz -C /tmp || return 3
+# (a later call on the same warm machine finds them unpacked)
+if [ ! -f /tmp/site/.unpacked ]; then
+  cat /tmp/w/site-a1 /tmp/w/site-a2 .gpuw/C/site-b > /tmp/w/site.tar.xz
+  test "$(md5sum /tmp/w/site.tar.xz | cut -d' ' -f1)" = "$(cat .gpuw/C/site.md5)" || { echo "site archive incomplete: repeat calls 1 and 2"; return 3; }
+  mkdir -p /tmp/site && tar -xJf /tmp/w/site.tar.xz -C /tmp/site && tar -xJf /tmp/w/ros.tar.xz -C /tmp || return 3
+  touch /tmp/site/.unpacked
+fi
 ros_sp=/tmp/rosp/lib/python3.12/site-packages
 export PYTHONPATH="/tmp/site:$ros_sp:$PWD"
 export LD_LIBRARY_PATH="/tmp/rosp/lib:$(ls -d "$ros_sp"/ros_*.libs | tr '\n' ':')${LD_LIBRARY_PATH:-}"
