@@ -477,10 +477,12 @@ def test_pieces_far_apart_flag_only_the_particles_near_another_piece(seed, monke
 
 
 @pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("per_slot", [False, True])
 @pytest.mark.parametrize("seed, wrapped", [(5, False), (6, False), (7, True)])
-def test_one_body_broad_phase_finds_every_pair_of_pieces(seed, wrapped, device, monkeypatch):
+def test_one_body_broad_phase_finds_every_pair_of_pieces(seed, wrapped, per_slot, device, monkeypatch):
     """A single body (the broad phase of pieces only, `compare_neighbour_cells` over the grid
-    of the regions where fragments meet) cut in three fragments by two random planes and squeezed
+    of the regions where fragments meet, one thread per occupied cell or per grid slot,
+    `PIECE_PAIRS_PER_SLOT`) cut in three fragments by two random planes and squeezed
     by 10 %, so its pieces press on each other; with `wrapped`, one fragment moved 20 cell
     widths away in a grid of 16 cells a side (it wraps onto the others' cells). Brute force
     agrees on every pair, and (without wrapping) every flagged particle has a particle of
@@ -488,6 +490,7 @@ def test_one_body_broad_phase_finds_every_pair_of_pieces(seed, wrapped, device, 
     part)."""
     if wrapped:
         monkeypatch.setattr(particle_grid, "CELLS_PER_PARTICLE", 1)  # (16**3 cells: the layout wraps)
+    monkeypatch.setattr(collisions, "PIECE_PAIRS_PER_SLOT", per_slot)
     rng = np.random.default_rng(seed)
     sc = scene([box_body("block", (0.56, 0.4, 0.4), (0.0, 0.0, 0.0), seed)], substeps=1, gravity=(0, 0, 0),
                device=device)
@@ -600,7 +603,7 @@ def test_mixed_cells_are_the_cells_with_another_fragment_around():
     wp.launch(k.cell_pieces, dim=n, inputs=[g.used, g, frag, bod, rest, radius, 1], outputs=[ranges], device="cpu")
     near, reach, near_any = (wp.zeros(n, dtype=int, device="cpu"), wp.zeros(n, dtype=float, device="cpu"),
                              wp.zeros(1, dtype=int, device="cpu"))
-    wp.launch(k.compare_neighbour_cells, dim=n, inputs=[g.used, g, radius, frag, rest, 0.0, 1.0, k.CELLS_MIXED],
+    wp.launch(k.compare_neighbour_cells, dim=n, inputs=[g.used, g, radius, frag, rest, 0.0, 1.0, k.CELLS_MIXED, 0],
               outputs=[ranges, near, reach, near_any], device="cpu")
     mixed = ranges.mixed
     dims = np.asarray(builder.dims)

@@ -99,11 +99,13 @@ def test_free_running_loop_reads_nothing_from_the_device_between_steps(monkeypat
     growth (the buffers grow ahead of need, their copies follow the steps on the device);
     with colliders moved every step, neither for their poses nor for their wrenches, which
     arrive for every step, with its index and end time; nor when checkpoints are taken
-    (device copies, every 0.1 s here: several in the loop). (The CPU's particle buffers start
-    at the GPU's head-room here, so the pulled bar grows on both.)"""
+    (device copies, every 0.1 s here: several in the loop). (The buffers start at the same
+    head-room on both, without the GPU's spare rows, so the pulled bar grows on both.)"""
     from csm_ros.solver.data import model
 
     monkeypatch.setattr(model, "CPU_PARTICLE_HEADROOM", model.CAPACITY_HEADROOM)
+    monkeypatch.setattr(model, "GPU_SPARE_PARTICLES", 0)  # (so the GPU's buffers grow too)
+    monkeypatch.setattr(model, "GPU_SPARE_CLUSTERS", 0)
     arrived = None
     every = {"solver.checkpoint_interval": 0.1}
     if case == "colliders":

@@ -7,10 +7,11 @@ Colliders are named interactions of the `Control` (added, replaced and removed l
 their poses and grasp flags change without changing the interaction set, so the captured step
 stays valid: before each step `ColliderStage.prepare` writes every collider's track (the segment
 between its last two samples), the twist in force and the grasp flag into the step's slot of
-a ring of sample rows that the captured step reads where they lie (pinned host memory on a GPU,
-`step.mapped`: no copy), and the captured step itself turns them into the step's start and end
-poses, velocities and broad-phase bounds (`kernels.colliders.collider_motion`): the host does
-no per-collider arithmetic per step.
+a ring of sample rows in host memory that the captured step reads (pinned on a GPU,
+`step.mapped`: no copy operation; `stage_samples` brings the slot into device memory with all
+its loads in flight at once), and the captured step itself turns them into the step's start
+and end poses, velocities and broad-phase bounds (`kernels.colliders.collider_motion`): the
+host does no per-collider arithmetic per step.
 
 Motion: the pose at simulated time t interpolates the last two accepted samples (linear in
 position, normalised linear in orientation) and holds the newest after its stamp. A sample
@@ -405,7 +406,8 @@ class ColliderStage:
         # the sample rows of the last MIRROR_ROWS steps (slot step % MIRROR_ROWS), written by the
         # host and read by the captured step where they lie (`step.mapped`): a step's kernel may
         # still be queued (the host runs up to MAX_LEAD steps ahead) when the next rows are written
-        self.samples = HostMapped((MIRROR_ROWS, capacity + 1, self.kernels.SAMPLE_COLUMNS), wp.float64, d)
+        self.sample_ring = HostMapped((MIRROR_ROWS, capacity + 1, self.kernels.SAMPLE_COLUMNS), wp.float64, d)
+        self.samples = wp.zeros((capacity + 1, self.kernels.SAMPLE_COLUMNS), dtype=wp.float64, device=d)  # (this step's)
         self.impulse = wp.zeros(capacity, dtype=wp.vec3d, device=d)
         self.moment = wp.zeros(capacity, dtype=wp.vec3d, device=d)
         self.touching = wp.zeros(capacity, dtype=int, device=d)
@@ -477,7 +479,7 @@ class ColliderStage:
         motion rows (the device's step counter then reads `step`, `mirror.StepMirror`)."""
         self._dt = dt
         n, h, k = len(self.items), dt / substeps, self.kernels
-        view = self.samples.view[int(step) % MIRROR_ROWS]
+        view = self.sample_ring.view[int(step) % MIRROR_ROWS]
         if n:
             view[:n, :TRACK_COLUMNS] = [c.track for c in self.items]
             view[:n, k.S_TWIST] = 0.0
@@ -490,7 +492,7 @@ class ColliderStage:
                 s = k.S_TWIST_LIN
                 view[i, k.S_TWIST], view[i, s:s + 3], view[i, s + 3:s + 6] = 1.0, *twist
         view[self.capacity, 0:3] = (t0, dt, h)
-        self.samples.upload(step)
+        self.sample_ring.upload(step)
 
     def advance(self, t1: float) -> None:
         for c in self.items:
@@ -498,11 +500,13 @@ class ColliderStage:
 
     # -- inside the captured step --------------------------------------------------------------
     def begin_step(self, step_counter: wp.array) -> None:
-        """Start of the step (inside the captured step): the motion rows from the sample slot
-        of the step the device's step counter names (its value before this step's row)."""
+        """Start of the step (inside the captured step): the sample rows of the slot the
+        device's step counter names (its value before this step's row) into device memory,
+        then the motion rows from them."""
         m = self.model
-        launch_per_cluster(self.kernels.collider_motion, 1, device=m.device,
-                           inputs=[self.samples.device_array, step_counter, len(self.items)],
+        host_threads.launch(self.kernels.stage_samples, dim=self.samples.size, device=m.device,
+                            inputs=[self.sample_ring.device_array, step_counter], outputs=[self.samples])
+        launch_per_cluster(self.kernels.collider_motion, 1, device=m.device, inputs=[self.samples, len(self.items)],
                            outputs=[self.motion, self.impulse, self.moment, self.touching, self.held])
 
     def run(self, solver, state, sub: int, n_sub: int) -> None:

@@ -32,6 +32,10 @@ MAX_PUSH = 0.5
 SPECULATIVE_REACH = 6.5
 #: Fraction of an overlap per substep that becomes separating velocity.
 SEPARATION = 0.2
+#: The one-body broad phase (`kernels.collision.compare_neighbour_cells`, `CELLS_PIECE_PAIRS`):
+#: True one thread per grid slot, False one per occupied cell; None: per slot on a GPU, per
+#: cell on the CPU (the same flags either way).
+PIECE_PAIRS_PER_SLOT: bool | None = None
 #: Fraction of a contact's velocity change between pieces of one body the touching particle
 #: keeps; the rest goes to its clusters (`kernels/collision.py`).
 OWN_SHARE = 0.5
@@ -271,11 +275,12 @@ class CollisionStage:
         near = [self.particle_near, self._reach, self.near_any]
         if bodies < 2:  # (pieces only touch: the pairs across the cracks, no speed classes)
             self.particle_near.zero_()
+            per_slot = wp.get_device(m.device).is_cuda if PIECE_PAIRS_PER_SLOT is None else PIECE_PAIRS_PER_SLOT
             host_threads.launch(k.compare_neighbour_cells, dim=N, device=m.device,
-                                inputs=neighbours + [CELLS_PIECE_PAIRS], outputs=[cells] + near)
+                                inputs=neighbours + [CELLS_PIECE_PAIRS, int(per_slot)], outputs=[cells] + near)
         else:
             host_threads.launch(k.compare_neighbour_cells, dim=N, device=m.device,
-                                inputs=neighbours + [CELLS_MIXED], outputs=[cells] + near)
+                                inputs=neighbours + [CELLS_MIXED, 0], outputs=[cells] + near)
             host_threads.launch(k.flag_contact_particles, dim=N, device=m.device,
                                 inputs=[t.active, g, x, v] + pieces + [t.rest_positions, cells, self._mean_velocity]
                                 + speeds + [PIECE_CONTACT_SCALE],

@@ -162,34 +162,46 @@ def collider_pose(motion: wp.array2d(dtype=float), k: int, a: float):
     return c, q
 
 
-@wp.func
-def sample_vec(samples: wp.array3d(dtype=wp.float64), slot: int, k: int, col: int):
-    return wp.vec3d(samples[slot, k, col], samples[slot, k, col + 1], samples[slot, k, col + 2])
+@wp.kernel
+def stage_samples(ring: wp.array3d(dtype=wp.float64), step_counter: wp.array(dtype=int),
+                  samples: wp.array2d(dtype=wp.float64)):
+    """Start of a step (one thread per element of a slot): the host's sample rows of this step,
+    slot ``step_counter[0] % slots`` of the ring in host memory (`step.mapped`), into device
+    memory, every load from the host in flight at once (`collider_motion` then reads the
+    device's copy)."""
+    e = wp.tid()
+    cols = samples.shape[1]
+    samples[e // cols, e % cols] = ring[step_counter[0] % ring.shape[0], e // cols, e % cols]
 
 
 @wp.func
-def sample_quat(samples: wp.array3d(dtype=wp.float64), slot: int, k: int, col: int):
-    return wp.quat(float(samples[slot, k, col]), float(samples[slot, k, col + 1]), float(samples[slot, k, col + 2]),
-                   float(samples[slot, k, col + 3]))
+def sample_vec(samples: wp.array2d(dtype=wp.float64), k: int, col: int):
+    return wp.vec3d(samples[k, col], samples[k, col + 1], samples[k, col + 2])
 
 
 @wp.func
-def track_pose(samples: wp.array3d(dtype=wp.float64), slot: int, k: int, t: wp.float64):
+def sample_quat(samples: wp.array2d(dtype=wp.float64), k: int, col: int):
+    return wp.quat(float(samples[k, col]), float(samples[k, col + 1]), float(samples[k, col + 2]),
+                   float(samples[k, col + 3]))
+
+
+@wp.func
+def track_pose(samples: wp.array2d(dtype=wp.float64), k: int, t: wp.float64):
     """(position [m] (float64), unit quaternion) of collider k's track at simulated time t [s]:
     its first pose before the segment, its second after it, linear in position and normalised
     linear in orientation between them (`contact.colliders.Collider.pose_at`). The times and
     positions are float64 (a long run's clock); the orientation is the kernels' precision."""
-    ta = samples[slot, k, S_TA]
-    tb = samples[slot, k, S_TB]
+    ta = samples[k, S_TA]
+    tb = samples[k, S_TB]
     a = wp.float64(0.0)
     if t >= tb:
         a = wp.float64(1.0)
     elif t > ta:
         a = (t - ta) / (tb - ta)
-    pa = sample_vec(samples, slot, k, S_PA)
-    p = pa + a * (sample_vec(samples, slot, k, S_PB) - pa)
+    pa = sample_vec(samples, k, S_PA)
+    p = pa + a * (sample_vec(samples, k, S_PB) - pa)
     b = float(a)
-    q = wp.normalize((1.0 - b) * sample_quat(samples, slot, k, S_QA) + b * sample_quat(samples, slot, k, S_QB))
+    q = wp.normalize((1.0 - b) * sample_quat(samples, k, S_QA) + b * sample_quat(samples, k, S_QB))
     return p, q
 
 
@@ -217,8 +229,7 @@ def put_vec(motion: wp.array2d(dtype=float), k: int, col: int, v: wp.vec3):
 
 @wp.kernel
 def collider_motion(
-    samples: wp.array3d(dtype=wp.float64),
-    step_counter: wp.array(dtype=int),
+    samples: wp.array2d(dtype=wp.float64),
     count: int,
     # outputs
     motion: wp.array2d(dtype=float),
@@ -229,18 +240,16 @@ def collider_motion(
 ):
     """Start of a step (inside the captured step; one block, `reductions.launch_per_cluster`
     with one "cluster", its lanes over the collider slots): every collider's motion row from
-    its sample row in slot ``step_counter[0] % slots`` (the host's rows of this step: start
-    and end poses of its track at the step's start and end, the end orientation on the start's
-    side, the velocities they imply or its twist, the grasp flag, the reach: extent (1 + spin
-    h) + speed h), then the box row around what they all sweep (columns M_*; the times from the
-    sample row after the last slot); the step's sums (impulse, moment, touching and held
-    counts) start at zero for every slot."""
+    its sample row (`stage_samples`: start and end poses of its track at the step's start and
+    end, the end orientation on the start's side, the velocities they imply or its twist, the
+    grasp flag, the reach: extent (1 + spin h) + speed h), then the box row around what they
+    all sweep (columns M_*; the times from the sample row after the last slot); the step's
+    sums (impulse, moment, touching and held counts) start at zero for every slot."""
     _block, lane = wp.tid()
-    slot = step_counter[0] % samples.shape[0]
     box = motion.shape[0] - 1
-    t0 = samples[slot, box, 0]
-    dt = samples[slot, box, 1]
-    h = float(samples[slot, box, 2])
+    t0 = samples[box, 0]
+    dt = samples[box, 1]
+    h = float(samples[box, 2])
     step_dt = float(dt)
     big = float(1.0e30)
     lo = wp.vec3(big)
@@ -252,18 +261,18 @@ def collider_motion(
         touching[k] = 0
         held[k] = 0
         if k < count:
-            p0, q0 = track_pose(samples, slot, k, t0)
-            p1, q1 = track_pose(samples, slot, k, t0 + dt)
+            p0, q0 = track_pose(samples, k, t0)
+            p1, q1 = track_pose(samples, k, t0 + dt)
             if wp.dot(q0, q1) < 0.0:
                 q1 = -q1
             lin = wp.vec3((p1 - p0) / dt)
             ang = turn_rate(q0, q1, step_dt)
-            extent = float(samples[slot, k, S_EXTENT])
+            extent = float(samples[k, S_EXTENT])
             speed = wp.length(lin)
             reach = extent * (1.0 + wp.length(ang) * h) + speed * h + float(1.0e-6)
-            if samples[slot, k, S_TWIST] != wp.float64(0.0):  # the surface velocity of a twist in force
-                lin = wp.vec3(sample_vec(samples, slot, k, S_TWIST_LIN))
-                ang = wp.vec3(sample_vec(samples, slot, k, S_TWIST_ANG))
+            if samples[k, S_TWIST] != wp.float64(0.0):  # the surface velocity of a twist in force
+                lin = wp.vec3(sample_vec(samples, k, S_TWIST_LIN))
+                ang = wp.vec3(sample_vec(samples, k, S_TWIST_ANG))
             a = wp.vec3(p0)
             b = wp.vec3(p1)
             put_vec(motion, k, M_P0, a)
@@ -273,7 +282,7 @@ def collider_motion(
                 motion[k, M_Q1 + i] = q1[i]
             put_vec(motion, k, M_LIN, lin)
             put_vec(motion, k, M_ANG, ang)
-            motion[k, M_GRASP] = float(samples[slot, k, S_GRASP])
+            motion[k, M_GRASP] = float(samples[k, S_GRASP])
             motion[k, M_REACH] = reach
             pad = wp.vec3(extent + speed * h)  # (what any of its points sweeps beyond its origin's path)
             lo = wp.min(lo, wp.min(a, b) - pad)

@@ -87,7 +87,7 @@ import warp as wp
 
 from .active import CLUSTERS, PARTICLES
 from .contact import plane_contacts
-from .particle_grid import ParticleGrid, cell_index, cell_key, cell_of, group_slot, wrap, wrap_step
+from .particle_grid import ParticleGrid, cell_index, cell_key, cell_of, grid_slots, group_slot, wrap, wrap_step
 from .profile import CSM
 from .reductions import block_max, block_sum
 from .shape_matching import cluster_mean
@@ -622,6 +622,7 @@ def compare_neighbour_cells(
     max_radius: float,
     piece_scale: float,
     mode: int,
+    per_slot: int,
     # in and out, outputs
     cells: CellRanges,
     particle_near: wp.array(dtype=int),
@@ -632,12 +633,13 @@ def compare_neighbour_cells(
     x-major order: every pair of neighbouring cells is one cell and one of its forward
     neighbours), by their fragment ranges (`cell_pieces`; bodies are fragments too). A
     neighbour counts whichever copy of a wrapped cell it is (a grid that wraps compares more
-    cells than it needs: a little more work, the same result). One thread per occupied cell
-    (``grid.occupied``); writes only 1s (and the reach of flagged particles) to other rows.
+    cells than it needs: a little more work, the same result). Writes only 1s (and the reach
+    of flagged particles) to other rows.
 
-    `CELLS_MIXED` (a scene of several bodies): 1 in ``cells.mixed`` for every occupied cell
-    whose 27 cells may hold more than one fragment: a slow particle, whose reach stays within
-    one cell width, in a cell left 0 cannot touch another piece (`flag_contact_particles`).
+    `CELLS_MIXED` (a scene of several bodies; one thread per occupied cell, ``grid.occupied``):
+    1 in ``cells.mixed`` for every occupied cell whose 27 cells may hold more than one
+    fragment: a slow particle, whose reach stays within one cell width, in a cell left 0
+    cannot touch another piece (`flag_contact_particles`).
     `cell_pieces` wrote 1 for the cells of several fragments and 0 for the others; here both
     cells of a neighbouring pair of different ranges are marked.
 
@@ -651,19 +653,33 @@ def compare_neighbour_cells(
     two neighbouring ones: a cell tests the pairs within itself where it holds several
     fragments, and those with each neighbour unless both hold one and the same fragment, so
     the particle pairs read are those across the cracks (`flag_touching_pairs`; wrapped
-    copies only add candidates, which the distance rejects)."""
+    copies only add candidates, which the distance rejects). `per_slot` 1 (this mode on a
+    GPU): one thread per grid slot (a particle, `grid_slots`), its pairs with the later slots
+    of its cell and with the slots of the forward neighbours, so the pair tests of a crowded
+    cell run side by side; 0: one thread per occupied cell, which decides each neighbour once
+    for all its particles (the CPU's rows run one after another). Both flag the same."""
     t = wp.tid()
-    if t >= used[0]:
+    items = wp.where(per_slot != 0, grid_slots(grid), used[0])
+    if t >= items:
         return
-    key = grid.occupied[t]
+    key = int(0)
+    if per_slot != 0:
+        key = grid.keys[grid.particles[t]]
+    else:
+        key = grid.occupied[t]
     n = grid.shape[0]
     own = cells.piece[key]
     several = own[0] != own[1]
     first = grid.start[key]
     end = first + grid.count[key]
+    a_first = first  # (the slots whose pairs this thread tests: the cell's, or one particle's)
+    a_end = end
+    if per_slot != 0:
+        a_first = t
+        a_end = t + 1
     found = int(0)
     if several and mode == CELLS_PIECE_PAIRS:
-        found = flag_touching_pairs(grid, first, end, first, end, 1, particle_radius, particle_fragment,
+        found = flag_touching_pairs(grid, a_first, a_end, first, end, 1, particle_radius, particle_fragment,
                                     rest_positions, max_radius, piece_scale, particle_near, particle_reach)
     w2 = key % n[2]
     w1 = (key / n[2]) % n[1]
@@ -698,7 +714,7 @@ def compare_neighbour_cells(
                     cells.mixed[other] = 1
                 else:
                     start = grid.start[other]
-                    if flag_touching_pairs(grid, first, end, start, start + count, 0, particle_radius,
+                    if flag_touching_pairs(grid, a_first, a_end, start, start + count, 0, particle_radius,
                                            particle_fragment, rest_positions, max_radius, piece_scale, particle_near,
                                            particle_reach) != 0:
                         found = 1

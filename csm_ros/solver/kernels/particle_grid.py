@@ -295,6 +295,17 @@ def occupied_starts(used: wp.array(dtype=int), grid: ParticleGrid, starts: wp.ar
     grid.start[grid.occupied[c]] = starts[c]
 
 
+@wp.func
+def grid_slots(grid: ParticleGrid):
+    """Particles in the grid (its slots): the end of the last occupied cell (`occupied_starts`
+    gives the occupied cells their slots in their order)."""
+    n = grid.used[0]
+    if n == 0:
+        return 0
+    last = grid.occupied[n - 1]
+    return grid.start[last] + grid.count[last]
+
+
 @wp.kernel
 def scatter_particles(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.array(dtype=wp.vec3),
                       particle_slot: wp.array(dtype=int), final: int,

@@ -10,6 +10,11 @@ device pointer of the host pointer); where it does not (or the driver cannot be 
 device gets an array of its own and `HostMapped.upload` / `HostMapped.download` copy
 asynchronously, as a copy node would.
 
+A device load from host memory crosses the bus (about a microsecond on an H200 host), so a
+kernel that reads host-written rows in dependent steps first copies them into device memory
+in one parallel pass (every load in flight at once: `kernels.colliders.stage_samples`); writes
+are posted and cost the writing kernel nothing to wait for.
+
 Slots: the host writes (or reads) slot ``k % slots`` for step k and the device the slot its
 step counter names, so the host must never run more than ``slots - 1`` steps ahead of the
 device (the step mirror's throttle keeps it within `mirror.MAX_LEAD`). A kernel's writes are
@@ -25,7 +30,7 @@ import numpy as np
 import warp as wp
 
 #: CUdevice_pointer_attribute CU_POINTER_ATTRIBUTE_DEVICE_POINTER
-_DEVICE_POINTER = 2
+_DEVICE_POINTER = 3
 _mapped_devices: dict = {}
 
 
