@@ -109,7 +109,7 @@ def run_colliders(scene_name: str, device: str, *, count: int, steps: int, warmu
 
 
 #: The kernels of the collider stage (`kernels/colliders.py`), by the names Warp's timing gives them.
-COLLIDER_KERNELS = ("stage_samples", "collider_motion", "collider_contacts", "write_wrench_rows", "grasp_toughness")
+COLLIDER_KERNELS = ("collider_motion", "collider_contacts", "write_wrench_rows", "grasp_toughness")
 
 
 def activity_kernel(name: str) -> str:

@@ -8,8 +8,8 @@ their poses and grasp flags change without changing the interaction set, so the 
 stays valid: before each step `ColliderStage.prepare` writes every collider's track (the segment
 between its last two samples), the twist in force and the grasp flag into the step's slot of
 a ring of sample rows in host memory that the captured step reads (pinned on a GPU,
-`step.mapped`: no copy operation; `stage_samples` brings the slot into device memory with all
-its loads in flight at once), and the captured step itself turns them into the step's start
+`step.mapped`: no copy operation; `collider_motion` first brings the slot into device memory
+with all its loads in flight at once), and the captured step itself turns them into the step's start
 and end poses, velocities and broad-phase bounds (`kernels.colliders.collider_motion`): the
 host does no per-collider arithmetic per step.
 
@@ -502,11 +502,10 @@ class ColliderStage:
     def begin_step(self, step_counter: wp.array) -> None:
         """Start of the step (inside the captured step): the sample rows of the slot the
         device's step counter names (its value before this step's row) into device memory,
-        then the motion rows from them."""
+        then the motion rows from them (`collider_motion`)."""
         m = self.model
-        host_threads.launch(self.kernels.stage_samples, dim=self.samples.size, device=m.device,
-                            inputs=[self.sample_ring.device_array, step_counter], outputs=[self.samples])
-        launch_per_cluster(self.kernels.collider_motion, 1, device=m.device, inputs=[self.samples, len(self.items)],
+        launch_per_cluster(self.kernels.collider_motion, 1, device=m.device,
+                           inputs=[self.sample_ring.device_array, step_counter, self.samples, len(self.items)],
                            outputs=[self.motion, self.impulse, self.moment, self.touching, self.held])
 
     def run(self, solver, state, sub: int, n_sub: int) -> None:

@@ -162,18 +162,6 @@ def collider_pose(motion: wp.array2d(dtype=float), k: int, a: float):
     return c, q
 
 
-@wp.kernel
-def stage_samples(ring: wp.array3d(dtype=wp.float64), step_counter: wp.array(dtype=int),
-                  samples: wp.array2d(dtype=wp.float64)):
-    """Start of a step (one thread per element of a slot): the host's sample rows of this step,
-    slot ``step_counter[0] % slots`` of the ring in host memory (`step.mapped`), into device
-    memory, every load from the host in flight at once (`collider_motion` then reads the
-    device's copy)."""
-    e = wp.tid()
-    cols = samples.shape[1]
-    samples[e // cols, e % cols] = ring[step_counter[0] % ring.shape[0], e // cols, e % cols]
-
-
 @wp.func
 def sample_vec(samples: wp.array2d(dtype=wp.float64), k: int, col: int):
     return wp.vec3d(samples[k, col], samples[k, col + 1], samples[k, col + 2])
@@ -229,6 +217,8 @@ def put_vec(motion: wp.array2d(dtype=float), k: int, col: int, v: wp.vec3):
 
 @wp.kernel
 def collider_motion(
+    ring: wp.array3d(dtype=wp.float64),
+    step_counter: wp.array(dtype=int),
     samples: wp.array2d(dtype=wp.float64),
     count: int,
     # outputs
@@ -239,13 +229,24 @@ def collider_motion(
     held: wp.array(dtype=int),
 ):
     """Start of a step (inside the captured step; one block, `reductions.launch_per_cluster`
-    with one "cluster", its lanes over the collider slots): every collider's motion row from
-    its sample row (`stage_samples`: start and end poses of its track at the step's start and
-    end, the end orientation on the start's side, the velocities they imply or its twist, the
-    grasp flag, the reach: extent (1 + spin h) + speed h), then the box row around what they
-    all sweep (columns M_*; the times from the sample row after the last slot); the step's
-    sums (impulse, moment, touching and held counts) start at zero for every slot."""
+    with one "cluster", its lanes over the collider slots): first the host's sample rows of
+    this step, slot ``step_counter[0] % slots`` of the `ring` in host memory (`step.mapped`),
+    into `samples` in device memory, the lanes' loads from the host in flight at once (the
+    computation's own reads are dependent: from the host each would cross the bus); then every
+    collider's motion row from its sample row (start and end poses of its track at the step's
+    start and end, the end orientation on the start's side, the velocities they imply or its
+    twist, the grasp flag, the reach: extent (1 + spin h) + speed h), then the box row around
+    what they all sweep (columns M_*; the times from the sample row after the last slot); the
+    step's sums (impulse, moment, touching and held counts) start at zero for every slot."""
     _block, lane = wp.tid()
+    slot = step_counter[0] % ring.shape[0]
+    cols = samples.shape[1]
+    e = lane
+    while e < samples.shape[0] * cols:
+        samples[e // cols, e % cols] = ring[slot, e // cols, e % cols]
+        e += wp.block_dim()
+    # (a reduction: also the barrier after which every lane reads what the others wrote)
+    block_max(float(0.0))
     box = motion.shape[0] - 1
     t0 = samples[box, 0]
     dt = samples[box, 1]

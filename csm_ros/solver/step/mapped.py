@@ -12,7 +12,7 @@ asynchronously, as a copy node would.
 
 A device load from host memory crosses the bus (about a microsecond on an H200 host), so a
 kernel that reads host-written rows in dependent steps first copies them into device memory
-in one parallel pass (every load in flight at once: `kernels.colliders.stage_samples`); writes
+in one parallel pass (every load in flight at once: `kernels.colliders.collider_motion`); writes
 are posted and cost the writing kernel nothing to wait for.
 
 Slots: the host writes (or reads) slot ``k % slots`` for step k and the device the slot its
