@@ -84,9 +84,12 @@ def test_checkpoint_survives_buffer_growth_and_topology_changes(device, monkeypa
     consistent topology) into the grown buffers, and the simulation goes on fracturing."""
     from csm_ros.solver.data import model as model_module
 
-    # (the CPU's buffers start at the GPU's head-room here, so they grow as on a GPU)
+    # (the buffers start at the same head-room on both, without the GPU's spare rows, so they
+    # grow on both; on a GPU the checkpoints' captured copies are captured again after a growth)
     monkeypatch.setattr(model_module, "CPU_CLUSTER_HEADROOM", model_module.CAPACITY_HEADROOM)
     monkeypatch.setattr(model_module, "CPU_PARTICLE_HEADROOM", model_module.CAPACITY_HEADROOM)
+    monkeypatch.setattr(model_module, "GPU_SPARE_PARTICLES", 0)
+    monkeypatch.setattr(model_module, "GPU_SPARE_CLUSTERS", 0)
     # (a checkpoint every 2 steps: the bar's buffers grow within its first dozen steps, how often
     # after which step depends on how the tear goes, which depends on the contacts)
     sim = pulled_bar(device, 0.05, **{"solver.checkpoint_interval": 2.0 / 60.0})

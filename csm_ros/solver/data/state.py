@@ -128,14 +128,15 @@ class State:
             copy_prefix(new, old)
             setattr(self, name, new)
 
-    def copy_from(self, other: "State") -> None:
-        """Make this state's device arrays (and its topology's) a copy of `other`'s - a state
-        of the same device, precision and capacities - by device-to-device copies in stream
-        order (nothing waits for them; the host fields and live counts are not copied: the
-        caller keeps those). A checkpoint (`step/checkpoint.py`) is taken this way."""
-        for name in list(PARTICLE_FIELDS) + list(CLUSTER_FIELDS) + ["sim_time"]:
-            copy_prefix(getattr(self, name), getattr(other, name))
-        self.topology.copy_from(other.topology)
+    def copy_pairs(self, other: "State") -> list:
+        """(this state's array, `other`'s) for every device array of the state and its
+        topology - `other` a state of the same device, precision and capacities: the
+        device-to-device copies (`model.copy_prefix`) that make this state a copy of `other`'s
+        (the host fields and live counts are not copied: the caller keeps those). A checkpoint
+        (`step/checkpoint.py`) is taken this way."""
+        return ([(getattr(self, name), getattr(other, name))
+                 for name in list(PARTICLE_FIELDS) + list(CLUSTER_FIELDS) + ["sim_time"]]
+                + self.topology.copy_pairs(other.topology))
 
     @property
     def particle_count(self) -> int:

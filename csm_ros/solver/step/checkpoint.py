@@ -2,7 +2,9 @@
 
 A checkpoint is a second `State` on the simulation's device, with the same capacities, that the
 live state - particles, clusters and the whole device topology with its live counts (`active`) -
-is copied into by device-to-device copies queued behind the step (`State.copy_from`), plus a
+is copied into by device-to-device copies queued behind the step (`State.copy_pairs`: some forty
+arrays; on a GPU one replay of a graph of them, captured again when an array was reallocated:
+one by one, their copies made each checkpoint step of the H200 host 0.5-1.2 ms slower), plus a
 copy of the fracture stage's counters (next fragment id, pieces) and the host values of that
 step boundary (time, step, parameters). Taking one reads nothing from the device and waits for
 nothing, so the free-running loop stays host-free (`mirror.py`); only a recovery reads it back
@@ -30,8 +32,10 @@ from dataclasses import dataclass
 
 import warp as wp
 
+from csm_ros.solver.data.model import copy_prefix
 from csm_ros.solver.data.state import State
 from csm_ros.solver.kernels import topology_change as ftk
+from csm_ros.solver.step import host_threads
 
 
 @dataclass
@@ -76,6 +80,8 @@ class Checkpoint:
         self.has_counters = False
         self.time, self.step, self.params = 0.0, 0, None
         self.toughness_key, self.next_fragment_id, self.fragments = None, 1, 1
+        # (CUDA) the captured copies of `take` and the arrays they were captured for
+        self._graph, self._graph_key = None, None
 
     def fits(self, model) -> bool:
         """Whether this slot can take a copy of a state of `model` (device, precision, capacities)."""
@@ -83,16 +89,27 @@ class Checkpoint:
                 and self.capacities == tuple(model.capacities))
 
     def take(self, state, solver, params) -> None:
-        """Copy `state` (and `solver`'s fracture counters) into this slot: device copies only."""
-        self.state.copy_from(state)
+        """Copy `state` (and `solver`'s fracture counters) into this slot: device copies only
+        (on a GPU the replay of a graph of them, captured again when an array changed)."""
+        pairs = self.state.copy_pairs(state)
         fracture = solver.fracture
         self.has_counters = fracture is not None
         if fracture is not None:
             if self.counters is None:
                 self.counters = wp.zeros(ftk.COUNTER_SLOTS, dtype=int, device=state.device)
-            wp.copy(self.counters, fracture.counters)
+            pairs.append((self.counters, fracture.counters))
         else:
             self.next_fragment_id, self.fragments = int(state.next_fragment_id), int(solver.fragment_count)
+        device = wp.get_device(state.device)
+        if device.is_cuda:
+            key = tuple((d.ptr, s.ptr, min(d.shape[0], s.shape[0])) for d, s in pairs)
+            if key != self._graph_key:
+                self._graph = host_threads.capture(device, 1, lambda: [copy_prefix(d, s) for d, s in pairs])
+                self._graph_key = key
+            host_threads.capture_launch(self._graph)
+        else:
+            for d, s in pairs:
+                copy_prefix(d, s)
         self.time, self.step, self.params, self.toughness_key = state.time, state.step, params, state.toughness_key
 
     def snapshot(self) -> Snapshot:

@@ -113,12 +113,12 @@ class TopologyArrays:
         for name, arr in old.items():
             copy_prefix(getattr(self, name), arr)
 
-    def copy_from(self, other: "TopologyArrays") -> None:
-        """Copy every device array of `other` (same device, precision and capacities) into this
-        one's, in stream order (no wait); the host's live counts are left as they are (a
-        checkpoint sets them from its copy of `active` when it is read, `adopt_device_counts`)."""
-        for name in self._array_names():
-            copy_prefix(getattr(self, name), getattr(other, name))
+    def copy_pairs(self, other: "TopologyArrays") -> list:
+        """(this one's array, `other`'s) for every device array (same device, precision and
+        capacities): what a copy of `other` into this one copies (`State.copy_pairs`); the
+        host's live counts are not copied (a checkpoint sets them from its copy of `active`
+        when it is read, `adopt_device_counts`)."""
+        return [(getattr(self, name), getattr(other, name)) for name in self._array_names()]
 
     def adopt_device_counts(self) -> None:
         """Read the live counts from `active` (a host read: waits for the copies into it) and mark
