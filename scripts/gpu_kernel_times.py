@@ -23,8 +23,7 @@ def kernel_times(scene_name: str, device: str, warmup: int, steps: int, top: int
     sim, _ = build_simulation(scene, device)
     for _ in range(warmup):
         sim.step()
-    sim.solver.use_graph = False
-    sim.solver._invalidate_graph()  # (else the captured graph replays: one "graph" activity a step)
+    sim.solver.use_graph = False  # (the captured graph dropped: the kernels are timed by name)
     wp.synchronize()
     wp.timing_begin(cuda_filter=wp.TIMING_ALL)
     for _ in range(steps):

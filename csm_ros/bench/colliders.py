@@ -127,8 +127,7 @@ def device_share(sim, step, steps: int) -> tuple[float, float, dict]:
     {activity: ms per step} of the ten costliest) over `steps` eager steps of `step` on a CUDA
     device (the kernels a replayed graph runs)."""
     use_graph = sim.solver.use_graph
-    sim.solver.use_graph = False
-    sim.solver._invalidate_graph()  # (else the captured graph replays: one "graph" activity a step)
+    sim.solver.use_graph = False  # (the captured graph dropped: the kernels are timed by name)
     try:
         wp.synchronize_device(sim.device)
         wp.timing_begin(cuda_filter=wp.TIMING_ALL)

@@ -96,7 +96,7 @@ def count_step_operations(sim, steps: int = 1) -> list[OperationCount]:
             counts[-1].active = False
 
     solver._run_device_step = counted
-    solver.use_graph, solver._graph = False, None  # (captured again at its next step)
+    solver.use_graph = False  # (the graph dropped; captured again once it is back on)
     try:
         for _ in range(int(steps)):
             counts.append(OperationCount())

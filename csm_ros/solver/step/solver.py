@@ -136,9 +136,9 @@ class Solver:
     def __init__(self, model, params, *, use_graph: bool = True):
         self.model = model
         self.params = params
-        self.use_graph = use_graph
         self._graph = None
         self._graph_key = None
+        self.use_graph = use_graph
         self._steps_unchanged = 0  # steps since the graph was last invalidated
         self._control_version = None  # (id of the Control, its version) last uploaded
         self._control = Control()  # the Control of the last step (`step` without one reuses it)
@@ -161,6 +161,19 @@ class Solver:
         self.collider_stage = None  # kinematic colliders (`colliders.py`), made when a scene first has one
         self._fragment_count = 1
         self.pipeline = self._build_pipeline()
+
+    @property
+    def use_graph(self) -> bool:
+        """Whether steps are captured and replayed as one graph; set False, every step launches
+        its kernels from Python (eager) and the captured graph, if any, is dropped (set True
+        again, the step is captured again once nothing changed for `CAPTURE_AFTER_STEPS` steps)."""
+        return self._use_graph
+
+    @use_graph.setter
+    def use_graph(self, on: bool) -> None:
+        self._use_graph = bool(on)
+        if not on:
+            self._invalidate_graph()
 
     # -- notifications ------------------------------------------------------------------------
     def _invalidate_graph(self) -> None:
@@ -479,7 +492,7 @@ class Solver:
     def _graph_failed(self, exc) -> None:
         warnings.warn(f"graph capture failed ({type(exc).__name__}: {exc}); stepping without a graph", RuntimeWarning,
                       stacklevel=4)
-        self.use_graph, self._graph = False, None
+        self.use_graph = False
 
     def _step_result(self, step: int):
         """(events, counts) of step `step`; a step at or after the first non-finite one is
