@@ -4,11 +4,12 @@
 # `source .gpuw/C/unpack.sh` (scripts/gpu_stage.sh). Results go to ${RESULTS:-gpu_out}/; when
 # $OUT is set, they are also packed into $OUT/gpu_results.tgz after every stage, so a run cut
 # short still returns what it finished. Stages run most important first, each under a timeout.
-# Usage: scripts/gpu_suite.sh [tests|verify|speeds|gpusteps|final|cores|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
+# Usage: scripts/gpu_suite.sh [tests|verify|speeds|gpusteps|closing|final|cores|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
 #   verify: after merges, the colliders' device activities, the CUDA cases of the latest changes and
 #   the kernel times. speeds: then the GPU step of every fracture scene and the bar, and the host's
 #   threads (1, 4, 16) on the heart and the plate, 4 on the growing scenes. gpusteps: the GPU
-#   steps of `speeds` alone.
+#   steps of `speeds` alone. closing: a session's last call (colliders, GPU steps, 16 and 4
+#   host threads, the CUDA cases of the latest changes), most important first.
 #   final: after `tests`, one call: 16 colliders, the fracture scenes and the bar synchronised and
 #   free-running, the node for 60 s. cores: the host threads (`scripts/thread_probe.py` at 1,
 #   2, 4, 8 and 16) and every bundled scene on 1 and 4 threads.
@@ -171,6 +172,27 @@ if [[ "$what" == speeds || "$what" == gpusteps ]]; then
   for scene in broken_heart twisting_bar_fracture fracturing_ball bar; do
     both "step_${scene}_cuda" 60 speed --scene "$scene" --device cuda:0 --steps 400 --warmup 20 --free-running
   done
+fi
+if [[ "$what" == closing ]]; then
+  # a session's last call, most important first: 16 colliders (issue 22), the GPU steps, the
+  # host's 16 threads on the heart and the plate, the CUDA cases of the session's changes, 4
+  # threads on the growing scenes (issue 21)
+  stage "16 colliders (issue 22)"
+  bench colliders_cuda 90 colliders --device cuda:0 --count 16 --steps 200
+  stage "steps, synchronised and free-running"
+  for scene in broken_heart twisting_bar_fracture fracturing_ball bar; do
+    bench "step_${scene}_cuda" 45 speed --scene "$scene" --device cuda:0 --steps 400 --warmup 20 --free-running
+  done
+  stage "host threads: 1 and 16 on the heart and the plate"
+  bench threads_16_cpu 120 threads --scenes broken_heart,projectile_plate_brittle --threads 1,16 --steps 100 --warmup 20
+  stage "CUDA tests of the latest changes"
+  xd=""; $py -c "import xdist" 2>/dev/null && xd="-n 4"
+  timeout ${TESTS_LIMIT:-120} $py -m pytest -q -p no:cacheprovider $xd -k cuda -rfE test/test_host_mapped.py \
+    test/test_step_mirror.py test/test_recovery.py test/test_colliders.py test/test_contacts.py \
+    2>&1 | grep -v '^Module' | tail -12 | tee "$res/pytest_closing_cuda.txt"
+  save
+  stage "host threads: 1 and 4 on the growing scenes (real time: max step <= 16.7 ms)"
+  bench threads_4_growth_cpu 100 threads --scenes fracturing_ball,twisting_bar_fracture --threads 1,4 --steps 300 --warmup 20
 fi
 if [[ "$what" == speeds ]]; then
   stage "host threads: 1, 4 and 16 on the heart and the plate; 4 on the growing scenes"
