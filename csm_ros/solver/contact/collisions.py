@@ -165,6 +165,16 @@ class CollisionStage:
         boxes.count = wp.zeros(N, dtype=int, device=m.device)
         boxes.used = wp.zeros(N, dtype=int, device=m.device)
         boxes.used_count = wp.zeros(1, dtype=int, device=m.device)
+        self._runs = None
+        if wp.get_device(m.device).is_cpu:  # (the CPU's boxes in two passes: `fragment_runs`)
+            runs = self._runs = self.k.FragmentRuns()
+            runs.slot = wp.zeros(N, dtype=int, device=m.device)
+            runs.lower = wp.zeros(N, dtype=vec3, device=m.device)
+            runs.upper = wp.zeros(N, dtype=vec3, device=m.device)
+            runs.first = wp.zeros(N, dtype=int, device=m.device)
+            runs.last = wp.zeros(N, dtype=int, device=m.device)
+            runs.count = wp.zeros(N, dtype=int, device=m.device)
+            runs.runs = wp.zeros(-(-N // int(self.k.BOX_CHUNK)), dtype=int, device=m.device)
         keep = self._keep = self.grid.k.GridFilter()
         keep.on = 1
         keep.lower = wp.zeros(N, dtype=vec3, device=m.device)
@@ -304,8 +314,14 @@ class CollisionStage:
         boxes = self._boxes
         host_threads.launch(k.clear_fragment_boxes, dim=N, device=m.device, inputs=[boxes])
         boxes.used_count.zero_()
-        host_threads.launch(k.fragment_boxes, dim=N, device=m.device,
-                            inputs=[state.topology.active, state.particle_q, state.particle_fragment, boxes])
+        active = state.topology.active
+        if self._runs is None:
+            host_threads.launch(k.fragment_boxes, dim=N, device=m.device,
+                                inputs=[active, state.particle_q, state.particle_fragment, boxes])
+        else:
+            host_threads.launch(k.fragment_runs, dim=-(-N // int(k.BOX_CHUNK)), device=m.device,
+                                inputs=[active, state.particle_q, state.particle_fragment, N, self._runs])
+            host_threads.launch(k.merge_fragment_runs, dim=1, device=m.device, inputs=[active, self._runs, boxes])
         host_threads.launch(k.fragment_regions, dim=N, device=m.device, inputs=[boxes, self.cell_width()],
                             outputs=[self._keep.lower, self._keep.upper])
         self._keep.group = state.particle_fragment

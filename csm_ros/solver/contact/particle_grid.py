@@ -1,6 +1,7 @@
 """`ParticleGridBuilder`: owns the arrays of a `kernels.particle_grid.ParticleGrid` and rebuilds
-it (eight launches and a memset on CUDA, all capturable, each over the particles or the
-occupied cells, none over all the cells; see that module for the method)."""
+it (eight launches and a memset on CUDA, seven and a memset on the CPU, all capturable, each
+over the particles, chunks of them or the occupied cells, none over all the cells; see that
+module for the method)."""
 
 from __future__ import annotations
 
@@ -27,8 +28,7 @@ class ParticleGridBuilder:
     def __init__(self, capacity: int, device, precision=SINGLE, reach: int = 1, cells: int | None = None):
         self.device = device
         self.k = k = precision.kernels("particle_grid")
-        # on the CPU the serial count already leaves every cell in id order
-        self._order_cells = wp.get_device(device).is_cuda
+        self._cpu = wp.get_device(device).is_cpu
         self.capacity = int(capacity)
         least = int(k.MIN_DIM) ** 3
         self.cells = max(int(cells) if cells is not None else CELLS_PER_PARTICLE * self.capacity, least)
@@ -46,14 +46,18 @@ class ParticleGridBuilder:
         g.keys = wp.zeros(self.capacity, dtype=int, device=device)
         g.occupied = wp.zeros(self.capacity, dtype=int, device=device)
         g.used = wp.zeros(1, dtype=int, device=device)
+        g.first = wp.full(self.cells if self._cpu else 1, int(k.NO_PARTICLE), dtype=int, device=device)
         self.grid = g
-        self._scanner = Scanner(self.capacity, device)
-        self._total = wp.zeros(1, dtype=int, device=device)  # (the scan's total: the live particles)
         self._slot = wp.zeros(self.capacity, dtype=int, device=device)
-        self._cell_count = wp.zeros(self.capacity, dtype=int, device=device)  # [occupied cells]
-        self._cell_start = wp.zeros(self.capacity, dtype=int, device=device)
-        # CUDA: the scattered ids (atomic slots, any order) before `order_cells` sorts each cell
-        self._unordered = wp.zeros(self.capacity, dtype=int, device=device) if self._order_cells else g.particles
+        if self._cpu:  # (cells and their particles per chunk of particles: `count_first_cells`)
+            self._chunk_counts = wp.zeros(-(-self.capacity // int(k.GRID_CHUNK)), dtype=wp.vec2i, device=device)
+        else:
+            self._scanner = Scanner(self.capacity, device)
+            self._total = wp.zeros(1, dtype=int, device=device)  # (the scan's total: the live particles)
+            self._cell_count = wp.zeros(self.capacity, dtype=int, device=device)  # [occupied cells]
+            self._cell_start = wp.zeros(self.capacity, dtype=int, device=device)
+        # the scattered ids (provisional slots, any order) before `order_cells` sorts each cell
+        self._unordered = wp.zeros(self.capacity, dtype=int, device=device)
         self._keep_all = k.GridFilter()  # (no filter: every live particle)
         self._keep_all.on = 0
         self._keep_all.group = wp.zeros(1, dtype=int, device=device)
@@ -88,11 +92,17 @@ class ParticleGridBuilder:
             host_threads.launch(k.grid_lower_of_boxes, dim=1, inputs=list(boxes) + [g], device=d)
         g.used.zero_()
         keep = keep if keep is not None else self._keep_all
-        host_threads.launch(k.count_particles, dim=n, inputs=[active, g, x, keep], outputs=[self._slot], device=d)
-        host_threads.launch(k.occupied_counts, dim=n, inputs=[g.used, g], outputs=[self._cell_count], device=d)
-        self._scanner.exclusive_scan(self._cell_count, self._cell_start, self._total, 0, live=(g.used, 0))
-        host_threads.launch(k.occupied_starts, dim=n, inputs=[g.used, g, self._cell_start], device=d)
-        host_threads.launch(k.scatter_particles, dim=n, inputs=[active, g, x, self._slot, int(not self._order_cells)],
-                            outputs=[self._unordered], device=d)
-        if self._order_cells:
-            wp.launch(k.order_cells, dim=n, inputs=[active, g, x, self._unordered], device=d)
+        if self._cpu:
+            chunks = -(-n // int(k.GRID_CHUNK))
+            host_threads.launch(k.key_particles, dim=n, inputs=[active, g, x, keep], outputs=[self._slot], device=d)
+            host_threads.launch(k.count_first_cells, dim=chunks, inputs=[active, g], outputs=[self._chunk_counts],
+                                device=d)
+            host_threads.launch(k.place_first_cells, dim=chunks, inputs=[active, g, self._chunk_counts], device=d)
+        else:
+            host_threads.launch(k.count_particles, dim=n, inputs=[active, g, x, keep], outputs=[self._slot], device=d)
+            host_threads.launch(k.occupied_counts, dim=n, inputs=[g.used, g], outputs=[self._cell_count], device=d)
+            self._scanner.exclusive_scan(self._cell_count, self._cell_start, self._total, 0, live=(g.used, 0))
+            host_threads.launch(k.occupied_starts, dim=n, inputs=[g.used, g, self._cell_start], device=d)
+        host_threads.launch(k.scatter_particles, dim=n, inputs=[active, g, self._slot], outputs=[self._unordered],
+                            device=d)
+        host_threads.launch(k.order_cells, dim=n, inputs=[active, g, x, self._unordered], device=d)

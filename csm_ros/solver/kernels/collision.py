@@ -313,7 +313,8 @@ def clear_fragment_boxes(boxes: FragmentBoxes):
 def fragment_boxes(active: wp.array(dtype=int), x: wp.array(dtype=wp.vec3), particle_fragment: wp.array(dtype=int),
                    boxes: FragmentBoxes):
     """Every live particle into the box and id range of its fragment's slot (atomic minima and
-    maxima, exact in any order); the first particle of a slot appends it to ``boxes.used``."""
+    maxima, exact in any order); the first particle of a slot appends it to ``boxes.used``.
+    (CUDA; the CPU runs `fragment_runs` and `merge_fragment_runs`, which split.)"""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
@@ -326,6 +327,103 @@ def fragment_boxes(active: wp.array(dtype=int), x: wp.array(dtype=wp.vec3), part
     wp.atomic_max(boxes.last, s, f)
     if wp.atomic_add(boxes.count, s, 1) == 0:
         boxes.used[wp.atomic_add(boxes.used_count, 0, 1)] = s
+
+
+#: Particles per chunk of `fragment_runs` (the CPU's fragment boxes).
+BOX_CHUNK = wp.constant(256)
+
+
+@wp.struct
+class FragmentRuns:
+    """The CPU's fragment boxes in two passes (`fragment_runs`, `merge_fragment_runs`): runs of
+    consecutive particles (in id order, within a chunk of `BOX_CHUNK`) of one fragment slot,
+    stored from row ``chunk * BOX_CHUNK`` of the arrays [particle capacity]: the run's `slot`,
+    the box [`lower`, `upper`] [m] of its positions, its smallest and largest fragment id
+    (`first`, `last`) and its particles (`count`); `runs` [chunks] the runs of each chunk."""
+
+    slot: wp.array(dtype=int)
+    lower: wp.array(dtype=wp.vec3)
+    upper: wp.array(dtype=wp.vec3)
+    first: wp.array(dtype=int)
+    last: wp.array(dtype=int)
+    count: wp.array(dtype=int)
+    runs: wp.array(dtype=int)
+
+
+@wp.func
+def store_run(runs: FragmentRuns, k: int, s: int, lo: wp.vec3, hi: wp.vec3, first: int, last: int, count: int):
+    runs.slot[k] = s
+    runs.lower[k] = lo
+    runs.upper[k] = hi
+    runs.first[k] = first
+    runs.last[k] = last
+    runs.count[k] = count
+
+
+@wp.kernel
+def fragment_runs(active: wp.array(dtype=int), x: wp.array(dtype=wp.vec3), particle_fragment: wp.array(dtype=int),
+                  slots: int, runs: FragmentRuns):
+    """CPU fragment boxes, first pass (split over the host threads), one row per chunk of
+    `BOX_CHUNK` live particles: the chunk's runs of one slot (`FragmentRuns`; `slots`: the
+    slots of the boxes). A run's box and ids are those of its particles taken in id order with
+    the same minima and maxima as `fragment_boxes` (which keep the first of equal values), so
+    merging the runs in order gives its boxes bit for bit."""
+    chunk = wp.tid()
+    n = active[PARTICLES]
+    if chunk >= (n + BOX_CHUNK - 1) // BOX_CHUNK:
+        return
+    start = chunk * BOX_CHUNK
+    k = start
+    s = int(-1)
+    lo = wp.vec3(FAR)
+    hi = wp.vec3(-FAR)
+    first = int(0)
+    last = int(0)
+    count = int(0)
+    for p in range(start, wp.min(n, start + BOX_CHUNK)):
+        f = particle_fragment[p]
+        sp = group_slot(f, slots)
+        xp = x[p]
+        if sp != s:
+            if count > 0:
+                store_run(runs, k, s, lo, hi, first, last, count)
+                k += 1
+            s = sp
+            lo = xp
+            hi = xp
+            first = f
+            last = f
+            count = 1
+        else:
+            lo = wp.min(lo, xp)
+            hi = wp.max(hi, xp)
+            first = wp.min(first, f)
+            last = wp.max(last, f)
+            count += 1
+    if count > 0:
+        store_run(runs, k, s, lo, hi, first, last, count)
+        k += 1
+    runs.runs[chunk] = k - start
+
+
+@wp.kernel
+def merge_fragment_runs(active: wp.array(dtype=int), runs: FragmentRuns, boxes: FragmentBoxes):
+    """CPU fragment boxes, second pass (one thread): every chunk's runs, in chunk order, into
+    the boxes, as `fragment_boxes` takes the particles (the first run of a slot appends it to
+    ``boxes.used``): the same boxes, ids, counts and order of ``boxes.used``."""
+    chunks = (active[PARTICLES] + BOX_CHUNK - 1) // BOX_CHUNK
+    for chunk in range(chunks):
+        start = chunk * BOX_CHUNK
+        for k in range(start, start + runs.runs[chunk]):
+            s = runs.slot[k]
+            boxes.lower[s] = wp.min(boxes.lower[s], runs.lower[k])
+            boxes.upper[s] = wp.max(boxes.upper[s], runs.upper[k])
+            boxes.first[s] = wp.min(boxes.first[s], runs.first[k])
+            boxes.last[s] = wp.max(boxes.last[s], runs.last[k])
+            if boxes.count[s] == 0:
+                boxes.used[boxes.used_count[0]] = s
+                boxes.used_count[0] = boxes.used_count[0] + 1
+            boxes.count[s] = boxes.count[s] + runs.count[k]
 
 
 @wp.kernel

@@ -28,13 +28,19 @@ mostly empty):
    needs only some regions pays for those;
 3. `occupied_counts`, the exclusive prefix sum of the occupied cells' counts (`kernels/scan.py`,
    over `used[0]` entries, no host round trip) and `occupied_starts`: `start` is the cell's
-   first slot (the cells lie in `particles` in the order of `occupied`: on the CPU, where the
-   count runs serially, that of their first particle);
-4. `scatter_particles`: particle ids (and positions) into cell order;
-5. `order_cells` (CUDA only): each cell's ids in ascending order (each particle counts the
-   smaller ids of its cell), so the contact sums run in the same order every step and on
-   every device (on the CPU the serial count already gives that order and the scatter writes
-   the final array).
+   first slot (the cells lie in `particles` in the order of `occupied`);
+4. `scatter_particles`: particle ids into their slots;
+5. `order_cells`: each cell's ids in ascending order (each particle counts the smaller ids of
+   its cell), so the contact sums run in the same order every step and on every device.
+
+On the CPU steps 2-3 are three passes that split over the host threads (`step.host_threads`)
+and leave the same grid, whatever the thread count: `key_particles` (each particle's cell, a
+provisional slot and the cell's smallest particle id `first`, real atomics of
+`kernels/atomics.py`), then, per chunk of `GRID_CHUNK` particles in id order,
+`count_first_cells` (the cells whose first particle the chunk holds, and their particles) and
+`place_first_cells` (those cells into `occupied` and their `start`, offset by the earlier
+chunks' counts). So `occupied` lists the cells in the order of their first particle and every
+cell's particles follow in id order after step 5: the order a serial count gives.
 
 A query of radius r <= w around x visits the cells overlapping the box [x - r, x + r] (2 or 3
 per axis, distinct because every axis has at least `MIN_DIM` cells): `cell_of` gives the corner cells, `wrap` their
@@ -45,12 +51,18 @@ coordinates, `wrap_step` the coordinates of the others, `cell_index` the cell, w
 import warp as wp
 
 from .active import PARTICLES
+from .atomics import fetch_add, fetch_min
 from .reductions import block_max
 
 
 #: Fewest cells per axis: a query of the contacts spans at most this many cells per axis
 #: (`contact.collisions.SPECULATIVE_REACH`), and wrapped cells must stay distinct within it.
 MIN_DIM = wp.constant(16)
+#: Particles per chunk of the CPU build's ordered passes (`count_first_cells`,
+#: `place_first_cells`: one host thread walks a chunk in id order).
+GRID_CHUNK = wp.constant(256)
+#: ``grid.first`` of a cell no particle has claimed.
+NO_PARTICLE = wp.constant(2147483647)
 
 
 @wp.struct
@@ -63,7 +75,9 @@ class ParticleGrid:
     `particles`, `particles` [N] the particle ids in cell order, `positions` [N] their positions
     [m] at the build (a query reads a cell's positions contiguously, and the ids only of those
     in reach), `keys` [N] each particle's cell (by particle id), `occupied` [N] the occupied
-    cells, `used` [1] how many (passes over cells run over these, not over all `cells`)."""
+    cells, `used` [1] how many (passes over cells run over these, not over all `cells`);
+    `first` [cells on the CPU, else 1] the smallest particle id of each cell during a CPU build
+    (`NO_PARTICLE` outside one)."""
 
     inv_width: float
     cells: int
@@ -78,6 +92,7 @@ class ParticleGrid:
     keys: wp.array(dtype=int)
     occupied: wp.array(dtype=int)
     used: wp.array(dtype=int)
+    first: wp.array(dtype=int)
 
 
 @wp.struct
@@ -246,6 +261,19 @@ def clear_cells(used: wp.array(dtype=int), grid: ParticleGrid):
     grid.count[grid.occupied[c]] = 0
 
 
+@wp.func
+def particle_key(grid: ParticleGrid, keep: GridFilter, p: int, xp: wp.vec3):
+    """The cell of particle `p` at `xp` [m], or -1 where `keep` leaves it out."""
+    if keep.on != 0:
+        s = group_slot(keep.group[p], keep.lower.shape[0])
+        lo = keep.lower[s]
+        hi = keep.upper[s]
+        if not (xp[0] >= lo[0] and xp[1] >= lo[1] and xp[2] >= lo[2] and xp[0] <= hi[0] and xp[1] <= hi[1]
+                and xp[2] <= hi[2]):
+            return -1
+    return cell_key(grid, cell_of(grid, xp))
+
+
 @wp.kernel
 def count_particles(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.array(dtype=wp.vec3), keep: GridFilter,
                     # output
@@ -256,22 +284,85 @@ def count_particles(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.array
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
-    xp = x[p]
-    if keep.on != 0:
-        s = group_slot(keep.group[p], keep.lower.shape[0])
-        lo = keep.lower[s]
-        hi = keep.upper[s]
-        if not (xp[0] >= lo[0] and xp[1] >= lo[1] and xp[2] >= lo[2] and xp[0] <= hi[0] and xp[1] <= hi[1]
-                and xp[2] <= hi[2]):
-            grid.keys[p] = -1
-            particle_slot[p] = -1
-            return
-    key = cell_key(grid, cell_of(grid, xp))
+    key = particle_key(grid, keep, p, x[p])
     grid.keys[p] = key
+    if key < 0:
+        particle_slot[p] = -1
+        return
     slot = wp.atomic_add(grid.count, key, 1)
     particle_slot[p] = slot
     if slot == 0:
         grid.occupied[wp.atomic_add(grid.used, 0, 1)] = key
+
+
+@wp.kernel
+def key_particles(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.array(dtype=wp.vec3), keep: GridFilter,
+                  # output
+                  particle_slot: wp.array(dtype=int)):
+    """CPU build, first pass (split over the host threads): each live particle's cell into
+    ``grid.keys`` (-1 where `keep` leaves it out, and slot -1), a provisional slot in the cell
+    (in any order: `order_cells` sorts the cell) and the cell's smallest particle id into
+    ``grid.first`` (real atomics: the counts and minima do not depend on the order)."""
+    p = wp.tid()
+    if p >= active[PARTICLES]:
+        return
+    key = particle_key(grid, keep, p, x[p])
+    grid.keys[p] = key
+    if key < 0:
+        particle_slot[p] = -1
+        return
+    particle_slot[p] = fetch_add(grid.count, key, 1)
+    fetch_min(grid.first, key, p)
+
+
+@wp.kernel
+def count_first_cells(active: wp.array(dtype=int), grid: ParticleGrid,
+                      # output
+                      chunk_counts: wp.array(dtype=wp.vec2i)):
+    """CPU build, second pass, one row per chunk of `GRID_CHUNK` particles: (the cells whose
+    first particle lies in the chunk, the particles of those cells) into ``chunk_counts[chunk]``."""
+    chunk = wp.tid()
+    n = active[PARTICLES]
+    if chunk >= (n + GRID_CHUNK - 1) // GRID_CHUNK:
+        return
+    cells = int(0)
+    held = int(0)
+    for p in range(chunk * GRID_CHUNK, wp.min(n, (chunk + 1) * GRID_CHUNK)):
+        key = grid.keys[p]
+        if key >= 0:
+            if grid.first[key] == p:
+                cells += 1
+                held += grid.count[key]
+    chunk_counts[chunk] = wp.vec2i(cells, held)
+
+
+@wp.kernel
+def place_first_cells(active: wp.array(dtype=int), grid: ParticleGrid, chunk_counts: wp.array(dtype=wp.vec2i)):
+    """CPU build, third pass, one row per chunk: the cells whose first particle the chunk holds
+    into ``grid.occupied`` in the order of those particles, each one's first slot into
+    ``grid.start`` (the earlier chunks' counts, `count_first_cells`, give the chunk's offsets),
+    ``grid.first`` back to `NO_PARTICLE` (only a cell's first particle reads it as its own id,
+    so resetting it here changes no other chunk's test); the last chunk sets ``grid.used[0]``."""
+    chunk = wp.tid()
+    n = active[PARTICLES]
+    if chunk >= (n + GRID_CHUNK - 1) // GRID_CHUNK:
+        return
+    cell = int(0)
+    slot = int(0)
+    for k in range(chunk):
+        cell += chunk_counts[k][0]
+        slot += chunk_counts[k][1]
+    for p in range(chunk * GRID_CHUNK, wp.min(n, (chunk + 1) * GRID_CHUNK)):
+        key = grid.keys[p]
+        if key >= 0:
+            if grid.first[key] == p:
+                grid.occupied[cell] = key
+                grid.start[key] = slot
+                grid.first[key] = NO_PARTICLE
+                cell += 1
+                slot += grid.count[key]
+    if (chunk + 1) * GRID_CHUNK >= n:
+        grid.used[0] = cell
 
 
 @wp.kernel
@@ -296,22 +387,17 @@ def occupied_starts(used: wp.array(dtype=int), grid: ParticleGrid, starts: wp.ar
 
 
 @wp.kernel
-def scatter_particles(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.array(dtype=wp.vec3),
-                      particle_slot: wp.array(dtype=int), final: int,
+def scatter_particles(active: wp.array(dtype=int), grid: ParticleGrid, particle_slot: wp.array(dtype=int),
                       # output
                       cell_particles: wp.array(dtype=int)):
-    """Ids into their slots; with `final` (no `order_cells` to follow) the positions too
-    (particles left out of the build, key -1, have none)."""
+    """Ids into their slots (particles left out of the build, key -1, have none)."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
     key = grid.keys[p]
     if key < 0:
         return
-    k = grid.start[key] + particle_slot[p]
-    cell_particles[k] = p
-    if final != 0:
-        grid.positions[k] = x[p]
+    cell_particles[grid.start[key] + particle_slot[p]] = p
 
 
 @wp.kernel

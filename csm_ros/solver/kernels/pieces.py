@@ -2,16 +2,17 @@
 
 Pieces are the connected components of the graph of clusters linked by a shared particle
 (`fragments.py` is the NumPy oracle). Union-find over the clusters: every particle hooks the
-root of each of its clusters under the smaller root (`atomic_min`), pointer jumping
+root of each of its clusters under the smaller root (`atomics.fetch_min`: a real atomic on
+the CPU's host threads too, where the hooks split like the other passes), pointer jumping
 compresses the trees, and every root search halves the path it walks (each node it passes is
 re-pointed to its grandparent: an ancestor, so a tree only gets flatter and stays joined).
 The rounds repeat while a hook may have been lost: one that found its root already hooked
-elsewhere by another thread (the value `atomic_min` returns is not the root itself; a halving
+elsewhere by another thread (the value `fetch_min` returns is not the root itself; a halving
 store can overwrite only such a hook, since a node it re-points is no root any more). A hook
 that found its root in place joined the two trees for good, so a round without such a race
-has joined every linked pair: one round on the CPU, whose labelling runs on one thread
-(before, a second round only confirmed the first). The root of a component is then its
-smallest cluster index, whatever the order of the hooks (deterministic).
+has joined every linked pair: one round on one thread. The root of a component is then its
+smallest cluster index, whatever the order of the hooks and however many rounds it took, so
+the labels do not depend on the device or the thread count.
 
 Stable ids: every cluster carries the root index its piece had at the previous labelling
 (`Rows.piece`, halves inherit it from the split cluster), and ``piece_fragment[root]`` is that
@@ -23,6 +24,7 @@ others get fresh ids in root order.
 import warp as wp
 
 from .active import CLUSTERS, PARTICLES
+from .atomics import fetch_add, fetch_min
 from .topology_change import LINKING, MULTI_PIECE, NEXT_FRAGMENT, PIECES, Members, Rows, Work
 
 
@@ -92,7 +94,7 @@ def link_hook(t: Members, g: PieceWork, w: Work):
         if a != b:
             lo = wp.min(a, b)
             hi = wp.max(a, b)
-            if wp.atomic_min(g.link, hi, lo) != hi:
+            if fetch_min(g.link, hi, lo) != hi:
                 w.counters[LINKING] = 1
             a = lo
 
@@ -107,10 +109,42 @@ def link_compress(t: Members, g: PieceWork):
 
 @wp.kernel
 def piece_sizes(t: Members, g: PieceWork):
+    """Per particle of some cluster: one more particle for its piece (the root of its first
+    cluster). (CUDA; the CPU runs `piece_sizes_by_chunk`.)"""
     i = wp.tid()
     if i >= t.active[PARTICLES] or t.particle_offsets[i + 1] == t.particle_offsets[i]:
         return
     wp.atomic_add(g.size, g.link[t.member_cluster[t.particle_members[t.particle_offsets[i]]]], 1)
+
+
+#: Particles per row of `piece_sizes_by_chunk`.
+PIECE_CHUNK = wp.constant(256)
+
+
+@wp.kernel
+def piece_sizes_by_chunk(t: Members, g: PieceWork):
+    """`piece_sizes` on the CPU, split over the host threads: one row per chunk of
+    `PIECE_CHUNK` particles, which counts each run of consecutive particles of one piece and
+    adds it to the piece's size once (`atomics.fetch_add`: a few pieces take every particle,
+    so one real atomic per particle would serialise the threads on them). Sums: the same sizes
+    in any order."""
+    chunk = wp.tid()
+    n = t.active[PARTICLES]
+    if chunk >= (n + PIECE_CHUNK - 1) // PIECE_CHUNK:
+        return
+    root = int(-1)
+    run = int(0)
+    for i in range(chunk * PIECE_CHUNK, wp.min(n, (chunk + 1) * PIECE_CHUNK)):
+        if t.particle_offsets[i + 1] > t.particle_offsets[i]:
+            r = g.link[t.member_cluster[t.particle_members[t.particle_offsets[i]]]]
+            if r != root:
+                if run > 0:
+                    fetch_add(g.size, root, run)
+                root = r
+                run = 0
+            run += 1
+    if run > 0:
+        fetch_add(g.size, root, run)
 
 
 @wp.kernel

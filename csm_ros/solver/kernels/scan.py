@@ -15,16 +15,29 @@ word packs the value and its kind (``value * 4 + flag``: the two travel in one a
 sums must stay below 2**29. The last block to finish writes the total and zeroes the status
 words and tickets for the next scan, so nothing needs clearing between scans.
 
-CPU: one thread walks the array (`_scan_serial`, the cheapest there). `exclusive_scan` with
-``method="one_pass"`` runs the CUDA kernel on the CPU too (one lane per block there, so every
+CPU: one thread walks the array (`_scan_serial`, the cheapest there), except where the scan is
+recorded into a threaded step (`step.host_threads.split_parts` > 1) and may cover at least
+`SPLIT_SCAN_MIN` elements: then two passes split over the host threads, one row per chunk of
+`SCAN_CHUNK` elements (`_scan_chunk_sums`: each chunk's sum; `_scan_chunks`: each chunk adds
+the sums of the chunks before it, in order, and walks its own; the last writes the total).
+Integer sums: the same result whatever the thread count, as the serial walk's.
+`exclusive_scan` with ``method="one_pass"`` runs the CUDA kernel on the CPU too (one lane per block there, so every
 element is a chunk; `SCAN_BLOCK` lanes with `warp.config.enable_cpu_blocks`): the tests' check
 of its look-back logic.
 """
 
 import warp as wp
 
+from csm_ros.solver.step import host_threads
+
 #: Elements per chunk (one block of this many lanes per chunk on CUDA).
 SCAN_BLOCK = 256
+#: Elements per chunk of a split CPU scan (one row of `_scan_chunk_sums` / `_scan_chunks`).
+SCAN_CHUNK = wp.constant(512)
+#: Fewest elements (the scan's count, the bound of its live count) a CPU scan splits from: below
+#: it one thread walks it (a split scan costs two launches and their barriers, ~10 us each at
+#: 8-16 threads; a serial walk ~3 ns per element).
+SPLIT_SCAN_MIN = 4096
 #: Status flags of a chunk (low two bits of its status word; the value is the word >> 2).
 _AGGREGATE, _INCLUSIVE = 1, 2
 #: Largest sum a scan can carry (the status word holds value * 4).
@@ -50,6 +63,42 @@ def _scan_serial(values: wp.array(dtype=int), count: int, live: wp.array(dtype=i
         out[i] = running
         running += v
     total[slot] = running
+
+
+@wp.kernel
+def _scan_chunk_sums(values: wp.array(dtype=int), count: int, live: wp.array(dtype=int), live_slots: wp.vec3i,
+                     sums: wp.array(dtype=int)):
+    """Split scan, first pass: the sum of chunk `chunk` (`SCAN_CHUNK` elements) into ``sums[chunk]``."""
+    chunk = wp.tid()
+    n = _live_count(count, live, live_slots)
+    if chunk >= (n + SCAN_CHUNK - 1) // SCAN_CHUNK:
+        return
+    s = int(0)
+    for i in range(chunk * SCAN_CHUNK, wp.min(n, (chunk + 1) * SCAN_CHUNK)):
+        s += values[i]
+    sums[chunk] = s
+
+
+@wp.kernel
+def _scan_chunks(values: wp.array(dtype=int), count: int, live: wp.array(dtype=int), live_slots: wp.vec3i,
+                 sums: wp.array(dtype=int),
+                 # outputs
+                 out: wp.array(dtype=int), total: wp.array(dtype=int), slot: int):
+    """Split scan, second pass: chunk `chunk` from the sum of the chunks before it (in chunk
+    order); the last chunk (chunk 0 of an empty scan) writes the total."""
+    chunk = wp.tid()
+    n = _live_count(count, live, live_slots)
+    if chunk >= wp.max((n + SCAN_CHUNK - 1) // SCAN_CHUNK, 1):
+        return
+    running = int(0)
+    for k in range(chunk):
+        running += sums[k]
+    for i in range(chunk * SCAN_CHUNK, wp.min(n, (chunk + 1) * SCAN_CHUNK)):
+        v = values[i]
+        out[i] = running
+        running += v
+    if (chunk + 1) * SCAN_CHUNK >= n:
+        total[slot] = running
 
 
 @wp.func
@@ -126,6 +175,8 @@ class Scanner:
                                                                  device=self.device)
         self._tickets = wp.zeros(2, dtype=int, device=self.device)
         self._unbounded = wp.array([SCAN_MAX_SUM], dtype=int, device=self.device)  # (no live count)
+        # [chunks] chunk sums of a split CPU scan (made by the first)
+        self._sums = None
 
     def exclusive_scan(self, values: wp.array, out: wp.array, total: wp.array, slot: int, count: int | None = None,
                        *, live: tuple[wp.array, int | tuple[int, ...]] | None = None, method: str | None = None):
@@ -134,8 +185,9 @@ class Scanner:
         device. `live`: (int device array, index or up to 3 indices): the scan covers only the
         first ``min(count, sum of the array at those indices)`` elements, read on the device when
         it runs (a live row count, or a live count plus the rows a pass appended: a captured scan
-        follows it; `out` past it is left as it was). `method`: "serial" or "one_pass" (default:
-        serial on the CPU, one pass on CUDA)."""
+        follows it; `out` past it is left as it was). `method`: "serial", "split" (CPU: chunks
+        over the host threads) or "one_pass" (default: one pass on CUDA; on the CPU split in a
+        threaded step from `SPLIT_SCAN_MIN` elements, else serial)."""
         n = int(values.shape[0] if count is None else count)
         if n > self.capacity:
             raise ValueError(f"scan of {n} elements exceeds the scanner capacity {self.capacity}")
@@ -144,7 +196,18 @@ class Scanner:
         if not 1 <= len(live_slots) <= 3 or min(live_slots) < 0:
             raise ValueError(f"live count slots {live_slots}: one to three indices >= 0")
         slots = wp.vec3i(*(live_slots + (-1,) * (3 - len(live_slots))))
-        method = method or ("serial" if self.device.is_cpu else "one_pass")
+        if method is None and self.device.is_cpu:
+            method = "split" if n >= SPLIT_SCAN_MIN and host_threads.split_parts() > 1 else "serial"
+        method = method or "one_pass"
+        if method == "split":
+            chunks = max(1, -(-n // int(SCAN_CHUNK)))
+            if self._sums is None:
+                self._sums = wp.zeros(max(1, -(-self.capacity // int(SCAN_CHUNK))), dtype=int, device=self.device)
+            host_threads.launch(_scan_chunk_sums, dim=chunks, device=self.device,
+                                inputs=[values, n, live_array, slots], outputs=[self._sums])
+            host_threads.launch(_scan_chunks, dim=chunks, device=self.device,
+                                inputs=[values, n, live_array, slots, self._sums], outputs=[out, total, slot])
+            return
         if method == "serial":
             wp.launch(_scan_serial, dim=1, device=self.device, inputs=[values, n, live_array, slots],
                       outputs=[out, total, slot])

@@ -59,10 +59,16 @@ kernel that uses an atomic (itself or in a function it calls) or updates an arra
 place (``a[i] += x``) runs on part 0 over all its rows, except the kernels of
 `FLAG_ATOMIC_KERNELS`, whose atomics only raise a counter read as "nonzero" (a lost increment
 cannot turn a nonzero count into zero; the counter's value can then differ between thread
-counts, never what the step does). Kernels with other tile operations, kernels whose index is
-not a plain ``wp.tid()`` assignment, launches of few rows (`MIN_ROWS_PER_PART`), everything in
-a `serial` block (the fracture stage's fragment-labelling loop) and the eager (uncaptured)
-steps run on the calling thread. A small scene uses fewer threads (`PARTICLES_PER_THREAD` of its particles
+counts, never what the step does). A kernel that needs a real atomic uses those of
+`kernels/atomics.py` (``__atomic`` builtins; native functions are not scanned) and splits; it
+answers for a result that does not depend on the order (a count's total, a minimum) or that a
+later pass puts in order. A pass whose order matters (an appended list, a prefix sum) splits
+as a kernel of `CHUNK_KERNELS`: one row per fixed chunk of rows, walked in order, the chunks'
+partial results combined in chunk order by a later pass (`kernels/scan.py`, the CPU build of
+`kernels/particle_grid.py`), so the result is the one-thread result, whichever thread took
+which chunk. Kernels with other tile operations, kernels whose index is not a plain
+``wp.tid()`` assignment, launches of few rows (`MIN_ROWS_PER_PART`) and the eager
+(uncaptured) steps run on the calling thread. A small scene uses fewer threads (`PARTICLES_PER_THREAD` of its particles
 as loaded per thread), one below `SERIAL_BELOW_PARTICLES` (`threads_for`).
 
 CUDA launches are exactly ``wp.launch`` / ``wp.launch_tiled`` as before; ``cpu_threads`` is
@@ -81,7 +87,6 @@ import os
 import sys
 import textwrap
 import threading
-from contextlib import contextmanager
 
 import warp as wp
 
@@ -92,6 +97,14 @@ FLAG_ATOMIC_KERNELS = frozenset({
     "outlier_mark",  # counters[CHANGED]: read as nonzero (run_if)
     "cull_check",  # counters[CULLED] (not read), counters[CHANGED]: read as nonzero
     "particle_keep",  # counters[REMOVED]: read as nonzero (whether a step removed particles)
+})
+#: Kernels whose row is a chunk of a pass (many rows of work walked in order on one thread): a
+#: split launch hands them out one at a time, from 2 rows on, as it does a cluster kernel's.
+CHUNK_KERNELS = frozenset({
+    "count_first_cells", "place_first_cells",  # particle_grid: GRID_CHUNK particles a row
+    "_scan_chunk_sums", "_scan_chunks",  # scan: SCAN_CHUNK elements a row
+    "fragment_runs",  # collision: BOX_CHUNK particles a row
+    "piece_sizes_by_chunk",  # pieces: PIECE_CHUNK particles a row
 })
 #: Launch CPU kernels through their row-range variants (False: as written, one thread; for
 #: comparisons).
@@ -114,6 +127,14 @@ def default_threads() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except (AttributeError, OSError):
         return max(1, os.cpu_count() or 1)
+
+
+def split_parts() -> int:
+    """The most parts a split launch recorded now may take: the threads of the threaded capture
+    being recorded, 1 outside one. For a caller that chooses between
+    a one-thread method and a split one (`kernels/scan.Scanner`)."""
+    rec = _recorder
+    return 1 if rec is None else rec.parts
 
 
 def threads_for(cpu_threads: int, particles: int) -> int:
@@ -321,7 +342,7 @@ class RowKernel:
         self.kernel = kernel
         self.rows = rows_kernel
         self.splittable = splittable
-        self.per_block = per_block  # one block (a cluster) per row
+        self.per_block = per_block  # one block (a cluster) or one chunk (`CHUNK_KERNELS`) per row
 
     def min_rows(self) -> int:
         return 2 if self.per_block else MIN_ROWS_PER_PART
@@ -560,7 +581,7 @@ def _rows_namespace(module) -> dict:
         atomics, tiles = _scan_calls(node, namespace, set())
         if not tiles:
             info[node.name] = (namespace[f"{node.name}__rows"], (not atomics) or node.name in FLAG_ATOMIC_KERNELS,
-                               per_block)
+                               per_block or node.name in CHUNK_KERNELS)
     namespace["__row_kernels__"] = info
     _namespaces[name] = namespace
     return namespace
@@ -649,7 +670,6 @@ class _Recorder:
         self.claims = wp.zeros(2 * CLAIM_SLOTS, dtype=wp.int32, device=device)
         self.program: list = []
         self.splits = 0
-        self.serial = 0  # depth of `serial` blocks
         self._count_at_barrier = -1  # APIC operation count right after the last barrier
 
     def _op_count(self) -> int:
@@ -713,7 +733,7 @@ def launch(kernel, dim, *, inputs=(), outputs=(), device=None, block_dim: int | 
         return
     args = [*inputs, *outputs]
     rec = _recorder
-    if rec is not None and not rec.serial and rk.splittable:
+    if rec is not None and rk.splittable:
         parts = min(rec.parts, n // rk.min_rows())
         if parts > 1 and rec.split(rk, args, int(n), parts):
             return
@@ -724,7 +744,7 @@ def run_if(condition: wp.array, fn) -> None:
     """``wp.capture_if(condition, on_true=fn)`` on the CPU; inside a threaded capture every part
     records the same conditional (read between barriers)."""
     rec = _recorder
-    if rec is None or rec.serial:
+    if rec is None:
         wp.capture_if(condition, on_true=fn)
         return
     rec.barrier(if_needed=True)
@@ -744,7 +764,7 @@ def capture_while(condition: wp.array, fn) -> None:
     with one (every write of the round is done before the condition is read again), after
     which part 0 resets the row counters of the round's split launches."""
     rec = _recorder
-    if rec is None or rec.serial or not condition.device.is_cpu:
+    if rec is None or not condition.device.is_cpu:
         wp.capture_while(condition, fn)
         return
     rec.barrier(if_needed=True)
@@ -766,19 +786,6 @@ def capture_while(condition: wp.array, fn) -> None:
         rec.program = outer
     outer.append(_While(condition, sub))
     rec.barrier()
-
-
-@contextmanager
-def serial():
-    """Launches inside run on one thread (part 0) over all their rows, as written."""
-    rec = _recorder
-    if rec is not None:
-        rec.serial += 1
-    try:
-        yield
-    finally:
-        if rec is not None:
-            rec.serial -= 1
 
 
 # -- the pool and the threaded graph ------------------------------------------------------------
