@@ -621,3 +621,58 @@ def test_mixed_cells_are_the_cells_with_another_fragment_around():
     assert got == expected
     assert 0 < sum(expected.values()) < len(expected)
     assert int(g.used.numpy()[0]) == len(occupied)
+
+
+def test_fragment_runs_give_the_boxes_of_fragment_boxes():
+    """The CPU's fragment boxes in two passes (`fragment_runs` per chunk of particles, then
+    `merge_fragment_runs`) equal those of `fragment_boxes` taking the particles one by one, bit
+    for bit: boxes, id ranges, counts and the order of the used slots, with runs across chunk
+    boundaries, two fragments in one slot, ids beyond the slots and tied coordinates (+0.0 and
+    -0.0 among them, where the first of equal values is kept)."""
+    rng = np.random.default_rng(3)
+    n = 2000
+    ids = np.repeat(rng.choice([0, 4, 7, 9, 4 + n, 13 + 3 * n, 21], 200), rng.integers(1, 40, 200))[:n]
+    assert len(ids) == n and len(np.unique(ids % n)) < len(np.unique(ids))  # (a shared slot)
+    x = np.round(rng.uniform(-0.3, 0.3, (n, 3)) / 0.05) * 0.05  # (many equal coordinates)
+    x[ids == 9, 1] = np.abs(x[ids == 9, 1])  # (fragment 9's lowest y and fragment 7's highest z: zeros)
+    x[ids == 7, 2] = -np.abs(x[ids == 7, 2])
+    x[rng.random((n, 3)) < 0.1] = -0.0
+    x[rng.random((n, 3)) < 0.1] = 0.0
+
+    def boxes():
+        b = kernels.FragmentBoxes()
+        far = float(kernels.FAR)
+        b.lower = wp.full(n, wp.vec3(far, far, far), dtype=wp.vec3, device="cpu")
+        b.upper = wp.full(n, wp.vec3(-far, -far, -far), dtype=wp.vec3, device="cpu")
+        b.first = wp.full(n, 2147483647, dtype=int, device="cpu")
+        b.last = wp.full(n, -2147483647, dtype=int, device="cpu")
+        b.count = wp.zeros(n, dtype=int, device="cpu")
+        b.used = wp.zeros(n, dtype=int, device="cpu")
+        b.used_count = wp.zeros(1, dtype=int, device="cpu")
+        return b
+
+    for live in (n, 1333):
+        active = wp.array([live], dtype=int, device="cpu")
+        xs = wp.array(x.astype(np.float32), dtype=wp.vec3, device="cpu")
+        fragment = wp.array(ids.astype(np.int32), dtype=int, device="cpu")
+        one, merged = boxes(), boxes()
+        wp.launch(kernels.fragment_boxes, dim=n, inputs=[active, xs, fragment, one], device="cpu")
+        runs = kernels.FragmentRuns()
+        for name in ("slot", "first", "last", "count"):
+            setattr(runs, name, wp.zeros(n, dtype=int, device="cpu"))
+        runs.lower = wp.zeros(n, dtype=wp.vec3, device="cpu")
+        runs.upper = wp.zeros(n, dtype=wp.vec3, device="cpu")
+        runs.runs = wp.zeros(-(-n // int(kernels.BOX_CHUNK)), dtype=int, device="cpu")
+        wp.launch(kernels.fragment_runs, dim=-(-n // int(kernels.BOX_CHUNK)), inputs=[active, xs, fragment, n, runs],
+                  device="cpu")
+        wp.launch(kernels.merge_fragment_runs, dim=1, inputs=[active, runs, merged], device="cpu")
+        chunk = int(kernels.BOX_CHUNK)  # (a run ends where the slot changes or a chunk does)
+        slots = ids[:live] % n
+        want = [1 + int((np.diff(slots[k:k + chunk]) != 0).sum()) for k in range(0, live, chunk)]
+        assert list(runs.runs.numpy()[:len(want)]) == want and 50 < sum(want) < live / 4
+        used = int(one.used_count.numpy()[0])
+        assert used == int(merged.used_count.numpy()[0]) == len(np.unique(ids[:live] % n))
+        np.testing.assert_array_equal(merged.used.numpy()[:used], one.used.numpy()[:used])
+        for name in ("lower", "upper", "first", "last", "count"):
+            a, b = getattr(one, name).numpy(), getattr(merged, name).numpy()
+            assert a.tobytes() == b.tobytes(), name  # (bit for bit: the sign of a zero too)

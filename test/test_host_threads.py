@@ -1,8 +1,10 @@
 """The CPU step on several host threads (``solver.cpu_threads``, `solver.host_threads`).
 
 Every row of a split pass computes what the one-thread kernel computes for it, with the same
-code; the only atomics run on several threads raise "nonzero" counters. So a step's result does
-not depend on the thread count, bit for bit: each bundled fracture scene is stepped at 1, 2 and
+code; the atomics run on several threads raise "nonzero" counters or are the real atomics of
+`kernels/atomics.py` where the result does not depend on their order, and passes whose order
+matters split into chunks combined in chunk order. So a step's result does not depend on the
+thread count, bit for bit: each bundled fracture scene is stepped at 1, 2 and
 3 threads, the three simulations in turn (through splits, collisions and the fracture stage, the
 pool threads switching between the 2- and 3-part graphs every step), and the states are compared
 exactly. The row-range kernels at one thread also reproduce the kernels as written. A threaded
@@ -220,3 +222,18 @@ def test_kernels_with_atomics_or_tiles_are_not_split():
     assert not host_threads.row_kernel(particle_grid.count_particles).splittable  # atomic slots
     assert host_threads.row_kernel(strain_limit.strain_limit_iteration).splittable  # a "nonzero" counter only
     assert host_threads.row_kernel(scan._scan_one_pass) is None  # tile scan: launched as written
+
+
+def test_kernels_with_real_atomics_split_and_chunk_kernels_split_from_two_rows():
+    """Real atomics (`kernels/atomics.py`, native functions) do not keep a kernel on one thread;
+    a kernel of `CHUNK_KERNELS` (one chunk of rows a row) splits from 2 rows, one row a claim."""
+    from csm_ros.solver.kernels import collision, particle_grid, pieces, scan
+    for kernel in (particle_grid.key_particles, pieces.link_hook):
+        rk = host_threads.row_kernel(kernel)
+        assert rk.splittable and rk.min_rows() == host_threads.MIN_ROWS_PER_PART
+    for kernel in (particle_grid.count_first_cells, particle_grid.place_first_cells, scan._scan_chunk_sums,
+                   scan._scan_chunks, collision.fragment_runs, pieces.piece_sizes_by_chunk):
+        rk = host_threads.row_kernel(kernel)
+        assert kernel.key.split(".")[-1] in host_threads.CHUNK_KERNELS
+        assert rk.splittable and rk.per_block and rk.min_rows() == 2
+    assert not host_threads.row_kernel(pieces.piece_sizes).splittable  # (CUDA's: Warp's atomic_add)

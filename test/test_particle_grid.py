@@ -159,3 +159,50 @@ def test_a_filtered_build_from_group_boxes_keeps_the_grid_and_holds_the_kept_par
     particles, start = boxed.grid.particles.numpy(), boxed.grid.start.numpy()
     for c in np.flatnonzero(count)[:300]:
         assert list(particles[start[c]: start[c] + count[c]]) == sorted(np.flatnonzero(kept & (keys == c)))
+
+
+@pytest.mark.parametrize("filtered", [False, True])
+def test_split_cpu_build_leaves_the_grid_of_the_one_thread_count(monkeypatch, filtered):
+    """The CPU build of a threaded step (`key_particles`, `count_first_cells`,
+    `place_first_cells`, then the scatter and `order_cells`) leaves the grid that one thread's
+    count leaves, array for array: the occupied cells in the order of their first particle,
+    their starts and counts, every cell's ids in ascending order and their positions; and
+    ``grid.first`` back at `NO_PARTICLE` for the next build. Chunk boundaries fall inside
+    cells (crowded cells of particles far apart in id order), and twice: a rebuild with fewer
+    particles after the first."""
+    from csm_ros.solver.step import host_threads
+
+    rng = np.random.default_rng(11)
+    capacity, width = 3000, 0.1
+    x = rng.uniform(-0.6, 0.6, size=(capacity, 3)).astype(np.float32)
+    x[rng.choice(capacity, 400, replace=False)] = rng.uniform(0.01, 0.09, size=(400, 3))  # one crowded cell
+    xs = wp.array(x, dtype=wp.vec3, device="cpu")
+    one, split = ParticleGridBuilder(capacity, "cpu"), ParticleGridBuilder(capacity, "cpu")
+    keep = None
+    if filtered:  # (a filter that leaves about half the particles out)
+        keep = one.k.GridFilter()
+        keep.on = 1
+        keep.group = wp.zeros(capacity, dtype=int, device="cpu")
+        keep.lower = wp.array([[-0.6, -0.6, -0.6]], dtype=wp.vec3, device="cpu")
+        keep.upper = wp.array([[0.6, 0.6, 0.1]], dtype=wp.vec3, device="cpu")
+    for n in (capacity, 2221):
+        active = wp.array([n], dtype=int, device="cpu")
+        one.build(xs, active, width, keep=keep)
+        with monkeypatch.context() as m:
+            m.setattr(host_threads, "split_parts", lambda: particle_grid.SPLIT_BUILD_PARTS)
+            split.build(xs, active, width, keep=keep)
+        a, b = one.grid, split.grid
+        used = int(a.used.numpy()[0])
+        assert used == int(b.used.numpy()[0]) and used > 100
+        occupied = a.occupied.numpy()[:used]
+        np.testing.assert_array_equal(b.occupied.numpy()[:used], occupied)
+        for name in ("count", "start"):
+            np.testing.assert_array_equal(getattr(b, name).numpy()[occupied], getattr(a, name).numpy()[occupied])
+        held = int(a.count.numpy()[occupied].sum())
+        assert held > (0.3 if filtered else 0.99) * n and a.count.numpy().max() >= 100
+        np.testing.assert_array_equal(b.keys.numpy()[:n], a.keys.numpy()[:n])
+        np.testing.assert_array_equal(b.particles.numpy()[:held], a.particles.numpy()[:held])
+        np.testing.assert_array_equal(b.positions.numpy()[:held], a.positions.numpy()[:held])
+        assert (b.first.numpy() == int(split.k.NO_PARTICLE)).all()
+        chunks = -(-n // int(split.k.GRID_CHUNK))  # (the chunk passes ran: their counts add up)
+        assert tuple(split._chunk_counts.numpy()[:chunks].sum(0)) == (used, held)

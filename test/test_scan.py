@@ -1,5 +1,5 @@
 """The exclusive scan of `kernels/scan.py` against NumPy's cumulative sum: every size class
-around the chunk boundaries, both methods, repeated scans on one scanner (the one-pass scan
+around the chunk boundaries (CUDA blocks, the CPU's split chunks), every method, repeated scans on one scanner (the one-pass scan
 leaves its scratch zeroed for the next), a scan of a prefix, of a live count held on the device
 (or a sum of such counts), inside a captured graph."""
 
@@ -11,11 +11,12 @@ import numpy as np
 import pytest
 import warp as wp
 
-from csm_ros.solver.kernels.scan import SCAN_BLOCK, Scanner
+from csm_ros.solver.kernels.scan import SCAN_BLOCK, SCAN_CHUNK, Scanner
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else [])
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SIZES = [1, 2, SCAN_BLOCK - 1, SCAN_BLOCK, SCAN_BLOCK + 1, 3 * SCAN_BLOCK, 3 * SCAN_BLOCK + 7, 20000]
+SIZES = [1, 2, SCAN_BLOCK - 1, SCAN_BLOCK, SCAN_BLOCK + 1, 3 * SCAN_BLOCK, 3 * SCAN_BLOCK + 7, int(SCAN_CHUNK) - 1,
+         int(SCAN_CHUNK), int(SCAN_CHUNK) + 1, 2 * int(SCAN_CHUNK) + 1, 20000]
 
 
 def expected(values):
@@ -23,7 +24,7 @@ def expected(values):
 
 
 def methods(device):
-    return ["one_pass"] if wp.get_device(device).is_cuda else ["serial", "one_pass"]
+    return ["one_pass"] if wp.get_device(device).is_cuda else ["serial", "split", "one_pass"]
 
 
 @pytest.mark.parametrize("device", DEVICES)

@@ -1,7 +1,7 @@
 """`ParticleGridBuilder`: owns the arrays of a `kernels.particle_grid.ParticleGrid` and rebuilds
 it (eight launches and a memset on CUDA, seven and a memset on the CPU, all capturable, each
 over the particles, chunks of them or the occupied cells, none over all the cells; see that
-module for the method)."""
+module for the method: one thread's count, or passes split over the host threads)."""
 
 from __future__ import annotations
 
@@ -16,6 +16,12 @@ BOUNDS_LANES = 1024
 #: Cells of the grid per particle of capacity (a rebuild touches only the occupied ones); the grid
 #: spans the bodies' bounding box within them.
 CELLS_PER_PARTICLE = 4
+#: Fewest host threads of a threaded CPU step (`host_threads.split_parts`) whose build splits its
+#: count (`kernels/particle_grid.key_particles` and the chunk passes): on one thread those
+#: passes and the `order_cells` they need cost about 1.8x the one-thread count (0.90 against
+#: 0.50 ms a build, projectile_plate_brittle, 25 860 particles, 2-core EPYC), which two threads
+#: do not win back.
+SPLIT_BUILD_PARTS = 3
 
 
 class ParticleGridBuilder:
@@ -49,14 +55,14 @@ class ParticleGridBuilder:
         g.first = wp.full(self.cells if self._cpu else 1, int(k.NO_PARTICLE), dtype=int, device=device)
         self.grid = g
         self._slot = wp.zeros(self.capacity, dtype=int, device=device)
-        if self._cpu:  # (cells and their particles per chunk of particles: `count_first_cells`)
-            self._chunk_counts = wp.zeros(-(-self.capacity // int(k.GRID_CHUNK)), dtype=wp.vec2i, device=device)
-        else:
-            self._scanner = Scanner(self.capacity, device)
-            self._total = wp.zeros(1, dtype=int, device=device)  # (the scan's total: the live particles)
-            self._cell_count = wp.zeros(self.capacity, dtype=int, device=device)  # [occupied cells]
-            self._cell_start = wp.zeros(self.capacity, dtype=int, device=device)
-        # the scattered ids (provisional slots, any order) before `order_cells` sorts each cell
+        self._scanner = Scanner(self.capacity, device)
+        self._total = wp.zeros(1, dtype=int, device=device)  # (the scan's total: the live particles)
+        self._cell_count = wp.zeros(self.capacity, dtype=int, device=device)  # [occupied cells]
+        self._cell_start = wp.zeros(self.capacity, dtype=int, device=device)
+        # cells and their particles per chunk of particles (`count_first_cells`; CPU)
+        self._chunk_counts = wp.zeros(-(-self.capacity // int(k.GRID_CHUNK)) if self._cpu else 1, dtype=wp.vec2i,
+                                      device=device)
+        # the scattered ids (atomic slots, any order) before `order_cells` sorts each cell
         self._unordered = wp.zeros(self.capacity, dtype=int, device=device)
         self._keep_all = k.GridFilter()  # (no filter: every live particle)
         self._keep_all.on = 0
@@ -92,7 +98,9 @@ class ParticleGridBuilder:
             host_threads.launch(k.grid_lower_of_boxes, dim=1, inputs=list(boxes) + [g], device=d)
         g.used.zero_()
         keep = keep if keep is not None else self._keep_all
-        if self._cpu:
+        # (one CPU thread's count leaves every cell in id order: the scatter is final)
+        ordered = self._cpu and host_threads.split_parts() < SPLIT_BUILD_PARTS
+        if self._cpu and not ordered:
             chunks = -(-n // int(k.GRID_CHUNK))
             host_threads.launch(k.key_particles, dim=n, inputs=[active, g, x, keep], outputs=[self._slot], device=d)
             host_threads.launch(k.count_first_cells, dim=chunks, inputs=[active, g], outputs=[self._chunk_counts],
@@ -103,6 +111,7 @@ class ParticleGridBuilder:
             host_threads.launch(k.occupied_counts, dim=n, inputs=[g.used, g], outputs=[self._cell_count], device=d)
             self._scanner.exclusive_scan(self._cell_count, self._cell_start, self._total, 0, live=(g.used, 0))
             host_threads.launch(k.occupied_starts, dim=n, inputs=[g.used, g, self._cell_start], device=d)
-        host_threads.launch(k.scatter_particles, dim=n, inputs=[active, g, self._slot], outputs=[self._unordered],
-                            device=d)
-        host_threads.launch(k.order_cells, dim=n, inputs=[active, g, x, self._unordered], device=d)
+        host_threads.launch(k.scatter_particles, dim=n, inputs=[active, g, x, self._slot, int(ordered)],
+                            outputs=[g.particles if ordered else self._unordered], device=d)
+        if not ordered:
+            host_threads.launch(k.order_cells, dim=n, inputs=[active, g, x, self._unordered], device=d)

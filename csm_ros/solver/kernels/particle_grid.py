@@ -33,14 +33,16 @@ mostly empty):
 5. `order_cells`: each cell's ids in ascending order (each particle counts the smaller ids of
    its cell), so the contact sums run in the same order every step and on every device.
 
-On the CPU steps 2-3 are three passes that split over the host threads (`step.host_threads`)
-and leave the same grid, whatever the thread count: `key_particles` (each particle's cell, a
-provisional slot and the cell's smallest particle id `first`, real atomics of
-`kernels/atomics.py`), then, per chunk of `GRID_CHUNK` particles in id order,
-`count_first_cells` (the cells whose first particle the chunk holds, and their particles) and
-`place_first_cells` (those cells into `occupied` and their `start`, offset by the earlier
-chunks' counts). So `occupied` lists the cells in the order of their first particle and every
-cell's particles follow in id order after step 5: the order a serial count gives.
+On the CPU one thread runs steps 2-4 in id order, which leaves every cell in id order (the
+scatter writes the final arrays, no step 5). A threaded step (`step.host_threads`, from
+`contact.particle_grid.SPLIT_BUILD_PARTS` threads) instead splits steps 2-3 into three passes that leave the same grid whatever the thread count:
+`key_particles` (each particle's cell, a provisional slot and the cell's smallest particle
+id `first`, real atomics of `kernels/atomics.py`), then, per chunk of `GRID_CHUNK` particles
+in id order, `count_first_cells` (the cells whose first particle the chunk holds, and their
+particles) and `place_first_cells` (those cells into `occupied` and their `start`, offset by
+the earlier chunks' counts); steps 4 and 5 follow. So `occupied` lists the cells in the
+order of their first particle and every cell holds its particles in id order, as one thread
+leaves them.
 
 A query of radius r <= w around x visits the cells overlapping the box [x - r, x + r] (2 or 3
 per axis, distinct because every axis has at least `MIN_DIM` cells): `cell_of` gives the corner cells, `wrap` their
@@ -387,17 +389,22 @@ def occupied_starts(used: wp.array(dtype=int), grid: ParticleGrid, starts: wp.ar
 
 
 @wp.kernel
-def scatter_particles(active: wp.array(dtype=int), grid: ParticleGrid, particle_slot: wp.array(dtype=int),
+def scatter_particles(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.array(dtype=wp.vec3),
+                      particle_slot: wp.array(dtype=int), final: int,
                       # output
                       cell_particles: wp.array(dtype=int)):
-    """Ids into their slots (particles left out of the build, key -1, have none)."""
+    """Ids into their slots; with `final` (no `order_cells` to follow) the positions too
+    (particles left out of the build, key -1, have none)."""
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
     key = grid.keys[p]
     if key < 0:
         return
-    cell_particles[grid.start[key] + particle_slot[p]] = p
+    k = grid.start[key] + particle_slot[p]
+    cell_particles[k] = p
+    if final != 0:
+        grid.positions[k] = x[p]
 
 
 @wp.kernel
