@@ -116,7 +116,7 @@ def test_threaded_step_is_recorded_once_whatever_the_thread_count(split_small, m
     assert recorded[1][0] == 1 and recorded[2][0] == 2
     assert recorded[2][2] > 10  # (the step really was split)
     assert recorded[2][1] > recorded[1][1] + recorded[2][2]  # part 0's splits and barriers, then the pool's graph
-    assert recorded[3] == recorded[5] == recorded[8] == recorded[2]
+    assert recorded[3] == recorded[5] == recorded[8] == recorded[2], recorded
 
 
 def test_row_kernels_reproduce_the_kernels_as_written():

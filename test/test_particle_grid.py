@@ -189,7 +189,7 @@ def test_split_cpu_build_leaves_the_grid_of_the_one_thread_count(monkeypatch, fi
         active = wp.array([n], dtype=int, device="cpu")
         one.build(xs, active, width, keep=keep)
         with monkeypatch.context() as m:
-            m.setattr(host_threads, "split_parts", lambda: particle_grid.SPLIT_BUILD_PARTS)
+            m.setattr(host_threads, "split_parts", lambda: 2)
             split.build(xs, active, width, keep=keep)
         a, b = one.grid, split.grid
         used = int(a.used.numpy()[0])

@@ -16,12 +16,6 @@ BOUNDS_LANES = 1024
 #: Cells of the grid per particle of capacity (a rebuild touches only the occupied ones); the grid
 #: spans the bodies' bounding box within them.
 CELLS_PER_PARTICLE = 4
-#: Fewest host threads of a threaded CPU step (`host_threads.split_parts`) whose build splits its
-#: count (`kernels/particle_grid.key_particles` and the chunk passes): on one thread those
-#: passes and the `order_cells` they need cost about 1.8x the one-thread count (0.90 against
-#: 0.50 ms a build, projectile_plate_brittle, 25 860 particles, 2-core EPYC), which two threads
-#: do not win back.
-SPLIT_BUILD_PARTS = 3
 
 
 class ParticleGridBuilder:
@@ -98,8 +92,9 @@ class ParticleGridBuilder:
             host_threads.launch(k.grid_lower_of_boxes, dim=1, inputs=list(boxes) + [g], device=d)
         g.used.zero_()
         keep = keep if keep is not None else self._keep_all
-        # (one CPU thread's count leaves every cell in id order: the scatter is final)
-        ordered = self._cpu and host_threads.split_parts() < SPLIT_BUILD_PARTS
+        # (one CPU thread's count leaves every cell in id order: the scatter is final; a
+        # threaded step's split passes and `order_cells` cost about 1.8x it on one thread)
+        ordered = self._cpu and host_threads.split_parts() == 1
         if self._cpu and not ordered:
             chunks = -(-n // int(k.GRID_CHUNK))
             host_threads.launch(k.key_particles, dim=n, inputs=[active, g, x, keep], outputs=[self._slot], device=d)

@@ -34,8 +34,8 @@ mostly empty):
    its cell), so the contact sums run in the same order every step and on every device.
 
 On the CPU one thread runs steps 2-4 in id order, which leaves every cell in id order (the
-scatter writes the final arrays, no step 5). A threaded step (`step.host_threads`, from
-`contact.particle_grid.SPLIT_BUILD_PARTS` threads) instead splits steps 2-3 into three passes that leave the same grid whatever the thread count:
+scatter writes the final arrays, no step 5). A threaded step (`step.host_threads`) instead
+splits steps 2-3 into three passes that leave the same grid whatever the thread count:
 `key_particles` (each particle's cell, a provisional slot and the cell's smallest particle
 id `first`, real atomics of `kernels/atomics.py`), then, per chunk of `GRID_CHUNK` particles
 in id order, `count_first_cells` (the cells whose first particle the chunk holds, and their

@@ -175,8 +175,9 @@ class Scanner:
                                                                  device=self.device)
         self._tickets = wp.zeros(2, dtype=int, device=self.device)
         self._unbounded = wp.array([SCAN_MAX_SUM], dtype=int, device=self.device)  # (no live count)
-        # [chunks] chunk sums of a split CPU scan (made by the first)
-        self._sums = None
+        # [chunks] chunk sums of a split CPU scan (allocated here: not inside a capture)
+        self._sums = (wp.zeros(max(1, -(-self.capacity // int(SCAN_CHUNK))), dtype=int, device=self.device)
+                      if self.device.is_cpu else None)
 
     def exclusive_scan(self, values: wp.array, out: wp.array, total: wp.array, slot: int, count: int | None = None,
                        *, live: tuple[wp.array, int | tuple[int, ...]] | None = None, method: str | None = None):
@@ -201,8 +202,6 @@ class Scanner:
         method = method or "one_pass"
         if method == "split":
             chunks = max(1, -(-n // int(SCAN_CHUNK)))
-            if self._sums is None:
-                self._sums = wp.zeros(max(1, -(-self.capacity // int(SCAN_CHUNK))), dtype=int, device=self.device)
             host_threads.launch(_scan_chunk_sums, dim=chunks, device=self.device,
                                 inputs=[values, n, live_array, slots], outputs=[self._sums])
             host_threads.launch(_scan_chunks, dim=chunks, device=self.device,
