@@ -264,16 +264,25 @@ def clear_cells(used: wp.array(dtype=int), grid: ParticleGrid):
 
 
 @wp.func
-def particle_key(grid: ParticleGrid, keep: GridFilter, p: int, xp: wp.vec3):
-    """The cell of particle `p` at `xp` [m], or -1 where `keep` leaves it out."""
+def key_particle(grid: ParticleGrid, keep: GridFilter, x: wp.array(dtype=wp.vec3), p: int,
+                 particle_slot: wp.array(dtype=int)):
+    """Particle `p`'s cell into ``grid.keys[p]`` and returned; -1 (and slot -1) where `keep`
+    leaves it out."""
+    xp = x[p]
+    inside = bool(True)
     if keep.on != 0:
         s = group_slot(keep.group[p], keep.lower.shape[0])
         lo = keep.lower[s]
         hi = keep.upper[s]
-        if not (xp[0] >= lo[0] and xp[1] >= lo[1] and xp[2] >= lo[2] and xp[0] <= hi[0] and xp[1] <= hi[1]
-                and xp[2] <= hi[2]):
-            return -1
-    return cell_key(grid, cell_of(grid, xp))
+        inside = (xp[0] >= lo[0] and xp[1] >= lo[1] and xp[2] >= lo[2] and xp[0] <= hi[0] and xp[1] <= hi[1]
+                  and xp[2] <= hi[2])
+    key = int(-1)
+    if inside:
+        key = cell_key(grid, cell_of(grid, xp))
+    grid.keys[p] = key
+    if key < 0:
+        particle_slot[p] = -1
+    return key
 
 
 @wp.kernel
@@ -286,15 +295,12 @@ def count_particles(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.array
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
-    key = particle_key(grid, keep, p, x[p])
-    grid.keys[p] = key
-    if key < 0:
-        particle_slot[p] = -1
-        return
-    slot = wp.atomic_add(grid.count, key, 1)
-    particle_slot[p] = slot
-    if slot == 0:
-        grid.occupied[wp.atomic_add(grid.used, 0, 1)] = key
+    key = key_particle(grid, keep, x, p, particle_slot)
+    if key >= 0:
+        slot = wp.atomic_add(grid.count, key, 1)
+        particle_slot[p] = slot
+        if slot == 0:
+            grid.occupied[wp.atomic_add(grid.used, 0, 1)] = key
 
 
 @wp.kernel
@@ -308,13 +314,10 @@ def key_particles(active: wp.array(dtype=int), grid: ParticleGrid, x: wp.array(d
     p = wp.tid()
     if p >= active[PARTICLES]:
         return
-    key = particle_key(grid, keep, p, x[p])
-    grid.keys[p] = key
-    if key < 0:
-        particle_slot[p] = -1
-        return
-    particle_slot[p] = fetch_add(grid.count, key, 1)
-    fetch_min(grid.first, key, p)
+    key = key_particle(grid, keep, x, p, particle_slot)
+    if key >= 0:
+        particle_slot[p] = fetch_add(grid.count, key, 1)
+        fetch_min(grid.first, key, p)
 
 
 @wp.kernel
