@@ -27,6 +27,8 @@ from csm_ros.solver.step import host_threads
 
 name, warm, steps = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 threads = int(sys.argv[4]) if len(sys.argv) > 4 else 16
+if hasattr(host_threads, "split_parts"):  # (before the warm-up: the split kernels are built there)
+    host_threads.split_parts = lambda: threads
 scene, _ = load_bench_scene(name)
 sim, _ = build_simulation(scene, "cpu", {"solver.cpu_threads": 1})
 for _ in range(warm):
@@ -70,8 +72,6 @@ def timed_wp_launch(kernel, *a, **kw):
 
 host_threads.launch = timed_launch
 wp.launch = timed_wp_launch
-if hasattr(host_threads, "split_parts"):
-    host_threads.split_parts = lambda: threads
 all_t = 0.0
 for _ in range(steps):
     on[0] = True
