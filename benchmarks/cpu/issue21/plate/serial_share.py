@@ -9,7 +9,7 @@ kernel launch with ``time.thread_time``. A launch through `host_threads.launch` 
 *split* when its kernel has a splittable row variant and its rows give at least two parts
 (``rows // min_rows() >= 2``; a threaded step splits it then), else *alone*; every other
 ``wp.launch`` (scans, one-thread kernels) counts as alone. THREADS (default 16) is what
-`host_threads.split_parts` answers while the steps run, so passes that choose a method by the
+`host_threads.split_parts` answers from the start, so passes that choose a method by the
 thread count (the CPU scans) take the one a THREADS-thread step records; they still run on
 this thread. "other" is the rest of the step (Python, memsets, copies). Prints ms per step:
 step, split, alone, other, then the alone kernels, largest first.
