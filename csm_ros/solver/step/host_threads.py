@@ -131,8 +131,8 @@ def default_threads() -> int:
 
 def split_parts() -> int:
     """The most parts a split launch recorded now may take: the threads of the threaded capture
-    being recorded, 1 outside one. For a caller that chooses between
-    a one-thread method and a split one (`kernels/scan.Scanner`)."""
+    being recorded, 1 outside one. For a caller that chooses between a one-thread method and a
+    split one (`kernels/scan.Scanner`, `contact/particle_grid.ParticleGridBuilder`)."""
     rec = _recorder
     return 1 if rec is None else rec.parts
 
