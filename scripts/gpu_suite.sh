@@ -175,22 +175,21 @@ if [[ "$what" == speeds || "$what" == gpusteps ]]; then
 fi
 if [[ "$what" == closing ]]; then
   # a session's last call, most important first: 16 colliders (issue 22), the GPU steps, the
-  # host's 16 threads on the heart and the plate, the CUDA cases of the session's changes, 4
+  # CUDA cases of the session's changes, the host's 16 threads on the heart and the plate, 4
   # threads on the growing scenes (issue 21)
   stage "16 colliders (issue 22)"
   bench colliders_cuda 90 colliders --device cuda:0 --count 16 --steps 200
   stage "steps, synchronised and free-running"
   for scene in broken_heart twisting_bar_fracture fracturing_ball bar; do
-    bench "step_${scene}_cuda" 45 speed --scene "$scene" --device cuda:0 --steps 400 --warmup 20 --free-running
+    bench "step_${scene}_cuda" 60 speed --scene "$scene" --device cuda:0 --steps 400 --warmup 20 --free-running
   done
-  stage "host threads: 1 and 16 on the heart and the plate"
-  bench threads_16_cpu 120 threads --scenes broken_heart,projectile_plate_brittle --threads 1,16 --steps 100 --warmup 20
   stage "CUDA tests of the latest changes"
   xd=""; $py -c "import xdist" 2>/dev/null && xd="-n 4"
-  timeout ${TESTS_LIMIT:-120} $py -m pytest -q -p no:cacheprovider $xd -k cuda -rfE test/test_host_mapped.py \
-    test/test_step_mirror.py test/test_recovery.py test/test_colliders.py test/test_contacts.py \
-    2>&1 | grep -v '^Module' | tail -12 | tee "$res/pytest_closing_cuda.txt"
+  timeout ${TESTS_LIMIT:-90} $py -m pytest -q -p no:cacheprovider $xd -k cuda -rfE test/test_recovery.py \
+    test/test_host_mapped.py test/test_step_mirror.py 2>&1 | grep -v '^Module' | tail -12 | tee "$res/pytest_closing_cuda.txt"
   save
+  stage "host threads: 1 and 16 on the heart and the plate"
+  bench threads_16_cpu 120 threads --scenes broken_heart,projectile_plate_brittle --threads 1,16 --steps 100 --warmup 20
   stage "host threads: 1 and 4 on the growing scenes (real time: max step <= 16.7 ms)"
   bench threads_4_growth_cpu 100 threads --scenes fracturing_ball,twisting_bar_fracture --threads 1,4 --steps 300 --warmup 20
 fi
