@@ -88,27 +88,40 @@ class Checkpoint:
         return (self.state.device == model.device and self.state.precision.name == model.precision.name
                 and self.capacities == tuple(model.capacities))
 
-    def take(self, state, solver, params) -> None:
-        """Copy `state` (and `solver`'s fracture counters) into this slot: device copies only
-        (on a GPU the replay of a graph of them, captured again when an array changed)."""
+    def _pairs(self, state, solver) -> list:
+        """(this slot's array, the live one) for every copy of a checkpoint of `state`."""
         pairs = self.state.copy_pairs(state)
-        fracture = solver.fracture
-        self.has_counters = fracture is not None
-        if fracture is not None:
+        if solver.fracture is not None:
             if self.counters is None:
                 self.counters = wp.zeros(ftk.COUNTER_SLOTS, dtype=int, device=state.device)
-            pairs.append((self.counters, fracture.counters))
-        else:
-            self.next_fragment_id, self.fragments = int(state.next_fragment_id), int(solver.fragment_count)
+            pairs.append((self.counters, solver.fracture.counters))
+        return pairs
+
+    def prepare(self, state, solver):
+        """On a GPU, the graph of this slot's copies of `state` (captured here when an array
+        changed since the last capture, so a later `take` only replays it); None on the CPU."""
         device = wp.get_device(state.device)
-        if device.is_cuda:
-            key = tuple((d.ptr, s.ptr, min(d.shape[0], s.shape[0])) for d, s in pairs)
-            if key != self._graph_key:
-                self._graph = host_threads.capture(device, 1, lambda: [copy_prefix(d, s) for d, s in pairs])
-                self._graph_key = key
-            host_threads.capture_launch(self._graph)
+        if not device.is_cuda:
+            return None
+        pairs = self._pairs(state, solver)
+        key = tuple((d.ptr, s.ptr, min(d.shape[0], s.shape[0])) for d, s in pairs)
+        if key != self._graph_key:
+            self._graph = host_threads.capture(device, 1, lambda: [copy_prefix(d, s) for d, s in pairs])
+            self._graph_key = key
+        return self._graph
+
+    def take(self, state, solver, params) -> None:
+        """Copy `state` (and `solver`'s fracture counters) into this slot: device copies only
+        (on a GPU the replay of a graph of them, `prepare`)."""
+        fracture = solver.fracture
+        self.has_counters = fracture is not None
+        if fracture is None:
+            self.next_fragment_id, self.fragments = int(state.next_fragment_id), int(solver.fragment_count)
+        graph = self.prepare(state, solver)
+        if graph is not None:
+            host_threads.capture_launch(graph)
         else:
-            for d, s in pairs:
+            for d, s in self._pairs(state, solver):
                 copy_prefix(d, s)
         self.time, self.step, self.params, self.toughness_key = state.time, state.step, params, state.toughness_key
 
@@ -162,16 +175,22 @@ class Checkpoints:
             self._pending = None
             return
         index = 1 if self._confirmed == 0 else 0
-        slot = self._slots[index]
-        if slot is None or not slot.fits(sim.model):
-            slot = self._slots[index] = Checkpoint(sim.model)
-            slot.capacities = tuple(sim.model.capacities)
+        slot, other = self._slot(index, sim), self._slot(1 - index, sim)
         slot.take(sim.state, sim.solver, sim.params)
+        other.prepare(sim.state, sim.solver)  # (its graph too, before a step needs it: a capture costs ~1.6 ms)
         self.taken += 1
         if confirmed:
             self._confirmed, self._pending = index, None
         else:
             self._pending = index
+
+    def _slot(self, index: int, sim) -> Checkpoint:
+        """Slot `index`, (re)allocated where it does not fit `sim`'s model."""
+        slot = self._slots[index]
+        if slot is None or not slot.fits(sim.model):
+            slot = self._slots[index] = Checkpoint(sim.model)
+            slot.capacities = tuple(sim.model.capacities)
+        return slot
 
     def update(self, sim, interval: float) -> None:
         """After a step that did not fail (host values only, no device read): confirm the pending
