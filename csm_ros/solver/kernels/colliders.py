@@ -163,6 +163,14 @@ def collider_pose(motion: wp.array2d(dtype=float), k: int, a: float):
 
 
 @wp.func
+def staged_row(r: int, count: int, box: int):
+    """Sample row of the r-th staged row: the collider rows 0..count-1, then the times row."""
+    if r < count:
+        return r
+    return box
+
+
+@wp.func
 def sample_vec(samples: wp.array2d(dtype=wp.float64), k: int, col: int):
     return wp.vec3d(samples[k, col], samples[k, col + 1], samples[k, col + 2])
 
@@ -240,14 +248,24 @@ def collider_motion(
     step's sums (impulse, moment, touching and held counts) start at zero for every slot."""
     _block, lane = wp.tid()
     slot = step_counter[0] % ring.shape[0]
+    box = motion.shape[0] - 1
     cols = samples.shape[1]
+    total = (count + 1) * cols  # (the rows in use: the colliders', then the times row `box`)
+    stride = wp.block_dim()
     e = lane
-    while e < samples.shape[0] * cols:
-        samples[e // cols, e % cols] = ring[slot, e // cols, e % cols]
-        e += wp.block_dim()
+    while e < total:  # (four loads from the host in flight per lane before their stores)
+        v = wp.vec4d()
+        for j in range(4):
+            f = e + j * stride
+            if f < total:
+                v[j] = ring[slot, staged_row(f // cols, count, box), f % cols]
+        for j in range(4):
+            f = e + j * stride
+            if f < total:
+                samples[staged_row(f // cols, count, box), f % cols] = v[j]
+        e += 4 * stride
     # (a reduction: also the barrier after which every lane reads what the others wrote)
     block_max(float(0.0))
-    box = motion.shape[0] - 1
     t0 = samples[box, 0]
     dt = samples[box, 1]
     h = float(samples[box, 2])
