@@ -9,9 +9,9 @@ stays valid: before each step `ColliderStage.prepare` writes every collider's tr
 between its last two samples), the twist in force and the grasp flag into the step's slot of
 a ring of sample rows in host memory that the captured step reads (pinned on a GPU,
 `step.mapped`: no copy operation; `collider_motion` first brings the slot into device memory
-with all its loads in flight at once), and the captured step itself turns them into the step's start
-and end poses, velocities and broad-phase bounds (`kernels.colliders.collider_motion`): the
-host does no per-collider arithmetic per step.
+with all its loads in flight at once), and the captured step itself turns them into the
+step's start and end poses, velocities and broad-phase bounds
+(`kernels.colliders.collider_motion`): the host does no per-collider arithmetic per step.
 
 Motion: the pose at simulated time t interpolates the last two accepted samples (linear in
 position, normalised linear in orientation) and holds the newest after its stamp. A sample
@@ -37,9 +37,10 @@ about the collider frame's origin (device float64 sums), divided by the step len
 force and torque the body exerted. The host never reads them between steps: the end of every
 step writes each collider's row of the step's slot of a ring (`WRENCH_COLUMNS`, one slot per
 row of the step mirror, `step.mirror`) that lies in pinned host memory on a GPU (`step.mapped`:
-the captured step writes it where the host reads it); when the solver adopts the step's mirror row (on a GPU
-up to `mirror.MAX_LEAD` steps later, on the CPU at once) the stage reads the step's slot
-(`adopt`) and keeps it, with the step's index and end time, for `take_arrived` and `wrenches`.
+the captured step writes it where the host reads it); when the solver adopts the step's mirror
+row (on a GPU up to `mirror.MAX_LEAD` steps later, on the CPU at once) the stage reads the
+step's slot (`adopt`) and keeps it, with the step's index and end time, for `take_arrived` and
+`wrenches`.
 """
 
 from __future__ import annotations
@@ -407,7 +408,8 @@ class ColliderStage:
         # host and read by the captured step where they lie (`step.mapped`): a step's kernel may
         # still be queued (the host runs up to MAX_LEAD steps ahead) when the next rows are written
         self.sample_ring = HostMapped((MIRROR_ROWS, capacity + 1, self.kernels.SAMPLE_COLUMNS), wp.float64, d)
-        self.samples = wp.zeros((capacity + 1, self.kernels.SAMPLE_COLUMNS), dtype=wp.float64, device=d)  # (this step's)
+        # this step's rows in device memory (`collider_motion` stages them)
+        self.samples = wp.zeros((capacity + 1, self.kernels.SAMPLE_COLUMNS), dtype=wp.float64, device=d)
         self.impulse = wp.zeros(capacity, dtype=wp.vec3d, device=d)
         self.moment = wp.zeros(capacity, dtype=wp.vec3d, device=d)
         self.touching = wp.zeros(capacity, dtype=int, device=d)
