@@ -58,6 +58,13 @@ both() {
     save
   fi
 }
+gpu_steps() {  # gpu_steps RUN LIMIT STEPS: RUN (bench or both) the synchronised and free-running
+  # GPU step of every fracture scene and the elastic bar
+  local run="$1" limit="$2" steps="$3" scene
+  for scene in broken_heart twisting_bar_fracture fracturing_ball bar; do
+    $run "step_${scene}_cuda" "$limit" speed --scene "$scene" --device cuda:0 --steps "$steps" --warmup 20 --free-running
+  done
+}
 cuda_tests() {  # cuda_tests NAME TIMEOUT FILES...: the `cuda` cases of FILES, summary to NAME.txt
   local name="$1" limit="$2"; shift 2
   timeout "$limit" $py -m pytest -q -p no:cacheprovider -k cuda -rfs "$@" 2>&1 | grep -v '^Module' | tail -30 \
@@ -95,15 +102,11 @@ if [[ "$what" == step ]]; then
   cuda_tests pytest_step_cuda 240 test/test_scan.py test/test_step_mirror.py test/test_growth_ahead.py \
     test/ros/test_ros_staging.py test/test_solver_graph.py test/test_fracture_device.py test/test_launch_count.py
   stage "speed, synchronised and free-running"
-  for scene in broken_heart twisting_bar_fracture fracturing_ball bar; do
-    bench "step_${scene}_cuda" 75 speed --scene "$scene" --device cuda:0 --steps 600 --warmup 20 --free-running
-  done
+  gpu_steps bench 75 600
 fi
 if [[ "$what" == launches || "$what" == issue21 ]]; then
   stage "speed, synchronised and free-running"
-  for scene in bar broken_heart twisting_bar_fracture fracturing_ball; do
-    both "step_${scene}_cuda" 150 speed --scene "$scene" --device cuda:0 --steps 600 --warmup 20 --free-running
-  done
+  gpu_steps both 150 600
 fi
 if [[ "$what" == issue21 ]]; then
   stage "node, broken heart at real time for 60 s"
@@ -141,9 +144,7 @@ if [[ "$what" == final ]]; then
   stage "16 colliders (issue 22)"
   bench colliders_cuda 60 colliders --device cuda:0 --count 16 --steps 200
   stage "steps, synchronised and free-running (issue 21)"
-  for scene in broken_heart twisting_bar_fracture fracturing_ball bar; do
-    bench "step_${scene}_cuda" 50 speed --scene "$scene" --device cuda:0 --steps 400 --warmup 20 --free-running
-  done
+  gpu_steps bench 50 400
   stage "node, broken heart at real time for 60 s (issue 21, the stream)"
   bench node_broken_heart_cuda_60s 100 node --scene broken_heart --device cuda:0 --seconds 60
 fi
@@ -169,9 +170,7 @@ fi
 if [[ "$what" == speeds || "$what" == gpusteps ]]; then
   # one call after `verify`: the GPU step (issue 21) and (speeds) the host's cores on the heavy scenes
   stage "steps, synchronised and free-running (with BASE, the baseline's after each)"
-  for scene in broken_heart twisting_bar_fracture fracturing_ball bar; do
-    both "step_${scene}_cuda" 60 speed --scene "$scene" --device cuda:0 --steps 400 --warmup 20 --free-running
-  done
+  gpu_steps both 60 400
 fi
 if [[ "$what" == closing ]]; then
   # a session's last call, most important first: 16 colliders (issue 22), the GPU steps, the
@@ -180,9 +179,7 @@ if [[ "$what" == closing ]]; then
   stage "16 colliders (issue 22)"
   bench colliders_cuda 90 colliders --device cuda:0 --count 16 --steps 200
   stage "steps, synchronised and free-running"
-  for scene in broken_heart twisting_bar_fracture fracturing_ball bar; do
-    bench "step_${scene}_cuda" 60 speed --scene "$scene" --device cuda:0 --steps 400 --warmup 20 --free-running
-  done
+  gpu_steps bench 60 400
   stage "CUDA tests of the latest changes"
   xd=""; $py -c "import xdist" 2>/dev/null && xd="-n 4"
   timeout ${TESTS_LIMIT:-90} $py -m pytest -q -p no:cacheprovider $xd -k cuda -rfE test/test_recovery.py \
