@@ -6,6 +6,9 @@
 #   call 2 (carry .gpuw/B):  mkdir -p /tmp/w && cp .gpuw/B/* /tmp/w/
 #   call 3 (carry .gpuw/C):  source .gpuw/C/unpack.sh && scripts/gpu_suite.sh all
 # Needs the wheels staged by the workplace's gpu-wheels.sh (--ros) in .gpuwheels/ first.
+# A device's Warp kernel cache (`scripts/gpu_suite.sh kernelcache`, saved as
+# .gpucache/wcache.tar.xz, git-excluded) can travel with call 3 as well: unpack it with
+# `mkdir -p ~/.cache/warp && tar -xJf .gpucache/wcache.tar.xz -C ~/.cache/warp` before the suite.
 # .gpuw/ is kept out of git (.git/info/exclude).
 set -euo pipefail
 cd "$(dirname "$0")/.."

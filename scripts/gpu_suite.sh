@@ -4,12 +4,13 @@
 # `source .gpuw/C/unpack.sh` (scripts/gpu_stage.sh). Results go to ${RESULTS:-gpu_out}/; when
 # $OUT is set, they are also packed into $OUT/gpu_results.tgz after every stage, so a run cut
 # short still returns what it finished. Stages run most important first, each under a timeout.
-# Usage: scripts/gpu_suite.sh [tests|verify|speeds|gpusteps|closing|final|cores|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
+# Usage: scripts/gpu_suite.sh [tests|verify|speeds|gpusteps|closing|kernelcache|final|cores|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
 #   verify: after merges, the colliders' device activities, the CUDA cases of the latest changes and
 #   the kernel times. speeds: then the GPU step of every fracture scene and the bar, and the host's
 #   threads (1, 4, 16) on the heart and the plate, 4 on the growing scenes. gpusteps: the GPU
 #   steps of `speeds` alone. closing: a session's last call (colliders, GPU steps, 16 and 4
-#   host threads, the CUDA cases of the latest changes), most important first.
+#   host threads, the CUDA cases of the latest changes), most important first. kernelcache:
+#   this machine's Warp kernel cache into $OUT (see scripts/gpu_stage.sh).
 #   final: after `tests`, one call: 16 colliders, the fracture scenes and the bar synchronised and
 #   free-running, the node for 60 s. cores: the host threads (`scripts/thread_probe.py` at 1,
 #   2, 4, 8 and 16) and every bundled scene on 1 and 4 threads.
@@ -171,6 +172,12 @@ if [[ "$what" == speeds || "$what" == gpusteps ]]; then
   # one call after `verify`: the GPU step (issue 21) and (speeds) the host's cores on the heavy scenes
   stage "steps, synchronised and free-running (with BASE, the baseline's after each)"
   gpu_steps both 60 400
+fi
+if [[ "$what" == kernelcache ]]; then
+  # Warp's kernel cache of this machine into $OUT/wcache.tar.xz (a few MB): carried as
+  # .gpucache/ and unpacked into ~/.cache/warp before the suite, a fresh machine's later call
+  # compiles only the modules changed since
+  [ -n "${OUT:-}" ] && tar cf - -C "$HOME/.cache/warp" . | xz -T0 -6 > "$OUT/wcache.tar.xz" && ls -la "$OUT/wcache.tar.xz"
 fi
 if [[ "$what" == closing ]]; then
   # a session's last call, most important first: 16 colliders (issue 22), the GPU steps, the
