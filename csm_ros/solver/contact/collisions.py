@@ -320,7 +320,7 @@ class CollisionStage:
         host_threads.launch(k.clear_fragment_boxes, dim=N, device=m.device, inputs=[boxes])
         boxes.used_count.zero_()
         active = state.topology.active
-        if self._runs is None:
+        if self._runs is None or host_threads.split_parts() == 1:  # (a GPU, or one CPU thread: one pass)
             host_threads.launch(k.fragment_boxes, dim=N, device=m.device,
                                 inputs=[active, state.particle_q, state.particle_fragment, boxes])
         else:
