@@ -177,50 +177,47 @@ def sample_vec(samples: wp.array2d(dtype=wp.float64), k: int, col: int):
 
 @wp.func
 def sample_quat(samples: wp.array2d(dtype=wp.float64), k: int, col: int):
-    return wp.quat(float(samples[k, col]), float(samples[k, col + 1]), float(samples[k, col + 2]),
-                   float(samples[k, col + 3]))
+    return wp.quatd(samples[k, col], samples[k, col + 1], samples[k, col + 2], samples[k, col + 3])
 
 
 @wp.func
 def track_pose(samples: wp.array2d(dtype=wp.float64), k: int, t: wp.float64):
-    """(position [m] (float64), unit quaternion) of collider k's track at simulated time t [s]:
-    its first pose before the segment, its second after it, linear in position and normalised
-    linear in orientation between them (`contact.colliders.Collider.pose_at`). The times and
-    positions are float64 (a long run's clock); the orientation is the kernels' precision."""
+    """(position [m], unit quaternion) of collider k's track at simulated time t [s]: its first
+    pose before the segment, its second after it, linear in position and normalised linear in
+    orientation between them (`contact.colliders.Collider.pose_at`)."""
     ta = samples[k, S_TA]
     tb = samples[k, S_TB]
-    a = wp.float64(0.0)
     if t >= tb:
-        a = wp.float64(1.0)
-    elif t > ta:
-        a = (t - ta) / (tb - ta)
-    pa = sample_vec(samples, k, S_PA)
-    p = pa + a * (sample_vec(samples, k, S_PB) - pa)
-    b = float(a)
-    q = wp.normalize((1.0 - b) * sample_quat(samples, k, S_QA) + b * sample_quat(samples, k, S_QB))
+        return sample_vec(samples, k, S_PB), sample_quat(samples, k, S_QB)
+    if t <= ta:
+        return sample_vec(samples, k, S_PA), sample_quat(samples, k, S_QA)
+    a = (t - ta) / (tb - ta)
+    one = wp.float64(1.0)
+    p = (one - a) * sample_vec(samples, k, S_PA) + a * sample_vec(samples, k, S_PB)
+    q = wp.normalize((one - a) * sample_quat(samples, k, S_QA) + a * sample_quat(samples, k, S_QB))
     return p, q
 
 
 @wp.func
-def turn_rate(q0: wp.quat, q1: wp.quat, dt: float):
+def turn_rate(q0: wp.quatd, q1: wp.quatd, dt: wp.float64):
     """Constant angular velocity [rad/s] (world frame) turning q0 into q1 (xyzw) in dt [s]."""
     w = q1[3] * q0[3] + q1[0] * q0[0] + q1[1] * q0[1] + q1[2] * q0[2]  # q1 conj(q0)
-    v = wp.vec3(-q1[3] * q0[0] + q1[0] * q0[3] - q1[1] * q0[2] + q1[2] * q0[1],
-                -q1[3] * q0[1] + q1[1] * q0[3] - q1[2] * q0[0] + q1[0] * q0[2],
-                -q1[3] * q0[2] + q1[2] * q0[3] - q1[0] * q0[1] + q1[1] * q0[0])
-    if w < 0.0:
+    v = wp.vec3d(-q1[3] * q0[0] + q1[0] * q0[3] - q1[1] * q0[2] + q1[2] * q0[1],
+                 -q1[3] * q0[1] + q1[1] * q0[3] - q1[2] * q0[0] + q1[0] * q0[2],
+                 -q1[3] * q0[2] + q1[2] * q0[3] - q1[0] * q0[1] + q1[1] * q0[0])
+    if w < wp.float64(0.0):
         w = -w
         v = -v
     s = wp.length(v)
-    if s < float(1.0e-15):
-        return wp.vec3(0.0)
-    return (2.0 * wp.atan2(s, w) / dt / s) * v
+    if s < wp.float64(1.0e-15):
+        return wp.vec3d(wp.float64(0.0))
+    return (wp.float64(2.0) * wp.atan2(s, w) / dt / s) * v
 
 
 @wp.func
-def put_vec(motion: wp.array2d(dtype=float), k: int, col: int, v: wp.vec3):
+def put_vec(motion: wp.array2d(dtype=float), k: int, col: int, v: wp.vec3d):
     for i in range(3):
-        motion[k, col + i] = v[i]
+        motion[k, col + i] = float(v[i])
 
 
 @wp.kernel
@@ -268,11 +265,11 @@ def collider_motion(
     block_max(float(0.0))
     t0 = samples[box, 0]
     dt = samples[box, 1]
-    h = float(samples[box, 2])
-    step_dt = float(dt)
+    h = samples[box, 2]
     big = float(1.0e30)
     lo = wp.vec3(big)
     hi = wp.vec3(-big)
+    margin = float(0.0)
     k = lane
     while k < impulse.shape[0]:
         impulse[k] = wp.vec3d(wp.float64(0.0))
@@ -282,38 +279,39 @@ def collider_motion(
         if k < count:
             p0, q0 = track_pose(samples, k, t0)
             p1, q1 = track_pose(samples, k, t0 + dt)
-            if wp.dot(q0, q1) < 0.0:
+            if wp.dot(q0, q1) < wp.float64(0.0):
                 q1 = -q1
-            lin = wp.vec3((p1 - p0) / dt)
-            ang = turn_rate(q0, q1, step_dt)
-            extent = float(samples[k, S_EXTENT])
+            lin = (p1 - p0) / dt
+            ang = turn_rate(q0, q1, dt)
+            extent = samples[k, S_EXTENT]
             speed = wp.length(lin)
-            reach = extent * (1.0 + wp.length(ang) * h) + speed * h + float(1.0e-6)
+            reach = extent * (wp.float64(1.0) + wp.length(ang) * h) + speed * h + wp.float64(1.0e-6)
             if samples[k, S_TWIST] != wp.float64(0.0):  # the surface velocity of a twist in force
-                lin = wp.vec3(sample_vec(samples, k, S_TWIST_LIN))
-                ang = wp.vec3(sample_vec(samples, k, S_TWIST_ANG))
-            a = wp.vec3(p0)
-            b = wp.vec3(p1)
-            put_vec(motion, k, M_P0, a)
-            put_vec(motion, k, M_P1, b)
+                lin = sample_vec(samples, k, S_TWIST_LIN)
+                ang = sample_vec(samples, k, S_TWIST_ANG)
+            put_vec(motion, k, M_P0, p0)
+            put_vec(motion, k, M_P1, p1)
             for i in range(4):
-                motion[k, M_Q0 + i] = q0[i]
-                motion[k, M_Q1 + i] = q1[i]
+                motion[k, M_Q0 + i] = float(q0[i])
+                motion[k, M_Q1 + i] = float(q1[i])
             put_vec(motion, k, M_LIN, lin)
             put_vec(motion, k, M_ANG, ang)
             motion[k, M_GRASP] = float(samples[k, S_GRASP])
-            motion[k, M_REACH] = reach
-            pad = wp.vec3(extent + speed * h)  # (what any of its points sweeps beyond its origin's path)
-            lo = wp.min(lo, wp.min(a, b) - pad)
-            hi = wp.max(hi, wp.max(a, b) + pad)
+            motion[k, M_REACH] = float(reach)
+            lo = wp.min(lo, wp.vec3(wp.min(p0, p1)))
+            hi = wp.max(hi, wp.vec3(wp.max(p0, p1)))
+            margin = wp.max(margin, float(extent + speed * h))
         k += wp.block_dim()
     # (every lane reaches every reduction)
     lo = -wp.vec3(block_max(-lo[0]), block_max(-lo[1]), block_max(-lo[2]))
     hi = wp.vec3(block_max(hi[0]), block_max(hi[1]), block_max(hi[2]))
+    pad = wp.vec3(block_max(margin) + float(1.0e-6))
     if lane == 0 and count > 0:  # (a particle outside this box touches no collider in the step)
+        lo = lo - pad
+        hi = hi + pad
         for i in range(3):
-            motion[box, i] = lo[i] - float(1.0e-6)
-            motion[box, 3 + i] = hi[i] + float(1.0e-6)
+            motion[box, i] = lo[i]
+            motion[box, 3 + i] = hi[i]
 
 
 @wp.func

@@ -608,10 +608,29 @@ def pieces_touch(dist2: float, ri: float, rj: float, rest_i: wp.vec3, rest_j: wp
 
 
 @wp.func
+def touching_partner(grid: ParticleGrid, k: int, xi: wp.vec3, fi: int, ri: float, rest_i: wp.vec3, bound2: float,
+                     particle_radius: wp.array(dtype=float), particle_fragment: wp.array(dtype=int),
+                     rest_positions: wp.array(dtype=wp.vec3), piece_scale: float):
+    """The particle in grid slot k if it is of another fragment than fi and touches the
+    particle at xi [m] (radius ri [m], rest position rest_i [m]) by `pieces_touch`, else -1;
+    `bound2` [m^2]: the rule's bound for any partner radius, tested first on the slot's
+    position alone (the particle's id is read only within it)."""
+    d = xi - grid.positions[k]
+    dist2 = wp.dot(d, d)
+    if dist2 >= bound2:
+        return -1
+    j = grid.particles[k]
+    if particle_fragment[j] == fi:
+        return -1
+    if pieces_touch(dist2, ri, particle_radius[j], rest_i, rest_positions[j], piece_scale):
+        return j
+    return -1
+
+
+@wp.func
 def touches_another_piece(
     grid: ParticleGrid,
     xi: wp.vec3,
-    i: int,
     fi: int,
     ri: float,
     rest_i: wp.vec3,
@@ -622,13 +641,13 @@ def touches_another_piece(
     piece_scale: float,
     cells: CellRanges,
 ):
-    """Whether particle i (at xi [m], fragment fi, collision radius ri [m], rest position
+    """Whether a particle at xi [m] of fragment fi (collision radius ri [m], rest position
     rest_i [m]) touches a particle of another fragment of its body by the pair rules of
     `collide_particles` (closer than ``min(piece_scale (r_i + r_j), |rest_i - rest_j|)``,
     not a clone). `reach` [m]: ``piece_scale (r_i + max_radius)``, less than a cell, so at
     most 2 cells a side are looked at; a cell of fragment fi alone is skipped without reading
-    its particles, and the walk stops at the first partner. The rule is symmetric: i's
-    partner finds i."""
+    its particles, and the walk stops at the first partner. The rule is symmetric: its
+    partner finds it."""
     lo = cell_of(grid, xi - wp.vec3(reach))
     span = cell_of(grid, xi + wp.vec3(reach)) - lo + wp.vec3i(1, 1, 1)
     reach2 = reach * reach
@@ -637,19 +656,10 @@ def touches_another_piece(
         if cell_counts(grid, key, home, cells):
             cp = cells.piece[key]
             if cp[0] != fi or cp[1] != fi:
-                k = grid.start[key]
-                end = k + grid.count[key]
-                while k < end:
-                    d = xi - grid.positions[k]
-                    k += 1
-                    dist2 = wp.dot(d, d)
-                    if dist2 >= reach2:
-                        continue
-                    j = grid.particles[k - 1]
-                    if j == i or particle_fragment[j] == fi:
-                        continue
-                    if pieces_touch(dist2, ri, particle_radius[j], rest_i, rest_positions[j], piece_scale):
-                        return True
+                for k in range(grid.start[key], grid.start[key] + grid.count[key]):
+                    if touching_partner(grid, k, xi, fi, ri, rest_i, reach2, particle_radius, particle_fragment,
+                                        rest_positions, piece_scale) >= 0:
+                        return True  # (never the particle itself: it is of fragment fi)
     return False
 
 
@@ -682,19 +692,16 @@ def flag_touching_pairs(
         ri = particle_radius[i]
         bound = piece_scale * (ri + max_radius)
         bound2 = bound * bound
+        fi = particle_fragment[i]
+        rest_i = rest_positions[i]
         k = b_start
         if same != 0:
             k = s + 1
         while k < b_end:
-            d = xi - grid.positions[k]
+            j = touching_partner(grid, k, xi, fi, ri, rest_i, bound2, particle_radius, particle_fragment,
+                                 rest_positions, piece_scale)
             k += 1
-            dist2 = wp.dot(d, d)
-            if dist2 >= bound2:
-                continue
-            j = grid.particles[k - 1]
-            if particle_fragment[j] == particle_fragment[i]:
-                continue
-            if pieces_touch(dist2, ri, particle_radius[j], rest_positions[i], rest_positions[j], piece_scale):
+            if j >= 0:
                 particle_near[i] = 1
                 particle_reach[i] = ri + max_radius
                 particle_near[j] = 1
@@ -865,7 +872,7 @@ def flag_contact_particles(
         near = 1
     else:
         level = -1
-        if touches_another_piece(grid, x[i], i, particle_fragment[i], ri, rest_positions[i], piece_scale * base,
+        if touches_another_piece(grid, x[i], particle_fragment[i], ri, rest_positions[i], piece_scale * base,
                                  particle_radius, particle_fragment, rest_positions, piece_scale, cells):
             near = 1
     broad_near[i] = near

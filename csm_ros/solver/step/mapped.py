@@ -41,12 +41,10 @@ def host_memory_mapped(device) -> bool:
         return False
     if d.alias not in _mapped_devices:
         probe = wp.zeros(4, dtype=wp.float64, device="cpu", pinned=True)
-        mapped = False
         try:
             cuda = ctypes.CDLL("libcuda.so.1")
             out = ctypes.c_uint64(0)
-            with wp.ScopedDevice(d):
-                wp.synchronize_device(d)  # (the context is current on this thread)
+            with wp.ScopedDevice(d):  # (its context current on this thread)
                 status = cuda.cuPointerGetAttribute(ctypes.byref(out), ctypes.c_int(_DEVICE_POINTER),
                                                     ctypes.c_uint64(probe.ptr))
             mapped = status == 0 and out.value == probe.ptr
