@@ -154,3 +154,26 @@ def test_a_rolled_back_step_reports_no_fractures(monkeypatch, device, lag):
     assert last.recovery.step == before.step + 1
     assert (last.particle_count, last.cluster_count, last.fragment_count) == (
         sim.particle_count, sim.cluster_count, sim.solver.fragment_count)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_a_checkpoint_after_a_growth_keeps_the_confirmed_one(device, monkeypatch):
+    """The buffers grew since the confirmed checkpoint (its slot no longer fits the model):
+    taking the next, pending one leaves the confirmed slot as it was (a recovery may still need
+    it) rather than reallocating it to fit."""
+    from csm_ros.solver.step.checkpoint import Checkpoint
+
+    sim = dropped_box(device)
+    for _ in range(5):
+        sim.step()
+    sim.solver.resolve()
+    sim.checkpoints.take(sim, confirmed=True)
+    confirmed = sim.checkpoints.confirmed
+    positions, step = confirmed.state.particle_q.numpy().copy(), confirmed.step
+    monkeypatch.setattr(Checkpoint, "fits", lambda self, model: self is not confirmed)
+    for _ in range(3):
+        sim.step()
+    sim.checkpoints.take(sim, confirmed=False)
+    assert sim.checkpoints.confirmed is confirmed and confirmed.step == step
+    np.testing.assert_array_equal(confirmed.state.particle_q.numpy(), positions)
+    assert not np.array_equal(sim.positions(), positions)  # (the pending one is of a later state)

@@ -175,9 +175,16 @@ class Checkpoints:
             self._pending = None
             return
         index = 1 if self._confirmed == 0 else 0
-        slot, other = self._slot(index, sim), self._slot(1 - index, sim)
+        slot = self._slot(index, sim)
         slot.take(sim.state, sim.solver, sim.params)
-        other.prepare(sim.state, sim.solver)  # (its graph too, before a step needs it: a capture costs ~1.6 ms)
+        # the other slot's graph too, before a step needs it (a capture costs ~1.6 ms on a GPU
+        # host); made here when there is none, never reallocated here: it may hold the confirmed
+        # checkpoint, of smaller buffers since a growth
+        other = self._slots[1 - index]
+        if other is None:
+            other = self._slot(1 - index, sim)
+        if other.fits(sim.model):
+            other.prepare(sim.state, sim.solver)
         self.taken += 1
         if confirmed:
             self._confirmed, self._pending = index, None
