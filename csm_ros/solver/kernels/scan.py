@@ -18,10 +18,10 @@ words and tickets for the next scan, so nothing needs clearing between scans.
 CPU: one thread walks the array (`_scan_serial`, the cheapest there), except where the scan is
 recorded into a threaded step (`step.host_threads.split_parts` > 1) and may cover at least
 `SPLIT_SCAN_MIN` elements: then two passes split over the host threads, one row per chunk of
-`SCAN_CHUNK` elements (`_scan_chunk_sums`: each chunk's sum; `_scan_chunks`: each chunk adds
-the sums of the chunks before it, in order, and walks its own; the last writes the total).
-Integer sums: the same result whatever the thread count, as the serial walk's.
-`exclusive_scan` with ``method="one_pass"`` runs the CUDA kernel on the CPU too (one lane per block there, so every
+`SCAN_CHUNK` elements (`_scan_chunk_sums`: each chunk's sum; `_scan_chunks`: each chunk adds the
+sums of the chunks before it, in order, and walks its own; the last writes the total). Integer
+sums: the same result whatever the thread count, as the serial walk's. `exclusive_scan` with
+``method="one_pass"`` runs the CUDA kernel on the CPU too (one lane per block there, so every
 element is a chunk; `SCAN_BLOCK` lanes with `warp.config.enable_cpu_blocks`): the tests' check
 of its look-back logic.
 """

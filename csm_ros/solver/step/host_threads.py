@@ -54,22 +54,22 @@ costs no CPU and an oversubscribed host loses no time slices to spinning. One th
 runs at a time in the process (`_Pool.lock`: simulations stepped from several Python threads
 share the pool).
 
-**What runs alone.** Warp's CPU ``atomic_add/min/max`` are plain read-modify-writes, so a
-kernel that uses an atomic (itself or in a function it calls) or updates an array element in
-place (``a[i] += x``) runs on part 0 over all its rows, except the kernels of
-`FLAG_ATOMIC_KERNELS`, whose atomics only raise a counter read as "nonzero" (a lost increment
-cannot turn a nonzero count into zero; the counter's value can then differ between thread
-counts, never what the step does). A kernel that needs a real atomic uses those of
-`kernels/atomics.py` (``__atomic`` builtins; native functions are not scanned) and splits; it
-answers for a result that does not depend on the order (a count's total, a minimum) or that a
-later pass puts in order. A pass whose order matters (an appended list, a prefix sum) splits
-as a kernel of `CHUNK_KERNELS`: one row per fixed chunk of rows, walked in order, the chunks'
-partial results combined in chunk order by a later pass (`kernels/scan.py`, the CPU build of
-`kernels/particle_grid.py`), so the result is the one-thread result, whichever thread took
-which chunk. Kernels with other tile operations, kernels whose index is not a plain
-``wp.tid()`` assignment, launches of few rows (`MIN_ROWS_PER_PART`) and the eager
-(uncaptured) steps run on the calling thread. A small scene uses fewer threads (`PARTICLES_PER_THREAD` of its particles
-as loaded per thread), one below `SERIAL_BELOW_PARTICLES` (`threads_for`).
+**What runs alone.** Warp's CPU ``atomic_add/min/max`` are plain read-modify-writes, so a kernel
+that uses an atomic (itself or in a function it calls) or updates an array element in place
+(``a[i] += x``) runs on part 0 over all its rows, except the kernels of `FLAG_ATOMIC_KERNELS`,
+whose atomics only raise a counter read as "nonzero" (a lost increment cannot turn a nonzero
+count into zero; the counter's value can then differ between thread counts, never what the step
+does). A kernel that needs a real atomic uses those of `kernels/atomics.py` (``__atomic``
+builtins; native functions are not scanned) and splits; it answers for a result that does not
+depend on the order (a count's total, a minimum) or that a later pass puts in order. A pass
+whose order matters (an appended list, a prefix sum) splits as a kernel of `CHUNK_KERNELS`: one
+row per fixed chunk of rows, walked in order, the chunks' partial results combined in chunk
+order by a later pass (`kernels/scan.py`, the CPU build of `kernels/particle_grid.py`), so the
+result is the one-thread result, whichever thread took which chunk. Kernels with other tile
+operations, kernels whose index is not a plain ``wp.tid()`` assignment, launches of few rows
+(`MIN_ROWS_PER_PART`) and the eager (uncaptured) steps run on the calling thread. A small scene
+uses fewer threads (`PARTICLES_PER_THREAD` of its particles as loaded per thread), one below
+`SERIAL_BELOW_PARTICLES` (`threads_for`).
 
 CUDA launches are exactly ``wp.launch`` / ``wp.launch_tiled`` as before; ``cpu_threads`` is
 ignored there. So are CPU blocks wider than one lane (``warp.config.enable_cpu_blocks``): the
@@ -132,7 +132,8 @@ def default_threads() -> int:
 def split_parts() -> int:
     """The most parts a split launch recorded now may take: the threads of the threaded capture
     being recorded, 1 outside one. For a caller that chooses between a one-thread method and a
-    split one (`kernels/scan.Scanner`, `contact/particle_grid.ParticleGridBuilder`)."""
+    split one (`kernels/scan.Scanner`, `contact/particle_grid.ParticleGridBuilder`, the
+    fragment boxes of `contact/collisions`)."""
     rec = _recorder
     return 1 if rec is None else rec.parts
 

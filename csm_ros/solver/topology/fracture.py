@@ -12,11 +12,11 @@
 `kernels/topology_change.py` and `kernels/pieces.py` hold the kernels and their order. At the
 end of the step the event ring lies in pinned host memory on a GPU, where the kernels write it
 (`step.mapped`), and the counters (with the live counts) travel in the step's row of the
-solver's `mirror.StepMirror`; the solver hands each row to `adopt` once it has arrived (never waiting for it between
-steps), and `resolve` waits only when the host asks for the latest step's events or counts. A
-step whose changes would not fit the buffers changes nothing and records what it needed; the
-solver grows the buffers before they fill (`Solver._prepare`, outside the graph), up to the
-model's cap, past which fracture stops with a warning.
+solver's `mirror.StepMirror`; the solver hands each row to `adopt` once it has arrived (never
+waiting for it between steps), and `resolve` waits only when the host asks for the latest step's
+events or counts. A step whose changes would not fit the buffers changes nothing and records
+what it needed; the solver grows the buffers before they fill (`Solver._prepare`, outside the
+graph), up to the model's cap, past which fracture stops with a warning.
 
 Several fractures in one step (decision 9): candidates are taken in decreasing excess (ties by
 cluster id); a candidate sharing a particle with an already chosen one waits for the next step.
