@@ -4,7 +4,9 @@
 # `source .gpuw/C/unpack.sh` (scripts/gpu_stage.sh). Results go to ${RESULTS:-gpu_out}/; when
 # $OUT is set, they are also packed into $OUT/gpu_results.tgz after every stage, so a run cut
 # short still returns what it finished. Stages run most important first, each under a timeout.
-# Usage: scripts/gpu_suite.sh [tests|verify|speeds|gpusteps|closing|kernelcache|final|cores|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
+# Usage: scripts/gpu_suite.sh [tests|verify|measure|hostcores|speeds|gpusteps|closing|kernelcache|final|cores|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
+#   measure: a session's first call (colliders, GPU steps, a block sweep, CUDA cases).
+#   hostcores: 16 and 4 host threads and the node at 60 Hz.
 #   verify: after merges, the colliders' device activities, the CUDA cases of the latest changes and
 #   the kernel times. speeds: then the GPU step of every fracture scene and the bar, and the host's
 #   threads (1, 4, 16) on the heart and the plate, 4 on the growing scenes. gpusteps: the GPU
@@ -196,6 +198,35 @@ if [[ "$what" == closing ]]; then
   bench threads_16_cpu 120 threads --scenes broken_heart,projectile_plate_brittle --threads 1,16 --steps 100 --warmup 20
   stage "host threads: 1 and 4 on the growing scenes (real time: max step <= 16.7 ms)"
   bench threads_4_growth_cpu 100 threads --scenes fracturing_ball,twisting_bar_fracture --threads 1,4 --steps 300 --warmup 20
+fi
+if [[ "$what" == measure ]]; then
+  # a session's first call: 16 colliders (issue 22), the GPU steps, the cluster kernels at 256
+  # and 512 threads a block (128 is the steps' own), the CUDA cases of the latest changes
+  stage "16 colliders (issue 22)"
+  bench colliders_cuda 90 colliders --device cuda:0 --count 16 --steps 200
+  stage "steps, synchronised and free-running"
+  gpu_steps bench 60 400
+  stage "cluster block sweep (256, 512)"
+  for b in 256 512; do
+    for scene in bar broken_heart fracturing_ball; do
+      bench "speed_${scene}_cuda_block$b" 60 speed --scene "$scene" --device cuda:0 --steps 400 --warmup 20 --cluster-block "$b"
+    done
+  done
+  stage "CUDA tests of the latest changes"
+  xd=""; $py -c "import xdist" 2>/dev/null && xd="-n 4"
+  timeout ${TESTS_LIMIT:-120} $py -m pytest -q -p no:cacheprovider $xd -k cuda -rfE test/test_recovery.py \
+    test/test_host_mapped.py test/test_step_mirror.py test/test_colliders.py 2>&1 | grep -v '^Module' | tail -12 \
+    | tee "$res/pytest_measure_cuda.txt"
+  save
+fi
+if [[ "$what" == hostcores ]]; then
+  # the host's CPU threads (issue 21) with room for a cold CPU kernel compile, then the node
+  stage "host threads: 1 and 16 on the heart and the plate"
+  bench threads_16_cpu 330 threads --scenes broken_heart,projectile_plate_brittle --threads 1,16 --steps 100 --warmup 20
+  stage "host threads: 1 and 4 on the growing scenes (real time: max step <= 16.7 ms)"
+  bench threads_4_growth_cpu 150 threads --scenes fracturing_ball,twisting_bar_fracture --threads 1,4 --steps 300 --warmup 20
+  stage "node, broken heart at real time for 60 s"
+  bench node_broken_heart_cuda_60s 110 node --scene broken_heart --device cuda:0 --seconds 60
 fi
 if [[ "$what" == speeds ]]; then
   stage "host threads: 1, 4 and 16 on the heart and the plate; 4 on the growing scenes"
