@@ -1,7 +1,7 @@
 """Per-kernel device time of eager steps on a CUDA device (Warp's CUDA activity timing), for
 finding where a GPU step spends its time; a replayed graph runs the same kernels.
 
-    python scripts/gpu_kernel_times.py [--device cuda:0] [--steps 10] [SCENE[:WARMUP] ...]
+    python scripts/gpu_kernel_times.py [--device cuda:0] [--steps 10] [--cluster-block N] [SCENE[:WARMUP] ...]
 
 Default scenes: broken_heart:60 twisting_bar_fracture:200 fracturing_ball:60 bar:20 (the
 warm-up steps bring each into its typical state: torn, fracturing, shattered, stretched).
@@ -49,7 +49,13 @@ def main() -> None:
     ap.add_argument("scenes", nargs="*", default=DEFAULT, help="SCENE[:WARMUP_STEPS]")
     ap.add_argument("--device", default="cuda:0")
     ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--cluster-block", type=int, default=None,
+                    help="threads per cluster of the cluster kernels (default: reductions.CLUSTER_BLOCK)")
     args = ap.parse_args()
+    if args.cluster_block:
+        from csm_ros.solver.kernels import reductions
+
+        reductions.CLUSTER_BLOCK = args.cluster_block  # (read at every cluster-kernel launch)
     if not wp.get_device(args.device).is_cuda:
         raise SystemExit(f"{args.device}: CUDA activity timing needs a CUDA device")
     for item in args.scenes:

@@ -218,6 +218,12 @@ if [[ "$what" == measure ]]; then
     test/test_host_mapped.py test/test_step_mirror.py test/test_colliders.py 2>&1 | grep -v '^Module' | tail -12 \
     | tee "$res/pytest_measure_cuda.txt"
   save
+  stage "kernel times at 128 and 512 threads a block (bar, heart)"
+  for b in 128 512; do
+    timeout 60 $py scripts/gpu_kernel_times.py --device cuda:0 --cluster-block $b bar:20 broken_heart:60 2>&1 \
+      | grep -v '^Module' | tee "$res/kernel_times_block$b.txt"
+  done
+  save
 fi
 if [[ "$what" == hostcores ]]; then
   # the host's CPU threads (issue 21) with room for a cold CPU kernel compile, then the node
