@@ -200,16 +200,16 @@ if [[ "$what" == closing ]]; then
   bench threads_4_growth_cpu 100 threads --scenes fracturing_ball,twisting_bar_fracture --threads 1,4 --steps 300 --warmup 20
 fi
 if [[ "$what" == measure ]]; then
-  # a session's first call: 16 colliders (issue 22), the GPU steps, the cluster kernels at 256
-  # and 512 threads a block (128 is the steps' own), the CUDA cases of the latest changes
+  # a session's first call: 16 colliders (issue 22), then the GPU steps at 128, 512 and 256
+  # threads a cluster block (alternating scenes, so a call cut short still compares), the CUDA
+  # cases of the latest changes, the kernel times at 128 and 512
   stage "16 colliders (issue 22)"
   bench colliders_cuda 90 colliders --device cuda:0 --count 16 --steps 200
-  stage "steps, synchronised and free-running"
-  gpu_steps bench 60 400
-  stage "cluster block sweep (256, 512)"
-  for b in 256 512; do
-    for scene in bar broken_heart fracturing_ball; do
-      bench "speed_${scene}_cuda_block$b" 60 speed --scene "$scene" --device cuda:0 --steps 400 --warmup 20 --cluster-block "$b"
+  stage "steps, synchronised and free-running, at 128 / 512 / 256 threads a cluster block"
+  for scene in bar broken_heart fracturing_ball twisting_bar_fracture; do
+    for b in 128 512 256; do
+      bench "step_${scene}_cuda_block$b" 60 speed --scene "$scene" --device cuda:0 --steps 400 --warmup 20 \
+        --free-running --cluster-block "$b"
     done
   done
   stage "CUDA tests of the latest changes"
