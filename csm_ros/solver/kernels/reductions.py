@@ -16,10 +16,8 @@ from typing import Any
 
 import warp as wp
 
-#: Threads per cluster on CUDA (clusters hold about 100-1200 memberships; the bundled scenes'
-#: 340-1070 at load). 256 against 128, one H200 call (benchmarks/RESULTS.md, seventh session):
-#: the elastic bar's step 0.218 -> 0.199 ms mean, 0.171 -> 0.159 free-running.
-CLUSTER_BLOCK = 256
+#: Threads per cluster on CUDA (clusters hold about 100-700 memberships).
+CLUSTER_BLOCK = 128
 
 
 @wp.func
