@@ -4,8 +4,9 @@
 # `source .gpuw/C/unpack.sh` (scripts/gpu_stage.sh). Results go to ${RESULTS:-gpu_out}/; when
 # $OUT is set, they are also packed into $OUT/gpu_results.tgz after every stage, so a run cut
 # short still returns what it finished. Stages run most important first, each under a timeout.
-# Usage: scripts/gpu_suite.sh [tests|verify|measure|hostcores|speeds|gpusteps|closing|kernelcache|final|cores|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
+# Usage: scripts/gpu_suite.sh [tests|verify|measure|blocks|hostcores|speeds|gpusteps|closing|kernelcache|final|cores|robots|bench|ros|fracture|precision|node|step|launches|issue21|sweep|all]
 #   measure: a session's first call (colliders, GPU steps, a block sweep, CUDA cases).
+#   blocks: the GPU steps at BLOCK (256) threads a cluster block against 128.
 #   hostcores: 16 and 4 host threads and the node at 60 Hz.
 #   verify: after merges, the colliders' device activities, the CUDA cases of the latest changes and
 #   the kernel times. speeds: then the GPU step of every fracture scene and the bar, and the host's
@@ -224,6 +225,22 @@ if [[ "$what" == measure ]]; then
       | grep -v '^Module' | tee "$res/kernel_times_block$b.txt"
   done
   save
+fi
+if [[ "$what" == blocks ]]; then
+  # the cluster kernels at ${BLOCK:-256} threads a block against 128 (reductions.CLUSTER_BLOCK),
+  # scene by scene in the order BLOCK, 128, BLOCK (the first run of a scene also compiles and a
+  # call's first runs read slower: the seventh session's pairs, each in one order, disagreed);
+  # the kernel cache saved after the first scene
+  blk="${BLOCK:-256}"
+  for scene in broken_heart fracturing_ball twisting_bar_fracture bar; do
+    stage "$scene at $blk, 128 and $blk threads a cluster block"
+    for b in "$blk" 128 "$blk"; do
+      tag="block$b"; [ -f "$res/step_${scene}_cuda_$tag.json" ] && tag="${tag}_again"
+      bench "step_${scene}_cuda_$tag" 200 speed --scene "$scene" --device cuda:0 --steps 400 --warmup 20 \
+        --free-running --cluster-block "$b"
+    done
+    [ "$scene" = broken_heart ] && [ -n "${OUT:-}" ] && tar cf - -C "$HOME/.cache/warp" . | xz -T0 -6 > "$OUT/wcache.tar.xz"
+  done
 fi
 if [[ "$what" == hostcores ]]; then
   # the host's CPU threads (issue 21) with room for a cold CPU kernel compile, then the node

@@ -16,7 +16,9 @@ from typing import Any
 
 import warp as wp
 
-#: Threads per cluster on CUDA (clusters hold about 100-700 memberships).
+#: Threads per cluster on CUDA (clusters hold about 100-1200 memberships; the bundled scenes
+#: 340-1070 at load). 256 did not beat it by more than the noise of one H200 call (bar -9 %,
+#: twisting_bar_fracture -3 %, broken_heart -2 %, fracturing_ball +6 % by the mean; benchmarks/RESULTS.md).
 CLUSTER_BLOCK = 128
 
 
