@@ -207,9 +207,10 @@ if [[ "$what" == measure ]]; then
   stage "16 colliders (issue 22)"
   bench colliders_cuda 90 colliders --device cuda:0 --count 16 --steps 200
   stage "steps, synchronised and free-running, at 128 / 512 / 256 threads a cluster block"
+  # (a scene's first run compiles its CUDA modules: up to ~170 s for the heart without a cache)
   for scene in bar broken_heart fracturing_ball twisting_bar_fracture; do
     for b in 128 512 256; do
-      bench "step_${scene}_cuda_block$b" 60 speed --scene "$scene" --device cuda:0 --steps 400 --warmup 20 \
+      bench "step_${scene}_cuda_block$b" 200 speed --scene "$scene" --device cuda:0 --steps 400 --warmup 20 \
         --free-running --cluster-block "$b"
     done
   done
