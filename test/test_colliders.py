@@ -338,13 +338,16 @@ def test_collider_specs_validate():
         sim.control.add_spec({"type": "collider", "shape": "sphere"})
 
 
-def test_collider_benchmark_runs_and_the_colliders_touch():
+@pytest.mark.parametrize("device", DEVICES)
+def test_collider_benchmark_runs_and_the_colliders_touch(device):
     from csm_ros.bench.colliders import run_colliders
 
-    r = run_colliders("bar", "cpu", count=4, steps=4, warmup=3, block=2)
+    r = run_colliders("bar", device, count=4, steps=4, warmup=3, block=2)
     assert r["colliders"] == 4 and r["colliders_touching"] == 4 and r["touching_particles"] > 4
     assert r["launch"] == "graph"  # pose updates keep the captured step
     assert r["own_ms"] > 0.0 and r["with_colliders"]["count"] >= 4
+    # the colliders' launches replayed alone cost something, and less than the step that holds them
+    assert 0.0 < r["graph_colliders_ms"] < r["graph_step_ms"]
 
 
 def test_mesh_collider_specs(tmp_path):

@@ -14,11 +14,18 @@ which run the kernels a replayed graph runs; on the CPU their stage in a profile
 the simulation thread's host work per step (`ColliderStage.prepare`: the sample rows and their
 upload). Taking the pose samples (`Collider.accept_pose`, on the node's executor thread, not
 the simulation thread) is timed apart.
+
+That share reads lower on a slow host (its step with colliders is longer) and the eager
+activity timing adds a floor of several microseconds to every kernel, so the colliders' device
+work is also measured where it runs, in replayed graphs (`graph_share`): a graph of the collider
+stage's launches of one step alone against the step's own graph, each replayed back to back
+(the host only enqueues them, so the device never waits for it).
 """
 
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import warp as wp
@@ -93,7 +100,15 @@ def run_colliders(scene_name: str, device: str, *, count: int, steps: int, warmu
         kernel_ms, device_step_ms, activities = profiled["stage_median_ms"].get("colliders", 0.0), None, {}
         kernel_source = "the colliders stage, profiled"
     own_ms = kernel_ms + prepare_ms
+    for _ in range(8):  # (until the step replays its graph again: `device_share` dropped it on CUDA)
+        launch = step_with_poses().launch
+        if launch == "graph":
+            break
+    with_colliders.solver.resolve()
+    graph_colliders_ms, graph_step_ms = graph_share(with_colliders, 100)  # (last: it leaves the simulation behind)
     return {
+        "graph_colliders_ms": graph_colliders_ms, "graph_step_ms": graph_step_ms,
+        "graph_percent": 100.0 * graph_colliders_ms / graph_step_ms if graph_step_ms > 0.0 else 0.0,
         "colliders_stage_ms": kernel_ms, "kernel_source": kernel_source, "device_step_ms": device_step_ms,
         "prepare_ms": prepare_ms, "intake_ms": intake_ms, "own_ms": own_ms, "activities": activities,
         "own_percent_of_step": 100.0 * own_ms / ms, "profiled": profiled, "profiled_plain": profiled_plain,
@@ -103,7 +118,7 @@ def run_colliders(scene_name: str, device: str, *, count: int, steps: int, warmu
         "colliders_touching": int(sum(w.touching > 0 for w in wrenches.values())),
         "plain": stats["plain"], "with_colliders": stats["colliders"],
         "overhead_ms": ms - base_ms, "overhead_percent": 100.0 * (ms - base_ms) / base_ms,
-        "launch": with_colliders.solver.step(with_colliders.state).launch,
+        "launch": launch,
         "notes": sorted(notes),
     }
 
@@ -145,6 +160,57 @@ def device_share(sim, step, steps: int) -> tuple[float, float, dict]:
     return own / steps, sum(r.elapsed for r in results) / steps, top
 
 
+def graph_share(sim, replays: int) -> tuple[float, float]:
+    """(time [ms] of one replay of a graph of the collider stage's launches of a step alone, of
+    one replay of the step's captured graph) of `sim` (a simulation with colliders whose step is
+    captured), each graph replayed `replays` times back to back: on CUDA between two timing
+    events on the device's stream (device time: the host only enqueues the replays), on the
+    CPU by the wall clock (a CPU replay runs on the calling thread). The replays move the state
+    on without the host's bookkeeping (the step mirror's device counter runs ahead of it, the
+    colliders read the sample slots of earlier steps): call it last."""
+    from csm_ros.solver.step import host_threads  # noqa: PLC0415
+    from csm_ros.solver.step.solver import GRIP_TOUGHNESS_SCALE  # noqa: PLC0415
+
+    solver, state, stage = sim.solver, sim.state, sim.solver.collider_stage
+    step_graph = solver.graph
+    if step_graph is None or stage is None or not stage.count:
+        return 0.0, 0.0
+    dev = wp.get_device(sim.device)
+    substeps = int(sim.params.solver_substeps)
+    counter = solver.mirror.step_counter
+
+    def colliders_alone() -> None:  # (what `Solver._run_device_step` launches for the colliders)
+        stage.begin_step(counter)
+        for sub in range(substeps):
+            stage.run(solver, state, sub, substeps)
+        if solver.pipeline.fracture:
+            stage.end_step(solver, state, GRIP_TOUGHNESS_SCALE)
+        stage.record(counter)
+
+    wp.synchronize_device(dev)
+    alone = host_threads.capture(dev, 1, colliders_alone)
+
+    def per_replay(graph) -> float:
+        host_threads.capture_launch(graph)  # (a first launch instantiates a CUDA graph)
+        wp.synchronize_device(dev)
+        if dev.is_cuda:
+            start, end = wp.Event(dev, enable_timing=True), wp.Event(dev, enable_timing=True)
+            dev.stream.record_event(start)
+            for _ in range(int(replays)):
+                host_threads.capture_launch(graph)
+            dev.stream.record_event(end)
+            return wp.get_event_elapsed_time(start, end) / int(replays)
+        t0 = time.perf_counter()
+        for _ in range(int(replays)):
+            host_threads.capture_launch(graph)
+        wp.synchronize_device(dev)
+        return 1e3 * (time.perf_counter() - t0) / int(replays)
+
+    alone_ms = per_replay(alone)
+    step_ms = per_replay(step_graph)
+    return alone_ms, step_ms
+
+
 def add_arguments(p) -> None:
     p.add_argument("--scene", default="bar")
     p.add_argument("--device", default="auto")
@@ -171,6 +237,9 @@ def main(args) -> int:
           f"({r['kernel_source']} {r['colliders_stage_ms']:.3f} ms"
           + (f" of {r['device_step_ms']:.3f} ms device time per step" if r["device_step_ms"] else "")
           + f"; the sample upload {r['prepare_ms']:.3f} ms on the simulation thread)")
+    print(f"  in replayed graphs: the colliders' launches alone {r['graph_colliders_ms']:.4f} ms, the step "
+          f"{r['graph_step_ms']:.4f} ms: {r['graph_percent']:.1f} % ({'device time' if 'cuda' in str(r['device']) else 'wall time'}"
+          f" of back-to-back replays)")
     stages, stages_plain = r["profiled"]["stage_median_ms"], r["profiled_plain"]["stage_median_ms"]
     print("  profiled stages, median ms (0 colliders -> N): " + ", ".join(
         f"{name} {stages_plain.get(name, 0.0):.3f} -> {ms:.3f}" for name, ms in stages.items()))

@@ -175,6 +175,12 @@ class Solver:
         if not on:
             self._invalidate_graph()
 
+    @property
+    def graph(self):
+        """The captured step graph the next step replays (`host_threads.capture_launch`
+        launches it), None while steps run eagerly."""
+        return self._graph
+
     # -- notifications ------------------------------------------------------------------------
     def _invalidate_graph(self) -> None:
         """The captured step no longer matches (parameters, interaction set, stages): drop it.
