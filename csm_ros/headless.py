@@ -2,6 +2,7 @@
 
     csm_sim [--scene broken_heart] [--device auto] [--steps N] [--duration S] [--realtime-factor F]
             [--set material.stiffness=0.5 ...]
+    csm_sim --build-kernels [--device cpu]   # compile every solver kernel into Warp's cache, then exit
 """
 
 from __future__ import annotations
@@ -19,6 +20,23 @@ def status_line(sim, steps_per_s: float, fractures: int, fragments: int) -> str:
             f"clusters={sim.cluster_count}  fragments={fragments}  fractures={fractures}  device={sim.device}")
 
 
+def build_kernels_command(device: str) -> int:
+    """``--build-kernels``: every solver kernel module compiled (or found in the cache) for `device`."""
+    import warp as wp
+
+    from csm_ros.solver.step.kernel_build import build_kernels
+
+    try:
+        dev = wp.get_device(device)
+    except (RuntimeError, ValueError) as exc:
+        print(f"csm_sim: no device '{device}': {exc}", file=sys.stderr)
+        return 2
+    start = time.perf_counter()
+    count = build_kernels(dev)
+    print(f"csm_sim: {count} kernel modules ready on {dev} in {time.perf_counter() - start:.1f} s", flush=True)
+    return 0
+
+
 def main(argv=None) -> int:
     from csm_ros.scenes import SceneError, load_scene
     from csm_ros.solver import ParamError, Simulation, scene_params
@@ -30,7 +48,11 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=0.0, help="stop after this many wall-clock seconds")
     ap.add_argument("--realtime-factor", type=float, default=None, help="0 runs as fast as possible")
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="parameter override (YAML value)")
+    ap.add_argument("--build-kernels", action="store_true",
+                    help="compile every solver kernel module for --device (default cpu) into Warp's kernel cache and exit")
     args = ap.parse_args(argv)
+    if args.build_kernels:
+        return build_kernels_command(args.device or "cpu")
 
     overrides = {}
     for item in args.set:

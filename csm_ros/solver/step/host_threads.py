@@ -588,6 +588,17 @@ def _rows_namespace(module) -> dict:
     return namespace
 
 
+def row_build(module) -> bool:
+    """Build the row-range variants of kernel module `module` now (`kernel_build`); False
+    where its source cannot be read or transformed (its kernels then launch as written)."""
+    with _rows_lock:
+        try:
+            _rows_namespace(module)
+        except (OSError, TypeError, SyntaxError):
+            return False
+    return True
+
+
 def row_kernel(kernel) -> RowKernel | None:
     """The row-range variant of `kernel` (None: it has none and launches as written). The
     variants of all kernels of the kernel's module are built together, into one Warp module
