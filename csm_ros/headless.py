@@ -2,7 +2,7 @@
 
     csm_sim [--scene broken_heart] [--device auto] [--steps N] [--duration S] [--realtime-factor F]
             [--set material.stiffness=0.5 ...]
-    csm_sim --build-kernels [--device cpu]   # compile every solver kernel into Warp's cache, then exit
+    csm_sim --build-kernels   # compile every solver CPU kernel into Warp's kernel cache, then exit
 """
 
 from __future__ import annotations
@@ -20,20 +20,13 @@ def status_line(sim, steps_per_s: float, fractures: int, fragments: int) -> str:
             f"clusters={sim.cluster_count}  fragments={fragments}  fractures={fractures}  device={sim.device}")
 
 
-def build_kernels_command(device: str) -> int:
-    """``--build-kernels``: every solver kernel module compiled (or found in the cache) for `device`."""
-    import warp as wp
-
+def build_kernels_command() -> int:
+    """``--build-kernels``: every solver CPU kernel module compiled (or found in the cache)."""
     from csm_ros.solver.step.kernel_build import build_kernels
 
-    try:
-        dev = wp.get_device(device)
-    except (RuntimeError, ValueError) as exc:
-        print(f"csm_sim: no device '{device}': {exc}", file=sys.stderr)
-        return 2
     start = time.perf_counter()
-    count = build_kernels(dev)
-    print(f"csm_sim: {count} kernel modules ready on {dev} in {time.perf_counter() - start:.1f} s", flush=True)
+    count = build_kernels()
+    print(f"csm_sim: {count} CPU kernel modules ready in {time.perf_counter() - start:.1f} s", flush=True)
     return 0
 
 
@@ -49,10 +42,10 @@ def main(argv=None) -> int:
     ap.add_argument("--realtime-factor", type=float, default=None, help="0 runs as fast as possible")
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="parameter override (YAML value)")
     ap.add_argument("--build-kernels", action="store_true",
-                    help="compile every solver kernel module for --device (default cpu) into Warp's kernel cache and exit")
+                    help="compile every solver CPU kernel module into Warp's kernel cache and exit")
     args = ap.parse_args(argv)
     if args.build_kernels:
-        return build_kernels_command(args.device or "cpu")
+        return build_kernels_command()
 
     overrides = {}
     for item in args.set:

@@ -20,7 +20,7 @@ def cpu_builds() -> dict:
 
 
 def test_every_kernel_module_is_built_in_every_precision_with_its_row_ranges():
-    assert build_kernels("cpu") > 0
+    assert build_kernels() > 0
     built = {name for name, keys in cpu_builds().items() if keys}
     for precision in PRECISIONS:
         for module in kernel_modules(precision):
@@ -36,7 +36,7 @@ from csm_ros.solver import Simulation, scene_params
 from csm_ros.solver.step.kernel_build import build_kernels
 sys.path.insert(0, sys.argv[1])
 from test_kernel_build import cpu_builds
-build_kernels("cpu")
+build_kernels()
 before = cpu_builds()
 for scene_name, overrides, steps in [("gripper", {}, 20), ("twisting_bar_fracture", {}, 5),
                                      ("bar", {"solver.precision": "float64"}, 5),
@@ -59,10 +59,8 @@ def test_a_run_after_the_build_compiles_nothing():
     assert json.loads(out.stdout.strip().splitlines()[-1]) == {}
 
 
-def test_csm_sim_builds_the_kernels_and_refuses_an_unknown_device(capsys):
+def test_csm_sim_builds_the_kernels(capsys):
     from csm_ros.headless import main
 
     assert main(["--build-kernels"]) == 0
-    assert "kernel modules ready on cpu" in capsys.readouterr().out
-    assert main(["--build-kernels", "--device", "cuda:97"]) == 2
-    assert "no device 'cuda:97'" in capsys.readouterr().err
+    assert "CPU kernel modules ready" in capsys.readouterr().out

@@ -15,4 +15,4 @@ import pytest
 def solver_kernels_built():
     from csm_ros.solver.step.kernel_build import build_kernels
 
-    build_kernels("cpu")
+    build_kernels()

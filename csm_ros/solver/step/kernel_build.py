@@ -1,4 +1,4 @@
-"""Every kernel the solver may launch, compiled ahead of its first launch (``csm_sim --build-kernels``).
+"""Every CPU kernel the solver may launch, compiled ahead of its first launch (``csm_sim --build-kernels``).
 
 Warp compiles a kernel module the first time one of its kernels launches and keeps the result
 in its kernel cache (``WARP_CACHE_PATH``, else a folder under the user's cache); later processes
@@ -33,33 +33,32 @@ def kernel_modules(precision: str) -> list:
     return [p.kernels(info.name) for info in pkgutil.iter_modules(kernels.__path__) if not info.ispkg]
 
 
-def build_kernels(device="cpu", precisions=PRECISIONS, row_ranges: bool | None = None) -> int:
-    """Compile (or load from the kernel cache) every solver kernel module for `device`.
+def build_kernels(precisions=PRECISIONS) -> int:
+    """Compile (or load from the kernel cache) every solver kernel module for the CPU.
+
+    The CPU only: there one build of a module serves every launch. On CUDA Warp builds a
+    module once per thread-block size its kernels launch with (the cluster, scan and contact
+    kernels each have their own), which this does not enumerate: CUDA modules build on first
+    launch.
 
     Args:
-        device: a Warp device or its name (``"cpu"``, ``"cuda:0"``).
         precisions: the `solver.precision` values to build (default: all).
-        row_ranges: also build the CPU's row-range modules (`host_threads`); default: on the CPU.
 
     Returns:
         The number of Warp modules loaded.
     """
     from csm_ros.solver.step import host_threads
 
-    dev = wp.get_device(device)
-    if row_ranges is None:
-        row_ranges = dev.is_cpu
     names = []
     for precision in precisions:
         for module in kernel_modules(precision):
             names.append(module.__name__)
-            if row_ranges:
-                host_threads.row_build(module)
-                names.append(f"{module.__name__}__rows")
+            host_threads.row_build(module)
+            names.append(f"{module.__name__}__rows")
     for name in OTHER_MODULES:
         importlib.import_module(name)
         names.append(name)
     modules = [wp.get_module(n) for n in names]
     modules = [m for m in modules if m.kernels or m.functions]
-    wp.force_load(device=dev, modules=modules, max_workers=host_threads.default_threads())
+    wp.force_load(device="cpu", modules=modules, max_workers=host_threads.default_threads())
     return len(modules)
