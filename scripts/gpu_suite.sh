@@ -315,7 +315,9 @@ if [[ "$what" == bench || "$what" == all ]]; then
 fi
 if [[ "$what" == ros || "$what" == all ]]; then
   stage "ROS on CUDA"
-  timeout 120 $py -m pytest -q -p no:cacheprovider -k cuda -rfs test/ros/test_ros_node.py 2>&1 | tail -15 \
+  # (the node tests first build every CPU kernel module, test/ros/conftest.py: seconds with the
+  # carried cache; without it 5.4 min of compilation on one core of the 2-core EPYC, spread over every core)
+  timeout 180 $py -m pytest -q -p no:cacheprovider -k cuda -rfs test/ros/test_ros_node.py 2>&1 | tail -15 \
     | tee "$res/pytest_ros_cuda.txt"
   save
   bench node_broken_heart_cuda 60 node --scene broken_heart --device cuda:0 --seconds 8
