@@ -34,7 +34,6 @@ def split_small(monkeypatch):
     """Split every pass even in small test scenes (the production thresholds keep small
     launches on one thread)."""
     monkeypatch.setattr(host_threads, "PARTICLES_PER_THREAD", 1)
-    monkeypatch.setattr(host_threads, "SERIAL_BELOW_PARTICLES", 0)
     monkeypatch.setattr(host_threads, "MIN_ROWS_PER_PART", 64)
 
 
@@ -173,9 +172,9 @@ def test_default_threads_follow_the_affinity_mask():
     assert host_threads.default_threads() == expected
     assert host_threads.threads_for(0, 10**9) == expected
     assert host_threads.threads_for(5, 10**9) == 5
-    big = max(host_threads.SERIAL_BELOW_PARTICLES, 4 * host_threads.PARTICLES_PER_THREAD)
-    assert host_threads.threads_for(1024, big) == big // host_threads.PARTICLES_PER_THREAD  # fewer for a small scene
-    assert host_threads.threads_for(8, host_threads.SERIAL_BELOW_PARTICLES - 1) == 1  # one for a very small one
+    big = 4 * host_threads.PARTICLES_PER_THREAD
+    assert host_threads.threads_for(1024, big) == 4  # fewer for a small scene
+    assert host_threads.threads_for(8, 2 * host_threads.PARTICLES_PER_THREAD - 1) == 1  # one for a very small one
     assert host_threads.threads_for(8, 10) == 1
 
 

@@ -84,8 +84,8 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "double-precision reference code, docs/PROFILES.md); switching migrates the state",
               choices=PRECISIONS),
     ParamSpec("solver.cpu_threads", "int", 0, "1",
-              "host threads of a CPU step (0: every core this process may run on; 1: one thread); results "
-              "do not depend on it; ignored on CUDA", 0, 1024),
+              "host threads of a CPU step (0: the cores of this process's mask that other processes leave "
+              "free, followed while running; 1: one thread); results do not depend on it; ignored on CUDA", 0, 1024),
     ParamSpec("solver.checkpoint_interval", "float", 1.0, "s",
               "simulated time between the checkpoints (device copies of the state) that a recovery from a "
               "non-finite or runaway state goes back to; 0: as often as the device lets the host confirm them",

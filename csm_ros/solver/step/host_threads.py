@@ -68,8 +68,9 @@ order by a later pass (`kernels/scan.py`, the CPU build of `kernels/particle_gri
 result is the one-thread result, whichever thread took which chunk. Kernels with other tile
 operations, kernels whose index is not a plain ``wp.tid()`` assignment, launches of few rows
 (`MIN_ROWS_PER_PART`) and the eager (uncaptured) steps run on the calling thread. A small scene
-uses fewer threads (`PARTICLES_PER_THREAD` of its particles as loaded per thread), one below
-`SERIAL_BELOW_PARTICLES` (`threads_for`).
+uses fewer threads (`PARTICLES_PER_THREAD` of its particles as loaded per thread:
+`threads_for`), and the automatic count (``cpu_threads`` = 0) only the cores other processes
+leave free (`host_load`).
 
 CUDA launches are exactly ``wp.launch`` / ``wp.launch_tiled`` as before; ``cpu_threads`` is
 ignored there. So are CPU blocks wider than one lane (``warp.config.enable_cpu_blocks``): the
@@ -113,12 +114,8 @@ ROW_KERNELS = True
 #: row); a kernel of one block per row (a cluster pass: microseconds per row) splits at 2.
 MIN_ROWS_PER_PART = 512
 #: A scene with fewer particles (as loaded: `model.initial_counts`) than this per thread uses
-#: fewer threads.
+#: fewer threads (one below twice this).
 PARTICLES_PER_THREAD = 1000
-#: A scene with fewer particles (as loaded) than this runs on one thread: its step (about
-#: 0.5-2.5 ms for the 5 000-particle bars) gains little, and on a shared machine a descheduled
-#: thread stalls every barrier of it.
-SERIAL_BELOW_PARTICLES = 6750
 
 
 def default_threads() -> int:
@@ -142,8 +139,6 @@ def threads_for(cpu_threads: int, particles: int) -> int:
     """Threads a step of `particles` particles uses when ``solver.cpu_threads`` is
     `cpu_threads` (0: `default_threads`)."""
     t = int(cpu_threads) if int(cpu_threads) > 0 else default_threads()
-    if int(particles) < SERIAL_BELOW_PARTICLES:
-        return 1
     return max(1, min(t, int(particles) // PARTICLES_PER_THREAD))
 
 

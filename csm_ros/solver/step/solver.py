@@ -38,7 +38,7 @@ from csm_ros.solver.contact.reference_collisions import ReferenceCollisionStage
 from csm_ros.solver.data.device_params import DeviceParams, structure_changed
 from csm_ros.solver.kernels import topology_change as ftk
 from csm_ros.solver.kernels.profile import REFERENCE_2016, profile_code
-from csm_ros.solver.step import host_threads
+from csm_ros.solver.step import host_load, host_threads
 from csm_ros.solver.step.mirror import StepMirror
 from csm_ros.solver.step.pipeline import Pipeline, build_pipeline
 from csm_ros.solver.step.substep import Substep, substep_stages
@@ -398,12 +398,16 @@ class Solver:
                           launch=launch, counts=(t.particle_count, t.cluster_count, self.fragment_count))
 
     def cpu_threads_for(self) -> int:
-        """Host threads a captured CPU step runs on (``solver.cpu_threads``, fewer for a small
-        scene: `host_threads.threads_for` of the scene's particles as loaded, which neither a
-        fracture nor a buffer growth changes); 1 on CUDA."""
+        """Host threads a captured CPU step runs on (``solver.cpu_threads``; 0: the cores other
+        processes leave free, `host_load`; fewer for a small scene: `host_threads.threads_for`
+        of the scene's particles as loaded, which neither a fracture nor a buffer growth
+        changes); 1 on CUDA."""
         if not wp.get_device(self.model.device).is_cpu:
             return 1
-        return host_threads.threads_for(int(self.params.solver_cpu_threads), self.model.initial_counts[0])
+        asked = int(self.params.solver_cpu_threads)
+        if asked <= 0:
+            asked = min(host_threads.default_threads(), host_load.shared().free_cores())
+        return host_threads.threads_for(asked, self.model.initial_counts[0])
 
     def _fracturing(self) -> bool:
         return self.pipeline.fracture and self.fracture is not None
