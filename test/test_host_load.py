@@ -19,6 +19,12 @@ def test_free_cores_take_away_what_other_processes_used():
     assert f(2, busy_s=1.0, own_s=1.0, wall_s=1.0) == 2  # only this process
     assert f(2, busy_s=0.8, own_s=0.4, wall_s=1.0) == 2  # 0.4 of a core taken: rounds to 2
     assert f(2, busy_s=1.2, own_s=0.6, wall_s=1.0) == 1  # 0.6 taken
+    # the count in use is kept within the dead band around it
+    assert f(2, busy_s=1.2, own_s=0.6, wall_s=1.0, current=2) == 2  # 0.6 taken: 1.4 free, near 2
+    assert f(2, busy_s=1.8, own_s=1.0, wall_s=1.0, current=2) == 1  # 0.8 taken
+    assert f(2, busy_s=1.7, own_s=1.0, wall_s=1.0, current=1) == 1  # 0.7 taken: 1.3 free, near 1
+    assert f(2, busy_s=1.2, own_s=1.0, wall_s=1.0, current=1) == 2  # 0.2 taken
+    assert f(16, busy_s=2.0, own_s=1.0, wall_s=1.0, current=16) == 15  # a whole core taken
     assert f(16, busy_s=8.0, own_s=2.0, wall_s=0.5) == 4  # 12 cores taken over half a second
     assert f(2, busy_s=9.0, own_s=0.0, wall_s=1.0) == 1  # at least one
     assert f(2, busy_s=0.5, own_s=0.9, wall_s=1.0) == 2  # own time counted in another tick: none taken

@@ -68,6 +68,7 @@ def diagnostic_values(snap: Snapshot, stats: dict, intake: dict, outputs: dict) 
         "projectiles": snap.projectiles,
         "projectiles_expired": snap.projectiles_expired,
         "graph_captures": snap.graph_captures,
+        "cpu_threads": snap.cpu_threads,
         "nonfinite_recoveries": snap.recoveries,
         "proxy_planes_dropped": snap.planes_dropped,
         "last_recovery": snap.last_recovery[1] if snap.last_recovery is not None else "",

@@ -231,7 +231,7 @@ class Runner:
             projectiles_expired=sim.control.expired_projectiles, graph_captures=self._captures,
             recoveries=self._recoveries, planes_dropped=sim.planes_dropped, last_recovery=self._last_recovery,
             fell_behind=self.pacer.behind_count,
-            last_recovery_back=self._last_recovery_back)
+            last_recovery_back=self._last_recovery_back, cpu_threads=sim.solver.cpu_threads_for())
 
     def _publish_snapshot(self) -> None:
         self.snapshot = self._snapshot()

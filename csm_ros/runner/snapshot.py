@@ -29,6 +29,8 @@ class Snapshot:
             fragments likewise.
         interactions, projectiles, projectiles_expired: the command inbox's interaction counts.
         graph_captures: CUDA graph captures so far (0 on the CPU).
+        cpu_threads: host threads the next CPU step runs on (``solver.cpu_threads`` as the scene's
+            size and, when automatic, the other processes' load leave it; 1 on CUDA).
         recoveries: non-finite or runaway states recovered from.
         planes_dropped: split half-spaces a full self-collision proxy could not take
             (`Simulation.planes_dropped`; profile reference_2016).
@@ -61,3 +63,4 @@ class Snapshot:
     last_recovery: tuple[float, str] | None
     fell_behind: int
     last_recovery_back: tuple[float, int] = (0.0, 0)
+    cpu_threads: int = 1

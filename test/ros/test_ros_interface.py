@@ -411,5 +411,7 @@ def test_diagnostics_keys_are_documented(diagnostics):
     documented = set(re.findall(r"`([a-z_]+)`", section))
     topics = re.findall(r"`([a-z]+)`", section[section.index("commands_<topic>_rejected"):])[:4]
     documented |= {f"commands_{t}_{w}" for t in topics for w in ("accepted", "rejected", "rate_limited", "received")}
-    keys = set(fresh_diag(diagnostics)) - {"_level", "_message"}
+    values = fresh_diag(diagnostics)
+    keys = set(values) - {"_level", "_message"}
     assert keys <= documented, keys - documented
+    assert int(values["cpu_threads"]) == 1  # (the tiny scene, fewer than 2000 particles: one thread)

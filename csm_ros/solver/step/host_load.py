@@ -6,7 +6,8 @@ threads on a 2-core machine with one core taken ran the bundled scenes 1.5-3.6x 
 thread (benchmarks/cpu/session10). So ``solver.cpu_threads`` = 0 (automatic) uses the cores the
 other processes leave free, like OpenMP's dynamic thread count: `HostLoad.free_cores` reads the
 busy time of this process's cores (Linux ``/proc/stat``), takes away this process's own CPU time
-(all its threads), and rounds what is left. A reading covers at least `SAMPLE_S` seconds, and a
+(all its threads), and rounds what is left (outside a dead band, `BAND`, around the count in
+use). A reading covers at least `SAMPLE_S` seconds, and a
 new count is taken only after `HOLD_READINGS` readings in a row agree on it, so a burst of
 another process does not make the step be captured again and again. Where ``/proc/stat``
 cannot be read (not Linux) every core counts as free.
@@ -21,6 +22,9 @@ import time
 SAMPLE_S = 0.5
 #: Readings in a row that must agree before the count changes.
 HOLD_READINGS = 2
+#: Free cores must differ from the count in use by this much to change it (a dead band around
+#: the rounding's half core: on 2 cores another process must take more than 0.75 of one).
+BAND = 0.75
 #: Columns of a ``/proc/stat`` ``cpuN`` line that are not busy time: idle, iowait.
 _IDLE_COLUMNS = (3, 4)
 #: Columns summed: user, nice, system, idle, iowait, irq, softirq, steal (guest time is in user).
@@ -63,14 +67,18 @@ def process_cpus() -> list[int]:
         return list(range(os.cpu_count() or 1))
 
 
-def free_cores_of(cores: int, busy_s: float, own_s: float, wall_s: float) -> int:
+def free_cores_of(cores: int, busy_s: float, own_s: float, wall_s: float, current: int | None = None) -> int:
     """Cores of `cores` that other processes left free over `wall_s` seconds in which the cores
     were busy `busy_s` CPU-seconds, `own_s` of them this process's: ``cores - others``
-    rounded to the nearest, at least 1."""
+    rounded to the nearest, at least 1; `current` (the count in use) is kept while the free
+    cores lie within `BAND` of it, so a load that hovers near a half core does not flip the
+    count."""
     if wall_s <= 0.0:
-        return max(1, int(cores))
-    others = max(0.0, float(busy_s) - float(own_s)) / float(wall_s)
-    return max(1, min(int(cores), int(cores - others + 0.5)))
+        return max(1, int(cores)) if current is None else int(current)
+    free = float(cores) - max(0.0, float(busy_s) - float(own_s)) / float(wall_s)
+    if current is not None and abs(free - float(current)) < BAND:
+        return int(current)
+    return max(1, min(int(cores), int(free + 0.5)))
 
 
 class HostLoad:
@@ -101,7 +109,7 @@ class HostLoad:
         if last is None:
             return self.count
         self.readings += 1
-        got = free_cores_of(len(self.cpus), busy - last[1], own - last[2], now - last[0])
+        got = free_cores_of(len(self.cpus), busy - last[1], own - last[2], now - last[0], self.count)
         if got != self._proposed:
             self._proposed, self._agreeing = got, 0
         self._agreeing += 1
