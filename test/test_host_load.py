@@ -92,6 +92,21 @@ def test_the_count_changes_only_when_readings_agree():
     assert load.count == 2  # free again
 
 
+def test_a_changed_affinity_mask_starts_the_count_afresh(monkeypatch):
+    host = FakeHost()
+    mask = {"cpus": [0, 1]}
+    monkeypatch.setattr(host_load, "process_cpus", lambda: list(mask["cpus"]))
+    load = host_load.HostLoad(read_busy=lambda cpus: host.busy, own_cpu=lambda: host.own, clock=lambda: host.now)
+    load.free_cores()
+    for _ in range(host_load.HOLD_READINGS):
+        host.advance(host_load.SAMPLE_S, 1.0, 1.0)
+        load.free_cores()
+    assert load.count == 1 and load.cpus == [0, 1]
+    mask["cpus"] = [0, 1, 2, 3]
+    host.advance(host_load.SAMPLE_S, 1.0, 1.0)
+    assert load.free_cores() == 4 and load.cpus == [0, 1, 2, 3]  # every core of the new mask, until readings say
+
+
 def test_unreadable_host_counts_every_core_free():
     load = host_load.HostLoad(read_busy=lambda cpus: None, own_cpu=lambda: 0.0, clock=lambda: 0.0, cpus=[0, 1, 2])
     assert load.free_cores() == 3

@@ -84,11 +84,14 @@ def free_cores_of(cores: int, busy_s: float, own_s: float, wall_s: float, curren
 class HostLoad:
     """The count of free cores, read at most every `SAMPLE_S` seconds (`free_cores`).
     `read_busy`, `own_cpu` and `clock` are the sources (busy seconds of the given CPUs or None,
-    this process's CPU seconds, a monotonic clock in seconds); tests pass their own."""
+    this process's CPU seconds, a monotonic clock in seconds) and `cpus` the CPUs read (default:
+    the process's mask, read again at every reading: a changed mask starts the count afresh);
+    tests pass their own."""
 
     def __init__(self, *, read_busy=read_busy_seconds, own_cpu=time.process_time, clock=time.monotonic,
                  cpus=None):
         self._read_busy, self._own_cpu, self._clock = read_busy, own_cpu, clock
+        self._follow_mask = cpus is None
         self.cpus = list(cpus) if cpus is not None else process_cpus()
         self.count = len(self.cpus)  # (every core free until a reading says otherwise)
         self.readings = 0  # readings taken (each over at least SAMPLE_S seconds)
@@ -101,6 +104,11 @@ class HostLoad:
         now = self._clock()
         if self._last is not None and now - self._last[0] < SAMPLE_S:
             return self.count
+        if self._follow_mask:
+            mask = process_cpus()
+            if mask != self.cpus:  # (taskset on a running process: start afresh on the new mask)
+                self.cpus, self.count, self._last = mask, len(mask), None
+                self._proposed, self._agreeing = self.count, 0
         busy = self._read_busy(self.cpus)
         if busy is None:
             return self.count
