@@ -115,7 +115,9 @@ def test_unreadable_host_counts_every_core_free():
 def test_automatic_threads_follow_the_free_cores_while_running(monkeypatch):
     """``solver.cpu_threads`` = 0 on a 3-core mask: 3 threads while the cores are free, 1 while
     other processes take two, 3 again after; each change is captured again, and the state is
-    bit-identical to a simulation on one thread throughout. An explicit count ignores the load."""
+    bit-identical to a simulation on one thread throughout; the way back to 3 replays the step
+    captured for 3 before (kept as the spare), without a capture. An explicit count ignores the
+    load."""
     monkeypatch.setattr(host_threads, "default_threads", lambda: 3)
     free = {"n": 3}
 
@@ -128,15 +130,17 @@ def test_automatic_threads_follow_the_free_cores_while_running(monkeypatch):
     fixed, _ = build_simulation(scene, "cpu", {"solver.cpu_threads": 1})
     auto, _ = build_simulation(scene, "cpu", {"solver.cpu_threads": 0})
     pinned, _ = build_simulation(scene, "cpu", {"solver.cpu_threads": 2})
-    parts, pinned_parts = [], []
+    parts, pinned_parts, launches = [], [], []
     for k in range(36):
         free["n"] = 1 if 12 <= k < 24 else 3
-        for sim in (fixed, auto, pinned):
-            sim.step()
+        fixed.step()
+        launches.append(auto.step().launch)
+        pinned.step()
         for sim, out in ((auto, parts), (pinned, pinned_parts)):
             g = sim.solver._graph
             out.append(g.parts if isinstance(g, host_threads.ThreadedGraph) else (1 if g is not None else 0))
-    assert 3 in parts[:12] and set(parts[13:24]) == {1} and parts[-1] == 3
+    assert 3 in parts[:12] and set(parts[12:24]) == {1} and set(parts[24:]) == {3}
+    assert launches.count("capture") == 2 and launches[12] == "capture" and launches[24] == "graph"
     assert set(pinned_parts[4:]) == {2}
     for sim in (auto, pinned):
         assert np.array_equal(fixed.positions(), sim.positions())

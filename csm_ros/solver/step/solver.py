@@ -138,6 +138,10 @@ class Solver:
         self.params = params
         self._graph = None
         self._graph_key = None
+        #: (key, graph) of the step captured for another host-thread count of the same state and
+        #: buffers, kept so that a load that comes and goes (`host_load`) switches back without a
+        #: capture; dropped with the graph
+        self._spare = None
         self.use_graph = use_graph
         self._steps_unchanged = 0  # steps since the graph was last invalidated
         self._control_version = None  # (id of the Control, its version) last uploaded
@@ -187,7 +191,7 @@ class Solver:
         It is captured again once nothing has changed for `CAPTURE_AFTER_STEPS` steps, so a
         command stream that changes the interaction set every step runs eagerly instead of
         paying a capture per step (a fracture does not invalidate: see `notify_model_changed`)."""
-        self._graph = None
+        self._graph = self._spare = None
         self._steps_unchanged = 0
 
     def notify_params_changed(self, params) -> None:
@@ -463,7 +467,7 @@ class Solver:
         state.reallocate(m, caps)
         self.notify_model_changed()
         self.fracture.grown += 1
-        self._graph = None  # (its buffers are gone: captured again when next due)
+        self._graph = self._spare = None  # (their buffers are gone: captured again when next due)
         return True
 
     def _room_ahead(self) -> tuple | None:
@@ -490,7 +494,13 @@ class Solver:
         key = (id(state), m.capacities, threads)
         if self._graph is not None and self._graph_key == key:
             return False
-        self._graph = None
+        previous = None
+        if self._graph is not None and self._graph_key[:2] == key[:2]:
+            previous = (self._graph_key, self._graph)  # (another thread count: kept as the spare)
+        if self._spare is not None and self._spare[0] == key:
+            (self._graph_key, self._graph), self._spare = self._spare, previous
+            return False
+        self._graph, self._spare = None, previous
         try:
             graph = host_threads.capture(m.device, threads, lambda: self._run_device_step(state, None))
         except Exception as exc:  # a stage that cannot be captured: step without a graph
