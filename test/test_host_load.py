@@ -108,8 +108,17 @@ def test_a_changed_affinity_mask_starts_the_count_afresh(monkeypatch):
 
 
 def test_unreadable_host_counts_every_core_free():
-    load = host_load.HostLoad(read_busy=lambda cpus: None, own_cpu=lambda: 0.0, clock=lambda: 0.0, cpus=[0, 1, 2])
-    assert load.free_cores() == 3
+    tries, now = [], [0.0]
+
+    def unreadable(cpus):
+        tries.append(now[0])
+        return None
+
+    load = host_load.HostLoad(read_busy=unreadable, own_cpu=lambda: 0.0, clock=lambda: now[0], cpus=[0, 1, 2])
+    for _ in range(10):
+        assert load.free_cores() == 3
+        now[0] += 0.1
+    assert len(tries) == 2  # (tried again only after SAMPLE_S, not at every step)
 
 
 def test_automatic_threads_follow_the_free_cores_while_running(monkeypatch):

@@ -96,14 +96,16 @@ class HostLoad:
         self.count = len(self.cpus)  # (every core free until a reading says otherwise)
         self.readings = 0  # readings taken (each over at least SAMPLE_S seconds)
         self._last = None  # (wall, busy, own) of the last reading
+        self._tried = None  # wall time of the last try (a reading or a failed one)
         self._proposed, self._agreeing = self.count, 0
 
     def free_cores(self) -> int:
         """Cores of this process's mask that other processes leave free (at least 1): the count
         the last `HOLD_READINGS` readings agreed on."""
         now = self._clock()
-        if self._last is not None and now - self._last[0] < SAMPLE_S:
+        if self._tried is not None and now - self._tried < SAMPLE_S:
             return self.count
+        self._tried = now
         if self._follow_mask:
             mask = process_cpus()
             if mask != self.cpus:  # (taskset on a running process: start afresh on the new mask)
