@@ -3,6 +3,7 @@ processes leave free (`solver.step.host_load`): the arithmetic, the ``/proc/stat
 the readings that must agree before the count changes, and a running simulation that drops
 to fewer threads and back, captured again each time and bit-identical to one that never did."""
 
+import os
 import sys
 
 import numpy as np
@@ -32,7 +33,7 @@ def test_free_cores_take_away_what_other_processes_used():
 
 
 def test_proc_stat_busy_time_of_the_chosen_cpus(tmp_path):
-    hz = 100.0 if not hasattr(__import__("os"), "sysconf") else float(__import__("os").sysconf("SC_CLK_TCK"))
+    hz = float(os.sysconf("SC_CLK_TCK")) if hasattr(os, "sysconf") else 100.0
     stat = tmp_path / "stat"
     stat.write_text("cpu  999 0 999 999 0 0 0 0 0 0\n"
                     "cpu0 10 1 20 500 7 2 3 4 0 0\n"
@@ -122,12 +123,11 @@ def test_unreadable_host_counts_every_core_free():
 
 
 def test_automatic_threads_follow_the_free_cores_while_running(monkeypatch):
-    """``solver.cpu_threads`` = 0 on a 3-core mask: 3 threads while the cores are free, 1 while
+    """``solver.cpu_threads`` = 0 with 3 free cores: 3 threads while they are free, 1 while
     other processes take two, 3 again after; each change is captured again, and the state is
     bit-identical to a simulation on one thread throughout; the way back to 3 replays the step
     captured for 3 before (kept as the spare), without a capture. An explicit count ignores the
     load."""
-    monkeypatch.setattr(host_threads, "default_threads", lambda: 3)
     free = {"n": 3}
 
     class Load:

@@ -84,12 +84,13 @@ import atexit
 import ctypes
 import inspect
 import linecache
-import os
 import sys
 import textwrap
 import threading
 
 import warp as wp
+
+from csm_ros.solver.step import host_load
 
 #: Kernels whose atomics only raise a "nonzero" flag or counter (safe on several threads).
 FLAG_ATOMIC_KERNELS = frozenset({
@@ -119,11 +120,8 @@ PARTICLES_PER_THREAD = 1000
 
 
 def default_threads() -> int:
-    """The cores this process may run on (its affinity mask; else ``os.cpu_count()``)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):
-        return max(1, os.cpu_count() or 1)
+    """The cores this process may run on (`host_load.process_cpus`: its affinity mask)."""
+    return max(1, len(host_load.process_cpus()))
 
 
 def split_parts() -> int:

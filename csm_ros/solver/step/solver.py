@@ -410,7 +410,7 @@ class Solver:
             return 1
         asked = int(self.params.solver_cpu_threads)
         if asked <= 0:
-            asked = min(host_threads.default_threads(), host_load.shared().free_cores())
+            asked = host_load.shared().free_cores()  # (at most the cores of the process's mask)
         return host_threads.threads_for(asked, self.model.initial_counts[0])
 
     def _fracturing(self) -> bool:
