@@ -328,9 +328,14 @@ def test_collider_specs_validate():
                      ({"shape": "sphere", "dimensions": [-0.1]}, "dimensions"),
                      ({"shape": "sphere", "dimensions": [0.1], "orientation": [0, 0, 0, 0]}, "orientation"),
                      ({"shape": "sphere", "dimensions": [0.1], "grasp": "yes"}, "grasp"),
-                     ({"shape": "sphere", "dimensions": [0.1], "colour": 1}, "colour")]:
+                     ({"shape": "sphere", "dimensions": [0.1], "colour": 1}, "colour"),
+                     ({"shape": ["box"], "dimensions": [1, 1, 1]}, "shape"),  # (unhashable: a SceneError too)
+                     ({"shape": {"type": "box"}, "dimensions": [1, 1, 1]}, "shape")]:
         with pytest.raises(SceneError, match=key):
             validate_interaction(None, "i", {"type": "collider", **bad}, "-")
+    for kind in (["plane"], {"a": 1}, None, 3):  # an interaction type that is not a name
+        with pytest.raises(SceneError, match="type"):
+            validate_interaction(None, "i", {"type": kind}, "-")
     sim = make()
     name = sim.control.add_spec({"type": "collider", "shape": "sphere", "dimensions": [0.1]})
     assert isinstance(sim.control.get(name), Collider)

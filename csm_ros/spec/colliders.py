@@ -65,7 +65,7 @@ def validate_collider(file, key: str, item: dict, default_name: str) -> dict[str
             raise SceneError(file, f"{key}.shape", f"SolidPrimitive type {shape} is {UNSUPPORTED_PRIMITIVES[shape]}; "
                                                    "supported: 1 BOX, 2 SPHERE, 3 CYLINDER")
         shape = SOLID_PRIMITIVE_TYPES.get(shape, shape)
-    if shape not in SHAPE_DIMENSIONS and shape != "mesh":
+    if not isinstance(shape, str) or (shape not in SHAPE_DIMENSIONS and shape != "mesh"):
         raise SceneError(file, f"{key}.shape", f"expected one of {', '.join(SHAPE_DIMENSIONS)}, mesh (or "
                                                f"SolidPrimitive type 1, 2, 3), got {item.get('shape')!r}")
     mesh_keys = [k for k in ("mesh", "vertices", "triangles", "scale") if k in item]

@@ -113,7 +113,7 @@ def validate_interaction(file, key: str, item: Any, default_name: str) -> dict[s
         from csm_ros.spec.colliders import validate_collider
 
         return validate_collider(file, key, item, default_name)
-    if kind not in INTERACTION_FIELDS:
+    if not isinstance(kind, str) or kind not in INTERACTION_FIELDS:
         raise SceneError(file, f"{key}.type",
                          f"expected one of {', '.join(INTERACTION_FIELDS)}, collider, got {kind!r}")
     fields = INTERACTION_FIELDS[kind]
