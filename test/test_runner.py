@@ -142,17 +142,46 @@ def test_pause_step_and_reset_requests(runner):
 
 def test_a_scene_set_back_ends_on_the_scene_set_last(runner):
     """Set another scene and the running one back: whether the boundary came between the two
-    (a reload of 'pile', then of 'bar') or not (no reload), it ends on 'bar' (issue 24 bug 8)."""
+    (a reload of 'pile', then of 'bar') or not (no reload), a request made after them acts on
+    'bar' (issue 24 bug 8)."""
     r, out, _ = runner
     assert r.submit("pause").success
     r.change_scene("pile")
     r.change_scene("bar")
-    assert wait(lambda: r.snapshot.scene == "bar" and r.snapshot.status == "running")
-    time.sleep(0.3)  # (a queued reload would have started by now)
     assert r.submit("step").success
     assert r.snapshot.scene == "bar" and r.snapshot.status == "running"
     r.change_scene("pile")
     assert wait(lambda: r.snapshot.scene == "pile")
+
+
+def test_a_scene_set_while_a_reload_runs_loads_before_the_next_request(runner, monkeypatch):
+    """'pile' is loading when 'bar' is set back: the request that follows is served on 'bar',
+    not on 'pile' between the two reloads (a slow load once let a step in there, on CI)."""
+    import csm_ros.runner.runner as runner_module
+
+    r, out, _ = runner
+    started, go = threading.Event(), threading.Event()
+    real = runner_module.build_simulation
+
+    def held(spec, params):
+        if spec.name == "pile":
+            started.set()
+            assert go.wait(30.0)
+        return real(spec, params)
+
+    monkeypatch.setattr(runner_module, "build_simulation", held)
+    assert r.submit("pause").success
+    r.change_scene("pile")
+    assert started.wait(30.0)  # the reload of 'pile' is under way on the simulation thread
+    r.change_scene("bar")  # queued behind it
+    answer = {}
+    asker = threading.Thread(target=lambda: answer.setdefault("req", r.submit("step")))
+    asker.start()
+    time.sleep(0.2)  # (the request waits in the queue while 'pile' loads)
+    go.set()
+    asker.join(30.0)
+    assert answer["req"].success
+    assert r.snapshot.scene == "bar" and r.snapshot.status == "running" and r.snapshot.step == 1
 
 
 def test_a_scene_that_cannot_load_keeps_the_old_one_and_mirrors_its_name(runner):

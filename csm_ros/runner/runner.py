@@ -242,7 +242,8 @@ class Runner:
             self.outputs.restarted(self.sim)
             was_paused = False
             while not self._stop.is_set():
-                self._apply_inbox()
+                while self._apply_inbox():  # (a scene set during a reload loads before any request)
+                    pass
                 with self._lock:
                     requests = list(self._requests)
                     self._requests.clear()
@@ -284,8 +285,10 @@ class Runner:
                 self._publish_snapshot()
                 self.outputs.failed(f"simulation thread failed: {type(e).__name__}: {e}")
 
-    def _apply_inbox(self) -> None:
-        """At a step boundary: adopt parameter changes and scene reloads."""
+    def _apply_inbox(self) -> bool:
+        """At a step boundary: adopt parameter changes, or a scene reload (then True: another
+        reload may have been queued while this one ran, and the caller applies the inbox again
+        before it serves a request, so a request always acts on the scene set before it)."""
         with self._lock:
             changes, self._inbox_params = self._inbox_params, {}
             scene, self._inbox_scene = self._inbox_scene, None
@@ -297,11 +300,11 @@ class Runner:
             finally:
                 with self._lock:
                     self._scene_loading = False
-            return
+            return True
         # a value set and set back before this boundary is no change (no migration, no recapture)
         changes = {k: v for k, v in changes.items() if not same_value(k, v, sim.params.get(k))}
         if not changes:
-            return
+            return False
         new = apply_overrides(sim.params, changes)
         if "solver.device" in changes:
             old_device = sim.device
@@ -314,6 +317,7 @@ class Runner:
             self._restart_pacing()
         self._publish_snapshot()
         self.outputs.params_changed(sim, changes)
+        return False
 
     def _reload_scene(self, scene, changes: dict) -> None:
         """Replace the simulation: defaults < the new scene's values < what the user set."""
