@@ -429,12 +429,15 @@ def test_bad_commands_rejected_and_counted(client, node, diagnostics, points):
     points.wait(lambda m: t_of(m[-1].header.stamp) > t + 0.1, 10)  # still running
 
 
-def test_impulse_changes_the_motion(client, points, scene_file):
+def test_impulse_changes_the_motion(client, points, scene_file, diagnostics):
     pause(client, True)
     try:
         reset(client)
+        before = int(fresh_diag(diagnostics)["commands_impulse_received"])
         client.publisher(Odometry, "impulse").publish(odom(lin=(0.0, 2.0, 0.0), radius=10.0))
-        time.sleep(0.3)  # delivered before the step
+        deadline = time.monotonic() + 10  # delivered (queued for the step) before the step
+        while int(fresh_diag(diagnostics)["commands_impulse_received"]) == before:
+            assert time.monotonic() < deadline, "the impulse never reached the node"
         step(client)
         moved = xyz(cloud_at(points, DT))
         plain = reference_positions(scene_file, 1)
