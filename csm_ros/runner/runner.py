@@ -242,7 +242,8 @@ class Runner:
             self.outputs.restarted(self.sim)
             was_paused = False
             while not self._stop.is_set():
-                while self._apply_inbox():  # (a scene set during a reload loads before any request)
+                # (a scene set during a reload loads before any request is served)
+                while self._apply_inbox() and not self._stop.is_set():
                     pass
                 with self._lock:
                     requests = list(self._requests)
