@@ -177,7 +177,7 @@ def test_a_scene_set_while_a_reload_runs_loads_before_the_next_request(runner, m
     answer = {}
     asker = threading.Thread(target=lambda: answer.setdefault("req", r.submit("step")))
     asker.start()
-    time.sleep(0.2)  # (the request waits in the queue while 'pile' loads)
+    assert wait(lambda: len(r._requests) == 1)  # the request waits in the queue while 'pile' loads
     go.set()
     asker.join(30.0)
     assert answer["req"].success

@@ -2,7 +2,7 @@
 
 A threaded CPU step (`host_threads`) meets at a barrier after every split pass; when another
 process keeps one of its cores busy, a descheduled pool thread stalls every barrier, and two
-threads on a 2-core machine with one core taken ran the bundled scenes 1.5-3.6x slower than one
+threads on a 2-core machine with one core taken ran the bundled scenes 1.5-3.6x slower (median; 1.46-3.2x mean) than one
 thread (benchmarks/cpu/session10). So ``solver.cpu_threads`` = 0 (automatic) uses the cores the
 other processes leave free, like OpenMP's dynamic thread count: `HostLoad.free_cores` reads the
 busy time of this process's cores (Linux ``/proc/stat``), takes away this process's own CPU time

@@ -53,8 +53,8 @@ def build_kernels(precisions=PRECISIONS) -> int:
     for precision in precisions:
         for module in kernel_modules(precision):
             names.append(module.__name__)
-            host_threads.row_build(module)
-            names.append(f"{module.__name__}__rows")
+            if host_threads.row_build(module):
+                names.append(f"{module.__name__}__rows")
     for name in OTHER_MODULES:
         importlib.import_module(name)
         names.append(name)
